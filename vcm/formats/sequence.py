@@ -1,0 +1,163 @@
+"""The in-memory mesh-sequence type every reader returns and every writer takes.
+
+A :class:`MeshSequence` is a :class:`~vcm.formats.topology.Topology` plus positions for T
+frames. Positions come from a :class:`FrameSource`, so a cache of 10,000 frames need not be
+in memory at once: :meth:`MeshSequence.chunks` yields ``[n, V, 3]`` float32 blocks, each
+validated (finite values) before it is handed on.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vcm.errors import InputError
+from vcm.formats.topology import Topology
+
+#: Frames per chunk when a stage streams a sequence.
+DEFAULT_CHUNK = 64
+
+
+class FrameSource:
+    """Random access to frame positions; subclasses implement :meth:`read`."""
+
+    n_frames: int
+    n_vertices: int
+
+    def read(self, start: int, stop: int) -> np.ndarray:
+        """Positions of frames ``start..stop-1`` as float32 ``[stop-start, V, 3]``."""
+        raise NotImplementedError
+
+    def frame_name(self, index: int) -> str:
+        """Name used in error messages for frame ``index``."""
+        return f"frame {index}"
+
+
+class ArraySource(FrameSource):
+    """Frames held in an array (a numpy array or a ``np.memmap`` of a cache file)."""
+
+    def __init__(self, positions: np.ndarray, names: Sequence[str] | None = None) -> None:
+        if positions.ndim != 3 or positions.shape[2] != 3:
+            raise ValueError(f"positions must be [T, V, 3], got {positions.shape}")
+        self.positions = positions
+        self.n_frames, self.n_vertices = int(positions.shape[0]), int(positions.shape[1])
+        self.names = list(names) if names is not None else None
+
+    def read(self, start: int, stop: int) -> np.ndarray:
+        return np.ascontiguousarray(self.positions[start:stop], dtype=np.float32)
+
+    def frame_name(self, index: int) -> str:
+        return self.names[index] if self.names else f"frame {index}"
+
+
+class FileListSource(FrameSource):
+    """One file per frame, read on demand by ``load(path) -> [V, 3]`` positions."""
+
+    def __init__(self, paths: Sequence[str], n_vertices: int,
+                 load: Callable[[str], np.ndarray], first: np.ndarray | None = None) -> None:
+        self.paths = list(paths)
+        self.n_frames = len(self.paths)
+        self.n_vertices = int(n_vertices)
+        self._load = load
+        self._first = first
+
+    def read(self, start: int, stop: int) -> np.ndarray:
+        out = np.empty((stop - start, self.n_vertices, 3), np.float32)
+        for i in range(start, stop):
+            if i == 0 and self._first is not None:
+                out[0] = self._first
+                continue
+            pos = self._load(self.paths[i])
+            if pos.shape != (self.n_vertices, 3):
+                raise InputError(
+                    f"has {pos.shape[0]} vertices, the first frame ({self.paths[0]}) has "
+                    f"{self.n_vertices}", self.paths[i])
+            out[i - start] = pos
+        return out
+
+    def frame_name(self, index: int) -> str:
+        return self.paths[index]
+
+
+@dataclass
+class MeshSequence:
+    """A registered mesh sequence: one topology, T frames of positions.
+
+    Attributes:
+        topology: connectivity shared by all frames.
+        source: where frame positions come from (see :class:`FrameSource`).
+        frame_rate: frames per second where the source format has one, else ``None``.
+        frame_names: a name per frame (file name, or ``"frame i"``).
+        attributes: optional per-frame, per-vertex arrays ``name -> [T, V, k]`` (e.g. ``"rgb"``).
+        name: where the sequence came from (a path or pattern), for messages.
+    """
+
+    topology: Topology
+    source: FrameSource
+    frame_rate: float | None = None
+    frame_names: list[str] = field(default_factory=list)
+    attributes: dict[str, np.ndarray] = field(default_factory=dict)
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        if self.source.n_vertices != self.topology.n_vertices:
+            raise InputError(
+                f"positions have {self.source.n_vertices} vertices but the topology has "
+                f"{self.topology.n_vertices}", self.name or None)
+        if not self.frame_names:
+            self.frame_names = [self.source.frame_name(i) for i in range(self.n_frames)]
+
+    @classmethod
+    def from_arrays(cls, positions: np.ndarray, topology: Topology, **kw) -> MeshSequence:
+        """Wrap an in-memory ``[T, V, 3]`` array (validated on read)."""
+        positions = np.asarray(positions, dtype=np.float32)
+        if positions.ndim == 2:
+            positions = positions[None]
+        return cls(topology=topology, source=ArraySource(positions, kw.pop("frame_names", None)), **kw)
+
+    # ------------------------------------------------------------------ access
+    @property
+    def n_frames(self) -> int:
+        return self.source.n_frames
+
+    @property
+    def n_vertices(self) -> int:
+        return self.topology.n_vertices
+
+    def __len__(self) -> int:
+        return self.n_frames
+
+    def read(self, start: int = 0, stop: int | None = None) -> np.ndarray:
+        """Validated float32 positions of frames ``start..stop-1``."""
+        stop = self.n_frames if stop is None else min(stop, self.n_frames)
+        block = self.source.read(start, stop)
+        bad = ~np.isfinite(block)
+        if bad.any():
+            t, v, _ = np.argwhere(bad)[0]
+            raise InputError(
+                f"non-finite position (NaN or Inf) at vertex {int(v)}",
+                self.source.frame_name(start + int(t)))
+        return block
+
+    @property
+    def positions(self) -> np.ndarray:
+        """All frames as one ``[T, V, 3]`` array (loads everything; prefer :meth:`chunks`)."""
+        return self.read(0, self.n_frames)
+
+    def chunks(self, size: int = DEFAULT_CHUNK, start: int = 0,
+               stop: int | None = None) -> Iterator[tuple[int, np.ndarray]]:
+        """Yield ``(first_frame_index, positions[n, V, 3])`` blocks of at most ``size`` frames."""
+        stop = self.n_frames if stop is None else min(stop, self.n_frames)
+        for s in range(start, stop, size):
+            yield s, self.read(s, min(s + size, stop))
+
+    def bbox(self) -> tuple[np.ndarray, np.ndarray]:
+        """Bounding box over all frames (streams through the chunks)."""
+        lo = np.full(3, np.inf, np.float64)
+        hi = np.full(3, -np.inf, np.float64)
+        for _, block in self.chunks():
+            lo = np.minimum(lo, block.min(axis=(0, 1)))
+            hi = np.maximum(hi, block.max(axis=(0, 1)))
+        return lo, hi
