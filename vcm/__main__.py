@@ -1,0 +1,5 @@
+"""``python -m vcm`` runs the command line."""
+
+from vcm.cli.main import main
+
+main()

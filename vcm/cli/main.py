@@ -1,0 +1,549 @@
+"""The ``vcm`` command line: parses arguments and calls vcm.formats, vcm.models and vcm.codec.
+
+Every command turns a :class:`vcm.errors.VcmError` into one line on stderr and exit status 2.
+Heavy imports (torch, onnxruntime) happen inside the commands that need them so that
+``vcm --help`` and ``vcm info`` stay fast and decoding never imports torch.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import click
+
+from vcm import __version__
+from vcm.errors import InputError, VcmError
+
+EXIT_USER_ERROR = 2
+
+
+def _user_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """Print user errors as one line and exit 2; keep tracebacks for real bugs."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return fn(*args, **kwargs)
+        except VcmError as err:
+            click.echo(f"vcm: error: {err}", err=True)
+            sys.exit(EXIT_USER_ERROR)
+        except OSError as err:  # disk full, permission denied, missing directory
+            where = f"{err.filename}: " if err.filename else ""
+            click.echo(f"vcm: error: {where}{err.strerror or err}", err=True)
+            sys.exit(EXIT_USER_ERROR)
+        except KeyboardInterrupt:
+            click.echo("vcm: interrupted; no output was written", err=True)
+            sys.exit(130)
+
+    return wrapper
+
+
+def _parse_indices(text: str | None, what: str) -> list[int] | None:
+    """``"3,5,9"`` or ``"@file.txt"`` (whitespace/comma separated, ``#`` comments) → ints."""
+    if text is None:
+        return None
+    if text.startswith("@"):
+        path = text[1:]
+        try:
+            raw = Path(path).read_text()
+        except OSError as err:
+            raise InputError(f"cannot read {what} list: {err.strerror}", path) from None
+        raw = "\n".join(line.split("#", 1)[0] for line in raw.splitlines())
+    else:
+        raw = text
+    try:
+        return [int(tok) for tok in raw.replace(",", " ").split()]
+    except ValueError:
+        raise InputError(f"{what} must be integers separated by commas, got {text!r}") from None
+
+
+def _parse_range(text: str | None) -> tuple[int, int | None]:
+    """``"100:200"`` → (100, 200); ``"100:"`` → (100, None); ``"7"`` → (7, 8)."""
+    if not text:
+        return 0, None
+    try:
+        if ":" not in text:
+            i = int(text)
+            return i, i + 1
+        a, b = text.split(":", 1)
+        return (int(a) if a else 0), (int(b) if b else None)
+    except ValueError:
+        raise InputError(f"--frames must look like START:STOP, got {text!r}") from None
+
+
+def _read(paths: tuple[str, ...], topology: str | None):
+    from vcm.formats import read_sequence
+
+    return read_sequence(list(paths), topology=topology)
+
+
+def _fmt_bytes(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.2f} {unit}"
+        n /= 1024
+    return f"{n:.2f} GiB"
+
+
+CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
+
+
+@click.group(context_settings=CONTEXT)
+@click.version_option(__version__, "--version", prog_name="vcm")
+def main() -> None:
+    """vcm: compress registered mesh sequences with a fully convolutional mesh autoencoder.
+
+    A registered sequence is many frames that share one topology: same vertices in the same
+    order, same faces or tetrahedra; only positions change (performance capture, character
+    animation, cloth / soft-body / FEM caches).
+
+    \b
+    Typical session:
+      vcm info seq/*.obj                      # counts, topology hash, bounding box
+      vcm train seq/*.obj -o seq.vcmm          # fit an autoencoder for this topology
+      vcm compress seq/*.obj -m seq.vcmm -o seq.vcm --max-error 0.001
+      vcm decompress seq.vcm -m seq.vcmm -o out/
+      vcm bench seq/*.obj -m seq.vcmm          # rate-distortion vs Draco and PCA
+
+    Inputs: OBJ / PLY / OFF frame sets (files, a directory or a .tar.xz of frames), NPZ,
+    PC2 and MDD point caches (with --topology FILE), Gmsh .msh and VTK .vtu/.vtk.
+    Errors are one line on stderr with exit status 2; outputs are never left half-written.
+    """
+
+
+# --------------------------------------------------------------------------- info
+@main.command(context_settings=CONTEXT)
+@click.argument("paths", nargs=-1, required=True)
+@click.option("--topology", "-t", metavar="FILE", help="Mesh file with the cells, for PC2/MDD input.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of text.")
+@_user_errors
+def info(paths: tuple[str, ...], topology: str | None, as_json: bool) -> None:
+    """Describe a mesh sequence, a .vcm stream or a .vcmm model bundle.
+
+    For a sequence: frames, vertices, cells and their kind, connected components, boundary
+    and non-manifold edges, bounding box and the topology hash (equal hashes mean identical
+    connectivity, whatever the positions).
+
+    \b
+    Examples:
+      vcm info seq/*.obj
+      vcm info cache.pc2 --topology rest.obj --json
+      vcm info shot.vcm
+      vcm info model.vcmm
+    """
+    if len(paths) == 1 and paths[0].endswith(".vcm"):
+        from vcm.codec import open_stream
+
+        data = open_stream(paths[0]).info()
+    elif len(paths) == 1 and paths[0].endswith(".vcmm"):
+        from vcm.models.bundle import ModelBundle
+
+        data = ModelBundle.load(paths[0]).info()
+    else:
+        seq = _read(paths, topology)
+        topo = seq.topology
+        lo, hi = seq.bbox()
+        data = {
+            "source": seq.name,
+            "frames": seq.n_frames,
+            "vertices": seq.n_vertices,
+            "cells": topo.n_cells,
+            "cell_kind": topo.kind.value,
+            **topo.stats(),
+            "bbox_min": [round(float(x), 6) for x in lo],
+            "bbox_max": [round(float(x), 6) for x in hi],
+            "bbox_diagonal": round(float(((hi - lo) ** 2).sum() ** 0.5), 6),
+            "frame_rate": seq.frame_rate,
+            "attributes": sorted(seq.attributes),
+            "topology_hash": topo.hash(),
+        }
+    if as_json:
+        click.echo(json.dumps(data, indent=None))
+        return
+    width = max(len(k) for k in data)
+    for key, value in data.items():
+        if isinstance(value, float):
+            value = f"{value:.6g}"
+        elif isinstance(value, list) and value and isinstance(value[0], float):
+            value = " ".join(f"{v:.6g}" for v in value)
+        click.echo(f"{key.replace('_', ' '):<{width}}  {value}")
+
+
+# --------------------------------------------------------------------------- convert
+@main.command(context_settings=CONTEXT)
+@click.argument("inputs", nargs=-1, required=True)
+@click.option("-o", "--output", required=True, metavar="OUT",
+              help="Output file (.npz, .pc2, .mdd) or directory for per-frame files.")
+@click.option("--topology", "-t", metavar="FILE", help="Mesh file with the cells, for PC2/MDD input.")
+@click.option("--format", "fmt", type=click.Choice(["obj", "ply", "off", "vtu"]),
+              help="Per-frame file format when OUT is a directory (default obj).")
+@_user_errors
+def convert(inputs: tuple[str, ...], output: str, topology: str | None, fmt: str | None) -> None:
+    """Convert a sequence between formats, keeping vertex order and cells exactly.
+
+    PC2 and MDD hold positions only: writing one also writes the topology next to it
+    (OUT with .obj, or .vtu for tetrahedra), and reading one needs --topology.
+
+    \b
+    Examples:
+      vcm convert seq/*.obj -o seq.pc2           # writes seq.pc2 and seq.obj
+      vcm convert seq.pc2 -t seq.obj -o frames/  # frames/frame_00001.obj ...
+      vcm convert cache.npz -o frames/ --format ply
+    """
+    from vcm.formats import write_sequence
+
+    seq = _read(inputs, topology)
+    written = write_sequence(seq, output, fmt=fmt, progress=True)
+    click.echo(f"wrote {seq.n_frames} frames to {output} ({len(written)} file(s))")
+
+
+# --------------------------------------------------------------------------- train
+@main.command(context_settings=CONTEXT)
+@click.argument("frames", nargs=-1, required=True)
+@click.option("-o", "--output", required=True, metavar="MODEL.vcmm", help="Model bundle to write.")
+@click.option("--topology", "-t", metavar="FILE", help="Mesh file with the cells, for PC2/MDD input.")
+@click.option("--config", "config_path", metavar="ARCH.json",
+              help="Architecture file (blocks, stride, radius, M, channels, latent vertices).")
+@click.option("--latent-vertices", metavar="I,J,..|@FILE",
+              help="Put the bottleneck (latent) vertices at these mesh vertex indices.")
+@click.option("--epochs", type=int, help="Stop after this many epochs (default: until plateau).")
+@click.option("--time-budget", type=float, metavar="SECONDS", help="Stop training after this long.")
+@click.option("--val-fraction", type=float, default=0.1, show_default=True,
+              help="Share of frames held out for validation.")
+@click.option("--laplacian", type=float, default=0.0, show_default=True,
+              help="Weight of the L1 Laplacian loss (the paper's high-resolution setting).")
+@click.option("--lr", type=float, help="Peak learning rate (default from the schedule).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed for sampling, split, init.")
+@click.option("--resume", metavar="CHECKPOINT", help="Continue from a training checkpoint.")
+@click.option("--float16", is_flag=True, help="Store weights as float16 (half the bundle size).")
+@click.option("--device", help="torch device (default: cuda when available, else cpu).")
+@_user_errors
+def train(frames: tuple[str, ...], output: str, topology: str | None, config_path: str | None,
+          latent_vertices: str | None, epochs: int | None, time_budget: float | None,
+          val_fraction: float, laplacian: float, lr: float | None, seed: int, resume: str | None,
+          float16: bool, device: str | None) -> None:
+    """Fit a fully convolutional mesh autoencoder to a sequence and save a model bundle.
+
+    The architecture follows the paper (vcConv / vcTransConv residual blocks with vdDownRes /
+    vdUpRes, stride 2, radius 2, 9 latent channels); the number of blocks is derived from the
+    mesh size so the latent stays small. Training holds out --val-fraction of the frames,
+    keeps the best-validation weights and stops at a plateau. The bundle holds the ONNX
+    encoder and decoder, the cells, the topology hash and the training record.
+
+    \b
+    Examples:
+      vcm train seq/*.obj -o seq.vcmm
+      vcm train cache.pc2 -t rest.obj -o cache.vcmm --time-budget 600
+      vcm train seq/*.obj -o m.vcmm --latent-vertices @landmarks.txt
+    """
+    from vcm.models import ArchConfig, train as train_model
+
+    seq = _read(frames, topology)
+    config = ArchConfig.load(config_path) if config_path else ArchConfig()
+    keep = _parse_indices(latent_vertices, "--latent-vertices")
+    if keep is not None:
+        bad = [i for i in keep if not 0 <= i < seq.n_vertices]
+        if bad:
+            raise InputError(f"--latent-vertices {bad[0]} is not a vertex index "
+                             f"(the mesh has {seq.n_vertices} vertices)")
+        config = config.with_latent_vertices(keep)
+    bundle = train_model(
+        seq.positions, seq.topology, config, val_fraction=val_fraction, epochs=epochs,
+        time_budget=time_budget, lr=lr, laplacian_weight=laplacian, seed=seed, resume=resume,
+        progress=True, device=device, float16=float16,
+        checkpoint=str(Path(output).with_suffix(".ckpt")),
+    )
+    bundle.save(output)
+    meta = bundle.metadata
+    click.echo(f"wrote {output} ({_fmt_bytes(os.path.getsize(output))}); latent "
+               f"{bundle.latent_shape[0]} x {bundle.latent_shape[1]}; validation mean error "
+               f"{meta.get('val_mean_error', float('nan')):.4g} "
+               f"({meta.get('val_mean_error_pct', float('nan')):.4g} % of bbox diagonal)")
+
+
+def _load_bundle(model: str | None, stream: Any = None):
+    from vcm.models.bundle import ModelBundle
+
+    if model:
+        return ModelBundle.load(model)
+    if stream is not None and stream.embedded_model is not None:
+        return ModelBundle.from_bytes(stream.embedded_model, name=f"{stream.path} (embedded model)")
+    raise InputError("this stream has no embedded model: give the model bundle with -m MODEL.vcmm",
+                     getattr(stream, "path", None))
+
+
+# --------------------------------------------------------------------------- compress
+@main.command(context_settings=CONTEXT)
+@click.argument("inputs", nargs=-1, required=True)
+@click.option("-o", "--output", required=True, metavar="OUT.vcm", help="Stream to write.")
+@click.option("-m", "--model", metavar="MODEL.vcmm", help="Model bundle trained for this topology.")
+@click.option("--train", "train_here", is_flag=True,
+              help="No model: train one on the input and embed its decoder in the stream.")
+@click.option("--topology", "-t", metavar="FILE", help="Mesh file with the cells, for PC2/MDD input.")
+@click.option("--step", type=float, help="Latent quantisation step (advanced).")
+@click.option("--mean-error", type=float, metavar="E",
+              help="Target mean per-vertex error, in data units.")
+@click.option("--rate", type=float, metavar="BPVF", help="Target bits per vertex per frame.")
+@click.option("--max-error", type=float, metavar="E",
+              help="Guarantee every decoded coordinate within E of the input (residual coding).")
+@click.option("--temporal", type=click.Choice(["auto", "on", "off"]), default="auto",
+              show_default=True, help="Code latents as differences from the previous frame.")
+@click.option("--chunk", "chunk_frames", type=int, default=64, show_default=True,
+              help="Frames per independently decodable chunk.")
+@click.option("--time-budget", type=float, metavar="SECONDS", help="With --train: training time.")
+@_user_errors
+def compress(inputs: tuple[str, ...], output: str, model: str | None, train_here: bool,
+             topology: str | None, step: float | None, mean_error: float | None,
+             rate: float | None, max_error: float | None, temporal: str, chunk_frames: int,
+             time_budget: float | None) -> None:
+    """Compress a sequence into a .vcm stream with a trained model.
+
+    Without a rate option the latent step is chosen for a mean error of 0.05 % of the
+    bounding-box diagonal. --max-error E adds a residual layer so that every coordinate of
+    every decoded frame is within E of the input. The stream records the topology hash and
+    the model hash, so it is refused by a model for another mesh.
+
+    \b
+    Examples:
+      vcm compress seq/*.obj -m seq.vcmm -o seq.vcm
+      vcm compress seq/*.obj -m seq.vcmm -o seq.vcm --max-error 0.5
+      vcm compress cache.npz --train -o cache.vcm      # self-contained: embeds the decoder
+    """
+    from vcm.codec import compress as compress_stream
+
+    targets = [x for x in (step, mean_error, rate) if x is not None]
+    if len(targets) > 1:
+        raise InputError("give at most one of --step, --mean-error, --rate")
+    if model and train_here:
+        raise InputError("give either -m MODEL or --train, not both")
+    if not model and not train_here:
+        raise InputError("no model: give -m MODEL.vcmm, or --train to fit one on this input")
+    for name, value in (("--step", step), ("--mean-error", mean_error), ("--rate", rate),
+                        ("--max-error", max_error)):
+        if value is not None and not value > 0:
+            raise InputError(f"{name} must be positive, got {value}")
+    seq = _read(inputs, topology)
+    embedded = None
+    if train_here:
+        from vcm.models import ArchConfig, train as train_model
+
+        bundle = train_model(seq.positions, seq.topology, ArchConfig(), time_budget=time_budget,
+                             progress=True)
+        embedded = bundle.decoder_only_bytes()
+    else:
+        bundle = _load_bundle(model)
+    bundle.check_topology(seq.topology, what=seq.name or inputs[0])
+    if not targets:
+        lo, hi = seq.bbox()
+        mean_error = 5e-4 * float(((hi - lo) ** 2).sum() ** 0.5)
+    report = compress_stream(
+        seq.chunks(chunk_frames), bundle.encode, bundle.decode, output,
+        topology_hash=bytes.fromhex(bundle.topology_hash),
+        model_hash=bytes.fromhex(bundle.decoder_hash), n_vertices=seq.n_vertices,
+        latent_shape=bundle.latent_shape, step=step, mean_error=mean_error, rate=rate,
+        max_error=max_error, temporal=temporal, chunk_frames=chunk_frames,
+        embedded_model=embedded, frame_rate=seq.frame_rate, progress=True,
+    )
+    click.echo(report.summary())
+
+
+# --------------------------------------------------------------------------- decompress
+@main.command(context_settings=CONTEXT)
+@click.argument("stream_path", metavar="IN.vcm")
+@click.option("-o", "--output", required=True, metavar="OUT",
+              help="Directory for per-frame files, or a .npz / .pc2 / .mdd file.")
+@click.option("-m", "--model", metavar="MODEL.vcmm", help="Model bundle (not needed if embedded).")
+@click.option("--frames", "frame_range", metavar="START:STOP", help="Decode only these frames.")
+@click.option("--format", "fmt", type=click.Choice(["obj", "ply", "off", "vtu"]),
+              help="Per-frame file format when OUT is a directory (default obj).")
+@_user_errors
+def decompress(stream_path: str, output: str, model: str | None, frame_range: str | None,
+               fmt: str | None) -> None:
+    """Decode a .vcm stream back to meshes registered to the original.
+
+    Vertex order and faces are those of the original; --frames reads only the chunks it
+    needs. The model must be the one the stream was made with (its hash is checked).
+
+    \b
+    Examples:
+      vcm decompress seq.vcm -m seq.vcmm -o out/
+      vcm decompress seq.vcm -m seq.vcmm -o shot.pc2 --frames 100:200
+      vcm decompress self_contained.vcm -o out.npz
+    """
+    import numpy as np
+
+    from vcm.codec import open_stream
+    from vcm.formats import MeshSequence, write_sequence
+
+    stream = open_stream(stream_path)
+    bundle = _load_bundle(model, stream)
+    stream.check_model(topology_hash=bytes.fromhex(bundle.topology_hash),
+                       model_hash=bytes.fromhex(bundle.decoder_hash), model_name=model or "embedded model")
+    start, stop = _parse_range(frame_range)
+    n = stream.header.n_frames
+    stop = n if stop is None else stop
+    if not 0 <= start < stop <= n:
+        raise InputError(f"--frames {frame_range} is outside 0:{n}", stream_path)
+    blocks = [block for _, block in stream.frames(bundle.decode, start, stop, progress=True)]
+    positions = np.concatenate(blocks) if blocks else np.zeros((0, bundle.topology.n_vertices, 3))
+    names = [f"frame {i}" for i in range(start, stop)]
+    seq = MeshSequence.from_arrays(positions, bundle.topology, frame_rate=stream.header.frame_rate,
+                                   frame_names=names, name=stream_path)
+    write_sequence(seq, output, fmt=fmt, progress=True)
+    click.echo(f"decoded frames {start}:{stop} of {stream_path} to {output}")
+
+
+# --------------------------------------------------------------------------- bench
+@main.command(context_settings=CONTEXT)
+@click.argument("data", nargs=-1, required=True)
+@click.option("-m", "--model", metavar="MODEL.vcmm", help="Autoencoder to include in the table.")
+@click.option("--topology", "-t", metavar="FILE", help="Mesh file with the cells, for PC2/MDD input.")
+@click.option("--test-fraction", type=float, default=0.2, show_default=True,
+              help="Last share of frames used as unseen test frames (PCA is fit on the rest).")
+@click.option("-o", "--output", metavar="PREFIX", default="bench", show_default=True,
+              help="Writes PREFIX.md (table) and PREFIX.png (rate-distortion plot).")
+@click.option("--quick", is_flag=True, help="Fewer rate points.")
+@_user_errors
+def bench(data: tuple[str, ...], model: str | None, topology: str | None, test_fraction: float,
+          output: str, quick: bool) -> None:
+    """Rate-distortion table and plot: vcm vs Draco (per frame) vs PCA vs temporal delta.
+
+    All codecs run on the same test frames. Rates are bits per vertex per frame (bpvf),
+    errors are mean and max per-vertex distance in data units and in % of the bounding-box
+    diagonal; model and basis costs are also shown amortised over 1,000 frames.
+
+    \b
+    Examples:
+      vcm bench seq/*.obj -m seq.vcmm -o docs/bench/seq
+      vcm bench cache.npz --quick
+    """
+    from vcm.codec.bench import run_cli_bench
+
+    seq = _read(data, topology)
+    bundle = _load_bundle(model) if model else None
+    if bundle is not None:
+        bundle.check_topology(seq.topology, what=seq.name or data[0])
+    table = run_cli_bench(seq.positions, seq.topology, bundle, test_fraction=test_fraction,
+                          output_prefix=output, quick=quick, title=seq.name or data[0])
+    click.echo(table)
+    click.echo(f"wrote {output}.md and {output}.png")
+
+
+def _load_frame(path: str, bundle: Any):
+    seq = _read((path,), None)
+    bundle.check_topology(seq.topology, what=path)
+    return seq.read(0, 1)
+
+
+def _write_frames(positions: Any, bundle: Any, output: str, fmt: str | None = None) -> None:
+    from vcm.formats import MeshSequence, write_sequence
+
+    seq = MeshSequence.from_arrays(positions, bundle.topology, name=output)
+    write_sequence(seq, output, fmt=fmt)
+
+
+# --------------------------------------------------------------------------- localized latents
+@main.command(context_settings=CONTEXT)
+@click.argument("model", metavar="MODEL.vcmm")
+@click.option("--export", "export_path", metavar="RECEPTIVE.ply",
+              help="Write the template coloured by the latent vertex that moves each vertex most "
+                   "(also writes a PNG render next to it).")
+@click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")
+@_user_errors
+def latents(model: str, export_path: str | None, as_json: bool) -> None:
+    """List a model's latent vertices and the region of the mesh each one governs.
+
+    The autoencoder is fully convolutional: each latent vertex's code moves a region of the
+    mesh around it. The region of a vertex is the latent vertex whose code moves it most
+    (measured by perturbing each latent code through the decoder).
+
+    \b
+    Examples:
+      vcm latents seq.vcmm
+      vcm latents seq.vcmm --export receptive.ply
+    """
+    from vcm.models.latent_edit import receptive_fields, write_receptive_mesh
+
+    bundle = _load_bundle(model)
+    fields = receptive_fields(bundle)
+    rows = fields.table()
+    if export_path:
+        written = write_receptive_mesh(bundle, fields, export_path)
+        rows_note = ", ".join(str(p) for p in written)
+    if as_json:
+        click.echo(json.dumps(rows))
+    else:
+        click.echo(f"{'latent':>6}  {'vertex':>7}  {'region':>7}  {'share':>6}  position")
+        for r in rows:
+            pos = " ".join(f"{x:.4g}" for x in r["position"])
+            click.echo(f"{r['latent']:>6}  {r['vertex']:>7}  {r['region_vertices']:>7}  "
+                       f"{100 * r['region_share']:>5.1f}%  {pos}")
+    if export_path:
+        click.echo(f"wrote {rows_note}", err=as_json)
+
+
+@main.command(context_settings=CONTEXT)
+@click.argument("a_path", metavar="A")
+@click.argument("b_path", metavar="B")
+@click.option("--take", required=True, metavar="I,J,..",
+              help="Latent vertices (rows from `vcm latents`) to take from B.")
+@click.option("-m", "--model", required=True, metavar="MODEL.vcmm", help="Model bundle.")
+@click.option("-o", "--output", required=True, metavar="OUT.obj", help="Mesh file to write.")
+@_user_errors
+def mix(a_path: str, b_path: str, take: str, model: str, output: str) -> None:
+    """Swap regions between two shapes: latent vertices --take from B, the rest from A.
+
+    \b
+    Example:
+      vcm mix pose_a.obj pose_b.obj --take 3,5 -m body.vcmm -o mixed.obj
+    """
+    from vcm.models.latent_edit import mix_latents
+
+    bundle = _load_bundle(model)
+    rows = _parse_indices(take, "--take")
+    za = bundle.encode(_load_frame(a_path, bundle))
+    zb = bundle.encode(_load_frame(b_path, bundle))
+    out = bundle.decode(mix_latents(za, zb, rows, bundle.n_latent_vertices))
+    _write_frames(out, bundle, output)
+    click.echo(f"wrote {output} (latent vertices {','.join(map(str, rows))} from {b_path})")
+
+
+@main.command(context_settings=CONTEXT)
+@click.argument("a_path", metavar="A")
+@click.argument("b_path", metavar="B")
+@click.option("--vertices", required=True, metavar="I,J,..",
+              help="Latent vertices to interpolate (the others stay as in A).")
+@click.option("--steps", type=int, default=10, show_default=True, help="Number of frames.")
+@click.option("-m", "--model", required=True, metavar="MODEL.vcmm", help="Model bundle.")
+@click.option("-o", "--output", required=True, metavar="OUT/", help="Directory (or .npz/.pc2).")
+@click.option("--format", "fmt", type=click.Choice(["obj", "ply", "off"]), help="Per-frame format.")
+@_user_errors
+def interpolate(a_path: str, b_path: str, vertices: str, steps: int, model: str, output: str,
+                fmt: str | None) -> None:
+    """Interpolate only some latent vertices from A to B, giving a localized motion.
+
+    \b
+    Example:
+      vcm interpolate a.obj b.obj --vertices 3 --steps 10 -m body.vcmm -o arm/
+    """
+    from vcm.models.latent_edit import interpolate_latents
+
+    if steps < 2:
+        raise InputError(f"--steps must be at least 2, got {steps}")
+    bundle = _load_bundle(model)
+    rows = _parse_indices(vertices, "--vertices")
+    za = bundle.encode(_load_frame(a_path, bundle))
+    zb = bundle.encode(_load_frame(b_path, bundle))
+    z = interpolate_latents(za, zb, rows, steps, bundle.n_latent_vertices)
+    _write_frames(bundle.decode(z), bundle, output, fmt)
+    click.echo(f"wrote {steps} frames to {output}")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

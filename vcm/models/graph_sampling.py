@@ -1,0 +1,599 @@
+"""Topology-only graph down/up-sampling hierarchy (Zhou et al. 2020, appendix A.1/A.2).
+
+The autoencoder's vcConv/vcTransConv layers need, per level, which vertices survive a stride-``s``
+down-sampling and fixed-width neighbour tables for the down and up (transpose) convolutions. All of
+that depends on connectivity only, so it is computed once per topology here, with numpy/scipy
+(no torch: the tables are stored in the model bundle and used by the torch-free runner too).
+
+Terminology: the *k-ring* of a vertex is the set of vertices within ``k`` hops, itself included.
+
+See ``docs/graph_sampling.md`` for the algorithm and the reasons behind its choices.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+
+__all__ = [
+    "Hierarchy",
+    "SamplingLevel",
+    "adjacency_from_edges",
+    "build_hierarchy",
+    "k_ring",
+    "link_components",
+    "sample_vertices",
+    "suggest_levels",
+]
+
+#: Cap on the number of levels when the depth is chosen from ``target_latent``.
+MAX_LEVELS = 12
+
+_PREFIX = "sampling."
+
+
+# --------------------------------------------------------------------------- data types
+@dataclass
+class SamplingLevel:
+    """One stride-``s`` down-sampling step and its dual up-sampling step.
+
+    Attributes:
+        n_in: vertices of this level's input (fine) graph.
+        n_out: vertices of the output (coarse) graph.
+        selected: int64 ``[n_out]``, ascending; output vertex ``i`` is input vertex ``selected[i]``.
+        down_index: int64 ``[n_out, K]``; row ``i`` is the r-ring of ``selected[i]`` in the input
+            graph, nearest first (column 0 is ``selected[i]`` itself), padded with 0.
+        down_mask: bool ``[n_out, K]``, True exactly on the valid entries of ``down_index``.
+        up_index: int64 ``[n_in, K']``; row ``j`` holds the coarse indices (``0..n_out-1``) of the
+            selected vertices within r hops of fine vertex ``j``, nearest first, padded with 0.
+        up_mask: bool ``[n_in, K']``, True exactly on the valid entries of ``up_index``.
+        coarse_edges: int64 ``[E', 2]`` edges of the output graph (coarse indices, ``a < b``,
+            rows sorted): selected vertices whose hop distance in the input graph is ``<= 2s-1``.
+        fine_edges: int64 ``[E, 2]`` edges of the input graph (after component linking at level
+            0), ``a < b``, rows sorted.
+        stride: the stride ``s`` of this level.
+        radius: the kernel radius ``r`` of this level.
+        down_dist: int8 ``[n_out, K]`` hop distance of each ``down_index`` entry (0 on padding).
+        up_dist: int8 ``[n_in, K']`` hop distance of each ``up_index`` entry (0 on padding).
+    """
+
+    n_in: int
+    n_out: int
+    selected: np.ndarray
+    down_index: np.ndarray
+    down_mask: np.ndarray
+    up_index: np.ndarray
+    up_mask: np.ndarray
+    coarse_edges: np.ndarray
+    fine_edges: np.ndarray
+    stride: int = 2
+    radius: int = 2
+    down_dist: np.ndarray | None = field(default=None, repr=False)
+    up_dist: np.ndarray | None = field(default=None, repr=False)
+
+    _ARRAYS = (
+        "selected", "down_index", "down_mask", "up_index", "up_mask",
+        "coarse_edges", "fine_edges", "down_dist", "up_dist",
+    )
+    _SCALARS = ("n_in", "n_out", "stride", "radius")
+
+    def __repr__(self) -> str:
+        return (
+            f"SamplingLevel(n_in={self.n_in}, n_out={self.n_out}, stride={self.stride}, "
+            f"radius={self.radius}, K={self.down_index.shape[1]}, K'={self.up_index.shape[1]})"
+        )
+
+
+@dataclass
+class Hierarchy:
+    """A stack of :class:`SamplingLevel` from the mesh (level 0 input) to the latent graph.
+
+    Attributes:
+        levels: level ``l`` maps graph ``l`` (``levels[l].n_in`` vertices) to graph ``l+1``.
+        latent_vertices: int64, original-mesh indices of the coarsest graph's vertices, in
+            coarse-index order.
+    """
+
+    levels: list[SamplingLevel]
+    latent_vertices: np.ndarray
+
+    @property
+    def n_levels(self) -> int:
+        return len(self.levels)
+
+    @property
+    def vertex_counts(self) -> list[int]:
+        """Vertex count of every graph, finest first (``n_levels + 1`` entries)."""
+        if not self.levels:
+            return [int(self.latent_vertices.size)]
+        return [lv.n_in for lv in self.levels] + [self.levels[-1].n_out]
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """Flat ``{name: array}`` dict (keys start with ``"sampling."``) for a model bundle/npz."""
+        out: dict[str, np.ndarray] = {
+            _PREFIX + "n_levels": np.asarray(len(self.levels), np.int64),
+            _PREFIX + "latent_vertices": np.asarray(self.latent_vertices, np.int64),
+        }
+        for i, lv in enumerate(self.levels):
+            p = f"{_PREFIX}level{i}."
+            for name in SamplingLevel._SCALARS:
+                out[p + name] = np.asarray(getattr(lv, name), np.int64)
+            for name in SamplingLevel._ARRAYS:
+                a = getattr(lv, name)
+                if a is not None:
+                    out[p + name] = np.asarray(a)
+        return out
+
+    @classmethod
+    def from_arrays(cls, d: Mapping[str, np.ndarray]) -> Hierarchy:
+        """Inverse of :meth:`to_arrays`; other keys in ``d`` (e.g. network weights) are ignored."""
+        n = int(np.asarray(d[_PREFIX + "n_levels"]))
+        levels = []
+        for i in range(n):
+            p = f"{_PREFIX}level{i}."
+            kw: dict = {name: int(np.asarray(d[p + name])) for name in SamplingLevel._SCALARS}
+            for name in SamplingLevel._ARRAYS:
+                kw[name] = np.asarray(d[p + name]) if (p + name) in d else None
+            levels.append(SamplingLevel(**kw))
+        return cls(levels=levels, latent_vertices=np.asarray(d[_PREFIX + "latent_vertices"],
+                                                             np.int64))
+
+
+# --------------------------------------------------------------------------- graph helpers
+def _clean_edges(n_vertices: int, edges: np.ndarray) -> np.ndarray:
+    """Unique undirected edges ``a < b`` without self-loops, rows sorted."""
+    e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    if e.size and (e.min() < 0 or e.max() >= n_vertices):
+        raise ValueError(f"edge index out of range 0..{n_vertices - 1}")
+    e = np.sort(e, axis=1)
+    e = e[e[:, 0] != e[:, 1]]
+    if not e.size:
+        return np.zeros((0, 2), np.int64)
+    return np.unique(e, axis=0)
+
+
+def adjacency_from_edges(n_vertices: int, edges: np.ndarray) -> sp.csr_matrix:
+    """Symmetric 0/1 CSR adjacency (int32 data, no diagonal) from undirected edges ``[E, 2]``."""
+    e = _clean_edges(n_vertices, edges)
+    rows = np.concatenate([e[:, 0], e[:, 1]])
+    cols = np.concatenate([e[:, 1], e[:, 0]])
+    a = sp.csr_matrix((np.ones(rows.size, np.int32), (rows, cols)), shape=(n_vertices, n_vertices))
+    a.sum_duplicates()
+    a.data[:] = 1
+    return a
+
+
+def _rings(adjacency: sp.spmatrix, k: int) -> list[sp.csr_matrix]:
+    """``[ring_0, ..., ring_k]``: CSR 0/1 matrices, ``ring_j[a, b] = 1`` iff ``hops(a, b) <= j``.
+
+    Built by repeated sparse products with ``I + A``; the data are reset to 1 after each product so
+    path counts never accumulate (int32 cannot overflow, and memory is just the ring structure).
+    """
+    n = adjacency.shape[0]
+    a = sp.csr_matrix(adjacency, dtype=np.int32, copy=True)
+    a.setdiag(0)
+    a.eliminate_zeros()
+    a.data[:] = 1
+    eye = sp.identity(n, dtype=np.int32, format="csr")
+    step = (a + eye).tocsr()
+    step.data[:] = 1
+    rings = [eye]
+    cur = eye
+    for j in range(1, k + 1):
+        cur = step if j == 1 else (cur @ step).tocsr()
+        cur.data[:] = 1
+        cur.sort_indices()
+        rings.append(cur)
+    return rings
+
+
+def k_ring(adjacency_csr: sp.spmatrix, k: int) -> sp.csr_matrix:
+    """k-ring reachability: CSR 0/1 (int32) matrix, entry ``[a, b]`` set iff ``hops(a, b) <= k``.
+
+    The diagonal is always set (a vertex is in its own 0-ring). ``adjacency_csr`` must be
+    symmetric; its values are ignored (any stored entry is an edge).
+    """
+    if k < 0:
+        raise ValueError("k must be >= 0")
+    return _rings(adjacency_csr, k)[-1]
+
+
+# --------------------------------------------------------------------------- components
+def link_components(
+    n_vertices: int, edges: np.ndarray, positions: np.ndarray | None = None
+) -> np.ndarray:
+    """Return ``edges`` plus linking edges so that the graph is connected.
+
+    Each round links every connected component to its nearest other component (closest vertex
+    pair, by KD-tree on ``positions``), then merges; this is Boruvka's algorithm on the component
+    graph, so the added edges form a Euclidean minimum spanning tree between components and at
+    most ``log2(C)`` rounds are needed. One edge per component per round as in the paper's tree
+    experiment, repeated because nearest-neighbour links alone can leave several clusters.
+    Without ``positions`` the components are chained through their lowest-index vertices.
+
+    Returns int64 ``[E + C - 1, 2]`` unique edges ``a < b``, rows sorted.
+    """
+    e = _clean_edges(n_vertices, edges)
+    if n_vertices <= 1:
+        return e
+    adj = adjacency_from_edges(n_vertices, e)
+    n_comp, labels = connected_components(adj, directed=False)
+    if n_comp == 1:
+        return e
+    if positions is None:
+        # Lowest vertex of each component (labels are numbered in order of first appearance).
+        first = np.full(n_comp, n_vertices, np.int64)
+        np.minimum.at(first, labels, np.arange(n_vertices))
+        extra = np.stack([first[:-1], first[1:]], axis=1)
+        return _clean_edges(n_vertices, np.concatenate([e, extra]))
+
+    pos = np.asarray(positions, dtype=np.float64)
+    if pos.ndim == 3:  # a [T, V, 3] sequence: link by the first frame
+        pos = pos[0]
+    if pos.shape[0] != n_vertices:
+        raise ValueError(f"positions has {pos.shape[0]} rows, expected {n_vertices}")
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(pos)
+    added: list[np.ndarray] = []
+    comp = labels.astype(np.int64)
+    while True:
+        n_c = int(comp.max()) + 1
+        if n_c == 1:
+            break
+        best_d = np.full(n_c, np.inf)
+        best_pair = np.zeros((n_c, 2), np.int64)
+        # A few nearest neighbours of every point find the closest foreign vertex of almost all
+        # components cheaply; only components where none of them is foreign fall back to an
+        # exact search against all foreign points.
+        k = min(8, n_vertices)
+        dist, nbr = tree.query(pos, k=k)
+        dist = dist.reshape(n_vertices, k)
+        nbr = nbr.reshape(n_vertices, k)
+        foreign = comp[nbr] != comp[:, None]
+        has = foreign.any(axis=1)
+        col = np.argmax(foreign, axis=1)
+        src = np.nonzero(has)[0]
+        d = dist[src, col[src]]
+        dst = nbr[src, col[src]]
+        order = np.lexsort((dst, src, d))  # deterministic tie-break
+        src, dst, d = src[order], dst[order], d[order]
+        c_src = comp[src]
+        _, first = np.unique(c_src, return_index=True)
+        cs = c_src[first]
+        best_d[cs] = d[first]
+        best_pair[cs, 0] = src[first]
+        best_pair[cs, 1] = dst[first]
+        for c in np.nonzero(~np.isfinite(best_d))[0]:
+            inside = np.nonzero(comp == c)[0]
+            outside = np.nonzero(comp != c)[0]
+            dd, jj = cKDTree(pos[outside]).query(pos[inside], k=1)
+            i = int(np.argmin(dd))
+            best_d[c] = dd[i]
+            best_pair[c] = (inside[i], outside[jj[i]])
+        added.append(best_pair)
+        # Merge components along the new links.
+        cg = sp.csr_matrix(
+            (np.ones(n_c), (np.arange(n_c), comp[best_pair[:, 1]])), shape=(n_c, n_c)
+        )
+        _, merged = connected_components(cg, directed=False)
+        comp = merged[comp].astype(np.int64)
+    return _clean_edges(n_vertices, np.concatenate([e, *added]))
+
+
+# --------------------------------------------------------------------------- selection
+def _select(
+    ring_lo: sp.csr_matrix,
+    ring_s: sp.csr_matrix,
+    labels: np.ndarray,
+    n_comp: int,
+    keep: np.ndarray,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """The appendix's queue-driven greedy selection. Returns a bool mask of selected vertices.
+
+    ``ring_lo`` is the (s-1)-ring, ``ring_s`` the s-ring. A vertex is *marked* once it is selected
+    or within s-1 hops of a selected vertex, so "unmarked" already means "no selected vertex
+    within s-1 rings" and the appendix's second test needs no separate check.
+    """
+    n = ring_s.shape[0]
+    marked = np.zeros(n, bool)
+    chosen = np.zeros(n, bool)
+    lo_ptr, lo_idx = ring_lo.indptr, ring_lo.indices
+    s_ptr, s_idx = ring_s.indptr, ring_s.indices
+
+    def run(queue: deque) -> None:
+        # Plain Python over the queue: each popped vertex costs a few numpy calls on its s-ring
+        # (tens of entries), which measured ~1 s per 100k vertices (docs/graph_sampling.md).
+        while queue:
+            v = queue.popleft()
+            cand = s_idx[s_ptr[v]:s_ptr[v + 1]]
+            cand = cand[~marked[cand]]
+            for u in cand.tolist():
+                if marked[u]:  # removed by a vertex selected earlier in this loop
+                    continue
+                chosen[u] = True
+                marked[lo_idx[lo_ptr[u]:lo_ptr[u + 1]]] = True
+                queue.append(u)
+
+    # User-named vertices first: all of them selected even when closer than s to each other.
+    if keep.size:
+        chosen[keep] = True
+        for u in keep.tolist():
+            marked[lo_idx[lo_ptr[u]:lo_ptr[u + 1]]] = True
+        run(deque(keep.tolist()))
+
+    # One random start per component (vectorised pick: component-sorted order + random offset).
+    order = np.argsort(labels, kind="stable")
+    sizes = np.bincount(labels, minlength=n_comp)
+    offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    starts = order[offsets + np.floor(rng.random(n_comp) * sizes).astype(np.int64)]
+    # Isolated vertices are their own component and trivially selected; doing them in bulk keeps
+    # the Python loop below proportional to the number of real components.
+    single = starts[(sizes == 1) & ~marked[starts]]
+    chosen[single] = True
+    marked[single] = True
+    for v in starts[sizes > 1].tolist():
+        if marked[v]:  # component already covered (it contains a keep vertex)
+            continue
+        chosen[v] = True
+        marked[lo_idx[lo_ptr[v]:lo_ptr[v + 1]]] = True
+        run(deque([v]))
+    return chosen
+
+
+def _as_keep(keep: Sequence[int] | np.ndarray | None, n: int) -> np.ndarray:
+    if keep is None:
+        return np.zeros(0, np.int64)
+    k = np.asarray(keep, dtype=np.int64).reshape(-1)
+    if k.size and (k.min() < 0 or k.max() >= n):
+        raise ValueError(f"keep index out of range 0..{n - 1}")
+    return np.unique(k)
+
+
+def sample_vertices(
+    adjacency: sp.spmatrix,
+    stride: int,
+    keep: Sequence[int] | np.ndarray | None = None,
+    seed: int = 0,
+) -> np.ndarray:
+    """Select a stride-``s`` vertex subset (appendix A.1); int64 indices, ascending.
+
+    Guarantees: every vertex is within ``s-1`` hops of a selected vertex; selected vertices are
+    pairwise ``>= s`` hops apart, except among ``keep`` vertices (always selected, even when they
+    are closer than ``s`` to each other); ``s == 1`` selects every vertex. Each connected component
+    is sampled from a start vertex drawn with ``seed`` (deterministic for a given seed).
+    """
+    n = adjacency.shape[0]
+    rings = _rings(adjacency, max(int(stride), 1))
+    return _sample_with_rings(rings, int(stride), _as_keep(keep, n), np.random.default_rng(seed))
+
+
+def _sample_with_rings(
+    rings: list[sp.csr_matrix], stride: int, keep: np.ndarray, rng: np.random.Generator
+) -> np.ndarray:
+    if stride < 1:
+        raise ValueError("stride must be >= 1")
+    n = rings[0].shape[0]
+    if stride == 1:
+        return np.arange(n, dtype=np.int64)
+    n_comp, labels = connected_components(rings[1], directed=False)
+    chosen = _select(rings[stride - 1], rings[stride], labels, n_comp, keep, rng)
+    return np.nonzero(chosen)[0].astype(np.int64)
+
+
+# --------------------------------------------------------------------------- tables
+def _padded(rows: np.ndarray, cols: np.ndarray, dist: np.ndarray, n_rows: int):
+    """Rows of (col, dist) pairs -> padded ``index``/``mask``/``dist`` tables, nearest first."""
+    order = np.lexsort((cols, dist, rows))
+    rows, cols, dist = rows[order], cols[order], dist[order]
+    counts = np.bincount(rows, minlength=n_rows)
+    width = int(counts.max()) if counts.size else 0
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    pos = np.arange(rows.size) - np.repeat(starts, counts)
+    index = np.zeros((n_rows, width), np.int64)
+    mask = np.zeros((n_rows, width), bool)
+    dtab = np.zeros((n_rows, width), np.int8)
+    index[rows, pos] = cols
+    mask[rows, pos] = True
+    dtab[rows, pos] = dist
+    return index, mask, dtab
+
+
+def _ring_table(rings: list[sp.csr_matrix], radius: int, sub: np.ndarray, n_rows: int,
+                transpose: bool):
+    """Table over the rows (or, with ``transpose``, the columns) ``sub`` of the r-ring.
+
+    The hop distance falls out of the nested rings: an entry inside ring_r at distance ``d`` is
+    stored in ring_d..ring_r, so summing the sliced rings gives ``r + 1 - d``.
+    """
+    acc = None
+    for j in range(radius + 1):
+        part = rings[j][sub]
+        acc = part if acc is None else acc + part
+    acc = acc.tocoo()
+    dist = (radius + 1 - acc.data).astype(np.int8)
+    if transpose:
+        return _padded(acc.col.astype(np.int64), acc.row.astype(np.int64), dist, n_rows)
+    return _padded(acc.row.astype(np.int64), acc.col.astype(np.int64), dist, n_rows)
+
+
+def _coarse_edges(rings: list[sp.csr_matrix], stride: int, selected: np.ndarray) -> np.ndarray:
+    """Pairs of selected vertices within ``2s-1`` hops, as coarse indices ``a < b``.
+
+    ``hops(a, b) <= 2s-1`` iff some ``w`` has ``hops(a, w) <= s`` and ``hops(w, b) <= s-1``, so the
+    product of the row-sliced s-ring with the (symmetric) column-sliced (s-1)-ring gives the
+    relation without ever forming the full (2s-1)-ring of the fine graph.
+    """
+    left = rings[stride][selected]
+    right = rings[stride - 1][selected].T.tocsr()
+    m = (left @ right).tocoo()
+    keep = m.row < m.col
+    e = np.stack([m.row[keep], m.col[keep]], axis=1).astype(np.int64)
+    return np.unique(e, axis=0) if e.size else np.zeros((0, 2), np.int64)
+
+
+def _per_level(value: int | Sequence[int], n_levels: int | None, name: str) -> list[int] | None:
+    if isinstance(value, (int, np.integer)):
+        return None
+    vals = [int(v) for v in value]
+    if not vals:
+        raise ValueError(f"{name} sequence is empty")
+    if n_levels and len(vals) != n_levels:
+        raise ValueError(f"{name} has {len(vals)} entries but n_levels is {n_levels}")
+    return vals
+
+
+def _level_param(value: int | Sequence[int], level: int) -> int:
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    vals = list(value)
+    return int(vals[level] if level < len(vals) else vals[-1])
+
+
+# --------------------------------------------------------------------------- hierarchy
+def _cascade(
+    n_vertices: int,
+    edges: np.ndarray,
+    n_levels: int | None,
+    stride: int | Sequence[int],
+    radius: int | Sequence[int] | None,
+    keep: Sequence[int] | np.ndarray | None,
+    connect_components: bool,
+    positions: np.ndarray | None,
+    seed: int,
+    target_latent: int | None,
+) -> tuple[list[SamplingLevel], np.ndarray]:
+    """Shared driver of :func:`build_hierarchy` (tables) and :func:`suggest_levels` (no tables)."""
+    if n_vertices < 1:
+        raise ValueError("n_vertices must be >= 1")
+    with_tables = radius is not None
+    fixed = _per_level(stride, n_levels, "stride")
+    if with_tables:
+        _per_level(radius, n_levels, "radius")
+    if n_levels is None or n_levels == 0:
+        if target_latent is not None:
+            n_levels = None  # chosen on the fly
+        elif fixed is not None:
+            n_levels = len(fixed)
+        else:
+            n_levels = 0
+    if n_levels is not None and n_levels < 0:
+        raise ValueError("n_levels must be >= 0")
+
+    e = _clean_edges(n_vertices, edges)
+    if connect_components:
+        e = link_components(n_vertices, e, positions)
+    keep_l = _as_keep(keep, n_vertices)
+    orig = np.arange(n_vertices, dtype=np.int64)
+    n = n_vertices
+    levels: list[SamplingLevel] = []
+    level = 0
+    while True:
+        if n_levels is not None and level >= n_levels:
+            break
+        if n_levels is None and (n <= target_latent or level >= MAX_LEVELS):
+            break
+        s = _level_param(stride, level)
+        r = _level_param(radius, level) if with_tables else 0
+        if s < 1:
+            raise ValueError("stride must be >= 1")
+        if with_tables and r < s - 1:
+            # Otherwise some fine vertices would have no coarse vertex in their up-sampling row.
+            raise ValueError(f"radius ({r}) must be >= stride - 1 ({s - 1})")
+        adj = adjacency_from_edges(n, e)
+        rings = _rings(adj, max(s, r))
+        rng = np.random.default_rng([seed, level])
+        selected = _sample_with_rings(rings, s, keep_l, rng)
+        coarse = _coarse_edges(rings, s, selected)
+        n_out = int(selected.size)
+        if with_tables:
+            down = _ring_table(rings, r, selected, n_out, transpose=False)
+            up = _ring_table(rings, r, selected, n, transpose=True)
+        else:
+            empty = (np.zeros((0, 0), np.int64), np.zeros((0, 0), bool), np.zeros((0, 0), np.int8))
+            down = up = empty
+        levels.append(SamplingLevel(
+            n_in=n, n_out=n_out, selected=selected,
+            down_index=down[0], down_mask=down[1], up_index=up[0], up_mask=up[1],
+            coarse_edges=coarse, fine_edges=e, stride=s, radius=r,
+            down_dist=down[2], up_dist=up[2],
+        ))
+        # Carry the user-named vertices to the next level's numbering.
+        inv = np.full(n, -1, np.int64)
+        inv[selected] = np.arange(n_out)
+        keep_l = inv[keep_l]
+        orig = orig[selected]
+        if n_levels is None and n_out == n:  # stride 1 or nothing left to merge: no progress
+            break
+        e, n = coarse, n_out
+        level += 1
+    return levels, orig
+
+
+def build_hierarchy(
+    n_vertices: int,
+    edges: np.ndarray,
+    n_levels: int | None,
+    stride: int | Sequence[int] = 2,
+    radius: int | Sequence[int] = 2,
+    keep: Sequence[int] | None = None,
+    connect_components: bool = True,
+    positions: np.ndarray | None = None,
+    seed: int = 0,
+    target_latent: int | None = None,
+) -> Hierarchy:
+    """Build the down/up-sampling hierarchy of a mesh graph.
+
+    Args:
+        n_vertices: vertex count of the mesh (unreferenced vertices become isolated components).
+        edges: int ``[E, 2]`` undirected edges (e.g. ``Topology.edges()``); duplicates, either
+            orientation and self-loops are accepted.
+        n_levels: number of down-sampling levels. ``None``/``0`` with ``target_latent`` set: add
+            levels until the coarsest graph has ``<= target_latent`` vertices (at most
+            :data:`MAX_LEVELS`, stopping early when a level no longer shrinks the graph);
+            ``None``/``0`` with a ``stride`` sequence: one level per entry; otherwise 0 levels.
+        stride: ``s`` per level (int, or one per level; in ``target_latent`` mode the last entry
+            repeats). ``s = 1`` keeps every vertex (a same-resolution convolution).
+        radius: kernel radius ``r`` per level (same conventions); must be ``>= s - 1``.
+        keep: original-mesh vertex indices selected at every level, so they are latent vertices.
+        connect_components: link components to their nearest neighbours first (see
+            :func:`link_components`), so the latent graph is not forced to keep one vertex per
+            component.
+        positions: ``[V, 3]`` (or ``[T, V, 3]``, first frame used) rest positions for linking.
+        seed: start-vertex seed; the result is deterministic for a seed.
+        target_latent: see ``n_levels``.
+
+    Returns:
+        A :class:`Hierarchy`; ``levels[l].n_out == levels[l+1].n_in``.
+    """
+    levels, orig = _cascade(n_vertices, edges, n_levels, stride, radius, keep,
+                            connect_components, positions, seed, target_latent)
+    return Hierarchy(levels=levels, latent_vertices=orig)
+
+
+def suggest_levels(
+    n_vertices: int,
+    edges: np.ndarray,
+    target_latent: int,
+    stride: int | Sequence[int] = 2,
+    keep: Sequence[int] | None = None,
+    connect_components: bool = True,
+    positions: np.ndarray | None = None,
+    seed: int = 0,
+) -> int:
+    """Smallest level count whose coarsest graph has ``<= target_latent`` vertices.
+
+    Runs the same selection as :func:`build_hierarchy` (same seed, same result) without building
+    the neighbour tables. Capped at :data:`MAX_LEVELS`; if the graph stops shrinking first (too
+    many components with ``connect_components=False``, or ``stride=1``) the depth reached is
+    returned and the target is not met.
+    """
+    levels, _ = _cascade(n_vertices, edges, None, stride, None, keep, connect_components,
+                         positions, seed, int(target_latent))
+    return len(levels)
