@@ -242,7 +242,8 @@ def train(frames: tuple[str, ...], output: str, topology: str | None, config_pat
       vcm train cache.pc2 -t rest.obj -o cache.vcmm --time-budget 600
       vcm train seq/*.obj -o m.vcmm --latent-vertices @landmarks.txt
     """
-    from vcm.models import ArchConfig, train as train_model
+    from vcm.models import ArchConfig
+    from vcm.models import train as train_model
 
     seq = _read(frames, topology)
     config = ArchConfig.load(config_path) if config_path else ArchConfig()
@@ -331,7 +332,8 @@ def compress(inputs: tuple[str, ...], output: str, model: str | None, train_here
     seq = _read(inputs, topology)
     embedded = None
     if train_here:
-        from vcm.models import ArchConfig, train as train_model
+        from vcm.models import ArchConfig
+        from vcm.models import train as train_model
 
         bundle = train_model(seq.positions, seq.topology, ArchConfig(), time_budget=time_budget,
                              progress=True)

@@ -113,6 +113,22 @@ class Hierarchy:
             return [int(self.latent_vertices.size)]
         return [lv.n_in for lv in self.levels] + [self.levels[-1].n_out]
 
+    def prefix(self, n_levels: int) -> Hierarchy:
+        """The first ``n_levels`` levels as a hierarchy of their own.
+
+        Identical to ``build_hierarchy(..., n_levels)`` with the same arguments (each level draws
+        its start vertices from ``(seed, level)``), so a cascade built with ``target_latent`` can
+        be cut at a depth picked from :attr:`vertex_counts` without rebuilding.
+        """
+        if not 0 <= n_levels <= len(self.levels):
+            raise ValueError(f"n_levels must be in 0..{len(self.levels)}")
+        if not self.levels:
+            return Hierarchy(levels=[], latent_vertices=self.latent_vertices.copy())
+        orig = np.arange(self.levels[0].n_in, dtype=np.int64)
+        for lv in self.levels[:n_levels]:
+            orig = orig[lv.selected]
+        return Hierarchy(levels=list(self.levels[:n_levels]), latent_vertices=orig)
+
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Flat ``{name: array}`` dict (keys start with ``"sampling."``) for a model bundle/npz."""
         out: dict[str, np.ndarray] = {
@@ -154,7 +170,11 @@ def _clean_edges(n_vertices: int, edges: np.ndarray) -> np.ndarray:
     e = e[e[:, 0] != e[:, 1]]
     if not e.size:
         return np.zeros((0, 2), np.int64)
-    return np.unique(e, axis=0)
+    # A scalar key per edge, sorted then deduplicated: np.unique(axis=0) (structured rows) and
+    # numpy 2's hash-based np.unique were both several times slower at 150k vertices.
+    key = np.sort(e[:, 0] * np.int64(n_vertices) + e[:, 1])
+    key = key[np.concatenate([[True], key[1:] != key[:-1]])]
+    return np.stack([key // n_vertices, key % n_vertices], axis=1)
 
 
 def adjacency_from_edges(n_vertices: int, edges: np.ndarray) -> sp.csr_matrix:
@@ -175,12 +195,14 @@ def _rings(adjacency: sp.spmatrix, k: int) -> list[sp.csr_matrix]:
     path counts never accumulate (int32 cannot overflow, and memory is just the ring structure).
     """
     n = adjacency.shape[0]
-    a = sp.csr_matrix(adjacency, dtype=np.int32, copy=True)
-    a.setdiag(0)
-    a.eliminate_zeros()
-    a.data[:] = 1
+    if adjacency.shape != (n, n):
+        raise ValueError(f"adjacency must be square, got {adjacency.shape}")
+    # Symmetrised and binarised: a one-directional or weighted entry is still an undirected edge;
+    # the diagonal is irrelevant because I is added anyway.
+    a = abs(sp.csr_matrix(adjacency)).astype(np.int32)
     eye = sp.identity(n, dtype=np.int32, format="csr")
-    step = (a + eye).tocsr()
+    step = (a + a.T + eye).tocsr()
+    step.eliminate_zeros()
     step.data[:] = 1
     rings = [eye]
     cur = eye
@@ -195,8 +217,8 @@ def _rings(adjacency: sp.spmatrix, k: int) -> list[sp.csr_matrix]:
 def k_ring(adjacency_csr: sp.spmatrix, k: int) -> sp.csr_matrix:
     """k-ring reachability: CSR 0/1 (int32) matrix, entry ``[a, b]`` set iff ``hops(a, b) <= k``.
 
-    The diagonal is always set (a vertex is in its own 0-ring). ``adjacency_csr`` must be
-    symmetric; its values are ignored (any stored entry is an edge).
+    The diagonal is always set (a vertex is in its own 0-ring). Any nonzero entry of
+    ``adjacency_csr`` (either direction) is an undirected edge; the input is not modified.
     """
     if k < 0:
         raise ValueError("k must be >= 0")
@@ -240,50 +262,104 @@ def link_components(
     from scipy.spatial import cKDTree
 
     tree = cKDTree(pos)
+    # The k nearest neighbours of every point, queried once: for a point with a foreign
+    # (other-component) vertex among them, the first such one is its exact nearest foreign vertex.
+    k = min(9, n_vertices)
+    dist, nbr = tree.query(pos, k=k)
+    dist = dist.reshape(n_vertices, k)
+    nbr = nbr.reshape(n_vertices, k).astype(np.int64)
+    rows = np.arange(n_vertices)
     added: list[np.ndarray] = []
     comp = labels.astype(np.int64)
-    while True:
-        n_c = int(comp.max()) + 1
-        if n_c == 1:
-            break
-        best_d = np.full(n_c, np.inf)
-        best_pair = np.zeros((n_c, 2), np.int64)
-        # A few nearest neighbours of every point find the closest foreign vertex of almost all
-        # components cheaply; only components where none of them is foreign fall back to an
-        # exact search against all foreign points.
-        k = min(8, n_vertices)
-        dist, nbr = tree.query(pos, k=k)
-        dist = dist.reshape(n_vertices, k)
-        nbr = nbr.reshape(n_vertices, k)
+    n_c = n_comp
+    while n_c > 1:
         foreign = comp[nbr] != comp[:, None]
         has = foreign.any(axis=1)
         col = np.argmax(foreign, axis=1)
-        src = np.nonzero(has)[0]
-        d = dist[src, col[src]]
-        dst = nbr[src, col[src]]
-        order = np.lexsort((dst, src, d))  # deterministic tie-break
-        src, dst, d = src[order], dst[order], d[order]
-        c_src = comp[src]
-        _, first = np.unique(c_src, return_index=True)
-        cs = c_src[first]
-        best_d[cs] = d[first]
-        best_pair[cs, 0] = src[first]
-        best_pair[cs, 1] = dst[first]
-        for c in np.nonzero(~np.isfinite(best_d))[0]:
+        cand_d = dist[rows, col][has]
+        cand_a, cand_b = rows[has], nbr[rows, col][has]
+        # Every component also gets a (possibly loose) candidate from its lowest vertex to the
+        # nearest other component's lowest vertex, so the exact search below always has a finite
+        # bound, even for a dense component none of whose points sees a foreign neighbour.
+        rep = np.full(n_c, n_vertices, np.int64)
+        np.minimum.at(rep, comp, rows)
+        rd, rj = cKDTree(pos[rep]).query(pos[rep], k=2)
+        other = np.where(rj[:, 0] != np.arange(n_c), rj[:, 0], rj[:, 1])
+        rd = np.where(rj[:, 0] != np.arange(n_c), rd[:, 0], rd[:, 1])
+        cand_d = np.concatenate([cand_d, rd])
+        cand_a = np.concatenate([cand_a, rep])
+        cand_b = np.concatenate([cand_b, rep[other]])
+        best = _best_per_group(comp[cand_a], cand_d, cand_a, cand_b, n_c)
+        # A point with no foreign vertex among its k neighbours may still hide a closer link than
+        # its component's best candidate if its k-th neighbour is nearer than that candidate:
+        # only those components get an exact search. Foreign points farther than the best from
+        # the component's bounding sphere cannot improve it and are skipped; the rest query a
+        # KD-tree of the component with the best as upper bound.
+        doubt = ~has & (dist[:, -1] < best[0][comp])
+        for c in np.unique(comp[doubt]).tolist():
             inside = np.nonzero(comp == c)[0]
-            outside = np.nonzero(comp != c)[0]
-            dd, jj = cKDTree(pos[outside]).query(pos[inside], k=1)
-            i = int(np.argmin(dd))
-            best_d[c] = dd[i]
-            best_pair[c] = (inside[i], outside[jj[i]])
-        added.append(best_pair)
-        # Merge components along the new links.
-        cg = sp.csr_matrix(
-            (np.ones(n_c), (np.arange(n_c), comp[best_pair[:, 1]])), shape=(n_c, n_c)
-        )
-        _, merged = connected_components(cg, directed=False)
+            bound = best[0][c]
+            centre = pos[inside].mean(axis=0)
+            reach = np.sqrt(((pos[inside] - centre) ** 2).sum(axis=1).max()) + bound
+            near = np.asarray(tree.query_ball_point(centre, reach * (1 + 1e-9) + 1e-12),
+                              np.int64)
+            outside = near[comp[near] != c]
+            if not outside.size:
+                continue
+            dd, ii = cKDTree(pos[inside]).query(pos[outside], k=1, distance_upper_bound=bound)
+            ok = np.isfinite(dd)
+            if ok.any():
+                d_all = np.concatenate([[bound], dd[ok]])
+                a_all = np.concatenate([[best[1][c]], inside[ii[ok]]])
+                b_all = np.concatenate([[best[2][c]], outside[ok]])
+                sub = _best_per_group(np.zeros(d_all.size, np.int64), d_all, a_all, b_all, 1)
+                best[0][c], best[1][c], best[2][c] = sub[0][0], sub[1][0], sub[2][0]
+        # Kruskal over this round's candidates (one per component, in a total order) keeps the
+        # links a forest even when equal distances make two components pick different pairs.
+        order = np.lexsort((best[2], best[1], best[0]))
+        parent = list(range(n_c))
+        chosen = []
+        for c in order.tolist():
+            a, b = int(best[1][c]), int(best[2][c])
+            ra, rb = _root(parent, int(comp[a])), _root(parent, int(comp[b]))
+            if ra != rb:
+                parent[ra] = rb
+                chosen.append((a, b))
+        links = np.asarray(chosen, np.int64).reshape(-1, 2)
+        added.append(links)
+        cg = sp.csr_matrix((np.ones(len(links)), (comp[links[:, 0]], comp[links[:, 1]])),
+                           shape=(n_c, n_c))
+        n_c, merged = connected_components(cg, directed=False)
         comp = merged[comp].astype(np.int64)
     return _clean_edges(n_vertices, np.concatenate([e, *added]))
+
+
+def _root(parent: list[int], x: int) -> int:
+    """Union-find root with path halving."""
+    while parent[x] != x:
+        parent[x] = parent[parent[x]]
+        x = parent[x]
+    return x
+
+
+def _best_per_group(group: np.ndarray, d: np.ndarray, a: np.ndarray, b: np.ndarray, n_groups: int
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per group, the candidate pair minimising ``(d, min(a, b), max(a, b))``.
+
+    The undirected pair key makes the order total and the same from both ends of a link, which is
+    what keeps Boruvka from closing cycles on ties. Groups without candidates get ``d = inf``.
+    """
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    order = np.lexsort((hi, lo, d, group))
+    g = group[order]
+    first = order[np.concatenate([[True], g[1:] != g[:-1]])] if g.size else order
+    best_d = np.full(n_groups, np.inf)
+    best_a = np.zeros(n_groups, np.int64)
+    best_b = np.zeros(n_groups, np.int64)
+    best_d[group[first]] = d[first]
+    best_a[group[first]] = a[first]
+    best_b[group[first]] = b[first]
+    return best_d, best_a, best_b
 
 
 # --------------------------------------------------------------------------- selection
@@ -309,7 +385,7 @@ def _select(
 
     def run(queue: deque) -> None:
         # Plain Python over the queue: each popped vertex costs a few numpy calls on its s-ring
-        # (tens of entries), which measured ~1 s per 100k vertices (docs/graph_sampling.md).
+        # (tens of entries); 0.2 s for all 6 levels of a 169k-vertex mesh (docs/graph_sampling.md).
         while queue:
             v = queue.popleft()
             cand = s_idx[s_ptr[v]:s_ptr[v + 1]]
@@ -367,11 +443,13 @@ def sample_vertices(
     Guarantees: every vertex is within ``s-1`` hops of a selected vertex; selected vertices are
     pairwise ``>= s`` hops apart, except among ``keep`` vertices (always selected, even when they
     are closer than ``s`` to each other); ``s == 1`` selects every vertex. Each connected component
-    is sampled from a start vertex drawn with ``seed`` (deterministic for a given seed).
+    is sampled from a start vertex drawn with ``seed`` (deterministic for a given seed; the same
+    draw as level 0 of :func:`build_hierarchy`, so on the same graph the results agree).
     """
     n = adjacency.shape[0]
     rings = _rings(adjacency, max(int(stride), 1))
-    return _sample_with_rings(rings, int(stride), _as_keep(keep, n), np.random.default_rng(seed))
+    rng = np.random.default_rng([seed, 0])
+    return _sample_with_rings(rings, int(stride), _as_keep(keep, n), rng)
 
 
 def _sample_with_rings(
@@ -389,8 +467,15 @@ def _sample_with_rings(
 
 # --------------------------------------------------------------------------- tables
 def _padded(rows: np.ndarray, cols: np.ndarray, dist: np.ndarray, n_rows: int):
-    """Rows of (col, dist) pairs -> padded ``index``/``mask``/``dist`` tables, nearest first."""
-    order = np.lexsort((cols, dist, rows))
+    """Rows of (col, dist) pairs -> padded ``index``/``mask``/``dist`` tables.
+
+    Entries are ordered by (row, dist, col): nearest first, so column 0 of a down row is the
+    vertex itself, and ties in a fixed index order.
+    """
+    n_cols = int(cols.max()) + 1 if cols.size else 1
+    # One int64 key instead of lexsort over three arrays (about 3x faster at 150k vertices).
+    key = (rows * (int(dist.max(initial=0)) + 1) + dist) * n_cols + cols
+    order = np.argsort(key)
     rows, cols, dist = rows[order], cols[order], dist[order]
     counts = np.bincount(rows, minlength=n_rows)
     width = int(counts.max()) if counts.size else 0
@@ -433,26 +518,24 @@ def _coarse_edges(rings: list[sp.csr_matrix], stride: int, selected: np.ndarray)
     left = rings[stride][selected]
     right = rings[stride - 1][selected].T.tocsr()
     m = (left @ right).tocoo()
-    keep = m.row < m.col
-    e = np.stack([m.row[keep], m.col[keep]], axis=1).astype(np.int64)
-    return np.unique(e, axis=0) if e.size else np.zeros((0, 2), np.int64)
+    upper = m.row < m.col
+    return _clean_edges(selected.size, np.stack([m.row[upper], m.col[upper]], axis=1))
 
 
-def _per_level(value: int | Sequence[int], n_levels: int | None, name: str) -> list[int] | None:
+def _check_per_level(value: int | Sequence[int], n_levels: int, name: str) -> None:
     if isinstance(value, (int, np.integer)):
-        return None
-    vals = [int(v) for v in value]
-    if not vals:
-        raise ValueError(f"{name} sequence is empty")
-    if n_levels and len(vals) != n_levels:
-        raise ValueError(f"{name} has {len(vals)} entries but n_levels is {n_levels}")
-    return vals
+        return
+    n = len(list(value))
+    if n != n_levels:
+        raise ValueError(f"{name} has {n} entries but n_levels is {n_levels}")
 
 
 def _level_param(value: int | Sequence[int], level: int) -> int:
     if isinstance(value, (int, np.integer)):
         return int(value)
     vals = list(value)
+    if not vals:
+        raise ValueError("empty stride/radius sequence")
     return int(vals[level] if level < len(vals) else vals[-1])
 
 
@@ -473,18 +556,19 @@ def _cascade(
     if n_vertices < 1:
         raise ValueError("n_vertices must be >= 1")
     with_tables = radius is not None
-    fixed = _per_level(stride, n_levels, "stride")
-    if with_tables:
-        _per_level(radius, n_levels, "radius")
     if n_levels is None or n_levels == 0:
         if target_latent is not None:
-            n_levels = None  # chosen on the fly
-        elif fixed is not None:
-            n_levels = len(fixed)
+            n_levels = None  # chosen on the fly; sequences repeat their last entry
+        elif not isinstance(stride, (int, np.integer)):
+            n_levels = len(list(stride))
         else:
             n_levels = 0
     if n_levels is not None and n_levels < 0:
         raise ValueError("n_levels must be >= 0")
+    if n_levels is not None:
+        _check_per_level(stride, n_levels, "stride")
+        if with_tables:
+            _check_per_level(radius, n_levels, "radius")
 
     e = _clean_edges(n_vertices, edges)
     if connect_components:
