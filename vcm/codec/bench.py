@@ -1,0 +1,290 @@
+"""Rate–distortion benchmark: every codec on identical frames, one table, one plot.
+
+A codec is any object with ``name``, ``fit(train)``, ``compress(positions) -> bytes``,
+``decompress(bytes) -> positions`` (input vertex order) and ``side_bytes`` (model/basis cost,
+amortised in the table over 1,000 frames). :class:`AutoencoderCodec` wraps ``encode`` /
+``decode`` callables (a trained model) in the same interface, through the real ``.vcm`` codec.
+
+Errors: ``mean`` is the mean per-vertex Euclidean distance, ``max`` the largest absolute
+coordinate difference, both also in % of the test frames' bounding-box diagonal.
+"""
+
+from __future__ import annotations
+
+import io
+import platform
+import re
+import tarfile
+import time
+import tracemalloc
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from vcm.formats.topology import CellKind, Topology
+
+AMORTISE_FRAMES = 1000
+
+
+@dataclass
+class Row:
+    """One codec at one setting on one test set."""
+
+    dataset: str
+    codec: str
+    setting: str
+    frames: int
+    vertices: int
+    bytes: int
+    side_bytes: int
+    bpvf: float
+    bpvf_amortised: float
+    mean_error: float
+    max_error: float
+    mean_error_pct: float
+    max_error_pct: float
+    encode_fps: float
+    decode_fps: float
+    peak_mem_mb: float
+    note: str = ""
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+class AutoencoderCodec:
+    """A trained autoencoder (or any encode/decode pair) as a benchmark codec.
+
+    Args:
+        encode / decode: numpy callables ``[n,V,3] -> [n,L,C]`` and back.
+        latent_shape: (L, C).
+        side_bytes: decoder model size (e.g. ``len(bundle.decoder_bytes())``).
+        name: label in tables and plots.
+        model_hash / topology_hash: 32-byte digests written to the stream header.
+        **target: ``step``, ``mean_error``, ``rate`` and/or ``max_error`` for ``compress``.
+    """
+
+    def __init__(
+        self,
+        encode: Callable,
+        decode: Callable,
+        latent_shape: tuple[int, int],
+        side_bytes: int,
+        name: str = "Autoencoder",
+        *,
+        model_hash: bytes = bytes(32),
+        topology_hash: bytes = bytes(32),
+        temporal: str = "auto",
+        **target,
+    ) -> None:
+        self.encode, self.decode, self.latent_shape = encode, decode, tuple(latent_shape)
+        self.side_bytes, self.name = int(side_bytes), name
+        self.model_hash, self.topology_hash, self.temporal = model_hash, topology_hash, temporal
+        self.target = target
+        self.last_report = None
+
+    def fit(self, train: np.ndarray) -> AutoencoderCodec:
+        return self
+
+    def compress(self, positions: np.ndarray) -> bytes:
+        from vcm.codec.latent_codec import compress
+
+        buf = io.BytesIO()
+        self.last_report = compress(
+            positions,
+            self.encode,
+            self.decode,
+            buf,
+            topology_hash=self.topology_hash,
+            model_hash=self.model_hash,
+            n_vertices=positions.shape[1],
+            latent_shape=self.latent_shape,
+            temporal=self.temporal,
+            **self.target,
+        )
+        return buf.getvalue()
+
+    def decompress(self, data: bytes) -> np.ndarray:
+        from vcm.codec.latent_codec import open_stream
+
+        return open_stream(data).read(self.decode)
+
+
+def _setting(codec) -> str:
+    parts = []
+    for attr, label in (("bits", "bits"), ("k", "K")):
+        if getattr(codec, attr, None) is not None:
+            parts.append(f"{label}={getattr(codec, attr)}")
+    target = dict(getattr(codec, "target", {}) or {})
+    for attr in ("step", "mean_error", "rate", "max_error"):
+        v = getattr(codec, attr, None) if attr not in target else target[attr]
+        if v is not None:
+            parts.append(f"{attr}={v:g}")
+    return " ".join(parts)
+
+
+def run_bench(
+    test_positions: np.ndarray,
+    train_positions: np.ndarray | None,
+    topology: Topology | None,
+    codecs: Sequence,
+    *,
+    dataset: str = "",
+    progress: Callable[[str], None] | None = None,
+) -> list[Row]:
+    """Fit (on ``train_positions``), compress and decompress ``test_positions`` per codec.
+
+    ``topology`` is informational here (codecs that need faces take them at construction).
+    Encode/decode speeds are wall-clock frames/s on this machine; peak memory is the Python
+    heap peak (tracemalloc: numpy buffers included, native library allocations not).
+    """
+    del topology
+    x = np.asarray(test_positions, np.float32)
+    T, V, _ = x.shape
+    diag = float(np.linalg.norm(x.max(axis=(0, 1)).astype(np.float64) - x.min(axis=(0, 1)))) or 1.0
+    rows = []
+    for codec in codecs:
+        if train_positions is not None and hasattr(codec, "fit"):
+            codec.fit(np.asarray(train_positions, np.float32))
+        tracemalloc.start()
+        t0 = time.perf_counter()
+        data = codec.compress(x)
+        t1 = time.perf_counter()
+        out = np.asarray(codec.decompress(data), np.float64)
+        t2 = time.perf_counter()
+        _, peak = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+        ok = ~np.isnan(out).any(axis=-1)
+        d = out - x
+        mean = float(np.linalg.norm(d, axis=-1)[ok].mean())
+        mx = float(np.abs(d[ok]).max())
+        side = int(getattr(codec, "side_bytes", 0))
+        note = "" if ok.all() else f"{int((~ok).sum())} vertex-frames dropped"
+        row = Row(
+            dataset=dataset,
+            codec=codec.name,
+            setting=_setting(codec),
+            frames=T,
+            vertices=V,
+            bytes=len(data),
+            side_bytes=side,
+            bpvf=8.0 * len(data) / (T * V),
+            bpvf_amortised=8.0 * (len(data) + side * T / AMORTISE_FRAMES) / (T * V),
+            mean_error=mean,
+            max_error=mx,
+            mean_error_pct=100 * mean / diag,
+            max_error_pct=100 * mx / diag,
+            encode_fps=T / max(t1 - t0, 1e-9),
+            decode_fps=T / max(t2 - t1, 1e-9),
+            peak_mem_mb=peak / 2**20,
+            note=note,
+        )
+        rows.append(row)
+        if progress:
+            progress(f"{row.codec} {row.setting}: {row.bpvf:.3f} bpvf, {row.mean_error_pct:.4f} %")
+    return rows
+
+
+def markdown_table(rows: Sequence[Row]) -> str:
+    """GitHub markdown table of rows (rates in bpvf, errors in data units and %)."""
+    head = (
+        "| codec | setting | bpvf | bpvf (side/1000 fr) | mean err | mean % | max err | max % "
+        "| enc fr/s | dec fr/s | peak MB | note |"
+    )
+    lines = [head, "|" + "---|" * 12]
+    for r in rows:
+        lines.append(
+            f"| {r.codec} | {r.setting} | {r.bpvf:.3f} | {r.bpvf_amortised:.3f} | "
+            f"{r.mean_error:.3g} | {r.mean_error_pct:.4f} | {r.max_error:.3g} | "
+            f"{r.max_error_pct:.4f} | {r.encode_fps:.1f} | {r.decode_fps:.1f} | "
+            f"{r.peak_mem_mb:.0f} | {r.note} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def plot_rd(rows: Sequence[Row], png_path: str | Path, title: str = "") -> None:
+    """Rate–distortion plot: bpvf (log x) against mean error % of the bbox diagonal."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from vcm.formats.atomic import atomic_write
+
+    fig, ax = plt.subplots(figsize=(7, 4.5), dpi=120)
+    for name in dict.fromkeys(r.codec for r in rows):
+        pts = sorted((r.bpvf, r.mean_error_pct) for r in rows if r.codec == name)
+        ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", label=name)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("bits per vertex per frame (stream only)")
+    ax.set_ylabel("mean error (% of bbox diagonal)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    with atomic_write(png_path) as f:
+        fig.savefig(f, format="png")
+    plt.close(fig)
+
+
+def machine_description() -> str:
+    import os
+
+    return f"{platform.node()} ({platform.machine()}, {os.cpu_count()} CPUs, {platform.python_version()})"
+
+
+# ---------------------------------------------------------------------------- data loading
+def _parse_obj(data: bytes) -> tuple[np.ndarray, list[list[int]]]:
+    verts, faces = [], []
+    for line in data.splitlines():
+        if line.startswith(b"v "):
+            verts.append(line[2:])
+        elif line.startswith(b"f "):
+            faces.append([int(t.split(b"/")[0]) - 1 for t in line.split()[1:]])
+    v = np.array(b" ".join(verts).split(), dtype=np.float64).reshape(len(verts), -1)[:, :3]
+    return v.astype(np.float32), faces
+
+
+def _faces_topology(n: int, faces: list[list[int]]) -> Topology:
+    sizes = np.array([len(f) for f in faces], np.int32)
+    if np.all(sizes == 3):
+        return Topology(n, CellKind.TRIANGLE, np.array(faces, np.int32))
+    if np.all(sizes == 4):
+        return Topology(n, CellKind.QUAD, np.array(faces, np.int32))
+    return Topology(n, CellKind.POLYGON, np.concatenate(faces).astype(np.int32), sizes)
+
+
+def load_positions(path: str | Path) -> tuple[np.ndarray, Topology]:
+    """Frames ``[T,V,3]`` and topology of a data set (``.npz`` cache or ``frames.tar.xz``).
+
+    Uses ``vcm.formats.read_sequence`` when available; otherwise a small built-in reader
+    for the two layouts of ``shared/data`` (so the benchmark does not wait on it).
+    """
+    try:
+        from vcm.formats import read_sequence  # type: ignore[attr-defined]
+
+        seq = read_sequence(str(path))
+        return np.asarray(seq.positions, np.float32), seq.topology
+    except (ImportError, AttributeError, TypeError):
+        pass
+    path = Path(path)
+    if path.suffix == ".npz":
+        with np.load(path) as z:
+            pos = np.asarray(z["positions"], np.float32)
+            if "faces" in z:
+                return pos, Topology(pos.shape[1], CellKind.TRIANGLE, z["faces"])
+            return pos, Topology(pos.shape[1], CellKind.TETRA, z["tets"])
+    with tarfile.open(path, "r:xz") as tf:
+        members = [m for m in tf.getmembers() if m.name.endswith(".obj")]
+        members.sort(key=lambda m: int(re.findall(r"(\d+)\.obj$", m.name)[0]))
+        frames, topo = [], None
+        for m in members:
+            v, faces = _parse_obj(tf.extractfile(m).read())
+            if topo is None:
+                topo = _faces_topology(len(v), faces)
+            frames.append(v)
+    return np.stack(frames), topo

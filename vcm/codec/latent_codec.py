@@ -1,0 +1,694 @@
+"""Compress mesh sequences through an autoencoder's latents; read them back.
+
+The codec never sees a network: it receives ``encode(positions[n,V,3]) -> latents[n,L,C]``
+and ``decode(latents) -> positions`` callables on float32 numpy arrays (a trained
+``ModelBundle``, or :class:`vcm.codec.pca.PCAModel` in tests).
+
+Per chunk (``chunk_frames`` frames, each chunk decodable on its own):
+
+1. latents are quantised per channel on a uniform grid (``step``, or a step found by
+   bisection for a ``mean_error`` or ``rate`` target on a sample of the frames);
+2. the integer indices are optionally predicted from the previous decoded frame (closed
+   loop, exact in the integer domain) and entropy coded (:mod:`vcm.codec.entropy`);
+3. with ``max_error=E`` the decoder's own reconstruction of the *quantised* latents is
+   corrected by a residual on a grid of step just under 2E, so every decoded coordinate is
+   within E of the input (see :mod:`vcm.codec.residual`).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import struct
+import time
+import zlib
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from typing import IO
+
+import numpy as np
+
+from vcm.codec import residual as res
+from vcm.codec.entropy import ByteReader, decode_ints, encode_ints
+from vcm.codec.quantize import PRED_NAMES, dequantize, predict, quantize, unpredict
+from vcm.codec.stream import (
+    FLAG_BOUNDED,
+    FLAG_TEMPORAL,
+    TEMPORAL_CODES,
+    VERSION,
+    Container,
+    StreamHeader,
+    StreamWriter,
+)
+from vcm.errors import InputError, StreamError, TopologyMismatchError
+from vcm.formats.atomic import atomic_write
+
+Encode = Callable[[np.ndarray], np.ndarray]
+Decode = Callable[[np.ndarray], np.ndarray]
+
+_TEMPORAL_MODES = {"off": (0,), "on": (1,), "order2": (2,), "auto": (0, 1, 2)}
+_GRAN_CHANNEL, _GRAN_ELEMENT = 0, 1
+_CHUNK_OVERHEAD = 20 + 6 + 20  # record header, payload prefix, index entry (rate searches)
+_HEADER_FIXED = 128  # header bytes besides the 4*C step table (see stream.StreamHeader)
+
+
+@dataclass
+class CompressReport:
+    """What :func:`compress` wrote and measured (errors over *all* frames, encoder side).
+
+    ``mean_error`` is the mean per-vertex Euclidean distance, ``max_error`` the largest
+    absolute coordinate difference (the quantity ``max_error=E`` bounds), both in data units;
+    ``*_pct`` divide by the sequence's bounding-box diagonal.
+    """
+
+    path: str | None
+    frames: int
+    vertices: int
+    bytes: int
+    bpvf: float
+    mode: str
+    step: float
+    mean_error: float
+    max_error: float
+    mean_error_pct: float
+    max_error_pct: float
+    seconds: float
+    temporal: dict[str, int]
+    latent_bytes: int
+    residual_bytes: int
+    max_error_bound: float | None = None
+    latents: np.ndarray | None = field(default=None, repr=False)
+    positions: np.ndarray | None = field(default=None, repr=False)
+
+
+# ---------------------------------------------------------------------------- latent blocks
+def _latent_ctx(n: int, L: int, C: int, mode: int, gran: int) -> tuple[np.ndarray, int]:
+    """Context per latent symbol: channel (or element) x (intra frame | predicted frame)."""
+    chan = np.broadcast_to(np.arange(C), (L, C))
+    base = chan if gran == _GRAN_CHANNEL else np.arange(L * C).reshape(L, C)
+    g = C if gran == _GRAN_CHANNEL else L * C
+    ctx = np.empty((n, L, C), np.int64)
+    if mode == 0:
+        ctx[:] = base
+        return ctx, g
+    # Unpredicted first frame gets per-channel contexts of its own: its statistics are the
+    # latents' absolute values, unlike the small prediction residuals of later frames.
+    ctx[0] = chan
+    ctx[1:] = C + base
+    return ctx, C + g
+
+
+def encode_latent_indices(k: np.ndarray, modes: Iterable[int]) -> tuple[int, int, bytes]:
+    """Best (prediction mode, context granularity, block) for indices ``k`` [n, L, C]."""
+    n, L, C = k.shape
+    best: tuple[int, int, bytes] | None = None
+    grans = (_GRAN_CHANNEL,) if L == 1 else (_GRAN_CHANNEL, _GRAN_ELEMENT)
+    for mode in modes:
+        s = predict(k, mode)
+        if mode and s.size and np.abs(s).max() >= 1 << 31:
+            continue  # order-2 residuals of huge indices can leave int32; intra always fits
+        for gran in grans:
+            ctx, n_ctx = _latent_ctx(n, L, C, mode, gran)
+            blob = encode_ints(s, ctx, n_ctx)
+            if best is None or len(blob) < len(best[2]):
+                best = (mode, gran, blob)
+    if best is None:  # every requested predictor overflowed: fall back to intra
+        return encode_latent_indices(k, (0,))
+    return best
+
+
+def decode_latent_indices(r: ByteReader, n: int, L: int, C: int, mode: int, gran: int) -> np.ndarray:
+    if mode not in PRED_NAMES or gran not in (_GRAN_CHANNEL, _GRAN_ELEMENT):
+        raise StreamError(f"{r.what}: unknown latent coding mode")
+    ctx, n_ctx = _latent_ctx(n, L, C, mode, gran)
+    s = decode_ints(r, n * L * C, ctx, n_ctx).reshape(n, L, C)
+    return unpredict(s, mode)
+
+
+# ---------------------------------------------------------------------------- helpers
+def _check_latents(lat: np.ndarray, n: int, latent_shape: tuple[int, int]) -> np.ndarray:
+    lat = np.asarray(lat)
+    if lat.shape != (n, *latent_shape):
+        raise TopologyMismatchError(
+            f"encoder returned latents of shape {lat.shape}, expected {(n, *latent_shape)}"
+        )
+    if not np.all(np.isfinite(lat)):
+        raise InputError("encoder returned NaN/Inf latents")
+    return lat.astype(np.float32, copy=False)
+
+
+def _check_recon(rec: np.ndarray, n: int, n_vertices: int) -> np.ndarray:
+    rec = np.asarray(rec)
+    if rec.shape != (n, n_vertices, 3):
+        raise TopologyMismatchError(
+            f"decoder returned shape {rec.shape}, expected {(n, n_vertices, 3)} "
+            "(model and stream are for different meshes?)"
+        )
+    return np.ascontiguousarray(rec, np.float32)
+
+
+def recon_crc(rec: np.ndarray) -> int:
+    """CRC32 of the float32 little-endian bytes of a decoder reconstruction."""
+    return zlib.crc32(np.ascontiguousarray(rec, "<f4").tobytes())
+
+
+def _iter_blocks(
+    frames: Iterable[tuple[int, np.ndarray]] | np.ndarray, chunk_frames: int, n_vertices: int
+) -> Iterator[tuple[int, np.ndarray]]:
+    """Re-cut any (start, block) sequence or [T,V,3] array into validated chunks."""
+
+    def check(block: np.ndarray, start: int) -> np.ndarray:
+        block = np.asarray(block)
+        if block.ndim != 3 or block.shape[1:] != (n_vertices, 3):
+            raise TopologyMismatchError(
+                f"frames {start}..: shape {block.shape[1:]} does not match {n_vertices} vertices"
+            )
+        bad = ~np.isfinite(block).all(axis=(1, 2))
+        if bad.any():
+            raise InputError(f"frame {start + int(np.argmax(bad))} has NaN/Inf coordinates")
+        return block.astype(np.float32, copy=False)
+
+    if isinstance(frames, np.ndarray):
+        arr = check(frames, 0)
+        for s in range(0, len(arr), chunk_frames):
+            yield s, arr[s : s + chunk_frames]
+        return
+    pending: list[np.ndarray] = []
+    n_pending, emitted, expect = 0, 0, 0
+    for start, block in frames:
+        if start != expect:
+            raise InputError(f"frame blocks are not contiguous (got start {start}, expected {expect})")
+        block = check(block, start)
+        expect += len(block)
+        pending.append(block)
+        n_pending += len(block)
+        while n_pending >= chunk_frames:
+            buf = np.concatenate(pending) if len(pending) > 1 else pending[0]
+            yield emitted, buf[:chunk_frames]
+            emitted += chunk_frames
+            rest = buf[chunk_frames:]
+            pending, n_pending = ([rest] if len(rest) else []), len(rest)
+    if n_pending:
+        yield emitted, np.concatenate(pending)
+
+
+# ---------------------------------------------------------------------------- chunk coding
+@dataclass
+class _Chunk:
+    payload: bytes
+    latents: np.ndarray
+    positions: np.ndarray
+    mode: int
+    res_mode: int
+    latent_bytes: int
+    residual_bytes: int
+
+
+def _code_chunk(
+    block: np.ndarray,
+    lat: np.ndarray,
+    decode: Decode,
+    step: np.ndarray,
+    modes: tuple[int, ...],
+    max_error: float | None,
+    res_families: tuple[int, ...] | None = None,
+) -> _Chunk:
+    n = len(block)
+    k = quantize(lat, step)
+    mode, gran, lblob = encode_latent_indices(k, modes)
+    lat_hat = dequantize(k, step)
+    rec = _check_recon(decode(lat_hat), n, block.shape[1])
+    head = struct.pack("<BBI", mode, gran, recon_crc(rec))
+    if max_error is None:
+        return _Chunk(head + lblob, lat_hat, rec, mode, 0, len(lblob), 0)
+    rmode, rblob, out = res.encode_residual(block, rec, max_error, modes, res_families)
+    return _Chunk(head + lblob + rblob, lat_hat, out, mode, rmode, len(lblob), len(rblob))
+
+
+# ---------------------------------------------------------------------------- step search
+class _Sample:
+    """Frames used to choose the step: their latents, computed once."""
+
+    def __init__(self, blocks: list[np.ndarray], encode: Encode, latent_shape: tuple[int, int]):
+        self.blocks = blocks
+        self.latents = [_check_latents(encode(b), len(b), latent_shape) for b in blocks]
+        self.frames = sum(len(b) for b in blocks)
+        self.vertices = blocks[0].shape[1]
+
+    def reference_step(self) -> float:
+        """A step of the order of the latents' spread (start of every search)."""
+        z = np.concatenate([x.reshape(-1, x.shape[-1]) for x in self.latents])
+        s = float(np.median(z.std(axis=0)))
+        return s if s > 0 and math.isfinite(s) else 1.0
+
+    def mean_error(self, step: np.ndarray | None, decode: Decode) -> float:
+        """Mean decoded error at ``step`` (None: unquantised latents, the model's floor)."""
+        tot = 0.0
+        for b, z in zip(self.blocks, self.latents, strict=True):
+            zq = z if step is None else dequantize(quantize(z, step), step)
+            rec = _check_recon(decode(zq), len(b), self.vertices)
+            tot += float(np.linalg.norm(rec.astype(np.float64) - b, axis=-1).sum())
+        return tot / (self.frames * self.vertices)
+
+    def bytes(self, step, decode, modes, max_error, families=None) -> int:
+        tot = 0
+        for b, z in zip(self.blocks, self.latents, strict=True):
+            if max_error is None:
+                tot += len(encode_latent_indices(quantize(z, step), modes)[2])
+            else:
+                tot += len(_code_chunk(b, z, decode, step, modes, max_error, families).payload)
+            tot += _CHUNK_OVERHEAD
+        return tot
+
+    def bpvf(self, nbytes: int) -> float:
+        return 8.0 * nbytes / (self.frames * self.vertices)
+
+
+def _bisect_log(
+    f: Callable[[float], float], target: float, s0: float, increasing: bool, iters: int = 14, rtol: float = 0.01
+) -> float:
+    """Largest (increasing f) / smallest (decreasing f) step with f(step) <= target."""
+    ok, bad = None, None
+    s = s0
+    for _ in range(40):  # bracket by factors of 4, within 1e-6..1e6 of the reference
+        try:
+            v = f(s)
+        except InputError:  # step so small that indices overflow: treat as infeasible
+            v = math.inf if increasing else -math.inf
+            if not increasing:
+                break
+        if v <= target:
+            ok = s
+            if bad is not None:
+                break
+            s = s * 4 if increasing else s / 4
+        else:
+            bad = s
+            if ok is not None:
+                break
+            s = s / 4 if increasing else s * 4
+        if s > 1e6 * s0 or s < 1e-6 * s0:
+            break
+    if ok is None:
+        return math.nan
+    if bad is None:
+        return ok
+    for _ in range(iters):
+        mid = math.sqrt(ok * bad)
+        v = f(mid)
+        if v <= target:
+            ok = mid
+            if v >= target * (1 - rtol):
+                break
+        else:
+            bad = mid
+    return ok
+
+
+def _choose_step(
+    sample: _Sample, decode: Decode, modes, *, mean_error, rate, max_error, fixed_bits_per_vf: float = 0.0
+) -> float:
+    s0 = sample.reference_step()
+    C = sample.latents[0].shape[-1]
+
+    def vec(s: float) -> np.ndarray:
+        return np.full(C, s, np.float32)
+
+    if mean_error is not None:
+        floor = sample.mean_error(None, decode)
+        if mean_error <= floor * 1.001:
+            raise InputError(
+                f"mean_error target {mean_error:.4g} is below the model's own reconstruction "
+                f"error {floor:.4g} on these frames; use max_error for tighter bounds"
+            )
+        s = _bisect_log(lambda s: sample.mean_error(vec(s), decode), mean_error, s0 / 16, True)
+    elif rate is not None:
+        s = _bisect_log(
+            lambda s: sample.bpvf(sample.bytes(vec(s), decode, modes, None)) + fixed_bits_per_vf,
+            rate,
+            s0 / 16,
+            False,
+        )
+        if math.isnan(s):
+            raise InputError(f"rate target {rate:g} bpvf is below what the coder can reach")
+    else:
+        # Error-bounded without a step: coarse-to-fine search for the step that minimises the
+        # total (latent + residual) size on the sample; Laplace only to keep it quick.
+        def total(s: float) -> int:
+            return sample.bytes(vec(s), decode, modes, max_error, (1,))
+
+        grid = [s0 * 2.0**j for j in range(2, -12, -1)]
+        sizes: list[int] = []
+        for s in grid:
+            sizes.append(total(s))
+            if len(sizes) >= 3 and sizes[-1] > sizes[-2] > sizes[-3]:
+                break
+        i = int(np.argmin(sizes))
+        best, best_size = grid[i], sizes[i]
+        for s in (best * 2**0.5, best / 2**0.5):
+            v = total(s)
+            if v < best_size:
+                best, best_size = s, v
+        s = best
+    if math.isnan(s):
+        raise InputError("could not find a quantisation step for the target")
+    return float(np.float32(s))
+
+
+# ---------------------------------------------------------------------------- compress
+def _normalise_hash(h: bytes | str, what: str) -> bytes:
+    if isinstance(h, str):
+        h = bytes.fromhex(h)
+    if len(h) != 32:
+        raise InputError(f"{what} must be 32 bytes (SHA-256)")
+    return bytes(h)
+
+
+def compress(
+    chunks: Iterable[tuple[int, np.ndarray]] | np.ndarray,
+    encode: Encode,
+    decode: Decode,
+    out_path: str | os.PathLike[str] | IO[bytes],
+    *,
+    topology_hash: bytes,
+    model_hash: bytes,
+    n_vertices: int,
+    latent_shape: tuple[int, int],
+    step: float | None = None,
+    mean_error: float | None = None,
+    rate: float | None = None,
+    max_error: float | None = None,
+    temporal: str = "auto",
+    chunk_frames: int = 64,
+    embedded_model: bytes | None = None,
+    frame_rate: float | None = None,
+    progress: bool = False,
+    sample_frames: int = 128,
+    keep_reconstruction: bool = False,
+) -> CompressReport:
+    """Compress frames into a ``.vcm`` stream at ``out_path`` (written atomically).
+
+    Args:
+        chunks: ``(start, block[n,V,3])`` pairs in frame order (e.g.
+            ``MeshSequence.chunks()``), or a whole ``[T,V,3]`` array.
+        encode / decode: the autoencoder as numpy callables (float32 in, float32 out).
+        out_path: output path, or a seekable binary file object (used as is).
+        topology_hash / model_hash: 32-byte SHA-256 digests (or their 64-char hex, as
+            ``Topology.hash()`` / ``ModelBundle.bundle_hash`` give) stored in the header.
+        n_vertices / latent_shape: V and (L, C); frames and latents are checked against them.
+        step: latent quantisation step (data units of the latents).
+        mean_error: target mean per-vertex Euclidean error; the step is bisected on the
+            decoded error of a sample of the frames (``sample_frames``).
+        rate: target bits per vertex per frame; bisection on the measured rate of the sample.
+        max_error: E > 0: every decoded coordinate within E of the input (residual layer).
+            Combines with ``step``; without one, the step minimising the total is searched.
+        temporal: ``"off"``, ``"on"`` (delta from the previous decoded frame), ``"order2"``
+            (linear extrapolation) or ``"auto"`` (per chunk, whichever codes smallest; the
+            error is identical either way because prediction is on quantisation indices).
+        chunk_frames: frames per chunk (random-access granularity).
+        embedded_model: decoder-only model bundle bytes to embed (self-contained stream).
+        frame_rate: stored for players; not used by the codec.
+        progress: show a tqdm progress bar.
+        sample_frames: frames used for step searches.
+        keep_reconstruction: also return the encoder-side decoded latents and positions.
+
+    Raises:
+        InputError: bad parameters or frames; TopologyMismatchError: shapes disagree.
+    """
+    t0 = time.perf_counter()
+    targets = [x is not None for x in (step, mean_error, rate)]
+    if sum(targets) > 1:
+        raise InputError("give at most one of step, mean_error, rate")
+    if not any(targets) and max_error is None:
+        raise InputError("give one of step, mean_error, rate or max_error")
+    if rate is not None and max_error is not None:
+        raise InputError("a rate target and a max_error bound cannot both be guaranteed")
+    for name, v in (("step", step), ("mean_error", mean_error), ("rate", rate), ("max_error", max_error)):
+        if v is not None and not (math.isfinite(v) and v > 0):
+            raise InputError(f"{name} must be a positive number, got {v}")
+    if temporal not in _TEMPORAL_MODES:
+        raise InputError(f"temporal must be one of {sorted(_TEMPORAL_MODES)}, got {temporal!r}")
+    if not 1 <= chunk_frames <= 65535:
+        raise InputError("chunk_frames must be in 1..65535")
+    L, C = (int(x) for x in latent_shape)
+    modes = _TEMPORAL_MODES[temporal]
+    topology_hash = _normalise_hash(topology_hash, "topology_hash")
+    model_hash = _normalise_hash(model_hash, "model_hash")
+
+    blocks = _iter_blocks(chunks, chunk_frames, n_vertices)
+    buffered: list[tuple[int, np.ndarray]] = []
+    if step is None:
+        n_sample = max(1, math.ceil(sample_frames / chunk_frames))
+        if isinstance(chunks, np.ndarray):
+            all_blocks = list(blocks)  # views, no copy
+            idx = np.unique(np.linspace(0, len(all_blocks) - 1, n_sample).round().astype(int))
+            sample_blocks = [all_blocks[i][1] for i in idx] if all_blocks else []
+            blocks = iter(all_blocks)
+        else:
+            for item in blocks:
+                buffered.append(item)
+                if len(buffered) >= n_sample:
+                    break
+            sample_blocks = [b for _, b in buffered]
+        if not sample_blocks:
+            raise InputError("no frames to compress")
+        sample = _Sample(sample_blocks, encode, (L, C))
+        # Header, model section and trailer do not depend on the step: spread them over the
+        # whole sequence when its length is known, else (conservatively) over the sample.
+        n_total = len(chunks) if isinstance(chunks, np.ndarray) else sample.frames
+        fixed = _HEADER_FIXED + 4 * C + 12 + 16 + (16 + len(embedded_model) if embedded_model else 0)
+        step = _choose_step(
+            sample,
+            decode,
+            modes,
+            mean_error=mean_error,
+            rate=rate,
+            max_error=max_error,
+            fixed_bits_per_vf=8.0 * fixed / (n_total * n_vertices),
+        )
+    step_vec = np.full(C, step, np.float32)
+
+    header = StreamHeader(
+        version=VERSION,
+        flags=FLAG_BOUNDED if max_error else 0,
+        topology_hash=topology_hash,
+        model_hash=model_hash,
+        n_frames=0,
+        n_vertices=int(n_vertices),
+        latent_shape=(L, C),
+        chunk_frames=chunk_frames,
+        n_chunks=0,
+        temporal=temporal,
+        entropy_coder=1,
+        max_error=max_error,
+        frame_rate=frame_rate,
+        step=step_vec,
+    )
+    stats = {"err_sum": 0.0, "max": 0.0, "lo": None, "hi": None}
+    used: dict[str, int] = {}
+    kept_lat: list[np.ndarray] = []
+    kept_pos: list[np.ndarray] = []
+    nbytes = {"latent": 0, "residual": 0}
+
+    def run(f: IO[bytes]) -> int:
+        w = StreamWriter(f, header, embedded_model)
+        source: Iterable = _chain(buffered, blocks)
+        if progress:
+            from tqdm import tqdm
+
+            source = tqdm(source, unit="chunk", desc="compress")
+        for start, block in source:
+            lat = _check_latents(encode(block), len(block), (L, C))
+            ch = _code_chunk(block, lat, decode, step_vec, modes, max_error)
+            w.write_chunk(start, len(block), ch.payload)
+            name = PRED_NAMES[ch.mode]
+            used[name] = used.get(name, 0) + 1
+            nbytes["latent"] += ch.latent_bytes
+            nbytes["residual"] += ch.residual_bytes
+            d = ch.positions.astype(np.float64) - block
+            stats["err_sum"] += float(np.linalg.norm(d, axis=-1).sum())
+            stats["max"] = max(stats["max"], float(np.abs(d).max()))
+            lo, hi = block.min(axis=(0, 1)), block.max(axis=(0, 1))
+            stats["lo"] = lo if stats["lo"] is None else np.minimum(stats["lo"], lo)
+            stats["hi"] = hi if stats["hi"] is None else np.maximum(stats["hi"], hi)
+            if keep_reconstruction:
+                kept_lat.append(ch.latents)
+                kept_pos.append(ch.positions)
+        if w.n_frames == 0:
+            raise InputError("no frames to compress")
+        return w.finish(FLAG_TEMPORAL if any(k != "intra" for k in used) else 0)
+
+    if hasattr(out_path, "write"):
+        total = run(out_path)  # type: ignore[arg-type]
+        path = None
+    else:
+        with atomic_write(out_path) as f:
+            total = run(f)
+        path = os.fspath(out_path)
+    n_frames = header.n_frames
+    diag = float(np.linalg.norm(np.asarray(stats["hi"], np.float64) - stats["lo"])) or 1.0
+    mean_err = stats["err_sum"] / (n_frames * n_vertices)
+    mode = "step" if mean_error is None and rate is None else ("mean_error" if mean_error else "rate")
+    if max_error is not None:
+        mode = f"max_error+{mode}" if targets[0] else "max_error"
+    return CompressReport(
+        path=path,
+        frames=n_frames,
+        vertices=int(n_vertices),
+        bytes=total,
+        bpvf=8.0 * total / (n_frames * n_vertices),
+        mode=mode,
+        step=float(step),
+        mean_error=mean_err,
+        max_error=stats["max"],
+        mean_error_pct=100 * mean_err / diag,
+        max_error_pct=100 * stats["max"] / diag,
+        seconds=time.perf_counter() - t0,
+        temporal=used,
+        latent_bytes=nbytes["latent"],
+        residual_bytes=nbytes["residual"],
+        max_error_bound=max_error,
+        latents=np.concatenate(kept_lat) if keep_reconstruction else None,
+        positions=np.concatenate(kept_pos) if keep_reconstruction else None,
+    )
+
+
+def _chain(first: list, rest: Iterator) -> Iterator:
+    yield from first
+    yield from rest
+
+
+# ---------------------------------------------------------------------------- reading
+class StreamReader(Container):
+    """An opened ``.vcm`` stream: validated header and index; decodes chunks on demand."""
+
+    def check(self, topology_hash: bytes | str | None = None, model_hash: bytes | str | None = None) -> None:
+        """Raise :class:`TopologyMismatchError` if the stream is for another mesh or model."""
+        h = self.header
+        if topology_hash is not None and _normalise_hash(topology_hash, "topology_hash") != h.topology_hash:
+            raise TopologyMismatchError("stream was made for a different mesh topology", self.path)
+        if model_hash is not None and _normalise_hash(model_hash, "model_hash") != h.model_hash:
+            raise TopologyMismatchError("stream was made with a different model", self.path)
+
+    def _chunks_for(self, start: int, stop: int) -> list[int]:
+        if start >= stop:
+            return []
+        return [
+            i
+            for i, e in enumerate(self.chunk_index)
+            if e.first_frame < stop and e.first_frame + e.n_frames > start
+        ]
+
+    def _range(self, start: int, stop: int | None) -> tuple[int, int]:
+        n = self.header.n_frames
+        stop = n if stop is None else stop
+        if not 0 <= start <= stop <= n:
+            raise InputError(f"frame range {start}:{stop} outside 0:{n}", self.path)
+        return start, stop
+
+    def _parse(self, i: int) -> tuple[ByteReader, np.ndarray, int, int]:
+        e = self.chunk_index[i]
+        L, C = self.header.latent_shape
+        r = ByteReader(self.read_chunk(i), what=f"{self.path or 'stream'}: chunk {i}")
+        mode, gran, crc = r.unpack("BBI")
+        k = decode_latent_indices(r, e.n_frames, L, C, mode, gran)
+        return r, dequantize(k, self.header.step), crc, mode
+
+    def latents(self, start: int = 0, stop: int | None = None) -> Iterator[tuple[int, np.ndarray]]:
+        """Decoded (dequantised) latents per chunk; needs no decoder."""
+        start, stop = self._range(start, stop)
+        for i in self._chunks_for(start, stop):
+            e = self.chunk_index[i]
+            _, lat, _, _ = self._parse(i)
+            a, b = max(start, e.first_frame), min(stop, e.first_frame + e.n_frames)
+            yield a, lat[a - e.first_frame : b - e.first_frame]
+
+    def frames(
+        self, decode: Decode, start: int = 0, stop: int | None = None, *, on_mismatch: str = "raise"
+    ) -> Iterator[tuple[int, np.ndarray]]:
+        """Decoded positions, one block per chunk, for frames ``start:stop``.
+
+        Only the chunks overlapping the range are read. The decoder always sees whole chunks
+        (exactly the batches the encoder decoded), so its output is reproducible.
+
+        Args:
+            decode: the autoencoder's decoder (must match the stream's model).
+            on_mismatch: in error-bounded streams, what to do when the decoder's
+                reconstruction differs from the encoder's (other machine or runtime):
+                ``"raise"`` (default) a :class:`StreamError`; ``"warn"`` decode anyway, the
+                bound then holds up to the reconstruction difference (error <= E + |delta|).
+        """
+        start, stop = self._range(start, stop)
+        h = self.header
+        for i in self._chunks_for(start, stop):
+            e = self.chunk_index[i]
+            r, lat, crc, _ = self._parse(i)
+            rec = _check_recon(decode(lat), e.n_frames, h.n_vertices)
+            if h.bounded:
+                if recon_crc(rec) != crc:
+                    msg = (
+                        "decoder reconstruction differs from the encoder's: the max-error "
+                        f"bound cannot be guaranteed on this machine (chunk {i})"
+                    )
+                    if on_mismatch == "raise":
+                        raise StreamError(msg, self.path)
+                    import warnings
+
+                    warnings.warn(msg, stacklevel=2)
+                out = res.decode_residual(r, rec, h.max_error)
+            else:
+                out = rec
+            if r.remaining():
+                raise StreamError(f"chunk {i} has trailing bytes (corrupt)", self.path)
+            a, b = max(start, e.first_frame), min(stop, e.first_frame + e.n_frames)
+            yield a, out[a - e.first_frame : b - e.first_frame]
+
+    def read(self, decode: Decode, start: int = 0, stop: int | None = None, **kw) -> np.ndarray:
+        """All frames ``start:stop`` as one ``[n, V, 3]`` float32 array."""
+        parts = [b for _, b in self.frames(decode, start, stop, **kw)]
+        if not parts:
+            return np.zeros((0, self.header.n_vertices, 3), np.float32)
+        return np.concatenate(parts)
+
+    def info(self) -> dict:
+        """Summary for ``vcm info``: header fields, sizes, rate and per-chunk coding modes."""
+        h = self.header
+        modes: dict[str, int] = {}
+        for e in self.chunk_index:
+            b = self._read(e.offset + 20, 1)
+            name = PRED_NAMES.get(b[0], "?") if b else "?"
+            modes[name] = modes.get(name, 0) + 1
+        flags = [
+            n
+            for bit, n in ((FLAG_BOUNDED, "bounded"), (2, "embedded-model"), (FLAG_TEMPORAL, "temporal"))
+            if h.flags & bit
+        ]
+        nv = max(h.n_frames * h.n_vertices, 1)
+        return {
+            "path": self.path,
+            "format": f"vcm stream v{h.version}",
+            "flags": flags,
+            "topology_hash": h.topology_hash.hex(),
+            "model_hash": h.model_hash.hex(),
+            "frames": h.n_frames,
+            "vertices": h.n_vertices,
+            "latent_shape": list(h.latent_shape),
+            "chunk_frames": h.chunk_frames,
+            "chunks": h.n_chunks,
+            "bytes": self.size,
+            "bpvf": 8.0 * self.size / nv,
+            "frame_rate": h.frame_rate,
+            "step": float(h.step[0]) if np.all(h.step == h.step[0]) else h.step.tolist(),
+            "temporal_requested": h.temporal,
+            "temporal_used": modes,
+            "max_error": h.max_error,
+            "embedded_model_bytes": len(self.embedded_model) if self.embedded_model else 0,
+        }
+
+
+def open_stream(path: str | os.PathLike[str] | bytes) -> StreamReader:
+    """Open and validate a ``.vcm`` stream (path or bytes); raises :class:`StreamError`."""
+    return StreamReader(path)
+
+
+__all__ = ["CompressReport", "StreamReader", "compress", "open_stream", "TEMPORAL_CODES"]

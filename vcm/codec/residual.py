@@ -1,0 +1,126 @@
+"""Error-bounded residual layer: every decoded coordinate within E of the input.
+
+After the autoencoder's reconstruction ``rec`` (decode of the *quantised* latents), the
+residual ``x - rec`` is quantised per coordinate on a uniform grid of step ``s`` slightly
+below 2E: ``q = rint((x - rec) / s)`` and the decoder outputs
+``float32(float64(rec) + q * s)``. In exact arithmetic the error is at most s/2; ``s`` leaves
+a margin of one float32 ulp (at the chunk's largest magnitude) for the final rounding to
+float32, and the encoder evaluates the decoder's exact formula and nudges ``q`` by +-1
+wherever a coordinate would still exceed E. The bound therefore holds bit for bit whenever
+the decoder's ``rec`` equals the encoder's, which the stream checks with a CRC32 per chunk.
+
+Symbols are coded with contexts from the previous frame's decoded residual magnitude
+(vertices the model reconstructs badly stay bad), either directly or as a difference from
+the previous frame's ``q`` (whichever is smaller per chunk).
+"""
+
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+
+from vcm.codec.entropy import ByteReader, IntBlockDecoder, encode_ints
+from vcm.errors import InputError, StreamError
+
+RES_INTRA, RES_DELTA = 0, 1
+_N_CLASS = 5  # |q_prev| in 0, 1, 2, >=3; 4 = no previous frame
+N_CTX = 3 * _N_CLASS
+
+
+def _classes(q_prev: np.ndarray | None, shape: tuple[int, ...]) -> np.ndarray:
+    """Context per coordinate of one frame [V, 3] from the previous frame's q."""
+    axis = np.broadcast_to(np.arange(3) * _N_CLASS, shape)
+    if q_prev is None:
+        return axis + (_N_CLASS - 1)
+    return axis + np.minimum(np.abs(q_prev), 3)
+
+
+def residual_step(x: np.ndarray, rec: np.ndarray, max_error: float) -> float:
+    """Grid step just under 2E, leaving room for the float32 rounding of the output."""
+    m = float(max(np.abs(x).max(initial=0.0), np.abs(rec).max(initial=0.0))) + 2 * max_error
+    ulp = float(np.spacing(np.float32(m)))
+    if max_error <= 4 * ulp:
+        raise InputError(
+            f"max_error {max_error:g} is too small for float32 coordinates of magnitude {m:.3g} "
+            f"(resolution {ulp:.3g})"
+        )
+    return 2.0 * (max_error - ulp)
+
+
+def apply(rec: np.ndarray, q: np.ndarray, s: float) -> np.ndarray:
+    """The decoder's formula: ``float32(float64(rec) + q * s)``."""
+    return (rec.astype(np.float64) + q.astype(np.float64) * s).astype(np.float32)
+
+
+def quantise_residual(x: np.ndarray, rec: np.ndarray, max_error: float) -> tuple[np.ndarray, float, np.ndarray]:
+    """Indices q, the step, and the decoded output; guarantees ``|out - x| <= E`` everywhere."""
+    x64 = x.astype(np.float64)
+    s = residual_step(x, rec, max_error)
+    q = np.rint((x64 - rec.astype(np.float64)) / s).astype(np.int64)
+    out = apply(rec, q, s)
+    bad = np.abs(out.astype(np.float64) - x64) > max_error
+    for delta in (-1, 1):
+        if not bad.any():
+            break
+        q2 = q[bad] + delta
+        o2 = apply(rec[bad], q2, s)
+        fixed = np.abs(o2.astype(np.float64) - x64[bad]) <= max_error
+        idx = np.flatnonzero(bad)[fixed]
+        q.reshape(-1)[idx] = q2[fixed]
+        out.reshape(-1)[idx] = o2[fixed]
+        bad = np.abs(out.astype(np.float64) - x64) > max_error
+    if bad.any():
+        raise InputError(f"cannot meet max_error {max_error:g} in float32 (coordinate precision)")
+    return q, s, out
+
+
+def _symbols_and_ctx(q: np.ndarray, mode: int) -> tuple[np.ndarray, np.ndarray]:
+    ctx = np.empty(q.shape, np.int64)
+    ctx[0] = _classes(None, q.shape[1:])
+    if len(q) > 1:
+        ctx[1:] = _classes(q[:-1], q.shape[1:])
+    s = q.copy()
+    if mode == RES_DELTA:
+        s[1:] = q[1:] - q[:-1]
+    return s, ctx
+
+
+def encode_residual(
+    x: np.ndarray,
+    rec: np.ndarray,
+    max_error: float,
+    modes: tuple[int, ...] = (0, 1),
+    families: tuple[int, ...] | None = None,
+) -> tuple[int, bytes, np.ndarray]:
+    """Code the residual of chunk ``x`` [n,V,3] over ``rec``; returns (mode, bytes, output)."""
+    q, s, out = quantise_residual(x, rec, max_error)
+    best: tuple[int, bytes] | None = None
+    kw = {} if families is None else {"methods": families}
+    seg = q.shape[1] * 3  # the decoder reads frame by frame (contexts from the previous one)
+    for mode in sorted({min(m, RES_DELTA) for m in modes}):
+        sym, ctx = _symbols_and_ctx(q, mode)
+        blob = struct.pack("<Bd", mode, s) + encode_ints(sym, ctx, N_CTX, segment=seg, **kw)
+        if best is None or len(blob) < len(best[1]):
+            best = (mode, blob)
+    assert best is not None
+    return best[0], best[1], out
+
+
+def decode_residual(r: ByteReader, rec: np.ndarray, max_error: float) -> np.ndarray:
+    """Read a residual block and apply it to the decoder's reconstruction ``rec``."""
+    mode, s = r.unpack("Bd")
+    if mode not in (RES_INTRA, RES_DELTA) or not (0 < s <= 2 * max_error):
+        raise StreamError(f"{r.what}: corrupt residual header")
+    n, V, _ = rec.shape
+    dec = IntBlockDecoder(r, n * V * 3, N_CTX)
+    q = np.empty((n, V, 3), np.int64)
+    prev = None
+    for t in range(n):
+        sym = dec.next(V * 3, _classes(prev, (V, 3))).reshape(V, 3)
+        q[t] = sym + prev if (mode == RES_DELTA and prev is not None) else sym
+        prev = q[t]
+    dec.finish()
+    if np.abs(q).max(initial=0) >= 1 << 40:
+        raise StreamError(f"{r.what}: residual out of range (corrupt)")
+    return apply(rec, q, s)
