@@ -145,14 +145,10 @@ def test_draco_near_reference_on_samba():
     path = DATA / "samba" / "frames.tar.xz"
     if not path.exists():
         pytest.skip("shared data not available")
-    import tarfile
+    from vcm.formats import read_sequence
 
-    from vcm.codec.bench import _faces_topology, _parse_obj
-
-    with tarfile.open(path, "r:xz") as tf:
-        member = next(m for m in tf.getmembers() if m.name.endswith("0000.obj"))
-        v, faces = _parse_obj(tf.extractfile(member).read())
-    topo = _faces_topology(len(v), faces)
+    seq = read_sequence([path])
+    v, topo = seq.read(0, 1)[0], seq.topology
     c = DracoCodec(topo.triangles(), bits=8)
     data = c.compress(v[None])
     out = c.decompress(data)

@@ -425,14 +425,17 @@ def bench(data: tuple[str, ...], model: str | None, topology: str | None, test_f
       vcm bench seq/*.obj -m seq.vcmm -o docs/bench/seq
       vcm bench cache.npz --quick
     """
-    from vcm.codec.bench import run_cli_bench
+    from vcm.codec.bench import bench_sequence
 
     seq = _read(data, topology)
     bundle = _load_bundle(model) if model else None
     if bundle is not None:
         bundle.check_topology(seq.topology, what=seq.name or data[0])
-    table = run_cli_bench(seq.positions, seq.topology, bundle, test_fraction=test_fraction,
-                          output_prefix=output, quick=quick, title=seq.name or data[0])
+    if not 0 < test_fraction < 1:
+        raise InputError(f"--test-fraction must be between 0 and 1, got {test_fraction}")
+    table = bench_sequence(seq.positions, seq.topology, bundle, test_fraction=test_fraction,
+                           output_prefix=output, quick=quick, title=seq.name or data[0],
+                           progress=lambda line: click.echo(f"  {line}", err=True))
     click.echo(table)
     click.echo(f"wrote {output}.md and {output}.png")
 

@@ -11,10 +11,9 @@ coordinate difference, both also in % of the test frames' bounding-box diagonal.
 
 from __future__ import annotations
 
+import datetime
 import io
 import platform
-import re
-import tarfile
 import time
 import tracemalloc
 from collections.abc import Callable, Sequence
@@ -23,7 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from vcm.formats.topology import CellKind, Topology
+from vcm.formats.atomic import atomic_write
+from vcm.formats.topology import Topology
 
 AMORTISE_FRAMES = 1000
 
@@ -211,8 +211,6 @@ def plot_rd(rows: Sequence[Row], png_path: str | Path, title: str = "") -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from vcm.formats.atomic import atomic_write
-
     fig, ax = plt.subplots(figsize=(7, 4.5), dpi=120)
     for name in dict.fromkeys(r.codec for r in rows):
         pts = sorted((r.bpvf, r.mean_error_pct) for r in rows if r.codec == name)
@@ -237,54 +235,92 @@ def machine_description() -> str:
     return f"{platform.node()} ({platform.machine()}, {os.cpu_count()} CPUs, {platform.python_version()})"
 
 
-# ---------------------------------------------------------------------------- data loading
-def _parse_obj(data: bytes) -> tuple[np.ndarray, list[list[int]]]:
-    verts, faces = [], []
-    for line in data.splitlines():
-        if line.startswith(b"v "):
-            verts.append(line[2:])
-        elif line.startswith(b"f "):
-            faces.append([int(t.split(b"/")[0]) - 1 for t in line.split()[1:]])
-    v = np.array(b" ".join(verts).split(), dtype=np.float64).reshape(len(verts), -1)[:, :3]
-    return v.astype(np.float32), faces
+def _digest(h: bytes | str) -> bytes:
+    return bytes.fromhex(h) if isinstance(h, str) else bytes(h)
 
 
-def _faces_topology(n: int, faces: list[list[int]]) -> Topology:
-    sizes = np.array([len(f) for f in faces], np.int32)
-    if np.all(sizes == 3):
-        return Topology(n, CellKind.TRIANGLE, np.array(faces, np.int32))
-    if np.all(sizes == 4):
-        return Topology(n, CellKind.QUAD, np.array(faces, np.int32))
-    return Topology(n, CellKind.POLYGON, np.concatenate(faces).astype(np.int32), sizes)
+def draco_matched_max_error(test: np.ndarray, bits: int) -> float:
+    """Max coordinate error of Draco at ``bits`` on these frames (half a quantisation cell).
 
-
-def load_positions(path: str | Path) -> tuple[np.ndarray, Topology]:
-    """Frames ``[T,V,3]`` and topology of a data set (``.npz`` cache or ``frames.tar.xz``).
-
-    Uses ``vcm.formats.read_sequence`` when available; otherwise a small built-in reader
-    for the two layouts of ``shared/data`` (so the benchmark does not wait on it).
+    Draco quantises each coordinate on a grid over the largest bbox extent; the error-bounded
+    rows use this bound so they are compared with Draco at equal max error.
     """
-    try:
-        from vcm.formats import read_sequence  # type: ignore[attr-defined]
+    extent = float((test.max(axis=(0, 1)) - test.min(axis=(0, 1))).max())
+    return 0.5 * extent / ((1 << bits) - 1)
 
-        seq = read_sequence(str(path))
-        return np.asarray(seq.positions, np.float32), seq.topology
-    except (ImportError, AttributeError, TypeError):
-        pass
-    path = Path(path)
-    if path.suffix == ".npz":
-        with np.load(path) as z:
-            pos = np.asarray(z["positions"], np.float32)
-            if "faces" in z:
-                return pos, Topology(pos.shape[1], CellKind.TRIANGLE, z["faces"])
-            return pos, Topology(pos.shape[1], CellKind.TETRA, z["tets"])
-    with tarfile.open(path, "r:xz") as tf:
-        members = [m for m in tf.getmembers() if m.name.endswith(".obj")]
-        members.sort(key=lambda m: int(re.findall(r"(\d+)\.obj$", m.name)[0]))
-        frames, topo = [], None
-        for m in members:
-            v, faces = _parse_obj(tf.extractfile(m).read())
-            if topo is None:
-                topo = _faces_topology(len(v), faces)
-            frames.append(v)
-    return np.stack(frames), topo
+
+def standard_codecs(topology: Topology, train: np.ndarray, test: np.ndarray, model=None,
+                    quick: bool = False, model_name: str = "vcm AE") -> list:
+    """The comparison every result is shown against: Draco (both modes), temporal delta,
+    PCA, PCA + error-bounded residuals, and the autoencoder when ``model`` is given.
+
+    ``model`` is any object with ``encode``, ``decode``, ``latent_shape``,
+    ``decoder_only_bytes()``, ``decoder_hash`` and ``topology_hash`` (a loaded model bundle).
+    """
+    from vcm.codec.delta import DeltaCodec
+    from vcm.codec.draco import DracoCodec
+    from vcm.codec.pca import PCACodec, PCAModel
+
+    bits = (8, 11) if quick else (6, 8, 10, 11, 12, 14, 16)
+    out: list = [DracoCodec.for_topology(topology, bits=b) for b in bits]
+    out += [DracoCodec.for_topology(topology, bits=b, preserve_order=True)
+            for b in ((11,) if quick else (8, 11, 14))]
+    out += [DeltaCodec(b) for b in ((8, 11) if quick else (6, 8, 10, 11, 12, 14))]
+    out += [PCACodec(k) for k in ((16,) if quick else (4, 8, 16, 32, 64)) if k < len(train)]
+    pca = PCAModel.fit(train, min(32, len(train) - 1))
+    for b in (8, 11):
+        out.append(AutoencoderCodec(pca.encode, pca.decode, pca.latent_shape, pca.side_bytes,
+                                    f"PCA K={pca.k} + max-error",
+                                    max_error=draco_matched_max_error(test, b)))
+    if model is not None:
+        floor = float(np.linalg.norm(model.decode(model.encode(test)) - test, axis=-1).mean())
+        side = len(model.decoder_only_bytes())
+        hashes = {"model_hash": _digest(model.decoder_hash),
+                  "topology_hash": _digest(model.topology_hash)}
+        for f in ((1.1, 2.0) if quick else (1.05, 1.2, 1.5, 2.0, 3.0)):
+            out.append(AutoencoderCodec(model.encode, model.decode, model.latent_shape, side,
+                                        model_name, mean_error=floor * f, **hashes))
+        for b in (8, 11):
+            out.append(AutoencoderCodec(model.encode, model.decode, model.latent_shape, side,
+                                        f"{model_name} + max-error",
+                                        max_error=draco_matched_max_error(test, b), **hashes))
+    return out
+
+
+def split_frames(positions: np.ndarray, test_fraction: float = 0.2) -> tuple[np.ndarray, np.ndarray]:
+    """First ``1 - test_fraction`` of frames to fit on, the rest as unseen test frames."""
+    n = len(positions)
+    n_train = min(max(1, int(round((1 - test_fraction) * n))), n - 1)
+    return positions[:n_train], positions[n_train:]
+
+
+def write_report(rows: Sequence[Row], prefix: str | Path, title: str, description: str) -> str:
+    """Write ``prefix.md`` (dated table) and ``prefix.png`` (rate–distortion); return the md."""
+    prefix = Path(prefix)
+    stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    md = (f"# Codec benchmark: {title}\n\n{stamp} on {machine_description()}. {description} "
+          "bpvf = 8 x bytes / (frames x vertices); mean error = mean per-vertex Euclidean "
+          "distance, max = largest coordinate error; % of the test frames' bbox diagonal. "
+          "Side bytes (PCA basis, model decoder) amortised over 1,000 frames in the second "
+          f"rate column.\n\n{markdown_table(rows)}\n![rate-distortion]({prefix.name}.png)\n")
+    with atomic_write(prefix.with_name(prefix.name + ".md"), "w") as f:
+        f.write(md)
+    plot_rd(rows, prefix.with_name(prefix.name + ".png"), title=title)
+    return md
+
+
+def bench_sequence(positions: np.ndarray, topology: Topology, model=None, *,
+                   test_fraction: float = 0.2, output_prefix: str | Path = "bench",
+                   quick: bool = False, title: str = "", progress=None) -> str:
+    """The whole benchmark on one sequence: split, run every standard codec, write the report."""
+    positions = np.asarray(positions, np.float32)
+    if len(positions) < 2:
+        from vcm.errors import InputError
+
+        raise InputError("benchmarking needs at least 2 frames (fit and test)")
+    train, test = split_frames(positions, test_fraction)
+    codecs = standard_codecs(topology, train, test, model, quick)
+    rows = run_bench(test, train, topology, codecs, dataset=title, progress=progress)
+    desc = (f"Test: last {len(test)} of {len(positions)} frames ({positions.shape[1]} vertices, "
+            f"{topology.kind.value}); fitted codecs trained on the first {len(train)}.")
+    return write_report(rows, output_prefix, title or "sequence", desc)

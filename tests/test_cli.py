@@ -1,0 +1,143 @@
+"""The command line: info/convert on real files, and one-line errors with exit status 2."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from vcm.cli.main import main
+
+ROOT = Path(__file__).resolve().parents[1]
+DEMO = ROOT / "data" / "warp-cloth-bunny-121.npz"
+
+
+def run(*args: str) -> tuple[int, str, str]:
+    result = CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
+    return result.exit_code, result.stdout, result.stderr
+
+
+def assert_user_error(args: list, *needles: str) -> str:
+    code, out, err = run(*args)
+    assert code == 2, (code, out, err)
+    # Progress bars may share stderr; the message itself is exactly one line, the last one.
+    lines = [line for line in err.strip().splitlines() if line.startswith("vcm: ")]
+    assert len(lines) == 1 and err.strip().endswith(lines[0]), err
+    assert lines[0].startswith("vcm: error: ") and "Traceback" not in err
+    for needle in needles:
+        assert needle in lines[0], (needle, lines[0])
+    return lines[0]
+
+
+def write_obj(path: Path, v: np.ndarray, f: np.ndarray) -> Path:
+    lines = [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in v]
+    lines += ["f " + " ".join(str(i + 1) for i in face) for face in f]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.fixture()
+def tiny_frames(tmp_path: Path) -> list[Path]:
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], np.float32)
+    f = np.array([[0, 1, 2], [1, 3, 2]])
+    return [write_obj(tmp_path / f"{i}.obj", v + 0.1 * i, f) for i in range(1, 4)]
+
+
+def test_version_and_help() -> None:
+    code, out, _ = run("--version")
+    assert code == 0 and "vcm" in out
+    for cmd in ("info", "convert", "train", "compress", "decompress", "bench", "latents", "mix",
+                "interpolate"):
+        code, out, _ = run(cmd, "--help")
+        assert code == 0 and "Example" in out, cmd
+
+
+def test_info_json_on_bundled_cache() -> None:
+    code, out, _ = run("info", DEMO, "--json")
+    assert code == 0
+    data = json.loads(out)
+    assert data["frames"] == 121 and data["vertices"] == 2145 and data["cells"] == 4096
+    assert data["cell_kind"] == "triangle" and data["boundary_edges"] == 192
+    assert len(data["topology_hash"]) == 64
+
+
+def test_convert_npz_pc2_obj_roundtrip_is_exact(tmp_path: Path) -> None:
+    with np.load(DEMO) as z:
+        positions, faces = z["positions"][:5], z["faces"]
+    src = tmp_path / "five.npz"
+    np.savez(src, positions=positions, faces=faces)
+    assert run("convert", src, "-o", tmp_path / "c.pc2")[0] == 0
+    assert (tmp_path / "c.obj").is_file()
+    assert run("convert", tmp_path / "c.pc2", "-t", tmp_path / "c.obj", "-o", tmp_path / "frames")[0] == 0
+    assert run("convert", tmp_path / "frames", "-o", tmp_path / "back.npz")[0] == 0
+    with np.load(tmp_path / "back.npz") as z:
+        np.testing.assert_array_equal(z["positions"], positions)
+        np.testing.assert_array_equal(z["cells"], faces)
+    _, a, _ = run("info", src, "--json")
+    _, b, _ = run("info", tmp_path / "frames", "--json")
+    assert json.loads(a)["topology_hash"] == json.loads(b)["topology_hash"]
+
+
+def test_missing_file(tmp_path: Path) -> None:
+    assert_user_error(["info", tmp_path / "nope.obj"], "nope.obj")
+
+
+def test_unknown_extension(tmp_path: Path) -> None:
+    p = tmp_path / "mesh.xyz"
+    p.write_text("1 2 3\n")
+    assert_user_error(["info", p], "mesh.xyz")
+
+
+def test_vertex_count_mismatch_names_the_frame(tiny_frames: list[Path]) -> None:
+    bad = tiny_frames[2]
+    write_obj(bad, np.zeros((5, 3)), np.array([[0, 1, 2]]))
+    assert_user_error(["info", *tiny_frames], "3.obj", "vertices")
+
+
+def test_nan_position_names_the_frame(tiny_frames: list[Path]) -> None:
+    text = tiny_frames[1].read_text().replace("v 0.200000003", "v nan", 1)
+    tiny_frames[1].write_text(text)
+    assert_user_error(["info", *tiny_frames], "2.obj")
+
+
+def test_truncated_pc2(tmp_path: Path) -> None:
+    src = tmp_path / "five.npz"
+    with np.load(DEMO) as z:
+        np.savez(src, positions=z["positions"][:3], faces=z["faces"])
+    assert run("convert", src, "-o", tmp_path / "c.pc2")[0] == 0
+    data = (tmp_path / "c.pc2").read_bytes()
+    (tmp_path / "c.pc2").write_bytes(data[:-7])
+    assert_user_error(["info", tmp_path / "c.pc2", "-t", tmp_path / "c.obj"], "c.pc2")
+
+
+def test_pc2_without_topology(tmp_path: Path) -> None:
+    src = tmp_path / "five.npz"
+    with np.load(DEMO) as z:
+        np.savez(src, positions=z["positions"][:3], faces=z["faces"])
+    run("convert", src, "-o", tmp_path / "c.pc2")
+    assert_user_error(["info", tmp_path / "c.pc2"], "--topology")
+
+
+def test_failed_convert_leaves_no_output(tiny_frames: list[Path], tmp_path: Path) -> None:
+    write_obj(tiny_frames[2], np.zeros((5, 3)), np.array([[0, 1, 2]]))
+    out = tmp_path / "out.npz"
+    assert_user_error(["convert", *tiny_frames, "-o", out], "3.obj")
+    assert not out.exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".vcm-")]
+
+
+def test_corrupt_stream_is_one_line(tmp_path: Path) -> None:
+    p = tmp_path / "x.vcm"
+    p.write_bytes(b"VCM\x00garbage")
+    assert_user_error(["info", p], "x.vcm")
+    assert_user_error(["decompress", p, "-o", tmp_path / "out"], "x.vcm")
+    assert not (tmp_path / "out").exists()
+
+
+def test_bad_option_values(tiny_frames: list[Path], tmp_path: Path) -> None:
+    assert_user_error(["compress", *tiny_frames, "-o", tmp_path / "a.vcm"], "-m")
+    assert_user_error(["compress", *tiny_frames, "-o", tmp_path / "a.vcm", "--train", "--max-error",
+                       "-1"], "--max-error")
