@@ -1,0 +1,318 @@
+"""Public entry points: :func:`read_sequence`, :func:`write_sequence`, :func:`read_mesh`,
+:func:`load_topology`.
+
+Inputs are resolved by extension through :mod:`vcm.formats.registry`:
+
+- several one-mesh files (OBJ, PLY, OFF, MSH, VTU, VTK), a directory of them, or a glob
+  pattern: a *frame set*, sorted naturally (``2.obj`` before ``10.obj``). The first frame is
+  parsed fully; later frames are read lazily, chunk by chunk, through a
+  :class:`~vcm.formats.sequence.FileListSource`, each checked against the first (vertex
+  count and cells) when it is read;
+- one multi-frame file (NPZ, PC2, MDD; PC2/MDD take their cells from ``topology``);
+- one archive (``.tar``, ``.tar.gz``, ``.tar.xz`` ...) of frame files.
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+import re
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from vcm.errors import InputError
+from vcm.formats.atomic import atomic_directory, atomic_write
+from vcm.formats.registry import (
+    FrameFormat,
+    MeshData,
+    SequenceFormat,
+    by_name,
+    check_cells,
+    check_file,
+    find,
+    known_extensions,
+    lookup,
+    natural_sorted,
+)
+from vcm.formats.sequence import FileListSource, MeshSequence
+from vcm.formats.topology import Topology
+
+PathLike = str | os.PathLike[str]
+
+_GLOB_CHARS = re.compile(r"[*?\[]")
+
+
+# ------------------------------------------------------------------------ frame sets
+class FrameLoader:
+    """``load(path) -> [V, 3]`` for a :class:`FileListSource`: positions of a later frame,
+    checked against the first frame (vertex count and cells) as it is read. :meth:`parse`
+    does the same for bytes already in hand (archive members)."""
+
+    def __init__(self, fmt: FrameFormat, first: MeshData, first_name: str) -> None:
+        self.fmt = fmt
+        self.first = first
+        self.first_name = first_name
+
+    def __call__(self, path: str) -> np.ndarray:
+        if self.fmt.read_file is not None:
+            check_file(path)
+            frame = self.fmt.read_file(path)
+            check_cells(frame.topology, path, self.first, self.first_name)
+            return frame.positions
+        return self.parse(read_bytes(path), path)
+
+    def parse(self, data: bytes, name: str) -> np.ndarray:
+        """Positions of the frame in ``data`` (``name`` is for messages)."""
+        if not data.strip():
+            raise InputError("empty file", name)
+        return self.fmt.parse_positions(data, name, self.first, self.first_name)
+
+
+def read_bytes(path: str) -> bytes:
+    """A file's bytes; InputError naming it when missing, empty or unreadable."""
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except FileNotFoundError:
+        raise InputError("no such file", path) from None
+    except IsADirectoryError:
+        raise InputError("is a directory, expected a file", path) from None
+    except OSError as err:
+        raise InputError(f"cannot read: {err.strerror or err}", path) from None
+    if not data.strip():
+        raise InputError("empty file", path)
+    return data
+
+
+def parse_first(fmt: FrameFormat, name: str, data: bytes | None = None) -> MeshData:
+    """Fully parse one frame, from ``data`` or (when ``None``) from the file ``name``."""
+    if data is None:
+        if fmt.read_file is not None:
+            check_file(name)
+            return fmt.read_file(name)
+        data = read_bytes(name)
+    if not data.strip():
+        raise InputError("empty file", name)
+    return fmt.parse(data, name)
+
+
+def frame_set(names: Sequence[str], fmt: FrameFormat, first: MeshData, loader: FrameLoader,
+              topology: Topology | None = None, source: FileListSource | None = None,
+              display: str = "") -> MeshSequence:
+    """A lazy sequence over frame files whose first frame ``first`` is already parsed."""
+    names = list(names)
+    if topology is not None and not topology.same_as(first.topology):
+        raise InputError("cells differ from the --topology file's", names[0])
+    n = first.topology.n_vertices
+    if source is None:
+        source = FileListSource(names, n, loader, first=first.positions)
+    t = len(names)
+    # Per-vertex attributes are taken from the first frame (colours rarely animate) and
+    # broadcast over frames without copying.
+    attrs = {k: np.broadcast_to(v[None], (t,) + v.shape) for k, v in first.attributes.items()}
+    return MeshSequence(first.topology, source, frame_rate=None, frame_names=names,
+                        attributes=attrs, name=display or names[0])
+
+
+def _frame_files(paths: Sequence[str], topology: Topology | None) -> MeshSequence:
+    fmts = {}
+    for p in paths:
+        fmt = lookup(p)
+        if isinstance(fmt, SequenceFormat):
+            raise InputError(f"holds a whole sequence; give it on its own, not with "
+                             f"{len(paths) - 1} other files", p)
+        fmts.setdefault(fmt.name, p)
+    if len(fmts) > 1:
+        raise InputError(f"frames mix formats ({', '.join(fmts)}): {', '.join(fmts.values())}")
+    fmt = lookup(paths[0])
+    for p in paths:
+        if not os.path.isfile(p):
+            raise InputError("no such file" if not os.path.exists(p) else "not a file", p)
+    first = parse_first(fmt, paths[0])
+    loader = FrameLoader(fmt, first, paths[0])
+    return frame_set(paths, fmt, first, loader, topology)
+
+
+def _expand(paths: Sequence[PathLike]) -> list[str]:
+    """Directories become their mesh files, glob patterns their matches; naturally sorted."""
+    out: list[str] = []
+    for raw in paths:
+        p = os.fspath(raw)
+        if os.path.isdir(p):
+            # "._x.obj" are macOS resource forks, not meshes.
+            names = [os.path.join(p, n) for n in os.listdir(p) if not n.startswith("._")]
+            mesh = [n for n in names if os.path.isfile(n) and find(n) is not None]
+            frames = [n for n in mesh if isinstance(find(n), FrameFormat)]
+            if not frames and len(mesh) == 1:
+                out.extend(mesh)  # a directory holding one .npz/.pc2/archive
+                continue
+            if not frames:
+                raise InputError("directory has no mesh files (known extensions: "
+                                 f"{', '.join(known_extensions())})", p)
+            out.extend(natural_sorted(frames))
+        elif not os.path.exists(p) and _GLOB_CHARS.search(p):
+            matches = natural_sorted(glob.glob(p))
+            if not matches:
+                raise InputError("pattern matches no files", p)
+            out.extend(matches)
+        elif not os.path.exists(p):
+            raise InputError("no such file", p)
+        else:
+            out.append(p)
+    # Shell globs arrive in lexicographic order (10.obj before 2.obj): sort naturally.
+    return natural_sorted(dict.fromkeys(out))
+
+
+def load_topology(path: PathLike) -> Topology:
+    """The connectivity stored in a mesh file (OBJ/PLY/OFF/MSH/VTU/VTK) or an NPZ, e.g. the
+    ``--topology FILE`` a PC2/MDD cache needs."""
+    p = os.fspath(path)
+    if os.path.isdir(p):
+        raise InputError("is a directory, expected a mesh file for the topology", p)
+    check_file(p)
+    fmt = lookup(p)
+    if isinstance(fmt, FrameFormat):
+        return parse_first(fmt, p).topology
+    if fmt.needs_topology:
+        raise InputError("stores no cells; give an OBJ/PLY/OFF/VTU/MSH file as the topology", p)
+    return fmt.read(Path(p), None).topology
+
+
+def read_sequence(paths: Sequence[PathLike] | PathLike,
+                  topology: PathLike | Topology | None = None) -> MeshSequence:
+    """Open a mesh sequence.
+
+    Args:
+        paths: one-mesh files (a frame set, naturally sorted), a directory of them, a glob
+            pattern, one multi-frame file (``.npz``, ``.pc2``, ``.mdd``) or one archive
+            (``.tar``, ``.tar.gz``, ``.tar.xz``, ``.tar.bz2``) of frame files. A single
+            str/Path is accepted too.
+        topology: a mesh file (or a :class:`Topology`) giving the cells; required for PC2 and
+            MDD, checked against the cells of formats that have their own.
+
+    Returns:
+        A :class:`MeshSequence`; frame sets and caches are read lazily, chunk by chunk.
+
+    Raises:
+        InputError: naming the offending file: missing, empty or unreadable files, unknown
+            extensions, frames that disagree with the first (vertex count or cells, raised
+            when that frame is read), cache size mismatches, out-of-range cell indices.
+    """
+    if isinstance(paths, (str, os.PathLike)):
+        paths = [paths]
+    if not paths:
+        raise InputError("no input files given")
+    files = _expand(paths)
+    topo = topology if isinstance(topology, Topology) or topology is None \
+        else load_topology(topology)
+    if len(files) == 1:
+        fmt = lookup(files[0])
+        if isinstance(fmt, SequenceFormat):
+            return fmt.read(Path(files[0]), topo)
+    return _frame_files(files, topo)
+
+
+def read_mesh(path: PathLike) -> MeshSequence:
+    """Read one file of any supported format (a one-mesh file gives a 1-frame sequence)."""
+    return read_sequence([path])
+
+
+# ------------------------------------------------------------------------ writing
+def frame_file_names(n_frames: int, ext: str) -> list[str]:
+    """``frame_00001<ext>`` ... (1-based, at least five digits, all the same width)."""
+    width = max(5, len(str(n_frames)))
+    return [f"frame_{i + 1:0{width}d}{ext}" for i in range(n_frames)]
+
+
+def _frame_attributes(seq: MeshSequence, t: int) -> dict[str, np.ndarray]:
+    out = {}
+    for k, a in seq.attributes.items():
+        a = np.asarray(a)
+        if a.ndim == 3 and a.shape[0] in (1, seq.n_frames):
+            out[k] = a[t if a.shape[0] > 1 else 0]
+    return out
+
+
+def iter_encoded_frames(seq: MeshSequence, fmt: FrameFormat, progress: bool = False,
+                        desc: str = "") -> Iterator[tuple[int, bytes]]:
+    """Yield ``(index, bytes)`` for every frame of ``seq`` encoded as ``fmt``, streaming by
+    chunks (with a tqdm bar when ``progress``)."""
+    from tqdm import tqdm
+
+    if fmt.make_encoder is None:
+        raise InputError(f"no writer for {fmt.name}")
+    encode = fmt.make_encoder(seq.topology)
+    with tqdm(total=seq.n_frames, unit="frame", desc=desc, disable=not progress) as bar:
+        for start, block in seq.chunks():
+            for j in range(len(block)):
+                yield start + j, encode(block[j], _frame_attributes(seq, start + j))
+                bar.update(1)
+
+
+def _write_frame_dir(seq: MeshSequence, out: Path, fmt: FrameFormat,
+                     progress: bool) -> list[Path]:
+    if out.exists() and not out.is_dir():
+        raise InputError("exists and is not a directory", out)
+    ext = fmt.extensions[0]
+    names = frame_file_names(seq.n_frames, ext)
+    frames = iter_encoded_frames(seq, fmt, progress, desc=out.name)
+    with atomic_directory(out) as tmp:
+        for i, data in frames:
+            with open(os.path.join(tmp, names[i]), "wb") as f:
+                f.write(data)
+    # Frames of an earlier, longer write would silently extend the set: remove them.
+    stale = re.compile(r"frame_\d+" + re.escape(ext) + r"$")
+    keep = set(names)
+    for name in os.listdir(out):
+        if stale.match(name) and name not in keep:
+            os.unlink(out / name)
+    return [out / n for n in names]
+
+
+def write_sequence(seq: MeshSequence, out: PathLike, fmt: str | None = None,
+                   progress: bool = False) -> list[Path]:
+    """Write ``seq``; returns the files written.
+
+    Args:
+        seq: the sequence (read chunk by chunk, never all at once).
+        out: ``.npz``; ``.pc2``/``.mdd`` (plus the topology as ``<stem>.obj``, or ``.vtu``
+            for tetrahedra, next to it); ``.tar``/``.tar.gz``/``.tar.xz`` (frame files in an
+            archive); a directory (or a path without extension) for per-frame files
+            ``frame_00001.obj`` ...; or a single ``.obj``/``.ply``/``.off``/``.vtu``/``.msh``
+            file when ``seq`` has one frame.
+        fmt: format name or extension overriding ``out``'s (``"obj"``, ``"ply"``, ``"off"``,
+            ``"vtu"``, ``"msh"`` for a directory of frames; ``"npz"``, ``"pc2"``, ``"mdd"``).
+        progress: show a tqdm progress bar.
+
+    Every file is written atomically; a directory of frames appears only once complete.
+    Vertex order and cells (quads, polygons) are kept exactly.
+    """
+    dir_hint = os.fspath(out).endswith(("/", os.sep))  # "frames/" means a directory
+    out = Path(out)
+    if fmt is not None:
+        f = by_name(fmt)
+    else:
+        f = None if dir_hint else find(out)
+        if f is None:
+            if out.suffix and not out.is_dir() and not dir_hint:
+                lookup(out)  # raises: unknown extension, listing the known ones
+            f = by_name("obj")
+    if isinstance(f, SequenceFormat):
+        if f.write is None:
+            raise InputError(f"no writer for {f.name}", out)
+        return f.write(seq, out, progress)
+    if f.writes_kinds is not None and seq.topology.kind.value not in f.writes_kinds:
+        raise InputError(f"{f.name} cannot store {seq.topology.kind.value} cells "
+                         f"(use one of: npz, vtu, msh)", out)
+    if find(out) is f and not out.is_dir() and not dir_hint:
+        if seq.n_frames != 1:
+            raise InputError(f"{seq.n_frames} frames cannot go in one {out.suffix} file; give "
+                             f"a directory (frames are written as frame_00001{out.suffix} ...)",
+                             out)
+        data = next(iter_encoded_frames(seq, f))[1]
+        with atomic_write(out) as fh:
+            fh.write(data)
+        return [out]
+    return _write_frame_dir(seq, out, f, progress)
