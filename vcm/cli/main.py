@@ -242,18 +242,20 @@ def train(frames: tuple[str, ...], output: str, topology: str | None, config_pat
       vcm train cache.pc2 -t rest.obj -o cache.vcmm --time-budget 600
       vcm train seq/*.obj -o m.vcmm --latent-vertices @landmarks.txt
     """
-    from vcm.models import ArchConfig
+    import dataclasses
+
+    from vcm.models import ModelConfig
     from vcm.models import train as train_model
 
     seq = _read(frames, topology)
-    config = ArchConfig.load(config_path) if config_path else ArchConfig()
+    config = ModelConfig.load(config_path) if config_path else ModelConfig()
     keep = _parse_indices(latent_vertices, "--latent-vertices")
     if keep is not None:
         bad = [i for i in keep if not 0 <= i < seq.n_vertices]
         if bad:
             raise InputError(f"--latent-vertices {bad[0]} is not a vertex index "
                              f"(the mesh has {seq.n_vertices} vertices)")
-        config = config.with_latent_vertices(keep)
+        config = dataclasses.replace(config, latent_vertices=keep)
     bundle = train_model(
         seq.positions, seq.topology, config, val_fraction=val_fraction, epochs=epochs,
         time_budget=time_budget, lr=lr, laplacian_weight=laplacian, seed=seed, resume=resume,
@@ -274,7 +276,7 @@ def _load_bundle(model: str | None, stream: Any = None):
     if model:
         return ModelBundle.load(model)
     if stream is not None and stream.embedded_model is not None:
-        return ModelBundle.from_bytes(stream.embedded_model, name=f"{stream.path} (embedded model)")
+        return ModelBundle.from_bytes(stream.embedded_model, path=f"{stream.path} (embedded model)")
     raise InputError("this stream has no embedded model: give the model bundle with -m MODEL.vcmm",
                      getattr(stream, "path", None))
 
@@ -332,15 +334,13 @@ def compress(inputs: tuple[str, ...], output: str, model: str | None, train_here
     seq = _read(inputs, topology)
     embedded = None
     if train_here:
-        from vcm.models import ArchConfig
         from vcm.models import train as train_model
 
-        bundle = train_model(seq.positions, seq.topology, ArchConfig(), time_budget=time_budget,
-                             progress=True)
+        bundle = train_model(seq.positions, seq.topology, time_budget=time_budget, progress=True)
         embedded = bundle.decoder_only_bytes()
     else:
         bundle = _load_bundle(model)
-    bundle.check_topology(seq.topology, what=seq.name or inputs[0])
+    bundle.check_topology(seq.topology)
     if not targets:
         lo, hi = seq.bbox()
         mean_error = 5e-4 * float(((hi - lo) ** 2).sum() ** 0.5)
@@ -352,7 +352,11 @@ def compress(inputs: tuple[str, ...], output: str, model: str | None, train_here
         max_error=max_error, temporal=temporal, chunk_frames=chunk_frames,
         embedded_model=embedded, frame_rate=seq.frame_rate, progress=True,
     )
-    click.echo(report.summary())
+    click.echo(
+        f"wrote {output}: {report.frames} frames, {_fmt_bytes(report.bytes)}, "
+        f"{report.bpvf:.3f} bits/vertex/frame; mean error {report.mean_error:.4g} "
+        f"({report.mean_error_pct:.4f} % of bbox diagonal), max coordinate error "
+        f"{report.max_error:.4g}; mode {report.mode}")
 
 
 # --------------------------------------------------------------------------- decompress
@@ -385,14 +389,16 @@ def decompress(stream_path: str, output: str, model: str | None, frame_range: st
 
     stream = open_stream(stream_path)
     bundle = _load_bundle(model, stream)
-    stream.check_model(topology_hash=bytes.fromhex(bundle.topology_hash),
-                       model_hash=bytes.fromhex(bundle.decoder_hash), model_name=model or "embedded model")
+    stream.check(topology_hash=bundle.topology_hash, model_hash=bundle.decoder_hash)
     start, stop = _parse_range(frame_range)
     n = stream.header.n_frames
     stop = n if stop is None else stop
     if not 0 <= start < stop <= n:
         raise InputError(f"--frames {frame_range} is outside 0:{n}", stream_path)
-    blocks = [block for _, block in stream.frames(bundle.decode, start, stop, progress=True)]
+    from tqdm import tqdm
+
+    chunks = stream.frames(bundle.decode, start, stop)
+    blocks = [block for _, block in tqdm(chunks, desc="decode", unit="chunk", leave=False)]
     positions = np.concatenate(blocks) if blocks else np.zeros((0, bundle.topology.n_vertices, 3))
     names = [f"frame {i}" for i in range(start, stop)]
     seq = MeshSequence.from_arrays(positions, bundle.topology, frame_rate=stream.header.frame_rate,
@@ -430,7 +436,7 @@ def bench(data: tuple[str, ...], model: str | None, topology: str | None, test_f
     seq = _read(data, topology)
     bundle = _load_bundle(model) if model else None
     if bundle is not None:
-        bundle.check_topology(seq.topology, what=seq.name or data[0])
+        bundle.check_topology(seq.topology)
     if not 0 < test_fraction < 1:
         raise InputError(f"--test-fraction must be between 0 and 1, got {test_fraction}")
     table = bench_sequence(seq.positions, seq.topology, bundle, test_fraction=test_fraction,
@@ -442,7 +448,7 @@ def bench(data: tuple[str, ...], model: str | None, topology: str | None, test_f
 
 def _load_frame(path: str, bundle: Any):
     seq = _read((path,), None)
-    bundle.check_topology(seq.topology, what=path)
+    bundle.check_topology(seq.topology)
     return seq.read(0, 1)
 
 

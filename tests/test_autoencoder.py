@@ -1,0 +1,92 @@
+"""The autoencoder, its config and the derived hierarchy."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from vcm.formats import Topology  # noqa: E402
+from vcm.models.config import ModelConfig, choose_levels  # noqa: E402
+from vcm.models.training import build_model, build_model_hierarchy  # noqa: E402
+
+
+def grid_topology(nx: int, ny: int) -> Topology:
+    idx = np.arange(nx * ny).reshape(ny, nx)
+    a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
+    tris = np.concatenate([np.stack([a, b, d], -1).reshape(-1, 3),
+                           np.stack([a, d, c], -1).reshape(-1, 3)])
+    return Topology(nx * ny, "triangle", tris)
+
+
+def test_config_json_round_trip():
+    cfg = ModelConfig(channels=[8, 16], latent_channels=5, latent_vertices=[3, 1])
+    assert ModelConfig.from_json(cfg.to_json()) == cfg
+    with pytest.raises(ValueError):
+        ModelConfig.from_dict({"chanels": [1]})
+    assert cfg.block_channels(4) == [3, 8, 16, 16, 5]
+
+
+def test_choose_levels_prefers_count_nearest_target_in_log_scale():
+    assert choose_levels([7061, 1978, 435, 74, 12, 4], 7) == 4     # 12 is nearer 7 than 4
+    assert choose_levels([7061, 1978, 435, 74, 20, 6], 7) == 5
+    assert choose_levels([10, 3], 7) == 1
+
+
+def test_block_count_derived_from_mesh_size():
+    topo = grid_topology(40, 40)
+    h = build_model_hierarchy(topo, ModelConfig())
+    assert 3 <= h.latent_vertices.size <= 16
+    h2 = build_model_hierarchy(topo, ModelConfig(n_blocks=2))
+    assert h2.n_levels == 2
+
+
+def test_latent_vertices_are_kept():
+    topo = grid_topology(20, 20)
+    keep = [0, 399, 210]
+    h = build_model_hierarchy(topo, ModelConfig(latent_vertices=keep))
+    assert set(keep) <= set(h.latent_vertices.tolist())
+
+
+def test_autoencoder_shapes_and_parameter_count():
+    topo = grid_topology(12, 10)
+    cfg = ModelConfig(channels=[8, 16], latent_channels=4, basis_size=5)
+    h = build_model_hierarchy(topo, cfg)
+    ae = build_model(h, cfg)
+    x = torch.randn(3, topo.n_vertices, 3)
+    z = ae.encode(x)
+    assert z.shape == (3, h.latent_vertices.size, 4)
+    assert ae.decode(z).shape == x.shape
+    expected = 0
+    ch = cfg.block_channels(h.n_levels)
+    for i, lv in enumerate(h.levels):
+        i_c, o_c = ch[i], ch[i + 1]
+        res_c = 0 if i_c == o_c else i_c * o_c
+        expected += i_c * o_c * 5 + 5 * lv.down_mask.sum() + o_c + lv.down_mask.sum() + res_c
+        expected += o_c * i_c * 5 + 5 * lv.up_mask.sum() + i_c + lv.up_mask.sum() + res_c
+    assert ae.n_parameters() == expected
+
+
+def test_no_fully_connected_layer():
+    topo = grid_topology(8, 8)
+    ae = build_model(build_model_hierarchy(topo, ModelConfig()), ModelConfig())
+    assert not any(isinstance(m, torch.nn.Linear) for m in ae.modules())
+
+
+def test_latent_rows_are_local():
+    # Editing one latent row changes the decoded mesh mostly near that latent vertex.
+    topo = grid_topology(30, 30)
+    cfg = ModelConfig(n_blocks=3, channels=[8, 16], latent_channels=4)
+    h = build_model_hierarchy(topo, cfg)
+    torch.manual_seed(0)
+    ae = build_model(h, cfg).eval()
+    z = torch.zeros(1, h.latent_vertices.size, 4)
+    with torch.no_grad():
+        base = ae.decode(z)
+    z2 = z.clone()
+    z2[0, 0] += 1.0
+    with torch.no_grad():
+        diff = (ae.decode(z2) - base).norm(dim=2)[0]
+    assert float(diff.max()) > 0
+    assert float((diff > 1e-6).float().mean()) < 1.0  # some vertices untouched

@@ -1,0 +1,67 @@
+"""Residual blocks (Zhou et al. 2020, appendix fig. "Residual block"): conv -> ELU, plus res.
+
+``DownBlock``: vcConv + vdDownRes on a level's down table; ``UpBlock``: vcTransConv + vdUpRes on
+its up table. Both paths use the same table, so they have the same stride and radius.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from vcm.models.vc_conv import VCConv, VCTransConv
+from vcm.models.vd_pool import VDDownRes, VDUpRes
+
+
+def _cap(index: np.ndarray, mask: np.ndarray, cap: int | None) -> tuple[np.ndarray, np.ndarray]:
+    """Keep the ``cap`` nearest neighbours (tables are ordered nearest first)."""
+    if cap is None or index.shape[1] <= cap:
+        return index, mask
+    return index[:, :cap], mask[:, :cap]
+
+
+class ResBlock(nn.Module):
+    """``y = act(conv(x)) + res(x)``; ``activation=False`` for the latent and output blocks,
+    whose values must not be bounded below by the ELU."""
+
+    conv: VCConv
+    res: VDDownRes
+
+    def __init__(self, conv: VCConv, res: VDDownRes, activation: bool = True) -> None:
+        super().__init__()
+        self.conv = conv
+        self.res = res
+        self.act = nn.ELU() if activation else nn.Identity()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.act(self.conv(x)) + self.res(x)
+
+    def n_parameters(self) -> int:
+        return self.conv.n_parameters() + self.res.n_parameters()
+
+
+class DownBlock(ResBlock):
+    """vcConv + vdDownRes from a level's input graph to its output graph."""
+
+    def __init__(self, in_channels: int, out_channels: int, level, basis_size: int,
+                 activation: bool = True, max_neighbors: int | None = None) -> None:
+        idx, msk = _cap(level.down_index, level.down_mask, max_neighbors)
+        super().__init__(
+            VCConv(in_channels, out_channels, idx, msk, level.n_in, basis_size),
+            VDDownRes(in_channels, out_channels, idx, msk, level.n_in),
+            activation,
+        )
+
+
+class UpBlock(ResBlock):
+    """vcTransConv + vdUpRes from a level's output (coarse) graph back to its input graph."""
+
+    def __init__(self, in_channels: int, out_channels: int, level, basis_size: int,
+                 activation: bool = True, max_neighbors: int | None = None) -> None:
+        idx, msk = _cap(level.up_index, level.up_mask, max_neighbors)
+        super().__init__(
+            VCTransConv(in_channels, out_channels, idx, msk, level.n_out, basis_size),
+            VDUpRes(in_channels, out_channels, idx, msk, level.n_out),
+            activation,
+        )

@@ -1,0 +1,123 @@
+"""Architecture configuration of the mesh autoencoder (JSON/TOML-able dataclass).
+
+Torch-free: the bundle stores a config as JSON and the inference runner reads it back.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+import numpy as np
+
+#: The paper's D-FAUST latent: about 7 vertices x 9 channels = 63 values.
+PAPER_LATENT_VERTICES = 7
+
+
+@dataclass
+class ModelConfig:
+    """Architecture of the fully convolutional autoencoder (Zhou et al. 2020, sec. 3.3).
+
+    Attributes:
+        n_blocks: down-sampling residual blocks (the decoder mirrors them). ``None`` (default)
+            derives it from the mesh: levels are added until the coarsest graph is the one
+            closest (in log scale) to ``target_latent_vertices`` among those reached while
+            shrinking to ``<= target_latent_vertices + 1`` vertices.
+        stride: graph-sampling stride ``s`` of every block (paper: 2).
+        radius: kernel radius ``r`` of every block (paper: 2).
+        basis_size: ``M``, weight-basis size per layer; ``"auto"`` (default) uses the rounded
+            mean neighbourhood size of the first level, as the paper suggests, capped to 8..32.
+        channels: output channels of the encoder blocks before the latent block, finest first.
+            Shorter lists repeat their last entry; the decoder mirrors them.
+        latent_channels: channels per latent vertex ``C`` (paper: 9).
+        latent_vertices: ``"auto"`` or original-mesh vertex indices that must be latent vertices
+            (passed as ``keep`` to the graph sampling; other latent vertices may be added).
+        target_latent_vertices: latent-vertex count aimed for when ``n_blocks`` is ``None``.
+        connect_components: link disconnected parts before sampling so the latent is not forced
+            to hold one vertex per part.
+        max_neighbors: cap on a kernel's neighbourhood (nearest first); ``None`` keeps the full
+            r-ring. Padding to the widest row costs compute, see docs/models.md.
+        normalisation: per-frame normalisation, ``"rigid"`` (centroid and best-fit rotation
+            removed, carried in an extra "global" latent row), ``"centroid"`` or ``"none"``;
+            see :mod:`vcm.models.normalisation`.
+        seed: graph-sampling seed.
+    """
+
+    n_blocks: int | None = None
+    stride: int = 2
+    radius: int = 2
+    basis_size: int | str = "auto"
+    channels: list[int] = field(default_factory=lambda: [16, 32, 64, 128])
+    latent_channels: int = 9
+    latent_vertices: str | list[int] = "auto"
+    target_latent_vertices: int = PAPER_LATENT_VERTICES
+    connect_components: bool = True
+    max_neighbors: int | None = None
+    normalisation: str = "rigid"
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.n_blocks is not None and self.n_blocks < 1:
+            raise ValueError("n_blocks must be >= 1")
+        if isinstance(self.basis_size, str) and self.basis_size != "auto":
+            raise ValueError("basis_size must be an integer or 'auto'")
+        if isinstance(self.latent_vertices, str) and self.latent_vertices != "auto":
+            raise ValueError("latent_vertices must be 'auto' or a list of vertex indices")
+        if not isinstance(self.latent_vertices, str):
+            self.latent_vertices = [int(v) for v in self.latent_vertices]
+        self.channels = [int(c) for c in self.channels]
+        if self.normalisation not in ("rigid", "centroid", "none"):
+            raise ValueError("normalisation must be 'rigid', 'centroid' or 'none'")
+        if not self.channels:
+            raise ValueError("channels must not be empty")
+
+    # ------------------------------------------------------------------ serialisation
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> ModelConfig:
+        """Build from a dict (e.g. parsed JSON/TOML); unknown keys raise ``ValueError``."""
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown model config keys: {', '.join(sorted(unknown))}")
+        return cls(**dict(d))
+
+    @classmethod
+    def from_json(cls, text: str) -> ModelConfig:
+        return cls.from_dict(json.loads(text))
+
+    # ------------------------------------------------------------------ derived values
+    def block_channels(self, n_blocks: int) -> list[int]:
+        """Encoder channel counts ``[3, c1, ..., latent_channels]`` for ``n_blocks`` blocks."""
+        inner = [self.channels[min(i, len(self.channels) - 1)] for i in range(n_blocks - 1)]
+        return [3, *inner, self.latent_channels]
+
+    def keep(self) -> list[int] | None:
+        return None if isinstance(self.latent_vertices, str) else list(self.latent_vertices)
+
+
+def choose_levels(counts: Sequence[int], target: int) -> int:
+    """Pick how many levels to use from the vertex counts ``[V, n1, n2, ...]`` of a cascade.
+
+    The last count is the first one ``<= target + 1``; the one before may be closer to the target
+    in log scale (e.g. 12 vs 4 for a target of 7), so the closer one wins.
+    """
+    if len(counts) <= 2:
+        return max(len(counts) - 1, 1)
+    last, prev = counts[-1], counts[-2]
+    if abs(math.log(prev / target)) < abs(math.log(max(last, 1) / target)):
+        return len(counts) - 2
+    return len(counts) - 1
+
+
+def auto_basis_size(mask: np.ndarray) -> int:
+    """The paper's rule of thumb: M = mean neighbourhood size (clamped to 8..32)."""
+    return int(min(32, max(8, round(float(np.asarray(mask).sum(1).mean())))))

@@ -1,0 +1,436 @@
+"""Training: normalisation, split, Adam with an L1 point loss, schedules, early stopping,
+checkpoints, and the finished :class:`~vcm.models.bundle.ModelBundle`.
+
+Normalisation (decides quality; see docs/models.md and :mod:`vcm.models.normalisation`): each
+frame's centroid and best-fit rotation are removed, the Procrustes-mean training shape (the
+*template*) is subtracted and the offsets are divided by one global scale (their RMS). The
+network therefore only models non-rigid deformation around the mean shape; centroid and rotation
+travel in the latent's global row, so decoding needs nothing else.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import io
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from vcm.errors import InputError, TopologyMismatchError
+from vcm.formats.atomic import atomic_write
+from vcm.formats.topology import Topology
+from vcm.models.autoencoder import MeshAutoencoder
+from vcm.models.bundle import ModelBundle
+from vcm.models.config import ModelConfig, auto_basis_size, choose_levels
+from vcm.models.graph_sampling import Hierarchy, build_hierarchy
+from vcm.models.normalisation import GLOBAL_VALUES, Normalisation
+
+#: Wall-clock budget when neither ``epochs`` nor ``time_budget`` is given (seconds).
+DEFAULT_TIME_BUDGET = 480.0
+#: Epoch cap when only a time budget is given.
+MAX_EPOCHS = 5000
+DEFAULT_LR = 1e-3
+#: Mixup blend weights are drawn from [-e, 1 + e]: a little linear extrapolation beyond the
+#: segment between two training poses, as unseen poses are not all inside it.
+MIXUP_EXTRAPOLATION = 0.25
+PAPER_LR = 1e-4
+
+
+# --------------------------------------------------------------------------- helpers
+def build_model_hierarchy(topology: Topology, config: ModelConfig,
+                          rest: np.ndarray | None = None) -> Hierarchy:
+    """The sampling hierarchy for ``config`` (block count derived from the mesh if unset)."""
+    edges = topology.edges()
+    kw = dict(stride=config.stride, radius=config.radius, keep=config.keep(),
+              connect_components=config.connect_components, positions=rest, seed=config.seed)
+    if config.n_blocks is not None:
+        return build_hierarchy(topology.n_vertices, edges, config.n_blocks, **kw)
+    h = build_hierarchy(topology.n_vertices, edges, None,
+                        target_latent=config.target_latent_vertices + 1, **kw)
+    n = choose_levels(h.vertex_counts, config.target_latent_vertices)
+    if n == h.n_levels:
+        return h
+    levels = h.levels[:n]
+    orig = np.arange(topology.n_vertices, dtype=np.int64)
+    for lv in levels:
+        orig = orig[lv.selected]
+    return Hierarchy(levels=levels, latent_vertices=orig)
+
+
+def build_model(hierarchy: Hierarchy, config: ModelConfig) -> MeshAutoencoder:
+    """The autoencoder for a hierarchy (seed torch's generator first for a reproducible init)."""
+    m = (auto_basis_size(hierarchy.levels[0].down_mask) if config.basis_size == "auto"
+         else int(config.basis_size))
+    return MeshAutoencoder(hierarchy, config.block_channels(hierarchy.n_levels), m,
+                           max_neighbors=config.max_neighbors)
+
+
+def bbox_diagonal(positions: np.ndarray) -> float:
+    """Mean over frames of the per-frame bounding-box diagonal (the %-error denominator)."""
+    p = np.asarray(positions)
+    return float(np.linalg.norm(p.max(1).astype(np.float64) - p.min(1), axis=1).mean())
+
+
+def laplacian(x: torch.Tensor, edges: torch.Tensor, degree: torch.Tensor) -> torch.Tensor:
+    """Uniform graph Laplacian ``x_i - mean_j x_j`` of ``x [B, V, 3]`` over undirected edges."""
+    acc = torch.zeros_like(x)
+    acc.index_add_(1, edges[:, 0], x.index_select(1, edges[:, 1]))
+    acc.index_add_(1, edges[:, 1], x.index_select(1, edges[:, 0]))
+    return x - acc / degree[None, :, None]
+
+
+def schedule_lr(schedule: str, lr: float, progress: float, epoch: int) -> float:
+    """Learning rate at ``progress`` (0..1 of the run) / ``epoch``.
+
+    ``"cosine"``: 3 % linear warm-up, then cosine decay to 1 % of ``lr`` at the end of the run
+    (the end is the epoch count or the time budget, whichever comes first).
+    ``"paper"``: ``lr * 0.9 ** epoch`` (Zhou et al.: 1e-4, x0.9 per epoch).
+    ``"constant"``: ``lr``.
+    """
+    if schedule == "paper":
+        return lr * 0.9 ** epoch
+    if schedule == "constant":
+        return lr
+    if schedule != "cosine":
+        raise ValueError(f"unknown schedule {schedule!r}")
+    p = min(max(progress, 0.0), 1.0)
+    warm = 0.03
+    if p < warm:
+        return lr * (0.1 + 0.9 * p / warm)
+    q = (p - warm) / (1 - warm)
+    return lr * (0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * q)))
+
+
+@dataclass
+class History:
+    """Per-epoch log: ``(epoch, seconds, lr, train_loss, val_error)``; val in data units."""
+
+    rows: list[tuple[int, float, float, float, float]] = field(default_factory=list)
+
+
+# --------------------------------------------------------------------------- trainer
+class Trainer:
+    """Lower-level training driver; :func:`train` wraps it.
+
+    Args:
+        positions: ``[T, V, 3]`` frames (all of them; a seeded random ``val_fraction`` is held
+            out for validation).
+        topology: the mesh.
+        config: architecture (defaults: :class:`ModelConfig`).
+        lr: peak learning rate; schedule: ``"cosine"`` (default), ``"paper"``, ``"constant"``.
+        batch_size: frames per step.
+        laplacian_weight: weight of the L1 Laplacian loss (0 = point loss only).
+        mixup: fraction of each batch replaced by random blends ``l x_i + (1-l) x_j`` of two
+            training frames (``l`` uniform in -0.25..1.25), in normalised (aligned) space. Teaches the
+            network the span of the training poses, which is what unseen poses mostly lie in.
+        seed: seeds the split, the init and the batch order (same seed, same model on CPU).
+        device: torch device; ``None`` uses CUDA when torch sees one.
+        log: called with one-line status messages.
+    """
+
+    def __init__(self, positions: np.ndarray, topology: Topology,
+                 config: ModelConfig | None = None, *, val_fraction: float = 0.1,
+                 lr: float | None = None, schedule: str = "cosine", batch_size: int = 16,
+                 laplacian_weight: float = 0.0, mixup: float = 0.5, seed: int = 0,
+                 device: str | None = None, log: Callable[[str], None] | None = None) -> None:
+        positions = np.asarray(positions)
+        if positions.ndim != 3 or positions.shape[2] != 3:
+            raise InputError(f"positions must be [T, V, 3], got {tuple(positions.shape)}")
+        if positions.shape[1] != topology.n_vertices:
+            raise TopologyMismatchError(
+                f"positions have {positions.shape[1]} vertices, the topology has "
+                f"{topology.n_vertices}")
+        if positions.shape[0] < 1:
+            raise InputError("no frames to train on")
+        if not np.isfinite(positions).all():
+            raise InputError("positions contain NaN or Inf")
+        self.config = config or ModelConfig()
+        need = GLOBAL_VALUES[self.config.normalisation]
+        if self.config.latent_channels < need:
+            raise ValueError(f"normalisation {self.config.normalisation!r} needs "
+                             f"latent_channels >= {need} (the global row)")
+        self.topology = topology
+        self.positions = np.ascontiguousarray(positions, np.float32)
+        self.seed = int(seed)
+        self.schedule = schedule
+        self.lr = float(lr if lr is not None else (PAPER_LR if schedule == "paper" else DEFAULT_LR))
+        self.batch_size = int(batch_size)
+        self.laplacian_weight = float(laplacian_weight)
+        self.mixup = float(mixup)
+        self.log = log or (lambda msg: None)
+        self.device = torch.device(device if device is not None
+                                   else ("cuda" if torch.cuda.is_available() else "cpu"))
+
+        t = self.positions.shape[0]
+        rng = np.random.default_rng(self.seed)
+        n_val = int(round(val_fraction * t)) if t > 1 else 0
+        n_val = min(max(n_val, 1 if val_fraction > 0 and t > 1 else 0), t - 1)
+        perm = rng.permutation(t)
+        self.val_idx = np.sort(perm[:n_val])
+        self.train_idx = np.sort(perm[n_val:])
+        self.norm = Normalisation.fit(self.positions[self.train_idx], self.config.normalisation)
+        self.diag = bbox_diagonal(self.positions)
+
+        rest = self.positions[self.train_idx[0]]
+        self.hierarchy = build_model_hierarchy(topology, self.config, rest)
+        torch.manual_seed(self.seed)
+        self.model = build_model(self.hierarchy, self.config).to(self.device)
+        self.opt = torch.optim.Adam(self.model.parameters(), lr=self.lr)
+        x, _ = self.norm.forward(self.positions, self.config.latent_channels)
+        self.x = torch.from_numpy(x).to(self.device)
+        if self.laplacian_weight > 0:
+            e = torch.from_numpy(topology.edges()).to(self.device)
+            deg = torch.zeros(topology.n_vertices, device=self.device)
+            deg.index_add_(0, e.reshape(-1), torch.ones(e.numel(), device=self.device))
+            self._lap = (e, deg.clamp_min(1))
+        self.epoch = 0
+        self.step = 0
+        self.elapsed = 0.0
+        self.best_val = math.inf
+        self.best_epoch = -1
+        self.best_state: dict[str, torch.Tensor] | None = None
+        self.initial_val = math.nan
+        self.history = History()
+        self._gen = torch.Generator().manual_seed(self.seed + 1)
+
+    # ------------------------------------------------------------------ evaluation
+    @torch.no_grad()
+    def evaluate(self, idx: np.ndarray | None = None, model: MeshAutoencoder | None = None
+                 ) -> float:
+        """Mean per-vertex Euclidean error in data units on frames ``idx`` (default: val)."""
+        idx = self.val_idx if idx is None else idx
+        if len(idx) == 0:
+            idx = self.train_idx
+        model = model or self.model
+        model.eval()
+        total = 0.0
+        for s in range(0, len(idx), 32):
+            xb = self.x[torch.as_tensor(idx[s:s + 32], device=self.device)]
+            d = torch.linalg.vector_norm(model(xb) - xb, dim=2)
+            total += float(d.sum())
+        model.train()
+        return total / (len(idx) * self.topology.n_vertices) * self.norm.scale
+
+    def percent(self, err: float) -> float:
+        """An error in data units as % of the bbox diagonal."""
+        return 100.0 * err / self.diag if self.diag > 0 else math.nan
+
+    # ------------------------------------------------------------------ training
+    def _loss(self, xb: torch.Tensor) -> torch.Tensor:
+        pred = self.model(xb)
+        loss = (pred - xb).abs().mean()
+        if self.laplacian_weight > 0:
+            e, deg = self._lap
+            loss = loss + self.laplacian_weight * (
+                laplacian(pred, e, deg) - laplacian(xb, e, deg)).abs().mean()
+        return loss
+
+    def _augment(self, xb: torch.Tensor) -> torch.Tensor:
+        if self.mixup <= 0:
+            return xb
+        n = xb.shape[0]
+        g = self._gen
+        pick = torch.rand(n, generator=g) < self.mixup
+        partner = torch.from_numpy(self.train_idx)[torch.randint(len(self.train_idx), (n,),
+                                                                 generator=g)]
+        lo, hi = -MIXUP_EXTRAPOLATION, 1 + MIXUP_EXTRAPOLATION
+        lam = (lo + (hi - lo) * torch.rand(n, generator=g)).to(xb)[:, None, None]
+        mixed = lam * xb + (1 - lam) * self.x[partner.to(self.device)]
+        return torch.where(pick.to(self.device)[:, None, None], mixed, xb)
+
+    def fit(self, epochs: int | None = None, time_budget: float | None = None, *,
+            progress: bool = True, checkpoint: str | os.PathLike[str] | None = None,
+            patience: int = 30, min_delta: float = 0.005,
+            callback: Callable[[Trainer], bool | None] | None = None) -> None:
+        """Train until ``epochs``, the ``time_budget`` (seconds, training time including time
+        before a resume), or a validation plateau (no relative improvement of ``min_delta`` for
+        ``patience`` epochs, checked in the second half of the run), whichever comes first.
+        ``callback(trainer)`` runs after every epoch (after the checkpoint); returning True stops
+        training there (an interruption: the schedule still assumes the full run)."""
+        if epochs is None and time_budget is None:
+            time_budget = DEFAULT_TIME_BUDGET
+        max_epochs = epochs if epochs is not None else MAX_EPOCHS
+        if math.isnan(self.initial_val):
+            self.initial_val = self.evaluate()
+        bar = None
+        if progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=max_epochs if epochs is not None else int(time_budget),
+                       initial=self.epoch if epochs is not None else int(self.elapsed),
+                       unit="ep" if epochs is not None else "s", dynamic_ncols=True,
+                       desc="train")
+        n_train = len(self.train_idx)
+        steps_per_epoch = max(1, math.ceil(n_train / self.batch_size))
+        since_best = 0
+        start = time.perf_counter() - self.elapsed
+        try:
+            while self.epoch < max_epochs:
+                self.model.train()
+                order = torch.randperm(n_train, generator=self._gen).numpy()
+                run_loss = 0.0
+                for b in range(steps_per_epoch):
+                    prog = max(
+                        (self.epoch + b / steps_per_epoch) / epochs if epochs else 0.0,
+                        (time.perf_counter() - start) / time_budget if time_budget else 0.0)
+                    lr = schedule_lr(self.schedule, self.lr, prog, self.epoch)
+                    for grp in self.opt.param_groups:
+                        grp["lr"] = lr
+                    sel = self.train_idx[order[b * self.batch_size:(b + 1) * self.batch_size]]
+                    xb = self._augment(self.x[torch.as_tensor(sel, device=self.device)])
+                    loss = self._loss(xb)
+                    self.opt.zero_grad(set_to_none=True)
+                    loss.backward()
+                    self.opt.step()
+                    self.step += 1
+                    run_loss += float(loss.detach())
+                self.epoch += 1
+                self.elapsed = time.perf_counter() - start
+                val = self.evaluate()
+                train_l1 = run_loss / steps_per_epoch * self.norm.scale
+                self.history.rows.append((self.epoch, self.elapsed, lr, train_l1, val))
+                if val < self.best_val * (1 - min_delta):
+                    since_best = 0
+                else:
+                    since_best += 1
+                if val < self.best_val:
+                    self.best_val, self.best_epoch = val, self.epoch
+                    self.best_state = copy.deepcopy(self.model.state_dict())
+                if bar is not None:
+                    bar.set_postfix_str(
+                        f"loss {train_l1:.4g} val {val:.4g} ({self.percent(val):.3f}%) "
+                        f"best {self.percent(self.best_val):.3f}%", refresh=False)
+                    if epochs is not None:
+                        bar.update(1)
+                    else:
+                        bar.update(min(int(self.elapsed), int(time_budget)) - bar.n)
+                if checkpoint is not None:
+                    self.save_checkpoint(checkpoint)
+                done = time_budget is not None and self.elapsed >= time_budget
+                prog = max(self.epoch / epochs if epochs else 0.0,
+                           self.elapsed / time_budget if time_budget else 0.0)
+                if done:
+                    break
+                if callback is not None and callback(self):
+                    break
+                if prog >= 0.5 and since_best >= patience:
+                    self.log(f"validation plateau after {self.epoch} epochs")
+                    break
+        finally:
+            if bar is not None:
+                bar.close()
+        self.log(f"trained {self.epoch} epochs in {self.elapsed:.0f} s; best validation error "
+                 f"{self.best_val:.4g} ({self.percent(self.best_val):.3f}% of bbox diagonal) "
+                 f"at epoch {self.best_epoch}")
+
+    # ------------------------------------------------------------------ checkpoints
+    def _state(self) -> dict[str, Any]:
+        return {
+            "kind": "vcm-train-checkpoint", "version": 1,
+            "topology_hash": self.topology.hash(), "n_frames": int(self.positions.shape[0]),
+            "config": self.config.to_dict(), "seed": self.seed, "schedule": self.schedule,
+            "lr": self.lr, "batch_size": self.batch_size,
+            "laplacian_weight": self.laplacian_weight, "mixup": self.mixup,
+            "val_idx": self.val_idx, "train_idx": self.train_idx,
+            "model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
+            "epoch": self.epoch, "step": self.step, "elapsed": self.elapsed,
+            "best_val": self.best_val, "best_epoch": self.best_epoch,
+            "best_state": self.best_state, "initial_val": self.initial_val,
+            "history": self.history.rows, "generator": self._gen.get_state(),
+        }
+
+    def save_checkpoint(self, path: str | os.PathLike[str]) -> None:
+        """Write everything needed to resume (atomic)."""
+        buf = io.BytesIO()
+        torch.save(self._state(), buf)
+        with atomic_write(path) as f:
+            f.write(buf.getvalue())
+
+    def load_checkpoint(self, path: str | os.PathLike[str]) -> None:
+        """Restore a :meth:`save_checkpoint` file made for the same frames and topology."""
+        try:
+            st = torch.load(path, map_location=self.device, weights_only=False)
+        except (OSError, RuntimeError, EOFError) as exc:
+            raise InputError(f"cannot read training checkpoint ({exc})", path) from exc
+        if not isinstance(st, dict) or st.get("kind") != "vcm-train-checkpoint":
+            raise InputError("not a vcm training checkpoint", path)
+        if st["topology_hash"] != self.topology.hash():
+            raise TopologyMismatchError("checkpoint was made for another mesh", path)
+        if st["n_frames"] != self.positions.shape[0] or ModelConfig.from_dict(
+                st["config"]) != self.config:
+            raise InputError("checkpoint was made for other frames or another config", path)
+        self.model.load_state_dict(st["model"])
+        self.opt.load_state_dict(st["optimizer"])
+        for k in ("epoch", "step", "elapsed", "best_val", "best_epoch", "best_state",
+                  "initial_val"):
+            setattr(self, k, st[k])
+        self.history.rows = [tuple(r) for r in st["history"]]
+        self._gen.set_state(st["generator"])
+
+    # ------------------------------------------------------------------ result
+    def best_model(self) -> MeshAutoencoder:
+        m = copy.deepcopy(self.model)
+        if self.best_state is not None:
+            m.load_state_dict(self.best_state)
+        return m.eval()
+
+    def bundle(self, float16: bool = False) -> ModelBundle:
+        """Export the best-validation model into a :class:`ModelBundle`."""
+        from vcm.models.export import export_onnx
+
+        model = self.best_model()
+        enc, dec = export_onnx(model)
+        data_hash = hashlib.sha256(self.positions.tobytes()).hexdigest()
+        meta = {
+            "data_sha256": data_hash, "n_frames": int(self.positions.shape[0]),
+            "train_frames": int(len(self.train_idx)), "val_frames": int(len(self.val_idx)),
+            "epochs": int(self.epoch), "steps": int(self.step), "best_epoch": self.best_epoch,
+            "seconds": round(self.elapsed, 2), "val_error": self.best_val,
+            "val_error_percent_bbox": self.percent(self.best_val),
+            "initial_val_error": self.initial_val, "bbox_diagonal": self.diag,
+            "lr": self.lr, "schedule": self.schedule, "batch_size": self.batch_size,
+            "laplacian_weight": self.laplacian_weight, "mixup": self.mixup, "seed": self.seed,
+            "device": str(self.device), "torch": torch.__version__,
+            "parameters": model.n_parameters(),
+            "vertex_counts": self.hierarchy.vertex_counts,
+            "channels": model.channels, "basis_size": model.encoder_blocks[0].conv.m,
+            "history": [[r[0], round(r[1], 2), r[4]] for r in self.history.rows],
+        }
+        return ModelBundle.create(
+            encoder=enc, decoder=dec, topology=self.topology, normalisation=self.norm,
+            n_latent_vertices=model.n_latent, latent_channels=model.latent_channels,
+            latent_vertices=self.hierarchy.latent_vertices, config=self.config.to_dict(),
+            training=meta, hierarchy=self.hierarchy.to_arrays(), float16=float16)
+
+
+def train(positions: np.ndarray, topology: Topology, config: ModelConfig | None = None, *,
+          val_fraction: float = 0.1, epochs: int | None = None,
+          time_budget: float | None = None, lr: float | None = None, schedule: str = "cosine",
+          batch_size: int = 16, laplacian_weight: float = 0.0, mixup: float = 0.5, seed: int = 0,
+          resume: str | os.PathLike[str] | None = None,
+          checkpoint: str | os.PathLike[str] | None = None, progress: bool = True,
+          device: str | None = None, float16: bool = False,
+          log: Callable[[str], None] | None = None) -> ModelBundle:
+    """Train an autoencoder on ``positions [T, V, 3]`` and return its :class:`ModelBundle`.
+
+    Defaults (no flags) train for at most ``DEFAULT_TIME_BUDGET`` seconds with lr 1e-3 and a
+    cosine schedule, stop early on a validation plateau, and keep the best-validation weights.
+    ``resume`` continues from a checkpoint file written through ``checkpoint`` (the same path
+    may be given for both).
+    """
+    tr = Trainer(positions, topology, config, val_fraction=val_fraction, lr=lr,
+                 schedule=schedule, batch_size=batch_size, laplacian_weight=laplacian_weight,
+                 mixup=mixup, seed=seed, device=device, log=log)
+    if resume is not None and os.path.exists(resume):
+        tr.load_checkpoint(resume)
+    elif resume is not None:
+        raise InputError("checkpoint file not found", resume)
+    tr.fit(epochs, time_budget, progress=progress, checkpoint=checkpoint)
+    return tr.bundle(float16=float16)
