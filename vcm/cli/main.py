@@ -210,8 +210,9 @@ def convert(inputs: tuple[str, ...], output: str, topology: str | None, fmt: str
 @click.option("--topology", "-t", metavar="FILE", help="Mesh file with the cells, for PC2/MDD input.")
 @click.option("--config", "config_path", metavar="ARCH.json",
               help="Architecture file (blocks, stride, radius, M, channels, latent vertices).")
-@click.option("--latent-vertices", metavar="I,J,..|@FILE",
-              help="Put the bottleneck (latent) vertices at these mesh vertex indices.")
+@click.option("--latent-vertices", metavar="I,J,..|@FILE|extremities[:N]",
+              help="Put bottleneck (latent) vertices at these mesh vertex indices; 'extremities:5' "
+                   "picks the centre and 5 geodesic extremities (head, hands, feet of a body).")
 @click.option("--epochs", type=int, help="Stop after this many epochs (default: until plateau).")
 @click.option("--time-budget", type=float, metavar="SECONDS", help="Stop training after this long.")
 @click.option("--val-fraction", type=float, default=0.1, show_default=True,
@@ -249,7 +250,15 @@ def train(frames: tuple[str, ...], output: str, topology: str | None, config_pat
 
     seq = _read(frames, topology)
     config = ModelConfig.load(config_path) if config_path else ModelConfig()
-    keep = _parse_indices(latent_vertices, "--latent-vertices")
+    if latent_vertices and latent_vertices.startswith("extremities"):
+        from vcm.models.latent_edit import geodesic_extremities
+
+        _, _, count = latent_vertices.partition(":")
+        if count and not count.isdigit():
+            raise InputError(f"--latent-vertices extremities:N needs a whole number, got {count!r}")
+        keep = geodesic_extremities(seq.read(0, 1)[0], seq.topology.edges(), int(count or 5)).tolist()
+    else:
+        keep = _parse_indices(latent_vertices, "--latent-vertices")
     if keep is not None:
         bad = [i for i in keep if not 0 <= i < seq.n_vertices]
         if bad:

@@ -133,3 +133,35 @@ def region_colours(owner: np.ndarray, n_regions: int) -> np.ndarray:
     palette = np.array([colorsys.hsv_to_rgb((i * 0.618034) % 1.0, 0.75, 0.95)
                         for i in range(max(n_regions, 1))])
     return (palette[owner] * 255).round().astype(np.uint8)
+
+
+def geodesic_extremities(positions: np.ndarray, edges: np.ndarray, count: int = 5) -> np.ndarray:
+    """A centre vertex plus ``count`` geodesic extremities, as latent-vertex placements.
+
+    The centre is the vertex nearest the centroid (the torso of a body); each next vertex is
+    the one farthest, along the mesh, from all chosen so far. On a human this gives head,
+    hands and feet; on a cloth its corners; on anything it spreads the latent vertices so each
+    governs a distinct part. Distances are Dijkstra over edge lengths; disconnected parts are
+    reached through their nearest vertices (Euclidean), so multi-component meshes work too.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    pos = np.asarray(positions, np.float64)
+    n = len(pos)
+    e = np.asarray(edges, np.int64)
+    w = np.linalg.norm(pos[e[:, 0]] - pos[e[:, 1]], axis=1) + 1e-12
+    graph = coo_matrix((w, (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
+    centre = int(np.argmin(np.linalg.norm(pos - pos.mean(axis=0), axis=1)))
+    chosen = [centre]
+    dist = dijkstra(graph, directed=False, indices=centre)
+    for _ in range(count):
+        # Unreachable vertices (other components) count by Euclidean distance, scaled up so a
+        # separate part is visited before the far end of this one only when it is far away.
+        d = np.where(np.isfinite(dist), dist,
+                     np.linalg.norm(pos - pos[chosen].mean(axis=0), axis=1))
+        d[chosen] = -1.0
+        nxt = int(np.argmax(d))
+        chosen.append(nxt)
+        dist = np.minimum(dist, dijkstra(graph, directed=False, indices=nxt))
+    return np.asarray(chosen, np.int64)
