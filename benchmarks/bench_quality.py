@@ -91,7 +91,8 @@ def main() -> None:
     bundle = trainer.bundle()
     rec = bundle.decode(bundle.encode(p[te_idx]))
     lat_rows, lat_c = bundle.latent_shape
-    values = bundle.n_latent_vertices * lat_c + (3 if bundle.has_global_row else 0)
+    # Values that carry information: the vertex rows plus the used entries of the global row.
+    values = bundle.n_latent_vertices * lat_c + bundle.normalisation.global_values
     out.update({
         "ae_percent": error_percent(rec, p[te_idx]),
         "ae_train_percent": error_percent(bundle.decode(bundle.encode(p[tr_idx])), p[tr_idx]),
