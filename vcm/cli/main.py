@@ -272,11 +272,11 @@ def train(frames: tuple[str, ...], output: str, topology: str | None, config_pat
         checkpoint=str(Path(output).with_suffix(".ckpt")),
     )
     bundle.save(output)
-    meta = bundle.metadata
+    record = bundle.metadata.get("training", {})
     click.echo(f"wrote {output} ({_fmt_bytes(os.path.getsize(output))}); latent "
                f"{bundle.latent_shape[0]} x {bundle.latent_shape[1]}; validation mean error "
-               f"{meta.get('val_mean_error', float('nan')):.4g} "
-               f"({meta.get('val_mean_error_pct', float('nan')):.4g} % of bbox diagonal)")
+               f"{record.get('val_error', float('nan')):.4g} "
+               f"({record.get('val_error_percent_bbox', float('nan')):.4g} % of bbox diagonal)")
 
 
 def _load_bundle(model: str | None, stream: Any = None):
@@ -316,8 +316,8 @@ def compress(inputs: tuple[str, ...], output: str, model: str | None, train_here
              time_budget: float | None) -> None:
     """Compress a sequence into a .vcm stream with a trained model.
 
-    Without a rate option the latent step is chosen for a mean error of 0.05 % of the
-    bounding-box diagonal. --max-error E adds a residual layer so that every coordinate of
+    Without a target the latent step is chosen so that quantisation adds 5 % to the model's
+    own reconstruction error. --max-error E adds a residual layer so that every coordinate of
     every decoded frame is within E of the input. The stream records the topology hash and
     the model hash, so it is refused by a model for another mesh.
 
@@ -349,10 +349,7 @@ def compress(inputs: tuple[str, ...], output: str, model: str | None, train_here
         embedded = bundle.decoder_only_bytes()
     else:
         bundle = _load_bundle(model)
-    bundle.check_topology(seq.topology)
-    if not targets:
-        lo, hi = seq.bbox()
-        mean_error = 5e-4 * float(((hi - lo) ** 2).sum() ** 0.5)
+    bundle.check_topology(seq.topology, what=seq.name or inputs[0])
     report = compress_stream(
         seq.chunks(chunk_frames), bundle.encode, bundle.decode, output,
         topology_hash=bytes.fromhex(bundle.topology_hash),
@@ -445,7 +442,7 @@ def bench(data: tuple[str, ...], model: str | None, topology: str | None, test_f
     seq = _read(data, topology)
     bundle = _load_bundle(model) if model else None
     if bundle is not None:
-        bundle.check_topology(seq.topology)
+        bundle.check_topology(seq.topology, what=seq.name or data[0])
     if not 0 < test_fraction < 1:
         raise InputError(f"--test-fraction must be between 0 and 1, got {test_fraction}")
     table = bench_sequence(seq.positions, seq.topology, bundle, test_fraction=test_fraction,
@@ -457,7 +454,7 @@ def bench(data: tuple[str, ...], model: str | None, topology: str | None, test_f
 
 def _load_frame(path: str, bundle: Any):
     seq = _read((path,), None)
-    bundle.check_topology(seq.topology)
+    bundle.check_topology(seq.topology, what=path)
     return seq.read(0, 1)
 
 

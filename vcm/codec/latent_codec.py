@@ -305,6 +305,10 @@ def _bisect_log(
     return ok
 
 
+#: Without a target, the latent step adds this factor to the model's reconstruction error.
+DEFAULT_ERROR_MARGIN = 1.05
+
+
 def _choose_step(
     sample: _Sample, decode: Decode, modes, *, mean_error, rate, max_error, fixed_bits_per_vf: float = 0.0
 ) -> float:
@@ -314,6 +318,10 @@ def _choose_step(
     def vec(s: float) -> np.ndarray:
         return np.full(C, s, np.float32)
 
+    if mean_error is None and rate is None and max_error is None:
+        # No target: quantise so finely that it adds 5 % to the model's own error, the knee
+        # of the rate-distortion curve (coarser steps save little rate, finer ones none).
+        mean_error = DEFAULT_ERROR_MARGIN * sample.mean_error(None, decode)
     if mean_error is not None:
         floor = sample.mean_error(None, decode)
         if mean_error <= floor * 1.001:
@@ -419,8 +427,6 @@ def compress(
     targets = [x is not None for x in (step, mean_error, rate)]
     if sum(targets) > 1:
         raise InputError("give at most one of step, mean_error, rate")
-    if not any(targets) and max_error is None:
-        raise InputError("give one of step, mean_error, rate or max_error")
     if rate is not None and max_error is not None:
         raise InputError("a rate target and a max_error bound cannot both be guaranteed")
     for name, v in (("step", step), ("mean_error", mean_error), ("rate", rate), ("max_error", max_error)):

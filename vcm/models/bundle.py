@@ -318,6 +318,17 @@ class ModelBundle:
         return self.topology.hash()
 
     @property
+    def decoder_hash(self) -> str:
+        """SHA-256 hex of :meth:`decoder_only_bytes`: the model identity a stream records.
+
+        Equal for a full bundle and for its decoder-only copy (embedded in a stream), so a
+        stream made with either decodes with either, and with nothing else.
+        """
+        if getattr(self, "_decoder_hash", None) is None:
+            self._decoder_hash = hashlib.sha256(self.decoder_only_bytes()).hexdigest()
+        return self._decoder_hash
+
+    @property
     def decoder_only(self) -> bool:
         return "encoder" not in self._sections
 
@@ -347,13 +358,40 @@ class ModelBundle:
         with np.load(io.BytesIO(self._sections["hierarchy"]), allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
 
-    def check_topology(self, topology: Topology) -> None:
-        """Raise :class:`TopologyMismatchError` unless ``topology`` is the bundle's mesh."""
+    def check_topology(self, topology: Topology, what: str | None = None) -> None:
+        """Raise :class:`TopologyMismatchError` unless ``topology`` is the bundle's mesh.
+
+        ``what`` names the input in the message (e.g. the frames' path).
+        """
         if topology.hash() != self.topology_hash:
+            got = f"{what} has" if what else "got"
             raise TopologyMismatchError(
                 f"model was trained for another mesh (topology {self.topology_hash[:12]}, "
-                f"{self.topology.n_vertices} vertices; got {topology.hash()[:12]}, "
+                f"{self.topology.n_vertices} vertices; {got} {topology.hash()[:12]}, "
                 f"{topology.n_vertices} vertices)", self.path)
+
+    def info(self) -> dict[str, Any]:
+        """Summary for ``vcm info MODEL.vcmm``."""
+        meta = self.metadata
+        training = meta.get("training", {})
+        return {
+            "path": self.path,
+            "format": f"vcmm v{meta.get('format_version')}",
+            "decoder_only": self.decoder_only,
+            "bytes": len(self.to_bytes()),
+            "decoder_only_bytes": len(self.decoder_only_bytes()),
+            "weights": meta.get("weights_dtype"),
+            "vertices": self.n_vertices,
+            "cells": self.topology.n_cells,
+            "cell_kind": self.topology.kind.value,
+            "topology_hash": self.topology_hash,
+            "model_hash": self.decoder_hash,
+            "latent_shape": list(self.latent_shape),
+            "latent_vertices": [int(v) for v in self.latent_vertices],
+            "normalisation": meta.get("normalisation", {}).get("scheme"),
+            **{f"training_{k}": v for k, v in training.items()
+               if isinstance(v, (int, float, str)) and not isinstance(v, bool)},
+        }
 
     # ------------------------------------------------------------------ running
     def _session(self, which: str):
