@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import datetime
 import io
+import json
 import platform
 import time
 import tracemalloc
@@ -261,11 +262,14 @@ def standard_codecs(topology: Topology, train: np.ndarray, test: np.ndarray, mod
     from vcm.codec.draco import DracoCodec
     from vcm.codec.pca import PCACodec, PCAModel
 
-    bits = (8, 11) if quick else (6, 8, 10, 11, 12, 14, 16)
+    # 3-5 bits extend the Draco curve down to the error range of an autoencoder trained on a
+    # CPU budget (a few % of the bbox diagonal), so rates are compared at equal mean error by
+    # interpolation rather than extrapolation.
+    bits = (8, 11) if quick else (3, 4, 5, 6, 8, 10, 11, 12, 14, 16)
     out: list = [DracoCodec.for_topology(topology, bits=b) for b in bits]
     out += [DracoCodec.for_topology(topology, bits=b, preserve_order=True)
             for b in ((11,) if quick else (8, 11, 14))]
-    out += [DeltaCodec(b) for b in ((8, 11) if quick else (6, 8, 10, 11, 12, 14))]
+    out += [DeltaCodec(b) for b in ((8, 11) if quick else (4, 6, 8, 10, 11, 12, 14))]
     out += [PCACodec(k) for k in ((16,) if quick else (4, 8, 16, 32, 64)) if k < len(train)]
     pca = PCAModel.fit(train, min(32, len(train) - 1))
     for b in (8, 11):
@@ -295,7 +299,8 @@ def split_frames(positions: np.ndarray, test_fraction: float = 0.2) -> tuple[np.
 
 
 def write_report(rows: Sequence[Row], prefix: str | Path, title: str, description: str) -> str:
-    """Write ``prefix.md`` (dated table) and ``prefix.png`` (rate–distortion); return the md."""
+    """Write ``prefix.md`` (dated table), ``prefix.png`` (rate–distortion) and ``prefix.json``
+    (the rows, full precision, for analysis); return the md."""
     prefix = Path(prefix)
     stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     md = (f"# Codec benchmark: {title}\n\n{stamp} on {machine_description()}. {description} "
@@ -306,6 +311,9 @@ def write_report(rows: Sequence[Row], prefix: str | Path, title: str, descriptio
     with atomic_write(prefix.with_name(prefix.name + ".md"), "w") as f:
         f.write(md)
     plot_rd(rows, prefix.with_name(prefix.name + ".png"), title=title)
+    with atomic_write(prefix.with_name(prefix.name + ".json"), "w") as f:
+        json.dump({"title": title, "date": stamp, "machine": machine_description(),
+                   "description": description, "rows": [r.as_dict() for r in rows]}, f, indent=1)
     return md
 
 

@@ -31,10 +31,13 @@ def _view_basis(positions: np.ndarray) -> np.ndarray:
 
 def render_png(path: str | os.PathLike[str], positions: np.ndarray, topology: Topology,
                colours: np.ndarray | None = None, title: str = "",
-               views: Sequence[str] = ("front", "back"), size: float = 5.0) -> None:
+               views: Sequence[str] = ("front", "back"), size: float = 5.0,
+               basis: np.ndarray | None = None) -> None:
     """Render ``positions`` with per-vertex uint8 RGB ``colours`` to a PNG file.
 
     ``views``: "front" looks along the thinnest axis, "back" from the opposite side.
+    ``basis``: a 3x3 rotation (rows: screen x, screen y, view direction) to use instead of
+    the one derived from ``positions``, e.g. to show several shapes from the same side.
     """
     import matplotlib
 
@@ -47,7 +50,7 @@ def render_png(path: str | os.PathLike[str], positions: np.ndarray, topology: To
     if colours is None:
         colours = np.full((len(pos), 3), 200, np.uint8)
     rgb = colours.astype(np.float64) / 255.0
-    basis = _view_basis(pos)
+    basis = _view_basis(pos) if basis is None else np.asarray(basis, np.float64)
     fig, axes = plt.subplots(1, len(views), figsize=(size * len(views), size), squeeze=False)
     for ax, view in zip(axes[0], views, strict=True):
         b = basis if view == "front" else basis * np.array([[-1], [1], [-1]])
@@ -70,3 +73,27 @@ def render_png(path: str | os.PathLike[str], positions: np.ndarray, topology: To
     with atomic_write(path) as f:
         fig.savefig(f, format="png", dpi=100)
     plt.close(fig)
+
+
+def write_coloured_mesh(path: str | os.PathLike[str], positions: np.ndarray, topology: Topology,
+                        colours: np.ndarray, title: str = "",
+                        png: bool = True) -> list[str]:
+    """Write a vertex-coloured mesh (``.ply`` with ``red green blue`` uchar properties, readable
+    by MeshLab and Blender; any other extension is written by :func:`vcm.formats.write_sequence`
+    with an ``rgb`` attribute where the format keeps one) and, when ``png``, a render of it as
+    ``<stem>.png`` next to it. Returns the paths written.
+    """
+    from vcm.formats.io import write_sequence
+    from vcm.formats.sequence import MeshSequence
+
+    colours = np.asarray(colours, np.uint8)
+    if colours.shape != (topology.n_vertices, 3):
+        raise ValueError(f"colours must be [{topology.n_vertices}, 3], got {colours.shape}")
+    seq = MeshSequence.from_arrays(np.asarray(positions, np.float32)[None], topology,
+                                   attributes={"rgb": colours[None]}, name=os.fspath(path))
+    written = [os.fspath(p) for p in write_sequence(seq, path)]
+    if png:
+        png_path = os.path.splitext(os.fspath(path))[0] + ".png"
+        render_png(png_path, positions, topology, colours, title=title)
+        written.append(png_path)
+    return written

@@ -135,6 +135,109 @@ def region_colours(owner: np.ndarray, n_regions: int) -> np.ndarray:
     return (palette[owner] * 255).round().astype(np.uint8)
 
 
+def write_receptive_mesh(bundle: Any, fields: ReceptiveFields, path: str,
+                         png: bool = True) -> list[str]:
+    """Write the template coloured by region (the latent vertex that moves each vertex most).
+
+    ``path`` is usually a ``.ply`` (vertex colours for MeshLab or Blender); a PNG render is
+    written next to it as ``<stem>.png`` unless ``png`` is false. Returns the paths written.
+    The file writing itself lives in :func:`vcm.formats.render.write_coloured_mesh`.
+    """
+    from vcm.formats.render import write_coloured_mesh
+
+    n_regions = len(fields.latent_vertices)
+    colours = region_colours(fields.owner, n_regions)
+    return write_coloured_mesh(path, fields.template, bundle.topology, colours,
+                               title=f"receptive fields of {n_regions} latent vertices",
+                               png=png)
+
+
+def change_colours(change: np.ndarray, vmax: float | None = None) -> np.ndarray:
+    """uint8 RGB per vertex for a change magnitude ``[V]`` (grey = none, red = ``vmax``)."""
+    change = np.asarray(change, np.float64)
+    vmax = float(vmax if vmax is not None else np.percentile(change, 99)) or 1.0
+    t = np.clip(change / vmax, 0.0, 1.0)[:, None]
+    grey = np.array([200.0, 200.0, 200.0])
+    red = np.array([215.0, 25.0, 28.0])
+    return ((1 - t) * grey + t * red).round().astype(np.uint8)
+
+
+@dataclass
+class MixReport:
+    """What mixing latent rows from B into A did, region by region (distances in mesh units).
+
+    ``change`` is ``|mix - recon(A)|`` per vertex, split by ``region`` (vertices owned by the
+    taken rows) in :meth:`summary`; ``recon_error`` is ``|recon(A) - A|`` per vertex (the
+    model's own error); ``target_change`` is ``|B' - recon(A)|`` where ``B'`` decodes all of B's
+    latent vertices with A's global row, i.e. what taking *every* row would change.
+    """
+
+    rows: list[int]
+    region: np.ndarray
+    change: np.ndarray
+    recon_error: np.ndarray
+    target_change: np.ndarray
+    mixed: np.ndarray
+    recon_a: np.ndarray
+    b_like_a: np.ndarray
+
+    def summary(self) -> dict[str, float]:
+        inside, outside = self.change[self.region], self.change[~self.region]
+        return {
+            "region_vertices": int(self.region.sum()),
+            "inside_mean": float(inside.mean()) if inside.size else 0.0,
+            "inside_target_mean": float(self.target_change[self.region].mean())
+            if inside.size else 0.0,
+            "outside_mean": float(outside.mean()) if outside.size else 0.0,
+            "outside_p95": float(np.percentile(outside, 95)) if outside.size else 0.0,
+            "outside_max": float(outside.max()) if outside.size else 0.0,
+            "recon_mean": float(self.recon_error.mean()),
+            "recon_p95": float(np.percentile(self.recon_error, 95)),
+        }
+
+
+def mix_report(bundle: Any, a: np.ndarray, b: np.ndarray, rows: Sequence[int],
+               fields: ReceptiveFields) -> MixReport:
+    """Mix ``rows`` of B into A (both ``[V, 3]``) and measure the change inside and outside
+    their region (``fields.owner`` in ``rows``) against the reconstruction of A."""
+    n_lv = int(bundle.n_latent_vertices)
+    rows = _check_rows(rows, n_lv)
+    z = bundle.encode(np.stack([a, b]).astype(np.float32))
+    za, zb = z[:1], z[1:]
+    recon_a = bundle.decode(za)[0]
+    mixed = bundle.decode(mix_latents(za, zb, rows, n_lv))[0]
+    # B's whole shape placed like A (every latent vertex from B, A's global row if any).
+    b_like_a = bundle.decode(mix_latents(za, zb, range(n_lv), n_lv))[0]
+    return MixReport(rows=[int(r) for r in rows], region=np.isin(fields.owner, rows),
+                     change=np.linalg.norm(mixed - recon_a, axis=1),
+                     recon_error=np.linalg.norm(recon_a - a, axis=1),
+                     target_change=np.linalg.norm(b_like_a - recon_a, axis=1),
+                     mixed=mixed, recon_a=recon_a, b_like_a=b_like_a)
+
+
+def body_part_labels(positions: np.ndarray, vertices: Sequence[int]) -> list[str]:
+    """Name placements from :func:`geodesic_extremities` on an upright body, by position.
+
+    The first vertex is the centre ("torso"); the up axis is the axis of largest extent; of
+    the others the highest is the "head", the two lowest are feet, the rest hands. Left and
+    right are not told apart (the mesh has no known facing), so sides are numbered.
+    """
+    pos = np.asarray(positions, np.float64)
+    vertices = [int(v) for v in vertices]
+    labels = ["torso"] + [""] * (len(vertices) - 1)
+    if len(vertices) < 2:
+        return labels
+    up = int(np.argmax(np.ptp(pos, axis=0)))
+    others = sorted(range(1, len(vertices)), key=lambda i: pos[vertices[i], up])
+    head, rest = others[-1], others[:-1]
+    labels[head] = "head"
+    for k, i in enumerate(rest[:2]):
+        labels[i] = f"foot {k + 1}"
+    for k, i in enumerate(rest[2:]):
+        labels[i] = f"hand {k + 1}"
+    return labels
+
+
 def geodesic_extremities(positions: np.ndarray, edges: np.ndarray, count: int = 5) -> np.ndarray:
     """A centre vertex plus ``count`` geodesic extremities, as latent-vertex placements.
 
