@@ -1,4 +1,4 @@
-"""Stream codec for registered mesh sequences (see docs/codec.md, docs/format-stream.md).
+"""Stream codec for registered mesh sequences (see docs/codec.md, docs/format.md (section 3)).
 
 The codec never imports torch or ``vcm.models``: it takes the autoencoder as
 ``encode``/``decode`` callables on numpy arrays.

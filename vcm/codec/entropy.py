@@ -4,7 +4,7 @@ One *block* codes ``n`` integer symbols, each with a context id in ``[0, n_ctx)`
 context has its own quantised Laplace or Gaussian (location, scale) stored in the block as
 float16. The encoder fits the parameters to the symbols it codes (two-pass, per chunk) and
 keeps whichever family is smaller; a symbol range too wide for a leaky quantised model falls
-back to zlib-compressed int32. Block layout: docs/format-stream.md ("Integer block").
+back to zlib-compressed int32. Block layout: docs/format.md (section 3) ("Integer block").
 """
 
 from __future__ import annotations

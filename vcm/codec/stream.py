@@ -1,6 +1,6 @@
 """The ``.vcm`` container: header, optional embedded model, chunks, chunk index, trailer.
 
-Byte layout: docs/format-stream.md. Everything is little-endian. The header, the embedded
+Byte layout: docs/format.md (section 3). Everything is little-endian. The header, the embedded
 model, every chunk and the index carry a CRC32 (``zlib.crc32``); every length and count is
 checked against the file size before anything is allocated, so a truncated or damaged file
 fails with a :class:`StreamError` naming it.
@@ -48,7 +48,7 @@ _MAX_CHANNELS = 1 << 20
 
 @dataclass
 class StreamHeader:
-    """Decoded fixed header of a ``.vcm`` stream (see docs/format-stream.md)."""
+    """Decoded fixed header of a ``.vcm`` stream (see docs/format.md (section 3))."""
 
     version: int
     flags: int

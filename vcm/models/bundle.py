@@ -1,7 +1,7 @@
 """The ``.vcmm`` model bundle: one file with the ONNX encoder/decoder, topology, normalisation,
 config and training metadata, plus :class:`ModelBundle`, its torch-free onnxruntime runner.
 
-Byte layout (all little-endian; ``docs/format-bundle.md`` is the normative description)::
+Byte layout (all little-endian; ``docs/format.md`` section 2 is the normative description)::
 
     0   4  magic b"VCMM"
     4   2  u16 format version (FORMAT_VERSION)
