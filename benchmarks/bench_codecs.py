@@ -8,7 +8,7 @@ Usage (from the repository root)::
 
 Fitted codecs (PCA, the autoencoder) train on the first 80 % of frames and are measured on
 the last 20 % (unseen); every codec is measured on the same last 20 %. Writes
-docs/bench/<set>.md and docs/bench/<set>.png.
+docs/bench/<set>.md, docs/bench/<set>.png and docs/bench/<set>.json (the rows).
 """
 
 from __future__ import annotations

@@ -266,9 +266,14 @@ def test_garbage_and_padding(small_stream, tmp_path):
         open_stream(tmp_path / "missing.vcm")
 
 
+def test_default_target_adds_five_percent_to_model_error(seq, pca, tmp_path):
+    """No step/target: the step is chosen so quantisation adds ~5 % to the model's error."""
+    report = _compress(seq, pca, tmp_path / "a.vcm")
+    floor = float(np.linalg.norm(pca.decode(pca.encode(seq)) - seq, axis=-1).mean())
+    assert floor < report.mean_error <= 1.08 * floor
+
+
 def test_bad_parameters(seq, pca, tmp_path):
-    with pytest.raises(InputError):
-        _compress(seq, pca, tmp_path / "a.vcm")
     with pytest.raises(InputError):
         _compress(seq, pca, tmp_path / "a.vcm", step=1e-3, rate=1.0)
     with pytest.raises(InputError):

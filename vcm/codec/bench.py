@@ -262,10 +262,10 @@ def standard_codecs(topology: Topology, train: np.ndarray, test: np.ndarray, mod
     from vcm.codec.draco import DracoCodec
     from vcm.codec.pca import PCACodec, PCAModel
 
-    # 3-5 bits extend the Draco curve down to the error range of an autoencoder trained on a
+    # 2-5 bits extend the Draco curve down to the error range of an autoencoder trained on a
     # CPU budget (a few % of the bbox diagonal), so rates are compared at equal mean error by
     # interpolation rather than extrapolation.
-    bits = (8, 11) if quick else (3, 4, 5, 6, 8, 10, 11, 12, 14, 16)
+    bits = (8, 11) if quick else (2, 3, 4, 5, 6, 8, 10, 11, 12, 14, 16)
     out: list = [DracoCodec.for_topology(topology, bits=b) for b in bits]
     out += [DracoCodec.for_topology(topology, bits=b, preserve_order=True)
             for b in ((11,) if quick else (8, 11, 14))]

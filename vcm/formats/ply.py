@@ -327,14 +327,6 @@ def make_encoder(topology: Topology) -> Encoder:
     return encode
 
 
-def write_mesh(path: str | os.PathLike[str], positions: np.ndarray, topology: Topology,
-               attributes: dict[str, np.ndarray] | None = None) -> None:
-    """Write one binary little-endian PLY file atomically."""
-    from vcm.formats.atomic import atomic_write
-
-    with atomic_write(path) as f:
-        f.write(make_encoder(topology)(positions, attributes))
-
 
 FORMAT = FrameFormat(
     name="ply",
@@ -346,3 +338,6 @@ FORMAT = FrameFormat(
     description="Stanford PLY (ascii/binary read, binary little-endian write)",
 )
 register(FORMAT)
+
+#: Write one mesh file atomically: ``write_mesh(path, positions, topology, attributes=None)``.
+write_mesh = FORMAT.write_mesh

@@ -1,0 +1,194 @@
+"""Localized latent codes on real models: latent vertices at chosen places, region mixing,
+and the ``vcm latents`` / ``mix`` / ``interpolate`` commands.
+
+The dance test trains a small network (about a minute on one CPU core) with latent vertices at
+the geodesic extremities (torso, head, hands, feet) and checks that taking one body part's
+latent row from another frame moves that part and leaves the rest of the body within the
+model's own reconstruction error. See docs/localized.md for the measurements behind the
+thresholds.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from vcm.cli.main import main
+from vcm.formats import MeshSequence, Topology, read_sequence, write_sequence
+from vcm.models.config import ModelConfig
+from vcm.models.latent_edit import (
+    body_part_labels,
+    geodesic_extremities,
+    mix_report,
+    receptive_fields,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+DEMO = ROOT / "data" / "warp-cloth-bunny-121.npz"
+
+#: The light network of benchmarks/bench_locality.py: trains in about a minute on one core.
+LIGHT = dict(channels=[16, 16, 32, 32], basis_size=8, max_neighbors=12)
+
+
+def _train(positions, topology, config, **kw):
+    """Train on one torch thread (the machines running the tests are shared)."""
+    import torch
+
+    from vcm.models.training import train
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return train(positions, topology, config, progress=False, **kw)
+    finally:
+        torch.set_num_threads(threads)
+
+
+# --------------------------------------------------------------------------- dance
+@pytest.fixture(scope="module")
+def dance(shared_data: Path):
+    path = shared_data / "dance" / "frames.tar.xz"
+    if not path.is_file():
+        pytest.skip(f"dance frames not found at {path}")
+    seq = read_sequence(path)
+    pos = seq.positions
+    ext = geodesic_extremities(pos[0], seq.topology.edges(), 5)
+    cfg = ModelConfig(latent_vertices=[int(v) for v in ext], **LIGHT)
+    # 60 epochs on every 4th frame: ~75 s on one shared core; the time budget bounds slower
+    # machines (they get fewer epochs and a larger reconstruction error, which the criteria
+    # below are relative to).
+    bundle = _train(pos[::4], seq.topology, cfg, epochs=60, time_budget=110.0, batch_size=8)
+    return pos, seq.topology, ext, bundle
+
+
+@pytest.mark.slow
+def test_mixing_one_body_part_changes_only_that_part(dance) -> None:
+    pos, _, ext, bundle = dance
+    lv = [int(v) for v in bundle.latent_vertices]
+    assert all(int(v) in lv for v in ext), (ext, lv)
+    labels = body_part_labels(pos[0], ext)
+    assert labels[0] == "torso" and sorted(labels[1:]) == ["foot 1", "foot 2", "hand 1",
+                                                          "hand 2", "head"]
+    # The head is the top of the body and the feet its bottom (y is up in dance).
+    heights = {lab: pos[0][int(v), 1] for lab, v in zip(labels, ext, strict=True)}
+    assert heights["head"] > max(heights["hand 1"], heights["hand 2"], heights["torso"])
+    assert max(heights["foot 1"], heights["foot 2"]) < heights["torso"]
+
+    recon = bundle.decode(bundle.encode(pos))
+    recon_mean = float(np.linalg.norm(recon - pos, axis=2).mean())
+    fields = receptive_fields(bundle)
+    a = 0
+    centred = pos - pos.mean(axis=1, keepdims=True)
+    b = int(np.linalg.norm(centred - centred[a], axis=2).mean(axis=1).argmax())  # far pose
+
+    ratios = {}
+    for lab, v in zip(labels[1:], ext[1:], strict=True):
+        s = mix_report(bundle, pos[a], pos[b], [lv.index(int(v))], fields).summary()
+        ratios[lab] = s["inside_mean"] / s["outside_mean"]
+        # The region moves clearly more than the rest of the body ...
+        assert ratios[lab] > 1.5, (lab, s)
+        # ... and the rest stays within the model's reconstruction error: on average well
+        # inside it, and 95 % of the outside vertices within 1.5x the mean error. (Measured
+        # on this 60-epoch model, ~0.07 mean error: ratios >= 1.96, outside mean <= 0.45x,
+        # outside p95 <= 1.12x the mean error. A better-trained model leaks about as much in
+        # absolute terms, so relative to its smaller error the bounds are looser there; see
+        # docs/localized.md.)
+        assert s["outside_mean"] < 0.6 * recon_mean, (lab, s, recon_mean)
+        assert s["outside_p95"] < 1.5 * recon_mean, (lab, s, recon_mean)
+    # At least one part (a foot, in the measurements) is strongly local: > 3x, and its
+    # outside 95th percentile is below the mean reconstruction error.
+    best = max(ratios, key=ratios.get)
+    s = mix_report(bundle, pos[a], pos[b], [lv.index(int(ext[labels.index(best)]))],
+                   fields).summary()
+    assert ratios[best] > 3.0 and s["outside_p95"] <= recon_mean, (best, ratios, s, recon_mean)
+
+    # Control: taking every latent row from B moves the outside of a region far more than a
+    # one-row mix does, and breaks the bound above, so the criteria can tell local from
+    # global edits (measured: 1.5x the mean reconstruction error, 6x the best part's leak).
+    all_rows = mix_report(bundle, pos[a], pos[b], range(bundle.n_latent_vertices), fields)
+    head_region = fields.owner == lv.index(int(ext[labels.index("head")]))
+    outside_all = float(all_rows.change[~head_region].mean())
+    assert outside_all > 0.6 * recon_mean and outside_all > 2 * s["outside_mean"], outside_all
+
+
+# --------------------------------------------------------------------------- CLI
+def run(*args) -> tuple[int, str, str]:
+    result = CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
+    return result.exit_code, result.stdout, result.stderr
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory) -> tuple[Path, Path, Path, int, int]:
+    """A bundle trained for a few epochs on 16 bunny-cloth frames, and two frames as OBJ."""
+    tmp = tmp_path_factory.mktemp("localized-cli")
+    with np.load(DEMO) as z:
+        positions, faces = z["positions"][::8].astype(np.float32), z["faces"]
+    topo = Topology(positions.shape[1], "triangle", faces)
+    ext = geodesic_extremities(positions[0], topo.edges(), 3)
+    cfg = ModelConfig(latent_vertices=[int(v) for v in ext], channels=[8, 16], basis_size=8,
+                      max_neighbors=9)
+    bundle = _train(positions, topo, cfg, epochs=2, batch_size=8)
+    model = tmp / "tiny.vcmm"
+    bundle.save(model)
+    paths = []
+    for name, t in (("A.obj", 0), ("B.obj", len(positions) - 1)):
+        write_sequence(MeshSequence.from_arrays(positions[t:t + 1], topo), tmp / name)
+        paths.append(tmp / name)
+    return model, paths[0], paths[1], topo.n_vertices, bundle.n_latent_vertices
+
+
+def test_cli_latents_mix_interpolate(tiny_model, tmp_path: Path) -> None:
+    model, a, b, n_vertices, n_lv = tiny_model
+    code, out, err = run("latents", model)
+    assert code == 0, err
+    assert len(out.strip().splitlines()) == n_lv + 1  # header + one line per latent vertex
+
+    code, out, err = run("latents", model, "--json")
+    assert code == 0, err
+    rows = json.loads(out)
+    assert [r["latent"] for r in rows] == list(range(n_lv))
+    assert sum(r["region_vertices"] for r in rows) == n_vertices
+
+    ply = tmp_path / "receptive.ply"
+    code, out, err = run("latents", model, "--export", ply)
+    assert code == 0, err
+    assert ply.is_file() and (tmp_path / "receptive.png").is_file()
+    seq = read_sequence(ply)
+    assert seq.n_vertices == n_vertices
+    rgb = seq.attributes["rgb"]
+    assert rgb.shape[-2:] == (n_vertices, 3)
+    assert len(np.unique(rgb.reshape(-1, 3), axis=0)) >= 2  # regions get distinct colours
+
+    mixed = tmp_path / "mixed.obj"
+    code, out, err = run("mix", a, b, "--take", "0,1", "-m", model, "-o", mixed)
+    assert code == 0, err
+    assert read_sequence(mixed).positions.shape == (1, n_vertices, 3)
+
+    frames = tmp_path / "interp"
+    code, out, err = run("interpolate", a, b, "--vertices", "1", "--steps", "4", "-m", model,
+                         "-o", frames)
+    assert code == 0, err
+    seq = read_sequence(frames)
+    assert seq.positions.shape == (4, n_vertices, 3)
+
+
+@pytest.mark.parametrize("args", [
+    ["mix", "{a}", "{b}", "--take", "99"],
+    ["interpolate", "{a}", "{b}", "--vertices", "99", "-o", "{tmp}/x"],
+    ["interpolate", "{a}", "{b}", "--vertices", "0", "--steps", "1", "-o", "{tmp}/x"],
+    ["mix", "{a}", "{b}", "--take", "a,b"],
+])
+def test_cli_bad_latent_vertex_is_one_line_exit_2(tiny_model, tmp_path: Path, args) -> None:
+    model, a, b, _, _ = tiny_model
+    argv = [x.format(a=a, b=b, tmp=tmp_path) for x in args] + ["-m", model]
+    if argv[0] == "mix":
+        argv += ["-o", tmp_path / "m.obj"]
+    code, out, err = run(*argv)
+    assert code == 2, (code, out, err)
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("vcm: error: ") and "Traceback" not in err
+    assert not (tmp_path / "m.obj").exists() and not (tmp_path / "x").exists()
