@@ -330,5 +330,8 @@ def bench_sequence(positions: np.ndarray, topology: Topology, model=None, *,
     codecs = standard_codecs(topology, train, test, model, quick)
     rows = run_bench(test, train, topology, codecs, dataset=title, progress=progress)
     desc = (f"Test: last {len(test)} of {len(positions)} frames ({positions.shape[1]} vertices, "
-            f"{topology.kind.value}); fitted codecs trained on the first {len(train)}.")
+            f"{topology.kind.value}); PCA fitted on the first {len(train)}.")
+    if model is not None:
+        desc += (" The autoencoder rows use the given model as it was trained: they are "
+                 "unseen-frame figures only if its training frames excluded the test frames.")
     return write_report(rows, output_prefix, title or "sequence", desc)
