@@ -421,7 +421,7 @@ def decompress(stream_path: str, output: str, model: str | None, frame_range: st
 @click.option("--test-fraction", type=float, default=0.2, show_default=True,
               help="Last share of frames used as unseen test frames (PCA is fit on the rest).")
 @click.option("-o", "--output", metavar="PREFIX", default="bench", show_default=True,
-              help="Writes PREFIX.md (table) and PREFIX.png (rate-distortion plot).")
+              help="Writes PREFIX.md (table), PREFIX.png (rate-distortion plot), PREFIX.json (rows).")
 @click.option("--quick", is_flag=True, help="Fewer rate points.")
 @_user_errors
 def bench(data: tuple[str, ...], model: str | None, topology: str | None, test_fraction: float,
@@ -449,7 +449,7 @@ def bench(data: tuple[str, ...], model: str | None, topology: str | None, test_f
                            output_prefix=output, quick=quick, title=seq.name or data[0],
                            progress=lambda line: click.echo(f"  {line}", err=True))
     click.echo(table)
-    click.echo(f"wrote {output}.md and {output}.png")
+    click.echo(f"wrote {output}.md, {output}.png and {output}.json")
 
 
 def _load_frame(path: str, bundle: Any):
