@@ -2,22 +2,14 @@
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
 
-from vcm.formats import Topology  # noqa: E402
+from _meshes import grid_topology  # noqa: E402
+
 from vcm.models.config import ModelConfig, choose_levels  # noqa: E402
 from vcm.models.training import build_model, build_model_hierarchy  # noqa: E402
-
-
-def grid_topology(nx: int, ny: int) -> Topology:
-    idx = np.arange(nx * ny).reshape(ny, nx)
-    a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
-    tris = np.concatenate([np.stack([a, b, d], -1).reshape(-1, 3),
-                           np.stack([a, d, c], -1).reshape(-1, 3)])
-    return Topology(nx * ny, "triangle", tris)
 
 
 def test_config_json_round_trip():

@@ -11,18 +11,10 @@ import zlib
 
 import numpy as np
 import pytest
+from _meshes import grid_topology
 
 from vcm.errors import StreamError, TopologyMismatchError, VcmError
-from vcm.formats import Topology
 from vcm.models.bundle import FORMAT_VERSION, MAGIC, ModelBundle, pack_sections, unpack_sections
-
-
-def grid_topology(nx: int, ny: int) -> Topology:
-    idx = np.arange(nx * ny).reshape(ny, nx)
-    a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
-    tris = np.concatenate([np.stack([a, b, d], -1).reshape(-1, 3),
-                           np.stack([a, d, c], -1).reshape(-1, 3)])
-    return Topology(nx * ny, "triangle", tris)
 
 
 def frames(t: int = 16) -> np.ndarray:

@@ -9,20 +9,13 @@ torch = pytest.importorskip("torch")
 onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
 
-from vcm.formats import Topology  # noqa: E402
+from _meshes import grid_topology  # noqa: E402
+
 from vcm.models.bundle import onnx_float16  # noqa: E402
 from vcm.models.config import ModelConfig  # noqa: E402
 from vcm.models.export import OPSET, export_decoder, export_encoder  # noqa: E402
 from vcm.models.inference import make_session  # noqa: E402
 from vcm.models.training import build_model, build_model_hierarchy  # noqa: E402
-
-
-def grid_topology(nx: int, ny: int) -> Topology:
-    idx = np.arange(nx * ny).reshape(ny, nx)
-    a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
-    tris = np.concatenate([np.stack([a, b, d], -1).reshape(-1, 3),
-                           np.stack([a, d, c], -1).reshape(-1, 3)])
-    return Topology(nx * ny, "triangle", tris)
 
 
 @pytest.fixture(scope="module")

@@ -9,20 +9,14 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from _meshes import grid_topology  # noqa: E402
+
 from vcm.formats import Topology  # noqa: E402
 from vcm.models import ModelBundle  # noqa: E402
 from vcm.models.config import ModelConfig  # noqa: E402
 from vcm.models.training import Normalisation, Trainer, schedule_lr, train  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
-
-
-def grid_topology(nx: int, ny: int) -> Topology:
-    idx = np.arange(nx * ny).reshape(ny, nx)
-    a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
-    tris = np.concatenate([np.stack([a, b, d], -1).reshape(-1, 3),
-                           np.stack([a, d, c], -1).reshape(-1, 3)])
-    return Topology(nx * ny, "triangle", tris)
 
 
 def wave_frames(nx: int = 10, ny: int = 9, t: int = 40, seed: int = 0) -> np.ndarray:
