@@ -21,7 +21,7 @@ import numpy as np
 from vcm.errors import InputError
 from vcm.formats.atomic import atomic_write
 from vcm.formats.pc2 import check_topology, needs_topology, write_sidecar
-from vcm.formats.registry import CacheSource, SequenceFormat, check_file, register
+from vcm.formats.registry import CacheSource, SequenceFormat, check_file, register, write_positions
 from vcm.formats.sequence import MeshSequence
 from vcm.formats.topology import Topology
 
@@ -71,17 +71,12 @@ def read(path: Path, topology: Topology | None = None) -> MeshSequence:
 
 def write(seq: MeshSequence, path: Path, progress: bool = False) -> list[Path]:
     """Write ``seq`` as MDD plus its topology file (both atomic)."""
-    from tqdm import tqdm
-
     path = Path(path)
     rate = seq.frame_rate or DEFAULT_FRAME_RATE
     with atomic_write(path) as f:
         f.write(np.array([seq.n_frames, seq.n_vertices], ">i4").tobytes())
         f.write((np.arange(seq.n_frames, dtype=np.float64) / rate).astype(">f4").tobytes())
-        with tqdm(total=seq.n_frames, unit="frame", desc=path.name, disable=not progress) as bar:
-            for _, block in seq.chunks():
-                f.write(np.ascontiguousarray(block, ">f4").tobytes())
-                bar.update(len(block))
+        write_positions(f, seq, ">f4", path.name, progress)
         side = write_sidecar(seq, path)
     return [path, side]
 

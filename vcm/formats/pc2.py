@@ -24,7 +24,14 @@ import numpy as np
 
 from vcm.errors import InputError
 from vcm.formats.atomic import atomic_write
-from vcm.formats.registry import CacheSource, SequenceFormat, by_name, check_file, register
+from vcm.formats.registry import (
+    CacheSource,
+    SequenceFormat,
+    by_name,
+    check_file,
+    register,
+    write_positions,
+)
 from vcm.formats.sequence import MeshSequence
 from vcm.formats.topology import CellKind, Topology
 
@@ -86,15 +93,10 @@ def write_sidecar(seq: MeshSequence, path: Path) -> Path:
 
 def write(seq: MeshSequence, path: Path, progress: bool = False) -> list[Path]:
     """Write ``seq`` as PC2 plus its topology file (both atomic)."""
-    from tqdm import tqdm
-
     path = Path(path)
     with atomic_write(path) as f:
         f.write(_HEADER.pack(MAGIC, 1, seq.n_vertices, 0.0, 1.0, seq.n_frames))
-        with tqdm(total=seq.n_frames, unit="frame", desc=path.name, disable=not progress) as bar:
-            for _, block in seq.chunks():
-                f.write(np.ascontiguousarray(block, "<f4").tobytes())
-                bar.update(len(block))
+        write_positions(f, seq, "<f4", path.name, progress)
         # Inside the cache's atomic block: if the topology file fails, no cache appears.
         side = write_sidecar(seq, path)
     return [path, side]

@@ -265,6 +265,17 @@ class CacheSource(ArraySource):
         return f"{self.path} (frame {index})"
 
 
+def write_positions(f, seq: MeshSequence, dtype: str, desc: str, progress: bool = False) -> None:
+    """Stream every frame's positions into ``f`` as ``dtype`` (``"<f4"``, ``">f4"``), chunk by
+    chunk, so a cache larger than memory can be written."""
+    from tqdm import tqdm
+
+    with tqdm(total=seq.n_frames, unit="frame", desc=desc, disable=not progress) as bar:
+        for _, block in seq.chunks():
+            f.write(np.ascontiguousarray(block, dtype).tobytes())
+            bar.update(len(block))
+
+
 def check_file(path: str | os.PathLike[str]) -> None:
     """InputError unless ``path`` is an existing, non-empty regular file."""
     p = os.fspath(path)
