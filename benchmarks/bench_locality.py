@@ -148,6 +148,8 @@ def main() -> None:
     ap.add_argument("--model", help="use this bundle instead of training")
     ap.add_argument("--img", help="write the docs pictures into this folder")
     ap.add_argument("--threads", type=int, default=1, help="torch threads for training")
+    ap.add_argument("--locality", type=float, default=None,
+                    help="locality-loss weight (default: the trainer's, on for placed latents)")
     ap.add_argument("--frame-a", type=int, default=0)
     ap.add_argument("--figure-part", default="hand 1", help="body part shown in the mix picture")
     args = ap.parse_args()
@@ -176,7 +178,7 @@ def main() -> None:
         torch.set_num_threads(args.threads)
         cfg = ModelConfig(latent_vertices=[int(v) for v in ext], **LIGHT)
         bundle = train(train_frames, topo, cfg, time_budget=args.time_budget, batch_size=8,
-                       progress=False, log=lambda s: print("  " + s, flush=True))
+                       locality_weight=args.locality, progress=False, log=lambda s: print("  " + s, flush=True))
         train_s = time.time() - t0
         model_path = str(out / "dance-localized.vcmm")
         bundle.save(model_path)

@@ -82,3 +82,40 @@ def test_latent_rows_are_local():
         diff = (ae.decode(z2) - base).norm(dim=2)[0]
     assert float(diff.max()) > 0
     assert float((diff > 1e-6).float().mean()) < 1.0  # some vertices untouched
+
+
+@pytest.mark.parametrize("seam", [0, 1, 2])
+def test_region_restricted_decoder_confines_a_row_to_its_region_plus_seam(seam):
+    # With placed latent vertices the coarse decoder blocks only connect vertices of one
+    # latent region, so a row moves nothing farther than the seam's reach from its region:
+    # exactly zero change there, for any weights. The unrestricted decoder does move it.
+    import numpy as np
+
+    from vcm.models.graph_sampling import latent_regions
+
+    topo = grid_topology(40, 40)
+    keep = [0, 39, 1560, 1599, 820]
+    base_cfg = ModelConfig(n_blocks=4, channels=[8, 16], latent_channels=4, latent_vertices=keep)
+    out = {}
+    for name, cfg in (("local", ModelConfig(**{**base_cfg.to_dict(), "seam_levels": seam})),
+                      ("full", ModelConfig(**{**base_cfg.to_dict(), "seam_levels": None}))):
+        h = build_model_hierarchy(topo, cfg)
+        assert set(keep) <= set(h.latent_vertices.tolist())
+        torch.manual_seed(0)
+        ae = build_model(h, cfg).eval()
+        z = torch.randn(1, h.latent_vertices.size, 4)
+        row = h.latent_vertices.tolist().index(1599)
+        z2 = z.clone()
+        z2[0, row] += 3.0
+        with torch.no_grad():
+            out[name] = (ae.decode(z2) - ae.decode(z)).norm(dim=2)[0].numpy()
+        _, hops, _ = latent_regions(topo.n_vertices, topo.edges(), h.latent_vertices)
+        out[name + "_hops"] = hops[row]
+        assert all(lv.up_mask.any(axis=1).all() for lv in h.levels)  # no empty up row
+    # Reach of the free blocks: r hops of graph k, one of which spans <= (2s-1)**k mesh hops.
+    reach = sum(2 * 3 ** k for k in range(seam))
+    far = out["local_hops"] > reach
+    assert far.sum() > 0.5 * topo.n_vertices
+    assert np.abs(out["local"][far]).max() == 0.0
+    assert out["local"][out["local_hops"] == 0].max() > 0  # its own region does move
+    assert out["full"][far].max() > 1e-4

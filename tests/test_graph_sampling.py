@@ -20,6 +20,7 @@ from vcm.models.graph_sampling import (
     adjacency_from_edges,
     build_hierarchy,
     k_ring,
+    latent_regions,
     link_components,
     sample_vertices,
     suggest_levels,
@@ -482,3 +483,27 @@ def test_link_components_random_clusters_mst(n_clusters, seed):
     new = linked[~(linked[:, None, :] == np.sort(e, 1)[None]).all(-1).any(1)]
     length = np.linalg.norm(pos[new[:, 0]] - pos[new[:, 1]], axis=1).sum()
     assert np.isclose(length, _component_mst_length(n, e, pos), rtol=1e-9, atol=1e-6)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(8, 60), st.floats(0.05, 0.4), st.integers(1, 5), st.integers(0, 2**31 - 1))
+def test_latent_regions_are_the_hop_voronoi_cells(n, p, n_src, seed):
+    rng = np.random.default_rng(seed)
+    a = sp.random(n, n, density=p, random_state=rng, format="coo")
+    edges = np.stack([a.row, a.col], axis=1)
+    src = rng.choice(n, size=min(n_src, n), replace=False)
+    owner, hops, radius = latent_regions(n, edges, src)
+    d = dijkstra(adjacency_from_edges(n, edges), unweighted=True, indices=src)
+    reach = np.isfinite(d.min(axis=0))
+    assert (owner[~reach] == -1).all()
+    # Each reachable vertex belongs to a nearest source (the lowest index among ties).
+    np.testing.assert_array_equal(owner[reach], d[:, reach].argmin(axis=0))
+    assert (owner[src] == np.arange(len(src))).all()
+    for k in range(len(src)):
+        members = owner == k
+        assert (hops[k, members] == 0).all()
+        # Outside: the distance to the nearest member, by brute force.
+        dm = dijkstra(adjacency_from_edges(n, edges), unweighted=True,
+                      indices=np.nonzero(members)[0]).min(axis=0)
+        np.testing.assert_array_equal(hops[k], dm.astype(np.float32))
+        assert radius[k] == d[k, members].max()

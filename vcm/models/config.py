@@ -15,6 +15,8 @@ import numpy as np
 
 #: The paper's D-FAUST latent: about 7 vertices x 9 channels = 63 values.
 PAPER_LATENT_VERTICES = 7
+#: Decoder blocks that may cross region borders when latent vertices are placed by hand.
+DEFAULT_SEAM_LEVELS = 2
 
 
 @dataclass
@@ -43,6 +45,14 @@ class ModelConfig:
         normalisation: per-frame normalisation, ``"rigid"`` (centroid and best-fit rotation
             removed, carried in an extra "global" latent row), ``"centroid"`` or ``"none"``;
             see :mod:`vcm.models.normalisation`.
+        seam_levels: localized decoding. ``None``: the decoder's transpose convolutions use the
+            full kernel radius everywhere, as in the paper. An integer ``k``: only the ``k``
+            finest decoder blocks may cross the border between two latent vertices' regions
+            (their geodesic Voronoi cells); the coarser blocks connect vertices of one region
+            only, so a latent row moves its region plus a seam ``k`` blocks wide and nothing
+            else (see :func:`vcm.models.graph_sampling.restrict_to_regions`). ``"auto"``
+            (default): 2 when ``latent_vertices`` places the latent vertices by hand, else
+            ``None``.
         seed: graph-sampling seed.
     """
 
@@ -57,6 +67,7 @@ class ModelConfig:
     connect_components: bool = True
     max_neighbors: int | None = None
     normalisation: str = "rigid"
+    seam_levels: int | str | None = "auto"
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -73,6 +84,13 @@ class ModelConfig:
             raise ValueError("normalisation must be 'rigid', 'centroid' or 'none'")
         if not self.channels:
             raise ValueError("channels must not be empty")
+        if isinstance(self.seam_levels, str):
+            if self.seam_levels != "auto":
+                raise ValueError("seam_levels must be an integer >= 0, 'auto' or None")
+        elif self.seam_levels is not None:
+            if int(self.seam_levels) < 0:
+                raise ValueError("seam_levels must be >= 0")
+            self.seam_levels = int(self.seam_levels)
 
     # ------------------------------------------------------------------ serialisation
     def to_dict(self) -> dict[str, Any]:
@@ -102,6 +120,12 @@ class ModelConfig:
 
     def keep(self) -> list[int] | None:
         return None if isinstance(self.latent_vertices, str) else list(self.latent_vertices)
+
+    def resolved_seam_levels(self) -> int | None:
+        """``seam_levels`` with ``"auto"`` decided (see the class docstring)."""
+        if self.seam_levels == "auto":
+            return DEFAULT_SEAM_LEVELS if self.keep() else None
+        return self.seam_levels  # type: ignore[return-value]
 
 
 def choose_levels(counts: Sequence[int], target: int) -> int:
