@@ -41,6 +41,7 @@ from vcm.formats import read_sequence  # noqa: E402
 from vcm.formats.render import render_png  # noqa: E402
 from vcm.models.bundle import ModelBundle  # noqa: E402
 from vcm.models.config import ModelConfig  # noqa: E402
+from vcm.models.graph_sampling import latent_regions  # noqa: E402
 from vcm.models.latent_edit import (  # noqa: E402
     body_part_labels,
     change_colours,
@@ -55,6 +56,8 @@ from vcm.models.latent_edit import (  # noqa: E402
 #: to a few percent of the bounding-box diagonal (the default channels get ~2 epochs a minute
 #: on the 7,061-vertex dance mesh here).
 LIGHT = dict(channels=[16, 16, 32, 32], basis_size=8, max_neighbors=12)
+#: Reach of the two free (finest) decoder blocks of the default seam_levels=2, in mesh hops.
+SEAM_HOPS = 8
 
 
 def energy_shares(influence: np.ndarray, owner: np.ndarray, top: int) -> tuple[np.ndarray, np.ndarray]:
@@ -148,8 +151,9 @@ def main() -> None:
     ap.add_argument("--model", help="use this bundle instead of training")
     ap.add_argument("--img", help="write the docs pictures into this folder")
     ap.add_argument("--threads", type=int, default=1, help="torch threads for training")
-    ap.add_argument("--locality", type=float, default=None,
-                    help="locality-loss weight (default: the trainer's, on for placed latents)")
+    ap.add_argument("--seam-levels", default="auto",
+                    help="ModelConfig.seam_levels: 'auto' (2 with placed latent vertices), "
+                         "'none' (unrestricted decoder, as in the paper) or an integer")
     ap.add_argument("--frame-a", type=int, default=0)
     ap.add_argument("--figure-part", default="hand 1", help="body part shown in the mix picture")
     args = ap.parse_args()
@@ -176,9 +180,11 @@ def main() -> None:
         from vcm.models.training import train
 
         torch.set_num_threads(args.threads)
-        cfg = ModelConfig(latent_vertices=[int(v) for v in ext], **LIGHT)
+        seam = {"auto": "auto", "none": None}.get(args.seam_levels.lower(), args.seam_levels)
+        cfg = ModelConfig(latent_vertices=[int(v) for v in ext],
+                          seam_levels=seam if seam in ("auto", None) else int(seam), **LIGHT)
         bundle = train(train_frames, topo, cfg, time_budget=args.time_budget, batch_size=8,
-                       locality_weight=args.locality, progress=False, log=lambda s: print("  " + s, flush=True))
+                       progress=False, log=lambda s: print("  " + s, flush=True))
         train_s = time.time() - t0
         model_path = str(out / "dance-localized.vcmm")
         bundle.save(model_path)
@@ -223,10 +229,13 @@ def main() -> None:
     # ---------------------------------------------------------------- mixing
     a = args.frame_a
     b = far_frame(pos, a)
+    # Distance from each latent row's geodesic region, for the change beyond the seam.
+    _, hops, _ = latent_regions(topo.n_vertices, topo.edges(), bundle.latent_vertices)
     mix_rows, reports = [], {}
     for lab in labels[1:]:
         rep = mix_report(bundle, pos[a], pos[b], [rows_of[lab]], fields)
         s = rep.summary()
+        s["beyond_seam_max"] = float(rep.change[hops[rows_of[lab]] > SEAM_HOPS].max())
         reports[lab] = (rep, s)
         mix_rows.append([
             lab, rows_of[lab], s["region_vertices"], f"{s['inside_mean']:.4f}",
@@ -234,12 +243,13 @@ def main() -> None:
             f"{s['inside_mean'] / max(s['outside_mean'], 1e-30):.1f}x",
             f"{s['outside_p95']:.4f}", f"{s['outside_max']:.4f}",
             f"{s['outside_mean'] / s['recon_mean']:.2f}",
-            f"{s['outside_p95'] / s['recon_p95']:.2f}"])
+            f"{s['outside_p95'] / s['recon_p95']:.2f}", f"{s['beyond_seam_max']:.2g}"])
     recon_a = reports[labels[1]][1]
 
     stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     machine = f"{platform.machine()}, {os.cpu_count()} CPU cores (shared), {platform.python_version()}"
-    md = [f"Measured {stamp} on {machine}; model {model_path}"
+    seam_cfg = bundle.metadata["config"].get("seam_levels")
+    md = [f"Measured {stamp} on {machine}; decoder seam_levels={seam_cfg!r}; model {model_path}"
           + (f", trained {train_s:.0f} s" if train_s else "") + f"; latent {bundle.latent_shape[0]}"
           f" x {bundle.latent_shape[1]} = {n_values} values; reconstruction error over all "
           f"{seq.n_frames} frames: mean {err.mean():.4f} ({100 * err.mean() / diag:.2f}% of the "
@@ -257,12 +267,13 @@ def main() -> None:
           md_table(["part taken from B", "latent", "region", "inside: mean change",
                     "inside: change if all rows taken", "outside: mean", "inside/outside",
                     "outside: p95", "outside: max", "outside mean / recon mean",
-                    "outside p95 / recon p95"], mix_rows)]
+                    "outside p95 / recon p95", f"max beyond {SEAM_HOPS} hops"], mix_rows)]
     text = "\n".join(md)
     print(text)
     (out / "results.md").write_text(text + "\n")
     (out / "results.json").write_text(json.dumps({
         "date": stamp, "machine": machine, "model": model_path, "train_seconds": train_s,
+        "seam_levels": seam_cfg, "epochs": bundle.metadata.get("training", {}).get("epochs"),
         "extremities": dict(zip(labels, map(int, ext), strict=True)),
         "recon_mean": float(err.mean()), "recon_p95": float(np.percentile(err, 95)),
         "bbox_diagonal": diag, "receptive_fields": fields.table(),

@@ -20,6 +20,7 @@ from click.testing import CliRunner
 from vcm.cli.main import main
 from vcm.formats import MeshSequence, Topology, read_sequence, write_sequence
 from vcm.models.config import ModelConfig
+from vcm.models.graph_sampling import latent_regions
 from vcm.models.latent_edit import (
     body_part_labels,
     geodesic_extremities,
@@ -65,11 +66,23 @@ def dance(shared_data: Path):
     return pos, seq.topology, ext, bundle
 
 
+@pytest.fixture(scope="module")
+def dance_tables(shared_data: Path):
+    """Dance topology and its extremities, for tests that need no trained model."""
+    path = shared_data / "dance" / "frames.tar.xz"
+    if not path.is_file():
+        pytest.skip(f"dance frames not found at {path}")
+    seq = read_sequence(path)
+    pos0 = seq.read(0, 1)[0]
+    return seq.topology, geodesic_extremities(pos0, seq.topology.edges(), 5)
+
+
 @pytest.mark.slow
 def test_mixing_one_body_part_changes_only_that_part(dance) -> None:
-    pos, _, ext, bundle = dance
+    pos, topo, ext, bundle = dance
     lv = [int(v) for v in bundle.latent_vertices]
     assert all(int(v) in lv for v in ext), (ext, lv)
+    assert bundle.metadata["config"]["seam_levels"] == "auto"  # placed: region-restricted decoder
     labels = body_part_labels(pos[0], ext)
     assert labels[0] == "torso" and sorted(labels[1:]) == ["foot 1", "foot 2", "hand 1",
                                                           "hand 2", "head"]
@@ -79,40 +92,63 @@ def test_mixing_one_body_part_changes_only_that_part(dance) -> None:
     assert max(heights["foot 1"], heights["foot 2"]) < heights["torso"]
 
     recon = bundle.decode(bundle.encode(pos))
-    recon_mean = float(np.linalg.norm(recon - pos, axis=2).mean())
+    err = np.linalg.norm(recon - pos, axis=2)
+    recon_mean, recon_p95 = float(err.mean()), float(np.percentile(err, 95))
     fields = receptive_fields(bundle)
+    _, hops, _ = latent_regions(topo.n_vertices, topo.edges(), bundle.latent_vertices)
     a = 0
     centred = pos - pos.mean(axis=1, keepdims=True)
     b = int(np.linalg.norm(centred - centred[a], axis=2).mean(axis=1).argmax())  # far pose
+    diag = float(np.linalg.norm(np.ptp(pos.reshape(-1, 3), axis=0)))
 
-    ratios = {}
     for lab, v in zip(labels[1:], ext[1:], strict=True):
-        s = mix_report(bundle, pos[a], pos[b], [lv.index(int(v))], fields).summary()
-        ratios[lab] = s["inside_mean"] / s["outside_mean"]
-        # The region moves clearly more than the rest of the body ...
-        assert ratios[lab] > 1.5, (lab, s)
-        # ... and the rest stays within the model's reconstruction error: on average well
-        # inside it, and 95 % of the outside vertices within 1.5x the mean error. (Measured
-        # on this 60-epoch model, ~0.07 mean error: ratios >= 1.96, outside mean <= 0.45x,
-        # outside p95 <= 1.12x the mean error. A better-trained model leaks about as much in
-        # absolute terms, so relative to its smaller error the bounds are looser there; see
-        # docs/localized.md.)
-        assert s["outside_mean"] < 0.6 * recon_mean, (lab, s, recon_mean)
-        assert s["outside_p95"] < 1.5 * recon_mean, (lab, s, recon_mean)
-    # At least one part (a foot, in the measurements) is strongly local: > 3x, and its
-    # outside 95th percentile is below the mean reconstruction error.
-    best = max(ratios, key=ratios.get)
-    s = mix_report(bundle, pos[a], pos[b], [lv.index(int(ext[labels.index(best)]))],
-                   fields).summary()
-    assert ratios[best] > 3.0 and s["outside_p95"] <= recon_mean, (best, ratios, s, recon_mean)
+        row = lv.index(int(v))
+        rep = mix_report(bundle, pos[a], pos[b], [row], fields)
+        s = rep.summary()
+        # The region moves, by most of what replacing every row would move it ...
+        assert s["inside_mean"] > 0.5 * s["inside_target_mean"], (lab, s)
+        assert s["inside_mean"] > 20 * s["outside_mean"], (lab, s)
+        # ... and the rest of the body stays within the model's reconstruction error: its
+        # mean change is a small fraction of the mean error, 95 % of it is below the error's
+        # 95th percentile. (Measured on a 240 s model: outside mean 0.01-0.07x the mean
+        # error, outside p95 0; docs/localized.md.)
+        assert s["outside_mean"] < 0.25 * recon_mean, (lab, s, recon_mean)
+        assert s["outside_p95"] < 0.5 * recon_p95, (lab, s, recon_p95)
+        # Beyond the seam (8 hops from the row's geodesic region: the reach of the two
+        # finest decoder blocks) nothing moves at all, by construction of the decoder.
+        far = hops[row] > 8
+        assert far.sum() > 0.5 * topo.n_vertices
+        assert float(rep.change[far].max()) < 1e-5 * diag, (lab, float(rep.change[far].max()))
 
-    # Control: taking every latent row from B moves the outside of a region far more than a
-    # one-row mix does, and breaks the bound above, so the criteria can tell local from
-    # global edits (measured: 1.5x the mean reconstruction error, 6x the best part's leak).
+    # Control: taking every latent row from B moves the rest of the body, and breaks the
+    # bounds above, so they can tell a local edit from a global one.
+    head = lv.index(int(ext[labels.index("head")]))
     all_rows = mix_report(bundle, pos[a], pos[b], range(bundle.n_latent_vertices), fields)
-    head_region = fields.owner == lv.index(int(ext[labels.index("head")]))
-    outside_all = float(all_rows.change[~head_region].mean())
-    assert outside_all > 0.6 * recon_mean and outside_all > 2 * s["outside_mean"], outside_all
+    outside_all = float(all_rows.change[fields.owner != head].mean())
+    assert outside_all > recon_mean, (outside_all, recon_mean)
+
+
+def test_unrestricted_decoder_leaks_everywhere(dance_tables) -> None:
+    """Without the region restriction (the paper's decoder) one row reaches the whole mesh."""
+    import torch
+
+    from vcm.models.training import build_model, build_model_hierarchy
+
+    topo, ext = dance_tables
+    for seam, expect_far_zero in ((None, False), ("auto", True)):
+        cfg = ModelConfig(latent_vertices=[int(v) for v in ext], seam_levels=seam, **LIGHT)
+        h = build_model_hierarchy(topo, cfg)
+        torch.manual_seed(0)
+        ae = build_model(h, cfg).eval()
+        row = h.latent_vertices.tolist().index(int(ext[1]))
+        z = torch.randn(1, h.latent_vertices.size, cfg.latent_channels)
+        z2 = z.clone()
+        z2[0, row] += 1.0
+        with torch.no_grad():
+            change = (ae.decode(z2) - ae.decode(z)).norm(dim=2)[0].numpy()
+        _, hops, _ = latent_regions(topo.n_vertices, topo.edges(), h.latent_vertices)
+        far = hops[row] > 8
+        assert (float(change[far].max()) == 0.0) == expect_far_zero, (seam, change[far].max())
 
 
 # --------------------------------------------------------------------------- CLI

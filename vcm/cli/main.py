@@ -219,10 +219,6 @@ def convert(inputs: tuple[str, ...], output: str, topology: str | None, fmt: str
               help="Share of frames held out for validation.")
 @click.option("--laplacian", type=float, default=0.0, show_default=True,
               help="Weight of the L1 Laplacian loss (the paper's high-resolution setting).")
-@click.option("--locality", type=float, metavar="WEIGHT",
-              help="Weight of the locality loss, which keeps a latent vertex's edits inside its "
-                   "region (default: 1 with --latent-vertices, else 0; costs one extra decoder "
-                   "pass per step).")
 @click.option("--lr", type=float, help="Peak learning rate (default from the schedule).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed for sampling, split, init.")
 @click.option("--resume", metavar="CHECKPOINT", help="Continue from a training checkpoint.")
@@ -231,8 +227,8 @@ def convert(inputs: tuple[str, ...], output: str, topology: str | None, fmt: str
 @_user_errors
 def train(frames: tuple[str, ...], output: str, topology: str | None, config_path: str | None,
           latent_vertices: str | None, epochs: int | None, time_budget: float | None,
-          val_fraction: float, laplacian: float, locality: float | None, lr: float | None,
-          seed: int, resume: str | None, float16: bool, device: str | None) -> None:
+          val_fraction: float, laplacian: float, lr: float | None, seed: int, resume: str | None,
+          float16: bool, device: str | None) -> None:
     """Fit a fully convolutional mesh autoencoder to a sequence and save a model bundle.
 
     The architecture follows the paper (vcConv / vcTransConv residual blocks with vdDownRes /
@@ -242,8 +238,9 @@ def train(frames: tuple[str, ...], output: str, topology: str | None, config_pat
     encoder and decoder, the cells, the topology hash and the training record.
 
     With --latent-vertices the codes become handles: each latent vertex's row governs the
-    region of the mesh nearest to it (see `vcm latents`, `vcm mix`, `vcm interpolate`), and the
-    locality loss teaches the decoder to leave the rest of the mesh alone when one row changes.
+    region of the mesh nearest to it (see `vcm latents`, `vcm mix`, `vcm interpolate`): the
+    coarse decoder blocks connect vertices of one region only, so editing one row leaves the
+    rest of the mesh alone (model config `seam_levels`).
 
     \b
     Examples:
@@ -276,8 +273,7 @@ def train(frames: tuple[str, ...], output: str, topology: str | None, config_pat
         config = dataclasses.replace(config, latent_vertices=keep)
     bundle = train_model(
         seq.positions, seq.topology, config, val_fraction=val_fraction, epochs=epochs,
-        time_budget=time_budget, lr=lr, laplacian_weight=laplacian, locality_weight=locality,
-        seed=seed, resume=resume,
+        time_budget=time_budget, lr=lr, laplacian_weight=laplacian, seed=seed, resume=resume,
         progress=True, device=device, float16=float16,
         checkpoint=str(Path(output).with_suffix(".ckpt")),
     )

@@ -29,12 +29,7 @@ from vcm.formats.topology import Topology
 from vcm.models.autoencoder import MeshAutoencoder
 from vcm.models.bundle import ModelBundle
 from vcm.models.config import ModelConfig, auto_basis_size, choose_levels
-from vcm.models.graph_sampling import (
-    Hierarchy,
-    build_hierarchy,
-    latent_regions,
-    restrict_to_regions,
-)
+from vcm.models.graph_sampling import Hierarchy, build_hierarchy, latent_regions, restrict_to_regions
 from vcm.models.normalisation import GLOBAL_VALUES, Normalisation
 
 #: Wall-clock budget when neither ``epochs`` nor ``time_budget`` is given (seconds).
@@ -46,12 +41,6 @@ DEFAULT_LR = 1e-3
 #: segment between two training poses, as unseen poses are not all inside it.
 MIXUP_EXTRAPOLATION = 0.25
 PAPER_LR = 1e-4
-#: Locality weight used when latent vertices are placed by hand and none is given.
-DEFAULT_LOCALITY_WEIGHT = 1.0
-#: Width of the ramp outside a latent region over which the locality loss grows from 0 to full
-#: weight, as a fraction of the mean region radius (in hops): a mixed region meets the rest of
-#: the mesh in a seam of this width instead of a crease at the region's border.
-LOCALITY_SEAM = 0.1
 
 
 # --------------------------------------------------------------------------- helpers
@@ -141,13 +130,6 @@ class Trainer:
         mixup: fraction of each batch replaced by random blends ``l x_i + (1-l) x_j`` of two
             training frames (``l`` uniform in -0.25..1.25), in normalised (aligned) space. Teaches the
             network the span of the training poses, which is what unseen poses mostly lie in.
-        locality_weight: weight of the locality loss (0 = off; ``None`` = on, at
-            :data:`DEFAULT_LOCALITY_WEIGHT`, exactly when ``config.latent_vertices`` places the
-            latent vertices by hand). Each step also decodes the batch's latents with one latent
-            row moved part of the way to another frame's row and penalises (L1) how much that
-            moves the vertices outside the row's region (its geodesic Voronoi cell, with a soft
-            seam): what makes mixing and interpolating one region leave the rest of the mesh
-            alone. Costs one extra decoder pass per step.
         seed: seeds the split, the init and the batch order (same seed, same model on CPU).
         device: torch device; ``None`` uses CUDA when torch sees one.
         log: called with one-line status messages.
@@ -156,8 +138,7 @@ class Trainer:
     def __init__(self, positions: np.ndarray, topology: Topology,
                  config: ModelConfig | None = None, *, val_fraction: float = 0.1,
                  lr: float | None = None, schedule: str = "cosine", batch_size: int = 16,
-                 laplacian_weight: float = 0.0, mixup: float = 0.5,
-                 locality_weight: float | None = None, seed: int = 0,
+                 laplacian_weight: float = 0.0, mixup: float = 0.5, seed: int = 0,
                  device: str | None = None, log: Callable[[str], None] | None = None) -> None:
         positions = np.asarray(positions)
         if positions.ndim != 3 or positions.shape[2] != 3:
@@ -183,11 +164,6 @@ class Trainer:
         self.batch_size = int(batch_size)
         self.laplacian_weight = float(laplacian_weight)
         self.mixup = float(mixup)
-        if locality_weight is None:
-            locality_weight = DEFAULT_LOCALITY_WEIGHT if self.config.keep() else 0.0
-        if locality_weight < 0:
-            raise ValueError("locality_weight must be >= 0")
-        self.locality_weight = float(locality_weight)
         self.log = log or (lambda msg: None)
         self.device = torch.device(device if device is not None
                                    else ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -214,8 +190,6 @@ class Trainer:
             deg = torch.zeros(topology.n_vertices, device=self.device)
             deg.index_add_(0, e.reshape(-1), torch.ones(e.numel(), device=self.device))
             self._lap = (e, deg.clamp_min(1))
-        if self.locality_weight > 0:
-            self._outside = torch.from_numpy(self._outside_weights()).to(self.device)
         self.epoch = 0
         self.step = 0
         self.elapsed = 0.0
@@ -249,42 +223,13 @@ class Trainer:
         return 100.0 * err / self.diag if self.diag > 0 else math.nan
 
     # ------------------------------------------------------------------ training
-    def _outside_weights(self) -> np.ndarray:
-        """``[L, V]`` float32 locality-loss weight of each vertex for each latent row: 0 in the
-        row's geodesic region, ramping to 1 over a seam outside it."""
-        lv0 = self.hierarchy.levels[0] if self.hierarchy.levels else None
-        edges = lv0.fine_edges if lv0 is not None else self.topology.edges()
-        _, hops, radius = latent_regions(self.topology.n_vertices, edges,
-                                         self.hierarchy.latent_vertices)
-        seam = max(1.0, LOCALITY_SEAM * float(radius.mean()))
-        w = np.clip(hops / seam, 0.0, 1.0)
-        w[~np.isfinite(hops)] = 1.0
-        return w.astype(np.float32)
-
-    def _locality_loss(self, z: torch.Tensor, pred: torch.Tensor) -> torch.Tensor:
-        """Mean L1 change outside a row's region when that row moves towards another frame's."""
-        n, n_rows = z.shape[0], z.shape[1]
-        g = self._gen
-        zd = z.detach()
-        partner = zd[torch.randperm(n, generator=g).to(self.device)]
-        row = torch.randint(n_rows, (n,), generator=g).to(self.device)
-        alpha = torch.rand(n, generator=g).to(zd)
-        onehot = torch.nn.functional.one_hot(row, n_rows).to(zd)
-        z_mix = zd + (onehot * alpha[:, None])[:, :, None] * (partner - zd)
-        change = (self.model.decode(z_mix) - pred.detach()).abs().sum(dim=2)  # [n, V]
-        w = self._outside[row]
-        return (w * change).sum() / (3 * w.sum()).clamp_min(1.0)
-
     def _loss(self, xb: torch.Tensor) -> torch.Tensor:
-        z = self.model.encode(xb)
-        pred = self.model.decode(z)
+        pred = self.model(xb)
         loss = (pred - xb).abs().mean()
         if self.laplacian_weight > 0:
             e, deg = self._lap
             loss = loss + self.laplacian_weight * (
                 laplacian(pred, e, deg) - laplacian(xb, e, deg)).abs().mean()
-        if self.locality_weight > 0:
-            loss = loss + self.locality_weight * self._locality_loss(z, pred)
         return loss
 
     def _augment(self, xb: torch.Tensor) -> torch.Tensor:
@@ -393,7 +338,6 @@ class Trainer:
             "config": self.config.to_dict(), "seed": self.seed, "schedule": self.schedule,
             "lr": self.lr, "batch_size": self.batch_size,
             "laplacian_weight": self.laplacian_weight, "mixup": self.mixup,
-            "locality_weight": self.locality_weight,
             "val_idx": self.val_idx, "train_idx": self.train_idx,
             "model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
             "epoch": self.epoch, "step": self.step, "elapsed": self.elapsed,
@@ -452,8 +396,7 @@ class Trainer:
             "val_error_percent_bbox": self.percent(self.best_val),
             "initial_val_error": self.initial_val, "bbox_diagonal": self.diag,
             "lr": self.lr, "schedule": self.schedule, "batch_size": self.batch_size,
-            "laplacian_weight": self.laplacian_weight, "mixup": self.mixup,
-            "locality_weight": self.locality_weight, "seed": self.seed,
+            "laplacian_weight": self.laplacian_weight, "mixup": self.mixup, "seed": self.seed,
             "device": str(self.device), "torch": torch.__version__,
             "parameters": model.n_parameters(),
             "vertex_counts": self.hierarchy.vertex_counts,
@@ -470,8 +413,8 @@ class Trainer:
 def train(positions: np.ndarray, topology: Topology, config: ModelConfig | None = None, *,
           val_fraction: float = 0.1, epochs: int | None = None,
           time_budget: float | None = None, lr: float | None = None, schedule: str = "cosine",
-          batch_size: int = 16, laplacian_weight: float = 0.0, mixup: float = 0.5,
-          locality_weight: float | None = None, seed: int = 0, resume: str | os.PathLike[str] | None = None,
+          batch_size: int = 16, laplacian_weight: float = 0.0, mixup: float = 0.5, seed: int = 0,
+          resume: str | os.PathLike[str] | None = None,
           checkpoint: str | os.PathLike[str] | None = None, progress: bool = True,
           device: str | None = None, float16: bool = False,
           log: Callable[[str], None] | None = None) -> ModelBundle:
@@ -484,7 +427,7 @@ def train(positions: np.ndarray, topology: Topology, config: ModelConfig | None 
     """
     tr = Trainer(positions, topology, config, val_fraction=val_fraction, lr=lr,
                  schedule=schedule, batch_size=batch_size, laplacian_weight=laplacian_weight,
-                 mixup=mixup, locality_weight=locality_weight, seed=seed, device=device, log=log)
+                 mixup=mixup, seed=seed, device=device, log=log)
     if resume is not None and os.path.exists(resume):
         tr.load_checkpoint(resume)
     elif resume is not None:
