@@ -228,3 +228,62 @@ def test_cli_bad_latent_vertex_is_one_line_exit_2(tiny_model, tmp_path: Path, ar
     lines = err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("vcm: error: ") and "Traceback" not in err
     assert not (tmp_path / "m.obj").exists() and not (tmp_path / "x").exists()
+
+
+def test_cli_encode_edit_decode_latent_file(tiny_model, tmp_path: Path) -> None:
+    from vcm.formats.latent_file import read_latents
+    from vcm.models.bundle import ModelBundle
+
+    model, a, b, n_vertices, n_lv = tiny_model
+    bundle = ModelBundle.load(model)
+    codes = tmp_path / "codes.npz"
+    code, out, err = run("encode", a, b, "-m", model, "-o", codes)
+    assert code == 0, err
+    lat = read_latents(codes)
+    assert lat.latents.shape == (2, *bundle.latent_shape)
+    assert lat.model_hash == bundle.decoder_hash and lat.global_row == bundle.has_global_row
+    np.testing.assert_array_equal(lat.latent_vertices, bundle.latent_vertices)
+    assert lat.frame_names is not None and len(lat.frame_names) == 2
+    frames = np.concatenate([read_sequence(p).positions for p in (a, b)])
+    np.testing.assert_allclose(lat.latents, bundle.encode(frames), atol=1e-6)
+    code, out, err = run("info", codes)
+    assert code == 0 and "vcm latent codes" in out, (out, err)
+
+    # Edit with numpy (B's row 1 into A), decode: the same shape `vcm mix --take 1` gives.
+    with np.load(codes) as d:
+        arrays = {k: d[k] for k in d.files}
+    arrays["latents"][0, 1] = arrays["latents"][1, 1]
+    edited = tmp_path / "edited.npz"
+    np.savez(edited, **arrays)
+    decoded = tmp_path / "decoded.npz"
+    code, out, err = run("decode", edited, "-m", model, "-o", decoded)
+    assert code == 0, err
+    mixed = tmp_path / "mixed.obj"
+    assert run("mix", a, b, "--take", "1", "-m", model, "-o", mixed)[0] == 0
+    np.testing.assert_allclose(read_sequence(decoded).positions[0],
+                               read_sequence(mixed).positions[0], atol=1e-4)  # OBJ digits
+
+
+def test_cli_decode_rejects_foreign_or_broken_latent_files(tiny_model, tmp_path: Path) -> None:
+    model, a, b, _, _ = tiny_model
+    codes = tmp_path / "codes.npz"
+    assert run("encode", a, "-m", model, "-o", codes)[0] == 0
+    with np.load(codes) as d:
+        arrays = {k: d[k] for k in d.files}
+    cases = {}
+    cases["other-model"] = {**arrays, "model_hash": np.asarray("0" * 64)}
+    cases["version"] = {**arrays, "version": np.asarray(2, np.int64)}
+    cases["nan"] = {**arrays, "latents": np.full_like(arrays["latents"], np.nan)}
+    cases["rows"] = {**arrays, "latents": arrays["latents"][:, :-1]}
+    for name, content in cases.items():
+        np.savez(tmp_path / f"{name}.npz", **content)
+    (tmp_path / "truncated.npz").write_bytes(codes.read_bytes()[:200])
+    expect = {"other-model": "another model", "version": "version 2", "nan": "NaN",
+              "rows": "shape", "truncated": "cannot read"}
+    for name, words in expect.items():
+        out_dir = tmp_path / f"out-{name}"
+        code, out, err = run("decode", tmp_path / f"{name}.npz", "-m", model, "-o", out_dir)
+        assert code == 2, (name, code, out, err)
+        lines = err.strip().splitlines()
+        assert len(lines) == 1 and words in lines[0] and f"{name}.npz" in lines[0], (name, err)
+        assert not out_dir.exists()

@@ -33,6 +33,10 @@ def _user_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
         except VcmError as err:
             click.echo(f"vcm: error: {err}", err=True)
             sys.exit(EXIT_USER_ERROR)
+        except BrokenPipeError:  # the reader went away (`vcm info ... | head`): not an error
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+            sys.exit(1)
         except OSError as err:  # disk full, permission denied, missing directory
             where = f"{err.filename}: " if err.filename else ""
             click.echo(f"vcm: error: {where}{err.strerror or err}", err=True)
@@ -83,6 +87,12 @@ def _read(paths: tuple[str, ...], topology: str | None):
     return read_sequence(list(paths), topology=topology)
 
 
+def _is_latent_file(path: str) -> bool:
+    from vcm.formats.latent_file import is_latent_file
+
+    return is_latent_file(path)
+
+
 def _fmt_bytes(n: float) -> str:
     for unit in ("B", "KiB", "MiB", "GiB"):
         if n < 1024 or unit == "GiB":
@@ -124,7 +134,7 @@ def main() -> None:
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of text.")
 @_user_errors
 def info(paths: tuple[str, ...], topology: str | None, as_json: bool) -> None:
-    """Describe a mesh sequence, a .vcm stream or a .vcmm model bundle.
+    """Describe a mesh sequence, a .vcm stream, a .vcmm model bundle or a latent file.
 
     For a sequence: frames, vertices, cells and their kind, connected components, boundary
     and non-manifold edges, bounding box and the topology hash (equal hashes mean identical
@@ -145,6 +155,10 @@ def info(paths: tuple[str, ...], topology: str | None, as_json: bool) -> None:
         from vcm.models.bundle import ModelBundle
 
         data = ModelBundle.load(paths[0]).info()
+    elif len(paths) == 1 and paths[0].endswith(".npz") and _is_latent_file(paths[0]):
+        from vcm.formats.latent_file import read_latents
+
+        data = read_latents(paths[0]).info()
     else:
         seq = _read(paths, topology)
         topo = seq.topology
@@ -472,6 +486,72 @@ def _write_frames(positions: Any, bundle: Any, output: str, fmt: str | None = No
 
 
 # --------------------------------------------------------------------------- localized latents
+@main.command(context_settings=CONTEXT)
+@click.argument("frames", nargs=-1, required=True)
+@click.option("-m", "--model", required=True, metavar="MODEL.vcmm", help="Model bundle (full).")
+@click.option("-o", "--output", required=True, metavar="LATENTS.npz", help="Latent file to write.")
+@click.option("--topology", "-t", metavar="FILE", help="Mesh file with the cells, for PC2/MDD input.")
+@_user_errors
+def encode(frames: tuple[str, ...], model: str, output: str, topology: str | None) -> None:
+    """Encode frames to latent codes [T, R, C], one row per latent vertex (+ a global row).
+
+    The file is an .npz that numpy reads directly (`latents`, `latent_vertices`, ...; spec in
+    docs/format.md): edit or blend rows there, then `vcm decode` it. Row i belongs to the
+    latent vertex listed as `latent i` by `vcm latents`.
+
+    \b
+    Examples:
+      vcm encode seq/*.obj -m body.vcmm -o codes.npz
+      python -c "import numpy as np; d = dict(np.load('codes.npz')); ..."
+      vcm decode codes.npz -m body.vcmm -o edited/
+    """
+    import numpy as np
+    from tqdm.auto import tqdm
+
+    from vcm.formats.latent_file import write_latents
+
+    bundle = _load_bundle(model)
+    seq = _read(frames, topology)
+    bundle.check_topology(seq.topology, what=seq.name or frames[0])
+    z = np.empty((seq.n_frames, *bundle.latent_shape), np.float32)
+    with tqdm(total=seq.n_frames, unit="fr", desc="encode", disable=seq.n_frames < 64) as bar:
+        for start, chunk in seq.chunks(256):
+            z[start:start + len(chunk)] = bundle.encode(chunk)
+            bar.update(len(chunk))
+    write_latents(output, z, bundle.latent_vertices, bundle.has_global_row, bundle.decoder_hash,
+                  seq.frame_names)
+    click.echo(f"wrote {output}: {seq.n_frames} frames x {z.shape[1]} rows x {z.shape[2]} "
+               "channels")
+
+
+@main.command(context_settings=CONTEXT)
+@click.argument("latents_path", metavar="LATENTS.npz")
+@click.option("-m", "--model", required=True, metavar="MODEL.vcmm",
+              help="Model bundle (full or decoder-only) that made the latents.")
+@click.option("-o", "--output", required=True, metavar="OUT",
+              help="Directory of per-frame meshes, or one .npz/.pc2/.mdd/.obj file.")
+@click.option("--format", "fmt", type=click.Choice(["obj", "ply", "off"]), help="Per-frame format.")
+@_user_errors
+def decode(latents_path: str, model: str, output: str, fmt: str | None) -> None:
+    """Decode a latent file written by `vcm encode` (and maybe edited) back to meshes.
+
+    \b
+    Example:
+      vcm decode codes.npz -m body.vcmm -o frames/
+    """
+    from vcm.errors import TopologyMismatchError
+    from vcm.formats.latent_file import read_latents
+
+    lat = read_latents(latents_path)
+    bundle = _load_bundle(model)
+    if lat.model_hash != bundle.decoder_hash:
+        raise TopologyMismatchError("these latents were made by another model (model hash "
+                                    f"{lat.model_hash[:12]}..., {model} is "
+                                    f"{bundle.decoder_hash[:12]}...)", latents_path)
+    _write_frames(bundle.decode(lat.latents), bundle, output, fmt)
+    click.echo(f"wrote {lat.n_frames} frames to {output}")
+
+
 @main.command(context_settings=CONTEXT)
 @click.argument("model", metavar="MODEL.vcmm")
 @click.option("--export", "export_path", metavar="RECEPTIVE.ply",
