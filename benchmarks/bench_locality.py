@@ -154,6 +154,7 @@ def main() -> None:
     ap.add_argument("--seam-levels", default="auto",
                     help="ModelConfig.seam_levels: 'auto' (2 with placed latent vertices), "
                          "'none' (unrestricted decoder, as in the paper) or an integer")
+    ap.add_argument("--laplacian", type=float, default=0.0, help="Laplacian loss weight")
     ap.add_argument("--frame-a", type=int, default=0)
     ap.add_argument("--figure-part", default="hand 1", help="body part shown in the mix picture")
     args = ap.parse_args()
@@ -184,7 +185,7 @@ def main() -> None:
         cfg = ModelConfig(latent_vertices=[int(v) for v in ext],
                           seam_levels=seam if seam in ("auto", None) else int(seam), **LIGHT)
         bundle = train(train_frames, topo, cfg, time_budget=args.time_budget, batch_size=8,
-                       progress=False, log=lambda s: print("  " + s, flush=True))
+                       laplacian_weight=args.laplacian, progress=False, log=lambda s: print("  " + s, flush=True))
         train_s = time.time() - t0
         model_path = str(out / "dance-localized.vcmm")
         bundle.save(model_path)

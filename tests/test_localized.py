@@ -51,30 +51,25 @@ def _train(positions, topology, config, **kw):
 
 # --------------------------------------------------------------------------- dance
 @pytest.fixture(scope="module")
-def dance(shared_data: Path):
+def dance_sequence(shared_data: Path):
+    """The dance sequence and the geodesic extremities of its first frame."""
     path = shared_data / "dance" / "frames.tar.xz"
     if not path.is_file():
         pytest.skip(f"dance frames not found at {path}")
     seq = read_sequence(path)
     pos = seq.positions
-    ext = geodesic_extremities(pos[0], seq.topology.edges(), 5)
-    cfg = ModelConfig(latent_vertices=[int(v) for v in ext], **LIGHT)
-    # 60 epochs on every 4th frame: ~75 s on one shared core; the time budget bounds slower
-    # machines (they get fewer epochs and a larger reconstruction error, which the criteria
-    # below are relative to).
-    bundle = _train(pos[::4], seq.topology, cfg, epochs=60, time_budget=110.0, batch_size=8)
-    return pos, seq.topology, ext, bundle
+    return pos, seq.topology, geodesic_extremities(pos[0], seq.topology.edges(), 5)
 
 
 @pytest.fixture(scope="module")
-def dance_tables(shared_data: Path):
-    """Dance topology and its extremities, for tests that need no trained model."""
-    path = shared_data / "dance" / "frames.tar.xz"
-    if not path.is_file():
-        pytest.skip(f"dance frames not found at {path}")
-    seq = read_sequence(path)
-    pos0 = seq.read(0, 1)[0]
-    return seq.topology, geodesic_extremities(pos0, seq.topology.edges(), 5)
+def dance(dance_sequence):
+    pos, topo, ext = dance_sequence
+    cfg = ModelConfig(latent_vertices=[int(v) for v in ext], **LIGHT)
+    # 60 epochs on every 4th frame: ~45-75 s on one shared core; the time budget bounds slower
+    # machines (they get fewer epochs and a larger reconstruction error, which the criteria
+    # below are relative to).
+    bundle = _train(pos[::4], topo, cfg, epochs=60, time_budget=110.0, batch_size=8)
+    return pos, topo, ext, bundle
 
 
 @pytest.mark.slow
@@ -128,13 +123,13 @@ def test_mixing_one_body_part_changes_only_that_part(dance) -> None:
     assert outside_all > recon_mean, (outside_all, recon_mean)
 
 
-def test_unrestricted_decoder_leaks_everywhere(dance_tables) -> None:
+def test_unrestricted_decoder_leaks_everywhere(dance_sequence) -> None:
     """Without the region restriction (the paper's decoder) one row reaches the whole mesh."""
     import torch
 
     from vcm.models.training import build_model, build_model_hierarchy
 
-    topo, ext = dance_tables
+    _, topo, ext = dance_sequence
     for seam, expect_far_zero in ((None, False), ("auto", True)):
         cfg = ModelConfig(latent_vertices=[int(v) for v in ext], seam_levels=seam, **LIGHT)
         h = build_model_hierarchy(topo, cfg)
