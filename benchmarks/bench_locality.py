@@ -185,7 +185,8 @@ def main() -> None:
         cfg = ModelConfig(latent_vertices=[int(v) for v in ext],
                           seam_levels=seam if seam in ("auto", None) else int(seam), **LIGHT)
         bundle = train(train_frames, topo, cfg, time_budget=args.time_budget, batch_size=8,
-                       laplacian_weight=args.laplacian, progress=False, log=lambda s: print("  " + s, flush=True))
+                       laplacian_weight=args.laplacian, progress=False,
+                       log=lambda s: print("  " + s, flush=True))
         train_s = time.time() - t0
         model_path = str(out / "dance-localized.vcmm")
         bundle.save(model_path)

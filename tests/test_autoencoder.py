@@ -119,3 +119,39 @@ def test_region_restricted_decoder_confines_a_row_to_its_region_plus_seam(seam):
     assert np.abs(out["local"][far]).max() == 0.0
     assert out["local"][out["local_hops"] == 0].max() > 0  # its own region does move
     assert out["full"][far].max() > 1e-4
+
+
+@pytest.mark.parametrize("name,seam", [("warp-softbody-twist", 1), ("chicken-crossing", 2)])
+def test_region_restriction_on_tets_and_multi_component_meshes(name, seam, shared_data):
+    # Tetrahedral (wide neighbourhoods) and 41-component meshes: every up row keeps an entry and
+    # a row's influence stops at the seam, measured on the linked graph the cells come from.
+    # (The 16^3 tet grid is only ~15 hops across, so it gets the 2-hop seam of one free level.)
+
+    from vcm.formats import read_sequence
+    from vcm.models.graph_sampling import latent_regions
+    from vcm.models.latent_edit import geodesic_extremities
+
+    paths = {"warp-softbody-twist": shared_data / name / "softgrid_150.npz",
+             "chicken-crossing": shared_data / name / "frames.tar.xz"}
+    if not paths[name].exists():
+        pytest.skip(f"shared data {paths[name]} not available")
+    seq = read_sequence(paths[name])
+    rest = seq.read(0, 1)[0]
+    keep = [int(v) for v in geodesic_extremities(rest, seq.topology.edges(), 4)]
+    cfg = ModelConfig(channels=[8, 8, 16], latent_channels=4, basis_size=4, max_neighbors=10,
+                      latent_vertices=keep, seam_levels=seam)
+    h = build_model_hierarchy(seq.topology, cfg, rest)
+    assert set(keep) <= set(h.latent_vertices.tolist())
+    assert all(lv.up_mask.any(axis=1).all() for lv in h.levels)
+    torch.manual_seed(0)
+    ae = build_model(h, cfg).eval()
+    _, hops, _ = latent_regions(seq.n_vertices, h.levels[0].fine_edges, h.latent_vertices)
+    z = torch.randn(1, h.latent_vertices.size, 4)
+    for row in (h.latent_vertices.tolist().index(keep[1]), h.latent_vertices.tolist().index(keep[0])):
+        z2 = z.clone()
+        z2[0, row] += 3.0
+        with torch.no_grad():
+            change = (ae.decode(z2) - ae.decode(z)).norm(dim=2)[0].numpy()
+        far = hops[row] > sum(2 * 3 ** k for k in range(seam))
+        assert far.any() and float(change[far].max()) == 0.0, (name, row)
+        assert float(change[hops[row] == 0].max()) > 0

@@ -389,6 +389,9 @@ class ModelBundle:
             "latent_shape": list(self.latent_shape),
             "latent_vertices": [int(v) for v in self.latent_vertices],
             "normalisation": meta.get("normalisation", {}).get("scheme"),
+            # Region-restricted decoder (localized latents): unrestricted finest levels.
+            "decoder": ("unrestricted" if training.get("seam_levels") is None
+                        else f"region-restricted, {training['seam_levels']} free levels"),
             **{f"training_{k}": v for k, v in training.items()
                if isinstance(v, (int, float, str)) and not isinstance(v, bool)},
         }

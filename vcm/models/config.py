@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
@@ -15,8 +15,11 @@ import numpy as np
 
 #: The paper's D-FAUST latent: about 7 vertices x 9 channels = 63 values.
 PAPER_LATENT_VERTICES = 7
-#: Decoder blocks that may cross region borders when latent vertices are placed by hand.
-DEFAULT_SEAM_LEVELS = 2
+#: ``seam_levels="auto"`` with placed latent vertices: free levels are added while the seam
+#: reach stays within this fraction of the mean latent-region radius (in hops) ...
+SEAM_FRACTION = 0.3
+#: ... up to this many (at least one, so a region never meets its neighbour in a crease).
+MAX_AUTO_SEAM_LEVELS = 3
 
 
 @dataclass
@@ -121,11 +124,19 @@ class ModelConfig:
     def keep(self) -> list[int] | None:
         return None if isinstance(self.latent_vertices, str) else list(self.latent_vertices)
 
-    def resolved_seam_levels(self) -> int | None:
-        """``seam_levels`` with ``"auto"`` decided (see the class docstring)."""
-        if self.seam_levels == "auto":
-            return DEFAULT_SEAM_LEVELS if self.keep() else None
-        return self.seam_levels  # type: ignore[return-value]
+    def resolved_seam_levels(self, reach: Callable[[int], int], region_radius: float
+                             ) -> int | None:
+        """``seam_levels`` with ``"auto"`` decided (see the class docstring): ``reach(k)`` is
+        the seam width in hops for ``k`` free levels, ``region_radius`` the mean latent-region
+        radius in hops."""
+        if self.seam_levels != "auto":
+            return self.seam_levels  # type: ignore[return-value]
+        if not self.keep():
+            return None
+        k = 1
+        while k < MAX_AUTO_SEAM_LEVELS and reach(k + 1) <= SEAM_FRACTION * region_radius:
+            k += 1
+        return k
 
 
 def choose_levels(counts: Sequence[int], target: int) -> int:

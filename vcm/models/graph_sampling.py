@@ -30,6 +30,7 @@ __all__ = [
     "latent_regions",
     "link_components",
     "restrict_to_regions",
+    "seam_reach",
     "sample_vertices",
     "suggest_levels",
 ]
@@ -100,10 +101,13 @@ class Hierarchy:
         levels: level ``l`` maps graph ``l`` (``levels[l].n_in`` vertices) to graph ``l+1``.
         latent_vertices: int64, original-mesh indices of the coarsest graph's vertices, in
             coarse-index order.
+        seam_levels: ``None``, or the number of finest levels whose up tables were left as
+            built when :func:`restrict_to_regions` kept the others inside latent regions.
     """
 
     levels: list[SamplingLevel]
     latent_vertices: np.ndarray
+    seam_levels: int | None = None
 
     @property
     def n_levels(self) -> int:
@@ -138,6 +142,8 @@ class Hierarchy:
             _PREFIX + "n_levels": np.asarray(len(self.levels), np.int64),
             _PREFIX + "latent_vertices": np.asarray(self.latent_vertices, np.int64),
         }
+        if self.seam_levels is not None:
+            out[_PREFIX + "seam_levels"] = np.asarray(self.seam_levels, np.int64)
         for i, lv in enumerate(self.levels):
             p = f"{_PREFIX}level{i}."
             for name in SamplingLevel._SCALARS:
@@ -159,8 +165,9 @@ class Hierarchy:
             for name in SamplingLevel._ARRAYS:
                 kw[name] = np.asarray(d[p + name]) if (p + name) in d else None
             levels.append(SamplingLevel(**kw))
+        seam = int(np.asarray(d[_PREFIX + "seam_levels"])) if _PREFIX + "seam_levels" in d else None
         return cls(levels=levels, latent_vertices=np.asarray(d[_PREFIX + "latent_vertices"],
-                                                             np.int64))
+                                                             np.int64), seam_levels=seam)
 
 
 # --------------------------------------------------------------------------- graph helpers
@@ -256,6 +263,17 @@ def latent_regions(n_vertices: int, edges: np.ndarray, sources: Sequence[int] | 
     return owner, hops, radius
 
 
+def seam_reach(hierarchy: Hierarchy, free_levels: int) -> int:
+    """Mesh hops a latent row's influence can spread beyond its region through the
+    ``free_levels`` finest (unrestricted) up blocks: ``sum_k r_k (2 s_k - 1)^k``, since an edge of
+    graph ``k`` spans at most ``(2s-1)^k`` mesh hops (bound for uniform strides)."""
+    reach, span = 0, 1
+    for lv in hierarchy.levels[:free_levels]:
+        reach += lv.radius * span
+        span *= 2 * lv.stride - 1
+    return int(reach)
+
+
 def restrict_to_regions(hierarchy: Hierarchy, owner: np.ndarray, free_levels: int) -> Hierarchy:
     """A copy of ``hierarchy`` whose up (transpose-convolution) tables stay inside regions.
 
@@ -313,7 +331,8 @@ def restrict_to_regions(hierarchy: Hierarchy, owner: np.ndarray, free_levels: in
         r_all, c_all, d_all = (np.concatenate(x) for x in zip(*parts, strict=True))
         index, mask, dtab = _padded(r_all, c_all, d_all, lv.n_in)
         levels[k] = dataclasses.replace(lv, up_index=index, up_mask=mask, up_dist=dtab)
-    return Hierarchy(levels=levels, latent_vertices=hierarchy.latent_vertices.copy())
+    return Hierarchy(levels=levels, latent_vertices=hierarchy.latent_vertices.copy(),
+                     seam_levels=int(free_levels))
 
 
 # --------------------------------------------------------------------------- components

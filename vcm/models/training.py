@@ -29,7 +29,13 @@ from vcm.formats.topology import Topology
 from vcm.models.autoencoder import MeshAutoencoder
 from vcm.models.bundle import ModelBundle
 from vcm.models.config import ModelConfig, auto_basis_size, choose_levels
-from vcm.models.graph_sampling import Hierarchy, build_hierarchy, latent_regions, restrict_to_regions
+from vcm.models.graph_sampling import (
+    Hierarchy,
+    build_hierarchy,
+    latent_regions,
+    restrict_to_regions,
+    seam_reach,
+)
 from vcm.models.normalisation import GLOBAL_VALUES, Normalisation
 
 #: Wall-clock budget when neither ``epochs`` nor ``time_budget`` is given (seconds).
@@ -57,11 +63,15 @@ def build_model_hierarchy(topology: Topology, config: ModelConfig,
         h = build_hierarchy(topology.n_vertices, edges, None,
                             target_latent=config.target_latent_vertices + 1, **kw)
         h = h.prefix(choose_levels(h.vertex_counts, config.target_latent_vertices))
-    seam = config.resolved_seam_levels()
+    if config.seam_levels is None or (config.seam_levels == "auto" and not config.keep()):
+        return h
+    owner, _, radius = latent_regions(topology.n_vertices, h.levels[0].fine_edges,
+                                      h.latent_vertices)
+    seam = config.resolved_seam_levels(lambda k: seam_reach(h, k), float(radius.mean()))
     if seam is None or seam >= h.n_levels:
         return h
-    owner = latent_regions(topology.n_vertices, h.levels[0].fine_edges, h.latent_vertices)[0]
     return restrict_to_regions(h, owner, seam)
+
 
 
 def build_model(hierarchy: Hierarchy, config: ModelConfig) -> MeshAutoencoder:
@@ -400,6 +410,7 @@ class Trainer:
             "device": str(self.device), "torch": torch.__version__,
             "parameters": model.n_parameters(),
             "vertex_counts": self.hierarchy.vertex_counts,
+            "seam_levels": self.hierarchy.seam_levels,
             "channels": model.channels, "basis_size": model.encoder_blocks[0].conv.m,
             "history": [[r[0], round(r[1], 2), r[4]] for r in self.history.rows],
         }
