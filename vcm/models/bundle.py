@@ -391,7 +391,8 @@ class ModelBundle:
             "normalisation": meta.get("normalisation", {}).get("scheme"),
             # Region-restricted decoder (localized latents): unrestricted finest levels.
             "decoder": ("unrestricted" if training.get("seam_levels") is None
-                        else f"region-restricted, {training['seam_levels']} free levels"),
+                        else f"region-restricted, {training['seam_levels']} free level"
+                        + ("" if training["seam_levels"] == 1 else "s")),
             **{f"training_{k}": v for k, v in training.items()
                if isinstance(v, (int, float, str)) and not isinstance(v, bool)},
         }
