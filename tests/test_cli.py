@@ -141,3 +141,32 @@ def test_bad_option_values(tiny_frames: list[Path], tmp_path: Path) -> None:
     assert_user_error(["compress", *tiny_frames, "-o", tmp_path / "a.vcm"], "-m")
     assert_user_error(["compress", *tiny_frames, "-o", tmp_path / "a.vcm", "--train", "--max-error",
                        "-1"], "--max-error")
+
+
+@pytest.mark.parametrize("content,needle", [
+    (None, "cannot read architecture file"),
+    ("{not json", "invalid architecture file"),
+    ('{"chanels": [8]}', "unknown model config keys: chanels"),
+    ('{"seam_levels": -1}', "seam_levels must be >= 0"),
+    ("[1, 2]", "expected a table"),
+])
+def test_train_bad_architecture_file_is_one_line(tiny_frames: list[Path], tmp_path: Path,
+                                                 content, needle) -> None:
+    cfg = tmp_path / "arch.json"
+    if content is not None:
+        cfg.write_text(content)
+    out = tmp_path / "m.vcmm"
+    assert_user_error(["train", *tiny_frames, "-o", out, "--config", cfg], needle, str(cfg))
+    assert not out.exists()
+
+
+def test_train_reads_toml_architecture(tiny_frames: list[Path], tmp_path: Path) -> None:
+    cfg = tmp_path / "arch.toml"
+    cfg.write_text('channels = [8]\nbasis_size = 4\nlatent_channels = 6\nn_blocks = 1\n')
+    out = tmp_path / "m.vcmm"
+    code, stdout, err = run("train", *tiny_frames, "-o", out, "--config", cfg, "--epochs", "1")
+    assert code == 0, err
+    from vcm.models.bundle import ModelBundle
+
+    b = ModelBundle.load(out)
+    assert b.metadata["config"]["channels"] == [8] and b.latent_channels == 6

@@ -282,3 +282,56 @@ def test_cli_decode_rejects_foreign_or_broken_latent_files(tiny_model, tmp_path:
         lines = err.strip().splitlines()
         assert len(lines) == 1 and words in lines[0] and f"{name}.npz" in lines[0], (name, err)
         assert not out_dir.exists()
+
+
+def test_cli_named_latent_vertices(tmp_path: Path) -> None:
+    # A landmarks file names the latent vertices; `vcm latents` shows the names and
+    # `mix` / `interpolate` accept them in place of row numbers.
+    with np.load(DEMO) as z:
+        positions, faces = z["positions"][::8].astype(np.float32), z["faces"]
+    topo = Topology(positions.shape[1], "triangle", faces)
+    ext = [int(v) for v in geodesic_extremities(positions[0], topo.edges(), 2)]
+    landmarks = tmp_path / "landmarks.txt"
+    landmarks.write_text(f"# cloth corners\n{ext[0]} centre\n{ext[1]} corner_a  # first\n"
+                         f"{ext[2]}\n")
+    seq_path = tmp_path / "seq.npz"
+    write_sequence(MeshSequence.from_arrays(positions, topo), seq_path)
+    model = tmp_path / "named.vcmm"
+    code, out, err = run("train", seq_path, "-o", model, "--latent-vertices", f"@{landmarks}",
+                         "--epochs", "1", "--config", _light_config(tmp_path))
+    assert code == 0, err
+    from vcm.models.bundle import ModelBundle
+
+    bundle = ModelBundle.load(model)
+    rows = {n: i for i, n in enumerate(bundle.latent_names) if n}
+    assert set(rows) == {"centre", "corner_a"}
+    assert int(bundle.latent_vertices[rows["corner_a"]]) == ext[1]
+    code, out, err = run("latents", model, "--json")
+    assert code == 0, err
+    assert {r["name"] for r in json.loads(out)} >= {"centre", "corner_a"}
+
+    a, b = tmp_path / "a.obj", tmp_path / "b.obj"
+    for path, t in ((a, 0), (b, len(positions) - 1)):
+        write_sequence(MeshSequence.from_arrays(positions[t:t + 1], topo), path)
+    by_name, by_row = tmp_path / "by_name.obj", tmp_path / "by_row.obj"
+    assert run("mix", a, b, "--take", "corner_a", "-m", model, "-o", by_name)[0] == 0
+    assert run("mix", a, b, "--take", str(rows["corner_a"]), "-m", model, "-o", by_row)[0] == 0
+    np.testing.assert_array_equal(read_sequence(by_name).positions,
+                                  read_sequence(by_row).positions)
+    code, out, err = run("mix", a, b, "--take", "elbow", "-m", model, "-o", tmp_path / "x.obj")
+    assert code == 2 and "elbow" in err and "corner_a" in err, err
+    assert not (tmp_path / "x.obj").exists()
+
+    # Inline names, and names that cannot work, at training time.
+    code, out, err = run("train", seq_path, "-o", tmp_path / "bad.vcmm", "--latent-vertices",
+                         f"{ext[0]}=a,{ext[1]}=a", "--epochs", "1")
+    assert code == 2 and "twice" in err and not (tmp_path / "bad.vcmm").exists(), err
+    code, out, err = run("train", seq_path, "-o", tmp_path / "bad.vcmm", "--latent-vertices",
+                         f"{ext[0]}=3d", "--epochs", "1")
+    assert code == 2 and "not a usable name" in err, err
+
+
+def _light_config(tmp_path: Path) -> Path:
+    path = tmp_path / "light.json"
+    path.write_text(json.dumps({"channels": [8, 16], "basis_size": 8, "max_neighbors": 9}))
+    return path

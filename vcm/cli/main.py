@@ -10,6 +10,7 @@ from __future__ import annotations
 import functools
 import json
 import os
+import re
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -48,23 +49,55 @@ def _user_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
     return wrapper
 
 
-def _parse_indices(text: str | None, what: str) -> list[int] | None:
-    """``"3,5,9"`` or ``"@file.txt"`` (whitespace/comma separated, ``#`` comments) → ints."""
+_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_.-]*$")
+
+
+def _parse_landmarks(text: str | None, what: str) -> tuple[list[int] | None, dict[int, str]]:
+    """Latent-vertex placement with optional names: ``"3,5=head,9"``, or ``"@file"`` whose
+    lines are ``INDEX [NAME]`` (or several bare indices), ``#`` comments. Returns the indices
+    and ``{index: name}``."""
     if text is None:
-        return None
+        return None, {}
     if text.startswith("@"):
         path = text[1:]
         try:
             raw = Path(path).read_text()
         except OSError as err:
             raise InputError(f"cannot read {what} list: {err.strerror}", path) from None
-        raw = "\n".join(line.split("#", 1)[0] for line in raw.splitlines())
+        items = []
+        for line in raw.splitlines():
+            toks = line.split("#", 1)[0].replace(",", " ").split()
+            if len(toks) == 2 and not toks[1].lstrip("-").isdigit():
+                items.append(f"{toks[0]}={toks[1]}")
+            else:
+                items.extend(toks)
     else:
-        raw = text
-    try:
-        return [int(tok) for tok in raw.replace(",", " ").split()]
-    except ValueError:
-        raise InputError(f"{what} must be integers separated by commas, got {text!r}") from None
+        items = [t.strip() for t in text.split(",") if t.strip()]
+    indices, names = [], {}
+    for item in items:
+        idx, _, name = item.partition("=")
+        try:
+            i = int(idx)
+        except ValueError:
+            raise InputError(f"{what} must be vertex indices (optionally INDEX=NAME), got "
+                             f"{item!r}") from None
+        if name:
+            if not _NAME.match(name):
+                raise InputError(f"{what}: {name!r} is not a usable name (letters, digits, "
+                                 "_ . -, not starting with a digit)")
+            if name in names.values():
+                raise InputError(f"{what}: the name {name!r} is given twice")
+            names[i] = name
+        indices.append(i)
+    return indices, names
+
+
+def _parse_rows(text: str, bundle: Any, what: str) -> list[int]:
+    """``"3,head"`` → latent rows, by index or by the names stored in the model."""
+    rows = [bundle.latent_row(t.strip()) for t in text.split(",") if t.strip()]
+    if not rows:
+        raise InputError(f"{what} needs at least one latent vertex")
+    return rows
 
 
 def _parse_range(text: str | None) -> tuple[int, int | None]:
@@ -224,8 +257,9 @@ def convert(inputs: tuple[str, ...], output: str, topology: str | None, fmt: str
 @click.option("--topology", "-t", metavar="FILE", help="Mesh file with the cells, for PC2/MDD input.")
 @click.option("--config", "config_path", metavar="ARCH.json",
               help="Architecture file (blocks, stride, radius, M, channels, latent vertices).")
-@click.option("--latent-vertices", metavar="I,J,..|@FILE|extremities[:N]",
-              help="Put bottleneck (latent) vertices at these mesh vertex indices; 'extremities:5' "
+@click.option("--latent-vertices", metavar="I,J=NAME,..|@FILE|extremities[:N]",
+              help="Put bottleneck (latent) vertices at these mesh vertex indices, optionally "
+                   "named (7025=head; in a file: one 'INDEX NAME' per line); 'extremities:5' "
                    "picks the centre and 5 geodesic extremities (head, hands, feet of a body).")
 @click.option("--epochs", type=int, help="Stop after this many epochs (default: until plateau).")
 @click.option("--time-budget", type=float, metavar="SECONDS", help="Stop training after this long.")
@@ -260,7 +294,8 @@ def train(frames: tuple[str, ...], output: str, topology: str | None, config_pat
     Examples:
       vcm train seq/*.obj -o seq.vcmm
       vcm train cache.pc2 -t rest.obj -o cache.vcmm --time-budget 600
-      vcm train seq/*.obj -o m.vcmm --latent-vertices @landmarks.txt
+      vcm train seq/*.obj -o m.vcmm --latent-vertices @landmarks.txt   # lines "7025 head"
+      vcm train seq/*.obj -o m.vcmm --latent-vertices 1121=torso,7025=head
       vcm train seq/*.obj -o m.vcmm --latent-vertices extremities:5
     """
     import dataclasses
@@ -277,8 +312,9 @@ def train(frames: tuple[str, ...], output: str, topology: str | None, config_pat
         if count and not count.isdigit():
             raise InputError(f"--latent-vertices extremities:N needs a whole number, got {count!r}")
         keep = geodesic_extremities(seq.read(0, 1)[0], seq.topology.edges(), int(count or 5)).tolist()
+        names: dict[int, str] = {}
     else:
-        keep = _parse_indices(latent_vertices, "--latent-vertices")
+        keep, names = _parse_landmarks(latent_vertices, "--latent-vertices")
     if keep is not None:
         bad = [i for i in keep if not 0 <= i < seq.n_vertices]
         if bad:
@@ -288,7 +324,7 @@ def train(frames: tuple[str, ...], output: str, topology: str | None, config_pat
     bundle = train_model(
         seq.positions, seq.topology, config, val_fraction=val_fraction, epochs=epochs,
         time_budget=time_budget, lr=lr, laplacian_weight=laplacian, seed=seed, resume=resume,
-        progress=True, device=device, float16=float16,
+        latent_names=names, progress=True, device=device, float16=float16,
         checkpoint=str(Path(output).with_suffix(".ckpt")),
     )
     bundle.save(output)
@@ -575,18 +611,20 @@ def latents(model: str, export_path: str | None, as_json: bool) -> None:
 
     bundle = _load_bundle(model)
     fields = receptive_fields(bundle)
-    rows = fields.table()
+    rows = [{**r, "name": bundle.latent_names[r["latent"]]} for r in fields.table()]
     if export_path:
         written = write_receptive_mesh(bundle, fields, export_path)
         rows_note = ", ".join(str(p) for p in written)
     if as_json:
         click.echo(json.dumps(rows))
     else:
-        click.echo(f"{'latent':>6}  {'vertex':>7}  {'region':>7}  {'share':>6}  position")
+        width = max([4] + [len(n) for n in bundle.latent_names if n])
+        click.echo(f"{'latent':>6}  {'name':<{width}}  {'vertex':>7}  {'region':>7}  "
+                   f"{'share':>6}  position")
         for r in rows:
             pos = " ".join(f"{x:.4g}" for x in r["position"])
-            click.echo(f"{r['latent']:>6}  {r['vertex']:>7}  {r['region_vertices']:>7}  "
-                       f"{100 * r['region_share']:>5.1f}%  {pos}")
+            click.echo(f"{r['latent']:>6}  {r['name'] or '-':<{width}}  {r['vertex']:>7}  "
+                       f"{r['region_vertices']:>7}  {100 * r['region_share']:>5.1f}%  {pos}")
     if export_path:
         click.echo(f"wrote {rows_note}", err=as_json)
 
@@ -594,8 +632,8 @@ def latents(model: str, export_path: str | None, as_json: bool) -> None:
 @main.command(context_settings=CONTEXT)
 @click.argument("a_path", metavar="A")
 @click.argument("b_path", metavar="B")
-@click.option("--take", required=True, metavar="I,J,..",
-              help="Latent vertices (rows from `vcm latents`) to take from B.")
+@click.option("--take", required=True, metavar="I,NAME,..",
+              help="Latent vertices (rows or names, see `vcm latents`) to take from B.")
 @click.option("-m", "--model", required=True, metavar="MODEL.vcmm", help="Model bundle.")
 @click.option("-o", "--output", required=True, metavar="OUT.obj", help="Mesh file to write.")
 @_user_errors
@@ -603,13 +641,14 @@ def mix(a_path: str, b_path: str, take: str, model: str, output: str) -> None:
     """Swap regions between two shapes: latent vertices --take from B, the rest from A.
 
     \b
-    Example:
+    Examples:
       vcm mix pose_a.obj pose_b.obj --take 3,5 -m body.vcmm -o mixed.obj
+      vcm mix pose_a.obj pose_b.obj --take left_foot -m body.vcmm -o mixed.obj
     """
     from vcm.models.latent_edit import mix_latents
 
     bundle = _load_bundle(model)
-    rows = _parse_indices(take, "--take")
+    rows = _parse_rows(take, bundle, "--take")
     za = bundle.encode(_load_frame(a_path, bundle))
     zb = bundle.encode(_load_frame(b_path, bundle))
     out = bundle.decode(mix_latents(za, zb, rows, bundle.n_latent_vertices))
@@ -620,8 +659,9 @@ def mix(a_path: str, b_path: str, take: str, model: str, output: str) -> None:
 @main.command(context_settings=CONTEXT)
 @click.argument("a_path", metavar="A")
 @click.argument("b_path", metavar="B")
-@click.option("--vertices", required=True, metavar="I,J,..",
-              help="Latent vertices to interpolate (the others stay as in A).")
+@click.option("--vertices", required=True, metavar="I,NAME,..",
+              help="Latent vertices (rows or names, see `vcm latents`) to interpolate; the "
+                   "others stay as in A.")
 @click.option("--steps", type=int, default=10, show_default=True, help="Number of frames.")
 @click.option("-m", "--model", required=True, metavar="MODEL.vcmm", help="Model bundle.")
 @click.option("-o", "--output", required=True, metavar="OUT/", help="Directory (or .npz/.pc2).")
@@ -640,7 +680,7 @@ def interpolate(a_path: str, b_path: str, vertices: str, steps: int, model: str,
     if steps < 2:
         raise InputError(f"--steps must be at least 2, got {steps}")
     bundle = _load_bundle(model)
-    rows = _parse_indices(vertices, "--vertices")
+    rows = _parse_rows(vertices, bundle, "--vertices")
     za = bundle.encode(_load_frame(a_path, bundle))
     zb = bundle.encode(_load_frame(b_path, bundle))
     z = interpolate_latents(za, zb, rows, steps, bundle.n_latent_vertices)

@@ -27,7 +27,7 @@ import json
 import os
 import struct
 import zlib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -199,6 +199,14 @@ class ModelBundle:
             self.latent_vertices = (_arr(self._sections["latent_vertices"], "int64")
                                     if "latent_vertices" in self._sections
                                     else np.asarray(lat.get("vertices", []), np.int64))
+            names = lat.get("names")
+            if names is not None and (
+                    not isinstance(names, list) or len(names) != self.n_latent_vertices
+                    or not all(n is None or isinstance(n, str) for n in names)):
+                raise ValueError("latent.names must list one name (or null) per latent vertex")
+            #: Optional user-given name of each latent row (``None`` where unnamed).
+            self.latent_names: list[str | None] = (list(names) if names is not None
+                                                   else [None] * self.n_latent_vertices)
             norm = self.metadata["normalisation"]
             if norm["scheme"] not in SCHEMES:
                 raise ValueError(f"unknown normalisation {norm['scheme']!r}")
@@ -225,8 +233,12 @@ class ModelBundle:
                latent_vertices: np.ndarray,
                config: Mapping[str, Any], training: Mapping[str, Any] | None = None,
                hierarchy: Mapping[str, np.ndarray] | None = None,
-               float16: bool = False) -> ModelBundle:
-        """Assemble a bundle in memory from exported ONNX bytes and arrays."""
+               float16: bool = False,
+               latent_names: Sequence[str | None] | None = None) -> ModelBundle:
+        """Assemble a bundle in memory from exported ONNX bytes and arrays.
+
+        ``latent_names``: optional name per latent row (e.g. ``"head"``), ``None`` where unnamed.
+        """
         import onnxruntime
 
         import vcm
@@ -251,6 +263,11 @@ class ModelBundle:
             "versions": {"vcm": vcm.__version__, "onnxruntime": onnxruntime.__version__,
                          "numpy": np.__version__},
         }
+        if latent_names is not None and any(n is not None for n in latent_names):
+            if len(latent_names) != int(n_latent_vertices):
+                raise ValueError(f"{len(latent_names)} latent names for {n_latent_vertices} "
+                                 "latent vertices")
+            meta["latent"]["names"] = [None if n is None else str(n) for n in latent_names]
         if float16:
             encoder = None if encoder is None else onnx_float16(encoder)
             decoder = onnx_float16(decoder)
@@ -358,6 +375,20 @@ class ModelBundle:
         with np.load(io.BytesIO(self._sections["hierarchy"]), allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
 
+    def latent_row(self, key: str | int) -> int:
+        """The latent row a name (see :attr:`latent_names`) or a row index refers to."""
+        if isinstance(key, str) and not key.lstrip("-").isdigit():
+            if key in self.latent_names:
+                return self.latent_names.index(key)
+            known = ", ".join(n for n in self.latent_names if n) or "none"
+            raise InputError(f"no latent vertex is named {key!r} (names: {known})", self.path)
+        row = int(key)
+        if not 0 <= row < self.n_latent_vertices:
+            raise InputError(f"latent vertex {row} does not exist (the model has "
+                             f"{self.n_latent_vertices}: 0..{self.n_latent_vertices - 1})",
+                             self.path)
+        return row
+
     def check_topology(self, topology: Topology, what: str | None = None) -> None:
         """Raise :class:`TopologyMismatchError` unless ``topology`` is the bundle's mesh.
 
@@ -388,6 +419,8 @@ class ModelBundle:
             "model_hash": self.decoder_hash,
             "latent_shape": list(self.latent_shape),
             "latent_vertices": [int(v) for v in self.latent_vertices],
+            **({"latent_names": [n or "" for n in self.latent_names]}
+               if any(self.latent_names) else {}),
             "normalisation": meta.get("normalisation", {}).get("scheme"),
             # Region-restricted decoder (localized latents): unrestricted finest levels.
             "decoder": ("unrestricted" if training.get("seam_levels") is None

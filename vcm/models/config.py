@@ -7,8 +7,10 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -114,6 +116,29 @@ class ModelConfig:
     @classmethod
     def from_json(cls, text: str) -> ModelConfig:
         return cls.from_dict(json.loads(text))
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> ModelConfig:
+        """Read an architecture file: JSON, or TOML when the name ends in ``.toml``. Any
+        problem (missing, unparsable, unknown key, bad value) is an ``InputError`` naming it."""
+        from vcm.errors import InputError
+
+        try:
+            text = Path(path).read_text()
+        except OSError as exc:
+            raise InputError(f"cannot read architecture file ({exc.strerror})", path) from None
+        try:
+            if str(path).endswith(".toml"):
+                import tomllib
+
+                data = tomllib.loads(text)
+            else:
+                data = json.loads(text)
+            if not isinstance(data, dict):
+                raise ValueError("expected a table/object of config fields")
+            return cls.from_dict(data)
+        except (ValueError, TypeError) as exc:  # JSONDecodeError and TOMLDecodeError included
+            raise InputError(f"invalid architecture file ({exc})", path) from None
 
     # ------------------------------------------------------------------ derived values
     def block_channels(self, n_blocks: int) -> list[int]:

@@ -16,7 +16,7 @@ import io
 import math
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -140,6 +140,8 @@ class Trainer:
         mixup: fraction of each batch replaced by random blends ``l x_i + (1-l) x_j`` of two
             training frames (``l`` uniform in -0.25..1.25), in normalised (aligned) space. Teaches the
             network the span of the training poses, which is what unseen poses mostly lie in.
+        latent_names: optional names of latent vertices, ``{mesh vertex: name}`` (e.g. from a
+            landmarks file); stored in the bundle so edits can say ``--take head``.
         seed: seeds the split, the init and the batch order (same seed, same model on CPU).
         device: torch device; ``None`` uses CUDA when torch sees one.
         log: called with one-line status messages.
@@ -149,6 +151,7 @@ class Trainer:
                  config: ModelConfig | None = None, *, val_fraction: float = 0.1,
                  lr: float | None = None, schedule: str = "cosine", batch_size: int = 16,
                  laplacian_weight: float = 0.0, mixup: float = 0.5, seed: int = 0,
+                 latent_names: Mapping[int, str] | None = None,
                  device: str | None = None, log: Callable[[str], None] | None = None) -> None:
         positions = np.asarray(positions)
         if positions.ndim != 3 or positions.shape[2] != 3:
@@ -174,6 +177,7 @@ class Trainer:
         self.batch_size = int(batch_size)
         self.laplacian_weight = float(laplacian_weight)
         self.mixup = float(mixup)
+        self.latent_names = {int(k): str(v) for k, v in (latent_names or {}).items()}
         self.log = log or (lambda msg: None)
         self.device = torch.device(device if device is not None
                                    else ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -418,14 +422,15 @@ class Trainer:
             encoder=enc, decoder=dec, topology=self.topology, normalisation=self.norm,
             n_latent_vertices=model.n_latent, latent_channels=model.latent_channels,
             latent_vertices=self.hierarchy.latent_vertices, config=self.config.to_dict(),
-            training=meta, hierarchy=self.hierarchy.to_arrays(), float16=float16)
+            training=meta, hierarchy=self.hierarchy.to_arrays(), float16=float16,
+            latent_names=[self.latent_names.get(int(v)) for v in self.hierarchy.latent_vertices])
 
 
 def train(positions: np.ndarray, topology: Topology, config: ModelConfig | None = None, *,
           val_fraction: float = 0.1, epochs: int | None = None,
           time_budget: float | None = None, lr: float | None = None, schedule: str = "cosine",
           batch_size: int = 16, laplacian_weight: float = 0.0, mixup: float = 0.5, seed: int = 0,
-          resume: str | os.PathLike[str] | None = None,
+          latent_names: Mapping[int, str] | None = None, resume: str | os.PathLike[str] | None = None,
           checkpoint: str | os.PathLike[str] | None = None, progress: bool = True,
           device: str | None = None, float16: bool = False,
           log: Callable[[str], None] | None = None) -> ModelBundle:
@@ -438,7 +443,7 @@ def train(positions: np.ndarray, topology: Topology, config: ModelConfig | None 
     """
     tr = Trainer(positions, topology, config, val_fraction=val_fraction, lr=lr,
                  schedule=schedule, batch_size=batch_size, laplacian_weight=laplacian_weight,
-                 mixup=mixup, seed=seed, device=device, log=log)
+                 mixup=mixup, seed=seed, latent_names=latent_names, device=device, log=log)
     if resume is not None and os.path.exists(resume):
         tr.load_checkpoint(resume)
     elif resume is not None:
