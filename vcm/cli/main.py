@@ -336,8 +336,21 @@ def train(frames: tuple[str, ...], output: str, topology: str | None, config_pat
 
 
 def _load_bundle(model: str | None, stream: Any = None):
+    """The bundle ``-m`` names; a directory (e.g. an archive's ``models/``) is searched for the
+    bundle whose model hash the stream records."""
     from vcm.models.bundle import ModelBundle
 
+    if model and os.path.isdir(model) and stream is not None:
+        want = stream.header.model_hash.hex()
+        candidates = sorted(Path(model).glob("*.vcmm"))
+        # Archives name bundles by their model hash: try that one first.
+        candidates.sort(key=lambda p: not want.startswith(p.stem))
+        for path in candidates:
+            bundle = ModelBundle.load(path)
+            if bundle.decoder_hash == want:
+                return bundle
+        raise InputError(f"no model in {model} made this stream (model hash {want[:16]}...)",
+                         stream.path)
     if model:
         return ModelBundle.load(model)
     if stream is not None and stream.embedded_model is not None:
@@ -421,12 +434,85 @@ def compress(inputs: tuple[str, ...], output: str, model: str | None, train_here
         f"{report.max_error:.4g}; mode {report.mode}")
 
 
+# --------------------------------------------------------------------------- archive
+@main.command(context_settings=CONTEXT)
+@click.argument("sources", nargs=-1, required=True)
+@click.option("-o", "--output", required=True, metavar="ARCHIVE/",
+              help="Archive directory (created; a rerun adds what is missing).")
+@click.option("--max-error", type=float, metavar="E",
+              help="Bound on every decoded coordinate, in data units (same for every cache).")
+@click.option("--max-error-percent", type=float, default=0.1, show_default=True, metavar="P",
+              help="Without --max-error: bound each cache by P % of its bounding-box diagonal.")
+@click.option("-m", "--model", "models", multiple=True, metavar="MODEL.vcmm",
+              help="Use this model for caches of its topology (repeatable); others get one "
+                   "trained per topology.")
+@click.option("--time-budget", type=float, metavar="SECONDS",
+              help="Training time per new topology (default: the trainer's).")
+@click.option("--config", "config_path", metavar="ARCH.json", help="Architecture for training.")
+@click.option("--topology", "-t", metavar="FILE", help="Cells for PC2/MDD sources.")
+@click.option("--embed-model", is_flag=True,
+              help="Embed the decoder in every stream (self-contained, larger).")
+@_user_errors
+def archive(sources: tuple[str, ...], output: str, max_error: float | None,
+            max_error_percent: float, models: tuple[str, ...], time_budget: float | None,
+            config_path: str | None, topology: str | None, embed_model: bool) -> None:
+    """Archive many simulation caches: one model per topology, one verified stream per cache.
+
+    Each SOURCE is one sequence (a cache file, an archive of frames or a directory of
+    frames). Caches are grouped by topology; each group gets the model given with -m or one
+    trained on its frames (ARCHIVE/models/). Every stream is error-bounded and decoded again
+    and compared with its source before it is recorded in ARCHIVE/manifest.json, so a cache
+    is either archived within the bound or reported as failed; sources are never modified.
+    Rerunning skips caches whose source and stream are unchanged. Exit status 2 when any
+    cache failed (the others are archived).
+
+    \b
+    Examples:
+      vcm archive sims/*.npz -o archive/
+      vcm archive shots/*/ -o archive/ --max-error 0.001 --time-budget 900
+      vcm decompress archive/shot_010.vcm -m archive/models/ -o shot_010/
+    """
+    from vcm.archive import archive as run_archive
+
+    config = None
+    if config_path:
+        from vcm.models import ModelConfig
+
+        config = ModelConfig.load(config_path)
+    result = run_archive(list(sources), output, topology=topology, models=list(models),
+                         max_error=max_error, max_error_percent=max_error_percent,
+                         time_budget=time_budget, config=config, embed_model=embed_model,
+                         log=lambda msg: click.echo(f"  {msg}", err=True))
+    rows = sorted(result.entries, key=lambda e: e.name)
+    if rows:
+        width = max(len(e.name) for e in rows)
+        click.echo(f"{'cache':<{width}}  {'frames':>6}  {'source':>10}  {'stream':>10}  "
+                   f"{'ratio':>7}  {'max error':>10}  {'bound':>10}")
+        for e in rows:
+            ratio = e.source_bytes / e.stream_bytes if e.stream_bytes else float("nan")
+            click.echo(f"{e.name:<{width}}  {e.frames:>6}  {_fmt_bytes(e.source_bytes):>10}  "
+                       f"{_fmt_bytes(e.stream_bytes):>10}  {ratio:>6.1f}x  {e.max_error:>10.4g}  "
+                       f"{e.max_error_bound:>10.4g}")
+    t = result.totals()
+    click.echo(f"{len(result.written)} archived, {len(result.skipped)} unchanged, "
+               f"{len(result.failed)} failed; {len(result.trained)} model(s) trained; sources "
+               f"{_fmt_bytes(t['source_bytes'])} -> streams {_fmt_bytes(t['stream_bytes'])} + "
+               f"models {_fmt_bytes(t['model_bytes'])} ({t['ratio']:.1f}x)")
+    for src, msg in result.failed:
+        named = os.path.basename(src.rstrip("/")) in msg
+        click.echo(f"vcm: failed: {msg if named else f'{src}: {msg}'}", err=True)
+    if result.failed:
+        sys.exit(EXIT_USER_ERROR)
+
+
 # --------------------------------------------------------------------------- decompress
 @main.command(context_settings=CONTEXT)
 @click.argument("stream_path", metavar="IN.vcm")
 @click.option("-o", "--output", required=True, metavar="OUT",
               help="Directory for per-frame files, or a .npz / .pc2 / .mdd file.")
-@click.option("-m", "--model", metavar="MODEL.vcmm", help="Model bundle (not needed if embedded).")
+@click.option("-m", "--model", metavar="MODEL.vcmm|DIR",
+              help="Model bundle (not needed if embedded), or a directory of bundles (the one "
+                   "that made the stream is picked by its hash).")
 @click.option("--frames", "frame_range", metavar="START:STOP", help="Decode only these frames.")
 @click.option("--format", "fmt", type=click.Choice(["obj", "ply", "off", "vtu"]),
               help="Per-frame file format when OUT is a directory (default obj).")
@@ -443,6 +529,7 @@ def decompress(stream_path: str, output: str, model: str | None, frame_range: st
       vcm decompress seq.vcm -m seq.vcmm -o out/
       vcm decompress seq.vcm -m seq.vcmm -o shot.pc2 --frames 100:200
       vcm decompress self_contained.vcm -o out.npz
+      vcm decompress archive/shot.vcm -m archive/models/ -o shot/   # finds the model by hash
     """
     import numpy as np
 

@@ -1,0 +1,71 @@
+"""Batch archival of the shared simulation/animation caches with `vcm.archive.archive`.
+
+    python benchmarks/bench_archive.py [--out /tmp/vcm-archive-bench] [--time-budget 90]
+        [--max-error-percent 0.1]
+
+Archives warp-cloth-bunny (301 frames), warp-softbody-twist (151, tetrahedra), elastic-cow
+(204) and chicken-crossing (400, 41 components): four topologies, so four models are trained
+(``--time-budget`` seconds each). Prints per-cache source size, stream size, ratio, bits per
+vertex per frame, verified max error and the bound, then the totals including the models,
+wall time and peak memory. Starts from an empty output directory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import platform
+import resource
+import shutil
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _data import DATA  # noqa: E402
+
+from vcm.archive import archive  # noqa: E402
+
+SOURCES = ["warp-cloth-bunny/cloth_euler_300.npz", "warp-softbody-twist/softgrid_150.npz",
+           "elastic-cow/frames.tar.xz", "chicken-crossing/frames.tar.xz"]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--out", default="/tmp/vcm-archive-bench")
+    ap.add_argument("--time-budget", type=float, default=90.0)
+    ap.add_argument("--max-error-percent", type=float, default=0.1)
+    args = ap.parse_args()
+    srcs = [str(DATA / s) for s in SOURCES if (DATA / s).exists()]
+    if not srcs:
+        sys.exit(f"no shared caches under {DATA}")
+    shutil.rmtree(args.out, ignore_errors=True)
+    t0 = time.perf_counter()
+    res = archive(srcs, args.out, time_budget=args.time_budget,
+                  max_error_percent=args.max_error_percent, log=lambda m: print("  " + m, flush=True))
+    wall = time.perf_counter() - t0
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    print(f"\n{stamp}, {platform.machine()}, {os.cpu_count()} cores, Python "
+          f"{platform.python_version()}; time budget {args.time_budget:.0f} s per topology, bound "
+          f"{args.max_error_percent} % of each cache's bbox diagonal\n")
+    print("| cache | frames | vertices | source | stream | ratio | bpvf | max error (bound) | "
+          "max error, % of diagonal | seconds (compress + verify) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for e in sorted(res.entries, key=lambda e: e.name):
+        print(f"| {e.name} | {e.frames} | {e.vertices} | {e.source_bytes / 2**20:.2f} MiB | "
+              f"{e.stream_bytes / 2**10:.1f} KiB | {e.source_bytes / e.stream_bytes:.1f}x | "
+              f"{e.bpvf:.2f} | {e.max_error:.4g} ({e.max_error_bound:.4g}) | "
+              f"{100 * e.max_error / e.bbox_diagonal:.3f} % | {e.seconds:.1f} |")
+    t = res.totals()
+    print(f"\ntotal: sources {t['source_bytes'] / 2**20:.2f} MiB -> streams "
+          f"{t['stream_bytes'] / 2**20:.2f} MiB + {len(res.models)} models "
+          f"{t['model_bytes'] / 2**20:.2f} MiB = {t['ratio']:.1f}x; streams alone "
+          f"{t['source_bytes'] / max(t['stream_bytes'], 1):.1f}x; {len(res.failed)} failed; "
+          f"wall {wall:.0f} s (training included); peak RSS {peak:.0f} MiB")
+    for src, msg in res.failed:
+        print(f"failed: {src}: {msg}")
+
+
+if __name__ == "__main__":
+    main()
