@@ -40,6 +40,8 @@ MANIFEST_FORMAT = "vcm-archive"
 MANIFEST_VERSION = 1
 #: Default bound: 0.1 % of each cache's bounding-box diagonal on every coordinate.
 DEFAULT_MAX_ERROR_PERCENT = 0.1
+#: Frames per stream chunk (and per verification block).
+CHUNK = 64
 #: Cap on the frames a topology's model is trained on (bytes of float32 positions).
 TRAIN_BYTES_CAP = 512 * 2**20
 
@@ -265,10 +267,10 @@ def archive(sources: Sequence[str], directory: str | os.PathLike[str], *,
                                      "; give max_error", key)
                 log(f"{name}: {seq.n_frames} frames x {seq.n_vertices} vertices, bound {bound:.4g}")
                 report = compress(
-                    seq.chunks(64), bundle.encode, bundle.decode, stream_path,
+                    seq.chunks(CHUNK), bundle.encode, bundle.decode, stream_path,
                     topology_hash=bytes.fromhex(topo_hash),
                     model_hash=bytes.fromhex(bundle.decoder_hash), n_vertices=seq.n_vertices,
-                    latent_shape=bundle.latent_shape, max_error=bound,
+                    latent_shape=bundle.latent_shape, max_error=bound, chunk_frames=CHUNK,
                     embedded_model=bundle.decoder_only_bytes() if embed_model else None,
                     frame_rate=seq.frame_rate)
                 worst = _verify(open_stream(stream_path), bundle, seq)
@@ -327,28 +329,15 @@ def _model_for(topo_hash: str, seqs: list[MeshSequence], given: dict, model_file
 def _verify(stream: Any, bundle: Any, seq: MeshSequence) -> float:
     """Decode the whole stream again and return the largest coordinate error vs the source."""
     worst = 0.0
-    frames = stream.frames(bundle.decode)
-    for (start, block), (start2, dec) in zip(seq.chunks(64), _rechunk(frames, 64), strict=True):
+    # The stream was written with CHUNK-frame chunks, so its blocks line up with the source's.
+    decoded = stream.frames(bundle.decode)
+    for start, block in seq.chunks(CHUNK):
+        start2, dec = next(decoded, (None, None))
         if start != start2 or dec.shape != block.shape:
             raise VcmError("verification failed: the stream's frames do not line up with the "
                            "source", seq.name)
         worst = max(worst, float(np.abs(dec.astype(np.float64) - block).max(initial=0.0)))
+    if next(decoded, None) is not None:
+        raise VcmError("verification failed: the stream has more frames than the source",
+                       seq.name)
     return worst
-
-
-def _rechunk(blocks: Any, size: int):
-    """Re-block ``(start, array)`` pairs into blocks of ``size`` frames."""
-    buf: list[np.ndarray] = []
-    first = 0
-    n = 0
-    for _, b in blocks:
-        buf.append(b)
-        n += len(b)
-        while n >= size:
-            cat = np.concatenate(buf)
-            yield first, cat[:size]
-            first += size
-            rest = cat[size:]
-            buf, n = ([rest] if len(rest) else []), len(rest)
-    if n:
-        yield first, np.concatenate(buf)
