@@ -71,6 +71,12 @@ def test_archive_groups_by_topology_verifies_and_resumes(caches, tmp_path: Path)
     # Two topologies, two trained models; the shots share one.
     assert len(manifest["models"]) == 2 and len(list((out / "models").glob("*.vcmm"))) == 2
     assert entries["shot_a"]["model"] == entries["shot_b"]["model"] != entries["flag"]["model"]
+    # The archive keeps what decoding needs: decoder-only float16 bundles.
+    from vcm.models.bundle import ModelBundle
+
+    for rel in manifest["models"].values():
+        b = ModelBundle.load(out / rel)
+        assert b.decoder_only and b.float16
 
     # Each stream decodes (model found in models/ by its hash) within its bound.
     for name, src in (("shot_a", caches["shot_a"]), ("flag", caches["flag"])):
@@ -93,10 +99,26 @@ def test_archive_groups_by_topology_verifies_and_resumes(caches, tmp_path: Path)
     assert stamps == {p.name: p.stat().st_mtime_ns for p in out.glob("*.vcm")}
     fp, ff = flag_sequence(frames=20)
     np.savez(caches["flag"], positions=fp, faces=ff)
-    code, stdout, err = run("archive", caches["flag"], caches["shot_a"], "-o", out)
+    # (Its archived model has no encoder, so the flag topology gets a new model.)
+    code, stdout, err = run("archive", caches["flag"], caches["shot_a"], "-o", out,
+                            "--time-budget", "2", "--config", tmp_path / "light.json")
     assert code == 0 and "1 archived, 1 unchanged" in stdout, (stdout, err)
+    assert "1 model(s) trained" in stdout and "has no encoder" in err, (stdout, err)
     entries = {e["name"]: e for e in json.loads((out / "manifest.json").read_text())["entries"]}
     assert entries["flag"]["frames"] == 20 and set(entries) == {"shot_a", "shot_b", "flag"}
+
+
+def test_archive_keep_encoders_adds_caches_without_training(caches, tmp_path: Path) -> None:
+    out = tmp_path / "archive"
+    code, stdout, err = run("archive", caches["flag"], "-o", out, "--keep-encoders",
+                            "--time-budget", "2", "--config", tmp_path / "light.json")
+    assert code == 0 and "1 model(s) trained" in stdout, (stdout, err)
+    fp, ff = flag_sequence(frames=25)
+    other = tmp_path / "flag_take2.npz"
+    np.savez(other, positions=fp[::-1], faces=ff)
+    code, stdout, err = run("archive", caches["flag"], other, "-o", out)
+    assert code == 0 and "1 archived, 1 unchanged" in stdout, (stdout, err)
+    assert "0 model(s) trained" in stdout, stdout
 
 
 def test_archive_with_given_model_and_absolute_bound(caches, tmp_path: Path) -> None:
@@ -128,3 +150,15 @@ def test_archive_refuses_a_foreign_manifest_and_bad_bounds(caches, tmp_path: Pat
     assert code == 2 and "manifest is invalid" in err and err.count("\n") == 1, err
     code, _, err = run("archive", caches["flag"], "-o", tmp_path / "a2", "--max-error", "-1")
     assert code == 2 and "must be positive" in err, err
+
+
+def test_archive_names_are_readable_and_unique() -> None:
+    from vcm.archive import archive_name
+
+    taken: set[str] = set()
+    names = []
+    for src in ("/d/elastic-cow/frames.tar.xz", "/d/chicken/frames.tar.xz", "/d/a/shot.npz",
+                "/d/b/shot.npz", "/d/c/shot.pc2", "/d/shots/s010/"):
+        names.append(archive_name(src, taken))
+        taken.add(names[-1])
+    assert names == ["elastic-cow", "chicken", "shot", "b-shot", "c-shot", "s010"]

@@ -40,6 +40,11 @@ MANIFEST_FORMAT = "vcm-archive"
 MANIFEST_VERSION = 1
 #: Default bound: 0.1 % of each cache's bounding-box diagonal on every coordinate.
 DEFAULT_MAX_ERROR_PERCENT = 0.1
+#: Architecture of the models ``archive`` trains when none is given: a compact network
+#: (``basis_size`` 8, at most 12 neighbours, narrow channels). The streams are error-bounded,
+#: so a weaker model costs some residual bits, while the decoder is stored once per topology
+#: and at the default architecture outweighs the streams of a few caches (docs/archive.md).
+ARCHIVE_CONFIG = {"channels": [16, 16, 32, 32], "basis_size": 8, "max_neighbors": 12}
 #: Frames per stream chunk (and per verification block).
 CHUNK = 64
 #: Cap on the frames a topology's model is trained on (bytes of float32 positions).
@@ -116,10 +121,19 @@ def _stem(path: str) -> str:
     return Path(name).stem or "cache"
 
 
-def _unique_name(path: str, taken: set[str]) -> str:
+#: File stems that say nothing about the shot (``elastic-cow/frames.tar.xz``): named by folder.
+GENERIC_STEMS = {"frames", "frame", "cache", "mesh", "meshes", "seq", "sequence", "data",
+                 "positions", "out", "output"}
+
+
+def archive_name(path: str, taken: set[str]) -> str:
+    """The stream name of a source: its file stem (``.tar.xz`` counts as one extension), its
+    folder's name for generic stems (``cow/frames.tar.xz`` -> ``cow``), ``folder-stem`` or
+    ``stem-2``... when that is taken."""
     stem = _stem(path)
     parent = Path(os.path.abspath(path)).parent.name
-    for cand in (stem, f"{parent}-{stem}"):
+    first = parent if stem.lower() in GENERIC_STEMS and parent else stem
+    for cand in (first, f"{parent}-{stem}"):
         if cand not in taken:
             return cand
     k = 2
@@ -188,10 +202,14 @@ def archive(sources: Sequence[str], directory: str | os.PathLike[str], *,
             max_error: float | None = None,
             max_error_percent: float = DEFAULT_MAX_ERROR_PERCENT,
             time_budget: float | None = None, config: Any = None, embed_model: bool = False,
+            keep_encoders: bool = False,
             log: Callable[[str], None] = lambda msg: None) -> ArchiveResult:
     """Archive each source (a cache file, archive of frames or directory of frames) into
     ``directory``; see the module docstring. ``models`` are bundles to use for their
-    topologies (others are trained, ``time_budget`` seconds each, architecture ``config``).
+    topologies (others are trained, ``time_budget`` seconds each, architecture ``config``,
+    default :data:`ARCHIVE_CONFIG`, float16 weights). The archive keeps what decompression
+    needs, the decoder-only bundle of each trained model; ``keep_encoders`` keeps the full
+    bundle so later runs can add caches of that topology without training again.
     Per-source problems land in ``result.failed``; the call raises only for problems with the
     whole batch (an unreadable manifest, a bad model file)."""
     from vcm.codec import compress, open_stream
@@ -242,7 +260,7 @@ def archive(sources: Sequence[str], directory: str | os.PathLike[str], *,
         try:
             bundle, model_rel, unreadable = _model_for(
                 topo_hash, [s for _, s, _ in todo], given, model_files, directory, time_budget,
-                config, log, result)
+                config, keep_encoders, log, result)
         except VcmError as err:
             for key, _, _ in todo:
                 result.failed.append((key, f"no model for this topology: {err}"))
@@ -253,7 +271,7 @@ def archive(sources: Sequence[str], directory: str | os.PathLike[str], *,
         result.models[topo_hash] = model_files[topo_hash] = model_rel
         for key, seq, sig in todo:
             prev = done.get(key)
-            name = prev.name if prev is not None else _unique_name(key, taken)
+            name = prev.name if prev is not None else archive_name(key, taken)
             taken.add(name)
             stream_rel = f"{name}.vcm"
             stream_path = os.path.join(directory, stream_rel)
@@ -299,9 +317,10 @@ def archive(sources: Sequence[str], directory: str | os.PathLike[str], *,
 
 
 def _model_for(topo_hash: str, seqs: list[MeshSequence], given: dict, model_files: dict[str, str],
-               directory: str, time_budget: float | None, config: Any,
+               directory: str, time_budget: float | None, config: Any, keep_encoders: bool,
                log: Callable[[str], None], result: ArchiveResult):
-    """The bundle for a topology: given, already in the archive, or trained now."""
+    """The bundle for a topology: given, already in the archive (if it can still encode), or
+    trained now."""
     from vcm.models.bundle import ModelBundle
 
     if topo_hash in given:
@@ -309,8 +328,12 @@ def _model_for(topo_hash: str, seqs: list[MeshSequence], given: dict, model_file
     rel = model_files.get(topo_hash)
     if rel is not None and os.path.isfile(os.path.join(directory, rel)):
         bundle = ModelBundle.load(os.path.join(directory, rel))
-        if bundle.topology_hash == topo_hash:
+        if bundle.topology_hash == topo_hash and not bundle.decoder_only:
             return bundle, rel, {}
+        if bundle.decoder_only:
+            log(f"the archived model for topology {topo_hash[:12]} has no encoder (archive "
+                "with keep_encoders to add caches later); training a new one")
+    from vcm.models.config import ModelConfig
     from vcm.models.training import train
 
     frames, unreadable = _training_frames(seqs)
@@ -318,12 +341,18 @@ def _model_for(topo_hash: str, seqs: list[MeshSequence], given: dict, model_file
         raise VcmError("none of its caches could be read")
     log(f"training a model for topology {topo_hash[:12]} ({seqs[0].n_vertices} vertices) on "
         f"{len(frames)} frames of {len(seqs) - len(unreadable)} cache(s)")
-    bundle = train(frames, seqs[0].topology, config, time_budget=time_budget, progress=False,
-                   log=log)
+    cfg = config if config is not None else ModelConfig.from_dict(ARCHIVE_CONFIG)
+    bundle = train(frames, seqs[0].topology, cfg, time_budget=time_budget, progress=False,
+                   float16=True, log=log)
     rel = os.path.join("models", f"{bundle.decoder_hash[:16]}.vcmm")
-    bundle.save(os.path.join(directory, rel))
+    if keep_encoders:
+        bundle.save(os.path.join(directory, rel))
+    else:
+        with atomic_write(os.path.join(directory, rel)) as f:
+            f.write(bundle.decoder_only_bytes())
     result.trained.append(rel)
-    return ModelBundle.load(os.path.join(directory, rel)), rel, unreadable
+    # Encode with the in-memory full bundle; the file holds what decoding needs.
+    return bundle, rel, unreadable
 
 
 def _verify(stream: Any, bundle: Any, seq: MeshSequence) -> float:

@@ -452,15 +452,20 @@ def compress(inputs: tuple[str, ...], output: str, model: str | None, train_here
 @click.option("--topology", "-t", metavar="FILE", help="Cells for PC2/MDD sources.")
 @click.option("--embed-model", is_flag=True,
               help="Embed the decoder in every stream (self-contained, larger).")
+@click.option("--keep-encoders", is_flag=True,
+              help="Keep full models (not just decoders) so later runs can add caches of the "
+                   "same topology without training again.")
 @_user_errors
 def archive(sources: tuple[str, ...], output: str, max_error: float | None,
             max_error_percent: float, models: tuple[str, ...], time_budget: float | None,
-            config_path: str | None, topology: str | None, embed_model: bool) -> None:
+            config_path: str | None, topology: str | None, embed_model: bool,
+            keep_encoders: bool) -> None:
     """Archive many simulation caches: one model per topology, one verified stream per cache.
 
     Each SOURCE is one sequence (a cache file, an archive of frames or a directory of
     frames). Caches are grouped by topology; each group gets the model given with -m or one
-    trained on its frames (ARCHIVE/models/). Every stream is error-bounded and decoded again
+    trained on its frames (compact float16 network; ARCHIVE/models/ keeps its decoder, or the
+    whole model with --keep-encoders). Every stream is error-bounded and decoded again
     and compared with its source before it is recorded in ARCHIVE/manifest.json, so a cache
     is either archived within the bound or reported as failed; sources are never modified.
     Rerunning skips caches whose source and stream are unchanged. Exit status 2 when any
@@ -482,7 +487,7 @@ def archive(sources: tuple[str, ...], output: str, max_error: float | None,
     result = run_archive(list(sources), output, topology=topology, models=list(models),
                          max_error=max_error, max_error_percent=max_error_percent,
                          time_budget=time_budget, config=config, embed_model=embed_model,
-                         log=lambda msg: click.echo(f"  {msg}", err=True))
+                         keep_encoders=keep_encoders, log=lambda msg: click.echo(f"  {msg}", err=True))
     rows = sorted(result.entries, key=lambda e: e.name)
     if rows:
         width = max(len(e.name) for e in rows)
