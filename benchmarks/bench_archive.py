@@ -7,7 +7,8 @@ Archives warp-cloth-bunny (301 frames), warp-softbody-twist (151, tetrahedra), e
 (204) and chicken-crossing (400, 41 components): four topologies, so four models are trained
 (``--time-budget`` seconds each). Prints per-cache source size, stream size, ratio, bits per
 vertex per frame, verified max error and the bound, then the totals including the models,
-wall time and peak memory. Starts from an empty output directory.
+wall time and peak memory; then per-frame Draco and temporal-delta coding at the same bound.
+Starts from an empty output directory unless ``--reuse``.
 """
 
 from __future__ import annotations
@@ -25,6 +26,28 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _data import DATA  # noqa: E402
 
 from vcm.archive import archive  # noqa: E402
+from vcm.codec.bench import draco_matched_max_error  # noqa: E402
+from vcm.codec.delta import DeltaCodec  # noqa: E402
+from vcm.codec.draco import DracoCodec  # noqa: E402
+from vcm.formats import read_sequence  # noqa: E402
+
+
+def matched(make, positions, bound: float, measure: bool = True) -> tuple[int | None, int]:
+    """Smallest bit depth (8..20) whose max coordinate error is within ``bound``, and the bytes
+    it takes (neither baseline has a model to store). ``measure``: decode and compare; else
+    Draco's grid bound (half a cell of the largest extent; its default mode reorders and may
+    merge vertices, so decoded points cannot always be matched back one to one)."""
+    for bits in range(8, 21):
+        if not measure and draco_matched_max_error(positions, bits) > bound:
+            continue
+        codec = make(bits)
+        data = codec.compress(positions)
+        if measure:
+            err = float(abs(codec.decompress(data).astype("float64") - positions).max())
+            if err > bound:
+                continue
+        return bits, len(data)
+    return None, 0
 
 SOURCES = ["warp-cloth-bunny/cloth_euler_300.npz", "warp-softbody-twist/softgrid_150.npz",
            "elastic-cow/frames.tar.xz", "chicken-crossing/frames.tar.xz"]
@@ -35,11 +58,15 @@ def main() -> None:
     ap.add_argument("--out", default="/tmp/vcm-archive-bench")
     ap.add_argument("--time-budget", type=float, default=90.0)
     ap.add_argument("--max-error-percent", type=float, default=0.1)
+    ap.add_argument("--reuse", action="store_true",
+                    help="keep an existing --out archive (a rerun skips what is done; for "
+                         "re-measuring the baselines)")
     args = ap.parse_args()
     srcs = [str(DATA / s) for s in SOURCES if (DATA / s).exists()]
     if not srcs:
         sys.exit(f"no shared caches under {DATA}")
-    shutil.rmtree(args.out, ignore_errors=True)
+    if not args.reuse:
+        shutil.rmtree(args.out, ignore_errors=True)
     t0 = time.perf_counter()
     res = archive(srcs, args.out, time_budget=args.time_budget,
                   max_error_percent=args.max_error_percent, log=lambda m: print("  " + m, flush=True))
@@ -57,7 +84,27 @@ def main() -> None:
               f"{e.stream_bytes / 2**10:.1f} KiB | {e.source_bytes / e.stream_bytes:.1f}x | "
               f"{e.bpvf:.2f} | {e.max_error:.4g} ({e.max_error_bound:.4g}) | "
               f"{100 * e.max_error / e.bbox_diagonal:.3f} % | {e.seconds:.1f} |")
+    print("\nBaselines at the same bound (smallest bit depth whose max error is within it):\n")
+    print("| cache | vcm stream | + its decoder | Draco per frame (bits) | temporal delta (bits) |")
+    print("|---|---|---|---|---|")
+    tot = {"draco": 0, "delta": 0}
+    decoders = {}
+    for e in sorted(res.entries, key=lambda e: e.name):
+        seq = read_sequence(e.source)
+        pos = seq.positions
+        dbits, dbytes = matched(lambda b, t=seq.topology: DracoCodec.for_topology(t, bits=b), pos,
+                                e.max_error_bound, measure=False)
+        tbits, tbytes = matched(lambda b: DeltaCodec(bits=b), pos, e.max_error_bound)
+        tot["draco"] += dbytes
+        tot["delta"] += tbytes
+        dec = os.path.getsize(os.path.join(args.out, e.model))
+        decoders[e.model] = dec
+        print(f"| {e.name} | {e.stream_bytes / 2**10:.1f} KiB | {(e.stream_bytes + dec) / 2**10:.1f} "
+              f"KiB | {dbytes / 2**10:.1f} KiB ({dbits}) | {tbytes / 2**10:.1f} KiB ({tbits}) |")
     t = res.totals()
+    print(f"\ntotals: vcm {(t['stream_bytes'] + t['model_bytes']) / 2**20:.2f} MiB (streams "
+          f"{t['stream_bytes'] / 2**20:.2f} + decoders {t['model_bytes'] / 2**20:.2f}), Draco "
+          f"{tot['draco'] / 2**20:.2f} MiB, temporal delta {tot['delta'] / 2**20:.2f} MiB")
     print(f"\ntotal: sources {t['source_bytes'] / 2**20:.2f} MiB -> streams "
           f"{t['stream_bytes'] / 2**20:.2f} MiB + {len(res.models)} models "
           f"{t['model_bytes'] / 2**20:.2f} MiB = {t['ratio']:.1f}x; streams alone "
