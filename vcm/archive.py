@@ -312,6 +312,12 @@ def archive(sources: Sequence[str], directory: str | os.PathLike[str], *,
             _save_manifest(directory, model_files, list(done.values()))
             log(f"{name}: {entry.stream_bytes} bytes ({entry.bpvf:.3f} bpvf), verified max error "
                 f"{worst:.4g}")
+        model_path = os.path.join(directory, model_rel)
+        streams = sum(e.stream_bytes for e in done.values() if e.topology_hash == topo_hash)
+        if not os.path.isabs(model_rel) and os.path.getsize(model_path) > streams:
+            log(f"note: the decoder for topology {topo_hash[:12]} ({os.path.getsize(model_path)} "
+                f"bytes) is larger than its streams ({streams} bytes); it pays off as more "
+                "frames of this mesh are archived (docs/archive.md)")
     _save_manifest(directory, model_files, list(done.values()))
     return result
 
