@@ -484,10 +484,16 @@ def archive(sources: tuple[str, ...], output: str, max_error: float | None,
         from vcm.models import ModelConfig
 
         config = ModelConfig.load(config_path)
-    result = run_archive(list(sources), output, topology=topology, models=list(models),
-                         max_error=max_error, max_error_percent=max_error_percent,
-                         time_budget=time_budget, config=config, embed_model=embed_model,
-                         keep_encoders=keep_encoders, log=lambda msg: click.echo(f"  {msg}", err=True))
+    try:
+        result = run_archive(list(sources), output, topology=topology, models=list(models),
+                             max_error=max_error, max_error_percent=max_error_percent,
+                             time_budget=time_budget, config=config, embed_model=embed_model,
+                             keep_encoders=keep_encoders,
+                             log=lambda msg: click.echo(f"  {msg}", err=True))
+    except KeyboardInterrupt:
+        click.echo(f"vcm: interrupted; the caches finished so far are in "
+                   f"{os.path.join(output, 'manifest.json')}; rerun to continue", err=True)
+        sys.exit(130)
     rows = sorted(result.entries, key=lambda e: e.name)
     if rows:
         width = max(len(e.name) for e in rows)
