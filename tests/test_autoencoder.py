@@ -43,7 +43,7 @@ def test_latent_vertices_are_kept():
 
 def test_autoencoder_shapes_and_parameter_count():
     topo = grid_topology(12, 10)
-    cfg = ModelConfig(channels=[8, 16], latent_channels=4, basis_size=5)
+    cfg = ModelConfig(channels=[8, 16], latent_channels=4, basis_size=5, max_neighbors=None)
     h = build_model_hierarchy(topo, cfg)
     ae = build_model(h, cfg)
     x = torch.randn(3, topo.n_vertices, 3)

@@ -21,7 +21,7 @@ from vcm.models.training import build_model, build_model_hierarchy  # noqa: E402
 @pytest.fixture(scope="module")
 def model():
     topo = grid_topology(16, 14)
-    cfg = ModelConfig(channels=[8, 16, 16], latent_channels=6)
+    cfg = ModelConfig(channels=[8, 16, 16], latent_channels=6, basis_size="auto", max_neighbors=None)
     torch.manual_seed(0)
     ae = build_model(build_model_hierarchy(topo, cfg), cfg).eval()
     # Non-trivial densities/biases so that every term matters in the comparison.

@@ -35,7 +35,7 @@ class ModelConfig:
             shrinking to ``<= target_latent_vertices + 1`` vertices.
         stride: graph-sampling stride ``s`` of every block (paper: 2).
         radius: kernel radius ``r`` of every block (paper: 2).
-        basis_size: ``M``, weight-basis size per layer; ``"auto"`` (default) uses the rounded
+        basis_size: ``M``, weight-basis size per layer (default 8); ``"auto"`` uses the rounded
             mean neighbourhood size of the first level, as the paper suggests, capped to 8..32.
         channels: output channels of the encoder blocks before the latent block, finest first.
             Shorter lists repeat their last entry; the decoder mirrors them.
@@ -45,8 +45,8 @@ class ModelConfig:
         target_latent_vertices: latent-vertex count aimed for when ``n_blocks`` is ``None``.
         connect_components: link disconnected parts before sampling so the latent is not forced
             to hold one vertex per part.
-        max_neighbors: cap on a kernel's neighbourhood (nearest first); ``None`` keeps the full
-            r-ring. Padding to the widest row costs compute, see docs/models.md.
+        max_neighbors: cap on a kernel's neighbourhood (nearest first; default 12); ``None``
+            keeps the full r-ring. Padding to the widest row costs compute, see docs/models.md.
         normalisation: per-frame normalisation, ``"rigid"`` (centroid and best-fit rotation
             removed, carried in an extra "global" latent row), ``"centroid"`` or ``"none"``;
             see :mod:`vcm.models.normalisation`.
@@ -64,13 +64,13 @@ class ModelConfig:
     n_blocks: int | None = None
     stride: int = 2
     radius: int = 2
-    basis_size: int | str = "auto"
-    channels: list[int] = field(default_factory=lambda: [16, 32, 64, 128])
+    basis_size: int | str = 8
+    channels: list[int] = field(default_factory=lambda: [16, 16, 32, 32])
     latent_channels: int = 9
     latent_vertices: str | list[int] = "auto"
     target_latent_vertices: int = PAPER_LATENT_VERTICES
     connect_components: bool = True
-    max_neighbors: int | None = None
+    max_neighbors: int | None = 12
     normalisation: str = "rigid"
     seam_levels: int | str | None = "auto"
     seed: int = 0
