@@ -102,15 +102,14 @@ class ArchiveResult:
 
 
 # --------------------------------------------------------------------------- helpers
-def source_signature(path: str) -> tuple[list[int], int]:
-    """``([n_files, total_bytes, newest_mtime_ns], total_bytes)`` of a file or directory: what
-    says "unchanged" on a rerun without reading the data again."""
+def source_signature(path: str) -> list[int]:
+    """``[n_files, total_bytes, newest_mtime_ns]`` of a file or directory: what says
+    "unchanged" on a rerun without reading the data again."""
     p = Path(path)
     files = [p] if p.is_file() else sorted(f for f in p.rglob("*") if f.is_file())
     stats = [f.stat() for f in files]
-    total = sum(s.st_size for s in stats)
     newest = max((s.st_mtime_ns for s in stats), default=0)
-    return [len(files), int(total), int(newest)], int(total)
+    return [len(files), int(sum(s.st_size for s in stats)), int(newest)]
 
 
 def _stem(path: str) -> str:
@@ -244,7 +243,7 @@ def archive(sources: Sequence[str], directory: str | os.PathLike[str], *,
     for topo_hash, members in groups.items():
         todo = []
         for key, seq in members:
-            sig, _ = source_signature(key)
+            sig = source_signature(key)
             prev = done.get(key)
             if (prev is not None and prev.signature == sig and prev.topology_hash == topo_hash
                     and os.path.isfile(os.path.join(directory, prev.stream))
@@ -299,11 +298,10 @@ def archive(sources: Sequence[str], directory: str | os.PathLike[str], *,
             except VcmError as err:
                 result.failed.append((key, str(err)))
                 continue
-            _, src_bytes = source_signature(key)
             entry = ArchiveEntry(
                 source=key, signature=sig, name=name, stream=stream_rel, model=model_rel,
                 topology_hash=topo_hash, frames=seq.n_frames, vertices=seq.n_vertices,
-                source_bytes=src_bytes, stream_bytes=os.path.getsize(stream_path),
+                source_bytes=sig[1], stream_bytes=os.path.getsize(stream_path),
                 bpvf=report.bpvf, max_error_bound=bound, max_error=worst,
                 mean_error=report.mean_error, bbox_diagonal=diag,
                 seconds=round(time.perf_counter() - t0, 2))
