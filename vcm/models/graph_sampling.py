@@ -301,10 +301,9 @@ def restrict_to_regions(hierarchy: Hierarchy, owner: np.ndarray, free_levels: in
             continue
         coarse_owner = fine_owner[lv.selected]
         up_dist = lv.up_dist if lv.up_dist is not None else np.zeros_like(lv.up_index, np.int8)
-        valid = lv.up_mask & (coarse_owner[lv.up_index] == fine_owner[:, None])
-        missing = np.nonzero(~valid.any(axis=1))[0]
-        rows, pos = np.nonzero(valid)
-        parts = [(rows, lv.up_index[rows, pos], up_dist[rows, pos].astype(np.int64))]
+        keep = lv.up_mask & (coarse_owner[lv.up_index] == fine_owner[:, None])
+        missing = np.nonzero(~keep.any(axis=1))[0]
+        nearest = []  # (fine rows, coarse index, hops): rows that read their region's nearest
         if missing.size:
             adj = adjacency_from_edges(lv.n_in, lv.fine_edges)
             coarse_of = np.full(lv.n_in, -1, np.int64)
@@ -312,22 +311,17 @@ def restrict_to_regions(hierarchy: Hierarchy, owner: np.ndarray, free_levels: in
             for region in np.unique(fine_owner[missing]):
                 rows_r = missing[fine_owner[missing] == region]
                 sources = lv.selected[coarse_owner == region]
-                if sources.size == 0:  # region without a coarse vertex: keep the full row
-                    r2, p2 = np.nonzero(lv.up_mask[rows_r])
-                    parts.append((rows_r[r2], lv.up_index[rows_r][r2, p2],
-                                  up_dist[rows_r][r2, p2].astype(np.int64)))
-                    continue
-                d, _, src = dijkstra(adj, unweighted=True, indices=sources, min_only=True,
-                                     return_predecessors=True)
-                ok = src[rows_r] >= 0
-                if not ok.all():  # unreachable: keep the full row
-                    bad = rows_r[~ok]
-                    r2, p2 = np.nonzero(lv.up_mask[bad])
-                    parts.append((bad[r2], lv.up_index[bad][r2, p2],
-                                  up_dist[bad][r2, p2].astype(np.int64)))
-                rows_r = rows_r[ok]
-                parts.append((rows_r, coarse_of[src[rows_r]],
-                              np.minimum(d[rows_r], 127).astype(np.int64)))
+                ok = np.zeros(rows_r.size, bool)
+                if sources.size:
+                    d, _, src = dijkstra(adj, unweighted=True, indices=sources, min_only=True,
+                                         return_predecessors=True)
+                    ok = src[rows_r] >= 0
+                    r = rows_r[ok]
+                    nearest.append((r, coarse_of[src[r]], np.minimum(d[r], 127).astype(np.int64)))
+                # No coarse vertex in the region, or none reachable: keep the full row.
+                keep[rows_r[~ok]] = lv.up_mask[rows_r[~ok]]
+        rows, pos = np.nonzero(keep)
+        parts = [(rows, lv.up_index[rows, pos], up_dist[rows, pos].astype(np.int64)), *nearest]
         r_all, c_all, d_all = (np.concatenate(x) for x in zip(*parts, strict=True))
         index, mask, dtab = _padded(r_all, c_all, d_all, lv.n_in)
         levels[k] = dataclasses.replace(lv, up_index=index, up_mask=mask, up_dist=dtab)
