@@ -30,6 +30,16 @@ SETS = {
 }
 
 
+def available_sets(names: list[str]):
+    """``(name, MeshSequence)`` for each named set whose data is present (others: a note)."""
+    for name in names:
+        path = SETS[name]
+        if not path.exists():
+            print(f"skip {name}: {path} not found", file=sys.stderr)
+            continue
+        yield name, read_sequence([path])
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sets", nargs="*", default=list(SETS), choices=list(SETS))
@@ -39,12 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="few settings per codec")
     args = ap.parse_args(argv)
     models = dict(m.split("=", 1) for m in args.model)
-    for name in args.sets:
-        path = SETS[name]
-        if not path.exists():
-            print(f"skip {name}: {path} not found", file=sys.stderr)
-            continue
-        seq = read_sequence([path])
+    for name, seq in available_sets(args.sets):
         model = None
         if name in models:
             from vcm.models.bundle import ModelBundle  # optional: needs onnxruntime only

@@ -21,10 +21,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_codecs import SETS  # noqa: E402
+from bench_codecs import SETS, available_sets  # noqa: E402
 
 from vcm.codec.bench import split_frames  # noqa: E402
-from vcm.formats import read_sequence  # noqa: E402
 
 BUDGETS = {"dance": 300.0, "samba": 300.0, "warp-cloth-bunny": 200.0,
            "warp-softbody-twist": 200.0}
@@ -45,12 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    for name in args.sets:
-        path = SETS[name]
-        if not path.exists():
-            print(f"skip {name}: {path} not found", file=sys.stderr)
-            continue
-        seq = read_sequence([path])
+    for name, seq in available_sets(args.sets):
         positions = np.asarray(seq.positions, np.float32)
         train_pos, test_pos = split_frames(positions, 0.2)
         budget = args.time_budget or BUDGETS[name]
