@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import copy
 import hashlib
-import io
 import math
 import os
 import time
@@ -26,6 +25,7 @@ import torch
 from vcm.errors import InputError, TopologyMismatchError
 from vcm.formats.atomic import atomic_write
 from vcm.formats.topology import Topology
+from vcm.models import checkpoint as ckpt
 from vcm.models.autoencoder import MeshAutoencoder
 from vcm.models.bundle import ModelBundle
 from vcm.models.config import ModelConfig, auto_basis_size, choose_levels
@@ -50,6 +50,11 @@ PAPER_LR = 1e-4
 
 
 # --------------------------------------------------------------------------- helpers
+def _tensor_to_numpy(obj: Any) -> np.ndarray | None:
+    """Checkpoint hook: a tensor's CPU array (``None`` for anything else)."""
+    return obj.detach().cpu().numpy() if isinstance(obj, torch.Tensor) else None
+
+
 def build_model_hierarchy(topology: Topology, config: ModelConfig,
                           rest: np.ndarray | None = None) -> Hierarchy:
     """The sampling hierarchy for ``config`` (block count derived from the mesh if unset), with
@@ -361,32 +366,44 @@ class Trainer:
         }
 
     def save_checkpoint(self, path: str | os.PathLike[str]) -> None:
-        """Write everything needed to resume (atomic)."""
-        buf = io.BytesIO()
-        torch.save(self._state(), buf)
+        """Write everything needed to resume (atomic; no pickle: :mod:`vcm.models.checkpoint`)."""
+        data = ckpt.save(path, self._state(), _tensor_to_numpy)
         with atomic_write(path) as f:
-            f.write(buf.getvalue())
+            f.write(data)
 
     def load_checkpoint(self, path: str | os.PathLike[str]) -> None:
-        """Restore a :meth:`save_checkpoint` file made for the same frames and topology."""
-        try:
-            st = torch.load(path, map_location=self.device, weights_only=False)
-        except (OSError, RuntimeError, EOFError) as exc:
-            raise InputError(f"cannot read training checkpoint ({exc})", path) from exc
+        """Restore a :meth:`save_checkpoint` file made for the same frames and topology.
+
+        The file is parsed as raw arrays plus JSON (never unpickled); anything else, or a
+        checkpoint whose contents do not fit this trainer, is an ``InputError`` naming it."""
+        dev = self.device
+        st = ckpt.load(path, lambda a: torch.from_numpy(a).to(dev))
         if not isinstance(st, dict) or st.get("kind") != "vcm-train-checkpoint":
             raise InputError("not a vcm training checkpoint", path)
-        if st["topology_hash"] != self.topology.hash():
-            raise TopologyMismatchError("checkpoint was made for another mesh", path)
-        if st["n_frames"] != self.positions.shape[0] or ModelConfig.from_dict(
-                st["config"]) != self.config:
-            raise InputError("checkpoint was made for other frames or another config", path)
-        self.model.load_state_dict(st["model"])
-        self.opt.load_state_dict(st["optimizer"])
-        for k in ("epoch", "step", "elapsed", "best_val", "best_epoch", "best_state",
-                  "initial_val"):
-            setattr(self, k, st[k])
-        self.history.rows = [tuple(r) for r in st["history"]]
-        self._gen.set_state(st["generator"])
+        try:
+            if st["topology_hash"] != self.topology.hash():
+                raise TopologyMismatchError("checkpoint was made for another mesh", path)
+            if st["n_frames"] != self.positions.shape[0] or ModelConfig.from_dict(
+                    st["config"]) != self.config:
+                raise InputError("checkpoint was made for other frames or another config",
+                                 path)
+            self.model.load_state_dict(st["model"])
+            self.opt.load_state_dict(st["optimizer"])
+            if st["best_state"] is not None and set(st["best_state"]) != set(
+                    self.model.state_dict()):
+                raise ValueError("best_state does not match the model")
+            self._gen.set_state(st["generator"].cpu())
+            history = [tuple(r) for r in st["history"]]
+            scalars = {k: st[k] for k in ("epoch", "step", "elapsed", "best_val", "best_epoch",
+                                          "initial_val")}
+            best_state = st["best_state"]
+        except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as exc:
+            raise InputError(f"malformed training checkpoint ({type(exc).__name__}: "
+                             f"{str(exc).splitlines()[0] if str(exc) else ''})", path) from None
+        for k, v in scalars.items():
+            setattr(self, k, v)
+        self.best_state = best_state
+        self.history.rows = history
 
     # ------------------------------------------------------------------ result
     def best_model(self) -> MeshAutoencoder:
