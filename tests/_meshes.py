@@ -1,16 +1,5 @@
-"""Small synthetic meshes shared by the model tests."""
+"""Kept for the modules that still import ``grid_topology`` from here; it lives in helpers.py."""
 
-from __future__ import annotations
+from helpers import grid_topology
 
-import numpy as np
-
-from vcm.formats import Topology
-
-
-def grid_topology(nx: int, ny: int) -> Topology:
-    """A triangulated ``nx`` x ``ny`` vertex grid (two triangles per cell)."""
-    idx = np.arange(nx * ny).reshape(ny, nx)
-    a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
-    tris = np.concatenate([np.stack([a, b, d], -1).reshape(-1, 3),
-                           np.stack([a, d, c], -1).reshape(-1, 3)])
-    return Topology(nx * ny, "triangle", tris)
+__all__ = ["grid_topology"]

@@ -8,21 +8,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import SHARED_DATA, grid_positions, grid_quads, shared_path
 
 from vcm.formats.registry import natural_sorted
 from vcm.formats.sequence import MeshSequence
 from vcm.formats.topology import CellKind, Topology
 
-#: ``../shared/data`` relative to the repository root.
-SHARED_DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
-
 
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     """The shared real-data folder; skips the test when it is not there."""
-    if not (SHARED_DATA / "README.md").is_file():
-        pytest.skip(f"shared data not found at {SHARED_DATA} (see its README.md)")
-    return SHARED_DATA.resolve()
+    shared_path("README.md")
+    return SHARED_DATA
 
 
 @pytest.fixture(scope="session")
@@ -61,11 +58,7 @@ def shared_frames(shared_data: Path, tmp_path_factory) -> Callable[[str, int], l
 
 def grid(nx: int = 5, ny: int = 4) -> tuple[np.ndarray, np.ndarray]:
     """Vertex positions ``[nx*ny, 3]`` of a planar grid and its quads ``[Q, 4]``."""
-    idx = np.arange(nx * ny).reshape(ny, nx)
-    quads = np.stack([idx[:-1, :-1], idx[:-1, 1:], idx[1:, 1:], idx[1:, :-1]], -1).reshape(-1, 4)
-    x, y = np.meshgrid(np.arange(nx, dtype=np.float32), np.arange(ny, dtype=np.float32))
-    pos = np.stack([x.ravel(), y.ravel(), np.zeros(nx * ny, np.float32)], 1)
-    return pos, quads
+    return grid_positions(nx, ny), grid_quads(nx, ny)
 
 
 def animate(base: np.ndarray, n_frames: int, seed: int = 0) -> np.ndarray:

@@ -6,7 +6,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from _meshes import grid_topology  # noqa: E402
+from helpers import grid_topology, shared_path  # noqa: E402
 
 from vcm.models.config import ModelConfig, choose_levels  # noqa: E402
 from vcm.models.training import build_model, build_model_hierarchy  # noqa: E402
@@ -122,7 +122,7 @@ def test_region_restricted_decoder_confines_a_row_to_its_region_plus_seam(seam):
 
 
 @pytest.mark.parametrize("name,seam", [("warp-softbody-twist", 1), ("chicken-crossing", 2)])
-def test_region_restriction_on_tets_and_multi_component_meshes(name, seam, shared_data):
+def test_region_restriction_on_tets_and_multi_component_meshes(name, seam):
     # Tetrahedral (wide neighbourhoods) and 41-component meshes: every up row keeps an entry and
     # a row's influence stops at the seam, measured on the linked graph the cells come from.
     # (The 16^3 tet grid is only ~15 hops across, so it gets the 2-hop seam of one free level.)
@@ -131,11 +131,8 @@ def test_region_restriction_on_tets_and_multi_component_meshes(name, seam, share
     from vcm.models.graph_sampling import latent_regions
     from vcm.models.latent_edit import geodesic_extremities
 
-    paths = {"warp-softbody-twist": shared_data / name / "softgrid_150.npz",
-             "chicken-crossing": shared_data / name / "frames.tar.xz"}
-    if not paths[name].exists():
-        pytest.skip(f"shared data {paths[name]} not available")
-    seq = read_sequence(paths[name])
+    files = {"warp-softbody-twist": "softgrid_150.npz", "chicken-crossing": "frames.tar.xz"}
+    seq = read_sequence(shared_path(name, files[name]))
     rest = seq.read(0, 1)[0]
     keep = [int(v) for v in geodesic_extremities(rest, seq.topology.edges(), 4)]
     cfg = ModelConfig(channels=[8, 8, 16], latent_channels=4, basis_size=4, max_neighbors=10,

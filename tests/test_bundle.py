@@ -11,7 +11,7 @@ import zlib
 
 import numpy as np
 import pytest
-from _meshes import grid_topology
+from helpers import grid_topology
 
 from vcm.errors import StreamError, TopologyMismatchError, VcmError
 from vcm.models.bundle import FORMAT_VERSION, MAGIC, ModelBundle, pack_sections, unpack_sections

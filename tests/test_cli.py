@@ -7,36 +7,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from click.testing import CliRunner
+from helpers import DEMO, assert_user_error, run, write_obj
 
 from vcm.cli.main import main
-
-ROOT = Path(__file__).resolve().parents[1]
-DEMO = ROOT / "data" / "warp-cloth-bunny-121.npz"
-
-
-def run(*args: str) -> tuple[int, str, str]:
-    result = CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
-    return result.exit_code, result.stdout, result.stderr
-
-
-def assert_user_error(args: list, *needles: str) -> str:
-    code, out, err = run(*args)
-    assert code == 2, (code, out, err)
-    # Progress bars may share stderr; the message itself is exactly one line, the last one.
-    lines = [line for line in err.strip().splitlines() if line.startswith("vcm: ")]
-    assert len(lines) == 1 and err.strip().endswith(lines[0]), err
-    assert lines[0].startswith("vcm: error: ") and "Traceback" not in err
-    for needle in needles:
-        assert needle in lines[0], (needle, lines[0])
-    return lines[0]
-
-
-def write_obj(path: Path, v: np.ndarray, f: np.ndarray) -> Path:
-    lines = [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in v]
-    lines += ["f " + " ".join(str(i + 1) for i in face) for face in f]
-    path.write_text("\n".join(lines) + "\n")
-    return path
 
 
 @pytest.fixture()
@@ -49,8 +22,13 @@ def tiny_frames(tmp_path: Path) -> list[Path]:
 def test_version_and_help() -> None:
     code, out, _ = run("--version")
     assert code == 0 and "vcm" in out
-    for cmd in ("info", "convert", "train", "compress", "decompress", "bench", "latents", "mix",
-                "interpolate"):
+    code, top, _ = run("--help")
+    assert code == 0
+    # Every command is registered and documented, not just the ones someone thought to list.
+    assert {"info", "convert", "train", "compress", "decompress", "archive", "encode", "decode",
+            "latents", "mix", "interpolate", "bench"} <= set(main.commands)
+    for cmd in main.commands:
+        assert cmd in top, cmd
         code, out, _ = run(cmd, "--help")
         assert code == 0 and "Example" in out, cmd
 
@@ -98,8 +76,8 @@ def test_vertex_count_mismatch_names_the_frame(tiny_frames: list[Path]) -> None:
 
 
 def test_nan_position_names_the_frame(tiny_frames: list[Path]) -> None:
-    text = tiny_frames[1].read_text().replace("v 0.200000003", "v nan", 1)
-    tiny_frames[1].write_text(text)
+    v = np.array([[np.nan, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], np.float32)
+    write_obj(tiny_frames[1], v, [[0, 1, 2], [1, 3, 2]])
     assert_user_error(["info", *tiny_frames], "2.obj")
 
 
@@ -161,6 +139,7 @@ def test_train_bad_architecture_file_is_one_line(tiny_frames: list[Path], tmp_pa
 
 
 def test_train_reads_toml_architecture(tiny_frames: list[Path], tmp_path: Path) -> None:
+    pytest.importorskip("torch")
     cfg = tmp_path / "arch.toml"
     cfg.write_text('channels = [8]\nbasis_size = 4\nlatent_channels = 6\nn_blocks = 1\n')
     out = tmp_path / "m.vcmm"

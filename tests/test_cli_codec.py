@@ -7,9 +7,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_cli import DEMO, assert_user_error, run
+from helpers import DEMO, assert_user_error, run
 
 from vcm.formats import MeshSequence, Topology, read_sequence, write_sequence
+
+pytest.importorskip("torch")
+# Every test here uses the module's trained model (30 epochs, and seconds more for --train).
+pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")

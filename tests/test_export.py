@@ -9,7 +9,7 @@ torch = pytest.importorskip("torch")
 onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
 
-from _meshes import grid_topology  # noqa: E402
+from helpers import grid_topology  # noqa: E402
 
 from vcm.models.bundle import onnx_float16  # noqa: E402
 from vcm.models.config import ModelConfig  # noqa: E402

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import write_obj
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -45,13 +46,6 @@ def same(a: MeshSequence, b: MeshSequence) -> None:
     pa, pb = a.positions, b.positions
     assert pa.dtype == pb.dtype == np.float32
     assert np.array_equal(pa.view(np.uint32), pb.view(np.uint32))
-
-
-def write_obj(path: Path, pos: np.ndarray, faces: list[list[int]], extra: str = "") -> Path:
-    lines = [f"v {x!r} {y!r} {z!r}" for x, y, z in pos.tolist()]
-    lines += ["f " + " ".join(str(i + 1) for i in f) for f in faces]
-    path.write_text("\n".join(lines) + "\n" + extra)
-    return path
 
 
 TRI_POS = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], np.float32)
@@ -520,6 +514,7 @@ def test_shared_warp_and_tet_files(shared_data):
         assert (mesh.n_vertices, mesh.topology.n_cells) == (int(n_vertices), int(n_tets)), name
 
 
+@pytest.mark.slow  # opens every shared frame archive: ~10 s
 def test_shared_sets_match_check_json(shared_data):
     """Every shared frame set opens, its first frames read, and vertex/face counts agree with
     the folder's check.json."""

@@ -15,9 +15,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from click.testing import CliRunner
+from helpers import DEMO, assert_user_error, run, shared_path
 
-from vcm.cli.main import main
 from vcm.formats import MeshSequence, Topology, read_sequence, write_sequence
 from vcm.models.config import ModelConfig
 from vcm.models.graph_sampling import latent_regions
@@ -28,8 +27,7 @@ from vcm.models.latent_edit import (
     receptive_fields,
 )
 
-ROOT = Path(__file__).resolve().parents[1]
-DEMO = ROOT / "data" / "warp-cloth-bunny-121.npz"
+pytest.importorskip("torch")  # every test here builds or trains a network
 
 #: The light network of benchmarks/bench_locality.py: trains in about a minute on one core.
 LIGHT = dict(channels=[16, 16, 32, 32], basis_size=8, max_neighbors=12)
@@ -51,19 +49,18 @@ def _train(positions, topology, config, **kw):
 
 # --------------------------------------------------------------------------- dance
 @pytest.fixture(scope="module")
-def dance_sequence(shared_data: Path):
-    """The dance sequence and the geodesic extremities of its first frame."""
-    path = shared_data / "dance" / "frames.tar.xz"
-    if not path.is_file():
-        pytest.skip(f"dance frames not found at {path}")
-    seq = read_sequence(path)
-    pos = seq.positions
-    return pos, seq.topology, geodesic_extremities(pos[0], seq.topology.edges(), 5)
+def dance_sequence() -> tuple[MeshSequence, np.ndarray]:
+    """The dance sequence (frames read on demand) and the geodesic extremities of its first
+    frame."""
+    seq = read_sequence(shared_path("dance", "frames.tar.xz"))
+    return seq, geodesic_extremities(seq.read(0, 1)[0], seq.topology.edges(), 5)
 
 
 @pytest.fixture(scope="module")
 def dance(dance_sequence):
-    pos, topo, ext = dance_sequence
+    """All dance frames and a light network trained on every 4th of them."""
+    seq, ext = dance_sequence
+    pos, topo = seq.positions, seq.topology
     cfg = ModelConfig(latent_vertices=[int(v) for v in ext], **LIGHT)
     # 60 epochs on every 4th frame: ~45-75 s on one shared core; the time budget bounds slower
     # machines (they get fewer epochs and a larger reconstruction error, which the criteria
@@ -129,7 +126,8 @@ def test_unrestricted_decoder_leaks_everywhere(dance_sequence) -> None:
 
     from vcm.models.training import build_model, build_model_hierarchy
 
-    _, topo, ext = dance_sequence
+    seq, ext = dance_sequence
+    topo = seq.topology
     for seam, expect_far_zero in ((None, False), ("auto", True)):
         cfg = ModelConfig(latent_vertices=[int(v) for v in ext], seam_levels=seam, **LIGHT)
         h = build_model_hierarchy(topo, cfg)
@@ -147,11 +145,6 @@ def test_unrestricted_decoder_leaks_everywhere(dance_sequence) -> None:
 
 
 # --------------------------------------------------------------------------- CLI
-def run(*args) -> tuple[int, str, str]:
-    result = CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
-    return result.exit_code, result.stdout, result.stderr
-
-
 @pytest.fixture(scope="module")
 def tiny_model(tmp_path_factory) -> tuple[Path, Path, Path, int, int]:
     """A bundle trained for a few epochs on 16 bunny-cloth frames, and two frames as OBJ."""
@@ -218,10 +211,7 @@ def test_cli_bad_latent_vertex_is_one_line_exit_2(tiny_model, tmp_path: Path, ar
     argv = [x.format(a=a, b=b, tmp=tmp_path) for x in args] + ["-m", model]
     if argv[0] == "mix":
         argv += ["-o", tmp_path / "m.obj"]
-    code, out, err = run(*argv)
-    assert code == 2, (code, out, err)
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("vcm: error: ") and "Traceback" not in err
+    assert_user_error(argv)
     assert not (tmp_path / "m.obj").exists() and not (tmp_path / "x").exists()
 
 
@@ -277,10 +267,8 @@ def test_cli_decode_rejects_foreign_or_broken_latent_files(tiny_model, tmp_path:
               "rows": "shape", "truncated": "cannot read"}
     for name, words in expect.items():
         out_dir = tmp_path / f"out-{name}"
-        code, out, err = run("decode", tmp_path / f"{name}.npz", "-m", model, "-o", out_dir)
-        assert code == 2, (name, code, out, err)
-        lines = err.strip().splitlines()
-        assert len(lines) == 1 and words in lines[0] and f"{name}.npz" in lines[0], (name, err)
+        assert_user_error(["decode", tmp_path / f"{name}.npz", "-m", model, "-o", out_dir],
+                          words, f"{name}.npz")
         assert not out_dir.exists()
 
 

@@ -1,0 +1,111 @@
+"""Helpers shared by the test modules (no tests here): the CLI runner, the data paths and
+small synthetic grids.
+
+Test modules import it as ``from helpers import ...`` (pytest puts ``tests/`` on the path, as
+there is no ``__init__.py``). Fixtures built on these live in ``conftest.py``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from vcm.cli.main import main
+from vcm.formats.topology import CellKind, Topology
+
+ROOT = Path(__file__).resolve().parents[1]
+#: The repository's own small demo cache (121 frames, 2145 vertices, 4096 triangles).
+DEMO = ROOT / "data" / "warp-cloth-bunny-121.npz"
+#: The shared real-data folder, ``../shared/data`` next to the repository (README.md indexes it).
+SHARED_DATA = (ROOT / ".." / "shared" / "data").resolve()
+
+
+# --------------------------------------------------------------------------- data paths
+def shared_path(*parts: str) -> Path:
+    """``SHARED_DATA / parts``, or skip the calling test (with the path) when it is absent."""
+    path = SHARED_DATA.joinpath(*parts)
+    if not path.exists():
+        pytest.skip(f"shared data not found: {path}")
+    return path
+
+
+# --------------------------------------------------------------------------- command line
+def run(*args: object) -> tuple[int, str, str]:
+    """Run ``vcm ARGS`` in-process: ``(exit code, stdout, stderr)``. Exceptions the CLI does not
+    turn into a message propagate, so a traceback fails the test where it happened."""
+    result = CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
+    return result.exit_code, result.stdout, result.stderr
+
+
+def assert_user_error(args: Sequence[object], *needles: str) -> str:
+    """Run ``vcm ARGS``, expect exit status 2 and one ``vcm: error: ...`` line as the last line
+    of stderr (progress bars may precede it), with every needle in it; returns that line."""
+    code, out, err = run(*args)
+    assert code == 2, (code, out, err)
+    lines = [line for line in err.strip().splitlines() if line.startswith("vcm: ")]
+    assert len(lines) == 1 and err.strip().endswith(lines[0]), err
+    assert lines[0].startswith("vcm: error: ") and "Traceback" not in err
+    for needle in needles:
+        assert needle in lines[0], (needle, lines[0])
+    return lines[0]
+
+
+def write_obj(path: Path, positions: np.ndarray, faces: Sequence[Sequence[int]],
+              extra: str = "") -> Path:
+    """A minimal OBJ file (``v`` and 1-based ``f`` lines, then ``extra``). Coordinates are
+    written with ``repr`` of the float64 value, which reads back to the same float32."""
+    lines = [f"v {x!r} {y!r} {z!r}" for x, y, z in np.asarray(positions).tolist()]
+    lines += ["f " + " ".join(str(int(i) + 1) for i in f) for f in faces]
+    path.write_text("\n".join(lines) + "\n" + extra)
+    return path
+
+
+# --------------------------------------------------------------------------- grids
+# One vertex numbering for every grid: row-major with x fastest, vertex (row r, column c) is
+# r * nx + c. Triangles split each quad (a, b, d, c) along its a-d diagonal.
+def _corners(nx: int, ny: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    idx = np.arange(nx * ny).reshape(ny, nx)
+    return (idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(),
+            idx[1:, 1:].ravel())
+
+
+def grid_positions(nx: int, ny: int, spacing: float = 1.0, offset: Sequence[float] = (0.0, 0.0),
+                   dtype: type = np.float32) -> np.ndarray:
+    """``[nx*ny, 3]`` positions of a planar grid in z = 0: column c at x = offset[0] + c*spacing,
+    row r at y = offset[1] + r*spacing."""
+    x, y = np.meshgrid(np.arange(nx) * spacing + offset[0], np.arange(ny) * spacing + offset[1])
+    return np.stack([x.ravel(), y.ravel(), np.zeros(nx * ny)], 1).astype(dtype)
+
+
+def grid_quads(nx: int, ny: int) -> np.ndarray:
+    """``[(nx-1)*(ny-1), 4]`` quads of the grid, counter-clockwise seen from +z."""
+    a, b, c, d = _corners(nx, ny)
+    return np.stack([a, b, d, c], 1)
+
+
+def grid_triangles(nx: int, ny: int) -> np.ndarray:
+    """``[2*(nx-1)*(ny-1), 3]`` int32 triangles: every quad's (a, b, d) first, then every (a, d, c)."""
+    a, b, c, d = _corners(nx, ny)
+    return np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)]).astype(np.int32)
+
+
+def grid_edges(nx: int, ny: int) -> np.ndarray:
+    """``[E, 2]`` edges of the triangulated grid: horizontal, then vertical, then diagonal."""
+    idx = np.arange(nx * ny).reshape(ny, nx)
+    return np.concatenate([np.stack([idx[:, :-1].ravel(), idx[:, 1:].ravel()], 1),
+                           np.stack([idx[:-1, :].ravel(), idx[1:, :].ravel()], 1),
+                           np.stack([idx[:-1, :-1].ravel(), idx[1:, 1:].ravel()], 1)])
+
+
+def grid_topology(nx: int, ny: int, kind: CellKind | str = CellKind.TRIANGLE) -> Topology:
+    """The grid's :class:`Topology`: ``grid_triangles`` or, for ``kind="quad"``, ``grid_quads``."""
+    kind = CellKind(kind)
+    if kind is CellKind.QUAD:
+        return Topology(nx * ny, kind, grid_quads(nx, ny))
+    if kind is CellKind.TRIANGLE:
+        return Topology(nx * ny, kind, grid_triangles(nx, ny))
+    raise ValueError(f"no grid of {kind}")
