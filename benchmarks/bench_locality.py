@@ -248,7 +248,7 @@ def main() -> None:
             f"{s['outside_p95'] / s['recon_p95']:.2f}", f"{s['beyond_seam_max']:.2g}"])
     recon_a = reports[labels[1]][1]
 
-    stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    stamp = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     machine = f"{platform.machine()}, {os.cpu_count()} CPU cores (shared), {platform.python_version()}"
     seam_cfg = bundle.metadata["config"].get("seam_levels")
     md = [f"Measured {stamp} on {machine}; decoder seam_levels={seam_cfg!r}; model {model_path}"
