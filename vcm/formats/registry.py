@@ -6,13 +6,13 @@ Three kinds of format are registered, each by the extensions it owns:
   is a sequence. A frame format parses *bytes*, so a frame inside a tar archive is read
   without unpacking it, and offers a positions-only fast path for every frame after the
   first that also checks the cells against the first frame's.
-- :class:`SequenceFormat`: one file holds every frame (NPZ, PC2, MDD).
+- :class:`SequenceFormat`: one file holds every frame (NPZ, PC2, MDD, USD).
 - archives (``.tar``, ``.tar.xz`` ...): a set of frame files in one file; handled by
   :mod:`vcm.formats.tar_frames` and registered as a :class:`SequenceFormat`.
 
 Format modules register themselves when imported; :func:`lookup` imports the built-in ones
 on first use so that ``import vcm.formats`` stays cheap (meshio is imported only when a
-Gmsh/VTK file is actually touched).
+Gmsh/VTK file is actually touched, pxr only when a USD file is).
 """
 
 from __future__ import annotations
@@ -40,6 +40,7 @@ _BUILTIN_MODULES = (
     "vcm.formats.pc2",
     "vcm.formats.mdd",
     "vcm.formats.tar_frames",
+    "vcm.formats.usd",
 )
 
 
