@@ -72,7 +72,7 @@ def main() -> None:
                   max_error_percent=args.max_error_percent, log=lambda m: print("  " + m, flush=True))
     wall = time.perf_counter() - t0
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    stamp = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     print(f"\n{stamp}, {platform.machine()}, {os.cpu_count()} cores, Python "
           f"{platform.python_version()}; time budget {args.time_budget:.0f} s per topology, bound "
           f"{args.max_error_percent} % of each cache's bbox diagonal\n")

@@ -24,6 +24,7 @@ from bench_codecs import SETS  # noqa: E402
 from vcm.codec.bench import AutoencoderCodec, draco_matched_max_error, split_frames  # noqa: E402
 from vcm.codec.delta import DeltaCodec  # noqa: E402
 from vcm.codec.draco import DracoCodec  # noqa: E402
+from vcm.codec.latent_codec import DEFAULT_ERROR_MARGIN  # noqa: E402
 from vcm.formats import read_sequence  # noqa: E402
 from vcm.models.bundle import ModelBundle  # noqa: E402
 
@@ -48,8 +49,10 @@ def main(argv: list[str] | None = None) -> int:
                   "topology_hash": bytes.fromhex(m.topology_hash)}
             side = len(m.decoder_only_bytes())
             tag = "" if threads is None else f" ({threads} thread)"
-            codecs["AE floor x1.05" + tag] = AutoencoderCodec(
-                m.encode, m.decode, m.latent_shape, side, mean_error=floor * 1.05, **kw)
+            # The error `vcm compress` aims at by default: the model's own plus a margin.
+            codecs[f"AE floor x{DEFAULT_ERROR_MARGIN:g}" + tag] = AutoencoderCodec(
+                m.encode, m.decode, m.latent_shape, side, mean_error=floor * DEFAULT_ERROR_MARGIN,
+                **kw)
             codecs["AE + max-error (Draco 11 bit)" + tag] = AutoencoderCodec(
                 m.encode, m.decode, m.latent_shape, side,
                 max_error=draco_matched_max_error(test, 11), **kw)

@@ -24,7 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _data import DATA  # noqa: E402
 
 # name -> (loader, build kwargs)
 MESHES = {
@@ -58,6 +59,16 @@ def _first_obj(folder: str) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(verts), np.asarray(faces)
 
 
+def _grid(n: int, spacing: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """An n x n triangulated vertex grid in z = 0: (positions [n*n, 3], faces [F, 3])."""
+    idx = np.arange(n * n).reshape(n, n)
+    a, b = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel()
+    c, d = idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    f = np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+    x, y = np.meshgrid(np.arange(n) * spacing, np.arange(n) * spacing)
+    return np.stack([x.ravel(), y.ravel(), np.zeros(n * n)], 1), f
+
+
 def load(spec: str) -> tuple[int, np.ndarray, np.ndarray]:
     """(n_vertices, edges, positions) for a loader spec."""
     from vcm.formats.topology import CellKind, Topology
@@ -73,24 +84,13 @@ def load(spec: str) -> tuple[int, np.ndarray, np.ndarray]:
         v, f = trimesh.remesh.subdivide(v, f)
         return len(v), Topology(len(v), CellKind.TRIANGLE, f).edges(), v
     if kind == "grid":
-        n = int(arg)
-        idx = np.arange(n * n).reshape(n, n)
-        a, b = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel()
-        c, d = idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
-        f = np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
-        x, y = np.meshgrid(np.arange(n, dtype=float), np.arange(n, dtype=float))
-        v = np.stack([x.ravel(), y.ravel(), np.zeros(n * n)], 1)
+        v, f = _grid(int(arg))
         return len(v), Topology(len(v), CellKind.TRIANGLE, f).edges(), v
     if kind == "patches":
         # The paper's tree had 328 components in 20k vertices: as many dense 8x8 triangulated
         # patches (spacing 0.01) scattered in a 3-unit cube, the hard case for linking.
         rng = np.random.default_rng(0)
-        idx = np.arange(64).reshape(8, 8)
-        a, b = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel()
-        c, d = idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
-        f0 = np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
-        x, y = np.meshgrid(np.arange(8) * 0.01, np.arange(8) * 0.01)
-        p0 = np.stack([x.ravel(), y.ravel(), np.zeros(64)], 1)
+        p0, f0 = _grid(8, 0.01)
         m = int(arg)
         v = np.concatenate([p0 + rng.random(3) * 3 for _ in range(m)])
         f = np.concatenate([f0 + 64 * i for i in range(m)])

@@ -27,10 +27,12 @@ from pathlib import Path
 
 import numpy as np
 
-from vcm.formats import obj, read_sequence
-from vcm.formats.registry import natural_sorted
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _data import DATA  # noqa: E402
 
-DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+from vcm.formats import obj, read_sequence  # noqa: E402
+from vcm.formats.registry import natural_sorted  # noqa: E402
+
 SETS = ("dance", "samba", "elephant-poses")
 
 
