@@ -786,5 +786,22 @@ def interpolate(a_path: str, b_path: str, vertices: str, steps: int, model: str,
     click.echo(f"wrote {steps} frames to {output}")
 
 
+# --------------------------------------------------------------------------- --prim
+def _select_prim(ctx: click.Context, param: click.Parameter, value: str | None) -> None:
+    from vcm.formats.usd import select_prim
+
+    select_prim(value)  # also when absent: an earlier in-process run's choice must not stick
+
+
+# A USD stage can hold several meshes: every command that reads sequences (those taking
+# --topology) takes --prim, which the USD reader reads (vcm.formats.usd.select_prim).
+for _command in main.commands.values():
+    if any(p.name == "topology" for p in _command.params):
+        _command.params.append(click.Option(
+            ["--prim"], metavar="/PATH", expose_value=False, callback=_select_prim,
+            help="USD input: the mesh prim to read (needed when the stage has several "
+                 "animated meshes)."))
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()
