@@ -1,10 +1,15 @@
 """Rate–distortion table and plot per data set: Draco (both modes), PCA, temporal delta,
-and optionally a trained autoencoder (``--model x.vcmm``).
+SZ3 and ZFP, and optionally a trained autoencoder (``--model x.vcmm``).
 
 Usage (from the repository root)::
 
-    python benchmarks/bench_codecs.py                    # all four sets
+    python benchmarks/bench_codecs.py                    # the four default sets
     python benchmarks/bench_codecs.py --sets samba --model samba=models/samba.vcmm
+    python benchmarks/bench_codecs.py --hpc              # docs/bench/hpc-baselines.md
+
+``--hpc``: every baseline at Draco-11's per-coordinate max error on whole sequences (six
+sets by default, nothing trained; PCA fitted on the frames it codes, ``--no-pca`` skips it),
+one table per set plus a summary of rates relative to Draco-11.
 
 Fitted codecs (PCA, the autoencoder) train on the first 80 % of frames and are measured on
 the last 20 % (unseen); every codec is measured on the same last 20 %. Writes
@@ -17,8 +22,19 @@ import argparse
 import sys
 from pathlib import Path
 
-from vcm.codec.bench import bench_sequence
+import numpy as np
+
+from vcm.codec.bench import (
+    bench_sequence,
+    bound_matched_codecs,
+    draco_frame_max_error,
+    machine_description,
+    markdown_table,
+    run_bench,
+    timestamp,
+)
 from vcm.formats import read_sequence
+from vcm.formats.atomic import atomic_write
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / ".." / "shared" / "data"
@@ -28,28 +44,118 @@ SETS = {
     "warp-cloth-bunny": DATA / "warp-cloth-bunny" / "cloth_euler_300.npz",
     "warp-softbody-twist": DATA / "warp-softbody-twist" / "softgrid_150.npz",
 }
+EXTRA_SETS = {
+    "horse-gallop": DATA / "horse-gallop" / "frames.tar.xz",
+    "elastic-cow": DATA / "elastic-cow" / "frames.tar.xz",
+}
+ALL_SETS = {**SETS, **EXTRA_SETS}
+HPC_SETS = ["dance", "samba", "horse-gallop", "elastic-cow", "warp-cloth-bunny", "warp-softbody-twist"]
 
 
 def available_sets(names: list[str]):
     """``(name, MeshSequence)`` for each named set whose data is present (others: a note)."""
     for name in names:
-        path = SETS[name]
+        path = ALL_SETS[name]
         if not path.exists():
             print(f"skip {name}: {path} not found", file=sys.stderr)
             continue
         yield name, read_sequence([path])
 
 
+def _summary(rows: list, bounds: dict[str, tuple[float, float]]) -> str:
+    """bpvf and rate relative to Draco-11 default per set. Where a codec has several rows
+    (Delta at two grids), the smallest within the bound is shown, with its setting."""
+    names = [n for n in dict.fromkeys(r.codec for r in rows) if not n.endswith("(chosen only)")]
+    head = "| set | E (% diag) | " + " | ".join(names) + " |"
+    lines = [head, "|" + "---|" * (len(names) + 2)]
+    for ds, (bound, pct) in bounds.items():
+        ref = next((r for r in rows if r.dataset == ds and r.codec == "Draco default"), None)
+        cells = []
+        for n in names:
+            mine = [r for r in rows if r.dataset == ds and r.codec == n]
+            if not mine:
+                cells.append("–")
+                continue
+            # Draco's error lands on the bound itself; allow float32 rounding of it.
+            within = [r for r in mine if r.max_error <= bound * (1 + 1e-6)]
+            r = min(within or mine, key=lambda r: r.bpvf)
+            ratio = f"{r.bpvf / ref.bpvf:.2f}x" if ref is not None else ""
+            extra = [ratio] + ([r.setting] if len(mine) > 1 else [])
+            over = "" if within else " **over E**"
+            cells.append(f"{r.bpvf:.2f} ({', '.join(e for e in extra if e)}){over}")
+        lines.append(f"| {ds} | {bound:.3g} ({pct:.4f} %) | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def hpc_report(names: list[str], out: Path, pca: bool = True) -> str:
+    """Every baseline at Draco-11's max error on each whole sequence; writes
+    ``out/hpc-baselines.md`` and ``.json``; returns the md."""
+    import json
+
+    rows, notes, bounds, sections = [], [], {}, []
+    for name, seq in available_sets(names):
+        x = np.asarray(seq.positions, np.float32)
+        codecs = bound_matched_codecs(seq.topology, x, 11, notes, pca_k=32 if pca else None)
+        got = run_bench(x, None, seq.topology, codecs, dataset=name,
+                        progress=lambda s, n=name: print(f"  {n}: {s}", flush=True))
+        sz3 = next((c for c in codecs if c.name == "SZ3"), None)
+        if sz3 is not None:  # the chosen configuration alone: single-pass encode speed
+            layout, pred = sz3.last_choice.split(" ")
+            again = type(sz3)(sz3.max_error, layouts=(layout,), options=(pred,))
+            again.name = "SZ3 (chosen only)"
+            got += run_bench(x, None, seq.topology, [again], dataset=name)
+        rows += got
+        bound = draco_frame_max_error(x, 11)
+        diag = float(np.linalg.norm(x.max(axis=(0, 1)).astype(np.float64) - x.min(axis=(0, 1))))
+        bounds[name] = (bound, 100 * bound / diag)
+        sections.append(f"## {name} ({len(x)} frames, {x.shape[1]} vertices)\n\n"
+                        f"E = {bound:.4g}\n\n{markdown_table(got)}")
+    stamp = timestamp()
+    md = (f"# SZ3 and ZFP against Draco at equal max error\n\n{stamp} on {machine_description()}, "
+          "a 2-core VM shared with other jobs (timings are indicative). Reproduce: "
+          "`python benchmarks/bench_codecs.py --hpc`.\n\n"
+          "Whole sequences, every frame coded by every codec. E = Draco-11's per-coordinate "
+          "max error bound on the sequence (half the largest frame's quantisation step: Draco "
+          "quantises each frame over its largest bbox extent into 2^11 - 1 steps); SZ3 and ZFP "
+          "run at absolute bound / tolerance E, try the layouts [T,V,3], [3,T,V], [V,3,T] (SZ3 "
+          "also LORENZO_REG and INTERP_LORENZO), verify each candidate's decoded max error and "
+          "keep the smallest within E; the chosen one is in the setting column. Their encode "
+          "speed includes that search (6 SZ3 candidates, 3 ZFP), the 'SZ3 (chosen only)' row is "
+          "one pass. 'ZFP (calibrated)' doubles the tolerance while the decoded max error stays "
+          "within E. Delta = temporal delta coder at Draco's 11 bits and at the coarsest grid "
+          "within E (its grid spans the whole sequence's bounding cube). PCA is fitted on the "
+          "frames it codes (in-sample; basis cost in the amortised column). bpvf = 8 x bytes / "
+          "(frames x vertices); errors in data units and % of the bbox diagonal.\n\n"
+          + "".join(f"{n}.\n\n" for n in dict.fromkeys(notes))
+          + "## Summary: bpvf (x Draco-11 default)\n\n" + _summary(rows, bounds) + "\n"
+          + "\n".join(sections))
+    with atomic_write(out / "hpc-baselines.md", "w") as f:
+        f.write(md)
+    with atomic_write(out / "hpc-baselines.json", "w") as f:
+        json.dump({"date": stamp, "machine": machine_description(),
+                   "bounds": {k: v[0] for k, v in bounds.items()},
+                   "rows": [r.as_dict() for r in rows]}, f, indent=1)
+    return md
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sets", nargs="*", default=list(SETS), choices=list(SETS))
+    ap.add_argument("--sets", nargs="*", default=None, choices=list(ALL_SETS),
+                    help=f"default: {', '.join(SETS)} (with --hpc: {', '.join(HPC_SETS)})")
+    ap.add_argument("--hpc", action="store_true",
+                    help="all baselines at Draco-11's max error, whole sequences -> hpc-baselines.md")
+    ap.add_argument("--no-pca", action="store_true", help="with --hpc: skip the PCA rows")
     ap.add_argument("--model", action="append", default=[], metavar="SET=MODEL.vcmm",
                     help="trained bundle for a set (repeatable), e.g. samba=models/samba.vcmm")
     ap.add_argument("--out", default=str(ROOT / "docs" / "bench"))
     ap.add_argument("--quick", action="store_true", help="few settings per codec")
     args = ap.parse_args(argv)
+    if args.hpc:
+        hpc_report(args.sets or HPC_SETS, Path(args.out), pca=not args.no_pca)
+        print(f"wrote {Path(args.out) / 'hpc-baselines.md'}")
+        return 0
     models = dict(m.split("=", 1) for m in args.model)
-    for name, seq in available_sets(args.sets):
+    for name, seq in available_sets(args.sets or list(SETS)):
         model = None
         if name in models:
             from vcm.models.bundle import ModelBundle  # optional: needs onnxruntime only

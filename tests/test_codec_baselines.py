@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from test_codec_common import DATA, grid_faces, wave_sequence
@@ -155,3 +157,151 @@ def test_draco_near_reference_on_samba():
     bpvf = 8 * len(data) / len(v)
     pct = 100 * np.linalg.norm(out[0] - v, axis=-1).mean() / np.linalg.norm(np.ptp(v, axis=0))
     assert 7.5 < bpvf < 11.5 and 0.12 < pct < 0.2, (bpvf, pct)
+
+
+# --------------------------------------------------------------------------- SZ3 / ZFP
+
+
+def _hpc(name: str, **kw):
+    from vcm.codec import hpc_baselines as hpc
+
+    pytest.importorskip({"SZ3": "pysz", "ZFP": "zfpy"}[name])
+    return (hpc.SZ3Codec if name == "SZ3" else hpc.ZFPCodec)(**kw)
+
+
+@pytest.mark.parametrize("name", ["SZ3", "ZFP"])
+def test_hpc_round_trip_within_bound(seq, name):
+    from vcm.codec.hpc_baselines import LAYOUTS
+
+    bound = 1e-3
+    c = _hpc(name, max_error=bound)
+    data = c.compress(seq)
+    out = c.decompress(data)
+    assert out.shape == seq.shape and out.dtype == np.float32
+    err = np.abs(out.astype(np.float64) - seq).max()
+    assert err <= bound and err == pytest.approx(c.last_max_error, rel=0, abs=0)
+    layout, _, option = c.last_choice.partition(" ")
+    assert layout in LAYOUTS
+    n_options = 2 if name == "SZ3" else 1
+    assert len(c.last_candidates) == 3 * n_options
+    assert option in (("LORENZO_REG", "INTERP_LORENZO") if name == "SZ3" else ("",))
+    # The smallest candidate is kept, and the stream is that payload plus the container.
+    assert len(data) - min(c.last_candidates.values()) == 36
+    assert 8 * len(data) / seq[..., 0].size < 48  # under half of raw float32 (96 bits/vertex)
+
+
+@pytest.mark.parametrize("name", ["SZ3", "ZFP"])
+@pytest.mark.parametrize("layout", ["[T,V,3]", "[3,T,V]", "[V,3,T]"])
+def test_hpc_each_layout_round_trips(seq, name, layout):
+    c = _hpc(name, max_error=5e-4, layouts=(layout,))
+    out = c.decompress(c.compress(seq))
+    assert c.last_choice.startswith(layout)
+    assert np.abs(out.astype(np.float64) - seq).max() <= 5e-4
+
+
+def test_zfp_calibrated_is_smaller_and_within_bound(seq):
+    plain = _hpc("ZFP", max_error=1e-3)
+    cal = _hpc("ZFP", max_error=1e-3, calibrate=True)
+    a, b = plain.compress(seq), cal.compress(seq)
+    assert plain.last_max_error < 0.5e-3  # fixed accuracy over-delivers at tolerance E
+    assert len(b) < len(a) and cal.last_param_scale >= 2
+    assert np.abs(cal.decompress(b).astype(np.float64) - seq).max() <= 1e-3
+
+
+def test_bounded_codec_tightens_until_within_bound(seq):
+    from vcm.codec.hpc_baselines import BoundedFloatCodec
+
+    class Overshoot(BoundedFloatCodec):
+        """Rounds to a grid 2 % coarser than its parameter asks (a bound it misses)."""
+
+        name, magic, options = "test", b"TEST", ("",)
+
+        def _encode(self, a, option, param):
+            step = np.float32(2.04 * param)
+            return np.rint(a / step).astype(np.int32).tobytes() + np.float32(step).tobytes()
+
+        def _decode(self, payload, shape, option, param):
+            step = np.frombuffer(payload[-4:], np.float32)[0]
+            return (np.frombuffer(payload[:-4], np.int32).reshape(shape) * step).astype(np.float32)
+
+    c = Overshoot(1e-3)
+    out = c.decompress(c.compress(seq))
+    assert c.last_param_scale < 1
+    assert np.abs(out.astype(np.float64) - seq).max() <= 1e-3
+
+
+@pytest.mark.parametrize("name", ["SZ3", "ZFP"])
+def test_hpc_corrupt_streams_raise(seq, name):
+    c = _hpc(name, max_error=1e-3)
+    data = c.compress(seq[:6])
+    ref = c.decompress(data)
+    rng = np.random.default_rng(5)
+    for cut in list(range(0, 40)) + list(rng.integers(40, len(data), 30)):
+        with pytest.raises(StreamError):
+            c.decompress(data[:cut])
+    np.testing.assert_array_equal(c.decompress(data), ref)
+    for _ in range(100):  # header and payload are both under the CRC
+        bad = bytearray(data)
+        for j in rng.choice(len(bad), int(rng.integers(1, 4)), replace=False):
+            bad[j] ^= 1 << int(rng.integers(0, 8))
+        with pytest.raises(StreamError):
+            c.decompress(bytes(bad))
+    other = _hpc("ZFP" if name == "SZ3" else "SZ3", max_error=1e-3)
+    with pytest.raises(StreamError, match="not a"):
+        other.decompress(data)
+
+
+def test_hpc_rejects_bad_arguments():
+    pytest.importorskip("pysz")
+    from vcm.codec.hpc_baselines import SZ3Codec
+
+    for kw in ({"max_error": 0}, {"max_error": float("nan")}, {"max_error": 1e-3, "layouts": ("[3,V,T]",)},
+               {"max_error": 1e-3, "options": ("INTERP",)}):
+        with pytest.raises(ValueError):
+            SZ3Codec(**kw)
+
+
+def test_bench_bound_and_hpc_rows(seq, monkeypatch):
+    from vcm.codec import bench
+    from vcm.codec import hpc_baselines as hpc
+
+    bound = bench.draco_frame_max_error(seq, 11)
+    draco = DracoCodec(grid_faces(), bits=11)
+    derr = np.abs(draco.decompress(draco.compress(seq)) - seq).max()
+    assert 0.9 * bound < derr <= bound * (1 + 1e-5)  # it is Draco's bound, and tight
+    bits = bench.delta_bits_for(seq, bound)
+    d = DeltaCodec(bits)
+    assert np.abs(d.decompress(d.compress(seq)) - seq).max() <= bound * (1 + 1e-5)
+    ext = float((seq.max(axis=(0, 1)) - seq.min(axis=(0, 1))).max())
+    assert 0.5 * ext / ((1 << (bits - 1)) - 1) > bound  # one bit fewer would not do
+
+    notes: list[str] = []
+    codecs = bench.hpc_codecs(bound, notes)
+    names = [c.name for c in codecs]
+    assert names == [n for n in ("SZ3", "ZFP") if n not in hpc.missing()]
+    if codecs:
+        rows = run_bench(seq, None, None, codecs)
+        for r, c in zip(rows, codecs, strict=True):
+            assert r.max_error <= bound and c.last_choice in r.setting
+    monkeypatch.setattr(hpc, "missing", lambda: {"SZ3": "SZ3 skipped: pysz not installed"})
+    notes = []
+    assert "SZ3" not in [c.name for c in bench.hpc_codecs(bound, notes)]
+    assert notes == ["SZ3 skipped: pysz not installed"]
+
+
+def test_bench_sequence_has_hpc_rows(tmp_path, seq):
+    from vcm.codec import hpc_baselines as hpc
+    from vcm.codec.bench import bench_sequence, draco_frame_max_error, split_frames
+
+    topo = Topology(seq.shape[1], CellKind.TRIANGLE, grid_faces())
+    md = bench_sequence(seq, topo, output_prefix=tmp_path / "b", quick=True, title="wave")
+    rows = {r["codec"]: r for r in json.loads((tmp_path / "b.json").read_text())["rows"]}
+    for name in ("SZ3", "ZFP"):
+        if name in hpc.missing():
+            assert f"{name} skipped" in md
+            continue
+        bound = draco_frame_max_error(split_frames(seq)[1], 11)
+        assert rows[name]["max_error"] <= bound
+        if name == "SZ3":  # SZ3 spends the bound (ZFP over-delivers), so it really is E
+            assert rows[name]["max_error"] > 0.5 * bound
+        assert any(lay in rows[name]["setting"] for lay in hpc.LAYOUTS)

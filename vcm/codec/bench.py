@@ -123,6 +123,8 @@ def _setting(codec) -> str:
         v = getattr(codec, attr, None) if attr not in target else target[attr]
         if v is not None:
             parts.append(f"{attr}={v:g}")
+    if getattr(codec, "last_choice", ""):  # e.g. the layout/predictor an HPC codec picked
+        parts.append(codec.last_choice)
     return " ".join(parts)
 
 
@@ -230,6 +232,11 @@ def plot_rd(rows: Sequence[Row], png_path: str | Path, title: str = "") -> None:
     plt.close(fig)
 
 
+def timestamp() -> str:
+    """Current UTC date and time as written in benchmark reports."""
+    return datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
+
+
 def machine_description() -> str:
     import os
 
@@ -250,10 +257,75 @@ def draco_matched_max_error(test: np.ndarray, bits: int) -> float:
     return 0.5 * extent / ((1 << bits) - 1)
 
 
+def draco_frame_max_error(test: np.ndarray, bits: int) -> float:
+    """Draco's own per-coordinate max error bound at ``bits`` on these frames.
+
+    Draco quantises each frame on its own grid (the frame's largest bbox extent split into
+    ``2^bits - 1`` steps), so its error is at most half the largest frame's step: tighter
+    than :func:`draco_matched_max_error` (whole-sequence extent) when the object travels.
+    """
+    x = np.asarray(test, np.float64)
+    extent = float((x.max(axis=1) - x.min(axis=1)).max())
+    return 0.5 * extent / ((1 << bits) - 1)
+
+
+def delta_bits_for(test: np.ndarray, max_error: float) -> int:
+    """Fewest :class:`DeltaCodec` bits whose grid (bounding cube) keeps errors <= ``max_error``."""
+    x = np.asarray(test, np.float64)
+    extent = float((x.max(axis=(0, 1)) - x.min(axis=(0, 1))).max())
+    return next((b for b in range(1, 31) if 0.5 * extent / ((1 << b) - 1) <= max_error), 30)
+
+
+def hpc_codecs(max_error: float, notes: list[str] | None = None, calibrated: bool = False) -> list:
+    """SZ3 and ZFP at per-coordinate max error ``max_error`` (those installed; a message for
+    each missing one goes to ``notes``). ``calibrated`` adds ZFP with its tolerance raised
+    while the bound still holds."""
+    from vcm.codec import hpc_baselines as hpc
+
+    absent = hpc.missing()
+    if notes is not None:
+        notes.extend(absent.values())
+    out: list = []
+    if "SZ3" not in absent:
+        out.append(hpc.SZ3Codec(max_error))
+    if "ZFP" not in absent:
+        out.append(hpc.ZFPCodec(max_error))
+        if calibrated:
+            out.append(hpc.ZFPCodec(max_error, calibrate=True))
+    return out
+
+
+def bound_matched_codecs(topology: Topology, test: np.ndarray, bits: int = 11,
+                         notes: list[str] | None = None, pca_k: int | None = 32) -> list:
+    """Every baseline at Draco-``bits``'s per-coordinate max error on ``test`` (issue 11):
+    Draco both modes, SZ3, ZFP (plain and calibrated), temporal delta at the coarsest grid
+    within the bound (and at ``bits``, Draco's grid), PCA K + max-error fitted on ``test``
+    itself (in-sample; basis cost in ``side_bytes``). Add a codec here with one line.
+    """
+    from vcm.codec.delta import DeltaCodec
+    from vcm.codec.draco import DracoCodec
+    from vcm.codec.pca import PCAModel
+
+    bound = draco_frame_max_error(test, bits)
+    delta_bits = delta_bits_for(test, bound)
+    out: list = [DracoCodec.for_topology(topology, bits=bits),
+                 DracoCodec.for_topology(topology, bits=bits, preserve_order=True)]
+    out += hpc_codecs(bound, notes, calibrated=True)
+    out += [DeltaCodec(b) for b in sorted({bits, delta_bits})]
+    if pca_k:
+        pca = PCAModel.fit(test, min(pca_k, len(test) - 1))
+        out.append(AutoencoderCodec(pca.encode, pca.decode, pca.latent_shape, pca.side_bytes,
+                                    f"PCA K={pca.k} + max-error (in-sample)", max_error=bound))
+    return out
+
+
 def standard_codecs(topology: Topology, train: np.ndarray, test: np.ndarray, model=None,
-                    quick: bool = False, model_name: str = "vcm AE") -> list:
+                    quick: bool = False, model_name: str = "vcm AE",
+                    notes: list[str] | None = None) -> list:
     """The comparison every result is shown against: Draco (both modes), temporal delta,
-    PCA, PCA + error-bounded residuals, and the autoencoder when ``model`` is given.
+    PCA, PCA + error-bounded residuals, SZ3 and ZFP at Draco-11's per-coordinate max error
+    (when ``pysz`` / ``zfpy`` are installed; else a message in ``notes``), and the
+    autoencoder when ``model`` is given.
 
     ``model`` is any object with ``encode``, ``decode``, ``latent_shape``,
     ``decoder_only_bytes()``, ``decoder_hash`` and ``topology_hash`` (a loaded model bundle).
@@ -276,6 +348,7 @@ def standard_codecs(topology: Topology, train: np.ndarray, test: np.ndarray, mod
         out.append(AutoencoderCodec(pca.encode, pca.decode, pca.latent_shape, pca.side_bytes,
                                     f"PCA K={pca.k} + max-error",
                                     max_error=draco_matched_max_error(test, b)))
+    out += hpc_codecs(draco_frame_max_error(test, 11), notes)
     if model is not None:
         floor = float(np.linalg.norm(model.decode(model.encode(test)) - test, axis=-1).mean())
         side = len(model.decoder_only_bytes())
@@ -302,7 +375,7 @@ def write_report(rows: Sequence[Row], prefix: str | Path, title: str, descriptio
     """Write ``prefix.md`` (dated table), ``prefix.png`` (rate–distortion) and ``prefix.json``
     (the rows, full precision, for analysis); return the md."""
     prefix = Path(prefix)
-    stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    stamp = timestamp()
     md = (f"# Codec benchmark: {title}\n\n{stamp} on {machine_description()}. {description} "
           "bpvf = 8 x bytes / (frames x vertices); mean error = mean per-vertex Euclidean "
           "distance, max = largest coordinate error; % of the test frames' bbox diagonal. "
@@ -327,10 +400,17 @@ def bench_sequence(positions: np.ndarray, topology: Topology, model=None, *,
 
         raise InputError("benchmarking needs at least 2 frames (fit and test)")
     train, test = split_frames(positions, test_fraction)
-    codecs = standard_codecs(topology, train, test, model, quick)
+    notes: list[str] = []
+    codecs = standard_codecs(topology, train, test, model, quick, notes=notes)
+    for note in notes:
+        if progress:
+            progress(note)
     rows = run_bench(test, train, topology, codecs, dataset=title, progress=progress)
     desc = (f"Test: last {len(test)} of {len(positions)} frames ({positions.shape[1]} vertices, "
-            f"{topology.kind.value}); PCA fitted on the first {len(train)}.")
+            f"{topology.kind.value}); PCA fitted on the first {len(train)}. SZ3 and ZFP rows: "
+            f"per-coordinate max error = Draco-11's ({draco_frame_max_error(test, 11):.4g}), "
+            "best layout (and SZ3 predictor) in the setting column.")
+    desc += "".join(f" {n}." for n in notes)
     if model is not None:
         desc += (" The autoencoder rows use the given model as it was trained: they are "
                  "unseen-frame figures only if its training frames excluded the test frames.")
