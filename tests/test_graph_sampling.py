@@ -507,3 +507,85 @@ def test_latent_regions_are_the_hop_voronoi_cells(n, p, n_src, seed):
                       indices=np.nonzero(members)[0]).min(axis=0)
         np.testing.assert_array_equal(hops[k], dm.astype(np.float32))
         assert radius[k] == d[k, members].max()
+
+
+# --------------------------------------------------------------------------- neighbour cap
+def _grid_level(n: int = 9):
+    """A planar triangulated ``n x n`` grid (all diagonals one way: centrally symmetric at every
+    interior vertex), its level-0 tables and positions."""
+    from vcm.formats import Topology
+
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
+    tris = np.concatenate([np.stack([a, b, d], -1).reshape(-1, 3),
+                           np.stack([a, d, c], -1).reshape(-1, 3)])
+    topo = Topology(n * n, "triangle", tris)
+    u, v = np.meshgrid(np.arange(n, dtype=float), np.arange(n, dtype=float))
+    pos = np.stack([u.ravel(), v.ravel(), np.zeros(n * n)], 1)
+    h = build_hierarchy(n * n, topo.edges(), 1, stride=1, radius=2)
+    return h.levels[0], pos
+
+
+def _offsets(index, mask, pos, centers, row):
+    return {tuple(np.round(pos[j] - centers[row], 6)[:2]) for j in index[row][mask[row]]}
+
+
+@pytest.mark.parametrize("cap", [9, 12, 13])
+def test_distance_cap_keeps_symmetric_neighbourhoods_on_a_grid(cap):
+    from vcm.models.graph_sampling import cap_table
+
+    lv, pos = _grid_level()
+    centre = 4 * 9 + 4  # interior: its full 2-ring (19 vertices) is centrally symmetric
+    full = _offsets(lv.down_index, lv.down_mask, pos, pos, centre)
+    assert len(full) == 19 and all((-x, -y) in full for x, y in full)
+    idx, msk = cap_table(lv.down_index, lv.down_mask, cap, pos, pos, "distance")
+    assert idx.shape[1] == cap and msk.sum(1).max() == cap and idx[centre, 0] == centre
+    kept = _offsets(idx, msk, pos, pos, centre)
+    assert len(kept) == cap and kept <= full
+    imbalance = np.linalg.norm(np.sum([k for k in kept], 0))
+    dist = sorted(np.hypot(*k) for k in kept)
+    # The nearest ones by distance (1, 4 at 1, 4 at sqrt 2, then the 4 at 2 ...).
+    assert dist == sorted(np.hypot(*k) for k in full)[:cap]
+    if cap in (9, 13):   # a symmetric choice exists: it is the one made
+        assert all((-x, -y) in kept for x, y in kept), kept
+        assert imbalance == 0
+    else:                # 12 = 9 + 3 of the 4 at distance 2: one unmatched, no whole side lost
+        assert imbalance == pytest.approx(2.0)
+        assert {np.sign(x) for x, _ in kept} == {-1, 0, 1}
+        assert {np.sign(y) for _, y in kept} == {-1, 0, 1}
+    # Regression: the old "first 12 in table order" cap is one-sided on the same grid.
+    old_i, old_m = cap_table(lv.down_index, lv.down_mask, cap, pos, pos, "index")
+    old = _offsets(old_i, old_m, pos, pos, centre)
+    if cap == 12:
+        assert np.linalg.norm(np.sum([k for k in old], 0)) > 2.5
+
+
+def test_distance_cap_on_up_tables_and_padding():
+    from vcm.models.graph_sampling import cap_table
+
+    n = 11
+    from vcm.formats import Topology
+
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
+    tris = np.concatenate([np.stack([a, b, d], -1).reshape(-1, 3),
+                           np.stack([a, d, c], -1).reshape(-1, 3)])
+    h = build_hierarchy(n * n, Topology(n * n, "triangle", tris).edges(), 1, stride=2, radius=2)
+    lv = h.levels[0]
+    u, v = np.meshgrid(np.arange(n, dtype=float), np.arange(n, dtype=float))
+    pos = np.stack([u.ravel(), v.ravel(), np.zeros(n * n)], 1)
+    coarse = pos[lv.selected]
+    cap = 3
+    ci, cm = cap_table(lv.up_index, lv.up_mask, cap, pos, coarse, "distance")
+    for r in range(lv.n_in):
+        valid = lv.up_index[r][lv.up_mask[r]]
+        kept = ci[r][cm[r]]
+        assert set(kept) <= set(valid) and len(kept) == min(cap, valid.size)
+        dk = np.linalg.norm(coarse[kept] - pos[r], axis=1)
+        dv = np.sort(np.linalg.norm(coarse[valid] - pos[r], axis=1))
+        np.testing.assert_allclose(np.sort(dk), dv[:len(kept)])
+        assert np.all(np.diff(dk) >= -1e-12)          # nearest first
+        assert not cm[r, len(kept):].any()            # left-packed
+    assert cap_table(lv.up_index, lv.up_mask, None, pos, coarse)[0] is not None
+    with pytest.raises(ValueError):
+        cap_table(lv.up_index, lv.up_mask, 3, pos, coarse, "bogus")

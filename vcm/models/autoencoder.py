@@ -8,6 +8,7 @@ encoder ``[B, V, 3] -> [B, L_v, C]``, decoder ``[B, L_v, C] -> [B, V, 3]``.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -22,11 +23,15 @@ class MeshAutoencoder(nn.Module):
         hierarchy: sampling levels, finest first (one block per level each way).
         channels: ``[3, c1, ..., C_latent]``, ``len == n_levels + 1``; the decoder mirrors it.
         basis_size: ``M`` of every vcConv/vcTransConv.
-        max_neighbors: optional neighbourhood cap (nearest first).
+        max_neighbors: optional neighbourhood cap (see :func:`graph_sampling.cap_table`).
+        positions: ``[V, 3]`` rest positions (the training template) that decide which
+            neighbours the cap keeps; ``None`` keeps the first ones in table order.
+        neighbor_order: ``"distance"`` (nearest on ``positions``, balanced ties) or ``"index"``.
     """
 
     def __init__(self, hierarchy: Hierarchy, channels: list[int], basis_size: int,
-                 max_neighbors: int | None = None) -> None:
+                 max_neighbors: int | None = None, positions: np.ndarray | None = None,
+                 neighbor_order: str = "distance") -> None:
         super().__init__()
         levels = hierarchy.levels
         if len(channels) != len(levels) + 1:
@@ -35,13 +40,22 @@ class MeshAutoencoder(nn.Module):
         self.n_vertices = levels[0].n_in
         self.n_latent = levels[-1].n_out
         last = len(levels) - 1
+        pos: list[np.ndarray | None] = [None] * len(levels)
+        if positions is not None:
+            p = np.asarray(positions, np.float64)
+            if p.shape != (self.n_vertices, 3):
+                raise ValueError(f"positions must be [{self.n_vertices}, 3], got {p.shape}")
+            for i, lv in enumerate(levels):
+                pos[i] = p
+                p = p[lv.selected]
+        cap = dict(max_neighbors=max_neighbors, neighbor_order=neighbor_order)
         self.encoder_blocks = nn.ModuleList(
             DownBlock(channels[i], channels[i + 1], lv, basis_size, activation=i != last,
-                      max_neighbors=max_neighbors)
+                      positions=pos[i], **cap)
             for i, lv in enumerate(levels))
         self.decoder_blocks = nn.ModuleList(
             UpBlock(channels[i + 1], channels[i], levels[i], basis_size, activation=i != 0,
-                    max_neighbors=max_neighbors)
+                    positions=pos[i], **cap)
             for i in reversed(range(len(levels))))
 
     @property

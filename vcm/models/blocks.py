@@ -10,15 +10,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from vcm.models.graph_sampling import cap_table
 from vcm.models.vc_conv import VCConv, VCTransConv
 from vcm.models.vd_pool import VDDownRes, VDUpRes
-
-
-def _cap(index: np.ndarray, mask: np.ndarray, cap: int | None) -> tuple[np.ndarray, np.ndarray]:
-    """Keep the ``cap`` nearest neighbours (tables are ordered nearest first)."""
-    if cap is None or index.shape[1] <= cap:
-        return index, mask
-    return index[:, :cap], mask[:, :cap]
 
 
 class ResBlock(nn.Module):
@@ -45,8 +39,13 @@ class DownBlock(ResBlock):
     """vcConv + vdDownRes from a level's input graph to its output graph."""
 
     def __init__(self, in_channels: int, out_channels: int, level, basis_size: int,
-                 activation: bool = True, max_neighbors: int | None = None) -> None:
-        idx, msk = _cap(level.down_index, level.down_mask, max_neighbors)
+                 activation: bool = True, max_neighbors: int | None = None,
+                 positions: np.ndarray | None = None, neighbor_order: str = "distance") -> None:
+        # positions: the level's input-graph vertices (the template at level 0); they decide
+        # which neighbours a cap keeps (graph_sampling.cap_table).
+        centers = None if positions is None else positions[level.selected]
+        idx, msk = cap_table(level.down_index, level.down_mask, max_neighbors, centers,
+                             positions, neighbor_order)
         super().__init__(
             VCConv(in_channels, out_channels, idx, msk, level.n_in, basis_size),
             VDDownRes(in_channels, out_channels, idx, msk, level.n_in),
@@ -58,8 +57,11 @@ class UpBlock(ResBlock):
     """vcTransConv + vdUpRes from a level's output (coarse) graph back to its input graph."""
 
     def __init__(self, in_channels: int, out_channels: int, level, basis_size: int,
-                 activation: bool = True, max_neighbors: int | None = None) -> None:
-        idx, msk = _cap(level.up_index, level.up_mask, max_neighbors)
+                 activation: bool = True, max_neighbors: int | None = None,
+                 positions: np.ndarray | None = None, neighbor_order: str = "distance") -> None:
+        coarse = None if positions is None else positions[level.selected]
+        idx, msk = cap_table(level.up_index, level.up_mask, max_neighbors, positions, coarse,
+                             neighbor_order)
         super().__init__(
             VCTransConv(in_channels, out_channels, idx, msk, level.n_out, basis_size),
             VDUpRes(in_channels, out_channels, idx, msk, level.n_out),

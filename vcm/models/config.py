@@ -45,8 +45,12 @@ class ModelConfig:
         target_latent_vertices: latent-vertex count aimed for when ``n_blocks`` is ``None``.
         connect_components: link disconnected parts before sampling so the latent is not forced
             to hold one vertex per part.
-        max_neighbors: cap on a kernel's neighbourhood (nearest first; default 12); ``None``
-            keeps the full r-ring. Padding to the widest row costs compute, see docs/models.md.
+        max_neighbors: cap on a kernel's neighbourhood (default 12); ``None`` keeps the full
+            r-ring. Padding to the widest row costs compute, see docs/models.md.
+        neighbor_order: which neighbours the cap keeps: ``"distance"`` (default): the nearest
+            on the training template, ties broken so every side of the ring is represented;
+            ``"index"``: the first in table order (hops, then vertex index; one-sided on regular
+            grids, the behaviour before 2026-12-15).
         normalisation: per-frame normalisation, ``"rigid"`` (centroid and best-fit rotation
             removed, carried in an extra "global" latent row), ``"centroid"`` or ``"none"``;
             see :mod:`vcm.models.normalisation`.
@@ -71,6 +75,7 @@ class ModelConfig:
     target_latent_vertices: int = PAPER_LATENT_VERTICES
     connect_components: bool = True
     max_neighbors: int | None = 12
+    neighbor_order: str = "distance"
     normalisation: str = "rigid"
     seam_levels: int | str | None = "auto"
     seed: int = 0
@@ -89,6 +94,8 @@ class ModelConfig:
             raise ValueError("normalisation must be 'rigid', 'centroid' or 'none'")
         if not self.channels:
             raise ValueError("channels must not be empty")
+        if self.neighbor_order not in ("distance", "index"):
+            raise ValueError("neighbor_order must be 'distance' or 'index'")
         if isinstance(self.seam_levels, str):
             if self.seam_levels != "auto":
                 raise ValueError("seam_levels must be an integer >= 0, 'auto' or None")

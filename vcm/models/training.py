@@ -79,12 +79,17 @@ def build_model_hierarchy(topology: Topology, config: ModelConfig,
 
 
 
-def build_model(hierarchy: Hierarchy, config: ModelConfig) -> MeshAutoencoder:
-    """The autoencoder for a hierarchy (seed torch's generator first for a reproducible init)."""
+def build_model(hierarchy: Hierarchy, config: ModelConfig,
+                positions: np.ndarray | None = None) -> MeshAutoencoder:
+    """The autoencoder for a hierarchy (seed torch's generator first for a reproducible init).
+
+    ``positions [V, 3]`` (the training template) decide which neighbours ``max_neighbors``
+    keeps; without them the first ones in table order are kept."""
     m = (auto_basis_size(hierarchy.levels[0].down_mask) if config.basis_size == "auto"
          else int(config.basis_size))
     return MeshAutoencoder(hierarchy, config.block_channels(hierarchy.n_levels), m,
-                           max_neighbors=config.max_neighbors)
+                           max_neighbors=config.max_neighbors, positions=positions,
+                           neighbor_order=config.neighbor_order)
 
 
 def bbox_diagonal(positions: np.ndarray) -> float:
@@ -200,7 +205,8 @@ class Trainer:
         rest = self.positions[self.train_idx[0]]
         self.hierarchy = build_model_hierarchy(topology, self.config, rest)
         torch.manual_seed(self.seed)
-        self.model = build_model(self.hierarchy, self.config).to(self.device)
+        self.model = build_model(self.hierarchy, self.config,
+                                 self.norm.template).to(self.device)
         self.opt = torch.optim.Adam(self.model.parameters(), lr=self.lr)
         x, _ = self.norm.forward(self.positions, self.config.latent_channels)
         self.x = torch.from_numpy(x).to(self.device)
