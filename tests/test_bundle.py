@@ -60,7 +60,12 @@ def test_round_trip(bundle_file):
                                atol=1e-5)
     assert np.all(z[:, -1, 6:] == 0)
     assert b.metadata["training"]["epochs"] == 2
-    assert b.hierarchy_arrays() is not None
+    # The stored graph-sampling tables rebuild the hierarchy the latent rows come from.
+    from vcm.models.graph_sampling import Hierarchy
+
+    h = Hierarchy.from_arrays(b.hierarchy_arrays())
+    np.testing.assert_array_equal(h.latent_vertices, b.latent_vertices)
+    assert h.levels[0].n_in == b.n_vertices
 
 
 def test_bad_inputs_are_one_line_errors(bundle_file):

@@ -95,7 +95,7 @@ def test_pc2_without_topology(tmp_path: Path) -> None:
     src = tmp_path / "five.npz"
     with np.load(DEMO) as z:
         np.savez(src, positions=z["positions"][:3], faces=z["faces"])
-    run("convert", src, "-o", tmp_path / "c.pc2")
+    assert run("convert", src, "-o", tmp_path / "c.pc2")[0] == 0
     assert_user_error(["info", tmp_path / "c.pc2"], "--topology")
 
 

@@ -84,7 +84,7 @@ def test_model_of_another_mesh_is_refused(work: Path, tmp_path: Path) -> None:
 
 
 def test_stream_with_another_model_is_refused(work: Path, tmp_path: Path) -> None:
-    run("compress", work / "cloth.npz", "-m", work / "m.vcmm", "-o", tmp_path / "a.vcm")
+    assert run("compress", work / "cloth.npz", "-m", work / "m.vcmm", "-o", tmp_path / "a.vcm")[0] == 0
     code, _, err = run("train", work / "cloth.npz", "-o", tmp_path / "m2.vcmm", "--epochs", "1",
                        "--seed", "3")
     assert code == 0, err
@@ -94,8 +94,9 @@ def test_stream_with_another_model_is_refused(work: Path, tmp_path: Path) -> Non
 
 
 def test_truncated_and_flipped_streams(work: Path, tmp_path: Path) -> None:
-    run("compress", work / "cloth.npz", "-m", work / "m.vcmm", "-o", tmp_path / "a.vcm",
-        "--max-error", "0.01")
+    code, _, err = run("compress", work / "cloth.npz", "-m", work / "m.vcmm", "-o",
+                       tmp_path / "a.vcm", "--max-error", "0.01")
+    assert code == 0, err
     data = (tmp_path / "a.vcm").read_bytes()
     for cut in (10, len(data) // 3, len(data) - 5):
         (tmp_path / "t.vcm").write_bytes(data[:cut])
