@@ -1,77 +1,29 @@
-"""Batch archival of mesh-sequence caches: one model per topology, one verified stream per cache.
-
-This is the application layer behind ``vcm archive``: it composes :mod:`vcm.formats` (reading
-caches), :mod:`vcm.models` (training or loading one autoencoder per topology) and
-:mod:`vcm.codec` (error-bounded streams), and keeps a manifest so that a rerun only does what
-is missing. Guarantees, in order of importance:
-
-- **nothing is lost**: sources are only read; a stream is recorded in the manifest only after
-  it was decoded again and every coordinate compared with the source (within the bound);
-- **bounded error**: every stream is error-bounded (``max_error``, or a share of each cache's
-  bounding-box diagonal), so the archive is usable whatever the model's quality;
-- **restartable**: the manifest is rewritten (atomically) after every cache, and a cache whose
-  source is unchanged (same size and modification time) and whose stream is in place is skipped;
-- **one bad cache does not stop the batch**: its error is recorded and the others go on.
-
-Layout of an archive directory (``manifest.json`` is specified in docs/format.md §5)::
-
-    ARCHIVE/manifest.json
-    ARCHIVE/models/<model hash[:16]>.vcmm   one per topology (unless given with models=...)
-    ARCHIVE/<name>.vcm                      one per cache
-"""
+"""The batch behind :func:`vcm.archive.archive`: plan what is missing, run the tasks
+(:mod:`vcm.archive.tasks`) in-process or on Dask, and record every result in the manifest."""
 
 from __future__ import annotations
 
-import json
+import contextlib
 import os
-import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
+from vcm.archive import tasks
+from vcm.archive.manifest import (
+    ArchiveEntry,
+    FailedEntry,
+    archive_lock,
+    load_manifest,
+    save_manifest,
+    source_signature,
+)
+from vcm.archive.pools import InProcessPool
 from vcm.errors import InputError, VcmError
-from vcm.formats import MeshSequence, atomic_write, read_sequence
 
-MANIFEST = "manifest.json"
-MANIFEST_FORMAT = "vcm-archive"
-MANIFEST_VERSION = 1
 #: Default bound: 0.1 % of each cache's bounding-box diagonal on every coordinate.
 DEFAULT_MAX_ERROR_PERCENT = 0.1
-#: Architecture of the models ``archive`` trains when none is given: a compact network
-#: (``basis_size`` 8, at most 12 neighbours, narrow channels). The streams are error-bounded,
-#: so a weaker model costs some residual bits, while the decoder is stored once per topology
-#: and at the default architecture outweighs the streams of a few caches (docs/archive.md).
-ARCHIVE_CONFIG = {"channels": [16, 16, 32, 32], "basis_size": 8, "max_neighbors": 12}
-#: Frames per stream chunk (and per verification block).
-CHUNK = 64
-#: Cap on the frames a topology's model is trained on (bytes of float32 positions).
-TRAIN_BYTES_CAP = 512 * 2**20
-
-
-@dataclass
-class ArchiveEntry:
-    """One archived cache (a row of the manifest's ``entries``)."""
-
-    source: str
-    signature: list[int]
-    name: str
-    stream: str
-    model: str
-    topology_hash: str
-    frames: int
-    vertices: int
-    source_bytes: int
-    stream_bytes: int
-    bpvf: float
-    max_error_bound: float
-    max_error: float
-    mean_error: float
-    bbox_diagonal: float
-    seconds: float
-    verified: bool = True
 
 
 @dataclass
@@ -99,17 +51,6 @@ class ArchiveResult:
         stored = streams + models
         return {"source_bytes": src, "stream_bytes": streams, "model_bytes": models,
                 "ratio": src / stored if stored else float("nan")}
-
-
-# --------------------------------------------------------------------------- helpers
-def source_signature(path: str) -> list[int]:
-    """``[n_files, total_bytes, newest_mtime_ns]`` of a file or directory: what says
-    "unchanged" on a rerun without reading the data again."""
-    p = Path(path)
-    files = [p] if p.is_file() else sorted(f for f in p.rglob("*") if f.is_file())
-    stats = [f.stat() for f in files]
-    newest = max((s.st_mtime_ns for s in stats), default=0)
-    return [len(files), int(sum(s.st_size for s in stats)), int(newest)]
 
 
 def _stem(path: str) -> str:
@@ -141,236 +82,256 @@ def archive_name(path: str, taken: set[str]) -> str:
     return f"{stem}-{k}"
 
 
-def load_manifest(directory: str | os.PathLike[str]) -> dict[str, Any]:
-    """The archive's manifest (an empty one when the directory has none), entries parsed into
-    :class:`ArchiveEntry`; anything else is an :class:`InputError` naming the file."""
-    path = os.path.join(directory, MANIFEST)
-    if not os.path.exists(path):
-        return {"format": MANIFEST_FORMAT, "version": MANIFEST_VERSION, "models": {},
-                "entries": []}
-    try:
-        with open(path) as f:
-            data = json.load(f)
-    except (OSError, ValueError) as exc:
-        raise InputError(f"cannot read archive manifest ({exc})", path) from None
-    if not isinstance(data, dict) or data.get("format") != MANIFEST_FORMAT:
-        raise InputError("not a vcm archive manifest", path)
-    if data.get("version") != MANIFEST_VERSION:
-        raise InputError(f"archive manifest version {data.get('version')} is not supported "
-                         f"(this vcm reads version {MANIFEST_VERSION})", path)
-    try:
-        if not isinstance(data.get("models", {}), dict):
-            raise TypeError("models must be an object")
-        data["entries"] = [ArchiveEntry(**e) for e in data.get("entries", [])]
-    except TypeError as exc:
-        raise InputError(f"archive manifest is invalid ({exc})", path) from None
-    return data
-
-
-def _save_manifest(directory: str, models: dict[str, str], entries: list[ArchiveEntry]) -> None:
-    data = {"format": MANIFEST_FORMAT, "version": MANIFEST_VERSION, "models": models,
-            "entries": [asdict(e) for e in sorted(entries, key=lambda e: e.name)]}
-    with atomic_write(os.path.join(directory, MANIFEST), "w") as f:
-        json.dump(data, f, indent=1)
-        f.write("\n")
-
-
-def _training_frames(seqs: list[MeshSequence]) -> tuple[np.ndarray | None, dict[int, str]]:
-    """Frames of all caches of one topology, evenly thinned to :data:`TRAIN_BYTES_CAP`, and
-    ``{index in seqs: error}`` for caches that could not be read (left out of training)."""
-    total = sum(s.n_frames for s in seqs)
-    cap = max(16, TRAIN_BYTES_CAP // (seqs[0].n_vertices * 12))
-    stride = max(1, -(-total // cap))
-    parts, bad = [], {}
-    for k, s in enumerate(seqs):
-        mine = []
-        try:
-            for start, block in s.chunks(256):
-                keep = [i for i in range(len(block)) if (start + i) % stride == 0]
-                mine.append(block[keep])
-        except VcmError as err:
-            bad[k] = str(err)
-            continue
-        parts.extend(mine)
-    return (np.concatenate(parts) if parts else None), bad
-
-
 # --------------------------------------------------------------------------- the batch
 def archive(sources: Sequence[str], directory: str | os.PathLike[str], *,
             topology: str | None = None, models: Sequence[str] = (),
             max_error: float | None = None,
             max_error_percent: float = DEFAULT_MAX_ERROR_PERCENT,
-            time_budget: float | None = None, config: Any = None, embed_model: bool = False,
-            keep_encoders: bool = False,
+            time_budget: float | None = None, epochs: int | None = None, config: Any = None,
+            embed_model: bool = False, keep_encoders: bool = False,
+            scheduler: str | None = None, workers: int | None = None, wait: bool = True,
             log: Callable[[str], None] = lambda msg: None) -> ArchiveResult:
     """Archive each source (a cache file, archive of frames or directory of frames) into
-    ``directory``; see the module docstring. ``models`` are bundles to use for their
-    topologies (others are trained, ``time_budget`` seconds each, architecture ``config``,
-    default :data:`ARCHIVE_CONFIG`, float16 weights). The archive keeps what decompression
-    needs, the decoder-only bundle of each trained model; ``keep_encoders`` keeps the full
-    bundle so later runs can add caches of that topology without training again.
-    Per-source problems land in ``result.failed``; the call raises only for problems with the
-    whole batch (an unreadable manifest, a bad model file)."""
-    from vcm.codec import compress, open_stream
-    from vcm.models.bundle import ModelBundle
+    ``directory``; see :mod:`vcm.archive`. ``models`` are bundles to use for their topologies
+    (others are trained, ``time_budget`` seconds or exactly ``epochs`` epochs each,
+    architecture ``config`` (a ``ModelConfig`` or its dict), default
+    :data:`~vcm.archive.tasks.ARCHIVE_CONFIG`, float16 weights). The archive keeps what
+    decompression needs, the decoder-only bundle of each trained model; ``keep_encoders``
+    keeps the full bundle so later runs can add caches of that topology without training.
 
+    ``scheduler`` (``tcp://host:port``) runs the tasks on that dask.distributed cluster,
+    ``workers`` on a local cluster of that many processes; neither: in this process.
+    The folder is locked for the run: another run on it waits (``wait``) or is refused.
+    Per-source problems land in ``result.failed`` (and the manifest's ``failed``); the call
+    raises only for problems with the whole batch (an unreadable manifest, a bad model file,
+    workers that cannot see the files)."""
     if max_error is not None and not max_error > 0:
         raise InputError(f"max_error must be positive, got {max_error}")
     if not max_error_percent > 0:
         raise InputError(f"max_error_percent must be positive, got {max_error_percent}")
-    directory = os.fspath(directory)
+    if scheduler is not None and workers is not None:
+        raise InputError("give a scheduler address or a number of workers, not both")
+    if workers is not None and workers < 1:
+        raise InputError(f"workers must be at least 1, got {workers}")
+    if epochs is not None and epochs < 1:
+        raise InputError(f"epochs must be at least 1, got {epochs}")
+    directory = os.path.abspath(os.fspath(directory))
     os.makedirs(os.path.join(directory, "models"), exist_ok=True)
-    manifest = load_manifest(directory)
-    result = ArchiveResult(directory=directory)
-    done = {e.source: e for e in manifest["entries"]}
-    model_files: dict[str, str] = dict(manifest.get("models", {}))
-    given = {}
-    for m in models:
-        b = ModelBundle.load(m)
-        given[b.topology_hash] = (b, os.path.abspath(m))
-
-    # Read every source lazily; group by topology.
-    groups: dict[str, list[tuple[str, MeshSequence]]] = {}
-    for src in sources:
-        key = os.path.abspath(src)
+    if config is not None and not isinstance(config, dict):
+        config = config.to_dict()
+    with archive_lock(directory, log, wait=wait):
+        batch = _Batch(directory, log)
+        given = batch.load_given(models)
+        pool: Any = None
         try:
-            seq = read_sequence(src, topology=topology)
-            groups.setdefault(seq.topology.hash(), []).append((key, seq))
-        except VcmError as err:
-            result.failed.append((src, str(err)))
-    taken = {e.name for e in done.values()}
-
-    for topo_hash, members in groups.items():
-        todo = []
-        for key, seq in members:
-            sig = source_signature(key)
-            prev = done.get(key)
-            if (prev is not None and prev.signature == sig and prev.topology_hash == topo_hash
-                    and os.path.isfile(os.path.join(directory, prev.stream))
-                    and os.path.getsize(os.path.join(directory, prev.stream)) == prev.stream_bytes):
-                result.skipped.append(prev)
-                log(f"{prev.name}: unchanged, kept {prev.stream}")
+            if scheduler is None and workers is None:
+                pool = InProcessPool(log)
             else:
-                todo.append((key, seq, sig))
-        if not todo:
-            if topo_hash in model_files:
-                result.models[topo_hash] = model_files[topo_hash]
-            continue
-        try:
-            bundle, model_rel, unreadable = _model_for(
-                topo_hash, [s for _, s, _ in todo], given, model_files, directory, time_budget,
-                config, keep_encoders, log, result)
-        except VcmError as err:
-            for key, _, _ in todo:
-                result.failed.append((key, f"no model for this topology: {err}"))
-            continue
-        for k in sorted(unreadable, reverse=True):
-            result.failed.append((todo[k][0], unreadable[k]))
-            del todo[k]
-        result.models[topo_hash] = model_files[topo_hash] = model_rel
-        for key, seq, sig in todo:
-            prev = done.get(key)
-            name = prev.name if prev is not None else archive_name(key, taken)
-            taken.add(name)
-            stream_rel = f"{name}.vcm"
-            stream_path = os.path.join(directory, stream_rel)
-            t0 = time.perf_counter()
+                from vcm.archive.dask_pool import DaskPool
+
+                pool = DaskPool(scheduler, workers, log)
+            settings = tasks.Settings(
+                topology=topology, max_error=max_error, max_error_percent=max_error_percent,
+                time_budget=time_budget, epochs=epochs, config=config, embed_model=embed_model,
+                keep_encoders=keep_encoders, torch_threads=getattr(pool, "torch_threads", None))
+            if hasattr(pool, "probe"):
+                needed = [os.path.abspath(s) for s in sources] + [p for _, p in given.values()]
+                pool.probe(needed, directory)
+            batch.run(pool, sources, given, settings)
+        finally:
+            if pool is not None:
+                pool.close()
+    return batch.result
+
+
+class _Batch:
+    """One run's state: the manifest as this run sees it, and the client side of the tasks."""
+
+    def __init__(self, directory: str, log: Callable[[str], None]) -> None:
+        self.directory = directory
+        self.log = log
+        manifest = load_manifest(directory)
+        self.done: dict[str, ArchiveEntry] = {e.source: e for e in manifest["entries"]}
+        self.model_files: dict[str, str] = dict(manifest["models"])
+        self.result = ArchiveResult(directory=directory)
+        self.new_failed: list[FailedEntry] = []
+        self.signatures: dict[str, list[int]] = {}
+        #: Encoder files of models trained or resumed now (removed when the run completes).
+        self.encoder_files: set[str] = set()
+        self.total = 0
+        self.bytes_in = self.bytes_out = 0
+
+    # ------------------------------------------------------------ bookkeeping
+    def load_given(self, models: Sequence[str]) -> dict[str, tuple[Any, str]]:
+        from vcm.models.bundle import ModelBundle
+
+        given = {}
+        for m in models:
+            b = ModelBundle.load(m)
+            given[b.topology_hash] = (b, os.path.abspath(m))
+        return given
+
+    def save(self) -> None:
+        save_manifest(self.directory, self.model_files, self.result.written, self.new_failed)
+
+    def fail(self, source: str, reason: str) -> None:
+        self.result.failed.append((source, reason))
+        self.new_failed.append(FailedEntry(source, self.signatures.get(source, [0, 0, 0]),
+                                           reason))
+        named = os.path.basename(source.rstrip("/")) in reason
+        self.log(f"failed: {reason if named else f'{source}: {reason}'}")
+        self.save()
+        self.progress()
+
+    def progress(self) -> None:
+        done, bad = len(self.result.written), len(self.new_failed)
+        self.log(f"[{done} done, {bad} failed, {self.total - done - bad} left; "
+                 f"{self.bytes_in / 2**20:.1f} MiB -> {self.bytes_out / 2**20:.2f} MiB]")
+
+    def _echo(self, res: dict) -> None:
+        for line in res.get("log", ()):
+            self.log(line)
+
+    # ------------------------------------------------------------ models
+    def _existing_model(self, topo: str, given: dict, settings: tasks.Settings
+                        ) -> tuple[str, str] | None:
+        """``(bundle to encode with, model path for the manifest)`` when no training is
+        needed: a given model, the archive's model if it can still encode, or the full bundle
+        a run that died left behind (its decoder file written now when missing)."""
+        from vcm.models.bundle import ModelBundle
+
+        if topo in given:
+            return given[topo][1], given[topo][1]
+        rel = self.model_files.get(topo)
+        if rel is not None and os.path.isfile(os.path.join(self.directory, rel)):
+            path = os.path.join(self.directory, rel)
+            bundle = ModelBundle.load(path)
+            if bundle.topology_hash == topo and not bundle.decoder_only:
+                return path, rel
+        enc_rel = tasks.encoder_file(topo)
+        enc = os.path.join(self.directory, enc_rel)
+        if os.path.isfile(enc):
             try:
-                lo, hi = seq.bbox()
-                diag = float(np.linalg.norm(hi - lo))
-                bound = max_error if max_error is not None else max_error_percent / 100 * diag
-                if not bound > 0:
-                    raise InputError("cannot derive an error bound from a zero-size bounding box"
-                                     "; give max_error", key)
-                log(f"{name}: {seq.n_frames} frames x {seq.n_vertices} vertices, bound {bound:.4g}")
-                report = compress(
-                    seq.chunks(CHUNK), bundle.encode, bundle.decode, stream_path,
-                    topology_hash=bytes.fromhex(topo_hash),
-                    model_hash=bytes.fromhex(bundle.decoder_hash), n_vertices=seq.n_vertices,
-                    latent_shape=bundle.latent_shape, max_error=bound, chunk_frames=CHUNK,
-                    embedded_model=bundle.decoder_only_bytes() if embed_model else None,
-                    frame_rate=seq.frame_rate)
-                worst = _verify(open_stream(stream_path), bundle, seq)
-                if not worst <= bound * (1 + 1e-6):
-                    os.unlink(stream_path)
-                    raise VcmError(f"verification failed: decoded error {worst:.4g} exceeds the "
-                                   f"bound {bound:.4g}; stream removed", key)
-            except VcmError as err:
-                result.failed.append((key, str(err)))
+                bundle = ModelBundle.load(enc)
+                usable = bundle.topology_hash == topo and not bundle.decoder_only
+            except VcmError:
+                usable = False  # cannot happen for a complete file (written atomically)
+            if usable:
+                rel = os.path.join("models", f"{bundle.decoder_hash[:16]}.vcmm")
+                if not os.path.isfile(os.path.join(self.directory, rel)):
+                    tasks.write_model_file(bundle, os.path.join(self.directory, rel),
+                                           settings.keep_encoders)
+                self.log(f"reusing the model an interrupted run trained for topology {topo[:12]} "
+                         f"({rel})")
+                self.encoder_files.add(enc_rel)
+                return enc, rel
+        if rel is not None and os.path.isfile(os.path.join(self.directory, rel)):
+            self.log(f"the archived model for topology {topo[:12]} has no encoder (archive "
+                     "with keep_encoders to add caches later); training a new one")
+        return None
+
+    # ------------------------------------------------------------ the run
+    def run(self, pool: Any, sources: Sequence[str], given: dict,
+            settings: tasks.Settings) -> None:
+        todo: list[str] = []
+        for src in dict.fromkeys(os.path.abspath(s) for s in sources):
+            sig = self.signatures[src] = source_signature(src)
+            prev = self.done.get(src)
+            stream = os.path.join(self.directory, prev.stream) if prev is not None else ""
+            if (prev is not None and prev.signature == sig and os.path.isfile(stream)
+                    and os.path.getsize(stream) == prev.stream_bytes):
+                self.result.skipped.append(prev)
+                self.log(f"{prev.name}: unchanged, kept {prev.stream}")
+                if prev.topology_hash in self.model_files:
+                    self.result.models[prev.topology_hash] = self.model_files[prev.topology_hash]
+            else:
+                todo.append(src)
+        self.total = len(todo)
+        if not todo:
+            self.save()
+            return
+
+        # 1. Open every source that needs work: its topology.
+        for src in todo:
+            pool.submit("inspect", ("inspect", src), tasks.inspect_source, src, settings)
+        groups: dict[str, list[str]] = {}
+        for (_, src), res in pool.results():
+            if res["ok"]:
+                groups.setdefault(res["topology_hash"], []).append(src)
+            else:
+                self.fail(src, res["reason"])
+        order = {s: i for i, s in enumerate(todo)}
+        taken = {e.name for e in self.done.values()}
+        names = {}
+        for topo in groups:
+            groups[topo].sort(key=order.__getitem__)  # results come back in any order
+        for src in sorted((s for g in groups.values() for s in g), key=order.__getitem__):
+            prev = self.done.get(src)
+            names[src] = prev.name if prev is not None else archive_name(src, taken)
+            taken.add(names[src])
+
+        # 2. One model per topology (trained where missing), then one task per cache.
+        def submit_caches(topo: str, encoder: str, model_rel: str, members: list[str]) -> None:
+            self.model_files[topo] = self.result.models[topo] = model_rel
+            for src in members:
+                pool.submit("compress", ("compress", src), tasks.compress_cache, src, names[src],
+                            topo, encoder, model_rel, self.signatures[src], self.directory,
+                            settings)
+
+        for topo, members in groups.items():
+            have = self._existing_model(topo, given, settings)
+            if have is not None:
+                submit_caches(topo, *have, members)
+            else:
+                pool.submit("fit", ("fit", topo), tasks.fit_model, topo, members, self.directory,
+                            settings)
+        for (kind, key), res in pool.results():
+            self._echo(res)
+            if kind == "fit":
+                members = groups[key]
+                if not res["ok"]:
+                    for src in members:
+                        self.fail(src, f"no model for this topology: {res['reason']}")
+                    continue
+                self.encoder_files.add(res["encoder"])
+                self.result.trained.append(res["model"])
+                for src, reason in res["unreadable"].items():
+                    self.fail(src, reason)
+                submit_caches(key, os.path.join(self.directory, res["encoder"]), res["model"],
+                              [s for s in members if s not in res["unreadable"]])
+                self.save()  # the model is recorded before any of its streams
+            elif res["ok"]:
+                entry = ArchiveEntry(**res["entry"])
+                self.done[key] = entry
+                self.result.written.append(entry)
+                self.bytes_in += entry.source_bytes
+                self.bytes_out += entry.stream_bytes
+                self.save()
+                self.log(f"{entry.name}: {entry.stream_bytes} bytes ({entry.bpvf:.3f} bpvf), "
+                         f"verified max error {entry.max_error:.4g}")
+                self.progress()
+            else:
+                self.fail(key, res["reason"])
+        self.save()
+        self._finish(groups)
+
+    def _finish(self, groups: dict[str, list[str]]) -> None:
+        # The run completed: the encoders kept for a crash are no longer needed, and temporary
+        # files are left only by runs that died (a worker of one that is still going would
+        # fail to rename its file: harmless).
+        leftovers = [os.path.join(self.directory, rel) for rel in self.encoder_files]
+        leftovers += [str(p) for p in Path(self.directory).glob(".*.vcm.partial")]
+        leftovers += [str(p) for p in Path(self.directory).glob(".vcm-*.part")]
+        for path in leftovers:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(path)
+        for topo in groups:
+            rel = self.model_files.get(topo)
+            if rel is None or os.path.isabs(rel):
                 continue
-            entry = ArchiveEntry(
-                source=key, signature=sig, name=name, stream=stream_rel, model=model_rel,
-                topology_hash=topo_hash, frames=seq.n_frames, vertices=seq.n_vertices,
-                source_bytes=sig[1], stream_bytes=os.path.getsize(stream_path),
-                bpvf=report.bpvf, max_error_bound=bound, max_error=worst,
-                mean_error=report.mean_error, bbox_diagonal=diag,
-                seconds=round(time.perf_counter() - t0, 2))
-            done[key] = entry
-            result.written.append(entry)
-            _save_manifest(directory, model_files, list(done.values()))
-            log(f"{name}: {entry.stream_bytes} bytes ({entry.bpvf:.3f} bpvf), verified max error "
-                f"{worst:.4g}")
-        model_path = os.path.join(directory, model_rel)
-        streams = sum(e.stream_bytes for e in done.values() if e.topology_hash == topo_hash)
-        if not os.path.isabs(model_rel) and os.path.getsize(model_path) > streams:
-            log(f"note: the decoder for topology {topo_hash[:12]} ({os.path.getsize(model_path)} "
-                f"bytes) is larger than its streams ({streams} bytes); it pays off as more "
-                "frames of this mesh are archived (docs/archive.md)")
-    _save_manifest(directory, model_files, list(done.values()))
-    return result
-
-
-def _model_for(topo_hash: str, seqs: list[MeshSequence], given: dict, model_files: dict[str, str],
-               directory: str, time_budget: float | None, config: Any, keep_encoders: bool,
-               log: Callable[[str], None], result: ArchiveResult):
-    """The bundle for a topology: given, already in the archive (if it can still encode), or
-    trained now."""
-    from vcm.models.bundle import ModelBundle
-
-    if topo_hash in given:
-        return (*given[topo_hash], {})
-    rel = model_files.get(topo_hash)
-    if rel is not None and os.path.isfile(os.path.join(directory, rel)):
-        bundle = ModelBundle.load(os.path.join(directory, rel))
-        if bundle.topology_hash == topo_hash and not bundle.decoder_only:
-            return bundle, rel, {}
-        if bundle.decoder_only:
-            log(f"the archived model for topology {topo_hash[:12]} has no encoder (archive "
-                "with keep_encoders to add caches later); training a new one")
-    from vcm.models.config import ModelConfig
-    from vcm.models.training import train
-
-    frames, unreadable = _training_frames(seqs)
-    if frames is None:
-        raise VcmError("none of its caches could be read")
-    log(f"training a model for topology {topo_hash[:12]} ({seqs[0].n_vertices} vertices) on "
-        f"{len(frames)} frames of {len(seqs) - len(unreadable)} cache(s)")
-    cfg = config if config is not None else ModelConfig.from_dict(ARCHIVE_CONFIG)
-    bundle = train(frames, seqs[0].topology, cfg, time_budget=time_budget, progress=False,
-                   float16=True, log=log)
-    rel = os.path.join("models", f"{bundle.decoder_hash[:16]}.vcmm")
-    if keep_encoders:
-        bundle.save(os.path.join(directory, rel))
-    else:
-        with atomic_write(os.path.join(directory, rel)) as f:
-            f.write(bundle.decoder_only_bytes())
-    result.trained.append(rel)
-    # Encode with the in-memory full bundle; the file holds what decoding needs.
-    return bundle, rel, unreadable
-
-
-def _verify(stream: Any, bundle: Any, seq: MeshSequence) -> float:
-    """Decode the whole stream again and return the largest coordinate error vs the source."""
-    worst = 0.0
-    # The stream was written with CHUNK-frame chunks, so its blocks line up with the source's.
-    decoded = stream.frames(bundle.decode)
-    for start, block in seq.chunks(CHUNK):
-        start2, dec = next(decoded, (None, None))
-        if start != start2 or dec.shape != block.shape:
-            raise VcmError("verification failed: the stream's frames do not line up with the "
-                           "source", seq.name)
-        worst = max(worst, float(np.abs(dec.astype(np.float64) - block).max(initial=0.0)))
-    if next(decoded, None) is not None:
-        raise VcmError("verification failed: the stream has more frames than the source",
-                       seq.name)
-    return worst
+            size = os.path.getsize(os.path.join(self.directory, rel))
+            streams = sum(e.stream_bytes for e in self.done.values() if e.topology_hash == topo)
+            if size > streams:
+                self.log(f"note: the decoder for topology {topo[:12]} ({size} bytes) is larger "
+                         f"than its streams ({streams} bytes); it pays off as more frames of "
+                         "this mesh are archived (docs/archive.md)")

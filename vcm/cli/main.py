@@ -455,11 +455,20 @@ def compress(inputs: tuple[str, ...], output: str, model: str | None, train_here
 @click.option("--keep-encoders", is_flag=True,
               help="Keep full models (not just decoders) so later runs can add caches of the "
                    "same topology without training again.")
+@click.option("--epochs", type=click.IntRange(min=1), metavar="N",
+              help="Train exactly N epochs per new topology (reproducible; with --time-budget, "
+                   "whichever ends first).")
+@click.option("--scheduler", metavar="tcp://HOST:PORT",
+              help="Run the tasks on this running dask.distributed cluster (needs vcm[dask]; "
+                   "sources and ARCHIVE/ must be on a filesystem every worker sees).")
+@click.option("--workers", type=click.IntRange(min=1), metavar="N",
+              help="Run the tasks on a local Dask cluster of N worker processes.")
 @_user_errors
 def archive(sources: tuple[str, ...], output: str, max_error: float | None,
             max_error_percent: float, models: tuple[str, ...], time_budget: float | None,
             config_path: str | None, topology: str | None, embed_model: bool,
-            keep_encoders: bool) -> None:
+            keep_encoders: bool, epochs: int | None, scheduler: str | None,
+            workers: int | None) -> None:
     """Archive many simulation caches: one model per topology, one verified stream per cache.
 
     Each SOURCE is one sequence (a cache file, an archive of frames or a directory of
@@ -468,13 +477,22 @@ def archive(sources: tuple[str, ...], output: str, max_error: float | None,
     whole model with --keep-encoders). Every stream is error-bounded and decoded again
     and compared with its source before it is recorded in ARCHIVE/manifest.json, so a cache
     is either archived within the bound or reported as failed; sources are never modified.
-    Rerunning skips caches whose source and stream are unchanged. Exit status 2 when any
-    cache failed (the others are archived).
+    Rerunning skips caches whose source and stream are unchanged and reuses models a run
+    that died had trained. Exit status 2 when any cache failed (the others are archived;
+    failures are also listed in the manifest).
+
+    One run at a time works on an archive: a second run on the same ARCHIVE/ waits until
+    the first has finished (it says so), then does what is still missing.
+
+    With --workers N or --scheduler, training (one task per new topology) and compression
+    (one task per cache) run on Dask workers; this process alone writes the manifest.
 
     \b
     Examples:
       vcm archive sims/*.npz -o archive/
       vcm archive shots/*/ -o archive/ --max-error 0.001 --time-budget 900
+      vcm archive sims/*.npz -o archive/ --workers 4
+      vcm archive sims/*.npz -o /shared/archive/ --scheduler tcp://head:8786
       vcm decompress archive/shot_010.vcm -m archive/models/ -o shot_010/
     """
     from vcm.archive import archive as run_archive
@@ -487,8 +505,9 @@ def archive(sources: tuple[str, ...], output: str, max_error: float | None,
     try:
         result = run_archive(list(sources), output, topology=topology, models=list(models),
                              max_error=max_error, max_error_percent=max_error_percent,
-                             time_budget=time_budget, config=config, embed_model=embed_model,
-                             keep_encoders=keep_encoders,
+                             time_budget=time_budget, epochs=epochs, config=config,
+                             embed_model=embed_model, keep_encoders=keep_encoders,
+                             scheduler=scheduler, workers=workers,
                              log=lambda msg: click.echo(f"  {msg}", err=True))
     except KeyboardInterrupt:
         click.echo(f"vcm: interrupted; the caches finished so far are in "
