@@ -9,6 +9,8 @@ meshio only reads paths, so archive members go through a temporary file.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 import tempfile
 import warnings
@@ -37,6 +39,19 @@ def _meshio() -> Any:
     return meshio
 
 
+def _indices(cells: np.ndarray, n: int, name: str) -> np.ndarray:
+    """A cell block as int64, checked before any integer cast (a value past int32 would be
+    wrapped into range silently)."""
+    if cells.size == 0:
+        return cells.astype(np.int64)
+    if cells.dtype.kind not in "iu":
+        raise InputError(f"cell indices are {cells.dtype}, not integers", name)
+    if int(cells.min()) < 0 or int(cells.max()) >= n:
+        raise InputError(f"cell index out of range (vertices 0..{n - 1}, found "
+                         f"{int(cells.min())}..{int(cells.max())})", name)
+    return cells.astype(np.int64)
+
+
 def _to_mesh_data(mesh, name: str) -> MeshData:
     pos = np.asarray(mesh.points, np.float64)
     if pos.ndim != 2 or pos.shape[0] == 0:
@@ -45,7 +60,7 @@ def _to_mesh_data(mesh, name: str) -> MeshData:
         pos = np.concatenate([pos, np.zeros((len(pos), 1))], axis=1)
     pos = pos[:, :3].astype(np.float32)
     n = pos.shape[0]
-    blocks = [(c.type, np.asarray(c.data)) for c in mesh.cells]
+    blocks = [(c.type, _indices(np.asarray(c.data), n, name)) for c in mesh.cells]
     try:
         tets = [d for t, d in blocks if t == "tetra"]
         if tets:
@@ -77,16 +92,27 @@ def read_file(path: str) -> MeshData:
     if os.path.getsize(path) == 0:
         raise InputError("empty file", path)
     meshio = _meshio()
+    said = io.StringIO()
     try:
-        with warnings.catch_warnings():
+        # meshio prints its reasons (stdout) and a rich-formatted error (stderr) before it
+        # gives up: keep them off the terminal, the message below carries the reason.
+        with warnings.catch_warnings(), contextlib.redirect_stdout(said), \
+                contextlib.redirect_stderr(io.StringIO()):
             warnings.simplefilter("ignore")  # meshio warns about tags we do not use
             mesh = meshio.read(path, file_format=_MESHIO_FORMAT.get(ext))
+        return _to_mesh_data(mesh, path)
     except InputError:
         raise
-    except Exception as err:  # meshio raises many types (ReadError, ValueError, KeyError ...)
-        msg = str(err).splitlines()[0] if str(err) else type(err).__name__
-        raise InputError(f"cannot read {ext[1:]} file: {msg}", path) from None
-    return _to_mesh_data(mesh, path)
+    # meshio raises many types (ReadError, ValueError, KeyError ...) and, for a file no
+    # reader accepts, calls sys.exit(1): every one is this file's fault, not vcm's.
+    # KeyboardInterrupt is not caught.
+    except (SystemExit, Exception) as err:
+        text = str(err).strip() if not isinstance(err, SystemExit) else ""
+        text = text or said.getvalue().strip()
+        msg = text.splitlines()[0].replace(path, "").strip(" :")[:200] if text else ""
+        raise InputError(f"cannot read {ext[1:]} file: "
+                         f"{msg or 'meshio found no valid ' + ext[1:] + ' data in it'}",
+                         path) from None
 
 
 def parse(data: bytes, name: str = "<mesh.msh>") -> MeshData:

@@ -15,16 +15,26 @@ Also read: ``positions`` with ``faces`` (``[F, 3]`` triangles or ``[F, 4]`` quad
 ``tets`` (``[C, 4]``), as in the Warp simulation caches; ``positions`` ``[V, 3]`` is one frame.
 
 Members are stored uncompressed, so ``positions`` is memory-mapped straight out of the zip
-(bounded memory for any length); a compressed member (``np.savez_compressed``) is loaded.
+(bounded memory for any length) after one chunked pass that verifies its CRC-32; a
+compressed member (``np.savez_compressed``) is loaded, up to :data:`MAX_INFLATED_BYTES`.
+Each member's ``.npy`` header must declare exactly the member's size, and object arrays
+(pickles) are refused.
 The writer streams ``positions`` chunk by chunk into the zip member.
 """
 
 from __future__ import annotations
 
+import lzma
+import math
 import os
 import struct
+import tokenize
 import zipfile
+import zlib
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
@@ -37,78 +47,177 @@ from vcm.formats.topology import CellKind, Topology
 _LOCAL_HEADER = struct.Struct("<4s5H3I2H")
 
 
-def _memmap_member(path: str, zf: zipfile.ZipFile, member: str) -> np.ndarray | None:
-    """A read-only memmap of an uncompressed ``.npy`` member, or ``None`` when it cannot be
-    mapped (compressed, object dtype, Fortran order)."""
-    info = zf.getinfo(member)
-    if info.compress_type != zipfile.ZIP_STORED:
-        return None
-    with open(path, "rb") as f:
-        f.seek(info.header_offset)
-        head = f.read(_LOCAL_HEADER.size)
-        if len(head) < _LOCAL_HEADER.size or head[:4] != b"PK\x03\x04":
-            return None
-        name_len, extra_len = _LOCAL_HEADER.unpack(head)[-2:]
-        f.seek(info.header_offset + _LOCAL_HEADER.size + name_len + extra_len)
+#: Most bytes a compressed member may inflate to: it is decompressed into memory, and a
+#: deflated ``.npy`` of zeros shrinks a thousandfold, so a small file could otherwise ask
+#: for any amount of memory. Stored (uncompressed) members are bounded by the file's size.
+MAX_INFLATED_BYTES = 4 * 2**30
+
+#: Bytes per read of the CRC pass over a memory-mapped member.
+_CRC_CHUNK = 16 * 2**20
+
+_NPY_VERSIONS = ((1, 0), (2, 0), (3, 0))
+
+# What zipfile, zlib, lzma, bz2 and numpy's .npy header parser raise on a corrupt archive
+# (an unknown compression method is NotImplementedError, an encryption flag RuntimeError).
+_ERRORS = (zipfile.BadZipFile, OSError, ValueError, EOFError, zlib.error, lzma.LZMAError,
+           NotImplementedError, RuntimeError, struct.error, OverflowError)
+
+
+@dataclass(frozen=True)
+class _Member:
+    """One ``.npy`` member, its header checked against its size in the zip."""
+
+    info: zipfile.ZipInfo
+    shape: tuple[int, ...]
+    dtype: np.dtype
+    fortran: bool
+    data_offset: int  # of the array data in the zip file (uncompressed members only)
+
+
+def _data_start(raw: BinaryIO, info: zipfile.ZipInfo) -> int:
+    """Offset of a member's (possibly compressed) bytes in the zip file."""
+    raw.seek(info.header_offset)
+    head = raw.read(_LOCAL_HEADER.size)
+    if len(head) < _LOCAL_HEADER.size or head[:4] != b"PK\x03\x04":
+        raise zipfile.BadZipFile(f"bad local header for {info.filename}")
+    name_len, extra_len = _LOCAL_HEADER.unpack(head)[-2:]
+    return info.header_offset + _LOCAL_HEADER.size + name_len + extra_len
+
+
+def _member(zf: zipfile.ZipFile, raw: BinaryIO, key: str, path: str) -> _Member:
+    """The header of member ``key + ".npy"``, refused (InputError naming the file and the
+    member) unless it is a plain array whose declared size is exactly the member's size."""
+    name = key + ".npy"
+    info = zf.getinfo(name)
+
+    def bad(why: str) -> InputError:
+        return InputError(f"member {name}: {why}", path)
+
+    with zf.open(info) as f:
+        version = np.lib.format.read_magic(f)
+        if version not in _NPY_VERSIONS:
+            raise bad(f"unsupported .npy version {version[0]}.{version[1]}")
+        read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                       else np.lib.format.read_array_header_2_0)
         try:
-            version = np.lib.format.read_magic(f)
-            if version == (1, 0):
-                shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
-            else:
-                shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
-        except ValueError:
-            return None
-        offset = f.tell()
-    if fortran or dtype.hasobject or not shape or 0 in shape:
-        return None
-    return np.memmap(path, dtype=dtype, mode="r", offset=offset, shape=shape)
+            shape, fortran, dtype = read_header(f)
+        except (tokenize.TokenError, SyntaxError) as err:  # numpy tokenizes the header
+            raise bad(f"malformed .npy header ({type(err).__name__})") from None
+        header_len = f.tell()
+    if dtype.hasobject:
+        raise bad("holds Python objects (a pickle); vcm never unpickles")
+    if any(s < 0 for s in shape):
+        raise bad(f"negative shape {list(shape)}")
+    # Python ints: a hostile shape cannot overflow the product.
+    declared = header_len + math.prod(shape) * dtype.itemsize
+    if declared != info.file_size:
+        raise bad(f"header declares {list(shape)} {dtype} ({declared} bytes) but the member "
+                  f"holds {info.file_size} bytes")
+    offset = 0
+    if info.compress_type == zipfile.ZIP_STORED:
+        start = _data_start(raw, info)
+        if info.compress_size != info.file_size or \
+                start + info.compress_size > os.fstat(raw.fileno()).st_size:
+            raise bad("extends past the end of the file (truncated?)")
+        offset = start + header_len
+    elif info.file_size > MAX_INFLATED_BYTES:
+        raise bad(f"compressed member inflates to {info.file_size} bytes, more than the "
+                  f"{MAX_INFLATED_BYTES} vcm decompresses into memory; store it uncompressed "
+                  "(np.savez, not np.savez_compressed)")
+    return _Member(info, tuple(shape), dtype, bool(fortran), offset)
 
 
-def _load(zf: zipfile.ZipFile, key: str) -> np.ndarray:
-    with zf.open(key + ".npy") as f:
-        return np.lib.format.read_array(f, allow_pickle=False)
+def _verify(zf: zipfile.ZipFile, m: _Member) -> None:
+    """Read the member through once in chunks, so zipfile checks its CRC-32 (a memory map
+    of the bytes would bypass it); memory stays bounded by one chunk."""
+    with zf.open(m.info) as f:
+        while f.read(_CRC_CHUNK):
+            pass
 
 
-def _topology_from(zf: zipfile.ZipFile, keys: set[str], n: int, path: str) -> Topology | None:
+def _load_member(zf: zipfile.ZipFile, m: _Member) -> np.ndarray:
+    with zf.open(m.info) as f:
+        arr = np.lib.format.read_array(f, allow_pickle=False)
+        f.read(1)  # at the end: zipfile checks the CRC-32 here if read_array stopped short
+    return arr
+
+
+def _positions(zf: zipfile.ZipFile, path: str, m: _Member) -> np.ndarray:
+    """A read-only memmap of an uncompressed, C-ordered ``positions`` (after a CRC pass);
+    otherwise the array loaded into memory."""
+    if m.info.compress_type == zipfile.ZIP_STORED and not m.fortran and m.shape \
+            and 0 not in m.shape:
+        _verify(zf, m)
+        return np.memmap(path, dtype=m.dtype, mode="r", offset=m.data_offset, shape=m.shape)
+    return _load_member(zf, m)
+
+
+Loader = Callable[[str], np.ndarray]
+
+
+def _indices(cells: np.ndarray, key: str, path: str) -> np.ndarray:
+    """``cells`` as int64, refused unless of an integer type: a float or a value past int32
+    would otherwise be truncated or wrapped into range silently."""
+    if cells.dtype.kind not in "iu":
+        raise InputError(f"'{key}' must hold integers, got {cells.dtype}", path)
+    cells = cells.astype(np.int64)
+    if cells.size and (cells.min() < 0 or cells.max() > np.iinfo(np.int32).max):
+        raise InputError(f"'{key}' has an index out of range ({int(cells.min())}.."
+                         f"{int(cells.max())})", path)
+    return cells
+
+
+def _topology_from(load: Loader, keys: set[str], n: int, path: str) -> Topology | None:
     if "cells" in keys:
-        kind = str(_load(zf, "cell_kind")) if "cell_kind" in keys else None
+        kind = str(load("cell_kind")) if "cell_kind" in keys else None
         if kind is None:
             raise InputError("has 'cells' but no 'cell_kind'", path)
         try:
             kind_e = CellKind(kind)
         except ValueError:
-            raise InputError(f"unknown cell_kind {kind!r}", path) from None
-        sizes = _load(zf, "sizes") if "sizes" in keys else None
+            raise InputError(f"unknown cell_kind {kind[:40]!r}", path) from None
+        sizes = _indices(load("sizes"), "sizes", path) if "sizes" in keys else None
         try:
-            return Topology(n, kind_e, _load(zf, "cells"), sizes)
+            return Topology(n, kind_e, _indices(load("cells"), "cells", path), sizes)
         except ValueError as err:
             raise InputError(str(err), path) from None
     if "tets" in keys:
-        return Topology(n, CellKind.TETRA, _load(zf, "tets"))
+        return Topology(n, CellKind.TETRA, _indices(load("tets"), "tets", path))
     if "faces" in keys:
-        faces = _load(zf, "faces")
+        faces = load("faces")
         kind_f = {3: CellKind.TRIANGLE, 4: CellKind.QUAD}.get(faces.shape[-1] if faces.ndim == 2
                                                                else 0)
         if kind_f is None:
             raise InputError(f"'faces' must be [F, 3] or [F, 4], got {list(faces.shape)}", path)
-        return Topology(n, kind_f, faces)
+        return Topology(n, kind_f, _indices(faces, "faces", path))
     return None
 
 
 def read(path: Path, topology: Topology | None = None) -> MeshSequence:
-    """Read an NPZ sequence (see the module docstring for the keys)."""
+    """Read an NPZ sequence (see the module docstring for the keys).
+
+    Every member's ``.npy`` header is checked against the member's size in the zip, and its
+    CRC-32 is verified (for ``positions`` by one chunked pass before it is memory-mapped);
+    object arrays (pickles) are refused. See docs/security.md.
+    """
     p = os.fspath(path)
     check_file(p)
     if not zipfile.is_zipfile(p):
         raise InputError("not an NPZ file (not a zip archive)", p)
     try:
-        with zipfile.ZipFile(p) as zf:
-            keys = {n[:-4] for n in zf.namelist() if n.endswith(".npy")}
+        with open(p, "rb") as raw, zipfile.ZipFile(raw) as zf:
+            names = zf.namelist()
+            if len(set(names)) != len(names):
+                dup = next(n for n in names if names.count(n) > 1)
+                raise InputError(f"member {dup} appears twice", p)
+            keys = {n[:-4] for n in names if n.endswith(".npy")}
             if "positions" not in keys:
                 raise InputError(f"no 'positions' array (keys: {', '.join(sorted(keys))})", p)
-            pos = _memmap_member(p, zf, "positions.npy")
-            if pos is None:
-                pos = _load(zf, "positions")
+
+            def load(key: str) -> np.ndarray:
+                return _load_member(zf, _member(zf, raw, key, p))
+
+            pos = _positions(zf, p, _member(zf, raw, "positions", p))
             if pos.ndim == 2:
                 pos = pos[None]
             if pos.ndim != 3 or pos.shape[2] != 3 or pos.shape[0] == 0:
@@ -117,7 +226,7 @@ def read(path: Path, topology: Topology | None = None) -> MeshSequence:
                 raise InputError(f"'positions' must be floating point, got {pos.dtype}", p)
             n_frames, n = int(pos.shape[0]), int(pos.shape[1])
             try:
-                topo = _topology_from(zf, keys, n, p)
+                topo = _topology_from(load, keys, n, p)
             except InputError as err:
                 raise InputError(err.message, p) from None
             if topo is None:
@@ -129,13 +238,16 @@ def read(path: Path, topology: Topology | None = None) -> MeshSequence:
                 raise InputError("its cells differ from the --topology file's", p)
             rate = None
             if "frame_rate" in keys:
-                r = float(_load(zf, "frame_rate"))
-                rate = r if np.isfinite(r) and r > 0 else None
+                r = load("frame_rate")
+                if r.shape != () or r.dtype.kind not in "iuf":
+                    raise InputError(f"'frame_rate' must be one number, got {r.dtype} "
+                                     f"{list(r.shape)}", p)
+                rate = float(r) if np.isfinite(r) and r > 0 else None
             attrs: dict[str, np.ndarray] = {}
             for k in sorted(keys):
                 if not k.startswith("attr_"):
                     continue
-                a = _load(zf, k)
+                a = load(k)
                 if a.ndim == 2:
                     a = a[None]
                 if a.ndim != 3 or a.shape[1] != n or a.shape[0] not in (1, n_frames):
@@ -143,7 +255,7 @@ def read(path: Path, topology: Topology | None = None) -> MeshSequence:
                                      f"{list(a.shape)}", p)
                 # Constant attributes are stored once; broadcasting costs no memory.
                 attrs[k[5:]] = np.broadcast_to(a, (n_frames,) + a.shape[1:])
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as err:
+    except _ERRORS as err:
         why = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise InputError(f"cannot read NPZ: {why}", p) from None
     if topo.n_vertices != n:

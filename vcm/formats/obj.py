@@ -67,11 +67,10 @@ def _floats(text: bytes, name: str) -> np.ndarray:
     return _numbers(text, np.float64, name, "vertex").astype(np.float32)
 
 
-def _block(data: bytes, tag: bytes, check: bool = True) -> tuple[bytes, int] | None:
+def _block(data: bytes, tag: bytes) -> tuple[bytes, int] | None:
     """The lines starting with ``tag`` when they form one contiguous run (the usual layout):
     ``(bytes from the first to the end of the last, line count)``; ``(b"", 0)`` when there
-    are none; ``None`` when other lines are interleaved (the caller falls back to lines).
-    ``check=False`` skips that test (a later frame's numbers fail to parse instead)."""
+    are none; ``None`` when other lines are interleaved (the caller falls back to lines)."""
     if data.startswith(tag):
         start = 0
     else:
@@ -82,7 +81,7 @@ def _block(data: bytes, tag: bytes, check: bool = True) -> tuple[bytes, int] | N
     end = data.find(b"\n", max(last, start))
     block = data[start:end if end >= 0 else len(data)]
     n = block.count(b"\n" + tag) + 1
-    if check and block.count(b"\n") + 1 != n:
+    if block.count(b"\n") + 1 != n:
         return None
     return block, n
 
@@ -130,22 +129,25 @@ def _positions(vlines: list[bytes], name: str) -> tuple[np.ndarray, np.ndarray |
     return out, None
 
 
-def _block_positions(block: bytes, n: int, check_rows: bool,
+def _block_positions(block: bytes, n: int,
                      name: str) -> tuple[np.ndarray, np.ndarray | None] | None:
     """Positions from a contiguous ``v`` block (the fast path), or ``None`` when its rows
-    are not all as long as the first. ``check_rows`` counts every row's numbers; without it
-    (later frames, whose layout the first frame fixed) only the total is checked."""
+    are not all as long as the first (every row's numbers are counted: a total alone lets
+    a number slip from one row into the next)."""
     nl = block.find(b"\n")
     k = len(block[:nl if nl >= 0 else len(block)].split()) - 1
     # Numbers never contain "v", so blanking every "v" leaves just the numbers (or, in an
-    # unusual layout, fails to parse: then the caller takes the line-by-line path).
+    # unusual layout, fails to parse: then the caller takes the line-by-line path). A "v"
+    # inside a number ("1v") would be blanked too: then the strict line path judges it.
+    if block.count(b"v") != n:
+        return None
     try:
         vals = _floats(block.replace(b"v", b" "), name)
     except InputError:
         return None
     if k < 3 or vals.size != n * k:
         return None
-    if check_rows and not (_token_counts(block, n) == k + 1).all():
+    if not (_token_counts(block, n) == k + 1).all():
         return None
     return _table(vals, n, k)
 
@@ -212,11 +214,19 @@ def _lines(data: bytes, n_vertices: int, name: str) -> Topology | None:
     for ln in data.split(b"\n"):
         if ln[:2] != b"l ":
             continue
-        ids = [int(t.split(b"/")[0]) for t in ln[2:].split()]
+        try:
+            ids = [int(t.split(b"/")[0]) for t in ln[2:].split()]
+        except ValueError:
+            raise InputError(f"malformed line {ln[:40].decode(errors='replace')!r}",
+                             name) from None
         ids = [i - 1 if i > 0 else n_vertices + i for i in ids]
         segs.extend(zip(ids[:-1], ids[1:], strict=True))
     if not segs:
         return None
+    bad = next((i for s in segs for i in s if not 0 <= i < n_vertices), None)
+    if bad is not None:
+        raise InputError(f"a line refers to vertex {bad + 1} but there are {n_vertices} "
+                         "vertices", name)
     try:
         return Topology(n_vertices, CellKind.EDGE, np.asarray(segs, np.int64))
     except InputError as err:
@@ -235,8 +245,9 @@ def parse(data: bytes, name: str = "<obj>") -> MeshData:
     if b"\t" in data:
         data = data.replace(b"\t", b" ")
     vb, fb = _block(data, b"v "), _block(data, b"f ")
-    got = _block_positions(vb[0], vb[1], True, name) if vb and vb[1] else None
-    if got is None or fb is None:
+    got = _block_positions(vb[0], vb[1], name) if vb and vb[1] else None
+    # As for "v" above: an "f" anywhere but the tags ("1f") is for the line path to refuse.
+    if got is None or fb is None or fb[0].count(b"f") != fb[1]:
         vlines, flines = _split(data)
         if not vlines:
             raise InputError("empty file" if not data.strip() else "no vertices ('v' lines)",
@@ -263,14 +274,19 @@ def parse_positions(data: bytes, name: str, first: MeshData, first_name: str) ->
     say) are the faces parsed and compared."""
     if b"\t" in data:
         data = data.replace(b"\t", b" ")
-    if _cells_key(data, first.topology.kind is CellKind.EDGE) != first.cells_key:
+    key = _cells_key(data, first.topology.kind is CellKind.EDGE)
+    # Negative (relative) indices depend on where the v lines stand, which equal face bytes
+    # do not show: such files are parsed in full.
+    if key != first.cells_key or b"-" in key:
         frame = parse(data, name)
         check_cells(frame.topology, name, first, first_name)
         return frame.positions
-    vb = _block(data, b"v ", check=False)
+    # The same checks as the first frame's parse (contiguous block, every row as long as the
+    # first): a later frame is read exactly as it would be on its own.
+    vb = _block(data, b"v ")
     if vb is not None:
         check_vertex_count(vb[1], name, first, first_name)
-        got = _block_positions(vb[0], vb[1], False, name) if vb[1] else None
+        got = _block_positions(vb[0], vb[1], name) if vb[1] else None
         if got is not None:
             return got[0]
     vlines, _ = _split(data)

@@ -49,6 +49,8 @@ def _layout(data: bytes, name: str) -> tuple[str, int, int, list[bytes], list[by
         nv, nf = int(counts[0]), int(counts[1])
     except (ValueError, IndexError):
         raise InputError("malformed OFF counts line", name) from None
+    if nv < 0 or nf < 0:
+        raise InputError(f"OFF header has negative counts ({nv} vertices, {nf} faces)", name)
     if len(rest) < nv + nf:
         raise InputError(f"file is truncated: header says {nv} vertices and {nf} faces, "
                          f"found {len(rest)} data lines", name)
@@ -64,7 +66,9 @@ def _vertices(word: str, rows: list[bytes], name: str) -> tuple[np.ndarray, np.n
     except ValueError:
         raise InputError("malformed vertex value", name) from None
     k = vals.size // n
-    if vals.size == n * k and k >= 3 and len(rows[0].split()) == k:
+    # Every row's count, not just the first's: with only the total checked, a number
+    # missing from one row and extra on another would shift coordinates silently.
+    if vals.size == n * k and k >= 3 and all(len(r.split()) == k for r in rows):
         table = vals.reshape(n, k)
         rgb = None
         if "C" in word.replace("OFF", "") and k >= 6:
@@ -88,14 +92,22 @@ def _faces(rows: list[bytes], n_vertices: int, name: str) -> Topology:
     except ValueError:
         raise InputError("malformed face value", name) from None
     row_start = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
-    sizes = vals[row_start].astype(np.int64) if len(rows) else np.zeros(0, np.int64)
-    bad = np.flatnonzero((sizes < 3) | (sizes + 1 > counts))
+    head = vals[row_start] if len(rows) else np.zeros(0)
+    bad = np.flatnonzero((head < 3) | (head + 1 > counts) | (head != np.floor(head)))
     if bad.size:
-        raise InputError(f"face {int(bad[0])} is malformed ({int(sizes[bad[0]])} corners, "
+        raise InputError(f"face {int(bad[0])} is malformed ({head[bad[0]]:g} corners, "
                          f"{int(counts[bad[0]]) - 1} values)", name)
+    sizes = head.astype(np.int64)
     base = np.repeat(row_start + 1, sizes)
     local = np.arange(int(sizes.sum())) - np.repeat(np.cumsum(sizes) - sizes, sizes)
-    idx = vals[base + local].astype(np.int64)
+    vidx = vals[base + local]
+    # Checked as floats: a fraction would be truncated and a value past int32 wrapped by the
+    # integer casts below, either landing silently on a valid vertex.
+    off = np.flatnonzero((vidx != np.floor(vidx)) | (vidx < 0) | (vidx >= n_vertices))
+    if off.size:
+        raise InputError(f"cell index out of range (vertices 0..{n_vertices - 1}, found "
+                         f"{vidx[off[0]]:g})", name)
+    idx = vidx.astype(np.int64)
     try:
         if sizes.size and (sizes == 3).all():
             return Topology(n_vertices, CellKind.TRIANGLE, idx.reshape(-1, 3))

@@ -68,12 +68,22 @@ def _header(data: bytes, name: str) -> tuple[str, list[_Element], int]:
                 fmt = tok[1]
             elif tok[0] == "element":
                 elements.append(_Element(tok[1], int(tok[2])))
+                if elements[-1].count < 0:
+                    raise ValueError("negative count")
             elif tok[0] == "property" and tok[1] == "list":
+                if _TYPES[tok[2]][0] not in "iu":
+                    raise ValueError("list count type must be an integer")
                 elements[-1].props.append((tok[4], _TYPES[tok[2]], _TYPES[tok[3]]))
             elif tok[0] == "property":
                 elements[-1].props.append((tok[2], _TYPES[tok[1]]))
         except (IndexError, KeyError, ValueError):
             raise InputError(f"malformed PLY header line {raw.strip()!r}", name) from None
+    for el in elements:
+        props = [p[0] for p in el.props]
+        if len(set(props)) != len(props):
+            raise InputError(f"element {el.name!r} names a property twice", name)
+    if len({el.name for el in elements}) != len(elements):
+        raise InputError("PLY header names an element twice", name)
     if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
         raise InputError(f"unsupported PLY format {fmt!r}", name)
     return fmt, elements, body
@@ -86,6 +96,8 @@ def _scalar_dtype(el: _Element, order: str) -> np.dtype:
 def _read_binary(data: bytes, offset: int, el: _Element, order: str,
                  name: str) -> tuple[Any, int]:
     """(records or list-of-index-arrays result, new offset) for one binary element."""
+    if not el.props:
+        return {}, offset  # records of no bytes
     if not el.has_lists:
         dt = _scalar_dtype(el, order)
         end = offset + dt.itemsize * el.count
@@ -101,8 +113,16 @@ def _read_binary(data: bytes, offset: int, el: _Element, order: str,
         else:
             break
     lst = next(p for p in el.props if len(p) == 3)
-    if el.count and pos < len(data):
+    # Every record holds at least its scalars and list counts: a count the bytes left cannot
+    # hold is refused before any per-record loop or allocation (a header may claim 2^31).
+    least = sum(np.dtype(p[1]).itemsize for p in el.props)
+    if least * el.count > len(data) - offset:
+        raise InputError(f"file is truncated in element {el.name!r}", name)
+    if el.count and pos + np.dtype(lst[1]).itemsize <= len(data):
         first_n = int(np.frombuffer(data, order + lst[1], 1, pos)[0])
+    else:
+        first_n = -1
+    if first_n >= 0 and least + first_n * np.dtype(lst[2]).itemsize <= len(data) - offset:
         fields = []
         for p in el.props:
             if len(p) == 2:
@@ -136,6 +156,8 @@ def _read_binary(data: bytes, offset: int, el: _Element, order: str,
                     pos += step[0]
                     continue
                 n = unpack(step[1], data, pos)[0]
+                if n < 0:
+                    raise InputError(f"negative list length {n} in element {el.name!r}", name)
                 pos += step[0]
                 if step[2]:
                     starts.append(pos)
@@ -165,25 +187,33 @@ def _read_ascii(lines: list[bytes], start: int, el: _Element,
         vals = np.array(text.split(), dtype=np.float64)
     except ValueError:
         raise InputError(f"malformed value in element {el.name!r}", name) from None
+    counts = np.array([len(b.split()) for b in block], np.int64)
     if not el.has_lists:
         k = len(el.props)
-        if vals.size != k * el.count:
+        # Row by row: with only the total checked, a value missing from one row and extra
+        # on another would shift every value between them silently.
+        if (counts != k).any():
             raise InputError(f"element {el.name!r} has rows of the wrong length", name)
         table = vals.reshape(el.count, k)
         return {p[0]: table[:, i] for i, p in enumerate(el.props)}, start + el.count
     lst = next(p for p in el.props if len(p) == 3)
+    if not el.count:
+        return {lst[0]: (np.zeros(0, np.int64), np.zeros(0, np.int32))}, start
     n_scalar_before = el.props.index(lst)
     if len(el.props) == 1 or all(len(p) == 2 for p in el.props if p is not lst):
         # Vectorised: the count token of each row sits after the scalars before it.
-        counts = np.array([len(b.split()) for b in block], np.int64)
-        row_start = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        n = vals[row_start + n_scalar_before].astype(np.int64)
         n_after = len(el.props) - 1 - n_scalar_before
-        if not (counts == n + 1 + n_scalar_before + n_after).all():
+        if (counts < n_scalar_before + 1 + n_after).any():
             raise InputError(f"element {el.name!r} has rows of the wrong length", name)
+        row_start = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        n_raw = vals[row_start + n_scalar_before]
+        if not (counts == n_raw + 1 + n_scalar_before + n_after).all():
+            raise InputError(f"element {el.name!r} has rows of the wrong length", name)
+        n = n_raw.astype(np.int64)  # equal to a token count: a whole number, never negative
         base = np.repeat(row_start + n_scalar_before + 1, n)
         local = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
-        return {lst[0]: (vals[base + local].astype(np.int64), n.astype(np.int32))}, \
+        # Indices stay float64 here: _indices checks they are whole and in range.
+        return {lst[0]: (vals[base + local], n.astype(np.int32))}, \
             start + el.count
     raise InputError(f"element {el.name!r} has several list properties", name)
 
@@ -226,13 +256,27 @@ def parse(data: bytes, name: str = "<ply>") -> MeshData:
     return MeshData(pos, topo, attrs, None)
 
 
+def _indices(values: np.ndarray, n: int, name: str) -> np.ndarray:
+    """Vertex indices as int64, each checked before any integer cast: a fraction (ascii, or
+    a float property) would be truncated and a value past int32 wrapped into range."""
+    values = np.asarray(values)
+    if values.dtype.kind == "f":
+        off = (values != np.floor(values)) | ~(values >= 0) | (values >= n)
+    else:
+        off = (values < 0) | (values >= n)
+    if off.any():
+        bad = values[np.flatnonzero(off)[0]]
+        raise InputError(f"cell index out of range (vertices 0..{n - 1}, found {bad:g})", name)
+    return values.astype(np.int64)
+
+
 def _topology(got: dict, n: int, name: str) -> Topology:
     face = got.get("face")
     if isinstance(face, dict):
         key = next((k for k in _FACE_LISTS if k in face), None)
         if key is not None:
             flat, sizes = face[key]
-            flat = np.asarray(flat, np.int64)
+            flat = _indices(np.asarray(flat), n, name)
             if sizes.size and int(sizes.min()) < 3:
                 bad = int(np.argmax(sizes < 3))
                 raise InputError(f"face {bad} has {int(sizes[bad])} corners", name)
@@ -249,7 +293,7 @@ def _topology(got: dict, n: int, name: str) -> Topology:
         except (KeyError, TypeError, ValueError):
             e = None
         if e is not None and len(e):
-            return Topology(n, CellKind.EDGE, e.astype(np.int64))
+            return Topology(n, CellKind.EDGE, _indices(e, n, name))
     raise InputError("no faces (face element with vertex_indices) or edges", name)
 
 

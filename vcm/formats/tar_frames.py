@@ -2,7 +2,9 @@
 per-frame mesh files is a frame set, read with :mod:`tarfile` without unpacking.
 
 The members with a one-mesh extension (all of one format) are the frames, sorted naturally
-by member name; frames are named ``"<archive>[<member>]"`` in messages.
+by member name; frames are named ``"<archive>[<member>]"`` in messages. An archive with a
+member that is a link, a device, has an absolute name or a ``..`` component, or claims more
+than :data:`MAX_MEMBER_BYTES` is refused (docs/security.md).
 
 Why the read path is not a plain :class:`~vcm.formats.sequence.FileListSource`: a
 compressed tar can only be read forwards (seeking back restarts decompression), and archives
@@ -19,6 +21,7 @@ from __future__ import annotations
 import io
 import lzma
 import os
+import re
 import tarfile
 import zlib
 from pathlib import Path
@@ -42,6 +45,14 @@ from vcm.formats.topology import CellKind, Topology
 
 #: Bytes of not-yet-read members kept while passing them (beyond it, later chunks re-scan).
 CACHE_BUDGET = 256 * 2**20
+
+#: Largest archive member vcm accepts (1 GiB, checked at its header, before any of its bytes
+#: are read): a frame is read into memory whole, and in a compressed archive a member can
+#: claim, and inflate to, far more than the archive's size. A 1,000,000-vertex OBJ frame is
+#: about 60 MB.
+MAX_MEMBER_BYTES = 2**30
+
+_DRIVE = re.compile(r"[A-Za-z]:[\\/]")  # "C:\\x.obj": absolute on Windows
 
 _ERRORS = (tarfile.TarError, OSError, EOFError, lzma.LZMAError, zlib.error)
 
@@ -131,12 +142,38 @@ class ArchiveSource(FileListSource):
         return out
 
 
+def check_member(path: str, m: tarfile.TarInfo) -> None:
+    """InputError naming member ``m`` of archive ``path`` unless it is a directory or a
+    regular file of at most :data:`MAX_MEMBER_BYTES` with a relative name inside the
+    archive (no ``..``). vcm extracts nothing to disk, but a name that would escape a
+    directory, or a link or device, cannot be a frame: such an archive is refused whole
+    rather than read with frames silently skipped."""
+    where = f"{path}[{m.name[:200]}]"
+    parts = m.name.replace("\\", "/").split("/")
+    if m.name.startswith(("/", "\\")) or _DRIVE.match(m.name):
+        raise InputError("archive member has an absolute name", where)
+    if ".." in parts:
+        raise InputError("archive member name has a '..' component", where)
+    if m.issym() or m.islnk():
+        raise InputError(f"archive member is a {'symbolic' if m.issym() else 'hard'} link "
+                         f"(to {m.linkname[:200]!r}); frames must be regular files", where)
+    if not (m.isfile() or m.isdir()):
+        raise InputError("archive member is a device or special file; frames must be "
+                         "regular files", where)
+    if m.size > MAX_MEMBER_BYTES:
+        raise InputError(f"archive member claims {m.size} bytes, more than the "
+                         f"{MAX_MEMBER_BYTES} vcm reads for one frame", where)
+
+
 def _frame_members(path: str, tar: tarfile.TarFile) -> tuple[FrameFormat, list[tarfile.TarInfo]]:
     by_fmt: dict[str, list[tarfile.TarInfo]] = {}
     fmts: dict[str, FrameFormat] = {}
-    for m in tar.getmembers():
+    # Iterated, not getmembers(): each header is checked as it is reached, before the
+    # scan decompresses its member's bytes (a compressed bomb is refused at its header).
+    for m in tar:
+        check_member(path, m)
         if not m.isfile() or os.path.basename(m.name).startswith("._"):
-            continue  # directories, links, macOS resource forks
+            continue  # directories, macOS resource forks
         fmt = find(m.name)
         if isinstance(fmt, FrameFormat):
             by_fmt.setdefault(fmt.name, []).append(m)
