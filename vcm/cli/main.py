@@ -809,7 +809,8 @@ def interpolate(a_path: str, b_path: str, vertices: str, steps: int, model: str,
 def _select_prim(ctx: click.Context, param: click.Parameter, value: str | None) -> None:
     from vcm.formats.usd import select_prim
 
-    select_prim(value)  # also when absent: an earlier in-process run's choice must not stick
+    select_prim(value)
+    ctx.call_on_close(lambda: select_prim(None))  # the choice ends with the command
 
 
 # A USD stage can hold several meshes: every command that reads sequences (those taking

@@ -158,9 +158,11 @@ def _choose_mesh(stage: Any, prim: str | None, path: str) -> Any:
                              path)
         found = stage.GetPrimAtPath(prim)
         if not found or not found.IsA(pxr.UsdGeom.Mesh):
-            what = "no prim" if not found else f"{found.GetTypeName() or 'an untyped prim'}"
             listing = f"meshes: {_listing(names)}" if names else "the stage has no meshes"
-            raise InputError(f"{prim} is {what}, not a mesh; {listing}", path)
+            if not found:
+                raise InputError(f"no prim at {prim} ({listing})", path)
+            raise InputError(f"{prim} is {found.GetTypeName() or 'an untyped prim'}, not a "
+                             f"Mesh ({listing})", path)
         return pxr.UsdGeom.Mesh(found)
     if not meshes:
         raise InputError("the stage has no UsdGeomMesh", path)
@@ -372,7 +374,10 @@ def write(seq: MeshSequence, path: Path, progress: bool = False) -> list[Path]:
         with tqdm(total=seq.n_frames, unit="frame", desc=path.name,
                   disable=not progress) as bar:
             for start, block in seq.chunks():
-                for j, frame in enumerate(block):
+                for j, view in enumerate(block):
+                    # A copy: Vt takes only native 'f' buffers, and a block may be a memmap
+                    # view (buffer format '=f').
+                    frame = np.array(view, np.float32)
                     t = Usd.TimeCode(start + j)
                     points.Set(Vt.Vec3fArray.FromNumpy(frame), t)
                     extent.Set(Vt.Vec3fArray.FromNumpy(np.stack([frame.min(0), frame.max(0)])),
