@@ -26,6 +26,7 @@ import io
 import json
 import os
 import struct
+import zipfile
 import zlib
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -35,8 +36,9 @@ import numpy as np
 from vcm.errors import InputError, StreamError, TopologyMismatchError, VcmError
 from vcm.formats.atomic import atomic_write
 from vcm.formats.topology import CellKind, Topology
-from vcm.models.inference import DEFAULT_CHUNK, make_session, run_chunked
+from vcm.models.inference import DEFAULT_CHUNK, default_threads, make_session, run_chunked
 from vcm.models.normalisation import SCHEMES, Normalisation
+from vcm.models.onnx_check import TensorSpec, check_graph
 
 MAGIC = b"VCMM"
 FORMAT_VERSION = 1
@@ -45,6 +47,28 @@ FLAG_FLOAT16 = 2
 _HEAD = struct.Struct("<4sHHII")
 _ENTRY = struct.Struct("<24sQQ32s")
 _ALIGN = 8
+
+#: Flag bits this reader knows; a bundle with any other bit set is refused.
+KNOWN_FLAGS = FLAG_DECODER_ONLY | FLAG_FLOAT16
+
+# Caps on what a bundle may claim (docs/security.md, "Models"); each count is also checked
+# against the bytes its section actually holds before anything sized by it is allocated.
+#: Largest ``.vcmm`` file read (the whole file is read into memory).
+MAX_BUNDLE_BYTES = 4 << 30
+#: Largest ``meta`` JSON section (parsed JSON takes several times its text in memory).
+MAX_META_BYTES = 16 << 20
+#: Vertex and cell counts: cell indices are int32.
+MAX_VERTICES = 2**31 - 1
+MAX_CELLS = 2**31 - 1
+#: Channels per latent vertex (the paper uses 9): bounds the ``[T, 1, C]`` global rows.
+MAX_LATENT_CHANNELS = 4096
+#: Longest latent-vertex name.
+MAX_NAME_CHARS = 256
+#: The ``hierarchy`` NPZ: at most this many members, and at most
+#: ``HIERARCHY_BYTES_PER_VERTEX * V + 1 MiB`` bytes once decompressed (real tables take
+#: about 2 KB per vertex), whatever the zip headers or ``.npy`` headers claim.
+MAX_HIERARCHY_MEMBERS = 4096
+HIERARCHY_BYTES_PER_VERTEX = 8192
 
 #: Sections every bundle has; the others are optional.
 REQUIRED = ("meta", "decoder", "template", "cells")
@@ -100,6 +124,8 @@ def unpack_sections(data: bytes, path: str | os.PathLike[str] | None = None
         raise StreamError("model bundle is truncated (section table)", where)
     if zlib.crc32(data[:12] + data[_HEAD.size:table_end]) != crc:
         raise StreamError("model bundle header is damaged (CRC mismatch)", where)
+    if flags & ~KNOWN_FLAGS:
+        raise StreamError(f"model bundle has unknown flags 0x{flags:04x}", where)
     sections: dict[str, bytes] = {}
     for i in range(n):
         raw, off, length, digest = _ENTRY.unpack_from(data, _HEAD.size + i * _ENTRY.size)
@@ -117,6 +143,64 @@ def unpack_sections(data: bytes, path: str | os.PathLike[str] | None = None
     if missing:
         raise StreamError(f"model bundle lacks section(s) {', '.join(missing)}", where)
     return version, flags, sections
+
+
+def _count(value: Any, name: str, lo: int, hi: int) -> int:
+    """A JSON integer in ``[lo, hi]`` (``ValueError`` otherwise: floats, bools, strings too)."""
+    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+        raise ValueError(f"{name} must be an integer in {lo}..{hi}, got {value!r:.40}")
+    return value
+
+
+def _obj(meta: Mapping[str, Any], key: str) -> dict[str, Any]:
+    value = meta[key]
+    if not isinstance(value, dict):
+        raise ValueError(f"{key} must be a JSON object")
+    return value
+
+
+def read_npz(data: bytes, max_bytes: int, max_members: int) -> dict[str, np.ndarray]:
+    """The arrays of NPZ ``data`` without pickles and without trusting its headers: at most
+    ``max_members`` ``.npy`` members holding at most ``max_bytes`` once decompressed (each
+    member is read with that limit, whatever its zip header says), and each array's shape is
+    checked against the bytes its member holds before numpy allocates it.
+
+    Raises ``ValueError`` (or ``zipfile.BadZipFile``/``zlib.error``/``EOFError``).
+    """
+    out: dict[str, np.ndarray] = {}
+    left = max_bytes
+    with zipfile.ZipFile(io.BytesIO(data)) as z:
+        infos = z.infolist()
+        if len(infos) > max_members:
+            raise ValueError(f"{len(infos)} members (cap {max_members})")
+        for info in infos:
+            if not info.filename.endswith(".npy") or info.file_size > left:
+                raise ValueError(f"member {info.filename[:40]!r} is not a .npy within the "
+                                 f"{max_bytes}-byte cap")
+            with z.open(info) as f:
+                raw = f.read(left + 1)
+            if len(raw) > left:
+                raise ValueError(f"members exceed the {max_bytes}-byte cap")
+            left -= len(raw)
+            buf = io.BytesIO(raw)
+            version = np.lib.format.read_magic(buf)
+            if version == (1, 0):
+                shape, fortran, dtype = np.lib.format.read_array_header_1_0(buf)
+            elif version == (2, 0):
+                shape, fortran, dtype = np.lib.format.read_array_header_2_0(buf)
+            else:
+                raise ValueError(f"unsupported .npy version {version}")
+            if dtype.hasobject:
+                raise ValueError("object arrays are not allowed")
+            count = 1
+            for d in shape:
+                count *= d
+            if count * dtype.itemsize != len(raw) - buf.tell():
+                raise ValueError(f"member {info.filename[:40]!r}: shape {shape} does not fit "
+                                 "its bytes")
+            buf.seek(0)
+            out[info.filename[:-4]] = np.load(buf, allow_pickle=False)
+    return out
 
 
 def _arr(data: bytes, dtype: str, shape: tuple[int, ...] | None = None) -> np.ndarray:
@@ -173,8 +257,11 @@ class ModelBundle:
     Build one with :meth:`create` (training does) or :meth:`load` / :meth:`from_bytes`.
     Latents are ``[T, L, C]`` float32; ``L = n_latent_vertices + 1`` when the bundle carries the
     per-frame centroid/rotation in a trailing global row (``has_global_row``), else
-    ``n_latent_vertices``. ``threads`` (onnxruntime intra-op threads, default: all cores) and
-    ``chunk`` (frames per call, default 64) may be set before the first encode/decode.
+    ``n_latent_vertices``. ``threads`` (default: all cores) and ``chunk`` (frames per
+    onnxruntime call, default 64) may be set before the first encode/decode: the encoder uses
+    ``threads`` intra-op threads; the decoder always runs single-threaded sessions, ``threads``
+    chunks at a time, so its output is bit-identical for any thread or core count (it is what
+    error-bounded streams CRC-check).
     """
 
     def __init__(self, sections: Mapping[str, bytes], flags: int = 0,
@@ -184,47 +271,115 @@ class ModelBundle:
         self.path = None if path is None else os.fspath(path)
         where = self.path or "<bytes>"
         try:
-            self.metadata: dict[str, Any] = json.loads(self._sections["meta"].decode("utf-8"))
-            topo = self.metadata["topology"]
-            kind = CellKind(topo["kind"])
-            cells = _arr(self._sections["cells"], "int32")
-            sizes = _arr(self._sections["sizes"], "int32") if "sizes" in self._sections else None
-            self.topology = Topology(int(topo["n_vertices"]), kind, cells, sizes)
-            v = self.topology.n_vertices
-            self.template = _arr(self._sections["template"], "float32", (v, 3))
-            lat = self.metadata["latent"]
-            self.n_latent_vertices = int(lat["n_latent_vertices"])
-            self.latent_channels = int(lat["channels"])
-            self.has_global_row = bool(lat["global_row"])
-            self.latent_vertices = (_arr(self._sections["latent_vertices"], "int64")
-                                    if "latent_vertices" in self._sections
-                                    else np.asarray(lat.get("vertices", []), np.int64))
-            names = lat.get("names")
-            if names is not None and (
-                    not isinstance(names, list) or len(names) != self.n_latent_vertices
-                    or not all(n is None or isinstance(n, str) for n in names)):
-                raise ValueError("latent.names must list one name (or null) per latent vertex")
-            #: Optional user-given name of each latent row (``None`` where unnamed).
-            self.latent_names: list[str | None] = (list(names) if names is not None
-                                                   else [None] * self.n_latent_vertices)
-            norm = self.metadata["normalisation"]
-            if norm["scheme"] not in SCHEMES:
-                raise ValueError(f"unknown normalisation {norm['scheme']!r}")
-            self.normalisation = Normalisation(norm["scheme"], self.template.astype(np.float64),
-                                               float(norm["scale"]),
-                                               np.asarray(norm["centroid_mean"], np.float64))
-            if self.has_global_row != self.normalisation.has_global_row or (
-                    self.latent_channels < self.normalisation.global_values):
-                raise ValueError("latent layout does not fit the normalisation")
-        except (KeyError, ValueError, TypeError, UnicodeDecodeError) as exc:
-            raise StreamError(f"model bundle metadata is invalid ({exc})", where) from exc
+            self._parse(self._sections)
+        except VcmError as exc:  # e.g. Topology's cell-range check: name the bundle
+            raise StreamError(f"model bundle is invalid ({exc.message})", where) from None
+        except (KeyError, ValueError, TypeError, UnicodeDecodeError, OverflowError,
+                RecursionError) as exc:
+            raise StreamError(f"model bundle metadata is invalid ({exc})", where) from None
         if self.topology.hash() != self.metadata["topology"].get("hash", self.topology.hash()):
             raise StreamError("model bundle topology does not match its recorded hash", where)
+        # Every graph is checked (external data, operators, signature) before any
+        # onnxruntime session can be made from it; make_session checks again.
+        for which in ("encoder", "decoder"):
+            if which in self._sections:
+                check_graph(self._sections[which], which, where, *self._signature(which))
         self._data = data
         self._enc = None
         self._dec = None
         self.threads: int | None = None
         self.chunk = DEFAULT_CHUNK
+
+    def _parse(self, sections: Mapping[str, bytes]) -> None:
+        """Metadata and arrays, every count checked against the section sizes and the caps
+        (docs/security.md) before anything sized by it is allocated."""
+        meta_bytes = sections["meta"]
+        if len(meta_bytes) > MAX_META_BYTES:
+            raise ValueError(f"meta section of {len(meta_bytes)} bytes exceeds the "
+                             f"{MAX_META_BYTES}-byte cap")
+        self.metadata: dict[str, Any] = json.loads(meta_bytes.decode("utf-8"))
+        if not isinstance(self.metadata, dict):
+            raise ValueError("meta is not a JSON object")
+        topo = _obj(self.metadata, "topology")
+        kind = CellKind(topo["kind"])
+        # The template holds 3 float32 per vertex: the vertex count cannot exceed what it holds.
+        v = _count(topo["n_vertices"], "topology.n_vertices", 1, MAX_VERTICES)
+        if len(sections["template"]) != 12 * v:
+            raise ValueError(f"template section has {len(sections['template'])} bytes, "
+                             f"{v} vertices need {12 * v}")
+        cells = _arr(sections["cells"], "int32")
+        sizes = None
+        if kind is CellKind.POLYGON:
+            if "sizes" not in sections:
+                raise ValueError("a polygon mesh needs the sizes section")
+            sizes = _arr(sections["sizes"], "int32")
+            if sizes.size and int(sizes.min()) < 3:
+                raise ValueError("a polygon has fewer than 3 corners")
+        elif cells.size % kind.corners:
+            raise ValueError(f"cells section does not hold whole {kind.value} cells")
+        n_cells = sizes.size if sizes is not None else cells.size // kind.corners
+        if "n_cells" in topo and _count(topo["n_cells"], "topology.n_cells", 0,
+                                        MAX_CELLS) != n_cells:
+            raise ValueError(f"topology.n_cells is {topo['n_cells']}, the cells section "
+                             f"holds {n_cells}")
+        self.topology = Topology(v, kind, cells, sizes)
+        self.template = _arr(sections["template"], "float32", (v, 3))
+        if not np.isfinite(self.template).all():
+            raise ValueError("template has non-finite values")
+        lat = _obj(self.metadata, "latent")
+        # Latent vertices are mesh vertices: at most one per vertex.
+        self.n_latent_vertices = _count(lat["n_latent_vertices"], "latent.n_latent_vertices", 1,
+                                        v)
+        self.latent_channels = _count(lat["channels"], "latent.channels", 1,
+                                      MAX_LATENT_CHANNELS)
+        if not isinstance(lat["global_row"], bool):
+            raise ValueError("latent.global_row must be true or false")
+        self.has_global_row = lat["global_row"]
+        if "latent_vertices" in sections:
+            raw = sections["latent_vertices"]
+            if len(raw) != 8 * self.n_latent_vertices:
+                raise ValueError(f"latent_vertices section has {len(raw)} bytes, "
+                                 f"{self.n_latent_vertices} latent vertices need "
+                                 f"{8 * self.n_latent_vertices}")
+            self.latent_vertices = _arr(raw, "int64")
+        else:
+            listed = lat.get("vertices", [])
+            if not isinstance(listed, list) or len(listed) not in (0, self.n_latent_vertices):
+                raise ValueError("latent.vertices must list one vertex per latent vertex")
+            self.latent_vertices = np.asarray(
+                [_count(i, "latent.vertices", 0, v - 1) for i in listed], np.int64)
+        if self.latent_vertices.size and (self.latent_vertices.min() < 0
+                                          or self.latent_vertices.max() >= v):
+            raise ValueError("a latent vertex index is outside the mesh")
+        names = lat.get("names")
+        if names is not None and (
+                not isinstance(names, list) or len(names) != self.n_latent_vertices
+                or not all(n is None or (isinstance(n, str) and len(n) <= MAX_NAME_CHARS)
+                           for n in names)):
+            raise ValueError("latent.names must list one name (or null, at most "
+                             f"{MAX_NAME_CHARS} characters) per latent vertex")
+        #: Optional user-given name of each latent row (``None`` where unnamed).
+        self.latent_names: list[str | None] = (list(names) if names is not None
+                                               else [None] * self.n_latent_vertices)
+        norm = _obj(self.metadata, "normalisation")
+        if norm["scheme"] not in SCHEMES:
+            raise ValueError(f"unknown normalisation {norm['scheme']!r}")
+        scale = float(norm["scale"])
+        centroid = np.asarray(norm["centroid_mean"], np.float64)
+        if not (np.isfinite(scale) and scale > 0) or centroid.shape != (3,) or \
+                not np.isfinite(centroid).all():
+            raise ValueError("normalisation needs a positive scale and 3 finite centroid values")
+        self.normalisation = Normalisation(norm["scheme"], self.template.astype(np.float64),
+                                           scale, centroid)
+        if self.has_global_row != self.normalisation.has_global_row or (
+                self.latent_channels < self.normalisation.global_values):
+            raise ValueError("latent layout does not fit the normalisation")
+
+    def _signature(self, which: str) -> tuple[list[TensorSpec], list[TensorSpec]]:
+        """``(inputs, outputs)`` the ``encoder``/``decoder`` graph must have (docs/format.md)."""
+        offsets = TensorSpec("offsets", (None, self.n_vertices, 3))
+        latents = TensorSpec("latents", (None, self.n_latent_vertices, self.latent_channels))
+        return ([offsets], [latents]) if which == "encoder" else ([latents], [offsets])
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -299,7 +454,11 @@ class ModelBundle:
         """Read a ``.vcmm`` file (``InputError`` if unreadable, ``StreamError`` if corrupt)."""
         try:
             with open(path, "rb") as f:
-                data = f.read()
+                size = os.fstat(f.fileno()).st_size
+                if size > MAX_BUNDLE_BYTES:
+                    raise InputError(f"model bundle of {size} bytes exceeds the "
+                                     f"{MAX_BUNDLE_BYTES}-byte cap", path)
+                data = f.read(MAX_BUNDLE_BYTES + 1)
         except OSError as exc:
             raise InputError(f"cannot read model bundle ({exc.strerror})", path) from exc
         return cls.from_bytes(data, path)
@@ -372,8 +531,12 @@ class ModelBundle:
         """The graph-sampling tables (``Hierarchy.from_arrays`` input), if the bundle has them."""
         if "hierarchy" not in self._sections:
             return None
-        with np.load(io.BytesIO(self._sections["hierarchy"]), allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
+        cap = HIERARCHY_BYTES_PER_VERTEX * self.n_vertices + (1 << 20)
+        try:
+            return read_npz(self._sections["hierarchy"], cap, MAX_HIERARCHY_MEMBERS)
+        except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
+            raise StreamError(f"model bundle hierarchy section is invalid ({exc})",
+                              self.path or "<bytes>") from None
 
     def latent_row(self, key: str | int) -> int:
         """The latent row a name (see :attr:`latent_names`) or a row index refers to."""
@@ -434,11 +597,19 @@ class ModelBundle:
     def _session(self, which: str):
         if which == "encoder":
             if self._enc is None:
-                self._enc = make_session(self._sections["encoder"], self.threads)
+                self._enc = self._make_session("encoder", self.threads)
             return self._enc
         if self._dec is None:
-            self._dec = make_session(self._sections["decoder"], self.threads)
+            # One intra-op thread: the decoder's output is CRC-checked by error-bounded
+            # streams and must be bit-identical on every machine and core count (a
+            # multi-threaded reduction splits sums differently); ``threads`` only speeds up
+            # encoding.
+            self._dec = self._make_session("decoder", 1)
         return self._dec
+
+    def _make_session(self, which: str, threads: int | None):
+        return make_session(self._sections[which], threads, what=which,
+                            path=self.path or "<bytes>", signature=self._signature(which))
 
     @property
     def scale(self) -> float:
@@ -473,7 +644,9 @@ class ModelBundle:
         sess = self._session("encoder")
         for s in range(0, positions.shape[0], self.chunk):
             x, g = self.normalise(positions[s:s + self.chunk])
-            z = run_chunked(sess, x, self.chunk)
+            z = run_chunked(sess, x, self.chunk, out_shape=(self.n_latent_vertices,
+                                                            self.latent_channels),
+                            what="encoder", path=self.path)
             out[s:s + len(x), :self.n_latent_vertices] = z
             out[s:s + len(x), self.n_latent_vertices:] = g
         return out
@@ -491,9 +664,15 @@ class ModelBundle:
                              f"[T, {self.latent_shape[0]}, {self.latent_shape[1]}]", self.path)
         out = np.empty((latents.shape[0], self.n_vertices, 3), np.float32)
         sess = self._session("decoder")
-        for s in range(0, latents.shape[0], self.chunk):
-            z = latents[s:s + self.chunk]
-            y = run_chunked(sess, np.ascontiguousarray(z[:, :self.n_latent_vertices]), self.chunk)
+        # Chunks run concurrently on single-threaded sessions: chunk boundaries (multiples of
+        # self.chunk) and so the result do not depend on the worker count.
+        workers = self.threads or default_threads()
+        block = self.chunk * workers
+        for s in range(0, latents.shape[0], block):
+            z = latents[s:s + block]
+            y = run_chunked(sess, np.ascontiguousarray(z[:, :self.n_latent_vertices]),
+                            self.chunk, workers=workers, out_shape=(self.n_vertices, 3),
+                            what="decoder", path=self.path)
             out[s:s + len(z)] = self.denormalise(y, z)
         return out
 
