@@ -232,6 +232,16 @@ def test_non_finite_points_name_the_time_code(tmp_path: Path) -> None:
 
 def test_animated_faces_must_not_change(tmp_path: Path) -> None:
     counts, indices = mixed_faces()
+    # Faces written at every frame (as some exporters do) but equal: accepted.
+    same = tmp_path / "same.usdc"
+    stage = new_stage(same)
+    mesh = add_mesh(stage, "/M", counts, indices, frames_of(12, 3))
+    for t in range(3):
+        mesh.GetFaceVertexCountsAttr().Set(Vt.IntArray([int(c) for c in counts]), Usd.TimeCode(t))
+    save(stage)
+    seq = read_sequence(same)
+    assert seq.n_frames == 3 and seq.positions.shape == (3, 12, 3)
+    np.testing.assert_array_equal(seq.topology.sizes, counts)
     path = tmp_path / "topo.usda"
     stage = new_stage(path)
     mesh = add_mesh(stage, "/M", counts, indices, frames_of(12, 3))
