@@ -11,8 +11,8 @@ put the mutated file second in a frame set, through the later-frame fast paths.
 Every input is read through :func:`vcm.formats.read_sequence`, as the CLI does, and all its
 positions are loaded. The outcome must be finite float32 positions of shape
 ``[n_frames, n_vertices, 3]``, or a :class:`vcm.errors.VcmError`. Anything else is a
-failure: another exception type, a read past the time limit (SIGALRM), or a tracemalloc
-peak over the memory cap.
+failure: another exception type, a warning (it would reach the terminal beside the one-line
+error), a read past the time limit (SIGALRM), or a tracemalloc peak over the memory cap.
 
 Run: ``python benchmarks/fuzz_readers.py --seconds 120`` (or ``--inputs N`` per format);
 prints inputs tried, refused and failed per format and the largest memory peak.
@@ -35,6 +35,7 @@ import tempfile
 import time
 import traceback
 import tracemalloc
+import warnings
 import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -291,10 +292,18 @@ def fuzz(kinds: tuple[str, ...] = KINDS, inputs: int | None = 50, seconds: float
                 tracemalloc.reset_peak()
                 signal.setitimer(signal.ITIMER_REAL, time_limit)
                 try:
-                    read_input(kind, path, seed_dir)
-                    t.ok += 1
-                except VcmError:
-                    t.refused += 1
+                    with warnings.catch_warnings(record=True) as said:
+                        warnings.simplefilter("always")
+                        try:
+                            read_input(kind, path, seed_dir)
+                            t.ok += 1
+                        except VcmError:
+                            t.refused += 1
+                    # A warning reaches the user's terminal next to the one-line error.
+                    for w in said:
+                        if not issubclass(w.category, DeprecationWarning):
+                            t.failures.append(f"{kind}: {w.category.__name__}: {w.message} "
+                                              f"({os.path.basename(w.filename)}:{w.lineno})")
                 except Hang:
                     t.failures.append(f"{kind}: no answer within {time_limit} s")
                 except Exception as err:  # noqa: BLE001 - any other type is the finding

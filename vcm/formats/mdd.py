@@ -32,12 +32,18 @@ DEFAULT_FRAME_RATE = 30.0
 def _frame_rate(times: np.ndarray) -> float | None:
     if len(times) < 2:
         return None
-    t = times.astype(np.float64)
-    # The mean step over the whole range is more precise than any one float32 difference.
-    step = (t[-1] - t[0]) / (len(t) - 1)
-    if step <= 0 or not np.allclose(np.diff(t), step, rtol=1e-3, atol=0):
-        return None
-    return float(round(1.0 / step, 6))
+    # The times are whatever the file holds (NaN, signalling NaN, subnormal steps): no
+    # warnings, and anything but a finite positive rate is "unknown".
+    with np.errstate(all="ignore"):
+        t = times.astype(np.float64)
+        if not np.isfinite(t).all():
+            return None
+        # The mean step over the whole range is more precise than any one float32 difference.
+        step = (t[-1] - t[0]) / (len(t) - 1)
+        if step <= 0 or not np.allclose(np.diff(t), step, rtol=1e-3, atol=0):
+            return None
+        rate = 1.0 / step
+    return float(round(rate, 6)) if np.isfinite(rate) else None
 
 
 def read(path: Path, topology: Topology | None = None) -> MeshSequence:

@@ -86,13 +86,15 @@ def _vertices(word: str, rows: list[bytes], name: str) -> tuple[np.ndarray, np.n
 
 
 def _faces(rows: list[bytes], n_vertices: int, name: str) -> Topology:
+    if not rows:
+        raise InputError("no faces", name)
     counts = np.array([len(r.split()) for r in rows], np.int64)
     try:
         vals = np.array(b" ".join(rows).split(), dtype=np.float64)
     except ValueError:
         raise InputError("malformed face value", name) from None
     row_start = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
-    head = vals[row_start] if len(rows) else np.zeros(0)
+    head = vals[row_start]
     bad = np.flatnonzero((head < 3) | (head + 1 > counts) | (head != np.floor(head)))
     if bad.size:
         raise InputError(f"face {int(bad[0])} is malformed ({head[bad[0]]:g} corners, "

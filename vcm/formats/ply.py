@@ -56,7 +56,8 @@ def _header(data: bytes, name: str) -> tuple[str, list[_Element], int]:
     end = data.find(b"end_header")
     if end < 0:
         raise InputError("PLY header has no end_header", name)
-    body = data.index(b"\n", end) + 1
+    nl = data.find(b"\n", end)
+    body = nl + 1 if nl >= 0 else len(data)
     fmt = None
     elements: list[_Element] = []
     for raw in data[:end].decode("ascii", errors="replace").splitlines()[1:]:

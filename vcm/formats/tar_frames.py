@@ -101,6 +101,9 @@ class ArchiveSource(FileListSource):
             self._tar.close()
             self._tar = None
 
+    def __del__(self) -> None:
+        self.close()
+
     def _member_bytes(self, i: int) -> bytes:
         try:
             f = self._open().extractfile(self.members[i])
@@ -139,6 +142,8 @@ class ArchiveSource(FileListSource):
                 out[0] = self._first
                 continue
             out[i - start] = self._load.parse(self._cache.pop(i), self.paths[i])
+        if stop >= self.n_frames:
+            self.close()  # read to the end: nothing more is coming, do not hold the file
         return out
 
 
