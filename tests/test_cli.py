@@ -130,6 +130,7 @@ def test_bad_option_values(tiny_frames: list[Path], tmp_path: Path) -> None:
 ])
 def test_train_bad_architecture_file_is_one_line(tiny_frames: list[Path], tmp_path: Path,
                                                  content, needle) -> None:
+    pytest.importorskip("torch")  # `vcm train` loads the training code before the file
     cfg = tmp_path / "arch.json"
     if content is not None:
         cfg.write_text(content)
