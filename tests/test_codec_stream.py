@@ -93,11 +93,11 @@ def test_temporal_closed_loop(seq, pca, tmp_path, temporal):
     # Decoder latents are bit-identical to the encoder's decoded latents.
     assert lat.tobytes() == rep.latents.tobytes()
     np.testing.assert_array_equal(r.read(pca.decode), rep.positions)
-    used = r.info()["temporal_used"]
+    used = r.info()["chunk_coding"]
     if temporal == "off":
-        assert used == {"intra": 3}
+        assert used == {"latents(intra)": 3}
     elif temporal == "on":
-        assert used == {"delta": 3}
+        assert used == {"latents(delta)": 3}
 
 
 def test_temporal_auto_not_worse(seq, pca, tmp_path):
@@ -143,7 +143,7 @@ def test_header_accessors_and_info(seq, pca, tmp_path):
     h = r.header
     assert h.topology_hash == TOPO and h.model_hash == pca.model_hash
     assert (h.n_frames, h.n_vertices, h.latent_shape) == (len(seq), seq.shape[1], (1, 12))
-    assert h.version == 1 and h.frame_rate == 30.0 and h.n_chunks == 3
+    assert h.version == 2 and h.frame_rate == 30.0 and h.n_chunks == 3
     assert np.all(h.step == np.float32(1e-3))
     assert r.embedded_model == b"decoder-bytes" * 10
     info = r.info()

@@ -1,10 +1,20 @@
 """Stream codec for registered mesh sequences (see docs/codec.md, docs/format.md (section 3)).
 
-The codec never imports torch or ``vcm.models``: it takes the autoencoder as
-``encode``/``decode`` callables on numpy arrays.
+The codec never imports torch or ``vcm.models``: a model is anything that follows
+:class:`~vcm.codec.model.LatentModel` (numpy in, numpy out), or None.
 """
 
-from vcm.codec.latent_codec import CompressReport, StreamReader, compress, open_stream
+from vcm.codec.latent_codec import CodecParams, CompressReport, StreamReader, compress, open_stream
+from vcm.codec.model import CallableModel, LatentModel
 from vcm.codec.stream import StreamHeader
 
-__all__ = ["CompressReport", "StreamHeader", "StreamReader", "compress", "open_stream"]
+__all__ = [
+    "CallableModel",
+    "CodecParams",
+    "CompressReport",
+    "LatentModel",
+    "StreamHeader",
+    "StreamReader",
+    "compress",
+    "open_stream",
+]

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import struct
 import zlib
+from collections.abc import Sequence
 
 import constriction
 import numpy as np
@@ -100,12 +101,21 @@ def _hist_counts(counts: np.ndarray) -> np.ndarray:
     return np.where(counts > 0, np.maximum(1, np.round(counts * (65535 / m))), 0).astype(np.uint16)
 
 
-def _segments(n: int, segment: int | None) -> list[tuple[int, int]]:
-    seg = n if not segment else segment
+def _segments(n: int, segment: int | Sequence[int] | None) -> list[tuple[int, int]]:
+    """Segment bounds: equal lengths (an int), the given lengths (a sequence), or one."""
+    if segment is not None and not isinstance(segment, (int, np.integer)):
+        ends = np.cumsum(np.asarray(segment, np.int64))
+        if len(ends) == 0 or ends[-1] != n:
+            raise ValueError("segment lengths do not add up to the symbol count")
+        starts = np.r_[0, ends[:-1]]
+        return [(int(a), int(b)) for a, b in zip(starts, ends, strict=True) if b > a]
+    seg = n if not segment else int(segment)
     return [(a, min(a + seg, n)) for a in range(0, n, seg)]
 
 
-def _encode_categorical(s: np.ndarray, c: np.ndarray, n_ctx: int, segment: int | None) -> bytes | None:
+def _encode_categorical(
+    s: np.ndarray, c: np.ndarray, n_ctx: int, segment: int | Sequence[int] | None
+) -> bytes | None:
     """Per-context histograms; symbols pushed so that the decoder reads segment by segment
     and, inside a segment, context by context (ascending)."""
     lo = np.full(n_ctx, np.iinfo(np.int64).max)
@@ -151,7 +161,7 @@ def encode_ints(
     ctx: np.ndarray | None = None,
     n_ctx: int = 1,
     methods: tuple[int, ...] = ALL_METHODS,
-    segment: int | None = None,
+    segment: int | Sequence[int] | None = None,
 ) -> bytes:
     """Encode integer ``symbols`` (any shape, flattened C-order) with per-context models.
 
@@ -160,8 +170,9 @@ def encode_ints(
         ctx: context id per symbol (same size), or None for a single context.
         n_ctx: number of contexts; the decoder must pass the same value.
         methods: model families to try; the smallest encoding wins.
-        segment: the decoder will read the block in segments of this many symbols (each
-            call may bring its own contexts); needed by the histogram method's symbol order.
+        segment: the decoder will read the block in segments of this many symbols, or of
+            these lengths (each call may bring its own contexts); needed by the histogram
+            method's symbol order.
     """
     s = np.ascontiguousarray(symbols, np.int64).reshape(-1)
     if s.size == 0:

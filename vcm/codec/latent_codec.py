@@ -29,27 +29,37 @@ from typing import IO
 import numpy as np
 
 from vcm.codec import residual as res
+from vcm.codec import spatial
 from vcm.codec.entropy import ByteReader, decode_ints, encode_ints
+from vcm.codec.model import NO_MODEL_HASH, LatentModel, digest
 from vcm.codec.quantize import PRED_NAMES, dequantize, predict, quantize, unpredict
 from vcm.codec.stream import (
+    CHUNK_HEAD_SIZE,
+    ENTROPY_CONSTRICTION_ANS,
+    FIXED_BYTES,
     FLAG_BOUNDED,
+    FLAG_NAMES,
     FLAG_TEMPORAL,
+    INDEX_ENTRY_SIZE,
+    MAX_CHUNK_VALUES,
+    SECTION_OVERHEAD,
     TEMPORAL_CODES,
     VERSION,
     Container,
     StreamHeader,
     StreamWriter,
 )
+from vcm.codec.topology_section import decode_topology, encode_topology
 from vcm.errors import InputError, StreamError, TopologyMismatchError
 from vcm.formats.atomic import atomic_write
+from vcm.formats.sequence import DEFAULT_CHUNK as DEFAULT_CHUNK_FRAMES
+from vcm.formats.topology import Topology
 
 Encode = Callable[[np.ndarray], np.ndarray]
 Decode = Callable[[np.ndarray], np.ndarray]
 
 _TEMPORAL_MODES = {"off": (0,), "on": (1,), "order2": (2,), "auto": (0, 1, 2)}
 _GRAN_CHANNEL, _GRAN_ELEMENT = 0, 1
-_CHUNK_OVERHEAD = 20 + 6 + 20  # record header, payload prefix, index entry (rate searches)
-_HEADER_FIXED = 128  # header bytes besides the 4*C step table (see stream.StreamHeader)
 
 
 @dataclass
@@ -193,47 +203,77 @@ def _iter_blocks(
 
 
 # ---------------------------------------------------------------------------- chunk coding
+#: Chunk kind byte (version 2): bit 0 latents present, bits 1-2 residual coding + 1.
+KIND_LATENTS = 1
+_RES_SHIFT = 1
+
+
+def chunk_kind_name(kind: int) -> str:
+    """Readable name of a chunk kind byte, e.g. ``"latents+spatial"``, ``"spatial"``."""
+    parts = ["latents"] if kind & KIND_LATENTS else []
+    rc = (kind >> _RES_SHIFT) & 3
+    if rc:
+        parts.append(res.RES_NAMES.get(rc - 1, "?"))
+    return "+".join(parts) or "empty"
+
+
 @dataclass
 class _Chunk:
     payload: bytes
-    latents: np.ndarray
+    latents: np.ndarray | None
     positions: np.ndarray
-    mode: int
-    res_mode: int
+    name: str
     latent_bytes: int
     residual_bytes: int
 
 
 def _code_chunk(
     block: np.ndarray,
-    lat: np.ndarray,
-    decode: Decode,
+    lat: np.ndarray | None,
+    decode: Decode | None,
     step: np.ndarray,
     modes: tuple[int, ...],
     max_error: float | None,
     res_families: tuple[int, ...] | None = None,
+    traversal: spatial.Traversal | None = None,
 ) -> _Chunk:
+    """The smallest coding of one chunk: latents (+ residual), or the residual alone."""
     n = len(block)
-    k = quantize(lat, step)
-    mode, gran, lblob = encode_latent_indices(k, modes)
-    lat_hat = dequantize(k, step)
-    rec = _check_recon(decode(lat_hat), n, block.shape[1])
-    head = struct.pack("<BBI", mode, gran, recon_crc(rec))
-    if max_error is None:
-        return _Chunk(head + lblob, lat_hat, rec, mode, 0, len(lblob), 0)
-    rmode, rblob, out = res.encode_residual(block, rec, max_error, modes, res_families)
-    return _Chunk(head + lblob + rblob, lat_hat, out, mode, rmode, len(lblob), len(rblob))
+    options: list[_Chunk] = []
+    if lat is not None:
+        k = quantize(lat, step)
+        mode, gran, lblob = encode_latent_indices(k, modes)
+        lat_hat = dequantize(k, step)
+        rec = _check_recon(decode(lat_hat), n, block.shape[1])
+        head = struct.pack("<BBI", mode, gran, recon_crc(rec))
+        lname = "latents" if mode == 0 else f"latents({PRED_NAMES[mode]})"
+        if max_error is None:
+            kind = KIND_LATENTS
+            return _Chunk(bytes([kind]) + head + lblob, lat_hat, rec, lname, len(lblob), 0)
+        rmode, rblob, out = res.encode_residual(block, rec, max_error, modes, res_families, traversal)
+        kind = KIND_LATENTS | ((rmode + 1) << _RES_SHIFT)
+        options.append(_Chunk(bytes([kind]) + head + lblob + rblob, lat_hat, out,
+                              f"{lname}+{res.RES_NAMES[rmode]}", len(lblob), len(rblob)))
+    if max_error is not None and (traversal is not None or lat is None):
+        zero = np.zeros_like(block)
+        rmode, rblob, out = res.encode_residual(block, zero, max_error, () if traversal else (0, 1),
+                                                res_families, traversal)
+        kind = (rmode + 1) << _RES_SHIFT
+        options.append(_Chunk(bytes([kind]) + rblob, None, out, res.RES_NAMES[rmode], 0, len(rblob)))
+    return min(options, key=lambda c: len(c.payload))
 
 
 # ---------------------------------------------------------------------------- step search
 class _Sample:
     """Frames used to choose the step: their latents, computed once."""
 
-    def __init__(self, blocks: list[np.ndarray], encode: Encode, latent_shape: tuple[int, int]):
+    def __init__(self, blocks: list[np.ndarray], encode: Encode, latent_shape: tuple[int, int],
+                 traversal: spatial.Traversal | None = None):
         self.blocks = blocks
         self.latents = [_check_latents(encode(b), len(b), latent_shape) for b in blocks]
         self.frames = sum(len(b) for b in blocks)
         self.vertices = blocks[0].shape[1]
+        self.traversal = traversal
 
     def reference_step(self) -> float:
         """A step of the order of the latents' spread (start of every search)."""
@@ -256,8 +296,8 @@ class _Sample:
             if max_error is None:
                 tot += len(encode_latent_indices(quantize(z, step), modes)[2])
             else:
-                tot += len(_code_chunk(b, z, decode, step, modes, max_error, families).payload)
-            tot += _CHUNK_OVERHEAD
+                tot += len(_code_chunk(b, z, decode, step, modes, max_error, families, self.traversal).payload)
+            tot += CHUNK_HEAD_SIZE + INDEX_ENTRY_SIZE
         return tot
 
     def bpvf(self, nbytes: int) -> float:
@@ -364,119 +404,185 @@ def _choose_step(
 
 
 # ---------------------------------------------------------------------------- compress
-def _normalise_hash(h: bytes | str, what: str) -> bytes:
-    if isinstance(h, str):
-        h = bytes.fromhex(h)
-    if len(h) != 32:
-        raise InputError(f"{what} must be 32 bytes (SHA-256)")
-    return bytes(h)
+@dataclass
+class CodecParams:
+    """How :func:`compress` codes a sequence (every field optional).
+
+    Attributes:
+        max_error: E > 0: every decoded coordinate within E of the input (the error-bounded
+            layer). Required without a model. None: latents only, lossy without a bound.
+        step: latent quantisation step (data units of the latents).
+        mean_error: target mean per-vertex Euclidean error; the step is bisected on the
+            decoded error of a sample of the frames (``sample_frames``).
+        rate: target bits per vertex per frame (latents only).
+        temporal: latent prediction: ``"off"``, ``"on"`` (delta from the previous decoded
+            frame), ``"order2"`` or ``"auto"`` (per chunk, whichever codes smallest).
+        chunk_frames: frames per independently decodable chunk; None picks 64, fewer for
+            meshes too large for the decoding cap (``stream.MAX_CHUNK_VALUES``).
+        sample_frames: frames used for step searches.
+        frame_rate: stored for players; not used by the codec.
+        spatial: try the spatio-temporal predictor for the error-bounded layer (needs the
+            topology); per chunk the smallest coding is kept.
+    """
+
+    max_error: float | None = None
+    step: float | None = None
+    mean_error: float | None = None
+    rate: float | None = None
+    temporal: str = "auto"
+    chunk_frames: int | None = None
+    sample_frames: int = 128
+    frame_rate: float | None = None
+    spatial: bool = True
+
+    def validate(self, has_model: bool) -> None:
+        """Raise :class:`InputError` for contradictory or out-of-range settings."""
+        if sum(x is not None for x in (self.step, self.mean_error, self.rate)) > 1:
+            raise InputError("give at most one of step, mean_error, rate")
+        if self.rate is not None and self.max_error is not None:
+            raise InputError("a rate target and a max_error bound cannot both be guaranteed")
+        for name in ("step", "mean_error", "rate", "max_error"):
+            v = getattr(self, name)
+            if v is not None and not (math.isfinite(v) and v > 0):
+                raise InputError(f"{name} must be a positive number, got {v}")
+        if self.temporal not in _TEMPORAL_MODES:
+            raise InputError(f"temporal must be one of {sorted(_TEMPORAL_MODES)}, got {self.temporal!r}")
+        if self.chunk_frames is not None and not 1 <= self.chunk_frames <= 65535:
+            raise InputError("chunk_frames must be in 1..65535")
+        if not has_model:
+            if self.max_error is None:
+                raise InputError("a stream without a model needs an error bound (max_error)")
+            if any(x is not None for x in (self.step, self.mean_error, self.rate)):
+                raise InputError("step, mean_error and rate set the latents: they need a model")
+
+
+def auto_chunk_frames(n_vertices: int, latent_values: int = 0, wanted: int = DEFAULT_CHUNK_FRAMES) -> int:
+    """``wanted`` frames per chunk, fewer where a chunk would pass the decoding cap."""
+    per_frame = max(3 * int(n_vertices), int(latent_values), 1)
+    fit = MAX_CHUNK_VALUES // per_frame
+    if fit < 1:
+        raise InputError(
+            f"meshes of {n_vertices} vertices exceed the stream's decoding cap "
+            f"({MAX_CHUNK_VALUES // 3} vertices)"
+        )
+    return int(min(wanted, fit))
+
+
+def _sample_blocks(blocks: Iterator, chunks, n_sample: int) -> tuple[list, list, Iterator]:
+    """Blocks used for the step search, what was buffered to get them, the rest."""
+    if isinstance(chunks, np.ndarray):
+        all_blocks = list(blocks)  # views, no copy
+        idx = np.unique(np.linspace(0, len(all_blocks) - 1, n_sample).round().astype(int))
+        sample = [all_blocks[i][1] for i in idx] if all_blocks else []
+        return sample, [], iter(all_blocks)
+    buffered = []
+    for item in blocks:
+        buffered.append(item)
+        if len(buffered) >= n_sample:
+            break
+    return [b for _, b in buffered], buffered, blocks
 
 
 def compress(
-    chunks: Iterable[tuple[int, np.ndarray]] | np.ndarray,
-    encode: Encode,
-    decode: Decode,
+    frames: Iterable[tuple[int, np.ndarray]] | np.ndarray,
+    model: LatentModel | None,
     out_path: str | os.PathLike[str] | IO[bytes],
+    params: CodecParams | None = None,
     *,
-    topology_hash: bytes,
-    model_hash: bytes,
-    n_vertices: int,
-    latent_shape: tuple[int, int],
-    step: float | None = None,
-    mean_error: float | None = None,
-    rate: float | None = None,
-    max_error: float | None = None,
-    temporal: str = "auto",
-    chunk_frames: int = 64,
+    topology: Topology | None = None,
     embedded_model: bytes | None = None,
-    frame_rate: float | None = None,
     progress: bool = False,
-    sample_frames: int = 128,
     keep_reconstruction: bool = False,
+    **legacy,
 ) -> CompressReport:
     """Compress frames into a ``.vcm`` stream at ``out_path`` (written atomically).
 
     Args:
-        chunks: ``(start, block[n,V,3])`` pairs in frame order (e.g.
+        frames: ``(start, block[n,V,3])`` pairs in frame order (e.g.
             ``MeshSequence.chunks()``), or a whole ``[T,V,3]`` array.
-        encode / decode: the autoencoder as numpy callables (float32 in, float32 out).
+        model: a :class:`~vcm.codec.model.LatentModel`, or None for no model (positions
+            predicted from earlier frames and decoded neighbours only; needs ``max_error``
+            and ``topology``).
         out_path: output path, or a seekable binary file object (used as is).
-        topology_hash / model_hash: 32-byte SHA-256 digests (or their 64-char hex, as
-            ``Topology.hash()`` / ``ModelBundle.bundle_hash`` give) stored in the header.
-        n_vertices / latent_shape: V and (L, C); frames and latents are checked against them.
-        step: latent quantisation step (data units of the latents).
-        mean_error: target mean per-vertex Euclidean error; the step is bisected on the
-            decoded error of a sample of the frames (``sample_frames``).
-        rate: target bits per vertex per frame; bisection on the measured rate of the sample.
-        max_error: E > 0: every decoded coordinate within E of the input (residual layer).
-            Combines with ``step``; without one, the step minimising the total is searched.
-        temporal: ``"off"``, ``"on"`` (delta from the previous decoded frame), ``"order2"``
-            (linear extrapolation) or ``"auto"`` (per chunk, whichever codes smallest; the
-            error is identical either way because prediction is on quantisation indices).
-        chunk_frames: frames per chunk (random-access granularity).
+        params: :class:`CodecParams` (default: latents only, no bound).
+        topology: the mesh; needed without a model, and for the spatio-temporal predictor.
+            It is stored in the stream when no external model is needed to decode it
+            (no model, or ``embedded_model``), so such a stream decodes on its own.
         embedded_model: decoder-only model bundle bytes to embed (self-contained stream).
-        frame_rate: stored for players; not used by the codec.
         progress: show a tqdm progress bar.
-        sample_frames: frames used for step searches.
         keep_reconstruction: also return the encoder-side decoded latents and positions.
 
     Raises:
         InputError: bad parameters or frames; TopologyMismatchError: shapes disagree.
     """
+    if callable(model):  # the pre-0.2 form compress(frames, encode, decode, out, **kw)
+        frames, model, out_path, params, topology, embedded_model, progress, keep_reconstruction = (
+            _legacy_call(frames, model, out_path, params, legacy, topology, embedded_model, progress,
+                         keep_reconstruction)
+        )
+    elif legacy:
+        raise TypeError(f"unexpected arguments {sorted(legacy)}")
     t0 = time.perf_counter()
-    targets = [x is not None for x in (step, mean_error, rate)]
-    if sum(targets) > 1:
-        raise InputError("give at most one of step, mean_error, rate")
-    if rate is not None and max_error is not None:
-        raise InputError("a rate target and a max_error bound cannot both be guaranteed")
-    for name, v in (("step", step), ("mean_error", mean_error), ("rate", rate), ("max_error", max_error)):
-        if v is not None and not (math.isfinite(v) and v > 0):
-            raise InputError(f"{name} must be a positive number, got {v}")
-    if temporal not in _TEMPORAL_MODES:
-        raise InputError(f"temporal must be one of {sorted(_TEMPORAL_MODES)}, got {temporal!r}")
-    if not 1 <= chunk_frames <= 65535:
-        raise InputError("chunk_frames must be in 1..65535")
-    L, C = (int(x) for x in latent_shape)
-    modes = _TEMPORAL_MODES[temporal]
-    topology_hash = _normalise_hash(topology_hash, "topology_hash")
-    model_hash = _normalise_hash(model_hash, "model_hash")
-
-    blocks = _iter_blocks(chunks, chunk_frames, n_vertices)
-    buffered: list[tuple[int, np.ndarray]] = []
-    if step is None:
-        n_sample = max(1, math.ceil(sample_frames / chunk_frames))
-        if isinstance(chunks, np.ndarray):
-            all_blocks = list(blocks)  # views, no copy
-            idx = np.unique(np.linspace(0, len(all_blocks) - 1, n_sample).round().astype(int))
-            sample_blocks = [all_blocks[i][1] for i in idx] if all_blocks else []
-            blocks = iter(all_blocks)
+    p = params or CodecParams()
+    p.validate(model is not None)
+    if topology is None and model is None:
+        raise InputError("a stream without a model needs the topology")
+    if model is not None:
+        L, C = (int(x) for x in model.latent_shape)
+        topology_hash = digest(model.topology_hash, "topology_hash")
+        model_hash = digest(model.model_hash, "model_hash")
+        if topology is not None and topology.hash_bytes() != topology_hash:
+            raise TopologyMismatchError("model was trained for another mesh topology")
+        n_vertices = topology.n_vertices if topology is not None else getattr(model, "n_vertices", None)
+    else:
+        L = C = 0
+        topology_hash, model_hash = topology.hash_bytes(), NO_MODEL_HASH
+        n_vertices = topology.n_vertices
+    if n_vertices is None:
+        first = frames if isinstance(frames, np.ndarray) else None
+        if first is None:
+            frames = iter(frames)
+            head = next(frames, None)
+            if head is None:
+                raise InputError("no frames to compress")
+            frames = _chain([head], frames)
+            n_vertices = int(np.asarray(head[1]).shape[1])
         else:
-            for item in blocks:
-                buffered.append(item)
-                if len(buffered) >= n_sample:
-                    break
-            sample_blocks = [b for _, b in buffered]
+            n_vertices = int(first.shape[1])
+    chunk_frames = p.chunk_frames or auto_chunk_frames(n_vertices, L * C)
+    auto_chunk_frames(n_vertices, L * C, chunk_frames)  # an explicit chunk must fit the cap too
+    if chunk_frames * max(3 * n_vertices, L * C) > MAX_CHUNK_VALUES:
+        raise InputError(f"chunk of {chunk_frames} frames exceeds the decoding cap ({MAX_CHUNK_VALUES} values)")
+    modes = _TEMPORAL_MODES[p.temporal]
+    bounded = p.max_error is not None
+    trav = spatial.traversal_for(topology) if (bounded and p.spatial and topology is not None) else None
+    store_topology = topology is not None and (model is None or embedded_model is not None)
+    topo_section = encode_topology(topology) if store_topology else None
+
+    blocks = _iter_blocks(frames, chunk_frames, n_vertices)
+    buffered: list[tuple[int, np.ndarray]] = []
+    step = p.step
+    if model is not None and step is None:
+        n_sample = max(1, math.ceil(p.sample_frames / chunk_frames))
+        sample_blocks, buffered, blocks = _sample_blocks(blocks, frames, n_sample)
         if not sample_blocks:
             raise InputError("no frames to compress")
-        sample = _Sample(sample_blocks, encode, (L, C))
-        # Header, model section and trailer do not depend on the step: spread them over the
-        # whole sequence when its length is known, else (conservatively) over the sample.
-        n_total = len(chunks) if isinstance(chunks, np.ndarray) else sample.frames
-        fixed = _HEADER_FIXED + 4 * C + 12 + 16 + (16 + len(embedded_model) if embedded_model else 0)
+        sample = _Sample(sample_blocks, model.encode, (L, C), trav)
+        # Header, sections and trailer do not depend on the step: spread them over the whole
+        # sequence when its length is known, else (conservatively) over the sample.
+        n_total = len(frames) if isinstance(frames, np.ndarray) else sample.frames
+        fixed = FIXED_BYTES + 4 * C + sum(
+            SECTION_OVERHEAD + len(b) for b in (embedded_model, topo_section) if b is not None
+        )
         step = _choose_step(
-            sample,
-            decode,
-            modes,
-            mean_error=mean_error,
-            rate=rate,
-            max_error=max_error,
+            sample, model.decode, modes, mean_error=p.mean_error, rate=p.rate, max_error=p.max_error,
             fixed_bits_per_vf=8.0 * fixed / (n_total * n_vertices),
         )
-    step_vec = np.full(C, step, np.float32)
+    step_vec = np.full(C, step if step is not None else 1.0, np.float32)
 
     header = StreamHeader(
         version=VERSION,
-        flags=FLAG_BOUNDED if max_error else 0,
+        flags=FLAG_BOUNDED if bounded else 0,
         topology_hash=topology_hash,
         model_hash=model_hash,
         n_frames=0,
@@ -484,10 +590,10 @@ def compress(
         latent_shape=(L, C),
         chunk_frames=chunk_frames,
         n_chunks=0,
-        temporal=temporal,
-        entropy_coder=1,
-        max_error=max_error,
-        frame_rate=frame_rate,
+        temporal=p.temporal,
+        entropy_coder=ENTROPY_CONSTRICTION_ANS,
+        max_error=p.max_error,
+        frame_rate=p.frame_rate,
         step=step_vec,
     )
     stats = {"err_sum": 0.0, "max": 0.0, "lo": None, "hi": None}
@@ -497,18 +603,18 @@ def compress(
     nbytes = {"latent": 0, "residual": 0}
 
     def run(f: IO[bytes]) -> int:
-        w = StreamWriter(f, header, embedded_model)
+        w = StreamWriter(f, header, embedded_model, topo_section)
         source: Iterable = _chain(buffered, blocks)
         if progress:
             from tqdm import tqdm
 
             source = tqdm(source, unit="chunk", desc="compress")
         for start, block in source:
-            lat = _check_latents(encode(block), len(block), (L, C))
-            ch = _code_chunk(block, lat, decode, step_vec, modes, max_error)
+            lat = None if model is None else _check_latents(model.encode(block), len(block), (L, C))
+            ch = _code_chunk(block, lat, None if model is None else model.decode, step_vec, modes,
+                             p.max_error, traversal=trav)
             w.write_chunk(start, len(block), ch.payload)
-            name = PRED_NAMES[ch.mode]
-            used[name] = used.get(name, 0) + 1
+            used[ch.name] = used.get(ch.name, 0) + 1
             nbytes["latent"] += ch.latent_bytes
             nbytes["residual"] += ch.residual_bytes
             d = ch.positions.astype(np.float64) - block
@@ -518,11 +624,13 @@ def compress(
             stats["lo"] = lo if stats["lo"] is None else np.minimum(stats["lo"], lo)
             stats["hi"] = hi if stats["hi"] is None else np.maximum(stats["hi"], hi)
             if keep_reconstruction:
-                kept_lat.append(ch.latents)
+                if ch.latents is not None:
+                    kept_lat.append(ch.latents)
                 kept_pos.append(ch.positions)
         if w.n_frames == 0:
             raise InputError("no frames to compress")
-        return w.finish(FLAG_TEMPORAL if any(k != "intra" for k in used) else 0)
+        temporal_used = any(("delta" in k or "order2" in k or "spatial" in k) for k in used)
+        return w.finish(FLAG_TEMPORAL if temporal_used else 0)
 
     if hasattr(out_path, "write"):
         total = run(out_path)  # type: ignore[arg-type]
@@ -534,9 +642,12 @@ def compress(
     n_frames = header.n_frames
     diag = float(np.linalg.norm(np.asarray(stats["hi"], np.float64) - stats["lo"])) or 1.0
     mean_err = stats["err_sum"] / (n_frames * n_vertices)
-    mode = "step" if mean_error is None and rate is None else ("mean_error" if mean_error else "rate")
-    if max_error is not None:
-        mode = f"max_error+{mode}" if targets[0] else "max_error"
+    if model is None:
+        mode = "max_error (no model)"
+    else:
+        mode = "step" if p.mean_error is None and p.rate is None else ("mean_error" if p.mean_error else "rate")
+        if bounded:
+            mode = f"max_error+{mode}" if p.step is not None else "max_error"
     return CompressReport(
         path=path,
         frames=n_frames,
@@ -544,7 +655,7 @@ def compress(
         bytes=total,
         bpvf=8.0 * total / (n_frames * n_vertices),
         mode=mode,
-        step=float(step),
+        step=float(step) if step is not None else float("nan"),
         mean_error=mean_err,
         max_error=stats["max"],
         mean_error_pct=100 * mean_err / diag,
@@ -553,10 +664,23 @@ def compress(
         temporal=used,
         latent_bytes=nbytes["latent"],
         residual_bytes=nbytes["residual"],
-        max_error_bound=max_error,
-        latents=np.concatenate(kept_lat) if keep_reconstruction else None,
+        max_error_bound=p.max_error,
+        latents=np.concatenate(kept_lat) if keep_reconstruction and kept_lat else None,
         positions=np.concatenate(kept_pos) if keep_reconstruction else None,
     )
+
+
+def _legacy_call(frames, encode, decode, out_path, kw, topology, embedded_model, progress, keep):
+    from vcm.codec.model import CallableModel
+
+    model = CallableModel(encode, decode, kw.pop("latent_shape"), kw.pop("model_hash"), kw.pop("topology_hash"),
+                          n_vertices=kw.pop("n_vertices", None))
+    fields = {f for f in CodecParams.__dataclass_fields__}
+    params = CodecParams(**{k: v for k, v in kw.items() if k in fields})
+    rest = set(kw) - fields
+    if rest:
+        raise TypeError(f"unexpected arguments {sorted(rest)}")
+    return frames, model, out_path, params, topology, embedded_model, progress, keep
 
 
 def _chain(first: list, rest: Iterator) -> Iterator:
@@ -568,12 +692,27 @@ def _chain(first: list, rest: Iterator) -> Iterator:
 class StreamReader(Container):
     """An opened ``.vcm`` stream: validated header and index; decodes chunks on demand."""
 
+    @property
+    def has_model(self) -> bool:
+        """Whether chunks may carry latents (False: decodes without any model)."""
+        return self.header.latent_shape != (0, 0)
+
+    def topology(self) -> Topology | None:
+        """The mesh stored in the stream's topology section (None when it has none)."""
+        if self.topology_section is None:
+            return None
+        if not hasattr(self, "_topology"):
+            self._topology = decode_topology(
+                self.topology_section, self.header.n_vertices, self.header.topology_hash, self.path or "stream"
+            )
+        return self._topology
+
     def check(self, topology_hash: bytes | str | None = None, model_hash: bytes | str | None = None) -> None:
         """Raise :class:`TopologyMismatchError` if the stream is for another mesh or model."""
         h = self.header
-        if topology_hash is not None and _normalise_hash(topology_hash, "topology_hash") != h.topology_hash:
+        if topology_hash is not None and digest(topology_hash, "topology_hash") != h.topology_hash:
             raise TopologyMismatchError("stream was made for a different mesh topology", self.path)
-        if model_hash is not None and _normalise_hash(model_hash, "model_hash") != h.model_hash:
+        if model_hash is not None and self.has_model and digest(model_hash, "model_hash") != h.model_hash:
             raise TopologyMismatchError("stream was made with a different model", self.path)
 
     def _chunks_for(self, start: int, stop: int) -> list[int]:
@@ -592,25 +731,45 @@ class StreamReader(Container):
             raise InputError(f"frame range {start}:{stop} outside 0:{n}", self.path)
         return start, stop
 
-    def _parse(self, i: int) -> tuple[ByteReader, np.ndarray, int, int]:
+    def _parse(self, i: int) -> tuple[ByteReader, int, np.ndarray | None, int]:
+        """Chunk ``i``: (reader at its residual, kind byte, latents or None, recon CRC)."""
         e = self.chunk_index[i]
         L, C = self.header.latent_shape
         r = ByteReader(self.read_chunk(i), what=f"{self.path or 'stream'}: chunk {i}")
+        if self.header.version == 1:
+            kind = KIND_LATENTS
+        else:
+            kind = r.u8()
+            if kind >> (_RES_SHIFT + 2) or (kind & KIND_LATENTS and not self.has_model):
+                raise StreamError(f"chunk {i} has an unknown coding (corrupt)", self.path)
+            if not self.header.bounded and not kind & KIND_LATENTS:
+                raise StreamError(f"chunk {i} has no data (corrupt)", self.path)
+        if not kind & KIND_LATENTS:
+            return r, kind, None, 0
         mode, gran, crc = r.unpack("BBI")
         k = decode_latent_indices(r, e.n_frames, L, C, mode, gran)
-        return r, dequantize(k, self.header.step), crc, mode
+        return r, kind, dequantize(k, self.header.step), crc
 
     def latents(self, start: int = 0, stop: int | None = None) -> Iterator[tuple[int, np.ndarray]]:
-        """Decoded (dequantised) latents per chunk; needs no decoder."""
+        """Decoded (dequantised) latents per chunk; needs no decoder (NaN where a chunk has none)."""
         start, stop = self._range(start, stop)
+        L, C = self.header.latent_shape
         for i in self._chunks_for(start, stop):
             e = self.chunk_index[i]
-            _, lat, _, _ = self._parse(i)
+            _, _, lat, _ = self._parse(i)
+            if lat is None:
+                lat = np.full((e.n_frames, L, C), np.nan, np.float32)
             a, b = max(start, e.first_frame), min(stop, e.first_frame + e.n_frames)
             yield a, lat[a - e.first_frame : b - e.first_frame]
 
     def frames(
-        self, decode: Decode, start: int = 0, stop: int | None = None, *, on_mismatch: str = "raise"
+        self,
+        decode: Decode | None = None,
+        start: int = 0,
+        stop: int | None = None,
+        *,
+        topology: Topology | None = None,
+        on_mismatch: str = "raise",
     ) -> Iterator[tuple[int, np.ndarray]]:
         """Decoded positions, one block per chunk, for frames ``start:stop``.
 
@@ -618,7 +777,9 @@ class StreamReader(Container):
         (exactly the batches the encoder decoded), so its output is reproducible.
 
         Args:
-            decode: the autoencoder's decoder (must match the stream's model).
+            decode: the model's decoder (must match the stream's model); not needed for a
+                stream made without a model.
+            topology: the mesh, for streams without a topology section (the model's).
             on_mismatch: in error-bounded streams, what to do when the decoder's
                 reconstruction differs from the encoder's (other machine or runtime):
                 ``"raise"`` (default) a :class:`StreamError`; ``"warn"`` decode anyway, the
@@ -626,12 +787,21 @@ class StreamReader(Container):
         """
         start, stop = self._range(start, stop)
         h = self.header
+        trav = None
+        if h.bounded and h.version >= 2:
+            topo = self.topology() or topology
+            if topo is not None:
+                if topo.hash_bytes() != h.topology_hash:
+                    raise TopologyMismatchError("stream was made for a different mesh topology", self.path)
+                trav = spatial.traversal_for(topo)
         for i in self._chunks_for(start, stop):
             e = self.chunk_index[i]
-            r, lat, crc, _ = self._parse(i)
-            rec = _check_recon(decode(lat), e.n_frames, h.n_vertices)
-            if h.bounded:
-                if recon_crc(rec) != crc:
+            r, kind, lat, crc = self._parse(i)
+            if lat is not None:
+                if decode is None:
+                    raise InputError("this stream needs its model to decode: give -m MODEL.vcmm", self.path)
+                rec = _check_recon(decode(lat), e.n_frames, h.n_vertices)
+                if h.bounded and recon_crc(rec) != crc:
                     msg = (
                         "decoder reconstruction differs from the encoder's: the max-error "
                         f"bound cannot be guaranteed on this machine (chunk {i})"
@@ -641,7 +811,15 @@ class StreamReader(Container):
                     import warnings
 
                     warnings.warn(msg, stacklevel=2)
-                out = res.decode_residual(r, rec, h.max_error)
+            else:
+                rec = np.zeros((e.n_frames, h.n_vertices, 3), np.float32)
+            if h.bounded:
+                if h.version >= 2 and ((kind >> _RES_SHIFT) & 3) == 0:
+                    raise StreamError(f"chunk {i} lacks its error-bounded layer (corrupt)", self.path)
+                if ((kind >> _RES_SHIFT) & 3) == res.RES_SPATIAL + 1 and trav is None:
+                    raise InputError("this stream's chunks need the mesh: give the model (-m) "
+                                     "that made it", self.path)
+                out = res.decode_residual(r, rec, h.max_error, trav)
             else:
                 out = rec
             if r.remaining():
@@ -649,33 +827,49 @@ class StreamReader(Container):
             a, b = max(start, e.first_frame), min(stop, e.first_frame + e.n_frames)
             yield a, out[a - e.first_frame : b - e.first_frame]
 
-    def read(self, decode: Decode, start: int = 0, stop: int | None = None, **kw) -> np.ndarray:
+    def read(self, decode: Decode | None = None, start: int = 0, stop: int | None = None, **kw) -> np.ndarray:
         """All frames ``start:stop`` as one ``[n, V, 3]`` float32 array."""
         parts = [b for _, b in self.frames(decode, start, stop, **kw)]
         if not parts:
             return np.zeros((0, self.header.n_vertices, 3), np.float32)
         return np.concatenate(parts)
 
-    def info(self) -> dict:
-        """Summary for ``vcm info``: header fields, sizes, rate and per-chunk coding modes."""
-        h = self.header
-        modes: dict[str, int] = {}
+    def chunk_codings(self) -> list[str]:
+        """What each chunk used, e.g. ``"latents(delta)+spatial"`` or ``"spatial"``."""
+        out = []
         for e in self.chunk_index:
-            b = self._read(e.offset + 20, 1)
-            name = PRED_NAMES.get(b[0], "?") if b else "?"
-            modes[name] = modes.get(name, 0) + 1
-        flags = [
-            n
-            for bit, n in ((FLAG_BOUNDED, "bounded"), (2, "embedded-model"), (FLAG_TEMPORAL, "temporal"))
-            if h.flags & bit
-        ]
+            if self.header.version == 1:
+                b = self._read(e.offset + CHUNK_HEAD_SIZE, 1)
+                name = f"latents({PRED_NAMES.get(b[0], '?')})" if b else "?"
+                out.append(name + ("+residual" if self.header.bounded else ""))
+                continue
+            b = self._read(e.offset + CHUNK_HEAD_SIZE, 2)
+            if not b:
+                out.append("?")
+                continue
+            kind = b[0]
+            name = chunk_kind_name(kind)
+            if kind & KIND_LATENTS and len(b) > 1:
+                name = name.replace("latents", f"latents({PRED_NAMES.get(b[1], '?')})", 1)
+            out.append(name)
+        return out
+
+    def info(self) -> dict:
+        """Summary for ``vcm info``: header fields, sizes, rate and per-chunk coding."""
+        h = self.header
+        codings: dict[str, int] = {}
+        for name in self.chunk_codings():
+            codings[name] = codings.get(name, 0) + 1
         nv = max(h.n_frames * h.n_vertices, 1)
+        step = None
+        if h.step.size:
+            step = float(h.step[0]) if np.all(h.step == h.step[0]) else h.step.tolist()
         return {
             "path": self.path,
             "format": f"vcm stream v{h.version}",
-            "flags": flags,
+            "flags": [n for bit, n in FLAG_NAMES if h.flags & bit],
             "topology_hash": h.topology_hash.hex(),
-            "model_hash": h.model_hash.hex(),
+            "model_hash": h.model_hash.hex() if self.has_model else None,
             "frames": h.n_frames,
             "vertices": h.n_vertices,
             "latent_shape": list(h.latent_shape),
@@ -684,11 +878,12 @@ class StreamReader(Container):
             "bytes": self.size,
             "bpvf": 8.0 * self.size / nv,
             "frame_rate": h.frame_rate,
-            "step": float(h.step[0]) if np.all(h.step == h.step[0]) else h.step.tolist(),
+            "step": step,
             "temporal_requested": h.temporal,
-            "temporal_used": modes,
+            "chunk_coding": codings,
             "max_error": h.max_error,
             "embedded_model_bytes": len(self.embedded_model) if self.embedded_model else 0,
+            "topology_bytes": len(self.topology_section) if self.topology_section else 0,
         }
 
 
@@ -697,4 +892,4 @@ def open_stream(path: str | os.PathLike[str] | bytes) -> StreamReader:
     return StreamReader(path)
 
 
-__all__ = ["CompressReport", "StreamReader", "compress", "open_stream", "TEMPORAL_CODES"]
+__all__ = ["CodecParams", "CompressReport", "StreamReader", "compress", "open_stream", "TEMPORAL_CODES"]

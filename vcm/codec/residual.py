@@ -9,9 +9,14 @@ float32, and the encoder evaluates the decoder's exact formula and nudges ``q`` 
 wherever a coordinate would still exceed E. The bound therefore holds bit for bit whenever
 the decoder's ``rec`` equals the encoder's, which the stream checks with a CRC32 per chunk.
 
-Symbols are coded with contexts from the previous frame's decoded residual magnitude
-(vertices the model reconstructs badly stay bad), either directly or as a difference from
-the previous frame's ``q`` (whichever is smaller per chunk).
+Three codings of ``q`` per chunk, the smallest kept:
+
+- ``RES_INTRA`` / ``RES_DELTA`` (stream version 1): symbols coded directly or as a difference
+  from the previous frame's ``q``, with contexts from the previous frame's magnitude;
+- ``RES_SPATIAL`` (version 2): ``q`` differenced in time (delta or order 2) and then
+  predicted in space from the neighbours already decoded in the same frame
+  (:mod:`vcm.codec.spatial`). With ``rec = 0`` this is the model-free codec: ``q`` are the
+  positions' own grid indices.
 """
 
 from __future__ import annotations
@@ -20,10 +25,15 @@ import struct
 
 import numpy as np
 
+from vcm.codec import spatial
 from vcm.codec.entropy import ByteReader, IntBlockDecoder, encode_ints
+from vcm.codec.quantize import PRED_DELTA, PRED_ORDER2, predict, unpredict
 from vcm.errors import InputError, StreamError
 
-RES_INTRA, RES_DELTA = 0, 1
+RES_INTRA, RES_DELTA, RES_SPATIAL = 0, 1, 2
+RES_NAMES = {RES_INTRA: "intra", RES_DELTA: "delta", RES_SPATIAL: "spatial"}
+#: Temporal differencing before spatial prediction (``RES_SPATIAL``).
+SPATIAL_TEMPORAL = (PRED_DELTA, PRED_ORDER2)
 _N_CLASS = 5  # |q_prev| in 0, 1, 2, >=3; 4 = no previous frame
 N_CTX = 3 * _N_CLASS
 
@@ -86,16 +96,39 @@ def _symbols_and_ctx(q: np.ndarray, mode: int) -> tuple[np.ndarray, np.ndarray]:
     return s, ctx
 
 
+def _spatial_blob(q: np.ndarray, s: float, trav: spatial.Traversal) -> bytes:
+    """``RES_SPATIAL`` block: the temporal differencing with the cheaper estimate, then the
+    first frame and the rest as two spatial blocks."""
+    if len(q) > 2:
+        costs = {m: spatial.cost_estimate(trav, predict(q, m)[1:], 1) for m in SPATIAL_TEMPORAL}
+        tmode = min(costs, key=costs.get)
+    else:
+        tmode = PRED_DELTA
+    y = predict(q, tmode)
+    return (
+        struct.pack("<BdB", RES_SPATIAL, s, tmode)
+        + spatial.encode_block(trav, y[:1])
+        + spatial.encode_block(trav, y[1:])
+    )
+
+
 def encode_residual(
     x: np.ndarray,
     rec: np.ndarray,
     max_error: float,
     modes: tuple[int, ...] = (0, 1),
     families: tuple[int, ...] | None = None,
+    traversal: spatial.Traversal | None = None,
 ) -> tuple[int, bytes, np.ndarray]:
-    """Code the residual of chunk ``x`` [n,V,3] over ``rec``; returns (mode, bytes, output)."""
+    """Code the residual of chunk ``x`` [n,V,3] over ``rec``; returns (mode, bytes, output).
+
+    ``modes`` are the temporal modes the caller allows (0 intra, 1 delta); with a
+    ``traversal`` the spatial coding is tried too (alone when ``modes`` is empty).
+    """
     q, s, out = quantise_residual(x, rec, max_error)
     best: tuple[int, bytes] | None = None
+    if traversal is not None:
+        best = (RES_SPATIAL, _spatial_blob(q, s, traversal))
     kw = {} if families is None else {"methods": families}
     seg = q.shape[1] * 3  # the decoder reads frame by frame (contexts from the previous one)
     for mode in sorted({min(m, RES_DELTA) for m in modes}):
@@ -103,16 +136,34 @@ def encode_residual(
         blob = struct.pack("<Bd", mode, s) + encode_ints(sym, ctx, N_CTX, segment=seg, **kw)
         if best is None or len(blob) < len(best[1]):
             best = (mode, blob)
-    assert best is not None
+    if best is None:
+        raise ValueError("no residual coding allowed")
     return best[0], best[1], out
 
 
-def decode_residual(r: ByteReader, rec: np.ndarray, max_error: float) -> np.ndarray:
-    """Read a residual block and apply it to the decoder's reconstruction ``rec``."""
+def decode_residual(
+    r: ByteReader, rec: np.ndarray, max_error: float, traversal: spatial.Traversal | None = None
+) -> np.ndarray:
+    """Read a residual block and apply it to the decoder's reconstruction ``rec``.
+
+    ``traversal`` is needed for spatially predicted blocks (version 2 streams).
+    """
     mode, s = r.unpack("Bd")
-    if mode not in (RES_INTRA, RES_DELTA) or not (0 < s <= 2 * max_error):
+    if mode not in RES_NAMES or not (0 < s <= 2 * max_error):
         raise StreamError(f"{r.what}: corrupt residual header")
     n, V, _ = rec.shape
+    if mode == RES_SPATIAL:
+        if traversal is None:
+            raise StreamError(f"{r.what}: spatial residual in a stream without a topology")
+        (tmode,) = r.unpack("B")
+        if tmode not in SPATIAL_TEMPORAL:
+            raise StreamError(f"{r.what}: corrupt residual header (temporal mode {tmode})")
+        first = spatial.decode_block(traversal, r, min(n, 1))
+        y = np.concatenate([first, spatial.decode_block(traversal, r, n - 1)])
+        q = unpredict(y, tmode)
+        if np.abs(q).max(initial=0) >= 1 << 40:
+            raise StreamError(f"{r.what}: residual out of range (corrupt)")
+        return apply(rec, q, s)
     dec = IntBlockDecoder(r, n * V * 3, N_CTX)
     q = np.empty((n, V, 3), np.int64)
     prev = None

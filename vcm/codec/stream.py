@@ -19,16 +19,22 @@ import numpy as np
 from vcm.errors import StreamError
 
 MAGIC = b"\x89VCM\r\n\x1a\n"
-VERSION = 1
+VERSION = 2
+#: Versions this reader decodes (version 1: every chunk carries latents, no chunk kind byte).
+READABLE_VERSIONS = (1, 2)
 CHUNK_MAGIC = b"VCHK"
 INDEX_MAGIC = b"VIDX"
 MODEL_MAGIC = b"VMDL"
+TOPOLOGY_MAGIC = b"VTOP"
 END_MAGIC = b"VEND"
 
 FLAG_BOUNDED = 1 << 0  #: error-bounded residual layer present (max_error > 0)
 FLAG_EMBEDDED_MODEL = 1 << 1  #: a decoder model section follows the header
 FLAG_TEMPORAL = 1 << 2  #: at least one chunk uses temporal prediction (informational)
-KNOWN_FLAGS = FLAG_BOUNDED | FLAG_EMBEDDED_MODEL | FLAG_TEMPORAL
+FLAG_TOPOLOGY = 1 << 3  #: a topology section follows (version 2): decodable without a model
+KNOWN_FLAGS = FLAG_BOUNDED | FLAG_EMBEDDED_MODEL | FLAG_TEMPORAL | FLAG_TOPOLOGY
+FLAG_NAMES = ((FLAG_BOUNDED, "bounded"), (FLAG_EMBEDDED_MODEL, "embedded-model"),
+              (FLAG_TEMPORAL, "temporal"), (FLAG_TOPOLOGY, "topology"))
 
 TEMPORAL_CODES = {"off": 0, "on": 1, "order2": 2, "auto": 3}
 TEMPORAL_NAMES = {v: k for k, v in TEMPORAL_CODES.items()}
@@ -39,11 +45,20 @@ _CHUNK_HEAD = struct.Struct("<4sIIII")  # magic, first, count, payload size, crc
 _INDEX_ENTRY = struct.Struct("<QIII")  # offset, record size, first frame, frame count
 _TRAILER = struct.Struct("<QI4s")  # index offset, crc32 of the 8 offset bytes, end magic
 _C_OFFSET = 92  # byte offset of the latent channel count C in the header
+#: Bytes of a chunk record before its payload, and of one chunk-index row.
+CHUNK_HEAD_SIZE = _CHUNK_HEAD.size
+INDEX_ENTRY_SIZE = _INDEX_ENTRY.size
+#: Bytes of a stream that do not depend on its chunks: header (besides the 4*C step table),
+#: index head and CRC, trailer; a model or topology section adds 16 bytes around its payload.
+FIXED_BYTES = _HEAD_FIXED.size + 4 + 12 + _TRAILER.size
+SECTION_OVERHEAD = 16
 
-# Decoding allocates frames x vertices x 3 float64 per chunk; refuse headers that would ask
-# for absurd amounts before touching any data (a corrupt-but-CRC-valid file is still refused).
-_MAX_CHUNK_ELEMENTS = 1 << 29
-_MAX_CHANNELS = 1 << 20
+#: Caps checked before anything is allocated (docs/security.md). Decoding one chunk holds a
+#: few int64/float64 arrays of frames x vertices x 3 values: 2^24 values keep that under
+#: about 0.5 GB; writers shrink chunks of large meshes to fit.
+MAX_CHUNK_VALUES = 1 << 24
+MAX_VERTICES = MAX_CHUNK_VALUES // 3
+_MAX_CHANNELS = 1 << 16
 
 
 @dataclass
@@ -122,8 +137,9 @@ def parse_header(data: bytes, file_size: int, path: str | None) -> StreamHeader:
     if len(data) < 12:
         raise _err(path, "truncated stream header")
     version, flags = struct.unpack_from("<HH", data, 8)
-    if version != VERSION:
-        raise _err(path, f"unsupported stream version {version} (this vcm reads version {VERSION})")
+    if version not in READABLE_VERSIONS:
+        raise _err(path, f"unsupported stream version {version} (this vcm reads versions "
+                         f"{', '.join(map(str, READABLE_VERSIONS))}; a newer vcm wrote it?)")
     if len(data) < _HEAD_FIXED.size:
         raise _err(path, "truncated stream header")
     f = _HEAD_FIXED.unpack_from(data, 0)
@@ -160,17 +176,23 @@ def parse_header(data: bytes, file_size: int, path: str | None) -> StreamHeader:
         raise _err(path, f"stream uses unknown flags 0x{flags & ~KNOWN_FLAGS:04x} (newer vcm?)")
     if temporal not in TEMPORAL_NAMES or coder != ENTROPY_CONSTRICTION_ANS or reserved:
         raise _err(path, "stream header has unknown coding parameters (newer vcm?)")
-    if min(L, C, n_vertices, chunk_frames) < 1 or n_chunks > n_frames:
+    # Version 2 streams without a latent model have L = C = 0 (and a zero model hash).
+    no_model = version >= 2 and L == 0 and C == 0
+    if (not no_model and min(L, C) < 1) or min(n_vertices, chunk_frames) < 1 or n_chunks > n_frames:
         raise _err(path, "corrupt stream header (zero dimension)")
-    if chunk_frames * max(L * C, n_vertices * 3) > _MAX_CHUNK_ELEMENTS:
-        raise _err(path, "stream chunks are too large to decode on this machine")
+    if no_model and not flags & FLAG_BOUNDED:
+        raise _err(path, "corrupt stream header (no model and no error-bounded layer)")
+    if n_vertices > MAX_VERTICES or chunk_frames * max(L * C, n_vertices * 3) > MAX_CHUNK_VALUES:
+        raise _err(path, f"stream chunks hold more than {MAX_CHUNK_VALUES} values (the decoding cap)")
+    if version < 2 and flags & FLAG_TOPOLOGY:
+        raise _err(path, "corrupt stream header (flags)")
     if (n_frames > 0) != (n_chunks > 0) or n_chunks * chunk_frames < n_frames:
         raise _err(path, "corrupt stream header (frame/chunk counts disagree)")
     bounded = bool(flags & FLAG_BOUNDED)
     if bounded != (max_error > 0) or not np.isfinite(max_error) or not np.isfinite(frame_rate):
         raise _err(path, "corrupt stream header (error bound)")
     step = np.frombuffer(data, "<f4", C, _HEAD_FIXED.size).astype(np.float32)
-    if not (np.all(np.isfinite(step)) and np.all(step > 0)):
+    if C and not (np.all(np.isfinite(step)) and np.all(step > 0)):
         raise _err(path, "corrupt stream header (quantisation steps)")
     return StreamHeader(
         version=version,
@@ -193,17 +215,20 @@ def parse_header(data: bytes, file_size: int, path: str | None) -> StreamHeader:
 class StreamWriter:
     """Writes a stream to a seekable binary file; the header is rewritten by :meth:`finish`."""
 
-    def __init__(self, f: IO[bytes], header: StreamHeader, embedded_model: bytes | None) -> None:
+    def __init__(
+        self, f: IO[bytes], header: StreamHeader, embedded_model: bytes | None, topology: bytes | None = None
+    ) -> None:
         self.f = f
         self.header = header
         self.start = f.tell()
         if embedded_model is not None:
             header.flags |= FLAG_EMBEDDED_MODEL
+        if topology is not None:
+            header.flags |= FLAG_TOPOLOGY
         f.write(header.pack())
-        if embedded_model is not None:
-            f.write(MODEL_MAGIC + struct.pack("<Q", len(embedded_model)))
-            f.write(embedded_model)
-            f.write(struct.pack("<I", zlib.crc32(embedded_model)))
+        for magic, blob in ((MODEL_MAGIC, embedded_model), (TOPOLOGY_MAGIC, topology)):
+            if blob is not None:
+                f.write(magic + struct.pack("<Q", len(blob)) + blob + struct.pack("<I", zlib.crc32(blob)))
         self.entries: list[ChunkEntry] = []
         self.n_frames = 0
 
@@ -269,21 +294,32 @@ class Container:
         self.header = parse_header(head, self.size, self.path)
         pos = self.header.header_size()
         self.embedded_model: bytes | None = None
+        self.topology_section: bytes | None = None
         if self.header.has_embedded_model:
-            m = self._read(pos, 12)
-            if len(m) < 12 or m[:4] != MODEL_MAGIC:
-                raise _err(self.path, "embedded model section missing or corrupt")
-            (n,) = struct.unpack_from("<Q", m, 4)
-            if n > self.size - pos - 16:
-                raise _err(self.path, "embedded model section is truncated")
-            blob = self._read(pos + 12, n + 4)
-            (crc,) = struct.unpack_from("<I", blob, n)
-            if zlib.crc32(blob[:n]) != crc:
-                raise _err(self.path, "embedded model CRC mismatch (corrupt file)")
-            self.embedded_model = bytes(blob[:n])
-            pos += 16 + n
+            self.embedded_model, pos = self._section(pos, MODEL_MAGIC, "embedded model")
+        if self.header.flags & FLAG_TOPOLOGY:
+            self.topology_section, pos = self._section(pos, TOPOLOGY_MAGIC, "topology")
         self.data_start = pos
         self.chunk_index = self._read_index()
+
+    def _section(self, pos: int, magic: bytes, what: str) -> tuple[bytes, int]:
+        """A ``magic, u64 length, payload, u32 crc`` section at ``pos``: (payload, next pos)."""
+        m = self._read(pos, 12)
+        if len(m) < 12 or m[:4] != magic:
+            raise _err(self.path, f"{what} section missing or corrupt")
+        (n,) = struct.unpack_from("<Q", m, 4)
+        if n > self.size - pos - 16:
+            raise _err(self.path, f"{what} section is truncated")
+        blob = self._read(pos + 12, n + 4)
+        (crc,) = struct.unpack_from("<I", blob, n)
+        if zlib.crc32(blob[:n]) != crc:
+            raise _err(self.path, f"{what} section CRC mismatch (corrupt file)")
+        return bytes(blob[:n]), pos + 16 + n
+
+    def first_payload_byte(self, i: int) -> int | None:
+        """The first payload byte of chunk ``i`` (its coding modes) without reading the rest."""
+        b = self._read(self.chunk_index[i].offset + _CHUNK_HEAD.size, 1)
+        return b[0] if b else None
 
     # ------------------------------------------------------------------ raw access
     def _read(self, offset: int, n: int) -> bytes:

@@ -1,0 +1,347 @@
+"""Spatio-temporal prediction of integer grid indices on a mesh (the error-bounded layer).
+
+A registered sequence moves smoothly in space as well as in time: a vertex's motion is close
+to the motion of its neighbours (Dynapack, Ibarria & Rossignac 2003; MPEG-4 FAMC). This module
+predicts an integer field ``y[n, V, 3]`` (grid indices of a frame, or their temporal
+differences) at each vertex from the values of neighbours the decoder has *already decoded*,
+so prediction is closed-loop and exact in integers: the decoder rebuilds ``y`` bit for bit.
+
+Traversal (a function of the connectivity only, so the decoder rebuilds it from the
+topology): breadth-first *levels* from a central seed of every connected component; inside a
+level, a greedy colouring in vertex order splits it into *groups* of mutually non-adjacent
+vertices. Groups are decoded in (level, colour) order; every vertex sees all its neighbours of
+earlier groups — those of lower levels and the earlier-coloured ones of its own level — and
+one group is one vectorised step for all frames of a chunk at once.
+
+Predictors (chosen per block, ``weight`` in {0, 1, 2} of 2):
+
+- mean: the rounded mean of the decoded neighbours' values;
+- parallelogram: for each triangle ``(v, a, b)`` with ``a, b`` decoded and a decoded vertex
+  ``o`` opposite the edge ``(a, b)``, ``y[a] + y[b] - y[o]``, averaged (Draco's and
+  Touma–Gotsman's rule, applied to motion instead of positions);
+- their average.
+
+All arithmetic is on int64 with an explicit round-half-up division, so encoder and decoder
+agree on every machine. Residual symbols are entropy coded with contexts from the mean
+magnitude of the decoded neighbours' residuals in the same frame (a moving region is coded
+with wider models than a still one). Byte layout: docs/format.md, "Spatial block".
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse import csgraph
+
+from vcm.codec.entropy import METHOD_CATEGORICAL, METHOD_LAPLACE, ByteReader, IntBlockDecoder, encode_ints
+from vcm.errors import StreamError
+from vcm.formats.topology import CellKind, Topology
+
+#: Predictor weights of the parallelogram term, in halves: 0 mean, 1 average, 2 parallelogram.
+WEIGHTS = (0, 1, 2)
+#: Context buckets: thresholds on the mean |residual| of the decoded neighbours; vertices with
+#: no decoded neighbour get a bucket of their own.
+_THRESHOLDS = np.array([0.25, 0.75, 1.25, 2.0, 3.0, 4.5, 7.0, 11.0, 18.0, 30.0, 60.0])
+N_BUCKETS = len(_THRESHOLDS) + 2
+N_CTX = 3 * N_BUCKETS
+_METHODS = (METHOD_LAPLACE, METHOD_CATEGORICAL)
+#: Decoded values beyond this are corruption (int64 prediction sums must not overflow).
+_MAX_VALUE = 1 << 40
+
+
+def _round_div(num: np.ndarray, den: np.ndarray) -> np.ndarray:
+    """``round(num / den)`` with halves rounded up (den > 0), as int64.
+
+    Computed in float64, which is exact here: |num| < 2^50 and den < 2^12, so a quotient
+    within 1/(2 den) of a half is never rounded onto it, and IEEE division gives the same
+    result on every machine.
+    """
+    return np.floor(num / den + 0.5).astype(np.int64)
+
+
+@dataclass
+class Traversal:
+    """Decoding order and prediction tables of one mesh (built by :func:`build_traversal`).
+
+    ``groups`` lists the vertex indices of each decoding step. ``mean`` and ``para`` are
+    sparse ``[V, V]`` int64 matrices: ``mean @ y`` sums the decoded neighbours,
+    ``para @ y`` sums the parallelogram predictions; ``n_mean`` / ``n_para`` count them.
+    """
+
+    n_vertices: int
+    groups: list[np.ndarray]
+    mean: sp.csr_matrix
+    para: sp.csr_matrix
+    n_mean: np.ndarray
+    n_para: np.ndarray
+
+    def group_tables(self) -> list[tuple[np.ndarray, sp.csr_matrix, sp.csr_matrix]]:
+        """Per group: (vertices, rows of ``mean``, rows of ``para``), cached."""
+        if not hasattr(self, "_rows"):
+            self._rows = [(g, self.mean[g], self.para[g]) for g in self.groups]
+        return self._rows
+
+
+def _adjacency(n: int, edges: np.ndarray) -> sp.csr_matrix:
+    e = np.asarray(edges, np.int64).reshape(-1, 2)
+    e = e[e[:, 0] != e[:, 1]]
+    rows, cols = np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]]
+    a = sp.csr_matrix((np.ones(len(rows), np.int64), (rows, cols)), shape=(n, n))
+    a.data[:] = 1
+    a.sort_indices()
+    return a
+
+
+def _bfs(adj: sp.csr_matrix, sources: np.ndarray) -> np.ndarray:
+    dist = csgraph.shortest_path(adj, unweighted=True, indices=sources, directed=False)
+    return np.atleast_2d(dist).min(axis=0)
+
+
+def _seeds(adj: sp.csr_matrix) -> np.ndarray:
+    """One central vertex per connected component (smallest index among equals)."""
+    n_comp, label = csgraph.connected_components(adj, directed=False)
+    first = np.full(n_comp, adj.shape[0])
+    np.minimum.at(first, label, np.arange(adj.shape[0]))
+
+    def farthest(dist: np.ndarray) -> np.ndarray:
+        out = np.empty(n_comp, np.int64)
+        for c in range(n_comp):
+            idx = np.flatnonzero(label == c)
+            out[c] = idx[np.argmax(dist[idx])]  # argmax: smallest index among the farthest
+        return out
+
+    if n_comp > 64:  # many small parts (particles, debris): their first vertex is central enough
+        return first
+    d0 = _bfs(adj, first)
+    f = farthest(d0)
+    df = _bfs(adj, f)
+    g = farthest(df)
+    dg = _bfs(adj, g)
+    ecc = np.maximum(df, dg)
+    seeds = np.empty(n_comp, np.int64)
+    for c in range(n_comp):
+        idx = np.flatnonzero(label == c)
+        seeds[c] = idx[np.argmin(ecc[idx])]
+    return seeds
+
+
+def _levels(adj: sp.csr_matrix, seeds: np.ndarray) -> np.ndarray:
+    """Breadth-first level of every vertex from the seeds (all components at once)."""
+    n = adj.shape[0]
+    level = np.full(n, -1, np.int64)
+    level[seeds] = 0
+    front = np.asarray(seeds, np.int64)
+    lv = 0
+    while len(front):
+        lv += 1
+        nb = np.unique(adj[front].indices)
+        nb = nb[level[nb] < 0]
+        level[nb] = lv
+        front = nb
+    return level
+
+
+def _colours(adj: sp.csr_matrix, level: np.ndarray) -> np.ndarray:
+    """Greedy colouring, in vertex order, of the graph restricted to each level."""
+    n = adj.shape[0]
+    colour = np.full(n, -1, np.int64)
+    ip, ind = adj.indptr, adj.indices
+    for v in range(n):
+        nb = ind[ip[v] : ip[v + 1]]
+        used = colour[nb[(level[nb] == level[v]) & (colour[nb] >= 0)]]
+        c = 0
+        if len(used):
+            taken = np.zeros(len(used) + 1, bool)
+            taken[used[used <= len(used)]] = True
+            c = int(np.argmin(taken))
+        colour[v] = c
+    return colour
+
+
+def _parallelograms(triangles: np.ndarray, key: np.ndarray, n: int) -> tuple[sp.csr_matrix, np.ndarray]:
+    """Sum-of-parallelograms matrix (row v: +1 at a and b, -1 at o per rule) and rule counts."""
+    tri = np.asarray(triangles, np.int64).reshape(-1, 3)
+    none = (sp.csr_matrix((n, n), dtype=np.int64), np.zeros(n, np.int64))
+    if len(tri) == 0:
+        return none
+    # Corners (v; a, b): every triangle contributes its three vertices with the opposite edge.
+    corner = np.concatenate([tri[:, [0, 1, 2]], tri[:, [1, 2, 0]], tri[:, [2, 0, 1]]])
+    lo = np.minimum(corner[:, 1], corner[:, 2])
+    hi = np.maximum(corner[:, 1], corner[:, 2])
+    ekey = lo * n + hi
+    order = np.lexsort((corner[:, 0], ekey))
+    ekey, corner = ekey[order], corner[order]
+    starts = np.flatnonzero(np.r_[True, ekey[1:] != ekey[:-1]])
+    sizes = np.diff(np.r_[starts, len(ekey)])
+    vs, os_ = [], []
+    # Pairs of corners sharing an edge: (v, o) both ways; edges with more than two triangles
+    # (non-manifold, tetrahedral faces) give every ordered pair.
+    for size in np.unique(sizes):
+        if size < 2:
+            continue
+        grp = starts[sizes == size][:, None] + np.arange(size)[None, :]
+        i, j = np.nonzero(~np.eye(size, dtype=bool))
+        vs.append(grp[:, i].ravel())
+        os_.append(grp[:, j].ravel())
+    if not vs:
+        return none
+    ci, cj = np.concatenate(vs), np.concatenate(os_)
+    v, a, b, o = corner[ci, 0], corner[ci, 1], corner[ci, 2], corner[cj, 0]
+    ok = (key[a] < key[v]) & (key[b] < key[v]) & (key[o] < key[v]) & (o != v)
+    v, a, b, o = v[ok], a[ok], b[ok], o[ok]
+    rows = np.r_[v, v, v]
+    cols = np.r_[a, b, o]
+    vals = np.r_[np.ones(2 * len(v), np.int64), -np.ones(len(v), np.int64)]
+    return sp.csr_matrix((vals, (rows, cols)), shape=(n, n)), np.bincount(v, minlength=n).astype(np.int64)
+
+
+def build_traversal(n_vertices: int, edges: np.ndarray, triangles: np.ndarray | None = None) -> Traversal:
+    """Decoding order and prediction tables for a mesh; deterministic in its connectivity.
+
+    Args:
+        n_vertices: V.
+        edges: unique undirected edges ``[E, 2]`` (``Topology.edges()``).
+        triangles: triangles ``[F, 3]`` for parallelogram rules (surface triangles, or the
+            faces of tetrahedra), or None.
+    """
+    n = int(n_vertices)
+    adj = _adjacency(n, edges)
+    level = _levels(adj, _seeds(adj))
+    colour = _colours(adj, level)
+    gkey = level * (int(colour.max(initial=0)) + 1) + colour
+    uniq, group_of = np.unique(gkey, return_inverse=True)
+    order = np.argsort(group_of, kind="stable")
+    bounds = np.r_[0, np.cumsum(np.bincount(group_of, minlength=len(uniq)))]
+    groups = [order[bounds[i] : bounds[i + 1]] for i in range(len(uniq))]
+    coo = adj.tocoo()
+    causal = group_of[coo.col] < group_of[coo.row]
+    mean = sp.csr_matrix(
+        (np.ones(int(causal.sum()), np.int64), (coo.row[causal], coo.col[causal])), shape=(n, n)
+    )
+    tri = np.zeros((0, 3), np.int64) if triangles is None else triangles
+    para, n_para = _parallelograms(tri, group_of, n)
+    n_mean = np.diff(mean.indptr).astype(np.int64)
+    return Traversal(n, groups, mean, para, n_mean, n_para)
+
+
+def _predict_rows(
+    ymat: np.ndarray,
+    mean_rows: sp.csr_matrix,
+    para_rows: sp.csr_matrix,
+    c: np.ndarray,
+    q: np.ndarray,
+    weight: int,
+) -> np.ndarray:
+    """Predictions for some vertices from ``ymat`` ``[V, m]`` (columns: frames x axes)."""
+    sm = np.asarray(mean_rows @ ymat)
+    c1 = np.maximum(c, 1)[:, None]
+    pred = np.where(c[:, None] > 0, _round_div(sm, c1), 0)
+    if weight == 0 or not para_rows.nnz:
+        return pred
+    sp_ = np.asarray(para_rows @ ymat)
+    q1 = np.maximum(q, 1)[:, None]
+    if weight == 2:
+        alt = _round_div(sp_, q1)
+    else:
+        alt = _round_div(sm * q1 + sp_ * c1, 2 * c1 * q1)
+    return np.where(q[:, None] > 0, alt, pred)
+
+
+def _contexts(abs_mean_sum: np.ndarray, c: np.ndarray, n_frames: int) -> np.ndarray:
+    """Context ids ``[k, n_frames*3]`` from the decoded neighbours' summed |residual|."""
+    m = abs_mean_sum / np.maximum(c, 1)[:, None]
+    b = np.searchsorted(_THRESHOLDS, m, side="right")
+    b = np.where(c[:, None] > 0, b, N_BUCKETS - 1)
+    axis = np.tile(np.arange(3), n_frames)[None, :]
+    return axis * N_BUCKETS + b
+
+
+def residuals(trav: Traversal, y: np.ndarray, weight: int) -> np.ndarray:
+    """Prediction residuals of ``y`` ``[n, V, 3]`` (encoder side: all values known)."""
+    n = y.shape[0]
+    ymat = np.ascontiguousarray(np.asarray(y, np.int64).transpose(1, 0, 2).reshape(trav.n_vertices, n * 3))
+    pred = _predict_rows(ymat, trav.mean, trav.para, trav.n_mean, trav.n_para, weight)
+    return ymat - pred
+
+
+def _symbols_and_contexts(trav: Traversal, r: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Residuals ``[V, n*3]`` reordered group by group, with their contexts."""
+    ctx = _contexts(np.asarray(trav.mean @ np.abs(r)), trav.n_mean, n)
+    order = np.concatenate(trav.groups)
+    return r[order].reshape(-1), ctx[order].reshape(-1)
+
+
+#: Frames of a block looked at to choose its predictor (a proxy, spread over the block).
+_ESTIMATE_FRAMES = 8
+
+
+def cost_estimate(trav: Traversal, y: np.ndarray, weight: int) -> float:
+    """A quick size proxy in bits per value (mean log2(1 + |r|) + 1) on a few frames of
+    ``y``: chooses among predictors without entropy coding each."""
+    if len(y) > _ESTIMATE_FRAMES:
+        y = y[np.linspace(0, len(y) - 1, _ESTIMATE_FRAMES).round().astype(int)]
+    r = residuals(trav, y, weight)
+    return float(np.log2(1.0 + np.abs(r)).mean()) + 1.0
+
+
+def encode_block(trav: Traversal, y: np.ndarray, weights: tuple[int, ...] = WEIGHTS) -> bytes:
+    """Code ``y`` ``[n, V, 3]`` (int) with the cheapest predictor weight; returns the block."""
+    n = y.shape[0]
+    if n == 0:
+        return b""
+    if len(weights) > 1:
+        weights = (min(weights, key=lambda w: cost_estimate(trav, y, w)),)
+    w = weights[0]
+    r = residuals(trav, y, w)
+    sym, ctx = _symbols_and_contexts(trav, r, n)
+    seg = [len(g) * n * 3 for g in trav.groups]
+    # Gaussian models never beat Laplace on prediction residuals: skip the third trial.
+    return struct.pack("<B", w) + encode_ints(sym, ctx, N_CTX, methods=_METHODS, segment=seg)
+
+
+def decode_block(trav: Traversal, r: ByteReader, n: int) -> np.ndarray:
+    """Inverse of :func:`encode_block`: ``y`` ``[n, V, 3]`` int64."""
+    if n == 0:
+        return np.zeros((0, trav.n_vertices, 3), np.int64)
+    (w,) = r.unpack("B")
+    if w not in WEIGHTS:
+        raise StreamError(f"{r.what}: unknown spatial predictor {w}")
+    V = trav.n_vertices
+    m = n * 3
+    dec = IntBlockDecoder(r, V * m, N_CTX)
+    ymat = np.zeros((V, m), np.int64)
+    absr = np.zeros((V, m), np.int64)
+    for g, mean_rows, para_rows in trav.group_tables():
+        c, q = trav.n_mean[g], trav.n_para[g]
+        ctx = _contexts(np.asarray(mean_rows @ absr), c, n)
+        res = dec.next(len(g) * m, ctx).reshape(len(g), m)
+        pred = _predict_rows(ymat, mean_rows, para_rows, c, q, w)
+        ymat[g] = pred + res
+        absr[g] = np.abs(res)
+        if np.abs(ymat[g]).max(initial=0) > _MAX_VALUE:
+            raise StreamError(f"{r.what}: spatial prediction out of range (corrupt)")
+    dec.finish()
+    return ymat.reshape(V, n, 3).transpose(1, 0, 2).copy()
+
+
+_CACHE: dict[str, Traversal] = {}
+
+
+def traversal_for(topology: Topology) -> Traversal:
+    """The traversal of a topology (cached per topology hash for the process)."""
+    key = topology.hash()
+    trav = _CACHE.get(key)
+    if trav is None:
+        if topology.kind is CellKind.TETRA:
+            c = topology.cells
+            tri = np.concatenate([c[:, [0, 1, 2]], c[:, [0, 1, 3]], c[:, [0, 2, 3]], c[:, [1, 2, 3]]])
+        else:
+            tri = topology.triangles()
+        trav = build_traversal(topology.n_vertices, topology.edges(), tri)
+        if len(_CACHE) >= 8:
+            _CACHE.pop(next(iter(_CACHE)))
+        _CACHE[key] = trav
+    return trav
