@@ -4,6 +4,11 @@ restartable manifest, and a bad cache that fails alone."""
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -162,3 +167,141 @@ def test_archive_names_are_readable_and_unique() -> None:
         names.append(archive_name(src, taken))
         taken.add(names[-1])
     assert names == ["elastic-cow", "chicken", "shot", "b-shot", "c-shot", "s010"]
+
+
+# --------------------------------------------------------------------------- failures, locks, crashes
+def light(tmp_path: Path) -> list[str]:
+    return ["--config", str(tmp_path / "light.json")]
+
+
+def vcm_process(*args, stderr) -> subprocess.Popen:
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.Popen([sys.executable, "-m", "vcm", *map(str, args)], env=env,
+                            stdout=subprocess.PIPE, stderr=stderr, text=True)
+
+
+def test_a_broken_vtu_or_an_exiting_reader_fails_alone(caches, tmp_path: Path, monkeypatch) -> None:
+    vtu = tmp_path / "broken.vtu"
+    vtu.write_text('<VTKFile type="UnstructuredGrid"><garbage')
+    out = tmp_path / "archive"
+    code, stdout, err = run("archive", caches["flag"], vtu, caches["shot_a"], "-o", out,
+                            "--epochs", "1", *light(tmp_path))
+    assert code == 2, (stdout, err)
+    failed = [line for line in err.splitlines() if line.startswith("vcm: failed:")]
+    assert len(failed) == 1 and "broken.vtu" in failed[0], err
+    assert "2 archived, 0 unchanged, 1 failed" in stdout, stdout
+    m = json.loads((out / "manifest.json").read_text())
+    assert sorted(e["name"] for e in m["entries"]) == ["flag", "shot_a"]
+    assert [f["source"] for f in m["failed"]] == [str(vtu)] and "\n" not in m["failed"][0]["reason"]
+
+    # A reader that calls sys.exit (as meshio does on some files) is one failure too.
+    from vcm.archive import tasks
+
+    real = tasks.read_sequence
+
+    def exiting(path, **kw):
+        if "shot_b" in str(path):
+            sys.exit(1)
+        return real(path, **kw)
+
+    monkeypatch.setattr(tasks, "read_sequence", exiting)
+    code, stdout, err = run("archive", caches["flag"], caches["shot_b"], "-o", out)
+    assert code == 2 and "0 archived, 1 unchanged, 1 failed" in stdout, (stdout, err)
+    assert "shot_b.npz" in err and "sys.exit(1)" in err, err
+    m = json.loads((out / "manifest.json").read_text())
+    assert sorted(f["source"] for f in m["failed"]) == sorted([str(vtu), str(caches["shot_b"])])
+    # Fixing the vtu later clears its failure; the archived entries are kept.
+    vtu.unlink()
+    monkeypatch.setattr(tasks, "read_sequence", real)
+    code, stdout, err = run("archive", caches["shot_b"], "-o", out, "--epochs", "1",
+                            *light(tmp_path))
+    assert code == 0, err
+    m = json.loads((out / "manifest.json").read_text())
+    assert [f["source"] for f in m["failed"]] == [str(vtu)]
+    assert sorted(e["name"] for e in m["entries"]) == ["flag", "shot_a", "shot_b"]
+
+
+def test_two_runs_at_once_wait_for_each_other_and_keep_every_entry(caches, tmp_path: Path) -> None:
+    from vcm.archive import archive_lock
+    from vcm.formats import read_sequence
+    from vcm.models.config import ModelConfig
+    from vcm.models.training import train
+
+    model_args = []
+    for name in ("flag", "shot_a"):
+        seq = read_sequence(caches[name])
+        path = tmp_path / f"{name}.vcmm"
+        train(seq.positions, seq.topology, ModelConfig.load(tmp_path / "light.json"), epochs=1,
+              progress=False).save(path)
+        model_args += ["-m", path]
+    out = tmp_path / "archive"
+    out.mkdir()
+    logs = [tmp_path / "run1.err", tmp_path / "run2.err"]
+    # Hold the folder while both start, so that they surely overlap.
+    with archive_lock(str(out)):
+        procs = []
+        for log, srcs in zip(logs, ([caches["flag"], caches["shot_a"]], [caches["shot_b"]]),
+                             strict=True):
+            with open(log, "w") as f:
+                procs.append(vcm_process("archive", *srcs, "-o", out, *model_args, stderr=f))
+        deadline = time.monotonic() + 60
+        while not all("waiting for another vcm archive" in p.read_text() for p in logs):
+            assert time.monotonic() < deadline, [p.read_text() for p in logs]
+            assert all(p.poll() is None for p in procs), [p.read_text() for p in logs]
+            time.sleep(0.2)
+    results = [p.communicate(timeout=120) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], [p.read_text() for p in logs]
+    assert "2 archived" in results[0][0] and "1 archived" in results[1][0], results
+    m = json.loads((out / "manifest.json").read_text())
+    assert sorted(e["name"] for e in m["entries"]) == ["flag", "shot_a", "shot_b"]
+
+
+def test_a_model_written_before_a_crash_is_reused(caches, tmp_path: Path) -> None:
+    from vcm.archive import tasks
+    from vcm.formats import read_sequence
+
+    out = tmp_path / "archive"
+    (out / "models").mkdir(parents=True)
+    # What a run leaves when it dies right after training: the model files, no manifest.
+    settings = tasks.Settings(epochs=1, config=json.loads((tmp_path / "light.json").read_text()))
+    topo = read_sequence(caches["flag"]).topology.hash()
+    res = tasks.fit_model(topo, [str(caches["flag"])], str(out), settings)
+    assert res["ok"], res
+    assert not (out / "manifest.json").exists() and (out / res["encoder"]).is_file()
+    code, stdout, err = run("archive", caches["flag"], "-o", out)
+    assert code == 0, err
+    assert "1 archived" in stdout and "0 model(s) trained" in stdout, stdout
+    assert "reusing the model an interrupted run trained" in err, err
+    m = json.loads((out / "manifest.json").read_text())
+    assert list(m["models"].values()) == [res["model"]] == [m["entries"][0]["model"]]
+    # The decoder stays, the encoder kept for the crash is removed: nothing orphaned.
+    assert [p.name for p in (out / "models").iterdir()] == [Path(res["model"]).name]
+
+
+def test_kill_9_then_rerun_resumes(caches, tmp_path: Path) -> None:
+    out = tmp_path / "archive"
+    with open(tmp_path / "run.err", "w") as f:
+        proc = vcm_process("archive", caches["flag"], caches["shot_a"], caches["shot_b"], "-o",
+                           out, "--time-budget", "8", *light(tmp_path), stderr=f)
+    manifest = out / "manifest.json"
+    deadline = time.monotonic() + 90
+    while not (manifest.exists() and json.loads(manifest.read_text())["entries"]):
+        assert proc.poll() is None and time.monotonic() < deadline, (tmp_path / "run.err").read_text()
+        time.sleep(0.1)
+    assert proc.poll() is None, "finished before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    before = {e["name"]: e for e in json.loads(manifest.read_text())["entries"]}
+    stamps = {n: (out / e["stream"]).stat().st_mtime_ns for n, e in before.items()}
+    models_before = {p.name for p in (out / "models").glob("*.vcmm")}
+    code, stdout, err = run("archive", caches["flag"], caches["shot_a"], caches["shot_b"], "-o",
+                            out, "--time-budget", "4", *light(tmp_path))
+    assert code == 0, err
+    assert f"{3 - len(before)} archived, {len(before)} unchanged" in stdout, stdout
+    m = json.loads(manifest.read_text())
+    assert sorted(e["name"] for e in m["entries"]) == ["flag", "shot_a", "shot_b"]
+    assert stamps == {n: (out / before[n]["stream"]).stat().st_mtime_ns for n in before}
+    # Every model file is the manifest's (those written before the kill were reused).
+    files = {p.name for p in (out / "models").iterdir()}
+    assert files == {Path(r).name for r in m["models"].values()} and len(files) == 2, files
+    assert models_before <= files

@@ -249,6 +249,7 @@ class _Batch:
         self.total = len(todo)
         if not todo:
             self.save()
+            self._finish({})
             return
 
         # 1. Open every source that needs work: its topology.
@@ -319,7 +320,10 @@ class _Batch:
         # The run completed: the encoders kept for a crash are no longer needed, and temporary
         # files are left only by runs that died (a worker of one that is still going would
         # fail to rename its file: harmless).
+        # A topology this run did not cover keeps its encoder for the run that will.
+        covered = set(groups) | {e.topology_hash for e in self.result.skipped}
         leftovers = [os.path.join(self.directory, rel) for rel in self.encoder_files]
+        leftovers += [os.path.join(self.directory, tasks.encoder_file(t)) for t in covered]
         leftovers += [str(p) for p in Path(self.directory).glob(".*.vcm.partial")]
         leftovers += [str(p) for p in Path(self.directory).glob(".vcm-*.part")]
         for path in leftovers:

@@ -192,15 +192,15 @@ def compress_stream(seq: MeshSequence, bundle: Any, path: str, bound: float,
                     settings: Settings) -> Any:
     """The one call into the codec: an error-bounded stream of ``seq`` at ``path``; returns the
     codec's report (``bpvf``, ``mean_error``)."""
-    from vcm.codec import compress
+    from vcm.codec import CallableModel, compress
+    from vcm.codec.latent_codec import CodecParams
 
+    model = CallableModel(bundle.encode, bundle.decode, bundle.latent_shape,
+                          model_hash=bundle.decoder_hash, topology_hash=bundle.topology_hash)
+    params = CodecParams(max_error=bound, chunk_frames=CHUNK, frame_rate=seq.frame_rate)
     return compress(
-        seq.chunks(CHUNK), bundle.encode, bundle.decode, path,
-        topology_hash=bytes.fromhex(seq.topology.hash()),
-        model_hash=bytes.fromhex(bundle.decoder_hash), n_vertices=seq.n_vertices,
-        latent_shape=bundle.latent_shape, max_error=bound, chunk_frames=CHUNK,
-        embedded_model=bundle.decoder_only_bytes() if settings.embed_model else None,
-        frame_rate=seq.frame_rate)
+        seq.chunks(CHUNK), model, path, params, topology=seq.topology,
+        embedded_model=bundle.decoder_only_bytes() if settings.embed_model else None)
 
 
 def verify_stream(path: str, bundle: Any, seq: MeshSequence) -> float:
@@ -209,7 +209,7 @@ def verify_stream(path: str, bundle: Any, seq: MeshSequence) -> float:
 
     worst = 0.0
     # The stream was written with CHUNK-frame chunks, so its blocks line up with the source's.
-    decoded = open_stream(path).frames(bundle.decode)
+    decoded = open_stream(path).frames(bundle.decode, topology=bundle.topology)
     for start, block in seq.chunks(CHUNK):
         start2, dec = next(decoded, (None, None))
         if start != start2 or dec.shape != block.shape:

@@ -137,12 +137,6 @@ def parse_positions(data: bytes, name: str, first: MeshData, first_name: str) ->
     return frame.positions
 
 
-def read_mesh(path: str | os.PathLike[str]) -> tuple[np.ndarray, Topology]:
-    """Positions ``[V, 3]`` float32 and topology of one Gmsh/VTK file."""
-    frame = read_file(os.fspath(path))
-    return frame.positions, frame.topology
-
-
 def _cells_for_meshio(topology: Topology) -> list[tuple[str, np.ndarray]]:
     kind = topology.kind
     if kind is CellKind.POLYGON:
@@ -192,17 +186,6 @@ def make_encoder_for(ext: str) -> EncoderFactory:
         return encode
 
     return make_encoder
-
-
-def write_mesh(path: str | os.PathLike[str], positions: np.ndarray, topology: Topology,
-               attributes: dict[str, np.ndarray] | None = None) -> None:
-    """Write one Gmsh/VTK file atomically (format from the extension)."""
-    from vcm.formats.atomic import atomic_write
-
-    ext = os.path.splitext(os.fspath(path))[1].lower()
-    data = make_encoder_for(ext)(topology)(positions, attributes)
-    with atomic_write(path) as f:
-        f.write(data)
 
 
 for _ext, _name, _desc in ((".msh", "msh", "Gmsh mesh (meshio)"),

@@ -18,7 +18,6 @@ of the file is vertex ``i`` of the mesh.
 
 from __future__ import annotations
 
-import os
 import re
 import warnings
 
@@ -294,13 +293,6 @@ def parse_positions(data: bytes, name: str, first: MeshData, first_name: str) ->
     return _positions(vlines, name)[0]
 
 
-def read_mesh(path: str | os.PathLike[str]) -> tuple[np.ndarray, Topology]:
-    """Positions ``[V, 3]`` float32 and topology of one OBJ file."""
-    with open(path, "rb") as f:
-        frame = parse(f.read(), os.fspath(path))
-    return frame.positions, frame.topology
-
-
 def _face_block(topology: Topology) -> bytes:
     kind = topology.kind
     if kind is CellKind.EDGE:
@@ -343,7 +335,6 @@ def make_encoder(topology: Topology) -> Encoder:
     return encode
 
 
-
 FORMAT = FrameFormat(
     name="obj",
     extensions=(".obj",),
@@ -354,6 +345,3 @@ FORMAT = FrameFormat(
     description="Wavefront OBJ (v/f lines; quads and n-gons kept)",
 )
 register(FORMAT)
-
-#: Write one mesh file atomically: ``write_mesh(path, positions, topology, attributes=None)``.
-write_mesh = FORMAT.write_mesh

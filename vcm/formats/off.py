@@ -6,7 +6,6 @@ Indices are 0-based; vertex order is kept.
 from __future__ import annotations
 
 import hashlib
-import os
 import re
 
 import numpy as np
@@ -145,13 +144,6 @@ def parse_positions(data: bytes, name: str, first: MeshData, first_name: str) ->
     return _vertices(word, vrows, name)[0]
 
 
-def read_mesh(path: str | os.PathLike[str]) -> tuple[np.ndarray, Topology]:
-    """Positions ``[V, 3]`` float32 and topology of one OFF file."""
-    with open(path, "rb") as f:
-        frame = parse(f.read(), os.fspath(path))
-    return frame.positions, frame.topology
-
-
 def make_encoder(topology: Topology) -> Encoder:
     """An ``encode(positions, attributes) -> bytes`` writing ascii OFF (``%.9g``)."""
     if topology.kind not in (CellKind.TRIANGLE, CellKind.QUAD, CellKind.POLYGON):
@@ -178,7 +170,6 @@ def make_encoder(topology: Topology) -> Encoder:
     return encode
 
 
-
 FORMAT = FrameFormat(
     name="off",
     extensions=(".off",),
@@ -189,6 +180,3 @@ FORMAT = FrameFormat(
     description="Object File Format, ascii",
 )
 register(FORMAT)
-
-#: Write one mesh file atomically: ``write_mesh(path, positions, topology, attributes=None)``.
-write_mesh = FORMAT.write_mesh

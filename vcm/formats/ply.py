@@ -10,7 +10,6 @@ property (``vertex_indices`` or ``vertex_index``) gives the cells; with no face 
 
 from __future__ import annotations
 
-import os
 import struct
 from typing import Any
 
@@ -306,13 +305,6 @@ def parse_positions(data: bytes, name: str, first: MeshData, first_name: str) ->
     return frame.positions
 
 
-def read_mesh(path: str | os.PathLike[str]) -> tuple[np.ndarray, Topology]:
-    """Positions ``[V, 3]`` float32 and topology of one PLY file."""
-    with open(path, "rb") as f:
-        frame = parse(f.read(), os.fspath(path))
-    return frame.positions, frame.topology
-
-
 def _polygon_records(cells: np.ndarray, sizes: np.ndarray) -> bytes:
     """``uchar count, int32 * count`` records for variable-size faces, vectorised."""
     rec = 1 + 4 * sizes.astype(np.int64)
@@ -372,7 +364,6 @@ def make_encoder(topology: Topology) -> Encoder:
     return encode
 
 
-
 FORMAT = FrameFormat(
     name="ply",
     extensions=(".ply",),
@@ -383,6 +374,3 @@ FORMAT = FrameFormat(
     description="Stanford PLY (ascii/binary read, binary little-endian write)",
 )
 register(FORMAT)
-
-#: Write one mesh file atomically: ``write_mesh(path, positions, topology, attributes=None)``.
-write_mesh = FORMAT.write_mesh
