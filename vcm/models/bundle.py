@@ -458,7 +458,11 @@ class ModelBundle:
                 if size > MAX_BUNDLE_BYTES:
                     raise InputError(f"model bundle of {size} bytes exceeds the "
                                      f"{MAX_BUNDLE_BYTES}-byte cap", path)
-                data = f.read(MAX_BUNDLE_BYTES + 1)
+                # read(n) would reserve n bytes up front: read what the file holds.
+                data = f.read()
+                if len(data) > MAX_BUNDLE_BYTES:
+                    raise InputError("model bundle grew past the "
+                                     f"{MAX_BUNDLE_BYTES}-byte cap while being read", path)
         except OSError as exc:
             raise InputError(f"cannot read model bundle ({exc.strerror})", path) from exc
         return cls.from_bytes(data, path)

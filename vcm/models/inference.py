@@ -16,6 +16,8 @@ Different CPU families may still round differently (onnxruntime picks SIMD kerne
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -37,7 +39,7 @@ def default_threads() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def make_session(model: bytes, threads: int | None = None, *, what: str = "model",
+def make_session(model: bytes, threads: int | None = None, *, what: str = "ONNX",
                  path: str | os.PathLike[str] | None = None,
                  signature: tuple[Sequence[TensorSpec], Sequence[TensorSpec]] | None = None):
     """An ``onnxruntime.InferenceSession`` on the CPU for serialized ONNX ``model`` bytes,
@@ -61,8 +63,11 @@ def make_session(model: bytes, threads: int | None = None, *, what: str = "model
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     opts.log_severity_level = 3
     try:
-        return ort.InferenceSession(model, sess_options=opts,
-                                    providers=["CPUExecutionProvider"])
+        # onnxruntime prints an "EP Error" banner to stdout when creation fails (then retries):
+        # keep it off the user's output, the refusal below is the one line.
+        with contextlib.redirect_stdout(io.StringIO()):
+            return ort.InferenceSession(model, sess_options=opts,
+                                        providers=["CPUExecutionProvider"])
     except Exception as exc:  # onnxruntime's own exception types (Fail, InvalidGraph, ...)
         raise StreamError(f"{what} graph is invalid ({_first_line(exc)})",
                           "<bytes>" if path is None else path) from None
@@ -75,7 +80,7 @@ def _first_line(exc: BaseException) -> str:
 
 def run_chunked(session, x: np.ndarray, chunk: int = DEFAULT_CHUNK,
                 callback: Callable[[int], None] | None = None, *, workers: int = 1,
-                out_shape: Sequence[int] | None = None, what: str = "model",
+                out_shape: Sequence[int] | None = None, what: str = "ONNX",
                 path: str | os.PathLike[str] | None = None) -> np.ndarray:
     """Run a one-input, one-output session over axis 0 of ``x`` in chunks of ``chunk`` rows.
 

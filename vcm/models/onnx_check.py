@@ -57,32 +57,33 @@ FLOAT = 1
 _DEFAULT_DOMAINS = ("", "ai.onnx")
 
 # Field kinds: "int" (varint, kept), "ints"/"f32s"/"f64s" (repeated scalars, packed or not;
-# skipped), "f32" (fixed32, skipped), "str"/"bytes" (length-delimited; "str" is kept),
+# skipped), "f32" (fixed32, skipped), "str"/"text" (protobuf strings: must be UTF-8, as
+# onnxruntime decodes them in its messages; "str" is kept), "bytes" (skipped),
 # "refuse:<why>" (the exporter never writes it), or a message name (parsed recursively).
 _SCHEMA: dict[str, dict[int, tuple[str, str]]] = {
     "Model": {1: ("ir_version", "int"), 8: ("opset_import", "OperatorSetId"),
               2: ("producer_name", "str"), 3: ("producer_version", "str"),
-              4: ("domain", "str"), 5: ("model_version", "int"), 6: ("doc_string", "bytes"),
+              4: ("domain", "str"), 5: ("model_version", "int"), 6: ("doc_string", "text"),
               7: ("graph", "Graph"), 14: ("metadata_props", "StringString"),
               20: ("training_info", "refuse:training info"),
               25: ("functions", "refuse:local functions"),
               26: ("configuration", "refuse:device configurations")},
     "OperatorSetId": {1: ("domain", "str"), 2: ("version", "int")},
-    "StringString": {1: ("key", "bytes"), 2: ("value", "bytes")},
-    "Graph": {1: ("node", "Node"), 2: ("name", "bytes"), 5: ("initializer", "Tensor"),
-              15: ("sparse_initializer", "SparseTensor"), 10: ("doc_string", "bytes"),
+    "StringString": {1: ("key", "text"), 2: ("value", "text")},
+    "Graph": {1: ("node", "Node"), 2: ("name", "text"), 5: ("initializer", "Tensor"),
+              15: ("sparse_initializer", "SparseTensor"), 10: ("doc_string", "text"),
               11: ("input", "ValueInfo"), 12: ("output", "ValueInfo"),
               13: ("value_info", "ValueInfo"), 14: ("quantization_annotation", "TensorAnnotation"),
               16: ("metadata_props", "StringString")},
-    "TensorAnnotation": {1: ("tensor_name", "bytes"),
+    "TensorAnnotation": {1: ("tensor_name", "text"),
                          2: ("quant_parameter_tensor_names", "StringString")},
-    "Node": {1: ("input", "bytes"), 2: ("output", "bytes"), 3: ("name", "bytes"),
-             4: ("op_type", "str"), 7: ("domain", "str"), 8: ("overload", "bytes"),
-             5: ("attribute", "Attribute"), 6: ("doc_string", "bytes"),
+    "Node": {1: ("input", "text"), 2: ("output", "text"), 3: ("name", "text"),
+             4: ("op_type", "str"), 7: ("domain", "str"), 8: ("overload", "text"),
+             5: ("attribute", "Attribute"), 6: ("doc_string", "text"),
              9: ("metadata_props", "StringString"),
              10: ("device_configurations", "refuse:device configurations")},
     "Attribute": {1: ("name", "str"), 21: ("ref_attr_name", "refuse:attribute references"),
-                  13: ("doc_string", "bytes"), 20: ("type", "int"), 2: ("f", "f32"),
+                  13: ("doc_string", "text"), 20: ("type", "int"), 2: ("f", "f32"),
                   3: ("i", "int"), 4: ("s", "bytes"), 5: ("t", "Tensor"), 6: ("g", "Graph"),
                   22: ("sparse_tensor", "SparseTensor"), 14: ("tp", "Type"),
                   7: ("floats", "f32s"), 8: ("ints", "ints"), 9: ("strings", "bytes"),
@@ -90,28 +91,28 @@ _SCHEMA: dict[str, dict[int, tuple[str, str]]] = {
                   23: ("sparse_tensors", "SparseTensor"), 15: ("type_protos", "Type")},
     "Tensor": {1: ("dims", "ints"), 2: ("data_type", "int"), 3: ("segment", "Segment"),
                4: ("float_data", "f32s"), 5: ("int32_data", "ints"), 6: ("string_data", "bytes"),
-               7: ("int64_data", "ints"), 8: ("name", "str"), 12: ("doc_string", "bytes"),
+               7: ("int64_data", "ints"), 8: ("name", "str"), 12: ("doc_string", "text"),
                9: ("raw_data", "bytes"), 13: ("external_data", "StringString"),
                14: ("data_location", "int"), 10: ("double_data", "f64s"),
                11: ("uint64_data", "ints"), 16: ("metadata_props", "StringString")},
     "Segment": {1: ("begin", "int"), 2: ("end", "int")},
     "SparseTensor": {1: ("values", "Tensor"), 2: ("indices", "Tensor"), 3: ("dims", "ints")},
-    "ValueInfo": {1: ("name", "str"), 2: ("type", "Type"), 3: ("doc_string", "bytes"),
+    "ValueInfo": {1: ("name", "str"), 2: ("type", "Type"), 3: ("doc_string", "text"),
                   4: ("metadata_props", "StringString")},
     "Type": {1: ("tensor_type", "TypeTensor"), 4: ("sequence_type", "TypeElem"),
              5: ("map_type", "TypeMap"), 9: ("optional_type", "TypeElem"),
              8: ("sparse_tensor_type", "TypeTensor"), 7: ("opaque_type", "TypeOpaque"),
-             6: ("denotation", "bytes")},
+             6: ("denotation", "text")},
     "TypeTensor": {1: ("elem_type", "int"), 2: ("shape", "Shape")},
     "TypeElem": {1: ("elem_type", "Type")},
     "TypeMap": {1: ("key_type", "int"), 2: ("value_type", "Type")},
-    "TypeOpaque": {1: ("domain", "bytes"), 2: ("name", "bytes")},
+    "TypeOpaque": {1: ("domain", "text"), 2: ("name", "text")},
     "Shape": {1: ("dim", "Dim")},
-    "Dim": {1: ("dim_value", "int"), 2: ("dim_param", "str"), 3: ("denotation", "bytes")},
+    "Dim": {1: ("dim_value", "int"), 2: ("dim_param", "str"), 3: ("denotation", "text")},
 }
 # Wire types each kind may arrive with (repeated scalars: unpacked or packed).
 _WIRE = {"int": (0,), "ints": (0, 2), "f32": (5,), "f32s": (5, 2), "f64s": (1, 2),
-         "str": (2,), "bytes": (2,)}
+         "str": (2,), "text": (2,), "bytes": (2,)}
 
 Message = dict[str, list]
 
@@ -162,12 +163,17 @@ class _Reader:
         if depth > MAX_DEPTH:
             raise GraphError(f"messages nested deeper than {MAX_DEPTH}")
         schema = _SCHEMA[kind]
+        buf = self.buf
         out: Message = {}
         while pos < end:
             self.fields += 1
             if self.fields > MAX_FIELDS:
                 raise GraphError(f"more than {MAX_FIELDS} protobuf fields")
-            key, pos = self.varint(pos, end)
+            key = buf[pos]
+            if key < 0x80:  # one-byte keys (fields 1..15) are nearly all of them
+                pos += 1
+            else:
+                key, pos = self.varint(pos, end)
             number, wire = key >> 3, key & 7
             if number not in schema:
                 raise GraphError(f"unknown field {number} in {kind}Proto")
@@ -188,15 +194,19 @@ class _Reader:
                 pos += size
                 value = None
             else:
-                size, pos = self.varint(pos, end)
+                size = buf[pos] if pos < end else 0x80
+                if size < 0x80:
+                    pos += 1
+                else:
+                    size, pos = self.varint(pos, end)
                 if size > end - pos:
                     raise GraphError(f"{kind}Proto.{name} runs past the end of its message")
                 start, pos = pos, pos + size
                 if fkind in _SCHEMA:
                     value = self.message(fkind, start, pos, depth + 1)
-                elif fkind == "str":
+                elif fkind in ("str", "text"):
                     try:
-                        value = bytes(self.buf[start:pos]).decode("utf-8")
+                        value = str(self.buf[start:pos], "utf-8")
                     except UnicodeDecodeError:
                         raise GraphError(f"{kind}Proto.{name} is not UTF-8") from None
                 else:  # bytes or packed scalars: not needed, only bounded
