@@ -60,7 +60,10 @@ def random_params(layer, seed=0):
     return layer
 
 
-@pytest.mark.parametrize("order", ["gather", "basis", "kernel"])
+ALL_ORDERS = ["gather", "basis", "kernel", "csr_gather", "csr_basis"]
+
+
+@pytest.mark.parametrize("order", ALL_ORDERS)
 @pytest.mark.parametrize("direction", ["down", "up"])
 def test_conv_matches_naive_loop(level, order, direction):
     if direction == "down":
@@ -139,23 +142,24 @@ def gradcheck_module(module, x):
     return torch.autograd.gradcheck(f, (x, *params), eps=1e-6, atol=1e-5)
 
 
-@pytest.mark.parametrize("order", ["gather", "basis", "kernel"])
+@pytest.mark.parametrize("order", ALL_ORDERS)
 def test_conv_gradcheck(level, order):
     conv = VCConv(2, 3, level.down_index, level.down_mask, level.n_in, 3, order=order).double()
     x = torch.randn(level.n_in, 2, 2, dtype=torch.float64, requires_grad=True)
     assert gradcheck_module(conv, x)
 
 
-@pytest.mark.parametrize("order", ["gather", "basis", "kernel"])
+@pytest.mark.parametrize("order", ALL_ORDERS)
 def test_transconv_gradcheck(level, order):
     conv = VCTransConv(3, 2, level.up_index, level.up_mask, level.n_out, 3, order=order).double()
     x = torch.randn(level.n_out, 2, 3, dtype=torch.float64, requires_grad=True)
     assert gradcheck_module(conv, x)
 
 
+@pytest.mark.parametrize("csr", [True, False])
 @pytest.mark.parametrize("cls,channels", [(VDDownRes, (2, 3)), (VDDownRes, (3, 3)),
                                           (VDUpRes, (3, 2)), (VDUpRes, (2, 2))])
-def test_res_gradcheck(level, cls, channels):
+def test_res_gradcheck(level, cls, channels, csr):
     if cls is VDDownRes:
         args = (level.down_index, level.down_mask, level.n_in)
         n = level.n_in
@@ -164,6 +168,7 @@ def test_res_gradcheck(level, cls, channels):
         n = level.n_out
     # rho away from 0 (|rho| has a kink there), C random.
     res = random_params(cls(*channels, *args).double())
+    res.pool.use_csr = csr
     with torch.no_grad():
         for r in res.pool.rhos:
             r.copy_(r.abs() + 0.5)
@@ -171,13 +176,15 @@ def test_res_gradcheck(level, cls, channels):
     assert gradcheck_module(res, x)
 
 
+@pytest.mark.parametrize("csr", [True, False])
 @pytest.mark.parametrize("cls", [VDPool, VDUnpool])
-def test_pool_matches_naive_and_preserves_constants(level, cls):
+def test_pool_matches_naive_and_preserves_constants(level, cls, csr):
     if cls is VDPool:
         idx, msk, n_in = level.down_index, level.down_mask, level.n_in
     else:
         idx, msk, n_in = level.up_index, level.up_mask, level.n_out
     pool = random_params(cls(idx, msk, n_in).double())
+    pool.use_csr = csr
     x = torch.randn(n_in, 2, 3, dtype=torch.float64)
     torch.testing.assert_close(pool(x), naive_pool(x, idx, msk, pool.density_dense()))
     const = torch.full((n_in, 2, 3), 2.5, dtype=torch.float64)
@@ -204,3 +211,58 @@ def test_cost_model_prefers_basis_order_for_wide_upsampling():
     conv = VCTransConv(64, 2, idx, np.ones_like(idx, bool), 4, basis_size=8)
     c = conv.costs()
     assert c["basis"] < c["gather"]
+
+
+def _real_level():
+    """Level 1 of a 30 x 24 grid with a 12-neighbour cap (uneven rows, three width groups)."""
+    n, e = grid_edges(30, 24)
+    return build_hierarchy(n, e, 2).levels[1]
+
+
+@pytest.mark.parametrize("direction", ["down", "up"])
+def test_sparse_training_path_equals_old_formula_float32(direction):
+    """The CSR orders (training default) give the old index_select + bmm results (values and
+    every gradient) to 1e-5 in float32, on tables with several width groups."""
+    lv = _real_level()
+    if direction == "down":
+        idx, msk, n_in, cls = lv.down_index, lv.down_mask, lv.n_in, VCConv
+    else:
+        idx, msk, n_in, cls = lv.up_index, lv.up_mask, lv.n_out, VCTransConv
+    torch.manual_seed(0)
+    ref = cls(16, 8, idx, msk, n_in, basis_size=8, order="gather")
+    assert ref.n_groups > 1 or direction == "up"
+    x = torch.randn(n_in, 16, 16)
+    gy = torch.randn(ref.n_out, 16, 8)
+    results = {}
+    for order in ALL_ORDERS:
+        conv = cls(16, 8, idx, msk, n_in, basis_size=8, order=order)
+        conv.load_state_dict(ref.state_dict())
+        xi = x.clone().requires_grad_(True)
+        y = conv(xi)
+        y.backward(gy)
+        results[order] = (y.detach(), xi.grad, conv.basis.grad,
+                          torch.cat([a.grad.reshape(-1) for a in conv.alphas]))
+    for order in ALL_ORDERS:
+        for a, b in zip(results[order], results["gather"], strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5 * float(b.abs().max()))
+    pool_res = []
+    for csr in (True, False):
+        res = VDDownRes(16, 8, idx, msk, n_in)
+        torch.manual_seed(1)
+        random_params(res)
+        res.pool.use_csr = csr
+        xi = x.clone().requires_grad_(True)
+        res(xi).backward(gy)
+        pool_res.append((res(xi).detach(), xi.grad, res.c.grad,
+                         torch.cat([r.grad.reshape(-1) for r in res.pool.rhos])))
+    for a, b in zip(*pool_res, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5 * float(b.abs().max()))
+
+
+def test_training_orders_are_sparse_and_export_orders_are_not(level):
+    from vcm.models.vc_conv import CSR_ORDERS, ORDERS
+
+    conv = VCConv(3, 16, level.down_index, level.down_mask, level.n_in, 8)
+    assert conv.order in CSR_ORDERS
+    assert conv.cheapest(training=False) in ORDERS
+    assert conv.cheapest(training=True, orders=ORDERS) in ORDERS

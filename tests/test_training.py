@@ -136,3 +136,18 @@ def test_real_sequence_short_training():
     tr = Trainer(p, topo, seed=0)
     tr.fit(time_budget=40, progress=False)
     assert tr.best_val < 0.5 * tr.initial_val
+
+
+def test_validation_is_the_last_block_by_default_and_random_on_request():
+    p, topo = wave_frames(t=30), grid_topology(10, 9)
+    block = Trainer(p, topo, SMALL, val_fraction=0.2, batch_size=8)
+    assert block.val_split == "block"
+    np.testing.assert_array_equal(block.val_idx, np.arange(24, 30))
+    np.testing.assert_array_equal(block.train_idx, np.arange(24))
+    rand = Trainer(p, topo, SMALL, val_fraction=0.2, val_split="random", batch_size=8)
+    assert len(rand.val_idx) == 6 and not np.array_equal(rand.val_idx, block.val_idx)
+    assert set(rand.val_idx).isdisjoint(rand.train_idx)
+    with pytest.raises(ValueError):
+        Trainer(p, topo, SMALL, val_split="bogus")
+    b = train(p, topo, SMALL, epochs=1, progress=False, batch_size=8, val_split="random")
+    assert b.metadata["training"]["val_split"] == "random"

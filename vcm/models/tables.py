@@ -59,3 +59,42 @@ def group_tables(index: np.ndarray, mask: np.ndarray, max_groups: int = MAX_GROU
         out.append((rows.astype(np.int64), np.where(mask[rows, :k], index[rows, :k], 0),
                     mask[rows, :k]))
     return out
+
+
+def table_entries(groups: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The valid entries of grouped tables as ``(row, col, flat)``, sorted by ``(row, col)``.
+
+    ``flat`` is the entry's position in the concatenation of the groups' ``[n_g * K_g]``
+    row-major tables (so per-entry parameters stored per group, like ``alpha``, can be
+    gathered into entry order with one index)."""
+    rows, cols, flat = [], [], []
+    offset = 0
+    for r, idx, msk in groups:
+        n_g, k_g = idx.shape
+        i, k = np.nonzero(msk)
+        rows.append(r[i])
+        cols.append(idx[i, k])
+        flat.append(offset + i * k_g + k)
+        offset += n_g * k_g
+    row, col, pos = (np.concatenate(a).astype(np.int64) for a in (rows, cols, flat))
+    order = np.lexsort((col, row))
+    return row[order], col[order], pos[order]
+
+
+def csr_structure(row: np.ndarray, col: np.ndarray, n_rows: int, n_cols: int
+                  ) -> dict[str, np.ndarray]:
+    """CSR index arrays of a sparse matrix with entries ``(row, col)`` (sorted by row), and of
+    its transpose: ``crow``, ``col``; ``t_perm`` (entry order of the transpose), ``t_crow``,
+    ``t_col``."""
+    row = np.asarray(row, np.int64)
+    col = np.asarray(col, np.int64)
+    if row.size and np.any(np.diff(row) < 0):
+        raise ValueError("entries must be sorted by row")
+    crow = np.zeros(n_rows + 1, np.int64)
+    np.cumsum(np.bincount(row, minlength=n_rows), out=crow[1:])
+    t_perm = np.lexsort((row, col))
+    t_crow = np.zeros(n_cols + 1, np.int64)
+    np.cumsum(np.bincount(col, minlength=n_cols), out=t_crow[1:])
+    return {"crow": crow, "col": col, "t_perm": t_perm, "t_crow": t_crow,
+            "t_col": row[t_perm]}

@@ -40,6 +40,8 @@ from vcm.models.normalisation import GLOBAL_VALUES, Normalisation
 
 #: Wall-clock budget when neither ``epochs`` nor ``time_budget`` is given (seconds).
 DEFAULT_TIME_BUDGET = 480.0
+#: Validation-frame choices (see :class:`Trainer`).
+VAL_SPLITS = ("block", "random")
 #: Epoch cap when only a time budget is given.
 MAX_EPOCHS = 5000
 DEFAULT_LR = 1e-3
@@ -140,8 +142,13 @@ class Trainer:
     """Lower-level training driver; :func:`train` wraps it.
 
     Args:
-        positions: ``[T, V, 3]`` frames (all of them; a seeded random ``val_fraction`` is held
-            out for validation).
+        positions: ``[T, V, 3]`` frames (all of them; ``val_fraction`` of them is held out
+            for validation and decides which weights are kept).
+        val_split: which frames are held out: ``"block"`` (default): the last ``val_fraction``
+            of the frames, one contiguous block, so the kept weights are those that
+            extrapolate to poses not seen in training (the paper held out whole sequences);
+            ``"random"``: a seeded random subset (rewards interpolation between neighbouring
+            frames, the behaviour before 2026-12-15).
         topology: the mesh.
         config: architecture (defaults: :class:`ModelConfig`).
         lr: peak learning rate; schedule: ``"cosine"`` (default), ``"paper"``, ``"constant"``.
@@ -159,7 +166,8 @@ class Trainer:
 
     def __init__(self, positions: np.ndarray, topology: Topology,
                  config: ModelConfig | None = None, *, val_fraction: float = 0.1,
-                 lr: float | None = None, schedule: str = "cosine", batch_size: int = 16,
+                 val_split: str = "block", lr: float | None = None, schedule: str = "cosine",
+                 batch_size: int = 16,
                  laplacian_weight: float = 0.0, mixup: float = 0.5, seed: int = 0,
                  latent_names: Mapping[int, str] | None = None,
                  device: str | None = None, log: Callable[[str], None] | None = None) -> None:
@@ -196,7 +204,12 @@ class Trainer:
         rng = np.random.default_rng(self.seed)
         n_val = int(round(val_fraction * t)) if t > 1 else 0
         n_val = min(max(n_val, 1 if val_fraction > 0 and t > 1 else 0), t - 1)
+        if val_split not in VAL_SPLITS:
+            raise ValueError(f"val_split must be one of {VAL_SPLITS}, got {val_split!r}")
+        self.val_split = val_split
         perm = rng.permutation(t)
+        if val_split == "block":
+            perm = np.arange(t)[::-1]
         self.val_idx = np.sort(perm[:n_val])
         self.train_idx = np.sort(perm[n_val:])
         self.norm = Normalisation.fit(self.positions[self.train_idx], self.config.normalisation)
@@ -363,7 +376,7 @@ class Trainer:
             "config": self.config.to_dict(), "seed": self.seed, "schedule": self.schedule,
             "lr": self.lr, "batch_size": self.batch_size,
             "laplacian_weight": self.laplacian_weight, "mixup": self.mixup,
-            "val_idx": self.val_idx, "train_idx": self.train_idx,
+            "val_split": self.val_split, "val_idx": self.val_idx, "train_idx": self.train_idx,
             "model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
             "epoch": self.epoch, "step": self.step, "elapsed": self.elapsed,
             "best_val": self.best_val, "best_epoch": self.best_epoch,
@@ -389,8 +402,9 @@ class Trainer:
         try:
             if st["topology_hash"] != self.topology.hash():
                 raise TopologyMismatchError("checkpoint was made for another mesh", path)
-            if st["n_frames"] != self.positions.shape[0] or ModelConfig.from_dict(
-                    st["config"]) != self.config:
+            if (st["n_frames"] != self.positions.shape[0]
+                    or ModelConfig.from_dict(st["config"]) != self.config
+                    or not np.array_equal(st["val_idx"], self.val_idx)):
                 raise InputError("checkpoint was made for other frames or another config",
                                  path)
             self.model.load_state_dict(st["model"])
@@ -428,6 +442,7 @@ class Trainer:
         meta = {
             "data_sha256": data_hash, "n_frames": int(self.positions.shape[0]),
             "train_frames": int(len(self.train_idx)), "val_frames": int(len(self.val_idx)),
+            "val_split": self.val_split,
             "epochs": int(self.epoch), "steps": int(self.step), "best_epoch": self.best_epoch,
             "seconds": round(self.elapsed, 2), "val_error": self.best_val,
             "val_error_percent_bbox": self.percent(self.best_val),
@@ -450,7 +465,7 @@ class Trainer:
 
 
 def train(positions: np.ndarray, topology: Topology, config: ModelConfig | None = None, *,
-          val_fraction: float = 0.1, epochs: int | None = None,
+          val_fraction: float = 0.1, val_split: str = "block", epochs: int | None = None,
           time_budget: float | None = None, lr: float | None = None, schedule: str = "cosine",
           batch_size: int = 16, laplacian_weight: float = 0.0, mixup: float = 0.5, seed: int = 0,
           latent_names: Mapping[int, str] | None = None, resume: str | os.PathLike[str] | None = None,
@@ -460,11 +475,13 @@ def train(positions: np.ndarray, topology: Topology, config: ModelConfig | None 
     """Train an autoencoder on ``positions [T, V, 3]`` and return its :class:`ModelBundle`.
 
     Defaults (no flags) train for at most ``DEFAULT_TIME_BUDGET`` seconds with lr 1e-3 and a
-    cosine schedule, stop early on a validation plateau, and keep the best-validation weights.
+    cosine schedule, stop early on a validation plateau, and keep the best-validation weights
+    (validation: the last ``val_fraction`` of the frames, see :class:`Trainer`).
     ``resume`` continues from a checkpoint file written through ``checkpoint`` (the same path
     may be given for both).
     """
-    tr = Trainer(positions, topology, config, val_fraction=val_fraction, lr=lr,
+    tr = Trainer(positions, topology, config, val_fraction=val_fraction, val_split=val_split,
+                 lr=lr,
                  schedule=schedule, batch_size=batch_size, laplacian_weight=laplacian_weight,
                  mixup=mixup, seed=seed, latent_names=latent_names, device=device, log=log)
     if resume is not None and os.path.exists(resume):

@@ -14,20 +14,34 @@ columns. No einsum on the hot path: onnxruntime's Einsum measured 6-12x slower t
 Rows are split into width groups (:mod:`vcm.models.tables`) so padding stays small; ``alpha`` is
 stored per group (``alphas[g]`` is ``[n_g, K_g, M]``), :meth:`VCConv.alpha_dense` gives the
 paper's ``[N, max E, M]`` layout.
+
+Training runs the neighbour aggregation as one sparse (CSR) matrix product instead
+(``csr_gather`` / ``csr_basis`` orders, :class:`CsrMatmul`): the M per-neighbour coefficients
+become the values of a sparse ``[N_out*M, N_in]`` (or ``[N_out, N_in*M]``) matrix, so nothing
+is gathered or padded, the backward pass is the transposed product (no scatter-add), and the
+dense part is one large GEMM with the basis. Measured 2.5-3x faster per training step than
+``index_select`` + ``bmm`` on samba (docs/models.md). Exported graphs never contain it: ONNX
+export and tracing use the gather/basis/kernel orders (same values).
 """
 
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import torch
 from torch import nn
 
-from vcm.models.tables import group_tables
+from vcm.models.tables import csr_structure, group_tables, table_entries
 
-#: Contraction orders (see :meth:`VCConv.costs`).
+#: Contraction orders that export to ONNX (see :meth:`VCConv.costs`).
 ORDERS = ("gather", "basis", "kernel")
+#: Training-only orders: the aggregation as a sparse CSR product (:class:`CsrMatmul`).
+CSR_ORDERS = ("csr_gather", "csr_basis")
+
+# torch marks sparse CSR as beta once per process; the products used here are stable.
+warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
 
 #: Relative cost of one materialised (gathered/permuted) element vs one multiply-add; memory
 #: traffic, not arithmetic, dominates these small per-vertex contractions on CPU.
@@ -35,6 +49,46 @@ MEMORY_WEIGHT = 8
 
 #: Batch size the training-time cost model assumes (the default training batch).
 NOMINAL_BATCH = 16
+
+
+def _exporting() -> bool:
+    """True while torch traces the module (ONNX export): only plain ops may run then."""
+    return torch.jit.is_tracing() or torch.onnx.is_in_onnx_export()
+
+
+class CsrMatmul(torch.autograd.Function):
+    """``y = S @ x`` for a sparse CSR ``S`` with a fixed pattern and learned ``values``.
+
+    Gradients: ``dx = S^T @ dy`` (the transpose's pattern is precomputed, so no scatter-add)
+    and ``dvalues = (dy @ x^T)`` sampled on the pattern (``torch.sparse.sampled_addmm``).
+    """
+
+    @staticmethod
+    def forward(ctx, values: torch.Tensor, x: torch.Tensor, crow: torch.Tensor,  # type: ignore[override]
+                col: torch.Tensor, t_perm: torch.Tensor, t_crow: torch.Tensor,
+                t_col: torch.Tensor) -> torch.Tensor:
+        n_rows = crow.numel() - 1
+        s = torch.sparse_csr_tensor(crow, col, values, (n_rows, x.shape[0]),
+                                    check_invariants=False)
+        ctx.save_for_backward(values, x, crow, col, t_perm, t_crow, t_col)
+        return s @ x
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):  # type: ignore[override]
+        values, x, crow, col, t_perm, t_crow, t_col = ctx.saved_tensors
+        grad = grad.contiguous()
+        n_rows = crow.numel() - 1
+        d_values = d_x = None
+        if ctx.needs_input_grad[1]:
+            st = torch.sparse_csr_tensor(t_crow, t_col, values.index_select(0, t_perm),
+                                         (x.shape[0], n_rows),
+                                         check_invariants=False)
+            d_x = st @ grad
+        if ctx.needs_input_grad[0]:
+            s = torch.sparse_csr_tensor(crow, col, values, (n_rows, x.shape[0]),
+                                        check_invariants=False)
+            d_values = torch.sparse.sampled_addmm(s, grad, x.t(), beta=0.0).values()
+        return d_values, d_x, None, None, None, None, None
 
 
 class _Grouped(nn.Module):
@@ -68,6 +122,23 @@ class _Grouped(nn.Module):
             # int32 tables: exact for any mesh, half the bytes in the exported ONNX files.
             self.register_buffer(f"index{gi}", torch.from_numpy(idx.reshape(-1).astype(np.int32)))
             self.register_buffer(f"mask{gi}", torch.from_numpy(msk.astype(np.float32)))
+        # Valid entries in (row, col) order, for the sparse (CSR) training path.
+        self._entries = table_entries(groups)
+
+    def _csr(self, name: str, row: np.ndarray, col: np.ndarray, value_index: np.ndarray,
+             n_rows: int, n_cols: int) -> None:
+        """Register a CSR pattern ``name`` (not saved in state dicts: derived from the tables)
+        whose values are ``flat_params[value_index]``; entries must be sorted by (row, col)."""
+        st = csr_structure(row, col, n_rows, n_cols)
+        for k, v in st.items():
+            self.register_buffer(f"{name}_{k}", torch.from_numpy(v), persistent=False)
+        self.register_buffer(f"{name}_values", torch.from_numpy(value_index), persistent=False)
+
+    def _csr_apply(self, name: str, flat: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """``S @ x`` with the pattern ``name`` and values gathered from ``flat``."""
+        b = [getattr(self, f"{name}_{k}") for k in ("crow", "col", "t_perm", "t_crow", "t_col")]
+        values = flat.index_select(0, getattr(self, f"{name}_values"))
+        return CsrMatmul.apply(values, x, *b)
 
     def _buf(self, name: str, g: int) -> torch.Tensor:
         return getattr(self, f"{name}{g}")
@@ -123,9 +194,24 @@ class VCConv(_Grouped):
         basis = torch.randn(self.m, self.in_channels, self.out_channels)
         self.basis = nn.Parameter(basis * math.sqrt(2.0 / self.in_channels))
         self.bias = nn.Parameter(torch.zeros(self.out_channels)) if bias else None
-        if order not in ("auto", *ORDERS):
+        if order not in ("auto", *ORDERS, *CSR_ORDERS):
             raise ValueError(f"unknown contraction order {order!r}")
         self.order = self.cheapest(training=True) if order == "auto" else order
+        self._init_csr_orders()
+
+    def _init_csr_orders(self) -> None:
+        row, col, flat = self._entries
+        m = self.m
+        mm = np.arange(m)
+        # csr_gather: rows (output vertex, basis element), cols input vertices.
+        r = (row[:, None] * m + mm).T.reshape(-1)
+        c = np.broadcast_to(col, (m, col.size)).reshape(-1)
+        v = (flat[:, None] * m + mm).T.reshape(-1)
+        o = np.lexsort((c, r))
+        self._csr("g", r[o], c[o], v[o], self.n_out * m, self.n_in)
+        # csr_basis: rows output vertices, cols (input vertex, basis element).
+        self._csr("b", np.repeat(row, m), (col[:, None] * m + mm).reshape(-1),
+                  (flat[:, None] * m + mm).reshape(-1), self.n_out, self.n_in * m)
 
     # ------------------------------------------------------------------ cost model
     def costs(self, batch: int = NOMINAL_BATCH) -> dict[str, float]:
@@ -138,21 +224,28 @@ class VCConv(_Grouped):
                 gathered tensor is M times wider, so it only wins with few input vertices.
         kernel: build ``W [N_out, K, I, O]`` once per batch (one large GEMM), then one
                 contraction; wins with few channels (the first encoder layer, I = 3).
+        csr_gather / csr_basis (training only): gather / basis with the aggregation as one
+                sparse product over the valid entries (``E = sum E_i``, no padding, nothing
+                gathered); only the permuted intermediate is materialised.
         """
         n_i, m, i, o = self.n_in, self.m, self.in_channels, self.out_channels
         nk = sum(n * k for n, k in zip(self.group_sizes, self.widths, strict=True))
-        n_o, w = self.n_out, MEMORY_WEIGHT
+        n_o, w, e = self.n_out, MEMORY_WEIGHT, self.n_edges
         return {
             "gather": nk * m * i + n_o * m * i * o + w * (nk * i + 2 * n_o * m * i),
             "basis": n_i * i * m * o + nk * m * o + w * (2 * n_i * m * o + nk * m * o),
             "kernel": (nk * m * i * o + w * nk * i * o) / batch + nk * i * o
             + w * (2 * nk * i),
+            "csr_gather": e * m * i + n_o * m * i * o + w * (2 * n_o * m * i),
+            "csr_basis": n_i * i * m * o + e * m * o + w * (2 * n_i * m * o),
         }
 
-    def cheapest(self, training: bool = True) -> str:
-        """Cheapest order; at inference the kernel is built once, not per batch."""
+    def cheapest(self, training: bool = True, orders: tuple[str, ...] | None = None) -> str:
+        """Cheapest order among ``orders`` (default: the sparse orders when training, the
+        exportable ones otherwise); at inference the kernel is built once, not per batch."""
         c = self.costs(NOMINAL_BATCH if training else 1 << 30)
-        return min(c, key=c.get)
+        pick = orders or (CSR_ORDERS if training else ORDERS)
+        return min(pick, key=c.get)
 
     def n_parameters(self) -> int:
         """Effective parameter count ``I*O*M + M*sum(E_i) + O`` (padding excluded)."""
@@ -187,20 +280,26 @@ class VCConv(_Grouped):
         """``x [N_in, B, I]`` (vertex-major) -> ``[N_out, B, O]``."""
         n_b = x.shape[1]
         i, o, m = self.in_channels, self.out_channels, self.m
+        order = self.order
+        if order in CSR_ORDERS and _exporting():
+            order = "gather"
+        if order in CSR_ORDERS:
+            y = self._forward_csr(x, order)
+            return y if self.bias is None else y + self.bias
         parts = []
-        if self.order == "basis":
+        if order == "basis":
             bcat = self.basis.permute(1, 0, 2).reshape(i, m * o)
             z = torch.matmul(x, bcat)                                        # [N_in, B, M*O]
             z = z.reshape(-1, n_b, m, o).transpose(1, 2).reshape(-1, m, n_b * o)
         for g in range(self.n_groups):
             idx, k = self._buf("index", g), self.widths[g]
             n_g = self.group_sizes[g]
-            if self.order == "gather":
+            if order == "gather":
                 xg = x.index_select(0, idx).reshape(n_g, k, n_b * i)
                 zg = torch.bmm(self.masked_alpha(g).transpose(1, 2), xg)     # [n_g, M, B*I]
                 zg = zg.reshape(n_g, m, n_b, i).transpose(1, 2).reshape(n_g, n_b, m * i)
                 parts.append(torch.matmul(zg, self.basis.reshape(m * i, o)))
-            elif self.order == "basis":
+            elif order == "basis":
                 zg = z.index_select(0, idx).reshape(n_g, k * m, n_b * o)
                 a = self.masked_alpha(g).reshape(n_g, 1, k * m)
                 parts.append(torch.bmm(a, zg).reshape(n_g, n_b, o))
@@ -212,6 +311,19 @@ class VCConv(_Grouped):
         if self.bias is not None:
             y = y + self.bias
         return y
+
+    def _forward_csr(self, x: torch.Tensor, order: str) -> torch.Tensor:
+        n_b = x.shape[1]
+        i, o, m = self.in_channels, self.out_channels, self.m
+        flat = torch.cat([a.reshape(-1) for a in self.alphas])  # padding is never indexed
+        if order == "csr_gather":
+            z = self._csr_apply("g", flat, x.reshape(self.n_in, n_b * i))  # [N_out*M, B*I]
+            z = z.reshape(self.n_out, m, n_b, i).transpose(1, 2).reshape(self.n_out, n_b, m * i)
+            return torch.matmul(z, self.basis.reshape(m * i, o))
+        bcat = self.basis.permute(1, 0, 2).reshape(i, m * o)
+        z = torch.matmul(x, bcat).reshape(self.n_in, n_b, m, o)           # [N_in, B, M, O]
+        z = z.transpose(1, 2).reshape(self.n_in * m, n_b * o)
+        return self._csr_apply("b", flat, z).reshape(self.n_out, n_b, o)
 
     def extra_repr(self) -> str:
         return (f"{self.in_channels}->{self.out_channels}, N {self.n_in}->{self.n_out}, "

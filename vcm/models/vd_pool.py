@@ -12,7 +12,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from vcm.models.vc_conv import _Grouped
+from vcm.models.vc_conv import _exporting, _Grouped
 
 
 class VDPool(_Grouped):
@@ -30,6 +30,11 @@ class VDPool(_Grouped):
         # Uniform densities at init: the layer starts as a plain average over the neighbourhood.
         self.rhos = nn.ParameterList(
             nn.Parameter(self._buf("mask", g).clone()) for g in range(self.n_groups))
+        # Aggregate as one sparse product (see vc_conv.CsrMatmul); False: index_select + bmm
+        # (what export traces either way).
+        self.use_csr = True
+        row, col, flat = self._entries
+        self._csr("p", row, col, flat, self.n_out, self.n_in)
 
     def n_parameters(self) -> int:
         return self.n_edges
@@ -56,6 +61,10 @@ class VDPool(_Grouped):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """``x [N_in, B, C]`` -> ``[N_out, B, C]``."""
         n_b, c = x.shape[1], x.shape[2]
+        if self.use_csr and not _exporting():
+            flat = torch.cat([self.density(g).reshape(-1) for g in range(self.n_groups)])
+            y = self._csr_apply("p", flat, x.reshape(self.n_in, n_b * c))
+            return y.reshape(self.n_out, n_b, c)
         parts = []
         for g in range(self.n_groups):
             n_g, k = self.group_sizes[g], self.widths[g]
