@@ -116,9 +116,31 @@ def test_corrupt_stream_is_one_line(tmp_path: Path) -> None:
 
 
 def test_bad_option_values(tiny_frames: list[Path], tmp_path: Path) -> None:
-    assert_user_error(["compress", *tiny_frames, "-o", tmp_path / "a.vcm"], "-m")
+    assert_user_error(["compress", *tiny_frames, "-o", tmp_path / "a.vcm", "--lossy"], "-m")
     assert_user_error(["compress", *tiny_frames, "-o", tmp_path / "a.vcm", "--train", "--max-error",
-                       "-1"], "--max-error")
+                       "-1"], "error bound")
+    assert_user_error(["compress", *tiny_frames, "-o", tmp_path / "a.vcm", "--max-error", "x%"],
+                      "error bound")
+    assert not (tmp_path / "a.vcm").exists()
+
+
+def test_compress_without_a_model_is_bounded_and_self_contained(tiny_frames: list[Path],
+                                                                 tmp_path: Path) -> None:
+    import numpy as np
+
+    from vcm.formats import read_sequence
+    from vcm.pipeline import default_max_error
+
+    code, out, err = run("compress", *tiny_frames, "-o", tmp_path / "a.vcm")
+    assert code == 0, err
+    seq = read_sequence(tiny_frames)
+    e = default_max_error(*seq.bbox())
+    assert f"within {e:.4g}" in out and "model: none" in out
+    code, _, err = run("decompress", tmp_path / "a.vcm", "-o", tmp_path / "back.npz")
+    assert code == 0, err
+    back = read_sequence([tmp_path / "back.npz"])
+    assert back.topology.hash() == seq.topology.hash()
+    assert np.abs(back.positions.astype(np.float64) - seq.positions).max() <= e
 
 
 @pytest.mark.parametrize("content,needle", [

@@ -470,11 +470,17 @@ def test_write_errors_leave_nothing(tmp_path, tri_sequence):
     assert sorted(os.listdir(tmp_path / "w")) == []  # no partial output, no temp files
 
 
-def test_rewriting_a_directory_drops_stale_frames(tmp_path, tri_sequence):
+def test_rewriting_a_directory_never_deletes_other_files(tmp_path, tri_sequence):
+    # Issue 9.7: a write into a folder replaces the files it writes and deletes nothing else
+    # (the CLI refuses a non-empty folder unless --force).
     write_sequence(tri_sequence, tmp_path / "d/")
-    short = MeshSequence.from_arrays(tri_sequence.read(0, 2), tri_sequence.topology)
+    (tmp_path / "d" / "notes.txt").write_text("mine")
+    short = MeshSequence.from_arrays(tri_sequence.read(0, 2) + 1, tri_sequence.topology)
     write_sequence(short, tmp_path / "d/")
-    assert sorted(os.listdir(tmp_path / "d")) == ["frame_00001.obj", "frame_00002.obj"]
+    assert len([n for n in os.listdir(tmp_path / "d") if n.endswith(".obj")]) == 6
+    assert (tmp_path / "d" / "notes.txt").read_text() == "mine"
+    again = read_sequence([tmp_path / "d" / "frame_00001.obj"])
+    np.testing.assert_allclose(again.read(0, 1), short.read(0, 1), atol=1e-5)
 
 
 # --------------------------------------------------------------------------- topology hash

@@ -20,6 +20,7 @@ import click
 
 from vcm import __version__
 from vcm.errors import InputError, VcmError
+from vcm.formats.atomic import check_outputs
 
 EXIT_USER_ERROR = 2
 
@@ -336,102 +337,97 @@ def train(frames: tuple[str, ...], output: str, topology: str | None, config_pat
 
 
 def _load_bundle(model: str | None, stream: Any = None):
-    """The bundle ``-m`` names; a directory (e.g. an archive's ``models/``) is searched for the
-    bundle whose model hash the stream records."""
-    from vcm.models.bundle import ModelBundle
+    """The bundle ``-m`` names (see :func:`vcm.pipeline.resolve_model`)."""
+    from vcm.pipeline import resolve_model
 
-    if model and os.path.isdir(model) and stream is not None:
-        want = stream.header.model_hash.hex()
-        candidates = sorted(Path(model).glob("*.vcmm"))
-        # Archives name bundles by their model hash: try that one first.
-        candidates.sort(key=lambda p: not want.startswith(p.stem))
-        for path in candidates:
-            bundle = ModelBundle.load(path)
-            if bundle.decoder_hash == want:
-                return bundle
-        raise InputError(f"no model in {model} made this stream (model hash {want[:16]}...)",
-                         stream.path)
-    if model:
-        return ModelBundle.load(model)
-    if stream is not None and stream.embedded_model is not None:
-        return ModelBundle.from_bytes(stream.embedded_model, path=f"{stream.path} (embedded model)")
-    raise InputError("this stream has no embedded model: give the model bundle with -m MODEL.vcmm",
-                     getattr(stream, "path", None))
+    bundle = resolve_model(model, stream)
+    if bundle is None:
+        raise InputError("this command needs a model: give -m MODEL.vcmm")
+    return bundle
 
 
 # --------------------------------------------------------------------------- compress
 @main.command(context_settings=CONTEXT)
 @click.argument("inputs", nargs=-1, required=True)
 @click.option("-o", "--output", required=True, metavar="OUT.vcm", help="Stream to write.")
-@click.option("-m", "--model", metavar="MODEL.vcmm", help="Model bundle trained for this topology.")
-@click.option("--train", "train_here", is_flag=True,
-              help="No model: train one on the input and embed its decoder in the stream.")
+@click.option("--max-error", metavar="E|P%",
+              help="Every decoded coordinate within E of the input (data units), or within P "
+                   "percent of the bounding-box diagonal (e.g. 0.01%). Default: Draco's 11-bit "
+                   "quantisation error, E = largest bbox extent / (2^11 - 1) / 2.")
+@click.option("-m", "--model", metavar="MODEL.vcmm",
+              help="Model bundle trained for this topology (kept outside the stream).")
+@click.option("--model-kind", type=click.Choice(["auto", "none", "ae"]), default="auto",
+              show_default=True,
+              help="Without -m: none = positions predicted from earlier frames and decoded "
+                   "neighbours only; ae = train an autoencoder here and embed its decoder; "
+                   "auto = none (a fitted model does not pay for its own bytes on the "
+                   "sequences measured in docs/codec.md).")
+@click.option("--train", "train_here", is_flag=True, help="Same as --model-kind ae.")
 @click.option("--topology", "-t", metavar="FILE", help="Mesh file with the cells, for PC2/MDD input.")
-@click.option("--step", type=float, help="Latent quantisation step (advanced).")
+@click.option("--lossy", is_flag=True,
+              help="Latents only, NO error bound (smallest, needs a model): the decoded error is "
+                   "the model's own.")
 @click.option("--mean-error", type=float, metavar="E",
-              help="Target mean per-vertex error, in data units.")
-@click.option("--rate", type=float, metavar="BPVF", help="Target bits per vertex per frame.")
-@click.option("--max-error", type=float, metavar="E",
-              help="Guarantee every decoded coordinate within E of the input (residual coding).")
+              help="Latents only (no bound): target mean per-vertex error, in data units.")
+@click.option("--rate", type=float, metavar="BPVF",
+              help="Latents only (no bound): target bits per vertex per frame.")
+@click.option("--step", type=float, help="Latent quantisation step (advanced).")
 @click.option("--temporal", type=click.Choice(["auto", "on", "off"]), default="auto",
               show_default=True, help="Code latents as differences from the previous frame.")
-@click.option("--chunk", "chunk_frames", type=int, default=64, show_default=True,
-              help="Frames per independently decodable chunk.")
-@click.option("--time-budget", type=float, metavar="SECONDS", help="With --train: training time.")
+@click.option("--chunk", "chunk_frames", type=int,
+              help="Frames per independently decodable chunk (default 64, fewer for very large "
+                   "meshes).")
+@click.option("--time-budget", type=float, metavar="SECONDS", help="With --model-kind ae: training time.")
 @_user_errors
-def compress(inputs: tuple[str, ...], output: str, model: str | None, train_here: bool,
-             topology: str | None, step: float | None, mean_error: float | None,
-             rate: float | None, max_error: float | None, temporal: str, chunk_frames: int,
-             time_budget: float | None) -> None:
-    """Compress a sequence into a .vcm stream with a trained model.
+def compress(inputs: tuple[str, ...], output: str, max_error: str | None, model: str | None,
+             model_kind: str, train_here: bool, topology: str | None, lossy: bool,
+             mean_error: float | None, rate: float | None, step: float | None, temporal: str,
+             chunk_frames: int | None, time_budget: float | None) -> None:
+    """Compress a sequence into a .vcm stream; no model needed.
 
-    Without a target the latent step is chosen so that quantisation adds 5 % to the model's
-    own reconstruction error. --max-error E adds a residual layer so that every coordinate of
-    every decoded frame is within E of the input. The stream records the topology hash and
-    the model hash, so it is refused by a model for another mesh.
+    By default every coordinate of every decoded frame is within Draco's 11-bit error of the
+    input, and the stream holds the mesh, so `vcm decompress` needs nothing else. Positions
+    are predicted from the previous frames and from the neighbours already decoded in the
+    same frame (and, with -m, from the model's reconstruction), chunk by chunk, keeping
+    whichever codes smallest. The stream records the topology hash (and the model hash), so
+    a model for another mesh is refused.
 
     \b
     Examples:
-      vcm compress seq/*.obj -m seq.vcmm -o seq.vcm
+      vcm compress seq/*.obj -o seq.vcm                      # bounded at Draco-11's error
+      vcm compress seq/*.obj -o seq.vcm --max-error 0.01%    # of the bbox diagonal
       vcm compress seq/*.obj -m seq.vcmm -o seq.vcm --max-error 0.5
-      vcm compress cache.npz --train -o cache.vcm      # self-contained: embeds the decoder
+      vcm compress seq/*.obj -m seq.vcmm -o seq.vcm --lossy  # latents only, no bound
+      vcm compress cache.npz --model-kind ae -o cache.vcm    # train and embed a decoder
     """
-    from vcm.codec import compress as compress_stream
+    from vcm.pipeline import compress_sequence, resolve_model
 
-    targets = [x for x in (step, mean_error, rate) if x is not None]
-    if len(targets) > 1:
+    if sum(x is not None for x in (step, mean_error, rate)) > 1:
         raise InputError("give at most one of --step, --mean-error, --rate")
-    if model and train_here:
-        raise InputError("give either -m MODEL or --train, not both")
-    if not model and not train_here:
-        raise InputError("no model: give -m MODEL.vcmm, or --train to fit one on this input")
-    for name, value in (("--step", step), ("--mean-error", mean_error), ("--rate", rate),
-                        ("--max-error", max_error)):
+    if train_here:
+        model_kind = "ae"
+    if model and model_kind == "ae":
+        raise InputError("give either -m MODEL or --train / --model-kind ae, not both")
+    for name, value in (("--step", step), ("--mean-error", mean_error), ("--rate", rate)):
         if value is not None and not value > 0:
             raise InputError(f"{name} must be positive, got {value}")
+    check_outputs([output], inputs)
     seq = _read(inputs, topology)
-    embedded = None
-    if train_here:
-        from vcm.models import train as train_model
-
-        bundle = train_model(seq.positions, seq.topology, time_budget=time_budget, progress=True)
-        embedded = bundle.decoder_only_bytes()
-    else:
-        bundle = _load_bundle(model)
-    bundle.check_topology(seq.topology, what=seq.name or inputs[0])
-    report = compress_stream(
-        seq.chunks(chunk_frames), bundle.encode, bundle.decode, output,
-        topology_hash=bytes.fromhex(bundle.topology_hash),
-        model_hash=bytes.fromhex(bundle.decoder_hash), n_vertices=seq.n_vertices,
-        latent_shape=bundle.latent_shape, step=step, mean_error=mean_error, rate=rate,
-        max_error=max_error, temporal=temporal, chunk_frames=chunk_frames,
-        embedded_model=embedded, frame_rate=seq.frame_rate, progress=True,
+    bundle = resolve_model(model) if model else None
+    choice = compress_sequence(
+        seq, output, model=bundle, model_kind=model_kind, max_error=max_error, mean_error=mean_error,
+        rate=rate, step=step, lossy=lossy, temporal=temporal, chunk_frames=chunk_frames,
+        time_budget=time_budget, progress=True,
     )
+    report = choice.report
+    bound = (f"every coordinate within {report.max_error_bound:.4g}" if report.max_error_bound
+             else "NO error bound (latents only)")
+    codings = ", ".join(f"{n} x{c}" for n, c in sorted(report.temporal.items()))
     click.echo(
         f"wrote {output}: {report.frames} frames, {_fmt_bytes(report.bytes)}, "
-        f"{report.bpvf:.3f} bits/vertex/frame; mean error {report.mean_error:.4g} "
-        f"({report.mean_error_pct:.4f} % of bbox diagonal), max coordinate error "
-        f"{report.max_error:.4g}; mode {report.mode}")
+        f"{report.bpvf:.3f} bits/vertex/frame; {bound}; mean error {report.mean_error:.4g} "
+        f"({report.mean_error_pct:.4f} % of bbox diagonal), max {report.max_error:.4g}; "
+        f"model: {choice.kind}; chunks: {codings}")
 
 
 # --------------------------------------------------------------------------- archive
@@ -539,51 +535,41 @@ def archive(sources: tuple[str, ...], output: str, max_error: float | None,
 @main.command(context_settings=CONTEXT)
 @click.argument("stream_path", metavar="IN.vcm")
 @click.option("-o", "--output", required=True, metavar="OUT",
-              help="Directory for per-frame files, or a .npz / .pc2 / .mdd file.")
+              help="Directory for per-frame files, or a .npz / .pc2 / .mdd / .usd file.")
 @click.option("-m", "--model", metavar="MODEL.vcmm|DIR",
-              help="Model bundle (not needed if embedded), or a directory of bundles (the one "
-                   "that made the stream is picked by its hash).")
+              help="Model bundle, for streams made with -m (not needed when the stream embeds "
+                   "its decoder or was made without a model), or a directory of bundles (the "
+                   "one that made the stream is picked by its hash).")
 @click.option("--frames", "frame_range", metavar="START:STOP", help="Decode only these frames.")
 @click.option("--format", "fmt", type=click.Choice(["obj", "ply", "off", "vtu"]),
               help="Per-frame file format when OUT is a directory (default obj).")
+@click.option("--force", is_flag=True,
+              help="Write into a non-empty output folder or over an existing file (files vcm "
+                   "did not write are never deleted).")
 @_user_errors
 def decompress(stream_path: str, output: str, model: str | None, frame_range: str | None,
-               fmt: str | None) -> None:
+               fmt: str | None, force: bool) -> None:
     """Decode a .vcm stream back to meshes registered to the original.
 
     Vertex order and faces are those of the original; --frames reads only the chunks it
-    needs. The model must be the one the stream was made with (its hash is checked).
+    needs, and frames are decoded and written chunk by chunk (memory: one chunk). A model
+    given with -m must be the one the stream was made with (its hash is checked).
 
     \b
     Examples:
-      vcm decompress seq.vcm -m seq.vcmm -o out/
-      vcm decompress seq.vcm -m seq.vcmm -o shot.pc2 --frames 100:200
-      vcm decompress self_contained.vcm -o out.npz
+      vcm decompress seq.vcm -o out/
+      vcm decompress seq.vcm -o shot.pc2 --frames 100:200
+      vcm decompress seq.vcm -m seq.vcmm -o out.npz
       vcm decompress archive/shot.vcm -m archive/models/ -o shot/   # finds the model by hash
     """
-    import numpy as np
+    from vcm.formats import write_sequence
+    from vcm.pipeline import open_decoded
 
-    from vcm.codec import open_stream
-    from vcm.formats import MeshSequence, write_sequence
-
-    stream = open_stream(stream_path)
-    bundle = _load_bundle(model, stream)
-    stream.check(topology_hash=bundle.topology_hash, model_hash=bundle.decoder_hash)
     start, stop = _parse_range(frame_range)
-    n = stream.header.n_frames
-    stop = n if stop is None else stop
-    if not 0 <= start < stop <= n:
-        raise InputError(f"--frames {frame_range} is outside 0:{n}", stream_path)
-    from tqdm import tqdm
-
-    chunks = stream.frames(bundle.decode, start, stop)
-    blocks = [block for _, block in tqdm(chunks, desc="decode", unit="chunk", leave=False)]
-    positions = np.concatenate(blocks) if blocks else np.zeros((0, bundle.topology.n_vertices, 3))
-    names = [f"frame {i}" for i in range(start, stop)]
-    seq = MeshSequence.from_arrays(positions, bundle.topology, frame_rate=stream.header.frame_rate,
-                                   frame_names=names, name=stream_path)
+    check_outputs([output], [stream_path], force=force)
+    seq = open_decoded(stream_path, model, start, stop)
     write_sequence(seq, output, fmt=fmt, progress=True)
-    click.echo(f"decoded frames {start}:{stop} of {stream_path} to {output}")
+    click.echo(f"decoded frames {start}:{start + seq.n_frames} of {stream_path} to {output}")
 
 
 # --------------------------------------------------------------------------- bench

@@ -258,16 +258,12 @@ def _write_frame_dir(seq: MeshSequence, out: Path, fmt: FrameFormat,
     ext = fmt.extensions[0]
     names = frame_file_names(seq.n_frames, ext)
     frames = iter_encoded_frames(seq, fmt, progress, desc=out.name)
+    # Only the files written here are moved in: files already in the folder (the CLI refuses a
+    # non-empty folder unless --force) are never deleted.
     with atomic_directory(out) as tmp:
         for i, data in frames:
             with open(os.path.join(tmp, names[i]), "wb") as f:
                 f.write(data)
-    # Frames of an earlier, longer write would silently extend the set: remove them.
-    stale = re.compile(r"frame_\d+" + re.escape(ext) + r"$")
-    keep = set(names)
-    for name in os.listdir(out):
-        if stale.match(name) and name not in keep:
-            os.unlink(out / name)
     return [out / n for n in names]
 
 

@@ -1,0 +1,111 @@
+"""Issue 9, streams and outputs: decoding caps checked before allocation (item 3) and nothing
+a user has overwritten or deleted (item 7). Each test crafts its hostile input itself."""
+
+from __future__ import annotations
+
+import os
+import resource
+import struct
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+from helpers import assert_user_error, run
+
+from vcm.codec import CodecParams, compress, open_stream
+from vcm.codec.stream import _HEAD_FIXED, MAX_CHUNK_VALUES
+from vcm.errors import StreamError
+from vcm.formats import CellKind, Topology, write_sequence
+from vcm.formats.sequence import MeshSequence
+
+
+def _grid(nx: int = 6, ny: int = 5) -> Topology:
+    idx = np.arange(nx * ny).reshape(nx, ny)
+    a, b, c, d = idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]
+    return Topology(nx * ny, CellKind.QUAD, np.stack([a, b, c, d], -1).reshape(-1, 4))
+
+
+@pytest.fixture()
+def cache(tmp_path: Path) -> Path:
+    t = _grid()
+    u = np.linspace(0, 1, t.n_vertices)
+    x = np.stack([np.stack([u, np.sin(3 * u + 0.2 * k), u * u], -1) for k in range(36)]).astype(np.float32)
+    p = tmp_path / "cloth.npz"
+    write_sequence(MeshSequence.from_arrays(x, t), p)
+    return p
+
+
+def _rewrite_header(data: bytes, **fields) -> bytes:
+    """Change header fields and fix the header CRC, as a careful attacker would."""
+    names = ["magic", "version", "flags", "hsize", "topo", "model", "n_frames", "n_vertices", "L", "C",
+             "chunk_frames", "n_chunks", "temporal", "coder", "reserved", "max_error", "frame_rate"]
+    values = dict(zip(names, _HEAD_FIXED.unpack_from(data, 0), strict=True))
+    values.update(fields)
+    head = _HEAD_FIXED.pack(*[values[n] for n in names])
+    hsize = values["hsize"]
+    body = head + data[_HEAD_FIXED.size : hsize - 4]
+    return body + struct.pack("<I", zlib.crc32(body)) + data[hsize:]
+
+
+def test_header_declaring_huge_chunks_is_refused_before_allocating(cache: Path, tmp_path: Path) -> None:
+    out = tmp_path / "s.vcm"
+    compress(np.load(cache)["positions"], None, out, CodecParams(max_error=1e-3),
+             topology=_grid())
+    data = out.read_bytes()
+    for fields in ({"chunk_frames": 1 << 16, "n_vertices": 1 << 24}, {"n_vertices": MAX_CHUNK_VALUES},
+                   {"chunk_frames": MAX_CHUNK_VALUES // (3 * 30) + 1}):
+        bad = _rewrite_header(data, **fields)
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        with pytest.raises(StreamError):
+            open_stream(bad).read()
+        grown_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 1024
+        assert grown_mb < 200
+
+
+def test_topology_section_cannot_declare_a_huge_mesh(cache: Path, tmp_path: Path) -> None:
+    from vcm.codec.topology_section import MAX_INDICES, decode_topology
+
+    payload = struct.pack("<BIII", 1, 30, MAX_INDICES, MAX_INDICES + 3) + bytes([4]) + struct.pack("<i", 0)
+    with pytest.raises(StreamError, match="disagrees"):
+        decode_topology(payload, 30, bytes(32), "x.vcm")
+
+
+def test_output_that_is_an_input_is_refused(cache: Path, tmp_path: Path) -> None:
+    before = cache.read_bytes()
+    assert_user_error(["compress", cache, "-o", cache], "also an input")
+    link = tmp_path / "link.npz"
+    os.symlink(cache, link)
+    assert_user_error(["compress", cache, "-o", link], "also an input")
+    assert cache.read_bytes() == before
+
+
+def test_decompress_never_deletes_what_it_did_not_write(cache: Path, tmp_path: Path) -> None:
+    frames = tmp_path / "frames"
+    code, _, err = run("convert", cache, "-o", frames)
+    assert code == 0, err
+    originals = {n: (frames / n).read_bytes() for n in os.listdir(frames)}
+    assert len(originals) == 36
+    code, _, err = run("compress", cache, "-o", tmp_path / "s.vcm")
+    assert code == 0, err
+    assert_user_error(["decompress", tmp_path / "s.vcm", "-o", frames, "--frames", "0:5"], "not empty",
+                      "--force")
+    assert {n: (frames / n).read_bytes() for n in os.listdir(frames)} == originals
+    code, _, err = run("decompress", tmp_path / "s.vcm", "-o", frames, "--frames", "0:5", "--force")
+    assert code == 0, err
+    names = sorted(os.listdir(frames))
+    assert len(names) == 36  # five rewritten, none deleted
+    assert all((frames / n).read_bytes() == originals[n] for n in names[5:])
+
+
+def test_errors_name_the_users_path_and_stale_parts_are_cleaned(cache: Path, tmp_path: Path) -> None:
+    target = tmp_path / "out.vcm"
+    target.mkdir()
+    line = assert_user_error(["compress", cache, "-o", target], "out.vcm")
+    assert ".part" not in line
+    target.rmdir()
+    dead = tmp_path / f".out.vcm.{2**22 + 12345}.vcm-abc.part"  # pid beyond pid_max: not running
+    dead.write_bytes(b"partial")
+    code, _, err = run("compress", cache, "-o", target)
+    assert code == 0, err
+    assert not dead.exists() and open_stream(target).header.n_frames == 36
