@@ -14,22 +14,13 @@ import pytest
 pytest.importorskip("torch")
 pytest.importorskip("distributed")
 
+from test_archive import flag_sequence  # noqa: E402
+
 from vcm.archive import archive  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / "data" / "warp-cloth-bunny-121.npz"
 LIGHT = {"channels": [8, 16], "basis_size": 8, "max_neighbors": 9}
-
-
-def grid_sequence(frames: int = 24, n: int = 9) -> tuple[np.ndarray, np.ndarray]:
-    idx = np.arange(n * n).reshape(n, n)
-    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
-    faces = np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
-    x, y = np.meshgrid(np.arange(n, dtype=float), np.arange(n, dtype=float))
-    t = np.linspace(0, 3, frames)[:, None]
-    z = np.sin(0.5 * x.ravel()[None] + t)
-    pos = np.stack([np.broadcast_to(x.ravel(), z.shape), np.broadcast_to(y.ravel(), z.shape), z], -1)
-    return pos.astype(np.float32), faces
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +32,7 @@ def caches(tmp_path_factory) -> dict[str, str]:
     for name, block in (("shot_a", p[:20]), ("shot_b", p[20:])):
         out[name] = str(tmp / f"{name}.npz")
         np.savez(out[name], positions=block, faces=f)
-    gp, gf = grid_sequence()
+    gp, gf = flag_sequence(frames=24, n=9)
     out["grid"] = str(tmp / "grid.npz")
     np.savez(out["grid"], positions=gp, faces=gf)
     bad = p[:8].copy()
@@ -170,7 +161,8 @@ def test_killed_worker_is_retried_and_broken_caches_fail_alone(caches, grid_mode
     assert started.count(killed) == 2, started  # killed once, then run again elsewhere
     failed = dict(res.failed)
     assert set(failed) == {caches["vtu"], caches["nan"]}, failed
-    assert "sys.exit" in failed[caches["vtu"]] and "NaN" in failed[caches["nan"]], failed
+    assert "broken.vtu" in failed[caches["vtu"]] and "NaN" in failed[caches["nan"]], failed
+    assert not any("\n" in reason for reason in failed.values()), failed
     m = manifest(tmp_path / "out")
     assert sorted(e["name"] for e in m["entries"]) == ["grid", "shot_a", "shot_b"]
     assert sorted(f["source"] for f in m["failed"]) == sorted([caches["vtu"], caches["nan"]])
