@@ -19,18 +19,22 @@ docs/bench/<set>.md, docs/bench/<set>.png and docs/bench/<set>.json (the rows).
 from __future__ import annotations
 
 import argparse
+import json
+import re
 import sys
 from pathlib import Path
 
 import numpy as np
 
 from vcm.codec.bench import (
+    Row,
     bench_sequence,
     bound_matched_codecs,
     draco_frame_max_error,
     machine_description,
     markdown_table,
     run_bench,
+    split_frames,
     timestamp,
 )
 from vcm.formats import read_sequence
@@ -62,79 +66,110 @@ def available_sets(names: list[str]):
         yield name, read_sequence([path])
 
 
-def _summary(rows: list, bounds: dict[str, tuple[float, float]]) -> str:
-    """bpvf and rate relative to Draco-11 default per set. Where a codec has several rows
-    (Delta at two grids), the smallest within the bound is shown, with its setting."""
-    names = [n for n in dict.fromkeys(r.codec for r in rows) if not n.endswith("(chosen only)")]
+def _summary(rows: list, bounds: dict[str, dict]) -> str:
+    """Per set: total bpvf (side bytes such as a PCA basis counted in full: the sequence is
+    coded whole) and its ratio to Draco-11 default; the chosen layout where there is one.
+    Where a codec has several rows (Delta at two grids), the smallest within the bound."""
+    def kind(name: str) -> str:  # Draco's point-cloud mode and both PCA fits share a column
+        return re.sub(r" \((points|in-sample|held-out)\)", "", name)
+
+    def total(r) -> float:
+        return 8.0 * (r.bytes + r.side_bytes) / (r.frames * r.vertices)
+
+    names = [n for n in dict.fromkeys(kind(r.codec) for r in rows) if not n.endswith("(chosen only)")]
     head = "| set | E (% diag) | " + " | ".join(names) + " |"
     lines = [head, "|" + "---|" * (len(names) + 2)]
-    for ds, (bound, pct) in bounds.items():
-        ref = next((r for r in rows if r.dataset == ds and r.codec == "Draco default"), None)
+    for ds, b in bounds.items():
+        ref = next((r for r in rows if r.dataset == ds and kind(r.codec) == "Draco default"), None)
         cells = []
         for n in names:
-            mine = [r for r in rows if r.dataset == ds and r.codec == n]
+            mine = [r for r in rows if r.dataset == ds and kind(r.codec) == n]
             if not mine:
                 cells.append("–")
                 continue
-            # Draco's error lands on the bound itself; allow float32 rounding of it.
-            within = [r for r in mine if r.max_error <= bound * (1 + 1e-6)]
-            r = min(within or mine, key=lambda r: r.bpvf)
-            ratio = f"{r.bpvf / ref.bpvf:.2f}x" if ref is not None else ""
-            extra = [ratio] + ([r.setting] if len(mine) > 1 else [])
+            within = [r for r in mine if r.max_error <= b["max_error"] + b["slack"]]
+            r = min(within or mine, key=total)
+            extra = [f"{total(r) / total(ref):.2f}x" if ref is not None else ""]
+            if len(mine) > 1:
+                extra.append(r.setting)
+            elif "[" in r.setting:  # the layout (and predictor) an HPC codec chose
+                extra.append(r.setting[r.setting.index("["):])
             over = "" if within else " **over E**"
-            cells.append(f"{r.bpvf:.2f} ({', '.join(e for e in extra if e)}){over}")
-        lines.append(f"| {ds} | {bound:.3g} ({pct:.4f} %) | " + " | ".join(cells) + " |")
+            cells.append(f"{total(r):.2f} ({', '.join(e for e in extra if e)}){over}")
+        lines.append(f"| {ds} | {b['max_error']:.3g} ({b['pct']:.4f} %) | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def render_hpc(result: dict) -> str:
+    """The hpc-baselines markdown from :func:`hpc_report`'s JSON (``--render`` redoes it)."""
+    rows = [Row(**d) for d in result["rows"]]
+    bounds = result["bounds"]
+    slack = max((max(r.max_error - bounds[r.dataset]["max_error"], 0) / bounds[r.dataset]["max_error"]
+                 for r in rows if r.codec.startswith(("Draco", "Delta"))
+                 and r.max_error <= bounds[r.dataset]["max_error"] + bounds[r.dataset]["slack"]),
+                default=0.0)
+    sections = [f"## {ds} ({b['frames']} frames, {b['vertices']} vertices)\n\n"
+                f"E = {b['max_error']:.4g}\n\n{markdown_table([r for r in rows if r.dataset == ds])}"
+                for ds, b in bounds.items()]
+    return (f"# SZ3 and ZFP against Draco at equal max error\n\n{result['date']} on "
+            f"{result['machine']}, a 2-core VM shared with other jobs (timings are indicative). "
+            "Reproduce: `python benchmarks/bench_codecs.py --hpc`.\n\n"
+            "Each set twice: the whole sequence, and its last 20 % of frames (the `vcm bench` "
+            "test split); every codec codes the same frames. E = Draco-11's per-coordinate "
+            "max error bound on the sequence (half the largest frame's quantisation step: Draco "
+            "quantises each frame over its largest bbox extent into 2^11 - 1 steps). Draco and "
+            "Delta dequantise in float32 and land up to 4 float32 ulps of the coordinates over "
+            f"their nominal bound (here at most {slack:.1e} E), which counts as within E; SZ3 and "
+            "ZFP are held to E exactly. SZ3 and ZFP run at absolute bound / tolerance E, try the "
+            "layouts [T,V,3], [3,T,V], [V,3,T] (SZ3 also LORENZO_REG and INTERP_LORENZO), verify "
+            "each candidate's decoded max error and keep the smallest within E; the chosen one "
+            "is in the setting column. Their encode speed includes that search (6 SZ3 "
+            "candidates, 3 ZFP), the 'SZ3 (chosen only)' row is one pass. 'ZFP (calibrated)' "
+            "doubles the tolerance while the decoded max error stays within E. Delta = temporal "
+            "delta coder at Draco's 11 bits and at the coarsest grid within E (its grid spans "
+            "the bounding cube of the frames coded). PCA K=32 + max-error: on the whole "
+            "sequence fitted on the frames it codes (in-sample), on the last 20 % fitted on the "
+            "first 80 % (held-out); its basis is part of the cost: the summary counts it in full, "
+            "the tables' second rate column over 1,000 frames. bpvf = 8 x bytes / (frames x "
+            "vertices); errors in data units and % of the bbox diagonal.\n\n"
+            + "".join(f"{n}.\n\n" for n in result.get("notes", []))
+            + "## Summary: bpvf including side bytes (x Draco-11 default)\n\n"
+            + _summary(rows, bounds) + "\n" + "\n".join(sections))
 
 
 def hpc_report(names: list[str], out: Path, pca: bool = True) -> str:
     """Every baseline at Draco-11's max error on each whole sequence; writes
-    ``out/hpc-baselines.md`` and ``.json``; returns the md."""
-    import json
-
-    rows, notes, bounds, sections = [], [], {}, []
+    ``out/hpc-baselines.json`` (rows, bounds) and ``.md``; returns the md."""
+    rows, notes, bounds = [], [], {}
     for name, seq in available_sets(names):
-        x = np.asarray(seq.positions, np.float32)
-        codecs = bound_matched_codecs(seq.topology, x, 11, notes, pca_k=32 if pca else None)
-        got = run_bench(x, None, seq.topology, codecs, dataset=name,
-                        progress=lambda s, n=name: print(f"  {n}: {s}", flush=True))
-        sz3 = next((c for c in codecs if c.name == "SZ3"), None)
-        if sz3 is not None:  # the chosen configuration alone: single-pass encode speed
-            layout, pred = sz3.last_choice.split(" ")
-            again = type(sz3)(sz3.max_error, layouts=(layout,), options=(pred,))
-            again.name = "SZ3 (chosen only)"
-            got += run_bench(x, None, seq.topology, [again], dataset=name)
-        rows += got
-        bound = draco_frame_max_error(x, 11)
-        diag = float(np.linalg.norm(x.max(axis=(0, 1)).astype(np.float64) - x.min(axis=(0, 1))))
-        bounds[name] = (bound, 100 * bound / diag)
-        sections.append(f"## {name} ({len(x)} frames, {x.shape[1]} vertices)\n\n"
-                        f"E = {bound:.4g}\n\n{markdown_table(got)}")
-    stamp = timestamp()
-    md = (f"# SZ3 and ZFP against Draco at equal max error\n\n{stamp} on {machine_description()}, "
-          "a 2-core VM shared with other jobs (timings are indicative). Reproduce: "
-          "`python benchmarks/bench_codecs.py --hpc`.\n\n"
-          "Whole sequences, every frame coded by every codec. E = Draco-11's per-coordinate "
-          "max error bound on the sequence (half the largest frame's quantisation step: Draco "
-          "quantises each frame over its largest bbox extent into 2^11 - 1 steps); SZ3 and ZFP "
-          "run at absolute bound / tolerance E, try the layouts [T,V,3], [3,T,V], [V,3,T] (SZ3 "
-          "also LORENZO_REG and INTERP_LORENZO), verify each candidate's decoded max error and "
-          "keep the smallest within E; the chosen one is in the setting column. Their encode "
-          "speed includes that search (6 SZ3 candidates, 3 ZFP), the 'SZ3 (chosen only)' row is "
-          "one pass. 'ZFP (calibrated)' doubles the tolerance while the decoded max error stays "
-          "within E. Delta = temporal delta coder at Draco's 11 bits and at the coarsest grid "
-          "within E (its grid spans the whole sequence's bounding cube). PCA is fitted on the "
-          "frames it codes (in-sample; basis cost in the amortised column). bpvf = 8 x bytes / "
-          "(frames x vertices); errors in data units and % of the bbox diagonal.\n\n"
-          + "".join(f"{n}.\n\n" for n in dict.fromkeys(notes))
-          + "## Summary: bpvf (x Draco-11 default)\n\n" + _summary(rows, bounds) + "\n"
-          + "\n".join(sections))
+        whole = np.asarray(seq.positions, np.float32)
+        train, test = split_frames(whole, 0.2)
+        # Whole sequence (PCA in-sample), then the last 20 % as in `vcm bench` (PCA fitted on
+        # the first 80 %: held-out).
+        for ds, x, fit in ((name, whole, None), (f"{name}, last 20 %", test, train)):
+            codecs = bound_matched_codecs(seq.topology, x, 11, notes, pca_k=32 if pca else None,
+                                          train=fit)
+            rows += run_bench(x, None, seq.topology, codecs, dataset=ds,
+                              progress=lambda s, n=ds: print(f"  {n}: {s}", flush=True))
+            sz3 = next((c for c in codecs if c.name == "SZ3"), None)
+            if sz3 is not None:  # the chosen configuration alone: single-pass encode speed
+                layout, pred = sz3.last_choice.split(" ")
+                again = type(sz3)(sz3.max_error, layouts=(layout,), options=(pred,))
+                again.name = "SZ3 (chosen only)"
+                rows += run_bench(x, None, seq.topology, [again], dataset=ds)
+            bound = draco_frame_max_error(x, 11)
+            diag = float(np.linalg.norm(x.max(axis=(0, 1)).astype(np.float64) - x.min(axis=(0, 1))))
+            bounds[ds] = {"max_error": bound, "pct": 100 * bound / diag, "frames": len(x),
+                          "vertices": x.shape[1],
+                          "slack": 4 * float(np.spacing(np.abs(x).max()))}  # float32 decoders
+    result = {"date": timestamp(), "machine": machine_description(),
+              "notes": list(dict.fromkeys(notes)), "bounds": bounds,
+              "rows": [r.as_dict() for r in rows]}
+    with atomic_write(out / "hpc-baselines.json", "w") as f:
+        json.dump(result, f, indent=1)
+    md = render_hpc(result)
     with atomic_write(out / "hpc-baselines.md", "w") as f:
         f.write(md)
-    with atomic_write(out / "hpc-baselines.json", "w") as f:
-        json.dump({"date": stamp, "machine": machine_description(),
-                   "bounds": {k: v[0] for k, v in bounds.items()},
-                   "rows": [r.as_dict() for r in rows]}, f, indent=1)
     return md
 
 
@@ -145,13 +180,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--hpc", action="store_true",
                     help="all baselines at Draco-11's max error, whole sequences -> hpc-baselines.md")
     ap.add_argument("--no-pca", action="store_true", help="with --hpc: skip the PCA rows")
+    ap.add_argument("--render", action="store_true",
+                    help="with --hpc: rewrite hpc-baselines.md from hpc-baselines.json, no runs")
     ap.add_argument("--model", action="append", default=[], metavar="SET=MODEL.vcmm",
                     help="trained bundle for a set (repeatable), e.g. samba=models/samba.vcmm")
     ap.add_argument("--out", default=str(ROOT / "docs" / "bench"))
     ap.add_argument("--quick", action="store_true", help="few settings per codec")
     args = ap.parse_args(argv)
-    if args.hpc:
+    if args.hpc and args.render:
+        out = Path(args.out)
+        md = render_hpc(json.loads((out / "hpc-baselines.json").read_text()))
+        with atomic_write(out / "hpc-baselines.md", "w") as f:
+            f.write(md)
+    elif args.hpc:
         hpc_report(args.sets or HPC_SETS, Path(args.out), pca=not args.no_pca)
+    if args.hpc:
         print(f"wrote {Path(args.out) / 'hpc-baselines.md'}")
         return 0
     models = dict(m.split("=", 1) for m in args.model)

@@ -296,11 +296,13 @@ def hpc_codecs(max_error: float, notes: list[str] | None = None, calibrated: boo
 
 
 def bound_matched_codecs(topology: Topology, test: np.ndarray, bits: int = 11,
-                         notes: list[str] | None = None, pca_k: int | None = 32) -> list:
+                         notes: list[str] | None = None, pca_k: int | None = 32,
+                         train: np.ndarray | None = None) -> list:
     """Every baseline at Draco-``bits``'s per-coordinate max error on ``test`` (issue 11):
     Draco both modes, SZ3, ZFP (plain and calibrated), temporal delta at the coarsest grid
-    within the bound (and at ``bits``, Draco's grid), PCA K + max-error fitted on ``test``
-    itself (in-sample; basis cost in ``side_bytes``). Add a codec here with one line.
+    within the bound (and at ``bits``, Draco's grid), PCA K + max-error fitted on ``train``
+    (held-out) or, without it, on ``test`` itself (in-sample; basis cost in ``side_bytes``).
+    Add a codec here with one line.
     """
     from vcm.codec.delta import DeltaCodec
     from vcm.codec.draco import DracoCodec
@@ -313,9 +315,11 @@ def bound_matched_codecs(topology: Topology, test: np.ndarray, bits: int = 11,
     out += hpc_codecs(bound, notes, calibrated=True)
     out += [DeltaCodec(b) for b in sorted({bits, delta_bits})]
     if pca_k:
-        pca = PCAModel.fit(test, min(pca_k, len(test) - 1))
+        fit_on = test if train is None else train
+        pca = PCAModel.fit(fit_on, min(pca_k, len(fit_on) - 1))
+        label = "in-sample" if train is None else "held-out"
         out.append(AutoencoderCodec(pca.encode, pca.decode, pca.latent_shape, pca.side_bytes,
-                                    f"PCA K={pca.k} + max-error (in-sample)", max_error=bound))
+                                    f"PCA K={pca.k} + max-error ({label})", max_error=bound))
     return out
 
 
