@@ -262,12 +262,40 @@ def test_malformed_files_are_one_line_errors(tmp_path: Path) -> None:
     (tmp_path / "nomesh.usda").write_text('#usda 1.0\ndef Xform "X" {\n}\n')
     (tmp_path / "sub.usda").write_text('#usda 1.0\n(\n subLayers = [@missing.usda@]\n)\n')
     (tmp_path / "empty.usd").write_bytes(b"")
+    # pxr quotes the bad bytes in its message, which then is not UTF-8 either.
+    (tmp_path / "latin.usda").write_bytes(b'#usda 1.0\ndef Mesh "M" {\n int[] x = [3\x96]\n}\n')
     for name, needle in [("garbage.usdc", "cannot read USD"), ("text.usdc", "cannot read USD"),
+                         ("latin.usda", "malformed file"),
                          ("cut.usda", "parse error"), ("typed.usda", "must be an int[] array"),
                          ("nomesh.usda", "no UsdGeomMesh"), ("sub.usda", "missing.usda"),
                          ("empty.usd", "empty file")]:
         line = assert_user_error(["info", tmp_path / name], name, needle)
         assert "pxrInternal" not in line
+
+
+def test_damaged_crate_files_fail_cleanly(tmp_path: Path, capfd) -> None:
+    """Bytes flipped or cut in a crate file: either frames that read (the damage hit point
+    data) or one InputError, never another exception, and no pxr noise on stderr."""
+    good = tmp_path / "good.usdc"
+    write_sequence(_tiny_seq(), good)
+    data = good.read_bytes()
+    rng = np.random.default_rng(7)
+    failed = 0
+    for k in range(40):
+        b = bytearray(data)
+        for i in rng.integers(88, len(b), size=int(rng.choice([1, 4, 16]))):
+            b[i] = int(rng.integers(256))
+        if k % 5 == 0:
+            b = b[: int(rng.integers(16, len(b)))]
+        path = tmp_path / f"bad{k}.usdc"
+        path.write_bytes(bytes(b))
+        try:
+            read_sequence(path).read()
+        except InputError as err:
+            assert str(err).startswith(str(path)) and "\n" not in str(err)
+            failed += 1
+    assert failed > 20
+    assert "madvise" not in capfd.readouterr().err
 
 
 def test_missing_usd_core_is_one_line(tmp_path: Path, monkeypatch, mixed_usda) -> None:

@@ -37,7 +37,7 @@ import os
 import re
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -67,6 +67,10 @@ def select_prim(prim: str | None) -> None:
 
 
 def _pxr(path: str | os.PathLike[str]) -> Any:
+    # Crate files are read with pread, not mmap: a corrupt file's offsets then cost no
+    # "failed call to posix_madvise" lines on stderr (measured read cost: a few ms per 100
+    # frames). pxr reads the setting when it first opens a crate file; a user's own wins.
+    os.environ.setdefault("USDC_USE_PREAD", "1")
     try:
         import pxr.Sdf
         import pxr.Tf
@@ -93,14 +97,18 @@ def _clean(message: str, path: str) -> str:
     return " ".join(text.split())
 
 
-def _first_error(text: str) -> str:
-    """The commentary of the first error in a ``Tf.ErrorException``'s text, whose errors read
-    ``\n\tError in 'FUNCTION' at line N in file F : 'COMMENTARY'`` (which may span lines)."""
-    for part in text.split("\n\tError in ")[1:]:
-        at = part.find(" : '")
-        if at >= 0:
-            return part[at + 4:].rstrip().removesuffix("'")
-    return text
+def _first_error(errors: Iterable[Any]) -> str:
+    """The commentary of the first of pxr's ``Tf.Error`` objects (a ``Tf.ErrorException``'s
+    ``args``, or a trap's errors)."""
+    for e in errors:
+        try:
+            text = str(getattr(e, "commentary", e))
+        except UnicodeDecodeError:
+            # pxr quotes the offending bytes, and boost.python cannot decode them.
+            return "malformed file (pxr's message about it is not valid UTF-8)"
+        if text.strip():
+            return text
+    return "unknown error"
 
 
 @contextlib.contextmanager
@@ -114,10 +122,9 @@ def _usd_errors(path: str, what: str = "cannot read USD") -> Iterator[None]:
             yield
             errors = trap.GetErrors() if trap is not None else []
             if errors:
-                raise InputError(f"{what}: {_clean(errors[0].commentary, path)}", path)
+                raise InputError(f"{what}: {_clean(_first_error(errors), path)}", path)
         except pxr.Tf.ErrorException as err:
-            raise InputError(f"{what}: {_clean(_first_error(str(err)), path)}",
-                             path) from None
+            raise InputError(f"{what}: {_clean(_first_error(err.args), path)}", path) from None
         finally:
             if trap is not None:
                 trap.Clear()
