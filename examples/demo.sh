@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
-# The README's main job on the bundled cloth cache: inspect, train, compress (autoencoder-only
-# and error-bounded), decompress, report against Draco and PCA. Outputs go to demo-out/.
+# The README's main job on the bundled cloth cache: inspect, compress without a model (bounded
+# at Draco's 11-bit error), decompress, train an autoencoder, compress with it (latents only,
+# and error-bounded), report against Draco, SZ3/ZFP, PCA and temporal delta. Outputs go to
+# demo-out/ (rerunnable: files it wrote before are replaced, nothing else is touched).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export PATH="$PWD/.venv/bin:$PATH"
@@ -11,19 +13,23 @@ mkdir -p "$OUT"
 echo "== 1. what is in the sequence"
 vcm info "$DATA"
 
-echo "== 2. train an autoencoder for this topology (~3 minutes on 2 cores)"
+echo "== 2. compress with no model: every coordinate within Draco 11-bit's error; decode"
+vcm compress "$DATA" -o "$OUT/cloth-nomodel.vcm"
+vcm info "$OUT/cloth-nomodel.vcm"
+vcm decompress "$OUT/cloth-nomodel.vcm" -o "$OUT/frames/" --force
+vcm info "$OUT/frames/"
+
+echo "== 3. train an autoencoder for this topology (~3 minutes on 2 cores)"
 vcm train "$DATA" -o "$OUT/cloth.vcmm" --time-budget "${VCM_DEMO_TRAIN_SECONDS:-180}"
 
-echo "== 3. compress: autoencoder only, and with every coordinate within 0.002 (0.025 % of the diagonal)"
-vcm compress "$DATA" -m "$OUT/cloth.vcmm" -o "$OUT/cloth.vcm"
+echo "== 4. compress with it: latents only (no bound), and every coordinate within 0.002"
+vcm compress "$DATA" -m "$OUT/cloth.vcmm" -o "$OUT/cloth.vcm" --lossy
 vcm compress "$DATA" -m "$OUT/cloth.vcmm" -o "$OUT/cloth-bounded.vcm" --max-error 0.002
 vcm info "$OUT/cloth-bounded.vcm"
 
-echo "== 4. decompress to OBJ frames and to a PC2 cache"
-vcm decompress "$OUT/cloth-bounded.vcm" -m "$OUT/cloth.vcmm" -o "$OUT/frames/"
+echo "== 5. decompress a frame range to a PC2 cache"
 vcm decompress "$OUT/cloth.vcm" -m "$OUT/cloth.vcmm" -o "$OUT/cloth.pc2" --frames 100:121
-vcm info "$OUT/frames/"
 
-echo "== 5. report: rate-distortion against Draco, PCA and temporal delta coding"
+echo "== 6. report: rate-distortion against Draco, SZ3, ZFP, PCA and temporal delta coding"
 vcm bench "$DATA" -m "$OUT/cloth.vcmm" -o "$OUT/report" --quick
 echo "demo done: see $OUT/report.md and $OUT/report.png"

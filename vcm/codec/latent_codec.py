@@ -819,7 +819,8 @@ class StreamReader(Container):
                 if ((kind >> _RES_SHIFT) & 3) == res.RES_SPATIAL + 1 and trav is None:
                     raise InputError("this stream's chunks need the mesh: give the model (-m) "
                                      "that made it", self.path)
-                out = res.decode_residual(r, rec, h.max_error, trav)
+                expect = ((kind >> _RES_SHIFT) & 3) - 1 if h.version >= 2 else None
+                out = res.decode_residual(r, rec, h.max_error, trav, expect)
             else:
                 out = rec
             if r.remaining():

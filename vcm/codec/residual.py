@@ -142,14 +142,19 @@ def encode_residual(
 
 
 def decode_residual(
-    r: ByteReader, rec: np.ndarray, max_error: float, traversal: spatial.Traversal | None = None
+    r: ByteReader,
+    rec: np.ndarray,
+    max_error: float,
+    traversal: spatial.Traversal | None = None,
+    expect_mode: int | None = None,
 ) -> np.ndarray:
     """Read a residual block and apply it to the decoder's reconstruction ``rec``.
 
-    ``traversal`` is needed for spatially predicted blocks (version 2 streams).
+    ``traversal`` is needed for spatially predicted blocks (version 2 streams);
+    ``expect_mode`` is the mode the chunk kind byte announced.
     """
     mode, s = r.unpack("Bd")
-    if mode not in RES_NAMES or not (0 < s <= 2 * max_error):
+    if mode not in RES_NAMES or not (0 < s <= 2 * max_error) or expect_mode not in (None, mode):
         raise StreamError(f"{r.what}: corrupt residual header")
     n, V, _ = rec.shape
     if mode == RES_SPATIAL:
