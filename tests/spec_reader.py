@@ -1,0 +1,280 @@
+"""A reader of model-free ``.vcm`` version-2 streams written from docs/format.md §3 alone.
+
+It imports nothing from ``vcm.codec``: header (§3.1), topology section (§3.2b), chunk index
+and trailer (§3.6, §3.7), chunk records and kind byte (§3.3, §3.3.1), integer blocks
+(§3.4) and the spatial residual with its traversal (§3.3.2). tests/test_spec_conformance.py
+checks that it decodes vcm's streams bit for bit, which keeps the spec exact.
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+
+import constriction
+import numpy as np
+from scipy.sparse import csgraph, csr_matrix
+
+HEAD = struct.Struct("<8sHHI32s32sIIIIIIBBHdd")
+THRESHOLDS = [0.25, 0.75, 1.25, 2.0, 3.0, 4.5, 7.0, 11.0, 18.0, 30.0, 60.0]
+
+
+class Bytes:
+    def __init__(self, data: bytes) -> None:
+        self.d, self.p = memoryview(data), 0
+
+    def take(self, n: int) -> bytes:
+        assert self.p + n <= len(self.d), "truncated"
+        out = bytes(self.d[self.p : self.p + n])
+        self.p += n
+        return out
+
+    def get(self, fmt: str):
+        v = struct.unpack("<" + fmt, self.take(struct.calcsize("<" + fmt)))
+        return v if len(v) > 1 else v[0]
+
+
+class Block:
+    """§3.4: one integer block, read in segments with per-symbol contexts."""
+
+    def __init__(self, r: Bytes, n_ctx: int) -> None:
+        self.method = r.get("B")
+        self.values = None
+        model = constriction.stream.model
+        if self.method == 4:
+            self.const = r.get("i")
+        elif self.method == 3:
+            z = r.take(r.get("I"))
+            self.values = np.frombuffer(zlib.decompress(z), "<i4").astype(np.int64)
+            self.pos = 0
+        elif self.method in (1, 2):
+            assert r.get("I") == n_ctx
+            lo, hi = r.get("ii")
+            self.loc = np.frombuffer(r.take(2 * n_ctx), "<f2").astype(np.float64)
+            self.scale = np.frombuffer(r.take(2 * n_ctx), "<f2").astype(np.float64)
+            fam = model.QuantizedLaplace if self.method == 1 else model.QuantizedGaussian
+            self.family = fam(lo, hi)  # both bounds inclusive
+            words = np.frombuffer(r.take(4 * r.get("I")), "<u4").astype(np.uint32)
+            self.coder = constriction.stream.stack.AnsCoder(words)
+        elif self.method == 5:
+            assert r.get("I") == n_ctx
+            meta = [r.get("iH") for _ in range(n_ctx)]
+            counts = np.frombuffer(r.take(2 * sum(nb for _, nb in meta)), "<u2").astype(np.float64)
+            self.lo, self.models, off = [lo for lo, _ in meta], {}, 0
+            for k, (_, nb) in enumerate(meta):
+                if nb:
+                    h = counts[off : off + nb]
+                    self.models[k] = model.Categorical(h / h.sum(), perfect=False)
+                    off += nb
+            words = np.frombuffer(r.take(4 * r.get("I")), "<u4").astype(np.uint32)
+            self.coder = constriction.stream.stack.AnsCoder(words)
+        else:
+            assert self.method == 0
+
+    def segment(self, ctx: np.ndarray) -> np.ndarray:
+        m = ctx.size
+        if self.method == 4:
+            return np.full(m, self.const, np.int64)
+        if self.method == 3:
+            out = self.values[self.pos : self.pos + m]
+            self.pos += m
+            return out
+        if self.method in (1, 2):
+            return np.asarray(self.coder.decode(self.family, self.loc[ctx], self.scale[ctx]), np.int64)
+        out = np.empty(m, np.int64)
+        for k in sorted(set(ctx.tolist())):  # context by context, ascending; position order inside
+            where = np.flatnonzero(ctx == k)
+            out[where] = np.asarray(self.coder.decode(self.models[k], len(where)), np.int64) + self.lo[k]
+        return out
+
+
+def topology_cells(payload: bytes) -> tuple[int, int, np.ndarray, np.ndarray | None]:
+    """§3.2b: (kind code, V, flat cells, polygon sizes or None)."""
+    r = Bytes(payload)
+    kind, nv, n_cells, n_idx = r.get("BIII")
+    sizes = None
+    if kind == 3:
+        sizes = Block(r, 1).segment(np.zeros(n_cells, np.int64))
+        pos = np.arange(n_idx) - np.repeat(np.cumsum(sizes) - sizes, sizes)
+    else:
+        k = {1: 3, 2: 4, 4: 4, 5: 2}[kind]
+        pos = np.tile(np.arange(k), n_cells)
+    s = Block(r, 8).segment(np.minimum(pos, 7)) if n_idx else np.zeros(0, np.int64)
+    first = np.flatnonzero(pos == 0)
+    firsts = np.cumsum(s[first])
+    flat = s + firsts[np.cumsum(pos == 0) - 1]
+    flat[first] = firsts
+    return kind, nv, flat, sizes
+
+
+def edges_of(kind: int, flat: np.ndarray, sizes: np.ndarray | None) -> np.ndarray:
+    if kind == 3:
+        starts = np.cumsum(sizes) - sizes
+        nxt = np.arange(flat.size) + 1
+        last = starts + sizes - 1
+        nxt[last] = starts
+        e = np.stack([flat, flat[nxt]], 1)
+    else:
+        k = {1: 3, 2: 4, 4: 4, 5: 2}[kind]
+        c = flat.reshape(-1, k)
+        if kind == 4:
+            pairs = [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)]
+        elif kind == 5:
+            pairs = [(0, 1)]
+        else:
+            pairs = [(j, (j + 1) % k) for j in range(k)]
+        e = np.concatenate([c[:, [a, b]] for a, b in pairs])
+    e = np.sort(e, 1)
+    e = e[e[:, 0] != e[:, 1]]
+    return np.unique(e, axis=0)
+
+
+def prediction_triangles(kind: int, flat: np.ndarray, sizes: np.ndarray | None) -> np.ndarray:
+    if kind == 1:
+        return flat.reshape(-1, 3)
+    if kind == 2:
+        c = flat.reshape(-1, 4)
+        return np.concatenate([c[:, [0, 1, 2]], c[:, [0, 2, 3]]])
+    if kind == 4:
+        c = flat.reshape(-1, 4)
+        return np.concatenate([c[:, [0, 1, 2]], c[:, [0, 1, 3]], c[:, [0, 2, 3]], c[:, [1, 2, 3]]])
+    if kind == 5:
+        return np.zeros((0, 3), np.int64)
+    tris, start = [], 0
+    for n in sizes:
+        f = flat[start : start + n]
+        tris += [(f[0], f[j], f[j + 1]) for j in range(1, n - 1)]
+        start += n
+    return np.asarray(tris, np.int64).reshape(-1, 3)
+
+
+def traversal(nv: int, edges: np.ndarray, tris: np.ndarray):
+    """§3.3.2: groups, decoded-neighbour lists and parallelogram rules."""
+    nbrs = [[] for _ in range(nv)]
+    for a, b in edges:
+        nbrs[a].append(b)
+        nbrs[b].append(a)
+    adj = csr_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(nv, nv))
+    n_comp, label = csgraph.connected_components(adj, directed=False)
+    comps = [np.flatnonzero(label == c) for c in range(n_comp)]  # ascending indices
+
+    def dist(src: int) -> np.ndarray:
+        return csgraph.shortest_path(adj, unweighted=True, indices=[src], directed=False)[0]
+
+    seeds = []
+    for idx in comps:
+        f0 = int(idx[0])
+        if n_comp > 64:
+            seeds.append(f0)
+            continue
+        f = int(idx[np.argmax(dist(f0)[idx])])
+        df = dist(f)
+        g = int(idx[np.argmax(df[idx])])
+        dg = dist(g)
+        seeds.append(int(idx[np.argmin(np.maximum(df, dg)[idx])]))
+    level = csgraph.shortest_path(adj, unweighted=True, indices=seeds, directed=False)
+    level = np.atleast_2d(level).min(0).astype(np.int64)
+    colour = np.zeros(nv, np.int64)
+    for v in range(nv):
+        taken = {colour[u] for u in nbrs[v] if u < v and level[u] == level[v]}
+        c = 0
+        while c in taken:
+            c += 1
+        colour[v] = c
+    key = level * (colour.max() + 1) + colour
+    order = sorted(range(nv), key=lambda v: (key[v], v))
+    groups, cur = [], []
+    for v in order:
+        if cur and key[cur[-1]] != key[v]:
+            groups.append(cur)
+            cur = []
+        cur.append(v)
+    groups.append(cur)
+    decoded = [[u for u in nbrs[v] if key[u] < key[v]] for v in range(nv)]
+    opposite: dict[tuple[int, int], list[int]] = {}
+    for t in tris:
+        for j in range(3):
+            v, a, b = t[j], t[(j + 1) % 3], t[(j + 2) % 3]
+            opposite.setdefault((min(a, b), max(a, b)), []).append(v)
+    rules = [[] for _ in range(nv)]
+    for (a, b), corners in opposite.items():
+        for i, v in enumerate(corners):
+            for j, o in enumerate(corners):
+                if i != j and o != v and max(key[a], key[b], key[o]) < key[v]:
+                    rules[v].append((a, b, o))
+    return groups, decoded, rules
+
+
+def spatial_block(r: Bytes, n: int, groups, decoded, rules, nv: int) -> np.ndarray:
+    if n == 0:
+        return np.zeros((0, nv, 3), np.int64)
+    w = r.get("B")
+    blk = Block(r, 39)
+    y = np.zeros((nv, n, 3), np.int64)
+    res = np.zeros((nv, n, 3), np.int64)
+
+    def rnd(num, den):
+        return np.floor(np.asarray(num, np.float64) / np.float64(den) + 0.5).astype(np.int64)
+
+    for g in groups:
+        ctx = np.empty((len(g), n, 3), np.int64)
+        for i, v in enumerate(g):
+            c = len(decoded[v])
+            if c == 0:
+                ctx[i] = np.arange(3) * 13 + 12
+            else:
+                m = np.abs(res[decoded[v]]).sum(0) / np.float64(c)
+                ctx[i] = np.arange(3) * 13 + np.searchsorted(THRESHOLDS, m, side="right")
+        vals = blk.segment(ctx.reshape(-1)).reshape(len(g), n, 3)
+        for i, v in enumerate(g):
+            c, q = len(decoded[v]), len(rules[v])
+            sm = y[decoded[v]].sum(0) if c else np.zeros((n, 3), np.int64)
+            if w == 0 or q == 0:
+                pred = rnd(sm, c) if c else np.zeros((n, 3), np.int64)
+            else:
+                sp = sum(y[a] + y[b] - y[o] for a, b, o in rules[v])
+                pred = rnd(sp, q) if w == 2 else rnd(q * sm + c * sp, 2 * c * q)
+            y[v] = pred + vals[i]
+            res[v] = vals[i]
+    return y.transpose(1, 0, 2)
+
+
+def read_stream(data: bytes) -> tuple[np.ndarray, int, np.ndarray, np.ndarray | None]:
+    """Decode a model-free version-2 stream: (positions float32, kind code, cells, sizes)."""
+    f = HEAD.unpack_from(data, 0)
+    magic, version, flags, hsize = f[:4]
+    nframes, nv, L, C, _, nchunks, _, _, _, max_error = f[6:16]
+    assert magic == b"\x89VCM\r\n\x1a\n" and version == 2 and L == C == 0 and flags & 1 and flags & 8
+    assert zlib.crc32(data[: hsize - 4]) == struct.unpack_from("<I", data, hsize - 4)[0]
+    pos = hsize
+    assert data[pos : pos + 4] == b"VTOP"
+    (m,) = struct.unpack_from("<Q", data, pos + 4)
+    payload = data[pos + 12 : pos + 12 + m]
+    assert zlib.crc32(payload) == struct.unpack_from("<I", data, pos + 12 + m)[0]
+    kind, nv2, flat, sizes = topology_cells(payload)
+    assert nv2 == nv
+    groups, decoded, rules = traversal(nv, edges_of(kind, flat, sizes), prediction_triangles(kind, flat, sizes))
+    index_offset, _, end = struct.unpack_from("<QI4s", data, len(data) - 16)
+    assert end == b"VEND" and data[index_offset : index_offset + 4] == b"VIDX"
+    frames = []
+    for i in range(nchunks):
+        off, size, first, count = struct.unpack_from("<QIII", data, index_offset + 8 + 20 * i)
+        rec = data[off : off + size]
+        assert rec[:4] == b"VCHK"
+        r = Bytes(rec[20:])
+        kind_byte = r.get("B")
+        assert kind_byte == (2 + 1) << 1  # no latents, spatial residual
+        mode, s, tmode = r.get("BdB")
+        assert mode == 2 and tmode in (1, 2)
+        y0 = spatial_block(r, 1, groups, decoded, rules, nv)
+        y1 = spatial_block(r, count - 1, groups, decoded, rules, nv)
+        y = np.concatenate([y0, y1])
+        q = y.copy()
+        if tmode == 1 or count < 3:
+            q = np.cumsum(y, 0)
+        else:
+            for t in range(1, count):
+                q[t] = (y[t] + q[t - 1]) if t == 1 else (y[t] + 2 * q[t - 1] - q[t - 2])
+        assert r.p == len(r.d)
+        frames.append((np.zeros(q.shape) + q.astype(np.float64) * s).astype(np.float32))
+    return np.concatenate(frames), kind, flat, sizes

@@ -1,0 +1,45 @@
+"""docs/format.md is exact: a reader written from the spec alone (tests/spec_reader.py, no
+``vcm.codec`` imports) decodes vcm's model-free streams bit for bit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from spec_reader import read_stream
+
+from vcm.codec import CodecParams, compress, open_stream
+from vcm.formats import CellKind, Topology
+
+
+def _mesh(kind: str) -> Topology:
+    nx, ny = 7, 6
+    idx = np.arange(nx * ny).reshape(nx, ny)
+    a, b, c, d = idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]
+    quads = np.stack([a, b, c, d], -1).reshape(-1, 4)
+    if kind == "triangle":
+        return Topology(nx * ny, CellKind.TRIANGLE, np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]]))
+    if kind == "polygon":
+        flat = np.concatenate([quads[:12].reshape(-1), quads[12:, [0, 1, 2]].reshape(-1)])
+        sizes = np.r_[np.full(12, 4), np.full(len(quads) - 12, 3)]
+        return Topology(nx * ny, CellKind.POLYGON, flat, sizes)
+    if kind == "tetra":
+        return Topology(nx * ny, CellKind.TETRA, quads)
+    return Topology(nx * ny + 1, CellKind.QUAD, np.r_[quads[:8], quads[-8:]])  # parts + a loose vertex
+
+
+@pytest.mark.parametrize("kind", ["triangle", "polygon", "tetra", "parts"])
+def test_spec_reader_decodes_vcm_streams_bit_for_bit(kind, tmp_path):
+    t = _mesh(kind)
+    rng = np.random.default_rng(5)
+    u = np.linspace(0, 1, t.n_vertices)
+    x = np.stack([np.stack([u, np.sin(4 * u + 0.15 * k), np.cos(2 * u) * k / 20], -1) for k in range(30)])
+    x = (x + rng.normal(0, 2e-3, x.shape)).astype(np.float32)
+    p = tmp_path / "s.vcm"
+    compress(x, None, p, CodecParams(max_error=1e-3, chunk_frames=12), topology=t)
+    data = p.read_bytes()
+    ours = open_stream(p).read()
+    theirs, kind_code, flat, sizes = read_stream(data)
+    assert theirs.tobytes() == ours.tobytes()
+    assert kind_code == t.kind.code and np.array_equal(flat, t.cells.reshape(-1))
+    if t.sizes is not None:
+        assert np.array_equal(sizes, t.sizes)
