@@ -116,7 +116,7 @@ def render_hpc(result: dict) -> str:
             "Reproduce: `python benchmarks/bench_codecs.py --hpc`.\n\n"
             "Each set twice: the whole sequence, and its last 20 % of frames (the `vcm bench` "
             "test split); every codec codes the same frames. E = Draco-11's per-coordinate "
-            "max error bound on the sequence (half the largest frame's quantisation step: Draco "
+            "max error bound on the frames coded (half the largest frame's quantisation step: Draco "
             "quantises each frame over its largest bbox extent into 2^11 - 1 steps). Draco and "
             "Delta dequantise in float32 and land up to 4 float32 ulps of the coordinates over "
             f"their nominal bound (here at most {slack:.1e} E), which counts as within E; SZ3 and "
