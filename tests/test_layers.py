@@ -266,3 +266,16 @@ def test_training_orders_are_sparse_and_export_orders_are_not(level):
     assert conv.order in CSR_ORDERS
     assert conv.cheapest(training=False) in ORDERS
     assert conv.cheapest(training=True, orders=ORDERS) in ORDERS
+
+
+def test_block_residual_variants(level):
+    x = torch.randn(level.n_in, 2, 3)
+    none = DownBlock(3, 8, level, basis_size=4, residual="none")
+    assert none.res is None and none.n_parameters() == none.conv.n_parameters()
+    torch.testing.assert_close(none(x), none.act(none.conv(x)))
+    mean = DownBlock(3, 3, level, basis_size=4, residual="mean")
+    assert not any(r.requires_grad for r in mean.res.pool.rhos)
+    const = torch.full((level.n_in, 2, 3), 1.5)
+    torch.testing.assert_close(mean.res(const), torch.full((level.n_out, 2, 3), 1.5))
+    with pytest.raises(ValueError):
+        DownBlock(3, 8, level, basis_size=4, residual="bogus")

@@ -27,11 +27,13 @@ class MeshAutoencoder(nn.Module):
         positions: ``[V, 3]`` rest positions (the training template) that decide which
             neighbours the cap keeps; ``None`` keeps the first ones in table order.
         neighbor_order: ``"distance"`` (nearest on ``positions``, balanced ties) or ``"index"``.
+        residual: ``"density"`` (vdDownRes/vdUpRes), ``"mean"`` (fixed uniform densities) or
+            ``"none"`` (conv only; ablations).
     """
 
     def __init__(self, hierarchy: Hierarchy, channels: list[int], basis_size: int,
                  max_neighbors: int | None = None, positions: np.ndarray | None = None,
-                 neighbor_order: str = "distance") -> None:
+                 neighbor_order: str = "distance", residual: str = "density") -> None:
         super().__init__()
         levels = hierarchy.levels
         if len(channels) != len(levels) + 1:
@@ -48,7 +50,7 @@ class MeshAutoencoder(nn.Module):
             for i, lv in enumerate(levels):
                 pos[i] = p
                 p = p[lv.selected]
-        cap = dict(max_neighbors=max_neighbors, neighbor_order=neighbor_order)
+        cap = dict(max_neighbors=max_neighbors, neighbor_order=neighbor_order, residual=residual)
         self.encoder_blocks = nn.ModuleList(
             DownBlock(channels[i], channels[i + 1], lv, basis_size, activation=i != last,
                       positions=pos[i], **cap)

@@ -51,6 +51,9 @@ class ModelConfig:
             on the training template, ties broken so every side of the ring is represented;
             ``"index"``: the first in table order (hops, then vertex index; one-sided on regular
             grids, the behaviour before 2026-12-15).
+        residual: each block's residual path: ``"density"`` (default, the paper's
+            vdDownRes/vdUpRes with learned densities), ``"mean"`` (densities fixed uniform:
+            average pooling) or ``"none"`` (no residual path; ablations).
         normalisation: per-frame normalisation, ``"rigid"`` (centroid and best-fit rotation
             removed, carried in an extra "global" latent row), ``"centroid"`` or ``"none"``;
             see :mod:`vcm.models.normalisation`.
@@ -76,6 +79,7 @@ class ModelConfig:
     connect_components: bool = True
     max_neighbors: int | None = 12
     neighbor_order: str = "distance"
+    residual: str = "density"
     normalisation: str = "rigid"
     seam_levels: int | str | None = "auto"
     seed: int = 0
@@ -96,6 +100,8 @@ class ModelConfig:
             raise ValueError("channels must not be empty")
         if self.neighbor_order not in ("distance", "index"):
             raise ValueError("neighbor_order must be 'distance' or 'index'")
+        if self.residual not in ("density", "mean", "none"):
+            raise ValueError("residual must be 'density', 'mean' or 'none'")
         if isinstance(self.seam_levels, str):
             if self.seam_levels != "auto":
                 raise ValueError("seam_levels must be an integer >= 0, 'auto' or None")

@@ -91,7 +91,7 @@ def build_model(hierarchy: Hierarchy, config: ModelConfig,
          else int(config.basis_size))
     return MeshAutoencoder(hierarchy, config.block_channels(hierarchy.n_levels), m,
                            max_neighbors=config.max_neighbors, positions=positions,
-                           neighbor_order=config.neighbor_order)
+                           neighbor_order=config.neighbor_order, residual=config.residual)
 
 
 def bbox_diagonal(positions: np.ndarray) -> float:
