@@ -205,7 +205,7 @@ def traversal(nv: int, edges: np.ndarray, tris: np.ndarray):
     return groups, decoded, rules
 
 
-def spatial_block(r: Bytes, n: int, groups, decoded, rules, nv: int) -> np.ndarray:
+def spatial_block(r: Bytes, n: int, groups, decoded, rules, nv: int, scale: int = 1) -> np.ndarray:
     if n == 0:
         return np.zeros((0, nv, 3), np.int64)
     w = r.get("B")
@@ -234,7 +234,7 @@ def spatial_block(r: Bytes, n: int, groups, decoded, rules, nv: int) -> np.ndarr
             else:
                 sp = sum(y[a] + y[b] - y[o] for a, b, o in rules[v])
                 pred = rnd(sp, q) if w == 2 else rnd(q * sm + c * sp, 2 * c * q)
-            y[v] = pred + vals[i]
+            y[v] = pred + scale * vals[i]
             res[v] = vals[i]
     return y.transpose(1, 0, 2)
 
@@ -256,25 +256,35 @@ def read_stream(data: bytes) -> tuple[np.ndarray, int, np.ndarray, np.ndarray | 
     groups, decoded, rules = traversal(nv, edges_of(kind, flat, sizes), prediction_triangles(kind, flat, sizes))
     index_offset, _, end = struct.unpack_from("<QI4s", data, len(data) - 16)
     assert end == b"VEND" and data[index_offset : index_offset + 4] == b"VIDX"
-    frames = []
+    frames, modes = [], []
     for i in range(nchunks):
         off, size, first, count = struct.unpack_from("<QIII", data, index_offset + 8 + 20 * i)
         rec = data[off : off + size]
         assert rec[:4] == b"VCHK"
         r = Bytes(rec[20:])
         kind_byte = r.get("B")
-        assert kind_byte == (2 + 1) << 1  # no latents, spatial residual
         mode, s, tmode = r.get("BdB")
-        assert mode == 2 and tmode in (1, 2)
-        y0 = spatial_block(r, 1, groups, decoded, rules, nv)
-        y1 = spatial_block(r, count - 1, groups, decoded, rules, nv)
-        y = np.concatenate([y0, y1])
-        q = y.copy()
-        if tmode == 1 or count < 3:
-            q = np.cumsum(y, 0)
+        assert kind_byte == (mode + 1) << 1 and mode in (2, 3)  # no latents, spatial residual
+        if mode == 3:  # closed loop on a fine grid; tmode is log2 of its factor
+            fine = 1 << tmode
+            x0 = spatial_block(r, 1, groups, decoded, rules, nv, fine)
+            motion = spatial_block(r, count - 1, groups, decoded, rules, nv, fine)
+            q = np.concatenate([x0, x0 + np.cumsum(motion, 0)])
+            step = s / fine
         else:
-            for t in range(1, count):
-                q[t] = (y[t] + q[t - 1]) if t == 1 else (y[t] + 2 * q[t - 1] - q[t - 2])
+            assert tmode in (1, 2)
+            y0 = spatial_block(r, 1, groups, decoded, rules, nv)
+            y1 = spatial_block(r, count - 1, groups, decoded, rules, nv)
+            y = np.concatenate([y0, y1])
+            q = y.copy()
+            if tmode == 1 or count < 3:
+                q = np.cumsum(y, 0)
+            else:
+                for t in range(1, count):
+                    q[t] = (y[t] + q[t - 1]) if t == 1 else (y[t] + 2 * q[t - 1] - q[t - 2])
+            step = s
         assert r.p == len(r.d)
-        frames.append((np.zeros(q.shape) + q.astype(np.float64) * s).astype(np.float32))
+        modes.append(mode)
+        frames.append((np.zeros(q.shape) + q.astype(np.float64) * step).astype(np.float32))
+    read_stream.modes = modes  # the residual modes met, for the test's coverage check
     return np.concatenate(frames), kind, flat, sizes

@@ -45,7 +45,7 @@ def test_round_trip_bound_and_no_model_needed(seq, topo, tmp_path):
     out = r.read()  # no decoder: the stream holds its mesh
     assert np.abs(out.astype(np.float64) - seq).max() <= e
     np.testing.assert_array_equal(out, rep.positions)  # decoder == encoder, bit for bit
-    assert set(r.info()["chunk_coding"]) == {"spatial"}
+    assert set(r.info()["chunk_coding"]) <= {"spatial", "spatial-loop"}
 
 
 def test_spatial_beats_temporal_delta(seq, topo, tmp_path):

@@ -27,19 +27,32 @@ def _mesh(kind: str) -> Topology:
     return Topology(nx * ny + 1, CellKind.QUAD, np.r_[quads[:8], quads[-8:]])  # parts + a loose vertex
 
 
+MODES_SEEN: set[int] = set()
+
+
+# Fast noisy motion makes the encoder pick grid-first spatial chunks (mode 2), slow smooth
+# motion closed-loop ones (mode 3): both codings meet the spec reader.
+@pytest.mark.parametrize("speed,noise", [(0.15, 2e-3), (0.003, 0.0)])
 @pytest.mark.parametrize("kind", ["triangle", "polygon", "tetra", "parts"])
-def test_spec_reader_decodes_vcm_streams_bit_for_bit(kind, tmp_path):
+def test_spec_reader_decodes_vcm_streams_bit_for_bit(kind, speed, noise, tmp_path):
     t = _mesh(kind)
     rng = np.random.default_rng(5)
     u = np.linspace(0, 1, t.n_vertices)
-    x = np.stack([np.stack([u, np.sin(4 * u + 0.15 * k), np.cos(2 * u) * k / 20], -1) for k in range(30)])
-    x = (x + rng.normal(0, 2e-3, x.shape)).astype(np.float32)
+    frames = [np.stack([u, np.sin(4 * u + speed * k), np.cos(2 * u) * k * speed / 3], -1) for k in range(30)]
+    x = np.stack(frames)
+    x = (x + rng.normal(0, noise, x.shape)).astype(np.float32)
     p = tmp_path / "s.vcm"
     compress(x, None, p, CodecParams(max_error=1e-3, chunk_frames=12), topology=t)
     data = p.read_bytes()
     ours = open_stream(p).read()
     theirs, kind_code, flat, sizes = read_stream(data)
     assert theirs.tobytes() == ours.tobytes()
+    MODES_SEEN.update(read_stream.modes)
     assert kind_code == t.kind.code and np.array_equal(flat, t.cells.reshape(-1))
     if t.sizes is not None:
         assert np.array_equal(sizes, t.sizes)
+
+
+def test_both_spatial_codings_were_checked():
+    # Runs after the cases above (file order): both residual codings met the spec reader.
+    assert MODES_SEEN == {2, 3}

@@ -156,6 +156,25 @@ def _encode_categorical(
     )
 
 
+def _categorical_estimate(s: np.ndarray, c: np.ndarray, n_ctx: int) -> float | None:
+    """Size in bytes the histogram method would take (entropy + tables), without coding."""
+    lo = np.full(n_ctx, np.iinfo(np.int64).max)
+    hi = np.full(n_ctx, np.iinfo(np.int64).min)
+    np.minimum.at(lo, c, s)
+    np.maximum.at(hi, c, s)
+    used = hi >= lo
+    nb = np.where(used, np.maximum(hi - lo + 1, 2), 0)
+    if nb.max() > MAX_HIST_BINS:
+        return None
+    off = np.concatenate([[0], np.cumsum(nb)])
+    counts = np.bincount(off[c] + s - np.where(used, lo, 0)[c], minlength=int(off[-1])).astype(np.float64)
+    totals = np.bincount(c, minlength=n_ctx).astype(np.float64)
+    owner = np.repeat(np.arange(n_ctx), nb)
+    nz = counts > 0
+    bits = -(counts[nz] * np.log2(counts[nz] / totals[owner[nz]])).sum()
+    return bits / 8 + 6 * n_ctx + 2 * off[-1] + 9
+
+
 def encode_ints(
     symbols: np.ndarray,
     ctx: np.ndarray | None = None,
@@ -191,6 +210,11 @@ def encode_ints(
         loc64 = loc.astype(np.float64)[c]
         for method in methods:
             if method == METHOD_CATEGORICAL:
+                # Coding histograms segment by segment is the slow part: skip it when its
+                # exact size estimate cannot beat what another method already reached.
+                est = _categorical_estimate(s, c, n_ctx) if best is not None else 0.0
+                if est is None or (best is not None and est > len(best) * 1.002 + 16):
+                    continue
                 blob = _encode_categorical(s, c, n_ctx, segment)
                 if blob is not None and (best is None or len(blob) < len(best)):
                     best = blob

@@ -203,7 +203,7 @@ def _iter_blocks(
 
 
 # ---------------------------------------------------------------------------- chunk coding
-#: Chunk kind byte (version 2): bit 0 latents present, bits 1-2 residual coding + 1.
+#: Chunk kind byte (version 2): bit 0 latents present, bits 1-3 residual coding + 1.
 KIND_LATENTS = 1
 _RES_SHIFT = 1
 
@@ -211,7 +211,7 @@ _RES_SHIFT = 1
 def chunk_kind_name(kind: int) -> str:
     """Readable name of a chunk kind byte, e.g. ``"latents+spatial"``, ``"spatial"``."""
     parts = ["latents"] if kind & KIND_LATENTS else []
-    rc = (kind >> _RES_SHIFT) & 3
+    rc = (kind >> _RES_SHIFT) & 7
     if rc:
         parts.append(res.RES_NAMES.get(rc - 1, "?"))
     return "+".join(parts) or "empty"
@@ -740,7 +740,7 @@ class StreamReader(Container):
             kind = KIND_LATENTS
         else:
             kind = r.u8()
-            if kind >> (_RES_SHIFT + 2) or (kind & KIND_LATENTS and not self.has_model):
+            if kind >> (_RES_SHIFT + 3) or (kind & KIND_LATENTS and not self.has_model):
                 raise StreamError(f"chunk {i} has an unknown coding (corrupt)", self.path)
             if not self.header.bounded and not kind & KIND_LATENTS:
                 raise StreamError(f"chunk {i} has no data (corrupt)", self.path)
@@ -814,12 +814,12 @@ class StreamReader(Container):
             else:
                 rec = np.zeros((e.n_frames, h.n_vertices, 3), np.float32)
             if h.bounded:
-                if h.version >= 2 and ((kind >> _RES_SHIFT) & 3) == 0:
+                if h.version >= 2 and ((kind >> _RES_SHIFT) & 7) == 0:
                     raise StreamError(f"chunk {i} lacks its error-bounded layer (corrupt)", self.path)
-                if ((kind >> _RES_SHIFT) & 3) == res.RES_SPATIAL + 1 and trav is None:
+                if ((kind >> _RES_SHIFT) & 7) in (res.RES_SPATIAL + 1, res.RES_LOOP + 1) and trav is None:
                     raise InputError("this stream's chunks need the mesh: give the model (-m) "
                                      "that made it", self.path)
-                expect = ((kind >> _RES_SHIFT) & 3) - 1 if h.version >= 2 else None
+                expect = ((kind >> _RES_SHIFT) & 7) - 1 if h.version >= 2 else None
                 out = res.decode_residual(r, rec, h.max_error, trav, expect)
             else:
                 out = rec

@@ -17,6 +17,10 @@ Three codings of ``q`` per chunk, the smallest kept:
   predicted in space from the neighbours already decoded in the same frame
   (:mod:`vcm.codec.spatial`). With ``rec = 0`` this is the model-free codec: ``q`` are the
   positions' own grid indices.
+- ``RES_LOOP`` (version 2): the same predictor run closed-loop on a grid 16 times finer
+  than the step, the residual quantised to the step inside the loop: the prediction comes
+  from decoded values that carry one rounding error, not two (grid-first differencing adds
+  the rounding of both frames), which pays where motion is smooth and the bound tight.
 """
 
 from __future__ import annotations
@@ -30,8 +34,10 @@ from vcm.codec.entropy import ByteReader, IntBlockDecoder, encode_ints
 from vcm.codec.quantize import PRED_DELTA, PRED_ORDER2, predict, unpredict
 from vcm.errors import InputError, StreamError
 
-RES_INTRA, RES_DELTA, RES_SPATIAL = 0, 1, 2
-RES_NAMES = {RES_INTRA: "intra", RES_DELTA: "delta", RES_SPATIAL: "spatial"}
+RES_INTRA, RES_DELTA, RES_SPATIAL, RES_LOOP = 0, 1, 2, 3
+RES_NAMES = {RES_INTRA: "intra", RES_DELTA: "delta", RES_SPATIAL: "spatial", RES_LOOP: "spatial-loop"}
+#: Fine-grid units per residual step in ``RES_LOOP`` blocks (log2 stored in the block).
+LOOP_FINE_LOG2 = 4
 #: Temporal differencing before spatial prediction (``RES_SPATIAL``).
 SPATIAL_TEMPORAL = (PRED_DELTA, PRED_ORDER2)
 _N_CLASS = 5  # |q_prev| in 0, 1, 2, >=3; 4 = no previous frame
@@ -112,6 +118,25 @@ def _spatial_blob(q: np.ndarray, s: float, trav: spatial.Traversal) -> bytes:
     )
 
 
+def _loop_blob(
+    x: np.ndarray, rec: np.ndarray, s: float, max_error: float, trav: spatial.Traversal, q: np.ndarray
+) -> tuple[bytes, np.ndarray] | None:
+    """``RES_LOOP`` block and its decoded output, or None where float32 rounding would break
+    the bound (then the grid-first coding is used)."""
+    fine = 1 << LOOP_FINE_LOG2
+    unit = s / fine
+    target = (x.astype(np.float64) - rec.astype(np.float64)) / unit
+    def best_weight(y: np.ndarray) -> int:
+        return min(spatial.WEIGHTS, key=lambda w: spatial.cost_estimate(trav, y, w)) if len(y) else 0
+
+    w0, w1 = best_weight(q[:1]), best_weight(np.diff(q, axis=0))
+    blob, xh = spatial.encode_closed_loop(trav, target, fine, (w0, w1))
+    out = apply(rec, xh, unit)
+    if np.abs(out.astype(np.float64) - x).max(initial=0.0) > max_error:
+        return None
+    return struct.pack("<BdB", RES_LOOP, s, LOOP_FINE_LOG2) + blob, out
+
+
 def encode_residual(
     x: np.ndarray,
     rec: np.ndarray,
@@ -129,6 +154,9 @@ def encode_residual(
     best: tuple[int, bytes] | None = None
     if traversal is not None:
         best = (RES_SPATIAL, _spatial_blob(q, s, traversal))
+        loop = _loop_blob(x, rec, s, max_error, traversal, q)
+        if loop is not None and len(loop[0]) < len(best[1]):
+            best, out = (RES_LOOP, loop[0]), loop[1]
     kw = {} if families is None else {"methods": families}
     seg = q.shape[1] * 3  # the decoder reads frame by frame (contexts from the previous one)
     for mode in sorted({min(m, RES_DELTA) for m in modes}):
@@ -157,6 +185,19 @@ def decode_residual(
     if mode not in RES_NAMES or not (0 < s <= 2 * max_error) or expect_mode not in (None, mode):
         raise StreamError(f"{r.what}: corrupt residual header")
     n, V, _ = rec.shape
+    if mode == RES_LOOP:
+        if traversal is None:
+            raise StreamError(f"{r.what}: spatial residual in a stream without a topology")
+        (fine_log2,) = r.unpack("B")
+        if fine_log2 > 8:
+            raise StreamError(f"{r.what}: corrupt residual header (fine grid 2^{fine_log2})")
+        fine = 1 << fine_log2
+        first = spatial.decode_block(traversal, r, min(n, 1), fine)
+        motion = spatial.decode_block(traversal, r, n - 1, fine)
+        xh = np.concatenate([first, first + np.cumsum(motion, axis=0)]) if n > 1 else first
+        if np.abs(xh).max(initial=0) >= 1 << 44:
+            raise StreamError(f"{r.what}: residual out of range (corrupt)")
+        return apply(rec, xh, s / fine)
     if mode == RES_SPATIAL:
         if traversal is None:
             raise StreamError(f"{r.what}: spatial residual in a stream without a topology")

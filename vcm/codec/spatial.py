@@ -47,6 +47,7 @@ WEIGHTS = (0, 1, 2)
 _THRESHOLDS = np.array([0.25, 0.75, 1.25, 2.0, 3.0, 4.5, 7.0, 11.0, 18.0, 30.0, 60.0])
 N_BUCKETS = len(_THRESHOLDS) + 2
 N_CTX = 3 * N_BUCKETS
+# Gaussian models never beat Laplace on prediction residuals: skip the third trial.
 _METHODS = (METHOD_LAPLACE, METHOD_CATEGORICAL)
 #: Decoded values beyond this are corruption (int64 prediction sums must not overflow).
 _MAX_VALUE = 1 << 40
@@ -295,15 +296,13 @@ def encode_block(trav: Traversal, y: np.ndarray, weights: tuple[int, ...] = WEIG
     if len(weights) > 1:
         weights = (min(weights, key=lambda w: cost_estimate(trav, y, w)),)
     w = weights[0]
-    r = residuals(trav, y, w)
-    sym, ctx = _symbols_and_contexts(trav, r, n)
-    seg = [len(g) * n * 3 for g in trav.groups]
-    # Gaussian models never beat Laplace on prediction residuals: skip the third trial.
-    return struct.pack("<B", w) + encode_ints(sym, ctx, N_CTX, methods=_METHODS, segment=seg)
+    return _encode_symbols(trav, residuals(trav, y, w), n, w)
 
 
-def decode_block(trav: Traversal, r: ByteReader, n: int) -> np.ndarray:
-    """Inverse of :func:`encode_block`: ``y`` ``[n, V, 3]`` int64."""
+def decode_block(trav: Traversal, r: ByteReader, n: int, scale: int = 1) -> np.ndarray:
+    """Inverse of :func:`encode_block` (``scale`` 1) and of the closed-loop blocks of
+    :func:`encode_closed_loop` (``scale`` = the fine-grid factor): ``y`` ``[n, V, 3]`` int64,
+    each value its prediction plus ``scale`` times its residual symbol."""
     if n == 0:
         return np.zeros((0, trav.n_vertices, 3), np.int64)
     (w,) = r.unpack("B")
@@ -319,12 +318,66 @@ def decode_block(trav: Traversal, r: ByteReader, n: int) -> np.ndarray:
         ctx = _contexts(np.asarray(mean_rows @ absr), c, n)
         res = dec.next(len(g) * m, ctx).reshape(len(g), m)
         pred = _predict_rows(ymat, mean_rows, para_rows, c, q, w)
-        ymat[g] = pred + res
+        ymat[g] = pred + scale * res
         absr[g] = np.abs(res)
         if np.abs(ymat[g]).max(initial=0) > _MAX_VALUE:
             raise StreamError(f"{r.what}: spatial prediction out of range (corrupt)")
     dec.finish()
     return ymat.reshape(V, n, 3).transpose(1, 0, 2).copy()
+
+
+def _encode_symbols(trav: Traversal, k: np.ndarray, n: int, w: int) -> bytes:
+    sym, ctx = _symbols_and_contexts(trav, k, n)
+    seg = [len(g) * n * 3 for g in trav.groups]
+    return struct.pack("<B", w) + encode_ints(sym, ctx, N_CTX, methods=_METHODS, segment=seg)
+
+
+def encode_closed_loop(
+    trav: Traversal, target: np.ndarray, fine: int, weights: tuple[int, int]
+) -> tuple[bytes, np.ndarray]:
+    """Closed-loop prediction on a fine grid: frame 0 predicted in space, later frames as the
+    previous *decoded* frame plus the decoded neighbours' motion, each residual quantised to
+    ``fine`` fine-grid units *inside* the loop (so rounding errors do not add up: every
+    decoded value is within fine/2 of ``target``).
+
+    Args:
+        target: ``[n, V, 3]`` float64 positions in fine-grid units.
+        fine: fine-grid units per coarse step (the residual grid).
+        weights: predictor weights for frame 0 and for the motion of later frames.
+
+    Returns:
+        The two blocks (frame 0, later frames; readable with :func:`decode_block` and
+        ``scale=fine``) and the decoded fine-grid positions ``[n, V, 3]`` int64.
+    """
+    n, V = target.shape[0], trav.n_vertices
+    X = np.ascontiguousarray(target.transpose(1, 0, 2).reshape(V, n * 3))
+    xh = np.zeros((V, n * 3), np.int64)
+    k = np.zeros((V, n * 3), np.int64)
+    dxh = np.zeros((V, (n - 1) * 3), np.int64)
+    w0, w1 = weights
+    for g, mean_rows, para_rows in trav.group_tables():
+        c, q = trav.n_mean[g], trav.n_para[g]
+        p0 = _predict_rows(xh[:, :3], mean_rows, para_rows, c, q, w0)
+        k0 = np.rint((X[g, :3] - p0) / fine).astype(np.int64)
+        prev = p0 + fine * k0
+        xh[g, :3], k[g, :3] = prev, k0
+        if n == 1:
+            continue
+        motion = _predict_rows(dxh, mean_rows, para_rows, c, q, w1)
+        # The loop x[t] = x[t-1] + m[t] + fine * rint((X[t] - x[t-1] - m[t]) / fine) has a
+        # closed form: x[t] - S[t] (S the running sum of m) stays on the lattice x[0] + fine*Z
+        # and is its point nearest to X[t] - S[t]. So all frames at once, no loop over t.
+        run = np.cumsum(motion.reshape(len(g), n - 1, 3), axis=1).reshape(len(g), -1)
+        lattice = prev[:, None, :].repeat(n - 1, axis=1).reshape(len(g), -1)
+        cur = run + lattice + fine * np.rint((X[g, 3:] - run - lattice) / fine).astype(np.int64)
+        xh[g, 3:] = cur
+        full = np.concatenate([prev, cur], axis=1)
+        dxh[g] = full[:, 3:] - full[:, :-3]
+        k[g, 3:] = (dxh[g] - motion) // fine
+    blob = _encode_symbols(trav, k[:, :3], 1, w0)
+    if n > 1:
+        blob += _encode_symbols(trav, k[:, 3:], n - 1, w1)
+    return blob, xh.reshape(V, n, 3).transpose(1, 0, 2)
 
 
 _CACHE: dict[str, Traversal] = {}
