@@ -18,7 +18,7 @@ Every input goes through :meth:`ModelBundle.from_bytes` and, when accepted, ``in
 ``hierarchy_arrays()``; with ``--decode`` also a decode of two frames (creating onnxruntime
 sessions from the graphs the checks let through). The outcome must be success or a
 :class:`vcm.errors.VcmError`. Anything else is a failure: another exception type, a call past
-the time limit (SIGALRM), or a tracemalloc peak over the memory cap (onnxruntime's own
+the time limit (SIGALRM), a warning, or a tracemalloc peak over the memory cap (onnxruntime's own
 allocations are not traced; decoding is bounded by the checked vertex and latent counts).
 
 Run: ``python benchmarks/fuzz_models.py --seconds 180 [--decode]``; prints inputs tried,
@@ -41,6 +41,7 @@ import tempfile
 import time
 import traceback
 import tracemalloc
+import warnings
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -218,22 +219,26 @@ def fuzz(seed_bytes: bytes, kinds: tuple[str, ...] = KINDS, inputs: int | None =
                 tracemalloc.start()
                 signal.setitimer(signal.ITIMER_REAL, time_limit)
                 began = time.perf_counter()
-                try:
-                    load_input(data, decode)
-                    t.ok += 1
-                except VcmError as exc:
-                    t.refused += 1
-                    if "\n" in str(exc):
-                        t.failures.append(f"{kind}: multi-line message {str(exc)!r:.200}")
-                except Hang:
-                    t.failures.append(f"{kind}: no answer within {time_limit} s")
-                except Exception:  # noqa: BLE001 - any other exception is the finding
-                    t.failures.append(f"{kind}: {traceback.format_exc(limit=-3)}")
-                finally:
-                    signal.setitimer(signal.ITIMER_REAL, 0)
-                    elapsed = time.perf_counter() - began
-                    peak = tracemalloc.get_traced_memory()[1]
-                    tracemalloc.stop()
+                with warnings.catch_warnings(record=True) as caught:
+                    warnings.simplefilter("always")
+                    try:
+                        load_input(data, decode)
+                        t.ok += 1
+                    except VcmError as exc:
+                        t.refused += 1
+                        if "\n" in str(exc):
+                            t.failures.append(f"{kind}: multi-line message {str(exc)!r:.200}")
+                    except Hang:
+                        t.failures.append(f"{kind}: no answer within {time_limit} s")
+                    except Exception:  # noqa: BLE001 - any other exception is the finding
+                        t.failures.append(f"{kind}: {traceback.format_exc(limit=-3)}")
+                    finally:
+                        signal.setitimer(signal.ITIMER_REAL, 0)
+                        elapsed = time.perf_counter() - began
+                        peak = tracemalloc.get_traced_memory()[1]
+                        tracemalloc.stop()
+                if caught:
+                    t.failures.append(f"{kind}: warning {caught[0].message!s:.200}")
                 t.slowest = max(t.slowest, elapsed)
                 t.peak = max(t.peak, peak)
                 if peak > memory_cap:

@@ -256,7 +256,7 @@ def test_signature_must_match_the_metadata(bundle_file, good, tmp_path):
         refused(path, "graph", "bundle metadata says")
 
 
-def test_graph_failing_at_run_time_is_one_line(bundle_file, good, tmp_path):
+def test_graph_failing_at_run_time_is_one_line(bundle_file, good, tmp_path, capfd):
     _onnx()
     from onnx import helper, numpy_helper
 
@@ -270,6 +270,8 @@ def test_graph_failing_at_run_time_is_one_line(bundle_file, good, tmp_path):
     with pytest.raises(StreamError, match="decoder graph failed to run") as info:
         b.decode(np.zeros((2, *b.latent_shape), np.float32))
     assert "\n" not in str(info.value) and str(path) in str(info.value)
+    out, err = capfd.readouterr()  # onnxruntime's own log lines stay off the terminal
+    assert "Gather" not in out + err and "EP Error" not in out + err
 
 
 # --------------------------------------------------------------------------- wire reader
@@ -432,7 +434,8 @@ def _npy(arr: np.ndarray, shape=None) -> bytes:
     return buf.getvalue() + arr.tobytes()
 
 
-@pytest.mark.parametrize("case", ["huge shape", "zip bomb", "pickle", "not a zip"])
+@pytest.mark.parametrize("case", ["huge shape", "zip bomb", "pickle", "not a zip",
+                                  "zip version", "encrypted"])
 def test_hierarchy_npz_is_read_without_trusting_it(bundle_file, tmp_path, case):
     flags, secs = sections_of(bundle_file)
     buf = io.BytesIO()
@@ -443,7 +446,15 @@ def test_hierarchy_npz_is_read_without_trusting_it(bundle_file, tmp_path, case):
             z.writestr("a.npy", _npy(np.zeros(8 << 20, np.int64)))
         elif case == "pickle":
             z.writestr("a.npy", _npy(np.array([{"x": 1}], dtype=object)))
-    secs["hierarchy"] = buf.getvalue() if case != "not a zip" else b"PK\x03\x04junk"
+        else:
+            z.writestr("a.npy", _npy(np.zeros(4, np.int64)))
+    data = bytearray(buf.getvalue())
+    central = data.rfind(b"PK\x01\x02")
+    if case == "zip version":  # "version needed to extract" 10.9: zipfile's NotImplementedError
+        data[central + 6] = 109
+    elif case == "encrypted":  # flag bit 0: zipfile's RuntimeError (password required)
+        data[central + 8] |= 1
+    secs["hierarchy"] = bytes(data) if case != "not a zip" else b"PK\x03\x04junk"
     path = tmp_path / "h.vcmm"
     path.write_bytes(pack_sections(secs, flags))
     b = ModelBundle.load(path)  # the encoder side is only read when asked for

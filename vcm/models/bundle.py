@@ -165,7 +165,8 @@ def read_npz(data: bytes, max_bytes: int, max_members: int) -> dict[str, np.ndar
     member is read with that limit, whatever its zip header says), and each array's shape is
     checked against the bytes its member holds before numpy allocates it.
 
-    Raises ``ValueError`` (or ``zipfile.BadZipFile``/``zlib.error``/``EOFError``).
+    Raises ``ValueError`` (or what zipfile raises on a damaged archive: ``BadZipFile``,
+    ``zlib.error``, ``EOFError``, ``NotImplementedError``, ``RuntimeError``).
     """
     out: dict[str, np.ndarray] = {}
     left = max_bytes
@@ -538,7 +539,10 @@ class ModelBundle:
         cap = HIERARCHY_BYTES_PER_VERTEX * self.n_vertices + (1 << 20)
         try:
             return read_npz(self._sections["hierarchy"], cap, MAX_HIERARCHY_MEMBERS)
-        except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
+        # zipfile raises NotImplementedError (unknown versions, methods) and RuntimeError
+        # (encrypted members) besides BadZipFile.
+        except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error,
+                NotImplementedError, RuntimeError) as exc:
             raise StreamError(f"model bundle hierarchy section is invalid ({exc})",
                               self.path or "<bytes>") from None
 

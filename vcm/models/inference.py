@@ -61,7 +61,7 @@ def make_session(model: bytes, threads: int | None = None, *, what: str = "ONNX"
     opts.intra_op_num_threads = threads or default_threads()
     opts.inter_op_num_threads = 1
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    opts.log_severity_level = 3
+    opts.log_severity_level = 4  # fatal only: a failure is reported as one StreamError line
     try:
         # onnxruntime prints an "EP Error" banner to stdout when creation fails (then retries):
         # keep it off the user's output, the refusal below is the one line.
