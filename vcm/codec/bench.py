@@ -306,7 +306,9 @@ def bound_matched_codecs(topology: Topology, test: np.ndarray, bits: int = 11,
     """
     from vcm.codec.delta import DeltaCodec
     from vcm.codec.draco import DracoCodec
+    from vcm.codec.model import CallableModel
     from vcm.codec.pca import PCAModel
+    from vcm.codec.stream_codec import StreamCodec
 
     bound = draco_frame_max_error(test, bits)
     delta_bits = delta_bits_for(test, bound)
@@ -314,12 +316,16 @@ def bound_matched_codecs(topology: Topology, test: np.ndarray, bits: int = 11,
                  DracoCodec.for_topology(topology, bits=bits, preserve_order=True)]
     out += hpc_codecs(bound, notes, calibrated=True)
     out += [DeltaCodec(b) for b in sorted({bits, delta_bits})]
+    out.append(StreamCodec(topology, bound))  # vcm's default: no model, self-contained
     if pca_k:
         fit_on = test if train is None else train
         pca = PCAModel.fit(fit_on, min(pca_k, len(fit_on) - 1))
         label = "in-sample" if train is None else "held-out"
         out.append(AutoencoderCodec(pca.encode, pca.decode, pca.latent_shape, pca.side_bytes,
                                     f"PCA K={pca.k} + max-error ({label})", max_error=bound))
+        model = CallableModel(pca.encode, pca.decode, pca.latent_shape, pca.model_hash,
+                              topology.hash_bytes(), size_bytes=pca.side_bytes)
+        out.append(StreamCodec(topology, bound, model, f"vcm + PCA K={pca.k} model (-m, {label})"))
     return out
 
 
