@@ -17,6 +17,7 @@ pytest.importorskip("distributed")
 from test_archive import flag_sequence  # noqa: E402
 
 from vcm.archive import archive  # noqa: E402
+from vcm.archive.dask_pool import worker_threads  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / "data" / "warp-cloth-bunny-121.npz"
@@ -71,10 +72,10 @@ def test_local_cluster_gives_the_in_process_archive(caches, grid_model, tmp_path
 
     srcs = [caches["shot_a"], caches["shot_b"], caches["grid"]]
     opts = dict(models=[grid_model], epochs=2, config=LIGHT)
-    # Workers of a 2-process local cluster train with cpu_count // 2 torch threads; the same
-    # here, so that the seeded training does the same arithmetic.
+    # The same torch threads here as on the workers, so that seeded training does the same
+    # arithmetic.
     threads = torch.get_num_threads()
-    torch.set_num_threads(max(1, (os.cpu_count() or 1) // 2))
+    torch.set_num_threads(worker_threads(2))
     try:
         local = archive(srcs, tmp_path / "local", **opts)
     finally:

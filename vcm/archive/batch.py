@@ -135,7 +135,10 @@ def archive(sources: Sequence[str], directory: str | os.PathLike[str], *,
                 time_budget=time_budget, epochs=epochs, config=config, embed_model=embed_model,
                 keep_encoders=keep_encoders, torch_threads=getattr(pool, "torch_threads", None))
             if hasattr(pool, "probe"):
-                needed = [os.path.abspath(s) for s in sources] + [p for _, p in given.values()]
+                # A source missing here too fails alone later; the probe is for what the
+                # client sees and the workers do not.
+                needed = [p for p in map(os.path.abspath, sources) if os.path.exists(p)]
+                needed += [p for _, p in given.values()]
                 pool.probe(needed, directory)
             batch.run(pool, sources, given, settings)
         finally:
@@ -231,36 +234,47 @@ class _Batch:
         return None
 
     # ------------------------------------------------------------ the run
+    def _skip(self, prev: ArchiveEntry) -> None:
+        self.result.skipped.append(prev)
+        self.log(f"{prev.name}: unchanged, kept {prev.stream}")
+        if prev.topology_hash in self.model_files:
+            self.result.models[prev.topology_hash] = self.model_files[prev.topology_hash]
+
     def run(self, pool: Any, sources: Sequence[str], given: dict,
             settings: tasks.Settings) -> None:
         todo: list[str] = []
+        # Unchanged sources are skipped unopened, unless their cells come from a topology
+        # file (-t), which may have changed: then only once their topology hash is known.
+        maybe: dict[str, ArchiveEntry] = {}
         for src in dict.fromkeys(os.path.abspath(s) for s in sources):
             sig = self.signatures[src] = source_signature(src)
             prev = self.done.get(src)
             stream = os.path.join(self.directory, prev.stream) if prev is not None else ""
             if (prev is not None and prev.signature == sig and os.path.isfile(stream)
                     and os.path.getsize(stream) == prev.stream_bytes):
-                self.result.skipped.append(prev)
-                self.log(f"{prev.name}: unchanged, kept {prev.stream}")
-                if prev.topology_hash in self.model_files:
-                    self.result.models[prev.topology_hash] = self.model_files[prev.topology_hash]
-            else:
-                todo.append(src)
+                if settings.topology is None:
+                    self._skip(prev)
+                    continue
+                maybe[src] = prev
+            todo.append(src)
         self.total = len(todo)
-        if not todo:
-            self.save()
-            self._finish({})
-            return
 
         # 1. Open every source that needs work: its topology.
         for src in todo:
             pool.submit("inspect", ("inspect", src), tasks.inspect_source, src, settings)
         groups: dict[str, list[str]] = {}
         for (_, src), res in pool.results():
-            if res["ok"]:
+            if res["ok"] and src in maybe and maybe[src].topology_hash == res["topology_hash"]:
+                self._skip(maybe[src])
+                self.total -= 1
+            elif res["ok"]:
                 groups.setdefault(res["topology_hash"], []).append(src)
             else:
                 self.fail(src, res["reason"])
+        if not groups:
+            self.save()
+            self._finish({})
+            return
         order = {s: i for i, s in enumerate(todo)}
         taken = {e.name for e in self.done.values()}
         names = {}

@@ -24,6 +24,15 @@ _PRIORITY = {"inspect": 20, "fit": 10, "compress": 0}
 CONNECT_TIMEOUT = 60
 
 
+def worker_threads(workers: int) -> int:
+    """Threads each of ``workers`` local worker processes trains with: the cores shared out
+    between them, within the ``OMP_NUM_THREADS`` limit set for this process if any."""
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    if os.environ.get("OMP_NUM_THREADS", "").isdigit():
+        threads = max(1, min(threads, int(os.environ["OMP_NUM_THREADS"])))
+    return threads
+
+
 def _dask():
     try:
         import dask
@@ -46,7 +55,7 @@ class DaskPool:
         #: torch threads per worker for training (None: the worker's own setting).
         self.torch_threads: int | None = None
         if workers is not None:
-            self.torch_threads = max(1, (os.cpu_count() or 1) // workers)
+            self.torch_threads = worker_threads(workers)
             environ = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}))
             environ.update({k: self.torch_threads for k in
                             ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")})
