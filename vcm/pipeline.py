@@ -235,7 +235,8 @@ def open_decoded(
     bundle = resolve_model(model, stream)
     topology = stream.topology()
     if bundle is not None:
-        stream.check(topology_hash=bundle.topology_hash, model_hash=bundle.decoder_hash)
+        stream.check(topology_hash=bundle.topology_hash, model_hash=bundle.decoder_hash,
+                     latent_shape=bundle.latent_shape)
         topology = topology or bundle.topology
     if topology is None:
         raise InputError("this stream stores no mesh: give the model bundle that made it with -m",

@@ -707,13 +707,22 @@ class StreamReader(Container):
             )
         return self._topology
 
-    def check(self, topology_hash: bytes | str | None = None, model_hash: bytes | str | None = None) -> None:
-        """Raise :class:`TopologyMismatchError` if the stream is for another mesh or model."""
+    def check(
+        self,
+        topology_hash: bytes | str | None = None,
+        model_hash: bytes | str | None = None,
+        latent_shape: tuple[int, int] | None = None,
+    ) -> None:
+        """Raise :class:`TopologyMismatchError` if the stream is for another mesh or model
+        (``latent_shape``: the model's, which the header must repeat)."""
         h = self.header
         if topology_hash is not None and digest(topology_hash, "topology_hash") != h.topology_hash:
             raise TopologyMismatchError("stream was made for a different mesh topology", self.path)
         if model_hash is not None and self.has_model and digest(model_hash, "model_hash") != h.model_hash:
             raise TopologyMismatchError("stream was made with a different model", self.path)
+        if latent_shape is not None and self.has_model and tuple(latent_shape) != h.latent_shape:
+            raise StreamError(f"stream header declares latents {h.latent_shape}, its model has "
+                              f"{tuple(latent_shape)} (corrupt)", self.path)
 
     def _chunks_for(self, start: int, stop: int) -> list[int]:
         if start >= stop:
