@@ -343,6 +343,7 @@ def standard_codecs(topology: Topology, train: np.ndarray, test: np.ndarray, mod
     from vcm.codec.delta import DeltaCodec
     from vcm.codec.draco import DracoCodec
     from vcm.codec.pca import PCACodec, PCAModel
+    from vcm.codec.stream_codec import StreamCodec
 
     # 2-5 bits extend the Draco curve down to the error range of an autoencoder trained on a
     # CPU budget (a few % of the bbox diagonal), so rates are compared at equal mean error by
@@ -359,6 +360,9 @@ def standard_codecs(topology: Topology, train: np.ndarray, test: np.ndarray, mod
                                     f"PCA K={pca.k} + max-error",
                                     max_error=draco_matched_max_error(test, b)))
     out += hpc_codecs(draco_frame_max_error(test, 11), notes)
+    # vcm's default stream (no model), at Draco's per-frame bounds of 8 and 11 bits.
+    out += [StreamCodec(topology, draco_frame_max_error(test, b), name="vcm (no model)")
+            for b in ((11,) if quick else (8, 11, 14))]
     if model is not None:
         floor = float(np.linalg.norm(model.decode(model.encode(test)) - test, axis=-1).mean())
         side = len(model.decoder_only_bytes())
