@@ -38,7 +38,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _data import DATA  # noqa: E402
 
 from vcm.formats import read_sequence  # noqa: E402
-from vcm.formats.render import render_png  # noqa: E402
+from vcm.render import render_png  # noqa: E402
 from vcm.models.bundle import ModelBundle  # noqa: E402
 from vcm.models.config import ModelConfig  # noqa: E402
 from vcm.models.graph_sampling import latent_regions  # noqa: E402

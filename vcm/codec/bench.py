@@ -61,7 +61,7 @@ class AutoencoderCodec:
     Args:
         encode / decode: numpy callables ``[n,V,3] -> [n,L,C]`` and back.
         latent_shape: (L, C).
-        side_bytes: decoder model size (e.g. ``len(bundle.decoder_bytes())``).
+        side_bytes: decoder model size (e.g. ``len(bundle.decoder_only_bytes())``).
         name: label in tables and plots.
         model_hash / topology_hash: 32-byte digests written to the stream header.
         **target: ``step``, ``mean_error``, ``rate`` and/or ``max_error`` for ``compress``.

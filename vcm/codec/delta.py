@@ -19,6 +19,7 @@ import numpy as np
 from vcm.codec.entropy import ByteReader, IntBlockDecoder, encode_ints
 from vcm.codec.quantize import PRED_NAMES, PRED_NONE, predict, unpredict
 from vcm.errors import StreamError
+from vcm.formats.sequence import DEFAULT_CHUNK
 
 _MAGIC = b"VCMD"
 _BUCKETS = np.array([0, 1, 2, 3, 5, 9, 17])  # |previous residual| class edges
@@ -54,7 +55,8 @@ class DeltaCodec:
     side_bytes = 0
 
     def __init__(
-        self, bits: int = 11, chunk_frames: int = 64, modes: tuple[int, ...] = (1, 2), grid: str = "cube"
+        self, bits: int = 11, chunk_frames: int = DEFAULT_CHUNK, modes: tuple[int, ...] = (1, 2),
+        grid: str = "cube"
     ):
         if grid not in ("cube", "axis"):
             raise ValueError("grid must be 'cube' or 'axis'")

@@ -19,7 +19,6 @@ import numpy as np
 from vcm.errors import StreamError
 
 METHOD_EMPTY, METHOD_LAPLACE, METHOD_GAUSSIAN, METHOD_RAW, METHOD_CONST, METHOD_CATEGORICAL = range(6)
-METHOD_NAMES = {0: "empty", 1: "laplace", 2: "gaussian", 3: "raw", 4: "constant", 5: "categorical"}
 ALL_METHODS = (METHOD_LAPLACE, METHOD_GAUSSIAN, METHOD_CATEGORICAL)
 #: Most bins one context's histogram may have (wider: the parametric models are used).
 MAX_HIST_BINS = 4096

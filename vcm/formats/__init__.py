@@ -5,9 +5,9 @@ Entry points: :func:`read_sequence`, :func:`write_sequence`, :func:`read_mesh`,
 """
 
 from vcm.formats.atomic import atomic_directory, atomic_write
-from vcm.formats.io import load_topology, read_mesh, read_sequence, write_sequence
 from vcm.formats.registry import known_extensions, natural_key, natural_sorted
 from vcm.formats.sequence import ArraySource, FileListSource, FrameSource, MeshSequence
+from vcm.formats.sequence_io import load_topology, read_mesh, read_sequence, write_sequence
 from vcm.formats.topology import CellKind, Topology
 
 __all__ = [

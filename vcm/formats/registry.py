@@ -188,11 +188,6 @@ def by_name(name: str) -> Format:
     return fmt
 
 
-def is_frame_file(path: str | os.PathLike[str]) -> bool:
-    """True when ``path`` has the extension of a one-mesh-per-file format."""
-    return isinstance(find(path), FrameFormat)
-
-
 _T = TypeVar("_T", str, Path)
 _DIGITS = re.compile(r"(\d+)")
 

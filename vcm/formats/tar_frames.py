@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from vcm.errors import InputError
-from vcm.formats.io import FrameLoader, frame_set, iter_encoded_frames, parse_first
+from vcm.formats.frames import FrameLoader, frame_set, iter_encoded_frames, parse_first
 from vcm.formats.registry import (
     FrameFormat,
     SequenceFormat,
@@ -220,7 +220,7 @@ def write(seq: MeshSequence, path: Path, progress: bool = False) -> list[Path]:
     """Write ``seq`` as a tar archive of ``frames/frame_00001.obj`` ... (``.vtu`` for tets),
     compressed by the archive's extension; atomic."""
     from vcm.formats.atomic import atomic_write
-    from vcm.formats.io import frame_file_names
+    from vcm.formats.frames import frame_file_names
 
     path = Path(path)
     mode = _mode(os.fspath(path), write=True)

@@ -486,7 +486,6 @@ class ModelBundle:
         secs = {k: v for k, v in self._sections.items() if k not in ENCODER_ONLY}
         return pack_sections(secs, self._flags | FLAG_DECODER_ONLY)
 
-    decoder_bytes = decoder_only_bytes  # the name docs/architecture.md uses
 
     # ------------------------------------------------------------------ identity
     @property

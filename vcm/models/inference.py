@@ -25,10 +25,10 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from vcm.errors import StreamError
+from vcm.formats.sequence import DEFAULT_CHUNK  # frames per onnxruntime call: one stream chunk
 from vcm.models.onnx_check import TensorSpec, check_graph
 
-#: Frames per onnxruntime call; bounds activation memory (a 10k-vertex decoder needs ~100 MB).
-DEFAULT_CHUNK = 64
+# DEFAULT_CHUNK also bounds activation memory (a 10k-vertex decoder needs ~100 MB per call).
 
 
 def default_threads() -> int:

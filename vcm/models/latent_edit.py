@@ -141,9 +141,9 @@ def write_receptive_mesh(bundle: Any, fields: ReceptiveFields, path: str,
 
     ``path`` is usually a ``.ply`` (vertex colours for MeshLab or Blender); a PNG render is
     written next to it as ``<stem>.png`` unless ``png`` is false. Returns the paths written.
-    The file writing itself lives in :func:`vcm.formats.render.write_coloured_mesh`.
+    The file writing itself lives in :func:`vcm.render.write_coloured_mesh`.
     """
-    from vcm.formats.render import write_coloured_mesh
+    from vcm.render import write_coloured_mesh
 
     n_regions = len(fields.latent_vertices)
     colours = region_colours(fields.owner, n_regions)

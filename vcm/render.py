@@ -83,7 +83,7 @@ def write_coloured_mesh(path: str | os.PathLike[str], positions: np.ndarray, top
     with an ``rgb`` attribute where the format keeps one) and, when ``png``, a render of it as
     ``<stem>.png`` next to it. Returns the paths written.
     """
-    from vcm.formats.io import write_sequence
+    from vcm.formats import write_sequence
     from vcm.formats.sequence import MeshSequence
 
     colours = np.asarray(colours, np.uint8)
