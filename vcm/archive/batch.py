@@ -116,24 +116,26 @@ def archive(sources: Sequence[str], directory: str | os.PathLike[str], *,
     if epochs is not None and epochs < 1:
         raise InputError(f"epochs must be at least 1, got {epochs}")
     directory = os.path.abspath(os.fspath(directory))
-    os.makedirs(os.path.join(directory, "models"), exist_ok=True)
     if config is not None and not isinstance(config, dict):
         config = config.to_dict()
-    with archive_lock(directory, log, wait=wait):
-        batch = _Batch(directory, log)
-        given = batch.load_given(models)
-        pool: Any = None
-        try:
-            if scheduler is None and workers is None:
-                pool = InProcessPool(log)
-            else:
-                from vcm.archive.dask_pool import DaskPool
+    # What can fail for the whole batch is checked before the archive folder is created: the
+    # given models, the cluster.
+    given = _load_given(models)
+    pool: Any = None
+    try:
+        if scheduler is None and workers is None:
+            pool = InProcessPool(log)
+        else:
+            from vcm.archive.dask_pool import DaskPool
 
-                pool = DaskPool(scheduler, workers, log)
-            settings = tasks.Settings(
-                topology=topology, max_error=max_error, max_error_percent=max_error_percent,
-                time_budget=time_budget, epochs=epochs, config=config, embed_model=embed_model,
-                keep_encoders=keep_encoders, torch_threads=getattr(pool, "torch_threads", None))
+            pool = DaskPool(scheduler, workers, log)
+        settings = tasks.Settings(
+            topology=topology, max_error=max_error, max_error_percent=max_error_percent,
+            time_budget=time_budget, epochs=epochs, config=config, embed_model=embed_model,
+            keep_encoders=keep_encoders, torch_threads=getattr(pool, "torch_threads", None))
+        os.makedirs(os.path.join(directory, "models"), exist_ok=True)
+        with archive_lock(directory, log, wait=wait):
+            batch = _Batch(directory, log)
             if hasattr(pool, "probe"):
                 # A source missing here too fails alone later; the probe is for what the
                 # client sees and the workers do not.
@@ -141,10 +143,21 @@ def archive(sources: Sequence[str], directory: str | os.PathLike[str], *,
                 needed += [p for _, p in given.values()]
                 pool.probe(needed, directory)
             batch.run(pool, sources, given, settings)
-        finally:
-            if pool is not None:
-                pool.close()
+    finally:
+        if pool is not None:
+            pool.close()
     return batch.result
+
+
+def _load_given(models: Sequence[str]) -> dict[str, tuple[Any, str]]:
+    """``{topology hash: (bundle, absolute path)}`` of the models given for their topologies."""
+    from vcm.models.bundle import ModelBundle
+
+    given = {}
+    for m in models:
+        b = ModelBundle.load(m)
+        given[b.topology_hash] = (b, os.path.abspath(m))
+    return given
 
 
 class _Batch:
@@ -165,15 +178,6 @@ class _Batch:
         self.bytes_in = self.bytes_out = 0
 
     # ------------------------------------------------------------ bookkeeping
-    def load_given(self, models: Sequence[str]) -> dict[str, tuple[Any, str]]:
-        from vcm.models.bundle import ModelBundle
-
-        given = {}
-        for m in models:
-            b = ModelBundle.load(m)
-            given[b.topology_hash] = (b, os.path.abspath(m))
-        return given
-
     def save(self) -> None:
         save_manifest(self.directory, self.model_files, self.result.written, self.new_failed)
 
