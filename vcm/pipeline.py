@@ -28,7 +28,13 @@ from vcm.formats import FrameSource, MeshSequence, Topology
 
 #: Draco's default position quantisation, the bound a stream gets when none is named.
 DEFAULT_BITS = 11
-MODEL_KINDS = ("auto", "none", "ae")
+MODEL_KINDS = ("auto", "none", "pca", "ae")
+#: ``model_kind="auto"`` tries a PCA model only on sequences at least this long: below it the
+#: basis costs more than it saves at Draco-11-like bounds on every sequence measured
+#: (docs/codec.md, "Model-free coding").
+AUTO_MODEL_MIN_FRAMES = 500
+#: Components ``auto`` and ``pca`` try (the smallest estimated total wins).
+PCA_COMPONENTS = (8, 16, 32)
 
 
 def default_max_error(lo: np.ndarray, hi: np.ndarray, bits: int = DEFAULT_BITS) -> float:
@@ -88,7 +94,7 @@ def resolve_model(model: str | os.PathLike[str] | None, stream: StreamReader | N
     """The bundle ``model`` names; a folder (e.g. an archive's ``models/``) is searched for
     the bundle whose hash ``stream`` records; None: the stream's embedded decoder, or None
     for a stream that needs no model."""
-    from vcm.models.bundle import ModelBundle
+    from vcm.models.pca_bundle import load_model
 
     if model and os.path.isdir(model) and stream is not None:
         want = stream.header.model_hash.hex()
@@ -96,15 +102,15 @@ def resolve_model(model: str | os.PathLike[str] | None, stream: StreamReader | N
         # Archives name bundles by their model hash: try that one first.
         candidates.sort(key=lambda p: not want.startswith(p.stem))
         for path in candidates:
-            bundle = ModelBundle.load(path)
+            bundle = load_model(path)
             if bundle.decoder_hash == want:
                 return bundle
         raise InputError(f"no model in {model} made this stream (model hash {want[:16]}...)", stream.path)
     if model:
-        return ModelBundle.load(model)
+        return load_model(model)
     if stream is not None:
         if stream.embedded_model is not None:
-            return ModelBundle.from_bytes(stream.embedded_model, path=f"{stream.path} (embedded model)")
+            return load_model(stream.embedded_model, path=f"{stream.path} (embedded model)")
         if not stream.has_model:
             return None
         raise InputError("this stream has no embedded model: give the model bundle with -m MODEL.vcmm",
@@ -163,9 +169,18 @@ def compress_sequence(
     embedded = None
     latent_model = None
     kind = "none"
+    note = ""
     if model is not None:
         model.check_topology(seq.topology, what=seq.name or None)
-        latent_model, kind = BundleModel(model), "ae (given)"
+        latent_model, kind = BundleModel(model), f"{getattr(model, 'kind', 'ae')} (given)"
+    elif model_kind in ("pca", "auto") and bound is not None and (
+            model_kind == "pca" or seq.n_frames >= AUTO_MODEL_MIN_FRAMES):
+        bundle, note = choose_pca(seq, bound, force=model_kind == "pca")
+        if bundle is not None:
+            embedded = bundle.decoder_only_bytes()
+            latent_model, kind = BundleModel(bundle), f"pca K={bundle.k} (fitted, embedded)"
+    elif model_kind == "auto":
+        note = f"no model: a fitted one pays for its bytes from about {AUTO_MODEL_MIN_FRAMES} frames"
     elif model_kind == "ae":
         from vcm.models import train as train_model
 
@@ -183,7 +198,48 @@ def compress_sequence(
         seq.chunks(params.chunk_frames or 64), latent_model, out, params, topology=seq.topology,
         embedded_model=embedded, progress=progress,
     )
-    return CompressChoice(kind, report)
+    return CompressChoice(kind, report, note)
+
+
+def _sample_frames(seq: MeshSequence, n: int) -> np.ndarray:
+    idx = np.unique(np.linspace(0, seq.n_frames - 1, min(n, seq.n_frames)).round().astype(int))
+    return np.concatenate([seq.read(int(i), int(i) + 1) for i in idx])
+
+
+def choose_pca(seq: MeshSequence, bound: float, force: bool = False) -> tuple[Any | None, str]:
+    """The PCA model (of :data:`PCA_COMPONENTS`) whose estimated stream + model bytes are
+    smallest, or None when no model beats coding without one (unless ``force``).
+
+    The estimate codes one chunk from the middle of the sequence each way and scales it to
+    the whole length, the model counted once; the fit uses up to 512 frames spread over it.
+    """
+    import io
+
+    from vcm.models.pca_bundle import PCABundle
+
+    fit_on = _sample_frames(seq, 512)
+    mid = max(0, seq.n_frames // 2 - 32)
+    trial = seq.read(mid, min(seq.n_frames, mid + 64))
+    scale = seq.n_frames / len(trial)
+    params = CodecParams(max_error=bound, frame_rate=seq.frame_rate)
+
+    def stream_bytes(latent_model) -> int:
+        buf = io.BytesIO()
+        compress(trial, latent_model, buf, params, topology=seq.topology)
+        return len(buf.getvalue())
+
+    none_total = stream_bytes(None) * scale
+    best, best_total, lines = None, math.inf, [f"none ~{none_total / 1024:.0f} KiB"]
+    for k in PCA_COMPONENTS:
+        if k >= len(fit_on):
+            continue
+        bundle = PCABundle.fit(fit_on, seq.topology, k)
+        total = stream_bytes(BundleModel(bundle)) * scale + len(bundle.decoder_only_bytes())
+        lines.append(f"pca K={k} ~{total / 1024:.0f} KiB")
+        if total < best_total:
+            best, best_total = bundle, total
+    note = "estimated totals: " + ", ".join(lines)
+    return (best, note) if force or best_total < none_total else (None, note)
 
 
 # ---------------------------------------------------------------------------- decompress

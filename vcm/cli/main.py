@@ -186,9 +186,9 @@ def info(paths: tuple[str, ...], topology: str | None, as_json: bool) -> None:
 
         data = open_stream(paths[0]).info()
     elif len(paths) == 1 and paths[0].endswith(".vcmm"):
-        from vcm.models.bundle import ModelBundle
+        from vcm.models.pca_bundle import load_model
 
-        data = ModelBundle.load(paths[0]).info()
+        data = load_model(paths[0]).info()
     elif len(paths) == 1 and paths[0].endswith(".npz") and _is_latent_file(paths[0]):
         from vcm.formats.latent_file import read_latents
 
@@ -273,11 +273,14 @@ def convert(inputs: tuple[str, ...], output: str, topology: str | None, fmt: str
 @click.option("--resume", metavar="CHECKPOINT", help="Continue from a training checkpoint.")
 @click.option("--float16", is_flag=True, help="Store weights as float16 (half the bundle size).")
 @click.option("--device", help="torch device (default: cuda when available, else cpu).")
+@click.option("--pca", "pca_components", type=int, metavar="K",
+              help="Fit a K-component PCA basis instead of the autoencoder (seconds, no torch; "
+                   "a .vcmm of kind pca that compress -m takes).")
 @_user_errors
 def train(frames: tuple[str, ...], output: str, topology: str | None, config_path: str | None,
           latent_vertices: str | None, epochs: int | None, time_budget: float | None,
           val_fraction: float, laplacian: float, lr: float | None, seed: int, resume: str | None,
-          float16: bool, device: str | None) -> None:
+          float16: bool, device: str | None, pca_components: int | None) -> None:
     """Fit a fully convolutional mesh autoencoder to a sequence and save a model bundle.
 
     The architecture follows the paper (vcConv / vcTransConv residual blocks with vdDownRes /
@@ -301,10 +304,22 @@ def train(frames: tuple[str, ...], output: str, topology: str | None, config_pat
     """
     import dataclasses
 
+    seq = _read(frames, topology)
+    if pca_components is not None:
+        from vcm.models.pca_bundle import PCABundle
+
+        if pca_components < 1:
+            raise InputError(f"--pca must be at least 1, got {pca_components}")
+        check_outputs([output], frames)
+        pca = PCABundle.fit(seq.positions, seq.topology, pca_components)
+        pca.save(output)
+        click.echo(f"wrote {output} ({_fmt_bytes(os.path.getsize(output))}); PCA with {pca.k} "
+                   f"components, latent 1 x {pca.k}")
+        return
+
     from vcm.models import ModelConfig
     from vcm.models import train as train_model
 
-    seq = _read(frames, topology)
     config = ModelConfig.load(config_path) if config_path else ModelConfig()
     if latent_vertices and latent_vertices.startswith("extremities"):
         from vcm.models.latent_edit import geodesic_extremities
@@ -356,12 +371,13 @@ def _load_bundle(model: str | None, stream: Any = None):
                    "quantisation error, E = largest bbox extent / (2^11 - 1) / 2.")
 @click.option("-m", "--model", metavar="MODEL.vcmm",
               help="Model bundle trained for this topology (kept outside the stream).")
-@click.option("--model-kind", type=click.Choice(["auto", "none", "ae"]), default="auto",
+@click.option("--model-kind", type=click.Choice(["auto", "none", "pca", "ae"]), default="auto",
               show_default=True,
               help="Without -m: none = positions predicted from earlier frames and decoded "
-                   "neighbours only; ae = train an autoencoder here and embed its decoder; "
-                   "auto = none (a fitted model does not pay for its own bytes on the "
-                   "sequences measured in docs/codec.md).")
+                   "neighbours only; pca = fit a PCA basis here (K of 8/16/32 by estimated "
+                   "size) and embed it; ae = train an autoencoder here and embed its decoder; "
+                   "auto = pca when the sequence has 500+ frames and it is estimated smaller, "
+                   "else none (below that a model never paid for its own bytes, docs/codec.md).")
 @click.option("--train", "train_here", is_flag=True, help="Same as --model-kind ae.")
 @click.option("--topology", "-t", metavar="FILE", help="Mesh file with the cells, for PC2/MDD input.")
 @click.option("--lossy", is_flag=True,
@@ -428,6 +444,8 @@ def compress(inputs: tuple[str, ...], output: str, max_error: str | None, model:
         f"{report.bpvf:.3f} bits/vertex/frame; {bound}; mean error {report.mean_error:.4g} "
         f"({report.mean_error_pct:.4f} % of bbox diagonal), max {report.max_error:.4g}; "
         f"model: {choice.kind}; chunks: {codings}")
+    if choice.note:
+        click.echo(f"  ({choice.note})")
 
 
 # --------------------------------------------------------------------------- archive

@@ -236,8 +236,13 @@ def _code_chunk(
     max_error: float | None,
     res_families: tuple[int, ...] | None = None,
     traversal: spatial.Traversal | None = None,
+    search: bool = False,
 ) -> _Chunk:
-    """The smallest coding of one chunk: latents (+ residual), or the residual alone."""
+    """The smallest coding of one chunk: latents (+ residual), or the residual alone.
+
+    ``search``: a quick size for step searches (latents + grid-first residual only; the
+    residual alone does not depend on the step).
+    """
     n = len(block)
     options: list[_Chunk] = []
     if lat is not None:
@@ -250,11 +255,12 @@ def _code_chunk(
         if max_error is None:
             kind = KIND_LATENTS
             return _Chunk(bytes([kind]) + head + lblob, lat_hat, rec, lname, len(lblob), 0)
-        rmode, rblob, out = res.encode_residual(block, rec, max_error, modes, res_families, traversal)
+        rmode, rblob, out = res.encode_residual(block, rec, max_error, modes, res_families, traversal,
+                                                closed_loop=not search)
         kind = KIND_LATENTS | ((rmode + 1) << _RES_SHIFT)
         options.append(_Chunk(bytes([kind]) + head + lblob + rblob, lat_hat, out,
                               f"{lname}+{res.RES_NAMES[rmode]}", len(lblob), len(rblob)))
-    if max_error is not None and (traversal is not None or lat is None):
+    if max_error is not None and (traversal is not None or lat is None) and not (search and options):
         zero = np.zeros_like(block)
         rmode, rblob, out = res.encode_residual(block, zero, max_error, () if traversal else (0, 1),
                                                 res_families, traversal)
@@ -296,7 +302,8 @@ class _Sample:
             if max_error is None:
                 tot += len(encode_latent_indices(quantize(z, step), modes)[2])
             else:
-                tot += len(_code_chunk(b, z, decode, step, modes, max_error, families, self.traversal).payload)
+                tot += len(_code_chunk(b, z, decode, step, modes, max_error, families, self.traversal,
+                                       search=True).payload)
             tot += CHUNK_HEAD_SIZE + INDEX_ENTRY_SIZE
         return tot
 

@@ -144,6 +144,7 @@ def encode_residual(
     modes: tuple[int, ...] = (0, 1),
     families: tuple[int, ...] | None = None,
     traversal: spatial.Traversal | None = None,
+    closed_loop: bool = True,
 ) -> tuple[int, bytes, np.ndarray]:
     """Code the residual of chunk ``x`` [n,V,3] over ``rec``; returns (mode, bytes, output).
 
@@ -154,7 +155,7 @@ def encode_residual(
     best: tuple[int, bytes] | None = None
     if traversal is not None:
         best = (RES_SPATIAL, _spatial_blob(q, s, traversal))
-        loop = _loop_blob(x, rec, s, max_error, traversal, q)
+        loop = _loop_blob(x, rec, s, max_error, traversal, q) if closed_loop else None
         if loop is not None and len(loop[0]) < len(best[1]):
             best, out = (RES_LOOP, loop[0]), loop[1]
     kw = {} if families is None else {"methods": families}

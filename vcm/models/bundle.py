@@ -100,8 +100,8 @@ def pack_sections(sections: Mapping[str, bytes], flags: int = 0) -> bytes:
     return out + b"".join(chunks)
 
 
-def unpack_sections(data: bytes, path: str | os.PathLike[str] | None = None
-                    ) -> tuple[int, int, dict[str, bytes]]:
+def unpack_sections(data: bytes, path: str | os.PathLike[str] | None = None,
+                    required: Sequence[str] = REQUIRED) -> tuple[int, int, dict[str, bytes]]:
     """Parse and verify a container: ``(version, flags, {name: bytes})``.
 
     Raises:
@@ -139,7 +139,7 @@ def unpack_sections(data: bytes, path: str | os.PathLike[str] | None = None
         if name in sections:
             raise StreamError(f"model bundle has a duplicate section {name!r}", where)
         sections[name] = body
-    missing = [s for s in REQUIRED if s not in sections]
+    missing = [s for s in required if s not in sections]
     if missing:
         raise StreamError(f"model bundle lacks section(s) {', '.join(missing)}", where)
     return version, flags, sections
