@@ -4,16 +4,16 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_codec_common import DATA, wave_sequence
+from test_codec_common import DATA, compress_with, wave_sequence
 
-from vcm.codec import compress, open_stream
+from vcm.codec import open_stream
 from vcm.codec.pca import PCAModel
 from vcm.codec.residual import quantise_residual
 from vcm.errors import InputError, StreamError
 
 
 def _run(seq, model, path, **kw):
-    return compress(
+    return compress_with(
         seq,
         model.encode,
         model.decode,

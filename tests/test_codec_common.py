@@ -29,3 +29,14 @@ def grid_faces(nx: int = 24, ny: int = 16) -> np.ndarray:
     return np.concatenate(
         [np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)]
     ).astype(np.int32)
+
+
+def compress_with(frames, encode, decode, out, *, topology_hash, model_hash, n_vertices, latent_shape,
+                  embedded_model=None, keep_reconstruction=False, progress=False, **params):
+    """:func:`vcm.codec.compress` with a model given as two callables and its identity (the
+    shape most codec tests use); ``params`` are :class:`vcm.codec.CodecParams` fields."""
+    from vcm.codec import CallableModel, CodecParams, compress
+
+    model = CallableModel(encode, decode, latent_shape, model_hash, topology_hash, n_vertices=n_vertices)
+    return compress(frames, model, out, CodecParams(**params), embedded_model=embedded_model,
+                    keep_reconstruction=keep_reconstruction, progress=progress)

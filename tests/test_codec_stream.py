@@ -8,9 +8,9 @@ import zlib
 
 import numpy as np
 import pytest
-from test_codec_common import wave_sequence
+from test_codec_common import compress_with, wave_sequence
 
-from vcm.codec import compress, open_stream
+from vcm.codec import open_stream
 from vcm.codec.pca import PCAModel
 from vcm.codec.stream import MAGIC
 from vcm.errors import InputError, StreamError, TopologyMismatchError
@@ -30,7 +30,7 @@ def pca(seq) -> PCAModel:
 
 def _compress(seq, pca, path, **kw):
     kw.setdefault("chunk_frames", 32)
-    return compress(
+    return compress_with(
         seq,
         pca.encode,
         pca.decode,
@@ -162,7 +162,7 @@ def test_header_accessors_and_info(seq, pca, tmp_path):
 def test_more_channels_than_chunk_frames(seq, tmp_path):
     big = PCAModel.fit(seq[:64], 40)
     p = tmp_path / "a.vcm"
-    rep = compress(
+    rep = compress_with(
         seq[:10],
         big.encode,
         big.decode,
@@ -212,7 +212,7 @@ def small_stream(tmp_path_factory):
     seq = wave_sequence(n_frames=24, nx=8, ny=6)
     pca = PCAModel.fit(seq, 6)
     p = tmp_path_factory.mktemp("s") / "s.vcm"
-    compress(
+    compress_with(
         seq,
         pca.encode,
         pca.decode,
@@ -285,7 +285,7 @@ def test_bad_parameters(seq, pca, tmp_path):
     with pytest.raises(InputError, match="frame 40"):
         _compress(bad, pca, tmp_path / "a.vcm", step=1e-3)
     with pytest.raises(TopologyMismatchError):
-        compress(
+        compress_with(
             seq,
             pca.encode,
             pca.decode,

@@ -90,21 +90,14 @@ class AutoencoderCodec:
         return self
 
     def compress(self, positions: np.ndarray) -> bytes:
-        from vcm.codec.latent_codec import compress
+        from vcm.codec.latent_codec import CodecParams, compress
+        from vcm.codec.model import CallableModel
 
         buf = io.BytesIO()
-        self.last_report = compress(
-            positions,
-            self.encode,
-            self.decode,
-            buf,
-            topology_hash=self.topology_hash,
-            model_hash=self.model_hash,
-            n_vertices=positions.shape[1],
-            latent_shape=self.latent_shape,
-            temporal=self.temporal,
-            **self.target,
-        )
+        model = CallableModel(self.encode, self.decode, self.latent_shape, self.model_hash,
+                              self.topology_hash, n_vertices=positions.shape[1])
+        params = CodecParams(temporal=self.temporal, spatial=False, **self.target)
+        self.last_report = compress(positions, model, buf, params)
         return buf.getvalue()
 
     def decompress(self, data: bytes) -> np.ndarray:

@@ -500,7 +500,6 @@ def compress(
     embedded_model: bytes | None = None,
     progress: bool = False,
     keep_reconstruction: bool = False,
-    **legacy,
 ) -> CompressReport:
     """Compress frames into a ``.vcm`` stream at ``out_path`` (written atomically).
 
@@ -522,13 +521,6 @@ def compress(
     Raises:
         InputError: bad parameters or frames; TopologyMismatchError: shapes disagree.
     """
-    if callable(model):  # the pre-0.2 form compress(frames, encode, decode, out, **kw)
-        frames, model, out_path, params, topology, embedded_model, progress, keep_reconstruction = (
-            _legacy_call(frames, model, out_path, params, legacy, topology, embedded_model, progress,
-                         keep_reconstruction)
-        )
-    elif legacy:
-        raise TypeError(f"unexpected arguments {sorted(legacy)}")
     t0 = time.perf_counter()
     p = params or CodecParams()
     p.validate(model is not None)
@@ -675,19 +667,6 @@ def compress(
         latents=np.concatenate(kept_lat) if keep_reconstruction and kept_lat else None,
         positions=np.concatenate(kept_pos) if keep_reconstruction else None,
     )
-
-
-def _legacy_call(frames, encode, decode, out_path, kw, topology, embedded_model, progress, keep):
-    from vcm.codec.model import CallableModel
-
-    model = CallableModel(encode, decode, kw.pop("latent_shape"), kw.pop("model_hash"), kw.pop("topology_hash"),
-                          n_vertices=kw.pop("n_vertices", None))
-    fields = {f for f in CodecParams.__dataclass_fields__}
-    params = CodecParams(**{k: v for k, v in kw.items() if k in fields})
-    rest = set(kw) - fields
-    if rest:
-        raise TypeError(f"unexpected arguments {sorted(rest)}")
-    return frames, model, out_path, params, topology, embedded_model, progress, keep
 
 
 def _chain(first: list, rest: Iterator) -> Iterator:

@@ -105,7 +105,8 @@ class PCACodec:
         return 0 if self.model is None else self.model.side_bytes
 
     def compress(self, positions: np.ndarray) -> bytes:
-        from vcm.codec.latent_codec import compress
+        from vcm.codec.latent_codec import CodecParams, compress
+        from vcm.codec.model import CallableModel
 
         if self.model is None:
             raise RuntimeError("PCACodec.fit() first")
@@ -116,18 +117,9 @@ class PCACodec:
             x = np.asarray(positions, np.float32)
             floor = float(np.linalg.norm(m.decode(m.encode(x)) - x, axis=-1).mean())
             target["mean_error"] = max(floor, 1e-12) * (1 + self.excess)
-        compress(
-            positions,
-            m.encode,
-            m.decode,
-            buf,
-            topology_hash=bytes(32),
-            model_hash=m.model_hash,
-            n_vertices=m.n_vertices,
-            latent_shape=m.latent_shape,
-            temporal=self.temporal,
-            **target,
-        )
+        model = CallableModel(m.encode, m.decode, m.latent_shape, m.model_hash, bytes(32),
+                              n_vertices=m.n_vertices)
+        compress(positions, model, buf, CodecParams(temporal=self.temporal, **target))
         return buf.getvalue()
 
     def decompress(self, data: bytes) -> np.ndarray:
