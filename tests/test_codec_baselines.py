@@ -132,8 +132,11 @@ def test_bench_runner(tmp_path, seq):
     assert [r.codec for r in rows] == ["Draco default", "Delta", "PCA", "AE(PCA)"]
     assert rows[2].setting.startswith("K=6")
     for r in rows:
-        assert r.bpvf > 0 and r.mean_error >= 0 and r.encode_fps > 0
-        assert r.bpvf_amortised >= r.bpvf
+        assert r.bpvf > 0 and r.mean_error > 0 and r.encode_fps > 0
+        # Side bytes spread over 1,000 frames: exactly the stream rate plus that share.
+        expect = 8.0 * (r.bytes + r.side_bytes * r.frames / 1000) / (r.frames * r.vertices)
+        assert r.bpvf_amortised == pytest.approx(expect)
+        assert (r.bpvf_amortised > r.bpvf) == (r.side_bytes > 0)
     assert rows[3].mean_error <= 4e-3 * 1.1
     table = markdown_table(rows)
     assert table.count("\n") == len(rows) + 2 and "AE(PCA)" in table

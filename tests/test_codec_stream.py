@@ -11,6 +11,7 @@ import pytest
 from test_codec_common import compress_with, wave_sequence
 
 from vcm.codec import open_stream
+from vcm.codec.latent_codec import DEFAULT_ERROR_MARGIN
 from vcm.codec.pca import PCAModel
 from vcm.codec.stream import MAGIC
 from vcm.errors import InputError, StreamError, TopologyMismatchError
@@ -270,7 +271,7 @@ def test_default_target_adds_five_percent_to_model_error(seq, pca, tmp_path):
     """No step/target: the step is chosen so quantisation adds ~5 % to the model's error."""
     report = _compress(seq, pca, tmp_path / "a.vcm")
     floor = float(np.linalg.norm(pca.decode(pca.encode(seq)) - seq, axis=-1).mean())
-    assert floor < report.mean_error <= 1.08 * floor
+    assert floor < report.mean_error <= DEFAULT_ERROR_MARGIN * floor * 1.03  # bisection tolerance
 
 
 def test_bad_parameters(seq, pca, tmp_path):

@@ -30,6 +30,8 @@ from vcm.models.latent_edit import (
 pytest.importorskip("torch")  # every test here builds or trains a network
 
 #: The light network of benchmarks/bench_locality.py: trains in about a minute on one core.
+# Pinned (equal to the ModelConfig defaults today) so these tests keep their cost when the
+# defaults grow.
 LIGHT = dict(channels=[16, 16, 32, 32], basis_size=8, max_neighbors=12)
 
 

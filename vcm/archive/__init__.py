@@ -46,10 +46,10 @@ from vcm.archive.manifest import (
     load_manifest,
     source_signature,
 )
-from vcm.archive.tasks import ARCHIVE_CONFIG, CHUNK, TRAIN_BYTES_CAP
+from vcm.archive.tasks import CHUNK, TRAIN_BYTES_CAP
 
 __all__ = [
-    "ARCHIVE_CONFIG", "CHUNK", "DEFAULT_MAX_ERROR_PERCENT", "GENERIC_STEMS", "MANIFEST",
+    "CHUNK", "DEFAULT_MAX_ERROR_PERCENT", "GENERIC_STEMS", "MANIFEST",
     "MANIFEST_FORMAT", "MANIFEST_VERSION", "TRAIN_BYTES_CAP", "ArchiveEntry", "ArchiveResult",
     "FailedEntry", "archive", "archive_lock", "archive_name", "load_manifest",
     "source_signature",

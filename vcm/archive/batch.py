@@ -94,8 +94,8 @@ def archive(sources: Sequence[str], directory: str | os.PathLike[str], *,
     """Archive each source (a cache file, archive of frames or directory of frames) into
     ``directory``; see :mod:`vcm.archive`. ``models`` are bundles to use for their topologies
     (others are trained, ``time_budget`` seconds or exactly ``epochs`` epochs each,
-    architecture ``config`` (a ``ModelConfig`` or its dict), default
-    :data:`~vcm.archive.tasks.ARCHIVE_CONFIG`, float16 weights). The archive keeps what
+    architecture ``config`` (a ``ModelConfig`` or its dict), default the ``ModelConfig``
+    defaults, float16 weights). The archive keeps what
     decompression needs, the decoder-only bundle of each trained model; ``keep_encoders``
     keeps the full bundle so later runs can add caches of that topology without training.
 

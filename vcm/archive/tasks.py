@@ -21,16 +21,16 @@ import numpy as np
 
 from vcm.errors import InputError, VcmError
 from vcm.formats import MeshSequence, atomic_write, read_sequence
+from vcm.formats.sequence import DEFAULT_CHUNK
 
 #: Frames per stream chunk (and per verification block).
-CHUNK = 64
+CHUNK = DEFAULT_CHUNK
 #: Cap on the frames a topology's model is trained on (bytes of float32 positions).
 TRAIN_BYTES_CAP = 512 * 2**20
 #: Architecture of the models ``archive`` trains when none is given: a compact network
 #: (``basis_size`` 8, at most 12 neighbours, narrow channels). The streams are error-bounded,
 #: so a weaker model costs some residual bits, while the decoder is stored once per topology
 #: and at the default architecture outweighs the streams of a few caches (docs/archive.md).
-ARCHIVE_CONFIG = {"channels": [16, 16, 32, 32], "basis_size": 8, "max_neighbors": 12}
 
 
 @dataclass(frozen=True)
@@ -148,7 +148,7 @@ def fit_model(topology_hash: str, sources: Sequence[str], directory: str, settin
 
         say(f"training a model for topology {topology_hash[:12]} ({frames.shape[1]} vertices) "
             f"on {len(frames)} frames of {len(sources) - len(unreadable)} cache(s)")
-        cfg = ModelConfig.from_dict(settings.config or ARCHIVE_CONFIG)
+        cfg = ModelConfig.from_dict(settings.config or {})  # the ModelConfig defaults
         t0 = time.perf_counter()
         bundle = train(frames, topo, cfg, epochs=settings.epochs, time_budget=settings.time_budget,
                        progress=False, float16=True, log=say)
