@@ -102,39 +102,55 @@ def _symbols_and_ctx(q: np.ndarray, mode: int) -> tuple[np.ndarray, np.ndarray]:
     return s, ctx
 
 
-def _spatial_blob(q: np.ndarray, s: float, trav: spatial.Traversal) -> bytes:
-    """``RES_SPATIAL`` block: the temporal differencing with the cheaper estimate, then the
-    first frame and the rest as two spatial blocks."""
-    if len(q) > 2:
-        costs = {m: spatial.cost_estimate(trav, predict(q, m)[1:], 1) for m in SPATIAL_TEMPORAL}
-        tmode = min(costs, key=costs.get)
-    else:
-        tmode = PRED_DELTA
-    y = predict(q, tmode)
-    return (
-        struct.pack("<BdB", RES_SPATIAL, s, tmode)
-        + spatial.encode_block(trav, y[:1])
-        + spatial.encode_block(trav, y[1:])
-    )
+def _best_weight(trav: spatial.Traversal, y: np.ndarray) -> int:
+    return min(spatial.WEIGHTS, key=lambda w: spatial.cost_estimate(trav, y, w)) if len(y) else 0
 
 
-def _loop_blob(
-    x: np.ndarray, rec: np.ndarray, s: float, max_error: float, trav: spatial.Traversal, q: np.ndarray
-) -> tuple[bytes, np.ndarray] | None:
-    """``RES_LOOP`` block and its decoded output, or None where float32 rounding would break
-    the bound (then the grid-first coding is used)."""
-    fine = 1 << LOOP_FINE_LOG2
-    unit = s / fine
-    target = (x.astype(np.float64) - rec.astype(np.float64)) / unit
-    def best_weight(y: np.ndarray) -> int:
-        return min(spatial.WEIGHTS, key=lambda w: spatial.cost_estimate(trav, y, w)) if len(y) else 0
+class _SpatialPlan:
+    """``RES_SPATIAL``: temporal differencing and predictor weights chosen by estimate; the
+    residual symbols, their estimated size, and the block on demand."""
 
-    w0, w1 = best_weight(q[:1]), best_weight(np.diff(q, axis=0))
-    blob, xh = spatial.encode_closed_loop(trav, target, fine, (w0, w1))
-    out = apply(rec, xh, unit)
-    if np.abs(out.astype(np.float64) - x).max(initial=0.0) > max_error:
-        return None
-    return struct.pack("<BdB", RES_LOOP, s, LOOP_FINE_LOG2) + blob, out
+    def __init__(self, q: np.ndarray, s: float, trav: spatial.Traversal) -> None:
+        if len(q) > 2:
+            costs = {m: spatial.cost_estimate(trav, predict(q, m)[1:], 1) for m in SPATIAL_TEMPORAL}
+            self.tmode = min(costs, key=costs.get)
+        else:
+            self.tmode = PRED_DELTA
+        self.y = predict(q, self.tmode)
+        self.s, self.trav = s, trav
+        self.w = (_best_weight(trav, self.y[:1]), _best_weight(trav, self.y[1:]))
+        self.bits = spatial.entropy_estimate(spatial.residuals(trav, self.y[:1], self.w[0]))
+        if len(q) > 1:
+            self.bits += spatial.entropy_estimate(spatial.residuals(trav, self.y[1:], self.w[1]))
+
+    def blob(self) -> bytes:
+        return (
+            struct.pack("<BdB", RES_SPATIAL, self.s, self.tmode)
+            + spatial.encode_block(self.trav, self.y[:1], (self.w[0],))
+            + spatial.encode_block(self.trav, self.y[1:], (self.w[1],))
+        )
+
+
+class _LoopPlan:
+    """``RES_LOOP``: the closed-loop symbols, the decoded output, their estimated size."""
+
+    def __init__(self, x: np.ndarray, rec: np.ndarray, s: float, trav: spatial.Traversal,
+                 weights: tuple[int, int]) -> None:
+        fine = 1 << LOOP_FINE_LOG2
+        unit = s / fine
+        target = (x.astype(np.float64) - rec.astype(np.float64)) / unit
+        self.k, xh = spatial.closed_loop(trav, target, fine, weights)
+        self.out = apply(rec, xh, unit)
+        self.s, self.trav, self.w = s, trav, weights
+        self.bits = spatial.entropy_estimate(self.k)
+
+    def within(self, x: np.ndarray, max_error: float) -> bool:
+        """False where float32 rounding would break the bound (then grid-first is used)."""
+        return bool(np.abs(self.out.astype(np.float64) - x).max(initial=0.0) <= max_error)
+
+    def blob(self) -> bytes:
+        return struct.pack("<BdB", RES_LOOP, self.s, LOOP_FINE_LOG2) + spatial.encode_symbol_blocks(
+            self.trav, self.k, self.w)
 
 
 def encode_residual(
@@ -154,10 +170,14 @@ def encode_residual(
     q, s, out = quantise_residual(x, rec, max_error)
     best: tuple[int, bytes] | None = None
     if traversal is not None:
-        best = (RES_SPATIAL, _spatial_blob(q, s, traversal))
-        loop = _loop_blob(x, rec, s, max_error, traversal, q) if closed_loop else None
-        if loop is not None and len(loop[0]) < len(best[1]):
-            best, out = (RES_LOOP, loop[0]), loop[1]
+        # Both spatial codings are planned, their sizes estimated, and only the smaller is
+        # entropy coded (coding is most of the encoder's time).
+        grid = _SpatialPlan(q, s, traversal)
+        loop = _LoopPlan(x, rec, s, traversal, grid.w) if closed_loop else None
+        if loop is not None and loop.bits < grid.bits and loop.within(x, max_error):
+            best, out = (RES_LOOP, loop.blob()), loop.out
+        else:
+            best = (RES_SPATIAL, grid.blob())
     kw = {} if families is None else {"methods": families}
     seg = q.shape[1] * 3  # the decoder reads frame by frame (contexts from the previous one)
     for mode in sorted({min(m, RES_DELTA) for m in modes}):

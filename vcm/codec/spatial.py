@@ -332,9 +332,41 @@ def _encode_symbols(trav: Traversal, k: np.ndarray, n: int, w: int) -> bytes:
     return struct.pack("<B", w) + encode_ints(sym, ctx, N_CTX, methods=_METHODS, segment=seg)
 
 
+def entropy_estimate(sym: np.ndarray) -> float:
+    """Zero-order entropy in bits of residual symbols ``[V, n*3]`` (per axis): compares
+    codings without entropy coding each."""
+    bits = 0.0
+    s = np.asarray(sym, np.int64).reshape(sym.shape[0], -1, 3)
+    for a in range(3):
+        v = s[:, :, a].ravel()
+        if not v.size:
+            continue
+        counts = np.bincount(v - v.min())
+        counts = counts[counts > 0].astype(np.float64)
+        bits -= float((counts * np.log2(counts / v.size)).sum())
+    return bits
+
+
+def encode_symbol_blocks(trav: Traversal, k: np.ndarray, weights: tuple[int, int]) -> bytes:
+    """The two blocks (frame 0, later frames) of closed-loop symbols ``k`` ``[V, n*3]``."""
+    n = k.shape[1] // 3
+    blob = _encode_symbols(trav, k[:, :3], 1, weights[0])
+    if n > 1:
+        blob += _encode_symbols(trav, k[:, 3:], n - 1, weights[1])
+    return blob
+
+
 def encode_closed_loop(
     trav: Traversal, target: np.ndarray, fine: int, weights: tuple[int, int]
 ) -> tuple[bytes, np.ndarray]:
+    """:func:`closed_loop` and :func:`encode_symbol_blocks` in one call."""
+    k, xh = closed_loop(trav, target, fine, weights)
+    return encode_symbol_blocks(trav, k, weights), xh
+
+
+def closed_loop(
+    trav: Traversal, target: np.ndarray, fine: int, weights: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray]:
     """Closed-loop prediction on a fine grid: frame 0 predicted in space, later frames as the
     previous *decoded* frame plus the decoded neighbours' motion, each residual quantised to
     ``fine`` fine-grid units *inside* the loop (so rounding errors do not add up: every
@@ -346,8 +378,9 @@ def encode_closed_loop(
         weights: predictor weights for frame 0 and for the motion of later frames.
 
     Returns:
-        The two blocks (frame 0, later frames; readable with :func:`decode_block` and
-        ``scale=fine``) and the decoded fine-grid positions ``[n, V, 3]`` int64.
+        The residual symbols ``[V, n*3]`` (coded by :func:`encode_symbol_blocks`, read back
+        with :func:`decode_block` and ``scale=fine``) and the decoded fine-grid positions
+        ``[n, V, 3]`` int64.
     """
     n, V = target.shape[0], trav.n_vertices
     X = np.ascontiguousarray(target.transpose(1, 0, 2).reshape(V, n * 3))
@@ -374,10 +407,7 @@ def encode_closed_loop(
         full = np.concatenate([prev, cur], axis=1)
         dxh[g] = full[:, 3:] - full[:, :-3]
         k[g, 3:] = (dxh[g] - motion) // fine
-    blob = _encode_symbols(trav, k[:, :3], 1, w0)
-    if n > 1:
-        blob += _encode_symbols(trav, k[:, 3:], n - 1, w1)
-    return blob, xh.reshape(V, n, 3).transpose(1, 0, 2)
+    return k, xh.reshape(V, n, 3).transpose(1, 0, 2)
 
 
 _CACHE: dict[str, Traversal] = {}
