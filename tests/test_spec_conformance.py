@@ -30,11 +30,12 @@ def _mesh(kind: str) -> Topology:
 MODES_SEEN: set[int] = set()
 
 
-# Fast noisy motion makes the encoder pick grid-first spatial chunks (mode 2), slow smooth
-# motion closed-loop ones (mode 3): both codings meet the spec reader.
+# Both spatial codings (grid-first: mode 2, closed-loop: mode 3) meet the spec reader, on fast
+# noisy and on slow smooth motion.
+@pytest.mark.parametrize("coding", ["grid-first", "closed-loop"])
 @pytest.mark.parametrize("speed,noise", [(0.15, 2e-3), (0.003, 0.0)])
 @pytest.mark.parametrize("kind", ["triangle", "polygon", "tetra", "parts"])
-def test_spec_reader_decodes_vcm_streams_bit_for_bit(kind, speed, noise, tmp_path):
+def test_spec_reader_decodes_vcm_streams_bit_for_bit(kind, speed, noise, coding, tmp_path):
     t = _mesh(kind)
     rng = np.random.default_rng(5)
     u = np.linspace(0, 1, t.n_vertices)
@@ -42,7 +43,7 @@ def test_spec_reader_decodes_vcm_streams_bit_for_bit(kind, speed, noise, tmp_pat
     x = np.stack(frames)
     x = (x + rng.normal(0, noise, x.shape)).astype(np.float32)
     p = tmp_path / "s.vcm"
-    compress(x, None, p, CodecParams(max_error=1e-3, chunk_frames=12), topology=t)
+    compress(x, None, p, CodecParams(max_error=1e-3, chunk_frames=12, spatial_coding=coding), topology=t)
     data = p.read_bytes()
     ours = open_stream(p).read()
     theirs, kind_code, flat, sizes = read_stream(data)

@@ -237,6 +237,7 @@ def _code_chunk(
     res_families: tuple[int, ...] | None = None,
     traversal: spatial.Traversal | None = None,
     search: bool = False,
+    spatial_coding: str = "auto",
 ) -> _Chunk:
     """The smallest coding of one chunk: latents (+ residual), or the residual alone.
 
@@ -256,14 +257,14 @@ def _code_chunk(
             kind = KIND_LATENTS
             return _Chunk(bytes([kind]) + head + lblob, lat_hat, rec, lname, len(lblob), 0)
         rmode, rblob, out = res.encode_residual(block, rec, max_error, modes, res_families, traversal,
-                                                closed_loop=not search)
+                                                spatial_coding="grid-first" if search else spatial_coding)
         kind = KIND_LATENTS | ((rmode + 1) << _RES_SHIFT)
         options.append(_Chunk(bytes([kind]) + head + lblob + rblob, lat_hat, out,
                               f"{lname}+{res.RES_NAMES[rmode]}", len(lblob), len(rblob)))
     if max_error is not None and (traversal is not None or lat is None) and not (search and options):
         zero = np.zeros_like(block)
         rmode, rblob, out = res.encode_residual(block, zero, max_error, () if traversal else (0, 1),
-                                                res_families, traversal)
+                                                res_families, traversal, spatial_coding=spatial_coding)
         kind = (rmode + 1) << _RES_SHIFT
         options.append(_Chunk(bytes([kind]) + rblob, None, out, res.RES_NAMES[rmode], 0, len(rblob)))
     return min(options, key=lambda c: len(c.payload))
@@ -430,6 +431,8 @@ class CodecParams:
         frame_rate: stored for players; not used by the codec.
         spatial: try the spatio-temporal predictor for the error-bounded layer (needs the
             topology); per chunk the smallest coding is kept.
+        spatial_coding: ``"auto"`` (per chunk, grid-first or closed-loop by estimated size),
+            ``"grid-first"`` or ``"closed-loop"`` (for measurements and tests).
     """
 
     max_error: float | None = None
@@ -441,6 +444,7 @@ class CodecParams:
     sample_frames: int = 128
     frame_rate: float | None = None
     spatial: bool = True
+    spatial_coding: str = "auto"
 
     def validate(self, has_model: bool) -> None:
         """Raise :class:`InputError` for contradictory or out-of-range settings."""
@@ -454,6 +458,9 @@ class CodecParams:
                 raise InputError(f"{name} must be a positive number, got {v}")
         if self.temporal not in _TEMPORAL_MODES:
             raise InputError(f"temporal must be one of {sorted(_TEMPORAL_MODES)}, got {self.temporal!r}")
+        if self.spatial_coding not in ("auto", "grid-first", "closed-loop"):
+            raise InputError("spatial_coding must be auto, grid-first or closed-loop, "
+                             f"got {self.spatial_coding!r}")
         if self.chunk_frames is not None and not 1 <= self.chunk_frames <= 65535:
             raise InputError("chunk_frames must be in 1..65535")
         if not has_model:
@@ -611,7 +618,7 @@ def compress(
         for start, block in source:
             lat = None if model is None else _check_latents(model.encode(block), len(block), (L, C))
             ch = _code_chunk(block, lat, None if model is None else model.decode, step_vec, modes,
-                             p.max_error, traversal=trav)
+                             p.max_error, traversal=trav, spatial_coding=p.spatial_coding)
             w.write_chunk(start, len(block), ch.payload)
             used[ch.name] = used.get(ch.name, 0) + 1
             nbytes["latent"] += ch.latent_bytes

@@ -160,12 +160,14 @@ def encode_residual(
     modes: tuple[int, ...] = (0, 1),
     families: tuple[int, ...] | None = None,
     traversal: spatial.Traversal | None = None,
-    closed_loop: bool = True,
+    spatial_coding: str = "auto",
 ) -> tuple[int, bytes, np.ndarray]:
     """Code the residual of chunk ``x`` [n,V,3] over ``rec``; returns (mode, bytes, output).
 
     ``modes`` are the temporal modes the caller allows (0 intra, 1 delta); with a
-    ``traversal`` the spatial coding is tried too (alone when ``modes`` is empty).
+    ``traversal`` the spatial coding is tried too (alone when ``modes`` is empty):
+    ``spatial_coding`` ``"auto"`` (grid-first or closed-loop, the smaller by estimate),
+    ``"grid-first"`` or ``"closed-loop"`` (forced where it holds the bound).
     """
     q, s, out = quantise_residual(x, rec, max_error)
     best: tuple[int, bytes] | None = None
@@ -173,8 +175,9 @@ def encode_residual(
         # Both spatial codings are planned, their sizes estimated, and only the smaller is
         # entropy coded (coding is most of the encoder's time).
         grid = _SpatialPlan(q, s, traversal)
-        loop = _LoopPlan(x, rec, s, traversal, grid.w) if closed_loop else None
-        if loop is not None and loop.bits < grid.bits and loop.within(x, max_error):
+        loop = _LoopPlan(x, rec, s, traversal, grid.w) if spatial_coding != "grid-first" else None
+        pick_loop = spatial_coding == "closed-loop" or (loop is not None and loop.bits < grid.bits)
+        if loop is not None and pick_loop and loop.within(x, max_error):
             best, out = (RES_LOOP, loop.blob()), loop.out
         else:
             best = (RES_SPATIAL, grid.blob())
