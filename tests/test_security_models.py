@@ -194,7 +194,7 @@ def test_graph_with_external_data_is_refused(bundle_file, good, tmp_path, monkey
 
 def test_embedded_hostile_decoder_in_a_stream_is_refused(bundle_file, good, tmp_path,
                                                          monkeypatch):
-    from vcm.codec import compress
+    from vcm.codec import CallableModel, CodecParams, compress
 
     _secret(tmp_path, monkeypatch, good.n_vertices)
     flags, secs = sections_of(bundle_file)
@@ -203,9 +203,9 @@ def test_embedded_hostile_decoder_in_a_stream_is_refused(bundle_file, good, tmp_
                              flags | 1)
     frames = good.decode(np.zeros((3, *good.latent_shape), np.float32))
     stream = tmp_path / "s.vcm"
-    compress(frames, good.encode, good.decode, stream, topology_hash=good.topology_hash,
-             model_hash=hashlib.sha256(embedded).hexdigest(), n_vertices=good.n_vertices,
-             latent_shape=good.latent_shape, step=0.01, embedded_model=embedded)
+    model = CallableModel(good.encode, good.decode, good.latent_shape,
+                          hashlib.sha256(embedded).hexdigest(), good.topology_hash)
+    compress(frames, model, stream, CodecParams(step=0.01), embedded_model=embedded)
     line = assert_user_error(["decompress", stream, "-o", tmp_path / "out.pc2"],
                              "embedded model", "external data")
     assert str(stream) in line
