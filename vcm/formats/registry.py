@@ -90,16 +90,6 @@ class FrameFormat:
     writes_kinds: frozenset[str] | None = None
     description: str = ""
 
-    def write_mesh(self, path: str | os.PathLike[str], positions: np.ndarray, topology: Topology,
-                   attributes: dict[str, np.ndarray] | None = None) -> None:
-        """Write one mesh file atomically with this format's encoder."""
-        from vcm.formats.atomic import atomic_write
-
-        if self.make_encoder is None:
-            raise InputError(f"vcm cannot write {self.name} files", path)
-        with atomic_write(path) as f:
-            f.write(self.make_encoder(topology)(positions, attributes))
-
 
 @dataclass(frozen=True)
 class SequenceFormat:
