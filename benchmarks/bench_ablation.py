@@ -11,8 +11,9 @@ Variants (``--variants a,b,...``; ``--list`` prints them):
 
 - ``default``: today's defaults (M = 8, 12 neighbours nearest on the template, block validation).
 - ``M8``, ``M17``, ``M27``: basis size (the paper's table uses 17 and 27).
-- ``cap-full``, ``cap-index``, ``cap-distance``: neighbour cap: full r-ring / first 12 by hops
-  and vertex index (the old cap) / 12 nearest on the template (today's).
+- ``cap-full``, ``cap-index``, ``cap-distance``, ``cap-hops``: neighbour cap: full r-ring /
+  first 12 by hops and vertex index (the old cap) / 12 nearest on the template / rings first,
+  nearest on the template within the ring the cap cuts.
 - ``val-random``: validation on a seeded random 10 % instead of the last 10 % of the frames.
 - ``no-residual``, ``avg-pool``: no residual path / the residual as a plain neighbourhood
   average instead of learned densities.
@@ -48,6 +49,7 @@ VARIANTS: dict[str, tuple[dict, dict, str]] = {
     "cap-full": ({"max_neighbors": None}, {}, "full r-ring"),
     "cap-index": ({"neighbor_order": "index"}, {}, "12 by hops + index (old)"),
     "cap-distance": ({"neighbor_order": "distance"}, {}, "12 nearest on template"),
+    "cap-hops": ({"neighbor_order": "hops"}, {}, "12: rings first, nearest within a ring"),
     "val-random": ({}, {"val_split": "random"}, "random 10 % validation"),
     "no-residual": ({"residual": "none"}, {}, "no residual path"),
     "avg-pool": ({"residual": "mean"}, {}, "residual: plain average (no learned density)"),
@@ -70,7 +72,8 @@ def pca_error(p: np.ndarray, tr: np.ndarray, te: np.ndarray, k: int) -> float:
     return error_percent(((y @ v.T) @ v + mu).reshape(len(te), -1, 3), p[te])
 
 
-def run_variant(name: str, data: str, budget: float, seed: int, npz: str | None = None) -> dict:
+def run_variant(name: str, data: str, budget: float | None, seed: int, npz: str | None = None,
+                epochs: int | None = None) -> dict:
     import torch
 
     torch.set_num_threads(1)
@@ -102,8 +105,8 @@ def run_variant(name: str, data: str, budget: float, seed: int, npz: str | None 
             return m
         training.build_model = legacy_build
     t0 = time.perf_counter()
-    bundle = training.train(p[tr], topo, cfg, time_budget=budget, progress=False, seed=seed,
-                            **kw)
+    bundle = training.train(p[tr], topo, cfg, time_budget=budget, epochs=epochs,
+                            progress=False, seed=seed, **kw)
     wall = time.perf_counter() - t0
     rec = bundle.metadata["training"]
     n_lat = int(bundle.n_latent_vertices) * int(bundle.latent_shape[1]) + GLOBAL_VALUES[
@@ -111,6 +114,7 @@ def run_variant(name: str, data: str, budget: float, seed: int, npz: str | None 
     test = error_percent(bundle.decode(bundle.encode(p[te])), p[te])
     train_err = error_percent(bundle.decode(bundle.encode(p[tr])), p[tr])
     return {"variant": name, "description": desc, "data": data, "budget_s": budget,
+            "epoch_budget": epochs,
             "wall_s": round(wall, 1), "epochs": rec["epochs"], "steps": rec["steps"],
             "best_epoch": rec["best_epoch"], "val_split": rec.get("val_split"),
             "val_error_percent": rec["val_error_percent_bbox"], "test_percent": test,
@@ -123,7 +127,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default="dance")
     ap.add_argument("--variants", default="default")
-    ap.add_argument("--time-budget", type=float, default=180.0)
+    ap.add_argument("--time-budget", type=float, default=None,
+                    help="seconds per variant (default 180 unless --epochs is given)")
+    ap.add_argument("--epochs", type=int, default=None,
+                    help="a fixed epoch count instead: compares variants at equal optimiser "
+                         "steps, independent of the machine's load")
     ap.add_argument("--parallel", type=int, default=1, help="variants run at once (1 thread each)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None)
@@ -137,8 +145,10 @@ def main() -> None:
         return
     if args.one:
         print("RESULT " + json.dumps(run_variant(args.one, args.data, args.time_budget,
-                                                 args.seed, args.npz)))
+                                                 args.seed, args.npz, args.epochs)))
         return
+    if args.time_budget is None and args.epochs is None:
+        args.time_budget = 180.0
     names = [v for v in args.variants.split(",") if v]
     unknown = [v for v in names if v not in VARIANTS]
     if unknown:
@@ -149,7 +159,11 @@ def main() -> None:
         while pending and len(running) < args.parallel:
             v = pending.pop(0)
             cmd = [sys.executable, __file__, "--one", v, "--data", args.data,
-                   "--time-budget", str(args.time_budget), "--seed", str(args.seed)]
+                   "--seed", str(args.seed)]
+            if args.time_budget is not None:
+                cmd += ["--time-budget", str(args.time_budget)]
+            if args.epochs is not None:
+                cmd += ["--epochs", str(args.epochs)]
             if args.npz:
                 cmd += ["--npz", args.npz]
             running.append((v, subprocess.Popen(cmd, stdout=subprocess.PIPE,
@@ -163,12 +177,16 @@ def main() -> None:
         r = json.loads(line[0][7:])
         results.append(r)
         print(json.dumps(r), flush=True)
-    print(f"\n{args.data}, train first 80 % / test last 20 %, {args.time_budget:.0f} s budget, "
+    budget = (f"{args.epochs} epochs" if args.epochs is not None
+              else f"{args.time_budget:.0f} s budget")
+    print(f"\n{args.data}, train first 80 % / test last 20 %, {budget}, "
           f"1 torch thread per variant, {args.parallel} at a time")
-    print("| variant | epochs | steps | test % | train % | latent values | PCA same values % |")
-    print("|---|---|---|---|---|---|---|")
+    print("| variant | epochs | steps | wall s | test % | train % | latent values | "
+          "PCA same values % |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in results:
         print(f"| {r['variant']} ({r['description']}) | {r['epochs']} | {r['steps']} | "
+              f"{r['wall_s']:.0f} | "
               f"{r['test_percent']:.3f} | {r['train_percent']:.3f} | {r['latent_values']} | "
               f"{r['pca_same_values_percent']:.3f} |")
     if args.json:

@@ -589,3 +589,20 @@ def test_distance_cap_on_up_tables_and_padding():
     assert cap_table(lv.up_index, lv.up_mask, None, pos, coarse)[0] is not None
     with pytest.raises(ValueError):
         cap_table(lv.up_index, lv.up_mask, 3, pos, coarse, "bogus")
+
+
+def test_hops_cap_keeps_whole_rings_then_nearest_balanced():
+    from vcm.models.graph_sampling import cap_table
+
+    lv, pos = _grid_level()
+    centre = 4 * 9 + 4
+    idx, msk = cap_table(lv.down_index, lv.down_mask, 12, pos, pos, "hops", lv.down_dist)
+    kept = _offsets(idx, msk, pos, pos, centre)
+    ring1 = {(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (-1, -1), (0, 0)}
+    assert ring1 <= kept and len(kept) == 12
+    rest = kept - ring1   # 5 of the 2-ring: both at sqrt 2, then 3 of the 4 at distance 2
+    assert {(1, -1), (-1, 1)} <= rest
+    assert sorted(np.hypot(*k) for k in rest) == pytest.approx([2 ** 0.5] * 2 + [2.0] * 3)
+    assert np.linalg.norm(np.sum(list(kept), 0)) == pytest.approx(2.0)
+    with pytest.raises(ValueError):
+        cap_table(lv.down_index, lv.down_mask, 12, pos, pos, "hops")

@@ -65,7 +65,7 @@ class DownBlock(ResBlock):
         # which neighbours a cap keeps (graph_sampling.cap_table).
         centers = None if positions is None else positions[level.selected]
         idx, msk = cap_table(level.down_index, level.down_mask, max_neighbors, centers,
-                             positions, neighbor_order)
+                             positions, neighbor_order, level.down_dist)
         super().__init__(
             VCConv(in_channels, out_channels, idx, msk, level.n_in, basis_size),
             _residual(VDDownRes, residual, in_channels, out_channels, idx, msk, level.n_in),
@@ -82,7 +82,7 @@ class UpBlock(ResBlock):
                  residual: str = "density") -> None:
         coarse = None if positions is None else positions[level.selected]
         idx, msk = cap_table(level.up_index, level.up_mask, max_neighbors, positions, coarse,
-                             neighbor_order)
+                             neighbor_order, level.up_dist)
         super().__init__(
             VCTransConv(in_channels, out_channels, idx, msk, level.n_out, basis_size),
             _residual(VDUpRes, residual, in_channels, out_channels, idx, msk, level.n_out),

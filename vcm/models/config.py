@@ -49,6 +49,8 @@ class ModelConfig:
             r-ring. Padding to the widest row costs compute, see docs/models.md.
         neighbor_order: which neighbours the cap keeps: ``"distance"`` (default): the nearest
             on the training template, ties broken so every side of the ring is represented;
+            ``"hops"``: nearer rings first, the same nearest-and-balanced choice within the
+            ring the cap cuts (e.g. the whole 1-ring, then the nearest 2-ring vertices);
             ``"index"``: the first in table order (hops, then vertex index; one-sided on regular
             grids, the behaviour before 2026-12-15).
         residual: each block's residual path: ``"density"`` (default, the paper's
@@ -98,8 +100,8 @@ class ModelConfig:
             raise ValueError("normalisation must be 'rigid', 'centroid' or 'none'")
         if not self.channels:
             raise ValueError("channels must not be empty")
-        if self.neighbor_order not in ("distance", "index"):
-            raise ValueError("neighbor_order must be 'distance' or 'index'")
+        if self.neighbor_order not in ("distance", "hops", "index"):
+            raise ValueError("neighbor_order must be 'distance', 'hops' or 'index'")
         if self.residual not in ("density", "mean", "none"):
             raise ValueError("residual must be 'density', 'mean' or 'none'")
         if isinstance(self.seam_levels, str):
