@@ -335,6 +335,7 @@ def standard_codecs(topology: Topology, train: np.ndarray, test: np.ndarray, mod
     """
     from vcm.codec.delta import DeltaCodec
     from vcm.codec.draco import DracoCodec
+    from vcm.codec.model import CallableModel
     from vcm.codec.pca import PCACodec, PCAModel
     from vcm.codec.stream_codec import StreamCodec
 
@@ -364,10 +365,13 @@ def standard_codecs(topology: Topology, train: np.ndarray, test: np.ndarray, mod
         for f in ((1.1, 2.0) if quick else (1.05, 1.2, 1.5, 2.0, 3.0)):
             out.append(AutoencoderCodec(model.encode, model.decode, model.latent_shape, side,
                                         model_name, mean_error=floor * f, **hashes))
+        # The model as `vcm compress -m` uses it: per chunk latents + spatio-temporal residual
+        # or the residual alone, whichever is smaller.
+        latent_model = CallableModel(model.encode, model.decode, model.latent_shape,
+                                     hashes["model_hash"], hashes["topology_hash"], size_bytes=side)
         for b in (8, 11):
-            out.append(AutoencoderCodec(model.encode, model.decode, model.latent_shape, side,
-                                        f"{model_name} + max-error",
-                                        max_error=draco_matched_max_error(test, b), **hashes))
+            out.append(StreamCodec(topology, draco_frame_max_error(test, b), latent_model,
+                                   f"{model_name} + max-error"))
     return out
 
 
