@@ -165,6 +165,9 @@ def test_tampered_checkpoints_are_one_line_errors(tmp_path: Path) -> None:
         "version": (rewrite("version", lambda n, d: d.replace(b'"version": 2',
                                                               b'"version": 99')), "version"),
         "text": (tmp_path / "t.ckpt", "not a vcm training checkpoint"),
+        "deep": (rewrite("deep", lambda n, d: d if n != "checkpoint.json" else (
+            b'{"format": "vcm-train-checkpoint", "version": 2, "state": '
+            + b'[' * 200000 + b']' * 200000 + b'}')), "bad checkpoint metadata"),
     }
     (tmp_path / "t.ckpt").write_text("hello")
     for name, (path, needle) in cases.items():

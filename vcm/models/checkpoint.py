@@ -147,7 +147,7 @@ def load(path: str | os.PathLike[str], from_numpy: Callable[[np.ndarray], Any]) 
                     raise InputError("checkpoint metadata too large", p)
                 try:
                     meta = json.loads(zf.read(META))
-                except (ValueError, UnicodeDecodeError) as exc:
+                except (ValueError, UnicodeDecodeError, RecursionError) as exc:
                     raise InputError(f"bad checkpoint metadata ({exc})", p) from None
                 if not isinstance(meta, dict) or meta.get("format") != FORMAT:
                     raise InputError("not a vcm training checkpoint", p)
@@ -184,4 +184,7 @@ def load(path: str | os.PathLike[str], from_numpy: Callable[[np.ndarray], Any]) 
                     raise InputError("bad checkpoint metadata (integer key)", p) from None
         return {k: dec(v) for k, v in obj.items()}
 
-    return dec(meta.get("state"))
+    try:
+        return dec(meta.get("state"))
+    except RecursionError:
+        raise InputError("bad checkpoint metadata (nested too deeply)", p) from None
