@@ -19,7 +19,7 @@ Training runs the neighbour aggregation as one sparse (CSR) matrix product inste
 (``csr_gather`` / ``csr_basis`` orders, :class:`CsrMatmul`): the M per-neighbour coefficients
 become the values of a sparse ``[N_out*M, N_in]`` (or ``[N_out, N_in*M]``) matrix, so nothing
 is gathered or padded, the backward pass is the transposed product (no scatter-add), and the
-dense part is one large GEMM with the basis. Measured 2.5-3x faster per training step than
+dense part is one large GEMM with the basis. Measured 2.4-2.5x faster per training step than
 ``index_select`` + ``bmm`` on samba (docs/models.md). Exported graphs never contain it: ONNX
 export and tracing use the gather/basis/kernel orders (same values).
 """
