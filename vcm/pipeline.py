@@ -185,8 +185,11 @@ def compress_sequence(
         from vcm.models import train as train_model
 
         bundle = train_model(seq.positions, seq.topology, time_budget=time_budget, progress=progress)
+        # The embedded decoder is the compact one (8-bit weights, zlib), and the stream is coded
+        # with exactly it, so the error-bounded residual absorbs what quantisation adds.
+        bundle = bundle.compact(8)
         embedded = bundle.decoder_only_bytes()
-        latent_model, kind = BundleModel(bundle), "ae (trained, embedded)"
+        latent_model, kind = BundleModel(bundle), "ae (trained, compact 8-bit, embedded)"
     if latent_model is None and latent_target:
         raise InputError("latent-only coding (--lossy, --mean-error, --rate, --step) needs a model: "
                          "give -m MODEL.vcmm or --model-kind ae")

@@ -273,6 +273,9 @@ def convert(inputs: tuple[str, ...], output: str, topology: str | None, fmt: str
 @click.option("--resume", metavar="CHECKPOINT", help="Continue from a training checkpoint.")
 @click.option("--float16", is_flag=True, help="Store weights as float16 (half the bundle size).")
 @click.option("--device", help="torch device (default: cuda when available, else cpu).")
+@click.option("--bits", "weight_bits", type=click.IntRange(2, 16), metavar="N",
+              help="Store the weights as N-bit integers with per-tensor scales and compress the "
+                   "bundle (8: about 4x smaller decoders for +0.4 % error on the demo cache).")
 @click.option("--pca", "pca_components", type=int, metavar="K",
               help="Fit a K-component PCA basis instead of the autoencoder (seconds, no torch; "
                    "a .vcmm of kind pca that compress -m takes).")
@@ -280,7 +283,8 @@ def convert(inputs: tuple[str, ...], output: str, topology: str | None, fmt: str
 def train(frames: tuple[str, ...], output: str, topology: str | None, config_path: str | None,
           latent_vertices: str | None, epochs: int | None, time_budget: float | None,
           val_fraction: float, laplacian: float, lr: float | None, seed: int, resume: str | None,
-          float16: bool, device: str | None, pca_components: int | None) -> None:
+          float16: bool, device: str | None, weight_bits: int | None,
+          pca_components: int | None) -> None:
     """Fit a fully convolutional mesh autoencoder to a sequence and save a model bundle.
 
     The architecture follows the paper (vcConv / vcTransConv residual blocks with vdDownRes /
@@ -343,6 +347,8 @@ def train(frames: tuple[str, ...], output: str, topology: str | None, config_pat
         latent_names=names, progress=True, device=device, float16=float16,
         checkpoint=str(Path(output).with_suffix(".ckpt")),
     )
+    if weight_bits is not None:
+        bundle = bundle.compact(weight_bits)
     bundle.save(output)
     record = bundle.metadata.get("training", {})
     click.echo(f"wrote {output} ({_fmt_bytes(os.path.getsize(output))}); latent "

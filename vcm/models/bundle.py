@@ -44,12 +44,19 @@ MAGIC = b"VCMM"
 FORMAT_VERSION = 1
 FLAG_DECODER_ONLY = 1
 FLAG_FLOAT16 = 2
+#: Weights stored as 8- or 12-bit integers with per-tensor scales (``Cast`` + ``Mul`` in the
+#: graph), and the ``encoder``/``decoder`` sections zlib-compressed (``ModelBundle.compact``).
+FLAG_COMPACT = 4
 _HEAD = struct.Struct("<4sHHII")
 _ENTRY = struct.Struct("<24sQQ32s")
 _ALIGN = 8
 
 #: Flag bits this reader knows; a bundle with any other bit set is refused.
-KNOWN_FLAGS = FLAG_DECODER_ONLY | FLAG_FLOAT16
+KNOWN_FLAGS = FLAG_DECODER_ONLY | FLAG_FLOAT16 | FLAG_COMPACT
+#: A compact bundle's compressed sections may inflate to at most this many times their size.
+MAX_INFLATE_RATIO = 64
+#: Sections a compact bundle stores zlib-compressed.
+COMPRESSED_SECTIONS = ("encoder", "decoder", "template", "cells", "sizes", "latent_vertices")
 
 # Caps on what a bundle may claim (docs/security.md, "Models"); each count is also checked
 # against the bytes its section actually holds before anything sized by it is allocated.
@@ -251,6 +258,68 @@ def onnx_float16(model: bytes, min_elements: int = 256) -> bytes:
     return m.SerializeToString()
 
 
+def onnx_quantise(model: bytes, bits: int = 8, min_elements: int = 256) -> bytes:
+    """Store the large float initializers of an ONNX model as ``bits``-bit integers (int8 for
+    8, int16 holding 12-bit values otherwise) with one float32 scale per tensor, and index
+    tables as the narrowest exact integer type; the graph casts and scales them back (``Cast``,
+    ``Mul``), so inference runs in float32 on the rounded weights. Needs ``onnx``."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    if not 2 <= bits <= 16:
+        raise ValueError("bits must be in 2..16")
+    qmax = (1 << (bits - 1)) - 1
+    m = onnx.load_from_string(model)
+    g = m.graph
+    nodes, keep = [], []
+    for init in g.initializer:
+        big = int(np.prod(init.dims)) >= min_elements
+        if init.data_type in (TensorProto.FLOAT, TensorProto.FLOAT16) and big:
+            w = numpy_helper.to_array(init).astype(np.float64)
+            peak = float(np.abs(w).max(initial=0.0))
+            scale = np.float32(peak / qmax if peak > 0 else 1.0)
+            q = np.clip(np.rint(w / np.float64(scale)), -qmax, qmax).astype(np.int8 if bits <= 8 else np.int16)
+            qt = numpy_helper.from_array(q, init.name + "__q")
+            st = numpy_helper.from_array(np.array(scale, np.float32), init.name + "__scale")
+            keep += [qt, st]
+            nodes.append(helper.make_node("Cast", [qt.name], [init.name + "__f"], to=TensorProto.FLOAT,
+                                          name=init.name + "__cast"))
+            nodes.append(helper.make_node("Mul", [init.name + "__f", st.name], [init.name],
+                                          name=init.name + "__dequant"))
+        elif init.data_type in (TensorProto.INT64, TensorProto.INT32) and big:
+            a = numpy_helper.to_array(init)
+            narrow = next((t for t in (np.int16, np.int32)
+                           if not a.size or (a.min() >= np.iinfo(t).min and a.max() <= np.iinfo(t).max)), None)
+            if narrow is None or np.dtype(narrow).itemsize >= a.dtype.itemsize:
+                keep.append(init)
+                continue
+            h = numpy_helper.from_array(a.astype(narrow), init.name + "__small")
+            keep.append(h)
+            nodes.append(helper.make_node("Cast", [h.name], [init.name], to=init.data_type,
+                                          name=init.name + "__cast"))
+        else:
+            keep.append(init)
+    del g.initializer[:]
+    g.initializer.extend(keep)
+    rest = list(g.node)
+    del g.node[:]
+    g.node.extend(nodes + rest)
+    return m.SerializeToString()
+
+
+def _inflate(blob: bytes, what: str, where: str) -> bytes:
+    cap = min(MAX_BUNDLE_BYTES, MAX_INFLATE_RATIO * max(len(blob), 1))
+    try:
+        d = zlib.decompressobj()
+        out = d.decompress(blob, cap)
+    except zlib.error as e:
+        raise StreamError(f"compact model bundle section {what!r} is corrupt ({e})", where) from None
+    if d.unconsumed_tail or not d.eof:
+        raise StreamError(f"compact model bundle section {what!r} inflates past the cap or is "
+                          "truncated", where)
+    return out
+
+
 # --------------------------------------------------------------------------- the bundle
 class ModelBundle:
     """A trained autoencoder for one mesh topology, runnable with onnxruntime only.
@@ -271,8 +340,13 @@ class ModelBundle:
         self._flags = int(flags)
         self.path = None if path is None else os.fspath(path)
         where = self.path or "<bytes>"
+        # Compact bundles keep their zlib-compressed graph sections as stored (the model hash
+        # covers those bytes); the inflated graphs are what is checked and run.
+        view = {k: (_inflate(v, k, where) if self._flags & FLAG_COMPACT and k in COMPRESSED_SECTIONS else v)
+                for k, v in self._sections.items()}
+        self._graphs = {w: view[w] for w in ("encoder", "decoder") if w in view}
         try:
-            self._parse(self._sections)
+            self._parse(view)
         except VcmError as exc:  # e.g. Topology's cell-range check: name the bundle
             raise StreamError(f"model bundle is invalid ({exc.message})", where) from None
         except (KeyError, ValueError, TypeError, UnicodeDecodeError, OverflowError,
@@ -284,7 +358,7 @@ class ModelBundle:
         # onnxruntime session can be made from it; make_session checks again.
         for which in ("encoder", "decoder"):
             if which in self._sections:
-                check_graph(self._sections[which], which, where, *self._signature(which))
+                check_graph(self._graphs[which], which, where, *self._signature(which))
         self._data = data
         self._enc = None
         self._dec = None
@@ -486,6 +560,29 @@ class ModelBundle:
         secs = {k: v for k, v in self._sections.items() if k not in ENCODER_ONLY}
         return pack_sections(secs, self._flags | FLAG_DECODER_ONLY)
 
+    def compact(self, bits: int = 8) -> ModelBundle:
+        """This bundle with ``bits``-bit weights (per-tensor scales) and zlib-compressed graph
+        sections (flag ``FLAG_COMPACT``; docs/format.md §2). Needs ``onnx``. The error this
+        adds is the decoder's to carry: error-bounded streams absorb it in their residual."""
+        if self._flags & FLAG_COMPACT:
+            raise InputError("the model bundle is already compact", self.path)
+        secs = dict(self._sections)
+        for which, graph in self._graphs.items():
+            # Only the decoder travels (embedded in streams, kept by archives): it gets
+            # ``bits``; the encoder keeps 12 bits, so encoding adds almost no error.
+            secs[which] = onnx_quantise(graph, bits if which == "decoder" else max(bits, 12))
+        for name in COMPRESSED_SECTIONS:
+            if name in secs:
+                secs[name] = zlib.compress(secs[name], 9)
+        meta = json.loads(secs["meta"].decode("utf-8"))
+        meta["weights_dtype"] = f"int{bits} (per-tensor scale)"
+        secs["meta"] = json.dumps(meta, sort_keys=True).encode("utf-8")
+        return ModelBundle(secs, (self._flags | FLAG_COMPACT) & ~FLAG_FLOAT16, path=self.path)
+
+    @property
+    def compact_weights(self) -> bool:
+        return bool(self._flags & FLAG_COMPACT)
+
 
     # ------------------------------------------------------------------ identity
     @property
@@ -615,7 +712,7 @@ class ModelBundle:
         return self._dec
 
     def _make_session(self, which: str, threads: int | None):
-        return make_session(self._sections[which], threads, what=which,
+        return make_session(self._graphs[which], threads, what=which,
                             path=self.path or "<bytes>", signature=self._signature(which))
 
     @property
