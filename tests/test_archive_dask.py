@@ -67,7 +67,6 @@ def manifest(out: Path) -> dict:
 def test_local_cluster_gives_the_in_process_archive(caches, grid_model, tmp_path: Path) -> None:
     import torch
 
-    from vcm.codec import open_stream
     from vcm.models.bundle import ModelBundle
 
     srcs = [caches["shot_a"], caches["shot_b"], caches["grid"]]
@@ -95,22 +94,20 @@ def test_local_cluster_gives_the_in_process_archive(caches, grid_model, tmp_path
     assert ma.section("decoder") == mb.section("decoder")
     assert len(local.trained) == len(dist.trained) == 1 and a["failed"] == b["failed"] == []
 
+    # Seeded training for fixed epochs records no wall-clock figures: the same model bytes,
+    # so the same model hash, and bit-identical streams for every cache.
+    assert ma.decoder_hash == mb.decoder_hash and ea["model"] == eb["model"]
+
     def comparable(e: dict) -> dict:
-        return {k: v for k, v in e.items() if k not in ("seconds", "model")}
+        return {k: v for k, v in e.items() if k != "seconds"}
 
     assert [comparable(e) for e in a["entries"]] == [comparable(e) for e in b["entries"]]
     for x, y in zip(a["entries"], b["entries"], strict=True):
         sa = (tmp_path / "local" / x["stream"]).read_bytes()
         sb = (tmp_path / "dask" / y["stream"]).read_bytes()
-        if x["topology_hash"] == topo:
-            # Equal but for the model hash and the header's CRC (which covers it).
-            crc = open_stream(tmp_path / "dask" / y["stream"]).header.header_size() - 4
-            sa = sa.replace(bytes.fromhex(ma.decoder_hash), bytes.fromhex(mb.decoder_hash))
-            assert sa[:crc] == sb[:crc] and sa[crc + 4:] == sb[crc + 4:], x["name"]
-            assert x["model"] != y["model"]
-        else:  # the given model: every byte identical
+        assert sa == sb, x["name"]
+        if x["topology_hash"] != topo:
             assert x["model"] == y["model"] == grid_model
-            assert sa == sb, x["name"]
     # Only the decoder stays in the archive; the encoder kept for a crash is gone.
     assert [p.name for p in (tmp_path / "dask" / "models").iterdir()] == [Path(eb["model"]).name]
 

@@ -152,6 +152,8 @@ def fit_model(topology_hash: str, sources: Sequence[str], directory: str, settin
         t0 = time.perf_counter()
         bundle = train(frames, topo, cfg, epochs=settings.epochs, time_budget=settings.time_budget,
                        progress=False, float16=True, log=say)
+        if settings.epochs is not None:  # reproducible: the same bytes on every worker and run
+            bundle = bundle.without_timings()
         encoder_rel = encoder_file(topology_hash)
         bundle.save(os.path.join(directory, encoder_rel))
         rel = os.path.join("models", f"{bundle.decoder_hash[:16]}.vcmm")

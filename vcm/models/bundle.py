@@ -579,6 +579,19 @@ class ModelBundle:
         secs["meta"] = json.dumps(meta, sort_keys=True).encode("utf-8")
         return ModelBundle(secs, (self._flags | FLAG_COMPACT) & ~FLAG_FLOAT16, path=self.path)
 
+    def without_timings(self) -> ModelBundle:
+        """This bundle with the wall-clock figures of its training record removed (total
+        seconds, per-epoch times), so that seeded training for a fixed number of epochs gives
+        the same bytes, hence the same model hash, on any machine and run."""
+        meta = json.loads(self._sections["meta"].decode("utf-8"))
+        training = meta.get("training", {})
+        training.pop("seconds", None)
+        if isinstance(training.get("history"), list):
+            training["history"] = [[row[0], *row[2:]] if isinstance(row, list) and len(row) > 2 else row
+                                   for row in training["history"]]
+        secs = {**self._sections, "meta": json.dumps(meta, sort_keys=True).encode("utf-8")}
+        return ModelBundle(secs, self._flags, path=self.path)
+
     @property
     def compact_weights(self) -> bool:
         return bool(self._flags & FLAG_COMPACT)
