@@ -16,7 +16,7 @@ Variants (``--variants a,b,...``; ``--list`` prints them):
   nearest on the template within the ring the cap cuts.
 - ``val-random``: validation on a seeded random 10 % instead of the last 10 % of the frames.
 - ``no-residual``, ``avg-pool``: no residual path / the residual as a plain neighbourhood
-  average instead of learned densities.
+  average instead of learned densities; ``M17-nores``, ``M27-nores``: both changes.
 - ``legacy-path``: the pre-CSR training path (index_select + bmm), same network: what the
   speed-up buys at a fixed budget.
 
@@ -53,6 +53,8 @@ VARIANTS: dict[str, tuple[dict, dict, str]] = {
     "val-random": ({}, {"val_split": "random"}, "random 10 % validation"),
     "no-residual": ({"residual": "none"}, {}, "no residual path"),
     "avg-pool": ({"residual": "mean"}, {}, "residual: plain average (no learned density)"),
+    "M17-nores": ({"basis_size": 17, "residual": "none"}, {}, "M = 17, no residual path"),
+    "M27-nores": ({"basis_size": 27, "residual": "none"}, {}, "M = 27, no residual path"),
     "legacy-path": ({}, {"legacy_path": True}, "index_select + bmm training path"),
 }
 
