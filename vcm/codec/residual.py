@@ -119,16 +119,14 @@ class _SpatialPlan:
         self.y = predict(q, self.tmode)
         self.s, self.trav = s, trav
         self.w = (_best_weight(trav, self.y[:1]), _best_weight(trav, self.y[1:]))
-        self.bits = spatial.entropy_estimate(spatial.residuals(trav, self.y[:1], self.w[0]))
+        self.r = [spatial.residuals(trav, self.y[:1], self.w[0])]
         if len(q) > 1:
-            self.bits += spatial.entropy_estimate(spatial.residuals(trav, self.y[1:], self.w[1]))
+            self.r.append(spatial.residuals(trav, self.y[1:], self.w[1]))
+        self.bits = sum(spatial.entropy_estimate(r) for r in self.r)
 
     def blob(self) -> bytes:
-        return (
-            struct.pack("<BdB", RES_SPATIAL, self.s, self.tmode)
-            + spatial.encode_block(self.trav, self.y[:1], (self.w[0],))
-            + spatial.encode_block(self.trav, self.y[1:], (self.w[1],))
-        )
+        return struct.pack("<BdB", RES_SPATIAL, self.s, self.tmode) + b"".join(
+            spatial.encode_residual_block(self.trav, r, w) for r, w in zip(self.r, self.w, strict=False))
 
 
 class _LoopPlan:

@@ -326,6 +326,12 @@ def decode_block(trav: Traversal, r: ByteReader, n: int, scale: int = 1) -> np.n
     return ymat.reshape(V, n, 3).transpose(1, 0, 2).copy()
 
 
+def encode_residual_block(trav: Traversal, r: np.ndarray, w: int) -> bytes:
+    """A spatial block from residual symbols ``r`` ``[V, n*3]`` already computed with weight
+    ``w`` (what :func:`encode_block` writes, without computing them again)."""
+    return _encode_symbols(trav, r, r.shape[1] // 3, w) if r.size else b""
+
+
 def _encode_symbols(trav: Traversal, k: np.ndarray, n: int, w: int) -> bytes:
     sym, ctx = _symbols_and_contexts(trav, k, n)
     seg = [len(g) * n * 3 for g in trav.groups]
