@@ -112,11 +112,9 @@ def _segments(n: int, segment: int | Sequence[int] | None) -> list[tuple[int, in
     return [(a, min(a + seg, n)) for a in range(0, n, seg)]
 
 
-def _encode_categorical(
-    s: np.ndarray, c: np.ndarray, n_ctx: int, segment: int | Sequence[int] | None
-) -> bytes | None:
-    """Per-context histograms; symbols pushed so that the decoder reads segment by segment
-    and, inside a segment, context by context (ascending)."""
+def _histograms(s: np.ndarray, c: np.ndarray, n_ctx: int):
+    """Per-context alphabets and counts: ``(lo, nbins, offsets, counts, used)``, or None when a
+    context's range is wider than :data:`MAX_HIST_BINS`."""
     lo = np.full(n_ctx, np.iinfo(np.int64).max)
     hi = np.full(n_ctx, np.iinfo(np.int64).min)
     np.minimum.at(lo, c, s)
@@ -129,6 +127,18 @@ def _encode_categorical(
     lo = np.where(used, lo, 0)
     off = np.concatenate([[0], np.cumsum(nb)])
     counts = np.bincount(off[c] + s - lo[c], minlength=int(off[-1]))
+    return lo, nb, off, counts, used
+
+
+def _encode_categorical(
+    s: np.ndarray, c: np.ndarray, n_ctx: int, segment: int | Sequence[int] | None
+) -> bytes | None:
+    """Per-context histograms; symbols pushed so that the decoder reads segment by segment
+    and, inside a segment, context by context (ascending)."""
+    hist = _histograms(s, c, n_ctx)
+    if hist is None:
+        return None
+    lo, nb, off, counts, used = hist
     q16 = _hist_counts(counts)
     models = {int(k): _categorical(q16[off[k] : off[k + 1]].astype(np.float64)) for k in np.flatnonzero(used)}
     coder = constriction.stream.stack.AnsCoder()
@@ -157,16 +167,11 @@ def _encode_categorical(
 
 def _categorical_estimate(s: np.ndarray, c: np.ndarray, n_ctx: int) -> float | None:
     """Size in bytes the histogram method would take (entropy + tables), without coding."""
-    lo = np.full(n_ctx, np.iinfo(np.int64).max)
-    hi = np.full(n_ctx, np.iinfo(np.int64).min)
-    np.minimum.at(lo, c, s)
-    np.maximum.at(hi, c, s)
-    used = hi >= lo
-    nb = np.where(used, np.maximum(hi - lo + 1, 2), 0)
-    if nb.max() > MAX_HIST_BINS:
+    hist = _histograms(s, c, n_ctx)
+    if hist is None:
         return None
-    off = np.concatenate([[0], np.cumsum(nb)])
-    counts = np.bincount(off[c] + s - np.where(used, lo, 0)[c], minlength=int(off[-1])).astype(np.float64)
+    _, nb, off, counts, _ = hist
+    counts = counts.astype(np.float64)
     totals = np.bincount(c, minlength=n_ctx).astype(np.float64)
     owner = np.repeat(np.arange(n_ctx), nb)
     nz = counts > 0
