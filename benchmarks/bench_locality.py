@@ -38,7 +38,6 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _data import DATA  # noqa: E402
 
 from vcm.formats import read_sequence  # noqa: E402
-from vcm.render import render_png  # noqa: E402
 from vcm.models.bundle import ModelBundle  # noqa: E402
 from vcm.models.config import ModelConfig  # noqa: E402
 from vcm.models.graph_sampling import latent_regions  # noqa: E402
@@ -51,6 +50,7 @@ from vcm.models.latent_edit import (  # noqa: E402
     region_colours,
     write_receptive_mesh,
 )
+from vcm.render import render_png  # noqa: E402
 
 #: A lighter network than the default so that a few minutes on two shared CPU cores train it
 #: to a few percent of the bounding-box diagonal (the default channels get ~2 epochs a minute
