@@ -199,7 +199,7 @@ def compress_sequence(
     )
     report = compress(
         seq.chunks(params.chunk_frames or 64), latent_model, out, params, topology=seq.topology,
-        embedded_model=embedded, progress=progress,
+        embedded_model=embedded, progress=progress, total_frames=seq.n_frames,
     )
     return CompressChoice(kind, report, note)
 

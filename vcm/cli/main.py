@@ -141,7 +141,7 @@ CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
 @click.group(context_settings=CONTEXT)
 @click.version_option(__version__, "--version", prog_name="vcm")
 def main() -> None:
-    """vcm: compress registered mesh sequences with a fully convolutional mesh autoencoder.
+    """vcm: compress registered mesh sequences (and learn per-topology autoencoders for them).
 
     A registered sequence is many frames that share one topology: same vertices in the same
     order, same faces or tetrahedra; only positions change (performance capture, character
@@ -149,15 +149,18 @@ def main() -> None:
 
     \b
     Typical session:
-      vcm info seq/*.obj                      # counts, topology hash, bounding box
-      vcm train seq/*.obj -o seq.vcmm          # fit an autoencoder for this topology
-      vcm compress seq/*.obj -m seq.vcmm -o seq.vcm --max-error 0.001
-      vcm decompress seq.vcm -m seq.vcmm -o out/
-      vcm bench seq/*.obj -m seq.vcmm          # rate-distortion vs Draco and PCA
+      vcm info seq/*.obj                  # counts, topology hash, bounding box
+      vcm compress seq/*.obj -o seq.vcm   # no model needed: within Draco 11-bit's error
+      vcm decompress seq.vcm -o out/      # the stream holds the mesh
+      vcm train seq/*.obj -o seq.vcmm     # an autoencoder (or --pca K) for this topology
+      vcm compress seq/*.obj -m seq.vcmm -o seq.vcm --max-error 0.01%
+      vcm bench seq/*.obj -m seq.vcmm     # rate-distortion vs Draco, SZ3, ZFP, PCA, delta
 
-    Inputs: OBJ / PLY / OFF frame sets (files, a directory or a .tar.xz of frames), NPZ,
-    PC2 and MDD point caches (with --topology FILE), Gmsh .msh and VTK .vtu/.vtk.
-    Errors are one line on stderr with exit status 2; outputs are never left half-written.
+    Inputs: OBJ / PLY / OFF frame sets (files, a directory or a .tar.xz of frames), NPZ, PC2
+    and MDD point caches (with --topology FILE), Gmsh .msh, VTK .vtu/.vtk and USD
+    (.usd/.usda/.usdc, with usd-core; --prim chooses the mesh). Errors are one line on stderr
+    with exit status 2; outputs are never left half-written, never overwrite an input, and a
+    non-empty output folder needs --force.
     """
 
 

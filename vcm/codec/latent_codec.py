@@ -507,6 +507,7 @@ def compress(
     embedded_model: bytes | None = None,
     progress: bool = False,
     keep_reconstruction: bool = False,
+    total_frames: int | None = None,
 ) -> CompressReport:
     """Compress frames into a ``.vcm`` stream at ``out_path`` (written atomically).
 
@@ -522,7 +523,8 @@ def compress(
             It is stored in the stream when no external model is needed to decode it
             (no model, or ``embedded_model``), so such a stream decodes on its own.
         embedded_model: decoder-only model bundle bytes to embed (self-contained stream).
-        progress: show a tqdm progress bar.
+        progress: show a tqdm progress bar (of chunks; ``total_frames`` gives it an end when
+            ``frames`` is an iterator).
         keep_reconstruction: also return the encoder-side decoded latents and positions.
 
     Raises:
@@ -614,7 +616,9 @@ def compress(
         if progress:
             from tqdm import tqdm
 
-            source = tqdm(source, unit="chunk", desc="compress")
+            n_all = len(frames) if isinstance(frames, np.ndarray) else total_frames
+            source = tqdm(source, unit="chunk", desc="compress",
+                          total=None if n_all is None else -(-n_all // chunk_frames))
         for start, block in source:
             lat = None if model is None else _check_latents(model.encode(block), len(block), (L, C))
             ch = _code_chunk(block, lat, None if model is None else model.decode, step_vec, modes,
