@@ -43,6 +43,7 @@ from _data import load_sequence  # noqa: E402
 #: name -> (ModelConfig overrides, train() keyword overrides, description)
 VARIANTS: dict[str, tuple[dict, dict, str]] = {
     "default": ({}, {}, "defaults"),
+    "pure": ({"linear_path": False}, {}, "the paper's pure network (no linear path)"),
     "M8": ({"basis_size": 8}, {}, "M = 8"),
     "M17": ({"basis_size": 17}, {}, "M = 17"),
     "M27": ({"basis_size": 27}, {}, "M = 27"),
@@ -56,6 +57,9 @@ VARIANTS: dict[str, tuple[dict, dict, str]] = {
     "M17-nores": ({"basis_size": 17, "residual": "none"}, {}, "M = 17, no residual path"),
     "M27-nores": ({"basis_size": 27, "residual": "none"}, {}, "M = 27, no residual path"),
     "legacy-path": ({}, {"legacy_path": True}, "index_select + bmm training path"),
+    "pca-start": ({"linear_path": True}, {}, "linear path from the PCA, gated conv correction"),
+    "pca-start-M17-nores": ({"linear_path": True, "basis_size": 17, "residual": "none"}, {},
+                            "PCA start, M = 17, no residual path"),
 }
 
 

@@ -69,7 +69,8 @@ def test_no_fully_connected_layer():
 def test_latent_rows_are_local():
     # Editing one latent row changes the decoded mesh mostly near that latent vertex.
     topo = grid_topology(30, 30)
-    cfg = ModelConfig(n_blocks=3, channels=[8, 16], latent_channels=4)
+    # The convolutional network's locality (the PCA linear path is global by construction).
+    cfg = ModelConfig(n_blocks=3, channels=[8, 16], latent_channels=4, linear_path=False)
     h = build_model_hierarchy(topo, cfg)
     torch.manual_seed(0)
     ae = build_model(h, cfg).eval()

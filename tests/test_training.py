@@ -34,7 +34,9 @@ def wave_frames(nx: int = 10, ny: int = 9, t: int = 40, seed: int = 0) -> np.nda
     return np.asarray(out, np.float32)
 
 
-SMALL = ModelConfig(channels=[8, 16], latent_channels=6, target_latent_vertices=4)
+# The pure network: these tests are about the trainer making a network learn; training with the
+# PCA linear path (which starts near the optimum here) is tests/test_linear_path.py's.
+SMALL = ModelConfig(channels=[8, 16], latent_channels=6, target_latent_vertices=4, linear_path=False)
 
 
 @pytest.mark.parametrize("scheme", ["rigid", "centroid", "none"])
@@ -133,7 +135,7 @@ def test_real_sequence_short_training():
     d = np.load(path)
     p = d["positions"][::3]
     topo = Topology(p.shape[1], "triangle", d["faces"])
-    tr = Trainer(p, topo, seed=0)
+    tr = Trainer(p, topo, ModelConfig(linear_path=False), seed=0)
     tr.fit(time_budget=40, progress=False)
     assert tr.best_val < 0.5 * tr.initial_val
 

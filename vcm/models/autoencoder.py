@@ -33,7 +33,8 @@ class MeshAutoencoder(nn.Module):
 
     def __init__(self, hierarchy: Hierarchy, channels: list[int], basis_size: int,
                  max_neighbors: int | None = None, positions: np.ndarray | None = None,
-                 neighbor_order: str = "distance", residual: str = "density") -> None:
+                 neighbor_order: str = "distance", residual: str = "density",
+                 linear_path: bool = False) -> None:
         super().__init__()
         levels = hierarchy.levels
         if len(channels) != len(levels) + 1:
@@ -59,7 +60,35 @@ class MeshAutoencoder(nn.Module):
             UpBlock(channels[i + 1], channels[i], levels[i], basis_size, activation=i != 0,
                     positions=pos[i], **cap)
             for i in reversed(range(len(levels))))
+        self.linear_path = bool(linear_path)
+        if self.linear_path:
+            d, k = self.n_vertices * 3, self.n_latent * channels[-1]
+            # Filled by set_linear_path (PCA of the training frames); zeros until then, so a
+            # checkpoint's state loads into the same shapes.
+            self.register_buffer("lin_neg_mean", torch.zeros(d))
+            self.register_buffer("lin_mean", torch.zeros(d))
+            self.register_buffer("lin_proj", torch.zeros(d, k))
+            self.register_buffer("lin_basis", torch.zeros(k, d))
+            self.gate_enc = nn.Parameter(torch.zeros(()))
+            self.gate_dec = nn.Parameter(torch.zeros(()))
 
+    def set_linear_path(self, frames: np.ndarray) -> None:
+        """Fix the linear path to the PCA of ``frames`` (normalised offsets ``[T, V, 3]``): as
+        many components as latent values (rows of zeros where there are fewer frames)."""
+        x = np.asarray(frames, np.float64).reshape(len(frames), -1)
+        mean = x.mean(axis=0)
+        _, _, vt = np.linalg.svd(x - mean, full_matrices=False)
+        k = self.lin_basis.shape[0]
+        basis = np.zeros((k, x.shape[1]))
+        basis[: min(k, len(vt))] = vt[:k]
+        # The SVD's last bits depend on the BLAS thread count: rounding to a 2^-20 grid makes
+        # the basis (and so seeded training) the same on every worker and machine.
+        basis = np.round(basis * 2.0**20) / 2.0**20
+        dev = self.lin_basis.device
+        self.lin_mean.copy_(torch.from_numpy(mean).float().to(dev))
+        self.lin_neg_mean.copy_(-self.lin_mean)
+        self.lin_basis.copy_(torch.from_numpy(basis).float().to(dev))
+        self.lin_proj.copy_(self.lin_basis.t())
     @property
     def latent_channels(self) -> int:
         return self.channels[-1]
@@ -73,14 +102,27 @@ class MeshAutoencoder(nn.Module):
         h = x.transpose(0, 1)  # vertex-major inside the network
         for b in self.encoder_blocks:
             h = b(h)
-        return h.transpose(0, 1)
+        z = h.transpose(0, 1)
+        if self.linear_path:  # PCA projection + gated convolutional correction (Add/MatMul only)
+            # Reshapes keep the batch axis from the input so the exported graph's other axes stay
+            # static (the bundle checks its signature).
+            b = x.shape[0]
+            flat = x.reshape(b, self.n_vertices * 3) + self.lin_neg_mean
+            z = (flat @ self.lin_proj).reshape(b, self.n_latent, self.latent_channels) + self.gate_enc * z
+        return z
 
     def decode(self, z: torch.Tensor) -> torch.Tensor:
         """``[B, L_v, C] -> [B, V, 3]``."""
         h = z.transpose(0, 1)
         for b in self.decoder_blocks:
             h = b(h)
-        return h.transpose(0, 1)
+        out = h.transpose(0, 1)
+        if self.linear_path:
+            b = z.shape[0]
+            flat = z.reshape(b, self.n_latent * self.latent_channels)
+            lin = (flat @ self.lin_basis + self.lin_mean).reshape(b, self.n_vertices, 3)
+            out = lin + self.gate_dec * out
+        return out
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.decode(self.encode(x))

@@ -67,6 +67,14 @@ class ModelConfig:
             else (see :func:`vcm.models.graph_sampling.restrict_to_regions`). ``"auto"``
             (default): 2 when ``latent_vertices`` places the latent vertices by hand, else
             ``None``.
+        linear_path: "start where PCA ends" (issue 10.5): the latent values also drive a
+            linear decoder path fixed to the training frames' PCA basis, and the encoder adds
+            the PCA projection; the convolutional halves enter through gates that start at 0,
+            so training starts at the error of PCA with as many components as the model has
+            latent values and the kept (best-validation) weights are never worse than it on
+            the validation frames. ``"auto"`` (default): on, unless ``latent_vertices`` places
+            the latent vertices by hand (localized codes: a PCA coefficient belongs to no
+            region); ``False`` is the paper's pure network.
         seed: graph-sampling seed.
     """
 
@@ -82,6 +90,7 @@ class ModelConfig:
     max_neighbors: int | None = 12
     neighbor_order: str = "distance"
     residual: str = "density"
+    linear_path: bool | str = "auto"
     normalisation: str = "rigid"
     seam_levels: int | str | None = "auto"
     seed: int = 0
@@ -104,6 +113,8 @@ class ModelConfig:
             raise ValueError("neighbor_order must be 'distance', 'hops' or 'index'")
         if self.residual not in ("density", "mean", "none"):
             raise ValueError("residual must be 'density', 'mean' or 'none'")
+        if self.linear_path not in (True, False, "auto"):
+            raise ValueError("linear_path must be true, false or 'auto'")
         if isinstance(self.seam_levels, str):
             if self.seam_levels != "auto":
                 raise ValueError("seam_levels must be an integer >= 0, 'auto' or None")
@@ -163,6 +174,12 @@ class ModelConfig:
 
     def keep(self) -> list[int] | None:
         return None if isinstance(self.latent_vertices, str) else list(self.latent_vertices)
+
+    def uses_linear_path(self) -> bool:
+        """Whether the model gets the PCA-initialised linear path (``linear_path`` resolved)."""
+        if self.linear_path == "auto":
+            return self.latent_vertices == "auto"
+        return bool(self.linear_path)
 
     def resolved_seam_levels(self, reach: Callable[[int], int], region_radius: float
                              ) -> int | None:

@@ -91,7 +91,8 @@ def build_model(hierarchy: Hierarchy, config: ModelConfig,
          else int(config.basis_size))
     return MeshAutoencoder(hierarchy, config.block_channels(hierarchy.n_levels), m,
                            max_neighbors=config.max_neighbors, positions=positions,
-                           neighbor_order=config.neighbor_order, residual=config.residual)
+                           neighbor_order=config.neighbor_order, residual=config.residual,
+                           linear_path=config.uses_linear_path())
 
 
 def bbox_diagonal(positions: np.ndarray) -> float:
@@ -220,8 +221,12 @@ class Trainer:
         torch.manual_seed(self.seed)
         self.model = build_model(self.hierarchy, self.config,
                                  self.norm.template).to(self.device)
-        self.opt = torch.optim.Adam(self.model.parameters(), lr=self.lr)
         x, _ = self.norm.forward(self.positions, self.config.latent_channels)
+        if self.config.uses_linear_path():  # a resumed checkpoint overwrites it with its own state
+            # The PCA sees every frame given (validation too): it is fitted, not trained, and
+            # the validation block only picks the convolutional correction's epoch.
+            self.model.set_linear_path(x)
+        self.opt = torch.optim.Adam(self.model.parameters(), lr=self.lr)
         self.x = torch.from_numpy(x).to(self.device)
         if self.laplacian_weight > 0:
             e = torch.from_numpy(topology.edges()).to(self.device)
@@ -297,6 +302,11 @@ class Trainer:
         max_epochs = epochs if epochs is not None else MAX_EPOCHS
         if math.isnan(self.initial_val):
             self.initial_val = self.evaluate()
+            if self.config.uses_linear_path() and self.best_state is None:
+                # The starting point (the PCA path alone) is a candidate like any epoch, so
+                # the kept weights are never worse than PCA on the validation frames.
+                self.best_val, self.best_epoch = self.initial_val, 0
+                self.best_state = copy.deepcopy(self.model.state_dict())
         bar = None
         if progress:
             from tqdm.auto import tqdm
