@@ -43,7 +43,6 @@ import traceback
 import tracemalloc
 import warnings
 import zlib
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -57,18 +56,8 @@ _JSON_EDGES = ("-1", "0", "1e400", "-1e400", "500000000", "1.5", "true", "null",
                "[]", "{}", "2147483648", "18446744073709551616", "NaN", "Infinity")
 
 
-class Hang(Exception):
-    """Raised by the alarm when one input runs past its time limit."""
-
-
-@dataclass
-class Tally:
-    tried: int = 0
-    ok: int = 0
-    refused: int = 0
-    failures: list[str] = field(default_factory=list)
-    peak: int = 0
-    slowest: float = 0.0
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # run as a script or loaded by a test
+from _fuzz import Hang, Tally  # noqa: E402
 
 
 def make_seed(path: Path) -> bytes:

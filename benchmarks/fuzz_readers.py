@@ -38,7 +38,6 @@ import tracemalloc
 import warnings
 import zipfile
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -55,19 +54,8 @@ _TOKENS = (b"-1", b"0", b"nan", b"inf", b"1e999", b"-0", b"2147483648", b"429496
            b"9999999999999999999", b"1.5", b"x", b"", b"3 3", b"-2147483649", b"255")
 
 
-class Hang(Exception):
-    """Raised by the alarm when one read runs past its time limit."""
-
-
-@dataclass
-class Tally:
-    """Outcomes for one kind of input."""
-
-    tried: int = 0
-    ok: int = 0
-    refused: int = 0
-    failures: list[str] = field(default_factory=list)
-    peak: int = 0  # largest tracemalloc peak of one read, bytes
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # run as a script or loaded by a test
+from _fuzz import Hang, Tally  # noqa: E402
 
 
 # ------------------------------------------------------------------------------- seeds
