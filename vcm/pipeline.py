@@ -143,6 +143,7 @@ def compress_sequence(
     chunk_frames: int | None = None,
     time_budget: float | None = None,
     progress: bool = False,
+    embed_model: bool = False,
 ) -> CompressChoice:
     """Compress ``seq`` into ``out``.
 
@@ -156,14 +157,19 @@ def compress_sequence(
             default: Draco's 11-bit quantisation error over the bounding box, unless a latent
             target (``mean_error``, ``rate``, ``step``) or ``lossy`` asks for latents only.
         lossy: latents only, no error bound (needs a model).
+        embed_model: with ``model``, embed its decoder so the stream decodes on its own
+            (``vcm archive --embed-model``).
     """
     if model_kind not in MODEL_KINDS:
         raise InputError(f"--model-kind must be one of {', '.join(MODEL_KINDS)}, got {model_kind!r}")
     latent_target = any(x is not None for x in (mean_error, rate, step)) or lossy
-    lo, hi = seq.bbox()
-    bound = parse_error(max_error, lo, hi)
-    if bound is None and not latent_target:
-        bound = default_max_error(lo, hi)
+    if isinstance(max_error, (int, float)):
+        bound = parse_error(max_error, np.zeros(3), np.zeros(3))  # data units: no bbox pass
+    elif max_error is not None or not latent_target:
+        lo, hi = seq.bbox()  # one pass over the frames for a share of the diagonal or the default
+        bound = parse_error(max_error, lo, hi) if max_error is not None else default_max_error(lo, hi)
+    else:
+        bound = None
     if lossy and bound is not None:
         raise InputError("--lossy means no error bound: drop --max-error")
     embedded = None
@@ -173,6 +179,8 @@ def compress_sequence(
     if model is not None:
         model.check_topology(seq.topology, what=seq.name or None)
         latent_model, kind = BundleModel(model), f"{getattr(model, 'kind', 'ae')} (given)"
+        if embed_model:
+            embedded = model.decoder_only_bytes()
     elif model_kind in ("pca", "auto") and bound is not None and (
             model_kind == "pca" or seq.n_frames >= AUTO_MODEL_MIN_FRAMES):
         bundle, note = choose_pca(seq, bound, force=model_kind == "pca")

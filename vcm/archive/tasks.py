@@ -192,17 +192,13 @@ def load_bundle(path: str) -> Any:
 
 def compress_stream(seq: MeshSequence, bundle: Any, path: str, bound: float,
                     settings: Settings) -> Any:
-    """The one call into the codec: an error-bounded stream of ``seq`` at ``path``; returns the
-    codec's report (``bpvf``, ``mean_error``)."""
-    from vcm.codec import CallableModel, compress
-    from vcm.codec.latent_codec import CodecParams
+    """The one call into compression (through :mod:`vcm.pipeline`, like `vcm compress -m`): an
+    error-bounded stream of ``seq`` at ``path``; returns the codec's report (``bpvf``,
+    ``mean_error``)."""
+    from vcm.pipeline import compress_sequence
 
-    model = CallableModel(bundle.encode, bundle.decode, bundle.latent_shape,
-                          model_hash=bundle.decoder_hash, topology_hash=bundle.topology_hash)
-    params = CodecParams(max_error=bound, chunk_frames=CHUNK, frame_rate=seq.frame_rate)
-    return compress(
-        seq.chunks(CHUNK), model, path, params, topology=seq.topology,
-        embedded_model=bundle.decoder_only_bytes() if settings.embed_model else None)
+    return compress_sequence(seq, path, model=bundle, max_error=float(bound), chunk_frames=CHUNK,
+                             embed_model=settings.embed_model).report
 
 
 def verify_stream(path: str, bundle: Any, seq: MeshSequence) -> float:
