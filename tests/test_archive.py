@@ -17,6 +17,9 @@ from click.testing import CliRunner
 
 from vcm.cli.main import main
 
+# Every test here trains a model or runs a cluster (issue 13: slow marks).
+pytestmark = pytest.mark.slow
+
 pytest.importorskip("torch")
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -19,6 +19,9 @@ from test_archive import flag_sequence  # noqa: E402
 from vcm.archive import archive  # noqa: E402
 from vcm.archive.dask_pool import worker_threads  # noqa: E402
 
+# Every test here trains a model or runs a cluster (issue 13: slow marks).
+pytestmark = pytest.mark.slow
+
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / "data" / "warp-cloth-bunny-121.npz"
 LIGHT = {"channels": [8, 16], "basis_size": 8, "max_neighbors": 9}
