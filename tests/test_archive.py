@@ -13,22 +13,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from click.testing import CliRunner
-
-from vcm.cli.main import main
+from helpers import DEMO, run
 
 # Every test here trains a model or runs a cluster (issue 13: slow marks).
 pytestmark = pytest.mark.slow
 
 pytest.importorskip("torch")
 
-ROOT = Path(__file__).resolve().parents[1]
-DEMO = ROOT / "data" / "warp-cloth-bunny-121.npz"
-
-
-def run(*args) -> tuple[int, str, str]:
-    result = CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
-    return result.exit_code, result.stdout, result.stderr
 
 
 def flag_sequence(frames: int = 30, n: int = 10) -> tuple[np.ndarray, np.ndarray]:
