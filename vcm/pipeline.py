@@ -25,6 +25,7 @@ from vcm.codec import CodecParams, CompressReport, StreamReader, compress, open_
 from vcm.codec.model import digest
 from vcm.errors import InputError
 from vcm.formats import FrameSource, MeshSequence, Topology
+from vcm.formats.sequence import DEFAULT_CHUNK
 
 #: Draco's default position quantisation, the bound a stream gets when none is named.
 DEFAULT_BITS = 11
@@ -46,8 +47,10 @@ def default_max_error(lo: np.ndarray, hi: np.ndarray, bits: int = DEFAULT_BITS) 
     return extent / ((1 << bits) - 1) / 2
 
 
-def parse_error(text: str | float | None, lo: np.ndarray, hi: np.ndarray) -> float | None:
-    """A bound in data units: a number, or ``"P%"`` of the bounding-box diagonal."""
+def parse_error(text: str | float | None, lo: np.ndarray | None = None,
+                hi: np.ndarray | None = None) -> float | None:
+    """A bound in data units: a number, or ``"P%"`` of the bounding-box diagonal (``lo``/``hi``:
+    the box, needed only for a share)."""
     if text is None:
         return None
     bad = f"cannot read the error bound {text!r} (a number, or a share like 0.01%)"
@@ -150,9 +153,10 @@ def compress_sequence(
     Args:
         model: a trained bundle (``-m``); its decoder stays outside the stream.
         model_kind: without ``model``: ``"none"`` (positions predicted from earlier frames
-            and decoded neighbours only), ``"ae"`` (train an autoencoder here and embed its
-            decoder), ``"auto"`` (``"none"``: no fitted model pays for its own bytes on the
-            sequences measured in docs/codec.md; ``"ae"`` when asked).
+            and decoded neighbours only), ``"pca"`` (fit a PCA basis, :func:`choose_pca`, and
+            embed it), ``"ae"`` (train an autoencoder here and embed its compact decoder),
+            ``"auto"`` (``"pca"`` from :data:`AUTO_MODEL_MIN_FRAMES` frames when it is
+            estimated smaller, else ``"none"``).
         max_error: per-coordinate bound in data units or ``"P%"`` of the bbox diagonal;
             default: Draco's 11-bit quantisation error over the bounding box, unless a latent
             target (``mean_error``, ``rate``, ``step``) or ``lossy`` asks for latents only.
@@ -163,13 +167,13 @@ def compress_sequence(
     if model_kind not in MODEL_KINDS:
         raise InputError(f"--model-kind must be one of {', '.join(MODEL_KINDS)}, got {model_kind!r}")
     latent_target = any(x is not None for x in (mean_error, rate, step)) or lossy
-    if isinstance(max_error, (int, float)):
-        bound = parse_error(max_error, np.zeros(3), np.zeros(3))  # data units: no bbox pass
-    elif max_error is not None or not latent_target:
-        lo, hi = seq.bbox()  # one pass over the frames for a share of the diagonal or the default
-        bound = parse_error(max_error, lo, hi) if max_error is not None else default_max_error(lo, hi)
+    # One pass over the frames for the bounding box, only where the bound depends on it.
+    share = isinstance(max_error, str) and max_error.strip().endswith("%")
+    lo, hi = seq.bbox() if share or (max_error is None and not latent_target) else (None, None)
+    if max_error is not None:
+        bound = parse_error(max_error, lo, hi)
     else:
-        bound = None
+        bound = None if latent_target else default_max_error(lo, hi)
     if lossy and bound is not None:
         raise InputError("--lossy means no error bound: drop --max-error")
     embedded = None
@@ -206,7 +210,7 @@ def compress_sequence(
         chunk_frames=chunk_frames, frame_rate=seq.frame_rate,
     )
     report = compress(
-        seq.chunks(params.chunk_frames or 64), latent_model, out, params, topology=seq.topology,
+        seq.chunks(params.chunk_frames or DEFAULT_CHUNK), latent_model, out, params, topology=seq.topology,
         embedded_model=embedded, progress=progress, total_frames=seq.n_frames,
     )
     return CompressChoice(kind, report, note)

@@ -557,10 +557,10 @@ def compress(
             n_vertices = int(np.asarray(head[1]).shape[1])
         else:
             n_vertices = int(first.shape[1])
-    chunk_frames = p.chunk_frames or auto_chunk_frames(n_vertices, L * C)
-    auto_chunk_frames(n_vertices, L * C, chunk_frames)  # an explicit chunk must fit the cap too
-    if chunk_frames * max(3 * n_vertices, L * C) > MAX_CHUNK_VALUES:
-        raise InputError(f"chunk of {chunk_frames} frames exceeds the decoding cap ({MAX_CHUNK_VALUES} values)")
+    chunk_frames = auto_chunk_frames(n_vertices, L * C, p.chunk_frames or DEFAULT_CHUNK_FRAMES)
+    if p.chunk_frames and chunk_frames < p.chunk_frames:  # an explicit chunk must fit the cap too
+        raise InputError(f"chunk of {p.chunk_frames} frames exceeds the decoding cap "
+                         f"({MAX_CHUNK_VALUES} values)")
     modes = _TEMPORAL_MODES[p.temporal]
     bounded = p.max_error is not None
     trav = spatial.traversal_for(topology) if (bounded and p.spatial and topology is not None) else None

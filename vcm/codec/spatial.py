@@ -288,20 +288,9 @@ def cost_estimate(trav: Traversal, y: np.ndarray, weight: int) -> float:
     return float(np.log2(1.0 + np.abs(r)).mean()) + 1.0
 
 
-def encode_block(trav: Traversal, y: np.ndarray, weights: tuple[int, ...] = WEIGHTS) -> bytes:
-    """Code ``y`` ``[n, V, 3]`` (int) with the cheapest predictor weight; returns the block."""
-    n = y.shape[0]
-    if n == 0:
-        return b""
-    if len(weights) > 1:
-        weights = (min(weights, key=lambda w: cost_estimate(trav, y, w)),)
-    w = weights[0]
-    return _encode_symbols(trav, residuals(trav, y, w), n, w)
-
-
 def decode_block(trav: Traversal, r: ByteReader, n: int, scale: int = 1) -> np.ndarray:
-    """Inverse of :func:`encode_block` (``scale`` 1) and of the closed-loop blocks of
-    :func:`encode_closed_loop` (``scale`` = the fine-grid factor): ``y`` ``[n, V, 3]`` int64,
+    """Inverse of :func:`encode_residual_block` (``scale`` 1) and of the closed-loop blocks of
+    :func:`encode_symbol_blocks` (``scale`` = the fine-grid factor): ``y`` ``[n, V, 3]`` int64,
     each value its prediction plus ``scale`` times its residual symbol."""
     if n == 0:
         return np.zeros((0, trav.n_vertices, 3), np.int64)
@@ -328,7 +317,7 @@ def decode_block(trav: Traversal, r: ByteReader, n: int, scale: int = 1) -> np.n
 
 def encode_residual_block(trav: Traversal, r: np.ndarray, w: int) -> bytes:
     """A spatial block from residual symbols ``r`` ``[V, n*3]`` already computed with weight
-    ``w`` (what :func:`encode_block` writes, without computing them again)."""
+    ``w`` by :func:`residuals`."""
     return _encode_symbols(trav, r, r.shape[1] // 3, w) if r.size else b""
 
 
@@ -360,14 +349,6 @@ def encode_symbol_blocks(trav: Traversal, k: np.ndarray, weights: tuple[int, int
     if n > 1:
         blob += _encode_symbols(trav, k[:, 3:], n - 1, weights[1])
     return blob
-
-
-def encode_closed_loop(
-    trav: Traversal, target: np.ndarray, fine: int, weights: tuple[int, int]
-) -> tuple[bytes, np.ndarray]:
-    """:func:`closed_loop` and :func:`encode_symbol_blocks` in one call."""
-    k, xh = closed_loop(trav, target, fine, weights)
-    return encode_symbol_blocks(trav, k, weights), xh
 
 
 def closed_loop(

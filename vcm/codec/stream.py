@@ -316,11 +316,6 @@ class Container:
             raise _err(self.path, f"{what} section CRC mismatch (corrupt file)")
         return bytes(blob[:n]), pos + 16 + n
 
-    def first_payload_byte(self, i: int) -> int | None:
-        """The first payload byte of chunk ``i`` (its coding modes) without reading the rest."""
-        b = self._read(self.chunk_index[i].offset + _CHUNK_HEAD.size, 1)
-        return b[0] if b else None
-
     # ------------------------------------------------------------------ raw access
     def _read(self, offset: int, n: int) -> bytes:
         if self._data is not None:

@@ -320,6 +320,24 @@ def _inflate(blob: bytes, what: str, where: str) -> bytes:
     return out
 
 
+def read_bundle_file(path: str | os.PathLike[str]) -> bytes:
+    """A ``.vcmm`` file's bytes, refusing files over :data:`MAX_BUNDLE_BYTES` (``InputError``)."""
+    try:
+        with open(path, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            if size > MAX_BUNDLE_BYTES:
+                raise InputError(f"model bundle of {size} bytes exceeds the "
+                                 f"{MAX_BUNDLE_BYTES}-byte cap", path)
+            # read(n) would reserve n bytes up front: read what the file holds.
+            data = f.read()
+            if len(data) > MAX_BUNDLE_BYTES:
+                raise InputError("model bundle grew past the "
+                                 f"{MAX_BUNDLE_BYTES}-byte cap while being read", path)
+    except OSError as exc:
+        raise InputError(f"cannot read model bundle ({exc.strerror})", path) from exc
+    return data
+
+
 # --------------------------------------------------------------------------- the bundle
 class ModelBundle:
     """A trained autoencoder for one mesh topology, runnable with onnxruntime only.
@@ -527,20 +545,7 @@ class ModelBundle:
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> ModelBundle:
         """Read a ``.vcmm`` file (``InputError`` if unreadable, ``StreamError`` if corrupt)."""
-        try:
-            with open(path, "rb") as f:
-                size = os.fstat(f.fileno()).st_size
-                if size > MAX_BUNDLE_BYTES:
-                    raise InputError(f"model bundle of {size} bytes exceeds the "
-                                     f"{MAX_BUNDLE_BYTES}-byte cap", path)
-                # read(n) would reserve n bytes up front: read what the file holds.
-                data = f.read()
-                if len(data) > MAX_BUNDLE_BYTES:
-                    raise InputError("model bundle grew past the "
-                                     f"{MAX_BUNDLE_BYTES}-byte cap while being read", path)
-        except OSError as exc:
-            raise InputError(f"cannot read model bundle ({exc.strerror})", path) from exc
-        return cls.from_bytes(data, path)
+        return cls.from_bytes(read_bundle_file(path), path)
 
     def to_bytes(self) -> bytes:
         """The container bytes of this bundle."""

@@ -21,7 +21,8 @@ import numpy as np
 from vcm.errors import StreamError, TopologyMismatchError, VcmError
 from vcm.formats.atomic import atomic_write
 from vcm.formats.topology import CellKind, Topology
-from vcm.models.bundle import MAX_BUNDLE_BYTES, MAX_META_BYTES, pack_sections, unpack_sections
+from vcm.models.bundle import MAX_META_BYTES, ModelBundle, pack_sections, read_bundle_file, unpack_sections
+from vcm.models.bundle import REQUIRED as AE_REQUIRED
 
 KIND = "pca"
 #: Sections every PCA bundle has (``sizes`` too for polygon meshes).
@@ -204,28 +205,20 @@ class PCABundle:
 
 def load_model(source: str | os.PathLike[str] | bytes, path: str | None = None):
     """A ``.vcmm`` of any kind: the autoencoder :class:`~vcm.models.bundle.ModelBundle` or a
-    :class:`PCABundle`, told apart by the ``meta`` kind."""
-    from vcm.models.bundle import ModelBundle
-
+    :class:`PCABundle`, told apart by the ``meta`` kind (the file read and checked once)."""
     if isinstance(source, (bytes, bytearray, memoryview)):
         data, where = bytes(source), path or "<bytes>"
     else:
-        where = os.fspath(source)
-        try:
-            if os.path.getsize(where) > MAX_BUNDLE_BYTES:
-                raise StreamError("model bundle is larger than the 4 GiB cap", where)
-            with open(where, "rb") as f:
-                data = f.read()
-        except OSError as e:
-            raise StreamError(f"cannot read model bundle ({e.strerror or e})", where) from None
-    _, _, sections = unpack_sections(data, where, required=("meta",))
+        data, where = read_bundle_file(source), os.fspath(source)
+    _, flags, sections = unpack_sections(data, where, required=("meta",))
     try:
         kind = json.loads(sections["meta"][:MAX_META_BYTES].decode("utf-8")).get("kind")
     except (KeyError, ValueError, UnicodeDecodeError, AttributeError):
         kind = None
+    missing = [name for name in (REQUIRED if kind == KIND else AE_REQUIRED) if name not in sections]
+    if missing:
+        what = "PCA model bundle" if kind == KIND else "model bundle"
+        raise StreamError(f"{what} lacks section(s) {', '.join(missing)}", where)
     if kind == KIND:
-        missing = [name for name in REQUIRED if name not in sections]
-        if missing:
-            raise StreamError(f"PCA model bundle lacks section(s) {', '.join(missing)}", where)
         return PCABundle.from_sections(sections, where)
-    return ModelBundle.from_bytes(data, path=where)
+    return ModelBundle(sections, flags, path=where, data=data)
