@@ -1,0 +1,175 @@
+"""``vcm compress``, ``vcm decompress`` and ``vcm bench``: streams in and out, and how they compare."""
+
+from __future__ import annotations
+
+import click
+
+from vcm.cli._common import CONTEXT, fmt_bytes, load_bundle, parse_range, read_inputs, user_errors
+from vcm.errors import InputError
+from vcm.formats.atomic import check_outputs
+
+
+@click.command(context_settings=CONTEXT)
+@click.argument("inputs", nargs=-1, required=True)
+@click.option("-o", "--output", required=True, metavar="OUT.vcm", help="Stream to write.")
+@click.option("--max-error", metavar="E|P%",
+              help="Every decoded coordinate within E of the input (data units), or within P "
+                   "percent of the bounding-box diagonal (e.g. 0.01%). Default: Draco's 11-bit "
+                   "quantisation error, E = largest bbox extent / (2^11 - 1) / 2.")
+@click.option("-m", "--model", metavar="MODEL.vcmm",
+              help="Model bundle trained for this topology (kept outside the stream).")
+@click.option("--model-kind", type=click.Choice(["auto", "none", "pca", "ae"]), default="auto",
+              show_default=True,
+              help="Without -m: none = positions predicted from earlier frames and decoded "
+                   "neighbours only; pca = fit a PCA basis here (K of 8/16/32 by estimated "
+                   "size) and embed it; ae = train an autoencoder here and embed its decoder; "
+                   "auto = pca when the sequence has 500+ frames and it is estimated smaller, "
+                   "else none (below that a model never paid for its own bytes, docs/codec.md).")
+@click.option("--train", "train_here", is_flag=True, help="Same as --model-kind ae.")
+@click.option("--topology", "-t", metavar="FILE", help="Mesh file with the cells, for PC2/MDD input.")
+@click.option("--lossy", is_flag=True,
+              help="Latents only, NO error bound (smallest, needs a model): the decoded error is "
+                   "the model's own.")
+@click.option("--mean-error", type=float, metavar="E",
+              help="Latents only (no bound): target mean per-vertex error, in data units.")
+@click.option("--rate", type=float, metavar="BPVF",
+              help="Latents only (no bound): target bits per vertex per frame.")
+@click.option("--step", type=float, help="Latent quantisation step (advanced).")
+@click.option("--temporal", type=click.Choice(["auto", "on", "off"]), default="auto",
+              show_default=True, help="Code latents as differences from the previous frame.")
+@click.option("--chunk", "chunk_frames", type=int,
+              help="Frames per independently decodable chunk (default 64, fewer for very large "
+                   "meshes).")
+@click.option("--time-budget", type=float, metavar="SECONDS", help="With --model-kind ae: training time.")
+@user_errors
+def compress(inputs: tuple[str, ...], output: str, max_error: str | None, model: str | None,
+             model_kind: str, train_here: bool, topology: str | None, lossy: bool,
+             mean_error: float | None, rate: float | None, step: float | None, temporal: str,
+             chunk_frames: int | None, time_budget: float | None) -> None:
+    """Compress a sequence into a .vcm stream; no model needed.
+
+    By default every coordinate of every decoded frame is within Draco's 11-bit error of the
+    input, and the stream holds the mesh, so `vcm decompress` needs nothing else. Positions
+    are predicted from the previous frames and from the neighbours already decoded in the
+    same frame (and, with -m, from the model's reconstruction), chunk by chunk, keeping
+    whichever codes smallest. The stream records the topology hash (and the model hash), so
+    a model for another mesh is refused.
+
+    \b
+    Examples:
+      vcm compress seq/*.obj -o seq.vcm                      # bounded at Draco-11's error
+      vcm compress seq/*.obj -o seq.vcm --max-error 0.01%    # of the bbox diagonal
+      vcm compress seq/*.obj -m seq.vcmm -o seq.vcm --max-error 0.5
+      vcm compress seq/*.obj -m seq.vcmm -o seq.vcm --lossy  # latents only, no bound
+      vcm compress cache.npz --model-kind ae -o cache.vcm    # train and embed a decoder
+    """
+    from vcm.pipeline import compress_sequence, resolve_model
+
+    if sum(x is not None for x in (step, mean_error, rate)) > 1:
+        raise InputError("give at most one of --step, --mean-error, --rate")
+    if train_here:
+        model_kind = "ae"
+    if model and model_kind == "ae":
+        raise InputError("give either -m MODEL or --train / --model-kind ae, not both")
+    for name, value in (("--step", step), ("--mean-error", mean_error), ("--rate", rate)):
+        if value is not None and not value > 0:
+            raise InputError(f"{name} must be positive, got {value}")
+    check_outputs([output], inputs)
+    seq = read_inputs(inputs, topology)
+    bundle = resolve_model(model) if model else None
+    choice = compress_sequence(
+        seq, output, model=bundle, model_kind=model_kind, max_error=max_error, mean_error=mean_error,
+        rate=rate, step=step, lossy=lossy, temporal=temporal, chunk_frames=chunk_frames,
+        time_budget=time_budget, progress=True,
+    )
+    report = choice.report
+    bound = (f"every coordinate within {report.max_error_bound:.4g}" if report.max_error_bound
+             else "NO error bound (latents only)")
+    codings = ", ".join(f"{n} x{c}" for n, c in sorted(report.temporal.items()))
+    click.echo(
+        f"wrote {output}: {report.frames} frames, {fmt_bytes(report.bytes)}, "
+        f"{report.bpvf:.3f} bits/vertex/frame; {bound}; mean error {report.mean_error:.4g} "
+        f"({report.mean_error_pct:.4f} % of bbox diagonal), max {report.max_error:.4g}; "
+        f"model: {choice.kind}; chunks: {codings}")
+    if choice.note:
+        click.echo(f"  ({choice.note})")
+
+
+
+@click.command(context_settings=CONTEXT)
+@click.argument("stream_path", metavar="IN.vcm")
+@click.option("-o", "--output", required=True, metavar="OUT",
+              help="Directory for per-frame files, or a .npz / .pc2 / .mdd / .usd file.")
+@click.option("-m", "--model", metavar="MODEL.vcmm|DIR",
+              help="Model bundle, for streams made with -m (not needed when the stream embeds "
+                   "its decoder or was made without a model), or a directory of bundles (the "
+                   "one that made the stream is picked by its hash).")
+@click.option("--frames", "frame_range", metavar="START:STOP", help="Decode only these frames.")
+@click.option("--format", "fmt", type=click.Choice(["obj", "ply", "off", "vtu"]),
+              help="Per-frame file format when OUT is a directory (default obj).")
+@click.option("--force", is_flag=True,
+              help="Write into a non-empty output folder or over an existing file (files vcm "
+                   "did not write are never deleted).")
+@user_errors
+def decompress(stream_path: str, output: str, model: str | None, frame_range: str | None,
+               fmt: str | None, force: bool) -> None:
+    """Decode a .vcm stream back to meshes registered to the original.
+
+    Vertex order and faces are those of the original; --frames reads only the chunks it
+    needs, and frames are decoded and written chunk by chunk (memory: one chunk). A model
+    given with -m must be the one the stream was made with (its hash is checked).
+
+    \b
+    Examples:
+      vcm decompress seq.vcm -o out/
+      vcm decompress seq.vcm -o shot.pc2 --frames 100:200
+      vcm decompress seq.vcm -m seq.vcmm -o out.npz
+      vcm decompress archive/shot.vcm -m archive/models/ -o shot/   # finds the model by hash
+    """
+    from vcm.formats import write_sequence
+    from vcm.pipeline import open_decoded
+
+    start, stop = parse_range(frame_range)
+    check_outputs([output], [stream_path], force=force)
+    seq = open_decoded(stream_path, model, start, stop)
+    write_sequence(seq, output, fmt=fmt, progress=True)
+    click.echo(f"decoded frames {start}:{start + seq.n_frames} of {stream_path} to {output}")
+
+
+# --------------------------------------------------------------------------- bench
+@click.command(context_settings=CONTEXT)
+@click.argument("data", nargs=-1, required=True)
+@click.option("-m", "--model", metavar="MODEL.vcmm", help="Autoencoder to include in the table.")
+@click.option("--topology", "-t", metavar="FILE", help="Mesh file with the cells, for PC2/MDD input.")
+@click.option("--test-fraction", type=float, default=0.2, show_default=True,
+              help="Last share of frames used as unseen test frames (PCA is fit on the rest).")
+@click.option("-o", "--output", metavar="PREFIX", default="bench", show_default=True,
+              help="Writes PREFIX.md (table), PREFIX.png (rate-distortion plot), PREFIX.json (rows).")
+@click.option("--quick", is_flag=True, help="Fewer rate points.")
+@user_errors
+def bench(data: tuple[str, ...], model: str | None, topology: str | None, test_fraction: float,
+          output: str, quick: bool) -> None:
+    """Rate-distortion table and plot: vcm vs Draco (per frame) vs PCA vs temporal delta.
+
+    All codecs run on the same test frames. Rates are bits per vertex per frame (bpvf),
+    errors are mean and max per-vertex distance in data units and in % of the bounding-box
+    diagonal; model and basis costs are also shown amortised over 1,000 frames.
+
+    \b
+    Examples:
+      vcm bench seq/*.obj -m seq.vcmm -o docs/bench/seq
+      vcm bench cache.npz --quick
+    """
+    from vcm.codec.bench import bench_sequence
+
+    seq = read_inputs(data, topology)
+    bundle = load_bundle(model) if model else None
+    if bundle is not None:
+        bundle.check_topology(seq.topology, what=seq.name or data[0])
+    if not 0 < test_fraction < 1:
+        raise InputError(f"--test-fraction must be between 0 and 1, got {test_fraction}")
+    table = bench_sequence(seq.positions, seq.topology, bundle, test_fraction=test_fraction,
+                           output_prefix=output, quick=quick, title=seq.name or data[0],
+                           progress=lambda line: click.echo(f"  {line}", err=True))
+    click.echo(table)
+    click.echo(f"wrote {output}.md, {output}.png and {output}.json")

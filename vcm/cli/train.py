@@ -1,0 +1,117 @@
+"""``vcm train``: fit an autoencoder (or a PCA basis) for one topology."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import click
+
+from vcm.cli._common import CONTEXT, fmt_bytes, parse_landmarks, read_inputs, user_errors
+from vcm.errors import InputError
+from vcm.formats.atomic import check_outputs
+
+
+@click.command(context_settings=CONTEXT)
+@click.argument("frames", nargs=-1, required=True)
+@click.option("-o", "--output", required=True, metavar="MODEL.vcmm", help="Model bundle to write.")
+@click.option("--topology", "-t", metavar="FILE", help="Mesh file with the cells, for PC2/MDD input.")
+@click.option("--config", "config_path", metavar="ARCH.json",
+              help="Architecture file (blocks, stride, radius, M, channels, latent vertices).")
+@click.option("--latent-vertices", metavar="I,J=NAME,..|@FILE|extremities[:N]",
+              help="Put bottleneck (latent) vertices at these mesh vertex indices, optionally "
+                   "named (7025=head; in a file: one 'INDEX NAME' per line); 'extremities:5' "
+                   "picks the centre and 5 geodesic extremities (head, hands, feet of a body).")
+@click.option("--epochs", type=int, help="Stop after this many epochs (default: until plateau).")
+@click.option("--time-budget", type=float, metavar="SECONDS", help="Stop training after this long.")
+@click.option("--val-fraction", type=float, default=0.1, show_default=True,
+              help="Share of frames held out for validation.")
+@click.option("--laplacian", type=float, default=0.0, show_default=True,
+              help="Weight of the L1 Laplacian loss (the paper's high-resolution setting).")
+@click.option("--lr", type=float, help="Peak learning rate (default from the schedule).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed for sampling, split, init.")
+@click.option("--resume", metavar="CHECKPOINT", help="Continue from a training checkpoint.")
+@click.option("--float16", is_flag=True, help="Store weights as float16 (half the bundle size).")
+@click.option("--device", help="torch device (default: cuda when available, else cpu).")
+@click.option("--bits", "weight_bits", type=click.IntRange(2, 16), metavar="N",
+              help="Store the weights as N-bit integers with per-tensor scales and compress the "
+                   "bundle (8: about 4x smaller decoders for +0.4 % error on the demo cache).")
+@click.option("--pca", "pca_components", type=int, metavar="K",
+              help="Fit a K-component PCA basis instead of the autoencoder (seconds, no torch; "
+                   "a .vcmm of kind pca that compress -m takes).")
+@user_errors
+def train(frames: tuple[str, ...], output: str, topology: str | None, config_path: str | None,
+          latent_vertices: str | None, epochs: int | None, time_budget: float | None,
+          val_fraction: float, laplacian: float, lr: float | None, seed: int, resume: str | None,
+          float16: bool, device: str | None, weight_bits: int | None,
+          pca_components: int | None) -> None:
+    """Fit a fully convolutional mesh autoencoder to a sequence and save a model bundle.
+
+    The architecture follows the paper (vcConv / vcTransConv residual blocks with vdDownRes /
+    vdUpRes, stride 2, radius 2, 9 latent channels); the number of blocks is derived from the
+    mesh size so the latent stays small. Training holds out --val-fraction of the frames,
+    keeps the best-validation weights and stops at a plateau. The bundle holds the ONNX
+    encoder and decoder, the cells, the topology hash and the training record.
+
+    With --latent-vertices the codes become handles: each latent vertex's row governs the
+    region of the mesh nearest to it (see `vcm latents`, `vcm mix`, `vcm interpolate`): the
+    coarse decoder blocks connect vertices of one region only, so editing one row leaves the
+    rest of the mesh alone (model config `seam_levels`).
+
+    \b
+    Examples:
+      vcm train seq/*.obj -o seq.vcmm
+      vcm train cache.pc2 -t rest.obj -o cache.vcmm --time-budget 600
+      vcm train seq/*.obj -o m.vcmm --latent-vertices @landmarks.txt   # lines "7025 head"
+      vcm train seq/*.obj -o m.vcmm --latent-vertices 1121=torso,7025=head
+      vcm train seq/*.obj -o m.vcmm --latent-vertices extremities:5
+    """
+    import dataclasses
+
+    seq = read_inputs(frames, topology)
+    if pca_components is not None:
+        from vcm.models.pca_bundle import PCABundle
+
+        if pca_components < 1:
+            raise InputError(f"--pca must be at least 1, got {pca_components}")
+        check_outputs([output], frames)
+        pca = PCABundle.fit(seq.positions, seq.topology, pca_components)
+        pca.save(output)
+        click.echo(f"wrote {output} ({fmt_bytes(os.path.getsize(output))}); PCA with {pca.k} "
+                   f"components, latent 1 x {pca.k}")
+        return
+
+    from vcm.models import ModelConfig
+    from vcm.models import train as train_model
+
+    config = ModelConfig.load(config_path) if config_path else ModelConfig()
+    if latent_vertices and latent_vertices.startswith("extremities"):
+        from vcm.models.latent_edit import geodesic_extremities
+
+        _, _, count = latent_vertices.partition(":")
+        if count and not count.isdigit():
+            raise InputError(f"--latent-vertices extremities:N needs a whole number, got {count!r}")
+        keep = geodesic_extremities(seq.read(0, 1)[0], seq.topology.edges(), int(count or 5)).tolist()
+        names: dict[int, str] = {}
+    else:
+        keep, names = parse_landmarks(latent_vertices, "--latent-vertices")
+    if keep is not None:
+        bad = [i for i in keep if not 0 <= i < seq.n_vertices]
+        if bad:
+            raise InputError(f"--latent-vertices {bad[0]} is not a vertex index "
+                             f"(the mesh has {seq.n_vertices} vertices)")
+        config = dataclasses.replace(config, latent_vertices=keep)
+    bundle = train_model(
+        seq.positions, seq.topology, config, val_fraction=val_fraction, epochs=epochs,
+        time_budget=time_budget, lr=lr, laplacian_weight=laplacian, seed=seed, resume=resume,
+        latent_names=names, progress=True, device=device, float16=float16,
+        checkpoint=str(Path(output).with_suffix(".ckpt")),
+    )
+    if weight_bits is not None:
+        bundle = bundle.compact(weight_bits)
+    bundle.save(output)
+    record = bundle.metadata.get("training", {})
+    click.echo(f"wrote {output} ({fmt_bytes(os.path.getsize(output))}); latent "
+               f"{bundle.latent_shape[0]} x {bundle.latent_shape[1]}; validation mean error "
+               f"{record.get('val_error', float('nan')):.4g} "
+               f"({record.get('val_error_percent_bbox', float('nan')):.4g} % of bbox diagonal)")
