@@ -24,7 +24,7 @@ from bench_codecs import SETS  # noqa: E402
 from vcm.codec.bench import AutoencoderCodec, draco_matched_max_error, split_frames  # noqa: E402
 from vcm.codec.delta import DeltaCodec  # noqa: E402
 from vcm.codec.draco import DracoCodec  # noqa: E402
-from vcm.codec.latent_codec import DEFAULT_ERROR_MARGIN  # noqa: E402
+from vcm.codec.step_search import DEFAULT_ERROR_MARGIN  # noqa: E402
 from vcm.formats import read_sequence  # noqa: E402
 from vcm.models.bundle import ModelBundle  # noqa: E402
 

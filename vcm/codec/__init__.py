@@ -4,8 +4,10 @@ The codec never imports torch or ``vcm.models``: a model is anything that follow
 :class:`~vcm.codec.model.LatentModel` (numpy in, numpy out), or None.
 """
 
-from vcm.codec.latent_codec import CodecParams, CompressReport, StreamReader, compress, open_stream
+from vcm.codec.encoder import CompressReport, compress
 from vcm.codec.model import CallableModel, LatentModel
+from vcm.codec.params import CodecParams
+from vcm.codec.reader import StreamReader, open_stream
 from vcm.codec.stream import StreamHeader
 
 __all__ = [

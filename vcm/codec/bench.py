@@ -90,7 +90,7 @@ class AutoencoderCodec:
         return self
 
     def compress(self, positions: np.ndarray) -> bytes:
-        from vcm.codec.latent_codec import CodecParams, compress
+        from vcm.codec import CodecParams, compress
         from vcm.codec.model import CallableModel
 
         buf = io.BytesIO()
@@ -101,7 +101,7 @@ class AutoencoderCodec:
         return buf.getvalue()
 
     def decompress(self, data: bytes) -> np.ndarray:
-        from vcm.codec.latent_codec import open_stream
+        from vcm.codec import open_stream
 
         return open_stream(data).read(self.decode)
 

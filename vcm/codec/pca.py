@@ -105,7 +105,7 @@ class PCACodec:
         return 0 if self.model is None else self.model.side_bytes
 
     def compress(self, positions: np.ndarray) -> bytes:
-        from vcm.codec.latent_codec import CodecParams, compress
+        from vcm.codec import CodecParams, compress
         from vcm.codec.model import CallableModel
 
         if self.model is None:
@@ -123,7 +123,7 @@ class PCACodec:
         return buf.getvalue()
 
     def decompress(self, data: bytes) -> np.ndarray:
-        from vcm.codec.latent_codec import open_stream
+        from vcm.codec import open_stream
 
         if self.model is None:
             raise RuntimeError("PCACodec.fit() first")

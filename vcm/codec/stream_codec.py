@@ -7,7 +7,7 @@ import io
 
 import numpy as np
 
-from vcm.codec.latent_codec import CodecParams, compress, open_stream
+from vcm.codec import CodecParams, compress, open_stream
 from vcm.codec.model import LatentModel
 from vcm.formats.topology import Topology
 

@@ -1,0 +1,79 @@
+"""Frames in: re-cutting any ``(start, block)`` source or ``[T, V, 3]`` array into chunks.
+
+Each chunk is validated (shape, finite values) on its own as it passes, so an array that is
+a memory map is read chunk by chunk and never copied whole.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+
+import numpy as np
+
+from vcm.errors import InputError, TopologyMismatchError
+
+FrameBlocks = Iterable[tuple[int, np.ndarray]] | np.ndarray
+
+
+def check_block(block: np.ndarray, start: int, n_vertices: int) -> np.ndarray:
+    """``block`` as float32 ``[n, V, 3]``; raises for another shape or NaN/Inf coordinates."""
+    block = np.asarray(block)
+    if block.ndim != 3 or block.shape[1:] != (n_vertices, 3):
+        raise TopologyMismatchError(
+            f"frames {start}..: shape {block.shape[1:]} does not match {n_vertices} vertices"
+        )
+    bad = ~np.isfinite(block).all(axis=(1, 2))
+    if bad.any():
+        raise InputError(f"frame {start + int(np.argmax(bad))} has NaN/Inf coordinates")
+    return block.astype(np.float32, copy=False)
+
+
+def iter_blocks(frames: FrameBlocks, chunk_frames: int, n_vertices: int) -> Iterator[tuple[int, np.ndarray]]:
+    """Re-cut any (start, block) sequence or [T,V,3] array into validated chunks."""
+    if isinstance(frames, np.ndarray):
+        if frames.ndim != 3 or frames.shape[1:] != (n_vertices, 3):
+            raise TopologyMismatchError(
+                f"frames 0..: shape {frames.shape[1:]} does not match {n_vertices} vertices"
+            )
+        for s in range(0, len(frames), chunk_frames):
+            yield s, check_block(frames[s : s + chunk_frames], s, n_vertices)
+        return
+    pending: list[np.ndarray] = []
+    n_pending, emitted, expect = 0, 0, 0
+    for start, block in frames:
+        if start != expect:
+            raise InputError(f"frame blocks are not contiguous (got start {start}, expected {expect})")
+        block = check_block(block, start, n_vertices)
+        expect += len(block)
+        pending.append(block)
+        n_pending += len(block)
+        while n_pending >= chunk_frames:
+            buf = np.concatenate(pending) if len(pending) > 1 else pending[0]
+            yield emitted, buf[:chunk_frames]
+            emitted += chunk_frames
+            rest = buf[chunk_frames:]
+            pending, n_pending = ([rest] if len(rest) else []), len(rest)
+    if n_pending:
+        yield emitted, np.concatenate(pending)
+
+
+def sample_blocks(blocks: Iterator[tuple[int, np.ndarray]], frames: FrameBlocks,
+                  n_sample: int) -> tuple[list[np.ndarray], list[tuple[int, np.ndarray]], Iterator]:
+    """Blocks used for the step search, what was buffered to get them, the rest."""
+    if isinstance(frames, np.ndarray):
+        all_blocks = list(blocks)  # views, no copy
+        idx = np.unique(np.linspace(0, len(all_blocks) - 1, n_sample).round().astype(int))
+        sample = [all_blocks[i][1] for i in idx] if all_blocks else []
+        return sample, [], iter(all_blocks)
+    buffered = []
+    for item in blocks:
+        buffered.append(item)
+        if len(buffered) >= n_sample:
+            break
+    return [b for _, b in buffered], buffered, blocks
+
+
+def chain(first: list, rest: Iterator) -> Iterator:
+    """``first``'s items, then ``rest``'s."""
+    yield from first
+    yield from rest

@@ -1,0 +1,216 @@
+"""One chunk's payload, both ways: the kind byte, the per-chunk choice of coding, decoding.
+
+A chunk (docs/format.md section 3) is a kind byte (bit 0: latents present; bits 1-3:
+residual coding + 1), then the latent block (prediction mode, granularity, CRC32 of the
+decoder's reconstruction, indices) and/or the error-bounded residual of
+:mod:`vcm.codec.residual`. The encoder keeps the smallest of: latents (+ residual), or the
+residual alone. Everything here is per chunk and shares no state, so chunks can be coded and
+decoded in threads.
+"""
+
+from __future__ import annotations
+
+import struct
+import warnings
+import zlib
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from vcm.codec import residual as res
+from vcm.codec import spatial
+from vcm.codec.entropy import ByteReader
+from vcm.codec.latent_blocks import decode_latent_indices, encode_latent_indices
+from vcm.codec.quantize import PRED_NAMES, dequantize, quantize
+from vcm.errors import InputError, StreamError, TopologyMismatchError
+
+Encode = Callable[[np.ndarray], np.ndarray]
+Decode = Callable[[np.ndarray], np.ndarray]
+
+#: Chunk kind byte (version 2): bit 0 latents present, bits 1-3 residual coding + 1.
+KIND_LATENTS = 1
+RES_SHIFT = 1
+
+
+def residual_code(kind: int) -> int:
+    """The residual coding a kind byte announces (``-1``: none)."""
+    return ((kind >> RES_SHIFT) & 7) - 1
+
+
+def needs_traversal(mode: int) -> bool:
+    """Whether residual ``mode`` is decoded along the mesh traversal (needs the topology)."""
+    check = getattr(res, "needs_traversal", None)
+    if check is not None:
+        return bool(check(mode))
+    return mode in (res.RES_SPATIAL, res.RES_LOOP)  # the residual layer without the helper
+
+
+def chunk_kind_name(kind: int) -> str:
+    """Readable name of a chunk kind byte, e.g. ``"latents+spatial"``, ``"spatial"``."""
+    parts = ["latents"] if kind & KIND_LATENTS else []
+    rc = (kind >> RES_SHIFT) & 7
+    if rc:
+        parts.append(res.RES_NAMES.get(rc - 1, "?"))
+    return "+".join(parts) or "empty"
+
+
+def check_latents(lat: np.ndarray, n: int, latent_shape: tuple[int, int]) -> np.ndarray:
+    """The encoder's latents as float32 ``[n, L, C]``; raises for a wrong shape or NaN/Inf."""
+    lat = np.asarray(lat)
+    if lat.shape != (n, *latent_shape):
+        raise TopologyMismatchError(
+            f"encoder returned latents of shape {lat.shape}, expected {(n, *latent_shape)}"
+        )
+    if not np.all(np.isfinite(lat)):
+        raise InputError("encoder returned NaN/Inf latents")
+    return lat.astype(np.float32, copy=False)
+
+
+def check_recon(rec: np.ndarray, n: int, n_vertices: int) -> np.ndarray:
+    """The decoder's output as contiguous float32 ``[n, V, 3]``; raises for a wrong shape."""
+    rec = np.asarray(rec)
+    if rec.shape != (n, n_vertices, 3):
+        raise TopologyMismatchError(
+            f"decoder returned shape {rec.shape}, expected {(n, n_vertices, 3)} "
+            "(model and stream are for different meshes?)"
+        )
+    return np.ascontiguousarray(rec, np.float32)
+
+
+def recon_crc(rec: np.ndarray) -> int:
+    """CRC32 of the float32 little-endian bytes of a decoder reconstruction."""
+    return zlib.crc32(np.ascontiguousarray(rec, "<f4").tobytes())
+
+
+@dataclass
+class Chunk:
+    """One coded chunk: its payload and what the decoder will reconstruct from it."""
+
+    payload: bytes
+    latents: np.ndarray | None
+    positions: np.ndarray
+    name: str
+    latent_bytes: int
+    residual_bytes: int
+
+
+def code_chunk(
+    block: np.ndarray,
+    lat: np.ndarray | None,
+    decode: Decode | None,
+    step: np.ndarray,
+    modes: tuple[int, ...],
+    max_error: float | None,
+    res_families: tuple[int, ...] | None = None,
+    traversal: spatial.Traversal | None = None,
+    search: bool = False,
+    spatial_coding: str = "auto",
+) -> Chunk:
+    """The smallest coding of one chunk: latents (+ residual), or the residual alone.
+
+    ``search``: a quick size for step searches (latents + grid-first residual only; the
+    residual alone does not depend on the step).
+    """
+    n = len(block)
+    options: list[Chunk] = []
+    if lat is not None:
+        k = quantize(lat, step)
+        mode, gran, lblob = encode_latent_indices(k, modes)
+        lat_hat = dequantize(k, step)
+        rec = check_recon(decode(lat_hat), n, block.shape[1])
+        head = struct.pack("<BBI", mode, gran, recon_crc(rec))
+        lname = "latents" if mode == 0 else f"latents({PRED_NAMES[mode]})"
+        if max_error is None:
+            kind = KIND_LATENTS
+            return Chunk(bytes([kind]) + head + lblob, lat_hat, rec, lname, len(lblob), 0)
+        rmode, rblob, out = res.encode_residual(block, rec, max_error, modes, res_families, traversal,
+                                                spatial_coding="grid-first" if search else spatial_coding)
+        kind = KIND_LATENTS | ((rmode + 1) << RES_SHIFT)
+        options.append(Chunk(bytes([kind]) + head + lblob + rblob, lat_hat, out,
+                             f"{lname}+{res.RES_NAMES[rmode]}", len(lblob), len(rblob)))
+    if max_error is not None and (traversal is not None or lat is None) and not (search and options):
+        zero = np.zeros_like(block)
+        rmode, rblob, out = res.encode_residual(block, zero, max_error, () if traversal else (0, 1),
+                                                res_families, traversal, spatial_coding=spatial_coding)
+        kind = (rmode + 1) << RES_SHIFT
+        options.append(Chunk(bytes([kind]) + rblob, None, out, res.RES_NAMES[rmode], 0, len(rblob)))
+    return min(options, key=lambda c: len(c.payload))
+
+
+@dataclass
+class ChunkLayout:
+    """What the reader knows about the stream when it decodes a chunk's payload."""
+
+    version: int
+    n_vertices: int
+    latent_shape: tuple[int, int]
+    step: np.ndarray
+    bounded: bool
+    max_error: float | None
+    path: str | None
+
+    @property
+    def has_model(self) -> bool:
+        return self.latent_shape != (0, 0)
+
+
+def parse_chunk(payload: bytes, layout: ChunkLayout, index: int,
+                n_frames: int) -> tuple[ByteReader, int, np.ndarray | None, int]:
+    """Chunk ``index``: (reader at its residual, kind byte, latents or None, recon CRC)."""
+    L, C = layout.latent_shape
+    r = ByteReader(payload, what=f"{layout.path or 'stream'}: chunk {index}")
+    if layout.version == 1:
+        kind = KIND_LATENTS
+    else:
+        kind = r.u8()
+        if kind >> (RES_SHIFT + 3) or (kind & KIND_LATENTS and not layout.has_model):
+            raise StreamError(f"chunk {index} has an unknown coding (corrupt)", layout.path)
+        if not layout.bounded and not kind & KIND_LATENTS:
+            raise StreamError(f"chunk {index} has no data (corrupt)", layout.path)
+    if not kind & KIND_LATENTS:
+        return r, kind, None, 0
+    mode, gran, crc = r.unpack("BBI")
+    k = decode_latent_indices(r, n_frames, L, C, mode, gran)
+    return r, kind, dequantize(k, layout.step), crc
+
+
+def decode_chunk(
+    payload: bytes,
+    layout: ChunkLayout,
+    index: int,
+    n_frames: int,
+    decode: Decode | None,
+    traversal: spatial.Traversal | None,
+    on_mismatch: str = "raise",
+) -> np.ndarray:
+    """Decoded positions ``[n_frames, V, 3]`` of one chunk's payload (see ``StreamReader.frames``)."""
+    r, kind, lat, crc = parse_chunk(payload, layout, index, n_frames)
+    if lat is not None:
+        if decode is None:
+            raise InputError("this stream needs its model to decode: give -m MODEL.vcmm", layout.path)
+        rec = check_recon(decode(lat), n_frames, layout.n_vertices)
+        if layout.bounded and recon_crc(rec) != crc:
+            msg = (
+                "decoder reconstruction differs from the encoder's: the max-error "
+                f"bound cannot be guaranteed on this machine (chunk {index})"
+            )
+            if on_mismatch == "raise":
+                raise StreamError(msg, layout.path)
+            warnings.warn(msg, stacklevel=3)
+    else:
+        rec = np.zeros((n_frames, layout.n_vertices, 3), np.float32)
+    if layout.bounded:
+        code = residual_code(kind)
+        if layout.version >= 2 and code < 0:
+            raise StreamError(f"chunk {index} lacks its error-bounded layer (corrupt)", layout.path)
+        if code >= 0 and needs_traversal(code) and traversal is None:
+            raise InputError("this stream's chunks need the mesh: give the model (-m) "
+                             "that made it", layout.path)
+        expect = code if layout.version >= 2 else None
+        out = res.decode_residual(r, rec, layout.max_error, traversal, expect)
+    else:
+        out = rec
+    if r.remaining():
+        raise StreamError(f"chunk {index} has trailing bytes (corrupt)", layout.path)
+    return out

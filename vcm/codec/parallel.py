@@ -1,0 +1,45 @@
+"""An ordered, bounded map over threads: the codec's one way of using every core.
+
+Chunks are independent, so they are coded (and decoded) in a thread pool while the caller
+consumes results strictly in input order; at most ``in_flight`` items are submitted ahead,
+which bounds memory. The heavy parts (numpy, the compiled coder) release the GIL.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import TypeVar
+
+In = TypeVar("In")
+Out = TypeVar("Out")
+
+
+def ordered_map(fn: Callable[[In], Out], items: Iterable[In], threads: int,
+                in_flight: int | None = None) -> Iterator[Out]:
+    """``fn(item)`` for each item, in order, computed by ``threads`` workers.
+
+    ``items`` is consumed in the caller's thread, at most ``in_flight`` (default
+    ``threads + 1``) ahead of what was yielded. With one thread nothing is started. An
+    exception raised by ``fn`` is re-raised when its item's turn comes; items after it are
+    cancelled or waited for, never yielded.
+    """
+    if threads <= 1:
+        for item in items:
+            yield fn(item)
+        return
+    ahead = max(1, in_flight if in_flight is not None else threads + 1)
+    pending: deque[Future[Out]] = deque()
+    pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="vcm-chunk")
+    try:
+        for item in items:
+            pending.append(pool.submit(fn, item))
+            if len(pending) >= ahead:
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()
+    finally:
+        for f in pending:
+            f.cancel()
+        pool.shutdown(wait=True)

@@ -1,0 +1,143 @@
+"""How a sequence is coded: :class:`CodecParams`, their validation, frames per chunk, threads.
+
+Nothing here touches frames or bytes; :mod:`vcm.codec.encoder` reads these settings.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+
+from vcm.codec.stream import MAX_CHUNK_VALUES
+from vcm.errors import InputError
+from vcm.formats.sequence import DEFAULT_CHUNK as DEFAULT_CHUNK_FRAMES
+
+#: Latent prediction modes each ``temporal`` setting tries (0 intra, 1 delta, 2 order-2).
+TEMPORAL_MODES: dict[str, tuple[int, ...]] = {"off": (0,), "on": (1,), "order2": (2,), "auto": (0, 1, 2)}
+
+#: Float32 positions per chunk the automatic chunk length aims at (64 MiB): a chunk's working
+#: set in the coder is several times its input, and a few chunks are in flight at once.
+CHUNK_BUDGET_VALUES = 1 << 24
+#: Frames per chunk the automatic length keeps where the decoding cap allows, even past the
+#: budget: every chunk starts with an intra frame, so short chunks cost rate at large V.
+MIN_AUTO_CHUNK_FRAMES = 16
+#: Float32 positions of all chunks in flight together (coded in threads, or decoded ahead).
+IN_FLIGHT_BUDGET_VALUES = 1 << 26
+
+
+@dataclass
+class CodecParams:
+    """How :func:`~vcm.codec.compress` codes a sequence (every field optional).
+
+    Attributes:
+        max_error: E > 0: every decoded coordinate within E of the input (the error-bounded
+            layer). Required without a model; ``0.0`` without a model is lossless
+            (bit-exact float32). None: latents only, lossy without a bound.
+        step: latent quantisation step (data units of the latents).
+        mean_error: target mean per-vertex Euclidean error; the step is bisected on the
+            decoded error of a sample of the frames (``sample_frames``).
+        rate: target bits per vertex per frame (latents only).
+        temporal: latent prediction: ``"off"``, ``"on"`` (delta from the previous decoded
+            frame), ``"order2"`` or ``"auto"`` (per chunk, whichever codes smallest).
+        chunk_frames: frames per independently decodable chunk; None: :func:`auto_chunk_frames`.
+        sample_frames: frames used for step searches.
+        frame_rate: stored for players; not used by the codec.
+        spatial: try the spatio-temporal predictor for the error-bounded layer (needs the
+            topology); per chunk the smallest coding is kept.
+        spatial_coding: ``"auto"`` (per chunk, grid-first or closed-loop by estimated size),
+            ``"grid-first"`` or ``"closed-loop"`` (for measurements and tests).
+        threads: chunks coded at once (None: every core this process may use). The stream's
+            bytes do not depend on it.
+    """
+
+    max_error: float | None = None
+    step: float | None = None
+    mean_error: float | None = None
+    rate: float | None = None
+    temporal: str = "auto"
+    chunk_frames: int | None = None
+    sample_frames: int = 128
+    frame_rate: float | None = None
+    spatial: bool = True
+    spatial_coding: str = "auto"
+    threads: int | None = None
+
+    @property
+    def lossless(self) -> bool:
+        """Whether these settings ask for bit-exact float32 (``max_error == 0``)."""
+        return self.max_error == 0.0
+
+    def validate(self, has_model: bool) -> None:
+        """Raise :class:`InputError` for contradictory or out-of-range settings."""
+        if sum(x is not None for x in (self.step, self.mean_error, self.rate)) > 1:
+            raise InputError("give at most one of step, mean_error, rate")
+        if self.rate is not None and self.max_error is not None:
+            raise InputError("a rate target and a max_error bound cannot both be guaranteed")
+        for name in ("step", "mean_error", "rate", "max_error"):
+            v = getattr(self, name)
+            if v is None or (name == "max_error" and v == 0.0 and not has_model):
+                continue
+            if not (math.isfinite(v) and v > 0):
+                if name == "max_error" and v == 0.0:
+                    raise InputError("lossless coding (max_error 0) is for streams without a model")
+                raise InputError(f"{name} must be a positive number, got {v}")
+        if self.temporal not in TEMPORAL_MODES:
+            raise InputError(f"temporal must be one of {sorted(TEMPORAL_MODES)}, got {self.temporal!r}")
+        if self.spatial_coding not in ("auto", "grid-first", "closed-loop"):
+            raise InputError("spatial_coding must be auto, grid-first or closed-loop, "
+                             f"got {self.spatial_coding!r}")
+        if self.chunk_frames is not None and not 1 <= self.chunk_frames <= 65535:
+            raise InputError("chunk_frames must be in 1..65535")
+        if self.threads is not None and not (isinstance(self.threads, int) and 1 <= self.threads <= 1024):
+            raise InputError(f"threads must be a whole number in 1..1024, got {self.threads!r}")
+        if not has_model:
+            if self.max_error is None:
+                raise InputError("a stream without a model needs an error bound (max_error)")
+            if any(x is not None for x in (self.step, self.mean_error, self.rate)):
+                raise InputError("step, mean_error and rate set the latents: they need a model")
+
+
+def usable_cores() -> int:
+    """Cores this process may run on (its CPU affinity, e.g. under ``taskset``)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # no affinity API on this platform
+        return max(1, os.cpu_count() or 1)
+
+
+def resolve_threads(threads: int | None) -> int:
+    """Worker threads for ``threads`` (None: :func:`usable_cores`); raises for nonsense."""
+    if threads is None:
+        return usable_cores()
+    if not isinstance(threads, int) or isinstance(threads, bool) or not 1 <= threads <= 1024:
+        raise InputError(f"threads must be a whole number in 1..1024, got {threads!r}")
+    return threads
+
+
+def auto_chunk_frames(n_vertices: int, latent_values: int = 0, wanted: int = DEFAULT_CHUNK_FRAMES,
+                      *, budget: bool = False) -> int:
+    """``wanted`` frames per chunk, fewer where a chunk would pass the decoding cap.
+
+    ``budget``: also keep a chunk near :data:`CHUNK_BUDGET_VALUES` float32 positions, but
+    not under :data:`MIN_AUTO_CHUNK_FRAMES` frames while the cap allows them (the automatic
+    length; an explicit ``chunk_frames`` is only held to the cap).
+    """
+    per_frame = max(3 * int(n_vertices), int(latent_values), 1)
+    fit = MAX_CHUNK_VALUES // per_frame
+    if fit < 1:
+        raise InputError(
+            f"meshes of {n_vertices} vertices exceed the stream's decoding cap "
+            f"({MAX_CHUNK_VALUES // 3} vertices)"
+        )
+    frames = min(wanted, fit)
+    if budget:
+        frames = min(frames, max(CHUNK_BUDGET_VALUES // per_frame, MIN_AUTO_CHUNK_FRAMES))
+    return int(max(1, frames))
+
+
+def chunks_in_flight(threads: int, chunk_frames: int, n_vertices: int) -> int:
+    """How many chunks may be coded or decoded at once: one per thread plus one queued,
+    fewer when their positions would pass :data:`IN_FLIGHT_BUDGET_VALUES` (never under 1)."""
+    per_chunk = max(1, chunk_frames * 3 * int(n_vertices))
+    return int(max(1, min(threads + 1, IN_FLIGHT_BUDGET_VALUES // per_chunk)))
