@@ -87,14 +87,6 @@ def parse_landmarks(text: str | None, what: str) -> tuple[list[int] | None, dict
     return indices, names
 
 
-def parse_rows(text: str, bundle: Any, what: str) -> list[int]:
-    """``"3,head"`` → latent rows, by index or by the names stored in the model."""
-    rows = [bundle.latent_row(t.strip()) for t in text.split(",") if t.strip()]
-    if not rows:
-        raise InputError(f"{what} needs at least one latent vertex")
-    return rows
-
-
 def parse_range(text: str | None) -> tuple[int, int | None]:
     """``"100:200"`` → (100, 200); ``"100:"`` → (100, None); ``"7"`` → (7, 8)."""
     if not text:
@@ -109,17 +101,33 @@ def parse_range(text: str | None) -> tuple[int, int | None]:
         raise InputError(f"--frames must look like START:STOP, got {text!r}") from None
 
 
-def read_inputs(paths: tuple[str, ...], topology: str | None):
-    """The sequence the command's input paths name (see :func:`vcm.formats.read_sequence`)."""
+#: Where a --prim given to a command that does not take it itself is kept (see vcm.cli.main).
+PRIM_META = "vcm.prim"
+
+
+def prim_option(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """``--prim /PATH``: the USD mesh prim to read, passed to :func:`read_inputs`."""
+    return click.option(
+        "--prim", metavar="/PATH",
+        help="USD input: the mesh prim to read (needed when the stage has several animated meshes).")(fn)
+
+
+def threads_option(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """``--threads N``: coding threads (default every usable core); the output does not depend on it."""
+    return click.option(
+        "--threads", type=click.IntRange(min=1), metavar="N",
+        help="Threads for coding (default: every usable core); the output is identical for any N.")(fn)
+
+
+def read_inputs(paths: tuple[str, ...], topology: str | None, prim: str | None = None):
+    """The sequence the command's input paths name (see :func:`vcm.formats.read_sequence`);
+    ``prim`` defaults to a --prim the group gave the command (vcm.cli.main)."""
     from vcm.formats import read_sequence
 
-    return read_sequence(list(paths), topology=topology)
-
-
-def is_latent_file(path: str) -> bool:
-    from vcm.formats.latent_file import is_latent_file
-
-    return is_latent_file(path)
+    if prim is None:
+        ctx = click.get_current_context(silent=True)
+        prim = ctx.meta.get(PRIM_META) if ctx is not None else None
+    return read_sequence(list(paths), topology=topology, prim=prim)
 
 
 def fmt_bytes(n: float) -> str:
@@ -130,27 +138,23 @@ def fmt_bytes(n: float) -> str:
     return f"{n:.2f} GiB"
 
 
+def load_bundle(model: str | None):
+    """The bundle ``-m`` names (see :func:`vcm.pipeline.require_model`); an error without one."""
+    from vcm.pipeline import require_model
 
-def load_bundle(model: str | None, stream: Any = None):
-    """The bundle ``-m`` names (see :func:`vcm.pipeline.resolve_model`)."""
-    from vcm.pipeline import resolve_model
-
-    bundle = resolve_model(model, stream)
-    if bundle is None:
-        raise InputError("this command needs a model: give -m MODEL.vcmm")
-    return bundle
-
+    return require_model(model)
 
 
 def load_frame(path: str, bundle: Any):
-    seq = read_inputs((path,), None)
-    bundle.check_topology(seq.topology, what=path)
-    return seq.read(0, 1)
+    """The first frame of a mesh file, checked against ``bundle``'s mesh."""
+    from vcm.pipeline import read_frame
+
+    return read_frame(path, bundle)
 
 
 def write_frames(positions: Any, bundle: Any, output: str, fmt: str | None = None) -> None:
+    """Write ``positions`` with ``bundle``'s mesh (see :func:`vcm.formats.write_sequence`)."""
     from vcm.formats import MeshSequence, write_sequence
 
     seq = MeshSequence.from_arrays(positions, bundle.topology, name=output)
     write_sequence(seq, output, fmt=fmt)
-

@@ -4,8 +4,16 @@ from __future__ import annotations
 
 import click
 
-from vcm.cli._common import CONTEXT, fmt_bytes, load_bundle, parse_range, read_inputs, user_errors
-from vcm.errors import InputError
+from vcm.cli._common import (
+    CONTEXT,
+    fmt_bytes,
+    load_bundle,
+    parse_range,
+    prim_option,
+    read_inputs,
+    threads_option,
+    user_errors,
+)
 from vcm.formats.atomic import check_outputs
 
 
@@ -15,7 +23,9 @@ from vcm.formats.atomic import check_outputs
 @click.option("--max-error", metavar="E|P%",
               help="Every decoded coordinate within E of the input (data units), or within P "
                    "percent of the bounding-box diagonal (e.g. 0.01%). Default: Draco's 11-bit "
-                   "quantisation error, E = largest bbox extent / (2^11 - 1) / 2.")
+                   "quantisation error, E = largest bbox extent / (2^11 - 1) / 2. 0: lossless.")
+@click.option("--lossless", is_flag=True,
+              help="Every coordinate decodes bit for bit as read (float32): the same as --max-error 0.")
 @click.option("-m", "--model", metavar="MODEL.vcmm",
               help="Model bundle trained for this topology (kept outside the stream).")
 @click.option("--model-kind", type=click.Choice(["auto", "none", "pca", "ae"]), default="auto",
@@ -27,6 +37,7 @@ from vcm.formats.atomic import check_outputs
                    "else none (below that a model never paid for its own bytes, docs/codec.md).")
 @click.option("--train", "train_here", is_flag=True, help="Same as --model-kind ae.")
 @click.option("--topology", "-t", metavar="FILE", help="Mesh file with the cells, for PC2/MDD input.")
+@prim_option
 @click.option("--lossy", is_flag=True,
               help="Latents only, NO error bound (smallest, needs a model): the decoded error is "
                    "the model's own.")
@@ -41,11 +52,12 @@ from vcm.formats.atomic import check_outputs
               help="Frames per independently decodable chunk (default 64, fewer for very large "
                    "meshes).")
 @click.option("--time-budget", type=float, metavar="SECONDS", help="With --model-kind ae: training time.")
+@threads_option
 @user_errors
-def compress(inputs: tuple[str, ...], output: str, max_error: str | None, model: str | None,
-             model_kind: str, train_here: bool, topology: str | None, lossy: bool,
+def compress(inputs: tuple[str, ...], output: str, max_error: str | None, lossless: bool, model: str | None,
+             model_kind: str, train_here: bool, topology: str | None, prim: str | None, lossy: bool,
              mean_error: float | None, rate: float | None, step: float | None, temporal: str,
-             chunk_frames: int | None, time_budget: float | None) -> None:
+             chunk_frames: int | None, time_budget: float | None, threads: int | None) -> None:
     """Compress a sequence into a .vcm stream; no model needed.
 
     By default every coordinate of every decoded frame is within Draco's 11-bit error of the
@@ -59,32 +71,28 @@ def compress(inputs: tuple[str, ...], output: str, max_error: str | None, model:
     Examples:
       vcm compress seq/*.obj -o seq.vcm                      # bounded at Draco-11's error
       vcm compress seq/*.obj -o seq.vcm --max-error 0.01%    # of the bbox diagonal
+      vcm compress seq/*.obj -o seq.vcm --lossless           # bit-exact float32
       vcm compress seq/*.obj -m seq.vcmm -o seq.vcm --max-error 0.5
       vcm compress seq/*.obj -m seq.vcmm -o seq.vcm --lossy  # latents only, no bound
       vcm compress cache.npz --model-kind ae -o cache.vcm    # train and embed a decoder
     """
-    from vcm.pipeline import compress_sequence, resolve_model
+    from vcm.pipeline import compress_sequence
 
-    if sum(x is not None for x in (step, mean_error, rate)) > 1:
-        raise InputError("give at most one of --step, --mean-error, --rate")
-    if train_here:
-        model_kind = "ae"
-    if model and model_kind == "ae":
-        raise InputError("give either -m MODEL or --train / --model-kind ae, not both")
-    for name, value in (("--step", step), ("--mean-error", mean_error), ("--rate", rate)):
-        if value is not None and not value > 0:
-            raise InputError(f"{name} must be positive, got {value}")
     check_outputs([output], inputs)
-    seq = read_inputs(inputs, topology)
-    bundle = resolve_model(model) if model else None
+    seq = read_inputs(inputs, topology, prim)
+    bundle = load_bundle(model) if model else None
     choice = compress_sequence(
-        seq, output, model=bundle, model_kind=model_kind, max_error=max_error, mean_error=mean_error,
-        rate=rate, step=step, lossy=lossy, temporal=temporal, chunk_frames=chunk_frames,
-        time_budget=time_budget, progress=True,
+        seq, output, model=bundle, model_kind="ae" if train_here else model_kind, max_error=max_error,
+        mean_error=mean_error, rate=rate, step=step, lossy=lossy, lossless=lossless, temporal=temporal,
+        chunk_frames=chunk_frames, time_budget=time_budget, progress=True, threads=threads,
     )
     report = choice.report
-    bound = (f"every coordinate within {report.max_error_bound:.4g}" if report.max_error_bound
-             else "NO error bound (latents only)")
+    if report.max_error_bound:
+        bound = f"every coordinate within {report.max_error_bound:.4g}"
+    elif report.max_error_bound == 0:
+        bound = "lossless"
+    else:
+        bound = "NO error bound (latents only)"
     codings = ", ".join(f"{n} x{c}" for n, c in sorted(report.temporal.items()))
     click.echo(
         f"wrote {output}: {report.frames} frames, {fmt_bytes(report.bytes)}, "
@@ -104,36 +112,54 @@ def compress(inputs: tuple[str, ...], output: str, max_error: str | None, model:
               help="Model bundle, for streams made with -m (not needed when the stream embeds "
                    "its decoder or was made without a model), or a directory of bundles (the "
                    "one that made the stream is picked by its hash).")
-@click.option("--frames", "frame_range", metavar="START:STOP", help="Decode only these frames.")
+@click.option("--frames", "frame_range", metavar="START:STOP",
+              help="Decode only these frames (counted from 0, STOP excluded).")
 @click.option("--format", "fmt", type=click.Choice(["obj", "ply", "off", "vtu"]),
               help="Per-frame file format when OUT is a directory (default obj).")
+@click.option("--first-frame", type=click.IntRange(min=0), default=1, show_default=True, metavar="N",
+              help="File number of the stream's first frame (frame i is numbered N+i, also in a "
+                   "--frames range).")
+@click.option("--name", "name_pattern", metavar="PATTERN",
+              help="Per-frame file names, the frame number as {frame} with a width: "
+                   "'shot_{frame:04d}.obj' (Houdini's shot_$F4.obj, Blender's shot_####.obj). "
+                   "Default frame_{frame:05d}.obj.")
 @click.option("--force", is_flag=True,
               help="Write into a non-empty output folder or over an existing file (files vcm "
                    "did not write are never deleted).")
+@threads_option
 @user_errors
 def decompress(stream_path: str, output: str, model: str | None, frame_range: str | None,
-               fmt: str | None, force: bool) -> None:
+               fmt: str | None, first_frame: int, name_pattern: str | None, force: bool,
+               threads: int | None) -> None:
     """Decode a .vcm stream back to meshes registered to the original.
 
     Vertex order and faces are those of the original; --frames reads only the chunks it
     needs, and frames are decoded and written chunk by chunk (memory: one chunk). A model
     given with -m must be the one the stream was made with (its hash is checked).
 
+    Per-frame files carry their frame's number in the whole sequence, from --first-frame
+    (default 1: the stream's first frame is frame_00001.obj), so `--frames 10:20` writes
+    frame_00011.obj ... frame_00020.obj, the names a full decode gives those frames. Frames
+    compressed from 1.obj ... 222.obj come back under their own numbers; for 0.obj ... give
+    --first-frame 0, for a shot starting at 1001 --first-frame 1001.
+
     \b
     Examples:
       vcm decompress seq.vcm -o out/
       vcm decompress seq.vcm -o shot.pc2 --frames 100:200
+      vcm decompress seq.vcm -o shot/ --frames 10:20 --name 'shot_{frame:04d}.obj'
       vcm decompress seq.vcm -m seq.vcmm -o out.npz
       vcm decompress archive/shot.vcm -m archive/models/ -o shot/   # finds the model by hash
     """
-    from vcm.formats import write_sequence
-    from vcm.pipeline import open_decoded
+    from vcm.pipeline import decompress_stream
 
     start, stop = parse_range(frame_range)
     check_outputs([output], [stream_path], force=force)
-    seq = open_decoded(stream_path, model, start, stop)
-    write_sequence(seq, output, fmt=fmt, progress=True)
-    click.echo(f"decoded frames {start}:{start + seq.n_frames} of {stream_path} to {output}")
+    seq, written = decompress_stream(stream_path, output, model=model, start=start, stop=stop, fmt=fmt,
+                                     first_frame=first_frame, name=name_pattern, threads=threads,
+                                     progress=True)
+    files = f" ({written[0].name} ... {written[-1].name})" if len(written) > 1 else ""
+    click.echo(f"decoded frames {start}:{start + seq.n_frames} of {stream_path} to {output}{files}")
 
 
 # --------------------------------------------------------------------------- bench
@@ -141,14 +167,15 @@ def decompress(stream_path: str, output: str, model: str | None, frame_range: st
 @click.argument("data", nargs=-1, required=True)
 @click.option("-m", "--model", metavar="MODEL.vcmm", help="Autoencoder to include in the table.")
 @click.option("--topology", "-t", metavar="FILE", help="Mesh file with the cells, for PC2/MDD input.")
+@prim_option
 @click.option("--test-fraction", type=float, default=0.2, show_default=True,
               help="Last share of frames used as unseen test frames (PCA is fit on the rest).")
 @click.option("-o", "--output", metavar="PREFIX", default="bench", show_default=True,
               help="Writes PREFIX.md (table), PREFIX.png (rate-distortion plot), PREFIX.json (rows).")
 @click.option("--quick", is_flag=True, help="Fewer rate points.")
 @user_errors
-def bench(data: tuple[str, ...], model: str | None, topology: str | None, test_fraction: float,
-          output: str, quick: bool) -> None:
+def bench(data: tuple[str, ...], model: str | None, topology: str | None, prim: str | None,
+          test_fraction: float, output: str, quick: bool) -> None:
     """Rate-distortion table and plot: vcm vs Draco (per frame) vs PCA vs temporal delta.
 
     All codecs run on the same test frames. Rates are bits per vertex per frame (bpvf),
@@ -160,16 +187,11 @@ def bench(data: tuple[str, ...], model: str | None, topology: str | None, test_f
       vcm bench seq/*.obj -m seq.vcmm -o docs/bench/seq
       vcm bench cache.npz --quick
     """
-    from vcm.codec.bench import bench_sequence
+    from vcm.pipeline import bench as run_bench
 
-    seq = read_inputs(data, topology)
+    seq = read_inputs(data, topology, prim)
     bundle = load_bundle(model) if model else None
-    if bundle is not None:
-        bundle.check_topology(seq.topology, what=seq.name or data[0])
-    if not 0 < test_fraction < 1:
-        raise InputError(f"--test-fraction must be between 0 and 1, got {test_fraction}")
-    table = bench_sequence(seq.positions, seq.topology, bundle, test_fraction=test_fraction,
-                           output_prefix=output, quick=quick, title=seq.name or data[0],
-                           progress=lambda line: click.echo(f"  {line}", err=True))
+    table = run_bench(seq, bundle, test_fraction=test_fraction, output_prefix=output, quick=quick,
+                      title=seq.name or data[0], progress=lambda line: click.echo(f"  {line}", err=True))
     click.echo(table)
     click.echo(f"wrote {output}.md, {output}.png and {output}.json")

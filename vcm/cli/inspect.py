@@ -6,15 +6,17 @@ import json
 
 import click
 
-from vcm.cli._common import CONTEXT, is_latent_file, read_inputs, user_errors
+from vcm.cli._common import CONTEXT, prim_option, read_inputs, user_errors
+from vcm.formats.atomic import check_outputs
 
 
 @click.command(context_settings=CONTEXT)
 @click.argument("paths", nargs=-1, required=True)
 @click.option("--topology", "-t", metavar="FILE", help="Mesh file with the cells, for PC2/MDD input.")
+@prim_option
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of text.")
 @user_errors
-def info(paths: tuple[str, ...], topology: str | None, as_json: bool) -> None:
+def info(paths: tuple[str, ...], topology: str | None, prim: str | None, as_json: bool) -> None:
     """Describe a mesh sequence, a .vcm stream, a .vcmm model bundle or a latent file.
 
     For a sequence: frames, vertices, cells and their kind, connected components, boundary
@@ -28,36 +30,9 @@ def info(paths: tuple[str, ...], topology: str | None, as_json: bool) -> None:
       vcm info shot.vcm
       vcm info model.vcmm
     """
-    if len(paths) == 1 and paths[0].endswith(".vcm"):
-        from vcm.codec import open_stream
+    from vcm.pipeline import describe
 
-        data = open_stream(paths[0]).info()
-    elif len(paths) == 1 and paths[0].endswith(".vcmm"):
-        from vcm.models.pca_bundle import load_model
-
-        data = load_model(paths[0]).info()
-    elif len(paths) == 1 and paths[0].endswith(".npz") and is_latent_file(paths[0]):
-        from vcm.formats.latent_file import read_latents
-
-        data = read_latents(paths[0]).info()
-    else:
-        seq = read_inputs(paths, topology)
-        topo = seq.topology
-        lo, hi = seq.bbox()
-        data = {
-            "source": seq.name,
-            "frames": seq.n_frames,
-            "vertices": seq.n_vertices,
-            "cells": topo.n_cells,
-            "cell_kind": topo.kind.value,
-            **topo.stats(),
-            "bbox_min": [round(float(x), 6) for x in lo],
-            "bbox_max": [round(float(x), 6) for x in hi],
-            "bbox_diagonal": round(float(((hi - lo) ** 2).sum() ** 0.5), 6),
-            "frame_rate": seq.frame_rate,
-            "attributes": sorted(seq.attributes),
-            "topology_hash": topo.hash(),
-        }
+    data = describe(paths, topology=topology, prim=prim)
     if as_json:
         click.echo(json.dumps(data, indent=None))
         return
@@ -74,12 +49,20 @@ def info(paths: tuple[str, ...], topology: str | None, as_json: bool) -> None:
 @click.command(context_settings=CONTEXT)
 @click.argument("inputs", nargs=-1, required=True)
 @click.option("-o", "--output", required=True, metavar="OUT",
-              help="Output file (.npz, .pc2, .mdd) or directory for per-frame files.")
+              help="Output file (.npz, .pc2, .mdd, .usd, .tar.xz) or directory for per-frame files.")
 @click.option("--topology", "-t", metavar="FILE", help="Mesh file with the cells, for PC2/MDD input.")
+@prim_option
 @click.option("--format", "fmt", type=click.Choice(["obj", "ply", "off", "vtu"]),
               help="Per-frame file format when OUT is a directory (default obj).")
+@click.option("--first-frame", type=click.IntRange(min=0), default=1, show_default=True, metavar="N",
+              help="Number in the first frame's file name (per-frame output).")
+@click.option("--name", "name_pattern", metavar="PATTERN",
+              help="Per-frame file names, with the frame number as {frame}: 'shot_{frame:04d}.obj' "
+                   "(default frame_{frame:05d}.obj).")
+@click.option("--force", is_flag=True, help="Write into a non-empty output folder or over an existing file.")
 @user_errors
-def convert(inputs: tuple[str, ...], output: str, topology: str | None, fmt: str | None) -> None:
+def convert(inputs: tuple[str, ...], output: str, topology: str | None, prim: str | None, fmt: str | None,
+            first_frame: int, name_pattern: str | None, force: bool) -> None:
     """Convert a sequence between formats, keeping vertex order and cells exactly.
 
     PC2 and MDD hold positions only: writing one also writes the topology next to it
@@ -89,10 +72,11 @@ def convert(inputs: tuple[str, ...], output: str, topology: str | None, fmt: str
     Examples:
       vcm convert seq/*.obj -o seq.pc2           # writes seq.pc2 and seq.obj
       vcm convert seq.pc2 -t seq.obj -o frames/  # frames/frame_00001.obj ...
-      vcm convert cache.npz -o frames/ --format ply
+      vcm convert cache.npz -o frames/ --name 'cloth.{frame:04d}.ply' --first-frame 1001
     """
     from vcm.formats import write_sequence
 
-    seq = read_inputs(inputs, topology)
-    written = write_sequence(seq, output, fmt=fmt, progress=True)
+    check_outputs([output], inputs, force=force)
+    seq = read_inputs(inputs, topology, prim)
+    written = write_sequence(seq, output, fmt=fmt, progress=True, first_frame=first_frame, name=name_pattern)
     click.echo(f"wrote {seq.n_frames} frames to {output} ({len(written)} file(s))")

@@ -6,8 +6,15 @@ import json
 
 import click
 
-from vcm.cli._common import CONTEXT, load_bundle, load_frame, parse_rows, read_inputs, user_errors, write_frames
-from vcm.errors import InputError
+from vcm.cli._common import (
+    CONTEXT,
+    load_bundle,
+    load_frame,
+    prim_option,
+    read_inputs,
+    user_errors,
+    write_frames,
+)
 
 
 @click.command(context_settings=CONTEXT)
@@ -15,8 +22,9 @@ from vcm.errors import InputError
 @click.option("-m", "--model", required=True, metavar="MODEL.vcmm", help="Model bundle (full).")
 @click.option("-o", "--output", required=True, metavar="LATENTS.npz", help="Latent file to write.")
 @click.option("--topology", "-t", metavar="FILE", help="Mesh file with the cells, for PC2/MDD input.")
+@prim_option
 @user_errors
-def encode(frames: tuple[str, ...], model: str, output: str, topology: str | None) -> None:
+def encode(frames: tuple[str, ...], model: str, output: str, topology: str | None, prim: str | None) -> None:
     """Encode frames to latent codes [T, R, C], one row per latent vertex (+ a global row).
 
     The file is an .npz that numpy reads directly (`latents`, `latent_vertices`, ...; spec in
@@ -29,21 +37,14 @@ def encode(frames: tuple[str, ...], model: str, output: str, topology: str | Non
       python -c "import numpy as np; d = dict(np.load('codes.npz')); ..."
       vcm decode codes.npz -m body.vcmm -o edited/
     """
-    import numpy as np
     from tqdm.auto import tqdm
 
-    from vcm.formats.latent_file import write_latents
+    from vcm.pipeline import encode_latents
 
     bundle = load_bundle(model)
-    seq = read_inputs(frames, topology)
-    bundle.check_topology(seq.topology, what=seq.name or frames[0])
-    z = np.empty((seq.n_frames, *bundle.latent_shape), np.float32)
+    seq = read_inputs(frames, topology, prim)
     with tqdm(total=seq.n_frames, unit="fr", desc="encode", disable=seq.n_frames < 64) as bar:
-        for start, chunk in seq.chunks(256):
-            z[start:start + len(chunk)] = bundle.encode(chunk)
-            bar.update(len(chunk))
-    write_latents(output, z, bundle.latent_vertices, bundle.has_global_row, bundle.decoder_hash,
-                  seq.frame_names)
+        z = encode_latents(seq, bundle, output, progress=bar.update)
     click.echo(f"wrote {output}: {seq.n_frames} frames x {z.shape[1]} rows x {z.shape[2]} "
                "channels")
 
@@ -63,16 +64,11 @@ def decode(latents_path: str, model: str, output: str, fmt: str | None) -> None:
     Example:
       vcm decode codes.npz -m body.vcmm -o frames/
     """
-    from vcm.errors import TopologyMismatchError
-    from vcm.formats.latent_file import read_latents
+    from vcm.formats import write_sequence
+    from vcm.pipeline import decode_latents
 
-    lat = read_latents(latents_path)
-    bundle = load_bundle(model)
-    if lat.model_hash != bundle.decoder_hash:
-        raise TopologyMismatchError("these latents were made by another model (model hash "
-                                    f"{lat.model_hash[:12]}..., {model} is "
-                                    f"{bundle.decoder_hash[:12]}...)", latents_path)
-    write_frames(bundle.decode(lat.latents), bundle, output, fmt)
+    lat, decoded = decode_latents(latents_path, load_bundle(model))
+    write_sequence(decoded, output, fmt=fmt)
     click.echo(f"wrote {lat.n_frames} frames to {output}")
 
 
@@ -95,14 +91,11 @@ def latents(model: str, export_path: str | None, as_json: bool) -> None:
       vcm latents seq.vcmm
       vcm latents seq.vcmm --export receptive.ply
     """
-    from vcm.models.latent_edit import receptive_fields, write_receptive_mesh
+    from vcm.pipeline import latent_regions
 
     bundle = load_bundle(model)
-    fields = receptive_fields(bundle)
-    rows = [{**r, "name": bundle.latent_names[r["latent"]]} for r in fields.table()]
-    if export_path:
-        written = write_receptive_mesh(bundle, fields, export_path)
-        rows_note = ", ".join(str(p) for p in written)
+    rows, written = latent_regions(bundle, export_path)
+    rows_note = ", ".join(written)
     if as_json:
         click.echo(json.dumps(rows))
     else:
@@ -133,13 +126,11 @@ def mix(a_path: str, b_path: str, take: str, model: str, output: str) -> None:
       vcm mix pose_a.obj pose_b.obj --take 3,5 -m body.vcmm -o mixed.obj
       vcm mix pose_a.obj pose_b.obj --take left_foot -m body.vcmm -o mixed.obj
     """
-    from vcm.models.latent_edit import mix_latents
+    from vcm.pipeline import latent_rows, mix_frames
 
     bundle = load_bundle(model)
-    rows = parse_rows(take, bundle, "--take")
-    za = bundle.encode(load_frame(a_path, bundle))
-    zb = bundle.encode(load_frame(b_path, bundle))
-    out = bundle.decode(mix_latents(za, zb, rows, bundle.n_latent_vertices))
+    rows = latent_rows(bundle, take, "--take")
+    out = mix_frames(bundle, load_frame(a_path, bundle), load_frame(b_path, bundle), rows)
     write_frames(out, bundle, output)
     click.echo(f"wrote {output} (latent vertices {','.join(map(str, rows))} from {b_path})")
 
@@ -163,14 +154,10 @@ def interpolate(a_path: str, b_path: str, vertices: str, steps: int, model: str,
     Example:
       vcm interpolate a.obj b.obj --vertices 3 --steps 10 -m body.vcmm -o arm/
     """
-    from vcm.models.latent_edit import interpolate_latents
+    from vcm.pipeline import interpolate_frames, latent_rows
 
-    if steps < 2:
-        raise InputError(f"--steps must be at least 2, got {steps}")
     bundle = load_bundle(model)
-    rows = parse_rows(vertices, bundle, "--vertices")
-    za = bundle.encode(load_frame(a_path, bundle))
-    zb = bundle.encode(load_frame(b_path, bundle))
-    z = interpolate_latents(za, zb, rows, steps, bundle.n_latent_vertices)
-    write_frames(bundle.decode(z), bundle, output, fmt)
+    rows = latent_rows(bundle, vertices, "--vertices")
+    out = interpolate_frames(bundle, load_frame(a_path, bundle), load_frame(b_path, bundle), rows, steps)
+    write_frames(out, bundle, output, fmt)
     click.echo(f"wrote {steps} frames to {output}")

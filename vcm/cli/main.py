@@ -11,7 +11,7 @@ import click
 
 from vcm import __version__
 from vcm.cli import archive, codec, inspect, latents, train
-from vcm.cli._common import CONTEXT
+from vcm.cli._common import CONTEXT, PRIM_META
 
 
 @click.group(context_settings=CONTEXT)
@@ -47,19 +47,20 @@ for _command in (inspect.info, inspect.convert, train.train, codec.compress, cod
 
 
 # --------------------------------------------------------------------------- --prim
-def _select_prim(ctx: click.Context, param: click.Parameter, value: str | None) -> None:
-    from vcm.formats.usd import select_prim
-
-    select_prim(value)
-    ctx.call_on_close(lambda: select_prim(None))  # the choice ends with the command
+def _keep_prim(ctx: click.Context, param: click.Parameter, value: str | None) -> None:
+    if value is not None:
+        ctx.meta[PRIM_META] = value  # read by read_inputs, the command's only reader
 
 
-# A USD stage can hold several meshes: every command that reads sequences (those taking
-# --topology) takes --prim, which the USD reader reads (vcm.formats.usd.select_prim).
-for _command in main.commands.values():
-    if any(p.name == "topology" for p in _command.params):
+# A USD stage can hold several meshes: the commands that read sequences take --prim. Those of
+# this package declare it and pass it to read_sequence; a command that reads through
+# read_inputs without declaring it (train) gets it here. `vcm archive` reads its sources in
+# vcm.archive (and on Dask workers), which take no prim: it gets none rather than one it ignores.
+for _name, _command in main.commands.items():
+    _names = {p.name for p in _command.params}
+    if "topology" in _names and "prim" not in _names and _name != "archive":
         _command.params.append(click.Option(
-            ["--prim"], metavar="/PATH", expose_value=False, callback=_select_prim,
+            ["--prim"], metavar="/PATH", expose_value=False, callback=_keep_prim,
             help="USD input: the mesh prim to read (needed when the stage has several "
                  "animated meshes)."))
 

@@ -8,6 +8,8 @@ them, and the frame-file names and encoders used when writing.
 
 from __future__ import annotations
 
+import os
+import string
 from collections.abc import Iterator, Sequence
 
 import numpy as np
@@ -89,10 +91,51 @@ def frame_set(names: Sequence[str], fmt: FrameFormat, first: MeshData, loader: F
                         attributes=attrs, name=display or names[0])
 
 
-def frame_file_names(n_frames: int, ext: str) -> list[str]:
-    """``frame_00001<ext>`` ... (1-based, at least five digits, all the same width)."""
-    width = max(5, len(str(n_frames)))
-    return [f"frame_{i + 1:0{width}d}{ext}" for i in range(n_frames)]
+#: Largest frame number a file name may carry (``--first-frame`` plus the frame count).
+MAX_FRAME_NUMBER = 10**9
+
+
+def check_frame_pattern(pattern: str) -> None:
+    """Raise :class:`InputError` unless ``pattern`` is a file name (no folder) whose only
+    replacement field is ``{frame}`` with an integer format, e.g. ``shot_{frame:04d}.obj``."""
+    bad = f"--name {pattern!r}"
+    if not pattern or os.sep in pattern or "/" in pattern or pattern in (".", ".."):
+        raise InputError(f"{bad} must be a file name without a folder, e.g. 'shot_{{frame:04d}}.obj'")
+    try:
+        fields = [f for _, f, _, _ in string.Formatter().parse(pattern) if f is not None]
+    except ValueError as err:
+        raise InputError(f"{bad}: {err}") from None
+    if not fields or any(f != "frame" for f in fields):
+        raise InputError(f"{bad} needs the frame number as {{frame}} (e.g. {{frame:04d}}) and no "
+                         "other field")
+    try:
+        pattern.format(frame=1)
+    except (ValueError, TypeError) as err:
+        raise InputError(f"{bad}: {err}") from None
+
+
+def frame_file_names(n_frames: int, ext: str, first_frame: int = 1,
+                     pattern: str | None = None) -> list[str]:
+    """The file names of frames ``0 .. n_frames-1``, numbered from ``first_frame``.
+
+    Default: ``frame_00001<ext>`` ... (at least five digits, all the same width). With
+    ``pattern`` (``"shot_{frame:04d}.obj"``, checked by :func:`check_frame_pattern`; its own
+    extension, not ``ext``): ``pattern.format(frame=first_frame + i)``. Raises
+    :class:`InputError` for numbers outside ``0 .. MAX_FRAME_NUMBER`` or a pattern that gives
+    two frames one name.
+    """
+    if not 0 <= first_frame <= MAX_FRAME_NUMBER - n_frames:
+        raise InputError(f"frame numbers must be in 0..{MAX_FRAME_NUMBER}, got a first frame of "
+                         f"{first_frame} for {n_frames} frames")
+    numbers = range(first_frame, first_frame + n_frames)
+    if pattern is None:
+        width = max(5, len(str(first_frame + n_frames - 1)))
+        return [f"frame_{n:0{width}d}{ext}" for n in numbers]
+    check_frame_pattern(pattern)
+    names = [pattern.format(frame=n) for n in numbers]
+    if len(set(names)) != len(names):
+        raise InputError(f"--name {pattern!r} gives several frames the same file name")
+    return names
 
 
 def _frame_attributes(seq: MeshSequence, t: int) -> dict[str, np.ndarray]:

@@ -24,6 +24,7 @@ from vcm.errors import InputError
 from vcm.formats.atomic import atomic_directory, atomic_write
 from vcm.formats.frames import (
     FrameLoader,
+    check_frame_pattern,
     frame_file_names,
     frame_set,
     iter_encoded_frames,
@@ -44,7 +45,7 @@ from vcm.formats.sequence import MeshSequence
 from vcm.formats.topology import Topology
 
 __all__ = ["FrameLoader", "frame_file_names", "frame_set", "iter_encoded_frames", "load_topology",
-           "parse_first", "read_bytes", "read_mesh", "read_sequence", "write_sequence"]
+           "parse_first", "read_bytes", "read_mesh", "read_sequence", "sequence_info", "write_sequence"]
 
 PathLike = str | os.PathLike[str]
 
@@ -116,7 +117,7 @@ def load_topology(path: PathLike) -> Topology:
 
 
 def read_sequence(paths: Sequence[PathLike] | PathLike,
-                  topology: PathLike | Topology | None = None) -> MeshSequence:
+                  topology: PathLike | Topology | None = None, prim: str | None = None) -> MeshSequence:
     """Open a mesh sequence.
 
     Args:
@@ -126,6 +127,8 @@ def read_sequence(paths: Sequence[PathLike] | PathLike,
             str/Path is accepted too.
         topology: a mesh file (or a :class:`Topology`) giving the cells; required for PC2 and
             MDD, checked against the cells of formats that have their own.
+        prim: for a USD stage, the mesh prim to read (``"/World/Cloth"``); None chooses the
+            one animated mesh (see :mod:`vcm.formats.usd`). Other inputs have no prims.
 
     Returns:
         A :class:`MeshSequence`; frame sets and caches are read lazily, chunk by chunk.
@@ -142,11 +145,39 @@ def read_sequence(paths: Sequence[PathLike] | PathLike,
     files = _expand(paths)
     topo = topology if isinstance(topology, Topology) or topology is None \
         else load_topology(topology)
-    if len(files) == 1:
-        fmt = lookup(files[0])
-        if isinstance(fmt, SequenceFormat):
-            return fmt.read(Path(files[0]), topo)
+    fmt = lookup(files[0]) if len(files) == 1 else None
+    if prim is not None:
+        if fmt is None or fmt.name != "usd":
+            raise InputError(f"--prim {prim}: only USD stages hold prims", files[0])
+        from vcm.formats import usd
+
+        return usd.read(Path(files[0]), topo, prim=prim)
+    if isinstance(fmt, SequenceFormat):
+        return fmt.read(Path(files[0]), topo)
     return _frame_files(files, topo)
+
+
+def sequence_info(seq: MeshSequence) -> dict[str, object]:
+    """What ``vcm info`` prints for a sequence, as :meth:`StreamReader.info` does for a stream
+    and ``ModelBundle.info`` for a model: counts, cell kind, components, boundary and
+    non-manifold edges, bounding box (one pass over the frames), frame rate, attributes and
+    the topology hash. JSON-ready (plain numbers, lists and strings)."""
+    topo = seq.topology
+    lo, hi = seq.bbox()
+    return {
+        "source": seq.name,
+        "frames": seq.n_frames,
+        "vertices": seq.n_vertices,
+        "cells": topo.n_cells,
+        "cell_kind": topo.kind.value,
+        **topo.stats(),
+        "bbox_min": [round(float(x), 6) for x in lo],
+        "bbox_max": [round(float(x), 6) for x in hi],
+        "bbox_diagonal": round(float(((hi - lo) ** 2).sum() ** 0.5), 6),
+        "frame_rate": seq.frame_rate,
+        "attributes": sorted(seq.attributes),
+        "topology_hash": topo.hash(),
+    }
 
 
 def read_mesh(path: PathLike) -> MeshSequence:
@@ -155,12 +186,12 @@ def read_mesh(path: PathLike) -> MeshSequence:
 
 
 # ------------------------------------------------------------------------ writing
-def _write_frame_dir(seq: MeshSequence, out: Path, fmt: FrameFormat,
-                     progress: bool) -> list[Path]:
+def _write_frame_dir(seq: MeshSequence, out: Path, fmt: FrameFormat, progress: bool,
+                     first_frame: int = 1, name: str | None = None) -> list[Path]:
     if out.exists() and not out.is_dir():
         raise InputError("exists and is not a directory", out)
     ext = fmt.extensions[0]
-    names = frame_file_names(seq.n_frames, ext)
+    names = frame_file_names(seq.n_frames, ext, first_frame, name)
     frames = iter_encoded_frames(seq, fmt, progress, desc=out.name)
     # Only the files written here are moved in: files already in the folder (the CLI refuses a
     # non-empty folder unless --force) are never deleted.
@@ -172,7 +203,7 @@ def _write_frame_dir(seq: MeshSequence, out: Path, fmt: FrameFormat,
 
 
 def write_sequence(seq: MeshSequence, out: PathLike, fmt: str | None = None,
-                   progress: bool = False) -> list[Path]:
+                   progress: bool = False, first_frame: int = 1, name: str | None = None) -> list[Path]:
     """Write ``seq``; returns the files written.
 
     Args:
@@ -185,13 +216,31 @@ def write_sequence(seq: MeshSequence, out: PathLike, fmt: str | None = None,
         fmt: format name or extension overriding ``out``'s (``"obj"``, ``"ply"``, ``"off"``,
             ``"vtu"``, ``"msh"`` for a directory of frames; ``"npz"``, ``"pc2"``, ``"mdd"``).
         progress: show a tqdm progress bar.
+        first_frame: the number the first frame's file carries in a directory of frames
+            (``frame_00001.obj`` for 1; a decoded range ``10:20`` passes 11 so every file keeps
+            its number in the whole sequence). Other outputs ignore it.
+        name: the per-frame file name as a pattern with one ``{frame}`` field
+            (``"shot_{frame:04d}.obj"``, Houdini's ``$F4`` and Blender's ``####``); its
+            extension picks the format unless ``fmt`` does. Only for a directory of frames.
 
     Every file is written atomically; a directory of frames appears only once complete.
     Vertex order and cells (quads, polygons) are kept exactly.
     """
     dir_hint = os.fspath(out).endswith(("/", os.sep))  # "frames/" means a directory
     out = Path(out)
-    if fmt is not None:
+    if name is not None:
+        check_frame_pattern(name)
+        if not dir_hint and find(out) is not None and not out.is_dir():
+            raise InputError("--name names the files of a folder of frames; this output is one file", out)
+        named = find(name)
+        if fmt is None and not isinstance(named, FrameFormat):
+            raise InputError(f"--name {name!r} needs a per-frame extension (.obj, .ply, .off, .vtu ...)")
+        if fmt is not None and named is not None and named is not by_name(fmt):
+            raise InputError(f"--name {name!r} and --format {fmt} disagree")
+        f = by_name(fmt) if fmt is not None else named
+        if not isinstance(f, FrameFormat):
+            raise InputError(f"--name needs a per-frame format, not {f.name}", out)
+    elif fmt is not None:
         f = by_name(fmt)
     else:
         f = None if dir_hint else find(out)
@@ -206,7 +255,7 @@ def write_sequence(seq: MeshSequence, out: PathLike, fmt: str | None = None,
     if f.writes_kinds is not None and seq.topology.kind.value not in f.writes_kinds:
         raise InputError(f"{f.name} cannot store {seq.topology.kind.value} cells "
                          f"(use one of: npz, vtu, msh)", out)
-    if find(out) is f and not out.is_dir() and not dir_hint:
+    if name is None and find(out) is f and not out.is_dir() and not dir_hint:
         if seq.n_frames != 1:
             raise InputError(f"{seq.n_frames} frames cannot go in one {out.suffix} file; give "
                              f"a directory (frames are written as frame_00001{out.suffix} ...)",
@@ -215,4 +264,4 @@ def write_sequence(seq: MeshSequence, out: PathLike, fmt: str | None = None,
         with atomic_write(out) as fh:
             fh.write(data)
         return [out]
-    return _write_frame_dir(seq, out, f, progress)
+    return _write_frame_dir(seq, out, f, progress, first_frame, name)

@@ -11,8 +11,9 @@ Reading takes one ``UsdGeomMesh`` of the stage:
 - the frame rate is ``timeCodesPerSecond`` (or ``framesPerSecond`` when only that is
   authored) divided by the spacing of the samples when they are evenly spaced; ``None``
   when the stage authors neither or the samples are uneven;
-- which mesh: ``prim`` (the CLI's ``--prim /path``); without it the one mesh whose
-  ``points`` is animated, else the only mesh; several candidates are an error listing them.
+- which mesh: ``prim`` (``read_sequence(paths, prim=...)``, the CLI's ``--prim /path``);
+  without it the one mesh whose ``points`` is animated, else the only mesh; several
+  candidates are an error listing them.
 
 Points are read as authored, in the mesh's own space (transforms are not applied).
 Everything is checked as untrusted input: face counts at least 3 and summing to the index
@@ -32,7 +33,6 @@ exported to a temporary file renamed over the output on success.
 from __future__ import annotations
 
 import contextlib
-import contextvars
 import os
 import re
 import shutil
@@ -55,16 +55,6 @@ WRITE_PRIM = "/Mesh"
 _LISTED = 8
 #: Cell kinds a UsdGeomMesh stores.
 _MESH_KINDS = (CellKind.TRIANGLE, CellKind.QUAD, CellKind.POLYGON)
-
-_prim: contextvars.ContextVar[str | None] = contextvars.ContextVar("vcm_usd_prim", default=None)
-
-
-def select_prim(prim: str | None) -> None:
-    """Choose the mesh prim (``"/World/Cloth"``) that USD reads through
-    :func:`vcm.formats.read_sequence` take (the CLI's ``--prim``); ``None``: choose
-    automatically. :func:`read` takes the prim as an argument instead."""
-    _prim.set(prim)
-
 
 def _pxr(path: str | os.PathLike[str]) -> Any:
     # Crate files are read with pread, not mmap: a corrupt file's offsets then cost no
@@ -313,14 +303,14 @@ def read(path: Path, topology: Topology | None = None, prim: str | None = None) 
     Args:
         path: a ``.usd``, ``.usda`` or ``.usdc`` file.
         topology: cells from ``--topology FILE``, checked against the mesh's own.
-        prim: the mesh's prim path; default: :func:`select_prim`'s choice, else automatic.
+        prim: the mesh's prim path (``"/World/Cloth"``); None: chosen automatically.
     """
     p = os.fspath(path)
     check_file(p)
     pxr = _pxr(p)
     stage = _open_stage(p)
     with _usd_errors(p):
-        mesh = _choose_mesh(stage, prim if prim is not None else _prim.get(), p)
+        mesh = _choose_mesh(stage, prim, p)
         attr = mesh.GetPointsAttr()
         samples = attr.GetTimeSamples()
         times = [pxr.Usd.TimeCode(t) for t in samples] or [pxr.Usd.TimeCode.Default()]

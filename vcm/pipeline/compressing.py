@@ -1,0 +1,189 @@
+"""Compression: one :class:`~vcm.formats.MeshSequence` into a ``.vcm`` stream (a file, or
+bytes in memory), with a model, without one, or with one fitted here (``model_kind``)."""
+
+from __future__ import annotations
+
+import io
+import math
+import os
+from dataclasses import dataclass
+from typing import IO, Any
+
+import numpy as np
+
+from vcm.codec import CodecParams, CompressReport, compress
+from vcm.errors import InputError
+from vcm.formats import MeshSequence
+from vcm.formats.sequence import DEFAULT_CHUNK
+from vcm.pipeline.bounds import coding_params, default_max_error, is_share, parse_error
+from vcm.pipeline.models import BundleModel, fit_pca, train_model
+
+MODEL_KINDS = ("auto", "none", "pca", "ae")
+#: ``model_kind="auto"`` tries a PCA model only on sequences at least this long: below it the
+#: basis costs more than it saves at Draco-11-like bounds on every sequence measured
+#: (docs/codec.md, "Model-free coding").
+AUTO_MODEL_MIN_FRAMES = 500
+#: Components ``auto`` and ``pca`` try (the smallest estimated total wins).
+PCA_COMPONENTS = (8, 16, 32)
+
+
+@dataclass
+class CompressChoice:
+    """What :func:`compress_sequence` decided, for the user: model kind and why."""
+
+    kind: str
+    report: CompressReport
+    note: str = ""
+
+
+def compress_sequence(
+    seq: MeshSequence,
+    out: str | os.PathLike[str] | IO[bytes],
+    *,
+    model: Any | None = None,
+    model_kind: str = "auto",
+    max_error: str | float | None = None,
+    mean_error: float | None = None,
+    rate: float | None = None,
+    step: float | None = None,
+    lossy: bool = False,
+    lossless: bool = False,
+    temporal: str = "auto",
+    chunk_frames: int | None = None,
+    time_budget: float | None = None,
+    progress: bool = False,
+    embed_model: bool = False,
+    threads: int | None = None,
+) -> CompressChoice:
+    """Compress ``seq`` into ``out`` (a path, written atomically, or a binary file object).
+
+    Args:
+        model: a trained bundle (``-m``); its decoder stays outside the stream.
+        model_kind: without ``model``: ``"none"`` (positions predicted from earlier frames
+            and decoded neighbours only), ``"pca"`` (fit a PCA basis, :func:`choose_pca`, and
+            embed it), ``"ae"`` (train an autoencoder here and embed its compact decoder),
+            ``"auto"`` (``"pca"`` from :data:`AUTO_MODEL_MIN_FRAMES` frames when it is
+            estimated smaller, else ``"none"``).
+        max_error: per-coordinate bound in data units or ``"P%"`` of the bbox diagonal; 0 is
+            lossless; default: Draco's 11-bit quantisation error over the bounding box, unless
+            a latent target (``mean_error``, ``rate``, ``step``) or ``lossy`` asks for latents only.
+        lossy: latents only, no error bound (needs a model).
+        lossless: every coordinate decodes bit-exact (``max_error=0``).
+        embed_model: with ``model``, embed its decoder so the stream decodes on its own
+            (``vcm archive --embed-model``).
+        threads: coding threads (None: every usable core); the bytes do not depend on it.
+    """
+    if model_kind not in MODEL_KINDS:
+        raise InputError(f"--model-kind must be one of {', '.join(MODEL_KINDS)}, got {model_kind!r}")
+    if model is not None and model_kind == "ae":
+        raise InputError("give either -m MODEL or --train / --model-kind ae, not both")
+    if lossless and lossy:
+        raise InputError("--lossless and --lossy contradict each other")
+    if lossless:
+        if max_error is not None and parse_error(max_error, 0, 1, allow_zero=True) != 0:
+            raise InputError("--lossless means a max error of 0: drop --max-error")
+        max_error = 0.0
+    if lossy and max_error is not None:
+        raise InputError("--lossy means no error bound: drop --max-error")
+    latent_target = any(x is not None for x in (mean_error, rate, step)) or lossy
+    if latent_target and model is None and model_kind != "ae":
+        raise InputError("latent-only coding (--lossy, --mean-error, --rate, --step) needs a model: "
+                         "give -m MODEL.vcmm or --model-kind ae")
+    # The settings are checked once, here, before a frame is read or a model trained (a bound
+    # that needs the bounding box, or the default one, is a stand-in of 1 until then).
+    if max_error is None:
+        early_bound = None if latent_target else 1.0
+    else:
+        early_bound = 1.0 if is_share(max_error) else parse_error(max_error, allow_zero=True)
+    coding_params(max_error=early_bound, step=step, mean_error=mean_error, rate=rate, temporal=temporal,
+                  chunk_frames=chunk_frames, threads=threads,
+                  has_model=model is not None or model_kind in ("pca", "ae"))
+    # One pass over the frames for the bounding box, only where the bound depends on it.
+    share = is_share(max_error)
+    lo, hi = seq.bbox() if share or (max_error is None and not latent_target) else (None, None)
+    if max_error is not None:
+        bound = parse_error(max_error, lo, hi, allow_zero=True)
+    else:
+        bound = None if latent_target else default_max_error(lo, hi)
+    embedded = None
+    latent_model = None
+    kind = "none"
+    note = ""
+    if model is not None:
+        model.check_topology(seq.topology, what=seq.name or None)
+        latent_model, kind = BundleModel(model), f"{getattr(model, 'kind', 'ae')} (given)"
+        if embed_model:
+            embedded = model.decoder_only_bytes()
+    elif model_kind in ("pca", "auto") and bound and (
+            model_kind == "pca" or seq.n_frames >= AUTO_MODEL_MIN_FRAMES):
+        bundle, note = choose_pca(seq, bound, force=model_kind == "pca", threads=threads)
+        if bundle is not None:
+            embedded = bundle.decoder_only_bytes()
+            latent_model, kind = BundleModel(bundle), f"pca K={bundle.k} (fitted, embedded)"
+    elif model_kind == "auto" and bound == 0:
+        note = "no model: lossless streams are coded without one"
+    elif model_kind == "auto":
+        note = f"no model: a fitted one pays for its bytes from about {AUTO_MODEL_MIN_FRAMES} frames"
+    elif model_kind == "ae":
+        bundle = train_model(seq.positions, seq.topology, time_budget=time_budget, progress=progress)
+        # The embedded decoder is the compact one (8-bit weights, zlib), and the stream is coded
+        # with exactly it, so the error-bounded residual absorbs what quantisation adds.
+        bundle = bundle.compact(8)
+        embedded = bundle.decoder_only_bytes()
+        latent_model, kind = BundleModel(bundle), "ae (trained, compact 8-bit, embedded)"
+    params = coding_params(
+        max_error=bound, step=step, mean_error=mean_error, rate=rate, temporal=temporal,
+        chunk_frames=chunk_frames, frame_rate=seq.frame_rate, threads=threads,
+        has_model=latent_model is not None,
+    )
+    report = compress(
+        seq.chunks(params.chunk_frames or DEFAULT_CHUNK), latent_model, out, params, topology=seq.topology,
+        embedded_model=embedded, progress=progress, total_frames=seq.n_frames,
+    )
+    return CompressChoice(kind, report, note)
+
+
+def encode_sequence_bytes(seq: MeshSequence, **options: Any) -> tuple[bytes, CompressChoice]:
+    """:func:`compress_sequence` into memory: the stream's bytes and what was decided."""
+    buf = io.BytesIO()
+    choice = compress_sequence(seq, buf, **options)
+    return buf.getvalue(), choice
+
+
+def _sample_frames(seq: MeshSequence, n: int) -> np.ndarray:
+    idx = np.unique(np.linspace(0, seq.n_frames - 1, min(n, seq.n_frames)).round().astype(int))
+    return np.concatenate([seq.read(int(i), int(i) + 1) for i in idx])
+
+
+def choose_pca(seq: MeshSequence, bound: float, force: bool = False,
+               threads: int | None = None) -> tuple[Any | None, str]:
+    """The PCA model (of :data:`PCA_COMPONENTS`) whose estimated stream + model bytes are
+    smallest, or None when no model beats coding without one (unless ``force``).
+
+    The estimate codes one chunk from the middle of the sequence each way and scales it to
+    the whole length, the model counted once; the fit uses up to 512 frames spread over it.
+    """
+    fit_on = _sample_frames(seq, 512)
+    mid = max(0, seq.n_frames // 2 - 32)
+    trial = seq.read(mid, min(seq.n_frames, mid + 64))
+    scale = seq.n_frames / len(trial)
+    params: CodecParams = coding_params(max_error=bound, frame_rate=seq.frame_rate, threads=threads,
+                                        has_model=False)
+
+    def stream_bytes(latent_model) -> int:
+        buf = io.BytesIO()
+        compress(trial, latent_model, buf, params, topology=seq.topology)
+        return len(buf.getvalue())
+
+    none_total = stream_bytes(None) * scale
+    best, best_total, lines = None, math.inf, [f"none ~{none_total / 1024:.0f} KiB"]
+    for k in PCA_COMPONENTS:
+        if k >= len(fit_on):
+            continue
+        bundle = fit_pca(fit_on, seq.topology, k)
+        total = stream_bytes(BundleModel(bundle)) * scale + len(bundle.decoder_only_bytes())
+        lines.append(f"pca K={k} ~{total / 1024:.0f} KiB")
+        if total < best_total:
+            best, best_total = bundle, total
+    note = "estimated totals: " + ", ".join(lines)
+    return (best, note) if force or best_total < none_total else (None, note)
