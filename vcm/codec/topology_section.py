@@ -1,27 +1,45 @@
 """The topology section of a ``.vcm`` stream: the mesh's cells, so a stream decodes alone.
 
-Cells are coded as small integers: the first corner of each cell as the difference from the
-previous cell's first corner, the other corners as differences from their cell's first
-corner (meshes list neighbouring cells near each other), entropy coded with one context per
-corner position. The reader rebuilds the :class:`~vcm.formats.Topology` and checks its hash
-against the stream header's, so a damaged section can never yield a wrong mesh. Byte layout:
-docs/format.md, "Topology section".
+Three codings, the writer keeps the smallest:
+
+* **reference coding** (vcm.codec.connectivity): cells in file order, each corner a shared
+  facet of an earlier cell, a back reference or a new vertex; keeps cell order, corner
+  rotation and vertex indices exactly;
+* **xz** of the raw int32 cells, the fallback that keeps the section at most about what a
+  general-purpose compressor makes of the cells (meshes whose cells are in random order);
+* the **version-2 corner-delta coding** (first corner as the difference from the previous
+  cell's first corner, the others relative to it), which version-2 readers also decode.
+
+The first payload byte tells them apart: a cell kind code (1-5) starts the version-2 layout,
+``0x80 | kind code`` the newer ones, whose next byte names the method. The reader validates
+every count before allocating, rebuilds the :class:`~vcm.formats.Topology` and checks its
+hash against the stream header's, so a damaged section can never yield a wrong mesh. Byte
+layout: docs/format.md, "Topology section", and docs/format-topology.md.
 """
 
 from __future__ import annotations
 
+import lzma
 import struct
 
 import numpy as np
 
+from vcm.codec.connectivity import decode_connectivity, encode_connectivity
 from vcm.codec.entropy import ByteReader, decode_ints, encode_ints
 from vcm.errors import StreamError
 from vcm.formats.topology import CellKind, Topology
 
 #: Most cell corners a section may declare (checked before decoding; docs/security.md).
 MAX_INDICES = 1 << 27
-#: Corner contexts: positions 0..6, then one for the rest (polygons).
+#: Corner contexts of the version-2 coding: positions 0..6, then one for the rest (polygons).
 _N_CTX = 8
+#: High bit of the first payload byte: a coding newer than version 2's; a method byte follows.
+NEW_LAYOUT = 0x80
+METHOD_REFERENCE, METHOD_XZ = 1, 2
+#: The xz fallback is tried in full up to this many corners; above it, on a prefix first.
+_XZ_FULL_LIMIT = 3 << 20
+#: Most memory the xz decoder may use (the writer's preset 6 needs about 9 MiB).
+_XZ_MEMLIMIT = 1 << 26
 
 
 def _corner_positions(topology: Topology) -> np.ndarray:
@@ -42,27 +60,54 @@ def _symbols(flat: np.ndarray, pos: np.ndarray) -> np.ndarray:
     return s
 
 
-def encode_topology(topology: Topology) -> bytes:
-    """The section payload for ``topology``."""
+def _counts(topology: Topology) -> bytes:
+    return struct.pack("<III", topology.n_vertices, topology.n_cells, topology.cells.size)
+
+
+def _sizes_block(topology: Topology) -> bytes:
+    return b"" if topology.sizes is None else encode_ints(topology.sizes.astype(np.int64))
+
+
+def encode_topology_v2(topology: Topology) -> bytes:
+    """The version-2 corner-delta payload (what vcm 0.2 writes and reads)."""
     flat = topology.cells.reshape(-1)
-    pos = _corner_positions(topology)
-    head = struct.pack("<BIII", topology.kind.code, topology.n_vertices, topology.n_cells, flat.size)
-    parts = [head]
-    if topology.sizes is not None:
-        parts.append(encode_ints(topology.sizes.astype(np.int64)))
+    parts = [bytes([topology.kind.code]), _counts(topology), _sizes_block(topology)]
     if flat.size:
+        pos = _corner_positions(topology)
         parts.append(encode_ints(_symbols(flat, pos), np.minimum(pos, _N_CTX - 1), _N_CTX))
     return b"".join(parts)
 
 
-def decode_topology(payload: bytes, n_vertices: int, expected_hash: bytes, what: str) -> Topology:
-    """Rebuild the topology from a section payload; raises :class:`StreamError` if damaged."""
-    r = ByteReader(payload, what=f"{what}: topology section")
-    code, nv, n_cells, n_idx = r.unpack("BIII")
-    try:
-        kind = CellKind.from_code(code)
-    except ValueError:
-        raise StreamError(f"{what}: topology section has an unknown cell kind {code}") from None
+def _xz(raw: bytes) -> bytes:
+    return lzma.compress(raw, format=lzma.FORMAT_XZ, check=lzma.CHECK_NONE, preset=6)
+
+
+def encode_topology_methods(topology: Topology) -> dict[str, bytes]:
+    """Every candidate payload by name (``reference``, ``xz``, ``v2``); xz may be left out of
+    a large mesh whose prefix shows it cannot win."""
+    head = bytes([NEW_LAYOUT | topology.kind.code])
+    counts = _counts(topology) + _sizes_block(topology)
+    out = {"v2": encode_topology_v2(topology)}
+    if topology.cells.size == 0:
+        return out
+    out["reference"] = head + bytes([METHOD_REFERENCE]) + counts + encode_connectivity(topology)
+    raw = topology.cells.astype("<i4").tobytes()
+    best = min(len(v) for v in out.values())
+    if len(raw) > 4 * _XZ_FULL_LIMIT:
+        sample = len(_xz(raw[: 4 * _XZ_FULL_LIMIT])) * (len(raw) / (4 * _XZ_FULL_LIMIT))
+        if sample > 1.1 * best:
+            return out
+    out["xz"] = head + bytes([METHOD_XZ]) + counts + _xz(raw)
+    return out
+
+
+def encode_topology(topology: Topology) -> bytes:
+    """The section payload for ``topology``: the smallest of the codings."""
+    return min(encode_topology_methods(topology).values(), key=len)
+
+
+def _check_counts(r: ByteReader, kind: CellKind, n_vertices: int, what: str):
+    nv, n_cells, n_idx = r.unpack("III")
     if nv != n_vertices or n_idx > MAX_INDICES or n_cells > n_idx:
         raise StreamError(f"{what}: topology section disagrees with the header (corrupt)")
     sizes = None
@@ -72,19 +117,65 @@ def decode_topology(payload: bytes, n_vertices: int, expected_hash: bytes, what:
             raise StreamError(f"{what}: topology section has invalid polygon sizes (corrupt)")
     elif n_cells * kind.corners != n_idx:
         raise StreamError(f"{what}: topology section cell count does not match (corrupt)")
-    if n_idx:
-        if sizes is None:
-            pos = np.tile(np.arange(kind.corners), n_cells)
-        else:
-            pos = np.arange(n_idx) - np.repeat(np.cumsum(sizes) - sizes, sizes)
-        s = decode_ints(r, n_idx, np.minimum(pos, _N_CTX - 1), _N_CTX)
-        first_idx = np.flatnonzero(pos == 0)
-        first = np.cumsum(s[first_idx])
-        owner = np.cumsum(pos == 0) - 1
-        flat = s + first[owner]
-        flat[first_idx] = first
+    return nv, n_cells, n_idx, sizes
+
+
+def _kind(code: int, what: str) -> CellKind:
+    try:
+        return CellKind.from_code(code)
+    except ValueError:
+        raise StreamError(f"{what}: topology section has an unknown cell kind {code}") from None
+
+
+def _decode_v2(r: ByteReader, kind: CellKind, n_cells: int, n_idx: int, sizes) -> np.ndarray:
+    if not n_idx:
+        return np.zeros(0, np.int64)
+    if sizes is None:
+        pos = np.tile(np.arange(kind.corners), n_cells)
     else:
-        flat = np.zeros(0, np.int64)
+        pos = np.arange(n_idx) - np.repeat(np.cumsum(sizes) - sizes, sizes)
+    s = decode_ints(r, n_idx, np.minimum(pos, _N_CTX - 1), _N_CTX)
+    first_idx = np.flatnonzero(pos == 0)
+    first = np.cumsum(s[first_idx])
+    owner = np.cumsum(pos == 0) - 1
+    flat = s + first[owner]
+    flat[first_idx] = first
+    return flat
+
+
+def _decode_xz(r: ByteReader, n_idx: int, what: str) -> np.ndarray:
+    data = bytes(r.take(r.remaining()))
+    d = lzma.LZMADecompressor(format=lzma.FORMAT_XZ, memlimit=_XZ_MEMLIMIT)
+    try:
+        raw = d.decompress(data, max_length=4 * n_idx)  # corrupt data cannot expand past n_idx
+    except lzma.LZMAError as e:
+        raise StreamError(f"{what}: topology section has corrupt xz data ({e})") from None
+    if len(raw) != 4 * n_idx or not d.eof or d.unused_data:
+        raise StreamError(f"{what}: topology section's xz data has the wrong length (corrupt)")
+    return np.frombuffer(raw, "<i4").astype(np.int64)
+
+
+def decode_topology(payload: bytes, n_vertices: int, expected_hash: bytes, what: str) -> Topology:
+    """Rebuild the topology from a section payload; raises :class:`StreamError` if damaged."""
+    r = ByteReader(payload, what=f"{what}: topology section")
+    tag = r.u8()
+    method = 0
+    if tag & NEW_LAYOUT:
+        kind = _kind(tag & ~NEW_LAYOUT, what)
+        method = r.u8()
+        if method not in (METHOD_REFERENCE, METHOD_XZ):
+            raise StreamError(f"{what}: topology section has an unknown coding method {method}")
+    else:
+        kind = _kind(tag, what)
+    nv, n_cells, n_idx, sizes = _check_counts(r, kind, n_vertices, what)
+    if method == 0:
+        flat = _decode_v2(r, kind, n_cells, n_idx, sizes)
+    elif not n_idx:
+        raise StreamError(f"{what}: topology section codes no cells with a method (corrupt)")
+    elif method == METHOD_REFERENCE:
+        flat = decode_connectivity(r, kind, n_cells, n_idx, sizes, f"{what}: topology section")
+    else:
+        flat = _decode_xz(r, n_idx, what)
     if r.remaining():
         raise StreamError(f"{what}: topology section has trailing bytes (corrupt)")
     if flat.size and (flat.min() < 0 or flat.max() >= nv):
