@@ -56,7 +56,7 @@ def caches(tmp_path: Path) -> dict[str, Path]:
 def test_archive_groups_by_topology_verifies_and_resumes(caches, tmp_path: Path) -> None:
     out = tmp_path / "archive"
     args = ["archive", caches["shot_a"], caches["shot_b"], caches["flag"], caches["broken"],
-            "-o", out, "--time-budget", "4", "--config", tmp_path / "light.json"]
+            "-o", out, "--time-budget", "4", "--config", tmp_path / "light.json", "--model-kind", "ae"]
     code, stdout, err = run(*args)
     # The NaN cache fails alone (exit 2, one line naming it); the others are archived.
     assert code == 2, (stdout, err)
@@ -64,7 +64,8 @@ def test_archive_groups_by_topology_verifies_and_resumes(caches, tmp_path: Path)
     assert len(failed) == 1 and "broken.npz" in failed[0] and "NaN" in failed[0], err
     assert not (out / "broken.vcm").exists()
     manifest = json.loads((out / "manifest.json").read_text())
-    assert manifest["format"] == "vcm-archive" and manifest["version"] == 1
+    assert manifest["format"] == "vcm-archive" and manifest["version"] == 2
+    assert {row["kind"] for row in manifest["topologies"].values()} == {"ae"}
     entries = {e["name"]: e for e in manifest["entries"]}
     assert set(entries) == {"shot_a", "shot_b", "flag"}
     # Two topologies, two trained models; the shots share one.
@@ -100,7 +101,8 @@ def test_archive_groups_by_topology_verifies_and_resumes(caches, tmp_path: Path)
     np.savez(caches["flag"], positions=fp, faces=ff)
     # (Its archived model has no encoder, so the flag topology gets a new model.)
     code, stdout, err = run("archive", caches["flag"], caches["shot_a"], "-o", out,
-                            "--time-budget", "2", "--config", tmp_path / "light.json")
+                            "--time-budget", "2", "--config", tmp_path / "light.json",
+                            "--model-kind", "ae")
     assert code == 0 and "1 archived, 1 unchanged" in stdout, (stdout, err)
     assert "1 model(s) trained" in stdout and "has no encoder" in err, (stdout, err)
     entries = {e["name"]: e for e in json.loads((out / "manifest.json").read_text())["entries"]}
@@ -110,7 +112,8 @@ def test_archive_groups_by_topology_verifies_and_resumes(caches, tmp_path: Path)
 def test_archive_keep_encoders_adds_caches_without_training(caches, tmp_path: Path) -> None:
     out = tmp_path / "archive"
     code, stdout, err = run("archive", caches["flag"], "-o", out, "--keep-encoders",
-                            "--time-budget", "2", "--config", tmp_path / "light.json")
+                            "--time-budget", "2", "--config", tmp_path / "light.json",
+                            "--model-kind", "ae")
     assert code == 0 and "1 model(s) trained" in stdout, (stdout, err)
     fp, ff = flag_sequence(frames=25)
     other = tmp_path / "flag_take2.npz"
@@ -165,7 +168,7 @@ def test_archive_names_are_readable_and_unique() -> None:
 
 # --------------------------------------------------------------------------- failures, locks, crashes
 def light(tmp_path: Path) -> list[str]:
-    return ["--config", str(tmp_path / "light.json")]
+    return ["--config", str(tmp_path / "light.json"), "--model-kind", "ae"]
 
 
 def vcm_process(*args, stderr) -> subprocess.Popen:
@@ -257,10 +260,12 @@ def test_a_model_written_before_a_crash_is_reused(caches, tmp_path: Path) -> Non
     out = tmp_path / "archive"
     (out / "models").mkdir(parents=True)
     # What a run leaves when it dies right after training: the model files, no manifest.
-    settings = tasks.Settings(epochs=1, config=json.loads((tmp_path / "light.json").read_text()))
+    settings = tasks.Settings(epochs=1, config=json.loads((tmp_path / "light.json").read_text()),
+                              model_kind="ae")
     topo = read_sequence(caches["flag"]).topology.hash()
-    res = tasks.fit_model(topo, [str(caches["flag"])], str(out), settings)
-    assert res["ok"], res
+    res = tasks.choose_model_task(topo, [(str(caches["flag"]), "flag", [1, 2, 3])], str(out),
+                                  settings)
+    assert res["ok"] and res["kind"] == "ae", res
     assert not (out / "manifest.json").exists() and (out / res["encoder"]).is_file()
     code, stdout, err = run("archive", caches["flag"], "-o", out)
     assert code == 0, err

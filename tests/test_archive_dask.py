@@ -73,7 +73,7 @@ def test_local_cluster_gives_the_in_process_archive(caches, grid_model, tmp_path
     from vcm.models.bundle import ModelBundle
 
     srcs = [caches["shot_a"], caches["shot_b"], caches["grid"]]
-    opts = dict(models=[grid_model], epochs=2, config=LIGHT)
+    opts = dict(models=[grid_model], epochs=2, config=LIGHT, model_kind="ae")
     # The same torch threads here as on the workers, so that seeded training does the same
     # arithmetic.
     threads = torch.get_num_threads()
@@ -102,7 +102,7 @@ def test_local_cluster_gives_the_in_process_archive(caches, grid_model, tmp_path
     assert ma.decoder_hash == mb.decoder_hash and ea["model"] == eb["model"]
 
     def comparable(e: dict) -> dict:
-        return {k: v for k, v in e.items() if k != "seconds"}
+        return {k: v for k, v in e.items() if k not in ("seconds", "verify_seconds")}
 
     assert [comparable(e) for e in a["entries"]] == [comparable(e) for e in b["entries"]]
     for x, y in zip(a["entries"], b["entries"], strict=True):

@@ -1,9 +1,12 @@
-"""Batch archival of mesh-sequence caches: one model per topology, one verified stream per cache.
+"""Batch archival of mesh-sequence caches: a model per topology only where it pays, one
+verified stream per cache.
 
 This is the application layer behind ``vcm archive``: it composes :mod:`vcm.formats` (reading
-caches), :mod:`vcm.models` (training or loading one autoencoder per topology) and
-:mod:`vcm.codec` (error-bounded streams), and keeps a manifest so that a rerun only does what
-is missing. Guarantees, in order of importance:
+caches) and the pipeline layer (:mod:`vcm.pipeline`: compression and model loading;
+:mod:`vcm.model_choice`: whether a topology gets no model, PCA or an autoencoder, by the
+estimated total of streams + model), and keeps a manifest so that a rerun only does what
+is missing. It imports neither :mod:`vcm.models` nor :mod:`vcm.codec`. Guarantees, in order of
+importance:
 
 - **nothing is lost**: sources are only read; a stream is recorded in the manifest only after
   it was decoded again and every coordinate compared with the source (within the bound), and
@@ -17,15 +20,18 @@ is missing. Guarantees, in order of importance:
 - **one bad cache does not stop the batch**: its error (a reader that calls ``sys.exit``
   included) is recorded in the manifest's ``failed`` and the others go on.
 
-The work is split into tasks (:mod:`vcm.archive.tasks`: open a source, fit one model per new
-topology, compress + verify one cache) that run in this process or on a dask.distributed
+- **never larger than plain streams by choice**: a model is stored only when the estimate says
+  it makes the topology's total smaller than self-contained model-free streams.
+
+The work is split into tasks (:mod:`vcm.archive.tasks`: open a source, choose the model of a
+new topology, compress + verify one cache) that run in this process or on a dask.distributed
 cluster (:mod:`vcm.archive.dask_pool`); only this process writes the manifest.
 
-Layout of an archive directory (``manifest.json`` is specified in docs/format.md §5)::
+Layout of an archive directory (``manifest.json`` is specified in docs/format-archive.md)::
 
     ARCHIVE/manifest.json
     ARCHIVE/.lock                           held by the run working on the archive
-    ARCHIVE/models/<model hash[:16]>.vcmm   one per topology (unless given with models=...)
+    ARCHIVE/models/<model hash[:16]>.vcmm   one per topology where a model pays
     ARCHIVE/<name>.vcm                      one per cache
 """
 
@@ -46,10 +52,11 @@ from vcm.archive.manifest import (
     load_manifest,
     source_signature,
 )
-from vcm.archive.tasks import CHUNK, TRAIN_BYTES_CAP
+from vcm.archive.tasks import CHUNK
+from vcm.model_choice import MODEL_KINDS, TRAIN_BYTES_CAP
 
 __all__ = [
-    "CHUNK", "DEFAULT_MAX_ERROR_PERCENT", "GENERIC_STEMS", "MANIFEST",
+    "CHUNK", "DEFAULT_MAX_ERROR_PERCENT", "GENERIC_STEMS", "MANIFEST", "MODEL_KINDS",
     "MANIFEST_FORMAT", "MANIFEST_VERSION", "TRAIN_BYTES_CAP", "ArchiveEntry", "ArchiveResult",
     "FailedEntry", "archive", "archive_lock", "archive_name", "load_manifest",
     "source_signature",

@@ -19,7 +19,7 @@ from vcm.archive.tasks import failure_reason, probe_worker
 from vcm.errors import VcmError
 
 #: Dask runs higher priorities first: training is the long pole, so it starts first.
-_PRIORITY = {"inspect": 20, "fit": 10, "compress": 0}
+_PRIORITY = {"inspect": 20, "choose": 10, "compress": 0}
 #: How long to wait for a scheduler to answer and to have at least one worker.
 CONNECT_TIMEOUT = 60
 
@@ -110,7 +110,7 @@ class DaskPool:
                            "paths; " + "; ".join(problems[:3]) + more)
 
     def submit(self, kind: str, tag: Any, fn: Callable[..., dict], *args: Any) -> None:
-        resources = {"GPU": 1} if kind == "fit" and self.gpu else None
+        resources = {"GPU": 1} if kind == "choose" and self.gpu else None
         fut = self.client.submit(fn, *args, key=f"vcm-{kind}-{uuid.uuid4().hex}", pure=False,
                                  retries=1, priority=_PRIORITY[kind], resources=resources)
         self._tags[fut.key] = tag

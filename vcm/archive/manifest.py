@@ -1,4 +1,4 @@
-"""The archive manifest (docs/format.md §5) and the lock that gives one run the folder.
+"""The archive manifest (docs/format-archive.md) and the lock that gives one run the folder.
 
 The manifest is the archive's only index: an entry exists only for a verified stream. It is
 written by one process (the client of a distributed run, never a worker), atomically, and
@@ -24,7 +24,12 @@ from vcm.formats import atomic_write
 
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "vcm-archive"
-MANIFEST_VERSION = 1
+MANIFEST_VERSION = 2
+#: Versions this reader understands (1: every entry has a model, no ``topologies``).
+READABLE_VERSIONS = (1, 2)
+#: ``kind`` of a row of ``topologies``: chosen by estimate or forced (none, pca, ae), or a
+#: model given with ``-m`` / found in the archive (given).
+TOPOLOGY_KINDS = ("none", "pca", "ae", "given")
 #: The lock file a run holds (``flock``) while it works on an archive folder.
 LOCK = ".lock"
 
@@ -50,6 +55,8 @@ class ArchiveEntry:
     bbox_diagonal: float
     seconds: float
     verified: bool = True
+    #: Seconds of the verifying decode (part of ``seconds``); absent in version 1.
+    verify_seconds: float = 0.0
 
 
 @dataclass
@@ -85,7 +92,7 @@ def load_manifest(directory: str | os.PathLike[str]) -> dict[str, Any]:
     path = os.path.join(directory, MANIFEST)
     if not os.path.exists(path):
         return {"format": MANIFEST_FORMAT, "version": MANIFEST_VERSION, "models": {},
-                "entries": [], "failed": []}
+                "topologies": {}, "entries": [], "failed": []}
     try:
         with open(path) as f:
             data = json.load(f)
@@ -93,13 +100,17 @@ def load_manifest(directory: str | os.PathLike[str]) -> dict[str, Any]:
         raise InputError(f"cannot read archive manifest ({exc})", path) from None
     if not isinstance(data, dict) or data.get("format") != MANIFEST_FORMAT:
         raise InputError("not a vcm archive manifest", path)
-    if data.get("version") != MANIFEST_VERSION:
+    if data.get("version") not in READABLE_VERSIONS:
         raise InputError(f"archive manifest version {data.get('version')} is not supported "
-                         f"(this vcm reads version {MANIFEST_VERSION})", path)
+                         f"(this vcm reads versions {', '.join(map(str, READABLE_VERSIONS))})", path)
     try:
-        if not isinstance(data.get("models", {}), dict):
-            raise TypeError("models must be an object")
-        data.setdefault("models", {})
+        for key in ("models", "topologies"):
+            if not isinstance(data.get(key, {}), dict):
+                raise TypeError(f"{key} must be an object")
+            data.setdefault(key, {})
+        for topo, row in data["topologies"].items():
+            if not isinstance(row, dict) or row.get("kind") not in TOPOLOGY_KINDS:
+                raise TypeError(f"topology {str(topo)[:16]} has no valid kind")
         data["entries"] = _rows(data, "entries", ArchiveEntry)
         data["failed"] = _rows(data, "failed", FailedEntry)
     except TypeError as exc:
@@ -108,8 +119,10 @@ def load_manifest(directory: str | os.PathLike[str]) -> dict[str, Any]:
 
 
 def save_manifest(directory: str, models: dict[str, str], entries: Iterable[ArchiveEntry],
-                  failed: Iterable[FailedEntry]) -> None:
-    """Merge this run's ``models``, ``entries`` and ``failed`` rows into the manifest on disk
+                  failed: Iterable[FailedEntry],
+                  topologies: dict[str, dict[str, Any]] | None = None) -> None:
+    """Merge this run's ``models``, ``topologies`` (the model choice per topology),
+    ``entries`` and ``failed`` rows into the manifest on disk
     (read again now) and write it atomically. A source archived now leaves ``failed``; a
     source that failed now keeps an older verified entry (its stream is still valid)."""
     current = load_manifest(directory)
@@ -121,7 +134,9 @@ def save_manifest(directory: str, models: dict[str, str], entries: Iterable[Arch
     bad.update({f.source: f for f in failed})
     for src in ours:
         bad.pop(src, None)
+    merged_topologies = {**current["topologies"], **(topologies or {})}
     data = {"format": MANIFEST_FORMAT, "version": MANIFEST_VERSION, "models": merged_models,
+            "topologies": dict(sorted(merged_topologies.items())),
             "entries": [asdict(e) for e in sorted(merged.values(), key=lambda e: e.name)],
             "failed": [asdict(f) for f in sorted(bad.values(), key=lambda f: f.source)]}
     with atomic_write(os.path.join(directory, MANIFEST), "w") as f:

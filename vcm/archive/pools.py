@@ -3,7 +3,7 @@ dask.distributed cluster (:mod:`vcm.archive.dask_pool`).
 
 A pool takes ``submit(kind, tag, fn, *args)`` and hands results back from :meth:`results` as
 ``(tag, result dict)`` in the order they finish; tasks may be submitted while iterating.
-``kind`` is ``"inspect"``, ``"fit"`` or ``"compress"``.
+``kind`` is ``"inspect"``, ``"choose"`` or ``"compress"``.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ class Pool(Protocol):
 
 #: In-process order: finish the caches of a topology whose model is ready before training the
 #: next one (an interrupted batch then keeps whole topologies).
-_LOCAL_ORDER = {"inspect": 0, "compress": 1, "fit": 2}
+_LOCAL_ORDER = {"inspect": 0, "compress": 1, "choose": 2}
 
 
 class InProcessPool:

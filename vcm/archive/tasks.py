@@ -1,5 +1,5 @@
-"""The units of work of a batch: inspect a source, fit a model for a topology, compress and
-verify one cache, probe a worker.
+"""The units of work of a batch: inspect a source, choose (and fit) the model of a topology,
+compress and verify one cache, probe a worker.
 
 Each runs the same way in-process and on a Dask worker: plain picklable arguments in, a plain
 dict out (``{"ok": True, ...}`` or ``{"ok": False, "reason": one line}``), never raising for
@@ -10,6 +10,7 @@ Messages go to ``log`` when given, else into the result's ``"log"`` list for the
 
 from __future__ import annotations
 
+import inspect
 import os
 import time
 import uuid
@@ -22,15 +23,11 @@ import numpy as np
 from vcm.errors import InputError, VcmError
 from vcm.formats import MeshSequence, atomic_write, read_sequence
 from vcm.formats.sequence import DEFAULT_CHUNK
+from vcm.model_choice import choose_model, measure_stream, verify_stream
+from vcm.pipeline import compress_sequence, parse_error, resolve_model
 
 #: Frames per stream chunk (and per verification block).
 CHUNK = DEFAULT_CHUNK
-#: Cap on the frames a topology's model is trained on (bytes of float32 positions).
-TRAIN_BYTES_CAP = 512 * 2**20
-#: Architecture of the models ``archive`` trains when none is given: a compact network
-#: (``basis_size`` 8, at most 12 neighbours, narrow channels). The streams are error-bounded,
-#: so a weaker model costs some residual bits, while the decoder is stored once per topology
-#: and at the default architecture outweighs the streams of a few caches (docs/archive.md).
 
 
 @dataclass(frozen=True)
@@ -43,6 +40,11 @@ class Settings:
     time_budget: float | None = None
     epochs: int | None = None
     config: dict[str, Any] | None = None
+    #: ``auto`` (by estimated total), ``none``, ``pca`` or ``ae`` (vcm.model_choice).
+    model_kind: str = "auto"
+    #: Threads of the codec (None: all usable cores); lossless: bit-exact float32 streams.
+    threads: int | None = None
+    lossless: bool = False
     embed_model: bool = False
     keep_encoders: bool = False
     #: torch threads for training on a worker (None: leave the process's setting alone).
@@ -96,72 +98,86 @@ def inspect_source(source: str, settings: Settings,
         return {"ok": False, "reason": failure_reason(err)}
 
 
-# --------------------------------------------------------------------------- fit
-def training_frames(sources: Sequence[str], settings: Settings
-                    ) -> tuple[np.ndarray | None, Any, dict[str, str]]:
-    """Frames of all caches of one topology, evenly thinned to :data:`TRAIN_BYTES_CAP`, the
-    topology, and ``{source: error}`` for caches that could not be read (left out)."""
-    seqs, bad = [], {}
-    for src in sources:
-        try:
-            seqs.append((src, open_source(src, settings.topology)))
-        except VcmError as err:
-            bad[src] = str(err)
-    if not seqs:
-        return None, None, bad
-    total = sum(s.n_frames for _, s in seqs)
-    cap = max(16, TRAIN_BYTES_CAP // (seqs[0][1].n_vertices * 12))
-    stride = max(1, -(-total // cap))
-    parts = []
-    for src, s in seqs:
-        mine = []
-        try:
-            for start, block in s.chunks(256):
-                keep = [i for i in range(len(block)) if (start + i) % stride == 0]
-                mine.append(block[keep])
-        except (Exception, SystemExit) as err:
-            bad[src] = failure_reason(err)
-            continue
-        parts.extend(mine)
-    return (np.concatenate(parts) if parts else None), seqs[0][1].topology, bad
+# --------------------------------------------------------------------------- choose
+def _bound(seq: MeshSequence, settings: Settings) -> tuple[float, float]:
+    """The cache's error bound (0.0 when lossless) and its bounding-box diagonal."""
+    lo, hi = seq.bbox()
+    diag = float(np.linalg.norm(np.asarray(hi, np.float64) - np.asarray(lo, np.float64)))
+    if settings.lossless:
+        return 0.0, diag
+    if settings.max_error is not None:
+        return float(settings.max_error), diag
+    bound = parse_error(f"{settings.max_error_percent!r}%", lo, hi)
+    if bound is None or not bound > 0:
+        raise InputError("cannot derive an error bound from a zero-size bounding box; give "
+                         "max_error", seq.name or None)
+    return bound, diag
 
 
-def fit_model(topology_hash: str, sources: Sequence[str], directory: str, settings: Settings,
-              log: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Train the model for one topology on the frames of its caches and write it: first the
-    full bundle to :func:`encoder_file` (what a rerun after a crash reuses), then
-    ``models/<model hash[:16]>.vcmm`` (decoder only unless ``keep_encoders``)."""
+def choose_model_task(topology_hash: str, members: Sequence[tuple[str, str, list[int]]],
+                      directory: str, settings: Settings,
+                      log: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Decide the model of one topology (:func:`vcm.model_choice.choose_model`) over the caches
+    ``members`` (``(source, name, signature)``, the first the largest): that cache is archived
+    first without a model (its stream is the measurement, and is kept when no model wins);
+    a chosen model is written to ``models/`` (and its encoder to :func:`encoder_file`).
+
+    Result: ``kind``, ``model`` / ``encoder`` (paths relative to the archive, None for none),
+    ``estimates``, ``summary``, ``entry`` (the first cache's model-free manifest row) or, when
+    that cache failed, ``failed_source`` and ``reason`` (the client tries the next one)."""
     say, lines = _collector(log)
+    source, name, signature = members[0]
+    first = compress_cache(source, name, topology_hash, None, "", signature, directory, settings,
+                           log=say)
+    if not first["ok"]:
+        return {"ok": False, "failed_source": source, "reason": first["reason"], "log": lines}
     try:
-        frames, topo, unreadable = training_frames(sources, settings)
-        if frames is None:
-            return {"ok": False, "reason": "none of its caches could be read",
-                    "unreadable": unreadable, "log": lines}
-        if topo.hash() != topology_hash:
-            raise VcmError("the caches changed while the batch ran (another topology now)")
-        if settings.torch_threads:
-            import torch
+        seq = open_source(source, settings.topology)
+        sources, counts = [source], [seq.n_frames]
+        for src, _, _ in members[1:]:
+            try:
+                sources.append(src)
+                counts.append(open_source(src, settings.topology).n_frames)
+            except VcmError:
+                sources.pop()  # it fails alone in its own compress task
 
-            torch.set_num_threads(settings.torch_threads)
-        from vcm.models.config import ModelConfig
-        from vcm.models.training import train
+        def sample(indices: Sequence[list[int]]) -> np.ndarray:
+            # One cache open at a time: memory is the frames asked for, not the caches.
+            parts = []
+            for src, idx in zip(sources, indices, strict=True):
+                if idx:
+                    s = seq if src == source else open_source(src, settings.topology)
+                    parts.extend(s.read(i, i + 1) for i in idx)
+            return np.concatenate(parts)
 
-        say(f"training a model for topology {topology_hash[:12]} ({frames.shape[1]} vertices) "
-            f"on {len(frames)} frames of {len(sources) - len(unreadable)} cache(s)")
-        cfg = ModelConfig.from_dict(settings.config or {})  # the ModelConfig defaults
-        t0 = time.perf_counter()
-        bundle = train(frames, topo, cfg, epochs=settings.epochs, time_budget=settings.time_budget,
-                       progress=False, float16=True, log=say)
-        if settings.epochs is not None:  # reproducible: the same bytes on every worker and run
-            bundle = bundle.without_timings()
-        encoder_rel = encoder_file(topology_hash)
-        bundle.save(os.path.join(directory, encoder_rel))
-        rel = os.path.join("models", f"{bundle.decoder_hash[:16]}.vcmm")
-        write_model_file(bundle, os.path.join(directory, rel), settings.keep_encoders)
-        return {"ok": True, "model": rel, "encoder": encoder_rel, "unreadable": unreadable,
-                "seconds": round(time.perf_counter() - t0, 1), "log": lines}
+        sizes = measure_stream(os.path.join(directory, first["entry"]["stream"]))
+        trial = seq.read(sizes.trial_first, sizes.trial_first + sizes.trial_frames)
+        bound = float(first["entry"]["max_error_bound"])
+        choice = choose_model(seq.topology, counts, sample, sizes, trial, bound,
+                              frame_rate=seq.frame_rate, model_kind=settings.model_kind,
+                              config=settings.config, epochs=settings.epochs,
+                              time_budget=settings.time_budget, torch_threads=settings.torch_threads,
+                              threads=settings.threads, log=say)
+        out: dict[str, Any] = {"ok": True, "kind": choice.kind, "model": None, "encoder": None,
+                               "estimates": [e.to_dict() for e in choice.estimates],
+                               "summary": choice.summary(), "entry": first["entry"],
+                               "seconds": choice.seconds_training, "log": lines}
+        if choice.model is not None:
+            bundle = choice.model
+            rel = os.path.join("models", f"{bundle.decoder_hash[:16]}.vcmm")
+            if choice.kind == "ae":
+                # The full bundle first: what a rerun after a crash reuses.
+                encoder_rel = encoder_file(topology_hash)
+                bundle.save(os.path.join(directory, encoder_rel))
+                write_model_file(bundle, os.path.join(directory, rel), settings.keep_encoders)
+                out["encoder"] = encoder_rel
+            else:  # a PCA bundle encodes as well as it decodes: one file
+                bundle.save(os.path.join(directory, rel))
+                out["encoder"] = rel
+            out["model"] = rel
+        return out
     except (Exception, SystemExit) as err:
-        return {"ok": False, "reason": failure_reason(err), "unreadable": {}, "log": lines}
+        return {"ok": False, "reason": failure_reason(err), "log": lines}
 
 
 def write_model_file(bundle: Any, path: str, keep_encoder: bool) -> None:
@@ -179,54 +195,44 @@ _BUNDLES: dict[tuple[str, int, int], Any] = {}
 
 def load_bundle(path: str) -> Any:
     """A bundle, loaded once per process (a worker compresses many caches with one model)."""
-    from vcm.models.bundle import ModelBundle
-
     st = os.stat(path)
     key = (os.path.abspath(path), st.st_mtime_ns, st.st_size)
     if key not in _BUNDLES:
         while len(_BUNDLES) >= 2:
             _BUNDLES.pop(next(iter(_BUNDLES)))
-        _BUNDLES[key] = ModelBundle.load(path)
+        _BUNDLES[key] = resolve_model(path)
     return _BUNDLES[key]
 
 
-def compress_stream(seq: MeshSequence, bundle: Any, path: str, bound: float,
+def _optional(fn: Callable[..., Any], **kwargs: Any) -> dict[str, Any]:
+    """The keyword arguments ``fn`` accepts (``threads``, ``lossless`` land in the pipeline in
+    steps; until one has, it is left out)."""
+    accepted = inspect.signature(fn).parameters
+    return {k: v for k, v in kwargs.items() if k in accepted}
+
+
+def compress_stream(seq: MeshSequence, bundle: Any | None, path: str, bound: float,
                     settings: Settings) -> Any:
-    """The one call into compression (through :mod:`vcm.pipeline`, like `vcm compress -m`): an
-    error-bounded stream of ``seq`` at ``path``; returns the codec's report (``bpvf``,
-    ``mean_error``)."""
-    from vcm.pipeline import compress_sequence
-
-    return compress_sequence(seq, path, model=bundle, max_error=float(bound), chunk_frames=CHUNK,
-                             embed_model=settings.embed_model).report
-
-
-def verify_stream(path: str, bundle: Any, seq: MeshSequence) -> float:
-    """Decode the whole stream again and return the largest coordinate error vs the source."""
-    from vcm.codec import open_stream
-
-    worst = 0.0
-    # The stream was written with CHUNK-frame chunks, so its blocks line up with the source's.
-    decoded = open_stream(path).frames(bundle.decode, topology=bundle.topology)
-    for start, block in seq.chunks(CHUNK):
-        start2, dec = next(decoded, (None, None))
-        if start != start2 or dec.shape != block.shape:
-            raise VcmError("verification failed: the stream's frames do not line up with the "
-                           "source", seq.name)
-        worst = max(worst, float(np.abs(dec.astype(np.float64) - block).max(initial=0.0)))
-    if next(decoded, None) is not None:
-        raise VcmError("verification failed: the stream has more frames than the source",
-                       seq.name)
-    return worst
+    """The one call into compression (through :mod:`vcm.pipeline`, as `vcm compress` does): an
+    error-bounded stream of ``seq`` at ``path`` (lossless when ``bound`` is 0), with ``bundle``
+    or no model; returns the codec's report (``bpvf``, ``mean_error``)."""
+    extra = _optional(compress_sequence, threads=settings.threads, lossless=settings.lossless)
+    if settings.lossless and "lossless" not in extra:
+        raise InputError("lossless archiving needs a codec with lossless streams (not in this vcm)")
+    return compress_sequence(seq, path, model=bundle, model_kind="none",
+                             max_error=None if settings.lossless else float(bound),
+                             chunk_frames=CHUNK,
+                             embed_model=settings.embed_model and bundle is not None,
+                             **extra).report
 
 
-def compress_cache(source: str, name: str, topology_hash: str, encoder_path: str, model_rel: str,
-                   signature: list[int], directory: str, settings: Settings,
+def compress_cache(source: str, name: str, topology_hash: str, encoder_path: str | None,
+                   model_rel: str, signature: list[int], directory: str, settings: Settings,
                    log: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Compress one cache into ``directory/<name>.vcm`` with the bundle at ``encoder_path``,
-    decode it again and compare with the source; the result's ``entry`` is the manifest row.
-    The stream is written under a temporary name and takes its place only once verified, so
-    an older verified stream is never replaced by a bad one."""
+    """Compress one cache into ``directory/<name>.vcm`` with the bundle at ``encoder_path``
+    (None: no model), decode it again and compare with the source; the result's ``entry`` is
+    the manifest row. The stream is written under a temporary name and takes its place only
+    once verified, so an older verified stream is never replaced by a bad one."""
     say, lines = _collector(log)
     stream_rel = f"{name}.vcm"
     final = os.path.join(directory, stream_rel)
@@ -237,17 +243,14 @@ def compress_cache(source: str, name: str, topology_hash: str, encoder_path: str
         if seq.topology.hash() != topology_hash:
             raise InputError("the cache changed while the batch ran (another topology now)",
                              source)
-        bundle = load_bundle(encoder_path)
-        lo, hi = seq.bbox()
-        diag = float(np.linalg.norm(hi - lo))
-        bound = (settings.max_error if settings.max_error is not None
-                 else settings.max_error_percent / 100 * diag)
-        if not bound > 0:
-            raise InputError("cannot derive an error bound from a zero-size bounding box; give "
-                             "max_error", source)
-        say(f"{name}: {seq.n_frames} frames x {seq.n_vertices} vertices, bound {bound:.4g}")
+        bundle = load_bundle(encoder_path) if encoder_path else None
+        bound, diag = _bound(seq, settings)
+        say(f"{name}: {seq.n_frames} frames x {seq.n_vertices} vertices, "
+            + ("lossless" if settings.lossless else f"bound {bound:.4g}")
+            + (f", model {model_rel}" if model_rel else ", no model"))
         report = compress_stream(seq, bundle, tmp, bound, settings)
-        worst = verify_stream(tmp, bundle, seq)
+        t1 = time.perf_counter()
+        worst = verify_stream(tmp, bundle, seq, threads=settings.threads)
         if not worst <= bound * (1 + 1e-6):
             raise VcmError(f"verification failed: decoded error {worst:.4g} exceeds the bound "
                            f"{bound:.4g}; stream removed", source)
@@ -258,7 +261,8 @@ def compress_cache(source: str, name: str, topology_hash: str, encoder_path: str
                  "frames": seq.n_frames, "vertices": seq.n_vertices, "source_bytes": signature[1],
                  "stream_bytes": size, "bpvf": report.bpvf, "max_error_bound": bound,
                  "max_error": worst, "mean_error": report.mean_error, "bbox_diagonal": diag,
-                 "seconds": round(time.perf_counter() - t0, 2), "verified": True}
+                 "seconds": round(time.perf_counter() - t0, 2),
+                 "verify_seconds": round(time.perf_counter() - t1, 2), "verified": True}
         return {"ok": True, "entry": entry, "log": lines}
     except (Exception, SystemExit) as err:
         return {"ok": False, "reason": failure_reason(err), "log": lines}

@@ -1,0 +1,358 @@
+"""Which model a topology's frames should be coded with: none, PCA or the autoencoder.
+
+Part of the pipeline layer (like :mod:`vcm.pipeline`): it composes :mod:`vcm.models` (PCA fit,
+autoencoder training) and :mod:`vcm.codec` (trial coding, stream reading) so that callers
+(``vcm archive``; later ``vcm compress --model-kind auto``) import neither.
+
+The question is answered with **self-contained totals**: over all the frames of a topology that
+will be coded (possibly many caches), the bytes of the streams plus the bytes of the model,
+stored once. The measured starting point is a real stream without a model (in the archive,
+that of the largest cache, which is kept when no model wins):
+
+- ``none``: that stream's chunk payload per frame scaled to every cache's frame count, plus
+  each stream's fixed part (header, topology section, index);
+- a model: its decoder bytes once, plus the same payload scaled by the ratio of one trial chunk
+  coded with the model to the same chunk coded without (read from the real stream's index),
+  with each stream's fixed part less the topology section (the model carries the mesh);
+- before anything is fitted, a **floor** on the model's bytes (what any PCA bundle, resp. any
+  compact autoencoder decoder, of this mesh must hold) against the most it could save (the
+  whole estimated payload plus the topology sections) decides whether fitting can pay at all,
+  so small topologies never pay for a fit, and the autoencoder is trained only where it can.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import math
+import os
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from vcm.codec import CodecParams, compress, open_stream
+from vcm.errors import InputError, VcmError
+from vcm.formats import MeshSequence, Topology
+from vcm.pipeline import BundleModel
+
+#: ``model_kind`` values: decide by estimate, or force one.
+MODEL_KINDS = ("auto", "none", "pca", "ae")
+#: PCA sizes tried in this order, until one more no longer lowers the estimated total.
+PCA_COMPONENTS = (8, 16, 32)
+#: Frames a PCA basis is fitted on at most (spread evenly over the topology's caches).
+PCA_FIT_FRAMES = 256
+#: Floor on the bytes a 12-bit zlib-coded PCA basis value costs (measured 1.2-1.5 bytes on the
+#: shared sets; the floor errs on the side of trying a fit).
+PCA_BYTES_PER_VALUE_FLOOR = 0.5
+#: Floor on the compact (8-bit) autoencoder decoder per vertex: its linear path alone holds a
+#: basis of (latent values) x 3V weights. Measured 280 bytes per vertex on dance (1.98 MB, 7,061
+#: vertices, docs/codec.md); the floor is a third of that, so training is tried wherever a
+#: decoder of that size could pay.
+AE_DECODER_FLOOR_BYTES_PER_VERTEX = 100
+#: Training budget of the autoencoder: seconds per million vertex-frames that will use it,
+#: within [AE_MIN_SECONDS, the caller's cap].
+AE_SECONDS_PER_MVF = 60.0
+AE_MIN_SECONDS = 20.0
+#: Default cap on the training budget (the trainer's own default is 480 s).
+AE_MAX_SECONDS = 480.0
+
+
+def _codec_params(bound: float, frame_rate: float | None, chunk_frames: int | None,
+                  threads: int | None) -> CodecParams:
+    params = CodecParams(max_error=bound, chunk_frames=chunk_frames, frame_rate=frame_rate)
+    if threads is not None and "threads" in {f.name for f in dataclasses.fields(CodecParams)}:
+        params = dataclasses.replace(params, threads=threads)
+    return params
+
+
+# --------------------------------------------------------------------------- measurement
+@dataclass(frozen=True)
+class StreamSizes:
+    """What one real stream without a model says about coding its topology's frames."""
+
+    frames: int
+    total_bytes: int
+    payload_bytes: int
+    topology_bytes: int
+    #: The chunk used for trials: first frame, frame count, its bytes in this stream.
+    trial_first: int
+    trial_frames: int
+    trial_bytes: int
+
+    @property
+    def fixed_bytes(self) -> int:
+        """Header, topology section, index: what a stream costs whatever its length."""
+        return self.total_bytes - self.payload_bytes
+
+    def none_bytes(self, frames: int) -> float:
+        """Estimated stream bytes (no model) of a cache of ``frames`` frames of this mesh."""
+        return self.fixed_bytes + self.payload_bytes * frames / max(self.frames, 1)
+
+    def model_bytes(self, frames: int, ratio: float) -> float:
+        """Estimated stream bytes with a model whose chunks are ``ratio`` x the model-free ones
+        (no topology section: the model carries the mesh)."""
+        fixed = self.fixed_bytes - self.topology_bytes
+        return fixed + ratio * self.payload_bytes * frames / max(self.frames, 1)
+
+
+def measure_stream(path: str | os.PathLike[str]) -> StreamSizes:
+    """Sizes of a stream written without a model; its middle chunk is the trial chunk."""
+    stream = open_stream(path)
+    index = list(stream.chunk_index)
+    if not index:
+        raise VcmError("the stream has no chunks", os.fspath(path))
+    mid = index[len(index) // 2]
+    topo = stream.info().get("topology_bytes", 0) or 0
+    return StreamSizes(frames=int(stream.header.n_frames), total_bytes=int(stream.size),
+                       payload_bytes=int(sum(e.size for e in index)), topology_bytes=int(topo),
+                       trial_first=int(mid.first_frame), trial_frames=int(mid.n_frames),
+                       trial_bytes=int(mid.size))
+
+
+def trial_chunk_bytes(frames: np.ndarray, topology: Topology, model: Any | None, bound: float,
+                      frame_rate: float | None = None, threads: int | None = None) -> int:
+    """Bytes of ``frames`` coded as one chunk (in memory) with ``model`` (a bundle) or none."""
+    buf = io.BytesIO()
+    params = _codec_params(bound, frame_rate, len(frames), threads)
+    compress(frames, None if model is None else BundleModel(model), buf, params, topology=topology)
+    stream = open_stream(buf.getvalue())
+    return int(sum(e.size for e in stream.chunk_index))
+
+
+# --------------------------------------------------------------------------- floors
+def pca_floor_bytes(topology: Topology) -> int:
+    """Fewest bytes any PCA bundle of this mesh takes: float32 mean, the cells, and
+    ``min(PCA_COMPONENTS)`` basis rows at :data:`PCA_BYTES_PER_VALUE_FLOOR`."""
+    v = topology.n_vertices
+    cells = int(np.asarray(topology.cells).size) + (0 if topology.sizes is None
+                                                    else int(np.asarray(topology.sizes).size))
+    return int(12 * v + 4 * cells + min(PCA_COMPONENTS) * 3 * v * PCA_BYTES_PER_VALUE_FLOOR)
+
+
+def ae_floor_bytes(topology: Topology) -> int:
+    """Fewest bytes the compact autoencoder decoder of this mesh is expected to take."""
+    return int(AE_DECODER_FLOOR_BYTES_PER_VERTEX * topology.n_vertices)
+
+
+def ae_time_budget(vertex_frames: int, cap: float | None = None) -> float:
+    """Training seconds for an autoencoder that ``vertex_frames`` will use: scaled to them,
+    within ``[AE_MIN_SECONDS, cap]`` (default cap :data:`AE_MAX_SECONDS`)."""
+    cap = AE_MAX_SECONDS if cap is None else float(cap)
+    return float(min(cap, max(AE_MIN_SECONDS, AE_SECONDS_PER_MVF * vertex_frames / 1e6)))
+
+
+# --------------------------------------------------------------------------- the choice
+@dataclass
+class Estimate:
+    """One candidate's estimated self-contained total over the topology's frames."""
+
+    kind: str
+    total_bytes: int | None
+    model_bytes: int = 0
+    note: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"kind": self.kind, "total_bytes": self.total_bytes, "model_bytes": self.model_bytes,
+                "note": self.note}
+
+
+@dataclass
+class ModelChoice:
+    """The model kind chosen for one topology, the model (None for ``"none"``) and why."""
+
+    kind: str
+    model: Any | None
+    estimates: list[Estimate] = field(default_factory=list)
+    seconds_training: float | None = None
+
+    def summary(self) -> str:
+        """One line: every estimate, then the choice."""
+        parts = []
+        for e in self.estimates:
+            size = f"~{e.total_bytes / 2**20:.2f} MiB" if e.total_bytes is not None else "not tried"
+            parts.append(f"{e.kind} {size}" + (f" ({e.note})" if e.note else ""))
+        return "; ".join(parts) + f" -> {self.kind}"
+
+
+def spread_frames(counts: Sequence[int], n: int) -> list[list[int]]:
+    """Up to ``n`` frame indices spread evenly over caches of ``counts`` frames, per cache."""
+    total = int(sum(counts))
+    want = np.unique(np.linspace(0, total - 1, min(n, total)).round().astype(np.int64)) if total else []
+    out: list[list[int]] = [[] for _ in counts]
+    bounds = np.cumsum([0, *counts])
+    for w in want:
+        c = int(np.searchsorted(bounds, w, side="right") - 1)
+        out[c].append(int(w - bounds[c]))
+    return out
+
+
+def fit_pca(frames: np.ndarray, topology: Topology, k: int) -> Any:
+    """A PCA bundle of ``k`` components fitted on ``frames``."""
+    from vcm.models.pca_bundle import PCABundle
+
+    return PCABundle.fit(frames, topology, k)
+
+
+def train_autoencoder(frames: np.ndarray, topology: Topology, *, config: Any = None,
+                      epochs: int | None = None, time_budget: float | None = None,
+                      torch_threads: int | None = None,
+                      log: Callable[[str], None] | None = None) -> Any:
+    """Train an autoencoder (float16 weights, seeded) and return its compact 8-bit bundle: the
+    decoder that is stored and that streams are coded with (the encoder keeps 12 bits)."""
+    if torch_threads:
+        import torch
+
+        torch.set_num_threads(torch_threads)
+    from vcm.models.config import ModelConfig
+    from vcm.models.training import train
+
+    if config is None or isinstance(config, (dict, str, os.PathLike)):
+        cfg = (ModelConfig.load(config) if isinstance(config, (str, os.PathLike))
+               else ModelConfig.from_dict(config or {}))
+    else:
+        cfg = config
+    bundle = train(frames, topology, cfg, epochs=epochs, time_budget=time_budget, progress=False,
+                   float16=True, log=log)
+    if epochs is not None:  # reproducible: the same bytes on every worker and run
+        bundle = bundle.without_timings()
+    return bundle.compact(8)
+
+
+def load_config(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """An architecture file (``--config``) as a plain dict (checked by ``ModelConfig``)."""
+    from vcm.models.config import ModelConfig
+
+    return ModelConfig.load(path).to_dict()
+
+
+def choose_model(topology: Topology, counts: Sequence[int],
+                 sample: Callable[[Sequence[list[int]]], np.ndarray], sizes: StreamSizes,
+                 trial: np.ndarray, bound: float, *, frame_rate: float | None = None,
+                 model_kind: str = "auto", config: Any = None,
+                 epochs: int | None = None, time_budget: float | None = None,
+                 torch_threads: int | None = None, threads: int | None = None,
+                 log: Callable[[str], None] = lambda msg: None) -> ModelChoice:
+    """The model to code caches of ``counts`` frames of one ``topology`` with, by estimated
+    self-contained total.
+
+    ``sample(indices)`` returns the frames at ``indices`` (one list per cache, as
+    :func:`spread_frames` gives) stacked ``[n, V, 3]``: the fitting and training frames are read
+    through it, a cache at a time. ``sizes`` measures a real model-free stream of one of the
+    caches and ``trial`` holds the frames of its trial chunk (``sizes.trial_first`` on).
+    ``model_kind`` ``"pca"`` / ``"ae"`` forces that kind (still estimated), ``"none"`` returns
+    at once. The autoencoder trains for ``time_budget`` seconds at most (default:
+    :func:`ae_time_budget` of the frames), or exactly ``epochs`` epochs.
+    """
+    if model_kind not in MODEL_KINDS:
+        raise InputError(f"model kind must be one of {', '.join(MODEL_KINDS)}, got {model_kind!r}")
+    none_total = sum(sizes.none_bytes(f) for f in counts)
+    estimates = [Estimate("none", int(none_total))]
+    if model_kind == "none":
+        return ModelChoice("none", None, estimates)
+    # The most a model can save: every chunk payload and every stream's topology section.
+    saving_cap = sum(sizes.payload_bytes * f / max(sizes.frames, 1) + sizes.topology_bytes
+                     for f in counts)
+    best_kind, best_total, best_model = "none", none_total, None
+    trial_none = sizes.trial_bytes
+
+    def total_with(model: Any) -> tuple[float, int]:
+        model_bytes = len(model.decoder_only_bytes())
+        ratio = trial_chunk_bytes(trial, topology, model, bound, frame_rate, threads) / max(trial_none, 1)
+        return sum(sizes.model_bytes(f, ratio) for f in counts) + model_bytes, model_bytes
+
+    # PCA
+    floor = pca_floor_bytes(topology)
+    if model_kind == "pca" or (model_kind == "auto" and floor < saving_cap):
+        fit_on = sample(spread_frames(counts, PCA_FIT_FRAMES))
+        pca_best: tuple[float, Any, int, int] | None = None
+        for k in PCA_COMPONENTS:
+            if k >= len(fit_on) and k != PCA_COMPONENTS[0]:
+                break
+            bundle = fit_pca(fit_on, topology, k)
+            total, mbytes = total_with(bundle)
+            if pca_best is not None and total >= pca_best[0]:
+                break  # more components stopped paying for their basis
+            pca_best = (total, bundle, mbytes, k)
+        assert pca_best is not None
+        total, bundle, mbytes, k = pca_best
+        estimates.append(Estimate("pca", int(total), mbytes, f"K={k}"))
+        if model_kind == "pca" or total < best_total:
+            best_kind, best_total, best_model = "pca", total, bundle
+    else:
+        estimates.append(_not_tried("pca", "basis", floor, model_kind))
+
+    # Autoencoder: trained only where even its floor leaves room to win.
+    seconds = None
+    floor = ae_floor_bytes(topology)
+    if model_kind == "ae" or (model_kind == "auto" and floor < min(saving_cap, best_total)):
+        vertex_frames = sum(counts) * topology.n_vertices
+        budget = ae_time_budget(vertex_frames, time_budget) if epochs is None else time_budget
+        train_on = sample(spread_frames(counts, _train_frame_cap(topology.n_vertices)))
+        log(f"training an autoencoder on {len(train_on)} frames ("
+            + (f"{epochs} epochs" if epochs is not None else f"budget {budget:.0f} s") + ")")
+        t0 = time.perf_counter()
+        bundle = train_autoencoder(train_on, topology, config=config, epochs=epochs,
+                                   time_budget=budget, torch_threads=torch_threads, log=log)
+        seconds = round(time.perf_counter() - t0, 1)
+        del train_on
+        total, mbytes = total_with(bundle)
+        estimates.append(Estimate("ae", int(total), mbytes, f"trained {seconds:.0f} s"))
+        if model_kind == "ae" or total < best_total:
+            best_kind, best_total, best_model = "ae", total, bundle
+    else:
+        estimates.append(_not_tried("ae", "decoder", floor, model_kind))
+    return ModelChoice(best_kind, best_model, estimates, seconds)
+
+
+def _not_tried(kind: str, what: str, floor: int, model_kind: str) -> Estimate:
+    """The estimate of a kind left out: by its floor (auto) or by the forced kind."""
+    why = f"{what} alone >= {floor / 2**20:.2f} MiB" if model_kind == "auto" else f"model kind {model_kind}"
+    return Estimate(kind, None, 0, why)
+
+
+#: Bytes of float32 positions an autoencoder is trained on at most.
+TRAIN_BYTES_CAP = 256 * 2**20
+
+
+def _train_frame_cap(n_vertices: int) -> int:
+    return max(16, TRAIN_BYTES_CAP // (12 * max(n_vertices, 1)))
+
+
+# --------------------------------------------------------------------------- verification
+def verify_stream(path: str | os.PathLike[str], model: Any | None, seq: MeshSequence,
+                  threads: int | None = None) -> float:
+    """Decode the whole stream again (with ``model``, a bundle, or none) and return the largest
+    coordinate error against ``seq``; one chunk of each in memory at a time."""
+    stream = open_stream(path)
+    decode = None if model is None else model.decode
+    topology = None if model is None else model.topology
+    kwargs: dict[str, Any] = {"topology": topology}
+    if threads is not None:
+        import inspect
+
+        if "threads" in inspect.signature(stream.frames).parameters:
+            kwargs["threads"] = threads
+    worst, covered = 0.0, 0
+    where = os.fspath(path)
+    if stream.header.n_frames != seq.n_frames:
+        raise VcmError(f"verification failed: the stream has {stream.header.n_frames} frames, the "
+                       f"source {seq.n_frames}", where)
+    for start, dec in stream.frames(decode, **kwargs):
+        if not 0 <= start <= seq.n_frames - len(dec):
+            raise VcmError("verification failed: the stream's frames do not line up with the "
+                           "source", where)
+        block = seq.read(start, start + len(dec))
+        if dec.shape != block.shape:
+            raise VcmError("verification failed: the stream's frames do not line up with the "
+                           "source", where)
+        worst = max(worst, float(np.abs(dec.astype(np.float64) - block).max(initial=0.0)))
+        covered += len(dec)
+        if not math.isfinite(worst):
+            raise VcmError("verification failed: the stream decodes to non-finite positions", where)
+    if covered != seq.n_frames:
+        raise VcmError(f"verification failed: the stream decoded {covered} of {seq.n_frames} frames",
+                       where)
+    return worst
