@@ -18,6 +18,9 @@ from vcm.formats.topology import Topology
 
 #: Frames per chunk when a stage streams a sequence.
 DEFAULT_CHUNK = 64
+#: Most bytes of float32 positions one block of :meth:`MeshSequence.chunks` holds (at least one
+#: frame): 64 frames of a million vertices would be 768 MB, held while the block is in use.
+BLOCK_BUDGET_BYTES = 64 * 2**20
 
 
 class FrameSource:
@@ -148,8 +151,10 @@ class MeshSequence:
 
     def chunks(self, size: int = DEFAULT_CHUNK, start: int = 0,
                stop: int | None = None) -> Iterator[tuple[int, np.ndarray]]:
-        """Yield ``(first_frame_index, positions[n, V, 3])`` blocks of at most ``size`` frames."""
+        """Yield ``(first_frame_index, positions[n, V, 3])`` blocks of at most ``size`` frames,
+        fewer for large meshes so a block stays within :data:`BLOCK_BUDGET_BYTES` (one frame at least)."""
         stop = self.n_frames if stop is None else min(stop, self.n_frames)
+        size = max(1, min(int(size), BLOCK_BUDGET_BYTES // max(1, 12 * self.n_vertices)))
         for s in range(start, stop, size):
             yield s, self.read(s, min(s + size, stop))
 
