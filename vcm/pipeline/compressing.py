@@ -86,9 +86,6 @@ def compress_sequence(
     if lossy and max_error is not None:
         raise InputError("--lossy means no error bound: drop --max-error")
     latent_target = any(x is not None for x in (mean_error, rate, step)) or lossy
-    if latent_target and model is None and model_kind != "ae":
-        raise InputError("latent-only coding (--lossy, --mean-error, --rate, --step) needs a model: "
-                         "give -m MODEL.vcmm or --model-kind ae")
     # The settings are checked once, here, before a frame is read or a model trained (a bound
     # that needs the bounding box, or the default one, is a stand-in of 1 until then).
     if max_error is None:
@@ -97,7 +94,10 @@ def compress_sequence(
         early_bound = 1.0 if is_share(max_error) else parse_error(max_error, allow_zero=True)
     coding_params(max_error=early_bound, step=step, mean_error=mean_error, rate=rate, temporal=temporal,
                   chunk_frames=chunk_frames, threads=threads,
-                  has_model=model is not None or model_kind in ("pca", "ae"))
+                  has_model=model is not None or model_kind in ("pca", "ae") or latent_target)
+    if latent_target and model is None and model_kind != "ae":
+        raise InputError("latent-only coding (--lossy, --mean-error, --rate, --step) needs a model: "
+                         "give -m MODEL.vcmm or --model-kind ae")
     # One pass over the frames for the bounding box, only where the bound depends on it.
     share = is_share(max_error)
     lo, hi = seq.bbox() if share or (max_error is None and not latent_target) else (None, None)

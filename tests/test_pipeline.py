@@ -1,0 +1,195 @@
+"""vcm.pipeline as the door (issue 20): it changes no byte the codec writes, the layers above
+it import neither the models nor the codec, and the Python API works in bytes too."""
+
+from __future__ import annotations
+
+import ast
+import io
+from pathlib import Path
+
+import numpy as np
+import pytest
+from helpers import DEMO, ROOT, shared_path
+
+import vcm
+import vcm.pipeline as pipeline
+from vcm.codec import CodecParams, compress
+from vcm.errors import InputError, StreamError
+from vcm.formats import MeshSequence, read_sequence
+from vcm.formats.sequence import DEFAULT_CHUNK
+
+
+def _direct_bytes(seq: MeshSequence, bound: float, model=None, embedded: bytes | None = None) -> bytes:
+    """The stream the codec itself writes for ``seq`` with the pipeline's settings."""
+    buf = io.BytesIO()
+    params = CodecParams(max_error=bound, frame_rate=seq.frame_rate)
+    compress(seq.chunks(DEFAULT_CHUNK), model, buf, params, topology=seq.topology, embedded_model=embedded,
+             total_frames=seq.n_frames)
+    return buf.getvalue()
+
+
+def _demo(n: int = 40) -> MeshSequence:
+    seq = read_sequence(DEMO)
+    return MeshSequence.from_arrays(seq.read(0, n), seq.topology, frame_rate=seq.frame_rate)
+
+
+# --------------------------------------------------------------------------- same bytes
+def test_the_door_writes_the_codecs_own_bytes() -> None:
+    """Default bound (Draco-11's error), a share of the diagonal and a given PCA model: the
+    stream compress_sequence writes is byte for byte the codec's."""
+    seq = _demo()
+    lo, hi = seq.bbox()
+    data, choice = pipeline.encode_sequence_bytes(seq, model_kind="none")
+    assert choice.kind == "none"
+    assert data == _direct_bytes(seq, pipeline.default_max_error(lo, hi))
+    data, _ = pipeline.encode_sequence_bytes(seq, max_error="0.05%")
+    assert data == _direct_bytes(seq, 0.0005 * float(np.linalg.norm(hi - lo)))
+    pca = pipeline.fit_pca(seq, k=8)
+    data, choice = pipeline.encode_sequence_bytes(seq, model=pca, max_error=0.002)
+    assert choice.kind.startswith("pca") and data == _direct_bytes(seq, 0.002, pipeline.BundleModel(pca))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("folder, frames", [("samba/frames.tar.xz", 40), ("elastic-cow/frames.tar.xz", 64),
+                                            ("lowpoly-cat-run/frames", 36)])
+def test_shared_sets_same_bytes_through_the_door(folder: str, frames: int) -> None:
+    seq = read_sequence(shared_path(*folder.split("/")))
+    seq = MeshSequence.from_arrays(seq.read(0, frames), seq.topology)
+    lo, hi = seq.bbox()
+    data, _ = pipeline.encode_sequence_bytes(seq)
+    assert data == _direct_bytes(seq, pipeline.default_max_error(lo, hi))
+
+
+def test_threads_change_no_byte_and_verify_measures_the_error() -> None:
+    seq = _demo(130)
+    one, _ = pipeline.encode_sequence_bytes(seq, max_error=0.001, threads=1)
+    two, _ = pipeline.encode_sequence_bytes(seq, max_error=0.001, threads=2)
+    assert one == two
+    worst = pipeline.verify_stream(one, seq, threads=2)
+    assert 0 < worst <= 0.001 * (1 + 1e-6)
+    shifted = MeshSequence.from_arrays(seq.positions + np.float32(0.01), seq.topology)
+    assert pipeline.verify_stream(one, shifted) > 0.009
+    with pytest.raises(InputError, match="threads"):
+        pipeline.encode_sequence_bytes(seq, threads=0)
+
+
+# --------------------------------------------------------------------------- checks once
+@pytest.mark.parametrize("options, needle", [
+    ({"step": 0.1, "rate": 2.0}, "at most one"),
+    ({"mean_error": -1.0}, "positive"),
+    ({"lossy": True}, "needs a model"),
+    ({"lossy": True, "lossless": True}, "contradict"),
+    ({"lossless": True, "max_error": 0.1}, "drop --max-error"),
+    ({"model_kind": "pca", "lossless": True}, "without a model"),
+    ({"model_kind": "maybe"}, "--model-kind"),
+])
+def test_settings_are_refused_before_any_frame_is_read(options: dict, needle: str) -> None:
+    class Unreadable(MeshSequence):
+        def read(self, start: int = 0, stop: int | None = None) -> np.ndarray:
+            raise AssertionError("a frame was read before the settings were checked")
+
+    seq = _demo(4)
+    seq = Unreadable(topology=seq.topology, source=seq.source)
+    with pytest.raises(InputError, match=needle):
+        pipeline.compress_sequence(seq, io.BytesIO(), **options)
+
+
+def test_parse_error_shares_and_zero() -> None:
+    lo, hi = np.zeros(3), np.array([3.0, 4.0, 0.0])
+    assert pipeline.parse_error("10%", lo, hi) == pytest.approx(0.5)
+    assert pipeline.parse_error("0.25") == 0.25
+    assert pipeline.parse_error("0", allow_zero=True) == 0.0
+    for bad in ("0", "-1", "nan", "abc", "x%"):
+        with pytest.raises(InputError):
+            pipeline.parse_error(bad, lo, hi)
+    with pytest.raises(InputError, match="share"):
+        pipeline.parse_error("1%")
+
+
+# --------------------------------------------------------------------------- bytes API
+def test_encode_decode_in_bytes(tri_sequence: MeshSequence) -> None:
+    x, cells = tri_sequence.positions, tri_sequence.topology.cells
+    data = vcm.encode(x, cells, max_error=0.001)
+    assert isinstance(data, bytes) and data[:4] == Path(_write(data)).read_bytes()[:4]
+    out = vcm.decode(data)
+    assert isinstance(out, vcm.Decoded) and out.sizes is None
+    assert out.positions.shape == x.shape and np.abs(out.positions - x).max() <= 0.001 * (1 + 1e-6)
+    np.testing.assert_array_equal(out.cells, cells)
+    part = vcm.decode(data, frames=(2, 5))
+    np.testing.assert_array_equal(part.positions, out.positions[2:5])
+    one = vcm.encode(x[0], cells, max_error=0.001)
+    assert vcm.decode(one).positions.shape == (1, *x.shape[1:])
+
+
+def _write(data: bytes) -> str:
+    import tempfile
+
+    with tempfile.NamedTemporaryFile(suffix=".vcm", delete=False) as f:
+        f.write(data)
+    return f.name
+
+
+def test_polygons_come_back_with_their_sizes(polygon_sequence: MeshSequence) -> None:
+    topo = polygon_sequence.topology
+    faces = np.split(topo.cells, np.cumsum(topo.sizes)[:-1])
+    out = vcm.decode(vcm.encode(polygon_sequence.positions, faces))
+    np.testing.assert_array_equal(out.sizes, topo.sizes)
+    np.testing.assert_array_equal(out.cells, topo.cells)
+
+
+def test_lossless_is_bit_exact_and_zero_means_lossless(tri_sequence: MeshSequence) -> None:
+    if not pipeline.lossless_available():
+        with pytest.raises(InputError, match="lossless"):
+            vcm.encode(tri_sequence.positions, tri_sequence.topology.cells, max_error=0)
+        pytest.skip("this codec has no lossless mode yet")
+    x, cells = tri_sequence.positions, tri_sequence.topology.cells
+    data = vcm.encode(x, cells, max_error=0)
+    assert data == vcm.encode(x, cells, lossless=True)
+    assert vcm.decode(data).positions.tobytes() == x.tobytes()
+
+
+def test_bad_bytes_are_one_error() -> None:
+    with pytest.raises(InputError, match="bytes"):
+        vcm.decode("seq.vcm")
+    with pytest.raises(StreamError):
+        vcm.decode(b"VCM1" + bytes(60))
+    with pytest.raises(InputError, match="cells"):
+        vcm.encode(np.zeros((2, 4, 3), np.float32), None)
+    with pytest.raises(InputError, match=r"\[T, V, 3\]"):
+        vcm.encode(np.zeros((2, 4, 2), np.float32), np.array([[0, 1, 2]]))
+
+
+# --------------------------------------------------------------------------- layers
+def _imports(path: Path) -> set[str]:
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            names.add(node.module)
+    return names
+
+
+#: Modules of vcm/cli that still reach past the door, with the reason (none, once issue 20 is done).
+CLI_EXCEPTIONS: dict[str, str] = {
+    "train.py": "vcm train's owner moves it to vcm.pipeline.train_model / fit_pca / extremity_vertices",
+}
+
+
+def test_cli_imports_neither_models_nor_codec() -> None:
+    reaching = {}
+    for path in sorted((ROOT / "vcm" / "cli").glob("*.py")):
+        bad = sorted(n for n in _imports(path) if n.split(".")[:2] in (["vcm", "models"], ["vcm", "codec"]))
+        if bad:
+            reaching[path.name] = bad
+    assert set(reaching) == set(CLI_EXCEPTIONS), reaching  # an exception no longer needed goes too
+
+
+def test_no_context_variables_in_formats() -> None:
+    users = [p.name for p in (ROOT / "vcm" / "formats").glob("*.py") if "contextvars" in _imports(p)]
+    assert not users
+
+
+def test_prim_is_an_argument() -> None:
+    with pytest.raises(InputError, match="only USD"):
+        read_sequence(DEMO, prim="/World/Cloth")
