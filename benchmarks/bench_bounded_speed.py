@@ -1,65 +1,244 @@
-"""Error-bounded encode and decode speed of vcm's model-free stream against Draco-11, side by
-side on the same frames in one run (issue 11 item 7).
+"""Error-bounded speed of vcm without a model against SZ3, Draco-11 and zstd, side by side in
+one run, as users run them (issue 16 item 7).
 
-Usage: ``python benchmarks/bench_bounded_speed.py [--set samba] [--repeat 3]``. Prints frames/s
-(best of ``--repeat``), bpvf and the max error for both; the bound is Draco-11's per-frame
-error on the sequence.
+Usage: ``python benchmarks/bench_bounded_speed.py [--sets dance,samba,...] [--large NPZ]
+[--large-frames N] [--codecs vcm-api,vcm-cli,sz3,draco,zstd]``.
+
+Every row runs in a fresh process (its peak RSS is that process's, input and output arrays
+included), on the same frames, at vcm's default bound: Draco-11's quantisation error over
+the sequence's bounding box (``vcm.pipeline.default_max_error``):
+
+* ``vcm API cold``: ``import vcm`` + ``vcm.compress(positions, out, cells=faces,
+  max_error=E)`` in a fresh process (traversal built, modules imported), then the same call
+  again (``warm``); decoding likewise with ``vcm.decompress`` in another fresh process.
+* ``vcm CLI``: ``vcm compress IN.npz -o OUT.vcm --max-error E`` and ``vcm decompress OUT.vcm
+  -o OUT.npz``, wall time of the whole command (NPZ in and out, memory-mapped reads).
+* ``SZ3``: ``pysz`` LORENZO_REG, absolute bound E, one pass over the ``[T, V, 3]`` array,
+  OpenMP off.
+* ``Draco-11``: ``DracoPy.encode(points, faces, quantization_bits=11)`` / ``DracoPy.decode``
+  per frame, nothing else (its error is its own, at most E for a sequence that stays put).
+* ``zstd-3``: the raw float32 bytes through ``zstd -3 -T1`` (lossless; the command-line tool,
+  its process start included, as no Python binding is installed).
+
+MB/s are of float32 positions (12 bytes per vertex-frame). The generated large sequence comes
+from ``benchmarks/make_large_mesh.py``.
 """
 
 from __future__ import annotations
 
 import argparse
-import io
+import json
+import os
+import subprocess
+import sys
+import tempfile
 import time
+import zipfile
+from pathlib import Path
 
 import numpy as np
-from _data import DATA
+from _data import load_sequence
 
-from vcm.codec import CodecParams, compress, open_stream
-from vcm.codec.bench import draco_frame_max_error, machine_description, timestamp
-from vcm.codec.draco import DracoCodec
-from vcm.formats import read_sequence
-
-SETS = {"samba": DATA / "samba" / "frames.tar.xz", "dance": DATA / "dance" / "frames.tar.xz",
-        "warp-cloth-bunny": DATA / "warp-cloth-bunny" / "cloth_euler_300.npz"}
+SHARED_SETS = ("dance", "samba", "horse-gallop", "elastic-cow", "warp-cloth-bunny", "warp-softbody-twist")
+CODECS = ("vcm-api", "vcm-cli", "sz3", "draco", "zstd")
+HERE = Path(__file__).resolve().parent
+VCM_CLI = Path(sys.executable).with_name("vcm")
 
 
-def best(fn, repeat: int) -> tuple[float, object]:
-    times, out = [], None
-    for _ in range(repeat):
-        t = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t)
-    return min(times), out
+# ---------------------------------------------------------------------------- workers (fresh processes)
+def _load(npz: str) -> tuple[np.ndarray, np.ndarray]:
+    with np.load(npz) as d:
+        cells = d["faces"] if "faces" in d else d["tets"]
+        return np.ascontiguousarray(d["positions"], np.float32), np.asarray(cells, np.int32)
+
+
+def _timed(fn):
+    t = time.perf_counter()
+    out = fn()
+    return time.perf_counter() - t, out
+
+
+def worker(codec: str, npz: str, bound: float, tmp: str) -> dict:
+    """Run one codec's phase in this (fresh) process; a dict of sizes, seconds and errors."""
+    x, cells = _load(npz)
+    if codec == "vcm-api-encode":
+        out = os.path.join(tmp, "api.vcm")
+
+        def enc():
+            import vcm
+
+            return vcm.compress(x, out, cells=cells, max_error=bound)
+
+        cold, _ = _timed(enc)
+        warm, _ = _timed(enc)
+        return {"bytes": os.path.getsize(out), "enc_cold": cold, "enc": warm}
+    if codec == "vcm-api-decode":
+        path = os.path.join(tmp, "api.vcm")
+
+        def dec():
+            import vcm
+
+            return vcm.decompress(path)[0]
+
+        cold, y = _timed(dec)
+        warm, y = _timed(dec)
+        return {"dec_cold": cold, "dec": warm, "max_err": float(np.abs(y.astype(np.float64) - x).max())}
+    if codec == "sz3":
+        import pysz
+
+        conf = pysz.szConfig(x.shape)
+        conf.errorBoundMode = pysz.szErrorBoundMode.ABS
+        conf.absErrorBound = float(bound)
+        conf.cmprAlgo = pysz.szAlgorithm.LORENZO_REG
+        conf.openmp = False
+        te, (comp, _) = _timed(lambda: pysz.sz.compress(x, conf))
+        td, (y, _) = _timed(lambda: pysz.sz.decompress(comp, np.float32, x.shape))
+        return {"bytes": int(comp.nbytes), "enc": te, "dec": td,
+                "max_err": float(np.abs(y.astype(np.float64) - x).max())}
+    if codec == "draco":
+        import DracoPy
+
+        faces = cells[:, :3] if cells.shape[1] == 3 else _tet_faces(cells)
+        te, blobs = _timed(lambda: [DracoPy.encode(f, faces, quantization_bits=11) for f in x])
+        td, meshes = _timed(lambda: [DracoPy.decode(b) for b in blobs])
+        # Draco may reorder vertices: the error is measured on sorted coordinates per axis, a
+        # lower bound that needs no index attribute (so the timed calls stay Draco's alone).
+        err = max(float(np.abs(np.sort(np.asarray(m.points, np.float64), 0) - np.sort(f, 0)).max())
+                  for m, f in zip(meshes, x, strict=True))
+        return {"bytes": sum(len(b) for b in blobs), "enc": te, "dec": td, "max_err": err}
+    if codec == "zstd":
+        raw = x.tobytes()
+        te, comp = _timed(lambda: subprocess.run(["zstd", "-3", "-T1", "-q", "-c"], input=raw,
+                                                 capture_output=True, check=True).stdout)
+        td, back = _timed(lambda: subprocess.run(["zstd", "-d", "-q", "-c"], input=comp,
+                                                 capture_output=True, check=True).stdout)
+        assert back == raw
+        return {"bytes": len(comp), "enc": te, "dec": td, "max_err": 0.0}
+    raise SystemExit(f"unknown codec {codec}")
+
+
+def _tet_faces(tets: np.ndarray) -> np.ndarray:
+    """The boundary-agnostic faces of tetrahedra (every face once per tet), for Draco."""
+    t = np.asarray(tets)
+    return np.concatenate([t[:, [0, 1, 2]], t[:, [0, 1, 3]], t[:, [0, 2, 3]], t[:, [1, 2, 3]]]).astype(np.int32)
+
+
+# ---------------------------------------------------------------------------- driver
+def _measure(cmd: list[str]) -> tuple[float, float, str]:
+    """Wall seconds, peak RSS (MiB) of exactly this command, and its stdout (via wait4)."""
+    t = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    out = proc.stdout.read()
+    err = proc.stderr.read()
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    if proc.returncode:
+        raise SystemExit(f"{' '.join(map(str, cmd[:4]))}... failed ({proc.returncode}): "
+                         f"{err.decode(errors='replace').strip()[-600:]}")
+    return wall, usage.ru_maxrss / 1024, out.decode()
+
+
+def _write_npz(path: Path, x: np.ndarray, cells: np.ndarray) -> None:
+    key = "faces" if cells.shape[1] == 3 else "tets"
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
+        for name, arr in (("positions", x), (key, cells)):
+            with zf.open(name + ".npy", "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.ascontiguousarray(arr))
+
+
+def _sequence(name: str, large: str | None, large_frames: int | None) -> tuple[np.ndarray, np.ndarray]:
+    if name == "large":
+        with np.load(large) as d:
+            x = d["positions"]
+            x = np.ascontiguousarray(x[:large_frames] if large_frames else x, np.float32)
+            return x, np.asarray(d["faces"], np.int32)
+    if name == "warp-softbody-twist":
+        from _data import DATA
+
+        with np.load(next((DATA / name).glob("*.npz"))) as d:
+            return np.asarray(d["positions"], np.float32), np.asarray(d["tets"], np.int32)
+    return load_sequence(name)
+
+
+def bench_set(name: str, label: str, x: np.ndarray, cells: np.ndarray, codecs: tuple[str, ...],
+              tmp: Path) -> list[dict]:
+    """Every codec's row on one sequence (``name``: file stem, ``label``: as printed)."""
+    from vcm.pipeline import default_max_error
+
+    T, V, _ = x.shape
+    npz = tmp / f"{name}.npz"
+    _write_npz(npz, x, cells)
+    bound = default_max_error(x.min(axis=(0, 1)), x.max(axis=(0, 1)))
+    mb = T * V * 12 / 1e6
+    me = [sys.executable, str(Path(__file__).resolve()), "--worker"]
+    rows = []
+
+    def row(codec, nbytes, enc, dec, rss_enc, rss_dec, err, note=""):
+        rows.append({"set": label, "T": T, "V": V, "bound": bound, "codec": codec, "bpvf": 8 * nbytes / (T * V),
+                     "enc_mbs": mb / enc, "dec_mbs": mb / dec, "rss_enc": rss_enc, "rss_dec": rss_dec,
+                     "err_over_bound": err / bound, "note": note, "us_per_vf_enc": enc / (T * V) * 1e6})
+        print(f"| {label} | {codec} | {rows[-1]['bpvf']:.2f} | {mb / enc:.2f} | {mb / dec:.2f} | "
+              f"{rss_enc:.0f} / {rss_dec:.0f} | {err / bound:.3f} | {note}", flush=True)
+
+    for codec in codecs:
+        if codec == "vcm-api":
+            _, rss_e, out = _measure(me + ["vcm-api-encode", str(npz), repr(bound), str(tmp)])
+            enc = json.loads(out.splitlines()[-1])
+            _, rss_d, out = _measure(me + ["vcm-api-decode", str(npz), repr(bound), str(tmp)])
+            dec = json.loads(out.splitlines()[-1])
+            row("vcm API cold", enc["bytes"], enc["enc_cold"], dec["dec_cold"], rss_e, rss_d, dec["max_err"],
+                "fresh process, import vcm included")
+            row("vcm API warm", enc["bytes"], enc["enc"], dec["dec"], rss_e, rss_d, dec["max_err"],
+                "second call in the same process")
+        elif codec == "vcm-cli":
+            stream, back = tmp / f"{name}.cli.vcm", tmp / f"{name}.back.npz"
+            back.unlink(missing_ok=True)
+            te, rss_e, _ = _measure([str(VCM_CLI), "compress", str(npz), "-o", str(stream), "--max-error",
+                                     repr(bound), "--model-kind", "none"])
+            td, rss_d, _ = _measure([str(VCM_CLI), "decompress", str(stream), "-o", str(back)])
+            with np.load(back) as d:
+                err = float(np.abs(np.asarray(d["positions"], np.float64) - x).max())
+            row("vcm CLI", stream.stat().st_size, te, td, rss_e, rss_d, err, "wall of each command")
+        else:
+            _, rss, out = _measure(me + [codec, str(npz), repr(bound), str(tmp)])
+            r = json.loads(out.splitlines()[-1])
+            shown = {"sz3": "SZ3 LORENZO_REG", "draco": "Draco-11", "zstd": "zstd-3"}[codec]
+            note = {"draco": "error: sorted-coordinate lower bound", "zstd": "lossless, CLI"}.get(codec, "")
+            row(shown, r["bytes"], r["enc"], r["dec"], rss, rss, r["max_err"], note)
+    return rows
 
 
 def main() -> None:
+    if len(sys.argv) > 1 and sys.argv[1] == "--worker":
+        _, _, codec, npz, bound, tmp = sys.argv
+        print(json.dumps(worker(codec, npz, float(bound), tmp)))
+        return
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--set", default="samba", choices=sorted(SETS))
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--sets", default=",".join(SHARED_SETS), help="comma-separated shared sets (or none)")
+    ap.add_argument("--large", default="/tmp/elephant-677k.npz", help="generated NPZ ('' to skip)")
+    ap.add_argument("--large-frames", type=int, default=0, help="first N frames of the large set (0: all)")
+    ap.add_argument("--codecs", default=",".join(CODECS))
+    ap.add_argument("--json", help="also write the rows here")
     args = ap.parse_args()
-    seq = read_sequence([SETS[args.set]])
-    x = np.asarray(seq.positions, np.float32)
-    T, V, _ = x.shape
-    e = draco_frame_max_error(x, 11)
-    print(f"{timestamp()} on {machine_description()}; {args.set}: {T} frames x {V} vertices, E = {e:.4g}")
-    print("| codec | encode fr/s | decode fr/s | bpvf | max error / E |\n|---|---|---|---|---|")
-    draco = DracoCodec.for_topology(seq.topology, bits=11)
-    te, data = best(lambda: draco.compress(x), args.repeat)
-    td, y = best(lambda: draco.decompress(data), args.repeat)
-    print(f"| Draco-11 | {T / te:.0f} | {T / td:.0f} | {8 * len(data) / (T * V):.2f} | "
-          f"{np.abs(y.astype(np.float64) - x).max() / e:.4f} |")
+    from vcm.codec.bench import machine_description, timestamp
 
-    def enc() -> bytes:
-        buf = io.BytesIO()
-        compress(x, None, buf, CodecParams(max_error=e), topology=seq.topology)
-        return buf.getvalue()
-
-    enc()  # the traversal is built once per topology and cached: time the steady state
-    te, data = best(enc, args.repeat)
-    td, y = best(lambda: open_stream(data).read(), args.repeat)
-    print(f"| vcm (no model) | {T / te:.0f} | {T / td:.0f} | {8 * len(data) / (T * V):.2f} | "
-          f"{np.abs(y.astype(np.float64) - x).max() / e:.4f} |")
+    names = [s for s in args.sets.split(",") if s and s != "none"]
+    if args.large:
+        names.append("large")
+    codecs = tuple(c for c in args.codecs.split(",") if c)
+    print(f"{timestamp()} on {machine_description()}, load {os.getloadavg()[0]:.2f}")
+    print("| set | codec | bpvf | encode MB/s | decode MB/s | peak RSS MiB enc / dec | max err / E | note |")
+    print("|---|---|---|---|---|---|---|---|")
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="vcm-bench-") as tmp:
+        for name in names:
+            x, cells = _sequence(name, args.large, args.large_frames or None)
+            label = name if name != "large" else f"{Path(args.large).stem} {x.shape[1]:,} v x {x.shape[0]} fr"
+            rows += bench_set(name, label, x, cells, codecs, Path(tmp))
+    print(f"end {timestamp()}, load {os.getloadavg()[0]:.2f}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
 
 
 if __name__ == "__main__":
