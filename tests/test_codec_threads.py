@@ -183,3 +183,21 @@ def test_chunk_length_policy():
     assert chunks_in_flight(2, 64, 10_000) == 3
     assert chunks_in_flight(4, 16, big) == 2
     assert chunks_in_flight(8, 64, 1 << 22) == 1
+
+
+def test_api_cli_and_codec_write_the_same_bytes_for_any_threads(frames, topology, tmp_path):
+    import vcm
+    from tests.helpers import run
+
+    e = 2e-3
+    npz = tmp_path / "wave.npz"
+    np.savez(npz, positions=frames, faces=grid_faces(NX, NY))
+    want = {t: _stream(frames, topology, max_error=e, threads=t) for t in (1, 2)}
+    assert want[1] == want[2]
+    codec_bytes = io.BytesIO()
+    compress(frames, None, codec_bytes, CodecParams(max_error=e, threads=2), topology=topology)
+    vcm.compress(frames, tmp_path / "api.vcm", cells=grid_faces(NX, NY), max_error=e, threads=1)
+    code, _, err = run("compress", npz, "-o", tmp_path / "cli.vcm", "--max-error", repr(e),
+                       "--model-kind", "none", "--threads", "2")
+    assert code == 0, err
+    assert (tmp_path / "api.vcm").read_bytes() == codec_bytes.getvalue() == (tmp_path / "cli.vcm").read_bytes()
