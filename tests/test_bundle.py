@@ -39,6 +39,7 @@ def bundle_file(tmp_path_factory):
     return path
 
 
+@pytest.mark.slow  # the fixture trains
 def test_round_trip(bundle_file):
     b = ModelBundle.load(bundle_file)
     data = bundle_file.read_bytes()
@@ -68,6 +69,7 @@ def test_round_trip(bundle_file):
     assert h.levels[0].n_in == b.n_vertices
 
 
+@pytest.mark.slow  # the fixture trains
 def test_bad_inputs_are_one_line_errors(bundle_file):
     from vcm.errors import InputError
 
@@ -82,6 +84,7 @@ def test_bad_inputs_are_one_line_errors(bundle_file):
         b.decode(np.zeros((1, 2, 2), np.float32))
 
 
+@pytest.mark.slow  # the fixture trains
 def test_chunked_matches_single_call(bundle_file):
     b = ModelBundle.load(bundle_file)
     p = frames(10)
@@ -91,6 +94,7 @@ def test_chunked_matches_single_call(bundle_file):
     np.testing.assert_allclose(b.decode(z), ModelBundle.load(bundle_file).decode(z), atol=1e-6)
 
 
+@pytest.mark.slow  # the fixture trains
 def test_decoder_only(bundle_file):
     b = ModelBundle.load(bundle_file)
     d = ModelBundle.from_bytes(b.decoder_only_bytes())
@@ -102,6 +106,7 @@ def test_decoder_only(bundle_file):
         d.encode(frames(1))
 
 
+@pytest.mark.slow  # the fixture trains
 def test_check_topology(bundle_file):
     b = ModelBundle.load(bundle_file)
     b.check_topology(grid_topology(10, 9))
@@ -120,18 +125,22 @@ def _expect_stream_error(tmp_path, data: bytes, match: str):
     return msg
 
 
+@pytest.mark.slow  # the fixture trains
 def test_rejects_bad_magic(bundle_file, tmp_path):
     data = bytearray(bundle_file.read_bytes())
     data[:4] = b"NOPE"
     _expect_stream_error(tmp_path, bytes(data), "not a vcm model bundle")
 
 
+@pytest.mark.slow  # the fixture trains
 def test_rejects_newer_version(bundle_file, tmp_path):
     data = bytearray(bundle_file.read_bytes())
     struct.pack_into("<H", data, 4, FORMAT_VERSION + 1)
     _expect_stream_error(tmp_path, bytes(data), "newer")
 
 
+@pytest.mark.slow  # the fixture trains
+@pytest.mark.slow  # the fixture trains
 @pytest.mark.parametrize("where", ["header", "section", "last"])
 def test_rejects_flipped_byte(bundle_file, tmp_path, where):
     data = bytearray(bundle_file.read_bytes())
@@ -140,6 +149,7 @@ def test_rejects_flipped_byte(bundle_file, tmp_path, where):
     _expect_stream_error(tmp_path, bytes(data), "damaged|truncated")
 
 
+@pytest.mark.slow  # the fixture trains
 def test_rejects_truncation_and_empty(bundle_file, tmp_path):
     data = bundle_file.read_bytes()
     _expect_stream_error(tmp_path, data[:len(data) // 3], "truncated|damaged")
@@ -159,6 +169,7 @@ def test_container_layout():
         assert struct.unpack_from("<Q", data, 16 + 72 * i + 24)[0] % 8 == 0
 
 
+@pytest.mark.slow  # the fixture trains
 def test_metadata_is_json(bundle_file):
     b = ModelBundle.load(bundle_file)
     meta = json.loads(b.section("meta"))
@@ -166,6 +177,7 @@ def test_metadata_is_json(bundle_file):
     assert meta["normalisation"]["scheme"] == "rigid"
 
 
+@pytest.mark.slow  # the fixture trains
 def test_float16_bundle(bundle_file, tmp_path):
     pytest.importorskip("onnx")
     from vcm.models.bundle import onnx_float16
@@ -179,6 +191,7 @@ def test_float16_bundle(bundle_file, tmp_path):
     assert np.abs(b16.decode(z) - b.decode(z)).max() < 1e-2 * np.abs(frames(4)).max()
 
 
+@pytest.mark.slow  # the fixture trains
 def test_decoding_without_torch(bundle_file, tmp_path):
     b = ModelBundle.load(bundle_file)
     z = b.encode(frames(5))

@@ -101,6 +101,7 @@ def test_cli_resume_refuses_pickle_with_one_line(tmp_path: Path) -> None:
         assert not marker.exists() and not out.exists()
 
 
+@pytest.mark.slow  # trains two epochs, then one more
 def test_real_checkpoint_resumes_and_round_trips(tmp_path: Path) -> None:
     p, topo = _grid()
     ck = tmp_path / "ck.ckpt"

@@ -586,7 +586,9 @@ def test_distance_cap_on_up_tables_and_padding():
         np.testing.assert_allclose(np.sort(dk), dv[:len(kept)])
         assert np.all(np.diff(dk) >= -1e-12)          # nearest first
         assert not cm[r, len(kept):].any()            # left-packed
-    assert cap_table(lv.up_index, lv.up_mask, None, pos, coarse)[0] is not None
+    # No cap: the table comes back as it was (not truncated to the widest kept row).
+    full_index, full_mask = cap_table(lv.up_index, lv.up_mask, None, pos, coarse)
+    assert np.array_equal(full_index, lv.up_index) and np.array_equal(full_mask, lv.up_mask)
     with pytest.raises(ValueError):
         cap_table(lv.up_index, lv.up_mask, 3, pos, coarse, "bogus")
 

@@ -1,16 +1,8 @@
 """The ``.vcmm`` model bundle: one file with the ONNX encoder/decoder, topology, normalisation,
 config and training metadata, plus :class:`ModelBundle`, its torch-free onnxruntime runner.
 
-Byte layout (all little-endian; ``docs/format.md`` section 2 is the normative description)::
-
-    0   4  magic b"VCMM"
-    4   2  u16 format version (FORMAT_VERSION)
-    6   2  u16 flags (bit 0: decoder only, bit 1: float16 weights)
-    8   4  u32 section count n
-    12  4  u32 CRC32 of bytes 0..11 followed by the section table
-    16  72*n section table: name (24 bytes ASCII, NUL padded), u64 offset, u64 length,
-           32-byte SHA-256 of the section bytes
-    ... section bytes, each starting on an 8-byte boundary
+The container (header, section table, checksums) is :mod:`vcm.models.container`, the weight
+conversions :mod:`vcm.models.onnx_weights`; both are re-exported here for older imports.
 
 Normalisation (what encode/decode wrap around the networks; :mod:`vcm.models.normalisation`):
 the network sees ``x_t = (aligned_t - template) / scale`` where ``aligned_t`` is frame ``t`` with
@@ -25,8 +17,6 @@ import hashlib
 import io
 import json
 import os
-import struct
-import zipfile
 import zlib
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -35,35 +25,39 @@ import numpy as np
 
 from vcm.errors import InputError, StreamError, TopologyMismatchError, VcmError
 from vcm.formats.atomic import atomic_write
+from vcm.formats.safe_npy import NpyError, read_npz
 from vcm.formats.topology import CellKind, Topology
+from vcm.models.container import (
+    COMPRESSED_SECTIONS,
+    FLAG_COMPACT,
+    FLAG_DECODER_ONLY,
+    FLAG_FLOAT16,
+    FORMAT_VERSION,
+    KNOWN_FLAGS,
+    MAGIC,
+    MAX_BUNDLE_BYTES,
+    MAX_INFLATE_RATIO,
+    MAX_META_BYTES,
+    REQUIRED,
+    inflate,
+    pack_sections,
+    read_bundle_file,
+    unpack_sections,
+)
 from vcm.models.inference import DEFAULT_CHUNK, default_threads, make_session, run_chunked
 from vcm.models.normalisation import SCHEMES, Normalisation
 from vcm.models.onnx_check import TensorSpec, check_graph
+from vcm.models.onnx_weights import onnx_float16, onnx_quantise
 
-MAGIC = b"VCMM"
-FORMAT_VERSION = 1
-FLAG_DECODER_ONLY = 1
-FLAG_FLOAT16 = 2
-#: Weights stored as 8- or 12-bit integers with per-tensor scales (``Cast`` + ``Mul`` in the
-#: graph), and the ``encoder``/``decoder`` sections zlib-compressed (``ModelBundle.compact``).
-FLAG_COMPACT = 4
-_HEAD = struct.Struct("<4sHHII")
-_ENTRY = struct.Struct("<24sQQ32s")
-_ALIGN = 8
-
-#: Flag bits this reader knows; a bundle with any other bit set is refused.
-KNOWN_FLAGS = FLAG_DECODER_ONLY | FLAG_FLOAT16 | FLAG_COMPACT
-#: A compact bundle's compressed sections may inflate to at most this many times their size.
-MAX_INFLATE_RATIO = 64
-#: Sections a compact bundle stores zlib-compressed.
-COMPRESSED_SECTIONS = ("encoder", "decoder", "template", "cells", "sizes", "latent_vertices")
+__all__ = [
+    "COMPRESSED_SECTIONS", "FLAG_COMPACT", "FLAG_DECODER_ONLY", "FLAG_FLOAT16", "FORMAT_VERSION",
+    "KNOWN_FLAGS", "MAGIC", "MAX_BUNDLE_BYTES", "MAX_INFLATE_RATIO", "MAX_META_BYTES", "REQUIRED",
+    "ModelBundle", "onnx_float16", "onnx_quantise", "pack_sections", "read_bundle_file", "read_npz",
+    "unpack_sections",
+]
 
 # Caps on what a bundle may claim (docs/security.md, "Models"); each count is also checked
 # against the bytes its section actually holds before anything sized by it is allocated.
-#: Largest ``.vcmm`` file read (the whole file is read into memory).
-MAX_BUNDLE_BYTES = 4 << 30
-#: Largest ``meta`` JSON section (parsed JSON takes several times its text in memory).
-MAX_META_BYTES = 16 << 20
 #: Vertex and cell counts: cell indices are int32.
 MAX_VERTICES = 2**31 - 1
 MAX_CELLS = 2**31 - 1
@@ -77,79 +71,8 @@ MAX_NAME_CHARS = 256
 MAX_HIERARCHY_MEMBERS = 4096
 HIERARCHY_BYTES_PER_VERTEX = 8192
 
-#: Sections every bundle has; the others are optional.
-REQUIRED = ("meta", "decoder", "template", "cells")
 #: Sections a decoder-only bundle drops (not needed to turn latents into meshes).
 ENCODER_ONLY = ("encoder", "hierarchy")
-
-
-# --------------------------------------------------------------------------- container
-def pack_sections(sections: Mapping[str, bytes], flags: int = 0) -> bytes:
-    """Serialise named sections into the container layout (order preserved)."""
-    names = list(sections)
-    table_end = _HEAD.size + _ENTRY.size * len(names)
-    offset = -(-table_end // _ALIGN) * _ALIGN
-    entries, chunks = [], []
-    for name in names:
-        raw = name.encode("ascii")
-        if not raw or len(raw) > 24:
-            raise ValueError(f"section name {name!r} must be 1..24 ASCII bytes")
-        data = bytes(sections[name])
-        entries.append(_ENTRY.pack(raw, offset, len(data), hashlib.sha256(data).digest()))
-        pad = -len(data) % _ALIGN
-        chunks.append(data + b"\0" * pad)
-        offset += len(data) + pad
-    table = b"".join(entries)
-    head = struct.pack("<4sHHI", MAGIC, FORMAT_VERSION, flags, len(names))
-    crc = zlib.crc32(head + table)
-    out = head + struct.pack("<I", crc) + table
-    out += b"\0" * (-len(out) % _ALIGN)
-    return out + b"".join(chunks)
-
-
-def unpack_sections(data: bytes, path: str | os.PathLike[str] | None = None,
-                    required: Sequence[str] = REQUIRED) -> tuple[int, int, dict[str, bytes]]:
-    """Parse and verify a container: ``(version, flags, {name: bytes})``.
-
-    Raises:
-        StreamError: bad magic, a format version newer than this reader, a damaged header or
-            section (checksum), a truncated file.
-    """
-    where = "<bytes>" if path is None else path
-    if len(data) < _HEAD.size:
-        raise StreamError("not a vcm model bundle (file too short)", where)
-    magic, version, flags, n, crc = _HEAD.unpack_from(data, 0)
-    if magic != MAGIC:
-        raise StreamError(f"not a vcm model bundle (magic {magic!r}, expected {MAGIC!r})", where)
-    if version > FORMAT_VERSION:
-        raise StreamError(f"model bundle format version {version} is newer than this vcm "
-                          f"supports ({FORMAT_VERSION}); upgrade vcm", where)
-    if version < 1:
-        raise StreamError(f"invalid model bundle format version {version}", where)
-    table_end = _HEAD.size + _ENTRY.size * n
-    if len(data) < table_end:
-        raise StreamError("model bundle is truncated (section table)", where)
-    if zlib.crc32(data[:12] + data[_HEAD.size:table_end]) != crc:
-        raise StreamError("model bundle header is damaged (CRC mismatch)", where)
-    if flags & ~KNOWN_FLAGS:
-        raise StreamError(f"model bundle has unknown flags 0x{flags:04x}", where)
-    sections: dict[str, bytes] = {}
-    for i in range(n):
-        raw, off, length, digest = _ENTRY.unpack_from(data, _HEAD.size + i * _ENTRY.size)
-        name = raw.rstrip(b"\0").decode("ascii", "replace")
-        if off + length > len(data):
-            raise StreamError(f"model bundle is truncated (section {name!r})", where)
-        body = data[off:off + length]
-        if hashlib.sha256(body).digest() != digest:
-            raise StreamError(f"model bundle section {name!r} is damaged (SHA-256 mismatch)",
-                              where)
-        if name in sections:
-            raise StreamError(f"model bundle has a duplicate section {name!r}", where)
-        sections[name] = body
-    missing = [s for s in required if s not in sections]
-    if missing:
-        raise StreamError(f"model bundle lacks section(s) {', '.join(missing)}", where)
-    return version, flags, sections
 
 
 def _count(value: Any, name: str, lo: int, hi: int) -> int:
@@ -165,178 +88,9 @@ def _obj(meta: Mapping[str, Any], key: str) -> dict[str, Any]:
         raise ValueError(f"{key} must be a JSON object")
     return value
 
-
-def read_npz(data: bytes, max_bytes: int, max_members: int) -> dict[str, np.ndarray]:
-    """The arrays of NPZ ``data`` without pickles and without trusting its headers: at most
-    ``max_members`` ``.npy`` members holding at most ``max_bytes`` once decompressed (each
-    member is read with that limit, whatever its zip header says), and each array's shape is
-    checked against the bytes its member holds before numpy allocates it.
-
-    Raises ``ValueError`` (or what zipfile raises on a damaged archive: ``BadZipFile``,
-    ``zlib.error``, ``EOFError``, ``NotImplementedError``, ``RuntimeError``).
-    """
-    out: dict[str, np.ndarray] = {}
-    left = max_bytes
-    with zipfile.ZipFile(io.BytesIO(data)) as z:
-        infos = z.infolist()
-        if len(infos) > max_members:
-            raise ValueError(f"{len(infos)} members (cap {max_members})")
-        for info in infos:
-            if not info.filename.endswith(".npy") or info.file_size > left:
-                raise ValueError(f"member {info.filename[:40]!r} is not a .npy within the "
-                                 f"{max_bytes}-byte cap")
-            with z.open(info) as f:
-                raw = f.read(left + 1)
-            if len(raw) > left:
-                raise ValueError(f"members exceed the {max_bytes}-byte cap")
-            left -= len(raw)
-            buf = io.BytesIO(raw)
-            version = np.lib.format.read_magic(buf)
-            if version == (1, 0):
-                shape, fortran, dtype = np.lib.format.read_array_header_1_0(buf)
-            elif version == (2, 0):
-                shape, fortran, dtype = np.lib.format.read_array_header_2_0(buf)
-            else:
-                raise ValueError(f"unsupported .npy version {version}")
-            if dtype.hasobject:
-                raise ValueError("object arrays are not allowed")
-            count = 1
-            for d in shape:
-                count *= d
-            if count * dtype.itemsize != len(raw) - buf.tell():
-                raise ValueError(f"member {info.filename[:40]!r}: shape {shape} does not fit "
-                                 "its bytes")
-            buf.seek(0)
-            out[info.filename[:-4]] = np.load(buf, allow_pickle=False)
-    return out
-
-
 def _arr(data: bytes, dtype: str, shape: tuple[int, ...] | None = None) -> np.ndarray:
     a = np.frombuffer(data, dtype=np.dtype(dtype).newbyteorder("<")).astype(dtype)
     return a.reshape(shape) if shape is not None else a
-
-
-def onnx_float16(model: bytes, min_elements: int = 256) -> bytes:
-    """Store the large float32 initializers of an ONNX model as float16 and its int64 index
-    tables as int32 (halves the file).
-
-    Each converted initializer gets a ``Cast`` back to its type, which onnxruntime folds when the
-    session is created, so inference still runs in float32 on the rounded weights. Needs the
-    ``onnx`` package (a training-time dependency), not torch.
-    """
-    import onnx
-    from onnx import TensorProto, helper, numpy_helper
-
-    m = onnx.load_from_string(model)
-    g = m.graph
-    casts, keep = [], []
-    for init in g.initializer:
-        big = int(np.prod(init.dims)) >= min_elements
-        if init.data_type == TensorProto.FLOAT and big:
-            arr = numpy_helper.to_array(init).astype(np.float16)
-            to = TensorProto.FLOAT
-        elif init.data_type == TensorProto.INT64 and big:
-            # Neighbour tables: int32 is exact for any mesh vertex count.
-            arr = numpy_helper.to_array(init)
-            if arr.size and (arr.min() < -2**31 or arr.max() >= 2**31):
-                keep.append(init)
-                continue
-            arr = arr.astype(np.int32)
-            to = TensorProto.INT64
-        else:
-            keep.append(init)
-            continue
-        h = numpy_helper.from_array(arr, init.name + "__small")
-        keep.append(h)
-        casts.append(helper.make_node("Cast", [h.name], [init.name], to=to,
-                                      name=init.name + "__cast"))
-    del g.initializer[:]
-    g.initializer.extend(keep)
-    nodes = list(g.node)
-    del g.node[:]
-    g.node.extend(casts + nodes)
-    return m.SerializeToString()
-
-
-def onnx_quantise(model: bytes, bits: int = 8, min_elements: int = 256) -> bytes:
-    """Store the large float initializers of an ONNX model as ``bits``-bit integers (int8 for
-    8, int16 holding 12-bit values otherwise) with one float32 scale per tensor, and index
-    tables as the narrowest exact integer type; the graph casts and scales them back (``Cast``,
-    ``Mul``), so inference runs in float32 on the rounded weights. Needs ``onnx``."""
-    import onnx
-    from onnx import TensorProto, helper, numpy_helper
-
-    if not 2 <= bits <= 16:
-        raise ValueError("bits must be in 2..16")
-    qmax = (1 << (bits - 1)) - 1
-    m = onnx.load_from_string(model)
-    g = m.graph
-    nodes, keep = [], []
-    for init in g.initializer:
-        big = int(np.prod(init.dims)) >= min_elements
-        if init.data_type in (TensorProto.FLOAT, TensorProto.FLOAT16) and big:
-            w = numpy_helper.to_array(init).astype(np.float64)
-            peak = float(np.abs(w).max(initial=0.0))
-            scale = np.float32(peak / qmax if peak > 0 else 1.0)
-            q = np.clip(np.rint(w / np.float64(scale)), -qmax, qmax).astype(np.int8 if bits <= 8 else np.int16)
-            qt = numpy_helper.from_array(q, init.name + "__q")
-            st = numpy_helper.from_array(np.array(scale, np.float32), init.name + "__scale")
-            keep += [qt, st]
-            nodes.append(helper.make_node("Cast", [qt.name], [init.name + "__f"], to=TensorProto.FLOAT,
-                                          name=init.name + "__cast"))
-            nodes.append(helper.make_node("Mul", [init.name + "__f", st.name], [init.name],
-                                          name=init.name + "__dequant"))
-        elif init.data_type in (TensorProto.INT64, TensorProto.INT32) and big:
-            a = numpy_helper.to_array(init)
-            narrow = next((t for t in (np.int16, np.int32)
-                           if not a.size or (a.min() >= np.iinfo(t).min and a.max() <= np.iinfo(t).max)), None)
-            if narrow is None or np.dtype(narrow).itemsize >= a.dtype.itemsize:
-                keep.append(init)
-                continue
-            h = numpy_helper.from_array(a.astype(narrow), init.name + "__small")
-            keep.append(h)
-            nodes.append(helper.make_node("Cast", [h.name], [init.name], to=init.data_type,
-                                          name=init.name + "__cast"))
-        else:
-            keep.append(init)
-    del g.initializer[:]
-    g.initializer.extend(keep)
-    rest = list(g.node)
-    del g.node[:]
-    g.node.extend(nodes + rest)
-    return m.SerializeToString()
-
-
-def _inflate(blob: bytes, what: str, where: str) -> bytes:
-    cap = min(MAX_BUNDLE_BYTES, MAX_INFLATE_RATIO * max(len(blob), 1))
-    try:
-        d = zlib.decompressobj()
-        out = d.decompress(blob, cap)
-    except zlib.error as e:
-        raise StreamError(f"compact model bundle section {what!r} is corrupt ({e})", where) from None
-    if d.unconsumed_tail or not d.eof:
-        raise StreamError(f"compact model bundle section {what!r} inflates past the cap or is "
-                          "truncated", where)
-    return out
-
-
-def read_bundle_file(path: str | os.PathLike[str]) -> bytes:
-    """A ``.vcmm`` file's bytes, refusing files over :data:`MAX_BUNDLE_BYTES` (``InputError``)."""
-    try:
-        with open(path, "rb") as f:
-            size = os.fstat(f.fileno()).st_size
-            if size > MAX_BUNDLE_BYTES:
-                raise InputError(f"model bundle of {size} bytes exceeds the "
-                                 f"{MAX_BUNDLE_BYTES}-byte cap", path)
-            # read(n) would reserve n bytes up front: read what the file holds.
-            data = f.read()
-            if len(data) > MAX_BUNDLE_BYTES:
-                raise InputError("model bundle grew past the "
-                                 f"{MAX_BUNDLE_BYTES}-byte cap while being read", path)
-    except OSError as exc:
-        raise InputError(f"cannot read model bundle ({exc.strerror})", path) from exc
-    return data
-
 
 # --------------------------------------------------------------------------- the bundle
 class ModelBundle:
@@ -360,7 +114,7 @@ class ModelBundle:
         where = self.path or "<bytes>"
         # Compact bundles keep their zlib-compressed graph sections as stored (the model hash
         # covers those bytes); the inflated graphs are what is checked and run.
-        view = {k: (_inflate(v, k, where) if self._flags & FLAG_COMPACT and k in COMPRESSED_SECTIONS else v)
+        view = {k: (inflate(v, k, where) if self._flags & FLAG_COMPACT and k in COMPRESSED_SECTIONS else v)
                 for k, v in self._sections.items()}
         self._graphs = {w: view[w] for w in ("encoder", "decoder") if w in view}
         try:
@@ -653,10 +407,7 @@ class ModelBundle:
         cap = HIERARCHY_BYTES_PER_VERTEX * self.n_vertices + (1 << 20)
         try:
             return read_npz(self._sections["hierarchy"], cap, MAX_HIERARCHY_MEMBERS)
-        # zipfile raises NotImplementedError (unknown versions, methods) and RuntimeError
-        # (encrypted members) besides BadZipFile.
-        except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error,
-                NotImplementedError, RuntimeError) as exc:
+        except NpyError as exc:
             raise StreamError(f"model bundle hierarchy section is invalid ({exc})",
                               self.path or "<bytes>") from None
 

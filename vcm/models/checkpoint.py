@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from vcm.errors import InputError
+from vcm.formats.safe_npy import NpyError, read_npy
 
 FORMAT = "vcm-train-checkpoint"
 VERSION = 2
@@ -91,27 +92,12 @@ def save(path: str | os.PathLike[str], state: Any,
 
 
 def _read_npy(data: bytes, path: str, name: str) -> np.ndarray:
-    f = io.BytesIO(data)
+    """One checkpoint array (:func:`vcm.formats.safe_npy.read_npy`: C order, the dtypes
+    :data:`DTYPES`), an ``InputError`` naming the checkpoint and the member otherwise."""
     try:
-        major, _ = np.lib.format.read_magic(f)
-        if major == 1:
-            shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
-        elif major == 2:
-            shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
-        else:
-            raise ValueError(f"npy version {major}")
-    except (ValueError, OSError, SyntaxError) as exc:
+        return read_npy(data, DTYPES, allow_fortran=False)
+    except NpyError as exc:
         raise InputError(f"bad checkpoint array {name} ({exc})", path) from None
-    if dtype.str not in DTYPES or dtype.hasobject or fortran:
-        raise InputError(f"checkpoint array {name} has unsupported dtype {dtype}", path)
-    count = 1
-    for s in shape:
-        count *= int(s)
-    body = memoryview(data)[f.tell():]
-    if count * dtype.itemsize != len(body):
-        raise InputError(f"checkpoint array {name} is truncated or oversized "
-                         f"(shape {shape} vs {len(body)} bytes)", path)
-    return np.frombuffer(body, dtype).reshape(shape).copy()
 
 
 def load(path: str | os.PathLike[str], from_numpy: Callable[[np.ndarray], Any]) -> Any:

@@ -21,8 +21,7 @@ import numpy as np
 from vcm.errors import StreamError, TopologyMismatchError, VcmError
 from vcm.formats.atomic import atomic_write
 from vcm.formats.topology import CellKind, Topology
-from vcm.models.bundle import MAX_META_BYTES, ModelBundle, pack_sections, read_bundle_file, unpack_sections
-from vcm.models.bundle import REQUIRED as AE_REQUIRED
+from vcm.models.container import MAX_META_BYTES, pack_sections, unpack_sections
 
 KIND = "pca"
 #: Sections every PCA bundle has (``sizes`` too for polygon meshes).
@@ -204,21 +203,7 @@ class PCABundle:
 
 
 def load_model(source: str | os.PathLike[str] | bytes, path: str | None = None):
-    """A ``.vcmm`` of any kind: the autoencoder :class:`~vcm.models.bundle.ModelBundle` or a
-    :class:`PCABundle`, told apart by the ``meta`` kind (the file read and checked once)."""
-    if isinstance(source, (bytes, bytearray, memoryview)):
-        data, where = bytes(source), path or "<bytes>"
-    else:
-        data, where = read_bundle_file(source), os.fspath(source)
-    _, flags, sections = unpack_sections(data, where, required=("meta",))
-    try:
-        kind = json.loads(sections["meta"][:MAX_META_BYTES].decode("utf-8")).get("kind")
-    except (KeyError, ValueError, UnicodeDecodeError, AttributeError):
-        kind = None
-    missing = [name for name in (REQUIRED if kind == KIND else AE_REQUIRED) if name not in sections]
-    if missing:
-        what = "PCA model bundle" if kind == KIND else "model bundle"
-        raise StreamError(f"{what} lacks section(s) {', '.join(missing)}", where)
-    if kind == KIND:
-        return PCABundle.from_sections(sections, where)
-    return ModelBundle(sections, flags, path=where, data=data)
+    """Old name of :func:`vcm.models.loader.load_model` (kept until every caller has moved)."""
+    from vcm.models.loader import load_model as load
+
+    return load(source, path)

@@ -16,7 +16,7 @@ import math
 import os
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
@@ -138,40 +138,91 @@ class History:
     rows: list[tuple[int, float, float, float, float]] = field(default_factory=list)
 
 
+@dataclass(frozen=True)
+class TrainSettings:
+    """How a model is trained (what :class:`ModelConfig` is to the architecture): the one place
+    the training hyper-parameters are spelled. :func:`train` and :class:`Trainer` take one, and
+    keyword overrides of its fields (``train(..., epochs=3)``).
+
+    Attributes:
+        val_fraction: share of the frames held out for validation (decides the kept weights).
+        val_split: ``"block"`` (the last frames, default) or ``"random"`` (see :class:`Trainer`).
+        epochs: stop after this many epochs (``None``: time budget / plateau).
+        time_budget: stop after this many seconds of training (``None`` with ``epochs`` also
+            ``None``: :data:`DEFAULT_TIME_BUDGET`).
+        lr: peak learning rate (``None``: from the schedule).
+        schedule: ``"cosine"`` (default), ``"paper"`` or ``"constant"``.
+        batch_size: frames per step.
+        laplacian_weight: weight of the L1 Laplacian loss (0 = point loss only).
+        mixup: share of each batch replaced by blends of two training frames.
+        seed: seeds the split, the init and the batch order.
+        device: torch device; ``None`` uses CUDA when torch sees one.
+        float16: store the exported weights as float16.
+        patience: plateau patience in epochs (checked in the second half of the run).
+        min_delta: relative validation improvement that resets the patience.
+    """
+
+    val_fraction: float = 0.1
+    val_split: str = "block"
+    epochs: int | None = None
+    time_budget: float | None = None
+    lr: float | None = None
+    schedule: str = "cosine"
+    batch_size: int = 16
+    laplacian_weight: float = 0.0
+    mixup: float = 0.5
+    seed: int = 0
+    device: str | None = None
+    float16: bool = False
+    patience: int = 30
+    min_delta: float = 0.005
+
+    def __post_init__(self) -> None:
+        if self.val_split not in VAL_SPLITS:
+            raise ValueError(f"val_split must be one of {VAL_SPLITS}, got {self.val_split!r}")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+
+    def with_overrides(self, **overrides: Any) -> TrainSettings:
+        """A copy with some fields replaced (``TypeError`` naming an unknown one)."""
+        unknown = sorted(set(overrides) - {f.name for f in fields(self)})
+        if unknown:
+            raise TypeError(f"unknown training setting(s): {', '.join(unknown)}")
+        return replace(self, **overrides) if overrides else self
+
+    def peak_lr(self) -> float:
+        """The learning rate the schedule peaks at (``lr`` or the schedule's default)."""
+        return float(self.lr if self.lr is not None else (PAPER_LR if self.schedule == "paper" else DEFAULT_LR))
+
+
 # --------------------------------------------------------------------------- trainer
 class Trainer:
     """Lower-level training driver; :func:`train` wraps it.
 
     Args:
-        positions: ``[T, V, 3]`` frames (all of them; ``val_fraction`` of them is held out
-            for validation and decides which weights are kept).
-        val_split: which frames are held out: ``"block"`` (default): the last ``val_fraction``
-            of the frames, one contiguous block, so the kept weights are those that
-            extrapolate to poses not seen in training (the paper held out whole sequences);
-            ``"random"``: a seeded random subset (rewards interpolation between neighbouring
-            frames, the behaviour before 2026-12-15).
+        positions: ``[T, V, 3]`` frames (all of them; ``settings.val_fraction`` of them is held
+            out for validation and decides which weights are kept).
         topology: the mesh.
         config: architecture (defaults: :class:`ModelConfig`).
-        lr: peak learning rate; schedule: ``"cosine"`` (default), ``"paper"``, ``"constant"``.
-        batch_size: frames per step.
-        laplacian_weight: weight of the L1 Laplacian loss (0 = point loss only).
-        mixup: fraction of each batch replaced by random blends ``l x_i + (1-l) x_j`` of two
-            training frames (``l`` uniform in -0.25..1.25), in normalised (aligned) space. Teaches the
-            network the span of the training poses, which is what unseen poses mostly lie in.
+        settings: the training hyper-parameters (:class:`TrainSettings`); keyword ``overrides``
+            replace single fields. ``val_split="block"`` (default) holds out the last frames,
+            one contiguous block, so the kept weights are those that extrapolate to poses not
+            seen in training (the paper held out whole sequences); ``"random"`` a seeded random
+            subset (rewards interpolation, the behaviour before 2026-12-15). ``mixup`` replaces
+            that share of each batch by blends ``l x_i + (1-l) x_j`` of two training frames
+            (``l`` uniform in -0.25..1.25) in aligned space: unseen poses mostly lie in the span
+            of the training poses.
         latent_names: optional names of latent vertices, ``{mesh vertex: name}`` (e.g. from a
             landmarks file); stored in the bundle so edits can say ``--take head``.
-        seed: seeds the split, the init and the batch order (same seed, same model on CPU).
-        device: torch device; ``None`` uses CUDA when torch sees one.
         log: called with one-line status messages.
     """
 
     def __init__(self, positions: np.ndarray, topology: Topology,
-                 config: ModelConfig | None = None, *, val_fraction: float = 0.1,
-                 val_split: str = "block", lr: float | None = None, schedule: str = "cosine",
-                 batch_size: int = 16,
-                 laplacian_weight: float = 0.0, mixup: float = 0.5, seed: int = 0,
+                 config: ModelConfig | None = None, settings: TrainSettings | None = None, *,
                  latent_names: Mapping[int, str] | None = None,
-                 device: str | None = None, log: Callable[[str], None] | None = None) -> None:
+                 log: Callable[[str], None] | None = None, **overrides: Any) -> None:
         positions = np.asarray(positions)
         if positions.ndim != 3 or positions.shape[2] != 3:
             raise InputError(f"positions must be [T, V, 3], got {tuple(positions.shape)}")
@@ -188,28 +239,29 @@ class Trainer:
         if self.config.latent_channels < need:
             raise ValueError(f"normalisation {self.config.normalisation!r} needs "
                              f"latent_channels >= {need} (the global row)")
+        st = (settings or TrainSettings()).with_overrides(**overrides)
+        self.settings = st
         self.topology = topology
         self.positions = np.ascontiguousarray(positions, np.float32)
-        self.seed = int(seed)
-        self.schedule = schedule
-        self.lr = float(lr if lr is not None else (PAPER_LR if schedule == "paper" else DEFAULT_LR))
-        self.batch_size = int(batch_size)
-        self.laplacian_weight = float(laplacian_weight)
-        self.mixup = float(mixup)
+        # Flat copies of the settings the loop and the checkpoint read.
+        self.seed = int(st.seed)
+        self.schedule = st.schedule
+        self.lr = st.peak_lr()
+        self.batch_size = int(st.batch_size)
+        self.laplacian_weight = float(st.laplacian_weight)
+        self.mixup = float(st.mixup)
+        self.val_split = st.val_split
         self.latent_names = {int(k): str(v) for k, v in (latent_names or {}).items()}
         self.log = log or (lambda msg: None)
-        self.device = torch.device(device if device is not None
+        self.device = torch.device(st.device if st.device is not None
                                    else ("cuda" if torch.cuda.is_available() else "cpu"))
 
         t = self.positions.shape[0]
         rng = np.random.default_rng(self.seed)
-        n_val = int(round(val_fraction * t)) if t > 1 else 0
-        n_val = min(max(n_val, 1 if val_fraction > 0 and t > 1 else 0), t - 1)
-        if val_split not in VAL_SPLITS:
-            raise ValueError(f"val_split must be one of {VAL_SPLITS}, got {val_split!r}")
-        self.val_split = val_split
+        n_val = int(round(st.val_fraction * t)) if t > 1 else 0
+        n_val = min(max(n_val, 1 if st.val_fraction > 0 and t > 1 else 0), t - 1)
         perm = rng.permutation(t)
-        if val_split == "block":
+        if st.val_split == "block":
             perm = np.arange(t)[::-1]
         self.val_idx = np.sort(perm[:n_val])
         self.train_idx = np.sort(perm[n_val:])
@@ -290,13 +342,15 @@ class Trainer:
 
     def fit(self, epochs: int | None = None, time_budget: float | None = None, *,
             progress: bool = True, checkpoint: str | os.PathLike[str] | None = None,
-            patience: int = 30, min_delta: float = 0.005,
+            patience: int | None = None, min_delta: float | None = None,
             callback: Callable[[Trainer], bool | None] | None = None) -> None:
         """Train until ``epochs``, the ``time_budget`` (seconds, training time including time
         before a resume), or a validation plateau (no relative improvement of ``min_delta`` for
         ``patience`` epochs, checked in the second half of the run), whichever comes first.
         ``callback(trainer)`` runs after every epoch (after the checkpoint); returning True stops
         training there (an interruption: the schedule still assumes the full run)."""
+        patience = self.settings.patience if patience is None else patience
+        min_delta = self.settings.min_delta if min_delta is None else min_delta
         if epochs is None and time_budget is None:
             time_budget = DEFAULT_TIME_BUDGET
         max_epochs = epochs if epochs is not None else MAX_EPOCHS
@@ -474,29 +528,26 @@ class Trainer:
             latent_names=[self.latent_names.get(int(v)) for v in self.hierarchy.latent_vertices])
 
 
-def train(positions: np.ndarray, topology: Topology, config: ModelConfig | None = None, *,
-          val_fraction: float = 0.1, val_split: str = "block", epochs: int | None = None,
-          time_budget: float | None = None, lr: float | None = None, schedule: str = "cosine",
-          batch_size: int = 16, laplacian_weight: float = 0.0, mixup: float = 0.5, seed: int = 0,
-          latent_names: Mapping[int, str] | None = None, resume: str | os.PathLike[str] | None = None,
-          checkpoint: str | os.PathLike[str] | None = None, progress: bool = True,
-          device: str | None = None, float16: bool = False,
-          log: Callable[[str], None] | None = None) -> ModelBundle:
+def train(positions: np.ndarray, topology: Topology, config: ModelConfig | None = None,
+          settings: TrainSettings | None = None, *, latent_names: Mapping[int, str] | None = None,
+          resume: str | os.PathLike[str] | None = None, checkpoint: str | os.PathLike[str] | None = None,
+          progress: bool = True, log: Callable[[str], None] | None = None,
+          **overrides: Any) -> ModelBundle:
     """Train an autoencoder on ``positions [T, V, 3]`` and return its :class:`ModelBundle`.
 
-    Defaults (no flags) train for at most ``DEFAULT_TIME_BUDGET`` seconds with lr 1e-3 and a
-    cosine schedule, stop early on a validation plateau, and keep the best-validation weights
+    ``settings`` (:class:`TrainSettings`, keyword ``overrides`` replace single fields): the
+    defaults train for at most ``DEFAULT_TIME_BUDGET`` seconds with lr 1e-3 and a cosine
+    schedule, stop early on a validation plateau, and keep the best-validation weights
     (validation: the last ``val_fraction`` of the frames, see :class:`Trainer`).
     ``resume`` continues from a checkpoint file written through ``checkpoint`` (the same path
-    may be given for both).
+    may be given for both). The bundle holds the float model; :meth:`ModelBundle.compact` makes
+    the small one that ``vcm train`` writes by default.
     """
-    tr = Trainer(positions, topology, config, val_fraction=val_fraction, val_split=val_split,
-                 lr=lr,
-                 schedule=schedule, batch_size=batch_size, laplacian_weight=laplacian_weight,
-                 mixup=mixup, seed=seed, latent_names=latent_names, device=device, log=log)
+    st = (settings or TrainSettings()).with_overrides(**overrides)
+    tr = Trainer(positions, topology, config, st, latent_names=latent_names, log=log)
     if resume is not None and os.path.exists(resume):
         tr.load_checkpoint(resume)
     elif resume is not None:
         raise InputError("checkpoint file not found", resume)
-    tr.fit(epochs, time_budget, progress=progress, checkpoint=checkpoint)
-    return tr.bundle(float16=float16)
+    tr.fit(st.epochs, st.time_budget, progress=progress, checkpoint=checkpoint)
+    return tr.bundle(float16=st.float16)
