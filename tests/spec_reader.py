@@ -1,9 +1,11 @@
-"""A reader of model-free ``.vcm`` version-2 streams written from docs/format.md §3 alone.
+"""A reader of model-free ``.vcm`` version-2 and version-3 streams written from docs/format.md §3 alone.
 
 It imports nothing from ``vcm.codec``: header (§3.1), topology section (§3.2b), chunk index
 and trailer (§3.6, §3.7), chunk records and kind byte (§3.3, §3.3.1), integer blocks
-(§3.4) and the spatial residual with its traversal (§3.3.2). tests/test_spec_conformance.py
-checks that it decodes vcm's streams bit for bit, which keeps the spec exact.
+(§3.4), the spatial residual with its traversal (§3.3.2, §3.3.3) and version 3's range-coded
+kernel blocks (§3.3.4: grid-first, closed-loop, lossless). tests/test_spec_conformance.py and
+tests/test_kernels_spec.py check that it decodes vcm's streams bit for bit, which keeps the
+spec exact.
 """
 
 from __future__ import annotations
@@ -239,12 +241,131 @@ def spatial_block(r: Bytes, n: int, groups, decoded, rules, nv: int, scale: int 
     return y.transpose(1, 0, 2)
 
 
+class RangeDecoder:
+    """§3.3.4: the binary range decoder (32-bit range, 12-bit probabilities of a 0, shift 5)."""
+
+    def __init__(self, data: bytes) -> None:
+        self.d, self.p, self.range, self.code = data, 0, 0xFFFFFFFF, 0
+        for _ in range(4):
+            self.code = (self.code << 8) | self.byte()
+
+    def byte(self) -> int:
+        assert self.p < len(self.d), "range-coded data ends early"
+        self.p += 1
+        return self.d[self.p - 1]
+
+    def norm(self) -> None:
+        while self.range < 1 << 24:
+            self.range = (self.range << 8) & 0xFFFFFFFF
+            self.code = ((self.code << 8) | self.byte()) & 0xFFFFFFFF
+
+    def bit(self, probs: dict, key) -> int:
+        p = probs.get(key, 2048)
+        bound = (self.range >> 12) * p
+        if self.code < bound:
+            self.range, b, p = bound, 0, p + ((4096 - p) >> 5)
+        else:
+            self.code, self.range, b, p = self.code - bound, self.range - bound, 1, p - (p >> 5)
+        probs[key] = p
+        self.norm()
+        return b
+
+    def direct(self) -> int:
+        self.range >>= 1
+        b = int(self.code >= self.range)
+        self.code -= self.range * b
+        self.norm()
+        return b
+
+
+def kernel_values(data: bytes, n: int, nv: int, order, decoded, rules, w0: int, w1: int,
+                  loop_fine: int = 0) -> np.ndarray:
+    """§3.3.4: the values of a kernel block: grid-first field y (loop_fine 0) or the
+    closed-loop fine-grid positions (loop_fine = the fine factor)."""
+    rc, probs = RangeDecoder(data), {}
+    out = [[[0] * 3 for _ in range(nv)] for _ in range(n)]
+    motion = [[0] * 3 for _ in range(nv)]
+    absr = [[0] * 3 for _ in range(nv)]
+    prev = [[None] * 3 for _ in range(nv)]
+    for t in range(n):
+        w = w0 if t == 0 else w1
+        field = motion if (loop_fine and t > 0) else out[t]
+        for v in order:
+            nb, rl = decoded[v], rules[v]
+            c, q = len(nb), len(rl)
+            for a in range(3):
+                pm = (2 * sum(field[u][a] for u in nb) + c) // (2 * c) if c else 0
+                pred = pm
+                if w and q:
+                    pp = (2 * sum(field[x][a] + field[y][a] - field[o][a] for x, y, o in rl) + q) // (2 * q)
+                    pred = pp if w == 2 else (pm + pp + 1) // 2
+                if c == 0:
+                    bucket = 47
+                else:
+                    tq = 4 * sum(absr[u][a] for u in nb) // c
+                    L = tq.bit_length() - 1
+                    bucket = 0 if tq == 0 else min(46, 1 + 2 * L + ((tq >> (L - 1)) & 1 if L else 0))
+                pr = prev[v][a]
+                pc = 3 if pr is None else min(abs(pr), 2)
+                sc = 0 if not pr else (1 if pr > 0 else 2)
+                r = 0
+                if rc.bit(probs, ("zero", a, bucket, pc)):
+                    neg = rc.bit(probs, ("sign", a, sc))
+                    k = 0
+                    while k < 48 and rc.bit(probs, ("class", a, bucket, k)):
+                        k += 1
+                    mag = 1
+                    if k:
+                        mag = 2 + rc.bit(probs, ("mantissa", a, k))
+                        for _ in range(k - 1):
+                            mag = 2 * mag + rc.direct()
+                    r = -mag if neg else mag
+                if loop_fine:
+                    base = pred + (out[t - 1][v][a] if t else 0)
+                    out[t][v][a] = base + loop_fine * r
+                    if t:
+                        motion[v][a] = out[t][v][a] - out[t - 1][v][a]
+                else:
+                    out[t][v][a] = pred + r
+                absr[v][a], prev[v][a] = min(abs(r), 1 << 20), r
+    assert rc.p == len(data), "range-coded data does not end where its length says"
+    return np.asarray(out, np.int64).reshape(n, nv, 3)
+
+
+def untemporal(y: np.ndarray, tmode: int) -> np.ndarray:
+    q = y.copy()
+    for t in range(1, len(y)):
+        q[t] = (y[t] + q[t - 1]) if (tmode == 1 or t == 1) else (y[t] + 2 * q[t - 1] - q[t - 2])
+    return q
+
+
+def kernel_chunk(r: Bytes, mode: int, count: int, nv: int, trav) -> np.ndarray:
+    """Version 3 residual modes 4 (grid-first), 5 (closed loop), 6 (lossless) of a model-free chunk."""
+    groups, decoded, rules = trav
+    order = [v for g in groups for v in g]
+    if mode == 6:
+        tmode, w0, w1, use_spatial, size = r.get("BBBBI")
+        if not use_spatial:
+            order, decoded, rules = list(range(nv)), [[] for _ in range(nv)], [[] for _ in range(nv)]
+        u = untemporal(kernel_values(r.take(size), count, nv, order, decoded, rules, w0, w1), tmode)
+        bits = np.where(u >= 0, u, (-(u + 1)) | 0x80000000).astype(np.uint32)
+        return bits.view(np.float32)
+    s, extra, w0, w1, size = r.get("dBBBI")
+    if mode == 5:
+        fine = 1 << extra
+        xh = kernel_values(r.take(size), count, nv, order, decoded, rules, w0, w1, loop_fine=fine)
+        return (np.zeros(xh.shape) + xh.astype(np.float64) * (s / fine)).astype(np.float32)
+    q = untemporal(kernel_values(r.take(size), count, nv, order, decoded, rules, w0, w1), extra)
+    return (np.zeros(q.shape) + q.astype(np.float64) * s).astype(np.float32)
+
+
 def read_stream(data: bytes) -> tuple[np.ndarray, int, np.ndarray, np.ndarray | None]:
-    """Decode a model-free version-2 stream: (positions float32, kind code, cells, sizes)."""
+    """Decode a model-free version-2 or -3 stream: (positions float32, kind code, cells, sizes)."""
     f = HEAD.unpack_from(data, 0)
     magic, version, flags, hsize = f[:4]
     nframes, nv, L, C, _, nchunks, _, _, _, max_error = f[6:16]
-    assert magic == b"\x89VCM\r\n\x1a\n" and version == 2 and L == C == 0 and flags & 1 and flags & 8
+    assert magic == b"\x89VCM\r\n\x1a\n" and version in (2, 3) and L == C == 0 and flags & 1 and flags & 8
+    assert (max_error == 0) == bool(flags & 16) and (version == 3 or not flags & 16)
     assert zlib.crc32(data[: hsize - 4]) == struct.unpack_from("<I", data, hsize - 4)[0]
     pos = hsize
     assert data[pos : pos + 4] == b"VTOP"
@@ -263,8 +384,16 @@ def read_stream(data: bytes) -> tuple[np.ndarray, int, np.ndarray, np.ndarray | 
         assert rec[:4] == b"VCHK"
         r = Bytes(rec[20:])
         kind_byte = r.get("B")
-        mode, s, tmode = r.get("BdB")
-        assert kind_byte == (mode + 1) << 1 and mode in (2, 3)  # no latents, spatial residual
+        mode = r.get("B")
+        assert kind_byte == (mode + 1) << 1  # no latents, a residual block
+        if mode in (4, 5, 6):
+            assert version == 3 and (mode == 6) == (max_error == 0)
+            frames.append(kernel_chunk(r, mode, count, nv, (groups, decoded, rules)))
+            assert r.p == len(r.d)
+            modes.append(mode)
+            continue
+        assert mode in (2, 3)
+        s, tmode = r.get("dB")
         if mode == 3:  # closed loop on a fine grid; tmode is log2 of its factor
             fine = 1 << tmode
             x0 = spatial_block(r, 1, groups, decoded, rules, nv, fine)

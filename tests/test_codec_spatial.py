@@ -1,4 +1,4 @@
-"""Model-free streams: spatio-temporal prediction, the topology section, stream version 2
+"""Model-free streams: spatio-temporal prediction, the topology section, stream version 3
 (and version 1 still read), on triangle, quad/polygon, tetrahedral, multi-part and edge
 meshes."""
 
@@ -40,12 +40,12 @@ def test_round_trip_bound_and_no_model_needed(seq, topo, tmp_path):
     e = 1e-3
     p, rep = _bounded(tmp_path, seq, topo, e, chunk_frames=32)
     r = open_stream(p)
-    assert not r.has_model and r.header.version == 2
+    assert not r.has_model and r.header.version == 3
     assert r.topology().hash() == topo.hash()
     out = r.read()  # no decoder: the stream holds its mesh
     assert np.abs(out.astype(np.float64) - seq).max() <= e
     np.testing.assert_array_equal(out, rep.positions)  # decoder == encoder, bit for bit
-    assert set(r.info()["chunk_coding"]) <= {"spatial", "spatial-loop"}
+    assert set(r.info()["chunk_coding"]) <= {"kernel-grid", "kernel-loop"}
 
 
 def test_spatial_beats_temporal_delta(seq, topo, tmp_path):

@@ -30,7 +30,7 @@ def _mesh(kind: str) -> Topology:
 MODES_SEEN: set[int] = set()
 
 
-# Both spatial codings (grid-first: mode 2, closed-loop: mode 3) meet the spec reader, on fast
+# Both spatial codings (stream version 3: grid-first mode 4, closed-loop mode 5) meet the spec reader, on fast
 # noisy and on slow smooth motion.
 @pytest.mark.parametrize("coding", ["grid-first", "closed-loop"])
 @pytest.mark.parametrize("speed,noise", [(0.15, 2e-3), (0.003, 0.0)])
@@ -56,4 +56,4 @@ def test_spec_reader_decodes_vcm_streams_bit_for_bit(kind, speed, noise, coding,
 
 def test_both_spatial_codings_were_checked():
     # Runs after the cases above (file order): both residual codings met the spec reader.
-    assert MODES_SEEN == {2, 3}
+    assert MODES_SEEN == {4, 5}

@@ -58,8 +58,9 @@ def predict(k: np.ndarray, mode: int) -> np.ndarray:
     return s
 
 
-def unpredict(s: np.ndarray, mode: int) -> np.ndarray:
-    """Inverse of :func:`predict`; raises :class:`StreamError` if indices leave int32."""
+def unpredict(s: np.ndarray, mode: int, limit: int | None = _MAX_INDEX) -> np.ndarray:
+    """Inverse of :func:`predict`; raises :class:`StreamError` if indices reach ``limit``
+    (None: no check, the caller checks its own range)."""
     s = np.asarray(s, np.int64)
     if mode == PRED_NONE or len(s) == 0:
         k = s.copy()
@@ -73,6 +74,6 @@ def unpredict(s: np.ndarray, mode: int) -> np.ndarray:
         k = s[0][None] + np.cumsum(np.concatenate([np.zeros_like(d[:1]), d[1:]]), axis=0)
     else:
         raise StreamError(f"unknown prediction mode {mode}")
-    if k.size and np.abs(k).max() >= _MAX_INDEX:
+    if limit is not None and k.size and np.abs(k).max() >= limit:
         raise StreamError("decoded quantisation index out of range (corrupt chunk)")
     return k

@@ -29,13 +29,18 @@ import struct
 
 import numpy as np
 
-from vcm.codec import spatial
+from vcm.codec import kernels, spatial
 from vcm.codec.entropy import ByteReader, IntBlockDecoder, encode_ints
 from vcm.codec.quantize import PRED_DELTA, PRED_ORDER2, predict, unpredict
 from vcm.errors import InputError, StreamError
 
 RES_INTRA, RES_DELTA, RES_SPATIAL, RES_LOOP = 0, 1, 2, 3
-RES_NAMES = {RES_INTRA: "intra", RES_DELTA: "delta", RES_SPATIAL: "spatial", RES_LOOP: "spatial-loop"}
+#: Stream version 3: the compiled kernel's grid-first, closed-loop and lossless blocks.
+RES_KGRID, RES_KLOOP, RES_LOSSLESS = 4, 5, 6
+RES_NAMES = {RES_INTRA: "intra", RES_DELTA: "delta", RES_SPATIAL: "spatial", RES_LOOP: "spatial-loop",
+             RES_KGRID: "kernel-grid", RES_KLOOP: "kernel-loop", RES_LOSSLESS: "lossless"}
+#: Modes written by stream version 3 (a reader of versions 1-2 does not know them).
+KERNEL_MODES = (RES_KGRID, RES_KLOOP, RES_LOSSLESS)
 #: Fine-grid units per residual step in ``RES_LOOP`` blocks (log2 stored in the block).
 LOOP_FINE_LOG2 = 4
 #: Temporal differencing before spatial prediction (``RES_SPATIAL``).
@@ -151,6 +156,179 @@ class _LoopPlan:
             self.trav, self.k, self.w)
 
 
+# ---------------------------------------------------------------- stream version 3 (kernel)
+#: Frames of a chunk looked at to choose temporal mode and predictor weights.
+_CHOICE_FRAMES = 8
+#: |temporal-differenced value| beyond this is refused (the kernel caps decoded values at 2^50).
+_KERNEL_MAX_INDEX = 1 << 46
+_MAX_LOSSLESS = 1 << 31
+
+
+def needs_traversal(mode: int) -> bool:
+    """Whether a residual block of ``mode`` is decoded with the mesh's traversal."""
+    return mode in (RES_SPATIAL, RES_LOOP, RES_KGRID, RES_KLOOP, RES_LOSSLESS)
+
+
+def float_to_ordered(x: np.ndarray) -> np.ndarray:
+    """float32 bit patterns mapped monotonically and one-to-one to int64 in [-2^31, 2^31):
+    non-negative floats keep their bits, a negative one (sign-magnitude ``b``) becomes
+    ``-(b & 0x7fffffff) - 1``, so -0.0 is -1 and +0.0 is 0 (fpzip's ordering)."""
+    b = np.ascontiguousarray(x, np.float32).view(np.int32).astype(np.int64)
+    return np.where(b >= 0, b, -(b & 0x7FFFFFFF) - 1)
+
+
+def ordered_to_float(u: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`float_to_ordered` (``u`` within [-2^31, 2^31))."""
+    u = np.asarray(u, np.int64)
+    b = np.where(u >= 0, u, (-(u + 1)) | 0x80000000).astype(np.uint32)
+    return b.view(np.float32)
+
+
+def _sample(y: np.ndarray) -> np.ndarray:
+    if len(y) > _CHOICE_FRAMES:
+        return y[np.linspace(0, len(y) - 1, _CHOICE_FRAMES).round().astype(int)]
+    return y
+
+
+def _best(costs: tuple[int, int, int]) -> int:
+    return min(range(3), key=lambda w: (costs[w], w))
+
+
+def _plan_grid(q: np.ndarray, tables: kernels.KernelTables) -> tuple[int, int, int, np.ndarray]:
+    """Temporal mode and predictor weights (frame 0, later frames) by the kernel's size proxy;
+    returns them with the temporally differenced field."""
+    n = len(q)
+    options = SPATIAL_TEMPORAL if n > 2 else (PRED_DELTA,)
+    best = None
+    for tmode in options:
+        y = predict(q, tmode)
+        if n > 1:
+            c = kernels.grid_cost(_sample(y[1:]), tables)
+            key = (min(c), tmode)
+            if best is None or key < best[0]:
+                best = (key, tmode, _best(c), y)
+        else:
+            best = ((0, tmode), tmode, 0, y)
+    _, tmode, w1, y = best
+    w0 = _best(kernels.grid_cost(y[:1], tables))
+    if np.abs(y).max(initial=0) >= _KERNEL_MAX_INDEX:
+        raise InputError("residual indices out of range (the bound is too small for these coordinates)")
+    return tmode, w0, w1, y
+
+
+def _no_spatial_tables(n_vertices: int) -> kernels.KernelTables:
+    z = np.zeros(n_vertices + 1, np.int32)
+    return kernels.KernelTables(np.arange(n_vertices, dtype=np.int32), z, z[:0], z, z[:0])
+
+
+def _kernel_call(fn, *args, encoder: bool, what: str = "chunk"):
+    try:
+        return fn(*args)
+    except OverflowError as e:
+        if encoder:
+            raise InputError(f"cannot code this chunk: {e}") from None
+        raise StreamError(f"{what}: {e}") from None
+    except ValueError as e:
+        if encoder:
+            raise
+        raise StreamError(f"{what}: {e} (corrupt)") from None
+
+
+def _loop_code(x: np.ndarray, rec: np.ndarray, s: float, tables: kernels.KernelTables,
+               w0: int, w1: int) -> tuple[bytes, np.ndarray]:
+    fine = 1 << LOOP_FINE_LOG2
+    unit = s / fine
+    target = (x.astype(np.float64) - rec.astype(np.float64)) / unit
+    data, xh = _kernel_call(kernels.encode_loop, target, tables, fine, w0, w1, encoder=True)
+    blob = struct.pack("<BdBBBI", RES_KLOOP, s, LOOP_FINE_LOG2, w0, w1, len(data)) + data
+    return blob, apply(rec, xh, unit)
+
+
+def _encode_kernel(x: np.ndarray, rec: np.ndarray, max_error: float, traversal: spatial.Traversal,
+                   spatial_coding: str) -> tuple[int, bytes, np.ndarray]:
+    """Modes 4 / 5: grid-first and (unless ``"grid-first"``) closed-loop, the smaller kept."""
+    tables = traversal.tables
+    q, s, out = quantise_residual(x, rec, max_error)
+    tmode, w0, w1, y = _plan_grid(q, tables)
+    grid = None
+    if spatial_coding != "closed-loop":
+        data = _kernel_call(kernels.encode_grid, y, tables, w0, w1, encoder=True)
+        grid = (RES_KGRID, struct.pack("<BdBBBI", RES_KGRID, s, tmode, w0, w1, len(data)) + data, out)
+    if spatial_coding != "grid-first":
+        blob, lout = _loop_code(x, rec, s, tables, w0, w1)
+        within = np.abs(lout.astype(np.float64) - x).max(initial=0.0) <= max_error
+        if within and (grid is None or len(blob) < len(grid[1])):
+            return RES_KLOOP, blob, lout
+        if grid is None:  # closed loop forced but float32 rounding broke the bound
+            return _encode_kernel(x, rec, max_error, traversal, "grid-first")
+    return grid
+
+
+def _encode_lossless(x: np.ndarray, rec: np.ndarray,
+                     traversal: spatial.Traversal | None) -> tuple[int, bytes, np.ndarray]:
+    """Mode 6: the float32 bit patterns (ordered integers) minus the reconstruction's, coded
+    grid-first by the kernel; decodes to ``x`` bit for bit."""
+    x32 = np.ascontiguousarray(x, np.float32)
+    if not np.all(np.isfinite(x32)):
+        raise InputError("lossless coding needs finite coordinates (NaN or infinity found)")
+    q = float_to_ordered(x32) - float_to_ordered(rec)
+    use_spatial = traversal is not None
+    tables = traversal.tables if use_spatial else _no_spatial_tables(x.shape[1])
+    tmode, w0, w1, y = _plan_grid(q, tables)
+    data = _kernel_call(kernels.encode_grid, y, tables, w0, w1, encoder=True)
+    blob = struct.pack("<BBBBBI", RES_LOSSLESS, tmode, w0, w1, int(use_spatial), len(data)) + data
+    return RES_LOSSLESS, blob, x32.copy()
+
+
+def _unpredict_kernel(y: np.ndarray, tmode: int, what: str) -> np.ndarray:
+    q = unpredict(y, tmode, limit=None)
+    if np.abs(q).max(initial=0) >= _KERNEL_MAX_INDEX:
+        raise StreamError(f"{what}: residual out of range (corrupt)")
+    return q
+
+
+def _decode_kernel(r: ByteReader, mode: int, rec: np.ndarray, max_error: float,
+                   traversal: spatial.Traversal | None) -> np.ndarray:
+    n, V, _ = rec.shape
+    what = r.what
+    if mode == RES_LOSSLESS:
+        tmode, w0, w1, use_spatial, size = r.unpack("BBBBI")
+        if max_error != 0.0 or use_spatial > 1:
+            raise StreamError(f"{what}: corrupt residual header (lossless block)")
+    else:
+        s, extra, w0, w1, size = r.unpack("dBBBI")
+        if not (0 < s <= 2 * max_error):
+            raise StreamError(f"{what}: corrupt residual header")
+        use_spatial = 1
+        tmode = extra if mode == RES_KGRID else PRED_DELTA
+        if mode == RES_KLOOP and extra > 8:
+            raise StreamError(f"{what}: corrupt residual header (fine grid 2^{extra})")
+    if tmode not in SPATIAL_TEMPORAL or w0 not in spatial.WEIGHTS or w1 not in spatial.WEIGHTS:
+        raise StreamError(f"{what}: corrupt residual header (temporal mode or predictor)")
+    data = bytes(r.take(size))
+    if use_spatial:
+        if traversal is None:
+            raise StreamError(f"{what}: spatial residual in a stream without a topology")
+        tables = traversal.tables
+        if tables.n_vertices != V:
+            raise StreamError(f"{what}: traversal does not match the stream's vertex count")
+    else:
+        tables = _no_spatial_tables(V)
+    if mode == RES_KLOOP:
+        fine = 1 << extra
+        xh = _kernel_call(kernels.decode_loop, data, n, tables, fine, w0, w1, encoder=False, what=what)
+        return apply(rec, xh, s / fine)
+    y = _kernel_call(kernels.decode_grid, data, n, tables, w0, w1, encoder=False, what=what)
+    q = _unpredict_kernel(y, tmode, what)
+    if mode == RES_KGRID:
+        return apply(rec, q, s)
+    u = q + float_to_ordered(rec)
+    if u.size and (u.min() < -_MAX_LOSSLESS or u.max() >= _MAX_LOSSLESS):
+        raise StreamError(f"{what}: lossless value out of range (corrupt)")
+    return ordered_to_float(u)
+
+
+
 def encode_residual(
     x: np.ndarray,
     rec: np.ndarray,
@@ -159,17 +337,33 @@ def encode_residual(
     families: tuple[int, ...] | None = None,
     traversal: spatial.Traversal | None = None,
     spatial_coding: str = "auto",
+    *,
+    coder: str = "kernel",
 ) -> tuple[int, bytes, np.ndarray]:
     """Code the residual of chunk ``x`` [n,V,3] over ``rec``; returns (mode, bytes, output).
 
-    ``modes`` are the temporal modes the caller allows (0 intra, 1 delta); with a
-    ``traversal`` the spatial coding is tried too (alone when ``modes`` is empty):
-    ``spatial_coding`` ``"auto"`` (grid-first or closed-loop, the smaller by estimate),
-    ``"grid-first"`` or ``"closed-loop"`` (forced where it holds the bound).
+    ``max_error == 0.0`` codes losslessly (mode 6, bit-exact float32; ``modes`` and
+    ``spatial_coding`` do not apply). Otherwise ``modes`` are the temporal modes the caller
+    allows (0 intra, 1 delta); with a ``traversal`` the spatial coding is tried too (alone when
+    ``modes`` is empty): ``spatial_coding`` ``"auto"`` (grid-first or closed-loop, the
+    smaller), ``"grid-first"`` or ``"closed-loop"`` (forced where it holds the bound).
+    ``coder``: ``"kernel"`` (stream version 3's modes 4-5, the default) or ``"legacy"``
+    (version 2's modes 2-3, entropy coded per block by constriction).
     """
-    q, s, out = quantise_residual(x, rec, max_error)
+    if max_error == 0.0:
+        return _encode_lossless(x, rec, traversal)
+    if coder not in ("kernel", "legacy"):
+        raise ValueError(f"unknown residual coder {coder!r}")
     best: tuple[int, bytes] | None = None
-    if traversal is not None:
+    if traversal is not None and coder == "kernel":
+        mode, blob, out = _encode_kernel(x, rec, max_error, traversal, spatial_coding)
+        best = (mode, blob)
+        if not modes:
+            return mode, blob, out
+    q, s, qout = quantise_residual(x, rec, max_error)
+    if best is None:
+        out = qout
+    if traversal is not None and coder == "legacy":
         # Both spatial codings are planned, their sizes estimated, and only the smaller is
         # entropy coded (coding is most of the encoder's time).
         grid = _SpatialPlan(q, s, traversal)
@@ -185,7 +379,7 @@ def encode_residual(
         sym, ctx = _symbols_and_ctx(q, mode)
         blob = struct.pack("<Bd", mode, s) + encode_ints(sym, ctx, N_CTX, segment=seg, **kw)
         if best is None or len(blob) < len(best[1]):
-            best = (mode, blob)
+            best, out = (mode, blob), qout
     if best is None:
         raise ValueError("no residual coding allowed")
     return best[0], best[1], out
@@ -200,11 +394,18 @@ def decode_residual(
 ) -> np.ndarray:
     """Read a residual block and apply it to the decoder's reconstruction ``rec``.
 
-    ``traversal`` is needed for spatially predicted blocks (version 2 streams);
-    ``expect_mode`` is the mode the chunk kind byte announced.
+    ``traversal`` is needed for spatially predicted blocks (:func:`needs_traversal`);
+    ``expect_mode`` is the mode the chunk kind byte announced; ``max_error`` 0 (a lossless
+    stream) admits only lossless blocks.
     """
-    mode, s = r.unpack("Bd")
-    if mode not in RES_NAMES or not (0 < s <= 2 * max_error) or expect_mode not in (None, mode):
+    (mode,) = r.unpack("B")
+    lossless = max_error == 0.0
+    if mode not in RES_NAMES or expect_mode not in (None, mode) or lossless != (mode == RES_LOSSLESS):
+        raise StreamError(f"{r.what}: corrupt residual header")
+    if mode in KERNEL_MODES:
+        return _decode_kernel(r, mode, rec, max_error, traversal)
+    (s,) = r.unpack("d")
+    if not (0 < s <= 2 * max_error):
         raise StreamError(f"{r.what}: corrupt residual header")
     n, V, _ = rec.shape
     if mode == RES_LOOP:

@@ -31,12 +31,15 @@ from __future__ import annotations
 
 import struct
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse import csgraph
 
+from vcm.codec import kernels
 from vcm.codec.entropy import METHOD_CATEGORICAL, METHOD_LAPLACE, ByteReader, IntBlockDecoder, encode_ints
+from vcm.codec.kernels import KernelTables
 from vcm.errors import StreamError
 from vcm.formats.topology import CellKind, Topology
 
@@ -67,23 +70,53 @@ def _round_div(num: np.ndarray, den: np.ndarray) -> np.ndarray:
 class Traversal:
     """Decoding order and prediction tables of one mesh (built by :func:`build_traversal`).
 
-    ``groups`` lists the vertex indices of each decoding step. ``mean`` and ``para`` are
-    sparse ``[V, V]`` int64 matrices: ``mean @ y`` sums the decoded neighbours,
-    ``para @ y`` sums the parallelogram predictions; ``n_mean`` / ``n_para`` count them.
+    ``tables`` holds the compact int32 arrays the kernel of stream version 3 reads (O(V),
+    :class:`vcm.codec.kernels.KernelTables`); ``group_sizes`` the number of vertices of each
+    decoding group (in ``tables.order``). The sparse ``[V, V]`` matrices of the version-2
+    blocks (``mean @ y`` sums the decoded neighbours, ``para @ y`` the parallelogram
+    predictions; ``n_mean`` / ``n_para`` count them) are derived on first use only.
     """
 
     n_vertices: int
-    groups: list[np.ndarray]
-    mean: sp.csr_matrix
-    para: sp.csr_matrix
-    n_mean: np.ndarray
-    n_para: np.ndarray
+    tables: KernelTables
+    group_sizes: np.ndarray
+
+    @cached_property
+    def groups(self) -> list[np.ndarray]:
+        order = self.tables.order.astype(np.int64)
+        bounds = np.r_[0, np.cumsum(self.group_sizes)]
+        return [order[bounds[i] : bounds[i + 1]] for i in range(len(self.group_sizes))]
+
+    def _rows(self, ptr: np.ndarray) -> np.ndarray:
+        return np.repeat(self.tables.order.astype(np.int64), np.diff(ptr))
+
+    @cached_property
+    def mean(self) -> sp.csr_matrix:
+        t, n = self.tables, self.n_vertices
+        rows = self._rows(t.mptr)
+        return sp.csr_matrix((np.ones(len(rows), np.int64), (rows, t.midx.astype(np.int64))), shape=(n, n))
+
+    @cached_property
+    def para(self) -> sp.csr_matrix:
+        t, n = self.tables, self.n_vertices
+        v = self._rows(t.pptr)
+        abo = t.pidx.astype(np.int64).reshape(-1, 3)
+        vals = np.r_[np.ones(2 * len(v), np.int64), -np.ones(len(v), np.int64)]
+        return sp.csr_matrix((vals, (np.r_[v, v, v], np.r_[abo[:, 0], abo[:, 1], abo[:, 2]])), shape=(n, n))
+
+    @cached_property
+    def n_mean(self) -> np.ndarray:
+        return np.bincount(self._rows(self.tables.mptr), minlength=self.n_vertices).astype(np.int64)
+
+    @cached_property
+    def n_para(self) -> np.ndarray:
+        return np.bincount(self._rows(self.tables.pptr), minlength=self.n_vertices).astype(np.int64)
 
     def group_tables(self) -> list[tuple[np.ndarray, sp.csr_matrix, sp.csr_matrix]]:
         """Per group: (vertices, rows of ``mean``, rows of ``para``), cached."""
-        if not hasattr(self, "_rows"):
-            self._rows = [(g, self.mean[g], self.para[g]) for g in self.groups]
-        return self._rows
+        if not hasattr(self, "_rows_cache"):
+            self._rows_cache = [(g, self.mean[g], self.para[g]) for g in self.groups]
+        return self._rows_cache
 
 
 def _adjacency(n: int, edges: np.ndarray) -> sp.csr_matrix:
@@ -146,26 +179,16 @@ def _levels(adj: sp.csr_matrix, seeds: np.ndarray) -> np.ndarray:
 
 
 def _colours(adj: sp.csr_matrix, level: np.ndarray) -> np.ndarray:
-    """Greedy colouring, in vertex order, of the graph restricted to each level."""
-    n = adj.shape[0]
-    colour = np.full(n, -1, np.int64)
-    ip, ind = adj.indptr, adj.indices
-    for v in range(n):
-        nb = ind[ip[v] : ip[v + 1]]
-        used = colour[nb[(level[nb] == level[v]) & (colour[nb] >= 0)]]
-        c = 0
-        if len(used):
-            taken = np.zeros(len(used) + 1, bool)
-            taken[used[used <= len(used)]] = True
-            c = int(np.argmin(taken))
-        colour[v] = c
-    return colour
+    """Greedy colouring, in vertex order, of the graph restricted to each level (compiled)."""
+    return kernels.greedy_colours(adj.indptr, adj.indices, level).astype(np.int64)
 
 
-def _parallelograms(triangles: np.ndarray, key: np.ndarray, n: int) -> tuple[sp.csr_matrix, np.ndarray]:
-    """Sum-of-parallelograms matrix (row v: +1 at a and b, -1 at o per rule) and rule counts."""
+def _parallelograms(triangles: np.ndarray, key: np.ndarray, n: int) -> np.ndarray:
+    """Parallelogram rules ``[R, 4]`` as (v, a, b, o): prediction of v is y[a] + y[b] - y[o],
+    for every pair of triangles sharing the edge (a, b) whose other vertices are all decoded
+    (lower ``key``) before v."""
     tri = np.asarray(triangles, np.int64).reshape(-1, 3)
-    none = (sp.csr_matrix((n, n), dtype=np.int64), np.zeros(n, np.int64))
+    none = np.zeros((0, 4), np.int64)
     if len(tri) == 0:
         return none
     # Corners (v; a, b): every triangle contributes its three vertices with the opposite edge.
@@ -192,11 +215,7 @@ def _parallelograms(triangles: np.ndarray, key: np.ndarray, n: int) -> tuple[sp.
     ci, cj = np.concatenate(vs), np.concatenate(os_)
     v, a, b, o = corner[ci, 0], corner[ci, 1], corner[ci, 2], corner[cj, 0]
     ok = (key[a] < key[v]) & (key[b] < key[v]) & (key[o] < key[v]) & (o != v)
-    v, a, b, o = v[ok], a[ok], b[ok], o[ok]
-    rows = np.r_[v, v, v]
-    cols = np.r_[a, b, o]
-    vals = np.r_[np.ones(2 * len(v), np.int64), -np.ones(len(v), np.int64)]
-    return sp.csr_matrix((vals, (rows, cols)), shape=(n, n)), np.bincount(v, minlength=n).astype(np.int64)
+    return np.stack([v[ok], a[ok], b[ok], o[ok]], axis=1)
 
 
 def build_traversal(n_vertices: int, edges: np.ndarray, triangles: np.ndarray | None = None) -> Traversal:
@@ -214,18 +233,24 @@ def build_traversal(n_vertices: int, edges: np.ndarray, triangles: np.ndarray | 
     colour = _colours(adj, level)
     gkey = level * (int(colour.max(initial=0)) + 1) + colour
     uniq, group_of = np.unique(gkey, return_inverse=True)
+    group_of = group_of.reshape(-1)
     order = np.argsort(group_of, kind="stable")
-    bounds = np.r_[0, np.cumsum(np.bincount(group_of, minlength=len(uniq)))]
-    groups = [order[bounds[i] : bounds[i + 1]] for i in range(len(uniq))]
+    position = np.empty(n, np.int64)
+    position[order] = np.arange(n)
+    # Mean predictor: the neighbours of earlier groups (a group has no inner edges), listed
+    # per decoding position.
     coo = adj.tocoo()
     causal = group_of[coo.col] < group_of[coo.row]
-    mean = sp.csr_matrix(
-        (np.ones(int(causal.sum()), np.int64), (coo.row[causal], coo.col[causal])), shape=(n, n)
-    )
+    rows, cols = coo.row[causal], coo.col[causal]
+    by_pos = np.lexsort((cols, position[rows]))
+    mptr = np.r_[0, np.cumsum(np.bincount(position[rows], minlength=n))]
     tri = np.zeros((0, 3), np.int64) if triangles is None else triangles
-    para, n_para = _parallelograms(tri, group_of, n)
-    n_mean = np.diff(mean.indptr).astype(np.int64)
-    return Traversal(n, groups, mean, para, n_mean, n_para)
+    rules = _parallelograms(tri, group_of, n)
+    rules = rules[np.lexsort((rules[:, 3], rules[:, 2], rules[:, 1], position[rules[:, 0]]))]
+    pptr = np.r_[0, np.cumsum(np.bincount(position[rules[:, 0]], minlength=n))]
+    i32 = lambda a: np.ascontiguousarray(a, np.int32)  # noqa: E731
+    tables = KernelTables(i32(order), i32(mptr), i32(cols[by_pos]), i32(pptr), i32(rules[:, 1:].reshape(-1)))
+    return Traversal(n, tables, np.bincount(group_of, minlength=len(uniq)).astype(np.int64))
 
 
 def _predict_rows(

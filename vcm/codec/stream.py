@@ -19,9 +19,10 @@ import numpy as np
 from vcm.errors import StreamError
 
 MAGIC = b"\x89VCM\r\n\x1a\n"
-VERSION = 2
-#: Versions this reader decodes (version 1: every chunk carries latents, no chunk kind byte).
-READABLE_VERSIONS = (1, 2)
+VERSION = 3
+#: Versions this reader decodes (version 1: every chunk carries latents, no chunk kind byte;
+#: version 3 adds the compiled kernel's residual modes 4-6 and lossless streams).
+READABLE_VERSIONS = (1, 2, 3)
 CHUNK_MAGIC = b"VCHK"
 INDEX_MAGIC = b"VIDX"
 MODEL_MAGIC = b"VMDL"
@@ -32,9 +33,11 @@ FLAG_BOUNDED = 1 << 0  #: error-bounded residual layer present (max_error > 0)
 FLAG_EMBEDDED_MODEL = 1 << 1  #: a decoder model section follows the header
 FLAG_TEMPORAL = 1 << 2  #: at least one chunk uses temporal prediction (informational)
 FLAG_TOPOLOGY = 1 << 3  #: a topology section follows (version 2): decodable without a model
-KNOWN_FLAGS = FLAG_BOUNDED | FLAG_EMBEDDED_MODEL | FLAG_TEMPORAL | FLAG_TOPOLOGY
+#: version 3: bit-exact float32 (with FLAG_BOUNDED and max_error 0; every chunk's residual is lossless)
+FLAG_LOSSLESS = 1 << 4
+KNOWN_FLAGS = FLAG_BOUNDED | FLAG_EMBEDDED_MODEL | FLAG_TEMPORAL | FLAG_TOPOLOGY | FLAG_LOSSLESS
 FLAG_NAMES = ((FLAG_BOUNDED, "bounded"), (FLAG_EMBEDDED_MODEL, "embedded-model"),
-              (FLAG_TEMPORAL, "temporal"), (FLAG_TOPOLOGY, "topology"))
+              (FLAG_TEMPORAL, "temporal"), (FLAG_TOPOLOGY, "topology"), (FLAG_LOSSLESS, "lossless"))
 
 TEMPORAL_CODES = {"off": 0, "on": 1, "order2": 2, "auto": 3}
 TEMPORAL_NAMES = {v: k for k, v in TEMPORAL_CODES.items()}
@@ -54,9 +57,9 @@ FIXED_BYTES = _HEAD_FIXED.size + 4 + 12 + _TRAILER.size
 SECTION_OVERHEAD = 16
 
 #: Caps checked before anything is allocated (docs/security.md). Decoding one chunk holds a
-#: few int64/float64 arrays of frames x vertices x 3 values: 2^24 values keep that under
-#: about 0.5 GB; writers shrink chunks of large meshes to fit.
-MAX_CHUNK_VALUES = 1 << 24
+#: few int64/float64 arrays of frames x vertices x 3 values: 2^26 values bound that by about
+#: 2 GB for a hostile header (writers keep real chunks far smaller, R's chunk budget).
+MAX_CHUNK_VALUES = 1 << 26
 MAX_VERTICES = MAX_CHUNK_VALUES // 3
 _MAX_CHANNELS = 1 << 16
 
@@ -85,6 +88,10 @@ class StreamHeader:
         return bool(self.flags & FLAG_BOUNDED)
 
     @property
+    def lossless(self) -> bool:
+        return bool(self.flags & FLAG_LOSSLESS)
+
+    @property
     def has_embedded_model(self) -> bool:
         return bool(self.flags & FLAG_EMBEDDED_MODEL)
 
@@ -92,6 +99,10 @@ class StreamHeader:
         return _HEAD_FIXED.size + 4 * self.latent_shape[1] + 4
 
     def pack(self) -> bytes:
+        """The header's bytes; an error-bounded header with ``max_error`` 0 is lossless
+        (``FLAG_LOSSLESS`` set here, so writers need not)."""
+        if self.flags & FLAG_BOUNDED and self.max_error == 0.0:
+            self.flags |= FLAG_LOSSLESS
         L, C = self.latent_shape
         fixed = _HEAD_FIXED.pack(
             MAGIC,
@@ -189,7 +200,10 @@ def parse_header(data: bytes, file_size: int, path: str | None) -> StreamHeader:
     if (n_frames > 0) != (n_chunks > 0) or n_chunks * chunk_frames < n_frames:
         raise _err(path, "corrupt stream header (frame/chunk counts disagree)")
     bounded = bool(flags & FLAG_BOUNDED)
-    if bounded != (max_error > 0) or not np.isfinite(max_error) or not np.isfinite(frame_rate):
+    lossless = bool(flags & FLAG_LOSSLESS)
+    # max_error 0 only in lossless streams (version 3), which are also "bounded" (E = 0).
+    bound_ok = (max_error == 0 and bounded and version >= 3) if lossless else bounded == (max_error > 0)
+    if not bound_ok or not np.isfinite(max_error) or not np.isfinite(frame_rate):
         raise _err(path, "corrupt stream header (error bound)")
     step = np.frombuffer(data, "<f4", C, _HEAD_FIXED.size).astype(np.float32)
     if C and not (np.all(np.isfinite(step)) and np.all(step > 0)):
@@ -206,7 +220,7 @@ def parse_header(data: bytes, file_size: int, path: str | None) -> StreamHeader:
         n_chunks=n_chunks,
         temporal=TEMPORAL_NAMES[temporal],
         entropy_coder=coder,
-        max_error=max_error if bounded else None,
+        max_error=float(max_error) if bounded else None,
         frame_rate=frame_rate if frame_rate > 0 else None,
         step=step,
     )

@@ -1,0 +1,126 @@
+"""The chunk kernel of stream version 3: compiled (``_ckernel``) or its pure-Python reference.
+
+Both give the same bytes and the same decoded values (docs/kernels.md). The compiled module
+is built by ``pip install`` (setup.py); where it is missing, or with ``VCM_KERNELS=python`` in
+the environment, the pure-Python reference (:mod:`vcm.codec.kernels.reference`) is used, which
+is slow (a Python loop per value) and warns once.
+
+Errors: ``OverflowError`` when an encoder input cannot be coded (residual beyond 2^49),
+``ValueError`` for corrupt coded data or invalid tables (callers turn these into
+:class:`vcm.errors.InputError` / :class:`vcm.errors.StreamError`).
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from vcm.codec.kernels import reference
+
+try:
+    from vcm.codec.kernels import _ckernel
+except ImportError:  # no compiler when vcm was installed
+    _ckernel = None
+
+_warned = False
+
+
+def backend() -> str:
+    """``"c"`` (compiled) or ``"python"`` (reference), as chosen for this call."""
+    global _warned
+    if os.environ.get("VCM_KERNELS", "").lower() == "python":
+        return "python"
+    if _ckernel is None:
+        if not _warned:
+            _warned = True
+            warnings.warn("vcm's compiled kernel is not built (no C compiler at install?): using the slow "
+                          "pure-Python path", RuntimeWarning, stacklevel=3)
+        return "python"
+    return "c"
+
+
+@dataclass(frozen=True)
+class KernelTables:
+    """Traversal of one mesh as compact int32 arrays (all O(V)).
+
+    ``order[i]`` is the i-th vertex decoded; ``midx[mptr[i]:mptr[i+1]]`` its neighbours decoded
+    before it (the mean predictor); ``pidx[3*pptr[i]:3*pptr[i+1]]`` its parallelogram rules as
+    ``(a, b, o)`` triples (prediction ``y[a] + y[b] - y[o]``), all decoded before it.
+    """
+
+    order: np.ndarray
+    mptr: np.ndarray
+    midx: np.ndarray
+    pptr: np.ndarray
+    pidx: np.ndarray
+
+    @property
+    def n_vertices(self) -> int:
+        return len(self.order)
+
+    def astuple(self) -> tuple[np.ndarray, ...]:
+        return (self.order, self.mptr, self.midx, self.pptr, self.pidx)
+
+    def nbytes(self) -> int:
+        return sum(a.nbytes for a in self.astuple())
+
+
+def _i64(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, np.int64)
+
+
+def encode_grid(y: np.ndarray, tables: KernelTables, w0: int, w1: int) -> bytes:
+    """Grid-first block: integer field ``y`` [n, V, 3] predicted in space and range coded."""
+    y = _i64(y)
+    if backend() == "python":
+        return reference.encode_grid(y, tables.astuple(), w0, w1)
+    return _ckernel.code_chunk(True, y, y.shape[0], tables.astuple(), 0, w0, w1, None)
+
+
+def decode_grid(data: bytes, n: int, tables: KernelTables, w0: int, w1: int) -> np.ndarray:
+    """Inverse of :func:`encode_grid` (``n`` frames; the caller has validated ``n x V``)."""
+    if backend() == "python":
+        return reference.decode_grid(data, n, tables.astuple(), w0, w1)
+    out = np.empty((n, tables.n_vertices, 3), np.int64)
+    _ckernel.code_chunk(False, data, n, tables.astuple(), 0, w0, w1, out)
+    return out
+
+
+def encode_loop(X: np.ndarray, tables: KernelTables, fine: int, w0: int, w1: int) -> tuple[bytes, np.ndarray]:
+    """Closed-loop block from targets ``X`` [n, V, 3] (float64, fine-grid units): (bytes, decoded)."""
+    X = np.ascontiguousarray(X, np.float64)
+    if backend() == "python":
+        return reference.encode_loop(X, tables.astuple(), fine, w0, w1)
+    xh = np.empty(X.shape, np.int64)
+    blob = _ckernel.code_chunk(True, X, X.shape[0], tables.astuple(), fine, w0, w1, xh)
+    return blob, xh
+
+
+def decode_loop(data: bytes, n: int, tables: KernelTables, fine: int, w0: int, w1: int) -> np.ndarray:
+    """Inverse of :func:`encode_loop`: the decoded fine-grid values [n, V, 3] int64."""
+    if backend() == "python":
+        return reference.decode_loop(data, n, tables.astuple(), fine, w0, w1)
+    out = np.empty((n, tables.n_vertices, 3), np.int64)
+    _ckernel.code_chunk(False, data, n, tables.astuple(), fine, w0, w1, out)
+    return out
+
+
+def grid_cost(y: np.ndarray, tables: KernelTables) -> tuple[int, int, int]:
+    """Exp-Golomb size proxy (bits) of ``y``'s spatial residuals for weights 0, 1, 2."""
+    y = _i64(y)
+    if backend() == "python":
+        return reference.grid_cost(y, tables.astuple())
+    return _ckernel.grid_cost(y, y.shape[0], tables.astuple())
+
+
+def greedy_colours(ptr: np.ndarray, idx: np.ndarray, level: np.ndarray) -> np.ndarray:
+    """Greedy colouring of each breadth-first level in vertex order (int32 [V])."""
+    ptr, idx, level = (np.ascontiguousarray(a, np.int32) for a in (ptr, idx, level))
+    if backend() == "python":
+        return reference.greedy_colours(ptr, idx, level)
+    out = np.empty(len(level), np.int32)
+    _ckernel.greedy_colours(ptr, idx, level, out)
+    return out

@@ -1,0 +1,419 @@
+/* vcm compiled kernel: traversal-order spatial prediction + adaptive binary range coding of one
+ * chunk in one call (stream version 3, residual modes 4-6). The bitstream is specified byte by
+ * byte in docs/format.md, section 3.3.4; vcm/codec/kernels/reference.py is the same coder in
+ * plain Python (the readable reference; tests check both give identical bytes).
+ *
+ * Integer-only (the closed-loop quantiser's one float64 subtraction and division by a power of
+ * two are correctly rounded IEEE operations, with a hand-written round-half-even), so the generic build
+ * gives the same bits on every machine. The heavy loops run with the GIL released.
+ *
+ * Every table index is checked before the loop; the range decoder stops at the end of its
+ * buffer (reads past it are reported as overrun) and every decoded value is capped, so a
+ * hostile stream cannot make the loop read or write out of bounds or overflow int64.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "rangecoder.h"
+
+/* ------------------------------------------------------------------ prediction */
+typedef struct {
+    Py_ssize_t V;
+    const int32_t *order, *mptr, *midx, *pptr, *pidx;
+} Tables;
+
+static inline i64 floor_div(i128 num, i128 den) { /* den > 0 */
+    if (num >= INT64_MIN && num <= INT64_MAX && den <= INT64_MAX) {
+        i64 n = (i64)num, dd = (i64)den;
+        i64 q = n / dd;
+        if ((n % dd != 0) && (n < 0)) q -= 1;
+        return q;
+    }
+    i128 q = num / den;
+    if ((num % den != 0) && (num < 0)) q -= 1;
+    return (i64)q;
+}
+
+/* The three predictions (weight 0 mean, 1 average, 2 parallelogram) of the 3 axes of the vertex
+ * at order position i from the field f (one frame, [V][3]). */
+static inline void predict_all(const Tables *t, Py_ssize_t i, const i64 *f, int need_para, i64 p[3][3]) {
+    int32_t m0 = t->mptr[i], m1 = t->mptr[i + 1];
+    i64 c = m1 - m0;
+    i128 sm[3] = {0, 0, 0};
+    for (int32_t j = m0; j < m1; j++) {
+        const i64 *g = f + 3 * (Py_ssize_t)t->midx[j];
+        sm[0] += g[0], sm[1] += g[1], sm[2] += g[2];
+    }
+    for (int a = 0; a < 3; a++) p[0][a] = p[1][a] = p[2][a] = c ? floor_div(2 * sm[a] + c, 2 * (i128)c) : 0;
+    int32_t p0 = t->pptr[i], p1 = t->pptr[i + 1];
+    i64 q = p1 - p0;
+    if (!need_para || q == 0) return;
+    i128 sp[3] = {0, 0, 0};
+    for (int32_t j = p0; j < p1; j++) {
+        const int32_t *abo = t->pidx + 3 * (Py_ssize_t)j;
+        const i64 *A = f + 3 * (Py_ssize_t)abo[0], *B = f + 3 * (Py_ssize_t)abo[1], *O = f + 3 * (Py_ssize_t)abo[2];
+        for (int a = 0; a < 3; a++) sp[a] += (i128)A[a] + B[a] - O[a];
+    }
+    for (int a = 0; a < 3; a++) {
+        p[2][a] = floor_div(2 * sp[a] + q, 2 * (i128)q);
+        p[1][a] = floor_div((i128)p[0][a] + p[2][a] + 1, 2);
+    }
+}
+
+/* Context bucket of each axis from absr (saturated |r| of the decoded neighbours, same frame). */
+static inline void buckets(const Tables *t, Py_ssize_t i, const int32_t *absr, int bucket[3]) {
+    int32_t m0 = t->mptr[i], m1 = t->mptr[i + 1];
+    i64 c = m1 - m0;
+    i64 sa[3] = {0, 0, 0};
+    for (int32_t j = m0; j < m1; j++) {
+        const int32_t *h = absr + 3 * (Py_ssize_t)t->midx[j];
+        sa[0] += h[0], sa[1] += h[1], sa[2] += h[2];
+    }
+    for (int a = 0; a < 3; a++) {
+        if (c == 0) {
+            bucket[a] = N_BUCKETS - 1;
+            continue;
+        }
+        i64 tq = (4 * sa[a]) / c;
+        int L = bitlen64((uint64_t)tq) - 1;
+        int b = tq == 0 ? 0 : 1 + 2 * L + (L > 0 ? (int)((tq >> (L - 1)) & 1) : 0);
+        bucket[a] = b > N_BUCKETS - 2 ? N_BUCKETS - 2 : b;
+    }
+}
+
+static inline int32_t sat_abs(i64 r) {
+    i64 x = r < 0 ? -r : r;
+    return x > ABS_SAT ? ABS_SAT : (int32_t)x;
+}
+
+/* Round half to even of a finite double with |x| < 2^52 (independent of the FPU mode). */
+static inline i64 round_even(double x) {
+    double f = floor(x);
+    double d = x - f;
+    i64 r = (i64)f;
+    if (d > 0.5 || (d == 0.5 && (r & 1))) r += 1;
+    return r;
+}
+
+/* ------------------------------------------------------------------ chunk loop */
+enum { ERR_NONE = 0, ERR_RANGE, ERR_OOM, ERR_OVERRUN, ERR_TRAILING, ERR_VALUE };
+#define R_MAX ((i64)1 << 49)
+
+/* One chunk, frame by frame, vertices in traversal order. Grid-first (fine == 0): the field
+ * y[n][V][3] (already differenced in time) is predicted in space; the encoder (e) codes
+ * y - prediction, the decoder (d) writes prediction + residual into y. Closed loop (fine >= 1):
+ * frame 0 is predicted in space, later frames as the previous decoded frame plus the
+ * neighbours' decoded motion; the encoder quantises its target X[n][V][3] (fine-grid units) to
+ * `fine` units inside the loop; both write the decoded fine-grid values into y. */
+static int chunk_run(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, const double *X, Enc *e, Dec *d,
+                     i64 *y) {
+    Py_ssize_t V = t->V;
+    Models *m = (Models *)malloc(sizeof(Models));
+    int32_t *absr = (int32_t *)calloc((size_t)(3 * V + 1), sizeof(int32_t));
+    int8_t *prevr = (int8_t *)malloc((size_t)(3 * V + 1));
+    i64 *dx = fine ? (i64 *)calloc((size_t)(3 * V + 1), sizeof(i64)) : NULL;
+    int err = (!m || !absr || !prevr || (fine && !dx)) ? ERR_OOM : ERR_NONE;
+    if (!err) {
+        models_init(m);
+        memset(prevr, 3 * 4, (size_t)(3 * V)); /* previous class 3 (none), sign 0, as pc * 4 + sc */
+        if (d || fine) memset(y, 0, sizeof(i64) * (size_t)(n * 3 * V));
+    }
+    for (Py_ssize_t fr = 0; fr < n && !err; fr++) {
+        i64 *cur = y + fr * 3 * V;
+        const i64 *prv = (fine && fr) ? cur - 3 * V : NULL;
+        const i64 *field = prv ? dx : cur;
+        int w = fr == 0 ? w0 : w1;
+        for (Py_ssize_t i = 0; i < V && !err; i++) {
+            Py_ssize_t v = t->order[i];
+            i64 p[3][3];
+            int bucket[3];
+            predict_all(t, i, field, w != 0, p);
+            buckets(t, i, absr, bucket);
+            for (int a = 0; a < 3; a++) {
+                Py_ssize_t o = 3 * v + a;
+                i64 base = prv ? prv[o] + p[w][a] : p[w][a];
+                int pk = prevr[o];
+                i64 r;
+                if (e) {
+                    if (fine) {
+                        double z = (X[fr * 3 * V + o] - (double)base) / (double)fine;
+                        r = (z > -(double)R_MAX && z < (double)R_MAX) ? round_even(z) : R_MAX;
+                    } else {
+                        r = cur[o] - base;
+                    }
+                    if (r >= R_MAX || r <= -R_MAX) {
+                        err = ERR_RANGE;
+                        break;
+                    }
+                    enc_value(e, m, a, bucket[a], pk >> 2, pk & 3, r);
+                } else {
+                    r = dec_value(d, m, a, bucket[a], pk >> 2, pk & 3);
+                }
+                if (fine || d) {
+                    i64 val = base + (fine ? fine : 1) * r;
+                    if (val > VALUE_CAP || val < -VALUE_CAP) {
+                        err = e ? ERR_RANGE : ERR_VALUE;
+                        break;
+                    }
+                    cur[o] = val;
+                    if (prv) dx[o] = val - prv[o];
+                }
+                absr[o] = sat_abs(r);
+                prevr[o] = (int8_t)(prev_class(r) * 4 + sign_class(r));
+            }
+            if (d && d->overrun) err = ERR_OVERRUN;
+        }
+    }
+    free(m), free(absr), free(prevr), free(dx);
+    return err;
+}
+
+/* Size proxy of the spatial residuals of y[n][V][3] for the three predictor weights: the sum
+ * over values of an Exp-Golomb length (1 for 0, 2 * bitlen(|r|) + 1 otherwise). */
+static void grid_cost(const Tables *t, Py_ssize_t n, const i64 *y, i64 cost[3]) {
+    Py_ssize_t V = t->V;
+    cost[0] = cost[1] = cost[2] = 0;
+    for (Py_ssize_t fr = 0; fr < n; fr++) {
+        const i64 *f = y + fr * 3 * V;
+        for (Py_ssize_t i = 0; i < V; i++) {
+            Py_ssize_t v = t->order[i];
+            i64 p[3][3];
+            predict_all(t, i, f, 1, p);
+            for (int w = 0; w < 3; w++)
+                for (int a = 0; a < 3; a++) {
+                    i128 r = (i128)f[3 * v + a] - p[w][a];
+                    uint64_t mag = (uint64_t)(r < 0 ? -r : r);
+                    cost[w] += mag ? 2 * bitlen64(mag) + 1 : 1;
+                }
+        }
+    }
+}
+
+/* ------------------------------------------------------------------ Python glue */
+typedef struct {
+    Py_buffer b[5];
+    int n;
+} Bufs;
+
+static void bufs_release(Bufs *bs) {
+    for (int i = 0; i < bs->n; i++) PyBuffer_Release(&bs->b[i]);
+    bs->n = 0;
+}
+
+/* Validate the traversal tables (all int32): order a permutation of [0, V), pointer arrays
+ * monotone from 0 to the index lengths, every index in [0, V). */
+static int tables_check(Tables *t, Bufs *bs) {
+    Py_ssize_t V = bs->b[0].len / 4;
+    if (bs->b[0].len % 4 || bs->b[1].len != 4 * (V + 1) || bs->b[3].len != 4 * (V + 1) || bs->b[2].len % 4 ||
+        bs->b[4].len % 12 || V >= INT32_MAX) {
+        PyErr_SetString(PyExc_ValueError, "traversal tables have inconsistent sizes");
+        return -1;
+    }
+    t->V = V;
+    t->order = (const int32_t *)bs->b[0].buf;
+    t->mptr = (const int32_t *)bs->b[1].buf;
+    t->midx = (const int32_t *)bs->b[2].buf;
+    t->pptr = (const int32_t *)bs->b[3].buf;
+    t->pidx = (const int32_t *)bs->b[4].buf;
+    Py_ssize_t nm = bs->b[2].len / 4, np_ = bs->b[4].len / 12;
+    int ok = 1;
+    Py_BEGIN_ALLOW_THREADS
+    uint8_t *seen = (uint8_t *)calloc((size_t)V + 1, 1);
+    if (!seen) ok = 0;
+    for (Py_ssize_t i = 0; ok && i < V; i++) {
+        int32_t v = t->order[i];
+        if (v < 0 || v >= V || seen[v]) ok = 0;
+        else seen[v] = 1;
+    }
+    free(seen);
+    if (ok && (t->mptr[0] != 0 || t->mptr[V] != nm || t->pptr[0] != 0 || t->pptr[V] != np_)) ok = 0;
+    for (Py_ssize_t i = 0; ok && i < V; i++)
+        if (t->mptr[i] > t->mptr[i + 1] || t->pptr[i] > t->pptr[i + 1]) ok = 0;
+    for (Py_ssize_t j = 0; ok && j < nm; j++)
+        if (t->midx[j] < 0 || t->midx[j] >= V) ok = 0;
+    for (Py_ssize_t j = 0; ok && j < 3 * np_; j++)
+        if (t->pidx[j] < 0 || t->pidx[j] >= V) ok = 0;
+    Py_END_ALLOW_THREADS
+    if (!ok) {
+        PyErr_SetString(PyExc_ValueError, "traversal tables are invalid");
+        return -1;
+    }
+    return 0;
+}
+
+static int get_tables(PyObject *tab, Tables *t, Bufs *bs) {
+    bs->n = 0;
+    if (!PyTuple_Check(tab) || PyTuple_GET_SIZE(tab) != 5) {
+        PyErr_SetString(PyExc_TypeError, "tables must be a 5-tuple of int32 buffers");
+        return -1;
+    }
+    for (int i = 0; i < 5; i++) {
+        if (PyObject_GetBuffer(PyTuple_GET_ITEM(tab, i), &bs->b[i], PyBUF_C_CONTIGUOUS) < 0) {
+            bufs_release(bs);
+            return -1;
+        }
+        bs->n++;
+    }
+    if (tables_check(t, bs) < 0) {
+        bufs_release(bs);
+        return -1;
+    }
+    return 0;
+}
+
+static PyObject *raise_err(int err) {
+    switch (err) {
+    case ERR_RANGE: PyErr_SetString(PyExc_OverflowError, "residual out of the coder's range"); break;
+    case ERR_OOM: PyErr_NoMemory(); break;
+    case ERR_OVERRUN: PyErr_SetString(PyExc_ValueError, "range-coded data ends early (truncated or corrupt)"); break;
+    case ERR_TRAILING: PyErr_SetString(PyExc_ValueError, "range-coded data does not end where expected"); break;
+    case ERR_VALUE: PyErr_SetString(PyExc_ValueError, "decoded value out of range (corrupt)"); break;
+    default: PyErr_SetString(PyExc_RuntimeError, "kernel error");
+    }
+    return NULL;
+}
+
+/* code_chunk(encode, src, n, tables, fine, w0, w1, out)
+ *   encode 1: src = y (int64, fine 0) or X (float64, fine >= 1); returns the coded bytes;
+ *             out (writable int64 [n*V*3]) receives the decoded values when fine >= 1.
+ *   encode 0: src = coded bytes; out receives the decoded values; returns None. */
+static PyObject *py_code_chunk(PyObject *self, PyObject *args) {
+    (void)self;
+    int encode, w0, w1;
+    Py_buffer src, ob = {0};
+    Py_ssize_t n;
+    long long fine;
+    PyObject *tab, *out;
+    if (!PyArg_ParseTuple(args, "py*nOLiiO", &encode, &src, &n, &tab, &fine, &w0, &w1, &out)) return NULL;
+    Tables t;
+    Bufs bs;
+    bs.n = 0;
+    int has_out = out != Py_None;
+    const char *bad = NULL;
+    if (has_out && PyObject_GetBuffer(out, &ob, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) {
+        PyBuffer_Release(&src);
+        return NULL;
+    }
+    if (w0 < 0 || w0 > 2 || w1 < 0 || w1 > 2) bad = "unknown predictor weight";
+    else if (fine < 0 || fine > 256) bad = "fine-grid factor out of range";
+    else if (get_tables(tab, &t, &bs) < 0) bad = "";
+    else if (n < 0 || n > PY_SSIZE_T_MAX / (24 * (t.V + 1))) bad = "frame count out of range";
+    else if ((has_out && ob.len != n * 3 * t.V * 8) || ((!encode || fine) && !has_out))
+        bad = "output buffer does not match n x V x 3 int64";
+    else if (encode && src.len != n * 3 * t.V * 8) bad = "input buffer does not match n x V x 3";
+    if (bad) {
+        PyBuffer_Release(&src), bufs_release(&bs);
+        if (has_out) PyBuffer_Release(&ob);
+        if (*bad) PyErr_SetString(PyExc_ValueError, bad);
+        return NULL;
+    }
+    int err;
+    Enc e;
+    Dec d;
+    Py_BEGIN_ALLOW_THREADS
+    if (encode) {
+        enc_init(&e);
+        i64 *y = fine ? (i64 *)ob.buf : (i64 *)src.buf; /* grid-first encoding only reads y */
+        err = e.oom ? ERR_OOM : chunk_run(&t, n, fine, w0, w1, (const double *)src.buf, &e, NULL, y);
+        if (!err) {
+            enc_flush(&e);
+            if (e.oom) err = ERR_OOM;
+        }
+    } else {
+        dec_init(&d, (const uint8_t *)src.buf, (size_t)src.len);
+        err = chunk_run(&t, n, fine, w0, w1, NULL, NULL, &d, (i64 *)ob.buf);
+        if (!err && d.overrun) err = ERR_OVERRUN;
+        if (!err && d.pos != d.len) err = ERR_TRAILING;
+    }
+    Py_END_ALLOW_THREADS
+    PyBuffer_Release(&src), bufs_release(&bs);
+    if (has_out) PyBuffer_Release(&ob);
+    PyObject *res = NULL;
+    if (encode && !err) res = PyBytes_FromStringAndSize((const char *)e.buf, (Py_ssize_t)e.len);
+    if (encode) free(e.buf);
+    if (err) return raise_err(err);
+    if (!encode) Py_RETURN_NONE;
+    return res;
+}
+
+/* grid_cost(y: int64 [n*V*3], n, tables) -> (cost_w0, cost_w1, cost_w2) */
+static PyObject *py_grid_cost(PyObject *self, PyObject *args) {
+    (void)self;
+    Py_buffer yb;
+    Py_ssize_t n;
+    PyObject *tab;
+    if (!PyArg_ParseTuple(args, "y*nO", &yb, &n, &tab)) return NULL;
+    Tables t;
+    Bufs bs;
+    if (get_tables(tab, &t, &bs) < 0) {
+        PyBuffer_Release(&yb);
+        return NULL;
+    }
+    if (n < 0 || n > PY_SSIZE_T_MAX / (24 * (t.V + 1)) || yb.len != n * 3 * t.V * 8) {
+        PyBuffer_Release(&yb), bufs_release(&bs);
+        PyErr_SetString(PyExc_ValueError, "value buffer does not match n x V x 3 int64");
+        return NULL;
+    }
+    i64 cost[3];
+    Py_BEGIN_ALLOW_THREADS
+    grid_cost(&t, n, (const i64 *)yb.buf, cost);
+    Py_END_ALLOW_THREADS
+    PyBuffer_Release(&yb), bufs_release(&bs);
+    return Py_BuildValue("(LLL)", (long long)cost[0], (long long)cost[1], (long long)cost[2]);
+}
+
+/* greedy_colours(adj_ptr: int32 [V+1], adj_idx: int32, level: int32 [V], out: writable int32 [V]):
+ * the smallest colour not used by an already-coloured neighbour of the same level, in vertex
+ * order (the traversal's groups inside a breadth-first level). */
+static PyObject *py_greedy_colours(PyObject *self, PyObject *args) {
+    (void)self;
+    Py_buffer pb, ib, lb, ob;
+    if (!PyArg_ParseTuple(args, "y*y*y*w*", &pb, &ib, &lb, &ob)) return NULL;
+    Py_ssize_t V = lb.len / 4, nnz = ib.len / 4;
+    int ok = pb.len == 4 * (V + 1) && ob.len == 4 * V && lb.len % 4 == 0 && ib.len % 4 == 0;
+    const int32_t *ptr = (const int32_t *)pb.buf, *idx = (const int32_t *)ib.buf, *lev = (const int32_t *)lb.buf;
+    int32_t *col = (int32_t *)ob.buf;
+    Py_BEGIN_ALLOW_THREADS
+    if (ok && (ptr[0] != 0 || ptr[V] != nnz)) ok = 0;
+    for (Py_ssize_t v = 0; ok && v < V; v++)
+        if (ptr[v] > ptr[v + 1]) ok = 0;
+    for (Py_ssize_t j = 0; ok && j < nnz; j++)
+        if (idx[j] < 0 || idx[j] >= V) ok = 0;
+    uint32_t *mark = ok ? (uint32_t *)calloc((size_t)V + 2, sizeof(uint32_t)) : NULL;
+    if (ok && !mark) ok = 0;
+    for (Py_ssize_t v = 0; ok && v < V; v++) col[v] = -1;
+    for (Py_ssize_t v = 0; ok && v < V; v++) {
+        int32_t deg = ptr[v + 1] - ptr[v];
+        uint32_t stamp = (uint32_t)v + 1;
+        for (int32_t j = ptr[v]; j < ptr[v + 1]; j++) {
+            int32_t u = idx[j];
+            if (lev[u] == lev[v] && col[u] >= 0 && col[u] <= deg) mark[col[u]] = stamp;
+        }
+        int32_t c = 0;
+        while (mark[c] == stamp) c++;
+        col[v] = c;
+    }
+    free(mark);
+    Py_END_ALLOW_THREADS
+    PyBuffer_Release(&pb), PyBuffer_Release(&ib), PyBuffer_Release(&lb), PyBuffer_Release(&ob);
+    if (!ok) {
+        PyErr_SetString(PyExc_ValueError, "adjacency tables are invalid");
+        return NULL;
+    }
+    Py_RETURN_NONE;
+}
+
+static PyMethodDef methods[] = {
+    {"code_chunk", py_code_chunk, METH_VARARGS, "Encode or decode one chunk (grid-first or closed loop)."},
+    {"grid_cost", py_grid_cost, METH_VARARGS, "Exp-Golomb size proxy of the three predictor weights."},
+    {"greedy_colours", py_greedy_colours, METH_VARARGS, "Greedy colouring inside breadth-first levels."},
+    {NULL, NULL, 0, NULL}};
+
+static struct PyModuleDef moddef = {PyModuleDef_HEAD_INIT, "_ckernel", "vcm compiled kernel (see docs/kernels.md)",
+                                    -1, methods, NULL, NULL, NULL, NULL};
+
+PyMODINIT_FUNC PyInit__ckernel(void) { return PyModule_Create(&moddef); }
