@@ -34,8 +34,15 @@ FACETS: dict[CellKind, tuple[tuple[int, ...], ...]] = {
     CellKind.QUAD: ((0, 1), (1, 2), (2, 3), (3, 0)),
     CellKind.TETRA: ((0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3)),
 }
-#: Corner modes of an uncovered corner.
-MODE_REFERENCE, MODE_NEXT, MODE_ANCHORED = 0, 1, 2
+#: How far back (in cells for targets, in corners for near vertices) predictions may look.
+WINDOW = 12
+#: Attach choices: no shared facet, an explicit distance, or ATTACH_EXPLICIT + k: the target
+#: cell is cell (i - k)'s target plus a difference.
+ATTACH_NONE, ATTACH_EXPLICIT = 0, 1
+#: Corner modes of an uncovered corner: the latest earlier occurrence, the previous next-coded
+#: vertex + 1 + a difference, the anchor's vertex + a difference, and MODE_NEAR + k - 1: the
+#: vertex of the corner k back + a difference (k = 1..WINDOW).
+MODE_REFERENCE, MODE_NEXT, MODE_ANCHORED, MODE_NEAR = 0, 1, 2, 3
 #: Values below this are their own symbol; larger ones are a bit-length class plus raw bits.
 _EXACT = 16
 #: Symbols of the bucketed unsigned coding (values up to 2**32 - 1).
@@ -150,18 +157,104 @@ def _facet_matches(cells: np.ndarray, facets: tuple[tuple[int, ...], ...]):
     return np.where(attached, d, 0), fc, fp
 
 
+def _cost(x: np.ndarray) -> np.ndarray:
+    """Rough bits of a bucketed value (to choose between codings of one item)."""
+    return np.log2(x.astype(np.float64) + 1.0)
+
+
+def _previous_occurrence(flat: np.ndarray) -> np.ndarray:
+    """Position of the latest earlier corner with the same vertex (-1: none)."""
+    n = flat.size
+    order = np.lexsort((np.arange(n), flat))
+    fs = flat[order]
+    dup = np.zeros(n, bool)
+    dup[1:] = fs[1:] == fs[:-1]
+    prev_pos = np.full(n, -1, np.int64)
+    prev_pos[order[dup]] = order[np.flatnonzero(dup) - 1]
+    return prev_pos
+
+
+class _Body:
+    """Collects the entropy-coded blocks and the raw low bits of a body, in order."""
+
+    def __init__(self) -> None:
+        self.parts: list[bytes] = []
+        self.low: list[np.ndarray] = []
+        self.nbits: list[np.ndarray] = []
+
+    def symbols(self, sym: np.ndarray, ctx: np.ndarray | None = None, n_ctx: int = 1) -> None:
+        self.parts.append(encode_ints(sym, ctx, n_ctx))
+
+    def bucketed(self, x: np.ndarray, ctx: np.ndarray | None = None, n_ctx: int = 1) -> None:
+        sym, low, nb = _bucket(x)
+        self.symbols(sym, ctx, n_ctx)
+        self.low.append(low), self.nbits.append(nb)
+
+    def finish(self) -> bytes:
+        bits = _pack_bits(np.concatenate(self.low), np.concatenate(self.nbits))
+        return b"".join(self.parts) + len(bits).to_bytes(4, "little") + bits
+
+
+def _choose(options: list[tuple[np.ndarray, np.ndarray, int]], ctx: np.ndarray, n_ctx: int) -> np.ndarray:
+    """Per item, the option (index into ``options``) that codes it in the fewest bits.
+
+    Each option is ``(usable, value, stream)``: a mask, the bucketed value it would code and
+    the value stream it goes to. Costs start as the values' bit lengths and are then refined
+    twice with the symbol frequencies the previous choice gives (what the static
+    histograms will charge), so the choice follows the mesh rather than fixed weights.
+    """
+    n, n_opt = ctx.size, len(options)
+    usable = np.stack([o[0] for o in options], 1)
+    syms, bits = zip(*[(_bucket(o[1])[0], _bucket(o[1])[2]) for o in options], strict=True)
+    sym, nbits = np.stack(syms, 1), np.stack(bits, 1).astype(np.float64)
+    cost = np.stack([_cost(o[1]) for o in options], 1) + (np.arange(n_opt) > 0)
+    streams = [o[2] for o in options]
+    rows = np.arange(n)
+    for _ in range(3):
+        choice = np.argmin(np.where(usable, cost, np.inf), axis=1)
+        mode_counts = np.bincount(ctx * n_opt + choice, minlength=n_ctx * n_opt).reshape(n_ctx, n_opt) + 0.5
+        mode_bits = -np.log2(mode_counts / mode_counts.sum(1, keepdims=True))
+        cost = mode_bits[ctx] + nbits
+        for s in set(streams):
+            cols = [o for o in range(n_opt) if streams[o] == s]
+            in_s = np.isin(choice, cols)
+            hist = np.bincount(sym[rows[in_s], choice[in_s]], minlength=_N_BUCKET_SYMBOLS) + 0.5
+            sym_bits = -np.log2(hist / hist.sum())
+            for o in cols:
+                cost[:, o] += sym_bits[sym[:, o]]
+    return np.argmin(np.where(usable, cost, np.inf), axis=1)
+
+
+def _encode_targets(body: _Body, d: np.ndarray) -> None:
+    """The attach distances ``d`` (0: no shared facet): explicitly, or each target cell
+    ``i - d[i]`` as a difference from the target of one of the previous WINDOW cells."""
+    n = d.size
+    attached = d > 0
+    target = np.arange(n, dtype=np.int64) - d
+    options = [(~attached, np.zeros(n, np.int64), 0), (attached, np.maximum(d - 1, 0), 1)]
+    for k in range(1, WINDOW + 1):
+        ok = attached.copy()
+        ok[:k] = False
+        ok[k:] &= attached[:-k]
+        z = np.zeros(n, np.int64)
+        z[k:] = _zigzag(target[k:] - target[:-k])
+        options.append((ok, z, 2))
+    choice = _choose(options, np.zeros(n, np.int64), 1)
+    body.symbols(choice)
+    explicit, chained = choice == ATTACH_EXPLICIT, choice > ATTACH_EXPLICIT
+    body.bucketed(d[explicit] - 1)
+    z = np.stack([o[1] for o in options[2:]], 1)
+    body.bucketed(z[np.flatnonzero(chained), choice[chained] - ATTACH_EXPLICIT - 1])
+
+
 def _anchors(attached: np.ndarray, first_shared: np.ndarray, start: np.ndarray, cell_of: np.ndarray,
              j: np.ndarray, pos: np.ndarray) -> np.ndarray:
-    """Anchor position of each corner in ``pos`` (-1: none, the anchor value is 0)."""
+    """Anchor position of each corner in ``pos`` (-1: none, the anchor value is 0): the cell's
+    first shared corner, else its first corner, else the previous cell's first corner."""
     c = cell_of[pos]
     prev_first = np.where(c > 0, start[np.maximum(c - 1, 0)], -1)
     own = np.where(j[pos] > 0, start[c], prev_first)
     return np.where(attached[c], first_shared[c], own)
-
-
-def _cost(x: np.ndarray) -> np.ndarray:
-    """Rough bits of a bucketed value (to choose between corner modes)."""
-    return np.log2(x.astype(np.float64) + 1.0)
 
 
 def _encode_body(topology: Topology) -> bytes:
@@ -172,9 +265,7 @@ def _encode_body(topology: Topology) -> bytes:
     sizes = np.diff(np.append(start, n))
     cell_of = np.repeat(np.arange(n_cells, dtype=np.int64), sizes)
     facets = FACETS.get(kind)
-    parts: list[bytes] = []
-    raw_vals: list[np.ndarray] = []
-    raw_bits: list[np.ndarray] = []
+    body = _Body()
     covered = np.zeros(n, bool)
     attached = np.zeros(n_cells, bool)
     first_shared = np.zeros(n_cells, np.int64)  # position of each attached cell's first shared corner
@@ -183,9 +274,7 @@ def _encode_body(topology: Topology) -> bytes:
         cells = flat.reshape(n_cells, k)
         d, fc, fp = _facet_matches(cells, facets)
         attached = d > 0
-        sym, low, nb = _bucket(d)
-        parts.append(encode_ints(sym))
-        raw_vals.append(low), raw_bits.append(nb)
+        _encode_targets(body, d)
         fac = np.asarray(facets, np.int64)
         perms = _perms(m)
         ia = np.flatnonzero(attached)
@@ -195,47 +284,35 @@ def _encode_body(topology: Topology) -> bytes:
         fits = np.all(cur[:, None, :] == prev[:, perms], axis=2)  # [A, m!]
         pi = np.argmax(fits, axis=1)
         fsym = (fc[ia] * len(facets) + fp[ia]) * len(perms) + pi
-        parts.append(encode_ints(fsym, (d[ia] != 1).astype(np.int64), 2))
+        body.symbols(fsym, (d[ia] != 1).astype(np.int64), 2)
         covered[(start[ia][:, None] + fac[fc[ia]]).reshape(-1)] = True
         first_shared[ia] = start[ia] + fac[fc[ia], 0]
-    # latest earlier occurrence of every corner's vertex
-    order = np.lexsort((np.arange(n), flat))
-    fs = flat[order]
-    dup = np.zeros(n, bool)
-    dup[1:] = fs[1:] == fs[:-1]
-    prev_pos = np.full(n, -1, np.int64)
-    prev_pos[order[dup]] = order[np.flatnonzero(dup) - 1]
+    prev_pos = _previous_occurrence(flat)
     unc = np.flatnonzero(~covered)
     val = flat[unc]
-    anchor = _anchors(attached, first_shared, start, cell_of, j, unc)
-    anchored_z = _zigzag(val - np.where(anchor >= 0, flat[np.maximum(anchor, 0)], 0))
     seen = prev_pos[unc] >= 0
-    ref_dist = unc - prev_pos[unc] - 1
+    ref_dist = np.where(seen, unc - prev_pos[unc] - 1, 0)
     # first guess of the next-mode differences: every unseen vertex in next mode
     unseen_val = val[~seen]
     guess = np.zeros(unc.size, np.int64)
     guess[~seen] = _zigzag(unseen_val - np.r_[0, unseen_val[:-1] + 1])
-    mode = np.where(
-        seen,
-        np.where(_cost(ref_dist) <= _cost(anchored_z), MODE_REFERENCE, MODE_ANCHORED),
-        np.where(_cost(guess) <= _cost(anchored_z), MODE_NEXT, MODE_ANCHORED),
-    )
+    anchor = _anchors(attached, first_shared, start, cell_of, j, unc)
+    anchored_z = _zigzag(val - np.where(anchor >= 0, flat[np.maximum(anchor, 0)], 0))
+    options = [(seen, ref_dist, 0), (~seen, guess, 1), (np.ones(unc.size, bool), anchored_z, 2)]
+    for k in range(1, WINDOW + 1):
+        options.append((unc >= k, _zigzag(val - flat[np.maximum(unc - k, 0)]), 3))
     ctx = _corner_ctx(attached[cell_of[unc]], j[unc])
-    parts.append(encode_ints(mode, ctx, 4))
-    is_ref, is_next, is_anc = mode == MODE_REFERENCE, mode == MODE_NEXT, mode == MODE_ANCHORED
+    mode = _choose(options, ctx, 4)
+    body.symbols(mode, ctx, 4)
+    is_ref, is_next, is_anc, is_near = (mode == MODE_REFERENCE, mode == MODE_NEXT, mode == MODE_ANCHORED,
+                                         mode >= MODE_NEAR)
     next_val = val[is_next]
-    next_z = _zigzag(next_val - np.r_[0, next_val[:-1] + 1])
-    for x, c, n_ctx in (
-        (ref_dist[is_ref], ctx[is_ref], 4),
-        (next_z, attached[cell_of[unc[is_next]]].astype(np.int64), 2),
-        (anchored_z[is_anc], ctx[is_anc], 4),
-    ):
-        sym, low, nb = _bucket(x)
-        parts.append(encode_ints(sym, c, n_ctx))
-        raw_vals.append(low), raw_bits.append(nb)
-    bits = _pack_bits(np.concatenate(raw_vals), np.concatenate(raw_bits))
-    parts.append(len(bits).to_bytes(4, "little") + bits)
-    return b"".join(parts)
+    body.bucketed(ref_dist[is_ref], ctx[is_ref], 4)
+    body.bucketed(_zigzag(next_val - np.r_[0, next_val[:-1] + 1]), attached[cell_of[unc[is_next]]], 2)
+    body.bucketed(anchored_z[is_anc], ctx[is_anc], 4)
+    near = np.stack([o[1] for o in options[3:]], 1)
+    body.bucketed(near[np.flatnonzero(is_near), mode[is_near] - MODE_NEAR], ctx[is_near], 4)
+    return body.finish()
 
 
 def encode_connectivity(topology: Topology) -> bytes:
@@ -247,11 +324,32 @@ def encode_connectivity(topology: Topology) -> bytes:
 
 
 # ----------------------------------------------------------------- decoder
-def _decode_bucketed(r: ByteReader, n: int, ctx: np.ndarray | None, n_ctx: int, what: str) -> np.ndarray:
-    sym = decode_ints(r, n, ctx, n_ctx)
-    if sym.size and (sym.min() < 0 or sym.max() >= _N_BUCKET_SYMBOLS):
-        raise StreamError(f"{what}: connectivity symbol out of range (corrupt)")
-    return sym
+class _BodyReader:
+    """Reads a body's blocks in order; bucketed values get their low bits at :meth:`finish`."""
+
+    def __init__(self, r: ByteReader, what: str) -> None:
+        self.r, self.what = r, what
+        self.syms: list[np.ndarray] = []
+
+    def symbols(self, n: int, n_sym: int, ctx: np.ndarray | None = None, n_ctx: int = 1) -> np.ndarray:
+        sym = decode_ints(self.r, n, None if ctx is None else ctx.astype(np.int64), n_ctx)
+        if sym.size and (sym.min() < 0 or sym.max() >= n_sym):
+            raise StreamError(f"{self.what}: connectivity symbol out of range (corrupt)")
+        return sym
+
+    def bucketed(self, n: int, ctx: np.ndarray | None = None, n_ctx: int = 1) -> np.ndarray:
+        """The bucket symbols now (symbols below 16 are the values themselves)."""
+        sym = self.symbols(n, _N_BUCKET_SYMBOLS, ctx, n_ctx)
+        self.syms.append(sym)
+        return sym
+
+    def finish(self) -> list[np.ndarray]:
+        """The values of every :meth:`bucketed` block, in order."""
+        allsym = np.concatenate(self.syms)
+        nbits = _bucket_bits(allsym)
+        (nbytes,) = self.r.unpack("I")
+        values = _unbucket(allsym, _unpack_bits(self.r.take(nbytes), nbits, self.what))
+        return np.split(values, np.cumsum([s.size for s in self.syms])[:-1])
 
 
 def _resolve(ref: np.ndarray, off: np.ndarray, what: str) -> np.ndarray:
@@ -281,72 +379,69 @@ def decode_connectivity(
 ) -> np.ndarray:
     """The flat int64 corner array of a reference-coded body (counts already validated)."""
     start, j = _layout(kind, n_cells, sizes)
-    cell_sizes = np.diff(np.append(start, n))
-    cell_of = np.repeat(np.arange(n_cells, dtype=np.int64), cell_sizes)
+    cell_of = np.repeat(np.arange(n_cells, dtype=np.int64), np.diff(np.append(start, n)))
     facets = FACETS.get(kind)
+    br = _BodyReader(r, what)
     ref = np.arange(n, dtype=np.int64)
     off = np.zeros(n, np.int64)
     covered = np.zeros(n, bool)
     attached = np.zeros(n_cells, bool)
     first_shared = np.zeros(n_cells, np.int64)
-    bucket_syms: list[np.ndarray] = []
     if facets is not None:
         m = len(facets[0])
-        dsym = _decode_bucketed(r, n_cells, None, 1, what)
-        bucket_syms.append(dsym)
-        attached = dsym > 0  # bucket symbol 0 is exactly distance 0 (no shared facet)
-        ia = np.flatnonzero(attached)
         fac = np.asarray(facets, np.int64)
         perms = _perms(m)
-        n_sym = len(facets) ** 2 * len(perms)
-        # the distance is needed only as "1 or more" for the facet contexts: symbol 1 is exactly 1
-        fsym = decode_ints(r, ia.size, (dsym[ia] != 1).astype(np.int64), 2)
-        if fsym.size and (fsym.min() < 0 or fsym.max() >= n_sym):
-            raise StreamError(f"{what}: connectivity facet symbol out of range (corrupt)")
+        choice = br.symbols(n_cells, ATTACH_EXPLICIT + WINDOW + 1)
+        attached = choice != ATTACH_NONE
+        explicit, chained = choice == ATTACH_EXPLICIT, choice > ATTACH_EXPLICIT
+        dsym = np.zeros(n_cells, np.int64)
+        dsym[explicit] = br.bucketed(int(explicit.sum()))
+        br.bucketed(int(chained.sum()))
+        ia = np.flatnonzero(attached)
+        # facet context: 0 where the distance is exactly 1 (an explicit bucket symbol 0)
+        near1 = explicit[ia] & (dsym[ia] == 0)
+        fsym = br.symbols(ia.size, len(facets) ** 2 * len(perms), (~near1).astype(np.int64), 2)
         pi, fcfp = fsym % len(perms), fsym // len(perms)
         fc, fp = fcfp // len(facets), fcfp % len(facets)
         dst = (start[ia][:, None] + fac[fc]).reshape(-1)
         covered[dst] = True
         first_shared[ia] = start[ia] + fac[fc, 0]
-        # the sources need the distances, known once the raw bits are read (below)
-        pending = (ia, fp, pi, dst)
     unc = np.flatnonzero(~covered)
     ctx = _corner_ctx(attached[cell_of[unc]], j[unc])
-    mode = decode_ints(r, unc.size, ctx, 4)
-    if mode.size and (mode.min() < 0 or mode.max() > MODE_ANCHORED):
-        raise StreamError(f"{what}: connectivity corner mode out of range (corrupt)")
-    is_ref, is_next, is_anc = mode == MODE_REFERENCE, mode == MODE_NEXT, mode == MODE_ANCHORED
+    mode = br.symbols(unc.size, MODE_NEAR + WINDOW, ctx, 4)
+    is_ref, is_next, is_anc, is_near = (mode == MODE_REFERENCE, mode == MODE_NEXT, mode == MODE_ANCHORED,
+                                         mode >= MODE_NEAR)
     next_pos = unc[is_next]
-    for sel, c, n_ctx in (
-        (is_ref, ctx[is_ref], 4),
-        (is_next, attached[cell_of[next_pos]].astype(np.int64), 2),
-        (is_anc, ctx[is_anc], 4),
-    ):
-        bucket_syms.append(_decode_bucketed(r, int(sel.sum()), c, n_ctx, what))
-    allsym = np.concatenate(bucket_syms)
-    nbits = _bucket_bits(allsym)
-    (nbytes,) = r.unpack("I")
-    low = _unpack_bits(r.take(nbytes), nbits, what)
-    values = _unbucket(allsym, low)
-    pos = 0
+    br.bucketed(int(is_ref.sum()), ctx[is_ref], 4)
+    br.bucketed(next_pos.size, attached[cell_of[next_pos]], 2)
+    br.bucketed(int(is_anc.sum()), ctx[is_anc], 4)
+    br.bucketed(int(is_near.sum()), ctx[is_near], 4)
+    values = br.finish()
     if facets is not None:
-        d = values[:n_cells]
-        pos = n_cells
-        ia, fp, pi, dst = pending
-        if np.any(d > np.arange(n_cells)):
-            raise StreamError(f"{what}: connectivity refers before the first cell (corrupt)")
-        src_cell = ia - d[ia]
-        src = (start[src_cell][:, None] + fac[fp][np.arange(ia.size)[:, None], perms[pi]]).reshape(-1)
+        d_explicit, z_chained = values[0], values[1]
+        values = values[2:]
+        # target cells: explicit i - d, or a chained target's + difference (resolved as chains)
+        i = np.arange(n_cells, dtype=np.int64)
+        tref, toff = i.copy(), np.zeros(n_cells, np.int64)
+        ie, ic = np.flatnonzero(explicit), np.flatnonzero(chained)
+        toff[ie] = ie - d_explicit - 1
+        k = choice[ic] - ATTACH_EXPLICIT
+        if np.any(k > ic) or not np.all(attached[ic - np.minimum(k, ic)]):
+            raise StreamError(f"{what}: connectivity chains a cell without a shared facet (corrupt)")
+        tref[ic], toff[ic] = ic - k, _unzigzag(z_chained)
+        target = _resolve(tref, toff, what)[ia]
+        if np.any(target < 0) or np.any(target >= ia):
+            raise StreamError(f"{what}: connectivity refers outside the earlier cells (corrupt)")
+        src = (start[target][:, None] + fac[fp][np.arange(ia.size)[:, None], perms[pi]]).reshape(-1)
         ref[dst] = src
+    ref_dist, next_z, anc_z, near_z = values
     ref_pos = unc[is_ref]
-    dist = values[pos : pos + ref_pos.size] + 1
-    pos += ref_pos.size
+    dist = ref_dist + 1
     if np.any(dist > ref_pos):
         raise StreamError(f"{what}: connectivity refers before the first corner (corrupt)")
     ref[ref_pos] = ref_pos - dist
     # next: the previous next-coded vertex + 1 + delta (the first: delta)
-    delta = _unzigzag(values[pos : pos + next_pos.size])
-    pos += next_pos.size
+    delta = _unzigzag(next_z)
     off[next_pos] = delta + 1
     ref[next_pos] = np.r_[-1, next_pos[:-1]]
     if next_pos.size:
@@ -355,6 +450,12 @@ def decode_connectivity(
     # anchored: the anchor's vertex + delta (no anchor: delta)
     anc_pos = unc[is_anc]
     anchor = _anchors(attached, first_shared, start, cell_of, j, anc_pos)
-    off[anc_pos] = _unzigzag(values[pos:])
     ref[anc_pos] = np.where(anchor >= 0, anchor, anc_pos)
+    off[anc_pos] = _unzigzag(anc_z)
+    # near: the vertex of the corner k back + delta
+    near_pos = unc[is_near]
+    k = mode[is_near] - MODE_NEAR + 1
+    if np.any(k > near_pos):
+        raise StreamError(f"{what}: connectivity refers before the first corner (corrupt)")
+    ref[near_pos], off[near_pos] = near_pos - k, _unzigzag(near_z)
     return _resolve(ref, off, what)
