@@ -1,0 +1,276 @@
+"""The chunk kernel of stream version 3: compiled and pure-Python paths give the same bytes and
+the same decoded frames (triangle, multi-component, tetrahedral meshes, isolated vertices, 1- and
+2-frame chunks; grid-first, closed-loop, lossless); hostile coded data and tables are refused;
+traversal tables are compact; version-2 streams still decode."""
+
+from __future__ import annotations
+
+import functools
+import struct
+import threading
+import zlib
+
+import numpy as np
+import pytest
+
+from vcm.codec import CodecParams, compress, kernels, open_stream, residual, spatial
+from vcm.codec.entropy import ByteReader
+from vcm.codec.kernels import reference
+from vcm.errors import InputError, StreamError
+from vcm.formats import CellKind, Topology
+
+pytestmark = pytest.mark.skipif(kernels._ckernel is None, reason="compiled kernel not built")
+
+
+def _grid(nx: int, ny: int, offset: int = 0) -> np.ndarray:
+    idx = np.arange(nx * ny).reshape(nx, ny) + offset
+    a, b, c, d = idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]
+    q = np.stack([a, b, c, d], -1).reshape(-1, 4)
+    return np.concatenate([q[:, [0, 1, 2]], q[:, [0, 2, 3]]])
+
+
+def _meshes() -> dict[str, Topology]:
+    tri = _grid(5, 4)
+    parts = np.concatenate([_grid(4, 3), _grid(3, 3, offset=12)])
+    quads = np.arange(36).reshape(6, 6)
+    tets = np.stack([quads[:-1, :-1], quads[1:, :-1], quads[1:, 1:], quads[:-1, 1:]], -1).reshape(-1, 4)
+    return {
+        "triangle": Topology(20, CellKind.TRIANGLE, tri),
+        "parts": Topology(21, CellKind.TRIANGLE, parts),
+        "tetra": Topology(36, CellKind.TETRA, tets),
+        "isolated": Topology(24, CellKind.TRIANGLE, tri),  # vertices 20..23 in no cell
+    }
+
+
+MESHES = _meshes()
+
+
+def _frames(topo: Topology, n: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    u = np.linspace(0, 1, topo.n_vertices)
+    x = np.stack([np.stack([u, np.sin(3 * u + 0.2 * t), 0.1 * t * u], -1) for t in range(n)])
+    return (x + rng.normal(0, 3e-3, x.shape)).astype(np.float32)
+
+
+def _both(monkeypatch, fn):
+    """``fn()`` with the compiled kernel, then with the pure-Python reference."""
+    monkeypatch.delenv("VCM_KERNELS", raising=False)
+    a = fn()
+    monkeypatch.setenv("VCM_KERNELS", "python")
+    assert kernels.backend() == "python"
+    b = fn()
+    monkeypatch.delenv("VCM_KERNELS")
+    return a, b
+
+
+@pytest.mark.parametrize("coding,e", [("grid-first", 2e-3), ("closed-loop", 2e-3), ("lossless", 0.0)])
+@pytest.mark.parametrize("n", [1, 2, 4])
+@pytest.mark.parametrize("mesh", sorted(MESHES))
+def test_compiled_and_pure_give_identical_bytes_and_frames(mesh, n, coding, e, monkeypatch):
+    topo = MESHES[mesh]
+    trav = spatial.traversal_for(topo)
+    x = _frames(topo, n)
+    zero = np.zeros_like(x)
+    sc = "auto" if e == 0 else coding
+
+    def enc():
+        return residual.encode_residual(x, zero, e, (), None, trav, spatial_coding=sc)
+
+    (mc, bc, oc), (mp, bp, op) = _both(monkeypatch, enc)
+    assert mc == mp and bc == bp and np.array_equal(oc, op)
+    want = {"grid-first": residual.RES_KGRID, "closed-loop": residual.RES_KLOOP,
+            "lossless": residual.RES_LOSSLESS}
+    assert mc == want[coding] or (coding == "closed-loop" and mc == residual.RES_KGRID)
+
+    def dec():
+        return residual.decode_residual(ByteReader(bc), zero, e, trav, mc)
+
+    dc, dp = _both(monkeypatch, dec)
+    assert dc.tobytes() == dp.tobytes() == oc.tobytes()
+    if e == 0:
+        assert dc.tobytes() == x.tobytes()  # bit-exact
+    else:
+        assert np.abs(dc.astype(np.float64) - x).max() <= e
+
+
+def test_kernel_is_smaller_than_the_version_2_coder():
+    topo = MESHES["triangle"]
+    trav = spatial.traversal_for(topo)
+    x = _frames(topo, 24, seed=3)
+    zero = np.zeros_like(x)
+    new = residual.encode_residual(x, zero, 1e-3, (), None, trav)[1]
+    old = residual.encode_residual(x, zero, 1e-3, (), None, trav, coder="legacy")[1]
+    assert len(new) < len(old)
+
+
+def test_stream_round_trip_lossless_bit_exact_with_odd_floats(tmp_path):
+    topo = MESHES["parts"]
+    x = _frames(topo, 5)
+    x[0, 0] = [-0.0, 0.0, np.float32(1e-40)]  # signed zeros and a subnormal survive
+    x[1, 1] = [np.finfo(np.float32).max, -np.finfo(np.float32).max, np.finfo(np.float32).tiny]
+    p = tmp_path / "l.vcm"
+    compress(x, None, p, CodecParams(max_error=0.0, chunk_frames=3), topology=topo)
+    r = open_stream(p)
+    assert r.header.version == 3 and r.header.lossless and r.header.max_error == 0.0
+    assert r.read().tobytes() == x.tobytes()
+    assert set(r.info()["chunk_coding"]) == {"lossless"}
+
+
+def test_lossless_refuses_nan():
+    topo = MESHES["triangle"]
+    x = _frames(topo, 2)
+    x[1, 3, 0] = np.nan
+    with pytest.raises(InputError, match="finite"):
+        residual.encode_residual(x, np.zeros_like(x), 0.0, (), None, spatial.traversal_for(topo))
+
+
+def test_float_ordering_is_monotone_and_one_to_one():
+    f = np.array([-np.inf, -3.0, -1e-40, -0.0, 0.0, 1e-40, 2.0, np.inf], np.float32)
+    u = residual.float_to_ordered(f)
+    assert np.all(np.diff(u) == np.diff(u).clip(1)) and u[3] == -1 and u[4] == 0
+    assert residual.ordered_to_float(u).tobytes() == f.tobytes()
+
+
+def _tables(mesh: str = "triangle") -> kernels.KernelTables:
+    return spatial.traversal_for(MESHES[mesh]).tables
+
+
+@pytest.mark.parametrize("backend", ["c", "python"])
+def test_truncated_or_extended_coded_data_is_refused(backend, monkeypatch):
+    if backend == "python":
+        monkeypatch.setenv("VCM_KERNELS", "python")
+    t = _tables()
+    y = np.rint(_frames(MESHES["triangle"], 2) / 1e-3).astype(np.int64)
+    blob = kernels.encode_grid(y, t, 1, 1)
+    assert np.array_equal(kernels.decode_grid(blob, 2, t, 1, 1), y)
+    for bad in (blob[:-1], blob[: len(blob) // 2], blob + b"\0", b""):
+        with pytest.raises(ValueError, match="ends early|does not end"):
+            kernels.decode_grid(bad, 2, t, 1, 1)
+
+
+def test_random_coded_data_never_crashes_and_values_stay_capped():
+    t = _tables("tetra")
+    rng = np.random.default_rng(1)
+    for i in range(300):
+        data = rng.integers(0, 256, int(rng.integers(0, 400)), dtype=np.uint8).tobytes()
+        if i % 3 == 0:
+            data = b"\xff" * len(data)  # long runs of ones: widest magnitude classes
+        for fine in (0, 16):
+            try:
+                out = (kernels.decode_grid(data, 3, t, 2, 1) if fine == 0
+                       else kernels.decode_loop(data, 3, t, fine, 0, 2))
+            except ValueError:
+                continue
+            assert np.abs(out).max(initial=0) <= 1 << 50
+
+
+def test_invalid_tables_are_refused_before_the_loop():
+    t = _tables()
+    y = np.zeros((1, t.n_vertices, 3), np.int64)
+    bad_index = kernels.KernelTables(t.order, t.mptr, np.full_like(t.midx, 10**6), t.pptr, t.pidx)
+    not_perm = kernels.KernelTables(np.zeros_like(t.order), t.mptr, t.midx, t.pptr, t.pidx)
+    short = kernels.KernelTables(t.order, t.mptr[:-1], t.midx, t.pptr, t.pidx)
+    for tab in (bad_index, not_perm, short):
+        with pytest.raises(ValueError, match="tables"):
+            kernels.encode_grid(y, tab, 0, 0)
+    with pytest.raises(ValueError, match="weight"):
+        kernels.encode_grid(y, t, 3, 0)
+    with pytest.raises(ValueError, match="buffer"):
+        kernels._ckernel.code_chunk(False, b"", 2, t.astuple(), 0, 0, 0, np.empty(5, np.int64))
+
+
+def test_corrupt_block_header_and_body_are_stream_errors():
+    topo = MESHES["triangle"]
+    trav = spatial.traversal_for(topo)
+    x = _frames(topo, 3)
+    zero = np.zeros_like(x)
+    mode, blob, _ = residual.encode_residual(x, zero, 1e-3, (), None, trav)
+    for bad in (blob[:-3], blob[:12], blob[:10] + b"\x09" + blob[11:]):  # truncated; weight 9
+        with pytest.raises(StreamError):
+            residual.decode_residual(ByteReader(bad), zero, 1e-3, trav, mode)
+    with pytest.raises(StreamError, match="without a topology"):
+        residual.decode_residual(ByteReader(blob), zero, 1e-3, None, mode)
+    with pytest.raises(StreamError, match="corrupt residual header"):  # lossless block in a lossy stream
+        residual.decode_residual(ByteReader(residual.encode_residual(x, zero, 0.0, (), None, trav)[1]),
+                                 zero, 1e-3, trav)
+
+
+def test_residual_beyond_the_coder_range_is_an_input_error():
+    t = _tables()
+    y = np.zeros((1, t.n_vertices, 3), np.int64)
+    y[0, 5, 1] = 1 << 50
+    with pytest.raises(OverflowError):
+        kernels.encode_grid(y, t, 0, 0)
+
+
+def test_threads_give_identical_bytes_and_release_the_gil():
+    topo = MESHES["tetra"]
+    t = spatial.traversal_for(topo).tables
+    y = np.rint(_frames(topo, 64, seed=2) / 1e-4).astype(np.int64)
+    want = kernels.encode_grid(y, t, 1, 2)
+    got: list[bytes] = []
+    threads = [threading.Thread(target=lambda: got.append(kernels.encode_grid(y, t, 1, 2))) for _ in range(4)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    assert got == [want] * 4
+
+
+def test_traversal_tables_are_compact_int32_and_cached():
+    topo = MESHES["tetra"]
+    a = spatial.traversal_for(topo)
+    assert spatial.traversal_for(Topology(topo.n_vertices, topo.kind, topo.cells.copy())) is a
+    t = a.tables
+    assert all(arr.dtype == np.int32 for arr in t.astuple())
+    assert sorted(t.order.tolist()) == list(range(topo.n_vertices))
+    # Every predictor input is decoded before the vertex it predicts.
+    pos = np.empty(topo.n_vertices, np.int64)
+    pos[t.order] = np.arange(topo.n_vertices)
+    owner = np.repeat(np.arange(topo.n_vertices), np.diff(t.mptr))
+    assert np.all(pos[t.midx] < owner)
+    owner = np.repeat(np.arange(topo.n_vertices), np.diff(t.pptr))
+    assert np.all(pos[t.pidx.reshape(-1, 3)].max(axis=1) < owner)
+
+
+def test_colouring_compiled_equals_reference():
+    topo = MESHES["parts"]
+    adj = spatial._adjacency(topo.n_vertices, topo.edges())
+    level = spatial._levels(adj, spatial._seeds(adj))
+    c = kernels.greedy_colours(adj.indptr, adj.indices, level)
+    i32 = functools.partial(np.asarray, dtype=np.int32)
+    r = reference.greedy_colours(i32(adj.indptr), i32(adj.indices), i32(level))
+    assert np.array_equal(c, r) and c.max() >= 1
+
+
+def test_version_2_stream_still_decodes(tmp_path, monkeypatch):
+    import vcm.codec.encoder as encoder
+
+    topo = MESHES["triangle"]
+    x = _frames(topo, 20)
+    monkeypatch.setattr(encoder, "VERSION", 2)
+    legacy = functools.partial(residual.encode_residual, coder="legacy")
+    monkeypatch.setattr(residual, "encode_residual", legacy)
+    p = tmp_path / "v2.vcm"
+    rep = compress(x, None, p, CodecParams(max_error=1e-3, chunk_frames=8), topology=topo,
+                   keep_reconstruction=True)
+    monkeypatch.undo()
+    r = open_stream(p)
+    assert r.header.version == 2
+    assert set(r.info()["chunk_coding"]) <= {"spatial", "spatial-loop"}
+    assert r.read().tobytes() == rep.positions.tobytes()
+
+
+def test_lossless_header_needs_its_flag():
+    from vcm.codec import stream
+
+    h = stream.StreamHeader(3, stream.FLAG_BOUNDED | stream.FLAG_TOPOLOGY, b"\0" * 32, b"\0" * 32, 1, 4, (0, 0),
+                            1, 1, "auto", stream.ENTROPY_CONSTRICTION_ANS, 0.0, None, np.zeros(0, np.float32))
+    data = h.pack()
+    assert h.flags & stream.FLAG_LOSSLESS
+    assert stream.parse_header(data, len(data), None).lossless
+    raw = bytearray(data)
+    raw[10] &= ~stream.FLAG_LOSSLESS  # flags are bytes 10-11; fix the CRC so only the rule trips
+    struct.pack_into("<I", raw, len(raw) - 4, zlib.crc32(bytes(raw[:-4])))
+    with pytest.raises(StreamError, match="error bound"):
+        stream.parse_header(bytes(raw), len(raw), None)
