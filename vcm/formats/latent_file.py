@@ -19,6 +19,9 @@ Keys:
 ``model_hash``       0-d str, 64 hex digits
 ``frame_names``      str ``[T]`` (optional) where each frame came from
 ===================  ======================================================================
+
+Reading is :mod:`vcm.formats.safe_npy`'s: no pickles, each member's header checked against the
+bytes that follow it, members inflated within :data:`MAX_LATENT_BYTES` in all.
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ import numpy as np
 
 from vcm.errors import InputError
 from vcm.formats.atomic import atomic_write
+from vcm.formats.safe_npy import ZIP_ERRORS, NpyError, read_npy, read_npz
 
 __all__ = ["LATENT_FORMAT", "LATENT_VERSION", "LatentFile", "is_latent_file", "read_latents",
            "write_latents"]
@@ -40,6 +44,13 @@ __all__ = ["LATENT_FORMAT", "LATENT_VERSION", "LatentFile", "is_latent_file", "r
 LATENT_FORMAT = "vcm-latents"
 LATENT_VERSION = 1
 _REQUIRED = ("format", "version", "latents", "latent_vertices", "global_row", "model_hash")
+#: Cap on a latent file and on its members once inflated (2 GiB: 50 million float32 codes, about
+#: 700,000 frames of a 9-channel, 80-row latent).
+MAX_LATENT_BYTES = 2 << 30
+#: Members a latent file may hold (seven are defined).
+MAX_MEMBERS = 16
+#: The ``format`` member is a short string: a larger one is not a latent file.
+_MAX_FORMAT_MEMBER = 1024
 
 
 @dataclass
@@ -65,11 +76,17 @@ class LatentFile:
 
 
 def is_latent_file(path: str | os.PathLike[str]) -> bool:
-    """True when ``path`` is an ``.npz`` whose ``format`` member says ``vcm-latents``."""
+    """True when ``path`` is an ``.npz`` whose ``format`` member says ``vcm-latents`` (only that
+    small member is read)."""
     try:
-        with np.load(path, allow_pickle=False) as d:
-            return "format" in d.files and str(d["format"]) == LATENT_FORMAT
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError, AttributeError):
+        with zipfile.ZipFile(path) as z:
+            info = z.getinfo("format.npy")
+            if info.file_size > _MAX_FORMAT_MEMBER:
+                return False
+            with z.open(info) as f:
+                raw = f.read(_MAX_FORMAT_MEMBER + 1)
+        return str(read_npy(raw[:_MAX_FORMAT_MEMBER])) == LATENT_FORMAT
+    except (KeyError, NpyError, *ZIP_ERRORS):
         return False
 
 
@@ -100,25 +117,27 @@ def read_latents(path: str | os.PathLike[str]) -> LatentFile:
     if not os.path.isfile(path):
         raise InputError("file not found", path)
     try:
-        with np.load(path, allow_pickle=False) as d:
-            missing = [k for k in _REQUIRED if k not in d.files]
-            if "format" in d.files and str(d["format"]) != LATENT_FORMAT:
-                raise InputError(f"not a vcm latent file (format {str(d['format'])!r})", path)
-            if missing:
-                raise InputError("not a vcm latent file (missing "
-                                 + ", ".join(missing) + ")", path)
-            version = int(d["version"])
-            if version != LATENT_VERSION:
-                raise InputError(f"latent file version {version} is not supported (this vcm "
-                                 f"reads version {LATENT_VERSION})", path)
-            z = np.asarray(d["latents"], np.float32)
-            lv = np.asarray(d["latent_vertices"], np.int64).reshape(-1)
-            global_row = bool(d["global_row"])
-            model_hash = str(d["model_hash"])
-            names = [str(n) for n in d["frame_names"]] if "frame_names" in d.files else None
+        if os.path.getsize(path) > MAX_LATENT_BYTES:
+            raise InputError(f"larger than the {MAX_LATENT_BYTES >> 30} GiB cap on latent files", path)
+        with open(path, "rb") as f:
+            d = read_npz(f.read(), MAX_LATENT_BYTES, MAX_MEMBERS)
+        missing = [k for k in _REQUIRED if k not in d]
+        if "format" in d and str(d["format"]) != LATENT_FORMAT:
+            raise InputError(f"not a vcm latent file (format {str(d['format'])[:40]!r})", path)
+        if missing:
+            raise InputError("not a vcm latent file (missing " + ", ".join(missing) + ")", path)
+        version = int(d["version"])
+        if version != LATENT_VERSION:
+            raise InputError(f"latent file version {version} is not supported (this vcm "
+                             f"reads version {LATENT_VERSION})", path)
+        z = np.asarray(d["latents"], np.float32)
+        lv = np.asarray(d["latent_vertices"], np.int64).reshape(-1)
+        global_row = bool(d["global_row"])
+        model_hash = str(d["model_hash"])
+        names = [str(n) for n in d["frame_names"].reshape(-1)] if "frame_names" in d else None
     except InputError:
         raise
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+    except (OSError, ValueError, TypeError) as exc:  # NpyError is a ValueError
         raise InputError(f"cannot read latent file ({exc})", path) from None
     if z.ndim != 3 or z.shape[1] != lv.size + int(global_row):
         raise InputError(f"latents have shape {z.shape}, expected [T, {lv.size + global_row}, C]",
