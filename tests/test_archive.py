@@ -71,12 +71,13 @@ def test_archive_groups_by_topology_verifies_and_resumes(caches, tmp_path: Path)
     # Two topologies, two trained models; the shots share one.
     assert len(manifest["models"]) == 2 and len(list((out / "models").glob("*.vcmm"))) == 2
     assert entries["shot_a"]["model"] == entries["shot_b"]["model"] != entries["flag"]["model"]
-    # The archive keeps what decoding needs: decoder-only float16 bundles.
+    # The archive keeps what decoding needs: the decoder-only compact (8-bit) bundles the
+    # streams were coded with.
     from vcm.models.bundle import ModelBundle
 
     for rel in manifest["models"].values():
         b = ModelBundle.load(out / rel)
-        assert b.decoder_only and b.float16
+        assert b.decoder_only and "int8" in repr(b), repr(b)
 
     # Each stream decodes (model found in models/ by its hash) within its bound.
     for name, src in (("shot_a", caches["shot_a"]), ("flag", caches["flag"])):

@@ -143,11 +143,18 @@ def choose_model_task(topology_hash: str, members: Sequence[tuple[str, str, list
 
         def sample(indices: Sequence[list[int]]) -> np.ndarray:
             # One cache open at a time: memory is the frames asked for, not the caches.
-            parts = []
+            parts: list[np.ndarray] = []
             for src, idx in zip(sources, indices, strict=True):
-                if idx:
+                if not idx:
+                    continue
+                try:
                     s = seq if src == source else open_source(src, settings.topology)
-                    parts.extend(s.read(i, i + 1) for i in idx)
+                    parts.extend([s.read(i, i + 1) for i in idx])
+                except (Exception, SystemExit) as err:
+                    # A cache that cannot be read fails alone in its own compress task.
+                    say(f"left out of fitting: {os.path.basename(src)}: {failure_reason(err)}")
+            if not parts:
+                raise VcmError("no frames of this topology could be read for fitting")
             return np.concatenate(parts)
 
         sizes = measure_stream(os.path.join(directory, first["entry"]["stream"]))
