@@ -5,17 +5,18 @@ from __future__ import annotations
 
 import ast
 import io
+import json
 from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import DEMO, ROOT, shared_path
+from helpers import DEMO, ROOT, run, shared_path
 
 import vcm
 import vcm.pipeline as pipeline
 from vcm.codec import CodecParams, compress
 from vcm.errors import InputError, StreamError
-from vcm.formats import MeshSequence, read_sequence
+from vcm.formats import MeshSequence, read_sequence, sequence_info, write_sequence
 from vcm.formats.sequence import DEFAULT_CHUNK
 
 
@@ -193,3 +194,26 @@ def test_no_context_variables_in_formats() -> None:
 def test_prim_is_an_argument() -> None:
     with pytest.raises(InputError, match="only USD"):
         read_sequence(DEMO, prim="/World/Cloth")
+
+
+def test_decoded_frames_read_in_any_order() -> None:
+    seq = _demo(50)
+    data, _ = pipeline.encode_sequence_bytes(seq, max_error=0.001, chunk_frames=16)
+    whole = pipeline.open_decoded(data).positions
+    part = pipeline.open_decoded(data, start=5, stop=45)
+    for a, b in ((30, 35), (0, 3), (14, 18), (39, 40), (0, 40)):  # backwards, across chunks, to the end
+        np.testing.assert_array_equal(part.read(a, b), whole[5 + a:5 + b])
+    with pytest.raises(InputError, match="outside"):
+        pipeline.open_decoded(data, start=40, stop=60)
+
+
+def test_describe_is_what_info_prints(tri_sequence: MeshSequence, tmp_path: Path) -> None:
+    path = tmp_path / "tri.npz"
+    write_sequence(tri_sequence, path)
+    info = pipeline.describe([path])
+    assert info == sequence_info(read_sequence(path)) and info["frames"] == 6
+    code, out, _ = run("info", path, "--json")
+    assert code == 0 and json.loads(out) == json.loads(json.dumps(info))
+    stream = tmp_path / "tri.vcm"
+    pipeline.compress_sequence(tri_sequence, stream)
+    assert pipeline.describe([stream])["frames"] == 6
