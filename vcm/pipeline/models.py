@@ -25,10 +25,8 @@ from vcm.formats import MeshSequence, Topology
 def load_model(source: str | os.PathLike[str] | bytes, path: str | None = None) -> Any:
     """A ``.vcmm`` model of either kind (autoencoder or PCA) from a file or its bytes
     (``path`` names bytes in messages); the file is read and checked once."""
-    try:
-        from vcm.models.loader import load_model as load
-    except ImportError:  # pragma: no cover - before the models package has its one loader
-        from vcm.models.pca_bundle import load_model as load
+    from vcm.models.loader import load_model as load
+
     return load(source, path=path)
 
 
@@ -124,8 +122,10 @@ def train_model(positions: np.ndarray | MeshSequence, topology: Topology | None 
         config: architecture (see :func:`load_model_config`).
         latent_vertices: mesh vertex indices for the latent vertices (checked against the mesh).
         weight_bits: store the weights as N-bit integers (``bundle.compact(N)``).
-        settings: passed to :func:`vcm.models.training.train` (``epochs``, ``time_budget``,
-            ``lr``, ``seed``, ``progress``, ``log``, ``checkpoint`` ...).
+        settings: passed to :func:`vcm.models.training.train`: ``settings=`` a
+            ``TrainSettings`` and/or its fields as overrides (``epochs``, ``time_budget``, ``lr``,
+            ``seed``, ``float16`` ...), and ``latent_names``, ``resume``, ``checkpoint``,
+            ``progress``, ``log``.
     """
     from vcm.models.training import train
 
