@@ -21,6 +21,7 @@ docs/format-topology.md.
 from __future__ import annotations
 
 import itertools
+import struct
 
 import numpy as np
 
@@ -35,7 +36,7 @@ FACETS: dict[CellKind, tuple[tuple[int, ...], ...]] = {
     CellKind.TETRA: ((0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3)),
 }
 #: How far back (in cells for targets, in corners for near vertices) predictions may look.
-WINDOW = 12
+WINDOW = 6
 #: Attach choices: no shared facet, an explicit distance, or ATTACH_EXPLICIT + k: the target
 #: cell is cell (i - k)'s target plus a difference.
 ATTACH_NONE, ATTACH_EXPLICIT = 0, 1
@@ -43,6 +44,13 @@ ATTACH_NONE, ATTACH_EXPLICIT = 0, 1
 #: vertex + 1 + a difference, the anchor's vertex + a difference, and MODE_NEAR + k - 1: the
 #: vertex of the corner k back + a difference (k = 1..WINDOW).
 MODE_REFERENCE, MODE_NEXT, MODE_ANCHORED, MODE_NEAR = 0, 1, 2, 3
+#: Corner-mode symbols (the modes above, the near ones for k = 1..WINDOW).
+_N_MODES = MODE_NEAR + WINDOW
+#: Body layouts: the cell symbols as separate blocks, or as one joint symbol per cell (its
+#: attach choice, facet symbol and corner modes) over a table of the combinations used.
+LAYOUT_SEPARATE, LAYOUT_JOINT = 0, 1
+#: Most combinations a joint table may list (a categorical histogram's alphabet).
+MAX_COMBOS = 4096
 #: Values below this are their own symbol; larger ones are a bit-length class plus raw bits.
 _EXACT = 16
 #: Symbols of the bucketed unsigned coding (values up to 2**32 - 1).
@@ -190,7 +198,10 @@ class _Body:
         self.symbols(sym, ctx, n_ctx)
         self.low.append(low), self.nbits.append(nb)
 
-    def finish(self) -> bytes:
+    def finish(self, streams: list[tuple[np.ndarray, np.ndarray | None, int]]) -> bytes:
+        """The body: the blocks so far, then each value stream bucketed, then the raw bits."""
+        for x, ctx, n_ctx in streams:
+            self.bucketed(x, ctx, n_ctx)
         bits = _pack_bits(np.concatenate(self.low), np.concatenate(self.nbits))
         return b"".join(self.parts) + len(bits).to_bytes(4, "little") + bits
 
@@ -203,31 +214,36 @@ def _choose(options: list[tuple[np.ndarray, np.ndarray, int]], ctx: np.ndarray, 
     twice with the symbol frequencies the previous choice gives (what the static
     histograms will charge), so the choice follows the mesh rather than fixed weights.
     """
-    n, n_opt = ctx.size, len(options)
-    usable = np.stack([o[0] for o in options], 1)
-    syms, bits = zip(*[(_bucket(o[1])[0], _bucket(o[1])[2]) for o in options], strict=True)
-    sym, nbits = np.stack(syms, 1), np.stack(bits, 1).astype(np.float64)
-    cost = np.stack([_cost(o[1]) for o in options], 1) + (np.arange(n_opt) > 0)
-    streams = [o[2] for o in options]
-    rows = np.arange(n)
-    for _ in range(3):
-        choice = np.argmin(np.where(usable, cost, np.inf), axis=1)
+    n_opt = len(options)
+    buckets = [_bucket(o[1]) for o in options]
+    sym = np.stack([b[0] for b in buckets])  # [options, items]
+    nbits = np.stack([b[2] for b in buckets]).astype(np.float32)
+    unusable = ~np.stack([o[0] for o in options])
+    stream_of = np.array([o[2] for o in options])
+    cost = np.log2(nbits + 1.0) + sym.astype(np.float32) * 0.25 + (np.arange(n_opt) > 0)[:, None]
+    for _ in range(2):
+        cost[unusable] = np.inf
+        choice = np.argmin(cost, axis=0)
         mode_counts = np.bincount(ctx * n_opt + choice, minlength=n_ctx * n_opt).reshape(n_ctx, n_opt) + 0.5
-        mode_bits = -np.log2(mode_counts / mode_counts.sum(1, keepdims=True))
-        cost = mode_bits[ctx] + nbits
-        for s in set(streams):
-            cols = [o for o in range(n_opt) if streams[o] == s]
-            in_s = np.isin(choice, cols)
-            hist = np.bincount(sym[rows[in_s], choice[in_s]], minlength=_N_BUCKET_SYMBOLS) + 0.5
-            sym_bits = -np.log2(hist / hist.sum())
-            for o in cols:
-                cost[:, o] += sym_bits[sym[:, o]]
-    return np.argmin(np.where(usable, cost, np.inf), axis=1)
+        mode_bits = (-np.log2(mode_counts / mode_counts.sum(1, keepdims=True))).astype(np.float32)
+        chosen_sym = np.take_along_axis(sym, choice[None], 0)[0]
+        chosen_stream = stream_of[choice]
+        cost = mode_bits[ctx].T + nbits
+        for s in np.unique(stream_of):
+            hist = np.bincount(chosen_sym[chosen_stream == s], minlength=_N_BUCKET_SYMBOLS) + 0.5
+            sym_bits = (-np.log2(hist / hist.sum())).astype(np.float32)
+            rows = np.flatnonzero(stream_of == s)
+            cost[rows] += sym_bits[sym[rows]]
+    cost[unusable] = np.inf
+    return np.argmin(cost, axis=0)
 
 
-def _encode_targets(body: _Body, d: np.ndarray) -> None:
-    """The attach distances ``d`` (0: no shared facet): explicitly, or each target cell
-    ``i - d[i]`` as a difference from the target of one of the previous WINDOW cells."""
+def _attach_choice(d: np.ndarray) -> tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray, int]]]:
+    """How each attach distance ``d`` (0: no shared facet) is coded: explicitly, or the target
+    cell ``i - d[i]`` as a difference from the target of one of the previous WINDOW cells.
+
+    Returns the choices and their two value streams (explicit distances - 1, differences).
+    """
     n = d.size
     attached = d > 0
     target = np.arange(n, dtype=np.int64) - d
@@ -240,11 +256,12 @@ def _encode_targets(body: _Body, d: np.ndarray) -> None:
         z[k:] = _zigzag(target[k:] - target[:-k])
         options.append((ok, z, 2))
     choice = _choose(options, np.zeros(n, np.int64), 1)
-    body.symbols(choice)
     explicit, chained = choice == ATTACH_EXPLICIT, choice > ATTACH_EXPLICIT
-    body.bucketed(d[explicit] - 1)
     z = np.stack([o[1] for o in options[2:]], 1)
-    body.bucketed(z[np.flatnonzero(chained), choice[chained] - ATTACH_EXPLICIT - 1])
+    return choice, [
+        (d[explicit] - 1, None, 1),
+        (z[np.flatnonzero(chained), choice[chained] - ATTACH_EXPLICIT - 1], None, 1),
+    ]
 
 
 def _anchors(attached: np.ndarray, first_shared: np.ndarray, start: np.ndarray, cell_of: np.ndarray,
@@ -265,7 +282,7 @@ def _encode_body(topology: Topology) -> bytes:
     sizes = np.diff(np.append(start, n))
     cell_of = np.repeat(np.arange(n_cells, dtype=np.int64), sizes)
     facets = FACETS.get(kind)
-    body = _Body()
+    streams: list[tuple[np.ndarray, np.ndarray | None, int]] = []
     covered = np.zeros(n, bool)
     attached = np.zeros(n_cells, bool)
     first_shared = np.zeros(n_cells, np.int64)  # position of each attached cell's first shared corner
@@ -274,7 +291,8 @@ def _encode_body(topology: Topology) -> bytes:
         cells = flat.reshape(n_cells, k)
         d, fc, fp = _facet_matches(cells, facets)
         attached = d > 0
-        _encode_targets(body, d)
+        choice, target_streams = _attach_choice(d)
+        streams += target_streams
         fac = np.asarray(facets, np.int64)
         perms = _perms(m)
         ia = np.flatnonzero(attached)
@@ -284,7 +302,6 @@ def _encode_body(topology: Topology) -> bytes:
         fits = np.all(cur[:, None, :] == prev[:, perms], axis=2)  # [A, m!]
         pi = np.argmax(fits, axis=1)
         fsym = (fc[ia] * len(facets) + fp[ia]) * len(perms) + pi
-        body.symbols(fsym, (d[ia] != 1).astype(np.int64), 2)
         covered[(start[ia][:, None] + fac[fc[ia]]).reshape(-1)] = True
         first_shared[ia] = start[ia] + fac[fc[ia], 0]
     prev_pos = _previous_occurrence(flat)
@@ -303,16 +320,40 @@ def _encode_body(topology: Topology) -> bytes:
         options.append((unc >= k, _zigzag(val - flat[np.maximum(unc - k, 0)]), 3))
     ctx = _corner_ctx(attached[cell_of[unc]], j[unc])
     mode = _choose(options, ctx, 4)
-    body.symbols(mode, ctx, 4)
     is_ref, is_next, is_anc, is_near = (mode == MODE_REFERENCE, mode == MODE_NEXT, mode == MODE_ANCHORED,
                                          mode >= MODE_NEAR)
     next_val = val[is_next]
-    body.bucketed(ref_dist[is_ref], ctx[is_ref], 4)
-    body.bucketed(_zigzag(next_val - np.r_[0, next_val[:-1] + 1]), attached[cell_of[unc[is_next]]], 2)
-    body.bucketed(anchored_z[is_anc], ctx[is_anc], 4)
     near = np.stack([o[1] for o in options[3:]], 1)
-    body.bucketed(near[np.flatnonzero(is_near), mode[is_near] - MODE_NEAR], ctx[is_near], 4)
-    return body.finish()
+    streams += [
+        (ref_dist[is_ref], ctx[is_ref], 4),
+        (_zigzag(next_val - np.r_[0, next_val[:-1] + 1]), attached[cell_of[unc[is_next]]], 2),
+        (anchored_z[is_anc], ctx[is_anc], 4),
+        (near[np.flatnonzero(is_near), mode[is_near] - MODE_NEAR], ctx[is_near], 4),
+    ]
+    layouts = []
+    separate = _Body()
+    if facets is not None:
+        separate.symbols(choice)
+        separate.symbols(fsym, (choice[ia] != ATTACH_EXPLICIT).astype(np.int64), 2)
+    separate.symbols(mode, ctx, 4)
+    layouts.append(bytes([LAYOUT_SEPARATE]) + separate.finish(streams))
+    if facets is not None:
+        joint = _Body()
+        cell_fsym = np.full(n_cells, -1, np.int64)
+        cell_fsym[ia] = fsym
+        # the uncovered corners of a cell, in position order, fill its mode digits 0, 1, ...
+        digit = np.arange(unc.size) - np.searchsorted(cell_of[unc], cell_of[unc])
+        combo = choice * (len(facets) ** 2 * len(perms) + 1) + cell_fsym + 1
+        modes = np.zeros(n_cells, np.int64)
+        np.add.at(modes, cell_of[unc], mode * _N_MODES ** digit)
+        combo = combo * _N_MODES ** kind.corners + modes
+        ids, rank = np.unique(combo, return_inverse=True)
+        if ids.size <= MAX_COMBOS:
+            joint.parts.append(struct.pack("<I", ids.size))
+            joint.symbols(np.diff(ids, prepend=0))
+            joint.symbols(rank.reshape(-1))
+            layouts.append(bytes([LAYOUT_JOINT]) + joint.finish(streams))
+    return min(layouts, key=len)
 
 
 def encode_connectivity(topology: Topology) -> bytes:
@@ -374,6 +415,25 @@ def _resolve(ref: np.ndarray, off: np.ndarray, what: str) -> np.ndarray:
     raise StreamError(f"{what}: connectivity references do not resolve (corrupt)")
 
 
+def _read_joint(br: _BodyReader, r: ByteReader, kind: CellKind, n_cells: int, n_fsym: int, what: str):
+    """Attach choices, facet symbols (-1: none) and per-cell mode digits of a joint layout."""
+    (n_ids,) = r.unpack("I")
+    if n_ids > min(MAX_COMBOS, n_cells) or n_ids == 0:
+        raise StreamError(f"{what}: connectivity table too large (corrupt)")
+    n_modes_cell = _N_MODES ** kind.corners
+    top = (ATTACH_EXPLICIT + WINDOW + 1) * (n_fsym + 1) * n_modes_cell
+    ids = np.cumsum(br.symbols(n_ids, top))
+    if n_ids and (np.any(np.diff(ids) <= 0) or ids[-1] >= top):
+        raise StreamError(f"{what}: connectivity table is not increasing (corrupt)")
+    combo = ids[br.symbols(n_cells, n_ids)]
+    modes = combo % n_modes_cell
+    choice, fsym = np.divmod(combo // n_modes_cell, n_fsym + 1)
+    fsym -= 1
+    if np.any((choice == ATTACH_NONE) != (fsym < 0)):
+        raise StreamError(f"{what}: connectivity cell symbol is inconsistent (corrupt)")
+    return choice, fsym, modes
+
+
 def decode_connectivity(
     r: ByteReader, kind: CellKind, n_cells: int, n: int, sizes: np.ndarray | None, what: str
 ) -> np.ndarray:
@@ -381,6 +441,9 @@ def decode_connectivity(
     start, j = _layout(kind, n_cells, sizes)
     cell_of = np.repeat(np.arange(n_cells, dtype=np.int64), np.diff(np.append(start, n)))
     facets = FACETS.get(kind)
+    layout = r.u8()
+    if layout not in (LAYOUT_SEPARATE, LAYOUT_JOINT) or (layout == LAYOUT_JOINT and facets is None):
+        raise StreamError(f"{what}: unknown connectivity layout {layout}")
     br = _BodyReader(r, what)
     ref = np.arange(n, dtype=np.int64)
     off = np.zeros(n, np.int64)
@@ -391,16 +454,18 @@ def decode_connectivity(
         m = len(facets[0])
         fac = np.asarray(facets, np.int64)
         perms = _perms(m)
-        choice = br.symbols(n_cells, ATTACH_EXPLICIT + WINDOW + 1)
+        n_fsym = len(facets) ** 2 * len(perms)
+        if layout == LAYOUT_JOINT:
+            choice, cell_fsym, cell_modes = _read_joint(br, r, kind, n_cells, n_fsym, what)
+        else:
+            choice = br.symbols(n_cells, ATTACH_EXPLICIT + WINDOW + 1)
         attached = choice != ATTACH_NONE
         explicit, chained = choice == ATTACH_EXPLICIT, choice > ATTACH_EXPLICIT
-        dsym = np.zeros(n_cells, np.int64)
-        dsym[explicit] = br.bucketed(int(explicit.sum()))
-        br.bucketed(int(chained.sum()))
         ia = np.flatnonzero(attached)
-        # facet context: 0 where the distance is exactly 1 (an explicit bucket symbol 0)
-        near1 = explicit[ia] & (dsym[ia] == 0)
-        fsym = br.symbols(ia.size, len(facets) ** 2 * len(perms), (~near1).astype(np.int64), 2)
+        if layout == LAYOUT_JOINT:
+            fsym = cell_fsym[ia]
+        else:
+            fsym = br.symbols(ia.size, n_fsym, (choice[ia] != ATTACH_EXPLICIT).astype(np.int64), 2)
         pi, fcfp = fsym % len(perms), fsym // len(perms)
         fc, fp = fcfp // len(facets), fcfp % len(facets)
         dst = (start[ia][:, None] + fac[fc]).reshape(-1)
@@ -408,10 +473,21 @@ def decode_connectivity(
         first_shared[ia] = start[ia] + fac[fc, 0]
     unc = np.flatnonzero(~covered)
     ctx = _corner_ctx(attached[cell_of[unc]], j[unc])
-    mode = br.symbols(unc.size, MODE_NEAR + WINDOW, ctx, 4)
+    if layout == LAYOUT_JOINT:
+        cu = cell_of[unc]
+        digit = np.arange(unc.size) - np.searchsorted(cu, cu)
+        mode = (cell_modes[cu] // _N_MODES ** digit) % _N_MODES
+        n_unc_cell = np.bincount(cu, minlength=n_cells)
+        if np.any(cell_modes >= _N_MODES ** n_unc_cell):
+            raise StreamError(f"{what}: connectivity cell symbol is inconsistent (corrupt)")
+    else:
+        mode = br.symbols(unc.size, _N_MODES, ctx, 4)
     is_ref, is_next, is_anc, is_near = (mode == MODE_REFERENCE, mode == MODE_NEXT, mode == MODE_ANCHORED,
                                          mode >= MODE_NEAR)
     next_pos = unc[is_next]
+    if facets is not None:
+        br.bucketed(int(explicit.sum()))
+        br.bucketed(int(chained.sum()))
     br.bucketed(int(is_ref.sum()), ctx[is_ref], 4)
     br.bucketed(next_pos.size, attached[cell_of[next_pos]], 2)
     br.bucketed(int(is_anc.sum()), ctx[is_anc], 4)
@@ -441,12 +517,8 @@ def decode_connectivity(
         raise StreamError(f"{what}: connectivity refers before the first corner (corrupt)")
     ref[ref_pos] = ref_pos - dist
     # next: the previous next-coded vertex + 1 + delta (the first: delta)
-    delta = _unzigzag(next_z)
-    off[next_pos] = delta + 1
-    ref[next_pos] = np.r_[-1, next_pos[:-1]]
-    if next_pos.size:
-        off[next_pos[0]] = delta[0]
-        ref[next_pos[0]] = next_pos[0]
+    # (a prefix sum: no chain to resolve)
+    off[next_pos] = np.cumsum(_unzigzag(next_z) + 1) - 1
     # anchored: the anchor's vertex + delta (no anchor: delta)
     anc_pos = unc[is_anc]
     anchor = _anchors(attached, first_shared, start, cell_of, j, anc_pos)
