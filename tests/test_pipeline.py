@@ -217,3 +217,16 @@ def test_describe_is_what_info_prints(tri_sequence: MeshSequence, tmp_path: Path
     stream = tmp_path / "tri.vcm"
     pipeline.compress_sequence(tri_sequence, stream)
     assert pipeline.describe([stream])["frames"] == 6
+
+
+def test_the_python_api_example_runs(tmp_path: Path) -> None:
+    """examples/python_api.py, what the README's Python section shows, asserts its own results."""
+    import subprocess
+    import sys
+
+    if not pipeline.lossless_available():
+        pytest.skip("the example codes losslessly")
+    done = subprocess.run([sys.executable, str(ROOT / "examples" / "python_api.py"), str(tmp_path)],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert "lossless:" in done.stdout and (tmp_path / "api.vcm").is_file()
