@@ -201,3 +201,19 @@ def test_api_cli_and_codec_write_the_same_bytes_for_any_threads(frames, topology
                        "--model-kind", "none", "--threads", "2")
     assert code == 0, err
     assert (tmp_path / "api.vcm").read_bytes() == codec_bytes.getvalue() == (tmp_path / "cli.vcm").read_bytes()
+
+
+def test_lossless_without_a_model_is_bit_exact_at_any_threads(frames, topology):
+    x = frames[:30]
+    streams = {}
+    for t in (1, 2):
+        buf = io.BytesIO()
+        params = CodecParams(max_error=0.0, chunk_frames=8, threads=t)
+        report = compress(x, None, buf, params, topology=topology)
+        streams[t] = buf.getvalue()
+        assert report.mode == "lossless" and report.max_error == 0.0
+    assert streams[1] == streams[2]
+    reader = open_stream(streams[1])
+    assert reader.header.lossless
+    for t in (1, 2):
+        assert reader.read(threads=t).tobytes() == x.tobytes()
