@@ -4,7 +4,6 @@ targets are checked (:func:`coding_params`, which defers to :meth:`CodecParams.v
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import Any
 
@@ -60,10 +59,6 @@ def parse_error(text: str | float | None, lo: np.ndarray | None = None,
     return value
 
 
-def _has_field(name: str) -> bool:
-    return name in {f.name for f in dataclasses.fields(CodecParams)}
-
-
 def lossless_available() -> bool:
     """Whether this build's codec codes ``max_error=0`` (bit-exact float32) streams."""
     try:
@@ -85,14 +80,11 @@ def coding_params(*, max_error: float | None = None, step: float | None = None,
                   threads: int | None = None, has_model: bool = True, **extra: Any) -> CodecParams:
     """The codec's settings, checked once by :meth:`CodecParams.validate` (at most one latent
     target, positive values, a bound without a model ...), so a bad setting is refused before
-    a frame is read or a model trained. ``threads`` is passed where the codec takes it."""
+    a frame is read or a model trained."""
     check_threads(threads)
     if max_error == 0 and not lossless_available():
         raise InputError("lossless coding (max_error 0) is not in this build of the codec")
-    kwargs = dict(max_error=max_error, step=step, mean_error=mean_error, rate=rate, temporal=temporal,
-                  chunk_frames=chunk_frames, frame_rate=frame_rate, **extra)
-    if threads is not None and _has_field("threads"):
-        kwargs["threads"] = threads
-    params = CodecParams(**kwargs)
+    params = CodecParams(max_error=max_error, step=step, mean_error=mean_error, rate=rate, temporal=temporal,
+                         chunk_frames=chunk_frames, frame_rate=frame_rate, threads=threads, **extra)
     params.validate(has_model)
     return params

@@ -4,7 +4,6 @@ frame's number in the sequence, or compared with its source."""
 
 from __future__ import annotations
 
-import inspect
 import os
 from collections.abc import Iterator
 from pathlib import Path
@@ -17,13 +16,6 @@ from vcm.errors import InputError
 from vcm.formats import FrameSource, MeshSequence, Topology, write_sequence
 from vcm.pipeline.bounds import check_threads
 from vcm.pipeline.models import resolve_model
-
-
-def _threads_kw(stream: StreamReader, threads: int | None) -> dict[str, int]:
-    """``{"threads": n}`` where this codec's :meth:`StreamReader.frames` takes it."""
-    if threads is None or "threads" not in inspect.signature(stream.frames).parameters:
-        return {}
-    return {"threads": threads}
 
 
 class StreamSource(FrameSource):
@@ -57,7 +49,7 @@ class StreamSource(FrameSource):
         if self._pass is None or expected != a:
             # A new pass from this chunk to the end of the range (chunks are whole: a is a chunk start).
             self._pass = self.stream.frames(self.decode, a, self.offset + self.n_frames, topology=self.topology,
-                                            **_threads_kw(self.stream, self.threads))
+                                            threads=self.threads)
         first, block = next(self._pass)
         self._cache = (first, block)
         return self._cache
