@@ -8,10 +8,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import DEMO, assert_user_error, run
+from helpers import DEMO, assert_user_error, run, write_obj
 
 from vcm.formats import read_sequence
-from vcm.formats.frames import frame_file_names
+from vcm.formats.frames import first_frame_number, frame_file_names
 from vcm.pipeline import lossless_available
 
 
@@ -108,3 +108,20 @@ def test_lossless_on_the_command_line(stream: Path, tmp_path: Path) -> None:
     assert read_sequence(back).positions.tobytes() == seq.read(0, 20).tobytes()
     assert_user_error(["compress", src, "-o", tmp_path / "m.vcm", "--lossless", "--max-error", "0.1"],
                       "--max-error")
+
+
+def test_convert_keeps_the_numbers_of_numbered_inputs(tmp_path: Path) -> None:
+    src = tmp_path / "src"
+    src.mkdir()
+    tri = [[0, 1, 2]]
+    for n in (0, 1, 2):
+        write_obj(src / f"shot_{n:04d}.obj", np.eye(3) * (n + 1), tri)
+    out = tmp_path / "out"
+    assert run("convert", src, "-o", out, "--format", "ply")[0] == 0
+    assert sorted(os.listdir(out)) == ["frame_00000.ply", "frame_00001.ply", "frame_00002.ply"]
+    (src / "shot_0002.obj").rename(src / "shot_0005.obj")  # a gap: numbering from 1
+    again = tmp_path / "again"
+    assert run("convert", src, "-o", again)[0] == 0
+    assert sorted(os.listdir(again)) == ["frame_00001.obj", "frame_00002.obj", "frame_00003.obj"]
+    assert first_frame_number(["a.tar.xz[frames/7.obj]", "a.tar.xz[frames/8.obj]"]) == 7
+    assert first_frame_number(["cache.npz (frame 0)"]) is None

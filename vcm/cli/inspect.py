@@ -54,15 +54,17 @@ def info(paths: tuple[str, ...], topology: str | None, prim: str | None, as_json
 @prim_option
 @click.option("--format", "fmt", type=click.Choice(["obj", "ply", "off", "vtu"]),
               help="Per-frame file format when OUT is a directory (default obj).")
-@click.option("--first-frame", type=click.IntRange(min=0), default=1, show_default=True, metavar="N",
-              help="Number in the first frame's file name (per-frame output).")
+@click.option("--first-frame", type=click.IntRange(min=0), metavar="N",
+              help="Number in the first frame's file name (per-frame output). Default: the first "
+                   "input frame's own number when the inputs are numbered frame files without gaps "
+                   "(1.obj ..., shot_0101.obj ...), else 1.")
 @click.option("--name", "name_pattern", metavar="PATTERN",
               help="Per-frame file names, with the frame number as {frame}: 'shot_{frame:04d}.obj' "
                    "(default frame_{frame:05d}.obj).")
 @click.option("--force", is_flag=True, help="Write into a non-empty output folder or over an existing file.")
 @user_errors
 def convert(inputs: tuple[str, ...], output: str, topology: str | None, prim: str | None, fmt: str | None,
-            first_frame: int, name_pattern: str | None, force: bool) -> None:
+            first_frame: int | None, name_pattern: str | None, force: bool) -> None:
     """Convert a sequence between formats, keeping vertex order and cells exactly.
 
     PC2 and MDD hold positions only: writing one also writes the topology next to it
@@ -72,11 +74,16 @@ def convert(inputs: tuple[str, ...], output: str, topology: str | None, prim: st
     Examples:
       vcm convert seq/*.obj -o seq.pc2           # writes seq.pc2 and seq.obj
       vcm convert seq.pc2 -t seq.obj -o frames/  # frames/frame_00001.obj ...
+      vcm convert shot/*.obj -o ply/ --format ply # 1001.obj ... -> ply/frame_01001.ply ...
       vcm convert cache.npz -o frames/ --name 'cloth.{frame:04d}.ply' --first-frame 1001
     """
     from vcm.formats import write_sequence
+    from vcm.formats.frames import first_frame_number
 
     check_outputs([output], inputs, force=force)
     seq = read_inputs(inputs, topology, prim)
+    if first_frame is None:
+        number = first_frame_number(seq.frame_names)
+        first_frame = 1 if number is None else number
     written = write_sequence(seq, output, fmt=fmt, progress=True, first_frame=first_frame, name=name_pattern)
     click.echo(f"wrote {seq.n_frames} frames to {output} ({len(written)} file(s))")

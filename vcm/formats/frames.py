@@ -9,6 +9,7 @@ them, and the frame-file names and encoders used when writing.
 from __future__ import annotations
 
 import os
+import re
 import string
 from collections.abc import Iterator, Sequence
 
@@ -112,6 +113,24 @@ def check_frame_pattern(pattern: str) -> None:
         pattern.format(frame=1)
     except (ValueError, TypeError) as err:
         raise InputError(f"{bad}: {err}") from None
+
+
+_NUMBERED = re.compile(r"(\d+)\.[A-Za-z0-9]+\]?$")
+
+
+def first_frame_number(names: Sequence[str]) -> int | None:
+    """The number the first of ``names`` carries when every name is a numbered frame file
+    (``1.obj``, ``shot_0101.obj``, ``a.tar.xz[frames/7.obj]``) and the numbers run on without a
+    gap (so frame ``i`` is ``first + i``); else None."""
+    numbers = []
+    for name in names:
+        m = _NUMBERED.search(str(name))
+        if m is None:
+            return None
+        numbers.append(int(m.group(1)))
+    if not numbers or numbers != list(range(numbers[0], numbers[0] + len(numbers))):
+        return None
+    return numbers[0] if numbers[0] <= MAX_FRAME_NUMBER - len(numbers) else None
 
 
 def frame_file_names(n_frames: int, ext: str, first_frame: int = 1,
