@@ -62,13 +62,18 @@ _MAX_ROUNDS = 40
 # ----------------------------------------------------------------- bucketed integers
 def _bucket(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(symbol, low bits, bit count)`` of non-negative ints below 2**32."""
-    x = x.astype(np.int64)
-    big = x >= _EXACT
-    b = np.frexp(x.astype(np.float64))[1].astype(np.int64)  # bit length, exact below 2**53
-    nbits = np.where(big, b - 2, 0)
-    top = np.where(big, (x >> np.maximum(b - 2, 0)) & 1, 0)
-    sym = np.where(big, _EXACT + 2 * (b - 5) + top, x)
-    low = np.where(big, x & ((np.int64(1) << nbits) - 1), 0)
+    x = np.asarray(x, np.int64)
+    sym = x.copy()
+    low = np.zeros(x.size, np.int64)
+    nbits = np.zeros(x.size, np.int64)
+    big = np.flatnonzero(x >= _EXACT)
+    if big.size:
+        xb = x[big]
+        b = np.frexp(xb.astype(np.float64))[1].astype(np.int64)  # bit length, exact below 2**53
+        nb = b - 2
+        sym[big] = _EXACT + 2 * (b - 5) + ((xb >> nb) & 1)
+        low[big] = xb & ((np.int64(1) << nb) - 1)
+        nbits[big] = nb
     return sym, low, nbits
 
 
@@ -198,10 +203,8 @@ class _Body:
         self.symbols(sym, ctx, n_ctx)
         self.low.append(low), self.nbits.append(nb)
 
-    def finish(self, streams: list[tuple[np.ndarray, np.ndarray | None, int]]) -> bytes:
-        """The body: the blocks so far, then each value stream bucketed, then the raw bits."""
-        for x, ctx, n_ctx in streams:
-            self.bucketed(x, ctx, n_ctx)
+    def finish(self) -> bytes:
+        """The blocks, then the raw low bits of the bucketed ones."""
         bits = _pack_bits(np.concatenate(self.low), np.concatenate(self.nbits))
         return b"".join(self.parts) + len(bits).to_bytes(4, "little") + bits
 
@@ -330,13 +333,17 @@ def _encode_body(topology: Topology) -> bytes:
         (anchored_z[is_anc], ctx[is_anc], 4),
         (near[np.flatnonzero(is_near), mode[is_near] - MODE_NEAR], ctx[is_near], 4),
     ]
+    values = _Body()
+    for x, c, n_ctx in streams:
+        values.bucketed(x, c, n_ctx)
+    tail = values.finish()
     layouts = []
     separate = _Body()
     if facets is not None:
         separate.symbols(choice)
         separate.symbols(fsym, (choice[ia] != ATTACH_EXPLICIT).astype(np.int64), 2)
     separate.symbols(mode, ctx, 4)
-    layouts.append(bytes([LAYOUT_SEPARATE]) + separate.finish(streams))
+    layouts.append(bytes([LAYOUT_SEPARATE]) + b"".join(separate.parts) + tail)
     if facets is not None:
         joint = _Body()
         cell_fsym = np.full(n_cells, -1, np.int64)
@@ -352,7 +359,7 @@ def _encode_body(topology: Topology) -> bytes:
             joint.parts.append(struct.pack("<I", ids.size))
             joint.symbols(np.diff(ids, prepend=0))
             joint.symbols(rank.reshape(-1))
-            layouts.append(bytes([LAYOUT_JOINT]) + joint.finish(streams))
+            layouts.append(bytes([LAYOUT_JOINT]) + b"".join(joint.parts) + tail)
     return min(layouts, key=len)
 
 

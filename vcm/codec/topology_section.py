@@ -36,8 +36,10 @@ _N_CTX = 8
 #: High bit of the first payload byte: a coding newer than version 2's; a method byte follows.
 NEW_LAYOUT = 0x80
 METHOD_REFERENCE, METHOD_XZ = 1, 2
-#: The xz fallback is tried in full up to this many corners; above it, on a prefix first.
+#: The xz fallback is tried in full up to this many corners; above it, on a prefix of
+#: _XZ_SAMPLE corners first (xz runs at a few MB/s).
 _XZ_FULL_LIMIT = 3 << 20
+_XZ_SAMPLE = 1 << 18
 #: Most memory the xz decoder may use (the writer's preset 6 needs about 9 MiB).
 _XZ_MEMLIMIT = 1 << 26
 
@@ -83,18 +85,22 @@ def _xz(raw: bytes) -> bytes:
 
 
 def encode_topology_methods(topology: Topology) -> dict[str, bytes]:
-    """Every candidate payload by name (``reference``, ``xz``, ``v2``); xz may be left out of
-    a large mesh whose prefix shows it cannot win."""
+    """Every candidate payload by name (``reference``, ``xz``, ``v2``). On a mesh of more than
+    3 * 2**20 corners, xz is left out when a prefix shows it cannot win, and v2 when the
+    reference coding is under half the raw cells."""
     head = bytes([NEW_LAYOUT | topology.kind.code])
     counts = _counts(topology) + _sizes_block(topology)
-    out = {"v2": encode_topology_v2(topology)}
     if topology.cells.size == 0:
-        return out
-    out["reference"] = head + bytes([METHOD_REFERENCE]) + counts + encode_connectivity(topology)
+        return {"v2": encode_topology_v2(topology)}
+    out = {"reference": head + bytes([METHOD_REFERENCE]) + counts + encode_connectivity(topology)}
     raw = topology.cells.astype("<i4").tobytes()
+    large = len(raw) > 4 * _XZ_FULL_LIMIT
+    if not large or len(out["reference"]) > len(raw) // 2:
+        # version 2's coding wins only on small or unstructured meshes; skip its cost elsewhere
+        out["v2"] = encode_topology_v2(topology)
     best = min(len(v) for v in out.values())
-    if len(raw) > 4 * _XZ_FULL_LIMIT:
-        sample = len(_xz(raw[: 4 * _XZ_FULL_LIMIT])) * (len(raw) / (4 * _XZ_FULL_LIMIT))
+    if large:
+        sample = len(_xz(raw[: 4 * _XZ_SAMPLE])) * (len(raw) / (4 * _XZ_SAMPLE))
         if sample > 1.1 * best:
             return out
     out["xz"] = head + bytes([METHOD_XZ]) + counts + _xz(raw)
