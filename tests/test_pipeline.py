@@ -230,3 +230,18 @@ def test_the_python_api_example_runs(tmp_path: Path) -> None:
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     assert "lossless:" in done.stdout and (tmp_path / "api.vcm").is_file()
+
+
+def test_every_door_name_is_found_and_info_needs_no_codec() -> None:
+    """Every exported name resolves (the package imports its modules on first use), and reading
+    a sequence's summary does not import the codec (``vcm info`` stays fast)."""
+    import subprocess
+    import sys
+
+    assert set(pipeline.__all__) == set(pipeline._HOMES)
+    for name in pipeline.__all__:
+        assert getattr(pipeline, name) is not None
+    code = ("import sys; from vcm.pipeline import describe; describe([sys.argv[1]]); "
+            "print('vcm.codec' in sys.modules, 'torch' in sys.modules)")
+    done = subprocess.run([sys.executable, "-c", code, str(DEMO)], capture_output=True, text=True, timeout=120)
+    assert done.stdout.split() == ["False", "False"], done.stderr

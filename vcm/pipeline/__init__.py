@@ -18,55 +18,36 @@ import none of the latter two; numpy arrays and :class:`~vcm.formats.MeshSequenc
 - :func:`describe` (``vcm info``) and :func:`bench` (:mod:`.describe`).
 """
 
-from vcm.codec import CompressReport
-from vcm.pipeline.bounds import (
-    DEFAULT_BITS,
-    check_threads,
-    coding_params,
-    default_max_error,
-    is_share,
-    lossless_available,
-    parse_error,
-)
-from vcm.pipeline.compressing import (
-    AUTO_MODEL_MIN_FRAMES,
-    MODEL_KINDS,
-    PCA_COMPONENTS,
-    CompressChoice,
-    choose_pca,
-    compress_sequence,
-    encode_sequence_bytes,
-)
-from vcm.pipeline.decoding import StreamSource, decompress_stream, open_decoded, verify_stream
-from vcm.pipeline.describe import bench, describe
-from vcm.pipeline.editing import (
-    decode_latents,
-    encode_latents,
-    interpolate_frames,
-    latent_regions,
-    latent_rows,
-    mix_frames,
-    read_frame,
-)
-from vcm.pipeline.models import (
-    BundleModel,
-    extremity_vertices,
-    fit_pca,
-    load_model,
-    load_model_config,
-    require_model,
-    resolve_model,
-    train_model,
-)
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+#: Where each name lives. The modules are imported on first use, so that ``vcm info`` of a
+#: sequence (which needs ``describe`` only) does not pay for importing the codec.
+_HOMES = {
+    "CompressReport": "vcm.codec",
+    **dict.fromkeys(("DEFAULT_BITS", "check_threads", "coding_params", "default_max_error", "is_share",
+                     "lossless_available", "parse_error"), "vcm.pipeline.bounds"),
+    **dict.fromkeys(("AUTO_MODEL_MIN_FRAMES", "MODEL_KINDS", "PCA_COMPONENTS", "CompressChoice", "choose_pca",
+                     "compress_sequence", "encode_sequence_bytes"), "vcm.pipeline.compressing"),
+    **dict.fromkeys(("StreamSource", "decompress_stream", "open_decoded", "verify_stream"),
+                    "vcm.pipeline.decoding"),
+    **dict.fromkeys(("bench", "describe"), "vcm.pipeline.describe"),
+    **dict.fromkeys(("decode_latents", "encode_latents", "interpolate_frames", "latent_regions", "latent_rows",
+                     "mix_frames", "read_frame"), "vcm.pipeline.editing"),
+    **dict.fromkeys(("BundleModel", "extremity_vertices", "fit_pca", "load_model", "load_model_config",
+                     "require_model", "resolve_model", "train_model"), "vcm.pipeline.models"),
+}
 
 __all__ = [
     "AUTO_MODEL_MIN_FRAMES",
-    "DEFAULT_BITS",
-    "MODEL_KINDS",
-    "PCA_COMPONENTS",
     "BundleModel",
     "CompressChoice",
     "CompressReport",
+    "DEFAULT_BITS",
+    "MODEL_KINDS",
+    "PCA_COMPONENTS",
     "StreamSource",
     "bench",
     "check_threads",
@@ -97,3 +78,58 @@ __all__ = [
     "train_model",
     "verify_stream",
 ]
+
+if TYPE_CHECKING:  # pragma: no cover
+    from vcm.codec import CompressReport
+    from vcm.pipeline.bounds import (
+        DEFAULT_BITS,
+        check_threads,
+        coding_params,
+        default_max_error,
+        is_share,
+        lossless_available,
+        parse_error,
+    )
+    from vcm.pipeline.compressing import (
+        AUTO_MODEL_MIN_FRAMES,
+        MODEL_KINDS,
+        PCA_COMPONENTS,
+        CompressChoice,
+        choose_pca,
+        compress_sequence,
+        encode_sequence_bytes,
+    )
+    from vcm.pipeline.decoding import StreamSource, decompress_stream, open_decoded, verify_stream
+    from vcm.pipeline.describe import bench, describe
+    from vcm.pipeline.editing import (
+        decode_latents,
+        encode_latents,
+        interpolate_frames,
+        latent_regions,
+        latent_rows,
+        mix_frames,
+        read_frame,
+    )
+    from vcm.pipeline.models import (
+        BundleModel,
+        extremity_vertices,
+        fit_pca,
+        load_model,
+        load_model_config,
+        require_model,
+        resolve_model,
+        train_model,
+    )
+
+
+def __getattr__(name: str) -> Any:
+    home = _HOMES.get(name)
+    if home is None:
+        raise AttributeError(f"module 'vcm.pipeline' has no attribute {name!r}")
+    value = getattr(importlib.import_module(home), name)
+    globals()[name] = value  # once found, an ordinary attribute
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

@@ -12,14 +12,15 @@ import dataclasses
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from vcm.codec import StreamReader
-from vcm.codec.model import digest
 from vcm.errors import InputError
 from vcm.formats import MeshSequence, Topology
+
+if TYPE_CHECKING:  # pragma: no cover
+    from vcm.codec import StreamReader
 
 
 def load_model(source: str | os.PathLike[str] | bytes, path: str | None = None) -> Any:
@@ -34,6 +35,8 @@ class BundleModel:
     """A trained autoencoder or PCA bundle as the codec's :class:`~vcm.codec.LatentModel`."""
 
     def __init__(self, bundle: Any) -> None:
+        from vcm.codec.model import digest
+
         self.bundle = bundle
         self.latent_shape = tuple(bundle.latent_shape)
         self.model_hash = digest(bundle.decoder_hash, "model hash")
