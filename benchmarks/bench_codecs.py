@@ -6,6 +6,12 @@ Usage (from the repository root)::
     python benchmarks/bench_codecs.py                    # the four default sets
     python benchmarks/bench_codecs.py --sets samba --model samba=models/samba.vcmm
     python benchmarks/bench_codecs.py --hpc              # docs/bench/hpc-baselines.md
+    python benchmarks/bench_codecs.py --kernel           # docs/bench/kernel.md
+
+``--kernel``: vcm without a model (``vcm.codec.compress`` / ``open_stream(...).read()``, one
+process) against SZ3 LORENZO_REG on ``[T, V, 3]`` (one pass, its own bound) at Draco-11's max
+error, 0.1 % and 1 % of the diagonal, and lossless against fpzip and pcodec: bpvf and MB/s of
+float32 positions, best of ``--repeat`` runs (a shared machine: the load is printed).
 
 ``--hpc``: every baseline at Draco-11's per-coordinate max error on whole sequences (six
 sets by default, nothing trained; PCA fitted on the frames it codes, ``--no-pca`` skips it),
@@ -22,6 +28,7 @@ import argparse
 import json
 import re
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -173,6 +180,113 @@ def hpc_report(names: list[str], out: Path, pca: bool = True) -> str:
     return md
 
 
+def _best_time(fn, repeat: int):
+    best, out = float("inf"), None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
+def _vcm_row(x: np.ndarray, topology, e: float, repeat: int, tmp: Path) -> tuple[float, float, float]:
+    """(bpvf, encode s, decode s) of vcm without a model at max error ``e`` (0: lossless)."""
+    from vcm.codec import CodecParams, compress, open_stream
+
+    p = tmp / "k.vcm"
+    te, _ = _best_time(lambda: compress(x, None, p, CodecParams(max_error=e), topology=topology), repeat)
+    td, y = _best_time(lambda: open_stream(p).read(), repeat)
+    if e == 0:
+        assert y.tobytes() == x.tobytes(), "lossless round trip is not bit-exact"
+    else:
+        assert np.abs(y.astype(np.float64) - x).max() <= e, "bound broken"
+    return 8 * p.stat().st_size / (x.shape[0] * x.shape[1]), te, td
+
+
+def _sz3_row(x: np.ndarray, e: float, repeat: int) -> tuple[float, float, float]:
+    import pysz
+
+    conf = pysz.szConfig()
+    conf.errorBoundMode = pysz.szErrorBoundMode.ABS
+    conf.absErrorBound = float(e)
+    conf.cmprAlgo = pysz.szAlgorithm.LORENZO_REG
+    conf.openmp = False
+    te, (comp, _) = _best_time(lambda: pysz.sz.compress(x, conf), repeat)
+    td, (y, _) = _best_time(lambda: pysz.sz.decompress(comp, np.float32, x.shape), repeat)
+    err = float(np.abs(y.astype(np.float64) - x).max())
+    assert err <= e * (1 + 1e-6) + 4 * float(np.spacing(np.abs(x).max())), "SZ3 bound broken"
+    return 8 * comp.nbytes / (x.shape[0] * x.shape[1]), te, td
+
+
+def _lossless_rows(x: np.ndarray, repeat: int) -> dict[str, tuple[float, float, float]]:
+    rows = {}
+    try:
+        import fpzip
+
+        te, blob = _best_time(lambda: fpzip.compress(x, precision=0), repeat)
+        td, y = _best_time(lambda: fpzip.decompress(blob), repeat)
+        assert np.asarray(y, np.float32).reshape(x.shape).tobytes() == x.tobytes()
+        rows["fpzip"] = (8 * len(blob) / (x.shape[0] * x.shape[1]), te, td)
+    except ImportError:
+        pass
+    try:
+        from pcodec import ChunkConfig, standalone
+
+        flat = np.ascontiguousarray(x).reshape(-1)
+        te, blob = _best_time(lambda: standalone.simple_compress(flat, ChunkConfig()), repeat)
+        td, y = _best_time(lambda: standalone.simple_decompress(blob), repeat)
+        assert np.asarray(y).tobytes() == flat.tobytes()
+        rows["pcodec"] = (8 * len(blob) / (x.shape[0] * x.shape[1]), te, td)
+        # Vertex-major ([V, T, 3] flattened: each coordinate's trajectory contiguous).
+        vt = np.ascontiguousarray(x.transpose(1, 2, 0)).reshape(-1)
+        te, blob = _best_time(lambda: standalone.simple_compress(vt, ChunkConfig()), repeat)
+        td, y = _best_time(lambda: standalone.simple_decompress(blob), repeat)
+        assert np.asarray(y).tobytes() == vt.tobytes()
+        rows["pcodec [V,3,T]"] = (8 * len(blob) / (x.shape[0] * x.shape[1]), te, td)
+    except ImportError:
+        pass
+    return rows
+
+
+def kernel_report(names: list[str], out: Path, repeat: int = 2) -> str:
+    """vcm (no model) against SZ3 at three bounds and against fpzip / pcodec lossless."""
+    import os
+    import tempfile
+
+    lines = [f"# vcm kernel: rate and speed against SZ3, fpzip, pcodec ({timestamp()})", "",
+             f"Machine: {machine_description()}; load average at start {os.getloadavg()[0]:.2f} "
+             "(shared 2-core VM: timings are best of "
+             f"{repeat} runs in one process). MB/s of float32 positions; bpvf = bits per vertex "
+             "per frame. vcm: `compress` / `open_stream(...).read()`, default threads.", "",
+             "| set | bound | vcm bpvf | SZ3 bpvf | ratio | vcm enc MB/s | SZ3 enc | vcm dec MB/s | SZ3 dec |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    loss = ["", "Lossless (bit-exact float32):", "",
+            "| set | codec | bpvf | enc MB/s | dec MB/s | vcm / best |", "|---|---|---|---|---|---|"]
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, seq in available_sets(names):
+            x = np.ascontiguousarray(seq.positions, np.float32)
+            mb = x.nbytes / 1e6
+            diag = float(np.linalg.norm(x.max(axis=(0, 1)).astype(np.float64) - x.min(axis=(0, 1))))
+            for label, e in (("Draco-11", draco_frame_max_error(x, 11)), ("0.1 %", 1e-3 * diag),
+                             ("1 %", 1e-2 * diag)):
+                v = _vcm_row(x, seq.topology, e, repeat, Path(tmp))
+                z = _sz3_row(x, e, repeat)
+                lines.append(f"| {name} | {label} ({e:.3g}) | {v[0]:.3f} | {z[0]:.3f} | {v[0] / z[0]:.3f} | "
+                             f"{mb / v[1]:.1f} | {mb / z[1]:.1f} | {mb / v[2]:.1f} | {mb / z[2]:.1f} |")
+                print(lines[-1], flush=True)
+            v = _vcm_row(x, seq.topology, 0.0, repeat, Path(tmp))
+            others = _lossless_rows(x, repeat)
+            best = min((r[0] for r in others.values()), default=float("nan"))
+            for codec, r in {"vcm": v, **others}.items():
+                ratio = f"{v[0] / best:.3f}" if codec == "vcm" else ""
+                loss.append(f"| {name} | {codec} | {r[0]:.2f} | {mb / r[1]:.1f} | {mb / r[2]:.1f} | {ratio} |")
+                print(loss[-1], flush=True)
+    md = "\n".join(lines + loss) + "\n"
+    with atomic_write(out / "kernel.md", "w") as f:
+        f.write(md)
+    return md
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sets", nargs="*", default=None, choices=list(ALL_SETS),
@@ -186,7 +300,14 @@ def main(argv: list[str] | None = None) -> int:
                     help="trained bundle for a set (repeatable), e.g. samba=models/samba.vcmm")
     ap.add_argument("--out", default=str(ROOT / "docs" / "bench"))
     ap.add_argument("--quick", action="store_true", help="few settings per codec")
+    ap.add_argument("--kernel", action="store_true",
+                    help="vcm (no model) vs SZ3 at three bounds and vs fpzip/pcodec lossless -> kernel.md")
+    ap.add_argument("--repeat", type=int, default=2, help="with --kernel: best of this many runs")
     args = ap.parse_args(argv)
+    if args.kernel:
+        kernel_report(args.sets or list(SETS), Path(args.out), args.repeat)
+        print(f"wrote {Path(args.out) / 'kernel.md'}")
+        return 0
     if args.hpc and args.render:
         out = Path(args.out)
         md = render_hpc(json.loads((out / "hpc-baselines.json").read_text()))

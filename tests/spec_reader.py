@@ -295,8 +295,8 @@ def kernel_values(data: bytes, n: int, nv: int, order, decoded, rules, w0: int, 
             c, q = len(nb), len(rl)
             for a in range(3):
                 pm = (2 * sum(field[u][a] for u in nb) + c) // (2 * c) if c else 0
-                pred = pm
-                if w and q:
+                pred = 0 if w == 3 else pm
+                if w in (1, 2) and q:
                     pp = (2 * sum(field[x][a] + field[y][a] - field[o][a] for x, y, o in rl) + q) // (2 * q)
                     pred = pp if w == 2 else (pm + pp + 1) // 2
                 if c == 0:
@@ -335,7 +335,13 @@ def kernel_values(data: bytes, n: int, nv: int, order, decoded, rules, w0: int, 
 def untemporal(y: np.ndarray, tmode: int) -> np.ndarray:
     q = y.copy()
     for t in range(1, len(y)):
-        q[t] = (y[t] + q[t - 1]) if (tmode == 1 or t == 1) else (y[t] + 2 * q[t - 1] - q[t - 2])
+        order = min(tmode, t)
+        if order == 1:
+            q[t] = y[t] + q[t - 1]
+        elif order == 2:
+            q[t] = y[t] + 2 * q[t - 1] - q[t - 2]
+        else:
+            q[t] = y[t] + 3 * q[t - 1] - 3 * q[t - 2] + q[t - 3]
     return q
 
 

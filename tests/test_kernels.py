@@ -93,6 +93,22 @@ def test_compiled_and_pure_give_identical_bytes_and_frames(mesh, n, coding, e, m
         assert np.abs(dc.astype(np.float64) - x).max() <= e
 
 
+@pytest.mark.parametrize("mesh", ["tetra", "isolated"])
+def test_every_weight_and_temporal_order_match_the_reference(mesh):
+    from vcm.codec.quantize import predict
+
+    t = _tables(mesh)
+    q = np.rint(_frames(MESHES[mesh], 5, seed=4) / 1e-3).astype(np.int64)
+    for tmode in residual.KERNEL_TEMPORAL:
+        y = predict(q, tmode)
+        assert kernels.grid_cost(y, t) == reference.grid_cost(y, t.astuple())
+        for w0, w1 in ((0, 3), (3, 1), (2, 2)):
+            blob = kernels.encode_grid(y, t, w0, w1)
+            assert blob == reference.encode_grid(y, t.astuple(), w0, w1)
+            assert np.array_equal(reference.decode_grid(blob, 5, t.astuple(), w0, w1), y)
+            assert np.array_equal(residual.unpredict(kernels.decode_grid(blob, 5, t, w0, w1), tmode), q)
+
+
 def test_kernel_is_smaller_than_the_version_2_coder():
     topo = MESHES["triangle"]
     trav = spatial.traversal_for(topo)
@@ -174,7 +190,7 @@ def test_invalid_tables_are_refused_before_the_loop():
         with pytest.raises(ValueError, match="tables"):
             kernels.encode_grid(y, tab, 0, 0)
     with pytest.raises(ValueError, match="weight"):
-        kernels.encode_grid(y, t, 3, 0)
+        kernels.encode_grid(y, t, 4, 0)
     with pytest.raises(ValueError, match="buffer"):
         kernels._ckernel.code_chunk(False, b"", 2, t.astuple(), 0, 0, 0, np.empty(5, np.int64))
 

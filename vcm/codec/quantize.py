@@ -14,6 +14,8 @@ from vcm.errors import InputError, StreamError
 #: Prediction modes stored per chunk (one byte in the stream).
 PRED_NONE, PRED_DELTA, PRED_ORDER2 = 0, 1, 2
 PRED_NAMES = {PRED_NONE: "intra", PRED_DELTA: "delta", PRED_ORDER2: "order2"}
+#: Third-order differencing: only in stream version 3's kernel residual blocks (not latents).
+PRED_ORDER3 = 3
 
 # Indices beyond this are refused: the entropy coder and the int64 prediction sums must not
 # overflow, and a latent 2^30 steps away from zero means the step is absurdly small.
@@ -53,6 +55,10 @@ def predict(k: np.ndarray, mode: int) -> np.ndarray:
     elif mode == PRED_ORDER2:
         s[1] = k[1] - k[0]
         s[2:] = k[2:] - 2 * k[1:-1] + k[:-2]
+    elif mode == PRED_ORDER3:  # frames 1 and 2 use the lower orders
+        s[1] = k[1] - k[0]
+        s[2] = k[2] - 2 * k[1] + k[0]
+        s[3:] = k[3:] - 3 * k[2:-1] + 3 * k[1:-2] - k[:-3]
     else:
         raise ValueError(f"unknown prediction mode {mode}")
     return s
@@ -66,6 +72,13 @@ def unpredict(s: np.ndarray, mode: int, limit: int | None = _MAX_INDEX) -> np.nd
         k = s.copy()
     elif mode == PRED_DELTA or len(s) < 3:
         k = np.cumsum(s, axis=0)
+    elif mode == PRED_ORDER3:
+        k = s.copy()
+        k[1] += k[0]
+        if len(s) > 2:
+            k[2] += 2 * k[1] - k[0]
+        for t in range(3, len(s)):
+            k[t] += 3 * k[t - 1] - 3 * k[t - 2] + k[t - 3]
     elif mode == PRED_ORDER2:
         # k_t = 2 k_{t-1} - k_{t-2} + s_t: the running delta is a cumulative sum of s.
         d = s.copy()

@@ -31,7 +31,7 @@ import numpy as np
 
 from vcm.codec import kernels, spatial
 from vcm.codec.entropy import ByteReader, IntBlockDecoder, encode_ints
-from vcm.codec.quantize import PRED_DELTA, PRED_ORDER2, predict, unpredict
+from vcm.codec.quantize import PRED_DELTA, PRED_ORDER2, PRED_ORDER3, predict, unpredict
 from vcm.errors import InputError, StreamError
 
 RES_INTRA, RES_DELTA, RES_SPATIAL, RES_LOOP = 0, 1, 2, 3
@@ -45,6 +45,8 @@ KERNEL_MODES = (RES_KGRID, RES_KLOOP, RES_LOSSLESS)
 LOOP_FINE_LOG2 = 4
 #: Temporal differencing before spatial prediction (``RES_SPATIAL``).
 SPATIAL_TEMPORAL = (PRED_DELTA, PRED_ORDER2)
+#: Temporal differencing of the kernel's grid-first and lossless blocks (version 3).
+KERNEL_TEMPORAL = (PRED_DELTA, PRED_ORDER2, PRED_ORDER3)
 _N_CLASS = 5  # |q_prev| in 0, 1, 2, >=3; 4 = no previous frame
 N_CTX = 3 * _N_CLASS
 
@@ -159,6 +161,9 @@ class _LoopPlan:
 # ---------------------------------------------------------------- stream version 3 (kernel)
 #: Frames of a chunk looked at to choose temporal mode and predictor weights.
 _CHOICE_FRAMES = 8
+#: Chunks longer than 1.5 times this choose grid-first or closed loop by coding both on this
+#: many first frames only.
+_TRIAL_FRAMES = 8
 #: |temporal-differenced value| beyond this is refused (the kernel caps decoded values at 2^50).
 _KERNEL_MAX_INDEX = 1 << 46
 _MAX_LOSSLESS = 1 << 31
@@ -190,15 +195,15 @@ def _sample(y: np.ndarray) -> np.ndarray:
     return y
 
 
-def _best(costs: tuple[int, int, int]) -> int:
-    return min(range(3), key=lambda w: (costs[w], w))
+def _best(costs: tuple[int, ...]) -> int:
+    return min(range(len(costs)), key=lambda w: (costs[w], w))
 
 
 def _plan_grid(q: np.ndarray, tables: kernels.KernelTables) -> tuple[int, int, int, np.ndarray]:
     """Temporal mode and predictor weights (frame 0, later frames) by the kernel's size proxy;
     returns them with the temporally differenced field."""
     n = len(q)
-    options = SPATIAL_TEMPORAL if n > 2 else (PRED_DELTA,)
+    options = KERNEL_TEMPORAL if n > 3 else (PRED_DELTA, PRED_ORDER2) if n > 2 else (PRED_DELTA,)
     best = None
     for tmode in options:
         y = predict(q, tmode)
@@ -246,22 +251,40 @@ def _loop_code(x: np.ndarray, rec: np.ndarray, s: float, tables: kernels.KernelT
 
 def _encode_kernel(x: np.ndarray, rec: np.ndarray, max_error: float, traversal: spatial.Traversal,
                    spatial_coding: str) -> tuple[int, bytes, np.ndarray]:
-    """Modes 4 / 5: grid-first and (unless ``"grid-first"``) closed-loop, the smaller kept."""
+    """Modes 4 / 5: grid-first or closed-loop (``"auto"``: the smaller; a long chunk decides on
+    its first frames, coding both only there)."""
     tables = traversal.tables
     q, s, out = quantise_residual(x, rec, max_error)
     tmode, w0, w1, y = _plan_grid(q, tables)
-    grid = None
-    if spatial_coding != "closed-loop":
-        data = _kernel_call(kernels.encode_grid, y, tables, w0, w1, encoder=True)
-        grid = (RES_KGRID, struct.pack("<BdBBBI", RES_KGRID, s, tmode, w0, w1, len(data)) + data, out)
-    if spatial_coding != "grid-first":
-        blob, lout = _loop_code(x, rec, s, tables, w0, w1)
-        within = np.abs(lout.astype(np.float64) - x).max(initial=0.0) <= max_error
-        if within and (grid is None or len(blob) < len(grid[1])):
-            return RES_KLOOP, blob, lout
-        if grid is None:  # closed loop forced but float32 rounding broke the bound
-            return _encode_kernel(x, rec, max_error, traversal, "grid-first")
-    return grid
+
+    def grid(a: int = 0, b: int | None = None) -> tuple[int, bytes, np.ndarray]:
+        ya = y[a:b] if a == 0 else predict(q[a:b], tmode)
+        data = _kernel_call(kernels.encode_grid, ya, tables, w0, w1, encoder=True)
+        return RES_KGRID, struct.pack("<BdBBBI", RES_KGRID, s, tmode, w0, w1, len(data)) + data, out
+
+    def loop(a: int = 0, b: int | None = None) -> tuple[int, bytes, np.ndarray] | None:
+        blob, lout = _loop_code(x[a:b], rec[a:b], s, tables, w0, w1)
+        # None where float32 rounding would break the bound (then grid-first is used).
+        within = np.abs(lout.astype(np.float64) - x[a:b]).max(initial=0.0) <= max_error
+        return (RES_KLOOP, blob, lout) if within else None
+
+    if spatial_coding == "grid-first":
+        return grid()
+    if spatial_coding == "auto" and len(q) > _TRIAL_FRAMES + _TRIAL_FRAMES // 2:
+        # Both codings on a window of frames mid-chunk; its motion frames decide (the window's
+        # size less that of its first frame).
+        a = (len(q) - _TRIAL_FRAMES) // 2
+        b = a + _TRIAL_FRAMES
+        trial, first = loop(a, b), loop(a, a + 1)
+        if trial is None or first is None or (
+                len(trial[1]) - len(first[1]) >= len(grid(a, b)[1]) - len(grid(a, a + 1)[1])):
+            return grid()
+        spatial_coding = "closed-loop"
+    chosen = loop()
+    if spatial_coding == "closed-loop":
+        return chosen or grid()
+    g = grid()
+    return chosen if chosen is not None and len(chosen[1]) < len(g[1]) else g
 
 
 def _encode_lossless(x: np.ndarray, rec: np.ndarray,
@@ -303,7 +326,7 @@ def _decode_kernel(r: ByteReader, mode: int, rec: np.ndarray, max_error: float,
         tmode = extra if mode == RES_KGRID else PRED_DELTA
         if mode == RES_KLOOP and extra > 8:
             raise StreamError(f"{what}: corrupt residual header (fine grid 2^{extra})")
-    if tmode not in SPATIAL_TEMPORAL or w0 not in spatial.WEIGHTS or w1 not in spatial.WEIGHTS:
+    if tmode not in KERNEL_TEMPORAL or w0 not in kernels.WEIGHTS or w1 not in kernels.WEIGHTS:
         raise StreamError(f"{what}: corrupt residual header (temporal mode or predictor)")
     data = bytes(r.take(size))
     if use_spatial:

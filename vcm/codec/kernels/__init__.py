@@ -108,8 +108,12 @@ def decode_loop(data: bytes, n: int, tables: KernelTables, fine: int, w0: int, w
     return out
 
 
-def grid_cost(y: np.ndarray, tables: KernelTables) -> tuple[int, int, int]:
-    """Exp-Golomb size proxy (bits) of ``y``'s spatial residuals for weights 0, 1, 2."""
+#: Predictor weights of the kernel: 0 mean, 1 average, 2 parallelogram, 3 none (predicts 0).
+WEIGHTS = (0, 1, 2, 3)
+
+
+def grid_cost(y: np.ndarray, tables: KernelTables) -> tuple[int, int, int, int]:
+    """Exp-Golomb size proxy (bits) of ``y``'s spatial residuals for weights 0, 1, 2, 3."""
     y = _i64(y)
     if backend() == "python":
         return reference.grid_cost(y, tables.astuple())

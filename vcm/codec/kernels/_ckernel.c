@@ -38,9 +38,9 @@ static inline i64 floor_div(i128 num, i128 den) { /* den > 0 */
     return (i64)q;
 }
 
-/* The three predictions (weight 0 mean, 1 average, 2 parallelogram) of the 3 axes of the vertex
+/* The predictions (weight 0 mean, 1 average, 2 parallelogram; p[3], zero, is left as given) of the 3 axes of the vertex
  * at order position i from the field f (one frame, [V][3]). */
-static inline void predict_all(const Tables *t, Py_ssize_t i, const i64 *f, int need_para, i64 p[3][3]) {
+static inline void predict_all(const Tables *t, Py_ssize_t i, const i64 *f, i64 p[4][3]) {
     int32_t m0 = t->mptr[i], m1 = t->mptr[i + 1];
     i64 c = m1 - m0;
     i128 sm[3] = {0, 0, 0};
@@ -51,7 +51,7 @@ static inline void predict_all(const Tables *t, Py_ssize_t i, const i64 *f, int 
     for (int a = 0; a < 3; a++) p[0][a] = p[1][a] = p[2][a] = c ? floor_div(2 * sm[a] + c, 2 * (i128)c) : 0;
     int32_t p0 = t->pptr[i], p1 = t->pptr[i + 1];
     i64 q = p1 - p0;
-    if (!need_para || q == 0) return;
+    if (q == 0) return;
     i128 sp[3] = {0, 0, 0};
     for (int32_t j = p0; j < p1; j++) {
         const int32_t *abo = t->pidx + 3 * (Py_ssize_t)j;
@@ -64,24 +64,43 @@ static inline void predict_all(const Tables *t, Py_ssize_t i, const i64 *f, int 
     }
 }
 
-/* Context bucket of each axis from absr (saturated |r| of the decoded neighbours, same frame). */
-static inline void buckets(const Tables *t, Py_ssize_t i, const int32_t *absr, int bucket[3]) {
-    int32_t m0 = t->mptr[i], m1 = t->mptr[i + 1];
-    i64 c = m1 - m0;
+/* The prediction of weight w only (the chunk loop's hot path; equal to predict_all's p[w]; weight
+ * 3 predicts 0, for fields with no spatial correlation) and
+ * the context bucket of each axis from absr (saturated |r| of the decoded neighbours, same frame). */
+static inline void predict_w(const Tables *t, Py_ssize_t i, const i64 *f, const int32_t *absr, int w, i64 pred[3],
+                             int bucket[3]) {
+    int32_t m0 = t->mptr[i], m1 = t->mptr[i + 1], p0 = t->pptr[i], p1 = t->pptr[i + 1];
+    i64 c = m1 - m0, q = p1 - p0;
+    int need_mean = w == 0 || w == 1 || (w == 2 && q == 0);
+    i128 sm[3] = {0, 0, 0};
     i64 sa[3] = {0, 0, 0};
     for (int32_t j = m0; j < m1; j++) {
-        const int32_t *h = absr + 3 * (Py_ssize_t)t->midx[j];
-        sa[0] += h[0], sa[1] += h[1], sa[2] += h[2];
+        Py_ssize_t u = 3 * (Py_ssize_t)t->midx[j];
+        sa[0] += absr[u], sa[1] += absr[u + 1], sa[2] += absr[u + 2];
+        if (need_mean) sm[0] += f[u], sm[1] += f[u + 1], sm[2] += f[u + 2];
     }
     for (int a = 0; a < 3; a++) {
         if (c == 0) {
             bucket[a] = N_BUCKETS - 1;
+            pred[a] = 0;
             continue;
         }
         i64 tq = (4 * sa[a]) / c;
         int L = bitlen64((uint64_t)tq) - 1;
         int b = tq == 0 ? 0 : 1 + 2 * L + (L > 0 ? (int)((tq >> (L - 1)) & 1) : 0);
         bucket[a] = b > N_BUCKETS - 2 ? N_BUCKETS - 2 : b;
+        pred[a] = need_mean ? floor_div(2 * sm[a] + c, 2 * (i128)c) : 0;
+    }
+    if (w == 0 || w == 3 || q == 0) return;
+    i128 sp[3] = {0, 0, 0};
+    for (int32_t j = p0; j < p1; j++) {
+        const int32_t *abo = t->pidx + 3 * (Py_ssize_t)j;
+        const i64 *A = f + 3 * (Py_ssize_t)abo[0], *B = f + 3 * (Py_ssize_t)abo[1], *O = f + 3 * (Py_ssize_t)abo[2];
+        for (int a = 0; a < 3; a++) sp[a] += (i128)A[a] + B[a] - O[a];
+    }
+    for (int a = 0; a < 3; a++) {
+        i64 pp = floor_div(2 * sp[a] + q, 2 * (i128)q);
+        pred[a] = w == 2 ? pp : floor_div((i128)pred[a] + pp + 1, 2);
     }
 }
 
@@ -129,13 +148,12 @@ static int chunk_run(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, co
         int w = fr == 0 ? w0 : w1;
         for (Py_ssize_t i = 0; i < V && !err; i++) {
             Py_ssize_t v = t->order[i];
-            i64 p[3][3];
+            i64 pred[3];
             int bucket[3];
-            predict_all(t, i, field, w != 0, p);
-            buckets(t, i, absr, bucket);
+            predict_w(t, i, field, absr, w, pred, bucket);
             for (int a = 0; a < 3; a++) {
                 Py_ssize_t o = 3 * v + a;
-                i64 base = prv ? prv[o] + p[w][a] : p[w][a];
+                i64 base = prv ? prv[o] + pred[a] : pred[a];
                 int pk = prevr[o];
                 i64 r;
                 if (e) {
@@ -172,18 +190,18 @@ static int chunk_run(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, co
     return err;
 }
 
-/* Size proxy of the spatial residuals of y[n][V][3] for the three predictor weights: the sum
+/* Size proxy of the spatial residuals of y[n][V][3] for the four predictor weights: the sum
  * over values of an Exp-Golomb length (1 for 0, 2 * bitlen(|r|) + 1 otherwise). */
-static void grid_cost(const Tables *t, Py_ssize_t n, const i64 *y, i64 cost[3]) {
+static void grid_cost(const Tables *t, Py_ssize_t n, const i64 *y, i64 cost[4]) {
     Py_ssize_t V = t->V;
-    cost[0] = cost[1] = cost[2] = 0;
+    cost[0] = cost[1] = cost[2] = cost[3] = 0;
     for (Py_ssize_t fr = 0; fr < n; fr++) {
         const i64 *f = y + fr * 3 * V;
         for (Py_ssize_t i = 0; i < V; i++) {
             Py_ssize_t v = t->order[i];
-            i64 p[3][3];
-            predict_all(t, i, f, 1, p);
-            for (int w = 0; w < 3; w++)
+            i64 p[4][3] = {{0}};
+            predict_all(t, i, f, p);
+            for (int w = 0; w < 4; w++)
                 for (int a = 0; a < 3; a++) {
                     i128 r = (i128)f[3 * v + a] - p[w][a];
                     uint64_t mag = (uint64_t)(r < 0 ? -r : r);
@@ -298,7 +316,7 @@ static PyObject *py_code_chunk(PyObject *self, PyObject *args) {
         PyBuffer_Release(&src);
         return NULL;
     }
-    if (w0 < 0 || w0 > 2 || w1 < 0 || w1 > 2) bad = "unknown predictor weight";
+    if (w0 < 0 || w0 > 3 || w1 < 0 || w1 > 3) bad = "unknown predictor weight";
     else if (fine < 0 || fine > 256) bad = "fine-grid factor out of range";
     else if (get_tables(tab, &t, &bs) < 0) bad = "";
     else if (n < 0 || n > PY_SSIZE_T_MAX / (24 * (t.V + 1))) bad = "frame count out of range";
@@ -340,7 +358,7 @@ static PyObject *py_code_chunk(PyObject *self, PyObject *args) {
     return res;
 }
 
-/* grid_cost(y: int64 [n*V*3], n, tables) -> (cost_w0, cost_w1, cost_w2) */
+/* grid_cost(y: int64 [n*V*3], n, tables) -> (cost_w0, cost_w1, cost_w2, cost_w3) */
 static PyObject *py_grid_cost(PyObject *self, PyObject *args) {
     (void)self;
     Py_buffer yb;
@@ -358,12 +376,12 @@ static PyObject *py_grid_cost(PyObject *self, PyObject *args) {
         PyErr_SetString(PyExc_ValueError, "value buffer does not match n x V x 3 int64");
         return NULL;
     }
-    i64 cost[3];
+    i64 cost[4];
     Py_BEGIN_ALLOW_THREADS
     grid_cost(&t, n, (const i64 *)yb.buf, cost);
     Py_END_ALLOW_THREADS
     PyBuffer_Release(&yb), bufs_release(&bs);
-    return Py_BuildValue("(LLL)", (long long)cost[0], (long long)cost[1], (long long)cost[2]);
+    return Py_BuildValue("(LLLL)", (long long)cost[0], (long long)cost[1], (long long)cost[2], (long long)cost[3]);
 }
 
 /* greedy_colours(adj_ptr: int32 [V+1], adj_idx: int32, level: int32 [V], out: writable int32 [V]):
@@ -409,7 +427,7 @@ static PyObject *py_greedy_colours(PyObject *self, PyObject *args) {
 
 static PyMethodDef methods[] = {
     {"code_chunk", py_code_chunk, METH_VARARGS, "Encode or decode one chunk (grid-first or closed loop)."},
-    {"grid_cost", py_grid_cost, METH_VARARGS, "Exp-Golomb size proxy of the three predictor weights."},
+    {"grid_cost", py_grid_cost, METH_VARARGS, "Exp-Golomb size proxy of the four predictor weights."},
     {"greedy_colours", py_greedy_colours, METH_VARARGS, "Greedy colouring inside breadth-first levels."},
     {NULL, NULL, 0, NULL}};
 

@@ -199,8 +199,8 @@ def _bucket(sum_abs: int, c: int) -> int:
     return min(1 + 2 * L + second, N_BUCKETS - 2)
 
 
-def _pred_all(tables, i: int, f: np.ndarray) -> tuple[list[int], list[int], list[int]]:
-    """Mean, average and parallelogram predictions (weights 0, 1, 2) of the 3 axes."""
+def _pred_all(tables, i: int, f: np.ndarray) -> tuple[list[int], list[int], list[int], list[int]]:
+    """Mean, average, parallelogram and zero predictions (weights 0, 1, 2, 3) of the 3 axes."""
     order, mptr, midx, pptr, pidx = tables
     nb = midx[mptr[i] : mptr[i + 1]]
     c = len(nb)
@@ -211,14 +211,14 @@ def _pred_all(tables, i: int, f: np.ndarray) -> tuple[list[int], list[int], list
     rules = pidx[3 * pptr[i] : 3 * pptr[i + 1]].reshape(-1, 3)
     q = len(rules)
     if not q:
-        return pm, pm, pm
+        return pm, pm, pm, [0, 0, 0]
     sp = [0, 0, 0]
     for ra, rb, ro in rules:
         for a in range(3):
             sp[a] += int(f[ra, a]) + int(f[rb, a]) - int(f[ro, a])
     pp = [(2 * s + q) // (2 * q) for s in sp]
     pa = [(x + y + 1) // 2 for x, y in zip(pm, pp, strict=True)]
-    return pm, pa, pp
+    return pm, pa, pp, [0, 0, 0]
 
 
 def _contexts(tables, i: int, absr: np.ndarray) -> list[int]:
@@ -310,9 +310,9 @@ def decode_loop(data: bytes, n: int, tables: tuple, fine: int, w0: int, w1: int)
     return xh.astype(np.int64)
 
 
-def grid_cost(y: np.ndarray, tables: tuple) -> tuple[int, int, int]:
-    """Exp-Golomb size proxy of the spatial residuals of ``y`` for weights 0, 1, 2."""
-    cost = [0, 0, 0]
+def grid_cost(y: np.ndarray, tables: tuple) -> tuple[int, int, int, int]:
+    """Exp-Golomb size proxy of the spatial residuals of ``y`` for weights 0, 1, 2, 3."""
+    cost = [0, 0, 0, 0]
     for t in range(y.shape[0]):
         f = y[t].astype(object)
         for i, v in enumerate(tables[0]):
@@ -320,7 +320,7 @@ def grid_cost(y: np.ndarray, tables: tuple) -> tuple[int, int, int]:
                 for a in range(3):
                     r = abs(int(f[v, a]) - pred[a])
                     cost[w] += 2 * r.bit_length() + 1 if r else 1
-    return cost[0], cost[1], cost[2]
+    return cost[0], cost[1], cost[2], cost[3]
 
 
 def greedy_colours(ptr: np.ndarray, idx: np.ndarray, level: np.ndarray) -> np.ndarray:
