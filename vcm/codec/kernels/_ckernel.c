@@ -38,8 +38,19 @@ static inline i64 floor_div(i128 num, i128 den) { /* den > 0 */
     return (i64)q;
 }
 
-/* The predictions (weight 0 mean, 1 average, 2 parallelogram; p[3], zero, is left as given) of the 3 axes of the vertex
- * at order position i from the field f (one frame, [V][3]). */
+/* Parallelogram predictions pp[3] of the vertex at order position i (its rules exist: q > 0). */
+static inline void para_pred(const Tables *t, Py_ssize_t i, const i64 *f, i64 q, i64 pp[3]) {
+    i128 sp[3] = {0, 0, 0};
+    for (int32_t j = t->pptr[i]; j < t->pptr[i + 1]; j++) {
+        const int32_t *abo = t->pidx + 3 * (Py_ssize_t)j;
+        const i64 *A = f + 3 * (Py_ssize_t)abo[0], *B = f + 3 * (Py_ssize_t)abo[1], *O = f + 3 * (Py_ssize_t)abo[2];
+        for (int a = 0; a < 3; a++) sp[a] += (i128)A[a] + B[a] - O[a];
+    }
+    for (int a = 0; a < 3; a++) pp[a] = floor_div(2 * sp[a] + q, 2 * (i128)q);
+}
+
+/* The predictions (weight 0 mean, 1 average, 2 parallelogram; p[3], zero, is left as given) of
+ * the 3 axes of the vertex at order position i from the field f (one frame, [V][3]). */
 static inline void predict_all(const Tables *t, Py_ssize_t i, const i64 *f, i64 p[4][3]) {
     int32_t m0 = t->mptr[i], m1 = t->mptr[i + 1];
     i64 c = m1 - m0;
@@ -49,19 +60,10 @@ static inline void predict_all(const Tables *t, Py_ssize_t i, const i64 *f, i64 
         sm[0] += g[0], sm[1] += g[1], sm[2] += g[2];
     }
     for (int a = 0; a < 3; a++) p[0][a] = p[1][a] = p[2][a] = c ? floor_div(2 * sm[a] + c, 2 * (i128)c) : 0;
-    int32_t p0 = t->pptr[i], p1 = t->pptr[i + 1];
-    i64 q = p1 - p0;
+    i64 q = t->pptr[i + 1] - t->pptr[i];
     if (q == 0) return;
-    i128 sp[3] = {0, 0, 0};
-    for (int32_t j = p0; j < p1; j++) {
-        const int32_t *abo = t->pidx + 3 * (Py_ssize_t)j;
-        const i64 *A = f + 3 * (Py_ssize_t)abo[0], *B = f + 3 * (Py_ssize_t)abo[1], *O = f + 3 * (Py_ssize_t)abo[2];
-        for (int a = 0; a < 3; a++) sp[a] += (i128)A[a] + B[a] - O[a];
-    }
-    for (int a = 0; a < 3; a++) {
-        p[2][a] = floor_div(2 * sp[a] + q, 2 * (i128)q);
-        p[1][a] = floor_div((i128)p[0][a] + p[2][a] + 1, 2);
-    }
+    para_pred(t, i, f, q, p[2]);
+    for (int a = 0; a < 3; a++) p[1][a] = floor_div((i128)p[0][a] + p[2][a] + 1, 2);
 }
 
 /* The prediction of weight w only (the chunk loop's hot path; equal to predict_all's p[w]; weight
@@ -69,8 +71,8 @@ static inline void predict_all(const Tables *t, Py_ssize_t i, const i64 *f, i64 
  * the context bucket of each axis from absr (saturated |r| of the decoded neighbours, same frame). */
 static inline void predict_w(const Tables *t, Py_ssize_t i, const i64 *f, const int32_t *absr, int w, i64 pred[3],
                              int bucket[3]) {
-    int32_t m0 = t->mptr[i], m1 = t->mptr[i + 1], p0 = t->pptr[i], p1 = t->pptr[i + 1];
-    i64 c = m1 - m0, q = p1 - p0;
+    int32_t m0 = t->mptr[i], m1 = t->mptr[i + 1];
+    i64 c = m1 - m0, q = t->pptr[i + 1] - t->pptr[i];
     int need_mean = w == 0 || w == 1 || (w == 2 && q == 0);
     i128 sm[3] = {0, 0, 0};
     i64 sa[3] = {0, 0, 0};
@@ -92,16 +94,9 @@ static inline void predict_w(const Tables *t, Py_ssize_t i, const i64 *f, const 
         pred[a] = need_mean ? floor_div(2 * sm[a] + c, 2 * (i128)c) : 0;
     }
     if (w == 0 || w == 3 || q == 0) return;
-    i128 sp[3] = {0, 0, 0};
-    for (int32_t j = p0; j < p1; j++) {
-        const int32_t *abo = t->pidx + 3 * (Py_ssize_t)j;
-        const i64 *A = f + 3 * (Py_ssize_t)abo[0], *B = f + 3 * (Py_ssize_t)abo[1], *O = f + 3 * (Py_ssize_t)abo[2];
-        for (int a = 0; a < 3; a++) sp[a] += (i128)A[a] + B[a] - O[a];
-    }
-    for (int a = 0; a < 3; a++) {
-        i64 pp = floor_div(2 * sp[a] + q, 2 * (i128)q);
-        pred[a] = w == 2 ? pp : floor_div((i128)pred[a] + pp + 1, 2);
-    }
+    i64 pp[3];
+    para_pred(t, i, f, q, pp);
+    for (int a = 0; a < 3; a++) pred[a] = w == 2 ? pp[a] : floor_div((i128)pred[a] + pp[a] + 1, 2);
 }
 
 static inline int32_t sat_abs(i64 r) {
