@@ -1,0 +1,311 @@
+"""Topology-section size and speed per shared mesh, and a fuzz of the section reader.
+
+Table (``python benchmarks/bench_connectivity.py``): bits per cell of every topology-section
+coding (vcm.codec.topology_section: ``reference``, ``xz``, ``v2``; ``chosen`` is what streams
+carry), zstd -19 of the raw int32 cells (the zstd command line tool, when installed) and, as
+context only, DracoPy's whole-mesh size of frame 0 at quantisation 11 (positions included;
+Draco reorders vertices). ``--large N`` adds a mesh of N copies of elephant-poses (2.03M
+triangles at N = 24) for the encode / decode times.
+
+Fuzz (``--fuzz N``): N inputs made from real sections (random truncations, bit flips, byte
+overwrites, count fields set to edge values, random bytes behind a valid head) and well-formed
+bodies of random symbols (``symbols``: they pass the entropy decoder and reach the checks on
+targets, chains, references and the hash). Every input
+must decode to the original mesh (the hash check makes that the only possible success) or
+raise StreamError; anything else, or an input over the time limit, is a failure.
+tests/test_connectivity.py runs a short fuzz through :func:`fuzz`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import platform
+import random
+import shutil
+import signal
+import struct
+import subprocess
+import sys
+import tarfile
+import tempfile
+import time
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from vcm.codec import connectivity as cc
+from vcm.codec import entropy
+from vcm.codec import topology_section as ts
+from vcm.codec.topology_section import decode_topology, encode_topology_methods
+from vcm.errors import StreamError
+from vcm.formats.sequence_io import load_topology, read_mesh
+from vcm.formats.topology import CellKind, Topology
+
+DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+TRIANGLE_SETS = ("dance", "samba", "horse-gallop", "elastic-cow", "elephant-poses", "face-poses",
+                 "chicken-crossing", "cat-poses", "lion-poses")
+
+
+def load_meshes(with_positions: bool = True) -> dict[str, tuple[Topology, np.ndarray | None]]:
+    """``name -> (topology, frame-0 positions or None)`` for every shared mesh found."""
+    out: dict[str, tuple[Topology, np.ndarray | None]] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in TRIANGLE_SETS:
+            tar_path = DATA / name / "frames.tar.xz"
+            if not tar_path.is_file():
+                continue
+            with tarfile.open(tar_path, "r:xz") as tar:
+                member = next(m for m in tar if m.isfile() and m.name.endswith(".obj"))
+                obj = Path(tmp) / f"{name}.obj"
+                obj.write_bytes(tar.extractfile(member).read())
+            seq = read_mesh(obj)
+            out[name] = (seq.topology, np.asarray(seq.read(0, 1))[0] if with_positions else None)
+    cat = sorted((DATA / "lowpoly-cat-run" / "frames").glob("*.obj"))
+    if cat:
+        seq = read_mesh(cat[0])
+        out["lowpoly-cat-run"] = (seq.topology, np.asarray(seq.read(0, 1))[0] if with_positions else None)
+    for name, file, key, kind in (("warp-cloth-bunny", "cloth_euler_300.npz", "faces", CellKind.TRIANGLE),
+                                  ("warp-softbody-twist", "softgrid_150.npz", "tets", CellKind.TETRA)):
+        path = DATA / name / file
+        if path.is_file():
+            with np.load(path) as d:
+                pos = d["positions"][0].astype(np.float32)
+                out[name] = (Topology(pos.shape[0], kind, d[key]), pos)
+    for msh in sorted((DATA / "ipc-tetmeshes").glob("*.msh")):
+        out["ipc-" + msh.stem] = (load_topology(msh), None)
+    return out
+
+
+def zstd19(cells: np.ndarray) -> int | None:
+    """Bytes of ``zstd -19`` of the raw little-endian int32 cells (None: no zstd tool)."""
+    if shutil.which("zstd") is None:
+        return None
+    raw = np.ascontiguousarray(cells, "<i4").tobytes()
+    return len(subprocess.run(["zstd", "-19", "-q", "-c"], input=raw, capture_output=True, check=True).stdout)
+
+
+def draco11(topology: Topology, positions: np.ndarray | None) -> int | None:
+    """DracoPy's size of the whole frame (positions at 11 bits and faces), triangle surfaces."""
+    if positions is None or topology.kind not in (CellKind.TRIANGLE, CellKind.QUAD, CellKind.POLYGON):
+        return None
+    import DracoPy
+
+    return len(DracoPy.encode(positions, topology.triangles(), quantization_bits=11, compression_level=7))
+
+
+def table(large: int) -> None:
+    print(f"# topology section, bits per cell; {datetime.date.today()} on {platform.node()}, "
+          f"load {os.getloadavg()[0]:.1f}")
+    print("| mesh | kind | cells | v2 | reference | xz | chosen | zstd-19 raw | chosen / zstd | "
+          "Draco-11 frame (total) | encode s | decode s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    meshes = load_meshes()
+    if large:
+        topo = meshes["elephant-poses"][0]
+        nv = topo.n_vertices
+        cells = np.concatenate([topo.cells.astype(np.int64) + i * nv for i in range(large)])
+        meshes[f"elephant x{large}"] = (Topology(nv * large, CellKind.TRIANGLE, cells), None)
+    for name, (topo, pos) in meshes.items():
+        t0 = time.perf_counter()
+        methods = encode_topology_methods(topo)
+        t1 = time.perf_counter()
+        chosen = min(methods.values(), key=len)
+        t2 = time.perf_counter()
+        back = decode_topology(chosen, topo.n_vertices, topo.hash_bytes(), name)
+        t3 = time.perf_counter()
+        assert np.array_equal(back.cells, topo.cells), name
+        z = zstd19(topo.cells)
+        dr = draco11(topo, pos)
+
+        def bpc(n: int | None, cells: int = topo.n_cells) -> str:
+            return "-" if n is None else f"{8 * n / cells:.2f}"
+
+        sizes = {k: (len(methods[k]) if k in methods else None) for k in ("v2", "reference", "xz")}
+        ratio = "-" if z is None else f"{len(chosen) / z:.2f}"
+        draco = "-" if dr is None else f"{bpc(dr)} ({dr} B)"
+        print(f"| {name} | {topo.kind.value} | {topo.n_cells} | {bpc(sizes['v2'])} | {bpc(sizes['reference'])} "
+              f"| {bpc(sizes['xz'])} | {bpc(len(chosen))} | {bpc(z)} | {ratio} | {draco} "
+              f"| {t1 - t0:.2f} | {t3 - t2:.3f} |", flush=True)
+
+
+# ------------------------------------------------------------------------------ fuzz
+@dataclass
+class Tally:
+    """Outcomes of one kind of mutation."""
+
+    tried: int = 0
+    decoded: int = 0
+    refused: int = 0
+    failures: list[str] = field(default_factory=list)
+    slowest: float = 0.0
+
+
+class Hang(Exception):
+    """Raised by the alarm when one input runs past its time limit."""
+
+
+EDGES = (0, 1, 2, 3, 255, 2**16, 2**24, 2**27, 2**27 + 1, 2**31 - 1, 2**32 - 1)
+
+
+def fuzz_seeds() -> list[Topology]:
+    """Small meshes of every kind, coded by every method."""
+    rng = np.random.default_rng(7)
+    nx = 9
+    quads = np.array([[y * nx + x, y * nx + x + 1, (y + 1) * nx + x + 1, (y + 1) * nx + x]
+                      for y in range(6) for x in range(nx - 1)], np.int32)
+    tris = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
+    tets = np.array([[a, a + 1, a + nx, a + nx + 1] for a in range(40)], np.int32)
+    sizes = np.array([3, 4, 5, 3, 4, 6] * 4, np.int32)
+    poly = rng.integers(0, 60, int(sizes.sum())).astype(np.int32)
+    return [
+        Topology(63, CellKind.TRIANGLE, tris),
+        Topology(63, CellKind.QUAD, quads),
+        Topology(63, CellKind.TETRA, tets),
+        Topology(60, CellKind.POLYGON, poly, sizes),
+        Topology(63, CellKind.EDGE, quads[:, :2]),
+        Topology(70, CellKind.TRIANGLE, rng.integers(0, 70, (30, 3))),
+    ]
+
+
+def _raw_block(values: np.ndarray) -> bytes:
+    """An integer block in entropy.py's raw method (contexts play no part in decoding it)."""
+    if values.size == 0:
+        return bytes([entropy.METHOD_EMPTY])
+    z = zlib.compress(np.asarray(values, "<i4").tobytes())
+    return struct.pack("<BI", entropy.METHOD_RAW, len(z)) + z
+
+
+def random_body(topology: Topology, rng: np.random.Generator) -> bytes:
+    """A well-formed reference-coded payload with random symbols (mostly in range), so the
+    fuzz reaches the checks behind the entropy decoder: targets, chains, references, cycles."""
+    n, n_cells = topology.cells.size, topology.n_cells
+    plausible = rng.random() < 0.5
+    head = bytes([0x80 | topology.kind.code, ts.METHOD_REFERENCE])
+    head += ts._counts(topology) + ts._sizes_block(topology)
+    facets = cc.FACETS.get(topology.kind)
+    blocks, bucketed = [bytes([cc.LAYOUT_SEPARATE])], []
+    n_unc = n
+    counts = []
+    if facets is not None:
+        m, nf = len(facets[0]), len(facets)
+        choice = rng.integers(0, cc.ATTACH_EXPLICIT + cc.WINDOW + 1, n_cells)
+        if plausible:  # mostly none / explicit, chains only behind a cell with a shared facet
+            choice = np.where(rng.random(n_cells) < 0.9, rng.integers(0, 2, n_cells), choice)
+            choice[0] = cc.ATTACH_NONE
+            behind = np.r_[False, choice[:-1] != cc.ATTACH_NONE]
+            choice[(choice > cc.ATTACH_EXPLICIT) & ~behind] = cc.ATTACH_EXPLICIT + 0
+        n_att = int((choice != cc.ATTACH_NONE).sum())
+        fsym = rng.integers(0, nf * nf * len(cc._perms(m)) + (rng.random() < 0.1), n_att)
+        blocks += [_raw_block(choice), _raw_block(fsym)]
+        n_unc = n - n_att * m
+        counts += [int((choice == cc.ATTACH_EXPLICIT).sum()), int((choice > cc.ATTACH_EXPLICIT).sum())]
+    mode = rng.integers(0, cc._N_MODES + (rng.random() < 0.1), n_unc)
+    if plausible:
+        mode = np.where(rng.random(n_unc) < 0.7, rng.integers(cc.MODE_NEXT, cc.MODE_ANCHORED + 1, n_unc), mode)
+    blocks.append(_raw_block(mode))
+    counts += [int((mode == cc.MODE_REFERENCE).sum()), int((mode == cc.MODE_NEXT).sum()),
+               int((mode == cc.MODE_ANCHORED).sum()), int((mode >= cc.MODE_NEAR).sum())]
+    for c in counts:
+        sym = rng.integers(0, 4 if plausible else 20, c)
+        sym[rng.random(c) < 0.02] = rng.integers(0, cc._N_BUCKET_SYMBOLS + 2)
+        blocks.append(_raw_block(sym))
+        bucketed.append(np.clip(sym, 0, cc._N_BUCKET_SYMBOLS - 1))
+    nbits = int(cc._bucket_bits(np.concatenate(bucketed)).sum()) if bucketed else 0
+    bits = rng.integers(0, 256, (nbits + 7) // 8, dtype=np.uint8)
+    if nbits % 8:
+        bits[-1] &= (1 << (nbits % 8)) - 1
+    return head + b"".join(blocks) + struct.pack("<I", bits.size) + bits.tobytes()
+
+
+def _mutate(payload: bytes, topology: Topology, rng: random.Random) -> tuple[str, bytes]:
+    b = bytearray(payload)
+    kind = rng.choice(("truncate", "flip", "overwrite", "count", "body", "symbols", "symbols"))
+    if kind == "symbols":
+        return kind, random_body(topology, np.random.default_rng(rng.randrange(2**32)))
+    if kind == "truncate":
+        return kind, bytes(b[: rng.randrange(len(b))])
+    if kind == "flip":
+        for _ in range(rng.randint(1, 8)):
+            i = rng.randrange(len(b) * 8)
+            b[i // 8] ^= 1 << (i % 8)
+    elif kind == "overwrite":
+        i = rng.randrange(len(b))
+        b[i : i + 4] = bytes(rng.randrange(256) for _ in range(4))
+    elif kind == "count":
+        head = 2 if b[0] & 0x80 else 1
+        field_at = head + 4 * rng.randrange(3)
+        b[field_at : field_at + 4] = struct.pack("<I", rng.choice(EDGES))
+    else:
+        head = 14 if b[0] & 0x80 else 13
+        b[head:] = bytes(rng.randrange(256) for _ in range(rng.randrange(2 * len(b))))
+    return kind, bytes(b)
+
+
+def _alarm(signum, frame):  # noqa: ARG001 - signal handler signature
+    raise Hang
+
+
+def fuzz(inputs: int, seed: int = 0, time_limit: float = 5.0) -> dict[str, Tally]:
+    """Decode ``inputs`` mutated sections; tallies per mutation kind."""
+    rng = random.Random(seed)
+    seeds = [(t, p) for t in fuzz_seeds() for p in encode_topology_methods(t).values()]
+    tallies: dict[str, Tally] = {}
+    use_alarm = hasattr(signal, "SIGALRM")
+    if use_alarm:
+        signal.signal(signal.SIGALRM, _alarm)
+    for _ in range(inputs):
+        topo, payload = seeds[rng.randrange(len(seeds))]
+        kind, data = _mutate(payload, topo, rng)
+        tally = tallies.setdefault(kind, Tally())
+        tally.tried += 1
+        t0 = time.perf_counter()
+        try:
+            if use_alarm:
+                signal.setitimer(signal.ITIMER_REAL, time_limit)
+            got = decode_topology(data, topo.n_vertices, topo.hash_bytes(), "fuzz")
+            if np.array_equal(got.cells, topo.cells):
+                tally.decoded += 1
+            else:
+                tally.failures.append(f"{kind}: decoded a different mesh")
+        except StreamError:
+            tally.refused += 1
+        except Hang:
+            tally.failures.append(f"{kind}: over {time_limit} s")
+        except Exception as e:  # noqa: BLE001 - every other exception is the finding
+            tally.failures.append(f"{kind}: {type(e).__name__}: {e}")
+        finally:
+            if use_alarm:
+                signal.setitimer(signal.ITIMER_REAL, 0)
+        tally.slowest = max(tally.slowest, time.perf_counter() - t0)
+    return tallies
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--fuzz", type=int, default=0, metavar="N", help="fuzz N inputs instead of the table")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--large", type=int, default=0, metavar="N", help="add N tiled copies of elephant-poses")
+    args = ap.parse_args()
+    if args.fuzz:
+        t0 = time.perf_counter()
+        tallies = fuzz(args.fuzz, args.seed)
+        print(f"# fuzz {args.fuzz} inputs, seed {args.seed}, {time.perf_counter() - t0:.1f} s, "
+              f"{datetime.date.today()}, load {os.getloadavg()[0]:.1f}")
+        bad = 0
+        for kind, t in sorted(tallies.items()):
+            print(f"{kind:10s} tried {t.tried:6d} decoded {t.decoded:5d} refused {t.refused:6d} "
+                  f"failed {len(t.failures)} slowest {t.slowest * 1e3:.1f} ms")
+            for f in t.failures[:5]:
+                print("   ", f)
+            bad += len(t.failures)
+        return 1 if bad else 0
+    table(args.large)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
