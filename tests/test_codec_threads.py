@@ -175,13 +175,16 @@ def test_chunk_length_policy():
     big = 677_106
     cap = MAX_CHUNK_VALUES // (3 * big)
     got = auto_chunk_frames(big, budget=True)
-    assert got == min(cap, 16)  # past the 64 MiB budget: 16 frames where the cap allows them
+    assert got == 4  # 32 MiB of float32 per chunk: 4 frames at 677k (the floor), 20 at 135k
+    assert auto_chunk_frames(135_000, budget=True) == 20
+    assert auto_chunk_frames(big) == min(64, cap)  # an explicit length is held to the cap only
     assert got * 3 * big <= MAX_CHUNK_VALUES  # never past the decoding cap
     with pytest.raises(InputError, match="decoding cap"):
         auto_chunk_frames(MAX_CHUNK_VALUES)  # one frame already too large
     # chunks in flight: one per thread plus one, fewer for huge chunks, never none
     assert chunks_in_flight(2, 64, 10_000) == 3
-    assert chunks_in_flight(4, 16, big) == 2
+    assert chunks_in_flight(4, 4, big) == 4
+    assert chunks_in_flight(8, 16, big) == 1
     assert chunks_in_flight(8, 64, 1 << 22) == 1
 
 

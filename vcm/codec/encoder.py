@@ -91,6 +91,17 @@ class _Coded:
     hi: np.ndarray
 
 
+def _error_stats(out: np.ndarray, block: np.ndarray) -> tuple[float, float]:
+    """(sum of per-vertex Euclidean errors, largest coordinate error) of a decoded chunk,
+    frame by frame so the float64 differences never span the whole chunk."""
+    err_sum, err_max = 0.0, 0.0
+    for t in range(len(block)):
+        d = out[t].astype(np.float64) - block[t]
+        err_sum += float(np.linalg.norm(d, axis=-1).sum())
+        err_max = max(err_max, float(np.abs(d).max(initial=0.0)))
+    return err_sum, err_max
+
+
 def _n_vertices(frames: FrameBlocks, model: LatentModel | None,
                 topology: Topology | None) -> tuple[int, FrameBlocks]:
     """Vertices per frame (from the topology, the model, or the first block) and the frames."""
@@ -213,9 +224,8 @@ def compress(
         lat = None if model is None else check_latents(model.encode(block), len(block), (L, C))
         ch = code_chunk(block, lat, None if model is None else model.decode, step_vec, modes,
                         p.max_error, traversal=trav, spatial_coding=p.spatial_coding)
-        d = ch.positions.astype(np.float64) - block
-        coded = _Coded(start, len(block), ch, float(np.linalg.norm(d, axis=-1).sum()), float(np.abs(d).max()),
-                       block.min(axis=(0, 1)), block.max(axis=(0, 1)))
+        err_sum, err_max = _error_stats(ch.positions, block)
+        coded = _Coded(start, len(block), ch, err_sum, err_max, block.min(axis=(0, 1)), block.max(axis=(0, 1)))
         if not keep_reconstruction:  # only the payload travels back: memory stays per chunk
             ch.positions, ch.latents = np.empty((0, n_vertices, 3), np.float32), None
         return coded

@@ -16,14 +16,17 @@ from vcm.formats.sequence import DEFAULT_CHUNK as DEFAULT_CHUNK_FRAMES
 #: Latent prediction modes each ``temporal`` setting tries (0 intra, 1 delta, 2 order-2).
 TEMPORAL_MODES: dict[str, tuple[int, ...]] = {"off": (0,), "on": (1,), "order2": (2,), "auto": (0, 1, 2)}
 
-#: Float32 positions per chunk the automatic chunk length aims at (64 MiB): a chunk's working
-#: set in the coder is several times its input, and a few chunks are in flight at once.
-CHUNK_BUDGET_VALUES = 1 << 24
-#: Frames per chunk the automatic length keeps where the decoding cap allows, even past the
-#: budget: every chunk starts with an intra frame, so short chunks cost rate at large V.
-MIN_AUTO_CHUNK_FRAMES = 16
-#: Float32 positions of all chunks in flight together (coded in threads, or decoded ahead).
-IN_FLIGHT_BUDGET_VALUES = 1 << 26
+#: Float32 positions per chunk the automatic chunk length aims at (32 MiB). The coder's working
+#: set is about 14x a chunk's float32 input (measured at 677k vertices, 2026-12-16), so a
+#: chunk of this size peaks near 450 MiB while it is coded.
+CHUNK_BUDGET_VALUES = 1 << 23
+#: Fewest frames the automatic length gives a chunk where the decoding cap allows: every chunk
+#: starts with an intra frame. At 677k vertices chunks of 4, 8 and 16 frames cost 2.60, 2.55
+#: and 2.58 bpvf (their payloads; docs/codec.md), so memory, not rate, sets the length there.
+MIN_AUTO_CHUNK_FRAMES = 4
+#: Float32 positions of all chunks in flight together (coded in threads, or decoded ahead):
+#: 128 MiB, four chunks of the budget's size.
+IN_FLIGHT_BUDGET_VALUES = 1 << 25
 
 
 @dataclass
