@@ -209,6 +209,18 @@ def bench_set(name: str, label: str, x: np.ndarray, cells: np.ndarray, codecs: t
     return rows
 
 
+def bench_archive(sources: list[Path], tmp: Path) -> None:
+    """``vcm archive`` without a model on one core: MB/s of float32 positions, verification included."""
+    mb = 0.0
+    for src in sources:
+        with np.load(src) as d:
+            mb += d["positions"].size * 4 / 1e6
+    wall, rss, _ = _measure([str(VCM_CLI), "archive", *map(str, sources), "-o", str(tmp / "archive"),
+                             "--model-kind", "none", "--threads", "1"])
+    print(f"vcm archive --model-kind none --threads 1 over {len(sources)} caches ({mb:.1f} MB of float32): "
+          f"{wall:.1f} s, {mb / wall:.2f} MB/s per core (verification included), peak RSS {rss:.0f} MiB")
+
+
 def main() -> None:
     if len(sys.argv) > 1 and sys.argv[1] == "--worker":
         _, _, codec, npz, bound, tmp = sys.argv
@@ -216,26 +228,30 @@ def main() -> None:
         return
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--sets", default=",".join(SHARED_SETS), help="comma-separated shared sets (or none)")
-    ap.add_argument("--large", default="/tmp/elephant-677k.npz", help="generated NPZ ('' to skip)")
+    ap.add_argument("--large", default="/tmp/elephant-677k.npz",
+                    help="generated NPZ files, comma-separated ('' to skip)")
     ap.add_argument("--large-frames", type=int, default=0, help="first N frames of the large set (0: all)")
     ap.add_argument("--codecs", default=",".join(CODECS))
+    ap.add_argument("--archive", action="store_true",
+                    help="also time vcm archive (no model, one thread) over the shared sets")
     ap.add_argument("--json", help="also write the rows here")
     args = ap.parse_args()
     from vcm.codec.bench import machine_description, timestamp
 
-    names = [s for s in args.sets.split(",") if s and s != "none"]
-    if args.large:
-        names.append("large")
+    names = [(s, None) for s in args.sets.split(",") if s and s != "none"]
+    names += [("large", path) for path in args.large.split(",") if path]
     codecs = tuple(c for c in args.codecs.split(",") if c)
     print(f"{timestamp()} on {machine_description()}, load {os.getloadavg()[0]:.2f}")
     print("| set | codec | bpvf | encode MB/s | decode MB/s | peak RSS MiB enc / dec | max err / E | note |")
     print("|---|---|---|---|---|---|---|---|")
     rows = []
     with tempfile.TemporaryDirectory(prefix="vcm-bench-") as tmp:
-        for name in names:
-            x, cells = _sequence(name, args.large, args.large_frames or None)
-            label = name if name != "large" else f"{Path(args.large).stem} {x.shape[1]:,} v x {x.shape[0]} fr"
-            rows += bench_set(name, label, x, cells, codecs, Path(tmp))
+        for name, path in names:
+            x, cells = _sequence(name, path, args.large_frames or None)
+            label = name if path is None else f"{Path(path).stem} {x.shape[1]:,} v x {x.shape[0]} fr"
+            rows += bench_set(name if path is None else Path(path).stem, label, x, cells, codecs, Path(tmp))
+        if args.archive:
+            bench_archive([Path(tmp) / f"{name}.npz" for name, path in names if path is None], Path(tmp))
     print(f"end {timestamp()}, load {os.getloadavg()[0]:.2f}")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
