@@ -1,7 +1,7 @@
-"""Fuzz the ``.vcm`` stream reader with mutated small version-2 streams.
+"""Fuzz the ``.vcm`` stream reader with mutated small streams, or the compiled kernel directly.
 
-Seeds: a model-free stream (topology section, spatial and closed-loop chunks) and one made
-with a PCA model (latent chunks). Each input is a seed with one mutation:
+Seeds: a model-free stream (topology section, version 3 kernel chunks), a lossless one, and
+one made with a PCA model (latent chunks). Each input is a seed with one mutation:
 
 - ``truncate``: cut at a random offset;
 - ``flip``: 1-8 random bits flipped anywhere (mostly stopped by the CRCs);
@@ -17,6 +17,14 @@ tracemalloc peak over the cap.
 
 Run: ``python benchmarks/fuzz_streams.py --seconds 120``; prints inputs tried, accepted,
 refused and failed per kind and the largest memory peak.
+
+``--kernel N``: N inputs straight into the compiled decoder (``_ckernel.code_chunk``), which
+is fast enough for 10^5 and more: range-coded blocks of four small meshes (grid-first,
+closed-loop, lossless-sized values) with bits flipped, truncated, extended, replaced by random
+bytes, with random weights, frame counts and fine-grid factors. Each must decode to values
+within the kernel's cap (2^50) or raise ``ValueError``; a crash kills the process and a hang
+is stopped by a watchdog (faulthandler, which also fires inside C code) after 20 s. Run it
+under AddressSanitizer with an ``-fsanitize=address`` build of the extension (docs/security.md).
 """
 
 from __future__ import annotations
@@ -60,6 +68,9 @@ def seeds() -> dict[str, tuple[bytes, object]]:
     buf = io.BytesIO()
     compress(x, None, buf, CodecParams(max_error=1e-3, chunk_frames=16), topology=topo)
     out["no-model"] = (buf.getvalue(), None)
+    buf = io.BytesIO()
+    compress(x[:20], None, buf, CodecParams(max_error=0.0, chunk_frames=8), topology=topo)
+    out["lossless"] = (buf.getvalue(), None)
     pca = PCAModel.fit(x, 6)
     model = CallableModel(pca.encode, pca.decode, pca.latent_shape, pca.model_hash, topo.hash_bytes())
     buf = io.BytesIO()
@@ -113,12 +124,85 @@ def run_one(data: bytes, ctx) -> str:
     return "accepted"
 
 
+def kernel_seeds() -> list[tuple]:
+    """(tables, coded bytes, n, fine, w0, w1) of real kernel blocks on four small meshes."""
+    from vcm.codec import kernels, spatial
+    from vcm.codec.quantize import predict
+
+    x = wave_sequence(12)
+    nx, ny = 24, 16
+    tri = grid_faces()
+    idx = np.arange(nx * ny).reshape(nx, ny)
+    tets = np.stack([idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]], -1).reshape(-1, 4)
+    meshes = [Topology(nx * ny, CellKind.TRIANGLE, tri), Topology(nx * ny, CellKind.TETRA, tets),
+              Topology(nx * ny, CellKind.TRIANGLE, tri[: len(tri) // 3]),  # isolated vertices
+              Topology(nx * ny, CellKind.EDGE, np.stack([idx[:, :-1].ravel(), idx[:, 1:].ravel()], 1))]
+    out = []
+    for topo in meshes:
+        t = spatial.traversal_for(topo).tables
+        q = np.rint(x / 1e-3).astype(np.int64)
+        big = np.asarray(x, np.float32).view(np.int32).astype(np.int64)  # lossless-sized values
+        for y, w in ((predict(q, 2), (1, 2)), (predict(big, 1), (3, 0))):
+            out.append((t, kernels.encode_grid(y, t, *w), len(y), 0, *w))
+        blob, _ = kernels.encode_loop(x.astype(np.float64) / (1e-3 / 16), t, 16, 2, 1)
+        out.append((t, blob, len(x), 16, 2, 1))
+    return out
+
+
+def fuzz_kernel(n_inputs: int, rng: random.Random) -> int:
+    """``--kernel``: mutated blocks straight into the compiled decoder; returns the exit code."""
+    import faulthandler
+
+    from vcm.codec.kernels import _ckernel
+
+    base = kernel_seeds()
+    stats = {"accepted": 0, "refused": 0, "failed": 0}
+    t0 = time.monotonic()
+    for _ in range(n_inputs):
+        tables, blob, n, fine, w0, w1 = rng.choice(base)
+        b = bytearray(blob)
+        how = rng.randrange(6)
+        if how == 0:
+            b = b[: rng.randrange(len(b) + 1)]
+        elif how == 1:
+            b += bytes(rng.randrange(256) for _ in range(rng.randint(1, 64)))
+        elif how == 2:
+            b = bytearray(rng.randbytes(rng.randrange(2 * len(b) + 8)))
+        elif how == 3:
+            w0, w1 = rng.randrange(4), rng.randrange(4)
+            fine = rng.choice((0, 1, 16, 256))
+        elif how == 4:
+            n = rng.randint(1, n + 3)
+        for _ in range(rng.randint(0, 8) if how != 2 else 0):
+            if b:
+                i = rng.randrange(len(b))
+                b[i] ^= 1 << rng.randrange(8)
+        out = np.empty(n * len(tables.order) * 3, np.int64)
+        faulthandler.dump_traceback_later(20, exit=True)  # a hang inside C ends the run
+        try:
+            _ckernel.code_chunk(False, bytes(b), n, tables.astuple(), fine, w0, w1, out)
+            ok = np.abs(out).max(initial=0) <= 1 << 50
+            stats["accepted" if ok else "failed"] += 1
+        except ValueError:
+            stats["refused"] += 1
+        finally:
+            faulthandler.cancel_dump_traceback_later()
+    dt = time.monotonic() - t0
+    print(f"fuzz_streams --kernel {n_inputs} inputs in {dt:.0f} s on {platform.node()}: "
+          f"accepted {stats['accepted']}, refused {stats['refused']}, failed {stats['failed']}, "
+          "crashes 0, hangs 0 (the process survived)")
+    return 1 if stats["failed"] else 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=60)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--kernel", type=int, default=0, metavar="N", help="N inputs into the compiled decoder")
     args = ap.parse_args()
     rng = random.Random(args.seed)
+    if args.kernel:
+        return fuzz_kernel(args.kernel, rng)
     base = seeds()
     stats = {k: {"tried": 0, "accepted": 0, "refused": 0, "failed": 0} for k in KINDS}
     peak_mb, failures = 0.0, []

@@ -290,3 +290,17 @@ def test_lossless_header_needs_its_flag():
     struct.pack_into("<I", raw, len(raw) - 4, zlib.crc32(bytes(raw[:-4])))
     with pytest.raises(StreamError, match="error bound"):
         stream.parse_header(bytes(raw), len(raw), None)
+
+
+@pytest.mark.parametrize("mesh", sorted(MESHES))
+def test_compiled_parallelogram_rules_equal_the_numpy_ones(mesh, monkeypatch):
+    topo = MESHES[mesh]
+    c = topo.cells
+    tri = topo.triangles() if topo.kind is not CellKind.TETRA else np.concatenate(
+        [c[:, [0, 1, 2]], c[:, [0, 1, 3]], c[:, [0, 2, 3]], c[:, [1, 2, 3]]])
+    key = np.random.default_rng(0).permutation(topo.n_vertices) // 3  # ties like groups have
+    fast = spatial._parallelograms(tri, key, topo.n_vertices)
+    monkeypatch.setenv("VCM_KERNELS", "python")
+    slow = spatial._parallelograms(tri, key, topo.n_vertices)
+    assert len(fast) > 0
+    assert sorted(map(tuple, fast.tolist())) == sorted(map(tuple, slow.tolist()))

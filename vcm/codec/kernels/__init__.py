@@ -128,3 +128,14 @@ def greedy_colours(ptr: np.ndarray, idx: np.ndarray, level: np.ndarray) -> np.nd
     out = np.empty(len(level), np.int32)
     _ckernel.greedy_colours(ptr, idx, level, out)
     return out
+
+
+def parallelogram_rules(triangles: np.ndarray, key: np.ndarray) -> np.ndarray | None:
+    """Parallelogram rules ``[R, 4]`` (v, a, b, o) of the triangles under decoding key ``key``
+    (compiled; None on the pure path, where :func:`vcm.codec.spatial` computes them in numpy;
+    the row order differs, which the format does not see)."""
+    if backend() == "python":
+        return None
+    tri = np.ascontiguousarray(triangles, np.int32).reshape(-1)
+    raw = _ckernel.parallelogram_rules(tri, np.ascontiguousarray(key, np.int64))
+    return np.frombuffer(raw, np.int32).reshape(-1, 4).astype(np.int64)

@@ -420,10 +420,81 @@ static PyObject *py_greedy_colours(PyObject *self, PyObject *args) {
     Py_RETURN_NONE;
 }
 
+/* parallelogram_rules(tri: int32 [F*3], key: int64 [V]) -> bytes of int32 (v, a, b, o) rows:
+ * for every pair of triangle corners (v; a, b), (o; a, b) on the same undirected edge {a, b}
+ * with o != v and key[a], key[b], key[o] < key[v] (docs/format.md 3.3.2; the order of the rows
+ * is not part of the format: predictions sum over them). */
+static PyObject *py_parallelogram_rules(PyObject *self, PyObject *args) {
+    (void)self;
+    Py_buffer tb, kb;
+    if (!PyArg_ParseTuple(args, "y*y*", &tb, &kb)) return NULL;
+    Py_ssize_t F = tb.len / 12, V = kb.len / 8;
+    const int32_t *tri = (const int32_t *)tb.buf;
+    const i64 *key = (const i64 *)kb.buf;
+    int ok = tb.len % 12 == 0 && kb.len % 8 == 0 && V < INT32_MAX && 3 * F < INT32_MAX;
+    int32_t *start = NULL, *item = NULL, *out = NULL;
+    size_t n_out = 0, cap = 0;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t j = 0; ok && j < 3 * F; j++)
+        if (tri[j] < 0 || tri[j] >= V) ok = 0;
+    /* corners bucketed by the lower end of their opposite edge (counting sort) */
+    if (ok) {
+        start = (int32_t *)calloc((size_t)V + 2, sizeof(int32_t));
+        item = (int32_t *)malloc(sizeof(int32_t) * (size_t)(3 * F + 1));
+        ok = start && item;
+    }
+    for (Py_ssize_t c = 0; ok && c < 3 * F; c++) {
+        int32_t a = tri[(c / 3) * 3 + (c + 1) % 3], b = tri[(c / 3) * 3 + (c + 2) % 3];
+        start[(a < b ? a : b) + 1]++;
+    }
+    for (Py_ssize_t v = 0; ok && v < V; v++) start[v + 1] += start[v];
+    int32_t *fill = ok ? (int32_t *)malloc(sizeof(int32_t) * ((size_t)V + 1)) : NULL;
+    if (ok && !fill) ok = 0;
+    if (ok) memcpy(fill, start, sizeof(int32_t) * (size_t)V);
+    for (Py_ssize_t c = 0; ok && c < 3 * F; c++) {
+        int32_t a = tri[(c / 3) * 3 + (c + 1) % 3], b = tri[(c / 3) * 3 + (c + 2) % 3];
+        item[fill[a < b ? a : b]++] = (int32_t)c;
+    }
+    free(fill);
+    for (Py_ssize_t lo = 0; ok && lo < V; lo++) {
+        for (int32_t i = start[lo]; ok && i < start[lo + 1]; i++) {
+            int32_t ci = item[i];
+            int32_t a = tri[(ci / 3) * 3 + (ci + 1) % 3], b = tri[(ci / 3) * 3 + (ci + 2) % 3];
+            int32_t v = tri[ci], hi = a < b ? b : a;
+            if (key[a] >= key[v] || key[b] >= key[v]) continue;
+            for (int32_t j = start[lo]; j < start[lo + 1]; j++) {
+                int32_t cj = item[j];
+                if (j == i) continue;
+                int32_t a2 = tri[(cj / 3) * 3 + (cj + 1) % 3], b2 = tri[(cj / 3) * 3 + (cj + 2) % 3];
+                int32_t o = tri[cj];
+                if ((a2 < b2 ? b2 : a2) != hi || o == v || key[o] >= key[v]) continue;
+                if (n_out + 4 > cap) {
+                    size_t nc = cap ? 2 * cap : 1 << 16;
+                    int32_t *nb = (int32_t *)realloc(out, nc * sizeof(int32_t));
+                    if (!nb) {
+                        ok = 0;
+                        break;
+                    }
+                    out = nb, cap = nc;
+                }
+                out[n_out++] = v, out[n_out++] = a, out[n_out++] = b, out[n_out++] = o;
+            }
+        }
+    }
+    free(start), free(item);
+    Py_END_ALLOW_THREADS
+    PyBuffer_Release(&tb), PyBuffer_Release(&kb);
+    PyObject *res = ok ? PyBytes_FromStringAndSize((const char *)out, (Py_ssize_t)(n_out * sizeof(int32_t))) : NULL;
+    free(out);
+    if (!ok) PyErr_SetString(PyExc_ValueError, "triangles are invalid (or out of memory)");
+    return res;
+}
+
 static PyMethodDef methods[] = {
     {"code_chunk", py_code_chunk, METH_VARARGS, "Encode or decode one chunk (grid-first or closed loop)."},
     {"grid_cost", py_grid_cost, METH_VARARGS, "Exp-Golomb size proxy of the four predictor weights."},
     {"greedy_colours", py_greedy_colours, METH_VARARGS, "Greedy colouring inside breadth-first levels."},
+    {"parallelogram_rules", py_parallelogram_rules, METH_VARARGS, "Parallelogram rules (v, a, b, o)."},
     {NULL, NULL, 0, NULL}};
 
 static struct PyModuleDef moddef = {PyModuleDef_HEAD_INIT, "_ckernel", "vcm compiled kernel (see docs/kernels.md)",
