@@ -180,10 +180,12 @@ def test_estimates_from_a_stream(demo_shots, tmp_path: Path) -> None:
     sizes = measure_stream(path)
     assert sizes.frames == 40 and sizes.total_bytes == path.stat().st_size
     assert 0 < sizes.topology_bytes < sizes.fixed_bytes < sizes.total_bytes
-    # The trial chunk is the middle one; coded alone it has the same bytes as in the stream.
-    assert (sizes.trial_first, sizes.trial_frames) == (16, 16)
-    trial = seq.read(16, 32)
-    assert trial_chunk_bytes(trial, seq.topology, None, 0.005) == sizes.trial_bytes
+    # The trial frames are the middle 16; coded alone they take about their share of the
+    # payload (a chunk of their own: one more intra frame).
+    assert (sizes.trial_first, sizes.trial_frames) == (12, 16)
+    trial = seq.read(12, 28)
+    alone = trial_chunk_bytes(trial, seq.topology, None, 0.005)
+    assert 0.3 * sizes.payload_bytes * 16 / 40 < alone < 3 * sizes.payload_bytes * 16 / 40
     assert sizes.none_bytes(40) == sizes.total_bytes
     assert sizes.model_bytes(40, 1.0) == sizes.total_bytes - sizes.topology_bytes
     assert pca_floor_bytes(seq.topology) > 12 * seq.n_vertices

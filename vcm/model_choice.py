@@ -12,8 +12,9 @@ that of the largest cache, which is kept when no model wins):
 - ``none``: that stream's chunk payload per frame scaled to every cache's frame count, plus
   each stream's fixed part (header, topology section, index);
 - a model: its decoder bytes once, plus the same payload scaled by the ratio of one trial chunk
-  coded with the model to the same chunk coded without (read from the real stream's index),
-  with each stream's fixed part less the topology section (the model carries the mesh);
+  (:data:`TRIAL_FRAMES` frames from the middle of that cache) coded with the model to the same
+  chunk coded without, with each stream's fixed part less the topology section (the model
+  carries the mesh);
 - before anything is fitted, a **floor** on the model's bytes (what any PCA bundle, resp. any
   compact autoencoder decoder, of this mesh must hold) against the most it could save (the
   whole estimated payload plus the topology sections) decides whether fitting can pay at all,
@@ -42,8 +43,12 @@ from vcm.pipeline import BundleModel
 MODEL_KINDS = ("auto", "none", "pca", "ae")
 #: PCA sizes tried in this order, until one more no longer lowers the estimated total.
 PCA_COMPONENTS = (8, 16, 32)
-#: Frames a PCA basis is fitted on at most (spread evenly over the topology's caches).
-PCA_FIT_FRAMES = 256
+#: Frames a PCA basis is fitted on at most (spread evenly over the topology's caches): enough
+#: for 32 components, and the SVD's cost grows with their square.
+PCA_FIT_FRAMES = 64
+#: Frames of the trial chunk a candidate model is coded on (with the codec's step search, once
+#: per candidate step: the main cost of trying a model), and without a model for the ratio.
+TRIAL_FRAMES = 16
 #: Floor on the bytes a 12-bit zlib-coded PCA basis value costs (measured 1.2-1.5 bytes on the
 #: shared sets; the floor errs on the side of trying a fit).
 PCA_BYTES_PER_VALUE_FLOOR = 0.5
@@ -77,10 +82,9 @@ class StreamSizes:
     total_bytes: int
     payload_bytes: int
     topology_bytes: int
-    #: The chunk used for trials: first frame, frame count, its bytes in this stream.
+    #: The frames used for trials (the middle :data:`TRIAL_FRAMES`): first frame, count.
     trial_first: int
     trial_frames: int
-    trial_bytes: int
 
     @property
     def fixed_bytes(self) -> int:
@@ -99,17 +103,17 @@ class StreamSizes:
 
 
 def measure_stream(path: str | os.PathLike[str]) -> StreamSizes:
-    """Sizes of a stream written without a model; its middle chunk is the trial chunk."""
+    """Sizes of a stream written without a model, and its middle frames for trials."""
     stream = open_stream(path)
     index = list(stream.chunk_index)
     if not index:
         raise VcmError("the stream has no chunks", os.fspath(path))
-    mid = index[len(index) // 2]
     topo = stream.info().get("topology_bytes", 0) or 0
-    return StreamSizes(frames=int(stream.header.n_frames), total_bytes=int(stream.size),
+    n = int(stream.header.n_frames)
+    count = min(TRIAL_FRAMES, n)
+    return StreamSizes(frames=n, total_bytes=int(stream.size),
                        payload_bytes=int(sum(e.size for e in index)), topology_bytes=int(topo),
-                       trial_first=int(mid.first_frame), trial_frames=int(mid.n_frames),
-                       trial_bytes=int(mid.size))
+                       trial_first=(n - count) // 2, trial_frames=count)
 
 
 def trial_chunk_bytes(frames: np.ndarray, topology: Topology, model: Any | None, bound: float,
@@ -256,11 +260,15 @@ def choose_model(topology: Topology, counts: Sequence[int],
     saving_cap = sum(sizes.payload_bytes * f / max(sizes.frames, 1) + sizes.topology_bytes
                      for f in counts)
     best_kind, best_total, best_model = "none", none_total, None
-    trial_none = sizes.trial_bytes
+    trial_none: list[int] = []
 
     def total_with(model: Any) -> tuple[float, int]:
+        # The ratio of the trial frames' chunk bytes with the model to those without one
+        # (coded here once, on the same frames and chunk length) scales the payload.
+        if not trial_none:
+            trial_none.append(trial_chunk_bytes(trial, topology, None, bound, frame_rate, threads))
         model_bytes = len(model.decoder_only_bytes())
-        ratio = trial_chunk_bytes(trial, topology, model, bound, frame_rate, threads) / max(trial_none, 1)
+        ratio = trial_chunk_bytes(trial, topology, model, bound, frame_rate, threads) / max(trial_none[0], 1)
         return sum(sizes.model_bytes(f, ratio) for f in counts) + model_bytes, model_bytes
 
     # PCA
