@@ -179,6 +179,14 @@ def _raw_block(values: np.ndarray) -> bytes:
     return struct.pack("<BI", entropy.METHOD_RAW, len(z)) + z
 
 
+def _as_copy_symbols(values: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """The copy-coded symbols of ``values``: literals, and copies where an item repeats."""
+    sym = values + cc.COPY_WINDOW
+    repeat = np.r_[False, values[1:] == values[:-1]] & (rng.random(values.size) < 0.5)
+    sym[repeat] = 0  # copy of the previous item
+    return sym
+
+
 def random_body(topology: Topology, rng: np.random.Generator) -> bytes:
     """A well-formed reference-coded payload with random symbols (mostly in range), so the
     fuzz reaches the checks behind the entropy decoder: targets, chains, references, cycles."""
@@ -200,13 +208,13 @@ def random_body(topology: Topology, rng: np.random.Generator) -> bytes:
             choice[(choice > cc.ATTACH_EXPLICIT) & ~behind] = cc.ATTACH_EXPLICIT + 0
         n_att = int((choice != cc.ATTACH_NONE).sum())
         fsym = rng.integers(0, nf * nf * len(cc._perms(m)) + (rng.random() < 0.1), n_att)
-        blocks += [_raw_block(choice), _raw_block(fsym)]
+        blocks += [_raw_block(_as_copy_symbols(choice, rng)), _raw_block(fsym)]
         n_unc = n - n_att * m
         counts += [int((choice == cc.ATTACH_EXPLICIT).sum()), int((choice > cc.ATTACH_EXPLICIT).sum())]
     mode = rng.integers(0, cc._N_MODES + (rng.random() < 0.1), n_unc)
     if plausible:
         mode = np.where(rng.random(n_unc) < 0.7, rng.integers(cc.MODE_NEXT, cc.MODE_ANCHORED + 1, n_unc), mode)
-    blocks.append(_raw_block(mode))
+    blocks.append(_raw_block(_as_copy_symbols(mode, rng)))
     counts += [int((mode == cc.MODE_REFERENCE).sum()), int((mode == cc.MODE_NEXT).sum()),
                int((mode == cc.MODE_ANCHORED).sum()), int((mode >= cc.MODE_NEAR).sum())]
     for c in counts:

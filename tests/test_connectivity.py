@@ -148,7 +148,7 @@ def test_references_never_point_before_the_first_corner():
     head = bytes([ts.NEW_LAYOUT | CellKind.EDGE.code, ts.METHOD_REFERENCE]) + struct.pack("<III", 3, 1, 2)
     empty = bytes([0])
     # both corners in reference mode, distance 1 (bucket 0): corner 0 would refer to corner -1
-    body = bytes([cc.LAYOUT_SEPARATE]) + _const(cc.MODE_REFERENCE) + _const(0) + empty * 3
+    body = bytes([cc.LAYOUT_SEPARATE]) + _const(cc.COPY_WINDOW + cc.MODE_REFERENCE) + _const(0) + empty * 3
     body += struct.pack("<I", 0)  # no raw bits
     with pytest.raises(StreamError, match="before the first corner"):
         decode_topology(head + body, 3, t.hash_bytes(), "x")

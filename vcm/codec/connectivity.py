@@ -49,8 +49,11 @@ _N_MODES = MODE_NEAR + WINDOW
 #: Body layouts: the cell symbols as separate blocks, or as one joint symbol per cell (its
 #: attach choice, facet symbol and corner modes) over a table of the combinations used.
 LAYOUT_SEPARATE, LAYOUT_JOINT = 0, 1
-#: Most combinations a joint table may list (a categorical histogram's alphabet).
-MAX_COMBOS = 4096
+#: Most combinations a joint table may list (with the copy symbols, a categorical histogram's
+#: alphabet).
+MAX_COMBOS = 4096 - 8
+#: Joint-layout cells may copy the combination of one of the previous COPY_WINDOW cells.
+COPY_WINDOW = 8
 #: Values below this are their own symbol; larger ones are a bit-length class plus raw bits.
 _EXACT = 16
 #: Symbols of the bucketed unsigned coding (values up to 2**32 - 1).
@@ -340,9 +343,9 @@ def _encode_body(topology: Topology) -> bytes:
     layouts = []
     separate = _Body()
     if facets is not None:
-        separate.symbols(choice)
+        separate.symbols(_copy_code(choice, ATTACH_EXPLICIT + WINDOW + 1))
         separate.symbols(fsym, (choice[ia] != ATTACH_EXPLICIT).astype(np.int64), 2)
-    separate.symbols(mode, ctx, 4)
+    separate.symbols(_copy_code(mode, _N_MODES, ctx), ctx, 4)
     layouts.append(bytes([LAYOUT_SEPARATE]) + b"".join(separate.parts) + tail)
     if facets is not None:
         joint = _Body()
@@ -358,7 +361,7 @@ def _encode_body(topology: Topology) -> bytes:
         if ids.size <= MAX_COMBOS:
             joint.parts.append(struct.pack("<I", ids.size))
             joint.symbols(np.diff(ids, prepend=0))
-            joint.symbols(rank.reshape(-1))
+            joint.symbols(_copy_code(rank.reshape(-1), ids.size))
             layouts.append(bytes([LAYOUT_JOINT]) + b"".join(joint.parts) + tail)
     return min(layouts, key=len)
 
@@ -422,6 +425,42 @@ def _resolve(ref: np.ndarray, off: np.ndarray, what: str) -> np.ndarray:
     raise StreamError(f"{what}: connectivity references do not resolve (corrupt)")
 
 
+def _entropy_bits(sym: np.ndarray, ctx: np.ndarray | None) -> float:
+    """Empirical entropy of ``sym`` in bits, per context, plus 16 bits per histogram bin."""
+    key = sym if ctx is None else sym * 64 + ctx
+    _, counts = np.unique(key, return_counts=True)
+    return float(-(counts * np.log2(counts / counts.sum())).sum() + 16 * counts.size) if counts.size else 0.0
+
+
+def _copy_code(values: np.ndarray, n_values: int, ctx: np.ndarray | None = None) -> np.ndarray:
+    """Copy-coded symbols: ``k - 1`` for "the value of item i - k" (k = 1..COPY_WINDOW), else
+    COPY_WINDOW + the value; per item the cheaper by the frequencies of a previous pass, and
+    no copies at all where that is estimated smaller."""
+    n = values.size
+    usable = np.zeros((COPY_WINDOW, n), bool)
+    for k in range(1, COPY_WINDOW + 1):
+        usable[k - 1, k:] = values[k:] == values[:-k]
+    literal = COPY_WINDOW + values
+    # first pass: the nearest copy wherever there is one
+    sym = np.where(usable.any(0), np.argmax(usable, 0), literal)
+    for _ in range(2):
+        hist = np.bincount(sym, minlength=COPY_WINDOW + n_values) + 0.5
+        bits = -np.log2(hist / hist.sum())
+        copy_cost = np.where(usable, bits[:COPY_WINDOW, None], np.inf)
+        best = np.argmin(copy_cost, 0)
+        sym = np.where(copy_cost[best, np.arange(n)] < bits[literal], best, literal)
+    return sym if _entropy_bits(sym, ctx) < _entropy_bits(literal, ctx) else literal
+
+
+def _copy_decode(sym: np.ndarray, what: str) -> np.ndarray:
+    """The values of copy-coded symbols (copies resolved as chains)."""
+    i = np.arange(sym.size, dtype=np.int64)
+    literal = sym >= COPY_WINDOW
+    if np.any(~literal & (sym >= i)):
+        raise StreamError(f"{what}: connectivity copies an item before the first (corrupt)")
+    return _resolve(np.where(literal, i, i - sym - 1), np.where(literal, sym - COPY_WINDOW, 0), what)
+
+
 def _read_joint(br: _BodyReader, r: ByteReader, kind: CellKind, n_cells: int, n_fsym: int, what: str):
     """Attach choices, facet symbols (-1: none) and per-cell mode digits of a joint layout."""
     (n_ids,) = r.unpack("I")
@@ -432,7 +471,7 @@ def _read_joint(br: _BodyReader, r: ByteReader, kind: CellKind, n_cells: int, n_
     ids = np.cumsum(br.symbols(n_ids, top))
     if n_ids and (np.any(np.diff(ids) <= 0) or ids[-1] >= top):
         raise StreamError(f"{what}: connectivity table is not increasing (corrupt)")
-    combo = ids[br.symbols(n_cells, n_ids)]
+    combo = ids[_copy_decode(br.symbols(n_cells, COPY_WINDOW + n_ids), what)]
     modes = combo % n_modes_cell
     choice, fsym = np.divmod(combo // n_modes_cell, n_fsym + 1)
     fsym -= 1
@@ -465,7 +504,7 @@ def decode_connectivity(
         if layout == LAYOUT_JOINT:
             choice, cell_fsym, cell_modes = _read_joint(br, r, kind, n_cells, n_fsym, what)
         else:
-            choice = br.symbols(n_cells, ATTACH_EXPLICIT + WINDOW + 1)
+            choice = _copy_decode(br.symbols(n_cells, COPY_WINDOW + ATTACH_EXPLICIT + WINDOW + 1), what)
         attached = choice != ATTACH_NONE
         explicit, chained = choice == ATTACH_EXPLICIT, choice > ATTACH_EXPLICIT
         ia = np.flatnonzero(attached)
@@ -488,7 +527,7 @@ def decode_connectivity(
         if np.any(cell_modes >= _N_MODES ** n_unc_cell):
             raise StreamError(f"{what}: connectivity cell symbol is inconsistent (corrupt)")
     else:
-        mode = br.symbols(unc.size, _N_MODES, ctx, 4)
+        mode = _copy_decode(br.symbols(unc.size, COPY_WINDOW + _N_MODES, ctx, 4), what)
     is_ref, is_next, is_anc, is_near = (mode == MODE_REFERENCE, mode == MODE_NEXT, mode == MODE_ANCHORED,
                                          mode >= MODE_NEAR)
     next_pos = unc[is_next]
