@@ -125,18 +125,21 @@ def _tet_faces(tets: np.ndarray) -> np.ndarray:
 
 # ---------------------------------------------------------------------------- driver
 def _measure(cmd: list[str]) -> tuple[float, float, str]:
-    """Wall seconds, peak RSS (MiB) of exactly this command, and its stdout (via wait4)."""
-    t = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    out = proc.stdout.read()
-    err = proc.stderr.read()
-    _, status, usage = os.wait4(proc.pid, 0)
-    wall = time.perf_counter() - t
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    if proc.returncode:
-        raise SystemExit(f"{' '.join(map(str, cmd[:4]))}... failed ({proc.returncode}): "
-                         f"{err.decode(errors='replace').strip()[-600:]}")
-    return wall, usage.ru_maxrss / 1024, out.decode()
+    """Wall seconds, peak RSS (MiB) of exactly this command, and its stdout.
+
+    The RSS comes from ``/usr/bin/time``, which forks the command from its own small process:
+    a child forked from this driver would report this driver's RSS as its own peak (Linux
+    keeps the high-water mark across exec)."""
+    with tempfile.NamedTemporaryFile("r", suffix=".rss") as rss_file:
+        t = time.perf_counter()
+        proc = subprocess.run(["/usr/bin/time", "-f", "%M", "-o", rss_file.name, *map(str, cmd)],
+                              capture_output=True)
+        wall = time.perf_counter() - t
+        if proc.returncode:
+            raise SystemExit(f"{' '.join(map(str, cmd[:4]))}... failed ({proc.returncode}): "
+                             f"{proc.stderr.decode(errors='replace').strip()[-600:]}")
+        rss = float(rss_file.read().strip().splitlines()[-1]) / 1024
+    return wall, rss, proc.stdout.decode()
 
 
 def _write_npz(path: Path, x: np.ndarray, cells: np.ndarray) -> None:
