@@ -81,11 +81,13 @@ def _bucket(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def _unbucket(sym: np.ndarray, low: np.ndarray) -> np.ndarray:
-    big = sym >= _EXACT
-    b = np.maximum((sym - _EXACT) // 2 + 5, 2)
-    top = (sym - _EXACT) % 2
-    val = (np.int64(1) << (b - 1)) | (top << (b - 2)) | low
-    return np.where(big, val, sym)
+    val = sym.astype(np.int64)
+    big = np.flatnonzero(sym >= _EXACT)
+    if big.size:
+        s = sym[big] - _EXACT
+        b = s // 2 + 5
+        val[big] = (np.int64(1) << (b - 1)) | ((s % 2) << (b - 2)) | low[big]
+    return val
 
 
 def _bucket_bits(sym: np.ndarray) -> np.ndarray:
@@ -94,6 +96,8 @@ def _bucket_bits(sym: np.ndarray) -> np.ndarray:
 
 def _pack_bits(values: np.ndarray, nbits: np.ndarray) -> bytes:
     """Concatenate each value's ``nbits`` low bits, least significant first, into bytes."""
+    has = np.flatnonzero(nbits)
+    values, nbits = values[has], nbits[has]
     total = int(nbits.sum())
     bits = np.zeros(total, np.uint8)
     start = np.cumsum(nbits) - nbits
@@ -107,14 +111,22 @@ def _unpack_bits(data: memoryview, nbits: np.ndarray, what: str) -> np.ndarray:
     total = int(nbits.sum())
     if len(data) != (total + 7) // 8:
         raise StreamError(f"{what}: raw bits have the wrong length (corrupt)")
-    bits = np.unpackbits(np.frombuffer(data, np.uint8), bitorder="little")
-    if bits[total:].any():
+    raw = np.frombuffer(data, np.uint8)
+    if total % 8 and raw[-1] >> (total % 8):
         raise StreamError(f"{what}: raw bits have nonzero padding (corrupt)")
     out = np.zeros(nbits.size, np.int64)
-    start = np.cumsum(nbits) - nbits
-    for k in range(int(nbits.max(initial=0))):
-        m = nbits > k
-        out[m] |= bits[start[m] + k].astype(np.int64) << k
+    has = np.flatnonzero(nbits)
+    if has.size:
+        nb = nbits[has]
+        start = np.cumsum(nb) - nb
+        padded = np.concatenate([raw, np.zeros(8, np.uint8)]).astype(np.uint64)
+        # the 8 bytes from each field's first byte, as one little-endian word (fields < 40 bits)
+        first = start // 8
+        word = np.zeros(has.size, np.uint64)
+        for t in range(8):
+            word |= padded[first + t] << np.uint64(8 * t)
+        word >>= (start % 8).astype(np.uint64)
+        out[has] = (word & ((np.uint64(1) << nb.astype(np.uint64)) - np.uint64(1))).astype(np.int64)
     return out
 
 
@@ -406,9 +418,10 @@ class _BodyReader:
 def _resolve(ref: np.ndarray, off: np.ndarray, what: str) -> np.ndarray:
     """Values of ``value[p] = value[ref[p]] + off[p]`` (roots: ``ref[p] == p``, value ``off[p]``)."""
     n = ref.size
+    ref = ref.astype(np.int32)  # n <= 2**27: halves the memory traffic of every round
     val = off.copy()
-    done = ref == np.arange(n)
-    todo = np.flatnonzero(~done)
+    done = ref == np.arange(n, dtype=np.int32)
+    todo = np.flatnonzero(~done).astype(np.int32)
     for _ in range(_MAX_ROUNDS):
         if todo.size == 0:
             return val
@@ -521,10 +534,10 @@ def decode_connectivity(
     ctx = _corner_ctx(attached[cell_of[unc]], j[unc])
     if layout == LAYOUT_JOINT:
         cu = cell_of[unc]
-        digit = np.arange(unc.size) - np.searchsorted(cu, cu)
+        per_cell = np.bincount(cu, minlength=n_cells)
+        digit = np.arange(unc.size) - (np.cumsum(per_cell) - per_cell)[cu]
         mode = (cell_modes[cu] // _N_MODES ** digit) % _N_MODES
-        n_unc_cell = np.bincount(cu, minlength=n_cells)
-        if np.any(cell_modes >= _N_MODES ** n_unc_cell):
+        if np.any(cell_modes >= _N_MODES ** per_cell):
             raise StreamError(f"{what}: connectivity cell symbol is inconsistent (corrupt)")
     else:
         mode = _copy_decode(br.symbols(unc.size, COPY_WINDOW + _N_MODES, ctx, 4), what)
