@@ -67,7 +67,11 @@ def worker(codec: str, npz: str, bound: float, tmp: str) -> dict:
         def enc():
             import vcm
 
-            return vcm.compress(x, out, cells=cells, max_error=bound)
+            # [C, 4] cells are quads to vcm.compress: tetrahedra come as a Topology
+            from vcm.formats import Topology
+
+            mesh = cells if cells.shape[1] == 3 else Topology(len(x[0]), "tetra", cells)
+            return vcm.compress(x, out, cells=mesh, max_error=bound)
 
         cold, _ = _timed(enc)
         warm, _ = _timed(enc)
@@ -103,8 +107,9 @@ def worker(codec: str, npz: str, bound: float, tmp: str) -> dict:
         td, meshes = _timed(lambda: [DracoPy.decode(b) for b in blobs])
         # Draco may reorder vertices: the error is measured on sorted coordinates per axis, a
         # lower bound that needs no index attribute (so the timed calls stay Draco's alone).
+        # Tetrahedra's faces make Draco split vertices: then no error is measured (NaN).
         err = max(float(np.abs(np.sort(np.asarray(m.points, np.float64), 0) - np.sort(f, 0)).max())
-                  for m, f in zip(meshes, x, strict=True))
+                  if len(m.points) == len(f) else float("nan") for m, f in zip(meshes, x, strict=True))
         return {"bytes": sum(len(b) for b in blobs), "enc": te, "dec": td, "max_err": err}
     if codec == "zstd":
         raw = x.tobytes()

@@ -92,11 +92,12 @@ class _Coded:
 
 
 def _error_stats(out: np.ndarray, block: np.ndarray) -> tuple[float, float]:
-    """(sum of per-vertex Euclidean errors, largest coordinate error) of a decoded chunk,
-    frame by frame so the float64 differences never span the whole chunk."""
+    """(sum of per-vertex Euclidean errors, largest coordinate error) of a decoded chunk, a
+    few frames at a time so the float64 differences stay near 16 MiB whatever the chunk."""
     err_sum, err_max = 0.0, 0.0
-    for t in range(len(block)):
-        d = out[t].astype(np.float64) - block[t]
+    step = max(1, (1 << 21) // max(1, 3 * block.shape[1]))
+    for t in range(0, len(block), step):
+        d = out[t : t + step].astype(np.float64) - block[t : t + step]
         err_sum += float(np.linalg.norm(d, axis=-1).sum())
         err_max = max(err_max, float(np.abs(d).max(initial=0.0)))
     return err_sum, err_max
