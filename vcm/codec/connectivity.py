@@ -58,6 +58,8 @@ COPY_WINDOW = 8
 _EXACT = 16
 #: Symbols of the bucketed unsigned coding (values up to 2**32 - 1).
 _N_BUCKET_SYMBOLS = _EXACT + 2 * (32 - 5) + 2
+#: Refinements of the per-item coding choice (each re-estimates the symbol frequencies).
+ROUNDS = 2
 #: Most pointer-jumping rounds: chains are shorter than 2**27 corners (docs/security.md caps).
 _MAX_ROUNDS = 40
 
@@ -236,23 +238,23 @@ def _choose(options: list[tuple[np.ndarray, np.ndarray, int]], ctx: np.ndarray, 
     buckets = [_bucket(o[1]) for o in options]
     sym = np.stack([b[0] for b in buckets])  # [options, items]
     nbits = np.stack([b[2] for b in buckets]).astype(np.float32)
-    unusable = ~np.stack([o[0] for o in options])
+    penalty = np.where(np.stack([o[0] for o in options]), np.float32(0), np.float32(np.inf))
     stream_of = np.array([o[2] for o in options])
-    cost = np.log2(nbits + 1.0) + sym.astype(np.float32) * 0.25 + (np.arange(n_opt) > 0)[:, None]
-    for _ in range(2):
-        cost[unusable] = np.inf
+    cost = np.log2(nbits + 1.0) + sym.astype(np.float32) * 0.25 + (np.arange(n_opt) > 0)[:, None] + penalty
+    for _ in range(ROUNDS):
         choice = np.argmin(cost, axis=0)
         mode_counts = np.bincount(ctx * n_opt + choice, minlength=n_ctx * n_opt).reshape(n_ctx, n_opt) + 0.5
         mode_bits = (-np.log2(mode_counts / mode_counts.sum(1, keepdims=True))).astype(np.float32)
         chosen_sym = np.take_along_axis(sym, choice[None], 0)[0]
         chosen_stream = stream_of[choice]
-        cost = mode_bits[ctx].T + nbits
+        cost = mode_bits.T[:, ctx]
+        cost += nbits
+        cost += penalty
         for s in np.unique(stream_of):
             hist = np.bincount(chosen_sym[chosen_stream == s], minlength=_N_BUCKET_SYMBOLS) + 0.5
             sym_bits = (-np.log2(hist / hist.sum())).astype(np.float32)
             rows = np.flatnonzero(stream_of == s)
             cost[rows] += sym_bits[sym[rows]]
-    cost[unusable] = np.inf
     return np.argmin(cost, axis=0)
 
 
