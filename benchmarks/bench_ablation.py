@@ -38,7 +38,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _data import load_sequence  # noqa: E402
+from _data import DATA, load_sequence  # noqa: E402
 
 #: name -> (ModelConfig overrides, train() keyword overrides, description)
 VARIANTS: dict[str, tuple[dict, dict, str]] = {
@@ -78,12 +78,25 @@ def pca_error(p: np.ndarray, tr: np.ndarray, te: np.ndarray, k: int) -> float:
     return error_percent(((y @ v.T) @ v + mu).reshape(len(te), -1, 3), p[te])
 
 
+def load_data(data: str, npz: str | None = None):
+    """``(positions [T, V, 3] float32, Topology)`` of a shared set (or of an NPZ cache of it:
+    ``positions`` with ``faces`` or ``tets``)."""
+    from vcm.formats import Topology
+
+    if npz or data.startswith("warp-softbody"):
+        d = np.load(npz or str(sorted((DATA / data).glob("*.npz"))[0]))
+        cells = d["tets"] if "tets" in d.files else d["faces"]
+        kind = "tetra" if "tets" in d.files else "triangle"
+        return d["positions"].astype(np.float32), Topology(d["positions"].shape[1], kind, cells)
+    p, faces = load_sequence(data)
+    return p, Topology(p.shape[1], "triangle", faces)
+
+
 def run_variant(name: str, data: str, budget: float | None, seed: int, npz: str | None = None,
                 epochs: int | None = None) -> dict:
     import torch
 
     torch.set_num_threads(1)
-    from vcm.formats import Topology
     from vcm.models import training
     from vcm.models.config import ModelConfig
     from vcm.models.normalisation import GLOBAL_VALUES
@@ -91,12 +104,7 @@ def run_variant(name: str, data: str, budget: float | None, seed: int, npz: str 
     cfg_over, kw, desc = VARIANTS[name]
     kw = dict(kw)
     legacy = kw.pop("legacy_path", False)
-    if npz:  # a cache of the same sequence (positions, faces), to skip parsing the tarball
-        d = np.load(npz)
-        p, faces = d["positions"].astype(np.float32), d["faces"]
-    else:
-        p, faces = load_sequence(data)
-    topo = Topology(p.shape[1], "triangle", faces)
+    p, topo = load_data(data, npz)
     n = int(0.8 * len(p))
     tr, te = np.arange(n), np.arange(n, len(p))
     cfg = ModelConfig(**cfg_over)
@@ -116,7 +124,7 @@ def run_variant(name: str, data: str, budget: float | None, seed: int, npz: str 
     wall = time.perf_counter() - t0
     rec = bundle.metadata["training"]
     n_lat = int(bundle.n_latent_vertices) * int(bundle.latent_shape[1]) + GLOBAL_VALUES[
-        cfg.normalisation]
+        bundle.normalisation.scheme]
     test = error_percent(bundle.decode(bundle.encode(p[te])), p[te])
     train_err = error_percent(bundle.decode(bundle.encode(p[tr])), p[tr])
     return {"variant": name, "description": desc, "data": data, "budget_s": budget,
@@ -127,6 +135,122 @@ def run_variant(name: str, data: str, budget: float | None, seed: int, npz: str 
             "train_percent": train_err, "latent_values": n_lat,
             "pca_same_values_percent": pca_error(p, tr, te, n_lat),
             "parameters": rec["parameters"], "basis_size": rec["basis_size"]}
+
+
+def network_error_percent(trainer, positions: np.ndarray) -> float:
+    """% error of the trainer's current network on ``positions`` (normalised with its own
+    normalisation, as a bundle would; frames it may never have seen)."""
+    import torch
+
+    x, g = trainer.norm.forward(positions, trainer.config.latent_channels)
+    trainer.model.eval()
+    with torch.no_grad():
+        y = trainer.model(torch.from_numpy(x).to(trainer.device)).cpu().numpy()
+    trainer.model.train()
+    return error_percent(trainer.norm.inverse(y, g if trainer.norm.has_global_row else None), positions)
+
+
+def run_curves(data: str, budget: float, seed: int, png: str | None) -> dict:
+    """Learning curves of the gated correction against its linear start: per epoch the error on
+    the training frames, the validation block and the unseen last 20 %."""
+    import torch
+
+    torch.set_num_threads(1)
+    from vcm.models.config import ModelConfig
+    from vcm.models.normalisation import GLOBAL_VALUES
+    from vcm.models.training import Trainer
+
+    p, topo = load_data(data)
+    n = int(0.8 * len(p))
+    tr, te = np.arange(n), np.arange(n, len(p))
+    trainer = Trainer(p[tr], topo, ModelConfig(), seed=seed)
+    sub = tr[:: max(1, len(tr) // 40)]  # training-frame error on at most ~40 frames
+    rows = [(0, network_error_percent(trainer, p[sub]), trainer.percent(trainer.evaluate()),
+             network_error_percent(trainer, p[te]))]
+
+    def record(t) -> None:
+        rows.append((t.epoch, network_error_percent(t, p[sub]), t.percent(t.history.rows[-1][4]),
+                     network_error_percent(t, p[te])))
+
+    t0 = time.perf_counter()
+    trainer.fit(time_budget=budget, progress=False, callback=record)
+    wall = time.perf_counter() - t0
+    k = trainer.hierarchy.vertex_counts[-1] * trainer.config.latent_channels + GLOBAL_VALUES[
+        trainer.config.normalisation]
+    best = min(rows[1:], key=lambda r: r[2]) if len(rows) > 1 else rows[0]
+    out = {"data": data, "budget_s": budget, "wall_s": round(wall, 1), "epochs": trainer.epoch,
+           "normalisation": trainer.config.normalisation,
+           "linear_start_val_errors_percent": {s: trainer.percent(e) for s, e in
+                                               trainer.linear_start_errors.items()},
+           "start_unseen_percent": rows[0][3], "start_train_percent": rows[0][1],
+           "best_val_epoch": trainer.best_epoch, "kept_unseen_percent": rows[trainer.best_epoch][3]
+           if trainer.best_epoch < len(rows) else None,
+           "best_val_row_unseen_percent": best[3], "lowest_unseen_percent": min(r[3] for r in rows),
+           "pca_same_values_percent": pca_error(p, tr, te, k), "latent_values": k, "curve": rows}
+    out["correction_gain_percent"] = 100 * (1 - out["kept_unseen_percent"] / out["start_unseen_percent"])
+    if png:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        e = [r[0] for r in rows]
+        fig, ax = plt.subplots(figsize=(6, 3.6))
+        ax.plot(e, [r[1] for r in rows], label="correction, training frames", color="C0")
+        ax.plot(e, [r[3] for r in rows], label="correction, unseen last 20 %", color="C3")
+        ax.plot(e, [r[2] for r in rows], label="correction, validation block", color="C1", lw=0.8)
+        ax.axhline(rows[0][1], color="C0", ls="--", lw=0.8, label="linear start, training frames")
+        ax.axhline(rows[0][3], color="C3", ls="--", lw=0.8, label="linear start, unseen")
+        ax.set_yscale("log")
+        ax.set_xlabel("epoch")
+        ax.set_ylabel("mean error, % of bbox diagonal")
+        ax.set_title(f"{data}: {trainer.config.normalisation} start, {budget:.0f} s, kept epoch "
+                     f"{trainer.best_epoch}", fontsize=9)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(png, dpi=110)
+    return out
+
+
+def max_error_percent(pred: np.ndarray, gt: np.ndarray) -> float:
+    """Largest per-vertex error over all frames, as % of the mean bbox diagonal."""
+    diag = np.linalg.norm(gt.max(1).astype(np.float64) - gt.min(1), axis=1).mean()
+    return float(np.linalg.norm(pred.astype(np.float64) - gt, axis=2).max() / diag * 100)
+
+
+def run_compact(data: str, budget: float, seed: int) -> dict:
+    """The default model (float and compact) against PCA at equal latent values on the unseen
+    last 20 %: decoder bytes, mean and max error."""
+    import torch
+
+    torch.set_num_threads(1)
+    from vcm.models.normalisation import GLOBAL_VALUES
+    from vcm.models.pca_bundle import PCABundle
+    from vcm.models.training import train
+
+    p, topo = load_data(data)
+    n = int(0.8 * len(p))
+    tr, te = np.arange(n), np.arange(n, len(p))
+    t0 = time.perf_counter()
+    full = train(p[tr], topo, time_budget=budget, progress=False, seed=seed)
+    wall = time.perf_counter() - t0
+    k = full.n_latent_vertices * full.latent_shape[1] + GLOBAL_VALUES[full.normalisation.scheme]
+    pca = PCABundle.fit(p[tr], topo, k)
+    rec = full.metadata["training"]
+    out = {"data": data, "budget_s": budget, "wall_s": round(wall, 1), "epochs": rec["epochs"],
+           "best_epoch": rec["best_epoch"], "correction": rec.get("correction"),
+           "normalisation": full.normalisation.scheme, "latent_values": k,
+           "linear_start_val_errors": rec.get("linear_start_errors")}
+    for name, model in (("full", full), ("compact", full.compact()), ("pca12", pca)):
+        y = model.decode(model.encode(p[te]))
+        out[name] = {"decoder_bytes": len(model.decoder_only_bytes()),
+                     "mean_percent": error_percent(y, p[te]), "max_percent": max_error_percent(y, p[te])}
+    x = p[tr].reshape(len(tr), -1).astype(np.float64)
+    mu = x.mean(0)
+    v = np.linalg.svd(x - mu, full_matrices=False)[2][:k]
+    y = (((p[te].reshape(len(te), -1) - mu) @ v.T) @ v + mu).reshape(p[te].shape)
+    out["pca_float"] = {"mean_percent": error_percent(y, p[te]), "max_percent": max_error_percent(y, p[te])}
+    return out
 
 
 def main() -> None:
@@ -144,7 +268,23 @@ def main() -> None:
     ap.add_argument("--list", action="store_true")
     ap.add_argument("--npz", default=None, help="NPZ cache (positions, faces) of --data")
     ap.add_argument("--one", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--curves", metavar="PNG", default=None,
+                    help="learning curves of the correction vs its linear start on --data "
+                         "(one run, --time-budget), plotted to PNG; prints a JSON summary")
+    ap.add_argument("--compact", action="store_true",
+                    help="the default model, float and compact, vs PCA at equal latent values "
+                         "(bytes, mean and max unseen error); one run of --time-budget")
     args = ap.parse_args()
+    if args.compact:
+        print("RESULT " + json.dumps(run_compact(args.data, args.time_budget or 120.0, args.seed)))
+        return
+    if args.curves:
+        r = run_curves(args.data, args.time_budget or 120.0, args.seed, args.curves)
+        print("RESULT " + json.dumps({k: v for k, v in r.items() if k != "curve"}))
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(r, f, indent=1)
+        return
     if args.list:
         for k, (_, _, d) in VARIANTS.items():
             print(f"{k:14s} {d}")

@@ -23,7 +23,7 @@ def _frames(n: int = 24, high_rank: bool = False) -> np.ndarray:
     f[:, :, 2] = 0.2 * np.sin(6 * base[None, :, 0] + 0.4 * t) + 0.05 * np.cos(5 * base[None, :, 1] - 0.3 * t)
     if high_rank:  # a bump circling the grid: more components than the latent holds
         cx, cy = 0.5 + 0.3 * np.cos(t / 4), 0.45 + 0.3 * np.sin(t / 4)
-        f[:, :, 2] += 0.05 * np.exp(-60 * ((base[None, :, 0] - cx) ** 2 + (base[None, :, 1] - cy) ** 2))
+        f[:, :, 2] += 0.1 * np.exp(-120 * ((base[None, :, 0] - cx) ** 2 + (base[None, :, 1] - cy) ** 2))
     return f
 
 
@@ -42,7 +42,9 @@ def _aligned_pca_error(b, x: np.ndarray, k: int) -> float:
     mean = flat.mean(0)
     basis = np.linalg.svd(flat - mean, full_matrices=False)[2][:k]
     rec = ((flat - mean) @ basis.T @ basis + mean).reshape(xn.shape).astype(np.float32)
-    latents = np.concatenate([np.zeros((len(x), b.n_latent_vertices, g.shape[2]), np.float32), g], 1)
+    latents = np.zeros((len(x), *b.latent_shape), np.float32)
+    if b.has_global_row:
+        latents[:, b.n_latent_vertices:] = g
     return float(np.linalg.norm(b.denormalise(rec, latents).astype(np.float64) - x, axis=-1).mean())
 
 

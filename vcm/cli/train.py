@@ -31,11 +31,14 @@ from vcm.formats.atomic import check_outputs
 @click.option("--lr", type=float, help="Peak learning rate (default from the schedule).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed for sampling, split, init.")
 @click.option("--resume", metavar="CHECKPOINT", help="Continue from a training checkpoint.")
-@click.option("--float16", is_flag=True, help="Store weights as float16 (half the bundle size).")
+@click.option("--full", is_flag=True,
+              help="Keep the float32 model (default: the compact one, integer weights and zlib: "
+                   "about 10x smaller decoders for about +2 % error).")
+@click.option("--float16", is_flag=True, help="With --full: store weights as float16 (half the size).")
 @click.option("--device", help="torch device (default: cuda when available, else cpu).")
-@click.option("--bits", "weight_bits", type=click.IntRange(2, 16), metavar="N",
-              help="Store the weights as N-bit integers with per-tensor scales and compress the "
-                   "bundle (8: about 4x smaller decoders for +0.4 % error on the demo cache).")
+@click.option("--bits", "weight_bits", type=click.IntRange(2, 16), metavar="N", default=8, show_default=True,
+              help="Compact model: the convolution weights as N-bit integers with per-tensor "
+                   "scales (the linear path's basis is rounded by row energy).")
 @click.option("--pca", "pca_components", type=int, metavar="K",
               help="Fit a K-component PCA basis instead of the autoencoder (seconds, no torch; "
                    "a .vcmm of kind pca that compress -m takes).")
@@ -43,7 +46,7 @@ from vcm.formats.atomic import check_outputs
 def train(frames: tuple[str, ...], output: str, topology: str | None, config_path: str | None,
           latent_vertices: str | None, epochs: int | None, time_budget: float | None,
           val_fraction: float, laplacian: float, lr: float | None, seed: int, resume: str | None,
-          float16: bool, device: str | None, weight_bits: int | None,
+          full: bool, float16: bool, device: str | None, weight_bits: int,
           pca_components: int | None) -> None:
     """Fit a fully convolutional mesh autoencoder to a sequence and save a model bundle.
 
@@ -68,6 +71,9 @@ def train(frames: tuple[str, ...], output: str, topology: str | None, config_pat
     """
     import dataclasses
 
+    if float16 and not full:
+        raise InputError("--float16 applies to the full model: add --full (the default model is "
+                         "compact, integer weights)")
     seq = read_inputs(frames, topology)
     if pca_components is not None:
         from vcm.models.pca_bundle import PCABundle
@@ -107,7 +113,7 @@ def train(frames: tuple[str, ...], output: str, topology: str | None, config_pat
         latent_names=names, progress=True, device=device, float16=float16,
         checkpoint=str(Path(output).with_suffix(".ckpt")),
     )
-    if weight_bits is not None:
+    if not full:
         bundle = bundle.compact(weight_bits)
     bundle.save(output)
     record = bundle.metadata.get("training", {})

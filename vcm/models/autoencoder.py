@@ -71,6 +71,14 @@ class MeshAutoencoder(nn.Module):
             self.register_buffer("lin_basis", torch.zeros(k, d))
             self.gate_enc = nn.Parameter(torch.zeros(()))
             self.gate_dec = nn.Parameter(torch.zeros(()))
+        #: Set by :func:`vcm.models.export.inference_copy` when both gates are exactly 0 (the
+        #: correction was not kept): the halves are then the linear path alone, which computes
+        #: the same values (``lin + 0 * conv``) without the convolution weights and tables.
+        self.linear_only = False
+
+    def correction_is_off(self) -> bool:
+        """Whether the linear path is on and both gates are exactly 0 (pure PCA)."""
+        return self.linear_path and float(self.gate_enc) == 0.0 and float(self.gate_dec) == 0.0
 
     def set_linear_path(self, frames: np.ndarray) -> None:
         """Fix the linear path to the PCA of ``frames`` (normalised offsets ``[T, V, 3]``): as
@@ -89,6 +97,7 @@ class MeshAutoencoder(nn.Module):
         self.lin_neg_mean.copy_(-self.lin_mean)
         self.lin_basis.copy_(torch.from_numpy(basis).float().to(dev))
         self.lin_proj.copy_(self.lin_basis.t())
+
     @property
     def latent_channels(self) -> int:
         return self.channels[-1]
@@ -99,6 +108,10 @@ class MeshAutoencoder(nn.Module):
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         """``[B, V, 3] -> [B, L_v, C]``."""
+        if self.linear_only:
+            b = x.shape[0]
+            flat = x.reshape(b, self.n_vertices * 3) + self.lin_neg_mean
+            return (flat @ self.lin_proj).reshape(b, self.n_latent, self.latent_channels)
         h = x.transpose(0, 1)  # vertex-major inside the network
         for b in self.encoder_blocks:
             h = b(h)
@@ -113,6 +126,10 @@ class MeshAutoencoder(nn.Module):
 
     def decode(self, z: torch.Tensor) -> torch.Tensor:
         """``[B, L_v, C] -> [B, V, 3]``."""
+        if self.linear_only:
+            b = z.shape[0]
+            flat = z.reshape(b, self.n_latent * self.latent_channels)
+            return (flat @ self.lin_basis + self.lin_mean).reshape(b, self.n_vertices, 3)
         h = z.transpose(0, 1)
         for b in self.decoder_blocks:
             h = b(h)

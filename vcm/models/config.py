@@ -58,7 +58,10 @@ class ModelConfig:
             average pooling) or ``"none"`` (no residual path; ablations).
         normalisation: per-frame normalisation, ``"rigid"`` (centroid and best-fit rotation
             removed, carried in an extra "global" latent row), ``"centroid"`` or ``"none"``;
-            see :mod:`vcm.models.normalisation`.
+            see :mod:`vcm.models.normalisation`. ``"auto"`` (default, 2026-12-16): with the
+            linear path, the one of ``"rigid"`` and ``"none"`` (raw coordinates) whose PCA start
+            has the lower error on the validation frames
+            (:func:`vcm.models.linear_start.choose_normalisation`); ``"rigid"`` otherwise.
         seam_levels: localized decoding. ``None``: the decoder's transpose convolutions use the
             full kernel radius everywhere, as in the paper. An integer ``k``: only the ``k``
             finest decoder blocks may cross the border between two latent vertices' regions
@@ -91,7 +94,7 @@ class ModelConfig:
     neighbor_order: str = "distance"
     residual: str = "density"
     linear_path: bool | str = "auto"
-    normalisation: str = "rigid"
+    normalisation: str = "auto"
     seam_levels: int | str | None = "auto"
     seed: int = 0
 
@@ -105,8 +108,8 @@ class ModelConfig:
         if not isinstance(self.latent_vertices, str):
             self.latent_vertices = [int(v) for v in self.latent_vertices]
         self.channels = [int(c) for c in self.channels]
-        if self.normalisation not in ("rigid", "centroid", "none"):
-            raise ValueError("normalisation must be 'rigid', 'centroid' or 'none'")
+        if self.normalisation not in ("auto", "rigid", "centroid", "none"):
+            raise ValueError("normalisation must be 'auto', 'rigid', 'centroid' or 'none'")
         if not self.channels:
             raise ValueError("channels must not be empty")
         if self.neighbor_order not in ("distance", "hops", "index"):

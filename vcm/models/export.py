@@ -30,8 +30,10 @@ OPSET = 17
 
 def inference_copy(ae: MeshAutoencoder) -> MeshAutoencoder:
     """A CPU float32 copy in eval mode with every conv on its inference-cheapest order and the
-    padding masks folded into the parameters (so the masks are not exported)."""
+    padding masks folded into the parameters (so the masks are not exported); a model whose
+    correction is off (both gates 0) exports as its linear path alone (same outputs)."""
     m = copy.deepcopy(ae).to("cpu", torch.float32).eval()
+    m.linear_only = m.correction_is_off()
     for mod in m.modules():
         if isinstance(mod, VCConv):
             mod.order = mod.cheapest(training=False)

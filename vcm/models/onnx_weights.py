@@ -4,6 +4,8 @@ training-time dependency), not torch."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import numpy as np
 
 
@@ -49,11 +51,17 @@ def onnx_float16(model: bytes, min_elements: int = 256) -> bytes:
     return m.SerializeToString()
 
 
-def onnx_quantise(model: bytes, bits: int = 8, min_elements: int = 256) -> bytes:
+def onnx_quantise(model: bytes, bits: int = 8, min_elements: int = 256,
+                  row_steps: Mapping[str, np.ndarray] | None = None) -> bytes:
     """Store the large float initializers of an ONNX model as ``bits``-bit integers (int8 for
     8, int16 holding 12-bit values otherwise) with one float32 scale per tensor, and index
     tables as the narrowest exact integer type; the graph casts and scales them back (``Cast``,
-    ``Mul``), so inference runs in float32 on the rounded weights. Needs ``onnx``."""
+    ``Mul``), so inference runs in float32 on the rounded weights. Needs ``onnx``.
+
+    ``row_steps`` ``{initializer name: steps [rows]}``: those 2-D initializers are rounded to a
+    multiple of their row's own step instead (int8 where every value fits, else int16, the
+    step clipped so it does); the linear path's basis gets coarse steps on its low-energy rows
+    this way (:meth:`vcm.models.bundle.ModelBundle.compact`)."""
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
@@ -63,9 +71,25 @@ def onnx_quantise(model: bytes, bits: int = 8, min_elements: int = 256) -> bytes
     m = onnx.load_from_string(model)
     g = m.graph
     nodes, keep = [], []
+    row_steps = dict(row_steps or {})
     for init in g.initializer:
         big = int(np.prod(init.dims)) >= min_elements
-        if init.data_type in (TensorProto.FLOAT, TensorProto.FLOAT16) and big:
+        if init.name in row_steps and len(init.dims) == 2:
+            w = numpy_helper.to_array(init).astype(np.float64)
+            peak = np.abs(w).max(axis=1)
+            # At least peak / 32767 so that every value fits int16; at most the row's peak.
+            step = np.clip(np.asarray(row_steps[init.name], np.float64), peak / 32767, None)
+            step = np.where(step > 0, step, 1.0).astype(np.float32).astype(np.float64)
+            q = np.rint(w / step[:, None])
+            q = q.astype(np.int8 if np.abs(q).max(initial=0) <= 127 else np.int16)
+            qt = numpy_helper.from_array(q, init.name + "__q")
+            st = numpy_helper.from_array(step.astype(np.float32)[:, None], init.name + "__scale")
+            keep += [qt, st]
+            nodes.append(helper.make_node("Cast", [qt.name], [init.name + "__f"], to=TensorProto.FLOAT,
+                                          name=init.name + "__cast"))
+            nodes.append(helper.make_node("Mul", [init.name + "__f", st.name], [init.name],
+                                          name=init.name + "__dequant"))
+        elif init.data_type in (TensorProto.FLOAT, TensorProto.FLOAT16) and big:
             w = numpy_helper.to_array(init).astype(np.float64)
             peak = float(np.abs(w).max(initial=0.0))
             scale = np.float32(peak / qmax if peak > 0 else 1.0)

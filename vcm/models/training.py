@@ -36,6 +36,7 @@ from vcm.models.graph_sampling import (
     restrict_to_regions,
     seam_reach,
 )
+from vcm.models.linear_start import choose_normalisation
 from vcm.models.normalisation import GLOBAL_VALUES, Normalisation
 
 #: Wall-clock budget when neither ``epochs`` nor ``time_budget`` is given (seconds).
@@ -49,6 +50,8 @@ DEFAULT_LR = 1e-3
 #: segment between two training poses, as unseen poses are not all inside it.
 MIXUP_EXTRAPOLATION = 0.25
 PAPER_LR = 1e-4
+#: The correction is kept only where it lowers the validation error by this share of the start's.
+CORRECTION_MARGIN = 0.05
 
 
 # --------------------------------------------------------------------------- helpers
@@ -235,7 +238,9 @@ class Trainer:
         if not np.isfinite(positions).all():
             raise InputError("positions contain NaN or Inf")
         self.config = config or ModelConfig()
-        need = GLOBAL_VALUES[self.config.normalisation]
+        #: The config as given ("auto" fields unresolved): what the bundle records.
+        self.requested_config = self.config
+        need = GLOBAL_VALUES.get(self.config.normalisation, GLOBAL_VALUES["none"])
         if self.config.latent_channels < need:
             raise ValueError(f"normalisation {self.config.normalisation!r} needs "
                              f"latent_channels >= {need} (the global row)")
@@ -265,19 +270,36 @@ class Trainer:
             perm = np.arange(t)[::-1]
         self.val_idx = np.sort(perm[:n_val])
         self.train_idx = np.sort(perm[n_val:])
-        self.norm = Normalisation.fit(self.positions[self.train_idx], self.config.normalisation)
         self.diag = bbox_diagonal(self.positions)
 
         rest = self.positions[self.train_idx[0]]
         self.hierarchy = build_model_hierarchy(topology, self.config, rest)
+        #: Validation error of each candidate linear start (``normalisation="auto"``).
+        self.linear_start_errors: dict[str, float] = {}
+        if self.config.normalisation == "auto":
+            scheme = "rigid"
+            if self.config.uses_linear_path():
+                k = self.hierarchy.vertex_counts[-1] * self.config.latent_channels
+                scheme, self.linear_start_errors = choose_normalisation(
+                    self.positions, self.train_idx, self.val_idx, k, self.config.latent_channels)
+            self.config = replace(self.config, normalisation=scheme)
+            if self.linear_start_errors:
+                self.log("linear start: " + ", ".join(
+                    f"{s} {self.percent(e):.3f}%" for s, e in self.linear_start_errors.items())
+                    + f" on the validation frames; {scheme} kept")
+        self.norm = Normalisation.fit(self.positions[self.train_idx], self.config.normalisation)
         torch.manual_seed(self.seed)
         self.model = build_model(self.hierarchy, self.config,
                                  self.norm.template).to(self.device)
         x, _ = self.norm.forward(self.positions, self.config.latent_channels)
         if self.config.uses_linear_path():  # a resumed checkpoint overwrites it with its own state
-            # The PCA sees every frame given (validation too): it is fitted, not trained, and
-            # the validation block only picks the convolutional correction's epoch.
-            self.model.set_linear_path(x)
+            # Fitted on the training frames only: the validation block then measures how the
+            # start extrapolates, so an epoch of correction is kept only where it extrapolates
+            # better (a PCA that saw the validation frames nearly interpolates them, and before
+            # 2026-12-16 no correction could beat it there: "best epoch 0" everywhere).
+            # Trainer.bundle refits it on every frame when the correction is not kept.
+            self.model.set_linear_path(x[self.train_idx])
+        self._x_numpy = x
         self.opt = torch.optim.Adam(self.model.parameters(), lr=self.lr)
         self.x = torch.from_numpy(x).to(self.device)
         if self.laplacian_weight > 0:
@@ -490,10 +512,24 @@ class Trainer:
         self.history.rows = history
 
     # ------------------------------------------------------------------ result
+    def correction_kept(self) -> bool:
+        """Whether the best epoch's correction beat the linear start on the validation frames by
+        :data:`CORRECTION_MARGIN` (the start is fitted without those frames; the model that
+        ships refits it on all of them, which on captures is worth more than a correction that
+        wins by less: samba 0.70 % -> 0.18 % unseen)."""
+        return (self.config.uses_linear_path() and self.best_epoch > 0
+                and self.best_val < self.initial_val * (1 - CORRECTION_MARGIN))
+
     def best_model(self) -> MeshAutoencoder:
+        """The kept weights; with the linear path, the start alone (gates 0) unless
+        :meth:`correction_kept`."""
         m = copy.deepcopy(self.model)
         if self.best_state is not None:
             m.load_state_dict(self.best_state)
+        if m.linear_path and not self.correction_kept():
+            with torch.no_grad():
+                m.gate_enc.zero_()
+                m.gate_dec.zero_()
         return m.eval()
 
     def bundle(self, float16: bool = False) -> ModelBundle:
@@ -501,15 +537,29 @@ class Trainer:
         from vcm.models.export import export_onnx
 
         model = self.best_model()
+        refit = model.correction_is_off()
+        if refit:
+            # The start was kept (no epoch of correction extrapolated better): the model is the
+            # PCA, fitted now on every frame given, validation included (more poses, same kind).
+            model.set_linear_path(self._x_numpy)
         enc, dec = export_onnx(model)
+        latent_rms = []
+        if model.linear_path:  # what ModelBundle.compact rounds the basis rows by
+            flat = self._x_numpy.reshape(len(self._x_numpy), -1).astype(np.float64)
+            z = (flat - model.lin_mean.cpu().double().numpy()) @ model.lin_proj.cpu().double().numpy()
+            # 4 significant digits: the same JSON whatever BLAS summed the last bits in.
+            latent_rms = [float(f"{v:.4g}") for v in np.sqrt((z ** 2).mean(axis=0))]
         data_hash = hashlib.sha256(self.positions.tobytes()).hexdigest()
+        # The validation error of what is exported (before a refit): the start's when it is kept.
+        val = self.initial_val if refit else self.best_val
         meta = {
             "data_sha256": data_hash, "n_frames": int(self.positions.shape[0]),
             "train_frames": int(len(self.train_idx)), "val_frames": int(len(self.val_idx)),
             "val_split": self.val_split,
-            "epochs": int(self.epoch), "steps": int(self.step), "best_epoch": self.best_epoch,
-            "seconds": round(self.elapsed, 2), "val_error": self.best_val,
-            "val_error_percent_bbox": self.percent(self.best_val),
+            "epochs": int(self.epoch), "steps": int(self.step),
+            "best_epoch": 0 if refit else self.best_epoch, "best_val_epoch": self.best_epoch,
+            "seconds": round(self.elapsed, 2), "val_error": val,
+            "val_error_percent_bbox": self.percent(val),
             "initial_val_error": self.initial_val, "bbox_diagonal": self.diag,
             "lr": self.lr, "schedule": self.schedule, "batch_size": self.batch_size,
             "laplacian_weight": self.laplacian_weight, "mixup": self.mixup, "seed": self.seed,
@@ -519,11 +569,15 @@ class Trainer:
             "seam_levels": self.hierarchy.seam_levels,
             "channels": model.channels, "basis_size": model.encoder_blocks[0].conv.m,
             "history": [[r[0], round(r[1], 2), r[4]] for r in self.history.rows],
+            "normalisation": self.config.normalisation, "latent_rms": latent_rms,
+            "linear_start_errors": self.linear_start_errors,
+            "correction": "off (linear path refitted on every frame)" if refit else (
+                "on" if model.linear_path else "pure network"),
         }
         return ModelBundle.create(
             encoder=enc, decoder=dec, topology=self.topology, normalisation=self.norm,
             n_latent_vertices=model.n_latent, latent_channels=model.latent_channels,
-            latent_vertices=self.hierarchy.latent_vertices, config=self.config.to_dict(),
+            latent_vertices=self.hierarchy.latent_vertices, config=self.requested_config.to_dict(),
             training=meta, hierarchy=self.hierarchy.to_arrays(), float16=float16,
             latent_names=[self.latent_names.get(int(v)) for v in self.hierarchy.latent_vertices])
 
