@@ -15,8 +15,10 @@ the sequence's bounding box (``vcm.pipeline.default_max_error``):
   -o OUT.npz``, wall time of the whole command (NPZ in and out, memory-mapped reads).
 * ``SZ3``: ``pysz`` LORENZO_REG, absolute bound E, one pass over the ``[T, V, 3]`` array,
   OpenMP off.
-* ``Draco-11``: ``DracoPy.encode(points, faces, quantization_bits=11)`` / ``DracoPy.decode``
-  per frame, nothing else (its error is its own, at most E for a sequence that stays put).
+* ``Draco-11``: ``DracoPy.encode(points, faces, quantization_bits=11, compression_level=7)``
+  (the level of ``vcm.codec.draco.DracoCodec``; point-cloud mode for tetrahedra) and
+  ``DracoPy.decode`` per frame, nothing else (its error is its own, at most E for a sequence
+  that stays put).
 * ``zstd-3``: the raw float32 bytes through ``zstd -3 -T1`` (lossless; the command-line tool,
   its process start included, as no Python binding is installed).
 
@@ -102,12 +104,13 @@ def worker(codec: str, npz: str, bound: float, tmp: str) -> dict:
     if codec == "draco":
         import DracoPy
 
-        faces = cells[:, :3] if cells.shape[1] == 3 else _tet_faces(cells)
-        te, blobs = _timed(lambda: [DracoPy.encode(f, faces, quantization_bits=11) for f in x])
+        faces = cells if cells.shape[1] == 3 else None  # tetrahedra: point-cloud mode, as DracoCodec
+        te, blobs = _timed(lambda: [DracoPy.encode(f, faces, quantization_bits=11, compression_level=7)
+                                    for f in x])
         td, meshes = _timed(lambda: [DracoPy.decode(b) for b in blobs])
         # Draco may reorder vertices: the error is measured on sorted coordinates per axis, a
         # lower bound that needs no index attribute (so the timed calls stay Draco's alone).
-        # Tetrahedra's faces make Draco split vertices: then no error is measured (NaN).
+        # Where Draco drops or splits vertices no error is measured (NaN).
         err = max(float(np.abs(np.sort(np.asarray(m.points, np.float64), 0) - np.sort(f, 0)).max())
                   if len(m.points) == len(f) else float("nan") for m, f in zip(meshes, x, strict=True))
         return {"bytes": sum(len(b) for b in blobs), "enc": te, "dec": td, "max_err": err}
@@ -120,12 +123,6 @@ def worker(codec: str, npz: str, bound: float, tmp: str) -> dict:
         assert back == raw
         return {"bytes": len(comp), "enc": te, "dec": td, "max_err": 0.0}
     raise SystemExit(f"unknown codec {codec}")
-
-
-def _tet_faces(tets: np.ndarray) -> np.ndarray:
-    """The boundary-agnostic faces of tetrahedra (every face once per tet), for Draco."""
-    t = np.asarray(tets)
-    return np.concatenate([t[:, [0, 1, 2]], t[:, [0, 1, 3]], t[:, [0, 2, 3]], t[:, [1, 2, 3]]]).astype(np.int32)
 
 
 # ---------------------------------------------------------------------------- driver
