@@ -10,7 +10,6 @@ from helpers import grid_positions, grid_topology
 
 torch = pytest.importorskip("torch")
 onnx = pytest.importorskip("onnx")
-import onnx.numpy_helper  # noqa: E402
 
 from vcm.models.bundle import ModelBundle  # noqa: E402
 from vcm.models.config import ModelConfig  # noqa: E402
@@ -73,7 +72,9 @@ def test_compact_rounds_the_basis_by_energy(start_only):
     assert 0 < added <= b.metadata["training"]["val_error"]
     # Rows driven by smaller latent values are rounded more coarsely.
     m = onnx.load_from_string(c._graphs["decoder"])
-    step = next(onnx.numpy_helper.to_array(i) for i in m.graph.initializer if i.name == "ae.lin_basis__scale")
+    from onnx import numpy_helper
+
+    step = next(numpy_helper.to_array(i) for i in m.graph.initializer if i.name == "ae.lin_basis__scale")
     rms = np.asarray(b.metadata["training"]["latent_rms"])
     by_rms = step[:, 0][np.argsort(rms)]
     quarter = max(1, len(rms) // 4)
