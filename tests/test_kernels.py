@@ -304,3 +304,24 @@ def test_compiled_parallelogram_rules_equal_the_numpy_ones(mesh, monkeypatch):
     slow = spatial._parallelograms(tri, key, topo.n_vertices)
     assert len(fast) > 0
     assert sorted(map(tuple, fast.tolist())) == sorted(map(tuple, slow.tolist()))
+
+
+def test_high_degree_vertex_takes_the_128_bit_path_with_the_same_bits():
+    # Hand-made tables: the last vertex has 1,100 decoded neighbours and 1,100 parallelogram
+    # rules, beyond the kernel's int64 path (FAST_MEAN 1024, FAST_PARA 256).
+    m = 1100
+    i32 = functools.partial(np.asarray, dtype=np.int32)
+    ring = np.arange(m)
+    t = kernels.KernelTables(i32(np.arange(m + 1)), i32(np.r_[np.zeros(m + 1, int), m]), i32(ring),
+                             i32(np.r_[np.zeros(m + 1, int), m]),
+                             i32(np.stack([ring, (ring + 1) % m, (ring + 2) % m], 1).reshape(-1)))
+    rng = np.random.default_rng(9)
+    y = rng.integers(-(1 << 40), 1 << 40, (2, m + 1, 3))
+    for w in (0, 1, 2):
+        blob = kernels.encode_grid(y, t, w, w)
+        assert blob == reference.encode_grid(y, t.astuple(), w, w)
+        assert np.array_equal(kernels.decode_grid(blob, 2, t, w, w), y)
+    X = rng.normal(0, 1e6, (3, m + 1, 3))
+    blob, xh = kernels.encode_loop(X, t, 16, 1, 2)
+    rb, rxh = reference.encode_loop(X, t.astuple(), 16, 1, 2)
+    assert blob == rb and np.array_equal(xh, rxh)

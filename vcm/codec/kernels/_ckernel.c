@@ -66,20 +66,43 @@ static inline void predict_all(const Tables *t, Py_ssize_t i, const i64 *f, i64 
     for (int a = 0; a < 3; a++) p[1][a] = floor_div((i128)p[0][a] + p[2][a] + 1, 2);
 }
 
+static inline i64 floor_div64(i64 n, i64 d) { /* d > 0 */
+    i64 q = n / d;
+    return q - ((n % d != 0) & (n < 0));
+}
+
+/* Above these counts a vertex's sums may pass 63 bits (decoded values are capped at 2^50; a
+ * parallelogram term is at most 3 * 2^51 for motions): the 128-bit path takes over. */
+#define FAST_MEAN 1024
+#define FAST_PARA 256
+
 /* The prediction of weight w only (the chunk loop's hot path; equal to predict_all's p[w]; weight
- * 3 predicts 0, for fields with no spatial correlation) and
- * the context bucket of each axis from absr (saturated |r| of the decoded neighbours, same frame). */
+ * 3 predicts 0, for fields with no spatial correlation) and the context bucket of each axis from
+ * absr (saturated |r| of the decoded neighbours, same frame). */
 static inline void predict_w(const Tables *t, Py_ssize_t i, const i64 *f, const int32_t *absr, int w, i64 pred[3],
                              int bucket[3]) {
     int32_t m0 = t->mptr[i], m1 = t->mptr[i + 1];
     i64 c = m1 - m0, q = t->pptr[i + 1] - t->pptr[i];
+    int use_para = (w == 1 || w == 2) && q > 0;
     int need_mean = w == 0 || w == 1 || (w == 2 && q == 0);
-    i128 sm[3] = {0, 0, 0};
-    i64 sa[3] = {0, 0, 0};
-    for (int32_t j = m0; j < m1; j++) {
-        Py_ssize_t u = 3 * (Py_ssize_t)t->midx[j];
-        sa[0] += absr[u], sa[1] += absr[u + 1], sa[2] += absr[u + 2];
-        if (need_mean) sm[0] += f[u], sm[1] += f[u + 1], sm[2] += f[u + 2];
+    int fast = c <= FAST_MEAN && q <= FAST_PARA;
+    i64 sa[3] = {0, 0, 0}, sm[3] = {0, 0, 0};
+    if (need_mean && fast) {
+        for (int32_t j = m0; j < m1; j++) {
+            Py_ssize_t u = 3 * (Py_ssize_t)t->midx[j];
+            sa[0] += absr[u], sa[1] += absr[u + 1], sa[2] += absr[u + 2];
+            sm[0] += f[u], sm[1] += f[u + 1], sm[2] += f[u + 2];
+        }
+    } else {
+        for (int32_t j = m0; j < m1; j++) {
+            Py_ssize_t u = 3 * (Py_ssize_t)t->midx[j];
+            sa[0] += absr[u], sa[1] += absr[u + 1], sa[2] += absr[u + 2];
+        }
+    }
+    if (need_mean && !fast) {
+        i64 pm[4][3];
+        predict_all(t, i, f, pm);
+        sm[0] = pm[0][0], sm[1] = pm[0][1], sm[2] = pm[0][2];
     }
     for (int a = 0; a < 3; a++) {
         if (c == 0) {
@@ -87,16 +110,33 @@ static inline void predict_w(const Tables *t, Py_ssize_t i, const i64 *f, const 
             pred[a] = 0;
             continue;
         }
-        i64 tq = (4 * sa[a]) / c;
-        int L = bitlen64((uint64_t)tq) - 1;
-        int b = tq == 0 ? 0 : 1 + 2 * L + (L > 0 ? (int)((tq >> (L - 1)) & 1) : 0);
+        /* t = floor(4 sa / c) without dividing: L = floor(log2 t) is the largest L with
+         * c * 2^L <= 4 sa, and bit L-1 of t is set iff 4 sa >= c * (2^L + 2^(L-1)). */
+        i64 x = 4 * sa[a];
+        int b = 0;
+        if (x >= c) {
+            int L = bitlen64((uint64_t)x) - bitlen64((uint64_t)c);
+            if ((c << L) > x) L--;
+            b = 1 + 2 * L + (L > 0 && x >= (c << L) + (c << (L - 1)));
+        }
         bucket[a] = b > N_BUCKETS - 2 ? N_BUCKETS - 2 : b;
-        pred[a] = need_mean ? floor_div(2 * sm[a] + c, 2 * (i128)c) : 0;
+        pred[a] = !need_mean ? 0 : fast ? floor_div64(2 * sm[a] + c, 2 * c) : sm[a];
     }
-    if (w == 0 || w == 3 || q == 0) return;
+    if (!use_para) return;
     i64 pp[3];
-    para_pred(t, i, f, q, pp);
-    for (int a = 0; a < 3; a++) pred[a] = w == 2 ? pp[a] : floor_div((i128)pred[a] + pp[a] + 1, 2);
+    if (fast) {
+        i64 sp[3] = {0, 0, 0};
+        for (int32_t j = t->pptr[i]; j < t->pptr[i + 1]; j++) {
+            const int32_t *abo = t->pidx + 3 * (Py_ssize_t)j;
+            const i64 *A = f + 3 * (Py_ssize_t)abo[0], *B = f + 3 * (Py_ssize_t)abo[1], *O = f + 3 * (Py_ssize_t)abo[2];
+            sp[0] += A[0] + B[0] - O[0], sp[1] += A[1] + B[1] - O[1], sp[2] += A[2] + B[2] - O[2];
+        }
+        for (int a = 0; a < 3; a++) pp[a] = floor_div64(2 * sp[a] + q, 2 * q);
+    } else {
+        para_pred(t, i, f, q, pp);
+    }
+    /* floor((pm + pp + 1) / 2) as an arithmetic shift: both terms are below 2^53 */
+    for (int a = 0; a < 3; a++) pred[a] = w == 2 ? pp[a] : (pred[a] + pp[a] + 1) >> 1;
 }
 
 static inline int32_t sat_abs(i64 r) {
