@@ -49,6 +49,8 @@ PCA_FIT_FRAMES = 64
 #: Frames of the trial chunk a candidate model is coded on (with the codec's step search, once
 #: per candidate step: the main cost of trying a model), and without a model for the ratio.
 TRIAL_FRAMES = 16
+#: Frames of the trial the latent step is searched on (then used for all of it).
+STEP_SEARCH_FRAMES = 4
 #: Floor on the bytes a 12-bit zlib-coded PCA basis value costs (measured 1.2-1.5 bytes on the
 #: shared sets; the floor errs on the side of trying a fit).
 PCA_BYTES_PER_VALUE_FLOOR = 0.5
@@ -118,10 +120,25 @@ def measure_stream(path: str | os.PathLike[str]) -> StreamSizes:
 
 def trial_chunk_bytes(frames: np.ndarray, topology: Topology, model: Any | None, bound: float,
                       frame_rate: float | None = None, threads: int | None = None) -> int:
-    """Bytes of ``frames`` coded as one chunk (in memory) with ``model`` (a bundle) or none."""
+    """Bytes of ``frames`` coded as one chunk (in memory) with ``model`` (a bundle) or none.
+
+    With a model the codec searches the latent step by coding the sample once per candidate
+    (about 13 times); here the step is searched on the first :data:`STEP_SEARCH_FRAMES` frames
+    only and then used for all of them, which costs a quarter as much."""
+    latent_model = None if model is None else BundleModel(model)
+    step = None
+    if latent_model is not None and len(frames) > STEP_SEARCH_FRAMES:
+        head = frames[:STEP_SEARCH_FRAMES]
+        probe = io.BytesIO()
+        compress(head, latent_model, probe, _codec_params(bound, frame_rate, len(head), threads),
+                 topology=topology)
+        steps = np.asarray(open_stream(probe.getvalue()).header.step, np.float64)
+        step = float(steps.reshape(-1)[0]) if steps.size else None
     buf = io.BytesIO()
     params = _codec_params(bound, frame_rate, len(frames), threads)
-    compress(frames, None if model is None else BundleModel(model), buf, params, topology=topology)
+    if step is not None:
+        params = dataclasses.replace(params, step=step)
+    compress(frames, latent_model, buf, params, topology=topology)
     stream = open_stream(buf.getvalue())
     return int(sum(e.size for e in stream.chunk_index))
 
@@ -276,19 +293,38 @@ def choose_model(topology: Topology, counts: Sequence[int],
     if model_kind == "pca" or (model_kind == "auto" and floor < saving_cap):
         fit_on = sample(spread_frames(counts, PCA_FIT_FRAMES))
         pca_best: tuple[float, Any, int, int] | None = None
+        fixed_sum = sum(sizes.model_bytes(f, 0.0) for f in counts)  # streams' parts besides payload
+        prev: tuple[int, int] | None = None  # (components, model bytes) of the last fit
+        skipped = ""
         for k in PCA_COMPONENTS:
-            if k >= len(fit_on) and k != PCA_COMPONENTS[0]:
+            if k >= len(fit_on) and prev is not None:
                 break
+            # What this K has to beat: the best PCA so far, and (auto) the best total.
+            target = pca_best[0] if pca_best is not None else math.inf
+            if model_kind == "auto":
+                target = min(target, best_total)
+            if prev is not None:
+                # More components: at least the floor's bytes per added basis value more.
+                grown = prev[1] + (k - prev[0]) * 3 * topology.n_vertices * PCA_BYTES_PER_VALUE_FLOOR
+                if grown + fixed_sum >= target:
+                    break
             bundle = fit_pca(fit_on, topology, k)
-            total, mbytes = total_with(bundle)
+            mbytes = len(bundle.decoder_only_bytes())
+            prev = (k, mbytes)
+            if mbytes + fixed_sum >= target:
+                skipped = f"K={k}: the model alone {mbytes / 2**20:.2f} MiB"
+                break  # not worth a trial: it cannot win even with empty chunks
+            total, _ = total_with(bundle)
             if pca_best is not None and total >= pca_best[0]:
                 break  # more components stopped paying for their basis
             pca_best = (total, bundle, mbytes, k)
-        assert pca_best is not None
-        total, bundle, mbytes, k = pca_best
-        estimates.append(Estimate("pca", int(total), mbytes, f"K={k}"))
-        if model_kind == "pca" or total < best_total:
-            best_kind, best_total, best_model = "pca", total, bundle
+        if pca_best is None:
+            estimates.append(Estimate("pca", None, prev[1] if prev else 0, skipped))
+        else:
+            total, bundle, mbytes, k = pca_best
+            estimates.append(Estimate("pca", int(total), mbytes, f"K={k}"))
+            if model_kind == "pca" or total < best_total:
+                best_kind, best_total, best_model = "pca", total, bundle
     else:
         estimates.append(_not_tried("pca", "basis", floor, model_kind))
 
