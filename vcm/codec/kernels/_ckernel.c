@@ -38,8 +38,28 @@ static inline i64 floor_div(i128 num, i128 den) { /* den > 0 */
     return (i64)q;
 }
 
+static inline i64 floor_div64(i64 n, i64 d) { /* d > 0 */
+    i64 q = n / d;
+    return q - ((n % d != 0) & (n < 0));
+}
+
+/* Above these counts a vertex's sums may pass 63 bits (decoded values are capped at 2^50; a
+ * parallelogram term is at most 3 * 2^51 for motions): the 128-bit path takes over. */
+#define FAST_MEAN 1024
+#define FAST_PARA 256
+
 /* Parallelogram predictions pp[3] of the vertex at order position i (its rules exist: q > 0). */
 static inline void para_pred(const Tables *t, Py_ssize_t i, const i64 *f, i64 q, i64 pp[3]) {
+    if (q <= FAST_PARA) { /* the sums fit in 63 bits */
+        i64 sp[3] = {0, 0, 0};
+        for (int32_t j = t->pptr[i]; j < t->pptr[i + 1]; j++) {
+            const int32_t *abo = t->pidx + 3 * (Py_ssize_t)j;
+            const i64 *A = f + 3 * (Py_ssize_t)abo[0], *B = f + 3 * (Py_ssize_t)abo[1], *O = f + 3 * (Py_ssize_t)abo[2];
+            sp[0] += A[0] + B[0] - O[0], sp[1] += A[1] + B[1] - O[1], sp[2] += A[2] + B[2] - O[2];
+        }
+        for (int a = 0; a < 3; a++) pp[a] = floor_div64(2 * sp[a] + q, 2 * q);
+        return;
+    }
     i128 sp[3] = {0, 0, 0};
     for (int32_t j = t->pptr[i]; j < t->pptr[i + 1]; j++) {
         const int32_t *abo = t->pidx + 3 * (Py_ssize_t)j;
@@ -53,28 +73,26 @@ static inline void para_pred(const Tables *t, Py_ssize_t i, const i64 *f, i64 q,
  * the 3 axes of the vertex at order position i from the field f (one frame, [V][3]). */
 static inline void predict_all(const Tables *t, Py_ssize_t i, const i64 *f, i64 p[4][3]) {
     int32_t m0 = t->mptr[i], m1 = t->mptr[i + 1];
-    i64 c = m1 - m0;
-    i128 sm[3] = {0, 0, 0};
-    for (int32_t j = m0; j < m1; j++) {
-        const i64 *g = f + 3 * (Py_ssize_t)t->midx[j];
-        sm[0] += g[0], sm[1] += g[1], sm[2] += g[2];
+    i64 c = m1 - m0, q = t->pptr[i + 1] - t->pptr[i];
+    if (c <= FAST_MEAN && q <= FAST_PARA) {
+        i64 sm[3] = {0, 0, 0};
+        for (int32_t j = m0; j < m1; j++) {
+            const i64 *g = f + 3 * (Py_ssize_t)t->midx[j];
+            sm[0] += g[0], sm[1] += g[1], sm[2] += g[2];
+        }
+        for (int a = 0; a < 3; a++) p[0][a] = p[1][a] = p[2][a] = c ? floor_div64(2 * sm[a] + c, 2 * c) : 0;
+    } else {
+        i128 sm[3] = {0, 0, 0};
+        for (int32_t j = m0; j < m1; j++) {
+            const i64 *g = f + 3 * (Py_ssize_t)t->midx[j];
+            sm[0] += g[0], sm[1] += g[1], sm[2] += g[2];
+        }
+        for (int a = 0; a < 3; a++) p[0][a] = p[1][a] = p[2][a] = c ? floor_div(2 * sm[a] + c, 2 * (i128)c) : 0;
     }
-    for (int a = 0; a < 3; a++) p[0][a] = p[1][a] = p[2][a] = c ? floor_div(2 * sm[a] + c, 2 * (i128)c) : 0;
-    i64 q = t->pptr[i + 1] - t->pptr[i];
     if (q == 0) return;
     para_pred(t, i, f, q, p[2]);
-    for (int a = 0; a < 3; a++) p[1][a] = floor_div((i128)p[0][a] + p[2][a] + 1, 2);
+    for (int a = 0; a < 3; a++) p[1][a] = (p[0][a] + p[2][a] + 1) >> 1; /* floor((pm + pp + 1) / 2) */
 }
-
-static inline i64 floor_div64(i64 n, i64 d) { /* d > 0 */
-    i64 q = n / d;
-    return q - ((n % d != 0) & (n < 0));
-}
-
-/* Above these counts a vertex's sums may pass 63 bits (decoded values are capped at 2^50; a
- * parallelogram term is at most 3 * 2^51 for motions): the 128-bit path takes over. */
-#define FAST_MEAN 1024
-#define FAST_PARA 256
 
 /* The prediction of weight w only (the chunk loop's hot path; equal to predict_all's p[w]; weight
  * 3 predicts 0, for fields with no spatial correlation) and the context bucket of each axis from
@@ -124,17 +142,7 @@ static inline void predict_w(const Tables *t, Py_ssize_t i, const i64 *f, const 
     }
     if (!use_para) return;
     i64 pp[3];
-    if (fast) {
-        i64 sp[3] = {0, 0, 0};
-        for (int32_t j = t->pptr[i]; j < t->pptr[i + 1]; j++) {
-            const int32_t *abo = t->pidx + 3 * (Py_ssize_t)j;
-            const i64 *A = f + 3 * (Py_ssize_t)abo[0], *B = f + 3 * (Py_ssize_t)abo[1], *O = f + 3 * (Py_ssize_t)abo[2];
-            sp[0] += A[0] + B[0] - O[0], sp[1] += A[1] + B[1] - O[1], sp[2] += A[2] + B[2] - O[2];
-        }
-        for (int a = 0; a < 3; a++) pp[a] = floor_div64(2 * sp[a] + q, 2 * q);
-    } else {
-        para_pred(t, i, f, q, pp);
-    }
+    para_pred(t, i, f, q, pp);
     /* floor((pm + pp + 1) / 2) as an arithmetic shift: both terms are below 2^53 */
     for (int a = 0; a < 3; a++) pred[a] = w == 2 ? pp[a] : (pred[a] + pp[a] + 1) >> 1;
 }
