@@ -5,7 +5,8 @@ coding (vcm.codec.topology_section: ``reference``, ``xz``, ``v2``; ``chosen`` is
 carry), zstd -19 of the raw int32 cells (the zstd command line tool, when installed) and, as
 context only, DracoPy's whole-mesh size of frame 0 at quantisation 11 (positions included;
 Draco reorders vertices). ``--large N`` adds a mesh of N copies of elephant-poses (2.03M
-triangles at N = 24) for the encode / decode times.
+triangles at N = 24) for the encode / decode times. ``--orders``: how the meshes list their
+cells (facets shared with earlier cells, reuse distances, vertex numbering).
 
 Fuzz (``--fuzz N``): N inputs made from real sections (random truncations, bit flips, byte
 overwrites, count fields set to edge values, random bytes behind a valid head) and well-formed
@@ -130,6 +131,28 @@ def table(large: int) -> None:
         print(f"| {name} | {topo.kind.value} | {topo.n_cells} | {bpc(sizes['v2'])} | {bpc(sizes['reference'])} "
               f"| {bpc(sizes['xz'])} | {bpc(len(chosen))} | {bpc(z)} | {ratio} | {draco} "
               f"| {t1 - t0:.2f} | {t3 - t2:.3f} |", flush=True)
+
+
+def orders() -> None:
+    """How the shared meshes list their cells (what the reference coding exploits)."""
+    print(f"# cell orders; {datetime.date.today()}")
+    print("| mesh | cells | shares a facet with an earlier cell | ... with the previous cell | "
+          "median corners back to a vertex's previous use | new vertex = previous new + 1 |")
+    print("|---|---|---|---|---|---|")
+    for name, (topo, _) in load_meshes(with_positions=False).items():
+        flat = topo.cells.reshape(-1).astype(np.int64)
+        facets = cc.FACETS.get(topo.kind)
+        if facets is not None:
+            d = cc._facet_matches(flat.reshape(topo.n_cells, -1), facets)[0]
+            shared, previous = f"{np.mean(d > 0):.2f}", f"{np.mean(d == 1):.2f}"
+        else:
+            shared = previous = "-"
+        prev = cc._previous_occurrence(flat)
+        back = np.flatnonzero(prev >= 0)
+        first = flat[prev < 0]
+        step = np.mean(first[1:] == first[:-1] + 1) if first.size > 1 else 0.0
+        print(f"| {name} | {topo.n_cells} | {shared} | {previous} | {np.median(back - prev[back]):.0f} "
+              f"| {step:.2f} |", flush=True)
 
 
 # ------------------------------------------------------------------------------ fuzz
@@ -257,10 +280,19 @@ def _alarm(signum, frame):  # noqa: ARG001 - signal handler signature
     raise Hang
 
 
-def fuzz(inputs: int, seed: int = 0, time_limit: float = 5.0) -> dict[str, Tally]:
-    """Decode ``inputs`` mutated sections; tallies per mutation kind."""
+REAL_SEEDS = ("elastic-cow", "chicken-crossing", "lowpoly-cat-run", "warp-cloth-bunny", "ipc-torus",
+              "ipc-bar-2523")
+
+
+def fuzz(inputs: int, seed: int = 0, time_limit: float = 5.0, real: bool = False) -> dict[str, Tally]:
+    """Decode ``inputs`` mutated sections (of the small synthetic meshes, and with ``real`` of
+    the smaller shared meshes too); tallies per mutation kind."""
     rng = random.Random(seed)
-    seeds = [(t, p) for t in fuzz_seeds() for p in encode_topology_methods(t).values()]
+    topologies = fuzz_seeds()
+    if real:
+        meshes = load_meshes(with_positions=False)
+        topologies += [meshes[name][0] for name in REAL_SEEDS if name in meshes]
+    seeds = [(t, p) for t in topologies for p in encode_topology_methods(t).values()]
     tallies: dict[str, Tally] = {}
     use_alarm = hasattr(signal, "SIGALRM")
     if use_alarm:
@@ -296,12 +328,18 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--fuzz", type=int, default=0, metavar="N", help="fuzz N inputs instead of the table")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--real", action="store_true", help="fuzz sections of small shared meshes too")
     ap.add_argument("--large", type=int, default=0, metavar="N", help="add N tiled copies of elephant-poses")
+    ap.add_argument("--orders", action="store_true", help="how the meshes order their cells, instead")
     args = ap.parse_args()
+    if args.orders:
+        orders()
+        return 0
     if args.fuzz:
         t0 = time.perf_counter()
-        tallies = fuzz(args.fuzz, args.seed)
-        print(f"# fuzz {args.fuzz} inputs, seed {args.seed}, {time.perf_counter() - t0:.1f} s, "
+        tallies = fuzz(args.fuzz, args.seed, real=args.real)
+        what = ", real seeds" if args.real else ""
+        print(f"# fuzz {args.fuzz} inputs, seed {args.seed}{what}, {time.perf_counter() - t0:.1f} s, "
               f"{datetime.date.today()}, load {os.getloadavg()[0]:.1f}")
         bad = 0
         for kind, t in sorted(tallies.items()):
