@@ -61,7 +61,7 @@ def _classes(q_prev: np.ndarray | None, shape: tuple[int, ...]) -> np.ndarray:
 
 def residual_step(x: np.ndarray, rec: np.ndarray, max_error: float) -> float:
     """Grid step just under 2E, leaving room for the float32 rounding of the output."""
-    m = float(max(np.abs(x).max(initial=0.0), np.abs(rec).max(initial=0.0))) + 2 * max_error
+    m = max(_abs_max(x), _abs_max(rec)) + 2 * max_error
     ulp = float(np.spacing(np.float32(m)))
     if max_error <= 4 * ulp:
         raise InputError(
@@ -69,6 +69,11 @@ def residual_step(x: np.ndarray, rec: np.ndarray, max_error: float) -> float:
             f"(resolution {ulp:.3g})"
         )
     return 2.0 * (max_error - ulp)
+
+
+def _abs_max(a: np.ndarray) -> float:
+    """max |a| without an |a| temporary (0 for an empty array)."""
+    return float(max(a.max(), -a.min())) if a.size else 0.0
 
 
 def apply(rec: np.ndarray, q: np.ndarray, s: float) -> np.ndarray:
@@ -80,9 +85,19 @@ def quantise_residual(x: np.ndarray, rec: np.ndarray, max_error: float) -> tuple
     """Indices q, the step, and the decoded output; guarantees ``|out - x| <= E`` everywhere."""
     x64 = x.astype(np.float64)
     s = residual_step(x, rec, max_error)
-    q = np.rint((x64 - rec.astype(np.float64)) / s).astype(np.int64)
-    out = apply(rec, q, s)
-    bad = np.abs(out.astype(np.float64) - x64) > max_error
+    # In place, the same IEEE operations as rint((x64 - rec64) / s) and apply(): fewer passes.
+    rec64 = rec.astype(np.float64)
+    d = np.subtract(x64, rec64)
+    d /= s
+    np.rint(d, out=d)
+    q = d.astype(np.int64)
+    d *= s
+    d += rec64
+    out = d.astype(np.float32)
+    d[...] = out
+    d -= x64
+    np.abs(d, out=d)
+    bad = d > max_error
     for delta in (-1, 1):
         if not bad.any():
             break
@@ -189,10 +204,26 @@ def ordered_to_float(u: np.ndarray) -> np.ndarray:
     return b.view(np.float32)
 
 
-def _sample(y: np.ndarray) -> np.ndarray:
-    if len(y) > _CHOICE_FRAMES:
-        return y[np.linspace(0, len(y) - 1, _CHOICE_FRAMES).round().astype(int)]
-    return y
+def _sample_frames(n: int) -> np.ndarray:
+    """Up to :data:`_CHOICE_FRAMES` frame indices spread over ``range(n)``."""
+    if n > _CHOICE_FRAMES:
+        return np.linspace(0, n - 1, _CHOICE_FRAMES).round().astype(int)
+    return np.arange(n)
+
+
+_TEMPORAL_COEF = {1: (1, -1), 2: (1, -2, 1), 3: (1, -3, 3, -1)}
+
+
+def _temporal_rows(q: np.ndarray, tmode: int, frames: np.ndarray) -> np.ndarray:
+    """``predict(q, tmode)[frames]`` for frames >= 1, computed for those frames only."""
+    rows = np.empty((len(frames),) + q.shape[1:], np.int64)
+    for i, t in enumerate(frames):
+        coef = _TEMPORAL_COEF[min(tmode, int(t))]
+        acc = q[t].astype(np.int64)
+        for k in range(1, len(coef)):
+            acc = acc + coef[k] * q[t - k].astype(np.int64)
+        rows[i] = acc
+    return rows
 
 
 def _best(costs: tuple[int, ...]) -> int:
@@ -204,19 +235,18 @@ def _plan_grid(q: np.ndarray, tables: kernels.KernelTables) -> tuple[int, int, i
     returns them with the temporally differenced field."""
     n = len(q)
     options = KERNEL_TEMPORAL if n > 3 else (PRED_DELTA, PRED_ORDER2) if n > 2 else (PRED_DELTA,)
-    best = None
-    for tmode in options:
-        y = predict(q, tmode)
-        if n > 1:
-            c = kernels.grid_cost(_sample(y[1:]), tables)
+    best = (None, PRED_DELTA, 0)
+    if n > 1:
+        frames = _sample_frames(n - 1) + 1
+        for tmode in options:
+            c = kernels.grid_cost(_temporal_rows(q, tmode, frames), tables)
             key = (min(c), tmode)
-            if best is None or key < best[0]:
-                best = (key, tmode, _best(c), y)
-        else:
-            best = ((0, tmode), tmode, 0, y)
-    _, tmode, w1, y = best
+            if best[0] is None or key < best[0]:
+                best = (key, tmode, _best(c))
+    _, tmode, w1 = best
+    y = predict(q, tmode)
     w0 = _best(kernels.grid_cost(y[:1], tables))
-    if np.abs(y).max(initial=0) >= _KERNEL_MAX_INDEX:
+    if _abs_max(y) >= _KERNEL_MAX_INDEX:
         raise InputError("residual indices out of range (the bound is too small for these coordinates)")
     return tmode, w0, w1, y
 
@@ -243,7 +273,8 @@ def _loop_code(x: np.ndarray, rec: np.ndarray, s: float, tables: kernels.KernelT
                w0: int, w1: int) -> tuple[bytes, np.ndarray]:
     fine = 1 << LOOP_FINE_LOG2
     unit = s / fine
-    target = (x.astype(np.float64) - rec.astype(np.float64)) / unit
+    target = np.subtract(x, rec, dtype=np.float64)
+    target /= unit
     data, xh = _kernel_call(kernels.encode_loop, target, tables, fine, w0, w1, encoder=True)
     blob = struct.pack("<BdBBBI", RES_KLOOP, s, LOOP_FINE_LOG2, w0, w1, len(data)) + data
     return blob, apply(rec, xh, unit)
@@ -265,7 +296,7 @@ def _encode_kernel(x: np.ndarray, rec: np.ndarray, max_error: float, traversal: 
     def loop(a: int = 0, b: int | None = None) -> tuple[int, bytes, np.ndarray] | None:
         blob, lout = _loop_code(x[a:b], rec[a:b], s, tables, w0, w1)
         # None where float32 rounding would break the bound (then grid-first is used).
-        within = np.abs(lout.astype(np.float64) - x[a:b]).max(initial=0.0) <= max_error
+        within = _abs_max(np.subtract(lout, x[a:b], dtype=np.float64)) <= max_error
         return (RES_KLOOP, blob, lout) if within else None
 
     if spatial_coding == "grid-first":
