@@ -28,6 +28,8 @@ def main() -> None:
       vcm info seq/*.obj                  # counts, topology hash, bounding box
       vcm compress seq/*.obj -o seq.vcm   # no model needed: within Draco 11-bit's error
       vcm decompress seq.vcm -o out/      # the stream holds the mesh
+      vcm decompress seq.vcm -o out/ --frames 10:20   # frame_00011.obj ... frame_00020.obj
+      vcm compress seq/*.obj -o seq.vcm --lossless    # every float32 bit back
       vcm train seq/*.obj -o seq.vcmm     # an autoencoder (or --pca K) for this topology
       vcm compress seq/*.obj -m seq.vcmm -o seq.vcm --max-error 0.01%
       vcm bench seq/*.obj -m seq.vcmm     # rate-distortion vs Draco, SZ3, ZFP, PCA, delta
