@@ -60,6 +60,7 @@ def test_first_frame_and_name_pattern(stream: Path, tmp_path: Path) -> None:
     ("shot_{frame}.npz", "per-frame extension"),
     ("shot_{frame}_{take}.obj", "no other field"),
     ("shot_{frame.real}.obj", "{frame}"),
+    ("shot_{frame:0999999999d}.obj", "at most 255"),
 ])
 def test_bad_name_patterns_are_one_error_and_no_output(stream: Path, tmp_path: Path, name: str,
                                                        needle: str) -> None:

@@ -92,6 +92,8 @@ def frame_set(names: Sequence[str], fmt: FrameFormat, first: MeshData, loader: F
                         attributes=attrs, name=display or names[0])
 
 
+#: Longest file name a pattern may give (what common file systems store).
+_MAX_NAME = 255
 #: Largest frame number a file name may carry (``--first-frame`` plus the frame count).
 MAX_FRAME_NUMBER = 10**9
 
@@ -103,16 +105,21 @@ def check_frame_pattern(pattern: str) -> None:
     if not pattern or os.sep in pattern or "/" in pattern or pattern in (".", ".."):
         raise InputError(f"{bad} must be a file name without a folder, e.g. 'shot_{{frame:04d}}.obj'")
     try:
-        fields = [f for _, f, _, _ in string.Formatter().parse(pattern) if f is not None]
+        fields = [(f, spec or "") for _, f, spec, _ in string.Formatter().parse(pattern) if f is not None]
     except ValueError as err:
         raise InputError(f"{bad}: {err}") from None
-    if not fields or any(f != "frame" for f in fields):
+    if not fields or any(f != "frame" for f, _ in fields):
         raise InputError(f"{bad} needs the frame number as {{frame}} (e.g. {{frame:04d}}) and no "
                          "other field")
+    # A width is checked before anything is formatted: {frame:999999999d} would be a 1 GB name.
+    if any(int(n) > _MAX_NAME for _, spec in fields for n in re.findall(r"\d+", spec)):
+        raise InputError(f"{bad}: a file name is at most {_MAX_NAME} characters")
     try:
-        pattern.format(frame=1)
+        name = pattern.format(frame=1)
     except (ValueError, TypeError) as err:
         raise InputError(f"{bad}: {err}") from None
+    if len(name) > _MAX_NAME:
+        raise InputError(f"{bad}: a file name is at most {_MAX_NAME} characters")
 
 
 _NUMBERED = re.compile(r"(\d+)\.[A-Za-z0-9]+\]?$")
