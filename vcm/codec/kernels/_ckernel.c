@@ -74,7 +74,7 @@ static inline void para_pred(const Tables *t, Py_ssize_t i, const i64 *f, i64 q,
 static inline void predict_all(const Tables *t, Py_ssize_t i, const i64 *f, i64 p[4][3]) {
     int32_t m0 = t->mptr[i], m1 = t->mptr[i + 1];
     i64 c = m1 - m0, q = t->pptr[i + 1] - t->pptr[i];
-    if (c <= FAST_MEAN && q <= FAST_PARA) {
+    if (c <= FAST_MEAN) {
         i64 sm[3] = {0, 0, 0};
         for (int32_t j = m0; j < m1; j++) {
             const i64 *g = f + 3 * (Py_ssize_t)t->midx[j];
@@ -103,7 +103,7 @@ static inline void predict_w(const Tables *t, Py_ssize_t i, const i64 *f, const 
     i64 c = m1 - m0, q = t->pptr[i + 1] - t->pptr[i];
     int use_para = (w == 1 || w == 2) && q > 0;
     int need_mean = w == 0 || w == 1 || (w == 2 && q == 0);
-    int fast = c <= FAST_MEAN && q <= FAST_PARA;
+    int fast = c <= FAST_MEAN; /* para_pred picks its own path */
     i64 sa[3] = {0, 0, 0}, sm[3] = {0, 0, 0};
     if (need_mean && fast) {
         for (int32_t j = m0; j < m1; j++) {
@@ -118,9 +118,12 @@ static inline void predict_w(const Tables *t, Py_ssize_t i, const i64 *f, const 
         }
     }
     if (need_mean && !fast) {
-        i64 pm[4][3];
-        predict_all(t, i, f, pm);
-        sm[0] = pm[0][0], sm[1] = pm[0][1], sm[2] = pm[0][2];
+        i128 wide[3] = {0, 0, 0};
+        for (int32_t j = m0; j < m1; j++) {
+            const i64 *g = f + 3 * (Py_ssize_t)t->midx[j];
+            wide[0] += g[0], wide[1] += g[1], wide[2] += g[2];
+        }
+        for (int a = 0; a < 3; a++) sm[a] = floor_div(2 * wide[a] + c, 2 * (i128)c);
     }
     for (int a = 0; a < 3; a++) {
         if (c == 0) {
