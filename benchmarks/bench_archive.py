@@ -120,6 +120,10 @@ def matched(make, positions, bound: float, measure: bool = True) -> tuple[int | 
 #: shared data and written as NPZ caches (float32 positions + faces) before anything is timed.
 SOURCES = {"horse-gallop": "horse-gallop/frames.tar.xz", "samba": "samba/frames.tar.xz",
            "dance": "dance/frames.tar.xz", "elephant-poses": "elephant-poses/frames.tar.xz"}
+#: Other sets ``--sets`` may name (e.g. with ``--shots``).
+MORE_SOURCES = {"chicken-crossing": "chicken-crossing/frames.tar.xz",
+                "elastic-cow": "elastic-cow/frames.tar.xz",
+                "warp-cloth-bunny": "warp-cloth-bunny/cloth_euler_300.npz"}
 
 
 def npz_caches(out: str, names: list[str], shots: int = 1) -> list[str]:
@@ -135,7 +139,7 @@ def npz_caches(out: str, names: list[str], shots: int = 1) -> list[str]:
         for k in parts:
             path = os.path.join(out, f"{name}.npz" if shots == 1 else f"{name}-shot{k:02d}.npz")
             if not os.path.exists(path):
-                seq = seq or read_sequence(str(DATA / SOURCES.get(name, name)))
+                seq = seq or read_sequence(str(DATA / {**SOURCES, **MORE_SOURCES}.get(name, name)))
                 pos = np.array_split(seq.positions, shots)[k]
                 np.savez(path, positions=pos, faces=seq.topology.cells.reshape(-1, 3))
             paths.append(path)
@@ -189,7 +193,7 @@ def compare(args: argparse.Namespace) -> None:
         plain["rss"] = max(plain["rss"], rss)
         seq = read_sequence(src)
         pos = np.asarray(seq.positions, np.float32)
-        sz3 = len(SZ3Codec(e["max_error_bound"], layouts=("TV3",), options=("LORENZO_REG",)).compress(pos))
+        sz3 = len(SZ3Codec(e["max_error_bound"], layouts=("[T,V,3]",), options=("LORENZO_REG",)).compress(pos))
         dbits, dbytes = matched(lambda b, t=seq.topology: DracoCodec.for_topology(t, bits=b), pos,
                                 e["max_error_bound"], measure=False)
         base["sz3"] += sz3

@@ -49,7 +49,8 @@ PCA_FIT_FRAMES = 64
 #: Frames of the trial chunk a candidate model is coded on (with the codec's step search, once
 #: per candidate step: the main cost of trying a model), and without a model for the ratio.
 TRIAL_FRAMES = 16
-#: Frames of the trial the latent step is searched on (then used for all of it).
+#: Frames of the trial the latent step is searched on (then used for the trial and for every
+#: cache of the topology).
 STEP_SEARCH_FRAMES = 4
 #: Floor on the bytes a 12-bit zlib-coded PCA basis value costs (measured 1.2-1.5 bytes on the
 #: shared sets; the floor errs on the side of trying a fit).
@@ -118,27 +119,29 @@ def measure_stream(path: str | os.PathLike[str]) -> StreamSizes:
                        trial_first=(n - count) // 2, trial_frames=count)
 
 
-def trial_chunk_bytes(frames: np.ndarray, topology: Topology, model: Any | None, bound: float,
-                      frame_rate: float | None = None, threads: int | None = None) -> int:
-    """Bytes of ``frames`` coded as one chunk (in memory) with ``model`` (a bundle) or none.
+def trial_step(frames: np.ndarray, topology: Topology, model: Any, bound: float,
+               frame_rate: float | None = None, threads: int | None = None) -> float | None:
+    """The latent step the codec's search picks for ``model`` on the first
+    :data:`STEP_SEARCH_FRAMES` of ``frames`` (it codes the sample once per candidate step,
+    about 13 times: on 4 frames that is cheap)."""
+    head = frames[:STEP_SEARCH_FRAMES]
+    probe = io.BytesIO()
+    compress(head, BundleModel(model), probe, _codec_params(bound, frame_rate, len(head), threads),
+             topology=topology)
+    steps = np.asarray(open_stream(probe.getvalue()).header.step, np.float64).reshape(-1)
+    return float(steps[0]) if steps.size else None
 
-    With a model the codec searches the latent step by coding the sample once per candidate
-    (about 13 times); here the step is searched on the first :data:`STEP_SEARCH_FRAMES` frames
-    only and then used for all of them, which costs a quarter as much."""
-    latent_model = None if model is None else BundleModel(model)
-    step = None
-    if latent_model is not None and len(frames) > STEP_SEARCH_FRAMES:
-        head = frames[:STEP_SEARCH_FRAMES]
-        probe = io.BytesIO()
-        compress(head, latent_model, probe, _codec_params(bound, frame_rate, len(head), threads),
-                 topology=topology)
-        steps = np.asarray(open_stream(probe.getvalue()).header.step, np.float64)
-        step = float(steps.reshape(-1)[0]) if steps.size else None
+
+def trial_chunk_bytes(frames: np.ndarray, topology: Topology, model: Any | None, bound: float,
+                      frame_rate: float | None = None, threads: int | None = None,
+                      step: float | None = None) -> int:
+    """Bytes of ``frames`` coded as one chunk (in memory) with ``model`` (a bundle) or none,
+    at latent ``step`` (None: the codec searches it)."""
     buf = io.BytesIO()
     params = _codec_params(bound, frame_rate, len(frames), threads)
     if step is not None:
         params = dataclasses.replace(params, step=step)
-    compress(frames, latent_model, buf, params, topology=topology)
+    compress(frames, None if model is None else BundleModel(model), buf, params, topology=topology)
     stream = open_stream(buf.getvalue())
     return int(sum(e.size for e in stream.chunk_index))
 
@@ -188,6 +191,9 @@ class ModelChoice:
     model: Any | None
     estimates: list[Estimate] = field(default_factory=list)
     seconds_training: float | None = None
+    #: The latent step the trial found for the model: the caches are coded with it, so that
+    #: each is not searched again (None: let the codec search).
+    step: float | None = None
 
     def summary(self) -> str:
         """One line: every estimate, then the choice."""
@@ -279,13 +285,18 @@ def choose_model(topology: Topology, counts: Sequence[int],
     best_kind, best_total, best_model = "none", none_total, None
     trial_none: list[int] = []
 
+    steps: dict[int, float | None] = {}
+
     def total_with(model: Any) -> tuple[float, int]:
         # The ratio of the trial frames' chunk bytes with the model to those without one
-        # (coded here once, on the same frames and chunk length) scales the payload.
+        # (coded here once, on the same frames and chunk length) scales the payload. The
+        # step found for the model is kept: the caches are coded with it (no search each).
         if not trial_none:
             trial_none.append(trial_chunk_bytes(trial, topology, None, bound, frame_rate, threads))
         model_bytes = len(model.decoder_only_bytes())
-        ratio = trial_chunk_bytes(trial, topology, model, bound, frame_rate, threads) / max(trial_none[0], 1)
+        step = steps[id(model)] = trial_step(trial, topology, model, bound, frame_rate, threads)
+        coded = trial_chunk_bytes(trial, topology, model, bound, frame_rate, threads, step)
+        ratio = coded / max(trial_none[0], 1)
         return sum(sizes.model_bytes(f, ratio) for f in counts) + model_bytes, model_bytes
 
     # PCA
@@ -348,7 +359,8 @@ def choose_model(topology: Topology, counts: Sequence[int],
             best_kind, best_total, best_model = "ae", total, bundle
     else:
         estimates.append(_not_tried("ae", "decoder", floor, model_kind))
-    return ModelChoice(best_kind, best_model, estimates, seconds)
+    step = steps.get(id(best_model)) if best_model is not None else None
+    return ModelChoice(best_kind, best_model, estimates, seconds, step)
 
 
 def _not_tried(kind: str, what: str, floor: int, model_kind: str) -> Estimate:

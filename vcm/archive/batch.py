@@ -132,6 +132,10 @@ def archive(sources: Sequence[str], directory: str | os.PathLike[str], *,
         raise InputError(f"threads must be at least 1, got {threads}")
     if lossless and max_error is not None:
         raise InputError("lossless means no error bound: give max_error or lossless, not both")
+    if lossless and (models or model_kind in ("pca", "ae")):
+        raise InputError("lossless streams are coded without a model: drop -m / --model-kind")
+    if lossless:
+        model_kind = "none"
     if lossless and not lossless_supported():
         raise InputError("lossless archiving needs lossless streams, which this vcm's codec does "
                          "not write yet")
@@ -341,13 +345,13 @@ class _Batch:
             return
 
         def submit_caches(topo: str, encoder: str | None, model_rel: str,
-                          members: list[str]) -> None:
+                          members: list[str], step: float | None = None) -> None:
             if model_rel:
                 self.model_files[topo] = self.result.models[topo] = model_rel
             for src in members:
                 pool.submit("compress", ("compress", src), tasks.compress_cache, src, names[src],
                             topo, encoder, model_rel, self.signatures[src], self.directory,
-                            settings)
+                            settings, step)
 
         def submit_choice(topo: str, members: list[str]) -> None:
             # The largest cache first: it is coded without a model, as the measurement.
@@ -405,7 +409,8 @@ class _Batch:
             self.model_files[key] = res["model"]
             self.save()  # the model is recorded before any of its streams
             # The largest cache's model-free stream is replaced once its new one is verified.
-            submit_caches(key, os.path.join(self.directory, res["encoder"]), res["model"], members)
+            submit_caches(key, os.path.join(self.directory, res["encoder"]), res["model"], members,
+                          res.get("step"))
         self.save()
         self._finish(groups)
 

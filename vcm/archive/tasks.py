@@ -168,6 +168,7 @@ def choose_model_task(topology_hash: str, members: Sequence[tuple[str, str, list
         out: dict[str, Any] = {"ok": True, "kind": choice.kind, "model": None, "encoder": None,
                                "estimates": [e.to_dict() for e in choice.estimates],
                                "summary": choice.summary(), "entry": first["entry"],
+                               "step": choice.step,
                                "seconds": choice.seconds_training, "log": lines}
         if choice.model is not None:
             bundle = choice.model
@@ -219,27 +220,30 @@ def _optional(fn: Callable[..., Any], **kwargs: Any) -> dict[str, Any]:
 
 
 def compress_stream(seq: MeshSequence, bundle: Any | None, path: str, bound: float,
-                    settings: Settings) -> Any:
+                    settings: Settings, step: float | None = None) -> Any:
     """The one call into compression (through :mod:`vcm.pipeline`, as `vcm compress` does): an
     error-bounded stream of ``seq`` at ``path`` (lossless when ``bound`` is 0), with ``bundle``
-    or no model; returns the codec's report (``bpvf``, ``mean_error``)."""
+    or no model, at latent ``step`` (None: the codec searches it); returns the codec's report
+    (``bpvf``, ``mean_error``)."""
     extra = _optional(compress_sequence, threads=settings.threads, lossless=settings.lossless)
     if settings.lossless and "lossless" not in extra:
         raise InputError("lossless archiving needs a codec with lossless streams (not in this vcm)")
     return compress_sequence(seq, path, model=bundle, model_kind="none",
                              max_error=None if settings.lossless else float(bound),
-                             chunk_frames=CHUNK,
+                             step=step if bundle is not None else None, chunk_frames=CHUNK,
                              embed_model=settings.embed_model and bundle is not None,
                              **extra).report
 
 
 def compress_cache(source: str, name: str, topology_hash: str, encoder_path: str | None,
                    model_rel: str, signature: list[int], directory: str, settings: Settings,
+                   step: float | None = None,
                    log: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Compress one cache into ``directory/<name>.vcm`` with the bundle at ``encoder_path``
-    (None: no model), decode it again and compare with the source; the result's ``entry`` is
-    the manifest row. The stream is written under a temporary name and takes its place only
-    once verified, so an older verified stream is never replaced by a bad one."""
+    (None: no model) at latent ``step`` (None: searched), decode it again and compare with the
+    source; the result's ``entry`` is the manifest row. The stream is written under a
+    temporary name and takes its place only once verified, so an older verified stream is
+    never replaced by a bad one."""
     say, lines = _collector(log)
     stream_rel = f"{name}.vcm"
     final = os.path.join(directory, stream_rel)
@@ -255,7 +259,7 @@ def compress_cache(source: str, name: str, topology_hash: str, encoder_path: str
         say(f"{name}: {seq.n_frames} frames x {seq.n_vertices} vertices, "
             + ("lossless" if settings.lossless else f"bound {bound:.4g}")
             + (f", model {model_rel}" if model_rel else ", no model"))
-        report = compress_stream(seq, bundle, tmp, bound, settings)
+        report = compress_stream(seq, bundle, tmp, bound, settings, step)
         t1 = time.perf_counter()
         worst = verify_stream(tmp, bundle, seq, threads=settings.threads)
         if not worst <= bound * (1 + 1e-6):
