@@ -186,3 +186,18 @@ def test_shared_meshes_beat_the_old_coding_and_zstd(shared_data):
             assert len(chosen) <= z, name
         if topo.kind is CellKind.TRIANGLE and name in ("dance", "horse-gallop", "elephant-poses", "face-poses"):
             assert 8 * len(chosen) / topo.n_cells < 12.0, name  # measured 1.2-11.5 (docs/format-topology.md)
+
+
+def test_the_large_mesh_choice_shortcut_round_trips(monkeypatch):
+    monkeypatch.setattr(cc, "FAST_CHOICE_ITEMS", 0)  # what meshes over 2**20 corners take
+    for name in ("grid triangles", "tetrahedra", "polygons", "random triangles"):
+        _round_trip(_meshes()[name])
+
+
+def test_copies_before_the_first_item_are_refused():
+    t = Topology(3, CellKind.EDGE, np.array([[0, 1]]))
+    head = bytes([ts.NEW_LAYOUT | CellKind.EDGE.code, ts.METHOD_REFERENCE]) + struct.pack("<III", 3, 1, 2)
+    # both modes "copy the item 1 back": the first corner has none
+    body = bytes([cc.LAYOUT_SEPARATE]) + _const(0) + bytes([0]) * 4 + struct.pack("<I", 0)
+    with pytest.raises(StreamError, match="copies an item before the first"):
+        decode_topology(head + body, 3, t.hash_bytes(), "x")

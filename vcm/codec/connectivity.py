@@ -60,6 +60,8 @@ _EXACT = 16
 _N_BUCKET_SYMBOLS = _EXACT + 2 * (32 - 5) + 2
 #: Refinements of the per-item coding choice (each re-estimates the symbol frequencies).
 ROUNDS = 2
+#: Above this many uncovered corners the encoder weighs only the best near candidate of each.
+FAST_CHOICE_ITEMS = 1 << 20
 #: Most pointer-jumping rounds: chains are shorter than 2**27 corners (docs/security.md caps).
 _MAX_ROUNDS = 40
 
@@ -268,19 +270,17 @@ def _attach_choice(d: np.ndarray) -> tuple[np.ndarray, list[tuple[np.ndarray, np
     attached = d > 0
     target = np.arange(n, dtype=np.int64) - d
     options = [(~attached, np.zeros(n, np.int64), 0), (attached, np.maximum(d - 1, 0), 1)]
+    z = np.zeros((WINDOW, n), np.int64)
+    usable = np.zeros((WINDOW, n), bool)
     for k in range(1, WINDOW + 1):
-        ok = attached.copy()
-        ok[:k] = False
-        ok[k:] &= attached[:-k]
-        z = np.zeros(n, np.int64)
-        z[k:] = _zigzag(target[k:] - target[:-k])
-        options.append((ok, z, 2))
+        usable[k - 1, k:] = attached[k:] & attached[:-k]
+        z[k - 1, k:] = _zigzag(target[k:] - target[:-k])
+    options += [(usable[k], z[k], 2) for k in range(WINDOW)]
     choice = _choose(options, np.zeros(n, np.int64), 1)
     explicit, chained = choice == ATTACH_EXPLICIT, choice > ATTACH_EXPLICIT
-    z = np.stack([o[1] for o in options[2:]], 1)
     return choice, [
         (d[explicit] - 1, None, 1),
-        (z[np.flatnonzero(chained), choice[chained] - ATTACH_EXPLICIT - 1], None, 1),
+        (z[choice[chained] - ATTACH_EXPLICIT - 1, np.flatnonzero(chained)], None, 1),
     ]
 
 
@@ -336,19 +336,27 @@ def _encode_body(topology: Topology) -> bytes:
     anchor = _anchors(attached, first_shared, start, cell_of, j, unc)
     anchored_z = _zigzag(val - np.where(anchor >= 0, flat[np.maximum(anchor, 0)], 0))
     options = [(seen, ref_dist, 0), (~seen, guess, 1), (np.ones(unc.size, bool), anchored_z, 2)]
-    for k in range(1, WINDOW + 1):
-        options.append((unc >= k, _zigzag(val - flat[np.maximum(unc - k, 0)]), 3))
+    near_z = np.stack([_zigzag(val - flat[np.maximum(unc - k, 0)]) for k in range(1, WINDOW + 1)])
+    usable = unc[None, :] >= np.arange(1, WINDOW + 1)[:, None]
     ctx = _corner_ctx(attached[cell_of[unc]], j[unc])
-    mode = _choose(options, ctx, 4)
+    if unc.size <= FAST_CHOICE_ITEMS:
+        options += [(usable[k], near_z[k], 3) for k in range(WINDOW)]
+        mode = _choose(options, ctx, 4)
+    else:
+        # large meshes: only each corner's smallest near difference enters the choice (about
+        # twice as fast, a few per cent larger)
+        best_k = np.argmin(np.where(usable, near_z, np.iinfo(np.int64).max), axis=0)
+        options.append((usable[0], near_z[best_k, np.arange(unc.size)], 3))
+        mode = _choose(options, ctx, 4)
+        mode = np.where(mode == MODE_NEAR, MODE_NEAR + best_k, mode)
     is_ref, is_next, is_anc, is_near = (mode == MODE_REFERENCE, mode == MODE_NEXT, mode == MODE_ANCHORED,
                                          mode >= MODE_NEAR)
     next_val = val[is_next]
-    near = np.stack([o[1] for o in options[3:]], 1)
     streams += [
         (ref_dist[is_ref], ctx[is_ref], 4),
         (_zigzag(next_val - np.r_[0, next_val[:-1] + 1]), attached[cell_of[unc[is_next]]], 2),
         (anchored_z[is_anc], ctx[is_anc], 4),
-        (near[np.flatnonzero(is_near), mode[is_near] - MODE_NEAR], ctx[is_near], 4),
+        (near_z[mode[is_near] - MODE_NEAR, np.flatnonzero(is_near)], ctx[is_near], 4),
     ]
     values = _Body()
     for x, c, n_ctx in streams:
