@@ -22,7 +22,7 @@ setup(
         Extension(
             "vcm.codec.kernels._ckernel",
             sources=[os.path.join("vcm", "codec", "kernels", "_ckernel.c")],
-            depends=[os.path.join("vcm", "codec", "kernels", "rangecoder.h")],
+            depends=[os.path.join("vcm", "codec", "kernels", h) for h in ("rangecoder.h", "traversal.h")],
             extra_compile_args=_FLAGS,
             optional=True,
         )

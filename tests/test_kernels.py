@@ -251,12 +251,21 @@ def test_traversal_tables_are_compact_int32_and_cached():
 
 def test_colouring_compiled_equals_reference():
     topo = MESHES["parts"]
-    adj = spatial._adjacency(topo.n_vertices, topo.edges())
-    level = spatial._levels(adj, spatial._seeds(adj))
-    c = kernels.greedy_colours(adj.indptr, adj.indices, level)
+    g = spatial._adjacency(topo.n_vertices, topo.edges())
+    seeds = spatial._seeds(g)
+    level = spatial._levels(g, seeds)
+    c = kernels.greedy_colours(g.ptr, g.idx, level)
     i32 = functools.partial(np.asarray, dtype=np.int32)
-    r = reference.greedy_colours(i32(adj.indptr), i32(adj.indices), i32(level))
+    r = reference.greedy_colours(g.ptr, g.idx, i32(level))
     assert np.array_equal(c, r) and c.max() >= 1
+    assert np.array_equal(kernels.components(g.ptr, g.idx), reference.components(g.ptr, g.idx))
+    assert np.array_equal(kernels.bfs(g.ptr, g.idx, i32(seeds)), reference.bfs(g.ptr, g.idx, i32(seeds)))
+    # the same levels as scipy's breadth-first search (the version-2 definition)
+    from scipy.sparse import csgraph, csr_matrix
+
+    adj = csr_matrix((np.ones(len(g.idx)), g.idx, g.ptr), shape=(g.n, g.n))
+    d = csgraph.shortest_path(adj, unweighted=True, indices=seeds, directed=False)
+    assert np.array_equal(np.atleast_2d(d).min(axis=0), level)
 
 
 def test_version_2_stream_still_decodes(tmp_path, monkeypatch):

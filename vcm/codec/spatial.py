@@ -32,16 +32,18 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass
 from functools import cached_property
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.sparse import csgraph
 
 from vcm.codec import kernels
 from vcm.codec.entropy import METHOD_CATEGORICAL, METHOD_LAPLACE, ByteReader, IntBlockDecoder, encode_ints
 from vcm.codec.kernels import KernelTables
 from vcm.errors import StreamError
 from vcm.formats.topology import CellKind, Topology
+
+if TYPE_CHECKING:  # scipy is imported only by the version-2 paths (decoding needs it not)
+    import scipy.sparse as sp
 
 #: Predictor weights of the parallelogram term, in halves: 0 mean, 1 average, 2 parallelogram.
 WEIGHTS = (0, 1, 2)
@@ -92,12 +94,16 @@ class Traversal:
 
     @cached_property
     def mean(self) -> sp.csr_matrix:
+        import scipy.sparse as sp
+
         t, n = self.tables, self.n_vertices
         rows = self._rows(t.mptr)
         return sp.csr_matrix((np.ones(len(rows), np.int64), (rows, t.midx.astype(np.int64))), shape=(n, n))
 
     @cached_property
     def para(self) -> sp.csr_matrix:
+        import scipy.sparse as sp
+
         t, n = self.tables, self.n_vertices
         v = self._rows(t.pptr)
         abo = t.pidx.astype(np.int64).reshape(-1, 3)
@@ -119,68 +125,63 @@ class Traversal:
         return self._rows_cache
 
 
-def _adjacency(n: int, edges: np.ndarray) -> sp.csr_matrix:
+class _Graph(NamedTuple):
+    """Undirected adjacency in CSR form (int32): the neighbours of v are ``idx[ptr[v]:ptr[v+1]]``."""
+
+    ptr: np.ndarray
+    idx: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return len(self.ptr) - 1
+
+
+def _adjacency(n: int, edges: np.ndarray) -> _Graph:
     e = np.asarray(edges, np.int64).reshape(-1, 2)
     e = e[e[:, 0] != e[:, 1]]
     rows, cols = np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]]
-    a = sp.csr_matrix((np.ones(len(rows), np.int64), (rows, cols)), shape=(n, n))
-    a.data[:] = 1
-    a.sort_indices()
-    return a
+    key = _sorted_unique(rows * max(n, 1) + cols)  # rows sorted, columns sorted inside, no repeats
+    rows, cols = key // max(n, 1), key % max(n, 1)
+    ptr = np.r_[0, np.cumsum(np.bincount(rows, minlength=n))]
+    return _Graph(np.ascontiguousarray(ptr, np.int32), np.ascontiguousarray(cols, np.int32))
 
 
-def _bfs(adj: sp.csr_matrix, sources: np.ndarray) -> np.ndarray:
-    dist = csgraph.shortest_path(adj, unweighted=True, indices=sources, directed=False)
-    return np.atleast_2d(dist).min(axis=0)
+def _bfs(g: _Graph, sources: np.ndarray) -> np.ndarray:
+    """Hop distance to the nearest source (the multi-source breadth-first search, compiled)."""
+    return kernels.bfs(g.ptr, g.idx, np.asarray(sources)).astype(np.int64)
 
 
-def _seeds(adj: sp.csr_matrix) -> np.ndarray:
+def _seeds(g: _Graph) -> np.ndarray:
     """One central vertex per connected component (smallest index among equals)."""
-    n_comp, label = csgraph.connected_components(adj, directed=False)
-    first = np.full(n_comp, adj.shape[0])
-    np.minimum.at(first, label, np.arange(adj.shape[0]))
+    label = kernels.components(g.ptr, g.idx).astype(np.int64)
+    n_comp = int(label.max(initial=-1)) + 1
+    first = np.full(n_comp, g.n)
+    np.minimum.at(first, label, np.arange(g.n))
+    members = np.split(np.argsort(label, kind="stable"), np.cumsum(np.bincount(label, minlength=n_comp))[:-1])
 
     def farthest(dist: np.ndarray) -> np.ndarray:
-        out = np.empty(n_comp, np.int64)
-        for c in range(n_comp):
-            idx = np.flatnonzero(label == c)
-            out[c] = idx[np.argmax(dist[idx])]  # argmax: smallest index among the farthest
-        return out
+        # argmax: smallest index among the farthest (members are ascending)
+        return np.array([idx[np.argmax(dist[idx])] for idx in members], np.int64)
 
     if n_comp > 64:  # many small parts (particles, debris): their first vertex is central enough
         return first
-    d0 = _bfs(adj, first)
+    d0 = _bfs(g, first)
     f = farthest(d0)
-    df = _bfs(adj, f)
-    g = farthest(df)
-    dg = _bfs(adj, g)
+    df = _bfs(g, f)
+    gg = farthest(df)
+    dg = _bfs(g, gg)
     ecc = np.maximum(df, dg)
-    seeds = np.empty(n_comp, np.int64)
-    for c in range(n_comp):
-        idx = np.flatnonzero(label == c)
-        seeds[c] = idx[np.argmin(ecc[idx])]
-    return seeds
+    return np.array([idx[np.argmin(ecc[idx])] for idx in members], np.int64)
 
 
-def _levels(adj: sp.csr_matrix, seeds: np.ndarray) -> np.ndarray:
+def _levels(g: _Graph, seeds: np.ndarray) -> np.ndarray:
     """Breadth-first level of every vertex from the seeds (all components at once)."""
-    n = adj.shape[0]
-    level = np.full(n, -1, np.int64)
-    level[seeds] = 0
-    front = np.asarray(seeds, np.int64)
-    lv = 0
-    while len(front):
-        lv += 1
-        nb = _sorted_unique(adj[front].indices)
-        nb = nb[level[nb] < 0]
-        level[nb] = lv
-        front = nb
-    return level
+    return _bfs(g, seeds)
 
 
-def _colours(adj: sp.csr_matrix, level: np.ndarray) -> np.ndarray:
+def _colours(g: _Graph, level: np.ndarray) -> np.ndarray:
     """Greedy colouring, in vertex order, of the graph restricted to each level (compiled)."""
-    return kernels.greedy_colours(adj.indptr, adj.indices, level).astype(np.int64)
+    return kernels.greedy_colours(g.ptr, g.idx, level).astype(np.int64)
 
 
 def _parallelograms(triangles: np.ndarray, key: np.ndarray, n: int) -> np.ndarray:
@@ -242,9 +243,10 @@ def build_traversal(n_vertices: int, edges: np.ndarray, triangles: np.ndarray | 
     position[order] = np.arange(n)
     # Mean predictor: the neighbours of earlier groups (a group has no inner edges), listed
     # per decoding position.
-    coo = adj.tocoo()
-    causal = group_of[coo.col] < group_of[coo.row]
-    rows, cols = coo.row[causal], coo.col[causal]
+    rows = np.repeat(np.arange(n), np.diff(adj.ptr))
+    cols = adj.idx.astype(np.int64)
+    causal = group_of[cols] < group_of[rows]
+    rows, cols = rows[causal], cols[causal]
     by_pos = np.argsort(position[rows], kind="stable")  # the order inside a list does not matter
     mptr = np.r_[0, np.cumsum(np.bincount(position[rows], minlength=n))]
     tri = np.zeros((0, 3), np.int64) if triangles is None else triangles

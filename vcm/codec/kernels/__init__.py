@@ -139,3 +139,23 @@ def parallelogram_rules(triangles: np.ndarray, key: np.ndarray) -> np.ndarray | 
     tri = np.ascontiguousarray(triangles, np.int32).reshape(-1)
     raw = _ckernel.parallelogram_rules(tri, np.ascontiguousarray(key, np.int64))
     return np.frombuffer(raw, np.int32).reshape(-1, 4).astype(np.int64)
+
+
+def bfs(ptr: np.ndarray, idx: np.ndarray, sources: np.ndarray) -> np.ndarray:
+    """Hop distance of every vertex to the nearest of ``sources`` (-1: unreachable), int32 [V]."""
+    ptr, idx, sources = (np.ascontiguousarray(a, np.int32) for a in (ptr, idx, sources))
+    if backend() == "python":
+        return reference.bfs(ptr, idx, sources)
+    out = np.empty(len(ptr) - 1, np.int32)
+    _ckernel.bfs(ptr, idx, sources, out)
+    return out
+
+
+def components(ptr: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """Connected-component labels, numbered in the order of each component's smallest vertex."""
+    ptr, idx = (np.ascontiguousarray(a, np.int32) for a in (ptr, idx))
+    if backend() == "python":
+        return reference.components(ptr, idx)
+    out = np.empty(len(ptr) - 1, np.int32)
+    _ckernel.components(ptr, idx, out)
+    return out

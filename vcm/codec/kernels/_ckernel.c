@@ -430,122 +430,15 @@ static PyObject *py_grid_cost(PyObject *self, PyObject *args) {
     return Py_BuildValue("(LLLL)", (long long)cost[0], (long long)cost[1], (long long)cost[2], (long long)cost[3]);
 }
 
-/* greedy_colours(adj_ptr: int32 [V+1], adj_idx: int32, level: int32 [V], out: writable int32 [V]):
- * the smallest colour not used by an already-coloured neighbour of the same level, in vertex
- * order (the traversal's groups inside a breadth-first level). */
-static PyObject *py_greedy_colours(PyObject *self, PyObject *args) {
-    (void)self;
-    Py_buffer pb, ib, lb, ob;
-    if (!PyArg_ParseTuple(args, "y*y*y*w*", &pb, &ib, &lb, &ob)) return NULL;
-    Py_ssize_t V = lb.len / 4, nnz = ib.len / 4;
-    int ok = pb.len == 4 * (V + 1) && ob.len == 4 * V && lb.len % 4 == 0 && ib.len % 4 == 0;
-    const int32_t *ptr = (const int32_t *)pb.buf, *idx = (const int32_t *)ib.buf, *lev = (const int32_t *)lb.buf;
-    int32_t *col = (int32_t *)ob.buf;
-    Py_BEGIN_ALLOW_THREADS
-    if (ok && (ptr[0] != 0 || ptr[V] != nnz)) ok = 0;
-    for (Py_ssize_t v = 0; ok && v < V; v++)
-        if (ptr[v] > ptr[v + 1]) ok = 0;
-    for (Py_ssize_t j = 0; ok && j < nnz; j++)
-        if (idx[j] < 0 || idx[j] >= V) ok = 0;
-    uint32_t *mark = ok ? (uint32_t *)calloc((size_t)V + 2, sizeof(uint32_t)) : NULL;
-    if (ok && !mark) ok = 0;
-    for (Py_ssize_t v = 0; ok && v < V; v++) col[v] = -1;
-    for (Py_ssize_t v = 0; ok && v < V; v++) {
-        int32_t deg = ptr[v + 1] - ptr[v];
-        uint32_t stamp = (uint32_t)v + 1;
-        for (int32_t j = ptr[v]; j < ptr[v + 1]; j++) {
-            int32_t u = idx[j];
-            if (lev[u] == lev[v] && col[u] >= 0 && col[u] <= deg) mark[col[u]] = stamp;
-        }
-        int32_t c = 0;
-        while (mark[c] == stamp) c++;
-        col[v] = c;
-    }
-    free(mark);
-    Py_END_ALLOW_THREADS
-    PyBuffer_Release(&pb), PyBuffer_Release(&ib), PyBuffer_Release(&lb), PyBuffer_Release(&ob);
-    if (!ok) {
-        PyErr_SetString(PyExc_ValueError, "adjacency tables are invalid");
-        return NULL;
-    }
-    Py_RETURN_NONE;
-}
-
-/* parallelogram_rules(tri: int32 [F*3], key: int64 [V]) -> bytes of int32 (v, a, b, o) rows:
- * for every pair of triangle corners (v; a, b), (o; a, b) on the same undirected edge {a, b}
- * with o != v and key[a], key[b], key[o] < key[v] (docs/format.md 3.3.2; the order of the rows
- * is not part of the format: predictions sum over them). */
-static PyObject *py_parallelogram_rules(PyObject *self, PyObject *args) {
-    (void)self;
-    Py_buffer tb, kb;
-    if (!PyArg_ParseTuple(args, "y*y*", &tb, &kb)) return NULL;
-    Py_ssize_t F = tb.len / 12, V = kb.len / 8;
-    const int32_t *tri = (const int32_t *)tb.buf;
-    const i64 *key = (const i64 *)kb.buf;
-    int ok = tb.len % 12 == 0 && kb.len % 8 == 0 && V < INT32_MAX && 3 * F < INT32_MAX;
-    int32_t *start = NULL, *item = NULL, *out = NULL;
-    size_t n_out = 0, cap = 0;
-    Py_BEGIN_ALLOW_THREADS
-    for (Py_ssize_t j = 0; ok && j < 3 * F; j++)
-        if (tri[j] < 0 || tri[j] >= V) ok = 0;
-    /* corners bucketed by the lower end of their opposite edge (counting sort) */
-    if (ok) {
-        start = (int32_t *)calloc((size_t)V + 2, sizeof(int32_t));
-        item = (int32_t *)malloc(sizeof(int32_t) * (size_t)(3 * F + 1));
-        ok = start && item;
-    }
-    for (Py_ssize_t c = 0; ok && c < 3 * F; c++) {
-        int32_t a = tri[(c / 3) * 3 + (c + 1) % 3], b = tri[(c / 3) * 3 + (c + 2) % 3];
-        start[(a < b ? a : b) + 1]++;
-    }
-    for (Py_ssize_t v = 0; ok && v < V; v++) start[v + 1] += start[v];
-    int32_t *fill = ok ? (int32_t *)malloc(sizeof(int32_t) * ((size_t)V + 1)) : NULL;
-    if (ok && !fill) ok = 0;
-    if (ok) memcpy(fill, start, sizeof(int32_t) * (size_t)V);
-    for (Py_ssize_t c = 0; ok && c < 3 * F; c++) {
-        int32_t a = tri[(c / 3) * 3 + (c + 1) % 3], b = tri[(c / 3) * 3 + (c + 2) % 3];
-        item[fill[a < b ? a : b]++] = (int32_t)c;
-    }
-    free(fill);
-    for (Py_ssize_t lo = 0; ok && lo < V; lo++) {
-        for (int32_t i = start[lo]; ok && i < start[lo + 1]; i++) {
-            int32_t ci = item[i];
-            int32_t a = tri[(ci / 3) * 3 + (ci + 1) % 3], b = tri[(ci / 3) * 3 + (ci + 2) % 3];
-            int32_t v = tri[ci], hi = a < b ? b : a;
-            if (key[a] >= key[v] || key[b] >= key[v]) continue;
-            for (int32_t j = start[lo]; j < start[lo + 1]; j++) {
-                int32_t cj = item[j];
-                if (j == i) continue;
-                int32_t a2 = tri[(cj / 3) * 3 + (cj + 1) % 3], b2 = tri[(cj / 3) * 3 + (cj + 2) % 3];
-                int32_t o = tri[cj];
-                if ((a2 < b2 ? b2 : a2) != hi || o == v || key[o] >= key[v]) continue;
-                if (n_out + 4 > cap) {
-                    size_t nc = cap ? 2 * cap : 1 << 16;
-                    int32_t *nb = (int32_t *)realloc(out, nc * sizeof(int32_t));
-                    if (!nb) {
-                        ok = 0;
-                        break;
-                    }
-                    out = nb, cap = nc;
-                }
-                out[n_out++] = v, out[n_out++] = a, out[n_out++] = b, out[n_out++] = o;
-            }
-        }
-    }
-    free(start), free(item);
-    Py_END_ALLOW_THREADS
-    PyBuffer_Release(&tb), PyBuffer_Release(&kb);
-    PyObject *res = ok ? PyBytes_FromStringAndSize((const char *)out, (Py_ssize_t)(n_out * sizeof(int32_t))) : NULL;
-    free(out);
-    if (!ok) PyErr_SetString(PyExc_ValueError, "triangles are invalid (or out of memory)");
-    return res;
-}
+#include "traversal.h"
 
 static PyMethodDef methods[] = {
     {"code_chunk", py_code_chunk, METH_VARARGS, "Encode or decode one chunk (grid-first or closed loop)."},
     {"grid_cost", py_grid_cost, METH_VARARGS, "Exp-Golomb size proxy of the four predictor weights."},
     {"greedy_colours", py_greedy_colours, METH_VARARGS, "Greedy colouring inside breadth-first levels."},
     {"parallelogram_rules", py_parallelogram_rules, METH_VARARGS, "Parallelogram rules (v, a, b, o)."},
+    {"bfs", py_bfs, METH_VARARGS, "Multi-source breadth-first hop distances."},
+    {"components", py_components, METH_VARARGS, "Connected-component labels."},
     {NULL, NULL, 0, NULL}};
 
 static struct PyModuleDef moddef = {PyModuleDef_HEAD_INIT, "_ckernel", "vcm compiled kernel (see docs/kernels.md)",

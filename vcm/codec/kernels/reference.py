@@ -11,6 +11,8 @@ meant for small inputs, for reading, and for machines without a C compiler.
 
 from __future__ import annotations
 
+from collections import deque
+
 import numpy as np
 
 PROB_BITS = 12
@@ -335,3 +337,39 @@ def greedy_colours(ptr: np.ndarray, idx: np.ndarray, level: np.ndarray) -> np.nd
             c += 1
         colour[v] = c
     return colour
+
+
+def bfs(ptr: np.ndarray, idx: np.ndarray, sources: np.ndarray) -> np.ndarray:
+    """Hop distance to the nearest source (-1: unreachable)."""
+    dist = np.full(len(ptr) - 1, -1, np.int32)
+    queue = deque()
+    for s in sources:
+        if dist[s] < 0:
+            dist[s] = 0
+            queue.append(int(s))
+    while queue:
+        v = queue.popleft()
+        for u in idx[ptr[v] : ptr[v + 1]]:
+            if dist[u] < 0:
+                dist[u] = dist[v] + 1
+                queue.append(int(u))
+    return dist
+
+
+def components(ptr: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """Component labels in the order of each component's smallest vertex."""
+    label = np.full(len(ptr) - 1, -1, np.int32)
+    n = 0
+    for start in range(len(label)):
+        if label[start] >= 0:
+            continue
+        label[start] = n
+        queue = deque([start])
+        while queue:
+            v = queue.popleft()
+            for u in idx[ptr[v] : ptr[v + 1]]:
+                if label[u] < 0:
+                    label[u] = n
+                    queue.append(int(u))
+        n += 1
+    return label
