@@ -218,7 +218,7 @@ def max_error_percent(pred: np.ndarray, gt: np.ndarray) -> float:
     return float(np.linalg.norm(pred.astype(np.float64) - gt, axis=2).max() / diag * 100)
 
 
-def run_compact(data: str, budget: float, seed: int) -> dict:
+def run_compact(data: str, budget: float, seed: int, steps: tuple[float, ...] = ()) -> dict:
     """The default model (float and compact) against PCA at equal latent values on the unseen
     last 20 %: decoder bytes, mean and max error."""
     import torch
@@ -241,7 +241,9 @@ def run_compact(data: str, budget: float, seed: int) -> dict:
            "best_epoch": rec["best_epoch"], "correction": rec.get("correction"),
            "normalisation": full.normalisation.scheme, "latent_values": k,
            "linear_start_val_errors": rec.get("linear_start_errors")}
-    for name, model in (("full", full), ("compact", full.compact()), ("pca12", pca)):
+    models = [("full", full), ("compact", full.compact()), ("pca12", pca)]
+    models += [(f"compact_step_{b:g}", full.compact(basis_step=b)) for b in steps]
+    for name, model in models:
         y = model.decode(model.encode(p[te]))
         out[name] = {"decoder_bytes": len(model.decoder_only_bytes()),
                      "mean_percent": error_percent(y, p[te]), "max_percent": max_error_percent(y, p[te])}
@@ -274,9 +276,12 @@ def main() -> None:
     ap.add_argument("--compact", action="store_true",
                     help="the default model, float and compact, vs PCA at equal latent values "
                          "(bytes, mean and max unseen error); one run of --time-budget")
+    ap.add_argument("--basis-steps", default="", metavar="B,B,..",
+                    help="with --compact: also the compact model at these basis steps")
     args = ap.parse_args()
     if args.compact:
-        print("RESULT " + json.dumps(run_compact(args.data, args.time_budget or 120.0, args.seed)))
+        steps = tuple(float(v) for v in args.basis_steps.split(",") if v)
+        print("RESULT " + json.dumps(run_compact(args.data, args.time_budget or 120.0, args.seed, steps)))
         return
     if args.curves:
         r = run_curves(args.data, args.time_budget or 120.0, args.seed, args.curves)

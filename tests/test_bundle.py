@@ -30,16 +30,19 @@ def frames(t: int = 16) -> np.ndarray:
 def bundle_file(tmp_path_factory):
     pytest.importorskip("torch")
     from vcm.models.config import ModelConfig
-    from vcm.models.training import train
+    from vcm.models.training import Trainer
 
-    cfg = ModelConfig(channels=[8, 16], latent_channels=6, target_latent_vertices=4)
-    b = train(frames(), grid_topology(10, 9), cfg, epochs=2, progress=False, batch_size=8)
+    # An untrained network (no epoch runs: nothing is trained, the suite's fast half keeps
+    # these tests); the pure network, so the bundle holds the convolutional graphs.
+    cfg = ModelConfig(channels=[8, 16], latent_channels=6, target_latent_vertices=4, linear_path=False)
+    trainer = Trainer(frames(), grid_topology(10, 9), cfg, batch_size=8)
+    trainer.fit(epochs=0, progress=False)
+    b = trainer.bundle()
     path = tmp_path_factory.mktemp("bundle") / "m.vcmm"
     b.save(path)
     return path
 
 
-@pytest.mark.slow  # the fixture trains
 def test_round_trip(bundle_file):
     b = ModelBundle.load(bundle_file)
     data = bundle_file.read_bytes()
@@ -60,7 +63,7 @@ def test_round_trip(bundle_file):
     np.testing.assert_allclose(z[:, -1, :3] * b.scale + b.normalisation.centroid_mean, c,
                                atol=1e-5)
     assert np.all(z[:, -1, 6:] == 0)
-    assert b.metadata["training"]["epochs"] == 2
+    assert b.metadata["training"]["epochs"] == 0
     # The stored graph-sampling tables rebuild the hierarchy the latent rows come from.
     from vcm.models.graph_sampling import Hierarchy
 
@@ -69,7 +72,6 @@ def test_round_trip(bundle_file):
     assert h.levels[0].n_in == b.n_vertices
 
 
-@pytest.mark.slow  # the fixture trains
 def test_bad_inputs_are_one_line_errors(bundle_file):
     from vcm.errors import InputError
 
@@ -84,7 +86,6 @@ def test_bad_inputs_are_one_line_errors(bundle_file):
         b.decode(np.zeros((1, 2, 2), np.float32))
 
 
-@pytest.mark.slow  # the fixture trains
 def test_chunked_matches_single_call(bundle_file):
     b = ModelBundle.load(bundle_file)
     p = frames(10)
@@ -94,7 +95,6 @@ def test_chunked_matches_single_call(bundle_file):
     np.testing.assert_allclose(b.decode(z), ModelBundle.load(bundle_file).decode(z), atol=1e-6)
 
 
-@pytest.mark.slow  # the fixture trains
 def test_decoder_only(bundle_file):
     b = ModelBundle.load(bundle_file)
     d = ModelBundle.from_bytes(b.decoder_only_bytes())
@@ -106,7 +106,6 @@ def test_decoder_only(bundle_file):
         d.encode(frames(1))
 
 
-@pytest.mark.slow  # the fixture trains
 def test_check_topology(bundle_file):
     b = ModelBundle.load(bundle_file)
     b.check_topology(grid_topology(10, 9))
@@ -125,22 +124,18 @@ def _expect_stream_error(tmp_path, data: bytes, match: str):
     return msg
 
 
-@pytest.mark.slow  # the fixture trains
 def test_rejects_bad_magic(bundle_file, tmp_path):
     data = bytearray(bundle_file.read_bytes())
     data[:4] = b"NOPE"
     _expect_stream_error(tmp_path, bytes(data), "not a vcm model bundle")
 
 
-@pytest.mark.slow  # the fixture trains
 def test_rejects_newer_version(bundle_file, tmp_path):
     data = bytearray(bundle_file.read_bytes())
     struct.pack_into("<H", data, 4, FORMAT_VERSION + 1)
     _expect_stream_error(tmp_path, bytes(data), "newer")
 
 
-@pytest.mark.slow  # the fixture trains
-@pytest.mark.slow  # the fixture trains
 @pytest.mark.parametrize("where", ["header", "section", "last"])
 def test_rejects_flipped_byte(bundle_file, tmp_path, where):
     data = bytearray(bundle_file.read_bytes())
@@ -149,7 +144,6 @@ def test_rejects_flipped_byte(bundle_file, tmp_path, where):
     _expect_stream_error(tmp_path, bytes(data), "damaged|truncated")
 
 
-@pytest.mark.slow  # the fixture trains
 def test_rejects_truncation_and_empty(bundle_file, tmp_path):
     data = bundle_file.read_bytes()
     _expect_stream_error(tmp_path, data[:len(data) // 3], "truncated|damaged")
@@ -169,7 +163,6 @@ def test_container_layout():
         assert struct.unpack_from("<Q", data, 16 + 72 * i + 24)[0] % 8 == 0
 
 
-@pytest.mark.slow  # the fixture trains
 def test_metadata_is_json(bundle_file):
     b = ModelBundle.load(bundle_file)
     meta = json.loads(b.section("meta"))
@@ -177,7 +170,6 @@ def test_metadata_is_json(bundle_file):
     assert meta["normalisation"]["scheme"] == "rigid"
 
 
-@pytest.mark.slow  # the fixture trains
 def test_float16_bundle(bundle_file, tmp_path):
     pytest.importorskip("onnx")
     from vcm.models.bundle import onnx_float16
@@ -191,7 +183,6 @@ def test_float16_bundle(bundle_file, tmp_path):
     assert np.abs(b16.decode(z) - b.decode(z)).max() < 1e-2 * np.abs(frames(4)).max()
 
 
-@pytest.mark.slow  # the fixture trains
 def test_decoding_without_torch(bundle_file, tmp_path):
     b = ModelBundle.load(bundle_file)
     z = b.encode(frames(5))

@@ -149,7 +149,7 @@ def test_unrestricted_decoder_leaks_everywhere(dance_sequence) -> None:
 # --------------------------------------------------------------------------- CLI
 @pytest.fixture(scope="module")
 def tiny_model(tmp_path_factory) -> tuple[Path, Path, Path, int, int]:
-    """A bundle trained for a few epochs on 16 bunny-cloth frames, and two frames as OBJ."""
+    """An untrained bundle for 16 bunny-cloth frames, and two frames as OBJ."""
     tmp = tmp_path_factory.mktemp("localized-cli")
     with np.load(DEMO) as z:
         positions, faces = z["positions"][::8].astype(np.float32), z["faces"]
@@ -157,7 +157,12 @@ def tiny_model(tmp_path_factory) -> tuple[Path, Path, Path, int, int]:
     ext = geodesic_extremities(positions[0], topo.edges(), 3)
     cfg = ModelConfig(latent_vertices=[int(v) for v in ext], channels=[8, 16], basis_size=8,
                       max_neighbors=9)
-    bundle = _train(positions, topo, cfg, epochs=2, batch_size=8)
+    # Untrained (no epoch runs): these tests drive the command line, not the quality.
+    from vcm.models.training import Trainer
+
+    trainer = Trainer(positions, topo, cfg, batch_size=8)
+    trainer.fit(epochs=0, progress=False)
+    bundle = trainer.bundle()
     model = tmp / "tiny.vcmm"
     bundle.save(model)
     paths = []
@@ -274,6 +279,7 @@ def test_cli_decode_rejects_foreign_or_broken_latent_files(tiny_model, tmp_path:
         assert not out_dir.exists()
 
 
+@pytest.mark.slow  # runs vcm train
 def test_cli_named_latent_vertices(tmp_path: Path) -> None:
     # A landmarks file names the latent vertices; `vcm latents` shows the names and
     # `mix` / `interpolate` accept them in place of row numbers.

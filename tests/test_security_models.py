@@ -33,14 +33,17 @@ NX, NY = 10, 9
 def bundle_file(tmp_path_factory) -> Path:
     pytest.importorskip("torch")
     from vcm.models.config import ModelConfig
-    from vcm.models.training import train
+    from vcm.models.training import Trainer
 
     base = grid_positions(NX, NY, spacing=1 / NX)
     t = np.arange(12, dtype=np.float32)[:, None]
     frames = np.repeat(base[None], 12, 0)
     frames[:, :, 2] = 0.2 * np.sin(6 * base[None, :, 0] + 0.5 * t)
-    cfg = ModelConfig(channels=[8, 16], latent_channels=6, target_latent_vertices=4)
-    b = train(frames, grid_topology(NX, NY), cfg, epochs=2, progress=False, batch_size=8)
+    # Untrained (no epoch runs) pure network: real convolutional graphs, nothing trained.
+    cfg = ModelConfig(channels=[8, 16], latent_channels=6, target_latent_vertices=4, linear_path=False)
+    trainer = Trainer(frames, grid_topology(NX, NY), cfg, batch_size=8)
+    trainer.fit(epochs=0, progress=False)
+    b = trainer.bundle()
     path = tmp_path_factory.mktemp("models") / "m.vcmm"
     b.save(path)
     return path

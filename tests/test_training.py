@@ -75,6 +75,7 @@ def test_schedules():
         schedule_lr("bogus", 1e-3, 0.0, 0)
 
 
+@pytest.mark.slow  # trains
 def test_training_reduces_validation_error_and_is_deterministic():
     p, topo = wave_frames(), grid_topology(10, 9)
     runs = []
@@ -90,6 +91,7 @@ def test_training_reduces_validation_error_and_is_deterministic():
     assert set(a.val_idx).isdisjoint(a.train_idx) and len(a.val_idx) == 8
 
 
+@pytest.mark.slow  # trains
 def test_resume_matches_uninterrupted_run(tmp_path):
     p, topo = wave_frames(t=24), grid_topology(10, 9)
     full = Trainer(p, topo, SMALL, batch_size=8, seed=1)
@@ -107,6 +109,7 @@ def test_resume_matches_uninterrupted_run(tmp_path):
         torch.testing.assert_close(va, vb, msg=k)
 
 
+@pytest.mark.slow  # trains
 def test_train_returns_bundle_with_metadata(tmp_path):
     p, topo = wave_frames(t=20), grid_topology(10, 9)
     msgs: list[str] = []
@@ -140,6 +143,7 @@ def test_real_sequence_short_training():
     assert tr.best_val < 0.5 * tr.initial_val
 
 
+@pytest.mark.slow  # trains
 def test_validation_is_the_last_block_by_default_and_random_on_request():
     p, topo = wave_frames(t=30), grid_topology(10, 9)
     block = Trainer(p, topo, SMALL, val_fraction=0.2, batch_size=8)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import io
 import math
+import struct
 import tokenize
 import zipfile
 import zlib
@@ -119,6 +120,8 @@ def read_npz(data: bytes, max_bytes: int, max_members: int,
                     out[info.filename[:-4]] = read_npy(raw, dtypes)
                 except NpyError as exc:
                     raise NpyError(f"member {info.filename[:40]!r}: {exc}") from None
-    except ZIP_ERRORS as exc:
+    except NpyError:
+        raise
+    except (*ZIP_ERRORS, ValueError, struct.error, OverflowError) as exc:  # zipfile's own, on damage
         raise NpyError(f"damaged archive ({type(exc).__name__}: {exc})") from None
     return out

@@ -78,7 +78,8 @@ class MeshAutoencoder(nn.Module):
 
     def correction_is_off(self) -> bool:
         """Whether the linear path is on and both gates are exactly 0 (pure PCA)."""
-        return self.linear_path and float(self.gate_enc) == 0.0 and float(self.gate_dec) == 0.0
+        return (self.linear_path and float(self.gate_enc.detach()) == 0.0
+                and float(self.gate_dec.detach()) == 0.0)
 
     def set_linear_path(self, frames: np.ndarray) -> None:
         """Fix the linear path to the PCA of ``frames`` (normalised offsets ``[T, V, 3]``): as

@@ -59,8 +59,8 @@ __all__ = [
 #: The linear path's basis initializer in an exported decoder (``MeshAutoencoder.lin_basis``).
 LINEAR_BASIS = "ae.lin_basis"
 #: Rounding of the linear basis in :meth:`ModelBundle.compact`, in units of the validation
-#: error over sqrt(K) per component (measured: about +2 % unseen error on samba; docs/models.md).
-BASIS_STEP = 0.15
+#: error over sqrt(K) per component (calibrated on samba for about +2 % unseen error; docs/models.md).
+BASIS_STEP = 0.05
 
 # Caps on what a bundle may claim (docs/security.md, "Models"); each count is also checked
 # against the bytes its section actually holds before anything sized by it is allocated.
