@@ -228,6 +228,18 @@ class _Body:
         return b"".join(self.parts) + len(bits).to_bytes(4, "little") + bits
 
 
+def _argmin_rows(cost: np.ndarray) -> np.ndarray:
+    """``np.argmin(cost, axis=0)`` (first minimum) for a few long rows, row by row: much faster
+    than numpy's strided reduction over the short axis."""
+    best = cost[0].copy()
+    arg = np.zeros(cost.shape[1], np.int64)
+    for o in range(1, cost.shape[0]):
+        better = cost[o] < best
+        best[better] = cost[o][better]
+        arg[better] = o
+    return arg
+
+
 def _choose(options: list[tuple[np.ndarray, np.ndarray, int]], ctx: np.ndarray, n_ctx: int) -> np.ndarray:
     """Per item, the option (index into ``options``) that codes it in the fewest bits.
 
@@ -244,7 +256,7 @@ def _choose(options: list[tuple[np.ndarray, np.ndarray, int]], ctx: np.ndarray, 
     stream_of = np.array([o[2] for o in options])
     cost = np.log2(nbits + 1.0) + sym.astype(np.float32) * 0.25 + (np.arange(n_opt) > 0)[:, None] + penalty
     for _ in range(ROUNDS):
-        choice = np.argmin(cost, axis=0)
+        choice = _argmin_rows(cost)
         mode_counts = np.bincount(ctx * n_opt + choice, minlength=n_ctx * n_opt).reshape(n_ctx, n_opt) + 0.5
         mode_bits = (-np.log2(mode_counts / mode_counts.sum(1, keepdims=True))).astype(np.float32)
         chosen_sym = np.take_along_axis(sym, choice[None], 0)[0]
@@ -257,7 +269,7 @@ def _choose(options: list[tuple[np.ndarray, np.ndarray, int]], ctx: np.ndarray, 
             sym_bits = (-np.log2(hist / hist.sum())).astype(np.float32)
             rows = np.flatnonzero(stream_of == s)
             cost[rows] += sym_bits[sym[rows]]
-    return np.argmin(cost, axis=0)
+    return _argmin_rows(cost)
 
 
 def _attach_choice(d: np.ndarray) -> tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray, int]]]:
@@ -465,13 +477,18 @@ def _copy_code(values: np.ndarray, n_values: int, ctx: np.ndarray | None = None)
         usable[k - 1, k:] = values[k:] == values[:-k]
     literal = COPY_WINDOW + values
     # first pass: the nearest copy wherever there is one
-    sym = np.where(usable.any(0), np.argmax(usable, 0), literal)
+    nearest = np.full(n, -1, np.int64)
+    for k in range(COPY_WINDOW, 0, -1):
+        nearest[usable[k - 1]] = k - 1
+    sym = np.where(nearest >= 0, nearest, literal)
     for _ in range(2):
         hist = np.bincount(sym, minlength=COPY_WINDOW + n_values) + 0.5
         bits = -np.log2(hist / hist.sum())
-        copy_cost = np.where(usable, bits[:COPY_WINDOW, None], np.inf)
-        best = np.argmin(copy_cost, 0)
-        sym = np.where(copy_cost[best, np.arange(n)] < bits[literal], best, literal)
+        best, best_cost = nearest.copy(), np.where(nearest >= 0, bits[np.maximum(nearest, 0)], np.inf)
+        for k in range(COPY_WINDOW):
+            better = usable[k] & (bits[k] < best_cost)
+            best[better], best_cost[better] = k, bits[k]
+        sym = np.where(best_cost < bits[literal], best, literal)
     return sym if _entropy_bits(sym, ctx) < _entropy_bits(literal, ctx) else literal
 
 
