@@ -25,7 +25,14 @@ import struct
 
 import numpy as np
 
-from vcm.codec.entropy import ByteReader, decode_ints, encode_ints
+from vcm.codec.entropy import (
+    ALL_METHODS,
+    MAX_HIST_BINS,
+    METHOD_CATEGORICAL,
+    ByteReader,
+    decode_ints,
+    encode_ints,
+)
 from vcm.errors import StreamError
 from vcm.formats.topology import CellKind, Topology
 
@@ -62,6 +69,8 @@ _N_BUCKET_SYMBOLS = _EXACT + 2 * (32 - 5) + 2
 ROUNDS = 2
 #: Above this many uncovered corners the encoder weighs only the best near candidate of each.
 FAST_CHOICE_ITEMS = 1 << 20
+#: Blocks at least this long with a small alphabet are coded with histograms only.
+_LONG_BLOCK = 1 << 16
 #: Most pointer-jumping rounds: chains are shorter than 2**27 corners (docs/security.md caps).
 _MAX_ROUNDS = 40
 
@@ -215,7 +224,9 @@ class _Body:
         self.nbits: list[np.ndarray] = []
 
     def symbols(self, sym: np.ndarray, ctx: np.ndarray | None = None, n_ctx: int = 1) -> None:
-        self.parts.append(encode_ints(sym, ctx, n_ctx))
+        # a long block of a small alphabet: the histogram method wins, skip trying the others
+        small = sym.size >= _LONG_BLOCK and int(sym.max()) - int(sym.min()) < MAX_HIST_BINS
+        self.parts.append(encode_ints(sym, ctx, n_ctx, (METHOD_CATEGORICAL,) if small else ALL_METHODS))
 
     def bucketed(self, x: np.ndarray, ctx: np.ndarray | None = None, n_ctx: int = 1) -> None:
         sym, low, nb = _bucket(x)
