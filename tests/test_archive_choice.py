@@ -76,11 +76,11 @@ def test_auto_without_a_paying_model_writes_exactly_the_plain_streams(demo_shots
 
 
 def test_many_shots_of_one_mesh_share_a_pca_model_that_pays(tmp_path: Path) -> None:
-    faces = grid_faces(12)
+    faces = grid_faces(10)
     shots = []
     for i in range(10):
         shots.append(tmp_path / f"take{i:02d}.npz")
-        np.savez(shots[-1], positions=wave(60, phase=0.7 * i), faces=faces)
+        np.savez(shots[-1], positions=wave(60, n=10, phase=0.7 * i), faces=faces)
     out = tmp_path / "archive"
     code, stdout, archive_err = run("archive", *shots, "-o", out, "--max-error", "0.001")
     assert code == 0, archive_err
@@ -89,6 +89,8 @@ def test_many_shots_of_one_mesh_share_a_pca_model_that_pays(tmp_path: Path) -> N
     assert row["kind"] == "pca", row
     est = {e["kind"]: e["total_bytes"] for e in row["estimates"]}
     assert est["pca"] < est["none"]
+    # The PCA total is below any autoencoder decoder's floor: none is trained.
+    assert est["ae"] is None and row["training_seconds"] is None, row
     [model] = m["models"].values()
     assert {e["model"] for e in m["entries"]} == {model} and len(m["entries"]) == 10
     # Smaller than the sum of the self-contained plain streams, and the run says by how much.

@@ -60,6 +60,9 @@ PCA_BYTES_PER_VALUE_FLOOR = 0.5
 #: vertices, docs/codec.md); the floor is a third of that, so training is tried wherever a
 #: decoder of that size could pay.
 AE_DECODER_FLOOR_BYTES_PER_VERTEX = 100
+#: ... and never below this: the decoder graph of the smallest architecture tested
+#: (channels [8, 16], 100 vertices) took 22,256 bytes compact.
+AE_DECODER_FLOOR_BYTES = 16 * 1024
 #: Training budget of the autoencoder: seconds per million vertex-frames that will use it,
 #: within [AE_MIN_SECONDS, the caller's cap].
 AE_SECONDS_PER_MVF = 60.0
@@ -158,7 +161,7 @@ def pca_floor_bytes(topology: Topology) -> int:
 
 def ae_floor_bytes(topology: Topology) -> int:
     """Fewest bytes the compact autoencoder decoder of this mesh is expected to take."""
-    return int(AE_DECODER_FLOOR_BYTES_PER_VERTEX * topology.n_vertices)
+    return int(max(AE_DECODER_FLOOR_BYTES, AE_DECODER_FLOOR_BYTES_PER_VERTEX * topology.n_vertices))
 
 
 def ae_time_budget(vertex_frames: int, cap: float | None = None) -> float:
