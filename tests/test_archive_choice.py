@@ -208,3 +208,25 @@ def test_the_archive_imports_only_the_pipeline_formats_and_errors() -> None:
             for name in names:
                 if name.startswith("vcm"):
                     assert name.startswith(allowed), (path.name, name)
+
+
+def test_lossless_archive_is_bit_exact(demo_shots, tmp_path: Path) -> None:
+    from vcm.archive.batch import lossless_supported
+
+    if not lossless_supported():
+        pytest.skip("this codec writes no lossless streams yet")
+    out = tmp_path / "archive"
+    code, stdout, err = run("archive", demo_shots[2], "-o", out, "--lossless", "--threads", "1")
+    assert code == 0, err
+    m = manifest(out)
+    [e] = m["entries"]
+    assert e["max_error_bound"] == 0.0 and e["max_error"] == 0.0 and e["model"] == ""
+    assert [row["kind"] for row in m["topologies"].values()] == ["none"]
+    dec = tmp_path / "dec.npz"
+    code, _, err = run("decompress", out / e["stream"], "-o", dec)
+    assert code == 0, err
+    with np.load(dec) as d, np.load(demo_shots[2]) as s:
+        assert np.array_equal(d["positions"], s["positions"])
+    code, _, err = run("archive", demo_shots[2], "-o", tmp_path / "a2", "--lossless",
+                       "--model-kind", "pca")
+    assert code == 2 and "without a model" in err and err.count("\n") == 1, err
