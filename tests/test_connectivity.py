@@ -201,3 +201,14 @@ def test_copies_before_the_first_item_are_refused():
     body = bytes([cc.LAYOUT_SEPARATE]) + _const(0) + bytes([0]) * 4 + struct.pack("<I", 0)
     with pytest.raises(StreamError, match="copies an item before the first"):
         decode_topology(head + body, 3, t.hash_bytes(), "x")
+
+
+def test_the_reference_coding_is_capped_on_both_sides(monkeypatch):
+    head = bytes([ts.NEW_LAYOUT | 1, ts.METHOD_REFERENCE])
+    n_cells = ts.MAX_REFERENCE_INDICES // 3 + 1
+    with pytest.raises(StreamError, match="too many corners"):  # refused before any allocation
+        decode_topology(head + struct.pack("<III", 30, n_cells, 3 * n_cells) + b"\0", 30, bytes(32), "x")
+    t = _meshes()["grid triangles"]
+    monkeypatch.setattr(ts, "MAX_REFERENCE_INDICES", t.cells.size - 1)
+    methods = encode_topology_methods(t)
+    assert "reference" not in methods and {"v2", "xz"} <= set(methods)

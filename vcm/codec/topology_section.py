@@ -31,6 +31,9 @@ from vcm.formats.topology import CellKind, Topology
 
 #: Most cell corners a section may declare (checked before decoding; docs/security.md).
 MAX_INDICES = 1 << 27
+#: Most corners of a reference-coded section: its decoder holds about 160 bytes per corner
+#: (2.7 GB at this cap); larger meshes are written with xz or the version-2 coding.
+MAX_REFERENCE_INDICES = 1 << 24
 #: Corner contexts of the version-2 coding: positions 0..6, then one for the rest (polygons).
 _N_CTX = 8
 #: High bit of the first payload byte: a coding newer than version 2's; a method byte follows.
@@ -92,10 +95,12 @@ def encode_topology_methods(topology: Topology) -> dict[str, bytes]:
     counts = _counts(topology) + _sizes_block(topology)
     if topology.cells.size == 0:
         return {"v2": encode_topology_v2(topology)}
-    out = {"reference": head + bytes([METHOD_REFERENCE]) + counts + encode_connectivity(topology)}
+    out = {}
+    if topology.cells.size <= MAX_REFERENCE_INDICES:
+        out["reference"] = head + bytes([METHOD_REFERENCE]) + counts + encode_connectivity(topology)
     raw = topology.cells.astype("<i4").tobytes()
     large = len(raw) > 4 * _XZ_FULL_LIMIT
-    if not large or len(out["reference"]) > len(raw) // 2:
+    if not large or len(out.get("reference", raw)) > len(raw) // 2:
         # version 2's coding wins only on small or unstructured meshes; skip its cost elsewhere
         out["v2"] = encode_topology_v2(topology)
     best = min(len(v) for v in out.values())
@@ -179,6 +184,8 @@ def decode_topology(payload: bytes, n_vertices: int, expected_hash: bytes, what:
     elif not n_idx:
         raise StreamError(f"{what}: topology section codes no cells with a method (corrupt)")
     elif method == METHOD_REFERENCE:
+        if n_idx > MAX_REFERENCE_INDICES:
+            raise StreamError(f"{what}: topology section has too many corners for its coding (corrupt)")
         flat = decode_connectivity(r, kind, n_cells, n_idx, sizes, f"{what}: topology section")
     else:
         flat = _decode_xz(r, n_idx, what)
