@@ -109,3 +109,44 @@ def test_errors_name_the_users_path_and_stale_parts_are_cleaned(cache: Path, tmp
     code, _, err = run("compress", cache, "-o", target)
     assert code == 0, err
     assert not dead.exists() and open_stream(target).header.n_frames == 36
+
+
+def _fix_chunk_crc(data: bytearray, offset: int, size: int) -> None:
+    head = zlib.crc32(bytes(data[offset + 4 : offset + 16]))
+    struct.pack_into("<I", data, offset + 16, zlib.crc32(bytes(data[offset + 20 : offset + size]), head))
+
+
+@pytest.mark.parametrize("e", [1e-3, 0.0])
+def test_hostile_kernel_blocks_are_refused_in_one_line(cache: Path, tmp_path: Path, e: float) -> None:
+    # Version 3: the range-coded block of a chunk cut short, or its length field pointing past
+    # the chunk, or its weight byte unknown, with the chunk CRC recomputed: a StreamError, no crash.
+    out = tmp_path / "s.vcm"
+    compress(np.load(cache)["positions"], None, out, CodecParams(max_error=e, chunk_frames=12),
+             topology=_grid())
+    data = out.read_bytes()
+    r = open_stream(data)
+    assert r.header.version == 3 and r.header.lossless == (e == 0)
+    entry = r.chunk_index[1]
+    payload = entry.offset + 20
+    size_at = payload + 2 + (4 if e == 0 else 11)  # kind, mode, [step], tau/phi, w0, w1 (+sigma)
+    (size,) = struct.unpack_from("<I", data, size_at)
+    assert size_at + 4 + size == entry.offset + entry.size
+    for change in ("short", "long", "weight", "bytes"):
+        bad = bytearray(data)
+        if change == "short":
+            struct.pack_into("<I", bad, size_at, size - 1)
+        elif change == "long":
+            struct.pack_into("<I", bad, size_at, size + 1000)
+        elif change == "weight":
+            bad[size_at - 2] = 7
+        else:
+            for i in range(size_at + 4, entry.offset + entry.size, 3):
+                bad[i] ^= 0x5A
+        _fix_chunk_crc(bad, entry.offset, entry.size)
+        with pytest.raises(StreamError) as exc:
+            open_stream(bytes(bad)).read()
+        assert "\n" not in str(exc.value)
+    # max_error 0 without the LOSSLESS flag (a version-2-style header) is refused.
+    if e == 0:
+        with pytest.raises(StreamError, match="error bound"):
+            open_stream(_rewrite_header(data, flags=r.header.flags & ~(1 << 4)))
