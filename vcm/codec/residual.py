@@ -266,7 +266,7 @@ def _kernel_call(fn, *args, encoder: bool, what: str = "chunk"):
     except ValueError as e:
         if encoder:
             raise
-        raise StreamError(f"{what}: {e} (corrupt)") from None
+        raise StreamError(f"{what}: {e}" + ("" if "corrupt" in str(e) else " (corrupt)")) from None
 
 
 def _loop_code(x: np.ndarray, rec: np.ndarray, s: float, tables: kernels.KernelTables,
