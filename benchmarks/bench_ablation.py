@@ -218,6 +218,34 @@ def max_error_percent(pred: np.ndarray, gt: np.ndarray) -> float:
     return float(np.linalg.norm(pred.astype(np.float64) - gt, axis=2).max() / diag * 100)
 
 
+def lossy_stream(model, positions: np.ndarray, topo) -> dict:
+    """``vcm compress -m MODEL --lossy`` on ``positions`` (the latents alone): stream bits per
+    vertex per frame, its mean error, and the decoder counted once over 1,000 frames."""
+    import tempfile
+
+    from vcm.formats import MeshSequence, write_sequence
+
+    with tempfile.TemporaryDirectory() as tmp:
+        seq, mdl, out = (os.path.join(tmp, n) for n in ("test.npz", "m.vcmm", "test.vcm"))
+        write_sequence(MeshSequence.from_arrays(positions, topo), seq)
+        model.save(mdl)
+        vcm = os.path.join(os.path.dirname(sys.executable), "vcm")
+        res = subprocess.run([vcm, "compress", seq, "-m", mdl, "--lossy", "-o", out],
+                             capture_output=True, text=True)
+        if res.returncode:
+            return {"error": res.stderr.strip()[-300:]}
+        size = os.path.getsize(out)
+        back = os.path.join(tmp, "back.npz")
+        subprocess.run([vcm, "decompress", out, "-m", mdl, "-o", back], check=True, capture_output=True)
+        with np.load(back) as d:
+            rec = d["positions"]
+    vf = positions.shape[0] * positions.shape[1]
+    dec = len(model.decoder_only_bytes())
+    return {"stream_bytes": size, "bpvf": 8 * size / vf, "mean_percent": error_percent(rec, positions),
+            "self_contained_bpvf_1000_frames": 8 * (size / positions.shape[0] * 1000 + dec)
+            / (1000 * positions.shape[1])}
+
+
 def run_compact(data: str, budget: float, seed: int, steps: tuple[float, ...] = ()) -> dict:
     """The default model (float and compact) against PCA at equal latent values on the unseen
     last 20 %: decoder bytes, mean and max error."""
@@ -241,12 +269,15 @@ def run_compact(data: str, budget: float, seed: int, steps: tuple[float, ...] = 
            "best_epoch": rec["best_epoch"], "correction": rec.get("correction"),
            "normalisation": full.normalisation.scheme, "latent_values": k,
            "linear_start_val_errors": rec.get("linear_start_errors")}
-    models = [("full", full), ("compact", full.compact()), ("pca12", pca)]
+    budgeted = full.compact(max_decoder_bytes=512 * 1024)
+    models = [("full", full), ("compact", full.compact()), ("compact_512k", budgeted), ("pca12", pca)]
     models += [(f"compact_step_{b:g}", full.compact(basis_step=b)) for b in steps]
     for name, model in models:
         y = model.decode(model.encode(p[te]))
         out[name] = {"decoder_bytes": len(model.decoder_only_bytes()),
                      "mean_percent": error_percent(y, p[te]), "max_percent": max_error_percent(y, p[te])}
+    out["compact_512k"]["components_kept"] = budgeted.metadata.get("linear_components_kept")
+    out["compact_512k"]["lossy_stream"] = lossy_stream(budgeted, p[te], topo)
     x = p[tr].reshape(len(tr), -1).astype(np.float64)
     mu = x.mean(0)
     v = np.linalg.svd(x - mu, full_matrices=False)[2][:k]

@@ -82,3 +82,21 @@ def test_compact_rounds_the_basis_by_energy(start_only):
     # The decoder-only copy decodes to the same bits.
     z = c.encode(x)
     assert ModelBundle.from_bytes(c.decoder_only_bytes()).decode(z).tobytes() == c.decode(z).tobytes()
+
+
+def test_decoder_budget_keeps_the_components_that_fit(start_only):
+    b, x, _ = start_only
+    whole = b.compact()
+    budget = len(whole.decoder_only_bytes()) * 2 // 3
+    cut = ModelBundle.from_bytes(b.compact(max_decoder_bytes=budget).to_bytes())
+    k = b.n_latent_vertices * b.latent_channels
+    kept = cut.metadata["linear_components_kept"]
+    assert len(cut.decoder_only_bytes()) <= budget and 1 <= kept < k
+    # The dropped components are the lowest-energy ones, and their latent values are exactly 0.
+    z = cut.encode(x)[:, :cut.n_latent_vertices].reshape(len(x), -1)
+    rms = np.asarray(b.metadata["training"]["latent_rms"])
+    dropped = np.argsort(-rms, kind="stable")[kept:]
+    assert np.all(z[:, dropped] == 0) and np.all(np.abs(z[:, np.argsort(-rms)[:kept]]).max(0) > 0)
+    assert _err(whole, x) <= _err(cut, x)
+    # A budget the model already fits changes nothing.
+    assert "linear_components_kept" not in b.compact(max_decoder_bytes=10**9).metadata

@@ -31,6 +31,10 @@ from vcm.formats.atomic import check_outputs
 @click.option("--lr", type=float, help="Peak learning rate (default from the schedule).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed for sampling, split, init.")
 @click.option("--resume", metavar="CHECKPOINT", help="Continue from a training checkpoint.")
+@click.option("--decoder-budget", type=click.IntRange(0), default=512 * 1024, show_default=True,
+              metavar="BYTES",
+              help="Compact model without a kept correction: keep only the linear components "
+                   "whose decoder fits BYTES (cells and template included); 0: no limit.")
 @click.option("--full", is_flag=True,
               help="Keep the float32 model (default: the compact one, integer weights and zlib: "
                    "about 10x smaller decoders for about +2 % error).")
@@ -46,7 +50,7 @@ from vcm.formats.atomic import check_outputs
 def train(frames: tuple[str, ...], output: str, topology: str | None, config_path: str | None,
           latent_vertices: str | None, epochs: int | None, time_budget: float | None,
           val_fraction: float, laplacian: float, lr: float | None, seed: int, resume: str | None,
-          full: bool, float16: bool, device: str | None, weight_bits: int,
+          decoder_budget: int, full: bool, float16: bool, device: str | None, weight_bits: int,
           pca_components: int | None) -> None:
     """Fit a fully convolutional mesh autoencoder to a sequence and save a model bundle.
 
@@ -114,9 +118,13 @@ def train(frames: tuple[str, ...], output: str, topology: str | None, config_pat
         checkpoint=str(Path(output).with_suffix(".ckpt")),
     )
     if not full:
-        bundle = bundle.compact(weight_bits)
+        bundle = bundle.compact(weight_bits, max_decoder_bytes=decoder_budget or None)
     bundle.save(output)
     record = bundle.metadata.get("training", {})
+    if "linear_components_kept" in bundle.metadata:
+        click.echo(f"decoder budget {fmt_bytes(decoder_budget)}: kept the "
+                   f"{bundle.metadata['linear_components_kept']} highest-energy of "
+                   f"{len(record.get('latent_rms', []))} linear components (--decoder-budget 0 keeps all)")
     click.echo(f"wrote {output} ({fmt_bytes(os.path.getsize(output))}); latent "
                f"{bundle.latent_shape[0]} x {bundle.latent_shape[1]}; validation mean error "
                f"{record.get('val_error', float('nan')):.4g} "

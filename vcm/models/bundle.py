@@ -17,7 +17,6 @@ import hashlib
 import io
 import json
 import os
-import zlib
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -56,10 +55,7 @@ __all__ = [
     "unpack_sections",
 ]
 
-#: The linear path's basis initializer in an exported decoder (``MeshAutoencoder.lin_basis``).
-LINEAR_BASIS = "ae.lin_basis"
-#: Rounding of the linear basis in :meth:`ModelBundle.compact`, in units of the validation
-#: error over sqrt(K) per component (calibrated on samba for about +2 % unseen error; docs/models.md).
+#: Default rounding of the linear basis in :meth:`ModelBundle.compact` (vcm.models.compact).
 BASIS_STEP = 0.05
 
 # Caps on what a bundle may claim (docs/security.md, "Models"); each count is also checked
@@ -325,46 +321,20 @@ class ModelBundle:
         secs = {k: v for k, v in self._sections.items() if k not in ENCODER_ONLY}
         return pack_sections(secs, self._flags | FLAG_DECODER_ONLY)
 
-    def compact(self, bits: int = 8, basis_step: float | None = BASIS_STEP) -> ModelBundle:
+    def compact(self, bits: int = 8, basis_step: float | None = BASIS_STEP,
+                max_decoder_bytes: int | None = None) -> ModelBundle:
         """This bundle with ``bits``-bit weights (per-tensor scales) and zlib-compressed graph
-        sections (flag ``FLAG_COMPACT``; docs/format-bundle.md). Needs ``onnx``. The error this
-        adds is the decoder's to carry: error-bounded streams absorb it in their residual.
-
-        The linear path's basis (``[K, 3V]``, most of a 10k-vertex decoder) is rounded row by
-        row instead, to a step inversely proportional to the RMS of the latent value that
-        drives the row (recorded at training, ``training.latent_rms``): every component then
-        adds the same error, ``basis_step`` times the validation error over ``sqrt(K)`` in
-        total, and low-energy rows cost a few bits a value (docs/models.md, "Compact
-        decoders"). ``basis_step=None``, or a bundle without the record, uses ``bits``.
-        """
+        sections (flag ``FLAG_COMPACT``; docs/format-bundle.md), the linear path's basis
+        rounded row by row by latent energy (``basis_step``; ``None`` uses ``bits``) and, with
+        ``max_decoder_bytes``, a linear-only model cut to the components that fit
+        (:func:`vcm.models.compact.compact_bundle`). Needs ``onnx``."""
         if self._flags & FLAG_COMPACT:
             raise InputError("the model bundle is already compact", self.path)
-        steps = self._basis_steps(basis_step) if basis_step is not None else None
-        secs = dict(self._sections)
-        for which, graph in self._graphs.items():
-            # Only the decoder travels (embedded in streams, kept by archives): it gets
-            # ``bits``; the encoder keeps 12 bits, so encoding adds almost no error.
-            rows = {LINEAR_BASIS: steps} if steps is not None and which == "decoder" else None
-            secs[which] = onnx_quantise(graph, bits if which == "decoder" else max(bits, 12),
-                                        row_steps=rows)
-        for name in COMPRESSED_SECTIONS:
-            if name in secs:
-                secs[name] = zlib.compress(secs[name], 9)
-        meta = json.loads(secs["meta"].decode("utf-8"))
-        meta["weights_dtype"] = f"int{bits} (per-tensor scale)" + (
-            f", linear basis by row energy (step {basis_step:g})" if steps is not None else "")
-        secs["meta"] = json.dumps(meta, sort_keys=True).encode("utf-8")
-        return ModelBundle(secs, (self._flags | FLAG_COMPACT) & ~FLAG_FLOAT16, path=self.path)
+        from vcm.models.compact import compact_bundle
 
-    def _basis_steps(self, basis_step: float) -> np.ndarray | None:
-        """Per-row rounding steps of the linear basis, from the training record (None when the
-        bundle has no linear path or no record of its latent values' RMS)."""
-        training = self.metadata.get("training", {})
-        rms, err = training.get("latent_rms"), training.get("val_error")
-        if not isinstance(rms, list) or not rms or not isinstance(err, (int, float)) or not err > 0:
-            return None
-        r = np.maximum(np.asarray(rms, np.float64), 1e-12)
-        return basis_step * (float(err) / self.scale) / (np.sqrt(r.size) * r)
+        return compact_bundle(self._sections, self._graphs, self._flags, self.metadata, self.scale,
+                              lambda secs, flags: ModelBundle(secs, flags, path=self.path),
+                              bits=bits, basis_step=basis_step, max_decoder_bytes=max_decoder_bytes)
 
     def without_timings(self) -> ModelBundle:
         """This bundle with the wall-clock figures of its training record removed (total

@@ -120,3 +120,22 @@ def onnx_quantise(model: bytes, bits: int = 8, min_elements: int = 256,
     del g.node[:]
     g.node.extend(nodes + rest)
     return m.SerializeToString()
+
+
+def onnx_zero_slices(model: bytes, slices: Mapping[str, tuple[int, np.ndarray]]) -> bytes:
+    """The model with parts of some initializers set to 0: ``{name: (axis, indices)}`` zeroes
+    those rows (axis 0) or columns (axis 1) of a 2-D float initializer. Needs ``onnx``."""
+    import onnx
+    from onnx import numpy_helper
+
+    m = onnx.load_from_string(model)
+    for init in m.graph.initializer:
+        if init.name in slices:
+            axis, idx = slices[init.name]
+            w = numpy_helper.to_array(init).copy()
+            if axis == 0:
+                w[np.asarray(idx, np.int64)] = 0
+            else:
+                w[:, np.asarray(idx, np.int64)] = 0
+            init.CopyFrom(numpy_helper.from_array(w, init.name))
+    return m.SerializeToString()

@@ -1,0 +1,96 @@
+"""Compact model bundles (flag ``FLAG_COMPACT``; docs/format-bundle.md): integer weights, zlib
+sections, the linear path's basis rounded row by row by the energy of the latent value that
+drives it, and optionally a linear-only model cut to the components that fit a byte budget.
+Needs ``onnx`` (a training-time dependency); :meth:`ModelBundle.compact` calls
+:func:`compact_bundle`."""
+
+from __future__ import annotations
+
+import json
+import zlib
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import numpy as np
+
+from vcm.models.container import COMPRESSED_SECTIONS, FLAG_COMPACT, FLAG_FLOAT16
+from vcm.models.onnx_weights import onnx_quantise, onnx_zero_slices
+
+__all__ = ["LINEAR_BASIS", "LINEAR_PROJECTION", "basis_steps", "compact_bundle"]
+
+#: The linear path's basis initializer in an exported decoder (``MeshAutoencoder.lin_basis``).
+LINEAR_BASIS = "ae.lin_basis"
+#: Its transpose in an exported encoder (``MeshAutoencoder.lin_proj``).
+LINEAR_PROJECTION = "ae.lin_proj"
+
+
+def basis_steps(metadata: Mapping[str, Any], scale: float, basis_step: float) -> np.ndarray | None:
+    """Per-row rounding steps of the linear basis: ``basis_step * (val_error / scale) /
+    (sqrt(K) * latent_rms[k])`` from the training record (None without one). ``basis_step``
+    0.05, the default, measured +2.0 % unseen error on samba (docs/models.md)."""
+    training = metadata.get("training", {})
+    rms, err = training.get("latent_rms"), training.get("val_error")
+    if not isinstance(rms, list) or not rms or not isinstance(err, (int, float)) or not err > 0:
+        return None
+    r = np.maximum(np.asarray(rms, np.float64), 1e-12)
+    return basis_step * (float(err) / scale) / (np.sqrt(r.size) * r)
+
+
+def compact_bundle(sections: Mapping[str, bytes], graphs: Mapping[str, bytes], flags: int,
+                   metadata: Mapping[str, Any], scale: float, build: Callable[[dict, int], Any], *,
+                   bits: int = 8, basis_step: float | None = 0.05,
+                   max_decoder_bytes: int | None = None) -> Any:
+    """The compact form of a bundle given as its stored ``sections``, inflated ``graphs``,
+    ``flags``, ``metadata`` and normalisation ``scale``; ``build(sections, flags)`` makes the
+    bundle object. The error the rounding adds is the decoder's to carry: error-bounded streams
+    absorb it in their residual.
+
+    ``max_decoder_bytes``: for a model that is its linear path alone (the correction not kept),
+    keep only as many of the highest-energy components as fit its decoder-only form in that many
+    bytes; the others are zeroed in the decoder and in the encoder, so their latent values are 0
+    (and cost a stream almost nothing). Other models are returned compact but may stay larger.
+    """
+    def make(keep: int | None) -> Any:
+        return build(*_compacted(sections, graphs, flags, metadata, scale, bits, basis_step, keep))
+
+    out = make(None)
+    training = metadata.get("training", {})
+    rms = training.get("latent_rms")
+    linear_only = str(training.get("correction", "")).startswith("off")
+    keep = len(rms) if isinstance(rms, list) else 0
+    while (max_decoder_bytes is not None and linear_only and keep > 1
+           and len(out.decoder_only_bytes()) > max_decoder_bytes):
+        size = len(out.decoder_only_bytes())
+        # Bytes grow about linearly with the rows kept: aim under, then step down.
+        keep = max(1, min(keep - 1, int(keep * max_decoder_bytes / size * 0.97)))
+        out = make(keep)
+    return out
+
+
+def _compacted(sections: Mapping[str, bytes], graphs: Mapping[str, bytes], flags: int,
+               metadata: Mapping[str, Any], scale: float, bits: int, basis_step: float | None,
+               keep: int | None) -> tuple[dict[str, bytes], int]:
+    steps = basis_steps(metadata, scale, basis_step) if basis_step is not None else None
+    secs = dict(sections)
+    graphs = dict(graphs)
+    if keep is not None:
+        rms = np.asarray(metadata["training"]["latent_rms"], np.float64)
+        dropped = np.argsort(-rms, kind="stable")[keep:]
+        graphs["decoder"] = onnx_zero_slices(graphs["decoder"], {LINEAR_BASIS: (0, dropped)})
+        if "encoder" in graphs:
+            graphs["encoder"] = onnx_zero_slices(graphs["encoder"], {LINEAR_PROJECTION: (1, dropped)})
+    for which, graph in graphs.items():
+        # Only the decoder travels (embedded in streams, kept by archives): it gets ``bits``;
+        # the encoder keeps 12 bits, so encoding adds almost no error.
+        rows = {LINEAR_BASIS: steps} if steps is not None and which == "decoder" else None
+        secs[which] = onnx_quantise(graph, bits if which == "decoder" else max(bits, 12), row_steps=rows)
+    for name in COMPRESSED_SECTIONS:
+        if name in secs:
+            secs[name] = zlib.compress(secs[name], 9)
+    meta = json.loads(secs["meta"].decode("utf-8"))
+    meta["weights_dtype"] = f"int{bits} (per-tensor scale)" + (
+        f", linear basis by row energy (step {basis_step:g})" if steps is not None else "")
+    if keep is not None:
+        meta["linear_components_kept"] = int(keep)
+    secs["meta"] = json.dumps(meta, sort_keys=True).encode("utf-8")
+    return secs, (flags | FLAG_COMPACT) & ~FLAG_FLOAT16
