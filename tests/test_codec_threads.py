@@ -221,25 +221,3 @@ def test_lossless_without_a_model_is_bit_exact_at_any_threads(frames, topology):
     for t in (1, 2):
         assert reader.read(threads=t).tobytes() == x.tobytes()
 
-
-def test_a_slow_topology_section_holds_the_chunks_without_changing_a_byte(frames, topology, monkeypatch):
-    """With threads the topology section is encoded in the background; chunks coded before it
-    is ready are held and written after it, in order."""
-    import vcm.codec.encoder as encoder_module
-
-    want = _stream(frames, topology, max_error=2e-3, threads=1)
-    real = encoder_module.encode_topology
-
-    def slow(topo):
-        time.sleep(0.5)
-        return real(topo)
-
-    monkeypatch.setattr(encoder_module, "encode_topology", slow)
-    assert _stream(frames, topology, max_error=2e-3, threads=2) == want
-
-    def broken(topo):
-        raise InputError("topology section failed")
-
-    monkeypatch.setattr(encoder_module, "encode_topology", broken)
-    with pytest.raises(InputError, match="topology section failed"):
-        _stream(frames, topology, max_error=2e-3, threads=2)

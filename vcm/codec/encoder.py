@@ -120,30 +120,6 @@ def _n_vertices(frames: FrameBlocks, model: LatentModel | None,
     return int(np.asarray(head[1]).shape[1]), chain([head], it)
 
 
-class _Section:
-    """Bytes of a stream section computed now or in a background thread (``result()`` waits)."""
-
-    def __init__(self, fn, arg, background: bool) -> None:
-        self._pool = None
-        if background:
-            from concurrent.futures import ThreadPoolExecutor
-
-            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="vcm-section")
-            self._future = self._pool.submit(fn, arg)
-        else:
-            self._value = fn(arg)
-
-    def done(self) -> bool:
-        return self._pool is None or self._future.done()
-
-    def result(self) -> bytes:
-        return self._value if self._pool is None else self._future.result()
-
-    def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
-
-
 def compress(
     frames: Iterable[tuple[int, np.ndarray]] | np.ndarray,
     model: LatentModel | None,
@@ -202,144 +178,125 @@ def compress(
                          f"({MAX_CHUNK_VALUES} values)")
     modes = TEMPORAL_MODES[p.temporal]
     bounded = p.max_error is not None
+    trav = spatial.traversal_for(topology) if (bounded and p.spatial and topology is not None) else None
     store_topology = topology is not None and (model is None or embedded_model is not None)
-    # The topology section is needed only when the stream's first bytes are written: with
-    # threads it is encoded beside the traversal build and the first chunks (large meshes:
-    # tens of seconds of otherwise serial work).
-    topo = _Section(encode_topology, topology, threads > 1) if store_topology else None
-    try:
-        trav = spatial.traversal_for(topology) if (bounded and p.spatial and topology is not None) else None
+    topo_section = encode_topology(topology) if store_topology else None
 
-        blocks = iter_blocks(frames, chunk_frames, n_vertices)
-        buffered: list[tuple[int, np.ndarray]] = []
-        step = p.step
-        if model is not None and step is None:
-            n_sample = max(1, math.ceil(p.sample_frames / chunk_frames))
-            sample_list, buffered, blocks = sample_blocks(blocks, frames, n_sample)
-            if not sample_list:
-                raise InputError("no frames to compress")
-            sample = StepSample(sample_list, model.encode, (L, C), trav)
-            # Header, sections and trailer do not depend on the step: spread them over the whole
-            # sequence when its length is known, else (conservatively) over the sample.
-            n_total = len(frames) if isinstance(frames, np.ndarray) else sample.frames
-            fixed = FIXED_BYTES + 4 * C + sum(
-                SECTION_OVERHEAD + len(b) for b in (embedded_model, topo and topo.result()) if b is not None
-            )
-            step = choose_step(
-                sample, model.decode, modes, mean_error=p.mean_error, rate=p.rate, max_error=p.max_error,
-                fixed_bits_per_vf=8.0 * fixed / (n_total * n_vertices),
-            )
-        step_vec = np.full(C, step if step is not None else 1.0, np.float32)
-
-        header = StreamHeader(
-            version=VERSION,
-            flags=FLAG_BOUNDED if bounded else 0,
-            topology_hash=topology_hash,
-            model_hash=model_hash,
-            n_frames=0,
-            n_vertices=int(n_vertices),
-            latent_shape=(L, C),
-            chunk_frames=chunk_frames,
-            n_chunks=0,
-            temporal=p.temporal,
-            entropy_coder=ENTROPY_CONSTRICTION_ANS,
-            max_error=p.max_error,
-            frame_rate=p.frame_rate,
-            step=step_vec,
+    blocks = iter_blocks(frames, chunk_frames, n_vertices)
+    buffered: list[tuple[int, np.ndarray]] = []
+    step = p.step
+    if model is not None and step is None:
+        n_sample = max(1, math.ceil(p.sample_frames / chunk_frames))
+        sample_list, buffered, blocks = sample_blocks(blocks, frames, n_sample)
+        if not sample_list:
+            raise InputError("no frames to compress")
+        sample = StepSample(sample_list, model.encode, (L, C), trav)
+        # Header, sections and trailer do not depend on the step: spread them over the whole
+        # sequence when its length is known, else (conservatively) over the sample.
+        n_total = len(frames) if isinstance(frames, np.ndarray) else sample.frames
+        fixed = FIXED_BYTES + 4 * C + sum(
+            SECTION_OVERHEAD + len(b) for b in (embedded_model, topo_section) if b is not None
         )
-
-        def code(item: tuple[int, np.ndarray]) -> _Coded:
-            start, block = item
-            lat = None if model is None else check_latents(model.encode(block), len(block), (L, C))
-            ch = code_chunk(block, lat, None if model is None else model.decode, step_vec, modes,
-                            p.max_error, traversal=trav, spatial_coding=p.spatial_coding)
-            err_sum, err_max = _error_stats(ch.positions, block)
-            coded = _Coded(start, len(block), ch, err_sum, err_max,
-                           block.min(axis=(0, 1)), block.max(axis=(0, 1)))
-            if not keep_reconstruction:  # only the payload travels back: memory stays per chunk
-                ch.positions, ch.latents = np.empty((0, n_vertices, 3), np.float32), None
-            return coded
-
-        stats: dict = {"err_sum": 0.0, "max": 0.0, "lo": None, "hi": None}
-        used: dict[str, int] = {}
-        kept_lat: list[np.ndarray] = []
-        kept_pos: list[np.ndarray] = []
-        nbytes = {"latent": 0, "residual": 0}
-
-        def run(f: IO[bytes]) -> int:
-            w: StreamWriter | None = None
-            held: list[tuple[int, int, bytes]] = []  # payloads coded before the topology section was ready
-            source: Iterable = chain(buffered, blocks)
-            coded_chunks: Iterable[_Coded] = ordered_map(
-                code, source, threads, chunks_in_flight(threads, chunk_frames, n_vertices))
-            if progress:
-                from tqdm import tqdm
-
-                n_all = len(frames) if isinstance(frames, np.ndarray) else total_frames
-                coded_chunks = tqdm(coded_chunks, unit="chunk", desc="compress",
-                                    total=None if n_all is None else -(-n_all // chunk_frames))
-            for c in coded_chunks:
-                ch = c.chunk
-                held.append((c.start, c.n_frames, ch.payload))
-                if w is None and (topo is None or topo.done()):
-                    w = StreamWriter(f, header, embedded_model, topo and topo.result())
-                if w is not None:
-                    for item in held:
-                        w.write_chunk(*item)
-                    held.clear()
-                used[ch.name] = used.get(ch.name, 0) + 1
-                nbytes["latent"] += ch.latent_bytes
-                nbytes["residual"] += ch.residual_bytes
-                stats["err_sum"] += c.err_sum
-                stats["max"] = max(stats["max"], c.err_max)
-                stats["lo"] = c.lo if stats["lo"] is None else np.minimum(stats["lo"], c.lo)
-                stats["hi"] = c.hi if stats["hi"] is None else np.maximum(stats["hi"], c.hi)
-                if keep_reconstruction:
-                    if ch.latents is not None:
-                        kept_lat.append(ch.latents)
-                    kept_pos.append(ch.positions)
-            if w is None:
-                w = StreamWriter(f, header, embedded_model, topo and topo.result())
-            for item in held:
-                w.write_chunk(*item)
-            if w.n_frames == 0:
-                raise InputError("no frames to compress")
-            temporal_used = any(("delta" in k or "order2" in k or "spatial" in k) for k in used)
-            return w.finish(FLAG_TEMPORAL if temporal_used else 0)
-
-        if hasattr(out_path, "write"):
-            total = run(out_path)  # type: ignore[arg-type]
-            path = None
-        else:
-            with atomic_write(out_path) as f:
-                total = run(f)
-            path = os.fspath(out_path)
-        n_frames = header.n_frames
-        diag = float(np.linalg.norm(np.asarray(stats["hi"], np.float64) - stats["lo"])) or 1.0
-        mean_err = stats["err_sum"] / (n_frames * n_vertices)
-        return CompressReport(
-            path=path,
-            frames=n_frames,
-            vertices=int(n_vertices),
-            bytes=total,
-            bpvf=8.0 * total / (n_frames * n_vertices),
-            mode=_mode_name(p, model is not None),
-            step=float(step) if step is not None else float("nan"),
-            mean_error=mean_err,
-            max_error=stats["max"],
-            mean_error_pct=100 * mean_err / diag,
-            max_error_pct=100 * stats["max"] / diag,
-            seconds=time.perf_counter() - t0,
-            temporal=used,
-            latent_bytes=nbytes["latent"],
-            residual_bytes=nbytes["residual"],
-            max_error_bound=p.max_error,
-            latents=np.concatenate(kept_lat) if keep_reconstruction and kept_lat else None,
-            positions=np.concatenate(kept_pos) if keep_reconstruction else None,
+        step = choose_step(
+            sample, model.decode, modes, mean_error=p.mean_error, rate=p.rate, max_error=p.max_error,
+            fixed_bits_per_vf=8.0 * fixed / (n_total * n_vertices),
         )
-    finally:
-        if topo is not None:
-            topo.close()
+    step_vec = np.full(C, step if step is not None else 1.0, np.float32)
+
+    header = StreamHeader(
+        version=VERSION,
+        flags=FLAG_BOUNDED if bounded else 0,
+        topology_hash=topology_hash,
+        model_hash=model_hash,
+        n_frames=0,
+        n_vertices=int(n_vertices),
+        latent_shape=(L, C),
+        chunk_frames=chunk_frames,
+        n_chunks=0,
+        temporal=p.temporal,
+        entropy_coder=ENTROPY_CONSTRICTION_ANS,
+        max_error=p.max_error,
+        frame_rate=p.frame_rate,
+        step=step_vec,
+    )
+
+    def code(item: tuple[int, np.ndarray]) -> _Coded:
+        start, block = item
+        lat = None if model is None else check_latents(model.encode(block), len(block), (L, C))
+        ch = code_chunk(block, lat, None if model is None else model.decode, step_vec, modes,
+                        p.max_error, traversal=trav, spatial_coding=p.spatial_coding)
+        err_sum, err_max = _error_stats(ch.positions, block)
+        coded = _Coded(start, len(block), ch, err_sum, err_max, block.min(axis=(0, 1)), block.max(axis=(0, 1)))
+        if not keep_reconstruction:  # only the payload travels back: memory stays per chunk
+            ch.positions, ch.latents = np.empty((0, n_vertices, 3), np.float32), None
+        return coded
+
+    stats: dict = {"err_sum": 0.0, "max": 0.0, "lo": None, "hi": None}
+    used: dict[str, int] = {}
+    kept_lat: list[np.ndarray] = []
+    kept_pos: list[np.ndarray] = []
+    nbytes = {"latent": 0, "residual": 0}
+
+    def run(f: IO[bytes]) -> int:
+        w = StreamWriter(f, header, embedded_model, topo_section)
+        source: Iterable = chain(buffered, blocks)
+        coded_chunks: Iterable[_Coded] = ordered_map(
+            code, source, threads, chunks_in_flight(threads, chunk_frames, n_vertices))
+        if progress:
+            from tqdm import tqdm
+
+            n_all = len(frames) if isinstance(frames, np.ndarray) else total_frames
+            coded_chunks = tqdm(coded_chunks, unit="chunk", desc="compress",
+                                total=None if n_all is None else -(-n_all // chunk_frames))
+        for c in coded_chunks:
+            ch = c.chunk
+            w.write_chunk(c.start, c.n_frames, ch.payload)
+            used[ch.name] = used.get(ch.name, 0) + 1
+            nbytes["latent"] += ch.latent_bytes
+            nbytes["residual"] += ch.residual_bytes
+            stats["err_sum"] += c.err_sum
+            stats["max"] = max(stats["max"], c.err_max)
+            stats["lo"] = c.lo if stats["lo"] is None else np.minimum(stats["lo"], c.lo)
+            stats["hi"] = c.hi if stats["hi"] is None else np.maximum(stats["hi"], c.hi)
+            if keep_reconstruction:
+                if ch.latents is not None:
+                    kept_lat.append(ch.latents)
+                kept_pos.append(ch.positions)
+        if w.n_frames == 0:
+            raise InputError("no frames to compress")
+        temporal_used = any(("delta" in k or "order2" in k or "spatial" in k) for k in used)
+        return w.finish(FLAG_TEMPORAL if temporal_used else 0)
+
+    if hasattr(out_path, "write"):
+        total = run(out_path)  # type: ignore[arg-type]
+        path = None
+    else:
+        with atomic_write(out_path) as f:
+            total = run(f)
+        path = os.fspath(out_path)
+    n_frames = header.n_frames
+    diag = float(np.linalg.norm(np.asarray(stats["hi"], np.float64) - stats["lo"])) or 1.0
+    mean_err = stats["err_sum"] / (n_frames * n_vertices)
+    return CompressReport(
+        path=path,
+        frames=n_frames,
+        vertices=int(n_vertices),
+        bytes=total,
+        bpvf=8.0 * total / (n_frames * n_vertices),
+        mode=_mode_name(p, model is not None),
+        step=float(step) if step is not None else float("nan"),
+        mean_error=mean_err,
+        max_error=stats["max"],
+        mean_error_pct=100 * mean_err / diag,
+        max_error_pct=100 * stats["max"] / diag,
+        seconds=time.perf_counter() - t0,
+        temporal=used,
+        latent_bytes=nbytes["latent"],
+        residual_bytes=nbytes["residual"],
+        max_error_bound=p.max_error,
+        latents=np.concatenate(kept_lat) if keep_reconstruction and kept_lat else None,
+        positions=np.concatenate(kept_pos) if keep_reconstruction else None,
+    )
 
 
 def _mode_name(p: CodecParams, has_model: bool) -> str:
