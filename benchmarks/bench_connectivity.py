@@ -4,7 +4,9 @@ Table (``python benchmarks/bench_connectivity.py``): bits per cell of every topo
 coding (vcm.codec.topology_section: ``reference``, ``xz``, ``v2``; ``chosen`` is what streams
 carry), zstd -19 of the raw int32 cells (the zstd command line tool, when installed) and, as
 context only, DracoPy's whole-mesh size of frame 0 at quantisation 11 (positions included;
-Draco reorders vertices). ``--large N`` adds a mesh of N copies of elephant-poses (2.03M
+Draco reorders vertices). "horse-gallop subdivided" is frame 0 of horse-gallop through
+trimesh's midpoint subdivision (67k triangles, cells in subdivision order), a stand-in for the
+large meshes of issue 19. ``--large N`` adds a mesh of N copies of elephant-poses (2.03M
 triangles at N = 24) for the encode / decode times. ``--orders``: how the meshes list their
 cells (facets shared with earlier cells, reuse distances, vertex numbering).
 
@@ -65,6 +67,13 @@ def load_meshes(with_positions: bool = True) -> dict[str, tuple[Topology, np.nda
                 obj.write_bytes(tar.extractfile(member).read())
             seq = read_mesh(obj)
             out[name] = (seq.topology, np.asarray(seq.read(0, 1))[0] if with_positions else None)
+    if "horse-gallop" in out:  # a large OBJ-like mesh, as in issue 19 (its cells in subdivision order)
+        from trimesh.remesh import subdivide
+
+        topo, pos = out["horse-gallop"]
+        v, f = subdivide(pos if pos is not None else np.zeros((topo.n_vertices, 3)), topo.cells)
+        out["horse-gallop subdivided"] = (Topology(len(v), CellKind.TRIANGLE, f),
+                                          v.astype(np.float32) if with_positions else None)
     cat = sorted((DATA / "lowpoly-cat-run" / "frames").glob("*.obj"))
     if cat:
         seq = read_mesh(cat[0])
