@@ -150,7 +150,23 @@ def network_error_percent(trainer, positions: np.ndarray) -> float:
     return error_percent(trainer.norm.inverse(y, g if trainer.norm.has_global_row else None), positions)
 
 
-def run_curves(data: str, budget: float, seed: int, png: str | None) -> dict:
+def open_decoder_gate(model) -> None:
+    """Experiment: the decoder gate at 1 with the last decoder block's output weights at 0
+    (the network still starts at the linear path exactly, but its last layer gets gradients;
+    at gate 0 no convolution weight does)."""
+    import torch
+
+    last = model.decoder_blocks[-1]
+    with torch.no_grad():
+        last.conv.basis.zero_()
+        if last.conv.bias is not None:
+            last.conv.bias.zero_()
+        if getattr(last.res, "c", None) is not None:
+            last.res.c.zero_()
+        model.gate_dec.fill_(1.0)
+
+
+def run_curves(data: str, budget: float, seed: int, png: str | None, open_gate: bool = False) -> dict:
     """Learning curves of the gated correction against its linear start: per epoch the error on
     the training frames, the validation block and the unseen last 20 %."""
     import torch
@@ -164,6 +180,8 @@ def run_curves(data: str, budget: float, seed: int, png: str | None) -> dict:
     n = int(0.8 * len(p))
     tr, te = np.arange(n), np.arange(n, len(p))
     trainer = Trainer(p[tr], topo, ModelConfig(), seed=seed)
+    if open_gate:
+        open_decoder_gate(trainer.model)
     sub = tr[:: max(1, len(tr) // 40)]  # training-frame error on at most ~40 frames
     rows = [(0, network_error_percent(trainer, p[sub]), trainer.percent(trainer.evaluate()),
              network_error_percent(trainer, p[te]))]
@@ -178,7 +196,8 @@ def run_curves(data: str, budget: float, seed: int, png: str | None) -> dict:
     k = trainer.hierarchy.vertex_counts[-1] * trainer.config.latent_channels + GLOBAL_VALUES[
         trainer.config.normalisation]
     best = min(rows[1:], key=lambda r: r[2]) if len(rows) > 1 else rows[0]
-    out = {"data": data, "budget_s": budget, "wall_s": round(wall, 1), "epochs": trainer.epoch,
+    out = {"data": data, "budget_s": budget, "open_gate": open_gate, "wall_s": round(wall, 1),
+           "epochs": trainer.epoch,
            "normalisation": trainer.config.normalisation,
            "linear_start_val_errors_percent": {s: trainer.percent(e) for s, e in
                                                trainer.linear_start_errors.items()},
@@ -205,7 +224,7 @@ def run_curves(data: str, budget: float, seed: int, png: str | None) -> dict:
         ax.set_xlabel("epoch")
         ax.set_ylabel("mean error, % of bbox diagonal")
         ax.set_title(f"{data}: {trainer.config.normalisation} start, {budget:.0f} s, kept epoch "
-                     f"{trainer.best_epoch}", fontsize=9)
+                     f"{trainer.best_epoch}" + (", gate open" if open_gate else ""), fontsize=9)
         ax.legend(fontsize=7)
         fig.tight_layout()
         fig.savefig(png, dpi=110)
@@ -307,6 +326,8 @@ def main() -> None:
     ap.add_argument("--compact", action="store_true",
                     help="the default model, float and compact, vs PCA at equal latent values "
                          "(bytes, mean and max unseen error); one run of --time-budget")
+    ap.add_argument("--open-gate", action="store_true",
+                    help="with --curves: start the decoder gate at 1 with a zeroed last layer")
     ap.add_argument("--basis-steps", default="", metavar="B,B,..",
                     help="with --compact: also the compact model at these basis steps")
     args = ap.parse_args()
@@ -315,7 +336,7 @@ def main() -> None:
         print("RESULT " + json.dumps(run_compact(args.data, args.time_budget or 120.0, args.seed, steps)))
         return
     if args.curves:
-        r = run_curves(args.data, args.time_budget or 120.0, args.seed, args.curves)
+        r = run_curves(args.data, args.time_budget or 120.0, args.seed, args.curves, args.open_gate)
         print("RESULT " + json.dumps({k: v for k, v in r.items() if k != "curve"}))
         if args.json:
             with open(args.json, "w") as f:
