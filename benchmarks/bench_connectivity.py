@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from vcm.codec import connectivity as cc
+from vcm.codec import connectivity_blocks as cb
 from vcm.codec import entropy
 from vcm.codec import topology_section as ts
 from vcm.codec.topology_section import decode_topology, encode_topology_methods
@@ -251,10 +252,10 @@ def random_body(topology: Topology, rng: np.random.Generator) -> bytes:
                int((mode == cc.MODE_ANCHORED).sum()), int((mode >= cc.MODE_NEAR).sum())]
     for c in counts:
         sym = rng.integers(0, 4 if plausible else 20, c)
-        sym[rng.random(c) < 0.02] = rng.integers(0, cc._N_BUCKET_SYMBOLS + 2)
+        sym[rng.random(c) < 0.02] = rng.integers(0, cb.N_BUCKET_SYMBOLS + 2)
         blocks.append(_raw_block(sym))
-        bucketed.append(np.clip(sym, 0, cc._N_BUCKET_SYMBOLS - 1))
-    nbits = int(cc._bucket_bits(np.concatenate(bucketed)).sum()) if bucketed else 0
+        bucketed.append(np.clip(sym, 0, cb.N_BUCKET_SYMBOLS - 1))
+    nbits = int(cb.bucket_bits(np.concatenate(bucketed)).sum()) if bucketed else 0
     bits = rng.integers(0, 256, (nbits + 7) // 8, dtype=np.uint8)
     if nbits % 8:
         bits[-1] &= (1 << (nbits % 8)) - 1

@@ -2,15 +2,16 @@
 
 The cells are coded in file order. A cell that shares a *facet* (an edge of a triangle or
 quad, a face of a tetrahedron) with an earlier cell names that cell by its distance back and
-which facet maps onto which (one symbol), so its facet corners cost no more; every other
-corner is coded in one of three modes, whichever the encoder finds cheaper: a *reference*
-(the distance back, in corners, to the latest earlier corner with the same vertex), *next*
-(a vertex not seen before, as a difference from the previous next-coded vertex + 1) or
-*anchored* (a difference from an anchor corner the decoder already has: the first shared
-corner of the cell, else the cell's first corner, else the previous cell's first corner).
-Registered meshes list neighbouring cells together and number vertices coherently, so the
-distances and differences are small; they are coded with static per-context histograms
-(vcm.codec.entropy).
+which facet maps onto which (one symbol), so its facet corners cost no more; the target is
+named explicitly or as a difference from a recent cell's target. Every other corner is coded
+in one of four modes, whichever the encoder finds cheaper: a *reference* (the distance back,
+in corners, to the latest earlier corner with the same vertex), *next* (a vertex not seen
+before, as a difference from the previous next-coded vertex + 1), *anchored* (a difference
+from an anchor corner the decoder already has) or *near* (a difference from the vertex of one
+of the previous corners). Registered meshes list neighbouring cells together and number
+vertices coherently, so the distances and differences are small; they are coded with static
+per-context histograms (vcm.codec.entropy), the per-cell symbols either as separate blocks or
+as one joint symbol per cell, with copy symbols for repeats (vcm.codec.connectivity_blocks).
 
 Decoding is vectorised: every corner is either a literal or "value of an earlier corner plus
 an offset", and these chains are resolved by pointer jumping (each round halves every
@@ -25,14 +26,20 @@ import struct
 
 import numpy as np
 
-from vcm.codec.entropy import (
-    ALL_METHODS,
-    MAX_HIST_BINS,
-    METHOD_CATEGORICAL,
-    ByteReader,
-    decode_ints,
-    encode_ints,
+from vcm.codec.connectivity_blocks import (
+    COPY_WINDOW,
+    N_BUCKET_SYMBOLS,
+    Body,
+    BodyReader,
+    argmin_rows,
+    bucket,
+    copy_code,
+    copy_decode,
+    resolve,
+    unzigzag,
+    zigzag,
 )
+from vcm.codec.entropy import ByteReader
 from vcm.errors import StreamError
 from vcm.formats.topology import CellKind, Topology
 
@@ -59,96 +66,11 @@ LAYOUT_SEPARATE, LAYOUT_JOINT = 0, 1
 #: Most combinations a joint table may list (with the copy symbols, a categorical histogram's
 #: alphabet).
 MAX_COMBOS = 4096 - 8
-#: Joint-layout cells may copy the combination of one of the previous COPY_WINDOW cells.
-COPY_WINDOW = 8
-#: Values below this are their own symbol; larger ones are a bit-length class plus raw bits.
-_EXACT = 16
-#: Symbols of the bucketed unsigned coding (values up to 2**32 - 1).
-_N_BUCKET_SYMBOLS = _EXACT + 2 * (32 - 5) + 2
 #: Refinements of the per-item coding choice (each re-estimates the symbol frequencies).
 ROUNDS = 2
 #: Above this many uncovered corners the encoder weighs only the best near candidate of each.
 FAST_CHOICE_ITEMS = 1 << 20
-#: Blocks at least this long with a small alphabet are coded with histograms only.
-_LONG_BLOCK = 1 << 16
-#: Most pointer-jumping rounds: chains are shorter than 2**27 corners (docs/security.md caps).
-_MAX_ROUNDS = 40
 
-
-# ----------------------------------------------------------------- bucketed integers
-def _bucket(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(symbol, low bits, bit count)`` of non-negative ints below 2**32."""
-    x = np.asarray(x, np.int64)
-    sym = x.copy()
-    low = np.zeros(x.size, np.int64)
-    nbits = np.zeros(x.size, np.int64)
-    big = np.flatnonzero(x >= _EXACT)
-    if big.size:
-        xb = x[big]
-        b = np.frexp(xb.astype(np.float64))[1].astype(np.int64)  # bit length, exact below 2**53
-        nb = b - 2
-        sym[big] = _EXACT + 2 * (b - 5) + ((xb >> nb) & 1)
-        low[big] = xb & ((np.int64(1) << nb) - 1)
-        nbits[big] = nb
-    return sym, low, nbits
-
-
-def _unbucket(sym: np.ndarray, low: np.ndarray) -> np.ndarray:
-    val = sym.astype(np.int64)
-    big = np.flatnonzero(sym >= _EXACT)
-    if big.size:
-        s = sym[big] - _EXACT
-        b = s // 2 + 5
-        val[big] = (np.int64(1) << (b - 1)) | ((s % 2) << (b - 2)) | low[big]
-    return val
-
-
-def _bucket_bits(sym: np.ndarray) -> np.ndarray:
-    return np.where(sym >= _EXACT, (sym - _EXACT) // 2 + 3, 0)
-
-
-def _pack_bits(values: np.ndarray, nbits: np.ndarray) -> bytes:
-    """Concatenate each value's ``nbits`` low bits, least significant first, into bytes."""
-    has = np.flatnonzero(nbits)
-    values, nbits = values[has], nbits[has]
-    total = int(nbits.sum())
-    bits = np.zeros(total, np.uint8)
-    start = np.cumsum(nbits) - nbits
-    for k in range(int(nbits.max(initial=0))):
-        m = nbits > k
-        bits[start[m] + k] = (values[m] >> k) & 1
-    return np.packbits(bits, bitorder="little").tobytes()
-
-
-def _unpack_bits(data: memoryview, nbits: np.ndarray, what: str) -> np.ndarray:
-    total = int(nbits.sum())
-    if len(data) != (total + 7) // 8:
-        raise StreamError(f"{what}: raw bits have the wrong length (corrupt)")
-    raw = np.frombuffer(data, np.uint8)
-    if total % 8 and raw[-1] >> (total % 8):
-        raise StreamError(f"{what}: raw bits have nonzero padding (corrupt)")
-    out = np.zeros(nbits.size, np.int64)
-    has = np.flatnonzero(nbits)
-    if has.size:
-        nb = nbits[has]
-        start = np.cumsum(nb) - nb
-        padded = np.concatenate([raw, np.zeros(8, np.uint8)]).astype(np.uint64)
-        # the 8 bytes from each field's first byte, as one little-endian word (fields < 40 bits)
-        first = start // 8
-        word = np.zeros(has.size, np.uint64)
-        for t in range(8):
-            word |= padded[first + t] << np.uint64(8 * t)
-        word >>= (start % 8).astype(np.uint64)
-        out[has] = (word & ((np.uint64(1) << nb.astype(np.uint64)) - np.uint64(1))).astype(np.int64)
-    return out
-
-
-def _zigzag(x: np.ndarray) -> np.ndarray:
-    return np.where(x >= 0, 2 * x, -2 * x - 1)
-
-
-def _unzigzag(z: np.ndarray) -> np.ndarray:
-    return np.where(z % 2 == 0, z // 2, -(z + 1) // 2)
 
 
 # ----------------------------------------------------------------- layout helpers
@@ -198,10 +120,6 @@ def _facet_matches(cells: np.ndarray, facets: tuple[tuple[int, ...], ...]):
     return np.where(attached, d, 0), fc, fp
 
 
-def _cost(x: np.ndarray) -> np.ndarray:
-    """Rough bits of a bucketed value (to choose between codings of one item)."""
-    return np.log2(x.astype(np.float64) + 1.0)
-
 
 def _previous_occurrence(flat: np.ndarray) -> np.ndarray:
     """Position of the latest earlier corner with the same vertex (-1: none)."""
@@ -215,40 +133,6 @@ def _previous_occurrence(flat: np.ndarray) -> np.ndarray:
     return prev_pos
 
 
-class _Body:
-    """Collects the entropy-coded blocks and the raw low bits of a body, in order."""
-
-    def __init__(self) -> None:
-        self.parts: list[bytes] = []
-        self.low: list[np.ndarray] = []
-        self.nbits: list[np.ndarray] = []
-
-    def symbols(self, sym: np.ndarray, ctx: np.ndarray | None = None, n_ctx: int = 1) -> None:
-        # a long block of a small alphabet: the histogram method wins, skip trying the others
-        small = sym.size >= _LONG_BLOCK and int(sym.max()) - int(sym.min()) < MAX_HIST_BINS
-        self.parts.append(encode_ints(sym, ctx, n_ctx, (METHOD_CATEGORICAL,) if small else ALL_METHODS))
-
-    def bucketed(self, x: np.ndarray, ctx: np.ndarray | None = None, n_ctx: int = 1) -> None:
-        sym, low, nb = _bucket(x)
-        self.symbols(sym, ctx, n_ctx)
-        self.low.append(low), self.nbits.append(nb)
-
-    def finish(self) -> bytes:
-        """The blocks, then the raw low bits of the bucketed ones."""
-        bits = _pack_bits(np.concatenate(self.low), np.concatenate(self.nbits))
-        return b"".join(self.parts) + len(bits).to_bytes(4, "little") + bits
-
-
-def _argmin_rows(cost: np.ndarray) -> np.ndarray:
-    """``np.argmin(cost, axis=0)`` (first minimum) for a few long rows, row by row: much faster
-    than numpy's strided reduction over the short axis."""
-    best = cost[0].copy()
-    arg = np.zeros(cost.shape[1], np.int64)
-    for o in range(1, cost.shape[0]):
-        better = cost[o] < best
-        best[better] = cost[o][better]
-        arg[better] = o
-    return arg
 
 
 def _choose(options: list[tuple[np.ndarray, np.ndarray, int]], ctx: np.ndarray, n_ctx: int) -> np.ndarray:
@@ -260,14 +144,14 @@ def _choose(options: list[tuple[np.ndarray, np.ndarray, int]], ctx: np.ndarray, 
     histograms will charge), so the choice follows the mesh rather than fixed weights.
     """
     n_opt = len(options)
-    buckets = [_bucket(o[1]) for o in options]
+    buckets = [bucket(o[1]) for o in options]
     sym = np.stack([b[0] for b in buckets])  # [options, items]
     nbits = np.stack([b[2] for b in buckets]).astype(np.float32)
     penalty = np.where(np.stack([o[0] for o in options]), np.float32(0), np.float32(np.inf))
     stream_of = np.array([o[2] for o in options])
     cost = np.log2(nbits + 1.0) + sym.astype(np.float32) * 0.25 + (np.arange(n_opt) > 0)[:, None] + penalty
     for _ in range(ROUNDS):
-        choice = _argmin_rows(cost)
+        choice = argmin_rows(cost)
         mode_counts = np.bincount(ctx * n_opt + choice, minlength=n_ctx * n_opt).reshape(n_ctx, n_opt) + 0.5
         mode_bits = (-np.log2(mode_counts / mode_counts.sum(1, keepdims=True))).astype(np.float32)
         chosen_sym = np.take_along_axis(sym, choice[None], 0)[0]
@@ -276,11 +160,11 @@ def _choose(options: list[tuple[np.ndarray, np.ndarray, int]], ctx: np.ndarray, 
         cost += nbits
         cost += penalty
         for s in np.unique(stream_of):
-            hist = np.bincount(chosen_sym[chosen_stream == s], minlength=_N_BUCKET_SYMBOLS) + 0.5
+            hist = np.bincount(chosen_sym[chosen_stream == s], minlength=N_BUCKET_SYMBOLS) + 0.5
             sym_bits = (-np.log2(hist / hist.sum())).astype(np.float32)
             rows = np.flatnonzero(stream_of == s)
             cost[rows] += sym_bits[sym[rows]]
-    return _argmin_rows(cost)
+    return argmin_rows(cost)
 
 
 def _attach_choice(d: np.ndarray) -> tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray, int]]]:
@@ -297,7 +181,7 @@ def _attach_choice(d: np.ndarray) -> tuple[np.ndarray, list[tuple[np.ndarray, np
     usable = np.zeros((WINDOW, n), bool)
     for k in range(1, WINDOW + 1):
         usable[k - 1, k:] = attached[k:] & attached[:-k]
-        z[k - 1, k:] = _zigzag(target[k:] - target[:-k])
+        z[k - 1, k:] = zigzag(target[k:] - target[:-k])
     options += [(usable[k], z[k], 2) for k in range(WINDOW)]
     choice = _choose(options, np.zeros(n, np.int64), 1)
     explicit, chained = choice == ATTACH_EXPLICIT, choice > ATTACH_EXPLICIT
@@ -355,11 +239,11 @@ def _encode_body(topology: Topology) -> bytes:
     # first guess of the next-mode differences: every unseen vertex in next mode
     unseen_val = val[~seen]
     guess = np.zeros(unc.size, np.int64)
-    guess[~seen] = _zigzag(unseen_val - np.r_[0, unseen_val[:-1] + 1])
+    guess[~seen] = zigzag(unseen_val - np.r_[0, unseen_val[:-1] + 1])
     anchor = _anchors(attached, first_shared, start, cell_of, j, unc)
-    anchored_z = _zigzag(val - np.where(anchor >= 0, flat[np.maximum(anchor, 0)], 0))
+    anchored_z = zigzag(val - np.where(anchor >= 0, flat[np.maximum(anchor, 0)], 0))
     options = [(seen, ref_dist, 0), (~seen, guess, 1), (np.ones(unc.size, bool), anchored_z, 2)]
-    near_z = np.stack([_zigzag(val - flat[np.maximum(unc - k, 0)]) for k in range(1, WINDOW + 1)])
+    near_z = np.stack([zigzag(val - flat[np.maximum(unc - k, 0)]) for k in range(1, WINDOW + 1)])
     usable = unc[None, :] >= np.arange(1, WINDOW + 1)[:, None]
     ctx = _corner_ctx(attached[cell_of[unc]], j[unc])
     if unc.size <= FAST_CHOICE_ITEMS:
@@ -377,23 +261,23 @@ def _encode_body(topology: Topology) -> bytes:
     next_val = val[is_next]
     streams += [
         (ref_dist[is_ref], ctx[is_ref], 4),
-        (_zigzag(next_val - np.r_[0, next_val[:-1] + 1]), attached[cell_of[unc[is_next]]], 2),
+        (zigzag(next_val - np.r_[0, next_val[:-1] + 1]), attached[cell_of[unc[is_next]]], 2),
         (anchored_z[is_anc], ctx[is_anc], 4),
         (near_z[mode[is_near] - MODE_NEAR, np.flatnonzero(is_near)], ctx[is_near], 4),
     ]
-    values = _Body()
+    values = Body()
     for x, c, n_ctx in streams:
         values.bucketed(x, c, n_ctx)
     tail = values.finish()
     layouts = []
-    separate = _Body()
+    separate = Body()
     if facets is not None:
-        separate.symbols(_copy_code(choice, ATTACH_EXPLICIT + WINDOW + 1))
+        separate.symbols(copy_code(choice, ATTACH_EXPLICIT + WINDOW + 1))
         separate.symbols(fsym, (choice[ia] != ATTACH_EXPLICIT).astype(np.int64), 2)
-    separate.symbols(_copy_code(mode, _N_MODES, ctx), ctx, 4)
+    separate.symbols(copy_code(mode, _N_MODES, ctx), ctx, 4)
     layouts.append(bytes([LAYOUT_SEPARATE]) + b"".join(separate.parts) + tail)
     if facets is not None:
-        joint = _Body()
+        joint = Body()
         cell_fsym = np.full(n_cells, -1, np.int64)
         cell_fsym[ia] = fsym
         # the uncovered corners of a cell, in position order, fill its mode digits 0, 1, ...
@@ -406,7 +290,7 @@ def _encode_body(topology: Topology) -> bytes:
         if ids.size <= MAX_COMBOS:
             joint.parts.append(struct.pack("<I", ids.size))
             joint.symbols(np.diff(ids, prepend=0))
-            joint.symbols(_copy_code(rank.reshape(-1), ids.size))
+            joint.symbols(copy_code(rank.reshape(-1), ids.size))
             layouts.append(bytes([LAYOUT_JOINT]) + b"".join(joint.parts) + tail)
     return min(layouts, key=len)
 
@@ -420,99 +304,9 @@ def encode_connectivity(topology: Topology) -> bytes:
 
 
 # ----------------------------------------------------------------- decoder
-class _BodyReader:
-    """Reads a body's blocks in order; bucketed values get their low bits at :meth:`finish`."""
-
-    def __init__(self, r: ByteReader, what: str) -> None:
-        self.r, self.what = r, what
-        self.syms: list[np.ndarray] = []
-
-    def symbols(self, n: int, n_sym: int, ctx: np.ndarray | None = None, n_ctx: int = 1) -> np.ndarray:
-        sym = decode_ints(self.r, n, None if ctx is None else ctx.astype(np.int64), n_ctx)
-        if sym.size and (sym.min() < 0 or sym.max() >= n_sym):
-            raise StreamError(f"{self.what}: connectivity symbol out of range (corrupt)")
-        return sym
-
-    def bucketed(self, n: int, ctx: np.ndarray | None = None, n_ctx: int = 1) -> np.ndarray:
-        """The bucket symbols now (symbols below 16 are the values themselves)."""
-        sym = self.symbols(n, _N_BUCKET_SYMBOLS, ctx, n_ctx)
-        self.syms.append(sym)
-        return sym
-
-    def finish(self) -> list[np.ndarray]:
-        """The values of every :meth:`bucketed` block, in order."""
-        allsym = np.concatenate(self.syms)
-        nbits = _bucket_bits(allsym)
-        (nbytes,) = self.r.unpack("I")
-        values = _unbucket(allsym, _unpack_bits(self.r.take(nbytes), nbits, self.what))
-        return np.split(values, np.cumsum([s.size for s in self.syms])[:-1])
 
 
-def _resolve(ref: np.ndarray, off: np.ndarray, what: str) -> np.ndarray:
-    """Values of ``value[p] = value[ref[p]] + off[p]`` (roots: ``ref[p] == p``, value ``off[p]``)."""
-    n = ref.size
-    ref = ref.astype(np.int32)  # n <= 2**27: halves the memory traffic of every round
-    val = off.copy()
-    done = ref == np.arange(n, dtype=np.int32)
-    todo = np.flatnonzero(~done).astype(np.int32)
-    for _ in range(_MAX_ROUNDS):
-        if todo.size == 0:
-            return val
-        q = ref[todo]
-        ready = done[q]
-        fin = todo[ready]
-        val[fin] = off[fin] + val[q[ready]]
-        done[fin] = True
-        rest, qr = todo[~ready], q[~ready]
-        # jump: p now points where its target pointed, carrying the target's offset
-        off[rest] += off[qr]
-        ref[rest] = ref[qr]
-        todo = rest
-    raise StreamError(f"{what}: connectivity references do not resolve (corrupt)")
-
-
-def _entropy_bits(sym: np.ndarray, ctx: np.ndarray | None) -> float:
-    """Empirical entropy of ``sym`` in bits, per context, plus 16 bits per histogram bin."""
-    key = sym if ctx is None else sym * 64 + ctx
-    _, counts = np.unique(key, return_counts=True)
-    return float(-(counts * np.log2(counts / counts.sum())).sum() + 16 * counts.size) if counts.size else 0.0
-
-
-def _copy_code(values: np.ndarray, n_values: int, ctx: np.ndarray | None = None) -> np.ndarray:
-    """Copy-coded symbols: ``k - 1`` for "the value of item i - k" (k = 1..COPY_WINDOW), else
-    COPY_WINDOW + the value; per item the cheaper by the frequencies of a previous pass, and
-    no copies at all where that is estimated smaller."""
-    n = values.size
-    usable = np.zeros((COPY_WINDOW, n), bool)
-    for k in range(1, COPY_WINDOW + 1):
-        usable[k - 1, k:] = values[k:] == values[:-k]
-    literal = COPY_WINDOW + values
-    # first pass: the nearest copy wherever there is one
-    nearest = np.full(n, -1, np.int64)
-    for k in range(COPY_WINDOW, 0, -1):
-        nearest[usable[k - 1]] = k - 1
-    sym = np.where(nearest >= 0, nearest, literal)
-    for _ in range(2):
-        hist = np.bincount(sym, minlength=COPY_WINDOW + n_values) + 0.5
-        bits = -np.log2(hist / hist.sum())
-        best, best_cost = nearest.copy(), np.where(nearest >= 0, bits[np.maximum(nearest, 0)], np.inf)
-        for k in range(COPY_WINDOW):
-            better = usable[k] & (bits[k] < best_cost)
-            best[better], best_cost[better] = k, bits[k]
-        sym = np.where(best_cost < bits[literal], best, literal)
-    return sym if _entropy_bits(sym, ctx) < _entropy_bits(literal, ctx) else literal
-
-
-def _copy_decode(sym: np.ndarray, what: str) -> np.ndarray:
-    """The values of copy-coded symbols (copies resolved as chains)."""
-    i = np.arange(sym.size, dtype=np.int64)
-    literal = sym >= COPY_WINDOW
-    if np.any(~literal & (sym >= i)):
-        raise StreamError(f"{what}: connectivity copies an item before the first (corrupt)")
-    return _resolve(np.where(literal, i, i - sym - 1), np.where(literal, sym - COPY_WINDOW, 0), what)
-
-
-def _read_joint(br: _BodyReader, r: ByteReader, kind: CellKind, n_cells: int, n_fsym: int, what: str):
+def _read_joint(br: BodyReader, r: ByteReader, kind: CellKind, n_cells: int, n_fsym: int, what: str):
     """Attach choices, facet symbols (-1: none) and per-cell mode digits of a joint layout."""
     (n_ids,) = r.unpack("I")
     if n_ids > min(MAX_COMBOS, n_cells) or n_ids == 0:
@@ -522,7 +316,7 @@ def _read_joint(br: _BodyReader, r: ByteReader, kind: CellKind, n_cells: int, n_
     ids = np.cumsum(br.symbols(n_ids, top))
     if n_ids and (np.any(np.diff(ids) <= 0) or ids[-1] >= top):
         raise StreamError(f"{what}: connectivity table is not increasing (corrupt)")
-    combo = ids[_copy_decode(br.symbols(n_cells, COPY_WINDOW + n_ids), what)]
+    combo = ids[copy_decode(br.symbols(n_cells, COPY_WINDOW + n_ids), what)]
     modes = combo % n_modes_cell
     choice, fsym = np.divmod(combo // n_modes_cell, n_fsym + 1)
     fsym -= 1
@@ -541,7 +335,7 @@ def decode_connectivity(
     layout = r.u8()
     if layout not in (LAYOUT_SEPARATE, LAYOUT_JOINT) or (layout == LAYOUT_JOINT and facets is None):
         raise StreamError(f"{what}: unknown connectivity layout {layout}")
-    br = _BodyReader(r, what)
+    br = BodyReader(r, what)
     ref = np.arange(n, dtype=np.int64)
     off = np.zeros(n, np.int64)
     covered = np.zeros(n, bool)
@@ -555,7 +349,7 @@ def decode_connectivity(
         if layout == LAYOUT_JOINT:
             choice, cell_fsym, cell_modes = _read_joint(br, r, kind, n_cells, n_fsym, what)
         else:
-            choice = _copy_decode(br.symbols(n_cells, COPY_WINDOW + ATTACH_EXPLICIT + WINDOW + 1), what)
+            choice = copy_decode(br.symbols(n_cells, COPY_WINDOW + ATTACH_EXPLICIT + WINDOW + 1), what)
         attached = choice != ATTACH_NONE
         explicit, chained = choice == ATTACH_EXPLICIT, choice > ATTACH_EXPLICIT
         ia = np.flatnonzero(attached)
@@ -578,7 +372,7 @@ def decode_connectivity(
         if np.any(cell_modes >= _N_MODES ** per_cell):
             raise StreamError(f"{what}: connectivity cell symbol is inconsistent (corrupt)")
     else:
-        mode = _copy_decode(br.symbols(unc.size, COPY_WINDOW + _N_MODES, ctx, 4), what)
+        mode = copy_decode(br.symbols(unc.size, COPY_WINDOW + _N_MODES, ctx, 4), what)
     is_ref, is_next, is_anc, is_near = (mode == MODE_REFERENCE, mode == MODE_NEXT, mode == MODE_ANCHORED,
                                          mode >= MODE_NEAR)
     next_pos = unc[is_next]
@@ -601,8 +395,8 @@ def decode_connectivity(
         k = choice[ic] - ATTACH_EXPLICIT
         if np.any(k > ic) or not np.all(attached[ic - np.minimum(k, ic)]):
             raise StreamError(f"{what}: connectivity chains a cell without a shared facet (corrupt)")
-        tref[ic], toff[ic] = ic - k, _unzigzag(z_chained)
-        target = _resolve(tref, toff, what)[ia]
+        tref[ic], toff[ic] = ic - k, unzigzag(z_chained)
+        target = resolve(tref, toff, what)[ia]
         if np.any(target < 0) or np.any(target >= ia):
             raise StreamError(f"{what}: connectivity refers outside the earlier cells (corrupt)")
         src = (start[target][:, None] + fac[fp][np.arange(ia.size)[:, None], perms[pi]]).reshape(-1)
@@ -615,16 +409,16 @@ def decode_connectivity(
     ref[ref_pos] = ref_pos - dist
     # next: the previous next-coded vertex + 1 + delta (the first: delta)
     # (a prefix sum: no chain to resolve)
-    off[next_pos] = np.cumsum(_unzigzag(next_z) + 1) - 1
+    off[next_pos] = np.cumsum(unzigzag(next_z) + 1) - 1
     # anchored: the anchor's vertex + delta (no anchor: delta)
     anc_pos = unc[is_anc]
     anchor = _anchors(attached, first_shared, start, cell_of, j, anc_pos)
     ref[anc_pos] = np.where(anchor >= 0, anchor, anc_pos)
-    off[anc_pos] = _unzigzag(anc_z)
+    off[anc_pos] = unzigzag(anc_z)
     # near: the vertex of the corner k back + delta
     near_pos = unc[is_near]
     k = mode[is_near] - MODE_NEAR + 1
     if np.any(k > near_pos):
         raise StreamError(f"{what}: connectivity refers before the first corner (corrupt)")
-    ref[near_pos], off[near_pos] = near_pos - k, _unzigzag(near_z)
-    return _resolve(ref, off, what)
+    ref[near_pos], off[near_pos] = near_pos - k, unzigzag(near_z)
+    return resolve(ref, off, what)
