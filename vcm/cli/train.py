@@ -73,46 +73,30 @@ def train(frames: tuple[str, ...], output: str, topology: str | None, config_pat
       vcm train seq/*.obj -o m.vcmm --latent-vertices 1121=torso,7025=head
       vcm train seq/*.obj -o m.vcmm --latent-vertices extremities:5
     """
-    import dataclasses
+    from vcm import pipeline
 
     if float16 and not full:
         raise InputError("--float16 applies to the full model: add --full (the default model is "
                          "compact, integer weights)")
     seq = read_inputs(frames, topology)
+    check_outputs([output], frames)
     if pca_components is not None:
-        from vcm.models.pca_bundle import PCABundle
-
-        if pca_components < 1:
-            raise InputError(f"--pca must be at least 1, got {pca_components}")
-        check_outputs([output], frames)
-        pca = PCABundle.fit(seq.positions, seq.topology, pca_components)
+        pca = pipeline.fit_pca(seq, k=pca_components)
         pca.save(output)
         click.echo(f"wrote {output} ({fmt_bytes(os.path.getsize(output))}); PCA with {pca.k} "
                    f"components, latent 1 x {pca.k}")
         return
 
-    from vcm.models import ModelConfig
-    from vcm.models import train as train_model
-
-    config = ModelConfig.load(config_path) if config_path else ModelConfig()
     if latent_vertices and latent_vertices.startswith("extremities"):
-        from vcm.models.latent_edit import geodesic_extremities
-
         _, _, count = latent_vertices.partition(":")
         if count and not count.isdigit():
             raise InputError(f"--latent-vertices extremities:N needs a whole number, got {count!r}")
-        keep = geodesic_extremities(seq.read(0, 1)[0], seq.topology.edges(), int(count or 5)).tolist()
+        keep = pipeline.extremity_vertices(seq, int(count or 5))
         names: dict[int, str] = {}
     else:
         keep, names = parse_landmarks(latent_vertices, "--latent-vertices")
-    if keep is not None:
-        bad = [i for i in keep if not 0 <= i < seq.n_vertices]
-        if bad:
-            raise InputError(f"--latent-vertices {bad[0]} is not a vertex index "
-                             f"(the mesh has {seq.n_vertices} vertices)")
-        config = dataclasses.replace(config, latent_vertices=keep)
-    bundle = train_model(
-        seq.positions, seq.topology, config, val_fraction=val_fraction, epochs=epochs,
+    bundle = pipeline.train_model(
+        seq, config=config_path, latent_vertices=keep, val_fraction=val_fraction, epochs=epochs,
         time_budget=time_budget, lr=lr, laplacian_weight=laplacian, seed=seed, resume=resume,
         latent_names=names, progress=True, device=device, float16=float16,
         checkpoint=str(Path(output).with_suffix(".ckpt")),
