@@ -100,3 +100,12 @@ def test_decoder_budget_keeps_the_components_that_fit(start_only):
     assert _err(whole, x) <= _err(cut, x)
     # A budget the model already fits changes nothing.
     assert "linear_components_kept" not in b.compact(max_decoder_bytes=10**9).metadata
+
+
+def test_components_cut_exactly(start_only):
+    b, x, _ = start_only
+    sizes = [len(b.compact(components=k).decoder_only_bytes()) for k in (2, 6)]
+    assert sizes[0] < sizes[1]
+    assert b.compact(components=2).metadata["linear_components_kept"] == 2
+    with pytest.raises(ValueError):
+        b.compact(components=0)

@@ -322,19 +322,20 @@ class ModelBundle:
         return pack_sections(secs, self._flags | FLAG_DECODER_ONLY)
 
     def compact(self, bits: int = 8, basis_step: float | None = BASIS_STEP,
-                max_decoder_bytes: int | None = None) -> ModelBundle:
+                max_decoder_bytes: int | None = None, components: int | None = None) -> ModelBundle:
         """This bundle with ``bits``-bit weights (per-tensor scales) and zlib-compressed graph
         sections (flag ``FLAG_COMPACT``; docs/format-bundle.md), the linear path's basis
         rounded row by row by latent energy (``basis_step``; ``None`` uses ``bits``) and, with
-        ``max_decoder_bytes``, a linear-only model cut to the components that fit
-        (:func:`vcm.models.compact.compact_bundle`). Needs ``onnx``."""
+        ``max_decoder_bytes``, a linear-only model cut to the components that fit, or to exactly
+        ``components`` of them (:func:`vcm.models.compact.compact_bundle`). Needs ``onnx``."""
         if self._flags & FLAG_COMPACT:
             raise InputError("the model bundle is already compact", self.path)
         from vcm.models.compact import compact_bundle
 
         return compact_bundle(self._sections, self._graphs, self._flags, self.metadata, self.scale,
                               lambda secs, flags: ModelBundle(secs, flags, path=self.path),
-                              bits=bits, basis_step=basis_step, max_decoder_bytes=max_decoder_bytes)
+                              bits=bits, basis_step=basis_step, max_decoder_bytes=max_decoder_bytes,
+                              components=components)
 
     def without_timings(self) -> ModelBundle:
         """This bundle with the wall-clock figures of its training record removed (total

@@ -39,7 +39,7 @@ def basis_steps(metadata: Mapping[str, Any], scale: float, basis_step: float) ->
 def compact_bundle(sections: Mapping[str, bytes], graphs: Mapping[str, bytes], flags: int,
                    metadata: Mapping[str, Any], scale: float, build: Callable[[dict, int], Any], *,
                    bits: int = 8, basis_step: float | None = 0.05,
-                   max_decoder_bytes: int | None = None) -> Any:
+                   max_decoder_bytes: int | None = None, components: int | None = None) -> Any:
     """The compact form of a bundle given as its stored ``sections``, inflated ``graphs``,
     ``flags``, ``metadata`` and normalisation ``scale``; ``build(sections, flags)`` makes the
     bundle object. The error the rounding adds is the decoder's to carry: error-bounded streams
@@ -49,15 +49,27 @@ def compact_bundle(sections: Mapping[str, bytes], graphs: Mapping[str, bytes], f
     keep only as many of the highest-energy components as fit its decoder-only form in that many
     bytes; the others are zeroed in the decoder and in the encoder, so their latent values are 0
     (and cost a stream almost nothing). Other models are returned compact but may stay larger.
+
+    ``components``: keep exactly that many (a linear-only model; what a preview that weighs
+    decoder bytes against latent bytes and error scans: ``vcm compress --mean-error``).
     """
     def make(keep: int | None) -> Any:
         return build(*_compacted(sections, graphs, flags, metadata, scale, bits, basis_step, keep))
 
-    out = make(None)
     training = metadata.get("training", {})
     rms = training.get("latent_rms")
     linear_only = str(training.get("correction", "")).startswith("off")
     keep = len(rms) if isinstance(rms, list) else 0
+    if components is not None:
+        if not linear_only or not 1 <= components <= keep:
+            raise ValueError(f"components={components}: only a linear-only model with 1..{keep} "
+                             "recorded components can be cut")
+        out = make(components if components < keep else None)
+        if max_decoder_bytes is None:
+            return out
+        keep = components
+    else:
+        out = make(None)
     while (max_decoder_bytes is not None and linear_only and keep > 1
            and len(out.decoder_only_bytes()) > max_decoder_bytes):
         size = len(out.decoder_only_bytes())
