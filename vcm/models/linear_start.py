@@ -44,4 +44,6 @@ def choose_normalisation(positions: np.ndarray, train_idx: np.ndarray, val_idx: 
         return (usable[0] if usable else "rigid"), {}
     errors = {s: pca_validation_error(positions, train_idx, val_idx, s, components, channels)
               for s in usable}
-    return min(usable, key=lambda s: (errors[s], usable.index(s))), errors
+    # Compared at 6 significant digits, ties to the earlier candidate: an SVD's last bits depend
+    # on the BLAS thread count, and two workers must choose alike.
+    return min(usable, key=lambda s: (float(f"{errors[s]:.6g}"), usable.index(s))), errors

@@ -570,7 +570,8 @@ class Trainer:
             "channels": model.channels, "basis_size": model.encoder_blocks[0].conv.m,
             "history": [[r[0], round(r[1], 2), r[4]] for r in self.history.rows],
             "normalisation": self.config.normalisation, "latent_rms": latent_rms,
-            "linear_start_errors": self.linear_start_errors,
+            # 4 significant digits: an SVD's last bits depend on the BLAS thread count.
+            "linear_start_errors": {k: float(f"{v:.4g}") for k, v in self.linear_start_errors.items()},
             "correction": "off (linear path refitted on every frame)" if refit else (
                 "on" if model.linear_path else "pure network"),
         }
