@@ -57,7 +57,7 @@ def test_auto_without_a_paying_model_writes_exactly_the_plain_streams(demo_shots
     # No model can pay here: neither is fitted, and the estimate says why.
     assert kinds["none"]["total_bytes"] > 0
     assert kinds["pca"]["total_bytes"] is None and "basis alone" in kinds["pca"]["note"]
-    assert kinds["ae"]["total_bytes"] is None and "decoder alone" in kinds["ae"]["note"]
+    assert kinds["ae"]["total_bytes"] is None and "at best" in kinds["ae"]["note"]
     # The choice is in the progress output and in the summary on stdout.
     assert f"topology {topo[:12]} (3 cache(s)): none ~" in err and "-> none" in err, err
     assert f"topology {topo[:12]}: none" in stdout, stdout

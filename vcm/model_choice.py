@@ -55,14 +55,15 @@ STEP_SEARCH_FRAMES = 4
 #: Floor on the bytes a 12-bit zlib-coded PCA basis value costs (measured 1.2-1.5 bytes on the
 #: shared sets; the floor errs on the side of trying a fit).
 PCA_BYTES_PER_VALUE_FLOOR = 0.5
-#: Floor on the compact (8-bit) autoencoder decoder per vertex: its linear path alone holds a
-#: basis of (latent values) x 3V weights. Measured 280 bytes per vertex on dance (1.98 MB, 7,061
-#: vertices, docs/codec.md); the floor is a third of that, so training is tried wherever a
-#: decoder of that size could pay.
-AE_DECODER_FLOOR_BYTES_PER_VERTEX = 100
-#: ... and never below this: the decoder graph of the smallest architecture tested
-#: (channels [8, 16], 100 vertices) took 22,256 bytes compact.
+#: The autoencoder is trained only where an optimistic total beats the best so far: its
+#: compact (8-bit) decoder at AE_DECODER_FLOOR_BYTES_PER_VERTEX (never below
+#: AE_DECODER_FLOOR_BYTES), streams at AE_STREAM_RATIO_FLOOR of the model-free payload. Both
+#: are measured heuristics, set below what was measured (docs/archive.md): decoders of 34 bytes
+#: per vertex (horse-gallop) and 209 (dance), 22 KB at the smallest (100 vertices, channels
+#: [8, 16]); streams 0.88x (horse-gallop) and 0.97x (dance) of the model-free ones at 0.1 %.
+AE_DECODER_FLOOR_BYTES_PER_VERTEX = 24
 AE_DECODER_FLOOR_BYTES = 16 * 1024
+AE_STREAM_RATIO_FLOOR = 0.6
 #: Training budget of the autoencoder: seconds per million vertex-frames that will use it,
 #: within [AE_MIN_SECONDS, the caller's cap].
 AE_SECONDS_PER_MVF = 60.0
@@ -160,7 +161,8 @@ def pca_floor_bytes(topology: Topology) -> int:
 
 
 def ae_floor_bytes(topology: Topology) -> int:
-    """Fewest bytes the compact autoencoder decoder of this mesh is expected to take."""
+    """Fewest bytes the compact autoencoder decoder of this mesh is expected to take (a
+    measured heuristic, not a bound: :data:`AE_DECODER_FLOOR_BYTES_PER_VERTEX`)."""
     return int(max(AE_DECODER_FLOOR_BYTES, AE_DECODER_FLOOR_BYTES_PER_VERTEX * topology.n_vertices))
 
 
@@ -340,12 +342,14 @@ def choose_model(topology: Topology, counts: Sequence[int],
             if model_kind == "pca" or total < best_total:
                 best_kind, best_total, best_model = "pca", total, bundle
     else:
-        estimates.append(_not_tried("pca", "basis", floor, model_kind))
+        estimates.append(_not_tried("pca", f"basis alone >= {floor / 2**20:.2f} MiB", model_kind))
 
-    # Autoencoder: trained only where even its floor leaves room to win.
+    # Autoencoder: trained only where an optimistic total (its decoder's floor, its streams at
+    # the lowest ratio measured) beats the best so far.
     seconds = None
     floor = ae_floor_bytes(topology)
-    if model_kind == "ae" or (model_kind == "auto" and floor < min(saving_cap, best_total)):
+    optimistic = floor + sum(sizes.model_bytes(f, AE_STREAM_RATIO_FLOOR) for f in counts)
+    if model_kind == "ae" or (model_kind == "auto" and optimistic < best_total):
         vertex_frames = sum(counts) * topology.n_vertices
         budget = ae_time_budget(vertex_frames, time_budget) if epochs is None else time_budget
         train_on = sample(spread_frames(counts, _train_frame_cap(topology.n_vertices)))
@@ -361,15 +365,14 @@ def choose_model(topology: Topology, counts: Sequence[int],
         if model_kind == "ae" or total < best_total:
             best_kind, best_total, best_model = "ae", total, bundle
     else:
-        estimates.append(_not_tried("ae", "decoder", floor, model_kind))
+        estimates.append(_not_tried("ae", f"at best ~{optimistic / 2**20:.2f} MiB", model_kind))
     step = steps.get(id(best_model)) if best_model is not None else None
     return ModelChoice(best_kind, best_model, estimates, seconds, step)
 
 
-def _not_tried(kind: str, what: str, floor: int, model_kind: str) -> Estimate:
-    """The estimate of a kind left out: by its floor (auto) or by the forced kind."""
-    why = f"{what} alone >= {floor / 2**20:.2f} MiB" if model_kind == "auto" else f"model kind {model_kind}"
-    return Estimate(kind, None, 0, why)
+def _not_tried(kind: str, why_auto: str, model_kind: str) -> Estimate:
+    """The estimate of a kind left out: why (auto), or the forced kind."""
+    return Estimate(kind, None, 0, why_auto if model_kind == "auto" else f"model kind {model_kind}")
 
 
 #: Bytes of float32 positions an autoencoder is trained on at most.
