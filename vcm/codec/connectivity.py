@@ -32,7 +32,7 @@ from vcm.codec.connectivity_blocks import (
     Body,
     BodyReader,
     argmin_rows,
-    bucket,
+    bucket_symbols,
     copy_code,
     copy_decode,
     resolve,
@@ -98,25 +98,31 @@ def _facet_matches(cells: np.ndarray, facets: tuple[tuple[int, ...], ...]):
     """For every cell: distance back to the latest earlier cell sharing one of its facets (0 if
     none), which facet of it (``fc``), which facet of the earlier cell (``fp``)."""
     n, nf = cells.shape[0], len(facets)
-    tup = np.sort(np.stack([cells[:, list(f)] for f in facets], 1), axis=2).reshape(n * nf, -1)
-    cell = np.repeat(np.arange(n, dtype=np.int64), nf)
-    loc = np.tile(np.arange(nf, dtype=np.int64), n)
+    # int32 throughout (vertex indices < 2**24, corners < 2**27): this runs over every facet
+    tup = np.sort(np.stack([cells[:, list(f)].astype(np.int32) for f in facets], 1), axis=2).reshape(n * nf, -1)
+    cell = np.repeat(np.arange(n, dtype=np.int32), nf)
+    loc = np.tile(np.arange(nf, dtype=np.int8), n)
     order = np.lexsort((loc, cell) + tuple(tup[:, c] for c in reversed(range(tup.shape[1]))))
-    ts = tup[order]
     same = np.zeros(order.size, bool)
+    ts = tup[order]
+    del tup
     same[1:] = np.all(ts[1:] == ts[:-1], axis=1)
-    prev_cell = np.full(n * nf, -1, np.int64)
-    prev_loc = np.zeros(n * nf, np.int64)
+    del ts
+    prev_cell = np.full(n * nf, -1, np.int32)
+    prev_loc = np.zeros(n * nf, np.int8)
     hit = np.flatnonzero(same)
+    del same
     prev_cell[order[hit]] = cell[order[hit - 1]]
     prev_loc[order[hit]] = loc[order[hit - 1]]
-    usable = (prev_cell >= 0) & (prev_cell < cell)
-    dist = np.where(usable, cell - prev_cell, np.iinfo(np.int64).max).reshape(n, nf)
-    fc = np.argmin(dist, axis=1)
+    del order, hit
+    big = np.iinfo(np.int32).max
+    dist = np.where((prev_cell >= 0) & (prev_cell < cell), cell - prev_cell, big).reshape(n, nf)
+    del prev_cell, cell
+    fc = argmin_rows(dist.T)
     rows = np.arange(n)
-    d = dist[rows, fc]
-    attached = d != np.iinfo(np.int64).max
-    fp = prev_loc.reshape(n, nf)[rows, fc]
+    d = dist[rows, fc].astype(np.int64)
+    attached = d != big
+    fp = prev_loc.reshape(n, nf)[rows, fc].astype(np.int64)
     return np.where(attached, d, 0), fc, fp
 
 
@@ -143,27 +149,34 @@ def _choose(options: list[tuple[np.ndarray, np.ndarray, int]], ctx: np.ndarray, 
     twice with the symbol frequencies the previous choice gives (what the static
     histograms will charge), so the choice follows the mesh rather than fixed weights.
     """
-    n_opt = len(options)
-    buckets = [bucket(o[1]) for o in options]
-    sym = np.stack([b[0] for b in buckets])  # [options, items]
-    nbits = np.stack([b[2] for b in buckets]).astype(np.float32)
-    penalty = np.where(np.stack([o[0] for o in options]), np.float32(0), np.float32(np.inf))
+    n_opt, n = len(options), ctx.size
+    # compact per-option tables (bucket symbols < 72 and bit counts < 31 fit in a byte): the
+    # choice for a few million corners must not cost gigabytes
+    sym = np.empty((n_opt, n), np.uint8)
+    nbits = np.empty((n_opt, n), np.uint8)
+    unusable = np.empty((n_opt, n), bool)
+    for o, (usable, value, _) in enumerate(options):
+        sym[o], nbits[o] = bucket_symbols(value)
+        np.logical_not(usable, out=unusable[o])
     stream_of = np.array([o[2] for o in options])
-    cost = np.log2(nbits + 1.0) + sym.astype(np.float32) * 0.25 + (np.arange(n_opt) > 0)[:, None] + penalty
+    cost = np.log2(nbits + np.float32(1.0)) + sym * np.float32(0.25) + (np.arange(n_opt) > 0)[:, None]
+    cost = cost.astype(np.float32, copy=False)
+    cost[unusable] = np.inf
     for _ in range(ROUNDS):
         choice = argmin_rows(cost)
         mode_counts = np.bincount(ctx * n_opt + choice, minlength=n_ctx * n_opt).reshape(n_ctx, n_opt) + 0.5
         mode_bits = (-np.log2(mode_counts / mode_counts.sum(1, keepdims=True))).astype(np.float32)
-        chosen_sym = np.take_along_axis(sym, choice[None], 0)[0]
+        chosen_sym = sym[choice, np.arange(n)]
         chosen_stream = stream_of[choice]
+        del cost
         cost = mode_bits.T[:, ctx]
         cost += nbits
-        cost += penalty
         for s in np.unique(stream_of):
             hist = np.bincount(chosen_sym[chosen_stream == s], minlength=N_BUCKET_SYMBOLS) + 0.5
             sym_bits = (-np.log2(hist / hist.sum())).astype(np.float32)
-            rows = np.flatnonzero(stream_of == s)
-            cost[rows] += sym_bits[sym[rows]]
+            for o in np.flatnonzero(stream_of == s):
+                cost[o] += sym_bits[sym[o]]
+        cost[unusable] = np.inf
     return argmin_rows(cost)
 
 
@@ -229,6 +242,7 @@ def _encode_body(topology: Topology) -> bytes:
         fits = np.all(cur[:, None, :] == prev[:, perms], axis=2)  # [A, m!]
         pi = np.argmax(fits, axis=1)
         fsym = (fc[ia] * len(facets) + fp[ia]) * len(perms) + pi
+        del cur, prev, fits, pi
         covered[(start[ia][:, None] + fac[fc[ia]]).reshape(-1)] = True
         first_shared[ia] = start[ia] + fac[fc[ia], 0]
     prev_pos = _previous_occurrence(flat)
@@ -236,14 +250,18 @@ def _encode_body(topology: Topology) -> bytes:
     val = flat[unc]
     seen = prev_pos[unc] >= 0
     ref_dist = np.where(seen, unc - prev_pos[unc] - 1, 0)
+    del prev_pos
     # first guess of the next-mode differences: every unseen vertex in next mode
     unseen_val = val[~seen]
     guess = np.zeros(unc.size, np.int64)
     guess[~seen] = zigzag(unseen_val - np.r_[0, unseen_val[:-1] + 1])
     anchor = _anchors(attached, first_shared, start, cell_of, j, unc)
     anchored_z = zigzag(val - np.where(anchor >= 0, flat[np.maximum(anchor, 0)], 0))
+    del anchor
     options = [(seen, ref_dist, 0), (~seen, guess, 1), (np.ones(unc.size, bool), anchored_z, 2)]
-    near_z = np.stack([zigzag(val - flat[np.maximum(unc - k, 0)]) for k in range(1, WINDOW + 1)])
+    near_z = np.empty((WINDOW, unc.size), np.int32)  # zigzagged vertex differences < 2**25
+    for k in range(1, WINDOW + 1):
+        near_z[k - 1] = zigzag(val - flat[np.maximum(unc - k, 0)])
     usable = unc[None, :] >= np.arange(1, WINDOW + 1)[:, None]
     ctx = _corner_ctx(attached[cell_of[unc]], j[unc])
     if unc.size <= FAST_CHOICE_ITEMS:
@@ -252,7 +270,7 @@ def _encode_body(topology: Topology) -> bytes:
     else:
         # large meshes: only each corner's smallest near difference enters the choice (about
         # twice as fast, a few per cent larger)
-        best_k = np.argmin(np.where(usable, near_z, np.iinfo(np.int64).max), axis=0)
+        best_k = argmin_rows(np.where(usable, near_z, np.iinfo(np.int32).max))
         options.append((usable[0], near_z[best_k, np.arange(unc.size)], 3))
         mode = _choose(options, ctx, 4)
         mode = np.where(mode == MODE_NEAR, MODE_NEAR + best_k, mode)
@@ -265,10 +283,13 @@ def _encode_body(topology: Topology) -> bytes:
         (anchored_z[is_anc], ctx[is_anc], 4),
         (near_z[mode[is_near] - MODE_NEAR, np.flatnonzero(is_near)], ctx[is_near], 4),
     ]
+    del options, near_z, usable, anchored_z, ref_dist, guess, seen, val, covered
     values = Body()
     for x, c, n_ctx in streams:
         values.bucketed(x, c, n_ctx)
+    del streams
     tail = values.finish()
+    del values
     layouts = []
     separate = Body()
     if facets is not None:

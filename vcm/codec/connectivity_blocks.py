@@ -47,6 +47,20 @@ def bucket(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return sym, low, nbits
 
 
+def bucket_symbols(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(symbol, bit count)`` of :func:`bucket` as uint8, without the low bits."""
+    x = np.asarray(x, np.int64)
+    sym = np.minimum(x, EXACT).astype(np.uint8)  # the large ones are set below
+    nbits = np.zeros(x.size, np.uint8)
+    big = np.flatnonzero(x >= EXACT)
+    if big.size:
+        xb = x[big]
+        b = np.frexp(xb.astype(np.float64))[1].astype(np.int64)
+        sym[big] = EXACT + 2 * (b - 5) + ((xb >> (b - 2)) & 1)
+        nbits[big] = b - 2
+    return sym, nbits
+
+
 def unbucket(sym: np.ndarray, low: np.ndarray) -> np.ndarray:
     """The values of bucket symbols ``sym`` with their low bits ``low`` (inverse of :func:`bucket`)."""
     val = sym.astype(np.int64)
@@ -141,7 +155,8 @@ class Body:
         """Append the bucket symbols of ``x`` as a block; their low bits go to the raw string."""
         sym, low, nb = bucket(x)
         self.symbols(sym, ctx, n_ctx)
-        self.low.append(low), self.nbits.append(nb)
+        keep = nb > 0  # only the values with low bits are needed at finish()
+        self.low.append(low[keep]), self.nbits.append(nb[keep])
 
     def finish(self) -> bytes:
         """The blocks, then the raw low bits of the bucketed ones."""
