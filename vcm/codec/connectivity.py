@@ -357,7 +357,7 @@ def decode_connectivity(
     if layout not in (LAYOUT_SEPARATE, LAYOUT_JOINT) or (layout == LAYOUT_JOINT and facets is None):
         raise StreamError(f"{what}: unknown connectivity layout {layout}")
     br = BodyReader(r, what)
-    ref = np.arange(n, dtype=np.int64)
+    ref = np.arange(n, dtype=np.int32)  # every reference is checked to lie in 0 .. n - 1 < 2**24
     off = np.zeros(n, np.int64)
     covered = np.zeros(n, bool)
     attached = np.zeros(n_cells, bool)
@@ -442,4 +442,6 @@ def decode_connectivity(
     if np.any(k > near_pos):
         raise StreamError(f"{what}: connectivity refers before the first corner (corrupt)")
     ref[near_pos], off[near_pos] = near_pos - k, unzigzag(near_z)
+    del start, j, cell_of, unc, ctx, mode, covered, values, ref_dist, next_z, anc_z, near_z
+    del is_ref, is_next, is_anc, is_near, next_pos, anc_pos, anchor, near_pos, ref_pos, dist, k
     return resolve(ref, off, what)

@@ -196,7 +196,7 @@ class BodyReader:
 def resolve(ref: np.ndarray, off: np.ndarray, what: str) -> np.ndarray:
     """Values of ``value[p] = value[ref[p]] + off[p]`` (roots: ``ref[p] == p``, value ``off[p]``)."""
     n = ref.size
-    ref = ref.astype(np.int32)  # n <= 2**27: halves the memory traffic of every round
+    ref = ref.astype(np.int32, copy=False)  # n <= 2**27: halves the memory traffic of every round
     val = off.copy()
     done = ref == np.arange(n, dtype=np.int32)
     todo = np.flatnonzero(~done).astype(np.int32)

@@ -31,8 +31,8 @@ from vcm.formats.topology import CellKind, Topology
 
 #: Most cell corners a section may declare (checked before decoding; docs/security.md).
 MAX_INDICES = 1 << 27
-#: Most corners of a reference-coded section: its decoder holds about 160 bytes per corner
-#: (2.7 GB at this cap); larger meshes are written with xz or the version-2 coding.
+#: Most corners of a reference-coded section: its decoder holds about 110 bytes per corner
+#: (1.8 GB at this cap); larger meshes are written with xz or the version-2 coding.
 MAX_REFERENCE_INDICES = 1 << 24
 #: Corner contexts of the version-2 coding: positions 0..6, then one for the rest (polygons).
 _N_CTX = 8
