@@ -270,12 +270,13 @@ class RangeDecoder:
         self.norm()
         return b
 
-    def direct(self) -> int:
-        self.range >>= 1
-        b = int(self.code >= self.range)
-        self.code -= self.range * b
+    def direct(self, c: int) -> int:
+        self.range >>= c
+        v = self.code // self.range
+        assert v < 1 << c, "corrupt direct bits"
+        self.code -= v * self.range
         self.norm()
-        return b
+        return v
 
 
 def kernel_values(data: bytes, n: int, nv: int, order, decoded, rules, w0: int, w1: int,
@@ -317,8 +318,11 @@ def kernel_values(data: bytes, n: int, nv: int, order, decoded, rules, w0: int, 
                     mag = 1
                     if k:
                         mag = 2 + rc.bit(probs, ("mantissa", a, k))
-                        for _ in range(k - 1):
-                            mag = 2 * mag + rc.direct()
+                        left = k - 1  # bits k-2 .. 0, up to 8 at a time, high first
+                        while left > 0:
+                            nbits = min(left, 8)
+                            left -= nbits
+                            mag = (mag << nbits) | rc.direct(nbits)
                     r = -mag if neg else mag
                 if loop_fine:
                     base = pred + (out[t - 1][v][a] if t else 0)

@@ -106,9 +106,10 @@ static inline void enc_bit(Enc *e, prob *p, int bit) {
     }
 }
 
-static inline void enc_direct(Enc *e, int bit) {
-    e->range >>= 1;
-    if (bit) e->low += e->range;
+/* c (1..8) equiprobable bits at once: value in [0, 2^c) */
+static inline void enc_direct(Enc *e, uint32_t value, int c) {
+    e->range >>= c;
+    e->low += (uint64_t)e->range * value;
     while (e->range < TOP) {
         e->range <<= 8;
         enc_shift_low(e);
@@ -163,18 +164,19 @@ static inline int dec_bit(Dec *d, prob *p) {
     return bit;
 }
 
-static inline int dec_direct(Dec *d) {
-    d->range >>= 1;
-    int bit = 0;
-    if (d->code >= d->range) {
-        d->code -= d->range;
-        bit = 1;
+static inline uint32_t dec_direct(Dec *d, int c) {
+    d->range >>= c;
+    uint32_t value = d->code / d->range;
+    if (value >> c) { /* no encoder writes it: corrupt data */
+        d->overrun = 1;
+        value = 0;
     }
+    d->code -= value * d->range;
     while (d->range < TOP) {
         d->range <<= 8;
         d->code = (d->code << 8) | dec_byte(d);
     }
-    return bit;
+    return value;
 }
 
 /* ------------------------------------------------------------------ binarisation */
@@ -194,7 +196,11 @@ static inline void enc_value(Enc *e, Models *m, int a, int b, int pc, int sc, i6
     if (k < N_CLASS - 1) enc_bit(e, &m->cls[a][b][k], 0);
     if (k >= 1) {
         enc_bit(e, &m->mant[a][k], (int)((mag >> (k - 1)) & 1));
-        for (int j = k - 2; j >= 0; j--) enc_direct(e, (int)((mag >> j) & 1));
+        for (int left = k - 1; left > 0;) { /* bits k-2 .. 0, up to 8 at a time, high first */
+            int c = left < 8 ? left : 8;
+            left -= c;
+            enc_direct(e, (uint32_t)((mag >> left) & ((1u << c) - 1)), c);
+        }
     }
 }
 
@@ -206,7 +212,11 @@ static inline i64 dec_value(Dec *d, Models *m, int a, int b, int pc, int sc) {
     uint64_t mag = 1;
     if (k >= 1) {
         mag = (mag << 1) | (uint64_t)dec_bit(d, &m->mant[a][k]);
-        for (int j = k - 2; j >= 0; j--) mag = (mag << 1) | (uint64_t)dec_direct(d);
+        for (int left = k - 1; left > 0;) {
+            int c = left < 8 ? left : 8;
+            left -= c;
+            mag = (mag << c) | dec_direct(d, c);
+        }
     }
     return neg ? -(i64)mag : (i64)mag;
 }

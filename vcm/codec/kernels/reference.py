@@ -86,10 +86,10 @@ class RangeEncoder:
         probs[i] = _adapt(p, bit)
         self._normalise()
 
-    def direct(self, bit: int) -> None:
-        self.range >>= 1
-        if bit:
-            self.low += self.range
+    def direct(self, value: int, c: int) -> None:
+        """``c`` (1..8) equiprobable bits at once."""
+        self.range >>= c
+        self.low += self.range * value
         self._normalise()
 
     def finish(self) -> bytes:
@@ -132,14 +132,14 @@ class RangeDecoder:
         self._normalise()
         return bit
 
-    def direct(self) -> int:
-        self.range >>= 1
-        bit = 0
-        if self.code >= self.range:
-            self.code -= self.range
-            bit = 1
+    def direct(self, c: int) -> int:
+        self.range >>= c
+        value = self.code // self.range
+        if value >> c:  # no encoder writes it: corrupt data
+            self.overrun, value = True, 0
+        self.code -= value * self.range
         self._normalise()
-        return bit
+        return value
 
 
 def _zero_i(a: int, b: int, pc: int) -> int:
@@ -164,8 +164,11 @@ def encode_value(e: RangeEncoder, m: _Models, a: int, b: int, pc: int, sc: int, 
         e.bit(m.cls, _cls_i(a, b, k), 0)
     if k >= 1:
         e.bit(m.mant, a * N_CLASS + k, (mag >> (k - 1)) & 1)
-        for j in range(k - 2, -1, -1):
-            e.direct((mag >> j) & 1)
+        left = k - 1  # bits k-2 .. 0, up to 8 at a time, high first
+        while left > 0:
+            c = min(left, 8)
+            left -= c
+            e.direct((mag >> left) & ((1 << c) - 1), c)
 
 
 def decode_value(d: RangeDecoder, m: _Models, a: int, b: int, pc: int, sc: int) -> int:
@@ -179,8 +182,11 @@ def decode_value(d: RangeDecoder, m: _Models, a: int, b: int, pc: int, sc: int) 
     mag = 1
     if k >= 1:
         mag = (mag << 1) | d.bit(m.mant, a * N_CLASS + k)
-        for _ in range(k - 2, -1, -1):
-            mag = (mag << 1) | d.direct()
+        left = k - 1
+        while left > 0:
+            c = min(left, 8)
+            left -= c
+            mag = (mag << c) | d.direct(c)
     return -mag if neg else mag
 
 
