@@ -63,7 +63,7 @@ PCA_BYTES_PER_VALUE_FLOOR = 0.5
 #: [8, 16]); streams 0.88x (horse-gallop) and 0.97x (dance) of the model-free ones at 0.1 %.
 AE_DECODER_FLOOR_BYTES_PER_VERTEX = 24
 AE_DECODER_FLOOR_BYTES = 16 * 1024
-AE_STREAM_RATIO_FLOOR = 0.6
+AE_STREAM_RATIO_FLOOR = 0.8
 #: Training budget of the autoencoder: seconds per million vertex-frames that will use it,
 #: within [AE_MIN_SECONDS, the caller's cap].
 AE_SECONDS_PER_MVF = 60.0
