@@ -19,7 +19,7 @@ from typing import IO
 import numpy as np
 
 from vcm.codec import spatial
-from vcm.codec.blocks import FrameBlocks, chain, iter_blocks, sample_blocks
+from vcm.codec.blocks import FrameBlocks, chain, column_bounds, iter_blocks, sample_blocks
 from vcm.codec.chunk import Chunk, check_latents, code_chunk
 from vcm.codec.model import NO_MODEL_HASH, LatentModel, digest
 from vcm.codec.parallel import ordered_map
@@ -98,8 +98,11 @@ def _error_stats(out: np.ndarray, block: np.ndarray) -> tuple[float, float]:
     step = max(1, (1 << 21) // max(1, 3 * block.shape[1]))
     for t in range(0, len(block), step):
         d = out[t : t + step].astype(np.float64) - block[t : t + step]
-        err_sum += float(np.linalg.norm(d, axis=-1).sum())
         err_max = max(err_max, float(np.abs(d).max(initial=0.0)))
+        # Euclidean norms summed as norm(axis=-1) would, without its slow reduction over 3.
+        np.multiply(d, d, out=d)
+        d3 = d.reshape(-1, 3)
+        err_sum += float(np.sqrt(d3[:, 0] + d3[:, 1] + d3[:, 2]).sum())
     return err_sum, err_max
 
 
@@ -226,7 +229,7 @@ def compress(
         ch = code_chunk(block, lat, None if model is None else model.decode, step_vec, modes,
                         p.max_error, traversal=trav, spatial_coding=p.spatial_coding)
         err_sum, err_max = _error_stats(ch.positions, block)
-        coded = _Coded(start, len(block), ch, err_sum, err_max, block.min(axis=(0, 1)), block.max(axis=(0, 1)))
+        coded = _Coded(start, len(block), ch, err_sum, err_max, *column_bounds(block))
         if not keep_reconstruction:  # only the payload travels back: memory stays per chunk
             ch.positions, ch.latents = np.empty((0, n_vertices, 3), np.float32), None
         return coded
