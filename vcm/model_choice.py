@@ -56,12 +56,16 @@ STEP_SEARCH_FRAMES = 4
 #: shared sets; the floor errs on the side of trying a fit).
 PCA_BYTES_PER_VALUE_FLOOR = 0.5
 #: The autoencoder is trained only where an optimistic total beats the best so far: its
-#: compact (8-bit) decoder at AE_DECODER_FLOOR_BYTES_PER_VERTEX (never below
-#: AE_DECODER_FLOOR_BYTES), streams at AE_STREAM_RATIO_FLOOR of the model-free payload. Both
-#: are measured heuristics, set below what was measured (docs/archive.md): decoders of 34 bytes
-#: per vertex (horse-gallop) and 209 (dance), 22 KB at the smallest (100 vertices, channels
-#: [8, 16]); streams 0.88x (horse-gallop) and 0.97x (dance) of the model-free ones at 0.1 %.
-AE_DECODER_FLOOR_BYTES_PER_VERTEX = 24
+#: compact (8-bit) decoder at AE_DECODER_BYTES_PER_FRAME_VALUE bytes per training frame (at
+#: most AE_DECODER_FRAMES_CAP of them) per vertex coordinate, never below
+#: AE_DECODER_FLOOR_BYTES, and streams at AE_STREAM_RATIO_FLOOR of the model-free payload. The
+#: decoder grows with the frames it is trained on (its linear path holds their PCA basis).
+#: Measured heuristics, set below what was measured (docs/archive.md): 0.24 (horse-gallop, 48
+#: frames), 0.70 (dance, 201 frames, counted as 100), 0.78 (samba, 175) bytes per frame value;
+#: 22 KB at the smallest (100 vertices, channels [8, 16]); streams 0.88x (horse-gallop) and
+#: 0.97x (dance) of the model-free ones at 0.1 % bounds, 0.07x estimated on ten samba shots.
+AE_DECODER_BYTES_PER_FRAME_VALUE = 0.2
+AE_DECODER_FRAMES_CAP = 100
 AE_DECODER_FLOOR_BYTES = 16 * 1024
 AE_STREAM_RATIO_FLOOR = 0.8
 #: Training budget of the autoencoder: seconds per million vertex-frames that will use it,
@@ -160,10 +164,13 @@ def pca_floor_bytes(topology: Topology) -> int:
     return int(12 * v + 4 * cells + min(PCA_COMPONENTS) * 3 * v * PCA_BYTES_PER_VALUE_FLOOR)
 
 
-def ae_floor_bytes(topology: Topology) -> int:
-    """Fewest bytes the compact autoencoder decoder of this mesh is expected to take (a
-    measured heuristic, not a bound: :data:`AE_DECODER_FLOOR_BYTES_PER_VERTEX`)."""
-    return int(max(AE_DECODER_FLOOR_BYTES, AE_DECODER_FLOOR_BYTES_PER_VERTEX * topology.n_vertices))
+def ae_floor_bytes(topology: Topology, train_frames: int) -> int:
+    """Fewest bytes the compact autoencoder decoder of this mesh trained on ``train_frames`` is
+    expected to take (a measured heuristic, not a bound; see
+    :data:`AE_DECODER_BYTES_PER_FRAME_VALUE`)."""
+    frames = min(int(train_frames), AE_DECODER_FRAMES_CAP)
+    per_frame = AE_DECODER_BYTES_PER_FRAME_VALUE * 3 * topology.n_vertices
+    return int(max(AE_DECODER_FLOOR_BYTES, frames * per_frame))
 
 
 def ae_time_budget(vertex_frames: int, cap: float | None = None) -> float:
@@ -347,12 +354,13 @@ def choose_model(topology: Topology, counts: Sequence[int],
     # Autoencoder: trained only where an optimistic total (its decoder's floor, its streams at
     # the lowest ratio measured) beats the best so far.
     seconds = None
-    floor = ae_floor_bytes(topology)
+    train_cap = _train_frame_cap(topology.n_vertices)
+    floor = ae_floor_bytes(topology, min(sum(counts), train_cap))
     optimistic = floor + sum(sizes.model_bytes(f, AE_STREAM_RATIO_FLOOR) for f in counts)
     if model_kind == "ae" or (model_kind == "auto" and optimistic < best_total):
         vertex_frames = sum(counts) * topology.n_vertices
         budget = ae_time_budget(vertex_frames, time_budget) if epochs is None else time_budget
-        train_on = sample(spread_frames(counts, _train_frame_cap(topology.n_vertices)))
+        train_on = sample(spread_frames(counts, train_cap))
         log(f"training an autoencoder on {len(train_on)} frames ("
             + (f"{epochs} epochs" if epochs is not None else f"budget {budget:.0f} s") + ")")
         t0 = time.perf_counter()
