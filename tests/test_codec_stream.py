@@ -11,8 +11,8 @@ import pytest
 from test_codec_common import compress_with, wave_sequence
 
 from vcm.codec import open_stream
-from vcm.codec.latent_codec import DEFAULT_ERROR_MARGIN
 from vcm.codec.pca import PCAModel
+from vcm.codec.step_search import DEFAULT_ERROR_MARGIN
 from vcm.codec.stream import MAGIC
 from vcm.errors import InputError, StreamError, TopologyMismatchError
 

@@ -334,3 +334,43 @@ def test_high_degree_vertex_takes_the_128_bit_path_with_the_same_bits():
     blob, xh = kernels.encode_loop(X, t, 16, 1, 2)
     rb, rxh = reference.encode_loop(X, t.astuple(), 16, 1, 2)
     assert blob == rb and np.array_equal(xh, rxh)
+
+
+@pytest.mark.parametrize("coding,e", [("grid-first", 2e-3), ("closed-loop", 2e-3), ("auto", 2e-3),
+                                      ("lossless", 0.0)])
+@pytest.mark.parametrize("mesh", ["triangle", "isolated"])
+def test_zero_stride_reconstruction_gives_the_same_bytes_and_frames(mesh, coding, e):
+    """The model-free fast path (a broadcast zero reconstruction, no passes over it) codes and
+    decodes exactly as a real zero array does, signed zeros included."""
+    topo = MESHES[mesh]
+    trav = spatial.traversal_for(topo)
+    x = _frames(topo, 16)  # > 12: "auto" decides on a window (the trial path)
+    x[3, :4] = [[0.0, -0.0, 1e-9], [-1e-9, 0.0, -0.0], [2e-3, -2e-3, 4e-3], [-0.0, -0.0, -0.0]]
+    sc = "auto" if e == 0 else coding
+    full, view = np.zeros_like(x), np.broadcast_to(np.float32(0), x.shape)
+    assert residual.is_zero_reconstruction(view) and not residual.is_zero_reconstruction(full)
+    ma, ba, oa = residual.encode_residual(x, full, e, (), None, trav, spatial_coding=sc)
+    mb, bb, ob = residual.encode_residual(x, view, e, (), None, trav, spatial_coding=sc)
+    assert ma == mb and ba == bb and oa.tobytes() == ob.tobytes()
+    da = residual.decode_residual(ByteReader(ba, what="t"), full, e, trav)
+    db = residual.decode_residual(ByteReader(bb, what="t"), view, e, trav)
+    assert da.tobytes() == db.tobytes() == oa.tobytes()
+    if e:
+        assert np.abs(db.astype(np.float64) - x).max() <= e
+
+
+def test_kernel_modes_are_refused_in_a_version_2_stream():
+    """decode_residual cannot see the version: chunk.py refuses modes 4-6 before 3."""
+    from vcm.codec.chunk import ChunkLayout, code_chunk, decode_chunk
+
+    topo = MESHES["triangle"]
+    trav = spatial.traversal_for(topo)
+    x = _frames(topo, 4)
+    ch = code_chunk(x, None, None, np.ones(0), (), 2e-3, traversal=trav)
+
+    def layout(version: int) -> ChunkLayout:
+        return ChunkLayout(version, topo.n_vertices, (0, 0), np.ones(0), True, 2e-3, "s.vcm")
+
+    assert np.abs(decode_chunk(ch.payload, layout(3), 0, 4, None, trav) - x).max() <= 2e-3
+    with pytest.raises(StreamError, match="residual mode .* in a version 2 stream"):
+        decode_chunk(ch.payload, layout(2), 0, 4, None, trav)

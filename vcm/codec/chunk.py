@@ -130,7 +130,8 @@ def code_chunk(
         options.append(Chunk(bytes([kind]) + head + lblob + rblob, lat_hat, out,
                              f"{lname}+{res.RES_NAMES[rmode]}", len(lblob), len(rblob)))
     if max_error is not None and (traversal is not None or lat is None) and not (search and options):
-        zero = np.zeros_like(block)
+        # A zero-stride zero: residual.py recognises it and skips the zero array's passes.
+        zero = np.broadcast_to(np.float32(0), block.shape)
         rmode, rblob, out = res.encode_residual(block, zero, max_error, () if traversal else (0, 1),
                                                 res_families, traversal, spatial_coding=spatial_coding)
         kind = (rmode + 1) << RES_SHIFT
@@ -199,11 +200,17 @@ def decode_chunk(
                 raise StreamError(msg, layout.path)
             warnings.warn(msg, stacklevel=3)
     else:
-        rec = np.zeros((n_frames, layout.n_vertices, 3), np.float32)
+        shape = (n_frames, layout.n_vertices, 3)
+        # Zero-stride zeros where the residual layer reads them (res.is_zero_reconstruction).
+        rec = np.broadcast_to(np.float32(0), shape) if layout.bounded else np.zeros(shape, np.float32)
     if layout.bounded:
         code = residual_code(kind)
         if layout.version >= 2 and code < 0:
             raise StreamError(f"chunk {index} lacks its error-bounded layer (corrupt)", layout.path)
+        if layout.version <= 2 and code in res.KERNEL_MODES:
+            # decode_residual cannot see the version: residual modes 4-6 exist from version 3 on.
+            raise StreamError(f"chunk {index}: residual mode {code} in a version {layout.version} "
+                              "stream (corrupt)", layout.path)
         if code >= 0 and needs_traversal(code) and traversal is None:
             raise InputError("this stream's chunks need the mesh: give the model (-m) "
                              "that made it", layout.path)

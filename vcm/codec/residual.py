@@ -59,9 +59,10 @@ def _classes(q_prev: np.ndarray | None, shape: tuple[int, ...]) -> np.ndarray:
     return axis + np.minimum(np.abs(q_prev), 3)
 
 
-def residual_step(x: np.ndarray, rec: np.ndarray, max_error: float) -> float:
-    """Grid step just under 2E, leaving room for the float32 rounding of the output."""
-    m = max(_abs_max(x), _abs_max(rec)) + 2 * max_error
+def residual_step(x: np.ndarray, rec: np.ndarray | None, max_error: float) -> float:
+    """Grid step just under 2E, leaving room for the float32 rounding of the output
+    (``rec`` None: a zero reconstruction)."""
+    m = max(_abs_max(x), 0.0 if rec is None else _abs_max(rec)) + 2 * max_error
     ulp = float(np.spacing(np.float32(m)))
     if max_error <= 4 * ulp:
         raise InputError(
@@ -76,9 +77,23 @@ def _abs_max(a: np.ndarray) -> float:
     return float(max(a.max(), -a.min())) if a.size else 0.0
 
 
-def apply(rec: np.ndarray, q: np.ndarray, s: float) -> np.ndarray:
-    """The decoder's formula: ``float32(float64(rec) + q * s)``."""
-    return (rec.astype(np.float64) + q.astype(np.float64) * s).astype(np.float32)
+def apply(rec: np.ndarray | None, q: np.ndarray, s: float) -> np.ndarray:
+    """The decoder's formula: ``float32(float64(rec) + q * s)``.
+
+    ``rec`` None is a zero reconstruction: ``0.0 + q * s`` is ``q * s`` exactly (an integer
+    times a positive step is never -0.0), so that path skips the zero array's passes.
+    """
+    d = q.astype(np.float64)
+    d *= s
+    if rec is not None:
+        d += rec
+    return d.astype(np.float32)
+
+
+def is_zero_reconstruction(rec: np.ndarray) -> bool:
+    """True for the model-free path's reconstruction: a zero-stride view of a 0.0
+    (``np.broadcast_to(np.float32(0), shape)``), recognised without reading an array."""
+    return rec.size > 0 and not any(rec.strides) and float(rec.flat[0]) == 0.0
 
 
 def quantise_residual(x: np.ndarray, rec: np.ndarray, max_error: float) -> tuple[np.ndarray, float, np.ndarray]:
@@ -86,13 +101,15 @@ def quantise_residual(x: np.ndarray, rec: np.ndarray, max_error: float) -> tuple
     x64 = x.astype(np.float64)
     s = residual_step(x, rec, max_error)
     # In place, the same IEEE operations as rint((x64 - rec64) / s) and apply(): fewer passes.
-    rec64 = rec.astype(np.float64)
-    d = np.subtract(x64, rec64)
-    d /= s
+    # rec None (zero): x64 - 0.0 is x64; adding 0.0 still turns a -0.0 into the decoder's +0.0.
+    rec64 = None if rec is None else rec.astype(np.float64)
+    d = x64 / s if rec64 is None else np.subtract(x64, rec64)
+    if rec64 is not None:
+        d /= s
     np.rint(d, out=d)
     q = d.astype(np.int64)
     d *= s
-    d += rec64
+    d += 0.0 if rec64 is None else rec64
     out = d.astype(np.float32)
     d[...] = out
     d -= x64
@@ -102,7 +119,7 @@ def quantise_residual(x: np.ndarray, rec: np.ndarray, max_error: float) -> tuple
         if not bad.any():
             break
         q2 = q[bad] + delta
-        o2 = apply(rec[bad], q2, s)
+        o2 = apply(None if rec is None else rec[bad], q2, s)
         fixed = np.abs(o2.astype(np.float64) - x64[bad]) <= max_error
         idx = np.flatnonzero(bad)[fixed]
         q.reshape(-1)[idx] = q2[fixed]
@@ -269,18 +286,18 @@ def _kernel_call(fn, *args, encoder: bool, what: str = "chunk"):
         raise StreamError(f"{what}: {e}" + ("" if "corrupt" in str(e) else " (corrupt)")) from None
 
 
-def _loop_code(x: np.ndarray, rec: np.ndarray, s: float, tables: kernels.KernelTables,
+def _loop_code(x: np.ndarray, rec: np.ndarray | None, s: float, tables: kernels.KernelTables,
                w0: int, w1: int) -> tuple[bytes, np.ndarray]:
     fine = 1 << LOOP_FINE_LOG2
     unit = s / fine
-    target = np.subtract(x, rec, dtype=np.float64)
+    target = x.astype(np.float64) if rec is None else np.subtract(x, rec, dtype=np.float64)
     target /= unit
     data, xh = _kernel_call(kernels.encode_loop, target, tables, fine, w0, w1, encoder=True)
     blob = struct.pack("<BdBBBI", RES_KLOOP, s, LOOP_FINE_LOG2, w0, w1, len(data)) + data
     return blob, apply(rec, xh, unit)
 
 
-def _encode_kernel(x: np.ndarray, rec: np.ndarray, max_error: float, traversal: spatial.Traversal,
+def _encode_kernel(x: np.ndarray, rec: np.ndarray | None, max_error: float, traversal: spatial.Traversal,
                    spatial_coding: str) -> tuple[int, bytes, np.ndarray]:
     """Modes 4 / 5: grid-first or closed-loop (``"auto"``: the smaller; a long chunk decides on
     its first frames, coding both only there)."""
@@ -294,7 +311,7 @@ def _encode_kernel(x: np.ndarray, rec: np.ndarray, max_error: float, traversal: 
         return RES_KGRID, struct.pack("<BdBBBI", RES_KGRID, s, tmode, w0, w1, len(data)) + data, out
 
     def loop(a: int = 0, b: int | None = None) -> tuple[int, bytes, np.ndarray] | None:
-        blob, lout = _loop_code(x[a:b], rec[a:b], s, tables, w0, w1)
+        blob, lout = _loop_code(x[a:b], None if rec is None else rec[a:b], s, tables, w0, w1)
         # None where float32 rounding would break the bound (then grid-first is used).
         within = _abs_max(np.subtract(lout, x[a:b], dtype=np.float64)) <= max_error
         return (RES_KLOOP, blob, lout) if within else None
@@ -325,7 +342,9 @@ def _encode_lossless(x: np.ndarray, rec: np.ndarray,
     x32 = np.ascontiguousarray(x, np.float32)
     if not np.all(np.isfinite(x32)):
         raise InputError("lossless coding needs finite coordinates (NaN or infinity found)")
-    q = float_to_ordered(x32) - float_to_ordered(rec)
+    q = float_to_ordered(x32)
+    if not is_zero_reconstruction(rec):
+        q -= float_to_ordered(rec)
     use_spatial = traversal is not None
     tables = traversal.tables if use_spatial else _no_spatial_tables(x.shape[1])
     tmode, w0, w1, y = _plan_grid(q, tables)
@@ -368,15 +387,16 @@ def _decode_kernel(r: ByteReader, mode: int, rec: np.ndarray, max_error: float,
             raise StreamError(f"{what}: traversal does not match the stream's vertex count")
     else:
         tables = _no_spatial_tables(V)
+    base = None if is_zero_reconstruction(rec) else rec  # None: skip the zero array's passes
     if mode == RES_KLOOP:
         fine = 1 << extra
         xh = _kernel_call(kernels.decode_loop, data, n, tables, fine, w0, w1, encoder=False, what=what)
-        return apply(rec, xh, s / fine)
+        return apply(base, xh, s / fine)
     y = _kernel_call(kernels.decode_grid, data, n, tables, w0, w1, encoder=False, what=what)
     q = _unpredict_kernel(y, tmode, what)
     if mode == RES_KGRID:
-        return apply(rec, q, s)
-    u = q + float_to_ordered(rec)
+        return apply(base, q, s)
+    u = q if base is None else q + float_to_ordered(base)
     if u.size and (u.min() < -_MAX_LOSSLESS or u.max() >= _MAX_LOSSLESS):
         raise StreamError(f"{what}: lossless value out of range (corrupt)")
     return ordered_to_float(u)
@@ -409,6 +429,10 @@ def encode_residual(
     if coder not in ("kernel", "legacy"):
         raise ValueError(f"unknown residual coder {coder!r}")
     best: tuple[int, bytes] | None = None
+    if traversal is not None and coder == "kernel" and not modes and is_zero_reconstruction(rec):
+        return _encode_kernel(x, None, max_error, traversal, spatial_coding)
+    if is_zero_reconstruction(rec):  # the other paths index and write it: a real array
+        rec = np.zeros(x.shape, np.float32)
     if traversal is not None and coder == "kernel":
         mode, blob, out = _encode_kernel(x, rec, max_error, traversal, spatial_coding)
         best = (mode, blob)
