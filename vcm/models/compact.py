@@ -24,16 +24,27 @@ LINEAR_BASIS = "ae.lin_basis"
 LINEAR_PROJECTION = "ae.lin_proj"
 
 
-def basis_steps(metadata: Mapping[str, Any], scale: float, basis_step: float) -> np.ndarray | None:
+def basis_steps(metadata: Mapping[str, Any], scale: float, basis_step: float,
+                kept: int | None = None) -> np.ndarray | None:
     """Per-row rounding steps of the linear basis: ``basis_step * (val_error / scale) /
-    (sqrt(K) * latent_rms[k])`` from the training record (None without one). ``basis_step``
-    0.05, the default, measured +2.0 % unseen error on samba (docs/models.md)."""
+    (sqrt(K) * latent_rms[k])`` from the training record (None without one), ``K`` the rows
+    kept (``kept``, default all): the same total rounding noise however many rows remain, and
+    with rows dropped ``val_error`` is replaced by the larger error the cut model will have.
+    ``basis_step`` 0.05, the default, measured +2.0 % unseen error on samba (docs/models.md)."""
     training = metadata.get("training", {})
     rms, err = training.get("latent_rms"), training.get("val_error")
     if not isinstance(rms, list) or not rms or not isinstance(err, (int, float)) or not err > 0:
         return None
     r = np.maximum(np.asarray(rms, np.float64), 1e-12)
-    return basis_step * (float(err) / scale) / (np.sqrt(r.size) * r)
+    rows = r.size if kept is None else max(1, min(int(kept), r.size))
+    ref = float(err) / scale
+    if rows < r.size:
+        # Cut to ``rows`` components, the model's own error grows by about the dropped values'
+        # energy (per vertex, in normalised units): the rounding may grow with it.
+        dropped = np.sort(r)[: r.size - rows]
+        n_vertices = int(metadata["topology"]["n_vertices"])
+        ref = max(ref, float(np.sqrt((dropped ** 2).sum() / n_vertices)))
+    return basis_step * ref / (np.sqrt(rows) * r)
 
 
 def compact_bundle(sections: Mapping[str, bytes], graphs: Mapping[str, bytes], flags: int,
@@ -76,13 +87,19 @@ def compact_bundle(sections: Mapping[str, bytes], graphs: Mapping[str, bytes], f
         # Bytes grow about linearly with the rows kept: aim under, then step down.
         keep = max(1, min(keep - 1, int(keep * max_decoder_bytes / size * 0.97)))
         out = make(keep)
+    total = len(rms) if isinstance(rms, list) else 0
+    while max_decoder_bytes is not None and linear_only and 0 < keep < total and components is None:
+        trial = make(keep + 1)  # the estimate aims under: take back rows while they fit
+        if len(trial.decoder_only_bytes()) > max_decoder_bytes:
+            break
+        out, keep = trial, keep + 1
     return out
 
 
 def _compacted(sections: Mapping[str, bytes], graphs: Mapping[str, bytes], flags: int,
                metadata: Mapping[str, Any], scale: float, bits: int, basis_step: float | None,
                keep: int | None) -> tuple[dict[str, bytes], int]:
-    steps = basis_steps(metadata, scale, basis_step) if basis_step is not None else None
+    steps = basis_steps(metadata, scale, basis_step, keep) if basis_step is not None else None
     secs = dict(sections)
     graphs = dict(graphs)
     if keep is not None:
