@@ -22,7 +22,7 @@ from vcm.codec import spatial
 from vcm.codec.blocks import FrameBlocks, chain, column_bounds, iter_blocks, sample_blocks
 from vcm.codec.chunk import Chunk, check_latents, code_chunk
 from vcm.codec.model import NO_MODEL_HASH, LatentModel, digest
-from vcm.codec.parallel import ordered_map
+from vcm.codec.parallel import in_background, ordered_map
 from vcm.codec.params import (
     DEFAULT_CHUNK_FRAMES,
     TEMPORAL_MODES,
@@ -89,6 +89,10 @@ class _Coded:
     err_max: float
     lo: np.ndarray
     hi: np.ndarray
+
+
+#: Largest mesh whose topology section is encoded beside the chunks (see ``compress``).
+OVERLAP_TOPOLOGY_MAX_VERTICES = 131_072
 
 
 def _error_stats(out: np.ndarray, block: np.ndarray) -> tuple[float, float]:
@@ -183,7 +187,14 @@ def compress(
     bounded = p.max_error is not None
     trav = spatial.traversal_for(topology) if (bounded and p.spatial and topology is not None) else None
     store_topology = topology is not None and (model is None or embedded_model is not None)
-    topo_section = encode_topology(topology) if store_topology else None
+    # With several threads and a mesh of modest size the topology section is encoded beside the
+    # first chunks (it is serial Python/numpy: 15-25 % of a one-thread encode on the shared
+    # sets); at large V its encoder's peak (about 1.5 KiB per vertex) would add to the chunks'.
+    # The step search needs its size first, so it is encoded up front there.
+    topo_later = (store_topology and threads > 1 and n_vertices <= OVERLAP_TOPOLOGY_MAX_VERTICES
+                  and not (model is not None and p.step is None))
+    topo_future = in_background(encode_topology, topology) if topo_later else None
+    topo_section = encode_topology(topology) if store_topology and not topo_later else None
 
     blocks = iter_blocks(frames, chunk_frames, n_vertices)
     buffered: list[tuple[int, np.ndarray]] = []
@@ -241,10 +252,15 @@ def compress(
     nbytes = {"latent": 0, "residual": 0}
 
     def run(f: IO[bytes]) -> int:
-        w = StreamWriter(f, header, embedded_model, topo_section)
         source: Iterable = chain(buffered, blocks)
         coded_chunks: Iterable[_Coded] = ordered_map(
             code, source, threads, chunks_in_flight(threads, chunk_frames, n_vertices))
+        if topo_future is not None:  # start the chunks, then wait for the section the header needs
+            coded_chunks = iter(coded_chunks)
+            head = next(coded_chunks, None)
+            coded_chunks = chain([head], coded_chunks) if head is not None else coded_chunks
+        w = StreamWriter(f, header, embedded_model,
+                         topo_future.result() if topo_future is not None else topo_section)
         if progress:
             from tqdm import tqdm
 

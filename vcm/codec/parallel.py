@@ -43,3 +43,12 @@ def ordered_map(fn: Callable[[In], Out], items: Iterable[In], threads: int,
         for f in pending:
             f.cancel()
         pool.shutdown(wait=True)
+
+
+def in_background(fn: Callable[..., Out], *args) -> Future[Out]:
+    """``fn(*args)`` on its own thread, started now; ``.result()`` waits (and re-raises)."""
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="vcm-side")
+    try:
+        return pool.submit(fn, *args)
+    finally:
+        pool.shutdown(wait=False)  # the thread ends when fn returns
