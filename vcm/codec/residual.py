@@ -247,9 +247,11 @@ def _best(costs: tuple[int, ...]) -> int:
     return min(range(len(costs)), key=lambda w: (costs[w], w))
 
 
-def _plan_grid(q: np.ndarray, tables: kernels.KernelTables) -> tuple[int, int, int, np.ndarray]:
+def _plan_grid(q: np.ndarray, tables: kernels.KernelTables,
+               field: bool = True) -> tuple[int, int, int, np.ndarray | None]:
     """Temporal mode and predictor weights (frame 0, later frames) by the kernel's size proxy;
-    returns them with the temporally differenced field."""
+    returns them with the temporally differenced field (None unless ``field``:
+    :func:`_grid_field` makes it when a grid-first coding is wanted)."""
     n = len(q)
     options = KERNEL_TEMPORAL if n > 3 else (PRED_DELTA, PRED_ORDER2) if n > 2 else (PRED_DELTA,)
     best = (None, PRED_DELTA, 0)
@@ -261,11 +263,16 @@ def _plan_grid(q: np.ndarray, tables: kernels.KernelTables) -> tuple[int, int, i
             if best[0] is None or key < best[0]:
                 best = (key, tmode, _best(c))
     _, tmode, w1 = best
+    w0 = _best(kernels.grid_cost(q[:1], tables))  # frame 0 is never differenced in time
+    return tmode, w0, w1, _grid_field(q, tmode) if field else None
+
+
+def _grid_field(q: np.ndarray, tmode: int) -> np.ndarray:
+    """``q`` differenced in time, refused beyond the kernel's range."""
     y = predict(q, tmode)
-    w0 = _best(kernels.grid_cost(y[:1], tables))
     if _abs_max(y) >= _KERNEL_MAX_INDEX:
         raise InputError("residual indices out of range (the bound is too small for these coordinates)")
-    return tmode, w0, w1, y
+    return y
 
 
 def _no_spatial_tables(n_vertices: int) -> kernels.KernelTables:
@@ -303,10 +310,12 @@ def _encode_kernel(x: np.ndarray, rec: np.ndarray | None, max_error: float, trav
     its first frames, coding both only there)."""
     tables = traversal.tables
     q, s, out = quantise_residual(x, rec, max_error)
-    tmode, w0, w1, y = _plan_grid(q, tables)
+    # The whole differenced field only where a grid-first coding of the chunk may be kept (a
+    # chunk that the trial sends to the closed loop skips its passes).
+    tmode, w0, w1, _ = _plan_grid(q, tables, field=False)
 
     def grid(a: int = 0, b: int | None = None) -> tuple[int, bytes, np.ndarray]:
-        ya = y[a:b] if a == 0 else predict(q[a:b], tmode)
+        ya = _grid_field(q[a:b], tmode)
         data = _kernel_call(kernels.encode_grid, ya, tables, w0, w1, encoder=True)
         return RES_KGRID, struct.pack("<BdBBBI", RES_KGRID, s, tmode, w0, w1, len(data)) + data, out
 
