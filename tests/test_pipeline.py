@@ -171,19 +171,15 @@ def _imports(path: Path) -> set[str]:
     return names
 
 
-#: Modules of vcm/cli that still reach past the door, with the reason (none, once issue 20 is done).
-CLI_EXCEPTIONS: dict[str, str] = {
-    "train.py": "vcm train's owner moves it to vcm.pipeline.train_model / fit_pca / extremity_vertices",
-}
-
-
-def test_cli_imports_neither_models_nor_codec() -> None:
+def test_cli_and_archive_import_neither_models_nor_codec() -> None:
+    """The layers above the door reach the models and the codec only through it."""
     reaching = {}
-    for path in sorted((ROOT / "vcm" / "cli").glob("*.py")):
-        bad = sorted(n for n in _imports(path) if n.split(".")[:2] in (["vcm", "models"], ["vcm", "codec"]))
-        if bad:
-            reaching[path.name] = bad
-    assert set(reaching) == set(CLI_EXCEPTIONS), reaching  # an exception no longer needed goes too
+    for package in ("cli", "archive"):
+        for path in sorted((ROOT / "vcm" / package).glob("*.py")):
+            bad = sorted(n for n in _imports(path) if n.split(".")[:2] in (["vcm", "models"], ["vcm", "codec"]))
+            if bad:
+                reaching[f"{package}/{path.name}"] = bad
+    assert not reaching, reaching
 
 
 def test_no_context_variables_in_formats() -> None:
