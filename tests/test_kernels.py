@@ -374,3 +374,27 @@ def test_kernel_modes_are_refused_in_a_version_2_stream():
     assert np.abs(decode_chunk(ch.payload, layout(3), 0, 4, None, trav) - x).max() <= 2e-3
     with pytest.raises(StreamError, match="residual mode .* in a version 2 stream"):
         decode_chunk(ch.payload, layout(2), 0, 4, None, trav)
+
+
+def test_compiled_grid_passes_match_numpy(monkeypatch):
+    """quantise_f32 / scale_f32 (the model-free path's fused passes) give numpy's values: ties
+    at half steps, -0.0, magnitudes where float32 rounding needs the +-1 fix-ups."""
+    rng = np.random.default_rng(5)
+    e = 1e-3
+    s = residual.residual_step(np.float32([300.0]), None, e)
+    ties = (np.arange(-50, 50) + 0.5) * s  # exact half steps (as float32: near them)
+    edge = [0.0, -0.0, 1e-30, -1e-30, 300.0, -300.0, 1.0, -1.0]
+    x = np.concatenate([ties, rng.uniform(-300, 300, 3000), edge])
+    x = x.astype(np.float32).reshape(1, -1, 3)
+    compiled = residual.quantise_residual(x, None, e)
+    monkeypatch.setenv("VCM_KERNELS", "python")
+    assert kernels.quantise_f32(x, s, e) is None
+    pure = residual.quantise_residual(x, None, e)
+    assert np.array_equal(compiled[0], pure[0]) and compiled[2].tobytes() == pure[2].tobytes()
+    assert np.abs(pure[2].astype(np.float64) - x).max() <= e
+    v = rng.integers(-(1 << 40), 1 << 40, x.shape)
+    out_p, err_p = kernels.scale_f32(v, s, x)
+    monkeypatch.delenv("VCM_KERNELS")
+    out_c, err_c = kernels.scale_f32(v, s, x)
+    assert out_c.tobytes() == out_p.tobytes() == residual.apply(None, v, s).tobytes() and err_c == err_p
+    assert kernels.quantise_f32(np.float32([[[1e30, 0, 0]]]), 1e-6, 1e-6)[2] == -1  # beyond 2^46

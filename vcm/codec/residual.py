@@ -98,8 +98,16 @@ def is_zero_reconstruction(rec: np.ndarray) -> bool:
 
 def quantise_residual(x: np.ndarray, rec: np.ndarray, max_error: float) -> tuple[np.ndarray, float, np.ndarray]:
     """Indices q, the step, and the decoded output; guarantees ``|out - x| <= E`` everywhere."""
-    x64 = x.astype(np.float64)
     s = residual_step(x, rec, max_error)
+    fused = kernels.quantise_f32(x, s, max_error) if rec is None and x.dtype == np.float32 else None
+    if fused is not None:  # the compiled pass: the same operations as the numpy code below
+        q, out, n_bad = fused
+        if n_bad < 0:
+            raise InputError("residual indices out of range (the bound is too small for these coordinates)")
+        if n_bad:
+            raise InputError(f"cannot meet max_error {max_error:g} in float32 (coordinate precision)")
+        return q, s, out
+    x64 = x.astype(np.float64)
     # In place, the same IEEE operations as rint((x64 - rec64) / s) and apply(): fewer passes.
     # rec None (zero): x64 - 0.0 is x64; adding 0.0 still turns a -0.0 into the decoder's +0.0.
     rec64 = None if rec is None else rec.astype(np.float64)
@@ -294,14 +302,19 @@ def _kernel_call(fn, *args, encoder: bool, what: str = "chunk"):
 
 
 def _loop_code(x: np.ndarray, rec: np.ndarray | None, s: float, tables: kernels.KernelTables,
-               w0: int, w1: int) -> tuple[bytes, np.ndarray]:
+               w0: int, w1: int) -> tuple[bytes, np.ndarray, float]:
+    """Closed-loop block of ``x`` over ``rec`` (None: zero): bytes, decoded output, max error."""
     fine = 1 << LOOP_FINE_LOG2
     unit = s / fine
     target = x.astype(np.float64) if rec is None else np.subtract(x, rec, dtype=np.float64)
     target /= unit
     data, xh = _kernel_call(kernels.encode_loop, target, tables, fine, w0, w1, encoder=True)
     blob = struct.pack("<BdBBBI", RES_KLOOP, s, LOOP_FINE_LOG2, w0, w1, len(data)) + data
-    return blob, apply(rec, xh, unit)
+    if rec is None and x.dtype == np.float32:
+        out, err = kernels.scale_f32(xh, unit, x)  # output and its error in one pass
+        return blob, out, err
+    out = apply(rec, xh, unit)
+    return blob, out, _abs_max(np.subtract(out, x, dtype=np.float64))
 
 
 def _encode_kernel(x: np.ndarray, rec: np.ndarray | None, max_error: float, traversal: spatial.Traversal,
@@ -320,10 +333,9 @@ def _encode_kernel(x: np.ndarray, rec: np.ndarray | None, max_error: float, trav
         return RES_KGRID, struct.pack("<BdBBBI", RES_KGRID, s, tmode, w0, w1, len(data)) + data, out
 
     def loop(a: int = 0, b: int | None = None) -> tuple[int, bytes, np.ndarray] | None:
-        blob, lout = _loop_code(x[a:b], None if rec is None else rec[a:b], s, tables, w0, w1)
+        blob, lout, err = _loop_code(x[a:b], None if rec is None else rec[a:b], s, tables, w0, w1)
         # None where float32 rounding would break the bound (then grid-first is used).
-        within = _abs_max(np.subtract(lout, x[a:b], dtype=np.float64)) <= max_error
-        return (RES_KLOOP, blob, lout) if within else None
+        return (RES_KLOOP, blob, lout) if err <= max_error else None
 
     if spatial_coding == "grid-first":
         return grid()
@@ -400,11 +412,11 @@ def _decode_kernel(r: ByteReader, mode: int, rec: np.ndarray, max_error: float,
     if mode == RES_KLOOP:
         fine = 1 << extra
         xh = _kernel_call(kernels.decode_loop, data, n, tables, fine, w0, w1, encoder=False, what=what)
-        return apply(base, xh, s / fine)
+        return kernels.scale_f32(xh, s / fine)[0] if base is None else apply(base, xh, s / fine)
     y = _kernel_call(kernels.decode_grid, data, n, tables, w0, w1, encoder=False, what=what)
     q = _unpredict_kernel(y, tmode, what)
     if mode == RES_KGRID:
-        return apply(base, q, s)
+        return kernels.scale_f32(q, s)[0] if base is None else apply(base, q, s)
     u = q if base is None else q + float_to_ordered(base)
     if u.size and (u.min() < -_MAX_LOSSLESS or u.max() >= _MAX_LOSSLESS):
         raise StreamError(f"{what}: lossless value out of range (corrupt)")

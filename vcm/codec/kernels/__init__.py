@@ -108,6 +108,33 @@ def decode_loop(data: bytes, n: int, tables: KernelTables, fine: int, w0: int, w
     return out
 
 
+def quantise_f32(x: np.ndarray, s: float, max_error: float) -> tuple[np.ndarray, np.ndarray, int] | None:
+    """Grid indices ``q = rint(x / s)`` (int64), the output ``float32(q * s)`` and the number of
+    values no index brings within ``max_error`` (after the +-1 fix-ups), in one compiled pass
+    over float32 ``x``; -1 for indices beyond 2^46. None on the pure path, where the caller's
+    numpy code (:func:`vcm.codec.residual.quantise_residual`, the reference) does it."""
+    if backend() == "python":
+        return None
+    x = np.ascontiguousarray(x, np.float32)
+    q = np.empty(x.shape, np.int64)
+    out = np.empty(x.shape, np.float32)
+    bad = _ckernel.quantise_f32(x, float(s), float(max_error), q, out)
+    return q, out, int(bad)
+
+
+def scale_f32(v: np.ndarray, unit: float, x: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    """``float32(v * unit)`` of int64 ``v`` and, with float32 ``x``, the largest ``|out - x|``
+    (0.0 without), in one pass (numpy on the pure path: the same operations)."""
+    if backend() == "python":
+        out = (v.astype(np.float64) * unit).astype(np.float32)
+        err = float(np.abs(np.subtract(out, x, dtype=np.float64)).max(initial=0.0)) if x is not None else 0.0
+        return out, err
+    v = np.ascontiguousarray(v, np.int64)
+    out = np.empty(v.shape, np.float32)
+    err = _ckernel.scale_f32(v, float(unit), out, None if x is None else np.ascontiguousarray(x, np.float32))
+    return out, float(err)
+
+
 #: Predictor weights of the kernel: 0 mean, 1 average, 2 parallelogram, 3 none (predicts 0).
 WEIGHTS = (0, 1, 2, 3)
 
