@@ -28,8 +28,8 @@ def basis_steps(metadata: Mapping[str, Any], scale: float, basis_step: float,
                 kept: int | None = None) -> np.ndarray | None:
     """Per-row rounding steps of the linear basis: ``basis_step * (val_error / scale) /
     (sqrt(K) * latent_rms[k])`` from the training record (None without one), ``K`` the rows
-    kept (``kept``, default all): the same total rounding noise however many rows remain, and
-    with rows dropped ``val_error`` is replaced by the larger error the cut model will have.
+    kept (``kept``, default all): the same total rounding noise however many rows remain (a
+    cut model's own error is larger, so the rounding costs it less than 2 %).
     ``basis_step`` 0.05, the default, measured +2.0 % unseen error on samba (docs/models.md)."""
     training = metadata.get("training", {})
     rms, err = training.get("latent_rms"), training.get("val_error")
@@ -37,14 +37,7 @@ def basis_steps(metadata: Mapping[str, Any], scale: float, basis_step: float,
         return None
     r = np.maximum(np.asarray(rms, np.float64), 1e-12)
     rows = r.size if kept is None else max(1, min(int(kept), r.size))
-    ref = float(err) / scale
-    if rows < r.size:
-        # Cut to ``rows`` components, the model's own error grows by about the dropped values'
-        # energy (per vertex, in normalised units): the rounding may grow with it.
-        dropped = np.sort(r)[: r.size - rows]
-        n_vertices = int(metadata["topology"]["n_vertices"])
-        ref = max(ref, float(np.sqrt((dropped ** 2).sum() / n_vertices)))
-    return basis_step * ref / (np.sqrt(rows) * r)
+    return basis_step * (float(err) / scale) / (np.sqrt(rows) * r)
 
 
 def compact_bundle(sections: Mapping[str, bytes], graphs: Mapping[str, bytes], flags: int,
