@@ -16,7 +16,7 @@ import math
 import os
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -38,18 +38,17 @@ from vcm.models.graph_sampling import (
 )
 from vcm.models.linear_start import choose_normalisation
 from vcm.models.normalisation import GLOBAL_VALUES, Normalisation
+from vcm.models.settings import DEFAULT_LR, PAPER_LR, VAL_SPLITS, TrainSettings
+
+__all__ = ["DEFAULT_LR", "PAPER_LR", "VAL_SPLITS", "Trainer", "TrainSettings", "train"]
 
 #: Wall-clock budget when neither ``epochs`` nor ``time_budget`` is given (seconds).
 DEFAULT_TIME_BUDGET = 480.0
-#: Validation-frame choices (see :class:`Trainer`).
-VAL_SPLITS = ("block", "random")
 #: Epoch cap when only a time budget is given.
 MAX_EPOCHS = 5000
-DEFAULT_LR = 1e-3
 #: Mixup blend weights are drawn from [-e, 1 + e]: a little linear extrapolation beyond the
 #: segment between two training poses, as unseen poses are not all inside it.
 MIXUP_EXTRAPOLATION = 0.25
-PAPER_LR = 1e-4
 #: The correction is kept only where it lowers the validation error by this share of the start's.
 CORRECTION_MARGIN = 0.05
 
@@ -139,65 +138,6 @@ class History:
     """Per-epoch log: ``(epoch, seconds, lr, train_loss, val_error)``; val in data units."""
 
     rows: list[tuple[int, float, float, float, float]] = field(default_factory=list)
-
-
-@dataclass(frozen=True)
-class TrainSettings:
-    """How a model is trained (what :class:`ModelConfig` is to the architecture): the one place
-    the training hyper-parameters are spelled. :func:`train` and :class:`Trainer` take one, and
-    keyword overrides of its fields (``train(..., epochs=3)``).
-
-    Attributes:
-        val_fraction: share of the frames held out for validation (decides the kept weights).
-        val_split: ``"block"`` (the last frames, default) or ``"random"`` (see :class:`Trainer`).
-        epochs: stop after this many epochs (``None``: time budget / plateau).
-        time_budget: stop after this many seconds of training (``None`` with ``epochs`` also
-            ``None``: :data:`DEFAULT_TIME_BUDGET`).
-        lr: peak learning rate (``None``: from the schedule).
-        schedule: ``"cosine"`` (default), ``"paper"`` or ``"constant"``.
-        batch_size: frames per step.
-        laplacian_weight: weight of the L1 Laplacian loss (0 = point loss only).
-        mixup: share of each batch replaced by blends of two training frames.
-        seed: seeds the split, the init and the batch order.
-        device: torch device; ``None`` uses CUDA when torch sees one.
-        float16: store the exported weights as float16.
-        patience: plateau patience in epochs (checked in the second half of the run).
-        min_delta: relative validation improvement that resets the patience.
-    """
-
-    val_fraction: float = 0.1
-    val_split: str = "block"
-    epochs: int | None = None
-    time_budget: float | None = None
-    lr: float | None = None
-    schedule: str = "cosine"
-    batch_size: int = 16
-    laplacian_weight: float = 0.0
-    mixup: float = 0.5
-    seed: int = 0
-    device: str | None = None
-    float16: bool = False
-    patience: int = 30
-    min_delta: float = 0.005
-
-    def __post_init__(self) -> None:
-        if self.val_split not in VAL_SPLITS:
-            raise ValueError(f"val_split must be one of {VAL_SPLITS}, got {self.val_split!r}")
-        if not 0.0 <= self.val_fraction < 1.0:
-            raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
-        if self.batch_size < 1:
-            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
-
-    def with_overrides(self, **overrides: Any) -> TrainSettings:
-        """A copy with some fields replaced (``TypeError`` naming an unknown one)."""
-        unknown = sorted(set(overrides) - {f.name for f in fields(self)})
-        if unknown:
-            raise TypeError(f"unknown training setting(s): {', '.join(unknown)}")
-        return replace(self, **overrides) if overrides else self
-
-    def peak_lr(self) -> float:
-        """The learning rate the schedule peaks at (``lr`` or the schedule's default)."""
-        return float(self.lr if self.lr is not None else (PAPER_LR if self.schedule == "paper" else DEFAULT_LR))
 
 
 # --------------------------------------------------------------------------- trainer
