@@ -112,8 +112,9 @@ def quantise_f32(x: np.ndarray, s: float, max_error: float) -> tuple[np.ndarray,
     """Grid indices ``q = rint(x / s)`` (int64), the output ``float32(q * s)`` and the number of
     values no index brings within ``max_error`` (after the +-1 fix-ups), in one compiled pass
     over float32 ``x``; -1 for indices beyond 2^46. None on the pure path, where the caller's
-    numpy code (:func:`vcm.codec.residual.quantise_residual`, the reference) does it."""
-    if backend() == "python":
+    numpy code (:func:`vcm.codec.residual.quantise_residual`, the reference) does it (also
+    with a compiled module built before these passes existed)."""
+    if backend() == "python" or not hasattr(_ckernel, "quantise_f32"):
         return None
     x = np.ascontiguousarray(x, np.float32)
     q = np.empty(x.shape, np.int64)
@@ -125,7 +126,7 @@ def quantise_f32(x: np.ndarray, s: float, max_error: float) -> tuple[np.ndarray,
 def scale_f32(v: np.ndarray, unit: float, x: np.ndarray | None = None) -> tuple[np.ndarray, float]:
     """``float32(v * unit)`` of int64 ``v`` and, with float32 ``x``, the largest ``|out - x|``
     (0.0 without), in one pass (numpy on the pure path: the same operations)."""
-    if backend() == "python":
+    if backend() == "python" or not hasattr(_ckernel, "scale_f32"):
         out = (v.astype(np.float64) * unit).astype(np.float32)
         err = float(np.abs(np.subtract(out, x, dtype=np.float64)).max(initial=0.0)) if x is not None else 0.0
         return out, err
