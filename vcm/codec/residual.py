@@ -201,9 +201,11 @@ class _LoopPlan:
 # ---------------------------------------------------------------- stream version 3 (kernel)
 #: Frames of a chunk looked at to choose temporal mode and predictor weights.
 _CHOICE_FRAMES = 8
-#: Chunks longer than 1.5 times this choose grid-first or closed loop by coding both on this
-#: many first frames only.
-_TRIAL_FRAMES = 8
+#: Chunks longer than 1.5 times this choose grid-first or closed loop by coding both on a
+#: window of this many frames mid-chunk. 4 rather than 8 (2026-12-16): the same bytes on dance,
+#: samba, horse, cow, softbody and the 42k elephant, 0.03 % fewer on the cloth, 2-12 % less
+#: encode CPU.
+_TRIAL_FRAMES = 4
 #: |temporal-differenced value| beyond this is refused (the kernel caps decoded values at 2^50).
 _KERNEL_MAX_INDEX = 1 << 46
 _MAX_LOSSLESS = 1 << 31
