@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import SHARED_DATA, grid_positions, grid_quads, shared_path
+from helpers import SHARED_DATA, animate, grid, shared_path
 
 from vcm.formats.registry import natural_sorted
 from vcm.formats.sequence import MeshSequence
@@ -54,20 +54,6 @@ def shared_frames(shared_data: Path, tmp_path_factory) -> Callable[[str, int], l
         return paths
 
     return get
-
-
-def grid(nx: int = 5, ny: int = 4) -> tuple[np.ndarray, np.ndarray]:
-    """Vertex positions ``[nx*ny, 3]`` of a planar grid and its quads ``[Q, 4]``."""
-    return grid_positions(nx, ny), grid_quads(nx, ny)
-
-
-def animate(base: np.ndarray, n_frames: int, seed: int = 0) -> np.ndarray:
-    """``[T, V, 3]`` float32 frames: ``base`` plus smooth motion plus awkward float32 noise
-    (values whose decimal text needs all nine significant digits)."""
-    rng = np.random.default_rng(seed)
-    t = np.arange(n_frames, dtype=np.float32)[:, None, None]
-    noise = rng.standard_normal((n_frames,) + base.shape).astype(np.float32) * np.float32(1e-3)
-    return (base[None] + np.sin(0.3 * t) * np.float32(0.1) + noise).astype(np.float32)
 
 
 @pytest.fixture

@@ -1,5 +1,6 @@
-"""Helpers shared by the test modules (no tests here): the CLI runner, the data paths and
-small synthetic grids.
+"""Helpers shared by the test modules (no tests here): the CLI runner, the data paths, small
+synthetic grids and sequences, and the codec tests' model-as-callables shortcut. The one
+helpers module: fixtures built on these live in ``conftest.py``.
 
 Test modules import it as ``from helpers import ...`` (pytest puts ``tests/`` on the path, as
 there is no ``__init__.py``). Fixtures built on these live in ``conftest.py``.
@@ -22,6 +23,8 @@ ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / "data" / "warp-cloth-bunny-121.npz"
 #: The shared real-data folder, ``../shared/data`` next to the repository (README.md indexes it).
 SHARED_DATA = (ROOT / ".." / "shared" / "data").resolve()
+#: The name the codec tests use for it.
+DATA = SHARED_DATA
 
 
 # --------------------------------------------------------------------------- data paths
@@ -109,3 +112,54 @@ def grid_topology(nx: int, ny: int, kind: CellKind | str = CellKind.TRIANGLE) ->
     if kind is CellKind.TRIANGLE:
         return Topology(nx * ny, kind, grid_triangles(nx, ny))
     raise ValueError(f"no grid of {kind}")
+
+
+def grid(nx: int = 5, ny: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """Vertex positions ``[nx*ny, 3]`` of a planar grid and its quads ``[Q, 4]``."""
+    return grid_positions(nx, ny), grid_quads(nx, ny)
+
+
+def animate(base: np.ndarray, n_frames: int, seed: int = 0) -> np.ndarray:
+    """``[T, V, 3]`` float32 frames: ``base`` plus smooth motion plus awkward float32 noise
+    (values whose decimal text needs all nine significant digits)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n_frames, dtype=np.float32)[:, None, None]
+    noise = rng.standard_normal((n_frames,) + base.shape).astype(np.float32) * np.float32(1e-3)
+    return (base[None] + np.sin(0.3 * t) * np.float32(0.1) + noise).astype(np.float32)
+
+
+# --------------------------------------------------------------------------- the wave sheet
+# The codec tests' sequence. Its own vertex numbering: u (nx samples) is the slow index, so
+# vertex (i along u, j along v) is i * ny + j; grid_faces triangulates that numbering.
+def wave_sequence(n_frames: int = 96, nx: int = 24, ny: int = 16, seed: int = 0) -> np.ndarray:
+    """A flag-like sheet [T, nx*ny, 3]: travelling waves plus a little noise (float32)."""
+    rng = np.random.default_rng(seed)
+    u, v = np.meshgrid(np.linspace(0, 1, nx), np.linspace(0, 1, ny), indexing="ij")
+    u, v = u.reshape(-1), v.reshape(-1)
+    t = np.arange(n_frames)[:, None] / 24.0
+    z = 0.1 * np.sin(6 * u - 2.0 * t) * u + 0.05 * np.cos(4 * v + 1.3 * t) * u
+    x = u + 0.02 * np.sin(3 * v + t)
+    y = v + 0.01 * np.cos(5 * u - 0.7 * t)
+    p = np.stack([np.broadcast_to(x, z.shape), np.broadcast_to(y, z.shape), z], axis=-1)
+    p = p + rng.normal(0, 2e-4, p.shape)
+    return p.astype(np.float32)
+
+
+def grid_faces(nx: int = 24, ny: int = 16) -> np.ndarray:
+    """``[2*(nx-1)*(ny-1), 3]`` int32 triangles of :func:`wave_sequence`'s sheet."""
+    idx = np.arange(nx * ny).reshape(nx, ny)
+    a, b, c, d = idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]
+    return np.concatenate(
+        [np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)]
+    ).astype(np.int32)
+
+
+def compress_with(frames, encode, decode, out, *, topology_hash, model_hash, n_vertices, latent_shape,
+                  embedded_model=None, keep_reconstruction=False, progress=False, **params):
+    """:func:`vcm.codec.compress` with a model given as two callables and its identity (the
+    shape most codec tests use); ``params`` are :class:`vcm.codec.CodecParams` fields."""
+    from vcm.codec import CallableModel, CodecParams, compress
+
+    model = CallableModel(encode, decode, latent_shape, model_hash, topology_hash, n_vertices=n_vertices)
+    return compress(frames, model, out, CodecParams(**params), embedded_model=embedded_model,
+                    keep_reconstruction=keep_reconstruction, progress=progress)

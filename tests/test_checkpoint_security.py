@@ -48,7 +48,7 @@ def _evil_torch(path: Path, marker: Path) -> Path:
 
 
 def _grid(nx: int = 8, ny: int = 7, t: int = 12) -> tuple[np.ndarray, object]:
-    from _meshes import grid_topology
+    from helpers import grid_topology
 
     rng = np.random.default_rng(0)
     u, v = np.meshgrid(np.linspace(0, 1, nx), np.linspace(0, 1, ny))

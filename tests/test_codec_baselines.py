@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 import pytest
-from test_codec_common import DATA, grid_faces, wave_sequence
+from helpers import DATA, grid_faces, wave_sequence
 
 from vcm.codec import entropy
 from vcm.codec.bench import AutoencoderCodec, markdown_table, plot_rd, run_bench

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_codec_common import DATA, compress_with, wave_sequence
+from helpers import DATA, compress_with, wave_sequence
 
 from vcm.codec import open_stream
 from vcm.codec.pca import PCAModel

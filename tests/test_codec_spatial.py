@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_codec_common import grid_faces, wave_sequence
+from helpers import grid_faces, wave_sequence
 
 from vcm.codec import CodecParams, compress, open_stream, spatial
 from vcm.codec.delta import DeltaCodec

@@ -8,7 +8,7 @@ import zlib
 
 import numpy as np
 import pytest
-from test_codec_common import compress_with, wave_sequence
+from helpers import compress_with, wave_sequence
 
 from vcm.codec import open_stream
 from vcm.codec.pca import PCAModel

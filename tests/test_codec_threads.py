@@ -14,7 +14,7 @@ import time
 import numpy as np
 import pytest
 
-from tests.test_codec_common import grid_faces, wave_sequence
+from tests.helpers import grid_faces, wave_sequence
 from vcm.codec import CallableModel, CodecParams, compress, open_stream
 from vcm.codec.parallel import ordered_map
 from vcm.codec.params import auto_chunk_frames, chunks_in_flight, resolve_threads, usable_cores
@@ -74,7 +74,7 @@ def test_frame_blocks_from_an_iterator_give_the_same_bytes_as_the_array(frames, 
 _ONE_CORE = """
 import hashlib, io, os, sys
 sys.path.insert(0, {root!r})
-from tests.test_codec_common import grid_faces, wave_sequence
+from tests.helpers import grid_faces, wave_sequence
 from vcm.codec import CodecParams, compress, open_stream
 from vcm.codec.params import usable_cores
 from vcm.formats.topology import CellKind, Topology

@@ -8,8 +8,7 @@ import struct
 
 import numpy as np
 import pytest
-from helpers import assert_user_error, run
-from test_codec_common import grid_faces, wave_sequence
+from helpers import assert_user_error, grid_faces, run, wave_sequence
 
 from vcm.errors import StreamError
 from vcm.formats import CellKind, MeshSequence, Topology, write_sequence

@@ -9,7 +9,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from _meshes import grid_topology  # noqa: E402
+from helpers import grid_topology  # noqa: E402
 
 from vcm.formats import Topology  # noqa: E402
 from vcm.models import ModelBundle  # noqa: E402
