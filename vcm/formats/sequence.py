@@ -163,6 +163,11 @@ class MeshSequence:
         lo = np.full(3, np.inf, np.float64)
         hi = np.full(3, -np.inf, np.float64)
         for _, block in self.chunks():
-            lo = np.minimum(lo, block.min(axis=(0, 1)))
-            hi = np.maximum(hi, block.max(axis=(0, 1)))
+            # One strided reduction per axis: numpy's reduction over the two leading axes of a
+            # [n, V, 3] block is several times slower than over a flat strided view.
+            flat = block.reshape(-1, 3)
+            for axis in range(3):
+                column = flat[:, axis]
+                lo[axis] = min(lo[axis], float(column.min()))
+                hi[axis] = max(hi[axis], float(column.max()))
         return lo, hi
