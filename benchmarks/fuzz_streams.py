@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from test_codec_common import grid_faces, wave_sequence  # noqa: E402
+from helpers import grid_faces, wave_sequence  # noqa: E402
 
 from vcm.codec import CallableModel, CodecParams, compress, open_stream  # noqa: E402
 from vcm.codec.pca import PCAModel  # noqa: E402

@@ -165,6 +165,7 @@ def test_corrupt_spatial_chunks_fail_cleanly(seq, topo, tmp_path):
     p, _ = _bounded(tmp_path, seq[:24], topo, 1e-3)
     data = p.read_bytes()
     rng = np.random.default_rng(3)
+    refused = 0
     for _ in range(40):
         bad = bytearray(data)
         i = int(rng.integers(0, len(bad)))
@@ -172,6 +173,9 @@ def test_corrupt_spatial_chunks_fail_cleanly(seq, topo, tmp_path):
         try:
             out = open_stream(bytes(bad)).read()
         except StreamError:
+            refused += 1
             continue
         # A flip the CRCs cannot see does not exist: any decode that succeeds is exact.
         assert np.abs(out.astype(np.float64) - seq[:24]).max() <= 1e-3
+    # Flips inside CRC-covered bytes must be caught: most of the 40 are refused.
+    assert refused >= 30

@@ -8,12 +8,12 @@ import time
 
 import numpy as np
 import pytest
+from helpers import grid_faces, wave_sequence
 
 import vcm.codec.chunk as chunk_module
 import vcm.codec.encoder as encoder_module
 import vcm.codec.reader as reader_module
 import vcm.formats.sequence as sequence_module
-from tests.test_codec_common import grid_faces, wave_sequence
 from vcm.codec import CodecParams, compress, open_stream
 from vcm.errors import InputError
 from vcm.formats.sequence import ArraySource, MeshSequence

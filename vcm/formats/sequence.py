@@ -158,6 +158,13 @@ class MeshSequence:
         for s in range(start, stop, size):
             yield s, self.read(s, min(s + size, stop))
 
+    def info(self) -> dict[str, object]:
+        """What ``vcm info`` prints (see :func:`vcm.formats.sequence_info`), beside
+        ``StreamReader.info`` and ``ModelBundle.info``."""
+        from vcm.formats.sequence_io import sequence_info  # sequence_io imports this module
+
+        return sequence_info(self)
+
     def bbox(self) -> tuple[np.ndarray, np.ndarray]:
         """Bounding box over all frames (streams through the chunks)."""
         lo = np.full(3, np.inf, np.float64)
