@@ -23,6 +23,9 @@ MODEL_KINDS = ("auto", "none", "pca", "ae")
 #: basis costs more than it saves at Draco-11-like bounds on every sequence measured
 #: (docs/codec.md, "Model-free coding").
 AUTO_MODEL_MIN_FRAMES = 500
+#: float32 bytes of the frames :func:`choose_pca` fits on, and of its trial chunk, at most.
+PCA_FIT_BUDGET_BYTES = 256 << 20
+PCA_TRIAL_BUDGET_BYTES = 64 << 20
 #: Components ``auto`` and ``pca`` try (the smallest estimated total wins).
 PCA_COMPONENTS = (8, 16, 32)
 
@@ -163,9 +166,13 @@ def choose_pca(seq: MeshSequence, bound: float, force: bool = False,
     The estimate codes one chunk from the middle of the sequence each way and scales it to
     the whole length, the model counted once; the fit uses up to 512 frames spread over it.
     """
-    fit_on = _sample_frames(seq, 512)
-    mid = max(0, seq.n_frames // 2 - 32)
-    trial = seq.read(mid, min(seq.n_frames, mid + 64))
+    # The fit and the trial are capped in bytes as well as frames, so that the choice holds a
+    # bounded amount of memory however large the mesh (512 frames of 1.2M vertices are 7 GiB).
+    frame_bytes = 12 * max(seq.n_vertices, 1)
+    fit_on = _sample_frames(seq, int(min(512, max(8, PCA_FIT_BUDGET_BYTES // frame_bytes))))
+    n_trial = int(min(64, max(4, PCA_TRIAL_BUDGET_BYTES // frame_bytes)))
+    mid = max(0, seq.n_frames // 2 - n_trial // 2)
+    trial = seq.read(mid, min(seq.n_frames, mid + n_trial))
     scale = seq.n_frames / len(trial)
     params: CodecParams = coding_params(max_error=bound, frame_rate=seq.frame_rate, threads=threads,
                                         has_model=False)
