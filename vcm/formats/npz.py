@@ -25,10 +25,8 @@ The writer streams ``positions`` chunk by chunk into the zip member.
 from __future__ import annotations
 
 import lzma
-import math
 import os
 import struct
-import tokenize
 import zipfile
 import zlib
 from collections.abc import Callable
@@ -41,6 +39,7 @@ import numpy as np
 from vcm.errors import InputError
 from vcm.formats.atomic import atomic_write
 from vcm.formats.registry import CacheSource, SequenceFormat, check_file, register
+from vcm.formats.safe_npy import NpyError, read_npy_header
 from vcm.formats.sequence import MeshSequence
 from vcm.formats.topology import CellKind, Topology
 
@@ -55,7 +54,6 @@ MAX_INFLATED_BYTES = 4 * 2**30
 #: Bytes per read of the CRC pass over a memory-mapped member.
 _CRC_CHUNK = 16 * 2**20
 
-_NPY_VERSIONS = ((1, 0), (2, 0), (3, 0))
 
 # What zipfile, zlib, lzma, bz2 and numpy's .npy header parser raise on a corrupt archive
 # (an unknown compression method is NotImplementedError, an encryption flag RuntimeError).
@@ -94,22 +92,12 @@ def _member(zf: zipfile.ZipFile, raw: BinaryIO, key: str, path: str) -> _Member:
         return InputError(f"member {name}: {why}", path)
 
     with zf.open(info) as f:
-        version = np.lib.format.read_magic(f)
-        if version not in _NPY_VERSIONS:
-            raise bad(f"unsupported .npy version {version[0]}.{version[1]}")
-        read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
-                       else np.lib.format.read_array_header_2_0)
         try:
-            shape, fortran, dtype = read_header(f)
-        except (tokenize.TokenError, SyntaxError) as err:  # numpy tokenizes the header
-            raise bad(f"malformed .npy header ({type(err).__name__})") from None
-        header_len = f.tell()
-    if dtype.hasobject:
-        raise bad("holds Python objects (a pickle); vcm never unpickles")
-    if any(s < 0 for s in shape):
-        raise bad(f"negative shape {list(shape)}")
-    # Python ints: a hostile shape cannot overflow the product.
-    declared = header_len + math.prod(shape) * dtype.itemsize
+            head = read_npy_header(f)  # the one checked .npy header reader (no pickles)
+        except NpyError as err:
+            raise bad(str(err)) from None
+    shape, fortran, dtype, header_len = head.shape, head.fortran, head.dtype, head.header_bytes
+    declared = header_len + head.data_bytes
     if declared != info.file_size:
         raise bad(f"header declares {list(shape)} {dtype} ({declared} bytes) but the member "
                   f"holds {info.file_size} bytes")
