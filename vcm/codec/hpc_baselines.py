@@ -16,15 +16,25 @@ against the input, so the bound still holds) to show ZFP at its fairest.
 
 Both packages are optional (``pip install vcm[hpc]``); :func:`missing` says which are absent.
 
+Lossless anchors (:class:`LosslessFloatCodec`): fpzip, pcodec, blosc2 (zstd-9 after byte shuffle
+and bytedelta) and zstd-19 on the raw float32 bytes, each over the layouts ``[T,V,3]`` and
+``[V,3,T]`` (smallest kept), every candidate decoded and compared bit for bit;
+:func:`lossless_missing` says which packages are absent. Their container is the one below
+with magic ``b"VLLS"`` and the option byte naming the codec (0 fpzip, 1 pcodec, 2 blosc2,
+3 zstd; ``param`` 0). fpzip's decoder has no bounds checks (a truncated fpzip stream stops
+the process with SIGFPE, seen with fpzip 1.2.5), so payloads are only handed to the libraries
+after the header, length and CRC checks, and these containers are for benchmark round trips
+in one process, not for files from users.
+
 Stream (benchmark container, little-endian; not a file format vcm reads from users)::
 
-    4  magic         b"VSZ3" or b"VZFP"
+    4  magic         b"VSZ3", b"VZFP" or b"VLLS" (lossless)
     1  u8 version    1
     1  u8 layout     0 [T,V,3], 1 [3,T,V], 2 [V,3,T]
-    1  u8 option     SZ3 predictor: 0 LORENZO_REG, 1 INTERP_LORENZO; ZFP: 0
+    1  u8 option     SZ3 predictor: 0 LORENZO_REG, 1 INTERP_LORENZO; ZFP: 0; VLLS: the codec
     1  u8 reserved   0
     4  u32 T, 4 u32 V
-    8  f64 param     SZ3 absolute bound / ZFP tolerance used for the payload
+    8  f64 param     SZ3 absolute bound / ZFP tolerance used for the payload (VLLS: 0)
     8  u64 n         payload length
     4  u32 crc       CRC-32 (zlib) of the 32 bytes above and the payload
     n  payload       SZ3 stream / ZFP stream without its header
@@ -63,6 +73,36 @@ def missing() -> dict[str, str]:
 
 def _max_error(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.abs(a.astype(np.float64) - b.astype(np.float64)).max(initial=0.0))
+
+
+def _pack(magic: bytes, li: int, oi: int, T: int, V: int, param: float, payload: bytes) -> bytes:
+    head = _HEAD.pack(magic, _VERSION, li, oi, 0, T, V, param) + struct.pack("<Q", len(payload))
+    return head + struct.pack("<I", zlib.crc32(payload, zlib.crc32(head))) + payload
+
+
+def _unpack(data: bytes, magic: bytes, name: str, n_options: int,
+            positive_param: bool) -> tuple[int, int, int, int, float, bytes]:
+    """Checked container fields ``(layout, option, T, V, param, payload)``; StreamError otherwise."""
+    data = bytes(data)
+    n0 = _HEAD.size + 12
+    if len(data) < n0:
+        raise StreamError(f"{name} stream: truncated header")
+    got_magic, version, li, oi, reserved, T, V, param = _HEAD.unpack_from(data, 0)
+    n, crc = struct.unpack_from("<QI", data, _HEAD.size)
+    if got_magic != magic:
+        raise StreamError(f"not a {name} stream")
+    if version != _VERSION or reserved != 0:
+        raise StreamError(f"{name} stream: unsupported version {version}")
+    if li >= len(LAYOUTS) or oi >= n_options:
+        raise StreamError(f"{name} stream: unknown layout {li} or option {oi}")
+    param_ok = (np.isfinite(param) and param > 0) if positive_param else param == 0
+    if T < 1 or V < 1 or T * V * 3 > _MAX_VALUES or not param_ok:
+        raise StreamError(f"{name} stream: corrupt header (T={T}, V={V}, param={param})")
+    if n != len(data) - n0:
+        raise StreamError(f"{name} stream: payload is {len(data) - n0} bytes, header says {n}")
+    if zlib.crc32(data[n0:], zlib.crc32(data[: n0 - 4])) != crc:
+        raise StreamError(f"{name} stream: checksum mismatch (corrupt stream)")
+    return li, oi, T, V, param, data[n0:]
 
 
 class BoundedFloatCodec:
@@ -153,32 +193,14 @@ class BoundedFloatCodec:
         payload, li, oi, param, err, label = best
         self.last_choice, self.last_max_error = label, err
         self.last_param_scale = param / self.max_error
-        head = _HEAD.pack(self.magic, _VERSION, li, oi, 0, T, V, param) + struct.pack("<Q", len(payload))
-        return head + struct.pack("<I", zlib.crc32(payload, zlib.crc32(head))) + payload
+        return _pack(self.magic, li, oi, T, V, param, payload)
 
     def decompress(self, data: bytes) -> np.ndarray:
         """``[T, V, 3]`` float32 frames; :class:`StreamError` on any malformed stream."""
-        data = bytes(data)
-        n0 = _HEAD.size + 12
-        if len(data) < n0:
-            raise StreamError(f"{self.name} stream: truncated header")
-        magic, version, li, oi, reserved, T, V, param = _HEAD.unpack_from(data, 0)
-        n, crc = struct.unpack_from("<QI", data, _HEAD.size)
-        if magic != self.magic:
-            raise StreamError(f"not a {self.name} stream")
-        if version != _VERSION or reserved != 0:
-            raise StreamError(f"{self.name} stream: unsupported version {version}")
-        if li >= len(LAYOUTS) or oi >= len(type(self).options):
-            raise StreamError(f"{self.name} stream: unknown layout {li} or option {oi}")
-        if T < 1 or V < 1 or T * V * 3 > _MAX_VALUES or not (np.isfinite(param) and param > 0):
-            raise StreamError(f"{self.name} stream: corrupt header (T={T}, V={V}, param={param})")
-        if n != len(data) - n0:
-            raise StreamError(f"{self.name} stream: payload is {len(data) - n0} bytes, header says {n}")
-        if zlib.crc32(data[n0:], zlib.crc32(data[: n0 - 4])) != crc:
-            raise StreamError(f"{self.name} stream: checksum mismatch (corrupt stream)")
+        li, oi, T, V, param, payload = _unpack(data, self.magic, self.name, len(type(self).options), True)
         shape = tuple((T, V, 3)[i] for i in _PERMS[li])
         try:
-            a = self._decode(data[n0:], shape, oi, param)
+            a = self._decode(payload, shape, oi, param)
         except (ValueError, IndexError, RuntimeError, TypeError, MemoryError) as e:
             raise StreamError(f"{self.name} stream: {e}") from None
         if a.shape != shape or a.dtype != np.float32:
@@ -260,3 +282,119 @@ class ZFPCodec(BoundedFloatCodec):
         buf = bytearray(room)
         buf[: len(payload)] = payload
         return self._zfp._decompress(bytes(buf), self._zfp.type_float, list(shape), tolerance=float(param))
+
+
+#: Lossless anchors: codec name -> (package to import, option byte of the VLLS container).
+LOSSLESS = {"fpzip": ("fpzip", 0), "pcodec": ("pcodec", 1), "blosc2 zstd-9 bytedelta": ("blosc2", 2),
+            "zstd-19": ("zstandard", 3)}
+#: Layouts the lossless anchors try: time-major as stored, and each coordinate's trajectory contiguous.
+LOSSLESS_LAYOUTS = ("[T,V,3]", "[V,3,T]")
+
+
+def lossless_missing() -> dict[str, str]:
+    """``{codec name: message}`` for each lossless anchor whose package is not installed."""
+    return {name: f"{name} skipped: {module} not installed (pip install {module})"
+            for name, (module, _) in LOSSLESS.items() if importlib.util.find_spec(module) is None}
+
+
+class LosslessFloatCodec:
+    """A general-purpose lossless float codec as an anchor for ``max_error = 0``.
+
+    Codes the float32 array in each layout of ``layouts``, decodes every candidate, keeps the
+    smallest that comes back bit for bit (``last_choice`` names it, ``last_candidates`` has
+    each candidate's payload bytes) and wraps it in the ``VLLS`` container (module docstring).
+
+    Args:
+        name: a key of :data:`LOSSLESS` (``"fpzip"``, ``"pcodec"``, ``"blosc2 zstd-9
+            bytedelta"``, ``"zstd-19"``); ImportError when its package is missing.
+        layouts: subset of :data:`LOSSLESS_LAYOUTS` (``[3,T,V]`` is accepted too).
+    """
+
+    side_bytes = 0
+    magic = b"VLLS"
+
+    def __init__(self, name: str, layouts: tuple[str, ...] = LOSSLESS_LAYOUTS) -> None:
+        if name not in LOSSLESS:
+            raise ValueError(f"unknown lossless codec {name!r}; known: {', '.join(LOSSLESS)}")
+        if not layouts or set(layouts) - set(LAYOUTS):
+            raise ValueError(f"layouts must be among {LAYOUTS}, got {layouts}")
+        module, self._option = LOSSLESS[name]
+        self._lib = importlib.import_module(module)  # optional: fail at construction
+        self.name, self.layouts = name, tuple(layouts)
+        self.last_choice = ""
+        self.last_candidates: dict[str, int] = {}
+
+    def fit(self, train: np.ndarray):
+        return self
+
+    def _encode(self, a: np.ndarray) -> bytes:
+        lib, opt = self._lib, self._option
+        if opt == 0:
+            return lib.compress(a, precision=0)
+        if opt == 1:
+            return lib.standalone.simple_compress(a.reshape(-1), lib.ChunkConfig())
+        if opt == 2:
+            return lib.compress2(a, typesize=4, clevel=9, codec=lib.Codec.ZSTD, nthreads=1,
+                                 filters=[lib.Filter.SHUFFLE, lib.Filter.BYTEDELTA], filters_meta=[0, 0])
+        return lib.ZstdCompressor(level=19).compress(a.tobytes())
+
+    def _decode(self, payload: bytes, shape: tuple[int, ...]) -> np.ndarray:
+        lib, opt, nbytes = self._lib, self._option, 4 * int(np.prod(shape))
+        if opt == 0:
+            out = lib.decompress(payload)
+        elif opt == 1:
+            out = lib.standalone.simple_decompress(payload)
+        elif opt == 2:
+            if lib.get_cbuffer_sizes(payload)[:2] != (nbytes, len(payload)):
+                raise ValueError("blosc2 chunk sizes do not match the header")
+            out = np.frombuffer(lib.decompress2(payload), np.float32)
+        else:  # the frame's own content size decides the allocation: check it first
+            if lib.frame_content_size(payload) != nbytes:
+                raise ValueError("zstd frame content size does not match the header")
+            out = np.frombuffer(lib.ZstdDecompressor().decompress(payload, max_output_size=nbytes), np.float32)
+        out = np.asarray(out)
+        if out.dtype != np.float32 or out.size != nbytes // 4:
+            raise ValueError(f"payload decodes to {out.size} {out.dtype} values, not {nbytes // 4} float32")
+        return out.reshape(shape)
+
+    def compress(self, positions: np.ndarray) -> bytes:
+        """Smallest bit-exact candidate over the layouts, in the VLLS container."""
+        x = np.ascontiguousarray(positions, np.float32)
+        if x.ndim != 3 or x.shape[2] != 3 or x.size == 0:
+            raise ValueError(f"positions must be [T, V, 3] and non-empty, got {x.shape}")
+        T, V, _ = x.shape
+        best = None
+        self.last_candidates = {}
+        for li, lname in enumerate(LAYOUTS):
+            if lname not in self.layouts:
+                continue
+            a = np.ascontiguousarray(x.transpose(_PERMS[li]))
+            payload = bytes(self._encode(a))
+            if self._decode(payload, a.shape).tobytes() != a.tobytes():
+                raise RuntimeError(f"{self.name}: {lname} does not round-trip bit for bit")
+            self.last_candidates[lname] = len(payload)
+            if best is None or len(payload) < len(best[0]):
+                best = (payload, li, lname)
+        payload, li, self.last_choice = best
+        return _pack(self.magic, li, self._option, T, V, 0.0, payload)
+
+    def decompress(self, data: bytes) -> np.ndarray:
+        """``[T, V, 3]`` float32 frames; :class:`StreamError` on any malformed stream."""
+        li, oi, T, V, _, payload = _unpack(data, self.magic, self.name, len(LOSSLESS), False)
+        if oi != self._option:
+            raise StreamError(f"{self.name} stream: holds codec {oi}, not {self._option}")
+        shape = tuple((T, V, 3)[i] for i in _PERMS[li])
+        lib_errors = tuple(getattr(self._lib, n) for n in ("FpzipError", "ZstdError") if hasattr(self._lib, n))
+        try:
+            a = self._decode(payload, shape)
+        except (ValueError, IndexError, RuntimeError, TypeError, MemoryError, EOFError, *lib_errors) as e:
+            raise StreamError(f"{self.name} stream: {e}") from None
+        return np.ascontiguousarray(a.transpose(np.argsort(_PERMS[li])))
+
+
+def lossless_codecs(notes: list[str] | None = None, layouts: tuple[str, ...] = LOSSLESS_LAYOUTS) -> list:
+    """One :class:`LosslessFloatCodec` per installed anchor (a message per missing one to ``notes``)."""
+    absent = lossless_missing()
+    if notes is not None:
+        notes.extend(absent.values())
+    return [LosslessFloatCodec(name, layouts) for name in LOSSLESS if name not in absent]
