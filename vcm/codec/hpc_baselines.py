@@ -105,6 +105,20 @@ def _unpack(data: bytes, magic: bytes, name: str, n_options: int,
     return li, oi, T, V, param, data[n0:]
 
 
+def _checked(positions: np.ndarray) -> np.ndarray:
+    x = np.ascontiguousarray(positions, np.float32)
+    if x.ndim != 3 or x.shape[2] != 3 or x.size == 0:
+        raise ValueError(f"positions must be [T, V, 3] and non-empty, got {x.shape}")
+    return x
+
+
+def _in_layouts(x: np.ndarray, layouts: tuple[str, ...]):
+    """``(layout index, name, contiguous array)`` of checked ``x`` for each of ``layouts``."""
+    for li, lname in enumerate(LAYOUTS):
+        if lname in layouts:
+            yield li, lname, np.ascontiguousarray(x.transpose(_PERMS[li]))
+
+
 class BoundedFloatCodec:
     """Base of the error-bounded float codecs: layout/option search, bound check, container.
 
@@ -172,16 +186,10 @@ class BoundedFloatCodec:
 
     def compress(self, positions: np.ndarray) -> bytes:
         """Smallest candidate (layout x option) whose decode is within ``max_error``."""
-        x = np.ascontiguousarray(positions, np.float32)
-        if x.ndim != 3 or x.shape[2] != 3 or x.size == 0:
-            raise ValueError(f"positions must be [T, V, 3] and non-empty, got {x.shape}")
-        T, V, _ = x.shape
-        best = None
+        x = _checked(positions)
+        (T, V, _), best = x.shape, None
         self.last_candidates = {}
-        for li, lname in enumerate(LAYOUTS):
-            if lname not in self.layouts:
-                continue
-            a = np.ascontiguousarray(x.transpose(_PERMS[li]))
+        for li, lname, a in _in_layouts(x, self.layouts):
             for oi, oname in enumerate(type(self).options):
                 if oname not in self.options:
                     continue
@@ -359,16 +367,10 @@ class LosslessFloatCodec:
 
     def compress(self, positions: np.ndarray) -> bytes:
         """Smallest bit-exact candidate over the layouts, in the VLLS container."""
-        x = np.ascontiguousarray(positions, np.float32)
-        if x.ndim != 3 or x.shape[2] != 3 or x.size == 0:
-            raise ValueError(f"positions must be [T, V, 3] and non-empty, got {x.shape}")
-        T, V, _ = x.shape
-        best = None
+        x = _checked(positions)
+        (T, V, _), best = x.shape, None
         self.last_candidates = {}
-        for li, lname in enumerate(LAYOUTS):
-            if lname not in self.layouts:
-                continue
-            a = np.ascontiguousarray(x.transpose(_PERMS[li]))
+        for li, lname, a in _in_layouts(x, self.layouts):
             payload = bytes(self._encode(a))
             if self._decode(payload, a.shape).tobytes() != a.tobytes():
                 raise RuntimeError(f"{self.name}: {lname} does not round-trip bit for bit")
