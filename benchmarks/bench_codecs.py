@@ -6,12 +6,17 @@ Usage (from the repository root)::
     python benchmarks/bench_codecs.py                    # the four default sets
     python benchmarks/bench_codecs.py --sets samba --model samba=models/samba.vcmm
     python benchmarks/bench_codecs.py --hpc              # docs/bench/hpc-baselines.md
+    python benchmarks/bench_codecs.py --hpc --rate       # docs/bench/rate.json, rate-tables.md
     python benchmarks/bench_codecs.py --kernel           # docs/bench/kernel.md
 
 ``--kernel``: vcm without a model (``vcm.codec.compress`` / ``open_stream(...).read()``, one
 process) against SZ3 LORENZO_REG on ``[T, V, 3]`` (one pass, its own bound) at Draco-11's max
 error, 0.1 % and 1 % of the diagonal, and lossless against fpzip and pcodec: bpvf and MB/s of
 float32 positions, best of ``--repeat`` runs (a shared machine: the load is printed).
+
+``--hpc --rate``: issue 19's figures (benchmarks/bench_rate_breakdown.py): every shared
+sequence at Draco-11's bound, 0.1 % and 1 % of the diagonal and lossless, and where the bits of
+each vcm stream go; ``--sets`` and ``--quick`` bound the run time.
 
 ``--hpc``: every baseline at Draco-11's per-coordinate max error on whole sequences (six
 sets by default, nothing trained; PCA fitted on the frames it codes, ``--no-pca`` skips it),
@@ -219,32 +224,16 @@ def _sz3_row(x: np.ndarray, e: float, repeat: int) -> tuple[float, float, float]
 
 
 def _lossless_rows(x: np.ndarray, repeat: int) -> dict[str, tuple[float, float, float]]:
+    """(bpvf, encode s, decode s) of each installed lossless anchor (best of its layouts,
+    checked bit for bit by :class:`vcm.codec.hpc_baselines.LosslessFloatCodec`)."""
+    from vcm.codec import hpc_baselines as hpc
+
     rows = {}
-    try:
-        import fpzip
-
-        te, blob = _best_time(lambda: fpzip.compress(x, precision=0), repeat)
-        td, y = _best_time(lambda: fpzip.decompress(blob), repeat)
-        assert np.asarray(y, np.float32).reshape(x.shape).tobytes() == x.tobytes()
-        rows["fpzip"] = (8 * len(blob) / (x.shape[0] * x.shape[1]), te, td)
-    except ImportError:
-        pass
-    try:
-        from pcodec import ChunkConfig, standalone
-
-        flat = np.ascontiguousarray(x).reshape(-1)
-        te, blob = _best_time(lambda: standalone.simple_compress(flat, ChunkConfig()), repeat)
-        td, y = _best_time(lambda: standalone.simple_decompress(blob), repeat)
-        assert np.asarray(y).tobytes() == flat.tobytes()
-        rows["pcodec"] = (8 * len(blob) / (x.shape[0] * x.shape[1]), te, td)
-        # Vertex-major ([V, T, 3] flattened: each coordinate's trajectory contiguous).
-        vt = np.ascontiguousarray(x.transpose(1, 2, 0)).reshape(-1)
-        te, blob = _best_time(lambda: standalone.simple_compress(vt, ChunkConfig()), repeat)
-        td, y = _best_time(lambda: standalone.simple_decompress(blob), repeat)
-        assert np.asarray(y).tobytes() == vt.tobytes()
-        rows["pcodec [V,3,T]"] = (8 * len(blob) / (x.shape[0] * x.shape[1]), te, td)
-    except ImportError:
-        pass
+    for codec in hpc.lossless_codecs():
+        te, blob = _best_time(lambda c=codec: c.compress(x), repeat)
+        td, y = _best_time(lambda c=codec, b=blob: c.decompress(b), repeat)
+        assert y.tobytes() == x.tobytes()
+        rows[f"{codec.name} {codec.last_choice}"] = (8 * len(blob) / (x.shape[0] * x.shape[1]), te, td)
     return rows
 
 
@@ -276,7 +265,8 @@ def kernel_report(names: list[str], out: Path, repeat: int = 2) -> str:
                 print(lines[-1], flush=True)
             v = _vcm_row(x, seq.topology, 0.0, repeat, Path(tmp))
             others = _lossless_rows(x, repeat)
-            best = min((r[0] for r in others.values()), default=float("nan"))
+            best = min((r[0] for k, r in others.items() if k.startswith(("fpzip", "pcodec"))),
+                       default=float("nan"))
             for codec, r in {"vcm": v, **others}.items():
                 ratio = f"{v[0] / best:.3f}" if codec == "vcm" else ""
                 loss.append(f"| {name} | {codec} | {r[0]:.2f} | {mb / r[1]:.1f} | {mb / r[2]:.1f} | {ratio} |")
@@ -289,11 +279,16 @@ def kernel_report(names: list[str], out: Path, repeat: int = 2) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sets", nargs="*", default=None, choices=list(ALL_SETS),
-                    help=f"default: {', '.join(SETS)} (with --hpc: {', '.join(HPC_SETS)})")
+    ap.add_argument("--sets", nargs="*", default=None, metavar="SET",
+                    help=f"default: {', '.join(SETS)} (with --hpc: {', '.join(HPC_SETS)}; with --hpc --rate: "
+                    "all 13 shared sequences, any of them)")
     ap.add_argument("--hpc", action="store_true",
                     help="all baselines at Draco-11's max error, whole sequences -> hpc-baselines.md")
     ap.add_argument("--no-pca", action="store_true", help="with --hpc: skip the PCA rows")
+    ap.add_argument("--rate", action="store_true",
+                    help="with --hpc: vcm, Draco-11 and SZ3's best at Draco-11's bound, 0.1 %% and 1 %% of the "
+                    "diagonal, lossless against fpzip/pcodec/blosc2/zstd, and where each stream's bits go, "
+                    "every shared sequence -> rate.json, rate-tables.md (benchmarks/bench_rate_breakdown.py)")
     ap.add_argument("--render", action="store_true",
                     help="with --hpc: rewrite hpc-baselines.md from hpc-baselines.json, no runs")
     ap.add_argument("--model", action="append", default=[], metavar="SET=MODEL.vcmm",
@@ -304,10 +299,19 @@ def main(argv: list[str] | None = None) -> int:
                     help="vcm (no model) vs SZ3 at three bounds and vs fpzip/pcodec lossless -> kernel.md")
     ap.add_argument("--repeat", type=int, default=2, help="with --kernel: best of this many runs")
     args = ap.parse_args(argv)
+    unknown = set(args.sets or ()) - set(ALL_SETS)
+    if unknown and not (args.hpc and args.rate):
+        ap.error(f"unknown sets {sorted(unknown)}; choose from {', '.join(ALL_SETS)}")
     if args.kernel:
         kernel_report(args.sets or list(SETS), Path(args.out), args.repeat)
         print(f"wrote {Path(args.out) / 'kernel.md'}")
         return 0
+    if args.hpc and args.rate:
+        import bench_rate_breakdown  # beside this script
+
+        rate_args = ["--out", args.out] + (["--sets", *args.sets] if args.sets else [])
+        return bench_rate_breakdown.main(rate_args + (["--quick"] if args.quick else [])
+                                         + (["--render"] if args.render else []))
     if args.hpc and args.render:
         out = Path(args.out)
         md = render_hpc(json.loads((out / "hpc-baselines.json").read_text()))

@@ -1,0 +1,424 @@
+"""Rate at three bounds and lossless on every shared sequence, and where the bits of each vcm
+stream go (issue 19): docs/bench/rate.json, docs/bench/rate-tables.md, docs/img/rate-*.png.
+
+Usage (from the repository root; also ``python benchmarks/bench_codecs.py --hpc --rate``)::
+
+    nice -n 10 python benchmarks/bench_rate_breakdown.py                 # all 13 sequences
+    nice -n 10 python benchmarks/bench_rate_breakdown.py --sets dance samba --quick
+    python benchmarks/bench_rate_breakdown.py --render                    # tables and plots from the json
+
+Per set (whole sequence, no model): vcm (``vcm.codec.compress`` / ``open_stream(...).read()``)
+at Draco-11's per-frame bound, 0.1 % and 1 % of the bounding-box diagonal, each decoded and
+checked within its bound; Draco-11 (default mode) at its own bound; SZ3's best over the layouts
+x predictors of ``vcm.codec.hpc_baselines`` at each bound (``--quick``: LORENZO_REG on
+``[T,V,3]`` only); lossless vcm against fpzip, pcodec, blosc2 (zstd-9 + bytedelta) and zstd-19
+(best of two layouts; ``--quick``: ``[T,V,3]``), all checked bit for bit.
+
+Breakdown of each vcm stream, read back through ``open_stream`` (bytes as the stream holds
+them; docs/format.md section 3): *header* (fixed header, chunk index, trailer), *model*
+(embedded model section), *topology* (the topology section with its framing), *chunk side*
+(each chunk record's 20-byte head and its payload's mode fields: kind, residual mode, step,
+temporal order, weights, data size), *intra* and *inter* (the range-coded data). Intra and
+inter share one range coder in a chunk, so the intra part is measured by coding the chunks'
+first frames alone (one frame per chunk, same bound: ``chunk_frames=1``) and the inter part is
+the rest of the data. *lever: one chunk* recodes the sequence as one chunk at 1 % (how much
+the intra frames and per-chunk restarts cost there).
+
+Results merge into an existing rate.json per set, so the sets may be run in batches.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from vcm.codec import CodecParams, compress, open_stream
+from vcm.codec import hpc_baselines as hpc
+from vcm.codec.bench import draco_frame_max_error, machine_description, timestamp
+from vcm.formats import read_sequence
+from vcm.formats.atomic import atomic_write
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT / ".." / "shared" / "data"
+TAR = "frames.tar.xz"
+#: The shared folders that are registered sequences (ipc-tetmeshes holds 16 static meshes of one
+#: frame each, not a sequence) and the file or pattern each is read from.
+SETS = {
+    "dance": TAR, "samba": TAR, "horse-gallop": TAR, "horse-poses": TAR, "cat-poses": TAR,
+    "lion-poses": TAR, "elephant-poses": TAR, "face-poses": TAR, "elastic-cow": TAR,
+    "chicken-crossing": TAR, "lowpoly-cat-run": "frames/*.obj",
+    "warp-cloth-bunny": "cloth_euler_300.npz", "warp-softbody-twist": "softgrid_150.npz",
+}
+BOUNDS = ("Draco-11", "0.1 %", "1 %")
+PARTS = ("header", "model", "topology", "chunk side", "intra", "inter")
+#: Targets of issue 19: vcm / Draco-11 at its bound, vcm / SZ3's best at every bound, lossless
+#: vcm / the best of fpzip and pcodec.
+TARGET_DRACO, TARGET_SZ3, TARGET_LOSSLESS = 0.33, 0.5, 0.85
+
+
+def _bpvf(n_bytes: float, frames: int, vertices: int) -> float:
+    return 8.0 * n_bytes / (frames * vertices)
+
+
+def _diag(x: np.ndarray) -> float:
+    return float(np.linalg.norm(x.max(axis=(0, 1)).astype(np.float64) - x.min(axis=(0, 1))))
+
+
+def _max_err(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.abs(a.astype(np.float64) - b.astype(np.float64)).max())
+
+
+def _chunk_data_split(payload: bytes) -> tuple[int, int]:
+    """(side bytes, range-coded data bytes) of one no-model chunk payload (docs/format.md
+    3.3.1, 3.3.4): kind, mode, then per mode its fixed fields and a u32 data size."""
+    fixed = {4: 8 + 3, 5: 8 + 3, 6: 4}  # after the mode byte r, before the u32 size
+    if len(payload) >= 2 and payload[0] & 1 == 0 and payload[1] in fixed:
+        at = 2 + fixed[payload[1]]
+        (size,) = struct.unpack_from("<I", payload, at)
+        if at + 4 + size == len(payload):
+            return at + 4, size
+    return 2, len(payload) - 2  # older modes: everything after kind and mode counts as data
+
+
+def breakdown(path: Path) -> dict:
+    """Bytes of each part of the stream at ``path`` (module docstring) and its chunk data."""
+    r = open_stream(path)
+    h = r.header
+    side = data = 0
+    per_chunk = []
+    for i, e in enumerate(r.chunk_index):
+        payload = r.read_chunk(i)
+        s, d = _chunk_data_split(payload)
+        side += (e.size - len(payload)) + s  # the record head (20 bytes) and mode fields
+        data += d
+        per_chunk.append(d)
+    index = r.size - r.data_start - sum(e.size for e in r.chunk_index)  # index and trailer
+    model = len(r.embedded_model) + 16 if r.embedded_model else 0
+    topo = len(r.topology_section) + 16 if r.topology_section else 0
+    header = h.header_size() + index
+    assert header + model + topo + side + data == r.size, "breakdown does not tile the stream"
+    return {"bytes": r.size, "header": header, "model": model, "topology": topo, "chunk side": side,
+            "data": data, "chunk_data": per_chunk, "chunks": h.n_chunks, "chunk_frames": h.chunk_frames,
+            "coding": r.info()["chunk_coding"]}
+
+
+def _vcm(x: np.ndarray, topology, e: float, path: Path, **kw) -> dict:
+    """vcm without a model at bound ``e`` (0: lossless): bytes, times, checked max error."""
+    t0 = time.perf_counter()
+    compress(x, None, path, CodecParams(max_error=e, **kw), topology=topology)
+    t1 = time.perf_counter()
+    y = open_stream(path).read()
+    t2 = time.perf_counter()
+    if e == 0:
+        assert y.tobytes() == x.tobytes(), f"{path.name}: lossless round trip is not bit-exact"
+        err = 0.0
+    else:
+        err = _max_err(y, x)
+        assert err <= e, f"{path.name}: max error {err:g} over the bound {e:g}"
+    return {"bytes": path.stat().st_size, "encode_s": t1 - t0, "decode_s": t2 - t1, "max_error": err}
+
+
+def _with_intra(x: np.ndarray, topology, e: float, path: Path) -> dict:
+    """vcm at ``e`` plus its breakdown, the intra part measured on the chunks' first frames."""
+    row = _vcm(x, topology, e, path)
+    b = breakdown(path)
+    firsts = np.ascontiguousarray(x[:: b["chunk_frames"]])
+    one = path.with_suffix(".intra.vcm")
+    compress(firsts, None, one, CodecParams(max_error=e, chunk_frames=1), topology=topology)
+    intra = breakdown(one)["chunk_data"]
+    one.unlink()
+    b["intra"] = min(sum(intra), b["data"])
+    b["inter"] = b["data"] - b["intra"]
+    b["intra_per_frame"] = b["intra"] / len(intra)
+    del b["chunk_data"]
+    return {**row, "breakdown": b}
+
+
+def _motion_stats(x: np.ndarray, e: float) -> tuple[float, float]:
+    """(share of zeros, empirical entropy in bits per value) of the grid's frame-to-frame
+    differences at bound ``e`` (grid step 2E): what a memoryless coder of plain temporal deltas
+    would spend, the yardstick for the inter frames' bits per coordinate."""
+    if len(x) < 2:
+        return float("nan"), float("nan")
+    d = np.diff(np.rint(x.astype(np.float64) / (2 * e)).astype(np.int64), axis=0).ravel()
+    p = np.unique(d, return_counts=True)[1] / d.size
+    return float((d == 0).mean()), float(-(p * np.log2(p)).sum())
+
+
+def _codec_row(codec, x: np.ndarray, e: float | None) -> dict:
+    t0 = time.perf_counter()
+    data = codec.compress(x)
+    t1 = time.perf_counter()
+    y = codec.decompress(data)
+    t2 = time.perf_counter()
+    row = {"bytes": len(data), "encode_s": t1 - t0, "decode_s": t2 - t1,
+           "choice": getattr(codec, "last_choice", "")}
+    if e is None:  # lossless
+        assert y.tobytes() == x.tobytes(), f"{codec.name}: not bit-exact"
+    else:
+        ok = ~np.isnan(y).any(axis=-1)
+        row["max_error"] = _max_err(y[ok], x[ok])
+    return row
+
+
+def measure_set(name: str, quick: bool, tmp: Path, progress=print) -> dict:
+    """Every measurement of one set (module docstring) as a JSON-ready dict."""
+    from vcm.codec.draco import DracoCodec
+
+    pattern = SETS[name]
+    src = sorted((DATA / name).glob(pattern)) if "*" in pattern else [DATA / name / pattern]
+    seq = read_sequence(src)
+    x = np.ascontiguousarray(seq.positions, np.float32)
+    topo = seq.topology
+    T, V, _ = x.shape
+    diag = _diag(x)
+    out = {"frames": T, "vertices": V, "cells": int(topo.n_cells), "cell_kind": topo.kind.value,
+           "diag": diag, "bounds": {}, "lossless": {}}
+    draco = DracoCodec.for_topology(topo, bits=11)
+    try:
+        out["draco11"] = _codec_row(draco, x, draco_frame_max_error(x, 11))
+    except RuntimeError as err:  # default mode reorders; its mapping copy can disagree (duplicate points)
+        out["draco11"] = {"bytes": len(draco.compress(x)), "note": f"Draco-11 not verified: {err}"}
+    sz3_kw = {"layouts": ("[T,V,3]",), "options": ("LORENZO_REG",)} if quick else {}
+    for label, e in zip(BOUNDS, (draco_frame_max_error(x, 11), 1e-3 * diag, 1e-2 * diag), strict=True):
+        zero, entropy = _motion_stats(x, e)
+        row = {"max_error": e, "pct": 100 * e / diag, "zero_share": zero, "delta_entropy": entropy}
+        row["vcm"] = _with_intra(x, topo, e, tmp / f"{name}.vcm")
+        row["sz3"] = _codec_row(hpc.SZ3Codec(e, **sz3_kw), x, e)
+        assert row["sz3"]["max_error"] <= e, "SZ3 over its bound"
+        out["bounds"][label] = row
+        progress(f"  {name} {label}: vcm {_bpvf(row['vcm']['bytes'], T, V):.3f} bpvf, "
+                 f"SZ3 {_bpvf(row['sz3']['bytes'], T, V):.3f}")
+    if out["bounds"]["1 %"]["vcm"]["breakdown"]["chunks"] > 1:
+        one = _vcm(x, topo, out["bounds"]["1 %"]["max_error"], tmp / f"{name}.one.vcm", chunk_frames=T)
+        out["lever_one_chunk"] = {"bound": "1 %", "bytes": one["bytes"], "chunk_frames": T}
+    out["lossless"]["vcm"] = _with_intra(x, topo, 0.0, tmp / f"{name}.lossless.vcm")
+    notes: list[str] = []
+    for codec in hpc.lossless_codecs(notes, layouts=("[T,V,3]",) if quick else hpc.LOSSLESS_LAYOUTS):
+        out["lossless"][codec.name] = _codec_row(codec, x, None)
+    out["notes"] = notes
+    progress(f"  {name} lossless: " + ", ".join(f"{k} {_bpvf(v['bytes'], T, V):.2f}"
+                                               for k, v in out["lossless"].items()))
+    return out
+
+
+# ---------------------------------------------------------------------------- report
+def _lossless_best(s: dict) -> tuple[str, float] | None:
+    cands = {k: v["bytes"] for k, v in s["lossless"].items() if k in ("fpzip", "pcodec")}
+    return min(cands.items(), key=lambda kv: kv[1]) if cands else None
+
+
+def summary_rows(result: dict) -> list[dict]:
+    """One row per set: bpvf at each bound, the ratios the targets name, lossless."""
+    rows = []
+    for name, s in result["sets"].items():
+        T, V = s["frames"], s["vertices"]
+        row = {"set": name, "T": T, "V": V,
+               "draco": _bpvf(s["draco11"]["bytes"], T, V)}
+        for label in BOUNDS:
+            b = s["bounds"][label]
+            row[label] = (_bpvf(b["vcm"]["bytes"], T, V), _bpvf(b["sz3"]["bytes"], T, V), b["sz3"]["choice"])
+        best = _lossless_best(s)
+        row["lossless"] = (_bpvf(s["lossless"]["vcm"]["bytes"], T, V),
+                           best and (best[0], _bpvf(best[1], T, V)))
+        rows.append(row)
+    return rows
+
+
+def _fmt_ratio(r: float, target: float) -> str:
+    return f"**{r:.2f}**" if r > target else f"{r:.2f}"
+
+
+def render_tables(result: dict) -> str:
+    """rate-tables.md from rate.json: rates and ratios, lossless, breakdowns."""
+    lines = [f"# Rate at three bounds and lossless, and where the bits go ({result['date']})", "",
+             f"Machine: {result['machine']}; load average {result['load']}. Commit {result['commit']}. "
+             "Reproduce: `nice -n 10 python benchmarks/bench_rate_breakdown.py"
+             f"{' --quick' if result['quick'] else ''}`"
+             " (docs/bench/rate.md explains the columns and reads them).", "",
+             "## Rate (bpvf, whole sequence, every byte of each stream) and the ratios of issue 19", "",
+             "Bold: a ratio over its target (x Draco-11 <= 0.33, x SZ3 <= 0.5, lossless <= 0.85).", "",
+             "| set | T x V | Draco-11 | vcm @Draco-11 | x Draco-11 | x SZ3 | vcm @0.1 % | x SZ3 | vcm @1 % "
+             "| x SZ3 | @1 % / @Draco-11 | lossless vcm | best of fpzip, pcodec | x best |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in summary_rows(result):
+        cells = [r["set"], f"{r['T']} x {r['V']}", f"{r['draco']:.2f}"]
+        for i, label in enumerate(BOUNDS):
+            v, z, _ = r[label]
+            cells.append(f"{v:.2f}")
+            if i == 0:
+                cells.append(_fmt_ratio(v / r["draco"], TARGET_DRACO))
+            cells.append(_fmt_ratio(v / z, TARGET_SZ3))
+        cells.append(f"{r['1 %'][0] / r['Draco-11'][0]:.2f}")
+        lv, best = r["lossless"]
+        cells += [f"{lv:.2f}", f"{best[1]:.2f} ({best[0]})" if best else "–",
+                  _fmt_ratio(lv / best[1], TARGET_LOSSLESS) if best else "–"]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += [f"- {name}: {s['draco11']['note']}" for name, s in result["sets"].items()
+              if "note" in s["draco11"]]
+    lines += ["", "SZ3's best (bpvf, chosen layout and predictor) at each bound, and the bounds:", "",
+              "| set | Draco-11 bound (% diag) | SZ3 | 0.1 % bound | SZ3 | 1 % bound | SZ3 |",
+              "|---|---|---|---|---|---|---|"]
+    for name, s in result["sets"].items():
+        cells = [name]
+        for label in BOUNDS:
+            b = s["bounds"][label]
+            bound = f"{b['max_error']:.3g}" + (f" ({b['pct']:.4f} %)" if label == "Draco-11" else "")
+            cells += [bound,
+                      f"{_bpvf(b['sz3']['bytes'], s['frames'], s['vertices']):.2f} ({b['sz3']['choice']})"]
+        lines.append("| " + " | ".join(cells) + " |")
+    names = sorted({k for s in result["sets"].values() for k in s["lossless"]} - {"vcm"})
+    lines += ["", "## Lossless (bpvf, bit-exact float32; layout chosen in brackets)", "",
+              "| set | vcm | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
+    for name, s in result["sets"].items():
+        L = s["lossless"]
+        cells = [name, f"{_bpvf(L['vcm']['bytes'], s['frames'], s['vertices']):.2f}"]
+        cells += [f"{_bpvf(L[n]['bytes'], s['frames'], s['vertices']):.2f} ({L[n]['choice']})"
+                  if n in L else "–" for n in names]
+        lines.append("| " + " | ".join(cells) + " |")
+    notes = sorted({n for s in result["sets"].values() for n in s.get("notes", [])})
+    lines += [""] + [f"- {n}" for n in notes]
+    lines += ["", "## Where the bits go (share of the stream; bpvf of each part in brackets)", "",
+              "Intra = the chunks' first frames (measured coded alone), inter = the other frames' data, "
+              "chunk side = record heads and mode fields, header = fixed header + index + trailer. "
+              "Zero share and H(Δq): the share of frame-to-frame differences of the grid indices (step 2E) "
+              "that are 0, and their empirical entropy in bits per coordinate (a memoryless coder of plain "
+              "temporal deltas). Draco-11 B/frame: Draco's whole frame (connectivity and positions).", "",
+              "| set | bound | bpvf | chunks | header | topology | chunk side | intra | inter | topology "
+              "bits/cell | intra B/frame | Draco-11 B/frame | inter bits/coord | H(Δq) | zero share |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for name, s in result["sets"].items():
+        T, V = s["frames"], s["vertices"]
+        for label in (*BOUNDS, "lossless"):
+            b = s["lossless"]["vcm"] if label == "lossless" else s["bounds"][label]["vcm"]
+            k = b["breakdown"]
+            shares = [f"{100 * k[p] / k['bytes']:.1f} % ({_bpvf(k[p], T, V):.3f})"
+                      for p in ("header", "topology", "chunk side", "intra", "inter")]
+            inter_values = max((T - k["chunks"]) * V * 3, 1)
+            motion = ["", ""] if label == "lossless" else [
+                f"{s['bounds'][label]['delta_entropy']:.3f}", f"{s['bounds'][label]['zero_share']:.3f}"]
+            draco = f"{s['draco11']['bytes'] / T:.0f}" if label == "Draco-11" else ""
+            lines.append(f"| {name} | {label} | {_bpvf(k['bytes'], T, V):.3f} | {k['chunks']} | "
+                         + " | ".join(shares)
+                         + f" | {8 * k['topology'] / s['cells']:.1f} | {k['intra_per_frame']:.0f} | {draco} | "
+                         f"{8 * k['inter'] / inter_values:.3f} | " + " | ".join(motion) + " |")
+    lines += ["", "## Lever measured: the whole sequence as one chunk at 1 %", "",
+              "| set | default chunks | bpvf | one chunk bpvf | change |", "|---|---|---|---|---|"]
+    for name, s in result["sets"].items():
+        if "lever_one_chunk" not in s:
+            continue  # one chunk already
+        T, V = s["frames"], s["vertices"]
+        b, one = s["bounds"]["1 %"]["vcm"], s["lever_one_chunk"]
+        lines.append(f"| {name} | {b['breakdown']['chunks']} | {_bpvf(b['bytes'], T, V):.3f} | "
+                     f"{_bpvf(one['bytes'], T, V):.3f} | {100 * (one['bytes'] / b['bytes'] - 1):+.1f} % |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(result: dict, img: Path) -> list[Path]:
+    """rate-bpvf.png (bpvf against the bound per set) and rate-breakdown.png (stacked shares)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sets = result["sets"]
+    fig, ax = plt.subplots(figsize=(9, 6))
+    cmap = plt.get_cmap("tab20")
+    for i, (name, s) in enumerate(sets.items()):
+        T, V = s["frames"], s["vertices"]
+        pct = [s["bounds"][b]["pct"] for b in BOUNDS]
+        for codec, style, kw in (("vcm", "o-", {"label": name}), ("sz3", "x--", {"alpha": 0.5})):
+            rate = [_bpvf(s["bounds"][b][codec]["bytes"], T, V) for b in BOUNDS]
+            ax.plot(pct, rate, style, color=cmap(i), **kw)
+    ax.set(xscale="log", yscale="log", xlabel="max error bound (% of bbox diagonal)", ylabel="bpvf",
+           title="vcm (solid) and SZ3's best (dashed) against the bound")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    paths = [img / "rate-bpvf.png"]
+    fig.tight_layout()
+    fig.savefig(paths[0], dpi=110)
+    plt.close(fig)
+
+    labels, parts = [], {p: [] for p in PARTS if p != "model"}
+    for name, s in sets.items():
+        for b in (*BOUNDS, "lossless"):
+            k = (s["lossless"]["vcm"] if b == "lossless" else s["bounds"][b]["vcm"])["breakdown"]
+            labels.append(f"{name} {b}")
+            for p in parts:
+                parts[p].append(100 * k[p] / k["bytes"])
+    fig, ax = plt.subplots(figsize=(9, 0.22 * len(labels) + 1.5))
+    left = np.zeros(len(labels))
+    for p, vals in parts.items():
+        ax.barh(labels, vals, left=left, label=p)
+        left += np.asarray(vals)
+    ax.invert_yaxis()
+    ax.set(xlabel="share of the stream (%)", xlim=(0, 100), title="Where the bits go (vcm, no model)")
+    ax.tick_params(axis="y", labelsize=6)
+    ax.legend(fontsize=7, loc="lower right")
+    paths.append(img / "rate-breakdown.png")
+    fig.tight_layout()
+    fig.savefig(paths[1], dpi=110)
+    plt.close(fig)
+    return paths
+
+
+def _commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
+                              text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "?"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sets", nargs="*", default=None, choices=list(SETS), help="default: all 13")
+    ap.add_argument("--quick", action="store_true", help="one SZ3 candidate, one lossless layout")
+    ap.add_argument("--out", default=str(ROOT / "docs" / "bench"))
+    ap.add_argument("--img", default=str(ROOT / "docs" / "img"))
+    ap.add_argument("--render", action="store_true", help="tables and plots from rate.json, no runs")
+    ap.add_argument("--commit", default=None, help="the commit measured (default: this checkout's HEAD), "
+                    "e.g. when vcm is imported from a snapshot of it")
+    args = ap.parse_args(argv)
+    out, img = Path(args.out), Path(args.img)
+    js = out / "rate.json"
+    result = json.loads(js.read_text()) if js.exists() else {"sets": {}}
+    if not args.render:
+        load0 = os.getloadavg()[0]
+        with tempfile.TemporaryDirectory() as tmp:
+            for name in args.sets or list(SETS):
+                if not (DATA / name).exists():
+                    print(f"skip {name}: {DATA / name} not found", file=sys.stderr)
+                    continue
+                t0 = time.perf_counter()
+                result["sets"][name] = measure_set(name, args.quick, Path(tmp))
+                result["sets"][name].update(seconds=time.perf_counter() - t0, date=timestamp(),
+                                            load=f"{os.getloadavg()[0]:.1f}")
+                print(f"{name}: {time.perf_counter() - t0:.0f} s (load {os.getloadavg()[0]:.1f})", flush=True)
+        result["sets"] = {n: result["sets"][n] for n in SETS if n in result["sets"]}
+        result.update(date=timestamp(), machine=machine_description(), commit=args.commit or _commit(),
+                      quick=args.quick, load=f"{load0:.1f} at start, {os.getloadavg()[0]:.1f} at end")
+        with atomic_write(js, "w") as f:
+            json.dump(result, f, indent=1)
+    if not result["sets"]:
+        print("no sets measured", file=sys.stderr)
+        return 1
+    with atomic_write(out / "rate-tables.md", "w") as f:
+        f.write(render_tables(result))
+    for p in plot(result, img):
+        print(f"wrote {p}")
+    print(f"wrote {js} and {out / 'rate-tables.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
