@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import click
 
 from vcm.cli._common import (
@@ -14,6 +16,7 @@ from vcm.cli._common import (
     threads_option,
     user_errors,
 )
+from vcm.errors import InputError
 from vcm.formats.atomic import check_outputs
 
 
@@ -41,8 +44,13 @@ from vcm.formats.atomic import check_outputs
 @click.option("--lossy", is_flag=True,
               help="Latents only, NO error bound (smallest, needs a model): the decoded error is "
                    "the model's own.")
-@click.option("--mean-error", type=float, metavar="E",
-              help="Latents only (no bound): target mean per-vertex error, in data units.")
+@click.option("--mean-error", metavar="E|P%",
+              help="Preview: the smallest self-contained stream whose mean per-vertex error is at "
+                   "most E (data units) or P percent of the bbox diagonal (e.g. 0.5%). Tries no "
+                   "model (at the coarsest bound that meets it), PCA fitted here and the -m model "
+                   "(latents alone or with the bounded residual), embeds the winner's model, and "
+                   "prints every candidate (docs/preview.md). --model-kind none/pca limits the "
+                   "candidates.")
 @click.option("--rate", type=float, metavar="BPVF",
               help="Latents only (no bound): target bits per vertex per frame.")
 @click.option("--step", type=float, help="Latent quantisation step (advanced).")
@@ -52,12 +60,13 @@ from vcm.formats.atomic import check_outputs
               help="Frames per independently decodable chunk (default 64, fewer for very large "
                    "meshes).")
 @click.option("--time-budget", type=float, metavar="SECONDS", help="With --model-kind ae: training time.")
+@click.option("--force", is_flag=True, help="Write over an existing OUT.vcm.")
 @threads_option
 @user_errors
 def compress(inputs: tuple[str, ...], output: str, max_error: str | None, lossless: bool, model: str | None,
              model_kind: str, train_here: bool, topology: str | None, prim: str | None, lossy: bool,
-             mean_error: float | None, rate: float | None, step: float | None, temporal: str,
-             chunk_frames: int | None, time_budget: float | None, threads: int | None) -> None:
+             mean_error: str | None, rate: float | None, step: float | None, temporal: str,
+             chunk_frames: int | None, time_budget: float | None, force: bool, threads: int | None) -> None:
     """Compress a sequence into a .vcm stream; no model needed.
 
     By default every coordinate of every decoded frame is within Draco's 11-bit error of the
@@ -75,15 +84,22 @@ def compress(inputs: tuple[str, ...], output: str, max_error: str | None, lossle
       vcm compress seq/*.obj -m seq.vcmm -o seq.vcm --max-error 0.5
       vcm compress seq/*.obj -m seq.vcmm -o seq.vcm --lossy  # latents only, no bound
       vcm compress cache.npz --model-kind ae -o cache.vcm    # train and embed a decoder
+      vcm compress seq/*.obj -o seq.vcm --mean-error 0.5%    # preview: smallest at that mean
     """
     from vcm.pipeline import compress_sequence
 
     check_outputs([output], inputs)
+    if os.path.exists(output) and not os.path.isdir(output) and not force:
+        raise InputError("exists; use --force to write over it", output)
+    if mean_error is not None:
+        _compress_preview(inputs, output, mean_error, model, model_kind, train_here, topology, prim, lossy,
+                          max_error, lossless, rate, step, threads)
+        return
     seq = read_inputs(inputs, topology, prim)
     bundle = load_bundle(model) if model else None
     choice = compress_sequence(
         seq, output, model=bundle, model_kind="ae" if train_here else model_kind, max_error=max_error,
-        mean_error=mean_error, rate=rate, step=step, lossy=lossy, lossless=lossless, temporal=temporal,
+        rate=rate, step=step, lossy=lossy, lossless=lossless, temporal=temporal,
         chunk_frames=chunk_frames, time_budget=time_budget, progress=True, threads=threads,
     )
     report = choice.report
@@ -101,6 +117,38 @@ def compress(inputs: tuple[str, ...], output: str, max_error: str | None, lossle
         f"model: {choice.kind}; chunks: {codings}")
     if choice.note:
         click.echo(f"  ({choice.note})")
+
+
+def _compress_preview(inputs: tuple[str, ...], output: str, mean_error: str, model: str | None, model_kind: str,
+                      train_here: bool, topology: str | None, prim: str | None, lossy: bool,
+                      max_error: str | None, lossless: bool, rate: float | None, step: float | None,
+                      threads: int | None) -> None:
+    """``vcm compress --mean-error``: every candidate measured, the smallest whole one written."""
+    from vcm.pipeline import compress_to_mean_error
+
+    clashes = [flag for flag, given in (("--max-error", max_error is not None), ("--lossless", lossless),
+                                        ("--lossy", lossy), ("--rate", rate is not None),
+                                        ("--step", step is not None)) if given]
+    if clashes:
+        raise InputError(f"--mean-error picks the coding itself: drop {', '.join(clashes)}")
+    if train_here or model_kind == "ae":
+        raise InputError("--mean-error does not train: make a model with `vcm train`, then give it with -m")
+    kinds = {"auto": ("none", "pca", "ae"), "none": ("none",), "pca": ("pca",)}[model_kind]
+    seq = read_inputs(inputs, topology, prim)
+    bundle = load_bundle(model) if model else None
+    if bundle is not None and model_kind != "auto":
+        raise InputError(f"-m MODEL is a candidate of --model-kind auto only, not {model_kind}")
+    result = compress_to_mean_error(seq, output, mean_error, model=bundle, kinds=kinds, threads=threads,
+                                    progress=lambda line: click.echo(f"  {line}", err=True))
+    chosen = result.chosen
+    checked_pct = result.target_pct * result.checked_mean_error / result.target
+    click.echo(f"candidates at a mean error of {result.target:.4g} ({result.target_pct:.4f} % of the bbox "
+               f"diagonal), self-contained sizes (model embedded, counted once):")
+    click.echo(result.table())
+    click.echo(f"wrote {output}: {chosen.name}, {seq.n_frames} frames, {fmt_bytes(chosen.total_bytes)}, "
+               f"{chosen.bpvf(seq.n_frames, seq.n_vertices):.4f} bits/vertex/frame; decoded mean error "
+               f"{result.checked_mean_error:.4g} ({checked_pct:.4f} % of bbox diagonal), max "
+               f"{chosen.max_error:.4g}; decodes with `vcm decompress` alone")
 
 
 

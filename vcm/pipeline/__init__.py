@@ -34,6 +34,7 @@ _HOMES = {
     **dict.fromkeys(("StreamSource", "decompress_stream", "open_decoded", "verify_stream"),
                     "vcm.pipeline.decoding"),
     **dict.fromkeys(("bench", "describe"), "vcm.pipeline.describe"),
+    **dict.fromkeys(("PreviewResult", "compress_to_mean_error"), "vcm.pipeline.preview"),
     **dict.fromkeys(("decode_latents", "encode_latents", "interpolate_frames", "latent_regions", "latent_rows",
                      "mix_frames", "read_frame"), "vcm.pipeline.editing"),
     **dict.fromkeys(("BundleModel", "extremity_vertices", "fit_pca", "load_model", "load_model_config",
@@ -48,12 +49,14 @@ __all__ = [
     "DEFAULT_BITS",
     "MODEL_KINDS",
     "PCA_COMPONENTS",
+    "PreviewResult",
     "StreamSource",
     "bench",
     "check_threads",
     "choose_pca",
     "coding_params",
     "compress_sequence",
+    "compress_to_mean_error",
     "decode_latents",
     "decompress_stream",
     "default_max_error",
@@ -120,6 +123,7 @@ if TYPE_CHECKING:  # pragma: no cover
         resolve_model,
         train_model,
     )
+    from vcm.pipeline.preview import PreviewResult, compress_to_mean_error
 
 
 def __getattr__(name: str) -> Any:
