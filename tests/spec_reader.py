@@ -10,6 +10,7 @@ spec exact.
 
 from __future__ import annotations
 
+import functools
 import struct
 import zlib
 
@@ -280,10 +281,17 @@ class RangeDecoder:
 
 
 def kernel_values(data: bytes, n: int, nv: int, order, decoded, rules, w0: int, w1: int,
-                  loop_fine: int = 0) -> np.ndarray:
+                  loop_fine: int = 0, split: bool = False) -> np.ndarray:
     """§3.3.4: the values of a kernel block: grid-first field y (loop_fine 0) or the
-    closed-loop fine-grid positions (loop_fine = the fine factor)."""
-    rc, probs = RangeDecoder(data), {}
+    closed-loop fine-grid positions (loop_fine = the fine factor). Version 3: one range-coded
+    stream; version 4 (split): u32 len_x, u32 len_y, then one stream per axis x, y, z."""
+    if split:
+        lx, ly = struct.unpack_from("<II", data, 0)
+        assert 8 + lx + ly <= len(data), "substream lengths pass the block"
+        subs = [data[8 : 8 + lx], data[8 + lx : 8 + lx + ly], data[8 + lx + ly :]]
+    else:
+        subs = [data]
+    coders, probs = [RangeDecoder(d) for d in subs], {}
     out = [[[0] * 3 for _ in range(nv)] for _ in range(n)]
     motion = [[0] * 3 for _ in range(nv)]
     absr = [[0] * 3 for _ in range(nv)]
@@ -310,6 +318,7 @@ def kernel_values(data: bytes, n: int, nv: int, order, decoded, rules, w0: int, 
                 pc = 3 if pr is None else min(abs(pr), 2)
                 sc = 0 if not pr else (1 if pr > 0 else 2)
                 r = 0
+                rc = coders[a if split else 0]
                 if rc.bit(probs, ("zero", a, bucket, pc)):
                     neg = rc.bit(probs, ("sign", a, sc))
                     k = 0
@@ -332,7 +341,7 @@ def kernel_values(data: bytes, n: int, nv: int, order, decoded, rules, w0: int, 
                 else:
                     out[t][v][a] = pred + r
                 absr[v][a], prev[v][a] = min(abs(r), 1 << 20), r
-    assert rc.p == len(data), "range-coded data does not end where its length says"
+    assert all(rc.p == len(rc.d) for rc in coders), "range-coded data does not end where its length says"
     return np.asarray(out, np.int64).reshape(n, nv, 3)
 
 
@@ -349,33 +358,34 @@ def untemporal(y: np.ndarray, tmode: int) -> np.ndarray:
     return q
 
 
-def kernel_chunk(r: Bytes, mode: int, count: int, nv: int, trav) -> np.ndarray:
-    """Version 3 residual modes 4 (grid-first), 5 (closed loop), 6 (lossless) of a model-free chunk."""
+def kernel_chunk(r: Bytes, mode: int, count: int, nv: int, trav, version: int = 3) -> np.ndarray:
+    """Version 3-4 residual modes 4 (grid-first), 5 (closed loop), 6 (lossless) of a model-free chunk."""
     groups, decoded, rules = trav
+    kv = functools.partial(kernel_values, split=version >= 4)
     order = [v for g in groups for v in g]
     if mode == 6:
         tmode, w0, w1, use_spatial, size = r.get("BBBBI")
         if not use_spatial:
             order, decoded, rules = list(range(nv)), [[] for _ in range(nv)], [[] for _ in range(nv)]
-        u = untemporal(kernel_values(r.take(size), count, nv, order, decoded, rules, w0, w1), tmode)
+        u = untemporal(kv(r.take(size), count, nv, order, decoded, rules, w0, w1), tmode)
         bits = np.where(u >= 0, u, (-(u + 1)) | 0x80000000).astype(np.uint32)
         return bits.view(np.float32)
     s, extra, w0, w1, size = r.get("dBBBI")
     if mode == 5:
         fine = 1 << extra
-        xh = kernel_values(r.take(size), count, nv, order, decoded, rules, w0, w1, loop_fine=fine)
+        xh = kv(r.take(size), count, nv, order, decoded, rules, w0, w1, loop_fine=fine)
         return (np.zeros(xh.shape) + xh.astype(np.float64) * (s / fine)).astype(np.float32)
-    q = untemporal(kernel_values(r.take(size), count, nv, order, decoded, rules, w0, w1), extra)
+    q = untemporal(kv(r.take(size), count, nv, order, decoded, rules, w0, w1), extra)
     return (np.zeros(q.shape) + q.astype(np.float64) * s).astype(np.float32)
 
 
 def read_stream(data: bytes) -> tuple[np.ndarray, int, np.ndarray, np.ndarray | None]:
-    """Decode a model-free version-2 or -3 stream: (positions float32, kind code, cells, sizes)."""
+    """Decode a model-free version-2, -3 or -4 stream: (positions float32, kind code, cells, sizes)."""
     f = HEAD.unpack_from(data, 0)
     magic, version, flags, hsize = f[:4]
     nframes, nv, L, C, _, nchunks, _, _, _, max_error = f[6:16]
-    assert magic == b"\x89VCM\r\n\x1a\n" and version in (2, 3) and L == C == 0 and flags & 1 and flags & 8
-    assert (max_error == 0) == bool(flags & 16) and (version == 3 or not flags & 16)
+    assert magic == b"\x89VCM\r\n\x1a\n" and version in (2, 3, 4) and L == C == 0 and flags & 1 and flags & 8
+    assert (max_error == 0) == bool(flags & 16) and (version >= 3 or not flags & 16)
     assert zlib.crc32(data[: hsize - 4]) == struct.unpack_from("<I", data, hsize - 4)[0]
     pos = hsize
     assert data[pos : pos + 4] == b"VTOP"
@@ -397,8 +407,8 @@ def read_stream(data: bytes) -> tuple[np.ndarray, int, np.ndarray, np.ndarray | 
         mode = r.get("B")
         assert kind_byte == (mode + 1) << 1  # no latents, a residual block
         if mode in (4, 5, 6):
-            assert version == 3 and (mode == 6) == (max_error == 0)
-            frames.append(kernel_chunk(r, mode, count, nv, (groups, decoded, rules)))
+            assert version >= 3 and (mode == 6) == (max_error == 0)
+            frames.append(kernel_chunk(r, mode, count, nv, (groups, decoded, rules), version))
             assert r.p == len(r.d)
             modes.append(mode)
             continue

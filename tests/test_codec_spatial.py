@@ -40,7 +40,7 @@ def test_round_trip_bound_and_no_model_needed(seq, topo, tmp_path):
     e = 1e-3
     p, rep = _bounded(tmp_path, seq, topo, e, chunk_frames=32)
     r = open_stream(p)
-    assert not r.has_model and r.header.version == 3
+    assert not r.has_model and r.header.version == 4
     assert r.topology().hash() == topo.hash()
     out = r.read()  # no decoder: the stream holds its mesh
     assert np.abs(out.astype(np.float64) - seq).max() <= e

@@ -144,7 +144,7 @@ def test_header_accessors_and_info(seq, pca, tmp_path):
     h = r.header
     assert h.topology_hash == TOPO and h.model_hash == pca.model_hash
     assert (h.n_frames, h.n_vertices, h.latent_shape) == (len(seq), seq.shape[1], (1, 12))
-    assert h.version == 3 and h.frame_rate == 30.0 and h.n_chunks == 3
+    assert h.version == 4 and h.frame_rate == 30.0 and h.n_chunks == 3
     assert np.all(h.step == np.float32(1e-3))
     assert r.embedded_model == b"decoder-bytes" * 10
     info = r.info()

@@ -127,7 +127,7 @@ def test_stream_round_trip_lossless_bit_exact_with_odd_floats(tmp_path):
     p = tmp_path / "l.vcm"
     compress(x, None, p, CodecParams(max_error=0.0, chunk_frames=3), topology=topo)
     r = open_stream(p)
-    assert r.header.version == 3 and r.header.lossless and r.header.max_error == 0.0
+    assert r.header.version == 4 and r.header.lossless and r.header.max_error == 0.0
     assert r.read().tobytes() == x.tobytes()
     assert set(r.info()["chunk_coding"]) == {"lossless"}
 
@@ -371,7 +371,7 @@ def test_kernel_modes_are_refused_in_a_version_2_stream():
     def layout(version: int) -> ChunkLayout:
         return ChunkLayout(version, topo.n_vertices, (0, 0), np.ones(0), True, 2e-3, "s.vcm")
 
-    assert np.abs(decode_chunk(ch.payload, layout(3), 0, 4, None, trav) - x).max() <= 2e-3
+    assert np.abs(decode_chunk(ch.payload, layout(4), 0, 4, None, trav) - x).max() <= 2e-3
     with pytest.raises(StreamError, match="residual mode .* in a version 2 stream"):
         decode_chunk(ch.payload, layout(2), 0, 4, None, trav)
 

@@ -118,20 +118,22 @@ def _fix_chunk_crc(data: bytearray, offset: int, size: int) -> None:
 
 @pytest.mark.parametrize("e", [1e-3, 0.0])
 def test_hostile_kernel_blocks_are_refused_in_one_line(cache: Path, tmp_path: Path, e: float) -> None:
-    # Version 3: the range-coded block of a chunk cut short, or its length field pointing past
-    # the chunk, or its weight byte unknown, with the chunk CRC recomputed: a StreamError, no crash.
+    # Version 4: the range-coded block of a chunk cut short, or its length field pointing past
+    # the chunk, or its weight byte unknown, or its axis substream lengths (the block's first 8
+    # bytes) past the block or short of it, with the chunk CRC recomputed: a StreamError, no crash.
     out = tmp_path / "s.vcm"
     compress(np.load(cache)["positions"], None, out, CodecParams(max_error=e, chunk_frames=12),
              topology=_grid())
     data = out.read_bytes()
     r = open_stream(data)
-    assert r.header.version == 3 and r.header.lossless == (e == 0)
+    assert r.header.version == 4 and r.header.lossless == (e == 0)
     entry = r.chunk_index[1]
     payload = entry.offset + 20
     size_at = payload + 2 + (4 if e == 0 else 11)  # kind, mode, [step], tau/phi, w0, w1 (+sigma)
     (size,) = struct.unpack_from("<I", data, size_at)
     assert size_at + 4 + size == entry.offset + entry.size
-    for change in ("short", "long", "weight", "bytes"):
+    lx, ly = struct.unpack_from("<II", data, size_at + 4)
+    for change in ("short", "long", "weight", "bytes", "x-long", "y-long", "x-short", "both-huge"):
         bad = bytearray(data)
         if change == "short":
             struct.pack_into("<I", bad, size_at, size - 1)
@@ -139,6 +141,10 @@ def test_hostile_kernel_blocks_are_refused_in_one_line(cache: Path, tmp_path: Pa
             struct.pack_into("<I", bad, size_at, size + 1000)
         elif change == "weight":
             bad[size_at - 2] = 7
+        elif change != "bytes":
+            new = {"x-long": (size, ly), "y-long": (lx, size), "x-short": (lx - 1, ly),
+                   "both-huge": (0xFFFFFFFF, 0xFFFFFFFF)}[change]
+            struct.pack_into("<II", bad, size_at + 4, *new)
         else:
             for i in range(size_at + 4, entry.offset + entry.size, 3):
                 bad[i] ^= 0x5A

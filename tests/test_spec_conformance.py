@@ -30,7 +30,7 @@ def _mesh(kind: str) -> Topology:
 MODES_SEEN: set[int] = set()
 
 
-# Both spatial codings (stream version 3: grid-first mode 4, closed-loop mode 5) meet the spec reader, on fast
+# Both spatial codings (versions 3-4: grid-first mode 4, closed-loop mode 5) meet the spec reader, on fast
 # noisy and on slow smooth motion.
 @pytest.mark.parametrize("coding", ["grid-first", "closed-loop"])
 @pytest.mark.parametrize("speed,noise", [(0.15, 2e-3), (0.003, 0.0)])

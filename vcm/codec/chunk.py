@@ -215,7 +215,7 @@ def decode_chunk(
             raise InputError("this stream's chunks need the mesh: give the model (-m) "
                              "that made it", layout.path)
         expect = code if layout.version >= 2 else None
-        out = res.decode_residual(r, rec, layout.max_error, traversal, expect)
+        out = res.decode_residual(r, rec, layout.max_error, traversal, expect, stream_version=layout.version)
     else:
         out = rec
     if r.remaining():

@@ -41,6 +41,11 @@ RES_NAMES = {RES_INTRA: "intra", RES_DELTA: "delta", RES_SPATIAL: "spatial", RES
              RES_KGRID: "kernel-grid", RES_KLOOP: "kernel-loop", RES_LOSSLESS: "lossless"}
 #: Modes written by stream version 3 (a reader of versions 1-2 does not know them).
 KERNEL_MODES = (RES_KGRID, RES_KLOOP, RES_LOSSLESS)
+#: From this stream version on, the kernel modes' coded data is three axis substreams
+#: (docs/format.md 3.3.4), which a chunk can code and decode on three threads.
+SPLIT_VERSION = 4
+#: The stream version :func:`encode_residual` writes for by default.
+WRITE_VERSION = 4
 #: Fine-grid units per residual step in ``RES_LOOP`` blocks (log2 stored in the block).
 LOOP_FINE_LOG2 = 4
 #: Temporal differencing before spatial prediction (``RES_SPATIAL``).
@@ -290,9 +295,9 @@ def _no_spatial_tables(n_vertices: int) -> kernels.KernelTables:
     return kernels.KernelTables(np.arange(n_vertices, dtype=np.int32), z, z[:0], z, z[:0])
 
 
-def _kernel_call(fn, *args, encoder: bool, what: str = "chunk"):
+def _kernel_call(fn, *args, encoder: bool, what: str = "chunk", split: bool = False):
     try:
-        return fn(*args)
+        return fn(*args, split=split)
     except OverflowError as e:
         if encoder:
             raise InputError(f"cannot code this chunk: {e}") from None
@@ -304,13 +309,13 @@ def _kernel_call(fn, *args, encoder: bool, what: str = "chunk"):
 
 
 def _loop_code(x: np.ndarray, rec: np.ndarray | None, s: float, tables: kernels.KernelTables,
-               w0: int, w1: int) -> tuple[bytes, np.ndarray, float]:
+               w0: int, w1: int, split: bool) -> tuple[bytes, np.ndarray, float]:
     """Closed-loop block of ``x`` over ``rec`` (None: zero): bytes, decoded output, max error."""
     fine = 1 << LOOP_FINE_LOG2
     unit = s / fine
     target = x.astype(np.float64) if rec is None else np.subtract(x, rec, dtype=np.float64)
     target /= unit
-    data, xh = _kernel_call(kernels.encode_loop, target, tables, fine, w0, w1, encoder=True)
+    data, xh = _kernel_call(kernels.encode_loop, target, tables, fine, w0, w1, encoder=True, split=split)
     blob = struct.pack("<BdBBBI", RES_KLOOP, s, LOOP_FINE_LOG2, w0, w1, len(data)) + data
     if rec is None and x.dtype == np.float32:
         out, err = kernels.scale_f32(xh, unit, x)  # output and its error in one pass
@@ -320,7 +325,7 @@ def _loop_code(x: np.ndarray, rec: np.ndarray | None, s: float, tables: kernels.
 
 
 def _encode_kernel(x: np.ndarray, rec: np.ndarray | None, max_error: float, traversal: spatial.Traversal,
-                   spatial_coding: str) -> tuple[int, bytes, np.ndarray]:
+                   spatial_coding: str, split: bool) -> tuple[int, bytes, np.ndarray]:
     """Modes 4 / 5: grid-first or closed-loop (``"auto"``: the smaller; a long chunk decides on
     its first frames, coding both only there)."""
     tables = traversal.tables
@@ -331,11 +336,11 @@ def _encode_kernel(x: np.ndarray, rec: np.ndarray | None, max_error: float, trav
 
     def grid(a: int = 0, b: int | None = None) -> tuple[int, bytes, np.ndarray]:
         ya = _grid_field(q[a:b], tmode)
-        data = _kernel_call(kernels.encode_grid, ya, tables, w0, w1, encoder=True)
+        data = _kernel_call(kernels.encode_grid, ya, tables, w0, w1, encoder=True, split=split)
         return RES_KGRID, struct.pack("<BdBBBI", RES_KGRID, s, tmode, w0, w1, len(data)) + data, out
 
     def loop(a: int = 0, b: int | None = None) -> tuple[int, bytes, np.ndarray] | None:
-        blob, lout, err = _loop_code(x[a:b], None if rec is None else rec[a:b], s, tables, w0, w1)
+        blob, lout, err = _loop_code(x[a:b], None if rec is None else rec[a:b], s, tables, w0, w1, split)
         # None where float32 rounding would break the bound (then grid-first is used).
         return (RES_KLOOP, blob, lout) if err <= max_error else None
 
@@ -358,8 +363,8 @@ def _encode_kernel(x: np.ndarray, rec: np.ndarray | None, max_error: float, trav
     return chosen if chosen is not None and len(chosen[1]) < len(g[1]) else g
 
 
-def _encode_lossless(x: np.ndarray, rec: np.ndarray,
-                     traversal: spatial.Traversal | None) -> tuple[int, bytes, np.ndarray]:
+def _encode_lossless(x: np.ndarray, rec: np.ndarray, traversal: spatial.Traversal | None,
+                     split: bool) -> tuple[int, bytes, np.ndarray]:
     """Mode 6: the float32 bit patterns (ordered integers) minus the reconstruction's, coded
     grid-first by the kernel; decodes to ``x`` bit for bit."""
     x32 = np.ascontiguousarray(x, np.float32)
@@ -371,7 +376,7 @@ def _encode_lossless(x: np.ndarray, rec: np.ndarray,
     use_spatial = traversal is not None
     tables = traversal.tables if use_spatial else _no_spatial_tables(x.shape[1])
     tmode, w0, w1, y = _plan_grid(q, tables)
-    data = _kernel_call(kernels.encode_grid, y, tables, w0, w1, encoder=True)
+    data = _kernel_call(kernels.encode_grid, y, tables, w0, w1, encoder=True, split=split)
     blob = struct.pack("<BBBBBI", RES_LOSSLESS, tmode, w0, w1, int(use_spatial), len(data)) + data
     return RES_LOSSLESS, blob, x32.copy()
 
@@ -384,7 +389,7 @@ def _unpredict_kernel(y: np.ndarray, tmode: int, what: str) -> np.ndarray:
 
 
 def _decode_kernel(r: ByteReader, mode: int, rec: np.ndarray, max_error: float,
-                   traversal: spatial.Traversal | None) -> np.ndarray:
+                   traversal: spatial.Traversal | None, split: bool) -> np.ndarray:
     n, V, _ = rec.shape
     what = r.what
     if mode == RES_LOSSLESS:
@@ -413,9 +418,10 @@ def _decode_kernel(r: ByteReader, mode: int, rec: np.ndarray, max_error: float,
     base = None if is_zero_reconstruction(rec) else rec  # None: skip the zero array's passes
     if mode == RES_KLOOP:
         fine = 1 << extra
-        xh = _kernel_call(kernels.decode_loop, data, n, tables, fine, w0, w1, encoder=False, what=what)
+        xh = _kernel_call(kernels.decode_loop, data, n, tables, fine, w0, w1, encoder=False, what=what,
+                          split=split)
         return kernels.scale_f32(xh, s / fine)[0] if base is None else apply(base, xh, s / fine)
-    y = _kernel_call(kernels.decode_grid, data, n, tables, w0, w1, encoder=False, what=what)
+    y = _kernel_call(kernels.decode_grid, data, n, tables, w0, w1, encoder=False, what=what, split=split)
     q = _unpredict_kernel(y, tmode, what)
     if mode == RES_KGRID:
         return kernels.scale_f32(q, s)[0] if base is None else apply(base, q, s)
@@ -436,6 +442,7 @@ def encode_residual(
     spatial_coding: str = "auto",
     *,
     coder: str = "kernel",
+    stream_version: int | None = None,
 ) -> tuple[int, bytes, np.ndarray]:
     """Code the residual of chunk ``x`` [n,V,3] over ``rec``; returns (mode, bytes, output).
 
@@ -445,19 +452,22 @@ def encode_residual(
     ``modes`` is empty): ``spatial_coding`` ``"auto"`` (grid-first or closed-loop, the
     smaller), ``"grid-first"`` or ``"closed-loop"`` (forced where it holds the bound).
     ``coder``: ``"kernel"`` (stream version 3's modes 4-5, the default) or ``"legacy"``
-    (version 2's modes 2-3, entropy coded per block by constriction).
+    (version 2's modes 2-3, entropy coded per block by constriction). ``stream_version``: the
+    version of the stream the block goes into (None: :data:`WRITE_VERSION`); from
+    :data:`SPLIT_VERSION` on, the kernel modes code three axis substreams.
     """
+    split = (WRITE_VERSION if stream_version is None else stream_version) >= SPLIT_VERSION
     if max_error == 0.0:
-        return _encode_lossless(x, rec, traversal)
+        return _encode_lossless(x, rec, traversal, split)
     if coder not in ("kernel", "legacy"):
         raise ValueError(f"unknown residual coder {coder!r}")
     best: tuple[int, bytes] | None = None
     if traversal is not None and coder == "kernel" and not modes and is_zero_reconstruction(rec):
-        return _encode_kernel(x, None, max_error, traversal, spatial_coding)
+        return _encode_kernel(x, None, max_error, traversal, spatial_coding, split)
     if is_zero_reconstruction(rec):  # the other paths index and write it: a real array
         rec = np.zeros(x.shape, np.float32)
     if traversal is not None and coder == "kernel":
-        mode, blob, out = _encode_kernel(x, rec, max_error, traversal, spatial_coding)
+        mode, blob, out = _encode_kernel(x, rec, max_error, traversal, spatial_coding, split)
         best = (mode, blob)
         if not modes:
             return mode, blob, out
@@ -492,19 +502,23 @@ def decode_residual(
     max_error: float,
     traversal: spatial.Traversal | None = None,
     expect_mode: int | None = None,
+    *,
+    stream_version: int | None = None,
 ) -> np.ndarray:
     """Read a residual block and apply it to the decoder's reconstruction ``rec``.
 
     ``traversal`` is needed for spatially predicted blocks (:func:`needs_traversal`);
     ``expect_mode`` is the mode the chunk kind byte announced; ``max_error`` 0 (a lossless
-    stream) admits only lossless blocks.
+    stream) admits only lossless blocks; ``stream_version`` the version of the stream it comes
+    from (None: :data:`WRITE_VERSION`), which decides the layout of the kernel modes' data.
     """
     (mode,) = r.unpack("B")
     lossless = max_error == 0.0
     if mode not in RES_NAMES or expect_mode not in (None, mode) or lossless != (mode == RES_LOSSLESS):
         raise StreamError(f"{r.what}: corrupt residual header")
     if mode in KERNEL_MODES:
-        return _decode_kernel(r, mode, rec, max_error, traversal)
+        split = (WRITE_VERSION if stream_version is None else stream_version) >= SPLIT_VERSION
+        return _decode_kernel(r, mode, rec, max_error, traversal, split)
     (s,) = r.unpack("d")
     if not (0 < s <= 2 * max_error):
         raise StreamError(f"{r.what}: corrupt residual header")

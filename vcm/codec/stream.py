@@ -19,10 +19,11 @@ import numpy as np
 from vcm.errors import StreamError
 
 MAGIC = b"\x89VCM\r\n\x1a\n"
-VERSION = 3
+VERSION = 4
 #: Versions this reader decodes (version 1: every chunk carries latents, no chunk kind byte;
-#: version 3 adds the compiled kernel's residual modes 4-6 and lossless streams).
-READABLE_VERSIONS = (1, 2, 3)
+#: version 3 adds the compiled kernel's residual modes 4-6 and lossless streams; version 4 codes
+#: those modes' data as three axis substreams, docs/format.md 3.3.4).
+READABLE_VERSIONS = (1, 2, 3, 4)
 CHUNK_MAGIC = b"VCHK"
 INDEX_MAGIC = b"VIDX"
 MODEL_MAGIC = b"VMDL"

@@ -72,39 +72,67 @@ def _i64(a: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(a, np.int64)
 
 
-def encode_grid(y: np.ndarray, tables: KernelTables, w0: int, w1: int) -> bytes:
-    """Grid-first block: integer field ``y`` [n, V, 3] predicted in space and range coded."""
+_axis_threads: int | None = None
+
+
+def set_axis_threads(n: int | None) -> None:
+    """Threads one version-4 chunk call may use for its three axis substreams (``None``: the
+    default, up to 3 where the machine has 2 cores or more; 1: the calling thread only). The
+    bytes and decoded values do not depend on it."""
+    global _axis_threads
+    if n is not None and n < 1:
+        raise ValueError("axis threads must be at least 1")
+    _axis_threads = n
+
+
+def axis_threads() -> int:
+    """The thread count :func:`set_axis_threads` chose (``VCM_AXIS_THREADS`` in the environment
+    overrides the default)."""
+    if _axis_threads is not None:
+        return _axis_threads
+    env = os.environ.get("VCM_AXIS_THREADS", "")
+    if env.isdigit() and int(env) >= 1:
+        return int(env)
+    return 3 if (os.cpu_count() or 1) >= 2 else 1
+
+
+def encode_grid(y: np.ndarray, tables: KernelTables, w0: int, w1: int, *, split: bool = False) -> bytes:
+    """Grid-first block: integer field ``y`` [n, V, 3] predicted in space and range coded
+    (``split``: stream version 4's three axis substreams; else version 3's one coder)."""
     y = _i64(y)
     if backend() == "python":
-        return reference.encode_grid(y, tables.astuple(), w0, w1)
-    return _ckernel.code_chunk(True, y, y.shape[0], tables.astuple(), 0, w0, w1, None)
+        return reference.encode_grid(y, tables.astuple(), w0, w1, split)
+    return _ckernel.code_chunk(True, y, y.shape[0], tables.astuple(), 0, w0, w1, None, split, axis_threads())
 
 
-def decode_grid(data: bytes, n: int, tables: KernelTables, w0: int, w1: int) -> np.ndarray:
+def decode_grid(data: bytes, n: int, tables: KernelTables, w0: int, w1: int, *,
+                split: bool = False) -> np.ndarray:
     """Inverse of :func:`encode_grid` (``n`` frames; the caller has validated ``n x V``)."""
     if backend() == "python":
-        return reference.decode_grid(data, n, tables.astuple(), w0, w1)
+        return reference.decode_grid(data, n, tables.astuple(), w0, w1, split)
     out = np.empty((n, tables.n_vertices, 3), np.int64)
-    _ckernel.code_chunk(False, data, n, tables.astuple(), 0, w0, w1, out)
+    _ckernel.code_chunk(False, data, n, tables.astuple(), 0, w0, w1, out, split, axis_threads())
     return out
 
 
-def encode_loop(X: np.ndarray, tables: KernelTables, fine: int, w0: int, w1: int) -> tuple[bytes, np.ndarray]:
+def encode_loop(X: np.ndarray, tables: KernelTables, fine: int, w0: int, w1: int, *,
+                split: bool = False) -> tuple[bytes, np.ndarray]:
     """Closed-loop block from targets ``X`` [n, V, 3] (float64, fine-grid units): (bytes, decoded)."""
     X = np.ascontiguousarray(X, np.float64)
     if backend() == "python":
-        return reference.encode_loop(X, tables.astuple(), fine, w0, w1)
+        return reference.encode_loop(X, tables.astuple(), fine, w0, w1, split)
     xh = np.empty(X.shape, np.int64)
-    blob = _ckernel.code_chunk(True, X, X.shape[0], tables.astuple(), fine, w0, w1, xh)
+    blob = _ckernel.code_chunk(True, X, X.shape[0], tables.astuple(), fine, w0, w1, xh, split, axis_threads())
     return blob, xh
 
 
-def decode_loop(data: bytes, n: int, tables: KernelTables, fine: int, w0: int, w1: int) -> np.ndarray:
+def decode_loop(data: bytes, n: int, tables: KernelTables, fine: int, w0: int, w1: int, *,
+                split: bool = False) -> np.ndarray:
     """Inverse of :func:`encode_loop`: the decoded fine-grid values [n, V, 3] int64."""
     if backend() == "python":
-        return reference.decode_loop(data, n, tables.astuple(), fine, w0, w1)
+        return reference.decode_loop(data, n, tables.astuple(), fine, w0, w1, split)
     out = np.empty((n, tables.n_vertices, 3), np.int64)
-    _ckernel.code_chunk(False, data, n, tables.astuple(), fine, w0, w1, out)
+    _ckernel.code_chunk(False, data, n, tables.astuple(), fine, w0, w1, out, split, axis_threads())
     return out
 
 

@@ -168,14 +168,17 @@ static inline i64 round_even(double x) {
 enum { ERR_NONE = 0, ERR_RANGE, ERR_OOM, ERR_OVERRUN, ERR_TRAILING, ERR_VALUE };
 #define R_MAX ((i64)1 << 49)
 
-/* One chunk, frame by frame, vertices in traversal order. Grid-first (fine == 0): the field
+/* One chunk, frame by frame, vertices in traversal order (the axes of a vertex one after the
+ * other: version 3 codes them all with one coder, version 4 on one thread with three). Grid-first (fine == 0): the field
  * y[n][V][3] (already differenced in time) is predicted in space; the encoder (e) codes
  * y - prediction, the decoder (d) writes prediction + residual into y. Closed loop (fine >= 1):
  * frame 0 is predicted in space, later frames as the previous decoded frame plus the
  * neighbours' decoded motion; the encoder quantises its target X[n][V][3] (fine-grid units) to
  * `fine` units inside the loop; both write the decoded fine-grid values into y. */
-static int chunk_run(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, const double *X, Enc *e, Dec *d,
-                     i64 *y) {
+static int chunk_run(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, const double *X, Enc *const es[3],
+                     Dec *const ds[3], i64 *y) {
+    Enc *e = es ? es[0] : NULL; /* e / d: whether this encodes or decodes; es[a] / ds[a] code axis a */
+    Dec *d = ds ? ds[0] : NULL;
     Py_ssize_t V = t->V;
     Models *m = (Models *)malloc(sizeof(Models));
     int32_t *absr = (int32_t *)calloc((size_t)(3 * V + 1), sizeof(int32_t));
@@ -213,9 +216,9 @@ static int chunk_run(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, co
                         err = ERR_RANGE;
                         break;
                     }
-                    enc_value(e, m, a, bucket[a], pk >> 2, pk & 3, r);
+                    enc_value(es[a], m, a, bucket[a], pk >> 2, pk & 3, r);
                 } else {
-                    r = dec_value(d, m, a, bucket[a], pk >> 2, pk & 3);
+                    r = dec_value(ds[a], m, a, bucket[a], pk >> 2, pk & 3);
                 }
                 if (fine || d) {
                     i64 val = base + (fine ? fine : 1) * r;
@@ -229,7 +232,7 @@ static int chunk_run(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, co
                 absr[o] = sat_abs(r);
                 prevr[o] = (int8_t)(prev_class(r) * 4 + sign_class(r));
             }
-            if (d && d->overrun) err = ERR_OVERRUN;
+            if (d && (ds[0]->overrun | ds[1]->overrun | ds[2]->overrun)) err = ERR_OVERRUN;
         }
     }
     free(m), free(absr), free(prevr), free(dx);
@@ -341,18 +344,23 @@ static PyObject *raise_err(int err) {
     return NULL;
 }
 
-/* code_chunk(encode, src, n, tables, fine, w0, w1, out)
+#include "axisloop.h"
+
+/* code_chunk(encode, src, n, tables, fine, w0, w1, out[, split, threads])
  *   encode 1: src = y (int64, fine 0) or X (float64, fine >= 1); returns the coded bytes;
  *             out (writable int64 [n*V*3]) receives the decoded values when fine >= 1.
- *   encode 0: src = coded bytes; out receives the decoded values; returns None. */
+ *   encode 0: src = coded bytes; out receives the decoded values; returns None.
+ *   split 0: version 3's one coder over the chunk; 1: version 4's three axis substreams,
+ *   coded on three threads when threads >= 2 (the same bytes for any threads). */
 static PyObject *py_code_chunk(PyObject *self, PyObject *args) {
     (void)self;
-    int encode, w0, w1;
+    int encode, w0, w1, split = 0, threads = 1;
     Py_buffer src, ob = {0};
     Py_ssize_t n;
     long long fine;
     PyObject *tab, *out;
-    if (!PyArg_ParseTuple(args, "py*nOLiiO", &encode, &src, &n, &tab, &fine, &w0, &w1, &out)) return NULL;
+    if (!PyArg_ParseTuple(args, "py*nOLiiO|pi", &encode, &src, &n, &tab, &fine, &w0, &w1, &out, &split, &threads))
+        return NULL;
     Tables t;
     Bufs bs;
     bs.n = 0;
@@ -363,7 +371,7 @@ static PyObject *py_code_chunk(PyObject *self, PyObject *args) {
         return NULL;
     }
     if (w0 < 0 || w0 > 3 || w1 < 0 || w1 > 3) bad = "unknown predictor weight";
-    else if (fine < 0 || fine > 256) bad = "fine-grid factor out of range";
+    else if (fine < 0 || fine > 256 || (fine & (fine - 1))) bad = "fine-grid factor out of range";
     else if (get_tables(tab, &t, &bs) < 0) bad = "";
     else if (n < 0 || n > PY_SSIZE_T_MAX / (24 * (t.V + 1))) bad = "frame count out of range";
     else if ((has_out && ob.len != n * 3 * t.V * 8) || ((!encode || fine) && !has_out))
@@ -378,18 +386,27 @@ static PyObject *py_code_chunk(PyObject *self, PyObject *args) {
     int err;
     Enc e;
     Dec d;
+    uint8_t *blob = NULL;
+    size_t blob_len = 0;
     Py_BEGIN_ALLOW_THREADS
-    if (encode) {
+    if (split && encode) {
+        err = split_encode(&t, n, fine, w0, w1, src.buf, has_out ? (i64 *)ob.buf : NULL, threads, &blob, &blob_len);
+    } else if (split) {
+        err = split_decode(&t, n, fine, w0, w1, (const uint8_t *)src.buf, (size_t)src.len, (i64 *)ob.buf, threads);
+    } else if (encode) {
         enc_init(&e);
         i64 *y = fine ? (i64 *)ob.buf : (i64 *)src.buf; /* grid-first encoding only reads y */
-        err = e.oom ? ERR_OOM : chunk_run(&t, n, fine, w0, w1, (const double *)src.buf, &e, NULL, y);
+        Enc *const es[3] = {&e, &e, &e};
+        err = e.oom ? ERR_OOM : chunk_run(&t, n, fine, w0, w1, (const double *)src.buf, es, NULL, y);
         if (!err) {
             enc_flush(&e);
             if (e.oom) err = ERR_OOM;
         }
+        blob = e.buf, blob_len = e.len;
     } else {
         dec_init(&d, (const uint8_t *)src.buf, (size_t)src.len);
-        err = chunk_run(&t, n, fine, w0, w1, NULL, NULL, &d, (i64 *)ob.buf);
+        Dec *const ds[3] = {&d, &d, &d};
+        err = chunk_run(&t, n, fine, w0, w1, NULL, NULL, ds, (i64 *)ob.buf);
         if (!err && d.overrun) err = ERR_OVERRUN;
         if (!err && d.pos != d.len) err = ERR_TRAILING;
     }
@@ -397,8 +414,8 @@ static PyObject *py_code_chunk(PyObject *self, PyObject *args) {
     PyBuffer_Release(&src), bufs_release(&bs);
     if (has_out) PyBuffer_Release(&ob);
     PyObject *res = NULL;
-    if (encode && !err) res = PyBytes_FromStringAndSize((const char *)e.buf, (Py_ssize_t)e.len);
-    if (encode) free(e.buf);
+    if (encode && !err) res = PyBytes_FromStringAndSize((const char *)blob, (Py_ssize_t)blob_len);
+    free(blob);
     if (err) return raise_err(err);
     if (!encode) Py_RETURN_NONE;
     return res;
@@ -520,6 +537,19 @@ static PyObject *py_scale_f32(PyObject *self, PyObject *args) {
 
 #include "traversal.h"
 
+#ifdef VCM_PROFILE
+/* profile_counts(reset) -> the decision counters of rangecoder.h (a profiling build only) */
+static PyObject *py_profile_counts(PyObject *self, PyObject *args) {
+    (void)self;
+    int reset = 0;
+    if (!PyArg_ParseTuple(args, "|p", &reset)) return NULL;
+    PyObject *res = Py_BuildValue("(KKKKKKKK)", prof_count[0], prof_count[1], prof_count[2], prof_count[3],
+                                  prof_count[4], prof_count[5], prof_count[6], prof_count[7]);
+    if (reset) memset(prof_count, 0, sizeof(prof_count));
+    return res;
+}
+#endif
+
 static PyMethodDef methods[] = {
     {"code_chunk", py_code_chunk, METH_VARARGS, "Encode or decode one chunk (grid-first or closed loop)."},
     {"grid_cost", py_grid_cost, METH_VARARGS, "Exp-Golomb size proxy of the four predictor weights."},
@@ -529,6 +559,9 @@ static PyMethodDef methods[] = {
     {"parallelogram_rules", py_parallelogram_rules, METH_VARARGS, "Parallelogram rules (v, a, b, o)."},
     {"bfs", py_bfs, METH_VARARGS, "Multi-source breadth-first hop distances."},
     {"components", py_components, METH_VARARGS, "Connected-component labels."},
+#ifdef VCM_PROFILE
+    {"profile_counts", py_profile_counts, METH_VARARGS, "Decision counters (profiling build)."},
+#endif
     {NULL, NULL, 0, NULL}};
 
 static struct PyModuleDef moddef = {PyModuleDef_HEAD_INIT, "_ckernel", "vcm compiled kernel (see docs/kernels.md)",

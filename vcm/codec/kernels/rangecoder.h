@@ -20,6 +20,13 @@ typedef int64_t i64;
 typedef __int128 i128;
 typedef uint16_t prob;
 
+#ifdef VCM_PROFILE /* a profiling build only (docs/kernels.md): decisions counted by kind */
+static uint64_t prof_count[8]; /* values, zero flags, signs, class bits, mantissa bits, direct calls, direct bits, renorm */
+#define PROF(i, k) (prof_count[i] += (uint64_t)(k))
+#else
+#define PROF(i, k) ((void)0)
+#endif
+
 typedef struct {
     prob zero[3][N_BUCKETS][N_PREV];
     prob sign[3][3];
@@ -102,6 +109,7 @@ static inline void enc_bit(Enc *e, prob *p, int bit) {
     }
     while (e->range < TOP) {
         e->range <<= 8;
+        PROF(7, 1);
         enc_shift_low(e);
     }
 }
@@ -187,11 +195,18 @@ static inline int sign_class(i64 r) { return r == 0 ? 0 : r > 0 ? 1 : 2; }
 
 /* Code r (|r| < 2^49) in contexts (axis, bucket, pc = previous-frame class, sc = its sign). */
 static inline void enc_value(Enc *e, Models *m, int a, int b, int pc, int sc, i64 r) {
+#ifdef VCM_PROFILE_NOCODE /* prediction and contexts only: what the coder costs is the difference */
+    (void)e, (void)m, (void)a, (void)b, (void)pc, (void)sc, (void)r;
+    return;
+#endif
+    PROF(0, 1), PROF(1, 1);
     enc_bit(e, &m->zero[a][b][pc], r != 0);
     if (r == 0) return;
+    PROF(2, 1);
     enc_bit(e, &m->sign[a][sc], r < 0);
     uint64_t mag = (uint64_t)(r < 0 ? -r : r);
     int k = bitlen64(mag) - 1;
+    PROF(3, k + (k < N_CLASS - 1)), PROF(4, k >= 1), PROF(5, k >= 2 ? (k - 1 + 7) / 8 : 0), PROF(6, k >= 2 ? k - 1 : 0);
     for (int j = 0; j < k; j++) enc_bit(e, &m->cls[a][b][j], 1);
     if (k < N_CLASS - 1) enc_bit(e, &m->cls[a][b][k], 0);
     if (k >= 1) {

@@ -4,13 +4,15 @@ Stream version 3's residual modes 4-6 (docs/format.md, section 3.3.4) are one ad
 range coder (LZMA's: 32-bit range, 12-bit probabilities of a 0, adaptation shift 5) run over
 the chunk in traversal order, frame by frame; each value is predicted from the decoded
 neighbours of the same frame and its residual binarised as zero flag, sign, unary magnitude
-class, then mantissa bits. Every function here gives exactly the bytes / values of its
+class, then mantissa bits. Stream version 4 codes the same values with three coders, one per
+axis, whose bytes are three substreams (``split``). Every function here gives exactly the bytes / values of its
 compiled twin (tests/test_kernels.py checks it); it is slow (a Python loop per value) and
 meant for small inputs, for reading, and for machines without a C compiler.
 """
 
 from __future__ import annotations
 
+import struct
 from collections import deque
 
 import numpy as np
@@ -236,10 +238,11 @@ def _contexts(tables, i: int, absr: np.ndarray) -> list[int]:
 
 
 def _chunk(tables, n: int, fine: int, w0: int, w1: int, src: np.ndarray | None,
-           e: RangeEncoder | None, d: RangeDecoder | None) -> np.ndarray:
+           e: list[RangeEncoder] | None, d: list[RangeDecoder] | None) -> np.ndarray:
     """The kernel's chunk loop (``chunk_run`` in _ckernel.c): grid-first when ``fine`` is 0
     (``src`` the field y, or None to decode), closed loop otherwise (``src`` the targets X in
-    fine-grid units). Returns the decoded values [n, V, 3] (Python ints)."""
+    fine-grid units); ``e[a]`` / ``d[a]`` code axis ``a`` (version 3: one coder three times).
+    Returns the decoded values [n, V, 3] (Python ints)."""
     V = len(tables[0])
     m = _Models()
     y = np.zeros((n, V, 3), object) if (d is not None or fine) else src.astype(object)
@@ -263,9 +266,9 @@ def _chunk(tables, n: int, fine: int, w0: int, w1: int, src: np.ndarray | None,
                         r = int(y[t, v, a]) - base
                     if abs(r) >= R_MAX:
                         raise OverflowError("residual out of the coder's range")
-                    encode_value(e, m, a, bucket[a], pk >> 2, pk & 3, r)
+                    encode_value(e[a], m, a, bucket[a], pk >> 2, pk & 3, r)
                 else:
-                    r = decode_value(d, m, a, bucket[a], pk >> 2, pk & 3)
+                    r = decode_value(d[a], m, a, bucket[a], pk >> 2, pk & 3)
                 if fine or d is not None:
                     val = base + (fine or 1) * r
                     if abs(val) > VALUE_CAP:
@@ -276,7 +279,7 @@ def _chunk(tables, n: int, fine: int, w0: int, w1: int, src: np.ndarray | None,
                     if loop_motion:
                         dx[v, a] = val - y[t - 1, v, a]
                 absr[v, a], prev[v, a] = min(abs(r), ABS_SAT), _prev_code(r)
-            if d is not None and d.overrun:
+            if d is not None and any(c.overrun for c in d):
                 raise ValueError("range-coded data ends early (truncated or corrupt)")
     return y
 
@@ -288,33 +291,62 @@ def _check_end(d: RangeDecoder) -> None:
         raise ValueError("range-coded data does not end where expected")
 
 
-def encode_grid(y: np.ndarray, tables: tuple, w0: int, w1: int) -> bytes:
-    """Grid-first chunk: ``y`` [n, V, 3] int64 predicted in space, range coded."""
-    e = RangeEncoder()
+def _encoders(split: bool) -> list[RangeEncoder]:
+    return [RangeEncoder() for _ in range(3)] if split else [RangeEncoder()] * 3
+
+
+def _finish(e: list[RangeEncoder], split: bool) -> bytes:
+    """Version 3: the coder's bytes; version 4: u32 len_x, u32 len_y, then the x, y, z substreams."""
+    if not split:
+        return e[0].finish()
+    x, y, z = (c.finish() for c in e)
+    return struct.pack("<II", len(x), len(y)) + x + y + z
+
+
+def _decoders(data: bytes, split: bool) -> list[RangeDecoder]:
+    if not split:
+        return [RangeDecoder(data)] * 3
+    if len(data) < 8:
+        raise ValueError("range-coded data ends early (truncated or corrupt)")
+    lx, ly = struct.unpack_from("<II", data)
+    if 8 + lx + ly > len(data):
+        raise ValueError("range-coded data ends early (truncated or corrupt)")
+    cuts = (8, 8 + lx, 8 + lx + ly, len(data))
+    return [RangeDecoder(data[cuts[a]:cuts[a + 1]]) for a in range(3)]
+
+
+def encode_grid(y: np.ndarray, tables: tuple, w0: int, w1: int, split: bool = False) -> bytes:
+    """Grid-first chunk: ``y`` [n, V, 3] int64 predicted in space, range coded (``split``:
+    version 4's three axis substreams)."""
+    e = _encoders(split)
     _chunk(tables, y.shape[0], 0, w0, w1, y, e, None)
-    return e.finish()
+    return _finish(e, split)
 
 
-def decode_grid(data: bytes, n: int, tables: tuple, w0: int, w1: int) -> np.ndarray:
+def decode_grid(data: bytes, n: int, tables: tuple, w0: int, w1: int, split: bool = False) -> np.ndarray:
     """Inverse of :func:`encode_grid`: ``y`` [n, V, 3] int64."""
-    d = RangeDecoder(data)
+    d = _decoders(data, split)
     y = _chunk(tables, n, 0, w0, w1, None, None, d)
-    _check_end(d)
+    for c in d[: 3 if split else 1]:
+        _check_end(c)
     return y.astype(np.int64)
 
 
-def encode_loop(X: np.ndarray, tables: tuple, fine: int, w0: int, w1: int) -> tuple[bytes, np.ndarray]:
+def encode_loop(X: np.ndarray, tables: tuple, fine: int, w0: int, w1: int,
+                split: bool = False) -> tuple[bytes, np.ndarray]:
     """Closed-loop chunk: targets ``X`` [n, V, 3] float64 in fine units -> (bytes, decoded xh)."""
-    e = RangeEncoder()
+    e = _encoders(split)
     xh = _chunk(tables, X.shape[0], fine, w0, w1, X, e, None)
-    return e.finish(), xh.astype(np.int64)
+    return _finish(e, split), xh.astype(np.int64)
 
 
-def decode_loop(data: bytes, n: int, tables: tuple, fine: int, w0: int, w1: int) -> np.ndarray:
+def decode_loop(data: bytes, n: int, tables: tuple, fine: int, w0: int, w1: int,
+                split: bool = False) -> np.ndarray:
     """Inverse of :func:`encode_loop`: the decoded fine-grid values ``xh`` [n, V, 3] int64."""
-    d = RangeDecoder(data)
+    d = _decoders(data, split)
     xh = _chunk(tables, n, fine, w0, w1, None, None, d)
-    _check_end(d)
+    for c in d[: 3 if split else 1]:
+        _check_end(c)
     return xh.astype(np.int64)
 
 

@@ -1,0 +1,259 @@
+/* Stream version 4's chunk loop (docs/format.md, 3.3.4): the three axes coded as three
+ * independent range-coded substreams, each by its own loop over the traversal, so that they can
+ * run on three threads. Every axis sees exactly the values, contexts and adaptive models of
+ * version 3's single loop (the models, buckets and previous-frame classes were already per axis;
+ * only the coder state was shared), so the bits per value are those of version 3; the bytes
+ * differ by the two substream lengths and two more coder flushes per block.
+ *
+ * Each axis works on planar O(V) arrays of its own (the current and previous frame, the motion
+ * field, |r| and the previous-frame classes) and copies each finished frame into the caller's
+ * interleaved [n][V][3] output, so the threads share no cache line while they code. Included by
+ * _ckernel.c after the prediction helpers (floor_div, floor_div64, sat_abs, round_even, Tables). */
+#ifndef VCM_AXISLOOP_H
+#define VCM_AXISLOOP_H
+#include <pthread.h>
+
+/* Parallelogram prediction of one axis (planar field f[V]) of the vertex at order position i. */
+static inline i64 para_axis(const Tables *t, Py_ssize_t i, const i64 *f, i64 q) {
+    const int32_t *abo = t->pidx + 3 * (Py_ssize_t)t->pptr[i];
+    if (q <= FAST_PARA) { /* the sum fits in 63 bits */
+        i64 sp = 0;
+        for (i64 j = 0; j < q; j++, abo += 3) sp += f[abo[0]] + f[abo[1]] - f[abo[2]];
+        return floor_div64(2 * sp + q, 2 * q);
+    }
+    i128 sp = 0;
+    for (i64 j = 0; j < q; j++, abo += 3) sp += (i128)f[abo[0]] + f[abo[1]] - f[abo[2]];
+    return floor_div(2 * sp + q, 2 * (i128)q);
+}
+
+/* predict_w (in _ckernel.c) for one axis: the prediction of weight w and the context bucket. */
+static inline i64 predict_axis(const Tables *t, Py_ssize_t i, const i64 *f, const int32_t *absr, int w,
+                               int *bucket) {
+    int32_t m0 = t->mptr[i], m1 = t->mptr[i + 1];
+    i64 c = m1 - m0, q = t->pptr[i + 1] - t->pptr[i];
+    int use_para = (w == 1 || w == 2) && q > 0;
+    int need_mean = w == 0 || w == 1 || (w == 2 && q == 0);
+    i64 sa = 0, sm = 0;
+    if (need_mean && c <= FAST_MEAN) {
+        for (int32_t j = m0; j < m1; j++) {
+            int32_t u = t->midx[j];
+            sa += absr[u], sm += f[u];
+        }
+    } else {
+        for (int32_t j = m0; j < m1; j++) sa += absr[t->midx[j]];
+    }
+    i64 pred = 0;
+    if (c == 0) {
+        *bucket = N_BUCKETS - 1;
+    } else {
+        i64 x = 4 * sa; /* bucket of floor(4 sa / c), as in predict_w */
+        int b = 0;
+        if (x >= c) {
+            int L = bitlen64((uint64_t)x) - bitlen64((uint64_t)c);
+            if ((c << L) > x) L--;
+            b = 1 + 2 * L + (L > 0 && x >= (c << L) + (c << (L - 1)));
+        }
+        *bucket = b > N_BUCKETS - 2 ? N_BUCKETS - 2 : b;
+        if (need_mean && c <= FAST_MEAN) {
+            pred = floor_div64(2 * sm + c, 2 * c);
+        } else if (need_mean) {
+            i128 wide = 0;
+            for (int32_t j = m0; j < m1; j++) wide += f[t->midx[j]];
+            pred = floor_div(2 * wide + c, 2 * (i128)c);
+        }
+    }
+    if (!use_para) return pred;
+    i64 pp = para_axis(t, i, f, q);
+    return w == 2 ? pp : (pred + pp + 1) >> 1; /* both terms below 2^53 */
+}
+
+typedef struct {
+    const Tables *t;
+    Py_ssize_t n;
+    i64 fine;
+    int w0, w1, axis;
+    const double *X; /* closed-loop encoder: targets [n][V][3] (fine-grid units) */
+    const i64 *yin;  /* grid-first encoder: the field [n][V][3] */
+    i64 *yout;       /* decoder and closed-loop encoder: decoded values [n][V][3] (this axis written) */
+    Enc *e;
+    Dec *d;
+    int err;
+} AxisJob;
+
+/* chunk_run (in _ckernel.c) for one axis, with its own coder. */
+static int axis_run(const AxisJob *jb) {
+    const Tables *t = jb->t;
+    Py_ssize_t V = t->V, n = jb->n;
+    const int a = jb->axis;
+    const i64 fine = jb->fine;
+    Enc *e = jb->e;
+    Dec *d = jb->d;
+    Models *m = (Models *)malloc(sizeof(Models));
+    int32_t *absr = (int32_t *)calloc((size_t)V + 1, sizeof(int32_t));
+    int8_t *prevr = (int8_t *)malloc((size_t)V + 1);
+    i64 *cur = (i64 *)calloc((size_t)V + 1, sizeof(i64));
+    i64 *prv = fine ? (i64 *)calloc((size_t)V + 1, sizeof(i64)) : NULL;
+    i64 *dx = fine ? (i64 *)calloc((size_t)V + 1, sizeof(i64)) : NULL;
+    int err = (!m || !absr || !prevr || !cur || (fine && (!prv || !dx))) ? ERR_OOM : ERR_NONE;
+    if (!err) {
+        models_init(m);
+        memset(prevr, 3 * 4, (size_t)V); /* previous class 3 (none), sign 0, as pc * 4 + sc */
+    }
+    const double inv_fine = fine ? 1.0 / (double)fine : 0.0; /* fine is a power of two: exact */
+    for (Py_ssize_t fr = 0; fr < n && !err; fr++) {
+        const Py_ssize_t off = fr * 3 * V + a;
+        int motion = fine && fr;
+        if (motion) { /* the frame just decoded becomes the previous one */
+            i64 *tmp = prv;
+            prv = cur, cur = tmp;
+        }
+        if (jb->yin) {
+            for (Py_ssize_t v = 0; v < V; v++) cur[v] = jb->yin[off + 3 * v];
+        } else {
+            memset(cur, 0, sizeof(i64) * (size_t)V); /* as version 3's zeroed output frame */
+        }
+        const i64 *field = motion ? dx : cur;
+        int w = fr == 0 ? jb->w0 : jb->w1;
+        for (Py_ssize_t i = 0; i < V && !err; i++) {
+            Py_ssize_t v = t->order[i];
+            int bucket;
+            i64 pred = predict_axis(t, i, field, absr, w, &bucket);
+            i64 base = motion ? prv[v] + pred : pred;
+            int pk = prevr[v];
+            i64 r;
+            if (e) {
+                if (fine) {
+                    double z = (jb->X[off + 3 * v] - (double)base) * inv_fine; /* == the division by fine */
+                    r = (z > -(double)R_MAX && z < (double)R_MAX) ? round_even(z) : R_MAX;
+                } else {
+                    r = cur[v] - base;
+                }
+                if (r >= R_MAX || r <= -R_MAX) {
+                    err = ERR_RANGE;
+                    break;
+                }
+                enc_value(e, m, a, bucket, pk >> 2, pk & 3, r);
+            } else {
+                r = dec_value(d, m, a, bucket, pk >> 2, pk & 3);
+                if (d->overrun) err = ERR_OVERRUN;
+            }
+            if (fine || d) {
+                i64 val = base + (fine ? fine : 1) * r;
+                if (val > VALUE_CAP || val < -VALUE_CAP) {
+                    err = e ? ERR_RANGE : ERR_VALUE;
+                    break;
+                }
+                cur[v] = val;
+                if (motion) dx[v] = val - prv[v];
+            }
+            absr[v] = sat_abs(r);
+            prevr[v] = (int8_t)(prev_class(r) * 4 + sign_class(r));
+        }
+        if (!err && jb->yout)
+            for (Py_ssize_t v = 0; v < V; v++) jb->yout[off + 3 * v] = cur[v];
+    }
+    free(m), free(absr), free(prevr), free(cur), free(prv), free(dx);
+    return err;
+}
+
+static void *axis_thread(void *p) {
+    AxisJob *jb = (AxisJob *)p;
+    jb->err = axis_run(jb);
+    return NULL;
+}
+
+/* Below this many values per axis a chunk is coded on the calling thread only. */
+#define AXIS_THREADS_MIN 16384
+
+/* The three axis jobs, on three threads (a thread that cannot be started
+ * runs its job here); the first error in axis order. Bytes do not depend on threads. */
+static int run_axes(AxisJob jobs[3], int threads) {
+    pthread_t th[3];
+    int started[3] = {0, 0, 0};
+    if (threads >= 2)
+        for (int a = 1; a < 3; a++) started[a] = pthread_create(&th[a], NULL, axis_thread, &jobs[a]) == 0;
+    for (int a = 0; a < 3; a++)
+        if (!started[a]) jobs[a].err = axis_run(&jobs[a]);
+    for (int a = 1; a < 3; a++)
+        if (started[a]) pthread_join(th[a], NULL);
+    for (int a = 0; a < 3; a++)
+        if (jobs[a].err) return jobs[a].err;
+    return ERR_NONE;
+}
+
+static inline void put_u32le(uint8_t *p, uint32_t v) {
+    p[0] = (uint8_t)v, p[1] = (uint8_t)(v >> 8), p[2] = (uint8_t)(v >> 16), p[3] = (uint8_t)(v >> 24);
+}
+
+static inline uint32_t get_u32le(const uint8_t *p) {
+    return (uint32_t)p[0] | (uint32_t)p[1] << 8 | (uint32_t)p[2] << 16 | (uint32_t)p[3] << 24;
+}
+
+/* Encode a chunk as three substreams; *out (malloc'd) = u32 len_x, u32 len_y, x, y, z. */
+static int split_encode(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, const void *src, i64 *yout,
+                        int threads, uint8_t **out, size_t *out_len) {
+    Enc e[3];
+    AxisJob jobs[3];
+    int err = ERR_NONE;
+    for (int a = 0; a < 3; a++) {
+        enc_init(&e[a]);
+        if (e[a].oom) err = ERR_OOM;
+        jobs[a] = (AxisJob){t, n, fine, w0, w1, a, fine ? (const double *)src : NULL, fine ? NULL : (const i64 *)src,
+                            fine ? yout : NULL, &e[a], NULL, 0};
+    }
+    if (!err && threads >= 2 && n * t->V >= AXIS_THREADS_MIN) {
+        err = run_axes(jobs, threads);
+    } else if (!err) { /* one thread: version 3's loop, the axes of a vertex together, three coders */
+        Enc *const es[3] = {&e[0], &e[1], &e[2]};
+        err = chunk_run(t, n, fine, w0, w1, fine ? (const double *)src : NULL, es, NULL, fine ? yout : (i64 *)src);
+    }
+    size_t total = 8;
+    for (int a = 0; a < 3 && !err; a++) {
+        enc_flush(&e[a]);
+        if (e[a].oom) err = ERR_OOM;
+        else if (e[a].len > UINT32_MAX) err = ERR_RANGE;
+        total += e[a].len;
+    }
+    *out = NULL;
+    if (!err && !(*out = (uint8_t *)malloc(total))) err = ERR_OOM;
+    if (!err) {
+        put_u32le(*out, (uint32_t)e[0].len), put_u32le(*out + 4, (uint32_t)e[1].len);
+        size_t pos = 8;
+        for (int a = 0; a < 3; a++) {
+            if (e[a].len) memcpy(*out + pos, e[a].buf, e[a].len);
+            pos += e[a].len;
+        }
+        *out_len = total;
+    }
+    for (int a = 0; a < 3; a++) free(e[a].buf);
+    return err;
+}
+
+/* Decode three substreams (the lengths checked against the buffer first) into y [n][V][3]. */
+static int split_decode(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, const uint8_t *buf, size_t len,
+                        i64 *y, int threads) {
+    if (len < 8) return ERR_OVERRUN;
+    uint64_t lx = get_u32le(buf), ly = get_u32le(buf + 4);
+    if (8 + lx + ly > (uint64_t)len) return ERR_OVERRUN;
+    size_t start[3] = {8, 8 + (size_t)lx, 8 + (size_t)(lx + ly)};
+    size_t size[3] = {(size_t)lx, (size_t)ly, len - 8 - (size_t)(lx + ly)};
+    Dec d[3];
+    AxisJob jobs[3];
+    for (int a = 0; a < 3; a++) {
+        dec_init(&d[a], buf + start[a], size[a]);
+        jobs[a] = (AxisJob){t, n, fine, w0, w1, a, NULL, NULL, y, NULL, &d[a], 0};
+    }
+    int err;
+    if (threads >= 2 && n * t->V >= AXIS_THREADS_MIN) {
+        err = run_axes(jobs, threads);
+    } else {
+        Dec *const ds[3] = {&d[0], &d[1], &d[2]};
+        err = chunk_run(t, n, fine, w0, w1, NULL, NULL, ds, y);
+    }
+    for (int a = 0; a < 3 && !err; a++) {
+        if (d[a].overrun) err = ERR_OVERRUN;
+        else if (d[a].pos != d[a].len) err = ERR_TRAILING;
+    }
+    return err;
+}
+#endif
