@@ -1,10 +1,11 @@
-"""Build of vcm's optional compiled kernel (everything else is in pyproject.toml).
+"""Build of vcm's optional compiled kernels (everything else is in pyproject.toml).
 
-The extension is plain C against the CPython API (no numpy headers). Flags are fixed so that
-the one generic build gives the same bits on every x86 / ARM machine: no ``-march``, no fused
-multiply-add contraction, no fast-math. ``optional=True``: a machine without a compiler
-installs vcm anyway and falls back to the pure-Python kernel (vcm/codec/kernels/reference.py)
-with a one-time warning.
+Two extensions, plain C against the CPython API (no numpy headers): ``_ckernel`` (the chunk
+coder of stream version 3) and ``_cconnect`` (the adaptive connectivity coding of the topology
+section, method 3). Flags are fixed so that the one generic build gives the same bits on every
+x86 / ARM machine: no ``-march``, no fused multiply-add contraction, no fast-math.
+``optional=True``: a machine without a compiler installs vcm anyway and falls back to the
+pure-Python references (vcm/codec/kernels/reference.py, vcm/codec/connectivity_adaptive.py).
 """
 
 import os
@@ -17,14 +18,22 @@ if sys.platform == "win32":
 else:
     _FLAGS = ["-O2", "-ffp-contract=off", "-fno-fast-math", "-std=c11"]
 
+_KERNELS = os.path.join("vcm", "codec", "kernels")
+
 setup(
     ext_modules=[
         Extension(
             "vcm.codec.kernels._ckernel",
-            sources=[os.path.join("vcm", "codec", "kernels", "_ckernel.c")],
-            depends=[os.path.join("vcm", "codec", "kernels", h) for h in ("rangecoder.h", "traversal.h")],
+            sources=[os.path.join(_KERNELS, "_ckernel.c")],
+            depends=[os.path.join(_KERNELS, h) for h in ("rangecoder.h", "traversal.h")],
             extra_compile_args=_FLAGS,
             optional=True,
-        )
+        ),
+        Extension(
+            "vcm.codec.kernels._cconnect",
+            sources=[os.path.join(_KERNELS, "_cconnect.c")],
+            extra_compile_args=_FLAGS,
+            optional=True,
+        ),
     ]
 )

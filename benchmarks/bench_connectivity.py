@@ -1,7 +1,7 @@
 """Topology-section size and speed per shared mesh, and a fuzz of the section reader.
 
 Table (``python benchmarks/bench_connectivity.py``): bits per cell of every topology-section
-coding (vcm.codec.topology_section: ``reference``, ``xz``, ``v2``; ``chosen`` is what streams
+coding (vcm.codec.topology_section: ``reference``, ``xz``, ``v2``, ``adaptive``; ``chosen`` is what streams
 carry), zstd -19 of the raw int32 cells (the zstd command line tool, when installed) and, as
 context only, DracoPy's whole-mesh size of frame 0 at quantisation 11 (positions included;
 Draco reorders vertices). "horse-gallop subdivided" is frame 0 of horse-gallop through
@@ -44,7 +44,7 @@ from vcm.codec import connectivity as cc
 from vcm.codec import connectivity_blocks as cb
 from vcm.codec import entropy
 from vcm.codec import topology_section as ts
-from vcm.codec.topology_section import decode_topology, encode_topology_methods
+from vcm.codec.topology_section import decode_topology, encode_topology, encode_topology_methods
 from vcm.errors import StreamError
 from vcm.formats.sequence_io import load_topology, read_mesh
 from vcm.formats.topology import CellKind, Topology
@@ -111,9 +111,9 @@ def draco11(topology: Topology, positions: np.ndarray | None) -> int | None:
 def table(large: int) -> None:
     print(f"# topology section, bits per cell; {datetime.date.today()} on {platform.node()}, "
           f"load {os.getloadavg()[0]:.1f}")
-    print("| mesh | kind | cells | v2 | reference | xz | chosen | zstd-19 raw | chosen / zstd | "
+    print("| mesh | kind | cells | v2 | reference | xz | adaptive | chosen | zstd-19 raw | chosen / zstd | "
           "Draco-11 frame (total) | encode s | decode s |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     meshes = load_meshes()
     if large:
         topo = meshes["elephant-poses"][0]
@@ -121,10 +121,10 @@ def table(large: int) -> None:
         cells = np.concatenate([topo.cells.astype(np.int64) + i * nv for i in range(large)])
         meshes[f"elephant x{large}"] = (Topology(nv * large, CellKind.TRIANGLE, cells), None)
     for name, (topo, pos) in meshes.items():
+        methods = encode_topology_methods(topo, every=not name.startswith("elephant x"))
         t0 = time.perf_counter()
-        methods = encode_topology_methods(topo)
+        chosen = encode_topology(topo)  # what streams carry: the codings that can win, timed
         t1 = time.perf_counter()
-        chosen = min(methods.values(), key=len)
         t2 = time.perf_counter()
         back = decode_topology(chosen, topo.n_vertices, topo.hash_bytes(), name)
         t3 = time.perf_counter()
@@ -135,11 +135,12 @@ def table(large: int) -> None:
         def bpc(n: int | None, cells: int = topo.n_cells) -> str:
             return "-" if n is None else f"{8 * n / cells:.2f}"
 
-        sizes = {k: (len(methods[k]) if k in methods else None) for k in ("v2", "reference", "xz")}
+        sizes = {k: (len(methods[k]) if k in methods else None) for k in ("v2", "reference", "xz", "adaptive")}
         ratio = "-" if z is None else f"{len(chosen) / z:.2f}"
         draco = "-" if dr is None else f"{bpc(dr)} ({dr} B)"
         print(f"| {name} | {topo.kind.value} | {topo.n_cells} | {bpc(sizes['v2'])} | {bpc(sizes['reference'])} "
-              f"| {bpc(sizes['xz'])} | {bpc(len(chosen))} | {bpc(z)} | {ratio} | {draco} "
+              f"| {bpc(sizes['xz'])} | {bpc(sizes['adaptive'])} | {bpc(len(chosen))} | {bpc(z)} | {ratio} "
+              f"| {draco} "
               f"| {t1 - t0:.2f} | {t3 - t2:.3f} |", flush=True)
 
 
@@ -302,7 +303,7 @@ def fuzz(inputs: int, seed: int = 0, time_limit: float = 5.0, real: bool = False
     if real:
         meshes = load_meshes(with_positions=False)
         topologies += [meshes[name][0] for name in REAL_SEEDS if name in meshes]
-    seeds = [(t, p) for t in topologies for p in encode_topology_methods(t).values()]
+    seeds = [(t, p) for t in topologies for p in encode_topology_methods(t, every=True).values()]
     tallies: dict[str, Tally] = {}
     use_alarm = hasattr(signal, "SIGALRM")
     if use_alarm:

@@ -31,7 +31,7 @@ def _grid_triangles(nx: int, ny: int) -> np.ndarray:
 
 
 def _round_trip(t: Topology) -> None:
-    for name, payload in encode_topology_methods(t).items():
+    for name, payload in encode_topology_methods(t, every=True).items():
         got = decode_topology(payload, t.n_vertices, t.hash_bytes(), name)
         assert got.kind is t.kind
         assert np.array_equal(got.cells, t.cells), name
@@ -94,14 +94,14 @@ def test_version_2_payloads_still_decode():
 
 def test_the_hash_is_checked():
     t = _meshes()["grid triangles"]
-    for payload in encode_topology_methods(t).values():
+    for payload in encode_topology_methods(t, every=True).values():
         with pytest.raises(StreamError, match="topology hash"):
             decode_topology(payload, t.n_vertices, bytes(32), "x")
 
 
 def test_every_truncation_is_refused():
     t = _meshes()["tetrahedra"]
-    for payload in encode_topology_methods(t).values():
+    for payload in encode_topology_methods(t, every=True).values():
         for cut in range(len(payload)):
             with pytest.raises(StreamError):
                 decode_topology(payload[:cut], t.n_vertices, t.hash_bytes(), "x")
@@ -109,7 +109,7 @@ def test_every_truncation_is_refused():
 
 def test_unknown_methods_layouts_and_kinds_are_refused():
     t = _meshes()["quads"]
-    ref = encode_topology_methods(t)["reference"]
+    ref = encode_topology_methods(t, every=True)["reference"]
     with pytest.raises(StreamError, match="unknown coding method 9"):
         decode_topology(ref[:1] + bytes([9]) + ref[2:], t.n_vertices, t.hash_bytes(), "x")
     with pytest.raises(StreamError, match="unknown connectivity layout 7"):
@@ -176,7 +176,7 @@ def test_fuzzed_sections_decode_exactly_or_are_refused():
 def test_shared_meshes_beat_the_old_coding_and_zstd(shared_data):
     bench = _bench()
     for name, (topo, _) in bench.load_meshes(with_positions=False).items():
-        methods = encode_topology_methods(topo)
+        methods = encode_topology_methods(topo, every=True)
         chosen = encode_topology(topo)
         back = decode_topology(chosen, topo.n_vertices, topo.hash_bytes(), name)
         assert np.array_equal(back.cells, topo.cells), name
@@ -210,5 +210,5 @@ def test_the_reference_coding_is_capped_on_both_sides(monkeypatch):
         decode_topology(head + struct.pack("<III", 30, n_cells, 3 * n_cells) + b"\0", 30, bytes(32), "x")
     t = _meshes()["grid triangles"]
     monkeypatch.setattr(ts, "MAX_REFERENCE_INDICES", t.cells.size - 1)
-    methods = encode_topology_methods(t)
-    assert "reference" not in methods and {"v2", "xz"} <= set(methods)
+    methods = encode_topology_methods(t, every=True)
+    assert "reference" not in methods and {"adaptive", "v2", "xz"} <= set(methods)

@@ -195,7 +195,9 @@ def _meshes() -> list[Topology]:
 @pytest.mark.parametrize("index", range(len(_meshes())))
 def test_the_spec_reader_decodes_every_coding(index):
     t = _meshes()[index]
-    for name, payload in encode_topology_methods(t).items():
+    for name, payload in encode_topology_methods(t, every=True).items():
+        if name == "adaptive":  # method 3 (range coded) is checked against its two implementations instead
+            continue
         kind, flat, sizes = read_section(payload)
         assert kind == t.kind.code, name
         assert np.array_equal(flat, t.cells.reshape(-1)), name
@@ -209,7 +211,7 @@ def test_both_layouts_meet_the_spec_reader():
         [[y * 60 + x, y * 60 + x + 1 + dy * 60, (y + 1) * 60 + x + (1 - dy)]
          for y in range(39) for x in range(59) for dy in (0, 1)]))
     for t in [*_meshes(), big]:
-        payload = encode_topology_methods(t)["reference"]
+        payload = encode_topology_methods(t, every=True)["reference"]
         if t.kind is not CellKind.POLYGON:  # the layout byte follows the 14-byte head
             layouts.add(payload[14])
         assert np.array_equal(read_section(payload)[1], t.cells.reshape(-1))

@@ -1,7 +1,11 @@
 """The topology section of a ``.vcm`` stream: the mesh's cells, so a stream decodes alone.
 
-Three codings, the writer keeps the smallest:
+Four codings, the writer keeps the smallest of those it tries:
 
+* **adaptive coding** (vcm.codec.connectivity_adaptive, compiled in vcm.codec.kernels._cconnect):
+  cells in file order, each corner one of a few candidates the mesh coded so far suggests (an
+  open edge to close, a vertex of the previous cells) or an escape, through an adaptive binary
+  range coder; the default, and the only one tried at size unless it does badly;
 * **reference coding** (vcm.codec.connectivity): cells in file order, each corner a shared
   facet of an earlier cell, a back reference or a new vertex; keeps cell order, corner
   rotation and vertex indices exactly;
@@ -20,14 +24,21 @@ layout: docs/format.md, "Topology section", and docs/format-topology.md.
 from __future__ import annotations
 
 import lzma
+import os
 import struct
 
 import numpy as np
 
+from vcm.codec import connectivity_adaptive
 from vcm.codec.connectivity import decode_connectivity, encode_connectivity
 from vcm.codec.entropy import ByteReader, decode_ints, encode_ints
 from vcm.errors import StreamError
 from vcm.formats.topology import CellKind, Topology
+
+try:
+    from vcm.codec.kernels import _cconnect
+except ImportError:  # no compiler when vcm was installed: the pure-Python reference codes it
+    _cconnect = None
 
 #: Most cell corners a section may declare (checked before decoding; docs/security.md).
 MAX_INDICES = 1 << 27
@@ -38,7 +49,23 @@ MAX_REFERENCE_INDICES = 1 << 24
 _N_CTX = 8
 #: High bit of the first payload byte: a coding newer than version 2's; a method byte follows.
 NEW_LAYOUT = 0x80
-METHOD_REFERENCE, METHOD_XZ = 1, 2
+METHOD_REFERENCE, METHOD_XZ, METHOD_ADAPTIVE = 1, 2, 3
+#: Most corners and vertices of an adaptive-coded section (its decoder holds 4 bytes per
+#: corner and 44 per vertex: about 0.8 GB at these caps).
+MAX_ADAPTIVE_INDICES = 1 << 24
+#: The other codings are tried where they can win: version 2 and xz on small meshes
+#: (at most _SMALL corners) and xz where the adaptive coding takes over _XZ_BITS bits per corner;
+#: the reference coding (numpy, 5-10x slower) where the adaptive one takes under
+#: _REFERENCE_BITS[kind] bits per corner (cells listed as a clean traversal: its copy symbols
+#: code a repeating pattern in almost nothing) and the mesh has at most _REFERENCE_LIMIT corners.
+_SMALL = 1 << 16
+#: Meshes of at most this many corners are not adaptive-coded: the section is a few hundred
+#: bytes whatever the coding, and these small streams stay byte-identical to vcm 0.3.0's.
+_ADAPTIVE_MIN = 256
+_XZ_BITS = 16.0
+_REFERENCE_BITS = {CellKind.TETRA: 4.0}
+_REFERENCE_BITS_DEFAULT = 1.0
+_REFERENCE_LIMIT = 1 << 22
 #: The xz fallback is tried in full up to this many corners; above it, on a prefix of
 #: _XZ_SAMPLE corners first (xz runs at a few MB/s).
 _XZ_FULL_LIMIT = 3 << 20
@@ -87,28 +114,65 @@ def _xz(raw: bytes) -> bytes:
     return lzma.compress(raw, format=lzma.FORMAT_XZ, check=lzma.CHECK_NONE, preset=6)
 
 
-def encode_topology_methods(topology: Topology) -> dict[str, bytes]:
-    """Every candidate payload by name (``reference``, ``xz``, ``v2``). On a mesh of more than
-    3 * 2**20 corners, xz is left out when a prefix shows it cannot win, and v2 when the
-    reference coding is under half the raw cells."""
+def compiled() -> bool:
+    """Whether the adaptive coding runs compiled (``_cconnect`` built, ``VCM_KERNELS`` not
+    ``python``); both paths give the same bytes."""
+    return _cconnect is not None and os.environ.get("VCM_KERNELS", "").lower() != "python"
+
+
+def _starts(topology: Topology) -> np.ndarray | None:
+    if topology.sizes is None:
+        return None
+    return np.concatenate([[0], np.cumsum(topology.sizes, dtype=np.int64)])
+
+
+def encode_adaptive(topology: Topology) -> bytes:
+    """The adaptive coding's range-coded body (compiled or the reference: same bytes)."""
+    flat = np.ascontiguousarray(topology.cells.reshape(-1), np.int32)
+    tetra = topology.kind is CellKind.TETRA
+    starts = _starts(topology)
+    if compiled():
+        k = topology.cells.shape[1] if starts is None else 0
+        return _cconnect.encode(flat, topology.n_vertices, k, starts, tetra)
+    if starts is None:
+        starts = np.arange(topology.n_cells + 1, dtype=np.int64) * topology.cells.shape[1]
+    return connectivity_adaptive.encode(flat, starts, topology.n_vertices, tetra)
+
+
+def _adaptive_fits(topology: Topology, every: bool) -> bool:
+    n = topology.cells.size
+    small = n <= _ADAPTIVE_MIN and not every
+    return not small and 0 < n <= MAX_ADAPTIVE_INDICES and topology.n_vertices <= MAX_ADAPTIVE_INDICES
+
+
+def encode_topology_methods(topology: Topology, every: bool = False) -> dict[str, bytes]:
+    """Candidate payloads by name (``adaptive``, ``reference``, ``xz``, ``v2``): those that can
+    win (module constants above), or with ``every`` all that apply."""
     head = bytes([NEW_LAYOUT | topology.kind.code])
     counts = _counts(topology) + _sizes_block(topology)
-    if topology.cells.size == 0:
+    n = topology.cells.size
+    if n == 0:
         return {"v2": encode_topology_v2(topology)}
     out = {}
-    if topology.cells.size <= MAX_REFERENCE_INDICES:
+    bits = 32.0  # per corner, of the adaptive coding
+    if _adaptive_fits(topology, every):
+        out["adaptive"] = head + bytes([METHOD_ADAPTIVE]) + counts + encode_adaptive(topology)
+        bits = 8 * len(out["adaptive"]) / n
+    limit = _REFERENCE_BITS.get(topology.kind, _REFERENCE_BITS_DEFAULT)
+    if n <= MAX_REFERENCE_INDICES and (every or (bits < limit and n <= _REFERENCE_LIMIT) or not out):
         out["reference"] = head + bytes([METHOD_REFERENCE]) + counts + encode_connectivity(topology)
-    raw = topology.cells.astype("<i4").tobytes()
-    large = len(raw) > 4 * _XZ_FULL_LIMIT
-    if not large or len(out.get("reference", raw)) > len(raw) // 2:
-        # version 2's coding wins only on small or unstructured meshes; skip its cost elsewhere
+    if every or n <= _SMALL:
         out["v2"] = encode_topology_v2(topology)
-    best = min(len(v) for v in out.values())
-    if large:
-        sample = len(_xz(raw[: 4 * _XZ_SAMPLE])) * (len(raw) / (4 * _XZ_SAMPLE))
-        if sample > 1.1 * best:
-            return out
-    out["xz"] = head + bytes([METHOD_XZ]) + counts + _xz(raw)
+    raw = topology.cells.astype("<i4").tobytes()
+    if every or n <= _SMALL or bits > _XZ_BITS:
+        best = min(len(v) for v in out.values()) if out else len(raw)
+        if not every and len(raw) > 4 * _XZ_FULL_LIMIT:
+            sample = len(_xz(raw[: 4 * _XZ_SAMPLE])) * (len(raw) / (4 * _XZ_SAMPLE))
+            if sample > 1.1 * best:
+                return out
+        out["xz"] = head + bytes([METHOD_XZ]) + counts + _xz(raw)
+    if not out:
+        out["v2"] = encode_topology_v2(topology)
     return out
 
 
@@ -166,6 +230,24 @@ def _decode_xz(r: ByteReader, n_idx: int, what: str) -> np.ndarray:
     return np.frombuffer(raw, "<i4").astype(np.int64)
 
 
+def _decode_adaptive(r: ByteReader, kind: CellKind, nv: int, n_idx: int, sizes, what: str) -> np.ndarray:
+    if n_idx > MAX_ADAPTIVE_INDICES or nv > MAX_ADAPTIVE_INDICES:
+        raise StreamError(f"{what}: topology section has too many corners for its coding (corrupt)")
+    data = bytes(r.take(r.remaining()))
+    tetra = kind is CellKind.TETRA
+    starts = None if sizes is None else np.concatenate([[0], np.cumsum(sizes.astype(np.int64))])
+    try:
+        if compiled():
+            flat = np.empty(n_idx, np.int32)
+            _cconnect.decode(data, flat, nv, 0 if starts is not None else kind.corners, starts, tetra)
+            return flat
+        if starts is None:
+            starts = np.arange(n_idx // kind.corners + 1, dtype=np.int64) * kind.corners
+        return connectivity_adaptive.decode(data, starts, nv, tetra)
+    except ValueError as e:
+        raise StreamError(f"{what}: topology section is corrupt ({e})") from None
+
+
 def decode_topology(payload: bytes, n_vertices: int, expected_hash: bytes, what: str) -> Topology:
     """Rebuild the topology from a section payload; raises :class:`StreamError` if damaged."""
     r = ByteReader(payload, what=f"{what}: topology section")
@@ -174,7 +256,7 @@ def decode_topology(payload: bytes, n_vertices: int, expected_hash: bytes, what:
     if tag & NEW_LAYOUT:
         kind = _kind(tag & ~NEW_LAYOUT, what)
         method = r.u8()
-        if method not in (METHOD_REFERENCE, METHOD_XZ):
+        if method not in (METHOD_REFERENCE, METHOD_XZ, METHOD_ADAPTIVE):
             raise StreamError(f"{what}: topology section has an unknown coding method {method}")
     else:
         kind = _kind(tag, what)
@@ -187,6 +269,8 @@ def decode_topology(payload: bytes, n_vertices: int, expected_hash: bytes, what:
         if n_idx > MAX_REFERENCE_INDICES:
             raise StreamError(f"{what}: topology section has too many corners for its coding (corrupt)")
         flat = decode_connectivity(r, kind, n_cells, n_idx, sizes, f"{what}: topology section")
+    elif method == METHOD_ADAPTIVE:
+        flat = _decode_adaptive(r, kind, nv, n_idx, sizes, what)
     else:
         flat = _decode_xz(r, n_idx, what)
     if r.remaining():

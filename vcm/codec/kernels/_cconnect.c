@@ -1,0 +1,750 @@
+/* Adaptive connectivity coding (topology section method 3) in C.
+ *
+ * The same coder as vcm/codec/connectivity_adaptive.py (the readable reference: same bytes,
+ * same decoded cells; docs/format-topology.md section 4): cells in file order, each corner's
+ * vertex either one of a short candidate list (open edges of the mesh coded so far, the
+ * previous cells' vertices) or an escape (a new vertex or a seen one as a difference or a
+ * distance back), all through an LZMA-style adaptive binary range coder.
+ *
+ * Untrusted input: every count comes checked from the caller and is checked again here;
+ * every index read from coded data (a distance back, a vertex) is range-checked before it is
+ * used; loops are bounded by the corner count (a decoder that reads past the end of its data
+ * sees zero bytes and the length check at the end refuses it). The GIL is released while
+ * coding. Allocations: O(V) for the per-vertex rings, O(N) for the output.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+#define RING 8
+#define MAX_CAND 12
+#define MAX_ANCHORS 4
+#define EXCL_TAIL 7
+#define CELL_SCAN 8
+#define MAX_VERTICES (1 << 24)
+#define MAX_CORNERS (1 << 24)
+
+enum { CLS_CLOSE, CLS_OPEN_AFTER, CLS_OPEN_BEFORE, CLS_NEAR_PREV, CLS_NEAR_FIRST, CLS_CELL1, CLS_CELL2, N_CLASSES };
+enum { F_OUT = 1, F_IN = 2 };
+enum { N_ROLES = 3 };
+enum { NEW_NEXT, NEW_MAX, NEW_ANCHOR, SEEN_REF, SEEN_ANCHOR, N_ESCAPES };
+
+#define PROB_BITS 12
+#define PROB_INIT (1 << (PROB_BITS - 1))
+#define MOVE 4
+#define TOP (1u << 24)
+#define INT_LEN 33
+#define INT_SIZE (INT_LEN + 4 * INT_LEN)
+#define P_CAND 0
+#define N_CAND (N_CLASSES * 4 * N_ROLES)
+#define P_ESC (P_CAND + N_CAND)
+#define N_ESC (2 * N_ROLES * 4)
+#define P_ANC (P_ESC + N_ESC)
+#define N_ANC (2 * N_ROLES * 4)
+#define P_INT (P_ANC + N_ANC)
+#define N_PROBS (P_INT + N_ESCAPES * N_ROLES * INT_SIZE)
+
+/* ------------------------------------------------------------------ range coder */
+typedef struct {
+    uint64_t low;
+    uint32_t range;
+    uint8_t cache;
+    uint64_t cache_size;
+    uint8_t *out;
+    size_t n, cap;
+    int oom;
+} Enc;
+
+static void enc_byte(Enc *e, uint8_t b) {
+    if (e->n == e->cap) {
+        size_t cap = e->cap ? 2 * e->cap : 4096;
+        uint8_t *p = (uint8_t *)realloc(e->out, cap);
+        if (!p) {
+            e->oom = 1;
+            return;
+        }
+        e->out = p;
+        e->cap = cap;
+    }
+    e->out[e->n++] = b;
+}
+
+static void shift_low(Enc *e) {
+    if ((uint32_t)e->low < 0xFF000000u || (e->low >> 32) != 0) {
+        uint8_t carry = (uint8_t)(e->low >> 32);
+        uint8_t temp = e->cache;
+        do {
+            enc_byte(e, (uint8_t)(temp + carry));
+            temp = 0xFF;
+        } while (--e->cache_size != 0);
+        e->cache = (uint8_t)((uint32_t)e->low >> 24);
+    }
+    e->cache_size++;
+    e->low = (uint64_t)(((uint32_t)e->low & 0x00FFFFFFu) << 8);
+}
+
+static void enc_bit(Enc *e, uint16_t *p, int bit) {
+    uint32_t bound = (e->range >> PROB_BITS) * (uint32_t)*p;
+    if (bit) {
+        e->low += bound;
+        e->range -= bound;
+        *p = (uint16_t)(*p - (*p >> MOVE));
+    } else {
+        e->range = bound;
+        *p = (uint16_t)(*p + (((1u << PROB_BITS) - *p) >> MOVE));
+    }
+    while (e->range < TOP) {
+        e->range <<= 8;
+        shift_low(e);
+    }
+}
+
+static void enc_direct(Enc *e, uint64_t value, int n) {
+    for (int k = n - 1; k >= 0; k--) {
+        e->range >>= 1;
+        if ((value >> k) & 1) e->low += e->range;
+        while (e->range < TOP) {
+            e->range <<= 8;
+            shift_low(e);
+        }
+    }
+}
+
+typedef struct {
+    const uint8_t *data;
+    size_t len, pos;
+    uint32_t range, code;
+} Dec;
+
+static uint8_t dec_byte(Dec *d) {
+    size_t p = d->pos;
+    if (d->pos <= d->len) d->pos++; /* past the end: zeros, refused at the end (pos != len) */
+    return p < d->len ? d->data[p] : 0;
+}
+
+static void dec_init(Dec *d, const uint8_t *data, size_t len) {
+    d->data = data;
+    d->len = len;
+    d->pos = 0;
+    d->range = 0xFFFFFFFFu;
+    d->code = 0;
+    for (int i = 0; i < 5; i++) d->code = (d->code << 8) | dec_byte(d);
+}
+
+static int dec_bit(Dec *d, uint16_t *p) {
+    uint32_t bound = (d->range >> PROB_BITS) * (uint32_t)*p;
+    int b;
+    if (d->code < bound) {
+        d->range = bound;
+        *p = (uint16_t)(*p + (((1u << PROB_BITS) - *p) >> MOVE));
+        b = 0;
+    } else {
+        d->code -= bound;
+        d->range -= bound;
+        *p = (uint16_t)(*p - (*p >> MOVE));
+        b = 1;
+    }
+    while (d->range < TOP) {
+        d->range <<= 8;
+        d->code = (d->code << 8) | dec_byte(d);
+    }
+    return b;
+}
+
+static uint64_t dec_direct(Dec *d, int n) {
+    uint64_t v = 0;
+    for (int i = 0; i < n; i++) {
+        d->range >>= 1;
+        int b = d->code >= d->range;
+        if (b) d->code -= d->range;
+        v = (v << 1) | (uint64_t)b;
+        while (d->range < TOP) {
+            d->range <<= 8;
+            d->code = (d->code << 8) | dec_byte(d);
+        }
+    }
+    return v;
+}
+
+static int bitlen(uint64_t x) {
+    int n = 0;
+    while (x) {
+        n++;
+        x >>= 1;
+    }
+    return n;
+}
+
+static void put_uint(Enc *e, uint16_t *probs, int ctx, uint64_t x) {
+    uint16_t *base = probs + P_INT + ctx * INT_SIZE;
+    uint64_t y = x + 1;
+    int nb = bitlen(y) - 1;
+    for (int i = 0; i < nb; i++) enc_bit(e, base + i, 1);
+    if (nb < INT_LEN - 1) enc_bit(e, base + nb, 0);
+    uint16_t *tree = base + INT_LEN + 4 * nb;
+    int node = 1;
+    int lo = nb - 2 > 0 ? nb - 2 : 0;
+    for (int k = nb - 1; k >= lo; k--) {
+        int b = (int)((y >> k) & 1);
+        enc_bit(e, tree + node, b);
+        node = 2 * node + b;
+    }
+    if (nb > 2) enc_direct(e, y & ((1ull << (nb - 2)) - 1), nb - 2);
+}
+
+static uint64_t get_uint(Dec *d, uint16_t *probs, int ctx) {
+    uint16_t *base = probs + P_INT + ctx * INT_SIZE;
+    int nb = 0;
+    while (nb < INT_LEN - 1 && dec_bit(d, base + nb)) nb++;
+    uint16_t *tree = base + INT_LEN + 4 * nb;
+    int node = 1;
+    uint64_t y = 1;
+    for (int i = 0; i < (nb < 2 ? nb : 2); i++) {
+        int b = dec_bit(d, tree + node);
+        node = 2 * node + b;
+        y = 2 * y + (uint64_t)b;
+    }
+    if (nb > 2) y = (y << (nb - 2)) | dec_direct(d, nb - 2);
+    return y - 1;
+}
+
+/* ------------------------------------------------------------------ cost estimates */
+static int ilog16(uint32_t x) {
+    int e = bitlen(x) - 1;
+    return 16 * e + (int)((((uint64_t)x - (1ull << e)) << 4) >> e);
+}
+
+static int bit_cost(uint16_t p, int b) {
+    return ilog16(1u << PROB_BITS) - ilog16(b ? (1u << PROB_BITS) - p : p);
+}
+
+static int64_t uint_cost(const uint16_t *probs, int ctx, uint64_t x) {
+    const uint16_t *base = probs + P_INT + ctx * INT_SIZE;
+    uint64_t y = x + 1;
+    int nb = bitlen(y) - 1;
+    int64_t c = 0;
+    for (int i = 0; i < nb; i++) c += bit_cost(base[i], 1);
+    if (nb < INT_LEN - 1) c += bit_cost(base[nb], 0);
+    const uint16_t *tree = base + INT_LEN + 4 * nb;
+    int node = 1;
+    int lo = nb - 2 > 0 ? nb - 2 : 0;
+    for (int k = nb - 1; k >= lo; k--) {
+        int b = (int)((y >> k) & 1);
+        c += bit_cost(tree[node], b);
+        node = 2 * node + b;
+    }
+    return c + 16 * (nb > 2 ? nb - 2 : 0);
+}
+
+static uint64_t zigzag(int64_t x) { return x >= 0 ? (uint64_t)(2 * x) : (uint64_t)(-2 * x - 1); }
+
+static int64_t unzigzag(uint64_t z) { return (z & 1) ? -(int64_t)((z + 1) >> 1) : (int64_t)(z >> 1); }
+
+/* ------------------------------------------------------------------ model state */
+typedef struct {
+    int32_t *nbr;     /* [V * RING] */
+    uint8_t *flg;     /* [V * RING] */
+    uint32_t *written; /* [V] */
+} Rings;
+
+static int rings_init(Rings *r, int64_t nv) {
+    r->nbr = (int32_t *)malloc((size_t)nv * RING * sizeof(int32_t));
+    r->flg = (uint8_t *)calloc((size_t)nv * RING, 1);
+    r->written = (uint32_t *)calloc((size_t)nv, sizeof(uint32_t));
+    return r->nbr && r->flg && r->written;
+}
+
+static void rings_free(Rings *r) {
+    free(r->nbr);
+    free(r->flg);
+    free(r->written);
+}
+
+static void ring_add(Rings *r, int32_t a, int32_t u, uint8_t flag) {
+    uint32_t w = r->written[a];
+    uint32_t cnt = w < RING ? w : RING;
+    int32_t *nb = r->nbr + (size_t)a * RING;
+    uint8_t *fl = r->flg + (size_t)a * RING;
+    for (uint32_t s = 0; s < cnt; s++)
+        if (nb[s] == u) {
+            fl[s] |= flag;
+            return;
+        }
+    nb[w % RING] = u;
+    fl[w % RING] = flag;
+    r->written[a] = w + 1;
+}
+
+/* ring entries of a, most recent first: slot of the t-th */
+static inline uint32_t ring_count(const Rings *r, int32_t a) { return r->written[a] < RING ? r->written[a] : RING; }
+static inline uint32_t ring_slot(const Rings *r, int32_t a, uint32_t t) {
+    return (uint32_t)(((uint64_t)r->written[a] + 2 * RING - 1 - t) % RING);
+}
+
+static uint8_t ring_flags(const Rings *r, int32_t a, int32_t u) {
+    uint32_t cnt = ring_count(r, a);
+    const int32_t *nb = r->nbr + (size_t)a * RING;
+    for (uint32_t s = 0; s < cnt; s++)
+        if (nb[s] == u) return r->flg[(size_t)a * RING + s];
+    return 0;
+}
+
+static void register_cell(Rings *r, const int32_t *cell, int64_t k, int tetra) {
+    if (tetra) {
+        for (int a = 0; a < 4; a++)
+            for (int b = a + 1; b < 4; b++)
+                if (cell[a] != cell[b]) {
+                    ring_add(r, cell[a], cell[b], F_OUT);
+                    ring_add(r, cell[b], cell[a], F_IN);
+                }
+        return;
+    }
+    int64_t n_pairs = k == 2 ? 1 : k;
+    for (int64_t q = 0; q < n_pairs; q++) {
+        int32_t a = cell[q], b = cell[(q + 1) % k];
+        if (a != b) {
+            ring_add(r, a, b, F_OUT);
+            ring_add(r, b, a, F_IN);
+        }
+    }
+}
+
+typedef struct {
+    int32_t v[MAX_CAND];
+    uint8_t cls[MAX_CAND];
+    int n;
+} Cand;
+
+/* excluded from a corner's candidates: the cell's first corner and its last EXCL_TAIL earlier ones */
+static int excluded(const int32_t *cur, int64_t q, int32_t u) {
+    if (q > 0 && cur[0] == u) return 1;
+    int64_t lo = q - EXCL_TAIL > 1 ? q - EXCL_TAIL : 1;
+    for (int64_t t = lo; t < q; t++)
+        if (cur[t] == u) return 1;
+    return 0;
+}
+
+static void push(Cand *c, const int32_t *cur, int64_t q, int32_t u, uint8_t cls) {
+    if (c->n >= MAX_CAND || excluded(cur, q, u)) return;
+    for (int t = 0; t < c->n; t++)
+        if (c->v[t] == u) return;
+    c->v[c->n] = u;
+    c->cls[c->n++] = cls;
+}
+
+static void candidates(Cand *c, const Rings *r, const int32_t *cur, int64_t q, int64_t k, int tetra,
+                       const int32_t *cell1, int64_t k1, const int32_t *cell2, int64_t k2) {
+    c->n = 0;
+    if (q) {
+        int32_t a = cur[q - 1], first = cur[0];
+        uint32_t na = ring_count(r, a), nf = ring_count(r, first);
+        const int32_t *nba = r->nbr + (size_t)a * RING, *nbf = r->nbr + (size_t)first * RING;
+        const uint8_t *fla = r->flg + (size_t)a * RING, *flf = r->flg + (size_t)first * RING;
+        if (tetra) {
+            if (q >= 2)
+                for (uint32_t t = 0; t < na; t++) {
+                    uint32_t s = ring_slot(r, a, t);
+                    if (ring_flags(r, first, nba[s])) push(c, cur, q, nba[s], CLS_CLOSE);
+                }
+        } else {
+            int last = q == k - 1;
+            if (last && q >= 2)
+                for (uint32_t t = 0; t < na; t++) {
+                    uint32_t s = ring_slot(r, a, t);
+                    uint8_t f = fla[s];
+                    if ((f & F_IN) && !(f & F_OUT) && (ring_flags(r, first, nba[s]) & (F_OUT | F_IN)) == F_OUT)
+                        push(c, cur, q, nba[s], CLS_CLOSE);
+                }
+            for (uint32_t t = 0; t < na; t++) {
+                uint32_t s = ring_slot(r, a, t);
+                if ((fla[s] & F_IN) && !(fla[s] & F_OUT)) push(c, cur, q, nba[s], CLS_OPEN_AFTER);
+            }
+            if (last && q >= 2)
+                for (uint32_t t = 0; t < nf; t++) {
+                    uint32_t s = ring_slot(r, first, t);
+                    if ((flf[s] & F_OUT) && !(flf[s] & F_IN)) push(c, cur, q, nbf[s], CLS_OPEN_BEFORE);
+                }
+        }
+        for (uint32_t t = 0; t < na; t++) push(c, cur, q, nba[ring_slot(r, a, t)], CLS_NEAR_PREV);
+        if (q >= 2)
+            for (uint32_t t = 0; t < nf; t++) push(c, cur, q, nbf[ring_slot(r, first, t)], CLS_NEAR_FIRST);
+    }
+    for (int64_t t = 0; t < k1 && t < CELL_SCAN; t++) push(c, cur, q, cell1[t], CLS_CELL1);
+    for (int64_t t = 0; t < k2 && t < CELL_SCAN; t++) push(c, cur, q, cell2[t], CLS_CELL2);
+}
+
+static int anchors(int64_t *out, const int32_t *cur, int64_t q, const int32_t *cell1, int64_t k1) {
+    int n = 0;
+    for (int64_t t = q - 1; t >= 0 && n < MAX_ANCHORS; t--) out[n++] = cur[t];
+    for (int64_t t = k1 - 1; t >= 0 && n < MAX_ANCHORS; t--) out[n++] = cell1[t];
+    if (!n) out[n++] = 0;
+    return n;
+}
+
+static inline int role_of(int64_t q, int64_t k) { return q == 0 ? 0 : (q == k - 1 ? 2 : 1); }
+static inline int cand_index(int cls, int t, int role) { return P_CAND + (cls * 4 + (t < 3 ? t : 3)) * N_ROLES + role; }
+
+/* the cells: fixed size k (start == NULL) or start[0..n_cells] */
+static inline int64_t cell_start(const int64_t *start, int64_t k, int64_t i) { return start ? start[i] : i * k; }
+
+/* cell i's start and size, and the two previous cells (NULL, 0 where there are none) */
+static void locate(const int32_t *flat, const int64_t *start, int64_t k, int64_t i, int64_t *base, int64_t *kc,
+                   const int32_t **cell1, int64_t *k1, const int32_t **cell2, int64_t *k2) {
+    *base = cell_start(start, k, i);
+    *kc = cell_start(start, k, i + 1) - *base;
+    *cell1 = *cell2 = NULL;
+    *k1 = *k2 = 0;
+    if (i >= 1) {
+        int64_t b1 = cell_start(start, k, i - 1);
+        *cell1 = flat + b1;
+        *k1 = *base - b1;
+    }
+    if (i >= 2) {
+        int64_t b2 = cell_start(start, k, i - 2);
+        *cell2 = flat + b2;
+        *k2 = cell_start(start, k, i - 1) - b2;
+    }
+}
+
+/* ------------------------------------------------------------------ encoder */
+typedef struct {
+    int sel_idx[MAX_ANCHORS + 2];
+    int sel_bit[MAX_ANCHORS + 2];
+    int n_sel;
+    int esc;
+    uint64_t x;
+} Option;
+
+static void anchor_sel(Option *o, int n, int t, int base) {
+    int m = t + 1 < n - 1 ? t + 1 : n - 1;
+    for (int s = 0; s < m; s++) {
+        o->sel_idx[o->n_sel] = base + s;
+        o->sel_bit[o->n_sel++] = s == t;
+    }
+}
+
+/* 0 ok, -1 out of memory, -2 invalid input */
+static int encode_cells(const int32_t *flat, int64_t n, const int64_t *start, int64_t n_cells, int64_t k,
+                        int64_t nv, int tetra, Enc *e) {
+    uint16_t *probs = (uint16_t *)malloc(N_PROBS * sizeof(uint16_t));
+    int32_t *last_seen = (int32_t *)malloc((size_t)nv * sizeof(int32_t));
+    Rings r;
+    int ok = rings_init(&r, nv);
+    int rc = 0;
+    if (!probs || !last_seen || !ok) {
+        rc = -1;
+        goto done;
+    }
+    for (int i = 0; i < N_PROBS; i++) probs[i] = PROB_INIT;
+    memset(last_seen, 0xFF, (size_t)nv * sizeof(int32_t));
+    for (int64_t p = 0; p < n; p++)
+        if (flat[p] < 0 || flat[p] >= nv) {
+            rc = -2;
+            goto done;
+        }
+    int64_t max_seen = -1, prev_new = -1;
+    Cand c;
+    Option opts[2 + MAX_ANCHORS];
+    int64_t anc[MAX_ANCHORS];
+    for (int64_t i = 0; i < n_cells; i++) {
+        int64_t base, kc, k1, k2;
+        const int32_t *cell1, *cell2;
+        locate(flat, start, k, i, &base, &kc, &cell1, &k1, &cell2, &k2);
+        const int32_t *cell = flat + base;
+        for (int64_t q = 0; q < kc; q++) {
+            int64_t pos = base + q;
+            int32_t v = cell[q];
+            int role = role_of(q, kc);
+            candidates(&c, &r, cell, q, kc, tetra, cell1, k1, cell2, k2);
+            int hit = -1;
+            for (int t = 0; t < c.n; t++) {
+                int is_it = c.v[t] == v;
+                enc_bit(e, probs + cand_index(c.cls[t], t, role), is_it);
+                if (is_it) {
+                    hit = t;
+                    break;
+                }
+            }
+            if (hit < 0) {
+                int esc = P_ESC + (role * 2 + (c.n ? 1 : 0)) * 4;
+                int na = anchors(anc, cell, q, cell1, k1);
+                int n_opt = 0;
+                if (last_seen[v] < 0) {
+                    int ab = P_ANC + role * 8;
+                    Option *o = &opts[n_opt++];
+                    o->esc = NEW_NEXT, o->x = zigzag(v - prev_new - 1), o->n_sel = 1;
+                    o->sel_idx[0] = esc + 1, o->sel_bit[0] = 0;
+                    o = &opts[n_opt++];
+                    o->esc = NEW_MAX, o->x = zigzag(v - max_seen - 1), o->n_sel = 2;
+                    o->sel_idx[0] = esc + 1, o->sel_bit[0] = 1, o->sel_idx[1] = esc + 2, o->sel_bit[1] = 0;
+                    for (int t = 0; t < na; t++) {
+                        o = &opts[n_opt++];
+                        o->esc = NEW_ANCHOR, o->x = zigzag(v - anc[t]), o->n_sel = 2;
+                        o->sel_idx[0] = esc + 1, o->sel_bit[0] = 1, o->sel_idx[1] = esc + 2, o->sel_bit[1] = 1;
+                        anchor_sel(o, na, t, ab);
+                    }
+                    enc_bit(e, probs + esc, 0);
+                    prev_new = v;
+                } else {
+                    int ab = P_ANC + role * 8 + 4;
+                    Option *o = &opts[n_opt++];
+                    o->esc = SEEN_REF, o->x = (uint64_t)(pos - last_seen[v] - 1), o->n_sel = 1;
+                    o->sel_idx[0] = esc + 3, o->sel_bit[0] = 0;
+                    for (int t = 0; t < na; t++) {
+                        o = &opts[n_opt++];
+                        o->esc = SEEN_ANCHOR, o->x = zigzag(v - anc[t]), o->n_sel = 1;
+                        o->sel_idx[0] = esc + 3, o->sel_bit[0] = 1;
+                        anchor_sel(o, na, t, ab);
+                    }
+                    enc_bit(e, probs + esc, 1);
+                }
+                int best = 0;
+                int64_t best_cost = 0;
+                for (int t = 0; t < n_opt; t++) {
+                    int64_t cost = uint_cost(probs, opts[t].esc * N_ROLES + role, opts[t].x);
+                    for (int s = 0; s < opts[t].n_sel; s++) cost += bit_cost(probs[opts[t].sel_idx[s]], opts[t].sel_bit[s]);
+                    if (t == 0 || cost < best_cost) best = t, best_cost = cost;
+                }
+                Option *o = &opts[best];
+                for (int s = 0; s < o->n_sel; s++) enc_bit(e, probs + o->sel_idx[s], o->sel_bit[s]);
+                put_uint(e, probs, o->esc * N_ROLES + role, o->x);
+            }
+            last_seen[v] = (int32_t)pos;
+            if (v > max_seen) max_seen = v;
+        }
+        register_cell(&r, cell, kc, tetra);
+    }
+    for (int t = 0; t < 5; t++) shift_low(e);
+    if (e->oom) rc = -1;
+done:
+    free(probs);
+    free(last_seen);
+    rings_free(&r);
+    return rc;
+}
+
+/* ------------------------------------------------------------------ decoder */
+static int read_anchor(Dec *d, uint16_t *probs, const int64_t *anc, int na, int base, int64_t *out) {
+    for (int t = 0; t < na - 1; t++)
+        if (dec_bit(d, probs + base + t)) {
+            *out = anc[t];
+            return 0;
+        }
+    *out = anc[na - 1];
+    return 0;
+}
+
+/* 0 ok, -1 out of memory, -2 corrupt (message in *err) */
+static int decode_cells(const uint8_t *data, size_t len, int32_t *flat, int64_t n, const int64_t *start,
+                        int64_t n_cells, int64_t k, int64_t nv, int tetra, const char **err) {
+    uint16_t *probs = (uint16_t *)malloc(N_PROBS * sizeof(uint16_t));
+    Rings r;
+    int ok = rings_init(&r, nv);
+    int rc = 0;
+    if (!probs || !ok) {
+        rc = -1;
+        goto done;
+    }
+    for (int i = 0; i < N_PROBS; i++) probs[i] = PROB_INIT;
+    Dec d;
+    dec_init(&d, data, len);
+    int64_t max_seen = -1, prev_new = -1;
+    Cand c;
+    int64_t anc[MAX_ANCHORS];
+    for (int64_t i = 0; i < n_cells; i++) {
+        int64_t base, kc, k1, k2;
+        const int32_t *cell1, *cell2;
+        locate(flat, start, k, i, &base, &kc, &cell1, &k1, &cell2, &k2);
+        int32_t *cell = flat + base;
+        for (int64_t q = 0; q < kc; q++) {
+            int64_t pos = base + q;
+            int role = role_of(q, kc);
+            candidates(&c, &r, cell, q, kc, tetra, cell1, k1, cell2, k2);
+            int64_t v = -1;
+            for (int t = 0; t < c.n; t++)
+                if (dec_bit(&d, probs + cand_index(c.cls[t], t, role))) {
+                    v = c.v[t];
+                    break;
+                }
+            if (v < 0) {
+                int esc = P_ESC + (role * 2 + (c.n ? 1 : 0)) * 4;
+                int na = anchors(anc, cell, q, cell1, k1);
+                int64_t a;
+                if (!dec_bit(&d, probs + esc)) {
+                    if (!dec_bit(&d, probs + esc + 1)) {
+                        v = prev_new + 1 + unzigzag(get_uint(&d, probs, NEW_NEXT * N_ROLES + role));
+                    } else if (!dec_bit(&d, probs + esc + 2)) {
+                        v = max_seen + 1 + unzigzag(get_uint(&d, probs, NEW_MAX * N_ROLES + role));
+                    } else {
+                        read_anchor(&d, probs, anc, na, P_ANC + role * 8, &a);
+                        v = a + unzigzag(get_uint(&d, probs, NEW_ANCHOR * N_ROLES + role));
+                    }
+                    prev_new = v;
+                } else if (!dec_bit(&d, probs + esc + 3)) {
+                    uint64_t dist = get_uint(&d, probs, SEEN_REF * N_ROLES + role);
+                    if (dist >= (uint64_t)pos) {
+                        *err = "adaptive connectivity refers before the first corner";
+                        rc = -2;
+                        goto done;
+                    }
+                    v = flat[pos - (int64_t)dist - 1];
+                } else {
+                    read_anchor(&d, probs, anc, na, P_ANC + role * 8 + 4, &a);
+                    v = a + unzigzag(get_uint(&d, probs, SEEN_ANCHOR * N_ROLES + role));
+                }
+                if (v < 0 || v >= nv) {
+                    *err = "adaptive connectivity has an out-of-range vertex";
+                    rc = -2;
+                    goto done;
+                }
+            }
+            cell[q] = (int32_t)v;
+            if (v > max_seen) max_seen = v;
+        }
+        register_cell(&r, cell, kc, tetra);
+        if (d.pos > d.len + 1) break; /* cannot happen: dec_byte stops counting one past the end */
+    }
+    if (d.pos != d.len) {
+        *err = "adaptive connectivity data has the wrong length";
+        rc = -2;
+    }
+done:
+    free(probs);
+    rings_free(&r);
+    return rc;
+}
+
+/* ------------------------------------------------------------------ Python glue */
+/* checks the layout: fixed k (start None) or start[0..n_cells] increasing from 0 to n */
+static int check_layout(Py_buffer *flat_or_null, int64_t n, int64_t k, Py_buffer *st, int64_t *n_cells,
+                        int64_t nv, int tetra) {
+    (void)flat_or_null;
+    if (n <= 0 || n > MAX_CORNERS || nv <= 0 || nv > MAX_VERTICES) {
+        PyErr_SetString(PyExc_ValueError, "corner or vertex count out of range");
+        return 0;
+    }
+    if (tetra && k != 4) {
+        PyErr_SetString(PyExc_ValueError, "tetrahedra need 4 corners");
+        return 0;
+    }
+    if (!st) {
+        if (k < 2 || n % k) {
+            PyErr_SetString(PyExc_ValueError, "corner count is not a multiple of the cell size");
+            return 0;
+        }
+        *n_cells = n / k;
+        return 1;
+    }
+    if (st->itemsize != 8 || st->len % 8 || st->len < 16) {
+        PyErr_SetString(PyExc_ValueError, "cell starts must be int64, at least two");
+        return 0;
+    }
+    const int64_t *s = (const int64_t *)st->buf;
+    int64_t m = st->len / 8 - 1;
+    if (s[0] != 0 || s[m] != n) {
+        PyErr_SetString(PyExc_ValueError, "cell starts do not span the corners");
+        return 0;
+    }
+    for (int64_t i = 0; i < m; i++)
+        if (s[i + 1] - s[i] < 1) {
+            PyErr_SetString(PyExc_ValueError, "cell starts are not increasing");
+            return 0;
+        }
+    *n_cells = m;
+    return 1;
+}
+
+static PyObject *py_encode(PyObject *self, PyObject *args) {
+    (void)self;
+    Py_buffer flat, st;
+    PyObject *start_obj;
+    long long nv, k;
+    int tetra;
+    if (!PyArg_ParseTuple(args, "y*LLOp", &flat, &nv, &k, &start_obj, &tetra)) return NULL;
+    int has_start = start_obj != Py_None;
+    if (has_start && PyObject_GetBuffer(start_obj, &st, PyBUF_CONTIG_RO) < 0) {
+        PyBuffer_Release(&flat);
+        return NULL;
+    }
+    PyObject *res = NULL;
+    int64_t n_cells = 0;
+    if (flat.itemsize != 4 || flat.len % 4) {
+        PyErr_SetString(PyExc_ValueError, "corners must be int32");
+        goto out;
+    }
+    if (!check_layout(&flat, flat.len / 4, k, has_start ? &st : NULL, &n_cells, nv, tetra)) goto out;
+    Enc e = {0, 0xFFFFFFFFu, 0, 1, NULL, 0, 0, 0};
+    int rc;
+    Py_BEGIN_ALLOW_THREADS
+    rc = encode_cells((const int32_t *)flat.buf, flat.len / 4, has_start ? (const int64_t *)st.buf : NULL, n_cells,
+                      k, nv, tetra, &e);
+    Py_END_ALLOW_THREADS
+    if (rc == -1)
+        PyErr_NoMemory();
+    else if (rc == -2)
+        PyErr_SetString(PyExc_ValueError, "vertex index out of range");
+    else
+        res = PyBytes_FromStringAndSize((const char *)e.out, (Py_ssize_t)e.n);
+    free(e.out);
+out:
+    if (has_start) PyBuffer_Release(&st);
+    PyBuffer_Release(&flat);
+    return res;
+}
+
+static PyObject *py_decode(PyObject *self, PyObject *args) {
+    (void)self;
+    Py_buffer data, out, st;
+    PyObject *start_obj;
+    long long nv, k;
+    int tetra;
+    if (!PyArg_ParseTuple(args, "y*w*LLOp", &data, &out, &nv, &k, &start_obj, &tetra)) return NULL;
+    int has_start = start_obj != Py_None;
+    if (has_start && PyObject_GetBuffer(start_obj, &st, PyBUF_CONTIG_RO) < 0) {
+        PyBuffer_Release(&data);
+        PyBuffer_Release(&out);
+        return NULL;
+    }
+    PyObject *res = NULL;
+    int64_t n_cells = 0;
+    if (out.itemsize != 4 || out.len % 4) {
+        PyErr_SetString(PyExc_ValueError, "output must be int32");
+        goto done;
+    }
+    if (!check_layout(NULL, out.len / 4, k, has_start ? &st : NULL, &n_cells, nv, tetra)) goto done;
+    const char *err = NULL;
+    int rc;
+    Py_BEGIN_ALLOW_THREADS
+    rc = decode_cells((const uint8_t *)data.buf, (size_t)data.len, (int32_t *)out.buf, out.len / 4,
+                      has_start ? (const int64_t *)st.buf : NULL, n_cells, k, nv, tetra, &err);
+    Py_END_ALLOW_THREADS
+    if (rc == -1)
+        PyErr_NoMemory();
+    else if (rc == -2)
+        PyErr_SetString(PyExc_ValueError, err);
+    else {
+        Py_INCREF(Py_None);
+        res = Py_None;
+    }
+done:
+    if (has_start) PyBuffer_Release(&st);
+    PyBuffer_Release(&data);
+    PyBuffer_Release(&out);
+    return res;
+}
+
+static PyMethodDef methods[] = {
+    {"encode", py_encode, METH_VARARGS,
+     "encode(corners_int32, n_vertices, k, starts_int64_or_None, tetra) -> bytes"},
+    {"decode", py_decode, METH_VARARGS,
+     "decode(data, out_int32, n_vertices, k, starts_int64_or_None, tetra): fills out; ValueError if corrupt"},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_cconnect",
+                                    "Adaptive connectivity coding (topology method 3), compiled.", -1, methods,
+                                    NULL, NULL, NULL, NULL};
+
+PyMODINIT_FUNC PyInit__cconnect(void) { return PyModule_Create(&module); }
