@@ -150,25 +150,12 @@ def network_error_percent(trainer, positions: np.ndarray) -> float:
     return error_percent(trainer.norm.inverse(y, g if trainer.norm.has_global_row else None), positions)
 
 
-def open_decoder_gate(model) -> None:
-    """Experiment: the decoder gate at 1 with the last decoder block's output weights at 0
-    (the network still starts at the linear path exactly, but its last layer gets gradients;
-    at gate 0 no convolution weight does)."""
-    import torch
-
-    last = model.decoder_blocks[-1]
-    with torch.no_grad():
-        last.conv.basis.zero_()
-        if last.conv.bias is not None:
-            last.conv.bias.zero_()
-        if getattr(last.res, "c", None) is not None:
-            last.res.c.zero_()
-        model.gate_dec.fill_(1.0)
-
-
-def run_curves(data: str, budget: float, seed: int, png: str | None, open_gate: bool = False) -> dict:
+def run_curves(data: str, budget: float, seed: int, png: str | None, open_gate: bool = False,
+               target: str = "in_sample") -> dict:
     """Learning curves of the gated correction against its linear start: per epoch the error on
-    the training frames, the validation block and the unseen last 20 %."""
+    the training frames, the validation block and the unseen last 20 %. ``open_gate``: the
+    decoder gate starts at 1 with a zeroed last layer; ``target``: what the correction is
+    trained against (``TrainSettings.correction_target``)."""
     import torch
 
     torch.set_num_threads(1)
@@ -179,9 +166,8 @@ def run_curves(data: str, budget: float, seed: int, png: str | None, open_gate: 
     p, topo = load_data(data)
     n = int(0.8 * len(p))
     tr, te = np.arange(n), np.arange(n, len(p))
-    trainer = Trainer(p[tr], topo, ModelConfig(), seed=seed)
-    if open_gate:
-        open_decoder_gate(trainer.model)
+    trainer = Trainer(p[tr], topo, ModelConfig(), seed=seed, open_gate=open_gate,
+                      correction_target=target)
     sub = tr[:: max(1, len(tr) // 40)]  # training-frame error on at most ~40 frames
     rows = [(0, network_error_percent(trainer, p[sub]), trainer.percent(trainer.evaluate()),
              network_error_percent(trainer, p[te]))]
@@ -196,7 +182,8 @@ def run_curves(data: str, budget: float, seed: int, png: str | None, open_gate: 
     k = trainer.hierarchy.vertex_counts[-1] * trainer.config.latent_channels + GLOBAL_VALUES[
         trainer.config.normalisation]
     best = min(rows[1:], key=lambda r: r[2]) if len(rows) > 1 else rows[0]
-    out = {"data": data, "budget_s": budget, "open_gate": open_gate, "wall_s": round(wall, 1),
+    out = {"data": data, "budget_s": budget, "open_gate": open_gate, "target": target,
+           "load_average": os.getloadavg()[0], "wall_s": round(wall, 1),
            "epochs": trainer.epoch,
            "normalisation": trainer.config.normalisation,
            "linear_start_val_errors_percent": {s: trainer.percent(e) for s, e in
@@ -224,10 +211,134 @@ def run_curves(data: str, budget: float, seed: int, png: str | None, open_gate: 
         ax.set_xlabel("epoch")
         ax.set_ylabel("mean error, % of bbox diagonal")
         ax.set_title(f"{data}: {trainer.config.normalisation} start, {budget:.0f} s, kept epoch "
-                     f"{trainer.best_epoch}" + (", gate open" if open_gate else ""), fontsize=9)
+                     f"{trainer.best_epoch}" + (", gate open" if open_gate else "")
+                     + (", out-of-fold target" if target == "out_of_fold" else ""), fontsize=9)
         ax.legend(fontsize=7)
         fig.tight_layout()
         fig.savefig(png, dpi=110)
+    return out
+
+
+def _region_transforms(a: np.ndarray, template: np.ndarray, owner: np.ndarray, n_regions: int
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Per frame and region the best rigid map of the template's region onto ``a [T, V, 3]``
+    (row vectors: ``a ~ template @ rot + shift``): ``rot [T, R, 3, 3]``, ``shift [T, R, 3]``."""
+    t = len(a)
+    rot, shift = np.zeros((t, n_regions, 3, 3)), np.zeros((t, n_regions, 3))
+    for r in range(n_regions):
+        sel = owner == r
+        ts = template[sel] - template[sel].mean(0)
+        q = a[:, sel]
+        qc = q.mean(1)
+        u, _, vt = np.linalg.svd(np.einsum("vi,tvj->tij", ts, q - qc[:, None]))
+        d = np.sign(np.linalg.det(u @ vt))
+        u[:, :, 2] *= d[:, None]
+        rot[:, r] = u @ vt
+        shift[:, r] = qc - template[sel].mean(0) @ rot[:, r]
+    return rot, shift
+
+
+def run_study(data: str, folds: int = 6) -> dict:
+    """Numpy study (no training): can anything at equal latent values beat the linear start on
+    the unseen last 20 %? The start (aligned PCA-K of the trainer's training frames) against
+    (a) a correction that reads only the code, fitted to out-of-fold residuals (what the start
+    leaves on frames it did not see): linear ridge and RBF kernel ridge, the regression a small
+    network can at best approach with ~100 samples; (b) latent values of the correction's own
+    at equal total: regional PCA (one PCA per latent region, components by energy) and
+    piecewise-rigid regions (6 values per region: rotation, shift, blended per vertex, plus a
+    PCA of the unskinned offsets with the remaining values). % of the bbox diagonal; val =
+    the trainer's validation block."""
+    from vcm.models.config import ModelConfig
+    from vcm.models.normalisation import Normalisation
+    from vcm.models.out_of_fold import out_of_fold_reconstruction
+    from vcm.models.regions import latent_regions
+    from vcm.models.training import build_model_hierarchy
+
+    p64, topo = load_data(data)
+    p = p64.astype(np.float64)
+    t_all, v = p.shape[:2]
+    n = int(0.8 * t_all)
+    n_val = int(round(0.1 * n))
+    tri, vai, te = np.arange(n - n_val), np.arange(n - n_val, n), np.arange(n, t_all)
+    hier = build_model_hierarchy(topo, ModelConfig(), p64[0])
+    k = hier.vertex_counts[-1] * 9
+    norm = Normalisation.fit(p[tri], "rigid")
+    x, g = norm.forward(p, 9)
+    flat = x.reshape(t_all, -1).astype(np.float64)
+
+    def err(rec: np.ndarray, idx: np.ndarray) -> float:
+        return error_percent(norm.inverse(rec.reshape(len(idx), v, 3), g[idx]), p[idx])
+
+    def fit_pca(rows: np.ndarray, comps: int) -> tuple[np.ndarray, np.ndarray]:
+        mu = rows.mean(0)
+        return mu, np.linalg.svd(rows - mu, full_matrices=False)[2][:comps]
+
+    mu, basis = fit_pca(flat[tri], k)
+
+    def start(rows: np.ndarray) -> np.ndarray:
+        return ((rows - mu) @ basis.T) @ basis + mu
+
+    out: dict = {"data": data, "latent_values": k + 6, "rows": {}}
+    rows = out["rows"]
+
+    def add(name: str, fn) -> None:
+        rows[name] = {"val": err(fn(flat[vai]), vai), "unseen": err(fn(flat[te]), te)}
+
+    add("linear start (aligned PCA)", start)
+    oof = out_of_fold_reconstruction(x[tri], k, folds).reshape(len(tri), -1).astype(np.float64)
+    z_oof, r_oof = (oof - mu) @ basis.T, flat[tri] - oof
+    rms = lambda a: float(np.sqrt((a ** 2).mean()))  # noqa: E731
+    out["residual_rms"] = {"in_sample": rms(flat[tri] - start(flat[tri])), "out_of_fold": rms(r_oof),
+                           "unseen": rms(flat[te] - start(flat[te]))}
+    zs = z_oof.std(0) + 1e-12
+    zn = z_oof / zs
+    for lam in (0.01, 1.0):
+        a = np.linalg.solve(zn.T @ zn + lam * len(zn) * np.eye(k), zn.T @ r_oof)
+        add(f"out-of-fold ridge on the code, lambda {lam}",
+            lambda y, a=a: start(y) + (((y - mu) @ basis.T) / zs) @ a)
+    sq = lambda a, b: ((a[:, None, :] - b[None]) ** 2).sum(-1)  # noqa: E731
+    med = float(np.median(sq(zn, zn)))
+    for gam, lam in ((0.25, 0.01), (1.0, 0.01), (1.0, 1.0)):
+        alpha = np.linalg.solve(np.exp(-sq(zn, zn) / (gam * med)) + lam * np.eye(len(zn)), r_oof)
+        add(f"out-of-fold RBF kernel ridge, width {gam}, lambda {lam}",
+            lambda y, alpha=alpha, gam=gam: start(y) + np.exp(
+                -sq(((y - mu) @ basis.T) / zs, zn) / (gam * med)) @ alpha)
+    owner, hops, radius = latent_regions(v, topo.edges(), hier.latent_vertices)
+    owner = np.where(owner < 0, 0, owner)
+    n_reg = len(hier.latent_vertices)
+    hard = np.zeros((n_reg, v))
+    hard[owner, np.arange(v)] = 1
+    w3 = np.repeat(hard, 3, axis=1)
+    comps, energy = [], []
+    for r in range(n_reg):
+        _, sv, vt = np.linalg.svd((flat[tri] - mu) * w3[r], full_matrices=False)
+        comps.append(vt)
+        energy += [(e, r, j) for j, e in enumerate(sv ** 2)]
+    regional = np.stack([comps[r][j] for _, r, j in sorted(energy, reverse=True)[:k]])
+    solve = np.linalg.solve(regional @ regional.T + 1e-9 * np.eye(k), regional)
+    add(f"regional PCA ({n_reg} regions, same values)", lambda y: ((y - mu) @ solve.T) @ regional + mu)
+    if 6 * n_reg < k:
+        tmpl = norm.template
+        aligned = x.astype(np.float64) * norm.scale + tmpl
+        rot, shift = _region_transforms(aligned, tmpl, owner, n_reg)
+        h = np.where(np.isfinite(hops), hops, 1e9).astype(np.float64)
+        w = np.exp(-h / (0.5 * max(float(radius.mean()), 1.0)))
+        w[owner, np.arange(v)] = np.maximum(w[owner, np.arange(v)], 1e-12)
+        w /= w.sum(0, keepdims=True)
+        m = np.einsum("rv,trij->tvij", w, rot)
+        tau = np.einsum("rv,tri->tvi", w, shift)
+        u = (np.einsum("tvi,tvij->tvj", aligned - tau, np.linalg.inv(m)) - tmpl).reshape(t_all, -1)
+        mu2, b2 = fit_pca(u[tri], k - 6 * n_reg)
+
+        def skin(idx: np.ndarray) -> np.ndarray:
+            uh = (((u[idx] - mu2) @ b2.T) @ b2 + mu2).reshape(len(idx), v, 3)
+            return ((np.einsum("tvi,tvij->tvj", tmpl + uh, m[idx]) + tau[idx]) - tmpl) / norm.scale
+
+        rows[f"piecewise-rigid regions ({n_reg} x 6 values + PCA-{k - 6 * n_reg})"] = {
+            "val": err(skin(vai), vai), "unseen": err(skin(te), te)}
+    base = rows["linear start (aligned PCA)"]["unseen"]
+    for r in rows.values():
+        r["gain_percent"] = 100 * (1 - r["unseen"] / base)
     return out
 
 
@@ -328,15 +439,32 @@ def main() -> None:
                          "(bytes, mean and max unseen error); one run of --time-budget")
     ap.add_argument("--open-gate", action="store_true",
                     help="with --curves: start the decoder gate at 1 with a zeroed last layer")
+    ap.add_argument("--target", choices=("in-sample", "out-of-fold"), default="in-sample",
+                    help="with --curves: what the correction is trained against (out-of-fold: "
+                         "the start's residual on frames it was fitted without)")
     ap.add_argument("--basis-steps", default="", metavar="B,B,..",
                     help="with --compact: also the compact model at these basis steps")
+    ap.add_argument("--study", action="store_true",
+                    help="numpy study on --data (comma-separated sets): out-of-fold residuals and "
+                         "latent values of the correction's own vs the linear start; no training")
     args = ap.parse_args()
+    if args.study:
+        for data in args.data.split(","):
+            r = run_study(data)
+            print("RESULT " + json.dumps(r), flush=True)
+            print(f"\n{data} ({r['latent_values']} latent values; residual rms in-sample / out-of-fold"
+                  f" / unseen: " + " / ".join(f"{v:.3g}" for v in r["residual_rms"].values()) + ")")
+            print("| variant | val % | unseen % | gain vs start |\n|---|---|---|---|")
+            for name, row in r["rows"].items():
+                print(f"| {name} | {row['val']:.4f} | {row['unseen']:.4f} | {row['gain_percent']:+.1f} % |")
+        return
     if args.compact:
         steps = tuple(float(v) for v in args.basis_steps.split(",") if v)
         print("RESULT " + json.dumps(run_compact(args.data, args.time_budget or 120.0, args.seed, steps)))
         return
     if args.curves:
-        r = run_curves(args.data, args.time_budget or 120.0, args.seed, args.curves, args.open_gate)
+        r = run_curves(args.data, args.time_budget or 120.0, args.seed, args.curves, args.open_gate,
+                       args.target.replace("-", "_"))
         print("RESULT " + json.dumps({k: v for k, v in r.items() if k != "curve"}))
         if args.json:
             with open(args.json, "w") as f:

@@ -81,6 +81,21 @@ class MeshAutoencoder(nn.Module):
         return (self.linear_path and float(self.gate_enc.detach()) == 0.0
                 and float(self.gate_dec.detach()) == 0.0)
 
+    def open_decoder_gate(self) -> None:
+        """Start the decoder gate at 1 with the last decoder block's output weights at 0: the
+        model still starts exactly at its linear path, but the last layer gets gradients from
+        the first step (at gate 0 no convolution weight does)."""
+        if not self.linear_path:
+            raise ValueError("open_decoder_gate needs the linear path")
+        last = self.decoder_blocks[-1]
+        with torch.no_grad():
+            last.conv.basis.zero_()
+            if last.conv.bias is not None:
+                last.conv.bias.zero_()
+            if getattr(last.res, "c", None) is not None:
+                last.res.c.zero_()
+            self.gate_dec.fill_(1.0)
+
     def set_linear_path(self, frames: np.ndarray) -> None:
         """Fix the linear path to the PCA of ``frames`` (normalised offsets ``[T, V, 3]``): as
         many components as latent values (rows of zeros where there are fewer frames)."""
@@ -107,8 +122,10 @@ class MeshAutoencoder(nn.Module):
         """Effective parameter count (masked padding excluded)."""
         return sum(b.n_parameters() for b in [*self.encoder_blocks, *self.decoder_blocks])
 
-    def encode(self, x: torch.Tensor) -> torch.Tensor:
-        """``[B, V, 3] -> [B, L_v, C]``."""
+    def encode(self, x: torch.Tensor, linear_input: torch.Tensor | None = None) -> torch.Tensor:
+        """``[B, V, 3] -> [B, L_v, C]``. ``linear_input`` (training only): what the linear path
+        projects instead of ``x`` (the out-of-fold reconstruction of ``x``, so that the code is
+        the one the start gives a frame it did not see; :mod:`vcm.models.out_of_fold`)."""
         if self.linear_only:
             b = x.shape[0]
             flat = x.reshape(b, self.n_vertices * 3) + self.lin_neg_mean
@@ -121,7 +138,8 @@ class MeshAutoencoder(nn.Module):
             # Reshapes keep the batch axis from the input so the exported graph's other axes stay
             # static (the bundle checks its signature).
             b = x.shape[0]
-            flat = x.reshape(b, self.n_vertices * 3) + self.lin_neg_mean
+            src = x if linear_input is None else linear_input
+            flat = src.reshape(b, self.n_vertices * 3) + self.lin_neg_mean
             z = (flat @ self.lin_proj).reshape(b, self.n_latent, self.latent_channels) + self.gate_enc * z
         return z
 

@@ -6,7 +6,10 @@ from __future__ import annotations
 from dataclasses import dataclass, fields, replace
 from typing import Any
 
-__all__ = ["DEFAULT_LR", "PAPER_LR", "VAL_SPLITS", "TrainSettings"]
+__all__ = ["CORRECTION_TARGETS", "DEFAULT_LR", "PAPER_LR", "VAL_SPLITS", "TrainSettings"]
+
+#: What the correction is trained against (see :mod:`vcm.models.out_of_fold`, which is numpy).
+CORRECTION_TARGETS = ("in_sample", "out_of_fold")
 
 #: Validation-frame choices (see :class:`~vcm.models.training.Trainer`).
 VAL_SPLITS = ("block", "random")
@@ -36,6 +39,13 @@ class TrainSettings:
         float16: store the exported weights as float16.
         patience: plateau patience in epochs (checked in the second half of the run).
         min_delta: relative validation improvement that resets the patience.
+        correction_target: what the gated correction of the linear path is trained against:
+            ``"in_sample"`` (default: the training frames, which the start nearly reproduces)
+            or ``"out_of_fold"`` (each training frame coded by a start fitted without its
+            fold: the residual the start leaves on unseen frames; :mod:`vcm.models.out_of_fold`).
+        folds: contiguous folds of the training frames for ``"out_of_fold"``.
+        open_gate: start the decoder gate at 1 with the last decoder layer at 0 (the model
+            still starts at the linear path; the last layer learns from the first step).
     """
 
     val_fraction: float = 0.1
@@ -52,12 +62,20 @@ class TrainSettings:
     float16: bool = False
     patience: int = 30
     min_delta: float = 0.005
+    correction_target: str = "in_sample"
+    folds: int = 5
+    open_gate: bool = False
 
     def __post_init__(self) -> None:
         if self.val_split not in VAL_SPLITS:
             raise ValueError(f"val_split must be one of {VAL_SPLITS}, got {self.val_split!r}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+        if self.correction_target not in CORRECTION_TARGETS:
+            raise ValueError(f"correction_target must be one of {CORRECTION_TARGETS}, "
+                             f"got {self.correction_target!r}")
+        if self.folds < 2:
+            raise ValueError(f"folds must be >= 2, got {self.folds}")
         if self.batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
 

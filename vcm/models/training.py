@@ -38,6 +38,7 @@ from vcm.models.graph_sampling import (
 )
 from vcm.models.linear_start import choose_normalisation
 from vcm.models.normalisation import GLOBAL_VALUES, Normalisation
+from vcm.models.out_of_fold import out_of_fold_reconstruction
 from vcm.models.settings import DEFAULT_LR, PAPER_LR, VAL_SPLITS, TrainSettings
 
 __all__ = ["DEFAULT_LR", "PAPER_LR", "VAL_SPLITS", "Trainer", "TrainSettings", "train"]
@@ -239,6 +240,17 @@ class Trainer:
             # 2026-12-16 no correction could beat it there: "best epoch 0" everywhere).
             # Trainer.bundle refits it on every frame when the correction is not kept.
             self.model.set_linear_path(x[self.train_idx])
+            if st.open_gate:
+                self.model.open_decoder_gate()
+        self.correction_target = st.correction_target
+        #: What the linear path projects in training (``None``: the frames themselves): the
+        #: out-of-fold reconstructions, so the decoder sees the codes the start gives new poses.
+        self._lin_in: torch.Tensor | None = None
+        if self.config.uses_linear_path() and st.correction_target == "out_of_fold":
+            oof = x.copy()
+            oof[self.train_idx] = out_of_fold_reconstruction(
+                x[self.train_idx], int(self.model.lin_basis.shape[0]), st.folds)
+            self._lin_in = torch.from_numpy(oof).to(self.device)
         self._x_numpy = x
         self.opt = torch.optim.Adam(self.model.parameters(), lr=self.lr)
         self.x = torch.from_numpy(x).to(self.device)
@@ -280,8 +292,8 @@ class Trainer:
         return 100.0 * err / self.diag if self.diag > 0 else math.nan
 
     # ------------------------------------------------------------------ training
-    def _loss(self, xb: torch.Tensor) -> torch.Tensor:
-        pred = self.model(xb)
+    def _loss(self, xb: torch.Tensor, lin_in: torch.Tensor | None = None) -> torch.Tensor:
+        pred = self.model(xb) if lin_in is None else self.model.decode(self.model.encode(xb, lin_in))
         loss = (pred - xb).abs().mean()
         if self.laplacian_weight > 0:
             e, deg = self._lap
@@ -289,9 +301,11 @@ class Trainer:
                 laplacian(pred, e, deg) - laplacian(xb, e, deg)).abs().mean()
         return loss
 
-    def _augment(self, xb: torch.Tensor) -> torch.Tensor:
+    def _augment(self, xb: torch.Tensor, lin_in: torch.Tensor | None = None
+                 ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Mixup of a batch (and of its out-of-fold inputs, with the same blends)."""
         if self.mixup <= 0:
-            return xb
+            return xb, lin_in
         n = xb.shape[0]
         g = self._gen
         pick = torch.rand(n, generator=g) < self.mixup
@@ -299,8 +313,12 @@ class Trainer:
                                                                  generator=g)]
         lo, hi = -MIXUP_EXTRAPOLATION, 1 + MIXUP_EXTRAPOLATION
         lam = (lo + (hi - lo) * torch.rand(n, generator=g)).to(xb)[:, None, None]
-        mixed = lam * xb + (1 - lam) * self.x[partner.to(self.device)]
-        return torch.where(pick.to(self.device)[:, None, None], mixed, xb)
+        partner = partner.to(self.device)
+        pick = pick.to(self.device)[:, None, None]
+        mixed = torch.where(pick, lam * xb + (1 - lam) * self.x[partner], xb)
+        if lin_in is not None:
+            lin_in = torch.where(pick, lam * lin_in + (1 - lam) * self._lin_in[partner], lin_in)
+        return mixed, lin_in
 
     def fit(self, epochs: int | None = None, time_budget: float | None = None, *,
             progress: bool = True, checkpoint: str | os.PathLike[str] | None = None,
@@ -348,8 +366,10 @@ class Trainer:
                     for grp in self.opt.param_groups:
                         grp["lr"] = lr
                     sel = self.train_idx[order[b * self.batch_size:(b + 1) * self.batch_size]]
-                    xb = self._augment(self.x[torch.as_tensor(sel, device=self.device)])
-                    loss = self._loss(xb)
+                    sel_t = torch.as_tensor(sel, device=self.device)
+                    xb, lin_in = self._augment(
+                        self.x[sel_t], None if self._lin_in is None else self._lin_in[sel_t])
+                    loss = self._loss(xb, lin_in)
                     self.opt.zero_grad(set_to_none=True)
                     loss.backward()
                     self.opt.step()
@@ -402,7 +422,9 @@ class Trainer:
             "config": self.config.to_dict(), "seed": self.seed, "schedule": self.schedule,
             "lr": self.lr, "batch_size": self.batch_size,
             "laplacian_weight": self.laplacian_weight, "mixup": self.mixup,
-            "val_split": self.val_split, "val_idx": self.val_idx, "train_idx": self.train_idx,
+            "val_split": self.val_split, "correction_target": self.correction_target,
+            "folds": int(self.settings.folds), "open_gate": bool(self.settings.open_gate),
+            "val_idx": self.val_idx, "train_idx": self.train_idx,
             "model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
             "epoch": self.epoch, "step": self.step, "elapsed": self.elapsed,
             "best_val": self.best_val, "best_epoch": self.best_epoch,
@@ -430,7 +452,10 @@ class Trainer:
                 raise TopologyMismatchError("checkpoint was made for another mesh", path)
             if (st["n_frames"] != self.positions.shape[0]
                     or ModelConfig.from_dict(st["config"]) != self.config
-                    or not np.array_equal(st["val_idx"], self.val_idx)):
+                    or not np.array_equal(st["val_idx"], self.val_idx)
+                    or st.get("correction_target", "in_sample") != self.correction_target
+                    or st.get("folds", self.settings.folds) != self.settings.folds
+                    or st.get("open_gate", False) != self.settings.open_gate):
                 raise InputError("checkpoint was made for other frames or another config",
                                  path)
             self.model.load_state_dict(st["model"])
@@ -503,6 +528,7 @@ class Trainer:
             "initial_val_error": self.initial_val, "bbox_diagonal": self.diag,
             "lr": self.lr, "schedule": self.schedule, "batch_size": self.batch_size,
             "laplacian_weight": self.laplacian_weight, "mixup": self.mixup, "seed": self.seed,
+            "correction_target": self.correction_target,
             "device": str(self.device), "torch": torch.__version__,
             "parameters": model.n_parameters(),
             "vertex_counts": self.hierarchy.vertex_counts,
