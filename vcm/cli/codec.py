@@ -141,13 +141,12 @@ def _compress_preview(inputs: tuple[str, ...], output: str, mean_error: str, mod
     result = compress_to_mean_error(seq, output, mean_error, model=bundle, kinds=kinds, threads=threads,
                                     progress=lambda line: click.echo(f"  {line}", err=True))
     chosen = result.chosen
-    checked_pct = result.target_pct * result.checked_mean_error / result.target
     click.echo(f"candidates at a mean error of {result.target:.4g} ({result.target_pct:.4f} % of the bbox "
                f"diagonal), self-contained sizes (model embedded, counted once):")
     click.echo(result.table())
     click.echo(f"wrote {output}: {chosen.name}, {seq.n_frames} frames, {fmt_bytes(chosen.total_bytes)}, "
                f"{chosen.bpvf(seq.n_frames, seq.n_vertices):.4f} bits/vertex/frame; decoded mean error "
-               f"{result.checked_mean_error:.4g} ({checked_pct:.4f} % of bbox diagonal), max "
+               f"{result.checked_mean_error:.4g} ({result.checked_mean_error_pct:.4f} % of bbox diagonal), max "
                f"{chosen.max_error:.4g}; decodes with `vcm decompress` alone")
 
 
@@ -221,25 +220,35 @@ def decompress(stream_path: str, output: str, model: str | None, frame_range: st
 @click.option("-o", "--output", metavar="PREFIX", default="bench", show_default=True,
               help="Writes PREFIX.md (table), PREFIX.png (rate-distortion plot), PREFIX.json (rows).")
 @click.option("--quick", is_flag=True, help="Fewer rate points.")
+@click.option("--frames-per-topology", type=click.IntRange(min=1), metavar="N",
+              help="Count the model / PCA basis once over N frames of this topology in the rates "
+                   "(default: the sequence's own frame count).")
+@click.option("--table", "fixed_table", is_flag=True,
+              help="The fixed comparison table at Draco-11's bound instead of the curves (side "
+                   "bytes over 1,000 frames).")
 @user_errors
 def bench(data: tuple[str, ...], model: str | None, topology: str | None, prim: str | None,
-          test_fraction: float, output: str, quick: bool) -> None:
-    """Rate-distortion table and plot: vcm vs Draco (per frame) vs PCA vs temporal delta.
+          test_fraction: float, output: str, quick: bool, frames_per_topology: int | None,
+          fixed_table: bool) -> None:
+    """Rate-distortion curves, 0.01 % to 2 % mean error: vcm (no model, + PCA, + -m's model),
+    Draco per frame, SZ3, ZFP, PCA alone and temporal delta coding, on one plot.
 
-    All codecs run on the same test frames. Rates are bits per vertex per frame (bpvf),
-    errors are mean and max per-vertex distance in data units and in % of the bounding-box
-    diagonal; model and basis costs are also shown amortised over 1,000 frames.
+    All codecs run on the same test frames (the last --test-fraction; PCA is fitted on the
+    rest). Rates are bits per vertex per frame (bpvf) with the model or basis counted once
+    over --frames-per-topology frames; errors are mean and max per-vertex distance in data
+    units and in % of the bounding-box diagonal. Codecs whose package is missing are named.
 
     \b
     Examples:
       vcm bench seq/*.obj -m seq.vcmm -o docs/bench/seq
-      vcm bench cache.npz --quick
+      vcm bench cache.npz --quick --frames-per-topology 1000
     """
     from vcm.pipeline import bench as run_bench
 
     seq = read_inputs(data, topology, prim)
     bundle = load_bundle(model) if model else None
     table = run_bench(seq, bundle, test_fraction=test_fraction, output_prefix=output, quick=quick,
-                      title=seq.name or data[0], progress=lambda line: click.echo(f"  {line}", err=True))
+                      title=seq.name or data[0], progress=lambda line: click.echo(f"  {line}", err=True),
+                      frames_per_topology=frames_per_topology, curves=not fixed_table)
     click.echo(table)
     click.echo(f"wrote {output}.md, {output}.png and {output}.json")

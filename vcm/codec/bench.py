@@ -129,10 +129,12 @@ def run_bench(
     *,
     dataset: str = "",
     progress: Callable[[str], None] | None = None,
+    amortise_frames: int = AMORTISE_FRAMES,
 ) -> list[Row]:
     """Fit (on ``train_positions``), compress and decompress ``test_positions`` per codec.
 
     ``topology`` is informational here (codecs that need faces take them at construction).
+    ``bpvf_amortised`` counts each codec's side bytes once over ``amortise_frames`` frames.
     Encode/decode speeds are wall-clock frames/s on this machine; peak memory is the Python
     heap peak (tracemalloc: numpy buffers included, native library allocations not).
     """
@@ -167,7 +169,7 @@ def run_bench(
             bytes=len(data),
             side_bytes=side,
             bpvf=8.0 * len(data) / (T * V),
-            bpvf_amortised=8.0 * (len(data) + side * T / AMORTISE_FRAMES) / (T * V),
+            bpvf_amortised=8.0 * (len(data) + side * T / amortise_frames) / (T * V),
             mean_error=mean,
             max_error=mx,
             mean_error_pct=100 * mean / diag,
@@ -183,10 +185,10 @@ def run_bench(
     return rows
 
 
-def markdown_table(rows: Sequence[Row]) -> str:
+def markdown_table(rows: Sequence[Row], amortise_frames: int = AMORTISE_FRAMES) -> str:
     """GitHub markdown table of rows (rates in bpvf, errors in data units and %)."""
     head = (
-        "| codec | setting | bpvf | bpvf (side/1000 fr) | mean err | mean % | max err | max % "
+        f"| codec | setting | bpvf | bpvf (side/{amortise_frames:,d} fr) | mean err | mean % | max err | max % "
         "| enc fr/s | dec fr/s | peak MB | note |"
     )
     lines = [head, "|" + "---|" * 12]
@@ -200,20 +202,32 @@ def markdown_table(rows: Sequence[Row]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot_rd(rows: Sequence[Row], png_path: str | Path, title: str = "") -> None:
-    """Rate–distortion plot: bpvf (log x) against mean error % of the bbox diagonal."""
+def plot_rd(rows: Sequence[Row], png_path: str | Path, title: str = "",
+            amortise_frames: int | None = None, error_range: tuple[float, float] | None = None) -> None:
+    """Rate–distortion plot: bpvf (log x) against mean error % of the bbox diagonal, one curve
+    per codec. ``amortise_frames``: x is ``bpvf_amortised`` (side bytes counted once over that
+    many frames; the rows must have been measured with it), else the stream alone.
+    ``error_range``: only points with a mean error (%) inside it, and that y range."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4.5), dpi=120)
-    for name in dict.fromkeys(r.codec for r in rows):
-        pts = sorted((r.bpvf, r.mean_error_pct) for r in rows if r.codec == name)
-        ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", label=name)
+    lo, hi = error_range or (0.0, float("inf"))
+    fig, ax = plt.subplots(figsize=(7.5, 5), dpi=120)
+    markers = "osD^v<>pX*h"
+    for i, name in enumerate(dict.fromkeys(r.codec for r in rows)):
+        pts = sorted((r.bpvf_amortised if amortise_frames else r.bpvf, r.mean_error_pct) for r in rows
+                     if r.codec == name and lo <= r.mean_error_pct <= hi)
+        if pts:
+            ax.plot([p[0] for p in pts], [p[1] for p in pts], marker=markers[i % len(markers)], ms=4,
+                    label=name)
     ax.set_xscale("log")
     ax.set_yscale("log")
-    ax.set_xlabel("bits per vertex per frame (stream only)")
+    if error_range:
+        ax.set_ylim(error_range[0] * 0.8, error_range[1] * 1.25)
+    ax.set_xlabel(f"bits per vertex per frame (model/basis counted once over {amortise_frames:,d} frames)"
+                  if amortise_frames else "bits per vertex per frame (stream only)")
     ax.set_ylabel("mean error (% of bbox diagonal)")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
@@ -375,6 +389,80 @@ def standard_codecs(topology: Topology, train: np.ndarray, test: np.ndarray, mod
     return out
 
 
+#: Mean errors (% of the test frames' bbox diagonal) the rate-distortion curves aim at, and
+#: the range a curve's points are drawn in (a bounded coder lands a little under its aim).
+RD_ERRORS_PCT = (0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0)
+RD_ERRORS_QUICK = (0.02, 0.2, 2.0)
+RD_PLOT_RANGE = (0.008, 2.5)
+#: Mean error / per-coordinate bound of the error-bounded coders (0.92-0.99 measured on the
+#: shared sets, docs/preview.md): bounds of aim / this put their points near the aims.
+BOUND_MEAN_RATIO = 0.95
+#: ZFP's tolerance over the bounded coders' on the curves: ZFP's mean error is 1/40-1/50 of
+#: its tolerance (measured on the demo cloth), so the same tolerances would leave the range.
+ZFP_MEAN_RATIO = 40.0
+
+
+def _latent_model(model, side: int):
+    from vcm.codec.model import CallableModel
+
+    return CallableModel(model.encode, model.decode, model.latent_shape, _digest(model.decoder_hash),
+                         _digest(model.topology_hash), size_bytes=side)
+
+
+def rd_codecs(topology: Topology, train: np.ndarray, test: np.ndarray, model=None, pca_model=None,
+              quick: bool = False, notes: list[str] | None = None, model_name: str = "vcm + AE") -> list:
+    """Every codec at settings whose mean errors span :data:`RD_ERRORS_PCT` on ``test``: vcm
+    without a model, vcm + ``pca_model`` (a PCA bundle fitted on ``train``) and vcm + ``model``
+    (with the bounded residual, and latents alone) at bounds aimed at those errors, Draco per
+    frame (2-16 bits), SZ3 at the same bounds, ZFP at :data:`ZFP_MEAN_RATIO` times them, PCA
+    alone (K 2-64) and temporal delta coding (6-16 bits). Those not installed are left out
+    with a message in ``notes``. Models are objects with ``encode``, ``decode``,
+    ``latent_shape``, ``decoder_only_bytes()``, ``decoder_hash``, ``topology_hash``.
+    """
+    import importlib.util
+
+    from vcm.codec.delta import DeltaCodec
+    from vcm.codec.pca import PCACodec
+    from vcm.codec.stream_codec import StreamCodec
+
+    notes = [] if notes is None else notes
+    x = np.asarray(test, np.float64)
+    diag = float(np.linalg.norm(x.max(axis=(0, 1)) - x.min(axis=(0, 1)))) or 1.0
+    aims = [diag * e / 100 for e in (RD_ERRORS_QUICK if quick else RD_ERRORS_PCT)]
+    bounds = [a / BOUND_MEAN_RATIO for a in aims]
+    out: list = [StreamCodec(topology, b, name="vcm (no model)") for b in bounds]
+    if pca_model is not None:
+        lm = _latent_model(pca_model, len(pca_model.decoder_only_bytes()))
+        out += [StreamCodec(topology, b, lm, f"vcm + PCA K={pca_model.latent_shape[-1]}") for b in bounds]
+    if model is not None:
+        side = len(model.decoder_only_bytes())
+        lm = _latent_model(model, side)
+        out += [StreamCodec(topology, b, lm, f"{model_name} + residual") for b in bounds]
+        floor = float(np.linalg.norm(model.decode(model.encode(test)) - test, axis=-1).mean())
+        hashes = {"model_hash": lm.model_hash, "topology_hash": lm.topology_hash}
+        out += [AutoencoderCodec(model.encode, model.decode, model.latent_shape, side, f"{model_name} latents",
+                                 mean_error=a, **hashes) for a in aims if a > 1.05 * floor]
+    if importlib.util.find_spec("DracoPy") is None:
+        notes.append("Draco skipped: DracoPy not installed")
+    else:
+        from vcm.codec.draco import DracoCodec
+
+        for b in (6, 10, 14) if quick else range(2, 17):
+            out.append(DracoCodec.for_topology(topology, bits=b))
+            out[-1].name = "Draco (per frame)"
+    from vcm.codec import hpc_baselines as hpc
+
+    absent = hpc.missing()
+    notes.extend(absent.values())
+    if "SZ3" not in absent:
+        out += [hpc.SZ3Codec(b) for b in bounds]
+    if "ZFP" not in absent:  # its mean error is 1/40-1/50 of its tolerance on the shared sets
+        out += [hpc.ZFPCodec(b * ZFP_MEAN_RATIO) for b in bounds]
+    out += [PCACodec(k) for k in ((4, 16) if quick else (2, 4, 8, 16, 32, 64)) if k < len(train)]
+    out += [DeltaCodec(b) for b in ((8, 12) if quick else (6, 8, 10, 12, 14, 16))]
+    return out
+
+
 def split_frames(positions: np.ndarray, test_fraction: float = 0.2) -> tuple[np.ndarray, np.ndarray]:
     """First ``1 - test_fraction`` of frames to fit on, the rest as unseen test frames."""
     n = len(positions)
@@ -382,29 +470,38 @@ def split_frames(positions: np.ndarray, test_fraction: float = 0.2) -> tuple[np.
     return positions[:n_train], positions[n_train:]
 
 
-def write_report(rows: Sequence[Row], prefix: str | Path, title: str, description: str) -> str:
+def write_report(rows: Sequence[Row], prefix: str | Path, title: str, description: str,
+                 amortise_frames: int = AMORTISE_FRAMES, curves: bool = False) -> str:
     """Write ``prefix.md`` (dated table), ``prefix.png`` (rate–distortion) and ``prefix.json``
-    (the rows, full precision, for analysis); return the md."""
+    (the rows, full precision, for analysis); return the md. ``curves``: the plot's rates count
+    side bytes once over ``amortise_frames`` and its errors span :data:`RD_PLOT_RANGE`."""
     prefix = Path(prefix)
     stamp = timestamp()
     md = (f"# Codec benchmark: {title}\n\n{stamp} on {machine_description()}. {description} "
           "bpvf = 8 x bytes / (frames x vertices); mean error = mean per-vertex Euclidean "
           "distance, max = largest coordinate error; % of the test frames' bbox diagonal. "
-          "Side bytes (PCA basis, model decoder) amortised over 1,000 frames in the second "
-          f"rate column.\n\n{markdown_table(rows)}\n![rate-distortion]({prefix.name}.png)\n")
+          f"Side bytes (PCA basis, model decoder) counted once over {amortise_frames:,d} frames in the "
+          f"second rate column.\n\n{markdown_table(rows, amortise_frames)}\n"
+          f"![rate-distortion]({prefix.name}.png)\n")
     with atomic_write(prefix.with_name(prefix.name + ".md"), "w") as f:
         f.write(md)
-    plot_rd(rows, prefix.with_name(prefix.name + ".png"), title=title)
+    plot_rd(rows, prefix.with_name(prefix.name + ".png"), title=title,
+            amortise_frames=amortise_frames if curves else None, error_range=RD_PLOT_RANGE if curves else None)
     with atomic_write(prefix.with_name(prefix.name + ".json"), "w") as f:
-        json.dump({"title": title, "date": stamp, "machine": machine_description(),
-                   "description": description, "rows": [r.as_dict() for r in rows]}, f, indent=1)
+        json.dump({"title": title, "date": stamp, "machine": machine_description(), "description": description,
+                   "amortise_frames": amortise_frames, "rows": [r.as_dict() for r in rows]}, f, indent=1)
     return md
 
 
 def bench_sequence(positions: np.ndarray, topology: Topology, model=None, *,
                    test_fraction: float = 0.2, output_prefix: str | Path = "bench",
-                   quick: bool = False, title: str = "", progress=None) -> str:
-    """The whole benchmark on one sequence: split, run every standard codec, write the report."""
+                   quick: bool = False, title: str = "", progress=None, curves: bool = False,
+                   frames_per_topology: int | None = None, pca_model=None) -> str:
+    """The whole benchmark on one sequence: split, run every standard codec, write the report.
+
+    ``curves``: the rate-distortion curves instead (:func:`rd_codecs`, ``pca_model`` fitted on
+    the training frames by the caller), side bytes counted once over ``frames_per_topology``
+    frames (default: the sequence's own count)."""
     positions = np.asarray(positions, np.float32)
     if len(positions) < 2:
         from vcm.errors import InputError
@@ -412,17 +509,27 @@ def bench_sequence(positions: np.ndarray, topology: Topology, model=None, *,
         raise InputError("benchmarking needs at least 2 frames (fit and test)")
     train, test = split_frames(positions, test_fraction)
     notes: list[str] = []
-    codecs = standard_codecs(topology, train, test, model, quick, notes=notes)
+    amortise = AMORTISE_FRAMES
+    if curves:
+        amortise = int(frames_per_topology or len(positions))
+        codecs = rd_codecs(topology, train, test, model, pca_model, quick, notes=notes)
+    else:
+        codecs = standard_codecs(topology, train, test, model, quick, notes=notes)
     for note in notes:
         if progress:
             progress(note)
-    rows = run_bench(test, train, topology, codecs, dataset=title, progress=progress)
+    rows = run_bench(test, train, topology, codecs, dataset=title, progress=progress, amortise_frames=amortise)
     desc = (f"Test: last {len(test)} of {len(positions)} frames ({positions.shape[1]} vertices, "
             f"{topology.kind.value}); PCA fitted on the first {len(train)}. SZ3 and ZFP rows: "
-            f"per-coordinate max error = Draco-11's ({draco_frame_max_error(test, 11):.4g}), "
-            "best layout (and SZ3 predictor) in the setting column.")
+            + ("per-coordinate max error in the setting column" if curves else
+               f"per-coordinate max error = Draco-11's ({draco_frame_max_error(test, 11):.4g})")
+            + ", best layout (and SZ3 predictor) in the setting column.")
     desc += "".join(f" {n}." for n in notes)
     if model is not None:
         desc += (" The autoencoder rows use the given model as it was trained: they are "
                  "unseen-frame figures only if its training frames excluded the test frames.")
-    return write_report(rows, output_prefix, title or "sequence", desc)
+    if curves:
+        desc += (f" Curves: each codec swept over mean errors of {RD_ERRORS_PCT[0]:g}-{RD_ERRORS_PCT[-1]:g} % "
+                 f"(plotted {RD_PLOT_RANGE[0]:g}-{RD_PLOT_RANGE[1]:g} %), rates with the model / basis counted "
+                 f"once over {amortise:,d} frames of this topology.")
+    return write_report(rows, output_prefix, title or "sequence", desc, amortise, curves)

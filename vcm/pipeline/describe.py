@@ -12,7 +12,10 @@ from vcm.errors import InputError
 from vcm.formats import MeshSequence, read_sequence
 from vcm.formats.latent_file import is_latent_file, read_latents
 from vcm.formats.sequence_io import sequence_info
-from vcm.pipeline.models import load_model
+from vcm.pipeline.models import fit_pca, load_model
+
+#: PCA components of the "vcm + PCA" curve of :func:`bench`.
+RD_PCA_COMPONENTS = 16
 
 
 def describe(paths: Sequence[str | os.PathLike[str]], topology: str | os.PathLike[str] | None = None,
@@ -35,15 +38,32 @@ def describe(paths: Sequence[str | os.PathLike[str]], topology: str | os.PathLik
 
 def bench(seq: MeshSequence, model: Any | None = None, *, test_fraction: float = 0.2,
           output_prefix: str | Path = "bench", quick: bool = False, title: str = "",
-          progress: Callable[[str], None] | None = None) -> str:
-    """The rate-distortion table (markdown) of vcm against Draco, SZ3, ZFP, PCA and delta
-    coding on the last ``test_fraction`` of ``seq``; writes ``PREFIX.md``, ``.png``, ``.json``."""
-    from vcm.codec.bench import bench_sequence
+          progress: Callable[[str], None] | None = None, frames_per_topology: int | None = None,
+          curves: bool = True, pca_components: int = RD_PCA_COMPONENTS) -> str:
+    """The rate-distortion report (markdown) of vcm against Draco, SZ3, ZFP, PCA and delta
+    coding on the last ``test_fraction`` of ``seq``; writes ``PREFIX.md``, ``.png``, ``.json``.
+
+    ``curves`` (default): every codec swept over mean errors of 0.01-2 % of the bbox diagonal,
+    vcm with no model, with a PCA basis of ``pca_components`` fitted on the first frames (as
+    ``vcm compress`` stores it) and with ``model``; rates count the model / basis once over
+    ``frames_per_topology`` frames (default: the sequence's own count). Without ``curves``:
+    the fixed table of :func:`vcm.codec.bench.standard_codecs` (side bytes over 1,000 frames).
+    """
+    from vcm.codec.bench import bench_sequence, split_frames
 
     if not 0 < test_fraction < 1:
         raise InputError(f"--test-fraction must be between 0 and 1, got {test_fraction}")
+    if frames_per_topology is not None and (isinstance(frames_per_topology, bool) or frames_per_topology < 1):
+        raise InputError(f"--frames-per-topology must be a positive whole number, got {frames_per_topology}")
     if model is not None:
         model.check_topology(seq.topology, what=seq.name or None)
-    return bench_sequence(seq.positions, seq.topology, model, test_fraction=test_fraction,
+    positions = seq.positions
+    pca_model = None
+    if curves and len(positions) >= 3:
+        train, _ = split_frames(positions, test_fraction)
+        if len(train) > 1:
+            pca_model = fit_pca(train, seq.topology, min(pca_components, len(train) - 1))
+    return bench_sequence(positions, seq.topology, model, test_fraction=test_fraction,
                           output_prefix=output_prefix, quick=quick, title=title or seq.name,
-                          progress=progress)
+                          progress=progress, curves=curves, frames_per_topology=frames_per_topology,
+                          pca_model=pca_model)

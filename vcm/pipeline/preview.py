@@ -88,6 +88,11 @@ class PreviewResult:
     frames: int
     vertices: int
 
+    @property
+    def checked_mean_error_pct(self) -> float:
+        """:attr:`checked_mean_error` in % of the bounding-box diagonal."""
+        return self.target_pct * self.checked_mean_error / self.target
+
     def table(self) -> str:
         """The candidates as aligned text lines, the chosen one marked."""
         lines = []
