@@ -154,6 +154,18 @@ def _motion_stats(x: np.ndarray, e: float) -> tuple[float, float]:
     return float((d == 0).mean()), float(-(p * np.log2(p)).sum())
 
 
+def _repeat_lag(x: np.ndarray, sample: int = 512) -> tuple[int, float]:
+    """The lag k with the largest share of coordinates equal bit for bit to frame t - k (over a
+    fixed sample of vertices), and that share: sequences that replay earlier frames (a cycle)."""
+    T = len(x)
+    if T < 2:
+        return 0, 0.0
+    s = x[:, :: max(1, x.shape[1] // sample)]
+    shares = [float((s[k:] == s[:-k]).mean()) for k in range(1, T)]
+    k = int(np.argmax(shares))
+    return k + 1, shares[k]
+
+
 def _codec_row(codec, x: np.ndarray, e: float | None) -> dict:
     t0 = time.perf_counter()
     data = codec.compress(x)
@@ -188,6 +200,8 @@ def measure_set(name: str, quick: bool, tmp: Path, progress=print) -> dict:
         out["draco11"] = _codec_row(draco, x, draco_frame_max_error(x, 11))
     except RuntimeError as err:  # default mode reorders; its mapping copy can disagree (duplicate points)
         out["draco11"] = {"bytes": len(draco.compress(x)), "note": f"Draco-11 not verified: {err}"}
+    # Draco's frame at 1 quantisation bit is its connectivity and little else (positions ~free).
+    out["draco_connectivity"] = len(DracoCodec.for_topology(topo, bits=1).compress(x[:1])) - 8
     sz3_kw = {"layouts": ("[T,V,3]",), "options": ("LORENZO_REG",)} if quick else {}
     for label, e in zip(BOUNDS, (draco_frame_max_error(x, 11), 1e-3 * diag, 1e-2 * diag), strict=True):
         zero, entropy = _motion_stats(x, e)
@@ -201,6 +215,12 @@ def measure_set(name: str, quick: bool, tmp: Path, progress=print) -> dict:
     if out["bounds"]["1 %"]["vcm"]["breakdown"]["chunks"] > 1:
         one = _vcm(x, topo, out["bounds"]["1 %"]["max_error"], tmp / f"{name}.one.vcm", chunk_frames=T)
         out["lever_one_chunk"] = {"bound": "1 %", "bytes": one["bytes"], "chunk_frames": T}
+    lag, share = _repeat_lag(x)
+    out["repeat"] = {"lag": lag, "equal_share": share}
+    if share >= 0.5:  # what the replayed frames cost: the whole stream less the one of frames 0..lag-1
+        out["repeat"]["prefix_bytes"] = {
+            label: _vcm(x[:lag], topo, out["bounds"][label]["max_error"], tmp / f"{name}.prefix.vcm")["bytes"]
+            for label in BOUNDS}
     out["lossless"]["vcm"] = _with_intra(x, topo, 0.0, tmp / f"{name}.lossless.vcm")
     notes: list[str] = []
     for codec in hpc.lossless_codecs(notes, layouts=("[T,V,3]",) if quick else hpc.LOSSLESS_LAYOUTS):
@@ -292,10 +312,12 @@ def render_tables(result: dict) -> str:
               "chunk side = record heads and mode fields, header = fixed header + index + trailer. "
               "Zero share and H(Δq): the share of frame-to-frame differences of the grid indices (step 2E) "
               "that are 0, and their empirical entropy in bits per coordinate (a memoryless coder of plain "
-              "temporal deltas). Draco-11 B/frame: Draco's whole frame (connectivity and positions).", "",
+              "temporal deltas). Draco-11 B/frame: Draco's whole frame (connectivity and positions); "
+              "Draco conn. B: its frame at 1 quantisation bit (the connectivity, positions nearly free).", "",
               "| set | bound | bpvf | chunks | header | topology | chunk side | intra | inter | topology "
-              "bits/cell | intra B/frame | Draco-11 B/frame | inter bits/coord | H(Δq) | zero share |",
-              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+              "bits/cell | intra B/frame | Draco-11 B/frame | Draco conn. B | inter bits/coord | H(Δq) "
+              "| zero share |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, s in result["sets"].items():
         T, V = s["frames"], s["vertices"]
         for label in (*BOUNDS, "lossless"):
@@ -306,7 +328,8 @@ def render_tables(result: dict) -> str:
             inter_values = max((T - k["chunks"]) * V * 3, 1)
             motion = ["", ""] if label == "lossless" else [
                 f"{s['bounds'][label]['delta_entropy']:.3f}", f"{s['bounds'][label]['zero_share']:.3f}"]
-            draco = f"{s['draco11']['bytes'] / T:.0f}" if label == "Draco-11" else ""
+            draco = f"{s['draco11']['bytes'] / T:.0f} | {s.get('draco_connectivity', '')}" \
+                if label == "Draco-11" else " "
             lines.append(f"| {name} | {label} | {_bpvf(k['bytes'], T, V):.3f} | {k['chunks']} | "
                          + " | ".join(shares)
                          + f" | {8 * k['topology'] / s['cells']:.1f} | {k['intra_per_frame']:.0f} | {draco} | "
@@ -320,6 +343,20 @@ def render_tables(result: dict) -> str:
         b, one = s["bounds"]["1 %"]["vcm"], s["lever_one_chunk"]
         lines.append(f"| {name} | {b['breakdown']['chunks']} | {_bpvf(b['bytes'], T, V):.3f} | "
                      f"{_bpvf(one['bytes'], T, V):.3f} | {100 * (one['bytes'] / b['bytes'] - 1):+.1f} % |")
+    lines += ["", "## Replayed frames (a cycle): the lag with the most coordinates equal to frame t - lag", "",
+              "| set | lag | equal share | "
+              + " | ".join(f"frames lag.. at {b}: share of stream" for b in BOUNDS) + " |",
+              "|---|---|---|---|---|---|"]
+    for name, s in result["sets"].items():
+        rep = s.get("repeat")
+        if not rep or rep["equal_share"] < 0.05:
+            continue
+        cells = [name, str(rep["lag"]), f"{rep['equal_share']:.3f}"]
+        for b in BOUNDS:
+            whole = s["bounds"][b]["vcm"]["bytes"]
+            pre = rep.get("prefix_bytes", {}).get(b)
+            cells.append(f"{100 * (whole - pre) / whole:.1f} %" if pre else "")
+        lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
