@@ -1,6 +1,6 @@
 """Fuzz the ``.vcm`` stream reader with mutated small streams, or the compiled kernel directly.
 
-Seeds: a model-free stream (topology section, version 3 kernel chunks), a lossless one, and
+Seeds: a model-free stream (topology section, version 4 kernel chunks), a lossless one, and
 one made with a PCA model (latent chunks). Each input is a seed with one mutation:
 
 - ``truncate``: cut at a random offset;
@@ -19,9 +19,11 @@ Run: ``python benchmarks/fuzz_streams.py --seconds 120``; prints inputs tried, a
 refused and failed per kind and the largest memory peak.
 
 ``--kernel N``: N inputs straight into the compiled decoder (``_ckernel.code_chunk``), which
-is fast enough for 10^5 and more: range-coded blocks of four small meshes (grid-first,
-closed-loop, lossless-sized values) with bits flipped, truncated, extended, replaced by random
-bytes, with random weights, frame counts and fine-grid factors. Each must decode to values
+is fast enough for 10^5 and more: range-coded blocks of four small meshes and one that
+decodes on three threads (grid-first, closed-loop, lossless-sized values; version 3's one
+stream and version 4's three substreams) with bits flipped, truncated, extended, replaced by
+random bytes, with random weights, frame counts, fine-grid factors, substream lengths, the
+other version's layout, one or three threads. Each must decode to values
 within the kernel's cap (2^50) or raise ``ValueError``; a crash kills the process and a hang
 is stopped by a watchdog (faulthandler, which also fires inside C code) after 20 s. Run it
 under AddressSanitizer with an ``-fsanitize=address`` build of the extension (docs/security.md).
@@ -125,7 +127,8 @@ def run_one(data: bytes, ctx) -> str:
 
 
 def kernel_seeds() -> list[tuple]:
-    """(tables, coded bytes, n, fine, w0, w1) of real kernel blocks on four small meshes."""
+    """(tables, coded bytes, n, fine, w0, w1, split) of real kernel blocks: four small meshes,
+    and a larger sheet whose version-4 blocks decode on three threads; both layouts."""
     from vcm.codec import kernels, spatial
     from vcm.codec.quantize import predict
 
@@ -134,18 +137,21 @@ def kernel_seeds() -> list[tuple]:
     tri = grid_faces()
     idx = np.arange(nx * ny).reshape(nx, ny)
     tets = np.stack([idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]], -1).reshape(-1, 4)
-    meshes = [Topology(nx * ny, CellKind.TRIANGLE, tri), Topology(nx * ny, CellKind.TETRA, tets),
-              Topology(nx * ny, CellKind.TRIANGLE, tri[: len(tri) // 3]),  # isolated vertices
-              Topology(nx * ny, CellKind.EDGE, np.stack([idx[:, :-1].ravel(), idx[:, 1:].ravel()], 1))]
+    meshes = [(Topology(nx * ny, CellKind.TRIANGLE, tri), x), (Topology(nx * ny, CellKind.TETRA, tets), x),
+              (Topology(nx * ny, CellKind.TRIANGLE, tri[: len(tri) // 3]), x),  # isolated vertices
+              (Topology(nx * ny, CellKind.EDGE, np.stack([idx[:, :-1].ravel(), idx[:, 1:].ravel()], 1)), x),
+              # 1,536 vertices x 12 frames: above the kernel's threading threshold
+              (Topology(48 * 32, CellKind.TRIANGLE, grid_faces(48, 32)), wave_sequence(12, 48, 32))]
     out = []
-    for topo in meshes:
+    for topo, xs in meshes:
         t = spatial.traversal_for(topo).tables
-        q = np.rint(x / 1e-3).astype(np.int64)
-        big = np.asarray(x, np.float32).view(np.int32).astype(np.int64)  # lossless-sized values
-        for y, w in ((predict(q, 2), (1, 2)), (predict(big, 1), (3, 0))):
-            out.append((t, kernels.encode_grid(y, t, *w), len(y), 0, *w))
-        blob, _ = kernels.encode_loop(x.astype(np.float64) / (1e-3 / 16), t, 16, 2, 1)
-        out.append((t, blob, len(x), 16, 2, 1))
+        q = np.rint(xs / 1e-3).astype(np.int64)
+        big = np.asarray(xs, np.float32).view(np.int32).astype(np.int64)  # lossless-sized values
+        for split in (False, True):
+            for y, w in ((predict(q, 2), (1, 2)), (predict(big, 1), (3, 0))):
+                out.append((t, kernels.encode_grid(y, t, *w, split=split), len(y), 0, *w, split))
+            blob, _ = kernels.encode_loop(xs.astype(np.float64) / (1e-3 / 16), t, 16, 2, 1, split=split)
+            out.append((t, blob, len(xs), 16, 2, 1, split))
     return out
 
 
@@ -158,10 +164,11 @@ def fuzz_kernel(n_inputs: int, rng: random.Random) -> int:
     base = kernel_seeds()
     stats = {"accepted": 0, "refused": 0, "failed": 0}
     t0 = time.monotonic()
+    edges = (0, 1, 3, 4, 7, 8, 0x7FFFFFFF, 0xFFFFFFF8, 0xFFFFFFFF)
     for _ in range(n_inputs):
-        tables, blob, n, fine, w0, w1 = rng.choice(base)
+        tables, blob, n, fine, w0, w1, split = rng.choice(base)
         b = bytearray(blob)
-        how = rng.randrange(6)
+        how = rng.randrange(8)
         if how == 0:
             b = b[: rng.randrange(len(b) + 1)]
         elif how == 1:
@@ -173,14 +180,21 @@ def fuzz_kernel(n_inputs: int, rng: random.Random) -> int:
             fine = rng.choice((0, 1, 16, 256))
         elif how == 4:
             n = rng.randint(1, n + 3)
-        for _ in range(rng.randint(0, 8) if how != 2 else 0):
+        elif how == 5 and len(b) >= 8:  # version 4's substream lengths: edges, off by a few, swapped
+            at = rng.choice((0, 4))
+            old = struct.unpack_from("<I", b, at)[0]
+            struct.pack_into("<I", b, at, rng.choice(edges + (old + 1, max(old - 1, 0), len(b))) & 0xFFFFFFFF)
+        elif how == 6:
+            split = not split  # a block read with the other version's layout
+        for _ in range(rng.randint(0, 8) if how not in (2, 5, 6) else 0):
             if b:
                 i = rng.randrange(len(b))
                 b[i] ^= 1 << rng.randrange(8)
         out = np.empty(n * len(tables.order) * 3, np.int64)
         faulthandler.dump_traceback_later(20, exit=True)  # a hang inside C ends the run
         try:
-            _ckernel.code_chunk(False, bytes(b), n, tables.astuple(), fine, w0, w1, out)
+            threads = rng.choice((1, 3))
+            _ckernel.code_chunk(False, bytes(b), n, tables.astuple(), fine, w0, w1, out, split, threads)
             ok = np.abs(out).max(initial=0) <= 1 << 50
             stats["accepted" if ok else "failed"] += 1
         except ValueError:

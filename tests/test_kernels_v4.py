@@ -207,3 +207,33 @@ def test_a_version_4_block_is_not_read_as_version_3():
     assert residual.decode_residual(ByteReader(blob), zero, 2e-3, trav, mode).tobytes() == out.tobytes()
     with pytest.raises(StreamError, match="corrupt"):
         residual.decode_residual(ByteReader(blob), zero, 2e-3, trav, mode, stream_version=3)
+
+
+def _kuhn_cube(n: int = 4) -> Topology:
+    """An n^3-cube grid, each cube cut into 6 tetrahedra: inner vertices have dozens of
+    parallelogram rules (the kernel merges them per vertex from 8 on)."""
+    idx = np.arange((n + 1) ** 3).reshape(n + 1, n + 1, n + 1)
+    tets = []
+    for i in range(n):
+        for j in range(n):
+            for k in range(n):
+                c = [idx[i + a, j + b, k + d] for a in (0, 1) for b in (0, 1) for d in (0, 1)]
+                for path in ((1, 3, 7), (1, 5, 7), (2, 3, 7), (2, 6, 7), (4, 5, 7), (4, 6, 7)):
+                    tets.append([c[0], c[path[0]], c[path[1]], c[path[2]]])
+    return Topology((n + 1) ** 3, CellKind.TETRA, np.asarray(tets, np.int32))
+
+
+def test_merged_parallelogram_rules_give_the_references_costs_and_bytes():
+    topo = _kuhn_cube()
+    t = spatial.traversal_for(topo).tables
+    assert np.diff(t.pptr).max() >= 16  # the merged path is taken
+    rng = np.random.default_rng(9)
+    g = np.stack(np.meshgrid(*[np.linspace(0, 1, 5)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    x = np.stack([g * (1 + 0.05 * f) + rng.normal(0, 1e-3, g.shape) for f in range(3)]).astype(np.float32)
+    y = residual.predict(np.rint(x / 1e-3).astype(np.int64), 1)
+    assert kernels.grid_cost(y, t) == reference.grid_cost(y, t.astuple())
+    for w0, w1 in ((1, 2), (2, 1)):
+        for split in (False, True):
+            blob = kernels.encode_grid(y, t, w0, w1, split=split)
+            assert blob == reference.encode_grid(y, t.astuple(), w0, w1, split)
+            assert np.array_equal(kernels.decode_grid(blob, 3, t, w0, w1, split=split), y)

@@ -24,6 +24,8 @@
 typedef struct {
     Py_ssize_t V;
     const int32_t *order, *mptr, *midx, *pptr, *pidx;
+    /* optional (NULL: none): the rules merged per vertex (mergedrules.h) */
+    const int32_t *gptr, *gidx, *gcoef;
 } Tables;
 
 static inline i64 floor_div(i128 num, i128 den) { /* den > 0 */
@@ -50,6 +52,15 @@ static inline i64 floor_div64(i64 n, i64 d) { /* d > 0 */
 
 /* Parallelogram predictions pp[3] of the vertex at order position i (its rules exist: q > 0). */
 static inline void para_pred(const Tables *t, Py_ssize_t i, const i64 *f, i64 q, i64 pp[3]) {
+    if (t->gptr && t->gptr[i] < t->gptr[i + 1]) { /* merged rules: the same sums (63 bits) */
+        i64 sp[3] = {0, 0, 0};
+        for (int32_t j = t->gptr[i]; j < t->gptr[i + 1]; j++) {
+            const i64 *g = f + 3 * (Py_ssize_t)t->gidx[j], c = t->gcoef[j];
+            sp[0] += c * g[0], sp[1] += c * g[1], sp[2] += c * g[2];
+        }
+        for (int a = 0; a < 3; a++) pp[a] = floor_div64(2 * sp[a] + q, 2 * q);
+        return;
+    }
     if (q <= FAST_PARA) { /* the sums fit in 63 bits */
         i64 sp[3] = {0, 0, 0};
         for (int32_t j = t->pptr[i]; j < t->pptr[i + 1]; j++) {
@@ -281,6 +292,7 @@ static int tables_check(Tables *t, Bufs *bs) {
         return -1;
     }
     t->V = V;
+    t->gptr = t->gidx = t->gcoef = NULL;
     t->order = (const int32_t *)bs->b[0].buf;
     t->mptr = (const int32_t *)bs->b[1].buf;
     t->midx = (const int32_t *)bs->b[2].buf;
@@ -345,6 +357,13 @@ static PyObject *raise_err(int err) {
 }
 
 #include "axisloop.h"
+#include "mergedrules.h"
+
+/* The merged rules of t where they pay (tetrahedral meshes); t unchanged when out of memory
+ * (the plain rules give the same values). */
+static void use_merged(Tables *t, Merged *g) {
+    if (merged_build(t, g) == 0 && g->ptr[t->V] > 0) t->gptr = g->ptr, t->gidx = g->idx, t->gcoef = g->coef;
+}
 
 /* code_chunk(encode, src, n, tables, fine, w0, w1, out[, split, threads])
  *   encode 1: src = y (int64, fine 0) or X (float64, fine >= 1); returns the coded bytes;
@@ -388,7 +407,9 @@ static PyObject *py_code_chunk(PyObject *self, PyObject *args) {
     Dec d;
     uint8_t *blob = NULL;
     size_t blob_len = 0;
+    Merged g = {NULL, NULL, NULL};
     Py_BEGIN_ALLOW_THREADS
+    use_merged(&t, &g);
     if (split && encode) {
         err = split_encode(&t, n, fine, w0, w1, src.buf, has_out ? (i64 *)ob.buf : NULL, threads, &blob, &blob_len);
     } else if (split) {
@@ -410,6 +431,7 @@ static PyObject *py_code_chunk(PyObject *self, PyObject *args) {
         if (!err && d.overrun) err = ERR_OVERRUN;
         if (!err && d.pos != d.len) err = ERR_TRAILING;
     }
+    merged_free(&g);
     Py_END_ALLOW_THREADS
     PyBuffer_Release(&src), bufs_release(&bs);
     if (has_out) PyBuffer_Release(&ob);
@@ -440,8 +462,11 @@ static PyObject *py_grid_cost(PyObject *self, PyObject *args) {
         return NULL;
     }
     i64 cost[4];
+    Merged g = {NULL, NULL, NULL};
     Py_BEGIN_ALLOW_THREADS
+    use_merged(&t, &g);
     grid_cost(&t, n, (const i64 *)yb.buf, cost);
+    merged_free(&g);
     Py_END_ALLOW_THREADS
     PyBuffer_Release(&yb), bufs_release(&bs);
     return Py_BuildValue("(LLLL)", (long long)cost[0], (long long)cost[1], (long long)cost[2], (long long)cost[3]);
