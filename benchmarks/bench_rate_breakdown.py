@@ -18,11 +18,14 @@ Breakdown of each vcm stream, read back through ``open_stream`` (bytes as the st
 them; docs/format.md section 3): *header* (fixed header, chunk index, trailer), *model*
 (embedded model section), *topology* (the topology section with its framing), *chunk side*
 (each chunk record's 20-byte head and its payload's mode fields: kind, residual mode, step,
-temporal order, weights, data size), *intra* and *inter* (the range-coded data). Intra and
-inter share one range coder in a chunk, so the intra part is measured by coding the chunks'
-first frames alone (one frame per chunk, same bound: ``chunk_frames=1``) and the inter part is
-the rest of the data. *lever: one chunk* recodes the sequence as one chunk at 1 % (how much
-the intra frames and per-chunk restarts cost there).
+temporal order, weights, data size, and from version 4 the two substream lengths), *intra*
+and *inter* (the range-coded data). Intra and inter share the range coders of a chunk, so the
+intra part is measured by coding the chunks' first frames alone (one frame per chunk, same
+bound: ``chunk_frames=1``) and the inter part is the rest of the data. *lever: one chunk*
+recodes the sequence as one chunk at 1 % (how much the intra frames and per-chunk restarts
+cost there); *replayed frames*: where a lag k has at least half the coordinates of frame t
+equal to frame t - k bit for bit (a repeated cycle), the stream of frames 0..k-1 alone gives
+what frames k.. cost.
 
 Results merge into an existing rate.json per set, so the sets may be run in batches.
 """
@@ -77,15 +80,17 @@ def _max_err(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.abs(a.astype(np.float64) - b.astype(np.float64)).max())
 
 
-def _chunk_data_split(payload: bytes) -> tuple[int, int]:
+def _chunk_data_split(payload: bytes, version: int = 3) -> tuple[int, int]:
     """(side bytes, range-coded data bytes) of one no-model chunk payload (docs/format.md
-    3.3.1, 3.3.4): kind, mode, then per mode its fixed fields and a u32 data size."""
+    3.3.1, 3.3.4): kind, mode, then per mode its fixed fields and a u32 data size; from stream
+    version 4 the data opens with the u32 lengths of the x and y substreams (side bytes too)."""
     fixed = {4: 8 + 3, 5: 8 + 3, 6: 4}  # after the mode byte r, before the u32 size
     if len(payload) >= 2 and payload[0] & 1 == 0 and payload[1] in fixed:
         at = 2 + fixed[payload[1]]
         (size,) = struct.unpack_from("<I", payload, at)
-        if at + 4 + size == len(payload):
-            return at + 4, size
+        lengths = 8 if version >= 4 else 0
+        if at + 4 + size == len(payload) and size >= lengths:
+            return at + 4 + lengths, size - lengths
     return 2, len(payload) - 2  # older modes: everything after kind and mode counts as data
 
 
@@ -97,7 +102,7 @@ def breakdown(path: Path) -> dict:
     per_chunk = []
     for i, e in enumerate(r.chunk_index):
         payload = r.read_chunk(i)
-        s, d = _chunk_data_split(payload)
+        s, d = _chunk_data_split(payload, h.version)
         side += (e.size - len(payload)) + s  # the record head (20 bytes) and mode fields
         data += d
         per_chunk.append(d)

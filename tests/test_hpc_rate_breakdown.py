@@ -55,6 +55,8 @@ def test_motion_stats_and_chunk_fields() -> None:
     # Mode 4 (grid-first): kind, mode, f64 step, three u8, u32 size, data.
     payload = bytes([8, 4]) + bytes(8) + bytes(3) + (5).to_bytes(4, "little") + bytes(5)
     assert rb._chunk_data_split(payload) == (17, 5)
+    v4 = bytes([8, 4]) + bytes(8) + bytes(3) + (13).to_bytes(4, "little") + bytes(13)
+    assert rb._chunk_data_split(v4, 4) == (25, 5)  # the two u32 substream lengths are side bytes
     assert rb._chunk_data_split(bytes([6, 2, 1, 2, 3])) == (2, 3)  # an older mode: all data
 
 
