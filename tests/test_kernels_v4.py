@@ -140,7 +140,7 @@ def _big_topology(nx: int = 72, ny: int = 64) -> Topology:
     return Topology(nx * ny, CellKind.TRIANGLE, np.concatenate([q[:, [0, 1, 2]], q[:, [0, 2, 3]]]))
 
 
-def test_split_codes_the_values_of_version_3_and_any_thread_count_gives_the_same_bytes():
+def test_split_codes_the_values_of_version_3_and_any_thread_count_gives_the_same_bytes_and_costs():
     topo = _big_topology()  # 4,608 vertices x 5 frames: above the kernel's threading threshold
     t = spatial.traversal_for(topo).tables
     q = np.rint(_frames(topo, 5, seed=5) / 1e-3).astype(np.int64)
@@ -153,13 +153,13 @@ def test_split_codes_the_values_of_version_3_and_any_thread_count_gives_the_same
             kernels.set_axis_threads(th)
             blob = kernels.encode_grid(y, t, 1, 0, split=True)
             lblob, xh = kernels.encode_loop(X, t, 16, 2, 0, split=True)
-            outs[th] = (blob, lblob, xh)
+            outs[th] = (blob, lblob, xh, kernels.grid_cost(y, t))
             assert np.array_equal(kernels.decode_grid(blob, 5, t, 1, 0, split=True), y)
             assert np.array_equal(kernels.decode_loop(lblob, 5, t, 16, 2, 0, split=True), xh)
     finally:
         kernels.set_axis_threads(None)
-    b1, l1, x1 = outs[1]
-    assert all(b == b1 and lb == l1 and np.array_equal(xh, x1) for b, lb, xh in outs.values())
+    b1, l1, x1, c1 = outs[1]
+    assert all(b == b1 and lb == l1 and np.array_equal(xh, x1) and c == c1 for b, lb, xh, c in outs.values())
     l3, x3 = kernels.encode_loop(X, t, 16, 2, 0)
     assert np.array_equal(x3, x1)  # the closed loop decodes to version 3's values
     # three flushes and two lengths instead of one flush: a few bytes, no rate

@@ -173,7 +173,7 @@ def grid_cost(y: np.ndarray, tables: KernelTables) -> tuple[int, int, int, int]:
     y = _i64(y)
     if backend() == "python":
         return reference.grid_cost(y, tables.astuple())
-    return _ckernel.grid_cost(y, y.shape[0], tables.astuple())
+    return _ckernel.grid_cost(y, y.shape[0], tables.astuple(), axis_threads())
 
 
 def greedy_colours(ptr: np.ndarray, idx: np.ndarray, level: np.ndarray) -> np.ndarray:

@@ -443,13 +443,14 @@ static PyObject *py_code_chunk(PyObject *self, PyObject *args) {
     return res;
 }
 
-/* grid_cost(y: int64 [n*V*3], n, tables) -> (cost_w0, cost_w1, cost_w2, cost_w3) */
+/* grid_cost(y: int64 [n*V*3], n, tables[, threads]) -> (cost_w0, cost_w1, cost_w2, cost_w3) */
 static PyObject *py_grid_cost(PyObject *self, PyObject *args) {
     (void)self;
     Py_buffer yb;
     Py_ssize_t n;
     PyObject *tab;
-    if (!PyArg_ParseTuple(args, "y*nO", &yb, &n, &tab)) return NULL;
+    int threads = 1;
+    if (!PyArg_ParseTuple(args, "y*nO|i", &yb, &n, &tab, &threads)) return NULL;
     Tables t;
     Bufs bs;
     if (get_tables(tab, &t, &bs) < 0) {
@@ -465,7 +466,7 @@ static PyObject *py_grid_cost(PyObject *self, PyObject *args) {
     Merged g = {NULL, NULL, NULL};
     Py_BEGIN_ALLOW_THREADS
     use_merged(&t, &g);
-    grid_cost(&t, n, (const i64 *)yb.buf, cost);
+    grid_cost_threads(&t, n, (const i64 *)yb.buf, cost, threads);
     merged_free(&g);
     Py_END_ALLOW_THREADS
     PyBuffer_Release(&yb), bufs_release(&bs);

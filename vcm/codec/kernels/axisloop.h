@@ -186,6 +186,42 @@ static int run_axes(AxisJob jobs[3], int threads) {
     return ERR_NONE;
 }
 
+/* grid_cost (in _ckernel.c) on up to three threads, each a contiguous range of the frames; the
+ * integer sums do not depend on the split. */
+typedef struct {
+    const Tables *t;
+    Py_ssize_t n;
+    const i64 *y;
+    i64 cost[4];
+} CostJob;
+
+static void *cost_thread(void *p) {
+    CostJob *j = (CostJob *)p;
+    grid_cost(j->t, j->n, j->y, j->cost);
+    return NULL;
+}
+
+static void grid_cost_threads(const Tables *t, Py_ssize_t n, const i64 *y, i64 cost[4], int threads) {
+    int k = (threads >= 2 && n >= 2 && n * t->V >= AXIS_THREADS_MIN) ? (n < 3 ? (int)n : 3) : 1;
+    CostJob jobs[3];
+    pthread_t th[3];
+    int started[3] = {0, 0, 0};
+    for (int j = 0, a = 0; j < k; j++) {
+        Py_ssize_t b = n * (j + 1) / k;
+        jobs[j] = (CostJob){t, b - a, y + a * 3 * t->V, {0, 0, 0, 0}};
+        a = (int)b;
+    }
+    for (int j = 1; j < k; j++) started[j] = pthread_create(&th[j], NULL, cost_thread, &jobs[j]) == 0;
+    for (int j = 0; j < k; j++)
+        if (!started[j]) cost_thread(&jobs[j]);
+    for (int j = 1; j < k; j++)
+        if (started[j]) pthread_join(th[j], NULL);
+    for (int w = 0; w < 4; w++) {
+        cost[w] = 0;
+        for (int j = 0; j < k; j++) cost[w] += jobs[j].cost[w];
+    }
+}
+
 static inline void put_u32le(uint8_t *p, uint32_t v) {
     p[0] = (uint8_t)v, p[1] = (uint8_t)(v >> 8), p[2] = (uint8_t)(v >> 16), p[3] = (uint8_t)(v >> 24);
 }
