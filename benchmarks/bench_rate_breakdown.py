@@ -171,6 +171,52 @@ def _repeat_lag(x: np.ndarray, sample: int = 512) -> tuple[int, float]:
     return k + 1, shares[k]
 
 
+def _entropy(r: np.ndarray) -> float:
+    p = np.unique(r, return_counts=True)[1] / r.size
+    return float(-(p * np.log2(p)).sum())
+
+
+def predictor_study(x: np.ndarray, e: float, key_every: int = 64) -> dict[str, float]:
+    """Zeroth-order entropy (bits per coordinate, frames 1..) of closed-loop residuals on a grid of
+    step 2E along each vertex's own trajectory, no spatial prediction, for three temporal
+    predictors: the previous decoded frame (order 1), linear extrapolation (order 2), and
+    hierarchical interpolation (keys every ``key_every`` frames coded from the previous key, then
+    midpoints of decoded frames at strides 32, 16, ..., 1: SZ3's interpolation and video's
+    B-frames). Not a coder: a yardstick of what each predictor leaves to code."""
+    x = np.asarray(x, np.float64)
+    s, T = 2 * e, len(x)
+    out = {}
+    for order in (1, 2):
+        dec, res = np.rint(x[0] / s) * s, []
+        prev = None
+        for t in range(1, T):
+            pred = dec if order == 1 or prev is None else 2 * dec - prev
+            r = np.rint((x[t] - pred) / s)
+            prev, dec = dec, pred + r * s
+            res.append(r)
+        out[f"order {order}"] = _entropy(np.concatenate(res)) if res else float("nan")
+    dec = np.full_like(x, np.nan)
+    dec[0] = np.rint(x[0] / s) * s
+    res = []
+    keys = sorted(set(range(0, T, key_every)) | {T - 1})
+    for a, b in zip(keys[:-1], keys[1:], strict=True):
+        r = np.rint((x[b] - dec[a]) / s)
+        dec[b] = dec[a] + r * s
+        res.append(r)
+    h = key_every // 2
+    while h >= 1:
+        for t in range(h, T, 2 * h):
+            if np.isnan(dec[t, 0, 0]):
+                hi = t + h if t + h < T and not np.isnan(dec[t + h, 0, 0]) else None
+                pred = dec[t - h] if hi is None else 0.5 * (dec[t - h] + dec[hi])
+                r = np.rint((x[t] - pred) / s)
+                dec[t] = pred + r * s
+                res.append(r)
+        h //= 2
+    out["interpolation"] = _entropy(np.concatenate(res)) if res else float("nan")
+    return out
+
+
 def _codec_row(codec, x: np.ndarray, e: float | None) -> dict:
     t0 = time.perf_counter()
     data = codec.compress(x)
@@ -187,13 +233,16 @@ def _codec_row(codec, x: np.ndarray, e: float | None) -> dict:
     return row
 
 
+def _read(name: str):
+    pattern = SETS[name]
+    return read_sequence(sorted((DATA / name).glob(pattern)) if "*" in pattern else [DATA / name / pattern])
+
+
 def measure_set(name: str, quick: bool, tmp: Path, progress=print) -> dict:
     """Every measurement of one set (module docstring) as a JSON-ready dict."""
     from vcm.codec.draco import DracoCodec
 
-    pattern = SETS[name]
-    src = sorted((DATA / name).glob(pattern)) if "*" in pattern else [DATA / name / pattern]
-    seq = read_sequence(src)
+    seq = _read(name)
     x = np.ascontiguousarray(seq.positions, np.float32)
     topo = seq.topology
     T, V, _ = x.shape
@@ -257,6 +306,30 @@ def summary_rows(result: dict) -> list[dict]:
                            best and (best[0], _bpvf(best[1], T, V)))
         rows.append(row)
     return rows
+
+
+#: What a zero symbol costs at least in the kernel's coder: its model's probability of a 0 stops
+#: rising at 4065/4096 (12-bit models adapted by 1/32: docs/format.md 3.3.4).
+ZERO_FLOOR_BITS = float(-np.log2(4065 / 4096))
+
+
+def levers(s: dict, label: str) -> dict[str, float | None]:
+    """Share of the vcm stream at ``label`` each lever would remove (render_tables' legend)."""
+    k = s["bounds"][label]["vcm"]["breakdown"]
+    T, V, cells = s["frames"], s["vertices"], s["cells"]
+    out: dict[str, float | None] = {"T8": max(k["topology"] - cells, 0) / k["bytes"]}
+    conn = s.get("draco_connectivity")
+    out["TD"] = max(k["topology"] - conn, 0) / k["bytes"] if conn and s["cell_kind"] != "tetra" else None
+    out["Z"] = ZERO_FLOOR_BITS * s["bounds"][label]["zero_share"] * (T - 1) * V * 3 / (8 * k["bytes"])
+    out["I"] = None
+    if label == "Draco-11" and conn and s["cell_kind"] != "tetra":
+        draco_positions = s["draco11"]["bytes"] / T - conn
+        out["I"] = max(k["intra_per_frame"] - draco_positions, 0) * k["chunks"] / k["bytes"]
+    goal = TARGET_SZ3 * s["bounds"][label]["sz3"]["bytes"]
+    rest = k["bytes"] - k["topology"]
+    out["topology_budget"] = 8 * (goal - rest) / cells
+    out["positions_factor"] = (goal - (k["bytes"] - k["intra"] - k["inter"])) / (k["intra"] + k["inter"])
+    return out
 
 
 def _fmt_ratio(r: float, target: float) -> str:
@@ -348,6 +421,37 @@ def render_tables(result: dict) -> str:
         b, one = s["bounds"]["1 %"]["vcm"], s["lever_one_chunk"]
         lines.append(f"| {name} | {b['breakdown']['chunks']} | {_bpvf(b['bytes'], T, V):.3f} | "
                      f"{_bpvf(one['bytes'], T, V):.3f} | {100 * (one['bytes'] / b['bytes'] - 1):+.1f} % |")
+    lines += ["", "## Levers: share of each stream a change would remove (estimates from the parts above)", "",
+              "T8: the topology section at 8 bits per cell (issue 19's ceiling); TD: at Draco's connectivity "
+              "bytes (triangle meshes); Z: the adaptive binary coder's floor on zeros (a zero costs at least "
+              f"{ZERO_FLOOR_BITS:.4f} bits: the model's probability stops at 4065/4096), counted over the "
+              "zero share of the frame-to-frame grid differences; I: intra frames at Draco-11's positions "
+              "(its frame less its connectivity), Draco-11's bound only. To meet 0.5x SZ3: the topology "
+              "section's budget in bits per cell with the rest as it is (negative: out of reach through the "
+              "topology alone), and the factor the positions (intra + inter) need with the topology as it is.",
+              "", "| set | bound | bpvf | x SZ3 | T8 | TD | Z | I | topology budget, bits/cell | positions x |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
+    for name, s in result["sets"].items():
+        for label in BOUNDS:
+            lev = levers(s, label)
+            k = s["bounds"][label]["vcm"]
+            ratio = k["bytes"] / s["bounds"][label]["sz3"]["bytes"]
+            cells = [f"{100 * lev[c]:.1f} %" if lev.get(c) is not None else "–" for c in ("T8", "TD", "Z", "I")]
+            cells += [f"{lev['topology_budget']:.1f}", f"{lev['positions_factor']:.2f}"]
+            lines.append(f"| {name} | {label} | {_bpvf(k['bytes'], s['frames'], s['vertices']):.3f} | "
+                         f"{ratio:.2f} | " + " | ".join(cells) + " |")
+    studied = {n: s for n, s in result["sets"].items() if "predictor_study" in s}
+    if studied:
+        lines += ["", "## Temporal predictors along trajectories (`--study`: zeroth-order entropy, bits per "
+                  "coordinate, closed loop on the grid of step 2E, no spatial prediction)", "",
+                  "| set | bound | order 1 | order 2 | interpolation | vcm inter bits/coord |",
+                  "|---|---|---|---|---|---|"]
+        for name, s in studied.items():
+            for b in BOUNDS:
+                st, k = s["predictor_study"][b], s["bounds"][b]["vcm"]["breakdown"]
+                inter = 8 * k["inter"] / max((s["frames"] - k["chunks"]) * s["vertices"] * 3, 1)
+                lines.append(f"| {name} | {b} | {st['order 1']:.3f} | {st['order 2']:.3f} | "
+                             f"{st['interpolation']:.3f} | {inter:.3f} |")
     lines += ["", "## Replayed frames (a cycle): the lag with the most coordinates equal to frame t - lag", "",
               "| set | lag | equal share | "
               + " | ".join(f"frames lag.. at {b}: share of stream" for b in BOUNDS) + " |",
@@ -428,13 +532,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=str(ROOT / "docs" / "bench"))
     ap.add_argument("--img", default=str(ROOT / "docs" / "img"))
     ap.add_argument("--render", action="store_true", help="tables and plots from rate.json, no runs")
+    ap.add_argument("--study", action="store_true",
+                    help="only add the temporal predictor study (predictor_study) of --sets to rate.json")
     ap.add_argument("--commit", default=None, help="the commit measured (default: this checkout's HEAD), "
                     "e.g. when vcm is imported from a snapshot of it")
     args = ap.parse_args(argv)
     out, img = Path(args.out), Path(args.img)
     js = out / "rate.json"
     result = json.loads(js.read_text()) if js.exists() else {"sets": {}}
-    if not args.render:
+    if args.study:
+        for name in args.sets or list(SETS):
+            x = np.ascontiguousarray(_read(name).positions, np.float32)
+            s = result["sets"][name]
+            s["predictor_study"] = {b: predictor_study(x, s["bounds"][b]["max_error"]) for b in BOUNDS}
+            print(name, s["predictor_study"], flush=True)
+        with atomic_write(js, "w") as f:
+            json.dump(result, f, indent=1)
+    elif not args.render:
         load0 = os.getloadavg()[0]
         with tempfile.TemporaryDirectory() as tmp:
             for name in args.sets or list(SETS):

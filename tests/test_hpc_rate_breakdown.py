@@ -75,3 +75,13 @@ def test_tables_render_from_a_result(sheet, tmp_path: Path, monkeypatch) -> None
     assert "| sheet | 40 x 120 |" in md and "**1.00**" in md and "**2.00**" in md
     for title in ("## Lossless", "## Where the bits go", "SZ3's best"):
         assert title in md
+
+
+def test_predictor_study_orders_the_predictors_on_noise() -> None:
+    """Positions jittering around fixed points: interpolation leaves the least to code, linear
+    extrapolation the most (residual variances 1.5, 2 and 6 times the jitter's)."""
+    x = np.random.default_rng(1).normal(scale=1.0, size=(65, 300, 3)).astype(np.float32)
+    st = rb.predictor_study(x, 0.05)
+    assert st["interpolation"] < st["order 1"] < st["order 2"]
+    assert rb.predictor_study(np.zeros((9, 4, 3), np.float32), 0.1) == {
+        "order 1": 0.0, "order 2": 0.0, "interpolation": 0.0}
