@@ -477,18 +477,23 @@ def plot(result: dict, img: Path) -> list[Path]:
     import matplotlib.pyplot as plt
 
     sets = result["sets"]
-    fig, ax = plt.subplots(figsize=(9, 6))
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(13, 6))
     cmap = plt.get_cmap("tab20")
     for i, (name, s) in enumerate(sets.items()):
         T, V = s["frames"], s["vertices"]
         pct = [s["bounds"][b]["pct"] for b in BOUNDS]
-        for codec, style, kw in (("vcm", "o-", {"label": name}), ("sz3", "x--", {"alpha": 0.5})):
-            rate = [_bpvf(s["bounds"][b][codec]["bytes"], T, V) for b in BOUNDS]
-            ax.plot(pct, rate, style, color=cmap(i), **kw)
+        rates = {c: [_bpvf(s["bounds"][b][c]["bytes"], T, V) for b in BOUNDS] for c in ("vcm", "sz3")}
+        ax.plot(pct, rates["vcm"], "o-", color=cmap(i), label=name)
+        ax.plot(pct, rates["sz3"], "x--", color=cmap(i), alpha=0.5)
+        ax2.plot(pct, np.divide(rates["vcm"], rates["sz3"]), "o-", color=cmap(i), label=name)
     ax.set(xscale="log", yscale="log", xlabel="max error bound (% of bbox diagonal)", ylabel="bpvf",
            title="vcm (solid) and SZ3's best (dashed) against the bound")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
+    ax2.axhline(TARGET_SZ3, color="k", lw=1, ls=":")
+    ax2.set(xscale="log", xlabel="max error bound (% of bbox diagonal)", ylabel="vcm / SZ3's best",
+            title=f"vcm / SZ3's best (target <= {TARGET_SZ3})")
+    for a in (ax, ax2):
+        a.grid(True, which="both", alpha=0.3)
+    ax2.legend(fontsize=7, ncol=2)
     paths = [img / "rate-bpvf.png"]
     fig.tight_layout()
     fig.savefig(paths[0], dpi=110)
