@@ -237,3 +237,23 @@ def test_merged_parallelogram_rules_give_the_references_costs_and_bytes():
             blob = kernels.encode_grid(y, t, w0, w1, split=split)
             assert blob == reference.encode_grid(y, t.astuple(), w0, w1, split)
             assert np.array_equal(kernels.decode_grid(blob, 3, t, w0, w1, split=split), y)
+
+
+@pytest.mark.slow
+def test_merged_rules_beyond_256_on_the_softbody_match_the_reference():
+    """warp-softbody-twist: 603 vertices with more than 256 parallelogram rules (the 128-bit
+    merged sums)."""
+    from pathlib import Path
+
+    data = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+    path = data / "warp-softbody-twist" / "softgrid_150.npz"
+    if not path.exists():
+        pytest.skip("shared data not present")
+    d = np.load(path)
+    topo = Topology(d["positions"].shape[1], CellKind.TETRA, d["tets"])
+    t = spatial.traversal_for(topo).tables
+    assert np.diff(t.pptr).max() > 256
+    y = np.rint(d["positions"][40:41] / 1e-3).astype(np.int64)
+    assert kernels.grid_cost(y, t) == reference.grid_cost(y, t.astuple())
+    blob = kernels.encode_grid(y, t, 2, 2, split=True)
+    assert blob == reference.encode_grid(y, t.astuple(), 2, 2, True)

@@ -52,13 +52,22 @@ static inline i64 floor_div64(i64 n, i64 d) { /* d > 0 */
 
 /* Parallelogram predictions pp[3] of the vertex at order position i (its rules exist: q > 0). */
 static inline void para_pred(const Tables *t, Py_ssize_t i, const i64 *f, i64 q, i64 pp[3]) {
-    if (t->gptr && t->gptr[i] < t->gptr[i + 1]) { /* merged rules: the same sums (63 bits) */
+    if (t->gptr && t->gptr[i] < t->gptr[i + 1] && q <= FAST_PARA) { /* merged rules: the same sums */
         i64 sp[3] = {0, 0, 0};
         for (int32_t j = t->gptr[i]; j < t->gptr[i + 1]; j++) {
             const i64 *g = f + 3 * (Py_ssize_t)t->gidx[j], c = t->gcoef[j];
             sp[0] += c * g[0], sp[1] += c * g[1], sp[2] += c * g[2];
         }
         for (int a = 0; a < 3; a++) pp[a] = floor_div64(2 * sp[a] + q, 2 * q);
+        return;
+    }
+    if (t->gptr && t->gptr[i] < t->gptr[i + 1]) { /* more rules: 128-bit sums */
+        i128 sp[3] = {0, 0, 0};
+        for (int32_t j = t->gptr[i]; j < t->gptr[i + 1]; j++) {
+            const i64 *g = f + 3 * (Py_ssize_t)t->gidx[j], c = t->gcoef[j];
+            sp[0] += (i128)c * g[0], sp[1] += (i128)c * g[1], sp[2] += (i128)c * g[2];
+        }
+        for (int a = 0; a < 3; a++) pp[a] = floor_div(2 * sp[a] + q, 2 * (i128)q);
         return;
     }
     if (q <= FAST_PARA) { /* the sums fit in 63 bits */

@@ -16,9 +16,14 @@
 /* Parallelogram prediction of one axis (planar field f[V]) of the vertex at order position i. */
 static inline i64 para_axis(const Tables *t, Py_ssize_t i, const i64 *f, i64 q) {
     if (t->gptr && t->gptr[i] < t->gptr[i + 1]) { /* merged rules (mergedrules.h): the same sum */
-        i64 sp = 0;
-        for (int32_t j = t->gptr[i]; j < t->gptr[i + 1]; j++) sp += (i64)t->gcoef[j] * f[t->gidx[j]];
-        return floor_div64(2 * sp + q, 2 * q);
+        if (q <= FAST_PARA) {
+            i64 sp = 0;
+            for (int32_t j = t->gptr[i]; j < t->gptr[i + 1]; j++) sp += (i64)t->gcoef[j] * f[t->gidx[j]];
+            return floor_div64(2 * sp + q, 2 * q);
+        }
+        i128 sp = 0;
+        for (int32_t j = t->gptr[i]; j < t->gptr[i + 1]; j++) sp += (i128)t->gcoef[j] * f[t->gidx[j]];
+        return floor_div(2 * sp + q, 2 * (i128)q);
     }
     const int32_t *abo = t->pidx + 3 * (Py_ssize_t)t->pptr[i];
     if (q <= FAST_PARA) { /* the sum fits in 63 bits */

@@ -2,8 +2,9 @@
  * is a sum over distinct vertices u of coef_u * f[u]. On tetrahedral meshes (~96 rules, 288
  * terms per vertex, sharing ~30 distinct vertices) this is several times fewer loads; the
  * integer result is the same, so the bits are too (no format change). Only vertices with
- * MERGE_MIN_RULES..FAST_PARA rules are merged: triangle meshes (~6 rules) gain little and would
- * pay O(V) memory. Built per call from the checked tables; included by _ckernel.c. */
+ * MERGE_MIN_RULES rules or more are merged: triangle meshes (~2-6 rules) gain little and would
+ * pay O(V) memory. (warp-softbody-twist: 96 rules per vertex on average, up to 396, on 11
+ * distinct vertices.) Built per call from the checked tables; included by _ckernel.c. */
 #ifndef VCM_MERGEDRULES_H
 #define VCM_MERGEDRULES_H
 
@@ -12,7 +13,7 @@
 typedef struct {
     int32_t *ptr; /* [V + 1]: entries of order position i at ptr[i] .. ptr[i + 1] (none: not merged) */
     int32_t *idx; /* vertices */
-    int32_t *coef; /* their coefficients (|coef| <= 2 * FAST_PARA) */
+    int32_t *coef; /* their coefficients (sum of |coef| <= 3 q) */
 } Merged;
 
 static void merged_free(Merged *g) {
@@ -25,7 +26,7 @@ static int merged_build(const Tables *t, Merged *g) {
     Py_ssize_t V = t->V, total = 0;
     for (Py_ssize_t i = 0; i < V; i++) {
         i64 q = t->pptr[i + 1] - t->pptr[i];
-        if (q >= MERGE_MIN_RULES && q <= FAST_PARA) total += 3 * q;
+        if (q >= MERGE_MIN_RULES) total += 3 * q;
     }
     g->ptr = (int32_t *)malloc(sizeof(int32_t) * ((size_t)V + 1));
     g->idx = (int32_t *)malloc(sizeof(int32_t) * ((size_t)total + 1));
@@ -40,7 +41,7 @@ static int merged_build(const Tables *t, Merged *g) {
     for (Py_ssize_t i = 0; i < V; i++) {
         g->ptr[i] = k;
         i64 q = t->pptr[i + 1] - t->pptr[i];
-        if (q < MERGE_MIN_RULES || q > FAST_PARA) continue;
+        if (q < MERGE_MIN_RULES) continue;
         int32_t start = k;
         const int32_t *abo = t->pidx + 3 * (Py_ssize_t)t->pptr[i];
         for (i64 j = 0; j < 3 * q; j++) {
