@@ -144,6 +144,74 @@ def table(large: int) -> None:
               f"| {t1 - t0:.2f} | {t3 - t2:.3f} |", flush=True)
 
 
+def _vm_kib(field_name: str) -> int:
+    """A VmRSS / VmHWM line of /proc/self/status, in KiB (0 where there is no /proc)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(field_name + ":"):
+                return int(line.split()[1])
+    except OSError:
+        pass
+    return 0
+
+
+def profile(path: Path, runs: int) -> None:
+    """Time and peak memory of the section of one mesh (an .npz with ``faces`` or ``cells``, and
+    ``positions`` for V): each coding's encoder and decoder, and ``encode_topology`` (what a
+    stream carries). Peak = tracemalloc's peak (numpy buffers included) and the rise of VmHWM."""
+    import gc
+    import tracemalloc
+
+    with np.load(path, mmap_mode="r") as d:
+        faces = np.asarray(d["faces"] if "faces" in d.files else d["cells"], np.int32)
+        nv = d["positions"].shape[1] if "positions" in d.files else int(faces.max()) + 1
+    kind = CellKind.TRIANGLE if faces.shape[1] == 3 else CellKind.TETRA
+    topo = Topology(nv, kind, faces)
+    print(f"# {path.name}: {topo.n_cells} cells, {nv} vertices; {datetime.date.today()}, {platform.node()}, "
+          f"load {os.getloadavg()[0]:.1f}, compiled={ts.compiled()}")
+    print("| step | seconds (each run) | tracemalloc peak MiB | VmHWM rise MiB | bits per cell |")
+    print("|---|---|---|---|---|")
+    head = bytes([ts.NEW_LAYOUT | kind.code])
+    counts = struct.pack("<III", nv, topo.n_cells, topo.cells.size)
+    steps = {
+        "encode_topology (default choice)": lambda: encode_topology(topo),
+        "adaptive encode": lambda: head + bytes([ts.METHOD_ADAPTIVE]) + counts + ts.encode_adaptive(topo),
+        "reference (method 1) encode": lambda: (head + bytes([ts.METHOD_REFERENCE]) + counts
+                                                + cc.encode_connectivity(topo)),
+    }
+    payloads = {}
+    for name, fn in steps.items():
+        times, peak, rise = [], 0.0, 0.0
+        for _ in range(runs):
+            gc.collect()
+            hwm0 = _vm_kib("VmHWM")
+            tracemalloc.start()
+            t0 = time.perf_counter()
+            out = fn()
+            times.append(time.perf_counter() - t0)
+            peak = max(peak, tracemalloc.get_traced_memory()[1] / 2**20)
+            tracemalloc.stop()
+            rise = max(rise, (_vm_kib("VmHWM") - hwm0) / 1024)
+        payloads[name] = out
+        print(f"| {name} | {' / '.join(f'{t:.2f}' for t in times)} | {peak:.0f} | {rise:.0f} "
+              f"| {8 * len(out) / topo.n_cells:.2f} |", flush=True)
+    for name in ("adaptive encode", "reference (method 1) encode"):
+        payload = payloads[name]
+        times, peak = [], 0.0
+        for _ in range(runs):
+            gc.collect()
+            tracemalloc.start()
+            t0 = time.perf_counter()
+            back = decode_topology(payload, nv, topo.hash_bytes(), name)
+            times.append(time.perf_counter() - t0)
+            peak = max(peak, tracemalloc.get_traced_memory()[1] / 2**20)
+            tracemalloc.stop()
+            assert np.array_equal(back.cells, topo.cells)
+            del back
+        print(f"| {name.replace('encode', 'decode')} (hash included) | {' / '.join(f'{t:.2f}' for t in times)} "
+              f"| {peak:.0f} | - | - |", flush=True)
+
+
 def orders() -> None:
     """How the shared meshes list their cells (what the reference coding exploits)."""
     print(f"# cell orders; {datetime.date.today()}")
@@ -342,7 +410,13 @@ def main() -> int:
     ap.add_argument("--real", action="store_true", help="fuzz sections of small shared meshes too")
     ap.add_argument("--large", type=int, default=0, metavar="N", help="add N tiled copies of elephant-poses")
     ap.add_argument("--orders", action="store_true", help="how the meshes order their cells, instead")
+    ap.add_argument("--profile", type=Path, metavar="NPZ",
+                    help="time and memory of one mesh's section, instead of the table")
+    ap.add_argument("--runs", type=int, default=2, help="runs of each --profile step")
     args = ap.parse_args()
+    if args.profile:
+        profile(args.profile, args.runs)
+        return 0
     if args.orders:
         orders()
         return 0

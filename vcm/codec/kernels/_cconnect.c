@@ -169,12 +169,16 @@ static uint64_t dec_direct(Dec *d, int n) {
 }
 
 static int bitlen(uint64_t x) {
+#if defined(__GNUC__) || defined(__clang__)
+    return x ? 64 - __builtin_clzll(x) : 0;
+#else
     int n = 0;
     while (x) {
         n++;
         x >>= 1;
     }
     return n;
+#endif
 }
 
 static void put_uint(Enc *e, uint16_t *probs, int ctx, uint64_t x) {
@@ -216,9 +220,17 @@ static int ilog16(uint32_t x) {
     return 16 * e + (int)((((uint64_t)x - (1ull << e)) << 4) >> e);
 }
 
-static int bit_cost(uint16_t p, int b) {
-    return ilog16(1u << PROB_BITS) - ilog16(b ? (1u << PROB_BITS) - p : p);
+/* cost of a zero / one bit at each probability, filled once at import (integer-only) */
+static int16_t COST[2][1 << PROB_BITS];
+
+static void fill_costs(void) {
+    for (uint32_t p = 1; p < (1u << PROB_BITS); p++) {
+        COST[0][p] = (int16_t)(ilog16(1u << PROB_BITS) - ilog16(p));
+        COST[1][p] = (int16_t)(ilog16(1u << PROB_BITS) - ilog16((1u << PROB_BITS) - p));
+    }
 }
+
+static inline int bit_cost(uint16_t p, int b) { return COST[b][p]; }
 
 static int64_t uint_cost(const uint16_t *probs, int ctx, uint64_t x) {
     const uint16_t *base = probs + P_INT + ctx * INT_SIZE;
@@ -315,28 +327,30 @@ typedef struct {
     int32_t v[MAX_CAND];
     uint8_t cls[MAX_CAND];
     int n;
+    uint32_t *stamp; /* [V]: == tag when the vertex is excluded or listed for this corner */
+    uint32_t tag;
 } Cand;
 
-/* excluded from a corner's candidates: the cell's first corner and its last EXCL_TAIL earlier ones */
-static int excluded(const int32_t *cur, int64_t q, int32_t u) {
-    if (q > 0 && cur[0] == u) return 1;
-    int64_t lo = q - EXCL_TAIL > 1 ? q - EXCL_TAIL : 1;
-    for (int64_t t = lo; t < q; t++)
-        if (cur[t] == u) return 1;
-    return 0;
+/* a new list: excluded are the cell's first corner and its last EXCL_TAIL earlier ones
+ * (bounded work per corner even for a polygon of millions of corners) */
+static void cand_start(Cand *c, const int32_t *cur, int64_t q) {
+    c->n = 0;
+    c->tag++;
+    if (q > 0) c->stamp[cur[0]] = c->tag;
+    for (int64_t t = q - EXCL_TAIL > 1 ? q - EXCL_TAIL : 1; t < q; t++) c->stamp[cur[t]] = c->tag;
 }
 
-static void push(Cand *c, const int32_t *cur, int64_t q, int32_t u, uint8_t cls) {
-    if (c->n >= MAX_CAND || excluded(cur, q, u)) return;
-    for (int t = 0; t < c->n; t++)
-        if (c->v[t] == u) return;
+static inline void push(Cand *c, const int32_t *cur, int64_t q, int32_t u, uint8_t cls) {
+    (void)cur, (void)q;
+    if (c->n >= MAX_CAND || c->stamp[u] == c->tag) return;
+    c->stamp[u] = c->tag;
     c->v[c->n] = u;
     c->cls[c->n++] = cls;
 }
 
 static void candidates(Cand *c, const Rings *r, const int32_t *cur, int64_t q, int64_t k, int tetra,
                        const int32_t *cell1, int64_t k1, const int32_t *cell2, int64_t k2) {
-    c->n = 0;
+    cand_start(c, cur, q);
     if (q) {
         int32_t a = cur[q - 1], first = cur[0];
         uint32_t na = ring_count(r, a), nf = ring_count(r, first);
@@ -430,10 +444,11 @@ static int encode_cells(const int32_t *flat, int64_t n, const int64_t *start, in
                         int64_t nv, int tetra, Enc *e) {
     uint16_t *probs = (uint16_t *)malloc(N_PROBS * sizeof(uint16_t));
     int32_t *last_seen = (int32_t *)malloc((size_t)nv * sizeof(int32_t));
+    Cand c = {.stamp = (uint32_t *)calloc((size_t)nv, sizeof(uint32_t)), .tag = 0};
     Rings r;
     int ok = rings_init(&r, nv);
     int rc = 0;
-    if (!probs || !last_seen || !ok) {
+    if (!probs || !last_seen || !ok || !c.stamp) {
         rc = -1;
         goto done;
     }
@@ -445,7 +460,6 @@ static int encode_cells(const int32_t *flat, int64_t n, const int64_t *start, in
             goto done;
         }
     int64_t max_seen = -1, prev_new = -1;
-    Cand c;
     Option opts[2 + MAX_ANCHORS];
     int64_t anc[MAX_ANCHORS];
     for (int64_t i = 0; i < n_cells; i++) {
@@ -521,6 +535,7 @@ static int encode_cells(const int32_t *flat, int64_t n, const int64_t *start, in
 done:
     free(probs);
     free(last_seen);
+    free(c.stamp);
     rings_free(&r);
     return rc;
 }
@@ -540,10 +555,11 @@ static int read_anchor(Dec *d, uint16_t *probs, const int64_t *anc, int na, int 
 static int decode_cells(const uint8_t *data, size_t len, int32_t *flat, int64_t n, const int64_t *start,
                         int64_t n_cells, int64_t k, int64_t nv, int tetra, const char **err) {
     uint16_t *probs = (uint16_t *)malloc(N_PROBS * sizeof(uint16_t));
+    Cand c = {.stamp = (uint32_t *)calloc((size_t)nv, sizeof(uint32_t)), .tag = 0};
     Rings r;
     int ok = rings_init(&r, nv);
     int rc = 0;
-    if (!probs || !ok) {
+    if (!probs || !ok || !c.stamp) {
         rc = -1;
         goto done;
     }
@@ -551,7 +567,6 @@ static int decode_cells(const uint8_t *data, size_t len, int32_t *flat, int64_t 
     Dec d;
     dec_init(&d, data, len);
     int64_t max_seen = -1, prev_new = -1;
-    Cand c;
     int64_t anc[MAX_ANCHORS];
     for (int64_t i = 0; i < n_cells; i++) {
         int64_t base, kc, k1, k2;
@@ -612,6 +627,7 @@ static int decode_cells(const uint8_t *data, size_t len, int32_t *flat, int64_t 
     }
 done:
     free(probs);
+    free(c.stamp);
     rings_free(&r);
     return rc;
 }
@@ -747,4 +763,7 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_cconnect",
                                     "Adaptive connectivity coding (topology method 3), compiled.", -1, methods,
                                     NULL, NULL, NULL, NULL};
 
-PyMODINIT_FUNC PyInit__cconnect(void) { return PyModule_Create(&module); }
+PyMODINIT_FUNC PyInit__cconnect(void) {
+    fill_costs();
+    return PyModule_Create(&module);
+}
