@@ -241,3 +241,51 @@ def test_every_door_name_is_found_and_info_needs_no_codec() -> None:
             "print('vcm.codec' in sys.modules, 'torch' in sys.modules)")
     done = subprocess.run([sys.executable, "-c", code, str(DEMO)], capture_output=True, text=True, timeout=120)
     assert done.stdout.split() == ["False", "False"], done.stderr
+
+
+# --------------------------------------------------------------------------- the PCA trial
+def test_pca_trial_is_bounded_at_any_size() -> None:
+    """The auto/pca trial codes a bounded share of the frames: about 1/32 of the sequence
+    (4..64 frames), at most 64 MiB of float32, and searches the step on at most 4 frames and
+    32 MiB (1.2M vertices x 1,000 frames searched 128 frames 16 times before)."""
+    from vcm.pipeline.compressing import trial_sizes
+
+    assert trial_sizes(525, 9_971) == (16, 4)
+    assert trial_sizes(40, 9_971) == (4, 4)
+    assert trial_sizes(5_000, 2_000) == (64, 4)
+    n_trial, n_step = trial_sizes(1_000, 1_200_000)
+    assert n_trial * 12 * 1_200_000 <= 64 << 20 or n_trial == 2
+    assert n_step * 3 * 1_200_000 <= 1 << 23 or n_step == 1
+    assert trial_sizes(1, 100) == (1, 1)
+
+
+def test_payload_only_codes_the_same_chunks_without_sections() -> None:
+    """``payload_only`` (the trials' measurement) codes the chunks the stream holds, byte for
+    byte as many, and encodes no topology section."""
+    seq = _demo()
+    lo, hi = seq.bbox()
+    params = CodecParams(max_error=pipeline.default_max_error(lo, hi))
+    full, trial = io.BytesIO(), io.BytesIO()
+    x = seq.read(0, seq.n_frames)
+    report = compress(x, None, full, params, topology=seq.topology)
+    measured = compress(x, None, trial, params, topology=seq.topology, payload_only=True)
+    stream = vcm.codec.open_stream(full.getvalue())
+    from vcm.codec.stream import CHUNK_HEAD_SIZE
+
+    index = list(stream.chunk_index)
+    assert measured.payload_bytes == report.payload_bytes
+    assert report.payload_bytes == sum(e.size for e in index) - CHUNK_HEAD_SIZE * len(index)
+    topo_bytes = stream.info()["topology_bytes"]
+    assert topo_bytes > 0 and len(trial.getvalue()) <= len(full.getvalue()) - topo_bytes
+
+
+def test_forced_pca_is_coded_at_the_trials_step() -> None:
+    """``--model-kind pca`` returns the bundle, the estimates and the step its trial found,
+    and the stream is coded at that step (no second search)."""
+    seq = _demo()
+    lo, hi = seq.bbox()
+    bundle, note, step = pipeline.choose_pca(seq, pipeline.default_max_error(lo, hi), force=True)
+    assert bundle is not None and step is not None and step > 0 and "pca K=8" in note
+    data, choice = pipeline.encode_sequence_bytes(seq, model_kind="pca")
+    assert choice.kind.startswith("pca K=")
+    assert float(vcm.codec.open_stream(data).header.step[0]) == pytest.approx(step, rel=1e-6)

@@ -6,7 +6,7 @@ The codec never imports torch or ``vcm.models``: a model is anything that follow
 
 from vcm.codec.encoder import CompressReport, compress
 from vcm.codec.model import CallableModel, LatentModel
-from vcm.codec.params import CodecParams
+from vcm.codec.params import CodecParams, auto_chunk_frames
 from vcm.codec.reader import StreamReader, open_stream
 from vcm.codec.stream import StreamHeader
 
@@ -18,5 +18,6 @@ __all__ = [
     "StreamHeader",
     "StreamReader",
     "compress",
+    "auto_chunk_frames",
     "open_stream",
 ]

@@ -74,6 +74,8 @@ class CompressReport:
     latent_bytes: int
     residual_bytes: int
     max_error_bound: float | None = None
+    #: Bytes of the chunk payloads alone (no header, sections, index or trailer).
+    payload_bytes: int = 0
     latents: np.ndarray | None = field(default=None, repr=False)
     positions: np.ndarray | None = field(default=None, repr=False)
 
@@ -93,6 +95,10 @@ class _Coded:
 
 #: Largest mesh whose topology section is encoded beside the chunks (see ``compress``).
 OVERLAP_TOPOLOGY_MAX_VERTICES = 131_072
+#: Float32 values the latent step search's sample holds at most (64 MiB): the search codes its
+#: sample about 16 times, so at large V ``sample_frames`` whole frames would cost more than the
+#: sequence itself (128 frames of 1.2M vertices, coded 16 times, are 2x a 1,000-frame cache).
+STEP_SAMPLE_BUDGET_VALUES = 1 << 24
 
 
 def _error_stats(out: np.ndarray, block: np.ndarray) -> tuple[float, float]:
@@ -138,6 +144,7 @@ def compress(
     progress: bool = False,
     keep_reconstruction: bool = False,
     total_frames: int | None = None,
+    payload_only: bool = False,
 ) -> CompressReport:
     """Compress frames into a ``.vcm`` stream at ``out_path`` (written atomically).
 
@@ -158,6 +165,9 @@ def compress(
         progress: show a tqdm progress bar (of chunks; ``total_frames`` gives it an end when
             ``frames`` is an iterator).
         keep_reconstruction: also return the encoder-side decoded latents and positions.
+        payload_only: a measurement (model trials): neither the topology nor the model
+            section is encoded or written, so the output does not decode on its own; the
+            report's ``payload_bytes`` and ``step`` are what it is for.
 
     Raises:
         InputError: bad parameters or frames; TopologyMismatchError: shapes disagree.
@@ -186,7 +196,10 @@ def compress(
     modes = TEMPORAL_MODES[p.temporal]
     bounded = p.max_error is not None
     trav = spatial.traversal_for(topology) if (bounded and p.spatial and topology is not None) else None
-    store_topology = topology is not None and (model is None or embedded_model is not None)
+    store_topology = (topology is not None and (model is None or embedded_model is not None)
+                      and not payload_only)
+    if payload_only:
+        embedded_model = None
     # With several threads and a mesh of modest size the topology section is encoded beside the
     # first chunks (it is serial Python/numpy: 15-25 % of a one-thread encode on the shared
     # sets); at large V its encoder's peak (about 1.5 KiB per vertex) would add to the chunks'.
@@ -200,7 +213,8 @@ def compress(
     buffered: list[tuple[int, np.ndarray]] = []
     step = p.step
     if model is not None and step is None:
-        n_sample = max(1, math.ceil(p.sample_frames / chunk_frames))
+        n_sample = max(1, min(math.ceil(p.sample_frames / chunk_frames),
+                              STEP_SAMPLE_BUDGET_VALUES // (chunk_frames * 3 * n_vertices)))
         sample_list, buffered, blocks = sample_blocks(blocks, frames, n_sample)
         if not sample_list:
             raise InputError("no frames to compress")
@@ -249,7 +263,7 @@ def compress(
     used: dict[str, int] = {}
     kept_lat: list[np.ndarray] = []
     kept_pos: list[np.ndarray] = []
-    nbytes = {"latent": 0, "residual": 0}
+    nbytes = {"latent": 0, "residual": 0, "payload": 0}
 
     def run(f: IO[bytes]) -> int:
         source: Iterable = chain(buffered, blocks)
@@ -273,6 +287,7 @@ def compress(
             used[ch.name] = used.get(ch.name, 0) + 1
             nbytes["latent"] += ch.latent_bytes
             nbytes["residual"] += ch.residual_bytes
+            nbytes["payload"] += len(ch.payload)
             stats["err_sum"] += c.err_sum
             stats["max"] = max(stats["max"], c.err_max)
             stats["lo"] = c.lo if stats["lo"] is None else np.minimum(stats["lo"], c.lo)
@@ -313,6 +328,7 @@ def compress(
         latent_bytes=nbytes["latent"],
         residual_bytes=nbytes["residual"],
         max_error_bound=p.max_error,
+        payload_bytes=nbytes["payload"],
         latents=np.concatenate(kept_lat) if keep_reconstruction and kept_lat else None,
         positions=np.concatenate(kept_pos) if keep_reconstruction else None,
     )

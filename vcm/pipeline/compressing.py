@@ -11,7 +11,7 @@ from typing import IO, Any
 
 import numpy as np
 
-from vcm.codec import CodecParams, CompressReport, compress
+from vcm.codec import CompressReport, auto_chunk_frames, compress
 from vcm.errors import InputError
 from vcm.formats import MeshSequence
 from vcm.formats.sequence import DEFAULT_CHUNK
@@ -26,6 +26,9 @@ AUTO_MODEL_MIN_FRAMES = 500
 #: float32 bytes of the frames :func:`choose_pca` fits on, and of its trial chunk, at most.
 PCA_FIT_BUDGET_BYTES = 256 << 20
 PCA_TRIAL_BUDGET_BYTES = 64 << 20
+#: Frames, and float32 values at most (32 MiB), the trial's latent step is searched on.
+PCA_STEP_FRAMES = 4
+PCA_STEP_BUDGET_VALUES = 1 << 23
 #: Components ``auto`` and ``pca`` try (the smallest estimated total wins).
 PCA_COMPONENTS = (8, 16, 32)
 
@@ -119,8 +122,12 @@ def compress_sequence(
             embedded = model.decoder_only_bytes()
     elif model_kind in ("pca", "auto") and bound and (
             model_kind == "pca" or seq.n_frames >= AUTO_MODEL_MIN_FRAMES):
-        bundle, note = choose_pca(seq, bound, force=model_kind == "pca", threads=threads)
+        bundle, note, trial_step = choose_pca(seq, bound, force=model_kind == "pca", threads=threads,
+                                              chunk_frames=chunk_frames)
         if bundle is not None:
+            # Coded at the step the trial found: a second search on the whole sequence's sample
+            # cost more than the trial itself at large V.
+            step = trial_step
             embedded = bundle.decoder_only_bytes()
             latent_model, kind = BundleModel(bundle), f"pca K={bundle.k} (fitted, embedded)"
     elif model_kind == "auto" and bound == 0:
@@ -158,39 +165,89 @@ def _sample_frames(seq: MeshSequence, n: int) -> np.ndarray:
     return np.concatenate([seq.read(int(i), int(i) + 1) for i in idx])
 
 
-def choose_pca(seq: MeshSequence, bound: float, force: bool = False,
-               threads: int | None = None) -> tuple[Any | None, str]:
-    """The PCA model (of :data:`PCA_COMPONENTS`) whose estimated stream + model bytes are
-    smallest, or None when no model beats coding without one (unless ``force``).
+def trial_sizes(n_frames: int, n_vertices: int) -> tuple[int, int]:
+    """``(trial frames, step-search frames)`` of :func:`choose_pca` for a sequence of this size.
 
-    The estimate codes one chunk from the middle of the sequence each way and scales it to
-    the whole length, the model counted once; the fit uses up to 512 frames spread over it.
+    The trial chunk is about 1/32 of the sequence (4 to 64 frames, at most
+    :data:`PCA_TRIAL_BUDGET_BYTES` of float32, at least 2 frames); the latent step is searched
+    on its first :data:`PCA_STEP_FRAMES` frames, at most :data:`PCA_STEP_BUDGET_VALUES` values
+    (the search codes them about 16 times). So the trial's coding work stays a bounded share
+    of the sequence's whatever its size (docs/codec.md)."""
+    frame_values = 3 * max(int(n_vertices), 1)
+    n_trial = min(64, max(4, n_frames // 32), max(2, PCA_TRIAL_BUDGET_BYTES // (4 * frame_values)))
+    n_trial = max(1, min(n_trial, n_frames))
+    n_step = max(1, min(PCA_STEP_FRAMES, n_trial, PCA_STEP_BUDGET_VALUES // frame_values))
+    return int(n_trial), int(n_step)
+
+
+def choose_pca(seq: MeshSequence, bound: float, force: bool = False,
+               threads: int | None = None, chunk_frames: int | None = None
+               ) -> tuple[Any | None, str, float | None]:
+    """The PCA model (of :data:`PCA_COMPONENTS`) whose estimated stream + model bytes are
+    smallest, or None when no model beats coding without one (unless ``force``); with the note
+    for the user and the latent step the trial found (the sequence is coded at it).
+    ``chunk_frames``: the chunk length the sequence will be coded with (None: the automatic one).
+
+    One trial chunk from the middle of the sequence (:func:`trial_sizes`) is coded without a
+    model and with each candidate, chunk payloads only (no topology section is encoded for
+    it), and the payloads are scaled to the whole length; a model counts its bytes once. The
+    mesh is counted on neither side (the bundle holds the cells, the model-free stream its
+    topology section), which leans towards no model by about the bundle's cells. A larger K is
+    tried only while the previous one lowered the total, and only when its bundle alone does
+    not already reach the best total. The fit uses up to 512 frames spread over the sequence.
     """
     # The fit and the trial are capped in bytes as well as frames, so that the choice holds a
     # bounded amount of memory however large the mesh (512 frames of 1.2M vertices are 7 GiB).
     frame_bytes = 12 * max(seq.n_vertices, 1)
     fit_on = _sample_frames(seq, int(min(512, max(8, PCA_FIT_BUDGET_BYTES // frame_bytes))))
-    n_trial = int(min(64, max(4, PCA_TRIAL_BUDGET_BYTES // frame_bytes)))
+    n_trial, n_step = trial_sizes(seq.n_frames, seq.n_vertices)
     mid = max(0, seq.n_frames // 2 - n_trial // 2)
     trial = seq.read(mid, min(seq.n_frames, mid + n_trial))
     scale = seq.n_frames / len(trial)
-    params: CodecParams = coding_params(max_error=bound, frame_rate=seq.frame_rate, threads=threads,
-                                        has_model=False)
 
-    def stream_bytes(latent_model) -> int:
-        buf = io.BytesIO()
-        compress(trial, latent_model, buf, params, topology=seq.topology)
-        return len(buf.getvalue())
+    # The sequence will be cut into chunks of ``chunk`` frames, each starting with an intra
+    # frame: where the trial is at least that long it is coded in such chunks and scaled; else
+    # the trial and its first half are coded as one chunk each, which separates a chunk's
+    # start-up cost from the cost per frame (scaling a 16-frame chunk to 64-frame ones counted
+    # the no-model intra frames 4x: 27 % over on 525 frames of samba, which chose a PCA model
+    # 17 % larger than no model).
+    chunk = chunk_frames or auto_chunk_frames(seq.n_vertices, 0, DEFAULT_CHUNK, budget=True)
+    half = len(trial) // 2
 
-    none_total = stream_bytes(None) * scale
-    best, best_total, lines = None, math.inf, [f"none ~{none_total / 1024:.0f} KiB"]
+    def payload(frames: np.ndarray, latent_model: Any | None, step: float | None = None,
+                chunk_frames: int | None = None) -> CompressReport:
+        params = coding_params(max_error=bound, step=step, chunk_frames=chunk_frames or len(frames),
+                               frame_rate=seq.frame_rate, threads=threads, has_model=latent_model is not None)
+        return compress(frames, latent_model, io.BytesIO(), params, topology=seq.topology, payload_only=True)
+
+    def estimate(latent_model: Any | None, step: float | None = None) -> float:
+        if chunk <= len(trial) or half < 1:
+            return payload(trial, latent_model, step, min(chunk, len(trial))).payload_bytes * scale
+        whole = payload(trial, latent_model, step).payload_bytes
+        head = payload(trial[:half], latent_model, step).payload_bytes
+        per_frame = max(0.0, (whole - head) / (len(trial) - half))
+        start_up = max(0.0, head - per_frame * half)
+        return math.ceil(seq.n_frames / chunk) * start_up + seq.n_frames * per_frame
+
+    none_total = estimate(None)
+    best, best_total, best_step = None, math.inf, None
+    lines = [f"none ~{none_total / 1024:.0f} KiB"]
     for k in PCA_COMPONENTS:
         if k >= len(fit_on):
-            continue
+            break
         bundle = fit_pca(fit_on, seq.topology, k)
-        total = stream_bytes(BundleModel(bundle)) * scale + len(bundle.decoder_only_bytes())
+        model_bytes = len(bundle.decoder_only_bytes())
+        if model_bytes >= min(best_total, math.inf if force else none_total):
+            lines.append(f"pca K={k} not tried (the model alone {model_bytes / 1024:.0f} KiB)")
+            break
+        model = BundleModel(bundle)
+        step = payload(trial[:n_step], model).step
+        total = estimate(model, step) + model_bytes
         lines.append(f"pca K={k} ~{total / 1024:.0f} KiB")
-        if total < best_total:
-            best, best_total = bundle, total
+        if total >= best_total:
+            break  # more components stopped paying for their basis
+        best, best_total, best_step = bundle, total, step
     note = "estimated totals: " + ", ".join(lines)
-    return (best, note) if force or best_total < none_total else (None, note)
+    if best is not None and (force or best_total < none_total):
+        return best, note, best_step
+    return None, note, None
