@@ -131,3 +131,22 @@ def test_compress_refuses_an_existing_output_unless_forced(tmp_path: Path) -> No
     code, _, err = run("compress", src, "-o", out, "--force")
     assert code == 0, err
     assert open_decoded(out).n_frames == 8
+
+
+def test_cli_preview_with_a_given_model_decodes_without_it(tmp_path: Path) -> None:
+    seq = _low_rank()
+    src = tmp_path / "r.npz"
+    np.savez(src, positions=seq.positions, faces=seq.topology.cells)
+    code, _, err = run("train", src, "--pca", "3", "-o", tmp_path / "r.vcmm")
+    assert code == 0, err
+    out = tmp_path / "r.vcm"
+    code, stdout, err = run("compress", src, "-m", tmp_path / "r.vcmm", "-o", out, "--mean-error", "0.2%",
+                            "--model-kind", "auto")
+    assert code == 0, err
+    chosen = next(line for line in stdout.splitlines() if line.startswith("*"))
+    assert "given pca K=3" in chosen, stdout
+    code, _, err = run("decompress", out, "-o", tmp_path / "r-out.npz")  # the decoder is in the stream
+    assert code == 0, err
+    lo, hi = seq.bbox()
+    target = 0.002 * float(np.linalg.norm(hi.astype(np.float64) - lo))
+    assert _mean_error(read_sequence([tmp_path / "r-out.npz"]).positions, seq.positions) <= target

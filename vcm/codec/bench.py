@@ -414,7 +414,7 @@ def rd_codecs(topology: Topology, train: np.ndarray, test: np.ndarray, model=Non
     """Every codec at settings whose mean errors span :data:`RD_ERRORS_PCT` on ``test``: vcm
     without a model, vcm + ``pca_model`` (a PCA bundle fitted on ``train``) and vcm + ``model``
     (with the bounded residual, and latents alone) at bounds aimed at those errors, Draco per
-    frame (2-16 bits), SZ3 at the same bounds, ZFP at :data:`ZFP_MEAN_RATIO` times them, PCA
+    frame (4-15 bits), SZ3 at the same bounds, ZFP at :data:`ZFP_MEAN_RATIO` times them, PCA
     alone (K 2-64) and temporal delta coding (6-16 bits). Those not installed are left out
     with a message in ``notes``. Models are objects with ``encode``, ``decode``,
     ``latent_shape``, ``decoder_only_bytes()``, ``decoder_hash``, ``topology_hash``.
@@ -447,7 +447,7 @@ def rd_codecs(topology: Topology, train: np.ndarray, test: np.ndarray, model=Non
     else:
         from vcm.codec.draco import DracoCodec
 
-        for b in (6, 10, 14) if quick else range(2, 17):
+        for b in (6, 10, 14) if quick else range(4, 16):
             out.append(DracoCodec.for_topology(topology, bits=b))
             out[-1].name = "Draco (per frame)"
     from vcm.codec import hpc_baselines as hpc

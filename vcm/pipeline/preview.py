@@ -44,6 +44,8 @@ PREVIEW_PCA_COMPONENTS = (4, 8, 16, 32)
 SEARCH_PASSES = 5
 #: A searched bound is good enough once its mean error is within this share below the target.
 SEARCH_TOLERANCE = 0.03
+#: A bound search stops once a pass is this many times the best total of another candidate.
+HOPELESS = 1.3
 #: First guess of mean error / max-error bound (uniform rounding in a cube of half-side E
 #: gives a mean distance of about 0.96 E; prediction makes it a little less).
 FIRST_RATIO = 0.9
@@ -130,13 +132,17 @@ def _measure(seq: MeshSequence, name: str, kind: str, bundle: Any | None, target
 
 def search_bound(seq: MeshSequence, target: float, *, name: str = "none", kind: str = "none",
                  bundle: Any | None = None, ratio: float = FIRST_RATIO, threads: int | None = None,
-                 passes: int = SEARCH_PASSES,
+                 passes: int = SEARCH_PASSES, beat: int | None = None,
                  progress: Callable[[str], None] | None = None) -> Candidate:
     """The coarsest max-error bound (within :data:`SEARCH_TOLERANCE`) whose measured mean
     error over the whole sequence is at most ``target``, with ``bundle`` as the model (None:
     model-free). ``ratio``: the guess of mean error / bound to start from. Each pass codes
     the sequence; the step to the next bound is the secant through the measured ratio, kept
     inside the bracket of bounds already found too tight and too loose.
+
+    ``beat``: the smallest total found by another candidate; the search stops as soon as a
+    pass is :data:`HOPELESS` times larger than it (the bound moves a few % per pass near the
+    target and the size with it, so such a stream cannot come down to it).
 
     Returns the smallest stream that met the target, or the last one tried (``met`` False)
     when none did. Raises the codec's :class:`InputError` where the bound would be finer than
@@ -160,6 +166,9 @@ def search_bound(seq: MeshSequence, target: float, *, name: str = "none", kind: 
                 break
         else:
             bad_bound = min(bad_bound, bound)
+        if beat is not None and cand.total_bytes > HOPELESS * beat:
+            cand.note = f"stopped: {cand.total_bytes / beat:.2f}x the best so far ({beat:,d} B)"
+            break
         # The mean error grows about linearly with the bound: aim just below the target.
         step = target * (1 - SEARCH_TOLERANCE / 2) / max(cand.mean_error, 1e-30)
         nxt = bound * min(max(step, 0.25), 4.0)
@@ -178,9 +187,10 @@ def _skipped(name: str, kind: str, note: str) -> Candidate:
 
 
 def _model_candidates(seq: MeshSequence, target: float, bundle: Any, label: str, kind: str,
-                      best: Candidate | None, ratio: float, threads: int | None,
+                      cands_so_far: list[Candidate], ratio: float, threads: int | None,
                       progress: Callable[[str], None] | None) -> list[Candidate]:
     """A model's two candidates: latents alone at the target, and with the residual layer."""
+    best = _best(cands_so_far)
     model_bytes = len(bundle.decoder_only_bytes())
     if best is not None and model_bytes >= best.total_bytes:
         note = f"its model alone is {model_bytes:,d} B, more than the best so far ({best.total_bytes:,d} B)"
@@ -198,8 +208,10 @@ def _model_candidates(seq: MeshSequence, target: float, bundle: Any, label: str,
     except InputError as err:  # the model's own error is above the target
         out.append(_skipped(f"{label} latents", kind, str(err)))
     try:
+        beat = _best(cands_so_far + out)
         out.append(search_bound(seq, target, name=f"{label} + residual", kind=kind, bundle=bundle,
-                                ratio=ratio, threads=threads, progress=progress))
+                                ratio=ratio, threads=threads, progress=progress,
+                                beat=None if beat is None else beat.total_bytes))
     except InputError as err:  # a bound finer than float32 resolves
         out.append(_skipped(f"{label} + residual", kind, str(err)))
     return out
@@ -277,10 +289,11 @@ def compress_to_mean_error(
                 break
             bundle = fit_pca(seq, k=k)
             smallest_basis = smallest_basis or len(bundle.decoder_only_bytes())
-            cands += _model_candidates(seq, target, bundle, f"pca K={k}", "pca", best, ratio, threads, progress)
+            cands += _model_candidates(seq, target, bundle, f"pca K={k}", "pca", cands, ratio, threads,
+                                       progress)
     if "ae" in kinds and model is not None:
         label = "ae" if getattr(model, "kind", "ae") != "pca" else f"given pca K={model.k}"
-        cands += _model_candidates(seq, target, model, label, "ae", _best(cands), ratio, threads, progress)
+        cands += _model_candidates(seq, target, model, label, "ae", cands, ratio, threads, progress)
     chosen = _best(cands)
     if chosen is None:
         reasons = "; ".join(f"{c.name}: {c.note or f'mean {c.mean_error:.4g}'}" for c in cands)
