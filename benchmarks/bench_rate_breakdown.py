@@ -412,15 +412,20 @@ def render_tables(result: dict) -> str:
                          + " | ".join(shares)
                          + f" | {8 * k['topology'] / s['cells']:.1f} | {k['intra_per_frame']:.0f} | {draco} | "
                          f"{8 * k['inter'] / inter_values:.3f} | " + " | ".join(motion) + " |")
-    lines += ["", "## Lever measured: the whole sequence as one chunk at 1 %", "",
-              "| set | default chunks | bpvf | one chunk bpvf | change |", "|---|---|---|---|---|"]
+    lines += ["", "## Lever measured: chunk length at 1 % (change of the stream against the default 64 "
+              "frames; 16, 32 and 128 from `--study`)", "",
+              "| set | default chunks | bpvf | one chunk | 16 frames | 32 frames | 128 frames |",
+              "|---|---|---|---|---|---|---|"]
     for name, s in result["sets"].items():
         if "lever_one_chunk" not in s:
             continue  # one chunk already
         T, V = s["frames"], s["vertices"]
-        b, one = s["bounds"]["1 %"]["vcm"], s["lever_one_chunk"]
+        b = s["bounds"]["1 %"]["vcm"]
+        sweep = {"one": s["lever_one_chunk"]["bytes"], **s.get("chunk_sweep", {})}
+        cells = [f"{100 * (sweep[c] / b['bytes'] - 1):+.1f} %" if c in sweep else "–"
+                 for c in ("one", "16", "32", "128")]
         lines.append(f"| {name} | {b['breakdown']['chunks']} | {_bpvf(b['bytes'], T, V):.3f} | "
-                     f"{_bpvf(one['bytes'], T, V):.3f} | {100 * (one['bytes'] / b['bytes'] - 1):+.1f} % |")
+                     + " | ".join(cells) + " |")
     lines += ["", "## Levers: share of each stream a change would remove (estimates from the parts above)", "",
               "T8: the topology section at 8 bits per cell (issue 19's ceiling); TD: at Draco's connectivity "
               "bytes (triangle meshes); Z: the adaptive binary coder's floor on zeros (a zero costs at least "
@@ -547,10 +552,14 @@ def main(argv: list[str] | None = None) -> int:
     result = json.loads(js.read_text()) if js.exists() else {"sets": {}}
     if args.study:
         for name in args.sets or list(SETS):
-            x = np.ascontiguousarray(_read(name).positions, np.float32)
-            s = result["sets"][name]
+            seq = _read(name)
+            x, s = np.ascontiguousarray(seq.positions, np.float32), result["sets"][name]
             s["predictor_study"] = {b: predictor_study(x, s["bounds"][b]["max_error"]) for b in BOUNDS}
-            print(name, s["predictor_study"], flush=True)
+            with tempfile.TemporaryDirectory() as tmp:
+                s["chunk_sweep"] = {str(c): _vcm(x, seq.topology, s["bounds"]["1 %"]["max_error"],
+                                                 Path(tmp) / "c.vcm", chunk_frames=c)["bytes"]
+                                    for c in (16, 32, 128) if c < len(x)}
+            print(name, s["predictor_study"], s["chunk_sweep"], flush=True)
         with atomic_write(js, "w") as f:
             json.dump(result, f, indent=1)
     elif not args.render:
