@@ -102,3 +102,35 @@ def test_decoding_runs_only_as_far_ahead_as_the_pool(sequence, monkeypatch, thre
     assert len(decoded) <= (1 if threads == 1 else threads + 1)
     assert sum(len(b) for _, b in frames) == 45
     assert sorted(decoded) == list(range(10))
+
+
+def _rss_file_kib() -> int | None:
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("RssFile:"):
+                    return int(line.split()[1])
+    except OSError:
+        pass
+    return None
+
+
+def test_a_pass_over_a_mapped_cache_leaves_no_pages_resident(tmp_path) -> None:
+    """Reading a memory-mapped NPZ copies each block and lets its mapped pages go: a pass over
+    the whole cache (the bounding box) does not leave the cache in the RSS (it left all of it:
+    372 MiB at 677k vertices), and the frames read are the file's."""
+    from vcm.formats import read_sequence, write_sequence
+
+    x = wave_sequence(n_frames=160, nx=80, ny=60)  # 4,800 vertices x 160 frames: 9 MiB
+    write_sequence(MeshSequence.from_arrays(x, Topology(x.shape[1], CellKind.TRIANGLE,
+                                                        grid_faces(80, 60))), tmp_path / "c.npz")
+    seq = read_sequence(tmp_path / "c.npz")
+    assert isinstance(seq.source.positions, np.memmap)
+    block = seq.read(3, 9)
+    assert np.array_equal(block, x[3:9]) and not np.shares_memory(block, seq.source.positions)
+    before = _rss_file_kib()
+    if before is None:
+        pytest.skip("no /proc/self/status RssFile here")
+    seq.bbox()
+    assert np.array_equal(seq.read(0, 160), x)
+    assert _rss_file_kib() - before < 2048  # KiB: the 9 MiB cache is not resident

@@ -8,6 +8,7 @@ validated (finite values) before it is handed on.
 
 from __future__ import annotations
 
+import mmap
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 
@@ -49,10 +50,38 @@ class ArraySource(FrameSource):
         self.names = list(names) if names is not None else None
 
     def read(self, start: int, stop: int) -> np.ndarray:
-        return np.ascontiguousarray(self.positions[start:stop], dtype=np.float32)
+        block = self.positions[start:stop]
+        if not isinstance(self.positions, np.memmap):
+            return np.ascontiguousarray(block, dtype=np.float32)
+        # A memory-mapped cache: a private copy, and the mapped pages let go. Pages of a file
+        # mapping that were read count in the process's RSS until unmapped, so one pass over a
+        # 372 MiB cache (the bounding box) kept 372 MiB resident for the whole command.
+        out = np.array(block, dtype=np.float32, order="C")
+        release_mapped(block)
+        return out
 
     def frame_name(self, index: int) -> str:
         return self.names[index] if self.names else f"frame {index}"
+
+
+def release_mapped(view: np.ndarray) -> None:
+    """Tell the kernel the pages under ``view`` (a contiguous slice of a read-only
+    ``np.memmap``) are not needed now (``MADV_DONTNEED``): they leave the RSS and are read from
+    the file again if touched. No-op where the platform or the array does not allow it."""
+    mm = getattr(view, "_mmap", None)
+    advice = getattr(mmap, "MADV_DONTNEED", None)
+    if mm is None or advice is None or not view.flags.c_contiguous or view.nbytes == 0:
+        return
+    try:
+        whole = np.frombuffer(mm, np.uint8)
+        first = view.__array_interface__["data"][0] - whole.__array_interface__["data"][0]
+        del whole
+        if not 0 <= first <= len(mm) - view.nbytes:
+            return
+        begin = first - first % mmap.PAGESIZE
+        mm.madvise(advice, begin, first + view.nbytes - begin)
+    except (ValueError, OSError, BufferError):
+        return  # only an optimisation of memory: reading went fine either way
 
 
 class FileListSource(FrameSource):
