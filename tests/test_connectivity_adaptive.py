@@ -33,7 +33,8 @@ def _meshes() -> dict[str, Topology]:
         "shuffled, rotated": Topology(140, CellKind.TRIANGLE, np.roll(tris, 1, 1)[rng.permutation(len(tris))]),
         "random": Topology(700, CellKind.TRIANGLE, rng.integers(0, 700, (400, 3))),
         "degenerate": Topology(10, CellKind.TRIANGLE, [[0, 0, 1], [1, 1, 1], [0, 1, 0], [2, 0, 0]]),
-        "far indices": Topology(2**20, CellKind.TRIANGLE, np.array([[2**20 - 1, 0, 2**19], [0, 1, 2**20 - 1]])),
+        "far indices": Topology(2**16 + 6, CellKind.TRIANGLE,
+                                np.array([[2**16 + 5, 0, 2**15], [0, 1, 2**16 + 5]])),
         "quads": Topology(140, CellKind.QUAD, q),
         "tetrahedra": Topology(80, CellKind.TETRA, np.array([[a, a + 1, a + 14, a + 15] for a in range(60)])),
         "random tetrahedra": Topology(90, CellKind.TETRA, rng.integers(0, 90, (120, 4))),
@@ -89,8 +90,11 @@ def test_hostile_counts_are_refused_before_allocating():
     with pytest.raises(StreamError, match="too many corners"):
         n_cells = ts.MAX_ADAPTIVE_INDICES // 3 + 1
         decode_topology(_head(CellKind.TRIANGLE, 30, n_cells, 3 * n_cells) + b"\0" * 8, 30, bytes(32), "x")
-    with pytest.raises(StreamError, match="too many corners"):
-        decode_topology(_head(CellKind.TRIANGLE, 2**25, 1, 3) + b"\0" * 8, 2**25, bytes(32), "x")
+    with pytest.raises(StreamError, match="too many corners"):  # V may pass N by 2**16 at most
+        nv = 3 + ts.MAX_ADAPTIVE_SPARE_VERTICES + 1
+        decode_topology(_head(CellKind.TRIANGLE, nv, 1, 3) + b"\0" * 8, nv, bytes(32), "x")
+    t = Topology(300 + ts.MAX_ADAPTIVE_SPARE_VERTICES + 1, CellKind.TRIANGLE, np.tile([[0, 1, 2]], (100, 1)))
+    assert "adaptive" not in encode_topology_methods(t, every=True)  # the writer keeps to that
     with pytest.raises(StreamError, match="no cells"):
         decode_topology(_head(CellKind.TRIANGLE, 3, 0, 0), 3, bytes(32), "x")
     with pytest.raises(StreamError):  # a header claiming many cells over a few bytes: refused, no hang
@@ -124,7 +128,7 @@ def _fuzz(n: int, seed: int) -> tuple[int, int]:
     decoded = refused = 0
     for name, t in _meshes().items():
         if name == "far indices":
-            continue  # its 1M-vertex rings make every input slow in the reference decoder
+            continue  # its 65k-vertex rings make every input slow in the reference decoder
         payload = encode_topology_methods(t, every=True)["adaptive"]
         for bad in _mutations(payload, rng, n):
             try:

@@ -30,8 +30,9 @@ MAX_CANDIDATES = 12
 EXCL_TAIL = 7
 CELL_SCAN = 8
 #: Candidate classes (context of the "is it this one?" bit).
-(CLS_CLOSE, CLS_OPEN_AFTER, CLS_OPEN_BEFORE, CLS_NEAR_PREV, CLS_NEAR_FIRST, CLS_CELL1, CLS_CELL2) = range(7)
-N_CLASSES = 7
+(CLS_CLOSE, CLS_OPEN_AFTER, CLS_OPEN_BEFORE, CLS_NEAR_PREV, CLS_NEAR_FIRST, CLS_CELL1, CLS_CELL2,
+ CLS_CELL_OPEN) = range(8)
+N_CLASSES = 8
 #: Half-edge flags of a ring entry u of vertex a: a -> u seen, u -> a seen.
 OUT, IN = 1, 2
 #: Corner roles: first corner of its cell, a middle one, the last one.
@@ -332,6 +333,11 @@ def _candidates(rings: _Rings, cur: list[int], k: int, tetra: bool,
         push(u, CLS_CELL1)
     for u in cell2[:CELL_SCAN]:
         push(u, CLS_CELL2)
+    # the open edges (one half-edge seen) of those corners lead to the region's boundary
+    for w in cell1[:CELL_SCAN] + cell2[:CELL_SCAN]:
+        for u, f in rings.recent(w):
+            if (f & (IN | OUT)) in (IN, OUT):
+                push(u, CLS_CELL_OPEN)
     return out
 
 

@@ -50,9 +50,11 @@ _N_CTX = 8
 #: High bit of the first payload byte: a coding newer than version 2's; a method byte follows.
 NEW_LAYOUT = 0x80
 METHOD_REFERENCE, METHOD_XZ, METHOD_ADAPTIVE = 1, 2, 3
-#: Most corners and vertices of an adaptive-coded section (its decoder holds 4 bytes per
-#: corner and 44 per vertex: about 0.8 GB at these caps).
+#: Most corners of an adaptive-coded section; its V may exceed N by at most
+#: MAX_ADAPTIVE_SPARE_VERTICES (its decoder holds 4 bytes per corner and 48 per vertex, so its
+#: memory is O(N): under 1 GB at the cap).
 MAX_ADAPTIVE_INDICES = 1 << 24
+MAX_ADAPTIVE_SPARE_VERTICES = 1 << 16
 #: The other codings are tried where they can win: version 2 and xz on small meshes
 #: (at most _SMALL corners) and xz where the adaptive coding takes over _XZ_BITS bits per corner;
 #: the reference coding (numpy, 5-10x slower) where the adaptive one takes under
@@ -142,7 +144,8 @@ def encode_adaptive(topology: Topology) -> bytes:
 def _adaptive_fits(topology: Topology, every: bool) -> bool:
     n = topology.cells.size
     small = n <= _ADAPTIVE_MIN and not every
-    return not small and 0 < n <= MAX_ADAPTIVE_INDICES and topology.n_vertices <= MAX_ADAPTIVE_INDICES
+    spare = topology.n_vertices - n
+    return not small and 0 < n <= MAX_ADAPTIVE_INDICES and spare <= MAX_ADAPTIVE_SPARE_VERTICES
 
 
 def encode_topology_methods(topology: Topology, every: bool = False) -> dict[str, bytes]:
@@ -231,7 +234,7 @@ def _decode_xz(r: ByteReader, n_idx: int, what: str) -> np.ndarray:
 
 
 def _decode_adaptive(r: ByteReader, kind: CellKind, nv: int, n_idx: int, sizes, what: str) -> np.ndarray:
-    if n_idx > MAX_ADAPTIVE_INDICES or nv > MAX_ADAPTIVE_INDICES:
+    if n_idx > MAX_ADAPTIVE_INDICES or nv > n_idx + MAX_ADAPTIVE_SPARE_VERTICES:
         raise StreamError(f"{what}: topology section has too many corners for its coding (corrupt)")
     data = bytes(r.take(r.remaining()))
     tetra = kind is CellKind.TETRA

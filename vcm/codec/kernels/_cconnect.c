@@ -23,10 +23,10 @@
 #define MAX_ANCHORS 4
 #define EXCL_TAIL 7
 #define CELL_SCAN 8
-#define MAX_VERTICES (1 << 24)
+#define MAX_VERTICES ((1 << 24) + (1 << 16)) /* the reader allows V up to N + 2^16 */
 #define MAX_CORNERS (1 << 24)
 
-enum { CLS_CLOSE, CLS_OPEN_AFTER, CLS_OPEN_BEFORE, CLS_NEAR_PREV, CLS_NEAR_FIRST, CLS_CELL1, CLS_CELL2, N_CLASSES };
+enum { CLS_CLOSE, CLS_OPEN_AFTER, CLS_OPEN_BEFORE, CLS_NEAR_PREV, CLS_NEAR_FIRST, CLS_CELL1, CLS_CELL2, CLS_CELL_OPEN, N_CLASSES };
 enum { F_OUT = 1, F_IN = 2 };
 enum { N_ROLES = 3 };
 enum { NEW_NEXT, NEW_MAX, NEW_ANCHOR, SEEN_REF, SEEN_ANCHOR, N_ESCAPES };
@@ -387,6 +387,19 @@ static void candidates(Cand *c, const Rings *r, const int32_t *cur, int64_t q, i
     }
     for (int64_t t = 0; t < k1 && t < CELL_SCAN; t++) push(c, cur, q, cell1[t], CLS_CELL1);
     for (int64_t t = 0; t < k2 && t < CELL_SCAN; t++) push(c, cur, q, cell2[t], CLS_CELL2);
+    /* the open edges (one half-edge seen) of those corners lead to the region's boundary */
+    int64_t n1 = k1 < CELL_SCAN ? k1 : CELL_SCAN, n2 = k2 < CELL_SCAN ? k2 : CELL_SCAN;
+    for (int64_t t = 0; t < n1 + n2 && c->n < MAX_CAND; t++) {
+        int32_t w = t < n1 ? cell1[t] : cell2[t - n1];
+        uint32_t nw = ring_count(r, w);
+        const int32_t *nbw = r->nbr + (size_t)w * RING;
+        const uint8_t *flw = r->flg + (size_t)w * RING;
+        for (uint32_t j = 0; j < nw; j++) {
+            uint32_t s = ring_slot(r, w, j);
+            uint8_t f = flw[s] & (F_IN | F_OUT);
+            if (f == F_IN || f == F_OUT) push(c, cur, q, nbw[s], CLS_CELL_OPEN);
+        }
+    }
 }
 
 static int anchors(int64_t *out, const int32_t *cur, int64_t q, const int32_t *cell1, int64_t k1) {
