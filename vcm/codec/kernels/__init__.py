@@ -76,9 +76,11 @@ _axis_threads: int | None = None
 
 
 def set_axis_threads(n: int | None) -> None:
-    """Threads one version-4 chunk call may use for its three axis substreams (``None``: the
-    default, up to 3 where the machine has 2 cores or more; 1: the calling thread only). The
-    bytes and decoded values do not depend on it."""
+    """Cores a version-4 chunk call may count on for its three axis substreams (``None``: the
+    default, every core this process may use; 1: the calling thread only). A call codes its
+    axes on three threads only while at most ``(n + 1) // 3`` kernel calls run (on 2 cores: one
+    call, e.g. a one-chunk sequence or the last chunk), since chunk threads already keep the
+    cores busy otherwise. The bytes and decoded values do not depend on it."""
     global _axis_threads
     if n is not None and n < 1:
         raise ValueError("axis threads must be at least 1")
@@ -86,14 +88,17 @@ def set_axis_threads(n: int | None) -> None:
 
 
 def axis_threads() -> int:
-    """The thread count :func:`set_axis_threads` chose (``VCM_AXIS_THREADS`` in the environment
+    """The core count :func:`set_axis_threads` chose (``VCM_AXIS_THREADS`` in the environment
     overrides the default)."""
     if _axis_threads is not None:
         return _axis_threads
     env = os.environ.get("VCM_AXIS_THREADS", "")
     if env.isdigit() and int(env) >= 1:
         return int(env)
-    return 3 if (os.cpu_count() or 1) >= 2 else 1
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # not on Linux
+        return os.cpu_count() or 1
 
 
 def encode_grid(y: np.ndarray, tables: KernelTables, w0: int, w1: int, *, split: bool = False) -> bytes:

@@ -374,12 +374,12 @@ static void use_merged(Tables *t, Merged *g) {
     if (merged_build(t, g) == 0 && g->ptr[t->V] > 0) t->gptr = g->ptr, t->gidx = g->idx, t->gcoef = g->coef;
 }
 
-/* code_chunk(encode, src, n, tables, fine, w0, w1, out[, split, threads])
+/* code_chunk(encode, src, n, tables, fine, w0, w1, out[, split, cores])
  *   encode 1: src = y (int64, fine 0) or X (float64, fine >= 1); returns the coded bytes;
  *             out (writable int64 [n*V*3]) receives the decoded values when fine >= 1.
  *   encode 0: src = coded bytes; out receives the decoded values; returns None.
  *   split 0: version 3's one coder over the chunk; 1: version 4's three axis substreams,
- *   coded on three threads when threads >= 2 (the same bytes for any threads). */
+ *   coded on three threads when the cores allow (call_threads; the same bytes for any). */
 static PyObject *py_code_chunk(PyObject *self, PyObject *args) {
     (void)self;
     int encode, w0, w1, split = 0, threads = 1;
@@ -419,6 +419,7 @@ static PyObject *py_code_chunk(PyObject *self, PyObject *args) {
     Merged g = {NULL, NULL, NULL};
     Py_BEGIN_ALLOW_THREADS
     use_merged(&t, &g);
+    threads = call_threads(threads);
     if (split && encode) {
         err = split_encode(&t, n, fine, w0, w1, src.buf, has_out ? (i64 *)ob.buf : NULL, threads, &blob, &blob_len);
     } else if (split) {
@@ -441,6 +442,7 @@ static PyObject *py_code_chunk(PyObject *self, PyObject *args) {
         if (!err && d.pos != d.len) err = ERR_TRAILING;
     }
     merged_free(&g);
+    call_done();
     Py_END_ALLOW_THREADS
     PyBuffer_Release(&src), bufs_release(&bs);
     if (has_out) PyBuffer_Release(&ob);
@@ -452,7 +454,7 @@ static PyObject *py_code_chunk(PyObject *self, PyObject *args) {
     return res;
 }
 
-/* grid_cost(y: int64 [n*V*3], n, tables[, threads]) -> (cost_w0, cost_w1, cost_w2, cost_w3) */
+/* grid_cost(y: int64 [n*V*3], n, tables[, cores]) -> (cost_w0, cost_w1, cost_w2, cost_w3) */
 static PyObject *py_grid_cost(PyObject *self, PyObject *args) {
     (void)self;
     Py_buffer yb;
@@ -475,7 +477,8 @@ static PyObject *py_grid_cost(PyObject *self, PyObject *args) {
     Merged g = {NULL, NULL, NULL};
     Py_BEGIN_ALLOW_THREADS
     use_merged(&t, &g);
-    grid_cost_threads(&t, n, (const i64 *)yb.buf, cost, threads);
+    grid_cost_threads(&t, n, (const i64 *)yb.buf, cost, call_threads(threads));
+    call_done();
     merged_free(&g);
     Py_END_ALLOW_THREADS
     PyBuffer_Release(&yb), bufs_release(&bs);

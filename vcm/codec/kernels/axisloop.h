@@ -12,6 +12,20 @@
 #ifndef VCM_AXISLOOP_H
 #define VCM_AXISLOOP_H
 #include <pthread.h>
+#include <stdatomic.h>
+
+/* Kernel calls running now in this process (chunks coded or decoded in threads). */
+static atomic_int calls_in_flight;
+
+/* The threads a call may start, given `cores` (the caller's budget): 3 while few calls run
+ * (3 per call up to cores + 1: the cores would idle otherwise), else 1 (chunk threads already
+ * keep the cores busy, and three axis loops cost more CPU than one). Call call_done after. */
+static int call_threads(int cores) {
+    int k = atomic_fetch_add(&calls_in_flight, 1) + 1;
+    return (cores >= 2 && 3 * k <= cores + 1) ? 3 : 1;
+}
+
+static void call_done(void) { atomic_fetch_sub(&calls_in_flight, 1); }
 
 /* Parallelogram prediction of one axis (planar field f[V]) of the vertex at order position i. */
 static inline i64 para_axis(const Tables *t, Py_ssize_t i, const i64 *f, i64 q) {
