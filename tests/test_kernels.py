@@ -1,4 +1,4 @@
-"""The chunk kernel of stream version 3: compiled and pure-Python paths give the same bytes and
+"""The chunk kernel of stream versions 3 and 4: compiled and pure-Python paths give the same bytes and
 the same decoded frames (triangle, multi-component, tetrahedral meshes, isolated vertices, 1- and
 2-frame chunks; grid-first, closed-loop, lossless); hostile coded data and tables are refused;
 traversal tables are compact; version-2 streams still decode."""

@@ -1,4 +1,4 @@
-"""The chunk kernel of stream version 3: compiled (``_ckernel``) or its pure-Python reference.
+"""The chunk kernel of stream versions 3-4: compiled (``_ckernel``) or its pure-Python reference.
 
 Both give the same bytes and the same decoded values (docs/kernels.md). The compiled module
 is built by ``pip install`` (setup.py); where it is missing, or with ``VCM_KERNELS=python`` in
