@@ -84,6 +84,28 @@ def curves(names: list[str], models: dict[str, str], work: Path, frames: int | N
               flush=True)
 
 
+def replot(names: list[str], work: Path, frames: int | None) -> None:
+    """Plots again from ``work``'s json reports (mesh counted once where a report predates it;
+    rates over ``frames``, default the report's own count), to docs/img/rd-SET.png."""
+    import json
+
+    from vcm.codec.bench import RD_PLOT_RANGE, Row, count_mesh_once, plot_rd
+    from vcm.codec.topology_section import encode_topology
+
+    for name in names:
+        report = json.loads((work / f"rd-{name}.json").read_text())
+        rows = [Row(**r) for r in report["rows"]]
+        n = frames or report["amortise_frames"]
+        if report.get("mesh_counted_once") is None:
+            count_mesh_once(rows, len(encode_topology(read_sequence([SHARED / SETS[name]]).topology)), n)
+        for r in rows:
+            r.bpvf_amortised = 8.0 * (r.bytes + r.side_bytes * r.frames / n) / (r.frames * r.vertices)
+        suffix = "" if frames is None else f"-{frames}"
+        plot_rd(rows, ROOT / "docs" / "img" / f"rd-{name}{suffix}.png", title=report["title"],
+                amortise_frames=n, error_range=RD_PLOT_RANGE)
+        print(f"wrote docs/img/rd-{name}{suffix}.png (N = {n})")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sets", nargs="*", choices=list(SETS), help="default: all four")
@@ -94,6 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames-per-topology", type=int, help="default: each sequence's own frame count")
     ap.add_argument("--work", default="/tmp/vcm-rd", help="where --curves writes the md / json reports")
     ap.add_argument("--quick", action="store_true", help="fewer curve points")
+    ap.add_argument("--replot", action="store_true", help="plots again from --work's json reports")
     args = ap.parse_args(argv)
     names = args.sets or list(SETS)
     missing = [n for n in names if not (SHARED / SETS[n]).exists()]
@@ -105,7 +128,9 @@ def main(argv: list[str] | None = None) -> int:
         preview(names, args.target, models)
     if args.curves:
         curves(names, models, Path(args.work), args.frames_per_topology, args.quick)
-    if not (args.preview or args.curves):
+    if args.replot:
+        replot(names, Path(args.work), args.frames_per_topology)
+    if not (args.preview or args.curves or args.replot):
         ap.print_help()
     return 0
 

@@ -11,6 +11,7 @@ import pytest
 from helpers import grid_triangles, run, wave_sequence
 
 from vcm.codec.bench import RD_ERRORS_QUICK
+from vcm.codec.topology_section import encode_topology
 from vcm.formats import MeshSequence, Topology
 from vcm.pipeline import bench
 
@@ -66,6 +67,20 @@ def test_frames_per_topology_spreads_the_side_bytes(two_runs) -> None:
         else:
             assert a["bpvf_amortised"] == b["bpvf_amortised"] == a["bpvf"]
     assert with_side >= 2  # vcm + PCA and PCA alone
+
+
+def test_the_mesh_is_counted_once_like_a_model(two_runs) -> None:
+    seq, own, _ = two_runs
+    report, rows = _rows(own)
+    mesh = len(encode_topology(seq.topology))
+    assert report["mesh_counted_once"] == mesh > 0
+    for r in rows:
+        if r["codec"] in ("vcm (no model)", "Delta", "SZ3", "ZFP"):
+            assert r["side_bytes"] == mesh and "mesh in side bytes" in r["note"]
+        elif r["codec"] == "Draco (per frame)":  # its mesh is in every frame's bytes
+            assert r["side_bytes"] == 0
+        elif r["codec"] == "PCA":
+            assert r["side_bytes"] > mesh
 
 
 def test_cli_bench_refuses_a_bad_frame_count(tmp_path: Path) -> None:

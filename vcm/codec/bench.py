@@ -226,7 +226,7 @@ def plot_rd(rows: Sequence[Row], png_path: str | Path, title: str = "",
     ax.set_yscale("log")
     if error_range:
         ax.set_ylim(error_range[0] * 0.8, error_range[1] * 1.25)
-    ax.set_xlabel(f"bits per vertex per frame (model/basis counted once over {amortise_frames:,d} frames)"
+    ax.set_xlabel(f"bits per vertex per frame (model, basis, mesh: once per {amortise_frames:,d} frames)"
                   if amortise_frames else "bits per vertex per frame (stream only)")
     ax.set_ylabel("mean error (% of bbox diagonal)")
     ax.grid(True, which="both", alpha=0.3)
@@ -430,7 +430,7 @@ def rd_codecs(topology: Topology, train: np.ndarray, test: np.ndarray, model=Non
     diag = float(np.linalg.norm(x.max(axis=(0, 1)) - x.min(axis=(0, 1)))) or 1.0
     aims = [diag * e / 100 for e in (RD_ERRORS_QUICK if quick else RD_ERRORS_PCT)]
     bounds = [a / BOUND_MEAN_RATIO for a in aims]
-    out: list = [StreamCodec(topology, b, name="vcm (no model)") for b in bounds]
+    out: list = [StreamCodec(topology, b, name=MODEL_FREE_VCM) for b in bounds]
     if pca_model is not None:
         lm = _latent_model(pca_model, len(pca_model.decoder_only_bytes()))
         out += [StreamCodec(topology, b, lm, f"vcm + PCA K={pca_model.latent_shape[-1]}") for b in bounds]
@@ -463,6 +463,27 @@ def rd_codecs(topology: Topology, train: np.ndarray, test: np.ndarray, model=Non
     return out
 
 
+#: Codecs that store positions only: on the curves they pay for the mesh as side bytes.
+POSITIONS_ONLY = ("Delta", "SZ3", "ZFP", "PCA")
+MODEL_FREE_VCM = "vcm (no model)"
+
+
+def count_mesh_once(rows: Sequence[Row], mesh_bytes: int, amortise_frames: int) -> None:
+    """Count the mesh (``mesh_bytes``: vcm's topology section) once per topology, in place:
+    moved from the model-free vcm stream's bytes to its side bytes, added to the side bytes
+    of :data:`POSITIONS_ONLY` codecs; rates recomputed over ``amortise_frames``."""
+    for r in rows:
+        if r.codec == MODEL_FREE_VCM:
+            r.bytes -= mesh_bytes
+        elif r.codec not in POSITIONS_ONLY:
+            continue
+        r.side_bytes += mesh_bytes
+        r.note = (r.note + "; " if r.note else "") + "mesh in side bytes"
+        n = r.frames * r.vertices
+        r.bpvf = 8.0 * r.bytes / n
+        r.bpvf_amortised = 8.0 * (r.bytes + r.side_bytes * r.frames / amortise_frames) / n
+
+
 def split_frames(positions: np.ndarray, test_fraction: float = 0.2) -> tuple[np.ndarray, np.ndarray]:
     """First ``1 - test_fraction`` of frames to fit on, the rest as unseen test frames."""
     n = len(positions)
@@ -471,7 +492,8 @@ def split_frames(positions: np.ndarray, test_fraction: float = 0.2) -> tuple[np.
 
 
 def write_report(rows: Sequence[Row], prefix: str | Path, title: str, description: str,
-                 amortise_frames: int = AMORTISE_FRAMES, curves: bool = False) -> str:
+                 amortise_frames: int = AMORTISE_FRAMES, curves: bool = False,
+                 mesh_bytes: int | None = None) -> str:
     """Write ``prefix.md`` (dated table), ``prefix.png`` (rate–distortion) and ``prefix.json``
     (the rows, full precision, for analysis); return the md. ``curves``: the plot's rates count
     side bytes once over ``amortise_frames`` and its errors span :data:`RD_PLOT_RANGE`."""
@@ -489,7 +511,8 @@ def write_report(rows: Sequence[Row], prefix: str | Path, title: str, descriptio
             amortise_frames=amortise_frames if curves else None, error_range=RD_PLOT_RANGE if curves else None)
     with atomic_write(prefix.with_name(prefix.name + ".json"), "w") as f:
         json.dump({"title": title, "date": stamp, "machine": machine_description(), "description": description,
-                   "amortise_frames": amortise_frames, "rows": [r.as_dict() for r in rows]}, f, indent=1)
+                   "amortise_frames": amortise_frames, "mesh_counted_once": mesh_bytes,
+                   "rows": [r.as_dict() for r in rows]}, f, indent=1)
     return md
 
 
@@ -519,6 +542,11 @@ def bench_sequence(positions: np.ndarray, topology: Topology, model=None, *,
         if progress:
             progress(note)
     rows = run_bench(test, train, topology, codecs, dataset=title, progress=progress, amortise_frames=amortise)
+    if curves:
+        from vcm.codec.topology_section import encode_topology
+
+        mesh = len(encode_topology(topology))
+        count_mesh_once(rows, mesh, amortise)
     desc = (f"Test: last {len(test)} of {len(positions)} frames ({positions.shape[1]} vertices, "
             f"{topology.kind.value}); PCA fitted on the first {len(train)}. SZ3 and ZFP rows: "
             + ("per-coordinate max error in the setting column" if curves else
@@ -529,7 +557,12 @@ def bench_sequence(positions: np.ndarray, topology: Topology, model=None, *,
         desc += (" The autoencoder rows use the given model as it was trained: they are "
                  "unseen-frame figures only if its training frames excluded the test frames.")
     if curves:
+        desc += (f" The mesh is a per-topology cost like a model: vcm's topology section ({mesh:,d} B) is "
+                 "moved from the model-free stream's bytes to its side bytes and added to the side bytes of "
+                 "the codecs that store positions only (Delta, SZ3, ZFP, PCA); a model or basis bundle holds "
+                 "the cells already, Draco holds the mesh in every frame.")
         desc += (f" Curves: each codec swept over mean errors of {RD_ERRORS_PCT[0]:g}-{RD_ERRORS_PCT[-1]:g} % "
-                 f"(plotted {RD_PLOT_RANGE[0]:g}-{RD_PLOT_RANGE[1]:g} %), rates with the model / basis counted "
-                 f"once over {amortise:,d} frames of this topology.")
-    return write_report(rows, output_prefix, title or "sequence", desc, amortise, curves)
+                 f"(plotted {RD_PLOT_RANGE[0]:g}-{RD_PLOT_RANGE[1]:g} %), rates with the model / basis / mesh "
+                 f"counted once over {amortise:,d} frames of this topology.")
+    return write_report(rows, output_prefix, title or "sequence", desc, amortise, curves,
+                        mesh_bytes=mesh if curves else None)
