@@ -125,7 +125,9 @@ def render_hpc(result: dict) -> str:
                 for ds, b in bounds.items()]
     return (f"# SZ3 and ZFP against Draco at equal max error\n\n{result['date']} on "
             f"{result['machine']}, a 2-core VM shared with other jobs (timings are indicative). "
-            "Reproduce: `python benchmarks/bench_codecs.py --hpc`.\n\n"
+            "Reproduce: `python benchmarks/bench_codecs.py --hpc`. The same anchors at 0.1 % and 1 % of "
+            "the diagonal and lossless, with where each vcm stream's bits go: [rate.md](rate.md) "
+            "(`--hpc --rate`).\n\n"
             "Each set twice: the whole sequence, and its last 20 % of frames (the `vcm bench` "
             "test split); every codec codes the same frames. E = Draco-11's per-coordinate "
             "max error bound on the frames coded (half the largest frame's quantisation step: Draco "

@@ -332,6 +332,11 @@ def levers(s: dict, label: str) -> dict[str, float | None]:
     return out
 
 
+def _loads(result: dict) -> str:
+    per_set = sorted(float(s["load"]) for s in result["sets"].values() if "load" in s)
+    return f"{per_set[0]:.1f}-{per_set[-1]:.1f} at the end of each set's run" if per_set else result["load"]
+
+
 def _fmt_ratio(r: float, target: float) -> str:
     return f"**{r:.2f}**" if r > target else f"{r:.2f}"
 
@@ -339,10 +344,9 @@ def _fmt_ratio(r: float, target: float) -> str:
 def render_tables(result: dict) -> str:
     """rate-tables.md from rate.json: rates and ratios, lossless, breakdowns."""
     lines = [f"# Rate at three bounds and lossless, and where the bits go ({result['date']})", "",
-             f"Machine: {result['machine']}; load average {result['load']}. Commit {result['commit']}. "
+             f"Machine: {result['machine']}; load average {_loads(result)}. Commit {result['commit']}. "
              "Reproduce: `nice -n 10 python benchmarks/bench_rate_breakdown.py"
-             f"{' --quick' if result['quick'] else ''}`"
-             " (docs/bench/rate.md explains the columns and reads them).", "",
+             f"{' --quick' if result['quick'] else ''}`, then `--study` (read in docs/bench/rate.md).", "",
              "## Rate (bpvf, whole sequence, every byte of each stream) and the ratios of issue 19", "",
              "Bold: a ratio over its target (x Draco-11 <= 0.33, x SZ3 <= 0.5, lossless <= 0.85).", "",
              "| set | T x V | Draco-11 | vcm @Draco-11 | x Draco-11 | x SZ3 | vcm @0.1 % | x SZ3 | vcm @1 % "
