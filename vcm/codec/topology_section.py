@@ -60,7 +60,7 @@ MAX_ADAPTIVE_SPARE_VERTICES = 1 << 16
 #: the reference coding (numpy, 5-10x slower) where the adaptive one takes under
 #: _REFERENCE_BITS[kind] bits per corner (cells listed as a clean traversal: its copy symbols
 #: code a repeating pattern in almost nothing) and the mesh has at most _REFERENCE_LIMIT corners.
-_SMALL = 1 << 16
+_SMALL = 1 << 12
 #: Meshes of at most this many corners are not adaptive-coded: the section is a few hundred
 #: bytes whatever the coding, and these small streams stay byte-identical to vcm 0.3.0's.
 _ADAPTIVE_MIN = 256
