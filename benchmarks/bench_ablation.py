@@ -238,6 +238,15 @@ def _region_transforms(a: np.ndarray, template: np.ndarray, owner: np.ndarray, n
     return rot, shift
 
 
+def _skin(u: np.ndarray, mean: np.ndarray, basis: np.ndarray, template: np.ndarray, mat: np.ndarray,
+          tau: np.ndarray) -> np.ndarray:
+    """Piecewise-rigid reconstruction: the unskinned offsets ``u [T, 3V]`` through their PCA,
+    then per vertex the blended region map (``mat [T, V, 3, 3]``, ``tau [T, V, 3]``); returns the
+    aligned offsets from the template ``[T, V, 3]`` in data units."""
+    uh = (((u - mean) @ basis.T) @ basis + mean).reshape(len(u), -1, 3)
+    return np.einsum("tvi,tvij->tvj", template + uh, mat) + tau - template
+
+
 def run_study(data: str, folds: int = 6) -> dict:
     """Numpy study (no training): can anything at equal latent values beat the linear start on
     the unseen last 20 %? The start (aligned PCA-K of the trainer's training frames) against
@@ -246,8 +255,9 @@ def run_study(data: str, folds: int = 6) -> dict:
     network can at best approach with ~100 samples; (b) latent values of the correction's own
     at equal total: regional PCA (one PCA per latent region, components by energy) and
     piecewise-rigid regions (6 values per region: rotation, shift, blended per vertex, plus a
-    PCA of the unskinned offsets with the remaining values). % of the bbox diagonal; val =
-    the trainer's validation block."""
+    PCA of the unskinned offsets with the remaining values; regions of the first 2, 3, 4, 6 or
+    all latent vertices, three blend widths, the one kept chosen on the validation block).
+    % of the bbox diagonal; val = the trainer's validation block."""
     from vcm.models.config import ModelConfig
     from vcm.models.normalisation import Normalisation
     from vcm.models.out_of_fold import out_of_fold_reconstruction
@@ -317,29 +327,71 @@ def run_study(data: str, folds: int = 6) -> dict:
     regional = np.stack([comps[r][j] for _, r, j in sorted(energy, reverse=True)[:k]])
     solve = np.linalg.solve(regional @ regional.T + 1e-9 * np.eye(k), regional)
     add(f"regional PCA ({n_reg} regions, same values)", lambda y: ((y - mu) @ solve.T) @ regional + mu)
-    if 6 * n_reg < k:
-        tmpl = norm.template
-        aligned = x.astype(np.float64) * norm.scale + tmpl
-        rot, shift = _region_transforms(aligned, tmpl, owner, n_reg)
-        h = np.where(np.isfinite(hops), hops, 1e9).astype(np.float64)
-        w = np.exp(-h / (0.5 * max(float(radius.mean()), 1.0)))
-        w[owner, np.arange(v)] = np.maximum(w[owner, np.arange(v)], 1e-12)
-        w /= w.sum(0, keepdims=True)
-        m = np.einsum("rv,trij->tvij", w, rot)
-        tau = np.einsum("rv,tri->tvi", w, shift)
-        u = (np.einsum("tvi,tvij->tvj", aligned - tau, np.linalg.inv(m)) - tmpl).reshape(t_all, -1)
-        mu2, b2 = fit_pca(u[tri], k - 6 * n_reg)
-
-        def skin(idx: np.ndarray) -> np.ndarray:
-            uh = (((u[idx] - mu2) @ b2.T) @ b2 + mu2).reshape(len(idx), v, 3)
-            return ((np.einsum("tvi,tvij->tvj", tmpl + uh, m[idx]) + tau[idx]) - tmpl) / norm.scale
-
-        rows[f"piecewise-rigid regions ({n_reg} x 6 values + PCA-{k - 6 * n_reg})"] = {
-            "val": err(skin(vai), vai), "unseen": err(skin(te), te)}
+    tmpl = norm.template
+    aligned = x.astype(np.float64) * norm.scale + tmpl
+    grid = {}
+    for m in sorted({2, 3, 4, 6, n_reg}):
+        if m > n_reg or 6 * m >= k:
+            continue
+        own, hop, rad = latent_regions(v, topo.edges(), hier.latent_vertices[:m])
+        own = np.where(own < 0, 0, own)
+        rot, shift = _region_transforms(aligned, tmpl, own, m)
+        h = np.where(np.isfinite(hop), hop, 1e9).astype(np.float64)
+        for width in (0.1, 0.25, 0.5):
+            w = np.exp(-h / (width * max(float(rad.mean()), 1.0)))
+            w[own, np.arange(v)] = np.maximum(w[own, np.arange(v)], 1e-12)
+            w /= w.sum(0, keepdims=True)
+            mat = np.einsum("rv,trij->tvij", w, rot)
+            tau = np.einsum("rv,tri->tvi", w, shift)
+            u = (np.einsum("tvi,tvij->tvj", aligned - tau, np.linalg.inv(mat)) - tmpl).reshape(t_all, -1)
+            mu2, b2 = fit_pca(u[tri], k - 6 * m)
+            grid[(m, width)] = {
+                name: err(_skin(u[idx], mu2, b2, tmpl, mat[idx], tau[idx]) / norm.scale, idx)
+                for name, idx in (("val", vai), ("unseen", te))}
+    if grid:
+        (m, width), row = min(grid.items(), key=lambda kv: kv[1]["val"])
+        rows[f"piecewise-rigid regions, chosen on validation ({m} x 6 values + PCA-{k - 6 * m}, "
+             f"blend width {width})"] = row
+        (m, width), row = min(grid.items(), key=lambda kv: kv[1]["unseen"])
+        rows[f"piecewise-rigid regions, best on unseen (hindsight: {m} x 6 + PCA-{k - 6 * m}, "
+             f"width {width})"] = row
+        out["piecewise_rigid_grid"] = {f"{m}x{wd}": r for (m, wd), r in grid.items()}
+        start_row = rows["linear start (aligned PCA)"]
+        best = min(grid.values(), key=lambda r: r["val"])
+        rows["validation's choice: the start or the piecewise-rigid model above"] = dict(
+            best if best["val"] < start_row["val"] else start_row)
     base = rows["linear start (aligned PCA)"]["unseen"]
     for r in rows.values():
         r["gain_percent"] = 100 * (1 - r["unseen"] / base)
     return out
+
+
+def plot_study(results: list[dict], png: str) -> None:
+    """Bars: per set, the unseen-error gain against the linear start of the study's variants."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pick = [("out-of-fold ridge on the code, lambda 1.0", "code -> OOF residual, ridge"),
+            ("out-of-fold RBF kernel ridge, width 1.0, lambda 0.01", "code -> OOF residual, RBF"),
+            ("regional PCA", "regional PCA"),
+            ("piecewise-rigid regions, chosen on validation", "piecewise-rigid (val. choice)"),
+            ("validation's choice", "start or piecewise (val. choice)")]
+    fig, ax = plt.subplots(figsize=(9, 3.6))
+    width = 0.8 / len(pick)
+    for j, (prefix, label) in enumerate(pick):
+        gains = [next((max(r["gain_percent"], -60) for n, r in res["rows"].items()
+                       if n.startswith(prefix)), 0.0) for res in results]
+        ax.bar(np.arange(len(results)) + (j - (len(pick) - 1) / 2) * width, gains, width, label=label)
+    ax.axhline(20, color="k", ls="--", lw=0.8)
+    ax.axhline(0, color="k", lw=0.5)
+    ax.set_xticks(np.arange(len(results)), [r["data"] for r in results], fontsize=7)
+    ax.set_ylabel("unseen error below the start, % (clipped at -60)")
+    ax.set_title("equal latent values, unseen last 20 %; dashed: the 18.3 target", fontsize=9)
+    ax.legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
 
 
 def max_error_percent(pred: np.ndarray, gt: np.ndarray) -> float:
@@ -446,17 +498,22 @@ def main() -> None:
                     help="with --compact: also the compact model at these basis steps")
     ap.add_argument("--study", action="store_true",
                     help="numpy study on --data (comma-separated sets): out-of-fold residuals and "
-                         "latent values of the correction's own vs the linear start; no training")
+                         "latent values of the correction's own vs the linear start; no training "
+                         "(with --curves PNG: a bar chart of the gains)")
     args = ap.parse_args()
     if args.study:
+        results = []
         for data in args.data.split(","):
             r = run_study(data)
+            results.append(r)
             print("RESULT " + json.dumps(r), flush=True)
             print(f"\n{data} ({r['latent_values']} latent values; residual rms in-sample / out-of-fold"
                   f" / unseen: " + " / ".join(f"{v:.3g}" for v in r["residual_rms"].values()) + ")")
             print("| variant | val % | unseen % | gain vs start |\n|---|---|---|---|")
             for name, row in r["rows"].items():
                 print(f"| {name} | {row['val']:.4f} | {row['unseen']:.4f} | {row['gain_percent']:+.1f} % |")
+        if args.curves:
+            plot_study(results, args.curves)
         return
     if args.compact:
         steps = tuple(float(v) for v in args.basis_steps.split(",") if v)
