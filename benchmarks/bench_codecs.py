@@ -226,14 +226,16 @@ def _sz3_row(x: np.ndarray, e: float, repeat: int) -> tuple[float, float, float]
 
 
 def _lossless_rows(x: np.ndarray, repeat: int) -> dict[str, tuple[float, float, float]]:
-    """(bpvf, encode s, decode s) of each installed lossless anchor (best of its layouts,
-    checked bit for bit by :class:`vcm.codec.hpc_baselines.LosslessFloatCodec`)."""
+    """(bpvf, encode s, decode s) of each installed lossless anchor: its best layout (searched by
+    :class:`vcm.codec.hpc_baselines.LosslessFloatCodec`), timed alone, checked bit for bit."""
     from vcm.codec import hpc_baselines as hpc
 
     rows = {}
     for codec in hpc.lossless_codecs():
-        te, blob = _best_time(lambda c=codec: c.compress(x), repeat)
-        td, y = _best_time(lambda c=codec, b=blob: c.decompress(b), repeat)
+        codec.compress(x)  # the layout search; then one pass of the chosen layout is timed
+        chosen = hpc.LosslessFloatCodec(codec.name, layouts=(codec.last_choice,), verify=False)
+        te, blob = _best_time(lambda c=chosen: c.compress(x), repeat)
+        td, y = _best_time(lambda c=chosen, b=blob: c.decompress(b), repeat)
         assert y.tobytes() == x.tobytes()
         rows[f"{codec.name} {codec.last_choice}"] = (8 * len(blob) / (x.shape[0] * x.shape[1]), te, td)
     return rows

@@ -56,6 +56,9 @@ def test_round_trip_is_bit_exact_and_keeps_the_smallest_layout(name: str) -> Non
     assert len(data) == codec.last_candidates[codec.last_choice] + hpc._HEAD.size + 12
     # A fresh object decodes it too (nothing kept from compress).
     assert hpc.LosslessFloatCodec(name).decompress(data).tobytes() == x.tobytes()
+    # Without the check in compress (one encode per layout) the bytes are the same.
+    quick = hpc.LosslessFloatCodec(name, layouts=(codec.last_choice,), verify=False)
+    assert quick.compress(x) == data
 
 
 @pytest.mark.parametrize("name", NAMES)

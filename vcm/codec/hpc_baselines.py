@@ -316,19 +316,21 @@ class LosslessFloatCodec:
         name: a key of :data:`LOSSLESS` (``"fpzip"``, ``"pcodec"``, ``"blosc2 zstd-9
             bytedelta"``, ``"zstd-19"``); ImportError when its package is missing.
         layouts: subset of :data:`LOSSLESS_LAYOUTS` (``[3,T,V]`` is accepted too).
+        verify: decode every candidate in :meth:`compress` and refuse one that is not bit-exact
+            (False: one encode per layout, for timing a single chosen layout).
     """
 
     side_bytes = 0
     magic = b"VLLS"
 
-    def __init__(self, name: str, layouts: tuple[str, ...] = LOSSLESS_LAYOUTS) -> None:
+    def __init__(self, name: str, layouts: tuple[str, ...] = LOSSLESS_LAYOUTS, verify: bool = True) -> None:
         if name not in LOSSLESS:
             raise ValueError(f"unknown lossless codec {name!r}; known: {', '.join(LOSSLESS)}")
         if not layouts or set(layouts) - set(LAYOUTS):
             raise ValueError(f"layouts must be among {LAYOUTS}, got {layouts}")
         module, self._option = LOSSLESS[name]
         self._lib = importlib.import_module(module)  # optional: fail at construction
-        self.name, self.layouts = name, tuple(layouts)
+        self.name, self.layouts, self.verify = name, tuple(layouts), bool(verify)
         self.last_choice = ""
         self.last_candidates: dict[str, int] = {}
 
@@ -372,7 +374,7 @@ class LosslessFloatCodec:
         self.last_candidates = {}
         for li, lname, a in _in_layouts(x, self.layouts):
             payload = bytes(self._encode(a))
-            if self._decode(payload, a.shape).tobytes() != a.tobytes():
+            if self.verify and self._decode(payload, a.shape).tobytes() != a.tobytes():
                 raise RuntimeError(f"{self.name}: {lname} does not round-trip bit for bit")
             self.last_candidates[lname] = len(payload)
             if best is None or len(payload) < len(best[0]):
