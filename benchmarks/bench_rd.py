@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import io
+import math
 import os
 import shutil
 import sys
@@ -84,20 +85,58 @@ def curves(names: list[str], models: dict[str, str], work: Path, frames: int | N
               flush=True)
 
 
+def _rate_at(points: list[tuple[float, float]], error: float) -> float | None:
+    """The rate at mean error ``error``, log-log interpolated between measured (rate, error)
+    points of one curve; None outside the curve."""
+    pts = sorted(points, key=lambda p: p[1])
+    for (r0, e0), (r1, e1) in zip(pts, pts[1:], strict=False):
+        if 0 < e0 <= error <= e1 and e1 > e0 and r0 > 0 and r1 > 0:
+            t = (math.log(error) - math.log(e0)) / (math.log(e1) - math.log(e0))
+            return math.exp(math.log(r0) + t * (math.log(r1) - math.log(r0)))
+    return None
+
+
+def _report_rows(work: Path, name: str) -> tuple[dict, list]:
+    import json
+
+    from vcm.codec.bench import Row, count_mesh_once
+    from vcm.codec.topology_section import encode_topology
+
+    report = json.loads((work / f"rd-{name}.json").read_text())
+    rows = [Row(**r) for r in report["rows"]]
+    if report.get("mesh_counted_once") is None:  # a report from before the mesh was counted once
+        count_mesh_once(rows, len(encode_topology(read_sequence([SHARED / SETS[name]]).topology)),
+                        report["amortise_frames"])
+    return report, rows
+
+
+def readout(names: list[str], work: Path, errors: tuple[float, ...] = (0.02, 0.1, 0.5)) -> None:
+    """Per set and codec: the curve's rate at ``errors`` (%), per-topology bytes counted once
+    over the set's own frame count, 1,000 and 10,000 frames (one column each)."""
+    head = "/".join(f"{e:g}" for e in errors)
+    print(f"| set | codec | bpvf at {head} %, N = own | N = 1,000 | N = 10,000 |")
+    print("|---|---|---|---|---|")
+    for name in names:
+        report, rows = _report_rows(work, name)
+        for codec in dict.fromkeys(r.codec for r in rows):
+            cells = []
+            for n in (report["amortise_frames"], 1000, 10000):
+                pts = [(8.0 * (r.bytes + r.side_bytes * r.frames / n) / (r.frames * r.vertices),
+                        r.mean_error_pct) for r in rows if r.codec == codec]
+                rates = (_rate_at(pts, e) for e in errors)
+                cells.append(" / ".join("-" if r is None else f"{r:.3g}" for r in rates))
+            own = report["amortise_frames"]
+            print(f"| {name} | {codec} | {cells[0]} (N = {own}) | {cells[1]} | {cells[2]} |")
+
+
 def replot(names: list[str], work: Path, frames: int | None) -> None:
     """Plots again from ``work``'s json reports (mesh counted once where a report predates it;
     rates over ``frames``, default the report's own count), to docs/img/rd-SET.png."""
-    import json
-
-    from vcm.codec.bench import RD_PLOT_RANGE, Row, count_mesh_once, plot_rd
-    from vcm.codec.topology_section import encode_topology
+    from vcm.codec.bench import RD_PLOT_RANGE, plot_rd
 
     for name in names:
-        report = json.loads((work / f"rd-{name}.json").read_text())
-        rows = [Row(**r) for r in report["rows"]]
+        report, rows = _report_rows(work, name)
         n = frames or report["amortise_frames"]
-        if report.get("mesh_counted_once") is None:
-            count_mesh_once(rows, len(encode_topology(read_sequence([SHARED / SETS[name]]).topology)), n)
         for r in rows:
             r.bpvf_amortised = 8.0 * (r.bytes + r.side_bytes * r.frames / n) / (r.frames * r.vertices)
         suffix = "" if frames is None else f"-{frames}"
@@ -117,6 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--work", default="/tmp/vcm-rd", help="where --curves writes the md / json reports")
     ap.add_argument("--quick", action="store_true", help="fewer curve points")
     ap.add_argument("--replot", action="store_true", help="plots again from --work's json reports")
+    ap.add_argument("--readout", action="store_true", help="each curve's rate at 0.02 / 0.1 / 0.5 %% (json)")
     args = ap.parse_args(argv)
     names = args.sets or list(SETS)
     missing = [n for n in names if not (SHARED / SETS[n]).exists()]
@@ -130,7 +170,9 @@ def main(argv: list[str] | None = None) -> int:
         curves(names, models, Path(args.work), args.frames_per_topology, args.quick)
     if args.replot:
         replot(names, Path(args.work), args.frames_per_topology)
-    if not (args.preview or args.curves or args.replot):
+    if args.readout:
+        readout(names, Path(args.work))
+    if not (args.preview or args.curves or args.replot or args.readout):
         ap.print_help()
     return 0
 
