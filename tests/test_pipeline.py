@@ -289,3 +289,15 @@ def test_forced_pca_is_coded_at_the_trials_step() -> None:
     data, choice = pipeline.encode_sequence_bytes(seq, model_kind="pca")
     assert choice.kind.startswith("pca K=")
     assert float(vcm.codec.open_stream(data).header.step[0]) == pytest.approx(step, rel=1e-6)
+
+
+def test_one_pca_fit_gives_every_k_byte_for_byte() -> None:
+    """The trial's K ladder comes from one SVD: each model is the one a fit with that K gives."""
+    from vcm.pipeline.models import fit_pca, fit_pca_ladder
+
+    seq = _demo()
+    x = seq.read(0, seq.n_frames)
+    ladder = fit_pca_ladder(x, seq.topology, (8, 16, 32))
+    for k in (8, 16, 32):
+        assert ladder[k].k == k
+        assert ladder[k].to_bytes() == fit_pca(x, seq.topology, k).to_bytes()

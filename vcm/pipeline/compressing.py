@@ -16,7 +16,7 @@ from vcm.errors import InputError
 from vcm.formats import MeshSequence
 from vcm.formats.sequence import DEFAULT_CHUNK
 from vcm.pipeline.bounds import coding_params, default_max_error, is_share, parse_error
-from vcm.pipeline.models import BundleModel, fit_pca, train_model
+from vcm.pipeline.models import BundleModel, fit_pca_ladder, train_model
 
 MODEL_KINDS = ("auto", "none", "pca", "ae")
 #: ``model_kind="auto"`` tries a PCA model only on sequences at least this long: below it the
@@ -194,7 +194,8 @@ def choose_pca(seq: MeshSequence, bound: float, force: bool = False,
     mesh is counted on neither side (the bundle holds the cells, the model-free stream its
     topology section), which leans towards no model by about the bundle's cells. A larger K is
     tried only while the previous one lowered the total, and only when its bundle alone does
-    not already reach the best total. The fit uses up to 512 frames spread over the sequence.
+    not already reach the best total. The fit uses up to 512 frames spread over the sequence,
+    one SVD for every K (:func:`~vcm.pipeline.models.fit_pca_ladder`).
     """
     # The fit and the trial are capped in bytes as well as frames, so that the choice holds a
     # bounded amount of memory however large the mesh (512 frames of 1.2M vertices are 7 GiB).
@@ -232,10 +233,10 @@ def choose_pca(seq: MeshSequence, bound: float, force: bool = False,
     none_total = estimate(None)
     best, best_total, best_step = None, math.inf, None
     lines = [f"none ~{none_total / 1024:.0f} KiB"]
-    for k in PCA_COMPONENTS:
-        if k >= len(fit_on):
-            break
-        bundle = fit_pca(fit_on, seq.topology, k)
+    ks = [k for k in PCA_COMPONENTS if k < len(fit_on)]
+    bundles = fit_pca_ladder(fit_on, seq.topology, ks) if ks else {}
+    for k in ks:
+        bundle = bundles[k]
         model_bytes = len(bundle.decoder_only_bytes())
         if model_bytes >= min(best_total, math.inf if force else none_total):
             lines.append(f"pca K={k} not tried (the model alone {model_bytes / 1024:.0f} KiB)")

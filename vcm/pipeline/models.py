@@ -160,3 +160,22 @@ def fit_pca(positions: np.ndarray | MeshSequence, topology: Topology | None = No
     if isinstance(k, bool) or not isinstance(k, int) or k < 1:
         raise InputError(f"PCA needs at least 1 component, got {k}")
     return PCABundle.fit(positions, topology, k)
+
+
+def fit_pca_ladder(positions: np.ndarray, topology: Topology, ks: Sequence[int]) -> dict[int, Any]:
+    """PCA models of each of ``ks`` components from one fit: the SVD (the whole cost of a fit:
+    25 s of CPU each on 512 frames of samba under load) is done once for the largest K, and
+    each smaller model keeps its leading rows. The basis is quantised row by row, so each is
+    byte for byte the model :func:`fit_pca` would fit with that K (tests/test_pipeline.py)."""
+    from vcm.models.pca_bundle import PCABundle
+
+    largest = fit_pca(positions, topology, max(ks))
+    out: dict[int, Any] = {}
+    for k in ks:
+        if k >= largest.k:
+            out[k] = largest
+        else:
+            # The bundle's own quantised rows and scales (PCABundle has no public cut yet).
+            out[k] = PCABundle(topology, largest.mean, largest._q[:k], largest._scales[:k],
+                               dict(largest.metadata))
+    return out
