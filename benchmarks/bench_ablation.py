@@ -219,34 +219,6 @@ def run_curves(data: str, budget: float, seed: int, png: str | None, open_gate: 
     return out
 
 
-def _region_transforms(a: np.ndarray, template: np.ndarray, owner: np.ndarray, n_regions: int
-                       ) -> tuple[np.ndarray, np.ndarray]:
-    """Per frame and region the best rigid map of the template's region onto ``a [T, V, 3]``
-    (row vectors: ``a ~ template @ rot + shift``): ``rot [T, R, 3, 3]``, ``shift [T, R, 3]``."""
-    t = len(a)
-    rot, shift = np.zeros((t, n_regions, 3, 3)), np.zeros((t, n_regions, 3))
-    for r in range(n_regions):
-        sel = owner == r
-        ts = template[sel] - template[sel].mean(0)
-        q = a[:, sel]
-        qc = q.mean(1)
-        u, _, vt = np.linalg.svd(np.einsum("vi,tvj->tij", ts, q - qc[:, None]))
-        d = np.sign(np.linalg.det(u @ vt))
-        u[:, :, 2] *= d[:, None]
-        rot[:, r] = u @ vt
-        shift[:, r] = qc - template[sel].mean(0) @ rot[:, r]
-    return rot, shift
-
-
-def _skin(u: np.ndarray, mean: np.ndarray, basis: np.ndarray, template: np.ndarray, mat: np.ndarray,
-          tau: np.ndarray) -> np.ndarray:
-    """Piecewise-rigid reconstruction: the unskinned offsets ``u [T, 3V]`` through their PCA,
-    then per vertex the blended region map (``mat [T, V, 3, 3]``, ``tau [T, V, 3]``); returns the
-    aligned offsets from the template ``[T, V, 3]`` in data units."""
-    uh = (((u - mean) @ basis.T) @ basis + mean).reshape(len(u), -1, 3)
-    return np.einsum("tvi,tvij->tvj", template + uh, mat) + tau - template
-
-
 def run_study(data: str, folds: int = 6) -> dict:
     """Numpy study (no training): can anything at equal latent values beat the linear start on
     the unseen last 20 %? The start (aligned PCA-K of the trainer's training frames) against
@@ -261,6 +233,7 @@ def run_study(data: str, folds: int = 6) -> dict:
     from vcm.models.config import ModelConfig
     from vcm.models.normalisation import Normalisation
     from vcm.models.out_of_fold import out_of_fold_reconstruction
+    from vcm.models.piecewise_rigid import PiecewiseRigid, region_weights
     from vcm.models.regions import latent_regions
     from vcm.models.training import build_model_hierarchy
 
@@ -313,7 +286,7 @@ def run_study(data: str, folds: int = 6) -> dict:
         add(f"out-of-fold RBF kernel ridge, width {gam}, lambda {lam}",
             lambda y, alpha=alpha, gam=gam: start(y) + np.exp(
                 -sq(((y - mu) @ basis.T) / zs, zn) / (gam * med)) @ alpha)
-    owner, hops, radius = latent_regions(v, topo.edges(), hier.latent_vertices)
+    owner = latent_regions(v, topo.edges(), hier.latent_vertices)[0]
     owner = np.where(owner < 0, 0, owner)
     n_reg = len(hier.latent_vertices)
     hard = np.zeros((n_reg, v))
@@ -327,26 +300,16 @@ def run_study(data: str, folds: int = 6) -> dict:
     regional = np.stack([comps[r][j] for _, r, j in sorted(energy, reverse=True)[:k]])
     solve = np.linalg.solve(regional @ regional.T + 1e-9 * np.eye(k), regional)
     add(f"regional PCA ({n_reg} regions, same values)", lambda y: ((y - mu) @ solve.T) @ regional + mu)
-    tmpl = norm.template
-    aligned = x.astype(np.float64) * norm.scale + tmpl
+    aligned = x.astype(np.float64) * norm.scale + norm.template
     grid = {}
     for m in sorted({2, 3, 4, 6, n_reg}):
         if m > n_reg or 6 * m >= k:
             continue
-        own, hop, rad = latent_regions(v, topo.edges(), hier.latent_vertices[:m])
-        own = np.where(own < 0, 0, own)
-        rot, shift = _region_transforms(aligned, tmpl, own, m)
-        h = np.where(np.isfinite(hop), hop, 1e9).astype(np.float64)
         for width in (0.1, 0.25, 0.5):
-            w = np.exp(-h / (width * max(float(rad.mean()), 1.0)))
-            w[own, np.arange(v)] = np.maximum(w[own, np.arange(v)], 1e-12)
-            w /= w.sum(0, keepdims=True)
-            mat = np.einsum("rv,trij->tvij", w, rot)
-            tau = np.einsum("rv,tri->tvi", w, shift)
-            u = (np.einsum("tvi,tvij->tvj", aligned - tau, np.linalg.inv(mat)) - tmpl).reshape(t_all, -1)
-            mu2, b2 = fit_pca(u[tri], k - 6 * m)
+            own, w = region_weights(v, topo.edges(), hier.latent_vertices[:m], width)
+            model = PiecewiseRigid.fit(aligned[tri], norm.template, own, w, k - 6 * m)
             grid[(m, width)] = {
-                name: err(_skin(u[idx], mu2, b2, tmpl, mat[idx], tau[idx]) / norm.scale, idx)
+                name: err((model.decode(model.encode(aligned[idx])) - norm.template) / norm.scale, idx)
                 for name, idx in (("val", vai), ("unseen", te))}
     if grid:
         (m, width), row = min(grid.items(), key=lambda kv: kv[1]["val"])
