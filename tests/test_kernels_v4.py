@@ -211,7 +211,8 @@ def test_a_version_4_block_is_not_read_as_version_3():
 
 def _kuhn_cube(n: int = 4) -> Topology:
     """An n^3-cube grid, each cube cut into 6 tetrahedra: inner vertices have dozens of
-    parallelogram rules (the kernel merges them per vertex from 8 on)."""
+    parallelogram rules (the kernel merges them per vertex from 8 on, on meshes with 4 or more
+    per vertex on average)."""
     idx = np.arange((n + 1) ** 3).reshape(n + 1, n + 1, n + 1)
     tets = []
     for i in range(n):
@@ -226,7 +227,7 @@ def _kuhn_cube(n: int = 4) -> Topology:
 def test_merged_parallelogram_rules_give_the_references_costs_and_bytes():
     topo = _kuhn_cube()
     t = spatial.traversal_for(topo).tables
-    assert np.diff(t.pptr).max() >= 16  # the merged path is taken
+    assert np.diff(t.pptr).mean() >= 4 and np.diff(t.pptr).max() >= 16  # the merged path is taken
     rng = np.random.default_rng(9)
     g = np.stack(np.meshgrid(*[np.linspace(0, 1, 5)] * 3, indexing="ij"), -1).reshape(-1, 3)
     x = np.stack([g * (1 + 0.05 * f) + rng.normal(0, 1e-3, g.shape) for f in range(3)]).astype(np.float32)

@@ -368,9 +368,11 @@ static PyObject *raise_err(int err) {
 #include "axisloop.h"
 #include "mergedrules.h"
 
-/* The merged rules of t where they pay (tetrahedral meshes); t unchanged when out of memory
- * (the plain rules give the same values). */
+/* The merged rules of t where they pay: meshes with 4 rules per vertex or more on average
+ * (tetrahedral: ~96; triangle meshes, ~2, keep the plain loop and no extra branch); t unchanged
+ * when out of memory (the plain rules give the same values). */
 static void use_merged(Tables *t, Merged *g) {
+    if ((i64)t->pptr[t->V] < 4 * (i64)t->V) return;
     if (merged_build(t, g) == 0 && g->ptr[t->V] > 0) t->gptr = g->ptr, t->gidx = g->idx, t->gcoef = g->coef;
 }
 
