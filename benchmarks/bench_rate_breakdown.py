@@ -416,20 +416,19 @@ def render_tables(result: dict) -> str:
                          + " | ".join(shares)
                          + f" | {8 * k['topology'] / s['cells']:.1f} | {k['intra_per_frame']:.0f} | {draco} | "
                          f"{8 * k['inter'] / inter_values:.3f} | " + " | ".join(motion) + " |")
-    lines += ["", "## Lever measured: chunk length at 1 % (change of the stream against the default 64 "
-              "frames; 16, 32 and 128 from `--study`)", "",
-              "| set | default chunks | bpvf | one chunk | 16 frames | 32 frames | 128 frames |",
-              "|---|---|---|---|---|---|---|"]
+    lines += ["", "## Lever measured: chunk length (change of the stream against the default 64 frames; "
+              "one chunk at 1 %, 16, 32 and 128 frames from `--study`)", "",
+              "| set | bound | default chunks | bpvf | one chunk | 16 frames | 32 frames | 128 frames |",
+              "|---|---|---|---|---|---|---|---|"]
     for name, s in result["sets"].items():
-        if "lever_one_chunk" not in s:
-            continue  # one chunk already
-        T, V = s["frames"], s["vertices"]
-        b = s["bounds"]["1 %"]["vcm"]
-        sweep = {"one": s["lever_one_chunk"]["bytes"], **s.get("chunk_sweep", {})}
-        cells = [f"{100 * (sweep[c] / b['bytes'] - 1):+.1f} %" if c in sweep else "–"
-                 for c in ("one", "16", "32", "128")]
-        lines.append(f"| {name} | {b['breakdown']['chunks']} | {_bpvf(b['bytes'], T, V):.3f} | "
-                     + " | ".join(cells) + " |")
+        for label in BOUNDS if "lever_one_chunk" in s else ():  # else one chunk already
+            b = s["bounds"][label]["vcm"]
+            one = {"one": s["lever_one_chunk"]["bytes"], **s.get("chunk_sweep", {})} if label == "1 %" else {}
+            sweep = {**s.get("chunk_sweep_all", {}).get(label, {}), **one}
+            cells = [f"{100 * (sweep[c] / b['bytes'] - 1):+.1f} %" if c in sweep else "–"
+                     for c in ("one", "16", "32", "128")]
+            lines.append(f"| {name} | {label} | {b['breakdown']['chunks']} | "
+                         f"{_bpvf(b['bytes'], s['frames'], s['vertices']):.3f} | " + " | ".join(cells) + " |")
     lines += ["", "## Levers: share of each stream a change would remove (estimates from the parts above)", "",
               "T8: the topology section at 8 bits per cell (issue 19's ceiling); TD: at Draco's connectivity "
               "bytes (triangle meshes); Z: the adaptive binary coder's floor on zeros (a zero costs at least "
@@ -559,11 +558,12 @@ def main(argv: list[str] | None = None) -> int:
             seq = _read(name)
             x, s = np.ascontiguousarray(seq.positions, np.float32), result["sets"][name]
             s["predictor_study"] = {b: predictor_study(x, s["bounds"][b]["max_error"]) for b in BOUNDS}
+            sweep = s.setdefault("chunk_sweep_all", {"1 %": s["chunk_sweep"]} if "chunk_sweep" in s else {})
             with tempfile.TemporaryDirectory() as tmp:
-                s["chunk_sweep"] = {str(c): _vcm(x, seq.topology, s["bounds"]["1 %"]["max_error"],
-                                                 Path(tmp) / "c.vcm", chunk_frames=c)["bytes"]
-                                    for c in (16, 32, 128) if c < len(x)}
-            print(name, s["predictor_study"], s["chunk_sweep"], flush=True)
+                for b in (b for b in BOUNDS if b not in sweep):
+                    sweep[b] = {str(c): _vcm(x, seq.topology, s["bounds"][b]["max_error"], Path(tmp) / "c.vcm",
+                                             chunk_frames=c)["bytes"] for c in (16, 32, 128) if c < len(x)}
+            print(name, s["predictor_study"], sweep, flush=True)
         with atomic_write(js, "w") as f:
             json.dump(result, f, indent=1)
     elif not args.render:
