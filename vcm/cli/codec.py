@@ -221,7 +221,7 @@ def decompress(stream_path: str, output: str, model: str | None, frame_range: st
               help="Writes PREFIX.md (table), PREFIX.png (rate-distortion plot), PREFIX.json (rows).")
 @click.option("--quick", is_flag=True, help="Fewer rate points.")
 @click.option("--frames-per-topology", type=click.IntRange(min=1), metavar="N",
-              help="Count the model / PCA basis once over N frames of this topology in the rates "
+              help="Count the model / PCA basis / mesh once over N frames of this topology in the rates "
                    "(default: the sequence's own frame count).")
 @click.option("--table", "fixed_table", is_flag=True,
               help="The fixed comparison table at Draco-11's bound instead of the curves (side "
@@ -234,8 +234,8 @@ def bench(data: tuple[str, ...], model: str | None, topology: str | None, prim: 
     Draco per frame, SZ3, ZFP, PCA alone and temporal delta coding, on one plot.
 
     All codecs run on the same test frames (the last --test-fraction; PCA is fitted on the
-    rest). Rates are bits per vertex per frame (bpvf) with the model or basis counted once
-    over --frames-per-topology frames; errors are mean and max per-vertex distance in data
+    rest). Rates are bits per vertex per frame (bpvf) with the model, basis and mesh counted
+    once over --frames-per-topology frames; errors are mean and max per-vertex distance in data
     units and in % of the bounding-box diagonal. Codecs whose package is missing are named.
 
     \b
