@@ -166,8 +166,8 @@ def encode_topology_methods(topology: Topology, every: bool = False) -> dict[str
         out["reference"] = head + bytes([METHOD_REFERENCE]) + counts + encode_connectivity(topology)
     if every or n <= _SMALL:
         out["v2"] = encode_topology_v2(topology)
-    raw = topology.cells.astype("<i4").tobytes()
     if every or n <= _SMALL or bits > _XZ_BITS:
+        raw = topology.cells.astype("<i4").tobytes()
         best = min(len(v) for v in out.values()) if out else len(raw)
         if not every and len(raw) > 4 * _XZ_FULL_LIMIT:
             sample = len(_xz(raw[: 4 * _XZ_SAMPLE])) * (len(raw) / (4 * _XZ_SAMPLE))
