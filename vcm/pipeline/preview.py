@@ -222,6 +222,14 @@ def _best(cands: list[Candidate]) -> Candidate | None:
     return min(met, key=lambda c: c.total_bytes) if met else None
 
 
+def _keep_best(cands: list[Candidate]) -> None:
+    """Drop the bytes of every stream but the best so far (memory: two streams at most)."""
+    best = _best(cands)
+    for c in cands:
+        if c is not best:
+            c.data = None
+
+
 def check_mean_error(data: bytes, seq: MeshSequence, threads: int | None = None) -> float:
     """Mean per-vertex distance between the stream ``data`` decoded and ``seq`` (chunk by chunk)."""
     decoded = open_decoded(data, threads=threads)
@@ -275,6 +283,7 @@ def compress_to_mean_error(
                              f"diagonal) is finer than a bounded stream resolves ({err}); use --lossless "
                              "for bit-exact frames") from None
         cands.append(none)
+        _keep_best(cands)
         if none.met and none.bound:
             ratio = none.mean_error / none.bound
     if "pca" in kinds:
@@ -291,6 +300,7 @@ def compress_to_mean_error(
             smallest_basis = smallest_basis or len(bundle.decoder_only_bytes())
             cands += _model_candidates(seq, target, bundle, f"pca K={k}", "pca", cands, ratio, threads,
                                        progress)
+            _keep_best(cands)
     if "ae" in kinds and model is not None:
         label = "ae" if getattr(model, "kind", "ae") != "pca" else f"given pca K={model.k}"
         cands += _model_candidates(seq, target, model, label, "ae", cands, ratio, threads, progress)
@@ -308,7 +318,5 @@ def compress_to_mean_error(
     else:
         with atomic_write(out) as f:
             f.write(chosen.data)
-    for c in cands:  # keep one stream's bytes, not every candidate's
-        if c is not chosen:
-            c.data = None
+    _keep_best(cands)
     return PreviewResult(target, 100 * target / diag, cands, chosen, checked, seq.n_frames, seq.n_vertices)
