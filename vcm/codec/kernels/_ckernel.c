@@ -51,8 +51,12 @@ static inline i64 floor_div64(i64 n, i64 d) { /* d > 0 */
 #define FAST_PARA 256
 
 /* Parallelogram predictions pp[3] of the vertex at order position i (its rules exist: q > 0). */
-static inline void para_pred(const Tables *t, Py_ssize_t i, const i64 *f, i64 q, i64 pp[3]) {
-    if (t->gptr && t->gptr[i] < t->gptr[i + 1] && q <= FAST_PARA) { /* merged rules: the same sums */
+#define ALWAYS_INLINE inline __attribute__((always_inline))
+
+/* merged: whether t has merged rules (a constant where the caller is specialised for it, so the
+ * plain loops of triangle meshes carry no extra branch). */
+static ALWAYS_INLINE void para_pred_m(const Tables *t, Py_ssize_t i, const i64 *f, i64 q, i64 pp[3], int merged) {
+    if (merged && t->gptr[i] < t->gptr[i + 1] && q <= FAST_PARA) { /* merged rules: the same sums */
         i64 sp[3] = {0, 0, 0};
         for (int32_t j = t->gptr[i]; j < t->gptr[i + 1]; j++) {
             const i64 *g = f + 3 * (Py_ssize_t)t->gidx[j], c = t->gcoef[j];
@@ -61,7 +65,7 @@ static inline void para_pred(const Tables *t, Py_ssize_t i, const i64 *f, i64 q,
         for (int a = 0; a < 3; a++) pp[a] = floor_div64(2 * sp[a] + q, 2 * q);
         return;
     }
-    if (t->gptr && t->gptr[i] < t->gptr[i + 1]) { /* more rules: 128-bit sums */
+    if (merged && t->gptr[i] < t->gptr[i + 1]) { /* more rules: 128-bit sums */
         i128 sp[3] = {0, 0, 0};
         for (int32_t j = t->gptr[i]; j < t->gptr[i + 1]; j++) {
             const i64 *g = f + 3 * (Py_ssize_t)t->gidx[j], c = t->gcoef[j];
@@ -91,7 +95,11 @@ static inline void para_pred(const Tables *t, Py_ssize_t i, const i64 *f, i64 q,
 
 /* The predictions (weight 0 mean, 1 average, 2 parallelogram; p[3], zero, is left as given) of
  * the 3 axes of the vertex at order position i from the field f (one frame, [V][3]). */
-static inline void predict_all(const Tables *t, Py_ssize_t i, const i64 *f, i64 p[4][3]) {
+static inline void para_pred(const Tables *t, Py_ssize_t i, const i64 *f, i64 q, i64 pp[3]) {
+    para_pred_m(t, i, f, q, pp, t->gptr != NULL);
+}
+
+static ALWAYS_INLINE void predict_all(const Tables *t, Py_ssize_t i, const i64 *f, i64 p[4][3], int merged) {
     int32_t m0 = t->mptr[i], m1 = t->mptr[i + 1];
     i64 c = m1 - m0, q = t->pptr[i + 1] - t->pptr[i];
     if (c <= FAST_MEAN) {
@@ -110,7 +118,7 @@ static inline void predict_all(const Tables *t, Py_ssize_t i, const i64 *f, i64 
         for (int a = 0; a < 3; a++) p[0][a] = p[1][a] = p[2][a] = c ? floor_div(2 * sm[a] + c, 2 * (i128)c) : 0;
     }
     if (q == 0) return;
-    para_pred(t, i, f, q, p[2]);
+    para_pred_m(t, i, f, q, p[2], merged);
     for (int a = 0; a < 3; a++) p[1][a] = (p[0][a] + p[2][a] + 1) >> 1; /* floor((pm + pp + 1) / 2) */
 }
 
@@ -261,7 +269,7 @@ static int chunk_run(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, co
 
 /* Size proxy of the spatial residuals of y[n][V][3] for the four predictor weights: the sum
  * over values of an Exp-Golomb length (1 for 0, 2 * bitlen(|r|) + 1 otherwise). */
-static void grid_cost(const Tables *t, Py_ssize_t n, const i64 *y, i64 cost[4]) {
+static ALWAYS_INLINE void grid_cost_m(const Tables *t, Py_ssize_t n, const i64 *y, i64 cost[4], int merged) {
     Py_ssize_t V = t->V;
     cost[0] = cost[1] = cost[2] = cost[3] = 0;
     for (Py_ssize_t fr = 0; fr < n; fr++) {
@@ -269,7 +277,7 @@ static void grid_cost(const Tables *t, Py_ssize_t n, const i64 *y, i64 cost[4]) 
         for (Py_ssize_t i = 0; i < V; i++) {
             Py_ssize_t v = t->order[i];
             i64 p[4][3] = {{0}};
-            predict_all(t, i, f, p);
+            predict_all(t, i, f, p, merged);
             for (int w = 0; w < 4; w++)
                 for (int a = 0; a < 3; a++) {
                     i128 r = (i128)f[3 * v + a] - p[w][a];
@@ -278,6 +286,11 @@ static void grid_cost(const Tables *t, Py_ssize_t n, const i64 *y, i64 cost[4]) 
                 }
         }
     }
+}
+
+static void grid_cost(const Tables *t, Py_ssize_t n, const i64 *y, i64 cost[4]) {
+    if (t->gptr) grid_cost_m(t, n, y, cost, 1);
+    else grid_cost_m(t, n, y, cost, 0);
 }
 
 /* ------------------------------------------------------------------ Python glue */
@@ -487,94 +500,7 @@ static PyObject *py_grid_cost(PyObject *self, PyObject *args) {
     return Py_BuildValue("(LLLL)", (long long)cost[0], (long long)cost[1], (long long)cost[2], (long long)cost[3]);
 }
 
-/* ------------------------------------------------------------------ grid passes (model-free path)
- * The numpy passes around the coder, fused into one loop each; the same IEEE operations, so the
- * same values as vcm/codec/residual.py's numpy path (the reference; tests compare them). */
-
-/* quantise_f32(x: float32 [N], s, E, q: int64 [N] (written), out: float32 [N] (written)) -> count
- *   q = rint(x / s) (half to even), out = float32(q * s), with q -+ 1 where that brings out within
- *   E of x and q did not; returns how many values stay beyond E, or -1 for |x / s| >= 2^46. */
-static PyObject *py_quantise_f32(PyObject *self, PyObject *args) {
-    (void)self;
-    Py_buffer xb, qb, ob;
-    double s, E;
-    if (!PyArg_ParseTuple(args, "y*ddw*w*", &xb, &s, &E, &qb, &ob)) return NULL;
-    Py_ssize_t N = xb.len / 4;
-    if (xb.len % 4 || qb.len != N * 8 || ob.len != N * 4 || !(s > 0) || !(E >= 0)) {
-        PyBuffer_Release(&xb), PyBuffer_Release(&qb), PyBuffer_Release(&ob);
-        PyErr_SetString(PyExc_ValueError, "quantise_f32: buffers do not match");
-        return NULL;
-    }
-    Py_ssize_t bad = 0;
-    int range = 0;
-    Py_BEGIN_ALLOW_THREADS
-    const float *x = (const float *)xb.buf;
-    i64 *q = (i64 *)qb.buf;
-    float *o = (float *)ob.buf;
-    const double lim = 70368744177664.0; /* 2^46, the kernel's index range */
-    for (Py_ssize_t i = 0; i < N; i++) {
-        double xv = (double)x[i], d = xv / s;
-        if (!(d > -lim && d < lim)) {
-            range = 1;
-            break;
-        }
-        /* rint as numpy's (round to nearest, ties to even, in the default rounding mode): adding
-         * and removing 1.5 * 2^52 leaves the nearest integer of |d| < 2^51, without a libm call */
-        volatile double shifted = d + 6755399441055744.0;
-        i64 k = (i64)(shifted - 6755399441055744.0);
-        float ov = (float)((double)k * s);
-        if (fabs((double)ov - xv) > E) {
-            float lo = (float)((double)(k - 1) * s), hi = (float)((double)(k + 1) * s);
-            if (fabs((double)lo - xv) <= E) k -= 1, ov = lo;
-            else if (fabs((double)hi - xv) <= E) k += 1, ov = hi;
-            else bad++;
-        }
-        q[i] = k, o[i] = ov;
-    }
-    Py_END_ALLOW_THREADS
-    PyBuffer_Release(&xb), PyBuffer_Release(&qb), PyBuffer_Release(&ob);
-    return PyLong_FromSsize_t(range ? -1 : bad);
-}
-
-/* scale_f32(v: int64 [N], unit, out: float32 [N] (written), x: float32 [N] or None) -> max error
- *   out = float32(v * unit); with x, returns max |out - x| (as float64), else 0. */
-static PyObject *py_scale_f32(PyObject *self, PyObject *args) {
-    (void)self;
-    Py_buffer vb, ob, xb = {0};
-    double unit;
-    PyObject *xo;
-    if (!PyArg_ParseTuple(args, "y*dw*O", &vb, &unit, &ob, &xo)) return NULL;
-    int has_x = xo != Py_None;
-    if (has_x && PyObject_GetBuffer(xo, &xb, PyBUF_C_CONTIGUOUS) < 0) {
-        PyBuffer_Release(&vb), PyBuffer_Release(&ob);
-        return NULL;
-    }
-    Py_ssize_t N = vb.len / 8;
-    if (vb.len % 8 || ob.len != N * 4 || (has_x && xb.len != N * 4)) {
-        PyBuffer_Release(&vb), PyBuffer_Release(&ob);
-        if (has_x) PyBuffer_Release(&xb);
-        PyErr_SetString(PyExc_ValueError, "scale_f32: buffers do not match");
-        return NULL;
-    }
-    double err = 0.0;
-    Py_BEGIN_ALLOW_THREADS
-    const i64 *v = (const i64 *)vb.buf;
-    float *o = (float *)ob.buf;
-    const float *x = has_x ? (const float *)xb.buf : NULL;
-    for (Py_ssize_t i = 0; i < N; i++) {
-        float ov = (float)((double)v[i] * unit);
-        o[i] = ov;
-        if (x) {
-            double e = fabs((double)ov - (double)x[i]);
-            if (e > err) err = e;
-        }
-    }
-    Py_END_ALLOW_THREADS
-    PyBuffer_Release(&vb), PyBuffer_Release(&ob);
-    if (has_x) PyBuffer_Release(&xb);
-    return PyFloat_FromDouble(err);
-}
-
+#include "gridpass.h"
 #include "traversal.h"
 
 #ifdef VCM_PROFILE

@@ -1,0 +1,94 @@
+/* The model-free path's grid passes around the coder (quantise_f32, scale_f32), fused into one
+ * loop each. Included by _ckernel.c only (after Python.h and the i64 type); everything is static. */
+#ifndef VCM_GRIDPASS_H
+#define VCM_GRIDPASS_H
+#include <math.h>
+
+/* ------------------------------------------------------------------ grid passes (model-free path)
+ * The numpy passes around the coder, fused into one loop each; the same IEEE operations, so the
+ * same values as vcm/codec/residual.py's numpy path (the reference; tests compare them). */
+
+/* quantise_f32(x: float32 [N], s, E, q: int64 [N] (written), out: float32 [N] (written)) -> count
+ *   q = rint(x / s) (half to even), out = float32(q * s), with q -+ 1 where that brings out within
+ *   E of x and q did not; returns how many values stay beyond E, or -1 for |x / s| >= 2^46. */
+static PyObject *py_quantise_f32(PyObject *self, PyObject *args) {
+    (void)self;
+    Py_buffer xb, qb, ob;
+    double s, E;
+    if (!PyArg_ParseTuple(args, "y*ddw*w*", &xb, &s, &E, &qb, &ob)) return NULL;
+    Py_ssize_t N = xb.len / 4;
+    if (xb.len % 4 || qb.len != N * 8 || ob.len != N * 4 || !(s > 0) || !(E >= 0)) {
+        PyBuffer_Release(&xb), PyBuffer_Release(&qb), PyBuffer_Release(&ob);
+        PyErr_SetString(PyExc_ValueError, "quantise_f32: buffers do not match");
+        return NULL;
+    }
+    Py_ssize_t bad = 0;
+    int range = 0;
+    Py_BEGIN_ALLOW_THREADS
+    const float *x = (const float *)xb.buf;
+    i64 *q = (i64 *)qb.buf;
+    float *o = (float *)ob.buf;
+    const double lim = 70368744177664.0; /* 2^46, the kernel's index range */
+    for (Py_ssize_t i = 0; i < N; i++) {
+        double xv = (double)x[i], d = xv / s;
+        if (!(d > -lim && d < lim)) {
+            range = 1;
+            break;
+        }
+        /* rint as numpy's (round to nearest, ties to even, in the default rounding mode): adding
+         * and removing 1.5 * 2^52 leaves the nearest integer of |d| < 2^51, without a libm call */
+        volatile double shifted = d + 6755399441055744.0;
+        i64 k = (i64)(shifted - 6755399441055744.0);
+        float ov = (float)((double)k * s);
+        if (fabs((double)ov - xv) > E) {
+            float lo = (float)((double)(k - 1) * s), hi = (float)((double)(k + 1) * s);
+            if (fabs((double)lo - xv) <= E) k -= 1, ov = lo;
+            else if (fabs((double)hi - xv) <= E) k += 1, ov = hi;
+            else bad++;
+        }
+        q[i] = k, o[i] = ov;
+    }
+    Py_END_ALLOW_THREADS
+    PyBuffer_Release(&xb), PyBuffer_Release(&qb), PyBuffer_Release(&ob);
+    return PyLong_FromSsize_t(range ? -1 : bad);
+}
+
+/* scale_f32(v: int64 [N], unit, out: float32 [N] (written), x: float32 [N] or None) -> max error
+ *   out = float32(v * unit); with x, returns max |out - x| (as float64), else 0. */
+static PyObject *py_scale_f32(PyObject *self, PyObject *args) {
+    (void)self;
+    Py_buffer vb, ob, xb = {0};
+    double unit;
+    PyObject *xo;
+    if (!PyArg_ParseTuple(args, "y*dw*O", &vb, &unit, &ob, &xo)) return NULL;
+    int has_x = xo != Py_None;
+    if (has_x && PyObject_GetBuffer(xo, &xb, PyBUF_C_CONTIGUOUS) < 0) {
+        PyBuffer_Release(&vb), PyBuffer_Release(&ob);
+        return NULL;
+    }
+    Py_ssize_t N = vb.len / 8;
+    if (vb.len % 8 || ob.len != N * 4 || (has_x && xb.len != N * 4)) {
+        PyBuffer_Release(&vb), PyBuffer_Release(&ob);
+        if (has_x) PyBuffer_Release(&xb);
+        PyErr_SetString(PyExc_ValueError, "scale_f32: buffers do not match");
+        return NULL;
+    }
+    double err = 0.0;
+    Py_BEGIN_ALLOW_THREADS
+    const i64 *v = (const i64 *)vb.buf;
+    float *o = (float *)ob.buf;
+    const float *x = has_x ? (const float *)xb.buf : NULL;
+    for (Py_ssize_t i = 0; i < N; i++) {
+        float ov = (float)((double)v[i] * unit);
+        o[i] = ov;
+        if (x) {
+            double e = fabs((double)ov - (double)x[i]);
+            if (e > err) err = e;
+        }
+    }
+    Py_END_ALLOW_THREADS
+    PyBuffer_Release(&vb), PyBuffer_Release(&ob);
+    if (has_x) PyBuffer_Release(&xb);
+    return PyFloat_FromDouble(err);
+}
+#endif
