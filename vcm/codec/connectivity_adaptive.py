@@ -58,7 +58,7 @@ _N_INT_CTX = N_ESCAPES * N_ROLES
 MAX_ANCHORS = 4
 #: Probability layout (one flat table): candidate bits, escape-kind bits, then the integers.
 _P_CAND = 0
-_N_CAND = N_CLASSES * 4 * N_ROLES
+_N_CAND = N_CLASSES * 4 * N_ROLES * 3
 _P_ESC = _P_CAND + _N_CAND
 _N_ESC = 2 * N_ROLES * 4
 _P_ANC = _P_ESC + _N_ESC
@@ -357,8 +357,10 @@ def _role(q: int, k: int) -> int:
     return 0 if q == 0 else (2 if q == k - 1 else 1)
 
 
-def _cand_index(cls: int, t: int, role: int) -> int:
-    return _P_CAND + (cls * 4 + min(t, 3)) * N_ROLES + role
+def _cand_index(cls: int, t: int, role: int, state: int) -> int:
+    """Probability of "candidate t is it"; ``state``: how the previous corner was coded (0 an
+    escape, 1 its first candidate, 2 a later one)."""
+    return _P_CAND + ((cls * 4 + min(t, 3)) * N_ROLES + role) * 3 + state
 
 
 def _cells_of(flat: list[int], start: list[int]) -> list[list[int]]:
@@ -374,6 +376,7 @@ def encode(flat: np.ndarray, start: np.ndarray, n_vertices: int, tetra: bool) ->
     rings = _Rings(n_vertices)
     last_seen = [-1] * n_vertices
     max_seen = prev_new = -1
+    state = 0
     cells = _cells_of(flat_l, start_l)
     for i, cell in enumerate(cells):
         k = len(cell)
@@ -387,10 +390,11 @@ def encode(flat: np.ndarray, start: np.ndarray, n_vertices: int, tetra: bool) ->
             hit = -1
             for t, (u, cls) in enumerate(cand):
                 is_it = u == v
-                enc.bit(probs, _cand_index(cls, t, role), int(is_it))
+                enc.bit(probs, _cand_index(cls, t, role, state), int(is_it))
                 if is_it:
                     hit = t
                     break
+            state = 0 if hit < 0 else (1 if hit == 0 else 2)
             if hit < 0:
                 esc = _P_ESC + (role * 2 + (1 if cand else 0)) * 4
                 anchors = _anchors(cell[:q], cell1)
@@ -437,6 +441,7 @@ def decode(data: bytes, start: np.ndarray, n_vertices: int, tetra: bool) -> np.n
     dec = _Decoder(data)
     rings = _Rings(n_vertices)
     max_seen = prev_new = -1
+    state = 0
     for i in range(len(start_l) - 1):
         base, k = start_l[i], start_l[i + 1] - start_l[i]
         cell1 = flat[start_l[i - 1] : base] if i >= 1 else []
@@ -446,11 +451,12 @@ def decode(data: bytes, start: np.ndarray, n_vertices: int, tetra: bool) -> np.n
             role = _role(q, k)
             cur = flat[base:pos]
             cand = _candidates(rings, cur, k, tetra, cell1, cell2)
-            v = -1
+            v = hit = -1
             for t, (u, cls) in enumerate(cand):
-                if dec.bit(probs, _cand_index(cls, t, role)):
-                    v = u
+                if dec.bit(probs, _cand_index(cls, t, role, state)):
+                    v, hit = u, t
                     break
+            state = 0 if hit < 0 else (1 if hit == 0 else 2)
             if v < 0:
                 esc = _P_ESC + (role * 2 + (1 if cand else 0)) * 4
                 anchors = _anchors(cur, cell1)

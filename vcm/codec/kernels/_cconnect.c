@@ -38,7 +38,7 @@ enum { NEW_NEXT, NEW_MAX, NEW_ANCHOR, SEEN_REF, SEEN_ANCHOR, N_ESCAPES };
 #define INT_LEN 33
 #define INT_SIZE (INT_LEN + 4 * INT_LEN)
 #define P_CAND 0
-#define N_CAND (N_CLASSES * 4 * N_ROLES)
+#define N_CAND (N_CLASSES * 4 * N_ROLES * 3)
 #define P_ESC (P_CAND + N_CAND)
 #define N_ESC (2 * N_ROLES * 4)
 #define P_ANC (P_ESC + N_ESC)
@@ -411,7 +411,10 @@ static int anchors(int64_t *out, const int32_t *cur, int64_t q, const int32_t *c
 }
 
 static inline int role_of(int64_t q, int64_t k) { return q == 0 ? 0 : (q == k - 1 ? 2 : 1); }
-static inline int cand_index(int cls, int t, int role) { return P_CAND + (cls * 4 + (t < 3 ? t : 3)) * N_ROLES + role; }
+/* state: how the previous corner was coded (0 escape, 1 its first candidate, 2 a later one) */
+static inline int cand_index(int cls, int t, int role, int state) {
+    return P_CAND + ((cls * 4 + (t < 3 ? t : 3)) * N_ROLES + role) * 3 + state;
+}
 
 /* the cells: fixed size k (start == NULL) or start[0..n_cells] */
 static inline int64_t cell_start(const int64_t *start, int64_t k, int64_t i) { return start ? start[i] : i * k; }
@@ -473,6 +476,7 @@ static int encode_cells(const int32_t *flat, int64_t n, const int64_t *start, in
             goto done;
         }
     int64_t max_seen = -1, prev_new = -1;
+    int state = 0;
     Option opts[2 + MAX_ANCHORS];
     int64_t anc[MAX_ANCHORS];
     for (int64_t i = 0; i < n_cells; i++) {
@@ -488,12 +492,13 @@ static int encode_cells(const int32_t *flat, int64_t n, const int64_t *start, in
             int hit = -1;
             for (int t = 0; t < c.n; t++) {
                 int is_it = c.v[t] == v;
-                enc_bit(e, probs + cand_index(c.cls[t], t, role), is_it);
+                enc_bit(e, probs + cand_index(c.cls[t], t, role, state), is_it);
                 if (is_it) {
                     hit = t;
                     break;
                 }
             }
+            state = hit < 0 ? 0 : (hit == 0 ? 1 : 2);
             if (hit < 0) {
                 int esc = P_ESC + (role * 2 + (c.n ? 1 : 0)) * 4;
                 int na = anchors(anc, cell, q, cell1, k1);
@@ -580,6 +585,7 @@ static int decode_cells(const uint8_t *data, size_t len, int32_t *flat, int64_t 
     Dec d;
     dec_init(&d, data, len);
     int64_t max_seen = -1, prev_new = -1;
+    int state = 0;
     int64_t anc[MAX_ANCHORS];
     for (int64_t i = 0; i < n_cells; i++) {
         int64_t base, kc, k1, k2;
@@ -591,11 +597,14 @@ static int decode_cells(const uint8_t *data, size_t len, int32_t *flat, int64_t 
             int role = role_of(q, kc);
             candidates(&c, &r, cell, q, kc, tetra, cell1, k1, cell2, k2);
             int64_t v = -1;
+            int hit = -1;
             for (int t = 0; t < c.n; t++)
-                if (dec_bit(&d, probs + cand_index(c.cls[t], t, role))) {
+                if (dec_bit(&d, probs + cand_index(c.cls[t], t, role, state))) {
                     v = c.v[t];
+                    hit = t;
                     break;
                 }
+            state = hit < 0 ? 0 : (hit == 0 ? 1 : 2);
             if (v < 0) {
                 int esc = P_ESC + (role * 2 + (c.n ? 1 : 0)) * 4;
                 int na = anchors(anc, cell, q, cell1, k1);
