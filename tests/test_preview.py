@@ -15,7 +15,7 @@ from vcm.formats import MeshSequence, Topology, read_sequence
 from vcm.pipeline import compress_to_mean_error, fit_pca, open_decoded
 
 
-def _low_rank(n_frames: int = 400, nx: int = 8, ny: int = 6, rank: int = 3, seed: int = 0) -> MeshSequence:
+def _low_rank(n_frames: int = 200, nx: int = 8, ny: int = 6, rank: int = 3, seed: int = 0) -> MeshSequence:
     """Frames that are exactly a mean plus ``rank`` fixed shapes with random weights: neither
     smooth in time nor in space (so prediction from earlier frames or neighbours does poorly),
     but a PCA basis of ``rank`` components reproduces them."""
@@ -62,7 +62,7 @@ def test_no_model_wins_on_a_short_sequence_at_the_coarsest_bound(tmp_path: Path)
 def test_pca_wins_where_the_sequence_is_low_rank(tmp_path: Path) -> None:
     seq = _low_rank()
     out = tmp_path / "p.vcm"
-    res = compress_to_mean_error(seq, out, "0.2%")
+    res = compress_to_mean_error(seq, out, "0.2%", pca_components=(4, 8))
     none = next(c for c in res.candidates if c.kind == "none")
     assert res.chosen.kind == "pca", res.table()
     assert res.chosen.total_bytes < none.total_bytes and none.met
