@@ -129,3 +129,19 @@ def test_frames_with_another_vertex_count(work: Path, tmp_path: Path) -> None:
     assert_user_error(["compress", frames, "-m", work / "m.vcmm", "-o", tmp_path / "x.vcm"],
                       "frame_00004.obj")
     assert not (tmp_path / "x.vcm").exists()
+
+
+def test_mean_error_preview_weighs_the_trained_model(work: Path, tmp_path: Path) -> None:
+    # The autoencoder is a candidate, its decoder counted; whichever wins, the stream decodes
+    # on its own within the target.
+    out = tmp_path / "p.vcm"
+    code, stdout, err = run("compress", work / "cloth.npz", "-m", work / "m.vcmm", "-o", out,
+                            "--mean-error", "2%")
+    assert code == 0, err
+    assert "ae latents" in stdout and "ae + residual" in stdout
+    assert sum(line.startswith("*") for line in stdout.splitlines()) == 1
+    code, _, err = run("decompress", out, "-o", tmp_path / "p.npz")
+    assert code == 0, err
+    src = _frames(work / "cloth.npz").astype(np.float64)
+    diag = np.linalg.norm(src.max(axis=(0, 1)) - src.min(axis=(0, 1)))
+    assert np.linalg.norm(_frames(tmp_path / "p.npz") - src, axis=-1).mean() <= 0.02 * diag
