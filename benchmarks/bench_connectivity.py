@@ -8,7 +8,9 @@ Draco reorders vertices). "horse-gallop subdivided" is frame 0 of horse-gallop t
 trimesh's midpoint subdivision (67k triangles, cells in subdivision order), a stand-in for the
 large meshes of issue 19. ``--large N`` adds a mesh of N copies of elephant-poses (2.03M
 triangles at N = 24) for the encode / decode times. ``--orders``: how the meshes list their
-cells (facets shared with earlier cells, reuse distances, vertex numbering).
+cells (facets shared with earlier cells, reuse distances, vertex numbering). ``--profile NPZ``:
+time, tracemalloc peak and VmHWM rise of each coding's encoder and decoder on one large mesh
+(e.g. the 677k-vertex elephant of benchmarks/make_large_mesh.py).
 
 Fuzz (``--fuzz N``): N inputs made from real sections (random truncations, bit flips, byte
 overwrites, count fields set to edge values, random bytes behind a valid head) and well-formed

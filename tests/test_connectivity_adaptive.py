@@ -178,6 +178,6 @@ def test_shared_triangle_meshes_take_few_bits(shared_data):
         if topo.kind is not CellKind.TRIANGLE:
             continue
         bits = 8 * len(encode_topology(topo)) / topo.n_cells
-        if name in ("dance", "face-poses", "warp-cloth-bunny"):
-            assert bits <= 8.0, (name, bits)  # measured 6.88, 0.29, 0.67 (docs/format-topology.md)
-        assert bits < 17.0, (name, bits)  # samba 16.05, the largest
+        if name in ("dance", "face-poses", "warp-cloth-bunny", "elephant-poses", "lion-poses", "cat-poses"):
+            assert bits <= 8.0, (name, bits)  # measured 5.92 0.29 0.46 7.50 7.71 7.90 (docs/format-topology.md)
+        assert bits < 16.0, (name, bits)  # samba 15.00, the largest
