@@ -2,7 +2,9 @@
 one run, as users run them (issue 16 item 7).
 
 Usage: ``python benchmarks/bench_bounded_speed.py [--sets dance,samba,...] [--large NPZ]
-[--large-frames N] [--codecs vcm-api,vcm-cli,sz3,draco,zstd]``.
+[--large-frames N] [--codecs vcm-api,vcm-cli,sz3,draco,zstd] [--archive]``; or
+``--speedup samba,/tmp/elephant-42k.npz [--repeats 3]``: one thread against two (best of
+the repeats, warm ``vcm.compress`` / ``vcm.decompress`` in a fresh process per set).
 
 Every row runs in a fresh process (its peak RSS is that process's, input and output arrays
 included), on the same frames, at vcm's default bound: Draco-11's quantisation error over
@@ -226,7 +228,57 @@ def bench_archive(sources: list[Path], tmp: Path) -> None:
           f"{wall:.1f} s, {mb / wall:.2f} MB/s per core (verification included), peak RSS {rss:.0f} MiB")
 
 
+def speedup_worker(npz: str, repeats: int) -> dict:
+    """In this process: best-of-``repeats`` warm ``vcm.compress`` / ``vcm.decompress`` seconds
+    at one and two threads (one warm-up call first: traversal built, modules imported)."""
+    import vcm
+    from vcm.formats import Topology
+    from vcm.pipeline import default_max_error
+
+    x, cells = _load(npz)
+    mesh = cells if cells.shape[1] == 3 else Topology(len(x[0]), "tetra", cells)
+    bound = default_max_error(x.min(axis=(0, 1)), x.max(axis=(0, 1)))
+    out: dict = {}
+    streams = {}
+    for threads in (1, 2):
+        path = f"{npz}.{threads}.vcm"
+        vcm.compress(x, path, cells=mesh, max_error=bound, threads=threads)  # warm-up
+        enc, dec = [], []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            vcm.compress(x, path, cells=mesh, max_error=bound, threads=threads)
+            enc.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            vcm.decompress(path, threads=threads)
+            dec.append(time.perf_counter() - t)
+        streams[threads] = Path(path).read_bytes()
+        out[threads] = (min(enc), min(dec))
+    out["same_bytes"] = streams[1] == streams[2]
+    return out
+
+
+def bench_speedup(sets: list[tuple[str, str | None]], repeats: int, large_frames: int | None,
+                  tmp: Path) -> None:
+    """One thread against two, best of ``repeats`` warm calls, each set in a fresh process."""
+    print("\n| set | encode s 1 thread / 2 threads | speedup | decode s 1 / 2 | speedup | same bytes |")
+    print("|---|---|---|---|---|---|")
+    for name, path in sets:
+        x, cells = _sequence(name, path, large_frames)
+        stem = name if path is None else Path(path).stem
+        npz = tmp / f"{stem}.speed.npz"
+        _write_npz(npz, x, cells)
+        _, _, text = _measure([sys.executable, str(Path(__file__).resolve()), "--speedup-worker", str(npz),
+                               str(repeats)])
+        r = json.loads(text.splitlines()[-1])
+        (e1, d1), (e2, d2) = r["1"], r["2"]
+        print(f"| {stem} ({x.shape[0]} x {x.shape[1]:,}) | {e1:.3f} / {e2:.3f} | {e1 / e2:.2f}x | "
+              f"{d1:.3f} / {d2:.3f} | {d1 / d2:.2f}x | {r['same_bytes']} |", flush=True)
+
+
 def main() -> None:
+    if len(sys.argv) > 1 and sys.argv[1] == "--speedup-worker":
+        print(json.dumps(speedup_worker(sys.argv[2], int(sys.argv[3]))))
+        return
     if len(sys.argv) > 1 and sys.argv[1] == "--worker":
         _, _, codec, npz, bound, tmp = sys.argv
         print(json.dumps(worker(codec, npz, float(bound), tmp)))
@@ -239,6 +291,10 @@ def main() -> None:
     ap.add_argument("--codecs", default=",".join(CODECS))
     ap.add_argument("--archive", action="store_true",
                     help="also time vcm archive (no model, one thread) over the shared sets")
+    ap.add_argument("--speedup", default="",
+                    help="instead: one vs two threads (best of --repeats warm API calls) on these sets "
+                         "(shared names or NPZ paths, comma-separated)")
+    ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--json", help="also write the rows here")
     args = ap.parse_args()
     from vcm.codec.bench import machine_description, timestamp
@@ -247,6 +303,12 @@ def main() -> None:
     names += [("large", path) for path in args.large.split(",") if path]
     codecs = tuple(c for c in args.codecs.split(",") if c)
     print(f"{timestamp()} on {machine_description()}, load {os.getloadavg()[0]:.2f}")
+    if args.speedup:
+        picked = [("large", s) if s.endswith(".npz") else (s, None) for s in args.speedup.split(",") if s]
+        with tempfile.TemporaryDirectory(prefix="vcm-bench-") as tmp:
+            bench_speedup(picked, args.repeats, args.large_frames or None, Path(tmp))
+        print(f"end {timestamp()}, load {os.getloadavg()[0]:.2f}")
+        return
     print("| set | codec | bpvf | encode MB/s | decode MB/s | peak RSS MiB enc / dec | max err / E | note |")
     print("|---|---|---|---|---|---|---|---|")
     rows = []
