@@ -329,6 +329,50 @@ def run_study(data: str, folds: int = 6) -> dict:
     return out
 
 
+def run_study_cv(data: str, folds: int = 5) -> dict:
+    """The start or a piecewise-rigid model (first 3, 6 or all latent vertices as regions, blend
+    width 0.1 / 0.25), chosen by blocked cross-validation over the first 80 % of the frames
+    (``folds`` contiguous folds) instead of the last block; unseen error of the choice, fitted
+    on the trainer's training frames as in :func:`run_study`."""
+    from vcm.models.config import ModelConfig
+    from vcm.models.normalisation import Normalisation
+    from vcm.models.piecewise_rigid import PiecewiseRigid, region_weights
+    from vcm.models.training import build_model_hierarchy
+
+    p32, topo = load_data(data)
+    p = p32.astype(np.float64)
+    t_all, v = p.shape[:2]
+    n = int(0.8 * t_all)
+    tri, te, first = np.arange(n - int(round(0.1 * n))), np.arange(n, t_all), np.arange(n)
+    hier = build_model_hierarchy(topo, ModelConfig(), p32[0])
+    k, n_reg = hier.vertex_counts[-1] * 9, len(hier.latent_vertices)
+    norm = Normalisation.fit(p[tri], "rigid")
+    x, g = norm.forward(p, 9)
+    a = x.astype(np.float64) * norm.scale + norm.template
+
+    def err(rec: np.ndarray, idx: np.ndarray) -> float:
+        return error_percent(norm.inverse((rec - norm.template) / norm.scale, g[idx]), p[idx])
+
+    def fitted(cfg, idx: np.ndarray):
+        if cfg == "start":
+            fl = a[idx].reshape(len(idx), -1)
+            mu = fl.mean(0)
+            b = np.linalg.svd(fl - mu, full_matrices=False)[2][:k]
+            return lambda y: (((y.reshape(len(y), -1) - mu) @ b.T) @ b + mu).reshape(y.shape)
+        own, w = region_weights(v, topo.edges(), hier.latent_vertices[:cfg[0]], cfg[1])
+        model = PiecewiseRigid.fit(a[idx], norm.template, own, w, k - 6 * cfg[0])
+        return lambda y: model.decode(model.encode(y))
+
+    cfgs = ["start"] + [(m, w) for m in sorted({3, 6, n_reg}) if m <= n_reg and 6 * m < k
+                        for w in (0.1, 0.25)]
+    cv = {str(c): float(np.mean([err(fitted(c, np.setdiff1d(first, f))(a[f]), f)
+                                 for f in np.array_split(first, folds)])) for c in cfgs}
+    best = min(cfgs, key=lambda c: cv[str(c)])
+    unseen = {str(c): err(fitted(c, tri)(a[te]), te) for c in dict.fromkeys([best, "start"])}
+    return {"data": data, "cv": cv, "chosen": str(best), "unseen": unseen,
+            "gain_percent": 100 * (1 - unseen[str(best)] / unseen["start"])}
+
+
 def plot_study(results: list[dict], png: str) -> None:
     """Bars: per set, the unseen-error gain against the linear start of the study's variants."""
     import matplotlib
@@ -463,7 +507,14 @@ def main() -> None:
                     help="numpy study on --data (comma-separated sets): out-of-fold residuals and "
                          "latent values of the correction's own vs the linear start; no training "
                          "(with --curves PNG: a bar chart of the gains)")
+    ap.add_argument("--study-cv", action="store_true",
+                    help="numpy: the start or piecewise-rigid regions chosen by blocked 5-fold "
+                         "cross-validation on the first 80 %% of --data (comma-separated sets)")
     args = ap.parse_args()
+    if args.study_cv:
+        for data in args.data.split(","):
+            print("RESULT " + json.dumps(run_study_cv(data)), flush=True)
+        return
     if args.study:
         results = []
         for data in args.data.split(","):
