@@ -32,6 +32,7 @@ setup(
         Extension(
             "vcm.codec.kernels._cconnect",
             sources=[os.path.join(_KERNELS, "_cconnect.c")],
+            depends=[os.path.join(_KERNELS, "_cconnect_coder.h")],
             extra_compile_args=_FLAGS,
             optional=True,
         ),

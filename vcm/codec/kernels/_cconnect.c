@@ -18,6 +18,8 @@
 #include <stdlib.h>
 #include <string.h>
 
+#include "_cconnect_coder.h"
+
 #define RING 8
 #define MAX_CAND 12
 #define MAX_ANCHORS 4
@@ -31,12 +33,6 @@ enum { F_OUT = 1, F_IN = 2 };
 enum { N_ROLES = 3 };
 enum { NEW_NEXT, NEW_MAX, NEW_ANCHOR, SEEN_REF, SEEN_ANCHOR, N_ESCAPES };
 
-#define PROB_BITS 12
-#define PROB_INIT (1 << (PROB_BITS - 1))
-#define MOVE 4
-#define TOP (1u << 24)
-#define INT_LEN 33
-#define INT_SIZE (INT_LEN + 4 * INT_LEN)
 #define P_CAND 0
 #define N_CAND (N_CLASSES * 4 * N_ROLES * 3)
 #define P_ESC (P_CAND + N_CAND)
@@ -45,214 +41,7 @@ enum { NEW_NEXT, NEW_MAX, NEW_ANCHOR, SEEN_REF, SEEN_ANCHOR, N_ESCAPES };
 #define N_ANC (2 * N_ROLES * 4)
 #define P_INT (P_ANC + N_ANC)
 #define N_PROBS (P_INT + N_ESCAPES * N_ROLES * INT_SIZE)
-
-/* ------------------------------------------------------------------ range coder */
-typedef struct {
-    uint64_t low;
-    uint32_t range;
-    uint8_t cache;
-    uint64_t cache_size;
-    uint8_t *out;
-    size_t n, cap;
-    int oom;
-} Enc;
-
-static void enc_byte(Enc *e, uint8_t b) {
-    if (e->n == e->cap) {
-        size_t cap = e->cap ? 2 * e->cap : 4096;
-        uint8_t *p = (uint8_t *)realloc(e->out, cap);
-        if (!p) {
-            e->oom = 1;
-            return;
-        }
-        e->out = p;
-        e->cap = cap;
-    }
-    e->out[e->n++] = b;
-}
-
-static void shift_low(Enc *e) {
-    if ((uint32_t)e->low < 0xFF000000u || (e->low >> 32) != 0) {
-        uint8_t carry = (uint8_t)(e->low >> 32);
-        uint8_t temp = e->cache;
-        do {
-            enc_byte(e, (uint8_t)(temp + carry));
-            temp = 0xFF;
-        } while (--e->cache_size != 0);
-        e->cache = (uint8_t)((uint32_t)e->low >> 24);
-    }
-    e->cache_size++;
-    e->low = (uint64_t)(((uint32_t)e->low & 0x00FFFFFFu) << 8);
-}
-
-static void enc_bit(Enc *e, uint16_t *p, int bit) {
-    uint32_t bound = (e->range >> PROB_BITS) * (uint32_t)*p;
-    if (bit) {
-        e->low += bound;
-        e->range -= bound;
-        *p = (uint16_t)(*p - (*p >> MOVE));
-    } else {
-        e->range = bound;
-        *p = (uint16_t)(*p + (((1u << PROB_BITS) - *p) >> MOVE));
-    }
-    while (e->range < TOP) {
-        e->range <<= 8;
-        shift_low(e);
-    }
-}
-
-static void enc_direct(Enc *e, uint64_t value, int n) {
-    for (int k = n - 1; k >= 0; k--) {
-        e->range >>= 1;
-        if ((value >> k) & 1) e->low += e->range;
-        while (e->range < TOP) {
-            e->range <<= 8;
-            shift_low(e);
-        }
-    }
-}
-
-typedef struct {
-    const uint8_t *data;
-    size_t len, pos;
-    uint32_t range, code;
-} Dec;
-
-static uint8_t dec_byte(Dec *d) {
-    size_t p = d->pos;
-    if (d->pos <= d->len) d->pos++; /* past the end: zeros, refused at the end (pos != len) */
-    return p < d->len ? d->data[p] : 0;
-}
-
-static void dec_init(Dec *d, const uint8_t *data, size_t len) {
-    d->data = data;
-    d->len = len;
-    d->pos = 0;
-    d->range = 0xFFFFFFFFu;
-    d->code = 0;
-    for (int i = 0; i < 5; i++) d->code = (d->code << 8) | dec_byte(d);
-}
-
-static int dec_bit(Dec *d, uint16_t *p) {
-    uint32_t bound = (d->range >> PROB_BITS) * (uint32_t)*p;
-    int b;
-    if (d->code < bound) {
-        d->range = bound;
-        *p = (uint16_t)(*p + (((1u << PROB_BITS) - *p) >> MOVE));
-        b = 0;
-    } else {
-        d->code -= bound;
-        d->range -= bound;
-        *p = (uint16_t)(*p - (*p >> MOVE));
-        b = 1;
-    }
-    while (d->range < TOP) {
-        d->range <<= 8;
-        d->code = (d->code << 8) | dec_byte(d);
-    }
-    return b;
-}
-
-static uint64_t dec_direct(Dec *d, int n) {
-    uint64_t v = 0;
-    for (int i = 0; i < n; i++) {
-        d->range >>= 1;
-        int b = d->code >= d->range;
-        if (b) d->code -= d->range;
-        v = (v << 1) | (uint64_t)b;
-        while (d->range < TOP) {
-            d->range <<= 8;
-            d->code = (d->code << 8) | dec_byte(d);
-        }
-    }
-    return v;
-}
-
-static int bitlen(uint64_t x) {
-#if defined(__GNUC__) || defined(__clang__)
-    return x ? 64 - __builtin_clzll(x) : 0;
-#else
-    int n = 0;
-    while (x) {
-        n++;
-        x >>= 1;
-    }
-    return n;
-#endif
-}
-
-static void put_uint(Enc *e, uint16_t *probs, int ctx, uint64_t x) {
-    uint16_t *base = probs + P_INT + ctx * INT_SIZE;
-    uint64_t y = x + 1;
-    int nb = bitlen(y) - 1;
-    for (int i = 0; i < nb; i++) enc_bit(e, base + i, 1);
-    if (nb < INT_LEN - 1) enc_bit(e, base + nb, 0);
-    uint16_t *tree = base + INT_LEN + 4 * nb;
-    int node = 1;
-    int lo = nb - 2 > 0 ? nb - 2 : 0;
-    for (int k = nb - 1; k >= lo; k--) {
-        int b = (int)((y >> k) & 1);
-        enc_bit(e, tree + node, b);
-        node = 2 * node + b;
-    }
-    if (nb > 2) enc_direct(e, y & ((1ull << (nb - 2)) - 1), nb - 2);
-}
-
-static uint64_t get_uint(Dec *d, uint16_t *probs, int ctx) {
-    uint16_t *base = probs + P_INT + ctx * INT_SIZE;
-    int nb = 0;
-    while (nb < INT_LEN - 1 && dec_bit(d, base + nb)) nb++;
-    uint16_t *tree = base + INT_LEN + 4 * nb;
-    int node = 1;
-    uint64_t y = 1;
-    for (int i = 0; i < (nb < 2 ? nb : 2); i++) {
-        int b = dec_bit(d, tree + node);
-        node = 2 * node + b;
-        y = 2 * y + (uint64_t)b;
-    }
-    if (nb > 2) y = (y << (nb - 2)) | dec_direct(d, nb - 2);
-    return y - 1;
-}
-
-/* ------------------------------------------------------------------ cost estimates */
-static int ilog16(uint32_t x) {
-    int e = bitlen(x) - 1;
-    return 16 * e + (int)((((uint64_t)x - (1ull << e)) << 4) >> e);
-}
-
-/* cost of a zero / one bit at each probability, filled once at import (integer-only) */
-static int16_t COST[2][1 << PROB_BITS];
-
-static void fill_costs(void) {
-    for (uint32_t p = 1; p < (1u << PROB_BITS); p++) {
-        COST[0][p] = (int16_t)(ilog16(1u << PROB_BITS) - ilog16(p));
-        COST[1][p] = (int16_t)(ilog16(1u << PROB_BITS) - ilog16((1u << PROB_BITS) - p));
-    }
-}
-
-static inline int bit_cost(uint16_t p, int b) { return COST[b][p]; }
-
-static int64_t uint_cost(const uint16_t *probs, int ctx, uint64_t x) {
-    const uint16_t *base = probs + P_INT + ctx * INT_SIZE;
-    uint64_t y = x + 1;
-    int nb = bitlen(y) - 1;
-    int64_t c = 0;
-    for (int i = 0; i < nb; i++) c += bit_cost(base[i], 1);
-    if (nb < INT_LEN - 1) c += bit_cost(base[nb], 0);
-    const uint16_t *tree = base + INT_LEN + 4 * nb;
-    int node = 1;
-    int lo = nb - 2 > 0 ? nb - 2 : 0;
-    for (int k = nb - 1; k >= lo; k--) {
-        int b = (int)((y >> k) & 1);
-        c += bit_cost(tree[node], b);
-        node = 2 * node + b;
-    }
-    return c + 16 * (nb > 2 ? nb - 2 : 0);
-}
-
-static uint64_t zigzag(int64_t x) { return x >= 0 ? (uint64_t)(2 * x) : (uint64_t)(-2 * x - 1); }
-
-static int64_t unzigzag(uint64_t z) { return (z & 1) ? -(int64_t)((z + 1) >> 1) : (int64_t)(z >> 1); }
+#define INT_CTX(probs, ctx) ((probs) + P_INT + (ctx) * INT_SIZE) /* an integer context's probabilities */
 
 /* ------------------------------------------------------------------ model state */
 typedef struct {
@@ -535,13 +324,13 @@ static int encode_cells(const int32_t *flat, int64_t n, const int64_t *start, in
                 int best = 0;
                 int64_t best_cost = 0;
                 for (int t = 0; t < n_opt; t++) {
-                    int64_t cost = uint_cost(probs, opts[t].esc * N_ROLES + role, opts[t].x);
+                    int64_t cost = uint_cost(INT_CTX(probs, opts[t].esc * N_ROLES + role), opts[t].x);
                     for (int s = 0; s < opts[t].n_sel; s++) cost += bit_cost(probs[opts[t].sel_idx[s]], opts[t].sel_bit[s]);
                     if (t == 0 || cost < best_cost) best = t, best_cost = cost;
                 }
                 Option *o = &opts[best];
                 for (int s = 0; s < o->n_sel; s++) enc_bit(e, probs + o->sel_idx[s], o->sel_bit[s]);
-                put_uint(e, probs, o->esc * N_ROLES + role, o->x);
+                put_uint(e, INT_CTX(probs, o->esc * N_ROLES + role), o->x);
             }
             last_seen[v] = (int32_t)pos;
             if (v > max_seen) max_seen = v;
@@ -611,16 +400,16 @@ static int decode_cells(const uint8_t *data, size_t len, int32_t *flat, int64_t 
                 int64_t a;
                 if (!dec_bit(&d, probs + esc)) {
                     if (!dec_bit(&d, probs + esc + 1)) {
-                        v = prev_new + 1 + unzigzag(get_uint(&d, probs, NEW_NEXT * N_ROLES + role));
+                        v = prev_new + 1 + unzigzag(get_uint(&d, INT_CTX(probs, NEW_NEXT * N_ROLES + role)));
                     } else if (!dec_bit(&d, probs + esc + 2)) {
-                        v = max_seen + 1 + unzigzag(get_uint(&d, probs, NEW_MAX * N_ROLES + role));
+                        v = max_seen + 1 + unzigzag(get_uint(&d, INT_CTX(probs, NEW_MAX * N_ROLES + role)));
                     } else {
                         read_anchor(&d, probs, anc, na, P_ANC + role * 8, &a);
-                        v = a + unzigzag(get_uint(&d, probs, NEW_ANCHOR * N_ROLES + role));
+                        v = a + unzigzag(get_uint(&d, INT_CTX(probs, NEW_ANCHOR * N_ROLES + role)));
                     }
                     prev_new = v;
                 } else if (!dec_bit(&d, probs + esc + 3)) {
-                    uint64_t dist = get_uint(&d, probs, SEEN_REF * N_ROLES + role);
+                    uint64_t dist = get_uint(&d, INT_CTX(probs, SEEN_REF * N_ROLES + role));
                     if (dist >= (uint64_t)pos) {
                         *err = "adaptive connectivity refers before the first corner";
                         rc = -2;
@@ -629,7 +418,7 @@ static int decode_cells(const uint8_t *data, size_t len, int32_t *flat, int64_t 
                     v = flat[pos - (int64_t)dist - 1];
                 } else {
                     read_anchor(&d, probs, anc, na, P_ANC + role * 8 + 4, &a);
-                    v = a + unzigzag(get_uint(&d, probs, SEEN_ANCHOR * N_ROLES + role));
+                    v = a + unzigzag(get_uint(&d, INT_CTX(probs, SEEN_ANCHOR * N_ROLES + role)));
                 }
                 if (v < 0 || v >= nv) {
                     *err = "adaptive connectivity has an out-of-range vertex";
