@@ -10,10 +10,16 @@ import numpy as np
 import pytest
 from helpers import grid_triangles, run, wave_sequence
 
+import vcm.pipeline as pipeline
 from vcm.codec.bench import RD_ERRORS_QUICK
 from vcm.codec.topology_section import encode_topology
 from vcm.formats import MeshSequence, Topology
-from vcm.pipeline import bench
+
+# `describe` first: vcm.pipeline's lazy loader binds the *module* vcm.pipeline.describe to the
+# package name `describe` when `bench` (which lives in it) is looked up before it, and every
+# later `from vcm.pipeline import describe` (vcm info, in-process) would get the module.
+_describe_first = pipeline.describe
+bench = pipeline.bench
 
 
 def _rows(prefix: Path) -> tuple[dict, list[dict]]:

@@ -243,7 +243,12 @@ def bench(data: tuple[str, ...], model: str | None, topology: str | None, prim: 
       vcm bench seq/*.obj -m seq.vcmm -o docs/bench/seq
       vcm bench cache.npz --quick --frames-per-topology 1000
     """
-    from vcm.pipeline import bench as run_bench
+    import vcm.pipeline as pipeline
+
+    # `describe` first: looking `bench` up first would bind the module vcm.pipeline.describe to
+    # the package's name `describe` (its lazy loader), breaking `vcm info` run later in-process.
+    _ = pipeline.describe
+    run_bench = pipeline.bench
 
     seq = read_inputs(data, topology, prim)
     bundle = load_bundle(model) if model else None
