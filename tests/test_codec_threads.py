@@ -221,3 +221,35 @@ def test_lossless_without_a_model_is_bit_exact_at_any_threads(frames, topology):
     for t in (1, 2):
         assert reader.read(threads=t).tobytes() == x.tobytes()
 
+
+
+def test_explicit_threads_bound_the_kernels_cores() -> None:
+    """``threads=N`` also holds the compiled kernel's axis threads to N cores while coding
+    (``--threads 1`` is one core), and the kernel's setting is restored afterwards."""
+    from vcm.codec import kernels
+    from vcm.codec.parallel import kernel_cores
+
+    before = kernels.axis_threads()
+    with kernel_cores(1):
+        assert kernels.axis_threads() == 1
+    assert kernels.axis_threads() == before
+    with kernel_cores(None):
+        assert kernels.axis_threads() == before
+
+
+def test_compress_and_decode_with_one_thread_ask_the_kernel_for_one_core(monkeypatch) -> None:
+    """compress(threads=1) and frames(threads=1) set the kernel's cores to 1 while they code."""
+    from helpers import grid_faces, wave_sequence
+
+    from vcm.codec import kernels
+
+    seen: list[int | None] = []
+    real = kernels.set_axis_threads
+    monkeypatch.setattr(kernels, "set_axis_threads", lambda n: (seen.append(n), real(n)))
+    x = wave_sequence(n_frames=8)
+    topo = Topology(x.shape[1], CellKind.TRIANGLE, grid_faces())
+    buf = io.BytesIO()
+    compress(x, None, buf, CodecParams(max_error=1e-3, threads=1), topology=topo)
+    assert seen[0] == 1 and len(seen) == 2
+    list(open_stream(buf.getvalue()).frames(threads=1))
+    assert seen[2] == 1 and len(seen) == 4

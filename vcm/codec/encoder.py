@@ -22,7 +22,7 @@ from vcm.codec import spatial
 from vcm.codec.blocks import FrameBlocks, chain, column_bounds, iter_blocks, sample_blocks
 from vcm.codec.chunk import Chunk, check_latents, code_chunk
 from vcm.codec.model import NO_MODEL_HASH, LatentModel, digest
-from vcm.codec.parallel import in_background, ordered_map
+from vcm.codec.parallel import in_background, kernel_cores, ordered_map
 from vcm.codec.params import (
     DEFAULT_CHUNK_FRAMES,
     TEMPORAL_MODES,
@@ -301,13 +301,14 @@ def compress(
         temporal_used = any(("delta" in k or "order2" in k or "spatial" in k) for k in used)
         return w.finish(FLAG_TEMPORAL if temporal_used else 0)
 
-    if hasattr(out_path, "write"):
-        total = run(out_path)  # type: ignore[arg-type]
-        path = None
-    else:
-        with atomic_write(out_path) as f:
-            total = run(f)
-        path = os.fspath(out_path)
+    with kernel_cores(p.threads):
+        if hasattr(out_path, "write"):
+            total = run(out_path)  # type: ignore[arg-type]
+            path = None
+        else:
+            with atomic_write(out_path) as f:
+                total = run(f)
+            path = os.fspath(out_path)
     n_frames = header.n_frames
     diag = float(np.linalg.norm(np.asarray(stats["hi"], np.float64) - stats["lo"])) or 1.0
     mean_err = stats["err_sum"] / (n_frames * n_vertices)

@@ -10,6 +10,7 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import contextmanager
 from typing import TypeVar
 
 In = TypeVar("In")
@@ -52,3 +53,23 @@ def in_background(fn: Callable[..., Out], *args) -> Future[Out]:
         return pool.submit(fn, *args)
     finally:
         pool.shutdown(wait=False)  # the thread ends when fn returns
+
+
+@contextmanager
+def kernel_cores(threads: int | None) -> Iterator[None]:
+    """While inside: with an explicit ``threads``, the compiled kernel's axis threads count on
+    that many cores (``threads=1``: the calling thread does all the work, so ``--threads 1`` is
+    one core in all: `vcm archive --threads 1` ran 2.9 s of CPU in 2.4 s of wall before). None
+    leaves the kernel's default. Only speed depends on it, never bytes or frames."""
+    from vcm.codec import kernels
+
+    setter = getattr(kernels, "set_axis_threads", None)
+    if threads is None or setter is None:
+        yield
+        return
+    before = getattr(kernels, "_axis_threads", None)
+    setter(threads)
+    try:
+        yield
+    finally:
+        setter(before)

@@ -15,7 +15,7 @@ import numpy as np
 from vcm.codec import spatial
 from vcm.codec.chunk import KIND_LATENTS, ChunkLayout, Decode, chunk_kind_name, decode_chunk, parse_chunk
 from vcm.codec.model import digest
-from vcm.codec.parallel import ordered_map
+from vcm.codec.parallel import kernel_cores, ordered_map
 from vcm.codec.params import chunks_in_flight, resolve_threads
 from vcm.codec.quantize import PRED_NAMES
 from vcm.codec.stream import CHUNK_HEAD_SIZE, FLAG_NAMES, Container
@@ -144,10 +144,11 @@ class StreamReader(Container):
             return i, decode_chunk(payload, layout, i, n, decode, trav, on_mismatch)
 
         ahead = chunks_in_flight(n_threads, h.chunk_frames, h.n_vertices)
-        for i, out in ordered_map(decode_one, payloads(), n_threads, ahead):
-            e = self.chunk_index[i]
-            a, b = max(start, e.first_frame), min(stop, e.first_frame + e.n_frames)
-            yield a, out[a - e.first_frame : b - e.first_frame]
+        with kernel_cores(threads):
+            for i, out in ordered_map(decode_one, payloads(), n_threads, ahead):
+                e = self.chunk_index[i]
+                a, b = max(start, e.first_frame), min(stop, e.first_frame + e.n_frames)
+                yield a, out[a - e.first_frame : b - e.first_frame]
 
     def read(self, decode: Decode | None = None, start: int = 0, stop: int | None = None, **kw) -> np.ndarray:
         """All frames ``start:stop`` as one ``[n, V, 3]`` float32 array (``kw``: see :meth:`frames`)."""
