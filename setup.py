@@ -17,6 +17,7 @@ if sys.platform == "win32":
     _FLAGS = ["/O2", "/fp:strict"]
 else:
     _FLAGS = ["-O2", "-ffp-contract=off", "-fno-fast-math", "-std=c11"]
+_LINK = [] if sys.platform == "win32" else ["-pthread"]  # the kernel's axis threads (POSIX)
 
 _KERNELS = os.path.join("vcm", "codec", "kernels")
 
@@ -25,8 +26,10 @@ setup(
         Extension(
             "vcm.codec.kernels._ckernel",
             sources=[os.path.join(_KERNELS, "_ckernel.c")],
-            depends=[os.path.join(_KERNELS, h) for h in ("rangecoder.h", "traversal.h")],
+            depends=[os.path.join(_KERNELS, h) for h in (
+                "rangecoder.h", "traversal.h", "axisloop.h", "mergedrules.h", "gridpass.h")],
             extra_compile_args=_FLAGS,
+            extra_link_args=_LINK,
             optional=True,
         ),
         Extension(
