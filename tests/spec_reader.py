@@ -1,6 +1,9 @@
 """A reader of model-free ``.vcm`` version-2 and version-3 streams written from docs/format.md §3 alone.
 
-It imports nothing from ``vcm.codec``: header (§3.1), topology section (§3.2b), chunk index
+It imports nothing from ``vcm.codec``: header (§3.1), topology section (§3.2b; and from
+docs/format-topology.md the newer codings' head, method 2 and method 3 (§4, the adaptive
+coding: ``adaptive_cells``); method 1 through tests/test_connectivity_spec.py's reader, written
+from that page too and imported only when a stream carries method 1), chunk index
 and trailer (§3.6, §3.7), chunk records and kind byte (§3.3, §3.3.1), integer blocks
 (§3.4), the spatial residual with its traversal (§3.3.2, §3.3.3) and version 3's range-coded
 kernel blocks (§3.3.4: grid-first, closed-loop, lossless). tests/test_spec_conformance.py and
@@ -11,6 +14,7 @@ spec exact.
 from __future__ import annotations
 
 import functools
+import lzma
 import struct
 import zlib
 
@@ -92,7 +96,11 @@ class Block:
 
 
 def topology_cells(payload: bytes) -> tuple[int, int, np.ndarray, np.ndarray | None]:
-    """§3.2b: (kind code, V, flat cells, polygon sizes or None)."""
+    """§3.2b and docs/format-topology.md §1: (kind code, V, flat cells, polygon sizes or None).
+    Reads version 2, method 2 (xz) and method 3 (adaptive, §4) from the spec; method 1 through
+    tests/test_connectivity_spec.py's reader (written from the same page)."""
+    if payload[0] & 0x80:
+        return newer_topology(payload)
     r = Bytes(payload)
     kind, nv, n_cells, n_idx = r.get("BIII")
     sizes = None
@@ -107,6 +115,38 @@ def topology_cells(payload: bytes) -> tuple[int, int, np.ndarray, np.ndarray | N
     firsts = np.cumsum(s[first])
     flat = s + firsts[np.cumsum(pos == 0) - 1]
     flat[first] = firsts
+    return kind, nv, flat, sizes
+
+
+def newer_topology(payload: bytes) -> tuple[int, int, np.ndarray, np.ndarray | None]:
+    """docs/format-topology.md §1 head, then the body of method 1, 2 or 3."""
+    r = Bytes(payload)
+    t, method, nv, n_cells, n_idx = r.get("BBIII")
+    kind = t & 0x7F
+    assert t & 0x80 and kind in (1, 2, 3, 4, 5) and method in (1, 2, 3), "unknown coding"
+    assert 0 < n_idx <= 1 << 27 and n_cells <= n_idx, "bad counts"
+    if method == 1:
+        from test_connectivity_spec import read_section  # noqa: PLC0415  (needs vcm only for its tests)
+
+        kind1, flat, sizes = read_section(payload)
+        return kind1, nv, flat, sizes
+    sizes = None
+    if kind == 3:
+        sizes = Block(r, 1).segment(np.zeros(n_cells, np.int64))
+        assert sizes.min() >= 3 and int(sizes.sum()) == n_idx, "bad polygon sizes"
+        per_cell = sizes.tolist()
+    else:
+        k = {1: 3, 2: 4, 4: 4, 5: 2}[kind]
+        assert n_cells * k == n_idx, "cell count does not match"
+        per_cell = [k] * n_cells
+    rest = payload[r.p :]
+    if method == 2:
+        flat = np.frombuffer(lzma.decompress(rest, lzma.FORMAT_XZ), "<i4").astype(np.int64)
+        assert flat.size == n_idx
+    else:
+        assert n_idx <= 1 << 24 and nv <= n_idx + (1 << 16), "method 3 limits"
+        flat = adaptive_cells(rest, nv, per_cell, kind == 4)
+    assert flat.size == 0 or 0 <= flat.min() <= flat.max() < nv
     return kind, nv, flat, sizes
 
 
@@ -245,6 +285,8 @@ def spatial_block(r: Bytes, n: int, groups, decoded, rules, nv: int, scale: int 
 class RangeDecoder:
     """§3.3.4: the binary range decoder (32-bit range, 12-bit probabilities of a 0, shift 5)."""
 
+    shift = 5
+
     def __init__(self, data: bytes) -> None:
         self.d, self.p, self.range, self.code = data, 0, 0xFFFFFFFF, 0
         for _ in range(4):
@@ -264,9 +306,9 @@ class RangeDecoder:
         p = probs.get(key, 2048)
         bound = (self.range >> 12) * p
         if self.code < bound:
-            self.range, b, p = bound, 0, p + ((4096 - p) >> 5)
+            self.range, b, p = bound, 0, p + ((4096 - p) >> self.shift)
         else:
-            self.code, self.range, b, p = self.code - bound, self.range - bound, 1, p - (p >> 5)
+            self.code, self.range, b, p = self.code - bound, self.range - bound, 1, p - (p >> self.shift)
         probs[key] = p
         self.norm()
         return b
@@ -278,6 +320,181 @@ class RangeDecoder:
         self.code -= v * self.range
         self.norm()
         return v
+
+
+class LzmaBits(RangeDecoder):
+    """docs/format-topology.md §4.1: LZMA's binary range decoder (shift 4) over a byte string."""
+
+    shift = 4
+
+    def __init__(self, data: bytes) -> None:
+        self.d, self.p, self.range, self.code = data, 0, 0xFFFFFFFF, 0
+        for _ in range(5):
+            self.code = ((self.code << 8) | self.byte()) & 0xFFFFFFFF
+
+    def byte(self) -> int:
+        self.p += 1  # past the end: 0, and the exact-length check below fails
+        return self.d[self.p - 1] if self.p <= len(self.d) else 0
+
+    def direct_bit(self) -> int:  # §4.1: one direct bit (LZMA: range halves, no division)
+        self.range >>= 1
+        b = int(self.code >= self.range)
+        if b:
+            self.code -= self.range
+        self.norm()
+        return b
+
+    def uint(self, probs: dict, ctx: int) -> int:
+        b = 0
+        while b < 32 and self.bit(probs, ("L", ctx, b)):
+            b += 1
+        y = 1
+        if b >= 1:
+            first = self.bit(probs, ("M", ctx, b, 1))
+            y = 2 | first
+            if b >= 2:
+                y = (y << 1) | self.bit(probs, ("M", ctx, b, 2 + first))
+                for _ in range(b - 2):
+                    y = (y << 1) | self.direct_bit()
+        return y - 1
+
+    def sint(self, probs: dict, ctx: int) -> int:
+        z = self.uint(probs, ctx)
+        return z >> 1 if z % 2 == 0 else -(z >> 1) - 1
+
+
+RING, OUT, IN = 8, 1, 2
+CLOSE, OPEN_AFTER, OPEN_BEFORE, NEAR_PREV, NEAR_FIRST, CELL1, CELL2, CELL_OPEN = range(8)
+
+
+def _put(cand: list, listed: set, u: int, cls: int) -> None:
+    if len(cand) < 12 and u not in listed:
+        listed.add(u)
+        cand.append((u, cls))
+
+
+def _anchor(rc: LzmaBits, probs: dict, anchors: list[int], role: int, seen: int) -> int:
+    for t in range(len(anchors) - 1):
+        if rc.bit(probs, ("anchor", role, seen, t)):
+            return anchors[t]
+    return anchors[-1]
+
+
+def _esc(rc: LzmaBits, probs: dict, role: int, nonempty: int, j: int) -> int:
+    return rc.bit(probs, ("esc", role, nonempty, j))
+
+
+def adaptive_cells(data: bytes, nv: int, sizes: list[int], tetra: bool) -> np.ndarray:
+    """docs/format-topology.md §4: method 3, the adaptive coding; ``sizes`` the corner count of each cell."""
+    rc, probs = LzmaBits(data), {}
+    ring_v = [[0] * RING for _ in range(nv)]
+    ring_f = [[0] * RING for _ in range(nv)]
+    ring_n = [0] * nv
+
+    def ring(a: int) -> list[tuple[int, int]]:  # (u, flags), most recent first
+        n = ring_n[a]
+        return [(ring_v[a][s % RING], ring_f[a][s % RING]) for s in range(n - 1, n - 1 - min(n, RING), -1)]
+
+    def flags_in(a: int, u: int) -> int:
+        return next((f for w, f in ring(a) if w == u), 0)
+
+    def add(a: int, u: int, flag: int) -> None:
+        for s in range(min(ring_n[a], RING)):
+            if ring_v[a][s] == u:
+                ring_f[a][s] |= flag
+                return
+        s = ring_n[a] % RING
+        ring_v[a][s], ring_f[a][s] = u, flag
+        ring_n[a] += 1
+
+    out: list[int] = []
+    cells: list[list[int]] = []
+    max_seen, prev_new, state = -1, -1, 0
+    for i, k in enumerate(sizes):
+        cell1 = cells[i - 1] if i >= 1 else []
+        cell2 = cells[i - 2] if i >= 2 else []
+        cur: list[int] = []
+        for q in range(k):
+            role = 0 if q == 0 else (2 if q == k - 1 else 1)
+            cand: list[tuple[int, int]] = []
+            listed = set(cur[:1]) | set(cur[max(1, q - 7) : q])  # the excluded, then the listed
+            put = functools.partial(_put, cand, listed)
+            if q >= 1:
+                a, f = cur[q - 1], cur[0]
+                ra = ring(a)
+                if tetra:
+                    if q >= 2:
+                        in_f = {w for w, _ in ring(f)}
+                        for u, _ in ra:
+                            if u in in_f:
+                                put(u, CLOSE)
+                else:
+                    closing = q == k - 1 and q >= 2
+                    if closing:
+                        for u, fl in ra:
+                            if fl == IN and flags_in(f, u) == OUT:
+                                put(u, CLOSE)
+                    for u, fl in ra:
+                        if fl == IN:
+                            put(u, OPEN_AFTER)
+                    if closing:
+                        for u, fl in ring(f):
+                            if fl == OUT:
+                                put(u, OPEN_BEFORE)
+                for u, _ in ra:
+                    put(u, NEAR_PREV)
+                if q >= 2:
+                    for u, _ in ring(f):
+                        put(u, NEAR_FIRST)
+            for u in cell1[:8]:
+                put(u, CELL1)
+            for u in cell2[:8]:
+                put(u, CELL2)
+            for w in cell1[:8] + cell2[:8]:
+                for u, fl in ring(w):
+                    if fl in (IN, OUT):
+                        put(u, CELL_OPEN)
+            v = None
+            for t, (u, cls) in enumerate(cand):
+                if rc.bit(probs, ("cand", cls, min(t, 3), role, state)):
+                    v, state = u, (1 if t == 0 else 2)
+                    break
+            if v is None:
+                state, ne = 0, int(bool(cand))
+                anchors = (cur[::-1] + cell1[::-1])[:4] or [0]
+                anchor = functools.partial(_anchor, rc, probs, anchors, role)
+                e = functools.partial(_esc, rc, probs, role, ne)
+                p = len(out)
+                if not e(0):
+                    if not e(1):
+                        v = prev_new + 1 + rc.sint(probs, 0 * 3 + role)
+                    elif not e(2):
+                        v = max_seen + 1 + rc.sint(probs, 1 * 3 + role)
+                    else:
+                        base = anchor(0)
+                        v = base + rc.sint(probs, 2 * 3 + role)
+                    prev_new = v
+                elif not e(3):
+                    d = rc.uint(probs, 3 * 3 + role)
+                    assert d < p, "distance back before corner 0"
+                    v = out[p - d - 1]
+                else:
+                    base = anchor(1)
+                    v = base + rc.sint(probs, 4 * 3 + role)
+                assert 0 <= v < nv, "escaped vertex out of range"
+            out.append(v)
+            cur.append(v)
+            max_seen = max(max_seen, v)
+        cells.append(cur)
+        pairs = ([(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)] if tetra
+                 else [(0, 1)] if k == 2 else [(q, (q + 1) % k) for q in range(k)])
+        for x, y in pairs:
+            a, b = cur[x], cur[y]
+            if a != b:
+                add(a, b, OUT)
+                add(b, a, IN)
+    assert rc.p == len(data), "range-coded string not used exactly"
+    return np.asarray(out, np.int64)
 
 
 def kernel_values(data: bytes, n: int, nv: int, order, decoded, rules, w0: int, w1: int,
