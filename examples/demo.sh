@@ -14,21 +14,21 @@ echo "== 1. what is in the sequence"
 vcm info "$DATA"
 
 echo "== 2. compress with no model: every coordinate within Draco 11-bit's error; decode"
-vcm compress "$DATA" -o "$OUT/cloth-nomodel.vcm"
+vcm compress "$DATA" -o "$OUT/cloth-nomodel.vcm" --force
 vcm info "$OUT/cloth-nomodel.vcm"
 vcm decompress "$OUT/cloth-nomodel.vcm" -o "$OUT/frames/" --force
 vcm info "$OUT/frames/"
 
 echo "== 3. train an autoencoder for this topology (~3 minutes on 2 cores)"
-vcm train "$DATA" -o "$OUT/cloth.vcmm" --time-budget "${VCM_DEMO_TRAIN_SECONDS:-180}"
+vcm train "$DATA" -o "$OUT/cloth.vcmm" --time-budget "${VCM_DEMO_TRAIN_SECONDS:-180}" --force
 
 echo "== 4. compress with it: latents only (no bound), and every coordinate within 0.002"
-vcm compress "$DATA" -m "$OUT/cloth.vcmm" -o "$OUT/cloth.vcm" --lossy
-vcm compress "$DATA" -m "$OUT/cloth.vcmm" -o "$OUT/cloth-bounded.vcm" --max-error 0.002
+vcm compress "$DATA" -m "$OUT/cloth.vcmm" -o "$OUT/cloth.vcm" --lossy --force
+vcm compress "$DATA" -m "$OUT/cloth.vcmm" -o "$OUT/cloth-bounded.vcm" --max-error 0.002 --force
 vcm info "$OUT/cloth-bounded.vcm"
 
 echo "== 5. decompress a frame range to a PC2 cache"
-vcm decompress "$OUT/cloth.vcm" -m "$OUT/cloth.vcmm" -o "$OUT/cloth.pc2" --frames 100:121
+vcm decompress "$OUT/cloth.vcm" -m "$OUT/cloth.vcmm" -o "$OUT/cloth.pc2" --frames 100:121 --force
 
 echo "== 6. report: rate-distortion against Draco, SZ3, ZFP, PCA and temporal delta coding"
 vcm bench "$DATA" -m "$OUT/cloth.vcmm" -o "$OUT/report" --quick

@@ -301,3 +301,19 @@ def test_one_pca_fit_gives_every_k_byte_for_byte() -> None:
     for k in (8, 16, 32):
         assert ladder[k].k == k
         assert ladder[k].to_bytes() == fit_pca(x, seq.topology, k).to_bytes()
+
+
+def test_no_exported_name_is_also_a_submodule():
+    # A lazily exported name equal to a submodule's name is replaced by the module as soon as
+    # that submodule is imported (the import system binds it on the package), so `from
+    # vcm.pipeline import describe` returned a module once `bench` had been looked up first.
+    import pkgutil
+
+    import vcm.pipeline as pipeline
+
+    submodules = {m.name for m in pkgutil.iter_modules(pipeline.__path__)}
+    assert submodules, "no submodules found"
+    assert not submodules & set(pipeline.__all__)
+    import vcm.pipeline.describing  # noqa: F401
+
+    assert callable(pipeline.bench) and callable(pipeline.describe)

@@ -133,6 +133,22 @@ def test_compress_refuses_an_existing_output_unless_forced(tmp_path: Path) -> No
     assert open_decoded(out).n_frames == 8
 
 
+def test_decompress_convert_and_train_refuse_an_existing_file_unless_forced(tmp_path: Path) -> None:
+    seq = _wave(8)
+    src = tmp_path / "w.npz"
+    np.savez(src, positions=seq.positions, faces=seq.topology.cells)
+    stream = tmp_path / "w.vcm"
+    assert run("compress", src, "-o", stream)[0] == 0
+    for command in (["decompress", stream], ["convert", src], ["train", src, "--pca", "2"]):
+        target = tmp_path / ("out.vcmm" if command[0] == "train" else "out.pc2")
+        target.write_bytes(b"keep me")
+        assert_user_error([*command, "-o", target], target.name, "--force")
+        assert target.read_bytes() == b"keep me"
+        code, _, err = run(*command, "-o", target, "--force")
+        assert code == 0, (command, err)
+        assert target.read_bytes() != b"keep me"
+
+
 def test_cli_preview_with_a_given_model_decodes_without_it(tmp_path: Path) -> None:
     seq = _low_rank()
     src = tmp_path / "r.npz"

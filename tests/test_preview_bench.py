@@ -15,10 +15,6 @@ from vcm.codec.bench import RD_ERRORS_QUICK
 from vcm.codec.topology_section import encode_topology
 from vcm.formats import MeshSequence, Topology
 
-# `describe` first: vcm.pipeline's lazy loader binds the *module* vcm.pipeline.describe to the
-# package name `describe` when `bench` (which lives in it) is looked up before it, and every
-# later `from vcm.pipeline import describe` (vcm info, in-process) would get the module.
-_describe_first = pipeline.describe
 bench = pipeline.bench
 
 

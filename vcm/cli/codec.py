@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-
 import click
 
 from vcm.cli._common import (
@@ -88,9 +86,7 @@ def compress(inputs: tuple[str, ...], output: str, max_error: str | None, lossle
     """
     from vcm.pipeline import compress_sequence
 
-    check_outputs([output], inputs)
-    if os.path.exists(output) and not os.path.isdir(output) and not force:
-        raise InputError("exists; use --force to write over it", output)
+    check_outputs([output], inputs, force=force)
     if mean_error is not None:
         _compress_preview(inputs, output, mean_error, model, model_kind, train_here, topology, prim, lossy,
                           max_error, lossless, rate, step, threads)
@@ -243,12 +239,7 @@ def bench(data: tuple[str, ...], model: str | None, topology: str | None, prim: 
       vcm bench seq/*.obj -m seq.vcmm -o docs/bench/seq
       vcm bench cache.npz --quick --frames-per-topology 1000
     """
-    import vcm.pipeline as pipeline
-
-    # `describe` first: looking `bench` up first would bind the module vcm.pipeline.describe to
-    # the package's name `describe` (its lazy loader), breaking `vcm info` run later in-process.
-    _ = pipeline.describe
-    run_bench = pipeline.bench
+    from vcm.pipeline import bench as run_bench
 
     seq = read_inputs(data, topology, prim)
     bundle = load_bundle(model) if model else None

@@ -46,12 +46,13 @@ from vcm.formats.atomic import check_outputs
 @click.option("--pca", "pca_components", type=int, metavar="K",
               help="Fit a K-component PCA basis instead of the autoencoder (seconds, no torch; "
                    "a .vcmm of kind pca that compress -m takes).")
+@click.option("--force", is_flag=True, help="Write over an existing OUTPUT.")
 @user_errors
 def train(frames: tuple[str, ...], output: str, topology: str | None, config_path: str | None,
           latent_vertices: str | None, epochs: int | None, time_budget: float | None,
           val_fraction: float, laplacian: float, lr: float | None, seed: int, resume: str | None,
           decoder_budget: int, full: bool, float16: bool, device: str | None, weight_bits: int,
-          pca_components: int | None) -> None:
+          pca_components: int | None, force: bool) -> None:
     """Fit a fully convolutional mesh autoencoder to a sequence and save a model bundle.
 
     The architecture follows the paper (vcConv / vcTransConv residual blocks with vdDownRes /
@@ -79,7 +80,7 @@ def train(frames: tuple[str, ...], output: str, topology: str | None, config_pat
         raise InputError("--float16 applies to the full model: add --full (the default model is "
                          "compact, integer weights)")
     seq = read_inputs(frames, topology)
-    check_outputs([output], frames)
+    check_outputs([output], frames, force=force)
     if pca_components is not None:
         pca = pipeline.fit_pca(seq, k=pca_components)
         pca.save(output)

@@ -142,12 +142,14 @@ def _same(a: str, b: str) -> bool:
 def check_outputs(outputs: Iterable[str | os.PathLike[str]], inputs: Iterable[str | os.PathLike[str]],
                   force: bool = False) -> None:
     """Refuse an output that is one of the inputs (also through links), or lies inside an
-    input folder's frames, and a non-empty output folder unless ``force``."""
+    input folder's frames, and an existing file or a non-empty output folder unless ``force``."""
     ins = [os.fspath(p) for p in inputs]
     for out in (os.fspath(o) for o in outputs):
         for src in ins:
             if _same(out, src):
                 raise InputError(f"is also an input ({src}); choose another output", out)
+        if os.path.isfile(out) and not force:
+            raise InputError("exists; use --force to write over it", out)
         if os.path.isdir(out) and not force:
             visible = [n for n in os.listdir(out) if not n.startswith(".")]
             if visible:

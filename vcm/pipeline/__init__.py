@@ -15,7 +15,9 @@ import none of the latter two; numpy arrays and :class:`~vcm.formats.MeshSequenc
   frame's number), :func:`verify_stream` (largest difference from a source);
 - editing (:mod:`.editing`): latent files, :func:`mix_frames`, :func:`interpolate_frames`,
   :func:`latent_regions`;
-- :func:`describe` (``vcm info``) and :func:`bench` (:mod:`.describe`).
+- preview (:mod:`.preview`): :func:`compress_to_mean_error` (``vcm compress --mean-error``: no
+  model, PCA or the given model, whichever self-contained stream is smallest);
+- :func:`describe` (``vcm info``) and :func:`bench` (:mod:`.describing`).
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ _HOMES = {
                      "compress_sequence", "encode_sequence_bytes"), "vcm.pipeline.compressing"),
     **dict.fromkeys(("StreamSource", "decompress_stream", "open_decoded", "verify_stream"),
                     "vcm.pipeline.decoding"),
-    **dict.fromkeys(("bench", "describe"), "vcm.pipeline.describe"),
+    **dict.fromkeys(("bench", "describe"), "vcm.pipeline.describing"),
     **dict.fromkeys(("PreviewResult", "compress_to_mean_error"), "vcm.pipeline.preview"),
     **dict.fromkeys(("decode_latents", "encode_latents", "interpolate_frames", "latent_regions", "latent_rows",
                      "mix_frames", "read_frame"), "vcm.pipeline.editing"),
@@ -103,7 +105,7 @@ if TYPE_CHECKING:  # pragma: no cover
         encode_sequence_bytes,
     )
     from vcm.pipeline.decoding import StreamSource, decompress_stream, open_decoded, verify_stream
-    from vcm.pipeline.describe import bench, describe
+    from vcm.pipeline.describing import bench, describe
     from vcm.pipeline.editing import (
         decode_latents,
         encode_latents,
