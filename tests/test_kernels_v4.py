@@ -258,3 +258,62 @@ def test_merged_rules_beyond_256_on_the_softbody_match_the_reference():
     assert kernels.grid_cost(y, t) == reference.grid_cost(y, t.astuple())
     blob = kernels.encode_grid(y, t, 2, 2, split=True)
     assert blob == reference.encode_grid(y, t.astuple(), 2, 2, True)
+
+
+@pytest.mark.parametrize("split", [False, True])
+def test_frame_0_length_from_a_longer_coding_is_that_of_coding_frame_0_alone(split):
+    """The encoder's grid-first / closed-loop trial (residual._loop_trial / _grid_trial) takes
+    the window's first-frame size from the window's own coding: it must be exactly the length
+    of coding that frame alone, on every mesh, scale and axis thread count."""
+    cases = [(MESHES[name], 1e-3) for name in sorted(MESHES)] + [(MESHES["triangle"], 1e-5),
+                                                                 (_big_topology(), 1e-3)]
+    try:
+        for th in (1, 3):
+            kernels.set_axis_threads(th)
+            for k, (topo, step) in enumerate(cases):
+                t = spatial.traversal_for(topo).tables
+                x = _frames(topo, 4, seed=20 + k)
+                y = residual.predict(np.rint(x / step).astype(np.int64), 1)
+                blob, first = kernels.encode_grid_first_len(y, t, 1, 0, split=split)
+                assert blob == kernels.encode_grid(y, t, 1, 0, split=split)
+                assert first == len(kernels.encode_grid(y[:1], t, 1, 0, split=split))
+                X = x.astype(np.float64) / (step / 16)
+                lblob, xh, lfirst = kernels.encode_loop_first_len(X, t, 16, 2, 1, split=split)
+                l1, x1 = kernels.encode_loop(X[:1], t, 16, 2, 1, split=split)
+                assert lfirst == len(l1) and np.array_equal(xh[:1], x1)
+                assert lblob == kernels.encode_loop(X, t, 16, 2, 1, split=split)[0]
+    finally:
+        kernels.set_axis_threads(None)
+
+
+def test_frame_0_length_through_the_pure_path(monkeypatch):
+    topo = MESHES["tetra"]
+    t = spatial.traversal_for(topo).tables
+    y = np.rint(_frames(topo, 3, seed=3) / 1e-3).astype(np.int64)
+    X = y.astype(np.float64) * 16 + 0.3
+    c, (lb, lx, lf) = kernels.encode_grid_first_len(y, t, 0, 1, split=True), kernels.encode_loop_first_len(
+        X, t, 16, 0, 1, split=True)
+    monkeypatch.setenv("VCM_KERNELS", "python")
+    assert kernels.backend() == "python"
+    assert kernels.encode_grid_first_len(y, t, 0, 1, split=True) == c
+    pb, px, pf = kernels.encode_loop_first_len(X, t, 16, 0, 1, split=True)
+    assert (pb, pf) == (lb, lf) and np.array_equal(px, lx)
+
+
+def test_the_trial_of_a_long_chunk_picks_as_coding_its_first_frame_alone_would(monkeypatch):
+    """A chunk of more than 6 frames decides grid-first / closed loop on a 4-frame window: the
+    compiled path (frame 0's size from the window's coding) gives the bytes of the pure path
+    (frame 0 coded alone), for both outcomes."""
+    topo = MESHES["triangle"]
+    trav = spatial.traversal_for(topo)
+    x = _frames(topo, 9, seed=8)
+    u = np.linspace(0, 1, topo.n_vertices)[None, :, None]
+    wave = (x[:1] + 0.02 * np.sin(6 * u + np.random.default_rng(1).uniform(0, 6, (9, 1, 3)))).astype(np.float32)
+    modes = set()
+    for frames in (x, wave):
+        zero = np.broadcast_to(np.float32(0), frames.shape)
+        got = _both(monkeypatch,
+                    lambda f=frames, z=zero: residual.encode_residual(f, z, 2e-3, (), traversal=trav)[:2])
+        assert got[0] == got[1]
+        modes.add(got[0][0])
+    assert modes == {residual.RES_KGRID, residual.RES_KLOOP}

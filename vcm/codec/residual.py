@@ -308,20 +308,50 @@ def _kernel_call(fn, *args, encoder: bool, what: str = "chunk", split: bool = Fa
         raise StreamError(f"{what}: {e}" + ("" if "corrupt" in str(e) else " (corrupt)")) from None
 
 
+def _loop_target(x: np.ndarray, rec: np.ndarray | None, unit: float) -> np.ndarray:
+    """The closed loop's target ``(x - rec) / unit`` in float64 (``rec`` None: zero)."""
+    target = x.astype(np.float64) if rec is None else np.subtract(x, rec, dtype=np.float64)
+    target /= unit
+    return target
+
+
 def _loop_code(x: np.ndarray, rec: np.ndarray | None, s: float, tables: kernels.KernelTables,
                w0: int, w1: int, split: bool) -> tuple[bytes, np.ndarray, float]:
     """Closed-loop block of ``x`` over ``rec`` (None: zero): bytes, decoded output, max error."""
     fine = 1 << LOOP_FINE_LOG2
     unit = s / fine
-    target = x.astype(np.float64) if rec is None else np.subtract(x, rec, dtype=np.float64)
-    target /= unit
-    data, xh = _kernel_call(kernels.encode_loop, target, tables, fine, w0, w1, encoder=True, split=split)
+    data, xh = _kernel_call(kernels.encode_loop, _loop_target(x, rec, unit), tables, fine, w0, w1, encoder=True,
+                            split=split)
     blob = struct.pack("<BdBBBI", RES_KLOOP, s, LOOP_FINE_LOG2, w0, w1, len(data)) + data
     if rec is None and x.dtype == np.float32:
         out, err = kernels.scale_f32(xh, unit, x)  # output and its error in one pass
         return blob, out, err
     out = apply(rec, xh, unit)
     return blob, out, _abs_max(np.subtract(out, x, dtype=np.float64))
+
+
+def _loop_trial(x: np.ndarray, rec: np.ndarray | None, s: float, tables: kernels.KernelTables, w0: int, w1: int,
+                split: bool, a: int, b: int, max_error: float) -> int | None:
+    """Closed-loop bytes of frames ``a+1:b`` in the window ``a:b`` (the window's coding less
+    that of frame ``a`` alone); None where the window's output breaks the bound."""
+    fine = 1 << LOOP_FINE_LOG2
+    unit = s / fine
+    xw, rw = x[a:b], None if rec is None else rec[a:b]
+    data, xh, first = _kernel_call(kernels.encode_loop_first_len, _loop_target(xw, rw, unit), tables, fine,
+                                   w0, w1, encoder=True, split=split)
+    if rec is None and xw.dtype == np.float32:
+        err = kernels.scale_f32(xh, unit, xw)[1]
+    else:
+        err = _abs_max(np.subtract(apply(rw, xh, unit), xw, dtype=np.float64))
+    return len(data) - first if err <= max_error else None
+
+
+def _grid_trial(q: np.ndarray, tmode: int, tables: kernels.KernelTables, w0: int, w1: int, split: bool,
+                a: int, b: int) -> int:
+    """Grid-first bytes of frames ``a+1:b`` in the window ``a:b``, as :func:`_loop_trial`."""
+    data, first = _kernel_call(kernels.encode_grid_first_len, _grid_field(q[a:b], tmode), tables, w0, w1,
+                               encoder=True, split=split)
+    return len(data) - first
 
 
 def _encode_kernel(x: np.ndarray, rec: np.ndarray | None, max_error: float, traversal: spatial.Traversal,
@@ -348,12 +378,13 @@ def _encode_kernel(x: np.ndarray, rec: np.ndarray | None, max_error: float, trav
         return grid()
     if spatial_coding == "auto" and len(q) > _TRIAL_FRAMES + _TRIAL_FRAMES // 2:
         # Both codings on a window of frames mid-chunk; its motion frames decide (the window's
-        # size less that of its first frame).
+        # size less that of its first frame). The first frame's size comes from the window's
+        # own coding (the coder's state after it, flushed in a count: the bytes of coding it
+        # alone), and its closed-loop output is within E where the window's is.
         a = (len(q) - _TRIAL_FRAMES) // 2
         b = a + _TRIAL_FRAMES
-        trial, first = loop(a, b), loop(a, a + 1)
-        if trial is None or first is None or (
-                len(trial[1]) - len(first[1]) >= len(grid(a, b)[1]) - len(grid(a, a + 1)[1])):
+        motion = _loop_trial(x, rec, s, tables, w0, w1, split, a, b, max_error)
+        if motion is None or motion >= _grid_trial(q, tmode, tables, w0, w1, split, a, b):
             return grid()
         spatial_coding = "closed-loop"
     chosen = loop()

@@ -110,6 +110,17 @@ def encode_grid(y: np.ndarray, tables: KernelTables, w0: int, w1: int, *, split:
     return _ckernel.code_chunk(True, y, y.shape[0], tables.astuple(), 0, w0, w1, None, split, axis_threads())
 
 
+def encode_grid_first_len(y: np.ndarray, tables: KernelTables, w0: int, w1: int, *,
+                          split: bool = False) -> tuple[bytes, int]:
+    """:func:`encode_grid` of ``y`` and ``len(encode_grid(y[:1], ...))``, from one coding: the
+    compiled coder's state after frame 0, flushed in a count (the same frame-0 coding)."""
+    y = _i64(y)
+    if backend() == "python":
+        return encode_grid(y, tables, w0, w1, split=split), len(encode_grid(y[:1], tables, w0, w1, split=split))
+    return _ckernel.code_chunk(True, y, y.shape[0], tables.astuple(), 0, w0, w1, None, split, axis_threads(),
+                               True)
+
+
 def decode_grid(data: bytes, n: int, tables: KernelTables, w0: int, w1: int, *,
                 split: bool = False) -> np.ndarray:
     """Inverse of :func:`encode_grid` (``n`` frames; the caller has validated ``n x V``)."""
@@ -129,6 +140,20 @@ def encode_loop(X: np.ndarray, tables: KernelTables, fine: int, w0: int, w1: int
     xh = np.empty(X.shape, np.int64)
     blob = _ckernel.code_chunk(True, X, X.shape[0], tables.astuple(), fine, w0, w1, xh, split, axis_threads())
     return blob, xh
+
+
+def encode_loop_first_len(X: np.ndarray, tables: KernelTables, fine: int, w0: int, w1: int, *,
+                          split: bool = False) -> tuple[bytes, np.ndarray, int]:
+    """:func:`encode_loop` of ``X`` and ``len(encode_loop(X[:1], ...)[0])`` (frame 0's decoded
+    values are those of ``X[:1]``'s coding), from one coding as in :func:`encode_grid_first_len`."""
+    X = np.ascontiguousarray(X, np.float64)
+    if backend() == "python":
+        blob, xh = encode_loop(X, tables, fine, w0, w1, split=split)
+        return blob, xh, len(encode_loop(X[:1], tables, fine, w0, w1, split=split)[0])
+    xh = np.empty(X.shape, np.int64)
+    blob, first = _ckernel.code_chunk(True, X, X.shape[0], tables.astuple(), fine, w0, w1, xh, split,
+                                      axis_threads(), True)
+    return blob, xh, first
 
 
 def decode_loop(data: bytes, n: int, tables: KernelTables, fine: int, w0: int, w1: int, *,

@@ -262,6 +262,8 @@ static int chunk_run(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, co
             }
             if (d && (ds[0]->overrun | ds[1]->overrun | ds[2]->overrun)) err = ERR_OVERRUN;
         }
+        if (e && fr == 0 && !err)
+            for (int a = 0; a < 3; a++) es[a]->first_len = enc_flushed_len(es[a]);
     }
     free(m), free(absr), free(prevr), free(dx);
     return err;
@@ -389,20 +391,22 @@ static void use_merged(Tables *t, Merged *g) {
     if (merged_build(t, g) == 0 && g->ptr[t->V] > 0) t->gptr = g->ptr, t->gidx = g->idx, t->gcoef = g->coef;
 }
 
-/* code_chunk(encode, src, n, tables, fine, w0, w1, out[, split, cores])
+/* code_chunk(encode, src, n, tables, fine, w0, w1, out[, split, cores, want_first])
  *   encode 1: src = y (int64, fine 0) or X (float64, fine >= 1); returns the coded bytes;
  *             out (writable int64 [n*V*3]) receives the decoded values when fine >= 1.
  *   encode 0: src = coded bytes; out receives the decoded values; returns None.
  *   split 0: version 3's one coder over the chunk; 1: version 4's three axis substreams,
- *   coded on three threads when the cores allow (call_threads; the same bytes for any). */
+ *   coded on three threads when the cores allow (call_threads; the same bytes for any).
+ *   want_first 1 (encode, n >= 1): returns (bytes, the length of the same call on frame 0 alone). */
 static PyObject *py_code_chunk(PyObject *self, PyObject *args) {
     (void)self;
-    int encode, w0, w1, split = 0, threads = 1;
+    int encode, w0, w1, split = 0, threads = 1, want_first = 0;
     Py_buffer src, ob = {0};
     Py_ssize_t n;
     long long fine;
     PyObject *tab, *out;
-    if (!PyArg_ParseTuple(args, "py*nOLiiO|pi", &encode, &src, &n, &tab, &fine, &w0, &w1, &out, &split, &threads))
+    if (!PyArg_ParseTuple(args, "py*nOLiiO|pip", &encode, &src, &n, &tab, &fine, &w0, &w1, &out, &split, &threads,
+                          &want_first))
         return NULL;
     Tables t;
     Bufs bs;
@@ -430,13 +434,14 @@ static PyObject *py_code_chunk(PyObject *self, PyObject *args) {
     Enc e;
     Dec d;
     uint8_t *blob = NULL;
-    size_t blob_len = 0;
+    size_t blob_len = 0, first_len = 0;
     Merged g = {NULL, NULL, NULL};
     Py_BEGIN_ALLOW_THREADS
     use_merged(&t, &g);
     threads = call_threads(threads);
     if (split && encode) {
-        err = split_encode(&t, n, fine, w0, w1, src.buf, has_out ? (i64 *)ob.buf : NULL, threads, &blob, &blob_len);
+        err = split_encode(&t, n, fine, w0, w1, src.buf, has_out ? (i64 *)ob.buf : NULL, threads, &blob, &blob_len,
+                           &first_len);
     } else if (split) {
         err = split_decode(&t, n, fine, w0, w1, (const uint8_t *)src.buf, (size_t)src.len, (i64 *)ob.buf, threads);
     } else if (encode) {
@@ -445,6 +450,7 @@ static PyObject *py_code_chunk(PyObject *self, PyObject *args) {
         Enc *const es[3] = {&e, &e, &e};
         err = e.oom ? ERR_OOM : chunk_run(&t, n, fine, w0, w1, (const double *)src.buf, es, NULL, y);
         if (!err) {
+            first_len = e.first_len;
             enc_flush(&e);
             if (e.oom) err = ERR_OOM;
         }
@@ -466,6 +472,10 @@ static PyObject *py_code_chunk(PyObject *self, PyObject *args) {
     free(blob);
     if (err) return raise_err(err);
     if (!encode) Py_RETURN_NONE;
+    if (want_first && res) {
+        PyObject *pair = Py_BuildValue("(Nn)", res, (Py_ssize_t)(n ? first_len : blob_len));
+        return pair;
+    }
     return res;
 }
 

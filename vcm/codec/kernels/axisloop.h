@@ -175,6 +175,7 @@ static int axis_run(const AxisJob *jb) {
         }
         if (!err && jb->yout)
             for (Py_ssize_t v = 0; v < V; v++) jb->yout[off + 3 * v] = cur[v];
+        if (e && fr == 0 && !err) e->first_len = enc_flushed_len(e);
     }
     free(m), free(absr), free(prevr), free(cur), free(prv), free(dx);
     return err;
@@ -249,9 +250,10 @@ static inline uint32_t get_u32le(const uint8_t *p) {
     return (uint32_t)p[0] | (uint32_t)p[1] << 8 | (uint32_t)p[2] << 16 | (uint32_t)p[3] << 24;
 }
 
-/* Encode a chunk as three substreams; *out (malloc'd) = u32 len_x, u32 len_y, x, y, z. */
+/* Encode a chunk as three substreams; *out (malloc'd) = u32 len_x, u32 len_y, x, y, z;
+ * *first_len = the length that coding frame 0 alone would give (8 + the three flushed at frame 0). */
 static int split_encode(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, const void *src, i64 *yout,
-                        int threads, uint8_t **out, size_t *out_len) {
+                        int threads, uint8_t **out, size_t *out_len, size_t *first_len) {
     Enc e[3];
     AxisJob jobs[3];
     int err = ERR_NONE;
@@ -268,6 +270,7 @@ static int split_encode(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1,
         err = chunk_run(t, n, fine, w0, w1, fine ? (const double *)src : NULL, es, NULL, fine ? yout : (i64 *)src);
     }
     size_t total = 8;
+    *first_len = 8 + e[0].first_len + e[1].first_len + e[2].first_len;
     for (int a = 0; a < 3 && !err; a++) {
         enc_flush(&e[a]);
         if (e[a].oom) err = ERR_OOM;

@@ -50,6 +50,7 @@ typedef struct {
     size_t len, cap;
     int first; /* the first byte the LZMA scheme emits is always 0: it is not stored */
     int oom;
+    size_t first_len; /* enc_flushed_len after the chunk's frame 0 (the encoder's trial, residual.py) */
 } Enc;
 
 static void enc_init(Enc *e) {
@@ -62,6 +63,7 @@ static void enc_init(Enc *e) {
     e->len = 0;
     e->first = 1;
     e->oom = e->buf == NULL;
+    e->first_len = 0;
 }
 
 static void enc_byte(Enc *e, uint8_t b) {
@@ -126,6 +128,24 @@ static inline void enc_direct(Enc *e, uint32_t value, int c) {
 
 static void enc_flush(Enc *e) {
     for (int i = 0; i < 5; i++) enc_shift_low(e);
+}
+
+/* The length enc_flush would leave, the coder untouched: enc_shift_low's byte count, five times
+ * (the do-while emits cache_size bytes, the first byte of the stream not stored). So a chunk's
+ * coding of frame 0 alone is as long as the state after frame 0 of a longer chunk flushed. */
+static size_t enc_flushed_len(const Enc *e) {
+    uint64_t low = e->low, cs = e->cache_size;
+    size_t len = e->len;
+    int first = e->first;
+    for (int i = 0; i < 5; i++) {
+        if ((uint32_t)low < 0xFF000000u || (low >> 32) != 0) {
+            len += (size_t)cs - (size_t)(first && cs);
+            first = 0, cs = 0;
+        }
+        cs++;
+        low = (low & 0x00FFFFFFu) << 8;
+    }
+    return len;
 }
 
 /* ------------------------------------------------------------------ range decoder */
