@@ -317,3 +317,15 @@ def test_the_trial_of_a_long_chunk_picks_as_coding_its_first_frame_alone_would(m
         assert got[0] == got[1]
         modes.add(got[0][0])
     assert modes == {residual.RES_KGRID, residual.RES_KLOOP}
+
+
+@pytest.mark.parametrize("bits", [20, 40, 55])
+def test_grid_cost_of_large_values_matches_the_reference(bits):
+    """grid_cost's residual magnitudes take a 64-bit path within +-2^62 (a 128-bit one beyond):
+    the same costs as the reference's Python integers."""
+    rng = np.random.default_rng(bits)
+    for name in sorted(MESHES):
+        t = spatial.traversal_for(MESHES[name]).tables
+        y = rng.integers(-(1 << bits), 1 << bits, (2, t.n_vertices, 3), dtype=np.int64)
+        y[0, ::3] = (1 << bits) - 1
+        assert kernels.grid_cost(y, t) == reference.grid_cost(y, t.astuple())

@@ -269,6 +269,9 @@ static int chunk_run(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, co
     return err;
 }
 
+#define NARROW ((uint64_t)1 << 62)
+#define IS_NARROW(v) ((uint64_t)(v) + NARROW < 2 * NARROW) /* -2^62 <= v < 2^62, unsigned: no overflow */
+
 /* Size proxy of the spatial residuals of y[n][V][3] for the four predictor weights: the sum
  * over values of an Exp-Golomb length (1 for 0, 2 * bitlen(|r|) + 1 otherwise). */
 static ALWAYS_INLINE void grid_cost_m(const Tables *t, Py_ssize_t n, const i64 *y, i64 cost[4], int merged) {
@@ -282,8 +285,15 @@ static ALWAYS_INLINE void grid_cost_m(const Tables *t, Py_ssize_t n, const i64 *
             predict_all(t, i, f, p, merged);
             for (int w = 0; w < 4; w++)
                 for (int a = 0; a < 3; a++) {
-                    i128 r = (i128)f[3 * v + a] - p[w][a];
-                    uint64_t mag = (uint64_t)(r < 0 ? -r : r);
+                    i64 fv = f[3 * v + a], pv = p[w][a];
+                    uint64_t mag;
+                    if (IS_NARROW(fv) && IS_NARROW(pv)) {
+                        i64 r = fv - pv; /* both within +-2^62: the difference fits in 64 bits */
+                        mag = (uint64_t)(r < 0 ? -r : r);
+                    } else {
+                        i128 r = (i128)fv - pv;
+                        mag = (uint64_t)(r < 0 ? -r : r);
+                    }
                     cost[w] += mag ? 2 * bitlen64(mag) + 1 : 1;
                 }
         }
