@@ -245,7 +245,7 @@ def test_compress_and_decode_with_one_thread_ask_the_kernel_for_one_core(monkeyp
 
     seen: list[int | None] = []
     real = kernels.set_axis_threads
-    monkeypatch.setattr(kernels, "set_axis_threads", lambda n: (seen.append(n), real(n)))
+    monkeypatch.setattr(kernels, "set_axis_threads", lambda n: (seen.append(n), real(n))[1])
     x = wave_sequence(n_frames=8)
     topo = Topology(x.shape[1], CellKind.TRIANGLE, grid_faces())
     buf = io.BytesIO()

@@ -63,13 +63,11 @@ def kernel_cores(threads: int | None) -> Iterator[None]:
     leaves the kernel's default. Only speed depends on it, never bytes or frames."""
     from vcm.codec import kernels
 
-    setter = getattr(kernels, "set_axis_threads", None)
-    if threads is None or setter is None:
+    if threads is None:
         yield
         return
-    before = getattr(kernels, "_axis_threads", None)
-    setter(threads)
+    before = kernels.set_axis_threads(threads)
     try:
         yield
     finally:
-        setter(before)
+        kernels.set_axis_threads(before)

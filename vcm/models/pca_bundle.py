@@ -71,6 +71,13 @@ class PCABundle:
         meta = {"frames_fitted": int(len(positions))}
         return cls(topology, mean.astype(np.float32), q, scales, meta)
 
+    def leading(self, k: int) -> PCABundle:
+        """The model of this one's first ``k`` components (rows are quantised one by one, so it
+        is byte for byte what :meth:`fit` gives with that K on the same frames)."""
+        if k >= self.k:
+            return self
+        return PCABundle(self.topology, self.mean, self._q[:k], self._scales[:k], dict(self.metadata))
+
     def to_bytes(self) -> bytes:
         if self._bytes is None:
             t = self.topology

@@ -167,15 +167,5 @@ def fit_pca_ladder(positions: np.ndarray, topology: Topology, ks: Sequence[int])
     25 s of CPU each on 512 frames of samba under load) is done once for the largest K, and
     each smaller model keeps its leading rows. The basis is quantised row by row, so each is
     byte for byte the model :func:`fit_pca` would fit with that K (tests/test_pipeline.py)."""
-    from vcm.models.pca_bundle import PCABundle
-
     largest = fit_pca(positions, topology, max(ks))
-    out: dict[int, Any] = {}
-    for k in ks:
-        if k >= largest.k:
-            out[k] = largest
-        else:
-            # The bundle's own quantised rows and scales (PCABundle has no public cut yet).
-            out[k] = PCABundle(topology, largest.mean, largest._q[:k], largest._scales[:k],
-                               dict(largest.metadata))
-    return out
+    return {k: largest.leading(k) for k in ks}

@@ -75,16 +75,18 @@ def _i64(a: np.ndarray) -> np.ndarray:
 _axis_threads: int | None = None
 
 
-def set_axis_threads(n: int | None) -> None:
+def set_axis_threads(n: int | None) -> int | None:
     """Cores a version-4 chunk call may count on for its three axis substreams (``None``: the
     default, every core this process may use; 1: the calling thread only). A call codes its
     axes on three threads only while at most ``(n + 1) // 3`` kernel calls run (on 2 cores: one
     call, e.g. a one-chunk sequence or the last chunk), since chunk threads already keep the
-    cores busy otherwise. The bytes and decoded values do not depend on it."""
+    cores busy otherwise. The bytes and decoded values do not depend on it. Returns the
+    setting it replaces, to restore."""
     global _axis_threads
     if n is not None and n < 1:
         raise ValueError("axis threads must be at least 1")
-    _axis_threads = n
+    before, _axis_threads = _axis_threads, n
+    return before
 
 
 def axis_threads() -> int:
