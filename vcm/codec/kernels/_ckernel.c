@@ -183,17 +183,20 @@ static inline int32_t sat_abs(i64 r) {
     return x > ABS_SAT ? ABS_SAT : (int32_t)x;
 }
 
-/* Round half to even of a finite double with |x| < 2^52 (independent of the FPU mode). */
+/* Round half to even of a double with |x| < 2^51 (the callers check |x| < 2^49 first): adding
+ * 1.5 * 2^52 leaves x's nearest integer, ties to even (the sum's ulp is 1, and the constant is
+ * even), and subtracting it again is exact. IEEE round-to-nearest, the default mode, which
+ * Python and numpy's rint assume too; no libm call, no branch. */
 static inline i64 round_even(double x) {
-    double f = floor(x);
-    double d = x - f;
-    i64 r = (i64)f;
-    if (d > 0.5 || (d == 0.5 && (r & 1))) r += 1;
-    return r;
+    const double shift = 6755399441055744.0; /* 1.5 * 2^52 */
+    return (i64)((x + shift) - shift);
 }
 
 /* ------------------------------------------------------------------ chunk loop */
 enum { ERR_NONE = 0, ERR_RANGE, ERR_OOM, ERR_OVERRUN, ERR_TRAILING, ERR_VALUE };
+/* Vertices ahead in the traversal whose input / output rows the chunk loops prefetch: the
+ * loop's long dependency chain (coder state) keeps the CPU from overlapping those misses. */
+#define PREFETCH_AHEAD 16
 #define R_MAX ((i64)1 << 49)
 
 /* One chunk, frame by frame, vertices in traversal order (the axes of a vertex one after the
@@ -208,6 +211,7 @@ static int chunk_run(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, co
     Enc *e = es ? es[0] : NULL; /* e / d: whether this encodes or decodes; es[a] / ds[a] code axis a */
     Dec *d = ds ? ds[0] : NULL;
     Py_ssize_t V = t->V;
+    const double inv_fine = fine ? 1.0 / (double)fine : 0.0; /* fine is a power of two: exact */
     Models *m = (Models *)malloc(sizeof(Models));
     int32_t *absr = (int32_t *)calloc((size_t)(3 * V + 1), sizeof(int32_t));
     int8_t *prevr = (int8_t *)malloc((size_t)(3 * V + 1));
@@ -225,6 +229,11 @@ static int chunk_run(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, co
         int w = fr == 0 ? w0 : w1;
         for (Py_ssize_t i = 0; i < V && !err; i++) {
             Py_ssize_t v = t->order[i];
+            if (i + PREFETCH_AHEAD < V) { /* the traversal's order scatters these rows: fetch them early */
+                Py_ssize_t o2 = 3 * (Py_ssize_t)t->order[i + PREFETCH_AHEAD];
+                if (X) __builtin_prefetch(X + fr * 3 * V + o2);
+                __builtin_prefetch(cur + o2, 1);
+            }
             i64 pred[3];
             int bucket[3];
             predict_w(t, i, field, absr, w, pred, bucket);
@@ -235,7 +244,7 @@ static int chunk_run(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, co
                 i64 r;
                 if (e) {
                     if (fine) {
-                        double z = (X[fr * 3 * V + o] - (double)base) / (double)fine;
+                        double z = (X[fr * 3 * V + o] - (double)base) * inv_fine; /* == the division by fine */
                         r = (z > -(double)R_MAX && z < (double)R_MAX) ? round_even(z) : R_MAX;
                     } else {
                         r = cur[o] - base;

@@ -140,6 +140,10 @@ static int axis_run(const AxisJob *jb) {
         int w = fr == 0 ? jb->w0 : jb->w1;
         for (Py_ssize_t i = 0; i < V && !err; i++) {
             Py_ssize_t v = t->order[i];
+            if (e && i + PREFETCH_AHEAD < V) {
+                Py_ssize_t o2 = off + 3 * (Py_ssize_t)t->order[i + PREFETCH_AHEAD];
+                __builtin_prefetch(jb->X ? (const void *)(jb->X + o2) : (const void *)(jb->yin + o2));
+            }
             int bucket;
             i64 pred = predict_axis(t, i, field, absr, w, &bucket);
             i64 base = motion ? prv[v] + pred : pred;
