@@ -44,51 +44,53 @@ enum { NEW_NEXT, NEW_MAX, NEW_ANCHOR, SEEN_REF, SEEN_ANCHOR, N_ESCAPES };
 #define INT_CTX(probs, ctx) ((probs) + P_INT + (ctx) * INT_SIZE) /* an integer context's probabilities */
 
 /* ------------------------------------------------------------------ model state */
+/* A vertex's ring, most recent neighbour first: inserting a new neighbour shifts the others
+ * back and drops the oldest, which is the spec's cyclic slots (slot n mod RING) read from the
+ * latest, without a slot computation on every read. The flags of entry j are bits 8j, 8j + 1
+ * of one word, so a shift inserts and the entries with one given flag pattern (an open edge)
+ * are found with a few word operations instead of a loop. 44 bytes. */
 typedef struct {
-    int32_t *nbr;     /* [V * RING] */
-    uint8_t *flg;     /* [V * RING] */
-    uint32_t *written; /* [V] */
+    uint64_t fl;
+    int32_t nb[RING];
+    uint32_t cnt; /* entries held, at most RING */
+} Ring;
+
+#define LOW8 0x0101010101010101ull
+/* one bit (bit 8j) per entry j whose flags are exactly OUT / exactly IN / one of them */
+static inline uint64_t only_out(uint64_t fl) { return fl & ~(fl >> 1) & LOW8; }
+static inline uint64_t only_in(uint64_t fl) { return (fl >> 1) & ~fl & LOW8; }
+static inline uint64_t one_flag(uint64_t fl) { return (fl ^ (fl >> 1)) & LOW8; }
+static inline int entry_of(uint64_t m) { return __builtin_ctzll(m) >> 3; }
+
+typedef struct {
+    Ring *v; /* [V] */
 } Rings;
 
 static int rings_init(Rings *r, int64_t nv) {
-    r->nbr = (int32_t *)malloc((size_t)nv * RING * sizeof(int32_t));
-    r->flg = (uint8_t *)calloc((size_t)nv * RING, 1);
-    r->written = (uint32_t *)calloc((size_t)nv, sizeof(uint32_t));
-    return r->nbr && r->flg && r->written;
+    r->v = (Ring *)calloc((size_t)nv, sizeof(Ring));
+    return r->v != NULL;
 }
 
-static void rings_free(Rings *r) {
-    free(r->nbr);
-    free(r->flg);
-    free(r->written);
-}
+static void rings_free(Rings *r) { free(r->v); }
 
 static void ring_add(Rings *r, int32_t a, int32_t u, uint8_t flag) {
-    uint32_t w = r->written[a];
-    uint32_t cnt = w < RING ? w : RING;
-    int32_t *nb = r->nbr + (size_t)a * RING;
-    uint8_t *fl = r->flg + (size_t)a * RING;
+    Ring *g = r->v + a;
+    uint32_t cnt = g->cnt;
     for (uint32_t s = 0; s < cnt; s++)
-        if (nb[s] == u) {
-            fl[s] |= flag;
+        if (g->nb[s] == u) {
+            g->fl |= (uint64_t)flag << (8 * s);
             return;
         }
-    nb[w % RING] = u;
-    fl[w % RING] = flag;
-    r->written[a] = w + 1;
+    uint32_t keep = cnt < RING ? cnt : RING - 1;
+    for (uint32_t s = keep; s > 0; s--) g->nb[s] = g->nb[s - 1];
+    g->nb[0] = u;
+    g->fl = (g->fl << 8) | flag; /* the oldest entry's flags leave at the top */
+    g->cnt = keep + 1;
 }
 
-/* ring entries of a, most recent first: slot of the t-th */
-static inline uint32_t ring_count(const Rings *r, int32_t a) { return r->written[a] < RING ? r->written[a] : RING; }
-static inline uint32_t ring_slot(const Rings *r, int32_t a, uint32_t t) {
-    return (uint32_t)(((uint64_t)r->written[a] + 2 * RING - 1 - t) % RING);
-}
-
-static uint8_t ring_flags(const Rings *r, int32_t a, int32_t u) {
-    uint32_t cnt = ring_count(r, a);
-    const int32_t *nb = r->nbr + (size_t)a * RING;
-    for (uint32_t s = 0; s < cnt; s++)
-        if (nb[s] == u) return r->flg[(size_t)a * RING + s];
+static inline uint8_t ring_flags(const Ring *g, int32_t u) {
+    for (uint32_t s = 0; s < g->cnt; s++)
+        if (g->nb[s] == u) return (uint8_t)(g->fl >> (8 * s)) & (F_OUT | F_IN);
     return 0;
 }
 
@@ -112,83 +114,129 @@ static void register_cell(Rings *r, const int32_t *cell, int64_t k, int tetra) {
     }
 }
 
+/* The candidate list of one corner, built lazily: the steps of section 4.3 run one at a time,
+ * only as far as the coder reads (most corners are their first or second candidate, and only
+ * an escape needs the whole list). The list, its order and its classes are those of building
+ * it whole. */
+enum { G_CLOSE, G_OPEN_AFTER, G_OPEN_BEFORE, G_NEAR_PREV, G_NEAR_FIRST, G_CELL1, G_CELL2, G_CELL_OPEN };
+
 typedef struct {
     int32_t v[MAX_CAND];
     uint8_t cls[MAX_CAND];
     int n;
     uint32_t *stamp; /* [V]: == tag when the vertex is excluded or listed for this corner */
     uint32_t tag;
+    /* the generator: next step, and the corner it lists for */
+    int step, done;
+    int64_t q, n_scan, n1;
+    int last, tetra;
+    const Ring *ra, *rf; /* rings of cur[q-1] and cur[0] (q >= 1) */
+    const Rings *r;
+    const int32_t *cell1, *cell2;
+    int64_t k1, k2;
 } Cand;
 
-/* a new list: excluded are the cell's first corner and its last EXCL_TAIL earlier ones
- * (bounded work per corner even for a polygon of millions of corners) */
-static void cand_start(Cand *c, const int32_t *cur, int64_t q) {
-    c->n = 0;
-    c->tag++;
-    if (q > 0) c->stamp[cur[0]] = c->tag;
-    for (int64_t t = q - EXCL_TAIL > 1 ? q - EXCL_TAIL : 1; t < q; t++) c->stamp[cur[t]] = c->tag;
-}
-
-static inline void push(Cand *c, const int32_t *cur, int64_t q, int32_t u, uint8_t cls) {
-    (void)cur, (void)q;
+static inline void push(Cand *c, int32_t u, uint8_t cls) {
     if (c->n >= MAX_CAND || c->stamp[u] == c->tag) return;
     c->stamp[u] = c->tag;
     c->v[c->n] = u;
     c->cls[c->n++] = cls;
 }
 
-static void candidates(Cand *c, const Rings *r, const int32_t *cur, int64_t q, int64_t k, int tetra,
+/* a new list: excluded are the cell's first corner and its last EXCL_TAIL earlier ones
+ * (bounded work per corner even for a polygon of millions of corners) */
+static void cand_begin(Cand *c, const Rings *r, const int32_t *cur, int64_t q, int64_t k, int tetra,
                        const int32_t *cell1, int64_t k1, const int32_t *cell2, int64_t k2) {
-    cand_start(c, cur, q);
-    if (q) {
-        int32_t a = cur[q - 1], first = cur[0];
-        uint32_t na = ring_count(r, a), nf = ring_count(r, first);
-        const int32_t *nba = r->nbr + (size_t)a * RING, *nbf = r->nbr + (size_t)first * RING;
-        const uint8_t *fla = r->flg + (size_t)a * RING, *flf = r->flg + (size_t)first * RING;
-        if (tetra) {
+    c->n = 0;
+    c->tag++;
+    if (q > 0) c->stamp[cur[0]] = c->tag;
+    for (int64_t t = q - EXCL_TAIL > 1 ? q - EXCL_TAIL : 1; t < q; t++) c->stamp[cur[t]] = c->tag;
+    c->q = q;
+    c->last = q == k - 1;
+    c->tetra = tetra;
+    c->r = r;
+    c->ra = q ? r->v + cur[q - 1] : NULL;
+    c->rf = q ? r->v + cur[0] : NULL;
+    c->cell1 = cell1, c->cell2 = cell2, c->k1 = k1, c->k2 = k2;
+    c->n1 = k1 < CELL_SCAN ? k1 : CELL_SCAN;
+    c->n_scan = c->n1 + (k2 < CELL_SCAN ? k2 : CELL_SCAN);
+    c->step = q ? G_CLOSE : G_CELL1;
+    c->done = 0;
+}
+
+/* runs the next step of the list (section 4.3); c->done once there is nothing more */
+static void cand_step(Cand *c) {
+    const Ring *ra = c->ra, *rf = c->rf;
+    int64_t q = c->q;
+    switch (c->step) {
+    case G_CLOSE:
+        if (c->tetra) {
             if (q >= 2)
-                for (uint32_t t = 0; t < na; t++) {
-                    uint32_t s = ring_slot(r, a, t);
-                    if (ring_flags(r, first, nba[s])) push(c, cur, q, nba[s], CLS_CLOSE);
-                }
-        } else {
-            int last = q == k - 1;
-            if (last && q >= 2)
-                for (uint32_t t = 0; t < na; t++) {
-                    uint32_t s = ring_slot(r, a, t);
-                    uint8_t f = fla[s];
-                    if ((f & F_IN) && !(f & F_OUT) && (ring_flags(r, first, nba[s]) & (F_OUT | F_IN)) == F_OUT)
-                        push(c, cur, q, nba[s], CLS_CLOSE);
-                }
-            for (uint32_t t = 0; t < na; t++) {
-                uint32_t s = ring_slot(r, a, t);
-                if ((fla[s] & F_IN) && !(fla[s] & F_OUT)) push(c, cur, q, nba[s], CLS_OPEN_AFTER);
+                for (uint32_t t = 0; t < ra->cnt; t++)
+                    if (ring_flags(rf, ra->nb[t])) push(c, ra->nb[t], CLS_CLOSE);
+            c->step = G_NEAR_PREV;
+            return;
+        }
+        if (c->last && q >= 2)
+            for (uint64_t m = only_in(ra->fl); m; m &= m - 1) {
+                int32_t u = ra->nb[entry_of(m)];
+                if (ring_flags(rf, u) == F_OUT) push(c, u, CLS_CLOSE);
             }
-            if (last && q >= 2)
-                for (uint32_t t = 0; t < nf; t++) {
-                    uint32_t s = ring_slot(r, first, t);
-                    if ((flf[s] & F_OUT) && !(flf[s] & F_IN)) push(c, cur, q, nbf[s], CLS_OPEN_BEFORE);
-                }
-        }
-        for (uint32_t t = 0; t < na; t++) push(c, cur, q, nba[ring_slot(r, a, t)], CLS_NEAR_PREV);
-        if (q >= 2)
-            for (uint32_t t = 0; t < nf; t++) push(c, cur, q, nbf[ring_slot(r, first, t)], CLS_NEAR_FIRST);
+        c->step = G_OPEN_AFTER;
+        return;
+    case G_OPEN_AFTER:
+        for (uint64_t m = only_in(ra->fl); m; m &= m - 1) push(c, ra->nb[entry_of(m)], CLS_OPEN_AFTER);
+        c->step = G_OPEN_BEFORE;
+        return;
+    case G_OPEN_BEFORE:
+        if (c->last && q >= 2)
+            for (uint64_t m = only_out(rf->fl); m; m &= m - 1) push(c, rf->nb[entry_of(m)], CLS_OPEN_BEFORE);
+        c->step = G_NEAR_PREV;
+        return;
+    case G_NEAR_PREV:
+    case G_NEAR_FIRST: {
+        int prev = c->step == G_NEAR_PREV;
+        const Ring *g = prev ? ra : rf;
+        if (prev || q >= 2)
+            for (uint32_t t = 0; t < g->cnt; t++) push(c, g->nb[t], prev ? CLS_NEAR_PREV : CLS_NEAR_FIRST);
+        c->step = prev ? G_NEAR_FIRST : G_CELL1;
+        return;
     }
-    for (int64_t t = 0; t < k1 && t < CELL_SCAN; t++) push(c, cur, q, cell1[t], CLS_CELL1);
-    for (int64_t t = 0; t < k2 && t < CELL_SCAN; t++) push(c, cur, q, cell2[t], CLS_CELL2);
-    /* the open edges (one half-edge seen) of those corners lead to the region's boundary */
-    int64_t n1 = k1 < CELL_SCAN ? k1 : CELL_SCAN, n2 = k2 < CELL_SCAN ? k2 : CELL_SCAN;
-    for (int64_t t = 0; t < n1 + n2 && c->n < MAX_CAND; t++) {
-        int32_t w = t < n1 ? cell1[t] : cell2[t - n1];
-        uint32_t nw = ring_count(r, w);
-        const int32_t *nbw = r->nbr + (size_t)w * RING;
-        const uint8_t *flw = r->flg + (size_t)w * RING;
-        for (uint32_t j = 0; j < nw; j++) {
-            uint32_t s = ring_slot(r, w, j);
-            uint8_t f = flw[s] & (F_IN | F_OUT);
-            if (f == F_IN || f == F_OUT) push(c, cur, q, nbw[s], CLS_CELL_OPEN);
+    case G_CELL1:
+        for (int64_t t = 0; t < c->n1; t++) push(c, c->cell1[t], CLS_CELL1);
+        c->step = G_CELL2;
+        return;
+    case G_CELL2:
+        for (int64_t t = c->n1; t < c->n_scan; t++) push(c, c->cell2[t - c->n1], CLS_CELL2);
+        c->step = G_CELL_OPEN;
+        return;
+    default: {
+        /* the open edges (one half-edge seen) of those corners lead to the region's boundary:
+         * one scanned vertex per step */
+        int64_t t = c->step - G_CELL_OPEN;
+        if (t >= c->n_scan || c->n >= MAX_CAND) {
+            c->done = 1;
+            return;
         }
+        int32_t w = t < c->n1 ? c->cell1[t] : c->cell2[t - c->n1];
+        const Ring *g = c->r->v + w;
+        for (uint64_t m = one_flag(g->fl); m; m &= m - 1) push(c, g->nb[entry_of(m)], CLS_CELL_OPEN);
+        c->step++;
+        return;
     }
+    }
+}
+
+/* whether the list has a candidate t, building it as far as needed */
+static inline int cand_has(Cand *c, int t) {
+    while (t >= c->n && !c->done) {
+        if (c->n >= MAX_CAND) {
+            c->done = 1;
+            break;
+        }
+        cand_step(c);
+    }
+    return t < c->n;
 }
 
 static int anchors(int64_t *out, const int32_t *cur, int64_t q, const int32_t *cell1, int64_t k1) {
@@ -277,9 +325,9 @@ static int encode_cells(const int32_t *flat, int64_t n, const int64_t *start, in
             int64_t pos = base + q;
             int32_t v = cell[q];
             int role = role_of(q, kc);
-            candidates(&c, &r, cell, q, kc, tetra, cell1, k1, cell2, k2);
+            cand_begin(&c, &r, cell, q, kc, tetra, cell1, k1, cell2, k2);
             int hit = -1;
-            for (int t = 0; t < c.n; t++) {
+            for (int t = 0; cand_has(&c, t); t++) {
                 int is_it = c.v[t] == v;
                 enc_bit(e, probs + cand_index(c.cls[t], t, role, state), is_it);
                 if (is_it) {
@@ -384,10 +432,10 @@ static int decode_cells(const uint8_t *data, size_t len, int32_t *flat, int64_t 
         for (int64_t q = 0; q < kc; q++) {
             int64_t pos = base + q;
             int role = role_of(q, kc);
-            candidates(&c, &r, cell, q, kc, tetra, cell1, k1, cell2, k2);
+            cand_begin(&c, &r, cell, q, kc, tetra, cell1, k1, cell2, k2);
             int64_t v = -1;
             int hit = -1;
-            for (int t = 0; t < c.n; t++)
+            for (int t = 0; cand_has(&c, t); t++)
                 if (dec_bit(&d, probs + cand_index(c.cls[t], t, role, state))) {
                     v = c.v[t];
                     hit = t;

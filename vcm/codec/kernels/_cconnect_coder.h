@@ -15,6 +15,13 @@
 #define INT_LEN 33
 #define INT_SIZE (INT_LEN + 4 * INT_LEN)
 
+/* the per-bit coder calls sit in the hot loop: inlined where the compiler allows it */
+#if defined(__GNUC__) || defined(__clang__)
+#define CODER_INLINE static inline __attribute__((always_inline))
+#else
+#define CODER_INLINE static inline
+#endif
+
 /* ------------------------------------------------------------------ range coder */
 typedef struct {
     uint64_t low;
@@ -54,7 +61,7 @@ static void shift_low(Enc *e) {
     e->low = (uint64_t)(((uint32_t)e->low & 0x00FFFFFFu) << 8);
 }
 
-static void enc_bit(Enc *e, uint16_t *p, int bit) {
+CODER_INLINE void enc_bit(Enc *e, uint16_t *p, int bit) {
     uint32_t bound = (e->range >> PROB_BITS) * (uint32_t)*p;
     if (bit) {
         e->low += bound;
@@ -87,7 +94,7 @@ typedef struct {
     uint32_t range, code;
 } Dec;
 
-static uint8_t dec_byte(Dec *d) {
+CODER_INLINE uint8_t dec_byte(Dec *d) {
     size_t p = d->pos;
     if (d->pos <= d->len) d->pos++; /* past the end: zeros, refused at the end (pos != len) */
     return p < d->len ? d->data[p] : 0;
@@ -102,7 +109,7 @@ static void dec_init(Dec *d, const uint8_t *data, size_t len) {
     for (int i = 0; i < 5; i++) d->code = (d->code << 8) | dec_byte(d);
 }
 
-static int dec_bit(Dec *d, uint16_t *p) {
+CODER_INLINE int dec_bit(Dec *d, uint16_t *p) {
     uint32_t bound = (d->range >> PROB_BITS) * (uint32_t)*p;
     int b;
     if (d->code < bound) {
