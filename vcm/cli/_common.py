@@ -112,6 +112,15 @@ def prim_option(fn: Callable[..., Any]) -> Callable[..., Any]:
         help="USD input: the mesh prim to read (needed when the stage has several animated meshes).")(fn)
 
 
+def show_progress() -> bool:
+    """Progress bars only on a terminal: in a log or a pipe tqdm's carriage-return redraws
+    are noise, and importing tqdm costs about 30 ms of a 0.3 s command (docs/bench/cli-speed.md)."""
+    try:
+        return sys.stderr.isatty()
+    except (AttributeError, ValueError):  # stderr closed or replaced by something without a tty
+        return False
+
+
 def threads_option(fn: Callable[..., Any]) -> Callable[..., Any]:
     """``--threads N``: coding threads (default every usable core); the output does not depend on it."""
     return click.option(

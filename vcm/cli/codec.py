@@ -11,6 +11,7 @@ from vcm.cli._common import (
     parse_range,
     prim_option,
     read_inputs,
+    show_progress,
     threads_option,
     user_errors,
 )
@@ -93,10 +94,13 @@ def compress(inputs: tuple[str, ...], output: str, max_error: str | None, lossle
         return
     seq = read_inputs(inputs, topology, prim)
     bundle = load_bundle(model) if model else None
+    kind = "ae" if train_here else model_kind
+    # Training here takes minutes: its bar is worth showing in a log too.
     choice = compress_sequence(
-        seq, output, model=bundle, model_kind="ae" if train_here else model_kind, max_error=max_error,
+        seq, output, model=bundle, model_kind=kind, max_error=max_error,
         rate=rate, step=step, lossy=lossy, lossless=lossless, temporal=temporal,
-        chunk_frames=chunk_frames, time_budget=time_budget, progress=True, threads=threads,
+        chunk_frames=chunk_frames, time_budget=time_budget, progress=kind == "ae" or show_progress(),
+        threads=threads,
     )
     report = choice.report
     if report.max_error_bound:
@@ -200,7 +204,7 @@ def decompress(stream_path: str, output: str, model: str | None, frame_range: st
     check_outputs([output], [stream_path], force=force)
     seq, written = decompress_stream(stream_path, output, model=model, start=start, stop=stop, fmt=fmt,
                                      first_frame=first_frame, name=name_pattern, threads=threads,
-                                     progress=True)
+                                     progress=show_progress())
     files = f" ({written[0].name} ... {written[-1].name})" if len(written) > 1 else ""
     click.echo(f"decoded frames {start}:{start + seq.n_frames} of {stream_path} to {output}{files}")
 

@@ -6,7 +6,7 @@ import json
 
 import click
 
-from vcm.cli._common import CONTEXT, prim_option, read_inputs, user_errors
+from vcm.cli._common import CONTEXT, prim_option, read_inputs, show_progress, user_errors
 from vcm.formats.atomic import check_outputs
 
 
@@ -85,5 +85,6 @@ def convert(inputs: tuple[str, ...], output: str, topology: str | None, prim: st
     if first_frame is None:
         number = first_frame_number(seq.frame_names)
         first_frame = 1 if number is None else number
-    written = write_sequence(seq, output, fmt=fmt, progress=True, first_frame=first_frame, name=name_pattern)
+    written = write_sequence(seq, output, fmt=fmt, progress=show_progress(), first_frame=first_frame,
+                             name=name_pattern)
     click.echo(f"wrote {seq.n_frames} frames to {output} ({len(written)} file(s))")

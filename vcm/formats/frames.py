@@ -177,12 +177,12 @@ def iter_encoded_frames(seq: MeshSequence, fmt: FrameFormat, progress: bool = Fa
                         desc: str = "") -> Iterator[tuple[int, bytes]]:
     """Yield ``(index, bytes)`` for every frame of ``seq`` encoded as ``fmt``, streaming by
     chunks (with a tqdm bar when ``progress``)."""
-    from tqdm import tqdm
+    from vcm.formats.progress import bar as progress_bar
 
     if fmt.make_encoder is None:
         raise InputError(f"no writer for {fmt.name}")
     encode = fmt.make_encoder(seq.topology)
-    with tqdm(total=seq.n_frames, unit="frame", desc=desc, disable=not progress) as bar:
+    with progress_bar(seq.n_frames, "frame", desc, progress) as bar:
         for start, block in seq.chunks():
             for j in range(len(block)):
                 yield start + j, encode(block[j], _frame_attributes(seq, start + j))

@@ -38,6 +38,7 @@ import numpy as np
 
 from vcm.errors import InputError
 from vcm.formats.atomic import atomic_write
+from vcm.formats.progress import bar as progress_bar
 from vcm.formats.registry import CacheSource, SequenceFormat, check_file, register
 from vcm.formats.safe_npy import NpyError, read_npy_header
 from vcm.formats.sequence import MeshSequence
@@ -259,15 +260,13 @@ def _write_array(zf: zipfile.ZipFile, key: str, arr: np.ndarray) -> None:
 
 def write(seq: MeshSequence, path: Path, progress: bool = False) -> list[Path]:
     """Write ``seq`` as NPZ, streaming positions by chunks (atomic)."""
-    from tqdm import tqdm
-
     path = Path(path)
     topo = seq.topology
     t, v = seq.n_frames, seq.n_vertices
     with atomic_write(path) as raw, zipfile.ZipFile(raw, "w", zipfile.ZIP_STORED,
                                                     allowZip64=True) as zf:
         with zf.open("positions.npy", "w", force_zip64=True) as f, \
-                tqdm(total=t, unit="frame", desc=path.name, disable=not progress) as bar:
+                progress_bar(t, "frame", path.name, progress) as bar:
             np.lib.format.write_array_header_1_0(
                 f, {"descr": "<f4", "fortran_order": False, "shape": (t, v, 3)})
             for _, block in seq.chunks():

@@ -254,9 +254,9 @@ class CacheSource(ArraySource):
 def write_positions(f, seq: MeshSequence, dtype: str, desc: str, progress: bool = False) -> None:
     """Stream every frame's positions into ``f`` as ``dtype`` (``"<f4"``, ``">f4"``), chunk by
     chunk, so a cache larger than memory can be written."""
-    from tqdm import tqdm
+    from vcm.formats.progress import bar as progress_bar
 
-    with tqdm(total=seq.n_frames, unit="frame", desc=desc, disable=not progress) as bar:
+    with progress_bar(seq.n_frames, "frame", desc, progress) as bar:
         for _, block in seq.chunks():
             f.write(np.ascontiguousarray(block, dtype).tobytes())
             bar.update(len(block))

@@ -345,7 +345,7 @@ def _export(layer: Any, path: Path, fmt: str) -> None:
 
 def write(seq: MeshSequence, path: Path, progress: bool = False) -> list[Path]:
     """Write ``seq`` as one animated UsdGeomMesh (see the module docstring), atomically."""
-    from tqdm import tqdm
+    from vcm.formats.progress import bar as progress_bar
 
     path = Path(path)
     topo = seq.topology
@@ -368,8 +368,7 @@ def write(seq: MeshSequence, path: Path, progress: bool = False) -> list[Path]:
                                                                                    np.int32)))
         mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(topo.cells.reshape(-1)))
         points, extent = mesh.CreatePointsAttr(), mesh.CreateExtentAttr()
-        with tqdm(total=seq.n_frames, unit="frame", desc=path.name,
-                  disable=not progress) as bar:
+        with progress_bar(seq.n_frames, "frame", path.name, progress) as bar:
             for start, block in seq.chunks():
                 for j, view in enumerate(block):
                     # A copy: Vt takes only native 'f' buffers, and a block may be a memmap
