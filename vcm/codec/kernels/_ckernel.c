@@ -290,6 +290,7 @@ static ALWAYS_INLINE void grid_cost_m(const Tables *t, Py_ssize_t n, const i64 *
         const i64 *f = y + fr * 3 * V;
         for (Py_ssize_t i = 0; i < V; i++) {
             Py_ssize_t v = t->order[i];
+            if (i + PREFETCH_AHEAD < V) __builtin_prefetch(f + 3 * (Py_ssize_t)t->order[i + PREFETCH_AHEAD]);
             i64 p[4][3] = {{0}};
             predict_all(t, i, f, p, merged);
             for (int w = 0; w < 4; w++)
