@@ -304,7 +304,9 @@ static ALWAYS_INLINE void grid_cost_m(const Tables *t, Py_ssize_t n, const i64 *
                         i128 r = (i128)fv - pv;
                         mag = (uint64_t)(r < 0 ? -r : r);
                     }
-                    cost[w] += mag ? 2 * bitlen64(mag) + 1 : 1;
+                    /* 2 bitlen(mag) + 1 (1 for a zero), without a branch on the zeros: for
+                     * mag >= 1, 63 - clz(mag | 1) + 1 is bitlen(mag); for 0 it is 0 */
+                    cost[w] += 2 * (63 - __builtin_clzll(mag | 1) + (mag != 0)) + 1;
                 }
         }
     }
