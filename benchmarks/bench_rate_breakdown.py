@@ -82,16 +82,21 @@ def _max_err(a: np.ndarray, b: np.ndarray) -> float:
 
 def _chunk_data_split(payload: bytes, version: int = 3) -> tuple[int, int]:
     """(side bytes, range-coded data bytes) of one no-model chunk payload (docs/format.md
-    3.3.1, 3.3.4): kind, mode, then per mode its fixed fields and a u32 data size; from stream
-    version 4 the data opens with the u32 lengths of the x and y substreams (side bytes too)."""
+    3.3.1, 3.3.4, 3.3.5): kind, a version-5 reference field (1 byte held, 3 bytes lag), mode,
+    then per mode its fixed fields and a u32 data size; from stream version 4 the data opens
+    with the u32 lengths of the x and y substreams (side bytes too)."""
     fixed = {4: 8 + 3, 5: 8 + 3, 6: 4}  # after the mode byte r, before the u32 size
-    if len(payload) >= 2 and payload[0] & 1 == 0 and payload[1] in fixed:
-        at = 2 + fixed[payload[1]]
+    ref = 0
+    if version >= 5 and len(payload) >= 2 and payload[0] & 0x10:
+        ref = 1 if payload[1] == 1 else 3
+    m = 1 + ref  # where the mode byte is
+    if len(payload) > m and payload[0] & 1 == 0 and payload[m] in fixed:
+        at = m + 1 + fixed[payload[m]]
         (size,) = struct.unpack_from("<I", payload, at)
         lengths = 8 if version >= 4 else 0
         if at + 4 + size == len(payload) and size >= lengths:
             return at + 4 + lengths, size - lengths
-    return 2, len(payload) - 2  # older modes: everything after kind and mode counts as data
+    return m + 1, len(payload) - m - 1  # older modes: everything after kind and mode counts as data
 
 
 def breakdown(path: Path) -> dict:

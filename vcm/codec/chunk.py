@@ -31,6 +31,57 @@ Decode = Callable[[np.ndarray], np.ndarray]
 #: Chunk kind byte (version 2): bit 0 latents present, bits 1-3 residual coding + 1.
 KIND_LATENTS = 1
 RES_SHIFT = 1
+#: Version 5: the chunk's base reconstruction is made of frames decoded earlier in its key
+#: group (docs/format.md 3.3.5); a reference field follows the kind byte.
+KIND_REFERENCE = 1 << 4
+#: First stream version whose chunks may carry a reference.
+REFERENCE_VERSION = 5
+#: Reference kinds: every frame's base is the frame before the chunk (held), or frame t - L.
+REF_HELD = 1
+REF_LAG = 2
+
+
+@dataclass(frozen=True)
+class Reference:
+    """Where a reference chunk's base reconstruction comes from (docs/format.md 3.3.5)."""
+
+    kind: int
+    lag: int = 0
+
+    def pack(self) -> bytes:
+        """The reference field's bytes (after the kind byte)."""
+        if self.kind == REF_HELD:
+            return bytes([REF_HELD])
+        return struct.pack("<BH", REF_LAG, self.lag)
+
+    def base_frames(self, first: int, n: int) -> np.ndarray:
+        """Absolute indices of the decoded frames that make the base of frames ``first..+n``."""
+        if self.kind == REF_HELD:
+            return np.full(n, first - 1, np.int64)
+        return np.arange(first - self.lag, first - self.lag + n, dtype=np.int64)
+
+    def reach(self, first: int, n: int) -> int:
+        """The earliest frame the reference reads."""
+        return first - 1 if self.kind == REF_HELD else first - self.lag
+
+    @property
+    def name(self) -> str:
+        return "held" if self.kind == REF_HELD else f"lag{self.lag}"
+
+
+def read_reference(r: ByteReader, index: int, n_frames: int, path: str | None) -> Reference:
+    """The reference field after a kind byte with :data:`KIND_REFERENCE`; checks its own rules
+    (a known kind, a lag of at least the chunk's frame count: it reads only earlier frames)."""
+    (rk,) = r.unpack("B")
+    if rk == REF_HELD:
+        return Reference(REF_HELD)
+    if rk != REF_LAG:
+        raise StreamError(f"chunk {index} has an unknown reference kind {rk} (corrupt)", path)
+    (lag,) = r.unpack("H")
+    if lag < n_frames:
+        raise StreamError(f"chunk {index} references frames at or after its own start "
+                          f"(lag {lag} < {n_frames} frames; corrupt)", path)
+    return Reference(REF_LAG, lag)
 
 
 def residual_code(kind: int) -> int:
@@ -49,6 +100,8 @@ def needs_traversal(mode: int) -> bool:
 def chunk_kind_name(kind: int) -> str:
     """Readable name of a chunk kind byte, e.g. ``"latents+spatial"``, ``"spatial"``."""
     parts = ["latents"] if kind & KIND_LATENTS else []
+    if kind & KIND_REFERENCE:
+        parts.append("ref")
     rc = (kind >> RES_SHIFT) & 7
     if rc:
         parts.append(res.RES_NAMES.get(rc - 1, "?"))
@@ -139,6 +192,20 @@ def code_chunk(
     return min(options, key=lambda c: len(c.payload))
 
 
+def code_reference_chunk(block: np.ndarray, base: np.ndarray, ref: Reference, max_error: float,
+                         traversal: spatial.Traversal | None, spatial_coding: str = "auto") -> Chunk:
+    """A version-5 reference chunk: ``block``'s residual over ``base`` (the decoded frames
+    ``ref`` names, ``[n, V, 3]`` float32), coded by the residual layer as over a model's
+    reconstruction; lossless when ``max_error`` is 0."""
+    base = np.ascontiguousarray(base, np.float32)
+    rmode, rblob, out = res.encode_residual(block, base, max_error, () if traversal is not None else (0, 1),
+                                            None, traversal, spatial_coding=spatial_coding,
+                                            stream_version=REFERENCE_VERSION)
+    kind = KIND_REFERENCE | ((rmode + 1) << RES_SHIFT)
+    return Chunk(bytes([kind]) + ref.pack() + rblob, None, out, f"{ref.name}+{res.RES_NAMES[rmode]}",
+                 0, len(rblob))
+
+
 @dataclass
 class ChunkLayout:
     """What the reader knows about the stream when it decodes a chunk's payload."""
@@ -157,23 +224,30 @@ class ChunkLayout:
 
 
 def parse_chunk(payload: bytes, layout: ChunkLayout, index: int,
-                n_frames: int) -> tuple[ByteReader, int, np.ndarray | None, int]:
-    """Chunk ``index``: (reader at its residual, kind byte, latents or None, recon CRC)."""
+                n_frames: int) -> tuple[ByteReader, int, np.ndarray | None, int, Reference | None]:
+    """Chunk ``index``: (reader at its residual, kind byte, latents or None, recon CRC, reference
+    or None)."""
     L, C = layout.latent_shape
     r = ByteReader(payload, what=f"{layout.path or 'stream'}: chunk {index}")
+    ref = None
     if layout.version == 1:
         kind = KIND_LATENTS
     else:
         kind = r.u8()
-        if kind >> (RES_SHIFT + 3) or (kind & KIND_LATENTS and not layout.has_model):
+        high = kind >> (RES_SHIFT + 3)
+        # Bit 4 (a reference) from version 5 on, never with latents: the base is earlier frames.
+        ref_ok = high == KIND_REFERENCE >> (RES_SHIFT + 3) and layout.version >= REFERENCE_VERSION
+        if (high and not ref_ok) or (kind & KIND_LATENTS and (not layout.has_model or high)):
             raise StreamError(f"chunk {index} has an unknown coding (corrupt)", layout.path)
         if not layout.bounded and not kind & KIND_LATENTS:
             raise StreamError(f"chunk {index} has no data (corrupt)", layout.path)
+        if kind & KIND_REFERENCE:
+            ref = read_reference(r, index, n_frames, layout.path)
     if not kind & KIND_LATENTS:
-        return r, kind, None, 0
+        return r, kind, None, 0, ref
     mode, gran, crc = r.unpack("BBI")
     k = decode_latent_indices(r, n_frames, L, C, mode, gran)
-    return r, kind, dequantize(k, layout.step), crc
+    return r, kind, dequantize(k, layout.step), crc, ref
 
 
 def decode_chunk(
@@ -184,10 +258,25 @@ def decode_chunk(
     decode: Decode | None,
     traversal: spatial.Traversal | None,
     on_mismatch: str = "raise",
+    *,
+    first: int = 0,
+    history: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> np.ndarray:
-    """Decoded positions ``[n_frames, V, 3]`` of one chunk's payload (see ``StreamReader.frames``)."""
-    r, kind, lat, crc = parse_chunk(payload, layout, index, n_frames)
-    if lat is not None:
+    """Decoded positions ``[n_frames, V, 3]`` of one chunk's payload (see ``StreamReader.frames``).
+
+    ``first``: the chunk's first frame; ``history``: for a reference chunk (version 5), returns
+    the decoded frames of given absolute indices of its key group (it refuses others).
+    """
+    r, kind, lat, crc, ref = parse_chunk(payload, layout, index, n_frames)
+    if ref is not None:
+        if history is None:
+            raise StreamError(f"chunk {index} references earlier frames: decode it with its key "
+                              "group", layout.path)
+        rec = np.ascontiguousarray(history(ref.base_frames(first, n_frames)), np.float32)
+        if rec.shape != (n_frames, layout.n_vertices, 3):
+            raise StreamError(f"chunk {index}: its reference frames are not all decoded (corrupt)",
+                              layout.path)
+    elif lat is not None:
         if decode is None:
             raise InputError("this stream needs its model to decode: give -m MODEL.vcmm", layout.path)
         rec = check_recon(decode(lat), n_frames, layout.n_vertices)

@@ -20,11 +20,22 @@ import numpy as np
 
 from vcm.codec import spatial
 from vcm.codec.blocks import FrameBlocks, chain, column_bounds, iter_blocks, sample_blocks
-from vcm.codec.chunk import Chunk, check_latents, code_chunk
+from vcm.codec.chunk import (
+    KIND_REFERENCE,
+    REF_HELD,
+    REF_LAG,
+    REFERENCE_VERSION,
+    Chunk,
+    Reference,
+    check_latents,
+    code_chunk,
+    code_reference_chunk,
+)
 from vcm.codec.model import NO_MODEL_HASH, LatentModel, digest
 from vcm.codec.parallel import in_background, kernel_cores, ordered_map
 from vcm.codec.params import (
     DEFAULT_CHUNK_FRAMES,
+    HELD_SEGMENT_FRAMES,
     TEMPORAL_MODES,
     CodecParams,
     auto_chunk_frames,
@@ -33,10 +44,12 @@ from vcm.codec.params import (
 )
 from vcm.codec.step_search import StepSample, choose_step
 from vcm.codec.stream import (
+    CHUNK_HEAD_SIZE,
     ENTROPY_CONSTRICTION_ANS,
     FIXED_BYTES,
     FLAG_BOUNDED,
     FLAG_TEMPORAL,
+    INDEX_ENTRY_SIZE,
     MAX_CHUNK_VALUES,
     SECTION_OVERHEAD,
     VERSION,
@@ -114,6 +127,58 @@ def _error_stats(out: np.ndarray, block: np.ndarray) -> tuple[float, float]:
         d3 = d.reshape(-1, 3)
         err_sum += float(np.sqrt(d3[:, 0] + d3[:, 1] + d3[:, 2]).sum())
     return err_sum, err_max
+
+
+#: Vertices the period test looks at (evenly spaced): enough for a mean, cheap at any V.
+LAG_SAMPLE_VERTICES = 512
+#: A lag plan is tried where the sample's mean |x_t - x_(t-L)| is under this fraction of its
+#: mean frame-to-frame motion |x_t - x_(t-1)|. Measured on the 13 shared sets' 64-frame groups
+#: (2026-12-25): horse-gallop 0.000 (lag 24), the pose sets 0.33-0.75 (lag plans won under
+#: 0.5 % there, for twice the encoding), every animation and cache 1.85-2.02.
+LAG_TRY_RATIO = 0.25
+
+
+#: How much smaller two independent segments must code than one chunk of both, on the trial
+#: window, for ``references="auto"`` to cut every group into independent segments.
+SPLIT_MARGIN = 0.03
+#: The split trial runs only at bounds of at least this fraction of the first group's bounding-box
+#: diagonal: on the 13 shared sets independent 16-frame segments won at 1 % (animations) and
+#: nowhere at 0.1 % or Draco-11's bound (docs/bench/rate.md), so finer bounds skip its cost.
+SPLIT_TRIAL_MIN_BOUND = 0.005
+
+
+def find_lag(block: np.ndarray) -> int | None:
+    """The period L (2 .. n-1 frames) of ``block`` [n, V, 3] worth a lag plan, or None: the
+    L of smallest mean |x_t - x_(t-L)| on a vertex sample, kept when that is well under the
+    mean motion between consecutive frames (cyclic motion: a walk or run cycle, a loop)."""
+    n, V = len(block), block.shape[1]
+    if n < 4 or V == 0:
+        return None
+    idx = np.unique(np.linspace(0, V - 1, min(V, LAG_SAMPLE_VERTICES)).round().astype(np.int64))
+    x = block[:, idx].astype(np.float64)
+    motion = float(np.abs(x[1:] - x[:-1]).mean())
+    if motion == 0.0:  # a still block: one chunk codes it best
+        return None
+    dist = [float(np.abs(x[L:] - x[:-L]).mean()) for L in range(2, n)]
+    best = int(np.argmin(dist))
+    return best + 2 if dist[best] < LAG_TRY_RATIO * motion else None
+
+
+def reference_plans(block: np.ndarray, how: str, segment: int) -> list[list[tuple[int, int, Reference | None]]]:
+    """Cuts of a group [n, V, 3] into chunks (start, stop, reference or None for its key chunk)
+    to try besides one chunk: lag chunks where :func:`find_lag` finds a period (``how``
+    ``"auto"`` or ``"lag"``), held segments of ``segment`` frames (``"held"``)."""
+    n = len(block)
+    plans = []
+    if how in ("auto", "lag"):
+        lag = find_lag(block)
+        if lag is not None:
+            plans.append([(0, lag, None)] + [(a, min(a + lag, n), Reference(REF_LAG, lag))
+                                             for a in range(lag, n, lag)])
+    if how in ("held", "keys") and n > segment:
+        ref = Reference(REF_HELD) if how == "held" else None
+        plans.append([(0, segment, None)] + [(a, min(a + segment, n), ref) for a in range(segment, n, segment)])
+    return plans
 
 
 def _n_vertices(frames: FrameBlocks, model: LatentModel | None,
@@ -248,16 +313,65 @@ def compress(
         step=step_vec,
     )
 
-    def code(item: tuple[int, np.ndarray]) -> _Coded:
-        start, block = item
+    def code_one(start: int, block: np.ndarray) -> _Coded:
         lat = None if model is None else check_latents(model.encode(block), len(block), (L, C))
         ch = code_chunk(block, lat, None if model is None else model.decode, step_vec, modes,
                         p.max_error, traversal=trav, spatial_coding=p.spatial_coding)
         err_sum, err_max = _error_stats(ch.positions, block)
-        coded = _Coded(start, len(block), ch, err_sum, err_max, *column_bounds(block))
+        return _Coded(start, len(block), ch, err_sum, err_max, *column_bounds(block))
+
+    def code_plan(start: int, block: np.ndarray, plan: list) -> list[_Coded]:
+        out: list[_Coded] = []
+        for a, b, ref in plan:
+            if ref is None:
+                out.append(code_one(start + a, block[a:b]))
+                continue
+            frames = ref.base_frames(a, b - a)
+            decoded = np.concatenate([c.chunk.positions for c in out])
+            ch = code_reference_chunk(block[a:b], decoded[frames], ref, p.max_error, trav, p.spatial_coding)
+            err_sum, err_max = _error_stats(ch.positions, block[a:b])
+            out.append(_Coded(start + a, b - a, ch, err_sum, err_max, *column_bounds(block[a:b])))
+        return out
+
+    def size(coded: list[_Coded]) -> int:  # the stream bytes a cut costs: payloads, records, index rows
+        return sum(len(c.chunk.payload) + CHUNK_HEAD_SIZE + INDEX_ENTRY_SIZE for c in coded)
+
+    segment = p.segment_frames or HELD_SEGMENT_FRAMES
+
+    def split_trial(block: np.ndarray) -> bool:
+        """Whether independent segments beat one chunk on the first group's first two segments
+        by :data:`SPLIT_MARGIN` (measured: at 1 % of the diagonal on animations, not at
+        finer bounds nor on physics caches, docs/bench/rate.md)."""
+        lo, hi = column_bounds(block)
+        diag = float(np.linalg.norm(hi.astype(np.float64) - lo))
+        if len(block) < 2 * segment or not p.max_error or p.max_error < SPLIT_TRIAL_MIN_BOUND * diag:
+            return False
+        w = block[: 2 * segment]
+        one = size([code_one(0, w)])
+        two = size([code_one(0, w[:segment]), code_one(segment, w[segment:])])
+        return two < (1.0 - SPLIT_MARGIN) * one
+
+    split = False  # "auto": independent segments instead of one chunk per group (set below)
+
+    def code(item: tuple[int, np.ndarray]) -> list[_Coded]:
+        """One group of at most ``chunk_frames`` frames: one chunk (or independent segments
+        where the trial chose them), or a cut into a key chunk and reference chunks where that
+        is smaller (docs/codec.md "References and segments")."""
+        start, block = item
+        if split and len(block) > segment:
+            best = code_plan(start, block, [(a, min(a + segment, len(block)), None)
+                                            for a in range(0, len(block), segment)])
+        else:
+            best = [code_one(start, block)]
+        if bounded and p.references != "off":
+            for plan in reference_plans(block, p.references, segment):
+                coded = code_plan(start, block, plan)
+                if size(coded) < size(best):
+                    best = coded
         if not keep_reconstruction:  # only the payload travels back: memory stays per chunk
-            ch.positions, ch.latents = np.empty((0, n_vertices, 3), np.float32), None
-        return coded
+            for c in best:
+                c.chunk.positions, c.chunk.latents = np.empty((0, n_vertices, 3), np.float32), None
+        return best
 
     stats: dict = {"err_sum": 0.0, "max": 0.0, "lo": None, "hi": None}
     used: dict[str, int] = {}
@@ -266,9 +380,16 @@ def compress(
     nbytes = {"latent": 0, "residual": 0, "payload": 0}
 
     def run(f: IO[bytes]) -> int:
+        nonlocal split
         source: Iterable = chain(buffered, blocks)
-        coded_chunks: Iterable[_Coded] = ordered_map(
-            code, source, threads, chunks_in_flight(threads, chunk_frames, n_vertices))
+        if bounded and p.references == "auto":
+            source = iter(source)
+            head = next(source, None)
+            if head is not None:
+                split = split_trial(head[1])
+                source = chain([head], source)
+        coded_chunks: Iterable[_Coded] = (c for group in ordered_map(
+            code, source, threads, chunks_in_flight(threads, chunk_frames, n_vertices)) for c in group)
         if topo_future is not None:  # start the chunks, then wait for the section the header needs
             coded_chunks = iter(coded_chunks)
             head = next(coded_chunks, None)
@@ -283,6 +404,8 @@ def compress(
                                 total=None if n_all is None else -(-n_all // chunk_frames))
         for c in coded_chunks:
             ch = c.chunk
+            if ch.payload[0] & KIND_REFERENCE:
+                header.version = REFERENCE_VERSION  # the header is rewritten by finish()
             w.write_chunk(c.start, c.n_frames, ch.payload)
             used[ch.name] = used.get(ch.name, 0) + 1
             nbytes["latent"] += ch.latent_bytes

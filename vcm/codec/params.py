@@ -24,6 +24,10 @@ CHUNK_BUDGET_VALUES = 1 << 23
 #: starts with an intra frame. At 677k vertices chunks of 4, 8 and 16 frames cost 2.60, 2.55
 #: and 2.58 bpvf (their payloads; docs/codec.md), so memory, not rate, sets the length there.
 MIN_AUTO_CHUNK_FRAMES = 4
+#: What ``CodecParams.references`` may be.
+REFERENCE_PLANS = ("auto", "off", "lag", "held", "keys")
+#: Frames per chunk of a held plan (a key segment, then segments over its last frame).
+HELD_SEGMENT_FRAMES = 16
 #: Float32 positions of all chunks in flight together (coded in threads, or decoded ahead):
 #: 128 MiB, four chunks of the budget's size.
 IN_FLIGHT_BUDGET_VALUES = 1 << 25
@@ -52,6 +56,15 @@ class CodecParams:
             ``"grid-first"`` or ``"closed-loop"`` (for measurements and tests).
         threads: chunks coded at once (None: every core this process may use). The stream's
             bytes do not depend on it.
+        references: how error-bounded and lossless streams cut each group of ``chunk_frames``
+            frames (docs/codec.md "References and segments"): ``"auto"`` one chunk, or
+            independent chunks of ``segment_frames`` where a trial on the first frames finds
+            them smaller (coarse bounds), and lag chunks over the group's earlier decoded
+            frames where a period is found (stream version 5, docs/format.md 3.3.5), keeping
+            the smaller; ``"off"``: one chunk per group, version 4; ``"lag"``, ``"held"``
+            (segments over the frame before them), ``"keys"`` (independent segments): that
+            plan against one chunk (measurements).
+        segment_frames: frames per segment (None: :data:`HELD_SEGMENT_FRAMES`).
     """
 
     max_error: float | None = None
@@ -65,6 +78,8 @@ class CodecParams:
     spatial: bool = True
     spatial_coding: str = "auto"
     threads: int | None = None
+    references: str = "auto"
+    segment_frames: int | None = None
 
     @property
     def lossless(self) -> bool:
@@ -90,6 +105,11 @@ class CodecParams:
         if self.spatial_coding not in ("auto", "grid-first", "closed-loop"):
             raise InputError("spatial_coding must be auto, grid-first or closed-loop, "
                              f"got {self.spatial_coding!r}")
+        if self.references not in REFERENCE_PLANS:
+            raise InputError(f"references must be one of {', '.join(REFERENCE_PLANS)}, got {self.references!r}")
+        if self.segment_frames is not None and not (isinstance(self.segment_frames, int)
+                                                    and 1 <= self.segment_frames <= 65535):
+            raise InputError("segment_frames must be a whole number in 1..65535")
         if self.chunk_frames is not None and not 1 <= self.chunk_frames <= 65535:
             raise InputError("chunk_frames must be in 1..65535")
         if self.threads is not None and not (isinstance(self.threads, int) and 1 <= self.threads <= 1024):

@@ -13,7 +13,19 @@ from collections.abc import Iterator
 import numpy as np
 
 from vcm.codec import spatial
-from vcm.codec.chunk import KIND_LATENTS, ChunkLayout, Decode, chunk_kind_name, decode_chunk, parse_chunk
+from vcm.codec.chunk import (
+    KIND_LATENTS,
+    KIND_REFERENCE,
+    REFERENCE_VERSION,
+    ChunkLayout,
+    Decode,
+    Reference,
+    chunk_kind_name,
+    decode_chunk,
+    parse_chunk,
+    read_reference,
+)
+from vcm.codec.entropy import ByteReader
 from vcm.codec.model import digest
 from vcm.codec.parallel import kernel_cores, ordered_map
 from vcm.codec.params import chunks_in_flight, resolve_threads
@@ -80,8 +92,70 @@ class StreamReader(Container):
         return ChunkLayout(h.version, h.n_vertices, h.latent_shape, h.step, h.bounded, h.max_error, self.path)
 
     def _parse(self, i: int) -> tuple:
-        """Chunk ``i``: (reader at its residual, kind byte, latents or None, recon CRC)."""
+        """Chunk ``i``: (reader at its residual, kind byte, latents or None, recon CRC, reference)."""
         return parse_chunk(self.read_chunk(i), self._layout(), i, self.chunk_index[i].n_frames)
+
+    def reference(self, i: int) -> Reference | None:
+        """Chunk ``i``'s reference (None: a key chunk), read from its first payload bytes before
+        the chunk's CRC is checked; decoding checks it again against the verified payload."""
+        if self.header.version < REFERENCE_VERSION:
+            return None
+        cache = self.__dict__.setdefault("_refs", {})
+        if i not in cache:
+            e = self.chunk_index[i]
+            head = self._read(e.offset + CHUNK_HEAD_SIZE, min(4, e.size - CHUNK_HEAD_SIZE))
+            ref = None
+            if head and head[0] & KIND_REFERENCE:
+                ref = read_reference(ByteReader(head[1:], what=f"{self.path or 'stream'}: chunk {i}"),
+                                     i, e.n_frames, self.path)
+            cache[i] = ref
+        return cache[i]
+
+    def _verified_reference(self, i: int, payload: bytes) -> Reference | None:
+        """The reference in chunk ``i``'s CRC-checked payload (None: a key chunk)."""
+        if not payload or not payload[0] & KIND_REFERENCE:
+            return None
+        what = f"{self.path or 'stream'}: chunk {i}"
+        return read_reference(ByteReader(payload[1:], what=what), i, self.chunk_index[i].n_frames, self.path)
+
+    def key_of(self, i: int) -> int:
+        """The key chunk of chunk ``i``'s group (docs/format.md 3.3.5): the nearest chunk at or
+        before it without a reference. Checks the group rules on the way: chunk 0 is a key, a
+        group spans at most ``chunk_frames`` frames, every reference stays inside its group."""
+        k = i
+        while self.reference(k) is not None:
+            if k == 0:
+                raise StreamError("chunk 0 references earlier frames (corrupt)", self.path)
+            k -= 1
+            e = self.chunk_index[i]
+            if e.first_frame + e.n_frames - self.chunk_index[k].first_frame > self.header.chunk_frames:
+                raise StreamError(f"chunk {i}'s key group spans more than {self.header.chunk_frames} "
+                                  "frames (corrupt)", self.path)
+        key_first = self.chunk_index[k].first_frame
+        for j in range(k + 1, i + 1):
+            e = self.chunk_index[j]
+            ref = self.reference(j)
+            if ref is None or ref.reach(e.first_frame, e.n_frames) < key_first:
+                raise StreamError(f"chunk {j} references frames before its key chunk {k} (corrupt)",
+                                  self.path)
+        return k
+
+    def _groups(self, wanted: list[int]) -> list[list[int]]:
+        """The chunks to decode for ``wanted``, in key groups: each group from its key chunk to
+        the last wanted chunk in it (a stream without references: one chunk per group)."""
+        if not wanted:
+            return []
+        if self.header.version < REFERENCE_VERSION:
+            return [[i] for i in wanted]
+        groups: list[list[int]] = []
+        first = self.key_of(wanted[0])
+        for i in range(first, wanted[-1] + 1):
+            if self.reference(i) is None or not groups:
+                groups.append([])
+            else:
+                self.key_of(i)  # its reach and its group's span
+            groups[-1].append(i)
+        return groups
 
     def latents(self, start: int = 0, stop: int | None = None) -> Iterator[tuple[int, np.ndarray]]:
         """Decoded (dequantised) latents per chunk; needs no decoder (NaN where a chunk has none)."""
@@ -89,7 +163,7 @@ class StreamReader(Container):
         L, C = self.header.latent_shape
         for i in self._chunks_for(start, stop):
             e = self.chunk_index[i]
-            _, _, lat, _ = self._parse(i)
+            _, _, lat, _, _ = self._parse(i)
             if lat is None:
                 lat = np.full((e.n_frames, L, C), np.nan, np.float32)
             a, b = max(start, e.first_frame), min(stop, e.first_frame + e.n_frames)
@@ -133,22 +207,47 @@ class StreamReader(Container):
                 trav = spatial.traversal_for(topo)
         layout = self._layout()
         wanted = self._chunks_for(start, stop)
+        groups = self._groups(wanted)
 
-        def payloads() -> Iterator[tuple[int, bytes]]:
-            for i in wanted:  # read in the caller's thread: the file is not shared with workers
-                yield i, self.read_chunk(i)
+        def payloads() -> Iterator[list[tuple[int, bytes]]]:
+            for g in groups:  # read in the caller's thread: the file is not shared with workers
+                yield [(i, self.read_chunk(i)) for i in g]
 
-        def decode_one(item: tuple[int, bytes]) -> tuple[int, np.ndarray]:
-            i, payload = item
-            n = self.chunk_index[i].n_frames
-            return i, decode_chunk(payload, layout, i, n, decode, trav, on_mismatch)
+        def decode_group(items: list[tuple[int, bytes]]) -> list[tuple[int, np.ndarray]]:
+            # The group's decoded frames (at most chunk_frames of them, the header's cap) are
+            # what its reference chunks may read; nothing outside the group is kept.
+            key_first = self.chunk_index[items[0][0]].first_frame
+            done: list[np.ndarray] = []
+            n_done = 0
 
+            def history(frames: np.ndarray) -> np.ndarray:
+                if frames.size and (frames.min() < key_first or frames.max() >= key_first + n_done):
+                    raise StreamError("a chunk references frames outside its key group (corrupt)", self.path)
+                allf = done[0] if len(done) == 1 else np.concatenate(done)
+                done[:] = [allf]
+                return allf[frames - key_first]
+
+            out = []
+            for i, payload in items:
+                e = self.chunk_index[i]
+                if h.version >= REFERENCE_VERSION and self._verified_reference(i, payload) != self.reference(i):
+                    raise StreamError(f"chunk {i} changed while it was read (corrupt)", self.path)
+                block = decode_chunk(payload, layout, i, e.n_frames, decode, trav, on_mismatch,
+                                     first=e.first_frame, history=history)
+                done.append(block)
+                n_done += e.n_frames
+                if i in wanted_set:
+                    out.append((i, block))
+            return out
+
+        wanted_set = set(wanted)
         ahead = chunks_in_flight(n_threads, h.chunk_frames, h.n_vertices)
         with kernel_cores(threads):
-            for i, out in ordered_map(decode_one, payloads(), n_threads, ahead):
-                e = self.chunk_index[i]
-                a, b = max(start, e.first_frame), min(stop, e.first_frame + e.n_frames)
-                yield a, out[a - e.first_frame : b - e.first_frame]
+            for group in ordered_map(decode_group, payloads(), n_threads, ahead):
+                for i, out in group:
+                    e = self.chunk_index[i]
+                    a, b = max(start, e.first_frame), min(stop, e.first_frame + e.n_frames)
+                    yield a, out[a - e.first_frame : b - e.first_frame]
 
     def read(self, decode: Decode | None = None, start: int = 0, stop: int | None = None, **kw) -> np.ndarray:
         """All frames ``start:stop`` as one ``[n, V, 3]`` float32 array (``kw``: see :meth:`frames`)."""
@@ -160,7 +259,7 @@ class StreamReader(Container):
     def chunk_codings(self) -> list[str]:
         """What each chunk used, e.g. ``"latents(delta)+spatial"`` or ``"spatial"``."""
         out = []
-        for e in self.chunk_index:
+        for i, e in enumerate(self.chunk_index):
             if self.header.version == 1:
                 b = self._read(e.offset + CHUNK_HEAD_SIZE, 1)
                 name = f"latents({PRED_NAMES.get(b[0], '?')})" if b else "?"
@@ -174,6 +273,12 @@ class StreamReader(Container):
             name = chunk_kind_name(kind)
             if kind & KIND_LATENTS and len(b) > 1:
                 name = name.replace("latents", f"latents({PRED_NAMES.get(b[1], '?')})", 1)
+            if kind & KIND_REFERENCE:
+                try:
+                    ref = self.reference(i)
+                except StreamError:
+                    ref = None
+                name = name.replace("ref", ref.name if ref is not None else "ref?", 1)
             out.append(name)
         return out
 
@@ -204,6 +309,9 @@ class StreamReader(Container):
             "step": step,
             "temporal_requested": h.temporal,
             "chunk_coding": codings,
+            # Version 5: chunks coded over earlier decoded frames (held: the frame before the
+            # chunk; lagN: frame t - N), and the key chunks that start their groups.
+            "reference_chunks": sum(n for k, n in codings.items() if k.startswith(("held", "lag", "ref"))),
             "max_error": h.max_error,
             "embedded_model_bytes": len(self.embedded_model) if self.embedded_model else 0,
             "topology_bytes": len(self.topology_section) if self.topology_section else 0,
