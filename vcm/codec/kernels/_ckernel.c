@@ -232,6 +232,7 @@ static int chunk_run(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, co
             if (i + PREFETCH_AHEAD < V) { /* the traversal's order scatters these rows: fetch them early */
                 Py_ssize_t o2 = 3 * (Py_ssize_t)t->order[i + PREFETCH_AHEAD];
                 if (X) __builtin_prefetch(X + fr * 3 * V + o2);
+                if (prv) __builtin_prefetch(prv + o2);
                 __builtin_prefetch(cur + o2, 1);
             }
             i64 pred[3];
