@@ -156,3 +156,67 @@ def test_hostile_kernel_blocks_are_refused_in_one_line(cache: Path, tmp_path: Pa
     if e == 0:
         with pytest.raises(StreamError, match="error bound"):
             open_stream(_rewrite_header(data, flags=r.header.flags & ~(1 << 4)))
+
+
+# ------------------------------------------------------------------ version 5: reference chunks
+def _refstream(cuts, chunk_frames=None, max_error=1e-3) -> bytes:
+    from helpers import grid_topology, wave_sequence
+    from test_codec_references import handmade
+
+    return handmade(wave_sequence(32, 12, 8), grid_topology(12, 8), cuts, max_error, chunk_frames)
+
+
+def _patch_payload(data: bytes, i: int, at: int, new: bytes) -> bytes:
+    """Overwrite bytes of chunk ``i``'s payload and fix its CRC (a careful attacker)."""
+    r = open_stream(data)
+    e = r.chunk_index[i]
+    rec = bytearray(data[e.offset : e.offset + e.size])
+    rec[20 + at : 20 + at + len(new)] = new
+    rec[16:20] = struct.pack("<I", zlib.crc32(bytes(rec[20:]), zlib.crc32(bytes(rec[4:16]))))
+    return data[: e.offset] + bytes(rec) + data[e.offset + e.size :]
+
+
+def _hostile_refs() -> dict[str, bytes]:
+    from vcm.codec.chunk import REF_HELD, REF_LAG, Reference
+
+    held, lag8 = Reference(REF_HELD), Reference(REF_LAG, 8)
+    good = _refstream([(0, 8, None), (8, 16, lag8), (16, 24, lag8)], chunk_frames=32)
+    return {
+        # the first chunk has no earlier frame to reference
+        "chunk 0 references": _refstream([(0, 8, held), (8, 16, None)]),
+        # a lag under the chunk's length reads its own (or later) frames: a cycle
+        "references frames at or after": _patch_payload(good, 1, 2, struct.pack("<H", 4)),
+        # frame 16 - 16 = 0 is in the previous key group (chunk 1 is a key chunk)
+        "before its key chunk": _refstream([(0, 8, None), (8, 16, None), (16, 24, Reference(REF_LAG, 16))],
+                                           chunk_frames=32),
+        # the largest lag the field holds: far before the stream starts
+        "before its key chunk ": _patch_payload(good, 2, 2, struct.pack("<H", 65535)),
+        # a group longer than chunk_frames (the decoder's memory cap)
+        "spans more than": _refstream([(0, 8, None), (8, 16, held), (16, 24, held)], chunk_frames=8),
+        "unknown reference kind": _patch_payload(good, 1, 1, b"\x07"),
+    }
+
+
+@pytest.mark.parametrize("case", list(_hostile_refs()))
+def test_hostile_references_are_refused_before_decoding(case: str) -> None:
+    data = _hostile_refs()[case]
+    s = open_stream(data)
+    with pytest.raises(StreamError, match=case.strip()):
+        s.read()
+    assert s.chunks_read == []  # refused from the references alone, before any chunk was decoded
+
+
+def test_reference_bit_in_a_version_4_stream_is_refused() -> None:
+    from vcm.codec.chunk import REF_LAG, Reference
+
+    data = _rewrite_header(_refstream([(0, 8, None), (8, 16, Reference(REF_LAG, 8))]), version=4)
+    with pytest.raises(StreamError, match="unknown coding"):
+        open_stream(data).read()
+
+
+def test_hostile_references_one_line_in_the_cli(tmp_path: Path) -> None:
+    for k, (case, data) in enumerate(_hostile_refs().items()):
+        p = tmp_path / f"h{k}.vcm"
+        p.write_bytes(data)
+        assert_user_error(["decompress", p, "-o", tmp_path / f"out{k}"], case.strip(), str(p))
+        assert not (tmp_path / f"out{k}").exists() or not any((tmp_path / f"out{k}").iterdir())
