@@ -1,4 +1,4 @@
-"""A reader of model-free ``.vcm`` version-2 and version-3 streams written from docs/format.md §3 alone.
+"""A reader of model-free ``.vcm`` version-2 to version-5 streams written from docs/format.md §3 alone.
 
 It imports nothing from ``vcm.codec``: header (§3.1), topology section (§3.2b; and from
 docs/format-topology.md the newer codings' head, method 2 and method 3 (§4, the adaptive
@@ -6,7 +6,8 @@ coding: ``adaptive_cells``); method 1 through tests/test_connectivity_spec.py's 
 from that page too and imported only when a stream carries method 1), chunk index
 and trailer (§3.6, §3.7), chunk records and kind byte (§3.3, §3.3.1), integer blocks
 (§3.4), the spatial residual with its traversal (§3.3.2, §3.3.3) and version 3's range-coded
-kernel blocks (§3.3.4: grid-first, closed-loop, lossless). tests/test_spec_conformance.py and
+kernel blocks (§3.3.4: grid-first, closed-loop, lossless), and version 5's reference chunks
+(§3.3.5: held and lag bases from earlier decoded frames). tests/test_spec_conformance.py and
 tests/test_kernels_spec.py check that it decodes vcm's streams bit for bit, which keeps the
 spec exact.
 """
@@ -575,9 +576,18 @@ def untemporal(y: np.ndarray, tmode: int) -> np.ndarray:
     return q
 
 
-def kernel_chunk(r: Bytes, mode: int, count: int, nv: int, trav, version: int = 3) -> np.ndarray:
-    """Version 3-4 residual modes 4 (grid-first), 5 (closed loop), 6 (lossless) of a model-free chunk."""
+def ordered(x: np.ndarray) -> np.ndarray:
+    """§3.3.4's u: a float32's bits as an integer (sign clear: the bits; set: -(b & 0x7FFFFFFF) - 1)."""
+    b = np.ascontiguousarray(x, np.float32).view(np.uint32).astype(np.int64)
+    return np.where(b & 0x80000000, -(b & 0x7FFFFFFF) - 1, b)
+
+
+def kernel_chunk(r: Bytes, mode: int, count: int, nv: int, trav, version: int = 3,
+                 rec: np.ndarray | None = None) -> np.ndarray:
+    """Version 3-5 residual modes 4 (grid-first), 5 (closed loop), 6 (lossless) of a model-free
+    chunk, over the base ``rec`` (§3.3.5; None: zeros)."""
     groups, decoded, rules = trav
+    base = np.zeros((count, nv, 3)) if rec is None else rec.astype(np.float64)
     kv = functools.partial(kernel_values, split=version >= 4)
     order = [v for g in groups for v in g]
     if mode == 6:
@@ -585,23 +595,28 @@ def kernel_chunk(r: Bytes, mode: int, count: int, nv: int, trav, version: int = 
         if not use_spatial:
             order, decoded, rules = list(range(nv)), [[] for _ in range(nv)], [[] for _ in range(nv)]
         u = untemporal(kv(r.take(size), count, nv, order, decoded, rules, w0, w1), tmode)
+        if rec is not None:
+            u = u + ordered(rec)
+        assert u.min(initial=0) >= -(1 << 31) and u.max(initial=0) < 1 << 31
         bits = np.where(u >= 0, u, (-(u + 1)) | 0x80000000).astype(np.uint32)
         return bits.view(np.float32)
     s, extra, w0, w1, size = r.get("dBBBI")
     if mode == 5:
         fine = 1 << extra
         xh = kv(r.take(size), count, nv, order, decoded, rules, w0, w1, loop_fine=fine)
-        return (np.zeros(xh.shape) + xh.astype(np.float64) * (s / fine)).astype(np.float32)
+        return (base + xh.astype(np.float64) * (s / fine)).astype(np.float32)
     q = untemporal(kv(r.take(size), count, nv, order, decoded, rules, w0, w1), extra)
-    return (np.zeros(q.shape) + q.astype(np.float64) * s).astype(np.float32)
+    return (base + q.astype(np.float64) * s).astype(np.float32)
 
 
 def read_stream(data: bytes) -> tuple[np.ndarray, int, np.ndarray, np.ndarray | None]:
-    """Decode a model-free version-2, -3 or -4 stream: (positions float32, kind code, cells, sizes)."""
+    """Decode a model-free version-2 to -5 stream: (positions float32, kind code, cells, sizes).
+    Version 5 (§3.3.5): a chunk with kind bit 4 codes its residual over earlier decoded frames
+    of its key group (held: the frame before it; lag L: frame t - L)."""
     f = HEAD.unpack_from(data, 0)
     magic, version, flags, hsize = f[:4]
     nframes, nv, L, C, _, nchunks, _, _, _, max_error = f[6:16]
-    assert magic == b"\x89VCM\r\n\x1a\n" and version in (2, 3, 4) and L == C == 0 and flags & 1 and flags & 8
+    assert magic == b"\x89VCM\r\n\x1a\n" and version in (2, 3, 4, 5) and L == C == 0 and flags & 1 and flags & 8
     assert (max_error == 0) == bool(flags & 16) and (version >= 3 or not flags & 16)
     assert zlib.crc32(data[: hsize - 4]) == struct.unpack_from("<I", data, hsize - 4)[0]
     pos = hsize
@@ -615,19 +630,41 @@ def read_stream(data: bytes) -> tuple[np.ndarray, int, np.ndarray, np.ndarray | 
     index_offset, _, end = struct.unpack_from("<QI4s", data, len(data) - 16)
     assert end == b"VEND" and data[index_offset : index_offset + 4] == b"VIDX"
     frames, modes = [], []
+    chunk_frames = f[10]
+    done = np.zeros((0, nv, 3), np.float32)  # every frame decoded so far
+    key_first = 0
+    refs = []
     for i in range(nchunks):
         off, size, first, count = struct.unpack_from("<QIII", data, index_offset + 8 + 20 * i)
         rec = data[off : off + size]
         assert rec[:4] == b"VCHK"
         r = Bytes(rec[20:])
         kind_byte = r.get("B")
+        base = None
+        if kind_byte & 16:  # §3.3.5: a reference chunk
+            assert version >= 5 and i > 0
+            rho = r.get("B")
+            assert rho in (1, 2)
+            if rho == 1:
+                at = np.full(count, first - 1)
+            else:
+                lag = r.get("H")
+                assert lag >= count
+                at = np.arange(first - lag, first - lag + count)
+            assert at.min() >= key_first and first + count - key_first <= chunk_frames
+            base = done[at]
+            kind_byte &= ~16
+            refs.append(("held", 0) if rho == 1 else ("lag", lag))
+        else:
+            key_first = first
         mode = r.get("B")
         assert kind_byte == (mode + 1) << 1  # no latents, a residual block
         if mode in (4, 5, 6):
             assert version >= 3 and (mode == 6) == (max_error == 0)
-            frames.append(kernel_chunk(r, mode, count, nv, (groups, decoded, rules), version))
+            frames.append(kernel_chunk(r, mode, count, nv, (groups, decoded, rules), version, base))
             assert r.p == len(r.d)
             modes.append(mode)
+            done = np.concatenate([done, frames[-1]])
             continue
         assert mode in (2, 3)
         s, tmode = r.get("dB")
@@ -651,6 +688,9 @@ def read_stream(data: bytes) -> tuple[np.ndarray, int, np.ndarray, np.ndarray | 
             step = s
         assert r.p == len(r.d)
         modes.append(mode)
-        frames.append((np.zeros(q.shape) + q.astype(np.float64) * step).astype(np.float32))
+        zero = np.zeros(q.shape) if base is None else base.astype(np.float64)
+        frames.append((zero + q.astype(np.float64) * step).astype(np.float32))
+        done = np.concatenate([done, frames[-1]])
     read_stream.modes = modes  # the residual modes met, for the test's coverage check
+    read_stream.references = refs  # the references met (version 5)
     return np.concatenate(frames), kind, flat, sizes

@@ -57,3 +57,35 @@ def test_spec_reader_decodes_vcm_streams_bit_for_bit(kind, speed, noise, coding,
 def test_both_spatial_codings_were_checked():
     # Runs after the cases above (file order): both residual codings met the spec reader.
     assert MODES_SEEN == {4, 5}
+
+
+# Version 5 (§3.3.5): lag chunks from the encoder (a looped motion), held chunks cut by hand,
+# bounded (both codings) and lossless, on every mesh kind: the spec reader builds each base
+# from its own decoded frames and must match vcm bit for bit.
+@pytest.mark.parametrize("setting", [(1e-3, "grid-first"), (1e-3, "closed-loop"), (0.0, "auto")])
+@pytest.mark.parametrize("kind", ["triangle", "polygon", "tetra", "parts"])
+def test_spec_reader_decodes_reference_chunks(kind, setting, tmp_path):
+    from test_codec_references import handmade
+
+    from vcm.codec.chunk import REF_HELD, Reference
+
+    max_error, coding = setting
+    t = _mesh(kind)
+    u = np.linspace(0, 1, t.n_vertices)
+    loop = np.stack([np.stack([u, np.sin(4 * u + 0.2 * k), np.cos(2 * u) * k / 30], -1) for k in range(10)])
+    x = np.concatenate([loop] * 3).astype(np.float32)
+    p = tmp_path / "s.vcm"
+    compress(x, None, p, CodecParams(max_error=max_error, spatial_coding=coding), topology=t)
+    data = p.read_bytes()
+    assert open_stream(data).header.version == 5
+    theirs, *_ = read_stream(data)
+    assert theirs.tobytes() == open_stream(data).read().tobytes()
+    assert read_stream.references == [("lag", 10), ("lag", 10)]
+    if max_error == 0:
+        assert theirs.tobytes() == x.tobytes()
+    held = Reference(REF_HELD)
+    data = handmade(x + np.float32(0.01) * np.arange(30, dtype=np.float32)[:, None, None], t,
+                    [(0, 7, None), (7, 15, held), (15, 22, None), (22, 30, held)], max_error, chunk_frames=15)
+    theirs, *_ = read_stream(data)
+    assert theirs.tobytes() == open_stream(data).read().tobytes()
+    assert read_stream.references == [("held", 0), ("held", 0)]

@@ -148,12 +148,19 @@ class StreamReader(Container):
         if self.header.version < REFERENCE_VERSION:
             return [[i] for i in wanted]
         groups: list[list[int]] = []
-        first = self.key_of(wanted[0])
+        first = self.key_of(wanted[0])  # checks the rules from the key chunk to wanted[0]
+        key_first = self.chunk_index[first].first_frame
         for i in range(first, wanted[-1] + 1):
-            if self.reference(i) is None or not groups:
+            e, ref = self.chunk_index[i], self.reference(i)
+            if ref is None or not groups:
                 groups.append([])
-            else:
-                self.key_of(i)  # its reach and its group's span
+                key_first = e.first_frame
+            elif i > wanted[0]:  # the same rules as key_of, one chunk at a time (linear)
+                if ref.reach(e.first_frame, e.n_frames) < key_first:
+                    raise StreamError(f"chunk {i} references frames before its key chunk (corrupt)", self.path)
+                if e.first_frame + e.n_frames - key_first > self.header.chunk_frames:
+                    raise StreamError(f"chunk {i}'s key group spans more than {self.header.chunk_frames} "
+                                      "frames (corrupt)", self.path)
             groups[-1].append(i)
         return groups
 
