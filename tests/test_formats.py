@@ -340,6 +340,22 @@ def test_archive_read_in_any_order(tmp_path, polygon_sequence, monkeypatch, budg
     assert np.array_equal(np.concatenate([b for _, b in seq.chunks(4)]), want)
 
 
+def test_archive_is_decompressed_once(tmp_path, polygon_sequence, monkeypatch):
+    """The opening scan passes every member anyway: within the budget it keeps their bytes,
+    so reading every frame opens (and decompresses) the archive no second time."""
+    from vcm.formats import tar_frames
+
+    long = MeshSequence.from_arrays(np.concatenate([polygon_sequence.positions] * 3),
+                                    polygon_sequence.topology)
+    out = write_sequence(long, tmp_path / "a.tar.xz")[0]
+    seq = read_sequence(out)
+    opened = []
+    real_open = tarfile.open
+    monkeypatch.setattr(tar_frames.tarfile, "open", lambda *a, **k: opened.append(a) or real_open(*a, **k))
+    assert np.array_equal(seq.positions, long.positions)
+    assert opened == []
+
+
 def test_archive_bad_member_raises_only_when_read(tmp_path):
     good = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"
     bad = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 3 2\n"

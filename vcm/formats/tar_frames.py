@@ -12,8 +12,11 @@ are usually stored in *lexicographic* order (``1, 10, 100, 101, ..., 2``) while 
 read in natural order. Reading member by member would decompress the archive once per frame.
 :class:`ArchiveSource` instead fetches each requested chunk in archive order, in one forward
 pass, and keeps the raw bytes of members it passes on the way that later chunks will need
-(bounded by :data:`CACHE_BUDGET`) until they are read. Frames are parsed and checked only
-when read, so a bad frame raises only when that frame is read.
+(bounded by :data:`CACHE_BUDGET`) until they are read. The opening scan, which must pass
+every header and so decompresses the whole archive, keeps the frames' bytes the same way
+(within the same budget): an archive up to that size is decompressed once, not twice.
+Frames are parsed and checked only when read, so a bad frame raises only when that frame is
+read.
 """
 
 from __future__ import annotations
@@ -77,13 +80,14 @@ class ArchiveSource(FileListSource):
 
     def __init__(self, archive: str, members: list[tarfile.TarInfo], names: list[str],
                  loader: FrameLoader, first: np.ndarray,
-                 cache_budget: int | None = None) -> None:
+                 cache_budget: int | None = None, cached: dict[int, bytes] | None = None) -> None:
         super().__init__(names, int(first.shape[0]), loader, first=first)
         self.archive = archive
         self.members = members
         self._archive_order = sorted(range(len(members)), key=lambda i: members[i].offset)
         self._rank = {i: r for r, i in enumerate(self._archive_order)}
-        self._cache: dict[int, bytes] = {}
+        # Raw bytes of members not yet read, by index (``cached``: those the opening scan kept).
+        self._cache: dict[int, bytes] = dict(cached or {})
         self._budget = CACHE_BUDGET if cache_budget is None else int(cache_budget)
         self._tar: tarfile.TarFile | None = None
 
@@ -170,7 +174,12 @@ def check_member(path: str, m: tarfile.TarInfo) -> None:
                          f"{MAX_MEMBER_BYTES} vcm reads for one frame", where)
 
 
-def _frame_members(path: str, tar: tarfile.TarFile) -> tuple[FrameFormat, list[tarfile.TarInfo]]:
+def _frame_members(path: str, tar: tarfile.TarFile, kept: dict[str, bytes] | None = None,
+                   budget: int = 0) -> tuple[FrameFormat, list[tarfile.TarInfo]]:
+    """The frame format and its members in natural order. With ``kept``, the bytes of frame
+    members are kept there while the scan passes them, up to ``budget`` bytes in all: a
+    compressed archive's scan decompresses every member anyway, and reading them again
+    later would decompress the whole archive a second time."""
     by_fmt: dict[str, list[tarfile.TarInfo]] = {}
     fmts: dict[str, FrameFormat] = {}
     # Iterated, not getmembers(): each header is checked as it is reached, before the
@@ -183,6 +192,11 @@ def _frame_members(path: str, tar: tarfile.TarFile) -> tuple[FrameFormat, list[t
         if isinstance(fmt, FrameFormat):
             by_fmt.setdefault(fmt.name, []).append(m)
             fmts[fmt.name] = fmt
+            if kept is not None and m.size <= budget:
+                f = tar.extractfile(m)
+                if f is not None:
+                    kept[m.name] = f.read()
+                    budget -= m.size
     if not by_fmt:
         raise InputError("archive holds no mesh files (known frame extensions: "
                          f"{', '.join(frame_extensions())})", path)
@@ -203,16 +217,20 @@ def read(path: Path, topology: Topology | None = None) -> MeshSequence:
     """Open a tar archive of frame files as a lazy sequence."""
     p = os.fspath(path)
     check_file(p)
+    kept: dict[str, bytes] = {}
     try:
         with tarfile.open(p, _mode(p)) as tar:
-            fmt, members = _frame_members(p, tar)
-            first_data = tar.extractfile(members[0]).read()
+            fmt, members = _frame_members(p, tar, kept, CACHE_BUDGET)
+            first_data = kept.pop(members[0].name, None)
+            if first_data is None:
+                first_data = tar.extractfile(members[0]).read()
     except _ERRORS as err:
         raise InputError(f"cannot read archive: {_why(err)}", p) from None
     names = [f"{p}[{m.name}]" for m in members]
     first = parse_first(fmt, names[0], first_data)
     loader = FrameLoader(fmt, first, members[0].name)
-    source = ArchiveSource(p, members, names, loader, first.positions)
+    cached = {i: kept.pop(m.name) for i, m in enumerate(members) if m.name in kept}
+    source = ArchiveSource(p, members, names, loader, first.positions, cached=cached)
     return frame_set(names, fmt, first, loader, topology, source=source, display=p)
 
 
