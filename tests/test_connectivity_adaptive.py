@@ -1,5 +1,6 @@
-"""Topology method 3 (adaptive coding): the compiled coder and its pure-Python reference give
-the same bytes and decode each other's, and hostile sections are refused cleanly."""
+"""Topology methods 3 and 4 (adaptive coding): the compiled coder and its pure-Python reference
+give the same bytes and decode each other's, a method-3 section of vcm 0.4.0 still decodes, and
+hostile sections are refused cleanly."""
 
 from __future__ import annotations
 
@@ -45,14 +46,16 @@ def _meshes() -> dict[str, Topology]:
 
 
 @needs_c
+@pytest.mark.parametrize("method", [3, 4])
 @pytest.mark.parametrize("name", list(_meshes()))
-def test_compiled_and_reference_give_the_same_bytes(name, monkeypatch):
+def test_compiled_and_reference_give_the_same_bytes(name, method, monkeypatch):
     t = _meshes()[name]
-    compiled = ts.encode_adaptive(t)
+    compiled = ts.encode_adaptive(t, method)
     monkeypatch.setenv("VCM_KERNELS", "python")
     assert not ts.compiled()
-    assert ts.encode_adaptive(t) == compiled
-    payload = encode_topology_methods(t, every=True)["adaptive"]
+    assert ts.encode_adaptive(t, method) == compiled
+    payload = encode_topology_methods(t, every=True)["adaptive" if method == 4 else "adaptive3"]
+    assert payload[1] == method
     got = decode_topology(payload, t.n_vertices, t.hash_bytes(), name)  # the reference decoder
     assert np.array_equal(got.cells, t.cells)
     monkeypatch.delenv("VCM_KERNELS")
@@ -60,6 +63,45 @@ def test_compiled_and_reference_give_the_same_bytes(name, monkeypatch):
     assert np.array_equal(got.cells, t.cells)
     if t.sizes is not None:
         assert np.array_equal(got.sizes, t.sizes)
+
+
+#: A method-3 section written by vcm 0.4.0 (its compiled coder): the 198 triangles of a 12 x 10
+#: vertex grid in a random order (numpy default_rng(8)), and the topology hash of those cells.
+_PINNED_M3 = bytes.fromhex(
+    "810378000000c600000052020000003f56724c03ef9364e2f654d5a8687965769394bc24644ac369b49dafb8fe112b"
+    "e48699617f90006fb4a08ad86820301bb14870b72c751aaffd9205376acebd1ed7b7c1d2c5a0550ec091e0973741"
+    "848dbbb7819098fbde321f08bf8b2d89fc2eb6b3314fa054cad4cebc031c28d3e00f1d34b8d280bb819304c7cd4c"
+    "51edde86aa5fc2fdd63bc48b95126d1755c3162a34160aa06ba3c6d22e47b87bc15ab46d9e505d42cd6f7d1dbecd"
+    "d87da0dcb6ed593bafef43b8498cf33e55274f6f8fd436376febef559c4bbab2c926ca21f58a1a9bacef10221dd9"
+    "d05e6fdada9cb478bf88e4f0bc8da0dc77551576f18e25ee62e688c0f98cb9550e49ec2619b9b31a7f6982e15b61"
+    "90ef96fd0eba9873fa3a21f5c521c8629025505646bd2b6ad106616ba630513867f2d135041b74de5f4ee7de36f9"
+    "971474a6e86d1215567dc500de0309301fdd8f4d5894c63829419daece250024179f0104c1451f1356c135034e07"
+    "c1325755d520a5d3caa563d9d8a22efa7fcfcac454967851c967246af57b0f6d0c48b0f4be65c41ee4c8d303ad68"
+    "4b58961ad328e6a1ee77a8429f898bf417b7ad8cf4bef2872af0199b1c0b2286100162aa54ed320b5dd644e6acfb"
+    "149de0cf8b7bcd289717f9c67b1a421e7d91ddf280980e32c26055ab93f246a607dc4817")
+_PINNED_M3_HASH = bytes.fromhex("c65860e50446303b37d07a29b739daa16757d66ba21d720bfd2d2497ee47f52d")
+
+
+def _pinned_m3_mesh() -> Topology:
+    q = _grid(12, 10)
+    tris = np.stack([q[:, [0, 1, 2]], q[:, [0, 2, 3]]], 1).reshape(-1, 3)
+    return Topology(120, CellKind.TRIANGLE, tris[np.random.default_rng(8).permutation(len(tris))])
+
+
+@pytest.mark.parametrize("kernels", ["c", "python"])
+def test_a_method_3_section_of_vcm_0_4_0_still_decodes(kernels, monkeypatch):
+    if kernels == "python":
+        monkeypatch.setenv("VCM_KERNELS", "python")
+    elif ts._cconnect is None:
+        pytest.skip("vcm.codec.kernels._cconnect is not built")
+    t = _pinned_m3_mesh()
+    assert t.hash_bytes() == _PINNED_M3_HASH
+    got = decode_topology(_PINNED_M3, 120, _PINNED_M3_HASH, "pinned")
+    assert np.array_equal(got.cells, t.cells)
+    methods = encode_topology_methods(t, every=True)
+    assert methods["adaptive3"] == _PINNED_M3  # method 3 is still written byte for byte on request
+    assert methods["adaptive"][1] == 4 and len(methods["adaptive"]) < len(_PINNED_M3)
+    assert len(encode_topology(t)) <= len(methods["adaptive"])
 
 
 def test_a_traversal_costs_few_bits_and_wins():
@@ -82,21 +124,25 @@ def test_the_compiled_coder_checks_what_it_is_given():
         ts._cconnect.decode(b"\0" * 5, np.zeros(3, np.int64), 5, 3, None, False)
 
 
-def _head(kind: CellKind, nv: int, n_cells: int, n: int) -> bytes:
-    return bytes([ts.NEW_LAYOUT | kind.code, ts.METHOD_ADAPTIVE]) + struct.pack("<III", nv, n_cells, n)
+def _head(kind: CellKind, nv: int, n_cells: int, n: int, method: int = ts.METHOD_ADAPTIVE) -> bytes:
+    return bytes([ts.NEW_LAYOUT | kind.code, method]) + struct.pack("<III", nv, n_cells, n)
 
 
-def test_hostile_counts_are_refused_before_allocating():
+@pytest.mark.parametrize("method", [3, 4])
+def test_hostile_counts_are_refused_before_allocating(method):
     with pytest.raises(StreamError, match="too many corners"):
         n_cells = ts.MAX_ADAPTIVE_INDICES // 3 + 1
-        decode_topology(_head(CellKind.TRIANGLE, 30, n_cells, 3 * n_cells) + b"\0" * 8, 30, bytes(32), "x")
+        head = _head(CellKind.TRIANGLE, 30, n_cells, 3 * n_cells, method)
+        decode_topology(head + b"\0" * 8, 30, bytes(32), "x")
     with pytest.raises(StreamError, match="too many corners"):  # V may pass N by 2**16 at most
         nv = 3 + ts.MAX_ADAPTIVE_SPARE_VERTICES + 1
-        decode_topology(_head(CellKind.TRIANGLE, nv, 1, 3) + b"\0" * 8, nv, bytes(32), "x")
+        decode_topology(_head(CellKind.TRIANGLE, nv, 1, 3, method) + b"\0" * 8, nv, bytes(32), "x")
     t = Topology(300 + ts.MAX_ADAPTIVE_SPARE_VERTICES + 1, CellKind.TRIANGLE, np.tile([[0, 1, 2]], (100, 1)))
     assert "adaptive" not in encode_topology_methods(t, every=True)  # the writer keeps to that
     with pytest.raises(StreamError, match="no cells"):
-        decode_topology(_head(CellKind.TRIANGLE, 3, 0, 0), 3, bytes(32), "x")
+        decode_topology(_head(CellKind.TRIANGLE, 3, 0, 0, method), 3, bytes(32), "x")
+    with pytest.raises(StreamError, match="unknown coding method 5"):
+        decode_topology(_head(CellKind.TRIANGLE, 3, 1, 3, 5) + b"\0" * 8, 3, bytes(32), "x")
     with pytest.raises(StreamError):  # a header claiming many cells over a few bytes: refused, no hang
         decode_topology(_head(CellKind.TRIANGLE, 1000, 100_000, 300_000) + b"\0" * 9, 1000, bytes(32), "x")
 
@@ -123,13 +169,13 @@ def _mutations(payload: bytes, rng: random.Random, n: int):
         yield bytes(b)
 
 
-def _fuzz(n: int, seed: int) -> tuple[int, int]:
+def _fuzz(n: int, seed: int, method: str = "adaptive") -> tuple[int, int]:
     rng = random.Random(seed)
     decoded = refused = 0
     for name, t in _meshes().items():
         if name == "far indices":
             continue  # its 65k-vertex rings make every input slow in the reference decoder
-        payload = encode_topology_methods(t, every=True)["adaptive"]
+        payload = encode_topology_methods(t, every=True)[method]
         for bad in _mutations(payload, rng, n):
             try:
                 got = decode_topology(bad, t.n_vertices, t.hash_bytes(), "fuzz")
@@ -142,14 +188,16 @@ def _fuzz(n: int, seed: int) -> tuple[int, int]:
 
 
 @needs_c
-def test_fuzzed_adaptive_sections_decode_exactly_or_are_refused_compiled():
-    decoded, refused = _fuzz(600, seed=16)
+@pytest.mark.parametrize(("method", "n"), [("adaptive", 600), ("adaptive3", 200)])
+def test_fuzzed_adaptive_sections_decode_exactly_or_are_refused_compiled(method, n):
+    decoded, refused = _fuzz(n, seed=16, method=method)
     assert refused > 0.9 * (decoded + refused)
 
 
-def test_fuzzed_adaptive_sections_decode_exactly_or_are_refused_reference(monkeypatch):
+@pytest.mark.parametrize("method", ["adaptive", "adaptive3"])
+def test_fuzzed_adaptive_sections_decode_exactly_or_are_refused_reference(method, monkeypatch):
     monkeypatch.setenv("VCM_KERNELS", "python")
-    decoded, refused = _fuzz(40, seed=19)
+    decoded, refused = _fuzz(40, seed=19, method=method)
     assert refused > 0.9 * (decoded + refused)
 
 
@@ -161,6 +209,25 @@ def test_the_reference_decoder_reports_corruption_as_value_error():
         ca.decode(data + b"\0", starts, 4, False)
     with pytest.raises(ValueError):
         ca.decode(data, starts, 2, False)  # vertices 2 and 3 out of range
+    data4 = ca.encode(np.array([0, 1, 2, 2, 1, 3]), starts, 4, False, 4)
+    assert np.array_equal(ca.decode(data4, starts, 4, False, 4), [0, 1, 2, 2, 1, 3])
+    with pytest.raises(ValueError, match="steps past"):  # three new vertices, only two unseen
+        ca.decode(data4, starts, 3, False, 4)
+    with pytest.raises(ValueError, match="unknown"):
+        ca.decode(data4, starts, 4, False, 5)
+
+
+@needs_c
+def test_the_compiled_decoder_refuses_a_step_past_its_set():
+    starts = np.arange(3) * 3
+    data4 = ca.encode(np.array([0, 1, 2, 2, 1, 3]), starts, 4, False, 4)
+    out = np.empty(6, np.int32)
+    ts._cconnect.decode(data4, out, 4, 3, None, False, 4)
+    assert out.tolist() == [0, 1, 2, 2, 1, 3]
+    with pytest.raises(ValueError, match="out-of-range"):
+        ts._cconnect.decode(data4, out, 3, 3, None, False, 4)
+    with pytest.raises(ValueError, match="unknown adaptive method"):
+        ts._cconnect.decode(data4, out, 4, 3, None, False, 2)
 
 
 @pytest.mark.slow
@@ -178,6 +245,7 @@ def test_shared_triangle_meshes_take_few_bits(shared_data):
         if topo.kind is not CellKind.TRIANGLE:
             continue
         bits = 8 * len(encode_topology(topo)) / topo.n_cells
-        if name in ("dance", "face-poses", "warp-cloth-bunny", "elephant-poses", "lion-poses", "cat-poses"):
-            assert bits <= 8.0, (name, bits)  # measured 5.92 0.29 0.46 7.50 7.71 7.90 (docs/format-topology.md)
-        assert bits < 16.0, (name, bits)  # samba 15.00, the largest
+        if name in ("dance", "face-poses", "warp-cloth-bunny", "elephant-poses", "lion-poses", "cat-poses",
+                    "horse-gallop", "horse-gallop subdivided"):
+            assert bits <= 8.0, (name, bits)  # measured 5.39 0.29 0.42 7.30 7.37 7.61 7.74 7.81 (method 4)
+        assert bits < 14.5, (name, bits)  # samba 13.94, the largest (docs/format-topology.md §5)

@@ -1,6 +1,7 @@
 """docs/format-topology.md §4 (method 3, the adaptive coding) is exact: tests/spec_reader.py,
 written from the spec alone, decodes vcm's method-3 sections, and whole streams carrying one,
-to the very cells (and to the same positions as vcm)."""
+to the very cells (and to the same positions as vcm). vcm 0.4.0 wrote method 3; vcm now writes
+method 4 (tests/test_spec_topology_m4.py) and method 3 on request, as here."""
 
 from __future__ import annotations
 
@@ -12,8 +13,15 @@ from helpers import SHARED_DATA
 from spec_reader import read_stream, topology_cells
 
 from vcm.codec import CodecParams, compress, open_stream
+from vcm.codec import topology_section as ts
 from vcm.codec.topology_section import encode_topology, encode_topology_methods
 from vcm.formats import CellKind, Topology
+
+
+@pytest.fixture
+def writes_method_3(monkeypatch):
+    """The writer as vcm 0.4.0's: method 3 where it now writes method 4 (same choices otherwise)."""
+    monkeypatch.setattr(ts, "_ADAPTIVE_WRITTEN", ts.METHOD_ADAPTIVE)
 
 
 def _grid(nx: int, ny: int, base: int = 0) -> np.ndarray:
@@ -101,7 +109,7 @@ def _check(t: Topology, payload: bytes) -> None:
 def test_spec_reader_decodes_method_3_sections(name):
     t = _meshes()[name]
     assert t.cells.size > 256
-    payload = encode_topology_methods(t, every=True)["adaptive"]
+    payload = encode_topology_methods(t, every=True)["adaptive3"]
     assert payload[0] == 0x80 | t.kind.code and payload[1] == 3
     _check(t, payload)
     with pytest.raises(AssertionError, match="not used exactly"):  # a byte past the coded string
@@ -110,9 +118,14 @@ def test_spec_reader_decodes_method_3_sections(name):
 
 @pytest.mark.parametrize("name", ["triangle-shuffled", "components+isolated-relabelled", "tetra-relabelled",
                                   "quad-relabelled", "polygon-relabelled"])
-def test_spec_reader_decodes_streams_with_method_3(name, tmp_path):
+def test_spec_reader_decodes_streams_with_method_3(name, tmp_path, writes_method_3):
     t = _meshes()[name]
-    assert encode_topology(t)[1] == 3  # what vcm writes for this mesh
+    assert encode_topology(t)[1] == 3  # what vcm 0.4.0 wrote for this mesh
+    check_stream(t, tmp_path)
+
+
+def check_stream(t: Topology, tmp_path) -> None:
+    """A stream of ``t`` (4 frames) decodes through spec_reader to vcm's positions and the cells."""
     rng = np.random.default_rng(1)
     u = np.linspace(0, 1, t.n_vertices)
     x = np.stack([np.stack([u, np.sin(5 * u + 0.1 * k), np.cos(3 * u)], -1) for k in range(4)])
@@ -126,8 +139,8 @@ def test_spec_reader_decodes_streams_with_method_3(name, tmp_path):
         assert np.array_equal(sizes, t.sizes)
 
 
-def test_spec_reader_decodes_what_vcm_writes():
-    # vcm's choice for each mesh (method 3, or method 1 where it is smaller) meets the reader
+def test_spec_reader_decodes_what_vcm_writes(writes_method_3):
+    # vcm 0.4.0's choice for each mesh (method 3, or method 1 where it is smaller) meets the reader
     methods = set()
     for t in _meshes().values():
         payload = encode_topology(t)
@@ -143,6 +156,6 @@ def test_spec_reader_decodes_a_shared_mesh():
     from vcm.formats import read_sequence
 
     t = read_sequence(src).topology
-    payload = encode_topology(t)
-    assert payload[1] == 3  # vcm writes method 3 for this mesh (docs/format-topology.md §5.1)
+    payload = encode_topology_methods(t, every=True)["adaptive3"]
+    assert payload[1] == 3  # what vcm 0.4.0 wrote for this mesh (docs/format-topology.md §5.1)
     _check(t, payload)

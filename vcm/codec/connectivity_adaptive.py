@@ -19,6 +19,8 @@ caller names the stream).
 
 from __future__ import annotations
 
+import bisect
+
 import numpy as np
 
 #: Neighbours remembered per vertex (most recent first; older ones are overwritten).
@@ -363,12 +365,59 @@ def _cand_index(cls: int, t: int, role: int, state: int) -> int:
     return _P_CAND + ((cls * 4 + min(t, 3)) * N_ROLES + role) * 3 + state
 
 
+class _Ranks:
+    """Method 4: the unseen vertices and the live ones (a ring entry with one flag, an open
+    edge), as sorted lists; an escape is a step through one of them (docs/format-topology.md
+    §4.6)."""
+
+    def __init__(self, n_vertices: int) -> None:
+        self.unseen = list(range(n_vertices))
+        self.live: list[int] = []
+        self.seen = [False] * n_vertices
+        self.is_live = [False] * n_vertices
+
+    def saw(self, v: int) -> None:
+        if not self.seen[v]:
+            self.seen[v] = True
+            self.unseen.pop(bisect.bisect_left(self.unseen, v))
+
+    def cell_done(self, rings: _Rings, cell: list[int]) -> None:
+        for u in cell:  # only these vertices' rings changed
+            now = any((f & (IN | OUT)) in (IN, OUT) for _, f in rings.nbr[u])
+            if now != self.is_live[u]:
+                self.is_live[u] = now
+                if now:
+                    bisect.insort(self.live, u)
+                else:
+                    self.live.pop(bisect.bisect_left(self.live, u))
+
+
+def _rank_of(members: list[int], b: int, v: int) -> int:
+    """The step from ``b`` to member ``v != b``: s >= 0 for the (s + 1)-th member above b, s < 0
+    for the (-s)-th below."""
+    if v > b:
+        return bisect.bisect_left(members, v) - bisect.bisect_right(members, b)
+    return -(bisect.bisect_left(members, b) - bisect.bisect_left(members, v))
+
+
+def _rank_step(members: list[int], b: int, s: int) -> int:
+    """The member ``s`` steps from ``b`` (inverse of :func:`_rank_of`); ValueError if none."""
+    k = bisect.bisect_right(members, b) + s if s >= 0 else bisect.bisect_left(members, b) + s
+    if not 0 <= k < len(members):
+        raise ValueError("adaptive connectivity steps past its vertex set")
+    return members[k]
+
+
 def _cells_of(flat: list[int], start: list[int]) -> list[list[int]]:
     return [flat[start[i] : start[i + 1]] for i in range(len(start) - 1)]
 
 
-def encode(flat: np.ndarray, start: np.ndarray, n_vertices: int, tetra: bool) -> bytes:
-    """Range-coded corners of the cells ``flat[start[i]:start[i+1]]`` (vertices < n_vertices)."""
+def encode(flat: np.ndarray, start: np.ndarray, n_vertices: int, tetra: bool, method: int = 3) -> bytes:
+    """Range-coded corners of the cells ``flat[start[i]:start[i+1]]`` (vertices < n_vertices);
+    ``method`` 3, or 4 (escapes as steps through the unseen / live vertices)."""
+    if method not in (3, 4):
+        raise ValueError("unknown adaptive method")
+    ranks = _Ranks(n_vertices) if method == 4 else None
     flat_l = [int(v) for v in flat]
     start_l = [int(s) for s in start]
     probs = [_PROB_INIT] * N_PROBS
@@ -400,17 +449,23 @@ def encode(flat: np.ndarray, start: np.ndarray, n_vertices: int, tetra: bool) ->
                 anchors = _anchors(cell[:q], cell1)
                 if last_seen[v] < 0:
                     anc = _P_ANC + role * 8
-                    options = [(NEW_NEXT, _zigzag(v - prev_new - 1), [(esc + 1, 0)]),
-                               (NEW_MAX, _zigzag(v - max_seen - 1), [(esc + 1, 1), (esc + 2, 0)])]
-                    options += [(NEW_ANCHOR, _zigzag(v - a), [(esc + 1, 1), (esc + 2, 1)]
-                                 + _anchor_bits(len(anchors), t, anc)) for t, a in enumerate(anchors)]
+                    if ranks:
+                        x_next, x_max = _rank_of(ranks.unseen, prev_new, v), _rank_of(ranks.unseen, max_seen, v)
+                    else:
+                        x_next, x_max = v - prev_new - 1, v - max_seen - 1
+                    options = [(NEW_NEXT, _zigzag(x_next), [(esc + 1, 0)]),
+                               (NEW_MAX, _zigzag(x_max), [(esc + 1, 1), (esc + 2, 0)])]
+                    options += [(NEW_ANCHOR, _zigzag(_rank_of(ranks.unseen, a, v) if ranks else v - a),
+                                 [(esc + 1, 1), (esc + 2, 1)] + _anchor_bits(len(anchors), t, anc))
+                                for t, a in enumerate(anchors) if not ranks or a != v]
                     enc.bit(probs, esc, 0)
                     prev_new = v
                 else:
                     anc = _P_ANC + role * 8 + 4
                     options = [(SEEN_REF, pos - last_seen[v] - 1, [(esc + 3, 0)])]
-                    options += [(SEEN_ANCHOR, _zigzag(v - a), [(esc + 3, 1)]
-                                 + _anchor_bits(len(anchors), t, anc)) for t, a in enumerate(anchors)]
+                    options += [(SEEN_ANCHOR, _zigzag(_rank_of(ranks.live, a, v) if ranks else v - a),
+                                 [(esc + 3, 1)] + _anchor_bits(len(anchors), t, anc))
+                                for t, a in enumerate(anchors) if not ranks or (ranks.is_live[v] and a != v)]
                     enc.bit(probs, esc, 1)
                 costs = [sum(_bit_cost(probs[i], b) for i, b in sel) + _uint_cost(probs, e * N_ROLES + role, x)
                          for e, x, sel in options]
@@ -420,7 +475,11 @@ def encode(flat: np.ndarray, start: np.ndarray, n_vertices: int, tetra: bool) ->
                 _put_uint(enc, probs, e * N_ROLES + role, x)
             last_seen[v] = pos
             max_seen = max(max_seen, v)
+            if ranks:
+                ranks.saw(v)
         _register(rings, cell, tetra)
+        if ranks:
+            ranks.cell_done(rings, cell)
     return enc.finish()
 
 
@@ -431,9 +490,12 @@ def _read_anchor(dec: _Decoder, probs: list[int], anchors: list[int], base: int)
     return anchors[-1]
 
 
-def decode(data: bytes, start: np.ndarray, n_vertices: int, tetra: bool) -> np.ndarray:
-    """The flat int64 corners coded by :func:`encode` (``start``: cell starts + total, checked by
-    the caller); ``ValueError`` on corrupt data."""
+def decode(data: bytes, start: np.ndarray, n_vertices: int, tetra: bool, method: int = 3) -> np.ndarray:
+    """The flat int64 corners coded by :func:`encode` with ``method`` (``start``: cell starts +
+    total, checked by the caller); ``ValueError`` on corrupt data."""
+    if method not in (3, 4):
+        raise ValueError("unknown adaptive method")
+    ranks = _Ranks(n_vertices) if method == 4 else None
     start_l = [int(s) for s in start]
     n = start_l[-1]
     flat = [0] * n
@@ -462,12 +524,13 @@ def decode(data: bytes, start: np.ndarray, n_vertices: int, tetra: bool) -> np.n
                 anchors = _anchors(cur, cell1)
                 if not dec.bit(probs, esc):
                     if not dec.bit(probs, esc + 1):
-                        v = prev_new + 1 + _unzigzag(_get_uint(dec, probs, NEW_NEXT * N_ROLES + role))
+                        b, off, e = prev_new, 1, NEW_NEXT
                     elif not dec.bit(probs, esc + 2):
-                        v = max_seen + 1 + _unzigzag(_get_uint(dec, probs, NEW_MAX * N_ROLES + role))
+                        b, off, e = max_seen, 1, NEW_MAX
                     else:
-                        a = _read_anchor(dec, probs, anchors, _P_ANC + role * 8)
-                        v = a + _unzigzag(_get_uint(dec, probs, NEW_ANCHOR * N_ROLES + role))
+                        b, off, e = _read_anchor(dec, probs, anchors, _P_ANC + role * 8), 0, NEW_ANCHOR
+                    z = _unzigzag(_get_uint(dec, probs, e * N_ROLES + role))
+                    v = _rank_step(ranks.unseen, b, z) if ranks else b + off + z
                     prev_new = v
                 elif not dec.bit(probs, esc + 3):
                     dist = _get_uint(dec, probs, SEEN_REF * N_ROLES + role)
@@ -476,11 +539,16 @@ def decode(data: bytes, start: np.ndarray, n_vertices: int, tetra: bool) -> np.n
                     v = flat[pos - dist - 1]
                 else:
                     a = _read_anchor(dec, probs, anchors, _P_ANC + role * 8 + 4)
-                    v = a + _unzigzag(_get_uint(dec, probs, SEEN_ANCHOR * N_ROLES + role))
+                    z = _unzigzag(_get_uint(dec, probs, SEEN_ANCHOR * N_ROLES + role))
+                    v = _rank_step(ranks.live, a, z) if ranks else a + z
                 if not 0 <= v < n_vertices:
                     raise ValueError("adaptive connectivity has an out-of-range vertex")
             flat[pos] = v
             max_seen = max(max_seen, v)
+            if ranks:
+                ranks.saw(v)
         _register(rings, flat[base : base + k], tetra)
+        if ranks:
+            ranks.cell_done(rings, flat[base : base + k])
     dec.finish()
     return np.array(flat, np.int64)

@@ -5,7 +5,9 @@ Four codings, the writer keeps the smallest of those it tries:
 * **adaptive coding** (vcm.codec.connectivity_adaptive, compiled in vcm.codec.kernels._cconnect):
   cells in file order, each corner one of a few candidates the mesh coded so far suggests (an
   open edge to close, a vertex of the previous cells) or an escape, through an adaptive binary
-  range coder; the default, and the only one tried at size unless it does badly;
+  range coder; the default, and the only one tried at size unless it does badly. Method 4 (what
+  vcm writes) codes an escape as a step through the unseen or the live vertices, method 3 (vcm
+  0.4.0) as an index difference; both decode;
 * **reference coding** (vcm.codec.connectivity): cells in file order, each corner a shared
   facet of an earlier cell, a back reference or a new vertex; keeps cell order, corner
   rotation and vertex indices exactly;
@@ -49,7 +51,9 @@ MAX_REFERENCE_INDICES = 1 << 24
 _N_CTX = 8
 #: High bit of the first payload byte: a coding newer than version 2's; a method byte follows.
 NEW_LAYOUT = 0x80
-METHOD_REFERENCE, METHOD_XZ, METHOD_ADAPTIVE = 1, 2, 3
+METHOD_REFERENCE, METHOD_XZ, METHOD_ADAPTIVE, METHOD_ADAPTIVE_RANK = 1, 2, 3, 4
+#: The adaptive method the writer uses (method 3 is read, and written on request).
+_ADAPTIVE_WRITTEN = METHOD_ADAPTIVE_RANK
 #: Most corners of an adaptive-coded section; its V may exceed N by at most
 #: MAX_ADAPTIVE_SPARE_VERTICES (its decoder holds 4 bytes per corner and 48 per vertex, so its
 #: memory is O(N): under 1 GB at the cap).
@@ -128,17 +132,19 @@ def _starts(topology: Topology) -> np.ndarray | None:
     return np.concatenate([[0], np.cumsum(topology.sizes, dtype=np.int64)])
 
 
-def encode_adaptive(topology: Topology) -> bytes:
-    """The adaptive coding's range-coded body (compiled or the reference: same bytes)."""
+def encode_adaptive(topology: Topology, method: int | None = None) -> bytes:
+    """The adaptive coding's range-coded body, ``method`` 3 or 4 (default: what the writer
+    uses; compiled or the reference: same bytes)."""
+    method = _ADAPTIVE_WRITTEN if method is None else method
     flat = np.ascontiguousarray(topology.cells.reshape(-1), np.int32)
     tetra = topology.kind is CellKind.TETRA
     starts = _starts(topology)
     if compiled():
         k = topology.cells.shape[1] if starts is None else 0
-        return _cconnect.encode(flat, topology.n_vertices, k, starts, tetra)
+        return _cconnect.encode(flat, topology.n_vertices, k, starts, tetra, method)
     if starts is None:
         starts = np.arange(topology.n_cells + 1, dtype=np.int64) * topology.cells.shape[1]
-    return connectivity_adaptive.encode(flat, starts, topology.n_vertices, tetra)
+    return connectivity_adaptive.encode(flat, starts, topology.n_vertices, tetra, method)
 
 
 def _adaptive_fits(topology: Topology, every: bool) -> bool:
@@ -150,7 +156,8 @@ def _adaptive_fits(topology: Topology, every: bool) -> bool:
 
 def encode_topology_methods(topology: Topology, every: bool = False) -> dict[str, bytes]:
     """Candidate payloads by name (``adaptive``, ``reference``, ``xz``, ``v2``): those that can
-    win (module constants above), or with ``every`` all that apply."""
+    win (module constants above), or with ``every`` all that apply, then also ``adaptive3``
+    (method 3, which vcm 0.4.0 wrote) beside ``adaptive`` (method 4)."""
     head = bytes([NEW_LAYOUT | topology.kind.code])
     counts = _counts(topology) + _sizes_block(topology)
     n = topology.cells.size
@@ -159,8 +166,12 @@ def encode_topology_methods(topology: Topology, every: bool = False) -> dict[str
     out = {}
     bits = 32.0  # per corner, of the adaptive coding
     if _adaptive_fits(topology, every):
-        out["adaptive"] = head + bytes([METHOD_ADAPTIVE]) + counts + encode_adaptive(topology)
+        method = _ADAPTIVE_WRITTEN
+        out["adaptive"] = head + bytes([method]) + counts + encode_adaptive(topology, method)
         bits = 8 * len(out["adaptive"]) / n
+        if every:
+            body3 = encode_adaptive(topology, METHOD_ADAPTIVE)
+            out["adaptive3"] = head + bytes([METHOD_ADAPTIVE]) + counts + body3
     limit = _REFERENCE_BITS.get(topology.kind, _REFERENCE_BITS_DEFAULT)
     if n <= MAX_REFERENCE_INDICES and (every or (bits < limit and n <= _REFERENCE_LIMIT) or not out):
         out["reference"] = head + bytes([METHOD_REFERENCE]) + counts + encode_connectivity(topology)
@@ -233,7 +244,8 @@ def _decode_xz(r: ByteReader, n_idx: int, what: str) -> np.ndarray:
     return np.frombuffer(raw, "<i4").astype(np.int64)
 
 
-def _decode_adaptive(r: ByteReader, kind: CellKind, nv: int, n_idx: int, sizes, what: str) -> np.ndarray:
+def _decode_adaptive(r: ByteReader, kind: CellKind, nv: int, n_idx: int, sizes, what: str,
+                     method: int) -> np.ndarray:
     if n_idx > MAX_ADAPTIVE_INDICES or nv > n_idx + MAX_ADAPTIVE_SPARE_VERTICES:
         raise StreamError(f"{what}: topology section has too many corners for its coding (corrupt)")
     data = bytes(r.take(r.remaining()))
@@ -242,11 +254,11 @@ def _decode_adaptive(r: ByteReader, kind: CellKind, nv: int, n_idx: int, sizes, 
     try:
         if compiled():
             flat = np.empty(n_idx, np.int32)
-            _cconnect.decode(data, flat, nv, 0 if starts is not None else kind.corners, starts, tetra)
+            _cconnect.decode(data, flat, nv, 0 if starts is not None else kind.corners, starts, tetra, method)
             return flat
         if starts is None:
             starts = np.arange(n_idx // kind.corners + 1, dtype=np.int64) * kind.corners
-        return connectivity_adaptive.decode(data, starts, nv, tetra)
+        return connectivity_adaptive.decode(data, starts, nv, tetra, method)
     except ValueError as e:
         raise StreamError(f"{what}: topology section is corrupt ({e})") from None
 
@@ -259,7 +271,7 @@ def decode_topology(payload: bytes, n_vertices: int, expected_hash: bytes, what:
     if tag & NEW_LAYOUT:
         kind = _kind(tag & ~NEW_LAYOUT, what)
         method = r.u8()
-        if method not in (METHOD_REFERENCE, METHOD_XZ, METHOD_ADAPTIVE):
+        if method not in (METHOD_REFERENCE, METHOD_XZ, METHOD_ADAPTIVE, METHOD_ADAPTIVE_RANK):
             raise StreamError(f"{what}: topology section has an unknown coding method {method}")
     else:
         kind = _kind(tag, what)
@@ -272,8 +284,8 @@ def decode_topology(payload: bytes, n_vertices: int, expected_hash: bytes, what:
         if n_idx > MAX_REFERENCE_INDICES:
             raise StreamError(f"{what}: topology section has too many corners for its coding (corrupt)")
         flat = decode_connectivity(r, kind, n_cells, n_idx, sizes, f"{what}: topology section")
-    elif method == METHOD_ADAPTIVE:
-        flat = _decode_adaptive(r, kind, nv, n_idx, sizes, what)
+    elif method in (METHOD_ADAPTIVE, METHOD_ADAPTIVE_RANK):
+        flat = _decode_adaptive(r, kind, nv, n_idx, sizes, what, method)
     else:
         flat = _decode_xz(r, n_idx, what)
     if r.remaining():

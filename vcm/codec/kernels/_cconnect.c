@@ -239,6 +239,97 @@ static inline int cand_has(Cand *c, int t) {
     return t < c->n;
 }
 
+/* ------------------------------------------------------------------ method 4: ranks */
+/* Method 4 codes an escaped vertex as a step through a set of vertices rather than an index
+ * difference: a new vertex among the unseen ones, a seen one among the live ones (a ring entry
+ * with one flag: an open edge), so the vertices the decoder knows cannot be meant are not
+ * counted. Each set is a Fenwick tree over the vertex numbers (O(log V) per count or
+ * select): 8 bytes per vertex and one mark byte. */
+enum { MK_SEEN = 1, MK_LIVE = 2 };
+
+typedef struct {
+    int32_t *unseen, *live; /* Fenwick trees [V + 1]; entry i + 1 covers vertex i */
+    uint8_t *mark;          /* [V] */
+    int64_t nv, top;        /* top: the largest power of two <= V */
+    int64_t n_unseen, n_live;
+} Ranks;
+
+static int ranks_init(Ranks *k, int64_t nv) {
+    k->unseen = (int32_t *)calloc((size_t)nv + 1, sizeof(int32_t));
+    k->live = (int32_t *)calloc((size_t)nv + 1, sizeof(int32_t));
+    k->mark = (uint8_t *)calloc((size_t)nv, 1);
+    k->nv = nv;
+    k->top = 1;
+    while (2 * k->top <= nv) k->top *= 2;
+    k->n_unseen = nv;
+    k->n_live = 0;
+    if (!k->unseen || !k->live || !k->mark) return 0;
+    for (int64_t i = 1; i <= nv; i++) k->unseen[i] = (int32_t)(i & -i); /* every vertex unseen */
+    return 1;
+}
+
+static void ranks_free(Ranks *k) {
+    free(k->unseen);
+    free(k->live);
+    free(k->mark);
+}
+
+static void fen_add(int32_t *t, int64_t nv, int64_t i, int32_t d) {
+    for (i++; i <= nv; i += i & -i) t[i] += d;
+}
+
+/* members among vertices 0..i (0 for i < 0) */
+static int64_t fen_count(const int32_t *t, int64_t i) {
+    int64_t s = 0;
+    for (i++; i > 0; i -= i & -i) s += t[i];
+    return s;
+}
+
+/* the vertex of rank k (1-based, 1 <= k <= members) */
+static int64_t fen_select(const int32_t *t, int64_t nv, int64_t top, int64_t k) {
+    int64_t pos = 0;
+    for (int64_t step = top; step; step >>= 1)
+        if (pos + step <= nv && t[pos + step] < k) {
+            pos += step;
+            k -= t[pos];
+        }
+    return pos;
+}
+
+/* the step from b to v (v a member, v != b): s >= 0 for the (s + 1)-th member above b,
+ * s < 0 for the (-s)-th below (docs/format-topology.md section 4.6) */
+static int64_t rank_of(const int32_t *t, int64_t b, int64_t v) {
+    if (v > b) return fen_count(t, v - 1) - fen_count(t, b);
+    return -(fen_count(t, b - 1) - fen_count(t, v - 1));
+}
+
+/* the member s steps from b, or -1 where there is none (corrupt data) */
+static int64_t rank_step(const int32_t *t, int64_t nv, int64_t top, int64_t members, int64_t b, int64_t s) {
+    int64_t k = s >= 0 ? fen_count(t, b) + s + 1 : fen_count(t, b - 1) + s + 1;
+    if (s >= (int64_t)1 << 40 || s < -((int64_t)1 << 40) || k < 1 || k > members) return -1;
+    return fen_select(t, nv, top, k);
+}
+
+/* the corner's vertex has been coded: it is no longer unseen */
+static inline void ranks_saw(Ranks *k, int32_t v) {
+    if (k->mark[v] & MK_SEEN) return;
+    k->mark[v] |= MK_SEEN;
+    fen_add(k->unseen, k->nv, v, -1);
+    k->n_unseen--;
+}
+
+/* after a cell's half-edges entered the rings: its vertices' liveness (only their rings changed) */
+static void ranks_cell(Ranks *k, const Rings *r, const int32_t *cell, int64_t kc) {
+    for (int64_t q = 0; q < kc; q++) {
+        int32_t u = cell[q];
+        int now = one_flag(r->v[u].fl) != 0, was = (k->mark[u] & MK_LIVE) != 0;
+        if (now == was) continue;
+        k->mark[u] ^= MK_LIVE;
+        fen_add(k->live, k->nv, u, now ? 1 : -1);
+        k->n_live += now ? 1 : -1;
+    }
+}
+
 static int anchors(int64_t *out, const int32_t *cur, int64_t q, const int32_t *cell1, int64_t k1) {
     int n = 0;
     for (int64_t t = q - 1; t >= 0 && n < MAX_ANCHORS; t--) out[n++] = cur[t];
@@ -294,12 +385,13 @@ static void anchor_sel(Option *o, int n, int t, int base) {
 
 /* 0 ok, -1 out of memory, -2 invalid input */
 static int encode_cells(const int32_t *flat, int64_t n, const int64_t *start, int64_t n_cells, int64_t k,
-                        int64_t nv, int tetra, Enc *e) {
+                        int64_t nv, int tetra, int rank, Enc *e) {
     uint16_t *probs = (uint16_t *)malloc(N_PROBS * sizeof(uint16_t));
     int32_t *last_seen = (int32_t *)malloc((size_t)nv * sizeof(int32_t));
     Cand c = {.stamp = (uint32_t *)calloc((size_t)nv, sizeof(uint32_t)), .tag = 0};
     Rings r;
-    int ok = rings_init(&r, nv);
+    Ranks rk = {0};
+    int ok = rings_init(&r, nv) && (!rank || ranks_init(&rk, nv));
     int rc = 0;
     if (!probs || !last_seen || !ok || !c.stamp) {
         rc = -1;
@@ -343,14 +435,18 @@ static int encode_cells(const int32_t *flat, int64_t n, const int64_t *start, in
                 if (last_seen[v] < 0) {
                     int ab = P_ANC + role * 8;
                     Option *o = &opts[n_opt++];
-                    o->esc = NEW_NEXT, o->x = zigzag(v - prev_new - 1), o->n_sel = 1;
+                    o->esc = NEW_NEXT, o->n_sel = 1;
+                    o->x = zigzag(rank ? rank_of(rk.unseen, prev_new, v) : v - prev_new - 1);
                     o->sel_idx[0] = esc + 1, o->sel_bit[0] = 0;
                     o = &opts[n_opt++];
-                    o->esc = NEW_MAX, o->x = zigzag(v - max_seen - 1), o->n_sel = 2;
+                    o->esc = NEW_MAX, o->n_sel = 2;
+                    o->x = zigzag(rank ? rank_of(rk.unseen, max_seen, v) : v - max_seen - 1);
                     o->sel_idx[0] = esc + 1, o->sel_bit[0] = 1, o->sel_idx[1] = esc + 2, o->sel_bit[1] = 0;
                     for (int t = 0; t < na; t++) {
+                        if (rank && anc[t] == v) continue; /* the pseudo-anchor 0 of the first corner */
                         o = &opts[n_opt++];
-                        o->esc = NEW_ANCHOR, o->x = zigzag(v - anc[t]), o->n_sel = 2;
+                        o->esc = NEW_ANCHOR, o->n_sel = 2;
+                        o->x = zigzag(rank ? rank_of(rk.unseen, anc[t], v) : v - anc[t]);
                         o->sel_idx[0] = esc + 1, o->sel_bit[0] = 1, o->sel_idx[1] = esc + 2, o->sel_bit[1] = 1;
                         anchor_sel(o, na, t, ab);
                     }
@@ -362,8 +458,10 @@ static int encode_cells(const int32_t *flat, int64_t n, const int64_t *start, in
                     o->esc = SEEN_REF, o->x = (uint64_t)(pos - last_seen[v] - 1), o->n_sel = 1;
                     o->sel_idx[0] = esc + 3, o->sel_bit[0] = 0;
                     for (int t = 0; t < na; t++) {
+                        if (rank && (!(rk.mark[v] & MK_LIVE) || anc[t] == v)) continue; /* not in the live set */
                         o = &opts[n_opt++];
-                        o->esc = SEEN_ANCHOR, o->x = zigzag(v - anc[t]), o->n_sel = 1;
+                        o->esc = SEEN_ANCHOR, o->n_sel = 1;
+                        o->x = zigzag(rank ? rank_of(rk.live, anc[t], v) : v - anc[t]);
                         o->sel_idx[0] = esc + 3, o->sel_bit[0] = 1;
                         anchor_sel(o, na, t, ab);
                     }
@@ -382,8 +480,10 @@ static int encode_cells(const int32_t *flat, int64_t n, const int64_t *start, in
             }
             last_seen[v] = (int32_t)pos;
             if (v > max_seen) max_seen = v;
+            if (rank) ranks_saw(&rk, v);
         }
         register_cell(&r, cell, kc, tetra);
+        if (rank) ranks_cell(&rk, &r, cell, kc);
     }
     for (int t = 0; t < 5; t++) shift_low(e);
     if (e->oom) rc = -1;
@@ -392,6 +492,7 @@ done:
     free(last_seen);
     free(c.stamp);
     rings_free(&r);
+    ranks_free(&rk);
     return rc;
 }
 
@@ -407,12 +508,13 @@ static int read_anchor(Dec *d, uint16_t *probs, const int64_t *anc, int na, int 
 }
 
 /* 0 ok, -1 out of memory, -2 corrupt (message in *err) */
-static int decode_cells(const uint8_t *data, size_t len, int32_t *flat, int64_t n, const int64_t *start,
-                        int64_t n_cells, int64_t k, int64_t nv, int tetra, const char **err) {
+static int decode_cells(const uint8_t *data, size_t len, int32_t *flat, const int64_t *start, int64_t n_cells,
+                        int64_t k, int64_t nv, int tetra, int rank, const char **err) {
     uint16_t *probs = (uint16_t *)malloc(N_PROBS * sizeof(uint16_t));
     Cand c = {.stamp = (uint32_t *)calloc((size_t)nv, sizeof(uint32_t)), .tag = 0};
     Rings r;
-    int ok = rings_init(&r, nv);
+    Ranks rk = {0};
+    int ok = rings_init(&r, nv) && (!rank || ranks_init(&rk, nv));
     int rc = 0;
     if (!probs || !ok || !c.stamp) {
         rc = -1;
@@ -447,14 +549,18 @@ static int decode_cells(const uint8_t *data, size_t len, int32_t *flat, int64_t 
                 int na = anchors(anc, cell, q, cell1, k1);
                 int64_t a;
                 if (!dec_bit(&d, probs + esc)) {
+                    int64_t b, off = 1;
+                    int e;
                     if (!dec_bit(&d, probs + esc + 1)) {
-                        v = prev_new + 1 + unzigzag(get_uint(&d, INT_CTX(probs, NEW_NEXT * N_ROLES + role)));
+                        b = prev_new, e = NEW_NEXT;
                     } else if (!dec_bit(&d, probs + esc + 2)) {
-                        v = max_seen + 1 + unzigzag(get_uint(&d, INT_CTX(probs, NEW_MAX * N_ROLES + role)));
+                        b = max_seen, e = NEW_MAX;
                     } else {
-                        read_anchor(&d, probs, anc, na, P_ANC + role * 8, &a);
-                        v = a + unzigzag(get_uint(&d, INT_CTX(probs, NEW_ANCHOR * N_ROLES + role)));
+                        read_anchor(&d, probs, anc, na, P_ANC + role * 8, &b);
+                        e = NEW_ANCHOR, off = 0;
                     }
+                    int64_t z = unzigzag(get_uint(&d, INT_CTX(probs, e * N_ROLES + role)));
+                    v = rank ? rank_step(rk.unseen, nv, rk.top, rk.n_unseen, b, z) : b + off + z;
                     prev_new = v;
                 } else if (!dec_bit(&d, probs + esc + 3)) {
                     uint64_t dist = get_uint(&d, INT_CTX(probs, SEEN_REF * N_ROLES + role));
@@ -466,7 +572,8 @@ static int decode_cells(const uint8_t *data, size_t len, int32_t *flat, int64_t 
                     v = flat[pos - (int64_t)dist - 1];
                 } else {
                     read_anchor(&d, probs, anc, na, P_ANC + role * 8 + 4, &a);
-                    v = a + unzigzag(get_uint(&d, INT_CTX(probs, SEEN_ANCHOR * N_ROLES + role)));
+                    int64_t z = unzigzag(get_uint(&d, INT_CTX(probs, SEEN_ANCHOR * N_ROLES + role)));
+                    v = rank ? rank_step(rk.live, nv, rk.top, rk.n_live, a, z) : a + z;
                 }
                 if (v < 0 || v >= nv) {
                     *err = "adaptive connectivity has an out-of-range vertex";
@@ -476,8 +583,10 @@ static int decode_cells(const uint8_t *data, size_t len, int32_t *flat, int64_t 
             }
             cell[q] = (int32_t)v;
             if (v > max_seen) max_seen = v;
+            if (rank) ranks_saw(&rk, (int32_t)v);
         }
         register_cell(&r, cell, kc, tetra);
+        if (rank) ranks_cell(&rk, &r, cell, kc);
         if (d.pos > d.len + 1) break; /* cannot happen: dec_byte stops counting one past the end */
     }
     if (d.pos != d.len) {
@@ -488,6 +597,7 @@ done:
     free(probs);
     free(c.stamp);
     rings_free(&r);
+    ranks_free(&rk);
     return rc;
 }
 
@@ -536,8 +646,8 @@ static PyObject *py_encode(PyObject *self, PyObject *args) {
     Py_buffer flat, st;
     PyObject *start_obj;
     long long nv, k;
-    int tetra;
-    if (!PyArg_ParseTuple(args, "y*LLOp", &flat, &nv, &k, &start_obj, &tetra)) return NULL;
+    int tetra, method = 3;
+    if (!PyArg_ParseTuple(args, "y*LLOp|i", &flat, &nv, &k, &start_obj, &tetra, &method)) return NULL;
     int has_start = start_obj != Py_None;
     if (has_start && PyObject_GetBuffer(start_obj, &st, PyBUF_CONTIG_RO) < 0) {
         PyBuffer_Release(&flat);
@@ -550,11 +660,15 @@ static PyObject *py_encode(PyObject *self, PyObject *args) {
         goto out;
     }
     if (!check_layout(&flat, flat.len / 4, k, has_start ? &st : NULL, &n_cells, nv, tetra)) goto out;
+    if (method != 3 && method != 4) {
+        PyErr_SetString(PyExc_ValueError, "unknown adaptive method");
+        goto out;
+    }
     Enc e = {0, 0xFFFFFFFFu, 0, 1, NULL, 0, 0, 0};
     int rc;
     Py_BEGIN_ALLOW_THREADS
     rc = encode_cells((const int32_t *)flat.buf, flat.len / 4, has_start ? (const int64_t *)st.buf : NULL, n_cells,
-                      k, nv, tetra, &e);
+                      k, nv, tetra, method == 4, &e);
     Py_END_ALLOW_THREADS
     if (rc == -1)
         PyErr_NoMemory();
@@ -574,8 +688,8 @@ static PyObject *py_decode(PyObject *self, PyObject *args) {
     Py_buffer data, out, st;
     PyObject *start_obj;
     long long nv, k;
-    int tetra;
-    if (!PyArg_ParseTuple(args, "y*w*LLOp", &data, &out, &nv, &k, &start_obj, &tetra)) return NULL;
+    int tetra, method = 3;
+    if (!PyArg_ParseTuple(args, "y*w*LLOp|i", &data, &out, &nv, &k, &start_obj, &tetra, &method)) return NULL;
     int has_start = start_obj != Py_None;
     if (has_start && PyObject_GetBuffer(start_obj, &st, PyBUF_CONTIG_RO) < 0) {
         PyBuffer_Release(&data);
@@ -589,11 +703,15 @@ static PyObject *py_decode(PyObject *self, PyObject *args) {
         goto done;
     }
     if (!check_layout(NULL, out.len / 4, k, has_start ? &st : NULL, &n_cells, nv, tetra)) goto done;
+    if (method != 3 && method != 4) {
+        PyErr_SetString(PyExc_ValueError, "unknown adaptive method");
+        goto done;
+    }
     const char *err = NULL;
     int rc;
     Py_BEGIN_ALLOW_THREADS
-    rc = decode_cells((const uint8_t *)data.buf, (size_t)data.len, (int32_t *)out.buf, out.len / 4,
-                      has_start ? (const int64_t *)st.buf : NULL, n_cells, k, nv, tetra, &err);
+    rc = decode_cells((const uint8_t *)data.buf, (size_t)data.len, (int32_t *)out.buf,
+                      has_start ? (const int64_t *)st.buf : NULL, n_cells, k, nv, tetra, method == 4, &err);
     Py_END_ALLOW_THREADS
     if (rc == -1)
         PyErr_NoMemory();
@@ -612,9 +730,10 @@ done:
 
 static PyMethodDef methods[] = {
     {"encode", py_encode, METH_VARARGS,
-     "encode(corners_int32, n_vertices, k, starts_int64_or_None, tetra) -> bytes"},
+     "encode(corners_int32, n_vertices, k, starts_int64_or_None, tetra, method=3) -> bytes (method 3 or 4)"},
     {"decode", py_decode, METH_VARARGS,
-     "decode(data, out_int32, n_vertices, k, starts_int64_or_None, tetra): fills out; ValueError if corrupt"},
+     "decode(data, out_int32, n_vertices, k, starts_int64_or_None, tetra, method=3): fills out; ValueError if "
+     "corrupt"},
     {NULL, NULL, 0, NULL},
 };
 
