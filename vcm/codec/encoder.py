@@ -129,8 +129,9 @@ def _error_stats(out: np.ndarray, block: np.ndarray) -> tuple[float, float]:
     return err_sum, err_max
 
 
-#: Vertices the period test looks at (evenly spaced): enough for a mean, cheap at any V.
-LAG_SAMPLE_VERTICES = 512
+#: Vertices the period test looks at (evenly spaced): enough for a mean, cheap at any V (1 ms
+#: per 64-frame group; 512 took 7 ms, 9 % of the encoding of dance at Draco-11's bound).
+LAG_SAMPLE_VERTICES = 128
 #: A lag plan is tried where the sample's mean |x_t - x_(t-L)| is under this fraction of its
 #: mean frame-to-frame motion |x_t - x_(t-1)|. Measured on the 13 shared sets' 64-frame groups
 #: (2026-12-25): horse-gallop 0.000 (lag 24), the pose sets 0.33-0.75 (lag plans won under
