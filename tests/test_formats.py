@@ -598,3 +598,52 @@ def test_topology_argument_checks_frame_sets(tmp_path):
            topology=other, path=tmp_path / "1.obj")
     same_cells = write_obj(tmp_path / "t" / "s.obj", TRI_POS * 2, TRI_FACES)
     assert read_sequence([tmp_path / "1.obj"], topology=same_cells).n_frames == 1
+
+
+# --------------------------------------------------------------------------- %.9g text
+def _g9(table: np.ndarray, prefix: str = "") -> bytes:
+    n, k = table.shape
+    return (((prefix + " ".join(["%.9g"] * k) + "\n") * n) % tuple(table.ravel().tolist())).encode()
+
+
+def test_rows_text_is_percent_9g_byte_for_byte():
+    """The vectorised writer's text is exactly Python's "%.9g": random float32 bit patterns
+    (every exponent, subnormals included), and the edges of each case (powers of ten, the
+    fixed/scientific switch at 1e-4 and 1e9, values that round up to the next power, zeros)."""
+    from vcm.formats.numtext import frames_text, rows_text
+
+    rng = np.random.default_rng(7)
+    x = rng.integers(0, 2**32, 300_000, dtype=np.uint64).astype(np.uint32).view(np.float32)
+    x = x[np.isfinite(x)][:99_999].reshape(-1, 3)
+    assert rows_text(x, b"v ") == _g9(x, "v ")
+    edges = [m * 10.0**e for e in range(-45, 39)
+             for m in (1.0, 9.99999999, 9.9999995, 9.999999, 1.0000001, 5.0, 9.5, 1.23456789, 4.99999995)]
+    edges += [0.0, -0.0, 1e-4, 9.99999e-5, 999999936.0, 1e8, 123456789.0, 0.1, 0.5, 1.5, 2.5, 3.4e38,
+              1.17549435e-38, 1.4e-45]
+    with np.errstate(over="ignore"):
+        v = np.array(edges, np.float64).astype(np.float32)
+    v = v[np.isfinite(v)]
+    v = np.concatenate([v, -v, np.nextafter(v, np.float32(np.inf)), np.nextafter(v, np.float32(-np.inf))])
+    v = v[np.isfinite(v)]
+    v = v[: len(v) // 3 * 3].reshape(-1, 3)
+    assert rows_text(v) == _g9(v)
+    six = rng.standard_normal((500, 6)).astype(np.float32)  # positions + colours
+    assert rows_text(six, b"v ") == _g9(six, "v ")
+    odd = np.array([[np.inf, -np.inf, np.nan], [1, 2, 3]], np.float32)  # Python's own spelling
+    assert rows_text(odd, b"v ") == _g9(odd, "v ")
+    assert rows_text(np.zeros((0, 3), np.float32)) == b""
+    block = rng.standard_normal((7, 50, 3)).astype(np.float32) * 1000
+    assert frames_text(block, b"v ") == [_g9(f, "v ") for f in block]
+
+
+def test_obj_and_off_frames_as_written_by_percent_9g(tmp_path, polygon_sequence):
+    """Frame files from the batched writer hold the bytes the per-frame writer gives."""
+    from vcm.formats import obj, off
+
+    seq = polygon_sequence
+    for fmt in (obj, off):
+        encode = fmt.make_encoder(seq.topology)
+        assert encode.frames(seq.positions) == [encode(f) for f in seq.positions]
+    text = obj.make_encoder(seq.topology)(seq.positions[0])
+    vlines = b"".join(ln + b"\n" for ln in text.split(b"\n") if ln.startswith(b"v "))
+    assert vlines == _g9(seq.positions[0], "v ")

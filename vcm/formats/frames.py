@@ -182,8 +182,16 @@ def iter_encoded_frames(seq: MeshSequence, fmt: FrameFormat, progress: bool = Fa
     if fmt.make_encoder is None:
         raise InputError(f"no writer for {fmt.name}")
     encode = fmt.make_encoder(seq.topology)
+    # An encoder may also take a whole block of frames without attributes (``encode.frames``,
+    # the same bytes as frame by frame): text formats format many frames per numpy call.
+    frames = None if seq.attributes else getattr(encode, "frames", None)
     with progress_bar(seq.n_frames, "frame", desc, progress) as bar:
         for start, block in seq.chunks():
+            if frames is not None:
+                for j, data in enumerate(frames(block)):
+                    yield start + j, data
+                    bar.update(1)
+                continue
             for j in range(len(block)):
                 yield start + j, encode(block[j], _frame_attributes(seq, start + j))
                 bar.update(1)

@@ -12,8 +12,9 @@ of the file is vertex ``i`` of the mesh.
   has them); ``f a b c ...`` with ``a``, ``a/t``, ``a//n``, ``a/t/n`` corners and negative
   (relative) indices. Triangle-only files give TRIANGLE, quad-only QUAD, mixed POLYGON.
 - ``l`` lines (polylines, split into segments) give EDGE cells, only when there are no faces.
-- Writer: ``v`` with ``%.9g`` (nine significant digits round-trip every float32 exactly) and
-  1-based ``f`` lines in the original corner order.
+- Writer: ``v`` with ``%.9g`` (nine significant digits round-trip every float32 exactly;
+  formatted by :func:`vcm.formats.numtext.rows_text`, the same bytes without a Python call
+  per number) and 1-based ``f`` lines in the original corner order.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import warnings
 import numpy as np
 
 from vcm.errors import InputError
+from vcm.formats.numtext import frames_text, rows_text
 from vcm.formats.registry import (
     Encoder,
     FrameFormat,
@@ -324,14 +326,16 @@ def make_encoder(topology: Topology) -> Encoder:
             if np.issubdtype(rgb.dtype, np.integer):  # 0..255 colours; OBJ's are 0..1
                 rgb = rgb / np.float32(255)
             table = np.concatenate([positions, rgb], axis=1)
-            fmt = "v %.9g %.9g %.9g %.9g %.9g %.9g\n"
         else:
             table = positions
-            fmt = "v %.9g %.9g %.9g\n"
-        # float32 -> Python float is exact, and 9 significant digits identify a float32.
-        verts = ((fmt * n) % tuple(np.asarray(table, np.float32).ravel().tolist())).encode()
-        return verts + faces
+        # Nine significant digits identify a float32; rows_text gives "%.9g"'s bytes.
+        return rows_text(np.asarray(table, np.float32), b"v ") + faces
 
+    def encode_frames(block: np.ndarray) -> list[bytes]:
+        """Frames ``[B, V, 3]`` without attributes, a few per formatting call."""
+        return [verts + faces for verts in frames_text(block, b"v ")]
+
+    encode.frames = encode_frames  # type: ignore[attr-defined]  # see iter_encoded_frames
     return encode
 
 

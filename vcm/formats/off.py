@@ -11,6 +11,7 @@ import re
 import numpy as np
 
 from vcm.errors import InputError
+from vcm.formats.numtext import frames_text, rows_text
 from vcm.formats.registry import (
     Encoder,
     FrameFormat,
@@ -163,10 +164,13 @@ def make_encoder(topology: Topology) -> Encoder:
     head = f"OFF\n{n} {topology.n_cells} 0\n".encode()
 
     def encode(positions: np.ndarray, attributes: dict[str, np.ndarray] | None = None) -> bytes:
-        verts = (("%.9g %.9g %.9g\n" * n) % tuple(np.asarray(positions, np.float32)
-                                                   .ravel().tolist())).encode()
-        return head + verts + faces
+        return head + rows_text(np.asarray(positions, np.float32).reshape(n, 3)) + faces
 
+    def encode_frames(block: np.ndarray) -> list[bytes]:
+        """Frames ``[B, V, 3]``, a few per formatting call."""
+        return [head + verts + faces for verts in frames_text(block)]
+
+    encode.frames = encode_frames  # type: ignore[attr-defined]  # see iter_encoded_frames
     return encode
 
 
