@@ -329,3 +329,60 @@ def test_grid_cost_of_large_values_matches_the_reference(bits):
         y = rng.integers(-(1 << bits), 1 << bits, (2, t.n_vertices, 3), dtype=np.int64)
         y[0, ::3] = (1 << bits) - 1
         assert kernels.grid_cost(y, t) == reference.grid_cost(y, t.astuple())
+
+
+@pytest.mark.parametrize("split", [False, True])
+def test_closed_loop_float32_ends_give_the_float64_paths_bytes_and_values(split):
+    """encode_loop_f32 / decode_loop_f32 (the kernel divides x by the unit, writes float32 and
+    measures the error as it codes) against the float64 target, int64 values and scale_f32,
+    on every mesh, 1 and 3 axis threads, a 1-frame and a 5-frame chunk, and one chunk large
+    enough for the axis threads."""
+    cases = [(MESHES[name], n) for name in sorted(MESHES) for n in (1, 5)] + [(_big_topology(), 5)]
+    try:
+        for th in (1, 3):
+            kernels.set_axis_threads(th)
+            for k, (topo, n) in enumerate(cases):
+                t = spatial.traversal_for(topo).tables
+                x = _frames(topo, n, seed=40 + k)
+                unit = 1e-3 / 16
+                blob, xh, first = kernels.encode_loop_first_len(x.astype(np.float64) / unit, t, 16, 1, 2,
+                                                                split=split)
+                out, err = kernels.scale_f32(xh, unit, x)
+                fb, fout, ffirst, ferr = kernels.encode_loop_f32(x, unit, t, 16, 1, 2, split=split)
+                assert (fb, ffirst, ferr) == (blob, first, err) and fout.tobytes() == out.tobytes()
+                dec = kernels.decode_loop_f32(blob, n, t, 16, 1, 2, unit, split=split)
+                assert dec.dtype == np.float32 and dec.tobytes() == out.tobytes()
+    finally:
+        kernels.set_axis_threads(None)
+
+
+def test_closed_loop_float32_ends_through_the_pure_path(monkeypatch):
+    topo = MESHES["triangle"]
+    t = spatial.traversal_for(topo).tables
+    x = _frames(topo, 3, seed=9)
+    def code():
+        return kernels.encode_loop_f32(x, 7e-5, t, 16, 2, 0, split=True)
+
+    (cb, co, cf, ce), (pb, po, pf, pe) = _both(monkeypatch, code)
+    assert (cb, cf, ce) == (pb, pf, pe) and co.tobytes() == po.tobytes()
+    dc, dp = _both(monkeypatch, lambda: kernels.decode_loop_f32(cb, 3, t, 16, 2, 0, 7e-5, split=True))
+    assert dc.tobytes() == dp.tobytes() == co.tobytes()
+
+
+def test_closed_loop_float32_ends_refuse_mismatched_buffers():
+    topo = MESHES["triangle"]
+    tab = spatial.traversal_for(topo).tables.astuple()
+    V = topo.n_vertices
+    x = np.zeros((2, V, 3), np.float32)
+    out = np.empty((2, V, 3), np.float32)
+    with pytest.raises(ValueError):  # float32 ends need a closed loop
+        kernels._ckernel.code_chunk(True, x, 2, tab, 0, 0, 0, out, True, 1, True, 1e-4)
+    with pytest.raises(ValueError):  # an int64-sized output
+        wide = np.empty((2, V, 3), np.int64)
+        kernels._ckernel.code_chunk(True, x, 2, tab, 16, 0, 0, wide, True, 1, True, 1e-4)
+    with pytest.raises(ValueError):  # a negative or infinite unit
+        kernels._ckernel.code_chunk(True, x, 2, tab, 16, 0, 0, out, True, 1, True, -1.0)
+    with pytest.raises(ValueError):
+        kernels._ckernel.code_chunk(True, x, 2, tab, 16, 0, 0, out, True, 1, True, float("inf"))
+    with pytest.raises(ValueError):  # decoding into a short output
+        kernels._ckernel.code_chunk(False, b"\0" * 20, 2, tab, 16, 0, 0, out[:1], True, 1, False, 1e-4)

@@ -320,12 +320,13 @@ def _loop_code(x: np.ndarray, rec: np.ndarray | None, s: float, tables: kernels.
     """Closed-loop block of ``x`` over ``rec`` (None: zero): bytes, decoded output, max error."""
     fine = 1 << LOOP_FINE_LOG2
     unit = s / fine
+    if rec is None and x.dtype == np.float32:  # the kernel divides, scales and measures as it codes
+        data, out, _, err = _kernel_call(kernels.encode_loop_f32, x, unit, tables, fine, w0, w1, encoder=True,
+                                         split=split)
+        return struct.pack("<BdBBBI", RES_KLOOP, s, LOOP_FINE_LOG2, w0, w1, len(data)) + data, out, err
     data, xh = _kernel_call(kernels.encode_loop, _loop_target(x, rec, unit), tables, fine, w0, w1, encoder=True,
                             split=split)
     blob = struct.pack("<BdBBBI", RES_KLOOP, s, LOOP_FINE_LOG2, w0, w1, len(data)) + data
-    if rec is None and x.dtype == np.float32:
-        out, err = kernels.scale_f32(xh, unit, x)  # output and its error in one pass
-        return blob, out, err
     out = apply(rec, xh, unit)
     return blob, out, _abs_max(np.subtract(out, x, dtype=np.float64))
 
@@ -337,11 +338,12 @@ def _loop_trial(x: np.ndarray, rec: np.ndarray | None, s: float, tables: kernels
     fine = 1 << LOOP_FINE_LOG2
     unit = s / fine
     xw, rw = x[a:b], None if rec is None else rec[a:b]
-    data, xh, first = _kernel_call(kernels.encode_loop_first_len, _loop_target(xw, rw, unit), tables, fine,
-                                   w0, w1, encoder=True, split=split)
     if rec is None and xw.dtype == np.float32:
-        err = kernels.scale_f32(xh, unit, xw)[1]
+        data, _, first, err = _kernel_call(kernels.encode_loop_f32, xw, unit, tables, fine, w0, w1,
+                                           encoder=True, split=split)
     else:
+        data, xh, first = _kernel_call(kernels.encode_loop_first_len, _loop_target(xw, rw, unit), tables, fine,
+                                       w0, w1, encoder=True, split=split)
         err = _abs_max(np.subtract(apply(rw, xh, unit), xw, dtype=np.float64))
     return len(data) - first if err <= max_error else None
 
@@ -449,9 +451,12 @@ def _decode_kernel(r: ByteReader, mode: int, rec: np.ndarray, max_error: float,
     base = None if is_zero_reconstruction(rec) else rec  # None: skip the zero array's passes
     if mode == RES_KLOOP:
         fine = 1 << extra
+        if base is None:  # the kernel writes float32(value * unit) as it decodes
+            return _kernel_call(kernels.decode_loop_f32, data, n, tables, fine, w0, w1, s / fine, encoder=False,
+                                what=what, split=split)
         xh = _kernel_call(kernels.decode_loop, data, n, tables, fine, w0, w1, encoder=False, what=what,
                           split=split)
-        return kernels.scale_f32(xh, s / fine)[0] if base is None else apply(base, xh, s / fine)
+        return apply(base, xh, s / fine)
     y = _kernel_call(kernels.decode_grid, data, n, tables, w0, w1, encoder=False, what=what, split=split)
     q = _unpredict_kernel(y, tmode, what)
     if mode == RES_KGRID:

@@ -168,6 +168,45 @@ def decode_loop(data: bytes, n: int, tables: KernelTables, fine: int, w0: int, w
     return out
 
 
+def encode_loop_f32(x: np.ndarray, unit: float, tables: KernelTables, fine: int, w0: int, w1: int, *,
+                    split: bool = False) -> tuple[bytes, np.ndarray, int, float]:
+    """:func:`encode_loop_first_len` of the target ``x / unit`` (float32 ``x`` [n, V, 3], the
+    division in float64) with the output in float32: (bytes, ``float32(decoded * unit)``, the
+    frame-0 length, the largest ``|output - x|``). The compiled kernel divides and scales as it
+    codes (no float64 target, no int64 decoded array); the same bytes and values as
+    ``encode_loop(x.astype(float64) / unit)`` followed by :func:`scale_f32`."""
+    x = np.ascontiguousarray(x, np.float32)
+    if backend() == "python" or not _has_f32():
+        blob, xh, first = encode_loop_first_len(x.astype(np.float64) / unit, tables, fine, w0, w1, split=split)
+        out, err = scale_f32(xh, unit, x)
+        return blob, out, first, err
+    out = np.empty(x.shape, np.float32)
+    blob, first, err = _ckernel.code_chunk(True, x, x.shape[0], tables.astuple(), fine, w0, w1, out, split,
+                                           axis_threads(), True, float(unit))
+    return blob, out, first, err
+
+
+def decode_loop_f32(data: bytes, n: int, tables: KernelTables, fine: int, w0: int, w1: int, unit: float, *,
+                    split: bool = False) -> np.ndarray:
+    """``scale_f32(decode_loop(...), unit)``: the decoded closed-loop block as float32 [n, V, 3],
+    written by the compiled kernel as it decodes (``unit`` > 0)."""
+    if backend() == "python" or not _has_f32():
+        return scale_f32(decode_loop(data, n, tables, fine, w0, w1, split=split), unit)[0]
+    out = np.empty((n, tables.n_vertices, 3), np.float32)
+    _ckernel.code_chunk(False, data, n, tables.astuple(), fine, w0, w1, out, split, axis_threads(), False,
+                        float(unit))
+    return out
+
+
+#: Whether the compiled module takes the closed loop's float32 ends (one built before them
+#: does not; its code_chunk docstring says so).
+_F32_ENDS = _ckernel is not None and "float32" in (_ckernel.code_chunk.__doc__ or "")
+
+
+def _has_f32() -> bool:
+    return _F32_ENDS
+
+
 def quantise_f32(x: np.ndarray, s: float, max_error: float) -> tuple[np.ndarray, np.ndarray, int] | None:
     """Grid indices ``q = rint(x / s)`` (int64), the output ``float32(q * s)`` and the number of
     values no index brings within ``max_error`` (after the +-1 fix-ups), in one compiled pass

@@ -199,15 +199,37 @@ enum { ERR_NONE = 0, ERR_RANGE, ERR_OOM, ERR_OVERRUN, ERR_TRAILING, ERR_VALUE };
 #define PREFETCH_AHEAD 16
 #define R_MAX ((i64)1 << 49)
 
+/* The closed loop's float32 ends (both NULL: the int64 / float64 interface): the encoder's
+ * input x [n][V][3], its target x / unit in float64 (as numpy's x.astype(float64) / unit), and
+ * the output float32(value * unit) written as each value is decoded, with its largest error
+ * against x; so no n x V x 3 float64 target or int64 decoded array exists. */
+typedef struct {
+    const float *x;
+    float *out;
+    double unit;
+    double err; /* max |out - x| (encoder) */
+} F32Io;
+
+static inline void f32_put(F32Io *io, Py_ssize_t k, i64 val) {
+    float ov = (float)((double)val * io->unit);
+    io->out[k] = ov;
+    if (io->x) {
+        double er = fabs((double)ov - (double)io->x[k]);
+        if (er > io->err) io->err = er;
+    }
+}
+
 /* One chunk, frame by frame, vertices in traversal order (the axes of a vertex one after the
  * other: version 3 codes them all with one coder, version 4 on one thread with three). Grid-first (fine == 0): the field
  * y[n][V][3] (already differenced in time) is predicted in space; the encoder (e) codes
  * y - prediction, the decoder (d) writes prediction + residual into y. Closed loop (fine >= 1):
  * frame 0 is predicted in space, later frames as the previous decoded frame plus the
  * neighbours' decoded motion; the encoder quantises its target X[n][V][3] (fine-grid units) to
- * `fine` units inside the loop; both write the decoded fine-grid values into y. */
+ * `fine` units inside the loop; both write the decoded fine-grid values into y. With io (closed
+ * loop only), the target comes from io->x and the output goes to io->out; y may be NULL then
+ * (two frames of decoded values are kept instead). */
 static int chunk_run(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, const double *X, Enc *const es[3],
-                     Dec *const ds[3], i64 *y) {
+                     Dec *const ds[3], i64 *y, F32Io *io) {
     Enc *e = es ? es[0] : NULL; /* e / d: whether this encodes or decodes; es[a] / ds[a] code axis a */
     Dec *d = ds ? ds[0] : NULL;
     Py_ssize_t V = t->V;
@@ -216,22 +238,27 @@ static int chunk_run(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, co
     int32_t *absr = (int32_t *)calloc((size_t)(3 * V + 1), sizeof(int32_t));
     int8_t *prevr = (int8_t *)malloc((size_t)(3 * V + 1));
     i64 *dx = fine ? (i64 *)calloc((size_t)(3 * V + 1), sizeof(i64)) : NULL;
-    int err = (!m || !absr || !prevr || (fine && !dx)) ? ERR_OOM : ERR_NONE;
+    i64 *ring = (fine && !y) ? (i64 *)malloc(sizeof(i64) * (size_t)(6 * V + 1)) : NULL;
+    int err = (!m || !absr || !prevr || (fine && !dx) || (fine && !y && !ring) || (!fine && !y)) ? ERR_OOM : ERR_NONE;
+    const double *tx = NULL; /* the float64 target, or NULL: io->x / io->unit */
     if (!err) {
         models_init(m);
         memset(prevr, 3 * 4, (size_t)(3 * V)); /* previous class 3 (none), sign 0, as pc * 4 + sc */
-        if (d || fine) memset(y, 0, sizeof(i64) * (size_t)(n * 3 * V));
+        if (y && (d || fine)) memset(y, 0, sizeof(i64) * (size_t)(n * 3 * V));
+        tx = io && io->x ? NULL : X;
     }
     for (Py_ssize_t fr = 0; fr < n && !err; fr++) {
-        i64 *cur = y + fr * 3 * V;
-        const i64 *prv = (fine && fr) ? cur - 3 * V : NULL;
+        i64 *cur = ring ? ring + (fr & 1) * 3 * V : y + fr * 3 * V;
+        if (ring) memset(cur, 0, sizeof(i64) * (size_t)(3 * V)); /* as the zeroed y */
+        const i64 *prv = (fine && fr) ? (ring ? ring + ((fr + 1) & 1) * 3 * V : cur - 3 * V) : NULL;
         const i64 *field = prv ? dx : cur;
         int w = fr == 0 ? w0 : w1;
         for (Py_ssize_t i = 0; i < V && !err; i++) {
             Py_ssize_t v = t->order[i];
             if (i + PREFETCH_AHEAD < V) { /* the traversal's order scatters these rows: fetch them early */
                 Py_ssize_t o2 = 3 * (Py_ssize_t)t->order[i + PREFETCH_AHEAD];
-                if (X) __builtin_prefetch(X + fr * 3 * V + o2);
+                if (tx) __builtin_prefetch(tx + fr * 3 * V + o2);
+                else if (io && io->x) __builtin_prefetch(io->x + fr * 3 * V + o2);
                 if (prv) __builtin_prefetch(prv + o2);
                 __builtin_prefetch(cur + o2, 1);
             }
@@ -245,7 +272,8 @@ static int chunk_run(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, co
                 i64 r;
                 if (e) {
                     if (fine) {
-                        double z = (X[fr * 3 * V + o] - (double)base) * inv_fine; /* == the division by fine */
+                        double xt = tx ? tx[fr * 3 * V + o] : (double)io->x[fr * 3 * V + o] / io->unit;
+                        double z = (xt - (double)base) * inv_fine; /* == the division by fine */
                         r = (z > -(double)R_MAX && z < (double)R_MAX) ? round_even(z) : R_MAX;
                     } else {
                         r = cur[o] - base;
@@ -266,6 +294,7 @@ static int chunk_run(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, co
                     }
                     cur[o] = val;
                     if (prv) dx[o] = val - prv[o];
+                    if (io) f32_put(io, fr * 3 * V + o, val);
                 }
                 absr[o] = sat_abs(r);
                 prevr[o] = (int8_t)(prev_class(r) * 4 + sign_class(r));
@@ -275,7 +304,7 @@ static int chunk_run(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, co
         if (e && fr == 0 && !err)
             for (int a = 0; a < 3; a++) es[a]->first_len = enc_flushed_len(es[a]);
     }
-    free(m), free(absr), free(prevr), free(dx);
+    free(m), free(absr), free(prevr), free(dx), free(ring);
     return err;
 }
 
@@ -420,22 +449,32 @@ static void use_merged(Tables *t, Merged *g) {
  *   encode 0: src = coded bytes; out receives the decoded values; returns None.
  *   split 0: version 3's one coder over the chunk; 1: version 4's three axis substreams,
  *   coded on three threads when the cores allow (call_threads; the same bytes for any).
- *   want_first 1 (encode, n >= 1): returns (bytes, the length of the same call on frame 0 alone). */
+ *   want_first 1 (encode, n >= 1): returns (bytes, the length of the same call on frame 0 alone).
+ *   unit > 0 (closed loop only: fine >= 1): the float32 ends (F32Io). Encode: src = float32 x, the
+ *   target x / unit; out (writable float32 [n*V*3]) receives float32(decoded * unit); returns
+ *   (bytes, frame-0 length, max |out - x|). Decode: out is that float32 array; returns None. */
 static PyObject *py_code_chunk(PyObject *self, PyObject *args) {
     (void)self;
     int encode, w0, w1, split = 0, threads = 1, want_first = 0;
+    double unit = 0.0;
     Py_buffer src, ob = {0};
     Py_ssize_t n;
     long long fine;
     PyObject *tab, *out;
-    if (!PyArg_ParseTuple(args, "py*nOLiiO|pip", &encode, &src, &n, &tab, &fine, &w0, &w1, &out, &split, &threads,
-                          &want_first))
+    if (!PyArg_ParseTuple(args, "py*nOLiiO|pipd", &encode, &src, &n, &tab, &fine, &w0, &w1, &out, &split, &threads,
+                          &want_first, &unit))
         return NULL;
     Tables t;
     Bufs bs;
     bs.n = 0;
     int has_out = out != Py_None;
     const char *bad = NULL;
+    const int f32 = unit > 0.0; /* NaN: not float32 mode (and refused below as no unit) */
+    if (!(unit >= 0.0)) {
+        PyBuffer_Release(&src);
+        PyErr_SetString(PyExc_ValueError, "unit must be a positive number");
+        return NULL;
+    }
     if (has_out && PyObject_GetBuffer(out, &ob, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) {
         PyBuffer_Release(&src);
         return NULL;
@@ -444,9 +483,10 @@ static PyObject *py_code_chunk(PyObject *self, PyObject *args) {
     else if (fine < 0 || fine > 256 || (fine & (fine - 1))) bad = "fine-grid factor out of range";
     else if (get_tables(tab, &t, &bs) < 0) bad = "";
     else if (n < 0 || n > PY_SSIZE_T_MAX / (24 * (t.V + 1))) bad = "frame count out of range";
-    else if ((has_out && ob.len != n * 3 * t.V * 8) || ((!encode || fine) && !has_out))
-        bad = "output buffer does not match n x V x 3 int64";
-    else if (encode && src.len != n * 3 * t.V * 8) bad = "input buffer does not match n x V x 3";
+    else if (f32 && (!fine || !(unit < INFINITY))) bad = "float32 output needs a closed loop and a finite unit";
+    else if ((has_out && ob.len != n * 3 * t.V * (f32 ? 4 : 8)) || ((!encode || fine) && !has_out))
+        bad = f32 ? "output buffer does not match n x V x 3 float32" : "output buffer does not match n x V x 3 int64";
+    else if (encode && src.len != n * 3 * t.V * (f32 ? 4 : 8)) bad = "input buffer does not match n x V x 3";
     if (bad) {
         PyBuffer_Release(&src), bufs_release(&bs);
         if (has_out) PyBuffer_Release(&ob);
@@ -459,19 +499,21 @@ static PyObject *py_code_chunk(PyObject *self, PyObject *args) {
     uint8_t *blob = NULL;
     size_t blob_len = 0, first_len = 0;
     Merged g = {NULL, NULL, NULL};
+    F32Io io = {f32 && encode ? (const float *)src.buf : NULL, f32 ? (float *)ob.buf : NULL, unit, 0.0};
+    F32Io *iop = f32 ? &io : NULL;
+    i64 *yout = (has_out && !f32) ? (i64 *)ob.buf : NULL;
     Py_BEGIN_ALLOW_THREADS
     use_merged(&t, &g);
     threads = call_threads(threads);
     if (split && encode) {
-        err = split_encode(&t, n, fine, w0, w1, src.buf, has_out ? (i64 *)ob.buf : NULL, threads, &blob, &blob_len,
-                           &first_len);
+        err = split_encode(&t, n, fine, w0, w1, src.buf, yout, threads, &blob, &blob_len, &first_len, iop);
     } else if (split) {
-        err = split_decode(&t, n, fine, w0, w1, (const uint8_t *)src.buf, (size_t)src.len, (i64 *)ob.buf, threads);
+        err = split_decode(&t, n, fine, w0, w1, (const uint8_t *)src.buf, (size_t)src.len, yout, threads, iop);
     } else if (encode) {
         enc_init(&e);
-        i64 *y = fine ? (i64 *)ob.buf : (i64 *)src.buf; /* grid-first encoding only reads y */
+        i64 *y = fine ? yout : (i64 *)src.buf; /* grid-first encoding only reads y */
         Enc *const es[3] = {&e, &e, &e};
-        err = e.oom ? ERR_OOM : chunk_run(&t, n, fine, w0, w1, (const double *)src.buf, es, NULL, y);
+        err = e.oom ? ERR_OOM : chunk_run(&t, n, fine, w0, w1, f32 ? NULL : (const double *)src.buf, es, NULL, y, iop);
         if (!err) {
             first_len = e.first_len;
             enc_flush(&e);
@@ -481,7 +523,7 @@ static PyObject *py_code_chunk(PyObject *self, PyObject *args) {
     } else {
         dec_init(&d, (const uint8_t *)src.buf, (size_t)src.len);
         Dec *const ds[3] = {&d, &d, &d};
-        err = chunk_run(&t, n, fine, w0, w1, NULL, NULL, ds, (i64 *)ob.buf);
+        err = chunk_run(&t, n, fine, w0, w1, NULL, NULL, ds, yout, iop);
         if (!err && d.overrun) err = ERR_OVERRUN;
         if (!err && d.pos != d.len) err = ERR_TRAILING;
     }
@@ -495,6 +537,7 @@ static PyObject *py_code_chunk(PyObject *self, PyObject *args) {
     free(blob);
     if (err) return raise_err(err);
     if (!encode) Py_RETURN_NONE;
+    if (f32 && res) return Py_BuildValue("(Nnd)", res, (Py_ssize_t)(n ? first_len : blob_len), io.err);
     if (want_first && res) {
         PyObject *pair = Py_BuildValue("(Nn)", res, (Py_ssize_t)(n ? first_len : blob_len));
         return pair;
@@ -550,7 +593,8 @@ static PyObject *py_profile_counts(PyObject *self, PyObject *args) {
 #endif
 
 static PyMethodDef methods[] = {
-    {"code_chunk", py_code_chunk, METH_VARARGS, "Encode or decode one chunk (grid-first or closed loop)."},
+    {"code_chunk", py_code_chunk, METH_VARARGS,
+     "Encode or decode one chunk (grid-first or closed loop; closed loop with float32 ends)."},
     {"grid_cost", py_grid_cost, METH_VARARGS, "Exp-Golomb size proxy of the four predictor weights."},
     {"quantise_f32", py_quantise_f32, METH_VARARGS, "Grid indices and float32 output within E."},
     {"scale_f32", py_scale_f32, METH_VARARGS, "float32(v * unit), with the largest error against x."},

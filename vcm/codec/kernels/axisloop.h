@@ -102,10 +102,11 @@ typedef struct {
     Enc *e;
     Dec *d;
     int err;
+    F32Io io; /* the closed loop's float32 ends (chunk_run's io; io.out NULL: none), err per axis */
 } AxisJob;
 
 /* chunk_run (in _ckernel.c) for one axis, with its own coder. */
-static int axis_run(const AxisJob *jb) {
+static int axis_run(AxisJob *jb) {
     const Tables *t = jb->t;
     Py_ssize_t V = t->V, n = jb->n;
     const int a = jb->axis;
@@ -142,7 +143,9 @@ static int axis_run(const AxisJob *jb) {
             Py_ssize_t v = t->order[i];
             if (e && i + PREFETCH_AHEAD < V) {
                 Py_ssize_t o2 = off + 3 * (Py_ssize_t)t->order[i + PREFETCH_AHEAD];
-                __builtin_prefetch(jb->X ? (const void *)(jb->X + o2) : (const void *)(jb->yin + o2));
+                __builtin_prefetch(jb->io.x ? (const void *)(jb->io.x + o2)
+                                   : jb->X  ? (const void *)(jb->X + o2)
+                                            : (const void *)(jb->yin + o2));
             }
             int bucket;
             i64 pred = predict_axis(t, i, field, absr, w, &bucket);
@@ -151,7 +154,8 @@ static int axis_run(const AxisJob *jb) {
             i64 r;
             if (e) {
                 if (fine) {
-                    double z = (jb->X[off + 3 * v] - (double)base) * inv_fine; /* == the division by fine */
+                    double xt = jb->io.x ? (double)jb->io.x[off + 3 * v] / jb->io.unit : jb->X[off + 3 * v];
+                    double z = (xt - (double)base) * inv_fine; /* == the division by fine */
                     r = (z > -(double)R_MAX && z < (double)R_MAX) ? round_even(z) : R_MAX;
                 } else {
                     r = cur[v] - base;
@@ -179,6 +183,8 @@ static int axis_run(const AxisJob *jb) {
         }
         if (!err && jb->yout)
             for (Py_ssize_t v = 0; v < V; v++) jb->yout[off + 3 * v] = cur[v];
+        if (!err && jb->io.out)
+            for (Py_ssize_t v = 0; v < V; v++) f32_put(&jb->io, off + 3 * v, cur[v]);
         if (e && fr == 0 && !err) e->first_len = enc_flushed_len(e);
     }
     free(m), free(absr), free(prevr), free(cur), free(prv), free(dx);
@@ -257,21 +263,25 @@ static inline uint32_t get_u32le(const uint8_t *p) {
 /* Encode a chunk as three substreams; *out (malloc'd) = u32 len_x, u32 len_y, x, y, z;
  * *first_len = the length that coding frame 0 alone would give (8 + the three flushed at frame 0). */
 static int split_encode(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, const void *src, i64 *yout,
-                        int threads, uint8_t **out, size_t *out_len, size_t *first_len) {
+                        int threads, uint8_t **out, size_t *out_len, size_t *first_len, F32Io *io) {
     Enc e[3];
     AxisJob jobs[3];
     int err = ERR_NONE;
     for (int a = 0; a < 3; a++) {
         enc_init(&e[a]);
         if (e[a].oom) err = ERR_OOM;
-        jobs[a] = (AxisJob){t, n, fine, w0, w1, a, fine ? (const double *)src : NULL, fine ? NULL : (const i64 *)src,
-                            fine ? yout : NULL, &e[a], NULL, 0};
+        jobs[a] = (AxisJob){t, n, fine, w0, w1, a, (fine && !io) ? (const double *)src : NULL,
+                            fine ? NULL : (const i64 *)src, fine ? yout : NULL, &e[a], NULL, 0,
+                            io ? *io : (F32Io){NULL, NULL, 0.0, 0.0}};
     }
     if (!err && threads >= 2 && n * t->V >= AXIS_THREADS_MIN) {
         err = run_axes(jobs, threads);
+        for (int a = 0; io && a < 3; a++)
+            if (jobs[a].io.err > io->err) io->err = jobs[a].io.err;
     } else if (!err) { /* one thread: version 3's loop, the axes of a vertex together, three coders */
         Enc *const es[3] = {&e[0], &e[1], &e[2]};
-        err = chunk_run(t, n, fine, w0, w1, fine ? (const double *)src : NULL, es, NULL, fine ? yout : (i64 *)src);
+        err = chunk_run(t, n, fine, w0, w1, (fine && !io) ? (const double *)src : NULL, es, NULL,
+                        fine ? yout : (i64 *)src, io);
     }
     size_t total = 8;
     *first_len = 8 + e[0].first_len + e[1].first_len + e[2].first_len;
@@ -298,7 +308,7 @@ static int split_encode(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1,
 
 /* Decode three substreams (the lengths checked against the buffer first) into y [n][V][3]. */
 static int split_decode(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, const uint8_t *buf, size_t len,
-                        i64 *y, int threads) {
+                        i64 *y, int threads, F32Io *io) {
     if (len < 8) return ERR_OVERRUN;
     uint64_t lx = get_u32le(buf), ly = get_u32le(buf + 4);
     if (8 + lx + ly > (uint64_t)len) return ERR_OVERRUN;
@@ -308,14 +318,15 @@ static int split_decode(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1,
     AxisJob jobs[3];
     for (int a = 0; a < 3; a++) {
         dec_init(&d[a], buf + start[a], size[a]);
-        jobs[a] = (AxisJob){t, n, fine, w0, w1, a, NULL, NULL, y, NULL, &d[a], 0};
+        jobs[a] = (AxisJob){t, n, fine, w0, w1, a, NULL, NULL, y, NULL, &d[a], 0,
+                            io ? *io : (F32Io){NULL, NULL, 0.0, 0.0}};
     }
     int err;
     if (threads >= 2 && n * t->V >= AXIS_THREADS_MIN) {
         err = run_axes(jobs, threads);
     } else {
         Dec *const ds[3] = {&d[0], &d[1], &d[2]};
-        err = chunk_run(t, n, fine, w0, w1, NULL, NULL, ds, y);
+        err = chunk_run(t, n, fine, w0, w1, NULL, NULL, ds, y, io);
     }
     for (int a = 0; a < 3 && !err; a++) {
         if (d[a].overrun) err = ERR_OVERRUN;
