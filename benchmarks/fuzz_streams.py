@@ -23,8 +23,9 @@ is fast enough for 10^5 and more: range-coded blocks of four small meshes and on
 decodes on three threads (grid-first, closed-loop, lossless-sized values; version 3's one
 stream and version 4's three substreams) with bits flipped, truncated, extended, replaced by
 random bytes, with random weights, frame counts, fine-grid factors, substream lengths, the
-other version's layout, one or three threads. Each must decode to values
-within the kernel's cap (2^50) or raise ``ValueError``; a crash kills the process and a hang
+other version's layout, one or three threads; closed-loop blocks also into the float32 output
+(the ``unit`` argument). Each must decode to values within the kernel's cap (2^50; finite
+float32) or raise ``ValueError``; a crash kills the process and a hang
 is stopped by a watchdog (faulthandler, which also fires inside C code) after 20 s. Run it
 under AddressSanitizer with an ``-fsanitize=address`` build of the extension (docs/security.md).
 """
@@ -190,12 +191,19 @@ def fuzz_kernel(n_inputs: int, rng: random.Random) -> int:
             if b:
                 i = rng.randrange(len(b))
                 b[i] ^= 1 << rng.randrange(8)
-        out = np.empty(n * len(tables.order) * 3, np.int64)
+        f32 = fine >= 1 and rng.random() < 0.4  # closed loop with the float32 output (the unit argument)
+        out = np.empty(n * len(tables.order) * 3, np.float32 if f32 else np.int64)
         faulthandler.dump_traceback_later(20, exit=True)  # a hang inside C ends the run
         try:
             threads = rng.choice((1, 3))
-            _ckernel.code_chunk(False, bytes(b), n, tables.astuple(), fine, w0, w1, out, split, threads)
-            ok = np.abs(out).max(initial=0) <= 1 << 50
+            if f32:
+                unit = rng.choice((1e-3 / 16, 0.5))
+                args = (False, bytes(b), n, tables.astuple(), fine, w0, w1, out, split, threads, False, unit)
+                _ckernel.code_chunk(*args)
+                ok = bool(np.isfinite(out).all())
+            else:
+                _ckernel.code_chunk(False, bytes(b), n, tables.astuple(), fine, w0, w1, out, split, threads)
+                ok = np.abs(out).max(initial=0) <= 1 << 50
             stats["accepted" if ok else "failed"] += 1
         except ValueError:
             stats["refused"] += 1
