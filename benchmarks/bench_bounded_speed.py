@@ -2,7 +2,8 @@
 one run, as users run them (issue 16 item 7).
 
 Usage: ``python benchmarks/bench_bounded_speed.py [--sets dance,samba,...] [--large NPZ]
-[--large-frames N] [--codecs vcm-api,vcm-cli,sz3,draco,zstd] [--archive]``; or
+[--large-frames N] [--codecs vcm-api,vcm-cli,sz3,draco,zstd] [--archive] [--cli-io npz,obj]
+[--breakdown] [--no-pyc]``; or
 ``--speedup samba,/tmp/elephant-42k.npz [--repeats 3]``: one thread against two (best of
 the repeats, warm ``vcm.compress`` / ``vcm.decompress`` in a fresh process per set).
 
@@ -14,7 +15,14 @@ the sequence's bounding box (``vcm.pipeline.default_max_error``):
   max_error=E)`` in a fresh process (traversal built, modules imported), then the same call
   again (``warm``); decoding likewise with ``vcm.decompress`` in another fresh process.
 * ``vcm CLI``: ``vcm compress IN.npz -o OUT.vcm --max-error E`` and ``vcm decompress OUT.vcm
-  -o OUT.npz``, wall time of the whole command (NPZ in and out, memory-mapped reads).
+  -o OUT.npz``, wall time of the whole command (NPZ in and out, memory-mapped reads). With
+  ``--cli-io obj`` also ``vcm CLI obj``: the set's own ``frames.tar.xz`` in (the OBJ frames the
+  shared sets come as) and a folder of OBJ frames out (sets that come as NPZ have no such row).
+  ``--breakdown`` adds, under each CLI row, where a fresh process spends it: Python's start
+  (``python -c pass``), the imports the command makes, reading the input, coding, writing the
+  output, and what is left (the interpreter's exit, the CLI's own checks), each phase timed in
+  a fresh process doing the command's steps one after another (the input read whole first, so
+  reading and coding do not overlap as they do in the command).
 * ``SZ3``: ``pysz`` LORENZO_REG, absolute bound E, one pass over the ``[T, V, 3]`` array,
   OpenMP off.
 * ``Draco-11``: ``DracoPy.encode(points, faces, quantization_bits=11, compression_level=7)``
@@ -26,6 +34,12 @@ the sequence's bounding box (``vcm.pipeline.default_max_error``):
 
 MB/s are of float32 positions (12 bytes per vertex-frame). The generated large sequence comes
 from ``benchmarks/make_large_mesh.py``.
+
+Fresh processes load vcm's modules from bytecode, as an installed vcm does: where the
+environment sets ``PYTHONDONTWRITEBYTECODE`` (which makes every fresh process compile every
+module again, about 0.1 s), the child processes run without it, with their bytecode cached
+under the run's temporary folder (one warm-up import first); ``--no-pyc`` keeps the
+environment as it is.
 """
 
 from __future__ import annotations
@@ -33,6 +47,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -47,6 +62,8 @@ SHARED_SETS = ("dance", "samba", "horse-gallop", "elastic-cow", "warp-cloth-bunn
 CODECS = ("vcm-api", "vcm-cli", "sz3", "draco", "zstd")
 HERE = Path(__file__).resolve().parent
 VCM_CLI = Path(sys.executable).with_name("vcm")
+#: The environment of every fresh process (see the module docstring: bytecode).
+ENV = dict(os.environ)
 
 
 # ---------------------------------------------------------------------------- workers (fresh processes)
@@ -127,6 +144,35 @@ def worker(codec: str, npz: str, bound: float, tmp: str) -> dict:
     raise SystemExit(f"unknown codec {codec}")
 
 
+def breakdown_worker(phase: str, src: str, out: str, bound: str) -> dict:
+    """The steps of ``vcm compress SRC -o OUT --max-error BOUND --model-kind none`` (``phase``
+    ``encode``) or ``vcm decompress SRC -o OUT`` (``decode``), one after another in this fresh
+    process, each timed: seconds of imports (what ``vcm`` loads at start, then what the command
+    loads), reading, coding and writing."""
+    t0 = time.perf_counter()
+    import vcm.cli.main  # noqa: F401 - what the `vcm` entry point imports before parsing
+    from vcm.formats import MeshSequence, read_sequence, write_sequence
+
+    if phase == "encode":
+        from vcm.pipeline import compress_sequence
+    else:
+        from vcm.pipeline import open_decoded
+    t1 = time.perf_counter()
+    if phase == "encode":
+        seq = read_sequence([src])
+        mem = MeshSequence.from_arrays(seq.positions, seq.topology, name=src)
+        t2 = time.perf_counter()
+        compress_sequence(mem, out, model_kind="none", max_error=bound)
+        t3 = time.perf_counter()
+        return {"import": t1 - t0, "read": t2 - t1, "code": t3 - t2, "write": 0.0}
+    dec = open_decoded(src)
+    x = dec.positions
+    t2 = time.perf_counter()
+    write_sequence(MeshSequence.from_arrays(x, dec.topology), out)
+    t3 = time.perf_counter()
+    return {"import": t1 - t0, "read": 0.0, "code": t2 - t1, "write": t3 - t2}
+
+
 # ---------------------------------------------------------------------------- driver
 def _measure(cmd: list[str]) -> tuple[float, float, str]:
     """Wall seconds, peak RSS (MiB) of exactly this command, and its stdout.
@@ -137,7 +183,7 @@ def _measure(cmd: list[str]) -> tuple[float, float, str]:
     with tempfile.NamedTemporaryFile("r", suffix=".rss") as rss_file:
         t = time.perf_counter()
         proc = subprocess.run(["/usr/bin/time", "-f", "%M", "-o", rss_file.name, *map(str, cmd)],
-                              capture_output=True)
+                              capture_output=True, env=ENV)
         wall = time.perf_counter() - t
         if proc.returncode:
             raise SystemExit(f"{' '.join(map(str, cmd[:4]))}... failed ({proc.returncode}): "
@@ -168,9 +214,41 @@ def _sequence(name: str, large: str | None, large_frames: int | None) -> tuple[n
     return load_sequence(name)
 
 
+def _obj_source(name: str) -> Path | None:
+    """The shared set's own OBJ frames (``frames.tar.xz``), or None."""
+    from _data import DATA
+
+    path = DATA / name / "frames.tar.xz"
+    return path if path.exists() else None
+
+
+def _python_start() -> float:
+    """Wall seconds of ``python -c pass`` (best of three): the interpreter's own start and exit."""
+    return min(_measure([sys.executable, "-c", "pass"])[0] for _ in range(3))
+
+
+def _breakdown(label: str, codec: str, src: Path, stream: Path, back: Path, bound: float, te: float,
+               td: float, tmp: Path) -> list[str]:
+    """Two rows of the breakdown table: where the CLI's encode and decode walls go."""
+    start = _python_start()
+    me = [sys.executable, str(Path(__file__).resolve()), "--breakdown-worker"]
+    rows = []
+    for phase, wall, inp, out in (("encode", te, src, tmp / "bd.vcm"), ("decode", td, stream, None)):
+        if out is None:
+            out = tmp / ("bd.npz" if back.suffix == ".npz" else "bd-obj")
+        shutil.rmtree(out, ignore_errors=True) if out.is_dir() else out.unlink(missing_ok=True)
+        _, _, text = _measure(me + [phase, str(inp), str(out), repr(bound)])
+        b = json.loads(text.splitlines()[-1])
+        other = wall - start - sum(b.values())
+        rows.append(f"| {label} | {codec} {phase} | {wall:.3f} | {start:.3f} | {b['import']:.3f} | "
+                    f"{b['read']:.3f} | {b['code']:.3f} | {b['write']:.3f} | {other:.3f} |")
+    return rows
+
+
 def bench_set(name: str, label: str, x: np.ndarray, cells: np.ndarray, codecs: tuple[str, ...],
-              tmp: Path) -> list[dict]:
-    """Every codec's row on one sequence (``name``: file stem, ``label``: as printed)."""
+              tmp: Path, cli_io: tuple[str, ...] = ("npz",), breakdown: list | None = None) -> list[dict]:
+    """Every codec's row on one sequence (``name``: file stem, ``label``: as printed); with
+    ``breakdown`` (a list), the CLI rows' breakdowns are appended to it."""
     from vcm.pipeline import default_max_error
 
     T, V, _ = x.shape
@@ -199,14 +277,30 @@ def bench_set(name: str, label: str, x: np.ndarray, cells: np.ndarray, codecs: t
             row("vcm API warm", enc["bytes"], enc["enc"], dec["dec"], rss_e, rss_d, dec["max_err"],
                 "second call in the same process")
         elif codec == "vcm-cli":
-            stream, back = tmp / f"{name}.cli.vcm", tmp / f"{name}.back.npz"
-            back.unlink(missing_ok=True)
-            te, rss_e, _ = _measure([str(VCM_CLI), "compress", str(npz), "-o", str(stream), "--max-error",
-                                     repr(bound), "--model-kind", "none"])
-            td, rss_d, _ = _measure([str(VCM_CLI), "decompress", str(stream), "-o", str(back)])
-            with np.load(back) as d:
-                err = float(np.abs(np.asarray(d["positions"], np.float64) - x).max())
-            row("vcm CLI", stream.stat().st_size, te, td, rss_e, rss_d, err, "wall of each command")
+            for io in cli_io:
+                src = npz if io == "npz" else _obj_source(name)
+                if src is None:
+                    continue  # a set that comes as NPZ has no OBJ frames of its own
+                stream = tmp / f"{name}.cli-{io}.vcm"
+                back = tmp / (f"{name}.back.npz" if io == "npz" else f"{name}_back_obj")
+                shutil.rmtree(back, ignore_errors=True) if back.is_dir() else back.unlink(missing_ok=True)
+                enc_cmd = [str(VCM_CLI), "compress", str(src), "-o", str(stream), "--max-error", repr(bound),
+                           "--model-kind", "none", "--force"]
+                te, rss_e, _ = _measure(enc_cmd)
+                td, rss_d, _ = _measure([str(VCM_CLI), "decompress", str(stream), "-o", str(back)])
+                if io == "npz":
+                    with np.load(back) as d:
+                        y = np.asarray(d["positions"], np.float64)
+                else:
+                    from vcm.formats import read_sequence
+
+                    y = read_sequence([back]).positions.astype(np.float64)
+                err = float(np.abs(y - x).max())
+                label_io = "vcm CLI" if io == "npz" else "vcm CLI obj"
+                row(label_io, stream.stat().st_size, te, td, rss_e, rss_d, err,
+                    "wall of each command" + ("" if io == "npz" else ": frames.tar.xz in, OBJ folder out"))
+                if breakdown is not None:
+                    breakdown.append(_breakdown(label, label_io, src, stream, back, bound, te, td, tmp))
         else:
             _, rss, out = _measure(me + [codec, str(npz), repr(bound), str(tmp)])
             r = json.loads(out.splitlines()[-1])
@@ -279,6 +373,9 @@ def main() -> None:
     if len(sys.argv) > 1 and sys.argv[1] == "--speedup-worker":
         print(json.dumps(speedup_worker(sys.argv[2], int(sys.argv[3]))))
         return
+    if len(sys.argv) > 1 and sys.argv[1] == "--breakdown-worker":
+        print(json.dumps(breakdown_worker(*sys.argv[2:6])))
+        return
     if len(sys.argv) > 1 and sys.argv[1] == "--worker":
         _, _, codec, npz, bound, tmp = sys.argv
         print(json.dumps(worker(codec, npz, float(bound), tmp)))
@@ -295,6 +392,14 @@ def main() -> None:
                     help="instead: one vs two threads (best of --repeats warm API calls) on these sets "
                          "(shared names or NPZ paths, comma-separated)")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--cli-io", default="npz",
+                    help="CLI rows for these inputs/outputs, comma-separated: npz (NPZ in and out), obj "
+                         "(the set's frames.tar.xz in, a folder of OBJ frames out)")
+    ap.add_argument("--breakdown", action="store_true",
+                    help="also print where each CLI command's wall goes (start, imports, read, code, write)")
+    ap.add_argument("--no-pyc", action="store_true",
+                    help="keep PYTHONDONTWRITEBYTECODE for the fresh processes (every module compiled "
+                         "each run)")
     ap.add_argument("--json", help="also write the rows here")
     args = ap.parse_args()
     from vcm.codec.bench import machine_description, timestamp
@@ -303,6 +408,14 @@ def main() -> None:
     names += [("large", path) for path in args.large.split(",") if path]
     codecs = tuple(c for c in args.codecs.split(",") if c)
     print(f"{timestamp()} on {machine_description()}, load {os.getloadavg()[0]:.2f}")
+    pyc_dir = tempfile.TemporaryDirectory(prefix="vcm-bench-pyc-")
+    if ENV.get("PYTHONDONTWRITEBYTECODE") and not args.no_pyc:
+        del ENV["PYTHONDONTWRITEBYTECODE"]
+        ENV["PYTHONPYCACHEPREFIX"] = pyc_dir.name
+        _measure([sys.executable, "-c", "import vcm.api, vcm.cli.main, vcm.pipeline.compressing, "
+                                        "vcm.pipeline.decoding, vcm.formats.obj, vcm.formats.npz"])
+        print(f"(PYTHONDONTWRITEBYTECODE is set here: fresh processes cache bytecode under {pyc_dir.name}, "
+              "as an installed vcm has it; --no-pyc to compile every run)")
     if args.speedup:
         picked = [("large", s) if s.endswith(".npz") else (s, None) for s in args.speedup.split(",") if s]
         with tempfile.TemporaryDirectory(prefix="vcm-bench-") as tmp:
@@ -312,13 +425,24 @@ def main() -> None:
     print("| set | codec | bpvf | encode MB/s | decode MB/s | peak RSS MiB enc / dec | max err / E | note |")
     print("|---|---|---|---|---|---|---|---|")
     rows = []
+    breakdown: list | None = [] if args.breakdown else None
+    cli_io = tuple(io for io in args.cli_io.split(",") if io)
     with tempfile.TemporaryDirectory(prefix="vcm-bench-") as tmp:
         for name, path in names:
             x, cells = _sequence(name, path, args.large_frames or None)
             label = name if path is None else f"{Path(path).stem} {x.shape[1]:,} v x {x.shape[0]} fr"
-            rows += bench_set(name if path is None else Path(path).stem, label, x, cells, codecs, Path(tmp))
+            stem = name if path is None else Path(path).stem
+            rows += bench_set(stem, label, x, cells, codecs, Path(tmp), cli_io if path is None else ("npz",),
+                              breakdown)
         if args.archive:
             bench_archive([Path(tmp) / f"{name}.npz" for name, path in names if path is None], Path(tmp))
+    if breakdown:
+        print("\nWhere the CLI's wall goes, seconds (each phase timed in a fresh process; "
+              "other = wall - the rest):")
+        print("| set | command | wall | Python start | imports | read | code | write | other |")
+        print("|---|---|---|---|---|---|---|---|---|")
+        print("\n".join(r for pair in breakdown for r in pair))
+    pyc_dir.cleanup()
     print(f"end {timestamp()}, load {os.getloadavg()[0]:.2f}")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
