@@ -139,6 +139,9 @@ LAG_SAMPLE_VERTICES = 128
 LAG_TRY_RATIO = 0.25
 
 
+#: Under this ratio (frames repeat their phase one period earlier almost exactly: horse-gallop
+#: 0.000) the lag plan is coded alone, without the one-chunk coding to compare it with.
+LAG_SURE_RATIO = 0.05
 #: How much smaller two independent segments must code than one chunk of both, on the trial
 #: window, for ``references="auto"`` to cut every group into independent segments.
 SPLIT_MARGIN = 0.03
@@ -148,31 +151,41 @@ SPLIT_MARGIN = 0.03
 SPLIT_TRIAL_MIN_BOUND = 0.005
 
 
-def find_lag(block: np.ndarray) -> int | None:
-    """The period L (2 .. n-1 frames) of ``block`` [n, V, 3] worth a lag plan, or None: the
-    L of smallest mean |x_t - x_(t-L)| on a vertex sample, kept when that is well under the
-    mean motion between consecutive frames (cyclic motion: a walk or run cycle, a loop)."""
+def lag_ratio(block: np.ndarray) -> tuple[int, float]:
+    """(L, ratio): the lag L in 2 .. n-1 frames of smallest mean |x_t - x_(t-L)| on a vertex
+    sample of ``block`` [n, V, 3], and that mean over the mean motion |x_t - x_(t-1)|
+    ((0, inf) for blocks under 4 frames or without motion)."""
     n, V = len(block), block.shape[1]
     if n < 4 or V == 0:
-        return None
+        return 0, float("inf")
     idx = np.unique(np.linspace(0, V - 1, min(V, LAG_SAMPLE_VERTICES)).round().astype(np.int64))
     x = block[:, idx].astype(np.float64)
     motion = float(np.abs(x[1:] - x[:-1]).mean())
     if motion == 0.0:  # a still block: one chunk codes it best
-        return None
+        return 0, float("inf")
     dist = [float(np.abs(x[L:] - x[:-L]).mean()) for L in range(2, n)]
     best = int(np.argmin(dist))
-    return best + 2 if dist[best] < LAG_TRY_RATIO * motion else None
+    return best + 2, dist[best] / motion
 
 
-def reference_plans(block: np.ndarray, how: str, segment: int) -> list[list[tuple[int, int, Reference | None]]]:
+def find_lag(block: np.ndarray) -> int | None:
+    """The period L (2 .. n-1 frames) of ``block`` [n, V, 3] worth a lag plan, or None: the
+    L of :func:`lag_ratio`, kept when its distance is well under the mean motion between
+    consecutive frames (cyclic motion: a walk or run cycle, a loop)."""
+    lag, ratio = lag_ratio(block)
+    return lag if ratio < LAG_TRY_RATIO else None
+
+
+def reference_plans(block: np.ndarray, how: str, segment: int,
+                    lag: int | None | bool = False) -> list[list[tuple[int, int, Reference | None]]]:
     """Cuts of a group [n, V, 3] into chunks (start, stop, reference or None for its key chunk)
     to try besides one chunk: lag chunks where :func:`find_lag` finds a period (``how``
-    ``"auto"`` or ``"lag"``), held segments of ``segment`` frames (``"held"``)."""
+    ``"auto"`` or ``"lag"``; ``lag``: its result when the caller has it), held segments of
+    ``segment`` frames (``"held"``), independent segments (``"keys"``)."""
     n = len(block)
     plans = []
     if how in ("auto", "lag"):
-        lag = find_lag(block)
+        lag = find_lag(block) if lag is False else lag
         if lag is not None:
             plans.append([(0, lag, None)] + [(a, min(a + lag, n), Reference(REF_LAG, lag))
                                              for a in range(lag, n, lag)])
@@ -339,36 +352,46 @@ def compress(
 
     segment = p.segment_frames or HELD_SEGMENT_FRAMES
 
-    def split_trial(block: np.ndarray) -> bool:
-        """Whether independent segments beat one chunk on the first group's first two segments
-        by :data:`SPLIT_MARGIN` (measured: at 1 % of the diagonal on animations, not at
-        finer bounds nor on physics caches, docs/bench/rate.md)."""
+    def split_trial(block: np.ndarray) -> list[_Coded] | None:
+        """The first group's first two segments coded as independent chunks, where they beat
+        one chunk of both by :data:`SPLIT_MARGIN` (then every group is cut so, and these two
+        are the first group's first chunks), else None. Measured: at 1 % of the diagonal on
+        animations, not at finer bounds nor on physics caches (docs/bench/rate.md)."""
         lo, hi = column_bounds(block)
         diag = float(np.linalg.norm(hi.astype(np.float64) - lo))
         if len(block) < 2 * segment or not p.max_error or p.max_error < SPLIT_TRIAL_MIN_BOUND * diag:
-            return False
+            return None
+        if lag_ratio(block)[1] < LAG_SURE_RATIO:  # a replayed period: lag chunks code it
+            return None
         w = block[: 2 * segment]
         one = size([code_one(0, w)])
-        two = size([code_one(0, w[:segment]), code_one(segment, w[segment:])])
-        return two < (1.0 - SPLIT_MARGIN) * one
+        two = [code_one(0, w[:segment]), code_one(segment, w[segment:])]
+        return two if size(two) < (1.0 - SPLIT_MARGIN) * one else None
 
     split = False  # "auto": independent segments instead of one chunk per group (set below)
+    trial: list[_Coded] = []  # the split trial's chunks, the first group's first two
 
     def code(item: tuple[int, np.ndarray]) -> list[_Coded]:
         """One group of at most ``chunk_frames`` frames: one chunk (or independent segments
         where the trial chose them), or a cut into a key chunk and reference chunks where that
         is smaller (docs/codec.md "References and segments")."""
         start, block = item
-        if split and len(block) > segment:
-            best = code_plan(start, block, [(a, min(a + segment, len(block)), None)
-                                            for a in range(0, len(block), segment)])
+        n = len(block)
+        lag, ratio = lag_ratio(block) if bounded and p.references in ("auto", "lag") else (0, float("inf"))
+        plans = reference_plans(block, p.references, segment, lag if ratio < LAG_TRY_RATIO else None) \
+            if bounded and p.references != "off" else []
+        if plans and p.references == "auto" and ratio < LAG_SURE_RATIO:
+            best = code_plan(start, block, plans.pop(0))  # a replayed period: no need to compare
+        elif split and n > segment:
+            done = trial if start == 0 and trial else []
+            best = done + code_plan(start, block, [(a, min(a + segment, n), None)
+                                                   for a in range(len(done) * segment, n, segment)])
         else:
             best = [code_one(start, block)]
-        if bounded and p.references != "off":
-            for plan in reference_plans(block, p.references, segment):
-                coded = code_plan(start, block, plan)
-                if size(coded) < size(best):
-                    best = coded
+        for plan in plans:
+            coded = code_plan(start, block, plan)
+            if size(coded) < size(best):
+                best = coded
         if not keep_reconstruction:  # only the payload travels back: memory stays per chunk
             for c in best:
                 c.chunk.positions, c.chunk.latents = np.empty((0, n_vertices, 3), np.float32), None
@@ -387,7 +410,8 @@ def compress(
             source = iter(source)
             head = next(source, None)
             if head is not None:
-                split = split_trial(head[1])
+                trial[:] = split_trial(head[1]) or []
+                split = bool(trial)
                 source = chain([head], source)
         coded_chunks: Iterable[_Coded] = (c for group in ordered_map(
             code, source, threads, chunks_in_flight(threads, chunk_frames, n_vertices)) for c in group)
