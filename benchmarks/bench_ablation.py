@@ -373,6 +373,96 @@ def run_study_cv(data: str, folds: int = 5) -> dict:
             "gain_percent": 100 * (1 - unseen[str(best)] / unseen["start"])}
 
 
+def run_prigid(data: str) -> dict:
+    """Issue 18.3 with the piecewise-rigid stage in the model (numpy, no network): on the
+    trainer's split (first 80 % given to ``train``: its first 90 % fitted, the last 10 % the
+    validation block; unseen: the last 20 %), what :func:`vcm.models.piecewise_rigid.choose_start`
+    chooses at the default latent values and the unseen mean / max error (% of the bbox
+    diagonal) of the linear start (aligned PCA + 6 global values; raw PCA of as many values)
+    and of the piecewise-rigid model, both fitted on the training frames and both refitted on
+    all 80 % (what ``vcm train`` ships), plus the piecewise-rigid model cut to 512 KiB."""
+    import time
+
+    from vcm.models.config import ModelConfig
+    from vcm.models.normalisation import Normalisation
+    from vcm.models.piecewise_rigid import choose_start
+    from vcm.models.prigid_bundle import PiecewiseRigidBundle, principal_rows
+    from vcm.models.training import build_model_hierarchy
+
+    p32, topo = load_data(data)
+    p = p32.astype(np.float64)
+    t_all = len(p)
+    n = int(0.8 * t_all)
+    n_val = int(round(0.1 * n))
+    tri, vai, te, first = (np.arange(n - n_val), np.arange(n - n_val, n), np.arange(n, t_all),
+                           np.arange(n))
+    hier = build_model_hierarchy(topo, ModelConfig(), p32[0])
+    values = hier.vertex_counts[-1] * 9 + 6
+    t0 = time.process_time()
+    ch = choose_start(p32[:n], topo, hier.latent_vertices, tri, vai, values)
+    cpu = time.process_time() - t0
+
+    def errs(rec: np.ndarray) -> dict:
+        return {"mean": error_percent(rec, p[te]), "max": max_error_percent(rec, p[te])}
+
+    def linear(fit: np.ndarray, scheme: str) -> dict:
+        norm = Normalisation.fit(p[fit], scheme)
+        x, g = norm.forward(p, 9)
+        flat = x.reshape(t_all, -1).astype(np.float64)
+        mu = flat[fit].mean(0)
+        basis = principal_rows(flat[fit] - mu, values - norm.global_values)[0]
+        rec = ((flat[te] - mu) @ basis.T) @ basis + mu
+        return errs(norm.inverse(rec.reshape(len(te), -1, 3).astype(np.float32),
+                                 g[te] if norm.has_global_row else None))
+
+    src = np.asarray(hier.latent_vertices[:ch.regions])
+    out: dict = {"data": data, "latent_values": values, "choice": ch.to_dict(), "choice_cpu_s": cpu,
+                 "regions": ch.regions, "width": ch.width, "rows": {}}
+    for tag, fit in (("training frames", tri), ("all 80 %", first)):
+        model = PiecewiseRigidBundle.fit(p[fit], topo, src, ch.decay, ch.components,
+                                         error=ch.val_errors.get("piecewise-rigid"))
+        out["rows"][tag] = {"start (aligned PCA)": linear(fit, "rigid"), "raw PCA": linear(fit, "none"),
+                            "piecewise-rigid": errs(model.decode(model.encode(p[te])))}
+        if tag == "all 80 %":
+            small = model.compact(8, max_decoder_bytes=512 * 1024)
+            out["compact"] = {"bytes": len(small.decoder_only_bytes()), "components": small.k,
+                              **errs(small.decode(small.encode(p[te])))}
+            out["full_bytes"] = len(model.to_bytes())
+    for row in out["rows"].values():
+        base = row["start (aligned PCA)"]["mean"]
+        row["gain_percent"] = 100 * (1 - row["piecewise-rigid"]["mean"] / base)
+        row["shipped"] = row["piecewise-rigid" if ch.chosen == "piecewise-rigid" else "start (aligned PCA)"]
+    return out
+
+
+def plot_prigid(results: list[dict], png: str) -> None:
+    """Bars: per set, the unseen mean error of the linear start, raw PCA and the
+    piecewise-rigid model at equal latent values (fitted on all 80 %), log scale; the chosen
+    model marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = ("start (aligned PCA)", "raw PCA", "piecewise-rigid")
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.4))
+    for ax, tag in zip(axes, ("training frames", "all 80 %"), strict=True):
+        for j, name in enumerate(names):
+            vals = [r["rows"][tag][name]["mean"] for r in results]
+            ax.bar(np.arange(len(results)) + (j - 1) * 0.27, vals, 0.27, label=name)
+        for i, r in enumerate(results):
+            if r["choice"]["chosen"] == "piecewise-rigid":
+                ax.text(i + 0.27, r["rows"][tag]["piecewise-rigid"]["mean"], "*", ha="center")
+        ax.set_yscale("log")
+        ax.set_xticks(np.arange(len(results)), [r["data"] for r in results], fontsize=6, rotation=15)
+        ax.set_title(f"fitted on {tag}; unseen last 20 %", fontsize=8)
+        ax.set_ylabel("mean error, % bbox diagonal", fontsize=7)
+    axes[0].legend(fontsize=6)
+    fig.suptitle("equal latent values; * = what the validation blocks choose", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+
+
 def plot_study(results: list[dict], png: str) -> None:
     """Bars: per set, the unseen-error gain against the linear start of the study's variants."""
     import matplotlib
@@ -510,7 +600,21 @@ def main() -> None:
     ap.add_argument("--study-cv", action="store_true",
                     help="numpy: the start or piecewise-rigid regions chosen by blocked 5-fold "
                          "cross-validation on the first 80 %% of --data (comma-separated sets)")
+    ap.add_argument("--prigid", action="store_true",
+                    help="numpy: the piecewise-rigid model as vcm train chooses and ships it vs the "
+                         "linear start at equal latent values, on --data (comma-separated sets); "
+                         "with --curves PNG: a bar chart")
     args = ap.parse_args()
+    if args.prigid:
+        results = [run_prigid(d) for d in args.data.split(",")]
+        for r in results:
+            print("RESULT " + json.dumps(r), flush=True)
+        if args.curves:
+            plot_prigid(results, args.curves)
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(results, f, indent=1)
+        return
     if args.study_cv:
         for data in args.data.split(","):
             print("RESULT " + json.dumps(run_study_cv(data)), flush=True)

@@ -155,7 +155,9 @@ def test_container_layout():
     data = pack_sections(secs, flags=2)
     assert data[:4] == MAGIC
     version, flags, n, crc = struct.unpack_from("<HHII", data, 4)
-    assert (version, flags, n) == (FORMAT_VERSION, 2, 4)
+    # Version 1 unless a kind needs the newer reader (version 2: piecewise-rigid, format-bundle.md §4).
+    assert (version, flags, n) == (1, 2, 4) and FORMAT_VERSION == 2
+    assert struct.unpack_from("<H", pack_sections(secs, version=2), 4) == (2,)
     assert crc == zlib.crc32(data[:12] + data[16:16 + 72 * n])
     _, _, back = unpack_sections(data)
     assert back == secs

@@ -250,7 +250,7 @@ class ModelBundle:
         global_row = normalisation.has_global_row
         meta = {
             "format": "vcmm",
-            "format_version": FORMAT_VERSION,
+            "format_version": 1,  # autoencoder bundles are container version 1 (version 2: §4)
             "topology": {"kind": topology.kind.value, "n_vertices": topology.n_vertices,
                          "n_cells": topology.n_cells, "hash": topology.hash()},
             "latent": {"n_latent_vertices": int(n_latent_vertices),

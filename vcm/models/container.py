@@ -24,7 +24,10 @@ from collections.abc import Mapping, Sequence
 from vcm.errors import InputError, StreamError
 
 MAGIC = b"VCMM"
-FORMAT_VERSION = 1
+#: The newest container version this reader knows. Version 2 (docs/format-bundle.md §4) has the
+#: layout of version 1; it marks kinds a version-1 reader must refuse (piecewise-rigid models).
+#: Writers of the older kinds still write 1, so their bytes and model hashes are unchanged.
+FORMAT_VERSION = 2
 FLAG_DECODER_ONLY = 1
 FLAG_FLOAT16 = 2
 #: Weights stored as 8- or 12-bit integers with per-tensor scales (``Cast`` + ``Mul`` in the
@@ -50,8 +53,11 @@ MAX_META_BYTES = 16 << 20
 REQUIRED = ("meta", "decoder", "template", "cells")
 
 
-def pack_sections(sections: Mapping[str, bytes], flags: int = 0) -> bytes:
-    """Serialise named sections into the container layout (order preserved)."""
+def pack_sections(sections: Mapping[str, bytes], flags: int = 0, version: int = 1) -> bytes:
+    """Serialise named sections into the container layout (order preserved), as container
+    format ``version`` (1 unless the kind needs a newer reader)."""
+    if not 1 <= version <= FORMAT_VERSION:
+        raise ValueError(f"container version {version} is not one this writer knows")
     names = list(sections)
     table_end = _HEAD.size + _ENTRY.size * len(names)
     offset = -(-table_end // _ALIGN) * _ALIGN
@@ -66,7 +72,7 @@ def pack_sections(sections: Mapping[str, bytes], flags: int = 0) -> bytes:
         chunks.append(data + b"\0" * pad)
         offset += len(data) + pad
     table = b"".join(entries)
-    head = struct.pack("<4sHHI", MAGIC, FORMAT_VERSION, flags, len(names))
+    head = struct.pack("<4sHHI", MAGIC, version, flags, len(names))
     crc = zlib.crc32(head + table)
     out = head + struct.pack("<I", crc) + table
     out += b"\0" * (-len(out) % _ALIGN)

@@ -9,7 +9,6 @@ pseudo-inverse of the *quantised* basis (an exact least-squares fit of what the 
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import struct
@@ -18,10 +17,10 @@ from typing import Any
 
 import numpy as np
 
-from vcm.errors import StreamError, TopologyMismatchError, VcmError
-from vcm.formats.atomic import atomic_write
+from vcm.errors import StreamError, VcmError
 from vcm.formats.topology import CellKind, Topology
 from vcm.models.container import MAX_META_BYTES, pack_sections, unpack_sections
+from vcm.models.self_contained import SelfContainedModel
 
 KIND = "pca"
 #: Sections every PCA bundle has (``sizes`` too for polygon meshes).
@@ -39,7 +38,7 @@ def _quantise_basis(basis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return q, scales
 
 
-class PCABundle:
+class PCABundle(SelfContainedModel):
     """A PCA model for one topology (``vcm train --model-kind pca``, or fitted by ``vcm compress``).
 
     Latents are ``[T, 1, K]`` float32. Build with :meth:`fit`, read with :meth:`from_bytes`.
@@ -99,10 +98,6 @@ class PCABundle:
             self._bytes = pack_sections(sections)
         return self._bytes
 
-    def save(self, path: str | os.PathLike[str]) -> None:
-        with atomic_write(path) as f:
-            f.write(self.to_bytes())
-
     @classmethod
     def from_sections(cls, sections: dict[str, bytes], where: str) -> PCABundle:
         """Parse checked sections; every count against the bytes and the caps first."""
@@ -156,33 +151,6 @@ class PCABundle:
     @property
     def latent_shape(self) -> tuple[int, int]:
         return (1, self.k)
-
-    @property
-    def n_vertices(self) -> int:
-        return self.topology.n_vertices
-
-    @property
-    def topology_hash(self) -> str:
-        return self.topology.hash()
-
-    def decoder_only_bytes(self) -> bytes:
-        """The whole bundle (a PCA basis is its own decoder)."""
-        return self.to_bytes()
-
-    @property
-    def decoder_hash(self) -> str:
-        return hashlib.sha256(self.to_bytes()).hexdigest()
-
-    @property
-    def decoder_only(self) -> bool:
-        return False
-
-    def check_topology(self, topology: Topology, what: str | None = None) -> None:
-        if topology.hash() != self.topology.hash():
-            raise TopologyMismatchError(
-                f"model was made for another mesh (topology {self.topology.hash()[:12]}, "
-                f"{self.n_vertices} vertices; the input has {topology.hash()[:12]}, "
-                f"{topology.n_vertices} vertices)", what)
 
     def info(self) -> dict[str, Any]:
         return {"path": self.path, "format": "vcm model bundle (PCA)", "kind": KIND,

@@ -22,10 +22,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vcm.models.normalisation import matrix_from_rotvec, rotvec_from_matrix
+from vcm.formats.topology import Topology
+from vcm.models.normalisation import Normalisation, matrix_from_rotvec, rotvec_from_matrix
 from vcm.models.regions import latent_regions
 
-__all__ = ["PiecewiseRigid", "region_maps", "region_weights"]
+__all__ = ["PiecewiseRigid", "StartChoice", "blend_decay", "choose_start", "region_maps", "region_weights"]
 
 
 def region_weights(n_vertices: int, edges: np.ndarray, sources: Sequence[int] | np.ndarray,
@@ -131,3 +132,135 @@ class PiecewiseRigid:
         mat, tau = self._blend(rot, maps[:, :, 3:])
         u = (c[:, 6 * r:] @ self.basis + self.mean).reshape(t, -1, 3)
         return np.einsum("tvi,tvij->tvj", self.template + u, mat) + tau
+
+
+# ---------------------------------------------------------------------------- the choice
+#: Region counts (of the first latent vertices; ``0``: all of them) and blend widths tried.
+REGION_COUNTS = (3, 6, 0)
+BLEND_WIDTHS = (0.1, 0.25)
+#: Rolling-origin validation blocks (the trainer's block and the ones before it).
+ORIGINS = 3
+#: The piecewise-rigid start must beat the best linear start by this much (geometric mean of
+#: the per-block error ratios), as the convolutional correction must (CORRECTION_MARGIN).
+MARGIN = 0.05
+
+
+@dataclass
+class StartChoice:
+    """What :func:`choose_start` measured and chose."""
+
+    chosen: str                     # "linear" or "piecewise-rigid"
+    regions: int                    # region count of the best piecewise candidate
+    width: float                    # its blend width
+    decay: float                    # its per-hop weight factor (what the bundle stores)
+    components: int                 # its PCA components (total values minus 6 per region)
+    log_ratio: float                # mean over blocks of log(piecewise / best linear error)
+    block_errors: dict[str, list[float]]  # candidate -> error (data units) on each block
+    val_errors: dict[str, float]    # the trainer's own block: best linear and the piecewise one
+
+    def to_dict(self) -> dict:
+        """JSON-ready record (4 significant digits: the SVDs' last bits depend on BLAS)."""
+        sig = lambda v: float(f"{v:.4g}")  # noqa: E731
+        return {"chosen": self.chosen, "regions": self.regions, "blend_width": self.width,
+                "components": self.components, "log_ratio": sig(self.log_ratio),
+                "block_errors": {k: [sig(e) for e in v] for k, v in self.block_errors.items()},
+                "val_errors": {k: sig(v) for k, v in self.val_errors.items()}}
+
+
+def blend_decay(n_vertices: int, edges: np.ndarray, sources: Sequence[int] | np.ndarray,
+                width: float) -> float:
+    """The per-hop weight factor ``exp(-1 / (width * mean region radius))`` of
+    :func:`region_weights` (what a piecewise-rigid bundle stores instead of the weights)."""
+    _, _, radius = latent_regions(n_vertices, edges, sources)
+    return float(np.exp(-1.0 / (width * max(float(radius.mean()), 1.0))))
+
+
+def _mean_error(rec: np.ndarray, gt: np.ndarray) -> float:
+    return float(np.linalg.norm(np.asarray(rec, np.float64) - gt, axis=-1).mean())
+
+
+def _linear_errors(p: np.ndarray, fit: np.ndarray, test: np.ndarray, values: int) -> dict[str, float]:
+    """Errors on ``test`` of the two linear starts at ``values`` latent values: the PCA of
+    rigidly aligned frames (``values - 6`` components; the global row carried exactly, as the
+    latent carries it) and the PCA of raw coordinates (``values`` components)."""
+    out = {}
+    for scheme, comps in (("rigid", values - 6), ("none", values)):
+        norm = Normalisation.fit(p[fit], scheme)
+        x, g = norm.forward(p, 9)
+        flat = x.reshape(len(x), -1).astype(np.float64)
+        mu = flat[fit].mean(0)
+        basis = principal_rows(flat[fit] - mu, comps)[0]
+        rec = ((flat[test] - mu) @ basis.T) @ basis + mu
+        out[scheme] = _mean_error(norm.inverse(rec.reshape(len(test), -1, 3).astype(np.float32),
+                                               g[test] if norm.has_global_row else None), p[test])
+    return out
+
+
+def choose_start(positions: np.ndarray, topology: Topology, sources: Sequence[int] | np.ndarray,
+                 train_idx: np.ndarray, val_idx: np.ndarray, values: int) -> StartChoice:
+    """The piecewise-rigid start or the linear one, at ``values`` latent values per frame.
+
+    Each candidate (region counts :data:`REGION_COUNTS` of the first ``sources``, blend widths
+    :data:`BLEND_WIDTHS`) is fitted on the frames before each of :data:`ORIGINS` contiguous
+    blocks as long as the validation block (the trainer's block ``val_idx`` and the blocks just
+    before it) and measured on the block: how it extrapolates forward in time, as on a user's
+    next frames. The best candidate by the mean log ratio of its error to the best linear
+    start's (raw or aligned PCA, whichever is lower on that block) is chosen if that ratio is
+    below ``1 - MARGIN`` and it is not worse on the trainer's own block. One block alone
+    misjudged the FEM softbody (a tie on its last block, 23 % better unseen); cross-validation
+    over every block of the first 80 % broke the cloth (its first block, the fall, dominated):
+    forward origins with error ratios avoid both (docs/ablation.md)."""
+    p = np.asarray(positions, np.float64)
+    src = np.asarray(sources, np.int64).reshape(-1)
+    seen = np.concatenate([np.asarray(train_idx), np.asarray(val_idx)])
+    b = len(val_idx)
+    blocks = []
+    last = np.arange(len(seen) - b, len(seen))
+    if b and len(seen) == seen.max() + 1 and np.array_equal(np.sort(val_idx), last):
+        for j in range(ORIGINS):
+            end = len(seen) - j * b
+            if end - b >= max(8, 2 * b):
+                blocks.append((np.arange(end - b), np.arange(end - b, end)))
+    cands = []
+    for m in REGION_COUNTS:
+        m = len(src) if m == 0 else m
+        if m <= len(src) and 6 * m < values and all(c[0] != m for c in cands):
+            cands += [(m, w) for w in BLEND_WIDTHS]
+    if not blocks or not cands:
+        return StartChoice("linear", 0, 0.0, 0.5, values, 0.0, {}, {})
+    errs: dict[str, list[float]] = {"linear": []}
+    lin_rows = []
+    for fit, test in blocks:
+        le = _linear_errors(p, fit, test, values)
+        lin_rows.append(le)
+        errs["linear"].append(min(le.values()))
+    edges = topology.edges()
+    decays = {}
+    for m, w in cands:
+        decays[(m, w)] = blend_decay(topology.n_vertices, edges, src[:m], w)
+        key = f"{m}x{w}"
+        errs[key] = []
+        for fit, test in blocks:
+            model = _fit_bundle(p[fit], topology, src[:m], decays[(m, w)], values - 6 * m)
+            errs[key].append(_mean_error(model.decode(model.encode(p[test])), p[test]))
+    lin = np.asarray(errs["linear"])
+    score = {c: float(np.mean(np.log(np.asarray(errs[f"{c[0]}x{c[1]}"]) / lin))) for c in cands}
+    best = min(cands, key=lambda c: (float(f"{score[c]:.6g}"), cands.index(c)))
+    val = {"linear": float(lin[0]), "piecewise-rigid": errs[f"{best[0]}x{best[1]}"][0]}
+    ok = score[best] < np.log(1 - MARGIN) and val["piecewise-rigid"] <= val["linear"]
+    return StartChoice("piecewise-rigid" if ok else "linear", best[0], best[1], decays[best],
+                       values - 6 * best[0], score[best], errs, val)
+
+
+def principal_rows(x: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`vcm.models.prigid_bundle.principal_rows` (imported late: that module imports
+    this one's neighbours)."""
+    from vcm.models.prigid_bundle import principal_rows as rows
+
+    return rows(x, k)
+
+
+def _fit_bundle(frames: np.ndarray, topology: Topology, sources: np.ndarray, decay: float, components: int):
+    from vcm.models.prigid_bundle import PiecewiseRigidBundle
+
+    return PiecewiseRigidBundle.fit(frames, topology, sources, decay, components)

@@ -13,6 +13,8 @@ CORRECTION_TARGETS = ("in_sample", "out_of_fold")
 
 #: Validation-frame choices (see :class:`~vcm.models.training.Trainer`).
 VAL_SPLITS = ("block", "random")
+#: What may ship (:attr:`TrainSettings.start`).
+STARTS = ("auto", "linear")
 DEFAULT_LR = 1e-3
 PAPER_LR = 1e-4
 
@@ -44,6 +46,10 @@ class TrainSettings:
             or ``"out_of_fold"`` (each training frame coded by a start fitted without its
             fold: the residual the start leaves on unseen frames; :mod:`vcm.models.out_of_fold`).
         folds: contiguous folds of the training frames for ``"out_of_fold"``.
+        start: ``"auto"`` (default): where the linear path is in use and the validation split is
+            a block, a piecewise-rigid model (:func:`vcm.models.piecewise_rigid.choose_start`)
+            ships instead of the network when it extrapolates better at the same latent
+            values; ``"linear"``: always the network (its linear start).
         open_gate: start the decoder gate at 1 with the last decoder layer at 0 (the model
             still starts at the linear path; the last layer learns from the first step).
     """
@@ -65,6 +71,7 @@ class TrainSettings:
     correction_target: str = "in_sample"
     folds: int = 5
     open_gate: bool = False
+    start: str = "auto"
 
     def __post_init__(self) -> None:
         if self.val_split not in VAL_SPLITS:
@@ -74,6 +81,8 @@ class TrainSettings:
         if self.correction_target not in CORRECTION_TARGETS:
             raise ValueError(f"correction_target must be one of {CORRECTION_TARGETS}, "
                              f"got {self.correction_target!r}")
+        if self.start not in STARTS:
+            raise ValueError(f"start must be one of {STARTS}, got {self.start!r}")
         if self.folds < 2:
             raise ValueError(f"folds must be >= 2, got {self.folds}")
         if self.batch_size < 1:

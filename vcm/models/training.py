@@ -39,6 +39,8 @@ from vcm.models.graph_sampling import (
 from vcm.models.linear_start import choose_normalisation
 from vcm.models.normalisation import GLOBAL_VALUES, Normalisation
 from vcm.models.out_of_fold import out_of_fold_reconstruction
+from vcm.models.piecewise_rigid import choose_start
+from vcm.models.prigid_bundle import PiecewiseRigidBundle
 from vcm.models.settings import DEFAULT_LR, PAPER_LR, VAL_SPLITS, TrainSettings
 
 __all__ = ["DEFAULT_LR", "PAPER_LR", "VAL_SPLITS", "Trainer", "TrainSettings", "train"]
@@ -553,8 +555,10 @@ def train(positions: np.ndarray, topology: Topology, config: ModelConfig | None 
           settings: TrainSettings | None = None, *, latent_names: Mapping[int, str] | None = None,
           resume: str | os.PathLike[str] | None = None, checkpoint: str | os.PathLike[str] | None = None,
           progress: bool = True, log: Callable[[str], None] | None = None,
-          **overrides: Any) -> ModelBundle:
-    """Train an autoencoder on ``positions [T, V, 3]`` and return its :class:`ModelBundle`.
+          **overrides: Any) -> ModelBundle | PiecewiseRigidBundle:
+    """Train an autoencoder on ``positions [T, V, 3]`` and return its :class:`ModelBundle`, or
+    the piecewise-rigid model where it extrapolates better (``settings.start = "auto"``, the
+    default: :func:`piecewise_candidate`).
 
     ``settings`` (:class:`TrainSettings`, keyword ``overrides`` replace single fields): the
     defaults train for at most ``DEFAULT_TIME_BUDGET`` seconds with lr 1e-3 and a cosine
@@ -570,5 +574,39 @@ def train(positions: np.ndarray, topology: Topology, config: ModelConfig | None 
         tr.load_checkpoint(resume)
     elif resume is not None:
         raise InputError("checkpoint file not found", resume)
+    if resume is None and st.start == "auto":
+        bundle = piecewise_candidate(tr)
+        if bundle is not None:
+            return bundle
     tr.fit(st.epochs, st.time_budget, progress=progress, checkpoint=checkpoint)
     return tr.bundle(float16=st.float16)
+
+
+def piecewise_candidate(tr: Trainer) -> PiecewiseRigidBundle | None:
+    """The piecewise-rigid model at the trainer's latent values, fitted on every frame, if
+    :func:`~vcm.models.piecewise_rigid.choose_start` prefers it to the linear start on the
+    trainer's validation blocks; None where it does not, or where the trainer has no linear
+    path or no block validation (numpy; the network is then trained as before)."""
+    if not (tr.requested_config.uses_linear_path() and tr.val_split == "block" and len(tr.val_idx)):
+        return None
+    values = tr.hierarchy.vertex_counts[-1] * tr.config.latent_channels + tr.norm.global_values
+    choice = choose_start(tr.positions, tr.topology, tr.hierarchy.latent_vertices, tr.train_idx,
+                          tr.val_idx, values)
+    tr.log(f"piecewise-rigid start ({choice.regions} regions, width {choice.width}): "
+           f"{tr.percent(choice.val_errors.get('piecewise-rigid', float('nan'))):.3f}% vs linear "
+           f"{tr.percent(choice.val_errors.get('linear', float('nan'))):.3f}% on the validation "
+           f"block, mean log ratio {choice.log_ratio:.3f} over {len(choice.block_errors.get('linear', []))}"
+           f" blocks; {choice.chosen} kept")
+    if choice.chosen != "piecewise-rigid":
+        return None
+    val = choice.val_errors["piecewise-rigid"]
+    p = tr.positions.astype(np.float64)
+    meta = {"training": {
+        "data_sha256": hashlib.sha256(tr.positions.tobytes()).hexdigest(),
+        "n_frames": int(len(p)), "train_frames": int(len(tr.train_idx)),
+        "val_frames": int(len(tr.val_idx)), "val_split": tr.val_split,
+        "start": choice.to_dict(), "val_error": float(f"{val:.6g}"),
+        "val_error_percent_bbox": float(f"{tr.percent(val):.6g}"), "bbox_diagonal": tr.diag,
+        "correction": "off (piecewise-rigid start refitted on every frame)", "best_epoch": 0}}
+    return PiecewiseRigidBundle.fit(p, tr.topology, np.asarray(tr.hierarchy.latent_vertices[:choice.regions]),
+                                    choice.decay, choice.components, error=val, metadata=meta)
