@@ -104,9 +104,11 @@ def breakdown(path: Path) -> dict:
     r = open_stream(path)
     h = r.header
     side = data = 0
-    per_chunk = []
+    per_chunk, keys = [], []
     for i, e in enumerate(r.chunk_index):
         payload = r.read_chunk(i)
+        if r.reference(i) is None:  # a key chunk: its first frame is an intra frame
+            keys.append(e.first_frame)
         s, d = _chunk_data_split(payload, h.version)
         side += (e.size - len(payload)) + s  # the record head (20 bytes) and mode fields
         data += d
@@ -118,6 +120,7 @@ def breakdown(path: Path) -> dict:
     assert header + model + topo + side + data == r.size, "breakdown does not tile the stream"
     return {"bytes": r.size, "header": header, "model": model, "topology": topo, "chunk side": side,
             "data": data, "chunk_data": per_chunk, "chunks": h.n_chunks, "chunk_frames": h.chunk_frames,
+            "key_frames": keys, "version": h.version,
             "coding": r.info()["chunk_coding"]}
 
 
@@ -141,7 +144,7 @@ def _with_intra(x: np.ndarray, topology, e: float, path: Path) -> dict:
     """vcm at ``e`` plus its breakdown, the intra part measured on the chunks' first frames."""
     row = _vcm(x, topology, e, path)
     b = breakdown(path)
-    firsts = np.ascontiguousarray(x[:: b["chunk_frames"]])
+    firsts = np.ascontiguousarray(x[b.pop("key_frames")])  # the key chunks' first frames
     one = path.with_suffix(".intra.vcm")
     compress(firsts, None, one, CodecParams(max_error=e, chunk_frames=1), topology=topology)
     intra = breakdown(one)["chunk_data"]
@@ -243,9 +246,14 @@ def _read(name: str):
     return read_sequence(sorted((DATA / name).glob(pattern)) if "*" in pattern else [DATA / name / pattern])
 
 
-def measure_set(name: str, quick: bool, tmp: Path, progress=print) -> dict:
-    """Every measurement of one set (module docstring) as a JSON-ready dict."""
+def measure_set(name: str, quick: bool, tmp: Path, progress=print, old: dict | None = None) -> dict:
+    """Every measurement of one set (module docstring) as a JSON-ready dict. ``old``: a
+    previous result of this set whose baselines (Draco-11, SZ3, the lossless codecs: their
+    bytes do not depend on vcm) are kept, so only vcm is measured again (``--vcm-only``)."""
     from vcm.codec.draco import DracoCodec
+
+    if old is not None:
+        return _remeasure_vcm(name, old, tmp, progress)
 
     seq = _read(name)
     x = np.ascontiguousarray(seq.positions, np.float32)
@@ -287,6 +295,34 @@ def measure_set(name: str, quick: bool, tmp: Path, progress=print) -> dict:
     out["notes"] = notes
     progress(f"  {name} lossless: " + ", ".join(f"{k} {_bpvf(v['bytes'], T, V):.2f}"
                                                for k, v in out["lossless"].items()))
+    return out
+
+
+def _remeasure_vcm(name: str, old: dict, tmp: Path, progress=print) -> dict:
+    """``old`` with every vcm row measured again (``--vcm-only``), baselines as they were."""
+    seq = _read(name)
+    x = np.ascontiguousarray(seq.positions, np.float32)
+    topo = seq.topology
+    T, V, _ = x.shape
+    out = json.loads(json.dumps(old))
+    out["baselines_from"] = old.get("baselines_from", old.get("date"))
+    for label in BOUNDS:
+        row = out["bounds"][label]
+        row["vcm"] = _with_intra(x, topo, row["max_error"], tmp / f"{name}.vcm")
+        progress(f"  {name} {label}: vcm {_bpvf(row['vcm']['bytes'], T, V):.3f} bpvf, "
+                 f"SZ3 {_bpvf(row['sz3']['bytes'], T, V):.3f} (kept)")
+    out.pop("lever_one_chunk", None)
+    if out["bounds"]["1 %"]["vcm"]["breakdown"]["chunks"] > 1:
+        one = _vcm(x, topo, out["bounds"]["1 %"]["max_error"], tmp / f"{name}.one.vcm", chunk_frames=T,
+                   references="off")
+        out["lever_one_chunk"] = {"bound": "1 %", "bytes": one["bytes"], "chunk_frames": T}
+    if "prefix_bytes" in out.get("repeat", {}):
+        lag = out["repeat"]["lag"]
+        out["repeat"]["prefix_bytes"] = {
+            label: _vcm(x[:lag], topo, out["bounds"][label]["max_error"], tmp / f"{name}.prefix.vcm")["bytes"]
+            for label in BOUNDS}
+    out["lossless"]["vcm"] = _with_intra(x, topo, 0.0, tmp / f"{name}.lossless.vcm")
+    progress(f"  {name} lossless: vcm {_bpvf(out['lossless']['vcm']['bytes'], T, V):.2f} (others kept)")
     return out
 
 
@@ -552,6 +588,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--render", action="store_true", help="tables and plots from rate.json, no runs")
     ap.add_argument("--study", action="store_true",
                     help="only add the temporal predictor study (predictor_study) of --sets to rate.json")
+    ap.add_argument("--vcm-only", action="store_true",
+                    help="measure vcm again; keep each set's baselines (Draco, SZ3, lossless codecs) "
+                    "from rate.json")
     ap.add_argument("--commit", default=None, help="the commit measured (default: this checkout's HEAD), "
                     "e.g. when vcm is imported from a snapshot of it")
     args = ap.parse_args(argv)
@@ -579,7 +618,11 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"skip {name}: {DATA / name} not found", file=sys.stderr)
                     continue
                 t0 = time.perf_counter()
-                result["sets"][name] = measure_set(name, args.quick, Path(tmp))
+                old = result["sets"].get(name) if args.vcm_only else None
+                if args.vcm_only and old is None:
+                    print(f"skip {name}: no earlier result to keep the baselines of", file=sys.stderr)
+                    continue
+                result["sets"][name] = measure_set(name, args.quick, Path(tmp), old=old)
                 result["sets"][name].update(seconds=time.perf_counter() - t0, date=timestamp(),
                                             load=f"{os.getloadavg()[0]:.1f}")
                 print(f"{name}: {time.perf_counter() - t0:.0f} s (load {os.getloadavg()[0]:.1f})", flush=True)
