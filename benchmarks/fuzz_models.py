@@ -1,7 +1,8 @@
 """Fuzz the ``.vcmm`` model-bundle reader with mutated small bundles.
 
 The seed is a small valid bundle (a tiny autoencoder trained here for two epochs on a 10x9 grid,
-or ``--model FILE``). Each input is the seed:
+``--model FILE``, or ``--model tests/data/v2-strip-prigid.vcmm`` for the piecewise-rigid kind,
+container version 2, whose mutants keep that version). Each input is the seed:
 
 - ``truncate``: cut at a random offset;
 - ``flip``: 1-8 random bits flipped anywhere (mostly stopped by the CRC32 / SHA-256 checks);
@@ -14,8 +15,8 @@ or ``--model FILE``). Each input is the seed:
   the container rebuilt with valid checksums, so the ONNX wire-format checks and the
   array/NPZ readers see hostile bytes.
 
-Every input goes through :meth:`ModelBundle.from_bytes` and, when accepted, ``info()`` and
-``hierarchy_arrays()``; with ``--decode`` also a decode of two frames (creating onnxruntime
+Every input goes through :func:`vcm.models.loader.load_model` and, when accepted, ``info()`` and
+(autoencoders) ``hierarchy_arrays()``; with ``--decode`` also a decode of two frames (creating onnxruntime
 sessions from the graphs the checks let through). The outcome must be success or a
 :class:`vcm.errors.VcmError`. Anything else is a failure: another exception type, a call past
 the time limit (SIGALRM), a warning, or a tracemalloc peak over the memory cap (onnxruntime's own
@@ -49,6 +50,7 @@ import numpy as np
 
 from vcm.errors import VcmError
 from vcm.models.bundle import ModelBundle, pack_sections, unpack_sections
+from vcm.models.loader import load_model
 
 KINDS = ("truncate", "flip", "table", "meta", "section")
 _EDGES = (0, 1, -1, 2**31 - 1, 2**31, 2**32 - 1, 2**63 - 1, 2**64 - 1, 3, 5 * 10**8)
@@ -160,23 +162,25 @@ def mutate(kind: str, data: bytes, rng: random.Random) -> bytes:
         return _flip_bits(data, rng)
     if kind == "table":
         return _table(data, rng)
-    _, flags, sections = unpack_sections(data)
+    version, flags, sections = unpack_sections(data, required=("meta",))
     if kind == "meta":
         sections["meta"] = _meta(sections["meta"], rng)
     else:
         name = rng.choice(sorted(n for n in sections if n != "meta"))
         sections[name] = _edit_bytes(sections[name], rng)
-    return pack_sections(sections, flags)
+    return pack_sections(sections, flags, version=version)
 
 
 # --------------------------------------------------------------------------- running
 def load_input(data: bytes, decode: bool = False) -> None:
-    """What a reader does with a bundle: parse, summarise, read the tables (and decode)."""
-    b = ModelBundle.from_bytes(data, "fuzz.vcmm")
+    """What a reader does with a bundle of any kind: parse, summarise, read the tables (and
+    decode)."""
+    b = load_model(data, "fuzz.vcmm")
     b.info()
-    b.hierarchy_arrays()
-    if decode:
+    if isinstance(b, ModelBundle):
+        b.hierarchy_arrays()
         b.threads = 1
+    if decode:
         b.decode(np.zeros((2, *b.latent_shape), np.float32))
 
 

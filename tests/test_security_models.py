@@ -538,3 +538,16 @@ def test_fuzzed_bundles_load_or_are_refused_cleanly(bundle_file):
     # Every truncation is refused (hashes), and some repacked mutants are still valid bundles.
     assert tallies["truncate"].ok == 0
     assert tallies["meta"].ok + tallies["section"].ok > 0
+
+
+def test_fuzzed_piecewise_rigid_bundles_load_and_decode_or_are_refused_cleanly():
+    """The version-2 kind (docs/format-bundle.md §4): mutants keep container version 2, and
+    every accepted one decodes within the time and memory caps."""
+    fuzz = _fuzz_module()
+    seed = (Path(__file__).resolve().parent / "data" / "v2-strip-prigid.vcmm").read_bytes()
+    tallies = fuzz.fuzz(seed, inputs=60, seed=7, time_limit=5.0, memory_cap=64 * 2**20, decode=True)
+    failures = [f for t in tallies.values() for f in t.failures]
+    assert not failures, "\n".join(failures)
+    for kind, t in tallies.items():
+        assert t.tried == 60 and t.refused > 0, kind
+    assert tallies["truncate"].ok == 0
