@@ -3,9 +3,11 @@
  * byte in docs/format.md, section 3.3.4; vcm/codec/kernels/reference.py is the same coder in
  * plain Python (the readable reference; tests check both give identical bytes).
  *
- * Integer-only (the closed-loop quantiser's one float64 subtraction and division by a power of
- * two are correctly rounded IEEE operations, with a hand-written round-half-even), so the generic build
- * gives the same bits on every machine. The heavy loops run with the GIL released.
+ * Integer-only but for the closed-loop quantiser, whose float64 operations (float32 x / unit, the
+ * subtraction, the product with 1 / fine, a power of two, and round half to even by adding and
+ * subtracting 1.5 * 2^52) are correctly rounded IEEE operations in the default rounding mode, which
+ * numpy assumes too; so the generic build gives the same bits on every machine. The heavy loops
+ * run with the GIL released.
  *
  * Every table index is checked before the loop; the range decoder stops at the end of its
  * buffer (reads past it are reported as overrun) and every decoded value is capped, so a
