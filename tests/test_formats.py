@@ -647,3 +647,28 @@ def test_obj_and_off_frames_as_written_by_percent_9g(tmp_path, polygon_sequence)
     text = obj.make_encoder(seq.topology)(seq.positions[0])
     vlines = b"".join(ln + b"\n" for ln in text.split(b"\n") if ln.startswith(b"v "))
     assert vlines == _g9(seq.positions[0], "v ")
+
+
+@pytest.mark.parametrize("keep", [True, False])
+def test_bbox_then_chunks_parse_each_frame_once(tmp_path, polygon_sequence, monkeypatch, keep):
+    """Compressing a frame set at the default bound reads it twice (bounding box, then coding):
+    within KEEP_PARSED_BYTES the box's pass keeps what it parsed; beyond it, frames stream."""
+    from vcm.formats import sequence
+
+    if not keep:
+        monkeypatch.setattr(sequence, "KEEP_PARSED_BYTES", 0)
+    folder = tmp_path / "frames"
+    write_sequence(polygon_sequence, folder)
+    seq = read_sequence(folder)
+    assert seq.source.parses
+    parsed = []
+    real = seq.source._load
+    monkeypatch.setattr(seq.source, "_load", lambda p: parsed.append(p) or real(p))
+    lo, hi = seq.bbox()
+    frames = np.concatenate([b for _, b in seq.chunks(2)])
+    np.testing.assert_array_equal(frames, polygon_sequence.positions)
+    np.testing.assert_array_equal(lo, polygon_sequence.positions.reshape(-1, 3).min(0))
+    np.testing.assert_array_equal(hi, polygon_sequence.positions.reshape(-1, 3).max(0))
+    later = seq.n_frames - 1  # the first frame was parsed when the set was opened
+    assert len(parsed) == (later if keep else 2 * later)
+    assert seq.frame_names[-1].endswith(".obj")

@@ -22,6 +22,10 @@ DEFAULT_CHUNK = 64
 #: Most bytes of float32 positions one block of :meth:`MeshSequence.chunks` holds (at least one
 #: frame): 64 frames of a million vertices would be 768 MB, held while the block is in use.
 BLOCK_BUDGET_BYTES = 64 * 2**20
+#: Most bytes of float32 positions :meth:`MeshSequence.bbox` keeps from a source that parses
+#: its frames (a frame set): within it, the pass for the bounding box is the only parse, and
+#: the coding pass that follows reads the kept array instead of parsing every frame again.
+KEEP_PARSED_BYTES = 256 * 2**20
 
 
 class FrameSource:
@@ -29,6 +33,8 @@ class FrameSource:
 
     n_frames: int
     n_vertices: int
+    #: Whether reading parses text or decompresses (so a second pass costs a first's).
+    parses: bool = False
 
     def read(self, start: int, stop: int) -> np.ndarray:
         """Positions of frames ``start..stop-1`` as float32 ``[stop-start, V, 3]``."""
@@ -86,6 +92,8 @@ def release_mapped(view: np.ndarray) -> None:
 
 class FileListSource(FrameSource):
     """One file per frame, read on demand by ``load(path) -> [V, 3]`` positions."""
+
+    parses = True
 
     def __init__(self, paths: Sequence[str], n_vertices: int,
                  load: Callable[[str], np.ndarray], first: np.ndarray | None = None) -> None:
@@ -195,7 +203,13 @@ class MeshSequence:
         return sequence_info(self)
 
     def bbox(self) -> tuple[np.ndarray, np.ndarray]:
-        """Bounding box over all frames (streams through the chunks)."""
+        """Bounding box over all frames (streams through the chunks).
+
+        A source that parses its frames (:attr:`FrameSource.parses`) and whose positions fit
+        :data:`KEEP_PARSED_BYTES` is read whole instead and replaced by the array it gave, so
+        the pass that follows (coding) does not parse every frame a second time."""
+        if self.source.parses and 12 * self.n_frames * self.n_vertices <= KEEP_PARSED_BYTES:
+            self.source = ArraySource(self.positions, self.frame_names)
         lo = np.full(3, np.inf, np.float64)
         hi = np.full(3, -np.inf, np.float64)
         for _, block in self.chunks():

@@ -253,6 +253,8 @@ class UsdSource(FrameSource):
     """The ``points`` time samples of one UsdGeomMesh, read on demand; every frame is checked
     against the first (point count, and the faces when they are time-sampled too)."""
 
+    parses = True  # each sample goes through USD's value resolution
+
     def __init__(self, path: str, stage: Any, mesh: Any, times: list[Any], first: np.ndarray,
                  faces: tuple[np.ndarray, np.ndarray]) -> None:
         self.path = path
