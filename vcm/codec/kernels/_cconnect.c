@@ -244,38 +244,61 @@ static inline int cand_has(Cand *c, int t) {
  * difference: a new vertex among the unseen ones, a seen one among the live ones (a ring entry
  * with one flag: an open edge), so the vertices the decoder knows cannot be meant are not
  * counted. Each set is a Fenwick tree over the vertex numbers (O(log V) per count or
- * select): 8 bytes per vertex and one mark byte. */
+ * select) and a bit per vertex: 8.25 bytes per vertex, and one mark byte. */
 enum { MK_SEEN = 1, MK_LIVE = 2 };
 
 typedef struct {
-    int32_t *unseen, *live; /* Fenwick trees [V + 1]; entry i + 1 covers vertex i */
-    uint8_t *mark;          /* [V] */
-    int64_t nv, top;        /* top: the largest power of two <= V */
-    int64_t n_unseen, n_live;
+    int32_t *tree;  /* Fenwick tree [V + 1]; entry i + 1 covers vertex i */
+    uint64_t *bits; /* [ceil(V / 64)]: bit i % 64 of word i / 64 set for a member: most steps are
+                     * short, and a few popcounts near the base answer them without the tree */
+    int64_t members;
+} VSet;
+
+typedef struct {
+    VSet unseen, live;
+    uint8_t *mark; /* [V] */
+    int64_t nv, top; /* top: the largest power of two <= V */
 } Ranks;
 
+static int vset_init(VSet *t, int64_t nv, int full) {
+    size_t words = (size_t)(nv + 63) / 64;
+    t->tree = (int32_t *)calloc((size_t)nv + 1, sizeof(int32_t));
+    t->bits = (uint64_t *)calloc(words, sizeof(uint64_t));
+    t->members = full ? nv : 0;
+    if (!t->tree || !t->bits) return 0;
+    if (full) {
+        for (int64_t i = 1; i <= nv; i++) t->tree[i] = (int32_t)(i & -i);
+        memset(t->bits, 0xFF, words * sizeof(uint64_t));
+        if (nv % 64) t->bits[words - 1] = (1ull << (nv % 64)) - 1;
+    }
+    return 1;
+}
+
+static void vset_free(VSet *t) {
+    free(t->tree);
+    free(t->bits);
+}
+
 static int ranks_init(Ranks *k, int64_t nv) {
-    k->unseen = (int32_t *)calloc((size_t)nv + 1, sizeof(int32_t));
-    k->live = (int32_t *)calloc((size_t)nv + 1, sizeof(int32_t));
     k->mark = (uint8_t *)calloc((size_t)nv, 1);
     k->nv = nv;
     k->top = 1;
     while (2 * k->top <= nv) k->top *= 2;
-    k->n_unseen = nv;
-    k->n_live = 0;
-    if (!k->unseen || !k->live || !k->mark) return 0;
-    for (int64_t i = 1; i <= nv; i++) k->unseen[i] = (int32_t)(i & -i); /* every vertex unseen */
-    return 1;
+    int ok = vset_init(&k->unseen, nv, 1);
+    ok = vset_init(&k->live, nv, 0) && ok;
+    return ok && k->mark;
 }
 
 static void ranks_free(Ranks *k) {
-    free(k->unseen);
-    free(k->live);
+    vset_free(&k->unseen);
+    vset_free(&k->live);
     free(k->mark);
 }
 
-static void fen_add(int32_t *t, int64_t nv, int64_t i, int32_t d) {
-    for (i++; i <= nv; i += i & -i) t[i] += d;
+static void vset_add(VSet *t, int64_t nv, int64_t i, int32_t d) {
+    t->bits[i >> 6] ^= 1ull << (i & 63);
+    t->members += d;
+    for (i++; i <= nv; i += i & -i) t->tree[i] += d;
 }
 
 /* members among vertices 0..i (0 for i < 0) */
@@ -296,26 +319,70 @@ static int64_t fen_select(const int32_t *t, int64_t nv, int64_t top, int64_t k) 
     return pos;
 }
 
-/* the step from b to v (v a member, v != b): s >= 0 for the (s + 1)-th member above b,
- * s < 0 for the (-s)-th below (docs/format-topology.md section 4.6) */
-static int64_t rank_of(const int32_t *t, int64_t b, int64_t v) {
-    if (v > b) return fen_count(t, v - 1) - fen_count(t, b);
-    return -(fen_count(t, b - 1) - fen_count(t, v - 1));
+/* steps of at most this many vertices are counted on the bit words (a few popcounts) */
+#define NEAR_SPAN 2048
+
+/* members among vertices lo..hi-1 (0 <= lo <= hi <= V) by popcounts */
+static int64_t bits_count(const uint64_t *w, int64_t lo, int64_t hi) {
+    if (lo >= hi) return 0;
+    int64_t a = lo >> 6, b = (hi - 1) >> 6;
+    uint64_t first = ~0ull << (lo & 63), last = ~0ull >> (63 - ((hi - 1) & 63));
+    if (a == b) return __builtin_popcountll(w[a] & first & last);
+    int64_t n = __builtin_popcountll(w[a] & first) + __builtin_popcountll(w[b] & last);
+    for (int64_t j = a + 1; j < b; j++) n += __builtin_popcountll(w[j]);
+    return n;
 }
 
-/* the member s steps from b, or -1 where there is none (corrupt data) */
-static int64_t rank_step(const int32_t *t, int64_t nv, int64_t top, int64_t members, int64_t b, int64_t s) {
-    int64_t k = s >= 0 ? fen_count(t, b) + s + 1 : fen_count(t, b - 1) + s + 1;
-    if (s >= (int64_t)1 << 40 || s < -((int64_t)1 << 40) || k < 1 || k > members) return -1;
-    return fen_select(t, nv, top, k);
+/* the step from b to v (v a member, v != b): s >= 0 for the (s + 1)-th member above b,
+ * s < 0 for the (-s)-th below (docs/format-topology.md section 4.6) */
+static int64_t rank_of(const VSet *t, int64_t b, int64_t v) {
+    if (v > b) {
+        if (v - b <= NEAR_SPAN) return bits_count(t->bits, b + 1, v);
+        return fen_count(t->tree, v - 1) - fen_count(t->tree, b);
+    }
+    if (b - v <= NEAR_SPAN) return -bits_count(t->bits, v, b);
+    return -(fen_count(t->tree, b - 1) - fen_count(t->tree, v - 1));
+}
+
+/* the k-th set bit (0-based k < popcount) of a word */
+static int nth_bit(uint64_t x, int64_t k) {
+    while (k--) x &= x - 1;
+    return __builtin_ctzll(x);
+}
+
+/* the member s steps from b, or -1 where there is none (corrupt data): first on the bit words
+ * within NEAR_SPAN of b, else by the tree (the same answer) */
+static int64_t rank_step(const VSet *t, int64_t nv, int64_t top, int64_t b, int64_t s) {
+    if (s >= (int64_t)1 << 40 || s < -((int64_t)1 << 40)) return -1;
+    const uint64_t *w = t->bits;
+    int64_t words = (nv + 63) / 64;
+    if (s >= 0) {
+        int64_t need = s, i = b + 1; /* members to skip, from vertex i upward */
+        for (int64_t j = i >> 6, scanned = 0; j < words && scanned < NEAR_SPAN; j++, scanned += 64) {
+            uint64_t x = j == i >> 6 ? w[j] & (~0ull << (i & 63)) : w[j];
+            int64_t c = __builtin_popcountll(x);
+            if (need < c) return 64 * j + nth_bit(x, need);
+            need -= c;
+        }
+    } else if (b > 0) {
+        int64_t need = -s - 1, i = b - 1; /* members to skip, from vertex i downward */
+        for (int64_t j = i >> 6, scanned = 0; j >= 0 && scanned < NEAR_SPAN; j--, scanned += 64) {
+            uint64_t x = j == i >> 6 ? w[j] & (~0ull >> (63 - (i & 63))) : w[j];
+            int64_t c = __builtin_popcountll(x);
+            if (need < c) return 64 * j + nth_bit(x, c - 1 - need);
+            need -= c;
+        }
+    }
+    int64_t k = s >= 0 ? fen_count(t->tree, b) + s + 1 : fen_count(t->tree, b - 1) + s + 1;
+    if (k < 1 || k > t->members) return -1;
+    return fen_select(t->tree, nv, top, k);
 }
 
 /* the corner's vertex has been coded: it is no longer unseen */
 static inline void ranks_saw(Ranks *k, int32_t v) {
     if (k->mark[v] & MK_SEEN) return;
     k->mark[v] |= MK_SEEN;
-    fen_add(k->unseen, k->nv, v, -1);
-    k->n_unseen--;
+    vset_add(&k->unseen, k->nv, v, -1);
 }
 
 /* after a cell's half-edges entered the rings: its vertices' liveness (only their rings changed) */
@@ -325,8 +392,7 @@ static void ranks_cell(Ranks *k, const Rings *r, const int32_t *cell, int64_t kc
         int now = one_flag(r->v[u].fl) != 0, was = (k->mark[u] & MK_LIVE) != 0;
         if (now == was) continue;
         k->mark[u] ^= MK_LIVE;
-        fen_add(k->live, k->nv, u, now ? 1 : -1);
-        k->n_live += now ? 1 : -1;
+        vset_add(&k->live, k->nv, u, now ? 1 : -1);
     }
 }
 
@@ -436,17 +502,17 @@ static int encode_cells(const int32_t *flat, int64_t n, const int64_t *start, in
                     int ab = P_ANC + role * 8;
                     Option *o = &opts[n_opt++];
                     o->esc = NEW_NEXT, o->n_sel = 1;
-                    o->x = zigzag(rank ? rank_of(rk.unseen, prev_new, v) : v - prev_new - 1);
+                    o->x = zigzag(rank ? rank_of(&rk.unseen, prev_new, v) : v - prev_new - 1);
                     o->sel_idx[0] = esc + 1, o->sel_bit[0] = 0;
                     o = &opts[n_opt++];
                     o->esc = NEW_MAX, o->n_sel = 2;
-                    o->x = zigzag(rank ? rank_of(rk.unseen, max_seen, v) : v - max_seen - 1);
+                    o->x = zigzag(rank ? rank_of(&rk.unseen, max_seen, v) : v - max_seen - 1);
                     o->sel_idx[0] = esc + 1, o->sel_bit[0] = 1, o->sel_idx[1] = esc + 2, o->sel_bit[1] = 0;
                     for (int t = 0; t < na; t++) {
                         if (rank && anc[t] == v) continue; /* the pseudo-anchor 0 of the first corner */
                         o = &opts[n_opt++];
                         o->esc = NEW_ANCHOR, o->n_sel = 2;
-                        o->x = zigzag(rank ? rank_of(rk.unseen, anc[t], v) : v - anc[t]);
+                        o->x = zigzag(rank ? rank_of(&rk.unseen, anc[t], v) : v - anc[t]);
                         o->sel_idx[0] = esc + 1, o->sel_bit[0] = 1, o->sel_idx[1] = esc + 2, o->sel_bit[1] = 1;
                         anchor_sel(o, na, t, ab);
                     }
@@ -461,7 +527,7 @@ static int encode_cells(const int32_t *flat, int64_t n, const int64_t *start, in
                         if (rank && (!(rk.mark[v] & MK_LIVE) || anc[t] == v)) continue; /* not in the live set */
                         o = &opts[n_opt++];
                         o->esc = SEEN_ANCHOR, o->n_sel = 1;
-                        o->x = zigzag(rank ? rank_of(rk.live, anc[t], v) : v - anc[t]);
+                        o->x = zigzag(rank ? rank_of(&rk.live, anc[t], v) : v - anc[t]);
                         o->sel_idx[0] = esc + 3, o->sel_bit[0] = 1;
                         anchor_sel(o, na, t, ab);
                     }
@@ -560,7 +626,7 @@ static int decode_cells(const uint8_t *data, size_t len, int32_t *flat, const in
                         e = NEW_ANCHOR, off = 0;
                     }
                     int64_t z = unzigzag(get_uint(&d, INT_CTX(probs, e * N_ROLES + role)));
-                    v = rank ? rank_step(rk.unseen, nv, rk.top, rk.n_unseen, b, z) : b + off + z;
+                    v = rank ? rank_step(&rk.unseen, nv, rk.top, b, z) : b + off + z;
                     prev_new = v;
                 } else if (!dec_bit(&d, probs + esc + 3)) {
                     uint64_t dist = get_uint(&d, INT_CTX(probs, SEEN_REF * N_ROLES + role));
@@ -573,7 +639,7 @@ static int decode_cells(const uint8_t *data, size_t len, int32_t *flat, const in
                 } else {
                     read_anchor(&d, probs, anc, na, P_ANC + role * 8 + 4, &a);
                     int64_t z = unzigzag(get_uint(&d, INT_CTX(probs, SEEN_ANCHOR * N_ROLES + role)));
-                    v = rank ? rank_step(rk.live, nv, rk.top, rk.n_live, a, z) : a + z;
+                    v = rank ? rank_step(&rk.live, nv, rk.top, a, z) : a + z;
                 }
                 if (v < 0 || v >= nv) {
                     *err = "adaptive connectivity has an out-of-range vertex";
