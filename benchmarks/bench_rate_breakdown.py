@@ -387,8 +387,13 @@ def render_tables(result: dict) -> str:
     lines = [f"# Rate at three bounds and lossless, and where the bits go ({result['date']})", "",
              f"Machine: {result['machine']}; load average {_loads(result)}. Commit {result['commit']}. "
              "Reproduce: `nice -n 10 python benchmarks/bench_rate_breakdown.py"
-             f"{' --quick' if result['quick'] else ''}`, then `--study` (read in docs/bench/rate.md).", "",
-             "## Rate (bpvf, whole sequence, every byte of each stream) and the ratios of issue 19", "",
+             f"{' --quick' if result['quick'] else ''}`, then `--study` (read in docs/bench/rate.md).", ""]
+    kept = sorted({s["baselines_from"] for s in result["sets"].values() if s.get("baselines_from")})
+    if kept:
+        lines += [f"vcm measured again (`--vcm-only`); Draco-11, SZ3 and the lossless codecs are the runs of "
+                  f"{kept[0]}{' to ' + kept[-1] if len(kept) > 1 else ''} on the same frames "
+                  "(their bytes do not depend on vcm).", ""]
+    lines += ["## Rate (bpvf, whole sequence, every byte of each stream) and the ratios of issue 19", "",
              "Bold: a ratio over its target (x Draco-11 <= 0.33, x SZ3 <= 0.5, lossless <= 0.85).", "",
              "| set | T x V | Draco-11 | vcm @Draco-11 | x Draco-11 | x SZ3 | vcm @0.1 % | x SZ3 | vcm @1 % "
              "| x SZ3 | @1 % / @Draco-11 | lossless vcm | best of fpzip, pcodec | x best |",
