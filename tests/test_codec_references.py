@@ -172,3 +172,22 @@ def test_bad_reference_parameters(topo):
         _stream(x, topo, max_error=1e-3, references="sometimes")
     with pytest.raises(InputError, match="segment_frames"):
         _stream(x, topo, max_error=1e-3, segment_frames=0)
+
+
+def test_cli_decompress_a_range_of_a_version_5_stream(cyclic, topo, tmp_path):
+    """`vcm decompress --frames a:b` and the pipeline's lazy sequence on a stream whose range
+    starts in a lag chunk: the frames equal the full decode's, read from the key chunk."""
+    from helpers import run
+
+    from vcm.formats import read_sequence
+    from vcm.pipeline.decoding import open_decoded
+
+    data, _ = _stream(cyclic, topo, max_error=1e-3)
+    p = tmp_path / "loop.vcm"
+    p.write_bytes(data)
+    full = open_stream(p).read()
+    seq = open_decoded(p, start=26, stop=33)
+    np.testing.assert_array_equal(np.concatenate([b for _, b in seq.chunks(4)]), full[26:33])
+    code, _, err = run("decompress", p, "-o", tmp_path / "part.npz", "--frames", "26:33")
+    assert code == 0, err
+    np.testing.assert_array_equal(np.asarray(read_sequence([tmp_path / "part.npz"]).positions), full[26:33])
