@@ -191,3 +191,18 @@ def test_cli_decompress_a_range_of_a_version_5_stream(cyclic, topo, tmp_path):
     code, _, err = run("decompress", p, "-o", tmp_path / "part.npz", "--frames", "26:33")
     assert code == 0, err
     np.testing.assert_array_equal(np.asarray(read_sequence([tmp_path / "part.npz"]).positions), full[26:33])
+
+
+def test_model_streams_use_lag_chunks_too(cyclic, topo):
+    """With a model and a bound, the key chunk carries latents (+ residual) and the lag chunks
+    only a residual over the decoded frames; the model decodes the key chunk, the bound holds."""
+    from vcm.codec.model import CallableModel
+    from vcm.codec.pca import PCAModel
+
+    pca = PCAModel.fit(cyclic, 4)
+    model = CallableModel(pca.encode, pca.decode, pca.latent_shape, pca.model_hash, topo.hash_bytes())
+    b = io.BytesIO()
+    compress(cyclic, model, b, CodecParams(max_error=1e-3, step=1e-3, threads=1), topology=topo)
+    s = open_stream(b.getvalue())
+    assert s.header.version == 5 and s.info()["reference_chunks"] == 3
+    assert np.abs(s.read(pca.decode, topology=topo).astype(np.float64) - cyclic).max() <= 1e-3
