@@ -322,14 +322,24 @@ static int64_t fen_select(const int32_t *t, int64_t nv, int64_t top, int64_t k) 
 /* steps of at most this many vertices are counted on the bit words (a few popcounts) */
 #define NEAR_SPAN 2048
 
+/* inline bit count (the generic x86-64 target has no popcnt instruction: gcc's builtin would be
+ * a library call) */
+static inline int64_t popcount64(uint64_t x) {
+    x = x - ((x >> 1) & 0x5555555555555555ull);
+    x = (x & 0x3333333333333333ull) + ((x >> 2) & 0x3333333333333333ull);
+    x = (x + (x >> 4)) & 0x0F0F0F0F0F0F0F0Full;
+    return (int64_t)((x * 0x0101010101010101ull) >> 56);
+}
+
 /* members among vertices lo..hi-1 (0 <= lo <= hi <= V) by popcounts */
 static int64_t bits_count(const uint64_t *w, int64_t lo, int64_t hi) {
     if (lo >= hi) return 0;
     int64_t a = lo >> 6, b = (hi - 1) >> 6;
     uint64_t first = ~0ull << (lo & 63), last = ~0ull >> (63 - ((hi - 1) & 63));
-    if (a == b) return __builtin_popcountll(w[a] & first & last);
-    int64_t n = __builtin_popcountll(w[a] & first) + __builtin_popcountll(w[b] & last);
-    for (int64_t j = a + 1; j < b; j++) n += __builtin_popcountll(w[j]);
+    if (a == b) return popcount64(w[a] & first & last);
+    int64_t n = popcount64(w[a] & first) + popcount64(w[b] & last);
+    for (int64_t j = a + 1; j < b; j++)
+        if (w[j]) n += popcount64(w[j]);
     return n;
 }
 
@@ -360,7 +370,8 @@ static int64_t rank_step(const VSet *t, int64_t nv, int64_t top, int64_t b, int6
         int64_t need = s, i = b + 1; /* members to skip, from vertex i upward */
         for (int64_t j = i >> 6, scanned = 0; j < words && scanned < NEAR_SPAN; j++, scanned += 64) {
             uint64_t x = j == i >> 6 ? w[j] & (~0ull << (i & 63)) : w[j];
-            int64_t c = __builtin_popcountll(x);
+            if (!x) continue;
+            int64_t c = popcount64(x);
             if (need < c) return 64 * j + nth_bit(x, need);
             need -= c;
         }
@@ -368,7 +379,8 @@ static int64_t rank_step(const VSet *t, int64_t nv, int64_t top, int64_t b, int6
         int64_t need = -s - 1, i = b - 1; /* members to skip, from vertex i downward */
         for (int64_t j = i >> 6, scanned = 0; j >= 0 && scanned < NEAR_SPAN; j--, scanned += 64) {
             uint64_t x = j == i >> 6 ? w[j] & (~0ull >> (63 - (i & 63))) : w[j];
-            int64_t c = __builtin_popcountll(x);
+            if (!x) continue;
+            int64_t c = popcount64(x);
             if (need < c) return 64 * j + nth_bit(x, c - 1 - need);
             need -= c;
         }
