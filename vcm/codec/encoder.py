@@ -142,8 +142,8 @@ LAG_TRY_RATIO = 0.25
 #: Under this ratio (frames repeat their phase one period earlier almost exactly: horse-gallop
 #: 0.000) the lag plan is coded alone, without the one-chunk coding to compare it with.
 LAG_SURE_RATIO = 0.05
-#: How much smaller independent segments must code the first group than one chunk, for
-#: ``references="auto"`` to cut every group into independent segments.
+#: How much smaller two independent segments must code than one chunk of both, on the trial
+#: window, for ``references="auto"`` to cut every group into independent segments.
 SPLIT_MARGIN = 0.03
 #: The split trial runs only at bounds of at least this fraction of the first group's bounding-box
 #: diagonal: on the 13 shared sets independent 16-frame segments won at 1 % (animations) and
@@ -352,28 +352,24 @@ def compress(
 
     segment = p.segment_frames or HELD_SEGMENT_FRAMES
 
-    def split_trial(block: np.ndarray) -> tuple[bool, list[_Coded]]:
-        """Whether independent segments beat one chunk on the whole first group by
-        :data:`SPLIT_MARGIN` (then every group is cut so), and the first group's chunks when
-        the trial coded them (the smaller cut; empty where it did not run). A whole group,
-        not its first frames: on chicken-crossing the long chunk's cost grows only after 32
-        frames. Measured: at 1 % of the diagonal on animations, not at finer bounds nor on
-        physics caches (docs/bench/rate.md)."""
+    def split_trial(block: np.ndarray) -> list[_Coded] | None:
+        """The first group's first two segments coded as independent chunks, where they beat
+        one chunk of both by :data:`SPLIT_MARGIN` (then every group is cut so, and these two
+        are the first group's first chunks), else None. Measured: at 1 % of the diagonal on
+        animations, not at finer bounds nor on physics caches (docs/bench/rate.md)."""
         lo, hi = column_bounds(block)
         diag = float(np.linalg.norm(hi.astype(np.float64) - lo))
         if len(block) < 2 * segment or not p.max_error or p.max_error < SPLIT_TRIAL_MIN_BOUND * diag:
-            return False, []
-        if lag_ratio(block)[1] < LAG_TRY_RATIO:  # a period: code() compares lag chunks instead
-            return False, []
-        one = [code_one(0, block)]
-        n = len(block)
-        cut = code_plan(0, block, [(a, min(a + segment, n), None) for a in range(0, n, segment)])
-        if size(cut) < (1.0 - SPLIT_MARGIN) * size(one):
-            return True, cut
-        return False, (cut if size(cut) < size(one) else one)
+            return None
+        if lag_ratio(block)[1] < LAG_SURE_RATIO:  # a replayed period: lag chunks code it
+            return None
+        w = block[: 2 * segment]
+        one = size([code_one(0, w)])
+        two = [code_one(0, w[:segment]), code_one(segment, w[segment:])]
+        return two if size(two) < (1.0 - SPLIT_MARGIN) * one else None
 
     split = False  # "auto": independent segments instead of one chunk per group (set below)
-    trial: list[_Coded] = []  # the first group's chunks, where the split trial coded them
+    trial: list[_Coded] = []  # the split trial's chunks, the first group's first two
 
     def code(item: tuple[int, np.ndarray]) -> list[_Coded]:
         """One group of at most ``chunk_frames`` frames: one chunk (or independent segments
@@ -386,10 +382,10 @@ def compress(
             if bounded and p.references != "off" else []
         if plans and p.references == "auto" and ratio < LAG_SURE_RATIO:
             best = code_plan(start, block, plans.pop(0))  # a replayed period: no need to compare
-        elif start == 0 and trial:
-            best = list(trial)  # the split trial coded the first group both ways
         elif split and n > segment:
-            best = code_plan(start, block, [(a, min(a + segment, n), None) for a in range(0, n, segment)])
+            done = trial if start == 0 and trial else []
+            best = done + code_plan(start, block, [(a, min(a + segment, n), None)
+                                                   for a in range(len(done) * segment, n, segment)])
         else:
             best = [code_one(start, block)]
         for plan in plans:
@@ -414,7 +410,8 @@ def compress(
             source = iter(source)
             head = next(source, None)
             if head is not None:
-                split, trial[:] = split_trial(head[1])
+                trial[:] = split_trial(head[1]) or []
+                split = bool(trial)
                 source = chain([head], source)
         coded_chunks: Iterable[_Coded] = (c for group in ordered_map(
             code, source, threads, chunks_in_flight(threads, chunk_frames, n_vertices)) for c in group)
