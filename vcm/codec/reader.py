@@ -188,8 +188,10 @@ class StreamReader(Container):
     ) -> Iterator[tuple[int, np.ndarray]]:
         """Decoded positions, one block per chunk, for frames ``start:stop``.
 
-        Only the chunks overlapping the range are read. The decoder always sees whole chunks
-        (exactly the batches the encoder decoded), so its output is reproducible.
+        Only the chunks overlapping the range are read, and in a version-5 stream the chunks
+        of their key groups before them (a reference chunk needs its group's earlier frames;
+        key groups decode in parallel, a group's chunks in order). The decoder always sees
+        whole chunks (exactly the batches the encoder decoded), so its output is reproducible.
 
         Args:
             decode: the model's decoder (must match the stream's model); not needed for a
