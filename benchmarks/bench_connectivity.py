@@ -10,7 +10,11 @@ large meshes of issue 19. ``--large N`` adds a mesh of N copies of elephant-pose
 triangles at N = 24) for the encode / decode times. ``--orders``: how the meshes list their
 cells (facets shared with earlier cells, reuse distances, vertex numbering). ``--profile NPZ``:
 time, tracemalloc peak and VmHWM rise of each coding's encoder and decoder on one large mesh
-(e.g. the 677k-vertex elephant of benchmarks/make_large_mesh.py).
+(e.g. the 677k-vertex elephant of benchmarks/make_large_mesh.py). ``--cpu``: bits per cell of
+methods 3 and 4 and of what streams carry, and the least CPU time of ``--runs`` warm
+``encode_topology`` / ``decode_topology`` calls; it uses only public functions, so
+``PYTHONPATH=OLD_TREE python benchmarks/bench_connectivity.py --cpu`` times an older vcm the same
+way (``adaptive`` is method 4 since 0.4.0, ``adaptive3`` method 3).
 
 Fuzz (``--fuzz N``): N inputs made from real sections (random truncations, bit flips, byte
 overwrites, count fields set to edge values, random bytes behind a valid head) and well-formed
@@ -146,6 +150,49 @@ def table(large: int) -> None:
               f"| {t1 - t0:.2f} | {t3 - t2:.3f} |", flush=True)
 
 
+def _cpu_min(fn, runs: int) -> float:
+    """Least CPU seconds (``time.process_time``) of ``runs`` warm calls (one call first, untimed)."""
+    fn()
+    best = float("inf")
+    for _ in range(runs):
+        t0 = time.process_time()
+        fn()
+        best = min(best, time.process_time() - t0)
+    return best
+
+
+def cpu_table(runs: int) -> None:
+    """Bits per cell of what a stream carries, of each adaptive method, zstd-19 of the raw cells,
+    and the least CPU time of warm ``encode_topology`` / ``decode_topology`` calls (hash included).
+    Uses only the public functions, so it also times an older vcm (``PYTHONPATH=OLD_TREE``)."""
+    import vcm
+
+    print(f"# topology section, {datetime.datetime.now(datetime.UTC):%Y-%m-%d %H:%M} UTC, "
+          f"{platform.node()}, load {os.getloadavg()[0]:.1f}, vcm from {Path(vcm.__file__).parent}, "
+          f"compiled={ts.compiled()}, least CPU of {runs} warm calls")
+    print("| mesh | kind | cells | method 3 | method 4 | chosen (method) | zstd-19 raw | chosen / zstd "
+          "| encode ms | decode ms |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for name, (topo, _) in load_meshes(with_positions=False).items():
+        methods = encode_topology_methods(topo, every=True)
+        chosen = encode_topology(topo)
+        h = topo.hash_bytes()
+        enc = _cpu_min(lambda t=topo: encode_topology(t), runs)
+        dec = _cpu_min(lambda c=chosen, t=topo, h=h: decode_topology(c, t.n_vertices, h, "bench"), runs)
+        adaptive = {p[1]: p for k, p in methods.items() if k.startswith("adaptive")}  # by method byte
+        m3, m4 = adaptive.get(3), adaptive.get(4)
+        z = zstd19(topo.cells)
+
+        def bpc(n_bytes: int | None, cells: int = topo.n_cells) -> str:
+            return "-" if n_bytes is None else f"{8 * n_bytes / cells:.2f}"
+
+        used = chosen[1] if chosen[0] & ts.NEW_LAYOUT else 0
+        ratio = "-" if z is None else f"{len(chosen) / z:.2f}"
+        print(f"| {name} | {topo.kind.value} | {topo.n_cells} | {bpc(m3 and len(m3))} | {bpc(m4 and len(m4))} "
+              f"| {bpc(len(chosen))} ({used}) | {bpc(z)} | {ratio} | {1e3 * enc:.2f} | {1e3 * dec:.2f} |",
+              flush=True)
+
+
 def _vm_kib(field_name: str) -> int:
     """A VmRSS / VmHWM line of /proc/self/status, in KiB (0 where there is no /proc)."""
     try:
@@ -177,7 +224,8 @@ def profile(path: Path, runs: int) -> None:
     counts = struct.pack("<III", nv, topo.n_cells, topo.cells.size)
     steps = {
         "encode_topology (default choice)": lambda: encode_topology(topo),
-        "adaptive encode": lambda: head + bytes([ts.METHOD_ADAPTIVE]) + counts + ts.encode_adaptive(topo),
+        "method 4 encode": lambda: head + bytes([4]) + counts + ts.encode_adaptive(topo, 4),
+        "method 3 encode": lambda: head + bytes([3]) + counts + ts.encode_adaptive(topo, 3),
         "reference (method 1) encode": lambda: (head + bytes([ts.METHOD_REFERENCE]) + counts
                                                 + cc.encode_connectivity(topo)),
     }
@@ -197,7 +245,7 @@ def profile(path: Path, runs: int) -> None:
         payloads[name] = out
         print(f"| {name} | {' / '.join(f'{t:.2f}' for t in times)} | {peak:.0f} | {rise:.0f} "
               f"| {8 * len(out) / topo.n_cells:.2f} |", flush=True)
-    for name in ("adaptive encode", "reference (method 1) encode"):
+    for name in ("method 4 encode", "method 3 encode", "reference (method 1) encode"):
         payload = payloads[name]
         times, peak = [], 0.0
         for _ in range(runs):
@@ -414,10 +462,15 @@ def main() -> int:
     ap.add_argument("--orders", action="store_true", help="how the meshes order their cells, instead")
     ap.add_argument("--profile", type=Path, metavar="NPZ",
                     help="time and memory of one mesh's section, instead of the table")
-    ap.add_argument("--runs", type=int, default=2, help="runs of each --profile step")
+    ap.add_argument("--runs", type=int, default=2, help="runs of each --profile step (--cpu: warm calls)")
+    ap.add_argument("--cpu", action="store_true",
+                    help="bits per cell and least CPU ms of warm encode / decode calls, instead")
     args = ap.parse_args()
     if args.profile:
         profile(args.profile, args.runs)
+        return 0
+    if args.cpu:
+        cpu_table(args.runs)
         return 0
     if args.orders:
         orders()
