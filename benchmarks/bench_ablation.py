@@ -606,9 +606,10 @@ def main() -> None:
                          "with --curves PNG: a bar chart")
     args = ap.parse_args()
     if args.prigid:
-        results = [run_prigid(d) for d in args.data.split(",")]
-        for r in results:
-            print("RESULT " + json.dumps(r), flush=True)
+        results = []
+        for d in args.data.split(","):
+            results.append(run_prigid(d))
+            print("RESULT " + json.dumps(results[-1]), flush=True)
         if args.curves:
             plot_prigid(results, args.curves)
         if args.json:

@@ -9,8 +9,9 @@ articulated motion far better â€” a new pose is mostly new rotations of parts â€
 where the motion is not articulated (docs/ablation.md, "latent values of its own": samba
 -32 %, chicken-crossing -31 % unseen error, dance and elastic-cow worse).
 
-Numpy only and not yet part of a bundle (`vcm train` ships the PCA start): this is the
-reference implementation the study in ``benchmarks/bench_ablation.py --study`` measures. All
+Numpy only: this is the reference implementation the study in ``benchmarks/bench_ablation.py
+--study`` measures; the shipped kind is :class:`vcm.models.prigid_bundle.PiecewiseRigidBundle`
+(the same maps, written for bit-exact decoding), chosen by :func:`choose_start`. All
 positions here are *aligned* frames (after :class:`~vcm.models.normalisation.Normalisation`'s
 rigid alignment, before its offset scaling), ``[T, V, 3]`` float64.
 """
