@@ -258,3 +258,23 @@ def test_end_to_end_cli_with_a_piecewise_rigid_bundle(tmp_path):
     code, _, err = run("decompress", arch / entry["stream"], "-m", model, "-o", tmp_path / "a.npz")
     assert code == 0, err
     assert np.abs(np.load(tmp_path / "a.npz")["positions"] - x).max() < 0.01 * diag
+
+
+def test_streams_with_the_model_are_the_same_bytes_at_any_thread_count(fitted, tmp_path):
+    """Error-bounded streams re-decode the model's frames on the reader's side: the bytes and
+    the decoded frames must not depend on the coding threads (nor on the BLAS underneath)."""
+    from vcm import api
+
+    b, x, topo, _ = fitted
+    model = tmp_path / "m.vcmm"
+    b.save(model)
+    outs = []
+    for threads in (1, 2):
+        out = tmp_path / f"t{threads}.vcm"
+        api.compress(x, out, topo, max_error="0.1%", model=model, threads=threads)
+        outs.append(out.read_bytes())
+    assert outs[0] == outs[1]
+    got = [api.decompress(tmp_path / "t1.vcm", model=model, threads=t)[0] for t in (1, 2)]
+    assert np.array_equal(got[0], got[1])
+    diag = float(np.linalg.norm(x.reshape(-1, 3).max(0) - x.reshape(-1, 3).min(0)))
+    assert np.abs(got[0] - x).max() <= 0.001 * diag * 1.0001
