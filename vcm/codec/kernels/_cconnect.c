@@ -243,33 +243,48 @@ static inline int cand_has(Cand *c, int t) {
 /* Method 4 codes an escaped vertex as a step through a set of vertices rather than an index
  * difference: a new vertex among the unseen ones, a seen one among the live ones (a ring entry
  * with one flag: an open edge), so the vertices the decoder knows cannot be meant are not
- * counted. Each set is a Fenwick tree over the vertex numbers (O(log V) per count or
- * select) and a bit per vertex: 8.25 bytes per vertex, and one mark byte. */
+ * counted. Each set is a bit per vertex and a Fenwick tree of the counts of its 64-bit words
+ * (O(log V) per count or select, and the tree is 1/16 of a byte per vertex: it stays in cache
+ * at a million vertices); with the mark byte, 1.2 bytes per vertex. */
 enum { MK_SEEN = 1, MK_LIVE = 2 };
 
 typedef struct {
-    int32_t *tree;  /* Fenwick tree [V + 1]; entry i + 1 covers vertex i */
-    uint64_t *bits; /* [ceil(V / 64)]: bit i % 64 of word i / 64 set for a member: most steps are
-                     * short, and a few popcounts near the base answer them without the tree */
-    int64_t members;
+    uint64_t *bits; /* [words]: bit i % 64 of word i / 64 set for a member */
+    int32_t *tree;  /* Fenwick tree [words + 1] of the words' member counts */
+    int64_t words, top, members; /* top: the largest power of two <= words */
 } VSet;
 
 typedef struct {
     VSet unseen, live;
     uint8_t *mark; /* [V] */
-    int64_t nv, top; /* top: the largest power of two <= V */
+    int64_t nv;
 } Ranks;
 
+/* inline bit count (the generic x86-64 target has no popcnt instruction: gcc's builtin would be
+ * a library call) */
+static inline int64_t popcount64(uint64_t x) {
+    x = x - ((x >> 1) & 0x5555555555555555ull);
+    x = (x & 0x3333333333333333ull) + ((x >> 2) & 0x3333333333333333ull);
+    x = (x + (x >> 4)) & 0x0F0F0F0F0F0F0F0Full;
+    return (int64_t)((x * 0x0101010101010101ull) >> 56);
+}
+
 static int vset_init(VSet *t, int64_t nv, int full) {
-    size_t words = (size_t)(nv + 63) / 64;
-    t->tree = (int32_t *)calloc((size_t)nv + 1, sizeof(int32_t));
-    t->bits = (uint64_t *)calloc(words, sizeof(uint64_t));
+    t->words = (nv + 63) / 64;
+    t->bits = (uint64_t *)calloc((size_t)t->words, sizeof(uint64_t));
+    t->tree = (int32_t *)calloc((size_t)t->words + 1, sizeof(int32_t));
     t->members = full ? nv : 0;
+    t->top = 1;
+    while (2 * t->top <= t->words) t->top *= 2;
     if (!t->tree || !t->bits) return 0;
     if (full) {
-        for (int64_t i = 1; i <= nv; i++) t->tree[i] = (int32_t)(i & -i);
-        memset(t->bits, 0xFF, words * sizeof(uint64_t));
-        if (nv % 64) t->bits[words - 1] = (1ull << (nv % 64)) - 1;
+        memset(t->bits, 0xFF, (size_t)t->words * sizeof(uint64_t));
+        if (nv % 64) t->bits[t->words - 1] = (1ull << (nv % 64)) - 1;
+        for (int64_t i = 1; i <= t->words; i++) { /* the tree of the word counts, in O(words) */
+            t->tree[i] += (int32_t)popcount64(t->bits[i - 1]);
+            int64_t up = i + (i & -i);
+            if (up <= t->words) t->tree[up] += t->tree[i];
+        }
     }
     return 1;
 }
@@ -282,8 +297,6 @@ static void vset_free(VSet *t) {
 static int ranks_init(Ranks *k, int64_t nv) {
     k->mark = (uint8_t *)calloc((size_t)nv, 1);
     k->nv = nv;
-    k->top = 1;
-    while (2 * k->top <= nv) k->top *= 2;
     int ok = vset_init(&k->unseen, nv, 1);
     ok = vset_init(&k->live, nv, 0) && ok;
     return ok && k->mark;
@@ -295,41 +308,40 @@ static void ranks_free(Ranks *k) {
     free(k->mark);
 }
 
-static void vset_add(VSet *t, int64_t nv, int64_t i, int32_t d) {
+/* vertex i joins (d = 1) or leaves (d = -1) the set */
+static void vset_add(VSet *t, int64_t i, int32_t d) {
     t->bits[i >> 6] ^= 1ull << (i & 63);
     t->members += d;
-    for (i++; i <= nv; i += i & -i) t->tree[i] += d;
+    for (int64_t j = (i >> 6) + 1; j <= t->words; j += j & -j) t->tree[j] += d;
 }
 
 /* members among vertices 0..i (0 for i < 0) */
-static int64_t fen_count(const int32_t *t, int64_t i) {
-    int64_t s = 0;
-    for (i++; i > 0; i -= i & -i) s += t[i];
+static int64_t vset_count(const VSet *t, int64_t i) {
+    if (i < 0) return 0;
+    int64_t w = i >> 6, s = popcount64(t->bits[w] & (~0ull >> (63 - (i & 63))));
+    for (int64_t j = w; j > 0; j -= j & -j) s += t->tree[j]; /* the words before w */
     return s;
 }
 
-/* the vertex of rank k (1-based, 1 <= k <= members) */
-static int64_t fen_select(const int32_t *t, int64_t nv, int64_t top, int64_t k) {
-    int64_t pos = 0;
-    for (int64_t step = top; step; step >>= 1)
-        if (pos + step <= nv && t[pos + step] < k) {
+/* the k-th set bit (0-based k < popcount) of a word */
+static int nth_bit(uint64_t x, int64_t k) {
+    while (k--) x &= x - 1;
+    return __builtin_ctzll(x);
+}
+
+/* the member of rank k (1-based, 1 <= k <= members) */
+static int64_t vset_select(const VSet *t, int64_t k) {
+    int64_t pos = 0; /* words before the one holding it */
+    for (int64_t step = t->top; step; step >>= 1)
+        if (pos + step <= t->words && t->tree[pos + step] < k) {
             pos += step;
-            k -= t[pos];
+            k -= t->tree[pos];
         }
-    return pos;
+    return 64 * pos + nth_bit(t->bits[pos], k - 1);
 }
 
-/* steps of at most this many vertices are counted on the bit words (a few popcounts) */
-#define NEAR_SPAN 2048
-
-/* inline bit count (the generic x86-64 target has no popcnt instruction: gcc's builtin would be
- * a library call) */
-static inline int64_t popcount64(uint64_t x) {
-    x = x - ((x >> 1) & 0x5555555555555555ull);
-    x = (x & 0x3333333333333333ull) + ((x >> 2) & 0x3333333333333333ull);
-    x = (x + (x >> 4)) & 0x0F0F0F0F0F0F0F0Full;
-    return (int64_t)((x * 0x0101010101010101ull) >> 56);
-}
+/* steps of at most this many vertices are counted on the bit words near the base */
+#define NEAR_SPAN 512
 
 /* members among vertices lo..hi-1 (0 <= lo <= hi <= V) by popcounts */
 static int64_t bits_count(const uint64_t *w, int64_t lo, int64_t hi) {
@@ -348,27 +360,20 @@ static int64_t bits_count(const uint64_t *w, int64_t lo, int64_t hi) {
 static int64_t rank_of(const VSet *t, int64_t b, int64_t v) {
     if (v > b) {
         if (v - b <= NEAR_SPAN) return bits_count(t->bits, b + 1, v);
-        return fen_count(t->tree, v - 1) - fen_count(t->tree, b);
+        return vset_count(t, v - 1) - vset_count(t, b);
     }
     if (b - v <= NEAR_SPAN) return -bits_count(t->bits, v, b);
-    return -(fen_count(t->tree, b - 1) - fen_count(t->tree, v - 1));
-}
-
-/* the k-th set bit (0-based k < popcount) of a word */
-static int nth_bit(uint64_t x, int64_t k) {
-    while (k--) x &= x - 1;
-    return __builtin_ctzll(x);
+    return -(vset_count(t, b - 1) - vset_count(t, v - 1));
 }
 
 /* the member s steps from b, or -1 where there is none (corrupt data): first on the bit words
  * within NEAR_SPAN of b, else by the tree (the same answer) */
-static int64_t rank_step(const VSet *t, int64_t nv, int64_t top, int64_t b, int64_t s) {
+static int64_t rank_step(const VSet *t, int64_t b, int64_t s) {
     if (s >= (int64_t)1 << 40 || s < -((int64_t)1 << 40)) return -1;
     const uint64_t *w = t->bits;
-    int64_t words = (nv + 63) / 64;
     if (s >= 0) {
         int64_t need = s, i = b + 1; /* members to skip, from vertex i upward */
-        for (int64_t j = i >> 6, scanned = 0; j < words && scanned < NEAR_SPAN; j++, scanned += 64) {
+        for (int64_t j = i >> 6, scanned = 0; j < t->words && scanned < NEAR_SPAN; j++, scanned += 64) {
             uint64_t x = j == i >> 6 ? w[j] & (~0ull << (i & 63)) : w[j];
             if (!x) continue;
             int64_t c = popcount64(x);
@@ -385,16 +390,16 @@ static int64_t rank_step(const VSet *t, int64_t nv, int64_t top, int64_t b, int6
             need -= c;
         }
     }
-    int64_t k = s >= 0 ? fen_count(t->tree, b) + s + 1 : fen_count(t->tree, b - 1) + s + 1;
+    int64_t k = s >= 0 ? vset_count(t, b) + s + 1 : vset_count(t, b - 1) + s + 1;
     if (k < 1 || k > t->members) return -1;
-    return fen_select(t->tree, nv, top, k);
+    return vset_select(t, k);
 }
 
 /* the corner's vertex has been coded: it is no longer unseen */
 static inline void ranks_saw(Ranks *k, int32_t v) {
     if (k->mark[v] & MK_SEEN) return;
     k->mark[v] |= MK_SEEN;
-    vset_add(&k->unseen, k->nv, v, -1);
+    vset_add(&k->unseen, v, -1);
 }
 
 /* after a cell's half-edges entered the rings: its vertices' liveness (only their rings changed) */
@@ -404,7 +409,7 @@ static void ranks_cell(Ranks *k, const Rings *r, const int32_t *cell, int64_t kc
         int now = one_flag(r->v[u].fl) != 0, was = (k->mark[u] & MK_LIVE) != 0;
         if (now == was) continue;
         k->mark[u] ^= MK_LIVE;
-        vset_add(&k->live, k->nv, u, now ? 1 : -1);
+        vset_add(&k->live, u, now ? 1 : -1);
     }
 }
 
@@ -638,7 +643,7 @@ static int decode_cells(const uint8_t *data, size_t len, int32_t *flat, const in
                         e = NEW_ANCHOR, off = 0;
                     }
                     int64_t z = unzigzag(get_uint(&d, INT_CTX(probs, e * N_ROLES + role)));
-                    v = rank ? rank_step(&rk.unseen, nv, rk.top, b, z) : b + off + z;
+                    v = rank ? rank_step(&rk.unseen, b, z) : b + off + z;
                     prev_new = v;
                 } else if (!dec_bit(&d, probs + esc + 3)) {
                     uint64_t dist = get_uint(&d, INT_CTX(probs, SEEN_REF * N_ROLES + role));
@@ -651,7 +656,7 @@ static int decode_cells(const uint8_t *data, size_t len, int32_t *flat, const in
                 } else {
                     read_anchor(&d, probs, anc, na, P_ANC + role * 8 + 4, &a);
                     int64_t z = unzigzag(get_uint(&d, INT_CTX(probs, SEEN_ANCHOR * N_ROLES + role)));
-                    v = rank ? rank_step(&rk.live, nv, rk.top, a, z) : a + z;
+                    v = rank ? rank_step(&rk.live, a, z) : a + z;
                 }
                 if (v < 0 || v >= nv) {
                     *err = "adaptive connectivity has an out-of-range vertex";
