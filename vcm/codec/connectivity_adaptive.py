@@ -1,4 +1,4 @@
-"""Adaptive connectivity coding (topology method 3): the readable pure-Python reference.
+"""Adaptive connectivity coding (topology methods 3 and 4): the readable pure-Python reference.
 
 Cells are coded in file order, corner by corner, with an adaptive binary range coder (the
 LZMA one: 12-bit probabilities). Each corner's vertex is first looked for in a short list of
@@ -9,11 +9,13 @@ in the list with one adaptive bit per candidate (contexts: the candidate's class
 the corner's role), or an escape: a vertex never seen (a difference from the largest vertex
 seen + 1), or a seen one as the distance back to its latest corner or a difference from the
 previous corner's vertex. Registered meshes list neighbouring cells together, so most corners
-are a candidate and cost a fraction of a bit.
+are a candidate and cost a fraction of a bit. Method 4 (what vcm writes) codes those escapes'
+values as steps through the vertices they can be (the unseen ones for a new vertex, those with
+an open edge for a seen one) instead of index differences.
 
 vcm.codec.kernels._cconnect is the same coder in C (same bytes, same decoded cells); this
 module is used where it is not built or with ``VCM_KERNELS=python``, and by the tests as the
-reference. Byte layout: docs/format-topology.md §4. Decoding errors are ``ValueError`` (the
+reference. Byte layout: docs/format-topology.md §4, §4.6. Decoding errors are ``ValueError`` (the
 caller names the stream).
 """
 

@@ -1,7 +1,7 @@
-/* Adaptive connectivity coding (topology section method 3) in C.
+/* Adaptive connectivity coding (topology section methods 3 and 4) in C.
  *
  * The same coder as vcm/codec/connectivity_adaptive.py (the readable reference: same bytes,
- * same decoded cells; docs/format-topology.md section 4): cells in file order, each corner's
+ * same decoded cells; docs/format-topology.md sections 4 and 4.6): cells in file order, each corner's
  * vertex either one of a short candidate list (open edges of the mesh coded so far, the
  * previous cells' vertices) or an escape (a new vertex or a seen one as a difference or a
  * distance back), all through an LZMA-style adaptive binary range coder.
@@ -821,7 +821,7 @@ static PyMethodDef methods[] = {
 };
 
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_cconnect",
-                                    "Adaptive connectivity coding (topology method 3), compiled.", -1, methods,
+                                    "Adaptive connectivity coding (topology methods 3 and 4), compiled.", -1, methods,
                                     NULL, NULL, NULL, NULL};
 
 PyMODINIT_FUNC PyInit__cconnect(void) {
