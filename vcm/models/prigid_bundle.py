@@ -41,8 +41,13 @@ MAX_COMPONENTS = 1024
 #: The writer's basis rounding: row ``k``'s step is ``BASIS_STEP * error / (sqrt(K) * rms_k)``.
 BASIS_STEP = 0.15
 _QMAX = 32767
-#: Frames decoded at once (bounds the float64 temporaries: ~10 arrays of ``[chunk, V, 3]``).
-_CHUNK = 32
+#: Vertex-frames handled at once (bounds the float64 temporaries, the largest ``[chunk, V, 3, 3]``:
+#: ~150 MB; 210 frames of samba, 3 of the 677k-vertex elephant).
+_CHUNK_VERTEX_FRAMES = 1 << 21
+
+
+def _chunk(n_vertices: int) -> int:
+    return max(1, _CHUNK_VERTEX_FRAMES // max(int(n_vertices), 1))
 #: ``meta`` keys a reader keeps (informative; the others it ignores).
 _KEPT_META = ("frames_fitted", "training", "linear_components_kept")
 #: zlib's largest inflation ratio (about 1032:1), with room to spare.
@@ -217,7 +222,8 @@ class PiecewiseRigidBundle(SelfContainedModel):
         shift = np.sqrt(w2.sum(1))
         scales6 = np.concatenate([np.repeat(arm[:, None], 3, 1), np.repeat(shift[:, None], 3, 1)], 1)
         probe = cls._bare(topology, tmpl, src, decay, centres, owner, w)
-        u = probe._unskin(p).reshape(len(p), -1)
+        step = _chunk(p.shape[1])
+        u = np.concatenate([probe._unskin(p[i:i + step]) for i in range(0, len(p), step)]).reshape(len(p), -1)
         mean = u.mean(0)
         k = max(0, min(int(components), len(p) - 1, MAX_COMPONENTS))
         basis, sv = principal_rows(u - mean, k)
@@ -472,8 +478,9 @@ class PiecewiseRigidBundle(SelfContainedModel):
         r = self.n_regions
         if self._proj is None and self.k:
             self._proj = np.linalg.pinv(self.basis)
-        for s in range(0, len(p), _CHUNK):
-            f = p[s:s + _CHUNK]
+        step = _chunk(self.n_vertices)
+        for s in range(0, len(p), step):
+            f = p[s:s + step]
             rot, shift = self._maps(f)
             mat, tau = self._blend(rot, shift)
             u = (np.einsum("tvi,tvij->tvj", f - tau, np.linalg.inv(mat)) - self.template).reshape(len(f), -1)
@@ -492,8 +499,9 @@ class PiecewiseRigidBundle(SelfContainedModel):
         v, r = self.n_vertices, self.n_regions
         out = np.empty((len(z), v, 3), np.float32)
         base = self.template.astype(np.float64).reshape(-1) + self.mean
-        for s in range(0, len(z), _CHUNK):
-            c = z[s:s + _CHUNK] / self.scales
+        step = _chunk(v)
+        for s in range(0, len(z), step):
+            c = z[s:s + step] / self.scales
             x = np.broadcast_to(base, (len(c), base.size)).copy()
             for j in range(self.k):
                 x += c[:, 6 * r + j: 6 * r + j + 1] * self.basis[j]
