@@ -247,6 +247,8 @@ def test_end_to_end_cli_with_a_piecewise_rigid_bundle(tmp_path):
     assert code == 0, err
     code, _, err = run("decode", codes, "-m", model, "-o", tmp_path / "dec.npz")
     assert code == 0, err
+    code, _, err = run("latents", model)  # no per-vertex rows: one line, exit 2
+    assert code == 2 and "no latent vertices" in err and len(err.strip().splitlines()) == 1, err
     b = load_model(model)
     assert np.array_equal(np.load(tmp_path / "dec.npz")["positions"],
                           b.decode(np.load(codes)["latents"].reshape(len(x), 1, -1)))

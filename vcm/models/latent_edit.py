@@ -106,9 +106,12 @@ def receptive_fields(bundle: Any, reference: np.ndarray | None = None,
         reference: ``[V, 3]`` shape to perturb around (default: the bundle's template).
         relative_step: perturbation size as a fraction of the latent code's spread.
     """
+    n_lv = int(bundle.n_latent_vertices)
+    if n_lv < 1:
+        raise InputError("this model has no latent vertices to map (a piecewise-rigid model's code "
+                         "is one row of region maps and PCA coefficients)", getattr(bundle, "path", None))
     template = np.asarray(bundle.template if reference is None else reference, np.float32)
     z0 = bundle.encode(template[None])
-    n_lv = int(bundle.n_latent_vertices)
     _, _, c = z0.shape
     scale = float(np.std(z0[0, :n_lv])) or 1.0
     eps = relative_step * scale
