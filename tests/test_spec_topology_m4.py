@@ -20,7 +20,7 @@ from vcm.codec.topology_section import encode_topology, encode_topology_methods
 def wired(monkeypatch):
     """spec_reader with method 4 dispatched to spec_topology_m4 (its head parsing unchanged)."""
     newer = spec_reader.newer_topology
-    if "method4" in newer.__code__.co_names or "method4_cells" in newer.__globals__:
+    if "method4_cells" in newer.__code__.co_names or "method4_cells" in newer.__globals__:
         return  # spec_reader reads method 4 itself
 
     def newer_topology(payload: bytes):
