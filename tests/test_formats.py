@@ -636,6 +636,18 @@ def test_rows_text_is_percent_9g_byte_for_byte():
     assert frames_text(block, b"v ") == [_g9(f, "v ") for f in block]
 
 
+def test_rows_text_in_slices(monkeypatch):
+    """A frame larger than ROWS_PER_CALL is formatted in slices; frames are grouped up to it."""
+    from vcm.formats import numtext
+
+    rng = np.random.default_rng(8)
+    block = (rng.standard_normal((5, 23, 3)) * 10.0 ** rng.integers(-6, 10, (5, 23, 3))).astype(np.float32)
+    for rows in (1, 7, 23, 50, 1000):
+        monkeypatch.setattr(numtext, "ROWS_PER_CALL", rows)
+        assert numtext.rows_text(block[0], b"v ") == _g9(block[0], "v ")
+        assert numtext.frames_text(block, b"v ") == [_g9(f, "v ") for f in block]
+
+
 def test_obj_and_off_frames_as_written_by_percent_9g(tmp_path, polygon_sequence):
     """Frame files from the batched writer hold the bytes the per-frame writer gives."""
     from vcm.formats import obj, off

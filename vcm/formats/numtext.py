@@ -39,6 +39,12 @@ _GROUP_LAST = np.where(_GROUP_DIGIT[3] != 0, 3, np.where(_GROUP_DIGIT[2] != 0, 2
     _GROUP_DIGIT[1] != 0, 1, np.where(_GROUP_DIGIT[0] != 0, 0, -1)))).astype(np.int8)
 
 
+#: Rows formatted at once (:func:`frames_text` groups small frames up to it, :func:`rows_text`
+#: splits a larger table): enough that numpy's per-call costs vanish, few enough that the
+#: character grid and its copies stay under about 100 MB (a million-vertex frame is four).
+ROWS_PER_CALL = 1 << 18
+
+
 def _digits(a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For finite ``a > 0`` (float64 of float32 values): the nine significant digits as an
     integer in [10**8, 10**9), the decimal exponent, and where float64 could not decide the
@@ -143,6 +149,8 @@ def rows_text(table: np.ndarray, prefix: bytes = b"") -> bytes:
     n, k = t.shape
     if n == 0:
         return b""
+    if n > ROWS_PER_CALL:  # rows are independent: slices of the table, the text joined
+        return b"".join(rows_text(t[a:a + ROWS_PER_CALL], prefix) for a in range(0, n, ROWS_PER_CALL))
     if not np.isfinite(t).all() or b"\0" in prefix:  # inf / nan: Python's own spelling
         fmt = prefix.decode() + " ".join(["%.9g"] * k) + "\n"
         return "".join(fmt % tuple(row) for row in t.tolist()).encode()
@@ -159,11 +167,6 @@ def rows_text(table: np.ndarray, prefix: bytes = b"") -> bytes:
     used = grid.any(axis=1)
     text = np.ascontiguousarray((grid if used.all() else grid[used]).T).ravel()
     return text[text != 0].tobytes()
-
-
-#: Rows formatted per :func:`rows_text` call by :func:`frames_text`: enough that numpy's
-#: per-call costs vanish, few enough that the character grid stays about 25 MB.
-ROWS_PER_CALL = 1 << 18
 
 
 def frames_text(block: np.ndarray, prefix: bytes = b"") -> list[bytes]:
