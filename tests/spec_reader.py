@@ -98,7 +98,7 @@ class Block:
 
 def topology_cells(payload: bytes) -> tuple[int, int, np.ndarray, np.ndarray | None]:
     """§3.2b and docs/format-topology.md §1: (kind code, V, flat cells, polygon sizes or None).
-    Reads version 2, method 2 (xz) and method 3 (adaptive, §4) from the spec; method 1 through
+    Reads version 2, method 2 (xz), method 3 (adaptive, §4) and method 4 (§4.6) from the spec; method 1 through
     tests/test_connectivity_spec.py's reader (written from the same page)."""
     if payload[0] & 0x80:
         return newer_topology(payload)
@@ -120,11 +120,12 @@ def topology_cells(payload: bytes) -> tuple[int, int, np.ndarray, np.ndarray | N
 
 
 def newer_topology(payload: bytes) -> tuple[int, int, np.ndarray, np.ndarray | None]:
-    """docs/format-topology.md §1 head, then the body of method 1, 2 or 3."""
+    """docs/format-topology.md §1 head, then the body of method 1, 2, 3 or 4 (method 4's body
+    through tests/spec_topology_m4.py, written from §4.6 of the same page)."""
     r = Bytes(payload)
     t, method, nv, n_cells, n_idx = r.get("BBIII")
     kind = t & 0x7F
-    assert t & 0x80 and kind in (1, 2, 3, 4, 5) and method in (1, 2, 3), "unknown coding"
+    assert t & 0x80 and kind in (1, 2, 3, 4, 5) and method in (1, 2, 3, 4), "unknown coding"
     assert 0 < n_idx <= 1 << 27 and n_cells <= n_idx, "bad counts"
     if method == 1:
         from test_connectivity_spec import read_section  # noqa: PLC0415  (needs vcm only for its tests)
@@ -145,8 +146,13 @@ def newer_topology(payload: bytes) -> tuple[int, int, np.ndarray, np.ndarray | N
         flat = np.frombuffer(lzma.decompress(rest, lzma.FORMAT_XZ), "<i4").astype(np.int64)
         assert flat.size == n_idx
     else:
-        assert n_idx <= 1 << 24 and nv <= n_idx + (1 << 16), "method 3 limits"
-        flat = adaptive_cells(rest, nv, per_cell, kind == 4)
+        assert n_idx <= 1 << 24 and nv <= n_idx + (1 << 16), "method 3 and 4 limits"
+        if method == 4:
+            from spec_topology_m4 import method4_cells  # noqa: PLC0415  (its own module, from §4.6)
+
+            flat = method4_cells(rest, nv, per_cell, kind == 4)
+        else:
+            flat = adaptive_cells(rest, nv, per_cell, kind == 4)
     assert flat.size == 0 or 0 <= flat.min() <= flat.max() < nv
     return kind, nv, flat, sizes
 
