@@ -24,8 +24,9 @@ decodes on three threads (grid-first, closed-loop, lossless-sized values; versio
 stream and version 4's three substreams) with bits flipped, truncated, extended, replaced by
 random bytes, with random weights, frame counts, fine-grid factors, substream lengths, the
 other version's layout, one or three threads; closed-loop blocks also into the float32 output
-(the ``unit`` argument). Each must decode to values within the kernel's cap (2^50; finite
-float32) or raise ``ValueError``; a crash kills the process and a hang
+(the ``unit`` argument), and decoded grid-first blocks through ``unpredict_f32`` (random
+temporal mode, step, reconstruction and frame count). Each must decode to values within the
+kernel's cap (2^50; finite float32) or raise ``ValueError``; a crash kills the process and a hang
 is stopped by a watchdog (faulthandler, which also fires inside C code) after 20 s. Run it
 under AddressSanitizer with an ``-fsanitize=address`` build of the extension (docs/security.md).
 """
@@ -156,6 +157,20 @@ def kernel_seeds() -> list[tuple]:
     return out
 
 
+def _fuzz_unpredict(ck, y: np.ndarray, n: int, rng: random.Random) -> bool:
+    """``unpredict_f32`` on a decoded block: a random temporal mode, step and reconstruction, a
+    frame count that may not divide the buffer (refused); True when its output is finite."""
+    m = n if rng.random() < 0.9 else rng.randint(0, n + 2)
+    rec = np.float32(rng.uniform(-1e3, 1e3)) * np.ones(len(y), np.float32) if rng.random() < 0.5 else None
+    out = np.empty(len(y), np.float32)
+    try:
+        s, limit = rng.choice((1e-6, 1e-3, 1.0)), rng.choice((0, 1 << 46))
+        r = ck.unpredict_f32(y, m, rng.randrange(4), s, rec, limit, out)
+    except ValueError:
+        return True
+    return r == -1 or bool(np.isfinite(out).all())
+
+
 def fuzz_kernel(n_inputs: int, rng: random.Random) -> int:
     """``--kernel``: mutated blocks straight into the compiled decoder; returns the exit code."""
     import faulthandler
@@ -204,6 +219,8 @@ def fuzz_kernel(n_inputs: int, rng: random.Random) -> int:
             else:
                 _ckernel.code_chunk(False, bytes(b), n, tables.astuple(), fine, w0, w1, out, split, threads)
                 ok = np.abs(out).max(initial=0) <= 1 << 50
+                if ok and hasattr(_ckernel, "unpredict_f32"):  # the decoder's pass after the kernel
+                    ok = _fuzz_unpredict(_ckernel, out, n, rng)
             stats["accepted" if ok else "failed"] += 1
         except ValueError:
             stats["refused"] += 1

@@ -398,3 +398,47 @@ def test_compiled_grid_passes_match_numpy(monkeypatch):
     out_c, err_c = kernels.scale_f32(v, s, x)
     assert out_c.tobytes() == out_p.tobytes() == residual.apply(None, v, s).tobytes() and err_c == err_p
     assert kernels.quantise_f32(np.float32([[[1e30, 0, 0]]]), 1e-6, 1e-6)[2] == -1  # beyond 2^46
+
+
+@pytest.mark.parametrize("coding", ["grid-first", "closed-loop"])
+@pytest.mark.parametrize("n", [2, 3, 7])
+def test_fused_decode_pass_with_a_reconstruction_matches_the_pure_path(coding, n, monkeypatch):
+    """The decoder's one compiled pass after the kernel (unpredict, range check, + rec, float32)
+    gives the pure path's frames for a non-zero reconstruction (model and reference chunks)."""
+    topo = MESHES["triangle"]
+    trav = spatial.traversal_for(topo)
+    x = _frames(topo, n)
+    rec = (x + np.random.default_rng(n).normal(0, 0.05, x.shape)).astype(np.float32)
+    m, blob, out = residual.encode_residual(x, rec, 2e-3, (), None, trav, spatial_coding=coding)
+    dc, dp = _both(monkeypatch, lambda: residual.decode_residual(ByteReader(blob), rec, 2e-3, trav, m))
+    assert dc.tobytes() == dp.tobytes() == out.tobytes()
+    assert np.abs(dc.astype(np.float64) - x).max() <= 2e-3
+
+
+def test_compiled_unpredict_pass_matches_numpy():
+    """unpredict_f32 against quantize.unpredict + residual.apply: every temporal mode, frame
+    counts below and above 3, int64 sums that wrap, -2^63, with and without a reconstruction,
+    and the same in-range verdict (|k| >= limit refused, -2^63 included)."""
+    from vcm.codec.quantize import unpredict
+
+    rng = np.random.default_rng(11)
+    refused = 0
+    for it in range(1500):
+        n, nv = int(rng.integers(0, 9)), int(rng.integers(1, 6))
+        hi = (1 << 62) if it % 3 == 0 else (1 << 20)
+        y = rng.integers(-hi, hi, (n, nv, 3), dtype=np.int64)
+        if it % 7 == 0 and y.size:
+            y.flat[int(rng.integers(0, y.size))] = np.iinfo(np.int64).min
+        tmode, s = it % 4, float(rng.uniform(1e-9, 1e-3))
+        rec = rng.standard_normal(y.shape).astype(np.float32) if it % 2 else None
+        limit = (0, 1 << 46, 1 << 22)[it % 5 % 3]
+        k = unpredict(y, tmode, limit=None)
+        want_ok = not (limit and k.size and (k.min() <= -limit or k.max() >= limit))
+        out, ok = kernels.unpredict_f32(y.copy(), tmode, s, rec, limit)
+        assert ok == want_ok, it
+        refused += not ok
+        if ok:
+            assert out.tobytes() == residual.apply(rec, k, s).tobytes(), it
+    assert 100 < refused < 1400  # both verdicts exercised
+    with pytest.raises(ValueError, match="buffers do not match"):
+        kernels._ckernel.unpredict_f32(np.zeros(7, np.int64), 2, 1, 1.0, None, 0, np.zeros(7, np.float32))

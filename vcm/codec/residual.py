@@ -31,7 +31,7 @@ import numpy as np
 
 from vcm.codec import kernels, spatial
 from vcm.codec.entropy import ByteReader, IntBlockDecoder, encode_ints
-from vcm.codec.quantize import PRED_DELTA, PRED_ORDER2, PRED_ORDER3, predict, unpredict
+from vcm.codec.quantize import PRED_DELTA, PRED_NONE, PRED_ORDER2, PRED_ORDER3, predict, unpredict
 from vcm.errors import InputError, StreamError
 
 RES_INTRA, RES_DELTA, RES_SPATIAL, RES_LOOP = 0, 1, 2, 3
@@ -416,7 +416,8 @@ def _encode_lossless(x: np.ndarray, rec: np.ndarray, traversal: spatial.Traversa
 
 def _unpredict_kernel(y: np.ndarray, tmode: int, what: str) -> np.ndarray:
     q = unpredict(y, tmode, limit=None)
-    if np.abs(q).max(initial=0) >= _KERNEL_MAX_INDEX:
+    # min and max, not |q|: numpy's abs leaves -2^63 negative (the compiled pass agrees)
+    if q.size and (q.min() <= -_KERNEL_MAX_INDEX or q.max() >= _KERNEL_MAX_INDEX):
         raise StreamError(f"{what}: residual out of range (corrupt)")
     return q
 
@@ -456,8 +457,15 @@ def _decode_kernel(r: ByteReader, mode: int, rec: np.ndarray, max_error: float,
                                 what=what, split=split)
         xh = _kernel_call(kernels.decode_loop, data, n, tables, fine, w0, w1, encoder=False, what=what,
                           split=split)
-        return apply(base, xh, s / fine)
+        fused = kernels.unpredict_f32(xh, PRED_NONE, s / fine, base)  # apply() in one pass
+        return apply(base, xh, s / fine) if fused is None else fused[0]
     y = _kernel_call(kernels.decode_grid, data, n, tables, w0, w1, encoder=False, what=what, split=split)
+    if mode == RES_KGRID:  # unpredict, range check and apply in one compiled pass (y is scratch)
+        fused = kernels.unpredict_f32(y, tmode, s, base, _KERNEL_MAX_INDEX)
+        if fused is not None:
+            if not fused[1]:
+                raise StreamError(f"{what}: residual out of range (corrupt)")
+            return fused[0]
     q = _unpredict_kernel(y, tmode, what)
     if mode == RES_KGRID:
         return kernels.scale_f32(q, s)[0] if base is None else apply(base, q, s)

@@ -235,6 +235,27 @@ def scale_f32(v: np.ndarray, unit: float, x: np.ndarray | None = None) -> tuple[
     return out, float(err)
 
 
+def unpredict_f32(y: np.ndarray, tmode: int, s: float, rec: np.ndarray | None = None,
+                  limit: int = 0) -> tuple[np.ndarray, bool] | None:
+    """The grid-first decoder's passes after the kernel, in one compiled loop over int64 ``y``
+    [n, V, 3]: ``k = unpredict(y, tmode)`` (0 none, 1 delta, 2 order 2, 3 order 3; int64 sums
+    that wrap as numpy's), the check ``|k| < limit`` (0: none) and ``float32(k * s [+ rec])``
+    in float64. Returns ``(out, in_range)``; ``y`` is overwritten (the caller's scratch). None
+    on the pure path, or for a ``rec`` that is not float32 of ``y``'s shape, where the caller's numpy code
+    (:func:`vcm.codec.quantize.unpredict`, :func:`vcm.codec.residual.apply`, the reference)
+    does it."""
+    if backend() == "python" or not hasattr(_ckernel, "unpredict_f32"):
+        return None
+    if rec is not None and (rec.dtype != np.float32 or rec.shape != y.shape):
+        return None
+    if y.dtype != np.int64 or not y.flags.c_contiguous or not y.flags.writeable:
+        y = np.array(y, np.int64)
+    out = np.empty(y.shape, np.float32)
+    r = None if rec is None else np.ascontiguousarray(rec)
+    ok = _ckernel.unpredict_f32(y, y.shape[0] if y.ndim else 0, int(tmode), float(s), r, int(limit), out) == 0
+    return out, ok
+
+
 #: Predictor weights of the kernel: 0 mean, 1 average, 2 parallelogram, 3 none (predicts 0).
 WEIGHTS = (0, 1, 2, 3)
 

@@ -600,6 +600,7 @@ static PyMethodDef methods[] = {
     {"grid_cost", py_grid_cost, METH_VARARGS, "Exp-Golomb size proxy of the four predictor weights."},
     {"quantise_f32", py_quantise_f32, METH_VARARGS, "Grid indices and float32 output within E."},
     {"scale_f32", py_scale_f32, METH_VARARGS, "float32(v * unit), with the largest error against x."},
+    {"unpredict_f32", py_unpredict_f32, METH_VARARGS, "Temporal inverse, range check and float32 scale."},
     {"greedy_colours", py_greedy_colours, METH_VARARGS, "Greedy colouring inside breadth-first levels."},
     {"parallelogram_rules", py_parallelogram_rules, METH_VARARGS, "Parallelogram rules (v, a, b, o)."},
     {"bfs", py_bfs, METH_VARARGS, "Multi-source breadth-first hop distances."},

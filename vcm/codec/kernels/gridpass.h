@@ -91,4 +91,79 @@ static PyObject *py_scale_f32(PyObject *self, PyObject *args) {
     if (has_x) PyBuffer_Release(&xb);
     return PyFloat_FromDouble(err);
 }
+/* unpredict_f32(y: int64 [n*F] (rewritten), n, tmode, s, rec: float32 [n*F] or None, limit,
+ *               out: float32 [n*F] (written)) -> 0, or -1 for an index k with |k| >= limit
+ *   The grid-first decoder's passes after the kernel in one loop, frame by frame: y becomes the
+ *   temporal inverse k (vcm.codec.quantize.unpredict of tmode 0 none, 1 delta, 2 order 2, 3
+ *   order 3; fewer than 3 frames: delta), in int64 arithmetic that wraps as numpy's does; then
+ *   |k| < limit is checked (limit 0: no check) and out = float32(k * s) (rec None) or
+ *   float32(k * s + rec), in float64, as residual.apply / scale_f32. */
+static PyObject *py_unpredict_f32(PyObject *self, PyObject *args) {
+    (void)self;
+    Py_buffer yb, ob, rb = {0};
+    Py_ssize_t n;
+    int tmode;
+    double s;
+    long long limit;
+    PyObject *ro;
+    if (!PyArg_ParseTuple(args, "w*nidOLw*", &yb, &n, &tmode, &s, &ro, &limit, &ob)) return NULL;
+    int has_rec = ro != Py_None;
+    if (has_rec && PyObject_GetBuffer(ro, &rb, PyBUF_C_CONTIGUOUS) < 0) {
+        PyBuffer_Release(&yb), PyBuffer_Release(&ob);
+        return NULL;
+    }
+    Py_ssize_t N = yb.len / 8;
+    Py_ssize_t F = n > 0 ? N / n : 0;
+    if (yb.len % 8 || n < 0 || (n > 0 && N % n) || (n == 0 && N) || ob.len != N * 4 ||
+        (has_rec && rb.len != N * 4) || tmode < 0 || tmode > 3 || limit < 0 || !(s > 0)) {
+        PyBuffer_Release(&yb), PyBuffer_Release(&ob);
+        if (has_rec) PyBuffer_Release(&rb);
+        PyErr_SetString(PyExc_ValueError, "unpredict_f32: buffers do not match");
+        return NULL;
+    }
+    int bad = 0;
+    Py_BEGIN_ALLOW_THREADS
+    uint64_t *k = (uint64_t *)yb.buf; /* unsigned: the wrapping of numpy's int64 sums */
+    float *o = (float *)ob.buf;
+    const float *rec = has_rec ? (const float *)rb.buf : NULL;
+    const int mode = (tmode >= 2 && n < 3) ? 1 : tmode;
+    const uint64_t lim = (uint64_t)limit;
+    for (Py_ssize_t t = 0; t < n && !bad; t++) {
+        uint64_t *c = k + t * F;
+        /* the previous frames' k (no pointer before the buffer is formed; each read only where t allows) */
+        const uint64_t *p1 = t >= 1 ? c - F : c, *p2 = t >= 2 ? c - 2 * F : c, *p3 = t >= 3 ? c - 3 * F : c;
+        if (mode == 1 && t >= 1) {
+            for (Py_ssize_t j = 0; j < F; j++) c[j] += p1[j];
+        } else if (mode == 2 && t >= 1) {
+            if (t == 1)
+                for (Py_ssize_t j = 0; j < F; j++) c[j] += p1[j];
+            else
+                for (Py_ssize_t j = 0; j < F; j++) c[j] += 2 * p1[j] - p2[j];
+        } else if (mode == 3 && t >= 1) {
+            if (t == 1)
+                for (Py_ssize_t j = 0; j < F; j++) c[j] += p1[j];
+            else if (t == 2)
+                for (Py_ssize_t j = 0; j < F; j++) c[j] += 2 * p1[j] - p2[j];
+            else
+                for (Py_ssize_t j = 0; j < F; j++) c[j] += 3 * p1[j] - 3 * p2[j] + p3[j];
+        }
+        float *oc = o + t * F;
+        const float *rc = rec ? rec + t * F : NULL;
+        for (Py_ssize_t j = 0; j < F; j++) {
+            i64 v = (i64)c[j];
+            /* |v| >= limit without negating v (INT64_MIN has no negation) */
+            if (lim && (v >= (i64)lim || v <= -(i64)lim)) {
+                bad = 1;
+                break;
+            }
+            double d = (double)v * s;
+            if (rc) d += (double)rc[j];
+            oc[j] = (float)d;
+        }
+    }
+    Py_END_ALLOW_THREADS
+    PyBuffer_Release(&yb), PyBuffer_Release(&ob);
+    if (has_rec) PyBuffer_Release(&rb);
+    return PyLong_FromLong(bad ? -1 : 0);
+}
 #endif
