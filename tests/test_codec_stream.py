@@ -298,3 +298,42 @@ def test_bad_parameters(seq, pca, tmp_path):
             step=1e-3,
         )
     assert not (tmp_path / "a.vcm").exists()
+
+
+def test_split_segments_follow_the_first_segments_spatial_coding(monkeypatch):
+    """Where ``references="auto"`` cuts groups into 16-frame key chunks, each group's first
+    segment picks grid-first or closed-loop itself and the later ones take its choice (no trial
+    window coded both ways per short chunk): the same bytes at 1 and 2 threads, within E."""
+    import io
+
+    from helpers import grid_topology
+
+    from vcm.codec import CodecParams, compress, encoder
+
+    monkeypatch.setattr(encoder, "SPLIT_MARGIN", -1.0)  # accept the cut whatever the trial finds
+    calls: list[tuple[int, str]] = []
+    real = encoder.code_chunk
+
+    def spy(block, *a, spatial_coding="auto", **k):
+        calls.append((len(block), spatial_coding))
+        return real(block, *a, spatial_coding=spatial_coding, **k)
+
+    monkeypatch.setattr(encoder, "code_chunk", spy)
+    topo = grid_topology(24, 16)
+    x = wave_sequence(100, 24, 16)
+    diag = float(np.linalg.norm(x.reshape(-1, 3).max(0) - x.reshape(-1, 3).min(0)))
+    streams = []
+    for threads in (1, 2):
+        b = io.BytesIO()
+        compress(x, None, b, CodecParams(max_error=0.02 * diag, threads=threads), topology=topo)
+        streams.append(b.getvalue())
+    assert streams[0] == streams[1]
+    s = open_stream(streams[0])
+    assert s.header.n_chunks == 7  # 64 + 36 frames in 16-frame segments: 4 + 3
+    assert np.abs(s.read().astype(np.float64) - x).max() <= 0.02 * diag
+    one_thread = calls[: len(calls) // 2]
+    # The trial: first segment "auto", then its second segment and the 32-frame comparison
+    # follow; group 0's last two and group 1's last two segments follow their first.
+    assert [c for n, c in one_thread].count("auto") == 2
+    assert all(c in ("grid-first", "closed-loop") for n, c in one_thread if c != "auto")
+    assert len(one_thread) == 3 + 2 + 3

@@ -327,18 +327,24 @@ def compress(
         step=step_vec,
     )
 
-    def code_one(start: int, block: np.ndarray) -> _Coded:
+    def code_one(start: int, block: np.ndarray, coding: str | None = None) -> _Coded:
         lat = None if model is None else check_latents(model.encode(block), len(block), (L, C))
         ch = code_chunk(block, lat, None if model is None else model.decode, step_vec, modes,
-                        p.max_error, traversal=trav, spatial_coding=p.spatial_coding)
+                        p.max_error, traversal=trav, spatial_coding=coding or p.spatial_coding)
         err_sum, err_max = _error_stats(ch.positions, block)
         return _Coded(start, len(block), ch, err_sum, err_max, *column_bounds(block))
 
-    def code_plan(start: int, block: np.ndarray, plan: list) -> list[_Coded]:
+    def code_plan(start: int, block: np.ndarray, plan: list, follow: bool = False,
+                  lead: _Coded | None = None) -> list[_Coded]:
+        """``plan``'s chunks in order; ``follow``: key chunks take the spatial coding of the
+        group's first segment (``lead``, else the plan's first chunk) instead of trying both
+        (:func:`follow_coding`)."""
         out: list[_Coded] = []
         for a, b, ref in plan:
             if ref is None:
-                out.append(code_one(start + a, block[a:b]))
+                first = lead or (out[0] if out else None)
+                coding = follow_coding(first) if follow and first is not None else None
+                out.append(code_one(start + a, block[a:b], coding))
                 continue
             frames = ref.base_frames(a, b - a)
             decoded = np.concatenate([c.chunk.positions for c in out])
@@ -352,6 +358,16 @@ def compress(
 
     segment = p.segment_frames or HELD_SEGMENT_FRAMES
 
+    def follow_coding(first: _Coded) -> str | None:
+        """The spatial coding (grid-first or closed-loop) that ``first``, the group's first
+        segment, chose under ``"auto"``, for the group's later segments: each short chunk
+        otherwise codes a trial window both ways, a third of a 16-frame chunk's cost
+        (docs/codec.md "References and segments"). None: the caller's own setting."""
+        if p.spatial_coding != "auto":
+            return None
+        name = first.chunk.name.rsplit("+", 1)[-1]
+        return {"kernel-loop": "closed-loop", "kernel-grid": "grid-first"}.get(name)
+
     def split_trial(block: np.ndarray) -> list[_Coded] | None:
         """The first group's first two segments coded as independent chunks, where they beat
         one chunk of both by :data:`SPLIT_MARGIN` (then every group is cut so, and these two
@@ -364,8 +380,13 @@ def compress(
         if lag_ratio(block)[1] < LAG_SURE_RATIO:  # a replayed period: lag chunks code it
             return None
         w = block[: 2 * segment]
-        one = size([code_one(0, w)])
-        two = [code_one(0, w[:segment]), code_one(segment, w[segment:])]
+        # Every coding after the first segment's takes its spatial coding (grid-first or closed
+        # loop): the kept second segment as the group's later ones will, and the one-chunk
+        # coding it is compared with, which is thrown away either way.
+        first = code_one(0, w[:segment])
+        coding = follow_coding(first)
+        two = [first, code_one(segment, w[segment:], coding)]
+        one = size([code_one(0, w, coding)])
         return two if size(two) < (1.0 - SPLIT_MARGIN) * one else None
 
     split = False  # "auto": independent segments instead of one chunk per group (set below)
@@ -384,8 +405,8 @@ def compress(
             best = code_plan(start, block, plans.pop(0))  # a replayed period: no need to compare
         elif split and n > segment:
             done = trial if start == 0 and trial else []
-            best = done + code_plan(start, block, [(a, min(a + segment, n), None)
-                                                   for a in range(len(done) * segment, n, segment)])
+            rest = [(a, min(a + segment, n), None) for a in range(len(done) * segment, n, segment)]
+            best = done + code_plan(start, block, rest, follow=True, lead=done[0] if done else None)
         else:
             best = [code_one(start, block)]
         for plan in plans:
