@@ -189,6 +189,39 @@ def test_choice_takes_the_regions_where_parts_move_and_the_pca_where_motion_is_l
     assert flat.chosen == "linear"
 
 
+def test_choice_refuses_a_lower_mean_bought_with_a_higher_max(monkeypatch):
+    """The same articulated strip, but every candidate's reconstruction puts one vertex far
+    off: the mean barely moves (1 of 120 vertices), the max grows past the linear start's, so
+    the linear start is kept; without the spike the same data picks the piecewise model."""
+    import vcm.models.piecewise_rigid as pr
+
+    x, topo, src = _parts(60)
+    n = 54
+    tr, va = np.arange(n - 6), np.arange(n - 6, n)
+    clean = choose_start(x[:n], topo, src, tr, va, 24)
+    assert clean.chosen == "piecewise-rigid" and clean.max_log_ratio <= 0
+    fit = pr._fit_bundle
+
+    class Spiky:
+        def __init__(self, model):
+            self.model = model
+
+        def encode(self, a):
+            return self.model.encode(a)
+
+        def decode(self, c):
+            rec = np.array(self.model.decode(c), np.float64)
+            rec[:, 7] += 0.5  # half the strip's length off, on one vertex
+            return rec
+
+    monkeypatch.setattr(pr, "_fit_bundle", lambda *a, **k: Spiky(fit(*a, **k)))
+    spiky = choose_start(x[:n], topo, src, tr, va, 24)
+    assert spiky.log_ratio < np.log(1 - pr.MARGIN)  # the mean alone would still pick it
+    assert spiky.max_log_ratio > 0 and spiky.chosen == "linear"
+    rec = spiky.to_dict()
+    assert rec["block_max"]["linear"] and rec["max_log_ratio"] > 0
+
+
 def test_train_ships_the_piecewise_model_where_validation_prefers_it():
     pytest.importorskip("torch")
     from vcm.models.config import ModelConfig

@@ -158,6 +158,8 @@ class StartChoice:
     log_ratio: float                # mean over blocks of log(piecewise / best linear error)
     block_errors: dict[str, list[float]]  # candidate -> error (data units) on each block
     val_errors: dict[str, float]    # the trainer's own block: best linear and the piecewise one
+    max_log_ratio: float = 0.0      # the same for the max error (per vertex) on each block
+    block_max: dict[str, list[float]] | None = None  # candidate -> max error on each block
 
     def to_dict(self) -> dict:
         """JSON-ready record (4 significant digits: the SVDs' last bits depend on BLAS)."""
@@ -165,7 +167,9 @@ class StartChoice:
         return {"chosen": self.chosen, "regions": self.regions, "blend_width": self.width,
                 "components": self.components, "log_ratio": sig(self.log_ratio),
                 "block_errors": {k: [sig(e) for e in v] for k, v in self.block_errors.items()},
-                "val_errors": {k: sig(v) for k, v in self.val_errors.items()}}
+                "val_errors": {k: sig(v) for k, v in self.val_errors.items()},
+                "max_log_ratio": sig(self.max_log_ratio),
+                "block_max": {k: [sig(e) for e in v] for k, v in (self.block_max or {}).items()}}
 
 
 def blend_decay(n_vertices: int, edges: np.ndarray, sources: Sequence[int] | np.ndarray,
@@ -176,14 +180,17 @@ def blend_decay(n_vertices: int, edges: np.ndarray, sources: Sequence[int] | np.
     return float(np.exp(-1.0 / (width * max(float(radius.mean()), 1.0))))
 
 
-def _mean_error(rec: np.ndarray, gt: np.ndarray) -> float:
-    return float(np.linalg.norm(np.asarray(rec, np.float64) - gt, axis=-1).mean())
+def _errors(rec: np.ndarray, gt: np.ndarray) -> tuple[float, float]:
+    """``(mean, max)`` of the per-vertex error."""
+    d = np.linalg.norm(np.asarray(rec, np.float64) - gt, axis=-1)
+    return float(d.mean()), float(d.max())
 
 
-def _linear_errors(p: np.ndarray, fit: np.ndarray, test: np.ndarray, values: int) -> dict[str, float]:
-    """Errors on ``test`` of the two linear starts at ``values`` latent values: the PCA of
-    rigidly aligned frames (``values - 6`` components; the global row carried exactly, as the
-    latent carries it) and the PCA of raw coordinates (``values`` components)."""
+def _linear_errors(p: np.ndarray, fit: np.ndarray, test: np.ndarray, values: int
+                   ) -> dict[str, tuple[float, float]]:
+    """``(mean, max)`` errors on ``test`` of the two linear starts at ``values`` latent values:
+    the PCA of rigidly aligned frames (``values - 6`` components; the global row carried
+    exactly, as the latent carries it) and the PCA of raw coordinates (``values`` components)."""
     out = {}
     for scheme, comps in (("rigid", values - 6), ("none", values)):
         norm = Normalisation.fit(p[fit], scheme)
@@ -192,7 +199,7 @@ def _linear_errors(p: np.ndarray, fit: np.ndarray, test: np.ndarray, values: int
         mu = flat[fit].mean(0)
         basis = principal_rows(flat[fit] - mu, comps)[0]
         rec = ((flat[test] - mu) @ basis.T) @ basis + mu
-        out[scheme] = _mean_error(norm.inverse(rec.reshape(len(test), -1, 3).astype(np.float32),
+        out[scheme] = _errors(norm.inverse(rec.reshape(len(test), -1, 3).astype(np.float32),
                                                g[test] if norm.has_global_row else None), p[test])
     return out
 
@@ -205,9 +212,12 @@ def choose_start(positions: np.ndarray, topology: Topology, sources: Sequence[in
     :data:`BLEND_WIDTHS`) is fitted on the frames before each of :data:`ORIGINS` contiguous
     blocks as long as the validation block (the trainer's block ``val_idx`` and the blocks just
     before it) and measured on the block: how it extrapolates forward in time, as on a user's
-    next frames. The best candidate by the mean log ratio of its error to the best linear
-    start's (raw or aligned PCA, whichever is lower on that block) is chosen if that ratio is
-    below ``1 - MARGIN`` and it is not worse on the trainer's own block. One block alone
+    next frames. Candidates whose max error (per vertex) is worse than the linear starts'
+    (the lower of raw and aligned PCA's, per block) by the mean log ratio over the blocks, or on
+    the trainer's own block, are refused: a lower mean must not cost max error. Of the others,
+    the best by the mean log ratio of its mean error to the best linear start's (raw or aligned
+    PCA, whichever is lower on that block) is chosen if that ratio is below ``1 - MARGIN`` and
+    it is not worse on the trainer's own block. One block alone
     misjudged the FEM softbody (a tie on its last block, 23 % better unseen); cross-validation
     over every block of the first 80 % broke the cloth (its first block, the fall, dominated):
     forward origins with error ratios avoid both (docs/ablation.md)."""
@@ -230,27 +240,41 @@ def choose_start(positions: np.ndarray, topology: Topology, sources: Sequence[in
     if not blocks or not cands:
         return StartChoice("linear", 0, 0.0, 0.5, values, 0.0, {}, {})
     errs: dict[str, list[float]] = {"linear": []}
-    lin_rows = []
+    maxes: dict[str, list[float]] = {"linear": []}
     for fit, test in blocks:
         le = _linear_errors(p, fit, test, values)
-        lin_rows.append(le)
-        errs["linear"].append(min(le.values()))
+        errs["linear"].append(min(e[0] for e in le.values()))
+        # The max to stay under is the lower of the two linear starts' ("never worse than PCA").
+        maxes["linear"].append(min(e[1] for e in le.values()))
     edges = topology.edges()
     decays = {}
     for m, w in cands:
         decays[(m, w)] = blend_decay(topology.n_vertices, edges, src[:m], w)
         key = f"{m}x{w}"
-        errs[key] = []
+        errs[key], maxes[key] = [], []
         for fit, test in blocks:
             model = _fit_bundle(p[fit], topology, src[:m], decays[(m, w)], values - 6 * m)
-            errs[key].append(_mean_error(model.decode(model.encode(p[test])), p[test]))
-    lin = np.asarray(errs["linear"])
-    score = {c: float(np.mean(np.log(np.asarray(errs[f"{c[0]}x{c[1]}"]) / lin))) for c in cands}
-    best = min(cands, key=lambda c: (float(f"{score[c]:.6g}"), cands.index(c)))
-    val = {"linear": float(lin[0]), "piecewise-rigid": errs[f"{best[0]}x{best[1]}"][0]}
-    ok = score[best] < np.log(1 - MARGIN) and val["piecewise-rigid"] <= val["linear"]
+            mean, worst = _errors(model.decode(model.encode(p[test])), p[test])
+            errs[key].append(mean)
+            maxes[key].append(worst)
+    lin, lin_max = np.asarray(errs["linear"]), np.asarray(maxes["linear"])
+
+    def ratio(table: dict[str, list[float]], ref: np.ndarray, c: tuple[int, float]) -> float:
+        return float(np.mean(np.log(np.asarray(table[f"{c[0]}x{c[1]}"]) / ref)))
+
+    score = {c: ratio(errs, lin, c) for c in cands}
+    max_score = {c: ratio(maxes, lin_max, c) for c in cands}
+    # A lower mean bought with a higher max is refused (samba: 0.80x raw PCA in mean, 1.28x in
+    # max as first shipped): the candidate's max may not exceed the linear start's, over the
+    # blocks (mean log ratio) nor on the trainer's own block.
+    fair = [c for c in cands if max_score[c] <= 0 and maxes[f"{c[0]}x{c[1]}"][0] <= lin_max[0]]
+    pool = fair or cands
+    best = min(pool, key=lambda c: (float(f"{score[c]:.6g}"), cands.index(c)))
+    key = f"{best[0]}x{best[1]}"
+    val = {"linear": float(lin[0]), "piecewise-rigid": errs[key][0]}
+    ok = bool(fair) and score[best] < np.log(1 - MARGIN) and val["piecewise-rigid"] <= val["linear"]
     return StartChoice("piecewise-rigid" if ok else "linear", best[0], best[1], decays[best],
-                       values - 6 * best[0], score[best], errs, val)
+                       values - 6 * best[0], score[best], errs, val, max_score[best], maxes)
 
 
 def principal_rows(x: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
