@@ -24,10 +24,11 @@ decodes on three threads (grid-first, closed-loop, lossless-sized values; versio
 stream and version 4's three substreams) with bits flipped, truncated, extended, replaced by
 random bytes, with random weights, frame counts, fine-grid factors, substream lengths, the
 other version's layout, one or three threads; closed-loop blocks also into the float32 output
-(the ``unit`` argument), and decoded grid-first blocks through ``unpredict_f32`` (random
-temporal mode, step, reconstruction and frame count). Each must decode to values within the
-kernel's cap (2^50; finite float32) or raise ``ValueError``; a crash kills the process and a hang
-is stopped by a watchdog (faulthandler, which also fires inside C code) after 20 s. Run it
+(the ``unit`` argument), half of those over a base reconstruction (``rec``); decoded grid-first
+blocks through ``unpredict_f32`` (random temporal mode, step, reconstruction and frame count).
+Each must decode to values within the kernel's cap (2^50; finite float32) or raise
+``ValueError``; a crash kills the process and a hang is stopped by a watchdog (faulthandler,
+which also fires inside C code) after 20 s. Run it
 under AddressSanitizer with an ``-fsanitize=address`` build of the extension (docs/security.md).
 """
 
@@ -213,8 +214,14 @@ def fuzz_kernel(n_inputs: int, rng: random.Random) -> int:
             threads = rng.choice((1, 3))
             if f32:
                 unit = rng.choice((1e-3 / 16, 0.5))
-                args = (False, bytes(b), n, tables.astuple(), fine, w0, w1, out, split, threads, False, unit)
-                _ckernel.code_chunk(*args)
+                rec = None  # half with a base reconstruction (reference and model chunks)
+                if rng.random() < 0.5:
+                    rec = np.full(len(out), rng.uniform(-1e3, 1e3), np.float32)
+                    if rng.random() < 0.05:
+                        rec = rec[: rng.randrange(len(rec) + 1)]  # a wrong size: refused
+                tab = tables.astuple()
+                _ckernel.code_chunk(False, bytes(b), n, tab, fine, w0, w1, out, split, threads, False, unit,
+                                    rec)
                 ok = bool(np.isfinite(out).all())
             else:
                 _ckernel.code_chunk(False, bytes(b), n, tables.astuple(), fine, w0, w1, out, split, threads)

@@ -403,13 +403,17 @@ def test_compiled_grid_passes_match_numpy(monkeypatch):
 @pytest.mark.parametrize("coding", ["grid-first", "closed-loop"])
 @pytest.mark.parametrize("n", [2, 3, 7])
 def test_fused_decode_pass_with_a_reconstruction_matches_the_pure_path(coding, n, monkeypatch):
-    """The decoder's one compiled pass after the kernel (unpredict, range check, + rec, float32)
-    gives the pure path's frames for a non-zero reconstruction (model and reference chunks)."""
+    """A non-zero reconstruction (model and reference chunks): the closed loop's float32 ends
+    with ``rec`` (the kernel subtracts, scales and adds it) and the grid-first decoder's one
+    pass after the kernel (unpredict, range check, + rec, float32) give the pure path's bytes
+    and frames."""
     topo = MESHES["triangle"]
     trav = spatial.traversal_for(topo)
     x = _frames(topo, n)
     rec = (x + np.random.default_rng(n).normal(0, 0.05, x.shape)).astype(np.float32)
-    m, blob, out = residual.encode_residual(x, rec, 2e-3, (), None, trav, spatial_coding=coding)
+    (m, blob, out), (mp, bp, op) = _both(
+        monkeypatch, lambda: residual.encode_residual(x, rec, 2e-3, (), None, trav, spatial_coding=coding))
+    assert m == mp and blob == bp and out.tobytes() == op.tobytes()
     dc, dp = _both(monkeypatch, lambda: residual.decode_residual(ByteReader(blob), rec, 2e-3, trav, m))
     assert dc.tobytes() == dp.tobytes() == out.tobytes()
     assert np.abs(dc.astype(np.float64) - x).max() <= 2e-3

@@ -295,9 +295,9 @@ def _no_spatial_tables(n_vertices: int) -> kernels.KernelTables:
     return kernels.KernelTables(np.arange(n_vertices, dtype=np.int32), z, z[:0], z, z[:0])
 
 
-def _kernel_call(fn, *args, encoder: bool, what: str = "chunk", split: bool = False):
+def _kernel_call(fn, *args, encoder: bool, what: str = "chunk", split: bool = False, **kw):
     try:
-        return fn(*args, split=split)
+        return fn(*args, split=split, **kw)
     except OverflowError as e:
         if encoder:
             raise InputError(f"cannot code this chunk: {e}") from None
@@ -315,14 +315,19 @@ def _loop_target(x: np.ndarray, rec: np.ndarray | None, unit: float) -> np.ndarr
     return target
 
 
+def _f32_ends(x: np.ndarray, rec: np.ndarray | None) -> bool:
+    """Whether the kernel's float32 ends take ``x`` over ``rec`` (float32, one shape; None: zero)."""
+    return x.dtype == np.float32 and (rec is None or (rec.dtype == np.float32 and rec.shape == x.shape))
+
+
 def _loop_code(x: np.ndarray, rec: np.ndarray | None, s: float, tables: kernels.KernelTables,
                w0: int, w1: int, split: bool) -> tuple[bytes, np.ndarray, float]:
     """Closed-loop block of ``x`` over ``rec`` (None: zero): bytes, decoded output, max error."""
     fine = 1 << LOOP_FINE_LOG2
     unit = s / fine
-    if rec is None and x.dtype == np.float32:  # the kernel divides, scales and measures as it codes
+    if _f32_ends(x, rec):  # the kernel subtracts, divides, scales and measures as it codes
         data, out, _, err = _kernel_call(kernels.encode_loop_f32, x, unit, tables, fine, w0, w1, encoder=True,
-                                         split=split)
+                                         split=split, rec=rec)
         return struct.pack("<BdBBBI", RES_KLOOP, s, LOOP_FINE_LOG2, w0, w1, len(data)) + data, out, err
     data, xh = _kernel_call(kernels.encode_loop, _loop_target(x, rec, unit), tables, fine, w0, w1, encoder=True,
                             split=split)
@@ -338,9 +343,9 @@ def _loop_trial(x: np.ndarray, rec: np.ndarray | None, s: float, tables: kernels
     fine = 1 << LOOP_FINE_LOG2
     unit = s / fine
     xw, rw = x[a:b], None if rec is None else rec[a:b]
-    if rec is None and xw.dtype == np.float32:
+    if _f32_ends(xw, rw):
         data, _, first, err = _kernel_call(kernels.encode_loop_f32, xw, unit, tables, fine, w0, w1,
-                                           encoder=True, split=split)
+                                           encoder=True, split=split, rec=rw)
     else:
         data, xh, first = _kernel_call(kernels.encode_loop_first_len, _loop_target(xw, rw, unit), tables, fine,
                                        w0, w1, encoder=True, split=split)
@@ -452,9 +457,10 @@ def _decode_kernel(r: ByteReader, mode: int, rec: np.ndarray, max_error: float,
     base = None if is_zero_reconstruction(rec) else rec  # None: skip the zero array's passes
     if mode == RES_KLOOP:
         fine = 1 << extra
-        if base is None:  # the kernel writes float32(value * unit) as it decodes
+        if base is None or (base.dtype == np.float32 and base.shape == rec.shape):
+            # the kernel writes float32(value * unit [+ base]) as it decodes
             return _kernel_call(kernels.decode_loop_f32, data, n, tables, fine, w0, w1, s / fine, encoder=False,
-                                what=what, split=split)
+                                what=what, split=split, rec=base)
         xh = _kernel_call(kernels.decode_loop, data, n, tables, fine, w0, w1, encoder=False, what=what,
                           split=split)
         fused = kernels.unpredict_f32(xh, PRED_NONE, s / fine, base)  # apply() in one pass

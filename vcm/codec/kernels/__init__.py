@@ -168,33 +168,53 @@ def decode_loop(data: bytes, n: int, tables: KernelTables, fine: int, w0: int, w
     return out
 
 
+def _plus_rec(xh: np.ndarray, unit: float, rec: np.ndarray) -> np.ndarray:
+    """``float32(xh * unit + rec)`` in float64 (residual.apply's operations)."""
+    d = xh.astype(np.float64)
+    d *= unit
+    d += rec
+    return d.astype(np.float32)
+
+
 def encode_loop_f32(x: np.ndarray, unit: float, tables: KernelTables, fine: int, w0: int, w1: int, *,
-                    split: bool = False) -> tuple[bytes, np.ndarray, int, float]:
+                    split: bool = False, rec: np.ndarray | None = None) -> tuple[bytes, np.ndarray, int, float]:
     """:func:`encode_loop_first_len` of the target ``x / unit`` (float32 ``x`` [n, V, 3], the
     division in float64) with the output in float32: (bytes, ``float32(decoded * unit)``, the
     frame-0 length, the largest ``|output - x|``). The compiled kernel divides and scales as it
     codes (no float64 target, no int64 decoded array); the same bytes and values as
-    ``encode_loop(x.astype(float64) / unit)`` followed by :func:`scale_f32`."""
+    ``encode_loop(x.astype(float64) / unit)`` followed by :func:`scale_f32`. With a float32
+    base reconstruction ``rec`` of ``x``'s shape: the target ``(x - rec) / unit`` and the output
+    ``float32(decoded * unit + rec)``, in float64."""
     x = np.ascontiguousarray(x, np.float32)
-    if backend() == "python" or not _has_f32():
-        blob, xh, first = encode_loop_first_len(x.astype(np.float64) / unit, tables, fine, w0, w1, split=split)
-        out, err = scale_f32(xh, unit, x)
+    r = None if rec is None else np.ascontiguousarray(rec, np.float32)
+    if backend() == "python" or not _has_f32(r is not None):
+        target = x.astype(np.float64) if r is None else np.subtract(x, r, dtype=np.float64)
+        target /= unit
+        blob, xh, first = encode_loop_first_len(target, tables, fine, w0, w1, split=split)
+        if r is None:
+            out, err = scale_f32(xh, unit, x)
+        else:
+            out = _plus_rec(xh, unit, r)
+            err = float(np.abs(np.subtract(out, x, dtype=np.float64)).max(initial=0.0))
         return blob, out, first, err
     out = np.empty(x.shape, np.float32)
     blob, first, err = _ckernel.code_chunk(True, x, x.shape[0], tables.astuple(), fine, w0, w1, out, split,
-                                           axis_threads(), True, float(unit))
+                                           axis_threads(), True, float(unit), r)
     return blob, out, first, err
 
 
 def decode_loop_f32(data: bytes, n: int, tables: KernelTables, fine: int, w0: int, w1: int, unit: float, *,
-                    split: bool = False) -> np.ndarray:
+                    split: bool = False, rec: np.ndarray | None = None) -> np.ndarray:
     """``scale_f32(decode_loop(...), unit)``: the decoded closed-loop block as float32 [n, V, 3],
-    written by the compiled kernel as it decodes (``unit`` > 0)."""
-    if backend() == "python" or not _has_f32():
-        return scale_f32(decode_loop(data, n, tables, fine, w0, w1, split=split), unit)[0]
+    written by the compiled kernel as it decodes (``unit`` > 0); with a float32 ``rec`` of that
+    shape, ``float32(decoded * unit + rec)`` in float64."""
+    r = None if rec is None else np.ascontiguousarray(rec, np.float32)
+    if backend() == "python" or not _has_f32(r is not None):
+        xh = decode_loop(data, n, tables, fine, w0, w1, split=split)
+        return scale_f32(xh, unit)[0] if r is None else _plus_rec(xh, unit, r)
     out = np.empty((n, tables.n_vertices, 3), np.float32)
     _ckernel.code_chunk(False, data, n, tables.astuple(), fine, w0, w1, out, split, axis_threads(), False,
-                        float(unit))
+                        float(unit), r)
     return out
 
 
@@ -203,8 +223,12 @@ def decode_loop_f32(data: bytes, n: int, tables: KernelTables, fine: int, w0: in
 _F32_ENDS = _ckernel is not None and "float32" in (_ckernel.code_chunk.__doc__ or "")
 
 
-def _has_f32() -> bool:
-    return _F32_ENDS
+#: Whether it also takes their base reconstruction (the ``rec`` argument; same docstring test).
+_F32_REC = _F32_ENDS and "reconstruction" in (_ckernel.code_chunk.__doc__ or "")
+
+
+def _has_f32(rec: bool = False) -> bool:
+    return _F32_REC if rec else _F32_ENDS
 
 
 def quantise_f32(x: np.ndarray, s: float, max_error: float) -> tuple[np.ndarray, np.ndarray, int] | None:

@@ -209,11 +209,21 @@ typedef struct {
     const float *x;
     float *out;
     double unit;
-    double err; /* max |out - x| (encoder) */
+    double err;       /* max |out - x| (encoder) */
+    const float *rec; /* NULL (zero), or the base reconstruction [n][V][3]: the target is
+                       * (x - rec) / unit and the output float32(value * unit + rec), in float64
+                       * (as residual.py's _loop_target and apply) */
 } F32Io;
 
+/* The closed-loop target of value k from the float32 ends. */
+static inline double f32_target(const F32Io *io, Py_ssize_t k) {
+    return io->rec ? ((double)io->x[k] - (double)io->rec[k]) / io->unit : (double)io->x[k] / io->unit;
+}
+
 static inline void f32_put(F32Io *io, Py_ssize_t k, i64 val) {
-    float ov = (float)((double)val * io->unit);
+    double d = (double)val * io->unit;
+    if (io->rec) d += (double)io->rec[k];
+    float ov = (float)d;
     io->out[k] = ov;
     if (io->x) {
         double er = fabs((double)ov - (double)io->x[k]);
@@ -261,6 +271,7 @@ static int chunk_run(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, co
                 Py_ssize_t o2 = 3 * (Py_ssize_t)t->order[i + PREFETCH_AHEAD];
                 if (tx) __builtin_prefetch(tx + fr * 3 * V + o2);
                 else if (io && io->x) __builtin_prefetch(io->x + fr * 3 * V + o2);
+                if (io && io->rec) __builtin_prefetch(io->rec + fr * 3 * V + o2);
                 if (prv) __builtin_prefetch(prv + o2);
                 __builtin_prefetch(cur + o2, 1);
             }
@@ -274,7 +285,7 @@ static int chunk_run(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, co
                 i64 r;
                 if (e) {
                     if (fine) {
-                        double xt = tx ? tx[fr * 3 * V + o] : (double)io->x[fr * 3 * V + o] / io->unit;
+                        double xt = tx ? tx[fr * 3 * V + o] : f32_target(io, fr * 3 * V + o);
                         double z = (xt - (double)base) * inv_fine; /* == the division by fine */
                         r = (z > -(double)R_MAX && z < (double)R_MAX) ? round_even(z) : R_MAX;
                     } else {
@@ -454,7 +465,9 @@ static void use_merged(Tables *t, Merged *g) {
  *   want_first 1 (encode, n >= 1): returns (bytes, the length of the same call on frame 0 alone).
  *   unit > 0 (closed loop only: fine >= 1): the float32 ends (F32Io). Encode: src = float32 x, the
  *   target x / unit; out (writable float32 [n*V*3]) receives float32(decoded * unit); returns
- *   (bytes, frame-0 length, max |out - x|). Decode: out is that float32 array; returns None. */
+ *   (bytes, frame-0 length, max |out - x|). Decode: out is that float32 array; returns None.
+ *   rec (float32 [n*V*3], with unit > 0 only; None: zero): a base reconstruction, the target
+ *   (x - rec) / unit and the output float32(decoded * unit + rec) (F32Io). */
 static PyObject *py_code_chunk(PyObject *self, PyObject *args) {
     (void)self;
     int encode, w0, w1, split = 0, threads = 1, want_first = 0;
@@ -462,9 +475,9 @@ static PyObject *py_code_chunk(PyObject *self, PyObject *args) {
     Py_buffer src, ob = {0};
     Py_ssize_t n;
     long long fine;
-    PyObject *tab, *out;
-    if (!PyArg_ParseTuple(args, "py*nOLiiO|pipd", &encode, &src, &n, &tab, &fine, &w0, &w1, &out, &split, &threads,
-                          &want_first, &unit))
+    PyObject *tab, *out, *reco = Py_None;
+    if (!PyArg_ParseTuple(args, "py*nOLiiO|pipdO", &encode, &src, &n, &tab, &fine, &w0, &w1, &out, &split, &threads,
+                          &want_first, &unit, &reco))
         return NULL;
     Tables t;
     Bufs bs;
@@ -481,6 +494,13 @@ static PyObject *py_code_chunk(PyObject *self, PyObject *args) {
         PyBuffer_Release(&src);
         return NULL;
     }
+    const int has_rec = reco != Py_None;
+    Py_buffer rb = {0};
+    if (has_rec && PyObject_GetBuffer(reco, &rb, PyBUF_C_CONTIGUOUS) < 0) {
+        PyBuffer_Release(&src);
+        if (has_out) PyBuffer_Release(&ob);
+        return NULL;
+    }
     if (w0 < 0 || w0 > 3 || w1 < 0 || w1 > 3) bad = "unknown predictor weight";
     else if (fine < 0 || fine > 256 || (fine & (fine - 1))) bad = "fine-grid factor out of range";
     else if (get_tables(tab, &t, &bs) < 0) bad = "";
@@ -489,9 +509,12 @@ static PyObject *py_code_chunk(PyObject *self, PyObject *args) {
     else if ((has_out && ob.len != n * 3 * t.V * (f32 ? 4 : 8)) || ((!encode || fine) && !has_out))
         bad = f32 ? "output buffer does not match n x V x 3 float32" : "output buffer does not match n x V x 3 int64";
     else if (encode && src.len != n * 3 * t.V * (f32 ? 4 : 8)) bad = "input buffer does not match n x V x 3";
+    else if (has_rec && (!f32 || rb.len != n * 3 * t.V * 4))
+        bad = "reconstruction buffer needs the float32 ends and n x V x 3 float32";
     if (bad) {
         PyBuffer_Release(&src), bufs_release(&bs);
         if (has_out) PyBuffer_Release(&ob);
+        if (has_rec) PyBuffer_Release(&rb);
         if (*bad) PyErr_SetString(PyExc_ValueError, bad);
         return NULL;
     }
@@ -501,7 +524,8 @@ static PyObject *py_code_chunk(PyObject *self, PyObject *args) {
     uint8_t *blob = NULL;
     size_t blob_len = 0, first_len = 0;
     Merged g = {NULL, NULL, NULL};
-    F32Io io = {f32 && encode ? (const float *)src.buf : NULL, f32 ? (float *)ob.buf : NULL, unit, 0.0};
+    F32Io io = {f32 && encode ? (const float *)src.buf : NULL, f32 ? (float *)ob.buf : NULL, unit, 0.0,
+                has_rec ? (const float *)rb.buf : NULL};
     F32Io *iop = f32 ? &io : NULL;
     i64 *yout = (has_out && !f32) ? (i64 *)ob.buf : NULL;
     Py_BEGIN_ALLOW_THREADS
@@ -534,6 +558,7 @@ static PyObject *py_code_chunk(PyObject *self, PyObject *args) {
     Py_END_ALLOW_THREADS
     PyBuffer_Release(&src), bufs_release(&bs);
     if (has_out) PyBuffer_Release(&ob);
+    if (has_rec) PyBuffer_Release(&rb);
     PyObject *res = NULL;
     if (encode && !err) res = PyBytes_FromStringAndSize((const char *)blob, (Py_ssize_t)blob_len);
     free(blob);
@@ -596,7 +621,7 @@ static PyObject *py_profile_counts(PyObject *self, PyObject *args) {
 
 static PyMethodDef methods[] = {
     {"code_chunk", py_code_chunk, METH_VARARGS,
-     "Encode or decode one chunk (grid-first or closed loop; closed loop with float32 ends)."},
+     "Encode or decode one chunk (grid-first or closed loop; closed loop with float32 ends and a base reconstruction)."},
     {"grid_cost", py_grid_cost, METH_VARARGS, "Exp-Golomb size proxy of the four predictor weights."},
     {"quantise_f32", py_quantise_f32, METH_VARARGS, "Grid indices and float32 output within E."},
     {"scale_f32", py_scale_f32, METH_VARARGS, "float32(v * unit), with the largest error against x."},

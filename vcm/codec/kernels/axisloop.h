@@ -154,7 +154,7 @@ static int axis_run(AxisJob *jb) {
             i64 r;
             if (e) {
                 if (fine) {
-                    double xt = jb->io.x ? (double)jb->io.x[off + 3 * v] / jb->io.unit : jb->X[off + 3 * v];
+                    double xt = jb->io.x ? f32_target(&jb->io, off + 3 * v) : jb->X[off + 3 * v];
                     double z = (xt - (double)base) * inv_fine; /* == the division by fine */
                     r = (z > -(double)R_MAX && z < (double)R_MAX) ? round_even(z) : R_MAX;
                 } else {
@@ -272,7 +272,7 @@ static int split_encode(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1,
         if (e[a].oom) err = ERR_OOM;
         jobs[a] = (AxisJob){t, n, fine, w0, w1, a, (fine && !io) ? (const double *)src : NULL,
                             fine ? NULL : (const i64 *)src, fine ? yout : NULL, &e[a], NULL, 0,
-                            io ? *io : (F32Io){NULL, NULL, 0.0, 0.0}};
+                            io ? *io : (F32Io){NULL, NULL, 0.0, 0.0, NULL}};
     }
     if (!err && threads >= 2 && n * t->V >= AXIS_THREADS_MIN) {
         err = run_axes(jobs, threads);
@@ -319,7 +319,7 @@ static int split_decode(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1,
     for (int a = 0; a < 3; a++) {
         dec_init(&d[a], buf + start[a], size[a]);
         jobs[a] = (AxisJob){t, n, fine, w0, w1, a, NULL, NULL, y, NULL, &d[a], 0,
-                            io ? *io : (F32Io){NULL, NULL, 0.0, 0.0}};
+                            io ? *io : (F32Io){NULL, NULL, 0.0, 0.0, NULL}};
     }
     int err;
     if (threads >= 2 && n * t->V >= AXIS_THREADS_MIN) {
