@@ -5,7 +5,8 @@
 for polygons, the sizes block) to the flat corner array; ``adaptive_cells(..., method=3)`` a
 method-3 one. tests/spec_reader.py reads the head; for method 4 it hands the body here, exactly
 as it hands a method-3 body to its own ``adaptive_cells``. Slow and plain on purpose: lists, a
-dict of probabilities keyed by what they mean, sorted lists for the two sets of §4.6.
+dict of probabilities keyed by what they mean, sorted lists for the two sets of §4.6, and the
+recency order sorted afresh at each distance row.
 """
 
 from __future__ import annotations
@@ -180,6 +181,7 @@ def adaptive_cells(data: bytes, nv: int, sizes: list[int], tetra: bool, method: 
     cells: list[list[int]] = []
     unseen = list(range(nv))
     live: list[int] = []
+    latest: dict[int, int] = {}  # seen vertex -> its latest corner
     max_seen = prev_new = -1
     state = 0
     for i, k in enumerate(sizes):
@@ -221,8 +223,14 @@ def adaptive_cells(data: bytes, nv: int, sizes: list[int], tetra: bool, method: 
                     prev_new = v
                 elif not esc(3):
                     d = rc.uint((3, role))
-                    assert d < p, "distance before the first corner"
-                    v = flat[p - d - 1]
+                    if method == 4:  # §4.6: recency order, live first, latest corner first
+                        live_now = set(live)
+                        order = sorted(latest, key=lambda u: (u not in live_now, -latest[u]))
+                        assert d < len(order), "rank past the seen vertices"
+                        v = order[d]
+                    else:
+                        assert d < p, "distance before the first corner"
+                        v = flat[p - d - 1]
                 else:
                     a = anchor(1)
                     z = rc.sint((4, role))
@@ -230,6 +238,7 @@ def adaptive_cells(data: bytes, nv: int, sizes: list[int], tetra: bool, method: 
                 assert 0 <= v < nv, "escaped vertex out of range"
             flat.append(v)
             cur.append(v)
+            latest[v] = p
             max_seen = max(max_seen, v)
             j = bisect.bisect_left(unseen, v)
             if j < len(unseen) and unseen[j] == v:

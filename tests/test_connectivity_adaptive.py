@@ -230,6 +230,48 @@ def test_the_compiled_decoder_refuses_a_step_past_its_set():
         ts._cconnect.decode(data4, out, 4, 3, None, False, 2)
 
 
+#: A closed tetrahedron's surface (its 4 vertices end with no open edge, so they are not live),
+#: two loose triangles, then a cell reaching back to vertex 0: a distance row, the only escape
+#: that can code a seen vertex which is not live (docs/format-topology.md §4.6).
+_BACK_TO_CLOSED = np.array([0, 1, 2, 0, 2, 3, 0, 3, 1, 1, 3, 2, 4, 5, 6, 7, 8, 9, 0, 5, 9])
+
+
+def _rank_coded(monkeypatch, shift: int, seen: list | None = None) -> bytes:
+    """_BACK_TO_CLOSED through the reference encoder with every recency rank ``shift`` larger
+    (the true ranks appended to ``seen``)."""
+    recency = ca._Ranks.recency
+
+    def shifted(self, v: int) -> int:
+        r = recency(self, v)
+        if seen is not None:
+            seen.append((v, r))
+        return r + shift
+
+    with monkeypatch.context() as m:
+        m.setattr(ca._Ranks, "recency", shifted)
+        return ca.encode(_BACK_TO_CLOSED, np.arange(8) * 3, 10, False, 4)
+
+
+def test_a_recency_rank_past_the_seen_vertices_is_refused(monkeypatch):
+    starts = np.arange(8) * 3
+    data4 = ca.encode(_BACK_TO_CLOSED, starts, 10, False, 4)
+    seen: list = []
+    assert data4 == _rank_coded(monkeypatch, 0, seen)
+    assert np.array_equal(ca.decode(data4, starts, 10, False, 4), _BACK_TO_CLOSED)
+    # vertex 0's rank: after the 6 live vertices 4..9, the closed ones used since (1, 3, 2)
+    assert seen == [(0, 9)]
+    past = _rank_coded(monkeypatch, 1)  # rank 10 of 10 seen vertices
+    with pytest.raises(ValueError, match="ranks past its seen vertices"):
+        ca.decode(past, starts, 10, False, 4)
+    if ts._cconnect is not None:
+        out = np.empty(21, np.int32)
+        ts._cconnect.decode(data4, out, 10, 3, None, False, 4)
+        assert np.array_equal(out, _BACK_TO_CLOSED)
+        with pytest.raises(ValueError, match="ranks past its seen vertices"):
+            ts._cconnect.decode(past, out, 10, 3, None, False, 4)
+        assert ts._cconnect.encode(_BACK_TO_CLOSED.astype(np.int32), 10, 3, None, False, 4) == data4
+
+
 @pytest.mark.slow
 def test_shared_triangle_meshes_take_few_bits(shared_data):
     import importlib.util
@@ -247,5 +289,5 @@ def test_shared_triangle_meshes_take_few_bits(shared_data):
         bits = 8 * len(encode_topology(topo)) / topo.n_cells
         if name in ("dance", "face-poses", "warp-cloth-bunny", "elephant-poses", "lion-poses", "cat-poses",
                     "horse-gallop", "horse-gallop subdivided"):
-            assert bits <= 8.0, (name, bits)  # measured 5.39 0.29 0.42 7.30 7.37 7.61 7.74 7.81 (method 4)
-        assert bits < 14.5, (name, bits)  # samba 13.94, the largest (docs/format-topology.md §5)
+            assert bits <= 8.0, (name, bits)  # measured 5.30 0.29 0.45 7.22 7.26 7.34 7.74 7.69 (method 4)
+        assert bits < 13.8, (name, bits)  # samba 13.55, the largest (docs/format-topology.md §5)

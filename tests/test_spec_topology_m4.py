@@ -92,3 +92,11 @@ def test_spec_reader_decodes_a_shared_mesh(wired):
     payload = encode_topology(t)
     assert payload[1] == 4
     _check(t, payload)
+
+
+def test_the_m4_reader_reads_recency_ranks_and_refuses_one_past(monkeypatch):
+    from test_connectivity_adaptive import _BACK_TO_CLOSED, _rank_coded
+
+    assert np.array_equal(method4_cells(_rank_coded(monkeypatch, 0), 10, [3] * 7, False), _BACK_TO_CLOSED)
+    with pytest.raises(AssertionError, match="rank past the seen vertices"):
+        method4_cells(_rank_coded(monkeypatch, 1), 10, [3] * 7, False)

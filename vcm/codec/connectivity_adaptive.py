@@ -11,7 +11,8 @@ seen + 1), or a seen one as the distance back to its latest corner or a differen
 previous corner's vertex. Registered meshes list neighbouring cells together, so most corners
 are a candidate and cost a fraction of a bit. Method 4 (what vcm writes) codes those escapes'
 values as steps through the vertices they can be (the unseen ones for a new vertex, those with
-an open edge for a seen one) instead of index differences.
+an open edge for a seen one) instead of index differences, and a distance back as a recency
+rank (how many distinct seen vertices, open-edge ones first, were used since).
 
 vcm.codec.kernels._cconnect is the same coder in C (same bytes, same decoded cells); this
 module is used where it is not built or with ``VCM_KERNELS=python``, and by the tests as the
@@ -369,19 +370,43 @@ def _cand_index(cls: int, t: int, role: int, state: int) -> int:
 
 class _Ranks:
     """Method 4: the unseen vertices and the live ones (a ring entry with one flag, an open
-    edge), as sorted lists; an escape is a step through one of them (docs/format-topology.md
-    §4.6)."""
+    edge), as sorted lists; a "new" or anchored escape is a step through one of them, and a
+    distance row a recency rank: the seen vertices by latest corner, the live ones first, most
+    recent first (docs/format-topology.md §4.6), kept as two sorted lists of latest corners."""
 
     def __init__(self, n_vertices: int) -> None:
         self.unseen = list(range(n_vertices))
         self.live: list[int] = []
         self.seen = [False] * n_vertices
         self.is_live = [False] * n_vertices
+        self.latest = [-1] * n_vertices
+        self.by_corner: tuple[list[int], list[int]] = ([], [])  # latest corners: not live, live
 
-    def saw(self, v: int) -> None:
+    def saw(self, v: int, p: int) -> None:
+        """Corner ``p`` (the latest so far) is vertex ``v``."""
+        lst = self.by_corner[self.is_live[v]]
+        if self.latest[v] >= 0:
+            lst.pop(bisect.bisect_left(lst, self.latest[v]))
+        lst.append(p)
+        self.latest[v] = p
         if not self.seen[v]:
             self.seen[v] = True
             self.unseen.pop(bisect.bisect_left(self.unseen, v))
+
+    def recency(self, v: int) -> int:
+        """The recency rank of seen vertex ``v``."""
+        dead, live = self.by_corner
+        if self.is_live[v]:
+            return len(live) - bisect.bisect_right(live, self.latest[v])
+        return len(live) + len(dead) - bisect.bisect_right(dead, self.latest[v])
+
+    def corner_of_rank(self, r: int) -> int:
+        """The latest corner of the vertex of recency rank ``r``; ValueError if there is none."""
+        for lst in reversed(self.by_corner):  # the live ones first
+            if r < len(lst):
+                return lst[len(lst) - 1 - r]
+            r -= len(lst)
+        raise ValueError("adaptive connectivity ranks past its seen vertices")
 
     def cell_done(self, rings: _Rings, cell: list[int]) -> None:
         for u in cell:  # only these vertices' rings changed
@@ -392,6 +417,9 @@ class _Ranks:
                     bisect.insort(self.live, u)
                 else:
                     self.live.pop(bisect.bisect_left(self.live, u))
+                src, dst = self.by_corner[not now], self.by_corner[now]  # its latest corner moves
+                src.pop(bisect.bisect_left(src, self.latest[u]))
+                bisect.insort(dst, self.latest[u])
 
 
 def _rank_of(members: list[int], b: int, v: int) -> int:
@@ -464,7 +492,8 @@ def encode(flat: np.ndarray, start: np.ndarray, n_vertices: int, tetra: bool, me
                     prev_new = v
                 else:
                     anc = _P_ANC + role * 8 + 4
-                    options = [(SEEN_REF, pos - last_seen[v] - 1, [(esc + 3, 0)])]
+                    back = ranks.recency(v) if ranks else pos - last_seen[v] - 1
+                    options = [(SEEN_REF, back, [(esc + 3, 0)])]
                     options += [(SEEN_ANCHOR, _zigzag(_rank_of(ranks.live, a, v) if ranks else v - a),
                                  [(esc + 3, 1)] + _anchor_bits(len(anchors), t, anc))
                                 for t, a in enumerate(anchors) if not ranks or (ranks.is_live[v] and a != v)]
@@ -478,7 +507,7 @@ def encode(flat: np.ndarray, start: np.ndarray, n_vertices: int, tetra: bool, me
             last_seen[v] = pos
             max_seen = max(max_seen, v)
             if ranks:
-                ranks.saw(v)
+                ranks.saw(v, pos)
         _register(rings, cell, tetra)
         if ranks:
             ranks.cell_done(rings, cell)
@@ -536,9 +565,12 @@ def decode(data: bytes, start: np.ndarray, n_vertices: int, tetra: bool, method:
                     prev_new = v
                 elif not dec.bit(probs, esc + 3):
                     dist = _get_uint(dec, probs, SEEN_REF * N_ROLES + role)
-                    if dist >= pos:
+                    if ranks:
+                        v = flat[ranks.corner_of_rank(dist)]
+                    elif dist >= pos:
                         raise ValueError("adaptive connectivity refers before the first corner")
-                    v = flat[pos - dist - 1]
+                    else:
+                        v = flat[pos - dist - 1]
                 else:
                     a = _read_anchor(dec, probs, anchors, _P_ANC + role * 8 + 4)
                     z = _unzigzag(_get_uint(dec, probs, SEEN_ANCHOR * N_ROLES + role))
@@ -548,7 +580,7 @@ def decode(data: bytes, start: np.ndarray, n_vertices: int, tetra: bool, method:
             flat[pos] = v
             max_seen = max(max_seen, v)
             if ranks:
-                ranks.saw(v)
+                ranks.saw(v, pos)
         _register(rings, flat[base : base + k], tetra)
         if ranks:
             ranks.cell_done(rings, flat[base : base + k])

@@ -254,9 +254,25 @@ typedef struct {
     int64_t words, top, members; /* top: the largest power of two <= words */
 } VSet;
 
+/* The distance row of method 4 is a recency rank: the seen vertices ordered by their latest
+ * corner, the live ones first, most recent first. Two sets over the corner positions (a vertex's
+ * latest corner is a member of `rlive` while it is live, else of `rdead`), so a rank is a count
+ * above that corner and the vertex of a rank a select: 0.19 bytes per corner, 4 per vertex.
+ * Every corner moves its vertex's mark to the top, mostly from a recent corner: the tree counts
+ * only the words below the latest R_WIN ("sealed"), so those moves are two bit flips. */
+#define R_WIN 16
+
+typedef struct {
+    VSet s;         /* s.tree: the sealed words' counts only */
+    int64_t lo;     /* the first word not sealed */
+    int64_t active; /* members in words lo.. */
+} RSet;
+
 typedef struct {
     VSet unseen, live;
-    uint8_t *mark; /* [V] */
+    RSet rlive, rdead; /* over corner positions 0..N-1 */
+    int32_t *lpos;     /* [V]: latest corner, -1 before the first */
+    uint8_t *mark;     /* [V] */
     int64_t nv;
 } Ranks;
 
@@ -294,17 +310,25 @@ static void vset_free(VSet *t) {
     free(t->bits);
 }
 
-static int ranks_init(Ranks *k, int64_t nv) {
+static int ranks_init(Ranks *k, int64_t nv, int64_t n) {
     k->mark = (uint8_t *)calloc((size_t)nv, 1);
+    k->lpos = (int32_t *)malloc((size_t)nv * sizeof(int32_t));
     k->nv = nv;
     int ok = vset_init(&k->unseen, nv, 1);
     ok = vset_init(&k->live, nv, 0) && ok;
-    return ok && k->mark;
+    ok = vset_init(&k->rlive.s, n, 0) && ok;
+    ok = vset_init(&k->rdead.s, n, 0) && ok;
+    k->rlive.lo = k->rdead.lo = k->rlive.active = k->rdead.active = 0;
+    if (k->lpos) memset(k->lpos, 0xFF, (size_t)nv * sizeof(int32_t));
+    return ok && k->mark && k->lpos;
 }
 
 static void ranks_free(Ranks *k) {
     vset_free(&k->unseen);
     vset_free(&k->live);
+    vset_free(&k->rlive.s);
+    vset_free(&k->rdead.s);
+    free(k->lpos);
     free(k->mark);
 }
 
@@ -395,11 +419,80 @@ static int64_t rank_step(const VSet *t, int64_t b, int64_t s) {
     return vset_select(t, k);
 }
 
-/* the corner's vertex has been coded: it is no longer unseen */
-static inline void ranks_saw(Ranks *k, int32_t v) {
+/* corner position i joins (d = 1) or leaves (d = -1) the set */
+static inline void rset_add(RSet *t, int64_t i, int32_t d) {
+    if ((i >> 6) >= t->lo) {
+        t->s.bits[i >> 6] ^= 1ull << (i & 63);
+        t->s.members += d;
+        t->active += d;
+    } else {
+        vset_add(&t->s, i, d);
+    }
+}
+
+/* the latest corner is now p: seal the words more than R_WIN below it */
+static inline void rset_seal(RSet *t, int64_t p) {
+    while ((p >> 6) - t->lo >= R_WIN) {
+        int32_t c = (int32_t)popcount64(t->s.bits[t->lo]);
+        t->active -= c;
+        if (c)
+            for (int64_t j = t->lo + 1; j <= t->s.words; j += j & -j) t->s.tree[j] += c;
+        t->lo++;
+    }
+}
+
+/* members above position p */
+static inline int64_t rset_above(const RSet *t, int64_t p) {
+    if ((p >> 6) >= t->lo) {
+        int64_t hi = 64 * (t->lo + R_WIN);
+        return bits_count(t->s.bits, p + 1, hi < 64 * t->s.words ? hi : 64 * t->s.words);
+    }
+    return t->s.members - vset_count(&t->s, p); /* vset_count is exact below lo */
+}
+
+/* the member of rank r from the top (r = 0: the highest; r < members) */
+static inline int64_t rset_from_top(const RSet *t, int64_t r) {
+    if (r < t->active) {
+        int64_t j = t->lo + R_WIN - 1;
+        if (j >= t->s.words) j = t->s.words - 1;
+        for (; j >= t->lo; j--) {
+            uint64_t x = t->s.bits[j];
+            if (!x) continue;
+            int64_t c = popcount64(x);
+            if (r < c) return 64 * j + nth_bit(x, c - 1 - r);
+            r -= c;
+        }
+        return -1; /* cannot happen: active counts these words' members */
+    }
+    return vset_select(&t->s, t->s.members - r); /* the sealed words: the tree's */
+}
+
+/* corner p (the latest so far) is vertex v: it is no longer unseen, p is its latest corner */
+static inline void ranks_saw(Ranks *k, int32_t v, int64_t p) {
+    RSet *s = (k->mark[v] & MK_LIVE) ? &k->rlive : &k->rdead;
+    if (k->lpos[v] >= 0) rset_add(s, k->lpos[v], -1);
+    rset_seal(&k->rlive, p);
+    rset_seal(&k->rdead, p);
+    rset_add(s, p, 1);
+    k->lpos[v] = (int32_t)p;
     if (k->mark[v] & MK_SEEN) return;
     k->mark[v] |= MK_SEEN;
     vset_add(&k->unseen, v, -1);
+}
+
+/* the recency rank of seen vertex v (docs/format-topology.md section 4.6) */
+static inline int64_t recency_rank(const Ranks *k, int32_t v) {
+    int64_t p = k->lpos[v];
+    if (k->mark[v] & MK_LIVE) return rset_above(&k->rlive, p);
+    return k->rlive.s.members + rset_above(&k->rdead, p);
+}
+
+/* the latest corner of the vertex of recency rank r, or -1 where there is none (corrupt data) */
+static inline int64_t recency_corner(const Ranks *k, uint64_t r) {
+    if (r < (uint64_t)k->rlive.s.members) return rset_from_top(&k->rlive, (int64_t)r);
+    r -= (uint64_t)k->rlive.s.members;
+    if (r < (uint64_t)k->rdead.s.members) return rset_from_top(&k->rdead, (int64_t)r);
+    return -1;
 }
 
 /* after a cell's half-edges entered the rings: its vertices' liveness (only their rings changed) */
@@ -410,6 +503,8 @@ static void ranks_cell(Ranks *k, const Rings *r, const int32_t *cell, int64_t kc
         if (now == was) continue;
         k->mark[u] ^= MK_LIVE;
         vset_add(&k->live, u, now ? 1 : -1);
+        rset_add(now ? &k->rdead : &k->rlive, k->lpos[u], -1); /* its latest corner changes set */
+        rset_add(now ? &k->rlive : &k->rdead, k->lpos[u], 1);
     }
 }
 
@@ -474,7 +569,7 @@ static int encode_cells(const int32_t *flat, int64_t n, const int64_t *start, in
     Cand c = {.stamp = (uint32_t *)calloc((size_t)nv, sizeof(uint32_t)), .tag = 0};
     Rings r;
     Ranks rk = {0};
-    int ok = rings_init(&r, nv) && (!rank || ranks_init(&rk, nv));
+    int ok = rings_init(&r, nv) && (!rank || ranks_init(&rk, nv, n));
     int rc = 0;
     if (!probs || !last_seen || !ok || !c.stamp) {
         rc = -1;
@@ -538,7 +633,8 @@ static int encode_cells(const int32_t *flat, int64_t n, const int64_t *start, in
                 } else {
                     int ab = P_ANC + role * 8 + 4;
                     Option *o = &opts[n_opt++];
-                    o->esc = SEEN_REF, o->x = (uint64_t)(pos - last_seen[v] - 1), o->n_sel = 1;
+                    o->esc = SEEN_REF, o->n_sel = 1;
+                    o->x = (uint64_t)(rank ? recency_rank(&rk, v) : pos - last_seen[v] - 1);
                     o->sel_idx[0] = esc + 3, o->sel_bit[0] = 0;
                     for (int t = 0; t < na; t++) {
                         if (rank && (!(rk.mark[v] & MK_LIVE) || anc[t] == v)) continue; /* not in the live set */
@@ -563,7 +659,7 @@ static int encode_cells(const int32_t *flat, int64_t n, const int64_t *start, in
             }
             last_seen[v] = (int32_t)pos;
             if (v > max_seen) max_seen = v;
-            if (rank) ranks_saw(&rk, v);
+            if (rank) ranks_saw(&rk, v, pos);
         }
         register_cell(&r, cell, kc, tetra);
         if (rank) ranks_cell(&rk, &r, cell, kc);
@@ -597,7 +693,7 @@ static int decode_cells(const uint8_t *data, size_t len, int32_t *flat, const in
     Cand c = {.stamp = (uint32_t *)calloc((size_t)nv, sizeof(uint32_t)), .tag = 0};
     Rings r;
     Ranks rk = {0};
-    int ok = rings_init(&r, nv) && (!rank || ranks_init(&rk, nv));
+    int ok = rings_init(&r, nv) && (!rank || ranks_init(&rk, nv, cell_start(start, k, n_cells)));
     int rc = 0;
     if (!probs || !ok || !c.stamp) {
         rc = -1;
@@ -647,12 +743,21 @@ static int decode_cells(const uint8_t *data, size_t len, int32_t *flat, const in
                     prev_new = v;
                 } else if (!dec_bit(&d, probs + esc + 3)) {
                     uint64_t dist = get_uint(&d, INT_CTX(probs, SEEN_REF * N_ROLES + role));
-                    if (dist >= (uint64_t)pos) {
+                    if (rank) {
+                        int64_t at = recency_corner(&rk, dist);
+                        if (at < 0) {
+                            *err = "adaptive connectivity ranks past its seen vertices";
+                            rc = -2;
+                            goto done;
+                        }
+                        v = flat[at];
+                    } else if (dist >= (uint64_t)pos) {
                         *err = "adaptive connectivity refers before the first corner";
                         rc = -2;
                         goto done;
+                    } else {
+                        v = flat[pos - (int64_t)dist - 1];
                     }
-                    v = flat[pos - (int64_t)dist - 1];
                 } else {
                     read_anchor(&d, probs, anc, na, P_ANC + role * 8 + 4, &a);
                     int64_t z = unzigzag(get_uint(&d, INT_CTX(probs, SEEN_ANCHOR * N_ROLES + role)));
@@ -666,7 +771,7 @@ static int decode_cells(const uint8_t *data, size_t len, int32_t *flat, const in
             }
             cell[q] = (int32_t)v;
             if (v > max_seen) max_seen = v;
-            if (rank) ranks_saw(&rk, (int32_t)v);
+            if (rank) ranks_saw(&rk, (int32_t)v, pos);
         }
         register_cell(&r, cell, kc, tetra);
         if (rank) ranks_cell(&rk, &r, cell, kc);
