@@ -373,14 +373,15 @@ def run_study_cv(data: str, folds: int = 5) -> dict:
             "gain_percent": 100 * (1 - unseen[str(best)] / unseen["start"])}
 
 
-def run_prigid(data: str) -> dict:
+def run_prigid(data: str, max_rule: bool = False) -> dict:
     """Issue 18.3 with the piecewise-rigid stage in the model (numpy, no network): on the
     trainer's split (first 80 % given to ``train``: its first 90 % fitted, the last 10 % the
     validation block; unseen: the last 20 %), what :func:`vcm.models.piecewise_rigid.choose_start`
     chooses at the default latent values and the unseen mean / max error (% of the bbox
     diagonal) of the linear start (aligned PCA + 6 global values; raw PCA of as many values)
     and of the piecewise-rigid model, both fitted on the training frames and both refitted on
-    all 80 % (what ``vcm train`` ships), plus the piecewise-rigid model cut to 512 KiB."""
+    all 80 % (what ``vcm train`` ships), plus the piecewise-rigid model cut to 512 KiB
+    (``max_rule``: the choice's optional max-error rule, as ``choose_start`` takes it)."""
     import time
 
     from vcm.models.config import ModelConfig
@@ -399,7 +400,7 @@ def run_prigid(data: str) -> dict:
     hier = build_model_hierarchy(topo, ModelConfig(), p32[0])
     values = hier.vertex_counts[-1] * 9 + 6
     t0 = time.process_time()
-    ch = choose_start(p32[:n], topo, hier.latent_vertices, tri, vai, values)
+    ch = choose_start(p32[:n], topo, hier.latent_vertices, tri, vai, values, max_rule=max_rule)
     cpu = time.process_time() - t0
 
     def errs(rec: np.ndarray) -> dict:
@@ -604,11 +605,14 @@ def main() -> None:
                     help="numpy: the piecewise-rigid model as vcm train chooses and ships it vs the "
                          "linear start at equal latent values, on --data (comma-separated sets); "
                          "with --curves PNG: a bar chart")
+    ap.add_argument("--max-rule", action="store_true",
+                    help="with --prigid: the choice also refuses a candidate whose validation "
+                         "max error is worse than the linear starts'")
     args = ap.parse_args()
     if args.prigid:
         results = []
         for d in args.data.split(","):
-            results.append(run_prigid(d))
+            results.append(run_prigid(d, args.max_rule))
             print("RESULT " + json.dumps(results[-1]), flush=True)
         if args.curves:
             plot_prigid(results, args.curves)

@@ -192,13 +192,14 @@ def test_choice_takes_the_regions_where_parts_move_and_the_pca_where_motion_is_l
 def test_choice_refuses_a_lower_mean_bought_with_a_higher_max(monkeypatch):
     """The same articulated strip, but every candidate's reconstruction puts one vertex far
     off: the mean barely moves (1 of 120 vertices), the max grows past the linear start's, so
-    the linear start is kept; without the spike the same data picks the piecewise model."""
+    with ``max_rule`` the linear start is kept; without the spike the same data picks the
+    piecewise model. Without the rule the max is still recorded."""
     import vcm.models.piecewise_rigid as pr
 
     x, topo, src = _parts(60)
     n = 54
     tr, va = np.arange(n - 6), np.arange(n - 6, n)
-    clean = choose_start(x[:n], topo, src, tr, va, 24)
+    clean = choose_start(x[:n], topo, src, tr, va, 24, max_rule=True)
     assert clean.chosen == "piecewise-rigid" and clean.max_log_ratio <= 0
     fit = pr._fit_bundle
 
@@ -215,9 +216,11 @@ def test_choice_refuses_a_lower_mean_bought_with_a_higher_max(monkeypatch):
             return rec
 
     monkeypatch.setattr(pr, "_fit_bundle", lambda *a, **k: Spiky(fit(*a, **k)))
-    spiky = choose_start(x[:n], topo, src, tr, va, 24)
-    assert spiky.log_ratio < np.log(1 - pr.MARGIN)  # the mean alone would still pick it
+    spiky = choose_start(x[:n], topo, src, tr, va, 24, max_rule=True)
+    assert spiky.log_ratio < np.log(1 - pr.MARGIN)  # the blocks' mean ratio still passes the margin
     assert spiky.max_log_ratio > 0 and spiky.chosen == "linear"
+    plain = choose_start(x[:n], topo, src, tr, va, 24)
+    assert plain.max_log_ratio > 0 and len(plain.block_max["linear"]) == len(plain.block_errors["linear"])
     rec = spiky.to_dict()
     assert rec["block_max"]["linear"] and rec["max_log_ratio"] > 0
 

@@ -205,18 +205,21 @@ def _linear_errors(p: np.ndarray, fit: np.ndarray, test: np.ndarray, values: int
 
 
 def choose_start(positions: np.ndarray, topology: Topology, sources: Sequence[int] | np.ndarray,
-                 train_idx: np.ndarray, val_idx: np.ndarray, values: int) -> StartChoice:
+                 train_idx: np.ndarray, val_idx: np.ndarray, values: int,
+                 max_rule: bool = False) -> StartChoice:
     """The piecewise-rigid start or the linear one, at ``values`` latent values per frame.
 
     Each candidate (region counts :data:`REGION_COUNTS` of the first ``sources``, blend widths
     :data:`BLEND_WIDTHS`) is fitted on the frames before each of :data:`ORIGINS` contiguous
     blocks as long as the validation block (the trainer's block ``val_idx`` and the blocks just
     before it) and measured on the block: how it extrapolates forward in time, as on a user's
-    next frames. Candidates whose max error (per vertex) is worse than the linear starts'
-    (the lower of raw and aligned PCA's, per block) by the mean log ratio over the blocks, or on
-    the trainer's own block, are refused: a lower mean must not cost max error. Of the others,
-    the best by the mean log ratio of its mean error to the best linear start's (raw or aligned
-    PCA, whichever is lower on that block) is chosen if that ratio is below ``1 - MARGIN`` and
+    next frames. With ``max_rule``, candidates whose max error (per vertex) is worse than the
+    linear starts' (the lower of raw and aligned PCA's, per block) by the mean log ratio over
+    the blocks, or on the trainer's own block, are refused (off by default: measured, it
+    refused the softbody and the cloth, whose shipped max was lower than the start's, and kept
+    samba, whose shipped max is higher: docs/ablation.md). Of the others (all without it),
+    the best by the mean log ratio of its mean error to the best linear start's (raw or
+    aligned PCA, whichever is lower on that block) is chosen if that ratio is below ``1 - MARGIN`` and
     it is not worse on the trainer's own block. One block alone
     misjudged the FEM softbody (a tie on its last block, 23 % better unseen); cross-validation
     over every block of the first 80 % broke the cloth (its first block, the fall, dominated):
@@ -264,10 +267,11 @@ def choose_start(positions: np.ndarray, topology: Topology, sources: Sequence[in
 
     score = {c: ratio(errs, lin, c) for c in cands}
     max_score = {c: ratio(maxes, lin_max, c) for c in cands}
-    # A lower mean bought with a higher max is refused (samba: 0.80x raw PCA in mean, 1.28x in
-    # max as first shipped): the candidate's max may not exceed the linear start's, over the
-    # blocks (mean log ratio) nor on the trainer's own block.
-    fair = [c for c in cands if max_score[c] <= 0 and maxes[f"{c[0]}x{c[1]}"][0] <= lin_max[0]]
+    # With max_rule a lower mean bought with a higher max is refused: the candidate's max may
+    # not exceed the linear starts', over the blocks (mean log ratio) nor on the trainer's own
+    # block. The max is always recorded: the blocks' max did not predict samba's shipped one.
+    fair = [c for c in cands if not max_rule
+            or (max_score[c] <= 0 and maxes[f"{c[0]}x{c[1]}"][0] <= lin_max[0])]
     pool = fair or cands
     best = min(pool, key=lambda c: (float(f"{score[c]:.6g}"), cands.index(c)))
     key = f"{best[0]}x{best[1]}"
