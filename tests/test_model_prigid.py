@@ -316,3 +316,15 @@ def test_streams_with_the_model_are_the_same_bytes_at_any_thread_count(fitted, t
     assert np.array_equal(got[0], got[1])
     diag = float(np.linalg.norm(x.reshape(-1, 3).max(0) - x.reshape(-1, 3).min(0)))
     assert np.abs(got[0] - x).max() <= 0.001 * diag * 1.0001
+
+
+def test_fit_on_motion_of_lower_rank_than_the_components_asked():
+    # Rows of near-zero singular value are dropped by the basis fit: the component count must
+    # follow (a still or low-rank sequence once raised IndexError in vcm train / vcm archive).
+    x, topo, src = _parts(12)
+    still = np.repeat(x[:1], 10, axis=0)
+    decay = blend_decay(topo.n_vertices, topo.edges(), src, 0.01)
+    b = PiecewiseRigidBundle.fit(still, topo, src, decay, 8)
+    assert b.latent_shape[1] < 6 * 3 + 8
+    diag = float(np.linalg.norm(x[0].max(0) - x[0].min(0)))
+    assert _err(b, still) < 1e-4 * diag

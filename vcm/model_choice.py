@@ -253,8 +253,10 @@ def train_autoencoder(frames: np.ndarray, topology: Topology, *, config: Any = N
                else ModelConfig.from_dict(config or {}))
     else:
         cfg = config
+    # start="linear": the archive's "ae" kind is the autoencoder's 8-bit decoder (format-archive.md),
+    # not the piecewise-rigid model that `vcm train` may ship instead.
     bundle = train(frames, topology, cfg, epochs=epochs, time_budget=time_budget, progress=False,
-                   float16=True, log=log)
+                   float16=True, log=log, start="linear")
     if epochs is not None:  # reproducible: the same bytes on every worker and run
         bundle = bundle.without_timings()
     return bundle.compact(8)

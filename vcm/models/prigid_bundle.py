@@ -227,6 +227,7 @@ class PiecewiseRigidBundle(SelfContainedModel):
         mean = u.mean(0)
         k = max(0, min(int(components), len(p) - 1, MAX_COMPONENTS))
         basis, sv = principal_rows(u - mean, k)
+        k = len(sv)  # rows of near-zero singular value were dropped (a low-rank motion)
         rms = sv / np.sqrt(len(p))
         e = float(error) if error is not None else 0.01 * float(np.sqrt(np.mean((u - mean) ** 2)) + 1e-30)
         e = max(e, 1e-12)
