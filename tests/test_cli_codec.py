@@ -85,8 +85,10 @@ def test_model_of_another_mesh_is_refused(work: Path, tmp_path: Path) -> None:
 
 def test_stream_with_another_model_is_refused(work: Path, tmp_path: Path) -> None:
     assert run("compress", work / "cloth.npz", "-m", work / "m.vcmm", "-o", tmp_path / "a.vcm")[0] == 0
+    # Another split of the frames: a model of the same mesh that differs (training is
+    # deterministic where `vcm train` ships the piecewise-rigid model, whatever the seed).
     code, _, err = run("train", work / "cloth.npz", "-o", tmp_path / "m2.vcmm", "--epochs", "1",
-                       "--seed", "3")
+                       "--seed", "3", "--val-fraction", "0.4")
     assert code == 0, err
     assert_user_error(["decompress", tmp_path / "a.vcm", "-m", tmp_path / "m2.vcmm", "-o",
                        tmp_path / "out"], "different model")
