@@ -5,7 +5,9 @@ from __future__ import annotations
 import functools
 import os
 import re
+import signal
 import sys
+import threading
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -19,11 +21,22 @@ EXIT_USER_ERROR = 2
 CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (a job scheduler, ``kill``) turned into an exception, so that the atomic writers'
+    cleanup runs as on Ctrl-C: no temporary ``.part`` file is left behind."""
+
+
+def _on_sigterm(signum: int, frame: Any) -> None:
+    raise Terminated
+
+
 def user_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
     """Print user errors as one line and exit 2; keep tracebacks for real bugs."""
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, _on_sigterm)
         try:
             return fn(*args, **kwargs)
         except VcmError as err:
@@ -37,9 +50,10 @@ def user_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
             where = f"{err.filename}: " if err.filename else ""
             click.echo(f"vcm: error: {where}{err.strerror or err}", err=True)
             sys.exit(EXIT_USER_ERROR)
-        except KeyboardInterrupt:
-            click.echo("vcm: interrupted; no output was written", err=True)
-            sys.exit(130)
+        except KeyboardInterrupt as err:
+            click.echo("vcm: " + ("terminated" if isinstance(err, Terminated) else "interrupted")
+                       + "; no output was written", err=True)
+            sys.exit(128 + signal.SIGTERM if isinstance(err, Terminated) else 130)
 
     return wrapper
 
