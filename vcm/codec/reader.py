@@ -133,12 +133,20 @@ class StreamReader(Container):
                                   "frames (corrupt)", self.path)
         key_first = self.chunk_index[k].first_frame
         for j in range(k + 1, i + 1):
-            e = self.chunk_index[j]
-            ref = self.reference(j)
-            if ref is None or ref.reach(e.first_frame, e.n_frames) < key_first:
-                raise StreamError(f"chunk {j} references frames before its key chunk {k} (corrupt)",
-                                  self.path)
+            self._check_group_member(j, key_first, k)
         return k
+
+    def _check_group_member(self, j: int, key_first: int, key: int | None = None) -> None:
+        """Reference chunk ``j``'s group rules against its key chunk's first frame: it reads no
+        frame before the key chunk, and the group up to it spans at most ``chunk_frames``."""
+        e, ref = self.chunk_index[j], self.reference(j)
+        if ref is None or ref.reach(e.first_frame, e.n_frames) < key_first:
+            key_name = "" if key is None else f" {key}"
+            raise StreamError(f"chunk {j} references frames before its key chunk{key_name} (corrupt)",
+                              self.path)
+        if e.first_frame + e.n_frames - key_first > self.header.chunk_frames:
+            raise StreamError(f"chunk {j}'s key group spans more than {self.header.chunk_frames} "
+                              "frames (corrupt)", self.path)
 
     def _groups(self, wanted: list[int]) -> list[list[int]]:
         """The chunks to decode for ``wanted``, in key groups: each group from its key chunk to
@@ -156,11 +164,7 @@ class StreamReader(Container):
                 groups.append([])
                 key_first = e.first_frame
             elif i > wanted[0]:  # the same rules as key_of, one chunk at a time (linear)
-                if ref.reach(e.first_frame, e.n_frames) < key_first:
-                    raise StreamError(f"chunk {i} references frames before its key chunk (corrupt)", self.path)
-                if e.first_frame + e.n_frames - key_first > self.header.chunk_frames:
-                    raise StreamError(f"chunk {i}'s key group spans more than {self.header.chunk_frames} "
-                                      "frames (corrupt)", self.path)
+                self._check_group_member(i, key_first)
             groups[-1].append(i)
         return groups
 
