@@ -31,7 +31,8 @@ from vcm.codec import residual, spatial  # noqa: E402
 from vcm.codec.kernels import _ckernel  # noqa: E402
 from vcm.formats.topology import CellKind, Topology  # noqa: E402
 
-KINDS = ("cost", "egrid", "eloop", "dgrid", "dloop")
+#: eloopf / dloopf: the closed loop with its float32 ends (what the model-free path calls).
+KINDS = ("cost", "egrid", "eloop", "dgrid", "dloop", "eloopf", "dloopf")
 
 
 def _load_module(path: str):
@@ -78,7 +79,18 @@ def main() -> int:
     n, nv = len(x), x.size
     blobs: dict[str, object] = {}
 
+    unit = s / fine
+
     def run(mod, kind: str):
+        if kind == "eloopf":
+            out32 = np.empty(x.shape, np.float32)
+            coded = mod.code_chunk(True, x, n, tab, fine, w0, w1, out32, True, args.cores, True, unit)
+            return coded, out32.tobytes()
+        if kind == "dloopf":
+            out32 = np.empty(x.shape, np.float32)
+            blob = blobs["eloopf"][0][0]
+            mod.code_chunk(False, blob, n, tab, fine, w0, w1, out32, True, args.cores, False, unit)
+            return out32.tobytes()
         out = np.empty(x.shape, np.int64)
         if kind == "cost":
             return mod.grid_cost(y, n, tab, args.cores)

@@ -210,8 +210,14 @@ def fuzz_kernel(n_inputs: int, rng: random.Random) -> int:
         f32 = fine >= 1 and rng.random() < 0.4  # closed loop with the float32 output (the unit argument)
         out = np.empty(n * len(tables.order) * 3, np.float32 if f32 else np.int64)
         faulthandler.dump_traceback_later(20, exit=True)  # a hang inside C ends the run
+        # a third of the three-thread calls hand their chunk over to the axis threads at a
+        # random frame (chunk_run's state carried into axis_run: the path a chunk takes when it
+        # is the last call running)
+        handoff = split and rng.random() < 0.3
         try:
             threads = rng.choice((1, 3))
+            if handoff and hasattr(_ckernel, "handoff_at"):
+                _ckernel.handoff_at(rng.randint(1, n + 1))
             if f32:
                 unit = rng.choice((1e-3 / 16, 0.5))
                 rec = None  # half with a base reconstruction (reference and model chunks)
@@ -233,10 +239,13 @@ def fuzz_kernel(n_inputs: int, rng: random.Random) -> int:
             stats["refused"] += 1
         finally:
             faulthandler.cancel_dump_traceback_later()
+            if handoff and hasattr(_ckernel, "handoff_at"):
+                _ckernel.handoff_at(0)
     dt = time.monotonic() - t0
+    handed = _ckernel.handoffs() if hasattr(_ckernel, "handoffs") else 0
     print(f"fuzz_streams --kernel {n_inputs} inputs in {dt:.0f} s on {platform.node()}: "
           f"accepted {stats['accepted']}, refused {stats['refused']}, failed {stats['failed']}, "
-          "crashes 0, hangs 0 (the process survived)")
+          f"crashes 0, hangs 0 (the process survived); {handed} handed over to the axis threads")
     return 1 if stats["failed"] else 0
 
 

@@ -253,3 +253,42 @@ def test_compress_and_decode_with_one_thread_ask_the_kernel_for_one_core(monkeyp
     assert seen[0] == 1 and len(seen) == 2
     list(open_stream(buf.getvalue()).frames(threads=1))
     assert seen[2] == 1 and len(seen) == 4
+
+
+def test_group_sizes_even_out_the_last_two_of_an_even_count():
+    from vcm.codec.blocks import group_sizes
+
+    assert group_sizes(201, 64) == [64, 64, 37, 36]  # dance: 128 / 73 frames per core -> 101 / 100
+    assert group_sizes(204, 64) == [64, 64, 38, 38]
+    assert group_sizes(175, 64) == [64, 64, 47]  # an odd count: the short last group is best
+    assert group_sizes(256, 64) == [64] * 4  # no short group
+    assert group_sizes(100, 64) == [64, 36]  # two groups: the first is the trial's, kept whole
+    assert group_sizes(201, 64, even_tail=False) == [64, 64, 64, 9]
+    assert group_sizes(0, 64) == [] and group_sizes(5, 64) == [5]
+    for n in range(1, 400):
+        sizes = group_sizes(n, 16)
+        assert sum(sizes) == n and max(sizes) <= 16 and len(sizes) == -(-n // 16)
+
+
+def test_the_automatic_cut_evens_out_the_tail_for_arrays_and_known_iterators(topology):
+    """Model-free, automatic chunk length (here 64 frames, small mesh): 200 frames are cut
+    64, 64, 36, 36 whether given as an array or as blocks with their count, at any thread count;
+    blocks of unknown count keep 64, 64, 64, 8; an explicit chunk length is kept."""
+    x = wave_sequence(n_frames=200, nx=NX, ny=NY)
+
+    def cut(frames, total=None, **params):
+        buf = io.BytesIO()
+        compress(frames, None, buf, CodecParams(max_error=2e-3, **params), topology=topology,
+                 total_frames=total)
+        s = open_stream(buf.getvalue())
+        return [e.n_frames for e in s.chunk_index], buf.getvalue()
+
+    def blocks():
+        return ((s, x[s:s + 10]) for s in range(0, 200, 10))
+
+    sizes, one = cut(x, threads=1)
+    assert sizes == [64, 64, 36, 36]
+    assert cut(x, threads=2)[1] == one and cut(blocks(), 200, threads=2)[1] == one
+    assert cut(blocks(), threads=2)[0] == [64, 64, 64, 8]
+    assert cut(x, chunk_frames=64, threads=1)[0] == [64, 64, 64, 8]
+    assert np.abs(open_stream(one).read() - x).max() <= 2e-3

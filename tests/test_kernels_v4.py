@@ -386,3 +386,120 @@ def test_closed_loop_float32_ends_refuse_mismatched_buffers():
         kernels._ckernel.code_chunk(True, x, 2, tab, 16, 0, 0, out, True, 1, True, float("inf"))
     with pytest.raises(ValueError):  # decoding into a short output
         kernels._ckernel.code_chunk(False, b"\0" * 20, 2, tab, 16, 0, 0, out[:1], True, 1, False, 1e-4)
+
+
+def _beside_a_shorter_call(long_call, short_call, tries: int = 20):
+    """``long_call()`` started while ``short_call()`` runs on another thread (so it begins on one
+    thread, with its axes together) and outliving it (so it hands its axes over to three threads
+    at a frame boundary): the long call's results and whether a hand-over was counted, over
+    ``tries`` attempts until one is (thread timing decides where, never what is coded)."""
+    import threading
+
+    results = []
+    for _ in range(tries):
+        before = kernels._ckernel.handoffs()
+        started = threading.Event()
+
+        def other(started=started):
+            started.set()
+            short_call()
+
+        th = threading.Thread(target=other)
+        th.start()
+        started.wait()
+        results.append(long_call())
+        th.join()
+        if kernels._ckernel.handoffs() > before:
+            return results, True
+    return results, False
+
+
+def _same(a, b) -> bool:
+    """Equal results of a kernel call: bytes, numbers, arrays (compared as bytes) or tuples of them."""
+    if isinstance(a, tuple):
+        return len(a) == len(b) and all(_same(u, v) for u, v in zip(a, b, strict=True))
+    if isinstance(a, np.ndarray):
+        return a.dtype == b.dtype and a.tobytes() == b.tobytes()
+    return a == b
+
+
+@pytest.mark.parametrize("coding", ["loop", "loop-over-rec", "grid"])
+def test_a_chunk_that_hands_its_axes_over_mid_chunk_gives_the_same_bytes_and_values(coding):
+    """A chunk begun on one thread goes on with its axes on three threads once it is the only
+    kernel call left (at a frame boundary: the models, classes and previous frame carried over):
+    the same bytes, frame-0 length, error and decoded values as the one-thread coding, for the
+    closed loop with float32 ends (over zero and over a base reconstruction) and grid-first."""
+    topo = _big_topology()  # 4,608 vertices: 40 frames are above the hand-over's threshold
+    t = spatial.traversal_for(topo).tables
+    x = _frames(topo, 40, seed=61)
+    rec = _frames(topo, 40, seed=62) * np.float32(0.5) if coding == "loop-over-rec" else None
+    unit = 1e-3 / 16
+    y = residual.predict(np.rint(x / 1e-3).astype(np.int64), 1)
+
+    def enc(n: int = 40):
+        if coding == "grid":
+            return kernels.encode_grid_first_len(y[:n], t, 1, 0, split=True)
+        return kernels.encode_loop_f32(x[:n], unit, t, 16, 2, 0, split=True,
+                                       rec=None if rec is None else rec[:n])
+
+    def dec(blob: bytes, n: int = 40):
+        if coding == "grid":
+            return kernels.decode_grid(blob, n, t, 1, 0, split=True)
+        return kernels.decode_loop_f32(blob, n, t, 16, 2, 0, unit, split=True,
+                                       rec=None if rec is None else rec[:n])
+
+    try:
+        kernels.set_axis_threads(1)
+        want, short = enc(), enc(8)[0]
+        want_dec = dec(want[0])
+        kernels.set_axis_threads(2)
+        got, handed = _beside_a_shorter_call(enc, lambda: enc(8))
+        assert handed, "the encoder handed no chunk over in 20 tries"
+        assert all(_same(g, want) for g in got)
+        got, handed = _beside_a_shorter_call(lambda: dec(want[0]), lambda: dec(short, 8))
+        assert handed, "the decoder handed no chunk over in 20 tries"
+        assert all(_same(g, want_dec) for g in got)
+    finally:
+        kernels.set_axis_threads(None)
+
+
+@pytest.mark.parametrize("mesh", sorted(MESHES) + ["big"])
+def test_a_hand_over_at_any_frame_gives_the_one_thread_bytes_and_values(mesh):
+    """``handoff_at(k)`` hands every chunk over at frame k: on every mesh (tetrahedra: merged
+    rules; isolated vertices; edges), both codings, both float32 ends, every frame of a 6-frame
+    chunk, the encoder and the decoder equal the one-thread coding."""
+    topo = _big_topology() if mesh == "big" else MESHES[mesh]
+    t = spatial.traversal_for(topo).tables
+    n = 6
+    x = _frames(topo, n, seed=71)
+    rec = _frames(topo, n, seed=72) * np.float32(0.5)
+    y = residual.predict(np.rint(x / 1e-3).astype(np.int64), 2)
+    unit = 1e-3 / 16
+    target = x.astype(np.float64) / unit
+    calls = {
+        "grid": (lambda: kernels.encode_grid_first_len(y, t, 2, 1, split=True),
+                 lambda blob: kernels.decode_grid(blob, n, t, 2, 1, split=True)),
+        "loop": (lambda: kernels.encode_loop_f32(x, unit, t, 16, 1, 2, split=True),
+                 lambda blob: kernels.decode_loop_f32(blob, n, t, 16, 1, 2, unit, split=True)),
+        "loop-rec": (lambda: kernels.encode_loop_f32(x, unit, t, 16, 0, 0, split=True, rec=rec),
+                     lambda blob: kernels.decode_loop_f32(blob, n, t, 16, 0, 0, unit, split=True, rec=rec)),
+        "loop-int64": (lambda: kernels.encode_loop_first_len(target, t, 16, 2, 2, split=True),
+                       lambda blob: kernels.decode_loop(blob, n, t, 16, 2, 2, split=True)),
+    }
+    try:
+        for name, (enc, dec) in calls.items():
+            kernels.set_axis_threads(1)
+            want = enc()
+            want_dec = dec(want[0])
+            kernels.set_axis_threads(2)
+            for k in range(1, n):
+                before = kernels._ckernel.handoffs()
+                kernels._ckernel.handoff_at(k)
+                got = enc()
+                got_dec = dec(want[0])
+                kernels._ckernel.handoff_at(0)
+                assert kernels._ckernel.handoffs() - before == (0 if mesh == "big" else 2), (name, k)
+                assert _same(got, want) and _same(got_dec, want_dec), (name, k)
+    finally:
+        kernels._ckernel.handoff_at(0)
+        kernels.set_axis_threads(None)

@@ -39,18 +39,52 @@ def column_bounds(block: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
-def iter_blocks(frames: FrameBlocks, chunk_frames: int, n_vertices: int) -> Iterator[tuple[int, np.ndarray]]:
-    """Re-cut any (start, block) sequence or [T,V,3] array into validated chunks."""
+def group_sizes(n_frames: int, chunk_frames: int, even_tail: bool = True) -> list[int]:
+    """Frames per group for a sequence of ``n_frames``: ``chunk_frames`` each and a shorter last
+    one, except (``even_tail``) that an even number of groups, four or more, shares the last
+    two's frames evenly between them.
+
+    The groups are coded (and decoded) in parallel; with an even count on two cores each core
+    takes every other group, so a short last group left one core idle for most of a group
+    (dance's 64, 64, 64, 9: 128 frames on one core, 73 on the other; 64, 64, 37, 36 is 101 and
+    100). The number of groups, hence of key frames, stays the same; it does not depend on the
+    thread count (bytes never do). The first two groups keep ``chunk_frames`` frames, so a
+    decision taken on the first group holds before the last two are cut."""
+    if n_frames <= 0 or chunk_frames <= 0:
+        return []
+    n = -(-n_frames // chunk_frames)
+    last = n_frames - (n - 1) * chunk_frames
+    if even_tail and n >= 4 and n % 2 == 0 and last < chunk_frames:
+        both = chunk_frames + last
+        return [chunk_frames] * (n - 2) + [(both + 1) // 2, both // 2]
+    return [chunk_frames] * (n - 1) + [last]
+
+
+def iter_blocks(frames: FrameBlocks, chunk_frames: int, n_vertices: int,
+                sizes: Iterable[int] | None = None) -> Iterator[tuple[int, np.ndarray]]:
+    """Re-cut any (start, block) sequence or [T,V,3] array into validated chunks: of ``sizes``
+    frames each (e.g. :func:`group_sizes`, each at most ``chunk_frames``; taken one by one as
+    each block is cut), then (frames beyond them, or ``sizes`` None) of ``chunk_frames``, the
+    last one shorter."""
+    want = iter(sizes or ())
+
+    def size() -> int:
+        return next(want, chunk_frames)
+
     if isinstance(frames, np.ndarray):
         if frames.ndim != 3 or frames.shape[1:] != (n_vertices, 3):
             raise TopologyMismatchError(
                 f"frames 0..: shape {frames.shape[1:]} does not match {n_vertices} vertices"
             )
-        for s in range(0, len(frames), chunk_frames):
-            yield s, check_block(frames[s : s + chunk_frames], s, n_vertices)
+        s = 0
+        while s < len(frames):
+            k = size()
+            yield s, check_block(frames[s : s + k], s, n_vertices)
+            s += k
         return
     pending: list[np.ndarray] = []
     n_pending, emitted, expect = 0, 0, 0
+    k = size()
     for start, block in frames:
         if start != expect:
             raise InputError(f"frame blocks are not contiguous (got start {start}, expected {expect})")
@@ -58,12 +92,13 @@ def iter_blocks(frames: FrameBlocks, chunk_frames: int, n_vertices: int) -> Iter
         expect += len(block)
         pending.append(block)
         n_pending += len(block)
-        while n_pending >= chunk_frames:
+        while n_pending >= k:
             buf = np.concatenate(pending) if len(pending) > 1 else pending[0]
-            yield emitted, buf[:chunk_frames]
-            emitted += chunk_frames
-            rest = buf[chunk_frames:]
+            yield emitted, buf[:k]
+            emitted += k
+            rest = buf[k:]
             pending, n_pending = ([rest] if len(rest) else []), len(rest)
+            k = size()
     if n_pending:
         yield emitted, np.concatenate(pending)
 

@@ -12,14 +12,14 @@ from __future__ import annotations
 import math
 import os
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import IO
 
 import numpy as np
 
 from vcm.codec import spatial
-from vcm.codec.blocks import FrameBlocks, chain, column_bounds, iter_blocks, sample_blocks
+from vcm.codec.blocks import FrameBlocks, chain, column_bounds, group_sizes, iter_blocks, sample_blocks
 from vcm.codec.chunk import (
     KIND_REFERENCE,
     REF_HELD,
@@ -243,6 +243,9 @@ def compress(
         embedded_model: decoder-only model bundle bytes to embed (self-contained stream).
         progress: show a tqdm progress bar (of chunks; ``total_frames`` gives it an end when
             ``frames`` is an iterator).
+        total_frames: the frame count of an iterator ``frames`` where known; besides the
+            progress bar, it lets the automatic cut even out the last two groups
+            (:func:`~vcm.codec.blocks.group_sizes`).
         keep_reconstruction: also return the encoder-side decoded latents and positions.
         payload_only: a measurement (model trials): neither the topology nor the model
             section is encoded or written, so the output does not decode on its own; the
@@ -288,7 +291,21 @@ def compress(
     topo_future = in_background(encode_topology, topology) if topo_later else None
     topo_section = encode_topology(topology) if store_topology and not topo_later else None
 
-    blocks = iter_blocks(frames, chunk_frames, n_vertices)
+    # The automatic cut of a model-free bounded stream evens out its last two groups when their
+    # count is even (group_sizes: the two cores finish together), where the length is known;
+    # not where the split trial cuts groups into segments (uneven groups would leave short key
+    # segments): the sizes are taken as the blocks are cut, after that trial's decision.
+    n_known = len(frames) if isinstance(frames, np.ndarray) else total_frames
+    even_tail = (model is None and bounded and not p.lossless and p.chunk_frames is None and bool(n_known)
+                 and p.references in ("auto", "off", "lag"))
+
+    def cut_sizes() -> Iterator[int]:
+        plain = group_sizes(n_known, chunk_frames, even_tail=False)
+        even = group_sizes(n_known, chunk_frames)
+        for i, k in enumerate(plain):
+            yield even[i] if not split and i >= len(plain) - 2 else k
+
+    blocks = iter_blocks(frames, chunk_frames, n_vertices, cut_sizes() if even_tail else None)
     buffered: list[tuple[int, np.ndarray]] = []
     step = p.step
     if model is not None and step is None:

@@ -18,6 +18,7 @@
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
+#include <stdatomic.h>
 #include <string.h>
 
 #include "rangecoder.h"
@@ -231,6 +232,42 @@ static inline void f32_put(F32Io *io, Py_ssize_t k, i64 val) {
     }
 }
 
+/* Kernel calls running now in this process (chunks coded or decoded in threads; axisloop.h). */
+static atomic_int calls_in_flight;
+
+/* Below this many values per axis a chunk is coded on the calling thread only. */
+#define AXIS_THREADS_MIN 16384
+
+/* Where a version-4 chunk begun on one thread (its axes together, chunk_run) goes on with its
+ * three axes on three threads (axisloop.h): at a frame boundary once it is the only kernel call
+ * left in the process (the other chunks done: a core idles otherwise). The axis loops see the
+ * same values, contexts and models, so the bytes and decoded values are the same whether, and
+ * wherever, it happens. chunk_run fills it and stops; the caller frees it (handoff_free). */
+typedef struct {
+    int armed;     /* may hand over (the call may count on two cores or more) */
+    Py_ssize_t fr; /* the first frame left to the axis threads (0: not handed over) */
+    Models *m;     /* the adaptive models at that frame */
+    int8_t *prevr; /* the previous-frame classes, interleaved [3V] */
+    i64 *prev;     /* closed loop: the decoded values of frame fr - 1, interleaved [3V] */
+} Handoff;
+
+static void handoff_free(Handoff *h) { free(h->m), free(h->prevr), free(h->prev); }
+
+/* Chunks handed over so far in this process (handoffs(): for the tests, which check that the
+ * hand-over happened where they compare its bytes). */
+static atomic_long handoff_count;
+/* 0: hand over as below; k > 0: at frame k of every call that may, whatever else runs (set by
+ * handoff_at(), for the tests and the fuzzer: the path then runs on any chunk). */
+static atomic_int handoff_test_frame;
+
+/* Whether a chunk of n frames that may hand over does so before frame fr: once it is the only
+ * kernel call running, with enough values left to pay for the threads. */
+static inline int handoff_now(Py_ssize_t fr, Py_ssize_t n, Py_ssize_t V) {
+    int forced = atomic_load(&handoff_test_frame);
+    if (forced) return fr == forced;
+    return (n - fr) * V >= AXIS_THREADS_MIN && atomic_load(&calls_in_flight) == 1;
+}
+
 /* One chunk, frame by frame, vertices in traversal order (the axes of a vertex one after the
  * other: version 3 codes them all with one coder, version 4 on one thread with three). Grid-first (fine == 0): the field
  * y[n][V][3] (already differenced in time) is predicted in space; the encoder (e) codes
@@ -241,7 +278,7 @@ static inline void f32_put(F32Io *io, Py_ssize_t k, i64 val) {
  * loop only), the target comes from io->x and the output goes to io->out; y may be NULL then
  * (two frames of decoded values are kept instead). */
 static int chunk_run(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, const double *X, Enc *const es[3],
-                     Dec *const ds[3], i64 *y, F32Io *io) {
+                     Dec *const ds[3], i64 *y, F32Io *io, Handoff *h) {
     Enc *e = es ? es[0] : NULL; /* e / d: whether this encodes or decodes; es[a] / ds[a] code axis a */
     Dec *d = ds ? ds[0] : NULL;
     Py_ssize_t V = t->V;
@@ -265,6 +302,15 @@ static int chunk_run(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, co
         const i64 *prv = (fine && fr) ? (ring ? ring + ((fr + 1) & 1) * 3 * V : cur - 3 * V) : NULL;
         const i64 *field = prv ? dx : cur;
         int w = fr == 0 ? w0 : w1;
+        if (h && h->armed && fr > 0 && handoff_now(fr, n, V)) {
+            /* the models and classes move to the hand-over; the closed loop's previous frame is
+             * copied (grid-first carries no frame over) */
+            if (!fine || (h->prev = (i64 *)malloc(sizeof(i64) * (size_t)(3 * V + 1))) != NULL) {
+                if (fine) memcpy(h->prev, prv, sizeof(i64) * (size_t)(3 * V));
+                h->m = m, h->prevr = prevr, m = NULL, prevr = NULL, h->fr = fr;
+                break;
+            }
+        }
         for (Py_ssize_t i = 0; i < V && !err; i++) {
             Py_ssize_t v = t->order[i];
             if (i + PREFETCH_AHEAD < V) { /* the traversal's order scatters these rows: fetch them early */
@@ -530,16 +576,19 @@ static PyObject *py_code_chunk(PyObject *self, PyObject *args) {
     i64 *yout = (has_out && !f32) ? (i64 *)ob.buf : NULL;
     Py_BEGIN_ALLOW_THREADS
     use_merged(&t, &g);
-    threads = call_threads(threads);
+    const int cores = threads;
+    threads = call_threads(cores);
     if (split && encode) {
-        err = split_encode(&t, n, fine, w0, w1, src.buf, yout, threads, &blob, &blob_len, &first_len, iop);
+        err = split_encode(&t, n, fine, w0, w1, src.buf, yout, threads, cores, &blob, &blob_len, &first_len, iop);
     } else if (split) {
-        err = split_decode(&t, n, fine, w0, w1, (const uint8_t *)src.buf, (size_t)src.len, yout, threads, iop);
+        err = split_decode(&t, n, fine, w0, w1, (const uint8_t *)src.buf, (size_t)src.len, yout, threads, cores,
+                           iop);
     } else if (encode) {
         enc_init(&e);
         i64 *y = fine ? yout : (i64 *)src.buf; /* grid-first encoding only reads y */
         Enc *const es[3] = {&e, &e, &e};
-        err = e.oom ? ERR_OOM : chunk_run(&t, n, fine, w0, w1, f32 ? NULL : (const double *)src.buf, es, NULL, y, iop);
+        err = e.oom ? ERR_OOM : chunk_run(&t, n, fine, w0, w1, f32 ? NULL : (const double *)src.buf, es, NULL, y, iop,
+                                          NULL);
         if (!err) {
             first_len = e.first_len;
             enc_flush(&e);
@@ -549,7 +598,7 @@ static PyObject *py_code_chunk(PyObject *self, PyObject *args) {
     } else {
         dec_init(&d, (const uint8_t *)src.buf, (size_t)src.len);
         Dec *const ds[3] = {&d, &d, &d};
-        err = chunk_run(&t, n, fine, w0, w1, NULL, NULL, ds, yout, iop);
+        err = chunk_run(&t, n, fine, w0, w1, NULL, NULL, ds, yout, iop, NULL);
         if (!err && d.overrun) err = ERR_OVERRUN;
         if (!err && d.pos != d.len) err = ERR_TRAILING;
     }
@@ -606,6 +655,25 @@ static PyObject *py_grid_cost(PyObject *self, PyObject *args) {
 #include "gridpass.h"
 #include "traversal.h"
 
+/* handoffs() -> the chunks handed over to the axis threads so far (Handoff) */
+static PyObject *py_handoffs(PyObject *self, PyObject *args) {
+    (void)self, (void)args;
+    return PyLong_FromLong(atomic_load(&handoff_count));
+}
+
+/* handoff_at(k) -> the previous setting: 0 hands over as the calls in flight decide; k >= 1
+ * makes every call that begins on one thread with two cores or more hand over at frame k. */
+static PyObject *py_handoff_at(PyObject *self, PyObject *args) {
+    (void)self;
+    int k;
+    if (!PyArg_ParseTuple(args, "i", &k)) return NULL;
+    if (k < 0) {
+        PyErr_SetString(PyExc_ValueError, "hand-over frame must be >= 0");
+        return NULL;
+    }
+    return PyLong_FromLong(atomic_exchange(&handoff_test_frame, k));
+}
+
 #ifdef VCM_PROFILE
 /* profile_counts(reset) -> the decision counters of rangecoder.h (a profiling build only) */
 static PyObject *py_profile_counts(PyObject *self, PyObject *args) {
@@ -630,6 +698,8 @@ static PyMethodDef methods[] = {
     {"parallelogram_rules", py_parallelogram_rules, METH_VARARGS, "Parallelogram rules (v, a, b, o)."},
     {"bfs", py_bfs, METH_VARARGS, "Multi-source breadth-first hop distances."},
     {"components", py_components, METH_VARARGS, "Connected-component labels."},
+    {"handoffs", py_handoffs, METH_NOARGS, "Chunks that went on with their axes on three threads."},
+    {"handoff_at", py_handoff_at, METH_VARARGS, "Force the hand-over at a frame (tests; 0: off)."},
 #ifdef VCM_PROFILE
     {"profile_counts", py_profile_counts, METH_VARARGS, "Decision counters (profiling build)."},
 #endif

@@ -14,8 +14,7 @@
 #include <pthread.h>
 #include <stdatomic.h>
 
-/* Kernel calls running now in this process (chunks coded or decoded in threads). */
-static atomic_int calls_in_flight;
+/* calls_in_flight (in _ckernel.c): kernel calls running now in this process. */
 
 /* The threads a call may start, given `cores` (the caller's budget): 3 while few calls run
  * (3 per call up to cores + 1: the cores would idle otherwise), else 1 (chunk threads already
@@ -103,6 +102,7 @@ typedef struct {
     Dec *d;
     int err;
     F32Io io; /* the closed loop's float32 ends (chunk_run's io; io.out NULL: none), err per axis */
+    const Handoff *h; /* NULL: from frame 0; else from frame h->fr, in the state chunk_run left */
 } AxisJob;
 
 /* chunk_run (in _ckernel.c) for one axis, with its own coder. */
@@ -120,12 +120,18 @@ static int axis_run(AxisJob *jb) {
     i64 *prv = fine ? (i64 *)calloc((size_t)V + 1, sizeof(i64)) : NULL;
     i64 *dx = fine ? (i64 *)calloc((size_t)V + 1, sizeof(i64)) : NULL;
     int err = (!m || !absr || !prevr || !cur || (fine && (!prv || !dx))) ? ERR_OOM : ERR_NONE;
-    if (!err) {
+    const Handoff *h = jb->h;
+    if (!err && h) { /* this axis's part of the interleaved state (cur: frame h->fr - 1) */
+        memcpy(m, h->m, sizeof(Models));
+        for (Py_ssize_t v = 0; v < V; v++) prevr[v] = h->prevr[3 * v + a];
+        if (fine)
+            for (Py_ssize_t v = 0; v < V; v++) cur[v] = h->prev[3 * v + a];
+    } else if (!err) {
         models_init(m);
         memset(prevr, 3 * 4, (size_t)V); /* previous class 3 (none), sign 0, as pc * 4 + sc */
     }
     const double inv_fine = fine ? 1.0 / (double)fine : 0.0; /* fine is a power of two: exact */
-    for (Py_ssize_t fr = 0; fr < n && !err; fr++) {
+    for (Py_ssize_t fr = h ? h->fr : 0; fr < n && !err; fr++) {
         const Py_ssize_t off = fr * 3 * V + a;
         int motion = fine && fr;
         if (motion) { /* the frame just decoded becomes the previous one */
@@ -197,8 +203,7 @@ static void *axis_thread(void *p) {
     return NULL;
 }
 
-/* Below this many values per axis a chunk is coded on the calling thread only. */
-#define AXIS_THREADS_MIN 16384
+/* AXIS_THREADS_MIN (in _ckernel.c): below it a chunk is coded on the calling thread only. */
 
 /* The three axis jobs, on three threads (a thread that cannot be started
  * runs its job here); the first error in axis order. Bytes do not depend on threads. */
@@ -263,7 +268,7 @@ static inline uint32_t get_u32le(const uint8_t *p) {
 /* Encode a chunk as three substreams; *out (malloc'd) = u32 len_x, u32 len_y, x, y, z;
  * *first_len = the length that coding frame 0 alone would give (8 + the three flushed at frame 0). */
 static int split_encode(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, const void *src, i64 *yout,
-                        int threads, uint8_t **out, size_t *out_len, size_t *first_len, F32Io *io) {
+                        int threads, int cores, uint8_t **out, size_t *out_len, size_t *first_len, F32Io *io) {
     Enc e[3];
     AxisJob jobs[3];
     int err = ERR_NONE;
@@ -272,7 +277,7 @@ static int split_encode(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1,
         if (e[a].oom) err = ERR_OOM;
         jobs[a] = (AxisJob){t, n, fine, w0, w1, a, (fine && !io) ? (const double *)src : NULL,
                             fine ? NULL : (const i64 *)src, fine ? yout : NULL, &e[a], NULL, 0,
-                            io ? *io : (F32Io){NULL, NULL, 0.0, 0.0, NULL}};
+                            io ? *io : (F32Io){NULL, NULL, 0.0, 0.0, NULL}, NULL};
     }
     if (!err && threads >= 2 && n * t->V >= AXIS_THREADS_MIN) {
         err = run_axes(jobs, threads);
@@ -280,8 +285,17 @@ static int split_encode(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1,
             if (jobs[a].io.err > io->err) io->err = jobs[a].io.err;
     } else if (!err) { /* one thread: version 3's loop, the axes of a vertex together, three coders */
         Enc *const es[3] = {&e[0], &e[1], &e[2]};
+        Handoff h = {cores >= 2, 0, NULL, NULL, NULL};
         err = chunk_run(t, n, fine, w0, w1, (fine && !io) ? (const double *)src : NULL, es, NULL,
-                        fine ? yout : (i64 *)src, io);
+                        fine ? yout : (i64 *)src, io, &h);
+        if (!err && h.fr) { /* the rest of the chunk on three threads, from where it stopped */
+            atomic_fetch_add(&handoff_count, 1);
+            for (int a = 0; a < 3; a++) jobs[a].h = &h;
+            err = run_axes(jobs, 3);
+            for (int a = 0; io && a < 3; a++)
+                if (jobs[a].io.err > io->err) io->err = jobs[a].io.err;
+        }
+        handoff_free(&h);
     }
     size_t total = 8;
     *first_len = 8 + e[0].first_len + e[1].first_len + e[2].first_len;
@@ -308,7 +322,7 @@ static int split_encode(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1,
 
 /* Decode three substreams (the lengths checked against the buffer first) into y [n][V][3]. */
 static int split_decode(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, const uint8_t *buf, size_t len,
-                        i64 *y, int threads, F32Io *io) {
+                        i64 *y, int threads, int cores, F32Io *io) {
     if (len < 8) return ERR_OVERRUN;
     uint64_t lx = get_u32le(buf), ly = get_u32le(buf + 4);
     if (8 + lx + ly > (uint64_t)len) return ERR_OVERRUN;
@@ -319,14 +333,21 @@ static int split_decode(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1,
     for (int a = 0; a < 3; a++) {
         dec_init(&d[a], buf + start[a], size[a]);
         jobs[a] = (AxisJob){t, n, fine, w0, w1, a, NULL, NULL, y, NULL, &d[a], 0,
-                            io ? *io : (F32Io){NULL, NULL, 0.0, 0.0, NULL}};
+                            io ? *io : (F32Io){NULL, NULL, 0.0, 0.0, NULL}, NULL};
     }
     int err;
     if (threads >= 2 && n * t->V >= AXIS_THREADS_MIN) {
         err = run_axes(jobs, threads);
     } else {
         Dec *const ds[3] = {&d[0], &d[1], &d[2]};
-        err = chunk_run(t, n, fine, w0, w1, NULL, NULL, ds, y, io);
+        Handoff h = {cores >= 2, 0, NULL, NULL, NULL};
+        err = chunk_run(t, n, fine, w0, w1, NULL, NULL, ds, y, io, &h);
+        if (!err && h.fr) { /* the rest on three threads, as in split_encode */
+            atomic_fetch_add(&handoff_count, 1);
+            for (int a = 0; a < 3; a++) jobs[a].h = &h;
+            err = run_axes(jobs, 3);
+        }
+        handoff_free(&h);
     }
     for (int a = 0; a < 3 && !err; a++) {
         if (d[a].overrun) err = ERR_OVERRUN;
