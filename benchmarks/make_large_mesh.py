@@ -9,6 +9,11 @@ under /tmp, never into the repository.
 Usage: ``python benchmarks/make_large_mesh.py [--source elephant-poses] [--levels 2]
 [--frames 48] [--out /tmp/elephant-677k.npz]``. The defaults give the issue's 677,106-vertex,
 48-frame sequence (372 MiB of float32 positions).
+
+``--million N --out big.pc2``: the 1,216,158-vertex cache of docs/archive.md ("At scale"):
+elephant-poses subdivided twice and horse-gallop three times, side by side as two components,
+each resampled to N frames (1,000: 14.6 GB), written frame by frame as a PC2 cache with its mesh
+beside it (``big.obj``), so memory stays near the two subdivided source sequences (about 0.4 GB).
 """
 
 from __future__ import annotations
@@ -62,17 +67,54 @@ def make(source: str, levels: int, n_frames: int | None) -> tuple[np.ndarray, np
     return x, faces
 
 
+def write_million(out: str, n_frames: int) -> None:
+    """The two-component PC2 cache of ``--million`` (see the module docstring) and its OBJ."""
+    parts = [make("elephant-poses", 2, None), make("horse-gallop", 3, None)]
+    # Side by side along x (a gap of a tenth of the elephant's width), so the components
+    # neither overlap nor change the bounding box much beyond their sum.
+    lo0, hi0 = parts[0][0].min(axis=(0, 1)), parts[0][0].max(axis=(0, 1))
+    lo1 = parts[1][0].min(axis=(0, 1))
+    shift = np.array([hi0[0] - lo1[0] + 0.1 * (hi0[0] - lo0[0]), 0, 0], np.float32)
+    parts[1] = (parts[1][0] + shift, parts[1][1])
+    n_v = [p[0].shape[1] for p in parts]
+    faces = np.concatenate([parts[0][1], parts[1][1] + n_v[0]])
+    total = sum(n_v)
+    with open(out, "wb") as f:
+        f.write(b"POINTCACHE2\0" + np.array([1, total], "<i4").tobytes()
+                + np.array([0.0, 1.0], "<f4").tobytes() + np.array([n_frames], "<i4").tobytes())
+        for t in np.linspace(0.0, 1.0, n_frames):
+            frame = []
+            for x, _ in parts:  # this frame of each part, linearly interpolated in time
+                u = t * (len(x) - 1)
+                i = min(int(np.floor(u)), len(x) - 2)
+                w = np.float32(u - i)
+                frame.append((1 - w) * x[i] + w * x[i + 1])
+            f.write(np.concatenate(frame).astype("<f4").tobytes())
+    obj = os.path.splitext(out)[0] + ".obj"
+    with open(obj, "w") as f:  # the rest frame: the first frame's positions
+        first = np.concatenate([x[0] for x, _ in parts])
+        np.savetxt(f, first, fmt="v %.6g %.6g %.6g")
+        np.savetxt(f, faces + 1, fmt="f %d %d %d")
+    print(f"{out}: {n_frames} frames x {total} vertices, {len(faces)} triangles, "
+          f"{n_frames * total * 12 / 1e9:.1f} GB of float32 positions; mesh {obj}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--source", default="elephant-poses")
     ap.add_argument("--levels", type=int, default=2)
     ap.add_argument("--frames", type=int, default=48, help="resample to this many frames (0: keep)")
     ap.add_argument("--out", default="/tmp/elephant-677k.npz")
+    ap.add_argument("--million", type=int, default=0, metavar="N",
+                    help="write the 1,216,158-vertex two-component cache of N frames as PC2 + OBJ")
     args = ap.parse_args()
     out = os.path.abspath(args.out)
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     if os.path.commonpath([out, repo]) == repo:
         raise SystemExit("make_large_mesh: write the sequence outside the repository (e.g. /tmp)")
+    if args.million:
+        write_million(out, args.million)
+        return
     x, faces = make(args.source, args.levels, args.frames or None)
     with zipfile.ZipFile(out, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
         for key, arr in (("positions", x), ("faces", faces)):

@@ -39,6 +39,10 @@ REFERENCE_VERSION = 5
 #: Reference kinds: every frame's base is the frame before the chunk (held), or frame t - L.
 REF_HELD = 1
 REF_LAG = 2
+#: A model chunk's residual also tries the per-block temporal modes (beside the kernel) only
+#: up to this many float32 values (about 87k vertices x 4 frames, 5.5k x 64): there they cost
+#: well under a second.
+LEGACY_RESIDUAL_MAX_VALUES = 1 << 20
 
 
 @dataclass(frozen=True)
@@ -177,7 +181,14 @@ def code_chunk(
         if max_error is None:
             kind = KIND_LATENTS
             return Chunk(bytes([kind]) + head + lblob, lat_hat, rec, lname, len(lblob), 0)
-        rmode, rblob, out = res.encode_residual(block, rec, max_error, modes, res_families, traversal,
+        # With a traversal, chunks of more than LEGACY_RESIDUAL_MAX_VALUES values code the
+        # residual with the compiled kernel alone: the per-block temporal modes (numpy, entropy
+        # coded block by block) were most of a model chunk's time at 1.2M vertices and smaller
+        # on no such chunk of the shared sets; on small physics caches that a basis reconstructs
+        # almost exactly they still win by 1-3 % (docs/archive.md, "At scale"). ``modes`` are
+        # the latents' temporal modes; without a mesh they are the residual's only codings.
+        rmodes = () if traversal is not None and block.size > LEGACY_RESIDUAL_MAX_VALUES else modes
+        rmode, rblob, out = res.encode_residual(block, rec, max_error, rmodes, res_families, traversal,
                                                 spatial_coding="grid-first" if search else spatial_coding)
         kind = KIND_LATENTS | ((rmode + 1) << RES_SHIFT)
         options.append(Chunk(bytes([kind]) + head + lblob + rblob, lat_hat, out,
@@ -185,11 +196,30 @@ def code_chunk(
     if max_error is not None and (traversal is not None or lat is None) and not (search and options):
         # A zero-stride zero: residual.py recognises it and skips the zero array's passes.
         zero = np.broadcast_to(np.float32(0), block.shape)
+        if options and traversal is not None and n > 1 and alone_loses(block[:1], options[0], max_error,
+                                                                       traversal, spatial_coding):
+            return options[0]
         rmode, rblob, out = res.encode_residual(block, zero, max_error, () if traversal else (0, 1),
                                                 res_families, traversal, spatial_coding=spatial_coding)
         kind = (rmode + 1) << RES_SHIFT
         options.append(Chunk(bytes([kind]) + rblob, None, out, res.RES_NAMES[rmode], 0, len(rblob)))
     return min(options, key=lambda c: len(c.payload))
+
+
+def alone_loses(head: np.ndarray, best: Chunk, max_error: float, traversal: spatial.Traversal,
+                spatial_coding: str = "auto") -> bool:
+    """Whether the residual alone of a chunk starting with frames ``head`` cannot be smaller
+    than ``best`` (its latents + residual option): the residual alone of the head frames is
+    already at least as large.
+
+    The kernel codes a chunk's frames in order from an intra frame, so the residual alone of
+    a whole chunk costs at least that of its first frame (measured: by 84 bytes or more on 4-
+    to 64-frame chunks of four shared sets, the first frame 0.6-78 % of the chunk's bytes). A
+    model chunk at 1.2M vertices spent as long on the residual alone as on its own coding, a
+    first frame costs a sixth of that (docs/archive.md, "At scale")."""
+    zero = np.broadcast_to(np.float32(0), head.shape)
+    _, blob, _ = res.encode_residual(head, zero, max_error, (), None, traversal, spatial_coding=spatial_coding)
+    return len(best.payload) <= 1 + len(blob)
 
 
 def code_reference_chunk(block: np.ndarray, base: np.ndarray, ref: Reference, max_error: float,
