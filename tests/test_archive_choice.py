@@ -197,6 +197,34 @@ def test_estimates_from_a_stream(demo_shots, tmp_path: Path) -> None:
     assert picked == [[0], [], [0, 4, 9]]
 
 
+def test_fit_and_trial_frames_are_capped_in_bytes_at_large_meshes(demo_shots, tmp_path: Path) -> None:
+    """At 1.2M vertices the fit holds 18 frames (not 64: 0.9 GB) and the trial 4 (not 16);
+    small meshes keep 64 and 16; the stream's chunk length is what trials are coded in."""
+    from vcm.model_choice import (
+        PCA_FIT_FRAMES,
+        TRIAL_FRAMES,
+        fit_frames,
+        measure_stream,
+        trial_chunk_bytes,
+        trial_frames,
+    )
+    from vcm.pipeline import compress_sequence
+
+    assert fit_frames(1_216_158) == 18 and fit_frames(2145) == PCA_FIT_FRAMES
+    assert fit_frames(50_000_000) == 8
+    assert trial_frames(1000, 1_216_158) == 4 and trial_frames(1000, 2145) == TRIAL_FRAMES
+    assert trial_frames(3, 2145) == 3 and trial_frames(1000, 50_000_000) == 2
+    seq = read_sequence(demo_shots[0])
+    path = tmp_path / "s.vcm"
+    compress_sequence(seq, path, model_kind="none", max_error=0.005, chunk_frames=8)
+    sizes = measure_stream(path)
+    assert sizes.chunk_frames == 8
+    trial = seq.read(sizes.trial_first, sizes.trial_first + sizes.trial_frames)
+    one = trial_chunk_bytes(trial, seq.topology, None, 0.005)
+    two = trial_chunk_bytes(trial, seq.topology, None, 0.005, chunk_frames=8)
+    assert two > one  # two chunks of 8: one more intra frame
+
+
 def test_the_archive_imports_only_the_pipeline_formats_and_errors() -> None:
     import vcm.archive as pkg
 

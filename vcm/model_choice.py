@@ -46,12 +46,33 @@ PCA_COMPONENTS = (8, 16, 32)
 #: Frames a PCA basis is fitted on at most (spread evenly over the topology's caches): enough
 #: for 32 components, and the SVD's cost grows with their square.
 PCA_FIT_FRAMES = 64
+#: ... and float32 bytes of them at most (64 frames of 1.2M vertices are 0.9 GB, several GB in
+#: the SVD), never fewer than :data:`PCA_FIT_MIN_FRAMES` frames.
+PCA_FIT_BUDGET_BYTES = 256 << 20
+PCA_FIT_MIN_FRAMES = 8
 #: Frames of the trial chunk a candidate model is coded on (with the codec's step search, once
 #: per candidate step: the main cost of trying a model), and without a model for the ratio.
 TRIAL_FRAMES = 16
+#: ... and float32 bytes of them at most (at least 2 frames): 4 frames at 1.2M vertices.
+TRIAL_BUDGET_BYTES = 64 << 20
 #: Frames of the trial the latent step is searched on (then used for the trial and for every
-#: cache of the topology).
+#: cache of the topology), and float32 values of them at most (at least one frame; the search
+#: codes them about 13 times).
 STEP_SEARCH_FRAMES = 4
+STEP_SEARCH_BUDGET_VALUES = 1 << 23
+
+
+def fit_frames(n_vertices: int) -> int:
+    """Frames a PCA basis of this mesh is fitted on at most: :data:`PCA_FIT_FRAMES` within
+    :data:`PCA_FIT_BUDGET_BYTES` of float32 (not under :data:`PCA_FIT_MIN_FRAMES`)."""
+    return int(min(PCA_FIT_FRAMES, max(PCA_FIT_MIN_FRAMES, PCA_FIT_BUDGET_BYTES // (12 * max(n_vertices, 1)))))
+
+
+def trial_frames(n_frames: int, n_vertices: int) -> int:
+    """Frames of the trial chunk: :data:`TRIAL_FRAMES` within :data:`TRIAL_BUDGET_BYTES` of
+    float32 (at least 2), at most the cache's."""
+    cap = max(2, TRIAL_BUDGET_BYTES // (12 * max(n_vertices, 1)))
+    return int(max(0, min(TRIAL_FRAMES, cap, n_frames)))
 #: Floor on the bytes a 12-bit zlib-coded PCA basis value costs (measured 1.2-1.5 bytes on the
 #: shared sets; the floor errs on the side of trying a fit).
 PCA_BYTES_PER_VALUE_FLOOR = 0.5
@@ -93,9 +114,11 @@ class StreamSizes:
     total_bytes: int
     payload_bytes: int
     topology_bytes: int
-    #: The frames used for trials (the middle :data:`TRIAL_FRAMES`): first frame, count.
+    #: The frames used for trials (the middle :func:`trial_frames`): first frame, count.
     trial_first: int
     trial_frames: int
+    #: The stream's chunk length: trials are coded in chunks of it (None: one chunk).
+    chunk_frames: int | None = None
 
     @property
     def fixed_bytes(self) -> int:
@@ -121,18 +144,20 @@ def measure_stream(path: str | os.PathLike[str]) -> StreamSizes:
         raise VcmError("the stream has no chunks", os.fspath(path))
     topo = stream.info().get("topology_bytes", 0) or 0
     n = int(stream.header.n_frames)
-    count = min(TRIAL_FRAMES, n)
+    count = trial_frames(n, int(stream.header.n_vertices))
     return StreamSizes(frames=n, total_bytes=int(stream.size),
                        payload_bytes=int(sum(e.size for e in index)), topology_bytes=int(topo),
-                       trial_first=(n - count) // 2, trial_frames=count)
+                       trial_first=(n - count) // 2, trial_frames=count,
+                       chunk_frames=int(stream.header.chunk_frames) or None)
 
 
 def trial_step(frames: np.ndarray, topology: Topology, model: Any, bound: float,
                frame_rate: float | None = None, threads: int | None = None) -> float | None:
     """The latent step the codec's search picks for ``model`` on the first
-    :data:`STEP_SEARCH_FRAMES` of ``frames`` (it codes the sample once per candidate step,
-    about 13 times: on 4 frames that is cheap)."""
-    head = frames[:STEP_SEARCH_FRAMES]
+    :data:`STEP_SEARCH_FRAMES` of ``frames``, at most :data:`STEP_SEARCH_BUDGET_VALUES` values
+    (it codes the sample once per candidate step, about 13 times: on 4 frames that is cheap)."""
+    per_frame = 3 * max(int(frames.shape[1]) if frames.ndim == 3 else 1, 1)
+    head = frames[:max(1, min(STEP_SEARCH_FRAMES, STEP_SEARCH_BUDGET_VALUES // per_frame))]
     probe = io.BytesIO()
     compress(head, BundleModel(model), probe, _codec_params(bound, frame_rate, len(head), threads),
              topology=topology)
@@ -142,11 +167,13 @@ def trial_step(frames: np.ndarray, topology: Topology, model: Any, bound: float,
 
 def trial_chunk_bytes(frames: np.ndarray, topology: Topology, model: Any | None, bound: float,
                       frame_rate: float | None = None, threads: int | None = None,
-                      step: float | None = None) -> int:
-    """Bytes of ``frames`` coded as one chunk (in memory) with ``model`` (a bundle) or none,
-    at latent ``step`` (None: the codec searches it)."""
+                      step: float | None = None, chunk_frames: int | None = None) -> int:
+    """Chunk payload bytes of ``frames`` coded (in memory) with ``model`` (a bundle) or none,
+    at latent ``step`` (None: the codec searches it), in chunks of ``chunk_frames`` (None:
+    one chunk)."""
     buf = io.BytesIO()
-    params = _codec_params(bound, frame_rate, len(frames), threads)
+    chunk = len(frames) if chunk_frames is None else max(1, min(int(chunk_frames), len(frames)))
+    params = _codec_params(bound, frame_rate, chunk, threads)
     if step is not None:
         params = dataclasses.replace(params, step=step)
     compress(frames, None if model is None else BundleModel(model), buf, params, topology=topology)
@@ -306,17 +333,19 @@ def choose_model(topology: Topology, counts: Sequence[int],
         # (coded here once, on the same frames and chunk length) scales the payload. The
         # step found for the model is kept: the caches are coded with it (no search each).
         if not trial_none:
-            trial_none.append(trial_chunk_bytes(trial, topology, None, bound, frame_rate, threads))
+            trial_none.append(trial_chunk_bytes(trial, topology, None, bound, frame_rate, threads,
+                                                chunk_frames=sizes.chunk_frames))
         model_bytes = len(model.decoder_only_bytes())
         step = steps[id(model)] = trial_step(trial, topology, model, bound, frame_rate, threads)
-        coded = trial_chunk_bytes(trial, topology, model, bound, frame_rate, threads, step)
+        coded = trial_chunk_bytes(trial, topology, model, bound, frame_rate, threads, step,
+                                  chunk_frames=sizes.chunk_frames)
         ratio = coded / max(trial_none[0], 1)
         return sum(sizes.model_bytes(f, ratio) for f in counts) + model_bytes, model_bytes
 
     # PCA
     floor = pca_floor_bytes(topology)
     if model_kind == "pca" or (model_kind == "auto" and floor < saving_cap):
-        fit_on = sample(spread_frames(counts, PCA_FIT_FRAMES))
+        fit_on = sample(spread_frames(counts, fit_frames(topology.n_vertices)))
         pca_best: tuple[float, Any, int, int] | None = None
         fixed_sum = sum(sizes.model_bytes(f, 0.0) for f in counts)  # streams' parts besides payload
         prev: tuple[int, int] | None = None  # (components, model bytes) of the last fit
