@@ -104,6 +104,47 @@ def is_zero_reconstruction(rec: np.ndarray) -> bool:
 def quantise_residual(x: np.ndarray, rec: np.ndarray, max_error: float) -> tuple[np.ndarray, float, np.ndarray]:
     """Indices q, the step, and the decoded output; guarantees ``|out - x| <= E`` everywhere."""
     s = residual_step(x, rec, max_error)
+    q, out = _quantise_at(x, rec, s, max_error)
+    return q, s, out
+
+
+class _GridRows:
+    """The grid indices and output of :func:`quantise_residual` for a chunk, made frame by frame
+    as they are asked for: a chunk that the trial sends to the closed loop needs only the frames
+    of the plan and of the trial window (37 of 64), not the whole grid. The step is the whole
+    chunk's, and each frame's values are those of the whole chunk's quantisation (an elementwise
+    operation), so the bytes are the same; with the step just under 2E no frame can be refused
+    (``|q| < 2^22``, the rounding within E), so neither are the inputs refused."""
+
+    def __init__(self, x: np.ndarray, rec: np.ndarray | None, max_error: float) -> None:
+        self.x, self.rec, self.max_error = x, rec, max_error
+        self.s = residual_step(x, rec, max_error)
+        self.q = np.empty(x.shape, np.int64)
+        self.out = np.empty(x.shape, np.float32)
+        self.done = np.zeros(len(x), bool)
+
+    def need(self, frames: np.ndarray | range) -> None:
+        """Quantise the frames of ``frames`` not done yet, contiguous runs at a time."""
+        todo = np.zeros(len(self.x), bool)
+        todo[np.asarray(frames, np.int64)] = True
+        todo &= ~self.done
+        idx = np.flatnonzero(todo)
+        if not len(idx):
+            return
+        cuts = np.flatnonzero(np.diff(idx) > 1) + 1
+        for run in np.split(idx, cuts):
+            a, b = int(run[0]), int(run[-1]) + 1
+            self.q[a:b], self.out[a:b] = _quantise_at(self.x[a:b], None if self.rec is None else self.rec[a:b],
+                                                      self.s, self.max_error)
+        self.done |= todo
+
+    def full(self) -> tuple[np.ndarray, np.ndarray]:
+        self.need(range(len(self.x)))
+        return self.q, self.out
+
+
+def _quantise_at(x: np.ndarray, rec: np.ndarray, s: float, max_error: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`quantise_residual`'s indices and output at a given step ``s``."""
     fused = kernels.quantise_f32(x, s, max_error) if rec is None and x.dtype == np.float32 else None
     if fused is not None:  # the compiled pass: the same operations as the numpy code below
         q, out, n_bad = fused
@@ -111,7 +152,7 @@ def quantise_residual(x: np.ndarray, rec: np.ndarray, max_error: float) -> tuple
             raise InputError("residual indices out of range (the bound is too small for these coordinates)")
         if n_bad:
             raise InputError(f"cannot meet max_error {max_error:g} in float32 (coordinate precision)")
-        return q, s, out
+        return q, out
     x64 = x.astype(np.float64)
     # In place, the same IEEE operations as rint((x64 - rec64) / s) and apply(): fewer passes.
     # rec None (zero): x64 - 0.0 is x64; adding 0.0 still turns a -0.0 into the decoder's +0.0.
@@ -140,7 +181,7 @@ def quantise_residual(x: np.ndarray, rec: np.ndarray, max_error: float) -> tuple
         bad = np.abs(out.astype(np.float64) - x64) > max_error
     if bad.any():
         raise InputError(f"cannot meet max_error {max_error:g} in float32 (coordinate precision)")
-    return q, s, out
+    return q, out
 
 
 def _symbols_and_ctx(q: np.ndarray, mode: int) -> tuple[np.ndarray, np.ndarray]:
@@ -262,6 +303,14 @@ def _best(costs: tuple[int, ...]) -> int:
     return min(range(len(costs)), key=lambda w: (costs[w], w))
 
 
+def _plan_rows(n: int) -> np.ndarray:
+    """The frames of a chunk of ``n`` that :func:`_plan_grid` reads: frame 0, the sample frames
+    and the three before each (order-3 differencing)."""
+    frames = _sample_frames(n - 1) + 1 if n > 1 else np.zeros(0, np.int64)
+    rows = (frames[:, None] - np.arange(4)[None, :]).ravel()
+    return np.unique(np.concatenate([[0], rows[rows >= 0]]))
+
+
 def _plan_grid(q: np.ndarray, tables: kernels.KernelTables,
                field: bool = True) -> tuple[int, int, int, np.ndarray | None]:
     """Temporal mode and predictor weights (frame 0, later frames) by the kernel's size proxy;
@@ -366,13 +415,17 @@ def _encode_kernel(x: np.ndarray, rec: np.ndarray | None, max_error: float, trav
     """Modes 4 / 5: grid-first or closed-loop (``"auto"``: the smaller; a long chunk decides on
     its first frames, coding both only there)."""
     tables = traversal.tables
-    q, s, out = quantise_residual(x, rec, max_error)
-    # The whole differenced field only where a grid-first coding of the chunk may be kept (a
-    # chunk that the trial sends to the closed loop skips its passes).
-    tmode, w0, w1, _ = _plan_grid(q, tables, field=False)
+    g = _GridRows(x, rec, max_error)
+    s = g.s
+    # The whole differenced field (and grid) only where a grid-first coding of the chunk may be
+    # kept (a chunk that the trial sends to the closed loop skips their passes).
+    g.need(_plan_rows(len(x)))
+    tmode, w0, w1, _ = _plan_grid(g.q, tables, field=False)
+    q = g.q  # rows filled as g.need() / g.full() are called
 
     def grid(a: int = 0, b: int | None = None) -> tuple[int, bytes, np.ndarray]:
-        ya = _grid_field(q[a:b], tmode)
+        q_all, out = g.full()
+        ya = _grid_field(q_all[a:b], tmode)
         data = _kernel_call(kernels.encode_grid, ya, tables, w0, w1, encoder=True, split=split)
         return RES_KGRID, struct.pack("<BdBBBI", RES_KGRID, s, tmode, w0, w1, len(data)) + data, out
 
@@ -391,14 +444,15 @@ def _encode_kernel(x: np.ndarray, rec: np.ndarray | None, max_error: float, trav
         a = (len(q) - _TRIAL_FRAMES) // 2
         b = a + _TRIAL_FRAMES
         motion = _loop_trial(x, rec, s, tables, w0, w1, split, a, b, max_error)
+        g.need(range(a, b))
         if motion is None or motion >= _grid_trial(q, tmode, tables, w0, w1, split, a, b):
             return grid()
         spatial_coding = "closed-loop"
     chosen = loop()
     if spatial_coding == "closed-loop":
         return chosen or grid()
-    g = grid()
-    return chosen if chosen is not None and len(chosen[1]) < len(g[1]) else g
+    by_grid = grid()
+    return chosen if chosen is not None and len(chosen[1]) < len(by_grid[1]) else by_grid
 
 
 def _encode_lossless(x: np.ndarray, rec: np.ndarray, traversal: spatial.Traversal | None,
