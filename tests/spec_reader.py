@@ -120,12 +120,12 @@ def topology_cells(payload: bytes) -> tuple[int, int, np.ndarray, np.ndarray | N
 
 
 def newer_topology(payload: bytes) -> tuple[int, int, np.ndarray, np.ndarray | None]:
-    """docs/format-topology.md §1 head, then the body of method 1, 2, 3 or 4 (method 4's body
-    through tests/spec_topology_m4.py, written from §4.6 of the same page)."""
+    """docs/format-topology.md §1 head, then the body of method 1, 2, 3, 4 or 5 (method 4's and
+    5's bodies through tests/spec_topology_m4.py and _m5.py, written from §4.6 and §4.7)."""
     r = Bytes(payload)
     t, method, nv, n_cells, n_idx = r.get("BBIII")
     kind = t & 0x7F
-    assert t & 0x80 and kind in (1, 2, 3, 4, 5) and method in (1, 2, 3, 4), "unknown coding"
+    assert t & 0x80 and kind in (1, 2, 3, 4, 5) and method in (1, 2, 3, 4, 5), "unknown coding"
     assert 0 < n_idx <= 1 << 27 and n_cells <= n_idx, "bad counts"
     if method == 1:
         from test_connectivity_spec import read_section  # noqa: PLC0415  (needs vcm only for its tests)
@@ -147,7 +147,11 @@ def newer_topology(payload: bytes) -> tuple[int, int, np.ndarray, np.ndarray | N
         assert flat.size == n_idx
     else:
         assert n_idx <= 1 << 24 and nv <= n_idx + (1 << 16), "method 3 and 4 limits"
-        if method == 4:
+        if method == 5:
+            from spec_topology_m5 import method5_cells  # noqa: PLC0415  (its own module, from §4.7)
+
+            flat = method5_cells(rest, nv, per_cell, kind == 4)
+        elif method == 4:
             from spec_topology_m4 import method4_cells  # noqa: PLC0415  (its own module, from §4.6)
 
             flat = method4_cells(rest, nv, per_cell, kind == 4)

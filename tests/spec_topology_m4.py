@@ -1,5 +1,5 @@
-"""An independent reader of the topology section's methods 3 and 4 (docs/format-topology.md §4,
-§4.6), written from that page alone: it imports nothing from vcm.
+"""An independent reader of the topology section's methods 3, 4 and 5 (docs/format-topology.md
+§4, §4.6, §4.7), written from that page alone: it imports nothing from vcm.
 
 ``method4_cells(data, nv, sizes, tetra)`` decodes a method-4 body (the bytes after the head and,
 for polygons, the sizes block) to the flat corner array; ``adaptive_cells(..., method=3)`` a
@@ -174,14 +174,16 @@ def _step(members: list[int], b: int, s: int) -> int:
 
 
 def adaptive_cells(data: bytes, nv: int, sizes: list[int], tetra: bool, method: int = 4) -> np.ndarray:
-    """§4 (method 3) or §4.6 (method 4): the flat corners of cells of ``sizes`` corners each."""
-    assert method in (3, 4), "unknown method"
+    """§4 (method 3), §4.6 (method 4) or §4.7 (method 5): the flat corners of cells of ``sizes``
+    corners each."""
+    assert method in (3, 4, 5), "unknown method"
     rc, rings = _Bits(data), _Rings(nv)
     flat: list[int] = []
     cells: list[list[int]] = []
     unseen = list(range(nv))
     live: list[int] = []
     latest: dict[int, int] = {}  # seen vertex -> its latest corner
+    latest_cell: dict[int, int] = {}  # seen vertex -> the cell of its latest corner (§4.7)
     max_seen = prev_new = -1
     state = 0
     for i, k in enumerate(sizes):
@@ -194,7 +196,10 @@ def adaptive_cells(data: bytes, nv: int, sizes: list[int], tetra: bool, method: 
             cand = _candidates(rings, cur, k, tetra, cell1, cell2)
             v = -1
             for t, (u, cls) in enumerate(cand):
-                if rc.bit(("cand", cls, min(t, 3), role, state)):
+                key = ("cand", cls, min(t, 3), role, state)
+                if method == 5:  # §4.7: also by the candidate's liveness and age (it is always seen)
+                    key += (u in live, min(i - latest_cell[u], 4))
+                if rc.bit(key):
                     v, state = u, (1 if t == 0 else 2)
                     break
             if v < 0:
@@ -219,11 +224,11 @@ def adaptive_cells(data: bytes, nv: int, sizes: list[int], tetra: bool, method: 
                     else:
                         base, e, off = anchor(0), 2, 0
                     z = rc.sint((e, role))
-                    v = _step(unseen, base, z) if method == 4 else base + off + z
+                    v = _step(unseen, base, z) if method >= 4 else base + off + z
                     prev_new = v
                 elif not esc(3):
                     d = rc.uint((3, role))
-                    if method == 4:  # §4.6: recency order, live first, latest corner first
+                    if method >= 4:  # §4.6: recency order, live first, latest corner first
                         live_now = set(live)
                         order = sorted(latest, key=lambda u: (u not in live_now, -latest[u]))
                         assert d < len(order), "rank past the seen vertices"
@@ -234,11 +239,12 @@ def adaptive_cells(data: bytes, nv: int, sizes: list[int], tetra: bool, method: 
                 else:
                     a = anchor(1)
                     z = rc.sint((4, role))
-                    v = _step(live, a, z) if method == 4 else a + z
+                    v = _step(live, a, z) if method >= 4 else a + z
                 assert 0 <= v < nv, "escaped vertex out of range"
             flat.append(v)
             cur.append(v)
             latest[v] = p
+            latest_cell[v] = i
             max_seen = max(max_seen, v)
             j = bisect.bisect_left(unseen, v)
             if j < len(unseen) and unseen[j] == v:

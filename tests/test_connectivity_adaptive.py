@@ -1,6 +1,6 @@
-"""Topology methods 3 and 4 (adaptive coding): the compiled coder and its pure-Python reference
-give the same bytes and decode each other's, a method-3 section of vcm 0.4.0 still decodes, and
-hostile sections are refused cleanly."""
+"""Topology methods 3, 4 and 5 (adaptive coding): the compiled coder and its pure-Python reference
+give the same bytes and decode each other's, a method-3 section of vcm 0.4.0 and a method-4 one of
+vcm 0.5.0 still decode, and hostile sections are refused cleanly."""
 
 from __future__ import annotations
 
@@ -45,8 +45,11 @@ def _meshes() -> dict[str, Topology]:
     }
 
 
+_PAYLOAD = {3: "adaptive3", 4: "adaptive4", 5: "adaptive"}
+
+
 @needs_c
-@pytest.mark.parametrize("method", [3, 4])
+@pytest.mark.parametrize("method", [3, 4, 5])
 @pytest.mark.parametrize("name", list(_meshes()))
 def test_compiled_and_reference_give_the_same_bytes(name, method, monkeypatch):
     t = _meshes()[name]
@@ -54,7 +57,7 @@ def test_compiled_and_reference_give_the_same_bytes(name, method, monkeypatch):
     monkeypatch.setenv("VCM_KERNELS", "python")
     assert not ts.compiled()
     assert ts.encode_adaptive(t, method) == compiled
-    payload = encode_topology_methods(t, every=True)["adaptive" if method == 4 else "adaptive3"]
+    payload = encode_topology_methods(t, every=True)[_PAYLOAD[method]]
     assert payload[1] == method
     got = decode_topology(payload, t.n_vertices, t.hash_bytes(), name)  # the reference decoder
     assert np.array_equal(got.cells, t.cells)
@@ -88,20 +91,47 @@ def _pinned_m3_mesh() -> Topology:
     return Topology(120, CellKind.TRIANGLE, tris[np.random.default_rng(8).permutation(len(tris))])
 
 
+#: A method-4 section written by vcm 0.5.0 (its compiled coder) of the same mesh.
+_PINNED_M4 = bytes.fromhex(
+    "810478000000c600000052020000003f5672480fbad9fb9fc8441e0ce75097d353dd5c0671076c1449dc2e01f7e0d0"
+    "531a5bb26003f6e2271db16cd8251286d27320afe6bfc2c65ed8f9e1290a9da0fb98b4b65c969952b5780a55d12d3b"
+    "247ab360bc7c9ad3c95ab9734290ad0f658c833b2ccbf3fbb9c33fe09e487831d0a944c51f10233424dcefd476cb63"
+    "05faeb5c56129da8792cf2113e287876a7114e4377a7abec235d3082bb5884ba41a031e2225240ce0191602cba1c50"
+    "14e89ae7d9ef2f6bccbd973b3c23d23c8a5b59e0951ca39b1b276e753ff64e0c195c866994ff2ef20ea8f799193de3"
+    "a15837186c8020cdc69c6f214e3527bc504f6f5688c19c4ea0951704c6a27993c2c2e633786601f9a6825460ab895f"
+    "68c4d0de088e23f00bb5446758345b17bccb870caac95322dc1544bfa9f850f15984d18014d7291eb264a51d57e246"
+    "42fb797e0961571d3364d3c368518464f29d70dc2f196017b7a2acc1fd8b88d1671cbd6e949aa8f477598878b17793"
+    "1bbe03f2f273e37c96798585d4304a54ead87f8e280fca7de95d1535d397aa392131ce3b8866e017223c4b5925d943"
+    "82efa7a54bd83016be3f129cb4c262da10c5c3041593230439173f2fc26707731baf24c0711219f2886fadafc1a038")
+
+
 @pytest.mark.parametrize("kernels", ["c", "python"])
-def test_a_method_3_section_of_vcm_0_4_0_still_decodes(kernels, monkeypatch):
+@pytest.mark.parametrize(("name", "pinned"), [("adaptive3", _PINNED_M3), ("adaptive4", _PINNED_M4)])
+def test_sections_of_vcm_0_4_0_and_0_5_0_still_decode(kernels, name, pinned, monkeypatch):
+    """Method 3 (vcm 0.4.0) and method 4 (vcm 0.5.0): decoded, and written byte for byte on request."""
     if kernels == "python":
         monkeypatch.setenv("VCM_KERNELS", "python")
     elif ts._cconnect is None:
         pytest.skip("vcm.codec.kernels._cconnect is not built")
     t = _pinned_m3_mesh()
     assert t.hash_bytes() == _PINNED_M3_HASH
-    got = decode_topology(_PINNED_M3, 120, _PINNED_M3_HASH, "pinned")
+    got = decode_topology(pinned, 120, _PINNED_M3_HASH, "pinned")
     assert np.array_equal(got.cells, t.cells)
     methods = encode_topology_methods(t, every=True)
-    assert methods["adaptive3"] == _PINNED_M3  # method 3 is still written byte for byte on request
-    assert methods["adaptive"][1] == 4 and len(methods["adaptive"]) < len(_PINNED_M3)
-    assert len(encode_topology(t)) <= len(methods["adaptive"])
+    assert methods[name] == pinned
+    assert methods["adaptive"][1] == 5
+    # 198 shuffled triangles: too few for method 5's contexts to learn; the writer also tries method 4
+    assert len(methods["adaptive4"]) < len(methods["adaptive"]) < len(_PINNED_M3)
+    assert len(encode_topology(t)) <= len(methods["adaptive4"])
+
+
+def test_method_5_is_smaller_where_candidates_repeat_their_age():
+    """A traversal (a grid's rows) revisits each row's vertices a fixed number of cells later:
+    method 5's candidate contexts learn that, method 4's cannot."""
+    q = _grid(40, 30)
+    t = Topology(1200, CellKind.TRIANGLE, np.stack([q[:, [0, 1, 2]], q[:, [0, 2, 3]]], 1).reshape(-1, 3))
+    methods = encode_topology_methods(t, every=True)
+    assert len(methods["adaptive"]) < 0.95 * len(methods["adaptive4"])
 
 
 def test_a_traversal_costs_few_bits_and_wins():
@@ -128,7 +158,7 @@ def _head(kind: CellKind, nv: int, n_cells: int, n: int, method: int = ts.METHOD
     return bytes([ts.NEW_LAYOUT | kind.code, method]) + struct.pack("<III", nv, n_cells, n)
 
 
-@pytest.mark.parametrize("method", [3, 4])
+@pytest.mark.parametrize("method", [3, 4, 5])
 def test_hostile_counts_are_refused_before_allocating(method):
     with pytest.raises(StreamError, match="too many corners"):
         n_cells = ts.MAX_ADAPTIVE_INDICES // 3 + 1
@@ -141,8 +171,8 @@ def test_hostile_counts_are_refused_before_allocating(method):
     assert "adaptive" not in encode_topology_methods(t, every=True)  # the writer keeps to that
     with pytest.raises(StreamError, match="no cells"):
         decode_topology(_head(CellKind.TRIANGLE, 3, 0, 0, method), 3, bytes(32), "x")
-    with pytest.raises(StreamError, match="unknown coding method 5"):
-        decode_topology(_head(CellKind.TRIANGLE, 3, 1, 3, 5) + b"\0" * 8, 3, bytes(32), "x")
+    with pytest.raises(StreamError, match="unknown coding method 6"):
+        decode_topology(_head(CellKind.TRIANGLE, 3, 1, 3, 6) + b"\0" * 8, 3, bytes(32), "x")
     with pytest.raises(StreamError):  # a header claiming many cells over a few bytes: refused, no hang
         decode_topology(_head(CellKind.TRIANGLE, 1000, 100_000, 300_000) + b"\0" * 9, 1000, bytes(32), "x")
 
@@ -188,13 +218,13 @@ def _fuzz(n: int, seed: int, method: str = "adaptive") -> tuple[int, int]:
 
 
 @needs_c
-@pytest.mark.parametrize(("method", "n"), [("adaptive", 600), ("adaptive3", 200)])
+@pytest.mark.parametrize(("method", "n"), [("adaptive", 600), ("adaptive4", 200), ("adaptive3", 200)])
 def test_fuzzed_adaptive_sections_decode_exactly_or_are_refused_compiled(method, n):
     decoded, refused = _fuzz(n, seed=16, method=method)
     assert refused > 0.9 * (decoded + refused)
 
 
-@pytest.mark.parametrize("method", ["adaptive", "adaptive3"])
+@pytest.mark.parametrize("method", ["adaptive", "adaptive4", "adaptive3"])
 def test_fuzzed_adaptive_sections_decode_exactly_or_are_refused_reference(method, monkeypatch):
     monkeypatch.setenv("VCM_KERNELS", "python")
     decoded, refused = _fuzz(40, seed=19, method=method)
@@ -214,7 +244,7 @@ def test_the_reference_decoder_reports_corruption_as_value_error():
     with pytest.raises(ValueError, match="steps past"):  # three new vertices, only two unseen
         ca.decode(data4, starts, 3, False, 4)
     with pytest.raises(ValueError, match="unknown"):
-        ca.decode(data4, starts, 4, False, 5)
+        ca.decode(data4, starts, 4, False, 6)
 
 
 @needs_c
@@ -228,6 +258,8 @@ def test_the_compiled_decoder_refuses_a_step_past_its_set():
         ts._cconnect.decode(data4, out, 3, 3, None, False, 4)
     with pytest.raises(ValueError, match="unknown adaptive method"):
         ts._cconnect.decode(data4, out, 4, 3, None, False, 2)
+    with pytest.raises(ValueError, match="unknown adaptive method"):
+        ts._cconnect.decode(data4, out, 4, 3, None, False, 6)
 
 
 #: A closed tetrahedron's surface (its 4 vertices end with no open edge, so they are not live),
@@ -289,5 +321,5 @@ def test_shared_triangle_meshes_take_few_bits(shared_data):
         bits = 8 * len(encode_topology(topo)) / topo.n_cells
         if name in ("dance", "face-poses", "warp-cloth-bunny", "elephant-poses", "lion-poses", "cat-poses",
                     "horse-gallop", "horse-gallop subdivided"):
-            assert bits <= 8.0, (name, bits)  # measured 5.30 0.29 0.45 7.22 7.26 7.34 7.74 7.69 (method 4)
-        assert bits < 13.8, (name, bits)  # samba 13.55, the largest (docs/format-topology.md §5)
+            assert bits <= 8.0, (name, bits)  # measured 4.65 0.29 0.38 6.90 7.05 6.92 7.43 (method 5)
+        assert bits < 13.6, (name, bits)  # samba 13.34 (method 5), the largest (docs/format-topology.md §5)

@@ -196,7 +196,7 @@ def _meshes() -> list[Topology]:
 def test_the_spec_reader_decodes_every_coding(index):
     t = _meshes()[index]
     for name, payload in encode_topology_methods(t, every=True).items():
-        if name in ("adaptive", "adaptive3"):  # methods 4, 3: tests/spec_topology_m4.py, spec_reader.py
+        if name.startswith("adaptive"):  # methods 5, 4, 3: tests/spec_topology_m5.py, _m4.py, spec_reader.py
             continue
         kind, flat, sizes = read_section(payload)
         assert kind == t.kind.code, name

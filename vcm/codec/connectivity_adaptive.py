@@ -12,7 +12,9 @@ previous corner's vertex. Registered meshes list neighbouring cells together, so
 are a candidate and cost a fraction of a bit. Method 4 (what vcm writes) codes those escapes'
 values as steps through the vertices they can be (the unseen ones for a new vertex, those with
 an open edge for a seen one) instead of index differences, and a distance back as a recency
-rank (how many distinct seen vertices, open-edge ones first, were used since).
+rank (how many distinct seen vertices, open-edge ones first, were used since). Method 5 is
+method 4 with each candidate bit's probability also chosen by what the decoder knows of the
+candidate vertex: whether it has an open edge, and how many cells back it was last used.
 
 vcm.codec.kernels._cconnect is the same coder in C (same bytes, same decoded cells); this
 module is used where it is not built or with ``VCM_KERNELS=python``, and by the tests as the
@@ -70,6 +72,13 @@ _P_ANC = _P_ESC + _N_ESC
 _N_ANC = 2 * N_ROLES * 4
 _P_INT = _P_ANC + _N_ANC
 N_PROBS = _P_INT + _N_INT_CTX * _INT_SIZE
+#: Method 5: the candidate bits' probabilities in _N_AGE * 2 copies, one per (candidate vertex
+#: live or not, cells since its latest corner capped at _N_AGE - 1), after the table (where
+#: method 5 leaves method 4's own candidate probabilities unused).
+_N_AGE = 5
+_P_CAND5 = N_PROBS
+N_PROBS5 = _P_CAND5 + 2 * _N_AGE * _N_CAND
+_METHODS = (3, 4, 5)
 
 
 class _Encoder:
@@ -368,6 +377,12 @@ def _cand_index(cls: int, t: int, role: int, state: int) -> int:
     return _P_CAND + ((cls * 4 + min(t, 3)) * N_ROLES + role) * 3 + state
 
 
+def _cand_index5(cls: int, t: int, role: int, state: int, live: bool, age: int) -> int:
+    """Method 5's: also by the candidate's liveness and ``age``, the cells since its latest
+    corner (0: an earlier corner of this cell)."""
+    return _P_CAND5 + (2 * min(age, _N_AGE - 1) + live) * _N_CAND + _cand_index(cls, t, role, state)
+
+
 class _Ranks:
     """Method 4: the unseen vertices and the live ones (a ring entry with one flag, an open
     edge), as sorted lists; a "new" or anchored escape is a step through one of them, and a
@@ -444,13 +459,16 @@ def _cells_of(flat: list[int], start: list[int]) -> list[list[int]]:
 
 def encode(flat: np.ndarray, start: np.ndarray, n_vertices: int, tetra: bool, method: int = 3) -> bytes:
     """Range-coded corners of the cells ``flat[start[i]:start[i+1]]`` (vertices < n_vertices);
-    ``method`` 3, or 4 (escapes as steps through the unseen / live vertices)."""
-    if method not in (3, 4):
+    ``method`` 3, 4 (escapes as steps through the unseen / live vertices) or 5 (method 4 with
+    candidate bits also in the context of the candidate's liveness and age)."""
+    if method not in _METHODS:
         raise ValueError("unknown adaptive method")
-    ranks = _Ranks(n_vertices) if method == 4 else None
+    ranks = _Ranks(n_vertices) if method >= 4 else None
+    by_age = method == 5
+    latest_cell = [-1] * n_vertices
     flat_l = [int(v) for v in flat]
     start_l = [int(s) for s in start]
-    probs = [_PROB_INIT] * N_PROBS
+    probs = [_PROB_INIT] * (N_PROBS5 if by_age else N_PROBS)
     enc = _Encoder()
     rings = _Rings(n_vertices)
     last_seen = [-1] * n_vertices
@@ -469,7 +487,9 @@ def encode(flat: np.ndarray, start: np.ndarray, n_vertices: int, tetra: bool, me
             hit = -1
             for t, (u, cls) in enumerate(cand):
                 is_it = u == v
-                enc.bit(probs, _cand_index(cls, t, role, state), int(is_it))
+                ix = (_cand_index5(cls, t, role, state, ranks.is_live[u], i - latest_cell[u]) if by_age
+                      else _cand_index(cls, t, role, state))
+                enc.bit(probs, ix, int(is_it))
                 if is_it:
                     hit = t
                     break
@@ -501,10 +521,11 @@ def encode(flat: np.ndarray, start: np.ndarray, n_vertices: int, tetra: bool, me
                 costs = [sum(_bit_cost(probs[i], b) for i, b in sel) + _uint_cost(probs, e * N_ROLES + role, x)
                          for e, x, sel in options]
                 e, x, sel = options[costs.index(min(costs))]
-                for i, b in sel:
-                    enc.bit(probs, i, b)
+                for ix, b in sel:
+                    enc.bit(probs, ix, b)
                 _put_uint(enc, probs, e * N_ROLES + role, x)
             last_seen[v] = pos
+            latest_cell[v] = i
             max_seen = max(max_seen, v)
             if ranks:
                 ranks.saw(v, pos)
@@ -524,13 +545,15 @@ def _read_anchor(dec: _Decoder, probs: list[int], anchors: list[int], base: int)
 def decode(data: bytes, start: np.ndarray, n_vertices: int, tetra: bool, method: int = 3) -> np.ndarray:
     """The flat int64 corners coded by :func:`encode` with ``method`` (``start``: cell starts +
     total, checked by the caller); ``ValueError`` on corrupt data."""
-    if method not in (3, 4):
+    if method not in _METHODS:
         raise ValueError("unknown adaptive method")
-    ranks = _Ranks(n_vertices) if method == 4 else None
+    ranks = _Ranks(n_vertices) if method >= 4 else None
+    by_age = method == 5
+    latest_cell = [-1] * n_vertices
     start_l = [int(s) for s in start]
     n = start_l[-1]
     flat = [0] * n
-    probs = [_PROB_INIT] * N_PROBS
+    probs = [_PROB_INIT] * (N_PROBS5 if by_age else N_PROBS)
     dec = _Decoder(data)
     rings = _Rings(n_vertices)
     max_seen = prev_new = -1
@@ -546,7 +569,9 @@ def decode(data: bytes, start: np.ndarray, n_vertices: int, tetra: bool, method:
             cand = _candidates(rings, cur, k, tetra, cell1, cell2)
             v = hit = -1
             for t, (u, cls) in enumerate(cand):
-                if dec.bit(probs, _cand_index(cls, t, role, state)):
+                ix = (_cand_index5(cls, t, role, state, ranks.is_live[u], i - latest_cell[u]) if by_age
+                      else _cand_index(cls, t, role, state))
+                if dec.bit(probs, ix):
                     v, hit = u, t
                     break
             state = 0 if hit < 0 else (1 if hit == 0 else 2)
@@ -578,6 +603,7 @@ def decode(data: bytes, start: np.ndarray, n_vertices: int, tetra: bool, method:
                 if not 0 <= v < n_vertices:
                     raise ValueError("adaptive connectivity has an out-of-range vertex")
             flat[pos] = v
+            latest_cell[v] = i
             max_seen = max(max_seen, v)
             if ranks:
                 ranks.saw(v, pos)

@@ -5,9 +5,11 @@ Four codings, the writer keeps the smallest of those it tries:
 * **adaptive coding** (vcm.codec.connectivity_adaptive, compiled in vcm.codec.kernels._cconnect):
   cells in file order, each corner one of a few candidates the mesh coded so far suggests (an
   open edge to close, a vertex of the previous cells) or an escape, through an adaptive binary
-  range coder; the default, and the only one tried at size unless it does badly. Method 4 (what
-  vcm writes) codes an escape as a step through the unseen or the live vertices, method 3 (vcm
-  0.4.0) as an index difference; both decode;
+  range coder; the default, and the only one tried at size unless it does badly. Method 5 (what
+  vcm writes) is method 4 with each candidate bit also in the context of the candidate's
+  liveness and age (cells since its latest corner); method 4 (vcm 0.5.0) codes an escape as a
+  step through the unseen or the live vertices, method 3 (vcm 0.4.0) as an index difference;
+  all three decode;
 * **reference coding** (vcm.codec.connectivity): cells in file order, each corner a shared
   facet of an earlier cell, a back reference or a new vertex; keeps cell order, corner
   rotation and vertex indices exactly;
@@ -51,9 +53,10 @@ MAX_REFERENCE_INDICES = 1 << 24
 _N_CTX = 8
 #: High bit of the first payload byte: a coding newer than version 2's; a method byte follows.
 NEW_LAYOUT = 0x80
-METHOD_REFERENCE, METHOD_XZ, METHOD_ADAPTIVE, METHOD_ADAPTIVE_RANK = 1, 2, 3, 4
-#: The adaptive method the writer uses (method 3 is read, and written on request).
-_ADAPTIVE_WRITTEN = METHOD_ADAPTIVE_RANK
+METHOD_REFERENCE, METHOD_XZ, METHOD_ADAPTIVE, METHOD_ADAPTIVE_RANK, METHOD_ADAPTIVE_AGE = 1, 2, 3, 4, 5
+_ADAPTIVE_METHODS = (METHOD_ADAPTIVE, METHOD_ADAPTIVE_RANK, METHOD_ADAPTIVE_AGE)
+#: The adaptive method the writer uses (methods 3 and 4 are read, and written on request).
+_ADAPTIVE_WRITTEN = METHOD_ADAPTIVE_AGE
 #: Most corners of an adaptive-coded section; its V may exceed N by at most
 #: MAX_ADAPTIVE_SPARE_VERTICES (its decoder holds 4 bytes per corner and 48 per vertex, so its
 #: memory is O(N): under 1 GB at the cap).
@@ -69,6 +72,9 @@ _SMALL = 1 << 12
 #: bytes whatever the coding, and these small streams stay byte-identical to vcm 0.3.0's.
 _ADAPTIVE_MIN = 256
 _XZ_BITS = 16.0
+#: Method 5's extra candidate contexts (10x method 4's) take a few thousand corners to learn:
+#: up to this many corners the writer also tries method 4 and keeps the smaller.
+_BOTH_ADAPTIVE = 1 << 15
 _REFERENCE_BITS = {CellKind.TETRA: 4.0}
 _REFERENCE_BITS_DEFAULT = 1.0
 _REFERENCE_LIMIT = 1 << 22
@@ -133,7 +139,7 @@ def _starts(topology: Topology) -> np.ndarray | None:
 
 
 def encode_adaptive(topology: Topology, method: int | None = None) -> bytes:
-    """The adaptive coding's range-coded body, ``method`` 3 or 4 (default: what the writer
+    """The adaptive coding's range-coded body, ``method`` 3, 4 or 5 (default: what the writer
     uses; compiled or the reference: same bytes)."""
     method = _ADAPTIVE_WRITTEN if method is None else method
     flat = np.ascontiguousarray(topology.cells.reshape(-1), np.int32)
@@ -156,8 +162,9 @@ def _adaptive_fits(topology: Topology, every: bool) -> bool:
 
 def encode_topology_methods(topology: Topology, every: bool = False) -> dict[str, bytes]:
     """Candidate payloads by name (``adaptive``, ``reference``, ``xz``, ``v2``): those that can
-    win (module constants above), or with ``every`` all that apply, then also ``adaptive3``
-    (method 3, which vcm 0.4.0 wrote) beside ``adaptive`` (method 4)."""
+    win (module constants above), or with ``every`` all that apply, then also ``adaptive3`` and
+    ``adaptive4`` (methods 3 and 4, which vcm 0.4.0 and 0.5.0 wrote) beside ``adaptive`` (what
+    the writer uses, method 5)."""
     head = bytes([NEW_LAYOUT | topology.kind.code])
     counts = _counts(topology) + _sizes_block(topology)
     n = topology.cells.size
@@ -169,9 +176,10 @@ def encode_topology_methods(topology: Topology, every: bool = False) -> dict[str
         method = _ADAPTIVE_WRITTEN
         out["adaptive"] = head + bytes([method]) + counts + encode_adaptive(topology, method)
         bits = 8 * len(out["adaptive"]) / n
-        if every:
-            body3 = encode_adaptive(topology, METHOD_ADAPTIVE)
-            out["adaptive3"] = head + bytes([METHOD_ADAPTIVE]) + counts + body3
+        small = method == METHOD_ADAPTIVE_AGE and n <= _BOTH_ADAPTIVE
+        for older in (METHOD_ADAPTIVE, METHOD_ADAPTIVE_RANK):
+            if older != method and (every or (small and older == METHOD_ADAPTIVE_RANK)):
+                out[f"adaptive{older}"] = head + bytes([older]) + counts + encode_adaptive(topology, older)
     limit = _REFERENCE_BITS.get(topology.kind, _REFERENCE_BITS_DEFAULT)
     if n <= MAX_REFERENCE_INDICES and (every or (bits < limit and n <= _REFERENCE_LIMIT) or not out):
         out["reference"] = head + bytes([METHOD_REFERENCE]) + counts + encode_connectivity(topology)
@@ -271,7 +279,7 @@ def decode_topology(payload: bytes, n_vertices: int, expected_hash: bytes, what:
     if tag & NEW_LAYOUT:
         kind = _kind(tag & ~NEW_LAYOUT, what)
         method = r.u8()
-        if method not in (METHOD_REFERENCE, METHOD_XZ, METHOD_ADAPTIVE, METHOD_ADAPTIVE_RANK):
+        if method not in (METHOD_REFERENCE, METHOD_XZ, *_ADAPTIVE_METHODS):
             raise StreamError(f"{what}: topology section has an unknown coding method {method}")
     else:
         kind = _kind(tag, what)
@@ -284,7 +292,7 @@ def decode_topology(payload: bytes, n_vertices: int, expected_hash: bytes, what:
         if n_idx > MAX_REFERENCE_INDICES:
             raise StreamError(f"{what}: topology section has too many corners for its coding (corrupt)")
         flat = decode_connectivity(r, kind, n_cells, n_idx, sizes, f"{what}: topology section")
-    elif method in (METHOD_ADAPTIVE, METHOD_ADAPTIVE_RANK):
+    elif method in _ADAPTIVE_METHODS:
         flat = _decode_adaptive(r, kind, nv, n_idx, sizes, what, method)
     else:
         flat = _decode_xz(r, n_idx, what)

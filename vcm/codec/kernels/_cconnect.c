@@ -1,7 +1,7 @@
-/* Adaptive connectivity coding (topology section methods 3 and 4) in C.
+/* Adaptive connectivity coding (topology section methods 3, 4 and 5) in C.
  *
  * The same coder as vcm/codec/connectivity_adaptive.py (the readable reference: same bytes,
- * same decoded cells; docs/format-topology.md sections 4 and 4.6): cells in file order, each corner's
+ * same decoded cells; docs/format-topology.md sections 4, 4.6 and 4.7): cells in file order, each corner's
  * vertex either one of a short candidate list (open edges of the mesh coded so far, the
  * previous cells' vertices) or an escape (a new vertex or a seen one as a difference or a
  * distance back), all through an LZMA-style adaptive binary range coder.
@@ -42,6 +42,11 @@ enum { NEW_NEXT, NEW_MAX, NEW_ANCHOR, SEEN_REF, SEEN_ANCHOR, N_ESCAPES };
 #define P_INT (P_ANC + N_ANC)
 #define N_PROBS (P_INT + N_ESCAPES * N_ROLES * INT_SIZE)
 #define INT_CTX(probs, ctx) ((probs) + P_INT + (ctx) * INT_SIZE) /* an integer context's probabilities */
+/* method 5: the candidate bits' probabilities in 2 * N_AGE copies (candidate live or not, cells
+ * since its latest corner capped at N_AGE - 1), after method 4's table */
+#define N_AGE 5
+#define P_CAND5 N_PROBS
+#define N_PROBS5 (P_CAND5 + 2 * N_AGE * N_CAND)
 
 /* ------------------------------------------------------------------ model state */
 /* A vertex's ring, most recent neighbour first: inserting a new neighbour shifts the others
@@ -522,6 +527,16 @@ static inline int cand_index(int cls, int t, int role, int state) {
     return P_CAND + ((cls * 4 + (t < 3 ? t : 3)) * N_ROLES + role) * 3 + state;
 }
 
+/* method 5's: also by candidate u's liveness and the cells since its latest corner (lcell[u]: the
+ * latest cell with a corner at u; u is always a decoded vertex, so lcell[u] <= i) */
+static inline int cand_index5(int cls, int t, int role, int state, const Ranks *k, const int32_t *lcell, int64_t i,
+                              int32_t u) {
+    int64_t age = i - lcell[u];
+    if (age > N_AGE - 1) age = N_AGE - 1;
+    int g = 2 * (int)age + ((k->mark[u] & MK_LIVE) != 0);
+    return P_CAND5 + g * N_CAND + cand_index(cls, t, role, state);
+}
+
 /* the cells: fixed size k (start == NULL) or start[0..n_cells] */
 static inline int64_t cell_start(const int64_t *start, int64_t k, int64_t i) { return start ? start[i] : i * k; }
 
@@ -563,20 +578,23 @@ static void anchor_sel(Option *o, int n, int t, int base) {
 
 /* 0 ok, -1 out of memory, -2 invalid input */
 static int encode_cells(const int32_t *flat, int64_t n, const int64_t *start, int64_t n_cells, int64_t k,
-                        int64_t nv, int tetra, int rank, Enc *e) {
-    uint16_t *probs = (uint16_t *)malloc(N_PROBS * sizeof(uint16_t));
+                        int64_t nv, int tetra, int method, Enc *e) {
+    int rank = method >= 4, by_age = method == 5, n_probs = by_age ? N_PROBS5 : N_PROBS;
+    uint16_t *probs = (uint16_t *)malloc((size_t)n_probs * sizeof(uint16_t));
     int32_t *last_seen = (int32_t *)malloc((size_t)nv * sizeof(int32_t));
+    int32_t *lcell = by_age ? (int32_t *)malloc((size_t)nv * sizeof(int32_t)) : NULL;
     Cand c = {.stamp = (uint32_t *)calloc((size_t)nv, sizeof(uint32_t)), .tag = 0};
     Rings r;
     Ranks rk = {0};
     int ok = rings_init(&r, nv) && (!rank || ranks_init(&rk, nv, n));
     int rc = 0;
-    if (!probs || !last_seen || !ok || !c.stamp) {
+    if (!probs || !last_seen || !ok || !c.stamp || (by_age && !lcell)) {
         rc = -1;
         goto done;
     }
-    for (int i = 0; i < N_PROBS; i++) probs[i] = PROB_INIT;
+    for (int i = 0; i < n_probs; i++) probs[i] = PROB_INIT;
     memset(last_seen, 0xFF, (size_t)nv * sizeof(int32_t));
+    if (by_age) memset(lcell, 0xFF, (size_t)nv * sizeof(int32_t));
     for (int64_t p = 0; p < n; p++)
         if (flat[p] < 0 || flat[p] >= nv) {
             rc = -2;
@@ -599,7 +617,9 @@ static int encode_cells(const int32_t *flat, int64_t n, const int64_t *start, in
             int hit = -1;
             for (int t = 0; cand_has(&c, t); t++) {
                 int is_it = c.v[t] == v;
-                enc_bit(e, probs + cand_index(c.cls[t], t, role, state), is_it);
+                int ci = by_age ? cand_index5(c.cls[t], t, role, state, &rk, lcell, i, c.v[t])
+                                : cand_index(c.cls[t], t, role, state);
+                enc_bit(e, probs + ci, is_it);
                 if (is_it) {
                     hit = t;
                     break;
@@ -658,6 +678,7 @@ static int encode_cells(const int32_t *flat, int64_t n, const int64_t *start, in
                 put_uint(e, INT_CTX(probs, o->esc * N_ROLES + role), o->x);
             }
             last_seen[v] = (int32_t)pos;
+            if (by_age) lcell[v] = (int32_t)i;
             if (v > max_seen) max_seen = v;
             if (rank) ranks_saw(&rk, v, pos);
         }
@@ -669,6 +690,7 @@ static int encode_cells(const int32_t *flat, int64_t n, const int64_t *start, in
 done:
     free(probs);
     free(last_seen);
+    free(lcell);
     free(c.stamp);
     rings_free(&r);
     ranks_free(&rk);
@@ -688,18 +710,21 @@ static int read_anchor(Dec *d, uint16_t *probs, const int64_t *anc, int na, int 
 
 /* 0 ok, -1 out of memory, -2 corrupt (message in *err) */
 static int decode_cells(const uint8_t *data, size_t len, int32_t *flat, const int64_t *start, int64_t n_cells,
-                        int64_t k, int64_t nv, int tetra, int rank, const char **err) {
-    uint16_t *probs = (uint16_t *)malloc(N_PROBS * sizeof(uint16_t));
+                        int64_t k, int64_t nv, int tetra, int method, const char **err) {
+    int rank = method >= 4, by_age = method == 5, n_probs = by_age ? N_PROBS5 : N_PROBS;
+    uint16_t *probs = (uint16_t *)malloc((size_t)n_probs * sizeof(uint16_t));
+    int32_t *lcell = by_age ? (int32_t *)malloc((size_t)nv * sizeof(int32_t)) : NULL;
     Cand c = {.stamp = (uint32_t *)calloc((size_t)nv, sizeof(uint32_t)), .tag = 0};
     Rings r;
     Ranks rk = {0};
     int ok = rings_init(&r, nv) && (!rank || ranks_init(&rk, nv, cell_start(start, k, n_cells)));
     int rc = 0;
-    if (!probs || !ok || !c.stamp) {
+    if (!probs || !ok || !c.stamp || (by_age && !lcell)) {
         rc = -1;
         goto done;
     }
-    for (int i = 0; i < N_PROBS; i++) probs[i] = PROB_INIT;
+    for (int i = 0; i < n_probs; i++) probs[i] = PROB_INIT;
+    if (by_age) memset(lcell, 0xFF, (size_t)nv * sizeof(int32_t));
     Dec d;
     dec_init(&d, data, len);
     int64_t max_seen = -1, prev_new = -1;
@@ -717,7 +742,8 @@ static int decode_cells(const uint8_t *data, size_t len, int32_t *flat, const in
             int64_t v = -1;
             int hit = -1;
             for (int t = 0; cand_has(&c, t); t++)
-                if (dec_bit(&d, probs + cand_index(c.cls[t], t, role, state))) {
+                if (dec_bit(&d, probs + (by_age ? cand_index5(c.cls[t], t, role, state, &rk, lcell, i, c.v[t])
+                                                : cand_index(c.cls[t], t, role, state)))) {
                     v = c.v[t];
                     hit = t;
                     break;
@@ -770,6 +796,7 @@ static int decode_cells(const uint8_t *data, size_t len, int32_t *flat, const in
                 }
             }
             cell[q] = (int32_t)v;
+            if (by_age) lcell[v] = (int32_t)i;
             if (v > max_seen) max_seen = v;
             if (rank) ranks_saw(&rk, (int32_t)v, pos);
         }
@@ -783,6 +810,7 @@ static int decode_cells(const uint8_t *data, size_t len, int32_t *flat, const in
     }
 done:
     free(probs);
+    free(lcell);
     free(c.stamp);
     rings_free(&r);
     ranks_free(&rk);
@@ -848,7 +876,7 @@ static PyObject *py_encode(PyObject *self, PyObject *args) {
         goto out;
     }
     if (!check_layout(&flat, flat.len / 4, k, has_start ? &st : NULL, &n_cells, nv, tetra)) goto out;
-    if (method != 3 && method != 4) {
+    if (method < 3 || method > 5) {
         PyErr_SetString(PyExc_ValueError, "unknown adaptive method");
         goto out;
     }
@@ -856,7 +884,7 @@ static PyObject *py_encode(PyObject *self, PyObject *args) {
     int rc;
     Py_BEGIN_ALLOW_THREADS
     rc = encode_cells((const int32_t *)flat.buf, flat.len / 4, has_start ? (const int64_t *)st.buf : NULL, n_cells,
-                      k, nv, tetra, method == 4, &e);
+                      k, nv, tetra, method, &e);
     Py_END_ALLOW_THREADS
     if (rc == -1)
         PyErr_NoMemory();
@@ -891,7 +919,7 @@ static PyObject *py_decode(PyObject *self, PyObject *args) {
         goto done;
     }
     if (!check_layout(NULL, out.len / 4, k, has_start ? &st : NULL, &n_cells, nv, tetra)) goto done;
-    if (method != 3 && method != 4) {
+    if (method < 3 || method > 5) {
         PyErr_SetString(PyExc_ValueError, "unknown adaptive method");
         goto done;
     }
@@ -899,7 +927,7 @@ static PyObject *py_decode(PyObject *self, PyObject *args) {
     int rc;
     Py_BEGIN_ALLOW_THREADS
     rc = decode_cells((const uint8_t *)data.buf, (size_t)data.len, (int32_t *)out.buf,
-                      has_start ? (const int64_t *)st.buf : NULL, n_cells, k, nv, tetra, method == 4, &err);
+                      has_start ? (const int64_t *)st.buf : NULL, n_cells, k, nv, tetra, method, &err);
     Py_END_ALLOW_THREADS
     if (rc == -1)
         PyErr_NoMemory();
@@ -918,7 +946,7 @@ done:
 
 static PyMethodDef methods[] = {
     {"encode", py_encode, METH_VARARGS,
-     "encode(corners_int32, n_vertices, k, starts_int64_or_None, tetra, method=3) -> bytes (method 3 or 4)"},
+     "encode(corners_int32, n_vertices, k, starts_int64_or_None, tetra, method=3) -> bytes (method 3, 4 or 5)"},
     {"decode", py_decode, METH_VARARGS,
      "decode(data, out_int32, n_vertices, k, starts_int64_or_None, tetra, method=3): fills out; ValueError if "
      "corrupt"},
@@ -926,7 +954,7 @@ static PyMethodDef methods[] = {
 };
 
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_cconnect",
-                                    "Adaptive connectivity coding (topology methods 3 and 4), compiled.", -1, methods,
+                                    "Adaptive connectivity coding (topology methods 3, 4 and 5), compiled.", -1, methods,
                                     NULL, NULL, NULL, NULL};
 
 PyMODINIT_FUNC PyInit__cconnect(void) {
