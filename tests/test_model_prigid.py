@@ -328,3 +328,24 @@ def test_fit_on_motion_of_lower_rank_than_the_components_asked():
     assert b.latent_shape[1] < 6 * 3 + 8
     diag = float(np.linalg.norm(x[0].max(0) - x[0].min(0)))
     assert _err(b, still) < 1e-4 * diag
+
+
+def test_the_encoders_refinement_lowers_the_error_of_blended_maps(monkeypatch):
+    """With wide blends the Kabsch map of each region's own vertices is not the code that
+    decodes best: the encoder's reweighted Gauss-Newton step must lower the mean distance on
+    unseen frames, never raise a frame's, and leave the bundle (what decodes) unchanged."""
+    import vcm.models.prigid_bundle as pb
+
+    x, topo, src = _parts(50)
+    decay = blend_decay(topo.n_vertices, topo.edges(), src, 0.25)
+    b = PiecewiseRigidBundle.fit(x[:40], topo, src, decay, 6)
+
+    def per_frame(steps: int) -> np.ndarray:
+        monkeypatch.setattr(pb, "REFINE_STEPS", steps)
+        z = b.encode(x[40:])
+        return np.linalg.norm(b.decode(z).astype(np.float64) - x[40:], axis=-1).mean(1)
+
+    kabsch, refined = per_frame(0), per_frame(1)
+    assert np.all(refined <= kabsch * (1 + 1e-4))
+    assert refined.mean() < 0.9 * kabsch.mean()
+    assert np.array_equal(per_frame(1), refined)  # deterministic

@@ -28,6 +28,7 @@ import numpy as np
 from vcm.errors import StreamError, VcmError
 from vcm.formats.topology import CellKind, Topology
 from vcm.models.container import MAX_META_BYTES, pack_sections
+from vcm.models.normalisation import matrix_from_rotvec
 from vcm.models.self_contained import SelfContainedModel
 
 KIND = "piecewise-rigid"
@@ -39,11 +40,23 @@ REQUIRED = ("meta", "template", "mean", "regions", "basis", "cells")
 MAX_REGIONS = 256
 MAX_COMPONENTS = 1024
 #: The writer's basis rounding: row ``k``'s step is ``BASIS_STEP * error / (sqrt(K) * rms_k)``.
-BASIS_STEP = 0.15
+BASIS_STEP = 0.04
 _QMAX = 32767
 #: Vertex-frames handled at once (bounds the float64 temporaries, the largest ``[chunk, V, 3, 3]``:
 #: ~150 MB; 210 frames of samba, 3 of the 677k-vertex elephant).
 _CHUNK_VERTEX_FRAMES = 1 << 21
+
+
+#: Gauss-Newton steps the encoder takes on each frame's whole code after the per-region Kabsch
+#: maps (0: the Kabsch maps and the projection alone, the encoder before 2026-12-25).
+REFINE_STEPS = 1
+#: Vertices (an even stride through the mesh) whose residuals form the normal equations of a
+#: step: bounds its cost on large meshes; every vertex judges whether the step is taken.
+_REFINE_VERTICES = 16384
+#: Smallest distance a vertex is weighted by in a step, as a share of the frame's mean distance.
+_REFINE_FLOOR = 0.05
+#: Levenberg damping of a step, as a share of the mean diagonal of the normal matrix.
+_REFINE_DAMPING = 1e-6
 
 
 def _chunk(n_vertices: int) -> int:
@@ -472,8 +485,9 @@ class PiecewiseRigidBundle(SelfContainedModel):
         return np.einsum("tvi,tvij->tvj", frames - tau, np.linalg.inv(mat)) - self.template
 
     def encode(self, positions: np.ndarray) -> np.ndarray:
-        """Positions ``[T, V, 3]`` -> latents ``[T, 1, 6 R + K]``: the region maps, then the
-        least-squares coefficients of the unskinned offsets on the rounded basis."""
+        """Positions ``[T, V, 3]`` -> latents ``[T, 1, 6 R + K]``: the region maps, the
+        least-squares coefficients of the unskinned offsets on the rounded basis, then
+        :data:`REFINE_STEPS` Gauss-Newton steps of the whole code (:meth:`_refine`)."""
         p = np.asarray(positions, np.float64)
         out = np.empty((len(p), self.code_size), np.float32)
         r = self.n_regions
@@ -485,11 +499,78 @@ class PiecewiseRigidBundle(SelfContainedModel):
             rot, shift = self._maps(f)
             mat, tau = self._blend(rot, shift)
             u = (np.einsum("tvi,tvij->tvj", f - tau, np.linalg.inv(mat)) - self.template).reshape(len(f), -1)
+            coef = (u - self.mean) @ self._proj if self.k else np.zeros((len(f), 0))
+            for _ in range(REFINE_STEPS):
+                rot, shift, coef = self._refine(f, rot, shift, coef)
             sig = mrp_from_matrix(np.swapaxes(rot, 2, 3).reshape(-1, 3, 3)).reshape(len(f), r, 3)
             maps = np.concatenate([sig, shift], 2).reshape(len(f), 6 * r)
-            coef = (u - self.mean) @ self._proj if self.k else np.zeros((len(f), 0))
             out[s:s + len(f)] = np.concatenate([maps, coef], 1) * self.scales
         return out[:, None, :]
+
+    def _reconstruct(self, rot: np.ndarray, shift: np.ndarray, coef: np.ndarray, cols: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """One frame's decoded vertices ``cols`` ``[n, 3]`` from row-vector rotations ``[R, 3, 3]``,
+        shifts ``[R, 3]`` and PCA coefficients ``[K]`` (float64, BLAS allowed: the encoder's
+        view of :meth:`decode`), and the regions' rotated arms ``[R, n, 3]``."""
+        b = (self.template[cols].astype(np.float64) + self.mean.reshape(-1, 3)[cols]
+             + np.tensordot(coef, self.basis.reshape(self.k, self.n_vertices, 3)[:, cols], 1))
+        arm = np.matmul(b[None] - self.centres[:, None], rot)
+        x = np.einsum("rv,rvj->vj", self.weights[:, cols], arm + (self.centres + shift)[:, None])
+        return x, arm
+
+    def _refine(self, frames: np.ndarray, rot: np.ndarray, shift: np.ndarray, coef: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One damped Gauss-Newton step per frame on the whole code (rotations, shifts, PCA
+        coefficients) towards the fit of the decoded frame to ``frames`` of least mean distance
+        per vertex (squares reweighted by 1 / distance), kept where it lowers that mean over
+        every vertex.
+
+        The Kabsch maps fit each region's own vertices rigidly, as if the blend and the PCA
+        part were not there; the decoder blends them and deforms the template first, so the
+        best code for what it decodes is elsewhere, most of all on poses unseen in the fit
+        (docs/ablation.md: unseen error -4..-21 % on four shared sets for one step). Decoding
+        is unchanged: this only chooses better latent values."""
+        v, r, k = self.n_vertices, self.n_regions, self.k
+        cols = np.arange(0, v, max(1, -(-v // _REFINE_VERTICES)))
+        allv = np.arange(v)
+        rot, shift, coef = rot.copy(), shift.copy(), coef.copy()
+        w = self.weights[:, cols]
+        basis = self.basis.reshape(k, v, 3)[:, cols]
+        for t in range(len(frames)):
+            x, arm = self._reconstruct(rot[t], shift[t], coef[t], cols)
+            res = x - frames[t, cols]
+            # Reweighted least squares: each vertex by 1 / its distance, so that the step lowers
+            # the mean distance (the error the model is judged by), not the squared one.
+            dist = np.sqrt((res * res).sum(1))
+            root = 1 / np.sqrt(np.maximum(dist, _REFINE_FLOOR * max(float(dist.mean()), 1e-300)))
+            res = (res * root[:, None]).reshape(-1)
+            wa = w[:, :, None] * arm  # d(x)/d(rotation j of region i) = w_i (arm_i x e_j)
+            jm = np.zeros((len(cols), 3, r, 6))
+            jm[:, 1, :, 0], jm[:, 2, :, 0] = wa[:, :, 2].T, -wa[:, :, 1].T
+            jm[:, 0, :, 1], jm[:, 2, :, 1] = -wa[:, :, 2].T, wa[:, :, 0].T
+            jm[:, 0, :, 2], jm[:, 1, :, 2] = wa[:, :, 1].T, -wa[:, :, 0].T
+            for j in range(3):
+                jm[:, j, :, 3 + j] = w.T
+            blend = np.einsum("rv,rij->vij", w, rot[t])
+            jac = np.concatenate([jm.reshape(len(cols), 3, 6 * r),
+                                  np.einsum("kvi,vij->vjk", basis, blend)], 2)
+            jac = (jac * root[:, None, None]).reshape(-1, 6 * r + k)
+            h = jac.T @ jac
+            h[np.diag_indices_from(h)] += _REFINE_DAMPING * max(float(np.trace(h)) / len(h), 1e-300)
+            try:
+                step = -np.linalg.solve(h, jac.T @ res)
+            except np.linalg.LinAlgError:
+                continue
+            if not np.all(np.isfinite(step)):
+                continue
+            turn = matrix_from_rotvec(step[:6 * r].reshape(r, 6)[:, :3])
+            new = (rot[t] @ turn, shift[t] + step[:6 * r].reshape(r, 6)[:, 3:], coef[t] + step[6 * r:])
+            before = (x if len(cols) == v else self._reconstruct(rot[t], shift[t], coef[t], allv)[0]
+                      ) - frames[t]
+            after = self._reconstruct(*new, allv)[0] - frames[t]
+            if np.sqrt((after * after).sum(1)).sum() < np.sqrt((before * before).sum(1)).sum():
+                rot[t], shift[t], coef[t] = new
+        return rot, shift, coef
 
     def decode(self, latents: np.ndarray) -> np.ndarray:
         """Latents ``[T, 1, 6 R + K]`` -> positions ``[T, V, 3]`` float32, in fixed-order
