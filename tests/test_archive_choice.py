@@ -258,3 +258,23 @@ def test_lossless_archive_is_bit_exact(demo_shots, tmp_path: Path) -> None:
     code, _, err = run("archive", demo_shots[2], "-o", tmp_path / "a2", "--lossless",
                        "--model-kind", "pca")
     assert code == 2 and "without a model" in err and err.count("\n") == 1, err
+
+
+def test_archive_streams_take_the_automatic_chunk_length(demo_shots, tmp_path: Path, monkeypatch) -> None:
+    """Where the codec's chunk budget cuts chunks short (large meshes; here a budget of 8
+    frames of the demo), the archive writes the stream `vcm compress` writes (it passed 64
+    frames explicitly, and failed every cache over the decoding cap: 677k vertices)."""
+    import vcm.codec.params as params
+    from vcm.archive import archive
+    from vcm.codec import open_stream
+    from vcm.pipeline import compress_sequence
+
+    seq = read_sequence(demo_shots[0])
+    monkeypatch.setattr(params, "CHUNK_BUDGET_VALUES", 8 * 3 * seq.n_vertices)
+    out = tmp_path / "a"
+    archive([str(demo_shots[0])], str(out), model_kind="none", threads=1)
+    [entry] = manifest(out)["entries"]
+    plain = tmp_path / "plain.vcm"
+    compress_sequence(seq, plain, model_kind="none", max_error=entry["max_error_bound"], threads=1)
+    assert open_stream(plain).header.chunk_frames == 8
+    assert (out / entry["stream"]).read_bytes() == plain.read_bytes()

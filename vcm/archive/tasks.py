@@ -26,8 +26,11 @@ from vcm.formats.sequence import DEFAULT_CHUNK
 from vcm.model_choice import choose_model, measure_stream, verify_stream
 from vcm.pipeline import compress_sequence, parse_error, resolve_model
 
-#: Frames per stream chunk (and per verification block).
+#: Frames per stream chunk at most: streams take the codec's automatic length, as `vcm
+#: compress` does (shorter at large meshes: 4 frames at 677k vertices, where an explicit 64
+#: passed the decoding cap and the archive failed every such cache).
 CHUNK = DEFAULT_CHUNK
+
 
 
 @dataclass(frozen=True)
@@ -230,7 +233,7 @@ def compress_stream(seq: MeshSequence, bundle: Any | None, path: str, bound: flo
         raise InputError("lossless archiving needs a codec with lossless streams (not in this vcm)")
     return compress_sequence(seq, path, model=bundle, model_kind="none",
                              max_error=None if settings.lossless else float(bound),
-                             step=step if bundle is not None else None, chunk_frames=CHUNK,
+                             step=step if bundle is not None else None, chunk_frames=None,
                              embed_model=settings.embed_model and bundle is not None,
                              **extra).report
 
