@@ -14,7 +14,11 @@ time, tracemalloc peak and VmHWM rise of each coding's encoder and decoder on on
 methods 3 and 4 and of what streams carry, and the least CPU time of ``--runs`` warm
 ``encode_topology`` / ``decode_topology`` calls; it uses only public functions, so
 ``PYTHONPATH=OLD_TREE python benchmarks/bench_connectivity.py --cpu`` times an older vcm the same
-way (``adaptive`` is method 4 since 0.4.0, ``adaptive3`` method 3).
+way (``adaptive`` is what the writer uses: method 5 now, 4 in 0.5.0, 3 in 0.4.0; ``adaptive3``,
+``adaptive4`` methods 3 and 4). ``--pair SO``: the compiled coder alone, an older build of
+``_cconnect`` (the shared object at SO, e.g. a commit's _cconnect.c built in /tmp) against this
+one, alternated in one process: bits per cell of methods 4 and 5 and the least CPU time of
+``--runs`` rounds of old method-4, now method-4 and now method-5 encode and decode calls.
 
 Fuzz (``--fuzz N``): N inputs made from real sections (random truncations, bit flips, byte
 overwrites, count fields set to edge values, random bytes behind a valid head) and well-formed
@@ -170,9 +174,9 @@ def cpu_table(runs: int) -> None:
     print(f"# topology section, {datetime.datetime.now(datetime.UTC):%Y-%m-%d %H:%M} UTC, "
           f"{platform.node()}, load {os.getloadavg()[0]:.1f}, vcm from {Path(vcm.__file__).parent}, "
           f"compiled={ts.compiled()}, least CPU of {runs} warm calls")
-    print("| mesh | kind | cells | method 3 | method 4 | chosen (method) | zstd-19 raw | chosen / zstd "
-          "| encode ms | decode ms |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("| mesh | kind | cells | method 3 | method 4 | method 5 | chosen (method) | zstd-19 raw "
+          "| chosen / zstd | encode ms | decode ms |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name, (topo, _) in load_meshes(with_positions=False).items():
         methods = encode_topology_methods(topo, every=True)
         chosen = encode_topology(topo)
@@ -180,7 +184,7 @@ def cpu_table(runs: int) -> None:
         enc = _cpu_min(lambda t=topo: encode_topology(t), runs)
         dec = _cpu_min(lambda c=chosen, t=topo, h=h: decode_topology(c, t.n_vertices, h, "bench"), runs)
         adaptive = {p[1]: p for k, p in methods.items() if k.startswith("adaptive")}  # by method byte
-        m3, m4 = adaptive.get(3), adaptive.get(4)
+        m3, m4, m5 = adaptive.get(3), adaptive.get(4), adaptive.get(5)
         z = zstd19(topo.cells)
 
         def bpc(n_bytes: int | None, cells: int = topo.n_cells) -> str:
@@ -189,8 +193,63 @@ def cpu_table(runs: int) -> None:
         used = chosen[1] if chosen[0] & ts.NEW_LAYOUT else 0
         ratio = "-" if z is None else f"{len(chosen) / z:.2f}"
         print(f"| {name} | {topo.kind.value} | {topo.n_cells} | {bpc(m3 and len(m3))} | {bpc(m4 and len(m4))} "
-              f"| {bpc(len(chosen))} ({used}) | {bpc(z)} | {ratio} | {1e3 * enc:.2f} | {1e3 * dec:.2f} |",
+              f"| {bpc(m5 and len(m5))} | {bpc(len(chosen))} ({used}) | {bpc(z)} | {ratio} | {1e3 * enc:.2f} "
+              f"| {1e3 * dec:.2f} |",
               flush=True)
+
+
+def _pair_calls(old, new, topo: Topology):
+    """Old method-4, now method-4 and now method-5 encode and decode calls of one mesh."""
+    flat = np.ascontiguousarray(topo.cells.reshape(-1), np.int32)
+    starts = ts._starts(topo)
+    k = topo.cells.shape[1] if starts is None else 0
+    tetra = topo.kind is CellKind.TETRA
+    args = (flat, topo.n_vertices, k, starts, tetra)
+    b4, b5 = new.encode(*args, 4), new.encode(*args, 5)
+    out = np.empty_like(flat)
+    dec = (out, topo.n_vertices, k, starts, tetra)
+    calls = {"enc": [lambda: old.encode(*args, 4), lambda: new.encode(*args, 4), lambda: new.encode(*args, 5)],
+             "dec": [lambda: old.decode(b4, *dec, 4), lambda: new.decode(b4, *dec, 4),
+                     lambda: new.decode(b5, *dec, 5)]}
+    return calls, flat, out, b4, b5, old.encode(*args, 4) == b4
+
+
+def pair_table(old_so: Path, runs: int) -> None:
+    """The compiled coder alone: an older ``_cconnect`` build (``old_so``) against this one, in one
+    process, each call alternated with the others, least CPU time of ``runs`` rounds."""
+    import importlib.util
+
+    from vcm.codec.kernels import _cconnect as new
+
+    spec = importlib.util.spec_from_file_location("old_build._cconnect", old_so)
+    old = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(old)
+    print(f"# _cconnect {old_so} (old) against {new.__file__} (now), "
+          f"{datetime.datetime.now(datetime.UTC):%Y-%m-%d %H:%M} UTC, load {os.getloadavg()[0]:.1f}, "
+          f"least CPU ms of {runs} alternated rounds")
+    print("| mesh | cells | method 4 (same bytes) | method 5 | encode old m4 / now m4 / now m5 "
+          "| decode old m4 / now m4 / now m5 |")
+    print("|---|---|---|---|---|---|")
+    for name, (topo, _) in load_meshes(with_positions=False).items():
+        if not ts._adaptive_fits(topo, True):
+            continue
+        calls, flat, out, b4, b5, same = _pair_calls(old, new, topo)
+        best = {key: [float("inf")] * 3 for key in calls}
+        for fn in calls["enc"] + calls["dec"]:
+            fn()  # warm
+        for _ in range(runs):
+            for key, fns in calls.items():
+                for j, fn in enumerate(fns):
+                    t0 = time.process_time()
+                    fn()
+                    best[key][j] = min(best[key][j], time.process_time() - t0)
+        assert np.array_equal(out, flat)  # the last call decoded method 5
+
+        def ms(xs: list[float]) -> str:
+            return " / ".join(f"{1e3 * x:.2f}" for x in xs) + f" ({xs[2] / xs[0]:.2f}x)"
+
+        print(f"| {name} | {topo.n_cells} | {8 * len(b4) / topo.n_cells:.2f} ({same}) "
+              f"| {8 * len(b5) / topo.n_cells:.2f} | {ms(best['enc'])} | {ms(best['dec'])} |", flush=True)
 
 
 def _vm_kib(field_name: str) -> int:
@@ -465,7 +524,12 @@ def main() -> int:
     ap.add_argument("--runs", type=int, default=2, help="runs of each --profile step (--cpu: warm calls)")
     ap.add_argument("--cpu", action="store_true",
                     help="bits per cell and least CPU ms of warm encode / decode calls, instead")
+    ap.add_argument("--pair", type=Path, metavar="SO",
+                    help="an older _cconnect build against this one (methods 4 and 5), instead")
     args = ap.parse_args()
+    if args.pair:
+        pair_table(args.pair, args.runs)
+        return 0
     if args.profile:
         profile(args.profile, args.runs)
         return 0
