@@ -527,11 +527,13 @@ static inline int cand_index(int cls, int t, int role, int state) {
     return P_CAND + ((cls * 4 + (t < 3 ? t : 3)) * N_ROLES + role) * 3 + state;
 }
 
-/* method 5's: also by candidate u's liveness and the cells since its latest corner (lcell[u]: the
- * latest cell with a corner at u; u is always a decoded vertex, so lcell[u] <= i) */
-static inline int cand_index5(int cls, int t, int role, int state, const Ranks *k, const int32_t *lcell, int64_t i,
-                              int32_t u) {
-    int64_t age = i - lcell[u];
+/* method 5's: also by candidate u's liveness and the cells since its latest corner (u is always a
+ * decoded vertex, so its latest cell is <= i). Fixed kinds of kc corners take that cell from the
+ * latest corner k->lpos[u], which the corner's own update reads next anyway (at 677k vertices a
+ * second per-vertex array cost 25 % more decode time); polygons keep lcell[u]. */
+static inline int cand_index5(int cls, int t, int role, int state, const Ranks *k, const int32_t *lcell, int64_t kc,
+                              int64_t i, int32_t u) {
+    int64_t age = i - (lcell ? lcell[u] : k->lpos[u] / (int32_t)kc);
     if (age > N_AGE - 1) age = N_AGE - 1;
     int g = 2 * (int)age + ((k->mark[u] & MK_LIVE) != 0);
     return P_CAND5 + g * N_CAND + cand_index(cls, t, role, state);
@@ -582,19 +584,19 @@ static int encode_cells(const int32_t *flat, int64_t n, const int64_t *start, in
     int rank = method >= 4, by_age = method == 5, n_probs = by_age ? N_PROBS5 : N_PROBS;
     uint16_t *probs = (uint16_t *)malloc((size_t)n_probs * sizeof(uint16_t));
     int32_t *last_seen = (int32_t *)malloc((size_t)nv * sizeof(int32_t));
-    int32_t *lcell = by_age ? (int32_t *)malloc((size_t)nv * sizeof(int32_t)) : NULL;
+    int32_t *lcell = by_age && start ? (int32_t *)malloc((size_t)nv * sizeof(int32_t)) : NULL;
     Cand c = {.stamp = (uint32_t *)calloc((size_t)nv, sizeof(uint32_t)), .tag = 0};
     Rings r;
     Ranks rk = {0};
     int ok = rings_init(&r, nv) && (!rank || ranks_init(&rk, nv, n));
     int rc = 0;
-    if (!probs || !last_seen || !ok || !c.stamp || (by_age && !lcell)) {
+    if (!probs || !last_seen || !ok || !c.stamp || (by_age && start && !lcell)) {
         rc = -1;
         goto done;
     }
     for (int i = 0; i < n_probs; i++) probs[i] = PROB_INIT;
     memset(last_seen, 0xFF, (size_t)nv * sizeof(int32_t));
-    if (by_age) memset(lcell, 0xFF, (size_t)nv * sizeof(int32_t));
+    if (lcell) memset(lcell, 0xFF, (size_t)nv * sizeof(int32_t));
     for (int64_t p = 0; p < n; p++)
         if (flat[p] < 0 || flat[p] >= nv) {
             rc = -2;
@@ -617,7 +619,7 @@ static int encode_cells(const int32_t *flat, int64_t n, const int64_t *start, in
             int hit = -1;
             for (int t = 0; cand_has(&c, t); t++) {
                 int is_it = c.v[t] == v;
-                int ci = by_age ? cand_index5(c.cls[t], t, role, state, &rk, lcell, i, c.v[t])
+                int ci = by_age ? cand_index5(c.cls[t], t, role, state, &rk, lcell, k, i, c.v[t])
                                 : cand_index(c.cls[t], t, role, state);
                 enc_bit(e, probs + ci, is_it);
                 if (is_it) {
@@ -678,7 +680,7 @@ static int encode_cells(const int32_t *flat, int64_t n, const int64_t *start, in
                 put_uint(e, INT_CTX(probs, o->esc * N_ROLES + role), o->x);
             }
             last_seen[v] = (int32_t)pos;
-            if (by_age) lcell[v] = (int32_t)i;
+            if (lcell) lcell[v] = (int32_t)i;
             if (v > max_seen) max_seen = v;
             if (rank) ranks_saw(&rk, v, pos);
         }
@@ -713,18 +715,18 @@ static int decode_cells(const uint8_t *data, size_t len, int32_t *flat, const in
                         int64_t k, int64_t nv, int tetra, int method, const char **err) {
     int rank = method >= 4, by_age = method == 5, n_probs = by_age ? N_PROBS5 : N_PROBS;
     uint16_t *probs = (uint16_t *)malloc((size_t)n_probs * sizeof(uint16_t));
-    int32_t *lcell = by_age ? (int32_t *)malloc((size_t)nv * sizeof(int32_t)) : NULL;
+    int32_t *lcell = by_age && start ? (int32_t *)malloc((size_t)nv * sizeof(int32_t)) : NULL;
     Cand c = {.stamp = (uint32_t *)calloc((size_t)nv, sizeof(uint32_t)), .tag = 0};
     Rings r;
     Ranks rk = {0};
     int ok = rings_init(&r, nv) && (!rank || ranks_init(&rk, nv, cell_start(start, k, n_cells)));
     int rc = 0;
-    if (!probs || !ok || !c.stamp || (by_age && !lcell)) {
+    if (!probs || !ok || !c.stamp || (by_age && start && !lcell)) {
         rc = -1;
         goto done;
     }
     for (int i = 0; i < n_probs; i++) probs[i] = PROB_INIT;
-    if (by_age) memset(lcell, 0xFF, (size_t)nv * sizeof(int32_t));
+    if (lcell) memset(lcell, 0xFF, (size_t)nv * sizeof(int32_t));
     Dec d;
     dec_init(&d, data, len);
     int64_t max_seen = -1, prev_new = -1;
@@ -742,7 +744,7 @@ static int decode_cells(const uint8_t *data, size_t len, int32_t *flat, const in
             int64_t v = -1;
             int hit = -1;
             for (int t = 0; cand_has(&c, t); t++)
-                if (dec_bit(&d, probs + (by_age ? cand_index5(c.cls[t], t, role, state, &rk, lcell, i, c.v[t])
+                if (dec_bit(&d, probs + (by_age ? cand_index5(c.cls[t], t, role, state, &rk, lcell, k, i, c.v[t])
                                                 : cand_index(c.cls[t], t, role, state)))) {
                     v = c.v[t];
                     hit = t;
@@ -796,7 +798,7 @@ static int decode_cells(const uint8_t *data, size_t len, int32_t *flat, const in
                 }
             }
             cell[q] = (int32_t)v;
-            if (by_age) lcell[v] = (int32_t)i;
+            if (lcell) lcell[v] = (int32_t)i;
             if (v > max_seen) max_seen = v;
             if (rank) ranks_saw(&rk, (int32_t)v, pos);
         }
