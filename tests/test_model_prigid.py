@@ -349,3 +349,22 @@ def test_the_encoders_refinement_lowers_the_error_of_blended_maps(monkeypatch):
     assert np.all(refined <= kabsch * (1 + 1e-4))
     assert refined.mean() < 0.9 * kabsch.mean()
     assert np.array_equal(per_frame(1), refined)  # deterministic
+
+
+def test_compact_rounds_coarser_where_that_keeps_more_of_the_energy():
+    """Under a budget that cuts components, a coarser rounding of the basis rows keeps more of
+    them; compact weighs the energy dropped against the rounding added, and here it must keep
+    more components at a lower error than the plain cut. A bundle read back without its
+    coefficients' RMS cuts as before."""
+    x, topo, src = _parts(40, seed=2)
+    decay = blend_decay(topo.n_vertices, topo.edges(), src, 0.25)
+    b = PiecewiseRigidBundle.fit(x, topo, src, decay, 30)
+    budget = len(b.leading(b.k // 3).to_bytes())
+    plain, small = b._fit_leading(budget), b.compact(8, max_decoder_bytes=budget)
+    assert len(small.to_bytes()) <= budget and small.k > plain.k
+    assert _err(small, x) < 0.8 * _err(plain, x)  # measured: 16 components vs 10, 0.47x the error
+    back = load_model(b.to_bytes())
+    assert back.compact(8, max_decoder_bytes=budget).k == plain.k
+    again = load_model(small.to_bytes())
+    assert again.decoder_hash == small.decoder_hash and np.array_equal(again.decode(small.encode(x)),
+                                                                       small.decode(small.encode(x)))

@@ -19,6 +19,7 @@ format version 2; readers of version 1 refuse these bundles, as they should).
 from __future__ import annotations
 
 import json
+import math
 import struct
 import zlib
 from typing import Any
@@ -36,6 +37,8 @@ KIND = "piecewise-rigid"
 CONTAINER_VERSION = 2
 #: Sections every piecewise-rigid bundle has (``sizes`` too for polygon meshes).
 REQUIRED = ("meta", "template", "mean", "regions", "basis", "cells")
+#: Coarser basis roundings (step factors) ``compact`` weighs when a decoder budget cuts components.
+COARSER_ROUNDINGS = (1, 2, 4, 8, 16, 32, 64)
 #: Caps a reader checks before allocating anything from a count.
 MAX_REGIONS = 256
 MAX_COMPONENTS = 1024
@@ -205,6 +208,8 @@ class PiecewiseRigidBundle(SelfContainedModel):
         self.basis = self._basis_q.astype(np.float64) * self.steps[:, None].astype(np.float64)
         self.owner, self.weights = blend_weights(topology, self.sources, self.decay)
         self._proj: np.ndarray | None = None
+        #: RMS of each PCA coefficient on the frames fitted (set by ``fit``; what compact weighs).
+        self._rms: np.ndarray | None = None
         self._bytes: bytes | None = None
 
     # ------------------------------------------------------------------ fit
@@ -262,7 +267,9 @@ class PiecewiseRigidBundle(SelfContainedModel):
         meta = {"frames_fitted": int(len(p)), **(metadata or {})}
         if isinstance(meta.get("training"), dict):  # what compact() cuts by (4 digits: BLAS)
             meta["training"] = {**meta["training"], "latent_rms": [float(f"{x:.4g}") for x in rms]}
-        return cls(topology, tmpl, src, decay, centres, scales, mean_q, float(mean_step), q, steps, meta)
+        out = cls(topology, tmpl, src, decay, centres, scales, mean_q, float(mean_step), q, steps, meta)
+        out._rms = rms
+        return out
 
     @classmethod
     def _bare(cls, topology, template, sources, decay, centres, owner, weights) -> PiecewiseRigidBundle:
@@ -328,7 +335,27 @@ class PiecewiseRigidBundle(SelfContainedModel):
             return self.leading(components)
         if max_decoder_bytes is None or len(self.to_bytes()) <= max_decoder_bytes:
             return self
-        lo, hi = 0, self.k  # largest k whose bundle fits: bisection on the (monotone) size
+        rms = self._component_rms()
+        best, best_cost = self._fit_leading(max_decoder_bytes), math.inf
+        if rms is None:
+            return best
+        # Fewer bits per basis value buy more components under the same budget: each coarser
+        # rounding (steps x2, x4, ...) keeps the most components that fit, and the one of least
+        # expected squared error per frame is kept: the energy of the components dropped plus
+        # each kept component's energy times its row's extra rounding error (docs/models.md:
+        # samba at 512 KiB, 6 -> 18 components, unseen mean 0.27 -> 0.22 %).
+        for factor in COARSER_ROUNDINGS:
+            cand = self if factor == 1 else self._coarser(factor)
+            small = cand._fit_leading(max_decoder_bytes)
+            extra = ((cand.basis[:small.k] - self.basis[:small.k]) ** 2).sum(1)
+            cost = float((rms[small.k:] ** 2).sum() + (rms[:small.k] ** 2 * extra).sum())
+            if cost < best_cost:
+                best, best_cost = small, cost
+        return best
+
+    def _fit_leading(self, max_decoder_bytes: int) -> PiecewiseRigidBundle:
+        """The most leading components whose bundle fits: bisection on the (monotone) size."""
+        lo, hi = 0, self.k
         while lo < hi:
             mid = (lo + hi + 1) // 2
             if len(self.leading(mid).to_bytes()) <= max_decoder_bytes:
@@ -336,6 +363,28 @@ class PiecewiseRigidBundle(SelfContainedModel):
             else:
                 hi = mid - 1
         return self.leading(lo)
+
+    def _component_rms(self) -> np.ndarray | None:
+        """RMS of each PCA coefficient over the frames fitted (``fit`` keeps it; a loaded
+        bundle has it in its training record, to 4 digits), or None."""
+        rms = self._rms
+        if rms is None:
+            rec = self.metadata.get("training")
+            rms = rec.get("latent_rms") if isinstance(rec, dict) else None
+        if rms is None or len(rms) < self.k:
+            return None
+        out = np.asarray(rms, np.float64)[:self.k]
+        return out if np.all(np.isfinite(out)) else None
+
+    def _coarser(self, factor: int) -> PiecewiseRigidBundle:
+        """This model with every basis row rounded ``factor`` times coarser (steps times
+        ``factor``, a power of two: the float32 steps stay exact)."""
+        q = np.rint(self._basis_q.astype(np.float64) / factor).astype(np.int16)
+        out = PiecewiseRigidBundle(self.topology, self.template, self.sources, self.decay, self.centres,
+                                   self.scales, self._mean_q, self.mean_step, q,
+                                   self.steps * np.float32(factor), self.metadata, self.path)
+        out._rms = self._rms
+        return out
 
     def without_timings(self) -> PiecewiseRigidBundle:
         """This bundle (its record holds no wall-clock figures)."""
