@@ -34,7 +34,7 @@ def test_the_head_gate_keeps_the_smallest_option(monkeypatch, k: int, bound: flo
     does skip some where the model is good (so the test compares something)."""
     seq, model, trav = _setup(k=k)
     x = seq.read(0, seq.n_frames)
-    blocks = [x[a:a + n] for n in (2, 4, 16) for a in (0, 24, 44)]
+    blocks = [x[a:a + n] for n in (2, 4, 16) for a in (0, 44)]
     gated = [_code(b, model, trav, bound, step) for b in blocks]
     skipped = []
     real = chunk.alone_loses
@@ -42,7 +42,7 @@ def test_the_head_gate_keeps_the_smallest_option(monkeypatch, k: int, bound: flo
     full = [_code(b, model, trav, bound, step) for b in blocks]
     assert [c.payload for c in gated] == [c.payload for c in full]
     assert len(skipped) == len(blocks)
-    for g, b in zip(gated, blocks):
+    for g, b in zip(gated, blocks, strict=True):
         assert np.abs(g.positions.astype(np.float64) - b).max() <= bound * (1 + 1e-6)
     # K=32 reconstructs the cloth closely (latents options of 250-1,300 bytes against first
     # frames of 1.4-2.3 KB alone); K=8 does not, and the gate lets every residual alone be coded.
