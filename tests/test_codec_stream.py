@@ -337,3 +337,47 @@ def test_split_segments_follow_the_first_segments_spatial_coding(monkeypatch):
     assert [c for n, c in one_thread].count("auto") == 2
     assert all(c in ("grid-first", "closed-loop") for n, c in one_thread if c != "auto")
     assert len(one_thread) == 3 + 2 + 3
+
+
+def test_topology_sections_are_memoised_per_mesh_both_ways(monkeypatch):
+    """A mesh coded before skips its topology section's encoding (the same bytes), a section
+    decoded before skips its decoding (the same mesh, in arrays of the caller's own); another
+    mesh, or a damaged section, is coded or refused as always."""
+    import io
+
+    from helpers import grid_topology
+
+    from vcm.codec import CodecParams, compress, encoder, reader
+
+    calls = {"enc": 0, "dec": 0}
+    real_enc, real_dec = encoder.encode_topology, reader.decode_topology
+
+    def enc(t):
+        calls["enc"] += 1
+        return real_enc(t)
+
+    def dec(*a):
+        calls["dec"] += 1
+        return real_dec(*a)
+
+    monkeypatch.setattr(encoder, "encode_topology", enc)
+    monkeypatch.setattr(reader, "decode_topology", dec)
+    monkeypatch.setattr(encoder, "_TOPOLOGY_MEMO", {})
+    monkeypatch.setattr(reader, "_TOPOLOGY_MEMO", {})
+    x = wave_sequence(6, 9, 7)
+    streams = []
+    for topo in (grid_topology(9, 7), grid_topology(9, 7), grid_topology(7, 9)):
+        b = io.BytesIO()
+        compress(x, None, b, CodecParams(max_error=1e-3, threads=1), topology=topo)
+        streams.append(b.getvalue())
+    assert streams[0] == streams[1] and calls["enc"] == 2  # the second of the same mesh: memoised
+    meshes = [open_stream(s).topology() for s in (streams[0], streams[1], streams[2])]
+    assert calls["dec"] == 2 and meshes[0].hash() == meshes[1].hash() != meshes[2].hash()
+    meshes[0].cells[0, 0] = 5  # the caller's own copy
+    assert open_stream(streams[0]).topology().hash() == meshes[1].hash()
+    s = open_stream(streams[0])
+    bad = bytearray(s.topology_section)
+    bad[len(bad) // 2] ^= 0x10
+    s.topology_section = bytes(bad)
+    with pytest.raises(StreamError):
+        s.topology()

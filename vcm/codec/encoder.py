@@ -114,6 +114,27 @@ OVERLAP_TOPOLOGY_MAX_VERTICES = 131_072
 STEP_SAMPLE_BUDGET_VALUES = 1 << 24
 
 
+#: Topology sections kept per topology hash (the last few meshes coded in this process), as the
+#: traversal is (spatial.traversal_for): a section depends on the mesh alone, and encoding it is
+#: serial Python/numpy, 5-63 ms CPU on the shared sets (2-30 % of a one-thread encode; the
+#: softbody's tetrahedra 63 ms). Only sections of at most this many bytes are kept.
+TOPOLOGY_MEMO_MAX_BYTES = 1 << 22
+_TOPOLOGY_MEMO: dict[bytes, bytes] = {}
+
+
+def topology_section(topology: Topology) -> bytes:
+    """``encode_topology(topology)``, from the memo when this mesh was coded before."""
+    key = topology.hash_bytes()
+    section = _TOPOLOGY_MEMO.get(key)
+    if section is None:
+        section = encode_topology(topology)
+        if len(section) <= TOPOLOGY_MEMO_MAX_BYTES:
+            if len(_TOPOLOGY_MEMO) >= 8:
+                _TOPOLOGY_MEMO.pop(next(iter(_TOPOLOGY_MEMO)), None)
+            _TOPOLOGY_MEMO[key] = section
+    return section
+
+
 def _error_stats(out: np.ndarray, block: np.ndarray) -> tuple[float, float]:
     """(sum of per-vertex Euclidean errors, largest coordinate error) of a decoded chunk, a
     few frames at a time so the float64 differences stay near 16 MiB whatever the chunk."""
@@ -292,8 +313,8 @@ def compress(
     # The step search needs its size first, so it is encoded up front there.
     topo_later = (store_topology and threads > 1 and n_vertices <= OVERLAP_TOPOLOGY_MAX_VERTICES
                   and not (model is not None and p.step is None))
-    topo_future = in_background(encode_topology, topology) if topo_later else None
-    topo_section = encode_topology(topology) if store_topology and not topo_later else None
+    topo_future = in_background(topology_section, topology) if topo_later else None
+    topo_section = topology_section(topology) if store_topology and not topo_later else None
 
     # The automatic cut of a model-free bounded stream evens out its last two groups when their
     # count is even (group_sizes: the two cores finish together), where the length is known;

@@ -33,6 +33,7 @@ def ordered_map(fn: Callable[[In], Out], items: Iterable[In], threads: int,
     ahead = max(1, in_flight if in_flight is not None else threads + 1)
     pending: deque[Future[Out]] = deque()
     pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="vcm-chunk")
+    closed = False
     try:
         for item in items:
             pending.append(pool.submit(fn, item))
@@ -40,10 +41,17 @@ def ordered_map(fn: Callable[[In], Out], items: Iterable[In], threads: int,
                 yield pending.popleft().result()
         while pending:
             yield pending.popleft().result()
+    except GeneratorExit:
+        closed = True
+        raise
     finally:
         for f in pending:
             f.cancel()
-        pool.shutdown(wait=True)
+        # A generator left half-read is closed by the garbage collector, which may run inside
+        # another thread's start-up (threading's _shutdown_locks_lock held): joining threads
+        # there deadlocks (a test run hung so, 2026-12-25). Closed, it lets the items already
+        # running finish on their own; otherwise (done, or an error) it waits for them.
+        pool.shutdown(wait=not closed)
 
 
 def in_background(fn: Callable[..., Out], *args) -> Future[Out]:

@@ -35,6 +35,28 @@ from vcm.codec.topology_section import decode_topology
 from vcm.errors import InputError, StreamError, TopologyMismatchError
 from vcm.formats.topology import Topology
 
+#: Topology sections decoded lately in this process, by their exact bytes (with the vertex count
+#: and hash the header gives): decoding one is serial and comes before any chunk (3-13 ms CPU on
+#: the shared sets, 4-15 % of a warm decode); the same section decodes to the same mesh, so a
+#: stream of a mesh read before skips it. Only sections of at most this many bytes are kept.
+TOPOLOGY_MEMO_MAX_BYTES = 1 << 22
+_TOPOLOGY_MEMO: dict[tuple[bytes, int, bytes], Topology] = {}
+
+
+def _decoded_topology(section: bytes, n_vertices: int, topology_hash: bytes, what: str) -> Topology:
+    """``decode_topology(...)`` of a section, from the memo where these bytes were decoded before;
+    the caller gets its own copy of the cell arrays (it may change them)."""
+    key = (section, int(n_vertices), bytes(topology_hash))
+    topo = _TOPOLOGY_MEMO.get(key)
+    if topo is None:
+        topo = decode_topology(section, n_vertices, topology_hash, what)
+        if len(section) <= TOPOLOGY_MEMO_MAX_BYTES:
+            if len(_TOPOLOGY_MEMO) >= 8:
+                _TOPOLOGY_MEMO.pop(next(iter(_TOPOLOGY_MEMO)), None)
+            _TOPOLOGY_MEMO[key] = topo
+    sizes = None if topo.sizes is None else topo.sizes.copy()
+    return Topology(topo.n_vertices, topo.kind, topo.cells.copy(), sizes)
+
 
 class StreamReader(Container):
     """An opened ``.vcm`` stream: validated header and index; decodes chunks on demand."""
@@ -49,9 +71,9 @@ class StreamReader(Container):
         if self.topology_section is None:
             return None
         if not hasattr(self, "_topology"):
-            self._topology = decode_topology(
-                self.topology_section, self.header.n_vertices, self.header.topology_hash, self.path or "stream"
-            )
+            self._topology = _decoded_topology(
+                bytes(self.topology_section), self.header.n_vertices, self.header.topology_hash,
+                self.path or "stream")
         return self._topology
 
     def check(
