@@ -18,7 +18,8 @@ way (``adaptive`` is what the writer uses: method 5 now, 4 in 0.5.0, 3 in 0.4.0;
 ``adaptive4`` methods 3 and 4). ``--pair SO``: the compiled coder alone, an older build of
 ``_cconnect`` (the shared object at SO, e.g. a commit's _cconnect.c built in /tmp) against this
 one, alternated in one process: bits per cell of methods 4 and 5 and the least CPU time of
-``--runs`` rounds of old method-4, now method-4 and now method-5 encode and decode calls.
+``--runs`` rounds of old method-4, now method-4 and now method-5 encode and decode calls (with
+``--profile NPZ``: on that mesh only).
 
 Fuzz (``--fuzz N``): N inputs made from real sections (random truncations, bit flips, byte
 overwrites, count fields set to edge values, random bytes behind a valid head) and well-formed
@@ -214,9 +215,10 @@ def _pair_calls(old, new, topo: Topology):
     return calls, flat, out, b4, b5, old.encode(*args, 4) == b4
 
 
-def pair_table(old_so: Path, runs: int) -> None:
+def pair_table(old_so: Path, runs: int, npz: Path | None = None) -> None:
     """The compiled coder alone: an older ``_cconnect`` build (``old_so``) against this one, in one
-    process, each call alternated with the others, least CPU time of ``runs`` rounds."""
+    process, each call alternated with the others, least CPU time of ``runs`` rounds (the shared
+    meshes, or the faces of ``npz``)."""
     import importlib.util
 
     from vcm.codec.kernels import _cconnect as new
@@ -230,7 +232,13 @@ def pair_table(old_so: Path, runs: int) -> None:
     print("| mesh | cells | method 4 (same bytes) | method 5 | encode old m4 / now m4 / now m5 "
           "| decode old m4 / now m4 / now m5 |")
     print("|---|---|---|---|---|---|")
-    for name, (topo, _) in load_meshes(with_positions=False).items():
+    if npz is None:
+        meshes = load_meshes(with_positions=False)
+    else:
+        with np.load(npz) as d:
+            faces = d["faces"]
+        meshes = {npz.name: (Topology(int(faces.max()) + 1, CellKind.TRIANGLE, faces), None)}
+    for name, (topo, _) in meshes.items():
         if not ts._adaptive_fits(topo, True):
             continue
         calls, flat, out, b4, b5, same = _pair_calls(old, new, topo)
@@ -528,7 +536,7 @@ def main() -> int:
                     help="an older _cconnect build against this one (methods 4 and 5), instead")
     args = ap.parse_args()
     if args.pair:
-        pair_table(args.pair, args.runs)
+        pair_table(args.pair, args.runs, args.profile)
         return 0
     if args.profile:
         profile(args.profile, args.runs)

@@ -183,7 +183,7 @@ def adaptive_cells(data: bytes, nv: int, sizes: list[int], tetra: bool, method: 
     unseen = list(range(nv))
     live: list[int] = []
     latest: dict[int, int] = {}  # seen vertex -> its latest corner
-    latest_cell: dict[int, int] = {}  # seen vertex -> the cell of its latest corner (§4.7)
+    last_cell: dict[int, int] = {}  # vertex -> the last finished cell with a corner at it (§4.7)
     max_seen = prev_new = -1
     state = 0
     for i, k in enumerate(sizes):
@@ -197,8 +197,8 @@ def adaptive_cells(data: bytes, nv: int, sizes: list[int], tetra: bool, method: 
             v = -1
             for t, (u, cls) in enumerate(cand):
                 key = ("cand", cls, min(t, 3), role, state)
-                if method == 5:  # §4.7: also by the candidate's liveness and age (it is always seen)
-                    key += (u in live, min(i - latest_cell[u], 4))
+                if method == 5:  # §4.7: also by the candidate's liveness and age
+                    key += (u in live, min(i - last_cell[u], 4) if u in last_cell else 4)
                 if rc.bit(key):
                     v, state = u, (1 if t == 0 else 2)
                     break
@@ -244,12 +244,13 @@ def adaptive_cells(data: bytes, nv: int, sizes: list[int], tetra: bool, method: 
             flat.append(v)
             cur.append(v)
             latest[v] = p
-            latest_cell[v] = i
             max_seen = max(max_seen, v)
             j = bisect.bisect_left(unseen, v)
             if j < len(unseen) and unseen[j] == v:
                 unseen.pop(j)
         cells.append(cur)
+        for u in cur:
+            last_cell[u] = i
         for a, b in _pairs(cur, tetra):
             if a != b:
                 rings.add(a, b, OUT)

@@ -377,10 +377,12 @@ def _cand_index(cls: int, t: int, role: int, state: int) -> int:
     return _P_CAND + ((cls * 4 + min(t, 3)) * N_ROLES + role) * 3 + state
 
 
-def _cand_index5(cls: int, t: int, role: int, state: int, live: bool, age: int) -> int:
-    """Method 5's: also by the candidate's liveness and ``age``, the cells since its latest
-    corner (0: an earlier corner of this cell)."""
-    return _P_CAND5 + (2 * min(age, _N_AGE - 1) + live) * _N_CAND + _cand_index(cls, t, role, state)
+def _cand_index5(cls: int, t: int, role: int, state: int, live: bool, last_cell: int, i: int) -> int:
+    """Method 5's: also by the candidate's liveness and its age in cell ``i``, the cells since
+    ``last_cell``, the last earlier cell with a corner at it (-1: none, a polygon's own earlier
+    corner; age _N_AGE - 1)."""
+    age = _N_AGE - 1 if last_cell < 0 else min(i - last_cell, _N_AGE - 1)
+    return _P_CAND5 + (2 * age + live) * _N_CAND + _cand_index(cls, t, role, state)
 
 
 class _Ranks:
@@ -465,7 +467,7 @@ def encode(flat: np.ndarray, start: np.ndarray, n_vertices: int, tetra: bool, me
         raise ValueError("unknown adaptive method")
     ranks = _Ranks(n_vertices) if method >= 4 else None
     by_age = method == 5
-    latest_cell = [-1] * n_vertices
+    last_cell = [-1] * n_vertices
     flat_l = [int(v) for v in flat]
     start_l = [int(s) for s in start]
     probs = [_PROB_INIT] * (N_PROBS5 if by_age else N_PROBS)
@@ -487,7 +489,7 @@ def encode(flat: np.ndarray, start: np.ndarray, n_vertices: int, tetra: bool, me
             hit = -1
             for t, (u, cls) in enumerate(cand):
                 is_it = u == v
-                ix = (_cand_index5(cls, t, role, state, ranks.is_live[u], i - latest_cell[u]) if by_age
+                ix = (_cand_index5(cls, t, role, state, ranks.is_live[u], last_cell[u], i) if by_age
                       else _cand_index(cls, t, role, state))
                 enc.bit(probs, ix, int(is_it))
                 if is_it:
@@ -525,13 +527,14 @@ def encode(flat: np.ndarray, start: np.ndarray, n_vertices: int, tetra: bool, me
                     enc.bit(probs, ix, b)
                 _put_uint(enc, probs, e * N_ROLES + role, x)
             last_seen[v] = pos
-            latest_cell[v] = i
             max_seen = max(max_seen, v)
             if ranks:
                 ranks.saw(v, pos)
         _register(rings, cell, tetra)
         if ranks:
             ranks.cell_done(rings, cell)
+        for u in cell:
+            last_cell[u] = i
     return enc.finish()
 
 
@@ -549,7 +552,7 @@ def decode(data: bytes, start: np.ndarray, n_vertices: int, tetra: bool, method:
         raise ValueError("unknown adaptive method")
     ranks = _Ranks(n_vertices) if method >= 4 else None
     by_age = method == 5
-    latest_cell = [-1] * n_vertices
+    last_cell = [-1] * n_vertices
     start_l = [int(s) for s in start]
     n = start_l[-1]
     flat = [0] * n
@@ -569,7 +572,7 @@ def decode(data: bytes, start: np.ndarray, n_vertices: int, tetra: bool, method:
             cand = _candidates(rings, cur, k, tetra, cell1, cell2)
             v = hit = -1
             for t, (u, cls) in enumerate(cand):
-                ix = (_cand_index5(cls, t, role, state, ranks.is_live[u], i - latest_cell[u]) if by_age
+                ix = (_cand_index5(cls, t, role, state, ranks.is_live[u], last_cell[u], i) if by_age
                       else _cand_index(cls, t, role, state))
                 if dec.bit(probs, ix):
                     v, hit = u, t
@@ -603,12 +606,13 @@ def decode(data: bytes, start: np.ndarray, n_vertices: int, tetra: bool, method:
                 if not 0 <= v < n_vertices:
                     raise ValueError("adaptive connectivity has an out-of-range vertex")
             flat[pos] = v
-            latest_cell[v] = i
             max_seen = max(max_seen, v)
             if ranks:
                 ranks.saw(v, pos)
         _register(rings, flat[base : base + k], tetra)
         if ranks:
             ranks.cell_done(rings, flat[base : base + k])
+        for u in flat[base : base + k]:
+            last_cell[u] = i
     dec.finish()
     return np.array(flat, np.int64)

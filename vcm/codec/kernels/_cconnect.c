@@ -527,16 +527,22 @@ static inline int cand_index(int cls, int t, int role, int state) {
     return P_CAND + ((cls * 4 + (t < 3 ? t : 3)) * N_ROLES + role) * 3 + state;
 }
 
-/* method 5's: also by candidate u's liveness and the cells since its latest corner (u is always a
- * decoded vertex, so its latest cell is <= i). Fixed kinds of kc corners take that cell from the
- * latest corner k->lpos[u], which the corner's own update reads next anyway (at 677k vertices a
- * second per-vertex array cost 25 % more decode time); polygons keep lcell[u]. */
-static inline int cand_index5(int cls, int t, int role, int state, const Ranks *k, const int32_t *lcell, int64_t kc,
-                              int64_t i, int32_t u) {
-    int64_t age = i - (lcell ? lcell[u] : k->lpos[u] / (int32_t)kc);
-    if (age > N_AGE - 1) age = N_AGE - 1;
-    int g = 2 * (int)age + ((k->mark[u] & MK_LIVE) != 0);
-    return P_CAND5 + g * N_CAND + cand_index(cls, t, role, state);
+/* method 5's: also by candidate u's liveness and the cells since the last earlier cell with a
+ * corner at u, both from age_of[u] = (that cell << 1) | live, set after each cell (one load per
+ * candidate bit: reading the mark and the latest corner separately cost 5-15 % more decode
+ * time). AGE_NONE: no earlier cell (a polygon's own earlier corner), age N_AGE - 1, not live. */
+#define AGE_NONE 0xFFFFFFFEu
+static inline int cand_index5(int cls, int t, int role, int state, const uint32_t *age_of, int64_t i, int32_t u) {
+    uint32_t m = age_of[u];
+    int64_t age = i - (int64_t)(m >> 1);
+    if (age > N_AGE - 1 || age < 0) age = N_AGE - 1;
+    return P_CAND5 + (2 * (int)age + (int)(m & 1)) * N_CAND + cand_index(cls, t, role, state);
+}
+
+/* after cell i: its vertices' latest cell and liveness (the liveness ranks_cell just set) */
+static inline void age_cell(uint32_t *age_of, const Ranks *k, const int32_t *cell, int64_t kc, int64_t i) {
+    for (int64_t q = 0; q < kc; q++)
+        age_of[cell[q]] = ((uint32_t)i << 1) | ((k->mark[cell[q]] & MK_LIVE) ? 1u : 0u);
 }
 
 /* the cells: fixed size k (start == NULL) or start[0..n_cells] */
@@ -584,19 +590,19 @@ static int encode_cells(const int32_t *flat, int64_t n, const int64_t *start, in
     int rank = method >= 4, by_age = method == 5, n_probs = by_age ? N_PROBS5 : N_PROBS;
     uint16_t *probs = (uint16_t *)malloc((size_t)n_probs * sizeof(uint16_t));
     int32_t *last_seen = (int32_t *)malloc((size_t)nv * sizeof(int32_t));
-    int32_t *lcell = by_age && start ? (int32_t *)malloc((size_t)nv * sizeof(int32_t)) : NULL;
+    uint32_t *age_of = by_age ? (uint32_t *)malloc((size_t)nv * sizeof(uint32_t)) : NULL;
     Cand c = {.stamp = (uint32_t *)calloc((size_t)nv, sizeof(uint32_t)), .tag = 0};
     Rings r;
     Ranks rk = {0};
     int ok = rings_init(&r, nv) && (!rank || ranks_init(&rk, nv, n));
     int rc = 0;
-    if (!probs || !last_seen || !ok || !c.stamp || (by_age && start && !lcell)) {
+    if (!probs || !last_seen || !ok || !c.stamp || (by_age && !age_of)) {
         rc = -1;
         goto done;
     }
     for (int i = 0; i < n_probs; i++) probs[i] = PROB_INIT;
     memset(last_seen, 0xFF, (size_t)nv * sizeof(int32_t));
-    if (lcell) memset(lcell, 0xFF, (size_t)nv * sizeof(int32_t));
+    for (int64_t u = 0; age_of && u < nv; u++) age_of[u] = AGE_NONE;
     for (int64_t p = 0; p < n; p++)
         if (flat[p] < 0 || flat[p] >= nv) {
             rc = -2;
@@ -619,7 +625,7 @@ static int encode_cells(const int32_t *flat, int64_t n, const int64_t *start, in
             int hit = -1;
             for (int t = 0; cand_has(&c, t); t++) {
                 int is_it = c.v[t] == v;
-                int ci = by_age ? cand_index5(c.cls[t], t, role, state, &rk, lcell, k, i, c.v[t])
+                int ci = by_age ? cand_index5(c.cls[t], t, role, state, age_of, i, c.v[t])
                                 : cand_index(c.cls[t], t, role, state);
                 enc_bit(e, probs + ci, is_it);
                 if (is_it) {
@@ -680,19 +686,19 @@ static int encode_cells(const int32_t *flat, int64_t n, const int64_t *start, in
                 put_uint(e, INT_CTX(probs, o->esc * N_ROLES + role), o->x);
             }
             last_seen[v] = (int32_t)pos;
-            if (lcell) lcell[v] = (int32_t)i;
             if (v > max_seen) max_seen = v;
             if (rank) ranks_saw(&rk, v, pos);
         }
         register_cell(&r, cell, kc, tetra);
         if (rank) ranks_cell(&rk, &r, cell, kc);
+        if (age_of) age_cell(age_of, &rk, cell, kc, i);
     }
     for (int t = 0; t < 5; t++) shift_low(e);
     if (e->oom) rc = -1;
 done:
     free(probs);
     free(last_seen);
-    free(lcell);
+    free(age_of);
     free(c.stamp);
     rings_free(&r);
     ranks_free(&rk);
@@ -715,18 +721,18 @@ static int decode_cells(const uint8_t *data, size_t len, int32_t *flat, const in
                         int64_t k, int64_t nv, int tetra, int method, const char **err) {
     int rank = method >= 4, by_age = method == 5, n_probs = by_age ? N_PROBS5 : N_PROBS;
     uint16_t *probs = (uint16_t *)malloc((size_t)n_probs * sizeof(uint16_t));
-    int32_t *lcell = by_age && start ? (int32_t *)malloc((size_t)nv * sizeof(int32_t)) : NULL;
+    uint32_t *age_of = by_age ? (uint32_t *)malloc((size_t)nv * sizeof(uint32_t)) : NULL;
     Cand c = {.stamp = (uint32_t *)calloc((size_t)nv, sizeof(uint32_t)), .tag = 0};
     Rings r;
     Ranks rk = {0};
     int ok = rings_init(&r, nv) && (!rank || ranks_init(&rk, nv, cell_start(start, k, n_cells)));
     int rc = 0;
-    if (!probs || !ok || !c.stamp || (by_age && start && !lcell)) {
+    if (!probs || !ok || !c.stamp || (by_age && !age_of)) {
         rc = -1;
         goto done;
     }
     for (int i = 0; i < n_probs; i++) probs[i] = PROB_INIT;
-    if (lcell) memset(lcell, 0xFF, (size_t)nv * sizeof(int32_t));
+    for (int64_t u = 0; age_of && u < nv; u++) age_of[u] = AGE_NONE;
     Dec d;
     dec_init(&d, data, len);
     int64_t max_seen = -1, prev_new = -1;
@@ -744,7 +750,7 @@ static int decode_cells(const uint8_t *data, size_t len, int32_t *flat, const in
             int64_t v = -1;
             int hit = -1;
             for (int t = 0; cand_has(&c, t); t++)
-                if (dec_bit(&d, probs + (by_age ? cand_index5(c.cls[t], t, role, state, &rk, lcell, k, i, c.v[t])
+                if (dec_bit(&d, probs + (by_age ? cand_index5(c.cls[t], t, role, state, age_of, i, c.v[t])
                                                 : cand_index(c.cls[t], t, role, state)))) {
                     v = c.v[t];
                     hit = t;
@@ -798,12 +804,12 @@ static int decode_cells(const uint8_t *data, size_t len, int32_t *flat, const in
                 }
             }
             cell[q] = (int32_t)v;
-            if (lcell) lcell[v] = (int32_t)i;
             if (v > max_seen) max_seen = v;
             if (rank) ranks_saw(&rk, (int32_t)v, pos);
         }
         register_cell(&r, cell, kc, tetra);
         if (rank) ranks_cell(&rk, &r, cell, kc);
+        if (age_of) age_cell(age_of, &rk, cell, kc, i);
         if (d.pos > d.len + 1) break; /* cannot happen: dec_byte stops counting one past the end */
     }
     if (d.pos != d.len) {
@@ -812,7 +818,7 @@ static int decode_cells(const uint8_t *data, size_t len, int32_t *flat, const in
     }
 done:
     free(probs);
-    free(lcell);
+    free(age_of);
     free(c.stamp);
     rings_free(&r);
     ranks_free(&rk);
