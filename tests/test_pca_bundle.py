@@ -84,3 +84,68 @@ def test_compress_with_pca_models(seq, topo, tmp_path):
     for name in ("a.npz", "b.npz"):
         back = np.load(tmp_path / name)["positions"]
         assert np.abs(back.astype(np.float64) - seq).max() <= bound
+
+
+def _decode_one_pass(pca: PCABundle, latents: np.ndarray) -> np.ndarray:
+    """The decoder as it was before it ran over vertex blocks (pinned: streams carry a CRC of
+    its output): the full float64 basis, mean + sum_k z_k basis_k, then one float32 cast."""
+    basis = pca._q.astype(np.float64) * pca._scales[:, None].astype(np.float64)
+    z = np.asarray(latents, np.float64).reshape(len(latents), pca.k)
+    acc = np.broadcast_to(pca.mean.astype(np.float64), (len(z), pca.mean.size)).copy()
+    for j in range(pca.k):
+        acc += z[:, j : j + 1] * basis[j]
+    return acc.astype(np.float32).reshape(len(z), pca.n_vertices, 3)
+
+
+@pytest.mark.parametrize("block", [1 << 19, 1000])
+def test_blocked_decoding_is_the_one_pass_decoding_bit_for_bit(seq, topo, block, monkeypatch):
+    from pathlib import Path
+
+    from vcm.models import pca_bundle
+
+    monkeypatch.setattr(pca_bundle, "_BLOCK_VALUES", block)  # 1000: many blocks, a partial last one
+    stored = load_model(Path(__file__).parent / "data" / "v1-strip-pca3.vcmm")
+    rng = np.random.default_rng(7)
+    for pca in (stored, PCABundle.fit(seq, topo, 12)):
+        for t in (1, 5, 48):
+            z = (rng.standard_normal((t, 1, pca.k)) * rng.choice([1e-3, 1.0, 50.0], pca.k)).astype(np.float32)
+            assert pca.decode(z).tobytes() == _decode_one_pass(pca, z).tobytes()
+        z = pca.encode(seq[:, : pca.n_vertices] if pca is not stored else _decode_one_pass(pca, z))
+        assert pca.decode(z).tobytes() == _decode_one_pass(pca, z).tobytes()
+
+
+def test_gram_fit_is_the_svd_subspace_and_encode_the_least_squares(seq, topo, monkeypatch):
+    from vcm.models import pca_bundle
+
+    x = seq.reshape(len(seq), -1).astype(np.float64)
+    _, s, vt = np.linalg.svd(x - x.mean(0), full_matrices=False)
+    for block in (1 << 19, 500):
+        monkeypatch.setattr(pca_bundle, "_BLOCK_VALUES", block)
+        pca = PCABundle.fit(seq, topo, 4)  # the wave's first 4 singular values are well apart
+        b = pca.basis
+        rows = b / np.linalg.norm(b, axis=1, keepdims=True)
+        # Each row is the SVD's direction (up to sign) within the 12-bit rounding.
+        cos = np.abs((rows * vt[:4]).sum(axis=1))
+        assert np.all(s[:4] > s[1:5] * 2) and np.all(cos > 1 - 1e-5), cos
+        # Largest weight positive: a refit gives the same bytes.
+        assert PCABundle.fit(seq, topo, 4).to_bytes() == pca.to_bytes()
+        z = pca.encode(seq)[:, 0].astype(np.float64)
+        ref = (x - pca.mean.astype(np.float64)) @ np.linalg.pinv(b)
+        assert np.abs(z - ref).max() <= 1e-5 * np.abs(ref).max()
+
+
+def test_still_and_low_rank_frames_fit_and_round_trip(topo):
+    rng = np.random.default_rng(1)
+    base = rng.standard_normal((1, topo.n_vertices, 3)).astype(np.float32)
+    still = np.repeat(base, 6, axis=0)
+    pca = PCABundle.fit(still, topo, 4)
+    z = pca.encode(still)
+    assert pca.k == 4 and np.all(np.isfinite(z))
+    assert np.abs(pca.decode(z) - still).max() < 1e-5
+    # Rank 2 motion asked for 5 components: the extra rows are numerical noise or zero, the
+    # reconstruction still exact to float32.
+    w = rng.standard_normal((2, topo.n_vertices, 3)).astype(np.float32)
+    c = rng.standard_normal((10, 2)).astype(np.float32)
+    low = base + np.einsum("tk,kvc->tvc", c, w)
+    pca = PCABundle.fit(low, topo, 5)
+    assert np.abs(pca.decode(pca.encode(low)) - low).max() < 1e-3 * np.abs(low).max()

@@ -3,8 +3,12 @@
 Same container as the autoencoder bundle (docs/format.md §2), sections ``meta`` (JSON with
 ``"kind": "pca"``), ``mean`` (float32 ``[3V]``), ``basis`` (12-bit quantised, zlib-coded),
 ``cells`` (and ``sizes``). Decoding is a fixed-order float64 sum, so its float32 output is the
-same on every machine (error-bounded streams check it by CRC); encoding projects with the
-pseudo-inverse of the *quantised* basis (an exact least-squares fit of what the decoder has).
+same on every machine (error-bounded streams check it by CRC); encoding is the least-squares fit
+on the *quantised* basis (what the decoder has), through its K x K normal equations.
+
+At a million vertices the basis is large (16 x 3.6M values), so nothing here holds a full-size
+float64 copy of it or of the frames: fitting, projecting and decoding run over vertex blocks,
+and the model keeps only the int16 basis and its scales.
 """
 
 from __future__ import annotations
@@ -29,12 +33,26 @@ REQUIRED = ("meta", "mean", "basis", "cells")
 MAX_COMPONENTS = 1024
 BASIS_BITS = 12
 _QMAX = (1 << (BASIS_BITS - 1)) - 1
+#: Float64 values per working block (frames x columns): 4 MiB, so that a block's temporaries stay
+#: in cache and none is the size of the mesh.
+_BLOCK_VALUES = 1 << 19
 
 
-def _quantise_basis(basis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    peak = np.abs(basis).max(axis=1)
+def _column_blocks(d: int, rows: int):
+    """Column slices of ``[rows, d]`` arrays of about ``_BLOCK_VALUES`` values each."""
+    step = max(1024, _BLOCK_VALUES // max(1, rows))
+    for c0 in range(0, d, step):
+        yield slice(c0, min(d, c0 + step))
+
+
+def _quantise_rows(block, peak: np.ndarray, d: int, rows: int) -> tuple[np.ndarray, np.ndarray]:
+    """Signed 12-bit rows and their float32 scales (the row's peak over ``_QMAX``); ``block(sl)``
+    gives the float64 rows' columns ``sl``, ``peak`` each row's largest magnitude."""
     scales = np.where(peak > 0, peak / _QMAX, 1.0).astype(np.float32)
-    q = np.clip(np.rint(basis / scales[:, None].astype(np.float64)), -_QMAX, _QMAX).astype(np.int16)
+    div = scales[:, None].astype(np.float64)
+    q = np.empty((len(peak), d), np.int16)
+    for sl in _column_blocks(d, rows):
+        q[:, sl] = np.clip(np.rint(block(sl) / div), -_QMAX, _QMAX)
     return q, scales
 
 
@@ -52,22 +70,60 @@ class PCABundle(SelfContainedModel):
         self.mean = np.ascontiguousarray(mean, np.float32)
         self._q = np.ascontiguousarray(q, np.int16)
         self._scales = np.ascontiguousarray(scales, np.float32)
-        self.basis = (self._q.astype(np.float64) * self._scales[:, None].astype(np.float64))
+        self._scales64 = self._scales.astype(np.float64)
         self.metadata = metadata or {}
         self.path = path
-        self._proj: np.ndarray | None = None
+        self._gram_inv: np.ndarray | None = None
         self._bytes: bytes | None = None
+
+    @property
+    def basis(self) -> np.ndarray:
+        """The dequantised basis ``[K, 3V]`` float64 (made on each call: the model keeps int16)."""
+        return self._basis_block(slice(None))
+
+    def _basis_block(self, sl: slice) -> np.ndarray:
+        # The decoder's basis values: float64(q) * float64(scale), exactly as they always were.
+        return self._q[:, sl].astype(np.float64) * self._scales64[:, None]
 
     # ------------------------------------------------------------------ build / io
     @classmethod
     def fit(cls, positions: np.ndarray, topology: Topology, k: int) -> PCABundle:
-        """Fit K components on ``positions`` ``[T, V, 3]`` (K capped by T - 1)."""
-        x = np.asarray(positions, np.float64).reshape(len(positions), -1)
-        mean = x.mean(axis=0)
-        _, _, vt = np.linalg.svd(x - mean, full_matrices=False)
-        k = max(1, min(int(k), vt.shape[0], MAX_COMPONENTS))
-        q, scales = _quantise_basis(vt[:k])
-        meta = {"frames_fitted": int(len(positions))}
+        """Fit K components on ``positions`` ``[T, V, 3]`` (K capped by T and 3V).
+
+        The principal directions come from the T x T Gram matrix of the centred frames
+        (accumulated in float64 over vertex blocks; T is small), each basis row is then
+        ``u_k^T X`` normalised: the SVD's subspace up to rounding, without its float64 copy of the
+        frames. Rows are quantised one by one, as :meth:`leading` relies on.
+        """
+        x = np.asarray(positions)
+        if x.dtype not in (np.float32, np.float64):
+            x = x.astype(np.float64)
+        x = x.reshape(len(x), -1)
+        t, d = x.shape
+        mean = x.mean(axis=0, dtype=np.float64)
+        gram = np.zeros((t, t))
+        for sl in _column_blocks(d, t):
+            xb = x[:, sl].astype(np.float64) - mean[sl]
+            gram += xb @ xb.T
+        w, u = np.linalg.eigh(gram)
+        k = max(1, min(int(k), t, d, MAX_COMPONENTS))
+        order = np.argsort(w)[::-1][:k]
+        # A fixed sign per direction (largest weight positive), so that a refit gives the same rows.
+        u = u[:, order]
+        u *= np.where(u[np.abs(u).argmax(axis=0), np.arange(k)] < 0, -1.0, 1.0)
+        ut = np.ascontiguousarray(u.T)
+        sq = np.zeros(k)
+        peak = np.zeros(k)
+        for sl in _column_blocks(d, max(t, k)):
+            rows = ut @ (x[:, sl].astype(np.float64) - mean[sl])
+            sq += (rows * rows).sum(axis=1)
+            np.maximum(peak, np.abs(rows).max(axis=1), out=peak)
+        norm = np.sqrt(sq)
+        norm[norm == 0] = 1.0  # a direction the frames do not span: a zero row
+        q, scales = _quantise_rows(
+            lambda sl: (ut @ (x[:, sl].astype(np.float64) - mean[sl])) / norm[:, None],
+            peak / norm, d, max(t, k))
+        meta = {"frames_fitted": int(t)}
         return cls(topology, mean.astype(np.float32), q, scales, meta)
 
     def leading(self, k: int) -> PCABundle:
@@ -161,20 +217,40 @@ class PCABundle(SelfContainedModel):
 
     # ------------------------------------------------------------------ run
     def encode(self, positions: np.ndarray) -> np.ndarray:
-        """Positions ``[T, V, 3]`` -> latents ``[T, 1, K]`` (least squares on the basis)."""
-        if self._proj is None:
-            self._proj = np.linalg.pinv(self.basis)
-        x = np.asarray(positions, np.float64).reshape(len(positions), -1) - self.mean
-        return (x @ self._proj).astype(np.float32)[:, None, :]
+        """Positions ``[T, V, 3]`` -> latents ``[T, 1, K]``: the least-squares fit on the
+        quantised basis, ``(X B^T) (B B^T)^+``, both products summed over vertex blocks."""
+        x = np.asarray(positions)
+        if x.dtype not in (np.float32, np.float64):
+            x = x.astype(np.float64)
+        x = x.reshape(len(x), -1)
+        mean = self.mean
+        gram = np.zeros((self.k, self.k)) if self._gram_inv is None else None
+        xb_t = np.zeros((len(x), self.k))
+        for sl in _column_blocks(x.shape[1], max(len(x), self.k)):
+            b = self._basis_block(sl)
+            xb_t += (x[:, sl].astype(np.float64) - mean[sl]) @ b.T
+            if gram is not None:
+                gram += b @ b.T
+        if gram is not None:
+            # Rows of a fitted basis are near-orthonormal; a zero row (a direction the fit frames
+            # did not span) makes the Gram singular, and its latent is then 0.
+            self._gram_inv = np.linalg.pinv(gram, rcond=1e-12, hermitian=True)
+        return (xb_t @ self._gram_inv).astype(np.float32)[:, None, :]
 
     def decode(self, latents: np.ndarray) -> np.ndarray:
         """Latents ``[T, 1, K]`` -> positions: mean + sum_k z_k basis_k in float64, component by
-        component (no BLAS: the same bits whatever the machine), then one float32 cast."""
+        component (no BLAS: the same bits whatever the machine), then one float32 cast. Run over
+        vertex blocks: each value sees the same operations in the same order as in one pass."""
         z = np.asarray(latents, np.float64).reshape(len(latents), self.k)
-        acc = np.broadcast_to(self.mean.astype(np.float64), (len(z), self.mean.size)).copy()
-        for j in range(self.k):
-            acc += z[:, j : j + 1] * self.basis[j]
-        return acc.astype(np.float32).reshape(len(z), self.n_vertices, 3)
+        d = self.mean.size
+        out = np.empty((len(z), d), np.float32)
+        for sl in _column_blocks(d, len(z)):
+            basis = self._basis_block(sl)
+            acc = np.broadcast_to(self.mean[sl].astype(np.float64), (len(z), basis.shape[1])).copy()
+            for j in range(self.k):
+                acc += z[:, j : j + 1] * basis[j]
+            out[:, sl] = acc
+        return out.reshape(len(z), self.n_vertices, 3)
 
 
 def load_model(source: str | os.PathLike[str] | bytes, path: str | None = None):
