@@ -1,4 +1,4 @@
-"""A reader of model-free ``.vcm`` version-2 to version-5 streams written from docs/format.md §3 alone.
+"""A reader of model-free ``.vcm`` version-2 to version-6 streams written from docs/format.md §3 alone.
 
 It imports nothing from ``vcm.codec``: header (§3.1), topology section (§3.2b; and from
 docs/format-topology.md the newer codings' head, method 2 and method 3 (§4, the adaptive
@@ -7,7 +7,8 @@ from that page too and imported only when a stream carries method 1), chunk inde
 and trailer (§3.6, §3.7), chunk records and kind byte (§3.3, §3.3.1), integer blocks
 (§3.4), the spatial residual with its traversal (§3.3.2, §3.3.3) and version 3's range-coded
 kernel blocks (§3.3.4: grid-first, closed-loop, lossless), and version 5's reference chunks
-(§3.3.5: held and lag bases from earlier decoded frames). tests/test_spec_conformance.py and
+(§3.3.5: held and lag bases from earlier decoded frames) and version 6's lossless v2 blocks (§3.3.4:
+per-axis decimal grids and exceptions). tests/test_spec_conformance.py and
 tests/test_kernels_spec.py check that it decodes vcm's streams bit for bit, which keeps the
 spec exact.
 """
@@ -592,6 +593,44 @@ def ordered(x: np.ndarray) -> np.ndarray:
     return np.where(b & 0x80000000, -(b & 0x7FFFFFFF) - 1, b)
 
 
+def lossless_v2(r: Bytes, u: np.ndarray, maps) -> np.ndarray:
+    """§3.3.4 "Lossless v2" (version 6): each axis' integers through its decimal grid, one value
+    at a time in Python floats (IEEE binary64), then the exceptions' raw bits."""
+    out = np.empty(u.shape, np.float32)
+    for d, (kind, a, b) in enumerate(maps):
+        col = u[..., d].reshape(-1)
+        vals = []
+        for v in col.tolist():
+            if kind == 0:
+                bits = v if v >= 0 else (-(v + 1)) | 0x80000000
+                vals.append(struct.unpack("<f", struct.pack("<I", bits))[0])
+                continue
+            i = v if v >= 0 else -v - 1
+            if kind == 1:
+                assert a <= 22 and b == 0
+                mag = float(i) / float(10**a)
+            else:
+                assert kind == 2 and 1 <= a <= 9 and -22 + a - 1 <= b <= 22
+                if i == 0:
+                    mag = 0.0
+                else:
+                    j, rem = divmod(i - 1, 9 * 10 ** (a - 1))
+                    e = b + j - (a - 1)
+                    assert e <= 22
+                    m = float(rem + 10 ** (a - 1))
+                    mag = m * float(10**e) if e >= 0 else m / float(10**-e)
+            vals.append(-mag if v < 0 else mag)
+        out[..., d] = np.array(vals, np.float64).reshape(u.shape[:-1]).astype(np.float32)
+    n_exc = r.get("I")
+    pos = struct.unpack(f"<{n_exc}I", r.take(4 * n_exc))
+    bits = struct.unpack(f"<{n_exc}I", r.take(4 * n_exc))
+    flat = out.reshape(-1).view(np.uint32)
+    assert list(pos) == sorted(set(pos)) and all(p < flat.size for p in pos)
+    for p, b in zip(pos, bits, strict=True):
+        flat[p] = b
+    return out
+
+
 def kernel_chunk(r: Bytes, mode: int, count: int, nv: int, trav, version: int = 3,
                  rec: np.ndarray | None = None) -> np.ndarray:
     """Version 3-5 residual modes 4 (grid-first), 5 (closed loop), 6 (lossless) of a model-free
@@ -601,13 +640,18 @@ def kernel_chunk(r: Bytes, mode: int, count: int, nv: int, trav, version: int = 
     kv = functools.partial(kernel_values, split=version >= 4)
     order = [v for g in groups for v in g]
     if mode == 6:
-        tmode, w0, w1, use_spatial, size = r.get("BBBBI")
-        if not use_spatial:
+        tmode, w0, w1, sigma = r.get("BBBB")
+        assert sigma in (0, 1, 2, 3) and (sigma < 2 or (version >= 6 and rec is None))
+        maps = [r.get("BBb") for _ in range(3)] if sigma & 2 else None
+        size = r.get("I")
+        if not sigma & 1:
             order, decoded, rules = list(range(nv)), [[] for _ in range(nv)], [[] for _ in range(nv)]
         u = untemporal(kv(r.take(size), count, nv, order, decoded, rules, w0, w1), tmode)
         if rec is not None:
             u = u + ordered(rec)
         assert u.min(initial=0) >= -(1 << 31) and u.max(initial=0) < 1 << 31
+        if maps is not None:
+            return lossless_v2(r, u, maps)
         bits = np.where(u >= 0, u, (-(u + 1)) | 0x80000000).astype(np.uint32)
         return bits.view(np.float32)
     s, extra, w0, w1, size = r.get("dBBBI")
@@ -626,7 +670,8 @@ def read_stream(data: bytes) -> tuple[np.ndarray, int, np.ndarray, np.ndarray | 
     f = HEAD.unpack_from(data, 0)
     magic, version, flags, hsize = f[:4]
     nframes, nv, L, C, _, nchunks, _, _, _, max_error = f[6:16]
-    assert magic == b"\x89VCM\r\n\x1a\n" and version in (2, 3, 4, 5) and L == C == 0 and flags & 1 and flags & 8
+    assert magic == b"\x89VCM\r\n\x1a\n" and version in (2, 3, 4, 5, 6)
+    assert L == C == 0 and flags & 1 and flags & 8
     assert (max_error == 0) == bool(flags & 16) and (version >= 3 or not flags & 16)
     assert zlib.crc32(data[: hsize - 4]) == struct.unpack_from("<I", data, hsize - 4)[0]
     pos = hsize

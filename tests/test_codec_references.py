@@ -75,6 +75,7 @@ def handmade(x: np.ndarray, topo, cuts, max_error: float, chunk_frames: int | No
     the hostile tests give references a reader must refuse)."""
     from vcm.codec import spatial
     from vcm.codec.chunk import code_chunk, code_reference_chunk
+    from vcm.codec.lossless import block_version
     from vcm.codec.model import NO_MODEL_HASH
     from vcm.codec.stream import ENTROPY_CONSTRICTION_ANS, FLAG_BOUNDED, StreamHeader, StreamWriter
     from vcm.codec.topology_section import encode_topology
@@ -94,6 +95,8 @@ def handmade(x: np.ndarray, topo, cuts, max_error: float, chunk_frames: int | No
             ch = code_reference_chunk(x[a:b], decoded[idx], ref, max_error, trav)
         decoded[a:b] = ch.positions
         w.write_chunk(a, b - a, ch.payload)
+        # a lossless key chunk on a decimal grid is a version-6 block (lossless v2), as in the encoder
+        header.version = max(header.version, block_version(ch.payload[len(ch.payload) - ch.residual_bytes:]))
     w.finish()
     return f.getvalue()
 

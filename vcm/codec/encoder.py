@@ -18,7 +18,7 @@ from typing import IO
 
 import numpy as np
 
-from vcm.codec import spatial
+from vcm.codec import lossless, spatial
 from vcm.codec.blocks import FrameBlocks, chain, column_bounds, group_sizes, iter_blocks, sample_blocks
 from vcm.codec.chunk import (
     KIND_REFERENCE,
@@ -493,7 +493,10 @@ def compress(
         for c in coded_chunks:
             ch = c.chunk
             if ch.payload[0] & KIND_REFERENCE:
-                header.version = REFERENCE_VERSION  # the header is rewritten by finish()
+                header.version = max(header.version, REFERENCE_VERSION)  # the header is rewritten by finish()
+            if ch.residual_bytes:  # the residual block ends the payload; a mapped lossless one needs version 6
+                header.version = max(header.version,
+                                     lossless.block_version(ch.payload[len(ch.payload) - ch.residual_bytes:]))
             w.write_chunk(c.start, c.n_frames, ch.payload)
             used[ch.name] = used.get(ch.name, 0) + 1
             nbytes["latent"] += ch.latent_bytes

@@ -29,7 +29,7 @@ import struct
 
 import numpy as np
 
-from vcm.codec import kernels, spatial
+from vcm.codec import kernels, lossless, spatial
 from vcm.codec.entropy import ByteReader, IntBlockDecoder, encode_ints
 from vcm.codec.quantize import PRED_DELTA, PRED_NONE, PRED_ORDER2, PRED_ORDER3, predict, unpredict
 from vcm.errors import InputError, StreamError
@@ -456,21 +456,45 @@ def _encode_kernel(x: np.ndarray, rec: np.ndarray | None, max_error: float, trav
 
 
 def _encode_lossless(x: np.ndarray, rec: np.ndarray, traversal: spatial.Traversal | None,
-                     split: bool) -> tuple[int, bytes, np.ndarray]:
+                     split: bool, mapped: bool = False) -> tuple[int, bytes, np.ndarray]:
     """Mode 6: the float32 bit patterns (ordered integers) minus the reconstruction's, coded
-    grid-first by the kernel; decodes to ``x`` bit for bit."""
+    grid-first by the kernel; decodes to ``x`` bit for bit. ``mapped`` (stream version 6, a zero
+    reconstruction only): axes whose values sit on a decimal grid are coded as the grid's
+    integers instead (:mod:`vcm.codec.lossless`), where the kernel's size proxy says it pays."""
     x32 = np.ascontiguousarray(x, np.float32)
     if not np.all(np.isfinite(x32)):
         raise InputError("lossless coding needs finite coordinates (NaN or infinity found)")
-    q = float_to_ordered(x32)
-    if not is_zero_reconstruction(rec):
-        q -= float_to_ordered(rec)
     use_spatial = traversal is not None
     tables = traversal.tables if use_spatial else _no_spatial_tables(x.shape[1])
+    zero = is_zero_reconstruction(rec)
+    plan = lossless.choose(x32, lambda u: _axis_cost(u, tables)) if mapped and zero else None
+    if plan is not None:
+        maps, q, exc = plan
+    else:
+        q = float_to_ordered(x32)
+        if not zero:
+            q -= float_to_ordered(rec)
     tmode, w0, w1, y = _plan_grid(q, tables)
     data = _kernel_call(kernels.encode_grid, y, tables, w0, w1, encoder=True, split=split)
-    blob = struct.pack("<BBBBBI", RES_LOSSLESS, tmode, w0, w1, int(use_spatial), len(data)) + data
+    if plan is None:
+        blob = struct.pack("<BBBBBI", RES_LOSSLESS, tmode, w0, w1, int(use_spatial), len(data)) + data
+    else:
+        blob = (struct.pack("<BBBBB", RES_LOSSLESS, tmode, w0, w1, int(use_spatial) | lossless.MAPPED)
+                + lossless.pack_maps(maps) + struct.pack("<I", len(data)) + data
+                + lossless.pack_exceptions(x32, exc))
     return RES_LOSSLESS, blob, x32.copy()
+
+
+def _axis_cost(u: np.ndarray, tables: kernels.KernelTables) -> int:
+    """Size proxy (bits) of one axis' integers ``u`` [n, V]: frame 0 and delta-differenced
+    sampled frames through the kernel's proxy, the best weight of each."""
+    field = np.zeros(u.shape + (3,), np.int64)
+    field[..., 0] = u
+    cost = min(kernels.grid_cost(field[:1], tables))
+    if len(u) > 1:
+        rows = _temporal_rows(field, PRED_DELTA, _sample_frames(len(u) - 1) + 1)
+        cost += min(kernels.grid_cost(rows, tables))
+    return cost
 
 
 def _unpredict_kernel(y: np.ndarray, tmode: int, what: str) -> np.ndarray:
@@ -482,13 +506,22 @@ def _unpredict_kernel(y: np.ndarray, tmode: int, what: str) -> np.ndarray:
 
 
 def _decode_kernel(r: ByteReader, mode: int, rec: np.ndarray, max_error: float,
-                   traversal: spatial.Traversal | None, split: bool) -> np.ndarray:
+                   traversal: spatial.Traversal | None, split: bool, version: int | None = None) -> np.ndarray:
     n, V, _ = rec.shape
     what = r.what
+    maps = None
     if mode == RES_LOSSLESS:
-        tmode, w0, w1, use_spatial, size = r.unpack("BBBBI")
-        if max_error != 0.0 or use_spatial > 1:
+        tmode, w0, w1, sigma = r.unpack("BBBB")
+        use_spatial = sigma & 1
+        if max_error != 0.0 or sigma & ~(1 | lossless.MAPPED):
             raise StreamError(f"{what}: corrupt residual header (lossless block)")
+        if sigma & lossless.MAPPED:  # lossless v2: per-axis decimal grids (version 6, zero base)
+            if (version is not None and version < lossless.VERSION) or not is_zero_reconstruction(rec):
+                raise StreamError(f"{what}: corrupt residual header (mapped lossless block)")
+            maps = [r.unpack("BBb") for _ in range(3)]
+            for m in maps:
+                lossless.check_map(*m, what)
+        (size,) = r.unpack("I")
     else:
         s, extra, w0, w1, size = r.unpack("dBBBI")
         if not (0 < s <= 2 * max_error):
@@ -529,6 +562,9 @@ def _decode_kernel(r: ByteReader, mode: int, rec: np.ndarray, max_error: float,
     q = _unpredict_kernel(y, tmode, what)
     if mode == RES_KGRID:
         return kernels.scale_f32(q, s)[0] if base is None else apply(base, q, s)
+    if maps is not None:
+        exceptions = lossless.read_exceptions(r, q.size, what)
+        return lossless.decode_mapped(q, maps, exceptions, what)
     u = q if base is None else q + float_to_ordered(base)
     if u.size and (u.min() < -_MAX_LOSSLESS or u.max() >= _MAX_LOSSLESS):
         raise StreamError(f"{what}: lossless value out of range (corrupt)")
@@ -562,7 +598,8 @@ def encode_residual(
     """
     split = (WRITE_VERSION if stream_version is None else stream_version) >= SPLIT_VERSION
     if max_error == 0.0:
-        return _encode_lossless(x, rec, traversal, split)
+        mapped = stream_version is None or stream_version >= lossless.VERSION
+        return _encode_lossless(x, rec, traversal, split, mapped)
     if coder not in ("kernel", "legacy"):
         raise ValueError(f"unknown residual coder {coder!r}")
     best: tuple[int, bytes] | None = None
@@ -622,7 +659,7 @@ def decode_residual(
         raise StreamError(f"{r.what}: corrupt residual header")
     if mode in KERNEL_MODES:
         split = (WRITE_VERSION if stream_version is None else stream_version) >= SPLIT_VERSION
-        return _decode_kernel(r, mode, rec, max_error, traversal, split)
+        return _decode_kernel(r, mode, rec, max_error, traversal, split, stream_version)
     (s,) = r.unpack("d")
     if not (0 < s <= 2 * max_error):
         raise StreamError(f"{r.what}: corrupt residual header")

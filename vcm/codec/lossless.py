@@ -1,0 +1,260 @@
+"""Lossless v2 (stream version 6): float32 values on a decimal grid coded as integers.
+
+Exporters round: Blender writes OBJ coordinates with ``%.6f`` (every value is the float32
+nearest ``k * 1e-6``), capture pipelines with ``%g`` (six significant digits, a quantum per
+decade). The float32 bit patterns of such values are sparse (most patterns never occur), so the
+mode-6 coding of bit patterns spends bits on what cannot happen. Here each axis of a chunk may
+be *mapped*: its values become the integers ``u`` of a decimal grid, coded by the kernel like
+the bit patterns (temporal differencing, spatial prediction, the same range coder), and the
+decoder turns them back into float32 with exact IEEE operations. Values the grid does not
+reproduce bit for bit (a ``-0.0``, a stray full-precision value) are *exceptions*, stored as
+raw float32 bits after the kernel data. docs/format.md §3.3.4 "Lossless v2" is the byte layout.
+
+Mappings per axis (``kind``, ``a``, ``b``):
+
+- ``MAP_BITS`` (0, 0, 0): the float32 bit pattern as an ordered integer (version 3's mode 6);
+- ``MAP_FIXED`` (1, d, 0): magnitude ``float64(i) / 10^d``, ``0 <= d <= 22``;
+- ``MAP_DIGITS`` (2, s, p0): ``s`` significant decimal digits (1..9), ``p0`` the lowest decade
+  (``-22 + s - 1 <= p0 <= 22``): ``i = 0`` is zero; ``i - 1 = j * 9 * 10^(s-1) + (m - 10^(s-1))``
+  with mantissa ``10^(s-1) <= m < 10^s`` and decade ``p0 + j``, exponent ``e = p0 + j - s + 1``
+  (``e <= 22``), magnitude ``float64(m) * 10^e`` (``e >= 0``) or ``float64(m) / 10^-e``.
+
+For both, ``u = i`` for a value whose sign bit is clear and ``u = -i - 1`` for one whose sign
+bit is set (the bit patterns' own order: ``-0.0`` is ``-1``); the decoder negates the float64
+magnitude for ``u < 0`` and rounds to float32.
+
+Powers of ten up to 10^22 are exact in float64, so every step is one correctly rounded IEEE
+operation: the same values on every machine, in numpy, C and the independent spec reader.
+"""
+
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+
+from vcm.errors import StreamError
+
+MAP_BITS, MAP_FIXED, MAP_DIGITS = 0, 1, 2
+#: Stream version that first carries mapped lossless blocks.
+VERSION = 6
+#: Bit of the lossless block's σ byte announcing the per-axis mappings (version >= 6).
+MAPPED = 2
+#: Largest decimal exponent: 10^22 is the largest power of ten exact in float64.
+MAX_EXP = 22
+#: |u| bound of a mapped axis (the bit patterns' own range).
+U_LIMIT = 1 << 31
+#: Most significant digits a grid is looked for with: 10^(1 - s) of a decade's top value must
+#: exceed float32's relative spacing there (2^-23 · 10), i.e. s <= 6 (see :func:`_candidates`).
+_MAX_DIGITS = 6
+#: Values sampled per axis to find candidate grids before the full check.
+_SAMPLE = 20000
+#: A grid is kept only when at most this share of its axis' values are exceptions.
+_MAX_EXCEPTION_SHARE = 0.002
+#: Estimated bits of one exception (u32 position and u32 bits).
+_EXCEPTION_BITS = 64
+#: A grid replaces an axis' bit patterns only when its estimate is below this share of theirs,
+#: so the version-6 layout is written where it pays clearly, not on the proxy's noise
+#: (lowpoly-cat-run's 10^-6 grid: 0.36 to 0.62 of the bits' estimate per axis).
+_MIN_GAIN = 0.9
+
+_POW10 = np.array([10.0 ** i for i in range(MAX_EXP + 1)], np.float64)
+
+
+def _digits_span(s: int, p0: int) -> tuple[int, int]:
+    """(values per decade, largest |u|) of a MAP_DIGITS grid: decades up to exponent 22."""
+    per = 9 * 10 ** (s - 1)
+    decades = MAX_EXP + s - p0  # decades p0 .. 22 + s - 1 (exponent e <= 22)
+    return per, min(decades * per, U_LIMIT - 2)  # so that -idx - 1 stays within (-U_LIMIT, U_LIMIT)
+
+
+def check_map(kind: int, a: int, b: int, what: str) -> None:
+    """Refuse a mapping record a decoder does not understand (hostile or corrupt stream)."""
+    ok = (kind == MAP_BITS and a == 0 and b == 0) or (kind == MAP_FIXED and a <= MAX_EXP and b == 0) or (
+        kind == MAP_DIGITS and 1 <= a <= 9 and -MAX_EXP + a - 1 <= b <= MAX_EXP)
+    if not ok:
+        raise StreamError(f"{what}: corrupt lossless mapping ({kind}, {a}, {b})")
+
+
+def _ordered(x: np.ndarray) -> np.ndarray:
+    b = np.ascontiguousarray(x, np.float32).view(np.int32).astype(np.int64)
+    return np.where(b >= 0, b, -(b & 0x7FFFFFFF) - 1)
+
+
+def _from_ordered(u: np.ndarray) -> np.ndarray:
+    b = np.where(u >= 0, u, (-(u + 1)) | 0x80000000).astype(np.uint32)
+    return b.view(np.float32)
+
+
+def forward(x: np.ndarray, kind: int, a: int, b: int) -> np.ndarray:
+    """Encoder side: the integers ``u`` of float32 values ``x`` on a grid (int64, clamped to the
+    grid's range; where the grid does not hold a value :func:`inverse` differs from it)."""
+    if kind == MAP_BITS:
+        return _ordered(x)
+    mag = np.abs(x.astype(np.float64))
+    if kind == MAP_FIXED:
+        idx = np.minimum(np.rint(mag * _POW10[a]), U_LIMIT - 2).astype(np.int64)
+    else:
+        idx = _digits_index(mag, a, b)
+    # The sign as in the bit patterns' order: a set sign bit (-0.0 too) gives -idx - 1.
+    return np.where(np.signbit(x), -idx - 1, idx)
+
+
+def _digits_index(mag: np.ndarray, s: int, p0: int) -> np.ndarray:
+    """MAP_DIGITS index (0 for zero) of magnitudes ``mag`` (float64)."""
+    per, top = _digits_span(s, p0)
+    nz = mag > 0
+    with np.errstate(divide="ignore"):
+        p = np.floor(np.log10(np.where(nz, mag, 1.0))).astype(np.int64)  # a guess, corrected below
+    p = np.clip(p, p0, p0 + top // per + 1)
+    m = np.rint(_scale(mag, s - 1 - p))
+    for _ in range(2):  # log10's last-bit error can put a value one decade off
+        hi = m >= 10 ** s
+        lo = (m < 10 ** (s - 1)) & nz & (p > p0)
+        if not (hi.any() or lo.any()):
+            break
+        p = p + hi - lo
+        m = np.rint(_scale(mag, s - 1 - p))
+    idx = (p - p0) * per + (m.astype(np.int64) - 10 ** (s - 1)) + 1
+    return np.where(nz, np.clip(idx, 1, top), 0)
+
+
+def _scale(mag: np.ndarray, e: np.ndarray) -> np.ndarray:
+    """``mag * 10^e`` per element for integer exponents ``e`` within ±2·MAX_EXP (encoder only)."""
+    e = np.clip(e, -2 * MAX_EXP, 2 * MAX_EXP)
+    out = mag.copy()
+    for sign in (1, -1):
+        for part in (np.clip(sign * e, 0, MAX_EXP), np.clip(sign * e - MAX_EXP, 0, MAX_EXP)):
+            f = _POW10[part]
+            out = out * f if sign > 0 else out / f
+    return out
+
+
+def inverse(u: np.ndarray, kind: int, a: int, b: int, what: str = "chunk") -> np.ndarray:
+    """Decoder side: float32 values of the integers ``u`` (int64) of one axis; refuses a ``u``
+    outside the grid's range (corrupt)."""
+    if u.size and (u.min() <= -U_LIMIT or u.max() >= U_LIMIT):
+        raise StreamError(f"{what}: lossless value out of range (corrupt)")
+    if kind == MAP_BITS:
+        return _from_ordered(u)
+    neg = u < 0
+    idx = np.where(neg, -u - 1, u)
+    if kind == MAP_FIXED:
+        val = idx.astype(np.float64) / _POW10[a]
+    else:
+        s, p0 = a, b
+        per, top = _digits_span(s, p0)
+        if idx.size and idx.max() > top:
+            raise StreamError(f"{what}: lossless value out of range (corrupt)")
+        j, r = np.divmod(np.maximum(idx - 1, 0), per)
+        m = (r + 10 ** (s - 1)).astype(np.float64)
+        e = p0 + j - (s - 1)  # <= 22 by the range check
+        val = np.where(e >= 0, m * _POW10[np.clip(e, 0, MAX_EXP)], m / _POW10[np.clip(-e, 0, MAX_EXP)])
+        val = np.where(idx == 0, 0.0, val)
+    # Negation after the division: rounding is symmetric, and 0 becomes -0.0.
+    return np.where(neg, -val, val).astype(np.float32)
+
+
+def _candidates(v: np.ndarray, top: float) -> list[tuple[int, int, int]]:
+    """Grids that hold (nearly) all of the sample ``v`` (float32, one axis whose largest magnitude
+    is ``top``), coarsest first. Only grids coarser than float32 over the whole axis are tried: a
+    finer one holds full-precision values by chance (an 8-digit grid holds most float32 values),
+    so its passing the check says nothing about the data."""
+    out: list[tuple[int, int, int]] = []
+    ulp = float(np.spacing(np.float32(top)))
+    for d in range(10):
+        if 10.0 ** -d < ulp:
+            break
+        if np.mean(inverse(forward(v, MAP_FIXED, d, 0), MAP_FIXED, d, 0) == v) >= 1 - _MAX_EXCEPTION_SHARE:
+            out.append((MAP_FIXED, d, 0))
+            break
+    mag = np.abs(v[v != 0]).astype(np.float64)
+    if mag.size:
+        lo = int(np.floor(np.log10(mag.min())))
+        for s in range(1, _MAX_DIGITS + 1):
+            p0 = max(lo, -MAX_EXP + s - 1)
+            if p0 > MAX_EXP:
+                break
+            m = (MAP_DIGITS, s, p0)
+            if np.mean(inverse(forward(v, *m), *m) == v) >= 1 - _MAX_EXCEPTION_SHARE:
+                out.append(m)
+                break
+    return out
+
+
+def choose(x: np.ndarray, cost) -> tuple[list[tuple[int, int, int]], np.ndarray, np.ndarray] | None:
+    """Per-axis mappings of chunk ``x`` [n, V, 3] (finite float32), with the field ``u`` and the
+    flat indices of the exceptions; None when every axis keeps its bit patterns.
+
+    ``cost(u)`` estimates the coded bits of an integer field [n, V, 3] (the kernel's proxy on a few
+    frames); a grid is kept for an axis when its estimate plus its exceptions beats the bits'.
+    """
+    axes = [np.ascontiguousarray(x[..., axis]) for axis in range(3)]
+    found = [_candidates(xa.reshape(-1)[:: max(1, xa.size // _SAMPLE)], float(np.abs(xa).max(initial=0.0)))
+             for xa in axes]
+    if not any(found):  # no grid: the bit patterns, without the cost of estimating them
+        return None
+    maps: list[tuple[int, int, int]] = []
+    cols = []
+    for xa, cands in zip(axes, found, strict=True):
+        flat = xa.reshape(-1)
+        best = ((MAP_BITS, 0, 0), forward(xa, MAP_BITS, 0, 0), None)
+        limit = _MIN_GAIN * cost(best[1]) if cands else 0
+        for m in cands:
+            u = forward(xa, *m)
+            bad = np.flatnonzero(inverse(u, *m).reshape(-1).view(np.uint32) != flat.view(np.uint32))
+            if len(bad) > _MAX_EXCEPTION_SHARE * flat.size:
+                continue
+            bits = cost(u) + _EXCEPTION_BITS * len(bad)
+            if bits < limit:
+                best, limit = (m, u, bad), bits
+        maps.append(best[0])
+        cols.append(best)
+    if all(m[0] == MAP_BITS for m in maps):
+        return None
+    u = np.stack([c[1] for c in cols], axis=-1)
+    exc = [c[2] * 3 + axis for axis, c in enumerate(cols) if c[2] is not None]
+    return maps, u, np.sort(np.concatenate(exc)) if exc else np.zeros(0, np.int64)
+
+
+def pack_maps(maps: list[tuple[int, int, int]]) -> bytes:
+    """The three mapping records (u8 kind, u8 a, i8 b)."""
+    return b"".join(struct.pack("<BBb", *m) for m in maps)
+
+
+def pack_exceptions(x: np.ndarray, exc: np.ndarray) -> bytes:
+    """u32 count, u32 flat positions (ascending), u32 float32 bit patterns."""
+    bits = np.ascontiguousarray(x, np.float32).reshape(-1).view(np.uint32)[exc]
+    return struct.pack("<I", len(exc)) + exc.astype("<u4").tobytes() + bits.astype("<u4").tobytes()
+
+
+def decode_mapped(u: np.ndarray, maps: list[tuple[int, int, int]], exceptions: tuple[np.ndarray, np.ndarray],
+                  what: str) -> np.ndarray:
+    """Float32 positions [n, V, 3] from the decoded integers and the checked exceptions."""
+    out = np.empty(u.shape, np.float32)
+    for axis, m in enumerate(maps):
+        out[..., axis] = inverse(u[..., axis], *m, what=what)
+    pos, bits = exceptions
+    out.reshape(-1).view(np.uint32)[pos] = bits
+    return out
+
+
+def read_exceptions(r, total: int, what: str) -> tuple[np.ndarray, np.ndarray]:
+    """The exception list of a mapped block (``r`` a ByteReader), checked: count within the
+    chunk's values and the bytes left, positions ascending and inside, values finite."""
+    (count,) = r.unpack("I")
+    if count > total or 8 * count > r.remaining():
+        raise StreamError(f"{what}: corrupt lossless exception list")
+    pos = np.frombuffer(bytes(r.take(4 * count)), "<u4").astype(np.int64)
+    bits = np.frombuffer(bytes(r.take(4 * count)), "<u4").astype(np.uint32)
+    if count and (pos[-1] >= total or np.any(np.diff(pos) <= 0)):
+        raise StreamError(f"{what}: corrupt lossless exception list (positions)")
+    if count and not np.all(np.isfinite(bits.view(np.float32))):
+        raise StreamError(f"{what}: corrupt lossless exception list (non-finite value)")
+    return pos, bits
+
+
+def block_version(block: bytes) -> int:
+    """The stream version a residual block needs beyond version 4's rules: :data:`VERSION` for
+    a mapped lossless block, else 0 (``block`` starts with the residual mode byte)."""
+    return VERSION if len(block) > 4 and block[0] == 6 and block[4] & MAPPED else 0
