@@ -1,0 +1,140 @@
+"""Lossless vcm (``max_error=0``) against fpzip and pcodec on the 13 shared sequences (issue 19,
+item 3: vcm <= 0.85 x the best of the two): docs/bench/lossless.json and the table of
+docs/bench/lossless.md.
+
+Usage (from the repository root)::
+
+    nice -n 10 python benchmarks/bench_lossless.py                  # all 13 sets
+    nice -n 10 python benchmarks/bench_lossless.py --sets samba lowpoly-cat-run
+    python benchmarks/bench_lossless.py --render                     # the table from the json
+
+Per set (whole sequence, no model, the default parameters): vcm's stream *before* lossless v2
+(the same code with :func:`vcm.codec.lossless.choose` returning None: every axis keeps its
+float32 bit patterns, stream version 4/5, exactly what vcm wrote before version 6) and *after*
+(decimal grids where they pay, version 6); fpzip and pcodec in both layouts ``[T,V,3]`` and
+``[V,3,T]`` (the smaller kept), every stream decoded and checked bit for bit. Bytes do not depend
+on the machine's load; the CPU seconds (``time.process_time``, one run each) do.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from vcm.codec import CodecParams, compress, lossless, open_stream
+from vcm.codec import hpc_baselines as hpc
+from vcm.codec.bench import machine_description, timestamp
+from vcm.formats import read_sequence
+from vcm.formats.atomic import atomic_write
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT / ".." / "shared" / "data"
+TAR = "frames.tar.xz"
+SETS = {
+    "dance": TAR, "samba": TAR, "horse-gallop": TAR, "horse-poses": TAR, "cat-poses": TAR,
+    "lion-poses": TAR, "elephant-poses": TAR, "face-poses": TAR, "elastic-cow": TAR,
+    "chicken-crossing": TAR, "lowpoly-cat-run": "frames/*.obj",
+    "warp-cloth-bunny": "cloth_euler_300.npz", "warp-softbody-twist": "softgrid_150.npz",
+}
+TARGET = 0.85
+OUT = ROOT / "docs" / "bench" / "lossless.json"
+
+
+def _read(name: str):
+    pattern = SETS[name]
+    return read_sequence(sorted((DATA / name).glob(pattern)) if "*" in pattern else [DATA / name / pattern])
+
+
+def _vcm(x: np.ndarray, topology, path: Path, mapped: bool) -> dict:
+    """vcm lossless, with (``mapped``) or without lossless v2's grids: bytes, version, CPU s."""
+    choose = lossless.choose
+    if not mapped:
+        lossless.choose = lambda *a, **k: None  # the bit patterns everywhere: vcm before version 6
+    try:
+        t0 = time.process_time()
+        compress(x, None, path, CodecParams(max_error=0.0), topology=topology)
+        t1 = time.process_time()
+    finally:
+        lossless.choose = choose
+    r = open_stream(path)
+    y = r.read()
+    t2 = time.process_time()
+    assert y.tobytes() == x.tobytes(), f"{path.name}: lossless round trip is not bit-exact"
+    return {"bytes": path.stat().st_size, "version": r.header.version, "encode_cpu_s": t1 - t0,
+            "decode_cpu_s": t2 - t1, "coding": r.info()["chunk_coding"]}
+
+
+def _anchor(name: str, x: np.ndarray) -> dict:
+    codec = hpc.LosslessFloatCodec(name, hpc.LOSSLESS_LAYOUTS)
+    data = codec.compress(x)
+    assert codec.decompress(data).tobytes() == x.tobytes(), f"{name}: not bit-exact"
+    return {"bytes": len(data), "choice": codec.last_choice}
+
+
+def run_set(name: str, tmp: Path) -> dict:
+    seq = _read(name)
+    x = np.ascontiguousarray(seq.positions, np.float32)
+    T, V, _ = x.shape
+    out = {"frames": T, "vertices": V}
+    out["before"] = _vcm(x, seq.topology, tmp / f"{name}.before.vcm", mapped=False)
+    out["after"] = _vcm(x, seq.topology, tmp / f"{name}.after.vcm", mapped=True)
+    for codec in ("fpzip", "pcodec"):
+        out[codec] = _anchor(codec, x)
+    return out
+
+
+def _bpvf(n: int, s: dict) -> float:
+    return 8.0 * n / (s["frames"] * s["vertices"])
+
+
+def render(result: dict) -> str:
+    """The markdown table of docs/bench/lossless.md."""
+    lines = ["| set | T x V | vcm before (v4/5) | vcm after | version | fpzip | pcodec | after / best "
+             "| target |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for name in SETS:
+        s = result["sets"].get(name)
+        if s is None:
+            continue
+        best = min(("fpzip", "pcodec"), key=lambda k: s[k]["bytes"])
+        ratio = s["after"]["bytes"] / s[best]["bytes"]
+        lines.append(
+            f"| {name} | {s['frames']} x {s['vertices']} | {_bpvf(s['before']['bytes'], s):.2f} | "
+            f"{_bpvf(s['after']['bytes'], s):.2f} | {s['after']['version']} | "
+            f"{_bpvf(s['fpzip']['bytes'], s):.2f} ({s['fpzip']['choice']}) | "
+            f"{_bpvf(s['pcodec']['bytes'], s):.2f} ({s['pcodec']['choice']}) | "
+            f"{ratio:.2f} (was {s['before']['bytes'] / s[best]['bytes']:.2f}) | "
+            f"{'met' if ratio <= TARGET else '**missed**'} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sets", nargs="*", default=list(SETS), choices=list(SETS))
+    ap.add_argument("--render", action="store_true", help="print the table from the json only")
+    args = ap.parse_args(argv)
+    result = json.loads(OUT.read_text()) if OUT.exists() else {"sets": {}}
+    if not args.render:
+        with tempfile.TemporaryDirectory() as d:
+            for name in args.sets:
+                result["sets"][name] = s = run_set(name, Path(d))
+                print(f"{name}: before {_bpvf(s['before']['bytes'], s):.2f}, after "
+                      f"{_bpvf(s['after']['bytes'], s):.2f} (v{s['after']['version']}), fpzip "
+                      f"{_bpvf(s['fpzip']['bytes'], s):.2f}, pcodec {_bpvf(s['pcodec']['bytes'], s):.2f}",
+                      file=sys.stderr, flush=True)
+        result.update(date=timestamp(), machine=machine_description(), load=os.getloadavg())
+        with atomic_write(OUT) as f:
+            f.write((json.dumps(result, indent=1) + "\n").encode())
+    print(render(result))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,208 @@
+"""Lossless v2 (stream version 6, docs/format.md §3.3.4): decimal grids per axis, exceptions,
+the same bits from both kernels and any thread count, the spec reader, and hostile blocks."""
+
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+import pytest
+from spec_reader import read_stream
+from test_security_streams import _grid, _rewrite_header
+
+from vcm.codec import CodecParams, compress, lossless, open_stream, spatial
+from vcm.codec import residual as res
+from vcm.codec.entropy import ByteReader
+from vcm.errors import InputError, StreamError
+
+TOPO = _grid(12, 10)
+
+
+def _motion(T: int = 20, seed: int = 0) -> np.ndarray:
+    """Smooth float64 trajectories [T, V, 3], magnitudes up to about 1.5, both signs."""
+    rng = np.random.default_rng(seed)
+    V = TOPO.n_vertices
+    u = np.linspace(-1, 1, V)
+    t = np.arange(T)[:, None]
+    x = np.stack([u + 0.01 * np.sin(0.3 * t + u), np.cos(2 * u + 0.1 * t), 0.5 * u * np.cos(0.2 * t)], -1)
+    return x + rng.normal(0, 1e-3, (1, V, 3))
+
+
+def _obj(x: np.ndarray, fmt: str) -> np.ndarray:
+    """float32 values as an exporter writes and a reader parses them (``"%.6f"``, ``"%g"``)."""
+    return np.array([float(fmt % v) for v in x.reshape(-1)], np.float32).reshape(x.shape)
+
+
+def _code(x: np.ndarray, **kw) -> bytes:
+    import io
+
+    f = io.BytesIO()
+    compress(x, None, f, CodecParams(max_error=0.0, **kw), topology=TOPO)
+    return f.getvalue()
+
+
+def _maps(data: bytes) -> list[tuple]:
+    """The mapping records of every chunk of a stream (None for a chunk without them)."""
+    r = open_stream(data)
+    out = []
+    for e in r.chunk_index:
+        p = e.offset + 20
+        assert data[p] >> 1 == res.RES_LOSSLESS + 1 and data[p + 1] == res.RES_LOSSLESS
+        sigma = data[p + 5]
+        out.append([struct.unpack_from("<BBb", data, p + 6 + 3 * i) for i in range(3)] if sigma & 2 else None)
+    return out
+
+
+def test_full_precision_floats_keep_version_4():
+    x = _motion().astype(np.float32)
+    data = _code(x)
+    r = open_stream(data)
+    assert r.header.version == 4 and _maps(data) == [None]
+    assert r.read().tobytes() == x.tobytes()
+
+
+@pytest.mark.parametrize("fmt, kind", [("%.6f", lossless.MAP_FIXED), ("%g", lossless.MAP_DIGITS)])
+def test_exporter_rounding_is_found_and_round_trips(fmt, kind):
+    x = _obj(_motion(), fmt)
+    data = _code(x)
+    r = open_stream(data)
+    assert r.header.version == lossless.VERSION
+    maps = _maps(data)[0]
+    assert maps is not None and {m[0] for m in maps} == {kind}
+    assert all(m[1] == 6 for m in maps)  # 10^-6, or six significant digits
+    assert r.read().tobytes() == x.tobytes()
+    old = _code_v4(x)
+    assert len(data) < 0.85 * len(old)
+    theirs, *_ = read_stream(data)
+    assert theirs.tobytes() == x.tobytes()
+
+
+def _code_v4(x: np.ndarray) -> bytes:
+    """The same stream with the grids switched off (what vcm wrote before version 6)."""
+    choose = lossless.choose
+    lossless.choose = lambda *a, **k: None
+    try:
+        return _code(x)
+    finally:
+        lossless.choose = choose
+
+
+def test_exceptions_signed_zeros_and_stray_values_are_kept_bit_for_bit(monkeypatch):
+    x = _obj(_motion(), "%.6f")
+    flat = x.reshape(-1)
+    flat[3] = np.float32(-0.0)  # a sign bit the grid carries (u = -1)
+    flat[10] = np.float32(0.0)
+    flat[[7, 100, 2001]] = np.float32(0.1234567891)  # full precision: exceptions
+    flat[50] = np.float32(1e-42)  # a subnormal: an exception
+    data = _code(x)
+    assert open_stream(data).header.version == lossless.VERSION and _maps(data)[0] is not None
+    assert open_stream(data).read().tobytes() == x.tobytes()
+    assert read_stream(data)[0].tobytes() == x.tobytes()
+    monkeypatch.setenv("VCM_KERNELS", "python")  # the pure-Python kernel: the same bytes
+    assert _code(x) == data and open_stream(data).read().tobytes() == x.tobytes()
+    monkeypatch.delenv("VCM_KERNELS")
+    assert _code(x, threads=1) == _code(x, threads=2) == data
+
+
+def test_grids_are_exact_on_their_values():
+    rng = np.random.default_rng(3)
+    k = rng.integers(-(10**7), 10**7, 5000)
+    for d in (0, 3, 6, 9):
+        x = (k / 10.0**d).astype(np.float32)
+        u = lossless.forward(x, lossless.MAP_FIXED, d, 0)
+        assert np.array_equal(lossless.inverse(u, lossless.MAP_FIXED, d, 0).view(np.uint32), x.view(np.uint32))
+    for s in (1, 4, 6):
+        m = rng.integers(10 ** (s - 1), 10**s, 5000)
+        e = rng.integers(-12, 3, 5000)
+        x = (np.where(rng.random(5000) < 0.5, -1, 1) * m * 10.0 ** e.astype(np.float64)).astype(np.float32)
+        p0 = int(e.min()) + s - 1
+        u = lossless.forward(x, lossless.MAP_DIGITS, s, p0)
+        back = lossless.inverse(u, lossless.MAP_DIGITS, s, p0)
+        assert np.mean(back.view(np.uint32) == x.view(np.uint32)) > 0.999  # rare double roundings: exceptions
+    z = np.array([-0.0, 0.0], np.float32)
+    for m in ((lossless.MAP_FIXED, 6, 0), (lossless.MAP_DIGITS, 6, -3)):
+        assert np.array_equal(lossless.inverse(lossless.forward(z, *m), *m).view(np.uint32), z.view(np.uint32))
+
+
+def test_non_finite_input_is_refused():
+    x = _obj(_motion(), "%.6f")
+    for bad in (np.nan, np.inf, -np.inf):
+        y = x.copy()
+        y[2, 5, 1] = bad
+        with pytest.raises(InputError, match="NaN"):
+            _code(y)
+
+
+def _block(x: np.ndarray) -> bytes:
+    trav = spatial.traversal_for(TOPO)
+    zero = np.broadcast_to(np.float32(0), x.shape)
+    mode, blob, _ = res.encode_residual(x, zero, 0.0, traversal=trav)
+    assert mode == res.RES_LOSSLESS and blob[4] & lossless.MAPPED
+    return blob
+
+
+def _decode(blob: bytes, shape, rec=None, version: int = 6) -> np.ndarray:
+    trav = spatial.traversal_for(TOPO)
+    rec = np.broadcast_to(np.float32(0), shape) if rec is None else rec
+    return res.decode_residual(ByteReader(blob), rec, 0.0, trav, res.RES_LOSSLESS, stream_version=version)
+
+
+def test_hostile_mapped_blocks_are_refused():
+    x = _obj(_motion(T=6), "%.6f")
+    x.reshape(-1)[[5, 9]] = np.float32(0.1234567891)
+    blob = _block(x)
+    assert _decode(blob, x.shape).tobytes() == x.tobytes()
+    (size,) = struct.unpack_from("<I", blob, 14)
+    exc = 18 + size  # u32 count, then positions, then bits
+    assert struct.unpack_from("<I", blob, exc)[0] == 2
+
+    def refused(b: bytes, match: str = "corrupt", **kw) -> None:
+        with pytest.raises(StreamError, match=match) as e:
+            _decode(b, x.shape, **kw)
+        assert "\n" not in str(e.value)
+
+    def patch(offset: int, fmt: str, *values) -> bytes:
+        b = bytearray(blob)
+        struct.pack_into("<" + fmt, b, offset, *values)
+        return bytes(b)
+
+    for rec in ((3, 0, 0), (1, 23, 0), (1, 255, 0), (1, 6, 1), (2, 0, 0), (2, 10, 0), (2, 6, -28), (2, 6, 23),
+                (0, 1, 0)):
+        refused(patch(5, "BBb", *rec), "mapping")  # unknown kinds, exponents past 10^22
+    refused(patch(4, "B", 4 | 2 | 1), "lossless block")  # an unknown σ bit
+    refused(blob, "mapped", version=5)  # version 6's layout in a version-5 stream
+    refused(blob, "mapped", rec=np.zeros(x.shape, np.float32))  # over a base (latents, reference)
+    refused(patch(exc, "I", 10**9), "exception")  # more exceptions than values / bytes
+    refused(patch(exc, "I", 3), "")  # the list runs past the block
+    pos = struct.unpack_from("<II", blob, exc + 4)
+    refused(patch(exc + 4, "II", pos[1], pos[0]), "positions")  # not ascending
+    refused(patch(exc + 4, "II", pos[0], pos[0]), "positions")  # a duplicate
+    refused(patch(exc + 8, "I", x.size), "positions")  # past the chunk
+    refused(patch(exc + 12, "I", 0x7FC00000), "non-finite")  # a NaN put back
+    refused(blob[:-1], "")  # truncated
+
+
+def test_huge_integers_are_refused():
+    # A forged block whose integers leave the grids' range (|u| >= 2^31): the kernel decodes them,
+    # the mapping refuses them (no float64 overflow, no wrap-around).
+    from vcm.codec import kernels
+
+    trav = spatial.traversal_for(TOPO)
+    n, V = 2, TOPO.n_vertices
+    for value, maps in ((1 << 31, (1, 6, 0)), (-(1 << 31) - 1, (1, 6, 0)), (10**9 * 30, (2, 6, -5)),
+                        (9 * 10**5 * 30, (2, 6, 0))):
+        y = np.zeros((n, V, 3), np.int64)
+        y[0, 3, 1] = value
+        data = kernels.encode_grid(y, trav.tables, 0, 0, split=True)
+        blob = (struct.pack("<BBBBB", res.RES_LOSSLESS, 1, 0, 0, 1 | lossless.MAPPED)
+                + lossless.pack_maps([maps] * 3) + struct.pack("<I", len(data)) + data + struct.pack("<I", 0))
+        with pytest.raises(StreamError, match="out of range"):
+            _decode(blob, (n, V, 3))
+
+
+def test_a_version_5_header_over_version_6_chunks_is_refused():
+    x = _obj(_motion(), "%.6f")
+    data = _code(x)
+    assert open_stream(data).header.version == 6
+    with pytest.raises(StreamError, match="mapped"):
+        open_stream(_rewrite_header(data, version=5)).read()
