@@ -27,29 +27,16 @@ import time
 from pathlib import Path
 
 import numpy as np
+from bench_rate_breakdown import SETS, _read  # the same 13 sets, read the same way
 
 from vcm.codec import CodecParams, compress, lossless, open_stream
 from vcm.codec import hpc_baselines as hpc
 from vcm.codec.bench import machine_description, timestamp
-from vcm.formats import read_sequence
 from vcm.formats.atomic import atomic_write
 
 ROOT = Path(__file__).resolve().parents[1]
-DATA = ROOT / ".." / "shared" / "data"
-TAR = "frames.tar.xz"
-SETS = {
-    "dance": TAR, "samba": TAR, "horse-gallop": TAR, "horse-poses": TAR, "cat-poses": TAR,
-    "lion-poses": TAR, "elephant-poses": TAR, "face-poses": TAR, "elastic-cow": TAR,
-    "chicken-crossing": TAR, "lowpoly-cat-run": "frames/*.obj",
-    "warp-cloth-bunny": "cloth_euler_300.npz", "warp-softbody-twist": "softgrid_150.npz",
-}
 TARGET = 0.85
 OUT = ROOT / "docs" / "bench" / "lossless.json"
-
-
-def _read(name: str):
-    pattern = SETS[name]
-    return read_sequence(sorted((DATA / name).glob(pattern)) if "*" in pattern else [DATA / name / pattern])
 
 
 def _vcm(x: np.ndarray, topology, path: Path, mapped: bool) -> dict:
