@@ -611,6 +611,7 @@ def lossless_v2(r: Bytes, u: np.ndarray, maps) -> np.ndarray:
                 mag = float(i) / float(10**a)
             else:
                 assert kind == 2 and 1 <= a <= 9 and -22 + a - 1 <= b <= 22
+                assert i <= min((22 + a - b) * 9 * 10 ** (a - 1), 2**31 - 2)
                 if i == 0:
                     mag = 0.0
                 else:
