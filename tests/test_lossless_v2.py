@@ -206,3 +206,13 @@ def test_a_version_5_header_over_version_6_chunks_is_refused():
     assert open_stream(data).header.version == 6
     with pytest.raises(StreamError, match="mapped"):
         open_stream(_rewrite_header(data, version=5)).read()
+
+
+def test_info_names_the_grids():
+    fixed = open_stream(_code(_obj(_motion(), "%.6f"))).info()
+    assert fixed["format"] == "vcm stream v6"
+    assert fixed["chunk_coding"] == {"lossless v2 (x 1e-6, y 1e-6, z 1e-6)": 1}
+    digits = open_stream(_code(_obj(_motion(), "%g"))).info()
+    assert digits["chunk_coding"] == {"lossless v2 (x 6 digits, y 6 digits, z 6 digits)": 1}
+    plain = open_stream(_code(_motion().astype(np.float32))).info()
+    assert plain["format"] == "vcm stream v4" and plain["chunk_coding"] == {"lossless": 1}

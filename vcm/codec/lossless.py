@@ -258,3 +258,23 @@ def block_version(block: bytes) -> int:
     """The stream version a residual block needs beyond version 4's rules: :data:`VERSION` for
     a mapped lossless block, else 0 (``block`` starts with the residual mode byte)."""
     return VERSION if len(block) > 4 and block[0] == 6 and block[4] & MAPPED else 0
+
+
+def describe_chunk(head: bytes) -> str | None:
+    """``"x 1e-6, y 1e-6, z 6 digits"`` when a chunk payload (its first 16 bytes, from the kind
+    byte) is a mapped lossless block (for ``vcm info``); None for any other chunk, or a record
+    a reader would refuse."""
+    block = head[1:]
+    # kind byte: no LATENTS, no REFERENCE, residual coding 7 (lossless, r = 6)
+    if len(head) < 16 or head[0] != 7 << 1 or block_version(block) != VERSION:
+        return None
+    parts = []
+    for axis, off in zip("xyz", (5, 8, 11), strict=True):
+        kind, a, b = struct.unpack_from("<BBb", block, off)
+        try:
+            check_map(kind, a, b, "")
+        except StreamError:
+            return None
+        grid = "bits" if kind == MAP_BITS else f"1e-{a}" if kind == MAP_FIXED else f"{a} digits"
+        parts.append(f"{axis} {grid}")
+    return ", ".join(parts)

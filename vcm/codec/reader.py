@@ -12,7 +12,7 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from vcm.codec import spatial
+from vcm.codec import lossless, spatial
 from vcm.codec.chunk import (
     KIND_LATENTS,
     KIND_REFERENCE,
@@ -300,12 +300,15 @@ class StreamReader(Container):
                 name = f"latents({PRED_NAMES.get(b[0], '?')})" if b else "?"
                 out.append(name + ("+residual" if self.header.bounded else ""))
                 continue
-            b = self._read(e.offset + CHUNK_HEAD_SIZE, 2)
+            b = self._read(e.offset + CHUNK_HEAD_SIZE, min(16, e.size - CHUNK_HEAD_SIZE))
             if not b:
                 out.append("?")
                 continue
             kind = b[0]
             name = chunk_kind_name(kind)
+            grids = lossless.describe_chunk(b)
+            if grids:  # version 6: the axes' decimal grids
+                name = f"lossless v2 ({grids})"
             if kind & KIND_LATENTS and len(b) > 1:
                 name = name.replace("latents", f"latents({PRED_NAMES.get(b[1], '?')})", 1)
             if kind & KIND_REFERENCE:
