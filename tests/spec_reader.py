@@ -593,11 +593,44 @@ def ordered(x: np.ndarray) -> np.ndarray:
     return np.where(b & 0x80000000, -(b & 0x7FFFFFFF) - 1, b)
 
 
-def lossless_v2(r: Bytes, u: np.ndarray, maps) -> np.ndarray:
-    """§3.3.4 "Lossless v2" (version 6): each axis' integers through its decimal grid, one value
-    at a time in Python floats (IEEE binary64), then the exceptions' raw bits."""
+def float_temporal(y: np.ndarray, tmode: int, axes: list[int]) -> np.ndarray:
+    """§3.3.6: axes ``axes`` predicted in time in binary64 arithmetic, frame by frame, value by
+    value (Python floats): ``u(x[t]) = y[t] + u(float32(p))``."""
+    out = np.zeros(y.shape, np.float32)
+    for d in axes:
+        for t in range(len(y)):
+            for v in range(y.shape[1]):
+                if t == 0:
+                    u = int(y[0, v, d])
+                else:
+                    a = float(out[t - 1, v, d])
+                    o = min(tmode, t)
+                    if o == 1:
+                        p = a
+                    elif o == 2:
+                        p = 2.0 * a - float(out[t - 2, v, d])
+                    else:
+                        p = (3.0 * a - 3.0 * float(out[t - 2, v, d])) + float(out[t - 3, v, d])
+                    with np.errstate(over="ignore"):
+                        pu = ordered(np.array([p], np.float64).astype(np.float32))[0]
+                    u = int(y[t, v, d]) + int(pu)
+                assert -(1 << 31) <= u < 1 << 31
+                bits = u if u >= 0 else (-(u + 1)) | 0x80000000
+                val = struct.unpack("<f", struct.pack("<I", bits))[0]
+                assert np.isfinite(val)
+                out[t, v, d] = val
+    return out
+
+
+def lossless_v2(r: Bytes, u: np.ndarray, maps, done: np.ndarray | None = None) -> np.ndarray:
+    """§3.3.6 "Lossless v2" (version 6): each axis' integers through its decimal grid, one value
+    at a time in Python floats (IEEE binary64), then the exceptions' raw bits; ``done``: the
+    axes already decoded by the float-domain prediction (kind 0 with σ bit 2)."""
     out = np.empty(u.shape, np.float32)
     for d, (kind, a, b) in enumerate(maps):
+        if done is not None and kind == 0:
+            out[..., d] = done[..., d]
+            continue
         col = u[..., d].reshape(-1)
         vals = []
         for v in col.tolist():
@@ -642,14 +675,21 @@ def kernel_chunk(r: Bytes, mode: int, count: int, nv: int, trav, version: int = 
     order = [v for g in groups for v in g]
     if mode == 6:
         tmode, w0, w1, sigma = r.get("BBBB")
-        assert sigma in (0, 1, 2, 3) and (sigma < 2 or (version >= 6 and rec is None))
+        # lossless v2 (σ bits 1, 2): version 6, over a base of +0.0 only
+        assert sigma < 8 and (sigma < 2 or (version >= 6 and (rec is None or not rec.view(np.uint32).any())))
         maps = [r.get("BBb") for _ in range(3)] if sigma & 2 else None
         size = r.get("I")
         if not sigma & 1:
             order, decoded, rules = list(range(nv)), [[] for _ in range(nv)], [[] for _ in range(nv)]
-        u = untemporal(kv(r.take(size), count, nv, order, decoded, rules, w0, w1), tmode)
+        y = kv(r.take(size), count, nv, order, decoded, rules, w0, w1)
+        u = untemporal(y, tmode)
         if rec is not None:
             u = u + ordered(rec)
+        if sigma & 4:  # float-domain prediction of the unmapped axes
+            out = float_temporal(y, tmode, [d for d in range(3) if maps is None or maps[d][0] == 0])
+            if maps is None:
+                return out
+            return lossless_v2(r, u, maps, out)
         assert u.min(initial=0) >= -(1 << 31) and u.max(initial=0) < 1 << 31
         if maps is not None:
             return lossless_v2(r, u, maps)

@@ -53,12 +53,39 @@ def _maps(data: bytes) -> list[tuple]:
     return out
 
 
-def test_full_precision_floats_keep_version_4():
-    x = _motion().astype(np.float32)
+def _noise(T: int = 20) -> np.ndarray:
+    """Full-precision float32 values with no motion to predict: neither grid nor float pays."""
+    return np.random.default_rng(1).normal(size=(T, TOPO.n_vertices, 3)).astype(np.float32)
+
+
+def _sigma(data: bytes) -> list[int]:
+    r = open_stream(data)
+    return [data[e.offset + 25] for e in r.chunk_index]
+
+
+def test_full_precision_noise_keeps_version_4():
+    x = _noise()
     data = _code(x)
     r = open_stream(data)
-    assert r.header.version == 4 and _maps(data) == [None]
+    assert r.header.version == 4 and _maps(data) == [None] and _sigma(data) == [1]
     assert r.read().tobytes() == x.tobytes()
+
+
+def test_float_prediction_of_smooth_motion(monkeypatch):
+    x = _motion(T=40).astype(np.float32)
+    x[5, 7] = [np.finfo(np.float32).max, -np.finfo(np.float32).max, -0.0]  # predictions overflow
+    x[6, 7] = [-np.finfo(np.float32).max, np.finfo(np.float32).max, 1e-42]
+    kw = {"chunk_frames": 20, "references": "off"}
+    data = _code(x, **kw)
+    r = open_stream(data)
+    assert r.header.version == lossless.VERSION and _sigma(data) == [1 | lossless.FLOAT_TEMPORAL] * 2
+    assert r.read().tobytes() == x.tobytes()
+    assert len(data) < 0.98 * len(_code_v4(x, **kw))
+    assert read_stream(data)[0].tobytes() == x.tobytes()
+    monkeypatch.setenv("VCM_KERNELS", "python")
+    assert _code(x, **kw) == data and open_stream(data).read().tobytes() == x.tobytes()
+    monkeypatch.delenv("VCM_KERNELS")
+    assert _code(x, threads=1, **kw) == _code(x, threads=2, **kw) == data
 
 
 @pytest.mark.parametrize("fmt, kind", [("%.6f", lossless.MAP_FIXED), ("%g", lossless.MAP_DIGITS)])
@@ -77,14 +104,14 @@ def test_exporter_rounding_is_found_and_round_trips(fmt, kind):
     assert theirs.tobytes() == x.tobytes()
 
 
-def _code_v4(x: np.ndarray) -> bytes:
-    """The same stream with the grids switched off (what vcm wrote before version 6)."""
-    choose = lossless.choose
-    lossless.choose = lambda *a, **k: None
+def _code_v4(x: np.ndarray, **kw) -> bytes:
+    """The same stream without lossless v2 (what vcm wrote before version 6)."""
+    saved = lossless.choose, lossless.choose_temporal
+    lossless.choose = lossless.choose_temporal = lambda *a, **k: None
     try:
-        return _code(x)
+        return _code(x, **kw)
     finally:
-        lossless.choose = choose
+        lossless.choose, lossless.choose_temporal = saved
 
 
 def test_exceptions_signed_zeros_and_stray_values_are_kept_bit_for_bit(monkeypatch):
@@ -156,7 +183,7 @@ def test_hostile_mapped_blocks_are_refused():
     exc = 18 + size  # u32 count, then positions, then bits
     assert struct.unpack_from("<I", blob, exc)[0] == 2
 
-    def refused(b: bytes, match: str = "corrupt", **kw) -> None:
+    def refused(b: bytes, match: str | None = "corrupt", **kw) -> None:
         with pytest.raises(StreamError, match=match) as e:
             _decode(b, x.shape, **kw)
         assert "\n" not in str(e.value)
@@ -169,17 +196,18 @@ def test_hostile_mapped_blocks_are_refused():
     for rec in ((3, 0, 0), (1, 23, 0), (1, 255, 0), (1, 6, 1), (2, 0, 0), (2, 10, 0), (2, 6, -28), (2, 6, 23),
                 (0, 1, 0)):
         refused(patch(5, "BBb", *rec), "mapping")  # unknown kinds, exponents past 10^22
-    refused(patch(4, "B", 4 | 2 | 1), "lossless block")  # an unknown σ bit
-    refused(blob, "mapped", version=5)  # version 6's layout in a version-5 stream
-    refused(blob, "mapped", rec=np.zeros(x.shape, np.float32))  # over a base (latents, reference)
+    refused(patch(4, "B", 8 | 2 | 1), "lossless block")  # an unknown σ bit
+    refused(blob, "v2", version=5)  # version 6's layout in a version-5 stream
+    refused(blob, "v2", rec=np.full(x.shape, 1e-3, np.float32))  # over a base (latents, reference)
+    assert _decode(blob, x.shape, rec=np.zeros(x.shape, np.float32)).tobytes() == x.tobytes()  # +0.0: same
     refused(patch(exc, "I", 10**9), "exception")  # more exceptions than values / bytes
-    refused(patch(exc, "I", 3), "")  # the list runs past the block
+    refused(patch(exc, "I", 3), None)  # the list runs past the block
     pos = struct.unpack_from("<II", blob, exc + 4)
     refused(patch(exc + 4, "II", pos[1], pos[0]), "positions")  # not ascending
     refused(patch(exc + 4, "II", pos[0], pos[0]), "positions")  # a duplicate
     refused(patch(exc + 8, "I", x.size), "positions")  # past the chunk
     refused(patch(exc + 12, "I", 0x7FC00000), "non-finite")  # a NaN put back
-    refused(blob[:-1], "")  # truncated
+    refused(blob[:-1], None)  # truncated
 
 
 def test_huge_integers_are_refused():
@@ -204,7 +232,7 @@ def test_a_version_5_header_over_version_6_chunks_is_refused():
     x = _obj(_motion(), "%.6f")
     data = _code(x)
     assert open_stream(data).header.version == 6
-    with pytest.raises(StreamError, match="mapped"):
+    with pytest.raises(StreamError, match="v2"):
         open_stream(_rewrite_header(data, version=5)).read()
 
 
@@ -214,5 +242,24 @@ def test_info_names_the_grids():
     assert fixed["chunk_coding"] == {"lossless v2 (x 1e-6, y 1e-6, z 1e-6)": 1}
     digits = open_stream(_code(_obj(_motion(), "%g"))).info()
     assert digits["chunk_coding"] == {"lossless v2 (x 6 digits, y 6 digits, z 6 digits)": 1}
-    plain = open_stream(_code(_motion().astype(np.float32))).info()
+    flt = open_stream(_code(_motion().astype(np.float32))).info()
+    assert flt["chunk_coding"] == {"lossless v2 (float prediction)": 1}
+    plain = open_stream(_code(_noise())).info()
     assert plain["format"] == "vcm stream v4" and plain["chunk_coding"] == {"lossless": 1}
+
+
+def test_hostile_float_prediction_blocks_are_refused():
+    # Frame 0 decodes to a NaN pattern (0x7FC00000 as u): its prediction of frame 1 would depend on
+    # how the machine propagates NaN, so the block is refused; and a u beyond the range.
+    from vcm.codec import kernels
+
+    trav = spatial.traversal_for(TOPO)
+    n, V = 3, TOPO.n_vertices
+    for value in (0x7FC00000, 0x7F800000, 1 << 31):
+        y = np.zeros((n, V, 3), np.int64)
+        y[0, 3, 1] = value
+        data = kernels.encode_grid(y, trav.tables, 0, 0, split=True)
+        blob = (struct.pack("<BBBBB", res.RES_LOSSLESS, 2, 0, 0, 1 | lossless.FLOAT_TEMPORAL)
+                + struct.pack("<I", len(data)) + data)
+        with pytest.raises(StreamError, match="finite|range"):
+            _decode(blob, (n, V, 3))

@@ -126,7 +126,8 @@ def test_hostile_kernel_blocks_are_refused_in_one_line(cache: Path, tmp_path: Pa
              topology=_grid())
     data = out.read_bytes()
     r = open_stream(data)
-    assert r.header.version == 4 and r.header.lossless == (e == 0)
+    # 6: lossless v2's float-domain prediction (same layout up to the size field, docs/format.md 3.3.6)
+    assert r.header.version in ((4,) if e else (4, 6)) and r.header.lossless == (e == 0)
     entry = r.chunk_index[1]
     payload = entry.offset + 20
     size_at = payload + 2 + (4 if e == 0 else 11)  # kind, mode, [step], tau/phi, w0, w1 (+sigma)

@@ -33,6 +33,7 @@ import struct
 
 import numpy as np
 
+from vcm.codec.quantize import predict, unpredict
 from vcm.errors import StreamError
 
 MAP_BITS, MAP_FIXED, MAP_DIGITS = 0, 1, 2
@@ -40,6 +41,10 @@ MAP_BITS, MAP_FIXED, MAP_DIGITS = 0, 1, 2
 VERSION = 6
 #: Bit of the lossless block's σ byte announcing the per-axis mappings (version >= 6).
 MAPPED = 2
+#: Bit of the σ byte: the unmapped axes are predicted in time in float arithmetic (version >= 6).
+FLOAT_TEMPORAL = 4
+#: The float-domain prediction replaces the integer one when its proxy is below this share.
+_FLOAT_GAIN = 0.98
 #: Largest decimal exponent: 10^22 is the largest power of ten exact in float64.
 MAX_EXP = 22
 #: |u| bound of a mapped axis (the bit patterns' own range).
@@ -161,7 +166,8 @@ def _candidates(v: np.ndarray, top: float) -> list[tuple[int, int, int]]:
     finer one holds full-precision values by chance (an 8-digit grid holds most float32 values),
     so its passing the check says nothing about the data."""
     out: list[tuple[int, int, int]] = []
-    ulp = float(np.spacing(np.float32(top)))
+    with np.errstate(over="ignore"):  # float32's largest value: an infinite spacing, no grid
+        ulp = float(np.spacing(np.float32(top)))
     for d in range(10):
         if 10.0 ** -d < ulp:
             break
@@ -228,17 +234,6 @@ def pack_exceptions(x: np.ndarray, exc: np.ndarray) -> bytes:
     return struct.pack("<I", len(exc)) + exc.astype("<u4").tobytes() + bits.astype("<u4").tobytes()
 
 
-def decode_mapped(u: np.ndarray, maps: list[tuple[int, int, int]], exceptions: tuple[np.ndarray, np.ndarray],
-                  what: str) -> np.ndarray:
-    """Float32 positions [n, V, 3] from the decoded integers and the checked exceptions."""
-    out = np.empty(u.shape, np.float32)
-    for axis, m in enumerate(maps):
-        out[..., axis] = inverse(u[..., axis], *m, what=what)
-    pos, bits = exceptions
-    out.reshape(-1).view(np.uint32)[pos] = bits
-    return out
-
-
 def read_exceptions(r, total: int, what: str) -> tuple[np.ndarray, np.ndarray]:
     """The exception list of a mapped block (``r`` a ByteReader), checked: count within the
     chunk's values and the bytes left, positions ascending and inside, values finite."""
@@ -256,25 +251,110 @@ def read_exceptions(r, total: int, what: str) -> tuple[np.ndarray, np.ndarray]:
 
 def block_version(block: bytes) -> int:
     """The stream version a residual block needs beyond version 4's rules: :data:`VERSION` for
-    a mapped lossless block, else 0 (``block`` starts with the residual mode byte)."""
-    return VERSION if len(block) > 4 and block[0] == 6 and block[4] & MAPPED else 0
+    a lossless v2 block (mapped axes or float-domain prediction), else 0 (``block`` starts with
+    the residual mode byte)."""
+    return VERSION if len(block) > 4 and block[0] == 6 and block[4] & (MAPPED | FLOAT_TEMPORAL) else 0
+
+
+def _float_prediction(prev: list[np.ndarray], order: int) -> np.ndarray:
+    """float32 prediction of a frame from the decoded frames before it (``prev[-1]`` the last,
+    float32), in float64: ``a``; ``2a - b``; ``(3a - 3b) + c``, then rounded to float32."""
+    a = prev[-1].astype(np.float64)
+    if order == 1:
+        return prev[-1]
+    b = prev[-2].astype(np.float64)
+    if order == 2:
+        p = 2.0 * a - b
+    else:
+        p = (3.0 * a - 3.0 * b) + prev[-3].astype(np.float64)
+    with np.errstate(over="ignore"):  # beyond float32's range: ±inf, a pattern like any other
+        return p.astype(np.float32)
+
+
+def float_field(x: np.ndarray, q: np.ndarray, maps: list[tuple[int, int, int]], tmode: int) -> np.ndarray:
+    """The kernel's field for :data:`FLOAT_TEMPORAL`: per unmapped axis, frame 0's ordered bits
+    and then ``u(x[t]) - u(prediction)``; a mapped axis' integers ``q`` differenced as usual."""
+    y = predict(q, tmode)
+    for axis, m in enumerate(maps):
+        if m[0] != MAP_BITS:
+            continue
+        xa = np.ascontiguousarray(x[..., axis])
+        for t in range(1, len(x)):
+            y[t, :, axis] = q[t, :, axis] - _ordered(_float_prediction([xa[t - k] for k in (3, 2, 1) if t >= k],
+                                                                       min(tmode, t)))
+    return y
+
+
+def float_unpredict(y: np.ndarray, tmode: int, what: str) -> np.ndarray:
+    """Inverse of :func:`float_field` for one unmapped axis ``y`` [n, V]: float32 frames; refuses a
+    value outside the bit patterns' range or a non-finite frame (its prediction would then depend
+    on how a machine propagates NaN)."""
+    out: list[np.ndarray] = []
+    for t in range(len(y)):
+        u = y[t] if t == 0 else y[t] + _ordered(_float_prediction(out[-3:], min(tmode, t)))
+        if u.size and (u.min() < -U_LIMIT or u.max() >= U_LIMIT):
+            raise StreamError(f"{what}: lossless value out of range (corrupt)")
+        f = _from_ordered(u)
+        if not np.all(np.isfinite(f)):
+            raise StreamError(f"{what}: lossless value not finite (corrupt)")
+        out.append(f)
+    return np.stack(out) if out else np.zeros(y.shape, np.float32)
+
+
+def decode_v2(y: np.ndarray, tmode: int, maps: list[tuple[int, int, int]] | None, float_temporal: bool,
+              r, what: str) -> np.ndarray:
+    """Float32 positions [n, V, 3] of a lossless v2 block from the kernel's field ``y``; reads the
+    exception list (``r`` a ByteReader) when the block is mapped."""
+    axes = maps or [(MAP_BITS, 0, 0)] * 3
+    out = np.empty(y.shape, np.float32)
+    for axis, m in enumerate(axes):
+        if float_temporal and m[0] == MAP_BITS:
+            out[..., axis] = float_unpredict(np.ascontiguousarray(y[..., axis]), tmode, what)
+        else:
+            q = unpredict(y[..., axis], tmode, limit=None)  # inverse() checks the range
+            out[..., axis] = inverse(q, *m, what=what)
+    if maps is not None:
+        pos, bits = read_exceptions(r, y.size, what)
+        out.reshape(-1).view(np.uint32)[pos] = bits
+    return out
+
+
+def choose_temporal(x: np.ndarray, q: np.ndarray, maps: list[tuple[int, int, int]], int_cost: int,
+                    options: tuple[int, ...], cost) -> tuple[int, np.ndarray] | None:
+    """(τ, field) of the float-domain prediction when ``cost(field)`` (the kernel's proxy on the
+    same sampled frames as the integer choice, whose cost is ``int_cost``) is clearly lower; None
+    otherwise, or when every axis is mapped (nothing to predict in float)."""
+    if all(m[0] != MAP_BITS for m in maps):
+        return None
+    best = None
+    for tmode in options:
+        y = float_field(x, q, maps, tmode)
+        c = cost(y)
+        if c < _FLOAT_GAIN * int_cost and (best is None or c < best[0]):
+            best = (c, tmode, y)
+    return None if best is None else best[1:]
 
 
 def describe_chunk(head: bytes) -> str | None:
-    """``"x 1e-6, y 1e-6, z 6 digits"`` when a chunk payload (its first 16 bytes, from the kind
-    byte) is a mapped lossless block (for ``vcm info``); None for any other chunk, or a record
-    a reader would refuse."""
+    """What a chunk payload (its first 16 bytes, from the kind byte) holds when it is a lossless
+    v2 block, for ``vcm info``: ``"x 1e-6, y 1e-6, z 6 digits"`` (the axes' grids), ``"float
+    prediction"`` or both; None for any other chunk, or a record a reader would refuse."""
     block = head[1:]
     # kind byte: no LATENTS, no REFERENCE, residual coding 7 (lossless, r = 6)
-    if len(head) < 16 or head[0] != 7 << 1 or block_version(block) != VERSION:
+    if len(head) < 6 or head[0] != 7 << 1 or block_version(block) != VERSION:
         return None
     parts = []
-    for axis, off in zip("xyz", (5, 8, 11), strict=True):
-        kind, a, b = struct.unpack_from("<BBb", block, off)
-        try:
-            check_map(kind, a, b, "")
-        except StreamError:
+    if block[4] & MAPPED:
+        if len(block) < 14:
             return None
-        grid = "bits" if kind == MAP_BITS else f"1e-{a}" if kind == MAP_FIXED else f"{a} digits"
-        parts.append(f"{axis} {grid}")
+        for axis, off in zip("xyz", (5, 8, 11), strict=True):
+            kind, a, b = struct.unpack_from("<BBb", block, off)
+            try:
+                check_map(kind, a, b, "")
+            except StreamError:
+                return None
+            grid = "bits" if kind == MAP_BITS else f"1e-{a}" if kind == MAP_FIXED else f"{a} digits"
+            parts.append(f"{axis} {grid}")
+    if block[4] & FLOAT_TEMPORAL:
+        parts.append("float prediction")
     return ", ".join(parts)

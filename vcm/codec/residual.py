@@ -456,33 +456,50 @@ def _encode_kernel(x: np.ndarray, rec: np.ndarray | None, max_error: float, trav
 
 
 def _encode_lossless(x: np.ndarray, rec: np.ndarray, traversal: spatial.Traversal | None,
-                     split: bool, mapped: bool = False) -> tuple[int, bytes, np.ndarray]:
+                     split: bool, v2: bool = False) -> tuple[int, bytes, np.ndarray]:
     """Mode 6: the float32 bit patterns (ordered integers) minus the reconstruction's, coded
-    grid-first by the kernel; decodes to ``x`` bit for bit. ``mapped`` (stream version 6, a zero
+    grid-first by the kernel; decodes to ``x`` bit for bit. ``v2`` (stream version 6, a zero
     reconstruction only): axes whose values sit on a decimal grid are coded as the grid's
-    integers instead (:mod:`vcm.codec.lossless`), where the kernel's size proxy says it pays."""
+    integers instead, and the others may be predicted in time in float arithmetic
+    (:mod:`vcm.codec.lossless`), each where the kernel's size proxy says it pays."""
     x32 = np.ascontiguousarray(x, np.float32)
     if not np.all(np.isfinite(x32)):
         raise InputError("lossless coding needs finite coordinates (NaN or infinity found)")
     use_spatial = traversal is not None
     tables = traversal.tables if use_spatial else _no_spatial_tables(x.shape[1])
-    zero = is_zero_reconstruction(rec)
-    plan = lossless.choose(x32, lambda u: _axis_cost(u, tables)) if mapped and zero else None
+    v2 = v2 and _plus_zero(rec)
+    plan = lossless.choose(x32, lambda u: _axis_cost(u, tables)) if v2 else None
+    maps = plan[0] if plan is not None else [(lossless.MAP_BITS, 0, 0)] * 3
     if plan is not None:
-        maps, q, exc = plan
+        q = plan[1]
     else:
         q = float_to_ordered(x32)
-        if not zero:
+        if not is_zero_reconstruction(rec):
             q -= float_to_ordered(rec)
     tmode, w0, w1, y = _plan_grid(q, tables)
+    sigma = int(use_spatial) | (lossless.MAPPED if plan is not None else 0)
+    if v2 and len(q) > 1:
+        frames = _sample_frames(len(q) - 1) + 1
+        options = KERNEL_TEMPORAL if len(q) > 3 else (PRED_DELTA, PRED_ORDER2) if len(q) > 2 else (PRED_DELTA,)
+        flt = lossless.choose_temporal(x32, q, maps, min(kernels.grid_cost(y[frames], tables)), options,
+                                       lambda f: min(kernels.grid_cost(f[frames], tables)))
+        if flt is not None:
+            tmode, y = flt
+            w1 = _best(kernels.grid_cost(y[frames], tables))
+            sigma |= lossless.FLOAT_TEMPORAL
     data = _kernel_call(kernels.encode_grid, y, tables, w0, w1, encoder=True, split=split)
+    head = struct.pack("<BBBBB", RES_LOSSLESS, tmode, w0, w1, sigma)
     if plan is None:
-        blob = struct.pack("<BBBBBI", RES_LOSSLESS, tmode, w0, w1, int(use_spatial), len(data)) + data
+        blob = head + struct.pack("<I", len(data)) + data
     else:
-        blob = (struct.pack("<BBBBB", RES_LOSSLESS, tmode, w0, w1, int(use_spatial) | lossless.MAPPED)
-                + lossless.pack_maps(maps) + struct.pack("<I", len(data)) + data
-                + lossless.pack_exceptions(x32, exc))
+        blob = (head + lossless.pack_maps(maps) + struct.pack("<I", len(data)) + data
+                + lossless.pack_exceptions(x32, plan[2]))
     return RES_LOSSLESS, blob, x32.copy()
+
+
+def _plus_zero(rec: np.ndarray) -> bool:
+    """Whether every value of a base is +0.0 (u(rec) = 0: lossless v2 codes x itself)."""
+    return is_zero_reconstruction(rec) or not np.ascontiguousarray(rec, np.float32).view(np.uint32).any()
 
 
 def _axis_cost(u: np.ndarray, tables: kernels.KernelTables) -> int:
@@ -509,15 +526,17 @@ def _decode_kernel(r: ByteReader, mode: int, rec: np.ndarray, max_error: float,
                    traversal: spatial.Traversal | None, split: bool, version: int | None = None) -> np.ndarray:
     n, V, _ = rec.shape
     what = r.what
-    maps = None
+    maps, v2 = None, 0
     if mode == RES_LOSSLESS:
         tmode, w0, w1, sigma = r.unpack("BBBB")
         use_spatial = sigma & 1
-        if max_error != 0.0 or sigma & ~(1 | lossless.MAPPED):
+        v2 = sigma & (lossless.MAPPED | lossless.FLOAT_TEMPORAL)
+        if max_error != 0.0 or sigma & ~(1 | lossless.MAPPED | lossless.FLOAT_TEMPORAL):
             raise StreamError(f"{what}: corrupt residual header (lossless block)")
-        if sigma & lossless.MAPPED:  # lossless v2: per-axis decimal grids (version 6, zero base)
-            if (version is not None and version < lossless.VERSION) or not is_zero_reconstruction(rec):
-                raise StreamError(f"{what}: corrupt residual header (mapped lossless block)")
+        if v2 and ((version is not None and version < lossless.VERSION) or not _plus_zero(rec)):
+            # lossless v2: version 6, over a base of +0.0 only
+            raise StreamError(f"{what}: corrupt residual header (lossless v2 block)")
+        if sigma & lossless.MAPPED:  # per-axis decimal grids
             maps = [r.unpack("BBb") for _ in range(3)]
             for m in maps:
                 lossless.check_map(*m, what)
@@ -553,6 +572,8 @@ def _decode_kernel(r: ByteReader, mode: int, rec: np.ndarray, max_error: float,
         fused = kernels.unpredict_f32(xh, PRED_NONE, s / fine, base)  # apply() in one pass
         return apply(base, xh, s / fine) if fused is None else fused[0]
     y = _kernel_call(kernels.decode_grid, data, n, tables, w0, w1, encoder=False, what=what, split=split)
+    if mode == RES_LOSSLESS and v2:
+        return lossless.decode_v2(y, tmode, maps, bool(sigma & lossless.FLOAT_TEMPORAL), r, what)
     if mode == RES_KGRID:  # unpredict, range check and apply in one compiled pass (y is scratch)
         fused = kernels.unpredict_f32(y, tmode, s, base, _KERNEL_MAX_INDEX)
         if fused is not None:
@@ -562,9 +583,6 @@ def _decode_kernel(r: ByteReader, mode: int, rec: np.ndarray, max_error: float,
     q = _unpredict_kernel(y, tmode, what)
     if mode == RES_KGRID:
         return kernels.scale_f32(q, s)[0] if base is None else apply(base, q, s)
-    if maps is not None:
-        exceptions = lossless.read_exceptions(r, q.size, what)
-        return lossless.decode_mapped(q, maps, exceptions, what)
     u = q if base is None else q + float_to_ordered(base)
     if u.size and (u.min() < -_MAX_LOSSLESS or u.max() >= _MAX_LOSSLESS):
         raise StreamError(f"{what}: lossless value out of range (corrupt)")
@@ -598,8 +616,8 @@ def encode_residual(
     """
     split = (WRITE_VERSION if stream_version is None else stream_version) >= SPLIT_VERSION
     if max_error == 0.0:
-        mapped = stream_version is None or stream_version >= lossless.VERSION
-        return _encode_lossless(x, rec, traversal, split, mapped)
+        v2 = stream_version is None or stream_version >= lossless.VERSION
+        return _encode_lossless(x, rec, traversal, split, v2)
     if coder not in ("kernel", "legacy"):
         raise ValueError(f"unknown residual coder {coder!r}")
     best: tuple[int, bytes] | None = None
