@@ -9,9 +9,10 @@ Usage (from the repository root)::
     python benchmarks/bench_lossless.py --render                     # the table from the json
 
 Per set (whole sequence, no model, the default parameters): vcm's stream *before* lossless v2
-(the same code with :func:`vcm.codec.lossless.choose` returning None: every axis keeps its
-float32 bit patterns, stream version 4/5, exactly what vcm wrote before version 6) and *after*
-(decimal grids where they pay, version 6); fpzip and pcodec in both layouts ``[T,V,3]`` and
+(the same code with :func:`vcm.codec.lossless.choose` and ``choose_temporal`` returning None:
+every axis keeps its float32 bit patterns and integer differencing, stream version 4/5, exactly
+what vcm wrote before version 6) and *after* (decimal grids and float-domain prediction where they
+pay, version 6); fpzip and pcodec in both layouts ``[T,V,3]`` and
 ``[V,3,T]`` (the smaller kept), every stream decoded and checked bit for bit. Bytes do not depend
 on the machine's load; the CPU seconds (``time.process_time``, one run each) do.
 """
@@ -40,16 +41,16 @@ OUT = ROOT / "docs" / "bench" / "lossless.json"
 
 
 def _vcm(x: np.ndarray, topology, path: Path, mapped: bool) -> dict:
-    """vcm lossless, with (``mapped``) or without lossless v2's grids: bytes, version, CPU s."""
-    choose = lossless.choose
-    if not mapped:
-        lossless.choose = lambda *a, **k: None  # the bit patterns everywhere: vcm before version 6
+    """vcm lossless, with (``mapped``) or without lossless v2: bytes, version, CPU s."""
+    saved = lossless.choose, lossless.choose_temporal
+    if not mapped:  # the bit patterns, integer differencing everywhere: vcm before version 6
+        lossless.choose = lossless.choose_temporal = lambda *a, **k: None
     try:
         t0 = time.process_time()
         compress(x, None, path, CodecParams(max_error=0.0), topology=topology)
         t1 = time.process_time()
     finally:
-        lossless.choose = choose
+        lossless.choose, lossless.choose_temporal = saved
     r = open_stream(path)
     y = r.read()
     t2 = time.process_time()
