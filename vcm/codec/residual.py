@@ -605,7 +605,9 @@ def encode_residual(
     """Code the residual of chunk ``x`` [n,V,3] over ``rec``; returns (mode, bytes, output).
 
     ``max_error == 0.0`` codes losslessly (mode 6, bit-exact float32; ``modes`` and
-    ``spatial_coding`` do not apply). Otherwise ``modes`` are the temporal modes the caller
+    ``spatial_coding`` do not apply); with ``stream_version`` None or >= 6 and a base of +0.0 the
+    block may be lossless v2, which a stream of version 6 must carry
+    (:func:`vcm.codec.lossless.block_version` says which). Otherwise ``modes`` are the temporal modes the caller
     allows (0 intra, 1 delta); with a ``traversal`` the spatial coding is tried too (alone when
     ``modes`` is empty): ``spatial_coding`` ``"auto"`` (grid-first or closed-loop, the
     smaller), ``"grid-first"`` or ``"closed-loop"`` (forced where it holds the bound).
