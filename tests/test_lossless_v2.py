@@ -263,3 +263,57 @@ def test_hostile_float_prediction_blocks_are_refused():
                 + struct.pack("<I", len(data)) + data)
         with pytest.raises(StreamError, match="finite|range"):
             _decode(blob, (n, V, 3))
+
+
+#: A version-6 stream written on 2026-12-25 (6x5 quad grid, 8 frames; x on the 10^-6 grid with an
+#: exception and a -0.0, y and z full precision with float prediction), zlib + base64, and the
+#: SHA-256 of its frames: later versions must decode it to the same bits.
+PINNED_V6 = (
+    "eNqFlmk0FIwax2fse2QZ69iyE1GyjzVm7DPMjKkkyZ4lyhZGyM6UrfK+ERKyL5VdlhLGZA8xk6FGQmPIbq73vO89955zP9znnN9z"
+    "zv85z/LpOeefgjSz5eYQ5WABiACwAABgmduGPYpjreiG6by82NQvLQ2zV+ldINIi4eDaQp2quR7g/wTbCeD/0sYnAE9gBP5v76Zb"
+    "ugHSyd5B5R/N8NegwAkOfw2InKTwP264nQSzu7aUZ4I7fNdG9goEUEYCsgnvBHcizays/32y+CRZYWXP8LAwMjCwAln+2Rh/Ui48"
+    "uRzECADQ6XsP7xc0E3eSuBTEBzi1aFcdmhkA3I/mFv0qJH5+Kwf2OWNH/xR1UsMPZ2dyEJpSOJPZ0ZTZWJXb31jjRg+RVZNEclOt"
+    "8RMgIHuCmz8wGU1oYxs0nWyue9RqiYf6SbmRIMl1OKJndlqhV/l5Qb6ky94biwm6wCojJ7blqEFruRHygiC/0Y0UpbrS7uG4LJE+"
+    "WaKjzMPUGv0isdxi+0gwIpYnb1f7ilFkfREktkf65n6vIuWJuwcfaTxb1/F1sA4sd/SuXLl73rH0WzD6o7YdU7lrycT84ywiRutb"
+    "gyGFa7Z4mcpgzKdJeDGKGmmxkdMUAfqHDR8c2YRPfm5NCQFfXO90c9eg0h0DxL3Q6QMBrJRpSP25W9eyu+bX3E9N8C4EKXaCOQHV"
+    "/Ya42r2jT0qhKVIsg1VzD1BuiuXxaqYlFREe09FfqLI02yMXd/L2W8+pKOXgLk0NmFzgpvx5q8p8pqulQUPvQz9fN3ny8+XHAlen"
+    "oVrSKmRZJwNj+nj6fVO4mHzWYwIbvOy+O54flhwTgZrg43z5Pdpwxpz9weUu+s7xxtjla3Q6/WBQY2sdC9B5Ib67pX7EjIeuCpO3"
+    "PoOSG+/c4yDVCMUOyPPD+yzmtRk5wyXfinLuvH+68WFDsoigrZ/pjFHwEHdZb85+TttOVVB7F5/lrLoPuWpJmLWMs130YzWX0KMF"
+    "6HirD6Fl4DXKs9WdBGco3keh2mYqMb4hjP7BbKiRSaEUGhMvnt+xFzV2xt7Te2J78/tKjgBqPvJjX23++9FgpEncRdEkbANsvPAx"
+    "fxLXtBCv4lO+m1VT3eltPMYdrdBOeQcb9sK4xOQulnNQSuyO/i7OtUcCXlIU0NYjyBMfdCmRxuSO+Bpsdr60fZ2BL2x2B5RT5/kL"
+    "S6wKfaOMQtGkU2PX1ixhgqeXLzhZtvREBSgpOmB8fXJSU7bEwnZM4HxmP8dngmmN9aJxiIVjIGBe/6bMS5VxhuY81ocGZlIYJiGh"
+    "rsNntiHR1WTWY+bBYoMEHwvBiGOajA28COof8NNeBempSN+2fYATF8BR+La5N6bzv7sNFnr0Tz7tqj1eagnwaksU583bvLBhDFvG"
+    "VV9P7nTnCmY5CO8/jyB1BBYIN1DI6kHgziy0oveLNLHvRXZNA6ryeqbmeiAMdYbXfrgmFZ/5UjPHuG0NKZmHX2HK/FONrMWFdLbm"
+    "BvwmJU9y6+qelizkC7W7P7U7KcwFCEpQ2vEETRd371ngIyXuxpG1HljiWEc24qIXFev9vzjk0VT4r6IOc+XAuymZ7KBMa8HUyQoF"
+    "eWZmq9yPoK8oQxmBeqEMEWnf1psbHREvDPRCe234O0yvHy8+ygLZwoc7Kh5TAAJHY/uOMbnhzvc2iU9v7POXOrZt6oVMsyEg0lYj"
+    "4fc8FjwC95ck3qpU+/DuaSxzbbnNEYmdqVipUerSvm6VGFn3cuAWaNdeo4LCEjp6F9YpALfdKWjR902YoLYmHg2kszujw+oQNZVe"
+    "gHshocrepsMOlIAbI+JQV/EfaVJDZ8stu219DpwkT/0JUX+tV5TZvJn7JH1qiwUbvKMOV9kaLNSXnq18sIsuW2+8s2p7NyTCFrnu"
+    "Vk3zW3aQ7euGiL7hCiuEfR+riyofGAze6rHo5kYUF3QUMJvAWaMo1kl/0L3nojWH3n4l5bMpTYQjv8k1gJtLQktE6eT8TqjzH/uS"
+    "lxKE+csfPsNcSx57qhMBiSBjsSd/drRd0WMiRifVWjH0kPjBX2h0AsivrneqxVO2ZLZxW+JpbXIlqsU1TPJr/IB8xwhXzqvQT2pE"
+    "fPvH/Mj6knXtC+4GvIa6s7lfQHdoeAWa9rJQDJvuJT6EUgo1JGX5UiW995wuc3k2hhoojmuxZl2z0+x34A2DROJ4caT+Qn854NzG"
+    "+LOkZ6X+GTL4FpIlxZEGXm5FgwQDtOVUuWHC9yePi+clM1Y4DwFE/Plhnu6haNbwL73WDKve5W5qV35fVVu6ieogTeyefOzaK0L+"
+    "4ngDBQosOUjdgqWlp+gg/eUyFI7av7+RD+03+AjuJMYpzEAVAnZnioLB8y5J5KjbeYjbEnnza8w/VrXzaGWiXp+yglfUJmI939DL"
+    "JH9YdzNOg8suLWiZ9VUScbDjr+svO9AapzccjSAXzgy/f543/AbZ439J2GIFhceHMHl9gnO4UvZD5pvcWhSveCwbP9PUkm+fw4rJ"
+    "zOQh0B0PRKkbBMMCIyNTezQHe/XhktIj36qKamUr7ItnET2ySjDQ9XQJGQszMbmfKMXLhJg9OH3s1zZX/NbA29gMTOZQbtrLEt6q"
+    "ofE5Xelz1+G/1u+F5KukFTaWei7E9nPkyMqnpVh7b0KozEoK9MjZxKxa0TYrX9aYJslW3jnsPZj6u1ixudXWrDOLt5wnNPvDzHef"
+    "Q7K2gQg/v+Mk5dtRR7XvHgblOegcDWJ6xGYJxiqLBJMa+tYC27nSg7Cww0D9Mpo2j1dcdleV8/SqS3iDm0Onw8zK6VAB4A+VX4wr"
+    "Fnd63WFF9kPqXWzzi9p3m1BvZkWcQQhe2xhYr5e4wNpyMzVH5/KaO/bTnmhP+oe1HdYDm42zQ/6Y5/jw9K7f/N9u8XgvbQ4tUXpX"
+    "1pnH1DFFh6x2foev8nfKFwgu9VxONxyShgJF13jsC2nHepwkCQE/DVw6+0i7i6+QK5acRh3ncvlhgeIvGLDf6XHlMVLOee+7F1jZ"
+    "eLsbGo6J8JOyUP09WVFianP2wpXgKc1iC+O+GQmsD65A82bO8EUDKKcfIg5z9jOTqsliomBNhkjRu976h/NBGYz4nA3bdrvI9gUT"
+    "dWvUEuTVgsorbk200YUxy8MJEerrETcfZ50W9d0voddNCSxOqiFcjfafndV+AcrM7o4DPEra2tpd6aeieUtPJfxtgDpO+DF1aIiE"
+    "mqP/0m3/WJTXbP8xTh8UWESD2f/WTZzGOKSFnfm/AIMyfb4="
+)
+PINNED_V6_FRAMES = "6c41134b28d30359ea7fcef56eca94efed85db8407e8e76fcd146cb001dab930"
+
+
+def test_the_pinned_version_6_stream_still_decodes():
+    import base64
+    import hashlib
+    import zlib
+
+    data = zlib.decompress(base64.b64decode(PINNED_V6))
+    r = open_stream(data)
+    assert r.header.version == 6
+    assert r.info()["chunk_coding"] == {"lossless v2 (x 1e-6, y bits, z bits, float prediction)": 1}
+    assert hashlib.sha256(r.read().tobytes()).hexdigest() == PINNED_V6_FRAMES
+    assert hashlib.sha256(read_stream(data)[0].tobytes()).hexdigest() == PINNED_V6_FRAMES

@@ -54,8 +54,14 @@ U_LIMIT = 1 << 31
 _MAX_DIGITS = 6
 #: Values sampled per axis to find candidate grids before the full check.
 _SAMPLE = 20000
-#: A grid is kept only when at most this share of its axis' values are exceptions.
+#: A grid is kept only when at most this share of its axis' values (plus two, for small
+#: chunks) are exceptions.
 _MAX_EXCEPTION_SHARE = 0.002
+
+
+def _few(n_bad: int, n: int) -> bool:
+    """Whether ``n_bad`` exceptions among ``n`` values are few enough for a grid."""
+    return n_bad <= _MAX_EXCEPTION_SHARE * n + 2
 #: Estimated bits of one exception (u32 position and u32 bits).
 _EXCEPTION_BITS = 64
 #: A grid replaces an axis' bit patterns only when its estimate is below this share of theirs,
@@ -171,7 +177,7 @@ def _candidates(v: np.ndarray, top: float) -> list[tuple[int, int, int]]:
     for d in range(10):
         if 10.0 ** -d < ulp:
             break
-        if np.mean(inverse(forward(v, MAP_FIXED, d, 0), MAP_FIXED, d, 0) == v) >= 1 - _MAX_EXCEPTION_SHARE:
+        if _few(int(np.count_nonzero(inverse(forward(v, MAP_FIXED, d, 0), MAP_FIXED, d, 0) != v)), v.size):
             out.append((MAP_FIXED, d, 0))
             break
     mag = np.abs(v[v != 0]).astype(np.float64)
@@ -182,7 +188,7 @@ def _candidates(v: np.ndarray, top: float) -> list[tuple[int, int, int]]:
             if p0 > MAX_EXP:
                 break
             m = (MAP_DIGITS, s, p0)
-            if np.mean(inverse(forward(v, *m), *m) == v) >= 1 - _MAX_EXCEPTION_SHARE:
+            if _few(int(np.count_nonzero(inverse(forward(v, *m), *m) != v)), v.size):
                 out.append(m)
                 break
     return out
@@ -209,7 +215,7 @@ def choose(x: np.ndarray, cost) -> tuple[list[tuple[int, int, int]], np.ndarray,
         for m in cands:
             u = forward(xa, *m)
             bad = np.flatnonzero(inverse(u, *m).reshape(-1).view(np.uint32) != flat.view(np.uint32))
-            if len(bad) > _MAX_EXCEPTION_SHARE * flat.size:
+            if not _few(len(bad), flat.size):
                 continue
             bits = cost(u) + _EXCEPTION_BITS * len(bad)
             if bits < limit:
