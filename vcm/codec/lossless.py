@@ -131,14 +131,11 @@ def _digits_index(mag: np.ndarray, s: int, p0: int) -> np.ndarray:
 
 
 def _scale(mag: np.ndarray, e: np.ndarray) -> np.ndarray:
-    """``mag * 10^e`` per element for integer exponents ``e`` within ±2·MAX_EXP (encoder only)."""
-    e = np.clip(e, -2 * MAX_EXP, 2 * MAX_EXP)
-    out = mag.copy()
-    for sign in (1, -1):
-        for part in (np.clip(sign * e, 0, MAX_EXP), np.clip(sign * e - MAX_EXP, 0, MAX_EXP)):
-            f = _POW10[part]
-            out = out * f if sign > 0 else out / f
-    return out
+    """``mag * 10^e`` per element (encoder only: :func:`inverse` checks every value), exponents
+    clamped to ±MAX_EXP; a division by an exact power for e < 0 (one correctly rounded step)."""
+    e = np.clip(e, -MAX_EXP, MAX_EXP)
+    f = _POW10[np.abs(e)]
+    return np.where(e >= 0, mag * f, mag / f)
 
 
 def inverse(u: np.ndarray, kind: int, a: int, b: int, what: str = "chunk") -> np.ndarray:
@@ -172,12 +169,18 @@ def _candidates(v: np.ndarray, top: float) -> list[tuple[int, int, int]]:
     finer one holds full-precision values by chance (an 8-digit grid holds most float32 values),
     so its passing the check says nothing about the data."""
     out: list[tuple[int, int, int]] = []
+    head = v[:: max(1, v.size // 256)]
+
+    def holds(m: tuple[int, int, int]) -> bool:
+        # a few hundred values first: most grids fail on them at once
+        return all(_few(int(np.count_nonzero(inverse(forward(w, *m), *m) != w)), w.size) for w in (head, v))
+
     with np.errstate(over="ignore"):  # float32's largest value: an infinite spacing, no grid
         ulp = float(np.spacing(np.float32(top)))
     for d in range(10):
         if 10.0 ** -d < ulp:
             break
-        if _few(int(np.count_nonzero(inverse(forward(v, MAP_FIXED, d, 0), MAP_FIXED, d, 0) != v)), v.size):
+        if holds((MAP_FIXED, d, 0)):
             out.append((MAP_FIXED, d, 0))
             break
     mag = np.abs(v[v != 0]).astype(np.float64)
@@ -188,7 +191,7 @@ def _candidates(v: np.ndarray, top: float) -> list[tuple[int, int, int]]:
             if p0 > MAX_EXP:
                 break
             m = (MAP_DIGITS, s, p0)
-            if _few(int(np.count_nonzero(inverse(forward(v, *m), *m) != v)), v.size):
+            if holds(m):
                 out.append(m)
                 break
     return out
@@ -277,17 +280,20 @@ def _float_prediction(prev: list[np.ndarray], order: int) -> np.ndarray:
         return p.astype(np.float32)
 
 
+def _float_row(xa: np.ndarray, qa: np.ndarray, t: int, tmode: int) -> np.ndarray:
+    """Frame ``t`` (>= 1) of one unmapped axis' field: ``u(x[t]) - u(prediction)``."""
+    return qa[t] - _ordered(_float_prediction([xa[t - k] for k in (3, 2, 1) if t >= k], min(tmode, t)))
+
+
 def float_field(x: np.ndarray, q: np.ndarray, maps: list[tuple[int, int, int]], tmode: int) -> np.ndarray:
     """The kernel's field for :data:`FLOAT_TEMPORAL`: per unmapped axis, frame 0's ordered bits
     and then ``u(x[t]) - u(prediction)``; a mapped axis' integers ``q`` differenced as usual."""
     y = predict(q, tmode)
     for axis, m in enumerate(maps):
-        if m[0] != MAP_BITS:
-            continue
-        xa = np.ascontiguousarray(x[..., axis])
-        for t in range(1, len(x)):
-            y[t, :, axis] = q[t, :, axis] - _ordered(_float_prediction([xa[t - k] for k in (3, 2, 1) if t >= k],
-                                                                       min(tmode, t)))
+        if m[0] == MAP_BITS:
+            xa, qa = np.ascontiguousarray(x[..., axis]), np.ascontiguousarray(q[..., axis])
+            for t in range(1, len(x)):
+                y[t, :, axis] = _float_row(xa, qa, t, tmode)
     return y
 
 
@@ -325,20 +331,27 @@ def decode_v2(y: np.ndarray, tmode: int, maps: list[tuple[int, int, int]] | None
     return out
 
 
-def choose_temporal(x: np.ndarray, q: np.ndarray, maps: list[tuple[int, int, int]], int_cost: int,
-                    options: tuple[int, ...], cost) -> tuple[int, np.ndarray] | None:
-    """(τ, field) of the float-domain prediction when ``cost(field)`` (the kernel's proxy on the
-    same sampled frames as the integer choice, whose cost is ``int_cost``) is clearly lower; None
-    otherwise, or when every axis is mapped (nothing to predict in float)."""
-    if all(m[0] != MAP_BITS for m in maps):
+def choose_temporal(x: np.ndarray, q: np.ndarray, maps: list[tuple[int, int, int]], frames: np.ndarray,
+                    int_rows, int_cost: int, cost) -> tuple[int, np.ndarray] | None:
+    """(τ, field) of the float-domain prediction when its ``cost`` (the kernel's proxy of the
+    rows of ``frames``, the frames the integer choice of τ sampled; its cost ``int_cost``) is
+    clearly lower; None otherwise, or when every axis is mapped (nothing to predict in float).
+    ``int_rows(τ)``: the integer-differenced rows of ``frames`` (the mapped axes keep them). τ = 1
+    is not tried: its float prediction is the previous value itself, the integer delta."""
+    if all(m[0] != MAP_BITS for m in maps) or len(x) < 3:
         return None
+    axes = [a for a, m in enumerate(maps) if m[0] == MAP_BITS]
+    cols = {a: (np.ascontiguousarray(x[..., a]), np.ascontiguousarray(q[..., a])) for a in axes}
     best = None
-    for tmode in options:
-        y = float_field(x, q, maps, tmode)
-        c = cost(y)
+    for tmode in (2, 3) if len(x) > 3 else (2,):
+        rows = int_rows(tmode)
+        for a in axes:
+            for i, t in enumerate(frames):
+                rows[i, :, a] = _float_row(*cols[a], int(t), tmode)
+        c = cost(rows)
         if c < _FLOAT_GAIN * int_cost and (best is None or c < best[0]):
-            best = (c, tmode, y)
-    return None if best is None else best[1:]
+            best = (c, tmode)
+    return None if best is None else (best[1], float_field(x, q, maps, best[1]))
 
 
 def describe_chunk(head: bytes) -> str | None:

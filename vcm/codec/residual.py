@@ -478,11 +478,11 @@ def _encode_lossless(x: np.ndarray, rec: np.ndarray, traversal: spatial.Traversa
             q -= float_to_ordered(rec)
     tmode, w0, w1, y = _plan_grid(q, tables)
     sigma = int(use_spatial) | (lossless.MAPPED if plan is not None else 0)
-    if v2 and len(q) > 1:
+    if v2 and len(q) > 2:
         frames = _sample_frames(len(q) - 1) + 1
-        options = KERNEL_TEMPORAL if len(q) > 3 else (PRED_DELTA, PRED_ORDER2) if len(q) > 2 else (PRED_DELTA,)
-        flt = lossless.choose_temporal(x32, q, maps, min(kernels.grid_cost(y[frames], tables)), options,
-                                       lambda f: min(kernels.grid_cost(f[frames], tables)))
+        flt = lossless.choose_temporal(x32, q, maps, frames, lambda tm: _temporal_rows(q, tm, frames),
+                                       min(kernels.grid_cost(y[frames], tables)),
+                                       lambda rows: min(kernels.grid_cost(rows, tables)))
         if flt is not None:
             tmode, y = flt
             w1 = _best(kernels.grid_cost(y[frames], tables))
@@ -505,13 +505,12 @@ def _plus_zero(rec: np.ndarray) -> bool:
 def _axis_cost(u: np.ndarray, tables: kernels.KernelTables) -> int:
     """Size proxy (bits) of one axis' integers ``u`` [n, V]: frame 0 and delta-differenced
     sampled frames through the kernel's proxy, the best weight of each."""
-    field = np.zeros(u.shape + (3,), np.int64)
-    field[..., 0] = u
+    frames = _sample_frames(len(u) - 1) + 1 if len(u) > 1 else np.zeros(0, int)
+    field = np.zeros((1 + len(frames), u.shape[1], 3), np.int64)
+    field[0, :, 0] = u[0]
+    field[1:, :, 0] = u[frames] - u[frames - 1]
     cost = min(kernels.grid_cost(field[:1], tables))
-    if len(u) > 1:
-        rows = _temporal_rows(field, PRED_DELTA, _sample_frames(len(u) - 1) + 1)
-        cost += min(kernels.grid_cost(rows, tables))
-    return cost
+    return cost + (min(kernels.grid_cost(field[1:], tables)) if len(frames) else 0)
 
 
 def _unpredict_kernel(y: np.ndarray, tmode: int, what: str) -> np.ndarray:
