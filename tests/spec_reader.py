@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import functools
 import lzma
+import math
 import struct
 import zlib
 
@@ -631,6 +632,9 @@ def lossless_v2(r: Bytes, u: np.ndarray, maps, done: np.ndarray | None = None) -
         if done is not None and kind == 0:
             out[..., d] = done[..., d]
             continue
+        if kind == 3:  # binary grid: after the exception list, from the remainder bits
+            assert a <= 149 + 104 and b == 0 and np.abs(u[..., d]).max(initial=0) < 1 << 24
+            continue
         col = u[..., d].reshape(-1)
         vals = []
         for v in col.tolist():
@@ -658,6 +662,25 @@ def lossless_v2(r: Bytes, u: np.ndarray, maps, done: np.ndarray | None = None) -
     n_exc = r.get("I")
     pos = struct.unpack(f"<{n_exc}I", r.take(4 * n_exc))
     bits = struct.unpack(f"<{n_exc}I", r.take(4 * n_exc))
+    binary = [d for d in range(3) if maps[d][0] == 3]
+    if binary:
+        size = r.get("I")
+        stream = "".join(f"{byte:08b}" for byte in r.take(size))
+        at = 0
+        for t in range(u.shape[0]):
+            for v in range(u.shape[1]):
+                for d in binary:
+                    k, q = int(u[t, v, d]), maps[d][1] - 149
+                    nb = 32 if k == 0 else min(23 - (abs(k).bit_length() - 1), q + 149)
+                    rem = int(stream[at : at + nb], 2) if nb else 0
+                    at += nb
+                    if k == 0:
+                        out[t, v, d] = struct.unpack("<f", struct.pack("<I", rem))[0]
+                    else:
+                        mag = math.ldexp(abs(k), q) + math.ldexp(rem, q - nb)
+                        assert mag <= 3.4028234663852886e38
+                        out[t, v, d] = -mag if k < 0 else mag
+        assert size == (at + 7) // 8 and set(stream[at:]) <= {"0"}
     flat = out.reshape(-1).view(np.uint32)
     assert list(pos) == sorted(set(pos)) and all(p < flat.size for p in pos)
     for p, b in zip(pos, bits, strict=True):

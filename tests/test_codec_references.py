@@ -57,7 +57,9 @@ def test_lag_chunks_round_trip_smaller(cyclic, topo, max_error):
     data, rep = _stream(cyclic, topo, max_error=max_error)
     off, _ = _stream(cyclic, topo, max_error=max_error, references="off")
     s = open_stream(data)
-    assert s.header.version == 5 and open_stream(off).header.version == 4
+    # lossless: 6 where a key chunk is lossless v2 (docs/format.md 3.3.6)
+    assert s.header.version in ((5,) if max_error else (5, 6))
+    assert open_stream(off).header.version in ((4,) if max_error else (4, 6))
     assert len(data) < 0.6 * len(off)  # the replayed frames cost almost nothing
     kinds = s.info()["chunk_coding"]
     assert sum(n for k, n in kinds.items() if k.startswith(f"lag{PERIOD}+")) == 3

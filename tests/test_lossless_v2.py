@@ -54,8 +54,9 @@ def _maps(data: bytes) -> list[tuple]:
 
 
 def _noise(T: int = 20) -> np.ndarray:
-    """Full-precision float32 values with no motion to predict: neither grid nor float pays."""
-    return np.random.default_rng(1).normal(size=(T, TOPO.n_vertices, 3)).astype(np.float32)
+    """Full-precision float32 values of one binade with no motion to predict: no grid, binary
+    grid or float prediction pays."""
+    return np.random.default_rng(1).uniform(1, 2, size=(T, TOPO.n_vertices, 3)).astype(np.float32)
 
 
 def _sigma(data: bytes) -> list[int]:
@@ -78,7 +79,7 @@ def test_float_prediction_of_smooth_motion(monkeypatch):
     kw = {"chunk_frames": 20, "references": "off"}
     data = _code(x, **kw)
     r = open_stream(data)
-    assert r.header.version == lossless.VERSION and _sigma(data) == [1 | lossless.FLOAT_TEMPORAL] * 2
+    assert r.header.version == lossless.VERSION and any(s & lossless.FLOAT_TEMPORAL for s in _sigma(data))
     assert r.read().tobytes() == x.tobytes()
     assert len(data) < 0.98 * len(_code_v4(x, **kw))
     assert read_stream(data)[0].tobytes() == x.tobytes()
@@ -193,8 +194,8 @@ def test_hostile_mapped_blocks_are_refused():
         struct.pack_into("<" + fmt, b, offset, *values)
         return bytes(b)
 
-    for rec in ((3, 0, 0), (1, 23, 0), (1, 255, 0), (1, 6, 1), (2, 0, 0), (2, 10, 0), (2, 6, -28), (2, 6, 23),
-                (0, 1, 0)):
+    for rec in ((4, 0, 0), (1, 23, 0), (1, 255, 0), (1, 6, 1), (2, 0, 0), (2, 10, 0), (2, 6, -28), (2, 6, 23),
+                (0, 1, 0), (3, 254, 0), (3, 10, 1)):
         refused(patch(5, "BBb", *rec), "mapping")  # unknown kinds, exponents past 10^22
     refused(patch(4, "B", 8 | 2 | 1), "lossless block")  # an unknown σ bit
     refused(blob, "v2", version=5)  # version 6's layout in a version-5 stream
@@ -242,8 +243,9 @@ def test_info_names_the_grids():
     assert fixed["chunk_coding"] == {"lossless v2 (x 1e-6, y 1e-6, z 1e-6)": 1}
     digits = open_stream(_code(_obj(_motion(), "%g"))).info()
     assert digits["chunk_coding"] == {"lossless v2 (x 6 digits, y 6 digits, z 6 digits)": 1}
-    flt = open_stream(_code(_motion().astype(np.float32))).info()
-    assert flt["chunk_coding"] == {"lossless v2 (float prediction)": 1}
+    binary = open_stream(_code(_motion().astype(np.float32))).info()
+    (name,) = binary["chunk_coding"]
+    assert name.startswith("lossless v2 (x 2^-2") and "z 2^-2" in name
     plain = open_stream(_code(_noise())).info()
     assert plain["format"] == "vcm stream v4" and plain["chunk_coding"] == {"lossless": 1}
 
@@ -317,3 +319,57 @@ def test_the_pinned_version_6_stream_still_decodes():
     assert r.info()["chunk_coding"] == {"lossless v2 (x 1e-6, y bits, z bits, float prediction)": 1}
     assert hashlib.sha256(r.read().tobytes()).hexdigest() == PINNED_V6_FRAMES
     assert hashlib.sha256(read_stream(data)[0].tobytes()).hexdigest() == PINNED_V6_FRAMES
+
+
+def test_binary_grid_keeps_every_value():
+    # Full-precision values over many binades: k = trunc(x / 2^Q) on the largest binade's spacing
+    # plus each value's remainder bits; zeros of both signs, tiny values (k = 0) and subnormals.
+    x = _motion(T=12).astype(np.float32)
+    flat = x.reshape(-1)
+    flat[[1, 2, 3, 4, 5]] = np.array([-0.0, 0.0, 1e-42, -3e-39, 1e-30], np.float32)
+    flat[6] = np.float32(1.5)  # the largest binade: Q = -23 on this axis
+    kw = {"references": "off"}
+    data = _code(x, **kw)
+    assert any(m[0] == lossless.MAP_BINARY for maps in _maps(data) if maps for m in maps)
+    assert open_stream(data).read().tobytes() == x.tobytes()
+    assert read_stream(data)[0].tobytes() == x.tobytes()
+    assert len(data) < 0.97 * len(_code_v4(x, **kw))
+
+
+def test_bits_pack_and_unpack():
+    rng = np.random.default_rng(4)
+    nb = rng.integers(0, 33, 5000)
+    r = rng.integers(0, 1 << 32, 5000) & ((1 << nb) - 1)
+    data = lossless.pack_bits(nb, r)
+    assert len(data) == (int(nb.sum()) + 7) // 8
+    assert np.array_equal(lossless.unpack_bits(data, nb), r)
+
+
+def test_hostile_binary_blocks_are_refused():
+    from vcm.codec import kernels
+
+    trav = spatial.traversal_for(TOPO)
+    n, V = 2, TOPO.n_vertices
+
+    def block(k: int, q: int, rem: bytes | None = None) -> bytes:
+        y = np.zeros((n, V, 3), np.int64)
+        y[0, 3, 1] = k
+        data = kernels.encode_grid(y, trav.tables, 0, 0, split=True)
+        maps = [(0, 0, 0), (lossless.MAP_BINARY, q + lossless.Q_BIAS, 0), (0, 0, 0)]
+        nb = lossless._remainder_widths(np.cumsum(y[..., 1], axis=0), q)  # τ = 1: k = the running sum
+        if rem is None:
+            rem = bytes((int(nb.sum()) + 7) // 8)
+        head = struct.pack("<BBBBB", res.RES_LOSSLESS, 1, 0, 0, 1 | lossless.MAPPED) + lossless.pack_maps(maps)
+        return head + struct.pack("<I", len(data)) + data + struct.pack("<II", 0, len(rem)) + rem
+
+    assert _decode(block(5, -23), (n, V, 3))[0, 3, 1] == np.float32(5 * 2.0**-23)
+    # the largest k and Q: float32's largest value exactly, never beyond
+    assert _decode(block((1 << 24) - 1, 104), (n, V, 3))[0, 3, 1] == np.finfo(np.float32).max
+    for bad, match in ((block(1 << 24, -23), "range"), (block(-(1 << 24), -23), "range"),
+                       (block(5, -23, bytes(3)), "length"), (block(5, -23)[:-1], None)):
+        with pytest.raises(StreamError, match=match):
+            _decode(bad, (n, V, 3))
+    padded = bytearray(block(5, -23))
+    padded[-1] |= 1  # a padding bit set (2·21 + 32·(2V - 2) bits: 6 of padding)
+    with pytest.raises(StreamError):
+        _decode(bytes(padded), (n, V, 3))

@@ -131,8 +131,11 @@ def test_hostile_kernel_blocks_are_refused_in_one_line(cache: Path, tmp_path: Pa
     entry = r.chunk_index[1]
     payload = entry.offset + 20
     size_at = payload + 2 + (4 if e == 0 else 11)  # kind, mode, [step], tau/phi, w0, w1 (+sigma)
+    mapped = e == 0 and data[payload + 5] & 2  # lossless v2's axis mappings (format.md 3.3.6)
+    size_at += 9 if mapped else 0
     (size,) = struct.unpack_from("<I", data, size_at)
-    assert size_at + 4 + size == entry.offset + entry.size
+    end = entry.offset + entry.size  # a mapped block ends with its exception list and remainder bits
+    assert size_at + 4 + size == end or (mapped and size_at + 4 + size < end)
     lx, ly = struct.unpack_from("<II", data, size_at + 4)
     for change in ("short", "long", "weight", "bytes", "x-long", "y-long", "x-short", "both-huge"):
         bad = bytearray(data)

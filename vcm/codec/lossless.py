@@ -36,7 +36,13 @@ import numpy as np
 from vcm.codec.quantize import predict, unpredict
 from vcm.errors import StreamError
 
-MAP_BITS, MAP_FIXED, MAP_DIGITS = 0, 1, 2
+MAP_BITS, MAP_FIXED, MAP_DIGITS, MAP_BINARY = 0, 1, 2, 3
+#: MAP_BINARY: |k| below this (24 bits, a float32 significand), so |k|·2^Q + remainder is exact.
+K_LIMIT = 1 << 24
+#: MAP_BINARY's a = Q + this (Q from -149, the subnormal spacing, to 104 = 127 - 23).
+Q_BIAS = 149
+#: The binary grid replaces an axis' bit patterns when its trial size is below this share.
+_BINARY_GAIN = 0.97
 #: Stream version that first carries mapped lossless blocks.
 VERSION = 6
 #: Bit of the lossless block's σ byte announcing the per-axis mappings (version >= 6).
@@ -82,7 +88,8 @@ def _digits_span(s: int, p0: int) -> tuple[int, int]:
 def check_map(kind: int, a: int, b: int, what: str) -> None:
     """Refuse a mapping record a decoder does not understand (hostile or corrupt stream)."""
     ok = (kind == MAP_BITS and a == 0 and b == 0) or (kind == MAP_FIXED and a <= MAX_EXP and b == 0) or (
-        kind == MAP_DIGITS and 1 <= a <= 9 and -MAX_EXP + a - 1 <= b <= MAX_EXP)
+        kind == MAP_DIGITS and 1 <= a <= 9 and -MAX_EXP + a - 1 <= b <= MAX_EXP) or (
+        kind == MAP_BINARY and a <= Q_BIAS + 104 and b == 0)
     if not ok:
         raise StreamError(f"{what}: corrupt lossless mapping ({kind}, {a}, {b})")
 
@@ -197,18 +204,20 @@ def _candidates(v: np.ndarray, top: float) -> list[tuple[int, int, int]]:
     return out
 
 
-def choose(x: np.ndarray, cost) -> tuple[list[tuple[int, int, int]], np.ndarray, np.ndarray] | None:
+def choose(x: np.ndarray, cost, trial=None) -> tuple[list[tuple[int, int, int]], np.ndarray, np.ndarray] | None:
     """Per-axis mappings of chunk ``x`` [n, V, 3] (finite float32), with the field ``u`` and the
     flat indices of the exceptions; None when every axis keeps its bit patterns.
 
     ``cost(u)`` estimates the coded bits of an integer field [n, V, 3] (the kernel's proxy on a few
     frames); a grid is kept for an axis when its estimate plus its exceptions beats the bits'.
+    ``trial(field)``: per-axis coded bits of an integer field [n, V, 3] and the frames it coded;
+    with it, an axis left with its bit patterns is tried on the binary grid (MAP_BINARY).
     """
     axes = [np.ascontiguousarray(x[..., axis]) for axis in range(3)]
     found = [_candidates(xa.reshape(-1)[:: max(1, xa.size // _SAMPLE)], float(np.abs(xa).max(initial=0.0)))
              for xa in axes]
-    if not any(found):  # no grid: the bit patterns, without the cost of estimating them
-        return None
+    if not any(found):  # no decimal grid: the bit patterns, without the cost of estimating them
+        return _binary(axes, [(MAP_BITS, 0, 0)] * 3, [_ordered(xa) for xa in axes], [None] * 3, trial)
     maps: list[tuple[int, int, int]] = []
     cols = []
     for xa, cands in zip(axes, found, strict=True):
@@ -225,11 +234,131 @@ def choose(x: np.ndarray, cost) -> tuple[list[tuple[int, int, int]], np.ndarray,
                 best, limit = (m, u, bad), bits
         maps.append(best[0])
         cols.append(best)
+    return _binary(axes, maps, [c[1] for c in cols], [c[2] for c in cols], trial)
+
+
+def _binary(axes: list[np.ndarray], maps: list[tuple[int, int, int]], us: list[np.ndarray],
+            bads: list[np.ndarray | None], trial) -> tuple[list, np.ndarray, np.ndarray] | None:
+    """The axes still on their bit patterns tried on the binary grid (one trial coding of the
+    sampled frames each way: the kernel's per-axis bytes, plus the raw remainder bits); then the
+    plan of :func:`choose`."""
+    maps, us = list(maps), list(us)
+    todo = [a for a, m in enumerate(maps) if m[0] == MAP_BITS and binary_q(axes[a]) is not None]
+    if trial is not None and todo:
+        ks = {a: binary_k(axes[a], binary_q(axes[a])) for a in todo}
+        field = np.stack(us, axis=-1)
+        bits_size, frames = trial(field)
+        for a in todo:
+            field[..., a] = ks[a]
+        bin_size, _ = trial(field)
+        for a in todo:
+            q = binary_q(axes[a])
+            raw = int(_remainder_widths(ks[a][frames], q).sum())
+            if bin_size[a] + raw < _BINARY_GAIN * bits_size[a]:
+                maps[a], us[a] = (MAP_BINARY, q + Q_BIAS, 0), ks[a]
     if all(m[0] == MAP_BITS for m in maps):
         return None
-    u = np.stack([c[1] for c in cols], axis=-1)
-    exc = [c[2] * 3 + axis for axis, c in enumerate(cols) if c[2] is not None]
+    u = np.stack(us, axis=-1)
+    exc = [b * 3 + axis for axis, b in enumerate(bads) if b is not None]
     return maps, u, np.sort(np.concatenate(exc)) if exc else np.zeros(0, np.int64)
+
+
+def pack_remainders(x: np.ndarray, u: np.ndarray, maps: list[tuple[int, int, int]]) -> bytes:
+    """u32 byte count and the remainder bits of the MAP_BINARY axes (values in (t, v, axis)
+    order); empty when no axis is binary."""
+    if not any(m[0] == MAP_BINARY for m in maps):
+        return b""
+    nb = np.zeros(u.shape, np.int64)
+    r = np.zeros(u.shape, np.int64)
+    for a, m in enumerate(maps):
+        if m[0] == MAP_BINARY:
+            nb[..., a], r[..., a] = binary_remainders(np.ascontiguousarray(x[..., a]), u[..., a], m[1] - Q_BIAS)
+    data = pack_bits(nb, r)
+    return struct.pack("<I", len(data)) + data
+
+
+def binary_q(xa: np.ndarray) -> int | None:
+    """MAP_BINARY's exponent Q for one axis: the spacing of its largest magnitude's binade
+    (every |x| / 2^Q then truncates below 2^24); None for an axis of zeros."""
+    top = float(np.abs(xa).max(initial=0.0))
+    if top == 0.0:
+        return None
+    return max(int(np.frexp(top)[1]) - 1 - 23, -Q_BIAS)
+
+
+def binary_k(xa: np.ndarray, q: int) -> np.ndarray:
+    """MAP_BINARY's integers: ``trunc(x / 2^Q)`` (exact: a power-of-two scaling), signed."""
+    return np.trunc(np.ldexp(xa.astype(np.float64), -q)).astype(np.int64)
+
+
+def _remainder_widths(k: np.ndarray, q: int) -> np.ndarray:
+    """Bits of each value's remainder below ``|k|·2^Q``: ``min(23 - floor(log2|k|), Q + 149)``,
+    32 (the whole float32 pattern) for k = 0."""
+    mag = np.abs(k)
+    e = np.frexp(np.maximum(mag, 1).astype(np.float64))[1] - 1  # floor(log2 |k|), exact below 2^53
+    return np.where(mag == 0, 32, np.minimum(23 - e, q + Q_BIAS)).astype(np.int64)
+
+
+def binary_remainders(xa: np.ndarray, k: np.ndarray, q: int) -> tuple[np.ndarray, np.ndarray]:
+    """(widths, values) of one MAP_BINARY axis: ``(|x| - |k|·2^Q) / ulp(x)``, or x's bit pattern
+    where k = 0 (|x| < 2^Q: zeros of either sign, tiny values)."""
+    nb = _remainder_widths(k, q)
+    mag = np.abs(xa.astype(np.float64))
+    ulp_exp = q - np.where(k == 0, 0, nb)
+    r = np.ldexp(mag - np.ldexp(np.abs(k).astype(np.float64), q), -ulp_exp).astype(np.int64)
+    r = np.where(k == 0, np.ascontiguousarray(xa, np.float32).view(np.uint32).astype(np.int64), r)
+    return nb, r
+
+
+def pack_bits(nb: np.ndarray, r: np.ndarray) -> bytes:
+    """Values ``r`` of ``nb`` bits each (flat, in order), MSB first, zero-padded to a byte."""
+    nb, r = nb.reshape(-1), r.reshape(-1).astype(np.uint64)
+    keep = nb > 0
+    nb, r = nb[keep], r[keep]
+    total = int(nb.sum())
+    bits = np.zeros(total, np.uint8)
+    ends = np.cumsum(nb)
+    step = 1 << 20  # values per pass: bounded temporaries
+    for a in range(0, len(nb), step):
+        w, v, e = nb[a:a + step], r[a:a + step], ends[a:a + step]
+        owner = np.repeat(np.arange(len(w)), w)
+        pos = np.arange(int(w.sum())) - np.repeat(e - w - (e[0] - w[0]), w)  # bit index inside its value
+        shift = (w[owner] - 1 - pos).astype(np.uint64)
+        start = int(e[0] - w[0])
+        bits[start:start + len(owner)] = (v[owner] >> shift) & np.uint64(1)
+    return np.packbits(bits).tobytes()
+
+
+def unpack_bits(data: bytes, nb: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`pack_bits` (``nb`` the widths, each <= 32; ``data`` long enough)."""
+    nb = nb.reshape(-1).astype(np.int64)
+    off = np.cumsum(nb) - nb
+    buf = np.frombuffer(bytes(data) + bytes(8), np.uint8)
+    out = np.zeros(len(nb), np.uint64)
+    step = 1 << 20
+    for a in range(0, len(nb), step):
+        o, w = off[a:a + step], nb[a:a + step]
+        word = np.zeros(len(o), np.uint64)
+        for i in range(8):  # the 8 bytes from the value's first: 64 bits, big-endian
+            word = (word << np.uint64(8)) | buf[(o >> 3) + i].astype(np.uint64)
+        word = word << (o & 7).astype(np.uint64)
+        out[a:a + step] = np.where(w > 0, word >> (64 - np.maximum(w, 1)).astype(np.uint64), 0)
+    return out.astype(np.int64)
+
+
+def binary_values(k: np.ndarray, r: np.ndarray, q: int, what: str) -> np.ndarray:
+    """Float32 values of one MAP_BINARY axis from its integers and remainders (exact in float64)."""
+    if k.size and np.abs(k).max() >= K_LIMIT:
+        raise StreamError(f"{what}: lossless value out of range (corrupt)")
+    nb = _remainder_widths(k, q)
+    mag = np.ldexp(np.abs(k).astype(np.float64), q) + np.ldexp(r.astype(np.float64), q - nb)
+    val = np.where(k < 0, -mag, mag)
+    if val.size and np.abs(val).max() > float(np.finfo(np.float32).max):
+        raise StreamError(f"{what}: lossless value out of range (corrupt)")
+    out = val.astype(np.float32)
+    zero = k == 0
+    out[zero] = r[zero].astype(np.uint32).view(np.float32)
+    return out
 
 
 def pack_maps(maps: list[tuple[int, int, int]]) -> bytes:
@@ -319,15 +448,35 @@ def decode_v2(y: np.ndarray, tmode: int, maps: list[tuple[int, int, int]] | None
     exception list (``r`` a ByteReader) when the block is mapped."""
     axes = maps or [(MAP_BITS, 0, 0)] * 3
     out = np.empty(y.shape, np.float32)
+    ks = {}
     for axis, m in enumerate(axes):
         if float_temporal and m[0] == MAP_BITS:
             out[..., axis] = float_unpredict(np.ascontiguousarray(y[..., axis]), tmode, what)
+            continue
+        q = unpredict(y[..., axis], tmode, limit=None)  # inverse() / binary_values() check the range
+        if m[0] == MAP_BINARY:
+            if q.size and (q.min() <= -K_LIMIT or q.max() >= K_LIMIT):
+                raise StreamError(f"{what}: lossless value out of range (corrupt)")
+            ks[axis] = q
         else:
-            q = unpredict(y[..., axis], tmode, limit=None)  # inverse() checks the range
             out[..., axis] = inverse(q, *m, what=what)
-    if maps is not None:
-        pos, bits = read_exceptions(r, y.size, what)
-        out.reshape(-1).view(np.uint32)[pos] = bits
+    if maps is None:
+        return out
+    pos, bits = read_exceptions(r, y.size, what)
+    if ks:
+        nb = np.zeros(y.shape, np.int64)
+        for axis, k in ks.items():
+            nb[..., axis] = _remainder_widths(k, axes[axis][1] - Q_BIAS)
+        (size,) = r.unpack("I")
+        if size != (int(nb.sum()) + 7) // 8:
+            raise StreamError(f"{what}: corrupt lossless remainder bits (length)")
+        data = bytes(r.take(size))
+        rem = unpack_bits(data, nb).reshape(y.shape)
+        if np.packbits(np.unpackbits(np.frombuffer(data, np.uint8))[: int(nb.sum())]).tobytes() != data:
+            raise StreamError(f"{what}: corrupt lossless remainder bits (padding)")
+        for axis, k in ks.items():
+            out[..., axis] = binary_values(k, rem[..., axis], axes[axis][1] - Q_BIAS, what)
+    out.reshape(-1).view(np.uint32)[pos] = bits
     return out
 
 
@@ -372,7 +521,8 @@ def describe_chunk(head: bytes) -> str | None:
                 check_map(kind, a, b, "")
             except StreamError:
                 return None
-            grid = "bits" if kind == MAP_BITS else f"1e-{a}" if kind == MAP_FIXED else f"{a} digits"
+            grid = {MAP_BITS: "bits", MAP_FIXED: f"1e-{a}", MAP_DIGITS: f"{a} digits",
+                    MAP_BINARY: f"2^{a - Q_BIAS}"}[kind]
             parts.append(f"{axis} {grid}")
     if block[4] & FLOAT_TEMPORAL:
         parts.append("float prediction")

@@ -468,7 +468,7 @@ def _encode_lossless(x: np.ndarray, rec: np.ndarray, traversal: spatial.Traversa
     use_spatial = traversal is not None
     tables = traversal.tables if use_spatial else _no_spatial_tables(x.shape[1])
     v2 = v2 and _plus_zero(rec)
-    plan = lossless.choose(x32, lambda u: _axis_cost(u, tables)) if v2 else None
+    plan = lossless.choose(x32, lambda u: _axis_cost(u, tables), lambda f: _trial(f, tables)) if v2 else None
     maps = plan[0] if plan is not None else [(lossless.MAP_BITS, 0, 0)] * 3
     if plan is not None:
         q = plan[1]
@@ -493,8 +493,20 @@ def _encode_lossless(x: np.ndarray, rec: np.ndarray, traversal: spatial.Traversa
         blob = head + struct.pack("<I", len(data)) + data
     else:
         blob = (head + lossless.pack_maps(maps) + struct.pack("<I", len(data)) + data
-                + lossless.pack_exceptions(x32, plan[2]))
+                + lossless.pack_exceptions(x32, plan[2]) + lossless.pack_remainders(x32, q, maps))
     return RES_LOSSLESS, blob, x32.copy()
+
+
+def _trial(field: np.ndarray, tables: kernels.KernelTables) -> tuple[list[int], np.ndarray]:
+    """Per-axis coded bits of an integer field [n, V, 3] on its sampled frames (frame 0, then the
+    delta rows of up to 8 frames, coded as one small chunk), and those frames."""
+    frames = _sample_frames(len(field) - 1) + 1 if len(field) > 1 else np.zeros(0, int)
+    rows = np.concatenate([field[:1], field[frames] - field[frames - 1]])
+    w0 = _best(kernels.grid_cost(rows[:1], tables))
+    w1 = _best(kernels.grid_cost(rows[1:], tables)) if len(frames) else 0
+    data = _kernel_call(kernels.encode_grid, rows, tables, w0, w1, encoder=True, split=True)
+    lx, ly = struct.unpack_from("<II", data)
+    return [8 * lx, 8 * ly, 8 * (len(data) - 8 - lx - ly)], np.concatenate([[0], frames]).astype(int)
 
 
 def _plus_zero(rec: np.ndarray) -> bool:
@@ -617,7 +629,10 @@ def encode_residual(
     """
     split = (WRITE_VERSION if stream_version is None else stream_version) >= SPLIT_VERSION
     if max_error == 0.0:
-        v2 = stream_version is None or stream_version >= lossless.VERSION
+        # None: the writer's newest layout, where lossless v2 may appear (the encoder then raises
+        # the stream to version 6); an older writer (WRITE_VERSION 3) or version < 6 never has it.
+        newest = stream_version is None and WRITE_VERSION >= SPLIT_VERSION
+        v2 = newest or (stream_version or 0) >= lossless.VERSION
         return _encode_lossless(x, rec, traversal, split, v2)
     if coder not in ("kernel", "legacy"):
         raise ValueError(f"unknown residual coder {coder!r}")
