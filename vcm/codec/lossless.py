@@ -311,22 +311,17 @@ def binary_remainders(xa: np.ndarray, k: np.ndarray, q: int) -> tuple[np.ndarray
 
 
 def pack_bits(nb: np.ndarray, r: np.ndarray) -> bytes:
-    """Values ``r`` of ``nb`` bits each (flat, in order), MSB first, zero-padded to a byte."""
-    nb, r = nb.reshape(-1), r.reshape(-1).astype(np.uint64)
-    keep = nb > 0
+    """Values ``r`` of ``nb`` bits each (flat, in order; widths <= 32), MSB first, zero-padded to
+    a byte."""
+    nb, r = nb.reshape(-1), r.reshape(-1)
+    keep = nb > 0  # values of the largest binade have no remainder
     nb, r = nb[keep], r[keep]
-    total = int(nb.sum())
-    bits = np.zeros(total, np.uint8)
-    ends = np.cumsum(nb)
-    step = 1 << 20  # values per pass: bounded temporaries
+    parts = []
+    step = 1 << 20  # values per pass: bounded temporaries (32 bytes a value)
     for a in range(0, len(nb), step):
-        w, v, e = nb[a:a + step], r[a:a + step], ends[a:a + step]
-        owner = np.repeat(np.arange(len(w)), w)
-        pos = np.arange(int(w.sum())) - np.repeat(e - w - (e[0] - w[0]), w)  # bit index inside its value
-        shift = (w[owner] - 1 - pos).astype(np.uint64)
-        start = int(e[0] - w[0])
-        bits[start:start + len(owner)] = (v[owner] >> shift) & np.uint64(1)
-    return np.packbits(bits).tobytes()
+        bits = np.unpackbits(r[a:a + step].astype(">u4").view(np.uint8)).reshape(-1, 32)
+        parts.append(bits[np.arange(32) >= 32 - nb[a:a + step, None]])  # each value's low bits, in order
+    return np.packbits(np.concatenate(parts)).tobytes() if parts else b""
 
 
 def unpack_bits(data: bytes, nb: np.ndarray) -> np.ndarray:
@@ -339,9 +334,9 @@ def unpack_bits(data: bytes, nb: np.ndarray) -> np.ndarray:
     for a in range(0, len(nb), step):
         o, w = off[a:a + step], nb[a:a + step]
         word = np.zeros(len(o), np.uint64)
-        for i in range(8):  # the 8 bytes from the value's first: 64 bits, big-endian
+        for i in range(5):  # the 5 bytes from the value's first (<= 7 + 32 bits), big-endian
             word = (word << np.uint64(8)) | buf[(o >> 3) + i].astype(np.uint64)
-        word = word << (o & 7).astype(np.uint64)
+        word = word << np.uint64(24) << (o & 7).astype(np.uint64)  # the value's first bit at bit 63
         out[a:a + step] = np.where(w > 0, word >> (64 - np.maximum(w, 1)).astype(np.uint64), 0)
     return out.astype(np.int64)
 
@@ -471,9 +466,10 @@ def decode_v2(y: np.ndarray, tmode: int, maps: list[tuple[int, int, int]] | None
         if size != (int(nb.sum()) + 7) // 8:
             raise StreamError(f"{what}: corrupt lossless remainder bits (length)")
         data = bytes(r.take(size))
-        rem = unpack_bits(data, nb).reshape(y.shape)
-        if np.packbits(np.unpackbits(np.frombuffer(data, np.uint8))[: int(nb.sum())]).tobytes() != data:
+        pad = -int(nb.sum()) % 8
+        if pad and data[-1] & ((1 << pad) - 1):
             raise StreamError(f"{what}: corrupt lossless remainder bits (padding)")
+        rem = unpack_bits(data, nb).reshape(y.shape)
         for axis, k in ks.items():
             out[..., axis] = binary_values(k, rem[..., axis], axes[axis][1] - Q_BIAS, what)
     out.reshape(-1).view(np.uint32)[pos] = bits
