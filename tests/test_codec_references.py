@@ -57,7 +57,9 @@ def test_lag_chunks_round_trip_smaller(cyclic, topo, max_error):
     data, rep = _stream(cyclic, topo, max_error=max_error)
     off, _ = _stream(cyclic, topo, max_error=max_error, references="off")
     s = open_stream(data)
-    assert s.header.version == 5 and open_stream(off).header.version == 4
+    # lossless: 6 where a key chunk is lossless v2 (docs/format.md 3.3.6)
+    assert s.header.version in ((5,) if max_error else (5, 6))
+    assert open_stream(off).header.version in ((4,) if max_error else (4, 6))
     assert len(data) < 0.6 * len(off)  # the replayed frames cost almost nothing
     kinds = s.info()["chunk_coding"]
     assert sum(n for k, n in kinds.items() if k.startswith(f"lag{PERIOD}+")) == 3
@@ -75,6 +77,7 @@ def handmade(x: np.ndarray, topo, cuts, max_error: float, chunk_frames: int | No
     the hostile tests give references a reader must refuse)."""
     from vcm.codec import spatial
     from vcm.codec.chunk import code_chunk, code_reference_chunk
+    from vcm.codec.lossless import block_version
     from vcm.codec.model import NO_MODEL_HASH
     from vcm.codec.stream import ENTROPY_CONSTRICTION_ANS, FLAG_BOUNDED, StreamHeader, StreamWriter
     from vcm.codec.topology_section import encode_topology
@@ -94,6 +97,8 @@ def handmade(x: np.ndarray, topo, cuts, max_error: float, chunk_frames: int | No
             ch = code_reference_chunk(x[a:b], decoded[idx], ref, max_error, trav)
         decoded[a:b] = ch.positions
         w.write_chunk(a, b - a, ch.payload)
+        # a lossless key chunk on a decimal grid is a version-6 block (lossless v2), as in the encoder
+        header.version = max(header.version, block_version(ch.payload[len(ch.payload) - ch.residual_bytes:]))
     w.finish()
     return f.getvalue()
 

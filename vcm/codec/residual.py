@@ -29,7 +29,7 @@ import struct
 
 import numpy as np
 
-from vcm.codec import kernels, spatial
+from vcm.codec import kernels, lossless, spatial
 from vcm.codec.entropy import ByteReader, IntBlockDecoder, encode_ints
 from vcm.codec.quantize import PRED_DELTA, PRED_NONE, PRED_ORDER2, PRED_ORDER3, predict, unpredict
 from vcm.errors import InputError, StreamError
@@ -456,21 +456,73 @@ def _encode_kernel(x: np.ndarray, rec: np.ndarray | None, max_error: float, trav
 
 
 def _encode_lossless(x: np.ndarray, rec: np.ndarray, traversal: spatial.Traversal | None,
-                     split: bool) -> tuple[int, bytes, np.ndarray]:
+                     split: bool, v2: bool = False) -> tuple[int, bytes, np.ndarray]:
     """Mode 6: the float32 bit patterns (ordered integers) minus the reconstruction's, coded
-    grid-first by the kernel; decodes to ``x`` bit for bit."""
+    grid-first by the kernel; decodes to ``x`` bit for bit. ``v2`` (stream version 6, a zero
+    reconstruction only): axes whose values sit on a decimal grid are coded as the grid's
+    integers instead, and the others may be predicted in time in float arithmetic
+    (:mod:`vcm.codec.lossless`), each where the kernel's size proxy says it pays."""
     x32 = np.ascontiguousarray(x, np.float32)
     if not np.all(np.isfinite(x32)):
         raise InputError("lossless coding needs finite coordinates (NaN or infinity found)")
-    q = float_to_ordered(x32)
-    if not is_zero_reconstruction(rec):
-        q -= float_to_ordered(rec)
     use_spatial = traversal is not None
     tables = traversal.tables if use_spatial else _no_spatial_tables(x.shape[1])
+    v2 = v2 and _plus_zero(rec)
+    plan = lossless.choose(x32, lambda u: _axis_cost(u, tables), lambda f: _trial(f, tables)) if v2 else None
+    maps = plan[0] if plan is not None else [(lossless.MAP_BITS, 0, 0)] * 3
+    if plan is not None:
+        q = plan[1]
+    else:
+        q = float_to_ordered(x32)
+        if not is_zero_reconstruction(rec):
+            q -= float_to_ordered(rec)
     tmode, w0, w1, y = _plan_grid(q, tables)
+    sigma = int(use_spatial) | (lossless.MAPPED if plan is not None else 0)
+    if v2 and len(q) > 2:
+        frames = _sample_frames(len(q) - 1) + 1
+        flt = lossless.choose_temporal(x32, q, maps, frames, lambda tm: _temporal_rows(q, tm, frames),
+                                       min(kernels.grid_cost(y[frames], tables)),
+                                       lambda rows: min(kernels.grid_cost(rows, tables)))
+        if flt is not None:
+            tmode, y = flt
+            w1 = _best(kernels.grid_cost(y[frames], tables))
+            sigma |= lossless.FLOAT_TEMPORAL
     data = _kernel_call(kernels.encode_grid, y, tables, w0, w1, encoder=True, split=split)
-    blob = struct.pack("<BBBBBI", RES_LOSSLESS, tmode, w0, w1, int(use_spatial), len(data)) + data
+    head = struct.pack("<BBBBB", RES_LOSSLESS, tmode, w0, w1, sigma)
+    if plan is None:
+        blob = head + struct.pack("<I", len(data)) + data
+    else:
+        blob = (head + lossless.pack_maps(maps) + struct.pack("<I", len(data)) + data
+                + lossless.pack_exceptions(x32, plan[2]) + lossless.pack_remainders(x32, q, maps))
     return RES_LOSSLESS, blob, x32.copy()
+
+
+def _trial(field: np.ndarray, tables: kernels.KernelTables) -> tuple[list[int], np.ndarray]:
+    """Per-axis coded bits of an integer field [n, V, 3] on its sampled frames (frame 0, then the
+    delta rows of up to 8 frames, coded as one small chunk), and those frames."""
+    frames = _sample_frames(len(field) - 1) + 1 if len(field) > 1 else np.zeros(0, int)
+    rows = np.concatenate([field[:1], field[frames] - field[frames - 1]])
+    w0 = _best(kernels.grid_cost(rows[:1], tables))
+    w1 = _best(kernels.grid_cost(rows[1:], tables)) if len(frames) else 0
+    data = _kernel_call(kernels.encode_grid, rows, tables, w0, w1, encoder=True, split=True)
+    lx, ly = struct.unpack_from("<II", data)
+    return [8 * lx, 8 * ly, 8 * (len(data) - 8 - lx - ly)], np.concatenate([[0], frames]).astype(int)
+
+
+def _plus_zero(rec: np.ndarray) -> bool:
+    """Whether every value of a base is +0.0 (u(rec) = 0: lossless v2 codes x itself)."""
+    return is_zero_reconstruction(rec) or not np.ascontiguousarray(rec, np.float32).view(np.uint32).any()
+
+
+def _axis_cost(u: np.ndarray, tables: kernels.KernelTables) -> int:
+    """Size proxy (bits) of one axis' integers ``u`` [n, V]: frame 0 and delta-differenced
+    sampled frames through the kernel's proxy, the best weight of each."""
+    frames = _sample_frames(len(u) - 1) + 1 if len(u) > 1 else np.zeros(0, int)
+    field = np.zeros((1 + len(frames), u.shape[1], 3), np.int64)
+    field[0, :, 0] = u[0]
+    field[1:, :, 0] = u[frames] - u[frames - 1]
+    cost = min(kernels.grid_cost(field[:1], tables))
+    return cost + (min(kernels.grid_cost(field[1:], tables)) if len(frames) else 0)
 
 
 def _unpredict_kernel(y: np.ndarray, tmode: int, what: str) -> np.ndarray:
@@ -482,13 +534,24 @@ def _unpredict_kernel(y: np.ndarray, tmode: int, what: str) -> np.ndarray:
 
 
 def _decode_kernel(r: ByteReader, mode: int, rec: np.ndarray, max_error: float,
-                   traversal: spatial.Traversal | None, split: bool) -> np.ndarray:
+                   traversal: spatial.Traversal | None, split: bool, version: int | None = None) -> np.ndarray:
     n, V, _ = rec.shape
     what = r.what
+    maps, v2 = None, 0
     if mode == RES_LOSSLESS:
-        tmode, w0, w1, use_spatial, size = r.unpack("BBBBI")
-        if max_error != 0.0 or use_spatial > 1:
+        tmode, w0, w1, sigma = r.unpack("BBBB")
+        use_spatial = sigma & 1
+        v2 = sigma & (lossless.MAPPED | lossless.FLOAT_TEMPORAL)
+        if max_error != 0.0 or sigma & ~(1 | lossless.MAPPED | lossless.FLOAT_TEMPORAL):
             raise StreamError(f"{what}: corrupt residual header (lossless block)")
+        if v2 and ((version is not None and version < lossless.VERSION) or not _plus_zero(rec)):
+            # lossless v2: version 6, over a base of +0.0 only
+            raise StreamError(f"{what}: corrupt residual header (lossless v2 block)")
+        if sigma & lossless.MAPPED:  # per-axis decimal grids
+            maps = [r.unpack("BBb") for _ in range(3)]
+            for m in maps:
+                lossless.check_map(*m, what)
+        (size,) = r.unpack("I")
     else:
         s, extra, w0, w1, size = r.unpack("dBBBI")
         if not (0 < s <= 2 * max_error):
@@ -520,6 +583,8 @@ def _decode_kernel(r: ByteReader, mode: int, rec: np.ndarray, max_error: float,
         fused = kernels.unpredict_f32(xh, PRED_NONE, s / fine, base)  # apply() in one pass
         return apply(base, xh, s / fine) if fused is None else fused[0]
     y = _kernel_call(kernels.decode_grid, data, n, tables, w0, w1, encoder=False, what=what, split=split)
+    if mode == RES_LOSSLESS and v2:
+        return lossless.decode_v2(y, tmode, maps, bool(sigma & lossless.FLOAT_TEMPORAL), r, what)
     if mode == RES_KGRID:  # unpredict, range check and apply in one compiled pass (y is scratch)
         fused = kernels.unpredict_f32(y, tmode, s, base, _KERNEL_MAX_INDEX)
         if fused is not None:
@@ -551,7 +616,9 @@ def encode_residual(
     """Code the residual of chunk ``x`` [n,V,3] over ``rec``; returns (mode, bytes, output).
 
     ``max_error == 0.0`` codes losslessly (mode 6, bit-exact float32; ``modes`` and
-    ``spatial_coding`` do not apply). Otherwise ``modes`` are the temporal modes the caller
+    ``spatial_coding`` do not apply); with ``stream_version`` None or >= 6 and a base of +0.0 the
+    block may be lossless v2, which a stream of version 6 must carry
+    (:func:`vcm.codec.lossless.block_version` says which). Otherwise ``modes`` are the temporal modes the caller
     allows (0 intra, 1 delta); with a ``traversal`` the spatial coding is tried too (alone when
     ``modes`` is empty): ``spatial_coding`` ``"auto"`` (grid-first or closed-loop, the
     smaller), ``"grid-first"`` or ``"closed-loop"`` (forced where it holds the bound).
@@ -562,7 +629,11 @@ def encode_residual(
     """
     split = (WRITE_VERSION if stream_version is None else stream_version) >= SPLIT_VERSION
     if max_error == 0.0:
-        return _encode_lossless(x, rec, traversal, split)
+        # None: the writer's newest layout, where lossless v2 may appear (the encoder then raises
+        # the stream to version 6); an older writer (WRITE_VERSION 3) or version < 6 never has it.
+        newest = stream_version is None and WRITE_VERSION >= SPLIT_VERSION
+        v2 = newest or (stream_version or 0) >= lossless.VERSION
+        return _encode_lossless(x, rec, traversal, split, v2)
     if coder not in ("kernel", "legacy"):
         raise ValueError(f"unknown residual coder {coder!r}")
     best: tuple[int, bytes] | None = None
@@ -622,7 +693,7 @@ def decode_residual(
         raise StreamError(f"{r.what}: corrupt residual header")
     if mode in KERNEL_MODES:
         split = (WRITE_VERSION if stream_version is None else stream_version) >= SPLIT_VERSION
-        return _decode_kernel(r, mode, rec, max_error, traversal, split)
+        return _decode_kernel(r, mode, rec, max_error, traversal, split, stream_version)
     (s,) = r.unpack("d")
     if not (0 < s <= 2 * max_error):
         raise StreamError(f"{r.what}: corrupt residual header")
