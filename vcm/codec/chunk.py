@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vcm.codec import residual as res
-from vcm.codec import spatial
+from vcm.codec import spatial, warp
 from vcm.codec.entropy import ByteReader
 from vcm.codec.latent_blocks import decode_latent_indices, encode_latent_indices
 from vcm.codec.quantize import PRED_NAMES, dequantize, quantize
@@ -105,7 +105,7 @@ def chunk_kind_name(kind: int) -> str:
     """Readable name of a chunk kind byte, e.g. ``"latents+spatial"``, ``"spatial"``."""
     parts = ["latents"] if kind & KIND_LATENTS else []
     if kind & KIND_REFERENCE:
-        parts.append("ref")
+        parts.append("warp" if kind & warp.KIND_WARP else "ref")
     rc = (kind >> RES_SHIFT) & 7
     if rc:
         parts.append(res.RES_NAMES.get(rc - 1, "?"))
@@ -236,6 +236,19 @@ def code_reference_chunk(block: np.ndarray, base: np.ndarray, ref: Reference, ma
                  0, len(rblob))
 
 
+def code_warp_chunk(block: np.ndarray, prev: np.ndarray, max_error: float, traversal: spatial.Traversal,
+                    spatial_coding: str = "auto", params: warp.WarpParams | None = None) -> Chunk:
+    """A version-7 warp chunk (docs/format.md 3.3.6): ``block`` [n, V, 3] coded frame by frame
+    over the decoded frame before it (``prev`` [V, 3], then the chunk's own frames) moved by
+    blended per-segment affine maps."""
+    body, mode, out = warp.encode_warp(block, np.ascontiguousarray(prev, np.float32), max_error, traversal,
+                                       warp.adjacency(traversal), params or warp.WarpParams(),
+                                       spatial_coding=spatial_coding)
+    kind = KIND_REFERENCE | warp.KIND_WARP | ((mode + 1) << RES_SHIFT)
+    ref = Reference(REF_HELD)
+    return Chunk(bytes([kind]) + ref.pack() + body, None, out, f"warp+{res.RES_NAMES[mode]}", 0, len(body))
+
+
 @dataclass
 class ChunkLayout:
     """What the reader knows about the stream when it decodes a chunk's payload."""
@@ -265,14 +278,20 @@ def parse_chunk(payload: bytes, layout: ChunkLayout, index: int,
     else:
         kind = r.u8()
         high = kind >> (RES_SHIFT + 3)
-        # Bit 4 (a reference) from version 5 on, never with latents: the base is earlier frames.
-        ref_ok = high == KIND_REFERENCE >> (RES_SHIFT + 3) and layout.version >= REFERENCE_VERSION
+        # Bit 4 (a reference) from version 5 on, never with latents: the base is earlier frames;
+        # bit 5 with it (a warp chunk) from version 7 on.
+        ref_ok = (high == KIND_REFERENCE >> (RES_SHIFT + 3) and layout.version >= REFERENCE_VERSION) or (
+            kind >> (RES_SHIFT + 3) << (RES_SHIFT + 3) == KIND_REFERENCE | warp.KIND_WARP
+            and layout.version >= warp.WARP_VERSION)
         if (high and not ref_ok) or (kind & KIND_LATENTS and (not layout.has_model or high)):
             raise StreamError(f"chunk {index} has an unknown coding (corrupt)", layout.path)
         if not layout.bounded and not kind & KIND_LATENTS:
             raise StreamError(f"chunk {index} has no data (corrupt)", layout.path)
         if kind & KIND_REFERENCE:
             ref = read_reference(r, index, n_frames, layout.path)
+            if kind & warp.KIND_WARP and ref.kind != REF_HELD:
+                raise StreamError(f"chunk {index}: a warp chunk's reference must be the frame before it "
+                                  "(corrupt)", layout.path)
     if not kind & KIND_LATENTS:
         return r, kind, None, 0, ref
     mode, gran, crc = r.unpack("BBI")
@@ -298,6 +317,8 @@ def decode_chunk(
     the decoded frames of given absolute indices of its key group (it refuses others).
     """
     r, kind, lat, crc, ref = parse_chunk(payload, layout, index, n_frames)
+    if kind & warp.KIND_WARP:
+        return _decode_warp_chunk(r, kind, layout, index, n_frames, traversal, first, history)
     if ref is not None:
         if history is None:
             raise StreamError(f"chunk {index} references earlier frames: decode it with its key "
@@ -337,6 +358,26 @@ def decode_chunk(
         out = res.decode_residual(r, rec, layout.max_error, traversal, expect, stream_version=layout.version)
     else:
         out = rec
+    if r.remaining():
+        raise StreamError(f"chunk {index} has trailing bytes (corrupt)", layout.path)
+    return out
+
+
+def _decode_warp_chunk(r: ByteReader, kind: int, layout: ChunkLayout, index: int, n_frames: int,
+                       traversal: spatial.Traversal | None, first: int,
+                       history: Callable[[np.ndarray], np.ndarray] | None) -> np.ndarray:
+    """A warp chunk's frames (docs/format.md 3.3.6), after its reference field."""
+    if residual_code(kind) not in (res.RES_KGRID, res.RES_KLOOP) or not layout.bounded or not layout.max_error:
+        raise StreamError(f"chunk {index} has an unknown coding (corrupt)", layout.path)
+    if history is None:
+        raise StreamError(f"chunk {index} references earlier frames: decode it with its key group", layout.path)
+    if traversal is None:
+        raise InputError("this stream's chunks need the mesh: give the model (-m) that made it", layout.path)
+    prev = np.ascontiguousarray(history(np.array([first - 1], np.int64)), np.float32)
+    if prev.shape != (1, layout.n_vertices, 3):
+        raise StreamError(f"chunk {index}: its reference frame is not decoded (corrupt)", layout.path)
+    out = warp.decode_warp(r, prev[0], n_frames, layout.max_error, traversal, warp.adjacency(traversal),
+                           layout.version)
     if r.remaining():
         raise StreamError(f"chunk {index} has trailing bytes (corrupt)", layout.path)
     return out

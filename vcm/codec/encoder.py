@@ -18,7 +18,7 @@ from typing import IO
 
 import numpy as np
 
-from vcm.codec import spatial
+from vcm.codec import spatial, warp
 from vcm.codec.blocks import FrameBlocks, chain, column_bounds, group_sizes, iter_blocks, sample_blocks
 from vcm.codec.chunk import (
     KIND_REFERENCE,
@@ -30,6 +30,7 @@ from vcm.codec.chunk import (
     check_latents,
     code_chunk,
     code_reference_chunk,
+    code_warp_chunk,
 )
 from vcm.codec.model import NO_MODEL_HASH, LatentModel, digest
 from vcm.codec.parallel import in_background, kernel_cores, ordered_map
@@ -162,6 +163,13 @@ LAG_SAMPLE_VERTICES = 128
 #: (2026-12-25): horse-gallop 0.000 (lag 24), the pose sets 0.33-0.75 (lag plans won under
 #: 0.5 % there, for twice the encoding), every animation and cache 1.85-2.02.
 LAG_TRY_RATIO = 0.25
+
+
+#: A plan entry for a warp chunk (frames over the decoded frame before them, moved by fitted
+#: per-segment transforms; stream version 7, docs/format.md 3.3.6).
+WARP = object()
+#: Frames of the window on which a long first group decides whether warp plans are tried.
+WARP_WINDOW = 6
 
 
 #: Under this ratio (frames repeat their phase one period earlier almost exactly: horse-gallop
@@ -377,12 +385,19 @@ def compress(
         return _Coded(start, len(block), ch, err_sum, err_max, *column_bounds(block))
 
     def code_plan(start: int, block: np.ndarray, plan: list, follow: bool = False,
-                  lead: _Coded | None = None) -> list[_Coded]:
+                  lead: _Coded | None = None, quick: bool = False) -> list[_Coded]:
         """``plan``'s chunks in order; ``follow``: key chunks take the spatial coding of the
         group's first segment (``lead``, else the plan's first chunk) instead of trying both
-        (:func:`follow_coding`)."""
+        (:func:`follow_coding`); ``quick``: warp chunks segment the mesh as the trials do."""
         out: list[_Coded] = []
         for a, b, ref in plan:
+            if ref is WARP:  # frames a..b-1 over the decoded frame a - 1, moved (version 7)
+                prev = out[-1].chunk.positions[-1]
+                ch = code_warp_chunk(block[a:b], prev, p.max_error, trav, p.spatial_coding,
+                                     warp.QUICK if quick else None)
+                err_sum, err_max = _error_stats(ch.positions, block[a:b])
+                out.append(_Coded(start + a, b - a, ch, err_sum, err_max, *column_bounds(block[a:b])))
+                continue
             if ref is None:
                 first = lead or (out[0] if out else None)
                 coding = follow_coding(first) if follow and first is not None else None
@@ -431,7 +446,25 @@ def compress(
         one = size([code_one(0, w, coding)])
         return two if size(two) < (1.0 - SPLIT_MARGIN) * one else None
 
+    def warp_worth_trying(block: np.ndarray) -> bool:
+        """Whether ``references="auto"`` tries warp plans (decided on the first group): a
+        mesh at a lossy bound, no replayed period, the gate's size proxy under
+        :data:`vcm.codec.warp.TRY_RATIO`, and on a long group a window of
+        :data:`WARP_WINDOW` frames mid-group coded smaller as a key frame and a warp chunk
+        than as one chunk (docs/bench/rate.md "Warp chunks")."""
+        if trav is None or not p.max_error or len(block) < 2 or lag_ratio(block)[1] < LAG_SURE_RATIO:
+            return False
+        if warp.gate_ratio(block, p.max_error, trav) >= warp.TRY_RATIO:
+            return False
+        if len(block) < 2 * WARP_WINDOW:
+            return True
+        a = (len(block) - WARP_WINDOW) // 2
+        w = block[a : a + WARP_WINDOW]
+        moved = code_plan(0, w, [(0, 1, None), (1, WARP_WINDOW, WARP)], quick=True)
+        return size(moved) < size([code_one(0, w)])
+
     split = False  # "auto": independent segments instead of one chunk per group (set below)
+    warp_on = p.references == "warp"  # "auto": whether groups try a warp plan (set below)
     trial: list[_Coded] = []  # the split trial's chunks, the first group's first two
 
     def code(item: tuple[int, np.ndarray]) -> list[_Coded]:
@@ -451,6 +484,8 @@ def compress(
             best = done + code_plan(start, block, rest, follow=True, lead=done[0] if done else None)
         else:
             best = [code_one(start, block)]
+        if warp_on and n >= 2 and trav is not None and p.max_error and ratio >= LAG_SURE_RATIO:
+            plans.append([(0, 1, None), (1, n, WARP)])
         for plan in plans:
             coded = code_plan(start, block, plan)
             if size(coded) < size(best):
@@ -467,7 +502,7 @@ def compress(
     nbytes = {"latent": 0, "residual": 0, "payload": 0}
 
     def run(f: IO[bytes]) -> int:
-        nonlocal split
+        nonlocal split, warp_on
         source: Iterable = chain(buffered, blocks)
         if bounded and p.references == "auto":
             source = iter(source)
@@ -475,6 +510,7 @@ def compress(
             if head is not None:
                 trial[:] = split_trial(head[1]) or []
                 split = bool(trial)
+                warp_on = not split and warp_worth_trying(head[1])
                 source = chain([head], source)
         coded_chunks: Iterable[_Coded] = (c for group in ordered_map(
             code, source, threads, chunks_in_flight(threads, chunk_frames, n_vertices)) for c in group)
@@ -492,8 +528,10 @@ def compress(
                                 total=None if n_all is None else -(-n_all // chunk_frames))
         for c in coded_chunks:
             ch = c.chunk
-            if ch.payload[0] & KIND_REFERENCE:
-                header.version = REFERENCE_VERSION  # the header is rewritten by finish()
+            if ch.payload[0] & warp.KIND_WARP:
+                header.version = max(header.version, warp.WARP_VERSION)  # finish() rewrites the header
+            elif ch.payload[0] & KIND_REFERENCE:
+                header.version = max(header.version, REFERENCE_VERSION)
             w.write_chunk(c.start, c.n_frames, ch.payload)
             used[ch.name] = used.get(ch.name, 0) + 1
             nbytes["latent"] += ch.latent_bytes

@@ -25,7 +25,7 @@ CHUNK_BUDGET_VALUES = 1 << 23
 #: and 2.58 bpvf (their payloads; docs/codec.md), so memory, not rate, sets the length there.
 MIN_AUTO_CHUNK_FRAMES = 4
 #: What ``CodecParams.references`` may be.
-REFERENCE_PLANS = ("auto", "off", "lag", "held", "keys")
+REFERENCE_PLANS = ("auto", "off", "lag", "held", "keys", "warp")
 #: Frames per chunk of a held plan (a key segment, then segments over its last frame).
 HELD_SEGMENT_FRAMES = 16
 #: Float32 positions of all chunks in flight together (coded in threads, or decoded ahead):
@@ -62,8 +62,10 @@ class CodecParams:
             them smaller (coarse bounds), and lag chunks over the group's earlier decoded
             frames where a period is found (stream version 5, docs/format.md 3.3.5), keeping
             the smaller; ``"off"``: one chunk per group, version 4; ``"lag"``, ``"held"``
-            (segments over the frame before them), ``"keys"`` (independent segments): that
-            plan against one chunk (measurements).
+            (segments over the frame before them), ``"keys"`` (independent segments),
+            ``"warp"`` (a one-frame key chunk, then a warp chunk: stream version 7,
+            docs/format.md 3.3.6, which ``"auto"`` also tries where a gate on the first group
+            finds large motion): that plan against one chunk (measurements).
         segment_frames: frames per segment (None: :data:`HELD_SEGMENT_FRAMES`).
     """
 

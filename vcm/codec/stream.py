@@ -23,8 +23,9 @@ VERSION = 4
 #: Versions this reader decodes (version 1: every chunk carries latents, no chunk kind byte;
 #: version 3 adds the compiled kernel's residual modes 4-6 and lossless streams; version 4 codes
 #: those modes' data as three axis substreams, docs/format.md 3.3.4; version 5, written only by
-#: streams with reference chunks, adds them, docs/format.md 3.3.5).
-READABLE_VERSIONS = (1, 2, 3, 4, 5)
+#: streams with reference chunks, adds them, docs/format.md 3.3.5; version 7, written only by
+#: streams with warp chunks, adds those, docs/format.md 3.3.6).
+READABLE_VERSIONS = (1, 2, 3, 4, 5, 7)
 CHUNK_MAGIC = b"VCHK"
 INDEX_MAGIC = b"VIDX"
 MODEL_MAGIC = b"VMDL"

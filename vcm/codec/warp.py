@@ -1,0 +1,412 @@
+"""Warp chunks (stream version 7): motion-compensated bases for large motion and poses.
+
+A pose differs from the previous one by large limb rotations that temporal deltas and
+neighbour prediction do not capture. A warp chunk cuts the mesh's vertices into K segments
+(labels fitted by the encoder over the chunk's frames, sent once per chunk), blends one-hot
+labels over the mesh's neighbours into integer weights, and codes each frame ``t`` as the
+residual over its *base*: the decoded frame ``t - 1`` moved by the blend of K affine
+transforms (quantised, sent per frame). The residual is coded by the residual layer exactly
+as a reference chunk's (:func:`vcm.codec.residual.encode_residual` over ``rec``), so the
+kernel and the bound are unchanged. Layout: docs/format.md 3.3.6.
+
+The base is bit-reproducible: the weights are integers (sums and floor divisions), and
+:func:`apply_blend` uses elementwise float64 operations in a fixed order (no reductions, no
+fused multiply-add), so every decoder computes the same floats as the encoder.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from vcm.codec import kernels, spatial
+from vcm.codec import residual as res
+from vcm.codec.entropy import ByteReader, decode_ints, encode_ints
+from vcm.errors import StreamError
+
+#: Chunk kind bit (with the reference bit): the chunk is a warp chunk.
+KIND_WARP = 1 << 5
+#: First stream version whose chunks may be warp chunks.
+WARP_VERSION = 7
+#: Segments at most, blend passes at most, and the largest K x V (the decoder's weights).
+MAX_SEGMENTS = 64
+MAX_PASSES = 32
+MAX_WEIGHT_VALUES = 1 << 24
+#: Fixed-point scale of the blend weights.
+WEIGHT_ONE = 1 << 16
+#: How each frame's transform integers are predicted: from the identity, or from the
+#: previous frame's (smooth motion).
+PRED_IDENTITY, PRED_PREVIOUS = 0, 1
+#: Largest |transform integer| a reader accepts.
+MAX_TRANSFORM_INT = 1 << 30
+#: Parameters per segment and frame (a 3 x 4 affine map).
+N_PARAMS = 12
+
+
+#: Vertices the encoder's fits use at most (evenly spaced), and frame pairs the segmentation
+#: looks at at most.
+FIT_VERTICES, SEGMENT_PAIRS = 16384, 8
+
+
+@dataclass(frozen=True)
+class WarpParams:
+    """What the encoder chooses for a warp chunk."""
+
+    segments: int = 24
+    passes: int = 4
+    #: The segmentation's fit-and-reassign rounds and the vertices it samples.
+    iterations: int = 4
+    sample: int = FIT_VERTICES
+
+
+#: A cheaper segmentation for the encoder's trials (the gate, the first group's window).
+QUICK = WarpParams(iterations=1, sample=4096)
+
+
+def neighbour_matrix(n_vertices: int, edges: np.ndarray) -> sp.csr_matrix:
+    """The mesh graph's adjacency (int64 CSR, duplicates merged to 1)."""
+    e = np.asarray(edges, np.int64).reshape(-1, 2)
+    e = e[e[:, 0] != e[:, 1]]
+    a = np.concatenate([e[:, 0], e[:, 1]])
+    b = np.concatenate([e[:, 1], e[:, 0]])
+    m = sp.csr_matrix((np.ones(len(a), np.int64), (a, b)), shape=(n_vertices, n_vertices))
+    m.data[:] = 1
+    return m
+
+
+_ADJACENCY: list[tuple[spatial.Traversal, sp.csr_matrix]] = []
+
+
+def adjacency(traversal: spatial.Traversal) -> sp.csr_matrix:
+    """The mesh's vertex graph (vertices sharing a cell edge) from its traversal: the mean
+    predictor lists every edge once, from the later-decoded end (its groups have no inner
+    edges), so those lists and their transpose are the graph. Cached for the last few."""
+    for trav, adj in _ADJACENCY:
+        if trav is traversal:
+            return adj
+    m = traversal.mean
+    adj = (m + m.T).tocsr()
+    adj.data[:] = 1
+    if len(_ADJACENCY) >= 4:
+        _ADJACENCY.pop(0)
+    _ADJACENCY.append((traversal, adj))
+    return adj
+
+
+def blend_weights(labels: np.ndarray, k: int, adjacency: sp.csr_matrix, passes: int) -> np.ndarray:
+    """Integer weights ``[V, k]`` (int64): the one-hot labels (scaled to :data:`WEIGHT_ONE`)
+    replaced ``passes`` times by the floor of their mean over each vertex and its neighbours.
+    Integer sums: exact in any order."""
+    V = len(labels)
+    w = np.zeros((V, k), np.int64)
+    w[np.arange(V), labels] = WEIGHT_ONE
+    deg = np.asarray(adjacency.sum(1), np.int64).reshape(-1) + 1
+    for _ in range(passes):
+        w = (w + adjacency @ w) // deg[:, None]
+    return w
+
+
+def apply_blend(src: np.ndarray, w: np.ndarray, centre: np.ndarray, transforms: np.ndarray) -> np.ndarray:
+    """The base: ``src`` [V, 3] with vertex v at ``sum_j w_vj (A_j (x_v - c) + c + d_j) /
+    sum_j w_vj`` (``transforms[j]`` = [A_j | d_j], float64 [k, 3, 4]), as float32. Elementwise
+    float64 operations, segments in order: the same bits everywhere."""
+    x = src.astype(np.float64)
+    c = np.asarray(centre, np.float64)
+    t = np.asarray(transforms, np.float64)
+    rel = [x[:, 0] - c[0], x[:, 1] - c[1], x[:, 2] - c[2]]
+    acc = np.zeros(src.shape, np.float64)
+    total = np.zeros(len(w), np.int64)
+    for j in range(w.shape[1]):
+        col = w[:, j]
+        total += col
+        if not col.any():
+            continue
+        wj = col.astype(np.float64)
+        for i in range(3):
+            p = rel[0] * t[j, i, 0]
+            p = p + rel[1] * t[j, i, 1]
+            p = p + rel[2] * t[j, i, 2]
+            p = p + c[i]
+            p = p + t[j, i, 3]
+            acc[:, i] = acc[:, i] + wj * p
+    return (acc / total[:, None].astype(np.float64)).astype(np.float32)
+
+
+
+
+def _sample(n: int, m: int) -> np.ndarray:
+    return np.arange(n) if n <= m else np.unique(np.linspace(0, n - 1, m).round().astype(np.int64))
+
+
+def fit_blend(src: np.ndarray, dst: np.ndarray, w: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """Least-squares transforms ``[k, 3, 4]`` of :func:`apply_blend` moving ``src`` onto ``dst``
+    (on at most :data:`FIT_VERTICES` vertices; segments without weight keep the identity)."""
+    V, k = w.shape
+    idx = _sample(V, FIT_VERTICES)
+    wi = w[idx]
+    rows, cols = np.nonzero(wi)
+    wn = wi[rows, cols] / wi.sum(1)[rows]
+    s = np.concatenate([src[idx].astype(np.float64) - centre, np.ones((len(idx), 1))], 1)
+    # The design matrix is sparse: a vertex has weight in one segment or a few near a boundary.
+    m = sp.csr_matrix(((wn[:, None] * s[rows]).reshape(-1),
+                       (np.repeat(rows, 4), (4 * cols[:, None] + np.arange(4)).reshape(-1))),
+                      shape=(len(idx), 4 * k))
+    h = (m.T @ m).toarray()
+    h += (1e-9 * np.trace(h) / len(h) + 1e-300) * np.eye(len(h))
+    # Unknowns: [A_j | c + d_j] per segment; the target is dst (the centre added back).
+    theta = np.linalg.solve(h, np.asarray(m.T @ dst[idx].astype(np.float64)))  # [4k, 3]
+    t = theta.reshape(k, 4, 3).transpose(0, 2, 1).copy()
+    t[:, :, 3] -= centre
+    empty = ~(w[idx] > 0).any(0)
+    t[empty] = np.concatenate([np.eye(3), np.zeros((3, 1))], 1)
+    return t
+
+
+def segment(frames: np.ndarray, k: int, adjacency: sp.csr_matrix, iterations: int = 4,
+            seed: int = 0, sample: int = FIT_VERTICES) -> np.ndarray:
+    """Labels ``[V]`` (uint8) in ``0..k-1``: vertices grouped so that each group's motion
+    between frames of ``frames`` [T, V, 3] is close to one affine map per frame pair
+    (k-means on trajectories to start, then alternating fits and reassignment, smoothed over
+    the mesh's neighbours). Encoder side only: any labels decode."""
+    T, V, _ = frames.shape
+    pairs = _sample(T - 1, SEGMENT_PAIRS) + 1
+    x = frames.astype(np.float64)
+    feat = (x[np.concatenate([[0], pairs])] - x[0].mean(0)).transpose(1, 0, 2).reshape(V, -1)
+    rng = np.random.default_rng(seed)
+    sub = _sample(V, sample)
+    k = min(k, len(sub))
+    centres = feat[rng.choice(sub, size=k, replace=False)]
+    fs = feat[sub]
+    for _ in range(6):
+        lab = (np.einsum("vd,kd->vk", fs, centres) * -2 + (centres ** 2).sum(1)[None]).argmin(1)
+        cnt = np.bincount(lab, minlength=k)
+        sums = np.zeros_like(centres)
+        np.add.at(sums, lab, fs)
+        filled = cnt > 0
+        centres[filled] = sums[filled] / cnt[filled, None]
+    # einsum, not BLAS: these products are small, and BLAS threads spin on a busy machine.
+    labels = (np.einsum("vd,kd->vk", feat, centres) * -2 + (centres ** 2).sum(1)[None]).argmin(1)
+    for _ in range(iterations):
+        cost = np.zeros((V, k))
+        for t in pairs:
+            tr = _fit_hard(x[t - 1], x[t], labels, k, sub)
+            p = np.einsum("vc,kic->vki", x[t - 1], tr[:, :, :3]) + tr[:, :, 3] - x[t][:, None]
+            cost += (p * p).sum(2)
+        labels = _smooth(cost.argmin(1), adjacency, k)
+    return labels.astype(np.uint8)
+
+
+def _fit_hard(src: np.ndarray, dst: np.ndarray, labels: np.ndarray, k: int, sub: np.ndarray) -> np.ndarray:
+    """Per-segment least-squares affine maps [k, 3, 4] (identity under 4 vertices), all
+    segments' normal equations summed at once and solved as one batch."""
+    ls, s, d = labels[sub], src[sub], dst[sub]
+    one = np.ones((len(sub), 1))
+    # Per row: 1, s (3), d (3), s s^T (9), s d^T (9), summed per segment.
+    feats = np.concatenate([one, s, d, (s[:, :, None] * s[:, None, :]).reshape(-1, 9),
+                            (s[:, :, None] * d[:, None, :]).reshape(-1, 9)], 1)
+    sums = np.zeros((k, feats.shape[1]))
+    np.add.at(sums, ls, feats)
+    cnt = sums[:, 0]
+    ok = cnt >= 4
+    n = np.maximum(cnt, 1)[:, None]
+    cs, cd = sums[:, 1:4] / n, sums[:, 4:7] / n
+    h = sums[:, 7:16].reshape(k, 3, 3) - n[:, :, None] * cs[:, :, None] * cs[:, None, :]
+    g = sums[:, 16:25].reshape(k, 3, 3) - n[:, :, None] * cs[:, :, None] * cd[:, None, :]
+    scale = np.maximum(1.0, np.abs(s).max(initial=0.0)) ** 2
+    h = h + 1e-12 * scale * np.eye(3)
+    h[~ok] = np.eye(3)
+    lin = np.linalg.solve(h, g).transpose(0, 2, 1)  # [k, 3, 3]: dst ~ lin @ src + move
+    lin[~ok] = np.eye(3)
+    out = np.zeros((k, 3, 4))
+    out[:, :, :3] = lin
+    out[:, :, 3] = np.where(ok[:, None], cd - np.einsum("kij,kj->ki", lin, cs), 0.0)
+    return out
+
+
+def _smooth(labels: np.ndarray, adjacency: sp.csr_matrix, k: int, passes: int = 2) -> np.ndarray:
+    """Each vertex takes the most common label among itself and its neighbours."""
+    V = len(labels)
+    for _ in range(passes):
+        onehot = sp.csr_matrix((np.ones(V), (np.arange(V), labels)), shape=(V, k))
+        votes = (adjacency @ onehot).toarray() + onehot.toarray() * 1.5
+        labels = votes.argmax(1)
+    return labels
+
+
+# ------------------------------------------------------------------------- the chunk's bytes
+def _encode_labels(labels: np.ndarray) -> bytes:
+    """Runs of equal labels in vertex order: count, then the runs' labels and lengths - 1."""
+    cut = np.flatnonzero(np.diff(labels.astype(np.int64))) + 1
+    starts = np.concatenate([[0], cut])
+    lengths = np.diff(np.concatenate([starts, [len(labels)]]))
+    return (struct.pack("<I", len(starts)) + encode_ints(labels[starts].astype(np.int64))
+            + encode_ints(lengths - 1))
+
+
+def _decode_labels(r: ByteReader, n_vertices: int, k: int) -> np.ndarray:
+    (n_runs,) = r.unpack("I")
+    if not 1 <= n_runs <= n_vertices:
+        raise StreamError(f"{r.what}: warp labels: {n_runs} runs for {n_vertices} vertices (corrupt)")
+    values = decode_ints(r, n_runs)
+    lengths = decode_ints(r, n_runs)
+    if values.min() < 0 or values.max() >= k:
+        raise StreamError(f"{r.what}: warp label out of range 0..{k - 1} (corrupt)")
+    if lengths.min() < 0 or int(lengths.sum()) + n_runs != n_vertices:
+        raise StreamError(f"{r.what}: warp label runs do not cover the {n_vertices} vertices (corrupt)")
+    return np.repeat(values, lengths + 1).astype(np.uint8)
+
+
+def _encode_transforms(q: np.ndarray) -> tuple[int, bytes]:
+    """``q`` [n, k, 12] integers, predicted from the identity or from the previous frame (the
+    smaller coding); contexts: the parameter's index."""
+    best = None
+    ctx = np.broadcast_to(np.arange(N_PARAMS), q.shape)
+    for pred in (PRED_IDENTITY, PRED_PREVIOUS):
+        s = q.copy()
+        if pred == PRED_PREVIOUS:
+            s[1:] -= q[:-1]
+        blob = encode_ints(s, ctx, N_PARAMS)
+        if best is None or len(blob) < len(best[1]):
+            best = (pred, blob)
+    return best
+
+
+def _decode_transforms(r: ByteReader, pred: int, n: int, k: int) -> np.ndarray:
+    ctx = np.broadcast_to(np.arange(N_PARAMS), (n, k, N_PARAMS))
+    s = decode_ints(r, n * k * N_PARAMS, ctx.reshape(-1), N_PARAMS).reshape(n, k, N_PARAMS)
+    if np.abs(s).max(initial=0) > MAX_TRANSFORM_INT:
+        raise StreamError(f"{r.what}: warp transform out of range (corrupt)")
+    if pred == PRED_PREVIOUS:
+        s = np.cumsum(s, axis=0)
+        if np.abs(s).max(initial=0) > MAX_TRANSFORM_INT:
+            raise StreamError(f"{r.what}: warp transform out of range (corrupt)")
+    return s
+
+
+def dequantise(q: np.ndarray, step_lin: float, step_move: float) -> np.ndarray:
+    """Float64 transforms ``[k, 3, 4]`` of one frame's integers ``q`` [k, 12] (row-major 3 x 4:
+    the linear part as offsets from the identity in ``step_lin``, the move in ``step_move``)."""
+    t = q.reshape(-1, 3, 4).astype(np.float64)
+    t[:, :, :3] *= step_lin
+    t[:, :, :3] += np.eye(3)
+    t[:, :, 3] *= step_move
+    return t
+
+
+def _quantise(t: np.ndarray, step_lin: float, step_move: float) -> np.ndarray:
+    q = np.empty(t.shape, np.int64)
+    q[:, :, :3] = np.rint((t[:, :, :3] - np.eye(3)) / step_lin)
+    q[:, :, 3] = np.rint(t[:, :, 3] / step_move)
+    return np.clip(q, -MAX_TRANSFORM_INT, MAX_TRANSFORM_INT).reshape(len(t), N_PARAMS)
+
+
+def segments_for(n_vertices: int, wanted: int) -> int:
+    """The segment count the encoder uses for a mesh of ``n_vertices`` (K x V within the cap)."""
+    return max(1, min(wanted, MAX_SEGMENTS, MAX_WEIGHT_VALUES // max(1, n_vertices), n_vertices))
+
+
+def encode_warp(block: np.ndarray, prev: np.ndarray, max_error: float, traversal: spatial.Traversal,
+                adjacency: sp.csr_matrix, params: WarpParams = WarpParams(),
+                spatial_coding: str = "auto") -> tuple[bytes, int, np.ndarray]:
+    """The warp field and residual blocks of frames ``block`` [n, V, 3] after the decoded frame
+    ``prev`` [V, 3]: (bytes after the reference field, first block's residual mode, decoded
+    frames [n, V, 3] float32)."""
+    n, V, _ = block.shape
+    k = segments_for(V, params.segments)
+    labels = segment(np.concatenate([prev[None], block]), k, adjacency, params.iterations,
+                     sample=params.sample)
+    w = blend_weights(labels, k, adjacency, params.passes)
+    lo, hi = block.min((0, 1)).astype(np.float64), block.max((0, 1)).astype(np.float64)
+    centre = (lo + hi) / 2
+    reach = float(np.abs(np.concatenate([hi - centre, centre - lo])).max()) or 1.0
+    # The linear part's grid moves a point at the block's reach by at most one bound.
+    step_lin, step_move = max_error / reach, max_error
+    out = np.empty(block.shape, np.float32)
+    qs, blobs, first_mode = [], [], -1
+    coding = spatial_coding
+    for t in range(n):
+        ref = prev if t == 0 else out[t - 1]
+        q = _quantise(fit_blend(ref, block[t], w, centre), step_lin, step_move)
+        base = apply_blend(ref, w, centre, dequantise(q, step_lin, step_move))
+        mode, blob, dec = res.encode_residual(block[t : t + 1], base[None], max_error, (), None, traversal,
+                                              spatial_coding=coding, stream_version=WARP_VERSION)
+        if t == 0:
+            first_mode = mode
+            if spatial_coding == "auto":  # later frames follow the first frame's choice
+                coding = "closed-loop" if mode == res.RES_KLOOP else "grid-first"
+        out[t] = dec[0]
+        qs.append(q)
+        blobs.append(blob)
+    pred, tblob = _encode_transforms(np.stack(qs))
+    head = struct.pack("<BBB3ddd", k, params.passes, pred, *centre, step_lin, step_move)
+    return head + _encode_labels(labels) + tblob + b"".join(blobs), first_mode, out
+
+
+def decode_warp(r: ByteReader, prev: np.ndarray, n_frames: int, max_error: float,
+                traversal: spatial.Traversal | None, adjacency: sp.csr_matrix | None,
+                stream_version: int) -> np.ndarray:
+    """Frames ``[n_frames, V, 3]`` of a warp chunk read from ``r`` (after its reference field),
+    ``prev`` the decoded frame before the chunk. Checks every field before it is used."""
+    V = prev.shape[0]
+    k, passes, pred, c0, c1, c2, step_lin, step_move = r.unpack("BBB3ddd")
+    what = r.what
+    if not 1 <= k <= MAX_SEGMENTS or k * V > MAX_WEIGHT_VALUES:
+        raise StreamError(f"{what}: warp chunk with {k} segments (corrupt)")
+    if passes > MAX_PASSES or pred not in (PRED_IDENTITY, PRED_PREVIOUS):
+        raise StreamError(f"{what}: corrupt warp header")
+    centre = np.array([c0, c1, c2])
+    fields = np.array([c0, c1, c2, step_lin, step_move])
+    if not np.all(np.isfinite(fields)) or not (step_lin > 0 and step_move > 0):
+        raise StreamError(f"{what}: warp header has a non-finite centre or step (corrupt)")
+    if traversal is None or adjacency is None:
+        raise StreamError(f"{what}: warp chunk in a stream without a topology")
+    labels = _decode_labels(r, V, k)
+    q = _decode_transforms(r, pred, n_frames, k)
+    w = blend_weights(labels, k, adjacency, passes)
+    out = np.empty((n_frames, V, 3), np.float32)
+    with np.errstate(over="ignore", invalid="ignore"):
+        for t in range(n_frames):
+            tr = dequantise(q[t], step_lin, step_move)
+            base = apply_blend(prev if t == 0 else out[t - 1], w, centre, tr)
+            if not np.all(np.isfinite(base)):
+                raise StreamError(f"{what}: warp transform moves vertices out of range (corrupt)")
+            mode = r.data[r.pos] if r.remaining() else -1
+            if mode not in (res.RES_KGRID, res.RES_KLOOP):
+                raise StreamError(f"{what}: warp frame {t} lacks its kernel residual block (corrupt)")
+            out[t] = res.decode_residual(r, base[None], max_error, traversal, mode,
+                                         stream_version=stream_version)[0]
+    return out
+
+
+#: The warp plan is tried where the gate's warped frame costs under this share of the same
+#: frame over the unmoved one (kernel size proxy; docs/bench/rate.md "Warp chunks").
+TRY_RATIO = 0.95
+
+
+def gate_ratio(block: np.ndarray, max_error: float, traversal: spatial.Traversal,
+               params: WarpParams = WarpParams()) -> float:
+    """The kernel's size proxy of one frame mid-``block`` [n, V, 3] over its warped
+    predecessor, divided by the same over the unmoved predecessor (inf for under 2 frames
+    or no motion): a cheap look at whether a warp chunk can pay, fitted on that pair only."""
+    n, V, _ = block.shape
+    if n < 2:
+        return float("inf")
+    t = n // 2
+    a, b = block[t - 1], block[t]
+    adj = adjacency(traversal)
+    k = segments_for(V, params.segments)
+    labels = segment(block[t - 1 : t + 1], k, adj, QUICK.iterations, sample=QUICK.sample)
+    w = blend_weights(labels, k, adj, params.passes)
+    centre = (a.min(0).astype(np.float64) + a.max(0)) / 2
+    base = apply_blend(a, w, centre, fit_blend(a, b, w, centre))
+    step = 2.0 * max_error
+
+    def cost(ref: np.ndarray) -> int:  # the residual's grid indices, the best weight's proxy
+        q = np.rint((b - ref.astype(np.float64)) / step).astype(np.int64)
+        return min(kernels.grid_cost(q[None], traversal.tables))
+
+    held = cost(a)
+    return cost(base) / held if held else float("inf")
