@@ -1,4 +1,4 @@
-"""A reader of model-free ``.vcm`` version-2 to version-5 streams written from docs/format.md §3 alone.
+"""A reader of model-free ``.vcm`` version-2 to version-7 streams written from docs/format.md §3 alone.
 
 It imports nothing from ``vcm.codec``: header (§3.1), topology section (§3.2b; and from
 docs/format-topology.md the newer codings' head, method 2 and method 3 (§4, the adaptive
@@ -7,7 +7,8 @@ from that page too and imported only when a stream carries method 1), chunk inde
 and trailer (§3.6, §3.7), chunk records and kind byte (§3.3, §3.3.1), integer blocks
 (§3.4), the spatial residual with its traversal (§3.3.2, §3.3.3) and version 3's range-coded
 kernel blocks (§3.3.4: grid-first, closed-loop, lossless), and version 5's reference chunks
-(§3.3.5: held and lag bases from earlier decoded frames). tests/test_spec_conformance.py and
+(§3.3.5: held and lag bases from earlier decoded frames), and version 7's warp chunks (§3.3.6:
+``warp_chunk``). tests/test_spec_conformance.py and
 tests/test_kernels_spec.py check that it decodes vcm's streams bit for bit, which keeps the
 spec exact.
 """
@@ -619,14 +620,71 @@ def kernel_chunk(r: Bytes, mode: int, count: int, nv: int, trav, version: int = 
     return (base + q.astype(np.float64) * s).astype(np.float32)
 
 
+def warp_chunk(r: Bytes, kind_byte: int, count: int, nv: int, trav, version: int, prev: np.ndarray,
+               edges: np.ndarray) -> np.ndarray:
+    """§3.3.6: a warp chunk's frames after its reference field, ``prev`` the decoded frame before
+    it, ``edges`` the topology's unique edges."""
+    k, passes, pi = r.get("BBB")
+    c = np.array(r.get("ddd"))
+    sig_a, sig_d = r.get("dd")
+    assert 1 <= k <= 64 and k * nv <= 1 << 24 and passes <= 32 and pi in (0, 1)
+    assert np.isfinite([*c, sig_a, sig_d]).all() and sig_a > 0 and sig_d > 0
+    runs = r.get("I")
+    assert 1 <= runs <= nv
+    labels_of_runs = Block(r, 1).segment(np.zeros(runs, np.int64))
+    lengths = Block(r, 1).segment(np.zeros(runs, np.int64)) + 1
+    assert labels_of_runs.min() >= 0 and labels_of_runs.max() < k and lengths.min() >= 1 and lengths.sum() == nv
+    labels = np.repeat(labels_of_runs, lengths)
+    ctx = np.tile(np.arange(12), count * k)
+    sym = Block(r, 12).segment(ctx).reshape(count, k, 12)
+    assert np.abs(sym).max(initial=0) <= 1 << 30
+    q = sym if pi == 0 else np.cumsum(sym, 0)
+    assert np.abs(q).max(initial=0) <= 1 << 30
+    # Weights: integer means over each vertex and its edge neighbours, P times.
+    w = np.zeros((nv, k), np.int64)
+    w[np.arange(nv), labels] = 65536
+    a, b = edges[:, 0], edges[:, 1]
+    deg = np.bincount(np.concatenate([a, b]), minlength=nv) + 1
+    for _ in range(passes):
+        acc = w.copy()
+        np.add.at(acc, a, w[b])
+        np.add.at(acc, b, w[a])
+        w = acc // deg[:, None]
+    total = w.sum(1)
+    assert total.min() >= 1
+    out, y = [], prev
+    for t in range(count):
+        x = y.astype(np.float64)
+        rel = [x[:, 0] - c[0], x[:, 1] - c[1], x[:, 2] - c[2]]
+        acc = np.zeros((nv, 3))
+        for seg in range(k):
+            on = w[:, seg] > 0
+            wk = w[:, seg].astype(np.float64)
+            for i in range(3):
+                A = [float(np.float64(q[t, seg, 4 * i + j]) * sig_a) + (1.0 if i == j else 0.0)
+                     for j in range(3)]
+                d = float(np.float64(q[t, seg, 4 * i + 3]) * sig_d)
+                p = ((((rel[0] * A[0]) + rel[1] * A[1]) + rel[2] * A[2]) + c[i]) + d
+                acc[on, i] = acc[on, i] + wk[on] * p[on]
+        with np.errstate(over="ignore", invalid="ignore"):
+            base = (acc / total[:, None].astype(np.float64)).astype(np.float32)
+        assert np.isfinite(base).all()
+        mode = r.get("B")
+        assert mode in (4, 5) and (t > 0 or kind_byte >> 1 & 7 == mode + 1)
+        y = kernel_chunk(r, mode, 1, nv, trav, version, base[None])[0]
+        out.append(y)
+    return np.stack(out)
+
+
 def read_stream(data: bytes) -> tuple[np.ndarray, int, np.ndarray, np.ndarray | None]:
-    """Decode a model-free version-2 to -5 stream: (positions float32, kind code, cells, sizes).
+    """Decode a model-free version-2 to -7 stream: (positions float32, kind code, cells, sizes).
     Version 5 (§3.3.5): a chunk with kind bit 4 codes its residual over earlier decoded frames
     of its key group (held: the frame before it; lag L: frame t - L)."""
     f = HEAD.unpack_from(data, 0)
     magic, version, flags, hsize = f[:4]
     nframes, nv, L, C, _, nchunks, _, _, _, max_error = f[6:16]
-    assert magic == b"\x89VCM\r\n\x1a\n" and version in (2, 3, 4, 5) and L == C == 0 and flags & 1 and flags & 8
+    assert magic == b"\x89VCM\r\n\x1a\n" and version in (2, 3, 4, 5, 7)
+    assert L == C == 0 and flags & 1 and flags & 8
     assert (max_error == 0) == bool(flags & 16) and (version >= 3 or not flags & 16)
     assert zlib.crc32(data[: hsize - 4]) == struct.unpack_from("<I", data, hsize - 4)[0]
     pos = hsize
@@ -636,7 +694,8 @@ def read_stream(data: bytes) -> tuple[np.ndarray, int, np.ndarray, np.ndarray | 
     assert zlib.crc32(payload) == struct.unpack_from("<I", data, pos + 12 + m)[0]
     kind, nv2, flat, sizes = topology_cells(payload)
     assert nv2 == nv
-    groups, decoded, rules = traversal(nv, edges_of(kind, flat, sizes), prediction_triangles(kind, flat, sizes))
+    edges = edges_of(kind, flat, sizes)
+    groups, decoded, rules = traversal(nv, edges, prediction_triangles(kind, flat, sizes))
     index_offset, _, end = struct.unpack_from("<QI4s", data, len(data) - 16)
     assert end == b"VEND" and data[index_offset : index_offset + 4] == b"VIDX"
     frames, modes = [], []
@@ -651,6 +710,17 @@ def read_stream(data: bytes) -> tuple[np.ndarray, int, np.ndarray, np.ndarray | 
         r = Bytes(rec[20:])
         kind_byte = r.get("B")
         base = None
+        assert kind_byte >> 6 == 0
+        if kind_byte & 32:  # §3.3.6: a warp chunk (a held reference chunk)
+            assert version >= 7 and kind_byte & 16 and i > 0 and max_error > 0
+            assert r.get("B") == 1 and first - 1 >= key_first and first + count - key_first <= chunk_frames
+            trav = (groups, decoded, rules)
+            frames.append(warp_chunk(r, kind_byte, count, nv, trav, version, done[first - 1], edges))
+            assert r.p == len(r.d)
+            modes.append("warp")
+            refs.append(("warp", 0))
+            done = np.concatenate([done, frames[-1]])
+            continue
         if kind_byte & 16:  # §3.3.5: a reference chunk
             assert version >= 5 and i > 0
             rho = r.get("B")
@@ -702,5 +772,5 @@ def read_stream(data: bytes) -> tuple[np.ndarray, int, np.ndarray, np.ndarray | 
         frames.append((zero + q.astype(np.float64) * step).astype(np.float32))
         done = np.concatenate([done, frames[-1]])
     read_stream.modes = modes  # the residual modes met, for the test's coverage check
-    read_stream.references = refs  # the references met (version 5)
+    read_stream.references = refs  # the references met (versions 5 and 7)
     return np.concatenate(frames), kind, flat, sizes

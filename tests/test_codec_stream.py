@@ -194,8 +194,8 @@ def test_unknown_version_and_flags_refused(seq, pca, tmp_path):
     _compress(seq, pca, p, step=1e-3)
     data = p.read_bytes()
     bad = tmp_path / "v.vcm"
-    bad.write_bytes(_patch_header(data, 8, "<H", 7))
-    with pytest.raises(StreamError, match="version 7") as e:
+    bad.write_bytes(_patch_header(data, 8, "<H", 99))
+    with pytest.raises(StreamError, match="version 99") as e:
         open_stream(bad)
     assert "v.vcm" in str(e.value)
     bad.write_bytes(_patch_header(data, 10, "<H", 0x8000))

@@ -236,3 +236,13 @@ def test_warp_chunks_only_in_version_7_and_only_held(poses, topo):
         _decode(payload[:-3], topo, poses[0], 2)  # truncated
     with pytest.raises(StreamError, match="trailing"):
         _decode(payload + b"\0", topo, poses[0], 2)
+
+
+def test_spec_reader_decodes_warp_chunks_bit_for_bit(poses, topo):
+    from spec_reader import read_stream
+
+    data = handmade(poses[:5], topo)
+    y = open_stream(data).read()
+    z = read_stream(data)[0]
+    assert read_stream.modes[-1] == "warp"
+    np.testing.assert_array_equal(z, y)

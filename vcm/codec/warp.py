@@ -125,13 +125,15 @@ def apply_blend(src: np.ndarray, w: np.ndarray, centre: np.ndarray, transforms: 
         if not col.any():
             continue
         wj = col.astype(np.float64)
+        on = col > 0
         for i in range(3):
             p = rel[0] * t[j, i, 0]
             p = p + rel[1] * t[j, i, 1]
             p = p + rel[2] * t[j, i, 2]
             p = p + c[i]
             p = p + t[j, i, 3]
-            acc[:, i] = acc[:, i] + wj * p
+            # Terms of zero weight are skipped (docs/format.md 3.3.6): adding +0.0 leaves acc.
+            acc[:, i] = acc[:, i] + np.where(on, wj * p, 0.0)
     return (acc / total[:, None].astype(np.float64)).astype(np.float32)
 
 
