@@ -111,6 +111,103 @@ def blend_weights(labels: np.ndarray, k: int, adjacency: sp.csr_matrix, passes: 
 
 def apply_blend(src: np.ndarray, w: np.ndarray, centre: np.ndarray, transforms: np.ndarray) -> np.ndarray:
     """The base: ``src`` [V, 3] with vertex v at ``sum_j w_vj (A_j (x_v - c) + c + d_j) /
+    sum_j w_vj`` (``transforms[j]`` = [A_j | d_j], float64 [k, 3, 4]), as float32.
+
+    The order docs/format.md 3.3.6 fixes: per vertex, its nonzero weights in ascending
+    segment order, each term's elementwise float64 operations as written (no reductions, no
+    fused multiply-add): the same bits everywhere. Vectorised by *slot*: slot s holds every
+    vertex's s-th nonzero weight, so the adds run in that order for all vertices at once."""
+    x = src.astype(np.float64)
+    c = np.asarray(centre, np.float64)
+    t = np.asarray(transforms, np.float64)
+    rows, cols = np.nonzero(w)  # row-major: each vertex's segments ascending
+    first = np.searchsorted(rows, np.arange(len(w)))
+    slot = np.arange(len(rows)) - first[rows]
+    acc = np.zeros(src.shape, np.float64)
+    total = np.zeros(len(w), np.int64)
+    for s in range(int(slot.max(initial=-1)) + 1):
+        sel = slot == s
+        v, j = rows[sel], cols[sel]
+        wv = w[v, j]
+        total[v] += wv
+        rel = x[v] - c
+        tj = t[j]
+        wf = wv.astype(np.float64)
+        for i in range(3):
+            p = rel[:, 0] * tj[:, i, 0]
+            p = p + rel[:, 1] * tj[:, i, 1]
+            p = p + rel[:, 2] * tj[:, i, 2]
+            p = p + c[i]
+            p = p + tj[:, i, 3]
+            acc[v, i] = acc[v, i] + wf * p
+    return (acc / total[:, None].astype(np.float64)).astype(np.float32)
+
+
+#: Vertices the encoder's fits use at most (evenly spaced), and frame pairs the segmentation
+#: looks at at most.
+FIT_VERTICES, SEGMENT_PAIRS = 16384, 8
+
+
+@dataclass(frozen=True)
+class WarpParams:
+    """What the encoder chooses for a warp chunk."""
+
+    segments: int = 24
+    passes: int = 4
+    #: The segmentation's fit-and-reassign rounds and the vertices it samples.
+    iterations: int = 4
+    sample: int = FIT_VERTICES
+
+
+#: A cheaper segmentation for the encoder's trials (the gate, the first group's window).
+QUICK = WarpParams(iterations=1, sample=4096)
+
+
+def neighbour_matrix(n_vertices: int, edges: np.ndarray) -> sp.csr_matrix:
+    """The mesh graph's adjacency (int64 CSR, duplicates merged to 1)."""
+    e = np.asarray(edges, np.int64).reshape(-1, 2)
+    e = e[e[:, 0] != e[:, 1]]
+    a = np.concatenate([e[:, 0], e[:, 1]])
+    b = np.concatenate([e[:, 1], e[:, 0]])
+    m = sp.csr_matrix((np.ones(len(a), np.int64), (a, b)), shape=(n_vertices, n_vertices))
+    m.data[:] = 1
+    return m
+
+
+_ADJACENCY: list[tuple[spatial.Traversal, sp.csr_matrix]] = []
+
+
+def adjacency(traversal: spatial.Traversal) -> sp.csr_matrix:
+    """The mesh's vertex graph (vertices sharing a cell edge) from its traversal: the mean
+    predictor lists every edge once, from the later-decoded end (its groups have no inner
+    edges), so those lists and their transpose are the graph. Cached for the last few."""
+    for trav, adj in _ADJACENCY:
+        if trav is traversal:
+            return adj
+    m = traversal.mean
+    adj = (m + m.T).tocsr()
+    adj.data[:] = 1
+    if len(_ADJACENCY) >= 4:
+        _ADJACENCY.pop(0)
+    _ADJACENCY.append((traversal, adj))
+    return adj
+
+
+def blend_weights(labels: np.ndarray, k: int, adjacency: sp.csr_matrix, passes: int) -> np.ndarray:
+    """Integer weights ``[V, k]`` (int64): the one-hot labels (scaled to :data:`WEIGHT_ONE`)
+    replaced ``passes`` times by the floor of their mean over each vertex and its neighbours.
+    Integer sums: exact in any order."""
+    V = len(labels)
+    w = np.zeros((V, k), np.int64)
+    w[np.arange(V), labels] = WEIGHT_ONE
+    deg = np.asarray(adjacency.sum(1), np.int64).reshape(-1) + 1
+    for _ in range(passes):
+        w = (w + adjacency @ w) // deg[:, None]
+    return w
+
+
+def apply_blend(src: np.ndarray, w: np.ndarray, centre: np.ndarray, transforms: np.ndarray) -> np.ndarray:
+    """The base: ``src`` [V, 3] with vertex v at ``sum_j w_vj (A_j (x_v - c) + c + d_j) /
     sum_j w_vj`` (``transforms[j]`` = [A_j | d_j], float64 [k, 3, 4]), as float32. Elementwise
     float64 operations, segments in order: the same bits everywhere."""
     x = src.astype(np.float64)
