@@ -124,12 +124,16 @@ def test_auto_keeps_one_chunk_where_warp_does_not_pay(poses, topo):
     assert open_stream(_stream(still, topo, max_error=E)).header.version == 4
 
 
-def test_real_poses_code_smaller_with_warp_chunks():
+def _lion():
     from helpers import shared_path
 
     from vcm.formats import read_sequence
 
-    seq = read_sequence([shared_path("lion-poses", "frames.tar.xz")])
+    return read_sequence([shared_path("lion-poses", "frames.tar.xz")])
+
+
+def test_real_poses_code_smaller_with_warp_chunks():
+    seq = _lion()
     x = np.ascontiguousarray(seq.positions, np.float32)
     e = 4.8e-4  # Draco-11's bound on this set (docs/bench/rate-tables.md)
     off = _stream(x, seq.topology, max_error=e, references="off")
@@ -141,12 +145,24 @@ def test_real_poses_code_smaller_with_warp_chunks():
     assert np.abs(s.read().astype(np.float64) - x).max() <= e
 
 
+def test_auto_skips_the_warp_trial_on_large_meshes(monkeypatch):
+    from vcm.codec import encoder
+
+    seq = _lion()
+    x = np.ascontiguousarray(seq.positions[:4], np.float32)
+    monkeypatch.setattr(encoder, "WARP_MAX_VERTICES", seq.topology.n_vertices - 1)
+    monkeypatch.setattr(warp, "gate_ratio", lambda *a, **k: pytest.fail("the gate ran"))
+    assert open_stream(_stream(x, seq.topology, max_error=4.8e-4)).header.version == 4
+
+
 def test_apply_blend_is_elementwise_and_weights_are_integers(topo):
     rng = np.random.default_rng(1)
     labels = rng.integers(0, 3, topo.n_vertices).astype(np.uint8)
-    adj = warp.neighbour_matrix(topo.n_vertices, topo.edges())
+    adj = warp.graph_from_edges(topo.n_vertices, topo.edges())
     trav = spatial.traversal_for(topo)
-    assert (warp.adjacency(trav) != adj).nnz == 0  # the traversal's graph is the mesh's
+    g = warp.adjacency(trav)  # the traversal's graph is the mesh's
+    np.testing.assert_array_equal(g.ptr, adj.ptr)
+    np.testing.assert_array_equal(g.idx, adj.idx)
     w = warp.blend_weights(labels, 3, adj, 4)
     assert w.dtype == np.int64 and w.min() >= 0 and (w.sum(1) > 0).all()
     x = rng.normal(size=(topo.n_vertices, 3)).astype(np.float32)

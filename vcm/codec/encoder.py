@@ -170,6 +170,9 @@ LAG_TRY_RATIO = 0.25
 WARP = object()
 #: Frames of the window on which a long first group decides whether warp plans are tried.
 WARP_WINDOW = 6
+#: Largest mesh on which ``references="auto"`` tries warp plans: the segmentation holds a few
+#: float64 arrays of K = 24 values per vertex (about 1.5 KiB per vertex at its peak).
+WARP_MAX_VERTICES = 1 << 17
 
 
 #: Under this ratio (frames repeat their phase one period earlier almost exactly: horse-gallop
@@ -448,11 +451,13 @@ def compress(
 
     def warp_worth_trying(block: np.ndarray) -> bool:
         """Whether ``references="auto"`` tries warp plans (decided on the first group): a
-        mesh at a lossy bound, no replayed period, the gate's size proxy under
+        mesh of at most :data:`WARP_MAX_VERTICES` at a lossy bound, no replayed period, the gate's size proxy under
         :data:`vcm.codec.warp.TRY_RATIO`, and on a long group a window of
         :data:`WARP_WINDOW` frames mid-group coded smaller as a key frame and a warp chunk
         than as one chunk (docs/bench/rate.md "Warp chunks")."""
-        if trav is None or not p.max_error or len(block) < 2 or lag_ratio(block)[1] < LAG_SURE_RATIO:
+        if trav is None or not p.max_error or len(block) < 2 or n_vertices > WARP_MAX_VERTICES:
+            return False
+        if lag_ratio(block)[1] < LAG_SURE_RATIO:
             return False
         if warp.gate_ratio(block, p.max_error, trav) >= warp.TRY_RATIO:
             return False

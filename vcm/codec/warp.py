@@ -18,9 +18,9 @@ from __future__ import annotations
 
 import struct
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
-import scipy.sparse as sp
 
 from vcm.codec import kernels, spatial
 from vcm.codec import residual as res
@@ -66,46 +66,68 @@ class WarpParams:
 QUICK = WarpParams(iterations=1, sample=4096)
 
 
-def neighbour_matrix(n_vertices: int, edges: np.ndarray) -> sp.csr_matrix:
-    """The mesh graph's adjacency (int64 CSR, duplicates merged to 1)."""
+class Graph(NamedTuple):
+    """The mesh's vertex graph in CSR form (int64): v's neighbours are ``idx[ptr[v]:ptr[v+1]]``."""
+
+    ptr: np.ndarray
+    idx: np.ndarray
+
+    @property
+    def owner(self) -> np.ndarray:
+        """The vertex each ``idx`` entry belongs to."""
+        return np.repeat(np.arange(len(self.ptr) - 1), np.diff(self.ptr))
+
+
+def graph_from_edges(n_vertices: int, edges: np.ndarray) -> Graph:
+    """The undirected graph of ``edges`` [E, 2] (loops dropped, duplicates merged)."""
     e = np.asarray(edges, np.int64).reshape(-1, 2)
     e = e[e[:, 0] != e[:, 1]]
-    a = np.concatenate([e[:, 0], e[:, 1]])
-    b = np.concatenate([e[:, 1], e[:, 0]])
-    m = sp.csr_matrix((np.ones(len(a), np.int64), (a, b)), shape=(n_vertices, n_vertices))
-    m.data[:] = 1
-    return m
+    key = np.unique(np.concatenate([e[:, 0] * n_vertices + e[:, 1], e[:, 1] * n_vertices + e[:, 0]]))
+    a, b = key // max(n_vertices, 1), key % max(n_vertices, 1)
+    ptr = np.concatenate([[0], np.cumsum(np.bincount(a, minlength=n_vertices))]).astype(np.int64)
+    return Graph(ptr, b)
 
 
-_ADJACENCY: list[tuple[spatial.Traversal, sp.csr_matrix]] = []
+_ADJACENCY: list[tuple[spatial.Traversal, Graph]] = []
 
 
-def adjacency(traversal: spatial.Traversal) -> sp.csr_matrix:
+def adjacency(traversal: spatial.Traversal) -> Graph:
     """The mesh's vertex graph (vertices sharing a cell edge) from its traversal: the mean
     predictor lists every edge once, from the later-decoded end (its groups have no inner
-    edges), so those lists and their transpose are the graph. Cached for the last few."""
-    for trav, adj in _ADJACENCY:
+    edges), so those lists both ways are the graph. Cached for the last few traversals."""
+    for trav, g in _ADJACENCY:
         if trav is traversal:
-            return adj
-    m = traversal.mean
-    adj = (m + m.T).tocsr()
-    adj.data[:] = 1
+            return g
+    t = traversal.tables
+    rows = np.repeat(t.order.astype(np.int64), np.diff(t.mptr.astype(np.int64)))
+    g = graph_from_edges(traversal.n_vertices, np.stack([rows, t.midx.astype(np.int64)], 1))
     if len(_ADJACENCY) >= 4:
         _ADJACENCY.pop(0)
-    _ADJACENCY.append((traversal, adj))
-    return adj
+    _ADJACENCY.append((traversal, g))
+    return g
 
 
-def blend_weights(labels: np.ndarray, k: int, adjacency: sp.csr_matrix, passes: int) -> np.ndarray:
+def _neighbour_sums(g: Graph, w: np.ndarray) -> np.ndarray:
+    """Per vertex, the sum of its neighbours' rows of ``w`` [V, k] (a column at a time: the
+    gathered column is the only temporary)."""
+    out = np.empty_like(w)
+    lo, hi = g.ptr[:-1], g.ptr[1:]
+    for j in range(w.shape[1]):
+        c = np.concatenate([np.zeros(1, w.dtype), np.cumsum(w[g.idx, j])])
+        out[:, j] = c[hi] - c[lo]
+    return out
+
+
+def blend_weights(labels: np.ndarray, k: int, graph: Graph, passes: int) -> np.ndarray:
     """Integer weights ``[V, k]`` (int64): the one-hot labels (scaled to :data:`WEIGHT_ONE`)
     replaced ``passes`` times by the floor of their mean over each vertex and its neighbours.
     Integer sums: exact in any order."""
     V = len(labels)
     w = np.zeros((V, k), np.int64)
     w[np.arange(V), labels] = WEIGHT_ONE
-    deg = np.asarray(adjacency.sum(1), np.int64).reshape(-1) + 1
+    deg = np.diff(graph.ptr) + 1
     for _ in range(passes):
-        w = (w + adjacency @ w) // deg[:, None]
+        w = (w + _neighbour_sums(graph, w)) // deg[:, None]
     return w
 
 
@@ -153,17 +175,32 @@ def fit_blend(src: np.ndarray, dst: np.ndarray, w: np.ndarray, centre: np.ndarra
     V, k = w.shape
     idx = _sample(V, FIT_VERTICES)
     wi = w[idx]
-    rows, cols = np.nonzero(wi)
+    rows, cols = np.nonzero(wi)  # row-major: each vertex's segments ascending
     wn = wi[rows, cols] / wi.sum(1)[rows]
     s = np.concatenate([src[idx].astype(np.float64) - centre, np.ones((len(idx), 1))], 1)
-    # The design matrix is sparse: a vertex has weight in one segment or a few near a boundary.
-    m = sp.csr_matrix(((wn[:, None] * s[rows]).reshape(-1),
-                       (np.repeat(rows, 4), (4 * cols[:, None] + np.arange(4)).reshape(-1))),
-                      shape=(len(idx), 4 * k))
-    h = (m.T @ m).toarray()
+    # The design matrix is sparse (a vertex has weight in one segment, or a few near a
+    # boundary): its normal equations summed over pairs of a row's entries, slot by slot.
+    vals = wn[:, None] * s[rows]  # [entries, 4]
+    col4 = 4 * cols[:, None] + np.arange(4)  # [entries, 4]
+    slot = np.arange(len(rows)) - np.searchsorted(rows, np.arange(len(idx)))[rows]
+    table = np.full((len(idx), int(slot.max(initial=0)) + 1), -1)
+    table[rows, slot] = np.arange(len(rows))
+    n4 = 4 * k
+    h = np.zeros(n4 * n4)
+    for sa in range(table.shape[1]):
+        for sb in range(table.shape[1]):
+            both = (table[:, sa] >= 0) & (table[:, sb] >= 0)
+            ea, eb = table[both, sa], table[both, sb]
+            flat = col4[ea][:, :, None] * n4 + col4[eb][:, None, :]
+            outer = vals[ea][:, :, None] * vals[eb][:, None, :]
+            h += np.bincount(flat.reshape(-1), outer.reshape(-1), n4 * n4)
+    h = h.reshape(n4, n4)
     h += (1e-9 * np.trace(h) / len(h) + 1e-300) * np.eye(len(h))
+    d = dst[idx].astype(np.float64)
+    rhs = np.stack([np.bincount(col4.reshape(-1), (vals * d[rows, i][:, None]).reshape(-1), n4)
+                    for i in range(3)], 1)
     # Unknowns: [A_j | c + d_j] per segment; the target is dst (the centre added back).
-    theta = np.linalg.solve(h, np.asarray(m.T @ dst[idx].astype(np.float64)))  # [4k, 3]
+    theta = np.linalg.solve(h, rhs)  # [4k, 3]
     t = theta.reshape(k, 4, 3).transpose(0, 2, 1).copy()
     t[:, :, 3] -= centre
     empty = ~(w[idx] > 0).any(0)
@@ -171,7 +208,7 @@ def fit_blend(src: np.ndarray, dst: np.ndarray, w: np.ndarray, centre: np.ndarra
     return t
 
 
-def segment(frames: np.ndarray, k: int, adjacency: sp.csr_matrix, iterations: int = 4,
+def segment(frames: np.ndarray, k: int, adjacency: Graph, iterations: int = 4,
             seed: int = 0, sample: int = FIT_VERTICES) -> np.ndarray:
     """Labels ``[V]`` (uint8) in ``0..k-1``: vertices grouped so that each group's motion
     between frames of ``frames`` [T, V, 3] is close to one affine map per frame pair
@@ -232,12 +269,13 @@ def _fit_hard(src: np.ndarray, dst: np.ndarray, labels: np.ndarray, k: int, sub:
     return out
 
 
-def _smooth(labels: np.ndarray, adjacency: sp.csr_matrix, k: int, passes: int = 2) -> np.ndarray:
-    """Each vertex takes the most common label among itself and its neighbours."""
+def _smooth(labels: np.ndarray, graph: Graph, k: int, passes: int = 2) -> np.ndarray:
+    """Each vertex takes the most common label among itself (counted 1.5) and its neighbours."""
     V = len(labels)
+    owner = graph.owner
     for _ in range(passes):
-        onehot = sp.csr_matrix((np.ones(V), (np.arange(V), labels)), shape=(V, k))
-        votes = (adjacency @ onehot).toarray() + onehot.toarray() * 1.5
+        votes = np.bincount(owner * k + labels[graph.idx], minlength=V * k).reshape(V, k).astype(np.float64)
+        votes[np.arange(V), labels] += 1.5
         labels = votes.argmax(1)
     return labels
 
@@ -315,7 +353,7 @@ def segments_for(n_vertices: int, wanted: int) -> int:
 
 
 def encode_warp(block: np.ndarray, prev: np.ndarray, max_error: float, traversal: spatial.Traversal,
-                adjacency: sp.csr_matrix, params: WarpParams = WarpParams(),
+                adjacency: Graph, params: WarpParams = WarpParams(),
                 spatial_coding: str = "auto") -> tuple[bytes, int, np.ndarray]:
     """The warp field and residual blocks of frames ``block`` [n, V, 3] after the decoded frame
     ``prev`` [V, 3]: (bytes after the reference field, first block's residual mode, decoded
@@ -352,7 +390,7 @@ def encode_warp(block: np.ndarray, prev: np.ndarray, max_error: float, traversal
 
 
 def decode_warp(r: ByteReader, prev: np.ndarray, n_frames: int, max_error: float,
-                traversal: spatial.Traversal | None, adjacency: sp.csr_matrix | None,
+                traversal: spatial.Traversal | None, adjacency: Graph | None,
                 stream_version: int) -> np.ndarray:
     """Frames ``[n_frames, V, 3]`` of a warp chunk read from ``r`` (after its reference field),
     ``prev`` the decoded frame before the chunk. Checks every field before it is used."""
