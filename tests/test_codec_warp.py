@@ -109,9 +109,10 @@ def test_warp_chunks_round_trip(poses, topo):
 
 def test_same_bytes_on_the_pure_python_kernels(poses, topo, monkeypatch):
     compiled = handmade(poses[:4], topo)
+    frames = open_stream(compiled).read()
     monkeypatch.setenv("VCM_KERNELS", "python")
     assert handmade(poses[:4], topo) == compiled
-    np.testing.assert_array_equal(open_stream(compiled).read(), open_stream(handmade(poses[:4], topo)).read())
+    np.testing.assert_array_equal(open_stream(compiled).read(), frames)
 
 
 def test_auto_keeps_one_chunk_where_warp_does_not_pay(poses, topo):
@@ -252,6 +253,9 @@ def test_warp_chunks_only_in_version_7_and_only_held(poses, topo):
         _decode(payload[:-3], topo, poses[0], 2)  # truncated
     with pytest.raises(StreamError, match="trailing"):
         _decode(payload + b"\0", topo, poses[0], 2)
+    loop = bytes([payload[0] + (1 << RES_SHIFT)]) + payload[1:]  # announces mode 5, the block is 4
+    with pytest.raises(StreamError, match="residual block has mode"):
+        _decode(loop, topo, poses[0], 2)
 
 
 def test_spec_reader_decodes_warp_chunks_bit_for_bit(poses, topo):

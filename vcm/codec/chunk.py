@@ -377,7 +377,7 @@ def _decode_warp_chunk(r: ByteReader, kind: int, layout: ChunkLayout, index: int
     if prev.shape != (1, layout.n_vertices, 3):
         raise StreamError(f"chunk {index}: its reference frame is not decoded (corrupt)", layout.path)
     out = warp.decode_warp(r, prev[0], n_frames, layout.max_error, traversal, warp.adjacency(traversal),
-                           layout.version)
+                           layout.version, residual_code(kind))
     if r.remaining():
         raise StreamError(f"chunk {index} has trailing bytes (corrupt)", layout.path)
     return out

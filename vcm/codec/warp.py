@@ -391,9 +391,10 @@ def encode_warp(block: np.ndarray, prev: np.ndarray, max_error: float, traversal
 
 def decode_warp(r: ByteReader, prev: np.ndarray, n_frames: int, max_error: float,
                 traversal: spatial.Traversal | None, adjacency: Graph | None,
-                stream_version: int) -> np.ndarray:
+                stream_version: int, first_mode: int | None = None) -> np.ndarray:
     """Frames ``[n_frames, V, 3]`` of a warp chunk read from ``r`` (after its reference field),
-    ``prev`` the decoded frame before the chunk. Checks every field before it is used."""
+    ``prev`` the decoded frame before the chunk; ``first_mode``: the residual mode the kind
+    byte announces for its first frame. Checks every field before it is used."""
     V = prev.shape[0]
     k, passes, pred, c0, c1, c2, step_lin, step_move = r.unpack("BBB3ddd")
     what = r.what
@@ -418,8 +419,8 @@ def decode_warp(r: ByteReader, prev: np.ndarray, n_frames: int, max_error: float
             if not np.all(np.isfinite(base)):
                 raise StreamError(f"{what}: warp transform moves vertices out of range (corrupt)")
             mode = r.data[r.pos] if r.remaining() else -1
-            if mode not in (res.RES_KGRID, res.RES_KLOOP):
-                raise StreamError(f"{what}: warp frame {t} lacks its kernel residual block (corrupt)")
+            if mode not in (res.RES_KGRID, res.RES_KLOOP) or (t == 0 and first_mode not in (None, mode)):
+                raise StreamError(f"{what}: warp frame {t}'s residual block has mode {mode} (corrupt)")
             out[t] = res.decode_residual(r, base[None], max_error, traversal, mode,
                                          stream_version=stream_version)[0]
     return out
