@@ -98,6 +98,7 @@ def test_warp_chunks_round_trip(poses, topo):
     assert s.info()["chunk_coding"].get("warp+kernel-loop", 0) + s.info()["chunk_coding"].get(
         "warp+kernel-grid", 0) == 1
     assert s.reference(1) == Reference(REF_HELD)
+    assert s.info()["reference_chunks"] == 1
     y = s.read()
     assert np.abs(y.astype(np.float64) - poses).max() <= E
     # A range read inside the warp chunk decodes from its key chunk on, to the same frames.

@@ -345,8 +345,10 @@ class StreamReader(Container):
             "temporal_requested": h.temporal,
             "chunk_coding": codings,
             # Version 5: chunks coded over earlier decoded frames (held: the frame before the
-            # chunk; lagN: frame t - N), and the key chunks that start their groups.
-            "reference_chunks": sum(n for k, n in codings.items() if k.startswith(("held", "lag", "ref"))),
+            # chunk; lagN: frame t - N), and the key chunks that start their groups; version 7:
+            # warp chunks (the frame before each frame, moved).
+            "reference_chunks": sum(n for k, n in codings.items()
+                                    if k.startswith(("held", "lag", "ref", "warp"))),
             "max_error": h.max_error,
             "embedded_model_bytes": len(self.embedded_model) if self.embedded_model else 0,
             "topology_bytes": len(self.topology_section) if self.topology_section else 0,
