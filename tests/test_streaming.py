@@ -77,7 +77,8 @@ def test_an_array_is_validated_chunk_by_chunk(sequence, monkeypatch):
     with pytest.raises(InputError, match="frame 49"):
         compress(x, None, io.BytesIO(), CodecParams(max_error=2e-3, chunk_frames=12, threads=1),
                  topology=sequence.topology)
-    assert coded == [12, 12, 12, 12]
+    # The four whole groups before it (the first group's warp trial codes shorter windows too).
+    assert [n for n in coded if n == 12] == [12, 12, 12, 12]
 
 
 @pytest.mark.parametrize("threads", [1, 2])
