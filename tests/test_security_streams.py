@@ -224,3 +224,347 @@ def test_hostile_references_one_line_in_the_cli(tmp_path: Path) -> None:
         p.write_bytes(data)
         assert_user_error(["decompress", p, "-o", tmp_path / f"out{k}"], case.strip(), str(p))
         assert not (tmp_path / f"out{k}").exists() or not any((tmp_path / f"out{k}").iterdir())
+
+
+# --------------------------------------- versions 6 and 7: lossless v2, warp chunks, method 5
+def _fuzz_streams():
+    """benchmarks/fuzz_streams.py as a module: its seeds, field parsers and stream rebuilder."""
+    import importlib.util
+    import sys
+
+    if "fuzz_streams" in sys.modules:
+        return sys.modules["fuzz_streams"]
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "fuzz_streams.py"
+    spec = importlib.util.spec_from_file_location("fuzz_streams", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def fz():
+    return _fuzz_streams()
+
+
+@pytest.fixture(scope="module")
+def seeds(fz) -> dict[str, bytes]:
+    return {name: data for name, (data, _) in fz.seeds().items()}
+
+
+def _payloads(data: bytes) -> list[bytes]:
+    r = open_stream(data)
+    return [data[e.offset + 20 : e.offset + e.size] for e in r.chunk_index]
+
+
+def _edit_warp(fz, data: bytes, edit) -> bytes:
+    """``data`` with its warp chunk (chunk 1) split into fields, changed by ``edit`` and joined
+    (chunk CRC, index and trailer valid)."""
+    r = open_stream(data)
+    payloads = _payloads(data)
+    w = fz.WarpFields(payloads[1], r.header.n_vertices, r.chunk_index[1].n_frames)
+    edit(w)
+    payloads[1] = w.join()
+    return fz.rebuild(data, payloads)
+
+
+def _edit_lossless(fz, data: bytes, edit, chunk: int = 0) -> bytes:
+    r = open_stream(data)
+    payloads = _payloads(data)
+    f = fz.LosslessFields(payloads[chunk], r.chunk_index[chunk].n_frames * r.header.n_vertices * 3)
+    edit(f)
+    payloads[chunk] = f.join()
+    return fz.rebuild(data, payloads)
+
+
+def _refused_everywhere(tmp_path: Path, data: bytes, *needles: str) -> None:
+    """The stream is refused by the reader and by ``vcm decompress`` with one line naming the
+    file (exit 2): no ``out.npz`` afterwards, nothing left beside it, and an existing output
+    given with ``--force`` keeps its bytes; ``vcm info`` exits 0 or with one line."""
+    with pytest.raises(StreamError) as exc:
+        open_stream(data).read()
+    assert "\n" not in str(exc.value)
+    for needle in needles:
+        assert needle in str(exc.value), (needle, str(exc.value))
+    work = tmp_path / "work"
+    work.mkdir(exist_ok=True)
+    for f in work.iterdir():
+        f.unlink()
+    bad, out = work / "bad.vcm", work / "out.npz"
+    bad.write_bytes(data)
+    assert_user_error(["decompress", bad, "-o", out], str(bad), *needles)
+    assert sorted(os.listdir(work)) == ["bad.vcm"]
+    out.write_bytes(b"the user's file")
+    assert_user_error(["decompress", bad, "-o", out, "--force"], str(bad), *needles)
+    assert out.read_bytes() == b"the user's file" and sorted(os.listdir(work)) == ["bad.vcm", "out.npz"]
+    code, _, err = run("info", bad)
+    assert code == 0 or (code == 2 and len(err.strip().splitlines()) == 1), err
+
+
+def test_the_fuzz_seeds_hold_every_new_kind(seeds) -> None:
+    # what benchmarks/fuzz_streams.py mutates: every lossless v2 kind, warp chunks of both first
+    # modes, topology methods 3, 4 and 5 (a test that the seeds still are what the fuzz claims)
+    from vcm.codec import lossless
+
+    def fields(data):
+        r = open_stream(data)
+        return [(data[e.offset + 20], data[e.offset + 25], data[e.offset + 26 : e.offset + 35]) for e in
+                r.chunk_index]
+
+    versions = {name: open_stream(d).header.version for name, d in seeds.items()}
+    assert {versions[n] for n in ("v6-fixed", "v6-digits", "v6-binary", "v6-float")} == {6}
+    assert versions["v7-warp-grid"] == versions["v7-warp-loop"] == 7
+    kinds = {name: {m[0] for _, sigma, maps in fields(seeds[name]) if sigma & lossless.MAPPED
+                    for m in struct.iter_unpack("<BBb", maps)} for name in seeds if name.startswith("v6")}
+    assert {lossless.MAP_FIXED} <= kinds["v6-fixed"] and {lossless.MAP_DIGITS} <= kinds["v6-digits"]
+    assert lossless.MAP_BINARY in kinds["v6-binary"]
+    assert any(sigma & lossless.FLOAT_TEMPORAL for _, sigma, _ in fields(seeds["v6-float"]))
+    r = open_stream(seeds["v6-fixed"])
+    f = _fuzz_streams().LosslessFields(_payloads(seeds["v6-fixed"])[0], r.chunk_index[0].n_frames * 360)
+    assert len(f.pos_list) > 0  # an exception list
+    codings = {c for n in ("v7-warp-grid", "v7-warp-loop")
+               for c in open_stream(seeds[n]).info()["chunk_coding"]}
+    assert {"warp+kernel-grid", "warp+kernel-loop"} <= codings
+    methods = {open_stream(d).topology_section[1] for n, d in seeds.items() if n[:2] in ("v6", "v7")}
+    assert methods == {3, 4, 5}
+
+
+def test_warp_label_runs_past_the_vertices_are_refused(fz, seeds, tmp_path: Path) -> None:
+    def past(w):
+        w.lengths = w.lengths.copy()
+        w.lengths[-1] += 1  # the runs sum to V + 1
+
+    def short(w):
+        w.lengths = w.lengths.copy()
+        w.lengths[0] -= 1
+
+    def negative(w):  # the sum kept, one run of length 0 (lengths - 1 = -1)
+        w.lengths = w.lengths.copy()
+        w.lengths[1] += w.lengths[0] + 1
+        w.lengths[0] = -1
+
+    data = seeds["v7-warp-grid"]
+    for edit in (past, short, negative):
+        _refused_everywhere(tmp_path, _edit_warp(fz, data, edit), "do not cover")
+
+    def too_many(w):
+        w.n_runs = open_stream(data).header.n_vertices + 1
+
+    _refused_everywhere(tmp_path, _edit_warp(fz, data, too_many), "runs for")
+
+    def label_k(w):
+        w.labels = w.labels.copy()
+        w.labels[0] = w.k
+
+    _refused_everywhere(tmp_path, _edit_warp(fz, data, label_k), "label out of range")
+
+
+def test_warp_segments_times_vertices_over_2_24_is_refused() -> None:
+    # K = 64 on a 262,656-vertex mesh: K·V = 16,809,984 > 2^24 (the weights' cap) is refused from
+    # the warp header, before any label or weight is read; K = 63 passes that check.
+    from helpers import grid_faces
+
+    from vcm.codec import spatial, warp
+    from vcm.codec.chunk import KIND_REFERENCE, REF_HELD, RES_SHIFT, code_chunk
+    from vcm.codec.model import NO_MODEL_HASH
+    from vcm.codec.stream import ENTROPY_CONSTRICTION_ANS, FLAG_BOUNDED, StreamHeader, StreamWriter
+    from vcm.codec.topology_section import encode_topology_v2
+    from vcm.formats import CellKind, Topology
+
+    nx, ny = 513, 512
+    topo = Topology(nx * ny, CellKind.TRIANGLE, grid_faces(nx, ny))
+    V = topo.n_vertices
+    assert 63 * V <= warp.MAX_WEIGHT_VALUES < 64 * V
+    x0 = np.zeros((1, V, 3), np.float32)
+    key = code_chunk(x0, None, None, np.ones(0), (), 1e-3, traversal=spatial.traversal_for(topo)).payload
+    section = encode_topology_v2(topo)
+    kind = KIND_REFERENCE | warp.KIND_WARP | ((4 + 1) << RES_SHIFT)
+
+    def stream(k: int) -> bytes:
+        import io
+
+        header = StreamHeader(7, FLAG_BOUNDED, topo.hash_bytes(), NO_MODEL_HASH, 0, V, (0, 0), 2, 0, "auto",
+                              ENTROPY_CONSTRICTION_ANS, 1e-3, None, np.ones(0, np.float32))
+        f = io.BytesIO()
+        w = StreamWriter(f, header, None, section)
+        w.write_chunk(0, 1, key)
+        w.write_chunk(1, 1, bytes([kind, REF_HELD]) + struct.pack("<BBB3dddI", k, 2, 0, 0, 0, 0, 1e-3, 1e-3, 1))
+        w.finish()
+        return f.getvalue()
+
+    with pytest.raises(StreamError, match="64 segments"):
+        open_stream(stream(64)).read()
+    with pytest.raises(StreamError, match="truncated"):  # past the K check, out of bytes at the labels
+        open_stream(stream(63)).read()
+
+
+def test_warp_blends_that_overflow_are_refused(fz, seeds, tmp_path: Path) -> None:
+    data = seeds["v7-warp-grid"]
+
+    def move(step: float, value: int):
+        def edit(w):
+            w.floats[4] = step  # sigma_d
+            s = w.s.copy()
+            s[0, :, 3] = value  # every segment's x move of the first frame
+            w.s = s
+        return edit
+
+    # float64 overflow (65536 · 1e300 = inf), float32 overflow of a finite blend (2^30 · 1e30),
+    # and a linear part whose product overflows (sigma_A = 1e300, |q| = 2^30)
+    for edit in (move(1e300, 1), move(1e30, 1 << 30), move(3.4e38, 1)):
+        _refused_everywhere(tmp_path, _edit_warp(fz, data, edit), "moves vertices out of range")
+
+    def linear(w):
+        w.floats[3] = 1e300
+        s = w.s.copy()
+        s[0, 0, 0] = 1 << 30
+        w.s = s
+
+    _refused_everywhere(tmp_path, _edit_warp(fz, data, linear), "moves vertices out of range")
+    for i, value in ((3, float("nan")), (4, float("inf")), (3, 0.0), (4, -1e-3), (0, float("-inf"))):
+        def step(w, i=i, value=value):
+            w.floats[i] = value
+        _refused_everywhere(tmp_path, _edit_warp(fz, data, step), "non-finite centre or step")
+
+
+def test_lossless_v2_exception_count_beyond_the_bytes_is_refused(fz, seeds, tmp_path: Path) -> None:
+    data = seeds["v6-fixed"]
+    for count in (1 << 20, 0xFFFFFFFF, 5):  # beyond the bytes left; beyond n·V·3; one more than listed
+        def edit(f, count=count):
+            f.x_count = count
+        _refused_everywhere(tmp_path, _edit_lossless(fz, data, edit), "exception list")
+
+    def nan(f):  # a NaN put back at a valid position
+        f.bits[0] = 0x7FC00000
+
+    _refused_everywhere(tmp_path, _edit_lossless(fz, data, nan), "non-finite")
+
+    def outside(f):
+        f.pos_list[-1] = f.total
+
+    _refused_everywhere(tmp_path, _edit_lossless(fz, data, outside), "positions")
+
+
+def test_lossless_v2_remainder_bits_of_the_wrong_length_are_refused(fz, seeds, tmp_path: Path) -> None:
+    data = seeds["v6-binary"]
+
+    def longer(f):
+        f.rem.append(0)
+
+    def shorter(f):
+        f.rem.pop()
+
+    def count_only(f):
+        f.r_count = len(f.rem) - 1
+
+    for edit in (longer, shorter):
+        _refused_everywhere(tmp_path, _edit_lossless(fz, data, edit), "remainder bits (length)")
+    _refused_everywhere(tmp_path, _edit_lossless(fz, data, count_only))
+
+    def padding(f):
+        f.rem[-1] |= 1
+
+    # the seed's remainder bits end mid-byte, so its last bit is padding
+    _refused_everywhere(tmp_path, _edit_lossless(fz, data, padding), "remainder bits (padding)")
+
+
+def test_version_6_features_in_a_version_5_header_are_refused(seeds, tmp_path: Path) -> None:
+    for name in ("v6-fixed", "v6-digits", "v6-binary", "v6-float"):
+        for version in (3, 4, 5):
+            _refused_everywhere(tmp_path, _rewrite_header(seeds[name], version=version), "v2")
+
+
+def test_version_7_features_in_a_version_6_header_are_refused(seeds, tmp_path: Path) -> None:
+    for name in ("v7-warp-grid", "v7-warp-loop"):
+        for version in (5, 6):
+            _refused_everywhere(tmp_path, _rewrite_header(seeds[name], version=version), "unknown coding")
+    # and the warp bit without the reference bit, in a version-7 stream
+    data = seeds["v7-warp-grid"]
+    payloads = _payloads(data)
+    payloads[1] = bytes([payloads[1][0] & ~0x10]) + payloads[1][1:]
+    _refused_everywhere(tmp_path, _fuzz_streams().rebuild(data, payloads), "unknown coding")
+
+
+def test_a_damaged_method_5_topology_section_is_one_line(fz, seeds, tmp_path: Path) -> None:
+    import random
+
+    data = seeds["v7-warp-loop"]
+    r = open_stream(data)
+    assert r.topology_section[1] == 5
+    rng = random.Random(7)
+    for _ in range(6):
+        bad = fz.mutate(data, "topology", rng)
+        _refused_everywhere(tmp_path, bad, "topology section")
+
+
+def _forged_step(seeds) -> bytes:
+    """The model-free seed with E = 1e300 in the header and chunk 0's step s = 1e300 (s <= 2E):
+    float32(q · s) is infinite."""
+    data = _rewrite_header(seeds["no-model"], max_error=1e300)
+    payloads = _payloads(data)
+    p = bytearray(payloads[0])
+    struct.pack_into("<d", p, 2, 1e300)  # kind, mode, then the f64 step
+    payloads[0] = bytes(p)
+    return _fuzz_streams().rebuild(data, payloads)
+
+
+def test_chunks_decoding_to_non_finite_positions_are_refused(fz, seeds, tmp_path: Path) -> None:
+    # A forged bound and step (lossy), and NaN / infinity bit patterns in lossless blocks (a
+    # version-4 block, a mapped bit-pattern axis, a binary axis' k = 0 remainder): no encoder
+    # writes one (its input is finite); the reader refused none of them before.
+    from vcm.codec import kernels, lossless, spatial
+    from vcm.codec import residual as res
+
+    _refused_everywhere(tmp_path, _forged_step(seeds), "not finite")
+    data = seeds["v6-binary"]
+    r = open_stream(data)
+    n, V = r.chunk_index[0].n_frames, r.header.n_vertices
+    trav = spatial.traversal_for(r.topology())
+    nan_u = 0x7FC00000  # the ordered integer of +NaN's bit pattern (positive: the bits themselves)
+    y = np.zeros((n, V, 3), np.int64)
+    y[0, 3, 0] = nan_u
+    grid = kernels.encode_grid(y, trav.tables, 0, 0, split=True)
+    zero = kernels.encode_grid(np.zeros((n, V, 3), np.int64), trav.tables, 0, 0, split=True)
+    kind = bytes([(res.RES_LOSSLESS + 1) << 1])
+
+    def block(sigma: int, maps, body: bytes, tail: bytes = b"") -> bytes:
+        head = struct.pack("<BBBBB", res.RES_LOSSLESS, 1, 0, 0, sigma) + lossless.pack_maps(maps)
+        return kind + head + struct.pack("<I", len(body)) + body + tail
+
+    rem = bytearray(n * V * 4)  # every value of the binary axis has k = 0: 32 bits each
+    rem[:4] = struct.pack(">I", 0x7F800000)  # +infinity
+    cases = {
+        4: block(1, [], grid),  # version 4's lossless block
+        6: block(1 | lossless.MAPPED, [(0, 0, 0), (1, 6, 0), (1, 6, 0)], grid, struct.pack("<I", 0)),
+        66: block(1 | lossless.MAPPED, [(1, 6, 0), (3, lossless.Q_BIAS - 23, 0), (1, 6, 0)], zero,
+                  struct.pack("<II", 0, len(rem)) + bytes(rem)),
+    }
+    for version, payload in cases.items():
+        stream = _rewrite_header(data, version=min(version, 6))
+        payloads = _payloads(stream)
+        payloads[0] = payload
+        _refused_everywhere(tmp_path, fz.rebuild(stream, payloads), "not finite")
+
+
+def test_a_short_fuzz_pass_over_the_new_seeds(fz, seeds) -> None:
+    # benchmarks/fuzz_streams.py runs the long one (docs/security.md): 12 inputs per kind and
+    # new seed, each refused cleanly or decoded to finite frames of the right shape
+    import random
+
+    from vcm.errors import VcmError
+
+    rng = random.Random(2026)
+    outcomes = {"accepted": 0, "refused": 0}
+    for name in ("v6-fixed", "v6-digits", "v6-binary", "v6-float", "v7-warp-grid", "v7-warp-loop"):
+        data = seeds[name]
+        targets = fz.field_targets(data)
+        assert targets
+        for kind in fz.KINDS:
+            for _ in range(12):
+                bad = fz.mutate(data, kind, rng, targets)
+                try:
+                    outcomes[fz.run_one(bad, None)] += 1
+                except VcmError as e:
+                    assert "\n" not in str(e)
+                    outcomes["refused"] += 1
+    assert outcomes["refused"] > 300 and outcomes["accepted"] > 0

@@ -58,6 +58,15 @@ def _decoded_topology(section: bytes, n_vertices: int, topology_hash: bytes, wha
     return Topology(topo.n_vertices, topo.kind, topo.cells.copy(), sizes)
 
 
+def _check_finite(block: np.ndarray, index: int, path: str | None) -> None:
+    """Refuse a chunk whose decoded positions are not all finite: no encoder writes one (its
+    input is finite), but a forged step or grid can reach infinity (``float32(rec + q * s)``
+    with s near a forged E) and a lossless block any bit pattern, NaN included. Two
+    reductions, no temporary array (NaN propagates through min and max)."""
+    if block.size and not (np.isfinite(block.min()) and np.isfinite(block.max())):
+        raise StreamError(f"chunk {index} decodes to positions that are not finite (corrupt)", path)
+
+
 class StreamReader(Container):
     """An opened ``.vcm`` stream: validated header and index; decodes chunks on demand."""
 
@@ -269,6 +278,7 @@ class StreamReader(Container):
                     raise StreamError(f"chunk {i} changed while it was read (corrupt)", self.path)
                 block = decode_chunk(payload, layout, i, e.n_frames, decode, trav, on_mismatch,
                                      first=e.first_frame, history=history)
+                _check_finite(block, i, self.path)
                 done.append(block)
                 n_done += e.n_frames
                 if i in wanted_set:
