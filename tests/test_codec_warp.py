@@ -153,7 +153,7 @@ def test_auto_skips_the_warp_trial_on_large_meshes(monkeypatch):
     seq = _lion()
     x = np.ascontiguousarray(seq.positions[:4], np.float32)
     monkeypatch.setattr(encoder, "WARP_MAX_VERTICES", seq.topology.n_vertices - 1)
-    monkeypatch.setattr(warp, "gate_ratio", lambda *a, **k: pytest.fail("the gate ran"))
+    monkeypatch.setattr(warp, "gate_costs", lambda *a, **k: pytest.fail("the gate ran"))
     assert open_stream(_stream(x, seq.topology, max_error=4.8e-4)).header.version == 4
 
 

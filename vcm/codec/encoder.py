@@ -9,8 +9,10 @@ order (:mod:`vcm.codec.stream`). The bytes do not depend on the number of thread
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
+import threading
 import time
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
@@ -173,6 +175,23 @@ WARP_WINDOW = 6
 #: Largest mesh on which ``references="auto"`` tries warp plans: the segmentation holds a few
 #: float64 arrays of K = 24 values per vertex (about 1.5 KiB per vertex at its peak).
 WARP_MAX_VERTICES = 1 << 17
+#: Warp plans are tried only at bounds under this fraction of the first group's bounding-box
+#: diagonal: at 1 % a warp chunk's maps and labels cost more than the residual it saves (kept
+#: on none of the 13 shared sets, though the gate passed on the 4 animal pose sets and their
+#: one group coded a warp chunk for 15-25x the encoding CPU); at 0.1 % it won on those 4.
+WARP_MAX_BOUND = 0.005
+#: The gate's saving (the size proxy's bytes per frame, unmoved less warped) must reach this
+#: many bytes per map parameter (K x 12 per frame) for warp plans to be tried. Measured at
+#: Draco-11's bound and 0.1 % on the 13 shared sets (2026-12-25, K = 24, so 922 bytes): the
+#: sets where warp chunks were kept saved 1,042-6,967 bytes per frame by the gate, those where
+#: they were not 0-778 (a warp chunk's maps cost 250-440 bytes per frame there).
+WARP_SAVED_PER_PARAM = 3.2
+#: After a group whose warp plan lost, the groups that read its outcome skip the plan, and
+#: try it again every this many groups (motion may change along a sequence).
+WARP_RETRY_EVERY = 4
+#: Group i decides from group i - WARP_OUTCOME_LAG's outcome (a fixed lag: the bytes do not
+#: depend on the thread count, and on two cores no group waits for the one just before it).
+WARP_OUTCOME_LAG = 2
 
 
 #: Under this ratio (frames repeat their phase one period earlier almost exactly: horse-gallop
@@ -388,16 +407,24 @@ def compress(
         return _Coded(start, len(block), ch, err_sum, err_max, *column_bounds(block))
 
     def code_plan(start: int, block: np.ndarray, plan: list, follow: bool = False,
-                  lead: _Coded | None = None, quick: bool = False) -> list[_Coded]:
+                  lead: _Coded | None = None, quick: bool = False,
+                  beat: int | None = None) -> list[_Coded] | None:
         """``plan``'s chunks in order; ``follow``: key chunks take the spatial coding of the
         group's first segment (``lead``, else the plan's first chunk) instead of trying both
-        (:func:`follow_coding`); ``quick``: warp chunks segment the mesh as the trials do."""
+        (:func:`follow_coding`); ``quick``: warp chunks segment the mesh as the trials do;
+        ``beat``: the stream bytes of the plan to beat, so a warp chunk stops (and the plan
+        returns None) once the plan cannot come in under it."""
         out: list[_Coded] = []
         for a, b, ref in plan:
             if ref is WARP:  # frames a..b-1 over the decoded frame a - 1, moved (version 7)
                 prev = out[-1].chunk.positions[-1]
-                ch = code_warp_chunk(block[a:b], prev, p.max_error, trav, p.spatial_coding,
-                                     warp.QUICK if quick else None)
+                params = warp.QUICK if quick else warp.WarpParams()
+                if beat is not None:  # the body's bytes at which the plan is no longer smaller
+                    params = dataclasses.replace(params, budget=beat - size(out) - WARP_CHUNK_OVERHEAD)
+                try:
+                    ch = code_warp_chunk(block[a:b], prev, p.max_error, trav, p.spatial_coding, params)
+                except warp.OverBudget:
+                    return None
                 err_sum, err_max = _error_stats(ch.positions, block[a:b])
                 out.append(_Coded(start + a, b - a, ch, err_sum, err_max, *column_bounds(block[a:b])))
                 continue
@@ -415,6 +442,10 @@ def compress(
 
     def size(coded: list[_Coded]) -> int:  # the stream bytes a cut costs: payloads, records, index rows
         return sum(len(c.chunk.payload) + CHUNK_HEAD_SIZE + INDEX_ENTRY_SIZE for c in coded)
+
+    # A warp chunk's stream bytes besides its body: the kind byte, the reference field, the
+    # chunk record and index row.
+    WARP_CHUNK_OVERHEAD = 1 + len(Reference(REF_HELD).pack()) + CHUNK_HEAD_SIZE + INDEX_ENTRY_SIZE
 
     segment = p.segment_frames or HELD_SEGMENT_FRAMES
 
@@ -451,15 +482,23 @@ def compress(
 
     def warp_worth_trying(block: np.ndarray) -> bool:
         """Whether ``references="auto"`` tries warp plans (decided on the first group): a
-        mesh of at most :data:`WARP_MAX_VERTICES` at a lossy bound, no replayed period, the gate's size proxy under
-        :data:`vcm.codec.warp.TRY_RATIO`, and on a long group a window of
+        mesh of at most :data:`WARP_MAX_VERTICES` at a lossy bound under
+        :data:`WARP_MAX_BOUND` of the diagonal, no replayed period, the gate's size proxy
+        under :data:`vcm.codec.warp.TRY_RATIO` of the unmoved frame's and its saving at least
+        :data:`WARP_SAVED_PER_PARAM` bytes per map parameter, and on a long group a window of
         :data:`WARP_WINDOW` frames mid-group coded smaller as a key frame and a warp chunk
-        than as one chunk (docs/bench/rate.md "Warp chunks")."""
+        than as one chunk (docs/bench/rate.md "Warp chunks", "Warp's cost")."""
         if trav is None or not p.max_error or len(block) < 2 or n_vertices > WARP_MAX_VERTICES:
+            return False
+        lo, hi = column_bounds(block)
+        if p.max_error >= WARP_MAX_BOUND * float(np.linalg.norm(hi.astype(np.float64) - lo)):
             return False
         if lag_ratio(block)[1] < LAG_SURE_RATIO:
             return False
-        if warp.gate_ratio(block, p.max_error, trav) >= warp.TRY_RATIO:
+        k = warp.segments_for(n_vertices, warp.WarpParams().segments)
+        need = 8 * WARP_SAVED_PER_PARAM * k * warp.N_PARAMS  # bits
+        held, moved = warp.gate_costs(block, p.max_error, trav, min_saving=need)
+        if moved is None or moved >= warp.TRY_RATIO * held or held - moved < need:
             return False
         if len(block) < 2 * WARP_WINDOW:
             return True
@@ -471,12 +510,52 @@ def compress(
     split = False  # "auto": independent segments instead of one chunk per group (set below)
     warp_on = p.references == "warp"  # "auto": whether groups try a warp plan (set below)
     trial: list[_Coded] = []  # the split trial's chunks, the first group's first two
+    # Per group index, once its warp decision is made: how many of the groups reading its
+    # outcome (WARP_OUTCOME_LAG later, and so on) skip the warp plan; and the events they wait on.
+    warp_skips: dict[int, int] = {}
+    warp_decided: dict[int, threading.Event] = {}
+    warp_lock = threading.Lock()
 
-    def code(item: tuple[int, np.ndarray]) -> list[_Coded]:
+    def warp_event(i: int) -> threading.Event:
+        with warp_lock:
+            return warp_decided.setdefault(i, threading.Event())
+
+    def warp_skips_left(i: int) -> int:
+        """Groups still to skip at group ``i``, from group i - WARP_OUTCOME_LAG's outcome
+        (waited for: it was submitted earlier, so it runs before this one)."""
+        j = i - WARP_OUTCOME_LAG
+        if j < 0:
+            return 0
+        warp_event(j).wait()
+        with warp_lock:
+            warp_decided.pop(j, None)
+            return warp_skips.pop(j, 0)
+
+    def warp_done(i: int, skips: int) -> None:
+        with warp_lock:
+            warp_skips[i] = skips
+        warp_event(i).set()
+
+    def code(item: tuple[int, tuple[int, np.ndarray]]) -> list[_Coded]:
         """One group of at most ``chunk_frames`` frames: one chunk (or independent segments
         where the trial chose them), or a cut into a key chunk and reference chunks where that
-        is smaller (docs/codec.md "References and segments")."""
-        start, block = item
+        is smaller (docs/codec.md "References and segments"). ``item``: the group's index,
+        its first frame and its frames."""
+        index, (start, block) = item
+        if not warp_on:
+            return code_group(start, block, True)[0]
+        skips, tried, won = 0, False, False
+        try:
+            left = warp_skips_left(index)
+            best, tried, won = code_group(start, block, left == 0)
+            skips = 0 if won else (WARP_RETRY_EVERY - 1 if tried else max(left - 1, 0))
+            return best
+        finally:  # set even when coding failed: later groups never wait forever
+            warp_done(index, skips)
+
+    def code_group(start: int, block: np.ndarray, may_warp: bool) -> tuple[list[_Coded], bool, bool]:
+        """:func:`code` of one group: (its chunks, whether a warp plan was coded, whether it
+        was kept); ``may_warp``: False skips the warp plan."""
         n = len(block)
         lag, ratio = lag_ratio(block) if bounded and p.references in ("auto", "lag") else (0, float("inf"))
         plans = reference_plans(block, p.references, segment, lag if ratio < LAG_TRY_RATIO else None) \
@@ -489,16 +568,21 @@ def compress(
             best = done + code_plan(start, block, rest, follow=True, lead=done[0] if done else None)
         else:
             best = [code_one(start, block)]
-        if warp_on and n >= 2 and trav is not None and p.max_error and ratio >= LAG_SURE_RATIO:
-            plans.append([(0, 1, None), (1, n, WARP)])
+        tried = (warp_on and n >= 2 and trav is not None and bool(p.max_error) and ratio >= LAG_SURE_RATIO
+                 and may_warp)
         for plan in plans:
             coded = code_plan(start, block, plan)
             if size(coded) < size(best):
                 best = coded
+        won = False
+        if tried:  # last: it stops once it cannot beat the best of the others
+            coded = code_plan(start, block, [(0, 1, None), (1, n, WARP)], beat=size(best))
+            if coded is not None and size(coded) < size(best):
+                best, won = coded, True
         if not keep_reconstruction:  # only the payload travels back: memory stays per chunk
             for c in best:
                 c.chunk.positions, c.chunk.latents = np.empty((0, n_vertices, 3), np.float32), None
-        return best
+        return best, tried, won
 
     stats: dict = {"err_sum": 0.0, "max": 0.0, "lo": None, "hi": None}
     used: dict[str, int] = {}
@@ -517,8 +601,9 @@ def compress(
                 split = bool(trial)
                 warp_on = not split and warp_worth_trying(head[1])
                 source = chain([head], source)
-        coded_chunks: Iterable[_Coded] = (c for group in ordered_map(
-            code, source, threads, chunks_in_flight(threads, chunk_frames, n_vertices)) for c in group)
+        in_flight = chunks_in_flight(threads, chunk_frames, n_vertices)
+        groups = ordered_map(code, enumerate(source), threads, in_flight)
+        coded_chunks: Iterable[_Coded] = (c for group in groups for c in group)
         if topo_future is not None:  # start the chunks, then wait for the section the header needs
             coded_chunks = iter(coded_chunks)
             head = next(coded_chunks, None)

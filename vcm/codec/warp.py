@@ -44,6 +44,8 @@ PRED_IDENTITY, PRED_PREVIOUS = 0, 1
 MAX_TRANSFORM_INT = 1 << 30
 #: Parameters per segment and frame (a 3 x 4 affine map).
 N_PARAMS = 12
+#: The warp field's header: K, passes, prediction, centre, the two grid steps.
+HEAD_FORMAT = "<BBB3ddd"
 
 
 #: Vertices the encoder's fits use at most (evenly spaced), and frame pairs the segmentation
@@ -60,6 +62,14 @@ class WarpParams:
     #: The segmentation's fit-and-reassign rounds and the vertices it samples.
     iterations: int = 4
     sample: int = FIT_VERTICES
+    #: Bytes the chunk's body must stay under (the plan it competes with, less the rest of
+    #: its own plan): :func:`encode_warp` raises :class:`OverBudget` as soon as the bytes
+    #: it has coded reach it. None: no limit. Not part of the stream.
+    budget: int | None = None
+
+
+class OverBudget(Exception):
+    """:func:`encode_warp` stopped: the body's bytes so far reached ``WarpParams.budget``."""
 
 
 #: A cheaper segmentation for the encoder's trials (the gate, the first group's window).
@@ -107,28 +117,73 @@ def adjacency(traversal: spatial.Traversal) -> Graph:
     return g
 
 
-def _neighbour_sums(g: Graph, w: np.ndarray) -> np.ndarray:
-    """Per vertex, the sum of its neighbours' rows of ``w`` [V, k] (a column at a time: the
-    gathered column is the only temporary)."""
-    out = np.empty_like(w)
-    lo, hi = g.ptr[:-1], g.ptr[1:]
-    for j in range(w.shape[1]):
-        c = np.concatenate([np.zeros(1, w.dtype), np.cumsum(w[g.idx, j])])
-        out[:, j] = c[hi] - c[lo]
-    return out
-
-
 def blend_weights(labels: np.ndarray, k: int, graph: Graph, passes: int) -> np.ndarray:
     """Integer weights ``[V, k]`` (int64): the one-hot labels (scaled to :data:`WEIGHT_ONE`)
     replaced ``passes`` times by the floor of their mean over each vertex and its neighbours.
-    Integer sums: exact in any order."""
+    Integer sums: exact in any order. Each pass spreads only the nonzero weights (a vertex has
+    one inside a segment): every nonzero of vertex u is added to u and to each vertex that
+    lists u as a neighbour, summed by ``bincount`` (float64 sums of integers far under 2^53:
+    exact); summing every column of every neighbour was 4-9x slower."""
     V = len(labels)
     w = np.zeros((V, k), np.int64)
     w[np.arange(V), labels] = WEIGHT_ONE
-    deg = np.diff(graph.ptr) + 1
+    if passes == 0 or V == 0:
+        return w
+    deg = (np.diff(graph.ptr) + 1)[:, None]
+    by_neighbour = np.argsort(graph.idx, kind="stable")
+    listed_by = graph.owner[by_neighbour]  # the vertices listing u, u's run of by_neighbour
+    run_start = np.concatenate([[0], np.cumsum(np.bincount(graph.idx, minlength=V))])
     for _ in range(passes):
-        w = (w + _neighbour_sums(graph, w)) // deg[:, None]
+        u, j = np.nonzero(w)
+        value = w[u, j].astype(np.float64)
+        n_listed = run_start[u + 1] - run_start[u]
+        entry = np.repeat(np.arange(len(u)), n_listed)
+        within = np.arange(len(entry)) - np.repeat(np.cumsum(n_listed) - n_listed, n_listed)
+        target = np.concatenate([u, listed_by[run_start[u][entry] + within]])
+        seg = np.concatenate([j, j[entry]])
+        total = np.bincount(target * k + seg, np.concatenate([value, value[entry]]), V * k)
+        w = total.astype(np.int64).reshape(V, k) // deg
     return w
+
+
+class Blend:
+    """The blend of fixed integer weights ``w`` [V, k] (:func:`blend_weights`), prepared once
+    for every frame of a chunk: :meth:`apply` is :func:`apply_blend`, bit for bit, without
+    finding each vertex's nonzero weights again per frame."""
+
+    def __init__(self, w: np.ndarray):
+        rows, cols = np.nonzero(w)  # row-major: each vertex's segments ascending
+        first = np.searchsorted(rows, np.arange(len(w)))
+        slot = np.arange(len(rows)) - first[rows]
+        self.n_vertices = len(w)
+        self.total = np.zeros(len(w), np.int64)
+        #: Per slot s: (vertices with an s-th nonzero weight, its segment, the weight as float64).
+        self.slots: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        for s in range(int(slot.max(initial=-1)) + 1):
+            sel = slot == s
+            v, j = rows[sel], cols[sel]
+            wv = w[v, j]
+            self.total[v] += wv
+            self.slots.append((v, j, wv.astype(np.float64)))
+        self.total_f = self.total[:, None].astype(np.float64)
+
+    def apply(self, src: np.ndarray, centre: np.ndarray, transforms: np.ndarray) -> np.ndarray:
+        """:func:`apply_blend` of ``src`` with these weights (the same bits)."""
+        x = src.astype(np.float64)
+        c = np.asarray(centre, np.float64)
+        t = np.asarray(transforms, np.float64)
+        acc = np.zeros(src.shape, np.float64)
+        for v, j, wf in self.slots:
+            rel = x[v] - c
+            tj = t[j]
+            for i in range(3):
+                p = rel[:, 0] * tj[:, i, 0]
+                p = p + rel[:, 1] * tj[:, i, 1]
+                p = p + rel[:, 2] * tj[:, i, 2]
+                p = p + c[i]
+                p = p + tj[:, i, 3]
+                acc[v, i] = acc[v, i] + wf * p
+        return (acc / self.total_f).astype(np.float32)
 
 
 def apply_blend(src: np.ndarray, w: np.ndarray, centre: np.ndarray, transforms: np.ndarray) -> np.ndarray:
@@ -138,31 +193,9 @@ def apply_blend(src: np.ndarray, w: np.ndarray, centre: np.ndarray, transforms: 
     The order docs/format.md 3.3.7 fixes: per vertex, its nonzero weights in ascending
     segment order, each term's elementwise float64 operations as written (no reductions, no
     fused multiply-add): the same bits everywhere. Vectorised by *slot*: slot s holds every
-    vertex's s-th nonzero weight, so the adds run in that order for all vertices at once."""
-    x = src.astype(np.float64)
-    c = np.asarray(centre, np.float64)
-    t = np.asarray(transforms, np.float64)
-    rows, cols = np.nonzero(w)  # row-major: each vertex's segments ascending
-    first = np.searchsorted(rows, np.arange(len(w)))
-    slot = np.arange(len(rows)) - first[rows]
-    acc = np.zeros(src.shape, np.float64)
-    total = np.zeros(len(w), np.int64)
-    for s in range(int(slot.max(initial=-1)) + 1):
-        sel = slot == s
-        v, j = rows[sel], cols[sel]
-        wv = w[v, j]
-        total[v] += wv
-        rel = x[v] - c
-        tj = t[j]
-        wf = wv.astype(np.float64)
-        for i in range(3):
-            p = rel[:, 0] * tj[:, i, 0]
-            p = p + rel[:, 1] * tj[:, i, 1]
-            p = p + rel[:, 2] * tj[:, i, 2]
-            p = p + c[i]
-            p = p + tj[:, i, 3]
-            acc[v, i] = acc[v, i] + wf * p
-    return (acc / total[:, None].astype(np.float64)).astype(np.float32)
+    vertex's s-th nonzero weight, so the adds run in that order for all vertices at once
+    (:class:`Blend`, which a chunk's frames share)."""
+    return Blend(w).apply(src, centre, transforms)
 
 
 def _sample(n: int, m: int) -> np.ndarray:
@@ -172,40 +205,59 @@ def _sample(n: int, m: int) -> np.ndarray:
 def fit_blend(src: np.ndarray, dst: np.ndarray, w: np.ndarray, centre: np.ndarray) -> np.ndarray:
     """Least-squares transforms ``[k, 3, 4]`` of :func:`apply_blend` moving ``src`` onto ``dst``
     (on at most :data:`FIT_VERTICES` vertices; segments without weight keep the identity)."""
-    V, k = w.shape
-    idx = _sample(V, FIT_VERTICES)
-    wi = w[idx]
-    rows, cols = np.nonzero(wi)  # row-major: each vertex's segments ascending
-    wn = wi[rows, cols] / wi.sum(1)[rows]
-    s = np.concatenate([src[idx].astype(np.float64) - centre, np.ones((len(idx), 1))], 1)
-    # The design matrix is sparse (a vertex has weight in one segment, or a few near a
-    # boundary): its normal equations summed over pairs of a row's entries, slot by slot.
-    vals = wn[:, None] * s[rows]  # [entries, 4]
-    col4 = 4 * cols[:, None] + np.arange(4)  # [entries, 4]
-    slot = np.arange(len(rows)) - np.searchsorted(rows, np.arange(len(idx)))[rows]
-    table = np.full((len(idx), int(slot.max(initial=0)) + 1), -1)
-    table[rows, slot] = np.arange(len(rows))
-    n4 = 4 * k
-    h = np.zeros(n4 * n4)
-    for sa in range(table.shape[1]):
-        for sb in range(table.shape[1]):
-            both = (table[:, sa] >= 0) & (table[:, sb] >= 0)
-            ea, eb = table[both, sa], table[both, sb]
-            flat = col4[ea][:, :, None] * n4 + col4[eb][:, None, :]
+    return BlendFit(w, centre).fit(src, dst)
+
+
+class BlendFit:
+    """:func:`fit_blend` for fixed weights ``w`` and ``centre``, prepared once for a chunk's
+    frames: the sparse design's structure (each sampled vertex's nonzero weights, the normal
+    equations' index pairs) does not depend on the frame. :meth:`fit` gives the same bits."""
+
+    def __init__(self, w: np.ndarray, centre: np.ndarray):
+        V, k = w.shape
+        self.k, self.centre = k, centre
+        self.idx = idx = _sample(V, FIT_VERTICES)
+        wi = w[idx]
+        self.rows, cols = np.nonzero(wi)  # row-major: each vertex's segments ascending
+        self.wn = wi[self.rows, cols] / wi.sum(1)[self.rows]
+        self.col4 = 4 * cols[:, None] + np.arange(4)  # [entries, 4]
+        self.col4_flat = self.col4.reshape(-1)
+        rows = self.rows
+        slot = np.arange(len(rows)) - np.searchsorted(rows, np.arange(len(idx)))[rows]
+        table = np.full((len(idx), int(slot.max(initial=0)) + 1), -1)
+        table[rows, slot] = np.arange(len(rows))
+        self.n4 = n4 = 4 * k
+        # The design matrix is sparse (a vertex has weight in one segment, or a few near a
+        # boundary): its normal equations summed over pairs of a row's entries, slot by slot.
+        self.pairs: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        for sa in range(table.shape[1]):
+            for sb in range(table.shape[1]):
+                both = (table[:, sa] >= 0) & (table[:, sb] >= 0)
+                ea, eb = table[both, sa], table[both, sb]
+                flat = self.col4[ea][:, :, None] * n4 + self.col4[eb][:, None, :]
+                self.pairs.append((ea, eb, flat.reshape(-1)))
+        self.empty = ~(wi > 0).any(0)
+
+    def fit(self, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+        """The transforms ``[k, 3, 4]`` moving ``src`` onto ``dst`` (:func:`fit_blend`)."""
+        idx, rows, n4, centre = self.idx, self.rows, self.n4, self.centre
+        s = np.concatenate([src[idx].astype(np.float64) - centre, np.ones((len(idx), 1))], 1)
+        vals = self.wn[:, None] * s[rows]  # [entries, 4]
+        h = np.zeros(n4 * n4)
+        for ea, eb, flat in self.pairs:
             outer = vals[ea][:, :, None] * vals[eb][:, None, :]
-            h += np.bincount(flat.reshape(-1), outer.reshape(-1), n4 * n4)
-    h = h.reshape(n4, n4)
-    h += (1e-9 * np.trace(h) / len(h) + 1e-300) * np.eye(len(h))
-    d = dst[idx].astype(np.float64)
-    rhs = np.stack([np.bincount(col4.reshape(-1), (vals * d[rows, i][:, None]).reshape(-1), n4)
-                    for i in range(3)], 1)
-    # Unknowns: [A_j | c + d_j] per segment; the target is dst (the centre added back).
-    theta = np.linalg.solve(h, rhs)  # [4k, 3]
-    t = theta.reshape(k, 4, 3).transpose(0, 2, 1).copy()
-    t[:, :, 3] -= centre
-    empty = ~(w[idx] > 0).any(0)
-    t[empty] = np.concatenate([np.eye(3), np.zeros((3, 1))], 1)
-    return t
+            h += np.bincount(flat, outer.reshape(-1), n4 * n4)
+        h = h.reshape(n4, n4)
+        h += (1e-9 * np.trace(h) / len(h) + 1e-300) * np.eye(len(h))
+        d = dst[idx].astype(np.float64)
+        rhs = np.stack([np.bincount(self.col4_flat, (vals * d[rows, i][:, None]).reshape(-1), n4)
+                        for i in range(3)], 1)
+        # Unknowns: [A_j | c + d_j] per segment; the target is dst (the centre added back).
+        theta = np.linalg.solve(h, rhs)  # [4k, 3]
+        t = theta.reshape(self.k, 4, 3).transpose(0, 2, 1).copy()
+        t[:, :, 3] -= centre
+        t[self.empty] = np.concatenate([np.eye(3), np.zeros((3, 1))], 1)
+        return t
 
 
 def segment(frames: np.ndarray, k: int, adjacency: Graph, iterations: int = 4,
@@ -226,8 +278,7 @@ def segment(frames: np.ndarray, k: int, adjacency: Graph, iterations: int = 4,
     for _ in range(6):
         lab = (np.einsum("vd,kd->vk", fs, centres) * -2 + (centres ** 2).sum(1)[None]).argmin(1)
         cnt = np.bincount(lab, minlength=k)
-        sums = np.zeros_like(centres)
-        np.add.at(sums, lab, fs)
+        sums = _sums_by(lab, fs, k)
         filled = cnt > 0
         centres[filled] = sums[filled] / cnt[filled, None]
     # einsum, not BLAS: these products are small, and BLAS threads spin on a busy machine.
@@ -235,11 +286,32 @@ def segment(frames: np.ndarray, k: int, adjacency: Graph, iterations: int = 4,
     for _ in range(iterations):
         cost = np.zeros((V, k))
         for t in pairs:
-            tr = _fit_hard(x[t - 1], x[t], labels, k, sub)
-            p = np.einsum("vc,kic->vki", x[t - 1], tr[:, :, :3]) + tr[:, :, 3] - x[t][:, None]
-            cost += (p * p).sum(2)
+            cost += _fit_cost(x[t - 1], x[t], _fit_hard(x[t - 1], x[t], labels, k, sub))
         labels = _smooth(cost.argmin(1), adjacency, k)
     return labels.astype(np.uint8)
+
+
+def _sums_by(labels: np.ndarray, rows: np.ndarray, k: int) -> np.ndarray:
+    """Per label, the sum of its ``rows`` [n, d] ([k, d]): ``np.add.at``'s sums (both add in
+    row order), a bincount per column, 5-10x faster."""
+    return np.stack([np.bincount(labels, rows[:, j], k) for j in range(rows.shape[1])], 1)
+
+
+def _fit_cost(src: np.ndarray, dst: np.ndarray, tr: np.ndarray) -> np.ndarray:
+    """Per vertex and segment ([V, k]): the squared distance from ``dst`` to ``src`` moved by
+    the segment's map ``tr`` [k, 3, 4]. Elementwise on [V, k] planes, a coordinate at a time
+    (was one einsum over [V, k, 3], 3-4x slower); the sums in the order that einsum and the
+    reduction over the coordinates used, so the labels are the same."""
+    total = None
+    for i in range(3):
+        a = tr[:, i]
+        p = src[:, 0:1] * a[:, 0] + src[:, 2:3] * a[:, 2]
+        p = p + src[:, 1:2] * a[:, 1]
+        p = p + a[:, 3]
+        p = p - dst[:, i : i + 1]
+        p = p * p
+        total = p if total is None else total + p
+    return total
 
 
 def _fit_hard(src: np.ndarray, dst: np.ndarray, labels: np.ndarray, k: int, sub: np.ndarray) -> np.ndarray:
@@ -250,8 +322,7 @@ def _fit_hard(src: np.ndarray, dst: np.ndarray, labels: np.ndarray, k: int, sub:
     # Per row: 1, s (3), d (3), s s^T (9), s d^T (9), summed per segment.
     feats = np.concatenate([one, s, d, (s[:, :, None] * s[:, None, :]).reshape(-1, 9),
                             (s[:, :, None] * d[:, None, :]).reshape(-1, 9)], 1)
-    sums = np.zeros((k, feats.shape[1]))
-    np.add.at(sums, ls, feats)
+    sums = _sums_by(ls, feats, k)
     cnt = sums[:, 0]
     ok = cnt >= 4
     n = np.maximum(cnt, 1)[:, None]
@@ -368,13 +439,18 @@ def encode_warp(block: np.ndarray, prev: np.ndarray, max_error: float, traversal
     reach = float(np.abs(np.concatenate([hi - centre, centre - lo])).max()) or 1.0
     # The linear part's grid moves a point at the block's reach by at most one bound.
     step_lin, step_move = max_error / reach, max_error
+    labels_blob = _encode_labels(labels)
+    # What the body holds for sure: the header, the labels, the residual blocks so far (the
+    # maps' integers come at the end).
+    spent = struct.calcsize(HEAD_FORMAT) + len(labels_blob)
     out = np.empty(block.shape, np.float32)
     qs, blobs, first_mode = [], [], -1
     coding = spatial_coding
+    blend, fitter = Blend(w), BlendFit(w, centre)
     for t in range(n):
         ref = prev if t == 0 else out[t - 1]
-        q = _quantise(fit_blend(ref, block[t], w, centre), step_lin, step_move)
-        base = apply_blend(ref, w, centre, dequantise(q, step_lin, step_move))
+        q = _quantise(fitter.fit(ref, block[t]), step_lin, step_move)
+        base = blend.apply(ref, centre, dequantise(q, step_lin, step_move))
         mode, blob, dec = res.encode_residual(block[t : t + 1], base[None], max_error, (), None, traversal,
                                               spatial_coding=coding, stream_version=WARP_VERSION)
         if t == 0:
@@ -384,9 +460,12 @@ def encode_warp(block: np.ndarray, prev: np.ndarray, max_error: float, traversal
         out[t] = dec[0]
         qs.append(q)
         blobs.append(blob)
+        spent += len(blob)
+        if params.budget is not None and spent >= params.budget:
+            raise OverBudget(f"warp chunk: {spent} bytes after {t + 1} of {n} frames")
     pred, tblob = _encode_transforms(np.stack(qs))
-    head = struct.pack("<BBB3ddd", k, params.passes, pred, *centre, step_lin, step_move)
-    return head + _encode_labels(labels) + tblob + b"".join(blobs), first_mode, out
+    head = struct.pack(HEAD_FORMAT, k, params.passes, pred, *centre, step_lin, step_move)
+    return head + labels_blob + tblob + b"".join(blobs), first_mode, out
 
 
 def decode_warp(r: ByteReader, prev: np.ndarray, n_frames: int, max_error: float,
@@ -396,7 +475,7 @@ def decode_warp(r: ByteReader, prev: np.ndarray, n_frames: int, max_error: float
     ``prev`` the decoded frame before the chunk; ``first_mode``: the residual mode the kind
     byte announces for its first frame. Checks every field before it is used."""
     V = prev.shape[0]
-    k, passes, pred, c0, c1, c2, step_lin, step_move = r.unpack("BBB3ddd")
+    k, passes, pred, c0, c1, c2, step_lin, step_move = r.unpack(HEAD_FORMAT[1:])
     what = r.what
     if not 1 <= k <= MAX_SEGMENTS or k * V > MAX_WEIGHT_VALUES:
         raise StreamError(f"{what}: warp chunk with {k} segments (corrupt)")
@@ -410,12 +489,12 @@ def decode_warp(r: ByteReader, prev: np.ndarray, n_frames: int, max_error: float
         raise StreamError(f"{what}: warp chunk in a stream without a topology")
     labels = _decode_labels(r, V, k)
     q = _decode_transforms(r, pred, n_frames, k)
-    w = blend_weights(labels, k, adjacency, passes)
+    blend = Blend(blend_weights(labels, k, adjacency, passes))
     out = np.empty((n_frames, V, 3), np.float32)
     with np.errstate(over="ignore", invalid="ignore"):
         for t in range(n_frames):
             tr = dequantise(q[t], step_lin, step_move)
-            base = apply_blend(prev if t == 0 else out[t - 1], w, centre, tr)
+            base = blend.apply(prev if t == 0 else out[t - 1], centre, tr)
             if not np.all(np.isfinite(base)):
                 raise StreamError(f"{what}: warp transform moves vertices out of range (corrupt)")
             mode = r.data[r.pos] if r.remaining() else -1
@@ -436,17 +515,22 @@ def gate_ratio(block: np.ndarray, max_error: float, traversal: spatial.Traversal
     """The kernel's size proxy of one frame mid-``block`` [n, V, 3] over its warped
     predecessor, divided by the same over the unmoved predecessor (inf for under 2 frames
     or no motion): a cheap look at whether a warp chunk can pay, fitted on that pair only."""
+    held, moved = gate_costs(block, max_error, traversal, params)
+    return moved / held if held and moved is not None else float("inf")
+
+
+def gate_costs(block: np.ndarray, max_error: float, traversal: spatial.Traversal,
+               params: WarpParams = WarpParams(), min_saving: float = 0.0) -> tuple[int, int | None]:
+    """(held, moved): the kernel's size proxy (bits) of one frame mid-``block`` [n, V, 3] over
+    its unmoved predecessor and over that predecessor warped, segmented and fitted on that
+    pair only ((0, None) for under 2 frames or no motion). ``moved`` is None, and nothing is
+    fitted, where ``held`` leaves no room for a saving of ``min_saving`` bits: the proxy
+    costs at least a bit per coordinate, whatever the base."""
     n, V, _ = block.shape
     if n < 2:
-        return float("inf")
+        return 0, None
     t = n // 2
     a, b = block[t - 1], block[t]
-    adj = adjacency(traversal)
-    k = segments_for(V, params.segments)
-    labels = segment(block[t - 1 : t + 1], k, adj, QUICK.iterations, sample=QUICK.sample)
-    w = blend_weights(labels, k, adj, params.passes)
-    centre = (a.min(0).astype(np.float64) + a.max(0)) / 2
-    base = apply_blend(a, w, centre, fit_blend(a, b, w, centre))
     step = 2.0 * max_error
 
     def cost(ref: np.ndarray) -> int:  # the residual's grid indices, the best weight's proxy
@@ -454,4 +538,12 @@ def gate_ratio(block: np.ndarray, max_error: float, traversal: spatial.Traversal
         return min(kernels.grid_cost(q[None], traversal.tables))
 
     held = cost(a)
-    return cost(base) / held if held else float("inf")
+    if not held or held - 3 * traversal.tables.n_vertices < max(min_saving, 1):
+        return held, None
+    adj = adjacency(traversal)
+    k = segments_for(V, params.segments)
+    labels = segment(block[t - 1 : t + 1], k, adj, QUICK.iterations, sample=QUICK.sample)
+    w = blend_weights(labels, k, adj, params.passes)
+    centre = (a.min(0).astype(np.float64) + a.max(0)) / 2
+    base = apply_blend(a, w, centre, fit_blend(a, b, w, centre))
+    return held, cost(base)
