@@ -126,6 +126,38 @@ def test_auto_keeps_one_chunk_where_warp_does_not_pay(poses, topo):
     assert open_stream(_stream(still, topo, max_error=E)).header.version == 4
 
 
+def test_groups_stop_trying_warp_after_it_lost(topo, monkeypatch):
+    # Ten 4-frame groups of the tube, where the warp plan codes larger: groups 0 and 1 try it
+    # (nothing earlier to read), lose, and the groups reading their outcome (two later) skip
+    # it for three groups each, so only groups 0, 1, 8 and 9 code a warp chunk (was all ten).
+    from vcm.codec import encoder
+
+    x = articulated(40, seed=3)
+    calls = []
+
+    def counting(block, *args, **kwargs):
+        calls.append(len(block))
+        return code_warp_chunk(block, *args, **kwargs)
+
+    monkeypatch.setattr(encoder, "code_warp_chunk", counting)
+    data = _stream(x, topo, max_error=E, references="warp", chunk_frames=4, threads=1)
+    assert open_stream(data).header.version == 4  # never kept
+    assert calls == [3] * 4
+    calls.clear()
+    assert _stream(x, topo, max_error=E, references="warp", chunk_frames=4, threads=2) == data
+    assert len(calls) == 4
+
+
+def test_the_warp_plan_stops_at_its_budget(poses, topo):
+    trav = spatial.traversal_for(topo)
+    adj = warp.adjacency(trav)
+    body = warp.encode_warp(poses[1:], poses[0], E, trav, adj)[0]
+    with pytest.raises(warp.OverBudget):
+        warp.encode_warp(poses[1:], poses[0], E, trav, adj, warp.WarpParams(budget=len(body) // 2))
+    # A budget the body stays under changes nothing.
+    assert warp.encode_warp(poses[1:], poses[0], E, trav, adj, warp.WarpParams(budget=len(body) + 1))[0] == body
+
+
 def _lion():
     from helpers import shared_path
 
