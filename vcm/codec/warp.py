@@ -229,13 +229,22 @@ class BlendFit:
         self.n4 = n4 = 4 * k
         # The design matrix is sparse (a vertex has weight in one segment, or a few near a
         # boundary): its normal equations summed over pairs of a row's entries, slot by slot.
+        # Slots (b, a) sum the transposed products of slots (a, b) in the same order, so only
+        # a <= b are summed; ``order`` adds them (or their transposes) in the order (a, b) of
+        # every pair, the same bits as summing each pair.
         self.pairs: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self.order: list[tuple[int, bool]] = []
+        upper: dict[tuple[int, int], int] = {}
         for sa in range(table.shape[1]):
-            for sb in range(table.shape[1]):
+            for sb in range(sa, table.shape[1]):
                 both = (table[:, sa] >= 0) & (table[:, sb] >= 0)
                 ea, eb = table[both, sa], table[both, sb]
                 flat = self.col4[ea][:, :, None] * n4 + self.col4[eb][:, None, :]
+                upper[sa, sb] = len(self.pairs)
                 self.pairs.append((ea, eb, flat.reshape(-1)))
+        for sa in range(table.shape[1]):
+            for sb in range(table.shape[1]):
+                self.order.append((upper[min(sa, sb), max(sa, sb)], sa > sb))
         self.empty = ~(wi > 0).any(0)
 
     def fit(self, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
@@ -243,11 +252,13 @@ class BlendFit:
         idx, rows, n4, centre = self.idx, self.rows, self.n4, self.centre
         s = np.concatenate([src[idx].astype(np.float64) - centre, np.ones((len(idx), 1))], 1)
         vals = self.wn[:, None] * s[rows]  # [entries, 4]
-        h = np.zeros(n4 * n4)
+        sums = []
         for ea, eb, flat in self.pairs:
             outer = vals[ea][:, :, None] * vals[eb][:, None, :]
-            h += np.bincount(flat, outer.reshape(-1), n4 * n4)
-        h = h.reshape(n4, n4)
+            sums.append(np.bincount(flat, outer.reshape(-1), n4 * n4).reshape(n4, n4))
+        h = np.zeros((n4, n4))
+        for u, transposed in self.order:
+            h += sums[u].T if transposed else sums[u]
         h += (1e-9 * np.trace(h) / len(h) + 1e-300) * np.eye(len(h))
         d = dst[idx].astype(np.float64)
         rhs = np.stack([np.bincount(self.col4_flat, (vals * d[rows, i][:, None]).reshape(-1), n4)
