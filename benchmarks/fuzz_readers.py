@@ -1,7 +1,8 @@
 """Fuzz vcm's sequence readers with mutated small files.
 
 Seeds are small valid files written here (by vcm's writers, plus hand-written ascii PLY and
-a polygon OBJ): NPZ, OBJ, PLY (binary and ascii), OFF, PC2, MDD and a tar of OBJ frames.
+a polygon OBJ): NPZ, OBJ, PLY (binary and ascii), OFF, PC2, MDD, a tar of OBJ frames and, with
+usd-core installed, USD stages (``.usda`` text, ``.usdc`` crate).
 Each input is a seed truncated at some offset, with bits flipped, a 4-byte field set to an
 edge value (0, -1, 2^31 ...), a number token replaced (``nan``, ``-1``, ``4294967296`` ...),
 a line dropped or doubled, or (NPZ, tar) a member's bytes mutated and the container rebuilt
@@ -46,8 +47,15 @@ from vcm.errors import VcmError
 from vcm.formats import MeshSequence, Topology, read_sequence, write_sequence
 from vcm.formats.topology import CellKind
 
+try:  # USD stages need usd-core (optional)
+    import pxr  # noqa: F401
+
+    _USD: tuple[str, ...] = ("usda", "usdc")
+except ImportError:
+    _USD = ()
+
 KINDS = ("npz", "obj", "obj-later", "ply", "ply-ascii", "ply-later", "off", "off-later",
-         "pc2", "mdd", "tar")
+         "pc2", "mdd", "tar") + _USD
 
 _INT_EDGES = (0, 1, -1, 2**31 - 1, -2**31, 2**31, 2**32 - 1, 2**16, 3)
 _TOKENS = (b"-1", b"0", b"nan", b"inf", b"1e999", b"-0", b"2147483648", b"4294967296",
@@ -133,6 +141,8 @@ def make_seeds(root: Path) -> dict[str, list[Path]]:
     out["pc2"] = [write_sequence(seq, s / "a.pc2")[0]]
     out["mdd"] = [write_sequence(seq, s / "a.mdd")[0]]
     out["tar"] = [write_sequence(seq, s / "a.tar")[0]]
+    for ext in _USD:  # a text layer and a crate (binary) one, the time samples animated
+        out[ext] = [write_sequence(seq, s / f"a.{ext}")[0]]
     return out
 
 

@@ -350,3 +350,61 @@ def test_fuzzed_files_are_read_or_refused_cleanly(tmp_path):
         assert t.refused > 0, kind  # the mutations do reach the checks
     # Some mutants (a flipped coordinate bit, a cut after the last face) are still valid.
     assert sum(t.ok for t in tallies.values()) > 0
+
+
+# ---------------------------------------------------------------------------- USD crate files
+def _crate(tmp_path: Path) -> bytes:
+    pytest.importorskip("pxr")
+    from vcm.formats import MeshSequence, Topology, write_sequence
+    from vcm.formats.topology import CellKind
+
+    g = np.stack(np.meshgrid(np.arange(4.0), np.arange(4.0), indexing="ij"), -1).reshape(-1, 2)
+    pos = np.stack([np.concatenate([g, np.full((16, 1), 0.1 * t)], 1) for t in range(3)]).astype(np.float32)
+    quads = [[i * 4 + j, i * 4 + j + 1, (i + 1) * 4 + j + 1, (i + 1) * 4 + j]
+             for i in range(3) for j in range(3)]
+    seq = MeshSequence.from_arrays(pos, Topology(16, CellKind.QUAD, np.array(quads)))
+    return write_sequence(seq, tmp_path / "seed.usdc")[0].read_bytes()
+
+
+def test_usd_crate_tables_outside_the_file_are_refused_before_pxr_reads(tmp_path: Path) -> None:
+    # Found by fuzz_readers' usdc kind: three bytes inserted before the table of contents made
+    # pxr read it shifted, size a buffer by a section claiming 4 GB and allocate 3.7 GB (8 s)
+    # before its own out-of-bounds error. The table is now checked against the file first.
+    import resource
+
+    data = _crate(tmp_path)
+    assert read_sequence(tmp_path / "seed.usdc").positions.shape == (3, 16, 3)
+    (toc,) = struct.unpack_from("<q", data, 16)
+    (n,) = struct.unpack_from("<Q", data, toc)
+    first = toc + 8  # the first section's name, start, size
+
+    def patched(at: int, fmt: str, value: int) -> bytes:
+        b = bytearray(data)
+        struct.pack_into(fmt, b, at, value)
+        return bytes(b)
+
+    cases = {
+        "shifted": data[:toc - 200] + b"\0\0\0" + data[toc - 200:],  # what the fuzz found
+        "toc past the end": patched(16, "<q", len(data)),
+        "toc negative": patched(16, "<q", -8),
+        "sections": patched(toc, "<Q", 1 << 40),
+        "section past the end": patched(first + 24, "<q", len(data)),
+        "section start": patched(first + 16, "<q", -1),
+        "bootstrap": data[:40],
+    }
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    for name, bad in cases.items():
+        p = tmp_path / f"{name.replace(' ', '-')}.usdc"
+        p.write_bytes(bad)
+        t = time.process_time()
+        with pytest.raises(InputError) as e:
+            read_sequence(p)
+        assert time.process_time() - t < 2.0, name
+        assert "\n" not in str(e.value) and str(p) in str(e.value), name
+        assert "crate" in str(e.value), (name, str(e.value))
+    assert (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 1024 < 200  # MiB
+    assert n >= 1
+    from helpers import assert_user_error
+
+    p = tmp_path / "shifted.usdc"
+    assert_user_error(["info", p], "cannot read USD: corrupt crate file", str(p))

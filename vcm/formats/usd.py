@@ -36,6 +36,7 @@ import contextlib
 import os
 import re
 import shutil
+import struct
 import tempfile
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -121,6 +122,44 @@ def _usd_errors(path: str, what: str = "cannot read USD") -> Iterator[None]:
 
 
 # --------------------------------------------------------------------------- reading
+#: A crate (binary) layer's first bytes, and its bootstrap: magic, version, u64 offset of the
+#: table of contents, reserved words (pxr/usd/sdf/crateFile.h).
+_CRATE_MAGIC = b"PXR-USDC"
+_CRATE_BOOTSTRAP = 88
+#: A table-of-contents entry: a 16-byte name, i64 start, i64 size.
+_CRATE_SECTION = struct.Struct("<16sqq")
+
+
+def _check_crate(path: str) -> None:
+    """A crate file's table of contents against the file, before pxr reads it: the table and
+    every section inside the file. pxr sizes its buffers by these fields (a 1,868-byte file whose
+    table was shifted by three bytes made it allocate 3.7 GB, 8 s, before its own out-of-bounds
+    error). Text layers are pxr's parser's; what sections hold is checked by pxr."""
+    size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        head = f.read(_CRATE_BOOTSTRAP)
+        if head[:8] != _CRATE_MAGIC:
+            return
+        if len(head) < _CRATE_BOOTSTRAP:
+            raise InputError("cannot read USD: truncated crate file (no complete bootstrap)", path)
+        (toc,) = struct.unpack_from("<q", head, 16)
+        if not _CRATE_BOOTSTRAP <= toc <= size - 8:
+            raise InputError(f"cannot read USD: corrupt crate file: table of contents at offset {toc}, "
+                             f"outside the file's {size} bytes", path)
+        f.seek(toc)
+        (n,) = struct.unpack("<Q", f.read(8))
+        if n > (size - toc - 8) // _CRATE_SECTION.size:
+            raise InputError(f"cannot read USD: corrupt crate file: {n} sections in a table of "
+                             f"{size - toc - 8} bytes", path)
+        table = f.read(_CRATE_SECTION.size * n)
+    for i in range(n):
+        name, start, length = _CRATE_SECTION.unpack_from(table, _CRATE_SECTION.size * i)
+        if start < 0 or length < 0 or start > size or length > size - start:
+            label = name.split(b"\0", 1)[0].decode("ascii", "replace")
+            raise InputError(f"cannot read USD: corrupt crate file: section {label!r} ({length} bytes "
+                             f"at offset {start}) outside the file's {size} bytes", path)
+
+
 def _open_stage(path: str) -> Any:
     pxr = _pxr(path)
     with _usd_errors(path):
@@ -310,6 +349,7 @@ def read(path: Path, topology: Topology | None = None, prim: str | None = None) 
     p = os.fspath(path)
     check_file(p)
     pxr = _pxr(p)
+    _check_crate(p)
     stage = _open_stage(p)
     with _usd_errors(p):
         mesh = _choose_mesh(stage, prim, p)
