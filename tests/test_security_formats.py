@@ -408,3 +408,27 @@ def test_usd_crate_tables_outside_the_file_are_refused_before_pxr_reads(tmp_path
 
     p = tmp_path / "shifted.usdc"
     assert_user_error(["info", p], "cannot read USD: corrupt crate file", str(p))
+
+
+def test_usd_values_pxr_cannot_convert_print_nothing(tmp_path: Path, capfd) -> None:
+    # Found by fuzz_readers: a crate value of a type the bindings cannot convert made pxr's
+    # Attribute.Get print "TypeError: No to_python (by-value) converter found ..." on stderr
+    # beside the one-line error. Byte edits of the fuzz seed (offset, new bytes) that did.
+    pytest.importorskip("pxr")
+    from helpers import assert_user_error
+
+    seed = _fuzz_module().make_seeds(tmp_path)["usdc"][0]
+    data = seed.read_bytes()
+    for k, edits in enumerate(([(1045, b"\x03\x00\x00\x00")], [(727, b"\x01\x00\x00\x00")])):
+        b = bytearray(data)
+        for at, new in edits:
+            b[at : at + len(new)] = new
+        p = tmp_path / f"bad{k}.usdc"
+        p.write_bytes(bytes(b))
+        capfd.readouterr()
+        with pytest.raises(InputError) as e:
+            read_sequence(p).positions  # noqa: B018 - every frame read
+        assert "\n" not in str(e.value)
+        out, err = capfd.readouterr()
+        assert out == "" and err == "", err
+        assert_user_error(["info", p], str(p))

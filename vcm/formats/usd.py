@@ -33,6 +33,7 @@ exported to a temporary file renamed over the output on success.
 from __future__ import annotations
 
 import contextlib
+import io
 import os
 import re
 import shutil
@@ -105,10 +106,14 @@ def _first_error(errors: Iterable[Any]) -> str:
 @contextlib.contextmanager
 def _usd_errors(path: str, what: str = "cannot read USD") -> Iterator[None]:
     """pxr errors (raised or posted) become one :class:`InputError` naming ``path``; pxr
-    warnings are kept off stderr (composition problems are checked separately)."""
+    warnings are kept off stderr (composition problems are checked separately), and so is what
+    its bindings print on Python's ``sys.stderr`` (a corrupt crate value made ``Attribute.Get``
+    print "TypeError: No to_python (by-value) converter found for C++ type: ..." beside the
+    one-line error; found by fuzz_readers)."""
     pxr = _pxr(path)
     trap_type = getattr(pxr.Tf, "DiagnosticTrap", None)  # usd-core >= 24.11
-    with (trap_type() if trap_type else contextlib.nullcontext()) as trap:
+    with (trap_type() if trap_type else contextlib.nullcontext()) as trap, \
+            contextlib.redirect_stderr(io.StringIO()):
         try:
             yield
             errors = trap.GetErrors() if trap is not None else []
