@@ -7,7 +7,7 @@ from that page too and imported only when a stream carries method 1), chunk inde
 and trailer (§3.6, §3.7), chunk records and kind byte (§3.3, §3.3.1), integer blocks
 (§3.4), the spatial residual with its traversal (§3.3.2, §3.3.3) and version 3's range-coded
 kernel blocks (§3.3.4: grid-first, closed-loop, lossless), and version 5's reference chunks
-(§3.3.5: held and lag bases from earlier decoded frames), version 6's lossless v2 blocks (§3.3.4:
+(§3.3.5: held and lag bases from earlier decoded frames), version 6's lossless v2 blocks (§3.3.6:
 per-axis decimal grids and exceptions) and version 7's warp chunks (§3.3.7:
 ``warp_chunk``). tests/test_spec_conformance.py and
 tests/test_kernels_spec.py check that it decodes vcm's streams bit for bit, which keeps the

@@ -1,4 +1,4 @@
-"""Lossless v2 (stream version 6, docs/format.md §3.3.4): decimal grids per axis, exceptions,
+"""Lossless v2 (stream version 6, docs/format.md §3.3.6): decimal or binary grids per axis, exceptions,
 the same bits from both kernels and any thread count, the spec reader, and hostile blocks."""
 
 from __future__ import annotations

@@ -77,7 +77,7 @@ def test_spec_reader_decodes_reference_chunks(kind, setting, tmp_path):
     p = tmp_path / "s.vcm"
     compress(x, None, p, CodecParams(max_error=max_error, spatial_coding=coding), topology=t)
     data = p.read_bytes()
-    # 6 where a lossless key chunk's values sit on a decimal grid (lossless v2, §3.3.4)
+    # 6 where a lossless key chunk's values sit on a decimal grid (lossless v2, §3.3.6)
     assert open_stream(data).header.version in ((5,) if max_error else (5, 6))
     theirs, *_ = read_stream(data)
     assert theirs.tobytes() == open_stream(data).read().tobytes()

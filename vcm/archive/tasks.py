@@ -26,11 +26,11 @@ from vcm.formats.sequence import DEFAULT_CHUNK
 from vcm.model_choice import choose_model, measure_stream, verify_stream
 from vcm.pipeline import compress_sequence, parse_error, resolve_model
 
-#: Frames per stream chunk at most: streams take the codec's automatic length, as `vcm
+#: The longest chunk the codec's automatic length gives (kept as the package's public name).
+#: The archive passes no chunk length: streams take the codec's automatic one, as `vcm
 #: compress` does (shorter at large meshes: 4 frames at 677k vertices, where an explicit 64
 #: passed the decoding cap and the archive failed every such cache).
 CHUNK = DEFAULT_CHUNK
-
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""Adaptive connectivity coding (topology methods 3 and 4): the readable pure-Python reference.
+"""Adaptive connectivity coding (topology methods 3, 4 and 5): the readable pure-Python reference.
 
 Cells are coded in file order, corner by corner, with an adaptive binary range coder (the
 LZMA one: 12-bit probabilities). Each corner's vertex is first looked for in a short list of
@@ -18,7 +18,7 @@ candidate vertex: whether it has an open edge, and how many cells back it was la
 
 vcm.codec.kernels._cconnect is the same coder in C (same bytes, same decoded cells); this
 module is used where it is not built or with ``VCM_KERNELS=python``, and by the tests as the
-reference. Byte layout: docs/format-topology.md §4, §4.6. Decoding errors are ``ValueError`` (the
+reference. Byte layout: docs/format-topology.md §4, §4.6, §4.7. Decoding errors are ``ValueError`` (the
 caller names the stream).
 """
 
