@@ -12,6 +12,10 @@ machine (docs/kernels.md).
 Usage (from the repository root)::
 
     python benchmarks/bench_kernel_calls.py samba --base /tmp/base/_ckernel.so --repeats 5
+
+``--new`` names a second shared object in place of this tree's module (two builds compared
+without installing either); ``--kinds`` restricts the timed calls (every kind is still checked
+for equal results first).
 """
 
 from __future__ import annotations
@@ -63,8 +67,11 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--bound", type=float, default=5e-4, help="max error, fraction of the diagonal")
     ap.add_argument("--cores", type=int, default=1, help="cores a call may count on (axis threads)")
+    ap.add_argument("--new", help="the other _ckernel shared object (default: this tree's module)")
+    ap.add_argument("--kinds", default=",".join(KINDS), help="comma-separated calls to time")
     args = ap.parse_args()
-    mods = {"base": _load_module(args.base), "new": _ckernel}
+    mods = {"base": _load_module(args.base), "new": _load_module(args.new) if args.new else _ckernel}
+    kinds = [k for k in args.kinds.split(",") if k]
     pos, topo = _sequence(args.set)
     tables = spatial.traversal_for(topo).tables
     tab = tables.astuple()
@@ -108,7 +115,7 @@ def main() -> int:
             print(f"{kind}: the two modules differ", file=sys.stderr)
             return 1
     best = {}
-    for kind in KINDS:
+    for kind in kinds:
         for _ in range(args.repeats):
             for name, mod in mods.items():
                 c, w = time.process_time(), time.perf_counter()
@@ -118,7 +125,7 @@ def main() -> int:
                 b[0], b[1] = min(b[0], c), min(b[1], w)
     print(f"{args.set}: V={x.shape[1]} n={n} weights {w0}/{w1} temporal {tmode}, cores {args.cores}; "
           f"ns per value, CPU / wall, min of {args.repeats}")
-    for kind in KINDS:
+    for kind in kinds:
         (bc, bw), (nc, nw) = best[(kind, "base")], best[(kind, "new")]
         print(f"  {kind:6s} base {bc / nv * 1e9:6.1f} / {bw / nv * 1e9:6.1f}   new {nc / nv * 1e9:6.1f} / "
               f"{nw / nv * 1e9:6.1f}   CPU {100 * (nc / bc - 1):+.1f} %")

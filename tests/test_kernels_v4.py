@@ -388,11 +388,12 @@ def test_closed_loop_float32_ends_refuse_mismatched_buffers():
         kernels._ckernel.code_chunk(False, b"\0" * 20, 2, tab, 16, 0, 0, out[:1], True, 1, False, 1e-4)
 
 
-def _beside_a_shorter_call(long_call, short_call, tries: int = 20):
+def _beside_a_shorter_call(long_call, short_call, tries: int = 60):
     """``long_call()`` started while ``short_call()`` runs on another thread (so it begins on one
     thread, with its axes together) and outliving it (so it hands its axes over to three threads
     at a frame boundary): the long call's results and whether a hand-over was counted, over
-    ``tries`` attempts until one is (thread timing decides where, never what is coded)."""
+    ``tries`` attempts until one is (thread timing decides where, never what is coded; at a load
+    average of 12-14 on two cores 20 tries often saw none, with this build and the one before)."""
     import threading
 
     results = []
@@ -454,10 +455,10 @@ def test_a_chunk_that_hands_its_axes_over_mid_chunk_gives_the_same_bytes_and_val
         want_dec = dec(want[0])
         kernels.set_axis_threads(2)
         got, handed = _beside_a_shorter_call(enc, lambda: enc(8))
-        assert handed, "the encoder handed no chunk over in 20 tries"
+        assert handed, "the encoder handed no chunk over in 60 tries"
         assert all(_same(g, want) for g in got)
         got, handed = _beside_a_shorter_call(lambda: dec(want[0]), lambda: dec(short, 8))
-        assert handed, "the decoder handed no chunk over in 20 tries"
+        assert handed, "the decoder handed no chunk over in 60 tries"
         assert all(_same(g, want_dec) for g in got)
     finally:
         kernels.set_axis_threads(None)
@@ -502,4 +503,33 @@ def test_a_hand_over_at_any_frame_gives_the_one_thread_bytes_and_values(mesh):
                 assert _same(got, want) and _same(got_dec, want_dec), (name, k)
     finally:
         kernels._ckernel.handoff_at(0)
+        kernels.set_axis_threads(None)
+
+
+@pytest.mark.parametrize("split", [False, True])
+def test_every_specialisation_of_the_one_thread_chunk_loop_matches_the_reference(split):
+    """The one-thread chunk loop is compiled once per (encode or decode, grid-first or closed
+    loop, float64 or float32 ends, one coder or three): each against the pure-Python reference,
+    on every mesh, with weights that take the mean, the parallelogram, both and neither."""
+    try:
+        kernels.set_axis_threads(1)
+        for k, name in enumerate(sorted(MESHES)):
+            t = spatial.traversal_for(MESHES[name]).tables
+            x = _frames(MESHES[name], 4, seed=70 + k)
+            y = residual.predict(np.rint(x / 1e-3).astype(np.int64), 2)
+            unit = 1e-3 / 16
+            X = x.astype(np.float64) / unit
+            for w0, w1 in ((0, 3), (3, 1), (2, 2), (1, 0)):
+                blob = kernels.encode_grid(y, t, w0, w1, split=split)
+                assert blob == reference.encode_grid(y, t.astuple(), w0, w1, split)
+                assert np.array_equal(kernels.decode_grid(blob, 4, t, w0, w1, split=split), y)
+                lblob, xh = kernels.encode_loop(X, t, 16, w0, w1, split=split)
+                rblob, rxh = reference.encode_loop(X, t.astuple(), 16, w0, w1, split)
+                assert lblob == rblob and np.array_equal(xh, rxh)
+                assert np.array_equal(kernels.decode_loop(lblob, 4, t, 16, w0, w1, split=split), xh)
+                fb, fout, _, _ = kernels.encode_loop_f32(x, unit, t, 16, w0, w1, split=split)
+                assert fb == lblob and fout.tobytes() == kernels.scale_f32(xh, unit)[0].tobytes()
+                back = kernels.decode_loop_f32(fb, 4, t, 16, w0, w1, unit, split=split)
+                assert back.tobytes() == fout.tobytes()
+    finally:
         kernels.set_axis_threads(None)

@@ -128,7 +128,7 @@ static ALWAYS_INLINE void predict_all(const Tables *t, Py_ssize_t i, const i64 *
 /* The prediction of weight w only (the chunk loop's hot path; equal to predict_all's p[w]; weight
  * 3 predicts 0, for fields with no spatial correlation) and the context bucket of each axis from
  * absr (saturated |r| of the decoded neighbours, same frame). */
-static inline void predict_w(const Tables *t, Py_ssize_t i, const i64 *f, const int32_t *absr, int w, i64 pred[3],
+static ALWAYS_INLINE void predict_w(const Tables *t, Py_ssize_t i, const i64 *f, const int32_t *absr, int w, i64 pred[3],
                              int bucket[3]) {
     int32_t m0 = t->mptr[i], m1 = t->mptr[i + 1];
     i64 c = m1 - m0, q = t->pptr[i + 1] - t->pptr[i];
@@ -221,16 +221,19 @@ static inline double f32_target(const F32Io *io, Py_ssize_t k) {
     return io->rec ? ((double)io->x[k] - (double)io->rec[k]) / io->unit : (double)io->x[k] / io->unit;
 }
 
-static inline void f32_put(F32Io *io, Py_ssize_t k, i64 val) {
+/* enc: a constant where the caller is specialised (the decoder has no x: io->x is NULL). */
+static ALWAYS_INLINE void f32_put_k(F32Io *io, Py_ssize_t k, i64 val, const int enc) {
     double d = (double)val * io->unit;
     if (io->rec) d += (double)io->rec[k];
     float ov = (float)d;
     io->out[k] = ov;
-    if (io->x) {
+    if (enc && io->x) {
         double er = fabs((double)ov - (double)io->x[k]);
         if (er > io->err) io->err = er;
     }
 }
+
+static inline void f32_put(F32Io *io, Py_ssize_t k, i64 val) { f32_put_k(io, k, val, 1); }
 
 /* Kernel calls running now in this process (chunks coded or decoded in threads; axisloop.h). */
 static atomic_int calls_in_flight;
@@ -277,10 +280,14 @@ static inline int handoff_now(Py_ssize_t fr, Py_ssize_t n, Py_ssize_t V) {
  * `fine` units inside the loop; both write the decoded fine-grid values into y. With io (closed
  * loop only), the target comes from io->x and the output goes to io->out; y may be NULL then
  * (two frames of decoded values are kept instead). */
-static int chunk_run(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, const double *X, Enc *const es[3],
-                     Dec *const ds[3], i64 *y, F32Io *io, Handoff *h) {
-    Enc *e = es ? es[0] : NULL; /* e / d: whether this encodes or decodes; es[a] / ds[a] code axis a */
-    Dec *d = ds ? ds[0] : NULL;
+/* ENC (encode, es given, else decode, ds), FINE (fine >= 1), IO (io given) and SPLIT (three distinct
+ * coders, version 4; version 3 passes one coder three times) are constants in each of chunk_run's
+ * specialisations, so that the hot loop carries no test of them. With SPLIT the three coders'
+ * states are copied into locals for each frame (and back after it): no store through the loop's
+ * int8 / int32 arrays can then alias them, so the compiler keeps them out of memory. */
+static ALWAYS_INLINE int chunk_run_k(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, const double *X,
+                                     Enc *const es[3], Dec *const ds[3], i64 *y, F32Io *io, Handoff *h,
+                                     const int ENC, const int FINE, const int IO, const int SPLIT) {
     Py_ssize_t V = t->V;
     const double inv_fine = fine ? 1.0 / (double)fine : 0.0; /* fine is a power of two: exact */
     Models *m = (Models *)malloc(sizeof(Models));
@@ -288,13 +295,21 @@ static int chunk_run(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, co
     int8_t *prevr = (int8_t *)malloc((size_t)(3 * V + 1));
     i64 *dx = fine ? (i64 *)calloc((size_t)(3 * V + 1), sizeof(i64)) : NULL;
     i64 *ring = (fine && !y) ? (i64 *)malloc(sizeof(i64) * (size_t)(6 * V + 1)) : NULL;
-    int err = (!m || !absr || !prevr || (fine && !dx) || (fine && !y && !ring) || (!fine && !y)) ? ERR_OOM : ERR_NONE;
-    const double *tx = NULL; /* the float64 target, or NULL: io->x / io->unit */
+    /* float32 ends: each frame's targets are formed in one sequential pass before its loop and its
+     * float32 output written in one after it (the same IEEE operations per value as f32_target /
+     * f32_put in the loop, and the maximum error does not depend on the order): the loop then
+     * reads one scattered double instead of the input and the base, and stores no float32 */
+    double *tgt = (ENC && IO) ? (double *)malloc(sizeof(double) * (size_t)(3 * V + 1)) : NULL;
+    int err = (!m || !absr || !prevr || (fine && !dx) || (fine && !y && !ring) || (!fine && !y) || (ENC && IO && !tgt))
+                  ? ERR_OOM : ERR_NONE;
+    Enc el[3];
+    Dec dl[3];
+    /* the float64 target (the closed-loop encoder without float32 ends), or NULL: io->x / io->unit */
+    const double *tx = (ENC && FINE && !IO) ? X : NULL;
     if (!err) {
         models_init(m);
         memset(prevr, 3 * 4, (size_t)(3 * V)); /* previous class 3 (none), sign 0, as pc * 4 + sc */
-        if (y && (d || fine)) memset(y, 0, sizeof(i64) * (size_t)(n * 3 * V));
-        tx = io && io->x ? NULL : X;
+        if (y && (!ENC || FINE)) memset(y, 0, sizeof(i64) * (size_t)(n * 3 * V));
     }
     for (Py_ssize_t fr = 0; fr < n && !err; fr++) {
         i64 *cur = ring ? ring + (fr & 1) * 3 * V : y + fr * 3 * V;
@@ -311,27 +326,33 @@ static int chunk_run(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, co
                 break;
             }
         }
+        if (ENC && IO)
+            for (Py_ssize_t k = 0; k < 3 * V; k++) tgt[k] = f32_target(io, fr * 3 * V + k);
+        for (int a = 0; SPLIT && a < 3; a++) {
+            if (ENC) el[a] = *es[a];
+            else dl[a] = *ds[a];
+        }
         for (Py_ssize_t i = 0; i < V && !err; i++) {
             Py_ssize_t v = t->order[i];
             if (i + PREFETCH_AHEAD < V) { /* the traversal's order scatters these rows: fetch them early */
                 Py_ssize_t o2 = 3 * (Py_ssize_t)t->order[i + PREFETCH_AHEAD];
-                if (tx) __builtin_prefetch(tx + fr * 3 * V + o2);
-                else if (io && io->x) __builtin_prefetch(io->x + fr * 3 * V + o2);
-                if (io && io->rec) __builtin_prefetch(io->rec + fr * 3 * V + o2);
+                if (ENC && FINE && !IO) __builtin_prefetch(tx + fr * 3 * V + o2);
+                else if (ENC && IO) __builtin_prefetch(tgt + o2);
                 if (prv) __builtin_prefetch(prv + o2);
                 __builtin_prefetch(cur + o2, 1);
             }
             i64 pred[3];
             int bucket[3];
             predict_w(t, i, field, absr, w, pred, bucket);
+#pragma GCC unroll 3
             for (int a = 0; a < 3; a++) {
                 Py_ssize_t o = 3 * v + a;
                 i64 base = prv ? prv[o] + pred[a] : pred[a];
                 int pk = prevr[o];
                 i64 r;
-                if (e) {
-                    if (fine) {
-                        double xt = tx ? tx[fr * 3 * V + o] : f32_target(io, fr * 3 * V + o);
+                if (ENC) {
+                    if (FINE) {
+                        double xt = IO ? tgt[o] : tx[fr * 3 * V + o];
                         double z = (xt - (double)base) * inv_fine; /* == the division by fine */
                         r = (z > -(double)R_MAX && z < (double)R_MAX) ? round_even(z) : R_MAX;
                     } else {
@@ -341,30 +362,53 @@ static int chunk_run(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, co
                         err = ERR_RANGE;
                         break;
                     }
-                    enc_value(es[a], m, a, bucket[a], pk >> 2, pk & 3, r);
+                    enc_value(SPLIT ? &el[a] : es[a], m, a, bucket[a], pk >> 2, pk & 3, r);
                 } else {
-                    r = dec_value(ds[a], m, a, bucket[a], pk >> 2, pk & 3);
+                    r = dec_value(SPLIT ? &dl[a] : ds[a], m, a, bucket[a], pk >> 2, pk & 3);
                 }
-                if (fine || d) {
-                    i64 val = base + (fine ? fine : 1) * r;
+                if (FINE || !ENC) {
+                    i64 val = base + (FINE ? fine : 1) * r;
                     if (val > VALUE_CAP || val < -VALUE_CAP) {
-                        err = e ? ERR_RANGE : ERR_VALUE;
+                        err = ENC ? ERR_RANGE : ERR_VALUE;
                         break;
                     }
                     cur[o] = val;
                     if (prv) dx[o] = val - prv[o];
-                    if (io) f32_put(io, fr * 3 * V + o, val);
                 }
                 absr[o] = sat_abs(r);
                 prevr[o] = (int8_t)(prev_class(r) * 4 + sign_class(r));
             }
-            if (d && (ds[0]->overrun | ds[1]->overrun | ds[2]->overrun)) err = ERR_OVERRUN;
+            if (!ENC && SPLIT && (dl[0].overrun | dl[1].overrun | dl[2].overrun)) err = ERR_OVERRUN;
+            if (!ENC && !SPLIT && ds[0]->overrun) err = ERR_OVERRUN;
         }
-        if (e && fr == 0 && !err)
+        for (int a = 0; SPLIT && a < 3; a++) {
+            if (ENC) *es[a] = el[a];
+            else *ds[a] = dl[a];
+        }
+        if (IO && !err)
+            for (Py_ssize_t k = 0; k < 3 * V; k++) f32_put_k(io, fr * 3 * V + k, cur[k], ENC);
+        if (ENC && fr == 0 && !err)
             for (int a = 0; a < 3; a++) es[a]->first_len = enc_flushed_len(es[a]);
     }
-    free(m), free(absr), free(prevr), free(dx), free(ring);
+    free(m), free(absr), free(prevr), free(dx), free(ring), free(tgt);
     return err;
+}
+
+static int chunk_run(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, const double *X, Enc *const es[3],
+                     Dec *const ds[3], i64 *y, F32Io *io, Handoff *h) {
+#define CHUNK_RUN(E, F, I) (split ? chunk_run_k(t, n, fine, w0, w1, X, es, ds, y, io, h, E, F, I, 1) \
+                                  : chunk_run_k(t, n, fine, w0, w1, X, es, ds, y, io, h, E, F, I, 0))
+    if (es) {
+        const int split = es[0] != es[1];
+        if (!fine) return CHUNK_RUN(1, 0, 0);
+        if (!io) return CHUNK_RUN(1, 1, 0);
+        return CHUNK_RUN(1, 1, 1);
+    }
+    const int split = ds[0] != ds[1];
+    if (!fine) return CHUNK_RUN(0, 0, 0);
+    if (!io) return CHUNK_RUN(0, 1, 0);
+    return CHUNK_RUN(0, 1, 1);
+#undef CHUNK_RUN
 }
 
 #define NARROW ((uint64_t)1 << 62)
@@ -374,15 +418,21 @@ static int chunk_run(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, co
  * over values of an Exp-Golomb length (1 for 0, 2 * bitlen(|r|) + 1 otherwise). */
 static ALWAYS_INLINE void grid_cost_m(const Tables *t, Py_ssize_t n, const i64 *y, i64 cost[4], int merged) {
     Py_ssize_t V = t->V;
-    cost[0] = cost[1] = cost[2] = cost[3] = 0;
+    /* local sums (cost may alias y: stored through it, every addition would wait on the last) */
+    i64 acc[4] = {0, 0, 0, 0};
     for (Py_ssize_t fr = 0; fr < n; fr++) {
         const i64 *f = y + fr * 3 * V;
         for (Py_ssize_t i = 0; i < V; i++) {
             Py_ssize_t v = t->order[i];
             if (i + PREFETCH_AHEAD < V) __builtin_prefetch(f + 3 * (Py_ssize_t)t->order[i + PREFETCH_AHEAD]);
-            i64 p[4][3] = {{0}};
+            i64 p[4][3]; /* predict_all writes p[0..2]; weight 3 predicts 0 (no initialiser: it compiled
+                          * to a string store per vertex, a seventh of grid_cost's time on samba) */
+            p[3][0] = p[3][1] = p[3][2] = 0;
             predict_all(t, i, f, p, merged);
+            /* unrolled: p and acc then live in registers, not in memory */
+#pragma GCC unroll 4
             for (int w = 0; w < 4; w++)
+#pragma GCC unroll 3
                 for (int a = 0; a < 3; a++) {
                     i64 fv = f[3 * v + a], pv = p[w][a];
                     uint64_t mag;
@@ -395,10 +445,11 @@ static ALWAYS_INLINE void grid_cost_m(const Tables *t, Py_ssize_t n, const i64 *
                     }
                     /* 2 bitlen(mag) + 1 (1 for a zero), without a branch on the zeros: for
                      * mag >= 1, 63 - clz(mag | 1) + 1 is bitlen(mag); for 0 it is 0 */
-                    cost[w] += 2 * (63 - __builtin_clzll(mag | 1) + (mag != 0)) + 1;
+                    acc[w] += 2 * (63 - __builtin_clzll(mag | 1) + (mag != 0)) + 1;
                 }
         }
     }
+    for (int w = 0; w < 4; w++) cost[w] = acc[w];
 }
 
 static void grid_cost(const Tables *t, Py_ssize_t n, const i64 *y, i64 cost[4]) {
