@@ -401,6 +401,29 @@ def test_compiled_grid_passes_match_numpy(monkeypatch):
     assert kernels.quantise_f32(np.float32([[[1e30, 0, 0]]]), 1e-6, 1e-6)[2] == -1  # beyond 2^46
 
 
+def test_grid_rows_quantised_in_place_equal_the_whole_chunks_on_both_paths(monkeypatch):
+    """The chunk grid's rows (residual._GridRows) quantised into its own arrays by the compiled
+    pass, a few rows at a time and out of order, equal quantise_residual of the whole chunk on
+    both paths; quantise_f32 refuses an output array of the wrong shape, dtype or layout."""
+    x = _frames(MESHES["triangle"], 9, seed=21)
+    e = 2e-3
+
+    def rows():
+        g = residual._GridRows(x, None, e)
+        g.need([4, 5, 0])
+        g.need(range(2, 7))
+        return g.full()
+
+    (qc, oc), (qp, op) = _both(monkeypatch, rows)
+    q, _, out = residual.quantise_residual(x, None, e)
+    assert np.array_equal(qc, q) and np.array_equal(qp, q) and oc.tobytes() == op.tobytes() == out.tobytes()
+    s = residual.residual_step(x, None, e)
+    for bad in (np.empty(x.shape, np.int32), np.empty(x.shape[:-1] + (4,), np.int64)[..., :3],
+                np.empty((1,) + x.shape[1:], np.int64)):
+        with pytest.raises(ValueError):
+            kernels.quantise_f32(x, s, e, bad, np.empty(x.shape, np.float32))
+
+
 @pytest.mark.parametrize("coding", ["grid-first", "closed-loop"])
 @pytest.mark.parametrize("n", [2, 3, 7])
 def test_fused_decode_pass_with_a_reconstruction_matches_the_pure_path(coding, n, monkeypatch):

@@ -134,8 +134,11 @@ class _GridRows:
         cuts = np.flatnonzero(np.diff(idx) > 1) + 1
         for run in np.split(idx, cuts):
             a, b = int(run[0]), int(run[-1]) + 1
-            self.q[a:b], self.out[a:b] = _quantise_at(self.x[a:b], None if self.rec is None else self.rec[a:b],
-                                                      self.s, self.max_error)
+            rec = None if self.rec is None else self.rec[a:b]
+            q_rows, out_rows = self.q[a:b], self.out[a:b]
+            q, out = _quantise_at(self.x[a:b], rec, self.s, self.max_error, q_rows, out_rows)
+            if q is not q_rows:  # the numpy path makes its own arrays (the compiled one writes in place)
+                q_rows[...], out_rows[...] = q, out
         self.done |= todo
 
     def full(self) -> tuple[np.ndarray, np.ndarray]:
@@ -143,9 +146,12 @@ class _GridRows:
         return self.q, self.out
 
 
-def _quantise_at(x: np.ndarray, rec: np.ndarray, s: float, max_error: float) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`quantise_residual`'s indices and output at a given step ``s``."""
-    fused = kernels.quantise_f32(x, s, max_error) if rec is None and x.dtype == np.float32 else None
+def _quantise_at(x: np.ndarray, rec: np.ndarray, s: float, max_error: float, q_into: np.ndarray | None = None,
+                 out_into: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`quantise_residual`'s indices and output at a given step ``s``; the compiled pass
+    writes them into ``q_into`` / ``out_into`` where given (the numpy one returns new arrays)."""
+    fused = (kernels.quantise_f32(x, s, max_error, q_into, out_into)
+             if rec is None and x.dtype == np.float32 else None)
     if fused is not None:  # the compiled pass: the same operations as the numpy code below
         q, out, n_bad = fused
         if n_bad < 0:

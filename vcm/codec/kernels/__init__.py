@@ -231,17 +231,24 @@ def _has_f32(rec: bool = False) -> bool:
     return _F32_REC if rec else _F32_ENDS
 
 
-def quantise_f32(x: np.ndarray, s: float, max_error: float) -> tuple[np.ndarray, np.ndarray, int] | None:
+def quantise_f32(x: np.ndarray, s: float, max_error: float, q: np.ndarray | None = None,
+                 out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, int] | None:
     """Grid indices ``q = rint(x / s)`` (int64), the output ``float32(q * s)`` and the number of
     values no index brings within ``max_error`` (after the +-1 fix-ups), in one compiled pass
     over float32 ``x``; -1 for indices beyond 2^46. None on the pure path, where the caller's
     numpy code (:func:`vcm.codec.residual.quantise_residual`, the reference) does it (also
-    with a compiled module built before these passes existed)."""
+    with a compiled module built before these passes existed). ``q`` / ``out``: C-contiguous
+    int64 / float32 arrays of ``x``'s shape to write into (e.g. rows of a chunk's grid: no new
+    array, no copy); new ones where None."""
     if backend() == "python" or not hasattr(_ckernel, "quantise_f32"):
         return None
     x = np.ascontiguousarray(x, np.float32)
-    q = np.empty(x.shape, np.int64)
-    out = np.empty(x.shape, np.float32)
+    for given, dtype in ((q, np.int64), (out, np.float32)):
+        if given is not None and (given.dtype != dtype or given.shape != x.shape
+                                  or not given.flags.c_contiguous):
+            raise ValueError("quantise_f32: an output array must be C-contiguous, of x's shape and dtype")
+    q = np.empty(x.shape, np.int64) if q is None else q
+    out = np.empty(x.shape, np.float32) if out is None else out
     bad = _ckernel.quantise_f32(x, float(s), float(max_error), q, out)
     return q, out, int(bad)
 
