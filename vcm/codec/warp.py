@@ -235,9 +235,13 @@ class BlendFit:
         self.pairs: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         self.order: list[tuple[int, bool]] = []
         upper: dict[tuple[int, int], int] = {}
+        # A vertex fills its slots from 0: it has slots a and b where it has over max(a, b)
+        # entries (the vertices in order, as a mask over all of them would give).
+        filled = (table >= 0).sum(1)
+        holding = [np.flatnonzero(filled > m) for m in range(table.shape[1])]
         for sa in range(table.shape[1]):
             for sb in range(sa, table.shape[1]):
-                both = (table[:, sa] >= 0) & (table[:, sb] >= 0)
+                both = holding[sb]
                 ea, eb = table[both, sa], table[both, sb]
                 flat = self.col4[ea][:, :, None] * n4 + self.col4[eb][:, None, :]
                 upper[sa, sb] = len(self.pairs)
