@@ -568,3 +568,46 @@ def test_a_short_fuzz_pass_over_the_new_seeds(fz, seeds) -> None:
                     assert "\n" not in str(e)
                     outcomes["refused"] += 1
     assert outcomes["refused"] > 300 and outcomes["accepted"] > 0
+
+
+# ---------------------------------------------- found by this fuzzing, in other owners' files
+@pytest.mark.xfail(strict=True, reason="warp.blend_weights (helper W): P <= 32 passes spread each "
+                   "label over a 32-ring; per pass the decoder holds O(nonzeros x degree) entries, "
+                   "26x the K x V weights the spec bounds (a 203 KB stream: 93 s CPU, 7.0 GB RSS)")
+def test_hostile_blend_weights_stay_near_the_weights_cap() -> None:
+    import tracemalloc
+
+    from helpers import grid_faces
+
+    from vcm.codec import warp
+    from vcm.formats import CellKind, Topology
+
+    n = 128
+    topo = Topology(n * n, CellKind.TRIANGLE, grid_faces(n, n))
+    k, passes = warp.MAX_SEGMENTS, warp.MAX_PASSES  # every field within the spec's limits
+    labels = (np.arange(topo.n_vertices) % k).astype(np.uint8)  # each vertex its own run
+    graph = warp.graph_from_edges(topo.n_vertices, topo.edges())
+    tracemalloc.start()
+    try:
+        warp.blend_weights(labels, k, graph, passes)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    weights = k * topo.n_vertices * 8  # the int64 [V, K] array the K x V cap bounds
+    assert peak < 8 * weights, f"{peak / 2**20:.0f} MiB for {weights / 2**20:.0f} MiB of weights"
+
+
+@pytest.mark.xfail(strict=True, reason="_cconnect (helper K): an adaptive topology section that "
+                   "declares 3 x 2^20 corners and holds 16 bytes decodes zeros to the end before "
+                   "'wrong length' (2^24 corners: 3.9-5.9 s CPU, 1.09 GB RSS for a 16-byte section)")
+def test_a_tiny_adaptive_section_claiming_many_corners_is_refused_quickly() -> None:
+    import time
+
+    from vcm.codec.topology_section import METHOD_ADAPTIVE_AGE, decode_topology
+
+    n_idx = 3 << 20  # 3,145,728 corners, 1,048,576 triangles, on as many vertices
+    payload = bytes([0x81, METHOD_ADAPTIVE_AGE]) + struct.pack("<III", n_idx, n_idx // 3, n_idx) + bytes(16)
+    t = time.process_time()
+    with pytest.raises(StreamError, match="topology section"):
+        decode_topology(payload, n_idx, bytes(32), "x.vcm")
+    assert time.process_time() - t < 0.1
