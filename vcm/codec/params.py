@@ -65,7 +65,9 @@ class CodecParams:
             (segments over the frame before them), ``"keys"`` (independent segments),
             ``"warp"`` (a one-frame key chunk, then a warp chunk: stream version 7,
             docs/format.md 3.3.7, which ``"auto"`` also tries where a gate on the first group
-            finds large motion): that plan against one chunk (measurements).
+            finds large motion, at bounds under 0.5 % of the diagonal): that plan against one
+            chunk (measurements); under both, groups skip it for a while after a group where it
+            lost (docs/bench/rate.md "Warp's cost").
         segment_frames: frames per segment (None: :data:`HELD_SEGMENT_FRAMES`).
     """
 
