@@ -117,13 +117,27 @@ def adjacency(traversal: spatial.Traversal) -> Graph:
     return g
 
 
+def _neighbour_sums(g: Graph, w: np.ndarray) -> np.ndarray:
+    """Per vertex, the sum of its neighbours' rows of ``w`` [V, k] (a column at a time: the
+    gathered column is the only temporary)."""
+    out = np.empty_like(w)
+    lo, hi = g.ptr[:-1], g.ptr[1:]
+    for j in range(w.shape[1]):
+        c = np.concatenate([np.zeros(1, w.dtype), np.cumsum(w[g.idx, j])])
+        out[:, j] = c[hi] - c[lo]
+    return out
+
+
 def blend_weights(labels: np.ndarray, k: int, graph: Graph, passes: int) -> np.ndarray:
     """Integer weights ``[V, k]`` (int64): the one-hot labels (scaled to :data:`WEIGHT_ONE`)
     replaced ``passes`` times by the floor of their mean over each vertex and its neighbours.
-    Integer sums: exact in any order. Each pass spreads only the nonzero weights (a vertex has
-    one inside a segment): every nonzero of vertex u is added to u and to each vertex that
-    lists u as a neighbour, summed by ``bincount`` (float64 sums of integers far under 2^53:
-    exact); summing every column of every neighbour was 4-9x slower."""
+    Integer sums: exact in any order. While the weights are sparse (the encoder's few passes:
+    a vertex has one inside a segment) a pass spreads only the nonzeros: every nonzero of
+    vertex u is added to u and to each vertex that lists u as a neighbour, summed by
+    ``bincount`` (float64 sums of integers far under 2^53: exact; 4-9x faster than the column
+    sums). Once that spread would hold over half as many entries as the weights (many passes,
+    as a hostile stream may ask), a pass sums each column over the neighbours instead, whose
+    temporaries are one column: memory stays a few times the K x V weights either way."""
     V = len(labels)
     w = np.zeros((V, k), np.int64)
     w[np.arange(V), labels] = WEIGHT_ONE
@@ -133,10 +147,18 @@ def blend_weights(labels: np.ndarray, k: int, graph: Graph, passes: int) -> np.n
     by_neighbour = np.argsort(graph.idx, kind="stable")
     listed_by = graph.owner[by_neighbour]  # the vertices listing u, u's run of by_neighbour
     run_start = np.concatenate([[0], np.cumsum(np.bincount(graph.idx, minlength=V))])
+    cap = V * k // 2
     for _ in range(passes):
+        if np.count_nonzero(w) > cap // 4:
+            w = (w + _neighbour_sums(graph, w)) // deg
+            continue
         u, j = np.nonzero(w)
-        value = w[u, j].astype(np.float64)
         n_listed = run_start[u + 1] - run_start[u]
+        if len(u) + int(n_listed.sum()) > cap:
+            del u, j, n_listed
+            w = (w + _neighbour_sums(graph, w)) // deg
+            continue
+        value = w[u, j].astype(np.float64)
         entry = np.repeat(np.arange(len(u)), n_listed)
         within = np.arange(len(entry)) - np.repeat(np.cumsum(n_listed) - n_listed, n_listed)
         target = np.concatenate([u, listed_by[run_start[u][entry] + within]])
