@@ -124,9 +124,14 @@ def breakdown(path: Path) -> dict:
             "coding": r.info()["chunk_coding"]}
 
 
+#: Whether vcm's bounded streams also try warp chunks (``--warp``; vcm's default does not).
+WARP = False
+
+
 def _vcm(x: np.ndarray, topology, e: float, path: Path, **kw) -> dict:
     """vcm without a model at bound ``e`` (0: lossless): bytes, times, checked max error."""
     t0 = time.perf_counter()
+    kw.setdefault("warp", WARP and e > 0)
     compress(x, None, path, CodecParams(max_error=e, **kw), topology=topology)
     t1 = time.perf_counter()
     y = open_stream(path).read()
@@ -598,7 +603,11 @@ def main(argv: list[str] | None = None) -> int:
                     "from rate.json")
     ap.add_argument("--commit", default=None, help="the commit measured (default: this checkout's HEAD), "
                     "e.g. when vcm is imported from a snapshot of it")
+    ap.add_argument("--warp", action="store_true",
+                    help="vcm's bounded streams also try warp chunks (vcm compress --warp)")
     args = ap.parse_args(argv)
+    global WARP
+    WARP = args.warp
     out, img = Path(args.out), Path(args.img)
     js = out / "rate.json"
     result = json.loads(js.read_text()) if js.exists() else {"sets": {}}
@@ -633,7 +642,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{name}: {time.perf_counter() - t0:.0f} s (load {os.getloadavg()[0]:.1f})", flush=True)
         result["sets"] = {n: result["sets"][n] for n in SETS if n in result["sets"]}
         result.update(date=timestamp(), machine=machine_description(), commit=args.commit or _commit(),
-                      quick=args.quick, load=f"{load0:.1f} at start, {os.getloadavg()[0]:.1f} at end")
+                      quick=args.quick, warp=args.warp,
+                      load=f"{load0:.1f} at start, {os.getloadavg()[0]:.1f} at end")
         with atomic_write(js, "w") as f:
             json.dump(result, f, indent=1)
     if not result["sets"]:

@@ -171,12 +171,40 @@ def test_real_poses_code_smaller_with_warp_chunks():
     x = np.ascontiguousarray(seq.positions, np.float32)
     e = 4.8e-4  # Draco-11's bound on this set (docs/bench/rate-tables.md)
     off = _stream(x, seq.topology, max_error=e, references="off")
-    data = _stream(x, seq.topology, max_error=e, threads=1)
-    assert _stream(x, seq.topology, max_error=e, threads=2) == data
+    data = _stream(x, seq.topology, max_error=e, threads=1, warp=True)
+    assert _stream(x, seq.topology, max_error=e, threads=2, warp=True) == data
     s = open_stream(data)
     assert s.header.version == 7 and any(k.startswith("warp+") for k in s.info()["chunk_coding"])
     assert len(data) < 0.9 * len(off)
     assert np.abs(s.read().astype(np.float64) - x).max() <= e
+
+
+def test_auto_tries_warp_only_when_asked(monkeypatch):
+    # Warp chunks cost 10-15x the encode CPU where kept (docs/bench/rate.md "Warp's cost"):
+    # the default "auto" never runs their gate; warp=True does, and the CLI's --warp asks.
+    from vcm.codec import encoder
+
+    seq = _lion()
+    x = np.ascontiguousarray(seq.positions[:4], np.float32)
+    ran = []
+    real = warp.gate_costs
+    monkeypatch.setattr(warp, "gate_costs", lambda *a, **k: ran.append(1) or real(*a, **k))
+    assert open_stream(_stream(x, seq.topology, max_error=4.8e-4)).header.version < 7
+    assert not ran
+    _stream(x, seq.topology, max_error=4.8e-4, warp=True)
+    assert ran
+    assert encoder.WARP_MAX_BOUND > 0
+
+
+def test_cli_warp_flag_writes_warp_chunks(tmp_path):
+    from helpers import run, shared_path
+
+    src = shared_path("lion-poses", "frames.tar.xz")
+    for flags, name in (([], "plain.vcm"), (["--warp"], "warp.vcm")):
+        code, out, err = run("compress", src, "-o", tmp_path / name, *flags)
+        assert code == 0, (out, err)
+    assert open_stream(str(tmp_path / "plain.vcm")).header.version < 7
+    assert open_stream(str(tmp_path / "warp.vcm")).header.version == 7
 
 
 def test_auto_skips_the_warp_trial_on_large_meshes(monkeypatch):
@@ -186,7 +214,7 @@ def test_auto_skips_the_warp_trial_on_large_meshes(monkeypatch):
     x = np.ascontiguousarray(seq.positions[:4], np.float32)
     monkeypatch.setattr(encoder, "WARP_MAX_VERTICES", seq.topology.n_vertices - 1)
     monkeypatch.setattr(warp, "gate_costs", lambda *a, **k: pytest.fail("the gate ran"))
-    assert open_stream(_stream(x, seq.topology, max_error=4.8e-4)).header.version == 4
+    assert open_stream(_stream(x, seq.topology, max_error=4.8e-4, warp=True)).header.version == 4
 
 
 def test_apply_blend_is_elementwise_and_weights_are_integers(topo):

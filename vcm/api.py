@@ -78,6 +78,7 @@ def compress(
     *,
     lossless: bool = False,
     threads: int | None = None,
+    warp: bool = False,
 ) -> CompressReport:
     """Compress a registered sequence into a ``.vcm`` stream.
 
@@ -92,6 +93,8 @@ def compress(
         model: a ``.vcmm`` model bundle for this mesh (optional).
         lossless: every coordinate decodes bit for bit (float32), as ``max_error=0``.
         threads: coding threads (None: every usable core); the bytes do not depend on it.
+        warp: also try warp chunks (stream version 7): 5-34 % smaller where motion is large
+            at fine bounds, encoding up to 15x slower there.
 
     Returns:
         The :class:`~vcm.codec.CompressReport` (bytes, bits per vertex per frame, errors).
@@ -106,7 +109,7 @@ def compress(
     bundle = resolve_model(model) if model else None
     max_error, lossless = _bound(max_error, lossless)
     return compress_sequence(seq, out, model=bundle, max_error=max_error, lossless=lossless,
-                             threads=threads).report
+                             threads=threads, warp=warp).report
 
 
 def decompress(

@@ -59,13 +59,19 @@ from vcm.formats.atomic import check_outputs
               help="Frames per independently decodable chunk (default 64, fewer for very large "
                    "meshes).")
 @click.option("--time-budget", type=float, metavar="SECONDS", help="With --model-kind ae: training time.")
+@click.option("--warp", is_flag=True,
+              help="Also try warp chunks (stream version 7): frames over the previous one moved by "
+                   "per-segment affine maps. Where motion is large and the bound fine, 5-34 % "
+                   "smaller; encoding there costs 10-15x the CPU (docs/bench/rate.md). 0.5.0 "
+                   "cannot read such streams.")
 @click.option("--force", is_flag=True, help="Write over an existing OUT.vcm.")
 @threads_option
 @user_errors
 def compress(inputs: tuple[str, ...], output: str, max_error: str | None, lossless: bool, model: str | None,
              model_kind: str, train_here: bool, topology: str | None, prim: str | None, lossy: bool,
              mean_error: str | None, rate: float | None, step: float | None, temporal: str,
-             chunk_frames: int | None, time_budget: float | None, force: bool, threads: int | None) -> None:
+             chunk_frames: int | None, time_budget: float | None, warp: bool, force: bool,
+             threads: int | None) -> None:
     """Compress a sequence into a .vcm stream; no model needed.
 
     By default every coordinate of every decoded frame is within Draco's 11-bit error of the
@@ -80,6 +86,7 @@ def compress(inputs: tuple[str, ...], output: str, max_error: str | None, lossle
       vcm compress seq/*.obj -o seq.vcm                      # bounded at Draco-11's error
       vcm compress seq/*.obj -o seq.vcm --max-error 0.01%    # of the bbox diagonal
       vcm compress seq/*.obj -o seq.vcm --lossless           # bit-exact float32
+      vcm compress poses/*.obj -o poses.vcm --warp           # large motion: smaller, slower
       vcm compress seq/*.obj -m seq.vcmm -o seq.vcm --max-error 0.5
       vcm compress seq/*.obj -m seq.vcmm -o seq.vcm --lossy  # latents only, no bound
       vcm compress cache.npz --model-kind ae -o cache.vcm    # train and embed a decoder
@@ -100,7 +107,7 @@ def compress(inputs: tuple[str, ...], output: str, max_error: str | None, lossle
         seq, output, model=bundle, model_kind=kind, max_error=max_error,
         rate=rate, step=step, lossy=lossy, lossless=lossless, temporal=temporal,
         chunk_frames=chunk_frames, time_budget=time_budget, progress=kind == "ae" or show_progress(),
-        threads=threads,
+        threads=threads, warp=warp,
     )
     report = choice.report
     if report.max_error_bound:

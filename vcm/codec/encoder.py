@@ -599,7 +599,7 @@ def compress(
             if head is not None:
                 trial[:] = split_trial(head[1]) or []
                 split = bool(trial)
-                warp_on = not split and warp_worth_trying(head[1])
+                warp_on = p.warp and not split and warp_worth_trying(head[1])
                 source = chain([head], source)
         in_flight = chunks_in_flight(threads, chunk_frames, n_vertices)
         groups = ordered_map(code, enumerate(source), threads, in_flight)

@@ -64,11 +64,15 @@ class CodecParams:
             the smaller; ``"off"``: one chunk per group, version 4; ``"lag"``, ``"held"``
             (segments over the frame before them), ``"keys"`` (independent segments),
             ``"warp"`` (a one-frame key chunk, then a warp chunk: stream version 7,
-            docs/format.md 3.3.7, which ``"auto"`` also tries where a gate on the first group
-            finds large motion, at bounds under 0.5 % of the diagonal): that plan against one
+            docs/format.md 3.3.7, which ``"auto"`` with ``warp=True`` also tries where a gate on the
+            first group finds large motion, at bounds under 0.5 % of the diagonal): that plan against one
             chunk (measurements); under both, groups skip it for a while after a group where it
             lost (docs/bench/rate.md "Warp's cost").
         segment_frames: frames per segment (None: :data:`HELD_SEGMENT_FRAMES`).
+        warp: with ``references="auto"``, also try warp chunks where the gate finds large
+            motion (off by default: where they are kept, streams are 5-34 % smaller at
+            Draco-11's bound but encoding costs 10-15x the CPU, docs/bench/rate.md "Warp's
+            cost"; ``vcm compress --warp``). ``references="warp"`` tries them regardless.
     """
 
     max_error: float | None = None
@@ -84,6 +88,7 @@ class CodecParams:
     threads: int | None = None
     references: str = "auto"
     segment_frames: int | None = None
+    warp: bool = False
 
     @property
     def lossless(self) -> bool:

@@ -60,6 +60,7 @@ def compress_sequence(
     progress: bool = False,
     embed_model: bool = False,
     threads: int | None = None,
+    warp: bool = False,
 ) -> CompressChoice:
     """Compress ``seq`` into ``out`` (a path, written atomically, or a binary file object).
 
@@ -78,6 +79,8 @@ def compress_sequence(
         embed_model: with ``model``, embed its decoder so the stream decodes on its own
             (``vcm archive --embed-model``).
         threads: coding threads (None: every usable core); the bytes do not depend on it.
+        warp: also try warp chunks (:attr:`vcm.codec.CodecParams.warp`: smaller streams of
+            large motion at fine bounds, encoding up to 15x slower).
     """
     if model_kind not in MODEL_KINDS:
         raise InputError(f"--model-kind must be one of {', '.join(MODEL_KINDS)}, got {model_kind!r}")
@@ -144,7 +147,7 @@ def compress_sequence(
     params = coding_params(
         max_error=bound, step=step, mean_error=mean_error, rate=rate, temporal=temporal,
         chunk_frames=chunk_frames, frame_rate=seq.frame_rate, threads=threads,
-        has_model=latent_model is not None,
+        has_model=latent_model is not None, warp=warp,
     )
     report = compress(
         seq.chunks(params.chunk_frames or DEFAULT_CHUNK), latent_model, out, params, topology=seq.topology,
