@@ -101,20 +101,20 @@ def _topology_method(method: int):
     """The writer's topology section forced to adaptive ``method`` (the writer keeps the smallest
     coding, which for these small meshes is often version 2's)."""
     from vcm.codec import encoder, topology_section
+    from vcm.codec.memo import BoundedMemo
 
     def forced(topology: Topology) -> bytes:
         return topology_section.encode_topology_methods(topology, every=True)[
             "adaptive" if method == topology_section.METHOD_ADAPTIVE_AGE else f"adaptive{method}"]
 
-    saved, memo = encoder.encode_topology, dict(encoder._TOPOLOGY_MEMO)
+    saved, memo = encoder.encode_topology, encoder._TOPOLOGY_MEMO
     encoder.encode_topology = forced
-    encoder._TOPOLOGY_MEMO.clear()
+    encoder._TOPOLOGY_MEMO = BoundedMemo(8, 1 << 24, encoder.TOPOLOGY_MEMO_MAX_BYTES, len)
     try:
         yield
     finally:
         encoder.encode_topology = saved
-        encoder._TOPOLOGY_MEMO.clear()
-        encoder._TOPOLOGY_MEMO.update(memo)
+        encoder._TOPOLOGY_MEMO = memo
 
 
 def _tube(n_frames: int, nx: int = 20, ny: int = 8) -> tuple[np.ndarray, Topology]:

@@ -735,7 +735,7 @@ def warp_chunk(r: Bytes, kind_byte: int, count: int, nv: int, trav, version: int
     k, passes, pi = r.get("BBB")
     c = np.array(r.get("ddd"))
     sig_a, sig_d = r.get("dd")
-    assert 1 <= k <= 64 and k * nv <= 1 << 24 and passes <= 32 and pi in (0, 1)
+    assert 1 <= k <= 64 and k * nv <= 1 << 22 and passes <= 32 and passes * k * nv <= 1 << 24 and pi in (0, 1)
     assert np.isfinite([*c, sig_a, sig_d]).all() and sig_a > 0 and sig_d > 0
     runs = r.get("I")
     assert 1 <= runs <= nv

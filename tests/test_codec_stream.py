@@ -11,6 +11,7 @@ import pytest
 from helpers import compress_with, wave_sequence
 
 from vcm.codec import open_stream
+from vcm.codec.memo import BoundedMemo
 from vcm.codec.pca import PCAModel
 from vcm.codec.step_search import DEFAULT_ERROR_MARGIN
 from vcm.codec.stream import MAGIC
@@ -362,8 +363,8 @@ def test_topology_sections_are_memoised_per_mesh_both_ways(monkeypatch):
 
     monkeypatch.setattr(encoder, "encode_topology", enc)
     monkeypatch.setattr(reader, "decode_topology", dec)
-    monkeypatch.setattr(encoder, "_TOPOLOGY_MEMO", {})
-    monkeypatch.setattr(reader, "_TOPOLOGY_MEMO", {})
+    monkeypatch.setattr(encoder, "_TOPOLOGY_MEMO", BoundedMemo(8, 1 << 24, 1 << 22, len))
+    monkeypatch.setattr(reader, "_TOPOLOGY_MEMO", BoundedMemo(8, 1 << 28, 1 << 28, lambda t: t.cells.nbytes))
     x = wave_sequence(6, 9, 7)
     streams = []
     for topo in (grid_topology(9, 7), grid_topology(9, 7), grid_topology(7, 9)):

@@ -359,8 +359,8 @@ def test_warp_label_runs_past_the_vertices_are_refused(fz, seeds, tmp_path: Path
     _refused_everywhere(tmp_path, _edit_warp(fz, data, label_k), "label out of range")
 
 
-def test_warp_segments_times_vertices_over_2_24_is_refused() -> None:
-    # K = 64 on a 262,656-vertex mesh: K·V = 16,809,984 > 2^24 (the weights' cap) is refused from
+def test_warp_segments_times_vertices_over_the_caps_is_refused() -> None:
+    # K = 64 on a 65,792-vertex mesh: K·V = 4,210,688 > 2^22 (the weights' cap) is refused from
     # the warp header, before any label or weight is read; K = 63 passes that check.
     from helpers import grid_faces
 
@@ -371,16 +371,17 @@ def test_warp_segments_times_vertices_over_2_24_is_refused() -> None:
     from vcm.codec.topology_section import encode_topology_v2
     from vcm.formats import CellKind, Topology
 
-    nx, ny = 513, 512
+    nx, ny = 257, 256
     topo = Topology(nx * ny, CellKind.TRIANGLE, grid_faces(nx, ny))
     V = topo.n_vertices
     assert 63 * V <= warp.MAX_WEIGHT_VALUES < 64 * V
+    assert 2 * 63 * V <= warp.MAX_BLEND_WORK < 32 * 63 * V
     x0 = np.zeros((1, V, 3), np.float32)
     key = code_chunk(x0, None, None, np.ones(0), (), 1e-3, traversal=spatial.traversal_for(topo)).payload
     section = encode_topology_v2(topo)
     kind = KIND_REFERENCE | warp.KIND_WARP | ((4 + 1) << RES_SHIFT)
 
-    def stream(k: int) -> bytes:
+    def stream(k: int, passes: int = 2) -> bytes:
         import io
 
         header = StreamHeader(7, FLAG_BOUNDED, topo.hash_bytes(), NO_MODEL_HASH, 0, V, (0, 0), 2, 0, "auto",
@@ -388,7 +389,8 @@ def test_warp_segments_times_vertices_over_2_24_is_refused() -> None:
         f = io.BytesIO()
         w = StreamWriter(f, header, None, section)
         w.write_chunk(0, 1, key)
-        w.write_chunk(1, 1, bytes([kind, REF_HELD]) + struct.pack("<BBB3dddI", k, 2, 0, 0, 0, 0, 1e-3, 1e-3, 1))
+        field = struct.pack("<BBB3dddI", k, passes, 0, 0, 0, 0, 1e-3, 1e-3, 1)
+        w.write_chunk(1, 1, bytes([kind, REF_HELD]) + field)
         w.finish()
         return f.getvalue()
 
@@ -396,6 +398,8 @@ def test_warp_segments_times_vertices_over_2_24_is_refused() -> None:
         open_stream(stream(64)).read()
     with pytest.raises(StreamError, match="truncated"):  # past the K check, out of bytes at the labels
         open_stream(stream(63)).read()
+    with pytest.raises(StreamError, match="corrupt warp header"):  # P x K x V over 2^24: the blend's work
+        open_stream(stream(63, 32)).read()
 
 
 def test_warp_blends_that_overflow_are_refused(fz, seeds, tmp_path: Path) -> None:
@@ -571,10 +575,10 @@ def test_a_short_fuzz_pass_over_the_new_seeds(fz, seeds) -> None:
 
 
 # ---------------------------------------------- found by this fuzzing, in other owners' files
-@pytest.mark.xfail(strict=True, reason="warp.blend_weights (helper W): P <= 32 passes spread each "
-                   "label over a 32-ring; per pass the decoder holds O(nonzeros x degree) entries, "
-                   "26x the K x V weights the spec bounds (a 203 KB stream: 93 s CPU, 7.0 GB RSS)")
 def test_hostile_blend_weights_stay_near_the_weights_cap() -> None:
+    # Found by fuzzing (a 203 KB stream: 93 s CPU, 7.0 GB RSS): the spread of sparse weights held
+    # O(nonzeros x degree) entries; dense weights now take the column sums, and the reader caps
+    # K x V at 2^22 and P x K x V at 2^24 (docs/format.md 3.3.7).
     import tracemalloc
 
     from helpers import grid_faces

@@ -34,6 +34,7 @@ from vcm.codec.chunk import (
     code_reference_chunk,
     code_warp_chunk,
 )
+from vcm.codec.memo import BoundedMemo
 from vcm.codec.model import NO_MODEL_HASH, LatentModel, digest
 from vcm.codec.parallel import in_background, kernel_cores, ordered_map
 from vcm.codec.params import (
@@ -120,9 +121,9 @@ STEP_SAMPLE_BUDGET_VALUES = 1 << 24
 #: Topology sections kept per topology hash (the last few meshes coded in this process), as the
 #: traversal is (spatial.traversal_for): a section depends on the mesh alone, and encoding it is
 #: serial Python/numpy, 5-63 ms CPU on the shared sets (2-30 % of a one-thread encode; the
-#: softbody's tetrahedra 63 ms). Only sections of at most this many bytes are kept.
+#: softbody's tetrahedra 63 ms). Only sections of at most this many bytes are kept, 16 MiB in all.
 TOPOLOGY_MEMO_MAX_BYTES = 1 << 22
-_TOPOLOGY_MEMO: dict[bytes, bytes] = {}
+_TOPOLOGY_MEMO: BoundedMemo[bytes] = BoundedMemo(8, 1 << 24, TOPOLOGY_MEMO_MAX_BYTES, len)
 
 
 def topology_section(topology: Topology) -> bytes:
@@ -131,10 +132,7 @@ def topology_section(topology: Topology) -> bytes:
     section = _TOPOLOGY_MEMO.get(key)
     if section is None:
         section = encode_topology(topology)
-        if len(section) <= TOPOLOGY_MEMO_MAX_BYTES:
-            if len(_TOPOLOGY_MEMO) >= 8:
-                _TOPOLOGY_MEMO.pop(next(iter(_TOPOLOGY_MEMO)), None)
-            _TOPOLOGY_MEMO[key] = section
+        _TOPOLOGY_MEMO.put(key, section)
     return section
 
 
@@ -622,7 +620,8 @@ def compress(
                 header.version = max(header.version, warp.WARP_VERSION)  # finish() rewrites the header
             elif ch.payload[0] & KIND_REFERENCE:
                 header.version = max(header.version, REFERENCE_VERSION)
-            if ch.residual_bytes:  # the residual block ends the payload; a mapped lossless one needs version 6
+            elif ch.residual_bytes:  # the residual block ends the payload; a mapped lossless one needs
+                # version 6 (a warp chunk's body is its field and frame blocks, never lossless)
                 header.version = max(header.version,
                                      lossless.block_version(ch.payload[len(ch.payload) - ch.residual_bytes:]))
             w.write_chunk(c.start, c.n_frames, ch.payload)

@@ -26,6 +26,7 @@ from vcm.codec.chunk import (
     read_reference,
 )
 from vcm.codec.entropy import ByteReader
+from vcm.codec.memo import BoundedMemo
 from vcm.codec.model import digest
 from vcm.codec.parallel import kernel_cores, ordered_map
 from vcm.codec.params import chunks_in_flight, resolve_threads
@@ -38,9 +39,11 @@ from vcm.formats.topology import Topology
 #: Topology sections decoded lately in this process, by their exact bytes (with the vertex count
 #: and hash the header gives): decoding one is serial and comes before any chunk (3-13 ms CPU on
 #: the shared sets, 4-15 % of a warm decode); the same section decodes to the same mesh, so a
-#: stream of a mesh read before skips it. Only sections of at most this many bytes are kept.
+#: stream of a mesh read before skips it. Only sections of at most this many bytes are kept, and
+#: meshes of at most 256 MiB of cells in all (a decoded mesh is far larger than its section).
 TOPOLOGY_MEMO_MAX_BYTES = 1 << 22
-_TOPOLOGY_MEMO: dict[tuple[bytes, int, bytes], Topology] = {}
+_TOPOLOGY_MEMO: BoundedMemo[Topology] = BoundedMemo(
+    8, 1 << 28, 1 << 28, lambda t: t.cells.nbytes + (0 if t.sizes is None else t.sizes.nbytes))
 
 
 def _decoded_topology(section: bytes, n_vertices: int, topology_hash: bytes, what: str) -> Topology:
@@ -51,9 +54,7 @@ def _decoded_topology(section: bytes, n_vertices: int, topology_hash: bytes, wha
     if topo is None:
         topo = decode_topology(section, n_vertices, topology_hash, what)
         if len(section) <= TOPOLOGY_MEMO_MAX_BYTES:
-            if len(_TOPOLOGY_MEMO) >= 8:
-                _TOPOLOGY_MEMO.pop(next(iter(_TOPOLOGY_MEMO)), None)
-            _TOPOLOGY_MEMO[key] = topo
+            _TOPOLOGY_MEMO.put(key, topo)
     sizes = None if topo.sizes is None else topo.sizes.copy()
     return Topology(topo.n_vertices, topo.kind, topo.cells.copy(), sizes)
 

@@ -31,10 +31,14 @@ from vcm.errors import StreamError
 KIND_WARP = 1 << 5
 #: First stream version whose chunks may be warp chunks.
 WARP_VERSION = 7
-#: Segments at most, blend passes at most, and the largest K x V (the decoder's weights).
+#: Segments at most, blend passes at most, the largest K x V (the decoder's weights) and the
+#: largest P x K x V (the blend's work: a hostile stream at the earlier 2^24 weights and 32
+#: passes made the decoder run 93 s and hold 7 GB; the encoder's K = 24, P = 4 stay within both
+#: up to 174,762 vertices, and take fewer segments and passes beyond).
 MAX_SEGMENTS = 64
 MAX_PASSES = 32
-MAX_WEIGHT_VALUES = 1 << 24
+MAX_WEIGHT_VALUES = 1 << 22
+MAX_BLEND_WORK = 1 << 24
 #: Fixed-point scale of the blend weights.
 WEIGHT_ONE = 1 << 16
 #: How each frame's transform integers are predicted: from the identity, or from the
@@ -460,6 +464,11 @@ def segments_for(n_vertices: int, wanted: int) -> int:
     return max(1, min(wanted, MAX_SEGMENTS, MAX_WEIGHT_VALUES // max(1, n_vertices), n_vertices))
 
 
+def passes_for(n_vertices: int, k: int, wanted: int) -> int:
+    """The blend passes the encoder uses for ``k`` segments (P x K x V within the cap)."""
+    return max(0, min(wanted, MAX_PASSES, MAX_BLEND_WORK // max(1, k * n_vertices)))
+
+
 def encode_warp(block: np.ndarray, prev: np.ndarray, max_error: float, traversal: spatial.Traversal,
                 adjacency: Graph, params: WarpParams = WarpParams(),
                 spatial_coding: str = "auto") -> tuple[bytes, int, np.ndarray]:
@@ -468,9 +477,10 @@ def encode_warp(block: np.ndarray, prev: np.ndarray, max_error: float, traversal
     frames [n, V, 3] float32)."""
     n, V, _ = block.shape
     k = segments_for(V, params.segments)
+    passes = passes_for(V, k, params.passes)
     labels = segment(np.concatenate([prev[None], block]), k, adjacency, params.iterations,
                      sample=params.sample)
-    w = blend_weights(labels, k, adjacency, params.passes)
+    w = blend_weights(labels, k, adjacency, passes)
     lo, hi = block.min((0, 1)).astype(np.float64), block.max((0, 1)).astype(np.float64)
     centre = (lo + hi) / 2
     reach = float(np.abs(np.concatenate([hi - centre, centre - lo])).max()) or 1.0
@@ -501,7 +511,7 @@ def encode_warp(block: np.ndarray, prev: np.ndarray, max_error: float, traversal
         if params.budget is not None and spent >= params.budget:
             raise OverBudget(f"warp chunk: {spent} bytes after {t + 1} of {n} frames")
     pred, tblob = _encode_transforms(np.stack(qs))
-    head = struct.pack(HEAD_FORMAT, k, params.passes, pred, *centre, step_lin, step_move)
+    head = struct.pack(HEAD_FORMAT, k, passes, pred, *centre, step_lin, step_move)
     return head + labels_blob + tblob + b"".join(blobs), first_mode, out
 
 
@@ -516,7 +526,7 @@ def decode_warp(r: ByteReader, prev: np.ndarray, n_frames: int, max_error: float
     what = r.what
     if not 1 <= k <= MAX_SEGMENTS or k * V > MAX_WEIGHT_VALUES:
         raise StreamError(f"{what}: warp chunk with {k} segments (corrupt)")
-    if passes > MAX_PASSES or pred not in (PRED_IDENTITY, PRED_PREVIOUS):
+    if passes > MAX_PASSES or passes * k * V > MAX_BLEND_WORK or pred not in (PRED_IDENTITY, PRED_PREVIOUS):
         raise StreamError(f"{what}: corrupt warp header")
     centre = np.array([c0, c1, c2])
     fields = np.array([c0, c1, c2, step_lin, step_move])
@@ -580,7 +590,7 @@ def gate_costs(block: np.ndarray, max_error: float, traversal: spatial.Traversal
     adj = adjacency(traversal)
     k = segments_for(V, params.segments)
     labels = segment(block[t - 1 : t + 1], k, adj, QUICK.iterations, sample=QUICK.sample)
-    w = blend_weights(labels, k, adj, params.passes)
+    w = blend_weights(labels, k, adj, passes_for(V, k, params.passes))
     centre = (a.min(0).astype(np.float64) + a.max(0)) / 2
     base = apply_blend(a, w, centre, fit_blend(a, b, w, centre))
     return held, cost(base)
