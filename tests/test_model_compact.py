@@ -109,3 +109,28 @@ def test_components_cut_exactly(start_only):
     assert b.compact(components=2).metadata["linear_components_kept"] == 2
     with pytest.raises(ValueError):
         b.compact(components=0)
+
+
+def test_decoder_budget_weighs_coarser_roundings(start_only, monkeypatch):
+    """Under a budget that cuts components, compact() also tries the basis rounded 2x ... 64x
+    coarser (more rows in the same bytes) and keeps the least expected error: never more bytes
+    than the budget, never a higher error here than the one-rounding cut (dance at 512 KiB:
+    12 -> 35 components, unseen 1.42 -> 0.60 %, docs/models.md)."""
+    import vcm.models.compact as compact
+
+    b, x, _ = start_only
+    rows = len(b.metadata["training"]["latent_rms"])
+    one, whole = (len(b.compact(components=k).decoder_only_bytes()) for k in (1, rows))
+    budget = (one + whole) // 2
+    new = ModelBundle.from_bytes(b.compact(max_decoder_bytes=budget).to_bytes())
+    monkeypatch.setattr(compact, "COARSER_BASIS_STEPS", ())
+    old = ModelBundle.from_bytes(b.compact(max_decoder_bytes=budget).to_bytes())
+    assert len(new.decoder_only_bytes()) <= budget and len(old.decoder_only_bytes()) <= budget
+    k_old = old.metadata["linear_components_kept"]
+    k_new = new.metadata.get("linear_components_kept", rows)
+    # Here (24 rows, 11 fit at the default step) a coarser step buys more rows and a lower error
+    # (18 rows at step 3.2: 0.00024 vs 0.00139), and the record names the step.
+    assert k_new > k_old and _err(new, x) < _err(old, x)
+    assert "step 0.05)" not in new.metadata["weights_dtype"]
+    z = new.encode(x)
+    assert ModelBundle.from_bytes(new.decoder_only_bytes()).decode(z).tobytes() == new.decode(z).tobytes()

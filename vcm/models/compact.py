@@ -22,6 +22,8 @@ __all__ = ["LINEAR_BASIS", "LINEAR_PROJECTION", "basis_steps", "compact_bundle"]
 LINEAR_BASIS = "ae.lin_basis"
 #: Its transpose in an exported encoder (``MeshAutoencoder.lin_proj``).
 LINEAR_PROJECTION = "ae.lin_proj"
+#: Coarser basis roundings (step factors) weighed when a decoder budget cuts components.
+COARSER_BASIS_STEPS = (2, 4, 8, 16, 32, 64)
 
 
 def basis_steps(metadata: Mapping[str, Any], scale: float, basis_step: float,
@@ -74,19 +76,54 @@ def compact_bundle(sections: Mapping[str, bytes], graphs: Mapping[str, bytes], f
         keep = components
     else:
         out = make(None)
-    while (max_decoder_bytes is not None and linear_only and keep > 1
-           and len(out.decoder_only_bytes()) > max_decoder_bytes):
+    if max_decoder_bytes is None or not linear_only:
+        return out
+    if components is not None:
+        return _cut_to(make, out, keep, keep, max_decoder_bytes, fixed=True)[0]
+    total = len(rms) if isinstance(rms, list) else 0
+    best, kept = _cut_to(make, out, keep, total, max_decoder_bytes)
+    if basis_step is None or kept >= total:
+        return best
+    # Fewer bits per basis value buy more components under the same budget (as the
+    # piecewise-rigid kind's compact does): each coarser rounding keeps the most components
+    # that fit, and the one of least expected squared error per frame wins: the energy of the
+    # components dropped plus the rounding noise, the same for any rows kept (basis_steps) and
+    # growing with the square of the step: 3 V (step x val_error / scale)^2 / 12.
+    energy = np.sort(np.asarray(rms, np.float64) ** 2)[::-1]
+    err = float(training.get("val_error", 0.0)) / scale
+    counts = training.get("vertex_counts")
+    values = 3 * int(counts[0]) if isinstance(counts, list) and counts else 0
+    noise = values * (basis_step * err) ** 2 / 12
+
+    def cost(k: int, factor: int) -> float:
+        return float(energy[k:].sum()) + factor * factor * noise
+
+    best_cost = cost(kept, 1)
+    for factor in COARSER_BASIS_STEPS:
+        def coarse(k: int | None, f: int = factor) -> Any:
+            return build(*_compacted(sections, graphs, flags, metadata, scale, bits, basis_step * f, k))
+
+        cand, k = _cut_to(coarse, coarse(None), total, total, max_decoder_bytes)
+        if cost(k, factor) < best_cost:
+            best, best_cost = cand, cost(k, factor)
+    return best
+
+
+def _cut_to(make: Callable[[int | None], Any], out: Any, keep: int, total: int, max_decoder_bytes: int,
+            fixed: bool = False) -> tuple[Any, int]:
+    """``out`` (``keep`` rows) cut to the most highest-energy rows of ``total`` whose decoder fits
+    ``max_decoder_bytes`` (``fixed``: never more than ``keep``); (the bundle, rows kept)."""
+    while keep > 1 and len(out.decoder_only_bytes()) > max_decoder_bytes:
         size = len(out.decoder_only_bytes())
         # Bytes grow about linearly with the rows kept: aim under, then step down.
         keep = max(1, min(keep - 1, int(keep * max_decoder_bytes / size * 0.97)))
         out = make(keep)
-    total = len(rms) if isinstance(rms, list) else 0
-    while max_decoder_bytes is not None and linear_only and 0 < keep < total and components is None:
+    while not fixed and 0 < keep < total:
         trial = make(keep + 1)  # the estimate aims under: take back rows while they fit
         if len(trial.decoder_only_bytes()) > max_decoder_bytes:
             break
         out, keep = trial, keep + 1
-    return out
+    return out, keep
 
 
 def _compacted(sections: Mapping[str, bytes], graphs: Mapping[str, bytes], flags: int,
