@@ -50,7 +50,7 @@ static inline i64 para_axis(const Tables *t, Py_ssize_t i, const i64 *f, i64 q) 
 }
 
 /* predict_w (in _ckernel.c) for one axis: the prediction of weight w and the context bucket. */
-static inline i64 predict_axis(const Tables *t, Py_ssize_t i, const i64 *f, const int32_t *absr, int w,
+static ALWAYS_INLINE i64 predict_axis(const Tables *t, Py_ssize_t i, const i64 *f, const int32_t *absr, int w,
                                int *bucket) {
     int32_t m0 = t->mptr[i], m1 = t->mptr[i + 1];
     i64 c = m1 - m0, q = t->pptr[i + 1] - t->pptr[i];
@@ -105,62 +105,76 @@ typedef struct {
     const Handoff *h; /* NULL: from frame 0; else from frame h->fr, in the state chunk_run left */
 } AxisJob;
 
-/* chunk_run (in _ckernel.c) for one axis, with its own coder. */
-static int axis_run(AxisJob *jb) {
+/* chunk_run (in _ckernel.c) for one axis, with its own coder. ENC (encode: jb->e, else decode:
+ * jb->d), FINE (closed loop, fine >= 1) and IO (float32 ends) are constants in each of axis_run's
+ * specialisations, as in chunk_run_k, so that the hot loop tests none of them. The coder's state
+ * lives in a local for the whole call (first_len set on it; written back at the end): the loop's
+ * int8 / int32 stores (prevr, absr) could alias *jb->e otherwise, and the compiler would store and
+ * reload the state around each of them. With float32 ends each frame's targets are formed in one
+ * sequential pass before its loop (the same IEEE operations per value as f32_target in the loop),
+ * so the loop reads one planar double instead of the strided float32 input (and base). */
+static ALWAYS_INLINE int axis_run_k(AxisJob *jb, const int ENC, const int FINE, const int IO) {
     const Tables *t = jb->t;
     Py_ssize_t V = t->V, n = jb->n;
     const int a = jb->axis;
     const i64 fine = jb->fine;
-    Enc *e = jb->e;
-    Dec *d = jb->d;
+    Enc el;
+    Dec dl;
+    if (ENC) el = *jb->e;
+    else dl = *jb->d;
     Models *m = (Models *)malloc(sizeof(Models));
     int32_t *absr = (int32_t *)calloc((size_t)V + 1, sizeof(int32_t));
     int8_t *prevr = (int8_t *)malloc((size_t)V + 1);
     i64 *cur = (i64 *)calloc((size_t)V + 1, sizeof(i64));
-    i64 *prv = fine ? (i64 *)calloc((size_t)V + 1, sizeof(i64)) : NULL;
-    i64 *dx = fine ? (i64 *)calloc((size_t)V + 1, sizeof(i64)) : NULL;
-    int err = (!m || !absr || !prevr || !cur || (fine && (!prv || !dx))) ? ERR_OOM : ERR_NONE;
+    i64 *prv = FINE ? (i64 *)calloc((size_t)V + 1, sizeof(i64)) : NULL;
+    i64 *dx = FINE ? (i64 *)calloc((size_t)V + 1, sizeof(i64)) : NULL;
+    double *tgt = (ENC && IO) ? (double *)malloc(sizeof(double) * ((size_t)V + 1)) : NULL;
+    int err = (!m || !absr || !prevr || !cur || (FINE && (!prv || !dx)) || (ENC && IO && !tgt)) ? ERR_OOM
+                                                                                                  : ERR_NONE;
     const Handoff *h = jb->h;
     if (!err && h) { /* this axis's part of the interleaved state (cur: frame h->fr - 1) */
         memcpy(m, h->m, sizeof(Models));
         for (Py_ssize_t v = 0; v < V; v++) prevr[v] = h->prevr[3 * v + a];
-        if (fine)
+        if (FINE)
             for (Py_ssize_t v = 0; v < V; v++) cur[v] = h->prev[3 * v + a];
     } else if (!err) {
         models_init(m);
         memset(prevr, 3 * 4, (size_t)V); /* previous class 3 (none), sign 0, as pc * 4 + sc */
     }
-    const double inv_fine = fine ? 1.0 / (double)fine : 0.0; /* fine is a power of two: exact */
+    const double inv_fine = FINE ? 1.0 / (double)fine : 0.0; /* fine is a power of two: exact */
+    const double *X = jb->X;
     for (Py_ssize_t fr = h ? h->fr : 0; fr < n && !err; fr++) {
         const Py_ssize_t off = fr * 3 * V + a;
-        int motion = fine && fr;
+        const int motion = FINE && fr;
         if (motion) { /* the frame just decoded becomes the previous one */
             i64 *tmp = prv;
             prv = cur, cur = tmp;
         }
-        if (jb->yin) {
+        if (ENC && !FINE) {
             for (Py_ssize_t v = 0; v < V; v++) cur[v] = jb->yin[off + 3 * v];
         } else {
             memset(cur, 0, sizeof(i64) * (size_t)V); /* as version 3's zeroed output frame */
         }
+        if (ENC && IO)
+            for (Py_ssize_t v = 0; v < V; v++) tgt[v] = f32_target(&jb->io, off + 3 * v);
         const i64 *field = motion ? dx : cur;
         int w = fr == 0 ? jb->w0 : jb->w1;
         for (Py_ssize_t i = 0; i < V && !err; i++) {
             Py_ssize_t v = t->order[i];
-            if (e && i + PREFETCH_AHEAD < V) {
-                Py_ssize_t o2 = off + 3 * (Py_ssize_t)t->order[i + PREFETCH_AHEAD];
-                __builtin_prefetch(jb->io.x ? (const void *)(jb->io.x + o2)
-                                   : jb->X  ? (const void *)(jb->X + o2)
-                                            : (const void *)(jb->yin + o2));
+            if (i + PREFETCH_AHEAD < V) { /* the traversal's order scatters these: fetch them early */
+                Py_ssize_t v2 = t->order[i + PREFETCH_AHEAD];
+                if (ENC && IO) __builtin_prefetch(tgt + v2);
+                else if (ENC && FINE) __builtin_prefetch(X + off + 3 * v2);
+                __builtin_prefetch(cur + v2, 1);
             }
             int bucket;
             i64 pred = predict_axis(t, i, field, absr, w, &bucket);
             i64 base = motion ? prv[v] + pred : pred;
             int pk = prevr[v];
             i64 r;
-            if (e) {
-                if (fine) {
-                    double xt = jb->io.x ? f32_target(&jb->io, off + 3 * v) : jb->X[off + 3 * v];
+            if (ENC) {
+                if (FINE) {
+                    double xt = IO ? tgt[v] : X[off + 3 * v];
                     double z = (xt - (double)base) * inv_fine; /* == the division by fine */
                     r = (z > -(double)R_MAX && z < (double)R_MAX) ? round_even(z) : R_MAX;
                 } else {
@@ -170,15 +184,15 @@ static int axis_run(AxisJob *jb) {
                     err = ERR_RANGE;
                     break;
                 }
-                enc_value(e, m, a, bucket, pk >> 2, pk & 3, r);
+                enc_value(&el, m, a, bucket, pk >> 2, pk & 3, r);
             } else {
-                r = dec_value(d, m, a, bucket, pk >> 2, pk & 3);
-                if (d->overrun) err = ERR_OVERRUN;
+                r = dec_value(&dl, m, a, bucket, pk >> 2, pk & 3);
+                if (dl.overrun) err = ERR_OVERRUN; /* as before: a bad value after it still says so */
             }
-            if (fine || d) {
-                i64 val = base + (fine ? fine : 1) * r;
+            if (FINE || !ENC) {
+                i64 val = base + (FINE ? fine : 1) * r;
                 if (val > VALUE_CAP || val < -VALUE_CAP) {
-                    err = e ? ERR_RANGE : ERR_VALUE;
+                    err = ENC ? ERR_RANGE : ERR_VALUE;
                     break;
                 }
                 cur[v] = val;
@@ -189,12 +203,24 @@ static int axis_run(AxisJob *jb) {
         }
         if (!err && jb->yout)
             for (Py_ssize_t v = 0; v < V; v++) jb->yout[off + 3 * v] = cur[v];
-        if (!err && jb->io.out)
-            for (Py_ssize_t v = 0; v < V; v++) f32_put(&jb->io, off + 3 * v, cur[v]);
-        if (e && fr == 0 && !err) e->first_len = enc_flushed_len(e);
+        if (IO && !err)
+            for (Py_ssize_t v = 0; v < V; v++) f32_put_k(&jb->io, off + 3 * v, cur[v], ENC);
+        if (ENC && fr == 0 && !err) el.first_len = enc_flushed_len(&el);
     }
-    free(m), free(absr), free(prevr), free(cur), free(prv), free(dx);
+    if (ENC) *jb->e = el; /* always: enc_byte may have moved the buffer */
+    else *jb->d = dl;
+    free(m), free(absr), free(prevr), free(cur), free(prv), free(dx), free(tgt);
     return err;
+}
+
+static int axis_run(AxisJob *jb) {
+    const int io = jb->io.out != NULL;
+    if (jb->e) {
+        if (!jb->fine) return axis_run_k(jb, 1, 0, 0);
+        return io ? axis_run_k(jb, 1, 1, 1) : axis_run_k(jb, 1, 1, 0);
+    }
+    if (!jb->fine) return axis_run_k(jb, 0, 0, 0);
+    return io ? axis_run_k(jb, 0, 1, 1) : axis_run_k(jb, 0, 1, 0);
 }
 
 static void *axis_thread(void *p) {
