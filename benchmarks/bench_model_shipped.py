@@ -180,7 +180,7 @@ def plot(results: list[dict], png: str) -> None:
             ("shipped, unseen", lambda r: r["shipped"]["mean"], "#e6550d"))
     for j, (label, get, colour) in enumerate(bars):
         ax.bar(x + (j - 1.5) * 0.2, [get(r) for r in results], 0.2, label=label, color=colour)
-    ax.scatter(x + 0.5, [r["raw_pca"]["mean"] for r in results], marker="_", s=200, color="k",
+    ax.scatter(x + 0.3, [r["raw_pca"]["mean"] for r in results], marker="_", s=300, color="k",
                label="raw PCA, unseen")
     for i, r in enumerate(results):
         ax.text(i + 0.3, r["shipped"]["mean"], f"{r['gain_percent']:+.0f}%", fontsize=6, ha="center",
@@ -189,7 +189,7 @@ def plot(results: list[dict], png: str) -> None:
     ax.set_xticks(x, [r["data"] for r in results], fontsize=7)
     ax.set_ylabel("mean error, % bbox diagonal", fontsize=8)
     ax.set_title("vcm train defaults on the first 80 %, compact bundles; unseen: last 20 %; "
-                 "label: gain against the start (target 20 %)", fontsize=8)
+                 "label: gain against the start (target 20 %); black: raw PCA", fontsize=8)
     ax.legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
     fig.savefig(png, dpi=110)
