@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from helpers import assert_user_error, grid_faces, run, wave_sequence
 
-from vcm.errors import StreamError
+from vcm.errors import StreamError, TopologyMismatchError
 from vcm.formats import CellKind, MeshSequence, Topology, write_sequence
 from vcm.models.bundle import pack_sections, unpack_sections
 from vcm.models.pca_bundle import PCABundle, load_model
@@ -36,6 +36,16 @@ def test_round_trip_and_reconstruction(seq, topo, tmp_path):
     exact = np.linalg.svd(seq.reshape(len(seq), -1) - seq.reshape(len(seq), -1).mean(0), compute_uv=False)
     assert np.abs(rec - seq).max() < 0.01
     assert exact[0] > exact[12] * 10
+
+
+def test_frames_and_latents_of_another_shape_are_refused(seq, topo):
+    pca = PCABundle.fit(seq, topo, 8)
+    with pytest.raises(TopologyMismatchError, match="384 vertices"):
+        pca.encode(seq[:, :300])  # 0.6.0's blocked encode returned latents for these
+    with pytest.raises(TopologyMismatchError):
+        pca.encode(seq.reshape(len(seq), -1))
+    with pytest.raises(ValueError, match="latent shape"):
+        pca.decode(np.zeros((3, 1, 7), np.float32))
 
 
 def test_decoding_is_the_same_bits_in_any_batch(seq, topo):

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from vcm.errors import StreamError, VcmError
+from vcm.errors import StreamError, TopologyMismatchError, VcmError
 from vcm.formats.topology import CellKind, Topology
 from vcm.models.container import MAX_META_BYTES, pack_sections, unpack_sections
 from vcm.models.self_contained import SelfContainedModel
@@ -222,6 +222,9 @@ class PCABundle(SelfContainedModel):
         x = np.asarray(positions)
         if x.dtype not in (np.float32, np.float64):
             x = x.astype(np.float64)
+        if x.ndim != 3 or x.shape[1:] != (self.n_vertices, 3):
+            raise TopologyMismatchError(f"positions of shape {tuple(x.shape)} for a PCA model of "
+                                        f"{self.n_vertices} vertices")
         x = x.reshape(len(x), -1)
         mean = self.mean
         gram = np.zeros((self.k, self.k)) if self._gram_inv is None else None
@@ -241,7 +244,11 @@ class PCABundle(SelfContainedModel):
         """Latents ``[T, 1, K]`` -> positions: mean + sum_k z_k basis_k in float64, component by
         component (no BLAS: the same bits whatever the machine), then one float32 cast. Run over
         vertex blocks: each value sees the same operations in the same order as in one pass."""
-        z = np.asarray(latents, np.float64).reshape(len(latents), self.k)
+        z = np.asarray(latents, np.float64)
+        if z.ndim != 3 or z.shape[1:] != self.latent_shape:
+            raise ValueError(f"latents of shape {tuple(z.shape)} for a PCA model of latent shape "
+                             f"{self.latent_shape}")
+        z = z.reshape(len(z), self.k)
         d = self.mean.size
         out = np.empty((len(z), d), np.float32)
         for sl in _column_blocks(d, len(z)):
