@@ -241,6 +241,7 @@ def adaptive_cells(data: bytes, nv: int, sizes: list[int], tetra: bool, method: 
                     z = rc.sint((4, role))
                     v = _step(live, a, z) if method >= 4 else a + z
                 assert 0 <= v < nv, "escaped vertex out of range"
+            assert rc.pos <= len(data), "coded string read past its end"  # §4.1: 0 bytes of slack
             flat.append(v)
             cur.append(v)
             latest[v] = p

@@ -177,6 +177,52 @@ def test_hostile_counts_are_refused_before_allocating(method):
         decode_topology(_head(CellKind.TRIANGLE, 1000, 100_000, 300_000) + b"\0" * 9, 1000, bytes(32), "x")
 
 
+def _refusal(payload: bytes, nv: int, what: str) -> str:
+    with pytest.raises(StreamError) as e:
+        decode_topology(payload, nv, bytes(32), what)
+    return str(e.value)
+
+
+@pytest.mark.parametrize("method", [3, 4, 5])
+def test_a_section_read_past_its_end_is_refused_at_once_on_both_paths(method, monkeypatch):
+    """A valid string is read exactly to its end (docs/format-topology.md §4.1): the decoders
+    stop at the first corner that reads past it, with the same refusal compiled and pure."""
+    import time
+
+    n_idx = 3 << 16  # 196,608 corners over 16 zero bytes (the pure decoder took 10.6 s to refuse)
+    payload = _head(CellKind.TRIANGLE, n_idx, n_idx // 3, n_idx, method) + bytes(16)
+    paths = ["python"] + (["compiled"] if ts._cconnect is not None else [])
+    for path in paths:
+        if path == "python":
+            monkeypatch.setenv("VCM_KERNELS", "python")
+        else:
+            monkeypatch.delenv("VCM_KERNELS", raising=False)
+        t = time.process_time()
+        assert "data is truncated" in _refusal(payload, n_idx, path)
+        assert time.process_time() - t < 1.0, path
+    from spec_topology_m4 import adaptive_cells  # the independent reader keeps the same rule
+
+    t = time.process_time()
+    with pytest.raises(AssertionError, match="read past its end"):
+        adaptive_cells(bytes(16), 3 << 12, [3] * (1 << 12), False, method)
+    assert time.process_time() - t < 1.0
+    # every cut of real sections: the same refusal on both paths
+    for name, t in _meshes().items():
+        if name == "far indices":
+            continue  # its 65k-vertex rings make every input slow in the reference decoder
+        full = encode_topology_methods(t, every=True)[_PAYLOAD[method]]
+        cuts = sorted({len(full) - d for d in (1, 2, 3, 5, 8)} | {14 + (len(full) - 14) // 2, 15})
+        for cut in cuts:
+            got = set()
+            for path in paths:
+                if path == "python":
+                    monkeypatch.setenv("VCM_KERNELS", "python")
+                else:
+                    monkeypatch.delenv("VCM_KERNELS", raising=False)
+                got.add(_refusal(full[:cut], t.n_vertices, "x"))
+            assert len(got) == 1, (name, cut, got)
+
+
 def _mutations(payload: bytes, rng: random.Random, n: int):
     body = 14  # kind, method, three u32 counts (fixed kinds)
     for _ in range(n):

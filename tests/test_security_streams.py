@@ -601,9 +601,6 @@ def test_hostile_blend_weights_stay_near_the_weights_cap() -> None:
     assert peak < 8 * weights, f"{peak / 2**20:.0f} MiB for {weights / 2**20:.0f} MiB of weights"
 
 
-@pytest.mark.xfail(strict=True, reason="_cconnect (helper K): an adaptive topology section that "
-                   "declares 3 x 2^20 corners and holds 16 bytes decodes zeros to the end before "
-                   "'wrong length' (2^24 corners: 3.9-5.9 s CPU, 1.09 GB RSS for a 16-byte section)")
 def test_a_tiny_adaptive_section_claiming_many_corners_is_refused_quickly() -> None:
     import time
 

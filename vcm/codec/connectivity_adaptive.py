@@ -132,8 +132,9 @@ class _Encoder:
 
 
 class _Decoder:
-    """The matching decoder; reading past the end yields zero bytes and is reported at
-    :meth:`finish` (the coded length must be used exactly)."""
+    """The matching decoder; reading past the end yields zero bytes (the caller refuses the
+    string at the corner that did so: a valid string is read exactly to its end, which
+    :meth:`finish` checks)."""
 
     def __init__(self, data: bytes) -> None:
         self.data, self.pos, self.range = data, 0, _MASK32
@@ -259,11 +260,15 @@ class _Rings:
     """Each vertex's last RING neighbours (most recent first) with their half-edge flags."""
 
     def __init__(self, n_vertices: int) -> None:
-        self.nbr = [[] for _ in range(n_vertices)]  # lists of [u, flags], oldest first
+        # lists of [u, flags], oldest first; None until the vertex's first edge (a section's
+        # V comes from its head: no per-vertex object before the data shows the vertex)
+        self.nbr: list[list[list[int]] | None] = [None] * n_vertices
         self.written = [0] * n_vertices
 
     def add(self, a: int, u: int, flag: int) -> None:
         ring = self.nbr[a]
+        if ring is None:
+            ring = self.nbr[a] = []
         for e in ring:
             if e[0] == u:
                 e[1] |= flag
@@ -275,14 +280,14 @@ class _Rings:
         self.written[a] += 1
 
     def recent(self, a: int) -> list[list[int]]:
-        ring = self.nbr[a]
+        ring = self.nbr[a] or []
         w = self.written[a]
         if w <= RING:
             return ring[::-1]
         return [ring[(w - 1 - t) % RING] for t in range(RING)]
 
     def flags(self, a: int, u: int) -> int:
-        for e in self.nbr[a]:
+        for e in self.nbr[a] or ():
             if e[0] == u:
                 return e[1]
         return 0
@@ -427,7 +432,7 @@ class _Ranks:
 
     def cell_done(self, rings: _Rings, cell: list[int]) -> None:
         for u in cell:  # only these vertices' rings changed
-            now = any((f & (IN | OUT)) in (IN, OUT) for _, f in rings.nbr[u])
+            now = any((f & (IN | OUT)) in (IN, OUT) for _, f in rings.nbr[u] or ())
             if now != self.is_live[u]:
                 self.is_live[u] = now
                 if now:
@@ -553,11 +558,12 @@ def decode(data: bytes, start: np.ndarray, n_vertices: int, tetra: bool, method:
     ranks = _Ranks(n_vertices) if method >= 4 else None
     by_age = method == 5
     last_cell = [-1] * n_vertices
-    start_l = [int(s) for s in start]
+    start_l = np.asarray(start, np.int64).tolist()
     n = start_l[-1]
     flat = [0] * n
     probs = [_PROB_INIT] * (N_PROBS5 if by_age else N_PROBS)
     dec = _Decoder(data)
+    n_data = len(data)
     rings = _Rings(n_vertices)
     max_seen = prev_new = -1
     state = 0
@@ -609,6 +615,8 @@ def decode(data: bytes, start: np.ndarray, n_vertices: int, tetra: bool, method:
             max_seen = max(max_seen, v)
             if ranks:
                 ranks.saw(v, pos)
+            if dec.pos > n_data:  # a valid string is read exactly to its end (section 4.1)
+                raise ValueError("adaptive connectivity data is truncated")
         _register(rings, flat[base : base + k], tetra)
         if ranks:
             ranks.cell_done(rings, flat[base : base + k])

@@ -8,8 +8,8 @@
  *
  * Untrusted input: every count comes checked from the caller and is checked again here;
  * every index read from coded data (a distance back, a vertex) is range-checked before it is
- * used; loops are bounded by the corner count (a decoder that reads past the end of its data
- * sees zero bytes and the length check at the end refuses it). The GIL is released while
+ * used; loops are bounded by the corner count, and a decoder that reads past the end of its
+ * data (zero bytes) stops at the corner that did so: a valid string is read exactly to its end. The GIL is released while
  * coding. Allocations: O(V) for the per-vertex rings, O(N) for the output.
  */
 #define PY_SSIZE_T_CLEAN
@@ -806,11 +806,17 @@ static int decode_cells(const uint8_t *data, size_t len, int32_t *flat, const in
             cell[q] = (int32_t)v;
             if (v > max_seen) max_seen = v;
             if (rank) ranks_saw(&rk, (int32_t)v, pos);
+            /* a valid string is read exactly to its end (section 4.1): a read past it is a
+             * truncated section, refused now rather than after decoding zeros to the last corner */
+            if (d.pos > d.len) {
+                *err = "adaptive connectivity data is truncated";
+                rc = -2;
+                goto done;
+            }
         }
         register_cell(&r, cell, kc, tetra);
         if (rank) ranks_cell(&rk, &r, cell, kc);
         if (age_of) age_cell(age_of, &rk, cell, kc, i);
-        if (d.pos > d.len + 1) break; /* cannot happen: dec_byte stops counting one past the end */
     }
     if (d.pos != d.len) {
         *err = "adaptive connectivity data has the wrong length";
