@@ -96,7 +96,7 @@ typedef struct {
 
 CODER_INLINE uint8_t dec_byte(Dec *d) {
     size_t p = d->pos;
-    if (d->pos <= d->len) d->pos++; /* past the end: zeros, refused at the end (pos != len) */
+    if (d->pos <= d->len) d->pos++; /* past the end: zeros; the decoder stops at the corner that read it (pos > len) */
     return p < d->len ? d->data[p] : 0;
 }
 
