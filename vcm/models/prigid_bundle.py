@@ -336,9 +336,11 @@ class PiecewiseRigidBundle(SelfContainedModel):
         if max_decoder_bytes is None or len(self.to_bytes()) <= max_decoder_bytes:
             return self
         rms = self._component_rms()
-        best, best_cost = self._fit_leading(max_decoder_bytes), math.inf
         if rms is None:
-            return best
+            return self._fit_leading(max_decoder_bytes)
+        # Each bisection serialises the bundle about log2(K) times: the factor-1 one is done once,
+        # in the loop (a NaN cost everywhere falls back to it below).
+        best, best_cost = None, math.inf
         # Fewer bits per basis value buy more components under the same budget: each coarser
         # rounding (steps x2, x4, ...) keeps the most components that fit, and the one of least
         # expected squared error per frame is kept: the energy of the components dropped plus
@@ -351,7 +353,7 @@ class PiecewiseRigidBundle(SelfContainedModel):
             cost = float((rms[small.k:] ** 2).sum() + (rms[:small.k] ** 2 * extra).sum())
             if cost < best_cost:
                 best, best_cost = small, cost
-        return best
+        return best if best is not None else self._fit_leading(max_decoder_bytes)
 
     def _fit_leading(self, max_decoder_bytes: int) -> PiecewiseRigidBundle:
         """The most leading components whose bundle fits: bisection on the (monotone) size."""
