@@ -94,12 +94,17 @@ def check_map(kind: int, a: int, b: int, what: str) -> None:
         raise StreamError(f"{what}: corrupt lossless mapping ({kind}, {a}, {b})")
 
 
-def _ordered(x: np.ndarray) -> np.ndarray:
+def float_to_ordered(x: np.ndarray) -> np.ndarray:
+    """float32 bit patterns mapped monotonically and one-to-one to int64 in [-2^31, 2^31):
+    non-negative floats keep their bits, a negative one (sign-magnitude ``b``) becomes
+    ``-(b & 0x7fffffff) - 1``, so -0.0 is -1 and +0.0 is 0 (fpzip's ordering)."""
     b = np.ascontiguousarray(x, np.float32).view(np.int32).astype(np.int64)
     return np.where(b >= 0, b, -(b & 0x7FFFFFFF) - 1)
 
 
-def _from_ordered(u: np.ndarray) -> np.ndarray:
+def ordered_to_float(u: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`float_to_ordered` (``u`` within [-2^31, 2^31))."""
+    u = np.asarray(u, np.int64)
     b = np.where(u >= 0, u, (-(u + 1)) | 0x80000000).astype(np.uint32)
     return b.view(np.float32)
 
@@ -108,7 +113,7 @@ def forward(x: np.ndarray, kind: int, a: int, b: int) -> np.ndarray:
     """Encoder side: the integers ``u`` of float32 values ``x`` on a grid (int64, clamped to the
     grid's range; where the grid does not hold a value :func:`inverse` differs from it)."""
     if kind == MAP_BITS:
-        return _ordered(x)
+        return float_to_ordered(x)
     mag = np.abs(x.astype(np.float64))
     if kind == MAP_FIXED:
         idx = np.minimum(np.rint(mag * _POW10[a]), U_LIMIT - 2).astype(np.int64)
@@ -151,7 +156,7 @@ def inverse(u: np.ndarray, kind: int, a: int, b: int, what: str = "chunk") -> np
     if u.size and (u.min() <= -U_LIMIT or u.max() >= U_LIMIT):
         raise StreamError(f"{what}: lossless value out of range (corrupt)")
     if kind == MAP_BITS:
-        return _from_ordered(u)
+        return ordered_to_float(u)
     neg = u < 0
     idx = np.where(neg, -u - 1, u)
     if kind == MAP_FIXED:
@@ -217,7 +222,7 @@ def choose(x: np.ndarray, cost, trial=None) -> tuple[list[tuple[int, int, int]],
     found = [_candidates(xa.reshape(-1)[:: max(1, xa.size // _SAMPLE)], float(np.abs(xa).max(initial=0.0)))
              for xa in axes]
     if not any(found):  # no decimal grid: the bit patterns, without the cost of estimating them
-        return _binary(axes, [(MAP_BITS, 0, 0)] * 3, [_ordered(xa) for xa in axes], [None] * 3, trial)
+        return _binary(axes, [(MAP_BITS, 0, 0)] * 3, [float_to_ordered(xa) for xa in axes], [None] * 3, trial)
     maps: list[tuple[int, int, int]] = []
     cols = []
     for xa, cands in zip(axes, found, strict=True):
@@ -406,7 +411,7 @@ def _float_prediction(prev: list[np.ndarray], order: int) -> np.ndarray:
 
 def _float_row(xa: np.ndarray, qa: np.ndarray, t: int, tmode: int) -> np.ndarray:
     """Frame ``t`` (>= 1) of one unmapped axis' field: ``u(x[t]) - u(prediction)``."""
-    return qa[t] - _ordered(_float_prediction([xa[t - k] for k in (3, 2, 1) if t >= k], min(tmode, t)))
+    return qa[t] - float_to_ordered(_float_prediction([xa[t - k] for k in (3, 2, 1) if t >= k], min(tmode, t)))
 
 
 def float_field(x: np.ndarray, q: np.ndarray, maps: list[tuple[int, int, int]], tmode: int) -> np.ndarray:
@@ -427,10 +432,10 @@ def float_unpredict(y: np.ndarray, tmode: int, what: str) -> np.ndarray:
     on how a machine propagates NaN)."""
     out: list[np.ndarray] = []
     for t in range(len(y)):
-        u = y[t] if t == 0 else y[t] + _ordered(_float_prediction(out[-3:], min(tmode, t)))
+        u = y[t] if t == 0 else y[t] + float_to_ordered(_float_prediction(out[-3:], min(tmode, t)))
         if u.size and (u.min() < -U_LIMIT or u.max() >= U_LIMIT):
             raise StreamError(f"{what}: lossless value out of range (corrupt)")
-        f = _from_ordered(u)
+        f = ordered_to_float(u)
         if not np.all(np.isfinite(f)):
             raise StreamError(f"{what}: lossless value not finite (corrupt)")
         out.append(f)

@@ -31,6 +31,7 @@ import numpy as np
 
 from vcm.codec import kernels, lossless, spatial
 from vcm.codec.entropy import ByteReader, IntBlockDecoder, encode_ints
+from vcm.codec.lossless import float_to_ordered, ordered_to_float
 from vcm.codec.quantize import PRED_DELTA, PRED_NONE, PRED_ORDER2, PRED_ORDER3, predict, unpredict
 from vcm.errors import InputError, StreamError
 
@@ -266,21 +267,6 @@ _MAX_LOSSLESS = 1 << 31
 def needs_traversal(mode: int) -> bool:
     """Whether a residual block of ``mode`` is decoded with the mesh's traversal."""
     return mode in (RES_SPATIAL, RES_LOOP, RES_KGRID, RES_KLOOP, RES_LOSSLESS)
-
-
-def float_to_ordered(x: np.ndarray) -> np.ndarray:
-    """float32 bit patterns mapped monotonically and one-to-one to int64 in [-2^31, 2^31):
-    non-negative floats keep their bits, a negative one (sign-magnitude ``b``) becomes
-    ``-(b & 0x7fffffff) - 1``, so -0.0 is -1 and +0.0 is 0 (fpzip's ordering)."""
-    b = np.ascontiguousarray(x, np.float32).view(np.int32).astype(np.int64)
-    return np.where(b >= 0, b, -(b & 0x7FFFFFFF) - 1)
-
-
-def ordered_to_float(u: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`float_to_ordered` (``u`` within [-2^31, 2^31))."""
-    u = np.asarray(u, np.int64)
-    b = np.where(u >= 0, u, (-(u + 1)) | 0x80000000).astype(np.uint32)
-    return b.view(np.float32)
 
 
 def _sample_frames(n: int) -> np.ndarray:
