@@ -58,6 +58,10 @@ class ByteReader:
     def u8(self) -> int:
         return self.unpack("B")[0]
 
+    def peek_u8(self) -> int:
+        """The next byte without consuming it, or -1 at the end."""
+        return self.data[self.pos] if self.pos < len(self.data) else -1
+
     def u32(self) -> int:
         return self.unpack("I")[0]
 

@@ -544,7 +544,7 @@ def decode_warp(r: ByteReader, prev: np.ndarray, n_frames: int, max_error: float
             base = blend.apply(prev if t == 0 else out[t - 1], centre, tr)
             if not np.all(np.isfinite(base)):
                 raise StreamError(f"{what}: warp transform moves vertices out of range (corrupt)")
-            mode = r.data[r.pos] if r.remaining() else -1
+            mode = r.peek_u8()
             if mode not in (res.RES_KGRID, res.RES_KLOOP) or (t == 0 and first_mode not in (None, mode)):
                 raise StreamError(f"{what}: warp frame {t}'s residual block has mode {mode} (corrupt)")
             out[t] = res.decode_residual(r, base[None], max_error, traversal, mode,
