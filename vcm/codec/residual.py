@@ -276,6 +276,12 @@ def _sample_frames(n: int) -> np.ndarray:
     return np.arange(n)
 
 
+def _later_frames(n: int) -> np.ndarray:
+    """:func:`_sample_frames` of frames 1 .. n-1 of a chunk of ``n`` (the rows a proxy differences
+    against the frame before each); none for a one-frame chunk."""
+    return _sample_frames(n - 1) + 1 if n > 1 else np.zeros(0, np.int64)
+
+
 _TEMPORAL_COEF = {1: (1, -1), 2: (1, -2, 1), 3: (1, -3, 3, -1)}
 
 
@@ -298,7 +304,7 @@ def _best(costs: tuple[int, ...]) -> int:
 def _plan_rows(n: int) -> np.ndarray:
     """The frames of a chunk of ``n`` that :func:`_plan_grid` reads: frame 0, the sample frames
     and the three before each (order-3 differencing)."""
-    frames = _sample_frames(n - 1) + 1 if n > 1 else np.zeros(0, np.int64)
+    frames = _later_frames(n)
     rows = (frames[:, None] - np.arange(4)[None, :]).ravel()
     return np.unique(np.concatenate([[0], rows[rows >= 0]]))
 
@@ -312,7 +318,7 @@ def _plan_grid(q: np.ndarray, tables: kernels.KernelTables,
     options = KERNEL_TEMPORAL if n > 3 else (PRED_DELTA, PRED_ORDER2) if n > 2 else (PRED_DELTA,)
     best = (None, PRED_DELTA, 0)
     if n > 1:
-        frames = _sample_frames(n - 1) + 1
+        frames = _later_frames(n)
         for tmode in options:
             c = kernels.grid_cost(_temporal_rows(q, tmode, frames), tables)
             key = (min(c), tmode)
@@ -471,7 +477,7 @@ def _encode_lossless(x: np.ndarray, rec: np.ndarray, traversal: spatial.Traversa
     tmode, w0, w1, y = _plan_grid(q, tables)
     sigma = int(use_spatial) | (lossless.MAPPED if plan is not None else 0)
     if v2 and len(q) > 2:
-        frames = _sample_frames(len(q) - 1) + 1
+        frames = _later_frames(len(q))
         flt = lossless.choose_temporal(x32, q, maps, frames, lambda tm: _temporal_rows(q, tm, frames),
                                        min(kernels.grid_cost(y[frames], tables)),
                                        lambda rows: min(kernels.grid_cost(rows, tables)))
@@ -492,7 +498,7 @@ def _encode_lossless(x: np.ndarray, rec: np.ndarray, traversal: spatial.Traversa
 def _trial(field: np.ndarray, tables: kernels.KernelTables) -> tuple[list[int], np.ndarray]:
     """Per-axis coded bits of an integer field [n, V, 3] on its sampled frames (frame 0, then the
     delta rows of up to 8 frames, coded as one small chunk), and those frames."""
-    frames = _sample_frames(len(field) - 1) + 1 if len(field) > 1 else np.zeros(0, int)
+    frames = _later_frames(len(field))
     rows = np.concatenate([field[:1], field[frames] - field[frames - 1]])
     w0 = _best(kernels.grid_cost(rows[:1], tables))
     w1 = _best(kernels.grid_cost(rows[1:], tables)) if len(frames) else 0
@@ -509,7 +515,7 @@ def _plus_zero(rec: np.ndarray) -> bool:
 def _axis_cost(u: np.ndarray, tables: kernels.KernelTables) -> int:
     """Size proxy (bits) of one axis' integers ``u`` [n, V]: frame 0 and delta-differenced
     sampled frames through the kernel's proxy, the best weight of each."""
-    frames = _sample_frames(len(u) - 1) + 1 if len(u) > 1 else np.zeros(0, int)
+    frames = _later_frames(len(u))
     field = np.zeros((1 + len(frames), u.shape[1], 3), np.int64)
     field[0, :, 0] = u[0]
     field[1:, :, 0] = u[frames] - u[frames - 1]
