@@ -280,9 +280,9 @@ def parse_chunk(payload: bytes, layout: ChunkLayout, index: int,
         high = kind >> (RES_SHIFT + 3)
         # Bit 4 (a reference) from version 5 on, never with latents: the base is earlier frames;
         # bit 5 with it (a warp chunk) from version 7 on.
-        ref_ok = (high == KIND_REFERENCE >> (RES_SHIFT + 3) and layout.version >= REFERENCE_VERSION) or (
-            kind >> (RES_SHIFT + 3) << (RES_SHIFT + 3) == KIND_REFERENCE | warp.KIND_WARP
-            and layout.version >= warp.WARP_VERSION)
+        shift = RES_SHIFT + 3
+        ref_ok = (high == KIND_REFERENCE >> shift and layout.version >= REFERENCE_VERSION) or (
+            high == (KIND_REFERENCE | warp.KIND_WARP) >> shift and layout.version >= warp.WARP_VERSION)
         if (high and not ref_ok) or (kind & KIND_LATENTS and (not layout.has_model or high)):
             raise StreamError(f"chunk {index} has an unknown coding (corrupt)", layout.path)
         if not layout.bounded and not kind & KIND_LATENTS:
