@@ -37,6 +37,8 @@
 
 #include "base_coder.h"
 
+#define ALWAYS_INLINE static inline __attribute__((always_inline))
+
 /* ------------------------------------------------------------------ the log */
 typedef struct {
     uint32_t split, real_bytes;
@@ -110,8 +112,6 @@ typedef struct {
 /* The log holds the values vertex by vertex, axes 0, 1, 2 in turn (checked in main): the loops
  * take three at a time with each axis' coder state in locals, as the kernel's one-thread loop
  * does for version 4's three coders (docs/kernels.md, cut 1). */
-#define ALWAYS_INLINE static inline __attribute__((always_inline))
-
 static size_t base_encode(const Chunk *c, Enc e[3]) {
     static Models m;
     models_init(&m);
@@ -301,9 +301,10 @@ typedef struct {
     int16_t cdf[N_TOKCTX][NT];
     uint16_t count[N_TOKCTX];
     prob sign[3][3];
+    prob zero[3][N_BUCKETS][N_PREV]; /* hrans: today's zero-flag models */
 } TokModels;
 
-static int g_rate_min = 4, g_rate_max = 7;
+static int g_rate_min = 2, g_rate_max = 7;
 static int g_sign_state = 1; /* the signs in a second rANS state per axis (its own dependency chain) */ /* adaptation: rate_min while young, up to rate_max */
 
 static void tok_init(TokModels *m) {
@@ -313,6 +314,13 @@ static void tok_init(TokModels *m) {
     }
     for (int a = 0; a < 3; a++)
         for (int s = 0; s < 3; s++) m->sign[a][s] = PROB_INIT;
+    for (int a = 0; a < 3; a++)
+        for (int b = 0; b < N_BUCKETS; b++)
+            for (int p = 0; p < N_PREV; p++) m->zero[a][b][p] = PROB_INIT;
+}
+
+ALWAYS_INLINE prob prob_moved(prob p, int bit) {
+    return bit ? (prob)(p - (p >> ADAPT_SHIFT)) : (prob)(p + (((1u << PROB_BITS) - p) >> ADAPT_SHIFT));
 }
 
 static inline int rate_of(uint16_t count) {
@@ -479,7 +487,15 @@ static void tok_encode(const Chunk *c, int adaptive, TokOut *o) {
         int k;
         int t = token_of(mag, &k);
         uint32_t start, freq;
-        if (adaptive) {
+        if (adaptive == 2) { /* hrans: today's zero flag as a binary symbol, then |r|'s token */
+            prob *pz = &m.zero[a][c->bucket[j]][c->pc[j]];
+            int nz = t != 0;
+            ops_put(&ops[2 * a], nz ? *pz : 0, nz ? (1u << PROB_BITS) - *pz : *pz, PROB_BITS);
+            *pz = prob_moved(*pz, nz);
+            if (!nz) continue;
+            cdf_range(m.cdf[ctx], t - 1, &start, &freq);
+            cdf_update(m.cdf[ctx], &m.count[ctx], t - 1);
+        } else if (adaptive) {
             cdf_range(m.cdf[ctx], t, &start, &freq);
             cdf_update(m.cdf[ctx], &m.count[ctx], t);
         } else {
@@ -521,7 +537,22 @@ ALWAYS_INLINE int tok_decode_one(TokModels *m, int adaptive, int a, int b, int p
     uint32_t slot = (uint32_t)(dd->x & (CDF_TOTAL - 1));
     int t;
     uint32_t start, freq;
-    if (adaptive) {
+    if (adaptive == 2) { /* hrans: a branch on the zero flag, as today's decoder */
+        prob *pz = &m->zero[a][b][pc];
+        uint32_t p0 = *pz, zslot = (uint32_t)(dd->x & ((1u << PROB_BITS) - 1));
+        int nz = zslot >= p0;
+        ransd_advance(dd, nz ? p0 : 0, nz ? (1u << PROB_BITS) - p0 : p0, PROB_BITS);
+        *pz = prob_moved((prob)p0, nz);
+        if (!nz) {
+            *out = 0;
+            return 0;
+        }
+        slot = (uint32_t)(dd->x & (CDF_TOTAL - 1));
+        t = cdf_find(m->cdf[ctx], slot);
+        cdf_range(m->cdf[ctx], t, &start, &freq);
+        cdf_update(m->cdf[ctx], &m->count[ctx], t);
+        t += 1;
+    } else if (adaptive) {
         t = cdf_find(m->cdf[ctx], slot);
         cdf_range(m->cdf[ctx], t, &start, &freq);
         cdf_update(m->cdf[ctx], &m->count[ctx], t);
@@ -587,8 +618,115 @@ ALWAYS_INLINE int tok_decode_k(const Chunk *c, int adaptive, int sign_state, con
 }
 
 static int tok_decode(const Chunk *c, int adaptive, const TokOut *o, int64_t *out) {
+    if (adaptive == 2) return g_sign_state ? tok_decode_k(c, 2, 1, o, out) : tok_decode_k(c, 2, 0, o, out);
     if (adaptive) return g_sign_state ? tok_decode_k(c, 1, 1, o, out) : tok_decode_k(c, 1, 0, o, out);
     return g_sign_state ? tok_decode_k(c, 0, 1, o, out) : tok_decode_k(c, 0, 0, o, out);
+}
+
+/* ------------------------------------------------------------------ hrc: today's coder, one token */
+/* LZMA's range coder as today, today's zero flag and sign decisions, and in place of the unary
+ * class bits and the first mantissa bit one symbol of the 16-token adaptive CDF (|r|'s token
+ * less one, context (axis, bucket, previous class)); the low bits direct as today. One pass:
+ * the range coder needs no reversal (its decoder divides once per token). */
+ALWAYS_INLINE void enc_symbol(Enc *e, uint32_t start, uint32_t freq) {
+    uint32_t r = e->range >> CDF_BITS;
+    e->low += (uint64_t)r * start;
+    e->range = r * freq;
+    while (e->range < TOP) {
+        e->range <<= 8;
+        enc_shift_low(e);
+    }
+}
+
+ALWAYS_INLINE void hrc_enc_one(Enc *e, Models *mb, TokModels *m, int a, int b, int pc, int sc, int64_t r) {
+    enc_bit(e, &mb->zero[a][b][pc], r != 0);
+    if (r == 0) return;
+    enc_bit(e, &mb->sign[a][sc], r < 0);
+    uint64_t mag = (uint64_t)(r < 0 ? -r : r);
+    int k;
+    int t = token_of(mag, &k), ctx = tok_ctx(a, b, pc);
+    uint32_t start, freq;
+    cdf_range(m->cdf[ctx], t - 1, &start, &freq);
+    cdf_update(m->cdf[ctx], &m->count[ctx], t - 1);
+    enc_symbol(e, start, freq);
+    int left = t == ESC ? k : k - 1; /* an escape: k in 6 direct bits, then all k bits below the top */
+    if (t == ESC) enc_direct(e, (uint32_t)k, 6);
+    while (left > 0) {
+        int c = left < 8 ? left : 8;
+        left -= c;
+        enc_direct(e, (uint32_t)((mag >> left) & ((1u << c) - 1)), c);
+    }
+}
+
+static size_t hrc_encode(const Chunk *c, Enc e[3]) {
+    static Models mb;
+    static TokModels m;
+    models_init(&mb), tok_init(&m);
+    Enc e0, e1, e2;
+    enc_init(&e0), enc_init(&e1), enc_init(&e2);
+    for (uint64_t j = 0; j < c->n; j += 3) {
+        hrc_enc_one(&e0, &mb, &m, 0, c->bucket[j], c->pc[j], c->sc[j], c->r[j]);
+        hrc_enc_one(&e1, &mb, &m, 1, c->bucket[j + 1], c->pc[j + 1], c->sc[j + 1], c->r[j + 1]);
+        hrc_enc_one(&e2, &mb, &m, 2, c->bucket[j + 2], c->pc[j + 2], c->sc[j + 2], c->r[j + 2]);
+    }
+    e[0] = e0, e[1] = e1, e[2] = e2;
+    size_t total = 8;
+    for (int a = 0; a < 3; a++) enc_flush(&e[a]), total += e[a].len;
+    return total;
+}
+
+ALWAYS_INLINE int64_t hrc_dec_one(Dec *d, Models *mb, TokModels *m, int a, int b, int pc, int sc) {
+    if (!dec_bit(d, &mb->zero[a][b][pc])) return 0;
+    int neg = dec_bit(d, &mb->sign[a][sc]);
+    int ctx = tok_ctx(a, b, pc);
+    uint32_t r = d->range >> CDF_BITS;
+    uint32_t v = d->code / r;
+    v = v < CDF_TOTAL ? v : CDF_TOTAL - 1; /* corrupt data only */
+    int t = cdf_find(m->cdf[ctx], v);
+    uint32_t start, freq;
+    cdf_range(m->cdf[ctx], t, &start, &freq);
+    cdf_update(m->cdf[ctx], &m->count[ctx], t);
+    d->code -= r * start;
+    d->range = r * freq;
+    while (d->range < TOP) {
+        d->range <<= 8;
+        d->code = (d->code << 8) | dec_byte(d);
+    }
+    t += 1;
+    uint64_t mag;
+    int left;
+    if (t == 1) return neg ? -1 : 1;
+    if (__builtin_expect(t == ESC, 0)) {
+        int k = (int)dec_direct(d, 6);
+        if (k > 48) k = 48; /* corrupt */
+        mag = 1, left = k;
+    } else {
+        int k = t >> 1;
+        mag = (uint64_t)(2 | (t & 1)), left = k - 1;
+    }
+    while (left > 0) {
+        int c = left < 8 ? left : 8;
+        left -= c;
+        mag = (mag << c) | dec_direct(d, c);
+    }
+    return neg ? -(int64_t)mag : (int64_t)mag;
+}
+
+static int hrc_decode(const Chunk *c, Enc e[3], int64_t *out) {
+    static Models mb;
+    static TokModels m;
+    models_init(&mb), tok_init(&m);
+    Dec d0, d1, d2;
+    dec_init(&d0, e[0].buf, e[0].len), dec_init(&d1, e[1].buf, e[1].len), dec_init(&d2, e[2].buf, e[2].len);
+    for (uint64_t j = 0; j < c->n; j += 3) {
+        out[j] = hrc_dec_one(&d0, &mb, &m, 0, c->bucket[j], c->pc[j], c->sc[j]);
+        out[j + 1] = hrc_dec_one(&d1, &mb, &m, 1, c->bucket[j + 1], c->pc[j + 1], c->sc[j + 1]);
+        out[j + 2] = hrc_dec_one(&d2, &mb, &m, 2, c->bucket[j + 2], c->pc[j + 2], c->sc[j + 2]);
+    }
+    const Dec *d[3] = {&d0, &d1, &d2};
+    for (int a = 0; a < 3; a++)
+        if (d[a]->overrun || d[a]->pos != d[a]->len) return -1;
+    return 0;
 }
 
 /* ------------------------------------------------------------------ main */
@@ -620,40 +758,43 @@ int main(int argc, char **argv) {
             return 2;
         }
         int64_t *dec = malloc(8 * c->n + 8);
-        double best[3][2];
-        size_t bytes[3] = {0, 0, 0};
-        for (int k = 0; k < 3; k++) best[k][0] = best[k][1] = 1e30;
+        enum { N_DESIGNS = 5 };
+        static const char *names[N_DESIGNS] = {"base", "arans", "srans", "hrans", "hrc"};
+        static const int mode_of[N_DESIGNS] = {-1, 1, 0, 2, -1}; /* tok_encode's `adaptive` */
+        double best[N_DESIGNS][2];
+        size_t bytes[N_DESIGNS] = {0};
+        for (int k = 0; k < N_DESIGNS; k++) best[k][0] = best[k][1] = 1e30;
         for (int rep = 0; rep < repeats; rep++) {
-            for (int design = 0; design < 3; design++) {
+            for (int design = 0; design < N_DESIGNS; design++) {
                 double t0 = cpu_now(), t1, t2;
-                if (design == 0) {
+                if (design == 0 || design == 4) {
                     Enc e[3];
-                    bytes[0] = base_encode(c, e);
+                    bytes[design] = design ? hrc_encode(c, e) : base_encode(c, e);
                     t1 = cpu_now();
-                    int bad = base_decode(c, e, dec);
+                    int bad = design ? hrc_decode(c, e, dec) : base_decode(c, e, dec);
                     t2 = cpu_now();
-                    if (bad || memcmp(dec, c->r, 8 * c->n)) status = 1, fprintf(stderr, "base: round trip differs\n");
+                    if (bad || memcmp(dec, c->r, 8 * c->n))
+                        status = 1, fprintf(stderr, "%s: round trip differs\n", names[design]);
                     for (int a = 0; a < 3; a++) free(e[a].buf);
                 } else {
                     TokOut o;
-                    int adaptive = design == 1;
+                    int adaptive = mode_of[design];
                     tok_encode(c, adaptive, &o);
                     bytes[design] = o.bytes;
                     t1 = cpu_now();
                     int bad = tok_decode(c, adaptive, &o, dec);
                     t2 = cpu_now();
                     if (bad || memcmp(dec, c->r, 8 * c->n))
-                        status = 1, fprintf(stderr, "%s: round trip differs\n", adaptive ? "arans" : "srans");
+                        status = 1, fprintf(stderr, "%s: round trip differs\n", names[design]);
                     tok_free(&o);
                 }
                 if (t1 - t0 < best[design][0]) best[design][0] = t1 - t0;
                 if (t2 - t1 < best[design][1]) best[design][1] = t2 - t1;
             }
         }
-        static const char *names[3] = {"base", "arans", "srans"};
         printf("chunk %u: %llu values, kernel wrote %u B (split %u); base %s the kernel's bytes\n", ci,
                (unsigned long long)c->n, c->real_bytes, c->split, bytes[0] == c->real_bytes ? "==" : "!=");
-        for (int k = 0; k < 3; k++)
+        for (int k = 0; k < N_DESIGNS; k++)
             printf("  %-5s %9zu B (%+6.2f %% vs base)  encode %6.2f ns/value  decode %6.2f ns/value\n", names[k], bytes[k],
                    100.0 * ((double)bytes[k] / (double)bytes[0] - 1), 1e9 * best[k][0] / c->n, 1e9 * best[k][1] / c->n);
         if (bytes[0] != c->real_bytes) status = 1;
