@@ -2,7 +2,9 @@
 
 The seed is a small valid bundle (a tiny autoencoder trained here for two epochs on a 10x9 grid,
 ``--model FILE``, or ``--model tests/data/v2-strip-prigid.vcmm`` for the piecewise-rigid kind,
-container version 2, whose mutants keep that version). Each input is the seed:
+container version 2, whose mutants keep that version; ``--packed`` turns the seed into the
+packed layout of docs/format-bundle.md §5 first: an autoencoder's compact form, a piecewise-rigid
+model refitted to its own decoded frames). Each input is the seed:
 
 - ``truncate``: cut at a random offset;
 - ``flip``: 1-8 random bits flipped anywhere (mostly stopped by the CRC32 / SHA-256 checks);
@@ -83,6 +85,24 @@ def make_seed(path: Path) -> bytes:
                    progress=False, batch_size=8)
     bundle.save(path)
     return path.read_bytes()
+
+
+def packed_seed(data: bytes) -> bytes:
+    """The seed in the packed layout (flag ``FLAG_PACKED``): ``compact(8)`` of an autoencoder
+    (needs onnx), or a piecewise-rigid model fitted again, with the same regions, to frames its
+    model decodes (the fit writes the packed layout)."""
+    from vcm.models.prigid_bundle import PiecewiseRigidBundle
+
+    model = load_model(data)
+    if isinstance(model, ModelBundle):
+        return model.compact(8).to_bytes()
+    if not isinstance(model, PiecewiseRigidBundle):
+        raise SystemExit("--packed takes an autoencoder or a piecewise-rigid seed")
+    rng = np.random.default_rng(0)
+    z = rng.normal(scale=0.05, size=(8, 1, model.code_size)).astype(np.float32)
+    frames = model.decode(z).astype(np.float64)
+    return PiecewiseRigidBundle.fit(frames, model.topology, model.sources, model.decay, model.k,
+                                    error=0.01, metadata={"training": {}}).to_bytes()
 
 
 # --------------------------------------------------------------------------- mutations
@@ -248,19 +268,22 @@ def main() -> int:
     ap.add_argument("--inputs", type=int, default=None, help="stop after N inputs per kind")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--decode", action="store_true", help="also decode accepted bundles")
+    ap.add_argument("--packed", action="store_true", help="fuzz the packed layout (§5) of the seed")
     args = ap.parse_args()
     if args.model:
         seed_bytes = args.model.read_bytes()
     else:
         with tempfile.TemporaryDirectory() as d:
             seed_bytes = make_seed(Path(d) / "seed.vcmm")
+    if args.packed:
+        seed_bytes = packed_seed(seed_bytes)
     began = time.monotonic()
     tallies = fuzz(seed_bytes, inputs=args.inputs, seconds=args.seconds, seed=args.seed,
                    decode=args.decode)
     took = time.monotonic() - began
     print(f"# fuzz_models {datetime.date.today()} on {platform.node()} "
           f"({platform.processor() or platform.machine()}, {os.cpu_count()} cores), seed "
-          f"{args.seed}, {len(seed_bytes)}-byte seed bundle, decode={args.decode}, "
+          f"{args.seed}, {len(seed_bytes)}-byte seed bundle, packed={args.packed}, decode={args.decode}, "
           f"{took:.0f} s")
     print("| kind | tried | accepted | refused | failures | max peak MiB | slowest s |")
     print("|---|---:|---:|---:|---:|---:|---:|")

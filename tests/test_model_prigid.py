@@ -156,15 +156,26 @@ def test_hostile_bundles_are_refused_before_allocating(fitted):
     basis = bytearray(good["basis"])
     struct.pack_into("<I", basis, 4, 3 * 10**8)  # a basis width the mesh does not have
     _refused({**good, "basis": bytes(basis)}, "basis header")
-    # A zlib bomb: a template claimed for 2^28 vertices from a few hundred bytes.
+    # An LZMA2 bomb: a template claimed for 2^28 vertices from a few hundred bytes.
     meta = json.loads(good["meta"])
+    assert meta["format_version"] == 3  # what fit writes: the packed layout (§5)
     meta["topology"]["n_vertices"] = 1 << 28
     _refused({**good, "meta": json.dumps(meta).encode()}, "too short")
-    _refused({**good, "template": zlib.compress(b"\0" * 100)}, "inflate")
+    _refused({**good, "template": struct.pack("<d", 0.01) + b"\0" * 100}, "corrupt|inflate")
+    _refused({**good, "template": struct.pack("<d", -1.0) + good["template"][8:]}, "template step")
+    _refused({**good, "mean": good["mean"][:12] + good["mean"][12:-3]}, "mean")
+    _refused({**good, "basis": good["basis"][:8 + 4 * b.k] + b"\7" + good["basis"][9 + 4 * b.k:]}, "layout")
+    _refused({**good, "cells": good["cells"][:-5]}, "cells")
     _refused({k: v for k, v in good.items() if k != "regions"}, "lacks section")
     meta = json.loads(good["meta"])
-    meta["format_version"] = 3
+    meta["format_version"] = 4
     _refused({**good, "meta": json.dumps(meta).encode()}, "format_version")
+    # The zlib layout (format_version 2, the pinned bundle's) keeps its own checks.
+    old = unpack_sections((DATA / "v2-strip-prigid.vcmm").read_bytes(), required=("meta",))[2]
+    meta = json.loads(old["meta"])
+    meta["topology"]["n_vertices"] = 1 << 28
+    _refused({**old, "meta": json.dumps(meta).encode()}, "too short")
+    _refused({**old, "template": zlib.compress(b"\0" * 100)}, "inflate")
     _refused(good, "container of format version 1", version=1)  # a v1 reader would misread it
     with pytest.raises(StreamError, match="newer than this vcm"):
         data = bytearray(b.to_bytes())

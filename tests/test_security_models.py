@@ -24,6 +24,7 @@ from helpers import assert_user_error, grid_positions, grid_topology
 from vcm.errors import StreamError, VcmError
 from vcm.models import onnx_check
 from vcm.models.bundle import ModelBundle, pack_sections, unpack_sections
+from vcm.models.container import FLAG_PACKED
 from vcm.models.onnx_check import GraphError, check_model, parse_model
 
 NX, NY = 10, 9
@@ -551,3 +552,20 @@ def test_fuzzed_piecewise_rigid_bundles_load_and_decode_or_are_refused_cleanly()
     for kind, t in tallies.items():
         assert t.tried == 60 and t.refused > 0, kind
     assert tallies["truncate"].ok == 0
+
+
+def test_fuzzed_packed_bundles_load_and_decode_or_are_refused_cleanly(bundle_file):
+    """The packed layout (flag FLAG_PACKED, docs/format-bundle.md §5) of both kinds: every
+    mutant is accepted and decodes, or is refused with one line, within the time and memory caps."""
+    pytest.importorskip("onnx")
+    fuzz = _fuzz_module()
+    seeds = (fuzz.packed_seed(bundle_file.read_bytes()),
+             fuzz.packed_seed((Path(__file__).resolve().parent / "data" / "v2-strip-prigid.vcmm").read_bytes()))
+    for n, seed in enumerate(seeds):
+        assert unpack_sections(seed, required=("meta",))[1] & FLAG_PACKED
+        tallies = fuzz.fuzz(seed, inputs=20, seed=11 + n, time_limit=5.0, memory_cap=64 * 2**20, decode=True)
+        failures = [f for t in tallies.values() for f in t.failures]
+        assert not failures, "\n".join(failures)
+        for kind, t in tallies.items():
+            assert t.tried == 20 and t.refused > 0, kind
+        assert tallies["truncate"].ok == 0

@@ -31,6 +31,7 @@ from vcm.models.container import (
     FLAG_COMPACT,
     FLAG_DECODER_ONLY,
     FLAG_FLOAT16,
+    FLAG_PACKED,
     FORMAT_VERSION,
     KNOWN_FLAGS,
     MAGIC,
@@ -39,8 +40,11 @@ from vcm.models.container import (
     MAX_META_BYTES,
     REQUIRED,
     inflate,
+    lzma_unpack,
     pack_sections,
     read_bundle_file,
+    unpack_cells,
+    unpack_grid,
     unpack_sections,
 )
 from vcm.models.inference import DEFAULT_CHUNK, default_threads, make_session, run_chunked
@@ -94,6 +98,60 @@ def _arr(data: bytes, dtype: str, shape: tuple[int, ...] | None = None) -> np.nd
     a = np.frombuffer(data, dtype=np.dtype(dtype).newbyteorder("<")).astype(dtype)
     return a.reshape(shape) if shape is not None else a
 
+#: A packed bundle's LZMA2 sections may inflate to at most this many times their size (real
+#: graphs: 10-20x; the cap bounds what a hostile section can make this reader allocate).
+MAX_PACKED_INFLATE_RATIO = 256
+_CORNERS = {"triangle": 3, "quad": 4, "tetra": 4, "edge": 2}
+
+
+def _unpacked(sections: Mapping[str, bytes], flags: int, where: str) -> dict[str, bytes]:
+    """The sections of a packed compact bundle (docs/format-bundle.md §5) in the forms
+    :meth:`ModelBundle._parse` reads: the template as float32 ``[V, 3]``, the cells as int32,
+    the graphs and other coded sections inflated. Every size comes from ``meta`` counts that
+    are checked first, and each stream must inflate to exactly that size."""
+    if not flags & FLAG_COMPACT:
+        raise ValueError("a packed bundle must be compact (flag bit 2)")
+    meta_bytes = sections["meta"]
+    if len(meta_bytes) > MAX_META_BYTES:
+        raise ValueError(f"meta section of {len(meta_bytes)} bytes exceeds the {MAX_META_BYTES}-byte cap")
+    meta = json.loads(meta_bytes.decode("utf-8"))
+    if not isinstance(meta, dict):
+        raise ValueError("meta is not a JSON object")
+    topo = _obj(meta, "topology")
+    kind = CellKind(topo["kind"])
+    v = _count(topo["n_vertices"], "topology.n_vertices", 1, MAX_VERTICES)
+    n_cells = _count(topo.get("n_cells"), "topology.n_cells", 0, MAX_CELLS)
+    out = dict(sections)
+    for name in COMPRESSED_SECTIONS:
+        if name in sections and name not in ("template", "cells"):
+            blob = sections[name]
+            out[name] = lzma_unpack(blob, None, name, where, cap=MAX_PACKED_INFLATE_RATIO * max(len(blob), 1))
+    t = sections["template"]
+    if len(t) < 8:
+        raise ValueError("packed template section is too short")
+    step = float(np.frombuffer(t, "<f8", 1)[0])
+    grid = unpack_grid(t[8:], v, "template", where)
+    if step > 0 and np.isfinite(step):
+        template = (grid * step).astype("<f4")
+    elif step == 0:  # the float32 bits themselves
+        template = grid.astype("<i4").view("<f4")
+    else:
+        raise ValueError("invalid template grid step")
+    out["template"] = np.ascontiguousarray(template).tobytes()
+    corners = _CORNERS.get(kind.value)
+    if corners is None:
+        if "sizes" not in out:
+            raise ValueError("a polygon mesh needs the sizes section")
+        sizes = _arr(out["sizes"], "int32")
+        if sizes.size != n_cells or (sizes.size and int(sizes.min()) < 3):
+            raise ValueError("the sizes section does not hold topology.n_cells polygons")
+        count = int(sizes.astype(np.int64).sum())
+    else:
+        count = corners * n_cells
+    out["cells"] = unpack_cells(sections["cells"], count, corners, "cells", where).tobytes()
+    return out
+
+
 # --------------------------------------------------------------------------- the bundle
 class ModelBundle:
     """A trained autoencoder for one mesh topology, runnable with onnxruntime only.
@@ -116,10 +174,13 @@ class ModelBundle:
         where = self.path or "<bytes>"
         # Compact bundles keep their zlib-compressed graph sections as stored (the model hash
         # covers those bytes); the inflated graphs are what is checked and run.
-        view = {k: (inflate(v, k, where) if self._flags & FLAG_COMPACT and k in COMPRESSED_SECTIONS else v)
-                for k, v in self._sections.items()}
-        self._graphs = {w: view[w] for w in ("encoder", "decoder") if w in view}
         try:
+            if self._flags & FLAG_PACKED:
+                view = _unpacked(self._sections, self._flags, where)
+            else:
+                view = {k: (inflate(v, k, where) if self._flags & FLAG_COMPACT and k in COMPRESSED_SECTIONS
+                            else v) for k, v in self._sections.items()}
+            self._graphs = {w: view[w] for w in ("encoder", "decoder") if w in view}
             self._parse(view)
         except VcmError as exc:  # e.g. Topology's cell-range check: name the bundle
             raise StreamError(f"model bundle is invalid ({exc.message})", where) from None

@@ -7,13 +7,21 @@ Needs ``onnx`` (a training-time dependency); :meth:`ModelBundle.compact` calls
 from __future__ import annotations
 
 import json
-import zlib
+import struct
 from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
 
-from vcm.models.container import COMPRESSED_SECTIONS, FLAG_COMPACT, FLAG_FLOAT16
+from vcm.models.container import (
+    COMPRESSED_SECTIONS,
+    FLAG_COMPACT,
+    FLAG_FLOAT16,
+    FLAG_PACKED,
+    lzma_pack,
+    pack_cells,
+    pack_grid,
+)
 from vcm.models.onnx_weights import onnx_quantise, onnx_zero_slices
 
 __all__ = ["LINEAR_BASIS", "LINEAR_PROJECTION", "basis_steps", "compact_bundle"]
@@ -143,13 +151,43 @@ def _compacted(sections: Mapping[str, bytes], graphs: Mapping[str, bytes], flags
         # the encoder keeps 12 bits, so encoding adds almost no error.
         rows = {LINEAR_BASIS: steps} if steps is not None and which == "decoder" else None
         secs[which] = onnx_quantise(graph, bits if which == "decoder" else max(bits, 12), row_steps=rows)
-    for name in COMPRESSED_SECTIONS:
-        if name in secs:
-            secs[name] = zlib.compress(secs[name], 9)
     meta = json.loads(secs["meta"].decode("utf-8"))
+    # The packed layout (docs/format-bundle.md §5): the template on a grid, the cells as
+    # differences, the rest raw LZMA2 instead of zlib (samba: 511 KB -> see docs/models.md).
+    topo = meta["topology"]
+    corners = {"triangle": 3, "quad": 4, "tetra": 4, "edge": 2}.get(topo["kind"])
+    template = np.frombuffer(secs["template"], "<f4").reshape(-1, 3)
+    step = template_grid(metadata, template, basis_step, keep)
+    secs["template"] = struct.pack("<d", step) + pack_grid(
+        np.rint(template.astype(np.float64) / step).astype(np.int64) if step > 0
+        else template.view("<i4").astype(np.int64))
+    secs["cells"] = pack_cells(np.frombuffer(secs["cells"], "<i4"), corners)
+    for name in COMPRESSED_SECTIONS:
+        if name in secs and name not in ("template", "cells"):
+            secs[name] = lzma_pack(secs[name])
     meta["weights_dtype"] = f"int{bits} (per-tensor scale)" + (
         f", linear basis by row energy (step {basis_step:g})" if steps is not None else "")
     if keep is not None:
         meta["linear_components_kept"] = int(keep)
+    if step > 0:
+        meta["template_grid"] = step
     secs["meta"] = json.dumps(meta, sort_keys=True).encode("utf-8")
-    return secs, (flags | FLAG_COMPACT) & ~FLAG_FLOAT16
+    return secs, (flags | FLAG_COMPACT | FLAG_PACKED) & ~FLAG_FLOAT16
+
+
+def template_grid(metadata: Mapping[str, Any], template: np.ndarray, basis_step: float | None,
+                  kept: int | None) -> float:
+    """The grid a compact bundle's template is rounded to (data units; 0: kept exact, as its
+    float32 bits): ``basis_step * val_error / sqrt(K)``, ``K`` the basis rows kept, the step
+    of a basis row whose latent value has unit RMS. Its rounding adds a noise of RMS ``step / 2``
+    per vertex, ``1 / K`` of what the basis rounding adds (``basis_step * val_error / 2`` per
+    vertex in all), so the error it adds is second order (docs/models.md). At least 2^-22 of the largest
+    coordinate, so that float32 holds every grid point exactly; 0 without a training record."""
+    training = metadata.get("training", {})
+    err, rms = training.get("val_error"), training.get("latent_rms")
+    if basis_step is None or not isinstance(err, (int, float)) or not err > 0 or not isinstance(rms, list):
+        return 0.0
+    rows = len(rms) if kept is None else max(1, min(int(kept), len(rms)))
+    peak = float(np.abs(template).max()) if template.size else 0.0
+    step = max(basis_step * float(err) / np.sqrt(max(rows, 1)), peak / 2**22)
+    return float(step) if np.isfinite(step) and step > 0 else 0.0

@@ -16,10 +16,13 @@ Byte layout (all little-endian)::
 from __future__ import annotations
 
 import hashlib
+import lzma
 import os
 import struct
 import zlib
 from collections.abc import Mapping, Sequence
+
+import numpy as np
 
 from vcm.errors import InputError, StreamError
 
@@ -33,12 +36,16 @@ FLAG_FLOAT16 = 2
 #: Weights stored as 8- or 12-bit integers with per-tensor scales (``Cast`` + ``Mul`` in the
 #: graph), and the ``encoder``/``decoder`` sections zlib-compressed (``ModelBundle.compact``).
 FLAG_COMPACT = 4
+#: Sections in the packed codings of docs/format-bundle.md §5 (raw LZMA2 instead of zlib;
+#: cells, grid-rounded coordinates and basis integers transformed first). A reader without it
+#: refuses the bundle (unknown flag), as it must.
+FLAG_PACKED = 8
 _HEAD = struct.Struct("<4sHHII")
 _ENTRY = struct.Struct("<24sQQ32s")
 _ALIGN = 8
 
 #: Flag bits this reader knows; a bundle with any other bit set is refused.
-KNOWN_FLAGS = FLAG_DECODER_ONLY | FLAG_FLOAT16 | FLAG_COMPACT
+KNOWN_FLAGS = FLAG_DECODER_ONLY | FLAG_FLOAT16 | FLAG_COMPACT | FLAG_PACKED
 #: A compact bundle's compressed sections may inflate to at most this many times their size.
 MAX_INFLATE_RATIO = 64
 #: Sections a compact bundle stores zlib-compressed.
@@ -154,3 +161,156 @@ def read_bundle_file(path: str | os.PathLike[str]) -> bytes:
     except OSError as exc:
         raise InputError(f"cannot read model bundle ({exc.strerror})", path) from exc
     return data
+
+
+# ---------------------------------------------------------------------------- packed sections
+# docs/format-bundle.md §5. Every packed array is a raw LZMA2 stream (the filter chain below,
+# no header: nothing in the file chooses the decoder's memory) of the byte planes of zigzag
+# integers: plane 0 holds the low byte of every value, plane 1 the next, and so on. A reader
+# knows the value count from sections it has already checked, so it inflates to exactly that
+# many bytes and refuses anything else.
+
+#: The LZMA2 dictionary of every packed stream (the decoder allocates about this much).
+LZMA_DICT_BYTES = 1 << 23
+_LZMA_FILTERS = [{"id": lzma.FILTER_LZMA2, "dict_size": LZMA_DICT_BYTES}]
+_LZMA_WRITE = [{"id": lzma.FILTER_LZMA2, "preset": 9 | lzma.PRESET_EXTREME, "dict_size": LZMA_DICT_BYTES}]
+#: LZMA2's largest inflation ratio is about 6,900:1 (long runs of one byte): a size beyond
+#: this many times the stream's length (plus a little) cannot be genuine and is refused first.
+MAX_LZMA_RATIO = 16384
+#: Basis layouts of a packed basis (``pack_basis``): the values as they are, or each row's
+#: differences along the vertex order, axis by axis (modulo 2^16: exact for int16).
+BASIS_PLAIN, BASIS_DELTA = 0, 1
+
+
+def lzma_pack(data: bytes) -> bytes:
+    """``data`` as a raw LZMA2 stream (the packed sections' coder)."""
+    return lzma.compress(bytes(data), format=lzma.FORMAT_RAW, filters=_LZMA_WRITE)
+
+
+def lzma_unpack(blob: bytes, size: int | None, what: str, where: str, cap: int | None = None) -> bytes:
+    """A raw LZMA2 stream inflated to exactly ``size`` bytes, or (``size`` None) to at most
+    ``cap`` bytes; a size the stream's length cannot reach is refused before inflating.
+
+    Raises:
+        StreamError: corrupt, truncated, or not of the size expected.
+    """
+    limit = MAX_LZMA_RATIO * len(blob) + 4096
+    if size is not None and not 0 <= size <= limit:
+        raise StreamError(f"packed model bundle section {what!r} is too short for {size} bytes", where)
+    most = size if size is not None else min(limit, MAX_BUNDLE_BYTES if cap is None else cap)
+    try:
+        d = lzma.LZMADecompressor(format=lzma.FORMAT_RAW, filters=_LZMA_FILTERS)
+        out = d.decompress(bytes(blob), most + 1)
+    except lzma.LZMAError as e:
+        raise StreamError(f"packed model bundle section {what!r} is corrupt ({e})", where) from None
+    if not d.eof or len(out) > most or (size is not None and len(out) != size):
+        raise StreamError(f"packed model bundle section {what!r} does not inflate to "
+                          f"{'the size expected' if size is None else size} bytes", where)
+    return out
+
+
+def _zigzag(values: np.ndarray) -> np.ndarray:
+    v = np.asarray(values, np.int64)
+    return (v << 1) ^ (v >> 63)
+
+
+def _unzigzag(u: np.ndarray) -> np.ndarray:
+    u = np.asarray(u, np.int64)
+    return (u >> 1) ^ -(u & 1)
+
+
+def pack_ints(values: np.ndarray, width: int) -> bytes:
+    """Integers (any shape, flattened in C order; zigzag fits ``width`` bytes) as byte planes,
+    raw LZMA2."""
+    u = _zigzag(np.asarray(values).reshape(-1)).astype(np.uint64)
+    if u.size and int(u.max()) >> (8 * width):
+        raise ValueError(f"a value does not fit {width} bytes after zigzag")
+    planes = b"".join(((u >> np.uint64(8 * i)) & np.uint64(0xFF)).astype(np.uint8).tobytes()
+                      for i in range(width))
+    return lzma_pack(planes)
+
+
+def unpack_ints(blob: bytes, count: int, width: int, what: str, where: str) -> np.ndarray:
+    """``count`` int64 values that :func:`pack_ints` wrote with ``width`` bytes each."""
+    raw = np.frombuffer(lzma_unpack(blob, count * width, what, where), np.uint8).reshape(width, count)
+    u = np.zeros(count, np.int64)
+    for i in range(width):
+        u |= raw[i].astype(np.int64) << (8 * i)
+    return _unzigzag(u)
+
+
+def pack_cells(cells: np.ndarray, corners: int | None) -> bytes:
+    """Cells as int32 (``corners`` per cell, None for a polygon mesh's flat list): the first
+    corner against the previous cell's first corner, the others against their own cell's first
+    corner (neighbouring cells share vertices); a flat list as differences along it."""
+    c = np.asarray(cells, np.int64)
+    if corners is None:
+        return pack_ints(np.diff(c.reshape(-1), prepend=0), 5)
+    c = c.reshape(-1, corners)
+    first = c[:, :1]
+    moved = np.concatenate([np.diff(first, axis=0, prepend=0), c[:, 1:] - first], 1)
+    return pack_ints(moved.T, 5)  # column by column: each column's differences alike
+
+
+def unpack_cells(blob: bytes, count: int, corners: int | None, what: str, where: str) -> np.ndarray:
+    """The int32 cells (``count`` indices in all) :func:`pack_cells` wrote; a value outside
+    int32 is refused (``Topology`` checks the vertex range)."""
+    if corners is not None and count % corners:
+        raise StreamError(f"packed {what} does not hold whole cells", where)
+    d = unpack_ints(blob, count, 5, what, where)
+    if corners is None:
+        out = np.cumsum(d)
+    else:
+        moved = d.reshape(corners, -1).T
+        first = np.cumsum(moved[:, :1], axis=0)
+        out = np.concatenate([first, moved[:, 1:] + first], 1).reshape(-1)
+    if out.size and (int(out.min()) < -2**31 or int(out.max()) >= 2**31):
+        raise StreamError(f"packed {what} holds an index outside int32", where)
+    return out.astype(np.int32)
+
+
+def pack_grid(q: np.ndarray) -> bytes:
+    """Grid integers ``[n, 3]`` (vertex coordinates on a grid, int32) as differences along
+    the vertex order (real vertex orders are spatially coherent), axis by axis."""
+    a = np.asarray(q, np.int64).reshape(-1, 3)
+    return pack_ints(np.diff(a, axis=0, prepend=0).T, 5)
+
+
+def unpack_grid(blob: bytes, n: int, what: str, where: str) -> np.ndarray:
+    """The int64 ``[n, 3]`` grid integers :func:`pack_grid` wrote (each within int32)."""
+    out = np.cumsum(unpack_ints(blob, 3 * n, 5, what, where).reshape(3, n), axis=1).T
+    if out.size and (int(out.min()) < -2**31 or int(out.max()) >= 2**31):
+        raise StreamError(f"packed {what} holds a value outside int32", where)
+    return np.ascontiguousarray(out)
+
+
+def pack_basis(q: np.ndarray) -> bytes:
+    """Basis integers int16 ``[K, 3V]``: a layout byte, then the layout that packs smaller:
+    ``BASIS_PLAIN`` (the values row by row) or ``BASIS_DELTA`` (per row and axis, the
+    differences along the vertex order, modulo 2^16)."""
+    a = np.asarray(q, np.int64)
+    k = a.shape[0]
+    plain = pack_ints(a, 2)
+    if not a.size or a.shape[1] % 3:
+        return bytes([BASIS_PLAIN]) + plain
+    d = np.diff(a.reshape(k, -1, 3), axis=1, prepend=0).transpose(0, 2, 1)
+    delta = pack_ints(((d + 32768) % 65536) - 32768, 2)
+    return bytes([BASIS_DELTA]) + delta if len(delta) < len(plain) else bytes([BASIS_PLAIN]) + plain
+
+
+def unpack_basis(blob: bytes, k: int, d: int, what: str, where: str) -> np.ndarray:
+    """The int16 ``[k, d]`` basis :func:`pack_basis` wrote (``d`` a multiple of 3 when the
+    layout is ``BASIS_DELTA``)."""
+    if not blob or blob[0] not in (BASIS_PLAIN, BASIS_DELTA):
+        raise StreamError(f"packed {what} has an unknown layout", where)
+    vals = unpack_ints(blob[1:], k * d, 2, what, where)
+    if blob[0] == BASIS_PLAIN:
+        out = vals.reshape(k, d)
+    else:
+        if d % 3:
+            raise StreamError(f"packed {what}: a row of {d} values is not vertices", where)
+        out = np.cumsum(vals.reshape(k, 3, d // 3), axis=2).transpose(0, 2, 1).reshape(k, d)
+        out = ((out + 32768) % 65536) - 32768
+    if out.size and (int(out.min()) < -32768 or int(out.max()) > 32767):
+        raise StreamError(f"packed {what} holds a value outside int16", where)
+    return out.astype(np.int16)

@@ -28,13 +28,28 @@ import numpy as np
 
 from vcm.errors import StreamError, VcmError
 from vcm.formats.topology import CellKind, Topology
-from vcm.models.container import MAX_META_BYTES, pack_sections
+from vcm.models.container import (
+    FLAG_PACKED,
+    MAX_META_BYTES,
+    pack_basis,
+    pack_cells,
+    pack_grid,
+    pack_ints,
+    pack_sections,
+    unpack_basis,
+    unpack_cells,
+    unpack_grid,
+    unpack_ints,
+)
 from vcm.models.normalisation import matrix_from_rotvec
 from vcm.models.self_contained import SelfContainedModel
 
 KIND = "piecewise-rigid"
 #: The container format version these bundles are written with (docs/format-bundle.md §4).
 CONTAINER_VERSION = 2
+#: ``meta.format_version`` of a bundle whose sections are packed (docs/format-bundle.md §5; the
+#: container is still version 2, with flag ``FLAG_PACKED``); 2: the zlib sections of §4.
+PACKED_FORMAT_VERSION = 3
 #: Sections every piecewise-rigid bundle has (``sizes`` too for polygon meshes).
 REQUIRED = ("meta", "template", "mean", "regions", "basis", "cells")
 #: Coarser basis roundings (step factors) ``compact`` weighs when a decoder budget cuts components.
@@ -191,9 +206,13 @@ class PiecewiseRigidBundle(SelfContainedModel):
     def __init__(self, topology: Topology, template: np.ndarray, sources: np.ndarray, decay: float,
                  centres: np.ndarray, scales: np.ndarray, mean_q: np.ndarray, mean_step: float,
                  basis_q: np.ndarray, steps: np.ndarray, metadata: dict[str, Any] | None = None,
-                 path: str | None = None) -> None:
+                 path: str | None = None, template_step: float | None = None) -> None:
         self.topology = topology
         self.template = np.ascontiguousarray(template, np.float32)
+        #: The grid the template lies on (float32 of ``q * template_step``, ``q`` int32), which
+        #: the packed layout stores (docs/format-bundle.md §5); None: an unrounded template, a
+        #: bundle of the zlib layout (§4), written back in that layout (same bytes, same hash).
+        self.template_step = None if template_step is None else float(template_step)
         self.sources = np.ascontiguousarray(sources, np.int64)
         self.decay = float(decay)
         self.centres = np.ascontiguousarray(centres, np.float64)
@@ -226,7 +245,11 @@ class PiecewiseRigidBundle(SelfContainedModel):
         p = np.asarray(positions, np.float64)
         if template is None:
             template = Normalisation.fit(p, "rigid").template
-        tmpl = np.asarray(template, np.float32).astype(np.float64)
+        # The template goes on a grid before anything is fitted to it: the mean and the basis
+        # are then fitted to the rounded template, so rounding it adds no error, and the
+        # packed layout stores it as small integer differences (docs/format-bundle.md §5).
+        template_step = _template_grid(np.asarray(template, np.float64), error, components)
+        tmpl = _on_grid(np.asarray(template, np.float64), template_step).astype(np.float64)
         src = np.asarray(sources, np.int64)
         owner, w = blend_weights(topology, src, decay)
         r = len(src)
@@ -250,7 +273,10 @@ class PiecewiseRigidBundle(SelfContainedModel):
         e = float(error) if error is not None else 0.01 * float(np.sqrt(np.mean((u - mean) ** 2)) + 1e-30)
         e = max(e, 1e-12)
         kk = max(k, 1)
-        mean_step = BASIS_STEP * e / np.sqrt(kk) / np.sqrt(len(mean) / 3)
+        # The mean's rounding adds 1/K of the basis rows' rounding noise (each row adds
+        # (BASIS_STEP e)^2 / (12 K) per value): negligible, and 1/sqrt(V) as many bits as a grid
+        # 1/sqrt(V) finer (what it was before 2026-12-25, session 9: 79 KB on samba, now ~25).
+        mean_step = BASIS_STEP * e / np.sqrt(kk)
         mean_step = max(mean_step, float(np.abs(mean).max()) / (2**31 - 2) if mean.size else 0.0, 1e-30)
         mean_q = np.rint(mean / mean_step).astype(np.int32)
         steps = np.empty(k, np.float32)
@@ -267,7 +293,8 @@ class PiecewiseRigidBundle(SelfContainedModel):
         meta = {"frames_fitted": int(len(p)), **(metadata or {})}
         if isinstance(meta.get("training"), dict):  # what compact() cuts by (4 digits: BLAS)
             meta["training"] = {**meta["training"], "latent_rms": [float(f"{x:.4g}") for x in rms]}
-        out = cls(topology, tmpl, src, decay, centres, scales, mean_q, float(mean_step), q, steps, meta)
+        out = cls(topology, tmpl, src, decay, centres, scales, mean_q, float(mean_step), q, steps, meta,
+                  template_step=template_step)
         out._rms = rms
         return out
 
@@ -287,8 +314,10 @@ class PiecewiseRigidBundle(SelfContainedModel):
         """The bundle (container format version 2, docs/format-bundle.md §4)."""
         if self._bytes is None:
             t = self.topology
+            packed = self.template_step is not None
             meta = {
-                "format": "vcmm", "format_version": CONTAINER_VERSION, "kind": KIND,
+                "format": "vcmm", "format_version": PACKED_FORMAT_VERSION if packed else CONTAINER_VERSION,
+                "kind": KIND,
                 "topology": {"kind": t.kind.value, "n_vertices": t.n_vertices, "n_cells": t.n_cells,
                              "hash": t.hash()},
                 "latent": {"regions": self.n_regions, "components": self.k, "L": 1,
@@ -299,6 +328,11 @@ class PiecewiseRigidBundle(SelfContainedModel):
             regions = struct.pack("<IId", self.n_regions, self.code_size, self.decay)
             regions += self.sources.astype("<u4").tobytes() + self.centres.astype("<f8").tobytes()
             regions += self.scales.astype("<f8").tobytes()
+            if packed:
+                self._bytes = pack_sections({"meta": json.dumps(meta, sort_keys=True).encode(),
+                                             **self._packed_sections(regions)},
+                                            FLAG_PACKED, version=CONTAINER_VERSION)
+                return self._bytes
             mean = struct.pack("<Id", self._mean_q.size, self.mean_step)
             mean += zlib.compress(self._mean_q.astype("<i4").tobytes(), 9)
             basis = struct.pack("<II", self.k, 3 * t.n_vertices) + self.steps.astype("<f4").tobytes()
@@ -312,6 +346,25 @@ class PiecewiseRigidBundle(SelfContainedModel):
             self._bytes = pack_sections(sections, version=CONTAINER_VERSION)
         return self._bytes
 
+    def _packed_sections(self, regions: bytes) -> dict[str, bytes]:
+        """The sections of the packed layout (docs/format-bundle.md §5) but ``meta``."""
+        t = self.topology
+        step = float(self.template_step)
+        grid = np.rint(self.template.astype(np.float64) / step).astype(np.int64)
+        if not np.array_equal((grid * step).astype(np.float32), self.template):
+            raise ValueError("the template is not on its grid")
+        per_cell = _CORNERS.get(t.kind)
+        out = {"template": struct.pack("<d", step) + pack_grid(grid),
+               "mean": struct.pack("<Id", self._mean_q.size, self.mean_step)
+               + pack_grid(self._mean_q.reshape(-1, 3)),
+               "regions": regions,
+               "basis": struct.pack("<II", self.k, 3 * t.n_vertices) + self.steps.astype("<f4").tobytes()
+               + pack_basis(self._basis_q),
+               "cells": pack_cells(t.cells, per_cell)}
+        if t.sizes is not None:
+            out["sizes"] = pack_ints(t.sizes, 4)
+        return out
+
     def leading(self, k: int) -> PiecewiseRigidBundle:
         """The model of the region maps and this one's first ``k`` PCA components (rows are
         rounded one by one, so the kept rows are unchanged)."""
@@ -321,7 +374,7 @@ class PiecewiseRigidBundle(SelfContainedModel):
         meta = {**self.metadata, "linear_components_kept": k}
         return PiecewiseRigidBundle(self.topology, self.template, self.sources, self.decay, self.centres,
                                     self.scales[:6 * self.n_regions + k], self._mean_q, self.mean_step,
-                                    self._basis_q[:k], self.steps[:k], meta, self.path)
+                                    self._basis_q[:k], self.steps[:k], meta, self.path, self.template_step)
 
     def compact(self, bits: int = 8, basis_step: float | None = None,
                 max_decoder_bytes: int | None = None, components: int | None = None
@@ -384,7 +437,8 @@ class PiecewiseRigidBundle(SelfContainedModel):
         q = np.rint(self._basis_q.astype(np.float64) / factor).astype(np.int16)
         out = PiecewiseRigidBundle(self.topology, self.template, self.sources, self.decay, self.centres,
                                    self.scales, self._mean_q, self.mean_step, q,
-                                   self.steps * np.float32(factor), self.metadata, self.path)
+                                   self.steps * np.float32(factor), self.metadata, self.path,
+                                   self.template_step)
         out._rms = self._rms
         return out
 
@@ -395,23 +449,34 @@ class PiecewiseRigidBundle(SelfContainedModel):
     @classmethod
     def from_sections(cls, sections: dict[str, bytes], where: str) -> PiecewiseRigidBundle:
         """Parse checked sections: every count against the section sizes and the caps before
-        anything is allocated from it; zlib sections inflated to exactly the size expected."""
+        anything is allocated from it; zlib and LZMA2 sections inflated to exactly the size
+        expected. ``meta.format_version`` 2 is the zlib layout (§4), 3 the packed one (§5)."""
         try:
             if len(sections["meta"]) > MAX_META_BYTES:
                 raise ValueError("meta section too large")
             meta = json.loads(sections["meta"].decode("utf-8"))
             if not isinstance(meta, dict) or meta.get("kind") != KIND:
                 raise ValueError("meta is not a piecewise-rigid model's")
-            if meta.get("format_version") != CONTAINER_VERSION:
-                raise ValueError(f"unknown piecewise-rigid format_version {meta.get('format_version')!r}")
+            version = meta.get("format_version")
+            if version not in (CONTAINER_VERSION, PACKED_FORMAT_VERSION) or isinstance(version, bool):
+                raise ValueError(f"unknown piecewise-rigid format_version {version!r}")
+            packed = version == PACKED_FORMAT_VERSION
             top = meta["topology"]
             kind = CellKind(top["kind"])
             nv, n_cells = top["n_vertices"], top["n_cells"]
             for name, val in (("n_vertices", nv), ("n_cells", n_cells)):
                 if not isinstance(val, int) or isinstance(val, bool) or val < 1:
                     raise ValueError(f"topology.{name} must be a positive integer")
-            tmpl_b = _inflate_exact(sections["template"], 12 * nv, "template", where)
-            template = np.frombuffer(tmpl_b, "<f4").reshape(nv, 3).astype(np.float32)
+            template_step = None
+            if packed:
+                (template_step,) = struct.unpack_from("<d", sections["template"], 0)
+                if not (np.isfinite(template_step) and template_step > 0):
+                    raise ValueError("invalid template step")
+                grid = unpack_grid(sections["template"][8:], nv, "template", where)
+                template = (grid * template_step).astype(np.float32)
+            else:
+                tmpl_b = _inflate_exact(sections["template"], 12 * nv, "template", where)
+                template = np.frombuffer(tmpl_b, "<f4").reshape(nv, 3).astype(np.float32)
             reg = sections["regions"]
             r, code, decay = struct.unpack_from("<IId", reg, 0)
             if not 1 <= r <= MAX_REGIONS or r > nv:
@@ -433,7 +498,10 @@ class PiecewiseRigidBundle(SelfContainedModel):
             n_mean, mean_step = struct.unpack_from("<Id", mean_b, 0)
             if n_mean != 3 * nv or not (np.isfinite(mean_step) and mean_step > 0):
                 raise ValueError("mean header does not match the mesh")
-            mean_q = np.frombuffer(_inflate_exact(mean_b[12:], 4 * n_mean, "mean", where), "<i4")
+            if packed:
+                mean_q = unpack_grid(mean_b[12:], nv, "mean", where).reshape(-1).astype(np.int32)
+            else:
+                mean_q = np.frombuffer(_inflate_exact(mean_b[12:], 4 * n_mean, "mean", where), "<i4")
             basis_b = sections["basis"]
             kb, d = struct.unpack_from("<II", basis_b, 0)
             if kb != k or d != 3 * nv or len(basis_b) < 8 + 4 * k:
@@ -441,20 +509,31 @@ class PiecewiseRigidBundle(SelfContainedModel):
             steps = np.frombuffer(basis_b, "<f4", k, 8).astype(np.float32)
             if not (np.all(np.isfinite(steps)) and np.all(steps > 0)):
                 raise ValueError("invalid basis steps")
-            q = np.frombuffer(_inflate_exact(basis_b[8 + 4 * k:], 2 * k * d, "basis", where),
-                              "<i2").reshape(k, d)
+            if packed:
+                q = unpack_basis(basis_b[8 + 4 * k:], k, d, "basis", where)
+            else:
+                q = np.frombuffer(_inflate_exact(basis_b[8 + 4 * k:], 2 * k * d, "basis", where),
+                                  "<i2").reshape(k, d)
             if not np.all(np.isfinite(template)):
                 raise ValueError("non-finite template")
-            per_cell = {CellKind.TRIANGLE: 3, CellKind.QUAD: 4, CellKind.TETRA: 4,
-                        CellKind.EDGE: 2}.get(kind)
+            per_cell = _CORNERS.get(kind)
             if per_cell is not None:
                 cells_len = 4 * per_cell * n_cells
             else:
-                sizes = np.frombuffer(_inflate_exact(sections["sizes"], 4 * n_cells, "sizes", where), "<i4")
+                if packed:
+                    sizes = unpack_ints(sections["sizes"], n_cells, 4, "sizes", where)
+                    if (sizes < 3).any() or (sizes >= 2**31).any():
+                        raise ValueError("invalid polygon sizes")
+                    sizes = sizes.astype(np.int32)
+                else:
+                    sizes = np.frombuffer(_inflate_exact(sections["sizes"], 4 * n_cells, "sizes", where), "<i4")
                 if (sizes < 3).any():
                     raise ValueError("invalid polygon sizes")
                 cells_len = 4 * int(sizes.astype(np.int64).sum())
-            cells = np.frombuffer(_inflate_exact(sections["cells"], cells_len, "cells", where), "<i4")
+            if packed:
+                cells = unpack_cells(sections["cells"], cells_len // 4, per_cell, "cells", where)
+            else:
+                cells = np.frombuffer(_inflate_exact(sections["cells"], cells_len, "cells", where), "<i4")
             topo = Topology(nv, kind, cells, sizes if per_cell is None else None)
         except (KeyError, ValueError, TypeError, struct.error, zlib.error, UnicodeDecodeError) as e:
             raise StreamError(f"piecewise-rigid model bundle is invalid ({e})", where) from None
@@ -463,7 +542,13 @@ class PiecewiseRigidBundle(SelfContainedModel):
         if topo.hash() != top.get("hash"):
             raise StreamError("piecewise-rigid model bundle topology does not match its recorded hash", where)
         keep = {k_: v for k_, v in meta.items() if k_ in _KEPT_META}
-        return cls(topo, template, sources, decay, centres, scales, mean_q, mean_step, q, steps, keep, where)
+        out = cls(topo, template, sources, decay, centres, scales, mean_q, mean_step, q, steps, keep, where,
+                  template_step)
+        if packed:
+            # Its bytes are the sections read, not a new LZMA2 run: the model hash is the file's
+            # whatever liblzma this machine has (zlib sections re-deflate to the same bytes).
+            out._bytes = pack_sections(sections, FLAG_PACKED, version=CONTAINER_VERSION)
+        return out
 
     # ------------------------------------------------------------------ identity
     @property
@@ -649,6 +734,30 @@ class PiecewiseRigidBundle(SelfContainedModel):
                 acc += self.weights[i][None, :, None] * y
             out[s:s + len(c)] = acc.astype(np.float32)
         return out
+
+
+def _template_grid(template: np.ndarray, error: float | None, components: int) -> float:
+    """The template's grid step: the mean's own (``BASIS_STEP * error / sqrt(K)``, so the
+    difference the mean absorbs is on its grid's scale) or, with no error given, 2^-17 of the
+    bounding-box diagonal; at least 2^-22 of the largest coordinate, so that the float32
+    template holds every grid point exactly (``rint(float32(q step) / step) == q``)."""
+    t = np.asarray(template, np.float64).reshape(-1, 3)
+    diag = float(np.linalg.norm(t.max(0) - t.min(0))) if t.size else 0.0
+    if error is not None and error > 0:
+        step = BASIS_STEP * float(error) / math.sqrt(max(int(components), 1))
+    else:
+        step = diag * 2.0 ** -17
+    peak = float(np.abs(t).max()) if t.size else 0.0
+    return float(max(step, peak / 2**22, 1e-30))
+
+
+def _on_grid(template: np.ndarray, step: float) -> np.ndarray:
+    """float32 of ``rint(template / step) * step`` (what the packed layout stores and reads)."""
+    return (np.rint(np.asarray(template, np.float64) / step) * step).astype(np.float32)
+
+
+#: Corners per cell of the fixed-size kinds (polygon meshes have sizes instead).
+_CORNERS = {CellKind.TRIANGLE: 3, CellKind.QUAD: 4, CellKind.TETRA: 4, CellKind.EDGE: 2}
 
 
 def _inflate_exact(blob: bytes, size: int, what: str, where: str) -> bytes:
