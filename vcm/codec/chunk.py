@@ -163,11 +163,13 @@ def code_chunk(
     traversal: spatial.Traversal | None = None,
     search: bool = False,
     spatial_coding: str = "auto",
+    trial: dict | None = None,
 ) -> Chunk:
     """The smallest coding of one chunk: latents (+ residual), or the residual alone.
 
     ``search``: a quick size for step searches (latents + grid-first residual only; the
-    residual alone does not depend on the step).
+    residual alone does not depend on the step). ``trial``: gets what the residual alone's
+    choice between grid-first and closed loop compared (``res.encode_residual``'s ``trial``).
     """
     n = len(block)
     options: list[Chunk] = []
@@ -200,7 +202,8 @@ def code_chunk(
                                                                        traversal, spatial_coding):
             return options[0]
         rmode, rblob, out = res.encode_residual(block, zero, max_error, () if traversal else (0, 1),
-                                                res_families, traversal, spatial_coding=spatial_coding)
+                                                res_families, traversal, spatial_coding=spatial_coding,
+                                                trial=trial)
         kind = (rmode + 1) << RES_SHIFT
         options.append(Chunk(bytes([kind]) + rblob, None, out, res.RES_NAMES[rmode], 0, len(rblob)))
     return min(options, key=lambda c: len(c.payload))

@@ -20,7 +20,7 @@ from typing import IO
 
 import numpy as np
 
-from vcm.codec import lossless, spatial, warp
+from vcm.codec import kernels, lossless, spatial, warp
 from vcm.codec.blocks import FrameBlocks, chain, column_bounds, group_sizes, iter_blocks, sample_blocks
 from vcm.codec.chunk import (
     KIND_REFERENCE,
@@ -136,6 +136,28 @@ def topology_section(topology: Topology) -> bytes:
     return section
 
 
+def _chunk_stats(out: np.ndarray, block: np.ndarray) -> tuple[float, float, np.ndarray, np.ndarray]:
+    """:func:`_error_stats` and ``column_bounds(block)`` of a decoded chunk: on the compiled
+    path one pass per slice of frames (the same numbers: each slice's norms summed by numpy as
+    before, a maximum and minima do not depend on the order), else the numpy passes."""
+    step = max(1, (1 << 21) // max(1, 3 * block.shape[1]))
+    norms = np.empty(min(step, len(block)) * block.shape[1], np.float64)
+    err_sum, err_max, lo, hi = 0.0, 0.0, None, None
+    for t in range(0, len(block), step):
+        o, b = out[t : t + step], block[t : t + step]
+        part = norms[: len(b) * block.shape[1]]
+        got = kernels.error_stats(o, b, part)
+        if got is None:
+            return (*_error_stats(out, block), *column_bounds(block))
+        err_max = max(err_max, got[0])
+        err_sum += float(part.sum())
+        lo = got[1] if lo is None else np.minimum(lo, got[1])
+        hi = got[2] if hi is None else np.maximum(hi, got[2])
+    if lo is None:
+        return (*_error_stats(out, block), *column_bounds(block))
+    return err_sum, err_max, lo, hi
+
+
 def _error_stats(out: np.ndarray, block: np.ndarray) -> tuple[float, float]:
     """(sum of per-vertex Euclidean errors, largest coordinate error) of a decoded chunk, a
     few frames at a time so the float64 differences stay near 16 MiB whatever the chunk."""
@@ -190,6 +212,20 @@ WARP_RETRY_EVERY = 4
 #: Group i decides from group i - WARP_OUTCOME_LAG's outcome (a fixed lag: the bytes do not
 #: depend on the thread count, and on two cores no group waits for the one just before it).
 WARP_OUTCOME_LAG = 2
+
+
+#: Group i of a model-free bounded sequence codes its plain one-chunk coding with the spatial
+#: coding (grid-first or closed loop) that group i - CODING_OUTCOME_LAG's kept, instead of trying
+#: both (a chunk of at most 6 frames codes itself twice, a longer one a 4-frame window twice);
+#: a fixed lag, as warp's, so the bytes do not depend on the thread count and on two cores no
+#: group waits for the one just before it.
+CODING_OUTCOME_LAG = 2
+#: Groups whose index modulo this is under CODING_OUTCOME_LAG try both codings again (motion
+#: may change along a sequence): at 677k vertices, 4-frame chunks, 2 groups in 16 code twice.
+CODING_RETRY_EVERY = 16
+#: A group whose two codings came within this fraction of each other passes no choice on: the
+#: group reading it tries both again.
+CODING_TIE_MARGIN = 0.02
 
 
 #: Under this ratio (frames repeat their phase one period earlier almost exactly: horse-gallop
@@ -397,12 +433,11 @@ def compress(
         step=step_vec,
     )
 
-    def code_one(start: int, block: np.ndarray, coding: str | None = None) -> _Coded:
+    def code_one(start: int, block: np.ndarray, coding: str | None = None, trial: dict | None = None) -> _Coded:
         lat = None if model is None else check_latents(model.encode(block), len(block), (L, C))
         ch = code_chunk(block, lat, None if model is None else model.decode, step_vec, modes,
-                        p.max_error, traversal=trav, spatial_coding=coding or p.spatial_coding)
-        err_sum, err_max = _error_stats(ch.positions, block)
-        return _Coded(start, len(block), ch, err_sum, err_max, *column_bounds(block))
+                        p.max_error, traversal=trav, spatial_coding=coding or p.spatial_coding, trial=trial)
+        return _Coded(start, len(block), ch, *_chunk_stats(ch.positions, block))
 
     def code_plan(start: int, block: np.ndarray, plan: list, follow: bool = False,
                   lead: _Coded | None = None, quick: bool = False,
@@ -423,8 +458,7 @@ def compress(
                     ch = code_warp_chunk(block[a:b], prev, p.max_error, trav, p.spatial_coding, params)
                 except warp.OverBudget:
                     return None
-                err_sum, err_max = _error_stats(ch.positions, block[a:b])
-                out.append(_Coded(start + a, b - a, ch, err_sum, err_max, *column_bounds(block[a:b])))
+                out.append(_Coded(start + a, b - a, ch, *_chunk_stats(ch.positions, block[a:b])))
                 continue
             if ref is None:
                 first = lead or (out[0] if out else None)
@@ -434,8 +468,7 @@ def compress(
             frames = ref.base_frames(a, b - a)
             decoded = np.concatenate([c.chunk.positions for c in out])
             ch = code_reference_chunk(block[a:b], decoded[frames], ref, p.max_error, trav, p.spatial_coding)
-            err_sum, err_max = _error_stats(ch.positions, block[a:b])
-            out.append(_Coded(start + a, b - a, ch, err_sum, err_max, *column_bounds(block[a:b])))
+            out.append(_Coded(start + a, b - a, ch, *_chunk_stats(ch.positions, block[a:b])))
         return out
 
     def size(coded: list[_Coded]) -> int:  # the stream bytes a cut costs: payloads, records, index rows
@@ -534,26 +567,72 @@ def compress(
             warp_skips[i] = skips
         warp_event(i).set()
 
+    # The spatial coding each group's plain one-chunk coding kept (CODING_OUTCOME_LAG): None
+    # where it had none (a lag plan, segments) or the group is still coding; read once.
+    carry_coding = (model is None and bounded and not p.lossless and p.spatial_coding == "auto"
+                    and trav is not None)
+    coding_kept: dict[int, str | None] = {}
+    coding_decided: dict[int, threading.Event] = {}
+
+    def coding_event(i: int) -> threading.Event:
+        with warp_lock:
+            return coding_decided.setdefault(i, threading.Event())
+
+    def carried_coding(i: int) -> str | None:
+        """The spatial coding group ``i`` codes its plain chunk with (None: try both), from group
+        i - CODING_OUTCOME_LAG's outcome (waited for: it was submitted earlier, so it runs first)."""
+        if not carry_coding or i % CODING_RETRY_EVERY < CODING_OUTCOME_LAG:
+            return None
+        j = i - CODING_OUTCOME_LAG
+        coding_event(j).wait()
+        with warp_lock:
+            coding_decided.pop(j, None)
+            return coding_kept.pop(j, None)
+
+    def coding_decisive(compared: dict) -> bool:
+        """Whether a group's choice between the two codings is worth following: not a near tie
+        (within CODING_TIE_MARGIN; at 1 % of the 677k elephant's diagonal a 4-frame chunk chose
+        grid-first by 0.3 % where its neighbours' closed loops were 4-8 % smaller)."""
+        sizes = compared.get("sizes")
+        if sizes is None or sizes[0] is None:  # not compared, or the closed loop broke the bound
+            return True
+        loop_size, grid_size = sizes
+        return abs(loop_size - grid_size) >= CODING_TIE_MARGIN * min(loop_size, grid_size)
+
+    def coding_done(i: int, coding: str | None) -> None:
+        if not carry_coding:
+            return
+        with warp_lock:
+            coding_kept[i] = coding
+        coding_event(i).set()
+
     def code(item: tuple[int, tuple[int, np.ndarray]]) -> list[_Coded]:
         """One group of at most ``chunk_frames`` frames: one chunk (or independent segments
         where the trial chose them), or a cut into a key chunk and reference chunks where that
         is smaller (docs/codec.md "References and segments"). ``item``: the group's index,
         its first frame and its frames."""
         index, (start, block) = item
-        if not warp_on:
-            return code_group(start, block, True)[0]
-        skips, tried, won = 0, False, False
+        outcome: list[str | None] = [None]  # the plain chunk's spatial coding, for group index + lag
         try:
-            left = warp_skips_left(index)
-            best, tried, won = code_group(start, block, left == 0)
-            skips = 0 if won else (WARP_RETRY_EVERY - 1 if tried else max(left - 1, 0))
-            return best
-        finally:  # set even when coding failed: later groups never wait forever
-            warp_done(index, skips)
+            coding = carried_coding(index)
+            if not warp_on:
+                return code_group(start, block, True, coding, outcome)[0]
+            skips, tried, won = 0, False, False
+            try:
+                left = warp_skips_left(index)
+                best, tried, won = code_group(start, block, left == 0, coding, outcome)
+                skips = 0 if won else (WARP_RETRY_EVERY - 1 if tried else max(left - 1, 0))
+                return best
+            finally:  # set even when coding failed: later groups never wait forever
+                warp_done(index, skips)
+        finally:
+            coding_done(index, outcome[0])
 
-    def code_group(start: int, block: np.ndarray, may_warp: bool) -> tuple[list[_Coded], bool, bool]:
+    def code_group(start: int, block: np.ndarray, may_warp: bool, coding: str | None = None,
+                   outcome: list | None = None) -> tuple[list[_Coded], bool, bool]:
         """:func:`code` of one group: (its chunks, whether a warp plan was coded, whether it
-        was kept); ``may_warp``: False skips the warp plan."""
+        was kept); ``may_warp``: False skips the warp plan; ``coding``: the plain one-chunk
+        coding's spatial coding (None: the caller's setting), whose result goes in ``outcome[0]``."""
         n = len(block)
         lag, ratio = lag_ratio(block) if bounded and p.references in ("auto", "lag") else (0, float("inf"))
         plans = reference_plans(block, p.references, segment, lag if ratio < LAG_TRY_RATIO else None) \
@@ -565,7 +644,10 @@ def compress(
             rest = [(a, min(a + segment, n), None) for a in range(len(done) * segment, n, segment)]
             best = done + code_plan(start, block, rest, follow=True, lead=done[0] if done else None)
         else:
-            best = [code_one(start, block)]
+            compared: dict = {}
+            best = [code_one(start, block, coding, compared)]
+            if outcome is not None and coding_decisive(compared):
+                outcome[0] = follow_coding(best[0])
         tried = (warp_on and n >= 2 and trav is not None and bool(p.max_error) and ratio >= LAG_SURE_RATIO
                  and may_warp)
         for plan in plans:

@@ -286,14 +286,21 @@ _TEMPORAL_COEF = {1: (1, -1), 2: (1, -2, 1), 3: (1, -3, 3, -1)}
 
 
 def _temporal_rows(q: np.ndarray, tmode: int, frames: np.ndarray) -> np.ndarray:
-    """``predict(q, tmode)[frames]`` for frames >= 1, computed for those frames only."""
+    """``predict(q, tmode)[frames]`` for frames >= 1, computed for those frames only.
+
+    Each row is summed in place in its output (int64 wraps as the sum of the coefficients'
+    products would: the same values), one pass per unit of |coefficient| and no temporaries:
+    at 677k vertices the copies and temporaries of a product per term cost 0.1 s per chunk."""
+    q = q if q.dtype == np.int64 else q.astype(np.int64)
     rows = np.empty((len(frames),) + q.shape[1:], np.int64)
     for i, t in enumerate(frames):
         coef = _TEMPORAL_COEF[min(tmode, int(t))]
-        acc = q[t].astype(np.int64)
+        row = rows[i]
+        np.subtract(q[t], q[t - 1], out=row)
         for k in range(1, len(coef)):
-            acc = acc + coef[k] * q[t - k].astype(np.int64)
-        rows[i] = acc
+            c = coef[k] + (1 if k == 1 else 0)  # frame t - 1's coefficient less the -1 already in
+            for _ in range(abs(c)):
+                (np.add if c > 0 else np.subtract)(row, q[t - k], out=row)
     return rows
 
 
@@ -309,23 +316,39 @@ def _plan_rows(n: int) -> np.ndarray:
     return np.unique(np.concatenate([[0], rows[rows >= 0]]))
 
 
+#: Vertex-rows (traversal positions x sampled frames) one call of the plan's size proxy sums at
+#: most: beyond, it sums a stride of the traversal's blocks (kernels.grid_cost's ``stride``). The
+#: shared sets and the 42k elephant (8 sample frames: 339k) stay whole, so their bytes do not
+#: change; a 4-frame chunk of 677,106 vertices (3 sample frames, 2.0M) sums a quarter of them.
+_PLAN_VERTEX_ROWS = 1 << 19
+
+
+def _plan_stride(rows: int, n_vertices: int) -> int:
+    """The block stride of a plan call over ``rows`` frames of ``n_vertices`` (1: every vertex)."""
+    return max(1, -(-rows * n_vertices // _PLAN_VERTEX_ROWS))
+
+
 def _plan_grid(q: np.ndarray, tables: kernels.KernelTables,
                field: bool = True) -> tuple[int, int, int, np.ndarray | None]:
     """Temporal mode and predictor weights (frame 0, later frames) by the kernel's size proxy;
     returns them with the temporally differenced field (None unless ``field``:
-    :func:`_grid_field` makes it when a grid-first coding is wanted)."""
-    n = len(q)
+    :func:`_grid_field` makes it when a grid-first coding is wanted). On a large chunk the proxy
+    sums a sample of the traversal (:data:`_PLAN_VERTEX_ROWS`): the choice is a comparison of
+    sums over the same positions, and a large mesh's sample still holds 100k+ of them."""
+    n, V = len(q), q.shape[1]
     options = KERNEL_TEMPORAL if n > 3 else (PRED_DELTA, PRED_ORDER2) if n > 2 else (PRED_DELTA,)
     best = (None, PRED_DELTA, 0)
     if n > 1:
         frames = _later_frames(n)
+        stride = _plan_stride(len(frames), V)
         for tmode in options:
-            c = kernels.grid_cost(_temporal_rows(q, tmode, frames), tables)
+            c = kernels.grid_cost(_temporal_rows(q, tmode, frames), tables, stride)
             key = (min(c), tmode)
             if best[0] is None or key < best[0]:
                 best = (key, tmode, _best(c))
     _, tmode, w1 = best
-    w0 = _best(kernels.grid_cost(q[:1], tables))  # frame 0 is never differenced in time
+    # frame 0 is never differenced in time
+    w0 = _best(kernels.grid_cost(q[:1], tables, _plan_stride(1, V)))
     return tmode, w0, w1, _grid_field(q, tmode) if field else None
 
 
@@ -409,9 +432,11 @@ def _grid_trial(q: np.ndarray, tmode: int, tables: kernels.KernelTables, w0: int
 
 
 def _encode_kernel(x: np.ndarray, rec: np.ndarray | None, max_error: float, traversal: spatial.Traversal,
-                   spatial_coding: str, split: bool) -> tuple[int, bytes, np.ndarray]:
+                   spatial_coding: str, split: bool,
+                   trial: dict | None = None) -> tuple[int, bytes, np.ndarray]:
     """Modes 4 / 5: grid-first or closed-loop (``"auto"``: the smaller; a long chunk decides on
-    its first frames, coding both only there)."""
+    its first frames, coding both only there). ``trial``: where both were coded, gets
+    ``"sizes"``, the (closed-loop or None where it broke the bound, grid-first) bytes compared."""
     tables = traversal.tables
     g = _GridRows(x, rec, max_error)
     s = g.s
@@ -443,13 +468,18 @@ def _encode_kernel(x: np.ndarray, rec: np.ndarray | None, max_error: float, trav
         b = a + _TRIAL_FRAMES
         motion = _loop_trial(x, rec, s, tables, w0, w1, split, a, b, max_error)
         g.need(range(a, b))
-        if motion is None or motion >= _grid_trial(q, tmode, tables, w0, w1, split, a, b):
+        by_grid_motion = _grid_trial(q, tmode, tables, w0, w1, split, a, b)
+        if trial is not None:
+            trial["sizes"] = (motion, by_grid_motion)
+        if motion is None or motion >= by_grid_motion:
             return grid()
         spatial_coding = "closed-loop"
     chosen = loop()
     if spatial_coding == "closed-loop":
         return chosen or grid()
     by_grid = grid()
+    if trial is not None:
+        trial["sizes"] = (None if chosen is None else len(chosen[1]), len(by_grid[1]))
     return chosen if chosen is not None and len(chosen[1]) < len(by_grid[1]) else by_grid
 
 
@@ -610,6 +640,7 @@ def encode_residual(
     *,
     coder: str = "kernel",
     stream_version: int | None = None,
+    trial: dict | None = None,
 ) -> tuple[int, bytes, np.ndarray]:
     """Code the residual of chunk ``x`` [n,V,3] over ``rec``; returns (mode, bytes, output).
 
@@ -623,7 +654,9 @@ def encode_residual(
     ``coder``: ``"kernel"`` (stream version 3's modes 4-5, the default) or ``"legacy"``
     (version 2's modes 2-3, entropy coded per block by constriction). ``stream_version``: the
     version of the stream the block goes into (None: :data:`WRITE_VERSION`); from
-    :data:`SPLIT_VERSION` on, the kernel modes code three axis substreams.
+    :data:`SPLIT_VERSION` on, the kernel modes code three axis substreams. ``trial``: a dict
+    that gets ``"sizes"`` where the kernel coded both spatial codings to choose (``"auto"``):
+    the closed-loop bytes (None where it broke the bound) and the grid-first bytes it compared.
     """
     split = (WRITE_VERSION if stream_version is None else stream_version) >= SPLIT_VERSION
     if max_error == 0.0:
@@ -636,7 +669,7 @@ def encode_residual(
         raise ValueError(f"unknown residual coder {coder!r}")
     best: tuple[int, bytes] | None = None
     if traversal is not None and coder == "kernel" and not modes and is_zero_reconstruction(rec):
-        return _encode_kernel(x, None, max_error, traversal, spatial_coding, split)
+        return _encode_kernel(x, None, max_error, traversal, spatial_coding, split, trial)
     if is_zero_reconstruction(rec):  # the other paths index and write it: a real array
         rec = np.zeros(x.shape, np.float32)
     if traversal is not None and coder == "kernel":

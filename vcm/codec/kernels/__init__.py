@@ -231,6 +231,24 @@ def _has_f32(rec: bool = False) -> bool:
     return _F32_REC if rec else _F32_ENDS
 
 
+def error_stats(out: np.ndarray, x: np.ndarray,
+                norms: np.ndarray) -> tuple[float, np.ndarray, np.ndarray] | None:
+    """One compiled pass over a decoded chunk ``out`` and its input ``x`` (float32, C-contiguous,
+    one shape [..., 3]): writes each vertex's Euclidean error into ``norms`` (float64, one per
+    vertex; the same IEEE operations in numpy's order, so their numpy sum is the numpy code's)
+    and returns the largest coordinate error with ``x``'s per-axis (min, max) as float32 arrays.
+    None on the pure path or where the arrays do not fit: the caller's numpy code does it."""
+    if backend() == "python" or not hasattr(_ckernel, "error_stats"):
+        return None
+    ok = (out.dtype == np.float32 and x.dtype == np.float32 and out.shape == x.shape and x.size
+          and x.shape[-1] == 3 and out.flags.c_contiguous and x.flags.c_contiguous
+          and norms.dtype == np.float64 and norms.flags.c_contiguous and norms.size * 3 == x.size)
+    if not ok:
+        return None
+    err, *b = _ckernel.error_stats(out, x, norms)
+    return err, np.array(b[:3], np.float32), np.array(b[3:], np.float32)
+
+
 def quantise_f32(x: np.ndarray, s: float, max_error: float, q: np.ndarray | None = None,
                  out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, int] | None:
     """Grid indices ``q = rint(x / s)`` (int64), the output ``float32(q * s)`` and the number of
@@ -291,12 +309,20 @@ def unpredict_f32(y: np.ndarray, tmode: int, s: float, rec: np.ndarray | None = 
 WEIGHTS = (0, 1, 2, 3)
 
 
-def grid_cost(y: np.ndarray, tables: KernelTables) -> tuple[int, int, int, int]:
-    """Exp-Golomb size proxy (bits) of ``y``'s spatial residuals for weights 0, 1, 2, 3."""
+#: Traversal positions per block of :func:`grid_cost`'s vertex sample (``stride``).
+COST_BLOCK = 64
+
+
+def grid_cost(y: np.ndarray, tables: KernelTables, stride: int = 1) -> tuple[int, int, int, int]:
+    """Exp-Golomb size proxy (bits) of ``y``'s spatial residuals for weights 0, 1, 2, 3; with
+    ``stride`` k > 1, over the traversal positions of blocks 0, k, 2k, ... of :data:`COST_BLOCK`
+    only (each position's term is exact: a residual reads only the field's values)."""
     y = _i64(y)
+    if stride < 1:
+        raise ValueError("grid_cost: stride must be >= 1")
     if backend() == "python":
-        return reference.grid_cost(y, tables.astuple())
-    return _ckernel.grid_cost(y, y.shape[0], tables.astuple(), axis_threads())
+        return reference.grid_cost(y, tables.astuple(), stride, COST_BLOCK)
+    return _ckernel.grid_cost(y, y.shape[0], tables.astuple(), axis_threads(), stride)
 
 
 def greedy_colours(ptr: np.ndarray, idx: np.ndarray, level: np.ndarray) -> np.ndarray:

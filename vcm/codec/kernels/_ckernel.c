@@ -414,47 +414,58 @@ static int chunk_run(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, co
 #define NARROW ((uint64_t)1 << 62)
 #define IS_NARROW(v) ((uint64_t)(v) + NARROW < 2 * NARROW) /* -2^62 <= v < 2^62, unsigned: no overflow */
 
+/* Traversal positions per block of grid_cost's vertex sample (a stride of k counts blocks
+ * 0, k, 2k, ...: every part of the traversal, in runs long enough for the prefetch). */
+#define COST_BLOCK 64
+
 /* Size proxy of the spatial residuals of y[n][V][3] for the four predictor weights: the sum
- * over values of an Exp-Golomb length (1 for 0, 2 * bitlen(|r|) + 1 otherwise). */
-static ALWAYS_INLINE void grid_cost_m(const Tables *t, Py_ssize_t n, const i64 *y, i64 cost[4], int merged) {
+ * over values of an Exp-Golomb length (1 for 0, 2 * bitlen(|r|) + 1 otherwise), over the
+ * traversal positions of every stride-th block of COST_BLOCK (stride 1: all). A residual
+ * depends only on the field's values, so the sample's sums are those positions' exact terms. */
+static ALWAYS_INLINE void grid_cost_m(const Tables *t, Py_ssize_t n, const i64 *y, i64 cost[4], int merged,
+                                      Py_ssize_t stride) {
     Py_ssize_t V = t->V;
     /* local sums (cost may alias y: stored through it, every addition would wait on the last) */
     i64 acc[4] = {0, 0, 0, 0};
+    const Py_ssize_t run = stride > 1 ? COST_BLOCK : V, jump = stride > 1 ? COST_BLOCK * stride : V;
     for (Py_ssize_t fr = 0; fr < n; fr++) {
         const i64 *f = y + fr * 3 * V;
-        for (Py_ssize_t i = 0; i < V; i++) {
-            Py_ssize_t v = t->order[i];
-            if (i + PREFETCH_AHEAD < V) __builtin_prefetch(f + 3 * (Py_ssize_t)t->order[i + PREFETCH_AHEAD]);
-            i64 p[4][3]; /* predict_all writes p[0..2]; weight 3 predicts 0 (no initialiser: it compiled
-                          * to a string store per vertex, a seventh of grid_cost's time on samba) */
-            p[3][0] = p[3][1] = p[3][2] = 0;
-            predict_all(t, i, f, p, merged);
-            /* unrolled: p and acc then live in registers, not in memory */
-#pragma GCC unroll 4
-            for (int w = 0; w < 4; w++)
-#pragma GCC unroll 3
-                for (int a = 0; a < 3; a++) {
-                    i64 fv = f[3 * v + a], pv = p[w][a];
-                    uint64_t mag;
-                    if (IS_NARROW(fv) && IS_NARROW(pv)) {
-                        i64 r = fv - pv; /* both within +-2^62: the difference fits in 64 bits */
-                        mag = (uint64_t)(r < 0 ? -r : r);
-                    } else {
-                        i128 r = (i128)fv - pv;
-                        mag = (uint64_t)(r < 0 ? -r : r);
+        for (Py_ssize_t i0 = 0; i0 < V; i0 += jump) {
+            const Py_ssize_t end = i0 + run < V ? i0 + run : V;
+            for (Py_ssize_t i = i0; i < end; i++) {
+                Py_ssize_t v = t->order[i];
+                if (i + PREFETCH_AHEAD < end) __builtin_prefetch(f + 3 * (Py_ssize_t)t->order[i + PREFETCH_AHEAD]);
+                i64 p[4][3]; /* predict_all writes p[0..2]; weight 3 predicts 0 (no initialiser: it compiled
+                              * to a string store per vertex, a seventh of grid_cost's time on samba) */
+                p[3][0] = p[3][1] = p[3][2] = 0;
+                predict_all(t, i, f, p, merged);
+                /* unrolled: p and acc then live in registers, not in memory */
+    #pragma GCC unroll 4
+                for (int w = 0; w < 4; w++)
+    #pragma GCC unroll 3
+                    for (int a = 0; a < 3; a++) {
+                        i64 fv = f[3 * v + a], pv = p[w][a];
+                        uint64_t mag;
+                        if (IS_NARROW(fv) && IS_NARROW(pv)) {
+                            i64 r = fv - pv; /* both within +-2^62: the difference fits in 64 bits */
+                            mag = (uint64_t)(r < 0 ? -r : r);
+                        } else {
+                            i128 r = (i128)fv - pv;
+                            mag = (uint64_t)(r < 0 ? -r : r);
+                        }
+                        /* 2 bitlen(mag) + 1 (1 for a zero), without a branch on the zeros: for
+                         * mag >= 1, 63 - clz(mag | 1) + 1 is bitlen(mag); for 0 it is 0 */
+                        acc[w] += 2 * (63 - __builtin_clzll(mag | 1) + (mag != 0)) + 1;
                     }
-                    /* 2 bitlen(mag) + 1 (1 for a zero), without a branch on the zeros: for
-                     * mag >= 1, 63 - clz(mag | 1) + 1 is bitlen(mag); for 0 it is 0 */
-                    acc[w] += 2 * (63 - __builtin_clzll(mag | 1) + (mag != 0)) + 1;
-                }
+            }
         }
     }
     for (int w = 0; w < 4; w++) cost[w] = acc[w];
 }
 
-static void grid_cost(const Tables *t, Py_ssize_t n, const i64 *y, i64 cost[4]) {
-    if (t->gptr) grid_cost_m(t, n, y, cost, 1);
-    else grid_cost_m(t, n, y, cost, 0);
+static void grid_cost(const Tables *t, Py_ssize_t n, const i64 *y, i64 cost[4], Py_ssize_t stride) {
+    if (t->gptr) grid_cost_m(t, n, y, cost, 1, stride);
+    else grid_cost_m(t, n, y, cost, 0, stride);
 }
 
 /* ------------------------------------------------------------------ Python glue */
@@ -672,14 +683,20 @@ static PyObject *py_code_chunk(PyObject *self, PyObject *args) {
     return res;
 }
 
-/* grid_cost(y: int64 [n*V*3], n, tables[, cores]) -> (cost_w0, cost_w1, cost_w2, cost_w3) */
+/* grid_cost(y: int64 [n*V*3], n, tables[, cores[, stride]]) -> (cost_w0, cost_w1, cost_w2, cost_w3)
+ *   stride k >= 1: the sum over the traversal positions of blocks 0, k, 2k, ... of COST_BLOCK. */
 static PyObject *py_grid_cost(PyObject *self, PyObject *args) {
     (void)self;
     Py_buffer yb;
-    Py_ssize_t n;
+    Py_ssize_t n, stride = 1;
     PyObject *tab;
     int threads = 1;
-    if (!PyArg_ParseTuple(args, "y*nO|i", &yb, &n, &tab, &threads)) return NULL;
+    if (!PyArg_ParseTuple(args, "y*nO|in", &yb, &n, &tab, &threads, &stride)) return NULL;
+    if (stride < 1) {
+        PyBuffer_Release(&yb);
+        PyErr_SetString(PyExc_ValueError, "grid_cost: stride must be >= 1");
+        return NULL;
+    }
     Tables t;
     Bufs bs;
     if (get_tables(tab, &t, &bs) < 0) {
@@ -691,11 +708,12 @@ static PyObject *py_grid_cost(PyObject *self, PyObject *args) {
         PyErr_SetString(PyExc_ValueError, "value buffer does not match n x V x 3 int64");
         return NULL;
     }
+    if (stride > t.V) stride = t.V > 1 ? t.V : 1; /* one block either way; no overflow of the jump */
     i64 cost[4];
     Merged g = {NULL, NULL, NULL};
     Py_BEGIN_ALLOW_THREADS
     use_merged(&t, &g);
-    grid_cost_threads(&t, n, (const i64 *)yb.buf, cost, call_threads(threads));
+    grid_cost_threads(&t, n, (const i64 *)yb.buf, cost, call_threads(threads), stride);
     call_done();
     merged_free(&g);
     Py_END_ALLOW_THREADS
@@ -742,6 +760,7 @@ static PyMethodDef methods[] = {
     {"code_chunk", py_code_chunk, METH_VARARGS,
      "Encode or decode one chunk (grid-first or closed loop; closed loop with float32 ends and a base reconstruction)."},
     {"grid_cost", py_grid_cost, METH_VARARGS, "Exp-Golomb size proxy of the four predictor weights."},
+    {"error_stats", py_error_stats, METH_VARARGS, "Error norms, largest error and bounds of a decoded chunk."},
     {"quantise_f32", py_quantise_f32, METH_VARARGS, "Grid indices and float32 output within E."},
     {"scale_f32", py_scale_f32, METH_VARARGS, "float32(v * unit), with the largest error against x."},
     {"unpredict_f32", py_unpredict_f32, METH_VARARGS, "Temporal inverse, range check and float32 scale."},

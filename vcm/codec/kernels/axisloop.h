@@ -253,23 +253,25 @@ typedef struct {
     const Tables *t;
     Py_ssize_t n;
     const i64 *y;
+    Py_ssize_t stride;
     i64 cost[4];
 } CostJob;
 
 static void *cost_thread(void *p) {
     CostJob *j = (CostJob *)p;
-    grid_cost(j->t, j->n, j->y, j->cost);
+    grid_cost(j->t, j->n, j->y, j->cost, j->stride);
     return NULL;
 }
 
-static void grid_cost_threads(const Tables *t, Py_ssize_t n, const i64 *y, i64 cost[4], int threads) {
+static void grid_cost_threads(const Tables *t, Py_ssize_t n, const i64 *y, i64 cost[4], int threads,
+                              Py_ssize_t stride) {
     int k = (threads >= 2 && n >= 2 && n * t->V >= AXIS_THREADS_MIN) ? (n < 3 ? (int)n : 3) : 1;
     CostJob jobs[3];
     pthread_t th[3];
     int started[3] = {0, 0, 0};
     for (int j = 0, a = 0; j < k; j++) {
         Py_ssize_t b = n * (j + 1) / k;
-        jobs[j] = (CostJob){t, b - a, y + a * 3 * t->V, {0, 0, 0, 0}};
+        jobs[j] = (CostJob){t, b - a, y + a * 3 * t->V, stride, {0, 0, 0, 0}};
         a = (int)b;
     }
     for (int j = 1; j < k; j++) started[j] = pthread_create(&th[j], NULL, cost_thread, &jobs[j]) == 0;

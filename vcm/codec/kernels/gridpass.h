@@ -166,4 +166,48 @@ static PyObject *py_unpredict_f32(PyObject *self, PyObject *args) {
     if (has_rec) PyBuffer_Release(&rb);
     return PyLong_FromLong(bad ? -1 : 0);
 }
+
+/* error_stats(out: float32 [N*3], x: float32 [N*3], norms: float64 [N] (written))
+ *     -> (max |out - x|, lo0, lo1, lo2, hi0, hi1, hi2)
+ *   The encoder's statistics of a decoded chunk in one pass (encoder._error_stats's numpy passes):
+ *   d = float64(out) - float64(x) per value, norms[i] = sqrt((d0 * d0 + d1 * d1) + d2 * d2) in
+ *   that order (numpy's, so the caller's numpy sum of norms is the same number), the largest |d|
+ *   (0 for none), and x's per-axis minimum and maximum (blocks.column_bounds). */
+static PyObject *py_error_stats(PyObject *self, PyObject *args) {
+    (void)self;
+    Py_buffer ob, xb, nb;
+    if (!PyArg_ParseTuple(args, "y*y*w*", &ob, &xb, &nb)) return NULL;
+    Py_ssize_t N = nb.len / 8;
+    if (nb.len % 8 || ob.len != N * 12 || xb.len != N * 12 || N < 1) {
+        PyBuffer_Release(&ob), PyBuffer_Release(&xb), PyBuffer_Release(&nb);
+        PyErr_SetString(PyExc_ValueError, "error_stats: buffers do not match");
+        return NULL;
+    }
+    double err = 0.0;
+    float lo[3], hi[3];
+    Py_BEGIN_ALLOW_THREADS
+    const float *o = (const float *)ob.buf, *x = (const float *)xb.buf;
+    double *nrm = (double *)nb.buf;
+    for (int a = 0; a < 3; a++) lo[a] = hi[a] = x[a];
+    for (Py_ssize_t i = 0; i < N; i++) {
+        const float *oi = o + 3 * i, *xi = x + 3 * i;
+        double d0 = (double)oi[0] - (double)xi[0], d1 = (double)oi[1] - (double)xi[1];
+        double d2 = (double)oi[2] - (double)xi[2];
+        double m = fabs(d0);
+        if (fabs(d1) > m) m = fabs(d1);
+        if (fabs(d2) > m) m = fabs(d2);
+        if (m > err) err = m;
+        double sq = d0 * d0 + d1 * d1; /* no contraction (-ffp-contract=off): numpy's rounding */
+        sq += d2 * d2;
+        nrm[i] = sqrt(sq);
+        for (int a = 0; a < 3; a++) {
+            if (xi[a] < lo[a]) lo[a] = xi[a];
+            if (xi[a] > hi[a]) hi[a] = xi[a];
+        }
+    }
+    Py_END_ALLOW_THREADS
+    PyBuffer_Release(&ob), PyBuffer_Release(&xb), PyBuffer_Release(&nb);
+    return Py_BuildValue("(ddddddd)", err, (double)lo[0], (double)lo[1], (double)lo[2], (double)hi[0],
+                         (double)hi[1], (double)hi[2]);
+}
 #endif

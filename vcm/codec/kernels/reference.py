@@ -350,12 +350,15 @@ def decode_loop(data: bytes, n: int, tables: tuple, fine: int, w0: int, w1: int,
     return xh.astype(np.int64)
 
 
-def grid_cost(y: np.ndarray, tables: tuple) -> tuple[int, int, int, int]:
-    """Exp-Golomb size proxy of the spatial residuals of ``y`` for weights 0, 1, 2, 3."""
+def grid_cost(y: np.ndarray, tables: tuple, stride: int = 1, block: int = 64) -> tuple[int, int, int, int]:
+    """Exp-Golomb size proxy of the spatial residuals of ``y`` for weights 0, 1, 2, 3, over the
+    traversal positions ``i`` with ``(i // block) % stride == 0`` (stride 1: all)."""
     cost = [0, 0, 0, 0]
     for t in range(y.shape[0]):
         f = y[t].astype(object)
         for i, v in enumerate(tables[0]):
+            if (i // block) % stride:
+                continue
             for w, pred in enumerate(_pred_all(tables, i, f)):
                 for a in range(3):
                     r = abs(int(f[v, a]) - pred[a])
