@@ -22,6 +22,13 @@ largest vertex error over the mean diagonal):
 
     nice -n 10 .venv/bin/python benchmarks/bench_model_shipped.py --sets samba,dance --json out.json
     .venv/bin/python benchmarks/bench_model_shipped.py --table out1.json,out2.json
+
+``--refit DIR`` (with the bundles an earlier ``--keep DIR`` kept) skips the CLI: per set it fits
+again what ``vcm train`` chose, with this checkout's code (a piecewise-rigid model: the kept
+bundle's regions, blend, components, validation error and training record, on the same 80 %; a
+linear start: ``train(start="linear", epochs=0)``), compacts it at the 512 KiB budget and
+reports the bytes of every section of the decoder, the components kept and the unseen mean /
+max, against raw PCA at the same latent values (docs/models.md, "The compact model's bytes").
 """
 
 from __future__ import annotations
@@ -98,6 +105,7 @@ def run_set(name: str, tmp: str, keep: str | None = None) -> dict:
                      "epochs": rec.get("epochs"), "start": rec.get("start", {}).get("chosen")
                      if isinstance(rec.get("start"), dict) else rec.get("start"),
                      "components_kept": model.metadata.get("linear_components_kept"),
+                     "sections": section_bytes(model),
                      "train_log_tail": log.strip().splitlines()[-3:]}
     _, wall, cpu = _vcm("encode", paths["test.npz"], "-m", paths["m.vcmm"], "-o", paths["codes.npz"])
     shipped["encode_cpu_s"] = round(cpu, 1)
@@ -139,6 +147,52 @@ def run_set(name: str, tmp: str, keep: str | None = None) -> dict:
     out["raw_pca"] = {"components": int(v.shape[0]), "decoder_bytes_float32": int(4 * (v.size + mu.size)),
                       **_errs(y, test)}
     out["gain_percent"] = 100 * (1 - shipped["mean"] / out["linear_start"]["mean"])
+    out["load_after"] = os.getloadavg()[0]
+    return out
+
+
+def section_bytes(model) -> dict[str, int]:
+    """Bytes of each section of ``model``'s decoder-only form, as stored."""
+    from vcm.models.container import unpack_sections
+
+    return {k: len(v) for k, v in unpack_sections(model.decoder_only_bytes(), required=())[2].items()}
+
+
+def refit_set(name: str, keep: str) -> dict:
+    """What ``vcm train`` chose for ``name`` (``keep/SET-shipped.vcmm``) fitted again on the
+    first 80 % with this checkout's code and compacted at the default budget (module docstring)."""
+    from vcm.models.loader import load_model
+    from vcm.models.prigid_bundle import PiecewiseRigidBundle
+    from vcm.models.training import train
+
+    p, topo = load_data(name, npz=name if name.endswith(".npz") else None)
+    n = int(0.8 * len(p))
+    test = p[n:].astype(np.float64)
+    kept = load_model(os.path.join(keep, f"{os.path.basename(name)}-shipped.vcmm"))
+    out: dict = {"data": os.path.basename(name), "load_before": os.getloadavg()[0]}
+    c0 = time.process_time()
+    if isinstance(kept, PiecewiseRigidBundle):
+        rec = kept.metadata["training"]
+        meta = {"training": {k: v for k, v in rec.items() if k != "latent_rms"}}
+        model = PiecewiseRigidBundle.fit(p[:n].astype(np.float64), topo, kept.sources, kept.decay,
+                                         rec["start"]["components"], error=rec["val_error"], metadata=meta)
+        out["kind"] = f"piecewise {kept.n_regions} regions + PCA-{model.k}"
+    else:
+        model = train(p[:n], topo, start="linear", epochs=0, progress=False)
+        out["kind"] = "linear start"
+    out["fit_cpu_s"] = round(time.process_time() - c0, 1)
+    c0 = time.process_time()
+    small = model.compact(8, max_decoder_bytes=BUDGET)
+    out["compact_cpu_s"] = round(time.process_time() - c0, 1)
+    for label, m in (("float", model), ("compact", small)):
+        out[label] = {"decoder_bytes": len(m.decoder_only_bytes()), "sections": section_bytes(m),
+                      "components_kept": m.metadata.get("linear_components_kept"),
+                      "latent_values": int(np.prod(m.latent_shape)), **_errs(m.decode(m.encode(p[n:])), test)}
+    x = p[:n].reshape(n, -1).astype(np.float64)
+    mu = x.mean(0)
+    v = np.linalg.svd(x - mu, full_matrices=False)[2][:out["compact"]["latent_values"]]
+    y = (((test.reshape(len(test), -1) - mu) @ v.T) @ v + mu).reshape(test.shape)
+    out["raw_pca"] = {"components": int(v.shape[0]), **_errs(y, test)}
     out["load_after"] = os.getloadavg()[0]
     return out
 
@@ -204,7 +258,18 @@ def main() -> None:
     ap.add_argument("--keep", default=None, metavar="DIR", help="keep the bundles in DIR")
     ap.add_argument("--table", default=None, metavar="A.json,B.json",
                     help="only print the table of earlier --json outputs")
+    ap.add_argument("--refit", default=None, metavar="DIR",
+                    help="fit again what vcm train chose (the bundles --keep DIR kept), compact, report bytes")
     args = ap.parse_args()
+    if args.refit:
+        results = []
+        for name in args.sets.split(","):
+            results.append(refit_set(name, args.refit))
+            print(json.dumps(results[-1]), flush=True)
+            if args.json:
+                with open(args.json, "w") as f:
+                    json.dump(results, f, indent=1)
+        return
     if args.table:
         results = [r for f in args.table.split(",") for r in json.load(open(f))]
         print(table(results))

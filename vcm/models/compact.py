@@ -67,8 +67,20 @@ def compact_bundle(sections: Mapping[str, bytes], graphs: Mapping[str, bytes], f
     ``components``: keep exactly that many (a linear-only model; what a preview that weighs
     decoder bytes against latent bytes and error scans: ``vcm compress --mean-error``).
     """
+    # The search sizes decoders only: each trial leaves the encoder out (its LZMA2 run on a
+    # full-width int16 projection costs seconds), and the choice is built whole at the end.
+    chosen: dict[int, tuple[float | None, int | None]] = {}
+
+    def trial(step: float | None, keep: int | None) -> Any:
+        out = build(*_compacted(sections, graphs, flags, metadata, scale, bits, step, keep, encoder=False))
+        chosen[id(out)] = (step, keep)
+        return out
+
+    def whole(out: Any) -> Any:
+        return build(*_compacted(sections, graphs, flags, metadata, scale, bits, *chosen[id(out)]))
+
     def make(keep: int | None) -> Any:
-        return build(*_compacted(sections, graphs, flags, metadata, scale, bits, basis_step, keep))
+        return trial(basis_step, keep)
 
     training = metadata.get("training", {})
     rms = training.get("latent_rms")
@@ -80,18 +92,18 @@ def compact_bundle(sections: Mapping[str, bytes], graphs: Mapping[str, bytes], f
                              "recorded components can be cut")
         out = make(components if components < keep else None)
         if max_decoder_bytes is None:
-            return out
+            return whole(out)
         keep = components
     else:
         out = make(None)
     if max_decoder_bytes is None or not linear_only:
-        return out
+        return whole(out)
     if components is not None:
-        return _cut_to(make, out, keep, keep, max_decoder_bytes, fixed=True)[0]
+        return whole(_cut_to(make, out, keep, keep, max_decoder_bytes, fixed=True)[0])
     total = len(rms) if isinstance(rms, list) else 0
     best, kept = _cut_to(make, out, keep, total, max_decoder_bytes)
     if basis_step is None or kept >= total:
-        return best
+        return whole(best)
     # Fewer bits per basis value buy more components under the same budget (as the
     # piecewise-rigid kind's compact does): each coarser rounding keeps the most components
     # that fit, and the one of least expected squared error per frame wins: the energy of the
@@ -109,12 +121,12 @@ def compact_bundle(sections: Mapping[str, bytes], graphs: Mapping[str, bytes], f
     best_cost = cost(kept, 1)
     for factor in COARSER_BASIS_STEPS:
         def coarse(k: int | None, f: int = factor) -> Any:
-            return build(*_compacted(sections, graphs, flags, metadata, scale, bits, basis_step * f, k))
+            return trial(basis_step * f, k)
 
         cand, k = _cut_to(coarse, coarse(None), total, total, max_decoder_bytes)
         if cost(k, factor) < best_cost:
             best, best_cost = cand, cost(k, factor)
-    return best
+    return whole(best)
 
 
 def _cut_to(make: Callable[[int | None], Any], out: Any, keep: int, total: int, max_decoder_bytes: int,
@@ -136,10 +148,16 @@ def _cut_to(make: Callable[[int | None], Any], out: Any, keep: int, total: int, 
 
 def _compacted(sections: Mapping[str, bytes], graphs: Mapping[str, bytes], flags: int,
                metadata: Mapping[str, Any], scale: float, bits: int, basis_step: float | None,
-               keep: int | None) -> tuple[dict[str, bytes], int]:
+               keep: int | None, encoder: bool = True) -> tuple[dict[str, bytes], int]:
+    """The sections and flags of the compact form (``encoder`` False: without the encoder and
+    the sampling tables, for sizing decoders: the decoder-only bytes are the same)."""
     steps = basis_steps(metadata, scale, basis_step, keep) if basis_step is not None else None
     secs = dict(sections)
     graphs = dict(graphs)
+    if not encoder:
+        graphs.pop("encoder", None)
+        for name in ("encoder", "hierarchy"):
+            secs.pop(name, None)
     if keep is not None:
         rms = np.asarray(metadata["training"]["latent_rms"], np.float64)
         dropped = np.argsort(-rms, kind="stable")[keep:]
