@@ -2,7 +2,7 @@
  * entropy coding cheaper than LZMA's adaptive binary range coder, at the same bytes?
  *
  * Reads a log written by log_stream.py (the exact (axis, bucket, previous class, previous sign,
- * residual) values the kernel coded for one chunk, in coding order) and codes it three ways,
+ * residual) values the kernel coded for each chunk, in coding order) and codes it six ways,
  * each with three coders, one per axis (stream version 4's substreams, the values of a vertex
  * interleaved over them as in the kernel's one-thread loop):
  *
@@ -11,20 +11,28 @@
  *   arans   adaptive multi-symbol: one 16-symbol token per value (zero, |r| = 1, or magnitude
  *           class k with the first mantissa bit folded in, escape above) from an adaptive CDF
  *           in context (axis, bucket, previous class) -- the zero-flag contexts of today --,
- *           the sign as an adaptive binary symbol in context (axis, previous sign), both in one
- *           64-bit rANS state per axis (decode: one table search, no branch on the data); the
- *           remaining mantissa bits raw in a separate bit stream per axis.
+ *           the sign as an adaptive binary symbol in context (axis, previous sign), in 64-bit
+ *           rANS (tokens and signs in two states per axis; decode: one table search, no branch
+ *           on the data); the remaining mantissa bits raw in a separate bit stream per axis.
  *   srans   the same tokens and raw bits with static per-chunk tables (counted, normalised,
  *           serialised and charged): the sign still adaptive binary.
+ *   hrans   today's zero flag (its model, as a binary rANS symbol, a branch on it), then one
+ *           15-symbol magnitude token from the adaptive CDF and the sign, in rANS.
+ *   hrc     today's range coder, zero flag and sign; the unary class bits and first mantissa
+ *           bit replaced by one adaptive 16-token symbol (one pass; a division per decoded token).
+ *   grp     (with PROTO_GROUPS: the traversal's group sizes) the groups coded one axis at a time,
+ *           the values dealt over 4 interleaved rANS states, the models frozen over a group.
  *
  * Every design decodes and is compared with the log (exit 1 on a difference). Times are CPU
- * (CLOCK_PROCESS_CPUTIME_ID), the minimum of --repeats runs, coding alone: the decoder is handed
- * the contexts from the log (in the kernel they come from the decoded neighbours, the same for
- * every design). The log is trusted input of this benchmark but its counts are still checked
- * against the file size before anything is allocated from them.
+ * (CLOCK_PROCESS_CPUTIME_ID), the minimum of `repeats` runs, the designs alternating, coding
+ * alone: the decoder is handed the contexts from the log (in the kernel they come from the
+ * decoded neighbours, the same for every design). The log is trusted input of this benchmark but
+ * its counts are still checked against the file size before anything is allocated from them.
  *
- * Build: benchmarks/proto_coder/build.sh (gcc -O2 and setup.py's other flags).
- * Usage: proto_coder LOG [repeats]   -> one line per design: bytes, ns/value encode, decode. */
+ * Build: benchmarks/proto_coder/build.sh (gcc -O2 and setup.py's other flags, no -march).
+ * Usage: [PROTO_GROUPS=FILE] proto_coder LOG [repeats [rate_min rate_max [sign_state]]]
+ *        -> per chunk, one line per design: bytes, CPU ns/value to encode, to decode.
+ * docs/bench/fast-coder.md has the figures and what they say. */
 #define _POSIX_C_SOURCE 200809L
 #include <stdint.h>
 #include <stdio.h>
@@ -729,6 +737,239 @@ static int hrc_decode(const Chunk *c, Enc e[3], int64_t *out) {
     return 0;
 }
 
+/* ------------------------------------------------------------------ grp: group-batched, 4 lanes */
+/* The traversal's groups (vertices of one level and colour: none is another's neighbour, so
+ * every context of a group is known before any of its values is decoded) coded one axis at a
+ * time, the group's values dealt round-robin over 4 interleaved rANS states of that axis (one
+ * shared word stream), with the models frozen over the group and updated after it: the
+ * lanes' chains do not wait on each other or on the model updates. Tokens, contexts and sign
+ * models as arans; the raw bits in one bit stream per axis, in value order. */
+#define LANES 4
+
+static uint32_t *g_groups; /* vertices per group, in traversal order */
+static size_t g_ngroups, g_group_vertices;
+
+typedef struct {
+    uint32_t *op; /* start << 16 | freq */
+    uint8_t *scale, *lane;
+    size_t n, cap;
+} LaneOps;
+
+static void lops_put(LaneOps *o, uint32_t start, uint32_t freq, int scale, int lane) {
+    if (o->n == o->cap) {
+        o->cap = o->cap ? 2 * o->cap : 1024;
+        o->op = realloc(o->op, 4 * o->cap), o->scale = realloc(o->scale, o->cap), o->lane = realloc(o->lane, o->cap);
+    }
+    o->op[o->n] = start << 16 | freq, o->scale[o->n] = (uint8_t)scale, o->lane[o->n++] = (uint8_t)lane;
+}
+
+static uint8_t *lanes_encode(const LaneOps *o, size_t *len_out) {
+    size_t cap = o->n + 2 * LANES + 2;
+    uint32_t *buf = malloc(4 * cap), *p = buf + cap;
+    uint64_t x[LANES];
+    for (int l = 0; l < LANES; l++) x[l] = RANS_L;
+    for (size_t k = o->n; k-- > 0;) {
+        int l = o->lane[k], scale = o->scale[k];
+        uint32_t start = o->op[k] >> 16, freq = o->op[k] & 0xFFFF;
+        uint64_t x_max = ((RANS_L >> scale) << 32) * freq;
+        if (x[l] >= x_max) *--p = (uint32_t)x[l], x[l] >>= 32;
+        x[l] = ((x[l] / freq) << scale) + (x[l] % freq) + start;
+    }
+    for (int l = LANES; l-- > 0;) *--p = (uint32_t)(x[l] >> 32), *--p = (uint32_t)x[l];
+    size_t words = (size_t)(buf + cap - p);
+    uint8_t *out = calloc(1, 4 * words + 8);
+    memcpy(out, p, 4 * words);
+    free(buf);
+    *len_out = 4 * words;
+    return out;
+}
+
+typedef struct {
+    uint8_t *rans[3];
+    size_t rans_len[3];
+    BitW raw[3];
+    size_t bytes;
+} GrpOut;
+
+/* Code the group's values of axis a (j0: the group's first value of that axis, stride 3). */
+static void grp_encode_axis(const Chunk *c, TokModels *m, uint64_t j0, uint32_t G, int a, LaneOps *o, BitW *raw,
+                            uint8_t *tok) {
+    for (uint32_t i = 0; i < G; i++) {
+        uint64_t j = j0 + 3 * (uint64_t)i;
+        int ctx = tok_ctx(a, c->bucket[j], c->pc[j]), lane = (int)(i % LANES);
+        int64_t r = c->r[j];
+        uint64_t mag = (uint64_t)(r < 0 ? -r : r);
+        int k, t = token_of(mag, &k);
+        uint32_t start, freq;
+        cdf_range(m->cdf[ctx], t, &start, &freq);
+        lops_put(o, start, freq, CDF_BITS, lane);
+        tok[i] = (uint8_t)t;
+        if (t == 0) continue;
+        uint32_t p0 = m->sign[a][c->sc[j]];
+        int neg = r < 0;
+        lops_put(o, neg ? p0 : 0, neg ? (1u << PROB_BITS) - p0 : p0, PROB_BITS, lane);
+        if (t == ESC) {
+            bw_put(raw, (uint64_t)k, 6);
+            for (int left = k; left > 0;) {
+                int cc = left < 24 ? left : 24;
+                left -= cc;
+                bw_put(raw, (mag >> left) & ((1ull << cc) - 1), cc);
+            }
+        } else if (k >= 2) {
+            bw_put(raw, mag & ((1ull << (k - 1)) - 1), k - 1);
+        }
+    }
+}
+
+/* The models move after the group, in value order: the same on both sides. */
+ALWAYS_INLINE void grp_update(const Chunk *c, TokModels *m, uint64_t j0, uint32_t G, int a, const uint8_t *tok) {
+    for (uint32_t i = 0; i < G; i++) {
+        uint64_t j = j0 + 3 * (uint64_t)i;
+        int ctx = tok_ctx(a, c->bucket[j], c->pc[j]), t = tok[i];
+        cdf_update(m->cdf[ctx], &m->count[ctx], t);
+        if (t) {
+            prob *ps = &m->sign[a][c->sc[j]];
+            *ps = prob_moved(*ps, c->r[j] < 0);
+        }
+    }
+}
+
+static int grp_frames(const Chunk *c) {
+    uint64_t per = 3 * (uint64_t)g_group_vertices;
+    return per && c->n % per == 0 ? (int)(c->n / per) : -1;
+}
+
+static void grp_encode(const Chunk *c, GrpOut *o) {
+    static TokModels m;
+    static uint8_t tok[1 << 20];
+    tok_init(&m);
+    LaneOps ops[3] = {{0}};
+    for (int a = 0; a < 3; a++) bw_init(&o->raw[a], c->n / 8 + 16);
+    int frames = grp_frames(c);
+    uint64_t j = 0;
+    for (int f = 0; f < frames; f++)
+        for (size_t g = 0; g < g_ngroups; g++) {
+            uint32_t G = g_groups[g];
+            for (int a = 0; a < 3; a++) {
+                grp_encode_axis(c, &m, j + (uint64_t)a, G, a, &ops[a], &o->raw[a], tok);
+                grp_update(c, &m, j + (uint64_t)a, G, a, tok);
+            }
+            j += 3 * (uint64_t)G;
+        }
+    o->bytes = 4 * 5; /* u32 lengths: rans x, y, z, raw x, y */
+    for (int a = 0; a < 3; a++) {
+        o->rans[a] = lanes_encode(&ops[a], &o->rans_len[a]);
+        bw_flush(&o->raw[a]);
+        o->bytes += o->rans_len[a] + o->raw[a].len;
+        free(ops[a].op), free(ops[a].scale), free(ops[a].lane);
+    }
+}
+
+ALWAYS_INLINE int64_t grp_dec_value(TokModels *m, int a, int ctx, int sc, uint64_t *x, const uint32_t **pp, BitR *br,
+                                    uint8_t *tok) {
+    const int16_t *cdf = m->cdf[ctx];
+    uint32_t slot = (uint32_t)(*x & (CDF_TOTAL - 1));
+    int t = cdf_find(cdf, slot);
+    uint32_t start, freq;
+    cdf_range(cdf, t, &start, &freq);
+    RansD d = {*x, *pp, 0};
+    ransd_advance(&d, start, freq, CDF_BITS);
+    int nz = t != 0;
+    uint32_t p0 = m->sign[a][sc], sslot = (uint32_t)(d.x & ((1u << PROB_BITS) - 1));
+    int neg = nz & (sslot >= p0);
+    uint32_t sfreq = neg ? (1u << PROB_BITS) - p0 : p0;
+    ransd_advance(&d, neg ? p0 : 0, nz ? sfreq : 1u << PROB_BITS, PROB_BITS);
+    *x = d.x, *pp = d.p;
+    *tok = (uint8_t)t;
+    uint64_t mag;
+    if (__builtin_expect(t == ESC, 0)) {
+        int k = (int)br_get(br, 6);
+        k = k > 48 ? 48 : k; /* corrupt */
+        mag = 1;
+        for (int left = k; left > 0;) {
+            int cc = left < 24 ? left : 24;
+            left -= cc;
+            mag = (mag << cc) | br_get(br, cc);
+        }
+    } else {
+        int k1 = (t >> 1) - 1;
+        k1 = k1 > 0 ? k1 : 0;
+        uint64_t low = br_get(br, k1);
+        mag = t < 2 ? (uint64_t)t : ((uint64_t)(2 | (t & 1)) << k1) | low;
+    }
+    return neg ? -(int64_t)mag : (int64_t)mag;
+}
+
+static int grp_decode(const Chunk *c, const GrpOut *o, int64_t *out) {
+    static TokModels m;
+    static uint8_t tok[1 << 20];
+    tok_init(&m);
+    uint64_t X[3][LANES];
+    const uint32_t *P[3];
+    BitR br[3];
+    for (int a = 0; a < 3; a++) {
+        P[a] = (const uint32_t *)o->rans[a];
+        for (int l = 0; l < LANES; l++) X[a][l] = (uint64_t)P[a][0] | (uint64_t)P[a][1] << 32, P[a] += 2;
+        br_init(&br[a], o->raw[a].buf, o->raw[a].len);
+    }
+    int frames = grp_frames(c);
+    uint64_t j = 0;
+    for (int f = 0; f < frames; f++)
+        for (size_t g = 0; g < g_ngroups; g++) {
+            uint32_t G = g_groups[g];
+            for (int a = 0; a < 3; a++) {
+                uint64_t x0 = X[a][0], x1 = X[a][1], x2 = X[a][2], x3 = X[a][3];
+                const uint32_t *p = P[a];
+                BitR b = br[a];
+                uint64_t j0 = j + (uint64_t)a;
+                uint32_t i = 0;
+#define GRP_ONE(xl)                                                                                                  \
+    do {                                                                                                             \
+        uint64_t jj = j0 + 3 * (uint64_t)i;                                                                          \
+        out[jj] = grp_dec_value(&m, a, tok_ctx(a, c->bucket[jj], c->pc[jj]), c->sc[jj], &xl, &p, &b, tok + i);      \
+        i++;                                                                                                         \
+    } while (0)
+                for (; i + LANES <= G;) {
+                    GRP_ONE(x0);
+                    GRP_ONE(x1);
+                    GRP_ONE(x2);
+                    GRP_ONE(x3);
+                }
+                if (i < G) GRP_ONE(x0);
+                if (i < G) GRP_ONE(x1);
+                if (i < G) GRP_ONE(x2);
+#undef GRP_ONE
+                X[a][0] = x0, X[a][1] = x1, X[a][2] = x2, X[a][3] = x3, P[a] = p, br[a] = b;
+                grp_update(c, &m, j0, G, a, tok);
+            }
+            j += 3 * (uint64_t)G;
+        }
+    for (int a = 0; a < 3; a++) {
+        for (int l = 0; l < LANES; l++)
+            if (X[a][l] != RANS_L) return -1;
+        if ((const uint8_t *)P[a] != o->rans[a] + o->rans_len[a]) return -1;
+    }
+    return 0;
+}
+
+static int read_groups(const char *path) {
+    FILE *f = fopen(path, "r");
+    if (!f) return -1;
+    size_t cap = 1024;
+    g_groups = malloc(4 * cap), g_ngroups = 0, g_group_vertices = 0;
+    unsigned long v;
+    while (fscanf(f, "%lu", &v) == 1) {
+        if (v == 0 || v > (1u << 20)) {
+            fclose(f);
+            return -1;
+        }
+        if (g_ngroups == cap) g_groups = realloc(g_groups, 4 * (cap *= 2));
+        g_groups[g_ngroups++] = (uint32_t)v, g_group_vertices += v;
+    }
+    fclose(f);
+    return g_ngroups ? 0 : -1;
+}
+
 /* ------------------------------------------------------------------ main */
 int main(int argc, char **argv) {
     if (argc < 2) {
@@ -740,6 +981,11 @@ int main(int argc, char **argv) {
     if (argc > 5) g_sign_state = atoi(argv[5]) != 0;
     if (repeats < 1 || repeats > 1000 || g_rate_min < 1 || g_rate_max > 14 || g_rate_min > g_rate_max) {
         fprintf(stderr, "proto_coder: bad arguments\n");
+        return 2;
+    }
+    const char *groups = getenv("PROTO_GROUPS"); /* vertices per traversal group: enables grp */
+    if (groups && read_groups(groups)) {
+        fprintf(stderr, "proto_coder: %s: not a list of group sizes\n", groups);
         return 2;
     }
     Chunk *chunks;
@@ -758,16 +1004,27 @@ int main(int argc, char **argv) {
             return 2;
         }
         int64_t *dec = malloc(8 * c->n + 8);
-        enum { N_DESIGNS = 5 };
-        static const char *names[N_DESIGNS] = {"base", "arans", "srans", "hrans", "hrc"};
-        static const int mode_of[N_DESIGNS] = {-1, 1, 0, 2, -1}; /* tok_encode's `adaptive` */
+        enum { N_DESIGNS = 6 };
+        static const char *names[N_DESIGNS] = {"base", "arans", "srans", "hrans", "hrc", "grp"};
+        static const int mode_of[N_DESIGNS] = {-1, 1, 0, 2, -1, -1}; /* tok_encode's `adaptive` */
+        int with_groups = groups && grp_frames(c) > 0;
+        if (groups && !with_groups) fprintf(stderr, "proto_coder: chunk %u: not whole frames of the groups\n", ci);
         double best[N_DESIGNS][2];
         size_t bytes[N_DESIGNS] = {0};
         for (int k = 0; k < N_DESIGNS; k++) best[k][0] = best[k][1] = 1e30;
         for (int rep = 0; rep < repeats; rep++) {
-            for (int design = 0; design < N_DESIGNS; design++) {
+            for (int design = 0; design < N_DESIGNS - !with_groups; design++) {
                 double t0 = cpu_now(), t1, t2;
-                if (design == 0 || design == 4) {
+                if (design == 5) {
+                    GrpOut o;
+                    grp_encode(c, &o);
+                    bytes[5] = o.bytes;
+                    t1 = cpu_now();
+                    int bad = grp_decode(c, &o, dec);
+                    t2 = cpu_now();
+                    if (bad || memcmp(dec, c->r, 8 * c->n)) status = 1, fprintf(stderr, "grp: round trip differs\n");
+                    for (int a = 0; a < 3; a++) free(o.rans[a]), free(o.raw[a].buf);
+                } else if (design == 0 || design == 4) {
                     Enc e[3];
                     bytes[design] = design ? hrc_encode(c, e) : base_encode(c, e);
                     t1 = cpu_now();
@@ -794,7 +1051,7 @@ int main(int argc, char **argv) {
         }
         printf("chunk %u: %llu values, kernel wrote %u B (split %u); base %s the kernel's bytes\n", ci,
                (unsigned long long)c->n, c->real_bytes, c->split, bytes[0] == c->real_bytes ? "==" : "!=");
-        for (int k = 0; k < N_DESIGNS; k++)
+        for (int k = 0; k < N_DESIGNS - !with_groups; k++)
             printf("  %-5s %9zu B (%+6.2f %% vs base)  encode %6.2f ns/value  decode %6.2f ns/value\n", names[k], bytes[k],
                    100.0 * ((double)bytes[k] / (double)bytes[0] - 1), 1e9 * best[k][0] / c->n, 1e9 * best[k][1] / c->n);
         if (bytes[0] != c->real_bytes) status = 1;

@@ -1,0 +1,104 @@
+"""The kernel's side of docs/bench/fast-coder.md: group sizes, the bound, the coder's share.
+
+For the window log_stream.py logs (``--frames`` mid-sequence, ``default_max_error`` of the whole
+set), this prints the bound as a fraction of the window's diagonal (``--bound`` of
+bench_kernel_calls.py), writes the traversal's group sizes (``--groups FILE``: one per line, in
+traversal order; ``PROTO_GROUPS`` of proto_coder), and with ``--full SO --nocode SO`` times the
+closed loop with float32 ends (``code_chunk``, as bench_kernel_calls.py's ``eloopf``) with two
+builds of ``_ckernel.c``: the normal one and one built with ``-DVCM_PROFILE_NOCODE``
+(rangecoder.h: ``enc_value`` returns at once). The difference is the coder's encode cost inside
+the loop (CPU ns per value, min of ``--repeats``, the builds alternating). Only the encoder can be
+measured so: a decoder needs the coded values.
+
+``PROTO_VCM_ROOT=DIR`` imports vcm from ``DIR``, as in log_stream.py.
+
+Usage (from the repository root)::
+
+    python benchmarks/proto_coder/kernel_share.py samba --groups /tmp/groups-samba.txt \\
+        --full /tmp/base/_ckernel.so --nocode /tmp/nocode/_ckernel.so --repeats 7
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import sys
+import time
+from pathlib import Path
+
+if os.environ.get("PROTO_VCM_ROOT"):  # another tree's vcm (e.g. a `git archive` of a commit)
+    sys.meta_path[:] = [f for f in sys.meta_path if "editable" not in type(f).__module__.lower()
+                        and "editable" not in getattr(f, "__name__", "").lower()]
+    sys.path.insert(0, os.environ["PROTO_VCM_ROOT"])
+
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from _data import DATA, load_sequence  # noqa: E402
+
+
+def _sequence(name: str) -> tuple[np.ndarray, np.ndarray]:
+    if name == "warp-softbody-twist":
+        with np.load(next((DATA / name).glob("*.npz"))) as d:
+            return np.asarray(d["positions"], np.float32), np.asarray(d["tets"], np.int32)
+    return load_sequence(name)
+
+
+def _module(path: str):
+    spec = importlib.util.spec_from_file_location("_ckernel", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("set")
+    ap.add_argument("--frames", type=int, default=32)
+    ap.add_argument("--groups", help="write the traversal's group sizes here")
+    ap.add_argument("--full", help="a normal build of _ckernel")
+    ap.add_argument("--nocode", help="a -DVCM_PROFILE_NOCODE build of _ckernel")
+    ap.add_argument("--repeats", type=int, default=7)
+    args = ap.parse_args()
+    from vcm.codec import residual, spatial
+    from vcm.formats.topology import CellKind, Topology
+    from vcm.pipeline import default_max_error
+
+    pos, cells = _sequence(args.set)
+    pos = np.ascontiguousarray(pos, np.float32)
+    kind = CellKind.TETRA if cells.shape[1] == 4 else CellKind.TRIANGLE
+    trav = spatial.traversal_for(Topology(pos.shape[1], kind, np.asarray(cells, np.int32)))
+    bound = default_max_error(pos.min(axis=(0, 1)), pos.max(axis=(0, 1)))
+    start = max(0, len(pos) // 2 - args.frames // 2)
+    x = np.ascontiguousarray(pos[start:start + args.frames])
+    flat = x.reshape(-1, 3)
+    frac = bound / float(np.linalg.norm(flat.max(0) - flat.min(0)))
+    sizes = np.array([len(g) for g in trav.groups])
+    print(f"{args.set}: bound {bound:.6g} = {frac:.6g} of the window's diagonal (bench_kernel_calls --bound); "
+          f"{len(sizes)} groups, mean {sizes.mean():.1f} vertices")
+    if args.groups:
+        np.savetxt(args.groups, sizes, fmt="%d")
+    if not (args.full and args.nocode):
+        return 0
+    mods = {"full": _module(args.full), "nocode": _module(args.nocode)}
+    q, s, _ = residual.quantise_residual(x, None, bound)
+    _, w0, w1, _ = residual._plan_grid(q, trav.tables)
+    fine = 1 << residual.LOOP_FINE_LOG2
+    tab, n = trav.tables.astuple(), len(x)
+    best = dict.fromkeys(mods, float("inf"))
+    for _ in range(args.repeats):
+        for name, mod in mods.items():
+            out32 = np.empty(x.shape, np.float32)
+            t = time.process_time()
+            mod.code_chunk(True, x, n, tab, fine, w0, w1, out32, True, 1, True, s / fine)
+            best[name] = min(best[name], time.process_time() - t)
+    full, nocode = (best[k] / x.size * 1e9 for k in ("full", "nocode"))
+    print(f"  eloopf (weights {w0}/{w1}): full {full:.1f} ns/value, no coding {nocode:.1f}: "
+          f"the coder in the loop {full - nocode:.1f} ns/value, min of {args.repeats}, "
+          f"load {os.getloadavg()[0]:.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
