@@ -10,6 +10,12 @@ builds of ``_ckernel.c``: the normal one and one built with ``-DVCM_PROFILE_NOCO
 the loop (CPU ns per value, min of ``--repeats``, the builds alternating). Only the encoder can be
 measured so: a decoder needs the coded values.
 
+``--pair BASE.so NEW.so`` times two builds that code different streams (build_hrc_kernel.sh:
+1dee2cc's kernel and the same with hrc_coder.h as its coder): for each, the chunk's bytes, and
+CPU ns per value of the closed loop with float32 ends and of grid-first (encode, then decode of
+its own output, checked to give back what the encoder decoded), min of ``--repeats``, the
+builds alternating.
+
 ``PROTO_VCM_ROOT=DIR`` imports vcm from ``DIR``, as in log_stream.py.
 
 Usage (from the repository root)::
@@ -52,6 +58,54 @@ def _module(path: str):
     return mod
 
 
+def _pair(args, x: np.ndarray, y: np.ndarray, tab, fine: int, w0: int, w1: int, unit: float) -> int:
+    """Time two builds' closed loop (float32 ends) and grid-first calls, each on its own stream."""
+    n = len(x)
+    mods = {"base": _module(args.pair[0]), "new": _module(args.pair[1])}
+
+    def run(mod, kind: str, blob=None):
+        if kind == "eloopf":
+            out32 = np.empty(x.shape, np.float32)
+            coded = mod.code_chunk(True, x, n, tab, fine, w0, w1, out32, True, 1, True, unit)
+            return coded[0], out32
+        if kind == "dloopf":
+            out32 = np.empty(x.shape, np.float32)
+            mod.code_chunk(False, blob, n, tab, fine, w0, w1, out32, True, 1, False, unit)
+            return out32
+        if kind == "egrid":
+            return mod.code_chunk(True, y, n, tab, 0, w0, w1, None, True, 1)
+        out = np.empty(y.shape, np.int64)
+        mod.code_chunk(False, blob, n, tab, 0, w0, w1, out, True, 1)
+        return out
+
+    blobs = {}
+    for name, mod in mods.items():  # each build's own round trip first
+        loop, out32 = run(mod, "eloopf")
+        grid = run(mod, "egrid")
+        if not (np.array_equal(run(mod, "dloopf", loop), out32) and np.array_equal(run(mod, "dgrid", grid), y)):
+            print(f"{name}: its decoder does not give back its encoder's values", file=sys.stderr)
+            return 1
+        blobs[name] = {"dloopf": loop, "dgrid": grid}
+    best: dict[tuple[str, str], float] = {}
+    kinds = ("eloopf", "dloopf", "egrid", "dgrid")
+    for _ in range(args.repeats):
+        for kind in kinds:
+            for name, mod in mods.items():
+                t = time.process_time()
+                run(mod, kind, blobs[name].get(kind))
+                t = time.process_time() - t
+                best[kind, name] = min(best.get((kind, name), float("inf")), t)
+    sizes = {name: (len(b["dloopf"]), len(b["dgrid"])) for name, b in blobs.items()}
+    print(f"  weights {w0}/{w1}; bytes closed loop {sizes['base'][0]} -> {sizes['new'][0]} "
+          f"({100 * (sizes['new'][0] / sizes['base'][0] - 1):+.2f} %), grid-first {sizes['base'][1]} -> "
+          f"{sizes['new'][1]} ({100 * (sizes['new'][1] / sizes['base'][1] - 1):+.2f} %); CPU ns/value, "
+          f"min of {args.repeats}, load {os.getloadavg()[0]:.1f}")
+    for kind in kinds:
+        b, m = best[kind, "base"] / x.size * 1e9, best[kind, "new"] / x.size * 1e9
+        print(f"  {kind:6s} base {b:6.1f}  new {m:6.1f}  ({100 * (m / b - 1):+.1f} %)")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("set")
@@ -59,6 +113,7 @@ def main() -> int:
     ap.add_argument("--groups", help="write the traversal's group sizes here")
     ap.add_argument("--full", help="a normal build of _ckernel")
     ap.add_argument("--nocode", help="a -DVCM_PROFILE_NOCODE build of _ckernel")
+    ap.add_argument("--pair", nargs=2, metavar=("BASE", "NEW"), help="two builds to time against each other")
     ap.add_argument("--repeats", type=int, default=7)
     args = ap.parse_args()
     from vcm.codec import residual, spatial
@@ -79,13 +134,15 @@ def main() -> int:
           f"{len(sizes)} groups, mean {sizes.mean():.1f} vertices")
     if args.groups:
         np.savetxt(args.groups, sizes, fmt="%d")
+    q, s, _ = residual.quantise_residual(x, None, bound)
+    _, w0, w1, y = residual._plan_grid(q, trav.tables)
+    fine = 1 << residual.LOOP_FINE_LOG2
+    tab, n = trav.tables.astuple(), len(x)
+    if args.pair:
+        return _pair(args, x, np.ascontiguousarray(y, np.int64), tab, fine, w0, w1, s / fine)
     if not (args.full and args.nocode):
         return 0
     mods = {"full": _module(args.full), "nocode": _module(args.nocode)}
-    q, s, _ = residual.quantise_residual(x, None, bound)
-    _, w0, w1, _ = residual._plan_grid(q, trav.tables)
-    fine = 1 << residual.LOOP_FINE_LOG2
-    tab, n = trav.tables.astuple(), len(x)
     best = dict.fromkeys(mods, float("inf"))
     for _ in range(args.repeats):
         for name, mod in mods.items():
