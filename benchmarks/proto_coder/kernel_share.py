@@ -11,7 +11,9 @@ the loop (CPU ns per value, min of ``--repeats``, the builds alternating). Only 
 measured so: a decoder needs the coded values.
 
 ``--pair BASE.so NEW.so`` times two builds that code different streams (build_hrc_kernel.sh:
-1dee2cc's kernel and the same with hrc_coder.h as its coder): for each, the chunk's bytes, and
+1dee2cc's kernel and the same with hrc_coder.h or oracle_coder.h as its coder; the timing loop
+runs each decode right after the same build's encode, as oracle_coder.h needs): for each, the
+chunk's bytes, and
 CPU ns per value of the closed loop with float32 ends and of grid-first (encode, then decode of
 its own output, checked to give back what the encoder decoded), min of ``--repeats``, the
 builds alternating.
@@ -79,10 +81,11 @@ def _pair(args, x: np.ndarray, y: np.ndarray, tab, fine: int, w0: int, w1: int, 
         return out
 
     blobs = {}
-    for name, mod in mods.items():  # each build's own round trip first
-        loop, out32 = run(mod, "eloopf")
+    for name, mod in mods.items():  # each build's own round trip first (each decode right after
+        loop, out32 = run(mod, "eloopf")  # its encode: oracle_coder.h's decoder needs that)
+        ok = np.array_equal(run(mod, "dloopf", loop), out32)
         grid = run(mod, "egrid")
-        if not (np.array_equal(run(mod, "dloopf", loop), out32) and np.array_equal(run(mod, "dgrid", grid), y)):
+        if not (ok and np.array_equal(run(mod, "dgrid", grid), y)):
             print(f"{name}: its decoder does not give back its encoder's values", file=sys.stderr)
             return 1
         blobs[name] = {"dloopf": loop, "dgrid": grid}
