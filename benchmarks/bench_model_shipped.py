@@ -158,9 +158,10 @@ def section_bytes(model) -> dict[str, int]:
     return {k: len(v) for k, v in unpack_sections(model.decoder_only_bytes(), required=())[2].items()}
 
 
-def refit_set(name: str, keep: str) -> dict:
+def refit_set(name: str, keep: str, save: str | None = None) -> dict:
     """What ``vcm train`` chose for ``name`` (``keep/SET-shipped.vcmm``) fitted again on the
-    first 80 % with this checkout's code and compacted at the default budget (module docstring)."""
+    first 80 % with this checkout's code and compacted at the default budget (module docstring);
+    ``save``: a folder the compact bundle is written to (``SET-refit.vcmm``)."""
     from vcm.models.loader import load_model
     from vcm.models.prigid_bundle import PiecewiseRigidBundle
     from vcm.models.training import train
@@ -184,6 +185,8 @@ def refit_set(name: str, keep: str) -> dict:
     c0 = time.process_time()
     small = model.compact(8, max_decoder_bytes=BUDGET)
     out["compact_cpu_s"] = round(time.process_time() - c0, 1)
+    if save:
+        small.save(os.path.join(save, f"{out['data']}-refit.vcmm"))
     for label, m in (("float", model), ("compact", small)):
         out[label] = {"decoder_bytes": len(m.decoder_only_bytes()), "sections": section_bytes(m),
                       "components_kept": m.metadata.get("linear_components_kept"),
@@ -264,7 +267,7 @@ def main() -> None:
     if args.refit:
         results = []
         for name in args.sets.split(","):
-            results.append(refit_set(name, args.refit))
+            results.append(refit_set(name, args.refit, args.keep))
             print(json.dumps(results[-1]), flush=True)
             if args.json:
                 with open(args.json, "w") as f:
