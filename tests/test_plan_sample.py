@@ -71,8 +71,9 @@ def test_stride_is_refused_under_one():
 
 
 def test_plan_samples_only_past_its_budget(monkeypatch):
-    assert residual._plan_stride(8, 42_321) == 1  # the 42k elephant's 8 sample frames: whole
-    assert residual._plan_stride(3, 677_106) == 4
+    assert residual._plan_stride(8, 9_971) == 1  # samba's 8 sample frames: whole
+    assert residual._plan_stride(8, 42_321) == 2  # the 42k elephant's: every other block
+    assert residual._plan_stride(3, 677_106) == 8
     t = spatial.traversal_for(TOPO).tables
     q = _field(TOPO.n_vertices, 6, seed=1)
     whole = residual._plan_grid(q, t, field=False)
@@ -88,7 +89,7 @@ def test_plan_samples_only_past_its_budget(monkeypatch):
     sampled = residual._plan_grid(q, t, field=False)
     assert calls == [5, 5, 5, 1]
     assert all(c in kernels.WEIGHTS for c in sampled[1:3]) and sampled[0] in residual.KERNEL_TEMPORAL
-    monkeypatch.setattr(residual, "_PLAN_VERTEX_ROWS", 1 << 19)
+    monkeypatch.setattr(residual, "_PLAN_VERTEX_ROWS", 1 << 18)
     calls.clear()
     assert residual._plan_grid(q, t, field=False) == whole and calls == [1, 1, 1, 1]
 

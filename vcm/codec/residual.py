@@ -317,10 +317,13 @@ def _plan_rows(n: int) -> np.ndarray:
 
 
 #: Vertex-rows (traversal positions x sampled frames) one call of the plan's size proxy sums at
-#: most: beyond, it sums a stride of the traversal's blocks (kernels.grid_cost's ``stride``). The
-#: shared sets and the 42k elephant (8 sample frames: 339k) stay whole, so their bytes do not
-#: change; a 4-frame chunk of 677,106 vertices (3 sample frames, 2.0M) sums a quarter of them.
-_PLAN_VERTEX_ROWS = 1 << 19
+#: most: beyond, it sums a stride of the traversal's blocks (kernels.grid_cost's ``stride``), so
+#: at least half this many. The shared sets (V < 10k: at most 80k) stay whole; the 42k elephant's
+#: 8 sample frames (339k) sum every other block, a 4-frame chunk of 677,106 vertices (3 frames,
+#: 2.0M) every eighth, and their bytes are those of the whole proxy at Draco-11's bound, 0.1 %
+#: and 1 % (2026-12-25). Half this (2^17) kept them too; 2^15 made the 42k's
+#: stream 4.1 % larger at Draco-11's bound and samba's 22 % at 1 % (where the split trial decides).
+_PLAN_VERTEX_ROWS = 1 << 18
 
 
 def _plan_stride(rows: int, n_vertices: int) -> int:
@@ -334,7 +337,7 @@ def _plan_grid(q: np.ndarray, tables: kernels.KernelTables,
     returns them with the temporally differenced field (None unless ``field``:
     :func:`_grid_field` makes it when a grid-first coding is wanted). On a large chunk the proxy
     sums a sample of the traversal (:data:`_PLAN_VERTEX_ROWS`): the choice is a comparison of
-    sums over the same positions, and a large mesh's sample still holds 100k+ of them."""
+    sums over the same positions, and the sample holds 2^17 vertex-rows or more."""
     n, V = len(q), q.shape[1]
     options = KERNEL_TEMPORAL if n > 3 else (PRED_DELTA, PRED_ORDER2) if n > 2 else (PRED_DELTA,)
     best = (None, PRED_DELTA, 0)
