@@ -95,15 +95,28 @@ def test_plan_samples_only_past_its_budget(monkeypatch):
 
 
 @pytest.mark.parametrize("n", [2, 3, 4, 9, 20])
-def test_temporal_rows_equal_predict_with_int64_wrapping(n):
+@pytest.mark.parametrize("backend", ["c", "python"])
+def test_temporal_rows_equal_predict_with_int64_wrapping(n, backend, monkeypatch):
+    if backend == "python":
+        monkeypatch.setenv("VCM_KERNELS", "python")
     rng = np.random.default_rng(n)
     q = rng.integers(-(2**62), 2**62, (n, 37, 3))
+    q[-1, 0] = [np.iinfo(np.int64).min, np.iinfo(np.int64).max, -1]
     frames = residual._later_frames(n)
+    assert (kernels.temporal_rows(q, 1, frames) is None) == (backend == "python")
     for tmode in residual.KERNEL_TEMPORAL:
         with np.errstate(over="ignore"):
             assert np.array_equal(residual._temporal_rows(q, tmode, frames), predict(q, tmode)[frames])
     small = (q >> 40).astype(np.int32)  # a narrower input is summed in int64 as before
     assert np.array_equal(residual._temporal_rows(small, 3, frames), predict(small.astype(np.int64), 3)[frames])
+
+
+def test_compiled_rows_refuse_frames_outside_the_chunk():
+    q = np.zeros((4, 5, 3), np.int64)
+    for frames, tmode in (([0], 1), ([4], 1), ([2], 0), ([2], 4)):
+        with pytest.raises(ValueError):
+            kernels.temporal_rows(q, tmode, np.array(frames))
+    assert kernels.temporal_rows(q[:, :, :2].copy(), 1, np.array([1])) is not None  # any row width
 
 
 def test_both_paths_agree_on_a_sampled_plan(monkeypatch):

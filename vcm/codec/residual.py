@@ -290,7 +290,11 @@ def _temporal_rows(q: np.ndarray, tmode: int, frames: np.ndarray) -> np.ndarray:
 
     Each row is summed in place in its output (int64 wraps as the sum of the coefficients'
     products would: the same values), one pass per unit of |coefficient| and no temporaries:
-    at 677k vertices the copies and temporaries of a product per term cost 0.1 s per chunk."""
+    at 677k vertices the copies and temporaries of a product per term cost 0.1 s per chunk. The
+    compiled pass (the same modular sums) makes each row in one pass."""
+    fused = kernels.temporal_rows(q, tmode, frames)
+    if fused is not None:
+        return fused
     q = q if q.dtype == np.int64 else q.astype(np.int64)
     rows = np.empty((len(frames),) + q.shape[1:], np.int64)
     for i, t in enumerate(frames):

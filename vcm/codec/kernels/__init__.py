@@ -231,6 +231,21 @@ def _has_f32(rec: bool = False) -> bool:
     return _F32_REC if rec else _F32_ENDS
 
 
+def temporal_rows(q: np.ndarray, tmode: int, frames: np.ndarray) -> np.ndarray | None:
+    """``predict(q, tmode)[frames]`` (int64 [k, V, 3]) of frames >= 1 of a chunk's grid ``q``
+    (int64 [n, V, 3], C-contiguous), one compiled pass per row; None on the pure path or for
+    other arrays (the caller's numpy code, :func:`vcm.codec.residual._temporal_rows`)."""
+    if backend() == "python" or not hasattr(_ckernel, "temporal_rows"):
+        return None
+    if q.dtype != np.int64 or not q.flags.c_contiguous or q.ndim < 2 or not len(q):
+        return None
+    f = np.ascontiguousarray(frames, np.int64)
+    out = np.empty((len(f),) + q.shape[1:], np.int64)
+    if _ckernel.temporal_rows(q, len(q), f, int(tmode), out) != 0:
+        raise ValueError("temporal_rows: frame or order out of range")
+    return out
+
+
 def error_stats(out: np.ndarray, x: np.ndarray,
                 norms: np.ndarray) -> tuple[float, np.ndarray, np.ndarray] | None:
     """One compiled pass over a decoded chunk ``out`` and its input ``x`` (float32, C-contiguous,

@@ -761,6 +761,7 @@ static PyMethodDef methods[] = {
      "Encode or decode one chunk (grid-first or closed loop; closed loop with float32 ends and a base reconstruction)."},
     {"grid_cost", py_grid_cost, METH_VARARGS, "Exp-Golomb size proxy of the four predictor weights."},
     {"error_stats", py_error_stats, METH_VARARGS, "Error norms, largest error and bounds of a decoded chunk."},
+    {"temporal_rows", py_temporal_rows, METH_VARARGS, "Temporal differences of chosen frames of a chunk."},
     {"quantise_f32", py_quantise_f32, METH_VARARGS, "Grid indices and float32 output within E."},
     {"scale_f32", py_scale_f32, METH_VARARGS, "float32(v * unit), with the largest error against x."},
     {"unpredict_f32", py_unpredict_f32, METH_VARARGS, "Temporal inverse, range check and float32 scale."},

@@ -210,4 +210,49 @@ static PyObject *py_error_stats(PyObject *self, PyObject *args) {
     return Py_BuildValue("(ddddddd)", err, (double)lo[0], (double)lo[1], (double)lo[2], (double)hi[0],
                          (double)hi[1], (double)hi[2]);
 }
+
+/* temporal_rows(q: int64 [n*F], n, frames: int64 [k], tmode, out: int64 [k*F] (written)) -> 0
+ *   out[i] = the temporal difference of order min(tmode, t) of frame t = frames[i] >= 1 (1 delta,
+ *   2 order 2, 3 order 3: vcm.codec.quantize.predict's rows), in int64 arithmetic that wraps as
+ *   numpy's does; one pass per row. -1 for a frame outside 1..n-1 or a tmode outside 1..3. */
+static PyObject *py_temporal_rows(PyObject *self, PyObject *args) {
+    (void)self;
+    Py_buffer qb, fb, ob;
+    Py_ssize_t n;
+    int tmode;
+    if (!PyArg_ParseTuple(args, "y*ny*iw*", &qb, &n, &fb, &tmode, &ob)) return NULL;
+    Py_ssize_t N = qb.len / 8, k = fb.len / 8;
+    Py_ssize_t F = n > 0 ? N / n : 0;
+    if (qb.len % 8 || fb.len % 8 || n < 1 || N % n || ob.len != k * F * 8) {
+        PyBuffer_Release(&qb), PyBuffer_Release(&fb), PyBuffer_Release(&ob);
+        PyErr_SetString(PyExc_ValueError, "temporal_rows: buffers do not match");
+        return NULL;
+    }
+    const int64_t *fr = (const int64_t *)fb.buf;
+    int bad = tmode < 1 || tmode > 3;
+    for (Py_ssize_t i = 0; i < k && !bad; i++) bad = fr[i] < 1 || fr[i] >= n;
+    if (!bad) {
+        Py_BEGIN_ALLOW_THREADS
+        const uint64_t *q = (const uint64_t *)qb.buf; /* unsigned: the wrapping of numpy's int64 */
+        uint64_t *o = (uint64_t *)ob.buf;
+        for (Py_ssize_t i = 0; i < k; i++) {
+            Py_ssize_t t = (Py_ssize_t)fr[i];
+            int m = tmode < t ? tmode : (int)t;
+            const uint64_t *c = q + t * F, *p1 = c - F;
+            uint64_t *r = o + i * F;
+            if (m == 1) {
+                for (Py_ssize_t j = 0; j < F; j++) r[j] = c[j] - p1[j];
+            } else if (m == 2) {
+                const uint64_t *p2 = c - 2 * F;
+                for (Py_ssize_t j = 0; j < F; j++) r[j] = c[j] - 2 * p1[j] + p2[j];
+            } else {
+                const uint64_t *p2 = c - 2 * F, *p3 = c - 3 * F;
+                for (Py_ssize_t j = 0; j < F; j++) r[j] = c[j] - 3 * p1[j] + 3 * p2[j] - p3[j];
+            }
+        }
+        Py_END_ALLOW_THREADS
+    }
+    PyBuffer_Release(&qb), PyBuffer_Release(&fb), PyBuffer_Release(&ob);
+    return PyLong_FromLong(bad ? -1 : 0);
+}
 #endif
