@@ -112,8 +112,23 @@ def test_packed_compact_bundle_is_smaller_and_reloads_to_the_same_frames(start_o
     assert len(small.decoder_only_bytes()) < len(b.decoder_only_bytes()) / 2
     raw = compact._compacted(b._sections, b._graphs, b._flags, b.metadata, b.scale, 8, 0.05, None)[0]
     assert len(secs["template"]) < len(raw["template"]) + 1  # the grid form is what was written
+    # The basis travels outside the graph, its bytes zeroed there (what LZMA2 then skips).
+    assert "lin_basis" in secs
+    at, k, d, width = struct.unpack_from("<QIIB", secs["lin_basis"], 0)
+    assert k * d >= 4096 and width in (1, 2)
+    moved = bytearray(secs["lin_basis"])
+    struct.pack_into("<Q", moved, 0, at - 1)  # a range that is not all zeros
+    far = bytearray(secs["lin_basis"])
+    struct.pack_into("<Q", far, 0, 1 << 40)
+    wide = bytearray(secs["lin_basis"])
+    wide[16] = 4
     # Hostile packed sections: one StreamError each, before allocating from their claims.
-    for bad, needle in (({**secs, "decoder": secs["decoder"][:-8]}, "inflate|corrupt"),
+    for bad, needle in (({**secs, "lin_basis": bytes(moved)}, "zeroed range"),
+                        ({**secs, "lin_basis": bytes(far)}, "zeroed range"),
+                        ({**secs, "lin_basis": bytes(wide)}, "lin_basis header"),
+                        ({**secs, "lin_basis": secs["lin_basis"][:10]}, "too short"),
+                        ({**secs, "lin_basis": secs["lin_basis"][:-6]}, "inflate|corrupt"),
+                        ({**secs, "decoder": secs["decoder"][:-8]}, "inflate|corrupt"),
                         ({**secs, "template": struct.pack("<d", -1.0) + secs["template"][8:]}, "grid step"),
                         ({**secs, "cells": secs["cells"][:-3]}, "cells"),
                         ({**secs, "template": secs["template"][:5]}, "too short")):

@@ -17,6 +17,7 @@ import hashlib
 import io
 import json
 import os
+import struct
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -37,12 +38,14 @@ from vcm.models.container import (
     MAGIC,
     MAX_BUNDLE_BYTES,
     MAX_INFLATE_RATIO,
+    MAX_LZMA_RATIO,
     MAX_META_BYTES,
     REQUIRED,
     inflate,
     lzma_unpack,
     pack_sections,
     read_bundle_file,
+    unpack_basis,
     unpack_cells,
     unpack_grid,
     unpack_sections,
@@ -102,6 +105,8 @@ def _arr(data: bytes, dtype: str, shape: tuple[int, ...] | None = None) -> np.nd
 #: graphs: 10-20x; the cap bounds what a hostile section can make this reader allocate).
 MAX_PACKED_INFLATE_RATIO = 256
 _CORNERS = {"triangle": 3, "quad": 4, "tetra": 4, "edge": 2}
+#: Most rows a packed ``lin_basis`` section may claim (latent vertices x channels: the caps).
+MAX_BASIS_ROWS = 1 << 20
 
 
 def _unpacked(sections: Mapping[str, bytes], flags: int, where: str) -> dict[str, bytes]:
@@ -122,10 +127,17 @@ def _unpacked(sections: Mapping[str, bytes], flags: int, where: str) -> dict[str
     v = _count(topo["n_vertices"], "topology.n_vertices", 1, MAX_VERTICES)
     n_cells = _count(topo.get("n_cells"), "topology.n_cells", 0, MAX_CELLS)
     out = dict(sections)
+    # The decoder graph holds the zeroed range lin_basis fills (LZMA2 squeezes it to nothing):
+    # its cap grows by that range, which the lin_basis stream itself must be able to hold.
+    lifted = _basis_header(sections["lin_basis"]) if "lin_basis" in sections else None
+    if lifted is not None and lifted[1] * lifted[2] * 2 > MAX_LZMA_RATIO * len(sections["lin_basis"]) + 4096:
+        raise ValueError("lin_basis claims more values than its section can hold")
     for name in COMPRESSED_SECTIONS:
         if name in sections and name not in ("template", "cells"):
             blob = sections[name]
-            out[name] = lzma_unpack(blob, None, name, where, cap=MAX_PACKED_INFLATE_RATIO * max(len(blob), 1))
+            extra = lifted[1] * lifted[2] * lifted[3] if lifted is not None and name == "decoder" else 0
+            out[name] = lzma_unpack(blob, None, name, where,
+                                    cap=MAX_PACKED_INFLATE_RATIO * max(len(blob), 1) + extra)
     t = sections["template"]
     if len(t) < 8:
         raise ValueError("packed template section is too short")
@@ -149,7 +161,38 @@ def _unpacked(sections: Mapping[str, bytes], flags: int, where: str) -> dict[str
     else:
         count = corners * n_cells
     out["cells"] = unpack_cells(sections["cells"], count, corners, "cells", where).tobytes()
+    if "lin_basis" in sections:
+        out["decoder"] = _restore_basis(out["decoder"], sections["lin_basis"], where)
+        del out["lin_basis"]
     return out
+
+
+def _basis_header(section: bytes) -> tuple[int, int, int, int]:
+    """``(at, K, D, bytes per value)`` of a ``lin_basis`` section, checked against the caps."""
+    if len(section) < 17:
+        raise ValueError("lin_basis section is too short")
+    at, k, d, width = struct.unpack_from("<QIIB", section, 0)
+    if width not in (1, 2) or not 1 <= k <= MAX_BASIS_ROWS or not 1 <= d <= 3 * MAX_VERTICES:
+        raise ValueError("lin_basis header is invalid")
+    return at, k, d, width
+
+
+def _restore_basis(graph: bytes, section: bytes, where: str) -> bytes:
+    """The decoder graph with its linear basis put back from the ``lin_basis`` section
+    (docs/format-bundle.md §5): the byte range it names must lie inside the graph and hold
+    zeros only; the graph is then checked like any other."""
+    at, k, d, width = _basis_header(section)
+    size = k * d * width
+    if at + size > len(graph) or graph.count(b"\0", at, at + size) != size:
+        raise ValueError("lin_basis does not fit the decoder graph's zeroed range")
+    q = unpack_basis(section[17:], k, d, "lin_basis", where)
+    if width == 1:
+        if q.size and (int(q.min()) < -128 or int(q.max()) > 127):
+            raise ValueError("lin_basis holds a value outside int8")
+        raw = q.astype("<i1").tobytes()
+    else:
+        raw = q.astype("<i2").tobytes()
+    return graph[:at] + raw + graph[at + size:]
 
 
 # --------------------------------------------------------------------------- the bundle

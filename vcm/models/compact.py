@@ -19,6 +19,7 @@ from vcm.models.container import (
     FLAG_FLOAT16,
     FLAG_PACKED,
     lzma_pack,
+    pack_basis,
     pack_cells,
     pack_grid,
 )
@@ -180,6 +181,9 @@ def _compacted(sections: Mapping[str, bytes], graphs: Mapping[str, bytes], flags
         np.rint(template.astype(np.float64) / step).astype(np.int64) if step > 0
         else template.view("<i4").astype(np.int64))
     secs["cells"] = pack_cells(np.frombuffer(secs["cells"], "<i4"), corners)
+    lifted = _lift_basis(secs["decoder"])
+    if lifted is not None:
+        secs["decoder"], secs["lin_basis"] = lifted
     for name in COMPRESSED_SECTIONS:
         if name in secs and name not in ("template", "cells"):
             secs[name] = lzma_pack(secs[name])
@@ -191,6 +195,30 @@ def _compacted(sections: Mapping[str, bytes], graphs: Mapping[str, bytes], flags
         meta["template_grid"] = step
     secs["meta"] = json.dumps(meta, sort_keys=True).encode("utf-8")
     return secs, (flags | FLAG_COMPACT | FLAG_PACKED) & ~FLAG_FLOAT16
+
+
+def _lift_basis(graph: bytes) -> tuple[bytes, bytes] | None:
+    """The decoder graph with the bytes of its rounded linear basis (``ae.lin_basis__q``, int8
+    or int16) zeroed in place, and the ``lin_basis`` section that restores them (docs/format-bundle.md
+    §5): u64 offset of those bytes in the graph, u32 K, u32 D, u8 bytes per value, then
+    ``pack_basis`` of the integers. Differences along the vertex order are what LZMA2 cannot
+    find inside the graph (dance: the basis 473 -> 389 KB). None where the graph has no such
+    tensor or its bytes are not found exactly once."""
+    import onnx
+    from onnx import numpy_helper
+
+    model = onnx.load_from_string(graph)
+    name = LINEAR_BASIS + "__q"
+    q = next((numpy_helper.to_array(i) for i in model.graph.initializer if i.name == name), None)
+    if q is None or q.ndim != 2 or q.dtype not in (np.int8, np.int16) or q.size < 4096:
+        return None
+    raw = q.astype(q.dtype.newbyteorder("<")).tobytes()
+    at = graph.find(raw)
+    if at < 0 or graph.find(raw, at + 1) >= 0:
+        return None
+    lifted = graph[:at] + bytes(len(raw)) + graph[at + len(raw):]
+    head = struct.pack("<QIIB", at, q.shape[0], q.shape[1], q.dtype.itemsize)
+    return lifted, head + pack_basis(q.astype(np.int16))
 
 
 def template_grid(metadata: Mapping[str, Any], template: np.ndarray, basis_step: float | None,
