@@ -15,7 +15,9 @@ prediction), frame 0 by the kernel's own best spatial weight (the same for every
 from __future__ import annotations
 
 import json
+import os
 import sys
+from pathlib import Path
 
 import numpy as np
 from common import HERE, MISSED, best_weights, binary_fields, bpvf, coded_bytes, load, raw_bits
@@ -165,6 +167,9 @@ def run(name: str) -> dict:
         for key, r in res_t.items():
             cands.setdefault(key, []).append(r)
             bits.setdefault(key, []).append(bit_t[key])
+    if os.environ.get("PROTO_DUMP"):  # the residual fields, for ctx_study.py (not kept in the repo)
+        np.savez(Path(os.environ["PROTO_DUMP"]) / f"{name}.npz", k0=k[:1], w0=w0,
+                 **{key.replace("/", "_"): np.stack(rows) for key, rows in cands.items()})
     u0 = float_to_ordered(x[:1])
     wb = int(np.argmin([sum(coded_bytes(u0, tables, w, 0)) for w in range(4)]))
     rem_axis = [(int(lossless._remainder_widths(k[..., a], qs[a]).sum()) + 7) // 8 for a in range(3)]
