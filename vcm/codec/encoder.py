@@ -614,11 +614,11 @@ def compress(
         index, (start, block) = item
         outcome: list[str | None] = [None]  # the plain chunk's spatial coding, for group index + lag
         try:
-            coding = carried_coding(index)
             if not warp_on:
-                return code_group(start, block, True, coding, outcome)[0]
+                return code_group(start, block, True, carried_coding(index), outcome)[0]
             skips, tried, won = 0, False, False
             try:
+                coding = carried_coding(index)
                 left = warp_skips_left(index)
                 best, tried, won = code_group(start, block, left == 0, coding, outcome)
                 skips = 0 if won else (WARP_RETRY_EVERY - 1 if tried else max(left - 1, 0))
