@@ -85,7 +85,8 @@ def main() -> None:
             print(f"   frames {c['first']}+{c['n']}: maps {c['maps']} float_t {c['float_temporal']} tmode "
                   f"{c['tmode']} w {c['w0']},{c['w1']} kernel/axis {c['kernel_axis']}"
                   f" rem {c.get('remainder_bytes')} below-top {[round(b, 3) for b in c['below_top_binade']]}")
-    (HERE / "breakdown.json").write_text(json.dumps(result, indent=1, default=int))
+    tag = "-" + "-".join(sys.argv[1:]) if sys.argv[1:] else ""
+    (HERE / f"breakdown{tag}.json").write_text(json.dumps(result, indent=1, default=int))
 
 
 if __name__ == "__main__":

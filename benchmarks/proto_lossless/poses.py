@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from common import HERE, MISSED, best_weights, binary_fields, bpvf, coded_bytes, load, raw_bits
+from common import HERE, MET_POSES, MISSED, best_weights, binary_fields, bpvf, coded_bytes, load, raw_bits
 
 from vcm.codec import lossless
 from vcm.codec.lossless import float_to_ordered
@@ -122,6 +122,14 @@ def select_by_neighbours(res: dict[str, np.ndarray], R: Rules) -> np.ndarray:
     return np.take_along_axis(stacked, pick[None], axis=0)[0]
 
 
+def _other_breakdowns() -> dict:
+    """breakdown.py's results for sets other than the four (breakdown-SETS.json files)."""
+    out = {}
+    for f in HERE.glob("breakdown-*.json"):
+        out.update(json.loads(f.read_text()))
+    return out
+
+
 def run(name: str) -> dict:
     x, tables, _ = load(name)
     T, V, _ = x.shape
@@ -190,9 +198,11 @@ def run(name: str) -> dict:
         per_frame.append(sizes)
     out["per_frame"] = per_frame
     out["candidates"] = table
-    other = {"horse-poses": 15887, "cat-poses": 12718, "lion-poses": 9055}.get(name, 0)  # topology etc.
+    # header, topology section, index and chunk fields of today's stream (breakdown.py)
+    other = {"horse-poses": 15887, "cat-poses": 12718, "lion-poses": 9055,
+             **{k: v["other_bytes"] for k, v in _other_breakdowns().items()}}.get(name, 0)
     out["other_bytes"] = other
-    best = MISSED[name]
+    best = {**MISSED, **MET_POSES}[name]
     print(f"{name}: T={T} V={V} Q={qs} remainders {out['remainder_bytes']} B; frame 0 {out['frame0_bytes']} B;"
           f" kernel by tmode {kern}")
     for key, v in sorted(table.items(), key=lambda kv: kv[1]["bytes"]):

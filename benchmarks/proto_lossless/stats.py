@@ -10,13 +10,37 @@ from __future__ import annotations
 import numpy as np
 from common import binary_fields, coded_bytes, load
 from poses import Rules, predictions, to_k
-from softbody import order_pred
+from softbody import _cdiv, order_pred, rotation_pred
 
 from vcm.codec.lossless import float_to_ordered
 
 
 def corr(a: np.ndarray, b: np.ndarray) -> float:
     return round(float(np.corrcoef(a.ravel(), b.ravel())[0, 1]), 3)
+
+
+def neighbour_rotation(x64: np.ndarray, t: int, R: Rules, own_change: bool) -> np.ndarray:
+    """Frame t (>= 3) with x-z rotated by the decoded neighbours' mean ratio c_t / c_(t-1) of this
+    step (``own_change``: the vertex's own last ratio times the neighbours' change of ratio);
+    rotation order 1 where a ratio is not finite or there is no neighbour."""
+    p1 = rotation_pred(x64, t, 1)
+    with np.errstate(all="ignore"):
+        re, im = _cdiv(x64[t, :, 0], x64[t, :, 2], x64[t - 1, :, 0], x64[t - 1, :, 2])
+        re1, im1 = _cdiv(x64[t - 1, :, 0], x64[t - 1, :, 2], x64[t - 2, :, 0], x64[t - 2, :, 2])
+        ok = np.isfinite(re) & np.isfinite(im) & np.isfinite(re1) & np.isfinite(im1)
+        re, im, re1, im1 = (np.where(ok, a, 0.0) for a in (re, im, re1, im1))
+        cnt = R.nb_sum(ok.astype(float))
+        nre, nim = R.nb_sum(re) / cnt, R.nb_sum(im) / cnt
+        if own_change:
+            cre, cim = _cdiv(nre, nim, R.nb_sum(re1) / cnt, R.nb_sum(im1) / cnt)
+            nre, nim = re1 * cre - im1 * cim, re1 * cim + im1 * cre
+        a, b = x64[t - 1, :, 0], x64[t - 1, :, 2]
+        gx, gz = a * nre - b * nim, a * nim + b * nre
+    good = np.isfinite(gx) & np.isfinite(gz) & (cnt > 0)
+    p = p1.copy()
+    p[:, 0] = np.where(good, gx, p1[:, 0])
+    p[:, 2] = np.where(good, gz, p1[:, 2])
+    return p
 
 
 def main() -> None:
@@ -41,6 +65,17 @@ def main() -> None:
     for label, rows in (("order 3", r3), ("rigid/prev", rigid)):
         print(f"first chunk, {label}: kernel bytes per axis",
               coded_bytes(np.concatenate([k[:1], rows]), tables, 3, 3))
+    for c0 in (0, 64):  # the rotation of this step taken from the decoded neighbours
+        xc = x[c0:c0 + 64]
+        k, qs, _ = binary_fields(xc)
+        x64 = xc.astype(np.float64)
+        rows = {"rotation 1": [k[t] - to_k(rotation_pred(x64, t, 1), qs) for t in range(1, 64)]}
+        for label, own in (("neighbours' rotation", False), ("own rotation x neighbours' change", True)):
+            rows[label] = rows["rotation 1"][:2] + [k[t] - to_k(neighbour_rotation(x64, t, R, own), qs)
+                                                    for t in range(3, 64)]
+        for label, rr in rows.items():
+            b = coded_bytes(np.concatenate([k[:1], np.stack(rr)]), tables, 3, 3)
+            print(f"chunk {c0}, {label}: kernel bytes x + z {b[0] + b[2]}")
 
 
 if __name__ == "__main__":
