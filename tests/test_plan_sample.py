@@ -128,3 +128,33 @@ def test_both_paths_agree_on_a_sampled_plan(monkeypatch):
     monkeypatch.setenv("VCM_KERNELS", "python")
     assert kernels.backend() == "python"
     assert residual._plan_grid(q, t, field=False) == compiled
+
+
+def test_released_grid_rows_are_made_again_the_same():
+    x = (_field(TOPO.n_vertices, 4, seed=7) * 1e-3).astype(np.float32)
+    g = residual._GridRows(x, None, 5e-4)
+    g.need([0, 2])
+    q0, out0 = g.q[[0, 2]].copy(), g.out[[0, 2]].copy()
+    g.release()
+    assert not g.done.any()
+    q, out = g.full()
+    assert np.array_equal(q[[0, 2]], q0) and np.array_equal(out[[0, 2]], out0)
+
+
+def test_a_forced_closed_loop_that_breaks_the_bound_falls_back_to_the_grid(monkeypatch):
+    """A carried closed-loop chunk drops its plan's grid rows (residual._GridRows.release); where
+    the loop's float32 output would break the bound, the grid-first coding is made again from
+    scratch, the bytes of a grid-first chunk."""
+    trav = spatial.traversal_for(TOPO)
+    x = (_field(TOPO.n_vertices, 5, seed=8) * 1e-3).astype(np.float32)
+    zero = np.broadcast_to(np.float32(0), x.shape)
+    grid = residual.encode_residual(x, zero, 5e-4, (), None, trav, spatial_coding="grid-first")
+    real = residual._loop_code
+
+    def broken(*args):
+        blob, out, _ = real(*args)
+        return blob, out, 1.0  # beyond any bound
+
+    monkeypatch.setattr(residual, "_loop_code", broken)
+    forced = residual.encode_residual(x, zero, 5e-4, (), None, trav, spatial_coding="closed-loop")
+    assert forced[0] == residual.RES_KGRID and forced[1] == grid[1] and np.array_equal(forced[2], grid[2])

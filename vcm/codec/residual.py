@@ -146,6 +146,13 @@ class _GridRows:
         self.need(range(len(self.x)))
         return self.q, self.out
 
+    def release(self) -> None:
+        """Drop the rows made so far (their pages go back: 12 bytes per value); rows asked for
+        later are made again, the same values."""
+        self.q = np.empty(self.x.shape, np.int64)
+        self.out = np.empty(self.x.shape, np.float32)
+        self.done[:] = False
+
 
 def _quantise_at(x: np.ndarray, rec: np.ndarray, s: float, max_error: float, q_into: np.ndarray | None = None,
                  out_into: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -451,6 +458,8 @@ def _encode_kernel(x: np.ndarray, rec: np.ndarray | None, max_error: float, trav
     # kept (a chunk that the trial sends to the closed loop skips their passes).
     g.need(_plan_rows(len(x)))
     tmode, w0, w1, _ = _plan_grid(g.q, tables, field=False)
+    if spatial_coding == "closed-loop":  # the grid is made again only if the loop breaks the bound
+        g.release()
     q = g.q  # rows filled as g.need() / g.full() are called
 
     def grid(a: int = 0, b: int | None = None) -> tuple[int, bytes, np.ndarray]:
