@@ -28,8 +28,8 @@ from vcm.codec import kernels, lossless, spatial  # noqa: E402
 #: The four sets where lossless vcm misses 0.85 x the best of fpzip and pcodec, with that best
 #: (bytes of docs/bench/lossless.json as bpvf).
 MISSED = {"warp-softbody-twist": 49.91, "horse-poses": 63.17, "cat-poses": 65.47, "lion-poses": 66.77}
-#: The two pose sets already under 0.85x, to see the pose predictor elsewhere (best of fpzip, pcodec).
-MET_POSES = {"elephant-poses": 63.13, "face-poses": 58.06}
+#: Sets already under 0.85x, to see the pose predictor elsewhere (best of fpzip, pcodec).
+MET_POSES = {"elephant-poses": 63.13, "face-poses": 58.06, "horse-gallop": 41.21}
 
 
 def load(name: str) -> tuple[np.ndarray, kernels.KernelTables, object]:
