@@ -15,13 +15,14 @@ import pytest
 from helpers import grid_positions, grid_topology, run
 
 from vcm.errors import StreamError
-from vcm.models.container import pack_sections, unpack_sections
+from vcm.models.container import FLAG_PACKED, pack_sections, unpack_sections
 from vcm.models.loader import load_model
 from vcm.models.normalisation import matrix_from_rotvec
 from vcm.models.pca_bundle import PCABundle
 from vcm.models.piecewise_rigid import blend_decay, choose_start, region_weights
 from vcm.models.prigid_bundle import (
     KIND,
+    PACKED_FORMAT_VERSION,
     PiecewiseRigidBundle,
     matrix_from_mrp,
     mrp_from_matrix,
@@ -137,8 +138,27 @@ def _sections(b: PiecewiseRigidBundle) -> dict[str, bytes]:
 
 
 def _refused(sections: dict[str, bytes], needle: str, version: int = 2) -> None:
+    try:  # the container flag that goes with the layout meta names (a packed one: bit 3)
+        packed = json.loads(sections["meta"]).get("format_version") == PACKED_FORMAT_VERSION
+    except (KeyError, ValueError, AttributeError):
+        packed = False
     with pytest.raises(StreamError, match=needle):
-        load_model(pack_sections(sections, version=version))
+        load_model(pack_sections(sections, FLAG_PACKED if packed else 0, version=version))
+
+
+def test_the_container_flag_and_the_layout_must_agree(fitted):
+    """A packed layout (format_version 3) in a container without flag bit 3, and the zlib
+    layout with it, are refused in one line: a reader trusts neither alone."""
+    b, _, _, _ = fitted
+    version, flags, sections = unpack_sections(b.to_bytes(), required=("meta",))
+    assert flags & FLAG_PACKED and json.loads(sections["meta"])["format_version"] == PACKED_FORMAT_VERSION
+    with pytest.raises(StreamError, match="disagree with format_version 3"):
+        load_model(pack_sections(sections, flags & ~FLAG_PACKED, version=version))
+    old = load_model(DATA / "v2-strip-prigid.vcmm")  # the zlib layout of §4
+    _, old_flags, old_sections = unpack_sections(old.to_bytes(), required=("meta",))
+    assert not old_flags & FLAG_PACKED
+    with pytest.raises(StreamError, match="disagree with format_version 2"):
+        load_model(pack_sections(old_sections, old_flags | FLAG_PACKED, version=version))
 
 
 def test_hostile_bundles_are_refused_before_allocating(fitted):

@@ -64,5 +64,5 @@ def load_model(source: str | os.PathLike[str] | bytes, path: str | None = None) 
     if kind == PCA_KIND:
         return PCABundle.from_sections(sections, where)
     if kind == PRIGID_KIND:
-        return PiecewiseRigidBundle.from_sections(sections, where)
+        return PiecewiseRigidBundle.from_sections(sections, where, flags)
     return ModelBundle(sections, flags, path=where, data=data)

@@ -447,10 +447,13 @@ class PiecewiseRigidBundle(SelfContainedModel):
         return self
 
     @classmethod
-    def from_sections(cls, sections: dict[str, bytes], where: str) -> PiecewiseRigidBundle:
+    def from_sections(cls, sections: dict[str, bytes], where: str,
+                      flags: int | None = None) -> PiecewiseRigidBundle:
         """Parse checked sections: every count against the section sizes and the caps before
         anything is allocated from it; zlib and LZMA2 sections inflated to exactly the size
-        expected. ``meta.format_version`` 2 is the zlib layout (§4), 3 the packed one (§5)."""
+        expected. ``meta.format_version`` 2 is the zlib layout (§4), 3 the packed one (§5);
+        ``flags`` (the container's, where known) must say the same: flag bit 3 on a packed
+        layout only."""
         try:
             if len(sections["meta"]) > MAX_META_BYTES:
                 raise ValueError("meta section too large")
@@ -461,6 +464,8 @@ class PiecewiseRigidBundle(SelfContainedModel):
             if version not in (CONTAINER_VERSION, PACKED_FORMAT_VERSION) or isinstance(version, bool):
                 raise ValueError(f"unknown piecewise-rigid format_version {version!r}")
             packed = version == PACKED_FORMAT_VERSION
+            if flags is not None and bool(flags & FLAG_PACKED) != packed:
+                raise ValueError(f"container flags {flags:#x} disagree with format_version {version}")
             top = meta["topology"]
             kind = CellKind(top["kind"])
             nv, n_cells = top["n_vertices"], top["n_cells"]
