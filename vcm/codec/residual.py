@@ -158,8 +158,7 @@ def _quantise_at(x: np.ndarray, rec: np.ndarray, s: float, max_error: float, q_i
                  out_into: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """:func:`quantise_residual`'s indices and output at a given step ``s``; the compiled pass
     writes them into ``q_into`` / ``out_into`` where given (the numpy one returns new arrays)."""
-    fused = (kernels.quantise_f32(x, s, max_error, q_into, out_into)
-             if rec is None and x.dtype == np.float32 else None)
+    fused = kernels.quantise_f32(x, s, max_error, q_into, out_into, rec) if x.dtype == np.float32 else None
     if fused is not None:  # the compiled pass: the same operations as the numpy code below
         q, out, n_bad = fused
         if n_bad < 0:

@@ -265,15 +265,19 @@ def error_stats(out: np.ndarray, x: np.ndarray,
 
 
 def quantise_f32(x: np.ndarray, s: float, max_error: float, q: np.ndarray | None = None,
-                 out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, int] | None:
+                 out: np.ndarray | None = None,
+                 rec: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, int] | None:
     """Grid indices ``q = rint(x / s)`` (int64), the output ``float32(q * s)`` and the number of
     values no index brings within ``max_error`` (after the +-1 fix-ups), in one compiled pass
     over float32 ``x``; -1 for indices beyond 2^46. None on the pure path, where the caller's
     numpy code (:func:`vcm.codec.residual.quantise_residual`, the reference) does it (also
     with a compiled module built before these passes existed). ``q`` / ``out``: C-contiguous
     int64 / float32 arrays of ``x``'s shape to write into (e.g. rows of a chunk's grid: no new
-    array, no copy); new ones where None."""
+    array, no copy); new ones where None. ``rec``: a float32 base of ``x``'s shape (a reference
+    chunk's): ``q = rint((x - rec) / s)``, ``out = float32(q * s + rec)`` in float64."""
     if backend() == "python" or not hasattr(_ckernel, "quantise_f32"):
+        return None
+    if rec is not None and (rec.dtype != np.float32 or rec.shape != np.shape(x)):
         return None
     x = np.ascontiguousarray(x, np.float32)
     for given, dtype in ((q, np.int64), (out, np.float32)):
@@ -282,7 +286,10 @@ def quantise_f32(x: np.ndarray, s: float, max_error: float, q: np.ndarray | None
             raise ValueError("quantise_f32: an output array must be C-contiguous, of x's shape and dtype")
     q = np.empty(x.shape, np.int64) if q is None else q
     out = np.empty(x.shape, np.float32) if out is None else out
-    bad = _ckernel.quantise_f32(x, float(s), float(max_error), q, out)
+    if rec is None:
+        bad = _ckernel.quantise_f32(x, float(s), float(max_error), q, out)
+    else:
+        bad = _ckernel.quantise_f32(x, float(s), float(max_error), q, out, np.ascontiguousarray(rec))
     return q, out, int(bad)
 
 

@@ -8,48 +8,65 @@
  * The numpy passes around the coder, fused into one loop each; the same IEEE operations, so the
  * same values as vcm/codec/residual.py's numpy path (the reference; tests compare them). */
 
-/* quantise_f32(x: float32 [N], s, E, q: int64 [N] (written), out: float32 [N] (written)) -> count
+/* quantise_f32(x: float32 [N], s, E, q: int64 [N] (written), out: float32 [N] (written)[, rec:
+ *              float32 [N] or None]) -> count
  *   q = rint(x / s) (half to even), out = float32(q * s), with q -+ 1 where that brings out within
- *   E of x and q did not; returns how many values stay beyond E, or -1 for |x / s| >= 2^46. */
-static PyObject *py_quantise_f32(PyObject *self, PyObject *args) {
-    (void)self;
-    Py_buffer xb, qb, ob;
-    double s, E;
-    if (!PyArg_ParseTuple(args, "y*ddw*w*", &xb, &s, &E, &qb, &ob)) return NULL;
-    Py_ssize_t N = xb.len / 4;
-    if (xb.len % 4 || qb.len != N * 8 || ob.len != N * 4 || !(s > 0) || !(E >= 0)) {
-        PyBuffer_Release(&xb), PyBuffer_Release(&qb), PyBuffer_Release(&ob);
-        PyErr_SetString(PyExc_ValueError, "quantise_f32: buffers do not match");
-        return NULL;
-    }
-    Py_ssize_t bad = 0;
-    int range = 0;
-    Py_BEGIN_ALLOW_THREADS
-    const float *x = (const float *)xb.buf;
-    i64 *q = (i64 *)qb.buf;
-    float *o = (float *)ob.buf;
+ *   E of x and q did not; returns how many values stay beyond E, or -1 for |x / s| >= 2^46. With
+ *   rec (a reference chunk's base): q = rint((x - rec) / s), out = float32(q * s + rec), in
+ *   float64 (residual._quantise_at's numpy operations). */
+static ALWAYS_INLINE void quantise_run(const float *x, const float *rec, Py_ssize_t N, double s, double E, i64 *q,
+                                       float *o, Py_ssize_t *bad, int *range) {
     const double lim = 70368744177664.0; /* 2^46, the kernel's index range */
     for (Py_ssize_t i = 0; i < N; i++) {
-        double xv = (double)x[i], d = xv / s;
+        double xv = (double)x[i], r = rec ? (double)rec[i] : 0.0, d = rec ? (xv - r) / s : xv / s;
         if (!(d > -lim && d < lim)) {
-            range = 1;
+            *range = 1;
             break;
         }
         /* rint as numpy's (round to nearest, ties to even, in the default rounding mode): adding
          * and removing 1.5 * 2^52 leaves the nearest integer of |d| < 2^51, without a libm call */
         volatile double shifted = d + 6755399441055744.0;
         i64 k = (i64)(shifted - 6755399441055744.0);
-        float ov = (float)((double)k * s);
+        /* rec: (double)k * s + r as apply(); without, k * s (numpy's + 0.0 changes no value of it) */
+        float ov = rec ? (float)((double)k * s + r) : (float)((double)k * s);
         if (fabs((double)ov - xv) > E) {
-            float lo = (float)((double)(k - 1) * s), hi = (float)((double)(k + 1) * s);
+            float lo = rec ? (float)((double)(k - 1) * s + r) : (float)((double)(k - 1) * s);
+            float hi = rec ? (float)((double)(k + 1) * s + r) : (float)((double)(k + 1) * s);
             if (fabs((double)lo - xv) <= E) k -= 1, ov = lo;
             else if (fabs((double)hi - xv) <= E) k += 1, ov = hi;
-            else bad++;
+            else (*bad)++;
         }
         q[i] = k, o[i] = ov;
     }
+}
+
+static PyObject *py_quantise_f32(PyObject *self, PyObject *args) {
+    (void)self;
+    Py_buffer xb, qb, ob, rb = {0};
+    double s, E;
+    PyObject *ro = Py_None;
+    if (!PyArg_ParseTuple(args, "y*ddw*w*|O", &xb, &s, &E, &qb, &ob, &ro)) return NULL;
+    int has_rec = ro != Py_None;
+    if (has_rec && PyObject_GetBuffer(ro, &rb, PyBUF_C_CONTIGUOUS) < 0) {
+        PyBuffer_Release(&xb), PyBuffer_Release(&qb), PyBuffer_Release(&ob);
+        return NULL;
+    }
+    Py_ssize_t N = xb.len / 4;
+    if (xb.len % 4 || qb.len != N * 8 || ob.len != N * 4 || !(s > 0) || !(E >= 0) || (has_rec && rb.len != N * 4)) {
+        PyBuffer_Release(&xb), PyBuffer_Release(&qb), PyBuffer_Release(&ob);
+        if (has_rec) PyBuffer_Release(&rb);
+        PyErr_SetString(PyExc_ValueError, "quantise_f32: buffers do not match");
+        return NULL;
+    }
+    Py_ssize_t bad = 0;
+    int range = 0;
+    Py_BEGIN_ALLOW_THREADS
+    const float *x = (const float *)xb.buf, *rec = has_rec ? (const float *)rb.buf : NULL;
+    if (rec) quantise_run(x, rec, N, s, E, (i64 *)qb.buf, (float *)ob.buf, &bad, &range);
+    else quantise_run(x, NULL, N, s, E, (i64 *)qb.buf, (float *)ob.buf, &bad, &range);
     Py_END_ALLOW_THREADS
     PyBuffer_Release(&xb), PyBuffer_Release(&qb), PyBuffer_Release(&ob);
+    if (has_rec) PyBuffer_Release(&rb);
     return PyLong_FromSsize_t(range ? -1 : bad);
 }
 
