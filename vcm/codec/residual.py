@@ -366,8 +366,11 @@ def _plan_grid(q: np.ndarray, tables: kernels.KernelTables,
 
 
 def _grid_field(q: np.ndarray, tmode: int) -> np.ndarray:
-    """``q`` differenced in time, refused beyond the kernel's range."""
-    y = predict(q, tmode)
+    """``q`` differenced in time, refused beyond the kernel's range (the compiled pass where it
+    applies: predict's copy and its order-3 temporaries were 10 % of horse-gallop's encode)."""
+    y = kernels.temporal_field(q, tmode)
+    if y is None:
+        y = predict(q, tmode)
     if _abs_max(y) >= _KERNEL_MAX_INDEX:
         raise InputError("residual indices out of range (the bound is too small for these coordinates)")
     return y

@@ -67,6 +67,23 @@ class KernelTables:
     def nbytes(self) -> int:
         return sum(a.nbytes for a in self.astuple())
 
+    def ctuple(self) -> tuple:
+        """The tables for a compiled call: :meth:`astuple` and, as a sixth item, their merged
+        parallelogram rules (``_ckernel.merged_rules``, built on the first call and kept: a
+        tetrahedral mesh's were rebuilt in every call, 0.4 ms each on warp-softbody-twist), or
+        None where the mesh has none. The five arrays are still checked in every call."""
+        if not hasattr(_ckernel, "merged_rules"):  # an older build: the five arrays only
+            return self.astuple()
+        held = self.__dict__.get("_merged")
+        if held is None:
+            held = (_ckernel.merged_rules(self.astuple()),)
+            object.__setattr__(self, "_merged", held)  # a cache, not a field (frozen dataclass)
+        return self.astuple() + held
+
+    def __getstate__(self) -> dict:
+        """The five arrays only: the merged rules' capsule is not picklable (remade on use)."""
+        return {k: v for k, v in self.__dict__.items() if k != "_merged"}
+
 
 def _i64(a: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(a, np.int64)
@@ -109,7 +126,7 @@ def encode_grid(y: np.ndarray, tables: KernelTables, w0: int, w1: int, *, split:
     y = _i64(y)
     if backend() == "python":
         return reference.encode_grid(y, tables.astuple(), w0, w1, split)
-    return _ckernel.code_chunk(True, y, y.shape[0], tables.astuple(), 0, w0, w1, None, split, axis_threads())
+    return _ckernel.code_chunk(True, y, y.shape[0], tables.ctuple(), 0, w0, w1, None, split, axis_threads())
 
 
 def encode_grid_first_len(y: np.ndarray, tables: KernelTables, w0: int, w1: int, *,
@@ -119,7 +136,7 @@ def encode_grid_first_len(y: np.ndarray, tables: KernelTables, w0: int, w1: int,
     y = _i64(y)
     if backend() == "python":
         return encode_grid(y, tables, w0, w1, split=split), len(encode_grid(y[:1], tables, w0, w1, split=split))
-    return _ckernel.code_chunk(True, y, y.shape[0], tables.astuple(), 0, w0, w1, None, split, axis_threads(),
+    return _ckernel.code_chunk(True, y, y.shape[0], tables.ctuple(), 0, w0, w1, None, split, axis_threads(),
                                True)
 
 
@@ -129,7 +146,7 @@ def decode_grid(data: bytes, n: int, tables: KernelTables, w0: int, w1: int, *,
     if backend() == "python":
         return reference.decode_grid(data, n, tables.astuple(), w0, w1, split)
     out = np.empty((n, tables.n_vertices, 3), np.int64)
-    _ckernel.code_chunk(False, data, n, tables.astuple(), 0, w0, w1, out, split, axis_threads())
+    _ckernel.code_chunk(False, data, n, tables.ctuple(), 0, w0, w1, out, split, axis_threads())
     return out
 
 
@@ -140,7 +157,7 @@ def encode_loop(X: np.ndarray, tables: KernelTables, fine: int, w0: int, w1: int
     if backend() == "python":
         return reference.encode_loop(X, tables.astuple(), fine, w0, w1, split)
     xh = np.empty(X.shape, np.int64)
-    blob = _ckernel.code_chunk(True, X, X.shape[0], tables.astuple(), fine, w0, w1, xh, split, axis_threads())
+    blob = _ckernel.code_chunk(True, X, X.shape[0], tables.ctuple(), fine, w0, w1, xh, split, axis_threads())
     return blob, xh
 
 
@@ -153,7 +170,7 @@ def encode_loop_first_len(X: np.ndarray, tables: KernelTables, fine: int, w0: in
         blob, xh = encode_loop(X, tables, fine, w0, w1, split=split)
         return blob, xh, len(encode_loop(X[:1], tables, fine, w0, w1, split=split)[0])
     xh = np.empty(X.shape, np.int64)
-    blob, first = _ckernel.code_chunk(True, X, X.shape[0], tables.astuple(), fine, w0, w1, xh, split,
+    blob, first = _ckernel.code_chunk(True, X, X.shape[0], tables.ctuple(), fine, w0, w1, xh, split,
                                       axis_threads(), True)
     return blob, xh, first
 
@@ -164,7 +181,7 @@ def decode_loop(data: bytes, n: int, tables: KernelTables, fine: int, w0: int, w
     if backend() == "python":
         return reference.decode_loop(data, n, tables.astuple(), fine, w0, w1, split)
     out = np.empty((n, tables.n_vertices, 3), np.int64)
-    _ckernel.code_chunk(False, data, n, tables.astuple(), fine, w0, w1, out, split, axis_threads())
+    _ckernel.code_chunk(False, data, n, tables.ctuple(), fine, w0, w1, out, split, axis_threads())
     return out
 
 
@@ -198,7 +215,7 @@ def encode_loop_f32(x: np.ndarray, unit: float, tables: KernelTables, fine: int,
             err = float(np.abs(np.subtract(out, x, dtype=np.float64)).max(initial=0.0))
         return blob, out, first, err
     out = np.empty(x.shape, np.float32)
-    blob, first, err = _ckernel.code_chunk(True, x, x.shape[0], tables.astuple(), fine, w0, w1, out, split,
+    blob, first, err = _ckernel.code_chunk(True, x, x.shape[0], tables.ctuple(), fine, w0, w1, out, split,
                                            axis_threads(), True, float(unit), r)
     return blob, out, first, err
 
@@ -213,7 +230,7 @@ def decode_loop_f32(data: bytes, n: int, tables: KernelTables, fine: int, w0: in
         xh = decode_loop(data, n, tables, fine, w0, w1, split=split)
         return scale_f32(xh, unit)[0] if r is None else _plus_rec(xh, unit, r)
     out = np.empty((n, tables.n_vertices, 3), np.float32)
-    _ckernel.code_chunk(False, data, n, tables.astuple(), fine, w0, w1, out, split, axis_threads(), False,
+    _ckernel.code_chunk(False, data, n, tables.ctuple(), fine, w0, w1, out, split, axis_threads(), False,
                         float(unit), r)
     return out
 
@@ -243,6 +260,24 @@ def temporal_rows(q: np.ndarray, tmode: int, frames: np.ndarray) -> np.ndarray |
     out = np.empty((len(f),) + q.shape[1:], np.int64)
     if _ckernel.temporal_rows(q, len(q), f, int(tmode), out) != 0:
         raise ValueError("temporal_rows: frame or order out of range")
+    return out
+
+
+def temporal_field(q: np.ndarray, tmode: int) -> np.ndarray | None:
+    """``quantize.predict(q, tmode)`` (int64 [n, V, 3]) of a chunk's grid ``q`` (int64, C-contiguous)
+    for the kernel's temporal modes 1-3: frame 0 copied, frames 1.. by :func:`temporal_rows`'
+    compiled pass into the same array (the same modular sums as predict's numpy expressions, no
+    temporaries). None on the pure path or for other arrays or modes: the caller uses predict."""
+    if backend() == "python" or not hasattr(_ckernel, "temporal_rows") or tmode not in (1, 2, 3):
+        return None
+    if q.dtype != np.int64 or not q.flags.c_contiguous or q.ndim < 2 or not len(q):
+        return None
+    out = np.empty(q.shape, np.int64)
+    out[0] = q[0]
+    if len(q) > 1:
+        later = np.arange(1, len(q), dtype=np.int64)
+        if _ckernel.temporal_rows(q, len(q), later, int(tmode), out[1:]) != 0:
+            raise ValueError("temporal_field: order out of range")
     return out
 
 
@@ -344,7 +379,7 @@ def grid_cost(y: np.ndarray, tables: KernelTables, stride: int = 1) -> tuple[int
         raise ValueError("grid_cost: stride must be >= 1")
     if backend() == "python":
         return reference.grid_cost(y, tables.astuple(), stride, COST_BLOCK)
-    return _ckernel.grid_cost(y, y.shape[0], tables.astuple(), axis_threads(), stride)
+    return _ckernel.grid_cost(y, y.shape[0], tables.ctuple(), axis_threads(), stride)
 
 
 def greedy_colours(ptr: np.ndarray, idx: np.ndarray, level: np.ndarray) -> np.ndarray:

@@ -521,10 +521,14 @@ static int tables_check(Tables *t, Bufs *bs) {
     return 0;
 }
 
+static void merged_from_capsule(PyObject *cap, Tables *t);
+
+/* tables: 5 int32 buffers (order, mptr, midx, pptr, pidx), checked on every call; a sixth item,
+ * None or merged_rules()'s capsule of the same tables, gives the merged rules built once. */
 static int get_tables(PyObject *tab, Tables *t, Bufs *bs) {
     bs->n = 0;
-    if (!PyTuple_Check(tab) || PyTuple_GET_SIZE(tab) != 5) {
-        PyErr_SetString(PyExc_TypeError, "tables must be a 5-tuple of int32 buffers");
+    if (!PyTuple_Check(tab) || (PyTuple_GET_SIZE(tab) != 5 && PyTuple_GET_SIZE(tab) != 6)) {
+        PyErr_SetString(PyExc_TypeError, "tables must be a 5-tuple of int32 buffers (and the merged rules)");
         return -1;
     }
     for (int i = 0; i < 5; i++) {
@@ -538,6 +542,7 @@ static int get_tables(PyObject *tab, Tables *t, Bufs *bs) {
         bufs_release(bs);
         return -1;
     }
+    if (PyTuple_GET_SIZE(tab) == 6) merged_from_capsule(PyTuple_GET_ITEM(tab, 5), t);
     return 0;
 }
 
@@ -560,8 +565,59 @@ static PyObject *raise_err(int err) {
  * (tetrahedral: ~96; triangle meshes, ~2, keep the plain loop and no extra branch); t unchanged
  * when out of memory (the plain rules give the same values). */
 static void use_merged(Tables *t, Merged *g) {
-    if ((i64)t->pptr[t->V] < 4 * (i64)t->V) return;
+    if (t->gptr || (i64)t->pptr[t->V] < 4 * (i64)t->V) return; /* built once already (merged_rules) */
     if (merged_build(t, g) == 0 && g->ptr[t->V] > 0) t->gptr = g->ptr, t->gidx = g->idx, t->gcoef = g->coef;
+}
+
+/* The merged rules of one set of tables, built once (merged_rules) instead of in every call:
+ * on the tetrahedral softbody the build was 0.4 ms of each call's 0.5 ms of set-up. The capsule
+ * owns its arrays; a call uses them only for tables of the same vertex and rule counts (every
+ * merged index is a vertex < V, checked when built, so other tables of those counts could get
+ * other values, never a read out of bounds: the caller keeps the capsule with its own tables). */
+#define MERGED_CAPSULE "vcm.codec.kernels.merged_rules"
+
+typedef struct {
+    Py_ssize_t V;
+    i64 n_rules; /* pptr[V] of the tables it was built from */
+    Merged g;
+} MergedHold;
+
+static void merged_capsule_free(PyObject *cap) {
+    MergedHold *h = (MergedHold *)PyCapsule_GetPointer(cap, MERGED_CAPSULE);
+    if (h) merged_free(&h->g), free(h);
+}
+
+static void merged_from_capsule(PyObject *cap, Tables *t) {
+    if (!PyCapsule_IsValid(cap, MERGED_CAPSULE)) return; /* None (or anything else): built per call */
+    const MergedHold *h = (const MergedHold *)PyCapsule_GetPointer(cap, MERGED_CAPSULE);
+    if (h && h->V == t->V && h->n_rules == (i64)t->pptr[t->V])
+        t->gptr = h->g.ptr, t->gidx = h->g.idx, t->gcoef = h->g.coef;
+}
+
+/* merged_rules(tables) -> a capsule of the tables' merged rules for the tables' sixth item, or None
+ * where no call would merge them (fewer than 4 rules per vertex, no vertex with MERGE_MIN_RULES, or
+ * out of memory: the plain rules give the same values). */
+static PyObject *py_merged_rules(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *tab;
+    if (!PyArg_ParseTuple(args, "O", &tab)) return NULL;
+    Tables t;
+    Bufs bs;
+    if (get_tables(tab, &t, &bs) < 0) return NULL;
+    MergedHold *h = NULL;
+    if ((i64)t.pptr[t.V] >= 4 * (i64)t.V && (h = (MergedHold *)calloc(1, sizeof(MergedHold)))) {
+        h->V = t.V, h->n_rules = (i64)t.pptr[t.V];
+        int built;
+        Py_BEGIN_ALLOW_THREADS
+        built = merged_build(&t, &h->g) == 0 && h->g.ptr[t.V] > 0;
+        Py_END_ALLOW_THREADS
+        if (!built) merged_free(&h->g), free(h), h = NULL;
+    }
+    bufs_release(&bs);
+    if (!h) Py_RETURN_NONE;
+    PyObject *cap = PyCapsule_New(h, MERGED_CAPSULE, merged_capsule_free);
+    if (!cap) merged_free(&h->g), free(h);
+    return cap;
 }
 
 /* code_chunk(encode, src, n, tables, fine, w0, w1, out[, split, cores, want_first])
@@ -760,6 +816,7 @@ static PyMethodDef methods[] = {
     {"code_chunk", py_code_chunk, METH_VARARGS,
      "Encode or decode one chunk (grid-first or closed loop; closed loop with float32 ends and a base reconstruction)."},
     {"grid_cost", py_grid_cost, METH_VARARGS, "Exp-Golomb size proxy of the four predictor weights."},
+    {"merged_rules", py_merged_rules, METH_VARARGS, "The parallelogram rules merged per vertex, built once."},
     {"error_stats", py_error_stats, METH_VARARGS, "Error norms, largest error and bounds of a decoded chunk."},
     {"temporal_rows", py_temporal_rows, METH_VARARGS, "Temporal differences of chosen frames of a chunk."},
     {"quantise_f32", py_quantise_f32, METH_VARARGS, "Grid indices and float32 output within E."},
