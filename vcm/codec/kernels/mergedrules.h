@@ -4,7 +4,8 @@
  * integer result is the same, so the bits are too (no format change). Only vertices with
  * MERGE_MIN_RULES rules or more are merged: triangle meshes (~2-6 rules) gain little and would
  * pay O(V) memory. (warp-softbody-twist: 96 rules per vertex on average, up to 396, on 11
- * distinct vertices.) Built per call from the checked tables; included by _ckernel.c. */
+ * distinct vertices.) Built from the checked tables, once per tables where the caller holds
+ * merged_rules()'s capsule (KernelTables.ctuple), else per call; included by _ckernel.c. */
 #ifndef VCM_MERGEDRULES_H
 #define VCM_MERGEDRULES_H
 
