@@ -3,7 +3,7 @@
  * kernel, so the compiled loop itself can be timed with it. NOT stream-compatible with vcm: the
  * unary class bits and the first mantissa bit are one adaptive 16-token symbol (proto_coder.c's
  * hrc, the same arithmetic); the range coder, zero flag, sign and direct bits are today's
- * (base_coder.h, a copy of rangecoder.h at 1dee2cc). Everything is static. */
+ * (vcm/codec/kernels/rangecoder.h). Everything is static. */
 #ifndef PROTO_HRC_CODER_H
 #define PROTO_HRC_CODER_H
 #include <emmintrin.h> /* SSE2: baseline x86-64 */

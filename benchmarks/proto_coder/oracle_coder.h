@@ -4,7 +4,7 @@
  * in call order. So a decode gives the right values only right after an encode of the same chunk
  * in the same module, on the one-thread loop (one core: the axis threads would reorder the calls);
  * what the loop costs without any entropy coding is what is timed. Not a codec. Otherwise a copy
- * of base_coder.h (rangecoder.h at 1dee2cc). */
+ * of vcm/codec/kernels/rangecoder.h. */
 #ifndef PROTO_ORACLE_CODER_H
 #define PROTO_ORACLE_CODER_H
 #include <stdint.h>

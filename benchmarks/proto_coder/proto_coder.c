@@ -6,7 +6,7 @@
  * each with three coders, one per axis (stream version 4's substreams, the values of a vertex
  * interleaved over them as in the kernel's one-thread loop):
  *
- *   base    today's binarisation and coder (base_coder.h, a copy of the kernel's rangecoder.h):
+ *   base    today's binarisation and coder (vcm/codec/kernels/rangecoder.h itself, included):
  *           its size must equal the kernel's chunk bytes in the log.
  *   arans   adaptive multi-symbol: one 16-symbol token per value (zero, |r| = 1, or magnitude
  *           class k with the first mantissa bit folded in, escape above) from an adaptive CDF
@@ -43,7 +43,7 @@
 #include <emmintrin.h>
 #endif
 
-#include "base_coder.h"
+#include "../../vcm/codec/kernels/rangecoder.h" /* the kernel's own coder: the baseline */
 
 #define ALWAYS_INLINE static inline __attribute__((always_inline))
 
