@@ -1,4 +1,4 @@
-"""A reader of model-free ``.vcm`` version-2 to version-7 streams written from docs/format.md §3 alone.
+"""A reader of model-free ``.vcm`` version-2 to version-8 streams written from docs/format.md §3 alone.
 
 It imports nothing from ``vcm.codec``: header (§3.1), topology section (§3.2b; and from
 docs/format-topology.md the newer codings' head, method 2 and method 3 (§4, the adaptive
@@ -8,8 +8,9 @@ and trailer (§3.6, §3.7), chunk records and kind byte (§3.3, §3.3.1), intege
 (§3.4), the spatial residual with its traversal (§3.3.2, §3.3.3) and version 3's range-coded
 kernel blocks (§3.3.4: grid-first, closed-loop, lossless), and version 5's reference chunks
 (§3.3.5: held and lag bases from earlier decoded frames), version 6's lossless v2 blocks (§3.3.6:
-per-axis decimal grids and exceptions) and version 7's warp chunks (§3.3.7:
-``warp_chunk``). tests/test_spec_conformance.py and
+per-axis decimal grids and exceptions), version 7's warp chunks (§3.3.7:
+``warp_chunk``) and version 8's rigid pose blocks (§3.3.8: ``rigid_poses``, every value in
+Python floats). tests/test_spec_conformance.py and
 tests/test_kernels_spec.py check that it decodes vcm's streams bit for bit, which keeps the
 spec exact.
 """
@@ -689,6 +690,107 @@ def lossless_v2(r: Bytes, u: np.ndarray, maps, done: np.ndarray | None = None) -
     return out
 
 
+def _frame3(u: list[float], w: list[float]):
+    """§3.3.8: the orthonormal frame (e1, e2, n̂) of edges u, w in Python floats, None when
+    degenerate (u·u = 0 or n·n = 0)."""
+
+    def dot(p, q):
+        return (p[0] * q[0] + p[1] * q[1]) + p[2] * q[2]
+
+    def cross(p, q):
+        return [p[1] * q[2] - p[2] * q[1], p[2] * q[0] - p[0] * q[2], p[0] * q[1] - p[1] * q[0]]
+
+    n = cross(u, w)
+    uu, nn = dot(u, u), dot(n, n)
+    if uu == 0.0 or nn == 0.0:
+        return None
+    su, sn = math.sqrt(uu), math.sqrt(nn)
+    e1 = [c / su for c in u]
+    nh = [c / sn for c in n]
+    return e1, cross(nh, e1), nh
+
+
+def rigid_prediction(v: int, X, S, rules: list[tuple[int, int, int]], nbrs: list[int]) -> list[float]:
+    """§3.3.8: the float64 prediction P of vertex v from reference frame S (lists of Python
+    floats per vertex), frame t's decoded values X; ``rules`` and ``nbrs`` in canonical order."""
+    if rules:
+        sr, sd, bad = [0.0] * 3, [0.0] * 3, False
+        for a, b, o in rules:
+            pt = [(X[a][j] + X[b][j]) - X[o][j] for j in range(3)]
+            off = [S[v][j] - ((S[a][j] + S[b][j]) - S[o][j]) for j in range(3)]
+            fs = _frame3([S[a][j] - S[o][j] for j in range(3)], [S[b][j] - S[o][j] for j in range(3)])
+            ft = _frame3([X[a][j] - X[o][j] for j in range(3)], [X[b][j] - X[o][j] for j in range(3)])
+            for j in range(3):
+                sd[j] += pt[j] + off[j]
+            if fs is None or ft is None:
+                bad = True
+                continue
+            l0, l1, l2 = ((e[0] * off[0] + e[1] * off[1]) + e[2] * off[2] for e in fs)
+            for j in range(3):
+                sr[j] += pt[j] + ((ft[0][j] * l0 + ft[1][j] * l1) + ft[2][j] * l2)
+        return [c / float(len(rules)) for c in (sd if bad else sr)]
+    if nbrs:
+        acc = [0.0] * 3
+        for u in nbrs:
+            for j in range(3):
+                acc[j] += X[u][j] - S[u][j]
+        return [S[v][j] + acc[j] / float(len(nbrs)) for j in range(3)]
+    return list(S[v])
+
+
+def rigid_poses(r: Bytes, y: np.ndarray, maps, window: int, order, decoded, rules) -> np.ndarray:
+    """§3.3.8 (version 8): the frames of a rigid pose block from the kernel's values ``y``,
+    frame by frame and vertex by vertex in traversal order, every value in Python floats."""
+    n, nv, _ = y.shape
+    qs = [m[1] - 149 for m in maps]
+    rules = [sorted((min(a, b), max(a, b), o) for a, b, o in rl) for rl in rules]
+    decoded = [sorted(nb) for nb in decoded]
+    size = r.get("I")
+    stream = "".join(f"{byte:08b}" for byte in r.take(size))
+    at = 0
+    out = np.zeros((n, nv, 3), np.float32)
+    frames: list[list[list[float]]] = []
+    for t in range(n):
+        X = [[0.0] * 3 for _ in range(nv)]
+        kt = [[0] * 3 for _ in range(nv)]
+        cands = list(range(max(0, t - window) if window else 0, t))
+        kp = {s: [[0] * 3 for _ in range(nv)] for s in cands}
+        for v in order:
+            if t == 0:
+                k = [int(y[0, v, d]) for d in range(3)]
+            else:
+                for s in cands:
+                    P = rigid_prediction(v, X, frames[s], rules[v], decoded[v])
+                    for d in range(3):
+                        scaled = min(max(P[d] * math.ldexp(1.0, -qs[d]), -(2.0**24 - 1)), 2.0**24 - 1)
+                        kp[s][v][d] = int(scaled)  # truncation toward zero
+                k = []
+                for d in range(3):
+                    cost = {s: sum(abs(kt[u][d] - kp[s][u][d]) for u in decoded[v]) for s in cands}
+                    best = min(cands, key=lambda s: (cost[s], s))  # ties to the smallest s
+                    k.append(kp[best][v][d] + int(y[t, v, d]))
+            for d in range(3):
+                assert abs(k[d]) < 1 << 24
+                q = qs[d]
+                w = 32 if k[d] == 0 else min(23 - (abs(k[d]).bit_length() - 1), q + 149)
+                assert at + w <= len(stream), "remainder bits end early"
+                rem = int(stream[at : at + w], 2) if w else 0
+                at += w
+                if k[d] == 0:
+                    val = struct.unpack("<f", struct.pack("<I", rem))[0]
+                else:
+                    mag = math.ldexp(abs(k[d]), q) + math.ldexp(rem, q - w)
+                    assert mag <= 3.4028234663852886e38
+                    val = -mag if k[d] < 0 else mag
+                assert math.isfinite(val)
+                out[t, v, d] = val
+                X[v][d] = float(out[t, v, d])
+                kt[v][d] = k[d]
+        frames.append(X)
+    assert size == (at + 7) // 8 and set(stream[at:]) <= {"0"}
+    return out
+
+
 def kernel_chunk(r: Bytes, mode: int, count: int, nv: int, trav, version: int = 3,
                  rec: np.ndarray | None = None) -> np.ndarray:
     """Version 3-5 residual modes 4 (grid-first), 5 (closed loop), 6 (lossless) of a model-free
@@ -699,9 +801,17 @@ def kernel_chunk(r: Bytes, mode: int, count: int, nv: int, trav, version: int = 
     order = [v for g in groups for v in g]
     if mode == 6:
         tmode, w0, w1, sigma = r.get("BBBB")
-        # lossless v2 (σ bits 1, 2): version 6, over a base of +0.0 only
-        assert sigma < 8 and (sigma < 2 or (version >= 6 and (rec is None or not rec.view(np.uint32).any())))
+        # lossless v2 (σ bits 1, 2): version 6, over a base of +0.0 only; σ bit 3: version 8
+        assert sigma < 16 and (sigma < 2 or (version >= 6 and (rec is None or not rec.view(np.uint32).any())))
         maps = [r.get("BBb") for _ in range(3)] if sigma & 2 else None
+        if sigma & 8:  # §3.3.8 rigid pose prediction
+            assert version >= 8 and sigma == 11 and tmode == 1 and w1 == 3 and w0 <= 3
+            assert all(m[0] == 3 and m[1] <= 149 + 104 and m[2] == 0 for m in maps)
+            window = r.get("B")
+            assert window <= 64
+            size = r.get("I")
+            y = kv(r.take(size), count, nv, order, decoded, rules, w0, w1)
+            return rigid_poses(r, y, maps, window, order, decoded, rules)
         size = r.get("I")
         if not sigma & 1:
             order, decoded, rules = list(range(nv)), [[] for _ in range(nv)], [[] for _ in range(nv)]
@@ -785,13 +895,13 @@ def warp_chunk(r: Bytes, kind_byte: int, count: int, nv: int, trav, version: int
 
 
 def read_stream(data: bytes) -> tuple[np.ndarray, int, np.ndarray, np.ndarray | None]:
-    """Decode a model-free version-2 to -7 stream: (positions float32, kind code, cells, sizes).
+    """Decode a model-free version-2 to -8 stream: (positions float32, kind code, cells, sizes).
     Version 5 (§3.3.5): a chunk with kind bit 4 codes its residual over earlier decoded frames
     of its key group (held: the frame before it; lag L: frame t - L)."""
     f = HEAD.unpack_from(data, 0)
     magic, version, flags, hsize = f[:4]
     nframes, nv, L, C, _, nchunks, _, _, _, max_error = f[6:16]
-    assert magic == b"\x89VCM\r\n\x1a\n" and version in (2, 3, 4, 5, 6, 7)
+    assert magic == b"\x89VCM\r\n\x1a\n" and version in (2, 3, 4, 5, 6, 7, 8)
     assert L == C == 0 and flags & 1 and flags & 8
     assert (max_error == 0) == bool(flags & 16) and (version >= 3 or not flags & 16)
     assert zlib.crc32(data[: hsize - 4]) == struct.unpack_from("<I", data, hsize - 4)[0]

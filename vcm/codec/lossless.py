@@ -49,6 +49,11 @@ VERSION = 6
 MAPPED = 2
 #: Bit of the σ byte: the unmapped axes are predicted in time in float arithmetic (version >= 6).
 FLOAT_TEMPORAL = 4
+#: Bit of the σ byte: the rigid pose predictor, every axis binary (version >= 8,
+#: :mod:`vcm.codec.lossless_rigid`).
+RIGID = 8
+#: Stream version that first carries rigid pose blocks.
+RIGID_VERSION = 8
 #: The float-domain prediction replaces the integer one when its proxy is below this share.
 _FLOAT_GAIN = 0.98
 #: Largest decimal exponent: 10^22 is the largest power of ten exact in float64.
@@ -388,9 +393,11 @@ def read_exceptions(r, total: int, what: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def block_version(block: bytes) -> int:
-    """The stream version a residual block needs beyond version 4's rules: :data:`VERSION` for
-    a lossless v2 block (mapped axes or float-domain prediction), else 0 (``block`` starts with
-    the residual mode byte)."""
+    """The stream version a residual block needs beyond version 4's rules: :data:`RIGID_VERSION`
+    for a rigid pose block, :data:`VERSION` for another lossless v2 block (mapped axes or
+    float-domain prediction), else 0 (``block`` starts with the residual mode byte)."""
+    if len(block) > 4 and block[0] == 6 and block[4] & RIGID:
+        return RIGID_VERSION
     return VERSION if len(block) > 4 and block[0] == 6 and block[4] & (MAPPED | FLOAT_TEMPORAL) else 0
 
 
@@ -510,7 +517,7 @@ def describe_chunk(head: bytes) -> str | None:
     prediction"`` or both; None for any other chunk, or a record a reader would refuse."""
     block = head[1:]
     # kind byte: no LATENTS, no REFERENCE, residual coding 7 (lossless, r = 6)
-    if len(head) < 6 or head[0] != 7 << 1 or block_version(block) != VERSION:
+    if len(head) < 6 or head[0] != 7 << 1 or block_version(block) not in (VERSION, RIGID_VERSION):
         return None
     parts = []
     if block[4] & MAPPED:
@@ -527,4 +534,8 @@ def describe_chunk(head: bytes) -> str | None:
             parts.append(f"{axis} {grid}")
     if block[4] & FLOAT_TEMPORAL:
         parts.append("float prediction")
+    if block[4] & RIGID:
+        if len(block) < 15:
+            return None
+        parts.append(f"rigid pose prediction (W {block[14] or 'all'})")
     return ", ".join(parts)

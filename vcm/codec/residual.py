@@ -29,7 +29,7 @@ import struct
 
 import numpy as np
 
-from vcm.codec import kernels, lossless, spatial
+from vcm.codec import kernels, lossless, lossless_rigid, spatial
 from vcm.codec.entropy import ByteReader, IntBlockDecoder, encode_ints
 from vcm.codec.lossless import float_to_ordered, ordered_to_float
 from vcm.codec.quantize import PRED_DELTA, PRED_NONE, PRED_ORDER2, PRED_ORDER3, predict, unpredict
@@ -502,12 +502,15 @@ def _encode_kernel(x: np.ndarray, rec: np.ndarray | None, max_error: float, trav
 
 
 def _encode_lossless(x: np.ndarray, rec: np.ndarray, traversal: spatial.Traversal | None,
-                     split: bool, v2: bool = False) -> tuple[int, bytes, np.ndarray]:
+                     split: bool, v2: bool = False, rigid: bool = False) -> tuple[int, bytes, np.ndarray]:
     """Mode 6: the float32 bit patterns (ordered integers) minus the reconstruction's, coded
     grid-first by the kernel; decodes to ``x`` bit for bit. ``v2`` (stream version 6, a zero
     reconstruction only): axes whose values sit on a decimal grid are coded as the grid's
     integers instead, and the others may be predicted in time in float arithmetic
-    (:mod:`vcm.codec.lossless`), each where the kernel's size proxy says it pays."""
+    (:mod:`vcm.codec.lossless`), each where the kernel's size proxy says it pays. ``rigid``
+    (stream version 8, with ``v2`` and a traversal): the rigid pose predictor's block
+    (:mod:`vcm.codec.lossless_rigid`) is coded too where a trial on the sampled frames says it may
+    pay, and the smaller block kept."""
     x32 = np.ascontiguousarray(x, np.float32)
     if not np.all(np.isfinite(x32)):
         raise InputError("lossless coding needs finite coordinates (NaN or infinity found)")
@@ -540,7 +543,44 @@ def _encode_lossless(x: np.ndarray, rec: np.ndarray, traversal: spatial.Traversa
     else:
         blob = (head + lossless.pack_maps(maps) + struct.pack("<I", len(data)) + data
                 + lossless.pack_exceptions(x32, plan[2]) + lossless.pack_remainders(x32, q, maps))
+    if rigid and v2 and use_spatial and len(x32) > 1:
+        other = _encode_rigid(x32, traversal, split, y, tmode, maps)
+        if other is not None and len(other) < len(blob):
+            blob = other
     return RES_LOSSLESS, blob, x32.copy()
+
+
+def _encode_rigid(x32: np.ndarray, traversal: spatial.Traversal, split: bool, y: np.ndarray, tmode: int,
+                  maps: list[tuple[int, int, int]]) -> bytes | None:
+    """The rigid pose predictor's lossless block of chunk ``x32`` (docs/format.md §3.3.8), or None
+    where an axis has no binade or its trial does not beat the lossless v2 block's on the
+    sampled frames (``y`` that block's kernel field, ``maps`` its axis mappings): the kernel's
+    size proxy plus the raw remainder bits of those frames, each way."""
+    plan = lossless_rigid.binary_plan(x32)
+    if plan is None:
+        return None
+    qs, k = plan
+    rules = lossless_rigid.rules_for(traversal)
+    tables = traversal.tables
+    window = lossless_rigid.WINDOW
+    frames = _later_frames(len(x32))
+    rows = lossless_rigid.predict_residuals(x32, k, qs, rules, window, frames)
+    widths = lossless_rigid.traversal_widths(k[frames], qs)
+    est = kernels.grid_cost(rows, tables)[3] + int(widths.sum())
+    v2_est = min(kernels.grid_cost(y[frames], tables))
+    for d, m in enumerate(maps):
+        if m[0] == lossless.MAP_BINARY:
+            v2_est += int(widths[..., d].sum())
+    if est >= v2_est:
+        return None
+    field = lossless_rigid.predict_residuals(x32, k, qs, rules, window)
+    w0 = _best(kernels.grid_cost(field[:1], tables))
+    data = _kernel_call(kernels.encode_grid, field, tables, w0, 3, encoder=True, split=split)
+    sigma = 1 | lossless.MAPPED | lossless_rigid.RIGID
+    binary = [(lossless.MAP_BINARY, q + lossless.Q_BIAS, 0) for q in qs]
+    return (struct.pack("<BBBBB", RES_LOSSLESS, 1, w0, 3, sigma) + lossless.pack_maps(binary)
+            + struct.pack("<BI", window, len(data)) + data
+            + lossless_rigid.pack_remainders(x32, k, qs, tables.order.astype(np.int64)))
 
 
 def _trial(field: np.ndarray, tables: kernels.KernelTables) -> tuple[list[int], np.ndarray]:
@@ -583,20 +623,32 @@ def _decode_kernel(r: ByteReader, mode: int, rec: np.ndarray, max_error: float,
                    traversal: spatial.Traversal | None, split: bool, version: int | None = None) -> np.ndarray:
     n, V, _ = rec.shape
     what = r.what
-    maps, v2 = None, 0
+    maps, v2, rigid = None, 0, 0
     if mode == RES_LOSSLESS:
         tmode, w0, w1, sigma = r.unpack("BBBB")
         use_spatial = sigma & 1
-        v2 = sigma & (lossless.MAPPED | lossless.FLOAT_TEMPORAL)
-        if max_error != 0.0 or sigma & ~(1 | lossless.MAPPED | lossless.FLOAT_TEMPORAL):
+        v2 = sigma & (lossless.MAPPED | lossless.FLOAT_TEMPORAL | lossless.RIGID)
+        if max_error != 0.0 or sigma & ~(1 | lossless.MAPPED | lossless.FLOAT_TEMPORAL | lossless.RIGID):
             raise StreamError(f"{what}: corrupt residual header (lossless block)")
         if v2 and ((version is not None and version < lossless.VERSION) or not _plus_zero(rec)):
             # lossless v2: version 6, over a base of +0.0 only
             raise StreamError(f"{what}: corrupt residual header (lossless v2 block)")
+        rigid = sigma & lossless.RIGID
+        if rigid and ((version is not None and version < lossless.RIGID_VERSION)
+                      or sigma != 1 | lossless.MAPPED | lossless.RIGID or tmode != 1 or w1 != 3):
+            # the rigid pose predictor: version 8, spatial, every axis binary, τ = 1, w1 = 3
+            raise StreamError(f"{what}: corrupt residual header (rigid lossless block)")
         if sigma & lossless.MAPPED:  # per-axis decimal grids
             maps = [r.unpack("BBb") for _ in range(3)]
             for m in maps:
                 lossless.check_map(*m, what)
+        if rigid:
+            if any(m[0] != lossless.MAP_BINARY for m in maps):
+                raise StreamError(f"{what}: corrupt residual header (rigid block with a non-binary axis)")
+            (window,) = r.unpack("B")
+            if window > lossless_rigid.MAX_WINDOW:
+                raise StreamError(f"{what}: corrupt residual header (rigid window {window} > "
+                                  f"{lossless_rigid.MAX_WINDOW})")
         (size,) = r.unpack("I")
     else:
         s, extra, w0, w1, size = r.unpack("dBBBI")
@@ -629,6 +681,11 @@ def _decode_kernel(r: ByteReader, mode: int, rec: np.ndarray, max_error: float,
         fused = kernels.unpredict_f32(xh, PRED_NONE, s / fine, base)  # apply() in one pass
         return apply(base, xh, s / fine) if fused is None else fused[0]
     y = _kernel_call(kernels.decode_grid, data, n, tables, w0, w1, encoder=False, what=what, split=split)
+    if mode == RES_LOSSLESS and rigid:
+        (rsize,) = r.unpack("I")
+        rem = bytes(r.take(rsize))
+        return lossless_rigid.rebuild(y, rem, [m[1] - lossless.Q_BIAS for m in maps],
+                                      lossless_rigid.rules_for(traversal), window, what)
     if mode == RES_LOSSLESS and v2:
         return lossless.decode_v2(y, tmode, maps, bool(sigma & lossless.FLOAT_TEMPORAL), r, what)
     if mode == RES_KGRID:  # unpredict, range check and apply in one compiled pass (y is scratch)
@@ -682,7 +739,8 @@ def encode_residual(
         # the stream to version 6); an older writer (WRITE_VERSION 3) or version < 6 never has it.
         newest = stream_version is None and WRITE_VERSION >= SPLIT_VERSION
         v2 = newest or (stream_version or 0) >= lossless.VERSION
-        return _encode_lossless(x, rec, traversal, split, v2)
+        rigid = newest or (stream_version or 0) >= lossless.RIGID_VERSION
+        return _encode_lossless(x, rec, traversal, split, v2, rigid)
     if coder not in ("kernel", "legacy"):
         raise ValueError(f"unknown residual coder {coder!r}")
     best: tuple[int, bytes] | None = None

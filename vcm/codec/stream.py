@@ -25,8 +25,9 @@ VERSION = 4
 #: those modes' data as three axis substreams, docs/format.md 3.3.4; version 5, written only by
 #: streams with reference chunks, adds them, docs/format.md 3.3.5; version 6, written only by
 #: lossless streams with a mapped block, adds lossless v2's decimal grids, docs/format.md 3.3.6;
-#: version 7, written only by streams with warp chunks, adds those, docs/format.md 3.3.7).
-READABLE_VERSIONS = (1, 2, 3, 4, 5, 6, 7)
+#: version 7, written only by streams with warp chunks, adds those, docs/format.md 3.3.7;
+#: version 8, written only by lossless streams with a rigid pose block, adds it, docs/format.md 3.3.8).
+READABLE_VERSIONS = (1, 2, 3, 4, 5, 6, 7, 8)
 CHUNK_MAGIC = b"VCHK"
 INDEX_MAGIC = b"VIDX"
 MODEL_MAGIC = b"VMDL"
