@@ -1,11 +1,13 @@
 """Build of vcm's optional compiled kernels (everything else is in pyproject.toml).
 
-Two extensions, plain C against the CPython API (no numpy headers): ``_ckernel`` (the chunk
-coder of stream version 3) and ``_cconnect`` (the adaptive connectivity coding of the topology
-section, method 3). Flags are fixed so that the one generic build gives the same bits on every
-x86 / ARM machine: no ``-march``, no fused multiply-add contraction, no fast-math.
+Three extensions, plain C against the CPython API (no numpy headers): ``_ckernel`` (the chunk
+coder of stream version 3), ``_crigid`` (the rigid pose predictor of stream version 8) and
+``_cconnect`` (the adaptive connectivity coding of the topology section, method 3). Flags are
+fixed so that the one generic build gives the same bits on every x86 / ARM machine: no
+``-march``, no fused multiply-add contraction, no fast-math.
 ``optional=True``: a machine without a compiler installs vcm anyway and falls back to the
-pure-Python references (vcm/codec/kernels/reference.py, vcm/codec/connectivity_adaptive.py).
+pure-Python references (vcm/codec/kernels/reference.py, vcm/codec/lossless_rigid.py,
+vcm/codec/connectivity_adaptive.py).
 """
 
 import os
@@ -30,6 +32,12 @@ setup(
                 "rangecoder.h", "traversal.h", "axisloop.h", "mergedrules.h", "gridpass.h")],
             extra_compile_args=_FLAGS,
             extra_link_args=_LINK,
+            optional=True,
+        ),
+        Extension(
+            "vcm.codec.kernels._crigid",
+            sources=[os.path.join(_KERNELS, "_crigid.c")],
+            extra_compile_args=_FLAGS,
             optional=True,
         ),
         Extension(

@@ -318,3 +318,29 @@ def test_pose_sets_round_trip_under_the_target(name):
     assert r.header.version == 8 and r.read().tobytes() == x.tobytes()
     bpvf = 8 * len(data) / (x.shape[0] * x.shape[1])
     assert bpvf < POSES[name], bpvf
+
+
+def test_compiled_pass_checks_its_tables_and_lengths():
+    if lossless_rigid._crigid is None:
+        pytest.skip("vcm.codec.kernels._crigid is not built")
+    rules = lossless_rigid.rules_for(spatial.traversal_for(TOPO))
+    qs, k = lossless_rigid.binary_plan(X)
+    y = lossless_rigid.predict_residuals(X, k, qs, rules, 16)
+    out = np.empty(X.shape, np.float32)
+    order, mptr, midx, pptr, pidx = rules.ctables
+    late = pidx.copy()
+    late[0] = order[-1]  # a rule vertex decoded after its vertex
+    bad_order = order.copy()
+    bad_order[0] = bad_order[1]  # not a permutation
+    for tables in ((order, mptr, midx, pptr, late), (bad_order, mptr, midx, pptr, pidx),
+                   (order, mptr[:-1], midx, pptr, pidx), (order, mptr, midx, pptr, pidx[:-1])):
+        with pytest.raises(ValueError, match="tables"):
+            lossless_rigid._crigid.decode(tables, y, b"", out, tuple(qs), 16)
+    with pytest.raises(ValueError):
+        lossless_rigid._crigid.decode(rules.ctables, y[:, :-1], b"", out, tuple(qs), 16)  # lengths differ
+    with pytest.raises(ValueError, match="window"):
+        lossless_rigid._crigid.decode(rules.ctables, y, b"", out, tuple(qs), 65)
+    with pytest.raises(ValueError, match="exponent"):
+        lossless_rigid._crigid.decode(rules.ctables, y, b"", out, (0, 0, 105), 16)
+    with pytest.raises(ValueError, match="remainder"):
+        lossless_rigid._crigid.decode(rules.ctables, y, b"\0" * 10, out, tuple(qs), 16)  # bits end early
