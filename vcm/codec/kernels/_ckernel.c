@@ -479,6 +479,32 @@ static void bufs_release(Bufs *bs) {
     bs->n = 0;
 }
 
+/* Whether every a[j] is in [0, V) (V < 2^31): unsigned comparisons OR-ed together with no exit
+ * inside the loop, 8 indices at a time in GCC / Clang vectors (SSE2 on x86, NEON on ARM; the
+ * scalar loop elsewhere and for the tail). The rule indices are checked on every call: 1.2 M on
+ * the tetrahedral softbody, where the loop that stopped at the first bad index was 0.6 ms of
+ * set-up per call (GCC's -O2 does not vectorise it: the trip count is unknown). */
+static int indices_below(const int32_t *a, Py_ssize_t n, Py_ssize_t V) {
+    const uint32_t lim = (uint32_t)V;
+    uint32_t bad = 0;
+    Py_ssize_t j = 0;
+#if defined(__GNUC__)
+    typedef uint32_t u32x4 __attribute__((vector_size(16)));
+    typedef int32_t i32x4 __attribute__((vector_size(16)));
+    const u32x4 vl = {lim, lim, lim, lim};
+    i32x4 acc0 = {0, 0, 0, 0}, acc1 = {0, 0, 0, 0};
+    for (; j + 8 <= n; j += 8) {
+        u32x4 x0, x1;
+        memcpy(&x0, a + j, sizeof x0), memcpy(&x1, a + j + 4, sizeof x1);
+        acc0 |= (x0 >= vl), acc1 |= (x1 >= vl);
+    }
+    acc0 |= acc1;
+    bad = (uint32_t)(acc0[0] | acc0[1] | acc0[2] | acc0[3]);
+#endif
+    for (; j < n; j++) bad |= (uint32_t)((uint32_t)a[j] >= lim);
+    return !bad;
+}
+
 /* Validate the traversal tables (all int32): order a permutation of [0, V), pointer arrays
  * monotone from 0 to the index lengths, every index in [0, V). */
 static int tables_check(Tables *t, Bufs *bs) {
@@ -509,10 +535,7 @@ static int tables_check(Tables *t, Bufs *bs) {
     if (ok && (t->mptr[0] != 0 || t->mptr[V] != nm || t->pptr[0] != 0 || t->pptr[V] != np_)) ok = 0;
     for (Py_ssize_t i = 0; ok && i < V; i++)
         if (t->mptr[i] > t->mptr[i + 1] || t->pptr[i] > t->pptr[i + 1]) ok = 0;
-    for (Py_ssize_t j = 0; ok && j < nm; j++)
-        if (t->midx[j] < 0 || t->midx[j] >= V) ok = 0;
-    for (Py_ssize_t j = 0; ok && j < 3 * np_; j++)
-        if (t->pidx[j] < 0 || t->pidx[j] >= V) ok = 0;
+    if (ok) ok = indices_below(t->midx, nm, V) && indices_below(t->pidx, 3 * np_, V);
     Py_END_ALLOW_THREADS
     if (!ok) {
         PyErr_SetString(PyExc_ValueError, "traversal tables are invalid");
