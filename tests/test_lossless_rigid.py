@@ -83,7 +83,7 @@ def test_articulated_tube_round_trips_as_version_8(pure):
     assert r.header.version == 8 and r.header.version in stream.READABLE_VERSIONS
     assert r.read().tobytes() == X.tobytes()
     (name,) = r.info()["chunk_coding"]
-    assert "rigid pose prediction (W 16)" in name
+    assert "rigid pose prediction (W " in name
     # the rigid block is smaller than today's lossless v2 block of the same chunk
     zero = np.broadcast_to(np.float32(0), X.shape)
     _, v2, _ = res.encode_residual(X, zero, 0.0, traversal=spatial.traversal_for(TOPO), stream_version=7)
@@ -125,7 +125,7 @@ def test_rule_order_is_canonical_whichever_builder_listed_the_rules(monkeypatch)
 
 @pytest.mark.parametrize("window", [1, 2, 0])
 def test_every_window_round_trips(pure, window, monkeypatch):
-    monkeypatch.setattr(lossless_rigid, "WINDOW", window)
+    monkeypatch.setattr(lossless_rigid, "WINDOWS", (window,))
     blob = _block()
     assert blob[14] == window
     assert _decode(blob).tobytes() == X.tobytes()
@@ -344,3 +344,14 @@ def test_compiled_pass_checks_its_tables_and_lengths():
         lossless_rigid._crigid.decode(rules.ctables, y, b"", out, (0, 0, 105), 16)
     with pytest.raises(ValueError, match="remainder"):
         lossless_rigid._crigid.decode(rules.ctables, y, b"\0" * 10, out, tuple(qs), 16)  # bits end early
+
+
+def test_sampled_rows_equal_the_whole_field(monkeypatch):
+    rules = lossless_rigid.rules_for(spatial.traversal_for(TOPO))
+    qs, k = lossless_rigid.binary_plan(X)
+    frames = np.array([1, 3, 5])
+    paths = [lossless_rigid._crigid, None] if lossless_rigid._crigid is not None else [None]
+    for crigid in paths:
+        monkeypatch.setattr(lossless_rigid, "_crigid", crigid)
+        whole = lossless_rigid.predict_residuals(X, k, qs, rules, 16)
+        assert np.array_equal(lossless_rigid.predict_residuals(X, k, qs, rules, 16, frames), whole[frames])

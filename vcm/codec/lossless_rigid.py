@@ -43,9 +43,18 @@ RIGID = lossless.RIGID
 VERSION = lossless.RIGID_VERSION
 #: Largest reference window a reader accepts (W; 0 means every earlier frame of the chunk).
 MAX_WINDOW = 64
-#: The window the encoder writes: the study's pose sets reach their best with every earlier pose
-#: (9-10 frames), lion needs W >= 4; 16 bounds the decoder's work on long chunks.
-WINDOW = 16
+#: The windows the encoder tries (its trial's proxy on the sampled frames of each): the study's
+#: pose sets reach their best with every earlier pose (9-10 frames), lion needs W >= 4; 16
+#: bounds the decoder's work on long chunks, where an animation's frames mostly follow the last.
+WINDOWS = (1, 4, 16)
+#: The smallest window whose proxy is within this factor of the best one's is written.
+WINDOW_SLACK = 1.01
+#: No larger window is tried after one whose trial is this far above the v2 block's.
+FAR = 1.25
+#: The encoder tries the rigid block only on meshes with at most this many parallelogram rules
+#: per vertex on average (a triangle mesh has about 2; warp-softbody-twist's tetrahedra 96, where
+#: the trial alone took 20 s of CPU and the rigid map does not pay: lossless-study.md §3).
+MAX_MEAN_RULES = 8
 #: |k| bound of a binary axis (a float32 significand), as :data:`vcm.codec.lossless.K_LIMIT`.
 K_LIMIT = lossless.K_LIMIT
 #: The predicted k is clamped to this magnitude, so that k = prediction + residual stays exact.
@@ -207,14 +216,15 @@ def predict_residuals(x: np.ndarray, k: np.ndarray, qs: list[int], R: Rules, win
     reference's rigid prediction, from the chunk ``x`` (float32) and its binary ``k``; with
     ``frames`` (each >= 1), those rows only."""
     if compiled():
-        y = _compiled_encode(x, k, qs, R, window)
+        y = _compiled_encode(x, k, qs, R, window, None if frames is None else np.unique(frames))
         return y if frames is None else y[frames]
     x64 = x.astype(np.float64)
     todo = range(1, len(x)) if frames is None else [int(t) for t in frames]
     y = k.copy() if frames is None else np.empty((len(todo),) + k.shape[1:], np.int64)
     for i, t in enumerate(todo):
-        rs = refs(t, window)
-        kp = to_k(predict(x64[t], x64[rs.start:t], R), qs)
+        # one reference at a time: a pass over every rule of a large mesh per reference is
+        # temporaries of tens of bytes per rule
+        kp = np.stack([to_k(predict(x64[t], x64[s:s + 1], R), qs)[0] for s in refs(t, window)])
         pick = _pick(k[t], kp, R)
         y[t if frames is None else i] = k[t] - np.take_along_axis(kp, pick[None], axis=0)[0]
     return y
@@ -303,10 +313,12 @@ def _check_end(rem: bytes, pos: int, what: str) -> None:
         raise StreamError(f"{what}: corrupt lossless remainder bits (padding)")
 
 
-def _compiled_encode(x: np.ndarray, k: np.ndarray, qs: list[int], R: Rules, window: int) -> np.ndarray:
+def _compiled_encode(x: np.ndarray, k: np.ndarray, qs: list[int], R: Rules, window: int,
+                     frames: np.ndarray | None = None) -> np.ndarray:
     y = np.ascontiguousarray(k, np.int64).copy()
+    rows = None if frames is None else np.ascontiguousarray(frames, np.int64)
     _crigid.encode(R.ctables, np.ascontiguousarray(x, np.float32), np.ascontiguousarray(k, np.int64), y,
-                   tuple(int(q) for q in qs), int(window))
+                   tuple(int(q) for q in qs), int(window), rows)
     return y
 
 

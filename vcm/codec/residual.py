@@ -561,17 +561,31 @@ def _encode_rigid(x32: np.ndarray, traversal: spatial.Traversal, split: bool, y:
         return None
     qs, k = plan
     rules = lossless_rigid.rules_for(traversal)
+    if len(rules.a) > lossless_rigid.MAX_MEAN_RULES * rules.V:
+        return None  # a tetrahedral mesh's ~100 rules per vertex: each prediction 50x a surface's
     tables = traversal.tables
-    window = lossless_rigid.WINDOW
     frames = _later_frames(len(x32))
-    rows = lossless_rigid.predict_residuals(x32, k, qs, rules, window, frames)
     widths = lossless_rigid.traversal_widths(k[frames], qs)
-    est = kernels.grid_cost(rows, tables)[3] + int(widths.sum())
     v2_est = min(kernels.grid_cost(y[frames], tables))
     for d, m in enumerate(maps):
         if m[0] == lossless.MAP_BINARY:
             v2_est += int(widths[..., d].sum())
-    if est >= v2_est:
+    # per window (ascending), the proxy of the sampled rows; the smallest window within the slack
+    # of the best (the decoder's work grows with W: an animation's frames mostly follow the last
+    # one). A larger window is tried only while the last one gained more than the slack, and none
+    # after a first far above the v2 block's.
+    ests: list[tuple[int, int]] = []
+    for w in lossless_rigid.WINDOWS:
+        rows = lossless_rigid.predict_residuals(x32, k, qs, rules, w, frames)
+        est = kernels.grid_cost(rows, tables)[3]
+        if ests and est * lossless_rigid.WINDOW_SLACK >= ests[-1][0]:
+            break
+        ests.append((est, w))
+        if est + int(widths.sum()) >= lossless_rigid.FAR * v2_est:
+            break
+    least = min(e for e, _ in ests)
+    window = min(w for e, w in ests if e <= lossless_rigid.WINDOW_SLACK * least)
+    if least + int(widths.sum()) >= v2_est:
         return None
     field = lossless_rigid.predict_residuals(x32, k, qs, rules, window)
     w0 = _best(kernels.grid_cost(field[:1], tables))

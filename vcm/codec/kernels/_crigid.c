@@ -53,6 +53,8 @@ typedef struct {
     int64_t *kt;  /* decoder: frame t's k [V * 3] */
     int32_t *kp;  /* [refs][V][3] */
     RuleX *rx;    /* [most rules of a vertex] */
+    const int64_t *frames; /* encoder: only these frames' rows (ascending, checked), or NULL: all */
+    int64_t n_frames;
     const char *err;
 } Pass;
 
@@ -197,7 +199,9 @@ static int read_value(Pass *p, int64_t k, int d, float *out) {
 static int run_pass(Pass *p, int decode) {
     const Tables *tb = p->tab;
     int64_t V = tb->V, n = p->n;
-    for (int64_t t = 0; t < n; t++) {
+    int64_t steps = p->frames ? p->n_frames : n;
+    for (int64_t step = 0; step < steps; step++) {
+        int64_t t = p->frames ? p->frames[step] : step;
         float *X = p->x + (size_t)t * V * 3;
         const int64_t *kin = decode ? NULL : p->k_in + (size_t)t * V * 3;
         int64_t *yt = p->y + (size_t)t * V * 3;
@@ -390,21 +394,41 @@ static int setup_pass(Pass *p, const Tables *t, Py_ssize_t field_len, PyObject *
 
 static PyObject *py_encode(PyObject *self, PyObject *args) {
     (void)self;
-    PyObject *tobj, *qs;
-    Py_buffer x, k, y;
+    PyObject *tobj, *qs, *frames_obj = Py_None;
+    Py_buffer x, k, y, fr;
     long long window;
-    if (!PyArg_ParseTuple(args, "Oy*y*w*OL", &tobj, &x, &k, &y, &qs, &window)) return NULL;
+    if (!PyArg_ParseTuple(args, "Oy*y*w*OL|O", &tobj, &x, &k, &y, &qs, &window, &frames_obj)) return NULL;
     PyObject *res = NULL;
     TableBufs bufs;
     Tables t;
     Pass p;
     memset(&p, 0, sizeof(p));
+    int has_frames = frames_obj != Py_None;
+    if (has_frames && PyObject_GetBuffer(frames_obj, &fr, PyBUF_CONTIG_RO) < 0) {
+        PyBuffer_Release(&x);
+        PyBuffer_Release(&k);
+        PyBuffer_Release(&y);
+        return NULL;
+    }
     if (get_tables(tobj, &bufs, &t) < 0) goto done_nobufs;
     if (x.itemsize != 4 || k.itemsize != 8 || y.itemsize != 8 || x.len / 4 != k.len / 8 || y.len != k.len) {
         PyErr_SetString(PyExc_ValueError, "encode: x float32, k and y int64 of one shape");
         goto done;
     }
     if (setup_pass(&p, &t, k.len / 8, qs, window) < 0) goto done;
+    if (has_frames) {
+        if (fr.itemsize != 8 || fr.len % 8) {
+            PyErr_SetString(PyExc_ValueError, "encode: frames must be int64");
+            goto done;
+        }
+        p.frames = fr.buf;
+        p.n_frames = fr.len / 8;
+        for (int64_t i = 0; i < p.n_frames; i++)
+            if (p.frames[i] < 1 || p.frames[i] >= p.n || (i && p.frames[i] <= p.frames[i - 1])) {
+                PyErr_SetString(PyExc_ValueError, "encode: frames must ascend within 1 .. n - 1");
+                goto done;
+            }
+    }
     p.x = x.buf; /* read only in the encoder */
     p.k_in = k.buf;
     p.y = y.buf;
@@ -430,6 +454,7 @@ done:
 done_nobufs:
     free(p.kp);
     free(p.rx);
+    if (has_frames) PyBuffer_Release(&fr);
     PyBuffer_Release(&x);
     PyBuffer_Release(&k);
     PyBuffer_Release(&y);
@@ -488,7 +513,8 @@ done_nobufs:
 
 static PyMethodDef methods[] = {
     {"encode", py_encode, METH_VARARGS,
-     "encode(tables, x_f32, k_i64, y_i64_out, qs, window): the kernel's field of a rigid block into y"},
+     "encode(tables, x_f32, k_i64, y_i64_out, qs, window, frames_i64=None): the kernel's field of a rigid "
+     "block into y (with frames: those rows only; the others stay k)"},
     {"decode", py_decode, METH_VARARGS,
      "decode(tables, y_i64, remainder_bytes, out_f32, qs, window) -> remainder bits read; ValueError if "
      "corrupt"},
