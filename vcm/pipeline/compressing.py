@@ -15,6 +15,7 @@ from vcm.codec import CompressReport, auto_chunk_frames, compress
 from vcm.errors import InputError
 from vcm.formats import MeshSequence
 from vcm.formats.sequence import DEFAULT_CHUNK
+from vcm.pipeline.blas import one_blas_thread
 from vcm.pipeline.bounds import coding_params, default_max_error, is_share, parse_error
 from vcm.pipeline.models import BundleModel, fit_pca_ladder, train_model
 
@@ -125,8 +126,9 @@ def compress_sequence(
             embedded = model.decoder_only_bytes()
     elif model_kind in ("pca", "auto") and bound and (
             model_kind == "pca" or seq.n_frames >= AUTO_MODEL_MIN_FRAMES):
-        bundle, note, trial_step = choose_pca(seq, bound, force=model_kind == "pca", threads=threads,
-                                              chunk_frames=chunk_frames)
+        with one_blas_thread():
+            bundle, note, trial_step = choose_pca(seq, bound, force=model_kind == "pca", threads=threads,
+                                                  chunk_frames=chunk_frames)
         if bundle is not None:
             # Coded at the step the trial found: a second search on the whole sequence's sample
             # cost more than the trial itself at large V.
@@ -149,10 +151,11 @@ def compress_sequence(
         chunk_frames=chunk_frames, frame_rate=seq.frame_rate, threads=threads,
         has_model=latent_model is not None, warp=warp,
     )
-    report = compress(
-        seq.chunks(params.chunk_frames or DEFAULT_CHUNK), latent_model, out, params, topology=seq.topology,
-        embedded_model=embedded, progress=progress, total_frames=seq.n_frames,
-    )
+    with one_blas_thread():
+        report = compress(
+            seq.chunks(params.chunk_frames or DEFAULT_CHUNK), latent_model, out, params, topology=seq.topology,
+            embedded_model=embedded, progress=progress, total_frames=seq.n_frames,
+        )
     return CompressChoice(kind, report, note)
 
 
