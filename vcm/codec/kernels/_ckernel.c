@@ -418,18 +418,99 @@ static int chunk_run(const Tables *t, Py_ssize_t n, i64 fine, int w0, int w1, co
  * 0, k, 2k, ...: every part of the traversal, in runs long enough for the prefetch). */
 #define COST_BLOCK 64
 
+/* Whether the prediction of the vertex at order position i reads a vertex marked in nz (a nonzero
+ * row of the field): its neighbours decoded before it (the mean) and the vertices of its
+ * parallelogram rules, the merged ones where predict_all uses those (mergedrules.h; a vertex whose
+ * coefficients cancel there reads as none). */
+static ALWAYS_INLINE int reads_nonzero(const Tables *t, Py_ssize_t i, const uint8_t *nz, int merged) {
+    uint8_t any = 0;
+    for (int32_t j = t->mptr[i]; j < t->mptr[i + 1]; j++) any |= nz[t->midx[j]];
+    if (merged && t->gptr[i] < t->gptr[i + 1]) {
+        for (int32_t j = t->gptr[i]; j < t->gptr[i + 1]; j++) any |= nz[t->gidx[j]];
+    } else {
+        const int32_t *abo = t->pidx + 3 * (Py_ssize_t)t->pptr[i], *end = t->pidx + 3 * (Py_ssize_t)t->pptr[i + 1];
+        for (; abo < end; abo++) any |= nz[*abo];
+    }
+    return any != 0;
+}
+
+/* One frame f of grid_cost's sums where few of its vertices are nonzero (nz marks them): a
+ * position whose vertex and every vertex its prediction reads are zero has residual 0 under every
+ * weight (the mean floor((0 + c) / 2c), the parallelogram floor((0 + q) / 2q), their average
+ * (0 + 0 + 1) >> 1 and weight 3 are all 0), so its three values add exactly 1 each to every sum
+ * without being predicted; the other positions are summed as in a dense frame. A lag chunk,
+ * which replays its key chunk, has 0.1-1 % of its vertices nonzero on horse-gallop; a settled
+ * cloth's rows 4-40 %. Out of line, with its own sums: the dense loop stays the code it was. */
+static __attribute__((noinline)) void grid_cost_sparse(const Tables *t, const i64 *f, const uint8_t *nz, i64 out[4],
+                                                     Py_ssize_t run, Py_ssize_t jump) {
+    const int merged = t->gptr != NULL;
+    Py_ssize_t V = t->V;
+    i64 acc[4] = {0, 0, 0, 0};
+    for (Py_ssize_t i0 = 0; i0 < V; i0 += jump) {
+        const Py_ssize_t end = i0 + run < V ? i0 + run : V;
+        for (Py_ssize_t i = i0; i < end; i++) {
+            Py_ssize_t v = t->order[i];
+            if (!nz[v] && !reads_nonzero(t, i, nz, merged)) {
+                acc[0] += 3, acc[1] += 3, acc[2] += 3, acc[3] += 3;
+                continue;
+            }
+            i64 p[4][3];
+            p[3][0] = p[3][1] = p[3][2] = 0;
+            predict_all(t, i, f, p, merged);
+#pragma GCC unroll 4
+            for (int w = 0; w < 4; w++)
+#pragma GCC unroll 3
+                for (int a = 0; a < 3; a++) { /* as in grid_cost_m */
+                    i64 fv = f[3 * v + a], pv = p[w][a];
+                    uint64_t mag;
+                    if (IS_NARROW(fv) && IS_NARROW(pv)) {
+                        i64 r = fv - pv;
+                        mag = (uint64_t)(r < 0 ? -r : r);
+                    } else {
+                        i128 r = (i128)fv - pv;
+                        mag = (uint64_t)(r < 0 ? -r : r);
+                    }
+                    acc[w] += 2 * (63 - __builtin_clzll(mag | 1) + (mag != 0)) + 1;
+                }
+        }
+    }
+    for (int w = 0; w < 4; w++) out[w] = acc[w];
+}
+
 /* Size proxy of the spatial residuals of y[n][V][3] for the four predictor weights: the sum
  * over values of an Exp-Golomb length (1 for 0, 2 * bitlen(|r|) + 1 otherwise), over the
  * traversal positions of every stride-th block of COST_BLOCK (stride 1: all). A residual
- * depends only on the field's values, so the sample's sums are those positions' exact terms. */
+ * depends only on the field's values, so the sample's sums are those positions' exact terms.
+ * Rows with few nonzero vertices go to grid_cost_sparse (the same sums). */
 static ALWAYS_INLINE void grid_cost_m(const Tables *t, Py_ssize_t n, const i64 *y, i64 cost[4], int merged,
                                       Py_ssize_t stride) {
     Py_ssize_t V = t->V;
     /* local sums (cost may alias y: stored through it, every addition would wait on the last) */
     i64 acc[4] = {0, 0, 0, 0};
     const Py_ssize_t run = stride > 1 ? COST_BLOCK : V, jump = stride > 1 ? COST_BLOCK * stride : V;
+    uint8_t *nz = (uint8_t *)malloc((size_t)V + 1); /* NULL (out of memory): every row dense, the same sums */
+    /* Sparse where the nonzero vertices times the vertices a prediction reads (1 + the mean's and
+     * the rules' reads per position) are at most 2 V: a nonzero vertex makes about that many
+     * positions need their prediction, and checking a position that needs it anyway costs about as
+     * much as predicting it. */
+    const i64 reads = 1 + ((i64)t->mptr[V] + (merged ? (i64)t->gptr[V] : 3 * (i64)t->pptr[V])) / (V ? V : 1);
+    const i64 limit = 2 * (i64)V;
     for (Py_ssize_t fr = 0; fr < n; fr++) {
         const i64 *f = y + fr * 3 * V;
+        if (nz) { /* the scan stops once the row is known to be dense */
+            Py_ssize_t count = 0, v = 0;
+            for (; v < V && count * reads <= limit; v++) {
+                uint8_t m = (f[3 * v] | f[3 * v + 1] | f[3 * v + 2]) != 0;
+                nz[v] = m, count += m;
+            }
+            if (v == V && count * reads <= limit) {
+                /* its own sums: acc's address taken would keep acc in memory in the dense loop */
+                i64 part[4] = {0, 0, 0, 0};
+                grid_cost_sparse(t, f, nz, part, run, jump);
+                for (int w = 0; w < 4; w++) acc[w] += part[w];
+                continue;
+            }
+        }
         for (Py_ssize_t i0 = 0; i0 < V; i0 += jump) {
             const Py_ssize_t end = i0 + run < V ? i0 + run : V;
             for (Py_ssize_t i = i0; i < end; i++) {
@@ -460,6 +541,7 @@ static ALWAYS_INLINE void grid_cost_m(const Tables *t, Py_ssize_t n, const i64 *
             }
         }
     }
+    free(nz);
     for (int w = 0; w < 4; w++) cost[w] = acc[w];
 }
 
