@@ -16,7 +16,11 @@ largest vertex error over the mean diagonal):
   training frame), compacted the same way (``compact(8, max_decoder_bytes=512 KiB)``), and its
   float form;
 - ``raw PCA``: float64 PCA of the training frames in raw coordinates with as many components as
-  the shipped model has latent values per frame.
+  the shipped model has latent values *in use* per frame: those not identically 0 on the unseen
+  frames (a compact autoencoder bundle cut to K components keeps its latent shape, and the cut
+  components' values are exactly 0 in every frame; before 2026-12-25, session 10, this counted
+  the whole latent shape: dance's PCA-117 instead of PCA-75). ``latent_values`` is the count
+  in use, ``latent_shape_values`` the values the stream codes per frame.
 
 ``gain``: 1 - shipped mean / compact linear-start mean (issue 18.3's target: >= 20 % on 3 of 6).
 
@@ -111,10 +115,11 @@ def run_set(name: str, tmp: str, keep: str | None = None) -> dict:
     shipped["encode_cpu_s"] = round(cpu, 1)
     with np.load(paths["codes.npz"]) as d:
         latent_shape = d["latents"].shape
+        in_use = values_in_use(d["latents"])
     _vcm("decode", paths["codes.npz"], "-m", paths["m.vcmm"], "-o", paths["back.npz"])
     shipped.update(_errs(_positions(paths["back.npz"]), test))
     shipped["latent_shape"] = list(latent_shape[1:])
-    values = int(np.prod(latent_shape[1:]))
+    values = in_use
     _vcm("compress", paths["test.npz"], "-m", paths["m.vcmm"], "--lossy", "-o", paths["lossy.vcm"])
     _vcm("decompress", paths["lossy.vcm"], "-m", paths["m.vcmm"], "-o", paths["lossy.npz"])
     size, vf = os.path.getsize(paths["lossy.vcm"]), test.shape[0] * test.shape[1]
@@ -125,6 +130,7 @@ def run_set(name: str, tmp: str, keep: str | None = None) -> dict:
     shipped["training_frames"] = _errs(model.decode(model.encode(p[:n])), p[:n].astype(np.float64))
     out["shipped"] = shipped
     out["latent_values"] = values
+    out["latent_shape_values"] = int(np.prod(latent_shape[1:]))
 
     c0 = time.process_time()
     start = train(p[:n], topo, start="linear", epochs=0, progress=False)
@@ -149,6 +155,13 @@ def run_set(name: str, tmp: str, keep: str | None = None) -> dict:
     out["gain_percent"] = 100 * (1 - shipped["mean"] / out["linear_start"]["mean"])
     out["load_after"] = os.getloadavg()[0]
     return out
+
+
+def values_in_use(latents: np.ndarray) -> int:
+    """Latent values per frame not identically 0 over the frames ``latents`` ``[n, ...]`` holds
+    (what a stream's latents carry: a cut compact model's dropped components are exactly 0)."""
+    z = np.asarray(latents).reshape(len(latents), -1)
+    return int((np.abs(z).max(0) > 0).sum()) if z.size else 0
 
 
 def section_bytes(model) -> dict[str, int]:
@@ -190,7 +203,9 @@ def refit_set(name: str, keep: str, save: str | None = None) -> dict:
     for label, m in (("float", model), ("compact", small)):
         out[label] = {"decoder_bytes": len(m.decoder_only_bytes()), "sections": section_bytes(m),
                       "components_kept": m.metadata.get("linear_components_kept"),
-                      "latent_values": int(np.prod(m.latent_shape)), **_errs(m.decode(m.encode(p[n:])), test)}
+                      "latent_shape_values": int(np.prod(m.latent_shape))}
+        codes = m.encode(p[n:])
+        out[label].update(latent_values=values_in_use(codes), **_errs(m.decode(codes), test))
     x = p[:n].reshape(n, -1).astype(np.float64)
     mu = x.mean(0)
     v = np.linalg.svd(x - mu, full_matrices=False)[2][:out["compact"]["latent_values"]]

@@ -60,6 +60,21 @@ def test_start_only_model_is_the_pca_of_every_frame(start_only):
     pca = float(np.linalg.norm(b.denormalise(rec, lat).astype(np.float64) - x, axis=-1).mean())
     assert pca > 1e-5 and abs(_err(b, x) - pca) <= 0.02 * pca
     assert len(b.metadata["training"]["latent_rms"]) == k
+    # The start fitted without the validation block, on it: what compact rounds the rows by.
+    rec = b.metadata["training"]
+    assert len(rec["latent_rms_validation"]) == k
+
+
+def test_row_rms_is_the_larger_of_in_sample_and_validation():
+    from vcm.models.compact import row_rms
+
+    assert row_rms({}) is None
+    assert np.array_equal(row_rms({"latent_rms": [3.0, 1.0]}), [3.0, 1.0])  # bundles before it
+    assert np.array_equal(row_rms({"latent_rms": [3.0, 1.0], "latent_rms_validation": [2.0, 5.0]}), [3.0, 5.0])
+    # A record that does not match is ignored, not trusted.
+    assert np.array_equal(row_rms({"latent_rms": [3.0, 1.0], "latent_rms_validation": [9.0]}), [3.0, 1.0])
+    assert np.array_equal(row_rms({"latent_rms": [3.0, 1.0], "latent_rms_validation": [9.0, float("nan")]}),
+                          [3.0, 1.0])
 
 
 def test_compact_rounds_the_basis_by_energy(start_only):
@@ -75,7 +90,9 @@ def test_compact_rounds_the_basis_by_energy(start_only):
     from onnx import numpy_helper
 
     step = next(numpy_helper.to_array(i) for i in m.graph.initializer if i.name == "ae.lin_basis__scale")
-    rms = np.asarray(b.metadata["training"]["latent_rms"])
+    from vcm.models.compact import row_rms
+
+    rms = row_rms(b.metadata["training"])
     by_rms = step[:, 0][np.argsort(rms)]
     quarter = max(1, len(rms) // 4)
     assert by_rms[:quarter].min() > 10 * by_rms[-quarter:].max()
@@ -94,7 +111,9 @@ def test_decoder_budget_keeps_the_components_that_fit(start_only):
     assert len(cut.decoder_only_bytes()) <= budget and 1 <= kept < k
     # The dropped components are the lowest-energy ones, and their latent values are exactly 0.
     z = cut.encode(x)[:, :cut.n_latent_vertices].reshape(len(x), -1)
-    rms = np.asarray(b.metadata["training"]["latent_rms"])
+    from vcm.models.compact import row_rms
+
+    rms = row_rms(b.metadata["training"])  # the in-sample RMS raised to the validation block's
     dropped = np.argsort(-rms, kind="stable")[kept:]
     assert np.all(z[:, dropped] == 0) and np.all(np.abs(z[:, np.argsort(-rms)[:kept]]).max(0) > 0)
     assert _err(whole, x) <= _err(cut, x)

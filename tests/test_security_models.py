@@ -559,8 +559,12 @@ def test_fuzzed_packed_bundles_load_and_decode_or_are_refused_cleanly(bundle_fil
     mutant is accepted and decodes, or is refused with one line, within the time and memory caps."""
     pytest.importorskip("onnx")
     fuzz = _fuzz_module()
+    data = Path(__file__).resolve().parent / "data"
     seeds = (fuzz.packed_seed(bundle_file.read_bytes()),
-             fuzz.packed_seed((Path(__file__).resolve().parent / "data" / "v2-strip-prigid.vcmm").read_bytes()))
+             fuzz.packed_seed((data / "v2-strip-prigid.vcmm").read_bytes()),
+             # Refitted by this writer: its basis in the mesh layout (BASIS_MESH, session 10).
+             fuzz.packed_seed((data / "v3-grid-prigid-delta.vcmm").read_bytes()))
+    assert unpack_sections(seeds[2], required=("meta",))[2]["basis"][8 + 4 * 6] == 2
     for n, seed in enumerate(seeds):
         assert unpack_sections(seed, required=("meta",))[1] & FLAG_PACKED
         tallies = fuzz.fuzz(seed, inputs=20, seed=11 + n, time_limit=5.0, memory_cap=64 * 2**20, decode=True)

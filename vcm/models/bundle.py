@@ -28,6 +28,7 @@ from vcm.formats.atomic import atomic_write
 from vcm.formats.safe_npy import NpyError, read_npz
 from vcm.formats.topology import CellKind, Topology
 from vcm.models.container import (
+    BASIS_MESH,
     COMPRESSED_SECTIONS,
     FLAG_COMPACT,
     FLAG_DECODER_ONLY,
@@ -41,6 +42,7 @@ from vcm.models.container import (
     MAX_LZMA_RATIO,
     MAX_META_BYTES,
     REQUIRED,
+    MeshOrder,
     inflate,
     lzma_unpack,
     pack_sections,
@@ -160,9 +162,14 @@ def _unpacked(sections: Mapping[str, bytes], flags: int, where: str) -> dict[str
         count = int(sizes.astype(np.int64).sum())
     else:
         count = corners * n_cells
-    out["cells"] = unpack_cells(sections["cells"], count, corners, "cells", where).tobytes()
+    cells = unpack_cells(sections["cells"], count, corners, "cells", where)
+    out["cells"] = cells.tobytes()
     if "lin_basis" in sections:
-        out["decoder"] = _restore_basis(out["decoder"], sections["lin_basis"], where)
+        mesh = None
+        if sections["lin_basis"][17:18] == bytes([BASIS_MESH]):
+            # The mesh layout predicts each vertex from its neighbours in the cells just read.
+            mesh = MeshOrder(cells, corners, v, sizes if corners is None else None, where)
+        out["decoder"] = _restore_basis(out["decoder"], sections["lin_basis"], where, mesh)
         del out["lin_basis"]
     return out
 
@@ -177,7 +184,7 @@ def _basis_header(section: bytes) -> tuple[int, int, int, int]:
     return at, k, d, width
 
 
-def _restore_basis(graph: bytes, section: bytes, where: str) -> bytes:
+def _restore_basis(graph: bytes, section: bytes, where: str, mesh: MeshOrder | None = None) -> bytes:
     """The decoder graph with its linear basis put back from the ``lin_basis`` section
     (docs/format-bundle.md §5): the byte range it names must lie inside the graph and hold
     zeros only; the graph is then checked like any other."""
@@ -185,7 +192,7 @@ def _restore_basis(graph: bytes, section: bytes, where: str) -> bytes:
     size = k * d * width
     if at + size > len(graph) or graph.count(b"\0", at, at + size) != size:
         raise ValueError("lin_basis does not fit the decoder graph's zeroed range")
-    q = unpack_basis(section[17:], k, d, "lin_basis", where)
+    q = unpack_basis(section[17:], k, d, "lin_basis", where, mesh)
     if width == 1:
         if q.size and (int(q.min()) < -128 or int(q.max()) > 127):
             raise ValueError("lin_basis holds a value outside int8")

@@ -18,6 +18,7 @@ from vcm.models.container import (
     FLAG_COMPACT,
     FLAG_FLOAT16,
     FLAG_PACKED,
+    MeshOrder,
     lzma_pack,
     pack_basis,
     pack_cells,
@@ -35,6 +36,25 @@ LINEAR_PROJECTION = "ae.lin_proj"
 COARSER_BASIS_STEPS = (2, 4, 8, 16, 32, 64)
 
 
+def row_rms(training: Mapping[str, Any]) -> np.ndarray | None:
+    """The RMS each basis row's latent value is rounded and weighed by: ``latent_rms`` (on the
+    frames fitted), raised to ``latent_rms_validation`` (the start fitted without the validation
+    block, on that block; recorded since 2026-12-25, session 10) where that is larger. In
+    sample, a PCA's trailing components are nearly silent; on frames it did not see they are
+    not (dance: 10-30x), and rows rounded for the in-sample RMS add most of the unseen error
+    (docs/models.md, session 10). None without a record."""
+    rms = training.get("latent_rms")
+    if not isinstance(rms, list) or not rms:
+        return None
+    r = np.asarray(rms, np.float64)
+    val = training.get("latent_rms_validation")
+    if isinstance(val, list) and len(val) == r.size:
+        v = np.asarray(val, np.float64)
+        if np.all(np.isfinite(v)):
+            r = np.maximum(r, v)
+    return r
+
+
 def basis_steps(metadata: Mapping[str, Any], scale: float, basis_step: float,
                 kept: int | None = None) -> np.ndarray | None:
     """Per-row rounding steps of the linear basis: ``basis_step * (val_error / scale) /
@@ -43,10 +63,10 @@ def basis_steps(metadata: Mapping[str, Any], scale: float, basis_step: float,
     cut model's own error is larger, so the rounding costs it less than 2 %).
     ``basis_step`` 0.05, the default, measured +2.0 % unseen error on samba (docs/models.md)."""
     training = metadata.get("training", {})
-    rms, err = training.get("latent_rms"), training.get("val_error")
-    if not isinstance(rms, list) or not rms or not isinstance(err, (int, float)) or not err > 0:
+    rms, err = row_rms(training), training.get("val_error")
+    if rms is None or not isinstance(err, (int, float)) or not err > 0:
         return None
-    r = np.maximum(np.asarray(rms, np.float64), 1e-12)
+    r = np.maximum(rms, 1e-12)
     rows = r.size if kept is None else max(1, min(int(kept), r.size))
     return basis_step * (float(err) / scale) / (np.sqrt(rows) * r)
 
@@ -110,7 +130,7 @@ def compact_bundle(sections: Mapping[str, bytes], graphs: Mapping[str, bytes], f
     # that fit, and the one of least expected squared error per frame wins: the energy of the
     # components dropped plus the rounding noise, the same for any rows kept (basis_steps) and
     # growing with the square of the step: 3 V (step x val_error / scale)^2 / 12.
-    energy = np.sort(np.asarray(rms, np.float64) ** 2)[::-1]
+    energy = np.sort(row_rms(training) ** 2)[::-1]
     err = float(training.get("val_error", 0.0)) / scale
     counts = training.get("vertex_counts")
     values = 3 * int(counts[0]) if isinstance(counts, list) and counts else 0
@@ -160,8 +180,7 @@ def _compacted(sections: Mapping[str, bytes], graphs: Mapping[str, bytes], flags
         for name in ("encoder", "hierarchy"):
             secs.pop(name, None)
     if keep is not None:
-        rms = np.asarray(metadata["training"]["latent_rms"], np.float64)
-        dropped = np.argsort(-rms, kind="stable")[keep:]
+        dropped = np.argsort(-row_rms(metadata["training"]), kind="stable")[keep:]
         graphs["decoder"] = onnx_zero_slices(graphs["decoder"], {LINEAR_BASIS: (0, dropped)})
         if "encoder" in graphs:
             graphs["encoder"] = onnx_zero_slices(graphs["encoder"], {LINEAR_PROJECTION: (1, dropped)})
@@ -180,8 +199,10 @@ def _compacted(sections: Mapping[str, bytes], graphs: Mapping[str, bytes], flags
     secs["template"] = struct.pack("<d", step) + pack_grid(
         np.rint(template.astype(np.float64) / step).astype(np.int64) if step > 0
         else template.view("<i4").astype(np.int64))
-    secs["cells"] = pack_cells(np.frombuffer(secs["cells"], "<i4"), corners)
-    lifted = _lift_basis(secs["decoder"])
+    cells = np.frombuffer(secs["cells"], "<i4")
+    sizes = np.frombuffer(secs["sizes"], "<i4") if corners is None and "sizes" in secs else None
+    secs["cells"] = pack_cells(cells, corners)
+    lifted = _lift_basis(secs["decoder"], MeshOrder(cells, corners, int(topo["n_vertices"]), sizes))
     if lifted is not None:
         secs["decoder"], secs["lin_basis"] = lifted
     for name in COMPRESSED_SECTIONS:
@@ -197,13 +218,14 @@ def _compacted(sections: Mapping[str, bytes], graphs: Mapping[str, bytes], flags
     return secs, (flags | FLAG_COMPACT | FLAG_PACKED) & ~FLAG_FLOAT16
 
 
-def _lift_basis(graph: bytes) -> tuple[bytes, bytes] | None:
+def _lift_basis(graph: bytes, mesh: MeshOrder | None = None) -> tuple[bytes, bytes] | None:
     """The decoder graph with the bytes of its rounded linear basis (``ae.lin_basis__q``, int8
     or int16) zeroed in place, and the ``lin_basis`` section that restores them (docs/format-bundle.md
     §5): u64 offset of those bytes in the graph, u32 K, u32 D, u8 bytes per value, then
-    ``pack_basis`` of the integers. Differences along the vertex order are what LZMA2 cannot
-    find inside the graph (dance: the basis 473 -> 389 KB). None where the graph has no such
-    tensor or its bytes are not found exactly once."""
+    ``pack_basis`` of the integers (given the ``mesh``, its neighbour prediction where that
+    packs smaller). Differences along the vertex order are what LZMA2 cannot find inside the
+    graph (dance: the basis 473 -> 389 KB). None where the graph has no such tensor or its bytes
+    are not found exactly once."""
     import onnx
     from onnx import numpy_helper
 
@@ -218,7 +240,7 @@ def _lift_basis(graph: bytes) -> tuple[bytes, bytes] | None:
         return None
     lifted = graph[:at] + bytes(len(raw)) + graph[at + len(raw):]
     head = struct.pack("<QIIB", at, q.shape[0], q.shape[1], q.dtype.itemsize)
-    return lifted, head + pack_basis(q.astype(np.int16))
+    return lifted, head + pack_basis(q.astype(np.int16), mesh)
 
 
 def template_grid(metadata: Mapping[str, Any], template: np.ndarray, basis_step: float | None,

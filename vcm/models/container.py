@@ -177,9 +177,11 @@ _LZMA_WRITE = [{"id": lzma.FILTER_LZMA2, "preset": 9 | lzma.PRESET_EXTREME, "dic
 #: LZMA2's largest inflation ratio is about 6,900:1 (long runs of one byte): a size beyond
 #: this many times the stream's length (plus a little) cannot be genuine and is refused first.
 MAX_LZMA_RATIO = 16384
-#: Basis layouts of a packed basis (``pack_basis``): the values as they are, or each row's
-#: differences along the vertex order, axis by axis (modulo 2^16: exact for int16).
-BASIS_PLAIN, BASIS_DELTA = 0, 1
+#: Basis layouts of a packed basis (``pack_basis``): the values as they are, each row's
+#: differences along the vertex order, axis by axis (modulo 2^16: exact for int16), or (since
+#: 2026-12-25, session 10) each vertex predicted from its mesh neighbours one breadth-first
+#: level nearer the roots (:class:`MeshOrder`; a reader before it refuses layout 2).
+BASIS_PLAIN, BASIS_DELTA, BASIS_MESH = 0, 1, 2
 
 
 def lzma_pack(data: bytes) -> bytes:
@@ -284,33 +286,167 @@ def unpack_grid(blob: bytes, n: int, what: str, where: str) -> np.ndarray:
     return np.ascontiguousarray(out)
 
 
-def pack_basis(q: np.ndarray) -> bytes:
-    """Basis integers int16 ``[K, 3V]``: a layout byte, then the layout that packs smaller:
-    ``BASIS_PLAIN`` (the values row by row) or ``BASIS_DELTA`` (per row and axis, the
-    differences along the vertex order, modulo 2^16)."""
+class MeshOrder:
+    """The breadth-first levels of a mesh's vertex graph that the ``BASIS_MESH`` layout predicts
+    along (docs/format-bundle.md §5): two vertices are neighbours where they share a cell (every
+    pair of a cell's corners; consecutive corners, cyclically, of a polygon); level 0 holds the
+    lowest-numbered vertex of each connected part, level ``l + 1`` every vertex not yet reached
+    with a neighbour in level ``l`` (its *parents*). Vertices are taken level by level, in
+    ascending number within a level. Everything here is integer and rebuilt by the decoder from
+    the cells the bundle already holds.
+
+    Raises:
+        StreamError: a cell index outside ``0..n_vertices-1`` (``where`` names the file).
+    """
+
+    def __init__(self, cells: np.ndarray, corners: int | None, n_vertices: int,
+                 sizes: np.ndarray | None = None, where: str = "<bytes>") -> None:
+        import scipy.sparse as sp
+        from scipy.sparse.csgraph import connected_components
+
+        nv = int(n_vertices)
+        c = np.asarray(cells, np.int64).reshape(-1)
+        if c.size and (int(c.min()) < 0 or int(c.max()) >= nv):
+            raise StreamError("model bundle cells index a vertex outside the mesh", where)
+        if corners is not None:
+            if c.size % corners:
+                raise StreamError("model bundle cells are not whole cells", where)
+            c = c.reshape(-1, corners)
+            pairs = [(c[:, a], c[:, b]) for a in range(corners) for b in range(a + 1, corners)]
+        else:
+            sz = np.asarray(sizes, np.int64).reshape(-1) if sizes is not None else np.zeros(0, np.int64)
+            if int(sz.sum()) != c.size or (sz.size and int(sz.min()) < 3):
+                raise StreamError("model bundle polygon sizes do not match the cells", where)
+            start = np.repeat(np.cumsum(sz) - sz, sz)
+            nxt = np.arange(c.size) + 1
+            nxt[np.cumsum(sz) - 1] = start[np.cumsum(sz) - 1]
+            pairs = [(c, c[nxt])] if c.size else []
+        i = np.concatenate([p[0] for p in pairs] + [p[1] for p in pairs]) if pairs else np.zeros(0, np.int64)
+        j = np.concatenate([p[1] for p in pairs] + [p[0] for p in pairs]) if pairs else np.zeros(0, np.int64)
+        keep = i != j
+        adj = sp.csr_matrix((np.ones(int(keep.sum()), np.int8), (i[keep], j[keep])), shape=(nv, nv))
+        adj.sum_duplicates()
+        parts, label = connected_components(adj, directed=False)
+        roots = np.full(parts, nv, np.int64)
+        np.minimum.at(roots, label, np.arange(nv))
+        level = np.full(nv, -1, np.int64)
+        level[roots] = 0
+        fronts = [np.sort(roots)]
+        while True:
+            nb = adj[fronts[-1]].indices
+            nb = np.unique(nb[level[nb] < 0])
+            if not nb.size:
+                break
+            level[nb] = len(fronts)
+            fronts.append(nb)
+        self.n_vertices = nv
+        #: The vertices in coding order (level by level, ascending within a level).
+        self.order = np.concatenate(fronts) if fronts else np.zeros(0, np.int64)
+        #: ``order[bounds[l]:bounds[l + 1]]`` is level ``l``.
+        self.bounds = np.concatenate([[0], np.cumsum([f.size for f in fronts])]).astype(np.int64)
+        # Parent edges (child, parent) grouped by child in coding order: per level one slice.
+        coo = adj.tocoo()
+        child, parent = coo.row.astype(np.int64), coo.col.astype(np.int64)
+        up = level[parent] == level[child] - 1
+        child, parent = child[up], parent[up]
+        rank = np.empty(nv, np.int64)
+        rank[self.order] = np.arange(nv)
+        by = np.lexsort((parent, rank[child]))
+        self._child, self._parent = child[by], parent[by]
+        #: First parent edge of each vertex in coding order (level-0 vertices have none).
+        self._first = np.searchsorted(rank[self._child], np.arange(nv + 1))
+
+    def _mean_of_parents(self, values: np.ndarray, lo: int, hi: int) -> np.ndarray:
+        """``round(mean over parents)`` of each vertex ``order[lo:hi]`` (level >= 1), integer:
+        ``floor((2 s + n) / (2 n))`` of the sum ``s`` of ``values[:, parent]`` over its ``n``
+        parents; ``values`` int64 ``[R, V]``."""
+        e0, e1 = self._first[lo], self._first[hi]
+        starts = self._first[lo:hi] - e0
+        sums = np.add.reduceat(values[:, self._parent[e0:e1]], starts, axis=1)
+        n = np.diff(self._first[lo:hi + 1])
+        return np.floor_divide(2 * sums + n, 2 * n)
+
+    def predict_residuals(self, values: np.ndarray) -> np.ndarray:
+        """int64 ``[R, V]`` values (each row one function on the vertices) -> their prediction
+        residuals in coding order, ``[R, V]``: a level-0 vertex is predicted 0, a level-1 vertex
+        by ``A`` (the rounded mean of its parents), a deeper vertex by ``A + floor((A - B + 1) /
+        2)`` (``B`` the rounded mean of its parents' ``A``): a smooth function continues half its
+        slope (measured against no slope and the whole slope: dance's basis 379.6 / 395.2 ->
+        375.9 KB, samba's 543.0 / 534.7 -> 506.6 KB)."""
+        v = np.asarray(values, np.int64)
+        mean_parents = np.zeros_like(v)
+        b = self.bounds
+        for lv in range(1, b.size - 1):
+            mean_parents[:, self.order[b[lv]:b[lv + 1]]] = self._mean_of_parents(v, b[lv], b[lv + 1])
+        pred = mean_parents.copy()
+        for lv in range(2, b.size - 1):
+            idx = self.order[b[lv]:b[lv + 1]]
+            a = mean_parents[:, idx]
+            pred[:, idx] = a + np.floor_divide(a - self._mean_of_parents(mean_parents, b[lv], b[lv + 1]) + 1, 2)
+        return (v - pred)[:, self.order]
+
+    def reconstruct(self, residuals: np.ndarray, wrap_bits: int = 16) -> np.ndarray:
+        """The inverse of :meth:`predict_residuals` with every value wrapped into signed
+        ``wrap_bits`` integers (the writer's residuals are taken modulo ``2^wrap_bits``)."""
+        r = np.asarray(residuals, np.int64)
+        half, full = 1 << (wrap_bits - 1), 1 << wrap_bits
+        out = np.zeros_like(r)
+        mean_parents = np.zeros_like(r)
+        b = self.bounds
+        for lv in range(b.size - 1):
+            lo, hi = b[lv], b[lv + 1]
+            idx = self.order[lo:hi]
+            if lv == 0:
+                pred = 0
+            else:
+                mean_parents[:, idx] = self._mean_of_parents(out, lo, hi)
+                pred = mean_parents[:, idx]
+                if lv >= 2:
+                    pred = pred + np.floor_divide(pred - self._mean_of_parents(mean_parents, lo, hi) + 1, 2)
+            out[:, idx] = ((pred + r[:, lo:hi] + half) % full) - half
+        return out
+
+
+def pack_basis(q: np.ndarray, mesh: MeshOrder | None = None) -> bytes:
+    """Basis integers int16 ``[K, 3V]``: a layout byte, then the layout that packs smallest:
+    ``BASIS_PLAIN`` (the values row by row), ``BASIS_DELTA`` (per row and axis, the
+    differences along the vertex order, modulo 2^16) or, given the ``mesh``, ``BASIS_MESH``
+    (per row and axis, the residuals of :meth:`MeshOrder.predict_residuals` modulo 2^16)."""
     a = np.asarray(q, np.int64)
     k = a.shape[0]
-    plain = pack_ints(a, 2)
+    best = bytes([BASIS_PLAIN]) + pack_ints(a, 2)
     if not a.size or a.shape[1] % 3:
-        return bytes([BASIS_PLAIN]) + plain
-    d = np.diff(a.reshape(k, -1, 3), axis=1, prepend=0).transpose(0, 2, 1)
-    delta = pack_ints(((d + 32768) % 65536) - 32768, 2)
-    return bytes([BASIS_DELTA]) + delta if len(delta) < len(plain) else bytes([BASIS_PLAIN]) + plain
+        return best
+    per_axis = a.reshape(k, -1, 3).transpose(0, 2, 1)
+    d = np.diff(per_axis, axis=2, prepend=0)
+    delta = bytes([BASIS_DELTA]) + pack_ints(((d + 32768) % 65536) - 32768, 2)
+    best = delta if len(delta) < len(best) else best
+    if mesh is not None and mesh.n_vertices == a.shape[1] // 3:
+        r = mesh.predict_residuals(per_axis.reshape(3 * k, -1))
+        packed = bytes([BASIS_MESH]) + pack_ints(((r + 32768) % 65536) - 32768, 2)
+        best = packed if len(packed) < len(best) else best
+    return best
 
 
-def unpack_basis(blob: bytes, k: int, d: int, what: str, where: str) -> np.ndarray:
+def unpack_basis(blob: bytes, k: int, d: int, what: str, where: str,
+                 mesh: MeshOrder | None = None) -> np.ndarray:
     """The int16 ``[k, d]`` basis :func:`pack_basis` wrote (``d`` a multiple of 3 when the
-    layout is ``BASIS_DELTA``)."""
-    if not blob or blob[0] not in (BASIS_PLAIN, BASIS_DELTA):
+    layout is ``BASIS_DELTA`` or ``BASIS_MESH``; the latter needs the bundle's ``mesh``)."""
+    if not blob or blob[0] not in (BASIS_PLAIN, BASIS_DELTA, BASIS_MESH):
         raise StreamError(f"packed {what} has an unknown layout", where)
+    if blob[0] != BASIS_PLAIN and d % 3:
+        raise StreamError(f"packed {what}: a row of {d} values is not vertices", where)
+    if blob[0] == BASIS_MESH and (mesh is None or 3 * mesh.n_vertices != d):
+        raise StreamError(f"packed {what}: the mesh layout needs the bundle's mesh", where)
     vals = unpack_ints(blob[1:], k * d, 2, what, where)
     if blob[0] == BASIS_PLAIN:
         out = vals.reshape(k, d)
-    else:
-        if d % 3:
-            raise StreamError(f"packed {what}: a row of {d} values is not vertices", where)
+    elif blob[0] == BASIS_DELTA:
         out = np.cumsum(vals.reshape(k, 3, d // 3), axis=2).transpose(0, 2, 1).reshape(k, d)
         out = ((out + 32768) % 65536) - 32768
+    else:
+        out = mesh.reconstruct(vals.reshape(3 * k, d // 3)).reshape(k, 3, d // 3)
+        out = out.transpose(0, 2, 1).reshape(k, d)
     if out.size and (int(out.min()) < -32768 or int(out.max()) > 32767):
         raise StreamError(f"packed {what} holds a value outside int16", where)
     return out.astype(np.int16)

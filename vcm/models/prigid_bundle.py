@@ -29,8 +29,10 @@ import numpy as np
 from vcm.errors import StreamError, VcmError
 from vcm.formats.topology import CellKind, Topology
 from vcm.models.container import (
+    BASIS_MESH,
     FLAG_PACKED,
     MAX_META_BYTES,
+    MeshOrder,
     pack_basis,
     pack_cells,
     pack_grid,
@@ -359,7 +361,7 @@ class PiecewiseRigidBundle(SelfContainedModel):
                + pack_grid(self._mean_q.reshape(-1, 3)),
                "regions": regions,
                "basis": struct.pack("<II", self.k, 3 * t.n_vertices) + self.steps.astype("<f4").tobytes()
-               + pack_basis(self._basis_q),
+               + pack_basis(self._basis_q, MeshOrder(t.cells, per_cell, t.n_vertices, t.sizes)),
                "cells": pack_cells(t.cells, per_cell)}
         if t.sizes is not None:
             out["sizes"] = pack_ints(t.sizes, 4)
@@ -514,9 +516,7 @@ class PiecewiseRigidBundle(SelfContainedModel):
             steps = np.frombuffer(basis_b, "<f4", k, 8).astype(np.float32)
             if not (np.all(np.isfinite(steps)) and np.all(steps > 0)):
                 raise ValueError("invalid basis steps")
-            if packed:
-                q = unpack_basis(basis_b[8 + 4 * k:], k, d, "basis", where)
-            else:
+            if not packed:
                 q = np.frombuffer(_inflate_exact(basis_b[8 + 4 * k:], 2 * k * d, "basis", where),
                                   "<i2").reshape(k, d)
             if not np.all(np.isfinite(template)):
@@ -540,6 +540,12 @@ class PiecewiseRigidBundle(SelfContainedModel):
             else:
                 cells = np.frombuffer(_inflate_exact(sections["cells"], cells_len, "cells", where), "<i4")
             topo = Topology(nv, kind, cells, sizes if per_cell is None else None)
+            if packed:
+                # After the cells: the mesh layout predicts each vertex from its neighbours.
+                mesh = None
+                if basis_b[8 + 4 * k:9 + 4 * k] == bytes([BASIS_MESH]):
+                    mesh = MeshOrder(topo.cells, per_cell, nv, topo.sizes, where)
+                q = unpack_basis(basis_b[8 + 4 * k:], k, d, "basis", where, mesh)
         except (KeyError, ValueError, TypeError, struct.error, zlib.error, UnicodeDecodeError) as e:
             raise StreamError(f"piecewise-rigid model bundle is invalid ({e})", where) from None
         except VcmError as e:

@@ -505,6 +505,14 @@ class Trainer:
 
         model = self.best_model()
         refit = model.correction_is_off()
+        latent_rms_validation = []
+        if model.linear_path and len(self.val_idx):
+            # The start as fitted on the training frames alone, on the validation block it did not
+            # see: out of sample, the trailing components' latents are 10-30x their in-sample RMS
+            # (dance's unseen frames), and ModelBundle.compact rounds the rows by these RMS.
+            flat_v = self._x_numpy[self.val_idx].reshape(len(self.val_idx), -1).astype(np.float64)
+            z_v = (flat_v - model.lin_mean.cpu().double().numpy()) @ model.lin_proj.cpu().double().numpy()
+            latent_rms_validation = [float(f"{v:.4g}") for v in np.sqrt((z_v ** 2).mean(axis=0))]
         if refit:
             # The start was kept (no epoch of correction extrapolated better): the model is the
             # PCA, fitted now on every frame given, validation included (more poses, same kind).
@@ -538,6 +546,7 @@ class Trainer:
             "channels": model.channels, "basis_size": model.encoder_blocks[0].conv.m,
             "history": [[r[0], round(r[1], 2), r[4]] for r in self.history.rows],
             "normalisation": self.config.normalisation, "latent_rms": latent_rms,
+            "latent_rms_validation": latent_rms_validation,
             # 4 significant digits: an SVD's last bits depend on the BLAS thread count.
             "linear_start_errors": {k: float(f"{v:.4g}") for k, v in self.linear_start_errors.items()},
             "correction": "off (linear path refitted on every frame)" if refit else (
