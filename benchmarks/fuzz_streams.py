@@ -3,8 +3,9 @@
 Seeds (:func:`seeds`): a model-free stream (kernel closed-loop chunks), a lossless one, one made
 with a PCA model (latent chunks); version 6's lossless v2 kinds (fixed and digits grids, an
 exception list, binary grids with remainder bits, float-domain prediction); version 7 streams
-with a warp chunk of each first-frame mode; topology sections of methods 3, 4 and 5 (forced: the
-writer keeps version 2's coding on these small meshes). Each input is a seed with one mutation:
+with a warp chunk of each first-frame mode; a version 8 stream with a rigid pose block (a bent
+tube's poses); topology sections of methods 3, 4 and 5 (forced: the writer keeps version 2's
+coding on these small meshes). Each input is a seed with one mutation:
 
 - ``truncate``: cut at a random offset;
 - ``flip``: 1-8 random bits flipped anywhere (mostly stopped by the CRCs);
@@ -17,9 +18,10 @@ writer keeps version 2's coding on these small meshes). Each input is a seed wit
   compiled method 3-5 decoders see hostile bytes);
 - ``field``: one field of a warp chunk (K, P, pi, centre, the steps, R, label runs and lengths,
   transform integers, blends that overflow, the residual blocks' modes and order, the kind and
-  reference bytes) or of a lossless block (sigma, the grid records' kind/a/b, the exception
-  list's count X, positions and values, the remainder bits' length R, padding and bytes, tau
-  and the weights, the kernel data's length) set to an edge value, the chunk re-serialised
+  reference bytes) or of a lossless block (sigma, a rigid block's window W, the grid records'
+  kind/a/b, the exception list's count X, positions and values, the remainder bits' length R,
+  padding and bytes, tau and the weights, the kernel data's length) set to an edge value, the
+  chunk re-serialised
   with valid CRCs, index and trailer (:func:`rebuild`).
 
 Every input is opened and fully decoded. The outcome must be a clean ``VcmError`` or a decode
@@ -137,6 +139,33 @@ def _tube(n_frames: int, nx: int = 20, ny: int = 8) -> tuple[np.ndarray, Topolog
     return np.asarray(frames, np.float32), Topology(nx * ny, CellKind.TRIANGLE, grid_faces(nx, ny))
 
 
+def _rigid_tube(n_frames: int, nx: int = 16, ny: int = 8) -> tuple[np.ndarray, Topology]:
+    """A tube with per-vertex radius detail whose limbs turn rigidly about two joints by random
+    angles each frame: local detail that turns with the limb, what version 8's rigid pose
+    predictor follows (tests/test_lossless_rigid.py's mesh)."""
+    rng = np.random.default_rng(3)
+    u, a = np.meshgrid(np.linspace(0, 3, nx), np.linspace(0, 2 * np.pi, ny, endpoint=False), indexing="ij")
+    u, a = u + rng.uniform(-0.03, 0.03, u.shape), a + rng.uniform(-0.2, 0.2, a.shape)
+    r = 0.2 + 0.03 * np.sin(7 * u) + rng.uniform(0, 0.02, u.shape)
+    rest = np.stack([u.reshape(-1), (r * np.cos(a)).reshape(-1), (r * np.sin(a)).reshape(-1)], 1)
+    frames = []
+    for _ in range(n_frames):
+        p = rest.copy()
+        for joint in (1.0, 2.0):
+            ang = rng.uniform(-0.9, 0.9)
+            c, s = np.cos(ang), np.sin(ang)
+            f = np.clip((rest[:, 0] - joint + 0.1) / 0.2, 0, 1)[:, None]
+            rel = p - [joint, 0, 0]
+            rot = np.stack([rel[:, 0] * c - rel[:, 1] * s, rel[:, 0] * s + rel[:, 1] * c, rel[:, 2]], 1)
+            p = (1 - f) * p + f * (rot + [joint, 0, 0])
+        frames.append(p + rng.normal(0, 1e-4, p.shape))
+    idx = np.arange(nx * ny).reshape(nx, ny)
+    j1 = np.roll(idx, -1, axis=1)
+    quads = np.stack([idx[:-1], idx[1:], j1[1:], j1[:-1]], -1).reshape(-1, 4)
+    tris = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
+    return np.asarray(frames, np.float32), Topology(nx * ny, CellKind.TRIANGLE, tris)
+
+
 def warp_stream(x: np.ndarray, topo: Topology, max_error: float = 1e-3, spatial_coding: str = "auto",
                 segments: int = 4) -> bytes:
     """A version-7 stream cut by hand: frame 0 a key chunk, the other frames one warp chunk
@@ -165,7 +194,7 @@ def seeds() -> dict[str, tuple[bytes, object]]:
     """Name -> (stream, decoding context): version 4 model-free and lossless streams, a PCA
     stream, version 6's lossless v2 kinds (fixed and digits grids with exceptions, binary
     grids with remainder bits, float prediction), version 7 warp streams (both first-frame
-    modes) and method 3/4/5 topology sections."""
+    modes), a version 8 rigid pose stream and method 3/4/5 topology sections."""
     from vcm.codec import topology_section as ts
 
     x = wave_sequence(40)
@@ -207,6 +236,12 @@ def seeds() -> dict[str, tuple[bytes, object]]:
     with _topology_method(ts.METHOD_ADAPTIVE_AGE):
         out["v7-warp-grid"] = (warp_stream(poses, tube, spatial_coding="grid-first"), None)
         out["v7-warp-loop"] = (warp_stream(poses, tube, spatial_coding="closed-loop", segments=3), None)
+    # version 8: the rigid pose predictor's lossless block on a tube with local detail
+    rigid, limb = _rigid_tube(6)
+    buf = io.BytesIO()
+    with _topology_method(ts.METHOD_ADAPTIVE_AGE):
+        compress(rigid, None, buf, CodecParams(max_error=0.0, references="off"), topology=limb)
+    out["v8-rigid"] = (buf.getvalue(), None)
     return out
 
 
@@ -377,12 +412,20 @@ class LosslessFields:
         if self.sigma & 2:
             self.maps = [list(struct.unpack_from("<BBb", p, pos + 3 * i)) for i in range(3)]
             pos += 9
+        self.window = None  # version 8's rigid block (σ bit 3): u8 W, no exception list (3.3.8)
+        if self.sigma & 8:
+            self.window = p[pos]
+            pos += 1
         (size,) = struct.unpack_from("<I", p, pos)
         self.data = p[pos + 4 : pos + 4 + size]
         pos += 4 + size
         self.pos_list = self.bits = None
         self.rem = None
-        if self.sigma & 2:
+        if self.sigma & 8:
+            (r,) = struct.unpack_from("<I", p, pos)
+            self.rem = bytearray(p[pos + 4 : pos + 4 + r])
+            pos += 4 + r
+        elif self.sigma & 2:
             (x,) = struct.unpack_from("<I", p, pos)
             self.pos_list = list(np.frombuffer(p, "<u4", x, pos + 4).astype(np.int64))
             self.bits = list(np.frombuffer(p, "<u4", x, pos + 4 + 4 * x).astype(np.int64))
@@ -400,6 +443,8 @@ class LosslessFields:
     def join(self) -> bytes:
         out = self.lead + bytes([self.mode, self.tmode, self.w0, self.w1, self.sigma])
         out += b"".join(struct.pack("<BBb", *m) for m in self.maps)
+        if self.window is not None:
+            out += bytes([self.window & 0xFF])
         out += struct.pack("<I", len(self.data)) + self.data
         if self.pos_list is not None:
             x = len(self.pos_list) if self.x_count is None else self.x_count
@@ -424,6 +469,9 @@ def mutate_lossless(p: bytes, total: int, rng: random.Random) -> bytes:
     how = rng.randrange(9)
     if how == 0:
         f.sigma = rng.choice((0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 0x80, 255, f.sigma ^ 2, f.sigma ^ 4))
+        if f.window is not None and rng.random() < 0.5:  # a rigid block: σ or its window W
+            f.sigma, f.window = rng.choice(((11, rng.choice((0, 1, 2, 63, 64, 65, 200, 255))), (15, f.window),
+                                            (10, f.window), (9, f.window), (3, f.window), (27, f.window)))
     elif how == 1 and f.maps:
         m = f.maps[rng.randrange(3)]
         j = rng.randrange(3)
