@@ -355,3 +355,10 @@ def test_sampled_rows_equal_the_whole_field(monkeypatch):
         monkeypatch.setattr(lossless_rigid, "_crigid", crigid)
         whole = lossless_rigid.predict_residuals(X, k, qs, rules, 16)
         assert np.array_equal(lossless_rigid.predict_residuals(X, k, qs, rules, 16, frames), whole[frames])
+
+
+def test_same_bytes_at_any_thread_count():
+    x, topo = _tube(9, 12, 6, seed=5)
+    one = _code(x, topo, chunk_frames=4, threads=1)
+    assert open_stream(one).header.version == 8
+    assert _code(x, topo, chunk_frames=4, threads=2) == one
