@@ -127,8 +127,9 @@ def test_stream_round_trip_lossless_bit_exact_with_odd_floats(tmp_path):
     p = tmp_path / "l.vcm"
     compress(x, None, p, CodecParams(max_error=0.0, chunk_frames=3), topology=topo)
     r = open_stream(p)
-    # 6: lossless v2's float-domain prediction where it pays (docs/format.md 3.3.6)
-    assert r.header.version in (4, 6) and r.header.lossless and r.header.max_error == 0.0
+    # 6: lossless v2's float-domain prediction where it pays (docs/format.md 3.3.6); 8: the rigid
+    # pose predictor, where its trial against v2 pays (3.3.8)
+    assert r.header.version in (4, 6, 8) and r.header.lossless and r.header.max_error == 0.0
     assert r.read().tobytes() == x.tobytes()
     assert all(k.startswith("lossless") for k in r.info()["chunk_coding"])
 

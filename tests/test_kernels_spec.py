@@ -21,7 +21,8 @@ def test_spec_reader_decodes_version_4_streams(mesh, chunk, e, tmp_path):
     p = tmp_path / "s.vcm"
     compress(x, None, p, CodecParams(max_error=e, chunk_frames=chunk), topology=topo)
     ours = open_stream(p).read()
-    assert open_stream(p).header.version in ((4,) if e else (4, 6))  # 6: lossless v2 (format.md 3.3.6)
+    # 6: lossless v2 (format.md 3.3.6); 8: its rigid pose predictor (3.3.8), still mode 6 blocks
+    assert open_stream(p).header.version in ((4,) if e else (4, 6, 8))
     theirs, kind_code, flat, _ = read_stream(p.read_bytes())
     assert theirs.tobytes() == ours.tobytes()
     assert set(read_stream.modes) <= ({6} if e == 0 else {4, 5})
