@@ -32,3 +32,34 @@ def test_an_index_out_of_range_is_refused_wherever_it_is(where):
                 kernels.grid_cost(y, tab)
             with pytest.raises(ValueError, match="tables"):
                 kernels.encode_grid(y, tab, 0, 0)
+
+
+def test_with_merged_rules_only_the_rules_a_call_reads_are_checked():
+    t = spatial.traversal_for(_kuhn_cube(4)).tables
+    held = t.ctuple()
+    assert held[5] is not None
+    rng = np.random.default_rng(3)
+    y = np.cumsum(rng.integers(-30, 31, (3, t.n_vertices, 3)), axis=0).astype(np.int64)
+    want_cost = kernels._ckernel.grid_cost(y, 3, held, 1, 1)
+    want_blob = kernels._ckernel.code_chunk(True, y, 3, held, 0, 2, 2, None, True, 1)
+    q = np.diff(t.pptr)
+    merged_at = int(np.flatnonzero(q >= 16)[0])  # merged (MERGE_MIN_RULES is 8)
+    plain_at = int(np.flatnonzero((q > 0) & (q < 8))[0])  # no merged rules: its rules are read
+    for at, read in ((merged_at, False), (plain_at, True)):
+        broken = t.pidx.copy()
+        broken[3 * t.pptr[at] + 1] = t.n_vertices + 5
+        with_rules = (t.order, t.mptr, t.midx, t.pptr, broken, held[5])
+        if read:
+            with pytest.raises(ValueError, match="tables"):
+                kernels._ckernel.grid_cost(y, 3, with_rules, 1, 1)
+            with pytest.raises(ValueError, match="tables"):
+                kernels._ckernel.code_chunk(True, y, 3, with_rules, 0, 2, 2, None, True, 1)
+        else:  # the merged rules are read instead (built from the checked tables): the same results
+            assert kernels._ckernel.grid_cost(y, 3, with_rules, 1, 1) == want_cost
+            assert kernels._ckernel.code_chunk(True, y, 3, with_rules, 0, 2, 2, None, True, 1) == want_blob
+        five = (t.order, t.mptr, t.midx, t.pptr, broken)
+        for without in (five, five + (None,)):
+            with pytest.raises(ValueError, match="tables"):  # no merged rules: every rule is checked
+                kernels._ckernel.grid_cost(y, 3, without, 1, 1)
+        with pytest.raises(ValueError, match="tables"):
+            kernels._ckernel.merged_rules((t.order, t.mptr, t.midx, t.pptr, broken))

@@ -617,7 +617,7 @@ static int tables_check(Tables *t, Bufs *bs) {
     if (ok && (t->mptr[0] != 0 || t->mptr[V] != nm || t->pptr[0] != 0 || t->pptr[V] != np_)) ok = 0;
     for (Py_ssize_t i = 0; ok && i < V; i++)
         if (t->mptr[i] > t->mptr[i + 1] || t->pptr[i] > t->pptr[i + 1]) ok = 0;
-    if (ok) ok = indices_below(t->midx, nm, V) && indices_below(t->pidx, 3 * np_, V);
+    if (ok) ok = indices_below(t->midx, nm, V); /* the rules' indices: rules_ok, once the merged rules are known */
     Py_END_ALLOW_THREADS
     if (!ok) {
         PyErr_SetString(PyExc_ValueError, "traversal tables are invalid");
@@ -628,8 +628,31 @@ static int tables_check(Tables *t, Bufs *bs) {
 
 static void merged_from_capsule(PyObject *cap, Tables *t);
 
+/* Whether the rule indices a call can read are in [0, V): all of them, or, with merged rules
+ * from a capsule (mergedrules.h), those of the positions that have none. A merged position's
+ * prediction reads its merged vertices (every one < V, checked when they were built from checked
+ * tables) and never its rules: a tetrahedral mesh's calls then check a few per cent of the rules
+ * (the softbody's 1.18 M rule indices were 0.14 ms of each call's set-up once vectorised). */
+static int rules_ok(const Tables *t) {
+    Py_ssize_t V = t->V;
+    if (!t->gptr) return indices_below(t->pidx, 3 * (Py_ssize_t)t->pptr[V], V);
+    for (Py_ssize_t i = 0; i < V;) {
+        if (t->gptr[i] < t->gptr[i + 1]) {
+            i++;
+            continue;
+        }
+        Py_ssize_t end = i + 1; /* a run of positions without merged rules: their rules are contiguous */
+        while (end < V && t->gptr[end] == t->gptr[end + 1]) end++;
+        Py_ssize_t a = 3 * (Py_ssize_t)t->pptr[i], b = 3 * (Py_ssize_t)t->pptr[end];
+        if (!indices_below(t->pidx + a, b - a, V)) return 0;
+        i = end;
+    }
+    return 1;
+}
+
 /* tables: 5 int32 buffers (order, mptr, midx, pptr, pidx), checked on every call; a sixth item,
- * None or merged_rules()'s capsule of the same tables, gives the merged rules built once. */
+ * None or merged_rules()'s capsule of the same tables, gives the merged rules built once (and then
+ * only the rules of positions without merged ones are checked: rules_ok). */
 static int get_tables(PyObject *tab, Tables *t, Bufs *bs) {
     bs->n = 0;
     if (!PyTuple_Check(tab) || (PyTuple_GET_SIZE(tab) != 5 && PyTuple_GET_SIZE(tab) != 6)) {
@@ -648,6 +671,15 @@ static int get_tables(PyObject *tab, Tables *t, Bufs *bs) {
         return -1;
     }
     if (PyTuple_GET_SIZE(tab) == 6) merged_from_capsule(PyTuple_GET_ITEM(tab, 5), t);
+    int ok;
+    Py_BEGIN_ALLOW_THREADS
+    ok = rules_ok(t);
+    Py_END_ALLOW_THREADS
+    if (!ok) {
+        bufs_release(bs);
+        PyErr_SetString(PyExc_ValueError, "traversal tables are invalid");
+        return -1;
+    }
     return 0;
 }
 
