@@ -1,4 +1,4 @@
-"""A reader of model-free ``.vcm`` version-2 to version-8 streams written from docs/format.md §3 alone.
+"""A reader of model-free ``.vcm`` version-2 to version-9 streams written from docs/format.md §3 alone.
 
 It imports nothing from ``vcm.codec``: header (§3.1), topology section (§3.2b; and from
 docs/format-topology.md the newer codings' head, method 2 and method 3 (§4, the adaptive
@@ -9,10 +9,10 @@ and trailer (§3.6, §3.7), chunk records and kind byte (§3.3, §3.3.1), intege
 kernel blocks (§3.3.4: grid-first, closed-loop, lossless), and version 5's reference chunks
 (§3.3.5: held and lag bases from earlier decoded frames), version 6's lossless v2 blocks (§3.3.6:
 per-axis decimal grids and exceptions), version 7's warp chunks (§3.3.7:
-``warp_chunk``) and version 8's rigid pose blocks (§3.3.8: ``rigid_poses``, every value in
-Python floats). tests/test_spec_conformance.py and
-tests/test_kernels_spec.py check that it decodes vcm's streams bit for bit, which keeps the
-spec exact.
+``warp_chunk``), version 8's rigid pose blocks (§3.3.8: ``rigid_poses``, every value in
+Python floats) and version 9's rigid grid-first blocks (§3.3.9: ``rigid_grid``).
+tests/test_spec_conformance.py and tests/test_kernels_spec.py check that it decodes vcm's
+streams bit for bit, which keeps the spec exact.
 """
 
 from __future__ import annotations
@@ -791,6 +791,44 @@ def rigid_poses(r: Bytes, y: np.ndarray, maps, window: int, order, decoded, rule
     return out
 
 
+def rigid_grid(y: np.ndarray, window: int, order, decoded, rules) -> np.ndarray:
+    """§3.3.9 (version 9): the grid integers k of a rigid grid-first block from the kernel's
+    values ``y``, frame by frame and vertex by vertex in traversal order, §3.3.8's prediction
+    made on the integers (as Python floats), rounded by floor(clamp(P) + 0.5)."""
+    n, nv, _ = y.shape
+    lim = 2**46
+    rules = [sorted((min(a, b), max(a, b), o) for a, b, o in rl) for rl in rules]
+    decoded = [sorted(nb) for nb in decoded]
+    k = np.zeros((n, nv, 3), np.int64)
+    frames: list[list[list[float]]] = []
+    for t in range(n):
+        X = [[0.0] * 3 for _ in range(nv)]
+        kt = [[0] * 3 for _ in range(nv)]
+        cands = list(range(max(0, t - window) if window else 0, t))
+        kp = {s: [[0] * 3 for _ in range(nv)] for s in cands}
+        for v in order:
+            if t == 0:
+                kv_ = [int(y[0, v, d]) for d in range(3)]
+            else:
+                for s in cands:
+                    P = rigid_prediction(v, X, frames[s], rules[v], decoded[v])
+                    for d in range(3):
+                        kp[s][v][d] = math.floor(min(max(P[d], -(lim - 1.0)), lim - 1.0) + 0.5)
+                kv_ = []
+                for d in range(3):
+                    cost = {s: sum(abs(kt[u][d] - kp[s][u][d]) for u in decoded[v]) for s in cands}
+                    best = min(cands, key=lambda s: (cost[s], s))  # ties to the smallest s
+                    assert abs(int(y[t, v, d])) < lim
+                    kv_.append(kp[best][v][d] + int(y[t, v, d]))
+            for d in range(3):
+                assert abs(kv_[d]) < lim
+                X[v][d] = float(kv_[d])
+                kt[v][d] = kv_[d]
+                k[t, v, d] = kv_[d]
+        frames.append(X)
+    return k
+
+
 def kernel_chunk(r: Bytes, mode: int, count: int, nv: int, trav, version: int = 3,
                  rec: np.ndarray | None = None) -> np.ndarray:
     """Version 3-5 residual modes 4 (grid-first), 5 (closed loop), 6 (lossless) of a model-free
@@ -829,7 +867,15 @@ def kernel_chunk(r: Bytes, mode: int, count: int, nv: int, trav, version: int = 
             return lossless_v2(r, u, maps)
         bits = np.where(u >= 0, u, (-(u + 1)) | 0x80000000).astype(np.uint32)
         return bits.view(np.float32)
-    s, extra, w0, w1, size = r.get("dBBBI")
+    s, extra, w0, w1 = r.get("dBBB")
+    if mode == 4 and extra & 0x80:  # §3.3.9 the rigid pose predictor on the grid
+        assert version >= 9 and extra == 0x80 and w1 == 3 and w0 <= 3 and rec is None
+        window = r.get("B")
+        assert window <= 64
+        y = kv(r.take(r.get("I")), count, nv, order, decoded, rules, w0, w1)
+        k = rigid_grid(y, window, order, decoded, rules)
+        return (k.astype(np.float64) * s).astype(np.float32)
+    size = r.get("I")
     if mode == 5:
         fine = 1 << extra
         xh = kv(r.take(size), count, nv, order, decoded, rules, w0, w1, loop_fine=fine)
@@ -901,7 +947,7 @@ def read_stream(data: bytes) -> tuple[np.ndarray, int, np.ndarray, np.ndarray | 
     f = HEAD.unpack_from(data, 0)
     magic, version, flags, hsize = f[:4]
     nframes, nv, L, C, _, nchunks, _, _, _, max_error = f[6:16]
-    assert magic == b"\x89VCM\r\n\x1a\n" and version in (2, 3, 4, 5, 6, 7, 8)
+    assert magic == b"\x89VCM\r\n\x1a\n" and version in (2, 3, 4, 5, 6, 7, 8, 9)
     assert L == C == 0 and flags & 1 and flags & 8
     assert (max_error == 0) == bool(flags & 16) and (version >= 3 or not flags & 16)
     assert zlib.crc32(data[: hsize - 4]) == struct.unpack_from("<I", data, hsize - 4)[0]

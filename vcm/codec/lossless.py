@@ -54,6 +54,10 @@ FLOAT_TEMPORAL = 4
 RIGID = 8
 #: Stream version that first carries rigid pose blocks.
 RIGID_VERSION = 8
+#: Bit of a grid-first block's τ byte (mode 4): the rigid pose predictor on the grid
+#: (:mod:`vcm.codec.lossless_rigid`, docs/format.md §3.3.9), first in stream version 9.
+GRID_RIGID = 0x80
+GRID_RIGID_VERSION = 9
 #: The float-domain prediction replaces the integer one when its proxy is below this share.
 _FLOAT_GAIN = 0.98
 #: Largest decimal exponent: 10^22 is the largest power of ten exact in float64.
@@ -394,10 +398,13 @@ def read_exceptions(r, total: int, what: str) -> tuple[np.ndarray, np.ndarray]:
 
 def block_version(block: bytes) -> int:
     """The stream version a residual block needs beyond version 4's rules: :data:`RIGID_VERSION`
-    for a rigid pose block, :data:`VERSION` for another lossless v2 block (mapped axes or
-    float-domain prediction), else 0 (``block`` starts with the residual mode byte)."""
+    for a rigid pose block, :data:`GRID_RIGID_VERSION` for a rigid grid-first block,
+    :data:`VERSION` for another lossless v2 block (mapped axes or float-domain prediction), else
+    0 (``block`` starts with the residual mode byte)."""
     if len(block) > 4 and block[0] == 6 and block[4] & RIGID:
         return RIGID_VERSION
+    if len(block) > 9 and block[0] == 4 and block[9] & GRID_RIGID:  # τ after the mode byte and the f64 step
+        return GRID_RIGID_VERSION
     return VERSION if len(block) > 4 and block[0] == 6 and block[4] & (MAPPED | FLOAT_TEMPORAL) else 0
 
 

@@ -17,6 +17,10 @@ of fpzip and pcodec). Every prediction is float64 IEEE arithmetic (+ - * / sqrt)
 spelled here and in the format, so numpy, the compiled pass (``kernels/_crigid.c``) and the
 independent spec reader give the same integers.
 
+Stream version 9 (docs/format.md §3.3.9) makes the same prediction on a grid-first block's
+integers (:func:`grid_residuals`, :func:`grid_rebuild`): the frames' k as float64 in place of the
+float values, ``k̂ = floor(P + 0.5)``, no remainder bits.
+
 Two paths, the same bytes and values: numpy (:func:`predict_residuals`, :func:`rebuild`, vectorised
 per traversal group as the decoder must go) and the compiled ``_crigid`` (used unless missing or
 ``VCM_KERNELS=python``).
@@ -350,3 +354,78 @@ def binary_plan(x: np.ndarray) -> tuple[list[int], np.ndarray] | None:
         return None
     k = np.stack([lossless.binary_k(np.ascontiguousarray(x[..., d]), qs[d]) for d in range(3)], axis=-1)
     return qs, k
+
+
+# --- the rigid pose predictor on a grid-first block's grid (stream version 9, docs/format.md §3.3.9)
+
+#: Bit of a grid-first block's τ byte (mode 4): the block's frames t >= 1 are the rigid pose
+#: predictor's residuals on the grid (τ is exactly this bit, w1 = 3, a window byte follows).
+GRID_RIGID = lossless.GRID_RIGID
+#: Stream version that first carries rigid grid-first blocks.
+GRID_VERSION = lossless.GRID_RIGID_VERSION
+#: |k| bound of a grid-first block's integers (residual.py's ``_KERNEL_MAX_INDEX``, 2^46).
+GRID_K_LIMIT = 1 << 46
+#: A predicted grid integer is clamped to this magnitude (k = prediction + residual stays exact).
+GRID_K_PRED_LIMIT = GRID_K_LIMIT - 1
+
+
+def grid_to_k(p: np.ndarray) -> np.ndarray:
+    """Predicted grid integers of float64 predictions on the grid: floor(clamp(P) + 0.5), the
+    clamp to ±(2^46 − 1) (both steps exact in float64, ties upward)."""
+    return np.floor(np.clip(p, -GRID_K_PRED_LIMIT, GRID_K_PRED_LIMIT) + 0.5).astype(np.int64)
+
+
+def grid_residuals(k: np.ndarray, R: Rules, window: int, frames: np.ndarray | None = None) -> np.ndarray:
+    """Encoder side of a rigid grid-first block: the kernel's field [n, V, 3] of the chunk's grid
+    integers ``k``: k[0], then ``k[t] − k̂[t]`` with the selected reference's rigid prediction
+    made on the integers (as float64); with ``frames`` (each >= 1), those rows only."""
+    if compiled() and hasattr(_crigid, "grid_encode"):
+        y = np.ascontiguousarray(k, np.int64).copy()
+        rows = None if frames is None else np.ascontiguousarray(np.unique(frames), np.int64)
+        _crigid.grid_encode(R.ctables, np.ascontiguousarray(k, np.int64), y, int(window), rows)
+        return y if frames is None else y[frames]
+    kf = k.astype(np.float64)
+    todo = range(1, len(k)) if frames is None else [int(t) for t in frames]
+    y = k.copy() if frames is None else np.empty((len(todo),) + k.shape[1:], np.int64)
+    for i, t in enumerate(todo):
+        kp = np.stack([grid_to_k(predict(kf[t], kf[s:s + 1], R))[0] for s in refs(t, window)])
+        pick = _pick(k[t], kp, R)
+        y[t if frames is None else i] = k[t] - np.take_along_axis(kp, pick[None], axis=0)[0]
+    return y
+
+
+def grid_rebuild(y: np.ndarray, R: Rules, window: int, what: str) -> np.ndarray:
+    """Decoder side: the grid integers [n, V, 3] of a rigid grid-first block from the kernel's
+    field ``y``, frame by frame and traversal group by group; refuses a residual or an integer
+    of magnitude >= 2^46."""
+    n, V, _ = y.shape
+    if compiled() and hasattr(_crigid, "grid_decode"):
+        k = np.empty(y.shape, np.int64)
+        try:
+            _crigid.grid_decode(R.ctables, np.ascontiguousarray(y, np.int64), k, int(window))
+        except ValueError as e:
+            raise StreamError(f"{what}: {e} (corrupt)") from None
+        return k
+    if y.size and (y.min() <= -GRID_K_LIMIT or y.max() >= GRID_K_LIMIT):
+        raise StreamError(f"{what}: residual out of range (corrupt)")
+    k = np.empty((n, V, 3), np.int64)
+    subs = R.group_rules()
+    for t in range(n):
+        if t == 0:
+            k[0] = y[0]
+            continue
+        kt = np.zeros((V, 3), np.int64)
+        xt = np.zeros((V, 3), np.float64)
+        rs = refs(t, window)
+        ref = k[rs.start:t].astype(np.float64)
+        kp = np.zeros((len(rs), V, 3), np.int64)
+        for g, S in zip(R.groups, subs, strict=True):
+            kp[:, g] = grid_to_k(predict(xt, ref, S))[:, g]
+            pick = _pick(kt, kp, S)[g]
+            kg = np.take_along_axis(kp[:, g], pick[None], axis=0)[0] + y[t, g]
+            if kg.size and (kg.min() <= -GRID_K_LIMIT or kg.max() >= GRID_K_LIMIT):
+                raise StreamError(f"{what}: residual out of range (corrupt)")
+            kt[g] = kg
+            xt[g] = kg
+        k[t] = kt
+    return k

@@ -448,13 +448,14 @@ def _grid_trial(q: np.ndarray, tmode: int, tables: kernels.KernelTables, w0: int
 
 
 def _encode_kernel(x: np.ndarray, rec: np.ndarray | None, max_error: float, traversal: spatial.Traversal,
-                   spatial_coding: str, split: bool,
-                   trial: dict | None = None) -> tuple[int, bytes, np.ndarray]:
+                   spatial_coding: str, split: bool, trial: dict | None = None,
+                   grid_rows: _GridRows | None = None) -> tuple[int, bytes, np.ndarray]:
     """Modes 4 / 5: grid-first or closed-loop (``"auto"``: the smaller; a long chunk decides on
     its first frames, coding both only there). ``trial``: where both were coded, gets
-    ``"sizes"``, the (closed-loop or None where it broke the bound, grid-first) bytes compared."""
+    ``"sizes"``, the (closed-loop or None where it broke the bound, grid-first) bytes compared.
+    ``grid_rows``: the chunk's :class:`_GridRows` (shared with a later use), else made here."""
     tables = traversal.tables
-    g = _GridRows(x, rec, max_error)
+    g = _GridRows(x, rec, max_error) if grid_rows is None else grid_rows
     s = g.s
     # The whole differenced field (and grid) only where a grid-first coding of the chunk may be
     # kept (a chunk that the trial sends to the closed loop skips their passes).
@@ -499,6 +500,43 @@ def _encode_kernel(x: np.ndarray, rec: np.ndarray | None, max_error: float, trav
     if trial is not None:
         trial["sizes"] = (None if chosen is None else len(chosen[1]), len(by_grid[1]))
     return chosen if chosen is not None and len(chosen[1]) < len(by_grid[1]) else by_grid
+
+
+def _encode_grid_rigid(g: _GridRows, traversal: spatial.Traversal, split: bool,
+                       today: int) -> tuple[int, bytes, np.ndarray] | None:
+    """The rigid grid-first block of a chunk over a zero reconstruction (docs/format.md §3.3.9:
+    mode 4, τ = :data:`~vcm.codec.lossless_rigid.GRID_RIGID`), or None where it is not smaller
+    than ``today`` bytes (the block the encoder chose without it), where the mesh has too many
+    rules per vertex, or where the trial on the sampled frames says it does not pay: the kernel's
+    size proxy of the rigid residuals (per window, as the lossless rigid block chooses) against
+    that of the grid's temporal deltas."""
+    tables = traversal.tables
+    # the rule count from the kernel's tables: a tetrahedral mesh is turned away before its
+    # canonical rule lists are built
+    if len(g.x) < 2 or len(tables.astuple()[4]) > 3 * lossless_rigid.MAX_MEAN_RULES * tables.n_vertices:
+        return None
+    rules = lossless_rigid.rules_for(traversal)
+    q, out = g.full()
+    frames = _later_frames(len(q))
+    delta_est = min(kernels.grid_cost(_temporal_rows(q, PRED_DELTA, frames), tables))
+    ests: list[tuple[int, int]] = []
+    for w in lossless_rigid.WINDOWS:
+        est = kernels.grid_cost(lossless_rigid.grid_residuals(q, rules, w, frames), tables)[3]
+        if ests and est * lossless_rigid.WINDOW_SLACK >= ests[-1][0]:
+            break
+        ests.append((est, w))
+        if est >= lossless_rigid.FAR * delta_est:
+            break
+    least = min(e for e, _ in ests)
+    if least >= delta_est:
+        return None
+    window = min(w for e, w in ests if e <= lossless_rigid.WINDOW_SLACK * least)
+    field = lossless_rigid.grid_residuals(q, rules, window)
+    w0 = _best(kernels.grid_cost(field[:1], tables))
+    data = _kernel_call(kernels.encode_grid, field, tables, w0, 3, encoder=True, split=split)
+    blob = struct.pack("<BdBBBBI", RES_KGRID, g.s, lossless_rigid.GRID_RIGID,
+                       w0, 3, window, len(data)) + data
+    return (RES_KGRID, blob, out) if len(blob) < today else None
 
 
 def _encode_lossless(x: np.ndarray, rec: np.ndarray, traversal: spatial.Traversal | None,
@@ -637,7 +675,7 @@ def _decode_kernel(r: ByteReader, mode: int, rec: np.ndarray, max_error: float,
                    traversal: spatial.Traversal | None, split: bool, version: int | None = None) -> np.ndarray:
     n, V, _ = rec.shape
     what = r.what
-    maps, v2, rigid = None, 0, 0
+    maps, v2, rigid, grid_rigid = None, 0, 0, 0
     if mode == RES_LOSSLESS:
         tmode, w0, w1, sigma = r.unpack("BBBB")
         use_spatial = sigma & 1
@@ -665,11 +703,23 @@ def _decode_kernel(r: ByteReader, mode: int, rec: np.ndarray, max_error: float,
                                   f"{lossless_rigid.MAX_WINDOW})")
         (size,) = r.unpack("I")
     else:
-        s, extra, w0, w1, size = r.unpack("dBBBI")
+        s, extra, w0, w1 = r.unpack("dBBB")
         if not (0 < s <= 2 * max_error):
             raise StreamError(f"{what}: corrupt residual header")
         use_spatial = 1
         tmode = extra if mode == RES_KGRID else PRED_DELTA
+        grid_rigid = mode == RES_KGRID and extra & lossless_rigid.GRID_RIGID
+        if grid_rigid:
+            # the rigid pose predictor on the grid: version 9, over a zero reconstruction, w1 = 3
+            if ((version is not None and version < lossless_rigid.GRID_VERSION)
+                    or extra != lossless_rigid.GRID_RIGID or w1 != 3 or not is_zero_reconstruction(rec)):
+                raise StreamError(f"{what}: corrupt residual header (rigid grid-first block)")
+            (window,) = r.unpack("B")
+            if window > lossless_rigid.MAX_WINDOW:
+                raise StreamError(f"{what}: corrupt residual header (rigid window {window} > "
+                                  f"{lossless_rigid.MAX_WINDOW})")
+            tmode = PRED_DELTA  # not used: the frames are rebuilt from the predictor below
+        (size,) = r.unpack("I")
         if mode == RES_KLOOP and extra > 8:
             raise StreamError(f"{what}: corrupt residual header (fine grid 2^{extra})")
     if tmode not in KERNEL_TEMPORAL or w0 not in kernels.WEIGHTS or w1 not in kernels.WEIGHTS:
@@ -700,6 +750,9 @@ def _decode_kernel(r: ByteReader, mode: int, rec: np.ndarray, max_error: float,
         rem = bytes(r.take(rsize))
         return lossless_rigid.rebuild(y, rem, [m[1] - lossless.Q_BIAS for m in maps],
                                       lossless_rigid.rules_for(traversal), window, what)
+    if mode == RES_KGRID and grid_rigid:
+        k = lossless_rigid.grid_rebuild(y, lossless_rigid.rules_for(traversal), window, what)
+        return kernels.scale_f32(k, s)[0]
     if mode == RES_LOSSLESS and v2:
         return lossless.decode_v2(y, tmode, maps, bool(sigma & lossless.FLOAT_TEMPORAL), r, what)
     if mode == RES_KGRID:  # unpredict, range check and apply in one compiled pass (y is scratch)
@@ -759,7 +812,14 @@ def encode_residual(
         raise ValueError(f"unknown residual coder {coder!r}")
     best: tuple[int, bytes] | None = None
     if traversal is not None and coder == "kernel" and not modes and is_zero_reconstruction(rec):
-        return _encode_kernel(x, None, max_error, traversal, spatial_coding, split, trial)
+        g = _GridRows(x, None, max_error)
+        chosen = _encode_kernel(x, None, max_error, traversal, spatial_coding, split, trial, g)
+        if (spatial_coding == "auto" and split
+                and (stream_version or lossless_rigid.GRID_VERSION) >= lossless_rigid.GRID_VERSION):
+            other = _encode_grid_rigid(g, traversal, split, len(chosen[1]))
+            if other is not None:
+                chosen = other
+        return chosen
     if is_zero_reconstruction(rec):  # the other paths index and write it: a real array
         rec = np.zeros(x.shape, np.float32)
     if traversal is not None and coder == "kernel":

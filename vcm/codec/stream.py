@@ -26,8 +26,9 @@ VERSION = 4
 #: streams with reference chunks, adds them, docs/format.md 3.3.5; version 6, written only by
 #: lossless streams with a mapped block, adds lossless v2's decimal grids, docs/format.md 3.3.6;
 #: version 7, written only by streams with warp chunks, adds those, docs/format.md 3.3.7;
-#: version 8, written only by lossless streams with a rigid pose block, adds it, docs/format.md 3.3.8).
-READABLE_VERSIONS = (1, 2, 3, 4, 5, 6, 7, 8)
+#: version 8, written only by lossless streams with a rigid pose block, adds it, docs/format.md 3.3.8;
+#: version 9, written only by bounded streams with a rigid grid-first block, adds it, docs/format.md 3.3.9).
+READABLE_VERSIONS = (1, 2, 3, 4, 5, 6, 7, 8, 9)
 CHUNK_MAGIC = b"VCHK"
 INDEX_MAGIC = b"VIDX"
 MODEL_MAGIC = b"VMDL"

@@ -1,6 +1,7 @@
 /* The rigid pose predictor of stream version 8 (docs/format.md 3.3.8) in C: the encoder's
  * prediction pass (the kernel's field from the chunk's binary integers) and the decoder's
- * rebuild pass (the frames from the kernel's decoded field and the remainder bits).
+ * rebuild pass (the frames from the kernel's decoded field and the remainder bits); and version
+ * 9's grid pass (3.3.9: the same prediction on a grid-first block's integers, as float64).
  *
  * The readable twin is vcm/codec/lossless_rigid.py (numpy, vectorised per traversal group): the
  * same integers and the same float32 frames. Every prediction is float64 IEEE arithmetic in the
@@ -25,6 +26,8 @@
 #define K_PRED_LIMIT ((double)(K_LIMIT - 1))
 #define MAX_WINDOW 64
 #define Q_BIAS 149
+#define GRID_LIMIT ((int64_t)1 << 46) /* |k| bound of a grid-first block (version 9) */
+#define GRID_PRED_LIMIT ((double)(GRID_LIMIT - 1))
 #define POW2_BIAS (Q_BIAS + 32) /* the lowest exponent of a remainder's unit: Q - 32 */
 
 typedef struct {
@@ -56,6 +59,11 @@ typedef struct {
     const int64_t *frames; /* encoder: only these frames' rows (ascending, checked), or NULL: all */
     int64_t n_frames;
     const char *err;
+    /* version 9's grid pass: the frames' integers as float64 [n][V][3], the candidates' predicted
+     * integers [refs][V][3], the decoder's output integers */
+    double *xd;
+    int64_t *kp64;
+    int64_t *k_out;
 } Pass;
 
 static inline double dot3(const double *p, const double *q) { return (p[0] * q[0] + p[1] * q[1]) + p[2] * q[2]; }
@@ -101,6 +109,67 @@ static void rules_x(const Tables *tb, int64_t i, const float *X, RuleX *rx) {
 /* The rigid prediction P of vertex v (traversal position i) of frame X from reference S;
  * ``rx`` holds frame X's side of its rules (rules_x). */
 static void predict_vertex(const Tables *tb, int64_t i, int32_t v, const float *X, const float *S, const RuleX *rx,
+                           double *P) {
+    int32_t r0 = tb->pptr[i], r1 = tb->pptr[i + 1];
+    if (r1 > r0) {
+        double sr[3] = {0.0, 0.0, 0.0}, sd[3] = {0.0, 0.0, 0.0};
+        int bad = 0;
+        for (int32_t r = r0; r < r1; r++, rx++) {
+            int32_t a = tb->pidx[3 * r], b = tb->pidx[3 * r + 1], o = tb->pidx[3 * r + 2];
+            double off[3], us[3], ws[3];
+            for (int j = 0; j < 3; j++) {
+                double Sa = S[3 * a + j], Sb = S[3 * b + j], So = S[3 * o + j];
+                off[j] = (double)S[3 * v + j] - ((Sa + Sb) - So);
+                us[j] = Sa - So;
+                ws[j] = Sb - So;
+            }
+            for (int j = 0; j < 3; j++) sd[j] += rx->pt[j] + off[j];
+            if (bad) continue;
+            double e1s[3] = {0}, e2s[3] = {0}, ns[3] = {0};
+            if (rx->bad || frame3(us, ws, e1s, e2s, ns)) {
+                bad = 1;
+                continue;
+            }
+            double l0 = dot3(e1s, off), l1 = dot3(e2s, off), l2 = dot3(ns, off);
+            for (int j = 0; j < 3; j++) sr[j] += rx->pt[j] + ((rx->e1[j] * l0 + rx->e2[j] * l1) + rx->n[j] * l2);
+        }
+        double q = (double)(r1 - r0);
+        for (int j = 0; j < 3; j++) P[j] = (bad ? sd[j] : sr[j]) / q;
+        return;
+    }
+    int32_t m0 = tb->mptr[i], m1 = tb->mptr[i + 1];
+    if (m1 > m0) {
+        double acc[3] = {0.0, 0.0, 0.0};
+        for (int32_t m = m0; m < m1; m++) {
+            int32_t u = tb->midx[m];
+            for (int j = 0; j < 3; j++) acc[j] += (double)X[3 * u + j] - (double)S[3 * u + j];
+        }
+        double c = (double)(m1 - m0);
+        for (int j = 0; j < 3; j++) P[j] = (double)S[3 * v + j] + acc[j] / c;
+    } else {
+        for (int j = 0; j < 3; j++) P[j] = S[3 * v + j];
+    }
+}
+
+/* The same two functions over float64 positions (version 9's grid integers, §3.3.9): the
+ * operations are those above, only the inputs' type differs. */
+static void rules_x_d(const Tables *tb, int64_t i, const double *X, RuleX *rx) {
+    for (int32_t r = tb->pptr[i]; r < tb->pptr[i + 1]; r++, rx++) {
+        int32_t a = tb->pidx[3 * r], b = tb->pidx[3 * r + 1], o = tb->pidx[3 * r + 2];
+        double ut[3], wt[3];
+        for (int j = 0; j < 3; j++) {
+            double Xa = X[3 * a + j], Xb = X[3 * b + j], Xo = X[3 * o + j];
+            rx->pt[j] = (Xa + Xb) - Xo;
+            ut[j] = Xa - Xo;
+            wt[j] = Xb - Xo;
+        }
+        rx->bad = frame3(ut, wt, rx->e1, rx->e2, rx->n);
+    }
+}
+
+/* The rigid prediction P of vertex v (traversal position i) of frame X from reference S;
+ * ``rx`` holds frame X's side of its rules (rules_x). */
+static void predict_vertex_d(const Tables *tb, int64_t i, int32_t v, const double *X, const double *S, const RuleX *rx,
                            double *P) {
     int32_t r0 = tb->pptr[i], r1 = tb->pptr[i + 1];
     if (r1 > r0) {
@@ -260,6 +329,85 @@ static int run_pass(Pass *p, int decode) {
             }
             for (int d = 0; d < 3; d++)
                 if (read_value(p, kv[d], d, X + 3 * v + d) < 0) return -1;
+        }
+    }
+    return 0;
+}
+
+
+static inline int64_t grid_k(double p) {
+    if (p < -GRID_PRED_LIMIT) p = -GRID_PRED_LIMIT;
+    if (p > GRID_PRED_LIMIT) p = GRID_PRED_LIMIT;
+    return (int64_t)floor(p + 0.5); /* ties upward; exact below 2^52 */
+}
+
+/* Version 9's pass over a grid-first block (docs/format.md 3.3.9): the prediction on the grid
+ * integers as float64. encode: p->y from p->k_in (p->xd holds every frame's k); decode:
+ * p->k_out and p->xd from p->y. */
+static int run_grid_pass(Pass *p, int decode) {
+    const Tables *tb = p->tab;
+    int64_t V = tb->V, n = p->n;
+    int64_t steps = p->frames ? p->n_frames : n;
+    for (int64_t step = 0; step < steps; step++) {
+        int64_t t = p->frames ? p->frames[step] : step;
+        double *X = p->xd + (size_t)t * V * 3;
+        const int64_t *kin = decode ? NULL : p->k_in + (size_t)t * V * 3;
+        int64_t *kout = decode ? p->k_out + (size_t)t * V * 3 : NULL;
+        int64_t *yt = p->y + (size_t)t * V * 3;
+        int64_t s0 = (p->window && t > p->window) ? t - p->window : 0;
+        int64_t nr = t - s0;
+        for (int64_t i = 0; i < V; i++) {
+            int32_t v = tb->order[i];
+            int64_t kv[3];
+            if (decode)
+                for (int d = 0; d < 3; d++)
+                    if (yt[3 * v + d] <= -GRID_LIMIT || yt[3 * v + d] >= GRID_LIMIT) {
+                        p->err = "residual out of range";
+                        return -1;
+                    }
+            if (t == 0) {
+                for (int d = 0; d < 3; d++) kv[d] = decode ? yt[3 * v + d] : kin[3 * v + d];
+            } else {
+                rules_x_d(tb, i, X, p->rx);
+                for (int64_t ri = 0; ri < nr; ri++) {
+                    double P[3];
+                    predict_vertex_d(tb, i, v, X, p->xd + (size_t)(s0 + ri) * V * 3, p->rx, P);
+                    int64_t *kpv = p->kp64 + ((size_t)ri * V + v) * 3;
+                    for (int d = 0; d < 3; d++) kpv[d] = grid_k(P[d]);
+                }
+                const int64_t *kn = decode ? kout : kin; /* frame t's decoded k */
+                int32_t m0 = tb->mptr[i], m1 = tb->mptr[i + 1];
+                for (int d = 0; d < 3; d++) {
+                    int64_t best = 0, best_cost = 0;
+                    for (int64_t ri = 0; ri < nr; ri++) {
+                        const int64_t *kpr = p->kp64 + (size_t)ri * V * 3;
+                        int64_t c = 0;
+                        for (int32_t m = m0; m < m1; m++) {
+                            int32_t u = tb->midx[m];
+                            int64_t diff = kn[3 * u + d] - kpr[3 * u + d];
+                            c += diff < 0 ? -diff : diff;
+                        }
+                        if (ri == 0 || c < best_cost) {
+                            best = ri;
+                            best_cost = c;
+                        }
+                    }
+                    int64_t kh = p->kp64[((size_t)best * V + v) * 3 + d];
+                    if (decode)
+                        kv[d] = kh + yt[3 * v + d];
+                    else
+                        yt[3 * v + d] = kin[3 * v + d] - kh;
+                }
+            }
+            if (!decode) continue;
+            for (int d = 0; d < 3; d++) {
+                if (kv[d] <= -GRID_LIMIT || kv[d] >= GRID_LIMIT) {
+                    p->err = "residual out of range";
+                    return -1;
+                }
+                kout[3 * v + d] = kv[d];
+                X[3 * v + d] = (double)kv[d];
+            }
         }
     }
     return 0;
@@ -511,6 +659,136 @@ done_nobufs:
     return res;
 }
 
+
+/* setup_pass for a grid pass: no exponents; the candidates' buffer in int64. */
+static int setup_grid_pass(Pass *p, const Tables *t, Py_ssize_t field_len, long long window) {
+    PyObject *qs = Py_BuildValue("(iii)", 0, 0, 0);
+    if (!qs) return -1;
+    int rc = setup_pass(p, t, field_len, qs, window);
+    Py_DECREF(qs);
+    if (rc < 0) return -1;
+    free(p->kp);
+    p->kp = NULL;
+    int64_t refs = p->n > 1 ? p->n - 1 : 0;
+    if (p->window && refs > p->window) refs = p->window;
+    p->kp64 = refs ? malloc((size_t)refs * (size_t)t->V * 3 * sizeof(int64_t)) : NULL;
+    p->xd = malloc((size_t)(p->n ? p->n : 1) * (size_t)t->V * 3 * sizeof(double));
+    if ((refs && !p->kp64) || !p->xd) {
+        PyErr_NoMemory();
+        return -1;
+    }
+    return 0;
+}
+
+static PyObject *py_grid_encode(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *tobj, *frames_obj = Py_None;
+    Py_buffer k, y, fr;
+    long long window;
+    if (!PyArg_ParseTuple(args, "Oy*w*L|O", &tobj, &k, &y, &window, &frames_obj)) return NULL;
+    PyObject *res = NULL;
+    TableBufs bufs;
+    Tables t;
+    Pass p;
+    memset(&p, 0, sizeof(p));
+    int has_frames = frames_obj != Py_None;
+    if (has_frames && PyObject_GetBuffer(frames_obj, &fr, PyBUF_CONTIG_RO) < 0) {
+        PyBuffer_Release(&k);
+        PyBuffer_Release(&y);
+        return NULL;
+    }
+    if (get_tables(tobj, &bufs, &t) < 0) goto done_nobufs;
+    if (k.itemsize != 8 || y.itemsize != 8 || y.len != k.len || k.len % 8) {
+        PyErr_SetString(PyExc_ValueError, "grid_encode: k and y int64 of one shape");
+        goto done;
+    }
+    if (setup_grid_pass(&p, &t, k.len / 8, window) < 0) goto done;
+    if (has_frames) {
+        if (fr.itemsize != 8 || fr.len % 8) {
+            PyErr_SetString(PyExc_ValueError, "grid_encode: frames must be int64");
+            goto done;
+        }
+        p.frames = fr.buf;
+        p.n_frames = fr.len / 8;
+        for (int64_t i = 0; i < p.n_frames; i++)
+            if (p.frames[i] < 1 || p.frames[i] >= p.n || (i && p.frames[i] <= p.frames[i - 1])) {
+                PyErr_SetString(PyExc_ValueError, "grid_encode: frames must ascend within 1 .. n - 1");
+                goto done;
+            }
+    }
+    p.k_in = k.buf;
+    p.y = y.buf;
+    const int64_t *kin = k.buf;
+    for (Py_ssize_t i = 0; i < k.len / 8; i++) {
+        if (kin[i] <= -GRID_LIMIT || kin[i] >= GRID_LIMIT) {
+            PyErr_SetString(PyExc_ValueError, "grid_encode: k out of range");
+            goto done;
+        }
+        p.xd[i] = (double)kin[i];
+    }
+    memcpy(y.buf, k.buf, (size_t)k.len); /* frame 0: k itself */
+    int rc;
+    Py_BEGIN_ALLOW_THREADS
+    rc = run_grid_pass(&p, 0);
+    Py_END_ALLOW_THREADS
+    if (rc < 0)
+        PyErr_SetString(PyExc_ValueError, p.err);
+    else {
+        Py_INCREF(Py_None);
+        res = Py_None;
+    }
+done:
+    release_tables(&bufs);
+done_nobufs:
+    free(p.kp64);
+    free(p.xd);
+    free(p.rx);
+    if (has_frames) PyBuffer_Release(&fr);
+    PyBuffer_Release(&k);
+    PyBuffer_Release(&y);
+    return res;
+}
+
+static PyObject *py_grid_decode(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *tobj;
+    Py_buffer y, out;
+    long long window;
+    if (!PyArg_ParseTuple(args, "Oy*w*L", &tobj, &y, &out, &window)) return NULL;
+    PyObject *res = NULL;
+    TableBufs bufs;
+    Tables t;
+    Pass p;
+    memset(&p, 0, sizeof(p));
+    if (get_tables(tobj, &bufs, &t) < 0) goto done_nobufs;
+    if (y.itemsize != 8 || out.itemsize != 8 || out.len != y.len || y.len % 8) {
+        PyErr_SetString(PyExc_ValueError, "grid_decode: y and k int64 of one shape");
+        goto done;
+    }
+    if (setup_grid_pass(&p, &t, y.len / 8, window) < 0) goto done;
+    p.y = y.buf; /* read only in the decoder */
+    p.k_out = out.buf;
+    int rc;
+    Py_BEGIN_ALLOW_THREADS
+    rc = run_grid_pass(&p, 1);
+    Py_END_ALLOW_THREADS
+    if (rc < 0)
+        PyErr_SetString(PyExc_ValueError, p.err);
+    else {
+        Py_INCREF(Py_None);
+        res = Py_None;
+    }
+done:
+    release_tables(&bufs);
+done_nobufs:
+    free(p.kp64);
+    free(p.xd);
+    free(p.rx);
+    PyBuffer_Release(&y);
+    PyBuffer_Release(&out);
+    return res;
+}
+
 static PyMethodDef methods[] = {
     {"encode", py_encode, METH_VARARGS,
      "encode(tables, x_f32, k_i64, y_i64_out, qs, window, frames_i64=None): the kernel's field of a rigid "
@@ -518,6 +796,12 @@ static PyMethodDef methods[] = {
     {"decode", py_decode, METH_VARARGS,
      "decode(tables, y_i64, remainder_bytes, out_f32, qs, window) -> remainder bits read; ValueError if "
      "corrupt"},
+    {"grid_encode", py_grid_encode, METH_VARARGS,
+     "grid_encode(tables, k_i64, y_i64_out, window, frames_i64=None): the kernel's field of a rigid grid-first "
+     "block (version 9) into y (with frames: those rows only; the others stay k)"},
+    {"grid_decode", py_grid_decode, METH_VARARGS,
+     "grid_decode(tables, y_i64, k_i64_out, window): the grid integers of a rigid grid-first block; "
+     "ValueError if corrupt"},
     {NULL, NULL, 0, NULL},
 };
 
