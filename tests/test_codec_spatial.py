@@ -13,6 +13,7 @@ from helpers import grid_faces, wave_sequence
 from vcm.codec import CodecParams, compress, open_stream, spatial
 from vcm.codec.delta import DeltaCodec
 from vcm.codec.pca import PCAModel
+from vcm.codec.stream import READABLE_VERSIONS
 from vcm.codec.topology_section import decode_topology, encode_topology
 from vcm.errors import StreamError
 from vcm.formats import CellKind, Topology
@@ -156,8 +157,9 @@ def test_version_1_stream_still_decodes():
 
 def test_unknown_version_is_refused(tmp_path):
     data = bytearray(V1_STREAM.read_bytes())
-    data[8] = 9
-    with pytest.raises(StreamError, match="version 9"):
+    unknown = max(READABLE_VERSIONS) + 1
+    data[8] = unknown
+    with pytest.raises(StreamError, match=f"version {unknown}"):
         open_stream(bytes(data))
 
 

@@ -116,12 +116,19 @@ def test_same_bytes_on_the_pure_python_kernels(poses, topo, monkeypatch):
     np.testing.assert_array_equal(open_stream(compiled).read(), frames)
 
 
+def _warp_kept(s) -> bool:
+    """Whether stream ``s`` keeps a warp chunk (its version is then 7, or 9 with rigid grid-first
+    blocks beside it: the version alone no longer says)."""
+    return any(k.startswith("warp+") for k in s.info()["chunk_coding"])
+
+
 def test_auto_keeps_one_chunk_where_warp_does_not_pay(poses, topo):
     # The tube's rigid bends are affine fields the neighbour predictor already takes: the warp
-    # plan codes larger there, and the encoder keeps the version-4 stream.
+    # plan codes larger there, and the encoder keeps no warp chunk (version 4, or 9 where the
+    # rigid grid-first block of docs/format.md 3.3.9 takes the bends).
     for refs in ("auto", "warp"):
         s = open_stream(_stream(poses, topo, max_error=E, references=refs))
-        assert s.header.version == 4
+        assert s.header.version in (4, 9) and not _warp_kept(s)
     still = np.repeat(poses[:1], 6, axis=0)
     assert open_stream(_stream(still, topo, max_error=E)).header.version == 4
 
@@ -141,7 +148,7 @@ def test_groups_stop_trying_warp_after_it_lost(topo, monkeypatch):
 
     monkeypatch.setattr(encoder, "code_warp_chunk", counting)
     data = _stream(x, topo, max_error=E, references="warp", chunk_frames=4, threads=1)
-    assert open_stream(data).header.version == 4  # never kept
+    assert not _warp_kept(open_stream(data))  # never kept
     assert calls == [3] * 4
     calls.clear()
     assert _stream(x, topo, max_error=E, references="warp", chunk_frames=4, threads=2) == data
@@ -174,8 +181,11 @@ def test_real_poses_code_smaller_with_warp_chunks():
     data = _stream(x, seq.topology, max_error=e, threads=1, warp=True)
     assert _stream(x, seq.topology, max_error=e, threads=2, warp=True) == data
     s = open_stream(data)
-    assert s.header.version == 7 and any(k.startswith("warp+") for k in s.info()["chunk_coding"])
-    assert len(data) < 0.9 * len(off)
+    assert s.header.version in (7, 9) and _warp_kept(s)
+    # Smaller than without references, though by less than the 10 % of version 7 alone: since
+    # version 9 the rigid grid-first block takes most of the gain on both sides (69,116 B
+    # without references, 66,891 with warp chunks; 0.7.0: warp more than 10 % smaller).
+    assert len(data) < len(off)
     assert np.abs(s.read().astype(np.float64) - x).max() <= e
 
 
@@ -189,7 +199,7 @@ def test_auto_tries_warp_only_when_asked(monkeypatch):
     ran = []
     real = warp.gate_costs
     monkeypatch.setattr(warp, "gate_costs", lambda *a, **k: ran.append(1) or real(*a, **k))
-    assert open_stream(_stream(x, seq.topology, max_error=4.8e-4)).header.version < 7
+    assert not _warp_kept(open_stream(_stream(x, seq.topology, max_error=4.8e-4)))
     assert not ran
     _stream(x, seq.topology, max_error=4.8e-4, warp=True)
     assert ran
@@ -203,8 +213,8 @@ def test_cli_warp_flag_writes_warp_chunks(tmp_path):
     for flags, name in (([], "plain.vcm"), (["--warp"], "warp.vcm")):
         code, out, err = run("compress", src, "-o", tmp_path / name, *flags)
         assert code == 0, (out, err)
-    assert open_stream(str(tmp_path / "plain.vcm")).header.version < 7
-    assert open_stream(str(tmp_path / "warp.vcm")).header.version == 7
+    assert not _warp_kept(open_stream(str(tmp_path / "plain.vcm")))
+    assert _warp_kept(open_stream(str(tmp_path / "warp.vcm")))
 
 
 def test_auto_skips_the_warp_trial_on_large_meshes(monkeypatch):
@@ -214,7 +224,7 @@ def test_auto_skips_the_warp_trial_on_large_meshes(monkeypatch):
     x = np.ascontiguousarray(seq.positions[:4], np.float32)
     monkeypatch.setattr(encoder, "WARP_MAX_VERTICES", seq.topology.n_vertices - 1)
     monkeypatch.setattr(warp, "gate_costs", lambda *a, **k: pytest.fail("the gate ran"))
-    assert open_stream(_stream(x, seq.topology, max_error=4.8e-4, warp=True)).header.version == 4
+    assert not _warp_kept(open_stream(_stream(x, seq.topology, max_error=4.8e-4, warp=True)))
 
 
 def test_apply_blend_is_elementwise_and_weights_are_integers(topo):

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from test_kernels import MESHES, _both, _frames
 
-from vcm.codec import CodecParams, compress, kernels, open_stream, residual, spatial, stream
+from vcm.codec import CodecParams, compress, kernels, lossless_rigid, open_stream, residual, spatial, stream
 from vcm.codec.entropy import ByteReader
 from vcm.codec.kernels import reference
 from vcm.errors import StreamError
@@ -310,10 +310,14 @@ def test_the_trial_of_a_long_chunk_picks_as_coding_its_first_frame_alone_would(m
     u = np.linspace(0, 1, topo.n_vertices)[None, :, None]
     wave = (x[:1] + 0.02 * np.sin(6 * u + np.random.default_rng(1).uniform(0, 6, (9, 1, 3)))).astype(np.float32)
     modes = set()
+    # Written as version 8 (no rigid grid-first trial, docs/format.md 3.3.9): the wave's bends are
+    # what that block takes, and this test is about the grid-first / closed-loop trial.
+    before_rigid = lossless_rigid.GRID_VERSION - 1
     for frames in (x, wave):
         zero = np.broadcast_to(np.float32(0), frames.shape)
         got = _both(monkeypatch,
-                    lambda f=frames, z=zero: residual.encode_residual(f, z, 2e-3, (), traversal=trav)[:2])
+                    lambda f=frames, z=zero: residual.encode_residual(f, z, 2e-3, (), traversal=trav,
+                                                                      stream_version=before_rigid)[:2])
         assert got[0] == got[1]
         modes.add(got[0][0])
     assert modes == {residual.RES_KGRID, residual.RES_KLOOP}
