@@ -51,7 +51,7 @@ def _decode(blob: bytes, version: int | None = 9, shape=X.shape, e: float = E) -
 def test_articulated_tube_round_trips_within_the_bound_as_version_9(e):
     data = _code(e=e)
     r = open_stream(data)
-    assert r.header.version == 9
+    assert r.header.version == 9 and r.info()["chunk_coding"] == {"kernel-grid (rigid)": 1}
     assert np.abs(r.read().astype(np.float64) - X).max() <= e
 
 
@@ -87,7 +87,8 @@ def test_the_block_is_smaller_than_todays_and_kept_only_so(monkeypatch):
     monkeypatch.undo()
     # no motion: the delta's zero residuals win, no rigid block and the stream keeps version 4
     still = np.repeat(X[:1], 4, axis=0)
-    assert open_stream(_code(still)).header.version == 4
+    s = open_stream(_code(still))
+    assert s.header.version == 4 and "(rigid)" not in str(s.info()["chunk_coding"])
     # a stream written for a reader of version 8 never carries it
     _, old, _ = res.encode_residual(X, zero, E, (), traversal=trav, stream_version=8)
     assert old == today

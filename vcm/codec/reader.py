@@ -320,6 +320,9 @@ class StreamReader(Container):
             grids = lossless.describe_chunk(b)
             if grids:  # version 6: the axes' decimal grids
                 name = f"lossless v2 ({grids})"
+            # version 9: a key chunk's grid-first block (kind, r = 4, f64 step, τ) with RIGID_GRID
+            if kind == (4 + 1) << 1 and len(b) > 10 and b[1] == 4 and b[10] == lossless.GRID_RIGID:
+                name += " (rigid)"
             if kind & KIND_LATENTS and len(b) > 1:
                 name = name.replace("latents", f"latents({PRED_NAMES.get(b[1], '?')})", 1)
             if kind & KIND_REFERENCE:
