@@ -17,7 +17,21 @@ from vcm.codec import residual as res
 from vcm.codec.entropy import ByteReader
 from vcm.errors import StreamError
 
-X, TOPO = _tube()
+
+def _poses(x: np.ndarray, seed: int = 5) -> np.ndarray:
+    """The bent tube of test_lossless_rigid, each frame also turned as a whole about its axis by
+    a random angle: unrelated poses, which the frame before predicts badly (the encoder tries
+    the rigid block only there: residual.RIGID_GRID_MIN_DELTA_SHARE) and the rigid map well."""
+    rng = np.random.default_rng(seed)
+    out = np.empty_like(x)
+    for t, ang in enumerate(rng.uniform(-np.pi, np.pi, len(x))):
+        c, s = np.cos(ang), np.sin(ang)
+        out[t] = np.stack([x[t, :, 0], c * x[t, :, 1] - s * x[t, :, 2], s * x[t, :, 1] + c * x[t, :, 2]], 1)
+    return out
+
+
+_, TOPO = _tube()
+X = _poses(_tube()[0])
 E = 3e-4
 
 
@@ -201,7 +215,19 @@ def test_spec_reader_decodes_a_two_chunk_stream_at_any_thread_count():
     from spec_reader import read_stream
 
     x, topo = _tube(9, 12, 6, seed=5)
+    x = _poses(x)
     one = _code(x, topo, chunk_frames=4, threads=1)
     assert open_stream(one).header.version == 9
     assert _code(x, topo, chunk_frames=4, threads=2) == one
     assert read_stream(one)[0].tobytes() == open_stream(one).read().tobytes()
+
+
+def test_smooth_motion_does_not_try_the_rigid_block(monkeypatch):
+    """Frames the one before predicts well (an interpolated bend: the delta's proxy 0.34 of the
+    frames' own) never build the rigid trial."""
+    smooth = np.linspace(X[0], X[1], 8).astype(np.float32)
+    monkeypatch.setattr(lossless_rigid, "rules_for", lambda *a, **k: pytest.fail("the rigid trial ran"))
+    assert open_stream(_code(smooth)).header.version < 9
+    # and the unrelated poses do try it (the gate lets them through)
+    with pytest.raises(pytest.fail.Exception, match="the rigid trial ran"):
+        _code()

@@ -502,6 +502,13 @@ def _encode_kernel(x: np.ndarray, rec: np.ndarray | None, max_error: float, trav
     return chosen if chosen is not None and len(chosen[1]) < len(by_grid[1]) else by_grid
 
 
+#: A chunk tries the rigid grid-first block only where the temporal delta's size proxy is at
+#: least this share of the frames' own (intra) proxy, on the sampled frames,
+RIGID_GRID_MIN_DELTA_SHARE = 0.7
+#: and codes it only where the rigid residuals' proxy is at most this share of the delta's.
+RIGID_GRID_MAX_PROXY_SHARE = 0.9
+
+
 def _encode_grid_rigid(g: _GridRows, traversal: spatial.Traversal, split: bool,
                        today: int) -> tuple[int, bytes, np.ndarray] | None:
     """The rigid grid-first block of a chunk over a zero reconstruction (docs/format.md §3.3.9:
@@ -515,10 +522,19 @@ def _encode_grid_rigid(g: _GridRows, traversal: spatial.Traversal, split: bool,
     # canonical rule lists are built
     if len(g.x) < 2 or len(tables.astuple()[4]) > 3 * lossless_rigid.MAX_MEAN_RULES * tables.n_vertices:
         return None
+    frames = _later_frames(len(g.x))
+    g.need(np.concatenate([frames - 1, frames]))
+    delta_est = min(kernels.grid_cost(_temporal_rows(g.q, PRED_DELTA, frames), tables))
+    # The rigid map pays where frames differ by articulation, which the frame before predicts
+    # badly: on the pose sets the delta keeps 0.78-0.95 of a frame's own (intra) proxy, on
+    # smooth motion (captures, a gallop, simulations) 0.35-0.62. Tried everywhere, the trial
+    # cost samba 2x its encode for nothing kept, and kept for 1-4 % (dance, horse-gallop,
+    # elastic-cow: a rigid proxy 0.91-0.97 of the delta's) 2.8x the decode; with this gate at
+    # 0.5 the windows' trial alone still cost those three 28-82 % of their encode.
+    if delta_est < RIGID_GRID_MIN_DELTA_SHARE * min(kernels.grid_cost(g.q[frames], tables)):
+        return None
     rules = lossless_rigid.rules_for(traversal)
     q, out = g.full()
-    frames = _later_frames(len(q))
-    delta_est = min(kernels.grid_cost(_temporal_rows(q, PRED_DELTA, frames), tables))
     ests: list[tuple[int, int]] = []
     for w in lossless_rigid.WINDOWS:
         est = kernels.grid_cost(lossless_rigid.grid_residuals(q, rules, w, frames), tables)[3]
@@ -528,7 +544,7 @@ def _encode_grid_rigid(g: _GridRows, traversal: spatial.Traversal, split: bool,
         if est >= lossless_rigid.FAR * delta_est:
             break
     least = min(e for e, _ in ests)
-    if least >= delta_est:
+    if least > RIGID_GRID_MAX_PROXY_SHARE * delta_est:
         return None
     window = min(w for e, w in ests if e <= lossless_rigid.WINDOW_SLACK * least)
     field = lossless_rigid.grid_residuals(q, rules, window)
