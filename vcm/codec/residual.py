@@ -534,6 +534,15 @@ def _encode_grid_rigid(g: _GridRows, traversal: spatial.Traversal, split: bool,
     if delta_est < RIGID_GRID_MIN_DELTA_SHARE * min(kernels.grid_cost(g.q[frames], tables)):
         return None
     rules = lossless_rigid.rules_for(traversal)
+    # A first look on three of the sampled frames with the frame before as the only reference,
+    # each made from its two rows alone (no whole grid yet): no better than the delta there (the
+    # cloth: 1.01-1.13 on all eight), no trial (it cost the cloth a third of its encode).
+    probe = np.unique(frames[np.linspace(0, len(frames) - 1, min(3, len(frames))).round().astype(int)])
+    one = np.ones(1, np.int64)
+    first_look = np.concatenate([lossless_rigid.grid_residuals(g.q[t - 1:t + 1], rules, 1, one) for t in probe])
+    if kernels.grid_cost(first_look, tables)[3] >= min(kernels.grid_cost(_temporal_rows(g.q, PRED_DELTA, probe),
+                                                                          tables)):
+        return None
     q, out = g.full()
     ests: list[tuple[int, int]] = []
     for w in lossless_rigid.WINDOWS:
@@ -541,7 +550,9 @@ def _encode_grid_rigid(g: _GridRows, traversal: spatial.Traversal, split: bool,
         if ests and est * lossless_rigid.WINDOW_SLACK >= ests[-1][0]:
             break
         ests.append((est, w))
-        if est >= lossless_rigid.FAR * delta_est:
+        # no larger window where the last one is no better than the delta (the cloth: 1.01-1.13
+        # at W = 1; the pose sets 0.6-0.9, whose larger windows gain)
+        if est >= delta_est:
             break
     least = min(e for e, _ in ests)
     if least > RIGID_GRID_MAX_PROXY_SHARE * delta_est:
