@@ -231,3 +231,9 @@ def test_smooth_motion_does_not_try_the_rigid_block(monkeypatch):
     # and the unrelated poses do try it (the gate lets them through)
     with pytest.raises(pytest.fail.Exception, match="the rigid trial ran"):
         _code()
+
+
+def test_chunks_over_the_value_cap_do_not_try_the_rigid_block(monkeypatch):
+    monkeypatch.setattr(res, "RIGID_GRID_MAX_VALUES", X.size - 1)
+    monkeypatch.setattr(lossless_rigid, "rules_for", lambda *a, **k: pytest.fail("the rigid trial ran"))
+    assert open_stream(_code()).header.version < 9

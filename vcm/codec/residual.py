@@ -505,8 +505,12 @@ def _encode_kernel(x: np.ndarray, rec: np.ndarray | None, max_error: float, trav
 #: A chunk tries the rigid grid-first block only where the temporal delta's size proxy is at
 #: least this share of the frames' own (intra) proxy, on the sampled frames,
 RIGID_GRID_MIN_DELTA_SHARE = 0.7
-#: and codes it only where the rigid residuals' proxy is at most this share of the delta's.
+#: and codes it only where the rigid residuals' proxy is at most this share of the delta's;
 RIGID_GRID_MAX_PROXY_SHARE = 0.9
+#: never on a chunk of more values than this: the trial holds three more copies of the chunk's
+#: grid (8 bytes a value each) and at 677k vertices cost 3.4-4.3 s of CPU per 4-frame key chunk
+#: and 370 MiB of peak memory for nothing kept (the pose sets' chunks: 0.15-1.3 M values).
+RIGID_GRID_MAX_VALUES = 1 << 22
 
 
 def _encode_grid_rigid(g: _GridRows, traversal: spatial.Traversal, split: bool,
@@ -520,7 +524,8 @@ def _encode_grid_rigid(g: _GridRows, traversal: spatial.Traversal, split: bool,
     tables = traversal.tables
     # the rule count from the kernel's tables: a tetrahedral mesh is turned away before its
     # canonical rule lists are built
-    if len(g.x) < 2 or len(tables.astuple()[4]) > 3 * lossless_rigid.MAX_MEAN_RULES * tables.n_vertices:
+    if (len(g.x) < 2 or g.x.size > RIGID_GRID_MAX_VALUES
+            or len(tables.astuple()[4]) > 3 * lossless_rigid.MAX_MEAN_RULES * tables.n_vertices):
         return None
     frames = _later_frames(len(g.x))
     g.need(np.concatenate([frames - 1, frames]))
