@@ -92,6 +92,8 @@ def _chunk_data_split(payload: bytes, version: int = 3) -> tuple[int, int]:
     m = 1 + ref  # where the mode byte is
     if len(payload) > m and payload[0] & 1 == 0 and payload[m] in fixed:
         at = m + 1 + fixed[payload[m]]
+        if payload[m] == 4 and len(payload) > m + 9 and payload[m + 9] & 0x80:
+            at += 1  # a rigid grid-first block (version 9, docs/format.md 3.3.9): its window byte
         (size,) = struct.unpack_from("<I", payload, at)
         lengths = 8 if version >= 4 else 0
         if at + 4 + size == len(payload) and size >= lengths:
