@@ -194,7 +194,8 @@ def seeds() -> dict[str, tuple[bytes, object]]:
     """Name -> (stream, decoding context): version 4 model-free and lossless streams, a PCA
     stream, version 6's lossless v2 kinds (fixed and digits grids with exceptions, binary
     grids with remainder bits, float prediction), version 7 warp streams (both first-frame
-    modes), a version 8 rigid pose stream and method 3/4/5 topology sections."""
+    modes), a version 8 rigid pose stream, a version 9 rigid grid-first stream and method 3/4/5
+    topology sections."""
     from vcm.codec import topology_section as ts
 
     x = wave_sequence(40)
@@ -242,6 +243,17 @@ def seeds() -> dict[str, tuple[bytes, object]]:
     with _topology_method(ts.METHOD_ADAPTIVE_AGE):
         compress(rigid, None, buf, CodecParams(max_error=0.0, references="off"), topology=limb)
     out["v8-rigid"] = (buf.getvalue(), None)
+    # version 9: the rigid grid-first block (docs/format.md 3.3.9) on the same tube, each frame
+    # also turned as a whole about its axis (unrelated poses, which the encoder's gate lets try it)
+    turn = np.random.default_rng(5).uniform(-np.pi, np.pi, len(rigid))
+    c, s_ = np.cos(turn)[:, None], np.sin(turn)[:, None]
+    y, z = rigid[..., 1], rigid[..., 2]
+    posed = np.stack([rigid[..., 0], c * y - s_ * z, s_ * y + c * z], -1).astype(np.float32)
+    buf = io.BytesIO()
+    with _topology_method(ts.METHOD_ADAPTIVE_AGE):
+        compress(posed, None, buf, CodecParams(max_error=3e-4, references="off"), topology=limb)
+    if open_stream(buf.getvalue()).header.version == 9:
+        out["v9-rigid-grid"] = (buf.getvalue(), None)
     return out
 
 
