@@ -18,7 +18,7 @@ frames=None) -> (positions, cells)``; bytes with ``vcm.encode(positions, cells, 
 ``lossless=True``) decodes bit for bit.
 """
 
-__version__ = "0.7.0"
+__version__ = "0.8.0"
 
 
 def compress(*args, **kwargs):  # noqa: D103 - documented in vcm.api
