@@ -505,8 +505,14 @@ def _encode_kernel(x: np.ndarray, rec: np.ndarray | None, max_error: float, trav
 #: A chunk tries the rigid grid-first block only where the temporal delta's size proxy is at
 #: least this share of the frames' own (intra) proxy, on the sampled frames,
 RIGID_GRID_MIN_DELTA_SHARE = 0.7
-#: and codes it only where the rigid residuals' proxy is at most this share of the delta's;
-RIGID_GRID_MAX_PROXY_SHARE = 0.9
+#: and codes it only where the rigid residuals' proxy is at most this share of the delta's
+#: (horse / cat / lion-poses 0.63-0.73; elephant-poses 0.84, whose block saved 4.8 % for 8.6x
+#: the decode CPU, and face-poses 0.96 are not coded);
+RIGID_GRID_MAX_PROXY_SHARE = 0.8
+#: larger windows gained at most this share of the smallest's proxy on the sets measured
+#: (horse 10.3 %, cat 9.6 %, lion 9.5 %, elephant 5.9 %, face 3.5 %): a window above the keep
+#: bar by more ends the trial;
+RIGID_GRID_WINDOW_GAIN = 0.9
 #: never on a chunk of more values than this: the trial holds three more copies of the chunk's
 #: grid (8 bytes a value each) and at 677k vertices cost 3.4-4.3 s of CPU per 4-frame key chunk
 #: and 370 MiB of peak memory for nothing kept (the pose sets' chunks: 0.15-1.3 M values).
@@ -540,13 +546,15 @@ def _encode_grid_rigid(g: _GridRows, traversal: spatial.Traversal, split: bool,
         return None
     rules = lossless_rigid.rules_for(traversal)
     # A first look on three of the sampled frames with the frame before as the only reference,
-    # each made from its two rows alone (no whole grid yet): no better than the delta there (the
-    # cloth: 1.01-1.13 on all eight), no trial (it cost the cloth a third of its encode).
+    # each made from its two rows alone (no whole grid yet): where even the larger windows' most
+    # gain would leave it above the keep bar (the cloth: 1.01-1.13 of the delta on all eight,
+    # face-poses 1.0), no trial (it cost the cloth a third of its encode, face-poses 6x).
     probe = np.unique(frames[np.linspace(0, len(frames) - 1, min(3, len(frames))).round().astype(int)])
     one = np.ones(1, np.int64)
     first_look = np.concatenate([lossless_rigid.grid_residuals(g.q[t - 1:t + 1], rules, 1, one) for t in probe])
-    if kernels.grid_cost(first_look, tables)[3] >= min(kernels.grid_cost(_temporal_rows(g.q, PRED_DELTA, probe),
-                                                                          tables)):
+    first = kernels.grid_cost(first_look, tables)[3]
+    if first * RIGID_GRID_WINDOW_GAIN > RIGID_GRID_MAX_PROXY_SHARE * min(
+            kernels.grid_cost(_temporal_rows(g.q, PRED_DELTA, probe), tables)):
         return None
     q, out = g.full()
     ests: list[tuple[int, int]] = []
@@ -556,8 +564,9 @@ def _encode_grid_rigid(g: _GridRows, traversal: spatial.Traversal, split: bool,
             break
         ests.append((est, w))
         # no larger window where the last one is no better than the delta (the cloth: 1.01-1.13
-        # at W = 1; the pose sets 0.6-0.9, whose larger windows gain)
-        if est >= delta_est:
+        # at W = 1; the pose sets 0.6-0.9, whose larger windows gain), or where even the most
+        # larger windows gained would not bring it under the keep bar
+        if est >= delta_est or est * RIGID_GRID_WINDOW_GAIN > RIGID_GRID_MAX_PROXY_SHARE * delta_est:
             break
     least = min(e for e, _ in ests)
     if least > RIGID_GRID_MAX_PROXY_SHARE * delta_est:
