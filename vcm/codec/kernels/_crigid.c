@@ -90,127 +90,71 @@ static inline int frame3(const double *u, const double *w, double *e1, double *e
     return 0;
 }
 
-/* Frame X's side of the rules of the vertex at traversal position i (the same for every
- * reference, so computed once per vertex). */
-static void rules_x(const Tables *tb, int64_t i, const float *X, RuleX *rx) {
-    for (int32_t r = tb->pptr[i]; r < tb->pptr[i + 1]; r++, rx++) {
-        int32_t a = tb->pidx[3 * r], b = tb->pidx[3 * r + 1], o = tb->pidx[3 * r + 2];
-        double ut[3], wt[3];
-        for (int j = 0; j < 3; j++) {
-            double Xa = X[3 * a + j], Xb = X[3 * b + j], Xo = X[3 * o + j];
-            rx->pt[j] = (Xa + Xb) - Xo;
-            ut[j] = Xa - Xo;
-            wt[j] = Xb - Xo;
-        }
-        rx->bad = frame3(ut, wt, rx->e1, rx->e2, rx->n);
-    }
+/* rules_x: frame X's side of the rules of the vertex at traversal position i (the same for
+ * every reference, so computed once per vertex). predict_vertex: the rigid prediction P of
+ * vertex v (traversal position i) of frame X from reference S; ``rx`` holds frame X's side of
+ * its rules (rules_x). Both are made for float32 positions (version 8's values) and, with the
+ * suffix _d, for float64 ones (version 9's grid integers, §3.3.9): one text, so the operations
+ * and their order are the same, only the inputs' type differs. */
+#define RIGID_PREDICTION(SUFFIX, T) \
+static void rules_x##SUFFIX(const Tables *tb, int64_t i, const T *X, RuleX *rx) {                                 \
+    for (int32_t r = tb->pptr[i]; r < tb->pptr[i + 1]; r++, rx++) {                                               \
+        int32_t a = tb->pidx[3 * r], b = tb->pidx[3 * r + 1], o = tb->pidx[3 * r + 2];                            \
+        double ut[3], wt[3];                                                                                      \
+        for (int j = 0; j < 3; j++) {                                                                             \
+            double Xa = X[3 * a + j], Xb = X[3 * b + j], Xo = X[3 * o + j];                                       \
+            rx->pt[j] = (Xa + Xb) - Xo;                                                                           \
+            ut[j] = Xa - Xo;                                                                                      \
+            wt[j] = Xb - Xo;                                                                                      \
+        }                                                                                                         \
+        rx->bad = frame3(ut, wt, rx->e1, rx->e2, rx->n);                                                          \
+    }                                                                                                             \
+}                                                                                                                 \
+static void predict_vertex##SUFFIX(const Tables *tb, int64_t i, int32_t v, const T *X, const T *S,                \
+                                   const RuleX *rx, double *P) {                                                  \
+    int32_t r0 = tb->pptr[i], r1 = tb->pptr[i + 1];                                                               \
+    if (r1 > r0) {                                                                                                \
+        double sr[3] = {0.0, 0.0, 0.0}, sd[3] = {0.0, 0.0, 0.0};                                                  \
+        int bad = 0;                                                                                              \
+        for (int32_t r = r0; r < r1; r++, rx++) {                                                                 \
+            int32_t a = tb->pidx[3 * r], b = tb->pidx[3 * r + 1], o = tb->pidx[3 * r + 2];                        \
+            double off[3], us[3], ws[3];                                                                          \
+            for (int j = 0; j < 3; j++) {                                                                         \
+                double Sa = S[3 * a + j], Sb = S[3 * b + j], So = S[3 * o + j];                                   \
+                off[j] = (double)S[3 * v + j] - ((Sa + Sb) - So);                                                 \
+                us[j] = Sa - So;                                                                                  \
+                ws[j] = Sb - So;                                                                                  \
+            }                                                                                                     \
+            for (int j = 0; j < 3; j++) sd[j] += rx->pt[j] + off[j];                                              \
+            if (bad) continue;                                                                                    \
+            double e1s[3] = {0}, e2s[3] = {0}, ns[3] = {0};                                                       \
+            if (rx->bad || frame3(us, ws, e1s, e2s, ns)) {                                                        \
+                bad = 1;                                                                                          \
+                continue;                                                                                         \
+            }                                                                                                     \
+            double l0 = dot3(e1s, off), l1 = dot3(e2s, off), l2 = dot3(ns, off);                                  \
+            for (int j = 0; j < 3; j++) sr[j] += rx->pt[j] + ((rx->e1[j] * l0 + rx->e2[j] * l1) + rx->n[j] * l2); \
+        }                                                                                                         \
+        double q = (double)(r1 - r0);                                                                             \
+        for (int j = 0; j < 3; j++) P[j] = (bad ? sd[j] : sr[j]) / q;                                             \
+        return;                                                                                                   \
+    }                                                                                                             \
+    int32_t m0 = tb->mptr[i], m1 = tb->mptr[i + 1];                                                               \
+    if (m1 > m0) {                                                                                                \
+        double acc[3] = {0.0, 0.0, 0.0};                                                                          \
+        for (int32_t m = m0; m < m1; m++) {                                                                       \
+            int32_t u = tb->midx[m];                                                                              \
+            for (int j = 0; j < 3; j++) acc[j] += (double)X[3 * u + j] - (double)S[3 * u + j];                    \
+        }                                                                                                         \
+        double c = (double)(m1 - m0);                                                                             \
+        for (int j = 0; j < 3; j++) P[j] = (double)S[3 * v + j] + acc[j] / c;                                     \
+    } else {                                                                                                      \
+        for (int j = 0; j < 3; j++) P[j] = S[3 * v + j];                                                          \
+    }                                                                                                             \
 }
 
-/* The rigid prediction P of vertex v (traversal position i) of frame X from reference S;
- * ``rx`` holds frame X's side of its rules (rules_x). */
-static void predict_vertex(const Tables *tb, int64_t i, int32_t v, const float *X, const float *S, const RuleX *rx,
-                           double *P) {
-    int32_t r0 = tb->pptr[i], r1 = tb->pptr[i + 1];
-    if (r1 > r0) {
-        double sr[3] = {0.0, 0.0, 0.0}, sd[3] = {0.0, 0.0, 0.0};
-        int bad = 0;
-        for (int32_t r = r0; r < r1; r++, rx++) {
-            int32_t a = tb->pidx[3 * r], b = tb->pidx[3 * r + 1], o = tb->pidx[3 * r + 2];
-            double off[3], us[3], ws[3];
-            for (int j = 0; j < 3; j++) {
-                double Sa = S[3 * a + j], Sb = S[3 * b + j], So = S[3 * o + j];
-                off[j] = (double)S[3 * v + j] - ((Sa + Sb) - So);
-                us[j] = Sa - So;
-                ws[j] = Sb - So;
-            }
-            for (int j = 0; j < 3; j++) sd[j] += rx->pt[j] + off[j];
-            if (bad) continue;
-            double e1s[3] = {0}, e2s[3] = {0}, ns[3] = {0};
-            if (rx->bad || frame3(us, ws, e1s, e2s, ns)) {
-                bad = 1;
-                continue;
-            }
-            double l0 = dot3(e1s, off), l1 = dot3(e2s, off), l2 = dot3(ns, off);
-            for (int j = 0; j < 3; j++) sr[j] += rx->pt[j] + ((rx->e1[j] * l0 + rx->e2[j] * l1) + rx->n[j] * l2);
-        }
-        double q = (double)(r1 - r0);
-        for (int j = 0; j < 3; j++) P[j] = (bad ? sd[j] : sr[j]) / q;
-        return;
-    }
-    int32_t m0 = tb->mptr[i], m1 = tb->mptr[i + 1];
-    if (m1 > m0) {
-        double acc[3] = {0.0, 0.0, 0.0};
-        for (int32_t m = m0; m < m1; m++) {
-            int32_t u = tb->midx[m];
-            for (int j = 0; j < 3; j++) acc[j] += (double)X[3 * u + j] - (double)S[3 * u + j];
-        }
-        double c = (double)(m1 - m0);
-        for (int j = 0; j < 3; j++) P[j] = (double)S[3 * v + j] + acc[j] / c;
-    } else {
-        for (int j = 0; j < 3; j++) P[j] = S[3 * v + j];
-    }
-}
-
-/* The same two functions over float64 positions (version 9's grid integers, §3.3.9): the
- * operations are those above, only the inputs' type differs. */
-static void rules_x_d(const Tables *tb, int64_t i, const double *X, RuleX *rx) {
-    for (int32_t r = tb->pptr[i]; r < tb->pptr[i + 1]; r++, rx++) {
-        int32_t a = tb->pidx[3 * r], b = tb->pidx[3 * r + 1], o = tb->pidx[3 * r + 2];
-        double ut[3], wt[3];
-        for (int j = 0; j < 3; j++) {
-            double Xa = X[3 * a + j], Xb = X[3 * b + j], Xo = X[3 * o + j];
-            rx->pt[j] = (Xa + Xb) - Xo;
-            ut[j] = Xa - Xo;
-            wt[j] = Xb - Xo;
-        }
-        rx->bad = frame3(ut, wt, rx->e1, rx->e2, rx->n);
-    }
-}
-
-/* The rigid prediction P of vertex v (traversal position i) of frame X from reference S;
- * ``rx`` holds frame X's side of its rules (rules_x). */
-static void predict_vertex_d(const Tables *tb, int64_t i, int32_t v, const double *X, const double *S, const RuleX *rx,
-                           double *P) {
-    int32_t r0 = tb->pptr[i], r1 = tb->pptr[i + 1];
-    if (r1 > r0) {
-        double sr[3] = {0.0, 0.0, 0.0}, sd[3] = {0.0, 0.0, 0.0};
-        int bad = 0;
-        for (int32_t r = r0; r < r1; r++, rx++) {
-            int32_t a = tb->pidx[3 * r], b = tb->pidx[3 * r + 1], o = tb->pidx[3 * r + 2];
-            double off[3], us[3], ws[3];
-            for (int j = 0; j < 3; j++) {
-                double Sa = S[3 * a + j], Sb = S[3 * b + j], So = S[3 * o + j];
-                off[j] = (double)S[3 * v + j] - ((Sa + Sb) - So);
-                us[j] = Sa - So;
-                ws[j] = Sb - So;
-            }
-            for (int j = 0; j < 3; j++) sd[j] += rx->pt[j] + off[j];
-            if (bad) continue;
-            double e1s[3] = {0}, e2s[3] = {0}, ns[3] = {0};
-            if (rx->bad || frame3(us, ws, e1s, e2s, ns)) {
-                bad = 1;
-                continue;
-            }
-            double l0 = dot3(e1s, off), l1 = dot3(e2s, off), l2 = dot3(ns, off);
-            for (int j = 0; j < 3; j++) sr[j] += rx->pt[j] + ((rx->e1[j] * l0 + rx->e2[j] * l1) + rx->n[j] * l2);
-        }
-        double q = (double)(r1 - r0);
-        for (int j = 0; j < 3; j++) P[j] = (bad ? sd[j] : sr[j]) / q;
-        return;
-    }
-    int32_t m0 = tb->mptr[i], m1 = tb->mptr[i + 1];
-    if (m1 > m0) {
-        double acc[3] = {0.0, 0.0, 0.0};
-        for (int32_t m = m0; m < m1; m++) {
-            int32_t u = tb->midx[m];
-            for (int j = 0; j < 3; j++) acc[j] += (double)X[3 * u + j] - (double)S[3 * u + j];
-        }
-        double c = (double)(m1 - m0);
-        for (int j = 0; j < 3; j++) P[j] = (double)S[3 * v + j] + acc[j] / c;
-    } else {
-        for (int j = 0; j < 3; j++) P[j] = S[3 * v + j];
-    }
-}
+RIGID_PREDICTION(, float)
+RIGID_PREDICTION(_d, double)
 
 static inline int32_t to_k(double p, double scale) {
     double s = p * scale;
