@@ -68,7 +68,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from helpers import grid_faces, wave_sequence  # noqa: E402
+from helpers import grid_faces, rigid_tube, turned_poses, wave_sequence  # noqa: E402
 
 from vcm.codec import CallableModel, CodecParams, compress, open_stream  # noqa: E402
 from vcm.codec.pca import PCAModel  # noqa: E402
@@ -137,33 +137,6 @@ def _tube(n_frames: int, nx: int = 20, ny: int = 8) -> tuple[np.ndarray, Topolog
             p = (1 - f) * p + f * (rot + [joint, 0, 0])
         frames.append(p + rng.normal(0, 1e-4, p.shape))
     return np.asarray(frames, np.float32), Topology(nx * ny, CellKind.TRIANGLE, grid_faces(nx, ny))
-
-
-def _rigid_tube(n_frames: int, nx: int = 16, ny: int = 8) -> tuple[np.ndarray, Topology]:
-    """A tube with per-vertex radius detail whose limbs turn rigidly about two joints by random
-    angles each frame: local detail that turns with the limb, what version 8's rigid pose
-    predictor follows (tests/test_lossless_rigid.py's mesh)."""
-    rng = np.random.default_rng(3)
-    u, a = np.meshgrid(np.linspace(0, 3, nx), np.linspace(0, 2 * np.pi, ny, endpoint=False), indexing="ij")
-    u, a = u + rng.uniform(-0.03, 0.03, u.shape), a + rng.uniform(-0.2, 0.2, a.shape)
-    r = 0.2 + 0.03 * np.sin(7 * u) + rng.uniform(0, 0.02, u.shape)
-    rest = np.stack([u.reshape(-1), (r * np.cos(a)).reshape(-1), (r * np.sin(a)).reshape(-1)], 1)
-    frames = []
-    for _ in range(n_frames):
-        p = rest.copy()
-        for joint in (1.0, 2.0):
-            ang = rng.uniform(-0.9, 0.9)
-            c, s = np.cos(ang), np.sin(ang)
-            f = np.clip((rest[:, 0] - joint + 0.1) / 0.2, 0, 1)[:, None]
-            rel = p - [joint, 0, 0]
-            rot = np.stack([rel[:, 0] * c - rel[:, 1] * s, rel[:, 0] * s + rel[:, 1] * c, rel[:, 2]], 1)
-            p = (1 - f) * p + f * (rot + [joint, 0, 0])
-        frames.append(p + rng.normal(0, 1e-4, p.shape))
-    idx = np.arange(nx * ny).reshape(nx, ny)
-    j1 = np.roll(idx, -1, axis=1)
-    quads = np.stack([idx[:-1], idx[1:], j1[1:], j1[:-1]], -1).reshape(-1, 4)
-    tris = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
-    return np.asarray(frames, np.float32), Topology(nx * ny, CellKind.TRIANGLE, tris)
 
 
 def warp_stream(x: np.ndarray, topo: Topology, max_error: float = 1e-3, spatial_coding: str = "auto",
@@ -238,17 +211,14 @@ def seeds() -> dict[str, tuple[bytes, object]]:
         out["v7-warp-grid"] = (warp_stream(poses, tube, spatial_coding="grid-first"), None)
         out["v7-warp-loop"] = (warp_stream(poses, tube, spatial_coding="closed-loop", segments=3), None)
     # version 8: the rigid pose predictor's lossless block on a tube with local detail
-    rigid, limb = _rigid_tube(6)
+    rigid, limb = rigid_tube(6)
     buf = io.BytesIO()
     with _topology_method(ts.METHOD_ADAPTIVE_AGE):
         compress(rigid, None, buf, CodecParams(max_error=0.0, references="off"), topology=limb)
     out["v8-rigid"] = (buf.getvalue(), None)
     # version 9: the rigid grid-first block (docs/format.md 3.3.9) on the same tube, each frame
     # also turned as a whole about its axis (unrelated poses, which the encoder's gate lets try it)
-    turn = np.random.default_rng(5).uniform(-np.pi, np.pi, len(rigid))
-    c, s_ = np.cos(turn)[:, None], np.sin(turn)[:, None]
-    y, z = rigid[..., 1], rigid[..., 2]
-    posed = np.stack([rigid[..., 0], c * y - s_ * z, s_ * y + c * z], -1).astype(np.float32)
+    posed = turned_poses(rigid)
     buf = io.BytesIO()
     with _topology_method(ts.METHOD_ADAPTIVE_AGE):
         compress(posed, None, buf, CodecParams(max_error=3e-4, references="off"), topology=limb)

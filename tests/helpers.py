@@ -163,3 +163,44 @@ def compress_with(frames, encode, decode, out, *, topology_hash, model_hash, n_v
     model = CallableModel(encode, decode, latent_shape, model_hash, topology_hash, n_vertices=n_vertices)
     return compress(frames, model, out, CodecParams(**params), embedded_model=embedded_model,
                     keep_reconstruction=keep_reconstruction, progress=progress)
+
+
+def rigid_tube(n_frames: int = 6, nx: int = 16, ny: int = 8, seed: int = 3) -> tuple[np.ndarray, Topology]:
+    """A jittered tube (triangles) bent at two joints by random angles each frame: poses whose
+    local detail turns with the limb, which the rigid pose predictor (stream versions 8 and 9)
+    follows and a delta does not. Used by its tests and benchmarks/fuzz_streams.py's seeds."""
+    rng = np.random.default_rng(seed)
+    u, a = np.meshgrid(np.linspace(0, 3, nx), np.linspace(0, 2 * np.pi, ny, endpoint=False), indexing="ij")
+    u, a = u + rng.uniform(-0.03, 0.03, u.shape), a + rng.uniform(-0.2, 0.2, a.shape)
+    r = 0.2 + 0.03 * np.sin(7 * u) + rng.uniform(0, 0.02, u.shape)
+    rest = np.stack([u.reshape(-1), (r * np.cos(a)).reshape(-1), (r * np.sin(a)).reshape(-1)], 1)
+    frames = []
+    for _ in range(n_frames):
+        p = rest.copy()
+        for joint in (1.0, 2.0):
+            ang = rng.uniform(-0.9, 0.9)
+            c, s = np.cos(ang), np.sin(ang)
+            f = np.clip((rest[:, 0] - joint + 0.1) / 0.2, 0, 1)[:, None]
+            rel = p - [joint, 0, 0]
+            rot = np.stack([rel[:, 0] * c - rel[:, 1] * s, rel[:, 0] * s + rel[:, 1] * c, rel[:, 2]], 1)
+            p = (1 - f) * p + f * (rot + [joint, 0, 0])
+        frames.append(p + rng.normal(0, 1e-4, p.shape))
+    idx = np.arange(nx * ny).reshape(nx, ny)
+    j1 = np.roll(idx, -1, axis=1)
+    quads = np.stack([idx[:-1], idx[1:], j1[1:], j1[:-1]], -1).reshape(-1, 4)
+    tris = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
+    return np.asarray(frames, np.float32), Topology(nx * ny, CellKind.TRIANGLE, tris)
+
+
+
+def turned_poses(x: np.ndarray, seed: int = 5) -> np.ndarray:
+    """Frames ``x`` [T, V, 3] (e.g. :func:`rigid_tube`'s), each also turned as a whole about the x
+    axis by a random angle: unrelated poses, which the frame before predicts badly (the encoder tries
+    the rigid block only there: residual.RIGID_GRID_MIN_DELTA_SHARE) and the rigid map well."""
+    rng = np.random.default_rng(seed)
+    out = np.empty_like(x)
+    for t, ang in enumerate(rng.uniform(-np.pi, np.pi, len(x))):
+        c, s = np.cos(ang), np.sin(ang)
+        out[t] = np.stack([x[t, :, 0], c * x[t, :, 1] - s * x[t, :, 2], s * x[t, :, 1] + c * x[t, :, 2]], 1)
+    return out
+

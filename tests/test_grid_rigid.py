@@ -9,26 +9,14 @@ import struct
 
 import numpy as np
 import pytest
-from test_lossless_rigid import _tube
+from helpers import rigid_tube as _tube
+from helpers import turned_poses as _poses
 from test_security_streams import _rewrite_header
 
 from vcm.codec import CodecParams, compress, lossless, lossless_rigid, open_stream, spatial, stream
 from vcm.codec import residual as res
 from vcm.codec.entropy import ByteReader
 from vcm.errors import StreamError
-
-
-def _poses(x: np.ndarray, seed: int = 5) -> np.ndarray:
-    """The bent tube of test_lossless_rigid, each frame also turned as a whole about its axis by
-    a random angle: unrelated poses, which the frame before predicts badly (the encoder tries
-    the rigid block only there: residual.RIGID_GRID_MIN_DELTA_SHARE) and the rigid map well."""
-    rng = np.random.default_rng(seed)
-    out = np.empty_like(x)
-    for t, ang in enumerate(rng.uniform(-np.pi, np.pi, len(x))):
-        c, s = np.cos(ang), np.sin(ang)
-        out[t] = np.stack([x[t, :, 0], c * x[t, :, 1] - s * x[t, :, 2], s * x[t, :, 1] + c * x[t, :, 2]], 1)
-    return out
-
 
 _, TOPO = _tube()
 X = _poses(_tube()[0])

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from helpers import assert_user_error
+from helpers import rigid_tube as _tube
 from test_security_streams import _rewrite_header
 
 from vcm.codec import CodecParams, compress, lossless, lossless_rigid, open_stream, spatial, stream
@@ -21,33 +22,6 @@ from vcm.errors import StreamError
 from vcm.formats import CellKind, Topology
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-
-
-def _tube(n_frames: int = 6, nx: int = 16, ny: int = 8, seed: int = 3) -> tuple[np.ndarray, Topology]:
-    """A jittered tube (triangles) bent at two joints by random angles each frame: poses whose
-    local detail turns with the limb, which the rigid map follows and a delta does not."""
-    rng = np.random.default_rng(seed)
-    u, a = np.meshgrid(np.linspace(0, 3, nx), np.linspace(0, 2 * np.pi, ny, endpoint=False), indexing="ij")
-    u, a = u + rng.uniform(-0.03, 0.03, u.shape), a + rng.uniform(-0.2, 0.2, a.shape)
-    r = 0.2 + 0.03 * np.sin(7 * u) + rng.uniform(0, 0.02, u.shape)
-    rest = np.stack([u.reshape(-1), (r * np.cos(a)).reshape(-1), (r * np.sin(a)).reshape(-1)], 1)
-    frames = []
-    for _ in range(n_frames):
-        p = rest.copy()
-        for joint in (1.0, 2.0):
-            ang = rng.uniform(-0.9, 0.9)
-            c, s = np.cos(ang), np.sin(ang)
-            f = np.clip((rest[:, 0] - joint + 0.1) / 0.2, 0, 1)[:, None]
-            rel = p - [joint, 0, 0]
-            rot = np.stack([rel[:, 0] * c - rel[:, 1] * s, rel[:, 0] * s + rel[:, 1] * c, rel[:, 2]], 1)
-            p = (1 - f) * p + f * (rot + [joint, 0, 0])
-        frames.append(p + rng.normal(0, 1e-4, p.shape))
-    idx = np.arange(nx * ny).reshape(nx, ny)
-    j1 = np.roll(idx, -1, axis=1)
-    quads = np.stack([idx[:-1], idx[1:], j1[1:], j1[:-1]], -1).reshape(-1, 4)
-    tris = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
-    return np.asarray(frames, np.float32), Topology(nx * ny, CellKind.TRIANGLE, tris)
-
 
 X, TOPO = _tube()
 
